@@ -1,0 +1,108 @@
+"""What a render task returns, and how results merge exactly.
+
+A task renders, for each of its n pixels, the camera samples [start, start + count) of that pixel.
+Per pixel it returns float64 sums that merge by addition (sums) and by Chan's formula (the scalar's
+mean and M2), so tiles and sample ranges combine into the same numbers whatever machine rendered
+them. The merge order is canonical (the caller sorts by pixel and sample start), so a farm render is
+bit-identical to a local one.
+
+The scalar quantity of the error metric is the mean of the RGB channels (the paper's choice: the
+mean over the spectrum), in linear radiance units.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class SampleSums:
+    """Per-pixel accumulators, shapes (n,) or (n, 3), all float64 / int64.
+
+    sum_rgb (n, 3): sum of the RGB estimates F of the camera samples
+    count   (n,)  : camera samples
+    mean    (n,)  : mean of the scalar estimate f = mean(F_rgb) (Welford)
+    m2      (n,)  : sum of squared deviations of the scalar from its mean (Welford)
+    rays    (n,)  : rays cast (camera, continuation and shadow rays)
+    """
+
+    sum_rgb: np.ndarray
+    count: np.ndarray
+    mean: np.ndarray
+    m2: np.ndarray
+    rays: np.ndarray
+
+    @classmethod
+    def zeros(cls, n: int) -> "SampleSums":
+        return cls(
+            sum_rgb=np.zeros((n, 3)),
+            count=np.zeros(n, np.int64),
+            mean=np.zeros(n),
+            m2=np.zeros(n),
+            rays=np.zeros(n, np.int64),
+        )
+
+    def merge_into(self, idx: np.ndarray, other: "SampleSums") -> None:
+        """Add `other` (pixels idx of self, no repeats in idx) into self, Chan's parallel formula."""
+        na = self.count[idx].astype(np.float64)
+        nb = other.count.astype(np.float64)
+        n = na + nb
+        safe = np.where(n > 0, n, 1.0)
+        delta = other.mean - self.mean[idx]
+        self.mean[idx] = np.where(n > 0, self.mean[idx] + delta * nb / safe, 0.0)
+        self.m2[idx] = self.m2[idx] + other.m2 + delta * delta * na * nb / safe
+        self.sum_rgb[idx] += other.sum_rgb
+        self.count[idx] += other.count
+        self.rays[idx] += other.rays
+
+    def image(self) -> np.ndarray:
+        """(n, 3) pixel means; 0 where no sample was taken."""
+        c = np.maximum(self.count, 1)[:, None]
+        return np.where(self.count[:, None] > 0, self.sum_rgb / c, 0.0)
+
+    def variance(self) -> np.ndarray:
+        """(n,) unbiased sample variance of one camera sample's scalar; 0 where count < 2."""
+        c = self.count
+        return np.where(c > 1, self.m2 / np.maximum(c - 1, 1), 0.0)
+
+
+@dataclass
+class PilotSums:
+    """Per-pixel, per-level sums of the pilot ray tree (method.md section (g)), shapes (n, L+1).
+
+    Column i (0 <= i <= L) describes level i. For i >= 1, over the i-th intersections u of the
+    pixel (each spawned m_i >= 2 children with scalar values Z_1..Z_m):
+      s2_sum[:, i]  sum_u S_u^2                       S_u^2 = sample variance of the children
+      h_sum[:, i]   sum_u (Zbar_u^2 - S_u^2 / m_i)    unbiased per-intersection estimate of h^2
+      n_int[:, i]   number of i-th intersections that spawned children
+      n_par[:, i]   number of level-(i-1) rays (the parents: p_i = n_int / n_par)
+      rays[:, i]    rays cast at level i (continuation + shadow rays), for the cost model
+    Column 0: rays[:, 0] = camera rays; the other level-0 entries are unused (S_0 comes from the
+    camera samples' own Welford accumulators in SampleSums).
+    """
+
+    s2_sum: np.ndarray
+    h_sum: np.ndarray
+    n_int: np.ndarray
+    n_par: np.ndarray
+    rays: np.ndarray
+
+    @classmethod
+    def zeros(cls, n: int, levels: int) -> "PilotSums":
+        shape = (n, levels + 1)
+        return cls(
+            s2_sum=np.zeros(shape),
+            h_sum=np.zeros(shape),
+            n_int=np.zeros(shape, np.int64),
+            n_par=np.zeros(shape, np.int64),
+            rays=np.zeros(shape, np.int64),
+        )
+
+    @property
+    def levels(self) -> int:
+        return self.s2_sum.shape[1] - 1
+
+    def merge_into(self, idx: np.ndarray, other: "PilotSums") -> None:
+        for name in ("s2_sum", "h_sum", "n_int", "n_par", "rays"):
+            getattr(self, name)[idx] += getattr(other, name)

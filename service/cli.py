@@ -1,0 +1,51 @@
+"""`tolfarm` command line: one sub-command module per concern, registered here.
+
+Each module in COMMANDS exposes `register(subparsers)`, which adds its sub-command(s) and sets
+`func` on the parser; `func(args)` returns the process exit code. Errors a user can fix are raised
+as `CliError` and printed as one line, exit code 2 (no traceback).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = (
+    "service.cli_render",  # tolfarm render: local, in-process pilot + final (no Redis)
+    "service.cli_farm",  # tolfarm serve / worker / up: the render farm
+)
+
+
+class CliError(Exception):
+    """A problem with the user's input or environment, reported in one line."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tolfarm", description="Render a scene to a requested error.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # that part of the CLI is not installed yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"tolfarm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"tolfarm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
