@@ -1,0 +1,64 @@
+"""Embree acceleration (embreex): one BVH per scene per process, cached by the scene's content hash.
+
+embreex traces one ray at a time in a compiled loop and releases the GIL, so threads of one process
+share a BVH and trace concurrently. Rays start at distance 0 (no tnear): callers offset origins.
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from .compiled import CompiledScene
+
+CACHE_SIZE = 4  # scenes kept per process; a worker usually serves one or two jobs at a time
+
+
+class Accel:
+    """Closest-hit and occlusion queries against one scene's triangles."""
+
+    def __init__(self, vertices_f32: np.ndarray):
+        # robust=False: 1.26-1.48x faster (shared/notes); origins are offset, so the fast mode's
+        # rare misses at edges of coplanar geometry do not matter for these scenes.
+        self._scene = rtcore_scene.EmbreeScene(robust=False)
+        TriangleMesh(self._scene, np.ascontiguousarray(vertices_f32, np.float32))
+        # The BVH is built on the first run(); build it now so the cost is paid once, up front.
+        self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+
+    def intersect(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """origins, dirs (n,3) f32 -> primitive ids (n,) i32 (-1 = miss).
+
+        Only ids: asking embreex for distances too (output=1) costs ~10% of the ray rate, while
+        the kernels recompute the distance to the hit triangle's plane in float64 for free.
+        """
+        if origins.shape[0] == 0:
+            return np.zeros(0, np.int32)
+        return np.asarray(self._scene.run(origins, dirs), np.int32)
+
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
+        """(n,) bool: something lies between origin and origin + tmax * dir."""
+        if origins.shape[0] == 0:
+            return np.zeros(0, np.bool_)
+        res = self._scene.run(origins, dirs, dists=np.array(tmax, np.float32), query="OCCLUDED")
+        return np.asarray(res) != -1
+
+
+_cache: "OrderedDict[str, Accel]" = OrderedDict()
+_lock = threading.Lock()
+
+
+def get_accel(scene: CompiledScene) -> Accel:
+    """The process's Accel for this scene, built on first use."""
+    with _lock:
+        acc = _cache.get(scene.content_hash)
+        if acc is not None:
+            _cache.move_to_end(scene.content_hash)
+            return acc
+        acc = Accel(scene.vertices_f32)
+        _cache[scene.content_hash] = acc
+        while len(_cache) > CACHE_SIZE:
+            _cache.popitem(last=False)
+        return acc

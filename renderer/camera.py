@@ -1,0 +1,54 @@
+"""Pinhole camera rays with a box pixel filter (Mitsuba's perspective sensor + `box` rfilter).
+
+Each camera sample lands uniformly in its pixel and only there; its jitter is a pure function of
+(seed, stream, pixel, sample index), see `renderer.rng`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .compiled import CompiledCamera
+from .rng import DIM_JITTER_X, DIM_JITTER_Y, sample_key, uniform
+
+
+@njit(cache=True, nogil=True)
+def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, stream, pixels, samples):
+    """pixels, samples (S,) int64 -> origins (S, 3) f32, dirs (S, 3) f32 unit, keys (S,) uint64."""
+    n = pixels.shape[0]
+    origins = np.empty((n, 3), np.float32)
+    dirs = np.empty((n, 3), np.float32)
+    keys = np.empty(n, np.uint64)
+    for s in range(n):
+        p = pixels[s]
+        k = sample_key(seed, stream, p, samples[s])
+        keys[s] = k
+        row = p // width
+        col = p - row * width
+        x = (col + uniform(k, DIM_JITTER_X)) / width
+        y = (row + uniform(k, DIM_JITTER_Y)) / height
+        a = (2.0 * x - 1.0) * tan_h
+        b = (1.0 - 2.0 * y) * tan_v
+        dx = fwd[0] + a * right[0] + b * up[0]
+        dy = fwd[1] + a * right[1] + b * up[1]
+        dz = fwd[2] + a * right[2] + b * up[2]
+        inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+        for c in range(3):
+            origins[s, c] = pos[c]
+        dirs[s, 0] = dx * inv
+        dirs[s, 1] = dy * inv
+        dirs[s, 2] = dz * inv
+    return origins, dirs, keys
+
+
+def camera_rays(cam: CompiledCamera, seed: int, stream: int, pixels: np.ndarray, samples: np.ndarray):
+    """Camera rays of the given (pixel, sample index) pairs; see camera_rays_kernel for shapes."""
+    return camera_rays_kernel(
+        np.asarray(cam.position, np.float64), np.asarray(cam.forward, np.float64),
+        np.asarray(cam.right, np.float64), np.asarray(cam.up, np.float64),
+        float(cam.tan_half_h), float(cam.tan_half_v), int(cam.width), int(cam.height),
+        np.uint64(seed), np.uint64(stream),
+        np.ascontiguousarray(pixels, np.int64), np.ascontiguousarray(samples, np.int64),
+    )

@@ -1,0 +1,59 @@
+"""Sampling routines used by the kernels (numba, inlined): directions, triangles, cones.
+
+All functions are pure; vectors are 3-tuples of float64 to keep them in registers.
+"""
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+INV_PI = 1.0 / math.pi
+
+
+@njit(cache=True, inline="always")
+def onb(nx, ny, nz):
+    """Orthonormal tangent frame (t, b) around unit n (Duff et al. 2017, branchless)."""
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return (1.0 + sign * nx * nx * a, sign * b, -sign * nx), (b, sign + ny * ny * a, -ny)
+
+
+@njit(cache=True, inline="always")
+def cosine_hemisphere(u, v, nx, ny, nz):
+    """Cosine-weighted direction around unit n; returns (dx, dy, dz, cos_theta). pdf = cos/pi."""
+    r = math.sqrt(u)
+    phi = 2.0 * math.pi * v
+    x = r * math.cos(phi)
+    y = r * math.sin(phi)
+    z = math.sqrt(max(0.0, 1.0 - u))
+    t, b = onb(nx, ny, nz)
+    return (x * t[0] + y * b[0] + z * nx, x * t[1] + y * b[1] + z * ny, x * t[2] + y * b[2] + z * nz, z)
+
+
+@njit(cache=True, inline="always")
+def triangle_point(u, v):
+    """Uniform barycentrics (b1, b2) on a triangle from two uniforms (square-root map)."""
+    su = math.sqrt(u)
+    return su * (1.0 - v), su * v
+
+
+@njit(cache=True, inline="always")
+def cone_direction(u, v, cos_max, ax, ay, az):
+    """Uniform direction in the cone of half-angle acos(cos_max) around unit a. pdf = 1/solid angle."""
+    c = 1.0 - u * (1.0 - cos_max)
+    s = math.sqrt(max(0.0, 1.0 - c * c))
+    phi = 2.0 * math.pi * v
+    t, b = onb(ax, ay, az)
+    x = s * math.cos(phi)
+    y = s * math.sin(phi)
+    return (x * t[0] + y * b[0] + c * ax, x * t[1] + y * b[1] + c * ay, x * t[2] + y * b[2] + c * az)
+
+
+@njit(cache=True, inline="always")
+def power_heuristic(pa, pb):
+    """MIS weight of the strategy with pdf pa against pb (Veach's power heuristic, beta = 2)."""
+    a2 = pa * pa
+    d = a2 + pb * pb
+    return a2 / d if d > 0.0 else 0.0

@@ -1,0 +1,88 @@
+"""Numba kernels of the backward pass: from leaf values up to each camera sample's estimate F.
+
+A ray's value is Z = e + (1/r) * sum of its children's Z (method.md (d3)), computed level by level
+from the deepest. On the way the pilot's per-intersection statistics (method.md (g)) are
+accumulated per pixel slot, and at the top the camera samples' estimates go into the per-pixel
+Welford accumulators.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def reduce_children(parent, z, n_parents):
+    """Per parent: sum of the children's RGB values (n,3), and of their scalar (mean RGB) and its square."""
+    csum = np.zeros((n_parents, 3))
+    s1 = np.zeros(n_parents)
+    s2 = np.zeros(n_parents)
+    for c in range(parent.shape[0]):
+        p = parent[c]
+        zs = (z[c, 0] + z[c, 1] + z[c, 2]) / 3.0
+        csum[p, 0] += z[c, 0]
+        csum[p, 1] += z[c, 1]
+        csum[p, 2] += z[c, 2]
+        s1[p] += zs
+        s2[p] += zs * zs
+    return csum, s1, s2
+
+
+@njit(cache=True, nogil=True)
+def combine_level(e, K, r, csum):
+    """Z = e + csum / r where the ray spawned children, else Z = e. Shapes (n,3), (n,), (n,), (n,3)."""
+    z = e.copy()
+    for k in range(e.shape[0]):
+        if K[k] > 0:
+            inv = 1.0 / r[k]
+            z[k, 0] += csum[k, 0] * inv
+            z[k, 1] += csum[k, 1] * inv
+            z[k, 2] += csum[k, 2] * inv
+    return z
+
+
+@njit(cache=True, nogil=True)
+def pilot_level(level, K, s1, s2, root, slot_of_root, s2_sum, h_sum, n_int):
+    """Add the i-th intersections (i = level) made by level-(i-1) rays with K >= 2 children.
+
+    S_u^2 = sample variance of the children's scalar values, Zbar_u their mean; adds S_u^2 to
+    s2_sum[slot, i], Zbar_u^2 - S_u^2/m to h_sum[slot, i] and 1 to n_int[slot, i].
+    """
+    for k in range(K.shape[0]):
+        m = K[k]
+        if m < 2:
+            continue
+        zbar = s1[k] / m
+        var = (s2[k] - m * zbar * zbar) / (m - 1)
+        if var < 0.0:  # rounding only: the children's sum of squares is >= m zbar^2 exactly
+            var = 0.0
+        slot = slot_of_root[root[k]]
+        s2_sum[slot, level] += var
+        h_sum[slot, level] += zbar * zbar - var / m
+        n_int[slot, level] += 1
+
+
+@njit(cache=True, nogil=True)
+def count_per_slot(root, slot_of_root, out, column, weight):
+    """out[slot, column] += weight for every ray (root (n,) i32)."""
+    for k in range(root.shape[0]):
+        out[slot_of_root[root[k]], column] += weight
+
+
+@njit(cache=True, nogil=True)
+def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, count, mean, m2, rays):
+    """Welford update of the per-slot accumulators with the camera samples' estimates, in order.
+
+    z0 (S,3) the estimates F, slot_of_root (S,), rays_of_root (S,) int64 rays each sample cast.
+    """
+    for s in range(z0.shape[0]):
+        slot = slot_of_root[s]
+        f = (z0[s, 0] + z0[s, 1] + z0[s, 2]) / 3.0
+        sum_rgb[slot, 0] += z0[s, 0]
+        sum_rgb[slot, 1] += z0[s, 1]
+        sum_rgb[slot, 2] += z0[s, 2]
+        count[slot] += 1
+        delta = f - mean[slot]
+        mean[slot] += delta / count[slot]
+        m2[slot] += delta * (f - mean[slot])
+        rays[slot] += rays_of_root[s]
