@@ -50,7 +50,7 @@ def _sun_pdf(env):
     return env[10] / (2.0 * math.pi * (1.0 - env[7]))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def shade_kernel(level, dirs, prim, origins, thr, w_rr, bsdf_pdf, root, keys, e,
                  slot_of_root, rates, n_rate_levels, max_depth, rr_depth, geo, env):
     """Shade the hits of level-`level` rays (n of them).
@@ -158,7 +158,7 @@ def _pick_emitter(cdf, u):
     return lo
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def spawn_kernel(K, offsets, keys, thr, w_rr, rr_div, root, prim, hit_p, hit_n, nee, eps, geo, env):
     """Children of every parent with K > 0; parent k's children are offsets[k] .. offsets[k]+K[k]-1.
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from .accel import Accel, get_accel
 from .accum import PilotSums, SampleSums
+from .allocator import keep_large_buffers
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
 from .shade_kernels import shade_kernel, spawn_kernel
@@ -58,31 +59,32 @@ def _geo_env(scene: CompiledScene):
 
 
 def _chunks(sample_count: np.ndarray, breadth: np.ndarray, chunk_rays: int):
-    """Split the task's camera samples (pixel-major) into chunks of about chunk_rays expected rays.
+    """Cut the task's camera samples (pixel-major) into chunks of about chunk_rays expected rays.
 
-    Yields (slot, first sample offset, count) triples per chunk; a pixel may span chunks.
+    Yields (slots (S,) int32, sample offsets within the pixel's range (S,) int64) per chunk; a
+    pixel whose samples alone exceed a chunk is cut into pieces.
     """
     cost = np.maximum(breadth, 1.0)
-    budget = float(chunk_rays)
-    chunk: list[tuple[int, int, int]] = []
-    used = 0.0
-    for slot in np.flatnonzero(sample_count > 0):
-        n = int(sample_count[slot])
-        first = 0
-        while n > 0:
-            take = int(max(1, min(n, (budget - used) // cost[slot])))
-            chunk.append((int(slot), first, take))
-            used += take * cost[slot]
-            first += take
-            n -= take
-            if used >= budget:
-                yield chunk
-                chunk, used = [], 0.0
-    if chunk:
-        yield chunk
+    per_piece = np.maximum(1, (chunk_rays // cost).astype(np.int64))  # samples per piece, per slot
+    pieces = np.where(sample_count > 0, -(-sample_count // per_piece), 0)
+    piece_slot = np.repeat(np.arange(sample_count.shape[0]), pieces)
+    first_piece = np.cumsum(pieces) - pieces
+    piece_idx = np.arange(piece_slot.shape[0]) - np.repeat(first_piece, pieces)
+    piece_first = piece_idx * per_piece[piece_slot]
+    piece_n = np.minimum(per_piece[piece_slot], sample_count[piece_slot] - piece_first)
+    piece_cost = piece_n * cost[piece_slot]
+    chunk_of_piece = ((np.cumsum(piece_cost) - piece_cost) // chunk_rays).astype(np.int64)
+    bounds = np.flatnonzero(np.diff(chunk_of_piece)) + 1
+    for sel in np.split(np.arange(piece_slot.shape[0]), bounds):
+        if sel.size == 0:
+            continue
+        n = piece_n[sel]
+        slots = np.repeat(piece_slot[sel], n).astype(np.int32)
+        starts = np.repeat(piece_first[sel] - (np.cumsum(n) - n), n)
+        yield slots, starts + np.arange(slots.shape[0], dtype=np.int64)
 
 
-def _expected_breadth(rates: np.ndarray, max_depth: int) -> np.ndarray:
+def _expected_breadth(rates: np.ndarray) -> np.ndarray:
     """Upper estimate of rays per camera sample per level, (n,), to size chunks."""
     if rates.shape[1] == 0:
         return np.ones(rates.shape[0])
@@ -111,15 +113,15 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
         raise ValueError("pixels, sample_start, sample_count and rates must have the same length")
     if not np.all(np.isfinite(rates)) or np.any(rates < 0):
         raise ValueError("rates must be finite and >= 0")
+    keep_large_buffers()
     accel = accel or get_accel(scene)
     L = rates.shape[1]
     sums = SampleSums.zeros(n)
     psums = PilotSums.zeros(n, L) if pilot else None
     geo, env = _geo_env(scene)
     eps = 1e-5 * max(scene.extent, 1e-6)
-    for chunk in _chunks(sample_count, _expected_breadth(rates, settings.max_depth), settings.chunk_rays):
-        slots = np.concatenate([np.full(c, s, np.int32) for s, _, c in chunk])
-        samples = np.concatenate([sample_start[s] + f + np.arange(c, dtype=np.int64) for s, f, c in chunk])
+    for slots, offsets in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
+        samples = sample_start[slots] + offsets
         _trace_chunk(scene, accel, geo, env, eps, pixels[slots], samples, slots, rates, seed, stream,
                      settings, sums, psums)
     return TaskResult(sums=sums, pilot=psums)

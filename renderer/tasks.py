@@ -1,0 +1,100 @@
+"""Render tasks and their parallel execution in one process.
+
+A `Task` is what a worker (or a thread of the local renderer) renders: pixels, per-pixel sample
+ranges and rates. Threads of one process share the Embree BVH; embreex and the numba kernels
+release the GIL, so two threads keep two cores busy. Results merge in task order, so the image
+does not depend on which thread finished first.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .accel import get_accel
+from .accum import PilotSums, SampleSums
+from .compiled import CompiledScene
+from .tracer import STREAM_FINAL, TaskResult, TraceSettings, render_task
+
+
+@dataclass
+class Task:
+    """pixels (n,) int64 flat ids; sample_start, sample_count (n,) int64; rates (n, L) or None."""
+
+    pixels: np.ndarray
+    sample_start: np.ndarray
+    sample_count: np.ndarray
+    rates: np.ndarray | None = None
+    stream: int = STREAM_FINAL
+    pilot: bool = False
+
+    @property
+    def camera_samples(self) -> int:
+        return int(self.sample_count.sum())
+
+
+def tile_pixels(width: int, height: int, tile: int) -> list[np.ndarray]:
+    """Flat pixel ids of each tile x tile block, row-major over tiles; (n,) int64 each."""
+    out = []
+    for y0 in range(0, height, tile):
+        for x0 in range(0, width, tile):
+            ys, xs = np.mgrid[y0:min(y0 + tile, height), x0:min(x0 + tile, width)]
+            out.append((ys * width + xs).ravel().astype(np.int64))
+    return out
+
+
+def uniform_tasks(width: int, height: int, spp: int, tile: int = 32, sample_start: int = 0) -> list[Task]:
+    """Tiles with spp camera samples per pixel, uniform path tracing (no rate levels)."""
+    tasks = []
+    for px in tile_pixels(width, height, tile):
+        n = px.shape[0]
+        tasks.append(Task(px, np.full(n, sample_start, np.int64), np.full(n, spp, np.int64)))
+    return tasks
+
+
+def default_threads() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: TraceSettings = TraceSettings(),
+              threads: int | None = None, progress: Callable[[Task, TaskResult], None] | None = None
+              ) -> list[TaskResult]:
+    """Render tasks on `threads` threads; results in task order. progress(task, result) per task."""
+    accel = get_accel(scene)  # build once, before the threads share it
+    threads = threads or default_threads()
+
+    def one(t: Task) -> TaskResult:
+        return render_task(scene, t.pixels, t.sample_start, t.sample_count, t.rates, seed, t.stream,
+                           settings, t.pilot, accel)
+
+    results: list[TaskResult] = []
+    if threads == 1:
+        for t in tasks:
+            results.append(one(t))
+            if progress:
+                progress(t, results[-1])
+        return results
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        for t, res in zip(tasks, pool.map(one, tasks)):
+            results.append(res)
+            if progress:
+                progress(t, res)
+    return results
+
+
+def merge_results(n_pixels: int, tasks: Iterable[Task], results: Iterable[TaskResult],
+                  levels: int | None = None) -> tuple[SampleSums, PilotSums | None]:
+    """Merge task results into image-wide accumulators (n_pixels,), in the order given."""
+    sums = SampleSums.zeros(n_pixels)
+    psums = PilotSums.zeros(n_pixels, levels) if levels is not None else None
+    for t, r in zip(tasks, results):
+        sums.merge_into(t.pixels, r.sums)
+        if psums is not None and r.pilot is not None:
+            psums.merge_into(t.pixels, r.pilot)
+    return sums, psums
