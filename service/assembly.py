@@ -1,0 +1,88 @@
+"""Images from committed task results: exact, canonical-order merge of per-pixel sums.
+
+A result value (what a worker commits for one task) packs the task's pixel ids and its accumulators:
+    pixels (n,) int64, sums.<field> (SampleSums), and for pilot tasks pilot.<field> (PilotSums).
+Results are merged in task order (pilot tasks p0, p1, ... then final tasks f0, f1, ...), never in
+arrival order: Chan's merge of floating-point sums is not associative, and this order is what makes
+a farm render bit-identical to the same tasks merged locally.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from renderer.accum import PilotSums, SampleSums
+from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
+
+_STAGE_RANK = {"p": 0, "f": 1}
+
+
+def task_key(task_id: str) -> tuple[int, int]:
+    """Merge order of a task id: ("p", 3) -> (0, 3); ids like "p3", "f12"."""
+    return _STAGE_RANK[task_id[0]], int(task_id[1:])
+
+
+def pack_result(pixels: np.ndarray, sums: SampleSums, pilot: PilotSums | None) -> bytes:
+    """The committed value of one task."""
+    arrays = {"pixels": np.asarray(pixels, np.int64), **dataclass_arrays(sums, "sums")}
+    if pilot is not None:
+        arrays.update(dataclass_arrays(pilot, "pilot"))
+    return pack_arrays(arrays)
+
+
+def unpack_result(data: bytes, n_pixels: int) -> tuple[np.ndarray, SampleSums, PilotSums | None]:
+    """Inverse of pack_result, checking every array against the task's pixel count."""
+    a = unpack_arrays(data)
+    pixels = a.get("pixels")
+    sums = dataclass_from_arrays(SampleSums, a, "sums")
+    pilot = dataclass_from_arrays(PilotSums, a, "pilot")
+    if pixels is None or sums is None or pixels.ndim != 1:
+        raise CodecError("result without pixels or sums")
+    n = pixels.shape[0]
+    if n and (pixels.min() < 0 or pixels.max() >= n_pixels):
+        raise CodecError("result pixel ids out of range")
+    parts = list(dataclass_arrays(sums, "s").values())
+    if pilot is not None:
+        parts += list(dataclass_arrays(pilot, "p").values())
+    if any(x.shape[:1] != (n,) for x in parts):
+        raise CodecError("result arrays do not match its pixels")
+    return pixels, sums, pilot
+
+
+@dataclass
+class Merged:
+    """Whole-image accumulators (pixel id order): final-image sums, the pilot's own sums and tree."""
+
+    sums: SampleSums  # every committed task (pilot and final), the image's estimate
+    pilot: SampleSums  # pilot tasks only (the scheduling stage's input)
+    tree: PilotSums | None  # pilot ray-tree statistics, None if no pilot task carried them
+    tasks: int  # results merged
+
+
+def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int) -> Merged:
+    """Merge (task id, result value) pairs in canonical task order."""
+    m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels), None, 0)
+    for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
+        pixels, sums, tree = unpack_result(data, n_pixels)
+        m.sums.merge_into(pixels, sums)
+        if tid.startswith("p"):
+            m.pilot.merge_into(pixels, sums)
+            if tree is not None:
+                if m.tree is None:
+                    m.tree = PilotSums.zeros(n_pixels, tree.levels)
+                m.tree.merge_into(pixels, tree)
+        m.tasks += 1
+    return m
+
+
+def image(sums: SampleSums, width: int, height: int) -> np.ndarray:
+    """(height, width, 3) float64 pixel means, row 0 = top; 0 where nothing was rendered yet."""
+    return sums.image().reshape(height, width, 3)
+
+
+def stderr_map(sums: SampleSums, width: int, height: int) -> np.ndarray:
+    """(height, width) measured standard error of each pixel's scalar mean (0 with < 2 samples)."""
+    c = np.maximum(sums.count, 1)
+    return np.sqrt(sums.variance() / c).reshape(height, width)

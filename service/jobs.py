@@ -1,0 +1,172 @@
+"""Jobs and scenes in Redis, as the API sees them: create, read, list, cancel, retry.
+
+All state lives in Redis (service/keys.py lists the keys), so API processes are interchangeable and
+can be restarted at any time. Multi-key changes go through the scripts of worker/lua.py.
+"""
+from __future__ import annotations
+
+import json
+import uuid
+from dataclasses import dataclass
+
+import redis
+
+from renderer.scene import Scene, canonical_json, scene_hash
+from service import keys
+from service.jobspec import JobSpec
+from service.scheduling import TaskSpec
+from worker.queue import Clock, Queue
+
+# Job hash fields that are numbers (everything else is text).
+INT_FIELDS = ("width", "height", "priority", "pilot_total", "pilot_done", "pilot_rays", "final_total",
+              "final_done", "final_rays", "final_predicted_rays")
+FLOAT_FIELDS = ("created", "started", "pilot_finished", "scheduled", "finished")
+
+
+@dataclass(frozen=True)
+class Job:
+    """A snapshot of one job hash, decoded."""
+
+    id: str
+    fields: dict
+
+    @property
+    def state(self) -> str:
+        return self.fields["state"]
+
+    @property
+    def spec(self) -> JobSpec:
+        return JobSpec.model_validate_json(self.fields["spec"])
+
+    def get(self, name: str, default=None):
+        return self.fields.get(name, default)
+
+
+def decode_job(job_id: str, raw: dict[bytes, bytes]) -> Job:
+    f: dict = {k.decode(): v.decode() for k, v in raw.items()}
+    for k in INT_FIELDS:
+        if k in f:
+            f[k] = int(f[k])
+    for k in FLOAT_FIELDS:
+        if k in f:
+            f[k] = float(f[k])
+    return Job(job_id, f)
+
+
+class JobStore:
+    def __init__(self, r: redis.Redis, *, clock: Clock | None = None, retention: int = keys.RETENTION):
+        self.r = r
+        self.queue = Queue(r, "api", clock=clock, retention=retention)
+
+    # --- scenes ------------------------------------------------------------------------------------
+    def put_scene(self, scene: Scene) -> str:
+        """Store a validated scene under its content hash; returns the id (idempotent)."""
+        sid = scene_hash(scene)
+        self.r.set(keys.scene(sid), canonical_json(scene), ex=keys.SCENE_RETENTION)
+        return sid
+
+    def scene_json(self, scene_id: str) -> bytes | None:
+        """The stored scene, refreshing its retention (a job is about to use it)."""
+        raw = self.r.get(keys.scene(scene_id))
+        if raw is not None:
+            self.r.expire(keys.scene(scene_id), keys.SCENE_RETENTION)
+        return raw
+
+    # --- jobs --------------------------------------------------------------------------------------
+    def create(self, spec: JobSpec, scene_id: str, width: int, height: int,
+               pilot: list[TaskSpec], owner: str = "") -> str:
+        """Write the pilot task specs, then the job and its queue entries in one script."""
+        job_id = uuid.uuid4().hex
+        ids = [f"p{i}" for i in range(len(pilot))]
+        pipe = self.r.pipeline(transaction=False)
+        for i in range(0, len(pilot), 256):
+            pipe.hset(keys.job_tasks(job_id), mapping={ids[j]: pilot[j].pack()
+                                                       for j in range(i, min(i + 256, len(pilot)))})
+        pipe.execute()
+        fields = {"spec": spec.stored(scene_id).model_dump_json(), "scene_id": scene_id,
+                  "width": width, "height": height, "priority": spec.priority, "owner": owner,
+                  "pilot_total": len(pilot), "pilot_done": 0, "pilot_rays": 0}
+        pairs = [x for kv in fields.items() for x in kv]
+        self.queue.job_script("CREATE_JOB", job_id, [keys.stream(spec.priority), keys.JOBS],
+                              [len(fields), *pairs, *ids])
+        return job_id
+
+    def get(self, job_id: str) -> Job | None:
+        raw = self.r.hgetall(keys.job(job_id))
+        return decode_job(job_id, raw) if raw else None
+
+    def list(self, state: str | None, offset: int, limit: int) -> tuple[list[Job], int]:
+        """A page of jobs, newest first, optionally in one state; and how many there are in all.
+        Ids whose job hash expired are removed from the indexes on the way."""
+        index = keys.jobs_in_state(state) if state else keys.JOBS
+        total = self.r.zcard(index)
+        ids = [i.decode() for i in self.r.zrevrange(index, offset, offset + limit - 1)]
+        pipe = self.r.pipeline(transaction=False)
+        for i in ids:
+            pipe.hgetall(keys.job(i))
+        jobs, gone = [], []
+        for i, raw in zip(ids, pipe.execute()):
+            (jobs.append(decode_job(i, raw)) if raw else gone.append(i))
+        if gone:
+            self.r.zrem(index, *gone)
+            self.r.zrem(keys.JOBS, *gone)
+            total -= len(gone)
+        return jobs, total
+
+    def cancel(self, job_id: str) -> tuple[bool, str | None]:
+        """Cancel a job that has not finished. Returns (cancelled, state before); state None if the
+        job does not exist. Its queued tasks are dropped by the workers that take them."""
+        ok, old = self.queue.job_script("TRANSITION", job_id, [], [
+            keys.CANCELLED, ",".join(s for s in keys.STATES if s not in keys.TERMINAL)])
+        return bool(ok), (old.decode() if old else None)
+
+    def retry(self, job_id: str) -> tuple[bool, str | None]:
+        """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
+        Returns (retried, state before)."""
+        job = self.get(job_id)
+        if job is None:
+            return False, None
+        if job.state != keys.FAILED:
+            return False, job.state
+        stage = job.get("stage", keys.PILOT)
+        done = {k.decode() for k in self.r.hkeys(keys.job_results(job_id))}
+        if stage == keys.SCHEDULING:
+            ids, kind, stream = [keys.SCHEDULE_TASK_ID], keys.KIND_SCHEDULE, keys.CONTROL_STREAM
+        else:
+            prefix, total = ("p", job.get("pilot_total", 0)) if stage == keys.PILOT else (
+                "f", job.get("final_total", 0))
+            ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
+            kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
+            stream = keys.stream(job.get("priority", keys.PRIORITY_DEFAULT))
+        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, *ids])
+        return bool(ok), (old.decode() if old else None)
+
+    def results(self, job_id: str) -> list[tuple[str, bytes]]:
+        """Every committed (task id, result value) of the job."""
+        return [(k.decode(), v) for k, v in self.r.hgetall(keys.job_results(job_id)).items()]
+
+    def plan(self, job_id: str) -> dict[str, bytes]:
+        return {k.decode(): v for k, v in self.r.hgetall(keys.job_plan(job_id)).items()}
+
+    def workers(self) -> list[dict]:
+        """Heartbeats of all workers (consumer name added), forgetting those silent for too long."""
+        out, forget = [], []
+        now = self.queue.clock.now()
+        for name, raw in self.r.hgetall(keys.WORKERS).items():
+            try:
+                status = json.loads(raw)
+                age = now - float(status["last_heartbeat"])
+            except (ValueError, KeyError, TypeError):
+                forget.append(name)
+                continue
+            if age > keys.WORKER_FORGET_AFTER:
+                forget.append(name)
+                continue
+            status["name"] = name.decode()
+            status["heartbeat_age"] = age
+            if age > keys.WORKER_LOST_AFTER and status.get("state") != "stopped":
+                status["state"] = "lost"
+            out.append(status)
+        if forget:
+            self.r.hdel(keys.WORKERS, *forget)
+        return sorted(out, key=lambda s: s["name"])

@@ -1,0 +1,167 @@
+"""Every Redis key name and every timing constant of the farm, in one place.
+
+The API (`service/`) and the workers (`worker/`) both import this module, so a key is spelled once.
+All keys start with PREFIX so one Redis can be shared with other software and a farm's keys can be
+listed with `SCAN MATCH tf:*`. Times are seconds unless the name ends in `_MS`.
+"""
+from __future__ import annotations
+
+# Namespace of every key; short because it is repeated in every key of every task.
+PREFIX = "tf"
+
+# --- Queue -----------------------------------------------------------------------------------------
+# Job priorities are integers in [PRIORITY_MIN, PRIORITY_MAX]; one stream per level so a worker can
+# take strictly the highest level that has work (a single stream cannot be read out of order).
+PRIORITY_MIN = 0
+PRIORITY_MAX = 9
+PRIORITY_DEFAULT = 5
+
+# The consumer group every worker joins; one group per stream, so each task goes to one worker.
+GROUP = "workers"
+
+# Lease: a task taken and neither acknowledged nor renewed for this long is presumed lost (its worker
+# died or hung) and may be reclaimed by another worker with XAUTOCLAIM. Long enough to survive a GC
+# pause or a slow Embree build between renewals, short enough that a SIGKILLed worker delays a job
+# by well under a minute.
+LEASE_MS = 30_000
+
+# Workers renew the leases of the tasks they hold this often: a third of the lease, so two renewals
+# can be missed (a long numba call, a Redis hiccup) before the task is reclaimed.
+RENEW_INTERVAL = LEASE_MS / 1000 / 3
+
+# Each worker looks for lapsed leases (XAUTOCLAIM) this often while idle or between tasks; cheap
+# (one command per stream), and a dead worker's task waits at most LEASE + RECLAIM_INTERVAL.
+RECLAIM_INTERVAL = 5.0
+
+# A blocking read waits at most this long for a task, so the worker loop wakes up regularly to
+# heartbeat, reclaim and notice SIGTERM even on an idle farm.
+BLOCK_MS = 1_000
+
+# A task delivered more than this many times without a commit is poison (it kills or hangs every
+# worker that takes it): it goes to the dead-letter stream and its job fails.
+MAX_DELIVERIES = 5
+
+# A task that raised an error on this many distinct workers is dead-lettered even before
+# MAX_DELIVERIES: the fault follows the task, not a broken host.
+MAX_FAILING_WORKERS = 3
+
+# A worker renders a task in chunks of whole pixels of at most this many camera samples, and
+# between chunks checks for SIGTERM, a lost lease and cancellation: bounds how long the numba kernel
+# holds the GIL (the renewal thread cannot run meanwhile; ~65k samples is well under a second on a
+# core, far inside RENEW_INTERVAL), and is how "workers stop a cancelled job's tasks between waves".
+# Chunking by pixels does not change a single bit: rendering is per pixel and sample index.
+RENDER_CHUNK_SAMPLES = 1 << 16
+
+# --- Workers ---------------------------------------------------------------------------------------
+# Each worker writes its state to the workers hash this often (GET /v1/workers shows it).
+HEARTBEAT_INTERVAL = 2.0
+
+# A worker whose heartbeat is older than this is reported as "lost" by GET /v1/workers...
+WORKER_LOST_AFTER = 3 * HEARTBEAT_INTERVAL + 5.0
+
+# ...and forgotten after this long, so the hash does not grow with every worker that ever ran.
+WORKER_FORGET_AFTER = 3600.0
+
+# --- Jobs ------------------------------------------------------------------------------------------
+# A finished (done, failed, cancelled) job's keys expire this long after it finished: long enough to
+# fetch the image the next morning, short enough that a busy farm's memory stays bounded.
+RETENTION = 7 * 24 * 3600
+
+# Uploaded scenes live this long after their last use (each job that uses one refreshes it).
+SCENE_RETENTION = 30 * 24 * 3600
+
+# Redis reconnection: the API and the workers retry a failed command with exponential backoff from
+# BACKOFF_BASE up to BACKOFF_CAP seconds, RETRIES times, before giving up on it (the API then answers
+# 503, the worker keeps retrying in its loop): rides out a Redis restart from its AOF.
+BACKOFF_BASE = 0.05
+BACKOFF_CAP = 2.0
+RETRIES = 6
+
+# Job states. `pilot` -> `scheduling` -> `final` -> `done`; `failed` and `cancelled` are terminal.
+QUEUED, PILOT, SCHEDULING, FINAL, DONE, FAILED, CANCELLED = (
+    "queued", "pilot", "scheduling", "final", "done", "failed", "cancelled")
+STATES = (QUEUED, PILOT, SCHEDULING, FINAL, DONE, FAILED, CANCELLED)
+TERMINAL = (DONE, FAILED, CANCELLED)
+
+# Task kinds: render a pilot tile, run the scheduling stage, render a final task.
+KIND_PILOT, KIND_SCHEDULE, KIND_FINAL = "pilot", "schedule", "final"
+
+# The scheduling task of a job has this task id (pilot tasks are p0, p1, ...; final f0, f1, ...).
+SCHEDULE_TASK_ID = "s"
+
+
+def stream(priority: int) -> str:
+    """Stream of one priority level (a Redis Stream; entries carry job and task ids only)."""
+    return f"{PREFIX}:q:{priority}"
+
+
+# The scheduling stage is short and gates every final task of its job: it gets a stream read before
+# all job priorities, so a busy farm does not leave a job waiting in `scheduling`.
+CONTROL_STREAM = f"{PREFIX}:q:control"
+
+# Streams in the order a worker reads them: control first, then priorities from high to low.
+STREAMS = (CONTROL_STREAM,) + tuple(stream(p) for p in range(PRIORITY_MAX, PRIORITY_MIN - 1, -1))
+
+# Dead-letter stream: tasks that were delivered too often or failed on too many workers, with the
+# error text; kept (capped at DEAD_LETTER_MAXLEN entries) for an operator to inspect.
+DEAD_LETTER = f"{PREFIX}:dead"
+DEAD_LETTER_MAXLEN = 10_000
+
+# Workers hash: consumer name -> JSON heartbeat (host, pid, state, task, last heartbeat, tiles done).
+WORKERS = f"{PREFIX}:workers"
+
+# Sorted set of all job ids scored by creation time (GET /v1/jobs pages through it, newest first),
+# and one per state so listing by state does not scan every job.
+JOBS = f"{PREFIX}:jobs"
+
+
+def jobs_in_state(state: str) -> str:
+    return f"{PREFIX}:jobs:{state}"
+
+
+def scene(scene_id: str) -> str:
+    """String: canonical scene JSON, by its content hash (renderer.scene.scene_hash)."""
+    return f"{PREFIX}:scene:{scene_id}"
+
+
+def job(job_id: str) -> str:
+    """Hash: the job's spec (JSON), state, counters per stage, timestamps, error."""
+    return f"{PREFIX}:job:{job_id}"
+
+
+def job_tasks(job_id: str) -> str:
+    """Hash: task id -> packed arrays (pixels, sample_start, sample_count) of that task."""
+    return f"{PREFIX}:job:{job_id}:tasks"
+
+
+def job_results(job_id: str) -> str:
+    """Hash: task id -> packed result arrays. HSETNX on it is the idempotent commit: a task's first
+    commit is stored and counted, any later one (a reclaimed task's slow first owner) is ignored."""
+    return f"{PREFIX}:job:{job_id}:results"
+
+
+def job_tries(job_id: str) -> str:
+    """Hash: task id -> deliveries so far (our own count: a hand-back on SIGTERM re-queues the task
+    as a new stream entry and does not count, which Redis's own delivery counter cannot express)."""
+    return f"{PREFIX}:job:{job_id}:tries"
+
+
+def job_failures(job_id: str) -> str:
+    """Hash: "<task id>|<worker>" -> error text of that worker's failure of that task."""
+    return f"{PREFIX}:job:{job_id}:failures"
+
+
+def job_plan(job_id: str) -> str:
+    """Hash: the scheduling stage's output (per-pixel camera samples, rates, predicted cost)."""
+    return f"{PREFIX}:job:{job_id}:plan"
+
+
+def job_image(job_id: str) -> str:
+    """String: cache of the finished job's assembled image (packed arrays), written once at done."""
+    return f"{PREFIX}:job:{job_id}:image"
+
+
+def job_keys(job_id: str) -> tuple[str, ...]:
+    """Every key of one job, for expiry at the end of its retention."""
+    return (job(job_id), job_tasks(job_id), job_results(job_id), job_tries(job_id),
+            job_failures(job_id), job_plan(job_id), job_image(job_id))

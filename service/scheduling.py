@@ -1,0 +1,167 @@
+"""How a job is cut into tasks: pilot tiles, the final plan, and final tasks of equal predicted cost.
+
+Pure functions over arrays; the API calls `pilot_tasks` when a job is created and the worker that
+takes a job's scheduling task calls `plan_final` then `cut_final` (worker/handlers.py).
+
+Pixel ids are flat, row * width + col, row 0 = top. Tasks are numbered in the order their results
+must be merged: a pixel whose samples are split over several tasks has its sample ranges in
+increasing order of task number, which is what makes the merged image independent of the order
+in which results arrive (service/assembly.py merges by task number).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from renderer.accum import PilotSums, SampleSums
+from service.codec import pack_arrays, unpack_arrays
+from service.jobspec import JobSpec
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One render task: pixels (n,) int64, sample_start (n,) int64, sample_count (n,) int64,
+    rates (n, L) float64 or None (uniform path tracing), as `render_task` takes them."""
+
+    pixels: np.ndarray
+    sample_start: np.ndarray
+    sample_count: np.ndarray
+    rates: np.ndarray | None = None
+
+    def pack(self) -> bytes:
+        arrays = {"pixels": self.pixels, "sample_start": self.sample_start,
+                  "sample_count": self.sample_count}
+        if self.rates is not None:
+            arrays["rates"] = self.rates
+        return pack_arrays(arrays)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> "TaskSpec":
+        a = unpack_arrays(data)
+        return cls(a["pixels"], a["sample_start"], a["sample_count"], a.get("rates"))
+
+    @property
+    def samples(self) -> int:
+        return int(self.sample_count.sum())
+
+
+@dataclass(frozen=True)
+class FinalPlan:
+    """The scheduling stage's output, per pixel of the whole image (P = width * height):
+
+    sample_start (P,) int64   first camera sample index of the final stage (final RNG stream)
+    samples      (P,) int64   final camera samples N_p
+    rates        (P, L) float64 rates r_1..r_L per pixel, or None (uniform path tracing)
+    cost         (P,) float64 predicted rays per final camera sample C_p (>= 1)
+    predicted_error: the plan's predicted error in the tolerance's mode, None for uniform jobs
+    """
+
+    sample_start: np.ndarray
+    samples: np.ndarray
+    rates: np.ndarray | None
+    cost: np.ndarray
+    predicted_error: float | None = None
+
+    @property
+    def predicted_rays(self) -> int:
+        return int(np.ceil(np.sum(self.samples * self.cost)))
+
+
+class PlanRefused(ValueError):
+    """The plan cannot be run (e.g. its predicted rays exceed the job's limit): fail the job now."""
+
+
+# --- pilot -----------------------------------------------------------------------------------------
+def tile_pixels(width: int, height: int, tile: int) -> list[np.ndarray]:
+    """Pixel ids of each tile (raster order inside a tile, tiles in raster order)."""
+    out = []
+    for r0 in range(0, height, tile):
+        rows = np.arange(r0, min(r0 + tile, height), dtype=np.int64)
+        for c0 in range(0, width, tile):
+            cols = np.arange(c0, min(c0 + tile, width), dtype=np.int64)
+            out.append((rows[:, None] * width + cols[None, :]).ravel())
+    return out
+
+
+def pilot_rates(spec: JobSpec, n: int) -> np.ndarray | None:
+    """Pilot spawning rates m_1..m_L for n pixels, (n, L), or None for a uniform pilot.
+
+    HOOK for the error metric: tolerance jobs will take their pilot rates from the renderer here;
+    until then every pilot is a uniform pass of pilot.spp camera samples."""
+    return None
+
+
+def pilot_tasks(spec: JobSpec, width: int, height: int) -> list[TaskSpec]:
+    """One task per tile: camera samples [0, pilot.spp) of each pixel (pilot RNG stream)."""
+    tasks = []
+    for pix in tile_pixels(width, height, spec.tile_size):
+        n = pix.shape[0]
+        tasks.append(TaskSpec(pix, np.zeros(n, np.int64), np.full(n, spec.pilot.spp, np.int64),
+                              pilot_rates(spec, n)))
+    return tasks
+
+
+# --- scheduling ------------------------------------------------------------------------------------
+def plan_final(spec: JobSpec, pilot: SampleSums, tree: PilotSums) -> FinalPlan:
+    """THE call into the error metric: merged pilot accumulators (whole image, pixel id order) ->
+    per-pixel plan. Uniform jobs (spp) plan the remaining spp - pilot.spp samples everywhere, with
+    the pilot's measured rays per camera sample as the cost of each pixel."""
+    cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
+    if spec.tolerance is not None:
+        raise PlanRefused("tolerance jobs need the error metric's planner, not in this build yet")
+    samples = np.full(pilot.count.shape[0], spec.spp - spec.pilot.spp, np.int64)
+    plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples, rates=None, cost=cost)
+    check_limits(spec, plan)
+    return plan
+
+
+def check_limits(spec: JobSpec, plan: FinalPlan) -> None:
+    """Refuse a plan over the job's limits, naming the predicted figure."""
+    if spec.limits.max_spp is not None and int(plan.samples.max(initial=0)) > spec.limits.max_spp:
+        raise PlanRefused(f"the plan needs {int(plan.samples.max())} camera samples in a pixel, "
+                          f"over limits.max_spp = {spec.limits.max_spp}")
+    if spec.limits.max_rays is not None and plan.predicted_rays > spec.limits.max_rays:
+        raise PlanRefused(f"the plan predicts {plan.predicted_rays} rays, over limits.max_rays = "
+                          f"{spec.limits.max_rays}")
+
+
+def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskSpec]:
+    """Final tasks of roughly equal predicted cost sum(N_p * C_p): as many tasks as pilot tiles.
+
+    Pixels are walked tile by tile (locality for the Embree caches) and cut where the running cost
+    crosses a multiple of the target, so a tile of expensive pixels becomes several tasks of few
+    pixels; a pixel costing more than a task is split into sample ranges of about one task each."""
+    order = np.concatenate(tile_pixels(width, height, tile))
+    n_samples = plan.samples[order]
+    keep = n_samples > 0
+    order, n_samples = order[keep], n_samples[keep]
+    if order.size == 0:
+        return []
+    c = plan.cost[order]
+    n_tasks = -(-width * height // (tile * tile))
+    target = max(float(np.sum(n_samples * c)) / n_tasks, 1.0)
+    # Split expensive pixels into k pieces of consecutive sample ranges.
+    k = np.maximum(np.ceil(n_samples * c / target), 1).astype(np.int64)
+    k = np.minimum(k, n_samples)
+    pix = np.repeat(order, k)
+    piece = np.arange(pix.shape[0]) - np.repeat(np.cumsum(k) - k, k)  # index of the piece in its pixel
+    per = np.repeat(n_samples // k, k)
+    extra = np.repeat(n_samples % k, k)
+    count = per + (piece < extra)  # the first n % k pieces take one more sample
+    start = plan.sample_start[pix] + piece * per + np.minimum(piece, extra)
+    cost = count * np.repeat(c, k)
+    bins = np.floor((np.cumsum(cost) - cost) / target).astype(np.int64)
+    # Two pieces of one pixel in one bin become one row again (a task lists a pixel once).
+    same = np.r_[False, (pix[1:] == pix[:-1]) & (bins[1:] == bins[:-1])]
+    if same.any():
+        head = np.flatnonzero(~same)
+        count = np.add.reduceat(count, head)
+        pix, start, bins = pix[head], start[head], bins[head]
+    bounds = np.flatnonzero(np.diff(bins)) + 1
+    tasks = []
+    for sl in np.split(np.arange(pix.shape[0]), bounds):
+        p = pix[sl]
+        rates = None if plan.rates is None else plan.rates[p]
+        tasks.append(TaskSpec(p, start[sl], count[sl], rates))
+    return tasks

@@ -1,0 +1,70 @@
+"""The farm's configuration: one validated Settings object, the only place the environment is read.
+
+Every variable is prefixed TOLFARM_ except REDIS_URL (the conventional name, also read as
+TOLFARM_REDIS_URL). Command-line flags override the environment by passing keyword arguments:
+`Settings(redis_url=args.redis)`.
+
+REDIS_URL forms: redis://[:password@]host:port/db, redis://user:password@host:port/db, and
+rediss://... for TLS (certificate checks per redis-py's `ssl_cert_reqs`, `ssl_ca_certs` query
+parameters, e.g. rediss://:pw@host:6380/0?ssl_ca_certs=/etc/ssl/ca.pem).
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+from urllib.parse import urlsplit
+
+from pydantic import AliasChoices, Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from service import keys
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TOLFARM_", extra="ignore", frozen=True)
+
+    redis_url: str = Field(
+        "redis://127.0.0.1:6379/0",
+        validation_alias=AliasChoices("redis_url", "TOLFARM_REDIS_URL", "REDIS_URL"),
+        description="redis:// or rediss:// URL, with the password if Redis requires one",
+    )
+    host: str = Field("127.0.0.1", description="address the API binds to")
+    port: int = Field(8000, ge=0, le=65535)
+
+    # Limits per job, checked before any work is queued.
+    max_width: int = Field(4096, ge=1, description="pixels")
+    max_height: int = Field(4096, ge=1, description="pixels")
+    max_pixels: int = Field(16_777_216, ge=1, description="width * height")
+    max_triangles: int = Field(2_000_000, ge=1)
+    max_spp: int = Field(1 << 20, ge=1, description="camera samples per pixel, cap of any job")
+    max_rays: int = Field(10**13, ge=1, description="predicted rays per job, cap of any job")
+    max_tasks: int = Field(200_000, ge=1, description="tasks per stage of one job")
+    max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="request body limit (413)")
+    max_json_depth: int = Field(64, ge=4, description="nesting limit of request JSON (422)")
+
+    # Queue timing (defaults from service.keys; overridable for tests and slow hosts).
+    lease_ms: int = Field(keys.LEASE_MS, ge=10)
+    retention: int = Field(keys.RETENTION, ge=1, description="seconds a finished job is kept")
+
+    @field_validator("redis_url")
+    @classmethod
+    def _check_url(cls, v: str) -> str:
+        parts = urlsplit(v)
+        if parts.scheme not in ("redis", "rediss", "unix"):
+            raise ValueError("must start with redis://, rediss:// or unix://")
+        if parts.scheme != "unix" and not parts.hostname:
+            raise ValueError("has no host")
+        return v
+
+    def redacted_url(self) -> str:
+        """REDIS_URL with the password replaced, for logs and error messages."""
+        parts = urlsplit(self.redis_url)
+        if parts.password is None:
+            return self.redis_url
+        netloc = parts.netloc.replace(f":{parts.password}@", ":***@")
+        return parts._replace(netloc=netloc).geturl()
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings from the environment (FastAPI dependency; tests override it)."""
+    return Settings()

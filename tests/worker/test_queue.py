@@ -1,0 +1,268 @@
+"""Queue semantics against a real redis-server: priorities, leases, reclaim, idempotent commits,
+dead letters, hand-back, cancel, retry, and the exactly-once scheduling transition."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from renderer.accum import SampleSums
+from service import keys
+from service.assembly import pack_result
+from service.jobs import JobStore
+from service.jobspec import JobSpec
+from service.scheduling import TaskSpec
+from worker.loop import Worker
+from worker.queue import Queue
+
+SCENE_ID = "0" * 64
+
+
+class ManualClock:
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+
+def one_pixel_tasks(n: int) -> list[TaskSpec]:
+    return [TaskSpec(np.array([i], np.int64), np.zeros(1, np.int64), np.ones(1, np.int64)) for i in range(n)]
+
+
+def make_job(store: JobStore, n_tasks: int = 2, priority: int = 5) -> str:
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1}, priority=priority)
+    return store.create(spec, SCENE_ID, n_tasks, 1, one_pixel_tasks(n_tasks))
+
+
+def result(pixel: int, rays: int = 7) -> bytes:
+    s = SampleSums.zeros(1)
+    s.count[:] = 1
+    s.rays[:] = rays
+    s.sum_rgb[:] = 0.5
+    return pack_result(np.array([pixel]), s, None)
+
+
+@pytest.fixture
+def clock():
+    return ManualClock()
+
+
+@pytest.fixture
+def store(r, clock):
+    s = JobStore(r, clock=clock, retention=60)
+    s.queue.ensure_groups()
+    return s
+
+
+def queue(r, name, clock, **kw) -> Queue:
+    return Queue(r, name, clock=clock, lease_ms=1000, **kw)
+
+
+def take_started(q: Queue):
+    d = q.take(block_ms=0)
+    assert d is not None
+    state, tries = q.start(d)
+    return d, state, tries
+
+
+def test_higher_priority_is_taken_first(r, store, clock):
+    low = make_job(store, 2, priority=1)
+    high = make_job(store, 2, priority=8)
+    q = queue(r, "w1", clock)
+    order = [q.take(block_ms=0).job_id for _ in range(4)]
+    assert order == [high, high, low, low]
+    assert q.take(block_ms=0) is None
+
+
+def test_blocking_take_wakes_on_enqueue_and_keeps_highest(r, store, clock):
+    q = queue(r, "w1", clock)
+    assert q.take(block_ms=50) is None  # bounded wait on an empty farm
+    make_job(store, 1, priority=2)
+    job = make_job(store, 1, priority=7)
+    d = q.take(block_ms=50)
+    assert d.job_id == job
+
+
+def test_commit_counts_once_and_last_pilot_starts_scheduling(r, store, clock):
+    job = make_job(store, 2)
+    q = queue(r, "w1", clock)
+    d1, state, tries = take_started(q)
+    assert (state, tries) == ("pilot", 1)
+    assert store.get(job).state == "pilot"
+    assert q.commit(d1, "pilot", result(0), 7) == "committed"
+    assert q.commit(d1, "pilot", result(0), 7) == "duplicate"  # a second commit of the same task
+    j = store.get(job)
+    assert (j.get("pilot_done"), j.get("pilot_rays")) == (1, 7)
+    d2, _, _ = take_started(q)
+    assert q.commit(d2, "pilot", result(1), 5) == "scheduling"
+    j = store.get(job)
+    assert j.state == "scheduling" and j.get("pilot_rays") == 12
+    sched = q.take(block_ms=0)
+    assert (sched.stream, sched.kind, sched.task_id) == (keys.CONTROL_STREAM, "schedule", "s")
+    assert q.pending(keys.stream(5)) == []  # acknowledged entries leave the pending list
+
+
+def test_lease_renewal_and_reclaim_after_lapse(r, store, clock):
+    make_job(store, 1)
+    w1, w2 = queue(r, "w1", clock), queue(r, "w2", clock)
+    d, _, _ = take_started(w1)
+    assert w2.reclaim() is None  # lease still fresh
+    w1.age_entry(d, 5000)  # the lease lapsed (w1 stopped renewing)
+    assert w1.renew(d) == 1  # ... unless w1 renews first: idle back to 0
+    assert w2.reclaim() is None
+    w1.age_entry(d, 5000)
+    d2 = w2.reclaim()
+    assert d2 is not None and d2.reclaimed and d2.task_id == d.task_id
+    assert w1.renew(d) == 0  # w1 learns it lost the lease
+    assert w2.renew(d2) == 1
+    assert w2.start(d2)[1] == 2  # second delivery
+    assert w2.commit(d2, "pilot", result(0), 1) == "scheduling"
+    assert w2.renew(d2) == -1  # committed: nothing to renew
+
+
+def test_take_runs_reclaim_on_its_clock(r, store, clock):
+    make_job(store, 1)
+    w1 = queue(r, "w1", clock)
+    w2 = queue(r, "w2", clock, reclaim_interval=10.0)
+    d, _, _ = take_started(w1)
+    assert w2.take(block_ms=0) is None  # first take scans (nothing lapsed) and schedules the next
+    w1.age_entry(d, 5000)
+    assert w2.take(block_ms=0) is None  # reclaim not due yet on w2's clock
+    clock.t += 10.0
+    assert w2.take(block_ms=0).task_id == d.task_id
+
+
+@pytest.mark.parametrize("first", ["slow", "fast"])
+def test_slow_worker_committing_late(r, store, clock, first):
+    """A lapsed lease's first owner commits late: counted if first, ignored if second."""
+    job = make_job(store, 2)
+    slow, fast = queue(r, "slow", clock), queue(r, "fast", clock)
+    d, _, _ = take_started(slow)
+    slow.age_entry(d, 5000)
+    d2 = fast.reclaim()
+    fast.start(d2)
+    a, b = (slow, d), (fast, d2)
+    if first == "fast":
+        a, b = b, a
+    assert a[0].commit(a[1], "pilot", result(0, rays=3), 3) == "committed"
+    assert b[0].commit(b[1], "pilot", result(0, rays=3), 3) == "duplicate"
+    j = store.get(job)
+    assert (j.get("pilot_done"), j.get("pilot_rays")) == (1, 3)
+    assert r.hlen(keys.job_results(job)) == 1
+
+
+def test_failures_on_three_workers_dead_letter_the_task(r, store, clock):
+    job = make_job(store, 2)
+    outcomes = []
+    for name in ("w1", "w2", "w3"):
+        q = queue(r, name, clock)
+        d, _, _ = take_started(q)
+        assert d.task_id == "p0"
+        outcomes.append(q.fail(d, f"boom on {name}"))
+        if name == "w1":  # p0 was re-queued behind p1: take p1 out of the way (left pending)
+            assert q.take(block_ms=0).task_id == "p1"
+    assert outcomes == ["retry", "retry", "dead"]
+    j = store.get(job)
+    assert j.state == "failed" and "boom on w3" in j.get("error") and "3 worker(s)" in j.get("error")
+    dead = r.xrange(keys.DEAD_LETTER)
+    assert len(dead) == 1 and dead[0][1][b"task"] == b"p0" and dead[0][1][b"workers"] == b"3"
+    assert r.ttl(keys.job(job)) > 0  # a failed job's keys expire after the retention
+
+
+def test_worker_dead_letters_on_sixth_delivery(r, store, clock):
+    """A task whose workers keep dying (no error recorded) is dead-lettered when delivered the
+    sixth time, with a message that says so; other jobs are unaffected."""
+    job = make_job(store, 1)
+    healthy = make_job(store, 1, priority=1)
+    w = Worker(r, consumer="survivor", clock=clock, lease_ms=1000)
+    q = w.queue
+    d = q.take(block_ms=0)
+    assert d.job_id == job
+    for tries in range(1, keys.MAX_DELIVERIES + 1):
+        assert q.start(d)[1] == tries  # delivered, then its worker "dies": no commit, no renew
+        q.age_entry(d, 5000)
+        d = q.reclaim()
+        assert d is not None
+    assert w.process(d) == "dead"
+    j = store.get(job)
+    assert j.state == "failed" and "delivered 6 times" in j.get("error")
+    assert q.take(block_ms=0).job_id == healthy
+
+
+def test_hand_back_requeues_at_once_without_counting(r, store, clock):
+    make_job(store, 1)
+    w1, w2 = queue(r, "w1", clock), queue(r, "w2", clock)
+    d, _, tries = take_started(w1)
+    assert w1.hand_back(d)
+    assert not w1.hand_back(d)  # no longer ours
+    d2, _, tries2 = take_started(w2)  # no lease wait
+    assert d2.task_id == d.task_id and tries2 == tries == 1
+
+
+def test_cancel_drops_tasks_and_refuses_twice(r, store, clock):
+    job = make_job(store, 2)
+    assert store.cancel(job) == (True, "queued")
+    assert store.cancel(job) == (False, "cancelled")
+    assert store.cancel("nope") == (False, None)
+    q = queue(r, "w1", clock)
+    d = q.take(block_ms=0)
+    assert q.start(d) == ("cancelled", 0)
+    q.drop(d)
+    assert q.pending(d.stream) == []
+    assert 0 < r.ttl(keys.job(job)) <= 60
+    assert store.list("cancelled", 0, 10)[1] == 1 and store.list("queued", 0, 10)[1] == 0
+
+
+def test_commit_after_cancel_is_ignored(r, store, clock):
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    store.cancel(job)
+    assert q.commit(d, "pilot", result(0), 1) == "ignored"
+    assert r.hlen(keys.job_results(job)) == 0
+
+
+def test_retry_requeues_only_missing_tasks(r, store, clock):
+    job = make_job(store, 3)
+    q = queue(r, "w1", clock)
+    d0, _, _ = take_started(q)
+    q.commit(d0, "pilot", result(0), 1)
+    d1, _, _ = take_started(q)
+    assert q.fail(d1, "fatal", dead=True) == "dead"
+    assert store.retry(job) == (True, "failed")
+    assert store.retry(job) == (False, "pilot")
+    j = store.get(job)
+    assert j.state == "pilot" and j.get("error") is None and r.ttl(keys.job(job)) == -1
+    ids = sorted(q.take(block_ms=0).task_id for _ in range(3))
+    assert ids == ["p1", "p2", "p2"]  # p1 re-queued; p2's original entry and its re-queued copy
+    assert q.take(block_ms=0) is None
+
+
+def test_queue_final_runs_once(r, store, clock):
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    q.commit(d, "pilot", result(0), 1)
+    s1 = q.take(block_ms=0)
+    q.age_entry(s1, 5000)
+    s2 = queue(r, "w2", clock).reclaim()  # a second delivery of the same scheduling task
+    assert q.queue_final(s1, 5, ["f0", "f1"], 99)
+    assert not q.queue_final(s2, 5, ["f0", "f1"], 99)
+    j = store.get(job)
+    assert (j.state, j.get("final_total"), j.get("final_predicted_rays")) == ("final", 2, 99)
+    assert [q.take(block_ms=0).task_id for _ in range(2)] == ["f0", "f1"]
+    assert q.take(block_ms=0) is None
+
+
+def test_final_commits_finish_the_job(r, store, clock):
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    q.commit(d, "pilot", result(0), 1)
+    q.queue_final(q.take(block_ms=0), 5, ["f0"], 1)
+    f0, state, _ = take_started(q)
+    assert state == "final"
+    assert q.commit(f0, "final", result(0), 2) == "done"
+    j = store.get(job)
+    assert j.state == "done" and j.get("final_rays") == 2 and j.get("finished") == clock.t
+    assert store.list("done", 0, 10)[0][0].id == job

@@ -1,0 +1,145 @@
+"""What a worker does with each kind of task: render a pilot or final task, or run the scheduling
+stage of a job. Each handler ends by committing through the queue (idempotent scripts)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import redis
+
+from renderer.accum import PilotSums, SampleSums
+from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
+from service import keys
+from service.assembly import merge_results, pack_result
+from service.codec import pack_arrays
+from service.jobspec import JobSpec
+from service.scheduling import FinalPlan, TaskSpec, cut_final, plan_final
+from worker.queue import Delivery, Queue
+from worker.scenes import SceneCache
+
+
+class HandBack(Exception):
+    """Stop requested (SIGTERM): give the task back at once instead of finishing it."""
+
+
+class Abandon(Exception):
+    """Nothing left to do for this task (committed by another worker, or its job ended)."""
+
+
+@dataclass(frozen=True)
+class JobInfo:
+    spec: JobSpec
+    width: int
+    height: int
+
+    @property
+    def n_pixels(self) -> int:
+        return self.width * self.height
+
+
+def load_job(r: redis.Redis, job_id: str) -> JobInfo:
+    """The immutable part of a job (spec and size); LookupError if the job is gone."""
+    spec, width, height = r.hmget(keys.job(job_id), ["spec", "width", "height"])
+    if spec is None:
+        raise LookupError(f"job {job_id} does not exist")
+    return JobInfo(JobSpec.model_validate_json(spec), int(width), int(height))
+
+
+def sample_chunks(sample_count: np.ndarray, max_samples: int) -> list[slice]:
+    """Consecutive slices of whole pixels with at most max_samples samples each (a pixel with more
+    samples than that is a chunk of its own)."""
+    out, start, used = [], 0, 0
+    for i, c in enumerate(sample_count.tolist()):
+        if used and used + c > max_samples:
+            out.append(slice(start, i))
+            start, used = i, 0
+        used += c
+    if start < sample_count.shape[0]:
+        out.append(slice(start, sample_count.shape[0]))
+    return out
+
+
+def concat(parts: list, cls):
+    """Concatenate per-pixel accumulators of consecutive pixel chunks."""
+    return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                  for f in dataclasses.fields(cls)})
+
+
+@dataclass
+class Context:
+    """What a handler needs from its worker. `checkpoint(d)` raises HandBack or Abandon."""
+
+    r: redis.Redis
+    queue: Queue
+    scenes: SceneCache
+    job: Callable[[str], JobInfo]
+    checkpoint: Callable[[Delivery], None]
+
+
+def render(ctx: Context, d: Delivery) -> str:
+    """Render a pilot or final task in chunks, then commit it. Returns the commit outcome."""
+    info = ctx.job(d.job_id)
+    scene, compiled = ctx.scenes.get(info.spec.scene_id)
+    raw = ctx.r.hget(keys.job_tasks(d.job_id), d.task_id)
+    if raw is None:
+        raise LookupError(f"task {d.task_id} of job {d.job_id} has no stored spec")
+    task = TaskSpec.unpack(raw)
+    pilot = d.kind == keys.KIND_PILOT
+    settings = TraceSettings(max_depth=scene.max_depth)
+    sums, trees = [], []
+    for sl in sample_chunks(task.sample_count, keys.RENDER_CHUNK_SAMPLES):
+        ctx.checkpoint(d)
+        res = render_task(compiled, task.pixels[sl], task.sample_start[sl], task.sample_count[sl],
+                          None if task.rates is None else task.rates[sl], seed=info.spec.seed,
+                          stream=STREAM_PILOT if pilot else STREAM_FINAL, settings=settings,
+                          pilot=pilot)
+        sums.append(res.sums)
+        trees.append(res.pilot)
+    total = concat(sums, SampleSums)
+    tree = concat(trees, PilotSums) if pilot and trees and trees[0] is not None else None
+    blob = pack_result(task.pixels, total, tree)
+    return ctx.queue.commit(d, d.kind, blob, int(total.rays.sum()))
+
+
+def plan_arrays(plan: FinalPlan) -> dict[str, bytes]:
+    """The plan as a Redis hash (one packed array per field, the predicted error as text)."""
+    out = {name: pack_arrays({name: getattr(plan, name)})
+           for name in ("sample_start", "samples", "cost") }
+    if plan.rates is not None:
+        out["rates"] = pack_arrays({"rates": plan.rates})
+    out["predicted_error"] = repr(plan.predicted_error)
+    return out
+
+
+def schedule(ctx: Context, d: Delivery) -> str:
+    """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once."""
+    info = ctx.job(d.job_id)
+    ctx.checkpoint(d)
+    results = ctx.r.hgetall(keys.job_results(d.job_id))
+    pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
+    merged = merge_results(pilot_results, info.n_pixels)
+    tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
+    plan = plan_final(info.spec, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
+    tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
+    ids = [f"f{i}" for i in range(len(tasks))]
+    # Task specs first (rewriting them on a retry is harmless: same plan, same bytes), then the
+    # guarded script that publishes them.
+    pipe = ctx.r.pipeline(transaction=False)
+    for i in range(0, len(tasks), 256):
+        pipe.hset(keys.job_tasks(d.job_id), mapping={ids[j]: tasks[j].pack()
+                                                     for j in range(i, min(i + 256, len(tasks)))})
+    pipe.delete(keys.job_plan(d.job_id))
+    pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan))
+    pipe.execute()
+    ctx.checkpoint(d)
+    ok = ctx.queue.queue_final(d, info.spec.priority, ids, plan.predicted_rays)
+    return "scheduled" if ok else "duplicate"
+
+
+HANDLERS: dict[str, Callable[[Context, Delivery], str]] = {
+    keys.KIND_PILOT: render,
+    keys.KIND_FINAL: render,
+    keys.KIND_SCHEDULE: schedule,
+}

@@ -1,0 +1,198 @@
+"""One worker process: take a task, run it, commit it; renew the lease and heartbeat meanwhile.
+
+The loop stops when `stop` is set (SIGTERM): the task in hand is handed back at its next checkpoint
+(between render chunks), so stopping never waits for a lease to lapse. Redis outages are ridden out
+with backoff: nothing in the loop is lost while Redis restarts, because every task stays pending in
+the stream (Redis persists the pending list) until its commit is acknowledged.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import secrets
+import socket
+import threading
+import time
+import traceback
+
+import redis
+
+from service import keys
+from service.redis_conn import REDIS_DOWN
+from service.scheduling import PlanRefused
+from worker import handlers
+from worker.handlers import Abandon, Context, HandBack, JobInfo, load_job
+from worker.queue import Clock, Delivery, Queue, SystemClock
+from worker.scenes import SceneCache
+
+log = logging.getLogger("tolfarm.worker")
+
+
+def consumer_name() -> str:
+    """host:pid:random: unique even when a restarted process gets an old pid (the pending list
+    must never confuse a new process with the dead one that held a task)."""
+    return f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
+
+
+class Worker:
+    def __init__(self, r: redis.Redis, *, consumer: str | None = None, clock: Clock | None = None,
+                 stop: threading.Event | None = None, lease_ms: int = keys.LEASE_MS,
+                 block_ms: int = keys.BLOCK_MS):
+        self.r = r
+        self.consumer = consumer or consumer_name()
+        self.clock = clock or SystemClock()
+        self.stop = stop or threading.Event()
+        self.lease_ms = lease_ms
+        self.block_ms = block_ms
+        self.queue = Queue(r, self.consumer, clock=self.clock, lease_ms=lease_ms)
+        self.scenes = SceneCache(r)
+        self._jobs: dict[str, JobInfo] = {}
+        self._lock = threading.Lock()
+        self.current: Delivery | None = None
+        self.lease = 1  # last renewal result for `current` (see Queue.renew)
+        self.tiles_done = 0
+        self.state = "starting"
+        self.started = self.clock.now()
+        self.host, self.pid = socket.gethostname(), os.getpid()
+
+    # --- main loop ---------------------------------------------------------------------------------
+    def run(self, max_tasks: int | None = None, idle_exit: float | None = None) -> int:
+        """Serve until `stop` is set (or max_tasks handled / idle for idle_exit seconds, for tests
+        and benchmarks). Returns the number of tasks handled."""
+        beat = threading.Thread(target=self._beat_loop, name="heartbeat", daemon=True)
+        beat.start()
+        handled, idle_since, delay = 0, time.monotonic(), keys.BACKOFF_BASE
+        try:
+            while not self.stop.is_set() and (max_tasks is None or handled < max_tasks):
+                try:
+                    if self.state in ("starting", "redis-down"):
+                        self.queue.ensure_groups()  # a Redis restarted without its AOF has none
+                    self.state = "idle"
+                    d = self.queue.take(self.block_ms)
+                    delay = keys.BACKOFF_BASE
+                except redis.ResponseError as exc:
+                    if "NOGROUP" not in str(exc):
+                        raise
+                    self.state = "starting"
+                    continue
+                except REDIS_DOWN as exc:
+                    self.state = "redis-down"
+                    log.warning("redis unreachable (%s); retrying in %.2fs", exc, delay)
+                    self.stop.wait(delay)
+                    delay = min(delay * 2, keys.BACKOFF_CAP)
+                    continue
+                if d is None:
+                    if idle_exit is not None and time.monotonic() - idle_since > idle_exit:
+                        break
+                    continue
+                self.process(d)
+                handled += 1
+                idle_since = time.monotonic()
+        finally:
+            self.state = "stopped"
+            self.stop.set()
+            beat.join(timeout=5)
+            self._heartbeat()
+        return handled
+
+    def process(self, d: Delivery) -> str:
+        """Run one delivery to its end: commit, hand back, drop or fail. Returns what happened."""
+        try:
+            state, tries = self.queue.start(d)
+            if tries == 0:  # its job is finished or gone: nothing to render
+                self.queue.drop(d)
+                return "dropped"
+            if tries > keys.MAX_DELIVERIES:
+                return self.queue.fail(d, self._poison_message(d, tries), dead=True)
+            with self._lock:
+                self.current, self.lease, self.state = d, 1, "busy"
+            try:
+                outcome = handlers.HANDLERS[d.kind](self._context(), d)
+                self.tiles_done += 1
+                return outcome
+            except HandBack:
+                self.queue.hand_back(d)
+                return "handed-back"
+            except Abandon:
+                return "abandoned"
+            except PlanRefused as exc:
+                return self.queue.fail(d, str(exc), dead=True)
+            except REDIS_DOWN:
+                raise
+            except Exception as exc:  # a task error: counted against the task, never the loop
+                log.exception("task %s/%s failed", d.job_id, d.task_id)
+                return self.queue.fail(d, _error_text(exc))
+        except REDIS_DOWN as exc:
+            # The entry stays pending and comes back after the lease; the commit is idempotent.
+            log.warning("redis lost during task %s/%s (%s)", d.job_id, d.task_id, exc)
+            return "redis-down"
+        finally:
+            with self._lock:
+                self.current = None
+                if self.state == "busy":
+                    self.state = "idle"
+
+    def _poison_message(self, d: Delivery, tries: int) -> str:
+        last = self.r.hget(keys.job_failures(d.job_id), d.task_id)
+        errors = "; ".join(json.loads(last).values()) if last else "no error recorded (worker died or hung)"
+        return f"delivered {tries} times without a commit (max {keys.MAX_DELIVERIES}): {errors}"
+
+    # --- handler support ---------------------------------------------------------------------------
+    def _context(self) -> Context:
+        return Context(self.r, self.queue, self.scenes, self._job, self._checkpoint)
+
+    def _job(self, job_id: str) -> JobInfo:
+        if job_id not in self._jobs:
+            if len(self._jobs) > 64:
+                self._jobs.clear()
+            self._jobs[job_id] = load_job(self.r, job_id)
+        return self._jobs[job_id]
+
+    def _checkpoint(self, d: Delivery) -> None:
+        """Between chunks: stop requested -> HandBack; committed elsewhere or job over -> Abandon."""
+        if self.stop.is_set():
+            raise HandBack()
+        if self.lease == -1:
+            raise Abandon()
+        state = self.r.hget(keys.job(d.job_id), "state")
+        if state is None or state.decode() in keys.TERMINAL:
+            self.queue.drop(d)
+            raise Abandon()
+
+    # --- heartbeat thread --------------------------------------------------------------------------
+    def _beat_loop(self) -> None:
+        """Renew the current task's lease every lease/3 and publish the heartbeat, until stopped."""
+        renew_every = self.lease_ms / 1000 / 3
+        next_beat = 0.0
+        while not self.stop.wait(min(renew_every, keys.HEARTBEAT_INTERVAL)):
+            try:
+                with self._lock:
+                    d = self.current
+                if d is not None:
+                    self.lease = self.queue.renew(d)
+                if time.monotonic() >= next_beat:
+                    self._heartbeat()
+                    next_beat = time.monotonic() + keys.HEARTBEAT_INTERVAL
+            except REDIS_DOWN:
+                continue
+            except Exception:  # never let the lease thread die silently
+                log.exception("heartbeat failed")
+
+    def _heartbeat(self) -> None:
+        d = self.current
+        status = {"host": self.host, "pid": self.pid, "state": self.state,
+                  "job": d.job_id if d else None, "task": d.task_id if d else None,
+                  "last_heartbeat": self.clock.now(), "started": self.started,
+                  "tiles_done": self.tiles_done}
+        try:
+            self.r.hset(keys.WORKERS, self.consumer, json.dumps(status))
+        except REDIS_DOWN:
+            pass
+
+
+def _error_text(exc: BaseException) -> str:
+    """One line for the job's error and the last frames of the traceback for the operator."""
+    tb = traceback.extract_tb(exc.__traceback__)[-3:]
+    where = " <- ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in reversed(tb))
+    return f"{type(exc).__name__}: {exc} (at {where})"

@@ -1,0 +1,196 @@
+"""The Lua scripts that make every multi-key change of the farm atomic.
+
+Each job script takes KEYS[1..7] = service.keys.job_keys(job_id) (job, tasks, results, tries,
+failures, plan, image), then its own keys; and ARGV[1..4] = job id, now (unix seconds), key prefix,
+retention (seconds), then its own arguments. The per-state job index keys are derived from the
+prefix inside the script (fine on a single Redis; a Redis Cluster deployment would need hash tags).
+
+Redis runs a script to completion before any other command, so a state check and the change it
+guards can never be interleaved with another process's: that is what makes "the last pilot commit
+starts the scheduling stage exactly once" and "a task committed twice counts once" hold.
+"""
+from __future__ import annotations
+
+# Shared by all job scripts: names, the state transition (with its indexes and end-of-life expiry)
+# and task publication.
+PRELUDE = r"""
+local JOB, TASKS, RESULTS, TRIES, FAILURES, PLAN, IMAGE =
+  KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], KEYS[6], KEYS[7]
+local job_id, now, prefix, retention = ARGV[1], ARGV[2], ARGV[3], tonumber(ARGV[4])
+local TERMINAL = {done = true, failed = true, cancelled = true}
+
+local function set_state(new)
+  local old = redis.call('HGET', JOB, 'state')
+  if old then redis.call('ZREM', prefix .. ':jobs:' .. old, job_id) end
+  redis.call('HSET', JOB, 'state', new)
+  local created = redis.call('HGET', JOB, 'created') or now
+  redis.call('ZADD', prefix .. ':jobs:' .. new, created, job_id)
+  if TERMINAL[new] then
+    redis.call('HSET', JOB, 'finished', now)
+    for i = 1, 7 do redis.call('EXPIRE', KEYS[i], retention) end
+  end
+end
+
+local function publish(stream, kind, first, last)
+  for i = first, last do
+    redis.call('XADD', stream, '*', 'job', job_id, 'task', ARGV[i], 'kind', kind)
+  end
+end
+"""
+
+# Create a job whose task specs are already in TASKS: write the job hash, index it, queue its
+# pilot tasks. KEYS[8] = pilot stream, KEYS[9] = index of all jobs.
+# ARGV[5] = number of hash field/value pairs that follow, then the pairs, then the pilot task ids.
+CREATE_JOB = PRELUDE + r"""
+if redis.call('EXISTS', JOB) == 1 then return 0 end
+local npairs = tonumber(ARGV[5])
+for i = 6, 5 + 2 * npairs, 2 do redis.call('HSET', JOB, ARGV[i], ARGV[i + 1]) end
+redis.call('HSET', JOB, 'created', now, 'stage', 'pilot')
+set_state('queued')
+redis.call('ZADD', KEYS[9], now, job_id)
+publish(KEYS[8], 'pilot', 6 + 2 * npairs, #ARGV)
+return 1
+"""
+
+# A worker starts a task: count the delivery, move a queued job to `pilot`.
+# ARGV[5] = task id. Returns {job state, deliveries so far}; state 'gone' if the job expired.
+START = PRELUDE + r"""
+local state = redis.call('HGET', JOB, 'state')
+if not state then return {'gone', 0} end
+if TERMINAL[state] then return {state, 0} end
+local tries = redis.call('HINCRBY', TRIES, ARGV[5], 1)
+if state == 'queued' then
+  set_state('pilot')
+  redis.call('HSET', JOB, 'started', now)
+  state = 'pilot'
+end
+return {state, tries}
+"""
+
+# Commit a rendered task: acknowledge its entry, store the result once (HSETNX is the idempotence
+# guard), count it, and on the stage's last task move the job on: pilot -> scheduling (and queue the
+# scheduling task), final -> done. KEYS[8] = the entry's stream, KEYS[9] = control stream.
+# ARGV[5] task id, [6] stage ('pilot'|'final'), [7] result bytes, [8] rays, [9] group, [10] entry id.
+COMMIT = PRELUDE + r"""
+local tid, stage = ARGV[5], ARGV[6]
+redis.call('XACK', KEYS[8], ARGV[9], ARGV[10])
+redis.call('XDEL', KEYS[8], ARGV[10])
+local state = redis.call('HGET', JOB, 'state')
+if not state then return 'gone' end
+if TERMINAL[state] then return 'ignored' end
+if redis.call('HSETNX', RESULTS, tid, ARGV[7]) == 0 then return 'duplicate' end
+local done = redis.call('HINCRBY', JOB, stage .. '_done', 1)
+redis.call('HINCRBY', JOB, stage .. '_rays', ARGV[8])
+local total = tonumber(redis.call('HGET', JOB, stage .. '_total'))
+if done ~= total then return 'committed' end
+if stage == 'pilot' and state == 'pilot' then
+  set_state('scheduling')
+  redis.call('HSET', JOB, 'stage', 'scheduling', 'pilot_finished', now)
+  redis.call('XADD', KEYS[9], '*', 'job', job_id, 'task', 's', 'kind', 'schedule')
+  return 'scheduling'
+end
+if stage == 'final' and state == 'final' then
+  set_state('done')
+  return 'done'
+end
+return 'committed'
+"""
+
+# The scheduling task's commit: exactly once per job (state must be `scheduling` and final_total
+# unset), record the plan's totals and queue the final tasks (specs already in TASKS).
+# KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
+# ARGV[5] group, [6] entry id, [7] predicted final rays, [8..] final task ids.
+QUEUE_FINAL = PRELUDE + r"""
+redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
+redis.call('XDEL', KEYS[8], ARGV[6])
+local state = redis.call('HGET', JOB, 'state')
+if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1 then return 0 end
+local n = #ARGV - 7
+redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
+           'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final')
+if n == 0 then set_state('done') return 1 end
+set_state('final')
+publish(KEYS[9], 'final', 8, #ARGV)
+return 1
+"""
+
+# A task raised (or was delivered too often): record the failure per worker, then either re-queue
+# it or dead-letter it and fail the job with the error text.
+# KEYS[8] = the entry's stream, KEYS[9] = dead-letter stream.
+# ARGV[5] task id, [6] group, [7] entry id, [8] worker ('' if none), [9] error, [10] kind,
+# [11] max deliveries, [12] max failing workers, [13] '1' to dead-letter unconditionally.
+FAIL_TASK = PRELUDE + r"""
+local tid = ARGV[5]
+redis.call('XACK', KEYS[8], ARGV[6], ARGV[7])
+redis.call('XDEL', KEYS[8], ARGV[7])
+local state = redis.call('HGET', JOB, 'state')
+if not state or TERMINAL[state] then return 'ignored' end
+local raw = redis.call('HGET', FAILURES, tid)
+local failures = {}
+if raw then failures = cjson.decode(raw) end
+if ARGV[8] ~= '' then failures[ARGV[8]] = ARGV[9] end
+redis.call('HSET', FAILURES, tid, cjson.encode(failures))
+local nworkers = 0
+for _ in pairs(failures) do nworkers = nworkers + 1 end
+local tries = tonumber(redis.call('HGET', TRIES, tid)) or 0
+if ARGV[13] == '1' or nworkers >= tonumber(ARGV[12]) or tries >= tonumber(ARGV[11]) then
+  local msg = 'task ' .. tid .. ' dead-lettered after ' .. tries .. ' deliveries and failures on '
+              .. nworkers .. ' worker(s): ' .. ARGV[9]
+  redis.call('XADD', KEYS[9], 'MAXLEN', '~', '10000', '*', 'job', job_id, 'task', tid,
+             'kind', ARGV[10], 'deliveries', tries, 'workers', nworkers, 'error', msg)
+  redis.call('HSET', JOB, 'error', msg)
+  set_state('failed')
+  return 'dead'
+end
+redis.call('XADD', KEYS[8], '*', 'job', job_id, 'task', tid, 'kind', ARGV[10])
+return 'retry'
+"""
+
+# Cancel (or any guarded transition): ARGV[5] new state, ARGV[6] comma-separated allowed states.
+# Returns {1, old} on success, {0, old} if refused, {0, false} if the job does not exist.
+TRANSITION = PRELUDE + r"""
+local state = redis.call('HGET', JOB, 'state')
+if not state then return {0, false} end
+if not string.find(',' .. ARGV[6] .. ',', ',' .. state .. ',', 1, true) then return {0, state} end
+set_state(ARGV[5])
+return {1, state}
+"""
+
+# Retry a failed job: clear its failure history, keep the committed results, re-queue the missing
+# tasks of the stage it failed in. KEYS[8] = stream for those tasks.
+# ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7..] task ids.
+RETRY = PRELUDE + r"""
+local state = redis.call('HGET', JOB, 'state')
+if state ~= 'failed' then return {0, state or false} end
+redis.call('DEL', TRIES, FAILURES)
+redis.call('HDEL', JOB, 'error', 'finished')
+for i = 1, 7 do redis.call('PERSIST', KEYS[i]) end
+set_state(ARGV[5])
+publish(KEYS[8], ARGV[6], 7, #ARGV)
+return {1, state}
+"""
+
+# Lease renewal: reset the entry's idle time (XCLAIM ... JUSTID does not count a delivery) only if
+# this consumer still owns it. Returns 1 renewed, 0 owned by another consumer, -1 not pending (it
+# was committed by someone). KEYS[1] stream; ARGV[1] group, [2] consumer, [3] entry id.
+RENEW = r"""
+local p = redis.call('XPENDING', KEYS[1], ARGV[1], ARGV[3], ARGV[3], 1)
+if #p == 0 then return -1 end
+if p[1][2] ~= ARGV[2] then return 0 end
+redis.call('XCLAIM', KEYS[1], ARGV[1], ARGV[2], 0, ARGV[3], 'JUSTID')
+return 1
+"""
+
+# Hand a task back at once (SIGTERM): if still ours, acknowledge the entry and queue the task again
+# as a new entry (wakes blocked readers, fresh delivery count), and do not count the delivery.
+# KEYS[1] stream, KEYS[2] tries hash; ARGV[1] group, [2] consumer, [3] entry id, [4] job, [5] task,
+# [6] kind.
+HANDBACK = r"""
+local p = redis.call('XPENDING', KEYS[1], ARGV[1], ARGV[3], ARGV[3], 1)
+if #p == 0 or p[1][2] ~= ARGV[2] then return 0 end
+redis.call('XACK', KEYS[1], ARGV[1], ARGV[3])
+redis.call('XDEL', KEYS[1], ARGV[3])
+redis.call('XADD', KEYS[1], '*', 'job', ARGV[4], 'task', ARGV[5], 'kind', ARGV[6])
+if redis.call('HEXISTS', KEYS[2], ARGV[5]) == 1 then redis.call('HINCRBY', KEYS[2], ARGV[5], -1) end
+return 1
+"""

@@ -1,0 +1,205 @@
+"""The task queue: Redis Streams with one consumer group, one stream per priority level.
+
+A task is a stream entry {job, task, kind}; its arrays live in the job's tasks hash. Life of an entry:
+  XADD (enqueue) -> XREADGROUP (take; the entry is now pending, owned by this consumer, its idle
+  time is the lease) -> XCLAIM JUSTID every RENEW_INTERVAL (renew: idle time back to 0) -> commit
+  (result stored once, XACK + XDEL).
+A worker that dies stops renewing; once the entry has been idle for the lease, another worker takes
+it over with XAUTOCLAIM. Redis 7.0 has no XNACK: a task is handed back by acknowledging its entry
+and adding a new one (HANDBACK script).
+
+Commands used are all Redis 7.0: XADD, XREADGROUP, XACK, XDEL, XCLAIM, XAUTOCLAIM, XPENDING.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import redis
+
+from service import keys
+from worker import lua
+
+
+class Clock(Protocol):
+    """Source of the time used for timestamps and "is it time to reclaim/renew" decisions."""
+
+    def now(self) -> float:
+        """Seconds since the epoch (or any fixed origin)."""
+
+
+class SystemClock:
+    def now(self) -> float:
+        return time.time()
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """One task taken by this consumer. `tries` is filled in by Queue.start."""
+
+    stream: str
+    entry_id: str
+    job_id: str
+    task_id: str
+    kind: str
+    reclaimed: bool = False
+
+
+def _text(v: bytes | str) -> str:
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def _delivery(stream: str, entry_id, fields: dict, reclaimed: bool = False) -> Delivery:
+    f = {_text(k): _text(v) for k, v in fields.items()}
+    return Delivery(stream, _text(entry_id), f["job"], f["task"], f["kind"], reclaimed)
+
+
+class Queue:
+    """Queue operations of one consumer (one worker process, or the API which only enqueues).
+
+    `lease_ms` is how long an entry may stay idle before others may reclaim it; `clock` decides when
+    reclaim scans run (tests inject a manual clock, and age entries with `age_entry`).
+    """
+
+    def __init__(self, r: redis.Redis, consumer: str, *, clock: Clock | None = None,
+                 lease_ms: int = keys.LEASE_MS, retention: int = keys.RETENTION,
+                 reclaim_interval: float = keys.RECLAIM_INTERVAL):
+        self.r = r
+        self.consumer = consumer
+        self.clock = clock or SystemClock()
+        self.lease_ms = lease_ms
+        self.retention = retention
+        self.reclaim_interval = reclaim_interval
+        self._next_reclaim = float("-inf")
+        self._scripts = {name: r.register_script(getattr(lua, name)) for name in (
+            "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY",
+            "RENEW", "HANDBACK")}
+
+    # --- plumbing ----------------------------------------------------------------------------------
+    def ensure_groups(self) -> None:
+        """Create the consumer group on every stream (idempotent; MKSTREAM creates empty streams)."""
+        for s in keys.STREAMS:
+            try:
+                self.r.xgroup_create(s, keys.GROUP, id="0", mkstream=True)
+            except redis.ResponseError as exc:
+                if "BUSYGROUP" not in str(exc):
+                    raise
+
+    def job_script(self, name: str, job_id: str, extra_keys: list[str], args: list) -> object:
+        """Run a job script (see worker/lua.py for the KEYS/ARGV convention)."""
+        k = list(keys.job_keys(job_id)) + list(extra_keys)
+        a = [job_id, repr(self.clock.now()), keys.PREFIX, self.retention] + list(args)
+        return self._scripts[name](keys=k, args=a)
+
+    # --- taking tasks ------------------------------------------------------------------------------
+    def take(self, block_ms: int = keys.BLOCK_MS) -> Delivery | None:
+        """The next task for this consumer: a lapsed lease first (when a reclaim scan is due), else
+        the oldest new entry of the highest non-empty stream, else wait up to block_ms for one."""
+        now = self.clock.now()
+        if now >= self._next_reclaim:
+            self._next_reclaim = now + self.reclaim_interval
+            d = self.reclaim()
+            if d is not None:
+                return d
+        for s in keys.STREAMS:
+            got = self.r.xreadgroup(keys.GROUP, self.consumer, {s: ">"}, count=1)
+            if got:
+                return self._first(got)
+        if block_ms <= 0:
+            return None
+        got = self.r.xreadgroup(keys.GROUP, self.consumer, {s: ">" for s in keys.STREAMS},
+                                count=1, block=block_ms)
+        if not got:
+            return None
+        # Several streams may have answered at once: keep the highest, hand the others back.
+        by_stream = {_text(s): entries for s, entries in got}
+        ordered = [s for s in keys.STREAMS if by_stream.get(s)]
+        first = _delivery(ordered[0], *by_stream[ordered[0]][0])
+        for s in ordered[1:]:
+            for entry_id, fields in by_stream[s]:
+                self.hand_back(_delivery(s, entry_id, fields))
+        return first
+
+    @staticmethod
+    def _first(got) -> Delivery:
+        s, entries = got[0]
+        return _delivery(_text(s), *entries[0])
+
+    def reclaim(self, max_scans: int = 100) -> Delivery | None:
+        """Take over one entry whose lease lapsed (idle >= lease_ms), highest stream first.
+
+        XAUTOCLAIM scans the pending list from a cursor; with COUNT 1 it may stop early and return a
+        cursor to continue from, so follow it (at most max_scans calls per stream)."""
+        for s in keys.STREAMS:
+            cursor = "0-0"
+            for _ in range(max_scans):
+                nxt, entries, *_deleted = self.r.xautoclaim(
+                    s, keys.GROUP, self.consumer, self.lease_ms, start_id=cursor, count=1)
+                entries = [e for e in entries if e and e[1]]  # entries deleted meanwhile have no fields
+                if entries:
+                    return _delivery(s, *entries[0], reclaimed=True)
+                cursor = _text(nxt)
+                if cursor == "0-0":
+                    break
+        return None
+
+    def start(self, d: Delivery) -> tuple[str, int]:
+        """Record the delivery; returns (job state, deliveries of this task so far). A job that is
+        terminal or gone returns tries 0 and its task should be dropped with `drop`."""
+        state, tries = self.job_script("START", d.job_id, [], [d.task_id])
+        return _text(state), int(tries)
+
+    # --- while rendering ---------------------------------------------------------------------------
+    def renew(self, d: Delivery) -> int:
+        """Reset the lease: 1 renewed, 0 another consumer owns it now, -1 it is committed (stop)."""
+        return int(self._scripts["RENEW"](keys=[d.stream], args=[keys.GROUP, self.consumer, d.entry_id]))
+
+    # --- finishing ---------------------------------------------------------------------------------
+    def commit(self, d: Delivery, stage: str, result: bytes, rays: int) -> str:
+        """Store a render task's result once and count it. Returns 'committed', 'duplicate' (already
+        committed by another delivery: ignored), 'ignored' (job finished), 'gone', 'scheduling'
+        (this was the last pilot task) or 'done' (the last final task)."""
+        out = self.job_script("COMMIT", d.job_id, [d.stream, keys.CONTROL_STREAM],
+                              [d.task_id, stage, result, int(rays), keys.GROUP, d.entry_id])
+        return _text(out)
+
+    def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int) -> bool:
+        """Commit the scheduling task: queue the final tasks, exactly once per job."""
+        out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority)],
+                              [keys.GROUP, d.entry_id, int(predicted_rays), *task_ids])
+        return bool(out)
+
+    def fail(self, d: Delivery, error: str, *, dead: bool = False) -> str:
+        """Record that this worker failed the task; re-queue it ('retry') or dead-letter it and fail
+        its job ('dead'). `dead=True` dead-letters unconditionally (too many deliveries)."""
+        out = self.job_script("FAIL_TASK", d.job_id, [d.stream, keys.DEAD_LETTER], [
+            d.task_id, keys.GROUP, d.entry_id, "" if dead else self.consumer, error[:4000], d.kind,
+            keys.MAX_DELIVERIES, keys.MAX_FAILING_WORKERS, "1" if dead else "0"])
+        return _text(out)
+
+    def hand_back(self, d: Delivery) -> bool:
+        """Give a task back without waiting for the lease (SIGTERM). False if no longer ours."""
+        return bool(self._scripts["HANDBACK"](
+            keys=[d.stream, keys.job_tries(d.job_id)],
+            args=[keys.GROUP, self.consumer, d.entry_id, d.job_id, d.task_id, d.kind]))
+
+    def drop(self, d: Delivery) -> None:
+        """Acknowledge and delete an entry whose job is finished or gone (nothing to render)."""
+        pipe = self.r.pipeline(transaction=True)
+        pipe.xack(d.stream, keys.GROUP, d.entry_id)
+        pipe.xdel(d.stream, d.entry_id)
+        pipe.execute()
+
+    # --- inspection (tests, GET /v1/workers) -------------------------------------------------------
+    def pending(self, stream: str) -> list[dict]:
+        """The stream's pending entries: message_id, consumer, time_since_delivered (ms), times_delivered."""
+        return self.r.xpending_range(stream, keys.GROUP, min="-", max="+", count=10_000)
+
+    def age_entry(self, d: Delivery, idle_ms: int) -> None:
+        """Set a pending entry's idle time, keeping its owner: lets tests expire a lease without
+        sleeping (a real Redis feature, XCLAIM ... IDLE, not a fake)."""
+        owner = next((_text(p["consumer"]) for p in self.r.xpending_range(
+            d.stream, keys.GROUP, min=d.entry_id, max=d.entry_id, count=1)), None)
+        if owner is not None:
+            self.r.xclaim(d.stream, keys.GROUP, owner, 0, [d.entry_id], idle=idle_ms, justid=True)
