@@ -20,7 +20,7 @@ from worker.queue import Clock, Queue
 # Job hash fields that are numbers (everything else is text).
 INT_FIELDS = ("width", "height", "priority", "pilot_total", "pilot_done", "pilot_rays", "final_total",
               "final_done", "final_rays", "final_predicted_rays")
-FLOAT_FIELDS = ("created", "started", "pilot_finished", "scheduled", "finished")
+FLOAT_FIELDS = ("created", "started", "pilot_finished", "scheduled", "finished", "predicted_error")
 
 
 @dataclass(frozen=True)

@@ -103,14 +103,24 @@ def pilot_tasks(spec: JobSpec, width: int, height: int) -> list[TaskSpec]:
 
 
 # --- scheduling ------------------------------------------------------------------------------------
-def plan_final(spec: JobSpec, pilot: SampleSums, tree: PilotSums) -> FinalPlan:
-    """THE call into the error metric: merged pilot accumulators (whole image, pixel id order) ->
-    per-pixel plan. Uniform jobs (spp) plan the remaining spp - pilot.spp samples everywhere, with
-    the pilot's measured rays per camera sample as the cost of each pixel."""
-    cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
+def planner_available() -> bool:
+    """Whether tolerance jobs can be planned in this build (the API refuses them otherwise)."""
+    return False
+
+
+def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums) -> FinalPlan:
+    """THE call into the error metric, run once per job by the worker that takes its scheduling
+    task. pilot: the merged pilot camera-sample sums, tree: the merged pilot ray-tree sums, both
+    for the whole image in pixel id order (P = width * height rows).
+
+    Uniform jobs (spp) plan the remaining spp - pilot.spp samples everywhere, costed with the
+    pilot's measured rays per camera sample. Tolerance jobs will call the renderer's planner here
+    (pilot sums, tree, pilot rates, width, height, tolerance -> rates, N, cost per pixel, predicted
+    error) and wrap its result in a FinalPlan."""
     if spec.tolerance is not None:
         raise PlanRefused("tolerance jobs need the error metric's planner, not in this build yet")
-    samples = np.full(pilot.count.shape[0], spec.spp - spec.pilot.spp, np.int64)
+    cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
+    samples = np.full(width * height, spec.spp - spec.pilot.spp, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples, rates=None, cost=cost)
     check_limits(spec, plan)
     return plan

@@ -106,7 +106,7 @@ def render(ctx: Context, d: Delivery) -> str:
 def plan_arrays(plan: FinalPlan) -> dict[str, bytes]:
     """The plan as a Redis hash (one packed array per field, the predicted error as text)."""
     out = {name: pack_arrays({name: getattr(plan, name)})
-           for name in ("sample_start", "samples", "cost") }
+           for name in ("sample_start", "samples", "cost")}
     if plan.rates is not None:
         out["rates"] = pack_arrays({"rates": plan.rates})
     out["predicted_error"] = repr(plan.predicted_error)
@@ -121,7 +121,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
     pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
     merged = merge_results(pilot_results, info.n_pixels)
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-    plan = plan_final(info.spec, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
+    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
     ids = [f"f{i}" for i in range(len(tasks))]
     # Task specs first (rewriting them on a retry is harmless: same plan, same bytes), then the
@@ -134,7 +134,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
     pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan))
     pipe.execute()
     ctx.checkpoint(d)
-    ok = ctx.queue.queue_final(d, info.spec.priority, ids, plan.predicted_rays)
+    ok = ctx.queue.queue_final(d, info.spec.priority, ids, plan.predicted_rays, plan.predicted_error)
     return "scheduled" if ok else "duplicate"
 
 

@@ -99,18 +99,20 @@ return 'committed'
 # The scheduling task's commit: exactly once per job (state must be `scheduling` and final_total
 # unset), record the plan's totals and queue the final tasks (specs already in TASKS).
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
-# ARGV[5] group, [6] entry id, [7] predicted final rays, [8..] final task ids.
+# ARGV[5] group, [6] entry id, [7] predicted final rays, [8] predicted error ('' if none),
+# [9..] final task ids.
 QUEUE_FINAL = PRELUDE + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1 then return 0 end
-local n = #ARGV - 7
+local n = #ARGV - 8
 redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
            'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final')
+if ARGV[8] ~= '' then redis.call('HSET', JOB, 'predicted_error', ARGV[8]) end
 if n == 0 then set_state('done') return 1 end
 set_state('final')
-publish(KEYS[9], 'final', 8, #ARGV)
+publish(KEYS[9], 'final', 9, #ARGV)
 return 1
 """
 

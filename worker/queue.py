@@ -164,10 +164,12 @@ class Queue:
                               [d.task_id, stage, result, int(rays), keys.GROUP, d.entry_id])
         return _text(out)
 
-    def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int) -> bool:
+    def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
+                    predicted_error: float | None = None) -> bool:
         """Commit the scheduling task: queue the final tasks, exactly once per job."""
+        pe = "" if predicted_error is None else repr(float(predicted_error))
         out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority)],
-                              [keys.GROUP, d.entry_id, int(predicted_rays), *task_ids])
+                              [keys.GROUP, d.entry_id, int(predicted_rays), pe, *task_ids])
         return bool(out)
 
     def fail(self, d: Delivery, error: str, *, dead: bool = False) -> str:

@@ -1,0 +1,83 @@
+"""The tolfarm REST API: FastAPI app factory. OpenAPI at /docs and /openapi.json.
+
+`create_app(settings)` wires one Redis client (shared by all requests; redis-py's pool is
+thread-safe and FastAPI runs the sync endpoints in a thread pool) and the routers. All state is in
+Redis, so any number of API processes can serve the same farm and each can be restarted at will.
+"""
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.responses import JSONResponse
+
+from service import errors
+from service.redis_conn import REDIS_DOWN, connect
+from service.routers import health, jobs, outputs, scenes, workers
+from service.settings import Settings, get_settings
+from worker.queue import Queue
+
+log = logging.getLogger("tolfarm.api")
+
+
+class BodyLimit:
+    """ASGI middleware: refuse request bodies over `limit` bytes with 413, before they are read
+    into memory (by Content-Length, and by counting when the body is streamed)."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope.get("headers") or {}).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            return await self._refuse(scope, receive, send)
+        seen = 0
+
+        async def counted():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge()
+            return msg
+
+        try:
+            await self.app(scope, counted, send)
+        except _TooLarge:
+            await self._refuse(scope, receive, send)
+
+    async def _refuse(self, scope, receive, send):
+        resp = JSONResponse({"detail": f"request body over the limit of {self.limit} bytes"},
+                            status_code=413)
+        await resp(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.redis = connect(settings.redis_url, retries=2, timeout=2.0)
+        try:
+            Queue(app.state.redis, "api").ensure_groups()
+        except REDIS_DOWN as exc:  # serve anyway: /readyz and every endpoint say 503 until it is back
+            log.warning("Redis unreachable at start (%s): answering 503 until it is", exc)
+        yield
+        app.state.redis.close()
+
+    app = FastAPI(title="tolfarm", version="0.1.0", lifespan=lifespan,
+                  description="Render a scene to a requested Monte Carlo error on a farm of workers.")
+    app.state.settings = settings
+    errors.install(app)
+    for module in (scenes, jobs, outputs, workers, health):
+        app.include_router(module.router)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app

@@ -1,0 +1,145 @@
+"""`tolfarm serve`, `tolfarm worker`, `tolfarm up`: the render farm's processes.
+
+    tolfarm serve --redis URL [--host H] [--port P]      the REST API (uvicorn)
+    tolfarm worker --redis URL [--concurrency N]         N worker processes (default: one per core)
+    tolfarm up [--port P] [--workers N]                  a whole local farm: redis-server from PATH
+                                                         on a free port in a temp dir, the API and
+                                                         the workers; Ctrl-C stops them all
+--redis defaults to $REDIS_URL (see service/settings.py).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+from pydantic import ValidationError
+
+from service.cli import CliError
+
+
+def _settings(**overrides):
+    from service.settings import Settings
+
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise CliError(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="run the REST API")
+    p.add_argument("--redis", help="Redis URL (default $REDIS_URL)")
+    p.add_argument("--host", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (default 8000)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run render workers")
+    p.add_argument("--redis", help="Redis URL (default $REDIS_URL)")
+    p.add_argument("--concurrency", type=int, help="worker processes (default: one per core)")
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("up", help="start a local farm: redis-server, the API and one worker per core")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000, help="API port")
+    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    p.set_defaults(func=cmd_up)
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    from service.app import create_app
+
+    settings = _settings(redis_url=args.redis, host=args.host, port=args.port)
+    print(f"tolfarm API on http://{settings.host}:{settings.port} (Redis {settings.redacted_url()}); "
+          f"docs at /docs", flush=True)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+    return 0
+
+
+def cmd_worker(args) -> int:
+    from worker.main import run_pool
+
+    if args.concurrency is not None and args.concurrency < 1:
+        raise CliError("--concurrency must be at least 1")
+    settings = _settings(redis_url=args.redis)
+    return run_pool(settings.redis_url, args.concurrency, lease_ms=settings.lease_ms)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_redis(port: int, proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    import redis
+
+    client = redis.Redis(port=port, socket_connect_timeout=0.2)
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            client.ping()
+            return
+        except redis.ConnectionError:
+            if proc.poll() is not None:
+                raise CliError(f"redis-server exited with code {proc.returncode}") from None
+            if time.monotonic() > deadline:
+                raise CliError(f"redis-server did not answer on port {port} within {timeout:.0f} s") from None
+            time.sleep(0.05)
+        finally:
+            client.close()
+
+
+def cmd_up(args) -> int:
+    exe = shutil.which("redis-server")
+    if exe is None:
+        raise CliError("redis-server is not on PATH (apt-get install redis-server, or brew install redis)")
+    workers = args.workers or os.cpu_count() or 1
+    if workers < 1:
+        raise CliError("--workers must be at least 1")
+    tmp = tempfile.mkdtemp(prefix="tolfarm-up-")
+    port = _free_port()
+    url = f"redis://127.0.0.1:{port}/0"
+    procs: list[subprocess.Popen] = []
+    try:
+        procs.append(subprocess.Popen(
+            [exe, "--port", str(port), "--bind", "127.0.0.1", "--dir", tmp, "--appendonly", "yes",
+             "--appendfsync", "everysec", "--save", ""], stdout=subprocess.DEVNULL))
+        _wait_redis(port, procs[0])
+        me = [sys.executable, "-m", "service.cli"]
+        procs.append(subprocess.Popen(me + ["serve", "--redis", url, "--host", args.host,
+                                            "--port", str(args.port)]))
+        procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers)]))
+        print(f"tolfarm up: API http://{args.host}:{args.port}/docs, Redis {url} (data in {tmp}), "
+              f"{workers} worker(s); Ctrl-C stops everything", flush=True)
+        while all(p.poll() is None for p in procs):
+            time.sleep(0.5)
+        dead = next(p for p in procs if p.poll() is not None)
+        raise CliError(f"{dead.args[0] if dead is procs[0] else ' '.join(dead.args[2:4])} exited "
+                       f"with code {dead.returncode}; stopping the farm")
+    except KeyboardInterrupt:
+        print("tolfarm up: stopping", file=sys.stderr, flush=True)
+        return 0
+    finally:
+        _stop_all(procs)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    """Workers and API first (they hand back tasks), Redis last."""
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)

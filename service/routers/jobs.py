@@ -1,0 +1,173 @@
+"""Jobs: submit, inspect, list, cancel, retry."""
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+from fastapi import APIRouter, Query, Response
+from pydantic import BaseModel
+
+from service import keys
+from service.deps import SettingsDep, StoreDep
+from service.errors import ApiError, field_error
+from service.jobs import Job
+from service.jobspec import JobSpec
+from service.routers.scenes import validate_scene
+from service.scheduling import pilot_tasks, planner_available
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+State = Literal["queued", "pilot", "scheduling", "final", "done", "failed", "cancelled"]
+
+
+class StageProgress(BaseModel):
+    tasks_done: int
+    tasks_total: int | None  # None until the stage is planned
+    rays_done: int
+    rays_predicted: int | None  # the final stage's prediction, once the pilot is done
+
+
+class JobStatus(BaseModel):
+    id: str
+    state: State
+    stage: str  # the stage the job is in (or failed in): pilot, scheduling, final
+    scene_id: str
+    width: int
+    height: int
+    priority: int
+    created: float  # unix seconds
+    started: float | None
+    finished: float | None
+    elapsed: float  # seconds since creation (until finished)
+    eta: float | None  # seconds left, from the final stage's measured ray rate and predicted rays
+    predicted_error: float | None
+    progress: dict[str, StageProgress]
+    error: str | None
+    spec: JobSpec
+    urls: dict[str, str]
+
+
+class JobCreated(BaseModel):
+    id: str
+    state: State
+    urls: dict[str, str]
+
+
+class JobPage(BaseModel):
+    jobs: list[JobStatus]
+    total: int
+    offset: int
+    limit: int
+
+
+def urls(job_id: str) -> dict[str, str]:
+    base = f"/v1/jobs/{job_id}"
+    return {"self": base, "image_png": f"{base}/image.png", "image_exr": f"{base}/image.exr",
+            "summary": f"{base}/summary.json", "cancel": base, "retry": f"{base}/retry"}
+
+
+def status(job: Job, now: float | None = None) -> JobStatus:
+    """The public view of a job hash."""
+    f = job.fields
+    now = time.time() if now is None else now
+    end = f.get("finished") or now
+    eta = None
+    predicted = f.get("final_predicted_rays")
+    if job.state == keys.FINAL and predicted and f.get("final_rays") and f.get("scheduled"):
+        rate = f["final_rays"] / max(now - f["scheduled"], 1e-6)
+        eta = max(predicted - f["final_rays"], 0) / rate
+    return JobStatus(
+        id=job.id, state=job.state, stage=f.get("stage", keys.PILOT), scene_id=f["scene_id"],
+        width=f["width"], height=f["height"], priority=f["priority"], created=f["created"],
+        started=f.get("started"), finished=f.get("finished"), elapsed=end - f["created"], eta=eta,
+        predicted_error=f.get("predicted_error"),
+        progress={
+            "pilot": StageProgress(tasks_done=f.get("pilot_done", 0), tasks_total=f.get("pilot_total"),
+                                   rays_done=f.get("pilot_rays", 0), rays_predicted=None),
+            "final": StageProgress(tasks_done=f.get("final_done", 0), tasks_total=f.get("final_total"),
+                                   rays_done=f.get("final_rays", 0), rays_predicted=predicted)},
+        error=f.get("error"), spec=job.spec, urls=urls(job.id))
+
+
+def get_job(store, job_id: str) -> Job:
+    job = store.get(job_id) if len(job_id) <= 64 else None
+    if job is None:
+        raise ApiError(404, f"no job {job_id}")
+    return job
+
+
+@router.post("", status_code=201, response_model=JobCreated,
+             responses={422: {"description": "invalid job or scene, naming the field"}})
+def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response):
+    if spec.scene is not None:
+        scene = validate_scene(spec.scene, settings, ["body", "scene"])
+        scene_id = store.put_scene(scene)
+    else:
+        raw = store.scene_json(spec.scene_id)
+        if raw is None:
+            raise field_error(422, ["body", "scene_id"], f"no scene {spec.scene_id} (upload it with "
+                                                          "POST /v1/scenes)")
+        scene = validate_scene(raw, settings, ["body", "scene_id"])
+        scene_id = spec.scene_id
+    width, height = scene.camera.width, scene.camera.height
+    check_limits(spec, width, height, settings)
+    tasks = pilot_tasks(spec, width, height)
+    if len(tasks) > settings.max_tasks:
+        raise field_error(422, ["body", "tile_size"], f"{len(tasks)} pilot tiles exceed the limit of "
+                                                      f"{settings.max_tasks}: use larger tiles")
+    job_id = store.create(spec, scene_id, width, height, tasks)
+    response.headers["Location"] = f"/v1/jobs/{job_id}"
+    return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id))
+
+
+def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:
+    """Refuse, before any work is queued, what the farm or the job's own limits do not allow."""
+    if spec.tolerance is not None and not planner_available():
+        raise field_error(422, ["body", "tolerance"], "rendering to a tolerance is not available in "
+                                                      "this build yet: give spp instead")
+    spp = spec.spp if spec.spp is not None else spec.pilot.spp
+    if spp > settings.max_spp:
+        raise field_error(422, ["body", "spp" if spec.spp else "pilot", ], f"{spp} samples per pixel "
+                          f"exceed the farm's limit of {settings.max_spp}")
+    least_rays = width * height * spp  # one camera ray per sample at the very least
+    limit = min(settings.max_rays, spec.limits.max_rays or settings.max_rays)
+    if least_rays > limit:
+        raise field_error(422, ["body", "limits", "max_rays"] if spec.limits.max_rays else ["body", "spp"],
+                          f"the job needs at least {least_rays} rays ({width} x {height} pixels x "
+                          f"{spp} samples), over the ray limit of {limit}")
+
+
+@router.get("", response_model=JobPage)
+def list_jobs(store: StoreDep, state: State | None = None,
+              offset: int = Query(0, ge=0, le=10**9), limit: int = Query(50, ge=1, le=500)):
+    jobs, total = store.list(state, offset, limit)
+    return JobPage(jobs=[status(j) for j in jobs], total=total, offset=offset, limit=limit)
+
+
+@router.get("/{job_id}", response_model=JobStatus, responses={404: {"description": "no such job"}})
+def read_job(job_id: str, store: StoreDep):
+    return status(get_job(store, job_id))
+
+
+@router.delete("/{job_id}", response_model=JobStatus,
+               responses={404: {"description": "no such job"}, 409: {"description": "already finished"}})
+def cancel_job(job_id: str, store: StoreDep):
+    get_job(store, job_id)
+    ok, old = store.cancel(job_id)
+    if not ok:
+        if old is None:
+            raise ApiError(404, f"no job {job_id}")
+        raise ApiError(409, f"job {job_id} is {old}: nothing to cancel", state=old)
+    return status(get_job(store, job_id))
+
+
+@router.post("/{job_id}/retry", response_model=JobStatus,
+             responses={404: {"description": "no such job"}, 409: {"description": "job not failed"}})
+def retry_job(job_id: str, store: StoreDep):
+    get_job(store, job_id)
+    ok, old = store.retry(job_id)
+    if not ok:
+        if old is None:
+            raise ApiError(404, f"no job {job_id}")
+        raise ApiError(409, f"job {job_id} is {old}: only a failed job can be retried", state=old)
+    return status(get_job(store, job_id))

@@ -1,0 +1,130 @@
+"""A job's outputs: the image (PNG, EXR; a preview while it runs), the error map, sampling maps and
+the summary. Assembled from the committed task results in canonical order (service/assembly.py);
+a finished job's merged sums are cached in Redis so repeated downloads do not re-merge."""
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Response
+
+from renderer.accum import SampleSums
+from service import images, keys
+from service.assembly import image, merge_results, stderr_map
+from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
+from service.deps import StoreDep
+from service.errors import ApiError
+from service.jobs import Job, JobStore
+from service.routers.jobs import get_job
+
+router = APIRouter(prefix="/v1/jobs", tags=["outputs"])
+
+NOT_YET = {409: {"description": "the job has no result yet (its state is in the body)"},
+           404: {"description": "no such job"}}
+MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
+
+
+def merged_sums(store: JobStore, job: Job) -> SampleSums:
+    """The image's accumulators, (P,) rows; 409 if no task has been committed yet."""
+    n = job.get("width") * job.get("height")
+    cache_key = keys.job_image(job.id)
+    if job.state == keys.DONE:
+        cached = store.r.get(cache_key)
+        if cached is not None:
+            try:
+                return dataclass_from_arrays(SampleSums, unpack_arrays(cached), "sums")
+            except CodecError:
+                pass  # rebuilt below
+    results = store.results(job.id)
+    if not results:
+        raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
+    try:
+        sums = merge_results(results, n).sums
+    except CodecError as exc:
+        raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
+    if job.state == keys.DONE:
+        store.r.set(cache_key, pack_arrays(dataclass_arrays(sums, "sums")), ex=store.queue.retention)
+    return sums
+
+
+def _image(store: JobStore, job_id: str) -> tuple[Job, np.ndarray]:
+    job = get_job(store, job_id)
+    return job, image(merged_sums(store, job), job.get("width"), job.get("height"))
+
+
+def _headers(job: Job) -> dict[str, str]:
+    # A preview changes while the job runs; a finished image never does.
+    cache = "max-age=86400, immutable" if job.state == keys.DONE else "no-store"
+    return {"Cache-Control": cache, "X-Job-State": job.state}
+
+
+@router.get("/{job_id}/image.png", responses=NOT_YET, response_class=Response)
+def image_png(job_id: str, store: StoreDep):
+    job, img = _image(store, job_id)
+    return Response(images.png_bytes(img), media_type="image/png", headers=_headers(job))
+
+
+@router.get("/{job_id}/image.exr", responses=NOT_YET, response_class=Response)
+def image_exr(job_id: str, store: StoreDep):
+    job, img = _image(store, job_id)
+    return Response(images.exr_bytes(img), media_type="image/x-exr", headers=_headers(job))
+
+
+@router.get("/{job_id}/error.exr", responses=NOT_YET, response_class=Response)
+def error_exr(job_id: str, store: StoreDep):
+    """Measured standard error of each pixel's mean (scalar, written to R, G and B)."""
+    job = get_job(store, job_id)
+    err = stderr_map(merged_sums(store, job), job.get("width"), job.get("height"))
+    return Response(images.exr_bytes(np.repeat(err[:, :, None], 3, axis=2)), media_type="image/x-exr",
+                    headers=_headers(job))
+
+
+@router.get("/{job_id}/maps/{name}.png", responses=NOT_YET, response_class=Response)
+def map_png(job_id: str, name: str, store: StoreDep):
+    """samples: camera samples per pixel; rays: rays per pixel; r1, r2, ...: the plan's rates
+    (red splitting, blue roulette)."""
+    job = get_job(store, job_id)
+    w, h = job.get("width"), job.get("height")
+    if name in MAPS:
+        sums = merged_sums(store, job)
+        values = (sums.count if name == "samples" else sums.rays).reshape(h, w).astype(np.float64)
+        return Response(images.count_map_png(values), media_type="image/png", headers=_headers(job))
+    plan = store.plan(job_id)
+    level = int(name[1:]) if name[:1] == "r" and name[1:].isdigit() else 0
+    if level < 1:
+        raise ApiError(404, f"no map {name!r}: maps are {', '.join(MAPS)}, r1, r2, ...")
+    if "rates" not in plan:
+        raise ApiError(409, f"job {job_id} has no rate maps (state {job.state}; uniform jobs have "
+                            "none)", state=job.state)
+    rates = unpack_arrays(plan["rates"])["rates"]
+    if level > rates.shape[1]:
+        raise ApiError(404, f"no map {name!r}: the plan has {rates.shape[1]} rate levels")
+    return Response(images.rate_map_png(rates[:, level - 1].reshape(h, w)), media_type="image/png",
+                    headers=_headers(job))
+
+
+@router.get("/{job_id}/summary.json", responses=NOT_YET)
+def summary(job_id: str, store: StoreDep):
+    """Figures of the render: samples and rays per stage, time per stage, predicted and measured
+    error. Available once any task is committed."""
+    job = get_job(store, job_id)
+    f = job.fields
+    sums = merged_sums(store, job)
+    err = stderr_map(sums, f["width"], f["height"])
+
+    def span(a, b):
+        return f[b] - f[a] if a in f and b in f else None
+
+    return {
+        "id": job.id, "state": job.state, "width": f["width"], "height": f["height"],
+        "samples_per_pixel": {"min": int(sums.count.min()), "mean": float(sums.count.mean()),
+                              "max": int(sums.count.max())},
+        "rays": {"pilot": f.get("pilot_rays", 0), "final": f.get("final_rays", 0),
+                 "final_predicted": f.get("final_predicted_rays"), "total": int(sums.rays.sum())},
+        "tasks": {"pilot": f.get("pilot_total"), "final": f.get("final_total")},
+        "seconds": {"queued": span("created", "started"), "pilot": span("started", "pilot_finished"),
+                    "scheduling": span("pilot_finished", "scheduled"), "final": span("scheduled", "finished"),
+                    "total": span("created", "finished")},
+        "predicted_error": f.get("predicted_error"),
+        "measured_stderr": {"mean": float(err.mean()), "max": float(err.max())},
+        "error": f.get("error"),
+        "spec": job.spec.model_dump(mode="json", exclude_none=True),
+    }

@@ -1,0 +1,76 @@
+"""`tolfarm worker`: N worker processes (one per core by default) against one Redis.
+
+Each process is an independent consumer (its own name, its own leases). The parent forwards SIGTERM
+and SIGINT to its children and waits for them; a child that receives either finishes or hands back
+its task at its next checkpoint and exits 0.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import signal
+import sys
+import threading
+
+from service import keys
+from service.redis_conn import connect
+
+log = logging.getLogger("tolfarm.worker")
+
+
+def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None = None,
+          idle_exit: float | None = None) -> int:
+    """Run one worker in this process until SIGTERM/SIGINT. Returns the exit code."""
+    from worker.loop import Worker  # imports numba and Embree: only in the process that renders
+
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("signal %d: stopping after handing back the current task", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    r = connect(redis_url)
+    worker = Worker(r, stop=stop, lease_ms=lease_ms)
+    log.info("worker %s serving %s", worker.consumer, _redacted(redis_url))
+    worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
+    log.info("worker %s stopped after %d tasks", worker.consumer, worker.tiles_done)
+    return 0
+
+
+def _redacted(url: str) -> str:
+    from service.settings import Settings
+
+    return Settings(redis_url=url).redacted_url()
+
+
+def _child(redis_url: str, lease_ms: int) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(message)s")
+    sys.exit(serve(redis_url, lease_ms))
+
+
+def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = keys.LEASE_MS) -> int:
+    """Start `concurrency` worker processes (default: one per core) and wait for them all."""
+    n = concurrency or os.cpu_count() or 1
+    if n == 1:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(message)s")
+        return serve(redis_url, lease_ms)
+    ctx = mp.get_context("spawn")  # never fork a process that may hold numba/Embree/Redis state
+    procs = [ctx.Process(target=_child, args=(redis_url, lease_ms), name=f"worker-{i}") for i in range(n)]
+    stopping = threading.Event()
+
+    def forward(signum, _frame):
+        stopping.set()
+        for p in procs:
+            if p.pid is not None and p.is_alive():
+                os.kill(p.pid, signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, forward)
+    signal.signal(signal.SIGINT, forward)
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    return 0 if all(p.exitcode == 0 for p in procs) or stopping.is_set() else 1
