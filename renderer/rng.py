@@ -37,10 +37,20 @@ def mix64(z):
     return z ^ (z >> uint64(31))
 
 
+_CHILD_DOMAIN = uint64(1 << 40)  # child indices hash apart from random dimensions (both small ints)
+
+
 @njit(cache=True, inline="always")
 def combine(key, value):
     """Key of a child coordinate: hash(key, value)."""
     return mix64(uint64(key) ^ mix64(uint64(value) * _GOLDEN + _GOLDEN))
+
+
+@njit(cache=True, inline="always")
+def child_key(key, j):
+    """Key of the j-th ray spawned at the intersection a ray with `key` makes; never equal to
+    the value behind uniform(key, dim), so a child's randomness is not its parent's."""
+    return combine(key, _CHILD_DOMAIN + uint64(j))
 
 
 @njit(cache=True)

@@ -22,7 +22,7 @@ from numba import njit
 
 from .compiled import ENV_CONSTANT, ENV_SKY
 from .rng import DIM_DIR_U, DIM_DIR_V, DIM_LIGHT_PICK, DIM_LIGHT_TRI, DIM_LIGHT_U, DIM_LIGHT_V, DIM_SPLIT
-from .rng import combine, uniform
+from .rng import child_key, uniform
 from .sampling import INV_PI, cone_direction, cosine_hemisphere, power_heuristic, triangle_point
 
 MAX_CHILDREN = 64  # hard cap on rays spawned at one intersection (breadth guard; the rate solver stays below)
@@ -193,7 +193,7 @@ def spawn_kernel(K, offsets, keys, thr, w_rr, rr_div, root, prim, hit_p, hit_n, 
         ox, oy, oz = px + eps * nx, py + eps * ny, pz + eps * nz
         for j in range(K[k]):
             c = offsets[k] + j
-            kc = combine(keys[k], j)
+            kc = child_key(keys[k], j)
             c_key[c] = kc
             c_root[c] = root[k]
             c_parent[c] = k

@@ -1,0 +1,179 @@
+"""The path tracer: furnace, determinism, rates that leave the expectation alone, pilot counts."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from renderer.geometry import compile_scene
+from renderer.scene import load_scene
+from renderer.tasks import Task, merge_results, run_tasks, uniform_tasks
+from renderer.tracer import STREAM_PILOT, TraceSettings, render_task
+
+
+def furnace_scene(albedo: float, emission: float, two_sided: bool = True, size: int = 8) -> dict:
+    """A closed box seen from inside: every wall emits `emission` and reflects `albedo`."""
+    return {
+        "camera": {"position": [0.1, 0.2, 0.3], "look_at": [0.0, 0.0, -1.0], "vfov_deg": 70.0,
+                   "width": size, "height": size},
+        "materials": {"wall": {"albedo": [albedo] * 3, "emission": [emission] * 3, "two_sided": two_sided}},
+        "shapes": [{"type": "box", "min": [-1, -1, -1], "max": [1, 1, 1], "material": "wall"}],
+    }
+
+
+def furnace_value(albedo: float, emission: float, max_depth: int) -> float:
+    """Expected radiance with at most max_depth segments: E (1 + a + ... + a^(D-1))."""
+    return emission * sum(albedo ** k for k in range(max_depth))
+
+
+def group_z(a, b, groups: int = 8) -> np.ndarray:
+    """z-scores of the difference of two independent renders' scalar means, summed over each of
+    `groups` interleaved pixel groups (sums of many independent terms: near-normal).
+
+    Per-pixel z-scores are no bias test here: with skewed samples (fireflies) a pixel's variance
+    estimate correlates with its mean, which biases mean(z) toward the noisier renderer and
+    inflates mean(z^2) even when both renderers are unbiased.
+    """
+    d = a.sum_rgb.mean(axis=1) / a.count - b.sum_rgb.mean(axis=1) / b.count
+    se2 = a.variance() / a.count + b.variance() / b.count
+    g = np.arange(d.shape[0]) % groups
+    return np.bincount(g, d) / np.sqrt(np.bincount(g, se2))
+
+
+@pytest.fixture(scope="module")
+def cornell():
+    from pathlib import Path
+    return compile_scene(load_scene(Path(__file__).parents[2] / "examples" / "cornell.json"))
+
+
+@pytest.mark.parametrize("nee", [True, False])
+@pytest.mark.parametrize("rates", [None, (3.0, 0.5), (0.4, 2.0, 0.7)])
+def test_white_furnace(nee, rates):
+    scene = compile_scene(load_scene(furnace_scene(0.5, 1.0)))
+    n = 64
+    px = np.arange(n, dtype=np.int64)
+    r = None if rates is None else np.tile(np.array(rates), (n, 1))
+    res = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 400, np.int64), r, seed=3,
+                      settings=TraceSettings(max_depth=8, nee=nee))
+    s = res.sums
+    mean = s.sum_rgb.sum() / (3 * s.count.sum())
+    se = np.sqrt(s.variance().sum() / s.count[0]) / n
+    want = furnace_value(0.5, 1.0, 8)
+    assert np.isfinite(mean)
+    assert abs(mean - want) < max(4 * se, 1e-12), (mean, want, se)
+    assert abs(mean - want) / want < 1e-3 or 4 * se / want > 1e-3
+
+
+@pytest.mark.parametrize("rr_depth", [5, 100])
+def test_furnace_to_1e3(rr_depth):
+    """Deep paths, with and without the classic roulette tail: the analytic value holds to 1e-3
+    (the sample count makes 4 standard errors smaller than 1e-3 without roulette)."""
+    scene = compile_scene(load_scene(furnace_scene(0.7, 1.0, size=16)))
+    n = 256
+    px = np.arange(n, dtype=np.int64)
+    res = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 2000, np.int64), None, seed=11,
+                      settings=TraceSettings(max_depth=12, rr_depth=rr_depth))
+    s = res.sums
+    mean = s.sum_rgb.sum() / (3 * s.count.sum())
+    se = np.sqrt(s.variance().sum() / s.count[0]) / n
+    want = furnace_value(0.7, 1.0, 12)
+    assert abs(mean - want) < 4 * se, (mean, want, se)
+    if rr_depth == 100:
+        assert 4 * se / want < 1e-3
+        assert abs(mean - want) / want < 1e-3
+
+
+def test_same_bytes_however_tiled(cornell):
+    """A pixel's samples are a pure function of (seed, pixel, sample index): tiling changes nothing."""
+    px = np.arange(5000, 5400, dtype=np.int64)
+    one = render_task(cornell, px, np.zeros(400, np.int64), np.full(400, 4, np.int64), None, seed=5)
+    a = render_task(cornell, px[::2], np.zeros(200, np.int64), np.full(200, 4, np.int64), None, seed=5)
+    b = render_task(cornell, px[1::2], np.zeros(200, np.int64), np.full(200, 4, np.int64), None, seed=5)
+    assert np.array_equal(one.sums.sum_rgb[::2], a.sums.sum_rgb)
+    assert np.array_equal(one.sums.sum_rgb[1::2], b.sums.sum_rgb)
+    assert np.array_equal(one.sums.m2[1::2], b.sums.m2)
+    small = render_task(cornell, px, np.zeros(400, np.int64), np.full(400, 4, np.int64), None, seed=5,
+                        settings=TraceSettings(chunk_rays=700))
+    assert np.array_equal(one.sums.sum_rgb, small.sums.sum_rgb)
+
+
+def test_sample_ranges_merge_exactly(cornell):
+    px = np.arange(20000, 20100, dtype=np.int64)
+    n = px.shape[0]
+    whole = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, 8, np.int64), None, seed=2).sums
+    first = Task(px, np.zeros(n, np.int64), np.full(n, 3, np.int64))
+    rest = Task(px, np.full(n, 3, np.int64), np.full(n, 5, np.int64))
+    image = cornell.camera.width * cornell.camera.height
+    merged, _ = merge_results(image, [first, rest], run_tasks(cornell, [first, rest], seed=2, threads=2))
+    np.testing.assert_allclose(merged.sum_rgb[px], whole.sum_rgb, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(merged.m2[px], whole.m2, rtol=1e-9, atol=1e-12)
+    assert np.array_equal(merged.count[px], whole.count) and np.array_equal(merged.rays[px], whole.rays)
+
+
+def test_seeds_and_streams_are_independent(cornell):
+    px = np.arange(30000, 30200, dtype=np.int64)
+    n = px.shape[0]
+    args = (np.zeros(n, np.int64), np.full(n, 4, np.int64), None)
+    a = render_task(cornell, px, *args, seed=1).sums.sum_rgb
+    b = render_task(cornell, px, *args, seed=2).sums.sum_rgb
+    c = render_task(cornell, px, *args, seed=1, stream=STREAM_PILOT).sums.sum_rgb
+    assert not np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("rates", ["split", "roulette", "mixed"])
+def test_rates_do_not_change_the_expectation(cornell, rates):
+    """Very different rate maps give the same image within a z-score bound."""
+    rng = np.random.default_rng(7)
+    px = rng.choice(cornell.camera.width * cornell.camera.height, 600, replace=False).astype(np.int64)
+    n = px.shape[0]
+    if rates == "split":
+        r = np.tile([4.0, 2.5, 1.5], (n, 1))
+    elif rates == "roulette":
+        r = np.tile([0.5, 0.3, 0.6], (n, 1))
+    else:
+        r = rng.choice([0.3, 0.7, 1.0, 1.5, 3.3, 6.0], size=(n, 3))
+    spp = 256
+    base = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, spp, np.int64), None, seed=21).sums
+    test = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, spp, np.int64), r, seed=22).sums
+    z = group_z(base, test)
+    assert np.all(np.abs(z) < 4.0), z
+    assert np.mean(z * z) < 2.5, z  # chi^2 with 8 dof / 8: P(> 2.5) ~ 1%
+
+
+def test_nee_off_converges_to_the_same_image(cornell):
+    rng = np.random.default_rng(8)
+    px = rng.choice(cornell.camera.width * cornell.camera.height, 400, replace=False).astype(np.int64)
+    n = px.shape[0]
+    a = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, 256, np.int64), None, seed=1).sums
+    b = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, 512, np.int64), None, seed=2,
+                    settings=TraceSettings(nee=False)).sums
+    z = group_z(a, b)
+    assert np.all(np.abs(z) < 4.0), z
+    assert np.mean(z * z) < 2.5, z
+
+
+def test_pilot_sums_are_consistent(cornell):
+    px = np.arange(128 * 256, 128 * 256 + 256, dtype=np.int64)  # one image row through the room
+    n = px.shape[0]
+    m = np.tile([4.0, 3.0, 2.0], (n, 1))
+    res = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, 8, np.int64), m, seed=4,
+                      stream=STREAM_PILOT, pilot=True)
+    p = res.pilot
+    assert p.levels == 3
+    assert np.all(p.rays[:, 0] == 8)  # camera rays
+    assert np.all(p.n_par[:, 1] == 8)  # every camera ray is a level-0 parent
+    assert np.all(p.n_int[:, 1:] <= p.n_par[:, 1:])
+    # every first intersection spawns m_1 level-1 rays, which are the parents of level 2
+    np.testing.assert_array_equal(p.n_par[:, 2], 4 * p.n_int[:, 1])
+    np.testing.assert_array_equal(p.n_par[:, 3], 3 * p.n_int[:, 2])
+    assert np.all(p.s2_sum >= 0) and np.all(np.isfinite(p.h_sum))
+    assert np.array_equal(res.sums.rays, p.rays.sum(axis=1))
+    inside = p.n_int[:, 1] > 0
+    assert inside.sum() > 200  # most of the row sees the room
+
+
+def test_uniform_render_matches_threads(cornell):
+    tasks = uniform_tasks(cornell.camera.width, cornell.camera.height, 1, tile=64)[:4]
+    one = run_tasks(cornell, tasks, seed=9, threads=1)
+    two = run_tasks(cornell, tasks, seed=9, threads=2)
+    for a, b in zip(one, two):
+        assert np.array_equal(a.sums.sum_rgb, b.sums.sum_rgb)
