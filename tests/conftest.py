@@ -5,6 +5,7 @@ free port, waits for PING, yields redis://127.0.0.1:N/0 and kills the server at 
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -13,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,3 +92,109 @@ def child_env() -> dict[str, str]:
 
 
 PYTHON = sys.executable
+
+
+class ThreadServer:
+    """uvicorn serving an app in a thread of the test process, on a free loopback port."""
+
+    def __init__(self, app):
+        import uvicorn
+
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port,
+                                                    log_level="warning", lifespan="on"))
+        import threading
+
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                pytest.fail("uvicorn did not start", pytrace=False)
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(10)
+
+
+def api_settings(redis_url: str, **overrides):
+    from service.settings import Settings
+
+    return Settings(redis_url=redis_url, **overrides)
+
+
+@pytest.fixture(scope="session")
+def api(redis_url):
+    """The API (uvicorn, in a thread) on the session's Redis; yields its base URL."""
+    from service.app import create_app
+
+    with ThreadServer(create_app(api_settings(redis_url, max_body_bytes=1 << 20))) as srv:
+        yield srv.url
+
+
+@pytest.fixture
+def http(api, r):
+    """An httpx client on the API; Redis flushed first (via `r`)."""
+    import httpx
+
+    with httpx.Client(base_url=api, timeout=30) as client:
+        yield client
+
+
+def wait_for(predicate, timeout: float, interval: float = 0.1, what: str = "condition"):
+    """Poll predicate() until it returns a truthy value (returned) or timeout seconds pass."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}", pytrace=False)
+        time.sleep(interval)
+
+
+# --- a small scene and its in-process reference render ----------------------------------------------
+
+
+def small_scene(width: int = 32, height: int = 32) -> dict:
+    """The example Cornell box at a tiny resolution (same camera, fewer pixels)."""
+    scene = json.loads((ROOT / "examples" / "cornell.json").read_text())
+    scene["camera"]["width"], scene["camera"]["height"] = width, height
+    return scene
+
+
+def reference_image(scene_doc: dict, spp: int, pilot_spp: int, seed: int) -> np.ndarray:
+    """What the farm must produce bit for bit for a uniform job: all pixels' pilot samples
+    [0, pilot_spp) (pilot stream, pilot statistics on) merged first, then the final samples
+    [0, spp - pilot_spp) (final stream), each rendered by one direct render_task call."""
+    from renderer.accum import SampleSums
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
+
+    scene = load_scene(scene_doc)
+    cs = compile_scene(scene)
+    w, h = scene.camera.width, scene.camera.height
+    pix = np.arange(w * h, dtype=np.int64)
+    zeros = np.zeros_like(pix)
+    settings = TraceSettings(max_depth=scene.max_depth)
+    sums = SampleSums.zeros(w * h)
+    pilot = render_task(cs, pix, zeros, np.full_like(pix, pilot_spp), None, seed, STREAM_PILOT,
+                        settings, pilot=True)
+    sums.merge_into(pix, pilot.sums)
+    if spp > pilot_spp:
+        final = render_task(cs, pix, zeros, np.full_like(pix, spp - pilot_spp), None, seed,
+                            STREAM_FINAL, settings)
+        sums.merge_into(pix, final.sums)
+    return sums.image().reshape(h, w, 3)
+
+
+@pytest.fixture
+def scene_doc():
+    """The example Cornell box at 32 x 32 pixels."""
+    return small_scene(32, 32)

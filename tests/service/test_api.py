@@ -1,0 +1,147 @@
+"""The REST API over HTTP (uvicorn + httpx) on a real Redis, without workers: validation, the job
+resource's life cycle as far as the API drives it, paging, and 503 while Redis is down."""
+from __future__ import annotations
+
+import json
+
+import httpx
+import pytest
+from conftest import ThreadServer, api_settings, free_port
+
+
+def job_body(scene_doc, **kw):
+    body = {"scene": scene_doc, "spp": 4, "pilot": {"spp": 2}, "tile_size": 16}
+    body.update(kw)
+    return body
+
+
+def locs(resp) -> list[list]:
+    return [e["loc"] for e in resp.json()["detail"]]
+
+
+def test_health_and_ready(http):
+    assert http.get("/healthz").json() == {"status": "ok"}
+    ready = http.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["status"] == "ready"
+    assert "/v1/jobs" in http.get("/openapi.json").json()["paths"]
+    assert http.get("/docs").status_code == 200
+
+
+def test_scene_upload_is_content_addressed(http, scene_doc):
+    a = http.post("/v1/scenes", json=scene_doc)
+    b = http.post("/v1/scenes", json=scene_doc)
+    assert a.status_code == b.status_code == 201
+    assert a.json()["id"] == b.json()["id"] and len(a.json()["id"]) == 64
+    assert a.json()["width"] == 32 and a.headers["location"] == a.json()["url"]
+    got = http.get(a.json()["url"])
+    assert got.status_code == 200 and got.json()["camera"]["width"] == 32
+    assert http.get("/v1/scenes/" + "f" * 64).status_code == 404
+
+
+def test_bad_scene_names_the_field(http, scene_doc):
+    scene_doc["materials"]["white"]["albedo"] = [1.5, 0.2, 0.2]
+    scene_doc["camera"]["width"] = 0
+    resp = http.post("/v1/scenes", json=scene_doc)
+    assert resp.status_code == 422
+    paths = [".".join(map(str, loc)) for loc in locs(resp)]
+    assert any("materials.white.albedo" in p for p in paths), paths
+    assert any("camera.width" in p for p in paths), paths
+    resp = http.post("/v1/jobs", json=job_body(scene_doc))
+    assert resp.status_code == 422 and locs(resp)[0][:2] == ["body", "scene"]
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"spp": None}, "body"),  # neither spp nor tolerance
+    ({"tolerance": {"mode": "pixel_absolute", "value": 0.1}}, "body"),  # both
+    ({"bogus": 1}, "bogus"),
+    ({"spp": "many"}, "spp"),
+    ({"spp": 0}, "spp"),
+    ({"seed": -1}, "seed"),
+    ({"priority": 10}, "priority"),
+    ({"tile_size": 2}, "tile_size"),
+    ({"pilot": {"spp": 0}}, "spp"),
+    ({"spp": 1, "pilot": {"spp": 2}}, "body"),  # spp below the pilot's
+    ({"limits": {"max_rays": 10}}, "max_rays"),  # 32*32*4 rays at the very least
+])
+def test_bad_job_is_422_naming_the_field(http, scene_doc, change, field):
+    body = job_body(scene_doc)
+    for k, v in change.items():
+        if v is None:
+            body.pop(k)
+        else:
+            body[k] = v
+    resp = http.post("/v1/jobs", json=body)
+    assert resp.status_code == 422, resp.text
+    assert any(loc[-1] == field or (field == "body" and loc[0] == "body") for loc in locs(resp)), resp.text
+
+
+def test_nan_and_unknown_mode_and_missing_scene_id(http, scene_doc):
+    raw = json.dumps(job_body(scene_doc)).replace('"spp": 4', '"spp": NaN')
+    resp = http.post("/v1/jobs", content=raw, headers={"content-type": "application/json"})
+    assert resp.status_code == 422 and ["body", "spp"] in locs(resp)
+    body = {"scene_id": "a" * 64, "tolerance": {"mode": "psnr", "value": 1.0}}
+    resp = http.post("/v1/jobs", json=body)
+    assert resp.status_code == 422 and ["body", "tolerance", "mode"] in locs(resp)
+    resp = http.post("/v1/jobs", json={"scene_id": "a" * 64, "spp": 4})
+    assert resp.status_code == 422 and locs(resp) == [["body", "scene_id"]]
+    resp = http.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"})
+    assert resp.status_code == 422
+
+
+def test_body_over_the_limit_is_413(http):
+    resp = http.post("/v1/scenes", content=b"[" + b"0," * (1 << 20) + b"0]",
+                     headers={"content-type": "application/json"})
+    assert resp.status_code == 413 and "limit" in resp.json()["detail"]
+
+
+def test_job_life_cycle_without_workers(http, scene_doc):
+    resp = http.post("/v1/jobs", json=job_body(scene_doc, priority=7, seed=11))
+    assert resp.status_code == 201, resp.text
+    job = resp.json()
+    assert job["state"] == "queued" and resp.headers["location"] == job["urls"]["self"]
+    st = http.get(job["urls"]["self"]).json()
+    assert st["progress"]["pilot"] == {"tasks_done": 0, "tasks_total": 4, "rays_done": 0,
+                                       "rays_predicted": None}
+    assert st["priority"] == 7 and st["spec"]["seed"] == 11 and st["spec"]["scene"] is None
+    img = http.get(job["urls"]["image_png"])
+    assert img.status_code == 409 and img.json()["state"] == "queued"
+    assert http.post(job["urls"]["retry"]).status_code == 409
+    cancel = http.delete(job["urls"]["self"])
+    assert cancel.status_code == 200 and cancel.json()["state"] == "cancelled"
+    again = http.delete(job["urls"]["self"])
+    assert again.status_code == 409 and again.json()["state"] == "cancelled"
+    assert http.get("/v1/jobs/" + "0" * 32).status_code == 404
+    assert http.delete("/v1/jobs/" + "0" * 32).status_code == 404
+
+
+def test_list_pages_and_filters(http, scene_doc):
+    sid = http.post("/v1/scenes", json=scene_doc).json()["id"]
+    ids = [http.post("/v1/jobs", json={"scene_id": sid, "spp": 2, "pilot": {"spp": 1}}).json()["id"]
+           for _ in range(3)]
+    http.delete(f"/v1/jobs/{ids[0]}")
+    page = http.get("/v1/jobs", params={"limit": 2}).json()
+    assert page["total"] == 3 and [j["id"] for j in page["jobs"]] == ids[::-1][:2]
+    rest = http.get("/v1/jobs", params={"limit": 2, "offset": 2}).json()
+    assert [j["id"] for j in rest["jobs"]] == [ids[0]]
+    queued = http.get("/v1/jobs", params={"state": "queued"}).json()
+    assert queued["total"] == 2 and {j["id"] for j in queued["jobs"]} == set(ids[1:])
+    bad = http.get("/v1/jobs", params={"state": "sleeping"})
+    assert bad.status_code == 422 and locs(bad) == [["query", "state"]]
+    assert http.get("/v1/workers").json() == {"workers": []}
+
+
+def test_redis_down_is_503_with_a_clear_body():
+    """An API whose Redis is not there: health answers, everything else is a 503 JSON."""
+    from service.app import create_app
+
+    url = f"redis://:secret@127.0.0.1:{free_port()}/0"
+    with ThreadServer(create_app(api_settings(url))) as srv, httpx.Client(base_url=srv.url) as c:
+        assert c.get("/healthz").status_code == 200
+        ready = c.get("/readyz")
+        assert ready.status_code == 503 and "unreachable" in ready.json()["detail"]
+        for resp in (c.get("/v1/jobs/abc"), c.get("/v1/jobs"), c.post("/v1/jobs", json={
+                "scene_id": "a" * 64, "spp": 1, "pilot": {"spp": 1}}), c.get("/v1/workers")):
+            assert resp.status_code == 503, resp.text
+            body = resp.json()
+            assert "Redis is unreachable" in body["detail"] and "secret" not in json.dumps(body)
+            assert body["redis"].startswith("redis://:***@")
