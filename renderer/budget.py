@@ -1,0 +1,200 @@
+"""From a tolerance to a render plan: rates and camera samples N per pixel (method.md (h)).
+
+Every mode first turns the tolerance into a per-pixel variance target tau_p for the pixel mean
+(squared pixel units), then N_p = ceil(Var[F]_p / tau_p), clamped to [n_min, n_max]:
+
+  pixel_absolute  standard error of every pixel <= t:              tau = t^2
+  pixel_relative  standard error <= t * max(I, relative_floor):    tau = (t max(I_hat, floor))^2
+  image_relmse    expected relMSE = mean_p Var_p / (N_p (I_p^2 + eps)) <= t, at least total cost:
+                  Lagrange gives N_p = sqrt(w_p / C_p) * sum_q sqrt(w_q C_q) / (n t),
+                  w_p = Var_p / (I_p^2 + eps); pixels above n_max are fixed there and the rest
+                  re-allocated (water-filling), and tau_p = Var_p / N_p.
+
+relMSE scalarisation: the project's metric averages (I - ref)^2 / (ref^2 + 1e-2) over pixels *and
+channels*; here the scalar mean(RGB) stands for all three channels (Var of the scalar over
+I_scalar^2 + eps). For grey pixels with correlated channels that is exact; for uncorrelated
+channel noise Var(mean) is down to a third of the per-channel variance, so per-channel relMSE can
+be up to 3x the prediction on strongly coloured noise. Per-channel moments are not in SampleSums.
+
+Hard case 4: where the tolerance needs fewer than n_min samples (Var/tau < n_min; with n_min = 1
+this is Var/tau < 1), N is fixed at n_min and the rates are re-optimised to the least cost with
+Var[F] <= n_min tau (renderer.rates.cheapest_rates) instead of sampling below the tolerance.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, field_validator
+
+from renderer.pilot import LevelStats
+from renderer.rates import RateSettings, cheapest_rates, clamp_counts, optimal_rates
+from renderer.variance import cost, variance
+
+Mode = Literal["pixel_absolute", "pixel_relative", "image_relmse"]
+
+
+class Tolerance(BaseModel):
+    """The requested error: `mode` (see module docstring) and its positive, finite `value`
+    (pixel_absolute: a standard error in linear radiance; pixel_relative: a fraction;
+    image_relmse: a relative MSE)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mode: Mode
+    value: float
+
+    @field_validator("value")
+    @classmethod
+    def _positive_finite(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError(f"tolerance value must be a finite number, got {v}")
+        if v <= 0:
+            raise ValueError(f"tolerance value must be > 0 (a zero or negative error cannot be "
+                             f"reached by Monte Carlo sampling), got {v}")
+        return v
+
+
+@dataclass(frozen=True)
+class BudgetSettings:
+    """n_min, n_max: clamp of N (camera samples per pixel, int64). relative_floor: floor on the
+    pixel value in pixel_relative (linear radiance; 0.1 = sqrt of the relMSE epsilon, so both
+    relative modes stop being relative below the same brightness). relmse_eps: the relMSE
+    metric's epsilon (squared radiance)."""
+
+    n_min: int = 1
+    n_max: int = 1 << 20
+    relative_floor: float = 0.1
+    relmse_eps: float = 1e-2
+
+    def __post_init__(self):
+        if not (1 <= self.n_min <= self.n_max <= np.iinfo(np.int64).max // 2):
+            raise ValueError(f"need 1 <= n_min <= n_max, got [{self.n_min}, {self.n_max}]")
+        if not (self.relative_floor > 0 and self.relmse_eps > 0):
+            raise ValueError("relative_floor and relmse_eps must be positive")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What to render, and what it is predicted to achieve; n pixels, L levels.
+
+    rates (n, L) split/RR rates; N (n,) int64 camera samples; tau (n,) variance target of each
+    pixel mean; var_sample (n,) predicted Var[F] of one camera sample; var_pixel (n,) predicted
+    Var[F]/N of the pixel mean (squared radiance); cost_sample (n,) expected rays per camera
+    sample; total_rays: sum N * cost_sample; n_at_min / n_at_max: pixels whose N was clamped;
+    rate_clamps: (pixel, level) rates on r_min / r_max and pixels on the breadth cap;
+    n_reoptimised: pixels whose rates were lowered at fixed N (hard case 4); predicted_error:
+    the image's error in the tolerance's mode (pixel_absolute: max standard error;
+    pixel_relative: max standard error / max(I, floor); image_relmse: mean relMSE).
+    """
+
+    rates: np.ndarray
+    N: np.ndarray
+    tau: np.ndarray
+    var_sample: np.ndarray
+    var_pixel: np.ndarray
+    cost_sample: np.ndarray
+    total_rays: float
+    n_at_min: int
+    n_at_max: int
+    n_reoptimised: int
+    rate_clamps: dict = field(default_factory=dict)
+    mode: str = ""
+    predicted_error: float = 0.0
+
+
+def relmse_weights(stats: LevelStats, var: np.ndarray, eps: float) -> np.ndarray:
+    """w_p = Var_p / (I_p^2 + eps): a camera sample's contribution to the pixel's relMSE."""
+    return var / (stats.I ** 2 + eps)
+
+
+def allocate_relmse(w: np.ndarray, c: np.ndarray, target: float, n_max: int) -> np.ndarray:
+    """Continuous N_p (n,) minimising sum N_p c_p with mean_p w_p / N_p = target, N_p <= n_max.
+
+    Lagrange: N_p proportional to sqrt(w_p / c_p); pixels that would exceed n_max are fixed there
+    and the remaining error budget is re-allocated over the others until none exceeds."""
+    n = w.size
+    N = np.zeros(n)
+    capped = np.zeros(n, dtype=bool)
+    live = w > 0
+    for _ in range(n + 1):
+        budget = n * target - np.sum(w[capped] / n_max)
+        free = live & ~capped
+        if budget <= 0:
+            N[free] = n_max
+            capped |= free
+            break
+        scale = np.sum(np.sqrt(w[free] * c[free])) / budget
+        N[free] = np.sqrt(w[free] / c[free]) * scale
+        over = free & (N > n_max)
+        if not over.any():
+            break
+        capped |= over
+        N[capped] = n_max
+    return N
+
+
+def variance_targets(stats: LevelStats, tol: Tolerance, var: np.ndarray, c: np.ndarray,
+                     budget: BudgetSettings) -> np.ndarray:
+    """tau_p (n,): the variance each pixel mean may have, from the tolerance's mode."""
+    n = stats.V0.size
+    if tol.mode == "pixel_absolute":
+        return np.full(n, tol.value ** 2)
+    if tol.mode == "pixel_relative":
+        return (tol.value * np.maximum(stats.I, budget.relative_floor)) ** 2
+    w = relmse_weights(stats, var, budget.relmse_eps)
+    N = allocate_relmse(w, c, tol.value, budget.n_max)
+    # a pixel with nothing to measure gets the average share of the error budget
+    share = tol.value * (stats.I ** 2 + budget.relmse_eps)
+    return np.where(N > 0, var / np.where(N > 0, N, 1.0), share)
+
+
+def predicted_error(stats: LevelStats, tol: Tolerance, var_pixel: np.ndarray,
+                    budget: BudgetSettings) -> float:
+    """The image's predicted error in the tolerance's own units (see Plan.predicted_error)."""
+    if var_pixel.size == 0:
+        return 0.0
+    if tol.mode == "pixel_absolute":
+        return float(np.sqrt(var_pixel.max()))
+    if tol.mode == "pixel_relative":
+        return float(np.max(np.sqrt(var_pixel) / np.maximum(stats.I, budget.relative_floor)))
+    return float(np.mean(relmse_weights(stats, var_pixel, budget.relmse_eps)))
+
+
+def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.ndarray:
+    """N = clamp(ceil(Var / tau), n_min, n_max) as int64, safe for Var/tau beyond int64."""
+    need = np.ceil(var / tau)
+    return np.clip(need, budget.n_min, budget.n_max).astype(np.int64)
+
+
+def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = RateSettings(),
+         budget: BudgetSettings = BudgetSettings()) -> Plan:
+    """Rates and N for every pixel so that the image meets `tolerance` at least predicted cost."""
+    rates = optimal_rates(stats, rate_settings)
+    var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates)
+    c = cost(stats.t, stats.p, rates)
+    # a tolerance so small that its square underflows still asks for n_max, not 0/0
+    tau = np.maximum(variance_targets(stats, tolerance, var, c, budget), np.finfo(float).tiny)
+    # hard case 4: fewer than n_min samples would do; fix N = n_min and buy cheaper rates
+    low = var < budget.n_min * tau
+    if low.any():
+        target = np.where(low, budget.n_min * tau, 0.0)
+        rates = cheapest_rates(stats, target, rates, rate_settings)
+        var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates)
+        c = cost(stats.t, stats.p, rates)
+    N = samples_for(var, tau, budget)
+    var_pixel = var / N
+    need = np.ceil(var / tau)
+    result = Plan(
+        rates=rates, N=N, tau=tau, var_sample=var, var_pixel=var_pixel, cost_sample=c,
+        total_rays=float(np.sum(N * c)),
+        n_at_min=int(np.sum(low)), n_at_max=int(np.sum(need > budget.n_max)),
+        n_reoptimised=int(np.sum(low & (var > 0))),
+        rate_clamps=clamp_counts(rates, rate_settings, c), mode=tolerance.mode,
+        predicted_error=predicted_error(stats, tolerance, var_pixel, budget))
+    for name in ("rates", "tau", "var_sample", "var_pixel", "cost_sample"):
+        if not np.all(np.isfinite(getattr(result, name))):
+            raise FloatingPointError(f"non-finite {name} in the plan")
+    return result

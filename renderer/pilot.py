@@ -1,0 +1,236 @@
+"""Per-level statistics of each pixel from the pilot: V_0, V_i*, H*_{i-1}, p_i, t_i (method.md (g)).
+
+The pilot spawns m_i >= 2 rays at every i-th intersection and fills `SampleSums` (the camera
+samples' Welford mean / M2) and `PilotSums` (per-level sums over intersections, accum.py). Raw
+per-pixel ratios of those sums are
+
+    S_0 = M2 / (count - 1)          S_i = s2_sum_i / n_int_i        E_i = h_sum_i / n_int_i  (H*_{i-1})
+    p_i = n_int_i / n_par_i          t_0 = rays_0 / count             t_i = rays_i / (n_int_i m_i)
+
+and the pilot's own splitting is removed by V_L* = S_L, V_i* = S_i - p_{i+1} S_{i+1} / m_{i+1},
+V_0 = S_0 - p_1 S_1 / m_1. Everything below level L (the tracer's rate-1 tail) is lumped into L.
+
+Robustness layer (hard-cases.md 1, 2, 3, 5, 7). Small pilots make these differences noisy and
+often negative, so every raw ratio num/den is shrunk toward a prior before the corrections:
+
+    X_pixel = (num + k * X_prior) / (den + k),    k = prior_samples camera samples' worth of den
+
+X_prior pools the same sums over a `window` x `window` neighbourhood in the image, itself shrunk
+toward the image-wide ratio. This is the paper's "bias the original guess toward the optimum rate,
+where the amount of bias should be based on the size of the pilot set": the weight of the pixel's
+own data is den / (den + k), which grows with the pilot size. Then V's are floored at
+`relative_floor` times the uncorrected S (the corrections overshoot where the truth is small) and
+H at 0, and pixels whose pilot camera samples are all zero get the rule-of-three floor
+V_0 >= (3 / P) E_prior[F^2] (P samples that all missed bound the hit probability by about 3/P at
+95%). Defaults are chosen in tests/renderer/test_pilot.py by measured effect (see PilotSettings).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from renderer.accum import PilotSums, SampleSums
+
+
+@dataclass(frozen=True)
+class LevelStats:
+    """Per-pixel inputs of the rate optimiser and the variance model; n pixels, L levels.
+
+    V0 (n,)     V_0: variance over the pixel area of the camera sample's expected value
+    Vs (n, L)   V_i* (column i-1): variance level i adds, per i-th intersection that exists
+    Hs (n, L)   H*_{i-1}: mean squared expected value of a level-i ray, per i-th intersection
+    p  (n, L)   p_i: probability that a level-(i-1) ray spawns level i
+    t  (n, L+1) t_0 rays per camera ray (1), t_i rays per level-i ray (continuation + shadow
+                rays; t_L: all tail rays per level-L ray)
+    I  (n,)     pilot estimate of the pixel value (scalar mean(RGB), linear radiance)
+    n_pilot (n,) int64 pilot camera samples;  all_zero (n,) bool: every pilot sample was 0
+    intersections (n, L) int64: the pilot's i-th intersections (how much data level i had)
+    Variances in squared pixel units (linear radiance of the scalar), all float64, all finite.
+    """
+
+    V0: np.ndarray
+    Vs: np.ndarray
+    Hs: np.ndarray
+    p: np.ndarray
+    t: np.ndarray
+    I: np.ndarray
+    n_pilot: np.ndarray
+    all_zero: np.ndarray
+    intersections: np.ndarray
+
+    @property
+    def levels(self) -> int:
+        return self.Vs.shape[1]
+
+    def lumped(self, L: int) -> "LevelStats":
+        """The same pixels modelled with L levels: levels > L run at rate 1 and fold into L.
+
+        V_L* += sum_{i>L} (P_i / P_L) V_i*, t_L += sum_{i>L} (P_i / P_L) t_i; H*_{L-1} is
+        unchanged (what a level-L ray is expected to return does not depend on deeper rates)."""
+        if not 1 <= L <= self.levels:
+            raise ValueError(f"L must be in [1, {self.levels}], got {L}")
+        if L == self.levels:
+            return self
+        # P_i / P_L for i > L: products of p_{L+1}..p_i
+        ratio = np.cumprod(self.p[:, L:], axis=1)
+        Vs, t = self.Vs[:, :L].copy(), self.t[:, :L + 1].copy()
+        Vs[:, L - 1] += (ratio * self.Vs[:, L:]).sum(axis=1)
+        t[:, L] += (ratio * self.t[:, L + 1:]).sum(axis=1)
+        return replace(self, Vs=Vs, Hs=self.Hs[:, :L].copy(), p=self.p[:, :L].copy(), t=t,
+                       intersections=self.intersections[:, :L].copy())
+
+
+@dataclass(frozen=True)
+class PilotSettings:
+    """Pooling and shrinkage of the pilot estimates.
+
+    window: side of the square neighbourhood pooled as the prior (pixels; odd; 1 = the pixel
+      itself, so only the image-wide prior is left). prior_samples: strength k of the shrinkage of
+      the per-level ratios (S_i, H*, p_i, t_i) toward the prior, in pilot camera samples' worth of
+      data. camera_prior_samples: the same for S_0 (weaker: V_0 changes abruptly across edges,
+      the deeper levels smoothly). image_samples: strength of the window prior's shrinkage toward
+      the image-wide ratio (camera samples). relative_floor: V_i* >= relative_floor * S_i.
+
+    Defaults, measured on a 24 x 24 synthetic image of five ray trees in 8 x 8 blocks
+    (m = (4, 4, 3), pixel_absolute 0.05, 4 seeds; "loss" = true Var*C at the chosen rates over the
+    true optimum, "Var/tau" = true variance achieved over the target, mean over pixels):
+                                       8-sample pilot               32-sample pilot
+                                   loss  Var/tau  >2 tau         loss  Var/tau  >2 tau
+      no pooling, floor 0.01       1.37   5.38    29.8%          1.12   1.23     8.9%
+      k=8, k0=8, floor 0.01        1.85   1.00     7.6%          1.45   0.98     4.9%
+      k=4, k0=2, floor 0.1 (dflt)  1.61   1.06    10.2%          1.26   0.95     2.6%
+      k=16, k0=2, floor 0.1        1.73   0.97     7.0%          1.39   0.90     2.0%
+    Shrinkage trades rate efficiency (the blocks' boundaries mix unlike pixels) for calibration:
+    without it the under-estimated pixels (rare bright paths missed by the pilot, Jensen) miss the
+    tolerance by 5x on average; the tolerance is the promise, so calibration wins. window 3 or 7
+    and image_samples 64 measured worse on both counts. Re-checked by
+    tests/renderer/test_pilot.py::test_default_shrinkage_calibrates_small_pilots.
+    """
+
+    window: int = 5
+    prior_samples: float = 4.0
+    camera_prior_samples: float = 2.0
+    image_samples: float = 16.0
+    relative_floor: float = 0.1
+
+    def __post_init__(self):
+        if self.window < 1 or self.window % 2 == 0:
+            raise ValueError(f"window must be a positive odd number of pixels, got {self.window}")
+        if min(self.prior_samples, self.camera_prior_samples, self.image_samples,
+               self.relative_floor) < 0:
+            raise ValueError("prior strengths and relative_floor must be >= 0")
+
+
+def _box_sum(values: np.ndarray, pixels: np.ndarray, width: int, height: int, k: int) -> np.ndarray:
+    """Sum of `values` (n,) over the k x k image window around each pixel (clipped at the edges)."""
+    img = np.bincount(pixels, weights=values, minlength=width * height).reshape(height, width)
+    h = k // 2
+    integral = np.zeros((height + 1, width + 1))
+    integral[1:, 1:] = img.cumsum(axis=0).cumsum(axis=1)
+    y, x = np.divmod(pixels, width)
+    y0, y1 = np.clip(y - h, 0, height), np.clip(y + h + 1, 0, height)
+    x0, x1 = np.clip(x - h, 0, width), np.clip(x + h + 1, 0, width)
+    return integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+
+
+def _ratio(num, den):
+    """num / den, 0 where den == 0."""
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+
+
+class _Shrinker:
+    """Shrinks per-pixel ratios num/den toward the window prior, itself shrunk toward the image."""
+
+    def __init__(self, pixels, width, height, cam, settings: PilotSettings):
+        self.pixels, self.width, self.height = pixels, width, height
+        self.settings = settings
+        self.cam_img = float(cam.sum())
+
+    def _window(self, x):
+        return _box_sum(np.asarray(x, np.float64), self.pixels, self.width, self.height,
+                        self.settings.window)
+
+    def __call__(self, num, den, strength=None):
+        num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+        s = self.settings
+        strength = s.prior_samples if strength is None else strength
+        img = _ratio(num.sum(), den.sum())
+        num_w, den_w = self._window(num), self._window(den)
+        # pseudo-counts: a number of camera samples' worth of this quantity's denominator
+        per_sample = _ratio(den.sum(), self.cam_img)
+        k_img, k_pix = s.image_samples * per_sample, strength * per_sample
+        prior = _ratio(num_w + k_img * img, den_w + k_img)
+        return _ratio(num + k_pix * prior, den + k_pix), prior
+
+
+def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
+                pixels: np.ndarray, settings: PilotSettings = PilotSettings()) -> LevelStats:
+    """Corrected, pooled, shrunk, floored per-level estimates of the n pilot pixels.
+
+    samples: the pilot's camera-sample accumulators (n pixels); pilot: its PilotSums (n, L+1);
+    m: pilot rates m_1..m_L (integers >= 2, shape (L,) or (n, L)); width, height: image size;
+    pixels (n,): flat index y * width + x of each row. Pixels with no pilot samples get the
+    prior's values; nothing returned is NaN or Inf."""
+    L = pilot.levels
+    pixels = np.asarray(pixels, dtype=np.int64)
+    n = pixels.size
+    if samples.count.shape != (n,) or pilot.s2_sum.shape != (n, L + 1):
+        raise ValueError("samples, pilot and pixels must describe the same n pixels")
+    if n and (pixels.min() < 0 or pixels.max() >= width * height or np.unique(pixels).size != n):
+        raise ValueError("pixels must be distinct flat indices in [0, width * height)")
+    m = np.broadcast_to(np.asarray(m, dtype=np.float64), (n, L))
+    if np.any(m < 2):
+        raise ValueError("pilot rates m_i must be >= 2 (a level with m_i = 1 has no "
+                         "per-intersection variance: lump it into the level above)")
+    count = samples.count.astype(np.float64)
+    shrink = _Shrinker(pixels, width, height, count, settings)
+
+    S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples)
+    I, _ = shrink(samples.mean * count, count)
+    second, second_prior = shrink(samples.m2 + count * samples.mean ** 2, count)
+    t = np.empty((n, L + 1))
+    t[:, 0], _ = shrink(pilot.rays[:, 0], count)
+    S, E, p = (np.empty((n, L)) for _ in range(3))
+    for i in range(1, L + 1):
+        n_int = pilot.n_int[:, i].astype(np.float64)
+        S[:, i - 1], _ = shrink(pilot.s2_sum[:, i], n_int)
+        E[:, i - 1], _ = shrink(pilot.h_sum[:, i], n_int)
+        p[:, i - 1], _ = shrink(n_int, pilot.n_par[:, i])
+        t[:, i], _ = shrink(pilot.rays[:, i], n_int * m[:, i - 1])
+    p = np.clip(p, 0.0, 1.0)
+    # a level no ray reached still costs at least its own ray if the optimiser ever sends one
+    t = np.where(t > 0, t, 1.0)
+
+    # remove the pilot's own splitting (method.md (g)); floor where the correction overshoots
+    Vs = S.copy()
+    Vs[:, :-1] -= p[:, 1:] * S[:, 1:] / m[:, 1:]
+    Vs = np.maximum(Vs, settings.relative_floor * S)
+    V0 = np.maximum(S0 - p[:, 0] * S[:, 0] / m[:, 0], settings.relative_floor * S0)
+    all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
+    rule_of_three = 3.0 / np.maximum(count, 1.0) * second_prior
+    V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
+    stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
+                       n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
+                       intersections=pilot.n_int[:, 1:].astype(np.int64))
+    for name in ("V0", "Vs", "Hs", "p", "t", "I"):
+        if not np.all(np.isfinite(getattr(stats, name))):
+            raise FloatingPointError(f"non-finite {name} from the pilot sums")
+    return stats
+
+
+def choose_levels(stats: LevelStats, share: float = 0.01, min_intersections: float = 50.0) -> int:
+    """How many levels to model: stop where the rest carries no measurable variance.
+
+    Image-wide (sum over pixels) unconditional variance of level i is P_i V_i*. L is the smallest
+    level such that the levels below it together carry at most `share` of the image's total
+    variance (at path-tracing rates), or the next level had fewer than `min_intersections`
+    pilot intersections in the whole image (too little data to model it apart)."""
+    P = np.cumprod(stats.p, axis=1)
+    V = (P * stats.Vs).sum(axis=0)
+    total = float(stats.V0.sum() + V.sum())
+    reached = stats.intersections.sum(axis=0)
+    for L in range(1, stats.levels):
+        if V[L:].sum() <= share * total or reached[L] < min_intersections:
+            return L
+    return stats.levels

@@ -1,0 +1,87 @@
+"""Per-pixel rates r_1..r_L: split (r > 1), Russian roulette (r < 1) or neither (r = 1).
+
+Two problems, both solved per pixel by exact coordinate descent (`renderer.rates_kernel`, method.md
+(f) "Coordinate descent (recommended)") on the exact variance of `renderer.variance`, which includes
+the stochastic-rounding term kappa of the 1/r-weighted scheme the tracer uses:
+
+  `optimal_rates`   minimise Var[F] * C (efficiency; N then follows from the tolerance);
+  `cheapest_rates`  minimise C subject to Var[F] <= target (hard case 4: when the tolerance needs
+                    fewer than N_min camera samples, N is fixed and the rates are lowered instead).
+
+Rates are clamped to [r_min, r_max] and the expected rays per camera sample C to `max_rays`
+(breadth cap); the clamps are exact constraints of the optimisation, not an afterthought.
+Inputs are the arrays of a `renderer.pilot.LevelStats` (V0 (n,), Vs/Hs/p (n, L), t (n, L+1)).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from renderer import rates_kernel
+from renderer.variance import survival
+
+
+@dataclass(frozen=True)
+class RateSettings:
+    """Bounds and solver tolerances of the rate optimiser.
+
+    r_min, r_max: clamp of every rate (rays spawned per intersection). EARS's [0.05, 20]: 1/r_min
+      bounds the roulette weight (fireflies, hard case 8) and r_max the split fan-out.
+    max_rays: breadth cap, expected rays per camera sample (C in rays) the rates may cost.
+    max_sweeps, rtol: coordinate-descent stop (sweeps over all levels; max relative rate change).
+    """
+
+    r_min: float = 0.05  # rays per intersection
+    r_max: float = 20.0  # rays per intersection
+    max_rays: float = 64.0  # expected rays per camera sample
+    max_sweeps: int = 200
+    rtol: float = 1e-12
+
+    def __post_init__(self):
+        if not (0.0 < self.r_min <= 1.0 <= self.r_max) or not np.isfinite(self.r_max):
+            raise ValueError(f"need 0 < r_min <= 1 <= r_max < inf, got [{self.r_min}, {self.r_max}]")
+        if not self.max_rays > 0.0:
+            raise ValueError(f"max_rays must be positive, got {self.max_rays}")
+
+
+def _arrays(stats):
+    """Contiguous float64 inputs of the kernels from a LevelStats."""
+    f = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+    return f(stats.V0), f(stats.Vs), f(stats.Hs), f(survival(stats.p)), f(stats.t)
+
+
+def optimal_rates(stats, settings: RateSettings = RateSettings()) -> np.ndarray:
+    """Rates minimising Var[F] * C per pixel, shape (n, L), within the settings' clamps.
+
+    Pixels with nothing measurable at some level keep rate 1 there (no evidence to split or
+    roulette); every returned rate is finite and in [r_min, r_max]."""
+    V0, Vs, Hs, P, t = _arrays(stats)
+    out = np.ones_like(Vs)
+    rates_kernel.optimise_efficiency(V0, Vs, Hs, P, t, settings.r_min, settings.r_max,
+                                     settings.max_rays, settings.max_sweeps, settings.rtol, out)
+    return out
+
+
+def cheapest_rates(stats, var_target: np.ndarray, start: np.ndarray,
+                   settings: RateSettings = RateSettings()) -> np.ndarray:
+    """Rates of least cost C with Var[F] <= var_target (n,), starting from feasible rates `start`.
+
+    Pixels where `start` already misses the target, or whose variance is 0, keep `start`; the
+    result is never costlier than `start`. Returns a new (n, L) array."""
+    V0, Vs, Hs, P, t = _arrays(stats)
+    out = np.array(start, dtype=np.float64, order="C", copy=True)
+    target = np.ascontiguousarray(var_target, dtype=np.float64)
+    rates_kernel.optimise_min_cost(V0, Vs, Hs, P, t, target, settings.r_min, settings.r_max,
+                                   settings.max_rays, settings.max_sweeps, settings.rtol, out)
+    return out
+
+
+def clamp_counts(rates: np.ndarray, settings: RateSettings, cost: np.ndarray) -> dict[str, int]:
+    """How many (pixel, level) rates sit on a clamp, and how many pixels on the breadth cap."""
+    eps = 1e-9
+    return {
+        "rate_at_min": int(np.sum(rates <= settings.r_min * (1 + eps))),
+        "rate_at_max": int(np.sum(rates >= settings.r_max * (1 - eps))),
+        "breadth_capped": int(np.sum(cost >= settings.max_rays * (1 - 1e-6))),
+    }

@@ -1,0 +1,306 @@
+"""Numba kernels of the rate optimiser: exact coordinate descent, per pixel (method.md (f)).
+
+Orchestration and settings live in `renderer.rates`; this module only holds the compiled loops.
+
+With all rates but r_k fixed, the exact variance of `renderer.variance` and the cost are
+
+    Var(r) = A + B / r + D * fr (1 - fr) / r^2        C(r) = a + b r
+
+(A: levels < k; B: level k's V* and all deeper terms, times r_k; D = P_k H*_{k-1} / R_{k-1};
+fr = frac(r), = r on the roulette branch r < 1). Two objectives are minimised over r in [lo, hi]:
+  product  Q = Var * C                 (the efficiency, method.md (f); lam < 0 selects it)
+  sum      Q = C + lam * Var           (Lagrangian of "min C subject to Var <= target", hard case 4)
+The 1-D minimum is found exactly, which is the split / roulette / 1 rule made robust to clamps:
+  - roulette branch r < 1: fr = r, so Var = (A - D) + (B + D) / r, closed-form optimum;
+    if A - D <= 0 (the ray's expected value is too large for RR, hard case 9) Q falls on (0, 1)
+    and the branch's best point is r = 1;
+  - split branch r >= 1: Var >= A + B / r with equality at integers, and the ideal objective is
+    unimodal, so the exact optimum lies in the integer interval [floor(r_s), floor(r_s) + 1] around
+    the ideal optimum r_s; inside it Q' = 0 is a cubic c3 r^3 + c1 r + c0 with c0 >= 0, convex when
+    c3 > 0, whose larger root is the only interior minimum (found by bisection);
+  - compare the candidates by the exact objective.
+Each step therefore never increases Q, kinks at r = 1 and at integers are exact, and clamps
+(r_min, r_max, the breadth cap C <= cap) are hard bounds.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_BISECT_STEPS = 80
+
+
+@njit(cache=True)
+def _rounding_term(r):
+    """fr (1 - fr) / r^2: the stochastic-rounding term of Var per unit of D (kappa / r)."""
+    fr = r if r < 1.0 else r - math.floor(r)
+    return fr * (1.0 - fr) / (r * r)
+
+
+@njit(cache=True)
+def _objective(A, B, D, a, b, lam, r):
+    var = A + B / r + D * _rounding_term(r)
+    c = a + b * r
+    if lam < 0.0:
+        return var * c
+    return c + lam * var
+
+
+@njit(cache=True)
+def _cubic_larger_root(c3, c1, c0, x0, x1):
+    """Interior local minimum of Q on [x0, x1] from its stationary cubic, or -1 if none.
+
+    g(r) = c3 r^3 + c1 r + c0 with c0 >= 0 (g > 0 at r = 0+). For c3 <= 0 g is concave, so Q has
+    no interior minimum. For c3 > 0 g is convex: the minimum of Q is at the larger root, where g
+    crosses from - to +, on the increasing part r >= sqrt(-c1 / (3 c3))."""
+    if c3 <= 0.0:
+        return -1.0
+    left = x0
+    if c1 < 0.0:
+        left = max(x0, math.sqrt(-c1 / (3.0 * c3)))
+    if left >= x1:
+        return -1.0
+    gl = c3 * left ** 3 + c1 * left + c0
+    gr = c3 * x1 ** 3 + c1 * x1 + c0
+    if not (gl < 0.0 < gr):
+        return -1.0
+    lo, hi = left, x1
+    for _ in range(_BISECT_STEPS):
+        mid = 0.5 * (lo + hi)
+        if c3 * mid ** 3 + c1 * mid + c0 < 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+@njit(cache=True)
+def best_rate(A, B, D, a, b, lam, lo, hi):
+    """Global minimiser over r in [lo, hi] of the product (lam < 0) or sum (lam >= 0) objective."""
+    if B + D <= 0.0 or b <= 0.0:
+        # nothing at or below this level is measurable, or it costs nothing: no evidence to move
+        return min(max(1.0, lo), hi)
+    best_r = hi
+    best_q = _objective(A, B, D, a, b, lam, hi)
+    # roulette branch, r in [lo, min(1, hi)]
+    if lo < 1.0:
+        top = min(1.0, hi)
+        a_rr, b_rr = A - D, B + D
+        if lam < 0.0:
+            r_rr = math.sqrt(b_rr * a / (a_rr * b)) if a_rr > 0.0 else top
+        else:
+            r_rr = math.sqrt(lam * b_rr / b)
+        for x in (lo, top, min(max(r_rr, lo), top)):
+            q = _objective(A, B, D, a, b, lam, x)
+            if q < best_q:
+                best_q, best_r = q, x
+    # split branch, r in [max(1, lo), hi]
+    bottom = max(1.0, lo)
+    if bottom <= hi:
+        if lam < 0.0:
+            r_s = math.sqrt(B * a / (A * b)) if A > 0.0 else hi
+        else:
+            r_s = math.sqrt(lam * B / b)
+        r_c = min(max(r_s, bottom), hi)
+        n = math.floor(r_c)
+        x0, x1 = max(n, bottom), min(n + 1.0, hi)
+        alpha, beta, gamma = A - D, B + D * (2.0 * n + 1.0), D * n * (n + 1.0)
+        if lam < 0.0:
+            c3, c1, c0 = b * alpha, gamma * b - a * beta, 2.0 * a * gamma
+        else:
+            c3, c1, c0 = b, -lam * beta, 2.0 * lam * gamma
+        for x in (x0, x1, _cubic_larger_root(c3, c1, c0, x0, x1)):
+            if x >= x0:
+                q = _objective(A, B, D, a, b, lam, x)
+                if q < best_q:
+                    best_q, best_r = q, x
+    return best_r
+
+
+@njit(cache=True)
+def pixel_variance(V0, Vs, Hs, P, r):
+    """Exact Var[F] of one pixel (same formula as renderer.variance.variance)."""
+    v = V0
+    R = 1.0
+    for i in range(r.size):
+        R *= r[i]
+        v += P[i] * (Vs[i] + _rounding_term(r[i]) * r[i] * Hs[i]) / R
+    return v
+
+
+@njit(cache=True)
+def pixel_cost(t, P, r):
+    """Expected rays of one camera sample of one pixel (same as renderer.variance.cost)."""
+    c = t[0]
+    R = 1.0
+    for i in range(r.size):
+        R *= r[i]
+        c += t[i + 1] * R * P[i]
+    return c
+
+
+@njit(cache=True)
+def _descend(V0, Vs, Hs, P, t, r, lam, r_min, r_max, cap, max_sweeps, rtol):
+    """Coordinate descent on one pixel, in place on r (L,). Returns the sweeps used."""
+    L = r.size
+    for sweep in range(max_sweeps):
+        change = 0.0
+        for k in range(L):
+            # terms above level k
+            A = V0
+            a = t[0]
+            R_before = 1.0
+            for i in range(k):
+                R_before *= r[i]
+                A += P[i] * (Vs[i] + _rounding_term(r[i]) * r[i] * Hs[i]) / R_before
+                a += t[i + 1] * R_before * P[i]
+            # level k and below, with r_k factored out
+            B = P[k] * Vs[k]
+            b = t[k + 1] * P[k]
+            R_after = 1.0
+            for i in range(k + 1, L):
+                R_after *= r[i]
+                B += P[i] * (Vs[i] + _rounding_term(r[i]) * r[i] * Hs[i]) / R_after
+                b += t[i + 1] * P[i] * R_after
+            B /= R_before
+            D = P[k] * Hs[k] / R_before
+            b *= R_before
+            hi = r_max
+            if b > 0.0 and cap > a:
+                hi = min(hi, (cap - a) / b)
+            elif b > 0.0:
+                hi = r_min
+            hi = max(hi, r_min)
+            new = best_rate(A, B, D, a, b, lam, r_min, hi)
+            change = max(change, abs(new - r[k]) / r[k])
+            r[k] = new
+        if change <= rtol:
+            return sweep + 1
+    return max_sweeps
+
+
+# constraint kinds of _lagrange_search
+VAR_BOUND = 0  # min C subject to Var <= bound (N fixed, hard case 4); feasible for large lam
+COST_BOUND = 1  # min Var*C subject to C <= bound (breadth cap); feasible for small lam
+
+
+@njit(cache=True)
+def _feasible_score(V0, Vs, Hs, P, t, r, kind, bound):
+    """(feasible, score to minimise) of rates r for a constraint kind."""
+    v = pixel_variance(V0, Vs, Hs, P, r)
+    c = pixel_cost(t, P, r)
+    if kind == VAR_BOUND:
+        return v <= bound, c
+    return c <= bound, v * c
+
+
+@njit(cache=True)
+def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sweeps, rtol):
+    """Constrained optimum by bisection in log(lam) on the Lagrangian C + lam Var.
+
+    Var(r_lam) falls and C(r_lam) grows with lam, so feasibility is monotone in lam. Starts from r
+    (in place) at lam = C/Var there (the stationarity condition of Var*C); r ends at the best
+    feasible rates seen, or is left unchanged if none was feasible and better."""
+    start = r.copy()
+    trial = r.copy()
+    ok, best_s = _feasible_score(V0, Vs, Hs, P, t, r, kind, bound)
+    if not ok:
+        best_s = np.inf
+    v = pixel_variance(V0, Vs, Hs, P, r)
+    if not (v > 0.0):
+        return
+    lam_f = pixel_cost(t, P, r) / v
+    toward_feasible = 8.0 if kind == VAR_BOUND else 0.125
+    found = False
+    for _ in range(60):
+        trial[:] = start
+        _descend(V0, Vs, Hs, P, t, trial, lam_f, r_min, r_max, cap, max_sweeps, rtol)
+        ok, sc = _feasible_score(V0, Vs, Hs, P, t, trial, kind, bound)
+        if ok:
+            found = True
+            break
+        lam_f *= toward_feasible
+    if not found:
+        return
+    if sc < best_s:
+        best_s = sc
+        r[:] = trial
+    lam_i = lam_f
+    bracketed = False
+    for _ in range(60):
+        lam_i /= toward_feasible
+        trial[:] = start
+        _descend(V0, Vs, Hs, P, t, trial, lam_i, r_min, r_max, cap, max_sweeps, rtol)
+        ok, sc = _feasible_score(V0, Vs, Hs, P, t, trial, kind, bound)
+        if not ok:
+            bracketed = True
+            break
+        lam_f = lam_i
+        if sc < best_s:
+            best_s = sc
+            r[:] = trial
+    if not bracketed:
+        return
+    for _ in range(50):
+        lam = math.sqrt(lam_f * lam_i)
+        trial[:] = r
+        _descend(V0, Vs, Hs, P, t, trial, lam, r_min, r_max, cap, max_sweeps, rtol)
+        ok, sc = _feasible_score(V0, Vs, Hs, P, t, trial, kind, bound)
+        if ok:
+            lam_f = lam
+            if sc < best_s:
+                best_s = sc
+                r[:] = trial
+        else:
+            lam_i = lam
+        if max(lam_f, lam_i) <= min(lam_f, lam_i) * (1.0 + 1e-10):
+            break
+
+
+@njit(cache=True)
+def _efficient_one(V0, Vs, Hs, P, t, r, r_min, r_max, cap, max_sweeps, rtol):
+    """Var*C optimum of one pixel with C <= cap, into r (L,).
+
+    Coordinate descent with the cap as a per-coordinate bound gets stuck on the coupled
+    constraint (the first level takes the whole budget: measured 70% worse than the grid optimum
+    on the smooth pixel), so when the uncapped optimum breaks the cap the capped problem is also
+    solved as min Var at C <= cap by the Lagrange search, and the better feasible result wins."""
+    r[:] = 1.0
+    _descend(V0, Vs, Hs, P, t, r, -1.0, r_min, r_max, np.inf, max_sweeps, rtol)
+    if pixel_cost(t, P, r) <= cap:
+        return
+    uncapped = r.copy()
+    r[:] = 1.0
+    if pixel_cost(t, P, r) > cap:
+        r[:] = r_min
+    _descend(V0, Vs, Hs, P, t, r, -1.0, r_min, r_max, cap, max_sweeps, rtol)
+    ok, best_s = _feasible_score(V0, Vs, Hs, P, t, r, COST_BOUND, cap)
+    if not ok:
+        best_s = np.inf
+    trial = uncapped.copy()
+    _lagrange_search(V0, Vs, Hs, P, t, trial, COST_BOUND, cap, r_min, r_max, np.inf,
+                     max_sweeps, rtol)
+    ok, sc = _feasible_score(V0, Vs, Hs, P, t, trial, COST_BOUND, cap)
+    if ok and sc < best_s:
+        r[:] = trial
+
+
+@njit(cache=True)
+def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, out):
+    """Rates minimising Var * C with C <= cap for every pixel; out (n, L) is overwritten."""
+    for j in range(V0.size):
+        _efficient_one(V0[j], Vs[j], Hs[j], P[j], t[j], out[j], r_min, r_max, cap,
+                       max_sweeps, rtol)
+
+
+@njit(cache=True)
+def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, rtol, rates):
+    """For every pixel: cheapest rates with Var <= target[j] (and C <= cap), in place on rates.
+
+    rates (n, L) holds feasible start rates (the Var*C optimum); pixels whose start misses the
+    target, or has zero variance, keep it; the result is never costlier than the start."""
+    for j in range(V0.size):
+        _lagrange_search(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], VAR_BOUND, target[j],
+                         r_min, r_max, cap, max_sweeps, rtol)

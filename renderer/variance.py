@@ -1,0 +1,56 @@
+"""Predicted variance and expected cost of one camera sample, for given per-level rates.
+
+The model is method.md (d3)/(e) in its per-surviving-ray ("starred") form, exact for what the tracer
+does: at every i-th intersection it spawns K_i = floor(r_i) + Bernoulli(frac(r_i)) level-i rays and
+weights their sum by 1/r_i (r_i < 1 is Russian roulette, floor = 0):
+
+    Var[F](r) = V_0 + sum_{i=1}^{L} P_i (V_i* + kappa_i H*_{i-1}) / R_i
+    kappa_i   = fr_i (1 - fr_i) / r_i,   fr_i = frac(r_i) (= r_i for r_i < 1, so kappa = 1 - q for RR)
+    C(r)      = t_0 + sum_{i=1}^{L} t_i R_i P_i
+    R_i = r_1 ... r_i,  P_i = p_1 ... p_i
+
+Shapes: n pixels, L levels. V0 (n,); Vs, Hs, p, r (n, L) with column i-1 for level i; t (n, L+1) with
+column 0 the camera ray. Variances are in squared pixel units (linear radiance of the scalar
+mean(RGB)); costs in rays (t_i = rays per level-i ray, including its shadow ray and, at the deepest
+level, the whole tail below it). Everything is float64.
+
+`renderer.rates_kernel` evaluates the same formula per pixel inside the optimiser; the tests check
+that both agree.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def split_fraction(r: np.ndarray) -> np.ndarray:
+    """Fractional part that stochastic rounding randomises: frac(r) for r >= 1, r itself for r < 1."""
+    r = np.asarray(r, dtype=np.float64)
+    return np.where(r < 1.0, r, r - np.floor(r))
+
+
+def kappa(r: np.ndarray) -> np.ndarray:
+    """kappa = Var[K] / r for K = floor(r) + Bernoulli(frac(r)): fr (1 - fr) / r (dimensionless)."""
+    r = np.asarray(r, dtype=np.float64)
+    fr = split_fraction(r)
+    return fr * (1.0 - fr) / r
+
+
+def survival(p: np.ndarray) -> np.ndarray:
+    """P_i = p_1 ... p_i, shape (n, L): probability that the i-th intersection exists."""
+    return np.cumprod(np.asarray(p, dtype=np.float64), axis=-1)
+
+
+def variance(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray,
+             r: np.ndarray) -> np.ndarray:
+    """Var[F] of one camera sample at rates r, shape (n,) (squared pixel units)."""
+    r = np.asarray(r, dtype=np.float64)
+    R = np.cumprod(r, axis=-1)
+    terms = survival(p) * (np.asarray(Vs, np.float64) + kappa(r) * np.asarray(Hs, np.float64)) / R
+    return np.asarray(V0, dtype=np.float64) + terms.sum(axis=-1)
+
+
+def cost(t: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Expected cost C of one camera sample at rates r, shape (n,) (units of t: rays)."""
+    t = np.asarray(t, dtype=np.float64)
+    expected_rays = np.cumprod(np.asarray(r, np.float64) * np.asarray(p, np.float64), axis=-1)
+    return t[..., 0] + (t[..., 1:] * expected_rays).sum(axis=-1)

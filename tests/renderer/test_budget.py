@@ -1,0 +1,88 @@
+"""Tolerance -> N per pixel and the Plan (renderer.budget)."""
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from renderer.budget import BudgetSettings, Tolerance, allocate_relmse, plan
+from renderer.pilot import LevelStats
+from renderer.variance import cost, variance
+from synthetic_tree import Scene
+
+
+def level_stats_of(scenes, pix_scene, t=(1.0, 1.0, 1.0, 1.0)):
+    """Exact moments as a LevelStats (what a perfect pilot would give)."""
+    ex = lambda a: np.array([getattr(scenes[k], a) for k in pix_scene], float)  # noqa: E731
+    n = len(pix_scene)
+    return LevelStats(V0=ex("V0"), Vs=ex("Vs"), Hs=ex("Hs"), p=ex("p"), t=np.tile(t, (n, 1)),
+                      I=ex("I"), n_pilot=np.full(n, 10**6), all_zero=np.zeros(n, bool),
+                      intersections=np.full((n, 3), 10**6))
+
+
+SCENES = [Scene(), Scene(seed=3), Scene(seed=11, bright=40), Scene(smooth=True)]
+STATS = level_stats_of(SCENES, [0, 1, 2, 3, 0, 1])
+
+
+def assert_finite(pl):
+    for name in ("rates", "N", "tau", "var_sample", "var_pixel", "cost_sample"):
+        assert np.all(np.isfinite(getattr(pl, name))), name
+    assert np.isfinite(pl.total_rays) and np.isfinite(pl.predicted_error)
+    assert pl.N.dtype == np.int64
+
+
+@pytest.mark.parametrize("value, message", [
+    (0.0, "must be > 0"), (-1.0, "must be > 0"), (float("nan"), "finite"), (float("inf"), "finite")])
+def test_tolerance_refuses_bad_values(value, message):
+    with pytest.raises(ValidationError, match=message):
+        Tolerance(mode="pixel_absolute", value=value)
+
+
+def test_tolerance_refuses_unknown_mode():
+    with pytest.raises(ValidationError, match="pixel_absolute"):
+        Tolerance(mode="psnr", value=30)
+
+
+def test_pixel_absolute():
+    pl = plan(STATS, Tolerance(mode="pixel_absolute", value=0.05))
+    assert_finite(pl)
+    np.testing.assert_array_equal(pl.N, np.ceil(pl.var_sample / 0.05 ** 2))
+    assert np.all(pl.var_pixel <= 0.05 ** 2 * (1 + 1e-12))
+    assert pl.predicted_error <= 0.05 * (1 + 1e-12)
+    assert pl.total_rays == pytest.approx(np.sum(pl.N * pl.cost_sample))
+
+
+def test_pixel_relative_uses_floor():
+    budget = BudgetSettings(relative_floor=0.5)
+    pl = plan(STATS, Tolerance(mode="pixel_relative", value=0.02), budget=budget)
+    assert_finite(pl)
+    np.testing.assert_allclose(pl.tau, (0.02 * np.maximum(STATS.I, 0.5)) ** 2)
+    assert pl.predicted_error <= 0.02 * (1 + 1e-12)
+
+
+def test_image_relmse_meets_target_at_lower_cost_than_uniform():
+    tol = Tolerance(mode="image_relmse", value=1e-3)
+    pl = plan(STATS, tol)
+    assert_finite(pl)
+    assert pl.predicted_error <= 1e-3 * (1 + 1e-12)
+    w = pl.var_sample / (STATS.I ** 2 + 1e-2)
+    # the same error with one N for all pixels costs more
+    n_uniform = np.mean(w) / 1e-3
+    assert np.sum(pl.N * pl.cost_sample) < n_uniform * np.sum(pl.cost_sample)
+    # Lagrange: N proportional to sqrt(w / C) (up to the ceil)
+    ratio = pl.N / np.sqrt(w / pl.cost_sample)
+    assert ratio.max() / ratio.min() < 1.01
+
+
+def test_relmse_allocation_water_fills_at_n_max():
+    w, c = np.r_[np.ones(10), 100.0], np.ones(11)
+    N = allocate_relmse(w, c, target=1.0, n_max=15)  # unclamped the last pixel would take 18.2
+    assert N[-1] == 15 and np.all(N[:-1] < 15)
+    assert np.mean(w / N) == pytest.approx(1.0)
+    # an impossible target leaves every pixel at n_max
+    assert np.all(allocate_relmse(w, c, target=1e-9, n_max=15) == 15)
+
+
+def test_n_clamps_are_reported():
+    pl = plan(STATS, Tolerance(mode="pixel_absolute", value=1e-6), budget=BudgetSettings(n_max=1000))
+    assert_finite(pl)
+    assert np.all(pl.N == 1000) and pl.n_at_max == STATS.V0.size
+    assert pl.predicted_error > 1e-6

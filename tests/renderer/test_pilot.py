@@ -1,0 +1,115 @@
+"""Pilot estimators (renderer.pilot) on simulated pilots: convergence, lumping, levels, defaults."""
+import numpy as np
+import pytest
+
+from renderer.accum import PilotSums, SampleSums
+from renderer.budget import Tolerance, plan
+from renderer.pilot import PilotSettings, choose_levels, level_stats
+from renderer.variance import variance
+from synthetic_tree import Scene, pilot_sums
+
+M = (4, 4, 3)
+
+
+def test_estimators_converge_to_exact_moments():
+    sc = Scene()
+    ss, ps = pilot_sums([sc], np.zeros(1, int), 30_000, M, np.random.default_rng(2), t=(1, 2, 2, 3))
+    st = level_stats(ss, ps, M, 1, 1, np.array([0]))
+    assert st.V0[0] == pytest.approx(sc.V0, rel=0.08)
+    np.testing.assert_allclose(st.Vs[0], sc.Vs, rtol=0.08)
+    np.testing.assert_allclose(st.Hs[0], sc.Hs, rtol=0.05)
+    np.testing.assert_allclose(st.p[0], sc.p, rtol=0.02)
+    np.testing.assert_allclose(st.t[0], [1, 2, 2, 3], rtol=1e-12)
+    assert st.I[0] == pytest.approx(sc.I, rel=0.02)
+    # without the correction for the pilot's own splitting V_0 would be off by ~2.8x
+    S0 = ss.variance()[0]
+    assert S0 > 2 * sc.V0
+
+
+def test_lumped_levels_equal_rate_one_below():
+    sc = Scene()
+    ss, ps = pilot_sums([sc], np.zeros(1, int), 2000, M, np.random.default_rng(4))
+    st = level_stats(ss, ps, M, 1, 1, np.array([0]))
+    two = st.lumped(2)
+    r = np.array([[2.5, 0.4]])
+    full = variance(st.V0, st.Vs, st.Hs, st.p, np.c_[r, np.ones((1, 1))])
+    assert variance(two.V0, two.Vs, two.Hs, two.p, r)[0] == pytest.approx(full[0], rel=1e-12)
+    assert two.t.shape == (1, 3) and two.Vs.shape == (1, 2)
+
+
+def _stats_with_deep_share(share3):
+    n, L = 16, 3
+    ps = PilotSums.zeros(n, L)
+    ss = SampleSums.zeros(n)
+    ss.count[:], ss.mean[:], ss.m2[:] = 64, 1.0, 63.0
+    ps.rays[:, 0] = 64
+    for i, s2 in zip((1, 2, 3), (4.0, 1.0, share3)):
+        ps.n_par[:, i] = 64 * 4 ** (i - 1)
+        ps.n_int[:, i] = ps.n_par[:, i]
+        ps.s2_sum[:, i] = s2 * ps.n_int[:, i]
+        ps.h_sum[:, i] = 0.5 * ps.n_int[:, i]
+        ps.rays[:, i] = 4 * ps.n_int[:, i]
+    return level_stats(ss, ps, (4, 4, 4), 4, 4, np.arange(n))
+
+
+def test_choose_levels_stops_where_variance_ends():
+    assert choose_levels(_stats_with_deep_share(1e-6)) == 2
+    assert choose_levels(_stats_with_deep_share(1.0)) == 3
+    # too few intersections to model level 3 apart
+    assert choose_levels(_stats_with_deep_share(1.0), min_intersections=1e9) == 1
+
+
+def test_tile_subset_and_pixels_without_samples_get_the_prior():
+    sc = Scene()
+    W, H = 8, 8
+    pixels = np.array([9, 10, 11, 17, 18, 19])
+    ss, ps = pilot_sums([sc], np.zeros(pixels.size, int), 64, M, np.random.default_rng(6))
+    for acc, names in ((ss, ("count", "mean", "m2")), (ps, ("s2_sum", "h_sum", "n_int", "n_par", "rays"))):
+        for name in names:
+            getattr(acc, name)[3] = 0  # pixel 17: not sampled
+    st = level_stats(ss, ps, M, W, H, pixels)
+    for name in ("V0", "Vs", "Hs", "p", "t", "I"):
+        assert np.all(np.isfinite(getattr(st, name)))
+    assert st.V0[3] > 0 and st.p[3, 0] == pytest.approx(st.p[4, 0], rel=0.3)
+
+
+def test_rejects_inconsistent_inputs():
+    ss, ps = SampleSums.zeros(4), PilotSums.zeros(4, 2)
+    with pytest.raises(ValueError, match="m_i must be >= 2"):
+        level_stats(ss, ps, (1, 2), 2, 2, np.arange(4))
+    with pytest.raises(ValueError, match="distinct flat indices"):
+        level_stats(ss, ps, (2, 2), 2, 2, np.array([0, 1, 2, 2]))
+    with pytest.raises(ValueError, match="odd"):
+        PilotSettings(window=4)
+
+
+def block_image(W=24):
+    """Five ray trees in 8 x 8 blocks: the image of the PilotSettings measurement."""
+    scenes = [Scene(), Scene(smooth=True), Scene(seed=3), Scene(seed=11, bright=40), Scene(seed=5, sky=0.0)]
+    yy, xx = np.divmod(np.arange(W * W), W)
+    return scenes, ((xx // 8) + 2 * (yy // 8)) % len(scenes)
+
+
+def achieved_over_tau(scenes, pix_scene, W, P, settings, seed):
+    """True Var/N over tau per pixel, with the plan made from a P-sample pilot."""
+    ss, ps = pilot_sums(scenes, pix_scene, P, M, np.random.default_rng(seed))
+    st = level_stats(ss, ps, M, W, W, np.arange(pix_scene.size), settings)
+    pl = plan(st, Tolerance(mode="pixel_absolute", value=0.05))
+    ex = lambda a: np.array([getattr(scenes[k], a) for k in pix_scene])  # noqa: E731
+    true_var = variance(ex("V0"), ex("Vs"), ex("Hs"), ex("p"), pl.rates)
+    return true_var / pl.N / pl.tau
+
+
+def test_default_shrinkage_calibrates_small_pilots():
+    """The measurement behind PilotSettings' defaults, at 8 pilot samples (2 seeds): without
+    pooling the mean achieved variance is several times the target; with the defaults it is
+    near 1 and far fewer pixels exceed 2 tau."""
+    scenes, pix_scene = block_image()
+    none = PilotSettings(window=1, prior_samples=0, camera_prior_samples=0, image_samples=0,
+                         relative_floor=0.01)
+    e_none = np.concatenate([achieved_over_tau(scenes, pix_scene, 24, 8, none, s) for s in (100, 101)])
+    e_dflt = np.concatenate([achieved_over_tau(scenes, pix_scene, 24, 8, PilotSettings(), s)
+                             for s in (100, 101)])
+    assert e_none.mean() > 2.0
+    assert 0.7 < e_dflt.mean() < 1.4
+    assert (e_dflt > 2).mean() < 0.6 * (e_none > 2).mean()
