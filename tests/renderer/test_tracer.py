@@ -123,7 +123,7 @@ def test_seeds_and_streams_are_independent(cornell):
 def test_rates_do_not_change_the_expectation(cornell, rates):
     """Very different rate maps give the same image within a z-score bound."""
     rng = np.random.default_rng(7)
-    px = rng.choice(cornell.camera.width * cornell.camera.height, 600, replace=False).astype(np.int64)
+    px = rng.choice(cornell.camera.width * cornell.camera.height, 400, replace=False).astype(np.int64)
     n = px.shape[0]
     if rates == "split":
         r = np.tile([4.0, 2.5, 1.5], (n, 1))
@@ -131,7 +131,7 @@ def test_rates_do_not_change_the_expectation(cornell, rates):
         r = np.tile([0.5, 0.3, 0.6], (n, 1))
     else:
         r = rng.choice([0.3, 0.7, 1.0, 1.5, 3.3, 6.0], size=(n, 3))
-    spp = 256
+    spp = 1024
     base = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, spp, np.int64), None, seed=21).sums
     test = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, spp, np.int64), r, seed=22).sums
     z = group_z(base, test)
