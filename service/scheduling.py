@@ -141,7 +141,9 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskS
 
     Pixels are walked tile by tile (locality for the Embree caches) and cut where the running cost
     crosses a multiple of the target, so a tile of expensive pixels becomes several tasks of few
-    pixels; a pixel costing more than a task is split into sample ranges of about one task each."""
+    pixels. A pixel costing more than half a task is split into sample ranges of at most half a
+    task each, and each piece goes to the task its cost midpoint falls in: every task then costs
+    at most 1.5 targets."""
     order = np.concatenate(tile_pixels(width, height, tile))
     n_samples = plan.samples[order]
     keep = n_samples > 0
@@ -152,7 +154,7 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskS
     n_tasks = -(-width * height // (tile * tile))
     target = max(float(np.sum(n_samples * c)) / n_tasks, 1.0)
     # Split expensive pixels into k pieces of consecutive sample ranges.
-    k = np.maximum(np.ceil(n_samples * c / target), 1).astype(np.int64)
+    k = np.maximum(np.ceil(n_samples * c / (0.5 * target)), 1).astype(np.int64)
     k = np.minimum(k, n_samples)
     pix = np.repeat(order, k)
     piece = np.arange(pix.shape[0]) - np.repeat(np.cumsum(k) - k, k)  # index of the piece in its pixel
@@ -161,7 +163,7 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskS
     count = per + (piece < extra)  # the first n % k pieces take one more sample
     start = plan.sample_start[pix] + piece * per + np.minimum(piece, extra)
     cost = count * np.repeat(c, k)
-    bins = np.floor((np.cumsum(cost) - cost) / target).astype(np.int64)
+    bins = np.floor((np.cumsum(cost) - 0.5 * cost) / target).astype(np.int64)
     # Two pieces of one pixel in one bin become one row again (a task lists a pixel once).
     same = np.r_[False, (pix[1:] == pix[:-1]) & (bins[1:] == bins[:-1])]
     if same.any():

@@ -20,11 +20,12 @@ from service import keys
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="TOLFARM_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="TOLFARM_", extra="ignore", frozen=True,
+                                      populate_by_name=True)
 
     redis_url: str = Field(
         "redis://127.0.0.1:6379/0",
-        validation_alias=AliasChoices("redis_url", "TOLFARM_REDIS_URL", "REDIS_URL"),
+        validation_alias=AliasChoices("TOLFARM_REDIS_URL", "REDIS_URL"),
         description="redis:// or rediss:// URL, with the password if Redis requires one",
     )
     host: str = Field("127.0.0.1", description="address the API binds to")
