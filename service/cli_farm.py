@@ -114,7 +114,7 @@ def cmd_up(args) -> int:
             [exe, "--port", str(port), "--bind", "127.0.0.1", "--dir", tmp, "--appendonly", "yes",
              "--appendfsync", "everysec", "--save", ""], stdout=subprocess.DEVNULL))
         _wait_redis(port, procs[0])
-        me = [sys.executable, "-m", "service.cli"]
+        me = [sys.executable, "-m", "service"]
         procs.append(subprocess.Popen(me + ["serve", "--redis", url, "--host", args.host,
                                             "--port", str(args.port)]))
         procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers)]))

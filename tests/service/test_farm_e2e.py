@@ -16,7 +16,7 @@ from service import images
 
 
 def tolfarm(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([PYTHON, "-m", "service.cli", *args], env=child_env(),
+    return subprocess.Popen([PYTHON, "-m", "service", *args], env=child_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 

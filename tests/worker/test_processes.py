@@ -1,0 +1,64 @@
+"""The farm's process commands: `tolfarm worker --concurrency N` and `tolfarm up`, with signals."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+
+import httpx
+import pytest
+from conftest import PYTHON, child_env, free_port, stop, wait_for
+
+from service import keys
+
+
+def heartbeats(r) -> list[dict]:
+    return [json.loads(v) for v in r.hgetall(keys.WORKERS).values()]
+
+
+@pytest.mark.timeout(120)
+def test_worker_pool_starts_n_processes_and_stops_on_sigterm(redis_url, r):
+    proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url,
+                             "--concurrency", "2"], env=child_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        beats = wait_for(lambda: len(heartbeats(r)) == 2 and heartbeats(r), 60, 0.2, "2 heartbeats")
+        assert len({b["pid"] for b in beats}) == 2 and proc.pid not in {b["pid"] for b in beats}
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+        assert {b["state"] for b in heartbeats(r)} == {"stopped"}
+    finally:
+        stop(proc)
+
+
+@pytest.mark.timeout(120)
+def test_worker_command_reports_bad_arguments_in_one_line():
+    out = subprocess.run([PYTHON, "-m", "service", "worker", "--redis", "http://x",
+                          "--concurrency", "1"], env=child_env(), capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2 and "redis://" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.timeout(120)
+def test_up_starts_a_whole_farm_and_ctrl_c_stops_it():
+    port = free_port()
+    proc = subprocess.Popen([PYTHON, "-m", "service", "up", "--port", str(port), "--workers", "1"],
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        def ready():
+            try:
+                return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200
+            except httpx.TransportError:
+                return proc.poll() is not None and pytest.fail(proc.stdout.read().decode())
+
+        wait_for(ready, 60, 0.2, "tolfarm up's API")
+        workers = wait_for(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/workers").json()["workers"],
+                           60, 0.2, "a worker heartbeat")
+        assert len(workers) == 1
+        proc.send_signal(signal.SIGINT)  # what Ctrl-C sends to the foreground process
+        assert proc.wait(30) == 0
+        with pytest.raises(httpx.TransportError):
+            httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1)
+    finally:
+        stop(proc)

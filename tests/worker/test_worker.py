@@ -1,0 +1,99 @@
+"""The worker loop in-process against a real Redis: a whole job, hand-back on stop, poison tasks,
+cancellation between chunks."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import reference_image, wait_for
+
+from renderer.scene import load_scene
+from service import keys
+from service.assembly import image, merge_results
+from service.jobs import JobStore
+from service.jobspec import JobSpec
+from service.scheduling import pilot_tasks
+from worker.loop import Worker
+
+
+def submit(store: JobStore, doc: dict, **kw) -> str:
+    scene = load_scene(doc)
+    sid = store.put_scene(scene)
+    spec = JobSpec(scene_id=sid, **{"spp": 4, "pilot": {"spp": 2}, "tile_size": 16, **kw})
+    return store.create(spec, sid, scene.camera.width, scene.camera.height,
+                        pilot_tasks(spec, scene.camera.width, scene.camera.height))
+
+
+@pytest.fixture
+def store(r):
+    s = JobStore(r)
+    s.queue.ensure_groups()
+    return s
+
+
+@pytest.mark.timeout(120)
+def test_worker_runs_a_job_to_done_bit_identical(r, store, scene_doc):
+    job = submit(store, scene_doc, seed=5)
+    handled = Worker(r, block_ms=50).run(idle_exit=0.5)
+    assert handled == 4 + 1 + 4
+    j = store.get(job)
+    assert j.state == "done" and j.get("pilot_done") == 4 and j.get("final_done") == 4
+    merged = merge_results(store.results(job), 32 * 32)
+    assert np.array_equal(image(merged.sums, 32, 32), reference_image(scene_doc, 4, 2, 5))
+    beat = r.hget(keys.WORKERS, next(iter(r.hkeys(keys.WORKERS))))
+    assert b'"state": "stopped"' in beat and b'"tiles_done": 9' in beat
+
+
+@pytest.mark.timeout(120)
+def test_stop_hands_the_task_back_at_once(r, store, scene_doc, monkeypatch):
+    """Stopping mid-task (SIGTERM sets the same event) hands the task back at the next chunk
+    boundary: no lease wait, the delivery is not counted, and another worker completes the job."""
+    monkeypatch.setattr(keys, "RENDER_CHUNK_SAMPLES", 64)  # many chunk boundaries per task
+    job = submit(store, scene_doc, spp=64, pilot={"spp": 32}, tile_size=32)  # one 32k-sample tile
+    w1 = Worker(r, block_ms=50)
+    t = threading.Thread(target=w1.run)
+    t.start()
+    wait_for(lambda: w1.current is not None, 60, 0.005, "w1 to start rendering")
+    t0 = time.monotonic()
+    w1.stop.set()
+    t.join(30)
+    assert not t.is_alive() and time.monotonic() - t0 < 10
+    assert w1.tiles_done == 0
+    assert r.hget(keys.job_tries(job), "p0") == b"0"  # the hand-back did not count as a delivery
+    assert store.get(job).get("pilot_done") == 0
+    w2 = Worker(r, block_ms=50)
+    assert w2.run(idle_exit=0.5) == 3  # p0, scheduling, f0: taken at once, no lease to wait for
+    assert store.get(job).state == "done"
+
+
+@pytest.mark.timeout(120)
+def test_poison_task_is_dead_lettered_and_other_jobs_continue(r, store, scene_doc):
+    poison = submit(store, scene_doc, priority=9)
+    healthy = submit(store, scene_doc, priority=1)
+    r.hset(keys.job_tasks(poison), "p0", b"not a task")  # fails every worker that takes it
+    w = Worker(r, block_ms=50)
+    w.run(idle_exit=0.5)
+    j = store.get(poison)
+    assert j.state == "failed"
+    assert "CodecError" in j.get("error") and f"after {keys.MAX_DELIVERIES} deliveries" in j.get("error")
+    dead = r.xrange(keys.DEAD_LETTER)
+    assert [(e[1][b"job"].decode(), e[1][b"task"]) for e in dead] == [(poison, b"p0")]
+    assert store.get(healthy).state == "done"
+    assert r.xlen(keys.stream(9)) == 0  # the failed job's queued tiles were dropped, not rendered
+
+
+@pytest.mark.timeout(120)
+def test_cancel_stops_a_task_between_chunks(r, store, scene_doc, monkeypatch):
+    monkeypatch.setattr(keys, "RENDER_CHUNK_SAMPLES", 64)
+    job = submit(store, scene_doc, spp=64, pilot={"spp": 32}, tile_size=32)
+    w = Worker(r, block_ms=50)
+    t = threading.Thread(target=w.run, kwargs={"idle_exit": 0.3})
+    t.start()
+    wait_for(lambda: w.current is not None, 60, 0.005, "the worker to start rendering")
+    assert store.cancel(job) == (True, "pilot")
+    t.join(30)
+    assert not t.is_alive() and w.tiles_done == 0
+    assert r.hlen(keys.job_results(job)) == 0 and store.get(job).state == "cancelled"
+    assert w.queue.pending(keys.stream(5)) == []
