@@ -60,6 +60,7 @@ class Worker:
     def run(self, max_tasks: int | None = None, idle_exit: float | None = None) -> int:
         """Serve until `stop` is set (or max_tasks handled / idle for idle_exit seconds, for tests
         and benchmarks). Returns the number of tasks handled."""
+        self._heartbeat()
         beat = threading.Thread(target=self._beat_loop, name="heartbeat", daemon=True)
         beat.start()
         handled, idle_since, delay = 0, time.monotonic(), keys.BACKOFF_BASE
@@ -132,6 +133,7 @@ class Worker:
                 self.current = None
                 if self.state == "busy":
                     self.state = "idle"
+            self._heartbeat()  # GET /v1/workers shows each finished task at once
 
     def _poison_message(self, d: Delivery, tries: int) -> str:
         last = self.r.hget(keys.job_failures(d.job_id), d.task_id)
