@@ -55,19 +55,26 @@ def unpack_result(data: bytes, n_pixels: int) -> tuple[np.ndarray, SampleSums, P
 class Merged:
     """Whole-image accumulators (pixel id order): final-image sums, the pilot's own sums and tree."""
 
-    sums: SampleSums  # every committed task (pilot and final), the image's estimate
+    sums: SampleSums  # the image's estimate: final tasks, and pilot tasks if include_pilot
     pilot: SampleSums  # pilot tasks only (the scheduling stage's input)
     tree: PilotSums | None  # pilot ray-tree statistics, None if no pilot task carried them
     tasks: int  # results merged
 
 
-def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int) -> Merged:
-    """Merge (task id, result value) pairs in canonical task order."""
+def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
+                  include_pilot: bool = True) -> Merged:
+    """Merge (task id, result value) pairs in canonical task order.
+
+    include_pilot: whether the pilot's samples count in the image. True for uniform jobs (their N
+    does not depend on the pilot); False for tolerance jobs, whose N does, so pilot samples would
+    bias the image (renderer/job.py: the pilot is for statistics only)."""
     m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels), None, 0)
     for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
         pixels, sums, tree = unpack_result(data, n_pixels)
-        m.sums.merge_into(pixels, sums)
-        if tid.startswith("p"):
+        is_pilot = tid.startswith("p")
+        if include_pilot or not is_pilot:
+            m.sums.merge_into(pixels, sums)
+        if is_pilot:
             m.pilot.merge_into(pixels, sums)
             if tree is not None:
                 if m.tree is None:
