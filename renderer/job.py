@@ -1,0 +1,146 @@
+"""Rendering to a tolerance: the two stages (pilot, then final) as pure functions over arrays.
+
+The local renderer (`tolfarm render`) and the farm run exactly these functions; only who renders
+the tasks differs. Stage 1 renders `pilot_tasks` (pilot rates m_i, stream STREAM_PILOT); the
+scheduling step (`schedule`) turns the merged pilot sums into a Plan (rates and camera samples N
+per pixel, renderer.budget) and `final_tasks` cuts the final work into tasks of about equal
+predicted cost; stage 2 renders them and `assemble` merges them into the image.
+
+The pilot's samples are not merged into the image: N depends on the pilot's values, so any
+weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
+They are used for the statistics only, and their cost is reported as the pilot's share.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .accum import PilotSums, SampleSums
+from .budget import BudgetSettings, Plan, Tolerance, plan
+from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
+from .rates import RateSettings
+from .tasks import Task, tile_pixels
+from .tracer import STREAM_FINAL, STREAM_PILOT
+
+
+@dataclass(frozen=True)
+class JobSettings:
+    """What a render-to-tolerance job needs besides the scene."""
+
+    tolerance: Tolerance
+    pilot_spp: int = 8  # pilot camera samples per pixel (measured on the Cornell box: 4-8 with 3 levels is best)
+    pilot_rates: tuple[int, ...] = (3, 2, 2)  # m_1..m_L, rays spawned per i-th intersection in the pilot
+    tile: int = 32  # pixels per side of a pilot tile
+    task_rays: float = 4e6  # predicted rays per final task (~1 s on one core)
+    rates: RateSettings = field(default_factory=RateSettings)
+    budget: BudgetSettings = field(default_factory=BudgetSettings)
+    pooling: PilotSettings = field(default_factory=PilotSettings)
+    model_levels: bool = True  # choose L from the pilot (False: model every pilot level)
+
+    def __post_init__(self):
+        if self.pilot_spp < 2:
+            raise ValueError("pilot_spp must be >= 2 (a sample variance needs two samples)")
+        if not self.pilot_rates or any(int(m) != m or m < 2 for m in self.pilot_rates):
+            raise ValueError("pilot_rates must be integers >= 2, one per modelled level")
+        if self.tile < 1 or self.task_rays < 1:
+            raise ValueError("tile and task_rays must be positive")
+
+
+def pilot_tasks(width: int, height: int, job: JobSettings) -> list[Task]:
+    """Tiles of pilot_spp samples with the pilot rates, collecting the per-level statistics."""
+    m = np.asarray(job.pilot_rates, np.float64)
+    out = []
+    for px in tile_pixels(width, height, job.tile):
+        n = px.shape[0]
+        out.append(Task(px, np.zeros(n, np.int64), np.full(n, job.pilot_spp, np.int64),
+                        np.tile(m, (n, 1)), stream=STREAM_PILOT, pilot=True))
+    return out
+
+
+@dataclass
+class Schedule:
+    """The scheduling stage's result for the whole image (n = width * height pixels)."""
+
+    stats: LevelStats
+    plan: Plan
+    levels: int  # L, rate levels the final stage uses
+
+
+def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
+    """From the merged pilot sums of every pixel (image order) to the per-pixel plan."""
+    pixels = np.arange(width * height, dtype=np.int64)
+    stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
+                        job.pooling)
+    L = choose_levels(stats) if job.model_levels else stats.levels
+    stats = stats.lumped(L)
+    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget), levels=L)
+
+
+def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[Task]:
+    """Cut the final work into tasks of about job.task_rays predicted rays (sum N_p C_p).
+
+    Pixels go in tile order (neighbours share a task: coherent rays, cheap transfers); a task
+    closes when its predicted cost reaches task_rays, so a tile with bright edges is cut into
+    fewer pixels per task; a pixel whose own budget exceeds a task is cut into sample ranges.
+    """
+    order = np.concatenate(tile_pixels(width, height, job.tile))
+    N = plan.N[order]
+    cost = np.maximum(plan.cost_sample[order], 1.0)
+    per_piece = np.maximum(1, np.floor(job.task_rays / cost)).astype(np.int64)
+    pieces = -(-N // per_piece)
+    piece_px = np.repeat(np.arange(order.shape[0]), pieces)
+    first = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    start = (np.arange(piece_px.shape[0]) - first) * per_piece[piece_px]
+    count = np.minimum(per_piece[piece_px], N[piece_px] - start)
+    piece_cost = count * cost[piece_px]
+    task_of = ((np.cumsum(piece_cost) - piece_cost) // job.task_rays).astype(np.int64)
+    tasks = []
+    for sel in np.split(np.arange(piece_px.shape[0]), np.flatnonzero(np.diff(task_of)) + 1):
+        if sel.size == 0:
+            continue
+        px = order[piece_px[sel]]
+        tasks.append(Task(px, start[sel], count[sel], plan.rates[px], stream=STREAM_FINAL))
+    return tasks
+
+
+@dataclass
+class Assembled:
+    """The job's outputs as arrays (row 0 = top)."""
+
+    image: np.ndarray  # (H, W, 3) float64 linear RGB
+    stderr_predicted: np.ndarray  # (H, W) predicted standard error of the scalar pixel value
+    stderr_measured: np.ndarray  # (H, W) from the final samples' own spread
+    samples: np.ndarray  # (H, W) int64 camera samples
+    rates: np.ndarray  # (H, W, L) the rates used
+
+
+def assemble(final: SampleSums, sched: Schedule, width: int, height: int) -> Assembled:
+    """Image and error maps from the merged final sums (image order)."""
+    meas = np.sqrt(final.variance() / np.maximum(final.count, 1))
+    return Assembled(
+        image=final.image().reshape(height, width, 3),
+        stderr_predicted=np.sqrt(sched.plan.var_pixel).reshape(height, width),
+        stderr_measured=meas.reshape(height, width),
+        samples=final.count.reshape(height, width),
+        rates=sched.plan.rates.reshape(height, width, -1),
+    )
+
+
+def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times: dict[str, float]) -> dict:
+    """JSON-ready numbers of a job: predictions, rays per stage, clamps, time per stage (s)."""
+    p = sched.plan
+    out = {
+        "tolerance": {"mode": p.mode, "predicted_error": float(p.predicted_error)},
+        "levels": int(sched.levels),
+        "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum())},
+        "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
+        "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,
+                   **{k: int(v) for k, v in p.rate_clamps.items()}},
+        "rates": {f"r{i + 1}": {"min": float(p.rates[:, i].min()), "median": float(np.median(p.rates[:, i])),
+                                "max": float(p.rates[:, i].max())} for i in range(p.rates.shape[1])},
+        "times_s": {k: round(float(v), 4) for k, v in times.items()},
+    }
+    if final is not None:
+        out["final"] = {"camera_samples": int(final.count.sum()), "rays": int(final.rays.sum())}
+    return out

@@ -1,0 +1,54 @@
+"""The two stages run in one process (the embedded default, `tolfarm render`): no Redis, no server.
+
+Same functions as the farm (renderer.job), tasks rendered on threads of this process.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from .accum import SampleSums
+from .compiled import CompiledScene
+from .job import Assembled, JobSettings, Schedule, assemble, final_tasks, pilot_tasks, schedule, summary
+from .tasks import Task, merge_results, run_tasks
+from .tracer import TaskResult, TraceSettings
+
+# progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot" or "final"
+Progress = Callable[[str, Task, TaskResult, list[Task]], None]
+
+
+@dataclass
+class LocalResult:
+    out: Assembled
+    schedule: Schedule
+    pilot: SampleSums
+    final: SampleSums
+    summary: dict
+
+
+def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
+                        trace: TraceSettings = TraceSettings(), threads: int | None = None,
+                        progress: Progress | None = None,
+                        on_schedule: Callable[[Schedule, list[Task]], None] | None = None) -> LocalResult:
+    """Pilot, schedule, final; returns the assembled outputs and a JSON-ready summary."""
+    W, H = scene.camera.width, scene.camera.height
+    t0 = time.perf_counter()
+    ptasks = pilot_tasks(W, H, job)
+    pres = run_tasks(scene, ptasks, seed, trace, threads,
+                     (lambda t, r: progress("pilot", t, r, ptasks)) if progress else None)
+    psums, pstats = merge_results(W * H, ptasks, pres, levels=len(job.pilot_rates))
+    t1 = time.perf_counter()
+    sched = schedule(psums, pstats, W, H, job)
+    ftasks = final_tasks(sched.plan, W, H, job)
+    t2 = time.perf_counter()
+    if on_schedule:
+        on_schedule(sched, ftasks)
+    fres = run_tasks(scene, ftasks, seed, trace, threads,
+                     (lambda t, r: progress("final", t, r, ftasks)) if progress else None)
+    fsums, _ = merge_results(W * H, ftasks, fres)
+    t3 = time.perf_counter()
+    out = assemble(fsums, sched, W, H)
+    times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "total": time.perf_counter() - t0}
+    return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums,
+                       summary=summary(sched, psums, fsums, times))
