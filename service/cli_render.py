@@ -1,0 +1,146 @@
+"""`tolfarm render`: the embedded default, pilot and final in this process on all cores, no Redis.
+
+    tolfarm render SCENE --spp 64 -o out.exr                          uniform path tracing
+    tolfarm render SCENE --tolerance 0.02 [--mode pixel_relative] -o out/   render to a tolerance
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+from tqdm import tqdm
+
+from service.cli import CliError
+
+MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("render", help="render a scene locally (no Redis, no server)")
+    p.add_argument("scene", type=Path, help="scene JSON file (see docs/scene.schema.json)")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--spp", type=int, help="uniform path tracing with this many camera samples per pixel")
+    what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
+    p.add_argument("--mode", choices=MODES, default="pixel_relative", help="tolerance mode (default pixel_relative)")
+    p.add_argument("-o", "--out", type=Path, required=True,
+                   help="--spp: an .exr or .png file; --tolerance: a folder for all outputs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="default: every core this process may use")
+    p.add_argument("--pilot-spp", type=int, default=None, help="pilot camera samples per pixel")
+    p.add_argument("--max-depth", type=int, default=None, help="override the scene's max_depth")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def _load(path: Path):
+    from renderer.geometry import compile_scene
+    from renderer.scene import SceneError, load_scene
+
+    if not path.is_file():
+        raise CliError(f"scene file {path} does not exist")
+    try:
+        scene = load_scene(path)
+        return scene, compile_scene(scene)
+    except SceneError as exc:
+        raise CliError(f"{path}: {exc}") from None
+
+
+def _progress_bar(disabled: bool):
+    bar = tqdm(total=0, unit="ray", unit_scale=True, disable=disabled, dynamic_ncols=True)
+    current = [""]
+
+    def update(stage: str, task, result, tasks) -> None:
+        if current[0] != stage:
+            current[0] = stage
+            bar.set_description(stage)
+        bar.update(int(result.sums.rays.sum()))
+
+    return bar, update
+
+
+def run(args) -> int:
+    from renderer.tracer import TraceSettings
+
+    if args.spp is not None and args.spp < 1:
+        raise CliError(f"--spp must be >= 1, got {args.spp}")
+    if args.threads is not None and args.threads < 1:
+        raise CliError(f"--threads must be >= 1, got {args.threads}")
+    scene, compiled = _load(args.scene)
+    for w in compiled.warnings:
+        print(f"warning: {w}")
+    depth = args.max_depth if args.max_depth is not None else scene.max_depth
+    if depth < 1:
+        raise CliError(f"--max-depth must be >= 1, got {depth}")
+    trace = TraceSettings(max_depth=depth)
+    if args.spp is not None:
+        return _uniform(args, compiled, trace)
+    return _tolerance(args, compiled, trace)
+
+
+def _uniform(args, compiled, trace) -> int:
+    from renderer.tasks import merge_results, run_tasks, uniform_tasks
+    from service.images import write_exr, write_png
+
+    suffix = args.out.suffix.lower()
+    if suffix not in (".exr", ".png"):
+        raise CliError(f"-o must end in .exr or .png for --spp renders, got {args.out}")
+    W, H = compiled.camera.width, compiled.camera.height
+    tasks = uniform_tasks(W, H, args.spp)
+    bar, update = _progress_bar(args.no_progress)
+    bar.total = int(W * H * args.spp * 6)  # rough: ~6 rays per camera sample in a closed room
+    t0 = time.perf_counter()
+    results = run_tasks(compiled, tasks, args.seed, trace, args.threads, lambda t, r: update("render", t, r, tasks))
+    bar.close()
+    sums, _ = merge_results(W * H, tasks, results)
+    img = sums.image().reshape(H, W, 3)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    (write_exr if suffix == ".exr" else write_png)(args.out, img)
+    dt = time.perf_counter() - t0
+    print(f"{args.out}: {W}x{H}, {args.spp} spp, {sums.rays.sum() / dt / 1e6:.2f} Mrays/s, {dt:.2f} s")
+    return 0
+
+
+def _tolerance(args, compiled, trace) -> int:
+    from renderer.budget import Tolerance
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from service.images import count_map_png, rate_map_png, write_exr, write_png
+
+    try:
+        tol = Tolerance(mode=args.mode, value=args.tolerance)
+        job = JobSettings(tolerance=tol, **({"pilot_spp": args.pilot_spp} if args.pilot_spp else {}))
+    except ValidationError as exc:
+        raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: {e['msg']}"
+                                 for e in exc.errors())) from None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.out.suffix.lower() in (".exr", ".png"):
+        raise CliError(f"-o is a folder for --tolerance renders (image, error map, rate maps), got {args.out}")
+    bar, update = _progress_bar(args.no_progress)
+    W, H = compiled.camera.width, compiled.camera.height
+
+    def scheduled(sched, tasks) -> None:  # the pilot is done: now the total work is known
+        bar.total = int(bar.n + sched.plan.total_rays)
+        bar.set_postfix_str(f"predicted {args.mode} {sched.plan.predicted_error:.3g}")
+        bar.refresh()
+
+    bar.total = int(W * H * job.pilot_spp * 20)
+    res = render_to_tolerance(compiled, job, args.seed, trace, args.threads, update, scheduled)
+    bar.close()
+    out: Path = args.out
+    (out / "maps").mkdir(parents=True, exist_ok=True)
+    write_exr(out / "image.exr", res.out.image)
+    write_png(out / "image.png", res.out.image)
+    write_exr(out / "error.exr", np.repeat(res.out.stderr_predicted[:, :, None], 3, axis=2))
+    (out / "maps" / "samples.png").write_bytes(count_map_png(res.out.samples.astype(np.float64)))
+    for i in range(res.out.rates.shape[2]):
+        (out / "maps" / f"r{i + 1}.png").write_bytes(rate_map_png(res.out.rates[:, :, i]))
+    (out / "summary.json").write_text(json.dumps(res.summary, indent=2))
+    s = res.summary
+    print(f"{out}: predicted {args.mode} {s['tolerance']['predicted_error']:.4g}, "
+          f"{s['final']['camera_samples'] / (W * H):.1f} camera samples per pixel, "
+          f"pilot {s['times_s']['pilot']:.2f} s + final {s['times_s']['final']:.2f} s")
+    return 0
