@@ -27,8 +27,16 @@ class Tolerance(_Strict):
     value: float = Field(gt=0.0, le=1e6, description="the bound; > 0")
 
 
+# Pilot defaults: a uniform job's pilot is a first pass of its own samples (4 per pixel); a
+# tolerance job's pilot measures the statistics the planner needs (renderer.job.JobSettings).
+UNIFORM_PILOT_SPP = 4
+
+
 class PilotSettings(_Strict):
-    spp: int = Field(4, ge=1, le=4096, description="pilot camera samples per pixel")
+    spp: int | None = Field(None, ge=1, le=4096, description="pilot camera samples per pixel "
+                            "(default 4 for spp jobs, renderer.job.JobSettings.pilot_spp for tolerance jobs)")
+    rates: list[int] | None = Field(None, min_length=1, max_length=16, description=(
+        "tolerance jobs: pilot spawning rates m_1..m_L (integers >= 2), one per modelled level"))
 
 
 class Limits(_Strict):
@@ -50,6 +58,8 @@ class JobSpec(_Strict):
                           description="higher is taken first")
     seed: int = Field(0, ge=0, lt=2**63)
     tile_size: int = Field(32, ge=4, le=1024, description="pilot tile edge, pixels")
+    task_rays: float | None = Field(None, ge=1e3, le=1e12, description=(
+        "tolerance jobs: predicted rays per final task (default renderer.job.JobSettings.task_rays)"))
 
     @model_validator(mode="after")
     def _one_of_each(self) -> "JobSpec":
@@ -58,11 +68,42 @@ class JobSpec(_Strict):
         if (self.tolerance is None) == (self.spp is None):
             raise ValueError("give exactly one of tolerance and spp")
         if self.spp is not None:
-            if self.spp < self.pilot.spp:
-                raise ValueError(f"spp ({self.spp}) is below pilot.spp ({self.pilot.spp})")
+            if self.pilot.rates is not None or self.task_rays is not None:
+                raise ValueError("pilot.rates and task_rays are for tolerance jobs only")
+            if self.spp < self.pilot_spp:
+                raise ValueError(f"spp ({self.spp}) is below pilot.spp ({self.pilot_spp})")
             if self.limits.max_spp is not None and self.spp > self.limits.max_spp:
                 raise ValueError(f"spp ({self.spp}) exceeds limits.max_spp ({self.limits.max_spp})")
+        else:
+            self.job_settings()  # ValueError (pilot.spp < 2, bad rates) -> 422 naming the message
         return self
+
+    @property
+    def pilot_spp(self) -> int:
+        """Pilot camera samples per pixel, defaults applied."""
+        if self.pilot.spp is not None:
+            return self.pilot.spp
+        if self.tolerance is None:
+            return UNIFORM_PILOT_SPP
+        from renderer.job import JobSettings
+        return JobSettings.__dataclass_fields__["pilot_spp"].default
+
+    def job_settings(self):
+        """The renderer's settings of a tolerance job (renderer.job.JobSettings); the farm and the
+        local renderer run the same two stages with them."""
+        from renderer.budget import Tolerance as RTolerance
+        from renderer.job import JobSettings
+        if self.tolerance is None:
+            raise ValueError("job_settings() is for tolerance jobs")
+        kw = {"tolerance": RTolerance(mode=self.tolerance.mode, value=self.tolerance.value),
+              "tile": self.tile_size}
+        if self.pilot.spp is not None:
+            kw["pilot_spp"] = self.pilot.spp
+        if self.pilot.rates is not None:
+            kw["pilot_rates"] = tuple(int(m) for m in self.pilot.rates)
+        if self.task_rays is not None:
+            kw["task_rays"] = float(self.task_rays)
+        return JobSettings(**kw)
 
     def stored(self, scene_id: str) -> "JobSpec":
         """The spec as stored with the job: the scene replaced by its id."""

@@ -10,10 +10,11 @@ in which results arrive (service/assembly.py merges by task number).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from renderer import job as rjob
 from renderer.accum import PilotSums, SampleSums
 from service.codec import pack_arrays, unpack_arrays
 from service.jobspec import JobSpec
@@ -62,9 +63,15 @@ class FinalPlan:
     rates: np.ndarray | None
     cost: np.ndarray
     predicted_error: float | None = None
+    # Tolerance jobs: the renderer's scheduling result and settings (cut_final cuts with them, the
+    # plan hash stores var_pixel and the summary); None for uniform jobs.
+    schedule: rjob.Schedule | None = field(default=None, compare=False)
+    job: rjob.JobSettings | None = field(default=None, compare=False)
 
     @property
     def predicted_rays(self) -> int:
+        if self.schedule is not None:
+            return int(np.ceil(self.schedule.plan.total_rays))
         return int(np.ceil(np.sum(self.samples * self.cost)))
 
 
@@ -87,17 +94,23 @@ def tile_pixels(width: int, height: int, tile: int) -> list[np.ndarray]:
 def pilot_rates(spec: JobSpec, n: int) -> np.ndarray | None:
     """Pilot spawning rates m_1..m_L for n pixels, (n, L), or None for a uniform pilot.
 
-    HOOK for the error metric: tolerance jobs will take their pilot rates from the renderer here;
-    until then every pilot is a uniform pass of pilot.spp camera samples."""
-    return None
+    Tolerance jobs: the renderer's pilot rates (renderer.job.JobSettings.pilot_rates) on every
+    pixel; uniform jobs: None, a uniform pass of pilot_spp camera samples."""
+    if spec.tolerance is None:
+        return None
+    return np.tile(np.asarray(spec.job_settings().pilot_rates, np.float64), (n, 1))
 
 
 def pilot_tasks(spec: JobSpec, width: int, height: int) -> list[TaskSpec]:
-    """One task per tile: camera samples [0, pilot.spp) of each pixel (pilot RNG stream)."""
+    """One task per tile: camera samples [0, pilot_spp) of each pixel (pilot RNG stream).
+    Tolerance jobs take exactly renderer.job.pilot_tasks (same tiles, counts and rates)."""
+    if spec.tolerance is not None:
+        return [TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates)
+                for t in rjob.pilot_tasks(width, height, spec.job_settings())]
     tasks = []
     for pix in tile_pixels(width, height, spec.tile_size):
         n = pix.shape[0]
-        tasks.append(TaskSpec(pix, np.zeros(n, np.int64), np.full(n, spec.pilot.spp, np.int64),
+        tasks.append(TaskSpec(pix, np.zeros(n, np.int64), np.full(n, spec.pilot_spp, np.int64),
                               pilot_rates(spec, n)))
     return tasks
 
@@ -105,7 +118,7 @@ def pilot_tasks(spec: JobSpec, width: int, height: int) -> list[TaskSpec]:
 # --- scheduling ------------------------------------------------------------------------------------
 def planner_available() -> bool:
     """Whether tolerance jobs can be planned in this build (the API refuses them otherwise)."""
-    return False
+    return True
 
 
 def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums) -> FinalPlan:
@@ -118,10 +131,28 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
     (pilot sums, tree, pilot rates, width, height, tolerance -> rates, N, cost per pixel, predicted
     error) and wrap its result in a FinalPlan."""
     if spec.tolerance is not None:
-        raise PlanRefused("tolerance jobs need the error metric's planner, not in this build yet")
+        return plan_tolerance(spec, width, height, pilot, tree)
     cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
-    samples = np.full(width * height, spec.spp - spec.pilot.spp, np.int64)
+    samples = np.full(width * height, spec.spp - spec.pilot_spp, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples, rates=None, cost=cost)
+    check_limits(spec, plan)
+    return plan
+
+
+def plan_tolerance(spec: JobSpec, width: int, height: int, pilot: SampleSums,
+                   tree: PilotSums) -> FinalPlan:
+    """renderer.job.schedule on the merged pilot of the whole image (pixel order), as the local
+    renderer runs it; the final samples use the final RNG stream from sample 0."""
+    job = spec.job_settings()
+    levels = len(job.pilot_rates)
+    if tree.levels != levels:
+        raise PlanRefused(f"the pilot results carry {tree.levels} rate levels, the job has {levels}")
+    sched = rjob.schedule(pilot, tree, width, height, job)
+    p = sched.plan
+    samples = np.asarray(p.N, np.int64)
+    plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples,
+                     rates=np.asarray(p.rates, np.float64), cost=np.asarray(p.cost_sample, np.float64),
+                     predicted_error=float(p.predicted_error), schedule=sched, job=job)
     check_limits(spec, plan)
     return plan
 
@@ -143,7 +174,12 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskS
     crosses a multiple of the target, so a tile of expensive pixels becomes several tasks of few
     pixels. A pixel costing more than half a task is split into sample ranges of at most half a
     task each, and each piece goes to the task its cost midpoint falls in: every task then costs
-    at most 1.5 targets."""
+    at most 1.5 targets.
+
+    Tolerance plans are cut by renderer.job.final_tasks, exactly as the local renderer cuts them."""
+    if plan.schedule is not None:
+        return [TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates)
+                for t in rjob.final_tasks(plan.schedule.plan, width, height, plan.job)]
     order = np.concatenate(tile_pixels(width, height, tile))
     n_samples = plan.samples[order]
     keep = n_samples > 0

@@ -3,12 +3,15 @@ stage of a job. Each handler ends by committing through the queue (idempotent sc
 from __future__ import annotations
 
 import dataclasses
+import json
+import time
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import redis
 
+from renderer import job as rjob
 from renderer.accum import PilotSums, SampleSums
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
 from service import keys
@@ -103,13 +106,22 @@ def render(ctx: Context, d: Delivery) -> str:
     return ctx.queue.commit(d, d.kind, blob, int(total.rays.sum()))
 
 
-def plan_arrays(plan: FinalPlan) -> dict[str, bytes]:
-    """The plan as a Redis hash (one packed array per field, the predicted error as text)."""
+def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
+                times: dict[str, float] | None = None) -> dict[str, bytes]:
+    """The plan as a Redis hash (one packed array per field, the predicted error as text).
+    Tolerance plans add var_pixel (predicted variance of each pixel's mean), the number of rate
+    levels and renderer.job.summary's numbers (JSON, without the final stage)."""
     out = {name: pack_arrays({name: getattr(plan, name)})
            for name in ("sample_start", "samples", "cost")}
     if plan.rates is not None:
         out["rates"] = pack_arrays({"rates": plan.rates})
     out["predicted_error"] = repr(plan.predicted_error)
+    if plan.schedule is not None:
+        out["var_pixel"] = pack_arrays({"var_pixel": np.asarray(plan.schedule.plan.var_pixel, np.float64)})
+        out["levels"] = str(int(plan.schedule.levels))
+        pilot = pilot if pilot is not None else SampleSums.zeros(plan.samples.shape[0])
+        out["summary"] = json.dumps(rjob.summary(plan.schedule, pilot, None, times or {}),
+                                    default=lambda v: v.item() if isinstance(v, np.generic) else str(v))
     return out
 
 
@@ -117,12 +129,14 @@ def schedule(ctx: Context, d: Delivery) -> str:
     """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once."""
     info = ctx.job(d.job_id)
     ctx.checkpoint(d)
+    t0 = time.perf_counter()
     results = ctx.r.hgetall(keys.job_results(d.job_id))
     pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
     merged = merge_results(pilot_results, info.n_pixels)
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
+    times = {"scheduling": time.perf_counter() - t0}
     ids = [f"f{i}" for i in range(len(tasks))]
     # Task specs first (rewriting them on a retry is harmless: same plan, same bytes), then the
     # guarded script that publishes them.
@@ -131,7 +145,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
         pipe.hset(keys.job_tasks(d.job_id), mapping={ids[j]: tasks[j].pack()
                                                      for j in range(i, min(i + 256, len(tasks)))})
     pipe.delete(keys.job_plan(d.job_id))
-    pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan))
+    pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan, merged.pilot, times))
     pipe.execute()
     ctx.checkpoint(d)
     ok = ctx.queue.queue_final(d, info.spec.priority, ids, plan.predicted_rays, plan.predicted_error)

@@ -76,6 +76,11 @@ def status(job: Job, now: float | None = None) -> JobStatus:
     if job.state == keys.FINAL and predicted and f.get("final_rays") and f.get("scheduled"):
         rate = f["final_rays"] / max(now - f["scheduled"], 1e-6)
         eta = max(predicted - f["final_rays"], 0) / rate
+    elif job.state == keys.FINAL and predicted and f.get("pilot_rays") and f.get("started") \
+            and f.get("pilot_finished"):
+        # No final task committed yet: the pilot's measured ray rate stands in.
+        rate = f["pilot_rays"] / max(f["pilot_finished"] - f["started"], 1e-6)
+        eta = predicted / rate
     return JobStatus(
         id=job.id, state=job.state, stage=f.get("stage", keys.PILOT), scene_id=f["scene_id"],
         width=f["width"], height=f["height"], priority=f["priority"], created=f["created"],
@@ -125,7 +130,7 @@ def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:
     if spec.tolerance is not None and not planner_available():
         raise field_error(422, ["body", "tolerance"], "rendering to a tolerance is not available in "
                                                       "this build yet: give spp instead")
-    spp = spec.spp if spec.spp is not None else spec.pilot.spp
+    spp = spec.spp if spec.spp is not None else spec.pilot_spp
     if spp > settings.max_spp:
         raise field_error(422, ["body", "spp" if spec.spp else "pilot", ], f"{spp} samples per pixel "
                           f"exceed the farm's limit of {settings.max_spp}")

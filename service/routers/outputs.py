@@ -3,6 +3,8 @@ the summary. Assembled from the committed task results in canonical order (servi
 a finished job's merged sums are cached in Redis so repeated downloads do not re-merge."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 from fastapi import APIRouter, Response
 
@@ -72,9 +74,18 @@ def image_exr(job_id: str, store: StoreDep):
 
 @router.get("/{job_id}/error.exr", responses=NOT_YET, response_class=Response)
 def error_exr(job_id: str, store: StoreDep):
-    """Measured standard error of each pixel's mean (scalar, written to R, G and B)."""
+    """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
+    plan's predicted one, sqrt(var_pixel), once scheduled; for uniform jobs the measured one."""
     job = get_job(store, job_id)
-    err = stderr_map(merged_sums(store, job), job.get("width"), job.get("height"))
+    w, h = job.get("width"), job.get("height")
+    plan = store.plan(job_id) if job.spec.tolerance is not None else {}
+    if job.spec.tolerance is not None and "var_pixel" not in plan:
+        raise ApiError(409, f"job {job_id} has no predicted error map yet (state {job.state})",
+                       state=job.state)
+    if "var_pixel" in plan:
+        err = np.sqrt(np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)).reshape(h, w)
+    else:
+        err = stderr_map(merged_sums(store, job), w, h)
     return Response(images.exr_bytes(np.repeat(err[:, :, None], 3, axis=2)), media_type="image/x-exr",
                     headers=_headers(job))
 
@@ -115,7 +126,7 @@ def summary(job_id: str, store: StoreDep):
     def span(a, b):
         return f[b] - f[a] if a in f and b in f else None
 
-    return {
+    out = {
         "id": job.id, "state": job.state, "width": f["width"], "height": f["height"],
         "samples_per_pixel": {"min": int(sums.count.min()), "mean": float(sums.count.mean()),
                               "max": int(sums.count.max())},
@@ -130,3 +141,15 @@ def summary(job_id: str, store: StoreDep):
         "error": f.get("error"),
         "spec": job.spec.model_dump(mode="json", exclude_none=True),
     }
+    if job.spec.tolerance is not None:
+        # renderer.job.summary's numbers: stored by the scheduling stage, the final stage's
+        # measured figures added from the final tasks' merged sums (pilot samples excluded).
+        stored = store.plan(job_id).get("summary")
+        if stored is not None:
+            plan_summary = json.loads(stored)
+            if job.state == keys.DONE:
+                plan_summary["final"] = {"camera_samples": int(sums.count.sum()), "rays": int(sums.rays.sum())}
+            out["plan"] = plan_summary
+            out["levels"] = plan_summary.get("levels")
+        out["rays"]["total"] = f.get("pilot_rays", 0) + f.get("final_rays", 0)
+    return out

@@ -106,3 +106,82 @@ def test_job_over_http_matches_local_render_bit_for_bit(farm, scene_doc, r, tmp_
     assert time.monotonic() - t0 < 20
     with httpx.Client(base_url=url) as c:
         assert {w["state"] for w in c.get("/v1/workers").json()["workers"]} == {"stopped"}
+
+
+@pytest.mark.timeout(300)
+def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r, tmp_path):
+    """A render-to-tolerance job through the farm (pilot tiles, one scheduling task, cost-cut final
+    tasks on two workers) gives exactly renderer.local.render_to_tolerance's image."""
+    from conftest import small_scene
+
+    from renderer.budget import Tolerance
+    from renderer.geometry import compile_scene
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+    from service.assembly import image, merge_results
+    from service.jobs import JobStore
+
+    url, _ = farm
+    doc, seed = small_scene(48, 48), 1
+    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": 0.02}, "seed": seed,
+            "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 16, "task_rays": 50_000}
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.02), pilot_spp=8,
+                      pilot_rates=(3, 2, 2), tile=16, task_rays=50_000)
+    scene = load_scene(doc)
+    local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth),
+                                threads=2)
+    with httpx.Client(base_url=url, timeout=30) as c:
+        resp = c.post("/v1/jobs", json=body)
+        assert resp.status_code == 201, resp.text
+        urls = resp.json()["urls"]
+        seen = []
+
+        def finished():
+            st = c.get(urls["self"]).json()
+            seen.append(st)
+            return st if st["state"] in ("done", "failed", "cancelled") else None
+
+        st = wait_for(finished, 240, interval=0.1, what="the tolerance job to finish")
+        assert st["state"] == "done", st["error"]
+        assert st["progress"]["pilot"]["tasks_done"] == 9
+        final = st["progress"]["final"]
+        assert final["tasks_total"] == final["tasks_done"] > 1
+        predicted = local.summary["final_predicted"]["rays"]
+        assert final["rays_predicted"] == int(np.ceil(predicted))
+        assert st["predicted_error"] == pytest.approx(local.summary["tolerance"]["predicted_error"], rel=0, abs=0)
+        for s in seen:  # once scheduled, the status shows the prediction and an ETA
+            if s["state"] == "final":
+                assert s["progress"]["final"]["rays_predicted"] == final["rays_predicted"]
+                assert s["eta"] is not None and s["eta"] >= 0
+
+        # the farm's merge (final tasks only, in task order) equals the local one bit for bit
+        merged = merge_results(JobStore(r).results(st["id"]), 48 * 48, include_pilot=False)
+        assert np.array_equal(image(merged.sums, 48, 48), local.out.image)
+        assert np.array_equal(merged.sums.count.reshape(48, 48), local.out.samples)
+        exr = c.get(urls["image_exr"])
+        assert exr.status_code == 200
+        assert np.array_equal(read_exr_bytes(exr.content, tmp_path), local.out.image.astype(np.float32))
+        err = c.get(f"/v1/jobs/{st['id']}/error.exr")
+        assert err.status_code == 200
+        assert np.array_equal(read_exr_bytes(err.content, tmp_path)[:, :, 0],
+                              local.out.stderr_predicted.astype(np.float32))
+
+        summary = c.get(urls["summary"]).json()
+        plan = summary["plan"]
+        for k in ("tolerance", "levels", "pilot", "final_predicted", "final", "clamps", "rates"):
+            assert plan[k] == local.summary[k], k
+        assert summary["rays"]["total"] == st["progress"]["pilot"]["rays_done"] + final["rays_done"]
+        assert final["rays_done"] == local.summary["final"]["rays"]
+        for name in ["samples"] + [f"r{i + 1}" for i in range(local.schedule.levels)]:
+            png = c.get(f"/v1/jobs/{st['id']}/maps/{name}.png")
+            assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n", name
+
+        # a tolerance whose predicted rays exceed the job's ray limit fails at scheduling, naming them
+        resp = c.post("/v1/jobs", json={**body, "limits": {"max_rays": 100_000}})
+        assert resp.status_code == 201, resp.text
+        st = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed") else None)(
+            c.get(resp.json()["urls"]["self"]).json()), 120, interval=0.1, what="the refused job")
+        assert st["state"] == "failed" and st["stage"] == "scheduling"
+        assert f"predicts {int(np.ceil(predicted))} rays" in st["error"] and "max_rays = 100000" in st["error"]
