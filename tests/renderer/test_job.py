@@ -1,0 +1,95 @@
+"""Rendering to a tolerance, end to end in-process: calibration and unbiasedness on a small scene."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from renderer.budget import Tolerance
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings, final_tasks
+from renderer.local import render_to_tolerance
+from renderer.scene import load_scene
+from renderer.tasks import merge_results, run_tasks, uniform_tasks
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
+
+
+def small_cornell(size: int = 32):
+    doc = json.loads((EXAMPLES / "cornell.json").read_text())
+    doc["camera"]["width"] = doc["camera"]["height"] = size
+    return compile_scene(load_scene(doc))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return small_cornell()
+
+
+@pytest.fixture(scope="module")
+def reference(scene):
+    """A 4096-spp uniform render of the same small image (independent seed)."""
+    W, H = scene.camera.width, scene.camera.height
+    tasks = uniform_tasks(W, H, 4096)
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, seed=999))
+    return sums
+
+
+def relmse(img, ref):
+    return float(np.mean((img - ref) ** 2 / (ref ** 2 + 1e-2)))
+
+
+def test_image_relmse_is_honoured_and_unbiased(scene, reference):
+    W, H = scene.camera.width, scene.camera.height
+    ref = reference.image()
+    ref_noise = float(np.mean(np.repeat((reference.variance() / reference.count)[:, None], 3, 1)
+                              / (ref ** 2 + 1e-2)))
+    target = 4e-3
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=target))
+    achieved, images = [], []
+    for seed in range(4):
+        res = render_to_tolerance(scene, job, seed=seed)
+        img = res.out.image.reshape(-1, 3)
+        for name in ("image", "stderr_predicted"):
+            assert np.all(np.isfinite(getattr(res.out, name)))
+        achieved.append(relmse(img, ref) - ref_noise)
+        images.append(img)
+        assert res.summary["final"]["camera_samples"] == int(res.out.samples.sum())
+    ratio = np.mean(achieved) / target
+    assert 0.6 < ratio < 1.4, (achieved, target)
+    # unbiased: the seeds' average image agrees with the reference (sum over pixels, z-test)
+    mean = np.mean(images, axis=0).mean(axis=1)
+    var_mean = np.var([im.mean(axis=1) for im in images], axis=0, ddof=1) / len(images)
+    var_ref = reference.variance() / reference.count
+    z = (mean - ref.mean(axis=1)).sum() / np.sqrt((var_mean + var_ref).sum())
+    assert abs(z) < 4.0, z
+
+
+def test_pixel_relative_standard_errors(scene, reference):
+    """Measured error / target per pixel, squared, averages near 1 (the pixel modes' promise)."""
+    ref = reference.image().mean(axis=1)
+    t = 0.05
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=t))
+    res = render_to_tolerance(scene, job, seed=5)
+    img = res.out.image.reshape(-1, 3).mean(axis=1)
+    target = t * np.maximum(ref, job.budget.relative_floor)
+    err2 = (img - ref) ** 2 - reference.variance() / reference.count
+    q = np.mean(err2 / target ** 2)
+    assert 0.6 < q < 1.4, q
+
+
+def test_final_tasks_balance_predicted_cost(scene):
+    W, H = scene.camera.width, scene.camera.height
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3), task_rays=2e5)
+    res = render_to_tolerance(scene, job, seed=1)
+    plan = res.schedule.plan
+    tasks = final_tasks(plan, W, H, job)
+    costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
+    assert costs[:-1].min() > 0.5 * job.task_rays and costs.max() < 1.5 * job.task_rays + plan.cost_sample.max()
+    # every pixel's N is covered exactly once by the sample ranges
+    got = np.zeros(W * H, np.int64)
+    for t in tasks:
+        np.add.at(got, t.pixels, t.sample_count)
+    assert np.array_equal(got, plan.N)
