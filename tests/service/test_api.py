@@ -62,6 +62,11 @@ def test_bad_scene_names_the_field(http, scene_doc):
     ({"pilot": {"spp": 0}}, "spp"),
     ({"spp": 1, "pilot": {"spp": 2}}, "body"),  # spp below the pilot's
     ({"limits": {"max_rays": 10}}, "max_rays"),  # 32*32*4 rays at the very least
+    ({"pilot": {"spp": 2, "rates": [3, 2]}}, "body"),  # pilot rates: tolerance jobs only
+    ({"task_rays": 1e5}, "body"),  # tolerance jobs only
+    ({"spp": None, "tolerance": {"mode": "image_relmse", "value": 0.0}}, "value"),
+    ({"spp": None, "tolerance": {"mode": "image_relmse", "value": 0.1}, "pilot": {"spp": 1}}, "body"),
+    ({"spp": None, "tolerance": {"mode": "image_relmse", "value": 0.1}, "pilot": {"rates": [1]}}, "body"),
 ])
 def test_bad_job_is_422_naming_the_field(http, scene_doc, change, field):
     body = job_body(scene_doc)
@@ -145,3 +150,27 @@ def test_redis_down_is_503_with_a_clear_body():
             body = resp.json()
             assert "Redis is unreachable" in body["detail"] and "secret" not in json.dumps(body)
             assert body["redis"].startswith("redis://:***@")
+
+
+def test_tolerance_job_is_accepted_and_queues_the_renderer_pilot(http, scene_doc, r):
+    from renderer.job import JobSettings
+    from service import keys
+    from service.scheduling import TaskSpec
+
+    body = {"scene": scene_doc, "tolerance": {"mode": "image_relmse", "value": 0.01}, "seed": 1,
+            "pilot": {"spp": 6, "rates": [3, 2]}, "tile_size": 16}
+    resp = http.post("/v1/jobs", json=body)
+    assert resp.status_code == 201, resp.text
+    st = http.get(resp.json()["urls"]["self"]).json()
+    assert st["progress"]["pilot"]["tasks_total"] == 4 and st["eta"] is None
+    assert st["spec"]["tolerance"] == {"mode": "image_relmse", "value": 0.01}
+    task = TaskSpec.unpack(r.hget(keys.job_tasks(st["id"]), "p0"))
+    assert (task.sample_count == 6).all() and task.rates.shape == (256, 2) and (task.rates[:, 0] == 3).all()
+    # defaults: the renderer's pilot (JobSettings), not the uniform jobs' 4 samples
+    resp = http.post("/v1/jobs", json={"scene": scene_doc, "tolerance": {"mode": "pixel_relative", "value": 0.1}})
+    assert resp.status_code == 201, resp.text
+    task = TaskSpec.unpack(r.hget(keys.job_tasks(resp.json()["id"]), "p0"))
+    d = JobSettings.__dataclass_fields__
+    assert (task.sample_count == d["pilot_spp"].default).all()
+    assert task.rates.shape[1] == len(d["pilot_rates"].default)
+    assert http.get(f"/v1/jobs/{resp.json()['id']}/error.exr").status_code == 409

@@ -137,3 +137,45 @@ def test_merge_is_in_task_order_whatever_the_arrival_order():
     assert sorted(["f10", "p2", "f9", "p10"], key=task_key) == ["p2", "p10", "f9", "f10"]
     with pytest.raises(CodecError):
         merge_results([("p0", part([5], 1))], 3)  # pixel out of range
+
+
+
+def test_tolerance_plan_and_cut_are_the_renderers():
+    """plan_final on a tolerance job is renderer.job.schedule, cut_final is renderer.job.final_tasks
+    (on a real pilot of a tiny Cornell box)."""
+    from conftest import small_scene
+
+    from renderer.geometry import compile_scene
+    from renderer.job import final_tasks, pilot_tasks as r_pilot_tasks, schedule
+    from renderer.scene import load_scene
+    from renderer.tasks import merge_results, run_tasks
+    from renderer.tracer import TraceSettings
+    from service.jobspec import JobSpec
+    from service.scheduling import PlanRefused, cut_final, pilot_tasks, plan_final
+
+    w, h = 12, 8
+    spec = JobSpec(scene_id="a" * 64, tolerance={"mode": "pixel_absolute", "value": 0.05},
+                   pilot={"spp": 4, "rates": [3, 2]}, tile_size=4, task_rays=2000)
+    job = spec.job_settings()
+    assert job.pilot_spp == 4 and job.pilot_rates == (3, 2) and job.tile == 4 and job.task_rays == 2000
+    ours, theirs = pilot_tasks(spec, w, h), r_pilot_tasks(w, h, job)
+    assert len(ours) == len(theirs) == 6
+    for a, b in zip(ours, theirs):
+        for f in ("pixels", "sample_start", "sample_count", "rates"):
+            assert np.array_equal(getattr(a, f), getattr(b, f))
+    scene = load_scene(small_scene(w, h))
+    res = run_tasks(compile_scene(scene), theirs, 1, TraceSettings(max_depth=scene.max_depth), threads=1)
+    sums, tree = merge_results(w * h, theirs, res, levels=2)
+    plan = plan_final(spec, w, h, sums, tree)
+    ref = schedule(sums, tree, w, h, job)
+    assert np.array_equal(plan.samples, ref.plan.N) and np.array_equal(plan.rates, ref.plan.rates)
+    assert plan.predicted_error == ref.plan.predicted_error
+    assert plan.predicted_rays == int(np.ceil(ref.plan.total_rays))
+    got, want = cut_final(plan, w, h, 4), final_tasks(ref.plan, w, h, job)
+    assert len(got) == len(want) > 1
+    for a, b in zip(got, want):
+        for f in ("pixels", "sample_start", "sample_count", "rates"):
+            assert np.array_equal(getattr(a, f), getattr(b, f))
+    with pytest.raises(PlanRefused, match=f"predicts {plan.predicted_rays} rays"):
+        plan_final(spec.model_copy(update={"limits": spec.limits.model_copy(update={"max_rays": 1})}),
+                   w, h, sums, tree)
