@@ -116,6 +116,7 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
         scene_id = spec.scene_id
     width, height = scene.camera.width, scene.camera.height
     check_limits(spec, width, height, settings)
+    spec = farm_limits(spec, settings)
     tasks = pilot_tasks(spec, width, height)
     if len(tasks) > settings.max_tasks:
         raise field_error(422, ["body", "tile_size"], f"{len(tasks)} pilot tiles exceed the limit of "
@@ -123,6 +124,17 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
     job_id = store.create(spec, scene_id, width, height, tasks)
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id))
+
+
+def farm_limits(spec: JobSpec, settings) -> JobSpec:
+    """A tolerance job's N is only known at scheduling: store the farm's caps in its limits (the
+    tighter of the job's and the farm's), so the scheduling stage refuses a plan over either."""
+    if spec.tolerance is None:
+        return spec
+    lim = spec.limits
+    return spec.model_copy(update={"limits": lim.model_copy(update={
+        "max_rays": min(settings.max_rays, lim.max_rays or settings.max_rays),
+        "max_spp": min(settings.max_spp, lim.max_spp or settings.max_spp)})})
 
 
 def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:
