@@ -1,0 +1,99 @@
+"""Time to a relMSE target: tolfarm rendering to a tolerance against uniform path tracing.
+
+    python bench/efficiency.py [--scene examples/cornell.json] [--target 1e-3] [--repeats 3]
+
+Both renderers run in this process on all cores, in the same run. relMSE = mean over pixels and
+channels of (I - ref)^2 / (ref^2 + 1e-2), minus the reference's own noise. The reference: for the
+Cornell box, Mitsuba 3's 8192-spp render (tests/data); for other scenes a uniform render of
+--ref-spp samples made here (its noise is subtracted the same way). Uniform's time to the target
+is its time at --uniform-spp scaled by relMSE / target (relMSE falls as 1/spp); tolfarm's is its
+wall time at tolerance = target (pilot included) scaled the same way by what it achieved.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from renderer.budget import Tolerance
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings
+from renderer.local import render_to_tolerance
+from renderer.scene import load_scene
+from renderer.tasks import merge_results, run_tasks, uniform_tasks
+from renderer.tracer import TraceSettings
+
+ROOT = Path(__file__).parents[1]
+
+
+def relmse(img, ref, ref_var):
+    return float(np.mean(((img - ref) ** 2 - ref_var) / (ref ** 2 + 1e-2)))
+
+
+def reference(scene, name, trace, spp):
+    if name == "cornell":
+        ref = np.load(ROOT / "tests/data/cornell_reference.npy").astype(np.float64)
+        se = np.load(ROOT / "tests/data/cornell_reference_stderr.npy").astype(np.float64)
+        return ref, se ** 2
+    cache = ROOT / "bench" / "out" / f"{name}_ref_{spp}.npz"
+    if cache.exists():
+        d = np.load(cache)
+        return d["ref"], d["var"]
+    W, H = scene.camera.width, scene.camera.height
+    tasks = uniform_tasks(W, H, spp)
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 12345, trace))
+    ref = sums.image().reshape(H, W, 3)
+    var = np.repeat((sums.variance() / np.maximum(sums.count, 1)).reshape(H, W, 1), 3, axis=2)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, ref=ref, var=var)
+    return ref, var
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", default="examples/cornell.json")
+    ap.add_argument("--target", type=float, default=1e-3)
+    ap.add_argument("--uniform-spp", type=int, default=64)
+    ap.add_argument("--ref-spp", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args()
+    doc = load_scene(Path(a.scene))
+    scene = compile_scene(doc)
+    name = Path(a.scene).stem
+    trace = TraceSettings(max_depth=doc.max_depth)
+    W, H = scene.camera.width, scene.camera.height
+    ref, ref_var = reference(scene, name, trace, a.ref_spp)
+    run_tasks(scene, uniform_tasks(W, H, 1)[:4], 0, trace)  # warm: compile / load kernels
+    uni, tol, pilot_share, achieved = [], [], [], []
+    for rep in range(a.repeats):
+        tasks = uniform_tasks(W, H, a.uniform_spp)
+        t = time.perf_counter()
+        sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 100 + rep, trace))
+        dt = time.perf_counter() - t
+        uni.append(dt * relmse(sums.image().reshape(H, W, 3), ref, ref_var) / a.target)
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=a.target))
+        t = time.perf_counter()
+        res = render_to_tolerance(scene, job, seed=200 + rep, trace=trace)
+        dt = time.perf_counter() - t
+        got = relmse(res.out.image, ref, ref_var)
+        achieved.append(got)
+        tol.append(dt * got / a.target)
+        pilot_share.append(res.summary["times_s"]["pilot"] / dt)
+    print(json.dumps({
+        "scene": name, "target_relmse": a.target, "repeats": a.repeats,
+        "uniform_time_to_target_s": round(statistics.median(uni), 2),
+        "tolfarm_time_to_target_s": round(statistics.median(tol), 2),
+        "speedup_vs_uniform": round(statistics.median(uni) / statistics.median(tol), 3),
+        "tolfarm_achieved_relmse": [round(x, 6) for x in achieved],
+        "achieved_over_requested": round(statistics.median(achieved) / a.target, 3),
+        "pilot_share_of_time": round(statistics.median(pilot_share), 3),
+        "reference": "Mitsuba 3 8192 spp" if name == "cornell" else f"tolfarm uniform {a.ref_spp} spp",
+    }))
+
+
+if __name__ == "__main__":
+    main()
