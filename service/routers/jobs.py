@@ -169,22 +169,21 @@ def read_job(job_id: str, store: StoreDep):
 @router.delete("/{job_id}", response_model=JobStatus,
                responses={404: {"description": "no such job"}, 409: {"description": "already finished"}})
 def cancel_job(job_id: str, store: StoreDep):
-    get_job(store, job_id)
-    ok, old = store.cancel(job_id)
-    if not ok:
-        if old is None:
-            raise ApiError(404, f"no job {job_id}")
-        raise ApiError(409, f"job {job_id} is {old}: nothing to cancel", state=old)
-    return status(get_job(store, job_id))
+    return _transition(store, job_id, store.cancel, "nothing to cancel")
 
 
 @router.post("/{job_id}/retry", response_model=JobStatus,
              responses={404: {"description": "no such job"}, 409: {"description": "job not failed"}})
 def retry_job(job_id: str, store: StoreDep):
+    return _transition(store, job_id, store.retry, "only a failed job can be retried")
+
+
+def _transition(store, job_id: str, change, refusal: str) -> JobStatus:
+    """Apply a state change (store.cancel / store.retry); 404 if the job is gone, 409 if refused."""
     get_job(store, job_id)
-    ok, old = store.retry(job_id)
+    ok, old = change(job_id)
     if not ok:
         if old is None:
             raise ApiError(404, f"no job {job_id}")
-        raise ApiError(409, f"job {job_id} is {old}: only a failed job can be retried", state=old)
+        raise ApiError(409, f"job {job_id} is {old}: {refusal}", state=old)
     return status(get_job(store, job_id))

@@ -25,6 +25,18 @@ def furnace_value(albedo: float, emission: float, max_depth: int) -> float:
     return emission * sum(albedo ** k for k in range(max_depth))
 
 
+def furnace_render(albedo: float, size: int, spp: int, rates, seed: int, settings: TraceSettings):
+    """Render every pixel of the furnace box; returns (mean radiance, its standard error)."""
+    scene = compile_scene(load_scene(furnace_scene(albedo, 1.0, size=size)))
+    n = size * size
+    px = np.arange(n, dtype=np.int64)
+    r = None if rates is None else np.tile(np.array(rates), (n, 1))
+    s = render_task(scene, px, np.zeros(n, np.int64), np.full(n, spp, np.int64), r, seed=seed,
+                    settings=settings).sums
+    mean = s.sum_rgb.sum() / (3 * s.count.sum())
+    return mean, np.sqrt(s.variance().sum() / s.count[0]) / n
+
+
 def group_z(a, b, groups: int = 8) -> np.ndarray:
     """z-scores of the difference of two independent renders' scalar means, summed over each of
     `groups` interleaved pixel groups (sums of many independent terms: near-normal).
@@ -48,15 +60,7 @@ def cornell():
 @pytest.mark.parametrize("nee", [True, False])
 @pytest.mark.parametrize("rates", [None, (3.0, 0.5), (0.4, 2.0, 0.7)])
 def test_white_furnace(nee, rates):
-    scene = compile_scene(load_scene(furnace_scene(0.5, 1.0)))
-    n = 64
-    px = np.arange(n, dtype=np.int64)
-    r = None if rates is None else np.tile(np.array(rates), (n, 1))
-    res = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 400, np.int64), r, seed=3,
-                      settings=TraceSettings(max_depth=8, nee=nee))
-    s = res.sums
-    mean = s.sum_rgb.sum() / (3 * s.count.sum())
-    se = np.sqrt(s.variance().sum() / s.count[0]) / n
+    mean, se = furnace_render(0.5, 8, 400, rates, 3, TraceSettings(max_depth=8, nee=nee))
     want = furnace_value(0.5, 1.0, 8)
     assert np.isfinite(mean)
     assert abs(mean - want) < max(4 * se, 1e-12), (mean, want, se)
@@ -67,14 +71,7 @@ def test_white_furnace(nee, rates):
 def test_furnace_to_1e3(rr_depth):
     """Deep paths, with and without the classic roulette tail: the analytic value holds to 1e-3
     (the sample count makes 4 standard errors smaller than 1e-3 without roulette)."""
-    scene = compile_scene(load_scene(furnace_scene(0.7, 1.0, size=16)))
-    n = 256
-    px = np.arange(n, dtype=np.int64)
-    res = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 2000, np.int64), None, seed=11,
-                      settings=TraceSettings(max_depth=12, rr_depth=rr_depth))
-    s = res.sums
-    mean = s.sum_rgb.sum() / (3 * s.count.sum())
-    se = np.sqrt(s.variance().sum() / s.count[0]) / n
+    mean, se = furnace_render(0.7, 16, 2000, None, 11, TraceSettings(max_depth=12, rr_depth=rr_depth))
     want = furnace_value(0.7, 1.0, 12)
     assert abs(mean - want) < 4 * se, (mean, want, se)
     if rr_depth == 100:
