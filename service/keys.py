@@ -165,3 +165,26 @@ def job_keys(job_id: str) -> tuple[str, ...]:
     """Every key of one job, for expiry at the end of its retention."""
     return (job(job_id), job_tasks(job_id), job_results(job_id), job_tries(job_id),
             job_failures(job_id), job_plan(job_id), job_image(job_id))
+
+
+# --- Metrics (GET /metrics) ------------------------------------------------------------------------
+# Counters the workers increment, in one hash so a scrape reads them with one HGETALL and every API
+# process reports the same numbers: "rays", "reclaimed", "committed:<kind>", "failed:<kind>",
+# "latency_bucket:<kind>:<i>" (count per bucket), "latency_sum:<kind>". Never expires (counters
+# only grow, as Prometheus expects; a Redis flush restarts them, which Prometheus handles as a reset).
+METRICS = f"{PREFIX}:metrics"
+
+# Upper bounds (seconds) of the task latency histogram's buckets (take to commit): from a tiny
+# scheduling task to a final task of the default size on a slow core.
+LATENCY_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0)
+
+# Rays per second over the last RATE_WINDOW seconds, from per-RATE_BUCKET counters (one string key
+# per bucket, expiring after the window): a scrape MGETs the window's complete buckets. A minute is
+# long enough to smooth over tasks committing in bursts, short enough to show a farm slowing down.
+RATE_BUCKET = 5
+RATE_WINDOW = 60
+
+
+def rays_bucket(bucket: int) -> str:
+    """String: rays committed during [bucket * RATE_BUCKET, (bucket + 1) * RATE_BUCKET) unix seconds."""
+    return f"{PREFIX}:metrics:rays:{bucket}"

@@ -19,11 +19,12 @@ import traceback
 import redis
 
 from service import keys
+from service.metrics import MeteredQueue
 from service.redis_conn import REDIS_DOWN
 from service.scheduling import PlanRefused
 from worker import handlers
 from worker.handlers import Abandon, Context, HandBack, JobInfo, load_job
-from worker.queue import Clock, Delivery, Queue, SystemClock
+from worker.queue import Clock, Delivery, SystemClock
 from worker.scenes import SceneCache
 
 log = logging.getLogger("tolfarm.worker")
@@ -45,7 +46,8 @@ class Worker:
         self.stop = stop or threading.Event()
         self.lease_ms = lease_ms
         self.block_ms = block_ms
-        self.queue = Queue(r, self.consumer, clock=self.clock, lease_ms=lease_ms)
+        # The queue counts commits, reclaims and failures in Redis for GET /metrics.
+        self.queue = MeteredQueue(r, self.consumer, clock=self.clock, lease_ms=lease_ms)
         self.scenes = SceneCache(r)
         self._jobs: dict[str, JobInfo] = {}
         self._lock = threading.Lock()
