@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 
 from service import errors
 from service.redis_conn import REDIS_DOWN, connect
-from service.routers import health, jobs, outputs, scenes, workers
+from service.routers import dashboard, health, jobs, metrics, outputs, scenes, workers
 from service.settings import Settings, get_settings
 from worker.queue import Queue
 
@@ -77,7 +77,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Render a scene to a requested Monte Carlo error on a farm of workers.")
     app.state.settings = settings
     errors.install(app)
-    for module in (scenes, jobs, outputs, workers, health):
+    for module in (scenes, jobs, outputs, workers, health, metrics):
         app.include_router(module.router)
+    app.include_router(dashboard.router)  # static pages only: their data comes from the API above
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app
