@@ -38,6 +38,8 @@ def register(sub) -> None:
     p.add_argument("--redis", help="Redis URL (default $REDIS_URL)")
     p.add_argument("--host", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default 8000)")
+    p.add_argument("--insecure-no-auth", action="store_true",
+                   help="allow a non-loopback --host without TOLFARM_API_TOKENS (anyone reaching it may use it)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run render workers")
@@ -57,7 +59,13 @@ def cmd_serve(args) -> int:
 
     from service.app import create_app
 
+    from service.auth import check_bind
+
     settings = _settings(redis_url=args.redis, host=args.host, port=args.port)
+    try:
+        print(check_bind(settings.host, bool(settings.tokens()), args.insecure_no_auth), flush=True)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     print(f"tolfarm API on http://{settings.host}:{settings.port} (Redis {settings.redacted_url()}); "
           f"docs at /docs", flush=True)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")

@@ -12,6 +12,7 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.redis_conn import REDIS_DOWN
@@ -20,8 +21,36 @@ log = logging.getLogger("tolfarm.api")
 
 
 class ApiError(Exception):
-    def __init__(self, status: int, message: str, **extra):
-        self.status, self.message, self.extra = status, message, extra
+    def __init__(self, status: int, message: str, headers: dict[str, str] | None = None, **extra):
+        self.status, self.message, self.headers, self.extra = status, message, headers, extra
+
+
+class FieldError(BaseModel):
+    loc: list[str | int]  # where: "body", "query", "path" then the field path
+    msg: str
+    type: str
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx/5xx body: `detail` is a message, or the list of fields at fault; some errors add
+    context (`state` of a job for 409, `redis` for 503, `limit` for 429)."""
+    model_config = ConfigDict(extra="allow")
+    detail: str | list[FieldError]
+
+
+_MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), naming `body`",
+            401: "missing or unknown bearer token (when TOLFARM_API_TOKENS is set)",
+            404: "no such resource (or not the caller's)",
+            409: "the job is not in a state that allows this; `state` says which it is in",
+            413: "request body over the configured size limit",
+            422: "invalid request, naming every field at fault",
+            429: "too many unfinished jobs for this token",
+            503: "Redis is unreachable or full; try again later"}
+
+
+def responses(*codes: int) -> dict:
+    """OpenAPI `responses` declaring these error statuses with the ErrorBody schema."""
+    return {c: {"model": ErrorBody, "description": _MEANING[c]} for c in codes}
 
 
 def field_error(status: int, loc: list, msg: str, kind: str = "value_error") -> ApiError:
@@ -33,8 +62,10 @@ def _jsonable_errors(errors) -> list[dict]:
     """pydantic error dicts carry the input and exception objects; keep what JSON can hold."""
     out = []
     for e in errors:
-        out.append({"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")),
-                    "type": str(e.get("type", "value_error"))})
+        msg = str(e.get("msg", ""))
+        if isinstance(e.get("ctx"), dict) and e["ctx"].get("error") and e.get("type") == "json_invalid":
+            msg = f"{msg}: {e['ctx']['error']}"  # say what is wrong with the JSON, not only where
+        out.append({"loc": list(e.get("loc", ())), "msg": msg, "type": str(e.get("type", "value_error"))})
     return out
 
 
@@ -42,8 +73,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_req: Request, exc: ApiError):
         if "errors" in exc.extra:
-            return JSONResponse({"detail": exc.extra["errors"]}, status_code=exc.status)
-        return JSONResponse({"detail": exc.message, **exc.extra}, status_code=exc.status)
+            return JSONResponse({"detail": exc.extra["errors"]}, status_code=exc.status, headers=exc.headers)
+        return JSONResponse({"detail": exc.message, **exc.extra}, status_code=exc.status,
+                            headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_req: Request, exc: RequestValidationError):
@@ -51,6 +83,12 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_req: Request, exc: StarletteHTTPException):
+        if exc.status_code == 400 and exc.__cause__ is not None:  # FastAPI could not parse the body
+            cause = exc.__cause__
+            why = ("nested too deeply" if isinstance(cause, RecursionError)
+                   else f"{type(cause).__name__}: {str(cause)[:200]}")
+            return JSONResponse({"detail": [{"loc": ["body"], "msg": f"the body is not parseable JSON "
+                                             f"({why})", "type": "json_invalid"}]}, status_code=400)
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
 
     for cls in REDIS_DOWN:

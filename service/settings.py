@@ -10,6 +10,7 @@ parameters, e.g. rediss://:pw@host:6380/0?ssl_ca_certs=/etc/ssl/ca.pem).
 """
 from __future__ import annotations
 
+import hashlib
 from functools import lru_cache
 from urllib.parse import urlsplit
 
@@ -42,6 +43,12 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="request body limit (413)")
     max_json_depth: int = Field(64, ge=4, description="nesting limit of request JSON (422)")
 
+    # Access: with tokens set every endpoint but /healthz needs `Authorization: Bearer <token>` and
+    # each job and scene belongs to the token that made it (service/auth.py).
+    api_tokens: str = Field("", description="comma-separated API tokens, each `token` or `name:token` "
+                            "(the name owns the jobs, so a token can be rotated under its name)")
+    max_jobs_in_flight: int = Field(100, ge=1, description="unfinished jobs per token (429 beyond)")
+
     # Queue timing (defaults from service.keys; overridable for tests and slow hosts).
     lease_ms: int = Field(keys.LEASE_MS, ge=10)
     retention: int = Field(keys.RETENTION, ge=1, description="seconds a finished job is kept")
@@ -55,6 +62,23 @@ class Settings(BaseSettings):
         if parts.scheme != "unix" and not parts.hostname:
             raise ValueError("has no host")
         return v
+
+    @field_validator("api_tokens")
+    @classmethod
+    def _check_tokens(cls, v: str) -> str:
+        for entry in filter(None, (e.strip() for e in v.split(","))):
+            token = entry.rpartition(":")[2]
+            if len(token) < 16:
+                raise ValueError("every API token needs at least 16 characters")
+        return v
+
+    def tokens(self) -> dict[str, str]:
+        """API token -> owner name (the `name:` given, else a digest of the token); {} = no auth."""
+        out = {}
+        for entry in filter(None, (e.strip() for e in self.api_tokens.split(","))):
+            name, _, token = entry.rpartition(":")
+            out[token] = name or "t" + hashlib.sha256(token.encode()).hexdigest()[:15]
+        return out
 
     def redacted_url(self) -> str:
         """REDIS_URL with the password replaced, for logs and error messages."""

@@ -26,19 +26,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_redis(workdir: Path, port: int, *extra: str) -> subprocess.Popen:
-    """Start redis-server on 127.0.0.1:port in workdir; wait (<= 10 s) until it answers PING."""
+def start_redis(workdir: Path, port: int, *extra: str, password: str | None = None) -> subprocess.Popen:
+    """Start redis-server on 127.0.0.1:port in workdir (with requirepass if a password is given);
+    wait (<= 10 s) until it answers PING."""
     exe = shutil.which("redis-server")
     if exe is None:
         pytest.fail("redis-server is not on PATH: the service tests need a real Redis 7 "
                     "(apt-get install redis-server)", pytrace=False)
     proc = subprocess.Popen(
         [exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
-         "--dir", str(workdir), *extra],
+         "--dir", str(workdir), *(("--requirepass", password) if password else ()), *extra],
         stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     import redis
 
-    client = redis.Redis(port=port, socket_connect_timeout=0.2)
+    client = redis.Redis(port=port, password=password, socket_connect_timeout=0.2)
     deadline = time.monotonic() + 10
     while True:
         try:

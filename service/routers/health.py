@@ -1,10 +1,12 @@
 """GET /healthz (the process is up) and GET /readyz (it can reach Redis)."""
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
+from service.auth import require_token
 from service.deps import RedisDep, SettingsDep
+from service.errors import responses
 from service.redis_conn import REDIS_DOWN
 
 router = APIRouter(tags=["health"])
@@ -15,7 +17,7 @@ def healthz():
     return {"status": "ok"}
 
 
-@router.get("/readyz", responses={503: {"description": "Redis unreachable"}})
+@router.get("/readyz", dependencies=[Depends(require_token)], responses=responses(401, 503))
 def readyz(r: RedisDep, settings: SettingsDep):
     try:
         r.ping()

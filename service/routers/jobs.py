@@ -8,14 +8,16 @@ from fastapi import APIRouter, Query, Response
 from pydantic import BaseModel
 
 from service import keys
+from service.auth import PROTECTED, Owner, check_in_flight, owned_job, owned_page, owns_scene
+from service.capacity import check_room
 from service.deps import SettingsDep, StoreDep
-from service.errors import ApiError, field_error
+from service.errors import ApiError, field_error, responses
 from service.jobs import Job
 from service.jobspec import JobSpec
-from service.routers.scenes import validate_scene
+from service.routers.scenes import store_scene, validate_scene
 from service.scheduling import pilot_tasks, planner_available
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], **PROTECTED)
 
 State = Literal["queued", "pilot", "scheduling", "final", "done", "failed", "cancelled"]
 
@@ -94,25 +96,25 @@ def status(job: Job, now: float | None = None) -> JobStatus:
         error=f.get("error"), spec=job.spec, urls=urls(job.id))
 
 
-def get_job(store, job_id: str) -> Job:
-    job = store.get(job_id) if len(job_id) <= 64 else None
-    if job is None:
-        raise ApiError(404, f"no job {job_id}")
-    return job
+def get_job(store, job_id: str, owner: str) -> Job:
+    """The caller's job; 404 if there is none or it is another token's (service/auth.py)."""
+    return owned_job(store, job_id, owner)
 
 
-@router.post("", status_code=201, response_model=JobCreated,
-             responses={422: {"description": "invalid job or scene, naming the field"}})
-def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response):
+@router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 422, 429))
+def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner):
+    check_in_flight(store, owner, settings.max_jobs_in_flight)
     if spec.scene is not None:
         scene = validate_scene(spec.scene, settings, ["body", "scene"])
-        scene_id = store.put_scene(scene)
+        check_room(store.r, settings.redis_headroom, scene.camera.width, scene.camera.height)
+        scene_id = store_scene(store, scene, owner)
     else:
         raw = store.scene_json(spec.scene_id)
-        if raw is None:
+        if raw is None or not owns_scene(owner, spec.scene_id, raw):
             raise field_error(422, ["body", "scene_id"], f"no scene {spec.scene_id} (upload it with "
                                                           "POST /v1/scenes)")
         scene = validate_scene(raw, settings, ["body", "scene_id"])
+        check_room(store.r, settings.redis_headroom, scene.camera.width, scene.camera.height)
         scene_id = spec.scene_id
     width, height = scene.camera.width, scene.camera.height
     check_limits(spec, width, height, settings)
@@ -121,7 +123,7 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
     if len(tasks) > settings.max_tasks:
         raise field_error(422, ["body", "tile_size"], f"{len(tasks)} pilot tiles exceed the limit of "
                                                       f"{settings.max_tasks}: use larger tiles")
-    job_id = store.create(spec, scene_id, width, height, tasks)
+    job_id = store.create(spec, scene_id, width, height, tasks, owner=owner)
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id))
 
@@ -155,35 +157,33 @@ def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:
 
 
 @router.get("", response_model=JobPage)
-def list_jobs(store: StoreDep, state: State | None = None,
+def list_jobs(store: StoreDep, owner: Owner, state: State | None = None,
               offset: int = Query(0, ge=0, le=10**9), limit: int = Query(50, ge=1, le=500)):
-    jobs, total = store.list(state, offset, limit)
+    jobs, total = owned_page(store, owner, state, offset, limit)
     return JobPage(jobs=[status(j) for j in jobs], total=total, offset=offset, limit=limit)
 
 
-@router.get("/{job_id}", response_model=JobStatus, responses={404: {"description": "no such job"}})
-def read_job(job_id: str, store: StoreDep):
-    return status(get_job(store, job_id))
+@router.get("/{job_id}", response_model=JobStatus, responses=responses(404))
+def read_job(job_id: str, store: StoreDep, owner: Owner):
+    return status(get_job(store, job_id, owner))
 
 
-@router.delete("/{job_id}", response_model=JobStatus,
-               responses={404: {"description": "no such job"}, 409: {"description": "already finished"}})
-def cancel_job(job_id: str, store: StoreDep):
-    return _transition(store, job_id, store.cancel, "nothing to cancel")
+@router.delete("/{job_id}", response_model=JobStatus, responses=responses(404, 409))
+def cancel_job(job_id: str, store: StoreDep, owner: Owner):
+    return _transition(store, job_id, owner, store.cancel, "nothing to cancel")
 
 
-@router.post("/{job_id}/retry", response_model=JobStatus,
-             responses={404: {"description": "no such job"}, 409: {"description": "job not failed"}})
-def retry_job(job_id: str, store: StoreDep):
-    return _transition(store, job_id, store.retry, "only a failed job can be retried")
+@router.post("/{job_id}/retry", response_model=JobStatus, responses=responses(404, 409))
+def retry_job(job_id: str, store: StoreDep, owner: Owner):
+    return _transition(store, job_id, owner, store.retry, "only a failed job can be retried")
 
 
-def _transition(store, job_id: str, change, refusal: str) -> JobStatus:
+def _transition(store, job_id: str, owner: str, change, refusal: str) -> JobStatus:
     """Apply a state change (store.cancel / store.retry); 404 if the job is gone, 409 if refused."""
-    get_job(store, job_id)
+    get_job(store, job_id, owner)
     ok, old = change(job_id)
     if not ok:
         if old is None:
             raise ApiError(404, f"no job {job_id}")
         raise ApiError(409, f"job {job_id} is {old}: {refusal}", state=old)
-    return status(get_job(store, job_id))
+    return status(get_job(store, job_id, owner))

@@ -13,14 +13,14 @@ from service import images, keys
 from service.assembly import image, merge_results, stderr_map
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
 from service.deps import StoreDep
-from service.errors import ApiError
+from service.auth import PROTECTED, Owner
+from service.errors import ApiError, responses
 from service.jobs import Job, JobStore
 from service.routers.jobs import get_job
 
-router = APIRouter(prefix="/v1/jobs", tags=["outputs"])
+router = APIRouter(prefix="/v1/jobs", tags=["outputs"], **PROTECTED)
 
-NOT_YET = {409: {"description": "the job has no result yet (its state is in the body)"},
-           404: {"description": "no such job"}}
+NOT_YET = responses(404, 409)  # 409: the job has no result yet (its state is in the body)
 MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
 
 
@@ -49,8 +49,8 @@ def merged_sums(store: JobStore, job: Job) -> SampleSums:
     return sums
 
 
-def _image(store: JobStore, job_id: str) -> tuple[Job, np.ndarray]:
-    job = get_job(store, job_id)
+def _image(store: JobStore, job_id: str, owner: str) -> tuple[Job, np.ndarray]:
+    job = get_job(store, job_id, owner)
     return job, image(merged_sums(store, job), job.get("width"), job.get("height"))
 
 
@@ -61,22 +61,22 @@ def _headers(job: Job) -> dict[str, str]:
 
 
 @router.get("/{job_id}/image.png", responses=NOT_YET, response_class=Response)
-def image_png(job_id: str, store: StoreDep):
-    job, img = _image(store, job_id)
+def image_png(job_id: str, store: StoreDep, owner: Owner):
+    job, img = _image(store, job_id, owner)
     return Response(images.png_bytes(img), media_type="image/png", headers=_headers(job))
 
 
 @router.get("/{job_id}/image.exr", responses=NOT_YET, response_class=Response)
-def image_exr(job_id: str, store: StoreDep):
-    job, img = _image(store, job_id)
+def image_exr(job_id: str, store: StoreDep, owner: Owner):
+    job, img = _image(store, job_id, owner)
     return Response(images.exr_bytes(img), media_type="image/x-exr", headers=_headers(job))
 
 
 @router.get("/{job_id}/error.exr", responses=NOT_YET, response_class=Response)
-def error_exr(job_id: str, store: StoreDep):
+def error_exr(job_id: str, store: StoreDep, owner: Owner):
     """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
     plan's predicted one, sqrt(var_pixel), once scheduled; for uniform jobs the measured one."""
-    job = get_job(store, job_id)
+    job = get_job(store, job_id, owner)
     w, h = job.get("width"), job.get("height")
     plan = store.plan(job_id) if job.spec.tolerance is not None else {}
     if job.spec.tolerance is not None and "var_pixel" not in plan:
@@ -91,10 +91,10 @@ def error_exr(job_id: str, store: StoreDep):
 
 
 @router.get("/{job_id}/maps/{name}.png", responses=NOT_YET, response_class=Response)
-def map_png(job_id: str, name: str, store: StoreDep):
+def map_png(job_id: str, name: str, store: StoreDep, owner: Owner):
     """samples: camera samples per pixel; rays: rays per pixel; r1, r2, ...: the plan's rates
     (red splitting, blue roulette)."""
-    job = get_job(store, job_id)
+    job = get_job(store, job_id, owner)
     w, h = job.get("width"), job.get("height")
     if name in MAPS:
         sums = merged_sums(store, job)
@@ -115,10 +115,10 @@ def map_png(job_id: str, name: str, store: StoreDep):
 
 
 @router.get("/{job_id}/summary.json", responses=NOT_YET)
-def summary(job_id: str, store: StoreDep):
+def summary(job_id: str, store: StoreDep, owner: Owner):
     """Figures of the render: samples and rays per stage, time per stage, predicted and measured
     error. Available once any task is committed."""
-    job = get_job(store, job_id)
+    job = get_job(store, job_id, owner)
     f = job.fields
     sums = merged_sums(store, job)
     err = stderr_map(sums, f["width"], f["height"])

@@ -4,9 +4,10 @@ from __future__ import annotations
 from fastapi import APIRouter
 from pydantic import BaseModel, ValidationError
 
+from service.auth import PROTECTED
 from service.deps import StoreDep
 
-router = APIRouter(prefix="/v1/workers", tags=["workers"])
+router = APIRouter(prefix="/v1/workers", tags=["workers"], **PROTECTED)
 
 
 class WorkerStatus(BaseModel):
