@@ -1,4 +1,5 @@
-"""GET /metrics: the farm's Prometheus metrics, computed from Redis at scrape time (service/metrics.py)."""
+"""GET /metrics: the farm's Prometheus metrics, computed from Redis at scrape time (service/metrics.py).
+With API tokens configured the scraper sends one too (Prometheus `authorization: {credentials: ...}`)."""
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
@@ -12,8 +13,7 @@ router = APIRouter(tags=["operations"], **PROTECTED)  # farm-wide figures: a tok
 
 
 @router.get("/metrics", response_class=Response,
-            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"},
-                       503: {"description": "Redis unreachable"}})
+            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}})
 def metrics(r: RedisDep):
     registry = CollectorRegistry(auto_describe=False)  # per scrape: nothing is kept in the process
     registry.register(FarmCollector(r))
