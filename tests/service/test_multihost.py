@@ -63,9 +63,9 @@ class Network:
             ip(*cmd, check=False)
         self._made.clear()
 
-    def popen(self, host: str, *argv: str) -> subprocess.Popen:
+    def popen(self, host: str, *argv: str, **env: str) -> subprocess.Popen:
         """Run argv inside the host's namespace (`ip netns exec` execs it: the pid is argv's)."""
-        return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *argv], env=child_env(),
+        return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *argv], env={**child_env(), **env},
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
@@ -101,6 +101,9 @@ def test_one_job_across_four_namespaces_matches_local_render_bit_for_bit(network
     redis_url = f"redis://{net.addr['redis']}:6379/0"
     api_url = f"http://{net.addr['api']}:8000"
     procs: dict[str, subprocess.Popen] = {}
+    # The API listens on a non-loopback address, so it needs API tokens (service/auth.py).
+    token = secrets.token_hex(16)
+    auth = {"Authorization": f"Bearer {token}"}
     try:
         procs["redis"] = net.popen("redis", shutil.which("redis-server") or "redis-server",
                                    "--bind", net.addr["redis"], "--port", "6379", "--protected-mode", "no",
@@ -117,15 +120,16 @@ def test_one_job_across_four_namespaces_matches_local_render_bit_for_bit(network
         wait_for(redis_up, 15, 0.1, "redis-server in its namespace")
         me = (PYTHON, "-m", "service")
         procs["api"] = net.popen("api", *me, "serve", "--redis", redis_url, "--host", net.addr["api"],
-                                 "--port", "8000")
+                                 "--port", "8000", TOLFARM_API_TOKENS=f"multihost:{token}")
         for w in ("w1", "w2"):
             procs[w] = net.popen(w, *me, "worker", "--redis", redis_url, "--concurrency", "1")
 
         def farm_up():
             _alive(procs)
             try:
-                ready = httpx.get(api_url + "/readyz", timeout=1).status_code == 200
-                return ready and len(httpx.get(api_url + "/v1/workers", timeout=1).json()["workers"]) == 2
+                ready = httpx.get(api_url + "/readyz", headers=auth, timeout=1).status_code == 200
+                workers = httpx.get(api_url + "/v1/workers", headers=auth, timeout=1).json()["workers"]
+                return ready and len(workers) == 2
             except httpx.TransportError:
                 return False
 
@@ -136,7 +140,7 @@ def test_one_job_across_four_namespaces_matches_local_render_bit_for_bit(network
         assert {net.addr["api"], net.addr["w1"], net.addr["w2"]} <= peers, peers
 
         doc, spp, pilot_spp, seed = small_scene(48, 48), 6, 2, 11
-        with httpx.Client(base_url=api_url, timeout=30) as c:
+        with httpx.Client(base_url=api_url, headers=auth, timeout=30) as c:
             resp = c.post("/v1/jobs", json={"scene": doc, "spp": spp, "pilot": {"spp": pilot_spp},
                                             "seed": seed, "tile_size": 8})
             assert resp.status_code == 201, resp.text
