@@ -60,39 +60,59 @@ def main() -> None:
     ap.add_argument("--uniform-spp", type=int, default=64)
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--pilot", action="append", default=None, metavar="SPP:M1,M2,..",
+                    help="pilot configuration(s) to compare in the same run, e.g. 8:3,2,2 (default: JobSettings')")
+    ap.add_argument("--no-nee", action="store_true", help="pure path tracing (both renderers)")
     a = ap.parse_args()
     doc = load_scene(Path(a.scene))
     scene = compile_scene(doc)
     name = Path(a.scene).stem
-    trace = TraceSettings(max_depth=doc.max_depth)
+    trace = TraceSettings(max_depth=doc.max_depth, nee=not a.no_nee)
+    tol = Tolerance(mode="image_relmse", value=a.target)
+    configs = {}
+    for c in a.pilot or [None]:
+        if c is None:
+            job = JobSettings(tolerance=tol)
+        else:
+            spp, rates = c.split(":")
+            job = JobSettings(tolerance=tol, pilot_spp=int(spp),
+                              pilot_rates=tuple(int(x) for x in rates.split(",")))
+        configs[f"{job.pilot_spp}:{','.join(map(str, job.pilot_rates))}"] = job
     W, H = scene.camera.width, scene.camera.height
     ref, ref_var = reference(scene, name, trace, a.ref_spp)
     run_tasks(scene, uniform_tasks(W, H, 1)[:4], 0, trace)  # warm: compile / load kernels
-    uni, tol, pilot_share, achieved = [], [], [], []
+    uni = []
+    tol_t = {k: [] for k in configs}
+    pilot_share = {k: [] for k in configs}
+    achieved = {k: [] for k in configs}
     for rep in range(a.repeats):
         tasks = uniform_tasks(W, H, a.uniform_spp)
         t = time.perf_counter()
         sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 100 + rep, trace))
         dt = time.perf_counter() - t
         uni.append(dt * relmse(sums.image().reshape(H, W, 3), ref, ref_var) / a.target)
-        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=a.target))
-        t = time.perf_counter()
-        res = render_to_tolerance(scene, job, seed=200 + rep, trace=trace)
-        dt = time.perf_counter() - t
-        got = relmse(res.out.image, ref, ref_var)
-        achieved.append(got)
-        tol.append(dt * got / a.target)
-        pilot_share.append(res.summary["times_s"]["pilot"] / dt)
+        for k, job in configs.items():
+            t = time.perf_counter()
+            res = render_to_tolerance(scene, job, seed=200 + rep, trace=trace)
+            dt = time.perf_counter() - t
+            got = relmse(res.out.image, ref, ref_var)
+            achieved[k].append(got)
+            tol_t[k].append(dt * got / a.target)
+            pilot_share[k].append(res.summary["times_s"]["pilot"] / dt)
+    u = statistics.median(uni)
     print(json.dumps({
-        "scene": name, "target_relmse": a.target, "repeats": a.repeats,
-        "uniform_time_to_target_s": round(statistics.median(uni), 2),
-        "tolfarm_time_to_target_s": round(statistics.median(tol), 2),
-        "speedup_vs_uniform": round(statistics.median(uni) / statistics.median(tol), 3),
-        "tolfarm_achieved_relmse": [round(x, 6) for x in achieved],
-        "achieved_over_requested": round(statistics.median(achieved) / a.target, 3),
-        "pilot_share_of_time": round(statistics.median(pilot_share), 3),
+        "scene": name, "target_relmse": a.target, "repeats": a.repeats, "nee": not a.no_nee,
+        "uniform_time_to_target_s": round(u, 2),
         "reference": "Mitsuba 3 8192 spp" if name == "cornell" else f"tolfarm uniform {a.ref_spp} spp",
-    }))
+        "tolfarm": {k: {
+            "pilot": k,
+            "time_to_target_s": round(statistics.median(tol_t[k]), 2),
+            "speedup_vs_uniform": round(u / statistics.median(tol_t[k]), 3),
+            "achieved_relmse": [round(x, 7) for x in achieved[k]],
+            "achieved_over_requested": round(statistics.median(achieved[k]) / a.target, 3),
+            "pilot_share_of_time": round(statistics.median(pilot_share[k]), 3),
+        } for k in configs},
+    }, indent=1))
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=None, help="default: every core this process may use")
     p.add_argument("--pilot-spp", type=int, default=None, help="pilot camera samples per pixel")
     p.add_argument("--max-depth", type=int, default=None, help="override the scene's max_depth")
+    p.add_argument("--no-nee", action="store_true",
+                   help="pure path tracing: no next-event estimation (the paper's setting)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -74,7 +76,7 @@ def run(args) -> int:
     depth = args.max_depth if args.max_depth is not None else scene.max_depth
     if depth < 1:
         raise CliError(f"--max-depth must be >= 1, got {depth}")
-    trace = TraceSettings(max_depth=depth)
+    trace = TraceSettings(max_depth=depth, nee=not args.no_nee)
     if args.spp is not None:
         return _uniform(args, compiled, trace)
     return _tolerance(args, compiled, trace)
