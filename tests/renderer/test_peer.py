@@ -17,7 +17,12 @@ ROOT = Path(__file__).parents[2]
 
 
 def test_cornell_matches_mitsuba_reference():
-    scene = compile_scene(load_scene(ROOT / "examples" / "cornell.json"))
+    assert_matches_mitsuba_reference(compile_scene(load_scene(ROOT / "examples" / "cornell.json")))
+
+
+def assert_matches_mitsuba_reference(scene) -> None:
+    """A compiled Cornell box renders (8 passes x 8 spp) to Mitsuba's reference: per-channel mean
+    t-test and relMSE x spp in the band of noise only."""
     ref = np.load(ROOT / "tests" / "data" / "cornell_reference.npy").astype(np.float64)
     ref_se = np.load(ROOT / "tests" / "data" / "cornell_reference_stderr.npy").astype(np.float64)
     W, H = scene.camera.width, scene.camera.height

@@ -1,0 +1,144 @@
+"""Triangle meshes from OBJ and PLY bytes (through trimesh), and `mesh_file` shapes in native scenes.
+
+Mesh files arrive as bytes uploaded with the scene, keyed by the file name the scene uses: nothing
+here opens a file, so a request can never make the service read a path it names.
+
+A native scene may hold, besides the shapes of `renderer.scene`,
+
+    {"type": "mesh_file", "file": "bunny.ply", "material": "white",
+     "transform": [[...4 numbers], [...], [...]], "flip_normals": false}
+
+`inline_mesh_files` replaces each by an inline `mesh` shape (world-space vertices, faces as in the
+file): the stored scene, its hash and the workers never see file names. The front side is the file's
+winding (after `transform`; `flip_normals` reverses it). Vertex normals in the file are ignored:
+tolfarm shades with flat face normals. Polygons are triangulated by trimesh (fans).
+"""
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from renderer.scene import SceneError, SceneLimits
+
+MESH_FORMATS = ("obj", "ply")
+
+
+class MeshError(ValueError):
+    """A mesh file that cannot be used; the message names the file and what is wrong."""
+
+
+def mesh_format(filename: str) -> str:
+    """'obj' or 'ply' from the file name's extension; MeshError otherwise."""
+    ext = filename.rsplit(".", 1)[-1].lower() if "." in filename else ""
+    if ext not in MESH_FORMATS:
+        raise MeshError(f"mesh file {filename!r}: the extension must be .obj or .ply")
+    return ext
+
+
+def parse_mesh(data: bytes, filename: str, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float64 vertices and (F, 3) int64 faces of an OBJ or PLY file's bytes, winding kept
+    (no vertex merging, no reordering). MeshError if unreadable, empty, non-finite or too large."""
+    import trimesh
+
+    kind = mesh_format(filename)
+    try:
+        mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for malformed files; all mean "unreadable"
+        raise MeshError(f"mesh file {filename!r}: not a readable {kind.upper()} file ({exc})") from None
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+    if len(faces) == 0:
+        raise MeshError(f"mesh file {filename!r}: no triangles in it")
+    if len(faces) > max_triangles:
+        raise MeshError(f"mesh file {filename!r}: {len(faces)} triangles exceed the limit of {max_triangles}")
+    if not np.isfinite(vertices).all():
+        raise MeshError(f"mesh file {filename!r}: a vertex is NaN or infinite")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError(f"mesh file {filename!r}: a face indexes a vertex that does not exist")
+    return vertices, faces
+
+
+def transformed(vertices: np.ndarray, faces: np.ndarray, matrix: np.ndarray | None,
+                flip: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices mapped by an affine row-major `matrix` (world = M @ [x, y, z, 1]); faces reversed
+    (v0, v2, v1) when `flip`. The winding is transformed with the vertices, as it is."""
+    if matrix is not None:
+        m = np.asarray(matrix, dtype=np.float64)
+        vertices = vertices @ m[:3, :3].T + m[:3, 3]
+    if flip:
+        faces = faces[:, [0, 2, 1]]
+    return vertices, faces
+
+
+def mesh_shape(vertices: np.ndarray, faces: np.ndarray, material: str) -> dict:
+    """The inline `mesh` shape document of world-space vertices and faces."""
+    return {"type": "mesh", "vertices": vertices.tolist(), "faces": faces.tolist(), "material": material}
+
+
+class MeshFileShape(BaseModel):
+    """A native scene's reference to an uploaded OBJ/PLY file (see the module docstring)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    type: Literal["mesh_file"]
+    file: str = Field(min_length=1, max_length=255, description="key of the uploaded mesh bytes")
+    material: str
+    transform: list[tuple[float, float, float, float]] | None = Field(
+        None, min_length=3, max_length=4, description="row-major affine matrix, 3 or 4 rows of 4")
+    flip_normals: bool = False
+
+    def checked_transform(self) -> np.ndarray | None:
+        """The transform as a 4x4 matrix; ValueError if it is projective or singular."""
+        if self.transform is None:
+            return None
+        m = np.eye(4)
+        m[:len(self.transform)] = np.asarray(self.transform, dtype=np.float64)
+        if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError("the 4th row of an affine transform must be [0, 0, 0, 1]")
+        scale = np.abs(m[:3, :3]).max()
+        if scale == 0.0 or abs(np.linalg.det(m[:3, :3])) <= 1e-12 * scale ** 3:
+            raise ValueError("the transform is singular (it flattens the mesh)")
+        return m
+
+
+def inline_mesh_files(doc: dict, meshes: Mapping[str, bytes],
+                      limits: SceneLimits = SceneLimits()) -> dict:
+    """A copy of a native scene document with every `mesh_file` shape replaced by an inline mesh.
+
+    Raises SceneError naming `shapes.<i>` for a bad shape, a missing upload or an unreadable file."""
+    shapes = doc.get("shapes") if isinstance(doc, dict) else None
+    if not isinstance(shapes, list) or not any(isinstance(s, dict) and s.get("type") == "mesh_file"
+                                               for s in shapes):
+        return doc
+    problems: list[tuple[str, str]] = []
+    out = []
+    budget = limits.max_triangles
+    for i, s in enumerate(shapes):
+        if not (isinstance(s, dict) and s.get("type") == "mesh_file"):
+            out.append(s)
+            continue
+        try:
+            shape = MeshFileShape.model_validate(s)
+        except ValidationError as exc:
+            problems += [(".".join(map(str, ("shapes", i, *e["loc"]))), e["msg"]) for e in exc.errors()]
+            continue
+        try:
+            matrix = shape.checked_transform()
+        except ValueError as exc:
+            problems.append((f"shapes.{i}.transform", str(exc)))
+            continue
+        try:
+            if shape.file not in meshes:
+                raise MeshError(f"mesh file {shape.file!r} was not uploaded with the scene")
+            v, f = parse_mesh(meshes[shape.file], shape.file, budget)
+        except MeshError as exc:
+            problems.append((f"shapes.{i}", str(exc)))
+            continue
+        budget -= len(f)
+        out.append(mesh_shape(*transformed(v, f, matrix, shape.flip_normals), shape.material))
+    if problems:
+        raise SceneError(problems)
+    return {**doc, "shapes": out}

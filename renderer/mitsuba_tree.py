@@ -1,0 +1,320 @@
+"""Mitsuba 3 documents (XML text, or the dict form of `mi.load_dict`) -> one plugin tree of `Node`s.
+
+Both forms become the same tree, every node and value tagged with where it came from (`line N` in
+the XML, the key path like `sensor.film.rfilter` in the dict), so `renderer.mitsuba_import` checks
+and converts one structure and names the place of anything it refuses.
+
+XML: `<default name value>` (anywhere; `params` override them) and `$name` in attribute values are
+substituted as Mitsuba does; `<transform>` children (translate, rotate, scale, matrix, lookat) are
+composed in document order, each applied after the ones before it. `<include>`, `<alias>`, `<path>`
+and DOCTYPE declarations are refused: the importer never opens a file.
+"""
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+from xml.parsers import expat
+
+import numpy as np
+
+from renderer.scene import SceneError
+
+PLUGIN_TAGS = ("scene", "integrator", "sensor", "film", "rfilter", "sampler", "bsdf", "shape",
+               "emitter", "texture", "medium", "phase", "volume")
+PROPERTY_TAGS = ("float", "integer", "boolean", "string", "rgb", "spectrum", "point", "vector", "transform")
+
+# Plugin type -> kind, for the dict form (where no tag says it) and for messages.
+KINDS = {
+    **dict.fromkeys(("perspective", "thinlens", "orthographic", "radiancemeter", "irradiancemeter",
+                     "batch", "distant"), "sensor"),
+    **dict.fromkeys(("hdrfilm", "specfilm"), "film"),
+    **dict.fromkeys(("box", "gaussian", "tent", "lanczos", "mitchell", "catmullrom"), "rfilter"),
+    **dict.fromkeys(("independent", "stratified", "multijitter", "orthogonal", "ldsampler"), "sampler"),
+    **dict.fromkeys(("path", "direct", "volpath", "volpathmis", "prb", "prb_basic", "aov", "moment",
+                     "ptracer", "depth", "stokes", "direct_projective", "prb_projective"), "integrator"),
+    **dict.fromkeys(("diffuse", "twosided", "conductor", "roughconductor", "dielectric", "thindielectric",
+                     "roughdielectric", "plastic", "roughplastic", "principled", "principledthin", "mask",
+                     "blendbsdf", "bumpmap", "normalmap", "null", "polarizer", "retarder", "measured",
+                     "hair", "pplastic", "circular"), "bsdf"),
+    **dict.fromkeys(("rectangle", "cube", "obj", "ply", "sphere", "disk", "cylinder", "serialized",
+                     "shapegroup", "instance", "bsplinecurve", "linearcurve", "sdfgrid", "ellipsoids",
+                     "ellipsoidsmesh", "merge"), "shape"),
+    **dict.fromkeys(("area", "constant", "point", "spot", "directional", "envmap", "projector",
+                     "directionalarea", "sunsky"), "emitter"),
+    **dict.fromkeys(("bitmap", "checkerboard", "mesh_attribute", "volume"), "texture"),
+    "scene": "scene",
+}
+
+
+@dataclass
+class Value:
+    kind: str  # float integer boolean string rgb spectrum array transform point vector
+    value: Any
+    where: str
+
+
+@dataclass
+class Node:
+    kind: str | None  # the plugin kind (tag), "ref" for a reference, None if unknown
+    type: str  # the plugin type ("ref" for a reference)
+    id: str | None
+    where: str
+    props: dict[str, Value] = field(default_factory=dict)
+    children: list[tuple[str | None, Node]] = field(default_factory=list)
+
+
+def _refuse(where: str, msg: str) -> SceneError:
+    return SceneError([(where, msg)])
+
+
+# ------------------------------------------------------------------------------------------------
+# XML
+
+
+@dataclass
+class _Elem:
+    tag: str
+    attrs: dict[str, str]
+    line: int
+    children: list[_Elem] = field(default_factory=list)
+
+
+def _elements(text: str | bytes) -> _Elem:
+    """The element tree with line numbers (expat; DOCTYPE, hence entities, refused)."""
+    parser = expat.ParserCreate()
+    stack: list[_Elem] = []
+    root: list[_Elem] = []
+
+    def start(tag, attrs):
+        e = _Elem(tag, dict(attrs), parser.CurrentLineNumber)
+        (stack[-1].children if stack else root).append(e)
+        stack.append(e)
+
+    def doctype(*_):
+        raise _refuse(f"line {parser.CurrentLineNumber}", "DOCTYPE declarations are not supported")
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = lambda tag: stack.pop()
+    parser.StartDoctypeDeclHandler = doctype
+    try:
+        parser.Parse(text, True)
+    except expat.ExpatError as exc:
+        raise _refuse(f"line {exc.lineno}", f"not well-formed XML: {expat.ErrorString(exc.code)}") from None
+    if not root:
+        raise _refuse("line 1", "no XML element")
+    return root[0]
+
+
+def _numbers(text: str, where: str, what: str, counts: tuple[int, ...]) -> list[float]:
+    try:
+        out = [float(x) for x in re.split(r"[,\s]+", text.strip()) if x]
+    except ValueError:
+        raise _refuse(where, f"{what} {text!r} is not a list of numbers") from None
+    if len(out) not in counts or not all(math.isfinite(x) for x in out):
+        raise _refuse(where, f"{what} {text!r} must be {' or '.join(map(str, counts))} finite numbers")
+    return out
+
+
+def _xyz(attrs: dict, where: str, what: str, default: float) -> list[float]:
+    if "value" in attrs:
+        v = _numbers(attrs["value"], where, what, (1, 3))
+        return v * 3 if len(v) == 1 else v
+    return [_numbers(attrs.get(c, str(default)), where, f"{what} {c}", (1,))[0] for c in "xyz"]
+
+
+def rotation(axis, angle_deg: float) -> np.ndarray:
+    """4x4 right-handed rotation about `axis` (Mitsuba 3's Transform4f.rotate, which uses the axis as
+    given: an axis that is not a unit vector also scales, in Mitsuba and here alike)."""
+    a = np.asarray(axis, dtype=np.float64)
+    c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    m = np.eye(4)
+    m[:3, :3] = c * np.eye(3) + s * k + (1 - c) * np.outer(a, a)
+    return m
+
+
+def look_at(origin, target, up) -> np.ndarray:
+    """Mitsuba's Transform4f.look_at: columns (left, up', direction, origin); local +z looks ahead."""
+    o, t, u = (np.asarray(x, dtype=np.float64) for x in (origin, target, up))
+    d = t - o
+    left = np.cross(u, d)
+    if np.linalg.norm(d) == 0 or np.linalg.norm(left) <= 1e-12 * np.linalg.norm(d) * np.linalg.norm(u):
+        raise ValueError("lookat: target equals origin, or up is parallel to the view direction")
+    d /= np.linalg.norm(d)
+    left /= np.linalg.norm(left)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = left, np.cross(d, left), d, o
+    return m
+
+
+def _transform(elem: _Elem, values: dict) -> np.ndarray:
+    m = np.eye(4)
+    for op in elem.children:
+        a, where = _subst(op, values), f"line {op.line}"
+        step = np.eye(4)
+        if op.tag == "translate":
+            step[:3, 3] = _xyz(a, where, "translate", 0.0)
+        elif op.tag == "scale":
+            step[:3, :3] = np.diag(_xyz(a, where, "scale", 1.0))
+        elif op.tag == "rotate":
+            axis = _xyz(a, where, "rotate axis", 0.0)
+            if not any(axis):
+                raise _refuse(where, "rotate needs a non-zero axis")
+            step = rotation(axis, _numbers(a.get("angle", "0"), where, "angle", (1,))[0])
+        elif op.tag == "matrix":
+            v = _numbers(a.get("value", ""), where, "matrix", (9, 16))
+            if len(v) == 9:
+                step[:3, :3] = np.reshape(v, (3, 3))
+            else:
+                step = np.reshape(v, (4, 4))
+        elif op.tag == "lookat":
+            vec = {k: _numbers(a[k], where, f"lookat {k}", (3,)) for k in ("origin", "target") if k in a}
+            if len(vec) != 2:
+                raise _refuse(where, "lookat needs origin and target")
+            try:
+                step = look_at(vec["origin"], vec["target"], _numbers(a.get("up", "0 1 0"), where, "up", (3,)))
+            except ValueError as exc:
+                raise _refuse(where, str(exc)) from None
+        else:
+            raise _refuse(where, f"<{op.tag}> inside <transform> is not supported (translate, rotate, "
+                                 "scale, matrix, lookat)")
+        m = step @ m
+    return m
+
+
+def _subst(elem: _Elem, values: dict) -> dict[str, str]:
+    def one(match):
+        if match.group(1) not in values:
+            raise _refuse(f"line {elem.line}", f"${match.group(1)} has no <default> and no value given")
+        return values[match.group(1)]
+
+    return {k: re.sub(r"\$(\w+)", one, v) for k, v in elem.attrs.items()}
+
+
+def _property(elem: _Elem, a: dict, values: dict) -> Value:
+    where, tag, text = f"line {elem.line}", elem.tag, a.get("value", "")
+    if tag == "transform":
+        return Value("transform", _transform(elem, values).tolist(), where)
+    if tag in ("point", "vector"):
+        return Value(tag, _xyz(a, where, tag, 0.0), where)
+    if tag == "rgb":
+        v = _numbers(text, where, "rgb", (1, 3))
+        return Value("rgb", v * 3 if len(v) == 1 else v, where)
+    if tag == "spectrum":
+        if "filename" in a or ":" in text:
+            raise _refuse(where, "a spectrum given by wavelengths or a file is not supported: give rgb")
+        return Value("spectrum", _numbers(text, where, "spectrum", (1,))[0], where)
+    if tag == "boolean":
+        if text.lower() not in ("true", "false"):
+            raise _refuse(where, f"boolean {text!r} must be true or false")
+        return Value("boolean", text.lower() == "true", where)
+    if tag == "integer":
+        try:
+            return Value("integer", int(text), where)
+        except ValueError:
+            raise _refuse(where, f"integer {text!r} is not an integer") from None
+    if tag == "float":
+        return Value("float", _numbers(text, where, "float", (1,))[0], where)
+    return Value("string", text, where)
+
+
+def _xml_node(elem: _Elem, values: dict) -> Node:
+    a = _subst(elem, values)
+    node = Node(kind=elem.tag, type=a.get("type", "scene" if elem.tag == "scene" else ""), id=a.get("id"),
+                where=f"line {elem.line}")
+    for child in elem.children:
+        ca, where = _subst(child, values), f"line {child.line}"
+        if child.tag == "default":
+            continue
+        if child.tag in PLUGIN_TAGS:
+            node.children.append((ca.get("name"), _xml_node(child, values)))
+        elif child.tag == "ref":
+            node.children.append((ca.get("name"), Node("ref", "ref", ca.get("id"), where)))
+        elif child.tag in PROPERTY_TAGS:
+            if "name" not in ca:
+                raise _refuse(where, f"<{child.tag}> needs a name")
+            node.props[ca["name"]] = _property(child, ca, values)
+        else:
+            hint = " (the importer opens no file)" if child.tag in ("include", "path", "resource") else ""
+            raise _refuse(where, f"<{child.tag}> is not supported{hint}")
+    return node
+
+
+def parse_xml(text: str | bytes, params: dict[str, str]) -> Node:
+    """The plugin tree of Mitsuba XML; `params` give or override `<default>` values."""
+    root = _elements(text)
+    values: dict[str, str] = {}
+    pending = [root]
+    while pending:
+        e = pending.pop()
+        if e.tag == "default":
+            if "name" not in e.attrs or "value" not in e.attrs:
+                raise _refuse(f"line {e.line}", "<default> needs name and value")
+            values.setdefault(e.attrs["name"], e.attrs["value"])
+        pending += e.children
+    values.update({str(k): str(v) for k, v in params.items()})
+    if root.tag != "scene":
+        raise _refuse(f"line {root.line}", f"the root element is <{root.tag}>, not <scene>")
+    return _xml_node(root, values)
+
+
+# ------------------------------------------------------------------------------------------------
+# dict
+
+
+def _dict_value(v: Any, where: str) -> Value:
+    if hasattr(v, "matrix"):  # mi.ScalarTransform4f and friends
+        v = np.asarray(v.matrix, dtype=np.float64).tolist()
+    if isinstance(v, bool):
+        return Value("boolean", v, where)
+    if isinstance(v, int):
+        return Value("integer", v, where)
+    if isinstance(v, float):
+        return Value("float", v, where)
+    if isinstance(v, str):
+        return Value("string", v, where)
+    if isinstance(v, (list, tuple)):
+        try:
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _refuse(where, "a list here must hold numbers") from None
+        if arr.shape in ((4, 4), (16,), (3, 4)):
+            m = np.eye(4)
+            m[:arr.size // 4] = arr.reshape(-1, 4)
+            return Value("transform", m.tolist(), where)
+        if arr.ndim == 1:
+            return Value("array", arr.tolist(), where)
+    raise _refuse(where, f"unsupported value {v!r}")
+
+
+def parse_dict(d: Any, where: str = "", top: bool = True) -> Node:
+    """The plugin tree of a Mitsuba dict. At the top level a key is its object's id."""
+    here = where or "(document)"
+    if not isinstance(d, Mapping) or not isinstance(d.get("type"), str):
+        raise _refuse(here, "a Mitsuba object is a dict with a 'type' string")
+    node = Node(KINDS.get(d["type"]), d["type"], d.get("id") if isinstance(d.get("id"), str) else None, here)
+    for key, v in d.items():
+        if key in ("type", "id"):
+            continue
+        path = f"{where}.{key}" if where else str(key)
+        kind = v.get("type") if isinstance(v, Mapping) else None
+        if kind in ("rgb", "spectrum"):
+            if set(v) - {"type", "value"}:
+                raise _refuse(path, f"a {kind} value has only 'value' (no wavelengths or files)")
+            value = _dict_value(v.get("value"), path)
+            if value.kind not in ("array", "float", "integer"):
+                raise _refuse(path, f"{kind} value {v.get('value')!r} must be a number or an RGB triple")
+            node.props[key] = Value("rgb" if value.kind == "array" else "spectrum", value.value, path)
+        elif kind == "ref":
+            node.children.append((key, Node("ref", "ref", v.get("id"), path)))
+        elif isinstance(v, Mapping):
+            child = parse_dict(v, path, top=False)
+            if top and child.id is None:
+                child.id = str(key)
+            node.children.append((key, child))
+        else:
+            node.props[key] = _dict_value(v, path)
+    return node

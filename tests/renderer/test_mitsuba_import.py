@@ -1,0 +1,231 @@
+"""Mitsuba 3 scenes in: Mitsuba's own Cornell box (dict and XML) becomes the example Cornell box and
+renders to the Mitsuba reference; the subset's edges (transforms, fov axes, meshes, refusals).
+
+tests/data/mitsuba_cornell.json is mi.cornell_box() of Mitsuba 3.9.1 (transforms as their 4x4
+float32 matrices), tests/data/mitsuba_cornell.xml the same written as XML; see tests/data/README.md.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_peer import assert_matches_mitsuba_reference
+
+from renderer.geometry import compile_camera, compile_scene
+from renderer.meshes import inline_mesh_files
+from renderer.mitsuba_import import from_mitsuba_dict, from_mitsuba_xml, import_scene
+from renderer.scene import SceneError, load_scene
+
+DATA = Path(__file__).parents[1] / "data"
+ROOT = Path(__file__).parents[2]
+
+
+def cornell_dict() -> dict:
+    return json.loads((DATA / "mitsuba_cornell.json").read_text())
+
+
+def cornell_xml() -> str:
+    return (DATA / "mitsuba_cornell.xml").read_text()
+
+
+def triangles(shape) -> np.ndarray:
+    return np.asarray(shape.vertices)[np.asarray(shape.faces)]
+
+
+def assert_same_scene(a, b, atol=2e-7):
+    """Equal up to float32 rounding: camera rays, materials, depth, environment, every triangle in
+    order with its winding."""
+    ca, cb = compile_camera(a.camera), compile_camera(b.camera)
+    for f in ("position", "forward", "right", "up"):
+        np.testing.assert_allclose(getattr(ca, f), getattr(cb, f), atol=atol, err_msg=f)
+    assert (ca.tan_half_h, ca.tan_half_v, ca.width, ca.height) == pytest.approx(
+        (cb.tan_half_h, cb.tan_half_v, cb.width, cb.height), abs=atol)
+    assert a.materials == b.materials
+    assert (a.max_depth, a.environment) == (b.max_depth, b.environment)
+    assert [s.material for s in a.shapes] == [s.material for s in b.shapes]
+    for i, (sa, sb) in enumerate(zip(a.shapes, b.shapes, strict=True)):
+        np.testing.assert_allclose(triangles(sa), triangles(sb), atol=atol, err_msg=f"shape {i}")
+
+
+def test_mitsuba_cornell_dict_is_the_example_cornell_box():
+    # shared/refs/cornell/scene.json IS mi.cornell_box() (box filter): examples/cornell.json was
+    # made from its triangles, read out of Mitsuba; the import computes them from the transforms
+    imported = from_mitsuba_dict(cornell_dict())
+    assert_same_scene(imported.scene, load_scene(ROOT / "examples" / "cornell.json"))
+    # the built-in's gaussian pixel filter becomes tolfarm's box filter, and the user is told
+    assert len(imported.warnings) == 1 and "rfilter 'gaussian' (sensor.film.rfilter)" in imported.warnings[0]
+
+
+def test_mitsuba_cornell_xml_equals_the_dict_and_renders_to_the_reference():
+    xml = from_mitsuba_xml(cornell_xml())
+    assert_same_scene(xml.scene, from_mitsuba_dict(cornell_dict()).scene)
+    assert "line 29" in xml.warnings[0]  # where the gaussian rfilter is
+    assert_matches_mitsuba_reference(compile_scene(xml.scene))
+
+
+def test_xml_defaults_and_params():
+    small = from_mitsuba_xml(cornell_xml(), params={"resx": "64", "resy": "32", "max_depth": "3"}).scene
+    assert (small.camera.width, small.camera.height, small.max_depth) == (64, 32, 3)
+    # fov_axis 'smaller' on a wide image is the vertical fov (Mitsuba: aspect > 1 -> y)
+    assert small.camera.vfov_deg == pytest.approx(39.3077)
+    tall = from_mitsuba_xml(cornell_xml(), params={"resx": "32", "resy": "64"}).scene
+    # ... and on a tall image the horizontal one
+    assert math.tan(math.radians(tall.camera.vfov_deg) / 2) == pytest.approx(
+        2 * math.tan(math.radians(39.3077) / 2))
+    with pytest.raises(SceneError, match=r"line 11: \$spp has no <default>"):
+        from_mitsuba_xml(cornell_xml().replace('value="$max_depth"', 'value="$spp"'))
+
+
+SENSOR = """<scene version="3.0.0">
+  <sensor type="perspective">
+    <float name="fov" value="50"/><string name="fov_axis" value="{axis}"/>
+    <transform name="to_world"><lookat origin="1, 2, 5" target="0.2, -0.1, 0" up="0.1, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="300"/><integer name="height" value="120"/>
+      <rfilter type="box"/></film>
+  </sensor>
+  {shapes}
+</scene>"""
+
+
+@pytest.mark.parametrize("axis, tan_v", [
+    ("x", math.tan(math.radians(25)) * 120 / 300), ("y", math.tan(math.radians(25))),
+    ("diagonal", math.tan(math.radians(25)) * 120 / math.hypot(300, 120)),
+    ("smaller", math.tan(math.radians(25))), ("larger", math.tan(math.radians(25)) * 120 / 300)])
+def test_fov_axis_and_look_at(axis, tan_v):
+    # Directions checked once against mitsuba 3.9.1's sensor.sample_ray (to 1e-7) for all axes
+    imported = from_mitsuba_xml(SENSOR.format(axis=axis, shapes='<shape type="cube"/>'))
+    assert not imported.warnings
+    cam = compile_camera(imported.scene.camera)
+    assert cam.tan_half_v == pytest.approx(tan_v)
+    np.testing.assert_allclose(cam.forward, np.array([-0.8, -2.1, -5]) / np.linalg.norm([0.8, 2.1, 5]))
+    np.testing.assert_allclose(cam.position, [1, 2, 5])
+    assert cam.up[1] > 0.9 and cam.right[0] > 0.9  # Mitsuba's image right is world +x here
+
+
+def test_mirroring_transforms_keep_mitsubas_front_side():
+    """rectangle/cube: Mitsuba's front is the normal transform of the local normal, also through a
+    mirror (checked against mitsuba 3.9.1's vertex normals)."""
+    shapes = ('<shape type="rectangle"><transform name="to_world"><scale x="-1" y="2"/>'
+              '<rotate value="0.3 1 0.2" angle="33"/><translate value="0.1 0.2 0.3"/></transform></shape>'
+              '<shape type="cube"><transform name="to_world">'
+              '<matrix value="0.5 0.1 0 1  0 -0.7 0 0  0.2 0 0.9 0  0 0 0 1"/></transform></shape>')
+    scene = from_mitsuba_xml(SENSOR.format(axis="x", shapes=shapes)).scene
+    rect = triangles(scene.shapes[0])
+    # Mitsuba 3 uses rotate's axis as given, not normalised (so this rotation also scales)
+    m = np.diag([-1.0, 2.0, 1.0])
+    a = np.array([0.3, 1, 0.2])
+    c, s = math.cos(math.radians(33)), math.sin(math.radians(33))
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    full = (c * np.eye(3) + s * k + (1 - c) * np.outer(a, a)) @ m
+    normal = np.linalg.inv(full).T @ [0, 0, 1]
+    winding = np.cross(rect[:, 1] - rect[:, 0], rect[:, 2] - rect[:, 0])
+    assert np.all(winding @ normal > 0)
+    cube = triangles(scene.shapes[1])
+    centre = np.array([1.0, 0.0, 0.0])
+    outward = np.einsum("ij,ij->i", np.cross(cube[:, 1] - cube[:, 0], cube[:, 2] - cube[:, 0]),
+                        cube.mean(axis=1) - centre)
+    assert np.all(outward > 0)  # det < 0: the cube's faces still point outward
+
+
+# -- meshes --------------------------------------------------------------------------------------
+
+QUAD_OBJ = b"# unit quad in z = 0, front +z\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n"
+
+
+def quad_ply() -> bytes:
+    import trimesh
+
+    mesh = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], process=False)
+    return trimesh.exchange.ply.export_ply(mesh)
+
+
+@pytest.mark.parametrize("kind", ["obj", "ply"])
+def test_obj_and_ply_shapes_with_transforms(kind):
+    data = QUAD_OBJ if kind == "obj" else quad_ply()
+    shapes = (f'<shape type="{kind}"><string name="filename" value="meshes/quad.{kind}"/>'
+              '<transform name="to_world"><scale value="2"/><translate z="-3"/></transform>'
+              '<bsdf type="twosided"><bsdf type="diffuse"><rgb name="reflectance" value="0.2, 0.4, 0.6"/>'
+              '</bsdf></bsdf></shape>'
+              f'<shape type="{kind}"><string name="filename" value="meshes/quad.{kind}"/>'
+              '<boolean name="flip_normals" value="true"/></shape>')
+    imported = from_mitsuba_xml(SENSOR.format(axis="x", shapes=shapes), meshes={f"meshes/quad.{kind}": data})
+    assert imported.mesh_files == (f"meshes/quad.{kind}",)
+    first, second = imported.scene.shapes
+    tris = triangles(first)
+    assert tris.shape == (2, 3, 3) and np.allclose(tris[..., 2], -3) and tris[..., :2].max() == 2
+    assert np.all(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])[:, 2] > 0)  # file winding
+    assert imported.scene.materials[first.material].two_sided
+    assert imported.scene.materials[first.material].albedo == (0.2, 0.4, 0.6)
+    flipped = triangles(second)
+    assert np.all(np.cross(flipped[:, 1] - flipped[:, 0], flipped[:, 2] - flipped[:, 0])[:, 2] < 0)
+    assert imported.scene.materials[second.material].albedo == (0.5, 0.5, 0.5)  # Mitsuba's default BSDF
+
+
+def test_native_scene_with_mesh_file():
+    doc = json.loads((ROOT / "examples" / "cornell.json").read_text())
+    doc["shapes"].append({"type": "mesh_file", "file": "quad.obj", "material": "red",
+                          "transform": [[0.1, 0, 0, 0], [0, 0.1, 0, 0], [0, 0, 0.1, 0.5]]})
+    imported = import_scene(doc, "tolfarm", {"quad.obj": QUAD_OBJ})
+    assert imported.mesh_files == ("quad.obj",)
+    added = triangles(imported.scene.shapes[-1])
+    assert added.shape == (2, 3, 3) and np.allclose(added[..., 2], 0.5) and added.max() == pytest.approx(0.5)
+    with pytest.raises(SceneError, match=r"shapes\.8: mesh file 'quad.obj' was not uploaded"):
+        inline_mesh_files(doc, {})
+    with pytest.raises(SceneError, match=r"shapes\.8: mesh file 'quad.obj': not a readable OBJ|no triangles"):
+        inline_mesh_files(doc, {"quad.obj": b"hello"})
+    bad = {**doc, "shapes": doc["shapes"][:-1] + [{**doc["shapes"][-1], "transform": [[0] * 4] * 3}]}
+    with pytest.raises(SceneError, match=r"shapes\.8\.transform: the transform is singular"):
+        inline_mesh_files(bad, {"quad.obj": QUAD_OBJ})
+
+
+# -- refusals name the plugin and where it is ------------------------------------------------------
+
+
+@pytest.mark.parametrize("old, new, where, what", [
+    ('<bsdf type="diffuse" id="red">', '<bsdf type="roughconductor" id="red">', "line 41",
+     "the bsdf plugin 'roughconductor' is not supported"),
+    ('<shape type="cube" id="small-box">', '<shape type="sphere" id="small-box">', "line 92",
+     "the shape plugin 'sphere' is not supported (tessellate it"),
+    ('<sensor type="perspective">', '<sensor type="thinlens">', "line 14", "the sensor plugin 'thinlens'"),
+    ('<integrator type="path">', '<integrator type="volpath">', "line 10", "the integrator plugin 'volpath'"),
+    ('<rgb name="reflectance" value="0.105421, 0.37798, 0.076425"/>',
+     '<texture name="reflectance" type="bitmap"/>', "line 39", "the texture plugin 'bitmap'"),
+    ('<emitter type="area">', '<emitter type="point">', "line 52", "one 'area' emitter"),
+    ('<ref id="green"/>', '<ref id="blue"/>', "line 82", "reference to unknown id 'blue'"),
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="39.3077"/><float name="shutter_open" value="0"/>',
+     "line 19", "property 'shutter_open' of the sensor plugin 'perspective'"),
+    ('<default name="resx" value="256"/>', '<include filename="/etc/passwd"/>', "line 6",
+     "<include> is not supported (the importer opens no file)"),
+    ('<rotate x="1" angle="-90"/>', '<scale z="0"/>', "line 58", "singular"),
+])
+def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
+    text = cornell_xml()
+    assert old in text
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_xml(text.replace(old, new, 1), params={"resx": "256"})
+    assert any(w == where and what in msg for w, msg in info.value.problems), info.value.problems
+
+
+def test_dict_outside_the_subset_is_refused_naming_the_key_path():
+    d = cornell_dict()
+    d["red"] = {"type": "plastic"}
+    d["sensor"]["film"]["rfilter"] = {"type": "mystery"}
+    d["large-box"]["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": [1, 2, -3]}}
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_dict(d)
+    found = dict(info.value.problems)
+    assert "the bsdf plugin 'plastic' is not supported" in found["red"]
+    assert "the plugin 'mystery' is not supported (as 'rfilter'" in found["sensor.film.rfilter"]
+    assert "'radiance' [1.0, 2.0, -3.0] must be finite and >= 0" in found["large-box.emitter.radiance"]
+
+
+def test_bad_xml_and_doctype_are_refused():
+    with pytest.raises(SceneError, match="line 3: not well-formed XML"):
+        from_mitsuba_xml('<scene version="3.0.0">\n<shape type="cube">\n</scene>')
+    with pytest.raises(SceneError, match="DOCTYPE declarations are not supported"):
+        from_mitsuba_xml('<?xml version="1.0"?><!DOCTYPE x [<!ENTITY a "b">]><scene/>')
+    with pytest.raises(SceneError, match="exactly one sensor"):
+        from_mitsuba_xml('<scene version="3.0.0"><shape type="cube"/></scene>')
