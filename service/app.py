@@ -11,6 +11,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import errors
 from service.redis_conn import REDIS_DOWN, connect
@@ -42,7 +43,7 @@ class BodyLimit:
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.limit:
-                    raise _TooLarge()
+                    raise _TooLarge(413, f"request body over the limit of {self.limit} bytes")
             return msg
 
         try:
@@ -56,8 +57,9 @@ class BodyLimit:
         await resp(scope, receive, send)
 
 
-class _TooLarge(Exception):
-    pass
+class _TooLarge(StarletteHTTPException):
+    """An HTTPException, so that FastAPI's body parsing passes it on as a 413 (it turns any other
+    error raised while reading the body into a 400)."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

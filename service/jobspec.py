@@ -2,7 +2,7 @@
 
 The API validates a request into `JobSpec`, replaces an inline scene by its content hash
 (`scene_id`), and stores `JobSpec.model_dump_json()` in the job hash; workers read it back with
-`JobSpec.model_validate_json`. Every model forbids unknown fields and non-finite numbers.
+`JobSpec.model_validate_json`. Every model forbids unknown fields, non-finite numbers and values of the wrong JSON type.
 """
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ TOLERANCE_MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    # strict: JSON true or "4" is not a number of samples (an int still fills a float field)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
 
 class Tolerance(_Strict):

@@ -119,10 +119,11 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
     width, height = scene.camera.width, scene.camera.height
     check_limits(spec, width, height, settings)
     spec = farm_limits(spec, settings)
-    tasks = pilot_tasks(spec, width, height)
-    if len(tasks) > settings.max_tasks:
-        raise field_error(422, ["body", "tile_size"], f"{len(tasks)} pilot tiles exceed the limit of "
+    tiles = -(-width // spec.tile_size) * -(-height // spec.tile_size)  # counted before any is built
+    if tiles > settings.max_tasks:
+        raise field_error(422, ["body", "tile_size"], f"{tiles} pilot tiles exceed the limit of "
                                                       f"{settings.max_tasks}: use larger tiles")
+    tasks = pilot_tasks(spec, width, height)
     job_id = store.create(spec, scene_id, width, height, tasks, owner=owner)
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id))
