@@ -52,6 +52,10 @@ class Settings(BaseSettings):
     # Queue timing (defaults from service.keys; overridable for tests and slow hosts).
     lease_ms: int = Field(keys.LEASE_MS, ge=10)
     retention: int = Field(keys.RETENTION, ge=1, description="seconds a finished job is kept")
+    # Redis memory: new jobs are refused (507) while used_memory + the job's estimated size is over
+    # (1 - headroom) * maxmemory, so the jobs already running can still commit (service/capacity.py).
+    redis_headroom: float = Field(0.2, ge=0.0, lt=1.0, description="fraction of Redis maxmemory kept "
+                                  "free for running jobs")
 
     @field_validator("redis_url")
     @classmethod
