@@ -64,13 +64,17 @@ class Queue:
 
     def __init__(self, r: redis.Redis, consumer: str, *, clock: Clock | None = None,
                  lease_ms: int = keys.LEASE_MS, retention: int = keys.RETENTION,
-                 reclaim_interval: float = keys.RECLAIM_INTERVAL):
+                 reclaim_interval: float | None = None):
         self.r = r
         self.consumer = consumer
         self.clock = clock or SystemClock()
         self.lease_ms = lease_ms
         self.retention = retention
-        self.reclaim_interval = reclaim_interval
+        # By default scan every RECLAIM_INTERVAL, or every half lease if that is sooner: with a short
+        # lease (a small farm that wants dead workers' tasks back fast, the fault tests) the scan
+        # interval would otherwise dominate, and a lapsed task waits at most 1.5 leases.
+        self.reclaim_interval = (min(keys.RECLAIM_INTERVAL, lease_ms / 2000)
+                                 if reclaim_interval is None else reclaim_interval)
         self._next_reclaim = float("-inf")
         self._scripts = {name: r.register_script(getattr(lua, name)) for name in (
             "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY",
