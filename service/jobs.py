@@ -115,10 +115,40 @@ class JobStore:
 
     def cancel(self, job_id: str) -> tuple[bool, str | None]:
         """Cancel a job that has not finished. Returns (cancelled, state before); state None if the
-        job does not exist. Its queued tasks are dropped by the workers that take them."""
+        job does not exist. Its queued and pending tasks are released at once (`release`); its keys
+        expire after the retention."""
         ok, old = self.queue.job_script("TRANSITION", job_id, [], [
             keys.CANCELLED, ",".join(s for s in keys.STATES if s not in keys.TERMINAL)])
+        if ok:
+            self.release(job_id)
         return bool(ok), (old.decode() if old else None)
+
+    def release(self, job_id: str, batch: int = 1000) -> int:
+        """Acknowledge and delete every stream entry of a finished job; returns how many.
+
+        Without this a cancelled job's tasks would sit in the streams until a worker took each one
+        only to drop it (and forever on a farm with no workers). A worker rendering one of them
+        sees its lease gone (renew -1) and the job cancelled at its next checkpoint, and stops.
+        Scans the job's priority stream and the control stream in batches (bounded by the farm's
+        queue length, not one long blocking script); an entry added meanwhile is for another job."""
+        prio = self.r.hget(keys.job(job_id), "priority")
+        streams = [keys.CONTROL_STREAM, keys.stream(int(prio) if prio else keys.PRIORITY_DEFAULT)]
+        mine, n = job_id.encode(), 0
+        for stream in streams:
+            start = "-"
+            while True:
+                entries = self.r.xrange(stream, min=start, max="+", count=batch)
+                ids = [eid for eid, f in entries if f.get(b"job") == mine]
+                if ids:
+                    pipe = self.r.pipeline(transaction=True)
+                    pipe.xack(stream, keys.GROUP, *ids)
+                    pipe.xdel(stream, *ids)
+                    pipe.execute()
+                    n += len(ids)
+                if len(entries) < batch:
+                    break
+                start = b"(" + entries[-1][0]
+        return n
 
     def retry(self, job_id: str) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.

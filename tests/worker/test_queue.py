@@ -199,18 +199,20 @@ def test_hand_back_requeues_at_once_without_counting(r, store, clock):
     assert d2.task_id == d.task_id and tries2 == tries == 1
 
 
-def test_cancel_drops_tasks_and_refuses_twice(r, store, clock):
+def test_cancel_releases_tasks_and_refuses_twice(r, store, clock):
     job = make_job(store, 2)
+    other = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d = q.take(block_ms=0)  # taken just before the cancel: pending
     assert store.cancel(job) == (True, "queued")
     assert store.cancel(job) == (False, "cancelled")
     assert store.cancel("nope") == (False, None)
-    q = queue(r, "w1", clock)
-    d = q.take(block_ms=0)
-    assert q.start(d) == ("cancelled", 0)
+    assert q.pending(d.stream) == []  # the pending task released...
+    assert q.take(block_ms=0).job_id == other  # ...and the queued one: only the other job's is left
+    assert q.start(d) == ("cancelled", 0)  # the worker that held it drops it
     q.drop(d)
-    assert q.pending(d.stream) == []
     assert 0 < r.ttl(keys.job(job)) <= 60
-    assert store.list("cancelled", 0, 10)[1] == 1 and store.list("queued", 0, 10)[1] == 0
+    assert store.list("cancelled", 0, 10)[1] == 1 and [j.id for j in store.list("queued", 0, 10)[0]] == [other]
 
 
 def test_commit_after_cancel_is_ignored(r, store, clock):
