@@ -21,6 +21,18 @@ import redis
 from service import keys
 from worker import lua
 
+# Take the oldest new entry of the first non-empty stream of KEYS (in reading order), in one round
+# trip: reading the streams one by one cost a round trip per empty higher-priority stream, per task
+# (bench/farm_scaling.py's tiny tasks). XREADGROUP without BLOCK may run in a script.
+# KEYS = streams; ARGV[1] group, ARGV[2] consumer. Returns {stream, entry id, flat fields} or nil.
+TAKE = r"""
+for i = 1, #KEYS do
+  local got = redis.call('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[i], '>')
+  if got then return {KEYS[i], got[1][2][1][1], got[1][2][1][2]} end
+end
+return false
+"""
+
 
 class Clock(Protocol):
     """Source of the time used for timestamps and "is it time to reclaim/renew" decisions."""
@@ -79,6 +91,7 @@ class Queue:
         self._scripts = {name: r.register_script(getattr(lua, name)) for name in (
             "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY",
             "RENEW", "HANDBACK")}
+        self._take = r.register_script(TAKE)
 
     # --- plumbing ----------------------------------------------------------------------------------
     def ensure_groups(self) -> None:
@@ -106,10 +119,10 @@ class Queue:
             d = self.reclaim()
             if d is not None:
                 return d
-        for s in keys.STREAMS:
-            got = self.r.xreadgroup(keys.GROUP, self.consumer, {s: ">"}, count=1)
-            if got:
-                return self._first(got)
+        got = self._take(keys=list(keys.STREAMS), args=[keys.GROUP, self.consumer])
+        if got:
+            s, entry_id, flat = got
+            return _delivery(_text(s), entry_id, dict(zip(flat[::2], flat[1::2])))
         if block_ms <= 0:
             return None
         got = self.r.xreadgroup(keys.GROUP, self.consumer, {s: ">" for s in keys.STREAMS},
@@ -124,11 +137,6 @@ class Queue:
             for entry_id, fields in by_stream[s]:
                 self.hand_back(_delivery(s, entry_id, fields))
         return first
-
-    @staticmethod
-    def _first(got) -> Delivery:
-        s, entries = got[0]
-        return _delivery(_text(s), *entries[0])
 
     def reclaim(self, max_scans: int = 100) -> Delivery | None:
         """Take over one entry whose lease lapsed (idle >= lease_ms), highest stream first.
