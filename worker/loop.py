@@ -75,7 +75,10 @@ class Worker:
                     d = self.queue.take(self.block_ms)
                     delay = keys.BACKOFF_BASE
                 except redis.ResponseError as exc:
-                    if "NOGROUP" not in str(exc):
+                    # NOGROUP: the groups are gone; UNBLOCKED: a stream was deleted while this
+                    # worker waited on it (FLUSHALL, a Redis restarted without its AOF). Either
+                    # way: recreate the groups and read again.
+                    if "NOGROUP" not in str(exc) and "UNBLOCKED" not in str(exc):
                         raise
                     self.state = "starting"
                     continue
