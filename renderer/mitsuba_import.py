@@ -407,21 +407,21 @@ def _convert(root: Node, meshes: Mapping[str, bytes], limits: SceneLimits, form:
 def from_mitsuba_xml(text: str | bytes, meshes: Mapping[str, bytes] | None = None,
                      params: Mapping[str, str] | None = None, limits: SceneLimits = SceneLimits()) -> Imported:
     """A Mitsuba 3 XML scene; `params` override its `<default>`s (like `mi.load_file(..., **params)`)."""
-    return _convert(parse_xml(text, dict(params or {})), meshes or {}, limits, "XML")
+    return _convert(parse_xml(text, dict(params or {})), meshes if meshes is not None else {}, limits, "XML")
 
 
 def from_mitsuba_dict(d: Mapping, meshes: Mapping[str, bytes] | None = None,
                       limits: SceneLimits = SceneLimits()) -> Imported:
     """A Mitsuba 3 scene dict (`mi.load_dict` form). Transforms: 4x4 row-major nested lists, 16
     numbers, or objects with a `.matrix` (mi.ScalarTransform4f)."""
-    return _convert(parse_dict(d), meshes or {}, limits, "dict")
+    return _convert(parse_dict(d), meshes if meshes is not None else {}, limits, "dict")
 
 
 def import_scene(scene: Any, fmt: str = "tolfarm", meshes: Mapping[str, bytes] | None = None,
                  params: Mapping[str, str] | None = None, limits: SceneLimits = SceneLimits()) -> Imported:
     """Any accepted scene form: a native document (dict or JSON text, `mesh_file` shapes resolved
     from `meshes`), Mitsuba XML text, or a Mitsuba dict. Raises SceneError naming where."""
-    meshes = meshes or {}
+    meshes = meshes if meshes is not None else {}
     if fmt == "mitsuba_xml":
         if not isinstance(scene, (str, bytes)):
             raise SceneError([("(document)", "a mitsuba_xml scene is XML text")])

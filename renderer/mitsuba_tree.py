@@ -22,6 +22,7 @@ import numpy as np
 
 from renderer.scene import SceneError
 
+MAX_XML_DEPTH = 64  # elements; real scenes nest < 10 deep
 PLUGIN_TAGS = ("scene", "integrator", "sensor", "film", "rfilter", "sampler", "bsdf", "shape",
                "emitter", "texture", "medium", "phase", "volume")
 PROPERTY_TAGS = ("float", "integer", "boolean", "string", "rgb", "spectrum", "point", "vector", "transform")
@@ -89,6 +90,8 @@ def _elements(text: str | bytes) -> _Elem:
     root: list[_Elem] = []
 
     def start(tag, attrs):
+        if len(stack) >= MAX_XML_DEPTH:  # the tree is walked recursively afterwards
+            raise _refuse(f"line {parser.CurrentLineNumber}", f"nested deeper than {MAX_XML_DEPTH} elements")
         e = _Elem(tag, dict(attrs), parser.CurrentLineNumber)
         (stack[-1].children if stack else root).append(e)
         stack.append(e)

@@ -13,6 +13,7 @@ import sys
 COMMANDS = (
     "service.cli_render",  # tolfarm render: local, in-process pilot + final (no Redis)
     "service.cli_farm",  # tolfarm serve / worker / up: the render farm
+    "service.client.commands",  # tolfarm submit / jobs / status / cancel / fetch: a farm's REST API
 )
 
 

@@ -14,13 +14,16 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from service.cli import CliError
+from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 
 
 def register(sub) -> None:
     p = sub.add_parser("render", help="render a scene locally (no Redis, no server)")
-    p.add_argument("scene", type=Path, help="scene JSON file (see docs/scene.schema.json)")
+    p.add_argument("scene", type=Path, help="scene file: tolfarm JSON (docs/scene.schema.json), Mitsuba 3 "
+                                            "XML or a Mitsuba 3 dict as JSON; meshes it names are read beside it")
+    add_scene_arguments(p)
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--spp", type=int, help="uniform path tracing with this many camera samples per pixel")
     what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
@@ -37,14 +40,15 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _load(path: Path):
+def _load(path: Path, fmt: str | None = None, defines: list[str] | None = None):
     from renderer.geometry import compile_scene
-    from renderer.scene import SceneError, load_scene
+    from renderer.scene import SceneError
 
-    if not path.is_file():
-        raise CliError(f"scene file {path} does not exist")
+    imported = read_scene_file(path, fmt, defines).imported  # CliError naming what is wrong
+    for w in imported.warnings:
+        print(f"warning: {w}")
     try:
-        scene = load_scene(path)
+        scene = imported.scene
         return scene, compile_scene(scene)
     except SceneError as exc:
         raise CliError(f"{path}: {exc}") from None
@@ -70,7 +74,7 @@ def run(args) -> int:
         raise CliError(f"--spp must be >= 1, got {args.spp}")
     if args.threads is not None and args.threads < 1:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
-    scene, compiled = _load(args.scene)
+    scene, compiled = _load(args.scene, args.format, args.defines)
     for w in compiled.warnings:
         print(f"warning: {w}")
     depth = args.max_depth if args.max_depth is not None else scene.max_depth

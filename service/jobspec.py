@@ -45,11 +45,31 @@ class Limits(_Strict):
     max_rays: int | None = Field(None, ge=1, description="cap on the job's predicted total rays")
 
 
+# The forms of an inline scene (renderer.mitsuba_import.import_scene): tolfarm's own document (its
+# `mesh_file` shapes name uploaded meshes), Mitsuba 3 XML text, a Mitsuba 3 dict (mi.load_dict form).
+SceneFormat = Literal["tolfarm", "mitsuba_xml", "mitsuba_dict"]
+
+
+class SceneUpload(_Strict):
+    """POST /v1/scenes body for a scene with meshes or in a Mitsuba form (a bare tolfarm scene
+    document is accepted as the body itself)."""
+
+    format: SceneFormat = "tolfarm"
+    scene: dict[str, Any] | str = Field(description="the document, or XML text for mitsuba_xml")
+    meshes: dict[str, str] = Field({}, description="OBJ/PLY files by the name the scene uses, base64")
+    params: dict[str, str] = Field({}, description="mitsuba_xml: values of its <default> parameters")
+
+
 class JobSpec(_Strict):
     """POST /v1/jobs body. Exactly one of `scene` (inline scene JSON) and `scene_id` (a scene
     uploaded with POST /v1/scenes); exactly one of `tolerance` and `spp` (uniform sampling)."""
 
-    scene: dict[str, Any] | None = Field(None, description="inline scene document")
+    scene: dict[str, Any] | str | None = Field(None, description=(
+        "inline scene: a document (format tolfarm or mitsuba_dict) or XML text (mitsuba_xml)"))
+    format: SceneFormat = Field("tolfarm", description="the form of the inline scene")
+    meshes: dict[str, str] | None = Field(None, description=(
+        "OBJ/PLY files the inline scene names, base64, keyed by the file name as written in the scene"))
+    params: dict[str, str] | None = Field(None, description="mitsuba_xml: values of its <default> parameters")
     scene_id: str | None = Field(None, pattern=r"^[0-9a-f]{64}$", description="id from POST /v1/scenes")
     tolerance: Tolerance | None = None
     spp: int | None = Field(None, ge=1, description="uniform camera samples per pixel, pilot included")
@@ -66,6 +86,8 @@ class JobSpec(_Strict):
     def _one_of_each(self) -> "JobSpec":
         if (self.scene is None) == (self.scene_id is None):
             raise ValueError("give exactly one of scene (inline) and scene_id")
+        if self.scene is None and (self.format != "tolfarm" or self.meshes or self.params):
+            raise ValueError("format, meshes and params describe an inline scene: give scene")
         if (self.tolerance is None) == (self.spp is None):
             raise ValueError("give exactly one of tolerance and spp")
         if self.spp is not None:
@@ -108,4 +130,5 @@ class JobSpec(_Strict):
 
     def stored(self, scene_id: str) -> "JobSpec":
         """The spec as stored with the job: the scene replaced by its id."""
-        return self.model_copy(update={"scene": None, "scene_id": scene_id})
+        return self.model_copy(update={"scene": None, "scene_id": scene_id, "format": "tolfarm",
+                                       "meshes": None, "params": None})

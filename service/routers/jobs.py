@@ -14,7 +14,7 @@ from service.deps import SettingsDep, StoreDep
 from service.errors import ApiError, field_error, responses
 from service.jobs import Job
 from service.jobspec import JobSpec
-from service.routers.scenes import store_scene, validate_scene
+from service.routers.scenes import import_upload, store_scene, validate_scene
 from service.scheduling import pilot_tasks, planner_available
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], **PROTECTED)
@@ -53,6 +53,7 @@ class JobCreated(BaseModel):
     id: str
     state: State
     urls: dict[str, str]
+    warnings: list[str] = []  # what an imported scene approximates (e.g. Mitsuba's pixel filter)
 
 
 class JobPage(BaseModel):
@@ -104,8 +105,10 @@ def get_job(store, job_id: str, owner: str) -> Job:
 @router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 422, 429))
 def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner):
     check_in_flight(store, owner, settings.max_jobs_in_flight)
+    warnings: list[str] = []
     if spec.scene is not None:
-        scene = validate_scene(spec.scene, settings, ["body", "scene"])
+        imported = import_upload(spec.scene, settings, ["body", "scene"], spec.format, spec.meshes, spec.params)
+        scene, warnings = imported.scene, list(imported.warnings)
         check_room(store.r, settings.redis_headroom, scene.camera.width, scene.camera.height)
         scene_id = store_scene(store, scene, owner)
     else:
@@ -126,7 +129,7 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
     tasks = pilot_tasks(spec, width, height)
     job_id = store.create(spec, scene_id, width, height, tasks, owner=owner)
     response.headers["Location"] = f"/v1/jobs/{job_id}"
-    return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id))
+    return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id), warnings=warnings)
 
 
 def farm_limits(spec: JobSpec, settings) -> JobSpec:

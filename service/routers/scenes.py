@@ -1,17 +1,21 @@
 """POST /v1/scenes: upload a scene once, refer to it by its content hash in many jobs."""
 from __future__ import annotations
 
+import base64
+import binascii
 from typing import Any
 
 from fastapi import APIRouter, Body, Response
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
-from renderer.scene import Scene, SceneError, SceneLimits, canonical_json, load_scene, scene_hash
+from renderer.mitsuba_import import Imported, import_scene
+from renderer.scene import Scene, SceneError, SceneLimits, canonical_json, scene_hash
 from service import keys
 from service.auth import PROTECTED, Owner, owns_scene, scene_id_for
 from service.deps import SettingsDep, StoreDep
-from service.errors import ApiError, responses
+from service.errors import ApiError, field_error, responses
 from service.jobs import JobStore
+from service.jobspec import SceneUpload
 from service.settings import Settings
 
 router = APIRouter(prefix="/v1/scenes", tags=["scenes"], **PROTECTED)
@@ -23,28 +27,49 @@ class SceneCreated(BaseModel):
     width: int
     height: int
     triangles: int
+    warnings: list[str] = []  # what an imported scene approximates (e.g. Mitsuba's pixel filter)
 
 
 def validate_scene(obj: Any, settings: Settings, loc: list) -> Scene:
     """Validate an untrusted scene document under the farm's limits; 422 naming every bad field."""
+    return import_upload(obj, settings, loc).scene
+
+
+def decode_meshes(meshes: dict[str, str], loc: list) -> dict[str, bytes]:
+    """Uploaded mesh files, base64 -> bytes; 422 naming the file that is not base64."""
+    out = {}
+    for name, text in meshes.items():
+        try:
+            out[name] = base64.b64decode(text, validate=True)
+        except (binascii.Error, ValueError):
+            raise field_error(422, loc + [name], "not valid base64") from None
+    return out
+
+
+def import_upload(obj: Any, settings: Settings, loc: list, fmt: str = "tolfarm",
+                  meshes: dict[str, str] | None = None, params: dict[str, str] | None = None) -> Imported:
+    """Validate an untrusted scene in any accepted form (renderer.mitsuba_import.import_scene) with
+    its uploaded meshes (base64, at `loc[:-1] + ["meshes"]`); 422 naming every bad field: the field
+    path, or for Mitsuba scenes the XML line or the dict key path."""
     limits = SceneLimits(max_width=settings.max_width, max_height=settings.max_height,
                          max_triangles=settings.max_triangles)
     too_deep = deeper_than(obj, settings.max_json_depth)
     if too_deep is not None:
         raise ApiError(422, "", errors=[{"loc": loc + too_deep, "type": "scene", "msg": (
             f"nested deeper than {settings.max_json_depth} levels")}])
+    files = decode_meshes(meshes or {}, loc[:-1] + ["meshes"])
     try:
-        scene = load_scene(obj, limits)
+        imported = import_scene(obj, fmt, files, params, limits)
     except SceneError as exc:
         raise ApiError(422, "", errors=[
             {"loc": loc + ([] if path == "(document)" else path.split(".")), "msg": msg,
              "type": "scene"} for path, msg in exc.problems]) from None
-    cam = scene.camera
+    cam = imported.scene.camera
     if cam.width * cam.height > settings.max_pixels:
         raise ApiError(422, "", errors=[{"loc": loc + ["camera"], "type": "scene", "msg": (
             f"{cam.width} x {cam.height} = {cam.width * cam.height} pixels exceed the limit of "
             f"{settings.max_pixels}")}])
-    return scene
+    return imported
 
 
 def deeper_than(obj: Any, depth: int) -> list | None:
@@ -71,12 +96,24 @@ def store_scene(store: JobStore, scene: Scene, owner: str) -> str:
 
 @router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 413, 422))
 def create_scene(store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
-                 scene: dict[str, Any] = Body(description="a scene document (docs/scene.schema.json)")):
-    s = validate_scene(scene, settings, ["body"])
+                 scene: dict[str, Any] = Body(description=(
+                     "a scene document (docs/scene.schema.json), or a SceneUpload: {format, scene, "
+                     "meshes, params} for mesh files and Mitsuba scenes"))):
+    if "format" in scene or "meshes" in scene:  # a SceneUpload (a scene document has neither key)
+        try:
+            up = SceneUpload.model_validate(scene)
+        except ValidationError as exc:
+            raise ApiError(422, "", errors=[{"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]}
+                                            for e in exc.errors()]) from None
+        imported = import_upload(up.scene, settings, ["body", "scene"], up.format, up.meshes, up.params)
+    else:
+        imported = import_upload(scene, settings, ["body"])
+    s = imported.scene
     sid = store_scene(store, s, owner)
     response.headers["Location"] = f"/v1/scenes/{sid}"
     return SceneCreated(id=sid, url=f"/v1/scenes/{sid}", width=s.camera.width,
-                        height=s.camera.height, triangles=s.triangle_count())
+                        height=s.camera.height, triangles=s.triangle_count(),
+                        warnings=list(imported.warnings))
 
 
 @router.get("/{scene_id}", responses=responses(404))

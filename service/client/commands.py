@@ -1,0 +1,262 @@
+"""`tolfarm submit | jobs | status | cancel | fetch`: use a farm through its REST API.
+
+    tolfarm submit SCENE --tolerance 0.02 [--mode M] [--wait [-o DIR]]    submit; follow; download
+    tolfarm submit SCENE --spp 64 --wait                                  uniform sampling
+    tolfarm jobs [--state S]          tolfarm status ID [--json]
+    tolfarm cancel ID                 tolfarm fetch ID [-o DIR]
+
+SCENE: a tolfarm scene (JSON), a Mitsuba 3 XML file or a Mitsuba 3 dict as JSON; the mesh files it
+names are read from beside it and uploaded with it. --server / --token, or TOLFARM_SERVER /
+TOLFARM_TOKEN (service/client/settings.py).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from service.cli import CliError
+from service.client.api import FarmClient
+from service.client.scene_files import add_scene_arguments, read_scene_file
+from service.client.settings import ClientSettings
+
+MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
+FINISHED = ("done", "failed", "cancelled")
+MAX_RATE_MAPS = 16  # the API's pilot rates hold at most 16 levels
+
+
+def register(sub) -> None:
+    conn = argparse.ArgumentParser(add_help=False)
+    conn.add_argument("--server", help="the farm's API URL (default $TOLFARM_SERVER or http://127.0.0.1:8000)")
+    conn.add_argument("--token", help="API token (default $TOLFARM_TOKEN)")
+
+    p = sub.add_parser("submit", parents=[conn], help="submit a scene to a farm")
+    p.add_argument("scene", type=Path, help="scene file: tolfarm JSON, Mitsuba XML or Mitsuba dict JSON")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
+    what.add_argument("--spp", type=int, help="uniform sampling, camera samples per pixel")
+    p.add_argument("--mode", choices=MODES, default="pixel_relative", help="tolerance mode (default pixel_relative)")
+    add_scene_arguments(p)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--priority", type=int, default=None, help="higher is taken first")
+    p.add_argument("--wait", action="store_true", help="follow the job with a progress bar, then download its outputs")
+    p.add_argument("-o", "--out", type=Path, help="with --wait: folder for the outputs (default ./<job id>)")
+    p.add_argument("--interval", type=float, default=0.5, help="seconds between status polls")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_submit)
+
+    p = sub.add_parser("jobs", parents=[conn], help="list a farm's jobs")
+    p.add_argument("--state", choices=("queued", "pilot", "scheduling", "final") + FINISHED)
+    p.add_argument("--limit", type=int, default=50)
+    p.set_defaults(func=cmd_jobs)
+
+    p = sub.add_parser("status", parents=[conn], help="show one job")
+    p.add_argument("id")
+    p.add_argument("--json", action="store_true", help="print the API's JSON")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("cancel", parents=[conn], help="cancel a job")
+    p.add_argument("id")
+    p.set_defaults(func=cmd_cancel)
+
+    p = sub.add_parser("fetch", parents=[conn], help="download a finished job's outputs")
+    p.add_argument("id")
+    p.add_argument("-o", "--out", type=Path, help="folder (default ./<job id>)")
+    p.set_defaults(func=cmd_fetch)
+
+
+def client(args) -> FarmClient:
+    try:
+        settings = ClientSettings(**{k: v for k in ("server", "token") if (v := getattr(args, k)) is not None})
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        raise CliError(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg'].removeprefix('Value error, ')}") from None
+    return FarmClient(settings)
+
+
+def job_path(job_id: str) -> str:
+    if not job_id or "/" in job_id or len(job_id) > 64:
+        raise CliError(f"{job_id!r} is not a job id")
+    return f"/v1/jobs/{job_id}"
+
+
+# -- submit and follow -----------------------------------------------------------------------------
+
+
+def cmd_submit(args) -> int:
+    if args.spp is not None and args.spp < 1:
+        raise CliError(f"--spp must be >= 1, got {args.spp}")
+    if args.tolerance is not None and not args.tolerance > 0:
+        raise CliError(f"--tolerance must be > 0, got {args.tolerance}")
+    if args.out is not None and not args.wait:
+        raise CliError("-o is for --wait (or use tolfarm fetch ID -o DIR later)")
+    scene = read_scene_file(args.scene, args.format, args.defines)  # refused here, before any upload
+    for w in scene.imported.warnings:
+        print(f"warning: {w}")
+    body = scene.upload()
+    if args.tolerance is not None:
+        body["tolerance"] = {"mode": args.mode, "value": args.tolerance}
+    else:
+        body["spp"] = args.spp
+    if args.seed is not None:
+        body["seed"] = args.seed
+    if args.priority is not None:
+        body["priority"] = args.priority
+    with client(args) as c:
+        created = c.json("POST", "/v1/jobs", json=body)
+        job_id = created["id"]
+        print(f"job {job_id} submitted ({c.server}{created['urls']['self']})", flush=True)
+        if not args.wait:
+            return 0
+        st = follow(c, job_id, args.interval, not args.no_progress)
+        return finish(c, st, args.out)
+
+
+def follow(c: FarmClient, job_id: str, interval: float, show: bool) -> dict:
+    """Poll the job until it finishes, with one progress bar per stage (pilot tasks, scheduling,
+    final tasks); the bar shows rays, the predicted error and the ETA. Returns the last status."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=None, unit="task", disable=not show, dynamic_ncols=True)
+    stage = None
+    try:
+        while True:
+            st = c.json("GET", job_path(job_id))
+            state = st["state"]
+            now = "pilot" if state in ("queued", "pilot") else "final" if state in ("final", "done") else state
+            prog = st["progress"].get(now) if now in ("pilot", "final") else None
+            if now != stage:
+                stage = now
+                bar.reset()
+                bar.total = prog["tasks_total"] if prog else None
+                bar.set_description(now)
+            if prog is not None:
+                if prog["tasks_total"] is not None and bar.total != prog["tasks_total"]:
+                    bar.total = prog["tasks_total"]
+                bar.n = prog["tasks_done"]
+                bar.set_postfix_str(postfix(st, prog), refresh=False)
+            bar.refresh()
+            if state in FINISHED:
+                return st
+            time.sleep(interval)
+    finally:
+        bar.close()
+
+
+def postfix(st: dict, prog: dict) -> str:
+    parts = ["queued"] if st["state"] == "queued" else []
+    parts.append(f"{prog['rays_done'] / 1e6:.2f}" + (f"/{prog['rays_predicted'] / 1e6:.2f}" if prog.get(
+        "rays_predicted") else "") + " Mrays")
+    if st.get("predicted_error") is not None:
+        parts.append(f"predicted {st['spec'].get('tolerance', {}).get('mode', 'error')} {st['predicted_error']:.3g}")
+    if st.get("eta") is not None:
+        parts.append(f"ETA {st['eta']:.0f} s")
+    return ", ".join(parts)
+
+
+def finish(c: FarmClient, st: dict, out: Path | None) -> int:
+    if st["state"] != "done":
+        raise CliError(f"job {st['id']} {st['state']} in stage {st['stage']}"
+                       + (f": {st['error']}" if st.get("error") else ""))
+    out = out or Path(st["id"])
+    written = download(c, st, out)
+    print(f"job {st['id']} done in {st['elapsed']:.1f} s: {len(written)} files in {out}")
+    return 0
+
+
+# -- outputs ---------------------------------------------------------------------------------------
+
+
+def download(c: FarmClient, st: dict, out: Path) -> list[Path]:
+    """Write a finished job's outputs into `out`: image.exr/.png, summary.json, error.exr and the
+    maps (samples, rays, and for tolerance jobs the rate maps r1, r2, ...)."""
+    base = job_path(st["id"])
+    (out / "maps").mkdir(parents=True, exist_ok=True)
+    names = ["image.exr", "image.png", "summary.json", "error.exr", "maps/samples.png", "maps/rays.png"]
+    names += [f"maps/r{i}.png" for i in range(1, MAX_RATE_MAPS + 1)] if st["spec"].get("tolerance") else []
+    written = []
+    for name in names:
+        resp = c.request("GET", f"{base}/{name}", ok=(404, 409))
+        if resp.status_code >= 400:
+            if name.startswith("maps/r"):
+                break  # past the plan's last level
+            continue  # e.g. no error map for this job
+        path = out / name
+        path.write_bytes(resp.content)
+        written.append(path)
+    return written
+
+
+def cmd_fetch(args) -> int:
+    with client(args) as c:
+        st = c.json("GET", job_path(args.id))
+        if st["state"] != "done":
+            if st["state"] in FINISHED:
+                return finish(c, st, args.out)
+            raise CliError(f"job {args.id} is still {st['state']}: nothing final to fetch yet "
+                           f"(tolfarm submit --wait follows a job; tolfarm status {args.id})")
+        return finish(c, st, args.out)
+
+
+# -- inspect ---------------------------------------------------------------------------------------
+
+
+def progress_text(st: dict) -> str:
+    state = st["state"]
+    if state in ("queued", "pilot", "final"):
+        stage = "final" if state == "final" else "pilot"
+        p = st["progress"][stage]
+        return f"{stage} {p['tasks_done']}/{p['tasks_total'] if p['tasks_total'] is not None else '?'}"
+    return state
+
+
+def cmd_jobs(args) -> int:
+    if not 1 <= args.limit <= 500:
+        raise CliError(f"--limit must be in [1, 500], got {args.limit}")
+    params = {"limit": args.limit, **({"state": args.state} if args.state else {})}
+    with client(args) as c:
+        page = c.json("GET", "/v1/jobs", params=params)
+    rows = [("ID", "STATE", "PROGRESS", "PREDICTED", "ELAPSED")]
+    for st in page["jobs"]:
+        err = st.get("predicted_error")
+        rows.append((st["id"], st["state"], progress_text(st), f"{err:.3g}" if err is not None else "-",
+                     f"{st['elapsed']:.1f} s"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip())
+    print(f"{len(page['jobs'])} of {page['total']} jobs")
+    return 0
+
+
+def cmd_status(args) -> int:
+    with client(args) as c:
+        st = c.json("GET", job_path(args.id))
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    spec = st["spec"]
+    asked = (f"tolerance {spec['tolerance']['mode']} {spec['tolerance']['value']:g}" if spec.get("tolerance")
+             else f"{spec.get('spp')} spp")
+    print(f"job {st['id']}: {st['state']} ({progress_text(st)}), {asked}, {st['width']}x{st['height']}")
+    for stage, p in st["progress"].items():
+        total = p["tasks_total"] if p["tasks_total"] is not None else "?"
+        predicted = f" of {p['rays_predicted']} predicted" if p.get("rays_predicted") else ""
+        print(f"  {stage}: {p['tasks_done']}/{total} tasks, {p['rays_done']} rays{predicted}")
+    if st.get("predicted_error") is not None:
+        print(f"  predicted error: {st['predicted_error']:.4g}")
+    if st.get("eta") is not None:
+        print(f"  ETA: {st['eta']:.0f} s")
+    print(f"  elapsed: {st['elapsed']:.1f} s")
+    if st.get("error"):
+        print(f"  error: {st['error']}")
+    return 0
+
+
+def cmd_cancel(args) -> int:
+    with client(args) as c:
+        st = c.json("DELETE", job_path(args.id))
+    print(f"job {st['id']}: {st['state']}")
+    return 0

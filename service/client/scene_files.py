@@ -1,0 +1,113 @@
+"""Scene files on disk for `tolfarm render` and `tolfarm submit`: the format from the file, the
+meshes it names read from beside it (a local user's own files), one import for both commands.
+
+Formats: `.xml` is Mitsuba 3 XML; a JSON object with `"type": "scene"` is a Mitsuba 3 dict; any
+other JSON is a tolfarm scene (its `mesh_file` shapes name OBJ/PLY files). `--format` overrides.
+"""
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from service.cli import CliError
+
+FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
+
+
+def add_scene_arguments(p) -> None:
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="scene format (default: from the file: .xml Mitsuba XML, JSON with type 'scene' a Mitsuba dict)")
+    p.add_argument("-D", dest="defines", action="append", default=[], metavar="NAME=VALUE",
+                   help="Mitsuba XML: value of a <default name=...> parameter (repeatable)")
+
+
+class FilesNextTo(Mapping):
+    """Mesh bytes by the file name the scene uses, read relative to the scene's folder when asked."""
+
+    def __init__(self, folder: Path):
+        self.folder, self.read, self.missing = folder, {}, []
+
+    def __getitem__(self, name: str) -> bytes:
+        if name not in self.read:
+            try:
+                self.read[name] = (self.folder / name).read_bytes()
+            except OSError:
+                self.missing.append(str(self.folder / name))
+                raise KeyError(name) from None
+        return self.read[name]
+
+    def __contains__(self, name) -> bool:
+        try:
+            self[name]
+            return True
+        except KeyError:
+            return False
+
+    def __iter__(self):
+        return iter(self.read)
+
+    def __len__(self) -> int:
+        return len(self.read)
+
+
+@dataclass(frozen=True)
+class SceneFile:
+    format: str
+    document: dict | str  # the scene as the API takes it (XML as text)
+    meshes: dict[str, bytes]  # the mesh files the scene used, by the name it uses
+    params: dict[str, str]  # Mitsuba XML <default> values (-D)
+    imported: object  # renderer.mitsuba_import.Imported
+
+    def upload(self) -> dict:
+        """The scene fields of a POST /v1/jobs or /v1/scenes body."""
+        body = {"scene": self.document, "format": self.format}
+        if self.meshes:
+            body["meshes"] = {k: base64.b64encode(v).decode("ascii") for k, v in self.meshes.items()}
+        if self.params:
+            body["params"] = self.params
+        return body
+
+
+def parse_defines(defines: list[str]) -> dict[str, str]:
+    out = {}
+    for d in defines:
+        name, eq, value = d.partition("=")
+        if not eq or not name:
+            raise CliError(f"-D {d!r}: give NAME=VALUE")
+        out[name] = value
+    return out
+
+
+def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None) -> SceneFile:
+    """Read, detect, import and validate a scene file; CliError in one line naming what is wrong."""
+    from renderer.mitsuba_import import import_scene
+    from renderer.scene import SceneError
+
+    if not path.is_file():
+        raise CliError(f"scene file {path} does not exist")
+    raw = path.read_bytes()
+    params = parse_defines(defines or [])
+    if fmt is None and path.suffix.lower() == ".xml":
+        fmt = "mitsuba_xml"
+    if fmt == "mitsuba_xml":
+        try:
+            document = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CliError(f"{path}: not UTF-8 text") from None
+    else:
+        try:
+            document = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CliError(f"{path}: not valid JSON: {exc}") from None
+        if fmt is None:
+            fmt = "mitsuba_dict" if isinstance(document, dict) and document.get("type") == "scene" else "tolfarm"
+    files = FilesNextTo(path.parent)
+    try:
+        imported = import_scene(document, fmt, files, params)
+    except SceneError as exc:
+        looked = f" (looked for {', '.join(files.missing)})" if files.missing else ""
+        raise CliError(f"{path}: " + "; ".join(f"{w}: {m}" for w, m in exc.problems) + looked) from None
+    return SceneFile(fmt, document, dict(files.read), params, imported)

@@ -1,0 +1,186 @@
+"""The command-line client against a real farm: the API (uvicorn, API token required) on the
+session's redis-server and a worker process; `tolfarm submit/jobs/status/cancel/fetch` run as the
+user runs them (service.cli.main), scenes in every accepted form, meshes read beside the scene.
+Also the API's scene forms (SceneUpload, JobSpec.format/meshes) and their 4xx naming the place."""
+from __future__ import annotations
+
+import base64
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, reference_image, stop
+
+from renderer.meshes import inline_mesh_files
+from service import images
+from service.cli import main
+
+DATA = Path(__file__).parents[1] / "data"
+ROOT = Path(__file__).parents[2]
+TOKEN = "cli-test-token-0123456789"
+QUAD_OBJ = b"v -0.5 -0.2 0\nv 0.5 -0.2 0\nv 0.5 0.8 0\nv -0.5 0.8 0\nf 1 2 3 4\n"
+
+
+@pytest.fixture
+def farm_api(redis_url, r):
+    """An API that needs TOKEN, with a 1000-spp cap, on the flushed session Redis; yields its URL."""
+    from service.app import create_app
+
+    settings = api_settings(redis_url, api_tokens=f"tester:{TOKEN}", max_spp=1000)
+    with ThreadServer(create_app(settings)) as srv:
+        yield srv.url
+
+
+@pytest.fixture
+def worker(redis_url, farm_api):
+    proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "1"],
+                            env=child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    yield proc
+    stop(proc)
+
+
+def tolfarm(capsys, *argv) -> tuple[int, str, str]:
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def mitsuba_scene_with_obj(folder: Path) -> Path:
+    """The Mitsuba Cornell XML plus an OBJ quad (in meshes/ beside it) in front of the back wall."""
+    xml = (DATA / "mitsuba_cornell.xml").read_text().replace("</scene>", """
+    <shape type="obj"><string name="filename" value="meshes/quad.obj"/>
+        <transform name="to_world"><translate z="-0.9"/></transform><ref id="red"/></shape>
+</scene>""")
+    (folder / "meshes").mkdir()
+    (folder / "meshes" / "quad.obj").write_bytes(QUAD_OBJ)
+    path = folder / "box.xml"
+    path.write_text(xml)
+    return path
+
+
+@pytest.mark.timeout(300)
+def test_submit_wait_follows_the_stages_and_downloads_every_output(farm_api, worker, tmp_path, capsys, r):
+    scene = mitsuba_scene_with_obj(tmp_path)
+    out = tmp_path / "out"
+    code, stdout, stderr = tolfarm(capsys, "submit", scene, "-D", "resx=16", "-D", "resy=16", "--tolerance", "0.1",
+                                   "--mode", "image_relmse", "--wait", "-o", out, "--server", farm_api,
+                                   "--token", TOKEN, "--interval", "0.1")
+    assert code == 0, stderr
+    assert "rfilter 'gaussian'" in stdout and "submitted" in stdout and "done in" in stdout
+    assert "pilot" in stderr and "final" in stderr  # the bar followed both stages
+    job_id = stdout.split("job ", 1)[1].split()[0]
+    for name in ("image.exr", "image.png", "summary.json", "error.exr", "maps/samples.png", "maps/rays.png",
+                 "maps/r1.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["state"] == "done" and summary["spec"]["tolerance"]["value"] == 0.1
+    assert images.read_exr(out / "image.exr").shape == (16, 16, 3)
+
+    # a native scene with a mesh_file, uniform sampling: exactly the image of a direct render
+    doc = json.loads((ROOT / "examples" / "cornell.json").read_text())
+    doc["camera"]["width"] = doc["camera"]["height"] = 16
+    doc["shapes"].append({"type": "mesh_file", "file": "quad.obj", "material": "red",
+                          "transform": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -0.9]]})
+    native = tmp_path / "native.json"
+    native.write_text(json.dumps(doc))
+    shutil.copy(tmp_path / "meshes" / "quad.obj", tmp_path / "quad.obj")
+    code, stdout, stderr = tolfarm(capsys, "submit", native, "--spp", "6", "--seed", "3", "--wait", "-o",
+                                   tmp_path / "u", "--server", farm_api, "--token", TOKEN, "--no-progress")
+    assert code == 0, stderr
+    ref = reference_image(inline_mesh_files(doc, {"quad.obj": QUAD_OBJ}), 6, 4, 3)
+    assert np.array_equal(images.read_exr(tmp_path / "u" / "image.exr"), ref.astype(np.float32))
+
+    # jobs (server and token from the environment), status, fetch
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TOLFARM_SERVER", farm_api)
+        mp.setenv("TOLFARM_TOKEN", TOKEN)
+        code, stdout, _ = tolfarm(capsys, "jobs")
+    assert code == 0 and job_id in stdout and "2 of 2 jobs" in stdout
+    code, stdout, _ = tolfarm(capsys, "status", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 0 and f"job {job_id}: done" in stdout and "tolerance image_relmse 0.1" in stdout
+    code, stdout, _ = tolfarm(capsys, "fetch", job_id, "-o", tmp_path / "again", "--server", farm_api, "--token", TOKEN)
+    assert code == 0
+    assert (tmp_path / "again" / "image.exr").read_bytes() == (out / "image.exr").read_bytes()
+
+
+def test_cancel_and_fetch_of_an_unfinished_job(farm_api, tmp_path, capsys, r):
+    """No worker: the job stays queued, so fetch refuses, and cancel ends it."""
+    code, stdout, stderr = tolfarm(capsys, "submit", ROOT / "examples" / "cornell.json", "--spp", "64",
+                                   "--server", farm_api, "--token", TOKEN)
+    assert code == 0, stderr
+    job_id = stdout.split("job ", 1)[1].split()[0]
+    code, _, stderr = tolfarm(capsys, "fetch", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 2 and "is still queued" in stderr and len(stderr.splitlines()) == 1
+    code, stdout, _ = tolfarm(capsys, "cancel", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 0 and stdout.strip() == f"job {job_id}: cancelled"
+    code, _, stderr = tolfarm(capsys, "cancel", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 2 and "HTTP 409" in stderr and "cancelled" in stderr
+    code, _, stderr = tolfarm(capsys, "fetch", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 2 and f"job {job_id} cancelled" in stderr
+
+
+def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r):
+    scene = ROOT / "examples" / "cornell.json"
+    cases = [
+        (["jobs", "--server", f"http://127.0.0.1:{free_port()}"], "cannot reach the tolfarm server"),
+        (["jobs", "--server", "ftp://x"], "server: 'ftp://x' is not an http:// or https:// URL"),
+        (["jobs", "--server", farm_api], "HTTP 401"),
+        (["status", "f" * 32, "--server", farm_api, "--token", TOKEN], "HTTP 404"),
+        (["submit", scene, "--spp", "2000", "--server", farm_api, "--token", TOKEN],
+         "HTTP 422: body.spp: 2000 samples per pixel exceed the farm's limit of 1000"),
+        (["submit", tmp_path / "none.xml", "--spp", "4", "--server", farm_api], "does not exist"),
+    ]
+    sphere = tmp_path / "sphere.xml"
+    sphere.write_text((DATA / "mitsuba_cornell.xml").read_text().replace('type="cube" id="small-box"', 'type="sphere"'))
+    cases.append((["submit", sphere, "--spp", "4", "--server", farm_api],
+                  "line 92: the shape plugin 'sphere' is not supported"))
+    missing = tmp_path / "missing.xml"
+    missing.write_text((DATA / "mitsuba_cornell.xml").read_text().replace(
+        "</scene>", '<shape type="ply"><string name="filename" value="gone.ply"/></shape></scene>'))
+    cases.append((["render", missing, "--spp", "1", "-o", tmp_path / "x.png"],
+                  f"mesh file 'gone.ply' was not uploaded with the scene (looked for {tmp_path / 'gone.ply'})"))
+    for argv, what in cases:
+        code, _, stderr = tolfarm(capsys, *argv)
+        assert code == 2 and what in stderr and len(stderr.strip().splitlines()) == 1, (argv, stderr)
+
+
+def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
+    xml = (DATA / "mitsuba_cornell.xml").read_text()
+    d = json.loads((DATA / "mitsuba_cornell.json").read_text())
+    resp = http.post("/v1/scenes", json={"format": "mitsuba_dict", "scene": d})
+    assert resp.status_code == 201, resp.text
+    body = resp.json()
+    assert body["triangles"] == 36 and body["width"] == 256 and "rfilter 'gaussian'" in body["warnings"][0]
+    # the stored scene is plain tolfarm: inline meshes, no file names
+    stored = http.get(body["url"]).json()
+    assert [s["type"] for s in stored["shapes"]] == ["mesh"] * 8
+
+    quad = base64.b64encode(QUAD_OBJ).decode()
+    with_obj = xml.replace("</scene>", '<shape type="obj"><string name="filename" value="q.obj"/></shape></scene>')
+    resp = http.post("/v1/jobs", json={"scene": with_obj, "format": "mitsuba_xml", "meshes": {"q.obj": quad},
+                                       "params": {"resx": "16", "resy": "16"}, "spp": 4})
+    assert resp.status_code == 201, resp.text
+    assert resp.json()["warnings"] and http.get(resp.json()["urls"]["self"]).json()["width"] == 16
+    stored_spec = http.get(resp.json()["urls"]["self"]).json()["spec"]
+    assert stored_spec["format"] == "tolfarm" and stored_spec["meshes"] is None and stored_spec["scene"] is None
+
+    bad = [
+        ({"format": "mitsuba_xml", "scene": xml.replace('type="diffuse" id="red"', 'type="plastic" id="red"')},
+         ["body", "scene", "line 41"], "the bsdf plugin 'plastic' is not supported"),
+        ({"format": "mitsuba_xml", "scene": with_obj}, ["body", "scene", "line 108"], "'q.obj' was not uploaded"),
+        ({"format": "mitsuba_xml", "scene": with_obj, "meshes": {"q.obj": "%%%"}}, ["body", "meshes", "q.obj"],
+         "not valid base64"),
+        ({"format": "mitsuba_dict", "scene": {**d, "red": {"type": "plastic"}}}, ["body", "scene", "red"],
+         "the bsdf plugin 'plastic'"),
+        ({"format": "pbrt", "scene": {}}, ["body", "format"], "Input should be"),
+    ]
+    for upload, loc, msg in bad:
+        resp = http.post("/v1/scenes", json=upload)
+        assert resp.status_code == 422, resp.text
+        assert any(e["loc"] == loc and msg in e["msg"] for e in resp.json()["detail"]), resp.json()
+    resp = http.post("/v1/jobs", json={"scene_id": "0" * 64, "format": "mitsuba_xml", "spp": 4})
+    assert resp.status_code == 422 and "describe an inline scene" in resp.text
