@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import errors
+from service.logging_setup import RequestLog
 from service.redis_conn import REDIS_DOWN, connect
 from service.routers import dashboard, health, jobs, metrics, outputs, scenes, workers
 from service.settings import Settings, get_settings
@@ -83,4 +84,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(module.router)
     app.include_router(dashboard.router)  # static pages only: their data comes from the API above
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(RequestLog)  # outermost: logs the 413s too, with the job id of the path
     return app

@@ -28,10 +28,52 @@ def _settings(**overrides):
     from service.settings import Settings
 
     try:
-        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         first = exc.errors()[0]
         raise CliError(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    _check_redis_url(settings)
+    return settings
+
+
+def _check_redis_url(settings) -> None:
+    """Refuse now, in one line, a URL redis-py would refuse later (a port or db that is not a number)."""
+    from redis.connection import parse_url
+
+    try:
+        parse_url(settings.redis_url)
+    except ValueError as exc:
+        raise CliError(f"bad Redis URL {settings.redacted_url()}: {exc}") from None
+
+
+def _reach_redis(settings) -> None:
+    """A worker that cannot reach Redis when it starts is misconfigured (host, port, password), not
+    riding out an outage: say so in one line instead of retrying forever."""
+    import redis
+
+    from service.redis_conn import connect
+
+    client = connect(settings.redis_url, retries=2, timeout=3.0)
+    try:
+        client.ping()
+    except (redis.RedisError, OSError) as exc:
+        raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
+    finally:
+        client.close()
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    """The API's listening socket, bound before uvicorn starts so that an address in use (or one
+    this host does not have) is one line and exit 2, not an error after the app started."""
+    try:
+        family, _, _, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(2048)  # uvicorn's default backlog
+    except OSError as exc:
+        raise CliError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    return sock
 
 
 def register(sub) -> None:
@@ -59,6 +101,7 @@ def cmd_serve(args) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.logging_setup import configure as configure_logging
 
     from service.auth import check_bind
 
@@ -67,9 +110,12 @@ def cmd_serve(args) -> int:
         print(check_bind(settings.host, bool(settings.tokens()), args.insecure_no_auth), flush=True)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    sock = _listen(settings.host, settings.port)
     print(f"tolfarm API on http://{settings.host}:{settings.port} (Redis {settings.redacted_url()}); "
-          f"docs at /docs", flush=True)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+          f"docs at /docs, dashboard at /", flush=True)
+    configure_logging()  # JSON lines on stderr, uvicorn's own included (log_config=None)
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), log_config=None, log_level="warning"))
+    server.run(sockets=[sock])
     return 0
 
 
@@ -79,6 +125,7 @@ def cmd_worker(args) -> int:
     if args.concurrency is not None and args.concurrency < 1:
         raise CliError("--concurrency must be at least 1")
     settings = _settings(redis_url=args.redis)
+    _reach_redis(settings)
     return run_pool(settings.redis_url, args.concurrency, lease_ms=settings.lease_ms)
 
 

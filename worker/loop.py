@@ -19,6 +19,7 @@ import traceback
 import redis
 
 from service import keys
+from service.logging_setup import log_context
 from service.metrics import MeteredQueue
 from service.redis_conn import REDIS_DOWN
 from service.scheduling import PlanRefused
@@ -103,7 +104,16 @@ class Worker:
         return handled
 
     def process(self, d: Delivery) -> str:
-        """Run one delivery to its end: commit, hand back, drop or fail. Returns what happened."""
+        """Run one delivery to its end: commit, hand back, drop or fail. Returns what happened.
+        Every log line meanwhile carries the job and task ids; one line says how it ended."""
+        t0 = time.monotonic()
+        with log_context(job=d.job_id, task=d.task_id, kind=d.kind):
+            outcome = self._process(d)
+            log.info("task %s", outcome, extra={"outcome": outcome, "reclaimed": d.reclaimed,
+                                                "seconds": round(time.monotonic() - t0, 3)})
+        return outcome
+
+    def _process(self, d: Delivery) -> str:
         try:
             state, tries = self.queue.start(d)
             if tries == 0:  # its job is finished or gone: nothing to render

@@ -14,6 +14,7 @@ import sys
 import threading
 
 from service import keys
+from service.logging_setup import configure, log_context
 from service.redis_conn import connect
 
 log = logging.getLogger("tolfarm.worker")
@@ -34,9 +35,10 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
     signal.signal(signal.SIGINT, on_signal)
     r = connect(redis_url)
     worker = Worker(r, stop=stop, lease_ms=lease_ms)
-    log.info("worker %s serving %s", worker.consumer, _redacted(redis_url))
-    worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
-    log.info("worker %s stopped after %d tasks", worker.consumer, worker.tiles_done)
+    with log_context(worker=worker.consumer):  # on every line this process's main thread logs
+        log.info("worker %s serving %s", worker.consumer, _redacted(redis_url))
+        worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
+        log.info("worker %s stopped after %d tasks", worker.consumer, worker.tiles_done)
     return 0
 
 
@@ -47,7 +49,7 @@ def _redacted(url: str) -> str:
 
 
 def _child(redis_url: str, lease_ms: int) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(message)s")
+    configure()  # JSON lines on stderr (service/logging_setup.py)
     sys.exit(serve(redis_url, lease_ms))
 
 
@@ -55,7 +57,7 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     """Start `concurrency` worker processes (default: one per core) and wait for them all."""
     n = concurrency or os.cpu_count() or 1
     if n == 1:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(message)s")
+        configure()  # JSON lines on stderr (service/logging_setup.py)
         return serve(redis_url, lease_ms)
     ctx = mp.get_context("spawn")  # never fork a process that may hold numba/Embree/Redis state
     procs = [ctx.Process(target=_child, args=(redis_url, lease_ms), name=f"worker-{i}") for i in range(n)]

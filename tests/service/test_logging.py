@@ -1,0 +1,128 @@
+"""Operations: `tolfarm serve` and `tolfarm worker` log JSON lines carrying job and task ids, and report
+configuration errors (bad Redis URL, unreachable Redis, port in use) in one line with exit code 2."""
+from __future__ import annotations
+
+import io
+import json
+import logging
+import signal
+import socket
+import subprocess
+
+import httpx
+import pytest
+from conftest import PYTHON, child_env, free_port, stop, wait_for
+
+from service.cli import main
+from service.logging_setup import JsonFormatter, log_context
+
+
+def tolfarm(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([PYTHON, "-m", "service", *args], env=child_env(), **kw)
+
+
+def json_lines(text: str) -> list[dict]:
+    """Every non-empty line of a process's stderr, each of which must be one JSON object."""
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["serve", "--redis", "redis://127.0.0.1:notaport/0"], "bad Redis URL redis://127.0.0.1:notaport/0: "),
+    (["worker", "--redis", "redis://127.0.0.1:99999/0"], "bad Redis URL redis://127.0.0.1:99999/0: Port"),
+    (["serve", "--redis", "http://127.0.0.1:6379"], "redis_url: Value error, must start with redis://"),
+    (["worker", "--redis", "redis://:hunter2hunter2@127.0.0.1:{port}/0"],
+     "cannot reach Redis at redis://:***@127.0.0.1:{port}/0: "),
+    (["serve", "--host", "no-such-host.invalid"], "cannot listen on no-such-host.invalid:8000: "),
+])
+def test_configuration_errors_are_one_line_and_exit_2(argv, message, capsys):
+    port = free_port()  # nothing listens there
+    argv = [a.format(port=port) for a in argv]
+    if argv[0] == "serve" and "--host" in argv:
+        argv += ["--insecure-no-auth"]  # get past the no-token loopback rule to the bind itself
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"tolfarm {argv[0]}: error: "), err
+    assert message.format(port=port) in err and "hunter2" not in err
+
+
+@pytest.mark.timeout(60)
+def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        proc = tolfarm("serve", "--redis", redis_url, "--port", str(port),
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        out, err = proc.communicate(timeout=50)
+    assert proc.returncode == 2
+    assert err.decode() == f"tolfarm serve: error: cannot listen on 127.0.0.1:{port}: Address already in use\n"
+
+
+@pytest.mark.timeout(180)
+def test_api_and_worker_log_json_lines_with_job_and_task_ids(redis_url, r, scene_doc, tmp_path):
+    port = free_port()
+    logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("api", "worker")}
+    api = tolfarm("serve", "--redis", redis_url, "--port", str(port), stdout=subprocess.DEVNULL,
+                  stderr=logs["api"])
+    worker = tolfarm("worker", "--redis", redis_url, "--concurrency", "1", stdout=subprocess.DEVNULL,
+                     stderr=logs["worker"])
+    url = f"http://127.0.0.1:{port}"
+    try:
+        def up():
+            try:
+                return httpx.get(url + "/readyz", timeout=1).status_code == 200
+            except httpx.TransportError:
+                return api.poll() is not None  # exited: the asserts below show its log
+
+        wait_for(up, 60, what="the API")
+        with httpx.Client(base_url=url, timeout=30) as c:
+            job = c.post("/v1/jobs", json={"scene": scene_doc, "spp": 4, "pilot": {"spp": 2},
+                                           "tile_size": 16}).json()["id"]
+            wait_for(lambda: c.get(f"/v1/jobs/{job}").json()["state"] == "done", 120, 0.2, "the job")
+            assert c.delete(f"/v1/jobs/{job}").status_code == 409  # a write: logged at INFO
+            assert c.get("/v1/jobs/0123abc").status_code == 404
+        worker.send_signal(signal.SIGTERM)
+        assert worker.wait(30) == 0
+    finally:
+        stop(worker)
+        stop(api)
+    api_lines = json_lines((tmp_path / "api.log").read_text())
+    worker_lines = json_lines((tmp_path / "worker.log").read_text())
+
+    access = [x for x in api_lines if x["logger"] == "tolfarm.api.access"]
+    posted = [x for x in access if x["method"] == "POST" and x["path"] == "/v1/jobs"]
+    assert posted and posted[0]["status"] == 201 and posted[0]["ms"] >= 0
+    refused = [x for x in access if x["method"] == "DELETE"]
+    assert refused and refused[0]["job"] == job and refused[0]["status"] == 409
+    assert any(x["status"] == 404 and x["job"] == "0123abc" for x in access)
+    assert not any(x["method"] == "GET" and x["status"] < 400 for x in access)  # polling is DEBUG
+
+    assert all({"ts", "level", "logger", "pid", "msg"} <= x.keys() for x in api_lines + worker_lines)
+    tasks = [x for x in worker_lines if x.get("outcome")]
+    assert {x["task"] for x in tasks} == {"p0", "p1", "p2", "p3", "s", "f0", "f1", "f2", "f3"}
+    assert all(x["job"] == job and x["worker"] and x["kind"] and x["seconds"] >= 0 for x in tasks)
+    assert {x["outcome"] for x in tasks} <= {"committed", "scheduling", "scheduled", "done"}
+    assert any("stopped after 9 tasks" in x["msg"] for x in worker_lines)
+
+
+def test_json_formatter_keeps_context_extras_and_tracebacks():
+    out = io.StringIO()
+    handler = logging.StreamHandler(out)
+    handler.setFormatter(JsonFormatter())
+    log = logging.getLogger("tolfarm.test-json")
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    try:
+        with log_context(job="j1"), log_context(task="t2"):
+            log.info("hello %s", "world", extra={"rays": 12})
+        try:
+            raise ValueError("bad")
+        except ValueError:
+            log.exception("failed")
+    finally:
+        log.removeHandler(handler)
+    first, second = json_lines(out.getvalue())
+    assert first["msg"] == "hello world" and first["job"] == "j1" and first["task"] == "t2"
+    assert first["rays"] == 12 and first["level"] == "info" and first["ts"].endswith("Z")
+    assert "job" not in second and second["level"] == "error" and "ValueError: bad" in second["exc"]
