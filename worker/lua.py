@@ -120,11 +120,19 @@ return 1
 # it or dead-letter it and fail the job with the error text.
 # KEYS[8] = the entry's stream, KEYS[9] = dead-letter stream.
 # ARGV[5] task id, [6] group, [7] entry id, [8] worker ('' if none), [9] error, [10] kind,
-# [11] max deliveries, [12] max failing workers, [13] '1' to dead-letter unconditionally.
+# [11] max deliveries, [12] max failing workers, [13] '1' to dead-letter unconditionally,
+# [14] the failing consumer. A failure by a consumer that no longer holds the entry (its lease
+# lapsed and another worker took the task over, or committed it) is recorded and returns 'lost':
+# the holder decides, and re-queueing a task another worker is rendering would run it twice and
+# spend two of its deliveries at once.
 FAIL_TASK = PRELUDE + r"""
 local tid = ARGV[5]
-redis.call('XACK', KEYS[8], ARGV[6], ARGV[7])
-redis.call('XDEL', KEYS[8], ARGV[7])
+local p = redis.call('XPENDING', KEYS[8], ARGV[6], ARGV[7], ARGV[7], 1)
+local held = #p > 0 and p[1][2] == ARGV[14]
+if held then
+  redis.call('XACK', KEYS[8], ARGV[6], ARGV[7])
+  redis.call('XDEL', KEYS[8], ARGV[7])
+end
 local state = redis.call('HGET', JOB, 'state')
 if not state or TERMINAL[state] then return 'ignored' end
 local raw = redis.call('HGET', FAILURES, tid)
@@ -132,6 +140,7 @@ local failures = {}
 if raw then failures = cjson.decode(raw) end
 if ARGV[8] ~= '' then failures[ARGV[8]] = ARGV[9] end
 redis.call('HSET', FAILURES, tid, cjson.encode(failures))
+if not held then return 'lost' end
 local nworkers = 0
 for _ in pairs(failures) do nworkers = nworkers + 1 end
 local tries = tonumber(redis.call('HGET', TRIES, tid)) or 0

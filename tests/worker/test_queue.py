@@ -268,3 +268,18 @@ def test_final_commits_finish_the_job(r, store, clock):
     j = store.get(job)
     assert j.state == "done" and j.get("final_rays") == 2 and j.get("finished") == clock.t
     assert store.list("done", 0, 10)[0][0].id == job
+
+
+def test_failure_by_a_worker_whose_task_was_reclaimed_is_only_recorded(r, store, clock):
+    """The first owner of a reclaimed task fails it late: its error is recorded, but the task is
+    not re-queued (the new owner is rendering it) and no delivery is spent on a second copy."""
+    job = make_job(store, 1)
+    old, new = queue(r, "old", clock), queue(r, "new", clock)
+    d, _, _ = take_started(old)
+    old.age_entry(d, 5000)
+    d2 = new.reclaim()
+    new.start(d2)
+    assert old.fail(d, "boom on old") == "lost"
+    assert r.xlen(d.stream) == 1 and [p["consumer"] for p in new.pending(d.stream)] == [b"new"]
+    assert b"boom on old" in r.hget(keys.job_failures(job), "p0")
+    assert new.commit(d2, "pilot", result(0), 1) == "scheduling"
