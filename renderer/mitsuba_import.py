@@ -336,6 +336,11 @@ class _Converter:
         return mesh_shape(*transformed(v, f, m, flip), material)
 
     def environment(self, emitters: list[Node]) -> dict:
+        """The scene-level emitters: none (black) or one `constant`."""
+        for em in emitters:
+            if em.type != "constant":
+                raise _plugin_refused(em, "area emitters go inside a shape" if em.type == "area" else
+                                      "tolfarm has area and constant emitters")
         if not emitters:
             return {"type": "black"}
         if len(emitters) > 1:
@@ -359,40 +364,30 @@ class _Converter:
                 problems.append((nodes[0].where, _plugin_refused(nodes[0]).msg))
         for name in root.props:
             problems.append((root.props[name].where, f"property '{name}' of the scene is not supported"))
-        camera = max_depth = env = None
-        shapes = []
-        try:
-            sensors = by_kind.get("sensor", [])
-            if len(sensors) != 1:
-                raise _Refused(root.where, f"the scene needs exactly one sensor, it has {len(sensors)}")
-            camera = self.camera(sensors[0])
-        except _Refused as exc:
-            problems.append((exc.where, exc.msg))
-        for what, run in (("integrator", lambda: self.max_depth(by_kind.get("integrator", []))),
-                          ("emitter", lambda: self.environment(
-                              [e for e in by_kind.get("emitter", []) if self._top_emitter(e)]))):
+
+        def attempt(convert):  # collect every refusal, one per top-level object
             try:
-                value = run()
-                max_depth, env = (value, env) if what == "integrator" else (max_depth, value)
+                return convert()
             except _Refused as exc:
                 problems.append((exc.where, exc.msg))
-        for k, node in enumerate(by_kind.get("shape", [])):
-            try:
-                shapes.append(self.shape(node, node.id or f"shape{k}"))
-            except _Refused as exc:
-                problems.append((exc.where, exc.msg))
+
+        camera = attempt(lambda: self.camera(self.one_sensor(root, by_kind.get("sensor", []))))
+        max_depth = attempt(lambda: self.max_depth(by_kind.get("integrator", [])))
+        env = attempt(lambda: self.environment(by_kind.get("emitter", [])))
+        named = [(n, n.id or f"shape{k}") for k, n in enumerate(by_kind.get("shape", []))]
+        shapes = [attempt(lambda n=n, name=name: self.shape(n, name)) for n, name in named]
         if problems:
             raise SceneError(problems)
-        names = ", ".join(n.id or f"shape{k}" for k, n in enumerate(by_kind.get("shape", [])))
-        return {"description": f"imported from Mitsuba 3 ({self.form}); shapes: {names}",
+        return {"description": f"imported from Mitsuba 3 ({self.form}); shapes: "
+                               + ", ".join(name for _, name in named),
                 "camera": camera, "materials": self.materials, "shapes": shapes,
                 "environment": env, "max_depth": max_depth}
 
-    def _top_emitter(self, node: Node) -> bool:
-        if node.type == "constant":
-            return True
-        raise _plugin_refused(node, "area emitters go inside a shape" if node.type == "area" else
-                              "tolfarm has area and constant emitters")
+    @staticmethod
+    def one_sensor(root: Node, sensors: list[Node]) -> Node:
+        if len(sensors) != 1:
+            raise _Refused(root.where, f"the scene needs exactly one sensor, it has {len(sensors)}")
+        return sensors[0]
 
 
 def _convert(root: Node, meshes: Mapping[str, bytes], limits: SceneLimits, form: str) -> Imported:

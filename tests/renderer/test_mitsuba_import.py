@@ -229,3 +229,21 @@ def test_bad_xml_and_doctype_are_refused():
         from_mitsuba_xml('<?xml version="1.0"?><!DOCTYPE x [<!ENTITY a "b">]><scene/>')
     with pytest.raises(SceneError, match="exactly one sensor"):
         from_mitsuba_xml('<scene version="3.0.0"><shape type="cube"/></scene>')
+
+
+def test_constant_emitter_focal_length_default_integrator_and_a_twosided_light():
+    shapes = '<shape type="cube"/><emitter type="constant"><rgb name="radiance" value="0.5, 1, 2"/></emitter>'
+    text = SENSOR.format(axis="x", shapes=shapes).replace(
+        '<float name="fov" value="50"/><string name="fov_axis" value="{axis}"/>'.format(axis="x"),
+        '<string name="focal_length" value="35mm"/>').replace('value="300"', 'value="200"').replace(
+        'value="120"', 'value="100"')
+    scene = from_mitsuba_xml(text).scene
+    assert scene.environment.type == "constant" and scene.environment.radiance == (0.5, 1.0, 2.0)
+    assert scene.max_depth == 1024  # no integrator: Mitsuba's path with max_depth -1 (unbounded)
+    # 35 mm: Mitsuba's x_fov 57.8712 deg at 2:1 (mitsuba 3.9.1), i.e. diagonal fov on 36 x 24 mm film
+    tan_h = compile_camera(scene.camera).tan_half_h
+    assert math.degrees(2 * math.atan(tan_h)) == pytest.approx(57.871193, abs=1e-4)
+    lit = shapes.replace('<shape type="cube"/>', '<shape type="cube"><bsdf type="twosided"><bsdf type="diffuse"/>'
+                         '</bsdf><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>')
+    with pytest.raises(SceneError, match="an area emitter on a twosided BSDF"):
+        from_mitsuba_xml(SENSOR.format(axis="x", shapes=lit))
