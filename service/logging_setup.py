@@ -62,7 +62,7 @@ def configure(level: int = logging.INFO, stream=None) -> None:
     root.setLevel(level)
 
 
-_JOB_PATH = re.compile(r"^/v1/jobs/([0-9a-f]{1,64})(?:/|$)")
+_JOB_PATH = r"^/v1/jobs/([0-9a-f]{1,64})(?:/|$)"  # the job a request is about, if any
 access = logging.getLogger("tolfarm.api.access")
 
 
@@ -83,7 +83,7 @@ class RequestLog:
                 status[0] = message["status"]
             await send(message)
 
-        m = _JOB_PATH.match(scope["path"])
+        m = re.match(_JOB_PATH, scope["path"])
         with log_context(**({"job": m.group(1)} if m else {})):
             try:
                 await self.app(scope, receive, sending)
