@@ -15,13 +15,11 @@ from .rng import DIM_JITTER_X, DIM_JITTER_Y, sample_key, uniform
 
 
 @njit(cache=True, nogil=True)
-def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, stream, pixels, samples):
-    """pixels, samples (S,) int64 -> origins (S, 3) f32, dirs (S, 3) f32 unit, keys (S,) uint64."""
-    n = pixels.shape[0]
-    origins = np.empty((n, 3), np.float32)
-    dirs = np.empty((n, 3), np.float32)
-    keys = np.empty(n, np.uint64)
-    for s in range(n):
+def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, stream, pixels, samples,
+                       origins, dirs, keys):
+    """pixels, samples (S,) int64 -> first S rows of origins (., 3) f32, dirs (., 3) f32 unit,
+    keys (.,) uint64 (caller-owned buffers, reused across chunks)."""
+    for s in range(pixels.shape[0]):
         p = pixels[s]
         k = sample_key(seed, stream, p, samples[s])
         keys[s] = k
@@ -40,15 +38,20 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
         dirs[s, 0] = dx * inv
         dirs[s, 1] = dy * inv
         dirs[s, 2] = dz * inv
-    return origins, dirs, keys
 
 
-def camera_rays(cam: CompiledCamera, seed: int, stream: int, pixels: np.ndarray, samples: np.ndarray):
-    """Camera rays of the given (pixel, sample index) pairs; see camera_rays_kernel for shapes."""
-    return camera_rays_kernel(
+def camera_rays(cam: CompiledCamera, seed: int, stream: int, pixels: np.ndarray, samples: np.ndarray,
+                out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
+    """Camera rays (origins, dirs, keys) of the given (pixel, sample index) pairs, written into
+    `out` (buffers with at least S rows) or new arrays; see camera_rays_kernel for shapes."""
+    n = pixels.shape[0]
+    if out is None:
+        out = (np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.uint64))
+    camera_rays_kernel(
         np.asarray(cam.position, np.float64), np.asarray(cam.forward, np.float64),
         np.asarray(cam.right, np.float64), np.asarray(cam.up, np.float64),
         float(cam.tan_half_h), float(cam.tan_half_v), int(cam.width), int(cam.height),
         np.uint64(seed), np.uint64(stream),
-        np.ascontiguousarray(pixels, np.int64), np.ascontiguousarray(samples, np.int64),
+        np.ascontiguousarray(pixels, np.int64), np.ascontiguousarray(samples, np.int64), *out,
     )
+    return out

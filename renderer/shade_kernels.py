@@ -2,11 +2,16 @@
 
 A level-i ray that hits a surface makes the (i+1)-th intersection, which spawns K level-(i+1) rays,
 K = floor(r) + Bernoulli(frac(r)) for the rate r in force there (r < 1 is Russian roulette); the
-parent later weights the sum of its children by 1/r (method.md (d3), the "weighted" scheme). Each
-child carries its own next-event light sample: NEE is split and roulette-d with the continuation.
+parent weights the sum of its children by 1/r (method.md (d3), the "weighted" scheme). Each child
+carries its own next-event light sample: NEE is split and roulette-d with the continuation.
 
-Values are in pixel units with the path throughput T included but *not* the 1/r weights, which
-the backward pass (`tree_kernels`) applies: so a ray's value is exactly the Z of method.md.
+A ray's value e is in pixel units with the path throughput T included but *not* the 1/r weights:
+so Z = e + (1/r) sum(children's Z) is exactly the Z of method.md. Expanding that recursion, the
+camera sample's estimate is F = sum over its rays of w * e with w the product of 1/r over the
+ray's ancestors, which `shade_kernel` adds up level by level (no backward pass for F).
+
+The kernels write into caller-owned buffers (`tracer` reuses them across levels and chunks): the
+first `n` rows of each array are the level's rays, the rest is spare capacity.
 
 `geo` = (normal (T,3), material (T,), albedo (M,3), emission (M,3), two_sided (M,) bool,
          emit_tri (E,), emit_cdf (E,), v0 (T,3), e1 (T,3), e2 (T,3))
@@ -17,7 +22,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 from .compiled import ENV_CONSTANT, ENV_SKY
@@ -30,120 +34,132 @@ RR_MAX_Q = 0.95  # Mitsuba's cap on the classic roulette continuation probabilit
 
 
 @njit(cache=True, inline="always")
-def _sky(env, dx, dy, dz):
-    """Radiance of the environment without the sun disc."""
-    kind = env[0]
-    if kind == ENV_CONSTANT:
-        return env[1][0], env[1][1], env[1][2]
-    if kind == ENV_SKY:
-        if dy >= 0.0:
-            z, h = env[2], env[3]
-            return h[0] + (z[0] - h[0]) * dy, h[1] + (z[1] - h[1]) * dy, h[2] + (z[2] - h[2]) * dy
-        g = env[4]
-        return g[0], g[1], g[2]
-    return 0.0, 0.0, 0.0
-
-
-@njit(cache=True, inline="always")
 def _sun_pdf(env):
     """Solid-angle pdf with which NEE samples a direction inside the sun's cone."""
     return env[10] / (2.0 * math.pi * (1.0 - env[7]))
 
 
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def shade_kernel(level, dirs, prim, origins, thr, w_rr, bsdf_pdf, root, keys, e,
-                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, geo, env):
-    """Shade the hits of level-`level` rays (n of them).
+@njit(cache=True, inline="always")
+def _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz):
+    """Distance to triangle t's plane (float64: embreex returns only the id), the unit normal on
+    the side the ray came from, and the cosine there (0 = grazing: the distance is then garbage
+    and unused). Both kernels call this so that the spawn pass sees exactly the hit the shade
+    pass saw. One return statement: numba compiles inlined early tuple returns into slow code."""
+    nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
+    cos_in = -(dx * nx + dy * ny + dz * nz)
+    tt = ((v0[t, 0] - ox) * nx + (v0[t, 1] - oy) * ny + (v0[t, 2] - oz) * nz) / -cos_in
+    sign = 1.0 if cos_in >= 0.0 else -1.0
+    return tt, sign * nx, sign * ny, sign * nz, sign * cos_in
 
-    In:  dirs/origins (n,3) f32, prim (n,) i32 (-1 = miss), thr (n,3) f64 path
-         throughput, w_rr (n,) f64 product of 1/q of the classic roulette so far, bsdf_pdf (n,)
-         solid-angle pdf the ray's direction was sampled with (0: no MIS, e.g. camera rays),
-         root (n,) i32 camera sample of the ray, keys (n,) u64, slot_of_root (S,) i32 pixel slot,
-         rates (slots, L) f64.
-    In/out: e (n,3) f64, the ray's own radiance (NEE already added by the caller); emission or
-         sky found by this ray is added here.
-    Out: K (n,) i32 children to spawn, r (n,) f64 rate used (the 1/r weight), rr_div (n,) f64
-         (q when the classic roulette chose r, else 1), hit_p (n,3) f64, hit_n (n,3) f64 unit
-         normal on the side the ray came from.
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, e, f_est,
+                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, geo, env, K, r_out, rr_div, offsets):
+    """Shade the hits of the n level-`level` rays and decide their children; returns the total M.
+
+    In:  origins/dirs (n,3) f32, prim (n,) i32 (-1 = miss), thr (n,3) f64 path throughput,
+         w_rr (n,) product of 1/q of the classic roulette so far, wt (n,) product of 1/r over the
+         ray's ancestors, bsdf_pdf (n,) solid-angle pdf the ray's direction was sampled with
+         (0: no MIS, e.g. camera rays), root (n,) i32 camera sample of the ray, keys (n,) u64,
+         slot_of_root (S,) i32 pixel slot, rates (slots, L) f64.
+    In/out: e (n,3) the ray's own radiance (NEE already in); emission or sky found here is added.
+         f_est (S,3) camera-sample estimates: wt * e is added at the ray's root.
+    Out: K (n,) i32 children, r_out (n,) rate used (the 1/r weight), rr_div (n,) q when the
+         classic roulette chose r, else 1, offsets (n,) i64 first child of each ray.
     """
+    # Everything the loop reads from geo/env is unpacked here: array views or tuple items taken
+    # inside the loop cost a reference-count update each, and short-circuit and/or on them
+    # compiled to code several times slower (measured).
     normal, material, albedo, emission, two_sided, v0 = geo[0], geo[1], geo[2], geo[3], geo[4], geo[7]
     emit_area, p_area = env[8], env[9]
-    has_sun = env[0] == ENV_SKY and (env[6][0] > 0.0 or env[6][1] > 0.0 or env[6][2] > 0.0)
-    n = dirs.shape[0]
-    K = np.zeros(n, np.int32)
-    r_out = np.ones(n)
-    rr_div = np.ones(n)
-    hit_p = np.zeros((n, 3))
-    hit_n = np.zeros((n, 3))
+    sky = env[0] == ENV_SKY
+    const = env[0] == ENV_CONSTANT
+    c_r, c_g, c_b = env[1][0], env[1][1], env[1][2]
+    z_r, z_g, z_b = env[2][0], env[2][1], env[2][2]
+    h_r, h_g, h_b = env[3][0], env[3][1], env[3][2]
+    g_r, g_g, g_b = env[4][0], env[4][1], env[4][2]
+    sd_x, sd_y, sd_z = env[5][0], env[5][1], env[5][2]
+    sun_r, sun_g, sun_b = env[6][0], env[6][1], env[6][2]
+    sun_cos = env[7]
+    has_sun = sky and max(sun_r, max(sun_g, sun_b)) > 0.0
+    sun_pdf = _sun_pdf(env)
     intersection = level + 1
+    may_continue = intersection < max_depth
+    total = 0
     for k in range(n):
+        kk = 0
+        r = 1.0
+        q = 1.0
         dx, dy, dz = float(dirs[k, 0]), float(dirs[k, 1]), float(dirs[k, 2])
         t = prim[k]
+        er, eg, eb = e[k, 0], e[k, 1], e[k, 2]
         if t < 0:
-            sr, sg, sb = _sky(env, dx, dy, dz)
-            if has_sun:
-                sd = env[5]
-                if dx * sd[0] + dy * sd[1] + dz * sd[2] >= env[7]:
+            sr, sg, sb = 0.0, 0.0, 0.0
+            if const:
+                sr, sg, sb = c_r, c_g, c_b
+            elif sky:
+                if dy >= 0.0:
+                    sr, sg, sb = h_r + (z_r - h_r) * dy, h_g + (z_g - h_g) * dy, h_b + (z_b - h_b) * dy
+                else:
+                    sr, sg, sb = g_r, g_g, g_b
+                if has_sun:
+                    if dx * sd_x + dy * sd_y + dz * sd_z >= sun_cos:
+                        w = 1.0
+                        if bsdf_pdf[k] > 0.0:
+                            w = power_heuristic(bsdf_pdf[k], sun_pdf)
+                        sr += w * sun_r
+                        sg += w * sun_g
+                        sb += w * sun_b
+            er += thr[k, 0] * sr
+            eg += thr[k, 1] * sg
+            eb += thr[k, 2] * sb
+        else:
+            tt, nx, ny, nz, cos_in = _hit_frame(normal, v0, t, float(origins[k, 0]), float(origins[k, 1]),
+                                                float(origins[k, 2]), dx, dy, dz)
+            m = material[t]
+            # grazing sees no area; a one-sided surface seen from behind is black and ends the path
+            lit = cos_in != 0.0
+            if not two_sided[m]:
+                if dx * normal[t, 0] + dy * normal[t, 1] + dz * normal[t, 2] >= 0.0:
+                    lit = False
+            if lit:
+                em_r, em_g, em_b = emission[m, 0], emission[m, 1], emission[m, 2]
+                if max(em_r, max(em_g, em_b)) > 0.0:
                     w = 1.0
                     if bsdf_pdf[k] > 0.0:
-                        w = power_heuristic(bsdf_pdf[k], _sun_pdf(env))
-                    sr += w * env[6][0]
-                    sg += w * env[6][1]
-                    sb += w * env[6][2]
-            e[k, 0] += thr[k, 0] * sr
-            e[k, 1] += thr[k, 1] * sg
-            e[k, 2] += thr[k, 2] * sb
-            continue
-        nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
-        cos_in = -(dx * nx + dy * ny + dz * nz)
-        if cos_in == 0.0:
-            continue  # grazing: no area seen, nothing reflected
-        ox, oy, oz = float(origins[k, 0]), float(origins[k, 1]), float(origins[k, 2])
-        # distance to the hit triangle's plane, in float64 (embreex returns only the id)
-        tt = ((v0[t, 0] - ox) * nx + (v0[t, 1] - oy) * ny + (v0[t, 2] - oz) * nz) / -cos_in
-        m = material[t]
-        front = cos_in > 0.0
-        if not front and not two_sided[m]:
-            continue  # a one-sided surface seen from behind is black and ends the path (Mitsuba)
-        if not front:
-            nx, ny, nz, cos_in = -nx, -ny, -nz, -cos_in
-        em = emission[m]
-        if em[0] > 0.0 or em[1] > 0.0 or em[2] > 0.0:
-            w = 1.0
-            if bsdf_pdf[k] > 0.0 and p_area > 0.0:
-                pl = p_area * tt * tt / (cos_in * emit_area)
-                w = power_heuristic(bsdf_pdf[k], pl)
-            e[k, 0] += w * thr[k, 0] * em[0]
-            e[k, 1] += w * thr[k, 1] * em[1]
-            e[k, 2] += w * thr[k, 2] * em[2]
-        if intersection >= max_depth:
-            continue
-        a = albedo[m]
-        amax = max(a[0], max(a[1], a[2]))
-        if amax <= 0.0:
-            continue
-        hit_p[k, 0] = ox + tt * dx
-        hit_p[k, 1] = oy + tt * dy
-        hit_p[k, 2] = oz + tt * dz
-        hit_n[k, 0], hit_n[k, 1], hit_n[k, 2] = nx, ny, nz
-        if intersection <= n_rate_levels:
-            r = rates[slot_of_root[root[k]], intersection - 1]
-        elif intersection >= rr_depth:
-            tmax = max(thr[k, 0] * a[0], max(thr[k, 1] * a[1], thr[k, 2] * a[2])) * w_rr[k]
-            r = min(tmax, RR_MAX_Q)
-            rr_div[k] = r
-        else:
-            r = 1.0
-        r = min(r, float(MAX_CHILDREN))
-        if r <= 0.0:
-            continue
-        fl = math.floor(r)
-        kk = int(fl)
-        if uniform(keys[k], DIM_SPLIT) < r - fl:
-            kk += 1
+                        if p_area > 0.0:
+                            w = power_heuristic(bsdf_pdf[k], p_area * tt * tt / (cos_in * emit_area))
+                    er += w * thr[k, 0] * em_r
+                    eg += w * thr[k, 1] * em_g
+                    eb += w * thr[k, 2] * em_b
+                a_r, a_g, a_b = albedo[m, 0], albedo[m, 1], albedo[m, 2]
+                if may_continue:
+                    if max(a_r, max(a_g, a_b)) > 0.0:
+                        if intersection <= n_rate_levels:
+                            r = rates[slot_of_root[root[k]], intersection - 1]
+                        elif intersection >= rr_depth:
+                            r = min(max(thr[k, 0] * a_r, max(thr[k, 1] * a_g, thr[k, 2] * a_b)) * w_rr[k], RR_MAX_Q)
+                            q = r
+                        r = min(r, float(MAX_CHILDREN))
+                        if r > 0.0:
+                            fl = math.floor(r)
+                            kk = int(fl)
+                            if uniform(keys[k], DIM_SPLIT) < r - fl:
+                                kk += 1
+                        else:
+                            r = 1.0
+        e[k, 0], e[k, 1], e[k, 2] = er, eg, eb
+        s = root[k]
+        wk = wt[k]
+        f_est[s, 0] += wk * er
+        f_est[s, 1] += wk * eg
+        f_est[s, 2] += wk * eb
         K[k] = kk
         r_out[k] = r
-    return K, r_out, rr_div, hit_p, hit_n
+        rr_div[k] = q
+        offsets[k] = total
+        total += kk
+    return total
 
 
 @njit(cache=True, inline="always")
@@ -159,93 +175,112 @@ def _pick_emitter(cdf, u):
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def spawn_kernel(K, offsets, keys, thr, w_rr, rr_div, root, prim, hit_p, hit_n, nee, eps, geo, env):
-    """Children of every parent with K > 0; parent k's children are offsets[k] .. offsets[k]+K[k]-1.
-
-    Returns child arrays (M = total children): origins, dirs (M,3) f32, keys (M,) u64,
-    thr (M,3), w_rr (M,), bsdf_pdf (M,), root (M,) i32, parent (M,) i32, nee_val (M,3) (the
-    unoccluded NEE estimate), and the shadow rays sh_o, sh_d (M,3) f32, sh_t (M,) f32, has_sh (M,) bool.
+def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root, nee, eps, geo, env,
+                 c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
+                 sh_o, sh_d, sh_t, sh_child, rays_of_root):
+    """Children of the n parents (K, offsets, r, rr_div from shade_kernel): parent k's children go
+    to rows offsets[k] .. offsets[k]+K[k]-1 of the c_* arrays (origin f32, direction f32, key,
+    throughput, w_rr, wt, bsdf pdf, root, parent, e = the unoccluded NEE estimate). Shadow rays are
+    packed into sh_o, sh_d (f32), sh_t (f32 max distance), sh_child (i32 child row). Adds every
+    ray cast (children and shadow rays) to rays_of_root. Returns the number of shadow rays.
     """
-    material, albedo, emission, two_sided = geo[1], geo[2], geo[3], geo[4]
-    normal, emit_tri, emit_cdf, v0, e1, e2 = geo[0], geo[5], geo[6], geo[7], geo[8], geo[9]
-    emit_area, p_area, p_sun = env[8], env[9], env[10]
-    n = K.shape[0]
-    M = offsets[n - 1] + K[n - 1] if n > 0 else 0
-    c_o = np.empty((M, 3), np.float32)
-    c_d = np.empty((M, 3), np.float32)
-    c_key = np.empty(M, np.uint64)
-    c_thr = np.empty((M, 3))
-    c_wrr = np.empty(M)
-    c_pdf = np.zeros(M)
-    c_root = np.empty(M, np.int32)
-    c_parent = np.empty(M, np.int32)
-    nee_val = np.zeros((M, 3))
-    sh_o = np.zeros((M, 3), np.float32)
-    sh_d = np.zeros((M, 3), np.float32)
-    sh_t = np.zeros(M, np.float32)
-    has_sh = np.zeros(M, np.bool_)
+    normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
+    emit_tri, emit_cdf, v0, e1, e2 = geo[5], geo[6], geo[7], geo[8], geo[9]
+    sd_x, sd_y, sd_z = env[5][0], env[5][1], env[5][2]
+    sun_r, sun_g, sun_b = env[6][0], env[6][1], env[6][2]
+    sun_cos, emit_area, p_area, p_sun = env[7], env[8], env[9], env[10]
+    sun_pdf = _sun_pdf(env)
+    light = nee and (p_area > 0.0 or p_sun > 0.0)
+    n_sh = 0
     for k in range(n):
-        if K[k] == 0:
+        kk = K[k]
+        if kk == 0:
             continue
-        a = albedo[material[prim[k]]]
-        px, py, pz = hit_p[k, 0], hit_p[k, 1], hit_p[k, 2]
-        nx, ny, nz = hit_n[k, 0], hit_n[k, 1], hit_n[k, 2]
-        ox, oy, oz = px + eps * nx, py + eps * ny, pz + eps * nz
-        for j in range(K[k]):
-            c = offsets[k] + j
+        t = prim[k]
+        dx, dy, dz = float(dirs[k, 0]), float(dirs[k, 1]), float(dirs[k, 2])
+        ox, oy, oz = float(origins[k, 0]), float(origins[k, 1]), float(origins[k, 2])
+        tt, nx, ny, nz, _ = _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz)
+        px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
+        sx, sy, sz = px + eps * nx, py + eps * ny, pz + eps * nz
+        m = material[t]
+        tr, tg, tb = thr[k, 0] * albedo[m, 0], thr[k, 1] * albedo[m, 1], thr[k, 2] * albedo[m, 2]
+        wrr = w_rr[k] / rr_div[k]
+        c_weight = wt[k] / r[k]
+        s = root[k]
+        first = offsets[k]
+        for j in range(kk):
+            c = first + j
             kc = child_key(keys[k], j)
             c_key[c] = kc
-            c_root[c] = root[k]
+            c_root[c] = s
             c_parent[c] = k
-            c_wrr[c] = w_rr[k] / rr_div[k]
-            for ch in range(3):
-                c_thr[c, ch] = thr[k, ch] * a[ch]
-            dx, dy, dz, cos_t = cosine_hemisphere(uniform(kc, DIM_DIR_U), uniform(kc, DIM_DIR_V), nx, ny, nz)
-            c_o[c, 0], c_o[c, 1], c_o[c, 2] = ox, oy, oz
-            c_d[c, 0], c_d[c, 1], c_d[c, 2] = dx, dy, dz
-            if not nee:
+            c_wrr[c] = wrr
+            c_wt[c] = c_weight
+            c_thr[c, 0], c_thr[c, 1], c_thr[c, 2] = tr, tg, tb
+            cx, cy, cz, cos_t = cosine_hemisphere(uniform(kc, DIM_DIR_U), uniform(kc, DIM_DIR_V), nx, ny, nz)
+            c_org[c, 0], c_org[c, 1], c_org[c, 2] = sx, sy, sz
+            c_dir[c, 0], c_dir[c, 1], c_dir[c, 2] = cx, cy, cz
+            c_pdf[c] = cos_t * INV_PI if nee else 0.0
+            c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
+            if not light:
                 continue
-            c_pdf[c] = cos_t * INV_PI
-            if p_area <= 0.0 and p_sun <= 0.0:
-                continue
-            use_area = p_area > 0.0 and (p_sun <= 0.0 or uniform(kc, DIM_LIGHT_PICK) < p_area)
+            # NEE written out here, not in a helper: numba compiled the helper's early tuple
+            # returns into code 2x slower per child (measured)
+            use_area = p_area > 0.0
+            if p_sun > 0.0:
+                if use_area:
+                    use_area = uniform(kc, DIM_LIGHT_PICK) < p_area
             if use_area:
-                t = emit_tri[_pick_emitter(emit_cdf, uniform(kc, DIM_LIGHT_TRI))]
+                lt = emit_tri[_pick_emitter(emit_cdf, uniform(kc, DIM_LIGHT_TRI))]
                 b1, b2 = triangle_point(uniform(kc, DIM_LIGHT_U), uniform(kc, DIM_LIGHT_V))
-                lx = v0[t, 0] + b1 * e1[t, 0] + b2 * e2[t, 0] - px
-                ly = v0[t, 1] + b1 * e1[t, 1] + b2 * e2[t, 1] - py
-                lz = v0[t, 2] + b1 * e1[t, 2] + b2 * e2[t, 2] - pz
+                lx = v0[lt, 0] + b1 * e1[lt, 0] + b2 * e2[lt, 0] - px
+                ly = v0[lt, 1] + b1 * e1[lt, 1] + b2 * e2[lt, 1] - py
+                lz = v0[lt, 2] + b1 * e1[lt, 2] + b2 * e2[lt, 2] - pz
                 d2 = lx * lx + ly * ly + lz * lz
                 if d2 <= 0.0:
                     continue
                 dist = math.sqrt(d2)
                 lx, ly, lz = lx / dist, ly / dist, lz / dist
                 cos_x = lx * nx + ly * ny + lz * nz
-                cos_l = -(lx * normal[t, 0] + ly * normal[t, 1] + lz * normal[t, 2])
-                if two_sided[material[t]]:
+                cos_l = -(lx * normal[lt, 0] + ly * normal[lt, 1] + lz * normal[lt, 2])
+                lm = material[lt]
+                if two_sided[lm]:
                     cos_l = abs(cos_l)
-                if cos_x <= 0.0 or cos_l <= 0.0:
+                if cos_x <= 0.0:
+                    continue
+                if cos_l <= 0.0:
                     continue
                 pl = p_area * d2 / (cos_l * emit_area)
-                le = emission[material[t]]
+                lr, lg, lb = emission[lm, 0], emission[lm, 1], emission[lm, 2]
                 tmax = dist - 2.0 * eps
             else:
-                sd = env[5]
-                lx, ly, lz = cone_direction(uniform(kc, DIM_LIGHT_U), uniform(kc, DIM_LIGHT_V), env[7],
-                                            sd[0], sd[1], sd[2])
+                lx, ly, lz = cone_direction(uniform(kc, DIM_LIGHT_U), uniform(kc, DIM_LIGHT_V), sun_cos,
+                                            sd_x, sd_y, sd_z)
                 cos_x = lx * nx + ly * ny + lz * nz
                 if cos_x <= 0.0:
                     continue
-                pl = p_sun / (2.0 * math.pi * (1.0 - env[7]))
-                le = env[6]
+                pl = sun_pdf
+                lr, lg, lb = sun_r, sun_g, sun_b
                 tmax = 1e30
             if tmax <= 0.0:
                 continue
-            w = power_heuristic(pl, cos_x * INV_PI) * cos_x * INV_PI / pl
-            for ch in range(3):
-                nee_val[c, ch] = thr[k, ch] * a[ch] * le[ch] * w
-            sh_o[c, 0], sh_o[c, 1], sh_o[c, 2] = ox, oy, oz
-            sh_d[c, 0], sh_d[c, 1], sh_d[c, 2] = lx, ly, lz
-            sh_t[c] = tmax
-            has_sh[c] = True
-    return c_o, c_d, c_key, c_thr, c_wrr, c_pdf, c_root, c_parent, nee_val, sh_o, sh_d, sh_t, has_sh
+            w_mis = power_heuristic(pl, cos_x * INV_PI) * cos_x * INV_PI / pl
+            lr, lg, lb = w_mis * lr, w_mis * lg, w_mis * lb
+            c_e[c, 0], c_e[c, 1], c_e[c, 2] = tr * lr, tg * lg, tb * lb
+            sh_o[n_sh, 0], sh_o[n_sh, 1], sh_o[n_sh, 2] = sx, sy, sz
+            sh_d[n_sh, 0], sh_d[n_sh, 1], sh_d[n_sh, 2] = lx, ly, lz
+            sh_t[n_sh] = tmax
+            sh_child[n_sh] = c
+            n_sh += 1
+            rays_of_root[s] += 1
+        rays_of_root[s] += kk
+    return n_sh
+
+
+@njit(cache=True, nogil=True)
+def mask_occluded(n_sh, occluded, sh_child, c_e):
+    """Drop the NEE estimate of every child whose shadow ray (of n_sh) was blocked."""
+    for i in range(n_sh):
+        if occluded[i]:
+            c = sh_child[i]
+            c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0

@@ -22,7 +22,7 @@ from .accum import PilotSums, SampleSums
 from .allocator import keep_large_buffers
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
-from .shade_kernels import shade_kernel, spawn_kernel
+from .shade_kernels import mask_occluded, shade_kernel, spawn_kernel
 from .tree_kernels import accumulate_samples, combine_level, count_per_slot, pilot_level, reduce_children
 
 STREAM_FINAL = 0  # random stream of final samples
@@ -120,63 +120,120 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     psums = PilotSums.zeros(n, L) if pilot else None
     geo, env = _geo_env(scene)
     eps = 1e-5 * max(scene.extent, 1e-6)
+    bufs = (_RaySet(), _RaySet(), _LevelScratch())
     for slots, offsets in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
         samples = sample_start[slots] + offsets
         _trace_chunk(scene, accel, geo, env, eps, pixels[slots], samples, slots, rates, seed, stream,
-                     settings, sums, psums)
+                     settings, sums, psums, bufs)
     return TaskResult(sums=sums, pilot=psums)
 
 
+class _RaySet:
+    """Buffers of one level's rays (first n rows valid), grown on demand and reused: the tracer
+    ping-pongs two sets (parents, children) across levels and chunks instead of allocating new
+    arrays per level. Shapes (cap, 3) or (cap,); dtypes as the kernels expect."""
+
+    _FIELDS = (("org", 3, np.float32), ("dir", 3, np.float32), ("key", 0, np.uint64), ("thr", 3, np.float64),
+               ("w_rr", 0, np.float64), ("wt", 0, np.float64), ("pdf", 0, np.float64), ("root", 0, np.int32),
+               ("parent", 0, np.int32), ("e", 3, np.float64))
+
+    def __init__(self) -> None:
+        self.cap = -1
+        self.ensure(0)
+
+    def ensure(self, n: int) -> None:
+        """Capacity for n rays; contents are not kept (a set is fully rewritten before it is read)."""
+        if n <= self.cap:
+            return
+        self.cap = max(n, int(1.5 * self.cap))
+        for name, width, dtype in self._FIELDS:
+            setattr(self, name, np.empty((self.cap, width) if width else self.cap, dtype))
+
+
+class _LevelScratch:
+    """Per-parent decisions of one level (K, r, rr_div, offsets) and the packed shadow rays."""
+
+    def __init__(self) -> None:
+        self.cap = self.sh_cap = -1
+        self.ensure(0, 0)
+
+    def ensure(self, n: int, n_children: int) -> None:
+        if n > self.cap:
+            self.cap = max(n, int(1.5 * self.cap))
+            self.K = np.empty(self.cap, np.int32)
+            self.r = np.empty(self.cap)
+            self.rr_div = np.empty(self.cap)
+            self.offsets = np.empty(self.cap, np.int64)
+        if n_children > self.sh_cap:
+            self.sh_cap = max(n_children, int(1.5 * self.sh_cap))
+            self.sh_o = np.empty((self.sh_cap, 3), np.float32)
+            self.sh_d = np.empty((self.sh_cap, 3), np.float32)
+            self.sh_t = np.empty(self.sh_cap, np.float32)
+            self.sh_child = np.empty(self.sh_cap, np.int32)
+
+
 def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates, seed, stream,
-                 settings, sums: SampleSums, psums: PilotSums | None) -> None:
+                 settings, sums: SampleSums, psums: PilotSums | None, bufs) -> None:
     S = pix.shape[0]
     L = rates.shape[1]
-    origins, dirs, keys = camera_rays(scene.camera, seed, stream, pix, samples)
-    thr = np.ones((S, 3))
-    w_rr = np.ones(S)
-    pdf = np.zeros(S)
-    root = np.arange(S, dtype=np.int32)
-    e = np.zeros((S, 3))
+    cur, nxt, sc = bufs
+    cur.ensure(S)
+    camera_rays(scene.camera, seed, stream, pix, samples, (cur.org, cur.dir, cur.key))
+    cur.thr[:S] = 1.0
+    cur.w_rr[:S] = 1.0
+    cur.wt[:S] = 1.0
+    cur.pdf[:S] = 0.0
+    cur.root[:S] = np.arange(S, dtype=np.int32)
+    cur.parent[:S] = -1
+    cur.e[:S] = 0.0
+    f_est = np.zeros((S, 3))  # the camera samples' estimates F, summed level by level
     rays_of_root = np.ones(S, np.int64)
     if psums is not None:
-        count_per_slot(root, slot_of_root, psums.rays, 0, 1)
-    levels = []  # per level: (parent, e, K, r, root) for the backward pass
-    parent = np.full(S, -1, np.int32)
+        count_per_slot(cur.root[:S], slot_of_root, psums.rays, 0, 1)
+    levels = []  # pilot only, per level: (parent, e, K, r, root) for the backward pass
+    n = S
     level = 0
     while True:
-        prim = accel.intersect(origins, dirs)
-        K, r, rr_div, hit_p, hit_n = shade_kernel(
-            level, dirs, prim, origins, thr, w_rr, pdf, root, keys, e, slot_of_root, rates, L,
-            settings.max_depth, settings.rr_depth, geo, env)
-        levels.append((parent, e, K, r, root))
-        if psums is not None and level + 1 <= L:
-            count_per_slot(root, slot_of_root, psums.n_par, level + 1, 1)
-        n_children = int(K.sum())
-        if n_children == 0:
-            break
-        offsets = np.zeros_like(K)
-        np.cumsum(K[:-1], out=offsets[1:])
-        (origins, dirs, keys, thr, w_rr, pdf, c_root, parent, nee_val,
-         sh_o, sh_d, sh_t, has_sh) = spawn_kernel(K, offsets, keys, thr, w_rr, rr_div, root, prim, hit_p,
-                                                  hit_n, settings.nee, eps, geo, env)
-        root = c_root
-        level += 1
-        idx = np.flatnonzero(has_sh)
-        if idx.size:
-            occl = accel.occluded(sh_o[idx], sh_d[idx], sh_t[idx])
-            nee_val[idx[occl]] = 0.0
-        e = nee_val
-        level_rays = np.bincount(root, minlength=S) + np.bincount(root[idx], minlength=S)
-        rays_of_root += level_rays
+        prim = accel.intersect(cur.org[:n], cur.dir[:n])
+        sc.ensure(n, 0)
+        M = shade_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root, cur.key,
+                         cur.e, f_est, slot_of_root, rates, L, settings.max_depth, settings.rr_depth, geo, env,
+                         sc.K, sc.r, sc.rr_div, sc.offsets)
         if psums is not None:
-            count_per_slot(root, slot_of_root, psums.rays, min(level, L), 1)
-            if idx.size:
-                count_per_slot(root[idx], slot_of_root, psums.rays, min(level, L), 1)
+            levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
+                           cur.root[:n].copy()))
+            if level + 1 <= L:
+                count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
+        if M == 0:
+            break
+        nxt.ensure(M)
+        sc.ensure(n, M)
+        n_sh = spawn_kernel(n, sc.K, sc.offsets, sc.r, sc.rr_div, cur.org, cur.dir, prim, cur.key, cur.thr,
+                            cur.w_rr, cur.wt, cur.root, settings.nee, eps, geo, env,
+                            nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root, nxt.parent,
+                            nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, rays_of_root)
+        if n_sh:
+            occl = accel.occluded(sc.sh_o[:n_sh], sc.sh_d[:n_sh], sc.sh_t[:n_sh])
+            mask_occluded(n_sh, occl, sc.sh_child, nxt.e)
+        level += 1
+        if psums is not None:
+            count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level, L), 1)
+            if n_sh:
+                count_per_slot(nxt.root[sc.sh_child[:n_sh]], slot_of_root, psums.rays, min(level, L), 1)
+        cur, nxt = nxt, cur
+        n = M
+    if psums is not None:
+        _pilot_backward(levels, slot_of_root, L, psums)
+    accumulate_samples(f_est, slot_of_root, rays_of_root, sums.sum_rgb, sums.count, sums.mean, sums.m2, sums.rays)
+
+
+def _pilot_backward(levels, slot_of_root, L: int, psums: PilotSums) -> None:
+    """Fold the ray tree up from the deepest level (Z = e + csum / r) to get the per-intersection
+    statistics of method.md (g); the estimates F themselves were summed on the way down."""
     z = levels[-1][1]
     for lev in range(len(levels) - 1, 0, -1):
         par_parent, par_e, par_K, par_r, par_root = levels[lev - 1]
         csum, s1, s2 = reduce_children(levels[lev][0], z, par_e.shape[0])
-        if psums is not None and lev <= L:
+        if lev <= L:
             pilot_level(lev, par_K, s1, s2, par_root, slot_of_root, psums.s2_sum, psums.h_sum, psums.n_int)
         z = combine_level(par_e, par_K, par_r, csum)
-    accumulate_samples(z, slot_of_root, rays_of_root, sums.sum_rgb, sums.count, sums.mean, sums.m2, sums.rays)
