@@ -19,9 +19,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from service.cli import CliError
-from service.client.api import FarmClient
 from service.client.scene_files import add_scene_arguments, read_scene_file
-from service.client.settings import ClientSettings
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 FINISHED = ("done", "failed", "cancelled")
@@ -68,7 +66,12 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_fetch)
 
 
-def client(args) -> FarmClient:
+def client(args):
+    """A FarmClient from --server/--token or the environment (httpx imported only when needed, so
+    `tolfarm serve` and `tolfarm worker` do not pay for it)."""
+    from service.client.api import FarmClient
+    from service.client.settings import ClientSettings
+
     try:
         settings = ClientSettings(**{k: v for k in ("server", "token") if (v := getattr(args, k)) is not None})
     except ValidationError as exc:
@@ -115,7 +118,7 @@ def cmd_submit(args) -> int:
         return finish(c, st, args.out)
 
 
-def follow(c: FarmClient, job_id: str, interval: float, show: bool) -> dict:
+def follow(c, job_id: str, interval: float, show: bool) -> dict:
     """Poll the job until it finishes, with one progress bar per stage (pilot tasks, scheduling,
     final tasks); the bar shows rays, the predicted error and the ETA. Returns the last status."""
     from tqdm import tqdm
@@ -157,7 +160,7 @@ def postfix(st: dict, prog: dict) -> str:
     return ", ".join(parts)
 
 
-def finish(c: FarmClient, st: dict, out: Path | None) -> int:
+def finish(c, st: dict, out: Path | None) -> int:
     if st["state"] != "done":
         raise CliError(f"job {st['id']} {st['state']} in stage {st['stage']}"
                        + (f": {st['error']}" if st.get("error") else ""))
@@ -170,7 +173,7 @@ def finish(c: FarmClient, st: dict, out: Path | None) -> int:
 # -- outputs ---------------------------------------------------------------------------------------
 
 
-def download(c: FarmClient, st: dict, out: Path) -> list[Path]:
+def download(c, st: dict, out: Path) -> list[Path]:
     """Write a finished job's outputs into `out`: image.exr/.png, summary.json, error.exr and the
     maps (samples, rays, and for tolerance jobs the rate maps r1, r2, ...)."""
     base = job_path(st["id"])
