@@ -95,10 +95,10 @@ async function showFarm() {
 
 // --- the job view --------------------------------------------------------------------------------
 
-const view = {id: null, state: null, imageState: null, mapsFor: null};
+const view = {id: null, state: null, progressKey: null, mapsFor: null};
 
 async function showJob(id) {
-  if (view.id !== id) Object.assign(view, {id, state: null, imageState: null, mapsFor: null});
+  if (view.id !== id) Object.assign(view, {id, state: null, progressKey: null, mapsFor: null});
   const job = await json(`/v1/jobs/${id}`);
   view.state = job.state;
   $("#job-id").textContent = job.id;
@@ -112,7 +112,13 @@ async function showJob(id) {
     el("div", {className: "stage"}, el("span", {className: "stage-name"}, stage), progress(stage, p))));
   $("#stages").append(el("div", {className: "stage"}, el("span", {className: "stage-name"}, "ETA"),
     el("span", {className: "eta"}, TERMINAL.has(job.state) ? "–" : duration(job.eta))));
-  await Promise.all([preview(job), summary(job)]);
+  // The image and the summary change only when a task commits: fetched again only then (each
+  // is a merge of all committed results on the server).
+  const key = `${job.state}:${job.progress.pilot.tasks_done}:${job.progress.final.tasks_done}`;
+  if (view.progressKey !== key) {
+    await Promise.all([preview(job), summary(job)]);
+    view.progressKey = key;
+  }
   // The plan's maps exist from the final stage on: fetched once in it and once when done.
   if ((job.state === "final" || job.state === "done") && view.mapsFor !== `${job.id}:${job.state}`) {
     await maps(job);
@@ -124,16 +130,12 @@ async function blobUrl(path) {
 }
 
 async function preview(job) {
-  // The image while the job renders (each refresh), and once more when it is done; a finished
-  // image never changes, so it is not fetched again.
-  if (view.imageState === "done") return;
   try {
     const url = await blobUrl(job.urls.image_png);
     const img = $("#preview");
     img.onload = () => URL.revokeObjectURL(url);
     img.src = url;
     img.closest(".frame").classList.add("has-image");
-    view.imageState = job.state;
     $("#preview-note").textContent = job.state === "done" ? "(final)" : "(preview, refreshing)";
   } catch (e) {
     if (e.status !== 409) throw e;  // 409: nothing committed yet
@@ -191,7 +193,7 @@ async function act(method, suffix) {
   try {
     const job = await json(`/v1/jobs/${view.id}${suffix}`, {method});
     notice(`job ${job.id.slice(0, 12)} is now ${job.state}`);
-    Object.assign(view, {imageState: null, mapsFor: null});
+    Object.assign(view, {progressKey: null, mapsFor: null});
     await refresh();
   } catch (e) {
     notice(e.message);
