@@ -22,9 +22,9 @@ from conftest import PYTHON, ThreadServer, api_settings, child_env, small_scene,
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-SIZE = 48  # pixels a side: 9 pilot tiles of 16 x 16
+SIZE = 48  # pixels a side: 36 pilot tiles of 8 x 8, so that a fast machine still shows progress
 TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.04}, "seed": 3,
-                 "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 16, "task_rays": 40_000}
+                 "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 8, "task_rays": 20_000}
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=(
     f"{CHROMIUM} is missing (.ci/run installs Debian's chromium package; apt-get install -y chromium)"))
@@ -108,7 +108,7 @@ def test_dashboard_follows_a_job_to_its_final_image(api, client, worker, browser
     assert resp.status_code == 201, resp.text
     job_id = resp.json()["id"]
     row = page.wait_for_selector(f'tr[data-job="{job_id}"]')
-    assert "queued" in row.inner_text() and "0 / 9 tasks" in row.inner_text()
+    assert "queued" in row.inner_text() and "0 / 36 tasks" in row.inner_text()
 
     page.click(f'tr[data-job="{job_id}"] a')
     page.wait_for_function("s => document.querySelector('#job-state').textContent === s", arg="queued")
