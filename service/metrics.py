@@ -43,10 +43,10 @@ class MeteredQueue(Queue):
 
     def __init__(self, r: redis.Redis, consumer: str, *, clock: Clock | None = None, **kw):
         super().__init__(r, consumer, clock=clock, **kw)
-        self._taken: dict[str, float] = {}  # entry id -> monotonic time the task was started
+        self._started: tuple[str, float] | None = None  # (entry id, monotonic time) of the task in hand
 
     def start(self, d: Delivery) -> tuple[str, int]:
-        self._taken = {d.entry_id: time.monotonic()}  # one task at a time per worker
+        self._started = (d.entry_id, time.monotonic())  # a worker holds one task at a time
         out = super().start(d)
         if d.reclaimed:
             self._count([("reclaimed", 1)])
@@ -72,10 +72,9 @@ class MeteredQueue(Queue):
         return out
 
     def _committed(self, d: Delivery, rays: int) -> None:
-        t0 = self._taken.pop(d.entry_id, None)
         fields = [(f"committed:{d.kind}", 1)]
-        if t0 is not None:
-            seconds = time.monotonic() - t0
+        if self._started is not None and self._started[0] == d.entry_id:
+            seconds = time.monotonic() - self._started[1]
             fields += [(f"latency_bucket:{d.kind}:{latency_bucket(seconds)}", 1),
                        (f"latency_sum:{d.kind}", seconds)]
         if rays:
