@@ -30,6 +30,11 @@ from worker.scenes import SceneCache
 
 log = logging.getLogger("tolfarm.worker")
 
+# Redis unreachable, or refusing writes because it reached maxmemory (noeviction): either way the
+# task in hand stays pending (it comes back after its lease; commits are idempotent), and the loop
+# backs off and tries again instead of failing the task or dying.
+REDIS_UNAVAILABLE = (*REDIS_DOWN, redis.OutOfMemoryError)
+
 
 def consumer_name() -> str:
     """host:pid:random: unique even when a restarted process gets an old pid (the pending list
@@ -74,7 +79,12 @@ class Worker:
                         self.queue.ensure_groups()  # a Redis restarted without its AOF has none
                     self.state = "idle"
                     d = self.queue.take(self.block_ms)
-                    delay = keys.BACKOFF_BASE
+                except REDIS_UNAVAILABLE as exc:
+                    self.state = "redis-down"
+                    log.warning("redis unreachable or full (%s); retrying in %.2fs", exc, delay)
+                    self.stop.wait(delay)
+                    delay = min(delay * 2, keys.BACKOFF_CAP)
+                    continue
                 except redis.ResponseError as exc:
                     # NOGROUP: the groups are gone; UNBLOCKED: a stream was deleted while this
                     # worker waited on it (FLUSHALL, a Redis restarted without its AOF). Either
@@ -83,17 +93,17 @@ class Worker:
                         raise
                     self.state = "starting"
                     continue
-                except REDIS_DOWN as exc:
-                    self.state = "redis-down"
-                    log.warning("redis unreachable (%s); retrying in %.2fs", exc, delay)
-                    self.stop.wait(delay)
-                    delay = min(delay * 2, keys.BACKOFF_CAP)
-                    continue
                 if d is None:
+                    delay = keys.BACKOFF_BASE
                     if idle_exit is not None and time.monotonic() - idle_since > idle_exit:
                         break
                     continue
-                self.process(d)
+                if self.process(d) == "redis-down":  # lost or full mid-task: wait before the next
+                    self.state = "redis-down"
+                    self.stop.wait(delay)
+                    delay = min(delay * 2, keys.BACKOFF_CAP)
+                else:
+                    delay = keys.BACKOFF_BASE
                 handled += 1
                 idle_since = time.monotonic()
         finally:
@@ -134,12 +144,12 @@ class Worker:
                 return "abandoned"
             except PlanRefused as exc:
                 return self.queue.fail(d, str(exc), dead=True)
-            except REDIS_DOWN:
+            except REDIS_UNAVAILABLE:
                 raise
             except Exception as exc:  # a task error: counted against the task, never the loop
                 log.exception("task %s/%s failed", d.job_id, d.task_id)
                 return self.queue.fail(d, _error_text(exc))
-        except REDIS_DOWN as exc:
+        except REDIS_UNAVAILABLE as exc:
             # The entry stays pending and comes back after the lease; the commit is idempotent.
             log.warning("redis lost during task %s/%s (%s)", d.job_id, d.task_id, exc)
             return "redis-down"
@@ -191,7 +201,7 @@ class Worker:
                 if time.monotonic() >= next_beat:
                     self._heartbeat()
                     next_beat = time.monotonic() + keys.HEARTBEAT_INTERVAL
-            except REDIS_DOWN:
+            except REDIS_UNAVAILABLE:
                 continue
             except Exception:  # never let the lease thread die silently
                 log.exception("heartbeat failed")
@@ -204,7 +214,7 @@ class Worker:
                   "tiles_done": self.tiles_done}
         try:
             self.r.hset(keys.WORKERS, self.consumer, json.dumps(status))
-        except REDIS_DOWN:
+        except REDIS_UNAVAILABLE:
             pass
 
 

@@ -211,6 +211,27 @@ def test_redis_near_its_memory_limit_refuses_new_jobs_with_507(farm):
             r.delete(*filler)
 
 
+def test_redis_full_mid_job_workers_wait_and_the_job_completes(farm):
+    """Redis refusing every write (maxmemory reached) while tiles render: the workers keep their
+    tasks pending and back off instead of failing them or dying; once there is room the job
+    completes exactly."""
+    workers = farm.ensure_workers(2)
+    job = farm.submit()
+    wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.02, "a first commit")
+    farm.r.config_set("maxmemory-policy", "noeviction")
+    farm.r.config_set("maxmemory", 1)  # below used_memory: every write is refused with OOM
+    try:
+        time.sleep(3)  # commits, task starts and heartbeats meet the OOM errors
+        assert httpx.post(f"{farm.url}/v1/jobs", json=job_body(), timeout=30).status_code == 507
+        assert all(w.poll() is None for w in workers), farm.logs()
+        assert farm.job(job)["state"] not in keys.TERMINAL
+    finally:
+        farm.r.config_set("maxmemory", 0)
+    farm.wait_finished(job)
+    farm.assert_exact_image(job)
+    assert all(w.poll() is None for w in workers)
+
+
 def test_cancel_releases_queued_tasks_and_frees_keys_after_retention(farm):
     farm.ensure_workers(2)
     retention = 2
