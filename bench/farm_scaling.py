@@ -1,0 +1,258 @@
+"""The farm's scaling and overhead, in one run against baselines measured in the same run.
+
+    python bench/farm_scaling.py [--scene examples/cornell.json] [--size 128] [--tolerance 1e-3]
+                                 [--repeats 3] [--tiny-size 128]
+
+Starts a real redis-server, the API (`python -m service serve`) and worker processes
+(`python -m service worker --concurrency 1`, one per worker), then reports medians of --repeats:
+
+(a) scaling: the same render-to-tolerance job (image_relmse --tolerance) with 1 and with 2 worker
+    processes; speed-up = wall(1) / wall(2) (target >= 1.8 on 2 cores);
+(b) overhead: the same job rendered locally (renderer.local.render_to_tolerance, what `tolfarm
+    render --tolerance` runs) on 2 threads in this process, against the farm with 2 workers:
+    (farm wall - local wall) / farm wall (target <= 10%). Both give the same image bit for bit
+    (checked);
+(c) queue throughput: a uniform job of tiny tasks (1 camera sample, 4 x 4 pixels each: ~100 rays,
+    well under a millisecond of rendering) through the 2 workers: pilot tasks committed per second,
+    from the first task started to the last committed (job fields `started`, `pilot_finished`).
+
+Farm wall time = from just before POST /v1/jobs to the job's `finished` time (written by the worker
+that committed its last task) plus the time to download the assembled image.exr: submission,
+queueing, transfers, the scheduling stage and the merge included. Workers are warm (numba cache,
+scene cache) from a first, untimed job, as is the local renderer.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.redis_conn import connect  # noqa: E402
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait(predicate, timeout: float, what: str, interval: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while True:
+        v = predicate()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise SystemExit(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(interval)
+
+
+class Farm:
+    """redis-server, the API and a changeable number of worker processes, all children of this one."""
+
+    def __init__(self):
+        self.tmp = tempfile.mkdtemp(prefix="tolfarm-bench-")
+        port = free_port()
+        self.redis_url = f"redis://127.0.0.1:{port}/0"
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.env = env
+        self.redis = subprocess.Popen(
+            [shutil.which("redis-server") or "redis-server", "--port", str(port), "--bind", "127.0.0.1",
+             "--save", "", "--appendonly", "no", "--dir", self.tmp], stdout=subprocess.DEVNULL)
+        self.r = connect(self.redis_url)
+        wait(self._ping, 10, "redis-server")
+        api_port = free_port()
+        self.url = f"http://127.0.0.1:{api_port}"
+        self.api = self._spawn("serve", "--redis", self.redis_url, "--port", str(api_port))
+        self.workers: list[subprocess.Popen] = []
+        self.http = httpx.Client(base_url=self.url, timeout=60)
+        wait(self._ready, 30, "the API")
+
+    def _ping(self):
+        try:
+            return self.r.ping()
+        except Exception:
+            return False
+
+    def _ready(self):
+        try:
+            return self.http.get("/readyz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def _spawn(self, *args: str) -> subprocess.Popen:
+        """A farm process; its output goes to a log in the farm's temp dir (shown if a job fails)."""
+        log = open(os.path.join(self.tmp, f"{args[0]}-{len(os.listdir(self.tmp))}.log"), "wb")
+        return subprocess.Popen([sys.executable, "-m", "service", *args], env=self.env,
+                                stdout=log, stderr=subprocess.STDOUT)
+
+    def logs(self) -> str:
+        return "".join(f"--- {name}\n" + Path(self.tmp, name).read_text()[-3000:]
+                       for name in sorted(os.listdir(self.tmp)) if name.endswith(".log"))
+
+    def set_workers(self, n: int) -> None:
+        while len(self.workers) > n:
+            p = self.workers.pop()
+            p.terminate()
+            p.wait(30)
+        while len(self.workers) < n:
+            self.workers.append(self._spawn("worker", "--redis", self.redis_url, "--concurrency", "1"))
+        self.r.delete("tf:workers")  # forget stopped workers' heartbeats
+        wait(lambda: len(self.http.get("/v1/workers").json()["workers"]) == n, 60, f"{n} workers",
+             interval=0.2)
+
+    def run(self, body: dict) -> tuple[float, dict, bytes]:
+        """Submit, wait for done, download image.exr. Returns (wall seconds, job fields, exr bytes)."""
+        t0 = time.time()
+        resp = self.http.post("/v1/jobs", json=body)
+        if resp.status_code != 201:
+            raise SystemExit(f"POST /v1/jobs: {resp.status_code} {resp.text}\n{self.logs()}")
+        job_id = resp.json()["id"]
+        key = f"tf:job:{job_id}"
+
+        def finished():
+            state = self.r.hget(key, "state")
+            return state if state in (b"done", b"failed", b"cancelled") else None
+
+        state = wait(finished, 600, "the job", interval=0.01)
+        if state != b"done":
+            raise SystemExit(f"job {job_id} {state.decode()}: {self.r.hget(key, 'error')}\n{self.logs()}")
+        fields = {k.decode(): v.decode() for k, v in self.r.hgetall(key).items() if k != b"spec"}
+        t1 = time.perf_counter()
+        exr = self.http.get(f"/v1/jobs/{job_id}/image.exr")
+        exr.raise_for_status()
+        fetch = time.perf_counter() - t1
+        return float(fields["finished"]) - t0 + fetch, fields, exr.content
+
+    def close(self) -> None:
+        self.http.close()
+        for p in self.workers + [self.api]:
+            p.terminate()
+        for p in self.workers + [self.api]:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.redis.kill()
+        self.redis.wait(10)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def local_render(doc: dict, body: dict, threads: int):
+    """renderer.local.render_to_tolerance of the same job (same settings, seed, tiles)."""
+    from renderer.geometry import compile_scene
+    from renderer.local import render_to_tolerance
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+    from service.jobspec import JobSpec
+
+    job = JobSpec.model_validate(body).job_settings()
+    scene = load_scene(doc)
+    compiled = compile_scene(scene)
+    t0 = time.perf_counter()
+    res = render_to_tolerance(compiled, job, body["seed"], TraceSettings(max_depth=scene.max_depth),
+                              threads=threads)
+    return time.perf_counter() - t0, res
+
+
+def exr_image(data: bytes) -> np.ndarray:
+    from service import images
+
+    with tempfile.NamedTemporaryFile(suffix=".exr") as f:
+        f.write(data)
+        f.flush()
+        return images.read_exr(Path(f.name))
+
+
+def load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.2f} (1 min) {five:.2f} (5 min) on {os.cpu_count()} cores"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", default="examples/cornell.json")
+    ap.add_argument("--size", type=int, default=128, help="image width = height, pixels")
+    ap.add_argument("--tolerance", type=float, default=1e-3, help="image_relmse tolerance")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--task-rays", type=float, default=1e6, help="predicted rays per final task: "
+                    "small enough that 2 workers share the last tasks evenly (the local render cuts "
+                    "the same tasks)")
+    ap.add_argument("--tiny-size", type=int, default=128, help="image edge of the tiny-task job")
+    args = ap.parse_args()
+
+    doc = json.loads((ROOT / args.scene).read_text())
+    doc["camera"]["width"] = doc["camera"]["height"] = args.size
+    err = f"image_relmse tolerance {args.tolerance:g}"
+    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": args.tolerance}, "seed": 3,
+            "task_rays": args.task_rays}
+    print(f"job: {args.scene} at {args.size}x{args.size}, {err}, seed 3, {args.task_rays:g} predicted "
+          f"rays per final task; {load()}", flush=True)
+
+    local_render(doc, body, 2)  # warm-up (numba cache, Embree)
+    farm = Farm()
+    try:
+        walls: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
+        info = {}
+        for rep in range(args.repeats):
+            for n in (2, 1) if rep % 2 == 0 else (1, 2):  # alternate, so drifting load hits both
+                farm.set_workers(n)
+                if rep == 0 and n == 2:
+                    farm.run(body)  # warm-up job: scene cache, first numba calls in each worker
+                wall, fields, exr = farm.run(body)
+                walls[f"farm{n}"].append(wall)
+                info[n] = fields
+                print(f"  run {rep + 1}: farm, {n} worker(s): {wall:.2f} s "
+                      f"({fields['final_total']} final tasks, predicted error "
+                      f"{float(fields['predicted_error']):.4g})", flush=True)
+            wall, res = local_render(doc, body, 2)
+            walls["local"].append(wall)
+            print(f"  run {rep + 1}: local, 2 threads: {wall:.2f} s", flush=True)
+            same = np.array_equal(exr_image(exr), res.out.image.astype(np.float32))
+            if not same:
+                raise SystemExit("the farm's image differs from the local render's")
+        med = {k: statistics.median(v) for k, v in walls.items()}
+        speedup = med["farm1"] / med["farm2"]
+        overhead = (med["farm2"] - med["local"]) / med["farm2"]
+        rays = int(info[2]["pilot_rays"]) + int(info[2]["final_rays"])
+        print(f"\n(a) speed-up 1 -> 2 workers at {err}: {med['farm1']:.2f} s / {med['farm2']:.2f} s = "
+              f"{speedup:.2f}x (target >= 1.8x); {rays / 1e6:.1f} M rays per job, images identical")
+        print(f"(b) farm overhead at {err}: farm (2 workers) {med['farm2']:.2f} s vs local "
+              f"(2 threads) {med['local']:.2f} s: {100 * overhead:.1f}% of the farm's wall time "
+              f"(target <= 10%)", flush=True)
+
+        tps = []
+        tiny = {"scene": {**doc, "camera": {**doc["camera"], "width": args.tiny_size,
+                                            "height": args.tiny_size}},
+                "spp": 1, "pilot": {"spp": 1}, "tile_size": 4, "seed": 1}
+        farm.set_workers(2)
+        farm.run(tiny)  # warm-up
+        for _ in range(args.repeats):
+            _, fields, _ = farm.run(tiny)
+            n = int(fields["pilot_total"])
+            tps.append(n / (float(fields["pilot_finished"]) - float(fields["started"])))
+        print(f"(c) queue throughput, 2 workers: {statistics.median(tps):.0f} tasks/s (median of "
+              f"{', '.join(f'{t:.0f}' for t in tps)}) over {n} tiny tasks per job (4x4 pixels, "
+              f"1 spp each: take, start, fetch spec, render ~100 rays, commit, heartbeat)")
+        print(f"{load()}")
+    finally:
+        farm.close()
+
+
+if __name__ == "__main__":
+    main()
