@@ -26,7 +26,7 @@ SIZE = 48  # pixels a side: 36 pilot tiles of 8 x 8, so that a fast machine stil
 TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.04}, "seed": 3,
                  "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 8, "task_rays": 20_000}
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=(
+needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=(
     f"{CHROMIUM} is missing (.ci/run installs Debian's chromium package; apt-get install -y chromium)"))
 
 
@@ -93,6 +93,7 @@ def snapshot(page) -> dict:
         eta: document.querySelector('#stages .eta') && document.querySelector('#stages .eta').textContent})""")
 
 
+@needs_chromium
 @pytest.mark.timeout(300)
 def test_dashboard_follows_a_job_to_its_final_image(api, client, worker, browser, tmp_path):
     page, c = browser, client
@@ -178,6 +179,7 @@ def test_dashboard_follows_a_job_to_its_final_image(api, client, worker, browser
     page.screenshot(path=str(tmp_path / "dashboard_farm.png"), full_page=True)
 
 
+@needs_chromium
 @pytest.mark.timeout(300)
 def test_dashboard_cancel_and_retry_buttons(api, client, worker, browser):
     page, c = browser, client
@@ -212,3 +214,19 @@ def test_dashboard_cancel_and_retry_buttons(api, client, worker, browser):
     page.wait_for_function("() => document.querySelector('#job-state').textContent === 'cancelled'")
     assert c.get(busy["urls"]["self"]).json()["state"] == "cancelled"
     assert "is now cancelled" in page.text_content("#notice")
+
+
+def test_dashboard_files_need_no_token_and_are_the_only_files_served(api):
+    """The page and its scripts hold no data, so they are served without a token (the data behind
+    them, /v1 and /metrics, needs one); nothing but the shipped files can be named."""
+    for path, kind in (("/", "text/html"), ("/dashboard/dashboard.js", "text/javascript"),
+                       ("/dashboard/exr.js", "text/javascript"), ("/dashboard/dashboard.css", "text/css")):
+        resp = httpx.get(api + path)
+        assert resp.status_code == 200 and resp.headers["content-type"].startswith(kind), path
+    assert "/dashboard/dashboard.js" in httpx.get(api + "/").text
+    for path in ("/dashboard/..%2Fapp.py", "/dashboard/nope.js", "/dashboard/.hidden.js",
+                 "/dashboard/index.py"):
+        assert httpx.get(api + path).status_code == 404, path
+    assert httpx.get(api + "/v1/jobs").status_code == 401
+    assert httpx.get(api + "/metrics").status_code == 401
+    assert httpx.get(api + "/metrics", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
