@@ -59,6 +59,12 @@ class SceneUpload(_Strict):
     meshes: dict[str, str] = Field({}, description="OBJ/PLY files by the name the scene uses, base64")
     params: dict[str, str] = Field({}, description="mitsuba_xml: values of its <default> parameters")
 
+    @model_validator(mode="after")
+    def _text_is_xml(self) -> "SceneUpload":
+        if isinstance(self.scene, str) != (self.format == "mitsuba_xml"):
+            raise ValueError(f"a {self.format} scene is a JSON object; only mitsuba_xml is text")
+        return self
+
 
 class JobSpec(_Strict):
     """POST /v1/jobs body. Exactly one of `scene` (inline scene JSON) and `scene_id` (a scene
@@ -88,6 +94,8 @@ class JobSpec(_Strict):
             raise ValueError("give exactly one of scene (inline) and scene_id")
         if self.scene is None and (self.format != "tolfarm" or self.meshes or self.params):
             raise ValueError("format, meshes and params describe an inline scene: give scene")
+        if isinstance(self.scene, str) != (self.format == "mitsuba_xml") and self.scene is not None:
+            raise ValueError(f"a {self.format} scene is a JSON object; only mitsuba_xml is text")
         if (self.tolerance is None) == (self.spp is None):
             raise ValueError("give exactly one of tolerance and spp")
         if self.spp is not None:

@@ -184,3 +184,7 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
         assert any(e["loc"] == loc and msg in e["msg"] for e in resp.json()["detail"]), resp.json()
     resp = http.post("/v1/jobs", json={"scene_id": "0" * 64, "format": "mitsuba_xml", "spp": 4})
     assert resp.status_code == 422 and "describe an inline scene" in resp.text
+    for path, body in (("/v1/jobs", {"scene": "{}", "spp": 4}), ("/v1/scenes", {"format": "mitsuba_dict", "scene": xml}),
+                       ("/v1/jobs", {"scene": d, "format": "mitsuba_xml", "spp": 4})):
+        resp = http.post(path, json=body)
+        assert resp.status_code == 422 and "only mitsuba_xml is text" in resp.text, resp.text
