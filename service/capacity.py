@@ -59,10 +59,5 @@ def check_room(r: redis.Redis, headroom: float, width: int, height: int) -> None
                  "is raised", used_memory=mem.used, maxmemory=mem.limit, job_bytes=need)
 
 
-def is_oom(exc: BaseException) -> bool:
-    """Whether a Redis error is its out-of-memory refusal (maxmemory reached, noeviction)."""
-    return isinstance(exc, redis.ResponseError) and str(exc).startswith("OOM")
-
-
 def _mib(n: int) -> str:
     return f"{n / 2**20:.1f} MiB"

@@ -3,12 +3,14 @@
 - 4xx from validation name the field: {"detail": [{"loc": ["body", "spp"], "msg": ..., "type": ...}]}
 - `ApiError(status, message, **extra)` for the rest (404 unknown job, 409 wrong state with `state`)
 - Redis unreachable: 503 {"detail": "Redis is unreachable ...", "redis": <url without password>}
+- Redis full (a write refused at maxmemory, or a new job over service/capacity.py's headroom): 507
 - anything unexpected: 500 {"detail": "internal error (<type>)"} and the traceback in the log only
 """
 from __future__ import annotations
 
 import logging
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -45,7 +47,8 @@ _MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), namin
             413: "request body over the configured size limit",
             422: "invalid request, naming every field at fault",
             429: "too many unfinished jobs for this token",
-            503: "Redis is unreachable or full; try again later"}
+            503: "Redis is unreachable or full; try again later",
+            507: "Redis is nearly full: new jobs are refused until there is room"}
 
 
 def responses(*codes: int) -> dict:
@@ -93,11 +96,18 @@ def install(app: FastAPI) -> None:
 
     for cls in REDIS_DOWN:
         app.add_exception_handler(cls, _redis_down)
+    app.add_exception_handler(redis.OutOfMemoryError, _redis_full)
 
     @app.exception_handler(Exception)
     async def unexpected(_req: Request, exc: Exception):
         log.exception("unexpected error")
         return JSONResponse({"detail": f"internal error ({type(exc).__name__})"}, status_code=500)
+
+
+async def _redis_full(_request: Request, exc: Exception):
+    return JSONResponse({"detail": f"Redis is full (maxmemory reached, it refuses writes): {exc}; try "
+                                   "again once finished jobs have expired or were cancelled"},
+                        status_code=507, headers={"Retry-After": "30"})
 
 
 async def _redis_down(request: Request, exc: Exception):

@@ -223,6 +223,8 @@ def test_redis_full_mid_job_workers_wait_and_the_job_completes(farm):
     try:
         time.sleep(3)  # commits, task starts and heartbeats meet the OOM errors
         assert httpx.post(f"{farm.url}/v1/jobs", json=job_body(), timeout=30).status_code == 507
+        resp = httpx.post(f"{farm.url}/v1/scenes", json=job_body()["scene"], timeout=30)
+        assert resp.status_code == 507 and "Redis is full" in resp.json()["detail"], resp.text
         assert all(w.poll() is None for w in workers), farm.logs()
         assert farm.job(job)["state"] not in keys.TERMINAL
     finally:
