@@ -45,7 +45,7 @@ def consumer_name() -> str:
 class Worker:
     def __init__(self, r: redis.Redis, *, consumer: str | None = None, clock: Clock | None = None,
                  stop: threading.Event | None = None, lease_ms: int = keys.LEASE_MS,
-                 block_ms: int = keys.BLOCK_MS):
+                 block_ms: int = keys.BLOCK_MS, retention: int = keys.RETENTION):
         self.r = r
         self.consumer = consumer or consumer_name()
         self.clock = clock or SystemClock()
@@ -53,7 +53,8 @@ class Worker:
         self.lease_ms = lease_ms
         self.block_ms = block_ms
         # The queue counts commits, reclaims and failures in Redis for GET /metrics.
-        self.queue = MeteredQueue(r, self.consumer, clock=self.clock, lease_ms=lease_ms)
+        self.queue = MeteredQueue(r, self.consumer, clock=self.clock, lease_ms=lease_ms,
+                                  retention=retention)  # a job a worker finishes expires after it
         self.scenes = SceneCache(r)
         self._jobs: dict[str, JobInfo] = {}
         self._lock = threading.Lock()

@@ -33,8 +33,12 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    from service.settings import Settings
+
     r = connect(redis_url)
-    worker = Worker(r, stop=stop, lease_ms=lease_ms)
+    # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
+    # expire after the same retention as those the API finishes (cancelled).
+    worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=Settings(redis_url=redis_url).retention)
     with log_context(worker=worker.consumer):  # on every line this process's main thread logs
         log.info("worker %s serving %s", worker.consumer, _redacted(redis_url))
         worker.run(max_tasks=max_tasks, idle_exit=idle_exit)

@@ -29,6 +29,9 @@ from service.redis_conn import connect
 # on a loaded 2-core machine does not lose leases it still holds.
 LEASE_MS = 2500
 
+# Finished jobs' keys expire after this long (seconds): long enough for every check of a test.
+RETENTION = 600
+
 # The job every fault test renders: 16 x 16 pixels in 4 pilot tiles of 64 pixels x 2048 samples
 # (2 render chunks, ~0.2-0.5 s each, so a test catches a worker mid-tile), then 2048 final samples.
 SPEC = {"spp": 4096, "pilot": {"spp": 2048}, "seed": 11, "tile_size": 8}
@@ -71,6 +74,7 @@ class Farm:
     def _spawn(self, name: str, *args: str) -> subprocess.Popen:
         env = child_env()
         env["TOLFARM_LEASE_MS"] = str(LEASE_MS)
+        env["TOLFARM_RETENTION"] = str(RETENTION)
         log = open(self.dir / f"{name}.log", "ab")
         try:
             return subprocess.Popen([PYTHON, "-m", "service", *args], env=env, stdout=log,
@@ -210,6 +214,7 @@ class Farm:
         from service.assembly import image
 
         assert np.array_equal(image(merged.sums, SIZE, SIZE), reference())
+        assert 0 < self.r.ttl(keys.job(job_id)) <= RETENTION  # the farm's retention, set by a worker
 
 
 def streams_hold(r, job_id: str) -> list[str]:
