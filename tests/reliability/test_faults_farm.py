@@ -48,7 +48,8 @@ def test_sigkilled_worker_task_is_reclaimed_after_the_lease(farm):
     killed = time.monotonic()
     assert farm.owner(PILOT, entry) == victim  # killed mid-tile: uncommitted, leased to the dead
     wait_for(lambda: farm.owner(PILOT, entry) != victim, 60, 0.05, "the reclaim")
-    assert time.monotonic() - killed >= 0.9 * LEASE_MS / 1000 - 0.2  # not before the lease lapsed
+    # Not before the lease lapsed: it was last renewed at most a third of a lease before the kill.
+    assert time.monotonic() - killed >= 2 / 3 * LEASE_MS / 1000 - 0.1
     farm.wait_finished(job)
     farm.assert_exact_image(job)
     assert farm.tries(job)[task] >= 2  # delivered again, to the survivor

@@ -132,16 +132,22 @@ def test_take_runs_reclaim_on_its_clock(r, store, clock):
     assert w2.take(block_ms=0).task_id == d.task_id
 
 
-@pytest.mark.parametrize("first", ["slow", "fast"])
-def test_slow_worker_committing_late(r, store, clock, first):
-    """A lapsed lease's first owner commits late: counted if first, ignored if second."""
-    job = make_job(store, 2)
+def lapsed_and_reclaimed(r, store, clock, n_tasks: int):
+    """A job of n_tasks whose first task's lease lapsed at consumer "slow" and was taken over (and
+    started) by "fast". Returns (job id, (slow queue, its delivery), (fast queue, its delivery))."""
+    job = make_job(store, n_tasks)
     slow, fast = queue(r, "slow", clock), queue(r, "fast", clock)
     d, _, _ = take_started(slow)
     slow.age_entry(d, 5000)
     d2 = fast.reclaim()
     fast.start(d2)
-    a, b = (slow, d), (fast, d2)
+    return job, (slow, d), (fast, d2)
+
+
+@pytest.mark.parametrize("first", ["slow", "fast"])
+def test_slow_worker_committing_late(r, store, clock, first):
+    """A lapsed lease's first owner commits late: counted if first, ignored if second."""
+    job, a, b = lapsed_and_reclaimed(r, store, clock, 2)
     if first == "fast":
         a, b = b, a
     assert a[0].commit(a[1], "pilot", result(0, rays=3), 3) == "committed"
@@ -273,13 +279,8 @@ def test_final_commits_finish_the_job(r, store, clock):
 def test_failure_by_a_worker_whose_task_was_reclaimed_is_only_recorded(r, store, clock):
     """The first owner of a reclaimed task fails it late: its error is recorded, but the task is
     not re-queued (the new owner is rendering it) and no delivery is spent on a second copy."""
-    job = make_job(store, 1)
-    old, new = queue(r, "old", clock), queue(r, "new", clock)
-    d, _, _ = take_started(old)
-    old.age_entry(d, 5000)
-    d2 = new.reclaim()
-    new.start(d2)
+    job, (old, d), (new, d2) = lapsed_and_reclaimed(r, store, clock, 1)
     assert old.fail(d, "boom on old") == "lost"
-    assert r.xlen(d.stream) == 1 and [p["consumer"] for p in new.pending(d.stream)] == [b"new"]
+    assert r.xlen(d.stream) == 1 and [p["consumer"] for p in new.pending(d.stream)] == [b"fast"]
     assert b"boom on old" in r.hget(keys.job_failures(job), "p0")
     assert new.commit(d2, "pilot", result(0), 1) == "scheduling"
