@@ -53,8 +53,8 @@ def _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz):
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, e, f_est,
-                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, geo, env, K, r_out, rr_div, offsets):
+def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, keep_e, e, f_est,
+                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, geo, env, K, r_out, rr_div):
     """Shade the hits of the n level-`level` rays and decide their children; returns the total M.
 
     In:  origins/dirs (n,3) f32, prim (n,) i32 (-1 = miss), thr (n,3) f64 path throughput,
@@ -62,10 +62,11 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
          ray's ancestors, bsdf_pdf (n,) solid-angle pdf the ray's direction was sampled with
          (0: no MIS, e.g. camera rays), root (n,) i32 camera sample of the ray, keys (n,) u64,
          slot_of_root (S,) i32 pixel slot, rates (slots, L) f64.
-    In/out: e (n,3) the ray's own radiance (NEE already in); emission or sky found here is added.
-         f_est (S,3) camera-sample estimates: wt * e is added at the ray's root.
+    In/out: f_est (S,3) camera-sample estimates: wt * (emission or sky found here) is added at
+         the ray's root. keep_e (pilot tasks): e (n,3), the ray's own radiance (NEE already in),
+         gets it too (unweighted), for the backward pass; otherwise e is not touched.
     Out: K (n,) i32 children, r_out (n,) rate used (the 1/r weight), rr_div (n,) q when the
-         classic roulette chose r, else 1, offsets (n,) i64 first child of each ray.
+         classic roulette chose r, else 1.
     """
     # Everything the loop reads from geo/env is unpacked here: array views or tuple items taken
     # inside the loop cost a reference-count update each, and short-circuit and/or on them
@@ -92,7 +93,7 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
         q = 1.0
         dx, dy, dz = float(dirs[k, 0]), float(dirs[k, 1]), float(dirs[k, 2])
         t = prim[k]
-        er, eg, eb = e[k, 0], e[k, 1], e[k, 2]
+        er, eg, eb = 0.0, 0.0, 0.0
         if t < 0:
             sr, sg, sb = 0.0, 0.0, 0.0
             if const:
@@ -148,7 +149,10 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                                 kk += 1
                         else:
                             r = 1.0
-        e[k, 0], e[k, 1], e[k, 2] = er, eg, eb
+        if keep_e:
+            e[k, 0] += er
+            e[k, 1] += eg
+            e[k, 2] += eb
         s = root[k]
         wk = wt[k]
         f_est[s, 0] += wk * er
@@ -157,32 +161,34 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
         K[k] = kk
         r_out[k] = r
         rr_div[k] = q
-        offsets[k] = total
         total += kk
     return total
 
 
 @njit(cache=True, inline="always")
 def _pick_emitter(cdf, u):
-    lo, hi = 0, cdf.shape[0] - 1
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if cdf[mid] <= u:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
+    """First index with cdf > u (cdf[-1] = 1 > u). Branch-free binary search: the trip count
+    depends only on len(cdf) and the data-dependent step is a conditional move (a branch here
+    was mispredicted half the time)."""
+    base = 0
+    size = cdf.shape[0]
+    while size > 1:
+        half = size >> 1
+        base = base + half if cdf[base + half - 1] <= u else base
+        size -= half
+    return base
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root, nee, eps, geo, env,
+def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root, nee, eps, geo, env, keep_e,
                  c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
-                 sh_o, sh_d, sh_t, sh_child, rays_of_root):
-    """Children of the n parents (K, offsets, r, rr_div from shade_kernel): parent k's children go
-    to rows offsets[k] .. offsets[k]+K[k]-1 of the c_* arrays (origin f32, direction f32, key,
-    throughput, w_rr, wt, bsdf pdf, root, parent, e = the unoccluded NEE estimate). Shadow rays are
-    packed into sh_o, sh_d (f32), sh_t (f32 max distance), sh_child (i32 child row). Adds every
-    ray cast (children and shadow rays) to rays_of_root. Returns the number of shadow rays.
+                 sh_o, sh_d, sh_t, sh_child, sh_val, rays_of_root):
+    """Children of the n parents (K, r, rr_div from shade_kernel), parent-major: parent k's
+    children are the K[k] rows after those of parents < k in the c_* arrays (origin f32,
+    direction f32, key, throughput, w_rr, wt, bsdf pdf, root; keep_e: parent row and e = 0).
+    Shadow rays are packed into sh_o, sh_d (f32), sh_t (f32 max distance), sh_child (i32 child
+    row), sh_val (f64 RGB, the unoccluded NEE estimate without wt). Adds every ray cast (children
+    and shadow rays) to rays_of_root. Returns the number of shadow rays.
     """
     normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
     emit_tri, emit_cdf, v0, e1, e2 = geo[5], geo[6], geo[7], geo[8], geo[9]
@@ -192,6 +198,7 @@ def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr,
     sun_pdf = _sun_pdf(env)
     light = nee and (p_area > 0.0 or p_sun > 0.0)
     n_sh = 0
+    first = 0
     for k in range(n):
         kk = K[k]
         if kk == 0:
@@ -207,13 +214,11 @@ def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr,
         wrr = w_rr[k] / rr_div[k]
         c_weight = wt[k] / r[k]
         s = root[k]
-        first = offsets[k]
         for j in range(kk):
             c = first + j
             kc = child_key(keys[k], j)
             c_key[c] = kc
             c_root[c] = s
-            c_parent[c] = k
             c_wrr[c] = wrr
             c_wt[c] = c_weight
             c_thr[c, 0], c_thr[c, 1], c_thr[c, 2] = tr, tg, tb
@@ -221,7 +226,9 @@ def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr,
             c_org[c, 0], c_org[c, 1], c_org[c, 2] = sx, sy, sz
             c_dir[c, 0], c_dir[c, 1], c_dir[c, 2] = cx, cy, cz
             c_pdf[c] = cos_t * INV_PI if nee else 0.0
-            c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
+            if keep_e:
+                c_parent[c] = k
+                c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
             if not light:
                 continue
             # NEE written out here, not in a helper: numba compiled the helper's early tuple
@@ -266,7 +273,7 @@ def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr,
                 continue
             w_mis = power_heuristic(pl, cos_x * INV_PI) * cos_x * INV_PI / pl
             lr, lg, lb = w_mis * lr, w_mis * lg, w_mis * lb
-            c_e[c, 0], c_e[c, 1], c_e[c, 2] = tr * lr, tg * lg, tb * lb
+            sh_val[n_sh, 0], sh_val[n_sh, 1], sh_val[n_sh, 2] = tr * lr, tg * lg, tb * lb
             sh_o[n_sh, 0], sh_o[n_sh, 1], sh_o[n_sh, 2] = sx, sy, sz
             sh_d[n_sh, 0], sh_d[n_sh, 1], sh_d[n_sh, 2] = lx, ly, lz
             sh_t[n_sh] = tmax
@@ -274,13 +281,23 @@ def spawn_kernel(n, K, offsets, r, rr_div, origins, dirs, prim, keys, thr, w_rr,
             n_sh += 1
             rays_of_root[s] += 1
         rays_of_root[s] += kk
+        first += kk
     return n_sh
 
 
 @njit(cache=True, nogil=True)
-def mask_occluded(n_sh, occluded, sh_child, c_e):
-    """Drop the NEE estimate of every child whose shadow ray (of n_sh) was blocked."""
+def apply_shadows(n_sh, occluded, sh_child, sh_val, c_wt, c_root, f_est, keep_e, c_e):
+    """Add the NEE estimate of every child whose shadow ray (of n_sh) was not blocked: weighted
+    by the child's wt into f_est at its root, and (keep_e) unweighted into its e."""
     for i in range(n_sh):
-        if occluded[i]:
+        if not occluded[i]:
             c = sh_child[i]
-            c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
+            w = c_wt[c]
+            s = c_root[c]
+            f_est[s, 0] += w * sh_val[i, 0]
+            f_est[s, 1] += w * sh_val[i, 1]
+            f_est[s, 2] += w * sh_val[i, 2]
+            if keep_e:
+                c_e[c, 0] += sh_val[i, 0]
+                c_e[c, 1] += sh_val[i, 1]
+                c_e[c, 2] += sh_val[i, 2]

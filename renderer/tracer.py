@@ -22,7 +22,7 @@ from .accum import PilotSums, SampleSums
 from .allocator import keep_large_buffers
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
-from .shade_kernels import mask_occluded, shade_kernel, spawn_kernel
+from .shade_kernels import apply_shadows, shade_kernel, spawn_kernel
 from .tree_kernels import accumulate_samples, combine_level, count_per_slot, pilot_level, reduce_children
 
 STREAM_FINAL = 0  # random stream of final samples
@@ -151,7 +151,7 @@ class _RaySet:
 
 
 class _LevelScratch:
-    """Per-parent decisions of one level (K, r, rr_div, offsets) and the packed shadow rays."""
+    """Per-parent decisions of one level (K, r, rr_div) and the packed shadow rays."""
 
     def __init__(self) -> None:
         self.cap = self.sh_cap = -1
@@ -163,13 +163,13 @@ class _LevelScratch:
             self.K = np.empty(self.cap, np.int32)
             self.r = np.empty(self.cap)
             self.rr_div = np.empty(self.cap)
-            self.offsets = np.empty(self.cap, np.int64)
         if n_children > self.sh_cap:
             self.sh_cap = max(n_children, int(1.5 * self.sh_cap))
             self.sh_o = np.empty((self.sh_cap, 3), np.float32)
             self.sh_d = np.empty((self.sh_cap, 3), np.float32)
             self.sh_t = np.empty(self.sh_cap, np.float32)
             self.sh_child = np.empty(self.sh_cap, np.int32)
+            self.sh_val = np.empty((self.sh_cap, 3))
 
 
 def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates, seed, stream,
@@ -184,8 +184,10 @@ def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates,
     cur.wt[:S] = 1.0
     cur.pdf[:S] = 0.0
     cur.root[:S] = np.arange(S, dtype=np.int32)
-    cur.parent[:S] = -1
-    cur.e[:S] = 0.0
+    keep_e = psums is not None  # per-ray values and parents, for the pilot's backward pass
+    if keep_e:
+        cur.parent[:S] = -1
+        cur.e[:S] = 0.0
     f_est = np.zeros((S, 3))  # the camera samples' estimates F, summed level by level
     rays_of_root = np.ones(S, np.int64)
     if psums is not None:
@@ -197,8 +199,8 @@ def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates,
         prim = accel.intersect(cur.org[:n], cur.dir[:n])
         sc.ensure(n, 0)
         M = shade_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root, cur.key,
-                         cur.e, f_est, slot_of_root, rates, L, settings.max_depth, settings.rr_depth, geo, env,
-                         sc.K, sc.r, sc.rr_div, sc.offsets)
+                         keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth, settings.rr_depth,
+                         geo, env, sc.K, sc.r, sc.rr_div)
         if psums is not None:
             levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
                            cur.root[:n].copy()))
@@ -208,13 +210,13 @@ def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates,
             break
         nxt.ensure(M)
         sc.ensure(n, M)
-        n_sh = spawn_kernel(n, sc.K, sc.offsets, sc.r, sc.rr_div, cur.org, cur.dir, prim, cur.key, cur.thr,
-                            cur.w_rr, cur.wt, cur.root, settings.nee, eps, geo, env,
+        n_sh = spawn_kernel(n, sc.K, sc.r, sc.rr_div, cur.org, cur.dir, prim, cur.key, cur.thr, cur.w_rr, cur.wt,
+                            cur.root, settings.nee, eps, geo, env, keep_e,
                             nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root, nxt.parent,
-                            nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, rays_of_root)
+                            nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, sc.sh_val, rays_of_root)
         if n_sh:
             occl = accel.occluded(sc.sh_o[:n_sh], sc.sh_d[:n_sh], sc.sh_t[:n_sh])
-            mask_occluded(n_sh, occl, sc.sh_child, nxt.e)
+            apply_shadows(n_sh, occl, sc.sh_child, sc.sh_val, nxt.wt, nxt.root, f_est, keep_e, nxt.e)
         level += 1
         if psums is not None:
             count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level, L), 1)
