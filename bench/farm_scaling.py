@@ -51,6 +51,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of one process so far (all its threads), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def wait(predicate, timeout: float, what: str, interval: float = 0.05):
     deadline = time.monotonic() + timeout
     while True:
@@ -116,8 +122,14 @@ class Farm:
         wait(lambda: len(self.http.get("/v1/workers").json()["workers"]) == n, 60, f"{n} workers",
              interval=0.2)
 
-    def run(self, body: dict) -> tuple[float, dict, bytes]:
-        """Submit, wait for done, download image.exr. Returns (wall seconds, job fields, exr bytes)."""
+    def cpu(self) -> float:
+        """CPU seconds used so far by the farm: workers, API and redis-server."""
+        return sum(cpu_seconds(p.pid) for p in self.workers + [self.api, self.redis])
+
+    def run(self, body: dict) -> tuple[float, float, dict, bytes]:
+        """Submit, wait for done, download image.exr. Returns (wall seconds, farm CPU seconds, job
+        fields, exr bytes)."""
+        cpu0 = self.cpu()
         t0 = time.time()
         resp = self.http.post("/v1/jobs", json=body)
         if resp.status_code != 201:
@@ -129,7 +141,9 @@ class Farm:
             state = self.r.hget(key, "state")
             return state if state in (b"done", b"failed", b"cancelled") else None
 
-        state = wait(finished, 600, "the job", interval=0.01)
+        # Wall time comes from the job's own `finished` field: polling slowly loses no precision and
+        # keeps the polling out of redis-server's CPU time.
+        state = wait(finished, 1200, "the job", interval=0.1)
         if state != b"done":
             raise SystemExit(f"job {job_id} {state.decode()}: {self.r.hget(key, 'error')}\n{self.logs()}")
         fields = {k.decode(): v.decode() for k, v in self.r.hgetall(key).items() if k != b"spec"}
@@ -137,7 +151,7 @@ class Farm:
         exr = self.http.get(f"/v1/jobs/{job_id}/image.exr")
         exr.raise_for_status()
         fetch = time.perf_counter() - t1
-        return float(fields["finished"]) - t0 + fetch, fields, exr.content
+        return float(fields["finished"]) - t0 + fetch, self.cpu() - cpu0, fields, exr.content
 
     def close(self) -> None:
         self.http.close()
@@ -164,10 +178,10 @@ def local_render(doc: dict, body: dict, threads: int):
     job = JobSpec.model_validate(body).job_settings()
     scene = load_scene(doc)
     compiled = compile_scene(scene)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     res = render_to_tolerance(compiled, job, body["seed"], TraceSettings(max_depth=scene.max_depth),
                               threads=threads)
-    return time.perf_counter() - t0, res
+    return time.perf_counter() - t0, time.process_time() - cpu0, res
 
 
 def exr_image(data: bytes) -> np.ndarray:
@@ -208,21 +222,24 @@ def main() -> None:
     farm = Farm()
     try:
         walls: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
+        cpus: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
         info = {}
         for rep in range(args.repeats):
             for n in (2, 1) if rep % 2 == 0 else (1, 2):  # alternate, so drifting load hits both
                 farm.set_workers(n)
                 if rep == 0 and n == 2:
                     farm.run(body)  # warm-up job: scene cache, first numba calls in each worker
-                wall, fields, exr = farm.run(body)
+                wall, cpu, fields, exr = farm.run(body)
                 walls[f"farm{n}"].append(wall)
+                cpus[f"farm{n}"].append(cpu)
                 info[n] = fields
-                print(f"  run {rep + 1}: farm, {n} worker(s): {wall:.2f} s "
+                print(f"  run {rep + 1}: farm, {n} worker(s): {wall:.2f} s, {cpu:.2f} CPU s "
                       f"({fields['final_total']} final tasks, predicted error "
                       f"{float(fields['predicted_error']):.4g})", flush=True)
-            wall, res = local_render(doc, body, 2)
+            wall, cpu, res = local_render(doc, body, 2)
             walls["local"].append(wall)
-            print(f"  run {rep + 1}: local, 2 threads: {wall:.2f} s", flush=True)
+            cpus["local"].append(cpu)
+            print(f"  run {rep + 1}: local, 2 threads: {wall:.2f} s, {cpu:.2f} CPU s", flush=True)
             same = np.array_equal(exr_image(exr), res.out.image.astype(np.float32))
             if not same:
                 raise SystemExit("the farm's image differs from the local render's")
@@ -232,9 +249,13 @@ def main() -> None:
         rays = int(info[2]["pilot_rays"]) + int(info[2]["final_rays"])
         print(f"\n(a) speed-up 1 -> 2 workers at {err}: {med['farm1']:.2f} s / {med['farm2']:.2f} s = "
               f"{speedup:.2f}x (target >= 1.8x); {rays / 1e6:.1f} M rays per job, images identical")
+        cpu = {k: statistics.median(v) for k, v in cpus.items()}
+        print(f"    CPU seconds per job (robust to other load): 1 worker {cpu['farm1']:.2f}, 2 workers "
+              f"{cpu['farm2']:.2f}, local {cpu['local']:.2f}")
         print(f"(b) farm overhead at {err}: farm (2 workers) {med['farm2']:.2f} s vs local "
               f"(2 threads) {med['local']:.2f} s: {100 * overhead:.1f}% of the farm's wall time "
-              f"(target <= 10%)", flush=True)
+              f"(target <= 10%); in CPU time: (farm - local) / farm = "
+              f"{100 * (cpu['farm2'] - cpu['local']) / cpu['farm2']:.1f}%", flush=True)
 
         tps = []
         tiny = {"scene": {**doc, "camera": {**doc["camera"], "width": args.tiny_size,
@@ -243,7 +264,7 @@ def main() -> None:
         farm.set_workers(2)
         farm.run(tiny)  # warm-up
         for _ in range(args.repeats):
-            _, fields, _ = farm.run(tiny)
+            _, _, fields, _ = farm.run(tiny)
             n = int(fields["pilot_total"])
             tps.append(n / (float(fields["pilot_finished"]) - float(fields["started"])))
         print(f"(c) queue throughput, 2 workers: {statistics.median(tps):.0f} tasks/s (median of "
