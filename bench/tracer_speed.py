@@ -1,16 +1,33 @@
-"""Speed of the path tracer against raw embreex on the same rays, and first-call costs.
+"""Speed of the path tracer against raw embreex on the same rays, and against Mitsuba 3 in the same run.
 
-    python bench/tracer_speed.py [--scene examples/cornell.json] [--spp 16] [--repeats 3]
+    python bench/tracer_speed.py [--scene examples/cornell.json] [--spp 16] [--repeats 3] [--mitsuba]
 
-Renders the scene uniformly on one thread with an instrumented Accel that times every Embree call,
-so the ratio "full tracer rays/s / Embree-only rays/s" compares the same rays in the same run
-(the limit: a tracer with free shading). Then the same render on all cores. Medians of --repeats.
-Also reports the first call (numba compilation or cache load, Embree build) and peak RSS.
+1. One thread: the scene rendered uniformly by one render_task with an instrumented Accel that
+   times every Embree call, so "full tracer rays/s / Embree-only rays/s" compares the same rays in
+   the same run (the limit: a tracer with free shading). Reported on wall-clock time and on the
+   thread's CPU time (the latter is robust to other processes taking the core away).
+2. All cores: the same render cut into tiles on every core (renderer.tasks.run_tasks), camera
+   samples/s, and its relMSE against Mitsuba's 8192-spp reference (tests/data/cornell_reference.npy).
+3. With --mitsuba (Cornell box only): Mitsuba 3 `llvm_ad_rgb`, `path` integrator, same resolution,
+   spp, max depth and rr depth, box filter, same thread count, rendered in this process interleaved
+   with step 2 (so both see the same machine load); camera samples/s, relMSE against the same
+   reference, and the ratio tolfarm / Mitsuba. Mitsuba is a bench-only dependency:
+
+       pip install mitsuba            # 3.6 or newer
+       apt-get install -y libllvm19   # Debian 12's LLVM 15 aborts drjit's llvm backend
+
+   DRJIT_LIBLLVM_PATH is taken from the environment or set to libLLVM 19 where Debian puts it.
+
+Every figure is the median of --repeats. Also reports the first call (numba compilation or cache
+load, Embree build) and the peak RSS of the tracer alone (measured before Mitsuba is loaded).
+relMSE = mean over pixels and channels of (I - ref)^2 / (ref^2 + 1e-2), as ../shared/peer does.
 """
 from __future__ import annotations
 
 import argparse
+import glob
 import json
+import os
 import resource
 import statistics
 import time
@@ -25,26 +42,97 @@ from renderer.scene import load_scene  # noqa: E402
 from renderer.tasks import default_threads, merge_results, run_tasks, uniform_tasks  # noqa: E402
 from renderer.tracer import TraceSettings, render_task  # noqa: E402
 
+ROOT = Path(__file__).parents[1]
+REFERENCE = ROOT / "tests" / "data" / "cornell_reference.npy"
+LLVM_GLOBS = ("/usr/lib/*-linux-gnu/libLLVM.so.19*", "/usr/lib/*-linux-gnu/libLLVM-19.so*",
+              "/usr/lib/llvm-19/lib/libLLVM.so*")
+
 
 class TimedAccel(Accel):
+    """Accel that adds up the wall and thread-CPU seconds spent inside embreex."""
+
     def __init__(self, v):
         super().__init__(v)
-        self.seconds = 0.0
+        self.seconds = self.cpu_seconds = 0.0
         self.rays = 0
 
-    def intersect(self, o, d):
-        t = time.perf_counter()
-        r = super().intersect(o, d)
+    def _timed(self, f, *args):
+        t, c = time.perf_counter(), time.thread_time()
+        r = f(*args)
         self.seconds += time.perf_counter() - t
-        self.rays += o.shape[0]
+        self.cpu_seconds += time.thread_time() - c
+        self.rays += args[0].shape[0]
         return r
 
+    def intersect(self, o, d):
+        return self._timed(super().intersect, o, d)
+
     def occluded(self, o, d, tmax):
+        return self._timed(super().occluded, o, d, tmax)
+
+
+def relmse(img: np.ndarray, ref: np.ndarray) -> float:
+    return float(np.mean((img - ref) ** 2 / (ref ** 2 + 1e-2)))
+
+
+class MitsubaPeer:
+    """Mitsuba 3's built-in Cornell box (the scene examples/cornell.json converts), box filter."""
+
+    def __init__(self, width: int, height: int, max_depth: int, rr_depth: int, threads: int):
+        if not os.environ.get("DRJIT_LIBLLVM_PATH"):
+            hits = sorted(h for g in LLVM_GLOBS for h in glob.glob(g))
+            if not hits:
+                raise SystemExit("error: --mitsuba needs libLLVM 19: apt-get install -y libllvm19 "
+                                 "(or set DRJIT_LIBLLVM_PATH)")
+            os.environ["DRJIT_LIBLLVM_PATH"] = hits[0]
+        try:
+            import drjit as dr
+            import mitsuba as mi
+        except ImportError:
+            raise SystemExit("error: --mitsuba needs Mitsuba 3: pip install mitsuba") from None
+        mi.set_variant("llvm_ad_rgb")
+        dr.set_thread_count(threads)
+        d = mi.cornell_box()
+        d["sensor"]["film"]["rfilter"] = {"type": "box"}
+        d["sensor"]["film"]["width"], d["sensor"]["film"]["height"] = width, height
+        self.mi, self.dr = mi, dr
+        self.scene = mi.load_dict(d)
+        self.integrator = mi.load_dict({"type": "path", "max_depth": max_depth, "rr_depth": rr_depth})
+        self.version = mi.__version__
+
+    def render(self, spp: int, seed: int) -> tuple[float, np.ndarray]:
+        """(seconds, image (H, W, 3) float64): mi.render up to the finished image, not the copy."""
         t = time.perf_counter()
-        r = super().occluded(o, d, tmax)
-        self.seconds += time.perf_counter() - t
-        self.rays += o.shape[0]
-        return r
+        img = self.mi.render(self.scene, integrator=self.integrator, spp=spp, seed=seed)
+        self.dr.eval(img)
+        self.dr.sync_thread()
+        dt = time.perf_counter() - t
+        return dt, np.array(img, dtype=np.float64)[..., :3]
+
+
+def one_thread(scene, settings, spp: int, seed: int) -> dict:
+    """Step 1: tracer vs Embree-only on the same rays, one render_task on this thread."""
+    W, H = scene.camera.width, scene.camera.height
+    acc = TimedAccel(scene.vertices_f32)
+    t, c = time.perf_counter(), time.thread_time()
+    res = render_task(scene, np.arange(W * H, dtype=np.int64), np.zeros(W * H, np.int64),
+                      np.full(W * H, spp, np.int64), None, seed, settings=settings, accel=acc)
+    dt, dc = time.perf_counter() - t, time.thread_time() - c
+    rays = int(res.sums.rays.sum())
+    assert rays == acc.rays
+    return {"mrays": rays / dt / 1e6, "ratio": acc.seconds / dt, "ratio_cpu": acc.cpu_seconds / dc,
+            "rays_per_sample": rays / (W * H * spp)}
+
+
+def all_cores(scene, settings, spp: int, seed: int, ref: np.ndarray | None) -> tuple[float, float | None]:
+    """Step 2: (camera samples/s, relMSE or None) of a tiled render on all cores."""
+    W, H = scene.camera.width, scene.camera.height
+    tasks = uniform_tasks(W, H, spp)
+    t = time.perf_counter()
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, seed, settings))
+    dt = time.perf_counter() - t
+    img = sums.image().reshape(H, W, 3)
+    return W * H * spp / dt, (relmse(img, ref) if ref is not None else None)
 
 
 def main() -> None:
@@ -52,43 +140,61 @@ def main() -> None:
     ap.add_argument("--scene", default="examples/cornell.json")
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--mitsuba", action="store_true", help="also render Mitsuba 3's Cornell box in the same run")
     a = ap.parse_args()
     scene_doc = load_scene(Path(a.scene))
     scene = compile_scene(scene_doc)
     W, H = scene.camera.width, scene.camera.height
     settings = TraceSettings(max_depth=scene_doc.max_depth)
+    cornell = Path(a.scene).resolve() == (ROOT / "examples" / "cornell.json").resolve()
+    ref = np.load(REFERENCE).astype(np.float64) if cornell else None
+    if a.mitsuba and not cornell:
+        raise SystemExit("error: --mitsuba compares on the Cornell box only (examples/cornell.json)")
     t0 = time.perf_counter()
     render_task(scene, np.arange(64, dtype=np.int64), np.zeros(64, np.int64), np.ones(64, np.int64), None, 0,
                 settings=settings)
     first_call = time.perf_counter() - t0
-    px = np.arange(W * H, dtype=np.int64)
-    ratios, single, multi = [], [], []
-    for rep in range(a.repeats):
-        acc = TimedAccel(scene.vertices_f32)
-        t = time.perf_counter()
-        res = render_task(scene, px, np.zeros(W * H, np.int64), np.full(W * H, a.spp, np.int64), None, rep,
-                          settings=settings, accel=acc)
-        dt = time.perf_counter() - t
-        rays = int(res.sums.rays.sum())
-        assert rays == acc.rays
-        single.append(rays / dt)
-        ratios.append((rays / dt) / (acc.rays / acc.seconds))
-        tasks = uniform_tasks(W, H, a.spp)
-        t = time.perf_counter()
-        sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, rep, settings))
-        dtm = time.perf_counter() - t
-        multi.append(W * H * a.spp / dtm)
-    print(json.dumps({
-        "scene": a.scene, "pixels": W * H, "spp": a.spp, "repeats": a.repeats,
-        "rays_per_camera_sample": round(rays / (W * H * a.spp), 3),
-        "one_thread_mrays_per_s": round(statistics.median(single) / 1e6, 3),
-        "tracer_over_embree_only": round(statistics.median(ratios), 3),
-        "threads": default_threads(),
-        "all_cores_msamples_per_s": round(statistics.median(multi) / 1e6, 3),
-        "all_cores_mrays_per_s": round(statistics.median(multi) * rays / (W * H * a.spp) / 1e6, 3),
+    threads = default_threads()
+    load0 = os.getloadavg()[0]
+
+    singles = [one_thread(scene, settings, a.spp, rep) for rep in range(a.repeats)]
+    ours = [all_cores(scene, settings, a.spp, 100 + rep, ref) for rep in range(a.repeats)]
+    peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = {
+        "scene": a.scene, "pixels": W * H, "spp": a.spp, "max_depth": settings.max_depth, "repeats": a.repeats,
+        "rays_per_camera_sample": round(singles[0]["rays_per_sample"], 3),
+        "one_thread_mrays_per_s": round(statistics.median(s["mrays"] for s in singles), 3),
+        "tracer_over_embree_only": round(statistics.median(s["ratio"] for s in singles), 3),
+        "tracer_over_embree_only_cpu_time": round(statistics.median(s["ratio_cpu"] for s in singles), 3),
+        "threads": threads,
+    }
+    if a.mitsuba:
+        peer = MitsubaPeer(W, H, settings.max_depth, settings.rr_depth, threads)
+        peer.render(a.spp, 1_000_003)  # JIT compile / kernel-cache load, not timed
+        ours, theirs = [], []
+        for rep in range(a.repeats):  # interleaved: both renderers see the same load
+            ours.append(all_cores(scene, settings, a.spp, 100 + rep, ref))
+            dt, img = peer.render(a.spp, rep)
+            theirs.append((W * H * a.spp / dt, relmse(img, ref)))
+        m_ours = statistics.median(s for s, _ in ours)
+        m_theirs = statistics.median(s for s, _ in theirs)
+        out.update({
+            "mitsuba": peer.version, "mitsuba_variant": "llvm_ad_rgb",
+            "mitsuba_msamples_per_s": round(m_theirs / 1e6, 3),
+            "mitsuba_relmse": float(f"{statistics.median(e for _, e in theirs):.4e}"),
+            "tolfarm_over_mitsuba": round(m_ours / m_theirs, 3),
+            "tolfarm_over_mitsuba_per_repeat": [round(o[0] / t[0], 3) for o, t in zip(ours, theirs)],
+        })
+    m_ours = statistics.median(s for s, _ in ours)
+    out.update({
+        "all_cores_msamples_per_s": round(m_ours / 1e6, 3),
+        "all_cores_mrays_per_s": round(m_ours * singles[0]["rays_per_sample"] / 1e6, 3),
+        "all_cores_relmse": float(f"{statistics.median(e for _, e in ours):.4e}") if ref is not None else None,
         "first_call_s": round(first_call, 3), "import_s": round(t0 - t_import, 3),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-    }))
+        "peak_rss_mb_tracer": round(peak_rss, 1),
+        "loadavg_1min_start_end": [round(load0, 2), round(os.getloadavg()[0], 2)],
+    })
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

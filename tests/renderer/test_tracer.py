@@ -174,3 +174,42 @@ def test_uniform_render_matches_threads(cornell):
     two = run_tasks(cornell, tasks, seed=9, threads=2)
     for a, b in zip(one, two):
         assert np.array_equal(a.sums.sum_rgb, b.sums.sum_rgb)
+
+
+def test_pick_emitter_is_searchsorted():
+    """The branch-free binary search picks the first emitter whose cdf exceeds u."""
+    from renderer.shade_kernels import _pick_emitter
+    from numba import njit
+
+    pick = njit(lambda cdf, u: _pick_emitter(cdf, u))
+    rng = np.random.default_rng(3)
+    for size in range(1, 18):
+        cdf = np.cumsum(rng.random(size))
+        cdf /= cdf[-1]
+        for u in np.concatenate([rng.random(50), cdf[:-1], [0.0]]):
+            assert pick(cdf, u) == np.searchsorted(cdf, u, side="right")
+
+
+def test_apply_shadows_adds_unblocked_nee_at_roots():
+    from renderer.shade_kernels import apply_shadows
+    sh_child = np.array([2, 0, 1], np.int32)
+    sh_val = np.array([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0], [100.0, 200.0, 300.0]])
+    wt = np.array([0.5, 1.0, 0.25])
+    root = np.array([1, 0, 1], np.int32)
+    f_est = np.zeros((2, 3))
+    e = np.zeros((3, 3))
+    apply_shadows(3, np.array([False, True, False]), sh_child, sh_val, wt, root, f_est, True, e)
+    np.testing.assert_array_equal(f_est, [[100.0, 200.0, 300.0], [0.25, 0.5, 0.75]])
+    np.testing.assert_array_equal(e, [[0, 0, 0], [100.0, 200.0, 300.0], [1.0, 2.0, 3.0]])
+
+
+def test_pilot_bookkeeping_leaves_the_samples_alone(cornell):
+    """Pilot tasks keep per-ray values for their statistics; the estimates are the same bytes."""
+    px = np.arange(40000, 40300, dtype=np.int64)
+    n = px.shape[0]
+    m = np.tile([3.0, 2.0], (n, 1))
+    args = (cornell, px, np.zeros(n, np.int64), np.full(n, 4, np.int64), m)
+    a = render_task(*args, seed=3, stream=STREAM_PILOT, pilot=True).sums
+    b = render_task(*args, seed=3, stream=STREAM_PILOT, pilot=False).sums
+    for name in ("sum_rgb", "count", "mean", "m2", "rays"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
