@@ -26,9 +26,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_redis(workdir: Path, port: int, *extra: str, password: str | None = None) -> subprocess.Popen:
+def start_redis(workdir: Path, port: int, *extra: str, password: str | None = None,
+                **client_kw: object) -> subprocess.Popen:
     """Start redis-server on 127.0.0.1:port in workdir (with requirepass if a password is given);
-    wait (<= 10 s) until it answers PING."""
+    wait (<= 10 s) until it answers PING (asked with redis.Redis(**client_kw), e.g. ssl=True)."""
     exe = shutil.which("redis-server")
     if exe is None:
         pytest.fail("redis-server is not on PATH: the service tests need a real Redis 7 "
@@ -39,7 +40,7 @@ def start_redis(workdir: Path, port: int, *extra: str, password: str | None = No
         stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     import redis
 
-    client = redis.Redis(port=port, password=password, socket_connect_timeout=0.2)
+    client = redis.Redis(port=port, password=password, socket_connect_timeout=0.2, **client_kw)
     deadline = time.monotonic() + 10
     while True:
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -147,6 +148,47 @@ def test_workers_and_api_authenticate_to_redis_with_the_url_password(tmp_path, s
                 resp = c.get("/v1/jobs")
                 assert resp.status_code == 503, resp.text
                 assert pw not in resp.text
+    finally:
+        proc.kill()
+        proc.wait(5)
+
+
+def make_certs(folder: Path) -> tuple[Path, Path, Path]:
+    """A throw-away CA and a server certificate for 127.0.0.1 signed by it (openssl CLI)."""
+    ca, ca_key, crt, key, csr = (folder / n for n in ("ca.pem", "ca.key", "server.pem", "server.key", "server.csr"))
+    (folder / "san.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
+    for cmd in (["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=tolfarm test CA",
+                 "-keyout", ca_key, "-out", ca],
+                ["req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=127.0.0.1", "-keyout", key, "-out", csr],
+                ["x509", "-req", "-in", csr, "-CA", ca, "-CAkey", ca_key, "-CAcreateserial", "-days", "1",
+                 "-out", crt, "-extfile", folder / "san.cnf"]):
+        subprocess.run(["openssl", *map(str, cmd)], check=True, capture_output=True, timeout=60)
+    return ca, crt, key
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command to make certificates")
+def test_api_and_worker_reach_redis_over_tls(tmp_path, scene_doc):
+    """rediss:// as README documents it: a TLS-only redis-server (requirepass too), the API and a
+    worker with the CA in the URL run a job to done."""
+    from service.app import create_app
+    from service.redis_conn import connect
+    from worker.loop import Worker
+
+    ca, crt, key = make_certs(tmp_path)
+    port, pw = free_port(), "tls-pass-word-0123"
+    proc = start_redis(tmp_path, port, "--port", "0", "--tls-port", str(port), "--tls-cert-file", str(crt),
+                       "--tls-key-file", str(key), "--tls-ca-cert-file", str(ca), "--tls-auth-clients", "no",
+                       password=pw, host="127.0.0.1", ssl=True, ssl_ca_certs=str(ca))
+    url = f"rediss://:{pw}@127.0.0.1:{port}/0?ssl_ca_certs={ca}"
+    try:
+        with ThreadServer(create_app(api_settings(url))) as srv, client(srv.url, None) as c:
+            job = c.post("/v1/jobs", json=job_body(scene_doc, spp=1, tile_size=32))
+            assert job.status_code == 201, job.text
+            assert Worker(connect(url), block_ms=50).run(idle_exit=0.5) >= 1
+            assert c.get(job.json()["urls"]["self"]).json()["state"] == "done"
+        plain = f"redis://:{pw}@127.0.0.1:{port}/0"  # the same server without TLS: refused, 503
+        with ThreadServer(create_app(api_settings(plain))) as srv, client(srv.url, None) as c:
+            assert c.get("/v1/jobs").status_code == 503
     finally:
         proc.kill()
         proc.wait(5)
