@@ -38,88 +38,83 @@ def farm(tmp_path_factory):
         f.close()
 
 
-def test_sigkilled_worker_task_is_reclaimed_after_the_lease(farm):
-    farm.ensure_workers(2)
-    job = farm.submit()
-    w, entry, task = farm.busy(PILOT)
-    victim = farm.consumer(w)
-    w.kill()
-    w.wait(10)
-    killed = time.monotonic()
-    assert farm.owner(PILOT, entry) == victim  # killed mid-tile: uncommitted, leased to the dead
-    wait_for(lambda: farm.owner(PILOT, entry) != victim, 60, 0.05, "the reclaim")
-    # Not before the lease lapsed: it was last renewed at most a third of a lease before the kill.
-    assert time.monotonic() - killed >= 2 / 3 * LEASE_MS / 1000 - 0.1
-    farm.wait_finished(job)
-    farm.assert_exact_image(job)
-    assert farm.tries(job)[task] >= 2  # delivered again, to the survivor
-
-
-def test_sigterm_hands_the_task_back_at_once_and_exits_0(farm):
-    farm.ensure_workers(2)
-    job = farm.submit()
-    w, entry, task = farm.busy(PILOT)
-    name = farm.consumer(w)
-    w.send_signal(signal.SIGTERM)
-    code, took = wait_exit(w, 20)
-    assert code == 0 and took < 15, (code, took)
-    # Nothing left leased to it: its task was committed or handed back, not left to the lease.
-    pending = farm.r.xpending_range(PILOT, keys.GROUP, min="-", max="+", count=100)
-    assert all(p["consumer"].decode() != name for p in pending)
-    farm.wait_finished(job)
-    farm.assert_exact_image(job)
-    # One counted delivery: the hand-back did not count, and nobody had to reclaim it.
-    assert farm.tries(job)[task] == 1
-    beats = {n.decode(): b for n, b in farm.r.hgetall(keys.WORKERS).items()}
-    assert b'"state": "stopped"' in beats[name]
-
-
-def test_redis_killed_and_restarted_from_its_aof_mid_job(farm):
-    workers = farm.ensure_workers(2)
-    job = farm.submit()
-    wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.02, "a first commit")
-    farm.kill_redis()
-    down = time.monotonic()
-    with httpx.Client(base_url=farm.url, timeout=15) as c:
-        for method, path, body in (("GET", f"/v1/jobs/{job}", None), ("GET", "/v1/jobs", None),
-                                   ("POST", "/v1/jobs", job_body()), ("GET", "/v1/workers", None),
-                                   ("GET", "/readyz", None)):
-            resp = c.request(method, path, json=body)
-            assert resp.status_code == 503, (method, path, resp.status_code, resp.text)
-            assert "Redis is unreachable" in resp.json()["detail"], resp.text
-            assert "Traceback" not in resp.text
-        assert c.get("/healthz").status_code == 200  # the process itself is fine
-    time.sleep(max(0.0, 2.0 - (time.monotonic() - down)))  # the workers meet the outage too
-    farm.start_redis()
-    farm.wait_finished(job)
-    farm.assert_exact_image(job)
-    assert all(w.poll() is None for w in workers)  # rode it out with backoff
-    assert httpx.get(f"{farm.url}/v1/jobs/{job}", timeout=10).json()["state"] == "done"
-    assert "Traceback" not in (farm.dir / "api.log").read_text()
-
-
-def test_api_restarted_mid_job_loses_nothing_and_schedules_once(farm):
-    workers = farm.ensure_workers(2)
-    job = farm.submit()
-    wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.02, "a first commit")
-    for w in workers:  # hold the job mid-pilot across the restart
-        farm.pause(w)
+def test_redis_near_its_memory_limit_refuses_new_jobs_with_507(farm):
+    r = farm.r
+    used = int(r.info("memory")["used_memory"])
+    limit = used + 16 * 2**20
+    r.config_set("maxmemory-policy", "noeviction")
+    r.config_set("maxmemory", limit)
+    filler = []
     try:
-        before = farm.job(job)
-        farm.kill_api()
-        farm.start_api()
-        st = httpx.get(f"{farm.url}/v1/jobs/{job}", timeout=10).json()
-        assert st["state"] == before["state"] == "pilot"
-        assert st["progress"]["pilot"]["tasks_done"] == int(before["pilot_done"]) >= 1
+        # Into the API's headroom (20 % of maxmemory by default), still below the limit itself; in
+        # 256 KiB values, as a single big command's query buffer would itself count as used memory.
+        while int(r.info("memory")["used_memory"]) < 0.8 * limit + 2**19 and len(filler) < 200:
+            filler.append(f"tf:test:filler:{len(filler)}")
+            r.set(filler[-1], b"x" * 2**18)
+        n_jobs = r.zcard(keys.JOBS)
+        resp = httpx.post(f"{farm.url}/v1/jobs", json=job_body(), timeout=30)
+        assert resp.status_code == 507, resp.text
+        body = resp.json()
+        assert "Redis is nearly full" in body["detail"] and body["maxmemory"] == limit
+        assert body["used_memory"] + body["job_bytes"] > 0.8 * limit
+        assert r.zcard(keys.JOBS) == n_jobs  # refused before anything was written
+        r.delete(*filler)
+        job = farm.submit()  # room again: accepted
+        assert httpx.delete(f"{farm.url}/v1/jobs/{job}", timeout=30).status_code == 200
     finally:
-        for w in workers:
-            farm.resume(w)
+        r.config_set("maxmemory", 0)
+        if filler:
+            r.delete(*filler)
+
+
+def test_cancel_releases_queued_tasks_and_frees_keys_after_retention(farm):
+    farm.ensure_workers(2)
+    retention = 2
+    # A second API process on the same farm (all state is in Redis), with a short retention.
+    with ThreadServer(create_app(api_settings(farm.redis_url, retention=retention))) as api, \
+            httpx.Client(base_url=api.url, timeout=30) as c:
+        resp = c.post("/v1/jobs", json=job_body(tile_size=4))  # 16 tiles: most still queued
+        assert resp.status_code == 201, resp.text
+        job = resp.json()["id"]
+        wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.01, "a first commit")
+        resp = c.delete(f"/v1/jobs/{job}")
+        assert resp.status_code == 200 and resp.json()["state"] == "cancelled", resp.text
+        assert streams_hold(farm.r, job) == []  # queued and pending entries released at once
+        done = farm.r.hlen(keys.job_results(job))
+        assert done < 16
+        wait_for(lambda: all(b'"state": "idle"' in farm.r.hget(keys.WORKERS, farm.consumer(w))
+                             for w in farm.live_workers()), 10, 0.05, "the workers to go idle")
+        assert farm.r.hlen(keys.job_results(job)) == done  # nothing committed after the cancel
+        assert 0 < farm.r.ttl(keys.job(job)) <= retention
+        wait_for(lambda: not farm.r.keys(f"{keys.job(job)}*"), retention + 10, 0.2,
+                 "the cancelled job's keys to expire")
+        assert c.get(f"/v1/jobs/{job}").status_code == 404
+        listed = c.get("/v1/jobs", params={"state": "cancelled"}).json()["jobs"]
+        assert job not in [j["id"] for j in listed]
+        assert farm.r.zscore(keys.JOBS, job) is None  # and the indexes forget it
+
+
+def test_redis_full_mid_job_workers_wait_and_the_job_completes(farm):
+    """Redis refusing every write (maxmemory reached) while tiles render: the workers keep their
+    tasks pending and back off instead of failing them or dying; once there is room the job
+    completes exactly."""
+    workers = farm.ensure_workers(2)
+    job = farm.submit()
+    wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.02, "a first commit")
+    farm.r.config_set("maxmemory-policy", "noeviction")
+    farm.r.config_set("maxmemory", 1)  # below used_memory: every write is refused with OOM
+    try:
+        time.sleep(3)  # commits, task starts and heartbeats meet the OOM errors
+        assert httpx.post(f"{farm.url}/v1/jobs", json=job_body(), timeout=30).status_code == 507
+        resp = httpx.post(f"{farm.url}/v1/scenes", json=job_body()["scene"], timeout=30)
+        assert resp.status_code == 507 and "Redis is full" in resp.json()["detail"], resp.text
+        assert all(w.poll() is None for w in workers), farm.logs()
+        assert farm.job(job)["state"] not in keys.TERMINAL
+    finally:
+        farm.r.config_set("maxmemory", 0)
     farm.wait_finished(job)
     farm.assert_exact_image(job)
-    tries, j = farm.tries(job), farm.job(job)
-    # The scheduling stage ran once: one delivery of its task, one set of final tasks, each once.
-    assert tries["s"] == 1
-    assert [tries[f"f{i}"] for i in range(int(j["final_total"]))] == [1] * int(j["final_total"])
+    assert all(w.poll() is None for w in workers)
 
 
 def test_poison_task_dead_lettered_job_fails_workers_serve_on(farm):
@@ -183,80 +178,85 @@ def test_slow_worker_past_its_lease_commits_late(farm, first):
     assert all(w.poll() is None for w in workers)
 
 
-def test_redis_near_its_memory_limit_refuses_new_jobs_with_507(farm):
-    r = farm.r
-    used = int(r.info("memory")["used_memory"])
-    limit = used + 16 * 2**20
-    r.config_set("maxmemory-policy", "noeviction")
-    r.config_set("maxmemory", limit)
-    filler = []
-    try:
-        # Into the API's headroom (20 % of maxmemory by default), still below the limit itself; in
-        # 256 KiB values, as a single big command's query buffer would itself count as used memory.
-        while int(r.info("memory")["used_memory"]) < 0.8 * limit + 2**19 and len(filler) < 200:
-            filler.append(f"tf:test:filler:{len(filler)}")
-            r.set(filler[-1], b"x" * 2**18)
-        n_jobs = r.zcard(keys.JOBS)
-        resp = httpx.post(f"{farm.url}/v1/jobs", json=job_body(), timeout=30)
-        assert resp.status_code == 507, resp.text
-        body = resp.json()
-        assert "Redis is nearly full" in body["detail"] and body["maxmemory"] == limit
-        assert body["used_memory"] + body["job_bytes"] > 0.8 * limit
-        assert r.zcard(keys.JOBS) == n_jobs  # refused before anything was written
-        r.delete(*filler)
-        job = farm.submit()  # room again: accepted
-        assert httpx.delete(f"{farm.url}/v1/jobs/{job}", timeout=30).status_code == 200
-    finally:
-        r.config_set("maxmemory", 0)
-        if filler:
-            r.delete(*filler)
-
-
-def test_redis_full_mid_job_workers_wait_and_the_job_completes(farm):
-    """Redis refusing every write (maxmemory reached) while tiles render: the workers keep their
-    tasks pending and back off instead of failing them or dying; once there is room the job
-    completes exactly."""
+def test_redis_killed_and_restarted_from_its_aof_mid_job(farm):
     workers = farm.ensure_workers(2)
     job = farm.submit()
     wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.02, "a first commit")
-    farm.r.config_set("maxmemory-policy", "noeviction")
-    farm.r.config_set("maxmemory", 1)  # below used_memory: every write is refused with OOM
-    try:
-        time.sleep(3)  # commits, task starts and heartbeats meet the OOM errors
-        assert httpx.post(f"{farm.url}/v1/jobs", json=job_body(), timeout=30).status_code == 507
-        resp = httpx.post(f"{farm.url}/v1/scenes", json=job_body()["scene"], timeout=30)
-        assert resp.status_code == 507 and "Redis is full" in resp.json()["detail"], resp.text
-        assert all(w.poll() is None for w in workers), farm.logs()
-        assert farm.job(job)["state"] not in keys.TERMINAL
-    finally:
-        farm.r.config_set("maxmemory", 0)
+    farm.kill_redis()
+    down = time.monotonic()
+    with httpx.Client(base_url=farm.url, timeout=15) as c:
+        for method, path, body in (("GET", f"/v1/jobs/{job}", None), ("GET", "/v1/jobs", None),
+                                   ("POST", "/v1/jobs", job_body()), ("GET", "/v1/workers", None),
+                                   ("GET", "/readyz", None)):
+            resp = c.request(method, path, json=body)
+            assert resp.status_code == 503, (method, path, resp.status_code, resp.text)
+            assert "Redis is unreachable" in resp.json()["detail"], resp.text
+            assert "Traceback" not in resp.text
+        assert c.get("/healthz").status_code == 200  # the process itself is fine
+    time.sleep(max(0.0, 2.0 - (time.monotonic() - down)))  # the workers meet the outage too
+    farm.start_redis()
     farm.wait_finished(job)
     farm.assert_exact_image(job)
-    assert all(w.poll() is None for w in workers)
+    assert all(w.poll() is None for w in workers)  # rode it out with backoff
+    assert httpx.get(f"{farm.url}/v1/jobs/{job}", timeout=10).json()["state"] == "done"
+    assert "Traceback" not in (farm.dir / "api.log").read_text()
 
 
-def test_cancel_releases_queued_tasks_and_frees_keys_after_retention(farm):
+def test_api_restarted_mid_job_loses_nothing_and_schedules_once(farm):
+    workers = farm.ensure_workers(2)
+    job = farm.submit()
+    wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.02, "a first commit")
+    for w in workers:  # hold the job mid-pilot across the restart
+        farm.pause(w)
+    try:
+        before = farm.job(job)
+        farm.kill_api()
+        farm.start_api()
+        st = httpx.get(f"{farm.url}/v1/jobs/{job}", timeout=10).json()
+        assert st["state"] == before["state"] == "pilot"
+        assert st["progress"]["pilot"]["tasks_done"] == int(before["pilot_done"]) >= 1
+    finally:
+        for w in workers:
+            farm.resume(w)
+    farm.wait_finished(job)
+    farm.assert_exact_image(job)
+    tries, j = farm.tries(job), farm.job(job)
+    # The scheduling stage ran once: one delivery of its task, one set of final tasks, each once.
+    assert tries["s"] == 1
+    assert [tries[f"f{i}"] for i in range(int(j["final_total"]))] == [1] * int(j["final_total"])
+
+
+def test_sigterm_hands_the_task_back_at_once_and_exits_0(farm):
     farm.ensure_workers(2)
-    retention = 2
-    # A second API process on the same farm (all state is in Redis), with a short retention.
-    with ThreadServer(create_app(api_settings(farm.redis_url, retention=retention))) as api, \
-            httpx.Client(base_url=api.url, timeout=30) as c:
-        resp = c.post("/v1/jobs", json=job_body(tile_size=4))  # 16 tiles: most still queued
-        assert resp.status_code == 201, resp.text
-        job = resp.json()["id"]
-        wait_for(lambda: int(farm.job(job).get("pilot_done", 0)) >= 1, 90, 0.01, "a first commit")
-        resp = c.delete(f"/v1/jobs/{job}")
-        assert resp.status_code == 200 and resp.json()["state"] == "cancelled", resp.text
-        assert streams_hold(farm.r, job) == []  # queued and pending entries released at once
-        done = farm.r.hlen(keys.job_results(job))
-        assert done < 16
-        wait_for(lambda: all(b'"state": "idle"' in farm.r.hget(keys.WORKERS, farm.consumer(w))
-                             for w in farm.live_workers()), 10, 0.05, "the workers to go idle")
-        assert farm.r.hlen(keys.job_results(job)) == done  # nothing committed after the cancel
-        assert 0 < farm.r.ttl(keys.job(job)) <= retention
-        wait_for(lambda: not farm.r.keys(f"{keys.job(job)}*"), retention + 10, 0.2,
-                 "the cancelled job's keys to expire")
-        assert c.get(f"/v1/jobs/{job}").status_code == 404
-        listed = c.get("/v1/jobs", params={"state": "cancelled"}).json()["jobs"]
-        assert job not in [j["id"] for j in listed]
-        assert farm.r.zscore(keys.JOBS, job) is None  # and the indexes forget it
+    job = farm.submit()
+    w, entry, task = farm.busy(PILOT)
+    name = farm.consumer(w)
+    w.send_signal(signal.SIGTERM)
+    code, took = wait_exit(w, 20)
+    assert code == 0 and took < 15, (code, took)
+    # Nothing left leased to it: its task was committed or handed back, not left to the lease.
+    pending = farm.r.xpending_range(PILOT, keys.GROUP, min="-", max="+", count=100)
+    assert all(p["consumer"].decode() != name for p in pending)
+    farm.wait_finished(job)
+    farm.assert_exact_image(job)
+    # One counted delivery: the hand-back did not count, and nobody had to reclaim it.
+    assert farm.tries(job)[task] == 1
+    beats = {n.decode(): b for n, b in farm.r.hgetall(keys.WORKERS).items()}
+    assert b'"state": "stopped"' in beats[name]
+
+
+def test_sigkilled_worker_task_is_reclaimed_after_the_lease(farm):
+    farm.ensure_workers(2)
+    job = farm.submit()
+    w, entry, task = farm.busy(PILOT)
+    victim = farm.consumer(w)
+    w.kill()
+    w.wait(10)
+    killed = time.monotonic()
+    assert farm.owner(PILOT, entry) == victim  # killed mid-tile: uncommitted, leased to the dead
+    wait_for(lambda: farm.owner(PILOT, entry) != victim, 60, 0.05, "the reclaim")
+    # Not before the lease lapsed: it was last renewed at most a third of a lease before the kill.
+    assert time.monotonic() - killed >= 2 / 3 * LEASE_MS / 1000 - 0.1
+    farm.wait_finished(job)
+    farm.assert_exact_image(job)
+    assert farm.tries(job)[task] >= 2  # delivered again, to the survivor
