@@ -29,8 +29,9 @@ LEASE_MS = 30_000
 # can be missed (a long numba call, a Redis hiccup) before the task is reclaimed.
 RENEW_INTERVAL = LEASE_MS / 1000 / 3
 
-# Each worker looks for lapsed leases (XAUTOCLAIM) this often while idle or between tasks; cheap
-# (one command per stream), and a dead worker's task waits at most LEASE + RECLAIM_INTERVAL.
+# Each worker looks for lapsed leases (XAUTOCLAIM) this often while idle or between tasks, or every
+# half lease if that is sooner (worker/queue.py); cheap (one command per stream), and a dead worker's
+# task waits at most LEASE + RECLAIM_INTERVAL (1.5 leases with a short lease).
 RECLAIM_INTERVAL = 5.0
 
 # A blocking read waits at most this long for a task, so the worker loop wakes up regularly to
