@@ -8,10 +8,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, uint64
 
 from .compiled import CompiledCamera
-from .rng import DIM_JITTER_X, DIM_JITTER_Y, sample_key, uniform
+from .rng import DIM_JITTER_X, DIM_JITTER_Y, combine, uniform
 
 
 @njit(cache=True, nogil=True)
@@ -19,9 +19,15 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
                        origins, dirs, keys):
     """pixels, samples (S,) int64 -> first S rows of origins (., 3) f32, dirs (., 3) f32 unit,
     keys (.,) uint64 (caller-owned buffers, reused across chunks)."""
+    k_stream = combine(seed, stream)
+    p_last = -1
+    k_pixel = k_stream
     for s in range(pixels.shape[0]):
         p = pixels[s]
-        k = sample_key(seed, stream, p, samples[s])
+        if p != p_last:  # a pixel's samples come in runs: hash its prefix once per run
+            k_pixel = combine(k_stream, uint64(p))
+            p_last = p
+        k = combine(k_pixel, uint64(samples[s]))  # == sample_key(seed, stream, p, samples[s])
         keys[s] = k
         row = p // width
         col = p - row * width

@@ -213,3 +213,13 @@ def test_pilot_bookkeeping_leaves_the_samples_alone(cornell):
     b = render_task(*args, seed=3, stream=STREAM_PILOT, pilot=False).sums
     for name in ("sum_rgb", "count", "mean", "m2", "rays"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_camera_keys_are_sample_keys(cornell):
+    """The camera kernel hashes a pixel's key prefix once per run of samples: same keys as rng."""
+    from renderer.camera import camera_rays
+    from renderer.rng import sample_keys
+    px = np.array([5, 5, 5, 9, 5, 7, 7], np.int64)
+    smp = np.array([0, 1, 7, 0, 3, 2, 2], np.int64)
+    _, _, keys = camera_rays(cornell.camera, 11, 1, px, smp)
+    np.testing.assert_array_equal(keys, sample_keys(np.uint64(11), np.uint64(1), px, smp))
