@@ -119,6 +119,9 @@ def test_dashboard_follows_a_job_to_its_final_image(api, client, worker, browser
         seen.append(snapshot(page))
         if seen[-1]["state"] in ("done", "failed", "cancelled"):
             break
+        running = tmp_path / "dashboard_job_running.png"
+        if seen[-1]["preview"] == "(preview, refreshing)" and not running.exists():
+            page.screenshot(path=str(running))
         time.sleep(0.05)
     states = [s["state"] for s in seen]
     assert states[-1] == "done", seen[-5:]
@@ -128,7 +131,6 @@ def test_dashboard_follows_a_job_to_its_final_image(api, client, worker, browser
                and any(0 < v < m for v, m in s["bars"])]
     assert partial, seen
     assert any(s["preview"] == "(preview, refreshing)" for s in seen)  # the image while it rendered
-    page.screenshot(path=str(tmp_path / "dashboard_job_running.png"))
 
     # the final image: the element shows exactly the API's PNG, at the job's size
     page.wait_for_function("() => document.querySelector('#preview-note').textContent === '(final)'")
