@@ -68,6 +68,7 @@ class BudgetSettings:
     n_max: int = 1 << 20
     relative_floor: float = 0.1
     relmse_eps: float = 1e-2
+    jensen: bool = True  # correct N for the pilot's noise: E[Var / Var_hat] > 1 (jensen_factor)
 
     def __post_init__(self):
         if not (1 <= self.n_min <= self.n_max <= np.iinfo(np.int64).max // 2):
@@ -81,8 +82,8 @@ class Plan:
     """What to render, and what it is predicted to achieve; n pixels, L levels.
 
     rates (n, L) split/RR rates; N (n,) int64 camera samples; tau (n,) variance target of each
-    pixel mean; var_sample (n,) predicted Var[F] of one camera sample; var_pixel (n,) predicted
-    Var[F]/N of the pixel mean (squared radiance); cost_sample (n,) expected rays per camera
+    pixel mean; var_sample (n,) predicted Var[F] of one camera sample; var_pixel (n,) expected
+    variance of the pixel mean, c Var[F] / N with c = jensen_factor (squared radiance); cost_sample (n,) expected rays per camera
     sample; total_rays: sum N * cost_sample; n_at_min / n_at_max: pixels whose N was clamped;
     rate_clamps: (pixel, level) rates on r_min / r_max and pixels on the breadth cap;
     n_reoptimised: pixels whose rates were lowered at fixed N (hard case 4); predicted_error:
@@ -163,6 +164,22 @@ def predicted_error(stats: LevelStats, tol: Tolerance, var_pixel: np.ndarray,
     return float(np.mean(relmse_weights(stats, var_pixel, budget.relmse_eps)))
 
 
+def jensen_factor(stats: LevelStats) -> np.ndarray:
+    """c_p (n,) >= 1: E[Var / Var_hat] for a variance estimate with stats.dof degrees of freedom.
+
+    N = Var_hat / tau meets the tolerance only on average over Var_hat's noise if that noise is
+    symmetric in 1 / Var_hat, and it is not (Jensen; hard case 6): for a chi-square estimate
+    with nu dof, E[Var / Var_hat] = nu / (nu - 2). An 8-sample pilot shrunk toward its 3 x 3
+    neighbours has nu ~ 11.6, c ~ 1.21; with no dof information (or exact moments) c = 1.
+    Below nu = 4 the factor is capped at 2 (the formula diverges at nu = 2)."""
+    if stats.dof is None:
+        return np.ones_like(stats.V0)
+    nu = np.asarray(stats.dof, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where(nu > 4.0, nu / (nu - 2.0), 2.0)
+    return np.where(np.isinf(nu), 1.0, c)
+
+
 def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.ndarray:
     """N = clamp(ceil(Var / tau), n_min, n_max) as int64, safe for Var/tau beyond int64."""
     need = np.ceil(var / tau)
@@ -173,7 +190,9 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
          budget: BudgetSettings = BudgetSettings()) -> Plan:
     """Rates and N for every pixel so that the image meets `tolerance` at least predicted cost."""
     rates = optimal_rates(stats, rate_settings)
-    var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates)
+    # the variance N is sized for: the prediction times the pilot-noise correction
+    jf = jensen_factor(stats) if budget.jensen else np.ones_like(stats.V0)
+    var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
     c = cost(stats.t, stats.p, rates)
     # a tolerance so small that its square underflows still asks for n_max, not 0/0
     tau = np.maximum(variance_targets(stats, tolerance, var, c, budget), np.finfo(float).tiny)
@@ -181,14 +200,14 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     low = var < budget.n_min * tau
     if low.any():
         target = np.where(low, budget.n_min * tau, 0.0)
-        rates = cheapest_rates(stats, target, rates, rate_settings)
-        var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates)
+        rates = cheapest_rates(stats, target / jf, rates, rate_settings)
+        var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
         c = cost(stats.t, stats.p, rates)
     N = samples_for(var, tau, budget)
     var_pixel = var / N
     need = np.ceil(var / tau)
     result = Plan(
-        rates=rates, N=N, tau=tau, var_sample=var, var_pixel=var_pixel, cost_sample=c,
+        rates=rates, N=N, tau=tau, var_sample=var / jf, var_pixel=var_pixel, cost_sample=c,
         total_rays=float(np.sum(N * c)),
         n_at_min=int(np.sum(low)), n_at_max=int(np.sum(need > budget.n_max)),
         n_reoptimised=int(np.sum(low & (var > 0))),

@@ -45,6 +45,8 @@ class LevelStats:
                 rays; t_L: all tail rays per level-L ray)
     I  (n,)     pilot estimate of the pixel value (scalar mean(RGB), linear radiance)
     n_pilot (n,) int64 pilot camera samples;  all_zero (n,) bool: every pilot sample was 0
+    dof (n,) effective degrees of freedom of the pixel's variance estimate (inf: exact), for
+      the budget's correction of E[Var / Var_hat] > 1 (renderer.budget.jensen_factor)
     intersections (n, L) int64: the pilot's i-th intersections (how much data level i had)
     Variances in squared pixel units (linear radiance of the scalar), all float64, all finite.
     """
@@ -58,6 +60,7 @@ class LevelStats:
     n_pilot: np.ndarray
     all_zero: np.ndarray
     intersections: np.ndarray
+    dof: np.ndarray | None = None
 
     @property
     def levels(self) -> int:
@@ -86,7 +89,11 @@ class PilotSettings:
     """Pooling and shrinkage of the pilot estimates.
 
     window: side of the square neighbourhood pooled as the prior (pixels; odd; 1 = the pixel
-      itself, so only the image-wide prior is left). prior_samples: strength k of the shrinkage of
+      itself, so only the image-wide prior is left). camera_window: the same for S_0, whose
+      prior pools only the nearest neighbours and not the image (V_0 jumps by orders of
+      magnitude across edges; measured on the Cornell box at 24^2 with an 8-sample pilot,
+      predicted / measured Var[F] per pixel, median: 5 x 5 window + image prior 1.79, 3 x 3
+      window without it 1.03; tests/renderer/test_prediction.py). prior_samples: strength k of the shrinkage of
       the per-level ratios (S_i, H*, p_i, t_i) toward the prior, in pilot camera samples' worth of
       data. camera_prior_samples: the same for S_0 (weaker: V_0 changes abruptly across edges,
       the deeper levels smoothly). image_samples: strength of the window prior's shrinkage toward
@@ -109,13 +116,14 @@ class PilotSettings:
     """
 
     window: int = 5
+    camera_window: int = 3
     prior_samples: float = 4.0
     camera_prior_samples: float = 2.0
     image_samples: float = 16.0
     relative_floor: float = 0.1
 
     def __post_init__(self):
-        if self.window < 1 or self.window % 2 == 0:
+        if min(self.window, self.camera_window) < 1 or (self.window * self.camera_window) % 2 == 0:
             raise ValueError(f"window must be a positive odd number of pixels, got {self.window}")
         if min(self.prior_samples, self.camera_prior_samples, self.image_samples,
                self.relative_floor) < 0:
@@ -147,21 +155,35 @@ class _Shrinker:
         self.settings = settings
         self.cam_img = float(cam.sum())
 
-    def _window(self, x):
-        return _box_sum(np.asarray(x, np.float64), self.pixels, self.width, self.height,
-                        self.settings.window)
+    def _window(self, x, k):
+        return _box_sum(np.asarray(x, np.float64), self.pixels, self.width, self.height, k)
 
-    def __call__(self, num, den, strength=None):
+    def __call__(self, num, den, strength=None, window=None, image_samples=None):
+        """(shrunk ratio, prior), both (n,): num/den pooled over a window x window neighbourhood
+        (default settings.window), shrunk toward the image-wide ratio with image_samples
+        camera samples' worth (default settings.image_samples), and the pixel's own ratio shrunk
+        toward that with `strength` (default settings.prior_samples)."""
         num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
         s = self.settings
         strength = s.prior_samples if strength is None else strength
+        window = s.window if window is None else window
+        image_samples = s.image_samples if image_samples is None else image_samples
         img = _ratio(num.sum(), den.sum())
-        num_w, den_w = self._window(num), self._window(den)
+        num_w, den_w = self._window(num, window), self._window(den, window)
         # pseudo-counts: a number of camera samples' worth of this quantity's denominator
         per_sample = _ratio(den.sum(), self.cam_img)
-        k_img, k_pix = s.image_samples * per_sample, strength * per_sample
+        k_img, k_pix = image_samples * per_sample, strength * per_sample
         prior = _ratio(num_w + k_img * img, den_w + k_img)
         return _ratio(num + k_pix * prior, den + k_pix), prior
+
+
+def _effective_dof(own: np.ndarray, k: float) -> np.ndarray:
+    """Degrees of freedom of a sample variance with `own` (n,) dof shrunk toward a (nearly
+    exact) prior with k dof: the weight w = own / (own + k) scales its variance by w^2, so
+    nu = own / w^2 = (own + k)^2 / own (inf where the pixel has no samples of its own)."""
+    own = np.maximum(np.asarray(own, np.float64), 0.0)
+    with np.errstate(divide="ignore"):
+        return np.where(own > 0, (own + k) ** 2 / np.where(own > 0, own, 1.0), np.inf)
 
 
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
@@ -186,7 +208,11 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     count = samples.count.astype(np.float64)
     shrink = _Shrinker(pixels, width, height, count, settings)
 
-    S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples)
+    # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
+    # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and not
+    # the image, whose mean the few brightest edges dominate (it would lift every pixel's V_0)
+    S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
+                   window=settings.camera_window, image_samples=0.0)
     I, _ = shrink(samples.mean * count, count)
     second, second_prior = shrink(samples.m2 + count * samples.mean ** 2, count)
     t = np.empty((n, L + 1))
@@ -212,6 +238,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
+                       dof=_effective_dof(count - 1.0, settings.camera_prior_samples),
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I"):
         if not np.all(np.isfinite(getattr(stats, name))):

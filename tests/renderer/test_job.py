@@ -58,7 +58,8 @@ def test_image_relmse_is_honoured_and_unbiased(scene, reference):
         images.append(img)
         assert res.summary["final"]["camera_samples"] == int(res.out.samples.sum())
     ratio = np.mean(achieved) / target
-    assert 0.6 < ratio < 1.4, (achieved, target)
+    print(f"image_relmse achieved / requested {ratio:.3f}")
+    assert 0.7 < ratio < 1.3, (achieved, target)  # issue 3: within 30% of the target
     # unbiased: the seeds' average image agrees with the reference (sum over pixels, z-test)
     mean = np.mean(images, axis=0).mean(axis=1)
     var_mean = np.var([im.mean(axis=1) for im in images], axis=0, ddof=1) / len(images)
@@ -77,7 +78,8 @@ def test_pixel_relative_standard_errors(scene, reference):
     target = t * np.maximum(ref, job.budget.relative_floor)
     err2 = (img - ref) ** 2 - reference.variance() / reference.count
     q = np.mean(err2 / target ** 2)
-    assert 0.6 < q < 1.4, q
+    print(f"pixel_relative mean (error / target)^2 {q:.3f}")
+    assert 0.7 < q < 1.3, q
 
 
 def test_final_tasks_balance_predicted_cost(scene):

@@ -1,0 +1,85 @@
+"""The error metric on real scenes: predicted vs measured variance, and where the samples go.
+
+issue 3, item 2: the variance of one camera sample that the plan predicts from the pilot (at the
+rates it chose) against the variance measured over many independent camera samples rendered with
+those rates: the median ratio over pixels within [0.8, 1.25]. Hard case 18: emitter edges get the
+most camera rays. Small images keep it cheap (each scene ~10^7 rays).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from renderer.budget import Tolerance
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings
+from renderer.local import render_to_tolerance
+from renderer.scene import load_scene
+from renderer.tracer import render_task
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
+
+
+def small(name: str, size: int):
+    doc = json.loads((EXAMPLES / f"{name}.json").read_text())
+    doc["camera"]["width"] = doc["camera"]["height"] = size
+    return compile_scene(load_scene(doc))
+
+
+def measured_variance(scene, rates: np.ndarray, spp: int, seed: int) -> np.ndarray:
+    """Per-pixel variance of one camera sample (scalar mean RGB) over spp independent samples."""
+    n = scene.camera.width * scene.camera.height
+    px = np.arange(n, dtype=np.int64)
+    res = render_task(scene, px, np.zeros(n, np.int64), np.full(n, spp, np.int64), rates, seed)
+    return res.sums.variance()
+
+
+@pytest.mark.parametrize("name,size,spp", [("cornell", 24, 768), ("mountain_low", 32, 512)])
+def test_predicted_variance_matches_measured(name, size, spp):
+    scene = small(name, size)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3))
+    res = render_to_tolerance(scene, job, seed=3)
+    plan = res.schedule.plan
+    meas = measured_variance(scene, plan.rates, spp, seed=1234)
+    # the pixels whose N the prediction sets: at n_min (sky, the emitter seen directly: hard
+    # case 3) the prediction only has to stay below the target, and is shrunk toward its
+    # neighbours' there on purpose (a pilot that saw nothing may have missed a small object)
+    live = (meas > 0) & (plan.N > job.budget.n_min)
+    assert live.mean() > 0.3
+    all_px = np.median(plan.var_sample[meas > 0] / meas[meas > 0])
+    ratio = plan.var_sample[live] / meas[live]
+    med = float(np.median(ratio))
+    # the spread too: most pixels within a factor 2.5 (pooling mixes neighbours at edges)
+    within = float(np.mean((ratio > 0.4) & (ratio < 2.5)))
+    print(f"{name}: median predicted/measured {med:.3f} ({all_px:.3f} over all pixels), "
+          f"{live.mean():.2f} of the pixels above n_min, within [0.4, 2.5]: {within:.2f}, "
+          f"levels {res.schedule.levels}, median rates {np.median(plan.rates, axis=0)}")
+    assert 0.8 <= med <= 1.25, med
+    assert within > 0.7, within
+
+
+def test_emitter_edges_get_the_most_camera_rays():
+    """Hard case 18: partial coverage of the light gives the largest V_0 in the image, so the
+    pixels on the light's edge get more camera samples than the light's interior and the walls."""
+    scene = small("cornell", 48)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.05))
+    res = render_to_tolerance(scene, job, seed=2)
+    img = res.out.image.mean(axis=2)
+    N = res.out.samples
+    light = img > 5.0  # the emitter seen directly (radiance ~17; lit walls are < 1)
+    assert light.sum() >= 4
+    # edge: light pixels with a non-light 4-neighbour, and non-light pixels touching the light
+    nb = np.zeros_like(light)
+    nb[1:] |= light[:-1]; nb[:-1] |= light[1:]; nb[:, 1:] |= light[:, :-1]; nb[:, :-1] |= light[:, 1:]
+    inner = np.zeros_like(light)
+    inner[1:-1, 1:-1] = (light[1:-1, 1:-1] & light[:-2, 1:-1] & light[2:, 1:-1]
+                         & light[1:-1, :-2] & light[1:-1, 2:])
+    edge = (light & ~inner) | (nb & ~light)
+    rest = ~light & ~edge
+    assert np.median(N[edge]) > 4 * np.median(N[rest]), (np.median(N[edge]), np.median(N[rest]))
+    if inner.any():
+        assert np.median(N[edge]) > np.median(N[inner])
+    assert np.all(np.isfinite(res.out.stderr_predicted))
