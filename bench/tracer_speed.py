@@ -120,7 +120,8 @@ def one_thread(scene, settings, spp: int, seed: int) -> dict:
     dt, dc = time.perf_counter() - t, time.thread_time() - c
     rays = int(res.sums.rays.sum())
     assert rays == acc.rays
-    return {"mrays": rays / dt / 1e6, "ratio": acc.seconds / dt, "ratio_cpu": acc.cpu_seconds / dc,
+    return {"mrays": rays / dt / 1e6, "mrays_cpu": rays / dc / 1e6, "ratio": acc.seconds / dt,
+            "ratio_cpu": acc.cpu_seconds / dc,
             "rays_per_sample": rays / (W * H * spp)}
 
 
@@ -164,6 +165,7 @@ def main() -> None:
         "scene": a.scene, "pixels": W * H, "spp": a.spp, "max_depth": settings.max_depth, "repeats": a.repeats,
         "rays_per_camera_sample": round(singles[0]["rays_per_sample"], 3),
         "one_thread_mrays_per_s": round(statistics.median(s["mrays"] for s in singles), 3),
+        "one_thread_mrays_per_cpu_s": round(statistics.median(s["mrays_cpu"] for s in singles), 3),
         "tracer_over_embree_only": round(statistics.median(s["ratio"] for s in singles), 3),
         "tracer_over_embree_only_cpu_time": round(statistics.median(s["ratio_cpu"] for s in singles), 3),
         "threads": threads,
