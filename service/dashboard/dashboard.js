@@ -140,7 +140,6 @@ async function preview(job) {
   } catch (e) {
     if (e.status !== 409) throw e;  // 409: nothing committed yet
   }
-  $("#download-exr").href = job.urls.image_exr;
 }
 
 async function maps(job) {
@@ -226,6 +225,20 @@ $("#token-form").addEventListener("submit", (ev) => {
   token ? localStorage.setItem("tolfarm.token", token) : localStorage.removeItem("tolfarm.token");
   notice("");
   refresh();
+});
+$("#download-exr").addEventListener("click", async (ev) => {
+  // Through fetch, so that the bearer token goes along (a plain link could not send it).
+  ev.preventDefault();
+  try {
+    const url = await blobUrl(`/v1/jobs/${view.id}/image.exr`);
+    const a = el("a", {href: url, download: `${view.id}.exr`});
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 60_000);
+  } catch (e) {
+    notice(e.status === 409 ? "no image yet" : e.message);
+  }
 });
 $("#cancel").addEventListener("click", () => act("DELETE", ""));
 $("#retry").addEventListener("click", () => act("POST", "/retry"));

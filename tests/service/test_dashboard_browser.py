@@ -167,6 +167,10 @@ def test_dashboard_follows_a_job_to_its_final_image(api, client, worker, browser
     total = status["progress"]["pilot"]["rays_done"] + status["progress"]["final"]["rays_done"]
     assert f"{total:,}" in rays
     assert page.is_disabled("#cancel") and page.is_disabled("#retry")
+    with page.expect_download() as download:  # fetched with the token, saved as <id>.exr
+        page.click("#download-exr")
+    assert download.value.suggested_filename == f"{job_id}.exr"
+    assert Path(download.value.path()).read_bytes() == c.get(f"/v1/jobs/{job_id}/image.exr").content
     shot = tmp_path / "dashboard_job_done.png"
     page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 10_000
