@@ -11,7 +11,7 @@ import httpx
 import pytest
 from conftest import ThreadServer, api_settings
 
-LIMITS = dict(max_width=64, max_height=64, max_pixels=64 * 48, max_triangles=50, max_spp=64,
+LIMITS = dict(max_width=64, max_height=64, max_pixels=64 * 48, max_triangles=50,
               max_rays=10**5, max_tasks=32, max_json_depth=16, max_body_bytes=64 * 1024)
 
 
@@ -185,7 +185,7 @@ CASES = [
     # --- job numbers and per-job limits ---
     ("spp-zero", J, job(spp=0), 422, ["body", "spp"]),
     ("spp-below-pilot", J, job(spp=1), 422, ["body"]),
-    ("spp-over-farm-limit", J, job(spp=65), 422, ["body", "spp"]),
+    ("spp-over-farm-limit", J, job(spp=2**20 + 1), 422, ["body", "spp"]),
     ("spp-over-job-limit", J, job(limits={"max_spp": 2}), 422, ["body"]),
     ("rays-over-job-limit", J, job(limits={"max_rays": 100}), 422, ["body", "limits", "max_rays"]),
     ("rays-over-farm-limit", J, job(spp=64, scene__camera__width=48, scene__camera__height=48,
@@ -301,7 +301,7 @@ def test_finished_jobs_refuse_cancel_and_a_tolerance_over_the_ray_limit_is_refus
     small = copy.deepcopy(scene_doc)
     small["camera"]["width"] = small["camera"]["height"] = 8
     done = c.post(J, json={"scene": small, "spp": 2, "pilot": {"spp": 1}, "tile_size": 8}).json()["id"]
-    absurd = c.post(J, json={"scene": small, "tolerance": {"mode": "image_relmse", "value": 0.5},
+    absurd = c.post(J, json={"scene": small, "tolerance": {"mode": "image_relmse", "value": 1e-9},
                              "limits": {"max_rays": 1000}, "tile_size": 8})
     assert absurd.status_code == 201, absurd.text
     Worker(r, block_ms=50).run(idle_exit=1.0)
