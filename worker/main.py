@@ -70,8 +70,10 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     def forward(signum, _frame):
         stopping.set()
         for p in procs:
-            if p.pid is not None and p.is_alive():
-                os.kill(p.pid, signal.SIGTERM)
+            if p.pid is not None:
+                # SIGTERM, skipping a child that already exited: on Ctrl-C the terminal's SIGINT
+                # reaches the children too, and one may be gone by now (os.kill would raise).
+                p.terminate()
 
     signal.signal(signal.SIGTERM, forward)
     signal.signal(signal.SIGINT, forward)
