@@ -3,8 +3,10 @@
 A task names pixels and, per pixel, a range of camera sample indices and the rates r_1..r_L of the
 rate levels. Camera samples are traced in chunks; within a chunk all rays of a level go to Embree
 in one call and are shaded by numba kernels (`shade_kernels`), children are spawned by stochastic
-rounding of the rate (splitting for r >= 1, Russian roulette for r < 1), and when no ray is left
-the tree is folded back up (`tree_kernels`) into each camera sample's estimate F. Beyond the rate
+rounding of the rate (splitting for r >= 1, Russian roulette for r < 1). Each camera sample's
+estimate F is summed on the way down (every ray's value times the 1/r weights of its ancestors);
+only pilot tasks keep the levels and fold the tree back up (`tree_kernels`) for their statistics.
+Ray buffers are allocated per task and reused by every level of every chunk. Beyond the rate
 levels the tracer uses rate 1 and, from intersection `rr_depth` on, Mitsuba's throughput roulette
 (q = min(max_rgb(T) / prod(q so far), 0.95)); with no rate levels at all this is the uniform path
 tracer every speed claim is compared against.
