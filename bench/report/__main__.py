@@ -1,0 +1,5 @@
+import sys
+
+from bench.report.run import main
+
+sys.exit(main())

@@ -1,0 +1,237 @@
+"""Error against wall time: tolfarm uniform, tolfarm to a tolerance, Mitsuba 3; calibration and cost.
+
+Every point is `repeats` renders with different seeds, in this process on every core; a point's
+time is the median of its wall times and its error the median of its errors. tolfarm's time to a
+tolerance includes the pilot and the scheduling step (renderer.local.render_to_tolerance); uniform
+is renderer.tasks.run_tasks over uniform tiles (rates=None: classic roulette from rr_depth).
+"""
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from renderer.accel import get_accel
+from renderer.budget import BudgetSettings, Tolerance
+from renderer.job import JobSettings
+from renderer.local import render_to_tolerance
+from renderer.tasks import merge_results, run_tasks, uniform_tasks
+
+from .scenes import Reference, relmse, rmse, tile_for
+
+TARGET = 1e-3  # the headline relMSE
+
+
+def _point(x, times, errs, rms, **extra) -> dict:
+    return {"x": x, "times": times, "relmse": errs, "rmse": rms, "t": statistics.median(times),
+            "e": statistics.median(errs), "r": statistics.median(rms), **extra}
+
+
+def job_settings(scene, mode: str, value: float) -> JobSettings:
+    """Default job settings; on images below 256^2 the final tasks shrink with the pixel count
+    (renderer default: 4e6 predicted rays per task, sized for 256^2 and up), so a tiny image
+    is not rendered by one task on one core."""
+    W, H = scene.size
+    task_rays = 4e6 * min(1.0, W * H / 65536)
+    return JobSettings(tolerance=Tolerance(mode=mode, value=value), tile=tile_for(scene), task_rays=task_rays)
+
+
+def uniform_render(scene, spp: int, seed: int) -> tuple[np.ndarray, float, int]:
+    """(H, W, 3) image, wall seconds, rays."""
+    W, H = scene.size
+    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene))
+    t = time.perf_counter()
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    dt = time.perf_counter() - t
+    return sums.image().reshape(H, W, 3), dt, int(sums.rays.sum())
+
+
+_warm_kernels: list[bool] = []
+
+
+def warm(scene) -> float:
+    """Build the Embree BVH and load the numba kernels outside any timing; returns the seconds."""
+    t = time.perf_counter()
+    get_accel(scene.compiled)
+    W, H = scene.size
+    run_tasks(scene.compiled, uniform_tasks(W, H, 1)[:2], 0, scene.trace)
+    if not _warm_kernels:  # the pilot/final kernels are shared by every scene: load them once
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.5))
+        render_to_tolerance(scene.compiled, job, seed=1, trace=scene.trace)
+        _warm_kernels.append(True)
+    return time.perf_counter() - t
+
+
+def spp_for(k: float, targets: list[float], lo: int = 1) -> list[int]:
+    """Camera samples per pixel expected to reach each relMSE target, given relMSE x spp = k."""
+    out = sorted({max(lo, int(round(k / t))) for t in targets})
+    return out if len(out) > 1 else [out[0], 2 * out[0]]
+
+
+def uniform_probe(scene, ref: Reference, spp: int) -> float:
+    """relMSE x spp of tolfarm uniform from one render (sizes the sweep)."""
+    img, _, _ = uniform_render(scene, spp, 4242)
+    return max(relmse(img, ref), 1e-9) * spp
+
+
+EXTEND_TO = 8e-4  # a sweep that never reaches 1e-3 gets up to MAX_EXTRA points aimed here
+MAX_EXTRA = 2
+
+
+def _next(pts: list[dict]) -> float | None:
+    """The x (spp or tolerance) scaled to reach EXTEND_TO from the last point, if 1e-3 is not reached."""
+    last = pts[-1]
+    if min(p["e"] for p in pts) <= TARGET or last["e"] <= 0:
+        return None
+    return last["x"] * last["e"] / EXTEND_TO
+
+
+def uniform_curve(scene, ref: Reference, spps: list[int], repeats: int) -> list[dict]:
+    pts, todo, extra = [], list(spps), 0
+    while todo:
+        spp = todo.pop(0)
+        times, errs, rms, rays = [], [], [], 0
+        for rep in range(repeats):
+            img, dt, rays = uniform_render(scene, spp, 1000 * spp + rep)
+            times.append(dt)
+            errs.append(relmse(img, ref))
+            rms.append(rmse(img, ref))
+        W, H = scene.size
+        pts.append(_point(spp, times, errs, rms, rays_per_sample=rays / (W * H * spp)))
+        if not todo and extra < MAX_EXTRA and (nxt := _next(pts)):
+            todo, extra = [int(round(nxt))], extra + 1
+    return pts
+
+
+def tolerance_run(scene, mode: str, value: float, seed: int):
+    job = job_settings(scene, mode, value)
+    t = time.perf_counter()
+    res = render_to_tolerance(scene.compiled, job, seed=seed, trace=scene.trace)
+    return res, time.perf_counter() - t
+
+
+def tolfarm_curve(scene, ref: Reference, tolerances: list[float], repeats: int) -> tuple[list[dict], dict]:
+    """Points of the image_relmse sweep, and the last run at the tolerance nearest TARGET
+    (its LocalResult, for the variance calibration and the cost figures)."""
+    pts, keep, todo, n_extra = [], {}, list(tolerances), 0
+    near = min(tolerances, key=lambda v: abs(np.log(v / TARGET)))
+    while todo:
+        tol = todo.pop(0)
+        times, errs, rms, extra = [], [], [], []
+        for rep in range(repeats):
+            res, dt = tolerance_run(scene, "image_relmse", tol, 5000 + 97 * rep + int(1 / tol))
+            times.append(dt)
+            errs.append(relmse(res.out.image, ref))
+            rms.append(rmse(res.out.image, ref))
+            s = res.summary
+            extra.append({"pilot_s": s["times_s"]["pilot"], "final_s": s["times_s"]["final"],
+                          "sched_s": s["times_s"]["scheduling"], "predicted": s["tolerance"]["predicted_error"],
+                          "pilot_samples": s["pilot"]["camera_samples"], "pilot_rays": s["pilot"]["rays"],
+                          "final_samples": s["final"]["camera_samples"], "final_rays": s["final"]["rays"],
+                          "levels": s["levels"]})
+            if tol == near:
+                keep = {"result": res, "tolerance": tol}
+        pts.append(_point(tol, times, errs, rms, runs=extra,
+                          pilot_share=statistics.median(e["pilot_s"] / t for e, t in zip(extra, times)),
+                          final_t=statistics.median(e["final_s"] for e in extra)))
+        if not todo and n_extra < MAX_EXTRA and (nxt := _next(pts)):
+            todo, n_extra = [float(f"{nxt:.2g}")], n_extra + 1
+    return pts, keep
+
+
+def _scalar_ref(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """Reference scalar mean(RGB) and its variance (channels taken as fully correlated: an upper bound)."""
+    return ref.image.mean(axis=2), (np.sqrt(ref.var).mean(axis=2)) ** 2
+
+
+def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float) -> dict:
+    """One run in a per-pixel mode: achieved = RMS over pixels of the actual scalar error, in the
+    tolerance's own units (pixel_absolute: radiance; pixel_relative: / max(ref, floor))."""
+    res, dt = tolerance_run(scene, mode, value, 31337)
+    R, Rv = _scalar_ref(ref)
+    I = res.out.image.mean(axis=2)
+    scale = np.ones_like(R) if mode == "pixel_absolute" else np.maximum(R, BudgetSettings().relative_floor)
+    ach = float(np.sqrt(max(np.mean(((I - R) ** 2 - Rv) / scale ** 2), 0.0)))
+    return {"mode": mode, "requested": value, "achieved": ach, "predicted": res.summary["tolerance"]["predicted_error"],
+            "time": dt, "relmse": relmse(res.out.image, ref)}
+
+
+def variance_calibration(res, ref: Reference) -> dict:
+    """Predicted against measured per-pixel variance of the scalar pixel mean (pixels with N >= 2),
+    and the actual squared error against the prediction (z^2, reference noise subtracted)."""
+    out = res.out
+    ok = out.samples >= 2
+    pred = out.stderr_predicted[ok] ** 2
+    meas = out.stderr_measured[ok] ** 2
+    good = pred > 0
+    ratio = meas[good] / pred[good]
+    R, Rv = _scalar_ref(ref)
+    err2 = (out.image.mean(axis=2) - R) ** 2 - Rv
+    p_all = out.stderr_predicted ** 2
+    z2 = float(np.sum(err2[p_all > 0]) / np.sum(p_all[p_all > 0]))
+    lr = np.log10(np.clip(ratio, 1e-4, 1e4))
+    counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
+    return {"ratio_median": float(np.median(ratio)), "ratio_mean": float(np.mean(ratio)),
+            "within_half_double": float(np.mean((ratio >= 0.5) & (ratio <= 2))),
+            "pixels": int(ratio.size), "error_over_predicted": z2,
+            "hist_counts": counts.tolist(), "hist_edges": edges.tolist()}
+
+
+def cost_of_method(res, tol: float, total_s: float, uniform_rays_per_sample: float) -> dict:
+    """Pilot share, rays per camera sample per stage, distributions of rates and samples."""
+    s = res.summary
+    rates = res.out.rates.reshape(-1, res.out.rates.shape[2])
+    hist = {}
+    for i in range(rates.shape[1]):
+        lr = np.log2(np.clip(rates[:, i], 1 / 64, 64))
+        c, e = np.histogram(lr, bins=48, range=(-6, 6))
+        hist[f"r{i + 1}"] = {"counts": c.tolist(), "edges": e.tolist(), "median": float(np.median(rates[:, i])),
+                             "split": float(np.mean(rates[:, i] > 1)), "roulette": float(np.mean(rates[:, i] < 1))}
+    n = res.out.samples.ravel()
+    c, e = np.histogram(np.log2(np.maximum(n, 1)), bins=40)
+    return {"tolerance": tol, "pilot_share": s["times_s"]["pilot"] / total_s, "times_s": s["times_s"],
+            "rays_per_sample": {"uniform": uniform_rays_per_sample,
+                                "pilot": s["pilot"]["rays"] / max(s["pilot"]["camera_samples"], 1),
+                                "final": s["final"]["rays"] / max(s["final"]["camera_samples"], 1)},
+            "levels": s["levels"], "rates": hist, "clamps": s["clamps"],
+            "samples": {"mean": float(n.mean()), "median": float(np.median(n)), "max": int(n.max()),
+                        "counts": c.tolist(), "edges": e.tolist()}}
+
+
+def mitsuba_curve(adapter, scene, ref: Reference, variant: str, targets: list[float], repeats: int,
+                  probe_spp: int) -> dict:
+    """Probe relMSE x spp with one render, then the sweep at the spp expected to hit `targets`."""
+    probe = adapter.sweep(scene, variant, [probe_spp], 1, ref, seed=77)
+    k = max(probe["points"][0]["relmse"][0], 1e-9) * probe_spp
+    spps = spp_for(k, targets)
+    got = adapter.sweep(scene, variant, spps, repeats, ref, seed=1)
+    pts = [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in got["points"]]
+    for _ in range(MAX_EXTRA):
+        nxt = _next(pts)
+        if not nxt:
+            break
+        more = adapter.sweep(scene, variant, [int(round(nxt))], repeats, ref, seed=2)
+        pts += [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in more["points"]]
+    meta = {k2: got[k2] for k2 in ("threads", "load_s", "cold_s", "rfilter", "mitsuba", "drjit", "libllvm")}
+    return {"points": pts, "meta": meta, "k_probe": k}
+
+
+def time_to(points: list[dict], target: float = TARGET) -> tuple[float | None, str]:
+    """Wall time at relMSE = target, log-log interpolation between the medians of the two points
+    that bracket it ("interpolated"), else along the nearest two points ("extrapolated")."""
+    pts = sorted((p for p in points if p["e"] > 0 and p["t"] > 0), key=lambda p: p["t"])
+    if len(pts) < 2:
+        return None, "too few points"
+    le, lt = np.log([p["e"] for p in pts]), np.log([p["t"] for p in pts])
+    lg = np.log(target)
+    for i in range(len(pts) - 1):
+        if (le[i] - lg) * (le[i + 1] - lg) <= 0 and le[i] != le[i + 1]:
+            f = (lg - le[i]) / (le[i + 1] - le[i])
+            return float(np.exp(lt[i] + f * (lt[i + 1] - lt[i]))), "interpolated"
+    i = len(pts) - 2 if lg < le[-1] else 0
+    near = le[i + 1] if i else le[0]
+    if le[i] == le[i + 1] or abs(lg - near) > np.log(3.0) or (le[i + 1] - le[i]) * (lt[i + 1] - lt[i]) >= 0:
+        return None, "not reached (error not falling towards 1e-3 within the sweep)"
+    f = (lg - le[i]) / (le[i + 1] - le[i])
+    return float(np.exp(lt[i] + f * (lt[i + 1] - lt[i]))), "extrapolated"

@@ -1,0 +1,229 @@
+"""`python -m bench.report [--quick] [--regenerate-refs]`: measure everything, write docs/report.md.
+
+Order: machine and Mitsuba probe; per scene the references (cached), the four error-time curves,
+calibration in the three tolerance modes, the cost of the method; then the scaling runs; then the
+figures and the markdown. Measurements are saved after every scene to
+bench/out/report/<mode>/results.json; --resume keeps the scenes already there, --replot only
+redraws the figures and the markdown from that file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import curves, machine, markdown, plots, scaling, scenes
+from .mitsuba_adapter import MitsubaAdapter
+
+ROOT = scenes.ROOT
+PRIORITY = ["cornell", "mountain_low"]
+
+
+@dataclass
+class Config:
+    mode: str
+    scale: float  # resolution factor on each scene's own size
+    repeats: int
+    uniform_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 8e-4])
+    tol_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 7e-4])
+    llvm_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 8e-4])
+    scalar_targets: list = field(default_factory=lambda: [6e-3, 2.5e-3, 9e-4])
+    probe_spp: int = 8
+    ref_spp_batch: int = 64  # tolfarm reference batch (camera samples per pixel)
+    ref_spp_batch_mitsuba: int = 128
+    ref_max_batches: int = 96
+    ref_noise_goal: float = 1.5e-4  # relMSE of the reference itself (subtracted, but kept small)
+    ref_max_seconds: float = 300.0  # per tolfarm reference (Mitsuba's: half)
+    pixel_relative: float = 0.07
+    pixel_absolute_frac: float = 0.07  # pixel_absolute t = this x the reference's mean value
+    res_scene: str = "cornell"
+    res_sizes: list = field(default_factory=lambda: [256, 512, 1024])
+    res_spp: int = 4
+    res_tol: float = 1e-2
+    tri_scene: str = "mountain_low"
+    tri_grid: list = field(default_factory=lambda: [32, 128, 512])
+    tri_spp: int = 8
+    farm_scene: str = "cornell"
+    farm_tol: float = 1e-2
+
+
+def config(quick: bool) -> Config:
+    if not quick:
+        return Config(mode="full", scale=1.0, repeats=3)
+    return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
+                  ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2)
+
+
+def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: bool, log,
+                  partial=lambda out: None) -> tuple[dict, object]:
+    """Every measurement of one scene; `partial(out)` after each curve (saved, for interrupted runs)."""
+    sc = scenes.load(name, cfg.scale)
+    W, H = sc.size
+    out = {"name": name, "size": [W, H], "triangles": sc.compiled.n_triangles,
+           "max_depth": sc.trace.max_depth, "curves": {}, "notes": []}
+    out["warm_s"] = curves.warm(sc)
+    t = time.perf_counter()
+    ref, mref = scenes.references(sc, adapter, cfg, regenerate)
+    out["reference"] = {"renderer": ref.renderer, "noise_relmse": ref.noise_relmse, "seconds": ref.seconds,
+                        "lookup_s": time.perf_counter() - t}
+    if mref is not None:
+        out["mitsuba_reference"] = {"renderer": mref.renderer, "noise_relmse": mref.noise_relmse,
+                                    "seconds": mref.seconds}
+        if mref is not ref:
+            out["mitsuba_reference"]["mismatch_relmse"] = scenes.relmse(mref.image, ref) - mref.noise_relmse
+            n = ref.image.size
+            out["mitsuba_reference"]["mean_ratio"] = float(mref.image.mean() / ref.image.mean())
+            out["mitsuba_reference"]["mean_ratio_se"] = float(
+                np.sqrt((mref.var.sum() + ref.var.sum()) / n ** 2) / ref.image.mean())
+    log(f"{name} {W}x{H}: reference {ref.renderer} (noise {ref.noise_relmse:.2e})")
+    k = curves.uniform_probe(sc, ref, cfg.probe_spp)
+    out["uniform_k_probe"] = k
+    if ref.spp and ref.renderer.startswith("tolfarm uniform"):  # thousands of samples: robust to fireflies
+        k = max(k, ref.noise_relmse * ref.spp)
+    out["curves"]["uniform"] = curves.uniform_curve(sc, ref, curves.spp_for(k, cfg.uniform_targets), cfg.repeats)
+    log(f"  uniform {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in out['curves']['uniform']]}")
+    partial(out)
+    pts, keep = curves.tolfarm_curve(sc, ref, cfg.tol_targets, cfg.repeats)
+    out["curves"]["tolfarm"] = pts
+    log(f"  tolfarm {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in pts]}")
+    partial(out)
+    if keep:
+        res = keep["result"]
+        out["variance"] = curves.variance_calibration(res, ref)
+        total = sum(res.summary["times_s"][s] for s in ("pilot", "scheduling", "final"))
+        out["cost"] = curves.cost_of_method(res, keep["tolerance"], total,
+                                            out["curves"]["uniform"][-1]["rays_per_sample"])
+    if adapter.available and mref is not None:
+        for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),
+                                      ("mitsuba_scalar", "scalar_rgb", cfg.scalar_targets)):
+            try:
+                m = curves.mitsuba_curve(adapter, sc, mref, variant, targets, cfg.repeats, cfg.probe_spp)
+                out["curves"][key] = m["points"]
+                out[f"{key}_meta"] = m["meta"]
+                log(f"  {key} {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in m['points']]}")
+                partial(out)
+            except Exception as exc:  # a crash of the peer is reported, not fatal
+                out["notes"].append(f"{variant} failed: {exc}")
+                log(f"  {variant} failed: {exc}")
+    mean_ref = float(ref.image.mean())
+    out["pixel_modes"] = [curves.pixel_mode_calibration(sc, ref, "pixel_relative", cfg.pixel_relative),
+                          curves.pixel_mode_calibration(sc, ref, "pixel_absolute", cfg.pixel_absolute_frac * mean_ref)]
+    return out, ref
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.report", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny resolutions, 1 run per point (development)")
+    ap.add_argument("--regenerate-refs", action="store_true", help="re-render the cached references")
+    ap.add_argument("--resume", action="store_true", help="keep scenes already in results.json")
+    ap.add_argument("--replot", action="store_true", help="only redraw figures and markdown from results.json")
+    ap.add_argument("--scenes", nargs="*", help="subset of examples/ (default: all)")
+    ap.add_argument("--no-scaling", action="store_true")
+    ap.add_argument("--source-commit", default=None,
+                    help="commit the measured code is (default: git rev-parse HEAD, '+dirty' if renderer/, "
+                         "service/ or worker/ have uncommitted edits)")
+    ap.add_argument("--write-gap-room", action="store_true", help="write examples/gap_room.json and exit")
+    ap.add_argument("--md", type=Path, default=ROOT / "docs" / "report.md", help="markdown output")
+    a = ap.parse_args(argv)
+    if a.write_gap_room:
+        print(scenes.write_gap_room())
+        return 0
+    cfg = config(a.quick)
+    store = ROOT / "bench" / "out" / "report" / cfg.mode / "results.json"
+    store.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+
+    def log(msg: str) -> None:
+        print(f"[{time.time() - t0:7.1f} s] {msg}", flush=True)
+
+    data = json.loads(store.read_text()) if (a.resume or a.replot) and store.exists() else {}
+    if a.resume and data:
+        data["resumed"] = True
+    if not a.replot:
+        data = measure(a, cfg, data, store, log)
+    write(a.md, data, log)
+    return 0
+
+
+def _dump(store: Path, data: dict) -> None:
+    store.write_text(json.dumps(data, indent=1, default=float))
+
+
+def measure(a, cfg: Config, data: dict, store: Path, log) -> dict:
+    load = machine.LoadMeter()
+    data.setdefault("scenes", [])
+    data["config"] = asdict(cfg)
+    data["started"] = data.get("started") or time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    adapter = MitsubaAdapter()
+    # the goals' scenes first, so an interrupted run (see --resume) has measured them
+    names = a.scenes or sorted(scenes.example_names(), key=lambda n: (n not in PRIORITY, PRIORITY.index(n)
+                                                                      if n in PRIORITY else 0, n))
+    adapter.probe(scenes.load(names[0], cfg.scale))
+    data["mitsuba"] = {"available": adapter.available, "reason": adapter.reason, "versions": adapter.versions}
+    log(f"Mitsuba: {'available ' + json.dumps(adapter.versions) if adapter.available else adapter.reason}")
+    done = {s["name"] for s in data["scenes"]}
+    for name in names:
+        t = time.perf_counter()
+        if name in done:
+            continue
+        def partial(out):
+            data["partial_scene"] = out
+            _dump(store, data)
+
+        sc, _ = measure_scene(name, cfg, adapter, a.regenerate_refs, log, partial)
+        sc["seconds"] = time.perf_counter() - t
+        data.pop("partial_scene", None)
+        data["scenes"].append(sc)
+        _dump(store, data)
+    if not a.no_scaling and "scaling" not in data:
+        data["scaling"] = run_scaling(cfg, log)
+        _dump(store, data)
+    data["machine"] = machine.describe(load, adapter.versions if adapter.available else None)
+    data["source_commit"] = a.source_commit or machine.source_commit(ROOT)
+    data["finished"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    data["wall_s"] = data.get("wall_s", 0.0) + load.elapsed()
+    _dump(store, data)
+    return data
+
+
+def run_scaling(cfg: Config, log) -> dict:
+    out = {"resolution_scene": cfg.res_scene, "resolution_spp": cfg.res_spp, "resolution_tol": cfg.res_tol,
+           "triangles_scene": cfg.tri_scene, "triangles_spp": cfg.tri_spp}
+    t = time.perf_counter()
+    out["triangles"] = scaling.triangle_scaling(cfg.tri_scene, cfg.tri_grid, cfg.scale, cfg.tri_spp, cfg.repeats)
+    log(f"triangles {[(r['triangles'], round(r['uniform_s'], 2)) for r in out['triangles']]}")
+    out["resolution"] = scaling.resolution_scaling(cfg.res_scene, cfg.res_sizes, cfg.res_spp, cfg.res_tol,
+                                                   cfg.repeats)
+    log(f"resolution {[(r['size'], round(r['uniform_s'], 2), round(r['tolfarm_s'], 2)) for r in out['resolution']]}")
+    try:
+        out["farm"] = scaling.farm_scaling(cfg.farm_scene, cfg.scale, cfg.farm_tol, cfg.repeats)
+        log(f"farm {json.dumps({k: round(v['median_s'], 2) for k, v in out['farm']['workers'].items()})}")
+    except Exception as exc:  # the farm's processes failing is reported in the report
+        out["farm"] = {"error": f"farm run failed: {exc}"}
+        log(out["farm"]["error"])
+    out["seconds"] = time.perf_counter() - t
+    return out
+
+
+def write(md: Path, data: dict, log) -> None:
+    fig_dir = md.parent / "report"
+    footer = machine.footer(data)
+    figs = {}
+    for sc in data.get("scenes", []):
+        figs[f"error_{sc['name']}"] = plots.error_time(sc, fig_dir / f"error_time_{sc['name']}.png", footer)
+    res = data.get("scenes", [])
+    figs["calibration"] = plots.calibration(res, fig_dir / "calibration.png", footer)
+    figs["variance"] = plots.variance_ratio(res, fig_dir / "variance_ratio.png", footer)
+    figs["cost"] = plots.cost(res, fig_dir / "cost.png", footer)
+    figs["rates"] = plots.rates(res, fig_dir / "rates.png", footer)
+    if data.get("scaling"):
+        figs["scaling"] = plots.scaling(data["scaling"], fig_dir / "scaling.png", footer)
+    thumbs = [(sc["name"], img) for sc in res if (img := scenes.cached_image(sc["name"], tuple(sc["size"]))) is not None]
+    if thumbs:
+        figs["references"] = plots.references(thumbs, fig_dir / "references.png", footer)
+    md.write_text(markdown.render(data, {k: f"report/{v}" for k, v in figs.items()}))
+    log(f"wrote {md} and {len(figs)} figures in {fig_dir}")

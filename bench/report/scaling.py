@@ -1,0 +1,165 @@
+"""Scaling: time per job through the farm with 1 and 2 workers, time against resolution and against
+triangle count.
+
+The farm is the real one: a redis-server on a free loopback port in a temporary folder, `python -m
+service serve` and `python -m service worker --concurrency N` as child processes (the ones this
+module starts, stopped by their handles); jobs go through the REST API and are timed from POST to
+state `done`. Each worker configuration first renders one warm-up job (numba cache load, Embree
+build) that is not timed.
+"""
+from __future__ import annotations
+
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import httpx
+
+from renderer.accel import Accel
+
+from . import curves, scenes
+
+ROOT = scenes.ROOT
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(pred, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what} not ready within {timeout:.0f} s")
+        time.sleep(0.1)
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+class Farm:
+    """redis-server + API on loopback; workers started and stopped per configuration."""
+
+    def __init__(self):
+        self.tmp = tempfile.mkdtemp(prefix="tolfarm-report-farm-")
+        self.redis_port, self.api_port = _free_port(), _free_port()
+        self.url = f"redis://127.0.0.1:{self.redis_port}/0"
+        self.procs: list[subprocess.Popen] = []
+        self.api = f"http://127.0.0.1:{self.api_port}"
+        self.http = httpx.Client(base_url=self.api, timeout=30)
+
+    def __enter__(self):
+        exe = shutil.which("redis-server")
+        if exe is None:
+            raise RuntimeError("redis-server is not on PATH")
+        self.procs.append(subprocess.Popen([exe, "--port", str(self.redis_port), "--bind", "127.0.0.1",
+                                            "--dir", self.tmp, "--save", ""], stdout=subprocess.DEVNULL))
+        self.procs.append(subprocess.Popen([sys.executable, "-m", "service", "serve", "--redis", self.url,
+                                            "--port", str(self.api_port)], cwd=ROOT,
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        _wait(self._healthy, 60, "the API")
+        return self
+
+    def __exit__(self, *exc):
+        self.http.close()
+        _stop(self.procs)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def _healthy(self) -> bool:
+        try:
+            return self.http.get("/healthz").status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def job(self, body: dict, timeout: float = 1800) -> float:
+        """Submit, wait for done; seconds from POST to done."""
+        t = time.perf_counter()
+        r = self.http.post("/v1/jobs", json=body)
+        if r.status_code >= 300:
+            raise RuntimeError(f"POST /v1/jobs: {r.status_code} {r.text[:200]}")
+        job_id = r.json()["id"]
+        deadline = time.monotonic() + timeout
+        while True:
+            state = self.http.get(f"/v1/jobs/{job_id}").json()["state"]
+            if state == "done":
+                return time.perf_counter() - t
+            if state in ("failed", "cancelled"):
+                raise RuntimeError(f"farm job {job_id} ended {state}")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"farm job {job_id} still {state} after {timeout:.0f} s")
+            time.sleep(0.05)
+
+    def workers(self, n: int) -> subprocess.Popen:
+        p = subprocess.Popen([sys.executable, "-m", "service", "worker", "--redis", self.url,
+                              "--concurrency", str(n)], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.procs.append(p)
+        return p
+
+
+def farm_scaling(scene_name: str, scale: float, tolerance: float, repeats: int,
+                 worker_counts=(1, 2)) -> dict:
+    """Median seconds per image_relmse job with 1 and 2 worker processes, and the same job local."""
+    sc = scenes.load(scene_name, scale)
+    body = {"scene": sc.doc, "tolerance": {"mode": "image_relmse", "value": tolerance}}
+    warm = {"scene": sc.doc, "spp": 4}
+    out = {"scene": scene_name, "size": list(sc.size), "tolerance": tolerance, "repeats": repeats, "workers": {}}
+    with Farm() as farm:
+        for n in worker_counts:
+            p = farm.workers(n)
+            farm.job(warm)
+            times = [farm.job({**body, "seed": 11 + i}) for i in range(repeats)]
+            out["workers"][str(n)] = {"median_s": statistics.median(times), "times": times}
+            _stop([p])
+            farm.procs.remove(p)
+    curves.warm(sc)
+    local = [curves.tolerance_run(sc, "image_relmse", tolerance, 11 + i)[1] for i in range(repeats)]
+    out["local"] = {"median_s": statistics.median(local), "times": local}
+    return out
+
+
+def resolution_scaling(scene_name: str, sizes: list[int], spp: int, tolerance: float, repeats: int,
+                       one_run_from: int = 1024) -> list[dict]:
+    """Uniform (spp) and tolerance (image_relmse) renders of one scene at several square sizes;
+    tolfarm runs once from `one_run_from` pixels per side up (each such run costs minutes here)."""
+    rows = []
+    for n in sizes:
+        sc = scenes.load(scene_name, size=(n, n))
+        curves.warm(sc)
+        uni = [curves.uniform_render(sc, spp, 10 + i)[1] for i in range(repeats)]
+        tol = [curves.tolerance_run(sc, "image_relmse", tolerance, 20 + i)[1]
+               for i in range(repeats if n < one_run_from else 1)]
+        rows.append({"size": n, "pixels": n * n, "uniform_s": statistics.median(uni), "uniform_times": uni,
+                     "tolfarm_s": statistics.median(tol), "tolfarm_times": tol})
+    return rows
+
+
+def triangle_scaling(scene_name: str, grid: list[int], scale: float, spp: int, repeats: int) -> list[dict]:
+    """Uniform renders of the mountain with its heightfield at several grid sizes; Embree build time."""
+    rows = []
+    for g in grid:
+        sc = scenes.load(scene_name, scale, heightfield_resolution=g)
+        t = time.perf_counter()
+        Accel(sc.compiled.vertices_f32)
+        build = time.perf_counter() - t
+        curves.warm(sc)
+        uni = [curves.uniform_render(sc, spp, 30 + i) for i in range(repeats)]
+        rows.append({"grid": g, "triangles": sc.compiled.n_triangles, "build_s": build,
+                     "uniform_s": statistics.median(u[1] for u in uni), "uniform_times": [u[1] for u in uni],
+                     "mrays_per_s": statistics.median(u[2] / u[1] for u in uni) / 1e6})
+    return rows

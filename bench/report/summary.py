@@ -1,0 +1,135 @@
+"""Numbers derived from the measurements: the headline table, the goals and why a goal is missed."""
+from __future__ import annotations
+
+from .curves import TARGET, time_to
+
+KEYS = ("tolfarm", "uniform", "mitsuba_llvm", "mitsuba_scalar")
+
+
+def headline(sc: dict) -> dict:
+    """Per curve: time to relMSE 1e-3 and how it was read off; ratios; efficiency 1/(relMSE t)."""
+    row = {"name": sc["name"], "size": sc["size"], "t": {}, "how": {}, "eff": {}}
+    for k in KEYS:
+        t, how = time_to(sc["curves"].get(k) or [])
+        row["t"][k], row["how"][k] = t, how
+        row["eff"][k] = 1.0 / (TARGET * t) if t else None
+    t = row["t"]
+    row["tol_over_uniform"] = t["tolfarm"] / t["uniform"] if t["tolfarm"] and t["uniform"] else None
+    row["tol_over_llvm"] = t["tolfarm"] / t["mitsuba_llvm"] if t["tolfarm"] and t["mitsuba_llvm"] else None
+    return row
+
+
+def _nearest(points: list[dict]) -> dict | None:
+    return min(points, key=lambda p: abs(p["e"] / TARGET - 1)) if points else None
+
+
+def diagnosis(sc: dict) -> dict:
+    """Why tolfarm is as fast as it is: raw throughput against Mitsuba, the pilot's share, and the
+    efficiency of the final stage (the rates and the allocation) against uniform sampling.
+
+    final_gain = (uniform relMSE x time) / (tolfarm relMSE x final-stage time), at the points
+    nearest 1e-3: > 1 means the plan beats uniform sampling before the pilot is paid for."""
+    W, H = sc["size"]
+    out = {}
+    u = _nearest(sc["curves"].get("uniform") or [])
+    if u:
+        out["uniform_msamples_s"] = W * H * u["x"] / u["t"] / 1e6
+        out["uniform_mrays_s"] = out["uniform_msamples_s"] * u.get("rays_per_sample", 0)
+        out["uniform_relmse_x_spp"] = u["e"] * u["x"]
+    m = _nearest(sc["curves"].get("mitsuba_llvm") or [])
+    if m:
+        out["llvm_msamples_s"] = W * H * m["x"] / m["t"] / 1e6
+        out["llvm_relmse_x_spp"] = m["e"] * m["x"]
+    t = _nearest(sc["curves"].get("tolfarm") or [])
+    if t:
+        out["pilot_share"] = t["pilot_share"]
+        runs = t.get("runs") or []
+        out["sched_share"] = (sorted(r["sched_s"] for r in runs)[len(runs) // 2] / t["t"]) if runs else 0.0
+        out["tolfarm_point"] = {"tolerance": t["x"], "time": t["t"], "relmse": t["e"], "final_t": t["final_t"]}
+        if u:
+            out["final_gain"] = (u["e"] * u["t"]) / (t["e"] * t["final_t"])
+            out["total_gain"] = (u["e"] * u["t"]) / (t["e"] * t["t"])
+    return out
+
+
+def why(sc: dict) -> str | None:
+    """tolfarm/llvm time = (tolfarm/uniform time) x (uniform/llvm time), both from the headline;
+    uniform/llvm = throughput factor (llvm samples/s over uniform's) x per-sample error factor
+    (what is left: ~ uniform relMSE x spp over llvm's)."""
+    d, h = diagnosis(sc), headline(sc)
+    t = h["t"]
+    if not (d.get("llvm_msamples_s") and d.get("uniform_msamples_s") and t["uniform"] and t["mitsuba_llvm"]
+            and t["tolfarm"]):
+        return None
+    speed = d["llvm_msamples_s"] / d["uniform_msamples_s"]
+    per = t["uniform"] / t["mitsuba_llvm"] / speed
+    method = t["tolfarm"] / t["uniform"]
+    causes = []
+    if speed > 1.2:
+        causes.append(f"raw throughput (Mitsuba traces {speed:.1f}x the camera samples per second)")
+    if per > 1.2:
+        causes.append(f"tolfarm's uniform sampler has {per:.1f}x Mitsuba's error per sample")
+    elif per < 0.8:
+        causes.append(f"tolfarm's sampler has {1 / per:.1f}x less error per sample than Mitsuba's (on a sky: "
+                      "tolfarm samples the sun disc directly, Mitsuba's envmap sampling spends most samples on the sky)")
+    if method > 1.2:
+        fin = f"; final stage alone {1 / d['final_gain']:.2f}x uniform's" if d.get("final_gain") else ""
+        causes.append(f"the method costs {method:.1f}x uniform's time at equal error (pilot "
+                      f"{d.get('pilot_share', 0):.0%} and scheduling {d.get('sched_share', 0):.0%} of "
+                      f"tolfarm's time{fin})")
+    elif method < 0.83:
+        causes.append(f"the method saves {1 / method:.1f}x against uniform")
+    return (f"throughput {speed:.2f} x per-sample error {per:.2f} x method {method:.2f} = "
+            f"{speed * per * method:.2f}; {'; '.join(causes) or 'no single factor dominates'}.")
+
+
+def calibration_ratios(data: dict) -> list[tuple[str, str, float, float]]:
+    """(scene, mode, requested, achieved / requested) for every tolerance run."""
+    rows = []
+    for sc in data.get("scenes", []):
+        for p in sc["curves"].get("tolfarm") or []:
+            rows.append((sc["name"], "image_relmse", p["x"], p["e"] / p["x"]))
+        for c in sc.get("pixel_modes", []):
+            rows.append((sc["name"], c["mode"], c["requested"], c["achieved"] / c["requested"]))
+    return rows
+
+
+def goals(data: dict) -> list[str]:
+    """One line per goal of issue 6, with the numbers."""
+    lines = []
+    heads = {sc["name"]: headline(sc) for sc in data.get("scenes", [])}
+    if not data.get("mitsuba", {}).get("available"):
+        lines.append(f"1. tolfarm vs Mitsuba 3 llvm_ad_rgb: **not measured** ({data.get('mitsuba', {}).get('reason')}).")
+    else:
+        parts = []
+        for n, h in heads.items():
+            r = h["tol_over_llvm"]
+            parts.append(f"{n} {r:.2f}x the time" if r else f"{n} n/a")
+        met = [n for n, h in heads.items() if h["tol_over_llvm"] and h["tol_over_llvm"] < 1]
+        verdict = "met on every scene" if len(met) == len(heads) else (
+            f"met on {len(met)} of {len(heads)} scenes ({', '.join(met) or 'none'})")
+        lines.append(f"1. tolfarm faster than Mitsuba 3 llvm_ad_rgb to relMSE 1e-3: **{verdict}**; "
+                     f"tolfarm / Mitsuba time: {'; '.join(parts)}. Why, per scene (tolfarm / llvm time = "
+                     "throughput factor x per-sample error factor x method factor):")
+        for sc in data.get("scenes", []):
+            w = why(sc)
+            if w:
+                lines.append(f"   - {sc['name']}: {w}")
+    for name, need in (("cornell", 1.5), ("mountain_low", 3.0)):
+        h = heads.get(name)
+        if h and h["tol_over_uniform"]:
+            s = 1 / h["tol_over_uniform"]
+            lines.append(f"2. {name}: speed-up over tolfarm uniform = uniform time / tolfarm time = {s:.2f}x "
+                         f"(goal >= {need}x): **{'met' if s >= need else 'not met'}**.")
+        else:
+            reason = h["how"]["tolfarm"] if h else "scene not in this run"
+            lines.append(f"2. {name}: no time to 1e-3 for both curves ({reason}).")
+    cal = calibration_ratios(data)
+    if cal:
+        rel = [r for r in cal if r[1] == "image_relmse"]
+        inside = [r for r in rel if 0.8 <= r[3] <= 1.25]
+        lo, hi = min(r[3] for r in rel), max(r[3] for r in rel)
+        lines.append(f"3. Calibration, image_relmse sweep: achieved / requested in [{lo:.2f}, {hi:.2f}], "
+                     f"{len(inside)} of {len(rel)} runs inside [0.8, 1.25]: "
+                     f"**{'met' if len(inside) == len(rel) else 'not met'}** (pixel modes: see the table).")
+    return lines
