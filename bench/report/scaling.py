@@ -10,7 +10,6 @@ build) that is not timed.
 from __future__ import annotations
 
 import shutil
-import signal
 import socket
 import statistics
 import subprocess
@@ -21,6 +20,7 @@ import time
 import httpx
 
 from renderer.accel import Accel
+from service.cli_farm import _stop_all  # workers and API first, Redis last
 
 from . import curves, scenes
 
@@ -39,17 +39,6 @@ def _wait(pred, timeout: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise TimeoutError(f"{what} not ready within {timeout:.0f} s")
         time.sleep(0.1)
-
-
-def _stop(procs: list[subprocess.Popen]) -> None:
-    for p in reversed(procs):
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
 
 
 class Farm:
@@ -77,7 +66,7 @@ class Farm:
 
     def __exit__(self, *exc):
         self.http.close()
-        _stop(self.procs)
+        _stop_all(self.procs)
         shutil.rmtree(self.tmp, ignore_errors=True)
 
     def _healthy(self) -> bool:
@@ -125,7 +114,7 @@ def farm_scaling(scene_name: str, scale: float, tolerance: float, repeats: int,
             farm.job(warm)
             times = [farm.job({**body, "seed": 11 + i}) for i in range(repeats)]
             out["workers"][str(n)] = {"median_s": statistics.median(times), "times": times}
-            _stop([p])
+            _stop_all([p])
             farm.procs.remove(p)
     curves.warm(sc)
     local = [curves.tolerance_run(sc, "image_relmse", tolerance, 11 + i)[1] for i in range(repeats)]
