@@ -229,8 +229,9 @@ def time_to(points: list[dict], target: float = TARGET) -> tuple[float | None, s
         if (le[i] - lg) * (le[i + 1] - lg) <= 0 and le[i] != le[i + 1]:
             f = (lg - le[i]) / (le[i + 1] - le[i])
             return float(np.exp(lt[i] + f * (lt[i + 1] - lt[i]))), "interpolated"
-    i = len(pts) - 2 if lg < le[-1] else 0
-    near = le[i + 1] if i else le[0]
+    beyond = lg < le[-1]  # below the last point's error (else above the first one's)
+    i = len(pts) - 2 if beyond else 0
+    near = le[-1] if beyond else le[0]
     if le[i] == le[i + 1] or abs(lg - near) > np.log(3.0) or (le[i + 1] - le[i]) * (lt[i + 1] - lt[i]) >= 0:
         return None, "not reached (error not falling towards 1e-3 within the sweep)"
     f = (lg - le[i]) / (le[i + 1] - le[i])

@@ -1,0 +1,61 @@
+"""bench/report's pure parts: reading time-to-error off a curve, the Mitsuba sky conversion keeping
+the sky's power, the PLY export, the hard scene being valid. (No matplotlib, no Mitsuba needed.)"""
+import math
+
+import numpy as np
+import pytest
+
+from bench.report import mitsuba_adapter, scenes
+from bench.report.curves import time_to
+from renderer.geometry import compile_scene
+from renderer.scene import load_scene
+
+
+def _pts(pairs):
+    return [{"t": t, "e": e} for t, e in pairs]
+
+
+def test_time_to_interpolates_in_log_log():
+    # relMSE = 1e-2 / t: 1e-3 is reached at t = 10 exactly
+    t, how = time_to(_pts([(1.0, 1e-2), (4.0, 2.5e-3), (20.0, 5e-4)]))
+    assert how == "interpolated" and t == pytest.approx(10.0, rel=1e-12)
+
+
+def test_time_to_extrapolates_only_a_little_and_never_along_a_rising_curve():
+    t, how = time_to(_pts([(1.0, 4e-3), (2.0, 2e-3)]))
+    assert how == "extrapolated" and t == pytest.approx(4.0, rel=1e-12)
+    assert time_to(_pts([(1.0, 4e-2), (2.0, 2e-2)]))[0] is None  # 1e-3 is 20x away: not read off
+    assert time_to(_pts([(1.0, 2e-3), (2.0, 3e-3)]))[0] is None  # error grows with time
+
+
+def test_sky_envmap_keeps_the_power_of_sky_and_sun():
+    sc = scenes.load("mountain_low", size=(16, 16))
+    cs = sc.compiled
+    env = mitsuba_adapter.sky_envmap(cs).astype(np.float64)
+    H, W = env.shape[:2]
+    theta = np.arange(H) * np.pi / (H - 1)  # Mitsuba: row i at v = i / (H - 1), bilinear
+    w = np.sin(theta) * (np.pi / (H - 1)) * (2 * np.pi / W)
+    got = (env * w[:, None, None]).sum(axis=(0, 1))
+    sky = 2 * np.pi * (cs.sky_horizon + 0.5 * (cs.sky_zenith - cs.sky_horizon)) + 2 * np.pi * cs.sky_ground
+    sun = cs.sun_radiance * 2 * np.pi * (1 - cs.sun_cos_half)
+    np.testing.assert_allclose(got, sky + sun, rtol=2e-3)
+
+
+def test_ply_export_holds_every_triangle(tmp_path):
+    tris = np.random.default_rng(1).normal(size=(5, 3, 3))
+    path = tmp_path / "m.ply"
+    mitsuba_adapter._write_ply(path, tris)
+    raw = path.read_bytes()
+    head, body = raw.split(b"end_header\n", 1)
+    assert b"element vertex 15" in head and b"element face 5" in head
+    verts = np.frombuffer(body[:15 * 12], "<f4").reshape(5, 3, 3)
+    np.testing.assert_allclose(verts, tris, rtol=1e-6)
+    faces = np.frombuffer(body[15 * 12:], dtype=[("k", "u1"), ("i", "<i4", 3)])
+    assert (faces["k"] == 3).all() and faces["i"].ravel().tolist() == list(range(15))
+
+
+def test_gap_room_is_valid_and_closed_above():
+    doc = scenes.gap_room_doc()
+    cs = compile_scene(load_scene(doc))
+    assert cs.emit_tri.size == 2 and not cs.warnings
+    assert math.isclose(cs.emit_area, 0.25)
