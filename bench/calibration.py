@@ -1,0 +1,87 @@
+"""Is the tolerance honoured? Requested against achieved error, per scene, mode and tolerance.
+
+    python bench/calibration.py [--size 64] [--ref-spp 4096] [--seeds 2] [SCENE ...]
+
+Each scene is rendered at --size^2 to a sweep of tolerances in each mode and measured against a
+uniform render of --ref-spp samples (cached in bench/out/, its own noise subtracted):
+  pixel_absolute / pixel_relative: q = mean over pixels of (error / target)^2, the scalar
+    mean(RGB) (the pixel modes promise a standard error, so q = 1 is perfect);
+  image_relmse: achieved relMSE (mean over pixels and channels) / requested.
+Target band (issue 3): q in [0.7, 1.3]; relMSE ratio in [0.7, 1.3] (within 30%).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from renderer.budget import Tolerance
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings
+from renderer.local import render_to_tolerance
+from renderer.scene import load_scene
+from renderer.tasks import merge_results, run_tasks, uniform_tasks
+from renderer.tracer import TraceSettings
+
+ROOT = Path(__file__).parents[1]
+SWEEP = {"pixel_absolute": (0.1, 0.05), "pixel_relative": (0.1, 0.05), "image_relmse": (4e-3, 1e-3)}
+
+
+def reference(scene, name: str, size: int, spp: int, trace: TraceSettings):
+    """(ref (n, 3), var of the ref's scalar mean (n,)), cached."""
+    cache = ROOT / "bench" / "out" / f"calib_{name}_{size}_{spp}.npz"
+    if cache.exists():
+        d = np.load(cache)
+        return d["ref"], d["var"]
+    n = size * size
+    tasks = uniform_tasks(size, size, spp)
+    sums, _ = merge_results(n, tasks, run_tasks(scene, tasks, 4242, trace))
+    ref, var = sums.image(), sums.variance() / np.maximum(sums.count, 1)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, ref=ref, var=var)
+    return ref, var
+
+
+def score(mode: str, t: float, img, ref, ref_var, job: JobSettings) -> float:
+    if mode == "image_relmse":
+        err = (img - ref) ** 2 - ref_var[:, None]
+        return float(np.mean(err / (ref ** 2 + job.budget.relmse_eps))) / t
+    s, r = img.mean(axis=1), ref.mean(axis=1)
+    target = t if mode == "pixel_absolute" else t * np.maximum(r, job.budget.relative_floor)
+    return float(np.mean(((s - r) ** 2 - ref_var) / target ** 2))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenes", nargs="*", type=Path, default=sorted((ROOT / "examples").glob("*.json")))
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--ref-spp", type=int, default=4096)
+    ap.add_argument("--seeds", type=int, default=2)
+    a = ap.parse_args()
+    rows = []
+    for path in a.scenes:
+        doc = json.loads(path.read_text())
+        doc["camera"]["width"] = doc["camera"]["height"] = a.size
+        model = load_scene(doc)
+        scene = compile_scene(model)
+        trace = TraceSettings(max_depth=model.max_depth)
+        ref, ref_var = reference(scene, path.stem, a.size, a.ref_spp, trace)
+        for mode, sweep in SWEEP.items():
+            for t in sweep:
+                job = JobSettings(tolerance=Tolerance(mode=mode, value=t))
+                got = [score(mode, t, render_to_tolerance(scene, job, seed=s, trace=trace).out.image.reshape(-1, 3),
+                             ref, ref_var, job) for s in range(a.seeds)]
+                row = {"scene": path.stem, "mode": mode, "tolerance": t, "achieved_over_requested":
+                       round(float(np.mean(got)), 3), "per_seed": [round(g, 3) for g in got]}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    inside = [0.7 <= r["achieved_over_requested"] <= 1.3 for r in rows]
+    print(json.dumps({"runs": len(rows), "inside_[0.7,1.3]": int(sum(inside)),
+                      "median": float(np.median([r["achieved_over_requested"] for r in rows])),
+                      "reference": f"tolfarm uniform {a.ref_spp} spp at {a.size}^2"}))
+
+
+if __name__ == "__main__":
+    main()
