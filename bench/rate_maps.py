@@ -27,12 +27,14 @@ from service.images import count_map_png, png_bytes, rate_map_png
 ROOT = Path(__file__).parents[1]
 
 
-def maps(path: Path, size: int, pilot_spp: int, nee: bool, out: Path) -> dict:
+def maps(path: Path, size: int, pilot_spp: int, pilot_rates: tuple[int, ...], nee: bool, out: Path,
+         all_levels: bool) -> dict:
     doc = json.loads(path.read_text())
     doc["camera"]["width"] = doc["camera"]["height"] = size
     scene = load_scene(doc)
     compiled = compile_scene(scene)
-    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05), pilot_spp=pilot_spp)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05), pilot_spp=pilot_spp,
+                      pilot_rates=pilot_rates, model_levels=not all_levels)
     trace = TraceSettings(max_depth=scene.max_depth, nee=nee)
     tasks = pilot_tasks(size, size, job)
     sums, stats = merge_results(size * size, tasks, run_tasks(compiled, tasks, 1, trace),
@@ -56,11 +58,14 @@ def main() -> None:
     ap.add_argument("scenes", nargs="+", type=Path)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--pilot-spp", type=int, default=16)
+    ap.add_argument("--pilot-rates", default="3,2,2", help="m_1,m_2,... (three levels for the maps)")
+    ap.add_argument("--all-levels", action="store_true", help="model every pilot level (no choice of L)")
     ap.add_argument("--no-nee", action="store_true")
     a = ap.parse_args()
     for path in a.scenes:
         out = ROOT / "docs" / "maps" / f"{path.stem}_{'pt' if a.no_nee else 'nee'}"
-        print(json.dumps(maps(path, a.size, a.pilot_spp, not a.no_nee, out)))
+        rates = tuple(int(x) for x in a.pilot_rates.split(","))
+        print(json.dumps(maps(path, a.size, a.pilot_spp, rates, not a.no_nee, out, a.all_levels)))
 
 
 if __name__ == "__main__":

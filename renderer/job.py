@@ -29,8 +29,13 @@ class JobSettings:
     """What a render-to-tolerance job needs besides the scene."""
 
     tolerance: Tolerance
-    pilot_spp: int = 8  # pilot camera samples per pixel (measured on the Cornell box: 4-8 with 3 levels is best)
-    pilot_rates: tuple[int, ...] = (3, 2, 2)  # m_1..m_L, rays spawned per i-th intersection in the pilot
+    # pilot camera samples per pixel and m_1..m_L, rays spawned per i-th intersection in the pilot.
+    # Measured (bench/efficiency.py, same run, relMSE 1e-3 Cornell / 1e-4 low mountain): pilot
+    # 8:(3,2,2) took 17% / 34% of the time, 6:(2,2) 6% / ~8%, 4:(2,2) 2% / 11%, and 6:(2,2) was
+    # fastest on the Cornell box (1.53x uniform vs 0.72x, one run on a loaded machine); the
+    # Jensen factor (renderer.budget) pays for the smaller pilot's noise in N.
+    pilot_spp: int = 6
+    pilot_rates: tuple[int, ...] = (2, 2)
     tile: int = 32  # pixels per side of a pilot tile
     task_rays: float = 4e6  # predicted rays per final task (~1 s on one core)
     rates: RateSettings = field(default_factory=RateSettings)

@@ -42,7 +42,11 @@ def test_case02_tiny_bright_light_caps_and_spread():
     scene = tiny_light_box(12)
     trace = TraceSettings(max_depth=6, nee=False)
     rates, budget = RateSettings(), BudgetSettings(n_max=4096)
-    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.1), rates=rates, budget=budget)
+    # a rare-event scene needs a bigger pilot than the default 6 x (2, 2): with that one the
+    # pilot mostly misses the light and the median predicted / measured is 0.08 (measured);
+    # with 8 x (3, 2, 2) it is ~1
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.1), rates=rates, budget=budget,
+                      pilot_spp=8, pilot_rates=(3, 2, 2))
     n = scene.camera.width * scene.camera.height
     achieved, preds = [], []
     for seed in range(3):
