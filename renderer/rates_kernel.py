@@ -255,7 +255,8 @@ def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sw
                 r[:] = trial
         else:
             lam_i = lam
-        if max(lam_f, lam_i) <= min(lam_f, lam_i) * (1.0 + 1e-10):
+        # 1e-3 in lambda is far below the noise of the pilot estimates the rates come from
+        if max(lam_f, lam_i) <= min(lam_f, lam_i) * (1.0 + 1e-3):
             break
 
 
@@ -301,6 +302,14 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
 
     rates (n, L) holds feasible start rates (the Var*C optimum); pixels whose start misses the
     target, or has zero variance, keep it; the result is never costlier than the start."""
+    floor = np.empty(Vs.shape[1])
     for j in range(V0.size):
+        # every rate at r_min is the cheapest point there is (C grows with each r_i): where it
+        # meets the target (sky, flat emitters, loose tolerances) the search has nothing to find
+        floor[:] = r_min
+        if pixel_variance(V0[j], Vs[j], Hs[j], P[j], floor) <= target[j]:
+            if pixel_cost(t[j], P[j], floor) <= pixel_cost(t[j], P[j], rates[j]):
+                rates[j, :] = floor
+            continue
         _lagrange_search(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], VAR_BOUND, target[j],
                          r_min, r_max, cap, max_sweeps, rtol)
