@@ -307,6 +307,8 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
         # every rate at r_min is the cheapest point there is (C grows with each r_i): where it
         # meets the target (sky, flat emitters, loose tolerances) the search has nothing to find
         floor[:] = r_min
+        if not (target[j] > 0.0):
+            continue  # no target (the caller's "leave this pixel"): no rates can reach Var <= 0
         if not (pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) > 0.0):
             continue  # nothing measured: keep the start rates (as _lagrange_search does)
         if pixel_variance(V0[j], Vs[j], Hs[j], P[j], floor) <= target[j]:
