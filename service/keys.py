@@ -189,3 +189,9 @@ RATE_WINDOW = 60
 def rays_bucket(bucket: int) -> str:
     """String: rays committed during [bucket * RATE_BUCKET, (bucket + 1) * RATE_BUCKET) unix seconds."""
     return f"{PREFIX}:metrics:rays:{bucket}"
+
+# A worker pool child that dies (a task that crashes its process: segfault, OOM kill) is
+# restarted after this many seconds (s): its task comes back to another consumer after the lease,
+# is counted toward MAX_DELIVERIES and dead-lettered, and the pool keeps its size meanwhile; the
+# pause stops a crash loop from spinning the CPU.
+WORKER_RESTART_S = 1.0

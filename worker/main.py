@@ -2,7 +2,8 @@
 
 Each process is an independent consumer (its own name, its own leases). The parent forwards SIGTERM
 and SIGINT to its children and waits for them; a child that receives either finishes or hands back
-its task at its next checkpoint and exits 0.
+its task at its next checkpoint and exits 0. A child that dies otherwise (a task that crashes its
+process) is restarted, so a poison task costs its deliveries, not the pool's workers.
 """
 from __future__ import annotations
 
@@ -64,7 +65,11 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
         configure()  # JSON lines on stderr (service/logging_setup.py)
         return serve(redis_url, lease_ms)
     ctx = mp.get_context("spawn")  # never fork a process that may hold numba/Embree/Redis state
-    procs = [ctx.Process(target=_child, args=(redis_url, lease_ms), name=f"worker-{i}") for i in range(n)]
+
+    def child(i: int):
+        return ctx.Process(target=_child, args=(redis_url, lease_ms), name=f"worker-{i}")
+
+    procs = [child(i) for i in range(n)]
     stopping = threading.Event()
 
     def forward(signum, _frame):
@@ -79,6 +84,22 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     signal.signal(signal.SIGINT, forward)
     for p in procs:
         p.start()
+    _supervise(procs, child, stopping)
     for p in procs:
         p.join()
     return 0 if all(p.exitcode == 0 for p in procs) or stopping.is_set() else 1
+
+
+def _supervise(procs: list, child, stopping: threading.Event) -> None:
+    """Keep the pool at its size until a signal stops it: a child that died without being told
+    to (exit code != 0: a task crashed its process) is replaced after keys.WORKER_RESTART_S.
+    Returns when stopping is set or every child exited by itself with 0."""
+    while not stopping.is_set():
+        if all(p.exitcode == 0 for p in procs):
+            return
+        for i, p in enumerate(procs):
+            if p.exitcode not in (None, 0) and not stopping.is_set():
+                log.warning("worker-%d (pid %s) died with exit code %s: restarting it", i, p.pid, p.exitcode)
+                procs[i] = child(i)
+                procs[i].start()
+        stopping.wait(keys.WORKER_RESTART_S)

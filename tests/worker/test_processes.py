@@ -31,6 +31,30 @@ def test_worker_pool_starts_n_processes_and_stops_on_sigterm(redis_url, r):
         stop(proc)
 
 
+@pytest.mark.timeout(150)
+def test_worker_pool_restarts_a_child_that_died(redis_url, r):
+    """A task that crashes its process (here: SIGKILL from outside) costs a child, not the
+    pool's capacity: the parent starts a new one, and still stops cleanly on SIGTERM."""
+    import os
+
+    r.delete(keys.WORKERS)
+    proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url,
+                             "--concurrency", "2"], env=child_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        beats = wait_for(lambda: len(heartbeats(r)) == 2 and heartbeats(r), 60, 0.2, "2 heartbeats")
+        first = {b["pid"] for b in beats}
+        victim = sorted(first)[0]
+        os.kill(victim, signal.SIGKILL)
+        new = wait_for(lambda: {b["pid"] for b in heartbeats(r)
+                                if b["state"] != "stopped"} - first, 60, 0.2, "a restarted child")
+        assert len(new) == 1 and proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    finally:
+        stop(proc)
+
+
 @pytest.mark.timeout(120)
 def test_worker_command_reports_bad_arguments_in_one_line():
     out = subprocess.run([PYTHON, "-m", "service", "worker", "--redis", "http://x",
