@@ -73,7 +73,15 @@ async def run_load(url: str, body: dict, jobs: int, seconds: float, rate: float,
         async def timed(method: str, path: str, **kw) -> tuple[httpx.Response | None, float]:
             t0 = time.perf_counter()
             try:
-                resp = await c.request(method, path, **kw)
+                try:
+                    resp = await c.request(method, path, **kw)
+                except httpx.RemoteProtocolError:
+                    if method != "GET":
+                        raise
+                    # a pooled keep-alive connection the server closed while it sat idle
+                    # (uvicorn's keep-alive timeout, 5 s): RFC 9112 9.3.1 lets a client retry
+                    # an idempotent request once on a new connection; a second failure counts
+                    resp = await c.request(method, path, **kw)
             except httpx.HTTPError as exc:
                 res.errors.append(f"{method} {path}: {type(exc).__name__}: {exc}")
                 return None, (time.perf_counter() - t0) * 1e3
