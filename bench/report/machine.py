@@ -73,12 +73,12 @@ def source_commit(root) -> str:
     return head + ("+dirty" if dirty else "")
 
 
-def describe(load: LoadMeter, mitsuba_versions: dict | None) -> dict:
+def describe(load: LoadMeter | None, mitsuba_versions: dict | None) -> dict:
     cores = len(os.sched_getaffinity(0))
     out = {"cores": cores, "cpu": _cpu_model(), "python": platform.python_version(),
            "os": platform.platform(terse=True),
            "versions": {p: _version(p) for p in ("numpy", "numba", "embreex", "matplotlib")},
-           "load": load.result()}
+           "load": load.result() if load else {}}
     if mitsuba_versions:
         out["versions"].update({k: v for k, v in mitsuba_versions.items() if k in ("mitsuba", "drjit", "libllvm")})
     return out

@@ -39,8 +39,10 @@ def _header(data: dict) -> list[str]:
           f"{load.get('cores_busy_others', float('nan')):.2f} of its {m.get('cores')} cores busy on average "
           f"(this report: {load.get('cores_busy_report', float('nan')):.2f}); load average "
           f"{_f(load.get('loadavg_start', [None])[0])} at the start, {_f(load.get('loadavg_end', [None])[0])} at "
-          "the end. All timings are therefore slower than on an idle machine and noisier; ratios within one "
-          "run (same load, interleaved per scene) are the figures to read.", "",
+          "the end. All timings are therefore slower than on an idle machine and noisier. Within a scene the "
+          "curves run one after another (uniform, tolfarm, Mitsuba llvm, Mitsuba scalar), each point's runs "
+          "back to back, so a change of load between curves shifts their ratios: the times of every run are "
+          "listed with each point.", "",
           f"Timings are medians of {cfg.get('repeats')} run(s) with different seeds, all renderers in the same "
           "run on all cores; an error is the median over the same runs.", ""]
     if not data.get("mitsuba", {}).get("available"):
@@ -230,7 +232,23 @@ def _method(data: dict) -> list[str]:
             "libllvm19` for llvm_ad_rgb.", ""]
 
 
-def render(data: dict, figs: dict) -> str:
-    parts = (_header(data) + _headline(data) + _goals(data) + _curves(data, figs) + _calibration(data, figs)
+def _full(full: dict, figs: dict) -> list[str]:
+    names = ", ".join(sc["name"] for sc in full["scenes"]) or "none"
+    L = ["## Full mode, stopped early: the scenes it finished", "",
+         f"`python -m bench.report` (full: each scene's own resolution, medians of "
+         f"{full.get('config', {}).get('repeats')} runs) started {full.get('started')} on commit "
+         f"`{full.get('source_commit', 'see below')}` and was stopped before the deadline with these scenes "
+         f"measured: {names}. Its numbers are the ones to quote for these scenes; the complete QUICK report "
+         "follows below.", ""]
+    if full.get("note"):
+        L += [f"**Note on this run:** {full['note']}", ""]
+    L += _headline(full)[1:]
+    L += ["Goals, from these scenes only:", ""] + summary.goals(full) + [""]
+    L += [line.replace("### ", "#### ") for line in _curves(full, figs)[4:]]
+    return L
+
+
+def render(data: dict, figs: dict, full: dict | None = None, full_figs: dict | None = None) -> str:
+    parts = (_header(data) + (_full(full, full_figs or {}) if full else []) + _headline(data) + _goals(data) + _curves(data, figs) + _calibration(data, figs)
              + _cost(data, figs) + _scaling(data, figs) + _references(data, figs) + _method(data))
     return "\n".join(parts) + "\n"

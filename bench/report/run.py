@@ -126,6 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--source-commit", default=None,
                     help="commit the measured code is (default: git rev-parse HEAD, '+dirty' if renderer/, "
                          "service/ or worker/ have uncommitted edits)")
+    ap.add_argument("--with-full", type=Path, default=None,
+                    help="results.json of a full run that was stopped early: its finished scenes are shown "
+                         "first (with --replot of a quick run)")
     ap.add_argument("--write-gap-room", action="store_true", help="write examples/gap_room.json and exit")
     ap.add_argument("--md", type=Path, default=ROOT / "docs" / "report.md", help="markdown output")
     a = ap.parse_args(argv)
@@ -145,7 +148,7 @@ def main(argv=None) -> int:
         data["resumed"] = True
     if not a.replot:
         data = measure(a, cfg, data, store, log)
-    write(a.md, data, log)
+    write(a.md, data, log, json.loads(a.with_full.read_text()) if a.with_full else None)
     return 0
 
 
@@ -209,9 +212,27 @@ def run_scaling(cfg: Config, log) -> dict:
     return out
 
 
-def write(md: Path, data: dict, log) -> None:
+def _full_part(full: dict, fig_dir: Path) -> tuple[dict, dict]:
+    """An interrupted full run: its finished scenes (and the one in progress, if its uniform and
+    tolfarm curves are done), with their error-time figures."""
+    done = list(full.get("scenes", []))
+    part = full.get("partial_scene")
+    if part and {"uniform", "tolfarm"} <= set(part.get("curves", {})):
+        done.append({**part, "notes": part.get("notes", []) + ["this scene's run was stopped before its last curves"]})
+    full = {**full, "scenes": done}
+    full.setdefault("machine", machine.describe(None, None))
+    footer = machine.footer(full)
+    figs = {f"error_{sc['name']}": "report/" + plots.error_time(sc, fig_dir / f"full_error_time_{sc['name']}.png",
+                                                                 footer) for sc in done}
+    return full, figs
+
+
+def write(md: Path, data: dict, log, full: dict | None = None) -> None:
     fig_dir = md.parent / "report"
     footer = machine.footer(data)
+    full_figs = {}
+    if full is not None:
+        full, full_figs = _full_part(full, fig_dir)
     figs = {}
     for sc in data.get("scenes", []):
         figs[f"error_{sc['name']}"] = plots.error_time(sc, fig_dir / f"error_time_{sc['name']}.png", footer)
@@ -222,8 +243,9 @@ def write(md: Path, data: dict, log) -> None:
     figs["rates"] = plots.rates(res, fig_dir / "rates.png", footer)
     if data.get("scaling"):
         figs["scaling"] = plots.scaling(data["scaling"], fig_dir / "scaling.png", footer)
-    thumbs = [(sc["name"], img) for sc in res if (img := scenes.cached_image(sc["name"], tuple(sc["size"]))) is not None]
+    thumbs = [(sc["name"], img) for sc in res
+              if (img := scenes.cached_image(sc["name"], tuple(sc["size"]))) is not None]
     if thumbs:
         figs["references"] = plots.references(thumbs, fig_dir / "references.png", footer)
-    md.write_text(markdown.render(data, {k: f"report/{v}" for k, v in figs.items()}))
+    md.write_text(markdown.render(data, {k: f"report/{v}" for k, v in figs.items()}, full, full_figs))
     log(f"wrote {md} and {len(figs)} figures in {fig_dir}")

@@ -106,7 +106,7 @@ def goals(data: dict) -> list[str]:
             r = h["tol_over_llvm"]
             parts.append(f"{n} {r:.2f}x the time" if r else f"{n} n/a")
         met = [n for n, h in heads.items() if h["tol_over_llvm"] and h["tol_over_llvm"] < 1]
-        verdict = "met on every scene" if len(met) == len(heads) else (
+        verdict = "met on every scene" if heads and len(met) == len(heads) else (
             f"met on {len(met)} of {len(heads)} scenes ({', '.join(met) or 'none'})")
         lines.append(f"1. tolfarm faster than Mitsuba 3 llvm_ad_rgb to relMSE 1e-3: **{verdict}**; "
                      f"tolfarm / Mitsuba time: {'; '.join(parts)}. Why, per scene (tolfarm / llvm time = "
@@ -125,8 +125,8 @@ def goals(data: dict) -> list[str]:
             reason = h["how"]["tolfarm"] if h else "scene not in this run"
             lines.append(f"2. {name}: no time to 1e-3 for both curves ({reason}).")
     cal = calibration_ratios(data)
-    if cal:
-        rel = [r for r in cal if r[1] == "image_relmse"]
+    rel = [r for r in cal if r[1] == "image_relmse"]
+    if rel:
         inside = [r for r in rel if 0.8 <= r[3] <= 1.25]
         lo, hi = min(r[3] for r in rel), max(r[3] for r in rel)
         lines.append(f"3. Calibration, image_relmse sweep: achieved / requested in [{lo:.2f}, {hi:.2f}], "
