@@ -26,7 +26,10 @@ class StageProgress(BaseModel):
     tasks_done: int
     tasks_total: int | None  # None until the stage is planned
     rays_done: int
-    rays_predicted: int | None  # the final stage's prediction, once the pilot is done
+    # final: the cost model's prediction, once the pilot is done; pilot: its tiles share spp,
+    # rates and (but for the image's edge tiles) size, so the rays of the tiles done so far
+    # extrapolate to the rest (exact once every tile is in); None before the first tile
+    rays_predicted: int | None
 
 
 class JobStatus(BaseModel):
@@ -91,10 +94,18 @@ def status(job: Job, now: float | None = None) -> JobStatus:
         predicted_error=f.get("predicted_error"),
         progress={
             "pilot": StageProgress(tasks_done=f.get("pilot_done", 0), tasks_total=f.get("pilot_total"),
-                                   rays_done=f.get("pilot_rays", 0), rays_predicted=None),
+                                   rays_done=f.get("pilot_rays", 0), rays_predicted=_pilot_rays(f)),
             "final": StageProgress(tasks_done=f.get("final_done", 0), tasks_total=f.get("final_total"),
                                    rays_done=f.get("final_rays", 0), rays_predicted=predicted)},
         error=f.get("error"), spec=job.spec, urls=urls(job.id))
+
+
+def _pilot_rays(f: dict) -> int | None:
+    """The pilot stage's predicted rays: measured per tile so far, times the tiles."""
+    done, total, rays = f.get("pilot_done", 0), f.get("pilot_total"), f.get("pilot_rays", 0)
+    if not done or not total:
+        return None
+    return int(rays) if done >= total else int(round(rays / done * total))
 
 
 def get_job(store, job_id: str, owner: str) -> Job:

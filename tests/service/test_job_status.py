@@ -68,11 +68,13 @@ def test_status_through_a_jobs_life_carries_progress_predictions_elapsed_and_eta
     assert st.state == "pilot" and st.started == 1010.0 and st.elapsed == 15.0
     assert st.eta is None  # no cost model before the pilot is done
     assert (st.progress["pilot"].tasks_done, st.progress["pilot"].rays_done) == (1, 300)
+    assert st.progress["pilot"].rays_predicted == 600  # 300 rays per tile so far, 2 tiles
 
     assert run_task(q, clock, 1012.0, 1020.0, "pilot", 100) == "scheduling"
     st = view(1020.5)
     assert st.state == "scheduling" and st.eta is None
     assert (st.progress["pilot"].tasks_done, st.progress["pilot"].rays_done) == (2, 400)
+    assert st.progress["pilot"].rays_predicted == 400  # every tile in: the prediction is the count
 
     # the scheduling stage publishes the cost model's prediction: 4000 rays in 2 final tasks
     clock.t = 1021.0
