@@ -18,6 +18,23 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+
+
+def example_doc(name: str, size: int | None = None) -> dict:
+    """examples/<name>.json as a dict, its camera resized to size x size pixels when given."""
+    doc = json.loads((EXAMPLES / f"{name}.json").read_text())
+    if size is not None:
+        doc["camera"]["width"] = doc["camera"]["height"] = size
+    return doc
+
+
+def example_scene(name: str, size: int | None = None):
+    """The compiled scene of example_doc(name, size)."""
+    from renderer.geometry import compile_scene  # numba and Embree: only for tests that render
+    from renderer.scene import load_scene
+
+    return compile_scene(load_scene(example_doc(name, size)))
 
 
 def free_port() -> int:

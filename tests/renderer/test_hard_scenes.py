@@ -7,12 +7,11 @@ metric uses; case 17: specular vertices are not in the scene model at all.
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import example_doc
 from renderer.budget import BudgetSettings, Tolerance
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings
@@ -21,14 +20,12 @@ from renderer.rates import RateSettings
 from renderer.scene import SceneError, load_scene
 from renderer.tracer import TraceSettings, render_task
 
-EXAMPLES = Path(__file__).parents[2] / "examples"
 
 
 def tiny_light_box(size: int, shrink: float = 0.15):
     """The Cornell box with its light shrunk to `shrink` of its side and brightened by
     1 / shrink^2 (same power): direct light now comes from a 0.07 x 0.06 square."""
-    doc = json.loads((EXAMPLES / "cornell.json").read_text())
-    doc["camera"]["width"] = doc["camera"]["height"] = size
+    doc = example_doc("cornell", size)
     light = doc["shapes"][0]
     v = np.array(light["vertices"])
     c = v.mean(axis=0)
@@ -103,7 +100,7 @@ def test_case16_scalar_is_the_mean_of_rgb_per_camera_sample():
 def test_case17_specular_materials_are_refused(material):
     """The scene model is diffuse-only, so no delta vertex can reach the metric (a mirror would
     need rate 1 at its vertices: hard case 17); a scene asking for one is refused by name."""
-    doc = json.loads((EXAMPLES / "cornell.json").read_text())
+    doc = example_doc("cornell")
     doc["materials"]["white"] = material
     with pytest.raises(SceneError, match="white"):
         load_scene(doc)

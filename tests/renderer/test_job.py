@@ -1,26 +1,20 @@
 """Rendering to a tolerance, end to end in-process: calibration and unbiasedness on a small scene."""
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.geometry import compile_scene
 from renderer.job import JobSettings, final_tasks
 from renderer.local import render_to_tolerance
-from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 
-EXAMPLES = Path(__file__).parents[2] / "examples"
 
 
 def small_cornell(size: int = 32):
-    doc = json.loads((EXAMPLES / "cornell.json").read_text())
-    doc["camera"]["width"] = doc["camera"]["height"] = size
-    return compile_scene(load_scene(doc))
+    return example_scene("cornell", size)
 
 
 @pytest.fixture(scope="module")

@@ -7,26 +7,16 @@ most camera rays. Small images keep it cheap (each scene ~10^7 rays).
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.geometry import compile_scene
 from renderer.job import JobSettings
 from renderer.local import render_to_tolerance
-from renderer.scene import load_scene
 from renderer.tracer import render_task
 
-EXAMPLES = Path(__file__).parents[2] / "examples"
-
-
-def small(name: str, size: int):
-    doc = json.loads((EXAMPLES / f"{name}.json").read_text())
-    doc["camera"]["width"] = doc["camera"]["height"] = size
-    return compile_scene(load_scene(doc))
 
 
 def measured_variance(scene, rates: np.ndarray, spp: int, seed: int) -> np.ndarray:
@@ -39,7 +29,7 @@ def measured_variance(scene, rates: np.ndarray, spp: int, seed: int) -> np.ndarr
 
 @pytest.mark.parametrize("name,size,spp", [("cornell", 24, 768), ("mountain_low", 32, 512)])
 def test_predicted_variance_matches_measured(name, size, spp):
-    scene = small(name, size)
+    scene = example_scene(name, size)
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3))
     res = render_to_tolerance(scene, job, seed=3)
     plan = res.schedule.plan
@@ -64,7 +54,7 @@ def test_predicted_variance_matches_measured(name, size, spp):
 def test_emitter_edges_get_the_most_camera_rays():
     """Hard case 18: partial coverage of the light gives the largest V_0 in the image, so the
     pixels on the light's edge get more camera samples than the light's interior and the walls."""
-    scene = small("cornell", 48)
+    scene = example_scene("cornell", 48)
     job = JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.05))
     res = render_to_tolerance(scene, job, seed=2)
     img = res.out.image.mean(axis=2)

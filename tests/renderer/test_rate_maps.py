@@ -7,24 +7,18 @@ Pilot and scheduling only (rates do not depend on the tolerance), small images.
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 import numpy as np
 
+from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.geometry import compile_scene
 from renderer.job import JobSettings, pilot_tasks, schedule
-from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks
 
-EXAMPLES = Path(__file__).parents[2] / "examples"
 
 
 def plan_of(name: str, size: int, pilot_spp: int = 8):
-    doc = json.loads((EXAMPLES / f"{name}.json").read_text())
-    doc["camera"]["width"] = doc["camera"]["height"] = size
-    scene = compile_scene(load_scene(doc))
+    scene = example_scene(name, size)
     job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05), pilot_spp=pilot_spp)
     tasks = pilot_tasks(size, size, job)
     sums, stats = merge_results(size * size, tasks, run_tasks(scene, tasks, 4),
