@@ -67,21 +67,16 @@ async def run_load(url: str, body: dict, jobs: int, seconds: float, rate: float,
     wait (<= drain_timeout s) until every job is finished."""
     res = LoadResult(jobs=jobs, seconds=seconds, rate_target=rate)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
-    limits = httpx.Limits(max_connections=256, max_keepalive_connections=256)
+    # keep-alive expiry below uvicorn's 5 s keep-alive timeout: the submit connections sit idle
+    # through the polling phase, and reusing one the server is closing at that moment fails
+    # the request (RemoteProtocolError or ReadError) with no fault of the API's
+    limits = httpx.Limits(max_connections=256, max_keepalive_connections=256, keepalive_expiry=2.0)
     async with httpx.AsyncClient(base_url=url, headers=headers, timeout=30, limits=limits) as c:
 
         async def timed(method: str, path: str, **kw) -> tuple[httpx.Response | None, float]:
             t0 = time.perf_counter()
             try:
-                try:
-                    resp = await c.request(method, path, **kw)
-                except httpx.RemoteProtocolError:
-                    if method != "GET":
-                        raise
-                    # a pooled keep-alive connection the server closed while it sat idle
-                    # (uvicorn's keep-alive timeout, 5 s): RFC 9112 9.3.1 lets a client retry
-                    # an idempotent request once on a new connection; a second failure counts
-                    resp = await c.request(method, path, **kw)
+                resp = await c.request(method, path, **kw)
             except httpx.HTTPError as exc:
                 res.errors.append(f"{method} {path}: {type(exc).__name__}: {exc}")
                 return None, (time.perf_counter() - t0) * 1e3
