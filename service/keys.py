@@ -191,7 +191,9 @@ def rays_bucket(bucket: int) -> str:
     return f"{PREFIX}:metrics:rays:{bucket}"
 
 # A worker pool child that dies (a task that crashes its process: segfault, OOM kill) is
-# restarted after this many seconds (s): its task comes back to another consumer after the lease,
-# is counted toward MAX_DELIVERIES and dead-lettered, and the pool keeps its size meanwhile; the
-# pause stops a crash loop from spinning the CPU.
+# restarted after this many seconds (s): its task, its delivery already counted toward
+# MAX_DELIVERIES, is marked as having crashed its worker and made reclaimable at once by the pool
+# (worker/main.py CrashReport; after the lease if Redis cannot be told), so a task crashing every
+# worker is dead-lettered; the pool keeps its size meanwhile; the pause stops a crash loop from
+# spinning the CPU.
 WORKER_RESTART_S = 1.0

@@ -57,6 +57,12 @@ class Settings(BaseSettings):
     redis_headroom: float = Field(0.2, ge=0.0, lt=1.0, description="fraction of Redis maxmemory kept "
                                   "free for running jobs")
 
+    # FAULT INJECTION, for the fault tests only (tests/reliability/test_poison_crash.py); never set
+    # it on a farm. A worker process kills itself with SIGKILL when it starts any task of a job with
+    # this seed: a task that crashes its process on every delivery (worker/faults.py).
+    fault_crash_seed: int | None = Field(None, description="TEST-ONLY fault injection: workers crash "
+                                         "on tasks of jobs with this seed")
+
     @field_validator("redis_url")
     @classmethod
     def _check_url(cls, v: str) -> str:

@@ -205,3 +205,27 @@ redis.call('XADD', KEYS[1], '*', 'job', ARGV[4], 'task', ARGV[5], 'kind', ARGV[6
 if redis.call('HEXISTS', KEYS[2], ARGV[5]) == 1 then redis.call('HINCRBY', KEYS[2], ARGV[5], -1) end
 return 1
 """
+
+# A worker process died holding this entry (its pool saw the child exit without being told to:
+# a task that crashes its process). If the entry is still pending for the dead consumer, record the
+# crash in the task's failures (the dead-letter message then says the task crashes its worker,
+# instead of "no error recorded") and set the entry's idle time to the lease, so the next reclaim
+# scan takes it at once: the process is known dead, the lease has nothing left to wait for. The
+# delivery was already counted by START, so a task that crashes every worker still reaches
+# MAX_DELIVERIES and the dead letter. All crashes of a task share one failures field ('crash'),
+# keeping the dead-letter message one line however many workers died.
+# KEYS[1] stream, KEYS[2] job hash, KEYS[3] the job's failures hash; ARGV[1] group, [2] dead
+# consumer, [3] entry id, [4] task id, [5] how it died, [6] lease (ms). Returns 1 recorded, 0 not.
+RECORD_CRASH = r"""
+local p = redis.call('XPENDING', KEYS[1], ARGV[1], ARGV[3], ARGV[3], 1)
+if #p == 0 or p[1][2] ~= ARGV[2] then return 0 end
+redis.call('XCLAIM', KEYS[1], ARGV[1], ARGV[2], 0, ARGV[3], 'IDLE', ARGV[6], 'JUSTID')
+local state = redis.call('HGET', KEYS[2], 'state')
+if not state or state == 'done' or state == 'failed' or state == 'cancelled' then return 0 end
+local raw = redis.call('HGET', KEYS[3], ARGV[4])
+local failures = {}
+if raw then failures = cjson.decode(raw) end
+failures['crash'] = 'the task crashed its worker process (last: ' .. ARGV[5] .. ')'
+redis.call('HSET', KEYS[3], ARGV[4], cjson.encode(failures))
+return 1
+"""

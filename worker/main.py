@@ -3,7 +3,8 @@
 Each process is an independent consumer (its own name, its own leases). The parent forwards SIGTERM
 and SIGINT to its children and waits for them; a child that receives either finishes or hands back
 its task at its next checkpoint and exits 0. A child that dies otherwise (a task that crashes its
-process) is restarted, so a poison task costs its deliveries, not the pool's workers.
+process) is restarted, so a poison task costs its deliveries, not the pool's workers; the tasks
+it held are marked as having crashed it and are reclaimable at once (CrashReport).
 """
 from __future__ import annotations
 
@@ -11,12 +12,15 @@ import logging
 import multiprocessing as mp
 import os
 import signal
+import socket
 import sys
 import threading
 
+import redis
+
 from service import keys
 from service.logging_setup import configure, log_context
-from service.redis_conn import connect
+from service.redis_conn import REDIS_DOWN, connect
 
 log = logging.getLogger("tolfarm.worker")
 
@@ -37,9 +41,16 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
     from service.settings import Settings
 
     r = connect(redis_url)
+    settings = Settings(redis_url=redis_url)
+    if settings.fault_crash_seed is not None:  # tests only (service/settings.py)
+        from worker.faults import install_crash_fault
+
+        install_crash_fault(settings.fault_crash_seed)
+        log.warning("FAULT INJECTION: tasks of jobs with seed %d crash this worker",
+                    settings.fault_crash_seed)
     # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
     # expire after the same retention as those the API finishes (cancelled).
-    worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=Settings(redis_url=redis_url).retention)
+    worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=settings.retention)
     with log_context(worker=worker.consumer):  # on every line this process's main thread logs
         log.info("worker %s serving %s", worker.consumer, _redacted(redis_url))
         worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
@@ -64,6 +75,7 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     if n == 1:
         configure()  # JSON lines on stderr (service/logging_setup.py)
         return serve(redis_url, lease_ms)
+    configure()  # the pool's own lines (a child died, a crash reported) as JSON too
     ctx = mp.get_context("spawn")  # never fork a process that may hold numba/Embree/Redis state
 
     def child(i: int):
@@ -84,22 +96,56 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     signal.signal(signal.SIGINT, forward)
     for p in procs:
         p.start()
-    _supervise(procs, child, stopping)
+    _supervise(procs, child, stopping, CrashReport(redis_url, lease_ms))
     for p in procs:
         p.join()
     return 0 if all(p.exitcode == 0 for p in procs) or stopping.is_set() else 1
 
 
-def _supervise(procs: list, child, stopping: threading.Event) -> None:
+def _supervise(procs: list, child, stopping: threading.Event, report=None) -> None:
     """Keep the pool at its size until a signal stops it: a child that died without being told
-    to (exit code != 0: a task crashed its process) is replaced after keys.WORKER_RESTART_S.
-    Returns when stopping is set or every child exited by itself with 0."""
+    to (exit code != 0: a task crashed its process) is reported (`report(pid, exitcode)`) and
+    replaced after keys.WORKER_RESTART_S. Returns when stopping is set or every child exited by
+    itself with 0."""
     while not stopping.is_set():
         if all(p.exitcode == 0 for p in procs):
             return
         for i, p in enumerate(procs):
             if p.exitcode not in (None, 0) and not stopping.is_set():
                 log.warning("worker-%d (pid %s) died with exit code %s: restarting it", i, p.pid, p.exitcode)
+                if report is not None:
+                    report(p.pid, p.exitcode)
                 procs[i] = child(i)
                 procs[i].start()
         stopping.wait(keys.WORKER_RESTART_S)
+
+
+class CrashReport:
+    """What the pool does when a child died: the tasks it held are marked as having crashed their
+    worker (the job's error will say so) and made reclaimable at once (Queue.record_crash).
+
+    The child's consumer name starts with "host:pid:" (worker/loop.py's consumer_name); the pid is
+    the dead child's own, just reaped, so no live process of this host can hold that prefix yet.
+    Best effort: with Redis unreachable the tasks still come back after their lease."""
+
+    def __init__(self, redis_url: str, lease_ms: int):
+        self.redis_url, self.lease_ms = redis_url, lease_ms
+        self.host = socket.gethostname()
+
+    def __call__(self, pid: int, exitcode: int) -> None:
+        from worker.queue import Queue
+
+        how = (f"pid {pid} on {self.host} killed by {signal.Signals(-exitcode).name}" if exitcode < 0
+               else f"pid {pid} on {self.host} exited with code {exitcode}")
+        try:
+            r = connect(self.redis_url, retries=1, timeout=2.0)
+            try:
+                q = Queue(r, "pool", lease_ms=self.lease_ms)
+                for stream, consumer, entry_id in q.held_by(f"{self.host}:{pid}:"):
+                    if q.record_crash(stream, consumer, entry_id, how):
+                        log.warning("task entry %s of %s: crashed its worker (%s)", entry_id, stream, how)
+            finally:
+                r.close()
+        except (*REDIS_DOWN, redis.ResponseError) as exc:
+            log.warning("could not report the crash of pid %s to Redis (%s): its tasks come back "
+                        "after their lease", pid, exc)

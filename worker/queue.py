@@ -8,7 +8,13 @@ A worker that dies stops renewing; once the entry has been idle for the lease, a
 it over with XAUTOCLAIM. Redis 7.0 has no XNACK: a task is handed back by acknowledging its entry
 and adding a new one (HANDBACK script).
 
-Commands used are all Redis 7.0: XADD, XREADGROUP, XACK, XDEL, XCLAIM, XAUTOCLAIM, XPENDING.
+A worker process that crashes (segfault, OOM kill) cannot report anything: its delivery was counted
+when it started the task (START), and its pool calls `record_crash`, which notes the crash on the
+task and makes the entry reclaimable at once; a task crashing every worker that takes it is thus
+dead-lettered after MAX_DELIVERIES like any other poison task.
+
+Commands used are all Redis 7.0: XADD, XREADGROUP, XACK, XDEL, XCLAIM, XAUTOCLAIM, XPENDING,
+XINFO CONSUMERS.
 """
 from __future__ import annotations
 
@@ -90,7 +96,7 @@ class Queue:
         self._next_reclaim = float("-inf")
         self._scripts = {name: r.register_script(getattr(lua, name)) for name in (
             "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY",
-            "RENEW", "HANDBACK")}
+            "RENEW", "HANDBACK", "RECORD_CRASH")}
         self._take = r.register_script(TAKE)
 
     # --- plumbing ----------------------------------------------------------------------------------
@@ -205,6 +211,30 @@ class Queue:
         pipe.xack(d.stream, keys.GROUP, d.entry_id)
         pipe.xdel(d.stream, d.entry_id)
         pipe.execute()
+
+    # --- a dead worker process (its pool, worker/main.py) ---------------------------------------------
+    def held_by(self, consumer_prefix: str) -> list[tuple[str, str, str]]:
+        """(stream, consumer, entry id) of every entry pending for a consumer whose name starts
+        with consumer_prefix ("host:pid:", worker/loop.py's consumer_name)."""
+        out = []
+        for s in keys.STREAMS:
+            for c in self.r.xinfo_consumers(s, keys.GROUP):
+                name = _text(c["name"])
+                if name.startswith(consumer_prefix) and int(c["pending"]):
+                    out += [(s, name, _text(p["message_id"])) for p in self.r.xpending_range(
+                        s, keys.GROUP, min="-", max="+", count=100, consumername=name)]
+        return out
+
+    def record_crash(self, stream: str, consumer: str, entry_id: str, how: str) -> bool:
+        """The consumer's process died holding this entry: note the crash on its task and make the
+        entry reclaimable now (RECORD_CRASH). False if the entry is no longer the consumer's."""
+        entry = self.r.xrange(stream, min=entry_id, max=entry_id)
+        if not entry:
+            return False
+        d = _delivery(stream, *entry[0])
+        return bool(self._scripts["RECORD_CRASH"](
+            keys=[stream, keys.job(d.job_id), keys.job_failures(d.job_id)],
+            args=[keys.GROUP, consumer, entry_id, d.task_id, how, self.lease_ms]))
 
     # --- inspection (tests, GET /v1/workers) -------------------------------------------------------
     def pending(self, stream: str) -> list[dict]:

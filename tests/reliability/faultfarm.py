@@ -71,8 +71,8 @@ class Farm:
         self.redis_proc.kill()
         self.redis_proc.wait(10)
 
-    def _spawn(self, name: str, *args: str) -> subprocess.Popen:
-        env = child_env()
+    def _spawn(self, name: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+        env = {**child_env(), **(env or {})}
         env["TOLFARM_LEASE_MS"] = str(LEASE_MS)
         env["TOLFARM_RETENTION"] = str(RETENTION)
         log = open(self.dir / f"{name}.log", "ab")
