@@ -23,7 +23,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from service import keys
 from service.deps import SettingsDep
 from service.errors import ApiError, responses
-from service.jobs import Job, JobStore
+from service.jobs import InFlightFull, Job, JobStore
 
 bearer = HTTPBearer(auto_error=False, description="one of TOLFARM_API_TOKENS (when it is set)")
 
@@ -75,21 +75,18 @@ def owned_page(store: JobStore, owner: str, state: str | None, offset: int,
     return [j for j in page if j is not None], len(mine)
 
 
-def jobs_in_flight(store: JobStore, owner: str) -> int:
-    """How many unfinished jobs `owner` has (states other than done, failed, cancelled)."""
-    ids = [i for s in keys.STATES if s not in keys.TERMINAL
-           for i in store.r.zrange(keys.jobs_in_state(s), 0, -1)]
-    return sum(o == owner for _, o in _owners(store, ids))
-
-
 def check_in_flight(store: JobStore, owner: str, limit: int) -> None:
-    """429 when the owner already has `limit` unfinished jobs. Checked before the job is created,
-    not atomically with it: concurrent submissions of one owner can overshoot by their number."""
-    n = jobs_in_flight(store, owner)
+    """429 when the owner already has `limit` unfinished jobs: the early, cheap refusal before a
+    scene is imported. The binding check is JobStore.create's, atomic with the admission."""
+    n = store.in_flight(owner, limit)
     if n >= limit:
-        raise ApiError(429, f"{n} of your jobs are unfinished, the limit is {limit}: wait for one "
-                            "to finish or cancel one", jobs_in_flight=n, limit=limit,
-                       headers={"Retry-After": "10"})
+        raise in_flight_refusal(InFlightFull(n, limit))
+
+
+def in_flight_refusal(full: InFlightFull) -> ApiError:
+    return ApiError(429, f"{full.in_flight} of your jobs are unfinished, the limit is {full.limit}: "
+                         "wait for one to finish or cancel one", jobs_in_flight=full.in_flight,
+                    limit=full.limit, headers={"Retry-After": "10"})
 
 
 def _owners(store: JobStore, ids: list[bytes]) -> list[tuple[str, str | None]]:

@@ -42,6 +42,14 @@ class Job:
         return self.fields.get(name, default)
 
 
+class InFlightFull(Exception):
+    """The owner already has `in_flight` unfinished jobs, and `limit` is allowed."""
+
+    def __init__(self, in_flight: int, limit: int):
+        super().__init__(f"{in_flight} jobs in flight, limit {limit}")
+        self.in_flight, self.limit = in_flight, limit
+
+
 def decode_job(job_id: str, raw: dict[bytes, bytes]) -> Job:
     f: dict = {k.decode(): v.decode() for k, v in raw.items()}
     for k in INT_FIELDS:
@@ -74,8 +82,10 @@ class JobStore:
 
     # --- jobs --------------------------------------------------------------------------------------
     def create(self, spec: JobSpec, scene_id: str, width: int, height: int,
-               pilot: list[TaskSpec], owner: str = "") -> str:
-        """Write the pilot task specs, then the job and its queue entries in one script."""
+               pilot: list[TaskSpec], owner: str = "", max_in_flight: int = 0) -> str:
+        """Write the pilot task specs, then the job and its queue entries in one script, which
+        first checks that `owner` has fewer than `max_in_flight` (0: no limit) unfinished jobs and
+        raises InFlightFull otherwise: the check and the admission cannot be interleaved."""
         job_id = uuid.uuid4().hex
         ids = [f"p{i}" for i in range(len(pilot))]
         pipe = self.r.pipeline(transaction=False)
@@ -87,9 +97,17 @@ class JobStore:
                   "width": width, "height": height, "priority": spec.priority, "owner": owner,
                   "pilot_total": len(pilot), "pilot_done": 0, "pilot_rays": 0}
         pairs = [x for kv in fields.items() for x in kv]
-        self.queue.job_script("CREATE_JOB", job_id, [keys.stream(spec.priority), keys.JOBS],
-                              [len(fields), *pairs, *ids])
+        outcome, n = self.queue.job_script(
+            "CREATE_JOB", job_id, [keys.stream(spec.priority), keys.JOBS, keys.in_flight(owner)],
+            [int(max_in_flight), len(fields), *pairs, *ids])
+        if outcome == b"full":
+            raise InFlightFull(int(n), max_in_flight)
         return job_id
+
+    def in_flight(self, owner: str, limit: int) -> int:
+        """How many unfinished jobs `owner` has (exact up to `limit`: O(1) below it)."""
+        return int(self.queue._scripts["IN_FLIGHT"](keys=[keys.in_flight(owner)],
+                                                    args=[keys.PREFIX, int(limit)]))
 
     def get(self, job_id: str) -> Job | None:
         raw = self.r.hgetall(keys.job(job_id))

@@ -120,6 +120,13 @@ def jobs_in_state(state: str) -> str:
     return f"{PREFIX}:jobs:{state}"
 
 
+def in_flight(owner: str) -> str:
+    """Set: ids of the owner's unfinished jobs ("" is everyone's without API tokens). Kept by the
+    job scripts at every state change (worker/lua.py set_state); CREATE_JOB counts it and admits
+    the job in one step, so the per-token limit holds under concurrent submissions."""
+    return f"{PREFIX}:inflight:{owner}"
+
+
 def scene(scene_id: str) -> str:
     """String: canonical scene JSON, by its content hash (renderer.scene.scene_hash)."""
     return f"{PREFIX}:scene:{scene_id}"

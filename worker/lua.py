@@ -25,9 +25,14 @@ local function set_state(new)
   redis.call('HSET', JOB, 'state', new)
   local created = redis.call('HGET', JOB, 'created') or now
   redis.call('ZADD', prefix .. ':jobs:' .. new, created, job_id)
+  -- the owner's unfinished jobs (service.keys.in_flight), kept with every state change
+  local in_flight = prefix .. ':inflight:' .. (redis.call('HGET', JOB, 'owner') or '')
   if TERMINAL[new] then
+    redis.call('SREM', in_flight, job_id)
     redis.call('HSET', JOB, 'finished', now)
     for i = 1, 7 do redis.call('EXPIRE', KEYS[i], retention) end
+  else
+    redis.call('SADD', in_flight, job_id)
   end
 end
 
@@ -38,18 +43,52 @@ local function publish(stream, kind, first, last)
 end
 """
 
-# Create a job whose task specs are already in TASKS: write the job hash, index it, queue its
-# pilot tasks. KEYS[8] = pilot stream, KEYS[9] = index of all jobs.
-# ARGV[5] = number of hash field/value pairs that follow, then the pairs, then the pilot task ids.
-CREATE_JOB = PRELUDE + r"""
-if redis.call('EXISTS', JOB) == 1 then return 0 end
-local npairs = tonumber(ARGV[5])
-for i = 6, 5 + 2 * npairs, 2 do redis.call('HSET', JOB, ARGV[i], ARGV[i + 1]) end
+# How many unfinished jobs an in-flight set (service.keys.in_flight) holds, once it is at `limit`
+# recounted without ids whose job is gone or finished (keys deleted by hand would otherwise hold a
+# place for ever). O(1) below the limit, O(limit) at it.
+COUNT_IN_FLIGHT = r"""
+local function count_in_flight(set, prefix, limit)
+  local n = redis.call('SCARD', set)
+  if n < limit then return n end
+  for _, id in ipairs(redis.call('SMEMBERS', set)) do
+    local st = redis.call('HGET', prefix .. ':job:' .. id, 'state')
+    if not st or st == 'done' or st == 'failed' or st == 'cancelled' then redis.call('SREM', set, id) end
+  end
+  return redis.call('SCARD', set)
+end
+"""
+
+# Create a job whose task specs are already in TASKS, if its owner has fewer than `limit` jobs in
+# flight: write the job hash, index it, queue its pilot tasks. The count and the admission are one
+# script, so concurrent submissions of one owner cannot both take the last place; a refused job's
+# task specs are deleted. KEYS[8] = pilot stream, KEYS[9] = index of all jobs, KEYS[10] = the
+# owner's in-flight set. ARGV[5] = limit (0: none), ARGV[6] = number of hash field/value pairs that
+# follow (the owner's among them), then the pairs, then the pilot task ids.
+# Returns {'created', jobs in flight now} or {'full', jobs in flight} or {'exists', 0}.
+CREATE_JOB = PRELUDE + COUNT_IN_FLIGHT + r"""
+if redis.call('EXISTS', JOB) == 1 then return {'exists', 0} end
+local limit = tonumber(ARGV[5])
+local n = redis.call('SCARD', KEYS[10])
+if limit > 0 then
+  n = count_in_flight(KEYS[10], prefix, limit)
+  if n >= limit then
+    redis.call('DEL', TASKS)
+    return {'full', n}
+  end
+end
+local npairs = tonumber(ARGV[6])
+for i = 7, 6 + 2 * npairs, 2 do redis.call('HSET', JOB, ARGV[i], ARGV[i + 1]) end
 redis.call('HSET', JOB, 'created', now, 'stage', 'pilot')
 set_state('queued')
 redis.call('ZADD', KEYS[9], now, job_id)
-publish(KEYS[8], 'pilot', 6 + 2 * npairs, #ARGV)
-return 1
+publish(KEYS[8], 'pilot', 7 + 2 * npairs, #ARGV)
+return {'created', n + 1}
+"""
+
+# The owner's jobs in flight (the API's cheap early refusal, before a scene is imported).
+# KEYS[1] the owner's in-flight set; ARGV[1] key prefix, [2] limit.
+IN_FLIGHT = COUNT_IN_FLIGHT + r"""
+return count_in_flight(KEYS[1], ARGV[1], tonumber(ARGV[2]))
 """
 
 # A worker starts a task: count the delivery, move a queued job to `pilot`.

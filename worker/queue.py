@@ -96,7 +96,7 @@ class Queue:
         self._next_reclaim = float("-inf")
         self._scripts = {name: r.register_script(getattr(lua, name)) for name in (
             "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY",
-            "RENEW", "HANDBACK", "RECORD_CRASH")}
+            "RENEW", "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")}
         self._take = r.register_script(TAKE)
 
     # --- plumbing ----------------------------------------------------------------------------------

@@ -8,11 +8,12 @@ from fastapi import APIRouter, Query, Response
 from pydantic import BaseModel
 
 from service import keys
-from service.auth import PROTECTED, Owner, check_in_flight, owned_job, owned_page, owns_scene
+from service.auth import (PROTECTED, Owner, check_in_flight, in_flight_refusal, owned_job, owned_page,
+                          owns_scene)
 from service.capacity import check_room
 from service.deps import SettingsDep, StoreDep
 from service.errors import ApiError, field_error, responses
-from service.jobs import Job
+from service.jobs import InFlightFull, Job
 from service.jobspec import JobSpec
 from service.routers.scenes import import_upload, store_scene, validate_scene
 from service.scheduling import pilot_tasks, planner_available
@@ -138,7 +139,11 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
         raise field_error(422, ["body", "tile_size"], f"{tiles} pilot tiles exceed the limit of "
                                                       f"{settings.max_tasks}: use larger tiles")
     tasks = pilot_tasks(spec, width, height)
-    job_id = store.create(spec, scene_id, width, height, tasks, owner=owner)
+    try:  # the limit again, atomically with the admission (two submissions may both pass above)
+        job_id = store.create(spec, scene_id, width, height, tasks, owner=owner,
+                              max_in_flight=settings.max_jobs_in_flight)
+    except InFlightFull as full:
+        raise in_flight_refusal(full) from None
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return JobCreated(id=job_id, state=keys.QUEUED, urls=urls(job_id), warnings=warnings)
 

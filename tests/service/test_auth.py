@@ -7,12 +7,15 @@ import ast
 import json
 import shutil
 import subprocess
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
 import pytest
 from conftest import PYTHON, ROOT, ThreadServer, api_settings, child_env, free_port, start_redis, stop
 
+from service import keys
 from service.auth import check_bind
 
 ALICE, BOB = "alice-token-0123456789", "bob-token-0123456789ab"
@@ -101,6 +104,33 @@ def test_jobs_in_flight_per_token_are_limited_with_429(secured, scene_doc):
         assert bob.post("/v1/jobs", json=job_body(scene_doc)).status_code == 201  # per token
         alice.delete(f"/v1/jobs/{ids[0]}")
         assert alice.post("/v1/jobs", json=job_body(scene_doc)).status_code == 201
+
+
+def test_jobs_in_flight_limit_holds_under_concurrent_submissions(secured, scene_doc, r):
+    """The check and the admission are one Redis script: of many submissions fired at once by one
+    token, exactly `limit` (2) are admitted, every other one is a 429 with its JSON body."""
+    url, _ = secured
+    n = 16
+    start = threading.Barrier(n)
+
+    def submit(_):
+        with client(url, ALICE) as alice:
+            start.wait(30)
+            return alice.post("/v1/jobs", json=job_body(scene_doc))
+
+    with ThreadPoolExecutor(n) as pool:
+        answers = list(pool.map(submit, range(n)))
+    codes = sorted(a.status_code for a in answers)
+    assert codes == [201] * 2 + [429] * (n - 2), [a.text for a in answers if a.status_code not in (201, 429)]
+    for a in answers:
+        if a.status_code == 429:
+            body = a.json()
+            assert body["limit"] == 2 and body["jobs_in_flight"] == 2 and "limit is 2" in body["detail"]
+    admitted = {a.json()["id"] for a in answers if a.status_code == 201}
+    owners = [r.hget(keys.job(i.decode()), "owner") for i in r.zrange(keys.JOBS, 0, -1)]
+    assert owners.count(b"alice") == 2  # the refused ones left no job behind
+    assert all(r.exists(keys.job_tasks(i)) for i in admitted)
+    assert sum(1 for _ in r.scan_iter(keys.job_tasks("*"))) == len(owners)  # nor task specs
 
 
 def test_bind_rule_without_tokens():
