@@ -214,7 +214,6 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
                    window=settings.camera_window, image_samples=0.0)
     I, _ = shrink(samples.mean * count, count)
-    second, second_prior = shrink(samples.m2 + count * samples.mean ** 2, count)
     t = np.empty((n, L + 1))
     t[:, 0], _ = shrink(pilot.rays[:, 0], count)
     S, E, p = (np.empty((n, L)) for _ in range(3))
@@ -234,7 +233,13 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     Vs = np.maximum(Vs, settings.relative_floor * S)
     V0 = np.maximum(S0 - p[:, 0] * S[:, 0] / m[:, 0], settings.relative_floor * S0)
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
-    rule_of_three = 3.0 / np.maximum(count, 1.0) * second_prior
+    # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
+    # shrunk prior let a dark border strip borrow the lit walls' second moment, and its 1/(I^2 +
+    # eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2, 6-sample pilot:
+    # 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in the session-3 note)
+    _, local_second = shrink(samples.m2 + count * samples.mean ** 2, count,
+                             window=settings.camera_window, image_samples=0.0)
+    rule_of_three = 3.0 / np.maximum(count, 1.0) * local_second
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,

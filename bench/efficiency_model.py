@@ -1,0 +1,140 @@
+"""How much faster than uniform can rendering to a tolerance be, and what does the pilot cost of it?
+
+    python bench/efficiency_model.py [--scene examples/cornell.json] [--size 64] [--truth-spp 256]
+                                     [--pilot 6 --pilot 16 ...] [--target 1e-3] [--no-nee]
+
+A model study, not a timing: every figure is in rays and comes from the variance model
+(renderer.variance), which tests/renderer/test_prediction.py checks against measured variances
+(median ratio 1.02 Cornell, 1.18 low mountain). A big pilot of --truth-spp samples per pixel gives
+"true" per-pixel level statistics T; each plan (rates, N per pixel) is then scored by T:
+
+    relMSE(plan) = mean_p Var_T(p; r_p) / N_p / (I_p^2 + eps)     rays(plan) = sum_p N_p C_T(p; r_p)
+
+Efficiency is 1 / (relMSE * rays), which does not depend on the overall sample count, so plans
+are compared at equal error. "gain" is a plan's efficiency over uniform path tracing (rates 1,
+the same N everywhere) under the same T:
+  ceiling      the plan made from T itself: the best this method can do with a free, exact pilot;
+  allocation   rates 1, only N spread optimally over pixels (what per-pixel N alone buys);
+  pilot S      the plan made from an S-sample pilot (the default JobSettings pooling), median of
+               --seeds pilots; "net" also charges the pilot's rays: uniform's rays at the plan's
+               relMSE over (final + pilot) rays.
+Pixels whose big pilot saw only zeros are taken as exactly zero in T (no rule-of-three prior).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from renderer.budget import Tolerance, plan
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings, pilot_tasks, schedule
+from renderer.pilot import LevelStats
+from renderer.scene import load_scene
+from renderer.tasks import merge_results, run_tasks
+from renderer.tracer import TraceSettings
+from renderer.variance import cost, variance
+
+
+def run_pilot(scene, size: int, job: JobSettings, seed: int, trace: TraceSettings):
+    """(pilot SampleSums, PilotSums, Schedule) of one pilot of job.pilot_spp samples per pixel."""
+    tasks = pilot_tasks(size, size, job)
+    sums, tree = merge_results(size * size, tasks, run_tasks(scene, tasks, seed, trace),
+                               levels=len(job.pilot_rates))
+    return sums, schedule(sums, tree, size, size, job)
+
+
+def widen(rates: np.ndarray, L: int) -> np.ndarray:
+    """Rates (n, L') as (n, L): missing levels run at rate 1 (lumped), extra ones are dropped."""
+    out = np.ones((rates.shape[0], L))
+    k = min(L, rates.shape[1])
+    out[:, :k] = rates[:, :k]
+    return out
+
+
+class Scorer:
+    """relMSE and rays of a plan under the true statistics T (n pixels, L levels)."""
+
+    def __init__(self, T: LevelStats, eps: float):
+        self.T, self.eps = T, eps
+        self.L = T.levels
+
+    def __call__(self, rates: np.ndarray, N: np.ndarray) -> tuple[float, float]:
+        T, r = self.T, widen(rates, self.L)
+        v = variance(T.V0, T.Vs, T.Hs, T.p, r)
+        return (float(np.mean(v / N / (T.I ** 2 + self.eps))),
+                float(np.sum(N * cost(T.t, T.p, r))))
+
+    def efficiency(self, rates, N) -> float:
+        rel, rays = self(rates, N)
+        return 1.0 / (rel * rays)
+
+    def uniform(self) -> float:
+        n = self.T.V0.size
+        return self.efficiency(np.ones((n, self.L)), np.ones(n))
+
+    def allocation_only(self) -> float:
+        T, n = self.T, self.T.V0.size
+        ones = np.ones((n, self.L))
+        w = variance(T.V0, T.Vs, T.Hs, T.p, ones) / (T.I ** 2 + self.eps)
+        c = cost(T.t, T.p, ones)
+        return self.efficiency(ones, np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300)
+
+
+def study(doc: dict, size: int, truth_spp: int, pilots: list[int], target: float, seeds: int,
+          nee: bool) -> dict:
+    doc = json.loads(json.dumps(doc))
+    doc["camera"]["width"] = doc["camera"]["height"] = size
+    sd = load_scene(doc)
+    scene = compile_scene(sd)
+    trace = TraceSettings(max_depth=sd.max_depth, nee=nee)
+    tol = Tolerance(mode="image_relmse", value=target)
+    big = JobSettings(tolerance=tol, pilot_spp=truth_spp)
+    _, sched = run_pilot(scene, size, big, 10_000, trace)
+    T = replace(sched.stats, V0=np.where(sched.stats.all_zero, 0.0, sched.stats.V0))
+    score = Scorer(T, big.budget.relmse_eps)
+    u = score.uniform()
+    best = plan(T, tol, big.rates, big.budget)
+    out = {"size": size, "truth_spp": truth_spp, "levels": T.levels, "nee": nee, "target": target,
+           "ceiling_gain": round(score.efficiency(best.rates, best.N) / u, 3),
+           "allocation_only_gain": round(score.allocation_only() / u, 3), "pilots": {}}
+    for spp in pilots:
+        job = JobSettings(tolerance=tol, pilot_spp=spp)
+        gains, nets, cal, share = [], [], [], []
+        for seed in range(seeds):
+            sums, s = run_pilot(scene, size, job, seed, trace)
+            rel, rays = score(s.plan.rates, s.plan.N)
+            pilot_rays = float(sums.rays.sum())
+            uniform_rays = 1.0 / (u * rel)  # uniform's rays to the same relMSE
+            gains.append(uniform_rays / rays)
+            nets.append(uniform_rays / (rays + pilot_rays))
+            cal.append(rel / target)
+            share.append(pilot_rays / (rays + pilot_rays))
+        out["pilots"][spp] = {"gain": round(statistics.median(gains), 3),
+                              "net_gain": round(statistics.median(nets), 3),
+                              "relmse_over_target": round(statistics.median(cal), 2),
+                              "pilot_share_of_rays": round(statistics.median(share), 3)}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", type=Path, default=Path("examples/cornell.json"))
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--truth-spp", type=int, default=256)
+    ap.add_argument("--pilot", type=int, action="append", default=None)
+    ap.add_argument("--target", type=float, default=1e-3)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--no-nee", action="store_true")
+    a = ap.parse_args()
+    doc = json.loads(a.scene.read_text())
+    res = study(doc, a.size, a.truth_spp, a.pilot or [6, 16], a.target, a.seeds, not a.no_nee)
+    print(json.dumps({"scene": a.scene.stem, **res}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
