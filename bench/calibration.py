@@ -7,6 +7,9 @@ uniform render of --ref-spp samples (cached in bench/out/, its own noise subtrac
   pixel_absolute / pixel_relative: q = mean over pixels of (error / target)^2, the scalar
     mean(RGB) (the pixel modes promise a standard error, so q = 1 is perfect);
   image_relmse: achieved relMSE (mean over pixels and channels) / requested.
+For the pixel modes q is also given over the pixels whose N the plan sized ("sized": N > n_min):
+a pixel held at n_min already has less variance than its target (hard cases 3 and 4; a sky pixel
+has none at all), so it pulls the all-pixel mean below 1 without anything being mis-predicted.
 Target band (issue 3): q in [0.7, 1.3]; relMSE ratio in [0.7, 1.3] (within 30%).
 """
 from __future__ import annotations
@@ -44,13 +47,16 @@ def reference(scene, name: str, size: int, spp: int, trace: TraceSettings):
     return ref, var
 
 
-def score(mode: str, t: float, img, ref, ref_var, job: JobSettings) -> float:
+def score(mode: str, t: float, img, ref, ref_var, job: JobSettings, sized=None) -> float:
+    """Achieved over requested error (module docstring); `sized` (n,) bool restricts the pixel
+    modes' mean to those pixels."""
     if mode == "image_relmse":
         err = (img - ref) ** 2 - ref_var[:, None]
         return float(np.mean(err / (ref ** 2 + job.budget.relmse_eps))) / t
     s, r = img.mean(axis=1), ref.mean(axis=1)
     target = t if mode == "pixel_absolute" else t * np.maximum(r, job.budget.relative_floor)
-    return float(np.mean(((s - r) ** 2 - ref_var) / target ** 2))
+    q = ((s - r) ** 2 - ref_var) / target ** 2
+    return float(np.mean(q if sized is None else q[sized])) if (sized is None or sized.any()) else float("nan")
 
 
 def main() -> None:
@@ -71,10 +77,18 @@ def main() -> None:
         for mode, sweep in SWEEP.items():
             for t in sweep:
                 job = JobSettings(tolerance=Tolerance(mode=mode, value=t))
-                got = [score(mode, t, render_to_tolerance(scene, job, seed=s, trace=trace).out.image.reshape(-1, 3),
-                             ref, ref_var, job) for s in range(a.seeds)]
+                got, sized = [], []
+                for seed in range(a.seeds):
+                    res = render_to_tolerance(scene, job, seed=seed, trace=trace)
+                    img = res.out.image.reshape(-1, 3)
+                    mask = res.schedule.plan.N > job.budget.n_min
+                    got.append(score(mode, t, img, ref, ref_var, job))
+                    sized.append(score(mode, t, img, ref, ref_var, job, mask))
                 row = {"scene": path.stem, "mode": mode, "tolerance": t, "achieved_over_requested":
                        round(float(np.mean(got)), 3), "per_seed": [round(g, 3) for g in got]}
+                if mode != "image_relmse":
+                    row["sized_pixels"] = round(float(np.mean(sized)), 3)
+                    row["sized_share"] = round(float(np.mean(mask)), 3)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     inside = [0.7 <= r["achieved_over_requested"] <= 1.3 for r in rows]

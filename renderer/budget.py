@@ -144,7 +144,8 @@ def variance_targets(stats: LevelStats, tol: Tolerance, var: np.ndarray, c: np.n
     if tol.mode == "pixel_absolute":
         return np.full(n, tol.value ** 2)
     if tol.mode == "pixel_relative":
-        return (tol.value * np.maximum(stats.I, budget.relative_floor)) ** 2
+        I = stats.I if stats.I_low is None else stats.I_low
+        return (tol.value * np.maximum(I, budget.relative_floor)) ** 2
     w = relmse_weights(stats, var, budget.relmse_eps)
     N = allocate_relmse(w, c, tol.value, budget.n_max)
     # a pixel with nothing to measure gets the average share of the error budget
@@ -160,7 +161,8 @@ def predicted_error(stats: LevelStats, tol: Tolerance, var_pixel: np.ndarray,
     if tol.mode == "pixel_absolute":
         return float(np.sqrt(var_pixel.max()))
     if tol.mode == "pixel_relative":
-        return float(np.max(np.sqrt(var_pixel) / np.maximum(stats.I, budget.relative_floor)))
+        I = stats.I if stats.I_low is None else stats.I_low
+        return float(np.max(np.sqrt(var_pixel) / np.maximum(I, budget.relative_floor)))
     return float(np.mean(relmse_weights(stats, var_pixel, budget.relmse_eps)))
 
 

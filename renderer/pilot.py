@@ -61,6 +61,7 @@ class LevelStats:
     all_zero: np.ndarray
     intersections: np.ndarray
     dof: np.ndarray | None = None
+    I_low: np.ndarray | None = None  # (n,) min of I and its 3 x 3 neighbours' pooled mean
 
     @property
     def levels(self) -> int:
@@ -214,6 +215,9 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
                    window=settings.camera_window, image_samples=0.0)
     I, _ = shrink(samples.mean * count, count)
+    # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
+    # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
+    _, I_near = shrink(samples.mean * count, count, window=settings.camera_window, image_samples=0.0)
     t = np.empty((n, L + 1))
     t[:, 0], _ = shrink(pilot.rays[:, 0], count)
     S, E, p = (np.empty((n, L)) for _ in range(3))
@@ -244,6 +248,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
                        dof=_effective_dof(count - 1.0, settings.camera_prior_samples),
+                       I_low=np.minimum(I, I_near),
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I"):
         if not np.all(np.isfinite(getattr(stats, name))):
