@@ -135,9 +135,9 @@ def export(scene, folder: Path) -> Path:
 class MitsubaAdapter:
     """Runs the child process; `available`/`reason` after `probe()`."""
 
-    def __init__(self, timeout: float = 1800.0):
+    def __init__(self, timeout: float = 1800.0, tmp: Path | None = None):
         self.timeout = timeout
-        self.tmp = Path(tempfile.mkdtemp(prefix="tolfarm-report-mitsuba-"))
+        self.tmp = tmp or Path(tempfile.mkdtemp(prefix="tolfarm-report-mitsuba-"))
         self.libllvm = find_libllvm()
         self.env = dict(os.environ)
         if self.libllvm:
@@ -182,6 +182,11 @@ class MitsubaAdapter:
         """Per spp: wall times, relMSE and RMSE (against ref, its noise subtracted) of each repeat."""
         return self._run(self.folder(scene), {"sweep": {"variant": variant, "spp": spp, "repeats": repeats,
                                                         "seed": seed, "ref": self._ref_file(ref)}})
+
+    def means(self, scene, variant: str, spp: int, passes: int, seed: int = 0) -> np.ndarray:
+        """(passes, 3) mean RGB of `passes` independent spp-sample Mitsuba images of `scene`."""
+        job = {"means": {"variant": variant, "spp": spp, "passes": passes, "seed": seed}}
+        return np.array(self._run(self.folder(scene), job)["means"])
 
     def reference(self, scene, spp_batch: int, max_batches: int, noise_goal: float, max_seconds: float):
         """(list of (H, W, 3) batch images, seconds) rendered by llvm_ad_rgb, or None."""

@@ -7,7 +7,8 @@ one PLY per material, sky.npy) and a job JSON; output: one JSON object on stdout
 
 Jobs: {"probe": true} (versions, variants); {"sweep": {variant, spp: [...], repeats, seed,
 ref: path.npz}} (per spp: wall times, relMSE and RMSE of each repeat); {"reference": {spp_batch,
-max_batches, noise_goal, out: path.npz}} (llvm_ad_rgb batches with distinct seeds).
+max_batches, noise_goal, out: path.npz}} (llvm_ad_rgb batches with distinct seeds); {"means": {variant,
+spp, passes, seed}} (per pass, the image's mean RGB: the brightness check of tests/bench).
 Timing as in ../shared/peer/mitsuba_render.py: mi.render() up to the finished image (dr.eval +
 dr.sync_thread), after one warm-up render (JIT compile or kernel-cache load) per sweep.
 """
@@ -148,12 +149,21 @@ def reference(folder: str, job: dict) -> dict:
     return {"batches": len(batches), "spp_batch": done, "seconds": time.perf_counter() - t0}
 
 
+def means(folder: str, job: dict) -> dict:
+    r = _Renderer(folder, job["variant"])
+    out = [r.render(job["spp"], job["seed"] + k)[0].reshape(-1, 3).mean(axis=0).tolist()
+           for k in range(job["passes"])]
+    return {"variant": job["variant"], "means": out, **_versions()}
+
+
 def main() -> None:
     folder, job = sys.argv[1] or None, json.loads(sys.argv[2])
     if "probe" in job:
         out = probe(folder, job.get("variant", "llvm_ad_rgb"))
     elif "sweep" in job:
         out = sweep(folder, job["sweep"])
+    elif "means" in job:
+        out = means(folder, job["means"])
     else:
         out = reference(folder, job["reference"])
     print(json.dumps(out), flush=True)
