@@ -1,6 +1,6 @@
 """The farm's scaling and overhead, in one run against baselines measured in the same run.
 
-    python bench/farm_scaling.py [--scene examples/cornell.json] [--size 128] [--tolerance 1e-3]
+    python bench/farm_scaling.py [--scene examples/cornell.json] [--size 192] [--tolerance 1e-3]
                                  [--repeats 3] [--tiny-size 128]
 
 Starts a real redis-server, the API (`python -m service serve`) and worker processes
@@ -16,10 +16,18 @@ Starts a real redis-server, the API (`python -m service serve`) and worker proce
     well under a millisecond of rendering) through the 2 workers: pilot tasks committed per second,
     from the first task started to the last committed (job fields `started`, `pilot_finished`).
 
+(d) timeline: every worker logs each task's start, end and CPU seconds (worker/loop.py); the last
+    run of each worker count is split into pilot stage, gap, scheduling, gap, final stage (and its
+    tail: from the first worker running out of final tasks to the last commit), assembly (image
+    download), and each worker's idle time. The critical path from the tasks' CPU times (each stage
+    list-scheduled on n workers in queue order, stages in sequence) gives the speed-up the job's
+    structure allows whatever the load: predicted = makespan(1) / makespan(2).
+
 Farm wall time = from just before POST /v1/jobs to the job's `finished` time (written by the worker
 that committed its last task) plus the time to download the assembled image.exr: submission,
 queueing, transfers, the scheduling stage and the merge included. Workers are warm (numba cache,
-scene cache) from a first, untimed job, as is the local renderer.
+scene cache): every worker process the bench starts (it stops and starts them to change their
+number) runs untimed jobs until it has rendered a pilot and a final task; so is the local renderer.
 """
 from __future__ import annotations
 
@@ -73,6 +81,7 @@ class Farm:
 
     def __init__(self):
         self.tmp = tempfile.mkdtemp(prefix="tolfarm-bench-")
+        self.log_path: dict[int, str] = {}
         port = free_port()
         self.redis_url = f"redis://127.0.0.1:{port}/0"
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -103,9 +112,36 @@ class Farm:
 
     def _spawn(self, *args: str) -> subprocess.Popen:
         """A farm process; its output goes to a log in the farm's temp dir (shown if a job fails)."""
-        log = open(os.path.join(self.tmp, f"{args[0]}-{len(os.listdir(self.tmp))}.log"), "wb")
-        return subprocess.Popen([sys.executable, "-m", "service", *args], env=self.env,
-                                stdout=log, stderr=subprocess.STDOUT)
+        path = os.path.join(self.tmp, f"{args[0]}-{len(os.listdir(self.tmp))}.log")
+        p = subprocess.Popen([sys.executable, "-m", "service", *args], env=self.env,
+                             stdout=open(path, "wb"), stderr=subprocess.STDOUT)
+        self.log_path[p.pid] = path
+        return p
+
+    def kinds_done(self, p: subprocess.Popen) -> set[str]:
+        """Kinds of task the worker process p has committed so far (from its log)."""
+        kinds = set()
+        for line in Path(self.log_path[p.pid]).read_text().splitlines():
+            try:
+                rec = json.loads(line) if '"cpu_seconds"' in line else {}
+            except ValueError:  # a line being written
+                continue
+            if rec.get("outcome") in ("committed", "scheduling", "scheduled", "done"):
+                kinds.add(rec["kind"])
+        return kinds
+
+    def warm(self, body: dict, max_jobs: int = 6) -> int:
+        """Run untimed jobs until every worker has run each kind of task (numba kernels loaded
+        from the cache, the scene fetched and built: ~1 CPU s and 2-5 s of wall time in a new
+        process's first pilot task, which holds the pilot barrier meanwhile; ~0.14 s in its first
+        scheduling task). The workers for the 2-worker runs are started anew; without this the
+        timed job paid one worker's first-call cost (measured: its first pilot task 0.94 CPU s
+        and 4.7 s wall against 0.04 s and 0.2 s warm, at load 5). Returns the warm-up jobs run."""
+        for n in range(max_jobs):
+            if all(set(STAGES) <= self.kinds_done(p) for p in self.workers):
+                return n
+            self.run(body)
+        return max_jobs
 
     def logs(self) -> str:
         return "".join(f"--- {name}\n" + Path(self.tmp, name).read_text()[-3000:]
@@ -151,7 +187,25 @@ class Farm:
         exr = self.http.get(f"/v1/jobs/{job_id}/image.exr")
         exr.raise_for_status()
         fetch = time.perf_counter() - t1
+        fields.update(id=job_id, submitted=repr(t0), fetch=repr(fetch))
         return float(fields["finished"]) - t0 + fetch, self.cpu() - cpu0, fields, exr.content
+
+    def task_log(self, job_id: str) -> list[dict]:
+        """The workers' "task <outcome>" log lines of one job (start, end, cpu_seconds, kind...)."""
+        out = []
+        for name in os.listdir(self.tmp):
+            if not name.startswith("worker"):
+                continue
+            for line in Path(self.tmp, name).read_text().splitlines():
+                if f'"{job_id}"' not in line:
+                    continue
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if rec.get("job") == job_id and "cpu_seconds" in rec:
+                    out.append(rec)
+        return out
 
     def close(self) -> None:
         self.http.close()
@@ -198,10 +252,79 @@ def load() -> str:
     return f"load average {one:.2f} (1 min) {five:.2f} (5 min) on {os.cpu_count()} cores"
 
 
+STAGES = ("pilot", "schedule", "final")
+
+
+def makespan(cpu: dict[str, list[float]], n: int) -> float:
+    """Critical path of a job on n workers from its tasks' CPU seconds (per kind, in queue order):
+    each stage's tasks taken in that order by whichever worker is free first, the stages one after
+    another (the barriers). Per-task queue overhead and other load are left out."""
+    total = 0.0
+    for kind in STAGES:
+        free = [0.0] * n
+        for c in cpu.get(kind, []):
+            i = free.index(min(free))
+            free[i] += c
+        total += max(free)
+    return total
+
+
+def task_cpu(tasks: list[dict], by_number: bool = False) -> dict[str, list[float]]:
+    """CPU seconds of each committed task per kind, in the order the tasks were taken (queue
+    order: the workers take the oldest entry first), or by task number (f0, f1, ...: the order
+    final tasks were queued in before they were queued longest predicted first)."""
+    out: dict[str, list[float]] = {}
+    key = (lambda t: (t["task"][0], int(t["task"][1:] or 0))) if by_number else (lambda t: t["start"])
+    for t in sorted(tasks, key=key):
+        if t["outcome"] in ("committed", "scheduling", "scheduled", "done"):
+            out.setdefault(t["kind"], []).append(t["cpu_seconds"])
+    return out
+
+
+def timeline(fields: dict, tasks: list[dict]) -> list[tuple[str, float, str]]:
+    """Where one job's wall time went: rows (what, seconds, note), from submission to the image."""
+    t0, fin, fetch = float(fields["submitted"]), float(fields["finished"]), float(fields["fetch"])
+    by = {k: [t for t in tasks if t["kind"] == k] for k in STAGES}
+    if not all(by.values()):
+        return [("(no task log lines for this job)", float("nan"), "")]
+    span = {k: (min(t["start"] for t in v), max(t["end"] for t in v)) for k, v in by.items()}
+    workers = sorted({t["worker"] for t in tasks})
+    last_final = [max((t["end"] for t in by["final"] if t["worker"] == w), default=span["final"][0])
+                  for w in workers]
+    wall = fin - t0 + fetch
+    rows = [
+        ("submit -> first pilot task", span["pilot"][0] - t0, ""),
+        ("pilot stage", span["pilot"][1] - span["pilot"][0], f"{len(by['pilot'])} tasks"),
+        ("gap before scheduling", span["schedule"][0] - span["pilot"][1], ""),
+        ("scheduling task", span["schedule"][1] - span["schedule"][0],
+         f"{sum(t['cpu_seconds'] for t in by['schedule']):.2f} CPU s"),
+        ("gap before final", span["final"][0] - span["schedule"][1], ""),
+        ("final stage", span["final"][1] - span["final"][0],
+         f"{len(by['final'])} tasks; tail (first worker out of work -> last commit) "
+         f"{span['final'][1] - min(last_final):.2f} s"),
+        ("last commit -> finished + image download (assembly)", fin - span["final"][1] + fetch, ""),
+        ("wall", wall, ""),
+    ]
+    for w in workers:
+        busy = sum(t["end"] - t["start"] for t in tasks if t["worker"] == w)
+        cpu = sum(t["cpu_seconds"] for t in tasks if t["worker"] == w)
+        rows.append((f"worker {w.split(':')[1]} idle", wall - busy,
+                     f"busy {busy:.2f} s, {cpu:.2f} CPU s in {sum(t['worker'] == w for t in tasks)} tasks"))
+    return rows
+
+
+def print_timeline(n: int, fields: dict, tasks: list[dict]) -> None:
+    print(f"    timeline of the last job with {n} worker(s):")
+    for what, sec, note in timeline(fields, tasks):
+        print(f"      {what:<52} {sec:7.2f} s  {note}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="examples/cornell.json")
-    ap.add_argument("--size", type=int, default=128, help="image width = height, pixels")
+    # 192^2: ~22 CPU s per job; at 128^2 (~10 s) the fixed serial part (submission, scheduling,
+    # assembly and download: ~0.35 s) is 7% of the 2-worker wall time.
+    ap.add_argument("--size", type=int, default=192, help="image width = height, pixels")
     ap.add_argument("--tolerance", type=float, default=1e-3, help="image_relmse tolerance")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--task-rays", type=float, default=1e6, help="predicted rays per final task: "
@@ -223,19 +346,20 @@ def main() -> None:
     try:
         walls: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
         cpus: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
-        info = {}
+        info, logs = {}, {}
         for rep in range(args.repeats):
             for n in (2, 1) if rep % 2 == 0 else (1, 2):  # alternate, so drifting load hits both
                 farm.set_workers(n)
-                if rep == 0 and n == 2:
-                    farm.run(body)  # warm-up job: scene cache, first numba calls in each worker
+                warmed = farm.warm(body)  # untimed: scene cache, first numba calls in new workers
                 wall, cpu, fields, exr = farm.run(body)
                 walls[f"farm{n}"].append(wall)
                 cpus[f"farm{n}"].append(cpu)
                 info[n] = fields
+                logs[n] = farm.task_log(fields["id"])
                 print(f"  run {rep + 1}: farm, {n} worker(s): {wall:.2f} s, {cpu:.2f} CPU s "
                       f"({fields['final_total']} final tasks, predicted error "
-                      f"{float(fields['predicted_error']):.4g})", flush=True)
+                      f"{float(fields['predicted_error']):.4g}; after {warmed} untimed warm-up "
+                      f"job(s))", flush=True)
             wall, cpu, res = local_render(doc, body, 2)
             walls["local"].append(wall)
             cpus["local"].append(cpu)
@@ -256,13 +380,25 @@ def main() -> None:
               f"(2 threads) {med['local']:.2f} s: {100 * overhead:.1f}% of the farm's wall time "
               f"(target <= 10%); in CPU time: (farm - local) / farm = "
               f"{100 * (cpu['farm2'] - cpu['local']) / cpu['farm2']:.1f}%", flush=True)
+        print("(d) where the wall time goes (worker task logs)")
+        for n in (1, 2):
+            print_timeline(n, info[n], logs[n])
+        for n in (1, 2):
+            c = task_cpu(logs[n])
+            m1, m2 = makespan(c, 1), makespan(c, 2)
+            print(f"    critical path from the task CPU times of the {n}-worker job: "
+                  f"{m1:.2f} s on 1 worker, {m2:.2f} s on 2: predicted speed-up {m1 / m2:.2f}x "
+                  f"(in task-number order: {m1 / makespan(task_cpu(logs[n], True), 2):.2f}x; "
+                  f"scheduling {sum(c.get('schedule', [])):.2f} CPU s, final tasks "
+                  f"{min(c.get('final', [0])):.2f}-{max(c.get('final', [0])):.2f} CPU s)", flush=True)
 
         tps = []
         tiny = {"scene": {**doc, "camera": {**doc["camera"], "width": args.tiny_size,
                                             "height": args.tiny_size}},
                 "spp": 1, "pilot": {"spp": 1}, "tile_size": 4, "seed": 1}
         farm.set_workers(2)
-        farm.run(tiny)  # warm-up
+        if farm.warm(tiny) == 0:
+            farm.run(tiny)  # warm-up: the tiny job's scene
         for _ in range(args.repeats):
             _, _, fields, _ = farm.run(tiny)
             n = int(fields["pilot_total"])

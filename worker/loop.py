@@ -117,11 +117,15 @@ class Worker:
     def process(self, d: Delivery) -> str:
         """Run one delivery to its end: commit, hand back, drop or fail. Returns what happened.
         Every log line meanwhile carries the job and task ids; one line says how it ended."""
-        t0 = time.monotonic()
+        t0, wall0, cpu0 = time.monotonic(), time.time(), time.process_time()
         with log_context(job=d.job_id, task=d.task_id, kind=d.kind):
             outcome = self._process(d)
-            log.info("task %s", outcome, extra={"outcome": outcome, "reclaimed": d.reclaimed,
-                                                "seconds": round(time.monotonic() - t0, 3)})
+            # start/end (unix s) and this process's CPU seconds: bench/farm_scaling.py builds the
+            # job's timeline and its load-independent critical path from these lines.
+            log.info("task %s", outcome, extra={
+                "outcome": outcome, "reclaimed": d.reclaimed, "seconds": round(time.monotonic() - t0, 3),
+                "start": round(wall0, 4), "end": round(time.time(), 4),
+                "cpu_seconds": round(time.process_time() - cpu0, 4)})
         return outcome
 
     def _process(self, d: Delivery) -> str:
