@@ -11,7 +11,7 @@ from typing import Callable
 from .accum import SampleSums
 from .compiled import CompiledScene
 from .job import Assembled, JobSettings, Schedule, assemble, final_tasks, pilot_tasks, schedule, summary
-from .tasks import Task, merge_results, run_tasks
+from .tasks import Task, longest_first, merge_results, run_tasks
 from .tracer import TaskResult, TraceSettings
 
 # progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot" or "final"
@@ -45,7 +45,8 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     if on_schedule:
         on_schedule(sched, ftasks)
     fres = run_tasks(scene, ftasks, seed, trace, threads,
-                     (lambda t, r: progress("final", t, r, ftasks)) if progress else None)
+                     (lambda t, r: progress("final", t, r, ftasks)) if progress else None,
+                     order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
     fsums, _ = merge_results(W * H, ftasks, fres)
     t3 = time.perf_counter()
     out = assemble(fsums, sched, W, H)

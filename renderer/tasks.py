@@ -62,10 +62,24 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def longest_first(tasks: list, cost_sample: np.ndarray) -> list[int]:
+    """Indices of `tasks` by predicted rays, sum over its pixels of sample_count * C_p (cost_sample
+    (P,) rays per camera sample, at least 1), largest first, ties in task order.
+
+    The order tasks are handed out in, never the order their results merge in: with the big tasks
+    first, the last ones a worker takes are the small remainders, so the workers run out of work
+    at nearly the same time (the final stage's tail is short). Takes renderer Tasks and
+    service.scheduling.TaskSpecs alike (both have pixels and sample_count)."""
+    c = np.maximum(np.asarray(cost_sample, np.float64), 1.0)
+    rays = [float(np.sum(t.sample_count * c[t.pixels])) for t in tasks]
+    return sorted(range(len(tasks)), key=lambda i: (-rays[i], i))
+
+
 def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: TraceSettings = TraceSettings(),
-              threads: int | None = None, progress: Callable[[Task, TaskResult], None] | None = None
-              ) -> list[TaskResult]:
-    """Render tasks on `threads` threads; results in task order. progress(task, result) per task."""
+              threads: int | None = None, progress: Callable[[Task, TaskResult], None] | None = None,
+              order: list[int] | None = None) -> list[TaskResult]:
+    """Render tasks on `threads` threads; results in task order. progress(task, result) per task.
+    order: the indices in the order the threads take them (default: task order)."""
     accel = get_accel(scene)  # build once, before the threads share it
     threads = threads or default_threads()
 
@@ -81,10 +95,11 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
                 progress(t, results[-1])
         return results
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        for t, res in zip(tasks, pool.map(one, tasks)):
-            results.append(res)
+        futures = {i: pool.submit(one, tasks[i]) for i in (order or range(len(tasks)))}
+        for i, t in enumerate(tasks):
+            results.append(futures[i].result())
             if progress:
-                progress(t, res)
+                progress(t, results[-1])
     return results
 
 

@@ -13,6 +13,7 @@ import redis
 
 from renderer import job as rjob
 from renderer.accum import PilotSums, SampleSums
+from renderer.tasks import longest_first
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
 from service import keys
 from service.assembly import merge_results, pack_result
@@ -148,7 +149,10 @@ def schedule(ctx: Context, d: Delivery) -> str:
     pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan, merged.pilot, times))
     pipe.execute()
     ctx.checkpoint(d)
-    ok = ctx.queue.queue_final(d, info.spec.priority, ids, plan.predicted_rays, plan.predicted_error)
+    # Queued longest predicted first (renderer.tasks.longest_first): the small remainders go last,
+    # so the workers run out of final tasks together. Merging stays in task-number order.
+    queued = [ids[i] for i in longest_first(tasks, plan.cost)]
+    ok = ctx.queue.queue_final(d, info.spec.priority, queued, plan.predicted_rays, plan.predicted_error)
     return "scheduled" if ok else "duplicate"
 
 

@@ -97,3 +97,26 @@ def test_cancel_stops_a_task_between_chunks(r, store, scene_doc, monkeypatch):
     assert not t.is_alive() and w.tiles_done == 0
     assert r.hlen(keys.job_results(job)) == 0 and store.get(job).state == "cancelled"
     assert w.queue.pending(keys.stream(5)) == []
+
+
+@pytest.mark.timeout(120)
+def test_final_tasks_are_queued_longest_predicted_first(r, store, scene_doc):
+    """The scheduling task queues the final tasks by predicted rays, largest first (the small
+    remainders last, so workers run out of work together); task numbers, which fix the merge
+    order, are unchanged: f0.. are the renderer's cut in order."""
+    from renderer.tasks import longest_first
+    from service.codec import unpack_arrays
+    from service.scheduling import TaskSpec
+
+    job = submit(store, scene_doc, spp=None, tolerance={"mode": "image_relmse", "value": 0.02},
+                 pilot={"spp": 4, "rates": [2, 2]}, task_rays=20_000, seed=2)
+    assert Worker(r, block_ms=50).run(max_tasks=4 + 1) == 5  # the pilot tiles and the scheduling task
+    queued = [f[b"task"].decode() for _, f in r.xrange(keys.stream(keys.PRIORITY_DEFAULT))]
+    n = int(store.get(job).get("final_total"))
+    assert n > 3 and sorted(queued, key=lambda t: int(t[1:])) == [f"f{i}" for i in range(n)]
+    tasks = [TaskSpec.unpack(r.hget(keys.job_tasks(job), f"f{i}")) for i in range(n)]
+    cost = unpack_arrays(r.hget(keys.job_plan(job), "cost"))["cost"]
+    rays = [float(np.sum(t.sample_count * np.maximum(cost[t.pixels], 1))) for t in tasks]
+    assert queued == [f"f{i}" for i in longest_first(tasks, cost)]
+    assert [rays[int(t[1:])] for t in queued] == sorted(rays, reverse=True)
+    assert rays[int(queued[0][1:])] > rays[int(queued[-1][1:])]
