@@ -28,9 +28,11 @@ from service.jobs import InFlightFull, Job, JobStore
 bearer = HTTPBearer(auto_error=False, description="one of TOLFARM_API_TOKENS (when it is set)")
 
 
-def require_token(settings: SettingsDep,
-                  cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
-    """The caller's owner name; 401 without a valid bearer token when tokens are configured."""
+async def require_token(settings: SettingsDep,
+                        cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
+    """The caller's owner name; 401 without a valid bearer token when tokens are configured.
+    `async` though it awaits nothing: a few digest comparisons, cheaper on the event loop than the
+    thread-pool round trip FastAPI gives a sync dependency on every request."""
     tokens = settings.tokens()
     if not tokens:
         return ""

@@ -106,8 +106,7 @@ class JobStore:
 
     def in_flight(self, owner: str, limit: int) -> int:
         """How many unfinished jobs `owner` has (exact up to `limit`: O(1) below it)."""
-        return int(self.queue._scripts["IN_FLIGHT"](keys=[keys.in_flight(owner)],
-                                                    args=[keys.PREFIX, int(limit)]))
+        return int(self.queue.script("IN_FLIGHT", [keys.in_flight(owner)], [keys.PREFIX, int(limit)]))
 
     def get(self, job_id: str) -> Job | None:
         raw = self.r.hgetall(keys.job(job_id))

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import redis
+from redis.commands.core import Script
+from redis.connection import Encoder
 
 from service import keys
 from worker import lua
@@ -38,6 +40,24 @@ for i = 1, #KEYS do
 end
 return false
 """
+
+
+class _Utf8:
+    """Stands in for a client when a Script is built: its source only needs encoding to be hashed."""
+
+    @staticmethod
+    def get_encoder() -> Encoder:
+        return Encoder("utf-8", "strict", False)
+
+
+# Each script hashed once per process, not once per Queue: the API builds a Queue (in its JobStore)
+# per request, and hashing a dozen scripts was a measurable share of a status call's CPU. Run with
+# the Queue's own client (Script.__call__(client=...)).
+_SCRIPTS = {name: Script(_Utf8(), source) for name, source in {
+    **{name: getattr(lua, name) for name in (
+        "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
+        "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")},
+    "TAKE": TAKE}.items()}
 
 
 class Clock(Protocol):
@@ -94,10 +114,6 @@ class Queue:
         self.reclaim_interval = (min(keys.RECLAIM_INTERVAL, lease_ms / 2000)
                                  if reclaim_interval is None else reclaim_interval)
         self._next_reclaim = float("-inf")
-        self._scripts = {name: r.register_script(getattr(lua, name)) for name in (
-            "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY",
-            "RENEW", "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")}
-        self._take = r.register_script(TAKE)
 
     # --- plumbing ----------------------------------------------------------------------------------
     def ensure_groups(self) -> None:
@@ -109,11 +125,15 @@ class Queue:
                 if "BUSYGROUP" not in str(exc):
                     raise
 
+    def script(self, name: str, key_names: list[str], args: list) -> object:
+        """Run one of the scripts of worker/lua.py (or TAKE) by name (EVALSHA, loaded on demand)."""
+        return _SCRIPTS[name](keys=key_names, args=args, client=self.r)
+
     def job_script(self, name: str, job_id: str, extra_keys: list[str], args: list) -> object:
         """Run a job script (see worker/lua.py for the KEYS/ARGV convention)."""
         k = list(keys.job_keys(job_id)) + list(extra_keys)
         a = [job_id, repr(self.clock.now()), keys.PREFIX, self.retention] + list(args)
-        return self._scripts[name](keys=k, args=a)
+        return self.script(name, k, a)
 
     # --- taking tasks ------------------------------------------------------------------------------
     def take(self, block_ms: int = keys.BLOCK_MS) -> Delivery | None:
@@ -125,7 +145,7 @@ class Queue:
             d = self.reclaim()
             if d is not None:
                 return d
-        got = self._take(keys=list(keys.STREAMS), args=[keys.GROUP, self.consumer])
+        got = self.script("TAKE", list(keys.STREAMS), [keys.GROUP, self.consumer])
         if got:
             s, entry_id, flat = got
             return _delivery(_text(s), entry_id, dict(zip(flat[::2], flat[1::2])))
@@ -171,7 +191,7 @@ class Queue:
     # --- while rendering ---------------------------------------------------------------------------
     def renew(self, d: Delivery) -> int:
         """Reset the lease: 1 renewed, 0 another consumer owns it now, -1 it is committed (stop)."""
-        return int(self._scripts["RENEW"](keys=[d.stream], args=[keys.GROUP, self.consumer, d.entry_id]))
+        return int(self.script("RENEW", [d.stream], [keys.GROUP, self.consumer, d.entry_id]))
 
     # --- finishing ---------------------------------------------------------------------------------
     def commit(self, d: Delivery, stage: str, result: bytes, rays: int) -> str:
@@ -201,9 +221,8 @@ class Queue:
 
     def hand_back(self, d: Delivery) -> bool:
         """Give a task back without waiting for the lease (SIGTERM). False if no longer ours."""
-        return bool(self._scripts["HANDBACK"](
-            keys=[d.stream, keys.job_tries(d.job_id)],
-            args=[keys.GROUP, self.consumer, d.entry_id, d.job_id, d.task_id, d.kind]))
+        return bool(self.script("HANDBACK", [d.stream, keys.job_tries(d.job_id)],
+                                [keys.GROUP, self.consumer, d.entry_id, d.job_id, d.task_id, d.kind]))
 
     def drop(self, d: Delivery) -> None:
         """Acknowledge and delete an entry whose job is finished or gone (nothing to render)."""
@@ -232,9 +251,8 @@ class Queue:
         if not entry:
             return False
         d = _delivery(stream, *entry[0])
-        return bool(self._scripts["RECORD_CRASH"](
-            keys=[stream, keys.job(d.job_id), keys.job_failures(d.job_id)],
-            args=[keys.GROUP, consumer, entry_id, d.task_id, how, self.lease_ms]))
+        return bool(self.script("RECORD_CRASH", [stream, keys.job(d.job_id), keys.job_failures(d.job_id)],
+                                [keys.GROUP, consumer, entry_id, d.task_id, how, self.lease_ms]))
 
     # --- inspection (tests, GET /v1/workers) -------------------------------------------------------
     def pending(self, stream: str) -> list[dict]:
