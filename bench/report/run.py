@@ -53,7 +53,9 @@ class Config:
 
 def config(quick: bool) -> Config:
     if not quick:
-        return Config(mode="full", scale=1.0, repeats=3)
+        # half of each scene's own resolution (256^2 -> 128^2; gap_room keeps its 32^2): at full size
+        # the Cornell box alone took ~19 min of the 30 the issue allows (session 2's run)
+        return Config(mode="full", scale=0.5, repeats=3)
     return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
                   ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2)
 

@@ -137,8 +137,9 @@ def load(name: str, scale: float = 1.0, heightfield_resolution: int | None = Non
     if size is not None:
         cam["width"], cam["height"] = size
     elif scale != 1.0:
-        cam["width"] = max(16, int(round(cam["width"] * scale)))
-        cam["height"] = max(16, int(round(cam["height"] * scale)))
+        # never below 32 px a side (or the scene's own size, if smaller): gap_room is 32^2 already
+        cam["width"] = max(min(cam["width"], 32), int(round(cam["width"] * scale)))
+        cam["height"] = max(min(cam["height"], 32), int(round(cam["height"] * scale)))
     if heightfield_resolution is not None:
         for sh in doc["shapes"]:
             if sh["type"] == "heightfield":
@@ -216,8 +217,8 @@ def mitsuba_reference(scene: Scene, adapter, spp_batch: int, max_batches: int, n
 
 def cached_image(name: str, size: tuple[int, int]) -> np.ndarray | None:
     """The image of a cached reference of scene `name` at `size` (W, H), for the thumbnails."""
-    if name == "cornell" and size == (256, 256):
-        return cornell_file_reference().image
+    if name == "cornell" and size[0] == size[1] and 256 % size[0] == 0:
+        return downsample(cornell_file_reference(), 256 // size[0]).image
     for path in sorted(REF_DIR.glob(f"{name}_*.npz")):
         img = np.load(path)["image"]
         if img.shape[:2] == (size[1], size[0]):
@@ -231,6 +232,14 @@ def cornell_file_reference() -> Reference:
     return Reference(img, se ** 2, "Mitsuba 3, 8192 spp (tests/data/cornell_reference.npy)", 0.0, 8192)
 
 
+def downsample(ref: Reference, f: int) -> Reference:
+    """The reference at 1/f the resolution: means of f x f pixel blocks, and their variances."""
+    H, W, C = ref.image.shape
+    img = ref.image.reshape(H // f, f, W // f, f, C).mean(axis=(1, 3))
+    var = ref.var.reshape(H // f, f, W // f, f, C).sum(axis=(1, 3)) / f ** 4
+    return Reference(img, var, f"{ref.renderer}, {f} x {f} pixel means", ref.seconds, ref.spp * f * f)
+
+
 def references(scene: Scene, adapter, cfg, regenerate: bool) -> tuple[Reference, Reference | None]:
     """(reference for tolfarm's curves, reference for Mitsuba's curves or None).
 
@@ -238,8 +247,10 @@ def references(scene: Scene, adapter, cfg, regenerate: bool) -> tuple[Reference,
     tests/renderer/test_peer.py) for both. Every other scene gets one reference per renderer, so
     each curve measures its renderer's convergence to its own converged image; how far the two
     references are apart is reported separately (a bias of either renderer or of the conversion)."""
-    if scene.name == "cornell" and scene.size == (256, 256):
+    if scene.name == "cornell" and scene.size[0] == scene.size[1] and 256 % scene.size[0] == 0:
         ref = cornell_file_reference()
+        if scene.size != (256, 256):  # a box filter's pixel at 256/f px is the mean of f x f at 256
+            ref = downsample(ref, 256 // scene.size[0])
         return ref, ref
     tref = tolfarm_reference(scene, cfg.ref_spp_batch, cfg.ref_max_batches, cfg.ref_noise_goal,
                              cfg.ref_max_seconds, regenerate)
