@@ -130,18 +130,30 @@ class Farm:
                 kinds.add(rec["kind"])
         return kinds
 
-    def warm(self, body: dict, max_jobs: int = 6) -> int:
+    def warm(self, body: dict, max_jobs: int = 8) -> int:
         """Run untimed jobs until every worker has run each kind of task (numba kernels loaded
         from the cache, the scene fetched and built: ~1 CPU s and 2-5 s of wall time in a new
         process's first pilot task, which holds the pilot barrier meanwhile; ~0.14 s in its first
         scheduling task). The workers for the 2-worker runs are started anew; without this the
         timed job paid one worker's first-call cost (measured: its first pilot task 0.94 CPU s
-        and 4.7 s wall against 0.04 s and 0.2 s warm, at load 5). Returns the warm-up jobs run."""
+        and 4.7 s wall against 0.04 s and 0.2 s warm, at load 5). Which worker takes the one
+        scheduling task is chance, so the loop runs the job at 32 x 32 (same kernels, ~0.5 s),
+        then the job itself once (its scene into every worker's cache). Returns the jobs run."""
+        cam = body["scene"]["camera"]
+        small = {**body, "scene": {**body["scene"], "camera": {**cam, "width": min(32, cam["width"]),
+                                                              "height": min(32, cam["height"])}},
+                 "tile_size": 8}
+        if "tolerance" in body:
+            small["task_rays"] = 1e5  # several final tasks, so both workers take some
         for n in range(max_jobs):
             if all(set(STAGES) <= self.kinds_done(p) for p in self.workers):
-                return n
+                break
+            self.run(small)
+        else:
+            n = max_jobs
+        if n:
             self.run(body)
-        return max_jobs
+        return n + (n > 0)
 
     def logs(self) -> str:
         return "".join(f"--- {name}\n" + Path(self.tmp, name).read_text()[-3000:]
