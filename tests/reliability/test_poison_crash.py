@@ -80,3 +80,45 @@ def test_task_crashing_its_worker_process_is_dead_lettered_and_the_pool_keeps_se
     merged = merge_results(JobStore(farm.r).results(good), SIZE * SIZE)
     assert (merged.sums.count == 64).all()
     assert crashes(farm) == keys.MAX_DELIVERIES
+
+
+def test_record_crash_marks_the_dead_consumers_task_and_frees_it_at_once(r):
+    """Queue.held_by / record_crash (what the pool does when a child dies), on a real Redis with a
+    manual clock and a lease no test waits for: the task is marked, reclaimable at once and counted
+    on its next delivery; a consumer that no longer holds it, or a finished job, records nothing."""
+    import numpy as np
+
+    from service.jobs import JobStore
+    from service.jobspec import JobSpec
+    from service.scheduling import TaskSpec
+    from worker.queue import Queue
+
+    class Clock:
+        def now(self):
+            return 1000.0
+
+    store = JobStore(r, clock=Clock(), retention=60)
+    store.queue.ensure_groups()
+    spec = JobSpec(scene_id="0" * 64, spp=2, pilot={"spp": 1})
+    tasks = [TaskSpec(np.array([i], np.int64), np.zeros(1, np.int64), np.ones(1, np.int64)) for i in range(2)]
+    job = store.create(spec, "0" * 64, 2, 1, tasks)
+    lease = 600_000  # ten minutes: only record_crash can make the entry reclaimable in this test
+    dead, other = (Queue(r, name, clock=Clock(), lease_ms=lease) for name in ("host:41:aa", "host:42:bb"))
+    d = dead.take(0)
+    assert dead.start(d) == ("pilot", 1)
+    assert other.reclaim() is None  # its lease has not lapsed
+    held = other.held_by("host:41:")
+    assert held == [(d.stream, "host:41:aa", d.entry_id)]
+    assert other.held_by("host:4:") == [] and other.held_by("host:42:") == []
+    assert other.record_crash(*held[0], "pid 41 on host killed by SIGSEGV")
+    failures = json.loads(r.hget(keys.job_failures(job), d.task_id))
+    assert failures == {"crash": "the task crashed its worker process (last: pid 41 on host killed by SIGSEGV)"}
+    again = other.reclaim()  # at once, not after ten minutes
+    assert again is not None and again.entry_id == d.entry_id and again.reclaimed
+    assert other.start(again) == ("pilot", 2)  # the crashed delivery counted, and this one
+    assert not other.record_crash(*held[0], "stale")  # no longer the dead consumer's
+    d2 = dead.take(0)
+    assert dead.start(d2) == ("pilot", 1)
+    assert store.cancel(job)[0]  # releases its entries too
+    assert not other.record_crash(d2.stream, "host:41:aa", d2.entry_id, "after cancel")
+    assert r.hget(keys.job_failures(job), d2.task_id) is None
