@@ -39,10 +39,11 @@ class Accel:
         return np.asarray(self._scene.run(origins, dirs), np.int32)
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
-        """(n,) bool: something lies between origin and origin + tmax * dir."""
+        """(n,) bool: something lies between origin and origin + tmax * dir. tmax (n,) f32 is
+        handed to embreex as is (no copy) and may be overwritten."""
         if origins.shape[0] == 0:
             return np.zeros(0, np.bool_)
-        res = self._scene.run(origins, dirs, dists=np.array(tmax, np.float32), query="OCCLUDED")
+        res = self._scene.run(origins, dirs, dists=np.asarray(tmax, np.float32), query="OCCLUDED")
         return np.asarray(res) != -1
 
 

@@ -196,6 +196,7 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
     sun_r, sun_g, sun_b = env[6][0], env[6][1], env[6][2]
     sun_cos, emit_area, p_area, p_sun = env[7], env[8], env[9], env[10]
     sun_pdf = _sun_pdf(env)
+    area_pdf = p_area / emit_area
     light = nee and (p_area > 0.0 or p_sun > 0.0)
     n_sh = 0
     first = 0
@@ -238,16 +239,20 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
                 if use_area:
                     use_area = uniform(kc, DIM_LIGHT_PICK) < p_area
             if use_area:
+                # aimed from the shadow ray's own (offset) origin s: the direction and length of the
+                # un-offset point made rays towards a light seen at a grazing angle meet the light's
+                # plane early and count as blocked (gap_room 3.9% dark; test_grazing_light)
                 lt = emit_tri[_pick_emitter(emit_cdf, uniform(kc, DIM_LIGHT_TRI))]
                 b1, b2 = triangle_point(uniform(kc, DIM_LIGHT_U), uniform(kc, DIM_LIGHT_V))
-                lx = v0[lt, 0] + b1 * e1[lt, 0] + b2 * e2[lt, 0] - px
-                ly = v0[lt, 1] + b1 * e1[lt, 1] + b2 * e2[lt, 1] - py
-                lz = v0[lt, 2] + b1 * e1[lt, 2] + b2 * e2[lt, 2] - pz
+                lx = v0[lt, 0] + b1 * e1[lt, 0] + b2 * e2[lt, 0] - sx
+                ly = v0[lt, 1] + b1 * e1[lt, 1] + b2 * e2[lt, 1] - sy
+                lz = v0[lt, 2] + b1 * e1[lt, 2] + b2 * e2[lt, 2] - sz
                 d2 = lx * lx + ly * ly + lz * lz
                 if d2 <= 0.0:
                     continue
-                dist = math.sqrt(d2)
-                lx, ly, lz = lx / dist, ly / dist, lz / dist
+                inv_d = 1.0 / math.sqrt(d2)
+                dist = d2 * inv_d
+                lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
                 cos_x = lx * nx + ly * ny + lz * nz
                 cos_l = -(lx * normal[lt, 0] + ly * normal[lt, 1] + lz * normal[lt, 2])
                 lm = material[lt]
@@ -257,7 +262,7 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
                     continue
                 if cos_l <= 0.0:
                     continue
-                pl = p_area * d2 / (cos_l * emit_area)
+                pl_num, pl_den = area_pdf * d2, cos_l  # the light's solid-angle pdf is pl_num / pl_den
                 lr, lg, lb = emission[lm, 0], emission[lm, 1], emission[lm, 2]
                 tmax = dist - 2.0 * eps
             else:
@@ -266,12 +271,16 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
                 cos_x = lx * nx + ly * ny + lz * nz
                 if cos_x <= 0.0:
                     continue
-                pl = sun_pdf
+                pl_num, pl_den = sun_pdf, 1.0
                 lr, lg, lb = sun_r, sun_g, sun_b
                 tmax = 1e30
             if tmax <= 0.0:
                 continue
-            w_mis = power_heuristic(pl, cos_x * INV_PI) * cos_x * INV_PI / pl
+            # power heuristic times the BSDF pdf over the light pdf, w = pl pb / (pl^2 + pb^2) with
+            # pl = pl_num / pl_den: one division instead of three (divisions and square roots are
+            # much of this loop's time)
+            pb = cos_x * INV_PI
+            w_mis = pl_num * pl_den * pb / (pl_num * pl_num + pb * pb * pl_den * pl_den)
             lr, lg, lb = w_mis * lr, w_mis * lg, w_mis * lb
             sh_val[n_sh, 0], sh_val[n_sh, 1], sh_val[n_sh, 2] = tr * lr, tg * lg, tb * lb
             sh_o[n_sh, 0], sh_o[n_sh, 1], sh_o[n_sh, 2] = sx, sy, sz
