@@ -35,15 +35,15 @@ def relmse(img, ref, ref_var):
 
 
 def reference(scene, name, trace, spp):
-    if name == "cornell":
+    W, H = scene.camera.width, scene.camera.height
+    if name == "cornell" and (W, H) == (256, 256):
         ref = np.load(ROOT / "tests/data/cornell_reference.npy").astype(np.float64)
         se = np.load(ROOT / "tests/data/cornell_reference_stderr.npy").astype(np.float64)
         return ref, se ** 2
-    cache = ROOT / "bench" / "out" / f"{name}_ref_{spp}.npz"
+    cache = ROOT / "bench" / "out" / f"{name}_{W}_ref_{spp}.npz"
     if cache.exists():
         d = np.load(cache)
         return d["ref"], d["var"]
-    W, H = scene.camera.width, scene.camera.height
     tasks = uniform_tasks(W, H, spp)
     sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 12345, trace))
     ref = sums.image().reshape(H, W, 3)
@@ -63,8 +63,12 @@ def main() -> None:
     ap.add_argument("--pilot", action="append", default=None, metavar="SPP:M1,M2,..",
                     help="pilot configuration(s) to compare in the same run, e.g. 8:3,2,2 (default: JobSettings')")
     ap.add_argument("--no-nee", action="store_true", help="pure path tracing (both renderers)")
+    ap.add_argument("--size", type=int, default=None, help="render at size^2 instead of the scene's own")
     a = ap.parse_args()
-    doc = load_scene(Path(a.scene))
+    raw = json.loads(Path(a.scene).read_text())
+    if a.size:
+        raw["camera"]["width"] = raw["camera"]["height"] = a.size
+    doc = load_scene(raw)
     scene = compile_scene(doc)
     name = Path(a.scene).stem
     trace = TraceSettings(max_depth=doc.max_depth, nee=not a.no_nee)
@@ -103,7 +107,8 @@ def main() -> None:
     print(json.dumps({
         "scene": name, "target_relmse": a.target, "repeats": a.repeats, "nee": not a.no_nee,
         "uniform_time_to_target_s": round(u, 2),
-        "reference": "Mitsuba 3 8192 spp" if name == "cornell" else f"tolfarm uniform {a.ref_spp} spp",
+        "size": [W, H],
+        "reference": "Mitsuba 3 8192 spp" if (name, W, H) == ("cornell", 256, 256) else f"tolfarm uniform {a.ref_spp} spp",
         "tolfarm": {k: {
             "pilot": k,
             "time_to_target_s": round(statistics.median(tol_t[k]), 2),
