@@ -65,6 +65,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--ref-spp", type=int, default=4096)
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--modes", nargs="+", choices=list(SWEEP), default=list(SWEEP))
     a = ap.parse_args()
     rows = []
     for path in a.scenes:
@@ -74,8 +75,8 @@ def main() -> None:
         scene = compile_scene(model)
         trace = TraceSettings(max_depth=model.max_depth)
         ref, ref_var = reference(scene, path.stem, a.size, a.ref_spp, trace)
-        for mode, sweep in SWEEP.items():
-            for t in sweep:
+        for mode in a.modes:
+            for t in SWEEP[mode]:
                 job = JobSettings(tolerance=Tolerance(mode=mode, value=t))
                 got, sized = [], []
                 for seed in range(a.seeds):
