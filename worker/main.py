@@ -48,6 +48,10 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
         install_crash_fault(settings.fault_crash_seed)
         log.warning("FAULT INJECTION: tasks of jobs with seed %d crash this worker",
                     settings.fault_crash_seed)
+    # kernels loaded before the first lease is taken, not inside it (renderer/warmup.py)
+    from renderer.warmup import warm_up
+
+    log.info("kernels loaded in %.2f s", warm_up()["seconds"])
     # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
     # expire after the same retention as those the API finishes (cancelled).
     worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=settings.retention)
