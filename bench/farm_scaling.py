@@ -65,6 +65,13 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def steal_seconds() -> float:
+    """CPU time the hypervisor gave other guests while this VM's vCPUs wanted it, all CPUs, so far
+    (/proc/stat's steal column). On this shared VM it reaches ~16% of both cores in bursts, and a
+    2-core run then loses wall time that no change here can win back."""
+    return int(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8]) / os.sysconf("SC_CLK_TCK")
+
+
 def wait(predicate, timeout: float, what: str, interval: float = 0.05):
     deadline = time.monotonic() + timeout
     while True:
@@ -358,12 +365,15 @@ def main() -> None:
     try:
         walls: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
         cpus: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
+        steals: dict[str, list[float]] = {"local": [], "farm1": [], "farm2": []}
         info, logs = {}, {}
         for rep in range(args.repeats):
             for n in (2, 1) if rep % 2 == 0 else (1, 2):  # alternate, so drifting load hits both
                 farm.set_workers(n)
                 warmed = farm.warm(body)  # untimed: scene cache, first numba calls in new workers
+                st0 = steal_seconds()
                 wall, cpu, fields, exr = farm.run(body)
+                steals[f"farm{n}"].append((steal_seconds() - st0) / wall / 2)  # share of 2 cores
                 walls[f"farm{n}"].append(wall)
                 cpus[f"farm{n}"].append(cpu)
                 info[n] = fields
@@ -371,11 +381,14 @@ def main() -> None:
                 print(f"  run {rep + 1}: farm, {n} worker(s): {wall:.2f} s, {cpu:.2f} CPU s "
                       f"({fields['final_total']} final tasks, predicted error "
                       f"{float(fields['predicted_error']):.4g}; after {warmed} untimed warm-up "
-                      f"job(s))", flush=True)
+                      f"job(s); steal {100 * steals[f'farm{n}'][-1]:.1f}% of the cores)", flush=True)
+            st0 = steal_seconds()
             wall, cpu, res = local_render(doc, body, 2)
+            steals["local"].append((steal_seconds() - st0) / wall / 2)
             walls["local"].append(wall)
             cpus["local"].append(cpu)
-            print(f"  run {rep + 1}: local, 2 threads: {wall:.2f} s, {cpu:.2f} CPU s", flush=True)
+            print(f"  run {rep + 1}: local, 2 threads: {wall:.2f} s, {cpu:.2f} CPU s; steal "
+                  f"{100 * steals['local'][-1]:.1f}%", flush=True)
             same = np.array_equal(exr_image(exr), res.out.image.astype(np.float32))
             if not same:
                 raise SystemExit("the farm's image differs from the local render's")
@@ -385,6 +398,17 @@ def main() -> None:
         rays = int(info[2]["pilot_rays"]) + int(info[2]["final_rays"])
         print(f"\n(a) speed-up 1 -> 2 workers at {err}: {med['farm1']:.2f} s / {med['farm2']:.2f} s = "
               f"{speedup:.2f}x (target >= 1.8x); {rays / 1e6:.1f} M rays per job, images identical")
+        pairs = [a / b for a, b in zip(walls["farm1"], walls["farm2"])]
+        calm = [a / b for a, b, s1, s2 in zip(walls["farm1"], walls["farm2"], steals["farm1"], steals["farm2"])
+                if max(s1, s2) < 0.03]
+        # wall time the runs would have taken with the cores the host withheld given back
+        fair = [a * (1 - s1) / (b * (1 - s2)) for a, b, s1, s2
+                in zip(walls["farm1"], walls["farm2"], steals["farm1"], steals["farm2"])]
+        print(f"    per repeat (1- and 2-worker runs back to back): {', '.join(f'{x:.2f}' for x in pairs)}x; "
+              f"over the repeats whose runs lost < 3% of the cores to steal: "
+              + (f"median {statistics.median(calm):.2f}x of {len(calm)}" if calm else "none")
+              + f"; steal-corrected (wall x (1 - steal share)): {', '.join(f'{x:.2f}' for x in fair)}x, "
+              f"median {statistics.median(fair):.2f}x")
         cpu = {k: statistics.median(v) for k, v in cpus.items()}
         print(f"    CPU seconds per job (robust to other load): 1 worker {cpu['farm1']:.2f}, 2 workers "
               f"{cpu['farm2']:.2f}, local {cpu['local']:.2f}")
