@@ -1,10 +1,10 @@
 """The report's scenes, their references and the error metric.
 
 Scenes: every examples/*.json (the hard one, examples/gap_room.json, is made by `gap_room_doc`),
-at their own resolution in the full report or shrunk (--quick). A reference is a high-sample
-render of a scene, made once and cached under bench/out/report_refs/ (keyed by the scene's hash
-and the renderer): the Cornell box at 256^2 uses Mitsuba 3's 8192-spp render (tests/data) for both
-renderers; every other scene has a tolfarm uniform reference for tolfarm's curves and a Mitsuba 3
+at half their own resolution in the full report (at least 32 px a side) or a quarter (--quick).
+A reference is a high-sample render of a scene, made once and cached under bench/out/report_refs/
+(keyed by the scene's hash and the renderer): the Cornell box uses Mitsuba 3's 8192-spp 256^2
+render (tests/data; f x f pixel means at 256/f px a side) for both renderers; every other scene has a tolfarm uniform reference for tolfarm's curves and a Mitsuba 3
 llvm one for Mitsuba's (see `references`). Every reference
 is rendered in independent batches, so its per-pixel, per-channel variance is measured and its
 own noise is subtracted from every relMSE.
@@ -243,7 +243,7 @@ def downsample(ref: Reference, f: int) -> Reference:
 def references(scene: Scene, adapter, cfg, regenerate: bool) -> tuple[Reference, Reference | None]:
     """(reference for tolfarm's curves, reference for Mitsuba's curves or None).
 
-    The Cornell box at 256^2 has Mitsuba's 8192-spp render (validated against tolfarm by
+    The Cornell box has Mitsuba's 8192-spp 256^2 render, or its pixel means (validated against tolfarm by
     tests/renderer/test_peer.py) for both. Every other scene gets one reference per renderer, so
     each curve measures its renderer's convergence to its own converged image; how far the two
     references are apart is reported separately (a bias of either renderer or of the conversion)."""
