@@ -1,0 +1,51 @@
+"""bench/efficiency_model.py's scoring of plans under known statistics (no rendering)."""
+import numpy as np
+
+from bench.efficiency_model import Scorer
+from renderer.budget import Tolerance, plan
+from renderer.pilot import LevelStats
+from renderer.variance import cost, variance
+
+# four kinds of pixel, 2 levels: (V_0, V_1*, V_2*, H*_0, H*_1, p_1, p_2, I), squared radiance units:
+# a smooth interior (deep variance only), an edge (camera-level variance), a bright and noisy one,
+# and a dark one
+KINDS = np.array([[1e-4, 0.05, 0.02, 0.30, 0.10, 1.0, 0.8, 0.5],
+                  [0.20, 0.02, 0.01, 0.20, 0.05, 1.0, 0.7, 0.4],
+                  [0.50, 0.80, 0.30, 2.00, 0.50, 1.0, 0.9, 1.5],
+                  [1e-3, 0.002, 0.001, 0.01, 0.005, 0.6, 0.5, 0.05]])
+
+
+def exact_stats(kinds) -> LevelStats:
+    """What a perfect pilot would give for pixels of these kinds (t = 1 ray per level)."""
+    k = KINDS[list(kinds)]
+    n = k.shape[0]
+    return LevelStats(V0=k[:, 0], Vs=k[:, 1:3], Hs=k[:, 3:5], p=k[:, 5:7], t=np.ones((n, 3)), I=k[:, 7],
+                      n_pilot=np.full(n, 10**6), all_zero=np.zeros(n, bool),
+                      intersections=np.full((n, 2), 10**6), dof=np.full(n, np.inf))
+
+
+def test_identical_pixels_gain_nothing_from_spreading_samples():
+    score = Scorer(exact_stats([1] * 8), eps=1e-2)
+    assert abs(score.allocation_only() / score.uniform() - 1.0) < 1e-9
+
+
+def test_allocation_gain_is_the_cauchy_schwarz_ratio():
+    T = exact_stats([0, 1, 2, 3, 0, 1, 2, 3])
+    score = Scorer(T, eps=1e-2)
+    ones = np.ones((8, 2))
+    w = variance(T.V0, T.Vs, T.Hs, T.p, ones) / (T.I ** 2 + 1e-2)
+    c = cost(T.t, T.p, ones)
+    expected = np.mean(w) * np.mean(c) / np.mean(np.sqrt(w * c)) ** 2
+    assert expected > 1.05  # the four trees really differ
+    assert abs(score.allocation_only() / score.uniform() - expected) < 1e-9
+
+
+def test_the_plan_from_exact_statistics_beats_allocation_alone():
+    """Rates minimise each pixel's Var x cost, so at a tight tolerance (N large, rounding
+    negligible) the plan is at least as efficient as spreading N at rates 1."""
+    T = exact_stats([0, 1, 2, 3] * 4)
+    score = Scorer(T, eps=1e-2)
+    best = plan(T, Tolerance(mode="image_relmse", value=1e-5))
+    assert score.efficiency(best.rates, best.N) >= 0.98 * score.allocation_only()
+    rel, rays = score(best.rates, best.N)
+    assert np.isfinite(rel) and np.isfinite(rays) and rays > 0
