@@ -79,12 +79,16 @@ EXTEND_TO = 8e-4  # a sweep that never reaches 1e-3 gets up to MAX_EXTRA points 
 MAX_EXTRA = 2
 
 
-def _next(pts: list[dict]) -> float | None:
-    """The x (spp or tolerance) scaled to reach EXTEND_TO from the last point, if 1e-3 is not reached."""
-    last = pts[-1]
-    if min(p["e"] for p in pts) <= TARGET or last["e"] <= 0:
+def _next(pts: list[dict], error_falls_with_x: bool = True) -> float | None:
+    """The x aimed at EXTEND_TO, scaled from the point of lowest error, if 1e-3 is not reached:
+    a sample count (error ~ 1 / x) or, with error_falls_with_x=False, a requested tolerance
+    (error ~ x; scaling it like a sample count loosened gap_room's tolerance instead)."""
+    best = min(pts, key=lambda p: p["e"])
+    if best["e"] <= TARGET or best["e"] <= 0:
         return None
-    return last["x"] * last["e"] / EXTEND_TO
+    if error_falls_with_x:
+        return best["x"] * best["e"] / EXTEND_TO
+    return best["x"] * EXTEND_TO / best["e"]
 
 
 def uniform_curve(scene, ref: Reference, spps: list[int], repeats: int) -> list[dict]:
@@ -135,7 +139,7 @@ def tolfarm_curve(scene, ref: Reference, tolerances: list[float], repeats: int) 
         pts.append(_point(tol, times, errs, rms, runs=extra,
                           pilot_share=statistics.median(e["pilot_s"] / t for e, t in zip(extra, times)),
                           final_t=statistics.median(e["final_s"] for e in extra)))
-        if not todo and n_extra < MAX_EXTRA and (nxt := _next(pts)):
+        if not todo and n_extra < MAX_EXTRA and (nxt := _next(pts, error_falls_with_x=False)):
             todo, n_extra = [float(f"{nxt:.2g}")], n_extra + 1
     return pts, keep
 

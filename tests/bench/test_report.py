@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.report import mitsuba_adapter, scenes
-from bench.report.curves import time_to
+from bench.report.curves import EXTEND_TO, _next, time_to
 from renderer.geometry import compile_scene
 from renderer.scene import load_scene
 
@@ -59,3 +59,13 @@ def test_gap_room_is_valid_and_closed_above():
     cs = compile_scene(load_scene(doc))
     assert cs.emit_tri.size == 2 and not cs.warnings
     assert math.isclose(cs.emit_area, 0.25)
+
+
+def test_a_sweep_short_of_1e3_is_extended_the_right_way():
+    # camera samples: the error falls as 1/spp, so the next count is larger
+    spp = _next([{"x": 100, "e": 2e-3}, {"x": 200, "e": 1.2e-3}])
+    assert spp == pytest.approx(200 * 1.2e-3 / EXTEND_TO)
+    # a requested tolerance: the error falls with it, so the next one is tighter, from the best point
+    tol = _next([{"x": 7e-4, "e": 1.05e-3}, {"x": 9.2e-4, "e": 1.18e-3}], error_falls_with_x=False)
+    assert tol == pytest.approx(7e-4 * EXTEND_TO / 1.05e-3) and tol < 7e-4
+    assert _next([{"x": 100, "e": 9e-4}]) is None  # 1e-3 reached: nothing to add
