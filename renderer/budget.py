@@ -137,6 +137,13 @@ def allocate_relmse(w: np.ndarray, c: np.ndarray, target: float, n_max: int) -> 
     return N
 
 
+def relative_scale(stats: LevelStats, budget: BudgetSettings) -> np.ndarray:
+    """max(I, relative_floor) per pixel (n,), what pixel_relative's t multiplies; I is the lower of
+    the pixel's pilot mean and its neighbourhood's where the pilot gives both (LevelStats.I_low)."""
+    I = stats.I if stats.I_low is None else stats.I_low
+    return np.maximum(I, budget.relative_floor)
+
+
 def variance_targets(stats: LevelStats, tol: Tolerance, var: np.ndarray, c: np.ndarray,
                      budget: BudgetSettings) -> np.ndarray:
     """tau_p (n,): the variance each pixel mean may have, from the tolerance's mode."""
@@ -144,8 +151,7 @@ def variance_targets(stats: LevelStats, tol: Tolerance, var: np.ndarray, c: np.n
     if tol.mode == "pixel_absolute":
         return np.full(n, tol.value ** 2)
     if tol.mode == "pixel_relative":
-        I = stats.I if stats.I_low is None else stats.I_low
-        return (tol.value * np.maximum(I, budget.relative_floor)) ** 2
+        return (tol.value * relative_scale(stats, budget)) ** 2
     w = relmse_weights(stats, var, budget.relmse_eps)
     N = allocate_relmse(w, c, tol.value, budget.n_max)
     # a pixel with nothing to measure gets the average share of the error budget
@@ -161,8 +167,7 @@ def predicted_error(stats: LevelStats, tol: Tolerance, var_pixel: np.ndarray,
     if tol.mode == "pixel_absolute":
         return float(np.sqrt(var_pixel.max()))
     if tol.mode == "pixel_relative":
-        I = stats.I if stats.I_low is None else stats.I_low
-        return float(np.max(np.sqrt(var_pixel) / np.maximum(I, budget.relative_floor)))
+        return float(np.max(np.sqrt(var_pixel) / relative_scale(stats, budget)))
     return float(np.mean(relmse_weights(stats, var_pixel, budget.relmse_eps)))
 
 
