@@ -82,11 +82,14 @@ class Farm:
         finally:
             log.close()
 
+    def spawn_api(self) -> None:
+        """Start `tolfarm serve` against this farm's Redis, without waiting for it (start_api waits)."""
+        self.api_proc = self._spawn("api", "serve", "--redis", self.redis_url, "--port", str(self.api_port))
+
     def start_api(self) -> None:
         """Start the API (unless it is starting already) and wait until it reaches Redis."""
         if self.api_proc is None or self.api_proc.poll() is not None:
-            self.api_proc = self._spawn("api", "serve", "--redis", self.redis_url, "--port",
-                                        str(self.api_port))
+            self.spawn_api()
         wait_for(self._api_ready, 120, 0.1, "the API")
 
     def _api_ready(self) -> bool:

@@ -28,7 +28,7 @@ def farm(tmp_path_factory):
     f = Farm(tmp_path_factory.mktemp("faultfarm"))
     try:
         f.start_redis()
-        f.api_proc = f._spawn("api", "serve", "--redis", f.redis_url, "--port", str(f.api_port))
+        f.spawn_api()  # starts while the workers start; start_api() waits for it
         # Rendered once while the API starts; compiles the kernels (numba cache) the workers load.
         reference()
         f.ensure_workers(2)

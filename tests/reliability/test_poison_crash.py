@@ -31,7 +31,7 @@ def farm(tmp_path_factory):
     f = Farm(tmp_path_factory.mktemp("poisonfarm"))
     try:
         f.start_redis()
-        f.api_proc = f._spawn("api", "serve", "--redis", f.redis_url, "--port", str(f.api_port))
+        f.spawn_api()  # starts while the workers start; start_api() waits for it
         f.workers.append(f._spawn("pool", "worker", "--redis", f.redis_url, "--concurrency", "2",
                                   env={"TOLFARM_FAULT_CRASH_SEED": str(POISON_SEED)}))
         f.start_api()

@@ -157,22 +157,29 @@ def test_bind_rule_without_tokens():
         stop(proc)
 
 
+def run_one_job(url: str, scene_doc: dict) -> None:
+    """An API and a worker, both on Redis at `url`, render one small job to done."""
+    from service.app import create_app
+    from service.redis_conn import connect
+    from worker.loop import Worker
+
+    with ThreadServer(create_app(api_settings(url))) as srv, client(srv.url, None) as c:
+        job = c.post("/v1/jobs", json=job_body(scene_doc, spp=1, tile_size=32))
+        assert job.status_code == 201, job.text
+        assert Worker(connect(url), block_ms=50).run(idle_exit=0.5) >= 1
+        assert c.get(job.json()["urls"]["self"]).json()["state"] == "done"
+
+
 def test_workers_and_api_authenticate_to_redis_with_the_url_password(tmp_path, scene_doc):
     """A redis-server with requirepass: the API and a worker with the password in REDIS_URL run a
     job to done; without it (or with a wrong one) the API answers 503 and never echoes it."""
     from service.app import create_app
-    from service.redis_conn import connect
-    from worker.loop import Worker
 
     port, pw = free_port(), "s3cret-pass-word"
     proc = start_redis(tmp_path, port, password=pw)
     url = f"redis://:{pw}@127.0.0.1:{port}/0"
     try:
-        with ThreadServer(create_app(api_settings(url))) as srv, client(srv.url, None) as c:
-            job = c.post("/v1/jobs", json=job_body(scene_doc, spp=1, tile_size=32))
-            assert job.status_code == 201, job.text
-            assert Worker(connect(url), block_ms=50).run(idle_exit=0.5) >= 1
-            assert c.get(job.json()["urls"]["self"]).json()["state"] == "done"
+        run_one_job(url, scene_doc)
         for bad in (f"redis://127.0.0.1:{port}/0", f"redis://:wrong-{pw}@127.0.0.1:{port}/0"):
             with ThreadServer(create_app(api_settings(bad))) as srv, client(srv.url, None) as c:
                 resp = c.get("/v1/jobs")
@@ -201,8 +208,6 @@ def test_api_and_worker_reach_redis_over_tls(tmp_path, scene_doc):
     """rediss:// as README documents it: a TLS-only redis-server (requirepass too), the API and a
     worker with the CA in the URL run a job to done."""
     from service.app import create_app
-    from service.redis_conn import connect
-    from worker.loop import Worker
 
     ca, crt, key = make_certs(tmp_path)
     port, pw = free_port(), "tls-pass-word-0123"
@@ -211,11 +216,7 @@ def test_api_and_worker_reach_redis_over_tls(tmp_path, scene_doc):
                        password=pw, host="127.0.0.1", ssl=True, ssl_ca_certs=str(ca))
     url = f"rediss://:{pw}@127.0.0.1:{port}/0?ssl_ca_certs={ca}"
     try:
-        with ThreadServer(create_app(api_settings(url))) as srv, client(srv.url, None) as c:
-            job = c.post("/v1/jobs", json=job_body(scene_doc, spp=1, tile_size=32))
-            assert job.status_code == 201, job.text
-            assert Worker(connect(url), block_ms=50).run(idle_exit=0.5) >= 1
-            assert c.get(job.json()["urls"]["self"]).json()["state"] == "done"
+        run_one_job(url, scene_doc)
         plain = f"redis://:{pw}@127.0.0.1:{port}/0"  # the same server without TLS: refused, 503
         with ThreadServer(create_app(api_settings(plain))) as srv, client(srv.url, None) as c:
             assert c.get("/v1/jobs").status_code == 503
