@@ -56,7 +56,11 @@ def score(mode: str, t: float, img, ref, ref_var, job: JobSettings, sized=None) 
     s, r = img.mean(axis=1), ref.mean(axis=1)
     target = t if mode == "pixel_absolute" else t * np.maximum(r, job.budget.relative_floor)
     q = ((s - r) ** 2 - ref_var) / target ** 2
-    return float(np.mean(q if sized is None else q[sized])) if (sized is None or sized.any()) else float("nan")
+    if sized is not None:
+        if not sized.any():
+            return float("nan")
+        q = q[sized]
+    return float(np.mean(q))
 
 
 def main() -> None:

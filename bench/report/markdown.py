@@ -198,7 +198,7 @@ def _scaling(data: dict, figs: dict) -> list[str]:
 def _references(data: dict, figs: dict) -> list[str]:
     L = ["## References", "", "Cached under bench/out/report_refs/ (`--regenerate-refs` re-renders them); each is "
          "rendered in independent batches so its per-pixel variance is known and subtracted. The Cornell box "
-         "uses Mitsuba's 8192-spp 256^2 render (2 x 2 pixel means at 128^2) for both renderers; every other scene has one reference per "
+         "uses Mitsuba's 8192-spp 256^2 render (its f x f pixel means at 256/f pixels a side) for both renderers; every other scene has one reference per "
          "renderer (each curve measures convergence to its own renderer's image). The last two columns compare "
          "the two: relMSE(Mitsuba reference, tolfarm reference) minus both noises, and the ratio of mean "
          "values (1 = same image; the sky's environment map approximates the sun disc's edge).", ""]
