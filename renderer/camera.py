@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit, uint64
 
 from .compiled import CompiledCamera
-from .rng import DIM_JITTER_X, DIM_JITTER_Y, combine, uniform
+from .rng import combine, key_pair
 
 
 @njit(cache=True, nogil=True)
@@ -20,6 +20,7 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
     """pixels, samples (S,) int64 -> first S rows of origins (., 3) f32, dirs (., 3) f32 unit,
     keys (.,) uint64 (caller-owned buffers, reused across chunks)."""
     k_stream = combine(seed, stream)
+    inv_w, inv_h = 1.0 / width, 1.0 / height
     p_last = -1
     k_pixel = k_stream
     for s in range(pixels.shape[0]):
@@ -31,8 +32,9 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
         keys[s] = k
         row = p // width
         col = p - row * width
-        x = (col + uniform(k, DIM_JITTER_X)) / width
-        y = (row + uniform(k, DIM_JITTER_Y)) / height
+        jx, jy = key_pair(k)  # the jitter is the camera ray's own pair, DIM_SELF
+        x = (col + jx) * inv_w
+        y = (row + jy) * inv_h
         a = (2.0 * x - 1.0) * tan_h
         b = (1.0 - 2.0 * y) * tan_v
         dx = fwd[0] + a * right[0] + b * up[0]

@@ -6,6 +6,12 @@ depends only on (job seed, stream, pixel, sample index, the child indices along 
 implicitly through the path, dimension) and a tile renders the same bytes whichever process
 renders it and however the image is cut. The mixer is SplitMix64's finaliser (Steele et al. 2014),
 which passes BigCrush when fed a counter.
+
+Hashes are much of the per-ray cost, so numbers come in pairs where 2^-32 resolution is plenty
+(`halves`: the two 32-bit halves of one 64-bit hash): a pair dimension gives two numbers, and a
+ray's key, itself a hash output, gives the ray's own pair, DIM_SELF (a camera ray's jitter in its
+pixel, a spawned ray's direction) at no extra hash. Every other number of the ray hashes the key
+with a distinct dimension, so no two draws share bits.
 """
 from __future__ import annotations
 
@@ -16,17 +22,15 @@ _GOLDEN = uint64(0x9E3779B97F4A7C15)
 _M1 = uint64(0xBF58476D1CE4E5B9)
 _M2 = uint64(0x94D049BB133111EB)
 _INV53 = 1.0 / 9007199254740992.0  # 2^-53: maps the top 53 bits to [0, 1)
+_INV32 = 1.0 / 4294967296.0  # 2^-32: maps a 32-bit half to [0, 1)
+_LOW32 = uint64(0xFFFFFFFF)
 
 # Random dimensions. Each use of randomness at a ray has its own, so no two draws correlate.
-DIM_JITTER_X = 0
-DIM_JITTER_Y = 1
-DIM_SPLIT = 2  # stochastic rounding of the rate at the intersection this ray makes
-DIM_DIR_U = 3  # the ray's own direction (cosine-weighted), chosen by its parent
-DIM_DIR_V = 4
-DIM_LIGHT_PICK = 5  # NEE: which light (area emitters or the sun)
-DIM_LIGHT_TRI = 6  # NEE: which emitting triangle
-DIM_LIGHT_U = 7  # NEE: point on the triangle / direction in the sun's cone
-DIM_LIGHT_V = 8
+# DIM_SELF is the key's own halves (`key_pair`), no hash: a camera ray's jitter in its pixel (x, y),
+# a spawned ray's direction (cosine-weighted), chosen by its parent.
+DIM_SPLIT = 0  # stochastic rounding of the rate at the intersection this ray makes
+DIM_LIGHT_PICK = 1  # pair: NEE's light (area emitters or the sun), its emitting triangle
+DIM_LIGHT_UV = 2  # pair: NEE's point on the triangle / direction in the sun's cone
 
 
 @njit(cache=True, inline="always")
@@ -74,3 +78,26 @@ def sample_keys(seed, stream, pixels, samples):
     for i in range(pixels.shape[0]):
         out[i] = sample_key(seed, stream, pixels[i], samples[i])
     return out
+
+
+@njit(cache=True, inline="always")
+def halves(h):
+    """(high, low) 32-bit halves of a 64-bit hash value h as two floats in [0, 1), step 2^-32.
+
+    A SplitMix64 output's halves are as independent as any two of its outputs (the finaliser
+    avalanches every input bit into both), and 2^-32 is far finer than the float32 rays the
+    numbers end up in."""
+    return float(h >> uint64(32)) * _INV32, float(h & _LOW32) * _INV32
+
+
+@njit(cache=True, inline="always")
+def uniform_pair(key, dim):
+    """Two floats in [0, 1), a pure function of (key, dim): the halves of hash(key, dim). A pair
+    dimension names both numbers."""
+    return halves(combine(key, uint64(dim)))
+
+
+@njit(cache=True, inline="always")
+def key_pair(key):
+    """The ray's own pair (DIM_SELF): the halves of its key, which is a hash output."""
+    return halves(uint64(key))

@@ -51,9 +51,13 @@ def cosine_hemisphere(u, v, nx, ny, nz):
 
 @njit(cache=True, inline="always")
 def triangle_point(u, v):
-    """Uniform barycentrics (b1, b2) on a triangle from two uniforms (square-root map)."""
-    su = math.sqrt(u)
-    return su * (1.0 - v), su * v
+    """Uniform barycentrics (b1, b2) on a triangle from two uniforms: Heitz's low-distortion
+    map ("A low-distortion map between triangle and square", 2019), no square root; the two
+    cases are selects, not branches (u < v is a coin flip)."""
+    lo = v > u
+    b1 = 0.5 * u if lo else u - 0.5 * v
+    b2 = v - 0.5 * u if lo else 0.5 * v
+    return b1, b2
 
 
 @njit(cache=True, inline="always")

@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from numba import int64, njit, uint64
 
 from .compiled import ENV_CONSTANT, ENV_SKY
-from .rng import DIM_DIR_U, DIM_DIR_V, DIM_LIGHT_PICK, DIM_LIGHT_TRI, DIM_LIGHT_U, DIM_LIGHT_V, DIM_SPLIT
-from .rng import child_key, uniform
+from .rng import DIM_LIGHT_PICK, DIM_LIGHT_UV, DIM_SPLIT
+from .rng import child_key, key_pair, uniform, uniform_pair
 from .sampling import INV_PI, cone_direction, cosine_hemisphere, power_heuristic, triangle_point
 
 MAX_CHILDREN = 64  # hard cap on rays spawned at one intersection (breadth guard; the rate solver stays below)
@@ -189,6 +189,8 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
     Shadow rays are packed into sh_o, sh_d (f32), sh_t (f32 max distance), sh_child (i32 child
     row), sh_val (f64 RGB, the unoccluded NEE estimate without wt). Adds every ray cast (children
     and shadow rays) to rays_of_root. Returns the number of shadow rays.
+
+    Array indices are uint64 (numba adds a negative-index fix-up to every signed one).
     """
     normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
     emit_tri, emit_cdf, v0, e1, e2 = geo[5], geo[6], geo[7], geo[8], geo[9]
@@ -198,52 +200,59 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
     sun_pdf = _sun_pdf(env)
     area_pdf = p_area / emit_area
     light = nee and (p_area > 0.0 or p_sun > 0.0)
-    n_sh = 0
-    first = 0
-    for k in range(n):
-        kk = K[k]
+    has_area = p_area > 0.0
+    pick = has_area and p_sun > 0.0
+    n_sh = uint64(0)
+    first = uint64(0)
+    for k0 in range(n):
+        k = uint64(k0)
+        kk = uint64(K[k])
         if kk == 0:
             continue
-        t = prim[k]
+        t = uint64(prim[k])
         dx, dy, dz = float(dirs[k, 0]), float(dirs[k, 1]), float(dirs[k, 2])
         ox, oy, oz = float(origins[k, 0]), float(origins[k, 1]), float(origins[k, 2])
         tt, nx, ny, nz, _ = _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz)
         px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
         sx, sy, sz = px + eps * nx, py + eps * ny, pz + eps * nz
-        m = material[t]
+        m = uint64(material[t])
         tr, tg, tb = thr[k, 0] * albedo[m, 0], thr[k, 1] * albedo[m, 1], thr[k, 2] * albedo[m, 2]
         wrr = w_rr[k] / rr_div[k]
         c_weight = wt[k] / r[k]
         s = root[k]
+        key = keys[k]
+        sh_first = n_sh
         for j in range(kk):
             c = first + j
-            kc = child_key(keys[k], j)
+            kc = child_key(key, j)
             c_key[c] = kc
             c_root[c] = s
             c_wrr[c] = wrr
             c_wt[c] = c_weight
             c_thr[c, 0], c_thr[c, 1], c_thr[c, 2] = tr, tg, tb
-            cx, cy, cz, cos_t = cosine_hemisphere(uniform(kc, DIM_DIR_U), uniform(kc, DIM_DIR_V), nx, ny, nz)
+            du, dv = key_pair(kc)  # the child's direction is its own pair, DIM_SELF
+            cx, cy, cz, cos_t = cosine_hemisphere(du, dv, nx, ny, nz)
             c_org[c, 0], c_org[c, 1], c_org[c, 2] = sx, sy, sz
             c_dir[c, 0], c_dir[c, 1], c_dir[c, 2] = cx, cy, cz
             c_pdf[c] = cos_t * INV_PI if nee else 0.0
             if keep_e:
-                c_parent[c] = k
+                c_parent[c] = k0
                 c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
             if not light:
                 continue
             # NEE written out here, not in a helper: numba compiled the helper's early tuple
             # returns into code 2x slower per child (measured)
-            use_area = p_area > 0.0
-            if p_sun > 0.0:
-                if use_area:
-                    use_area = uniform(kc, DIM_LIGHT_PICK) < p_area
+            u_pick, u_tri = uniform_pair(kc, DIM_LIGHT_PICK)
+            lu, lv = uniform_pair(kc, DIM_LIGHT_UV)
+            use_area = has_area
+            if pick:
+                use_area = u_pick < p_area
             if use_area:
                 # aimed from the shadow ray's own (offset) origin s: the direction and length of the
                 # un-offset point made rays towards a light seen at a grazing angle meet the light's
                 # plane early and count as blocked (gap_room 3.9% dark; test_grazing_light)
-                lt = emit_tri[_pick_emitter(emit_cdf, uniform(kc, DIM_LIGHT_TRI))]
-                b1, b2 = triangle_point(uniform(kc, DIM_LIGHT_U), uniform(kc, DIM_LIGHT_V))
+                lt = uint64(emit_tri[_pick_emitter(emit_cdf, u_tri)])
+                b1, b2 = triangle_point(lu, lv)
                 lx = v0[lt, 0] + b1 * e1[lt, 0] + b2 * e2[lt, 0] - sx
                 ly = v0[lt, 1] + b1 * e1[lt, 1] + b2 * e2[lt, 1] - sy
                 lz = v0[lt, 2] + b1 * e1[lt, 2] + b2 * e2[lt, 2] - sz
@@ -255,7 +264,7 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
                 lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
                 cos_x = lx * nx + ly * ny + lz * nz
                 cos_l = -(lx * normal[lt, 0] + ly * normal[lt, 1] + lz * normal[lt, 2])
-                lm = material[lt]
+                lm = uint64(material[lt])
                 if two_sided[lm]:
                     cos_l = abs(cos_l)
                 if cos_x <= 0.0:
@@ -266,8 +275,7 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
                 lr, lg, lb = emission[lm, 0], emission[lm, 1], emission[lm, 2]
                 tmax = dist - 2.0 * eps
             else:
-                lx, ly, lz = cone_direction(uniform(kc, DIM_LIGHT_U), uniform(kc, DIM_LIGHT_V), sun_cos,
-                                            sd_x, sd_y, sd_z)
+                lx, ly, lz = cone_direction(lu, lv, sun_cos, sd_x, sd_y, sd_z)
                 cos_x = lx * nx + ly * ny + lz * nz
                 if cos_x <= 0.0:
                     continue
@@ -287,9 +295,8 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
             sh_d[n_sh, 0], sh_d[n_sh, 1], sh_d[n_sh, 2] = lx, ly, lz
             sh_t[n_sh] = tmax
             sh_child[n_sh] = c
-            n_sh += 1
-            rays_of_root[s] += 1
-        rays_of_root[s] += kk
+            n_sh += uint64(1)
+        rays_of_root[s] += int64(kk + (n_sh - sh_first))
         first += kk
     return n_sh
 
