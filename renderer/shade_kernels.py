@@ -8,9 +8,11 @@ carries its own next-event light sample: NEE is split and roulette-d with the co
 A ray's value e is in pixel units with the path throughput T included but *not* the 1/r weights:
 so Z = e + (1/r) sum(children's Z) is exactly the Z of method.md. Expanding that recursion, the
 camera sample's estimate is F = sum over its rays of w * e with w the product of 1/r over the
-ray's ancestors, which `shade_kernel` adds up level by level (no backward pass for F).
+ray's ancestors, which `level_kernel` adds up level by level (no backward pass for F).
 
-The kernels write into caller-owned buffers (`tracer` reuses them across levels and chunks): the
+`level_kernel` shades a level's hits and spawns their children in one pass: as two kernels, the
+spawn pass re-read every parent and recomputed its hit (measured: the fused pass takes ~15% less
+of the tracer's non-Embree time). The kernels write into caller-owned buffers (`tracer` reuses them across levels and chunks): the
 first `n` rows of each array are the level's rays, the rest is spare capacity.
 
 `geo` = (normal (T,3), material (T,), albedo (M,3), emission (M,3), two_sided (M,) bool,
@@ -52,10 +54,26 @@ def _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz):
     return tt, sign * nx, sign * ny, sign * nz, sign * cos_in
 
 
+@njit(cache=True, inline="always")
+def _pick_emitter(cdf, u):
+    """First index with cdf > u (cdf[-1] = 1 > u). Branch-free binary search: the trip count
+    depends only on len(cdf) and the data-dependent step is a conditional move (a branch here
+    was mispredicted half the time)."""
+    base = 0
+    size = cdf.shape[0]
+    while size > 1:
+        half = size >> 1
+        base = base + half if cdf[base + half - 1] <= u else base
+        size -= half
+    return base
+
+
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, keep_e, e, f_est,
-                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, geo, env, K, r_out, rr_div):
-    """Shade the hits of the n level-`level` rays and decide their children; returns the total M.
+def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, keep_e, e, f_est,
+                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, nee, eps, geo, env, K, r_out,
+                 c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
+                 sh_o, sh_d, sh_t, sh_child, sh_val, rays_of_root, state):
+    """Shade the hits of the n level-`level` rays and spawn their children, in one pass.
 
     In:  origins/dirs (n,3) f32, prim (n,) i32 (-1 = miss), thr (n,3) f64 path throughput,
          w_rr (n,) product of 1/q of the classic roulette so far, wt (n,) product of 1/r over the
@@ -64,15 +82,26 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
          slot_of_root (S,) i32 pixel slot, rates (slots, L) f64.
     In/out: f_est (S,3) camera-sample estimates: wt * (emission or sky found here) is added at
          the ray's root. keep_e (pilot tasks): e (n,3), the ray's own radiance (NEE already in),
-         gets it too (unweighted), for the backward pass; otherwise e is not touched.
-    Out: K (n,) i32 children, r_out (n,) rate used (the 1/r weight), rr_div (n,) q when the
-         classic roulette chose r, else 1.
+         gets it too (unweighted), and K (n,) i32 children, r_out (n,) rate used (the 1/r weight)
+         are written for the backward pass; otherwise e, K and r_out are not touched.
+         rays_of_root (S,) i64 += every ray cast (children and shadow rays).
+         state (3,) i64 = (first parent to do, children so far, shadow rays so far): (0, 0, 0)
+         on the first call.
+    Out: children, parent-major (parent k's children are the K rows after those of parents < k):
+         c_* rows (origin f32, direction f32, key, throughput, w_rr, wt, bsdf pdf, root; keep_e:
+         parent row and e = 0); shadow rays packed into sh_o, sh_d (f32), sh_t (f32 max
+         distance), sh_child (i32 child row), sh_val (f64 RGB, the unoccluded NEE estimate
+         without wt). sh_* need as many rows as c_*.
+    Returns True when all n are done; False when the next parent's children do not fit in the
+    c_* rows: state says where it stopped; grow the buffers (keeping their rows) and call again.
+
+    Array indices are uint64: numba adds a negative-index fix-up to every signed one.
     """
     # Everything the loop reads from geo/env is unpacked here: array views or tuple items taken
     # inside the loop cost a reference-count update each, and short-circuit and/or on them
     # compiled to code several times slower (measured).
-    normal, material, albedo, emission, two_sided, v0 = geo[0], geo[1], geo[2], geo[3], geo[4], geo[7]
-    emit_area, p_area = env[8], env[9]
+    normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
+    emit_tri, emit_cdf, v0, e1, e2 = geo[5], geo[6], geo[7], geo[8], geo[9]
     sky = env[0] == ENV_SKY
     const = env[0] == ENV_CONSTANT
     c_r, c_g, c_b = env[1][0], env[1][1], env[1][2]
@@ -81,19 +110,31 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     g_r, g_g, g_b = env[4][0], env[4][1], env[4][2]
     sd_x, sd_y, sd_z = env[5][0], env[5][1], env[5][2]
     sun_r, sun_g, sun_b = env[6][0], env[6][1], env[6][2]
-    sun_cos = env[7]
+    sun_cos, emit_area, p_area, p_sun = env[7], env[8], env[9], env[10]
     has_sun = sky and max(sun_r, max(sun_g, sun_b)) > 0.0
     sun_pdf = _sun_pdf(env)
+    area_pdf = p_area / emit_area
+    light = nee and (p_area > 0.0 or p_sun > 0.0)
+    has_area = p_area > 0.0
+    pick = has_area and p_sun > 0.0
     intersection = level + 1
     may_continue = intersection < max_depth
-    total = 0
-    for k in range(n):
-        kk = 0
+    cap = uint64(min(c_key.shape[0], sh_child.shape[0]))
+    first = uint64(state[1])
+    n_sh = uint64(state[2])
+    for k0 in range(state[0], n):
+        k = uint64(k0)
+        kk = uint64(0)
         r = 1.0
         q = 1.0
         dx, dy, dz = float(dirs[k, 0]), float(dirs[k, 1]), float(dirs[k, 2])
+        ox, oy, oz = float(origins[k, 0]), float(origins[k, 1]), float(origins[k, 2])
         t = prim[k]
+        tu = uint64(max(t, 0))
         er, eg, eb = 0.0, 0.0, 0.0
+        tt, nx, ny, nz = 0.0, 0.0, 0.0, 1.0
+        m = uint64(0)
+        a_r, a_g, a_b = 0.0, 0.0, 0.0
         if t < 0:
             sr, sg, sb = 0.0, 0.0, 0.0
             if const:
@@ -115,13 +156,12 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             eg += thr[k, 1] * sg
             eb += thr[k, 2] * sb
         else:
-            tt, nx, ny, nz, cos_in = _hit_frame(normal, v0, t, float(origins[k, 0]), float(origins[k, 1]),
-                                                float(origins[k, 2]), dx, dy, dz)
-            m = material[t]
+            tt, nx, ny, nz, cos_in = _hit_frame(normal, v0, tu, ox, oy, oz, dx, dy, dz)
+            m = uint64(material[tu])
             # grazing sees no area; a one-sided surface seen from behind is black and ends the path
             lit = cos_in != 0.0
             if not two_sided[m]:
-                if dx * normal[t, 0] + dy * normal[t, 1] + dz * normal[t, 2] >= 0.0:
+                if dx * normal[tu, 0] + dy * normal[tu, 1] + dz * normal[tu, 2] >= 0.0:
                     lit = False
             if lit:
                 em_r, em_g, em_b = emission[m, 0], emission[m, 1], emission[m, 2]
@@ -144,82 +184,31 @@ def shade_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                         r = min(r, float(MAX_CHILDREN))
                         if r > 0.0:
                             fl = math.floor(r)
-                            kk = int(fl)
+                            kk = uint64(fl)
                             if uniform(keys[k], DIM_SPLIT) < r - fl:
-                                kk += 1
+                                kk += uint64(1)
                         else:
                             r = 1.0
-        if keep_e:
-            e[k, 0] += er
-            e[k, 1] += eg
-            e[k, 2] += eb
+        if first + kk > cap:
+            state[0], state[1], state[2] = k0, first, n_sh
+            return False
         s = root[k]
         wk = wt[k]
         f_est[s, 0] += wk * er
         f_est[s, 1] += wk * eg
         f_est[s, 2] += wk * eb
-        K[k] = kk
-        r_out[k] = r
-        rr_div[k] = q
-        total += kk
-    return total
-
-
-@njit(cache=True, inline="always")
-def _pick_emitter(cdf, u):
-    """First index with cdf > u (cdf[-1] = 1 > u). Branch-free binary search: the trip count
-    depends only on len(cdf) and the data-dependent step is a conditional move (a branch here
-    was mispredicted half the time)."""
-    base = 0
-    size = cdf.shape[0]
-    while size > 1:
-        half = size >> 1
-        base = base + half if cdf[base + half - 1] <= u else base
-        size -= half
-    return base
-
-
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root, nee, eps, geo, env, keep_e,
-                 c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
-                 sh_o, sh_d, sh_t, sh_child, sh_val, rays_of_root):
-    """Children of the n parents (K, r, rr_div from shade_kernel), parent-major: parent k's
-    children are the K[k] rows after those of parents < k in the c_* arrays (origin f32,
-    direction f32, key, throughput, w_rr, wt, bsdf pdf, root; keep_e: parent row and e = 0).
-    Shadow rays are packed into sh_o, sh_d (f32), sh_t (f32 max distance), sh_child (i32 child
-    row), sh_val (f64 RGB, the unoccluded NEE estimate without wt). Adds every ray cast (children
-    and shadow rays) to rays_of_root. Returns the number of shadow rays.
-
-    Array indices are uint64 (numba adds a negative-index fix-up to every signed one).
-    """
-    normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
-    emit_tri, emit_cdf, v0, e1, e2 = geo[5], geo[6], geo[7], geo[8], geo[9]
-    sd_x, sd_y, sd_z = env[5][0], env[5][1], env[5][2]
-    sun_r, sun_g, sun_b = env[6][0], env[6][1], env[6][2]
-    sun_cos, emit_area, p_area, p_sun = env[7], env[8], env[9], env[10]
-    sun_pdf = _sun_pdf(env)
-    area_pdf = p_area / emit_area
-    light = nee and (p_area > 0.0 or p_sun > 0.0)
-    has_area = p_area > 0.0
-    pick = has_area and p_sun > 0.0
-    n_sh = uint64(0)
-    first = uint64(0)
-    for k0 in range(n):
-        k = uint64(k0)
-        kk = uint64(K[k])
+        if keep_e:
+            e[k, 0] += er
+            e[k, 1] += eg
+            e[k, 2] += eb
+            K[k] = kk
+            r_out[k] = r
         if kk == 0:
             continue
-        t = uint64(prim[k])
-        dx, dy, dz = float(dirs[k, 0]), float(dirs[k, 1]), float(dirs[k, 2])
-        ox, oy, oz = float(origins[k, 0]), float(origins[k, 1]), float(origins[k, 2])
-        tt, nx, ny, nz, _ = _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz)
-        px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
-        sx, sy, sz = px + eps * nx, py + eps * ny, pz + eps * nz
-        m = uint64(material[t])
-        tr, tg, tb = thr[k, 0] * albedo[m, 0], thr[k, 1] * albedo[m, 1], thr[k, 2] * albedo[m, 2]
-        wrr = w_rr[k] / rr_div[k]
-        c_weight = wt[k] / r[k]
-        s = root[k]
+        sx, sy, sz = ox + tt * dx + eps * nx, oy + tt * dy + eps * ny, oz + tt * dz + eps * nz
+        tr, tg, tb = thr[k, 0] * a_r, thr[k, 1] * a_g, thr[k, 2] * a_b
+        wrr = w_rr[k] / q
+        c_weight = wk / r
         key = keys[k]
         sh_first = n_sh
         for j in range(kk):
@@ -298,7 +287,8 @@ def spawn_kernel(n, K, r, rr_div, origins, dirs, prim, keys, thr, w_rr, wt, root
             n_sh += uint64(1)
         rays_of_root[s] += int64(kk + (n_sh - sh_first))
         first += kk
-    return n_sh
+    state[0], state[1], state[2] = n, first, n_sh
+    return True
 
 
 @njit(cache=True, nogil=True)

@@ -24,7 +24,7 @@ from .accum import PilotSums, SampleSums
 from .allocator import keep_large_buffers
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
-from .shade_kernels import apply_shadows, shade_kernel, spawn_kernel
+from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
 from .tree_kernels import accumulate_samples, combine_level, count_per_slot, pilot_level, reduce_children
 
 STREAM_FINAL = 0  # random stream of final samples
@@ -143,35 +143,43 @@ class _RaySet:
         self.cap = -1
         self.ensure(0)
 
-    def ensure(self, n: int) -> None:
-        """Capacity for n rays; contents are not kept (a set is fully rewritten before it is read)."""
+    def ensure(self, n: int, keep: int = 0) -> None:
+        """Capacity for n rays, keeping the first `keep` rows (the rest is garbage: a set is
+        fully rewritten before it is read)."""
         if n <= self.cap:
             return
         self.cap = max(n, int(1.5 * self.cap))
         for name, width, dtype in self._FIELDS:
-            setattr(self, name, np.empty((self.cap, width) if width else self.cap, dtype))
+            new = np.empty((self.cap, width) if width else self.cap, dtype)
+            if keep:
+                new[:keep] = getattr(self, name)[:keep]
+            setattr(self, name, new)
 
 
 class _LevelScratch:
-    """Per-parent decisions of one level (K, r, rr_div) and the packed shadow rays."""
+    """Per-parent decisions of one level (K, r: pilot tasks) and the packed shadow rays (as many
+    rows as the children's set: at most one shadow ray per child)."""
+
+    _SHADOW = (("sh_o", 3, np.float32), ("sh_d", 3, np.float32), ("sh_t", 0, np.float32),
+               ("sh_child", 0, np.int32), ("sh_val", 3, np.float64))
 
     def __init__(self) -> None:
         self.cap = self.sh_cap = -1
         self.ensure(0, 0)
 
-    def ensure(self, n: int, n_children: int) -> None:
+    def ensure(self, n: int, n_children: int, keep: int = 0) -> None:
+        """Capacity for n parents and n_children shadow rays, keeping the first `keep` of these."""
         if n > self.cap:
             self.cap = max(n, int(1.5 * self.cap))
             self.K = np.empty(self.cap, np.int32)
             self.r = np.empty(self.cap)
-            self.rr_div = np.empty(self.cap)
         if n_children > self.sh_cap:
-            self.sh_cap = max(n_children, int(1.5 * self.sh_cap))
-            self.sh_o = np.empty((self.sh_cap, 3), np.float32)
-            self.sh_d = np.empty((self.sh_cap, 3), np.float32)
-            self.sh_t = np.empty(self.sh_cap, np.float32)
-            self.sh_child = np.empty(self.sh_cap, np.int32)
-            self.sh_val = np.empty((self.sh_cap, 3))
+            self.sh_cap = n_children
+            for name, width, dtype in self._SHADOW:
+                new = np.empty((n_children, width) if width else n_children, dtype)
+                if keep:
+                    new[:keep] = getattr(self, name)[:keep]
+                setattr(self, name, new)
 
 
 def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates, seed, stream,
@@ -197,12 +205,21 @@ def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates,
     levels = []  # pilot only, per level: (parent, e, K, r, root) for the backward pass
     n = S
     level = 0
+    state = np.zeros(3, np.int64)  # level_kernel's progress: (parent, children, shadow rays)
     while True:
         prim = accel.intersect(cur.org[:n], cur.dir[:n])
-        sc.ensure(n, 0)
-        M = shade_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root, cur.key,
-                         keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth, settings.rr_depth,
-                         geo, env, sc.K, sc.r, sc.rr_div)
+        nxt.ensure(n)  # enough unless rates split: then the loop below grows it (rarely: sets are reused)
+        sc.ensure(n, nxt.cap)
+        state[:] = 0
+        while not level_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root,
+                               cur.key, keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth,
+                               settings.rr_depth, settings.nee, eps, geo, env, sc.K, sc.r,
+                               nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root,
+                               nxt.parent, nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, sc.sh_val,
+                               rays_of_root, state):
+            nxt.ensure(int(1.5 * nxt.cap) + MAX_CHILDREN, keep=int(state[1]))
+            sc.ensure(n, nxt.cap, keep=int(state[2]))
+        M, n_sh = int(state[1]), int(state[2])
         if psums is not None:
             levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
                            cur.root[:n].copy()))
@@ -210,12 +227,6 @@ def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates,
                 count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
         if M == 0:
             break
-        nxt.ensure(M)
-        sc.ensure(n, M)
-        n_sh = spawn_kernel(n, sc.K, sc.r, sc.rr_div, cur.org, cur.dir, prim, cur.key, cur.thr, cur.w_rr, cur.wt,
-                            cur.root, settings.nee, eps, geo, env, keep_e,
-                            nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root, nxt.parent,
-                            nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, sc.sh_val, rays_of_root)
         if n_sh:
             occl = accel.occluded(sc.sh_o[:n_sh], sc.sh_d[:n_sh], sc.sh_t[:n_sh])
             apply_shadows(n_sh, occl, sc.sh_child, sc.sh_val, nxt.wt, nxt.root, f_est, keep_e, nxt.e)

@@ -93,6 +93,18 @@ def test_same_bytes_however_tiled(cornell):
     assert np.array_equal(one.sums.sum_rgb, small.sums.sum_rgb)
 
 
+def test_same_bytes_when_children_outgrow_the_buffers(cornell):
+    """Splitting rates make level_kernel run out of child rows mid-level and resume after the
+    buffers grow, at places that depend on the task: the bytes do not."""
+    px = np.arange(5000, 5300, dtype=np.int64)
+    n = px.shape[0]
+    rates = np.tile([6.0, 3.5, 0.7], (n, 1))
+    one = render_task(cornell, px, np.zeros(n, np.int64), np.full(n, 3, np.int64), rates, seed=6).sums
+    a = render_task(cornell, px[::3], np.zeros(100, np.int64), np.full(100, 3, np.int64), rates[::3], seed=6).sums
+    assert np.array_equal(one.sum_rgb[::3], a.sum_rgb) and np.array_equal(one.rays[::3], a.rays)
+    assert one.rays.sum() > 8 * 3 * n  # the splitting did happen
+
+
 def test_sample_ranges_merge_exactly(cornell):
     px = np.arange(20000, 20100, dtype=np.int64)
     n = px.shape[0]
