@@ -63,13 +63,14 @@ def _geo_env(scene: CompiledScene):
 def _chunks(sample_count: np.ndarray, breadth: np.ndarray, chunk_rays: int):
     """Cut the task's camera samples (pixel-major) into chunks of about chunk_rays expected rays.
 
-    Yields (slots (S,) int32, sample offsets within the pixel's range (S,) int64) per chunk; a
-    pixel whose samples alone exceed a chunk is cut into pieces.
+    Yields per chunk its runs of samples: (slots (P,) int32, first sample offset within the
+    pixel's range (P,) int64, samples in the run (P,) int64); a pixel whose samples alone exceed
+    a chunk is cut into runs. Runs, not samples: the camera kernel expands them.
     """
     cost = np.maximum(breadth, 1.0)
     per_piece = np.maximum(1, (chunk_rays // cost).astype(np.int64))  # samples per piece, per slot
     pieces = np.where(sample_count > 0, -(-sample_count // per_piece), 0)
-    piece_slot = np.repeat(np.arange(sample_count.shape[0]), pieces)
+    piece_slot = np.repeat(np.arange(sample_count.shape[0], dtype=np.int32), pieces)
     first_piece = np.cumsum(pieces) - pieces
     piece_idx = np.arange(piece_slot.shape[0]) - np.repeat(first_piece, pieces)
     piece_first = piece_idx * per_piece[piece_slot]
@@ -78,12 +79,8 @@ def _chunks(sample_count: np.ndarray, breadth: np.ndarray, chunk_rays: int):
     chunk_of_piece = ((np.cumsum(piece_cost) - piece_cost) // chunk_rays).astype(np.int64)
     bounds = np.flatnonzero(np.diff(chunk_of_piece)) + 1
     for sel in np.split(np.arange(piece_slot.shape[0]), bounds):
-        if sel.size == 0:
-            continue
-        n = piece_n[sel]
-        slots = np.repeat(piece_slot[sel], n).astype(np.int32)
-        starts = np.repeat(piece_first[sel] - (np.cumsum(n) - n), n)
-        yield slots, starts + np.arange(slots.shape[0], dtype=np.int64)
+        if sel.size:
+            yield piece_slot[sel], piece_first[sel], piece_n[sel]
 
 
 def _expected_breadth(rates: np.ndarray) -> np.ndarray:
@@ -123,10 +120,9 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     geo, env = _geo_env(scene)
     eps = 1e-5 * max(scene.extent, 1e-6)
     bufs = (_RaySet(), _RaySet(), _LevelScratch())
-    for slots, offsets in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
-        samples = sample_start[slots] + offsets
-        _trace_chunk(scene, accel, geo, env, eps, pixels[slots], samples, slots, rates, seed, stream,
-                     settings, sums, psums, bufs)
+    for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
+        _trace_chunk(scene, accel, geo, env, eps, (pixels[slots], sample_start[slots] + first, count),
+                     np.repeat(slots, count), rates, seed, stream, settings, sums, psums, bufs)
     return TaskResult(sums=sums, pilot=psums)
 
 
@@ -182,13 +178,15 @@ class _LevelScratch:
                 setattr(self, name, new)
 
 
-def _trace_chunk(scene, accel, geo, env, eps, pix, samples, slot_of_root, rates, seed, stream,
+def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, stream,
                  settings, sums: SampleSums, psums: PilotSums | None, bufs) -> None:
-    S = pix.shape[0]
+    """Trace one chunk: runs = (pixel, first sample index, samples) (P,) int64 each, slot_of_root
+    (S,) int32 the slot of each of its S camera samples."""
+    S = slot_of_root.shape[0]
     L = rates.shape[1]
     cur, nxt, sc = bufs
     cur.ensure(S)
-    camera_rays(scene.camera, seed, stream, pix, samples, (cur.org, cur.dir, cur.key))
+    camera_rays(scene.camera, seed, stream, runs[0], runs[1], (cur.org, cur.dir, cur.key), counts=runs[2])
     cur.thr[:S] = 1.0
     cur.w_rr[:S] = 1.0
     cur.wt[:S] = 1.0
