@@ -194,9 +194,10 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             return False
         s = root[k]
         wk = wt[k]
-        f_est[s, 0] += wk * er
-        f_est[s, 1] += wk * eg
-        f_est[s, 2] += wk * eb
+        if max(er, max(eg, eb)) > 0.0:  # most rays find no light: skip the read-modify-write
+            f_est[s, 0] += wk * er
+            f_est[s, 1] += wk * eg
+            f_est[s, 2] += wk * eb
         if keep_e:
             e[k, 0] += er
             e[k, 1] += eg
@@ -207,8 +208,12 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             continue
         sx, sy, sz = ox + tt * dx + eps * nx, oy + tt * dy + eps * ny, oz + tt * dz + eps * nz
         tr, tg, tb = thr[k, 0] * a_r, thr[k, 1] * a_g, thr[k, 2] * a_b
-        wrr = w_rr[k] / q
-        c_weight = wk / r
+        c_weight, wrr = wk, w_rr[k]
+        if r != 1.0:  # no division where the rate is 1 (most of a uniform render)
+            inv_r = 1.0 / r
+            c_weight *= inv_r
+            if q != 1.0:  # q is r where the classic roulette chose it
+                wrr *= inv_r
         key = keys[k]
         sh_first = n_sh
         for j in range(kk):
