@@ -138,8 +138,9 @@ def allocate_relmse(w: np.ndarray, c: np.ndarray, target: float, n_max: int) -> 
 
 
 def relative_scale(stats: LevelStats, budget: BudgetSettings) -> np.ndarray:
-    """max(I, relative_floor) per pixel (n,), what pixel_relative's t multiplies; I is the lower of
-    the pixel's pilot mean and its neighbourhood's where the pilot gives both (LevelStats.I_low)."""
+    """max(I, relative_floor) per pixel (n,), what pixel_relative's t multiplies; I is the lowest of
+    the pixel's pooled pilot mean, its neighbourhood's, and what its own samples allow, where the
+    pilot gives them (LevelStats.I_low)."""
     I = stats.I if stats.I_low is None else stats.I_low
     return np.maximum(I, budget.relative_floor)
 

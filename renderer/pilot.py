@@ -61,7 +61,8 @@ class LevelStats:
     all_zero: np.ndarray
     intersections: np.ndarray
     dof: np.ndarray | None = None
-    I_low: np.ndarray | None = None  # (n,) min of I and its 3 x 3 neighbours' pooled mean
+    # (n,) the value relative targets use: min(I, its 3 x 3 pooled mean, own_upper_bound)
+    I_low: np.ndarray | None = None
 
     @property
     def levels(self) -> int:
@@ -187,6 +188,27 @@ def _effective_dof(own: np.ndarray, k: float) -> np.ndarray:
         return np.where(own > 0, (own + k) ** 2 / np.where(own > 0, own, 1.0), np.inf)
 
 
+CONSISTENT_Z = 3.0  # standard errors above the pixel's own pilot mean that a pooled I may reach
+
+
+def own_upper_bound(samples: SampleSums) -> np.ndarray:
+    """(n,) mean + CONSISTENT_Z SE of the pixel's own pilot samples (inf where they do not bound
+    its value: fewer than 2 samples, or all zero, whose SE is 0 and whose pooled I is their only
+    information). A relative target must not rest on a value the pixel's own data contradict.
+
+    The pooled I of a pixel beside an emitter borrows the light (Cornell 48^2: own pilot mean
+    0.057, pooled I 1.8, truth 0.074), and a target relative to that bought ~1 sample where the
+    truth needs hundreds: with pixel_relative 0.05 the top 2% of pixels carried half the squared
+    error, and the mean (error / target)^2 was 1.34 (0.1: 1.12). Bounded at 3 SE it is 0.84
+    (0.79) for 20-26% more rays; at 2 SE the same for 27%; a bound from below on pixels whose
+    mean one sample dominates (mean - SE) changed nothing there and doubled gap_room's rays.
+    """
+    n = samples.count.astype(np.float64)
+    mean = samples.mean
+    se = np.sqrt(_ratio(samples.m2, n * np.maximum(n - 1.0, 1.0)))
+    return np.where((n >= 2) & (mean > 0), mean + CONSISTENT_Z * se, np.inf)
+
+
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
                 pixels: np.ndarray, settings: PilotSettings = PilotSettings()) -> LevelStats:
     """Corrected, pooled, shrunk, floored per-level estimates of the n pilot pixels.
@@ -218,6 +240,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
     # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
     _, I_near = shrink(samples.mean * count, count, window=settings.camera_window, image_samples=0.0)
+    I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
     t = np.empty((n, L + 1))
     t[:, 0], _ = shrink(pilot.rays[:, 0], count)
     S, E, p = (np.empty((n, L)) for _ in range(3))
@@ -248,7 +271,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
                        dof=_effective_dof(count - 1.0, settings.camera_prior_samples),
-                       I_low=np.minimum(I, I_near),
+                       I_low=I_low,
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I"):
         if not np.all(np.isfinite(getattr(stats, name))):

@@ -113,3 +113,29 @@ def test_default_shrinkage_calibrates_small_pilots():
     assert e_none.mean() > 2.0
     assert 0.7 < e_dflt.mean() < 1.4
     assert (e_dflt > 2).mean() < 0.6 * (e_none > 2).mean()
+
+
+def test_relative_value_is_bounded_by_the_pixels_own_samples():
+    """A dark pixel beside an emitter: pooling lends it the light's value; its own pilot
+    samples bound what I_low (the value pixel_relative's target scales with) may be."""
+    W, H, n_s = 5, 5, 6
+    ss, ps = SampleSums.zeros(W * H), PilotSums.zeros(W * H, 1)
+    rng = np.random.default_rng(3)
+    for j in range(W * H):
+        bright = j % W < 2  # the two left columns see the light
+        f = rng.normal(20.0 if bright else 0.06, 2.0 if bright else 0.02, n_s)
+        ss.count[j], ss.mean[j], ss.m2[j] = n_s, f.mean(), ((f - f.mean()) ** 2).sum()
+    ps.rays[:, 0] = n_s
+    st = level_stats(ss, ps, (2,), W, H, np.arange(W * H))
+    dark_edge = np.arange(2, W * H, W)  # column 2: pooled with the light
+    se = np.sqrt(ss.m2 / (n_s * (n_s - 1)))
+    assert np.all(st.I[dark_edge] > 1.0)  # what pooling alone would scale the target with
+    assert np.all(st.I_low[dark_edge] <= ss.mean[dark_edge] + 3 * se[dark_edge] + 1e-12)
+    far = np.arange(4, W * H, W)
+    np.testing.assert_array_less(ss.mean[far] - 3 * se[far], st.I_low[far])
+    bright = np.arange(0, W * H, W)
+    assert np.all(st.I_low[bright] > 10.0)
+    # all-zero pilots are not bounded by their own (zero) samples
+    ss.mean[dark_edge] = ss.m2[dark_edge] = 0.0
+    st = level_stats(ss, ps, (2,), W, H, np.arange(W * H))
+    assert np.all(st.I_low[dark_edge] > 0.0)
