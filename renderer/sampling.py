@@ -8,6 +8,7 @@ import math
 
 from numba import njit
 
+PI = math.pi
 INV_PI = 1.0 / math.pi
 
 

@@ -16,7 +16,9 @@ of the tracer's non-Embree time). The kernels write into caller-owned buffers (`
 first `n` rows of each array are the level's rays, the rest is spare capacity.
 
 `geo` = (normal (T,3), material (T,), albedo (M,3), emission (M,3), two_sided (M,) bool,
-         emit_tri (E,), emit_cdf (E,), v0 (T,3), e1 (T,3), e2 (T,3))
+         v0 (T,3), emit_cdf (E,), emitters (E,16))
+         emitters: per emitting triangle v0, e1, e2, normal, emission, two_sided (1.0 or 0.0), so
+         that NEE reads one row (no triangle -> material -> property chain of loads)
 `env` = (kind, color (3,), zenith (3,), horizon (3,), ground (3,), sun_dir (3,), sun_radiance (3,),
          sun_cos_half, emit_area, p_area, p_sun)   p_area/p_sun: probability NEE picks that light
 """
@@ -29,7 +31,7 @@ from numba import int64, njit, uint64
 from .compiled import ENV_CONSTANT, ENV_SKY
 from .rng import DIM_LIGHT_PICK, DIM_LIGHT_UV, DIM_SPLIT
 from .rng import child_key, key_pair, uniform, uniform_pair
-from .sampling import INV_PI, cone_direction, cosine_hemisphere, power_heuristic, triangle_point
+from .sampling import INV_PI, PI, cone_direction, cosine_hemisphere, power_heuristic, triangle_point
 
 MAX_CHILDREN = 64  # hard cap on rays spawned at one intersection (breadth guard; the rate solver stays below)
 RR_MAX_Q = 0.95  # Mitsuba's cap on the classic roulette continuation probability
@@ -101,7 +103,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     # inside the loop cost a reference-count update each, and short-circuit and/or on them
     # compiled to code several times slower (measured).
     normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
-    emit_tri, emit_cdf, v0, e1, e2 = geo[5], geo[6], geo[7], geo[8], geo[9]
+    v0, emit_cdf, emitters = geo[5], geo[6], geo[7]
     sky = env[0] == ENV_SKY
     const = env[0] == ENV_CONSTANT
     c_r, c_g, c_b = env[1][0], env[1][1], env[1][2]
@@ -245,44 +247,41 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                 # aimed from the shadow ray's own (offset) origin s: the direction and length of the
                 # un-offset point made rays towards a light seen at a grazing angle meet the light's
                 # plane early and count as blocked (gap_room 3.9% dark; test_grazing_light)
-                lt = uint64(emit_tri[_pick_emitter(emit_cdf, u_tri)])
+                lt = uint64(_pick_emitter(emit_cdf, u_tri))
                 b1, b2 = triangle_point(lu, lv)
-                lx = v0[lt, 0] + b1 * e1[lt, 0] + b2 * e2[lt, 0] - sx
-                ly = v0[lt, 1] + b1 * e1[lt, 1] + b2 * e2[lt, 1] - sy
-                lz = v0[lt, 2] + b1 * e1[lt, 2] + b2 * e2[lt, 2] - sz
+                lx = emitters[lt, 0] + b1 * emitters[lt, 3] + b2 * emitters[lt, 6] - sx
+                ly = emitters[lt, 1] + b1 * emitters[lt, 4] + b2 * emitters[lt, 7] - sy
+                lz = emitters[lt, 2] + b1 * emitters[lt, 5] + b2 * emitters[lt, 8] - sz
                 d2 = lx * lx + ly * ly + lz * lz
-                if d2 <= 0.0:
+                # cosines times the distance d: the tests and the MIS weight need no square root
+                cx = lx * nx + ly * ny + lz * nz
+                cl = -(lx * emitters[lt, 9] + ly * emitters[lt, 10] + lz * emitters[lt, 11])
+                if emitters[lt, 15] > 0.0:  # two-sided
+                    cl = abs(cl)
+                if cx <= 0.0:
+                    continue
+                if cl <= 0.0:
                     continue
                 inv_d = 1.0 / math.sqrt(d2)
-                dist = d2 * inv_d
+                tmax = d2 * inv_d - 2.0 * eps
                 lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
-                cos_x = lx * nx + ly * ny + lz * nz
-                cos_l = -(lx * normal[lt, 0] + ly * normal[lt, 1] + lz * normal[lt, 2])
-                lm = uint64(material[lt])
-                if two_sided[lm]:
-                    cos_l = abs(cos_l)
-                if cos_x <= 0.0:
-                    continue
-                if cos_l <= 0.0:
-                    continue
-                pl_num, pl_den = area_pdf * d2, cos_l  # the light's solid-angle pdf is pl_num / pl_den
-                lr, lg, lb = emission[lm, 0], emission[lm, 1], emission[lm, 2]
-                tmax = dist - 2.0 * eps
+                # power heuristic times the BSDF pdf over the light pdf, w = pl pb / (pl^2 + pb^2),
+                # pb = cos_x / pi, pl = area_pdf d^2 / cos_l; times pi^2 d^2 cl^2 above and below
+                # (cx = d cos_x, cl = d cos_l): one division, no square root
+                ad4 = area_pdf * d2 * d2  # area_pdf d^4
+                w_mis = PI * ad4 * cx * cl / (PI * PI * ad4 * ad4 + cx * cx * cl * cl)
+                lr, lg, lb = emitters[lt, 12], emitters[lt, 13], emitters[lt, 14]
             else:
                 lx, ly, lz = cone_direction(lu, lv, sun_cos, sd_x, sd_y, sd_z)
                 cos_x = lx * nx + ly * ny + lz * nz
                 if cos_x <= 0.0:
                     continue
-                pl_num, pl_den = sun_pdf, 1.0
+                pb = cos_x * INV_PI
+                w_mis = sun_pdf * pb / (sun_pdf * sun_pdf + pb * pb)  # as above, pl = sun_pdf
                 lr, lg, lb = sun_r, sun_g, sun_b
                 tmax = 1e30
             if tmax <= 0.0:
                 continue
-            # power heuristic times the BSDF pdf over the light pdf, w = pl pb / (pl^2 + pb^2) with
-            # pl = pl_num / pl_den: one division instead of three (divisions and square roots are
-            # much of this loop's time)
-            pb = cos_x * INV_PI
-            w_mis = pl_num * pl_den * pb / (pl_num * pl_num + pb * pb * pl_den * pl_den)
             lr, lg, lb = w_mis * lr, w_mis * lg, w_mis * lb
             sh_val[n_sh, 0], sh_val[n_sh, 1], sh_val[n_sh, 2] = tr * lr, tg * lg, tb * lb
             sh_o[n_sh, 0], sh_o[n_sh, 1], sh_o[n_sh, 2] = sx, sy, sz

@@ -52,8 +52,13 @@ def _geo_env(scene: CompiledScene):
     has_sun = scene.has_sun
     p_area = (0.5 if has_sun else 1.0) if has_area else 0.0
     p_sun = (1.0 - p_area) if has_sun else 0.0
-    geo = (scene.normal, scene.material, scene.albedo, scene.emission, scene.two_sided,
-           scene.emit_tri, scene.emit_cdf, scene.v0, scene.e1, scene.e2)
+    et = scene.emit_tri
+    em = scene.material[et]
+    emitters = np.ascontiguousarray(np.concatenate(
+        [scene.v0[et], scene.e1[et], scene.e2[et], scene.normal[et], scene.emission[em],
+         scene.two_sided[em, None]], axis=1), np.float64)
+    geo = (scene.normal, scene.material, scene.albedo, scene.emission, scene.two_sided, scene.v0,
+           scene.emit_cdf, emitters)
     env = (int(scene.env_kind), scene.env_color, scene.sky_zenith, scene.sky_horizon, scene.sky_ground,
            scene.sun_dir, scene.sun_radiance if scene.env_kind == ENV_SKY else np.zeros(3),
            float(scene.sun_cos_half), float(max(scene.emit_area, 1e-300)), p_area, p_sun)
