@@ -14,7 +14,7 @@ from .compiled import CompiledCamera
 from .rng import combine, key_pair
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, stream, pixels, first, count,
                        origins, dirs, keys):
     """Runs of camera samples: run i is samples first[i] .. first[i] + count[i] - 1 of pixel
@@ -22,7 +22,7 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
     (., 3) f32, dirs (., 3) f32 unit, keys (.,) uint64 (caller-owned buffers, reused)."""
     k_stream = combine(seed, stream)
     inv_w, inv_h = 1.0 / width, 1.0 / height
-    s = 0
+    s = uint64(0)
     for i in range(pixels.shape[0]):
         p = pixels[i]
         k_pixel = combine(k_stream, uint64(p))  # a run's samples share the pixel's key prefix
@@ -42,7 +42,7 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
             dirs[s, 0] = dx * inv
             dirs[s, 1] = dy * inv
             dirs[s, 2] = dz * inv
-            s += 1
+            s += uint64(1)
 
 
 def camera_rays(cam: CompiledCamera, seed: int, stream: int, pixels: np.ndarray, samples: np.ndarray,

@@ -187,8 +187,9 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                         if r > 0.0:
                             fl = math.floor(r)
                             kk = uint64(fl)
-                            if uniform(keys[k], DIM_SPLIT) < r - fl:
-                                kk += uint64(1)
+                            if r > fl:  # no hash for a whole rate (all of a uniform render's first levels)
+                                if uniform(keys[k], DIM_SPLIT) < r - fl:
+                                    kk += uint64(1)
                         else:
                             r = 1.0
         if first + kk > cap:
@@ -258,11 +259,8 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                 cl = -(lx * emitters[lt, 9] + ly * emitters[lt, 10] + lz * emitters[lt, 11])
                 if emitters[lt, 15] > 0.0:  # two-sided
                     cl = abs(cl)
-                if cx <= 0.0:
-                    continue
-                if cl <= 0.0:
-                    continue
-                inv_d = 1.0 / math.sqrt(d2)
+                ok = (cx > 0.0) & (cl > 0.0)
+                inv_d = 1.0 / math.sqrt(max(d2, 1e-300))  # finite even where not ok
                 tmax = d2 * inv_d - 2.0 * eps
                 lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
                 # power heuristic times the BSDF pdf over the light pdf, w = pl pb / (pl^2 + pb^2),
@@ -274,21 +272,19 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             else:
                 lx, ly, lz = cone_direction(lu, lv, sun_cos, sd_x, sd_y, sd_z)
                 cos_x = lx * nx + ly * ny + lz * nz
-                if cos_x <= 0.0:
-                    continue
+                ok = cos_x > 0.0
                 pb = cos_x * INV_PI
                 w_mis = sun_pdf * pb / (sun_pdf * sun_pdf + pb * pb)  # as above, pl = sun_pdf
                 lr, lg, lb = sun_r, sun_g, sun_b
                 tmax = 1e30
-            if tmax <= 0.0:
-                continue
+            ok = ok & (tmax > 0.0)
             lr, lg, lb = w_mis * lr, w_mis * lg, w_mis * lb
             sh_val[n_sh, 0], sh_val[n_sh, 1], sh_val[n_sh, 2] = tr * lr, tg * lg, tb * lb
             sh_o[n_sh, 0], sh_o[n_sh, 1], sh_o[n_sh, 2] = sx, sy, sz
             sh_d[n_sh, 0], sh_d[n_sh, 1], sh_d[n_sh, 2] = lx, ly, lz
             sh_t[n_sh] = tmax
             sh_child[n_sh] = c
-            n_sh += uint64(1)
+            n_sh += uint64(ok)  # written always, kept if valid: a branch here was mispredicted
         rays_of_root[s] += int64(kk + (n_sh - sh_first))
         first += kk
     state[0], state[1], state[2] = n, first, n_sh
