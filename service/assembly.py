@@ -58,23 +58,31 @@ class Merged:
     sums: SampleSums  # the image's estimate: final tasks, and pilot tasks if include_pilot
     pilot: SampleSums  # pilot tasks only (the scheduling stage's input)
     tree: PilotSums | None  # pilot ray-tree statistics, None if no pilot task carried them
-    tasks: int  # results merged
+    tasks: int  # results merged (decoded)
 
 
 def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
-                  include_pilot: bool = True) -> Merged:
+                  include_pilot: bool = True, *, image: bool = True, pilot: bool = True) -> Merged:
     """Merge (task id, result value) pairs in canonical task order.
 
     include_pilot: whether the pilot's samples count in the image. True for uniform jobs (their N
     does not depend on the pilot); False for tolerance jobs, whose N does, so pilot samples would
-    bias the image (renderer/job.py: the pilot is for statistics only)."""
+    bias the image (renderer/job.py: the pilot is for statistics only).
+    image / pilot: which parts to merge (the other stays zeros / None): the scheduling stage needs
+    only the pilot's sums and tree, an image only its sums. A result no wanted part uses is not
+    even decoded: a tolerance job's image skips its pilot results (3/4 of the bytes, 2/3 of the
+    merge's CPU on bench/farm_scaling.py's job)."""
     m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels), None, 0)
     for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
-        pixels, sums, tree = unpack_result(data, n_pixels)
         is_pilot = tid.startswith("p")
-        if include_pilot or not is_pilot:
+        into_image = image and (include_pilot or not is_pilot)
+        into_pilot = pilot and is_pilot
+        if not (into_image or into_pilot):
+            continue
+        pixels, sums, tree = unpack_result(data, n_pixels)
+        if into_image:
             m.sums.merge_into(pixels, sums)
-        if is_pilot:
+        if into_pilot:
             m.pilot.merge_into(pixels, sums)
             if tree is not None:
                 if m.tree is None:

@@ -39,9 +39,9 @@ def merged_sums(store: JobStore, job: Job) -> SampleSums:
     if not results:
         raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
     try:
-        sums = merge_results(results, n, include_pilot=job.spec.tolerance is None).sums
+        sums = merge_results(results, n, include_pilot=job.spec.tolerance is None, pilot=False).sums
         if not sums.count.any():  # a tolerance job still in its pilot: preview the pilot
-            sums = merge_results(results, n).sums
+            sums = merge_results(results, n, pilot=False).sums
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
     if job.state == keys.DONE:

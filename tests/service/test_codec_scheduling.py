@@ -137,6 +137,14 @@ def test_merge_is_in_task_order_whatever_the_arrival_order():
     assert sorted(["f10", "p2", "f9", "p10"], key=task_key) == ["p2", "p10", "f9", "f10"]
     with pytest.raises(CodecError):
         merge_results([("p0", part([5], 1))], 3)  # pixel out of range
+    # Each part alone is what the full merge gives for it; a result no wanted part uses is skipped
+    img = merge_results(results, 3, include_pilot=False, pilot=False)
+    full = merge_results(results, 3, include_pilot=False)
+    assert img.tasks == 2 and img.tree is None and not img.pilot.count.any()
+    assert all(np.array_equal(getattr(img.sums, f), getattr(full.sums, f)) for f in ("sum_rgb", "mean", "m2"))
+    sched = merge_results(results, 3, image=False)
+    assert not sched.sums.count.any()
+    assert all(np.array_equal(getattr(sched.pilot, f), getattr(a.pilot, f)) for f in ("sum_rgb", "mean", "m2"))
 
 
 
