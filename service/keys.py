@@ -47,11 +47,15 @@ MAX_DELIVERIES = 5
 MAX_FAILING_WORKERS = 3
 
 # A worker renders a task in chunks of whole pixels of at most this many camera samples, and
-# between chunks checks for SIGTERM, a lost lease and cancellation: bounds how long the numba kernel
-# holds the GIL (the renewal thread cannot run meanwhile; ~65k samples is well under a second on a
-# core, far inside RENEW_INTERVAL), and is how "workers stop a cancelled job's tasks between waves".
+# between chunks checks for SIGTERM, a lost lease and cancellation: this is how "workers stop a
+# cancelled job's tasks between waves" (the kernels release the GIL, so lease renewal never waits
+# for a chunk). Each chunk is a render_task call of its own, with its own wavefront tail: at 65k
+# samples most of the bench's final tasks (~100-210k samples, 1e6 predicted rays) took 2-4 calls
+# and ~0.7% more render CPU than one (bench/farm_scaling.py's job, same-process A/B). 262k
+# samples is ~0.3 s of a core on the Cornell box (~5 rays per sample), a few seconds for the
+# deepest scenes: still well inside RENEW_INTERVAL, and a SIGTERM hands back within that.
 # Chunking by pixels does not change a single bit: rendering is per pixel and sample index.
-RENDER_CHUNK_SAMPLES = 1 << 16
+RENDER_CHUNK_SAMPLES = 1 << 18
 
 # --- Workers ---------------------------------------------------------------------------------------
 # Each worker writes its state to the workers hash this often (GET /v1/workers shows it).

@@ -54,6 +54,8 @@ def load_job(r: redis.Redis, job_id: str) -> JobInfo:
 def sample_chunks(sample_count: np.ndarray, max_samples: int) -> list[slice]:
     """Consecutive slices of whole pixels with at most max_samples samples each (a pixel with more
     samples than that is a chunk of its own)."""
+    if sample_count.shape[0] and int(sample_count.sum()) <= max_samples:  # most tasks: one chunk
+        return [slice(0, sample_count.shape[0])]
     out, start, used = [], 0, 0
     for i, c in enumerate(sample_count.tolist()):
         if used and used + c > max_samples:
@@ -66,35 +68,38 @@ def sample_chunks(sample_count: np.ndarray, max_samples: int) -> list[slice]:
 
 
 def concat(parts: list, cls):
-    """Concatenate per-pixel accumulators of consecutive pixel chunks."""
+    """Concatenate per-pixel accumulators of consecutive pixel chunks (one chunk: itself)."""
+    if len(parts) == 1:
+        return parts[0]
     return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
                   for f in dataclasses.fields(cls)})
 
 
 @dataclass
 class Context:
-    """What a handler needs from its worker. `checkpoint(d)` raises HandBack or Abandon."""
+    """What a handler needs from its worker. `checkpoint(d, job_state=True)` raises HandBack or
+    Abandon (job_state: also read the job's state from Redis, to notice a cancellation)."""
 
     r: redis.Redis
     queue: Queue
     scenes: SceneCache
     job: Callable[[str], JobInfo]
-    checkpoint: Callable[[Delivery], None]
+    checkpoint: Callable[[Delivery, bool], None]
 
 
 def render(ctx: Context, d: Delivery) -> str:
     """Render a pilot or final task in chunks, then commit it. Returns the commit outcome."""
     info = ctx.job(d.job_id)
     scene, compiled = ctx.scenes.get(info.spec.scene_id)
-    raw = ctx.r.hget(keys.job_tasks(d.job_id), d.task_id)
+    raw = ctx.queue.task_spec(d)
     if raw is None:
         raise LookupError(f"task {d.task_id} of job {d.job_id} has no stored spec")
     task = TaskSpec.unpack(raw)
     pilot = d.kind == keys.KIND_PILOT
     settings = TraceSettings(max_depth=scene.max_depth)
     sums, trees = [], []
-    for sl in sample_chunks(task.sample_count, keys.RENDER_CHUNK_SAMPLES):
-        ctx.checkpoint(d)
+    for i, sl in enumerate(sample_chunks(task.sample_count, keys.RENDER_CHUNK_SAMPLES)):
+        ctx.checkpoint(d, i > 0)  # START has just read the job's state for the first chunk
         res = render_task(compiled, task.pixels[sl], task.sample_start[sl], task.sample_count[sl],
                           None if task.rates is None else task.rates[sl], seed=info.spec.seed,
                           stream=STREAM_PILOT if pilot else STREAM_FINAL, settings=settings,
@@ -129,11 +134,11 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
 def schedule(ctx: Context, d: Delivery) -> str:
     """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once."""
     info = ctx.job(d.job_id)
-    ctx.checkpoint(d)
+    ctx.checkpoint(d, False)  # the job's state: START has just read it
     t0 = time.perf_counter()
     results = ctx.r.hgetall(keys.job_results(d.job_id))
     pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
-    merged = merge_results(pilot_results, info.n_pixels)
+    merged = merge_results(pilot_results, info.n_pixels, image=False)  # the plan needs only the pilot's
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)

@@ -61,6 +61,7 @@ class Worker:
         self.current: Delivery | None = None
         self.lease = 1  # last renewal result for `current` (see Queue.renew)
         self.tiles_done = 0
+        self._beat_due = False  # a task ended: write the heartbeat with the next take
         self.state = "starting"
         self.started = self.clock.now()
         self.host, self.pid = socket.gethostname(), os.getpid()
@@ -79,7 +80,9 @@ class Worker:
                     if self.state in ("starting", "redis-down"):
                         self.queue.ensure_groups()  # a Redis restarted without its AOF has none
                     self.state = "idle"
-                    d = self.queue.take(self.block_ms)
+                    # the heartbeat after a task goes with the next take (one round trip)
+                    status, self._beat_due = (self._status() if self._beat_due else None), False
+                    d = self.queue.take(self.block_ms, heartbeat=status)
                 except REDIS_UNAVAILABLE as exc:
                     self.state = "redis-down"
                     log.warning("redis unreachable or full (%s); retrying in %.2fs", exc, delay)
@@ -163,7 +166,7 @@ class Worker:
                 self.current = None
                 if self.state == "busy":
                     self.state = "idle"
-            self._heartbeat()  # GET /v1/workers shows each finished task at once
+            self._beat_due = True  # GET /v1/workers shows each finished task at once (next take)
 
     def _poison_message(self, d: Delivery, tries: int) -> str:
         last = self.r.hget(keys.job_failures(d.job_id), d.task_id)
@@ -181,12 +184,15 @@ class Worker:
             self._jobs[job_id] = load_job(self.r, job_id)
         return self._jobs[job_id]
 
-    def _checkpoint(self, d: Delivery) -> None:
-        """Between chunks: stop requested -> HandBack; committed elsewhere or job over -> Abandon."""
+    def _checkpoint(self, d: Delivery, job_state: bool = True) -> None:
+        """Between chunks: stop requested -> HandBack; committed elsewhere or job over (read from
+        Redis if job_state) -> Abandon."""
         if self.stop.is_set():
             raise HandBack()
         if self.lease == -1:
             raise Abandon()
+        if not job_state:
+            return
         state = self.r.hget(keys.job(d.job_id), "state")
         if state is None or state.decode() in keys.TERMINAL:
             self.queue.drop(d)
@@ -211,14 +217,17 @@ class Worker:
             except Exception:  # never let the lease thread die silently
                 log.exception("heartbeat failed")
 
-    def _heartbeat(self) -> None:
+    def _status(self) -> str:
+        """This worker's heartbeat: the JSON value of its keys.WORKERS field."""
         d = self.current
-        status = {"host": self.host, "pid": self.pid, "state": self.state,
-                  "job": d.job_id if d else None, "task": d.task_id if d else None,
-                  "last_heartbeat": self.clock.now(), "started": self.started,
-                  "tiles_done": self.tiles_done}
+        return json.dumps({"host": self.host, "pid": self.pid, "state": self.state,
+                           "job": d.job_id if d else None, "task": d.task_id if d else None,
+                           "last_heartbeat": self.clock.now(), "started": self.started,
+                           "tiles_done": self.tiles_done})
+
+    def _heartbeat(self) -> None:
         try:
-            self.r.hset(keys.WORKERS, self.consumer, json.dumps(status))
+            self.r.hset(keys.WORKERS, self.consumer, self._status())
         except REDIS_UNAVAILABLE:
             pass
 

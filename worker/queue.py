@@ -20,27 +20,35 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 import redis
 from redis.commands.core import Script
+from redis.client import Pipeline
 from redis.connection import Encoder
+from redis.exceptions import NoScriptError
 
 from service import keys
 from worker import lua
 
-# Take the oldest new entry of the first non-empty stream of KEYS (in reading order), in one round
-# trip: reading the streams one by one cost a round trip per empty higher-priority stream, per task
-# (bench/farm_scaling.py's tiny tasks). XREADGROUP without BLOCK may run in a script.
-# KEYS = streams; ARGV[1] group, ARGV[2] consumer. Returns {stream, entry id, flat fields} or nil.
+# Take the oldest new entry of the first non-empty stream (in reading order), in one round trip:
+# reading the streams one by one cost a round trip per empty higher-priority stream, per task
+# (bench/farm_scaling.py's tiny tasks). XREADGROUP without BLOCK may run in a script. An empty
+# stream (XLEN 0: committed entries are deleted) is skipped without an XREADGROUP: most of the 11
+# are empty, and each read cost ~5 us of Redis CPU per take. The worker's heartbeat (it follows
+# every task) rides along instead of costing a round trip of its own.
+# KEYS[1] = workers hash, KEYS[2..] = streams; ARGV[1] group, ARGV[2] consumer, ARGV[3] heartbeat
+# JSON ('' for none). Returns {stream, entry id, flat fields} or nil.
 TAKE = r"""
-for i = 1, #KEYS do
-  local got = redis.call('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[i], '>')
-  if got then return {KEYS[i], got[1][2][1][1], got[1][2][1][2]} end
+if ARGV[3] ~= '' then redis.call('HSET', KEYS[1], ARGV[2], ARGV[3]) end
+for i = 2, #KEYS do
+  if redis.call('XLEN', KEYS[i]) > 0 then
+    local got = redis.call('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[i], '>')
+    if got then return {KEYS[i], got[1][2][1][1], got[1][2][1][2]} end
+  end
 end
 return false
 """
-
 
 class _Utf8:
     """Stands in for a client when a Script is built: its source only needs encoding to be hashed."""
@@ -114,6 +122,9 @@ class Queue:
         self.reclaim_interval = (min(keys.RECLAIM_INTERVAL, lease_ms / 2000)
                                  if reclaim_interval is None else reclaim_interval)
         self._next_reclaim = float("-inf")
+        # (entry id, stored task spec) of the delivery START last fetched: a consumer holds one
+        # task at a time, and its spec came back with START (see task_spec)
+        self._spec: tuple[str, bytes | None] | None = None
 
     # --- plumbing ----------------------------------------------------------------------------------
     def ensure_groups(self) -> None:
@@ -125,27 +136,48 @@ class Queue:
                 if "BUSYGROUP" not in str(exc):
                     raise
 
-    def script(self, name: str, key_names: list[str], args: list) -> object:
-        """Run one of the scripts of worker/lua.py (or TAKE) by name (EVALSHA, loaded on demand)."""
-        return _SCRIPTS[name](keys=key_names, args=args, client=self.r)
+    def script(self, name: str, key_names: list[str], args: list,
+               also: Callable[[Pipeline], object] | None = None) -> object:
+        """Run one of the scripts of worker/lua.py (or TAKE) by name (EVALSHA, loaded on demand).
+        also(pipe): plain commands sent in the same round trip, after the script; then the reply
+        is (script's reply, [their replies]...)."""
+        if also is None:
+            return _SCRIPTS[name](keys=key_names, args=args, client=self.r)
+        script = _SCRIPTS[name]
+        for attempt in (0, 1):
+            # EVALSHA by hand: a redis-py Script in a pipeline costs a SCRIPT EXISTS round trip
+            # on every execute
+            pipe = self.r.pipeline(transaction=False)
+            pipe.evalsha(script.sha, len(key_names), *key_names, *args)
+            also(pipe)
+            try:
+                return tuple(pipe.execute())
+            except NoScriptError:  # a Redis restarted or flushed since this process loaded it
+                if attempt:
+                    raise
+                self.r.script_load(script.script)
 
-    def job_script(self, name: str, job_id: str, extra_keys: list[str], args: list) -> object:
+    def job_script(self, name: str, job_id: str, extra_keys: list[str], args: list,
+                   also: Callable[[Pipeline], object] | None = None) -> object:
         """Run a job script (see worker/lua.py for the KEYS/ARGV convention)."""
         k = list(keys.job_keys(job_id)) + list(extra_keys)
         a = [job_id, repr(self.clock.now()), keys.PREFIX, self.retention] + list(args)
-        return self.script(name, k, a)
+        return self.script(name, k, a, also)
 
     # --- taking tasks ------------------------------------------------------------------------------
-    def take(self, block_ms: int = keys.BLOCK_MS) -> Delivery | None:
+    def take(self, block_ms: int = keys.BLOCK_MS, heartbeat: str | None = None) -> Delivery | None:
         """The next task for this consumer: a lapsed lease first (when a reclaim scan is due), else
-        the oldest new entry of the highest non-empty stream, else wait up to block_ms for one."""
+        the oldest new entry of the highest non-empty stream, else wait up to block_ms for one.
+        heartbeat: this consumer's status (JSON) for keys.WORKERS, written first."""
         now = self.clock.now()
         if now >= self._next_reclaim:
             self._next_reclaim = now + self.reclaim_interval
             d = self.reclaim()
             if d is not None:
+                if heartbeat:
+                    self.r.hset(keys.WORKERS, self.consumer, heartbeat)
                 return d
-        got = self.script("TAKE", list(keys.STREAMS), [keys.GROUP, self.consumer])
+        got = self.script("TAKE", [keys.WORKERS, *keys.STREAMS], [keys.GROUP, self.consumer, heartbeat or ""])
         if got:
             s, entry_id, flat = got
             return _delivery(_text(s), entry_id, dict(zip(flat[::2], flat[1::2])))
@@ -185,8 +217,17 @@ class Queue:
     def start(self, d: Delivery) -> tuple[str, int]:
         """Record the delivery; returns (job state, deliveries of this task so far). A job that is
         terminal or gone returns tries 0 and its task should be dropped with `drop`."""
-        state, tries = self.job_script("START", d.job_id, [], [d.task_id])
+        (state, tries), spec = self.job_script("START", d.job_id, [], [d.task_id],
+                                               also=lambda pipe: pipe.hget(keys.job_tasks(d.job_id), d.task_id))
+        self._spec = (d.entry_id, spec)
         return _text(state), int(tries)
+
+    def task_spec(self, d: Delivery) -> bytes | None:
+        """The stored spec of d's task (None if it has none): the one START returned for this
+        delivery, else read now."""
+        if self._spec is not None and self._spec[0] == d.entry_id:
+            return self._spec[1]
+        return self.r.hget(keys.job_tasks(d.job_id), d.task_id)
 
     # --- while rendering ---------------------------------------------------------------------------
     def renew(self, d: Delivery) -> int:

@@ -102,6 +102,22 @@ def test_commit_counts_once_and_last_pilot_starts_scheduling(r, store, clock):
     assert q.pending(keys.stream(5)) == []  # acknowledged entries leave the pending list
 
 
+def test_start_returns_the_spec_in_its_round_trip_even_after_a_script_flush(r, store, clock):
+    """START and the task spec travel in one round trip (a pipeline with a hand-made EVALSHA);
+    a Redis that lost its scripts (restarted, SCRIPT FLUSH) gets START loaded again."""
+    job = make_job(store, 2)
+    q = queue(r, "w1", clock)
+    d = q.take(block_ms=0, heartbeat='{"state": "idle"}')  # the heartbeat rides with the take
+    assert r.hget(keys.WORKERS, "w1") == b'{"state": "idle"}'
+    r.script_flush()
+    assert q.start(d) == ("pilot", 1)
+    assert TaskSpec.unpack(q.task_spec(d)).pixels.tolist() == [int(d.task_id[1:])]
+    r.hset(keys.job_tasks(job), d.task_id, b"changed")
+    assert q.task_spec(d) != b"changed"  # the spec START fetched, no second read
+    d2 = q.take(block_ms=0)
+    assert q.task_spec(d2) == r.hget(keys.job_tasks(job), d2.task_id)  # not started: read now
+
+
 def test_lease_renewal_and_reclaim_after_lapse(r, store, clock):
     make_job(store, 1)
     w1, w2 = queue(r, "w1", clock), queue(r, "w2", clock)
