@@ -7,11 +7,9 @@ uniform render of --ref-spp samples (cached in bench/out/, its own noise subtrac
   pixel_absolute / pixel_relative: q = mean over pixels of (error / target)^2, the scalar
     mean(RGB) (the pixel modes promise a standard error, so q = 1 is perfect);
   image_relmse: achieved relMSE (mean over pixels and channels) / requested.
-For the pixel modes q is also given over the pixels whose N the plan sized ("sized": N > n_min),
-and over the pixels where the target binds ("binding": planned variance >= half the target, so
-N > n_min or rates re-optimised up to the target at N = n_min): a pixel that even n_min samples
-at the cheapest rates leave below its target (hard cases 3 and 4; a sky pixel has no variance at
-all) pulls the all-pixel mean below 1 without anything being mis-predicted.
+For the pixel modes q is also given over the pixels whose N the plan sized ("sized": N > n_min):
+a pixel held at n_min already has less variance than its target (hard cases 3 and 4; a sky pixel
+has none at all), so it pulls the all-pixel mean below 1 without anything being mis-predicted.
 References are cached in bench/out/ under a hash of renderer/'s sources, so a renderer change
 (such as session 3's NEE fix, which brightened gap_room 3.9%) never meets a stale reference.
 Target band (issue 3): q in [0.7, 1.3]; relMSE ratio in [0.7, 1.3] (within 30%).
@@ -95,23 +93,18 @@ def main() -> None:
         for mode in a.modes:
             for t in SWEEP[mode]:
                 job = JobSettings(tolerance=Tolerance(mode=mode, value=t))
-                got, sized, binding = [], [], []
+                got, sized = [], []
                 for seed in range(a.seeds):
                     res = render_to_tolerance(scene, job, seed=seed, trace=trace)
                     img = res.out.image.reshape(-1, 3)
-                    plan = res.schedule.plan
-                    mask = plan.N > job.budget.n_min
-                    binds = plan.var_pixel >= 0.5 * plan.tau
+                    mask = res.schedule.plan.N > job.budget.n_min
                     got.append(score(mode, t, img, ref, ref_var, job))
                     sized.append(score(mode, t, img, ref, ref_var, job, mask))
-                    binding.append(score(mode, t, img, ref, ref_var, job, binds))
                 row = {"scene": path.stem, "mode": mode, "tolerance": t, "achieved_over_requested":
                        round(float(np.mean(got)), 3), "per_seed": [round(g, 3) for g in got]}
                 if mode != "image_relmse":
                     row["sized_pixels"] = round(float(np.mean(sized)), 3)
                     row["sized_share"] = round(float(np.mean(mask)), 3)
-                    row["binding_pixels"] = round(float(np.mean(binding)), 3)
-                    row["binding_share"] = round(float(np.mean(binds)), 3)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     inside = [0.7 <= r["achieved_over_requested"] <= 1.3 for r in rows]
