@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import struct
 from typing import Any, TypeVar
 
@@ -71,7 +72,7 @@ def unpack_arrays(data: bytes) -> dict[str, np.ndarray]:
         if dts not in ALLOWED_DTYPES or len(shape) > MAX_NDIM or any(s < 0 for s in shape):
             raise CodecError(f"array {name!r}: bad dtype or shape")
         dt = np.dtype(dts)
-        nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        nbytes = math.prod(shape) * dt.itemsize  # exact ints (np.prod was a third of a task spec's decode)
         if pos + nbytes > len(data):
             raise CodecError(f"array {name!r}: truncated")
         out[name] = np.frombuffer(data, dt, count=nbytes // dt.itemsize, offset=pos).reshape(shape).copy()
