@@ -18,7 +18,7 @@ from renderer.job import JobSettings
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 
-from .scenes import Reference, relmse, rmse, tile_for
+from .scenes import RELMSE_EPS, Reference, relmse, rmse, tile_for
 
 TARGET = 1e-3  # the headline relMSE
 
@@ -122,10 +122,11 @@ def tolfarm_curve(scene, ref: Reference, tolerances: list[float], repeats: int) 
     near = min(tolerances, key=lambda v: abs(np.log(v / TARGET)))
     while todo:
         tol = todo.pop(0)
-        times, errs, rms, extra = [], [], [], []
+        times, errs, rms, extra, images = [], [], [], [], []
         for rep in range(repeats):
             res, dt = tolerance_run(scene, "image_relmse", tol, 5000 + 97 * rep + int(1 / tol))
             times.append(dt)
+            images.append(res.out.image)
             errs.append(relmse(res.out.image, ref))
             rms.append(rmse(res.out.image, ref))
             s = res.summary
@@ -136,12 +137,24 @@ def tolfarm_curve(scene, ref: Reference, tolerances: list[float], repeats: int) 
                           "levels": s["levels"]})
             if tol == near:
                 keep = {"result": res, "tolerance": tol}
-        pts.append(_point(tol, times, errs, rms, runs=extra,
+        pts.append(_point(tol, times, errs, rms, runs=extra, relmse_spread=relmse_from_spread(images, ref),
                           pilot_share=statistics.median(e["pilot_s"] / t for e, t in zip(extra, times)),
                           final_t=statistics.median(e["final_s"] for e in extra)))
         if not todo and n_extra < MAX_EXTRA and (nxt := _next(pts, error_falls_with_x=False)):
             todo, n_extra = [float(f"{nxt:.2g}")], n_extra + 1
     return pts, keep
+
+
+def relmse_from_spread(images: list[np.ndarray], ref: Reference) -> float | None:
+    """relMSE of one run estimated from the spread of independent runs (seeds) alone, without the
+    reference's noise: mean over pixels and channels of their variance across runs (ddof 1) over
+    ref^2 + 1e-2. Unbiased for the achieved relMSE as long as the renderer is (the z-tests), and
+    far more precise than the difference to a reference whose own noise is near the tolerance
+    (gap_room: 6144 spp, noise relMSE 1.7e-3, tolerances 4e-3 .. 5e-4). None below 2 runs."""
+    if len(images) < 2:
+        return None
+    var = np.var(np.asarray(images, np.float64), axis=0, ddof=1)
+    return float(np.mean(var / (ref.image ** 2 + RELMSE_EPS)))
 
 
 def _scalar_ref(ref: Reference) -> tuple[np.ndarray, np.ndarray]:

@@ -121,14 +121,19 @@ def _curves(data: dict, figs: dict) -> list[str]:
 
 def _calibration(data: dict, figs: dict) -> list[str]:
     L = ["## Calibration", "", "Requested tolerance against achieved error (diagonal = perfect). image_relmse: "
-         "achieved = measured relMSE. pixel_relative t / pixel_absolute t: achieved = RMS over pixels of the "
+         "achieved = measured relMSE against the reference (its own noise subtracted); 'from spread' = the "
+         "relMSE estimated from the variance across the point's independent runs alone, which the "
+         "reference's noise does not blur (it matters where that noise, in the references table, is near "
+         "the tolerance). pixel_relative t / pixel_absolute t: achieved = RMS over pixels of the "
          "actual error of the scalar pixel value (mean of RGB), divided by max(ref, 0.1) for the relative "
          "mode (each pixel's standard error is bounded by t, so its RMS should be at most t).", ""]
     if "calibration" in figs:
         L += [f"![calibration]({figs['calibration']})", ""]
-    rows = [[n, m, f"{req:.3g}", f"{r * req:.3g}", f"{r:.2f}", "yes" if 0.8 <= r <= 1.25 else "no"]
-            for n, m, req, r in summary.calibration_ratios(data)]
-    L += _table(["scene", "mode", "requested", "achieved", "achieved / requested", "in [0.8, 1.25]"], rows)
+    rows = [[n, m, f"{req:.3g}", f"{r * req:.3g}", f"{r:.2f}", "yes" if 0.8 <= r <= 1.25 else "no",
+             "" if sp is None else f"{sp:.2f}", "" if sp is None else ("yes" if 0.8 <= sp <= 1.25 else "no")]
+            for n, m, req, r, sp in summary.calibration_ratios(data)]
+    L += _table(["scene", "mode", "requested", "achieved", "achieved / requested", "in [0.8, 1.25]",
+                 "from spread / requested", "in [0.8, 1.25]"], rows)
     L += ["", "Predicted against measured per-pixel variance of the scalar pixel mean (run nearest 1e-3; "
           "measured = the final samples' own spread / N, pixels with N >= 2). err/pred = sum of actual squared "
           "errors against the reference over the sum of predicted variances (1 = the predicted error is the "

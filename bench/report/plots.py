@@ -61,14 +61,18 @@ def calibration(results: list[dict], path: Path, footer: str) -> str:
         x = [p["x"] for p in pts]
         y = [max(p["e"], 1e-9) for p in pts]
         allv += x + y
-        ax.loglog(x, y, marker="os^vD"[i % 5], label=sc["name"], ls="-", lw=0.8)
+        line, = ax.loglog(x, y, marker="os^vD"[i % 5], label=sc["name"], ls="-", lw=0.8)
+        sp = [(p["x"], p["relmse_spread"]) for p in pts if p.get("relmse_spread")]
+        if sp:  # the same runs judged by their own spread (curves.relmse_from_spread): hollow, dotted
+            ax.loglog(*zip(*sp), marker="os^vD"[i % 5], mfc="none", ls=":", lw=0.8, color=line.get_color())
+            allv += [v for _, v in sp]
     if allv:
         lo, hi = min(allv) / 2, max(allv) * 2
         g = np.array([lo, hi])
         ax.loglog(g, g, color="k", lw=0.8, label="achieved = requested")
         ax.fill_between(g, 0.8 * g, 1.25 * g, color="0.5", alpha=0.2, label="[0.8, 1.25] x requested")
     ax.set_xlabel("requested image_relmse")
-    ax.set_ylabel("achieved relMSE (median of runs)")
+    ax.set_ylabel("achieved relMSE (median of runs; hollow: from their spread)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     ax = axes[1]

@@ -83,14 +83,17 @@ def why(sc: dict) -> str | None:
             f"{speed * per * method:.2f}; {'; '.join(causes) or 'no single factor dominates'}.")
 
 
-def calibration_ratios(data: dict) -> list[tuple[str, str, float, float]]:
-    """(scene, mode, requested, achieved / requested) for every tolerance run."""
+def calibration_ratios(data: dict) -> list[tuple[str, str, float, float, float | None]]:
+    """(scene, mode, requested, achieved / requested, spread-based achieved / requested or None)
+    for every tolerance run (curves.relmse_from_spread; image_relmse sweeps only)."""
     rows = []
     for sc in data.get("scenes", []):
         for p in sc["curves"].get("tolfarm") or []:
-            rows.append((sc["name"], "image_relmse", p["x"], p["e"] / p["x"]))
+            spread = p.get("relmse_spread")
+            rows.append((sc["name"], "image_relmse", p["x"], p["e"] / p["x"],
+                         None if spread is None else spread / p["x"]))
         for c in sc.get("pixel_modes", []):
-            rows.append((sc["name"], c["mode"], c["requested"], c["achieved"] / c["requested"]))
+            rows.append((sc["name"], c["mode"], c["requested"], c["achieved"] / c["requested"], None))
     return rows
 
 
@@ -129,7 +132,14 @@ def goals(data: dict) -> list[str]:
     if rel:
         inside = [r for r in rel if 0.8 <= r[3] <= 1.25]
         lo, hi = min(r[3] for r in rel), max(r[3] for r in rel)
-        lines.append(f"3. Calibration, image_relmse sweep: achieved / requested in [{lo:.2f}, {hi:.2f}], "
-                     f"{len(inside)} of {len(rel)} runs inside [0.8, 1.25]: "
-                     f"**{'met' if len(inside) == len(rel) else 'not met'}** (pixel modes: see the table).")
+        line = (f"3. Calibration, image_relmse sweep: achieved / requested in [{lo:.2f}, {hi:.2f}], "
+                f"{len(inside)} of {len(rel)} runs inside [0.8, 1.25]: "
+                f"**{'met' if len(inside) == len(rel) else 'not met'}** (pixel modes: see the table)")
+        spread = [r for r in rel if r[4] is not None]
+        if spread:
+            ok = [r for r in spread if 0.8 <= r[4] <= 1.25]
+            line += (f"; from the spread of the independent runs instead of the reference (which the "
+                     f"reference's own noise does not blur): [{min(r[4] for r in spread):.2f}, "
+                     f"{max(r[4] for r in spread):.2f}], {len(ok)} of {len(spread)} inside")
+        lines.append(line + ".")
     return lines

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from bench.report import mitsuba_adapter, scenes
-from bench.report.curves import EXTEND_TO, _next, time_to
+from bench.report import summary
+from bench.report.curves import EXTEND_TO, _next, relmse_from_spread, time_to
 from renderer.geometry import compile_scene
 from renderer.scene import load_scene
 
@@ -69,3 +70,22 @@ def test_a_sweep_short_of_1e3_is_extended_the_right_way():
     tol = _next([{"x": 7e-4, "e": 1.05e-3}, {"x": 9.2e-4, "e": 1.18e-3}], error_falls_with_x=False)
     assert tol == pytest.approx(7e-4 * EXTEND_TO / 1.05e-3) and tol < 7e-4
     assert _next([{"x": 100, "e": 9e-4}]) is None  # 1e-3 reached: nothing to add
+
+
+def test_relmse_from_the_runs_spread_ignores_the_reference_noise():
+    """Three runs with a known noise level: the spread-based relMSE finds it whatever the noise of
+    the reference (which only the reference-based figure sees), and the calibration rows carry it."""
+    rng = np.random.default_rng(5)
+    truth = np.full((32, 32, 3), 0.5)
+    noisy_ref = scenes.Reference(image=truth + rng.normal(0, 0.2, truth.shape), var=np.full(truth.shape, 0.04),
+                                 renderer="test", seconds=0.0)
+    runs = [truth + rng.normal(0, 0.05, truth.shape) for _ in range(3)]
+    expect = float(np.mean(0.05 ** 2 / (noisy_ref.image ** 2 + scenes.RELMSE_EPS)))
+    assert relmse_from_spread(runs, noisy_ref) == pytest.approx(expect, rel=0.08)
+    assert relmse_from_spread(runs[:1], noisy_ref) is None
+    data = {"mitsuba": {"available": False, "reason": "test"}, "scenes": [{"name": "s", "size": [32, 32], "curves": {"tolfarm": [{"x": 1e-3, "t": 1.0, "e": 2e-3, "relmse_spread": 1.1e-3}]},
+                        "pixel_modes": [{"mode": "pixel_relative", "requested": 0.1, "achieved": 0.09}]}]}
+    rows = summary.calibration_ratios(data)
+    assert rows[0] == ("s", "image_relmse", 1e-3, pytest.approx(2.0), pytest.approx(1.1))
+    assert rows[1][4] is None
+    assert "from the spread" in summary.goals(data)[-1]
