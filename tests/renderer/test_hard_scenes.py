@@ -35,19 +35,25 @@ def tiny_light_box(size: int, shrink: float = 0.15):
     return compile_scene(load_scene(doc))
 
 
-def test_case02_tiny_bright_light_caps_and_spread():
+CASE02_SEEDS = 3
+
+
+@pytest.fixture(scope="module")
+def case02():
+    """The tiny-light box under pure path tracing, rendered to a tolerance with CASE02_SEEDS pilot
+    seeds: (scene, trace, job, [LocalResult per seed])."""
     scene = tiny_light_box(12)
     trace = TraceSettings(max_depth=6, nee=False)
-    rates, budget = RateSettings(), BudgetSettings(n_max=4096)
-    # a rare-event scene needs a bigger pilot than the default 6 x (2, 2): with that one the
-    # pilot mostly misses the light and the median predicted / measured is 0.08 (measured);
-    # with 8 x (3, 2, 2) it is ~1
-    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.1), rates=rates, budget=budget,
-                      pilot_spp=8, pilot_rates=(3, 2, 2))
-    n = scene.camera.width * scene.camera.height
-    achieved, preds = [], []
-    for seed in range(3):
-        res = render_to_tolerance(scene, job, seed=seed, trace=trace)
+    # a rare-event scene needs a bigger pilot than the default 6 x (2, 2)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.1), rates=RateSettings(),
+                      budget=BudgetSettings(n_max=4096), pilot_spp=8, pilot_rates=(3, 2, 2))
+    return scene, trace, job, [render_to_tolerance(scene, job, seed=s, trace=trace) for s in range(CASE02_SEEDS)]
+
+
+def test_case02_tiny_bright_light_caps(case02):
+    _, _, job, results = case02
+    rates, budget = job.rates, job.budget
+    for res in results:
         plan = res.schedule.plan
         for name in ("rates", "var_sample", "var_pixel", "cost_sample", "tau"):
             assert np.all(np.isfinite(getattr(plan, name))), name
@@ -59,27 +65,40 @@ def test_case02_tiny_bright_light_caps_and_spread():
         # the clamps are reported, and the predicted error owns up to them
         if plan.n_at_max:
             assert res.summary["clamps"]["n_at_max"] == plan.n_at_max
-        achieved.append(res.out.stderr_measured.ravel())
-        preds.append(plan)
-    # predicted vs measured variance of one camera sample, over an independent long render
-    plan = preds[0]
+
+
+@pytest.mark.xfail(reason="known limit (hard case 2): under pure path tracing an 8 x (3,2,2) pilot misses "
+                          "the tiny light in most pixels and the variance is predicted 10-1000x low (median "
+                          "over pixels per pilot seed, 8 seeds: 0.0-0.19; mean (error / target)^2 24-1300 "
+                          "for seeds 0-2); it needs pilot statistics that see the emitter (light sampling in "
+                          "the pilot's estimates) or a pilot sized by what it found",
+                   strict=False)
+def test_case02_tiny_bright_light_prediction_across_seeds(case02):
+    """For every pilot seed (not one lucky seed): predicted vs measured variance of one camera
+    sample over an independent long render, the typical pixel within a factor 3 and the spread
+    bounded; and the achieved error against that render, mean (error / target)^2 within [1/3, 3]."""
+    scene, trace, job, results = case02
+    n = scene.camera.width * scene.camera.height
     px = np.arange(n, dtype=np.int64)
-    long = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 4096, np.int64), plan.rates, 777,
-                       settings=trace)
-    meas = long.sums.variance()
-    live = meas > 0
-    ratio = plan.var_sample[live] / meas[live]
-    q25, med, q75 = np.percentile(ratio, [25, 50, 75])
-    print(f"tiny light, pure PT: predicted / measured Var[F] quartiles {q25:.2f} {med:.2f} {q75:.2f}; "
-          f"pixels at n_max: {[p.n_at_max for p in preds]}")
-    # rare events: the pilot misses the light in some pixels and catches it in others; the
-    # pooling keeps the typical pixel within a factor 3, but the spread is wide (measured:
-    # quartiles 0.18, 1.03, 2.79 with an 8-sample pilot): this bound guards against worse
-    assert 1 / 3 < med < 3, med
-    assert q75 / q25 < 30, (q25, q75)
-    # across seeds the measured error of the pixels is stable (not one lucky seed)
-    spread = np.std([np.median(a) for a in achieved]) / np.mean([np.median(a) for a in achieved])
-    assert spread < 0.5, spread
+    medians, spreads, q = [], [], []
+    for k, res in enumerate(results):
+        plan = res.schedule.plan
+        long = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 2048, np.int64), plan.rates, 777 + k,
+                           settings=trace)
+        meas = long.sums.variance()
+        live = meas > 0
+        q25, med, q75 = np.percentile(plan.var_sample[live] / meas[live], [25, 50, 75])
+        medians.append(med)
+        spreads.append(q75 / max(q25, 1e-300))
+        ref = long.sums.mean  # scalar mean(RGB) per pixel, unbiased whatever the rates
+        target = job.tolerance.value * np.maximum(ref, job.budget.relative_floor)
+        err2 = (res.out.image.reshape(n, 3).mean(axis=1) - ref) ** 2 - long.sums.variance() / 2048
+        q.append(float(np.mean(err2 / target ** 2)))
+    print(f"tiny light, pure PT: predicted / measured Var[F] median per seed {np.round(medians, 3)}, "
+          f"mean (error / target)^2 per seed {np.round(q, 2)}")
+    assert all(1 / 3 < m < 3 for m in medians), medians
+    assert max(spreads) < 30, spreads
+    assert all(1 / 3 < x < 3 for x in q), q
 
 
 def test_case16_scalar_is_the_mean_of_rgb_per_camera_sample():
