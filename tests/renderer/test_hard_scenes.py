@@ -67,6 +67,24 @@ def test_case02_tiny_bright_light_caps(case02):
             assert res.summary["clamps"]["n_at_max"] == plan.n_at_max
 
 
+def test_case02_tiny_bright_light_with_light_sampling_is_predicted():
+    """The same light with NEE on (the default): sampled at every vertex, it is no rare event, and
+    the prediction holds for every pilot seed (measured: medians 1.00-1.12 over 4 seeds)."""
+    scene = tiny_light_box(12)
+    trace = TraceSettings(max_depth=6, nee=True)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.1), budget=BudgetSettings(n_max=4096))
+    n = scene.camera.width * scene.camera.height
+    px = np.arange(n, dtype=np.int64)
+    for seed in range(3):
+        plan = render_to_tolerance(scene, job, seed=seed, trace=trace).schedule.plan
+        long = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 2048, np.int64), plan.rates,
+                           777 + seed, settings=trace)
+        meas = long.sums.variance()
+        live = meas > 0
+        med = np.median(plan.var_sample[live] / meas[live])
+        assert 0.6 < med < 1.6, (seed, med)
+
+
 @pytest.mark.xfail(reason="known limit (hard case 2): under pure path tracing an 8 x (3,2,2) pilot misses "
                           "the tiny light in most pixels and the variance is predicted 10-1000x low (median "
                           "over pixels per pilot seed, 8 seeds: 0.0-0.19; mean (error / target)^2 24-1300 "
