@@ -72,7 +72,7 @@ def calibration(results: list[dict], path: Path, footer: str) -> str:
         ax.loglog(g, g, color="k", lw=0.8, label="achieved = requested")
         ax.fill_between(g, 0.8 * g, 1.25 * g, color="0.5", alpha=0.2, label="[0.8, 1.25] x requested")
     ax.set_xlabel("requested image_relmse")
-    ax.set_ylabel("achieved relMSE (median of runs; hollow: from their spread)")
+    ax.set_ylabel("achieved relMSE (hollow: from the runs' spread)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     ax = axes[1]
