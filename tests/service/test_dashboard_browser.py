@@ -23,7 +23,7 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SIZE = 48  # pixels a side: 36 pilot tiles of 8 x 8, so that a fast machine still shows progress
-TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.04}, "seed": 3,
+TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.01}, "seed": 3,
                  "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 8, "task_rays": 20_000}
 
 needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=(
