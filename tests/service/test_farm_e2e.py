@@ -93,8 +93,14 @@ def test_job_over_http_matches_local_render_bit_for_bit(farm, scene_doc, r, tmp_
         assert summary["rays"]["total"] == st["progress"]["pilot"]["rays_done"] + final["rays_done"]
         assert c.get(f"/v1/jobs/{job['id']}/maps/samples.png").status_code == 200
 
-        listed = c.get("/v1/workers").json()["workers"]
-        assert len(listed) == 2 and all(w["state"] in ("idle", "busy") for w in listed)
+        def both_healthy():
+            listed = c.get("/v1/workers").json()["workers"]
+            return listed if len(listed) == 2 and all(w["state"] in ("idle", "busy") for w in listed) else None
+
+        # a worker's heartbeat rides on its next take or its heartbeat thread, so the state the
+        # last commit left may take a moment to show (CI once saw neither worker idle or busy
+        # 0.15 s after the job finished)
+        listed = wait_for(both_healthy, 10, interval=0.1, what="both workers to report idle or busy")
         assert sum(w["tiles_done"] for w in listed) == 16 + 1 + final["tasks_total"]
 
     # SIGTERM: both workers exit cleanly, promptly, and say so in their heartbeat
