@@ -79,6 +79,10 @@ class Worker:
                 try:
                     if self.state in ("starting", "redis-down"):
                         self.queue.ensure_groups()  # a Redis restarted without its AOF has none
+                    if self.state != "idle":
+                        # a new state shows with this take, not a heartbeat interval later: a worker
+                        # that has not had a task yet read "starting" for up to 2 s
+                        self._beat_due = True
                     self.state = "idle"
                     # the heartbeat after a task goes with the next take (one round trip)
                     status, self._beat_due = (self._status() if self._beat_due else None), False

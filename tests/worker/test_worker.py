@@ -46,6 +46,23 @@ def test_worker_runs_a_job_to_done_bit_identical(r, store, scene_doc):
     assert b'"state": "stopped"' in beat and b'"tiles_done": 9' in beat
 
 
+@pytest.mark.timeout(60)
+def test_an_idle_worker_says_so_at_once(r, store):
+    """The first take carries the heartbeat: a worker with nothing to do reads "idle" well before
+    its heartbeat thread's first interval (keys.HEARTBEAT_INTERVAL), not "starting"."""
+    w = Worker(r, block_ms=50)
+    t = threading.Thread(target=w.run, kwargs={"idle_exit": 1.0})
+    t0 = time.monotonic()
+    t.start()
+    try:
+        wait_for(lambda: b'"state": "idle"' in (r.hget(keys.WORKERS, w.consumer) or b""), 5, 0.01,
+                 "the idle heartbeat")
+        assert time.monotonic() - t0 < keys.HEARTBEAT_INTERVAL / 2
+    finally:
+        w.stop.set()
+        t.join(10)
+
+
 @pytest.mark.timeout(120)
 def test_stop_hands_the_task_back_at_once(r, store, scene_doc, monkeypatch):
     """Stopping mid-task (SIGTERM sets the same event) hands the task back at the next chunk
