@@ -226,10 +226,9 @@ def own_upper_bound(samples: SampleSums) -> np.ndarray:
     (0.79) for 20-26% more rays; at 2 SE the same for 27%; a bound from below on pixels whose
     mean one sample dominates (mean - SE) changed nothing there and doubled gap_room's rays.
     """
-    n = samples.count.astype(np.float64)
-    mean = samples.mean
-    se = np.sqrt(_ratio(samples.m2, n * np.maximum(n - 1.0, 1.0)))
-    return np.where((n >= 2) & (mean > 0), mean + CONSISTENT_Z * se, np.inf)
+    n = samples.count
+    se = np.sqrt(samples.variance() / np.maximum(n, 1))
+    return np.where((n >= 2) & (samples.mean > 0), samples.mean + CONSISTENT_Z * se, np.inf)
 
 
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
