@@ -47,8 +47,7 @@ def _sun_pdf(env):
 def _hit_frame(normal, v0, t, ox, oy, oz, dx, dy, dz):
     """Distance to triangle t's plane (float64: embreex returns only the id), the unit normal on
     the side the ray came from, and the cosine there (0 = grazing: the distance is then garbage
-    and unused). Both kernels call this so that the spawn pass sees exactly the hit the shade
-    pass saw. One return statement: numba compiles inlined early tuple returns into slow code."""
+    and unused). One return statement: numba compiles inlined early tuple returns into slow code."""
     nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
     cos_in = -(dx * nx + dy * ny + dz * nz)
     tt = ((v0[t, 0] - ox) * nx + (v0[t, 1] - oy) * ny + (v0[t, 2] - oz) * nz) / -cos_in
