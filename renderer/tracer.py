@@ -131,6 +131,16 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     return TaskResult(sums=sums, pilot=psums)
 
 
+def _regrow(obj, fields, cap: int, keep: int) -> None:
+    """Give obj a new (cap, width) or (cap,) array for each (name, width, dtype) of fields,
+    holding the first `keep` rows of the old one."""
+    for name, width, dtype in fields:
+        new = np.empty((cap, width) if width else cap, dtype)
+        if keep:
+            new[:keep] = getattr(obj, name)[:keep]
+        setattr(obj, name, new)
+
+
 class _RaySet:
     """Buffers of one level's rays (first n rows valid), grown on demand and reused: the tracer
     ping-pongs two sets (parents, children) across levels and chunks instead of allocating new
@@ -150,11 +160,7 @@ class _RaySet:
         if n <= self.cap:
             return
         self.cap = max(n, int(1.5 * self.cap))
-        for name, width, dtype in self._FIELDS:
-            new = np.empty((self.cap, width) if width else self.cap, dtype)
-            if keep:
-                new[:keep] = getattr(self, name)[:keep]
-            setattr(self, name, new)
+        _regrow(self, self._FIELDS, self.cap, keep)
 
 
 class _LevelScratch:
@@ -176,11 +182,7 @@ class _LevelScratch:
             self.r = np.empty(self.cap)
         if n_children > self.sh_cap:
             self.sh_cap = n_children
-            for name, width, dtype in self._SHADOW:
-                new = np.empty((n_children, width) if width else n_children, dtype)
-                if keep:
-                    new[:keep] = getattr(self, name)[:keep]
-                setattr(self, name, new)
+            _regrow(self, self._SHADOW, n_children, keep)
 
 
 def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, stream,
