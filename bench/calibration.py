@@ -17,7 +17,6 @@ Target band (issue 3): q in [0.7, 1.3]; relMSE ratio in [0.7, 1.3] (within 30%).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
@@ -30,17 +29,10 @@ from renderer.local import render_to_tolerance
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
+from source_hash import renderer_hash  # bench/, this script's folder
 
 ROOT = Path(__file__).parents[1]
 SWEEP = {"pixel_absolute": (0.1, 0.05), "pixel_relative": (0.1, 0.05), "image_relmse": (4e-3, 1e-3)}
-
-
-def renderer_hash() -> str:
-    """Short hash of renderer/*.py: what a cached reference was rendered with."""
-    h = hashlib.sha256()
-    for path in sorted((ROOT / "renderer").glob("*.py")):
-        h.update(path.name.encode() + path.read_bytes())
-    return h.hexdigest()[:10]
 
 
 def reference(scene, name: str, size: int, spp: int, trace: TraceSettings):

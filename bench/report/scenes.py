@@ -23,6 +23,8 @@ from renderer.scene import load_scene, scene_hash
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
 
+from bench.source_hash import renderer_hash
+
 ROOT = Path(__file__).resolve().parents[2]
 REF_DIR = ROOT / "bench" / "out" / "report_refs"
 RELMSE_EPS = 1e-2  # the project's relMSE: mean of (I - ref)^2 / (ref^2 + 1e-2)
@@ -154,7 +156,9 @@ def tile_for(scene: Scene) -> int:
 
 
 def _key(scene: Scene) -> str:
-    return scene_hash(load_scene(scene.doc))[:16]
+    """The scene's hash and the renderer's (bench.source_hash): a reference is re-rendered when
+    either changes, never reused across a renderer change."""
+    return f"{scene_hash(load_scene(scene.doc))[:16]}_{renderer_hash()}"
 
 
 def _cached(path: Path) -> Reference | None:

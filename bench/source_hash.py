@@ -1,0 +1,21 @@
+"""What a cached reference render was made with: a short hash of renderer/'s sources.
+
+Shared by bench/calibration.py (run as a script: `from source_hash import ...`) and bench/report
+(`from bench.source_hash import ...`). A reference cached under it is never met by a renderer
+that would render it differently (session 3's NEE fix brightened gap_room 3.9%, and a 48^2
+reference from before it made the calibration bench report gap_room 1.5-3.7x under-delivered).
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+RENDERER = Path(__file__).resolve().parents[1] / "renderer"
+
+
+def renderer_hash() -> str:
+    """Short hash of renderer/*.py (names and contents)."""
+    h = hashlib.sha256()
+    for path in sorted(RENDERER.glob("*.py")):
+        h.update(path.name.encode() + path.read_bytes())
+    return h.hexdigest()[:10]
