@@ -74,7 +74,11 @@ def test_a_rendered_job_counts_tasks_rays_latency_and_two_apis_agree(http, api, 
 
     with ThreadServer(create_app(api_settings(redis_url))) as second:
         a, b = scrape(api), scrape(second.url)
-    assert a == b  # nothing is counted in an API process
+    # nothing is counted in an API process; the rays-per-second gauge is left out because it depends
+    # on the scrape's time (the two scrapes can straddle a rate bucket's edge); it is checked below
+    # with an injected clock
+    windowed = ("tolfarm_rays_per_second", ())
+    assert {k: v for k, v in a.items() if k != windowed} == {k: v for k, v in b.items() if k != windowed}
     assert value(a, "tolfarm_jobs", state="done") == 1
     assert value(a, "tolfarm_tasks_committed_total", kind="pilot") == 4
     assert value(a, "tolfarm_tasks_committed_total", kind="schedule") == 1
