@@ -26,6 +26,7 @@ from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings
 from renderer.local import render_to_tolerance
+from renderer.verify import VerifySettings
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
@@ -73,6 +74,7 @@ def main() -> None:
     ap.add_argument("--ref-spp", type=int, default=4096)
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--modes", nargs="+", choices=list(SWEEP), default=list(SWEEP))
+    ap.add_argument("--no-verify", action="store_true", help="skip the verification round (renderer.verify)")
     a = ap.parse_args()
     rows = []
     for path in a.scenes:
@@ -84,16 +86,24 @@ def main() -> None:
         ref, ref_var = reference(scene, path.stem, a.size, a.ref_spp, trace)
         for mode in a.modes:
             for t in SWEEP[mode]:
-                job = JobSettings(tolerance=Tolerance(mode=mode, value=t))
-                got, sized = [], []
+                job = JobSettings(tolerance=Tolerance(mode=mode, value=t),
+                                  verify=VerifySettings(enabled=not a.no_verify))
+                got, sized, factors, images = [], [], [], []
                 for seed in range(a.seeds):
                     res = render_to_tolerance(scene, job, seed=seed, trace=trace)
                     img = res.out.image.reshape(-1, 3)
                     mask = res.schedule.plan.N > job.budget.n_min
                     got.append(score(mode, t, img, ref, ref_var, job))
                     sized.append(score(mode, t, img, ref, ref_var, job, mask))
+                    factors.append(res.verdict.factor)
+                    images.append(img)
                 row = {"scene": path.stem, "mode": mode, "tolerance": t, "achieved_over_requested":
-                       round(float(np.mean(got)), 3), "per_seed": [round(g, 3) for g in got]}
+                       round(float(np.mean(got)), 3), "per_seed": [round(g, 3) for g in got],
+                       "verify_factor": [None if not np.isfinite(f) else round(f, 3) for f in factors]}
+                if mode == "image_relmse" and len(images) > 1:
+                    # from the seeds' spread alone, blind to the reference's own noise
+                    spread = np.var(np.asarray(images), axis=0, ddof=1)
+                    row["from_spread"] = round(float(np.mean(spread / (ref ** 2 + job.budget.relmse_eps))) / t, 3)
                 if mode != "image_relmse":
                     row["sized_pixels"] = round(float(np.mean(sized)), 3)
                     row["sized_share"] = round(float(np.mean(mask)), 3)

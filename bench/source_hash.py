@@ -11,11 +11,15 @@ import hashlib
 from pathlib import Path
 
 RENDERER = Path(__file__).resolve().parents[1] / "renderer"
+# The error metric's modules: a reference is a uniform render (no pilot, no plan), so they cannot
+# change it, and leaving them out keeps references cached while the metric is being worked on.
+METRIC = {"budget.py", "job.py", "local.py", "pilot.py", "rates.py", "rates_kernel.py", "variance.py",
+          "verify.py", "warmup.py"}
 
 
 def renderer_hash() -> str:
-    """Short hash of renderer/*.py (names and contents)."""
+    """Short hash of renderer/*.py (names and contents) but the error metric's modules."""
     h = hashlib.sha256()
-    for path in sorted(RENDERER.glob("*.py")):
+    for path in sorted(p for p in RENDERER.glob("*.py") if p.name not in METRIC):
         h.update(path.name.encode() + path.read_bytes())
     return h.hexdigest()[:10]

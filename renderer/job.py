@@ -4,7 +4,9 @@ The local renderer (`tolfarm render`) and the farm run exactly these functions; 
 the tasks differs. Stage 1 renders `pilot_tasks` (pilot rates m_i, stream STREAM_PILOT); the
 scheduling step (`schedule`) turns the merged pilot sums into a Plan (rates and camera samples N
 per pixel, renderer.budget) and `final_tasks` cuts the final work into tasks of about equal
-predicted cost; stage 2 renders them and `assemble` merges them into the image.
+predicted cost; stage 2 renders them; `check` (renderer.verify) measures the final samples'
+spread against the plan and, where the image falls short of the tolerance, `topup_tasks` adds
+samples in one more round; `assemble` merges them into the image.
 
 The pilot's samples are not merged into the image: N depends on the pilot's values, so any
 weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
@@ -22,6 +24,7 @@ from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
+from .verify import Verdict, VerifySettings, error_weights, target_figure, verify
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,7 @@ class JobSettings:
     budget: BudgetSettings = field(default_factory=BudgetSettings)
     pooling: PilotSettings = field(default_factory=PilotSettings)
     model_levels: bool = True  # choose L from the pilot (False: model every pilot level)
+    verify: VerifySettings = field(default_factory=VerifySettings)  # the top-up round (renderer.verify)
 
     def __post_init__(self):
         if self.pilot_spp < 2:
@@ -89,14 +93,27 @@ def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[T
     closes when its predicted cost reaches task_rays, so a tile with bright edges is cut into
     fewer pixels per task; a pixel whose own budget exceeds a task is cut into sample ranges.
     """
+    return cut_tasks(plan.N, np.zeros_like(plan.N), plan, width, height, job)
+
+
+def topup_tasks(plan: Plan, verdict: Verdict, width: int, height: int, job: JobSettings) -> list[Task]:
+    """The verification round's tasks: each pixel's samples N_p .. N_p + extra_p - 1 of the final
+    stream, with the plan's rates, cut as the final stage is."""
+    return cut_tasks(verdict.extra, plan.N, plan, width, height, job)
+
+
+def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: int,
+              job: JobSettings) -> list[Task]:
+    """Tasks rendering samples first_p .. first_p + N_p - 1 of every pixel (N, first (n,) int64)
+    at the plan's rates, cut by predicted cost as final_tasks describes."""
     order = np.concatenate(tile_pixels(width, height, job.tile))
-    N = plan.N[order]
+    N = N[order]
     cost = np.maximum(plan.cost_sample[order], 1.0)
     per_piece = np.maximum(1, np.floor(job.task_rays / cost)).astype(np.int64)
     pieces = -(-N // per_piece)
     piece_px = np.repeat(np.arange(order.shape[0]), pieces)
-    first = np.repeat(np.cumsum(pieces) - pieces, pieces)
-    start = (np.arange(piece_px.shape[0]) - first) * per_piece[piece_px]
+    head = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    start = (np.arange(piece_px.shape[0]) - head) * per_piece[piece_px]
     count = np.minimum(per_piece[piece_px], N[piece_px] - start)
     piece_cost = count * cost[piece_px]
     task_of = ((np.cumsum(piece_cost) - piece_cost) // job.task_rays).astype(np.int64)
@@ -105,8 +122,15 @@ def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[T
         if sel.size == 0:
             continue
         px = order[piece_px[sel]]
-        tasks.append(Task(px, start[sel], count[sel], plan.rates[px], stream=STREAM_FINAL))
+        tasks.append(Task(px, first[px] + start[sel], count[sel], plan.rates[px], stream=STREAM_FINAL))
     return tasks
+
+
+def check(final: SampleSums, sched: Schedule, job: JobSettings) -> Verdict:
+    """The verification round's verdict on the merged final sums (renderer.verify)."""
+    p = sched.plan
+    return verify(final, p, error_weights(sched.stats, p, job.tolerance, job.budget),
+                  target_figure(job.tolerance), job.budget, job.verify)
 
 
 @dataclass
@@ -132,7 +156,8 @@ def assemble(final: SampleSums, sched: Schedule, width: int, height: int) -> Ass
     )
 
 
-def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times: dict[str, float]) -> dict:
+def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times: dict[str, float],
+            verdict: Verdict | None = None) -> dict:
     """JSON-ready numbers of a job: predictions, rays per stage, clamps, time per stage (s)."""
     p = sched.plan
     out = {
@@ -148,4 +173,6 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
     }
     if final is not None:
         out["final"] = {"camera_samples": int(final.count.sum()), "rays": int(final.rays.sum())}
+    if verdict is not None:
+        out["verify"] = verdict.summary()
     return out

@@ -10,11 +10,14 @@ from typing import Callable
 
 from .accum import SampleSums
 from .compiled import CompiledScene
-from .job import Assembled, JobSettings, Schedule, assemble, final_tasks, pilot_tasks, schedule, summary
+from .job import (Assembled, JobSettings, Schedule, assemble, check, final_tasks, pilot_tasks, schedule,
+                  summary, topup_tasks)
 from .tasks import Task, longest_first, merge_results, run_tasks
 from .tracer import TaskResult, TraceSettings
+from .verify import Verdict
 
-# progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot" or "final"
+# progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot", "final" or
+# "topup" (the verification round's tasks, renderer.verify)
 Progress = Callable[[str, Task, TaskResult, list[Task]], None]
 
 
@@ -23,7 +26,8 @@ class LocalResult:
     out: Assembled
     schedule: Schedule
     pilot: SampleSums
-    final: SampleSums
+    final: SampleSums  # final and top-up samples merged
+    verdict: Verdict  # the verification round's (renderer.verify)
     summary: dict
 
 
@@ -47,9 +51,17 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     fres = run_tasks(scene, ftasks, seed, trace, threads,
                      (lambda t, r: progress("final", t, r, ftasks)) if progress else None,
                      order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
-    fsums, _ = merge_results(W * H, ftasks, fres)
     t3 = time.perf_counter()
+    verdict = check(merge_results(W * H, ftasks, fres)[0], sched, job)
+    ttasks = topup_tasks(sched.plan, verdict, W, H, job)
+    tres = run_tasks(scene, ttasks, seed, trace, threads,
+                     (lambda t, r: progress("topup", t, r, ttasks)) if progress else None,
+                     order=longest_first(ttasks, sched.plan.cost_sample))
+    # one merge in task order, final tasks then top-up tasks, as the farm merges f0, f1, ...
+    fsums, _ = merge_results(W * H, ftasks + ttasks, fres + tres)
+    t4 = time.perf_counter()
     out = assemble(fsums, sched, W, H)
-    times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "total": time.perf_counter() - t0}
-    return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums,
-                       summary=summary(sched, psums, fsums, times))
+    times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "verify": t4 - t3,
+             "total": time.perf_counter() - t0}
+    return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums, verdict=verdict,
+                       summary=summary(sched, psums, fsums, times, verdict))

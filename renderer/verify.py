@@ -1,0 +1,129 @@
+"""The verification round: the final samples' own spread checks the plan, and a top-up closes the gap.
+
+The plan's variances come from a small pilot, and on some scenes they are low for the whole image
+at once (gap_room: rare, long paths through a narrow gap give a pilot variance whose median is
+below its mean, and the achieved relMSE was 1.3-1.4x the target). After the final stage each pixel
+with N >= 2 samples has an unbiased variance estimate s^2 of its own. One image-wide ratio
+
+    k = sum_q e_q s_q^2 / N_q  /  sum_q e_q var_pixel_q      (q: pixels with N_q >= 2)
+
+says how far the measured error is from the predicted one, with e_q the pixel's weight in the
+tolerance's error (1 / (I^2 + eps) for image_relmse, 1 / tau_q for the pixel modes, whose figure is
+the mean over pixels of (error / target)^2). The image's error is then predicted as k times the
+plan's, and if that exceeds the target by more than `slack`, every pixel gets its N scaled by
+
+    f = k * predicted / target,    extra_p = ceil(N_p (f - 1)),
+
+which keeps the plan's allocation (the Lagrange shape of image_relmse) and divides each pixel's
+variance by f.
+
+Unbiased by construction: pixel p's extra samples use k computed WITHOUT pixel p's own final
+samples (leave one out: p's terms are taken out of both sums). Its extra count is then independent
+of its own samples, and the mean of N_p + extra_p independent samples, whose number does not depend
+on their values, is unbiased. A stopping rule that looked at the pixel's own samples would not be
+(a pixel that came out dark would get more samples, pulling its mean up).
+
+One round only: the top-up's samples are not checked again, so the cost is bounded
+(at most max_factor times the final stage) and the job ends.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .accum import SampleSums
+from .budget import BudgetSettings, Plan, Tolerance
+from .pilot import LevelStats
+
+
+@dataclass(frozen=True)
+class VerifySettings:
+    """enabled: run the round at all. slack: top up only when the predicted error exceeds the
+    target by more than this fraction (a smaller miss is within the calibration the metric
+    promises, and not worth a round trip). max_factor: cap on f, the scale of N (a cap on the
+    round's cost: at most (max_factor - 1) times the final stage's samples). min_pixels: fewer
+    pixels with a variance estimate than this and the round is skipped (k would be noise)."""
+
+    enabled: bool = True
+    slack: float = 0.05
+    max_factor: float = 4.0
+    min_pixels: int = 64
+
+    def __post_init__(self):
+        if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2):
+            raise ValueError("need slack >= 0, max_factor >= 1, min_pixels >= 2")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The round's outcome for the n pixels. extra (n,) int64: camera samples to add to each pixel
+    (sample indices N_p .. N_p + extra_p - 1 of the final stream); ratio: k, measured over
+    predicted error of the measurable pixels (nan when skipped); factor: f, the image's error
+    corrected by k over the target (nan when skipped; above 1 the final stage fell short);
+    pixels: how many pixels k was measured on."""
+
+    extra: np.ndarray
+    ratio: float
+    factor: float
+    pixels: int
+
+    @property
+    def samples(self) -> int:
+        return int(self.extra.sum())
+
+    def summary(self) -> dict:
+        def num(x: float):
+            return None if not np.isfinite(x) else round(float(x), 4)
+        return {"measured_over_predicted": num(self.ratio), "factor": num(self.factor),
+                "pixels_measured": self.pixels, "extra_camera_samples": self.samples}
+
+
+def error_weights(stats: LevelStats, plan: Plan, tol: Tolerance, budget: BudgetSettings) -> np.ndarray:
+    """e_p (n,): the weight of pixel p's variance (squared radiance) in the tolerance's figure, so
+    that mean_p e_p var_pixel_p is that figure: relMSE for image_relmse, (error / target)^2 for
+    the pixel modes."""
+    if tol.mode == "image_relmse":
+        return 1.0 / (stats.I ** 2 + budget.relmse_eps)
+    return 1.0 / plan.tau
+
+
+def target_figure(tol: Tolerance) -> float:
+    """What mean_p e_p var_pixel_p must not exceed: t for image_relmse, 1 for the pixel modes."""
+    return tol.value if tol.mode == "image_relmse" else 1.0
+
+
+def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
+           budget: BudgetSettings, settings: VerifySettings = VerifySettings()) -> Verdict:
+    """The top-up of each pixel from the final stage's merged sums (n pixels, image order).
+
+    weight: error_weights(...) (n,); target: target_figure(...). Pure, deterministic: the farm's
+    verification task and the local renderer get the same extra counts from the same sums."""
+    n = plan.N.shape[0]
+    none = Verdict(np.zeros(n, np.int64), float("nan"), float("nan"), 0)
+    if not settings.enabled or n == 0:
+        return none
+    N = final.count.astype(np.float64)
+    e = np.where(np.isfinite(weight), weight, 0.0)
+    measurable = (final.count >= 2) & (plan.var_pixel > 0) & (e > 0)
+    m = int(measurable.sum())
+    if m < settings.min_pixels:
+        return Verdict(none.extra, float("nan"), float("nan"), m)
+    s2 = final.variance()
+    meas = np.where(measurable, e * s2 / np.maximum(N, 1.0), 0.0)
+    pred = np.where(measurable, e * plan.var_pixel, 0.0)
+    M, P = float(meas.sum()), float(pred.sum())
+    predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone
+    if not (P > 0 and predicted > 0 and target > 0):
+        return Verdict(none.extra, float("nan"), float("nan"), m)
+    k = M / P
+    f = k * predicted / target
+    # leave one out: pixel p's factor without its own final samples (exact, vectorised)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k_p = (M - meas) / (P - pred)
+    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted / target
+    f_p = np.minimum(f_p, settings.max_factor)
+    grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
+    extra = np.where(grow, np.ceil(plan.N * (f_p - 1.0)), 0.0)
+    extra = np.minimum(extra, np.maximum(budget.n_max - plan.N, 0)).astype(np.int64)
+    return Verdict(extra, float(k), float(f), m)

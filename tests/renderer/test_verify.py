@@ -1,0 +1,162 @@
+"""The verification round (renderer.verify): its verdict, its leave-one-out independence, and that
+the topped-up image stays unbiased (a z-test over many seeds on synthetic heavy-tailed samples)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import example_scene
+from renderer.accum import SampleSums
+from renderer.budget import BudgetSettings, Plan, Tolerance
+from renderer.job import JobSettings, check
+from renderer.local import render_to_tolerance
+from renderer.verify import VerifySettings, verify
+
+
+def make_plan(N: np.ndarray, var_pixel: np.ndarray) -> Plan:
+    n = N.shape[0]
+    return Plan(rates=np.ones((n, 1)), N=N.astype(np.int64), tau=var_pixel.copy(), var_sample=var_pixel * N,
+                var_pixel=var_pixel, cost_sample=np.full(n, 3.0), total_rays=float(3 * N.sum()),
+                n_at_min=0, n_at_max=0, n_reoptimised=0)
+
+
+def sums_of(x: np.ndarray) -> SampleSums:
+    """SampleSums of samples x (n, k), grey (all channels equal)."""
+    n, k = x.shape
+    mean = x.mean(axis=1)
+    return SampleSums(sum_rgb=np.repeat(x.sum(axis=1)[:, None], 3, 1), count=np.full(n, k, np.int64),
+                      mean=mean, m2=((x - mean[:, None]) ** 2).sum(axis=1), rays=np.full(n, 3 * k, np.int64))
+
+
+def heavy(rng, mu: np.ndarray, k: int) -> np.ndarray:
+    """(n, k) samples with means mu and a heavy tail: mu * lognormal(0, 1) / e^(1/2)."""
+    return mu[:, None] * rng.lognormal(0.0, 1.0, (mu.shape[0], k)) / np.exp(0.5)
+
+
+SIGMA2 = np.exp(1.0) - 1.0  # variance of lognormal(0, 1) / e^(1/2)
+
+
+def setup(n=256, N=4, under=2.0):
+    """Pixels whose plan predicts 1 / under of the true variance; target = the plan's own figure."""
+    mu = np.linspace(0.2, 2.0, n)
+    Ns = np.full(n, N)
+    true_var_pixel = mu ** 2 * SIGMA2 / N
+    plan = make_plan(Ns, true_var_pixel / under)
+    weight = 1.0 / (mu ** 2 + 1e-2)
+    target = float(np.mean(weight * plan.var_pixel))
+    return mu, plan, weight, target
+
+
+def test_an_under_predicted_plan_is_topped_up_by_the_measured_ratio():
+    rng = np.random.default_rng(1)
+    mu, plan, weight, target = setup(under=2.0)
+    v = verify(sums_of(heavy(rng, mu, 4)), plan, weight, target, BudgetSettings())
+    assert 1.6 < v.ratio < 2.4 and v.factor == pytest.approx(v.ratio)  # target = the plan's figure
+    assert v.pixels == 256
+    # N scaled by f (leave one out moves f a little per pixel): extra = ceil((f - 1) N)
+    assert 0.95 * (v.factor - 1) * 4 * 256 < v.samples <= ((v.factor - 1) * 4 * 1.05 + 1) * 256
+    assert np.all(v.extra >= 0) and v.extra.dtype == np.int64
+
+
+def test_no_top_up_when_the_plan_holds_or_cannot_be_checked():
+    rng = np.random.default_rng(2)
+    mu, plan, weight, target = setup(under=1.0 / 1.5)  # the plan over-predicts: nothing to add
+    v = verify(sums_of(heavy(rng, mu, 4)), plan, weight, target, BudgetSettings())
+    assert v.ratio < 1 and v.samples == 0
+    mu, plan, weight, target = setup(under=2.0)
+    one = sums_of(heavy(rng, mu, 1))  # one sample per pixel: no variance to measure
+    v = verify(one, plan, weight, target, BudgetSettings())
+    assert v.samples == 0 and v.pixels == 0 and np.isnan(v.ratio)
+    off = verify(sums_of(heavy(rng, mu, 4)), plan, weight, target, BudgetSettings(), VerifySettings(enabled=False))
+    assert off.samples == 0
+    assert verify(SampleSums.zeros(0), make_plan(np.zeros(0), np.zeros(0)), np.zeros(0), 1.0,
+                  BudgetSettings()).samples == 0
+
+
+def test_the_top_up_is_capped_by_max_factor_and_n_max():
+    rng = np.random.default_rng(3)
+    mu, plan, weight, target = setup(under=50.0)
+    v = verify(sums_of(heavy(rng, mu, 4)), plan, weight, target, BudgetSettings(), VerifySettings(max_factor=3.0))
+    assert v.factor > 10 and v.extra.max() <= 2 * 4
+    v = verify(sums_of(heavy(rng, mu, 4)), plan, weight, target, BudgetSettings(n_max=6))
+    assert v.extra.max() <= 2
+
+
+def test_a_pixels_extra_samples_do_not_depend_on_its_own_samples():
+    """The leave-one-out property that makes the round unbiased: change one pixel's final samples
+    as much as you like, its own extra count stays; the others' move."""
+    rng = np.random.default_rng(4)
+    mu, plan, weight, target = setup(n=100, under=1.3)
+    x = heavy(rng, mu, 4)
+    base = verify(sums_of(x), plan, weight, target, BudgetSettings())
+    for p in (0, 37, 99):
+        y = x.copy()
+        y[p] *= 40.0  # a firefly in pixel p
+        moved = verify(sums_of(y), plan, weight, target, BudgetSettings())
+        assert moved.extra[p] == base.extra[p]
+        assert moved.ratio > base.ratio and moved.samples > base.samples
+
+
+def _topped_up_means(rule, seeds: int) -> np.ndarray:
+    """(seeds, n) pixel means after the round, `rule(sums, plan, weight, target) -> extra (n,)`."""
+    mu, plan, weight, target = setup(n=64, N=4, under=2.0)
+    out = []
+    for s in range(seeds):
+        rng = np.random.default_rng(1000 + s)
+        x = heavy(rng, mu, 4)
+        extra = rule(sums_of(x), plan, weight, target)
+        more = heavy(rng, mu, int(extra.max(initial=0)))
+        mask = np.arange(more.shape[1])[None, :] < extra[:, None]
+        out.append((x.sum(axis=1) + (more * mask).sum(axis=1)) / (4 + extra))
+    return np.asarray(out), mu
+
+
+def z_of(means: np.ndarray, mu: np.ndarray) -> float:
+    """z of the average over seeds and pixels of (mean - mu) / mu."""
+    rel = (means - mu) / mu
+    per_seed = rel.mean(axis=1)
+    return float(per_seed.mean() / (per_seed.std(ddof=1) / np.sqrt(per_seed.size)))
+
+
+def test_the_topped_up_image_is_unbiased_and_the_z_test_catches_a_rule_that_is_not():
+    def loo(sums, plan, weight, target):
+        return verify(sums, plan, weight, target, BudgetSettings(), VerifySettings(min_pixels=8)).extra
+
+    def own_variance(sums, plan, weight, target):  # tops up the pixels that came out noisy: biased
+        s2 = sums.variance()
+        return np.where(s2 > np.median(s2), 4, 0).astype(np.int64)
+
+    means, mu = _topped_up_means(loo, 3000)
+    assert abs(z_of(means, mu)) < 4.0
+    biased, mu = _topped_up_means(own_variance, 3000)
+    assert abs(z_of(biased, mu)) > 6.0  # the same test has the power to see the bias it guards against
+
+
+def test_a_real_render_checks_its_plan_and_merges_the_top_up():
+    """Cornell 24^2 at image_relmse: the local renderer runs the round; the image has the plan's
+    samples plus the verdict's, and the summary reports it."""
+    scene = example_scene("cornell", 24)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=4e-3), verify=VerifySettings(slack=0.0))
+    res = render_to_tolerance(scene, job, seed=3)
+    v = res.verdict
+    assert v.pixels > 0 and np.isfinite(v.ratio) and 0.3 < v.ratio < 3.0
+    assert np.array_equal(res.out.samples.ravel(), res.schedule.plan.N + v.extra)
+    assert res.summary["verify"]["extra_camera_samples"] == v.samples
+    assert np.all(np.isfinite(res.out.image))
+    off = render_to_tolerance(scene, JobSettings(tolerance=job.tolerance, verify=VerifySettings(enabled=False)),
+                              seed=3)
+    assert np.array_equal(off.out.samples.ravel(), off.schedule.plan.N) and off.verdict.samples == 0
+    # the verdict is a pure function of the final samples: recomputed from the final stage alone
+    if v.samples:
+        again = check(_final_only(res), res.schedule, job)
+        assert np.array_equal(again.extra, v.extra)
+
+
+def _final_only(res) -> SampleSums:
+    """Re-render the final stage's own tasks to recover its sums (before the top-up)."""
+    from renderer.job import final_tasks
+    from renderer.tasks import merge_results, run_tasks
+    W = H = 24
+    scene = example_scene("cornell", 24)
+    tasks = final_tasks(res.schedule.plan, W, H, JobSettings(tolerance=Tolerance(mode="image_relmse", value=4e-3)))
+    return merge_results(W * H, tasks, run_tasks(scene, tasks, seed=3))[0]
