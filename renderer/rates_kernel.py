@@ -261,6 +261,51 @@ def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sw
 
 
 @njit(cache=True)
+def _lowest_feasible(V0, Vs, Hs, P, t, r, k, bound, r_min):
+    """Smallest r_k in [r_min, r[k]] with Var <= bound, the other rates fixed (bisection; r[k]
+    itself must be feasible). r is restored; returns the rate."""
+    keep = r[k]
+    r[k] = r_min
+    if pixel_variance(V0, Vs, Hs, P, r) <= bound:
+        r[k] = keep
+        return r_min
+    lo, hi = r_min, keep
+    for _ in range(_BISECT_STEPS):
+        r[k] = 0.5 * (lo + hi)
+        if pixel_variance(V0, Vs, Hs, P, r) <= bound:
+            hi = r[k]
+        else:
+            lo = r[k]
+        if hi - lo <= 1e-12 * hi:
+            break
+    r[k] = keep
+    return hi
+
+
+@njit(cache=True)
+def _tighten(V0, Vs, Hs, P, t, r, bound, r_min):
+    """Spend the slack a feasible r (Var < bound) leaves: lower one rate at a time, the one that
+    saves the most cost, to where Var meets the bound. The Lagrangian's minimiser jumps across
+    the kinks of Var (r = 1, integers), so the search can end strictly inside the constraint
+    (Scene() of the tests at N = 2: Var 0.89 of the bound); C grows with every r_k, so this
+    only lowers the cost, and every point taken is feasible."""
+    for _ in range(r.size):
+        base = pixel_cost(t, P, r)
+        best_k, best_c, best_r = -1, base * (1.0 - 1e-12), 0.0
+        for k in range(r.size):
+            x = _lowest_feasible(V0, Vs, Hs, P, t, r, k, bound, r_min)
+            keep = r[k]
+            r[k] = x
+            c = pixel_cost(t, P, r)
+            r[k] = keep
+            if c < best_c:
+                best_k, best_c, best_r = k, c, x
+        if best_k < 0:
+            return
+        r[best_k] = best_r
+
+
+@njit(cache=True)
 def _efficient_one(V0, Vs, Hs, P, t, r, r_min, r_max, cap, max_sweeps, rtol):
     """Var*C optimum of one pixel with C <= cap, into r (L,).
 
@@ -317,3 +362,5 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
             continue
         _lagrange_search(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], VAR_BOUND, target[j],
                          r_min, r_max, cap, max_sweeps, rtol)
+        if pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
+            _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)
