@@ -19,6 +19,10 @@ be up to 3x the prediction on strongly coloured noise. Per-channel moments are n
 Hard case 4: where the tolerance needs fewer than n_min samples (Var/tau < n_min; with n_min = 1
 this is Var/tau < 1), N is fixed at n_min and the rates are re-optimised to the least cost with
 Var[F] <= n_min tau (renderer.rates.cheapest_rates) instead of sampling below the tolerance.
+The same holds for every N that ceil() rounds up: at N = ceil(Var/tau) the pixel would deliver
+Var / (N tau) of its target, as little as 1/2 at N = 2, so its rates are re-optimised to the
+least cost with Var[F] <= N tau as well (the N = n_min rule is its case N = n_min). Measured on
+the mountains and the Cornell box: the pixels at N = 2..5 over-delivered 1.3-1.6x before.
 """
 from __future__ import annotations
 
@@ -204,21 +208,23 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     c = cost(stats.t, stats.p, rates)
     # a tolerance so small that its square underflows still asks for n_max, not 0/0
     tau = np.maximum(variance_targets(stats, tolerance, var, c, budget), np.finfo(float).tiny)
-    # hard case 4: fewer than n_min samples would do; fix N = n_min and buy cheaper rates
+    # hard case 4: fewer than n_min samples would do; fix N = n_min and buy cheaper rates. The
+    # same for the slack ceil() leaves at any N: N fixed, rates lowered to Var = N tau
     low = var < budget.n_min * tau
-    if low.any():
-        target = np.where(low, budget.n_min * tau, 0.0)
+    above_max = np.ceil(var / tau) > budget.n_max
+    N = samples_for(var, tau, budget)
+    slack = var < N * tau * (1.0 - 1e-9)
+    if slack.any():
+        target = np.where(slack, N * tau, 0.0)
         rates = cheapest_rates(stats, target / jf, rates, rate_settings)
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
         c = cost(stats.t, stats.p, rates)
-    N = samples_for(var, tau, budget)
     var_pixel = var / N
-    need = np.ceil(var / tau)
     result = Plan(
         rates=rates, N=N, tau=tau, var_sample=var / jf, var_pixel=var_pixel, cost_sample=c,
         total_rays=float(np.sum(N * c)),
-        n_at_min=int(np.sum(low)), n_at_max=int(np.sum(need > budget.n_max)),
-        n_reoptimised=int(np.sum(low & (var > 0))),
+        n_at_min=int(np.sum(low)), n_at_max=int(np.sum(above_max)),
+        n_reoptimised=int(np.sum(slack & (var > 0))),
         rate_clamps=clamp_counts(rates, rate_settings, c), mode=tolerance.mode,
         predicted_error=predicted_error(stats, tolerance, var_pixel, budget))
     for name in ("rates", "tau", "var_sample", "var_pixel", "cost_sample"):

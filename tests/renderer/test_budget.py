@@ -5,8 +5,9 @@ from pydantic import ValidationError
 
 from renderer.budget import BudgetSettings, Tolerance, allocate_relmse, plan
 from renderer.pilot import LevelStats
+from renderer.rates import optimal_rates
 from renderer.variance import cost, variance
-from synthetic_tree import Scene
+from synthetic_tree import Scene, simulate, var_with_se
 
 
 def level_stats_of(scenes, pix_scene, t=(1.0, 1.0, 1.0, 1.0)):
@@ -86,3 +87,31 @@ def test_n_clamps_are_reported():
     assert_finite(pl)
     assert np.all(pl.N == 1000) and pl.n_at_max == STATS.V0.size
     assert pl.predicted_error > 1e-6
+
+
+@pytest.mark.parametrize("need", [1.2, 1.5, 2.7])
+def test_rounded_up_n_lowers_the_rates_to_the_target(need):
+    """N = ceil(Var/tau) leaves slack (at Var/tau = 1.2, N = 2 delivers 0.6 of the target): the
+    rates are re-optimised at that N to Var = N tau, for less cost, and renders at them (N
+    samples each, several seeds) achieve the target, not Var / (N tau) of it."""
+    sc = Scene()
+    st = level_stats_of([sc], [0])
+    r_eff = optimal_rates(st)
+    v_eff = variance(st.V0, st.Vs, st.Hs, st.p, r_eff)[0]
+    tau = v_eff / need
+    pl = plan(st, Tolerance(mode="pixel_absolute", value=np.sqrt(tau)))
+    assert_finite(pl)
+    N = int(np.ceil(need))
+    assert pl.N[0] == N and pl.n_reoptimised == 1
+    assert pl.var_sample[0] == pytest.approx(N * tau, rel=1e-3) and pl.var_sample[0] <= N * tau
+    assert pl.cost_sample[0] < cost(st.t, st.p, r_eff)[0]
+    # single camera samples at the plan's rates: their variance is N tau, so N of them give tau
+    z, ratios = [], []
+    for seed in (21, 22, 23):
+        y = simulate(sc, pl.rates[0], 40_000, np.random.default_rng(seed)).Y0
+        emp, se = var_with_se(y)
+        z.append((emp - N * tau) / se)
+        ratios.append(emp / (N * tau))
+    assert max(abs(v) for v in z) < 4.5, z
+    # before the re-optimisation the same renders delivered need / N of the target (0.6-0.9)
+    assert 0.95 < np.mean(ratios) < 1.05, ratios
