@@ -57,12 +57,20 @@ def _load(path: Path, fmt: str | None = None, defines: list[str] | None = None):
 def _progress_bar(disabled: bool):
     bar = tqdm(total=0, unit="ray", unit_scale=True, disable=disabled, dynamic_ncols=True)
     current = [""]
+    final = [0, 0]  # rays, camera samples of the final stage: a top-up's rays per sample
 
     def update(stage: str, task, result, tasks) -> None:
         if current[0] != stage:
             current[0] = stage
             bar.set_description(stage)
-        bar.update(int(result.sums.rays.sum()))
+            if stage == "topup":  # the verification round asked for more: the total grows
+                per_sample = final[0] / max(final[1], 1)
+                bar.total = int(bar.n + per_sample * sum(int(t.sample_count.sum()) for t in tasks))
+        rays = int(result.sums.rays.sum())
+        if stage == "final":
+            final[0] += rays
+            final[1] += int(result.sums.count.sum())
+        bar.update(rays)
 
     return bar, update
 
@@ -148,5 +156,7 @@ def _tolerance(args, compiled, trace) -> int:
     s = res.summary
     print(f"{out}: predicted {args.mode} {s['tolerance']['predicted_error']:.4g}, "
           f"{s['final']['camera_samples'] / (W * H):.1f} camera samples per pixel, "
-          f"pilot {s['times_s']['pilot']:.2f} s + final {s['times_s']['final']:.2f} s")
+          f"pilot {s['times_s']['pilot']:.2f} s + final {s['times_s']['final']:.2f} s"
+          + (f" + top-up {s['times_s']['verify']:.2f} s (measured error {s['verify']['factor']:.2f}x the target, "
+             f"{s['verify']['extra_camera_samples']} samples added)" if s["verify"]["extra_camera_samples"] else ""))
     return 0

@@ -179,6 +179,9 @@ class JobStore:
         done = {k.decode() for k in self.r.hkeys(keys.job_results(job_id))}
         if stage == keys.SCHEDULING:
             ids, kind, stream = [keys.SCHEDULE_TASK_ID], keys.KIND_SCHEDULE, keys.CONTROL_STREAM
+        elif stage == keys.VERIFYING:  # the job's state goes back to final, its stage stays
+            ids, kind, stream = [keys.VERIFY_TASK_ID], keys.KIND_VERIFY, keys.CONTROL_STREAM
+            stage = keys.FINAL
         else:
             prefix, total = ("p", job.get("pilot_total", 0)) if stage == keys.PILOT else (
                 "f", job.get("final_total", 0))

@@ -26,6 +26,9 @@ class Tolerance(_Strict):
     mode: Literal["pixel_absolute", "pixel_relative", "image_relmse"] = Field(
         description="what `value` bounds (see the error metric)")
     value: float = Field(gt=0.0, le=1e6, description="the bound; > 0")
+    verify: bool = Field(True, description=(
+        "after the final stage, measure its error from the samples' own spread and, if the image "
+        "falls short of the tolerance, add samples in one more round (renderer.verify)"))
 
 
 # Pilot defaults: a uniform job's pilot is a first pass of its own samples (4 per pixel); a
@@ -134,6 +137,9 @@ class JobSpec(_Strict):
             kw["pilot_rates"] = tuple(int(m) for m in self.pilot.rates)
         if self.task_rays is not None:
             kw["task_rays"] = float(self.task_rays)
+        if not self.tolerance.verify:
+            from renderer.verify import VerifySettings
+            kw["verify"] = VerifySettings(enabled=False)
         return JobSettings(**kw)
 
     def stored(self, scene_id: str) -> "JobSpec":

@@ -88,11 +88,17 @@ QUEUED, PILOT, SCHEDULING, FINAL, DONE, FAILED, CANCELLED = (
 STATES = (QUEUED, PILOT, SCHEDULING, FINAL, DONE, FAILED, CANCELLED)
 TERMINAL = (DONE, FAILED, CANCELLED)
 
-# Task kinds: render a pilot tile, run the scheduling stage, render a final task.
-KIND_PILOT, KIND_SCHEDULE, KIND_FINAL = "pilot", "schedule", "final"
+# Task kinds: render a pilot tile, run the scheduling stage, render a final task, run the
+# verification round (renderer.verify: the final samples check the plan, a top-up may follow).
+KIND_PILOT, KIND_SCHEDULE, KIND_FINAL, KIND_VERIFY = "pilot", "schedule", "final", "verify"
 
-# The scheduling task of a job has this task id (pilot tasks are p0, p1, ...; final f0, f1, ...).
+# The scheduling task of a job has this task id (pilot tasks are p0, p1, ...; final f0, f1, ...);
+# the verification task this one. Top-up tasks continue the final numbering (f<n>, f<n+1>, ...), so
+# they merge after the final stage's and a retry finds them among the final stage's ids.
 SCHEDULE_TASK_ID = "s"
+VERIFY_TASK_ID = "v"
+# The job's `stage` field while its verification task runs (its state stays `final`).
+VERIFYING = "verify"
 
 
 def stream(priority: int) -> str:

@@ -25,8 +25,8 @@ from worker.queue import Clock, Delivery, Queue, SystemClock
 log = logging.getLogger("tolfarm.metrics")
 
 # Commit outcomes that stored a result (see Queue.commit); the others were no-ops.
-COMMITTED = ("committed", "scheduling", "done")
-KINDS = (keys.KIND_PILOT, keys.KIND_SCHEDULE, keys.KIND_FINAL)
+COMMITTED = ("committed", "scheduling", "verifying", "done")
+KINDS = (keys.KIND_PILOT, keys.KIND_SCHEDULE, keys.KIND_FINAL, keys.KIND_VERIFY)
 
 
 def latency_bucket(seconds: float) -> int:
@@ -59,8 +59,15 @@ class MeteredQueue(Queue):
         return out
 
     def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
-                    predicted_error: float | None = None) -> bool:
-        ok = super().queue_final(d, priority, task_ids, predicted_rays, predicted_error)
+                    predicted_error: float | None = None, verify: bool = False) -> bool:
+        ok = super().queue_final(d, priority, task_ids, predicted_rays, predicted_error, verify)
+        if ok:
+            self._committed(d, 0)
+        return ok
+
+    def queue_topup(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
+                    verdict: str) -> bool:
+        ok = super().queue_topup(d, priority, task_ids, predicted_rays, verdict)
         if ok:
             self._committed(d, 0)
         return ok

@@ -1,5 +1,5 @@
 """What a worker does with each kind of task: render a pilot or final task, or run the scheduling
-stage of a job. Each handler ends by committing through the queue (idempotent scripts)."""
+stage or the verification round of a job. Each handler ends by committing through the queue (idempotent scripts)."""
 from __future__ import annotations
 
 import dataclasses
@@ -157,12 +157,55 @@ def schedule(ctx: Context, d: Delivery) -> str:
     # Queued longest predicted first (renderer.tasks.longest_first): the small remainders go last,
     # so the workers run out of final tasks together. Merging stays in task-number order.
     queued = [ids[i] for i in longest_first(tasks, plan.cost)]
-    ok = ctx.queue.queue_final(d, info.spec.priority, queued, plan.predicted_rays, plan.predicted_error)
+    verify = plan.job is not None and plan.job.verify.enabled
+    ok = ctx.queue.queue_final(d, info.spec.priority, queued, plan.predicted_rays, plan.predicted_error,
+                               verify)
     return "scheduled" if ok else "duplicate"
+
+
+def verify(ctx: Context, d: Delivery) -> str:
+    """The verification round (renderer.verify): the merged final stage against the plan, then the
+    top-up tasks queued as more final tasks (ids continuing the final numbering), exactly once.
+
+    The plan is computed again from the pilot results (deterministic: the same bytes the
+    scheduling task computed), which is what gives the verdict the Schedule the local renderer
+    has. A top-up that would take the job over limits.max_rays is not run (the verdict says so);
+    limits.max_spp caps each pixel's top-up (a cap that depends on N alone keeps it unbiased)."""
+    info = ctx.job(d.job_id)
+    ctx.checkpoint(d, False)
+    results = [(k.decode(), v) for k, v in ctx.r.hgetall(keys.job_results(d.job_id)).items()]
+    pilot = merge_results([kv for kv in results if kv[0].startswith("p")], info.n_pixels, image=False)
+    tree = pilot.tree if pilot.tree is not None else PilotSums.zeros(info.n_pixels, 0)
+    plan = plan_final(info.spec, info.width, info.height, pilot.pilot, tree)
+    final = merge_results([kv for kv in results if kv[0].startswith("f")], info.n_pixels,
+                          include_pilot=False, pilot=False)
+    verdict = rjob.check(final.sums, plan.schedule, plan.job)
+    extra, limited = verdict.extra, None
+    if info.spec.limits.max_spp is not None:
+        extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - plan.samples, 0))
+    rays = int(np.ceil(np.sum(extra * plan.cost)))
+    if info.spec.limits.max_rays is not None and plan.predicted_rays + rays > info.spec.limits.max_rays:
+        extra, rays, limited = np.zeros_like(extra), 0, "limits.max_rays"
+    verdict = dataclasses.replace(verdict, extra=extra)
+    tasks = rjob.topup_tasks(plan.schedule.plan, verdict, info.width, info.height, plan.job)
+    base = int(ctx.r.hget(keys.job(d.job_id), "final_total") or 0)
+    ids = [f"f{base + i}" for i in range(len(tasks))]
+    pipe = ctx.r.pipeline(transaction=False)
+    for i in range(0, len(tasks), 256):
+        pipe.hset(keys.job_tasks(d.job_id), mapping={
+            ids[j]: TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates).pack()
+            for j, t in enumerate(tasks[i:i + 256], start=i)})
+    pipe.execute()
+    ctx.checkpoint(d)
+    queued = [ids[i] for i in longest_first(tasks, plan.cost)]
+    summary = {**verdict.summary(), "skipped_for": limited}
+    ok = ctx.queue.queue_topup(d, info.spec.priority, queued, rays, json.dumps(summary))
+    return "verified" if ok else "duplicate"
 
 
 HANDLERS: dict[str, Callable[[Context, Delivery], str]] = {
     keys.KIND_PILOT: render,
     keys.KIND_FINAL: render,
     keys.KIND_SCHEDULE: schedule,
+    keys.KIND_VERIFY: verify,
 }

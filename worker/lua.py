@@ -108,7 +108,9 @@ return {state, tries}
 
 # Commit a rendered task: acknowledge its entry, store the result once (HSETNX is the idempotence
 # guard), count it, and on the stage's last task move the job on: pilot -> scheduling (and queue the
-# scheduling task), final -> done. KEYS[8] = the entry's stream, KEYS[9] = control stream.
+# scheduling task), final -> the verification task if the plan asked for one and it has not run
+# (the job's `verify` field; state stays final), else done. KEYS[8] = the entry's stream, KEYS[9] =
+# control stream.
 # ARGV[5] task id, [6] stage ('pilot'|'final'), [7] result bytes, [8] rays, [9] group, [10] entry id.
 COMMIT = PRELUDE + r"""
 local tid, stage = ARGV[5], ARGV[6]
@@ -129,6 +131,11 @@ if stage == 'pilot' and state == 'pilot' then
   return 'scheduling'
 end
 if stage == 'final' and state == 'final' then
+  if redis.call('HGET', JOB, 'verify') == '1' and redis.call('HEXISTS', JOB, 'verified') == 0 then
+    redis.call('HSET', JOB, 'stage', 'verify', 'final_finished', now)
+    redis.call('XADD', KEYS[9], '*', 'job', job_id, 'task', 'v', 'kind', 'verify')
+    return 'verifying'
+  end
   set_state('done')
   return 'done'
 end
@@ -139,18 +146,38 @@ return 'committed'
 # unset), record the plan's totals and queue the final tasks (specs already in TASKS).
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
 # ARGV[5] group, [6] entry id, [7] predicted final rays, [8] predicted error ('' if none),
-# [9..] final task ids.
+# [9] '1' if the final stage is to be verified (renderer.verify), [10..] final task ids.
 QUEUE_FINAL = PRELUDE + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1 then return 0 end
-local n = #ARGV - 8
+local n = #ARGV - 9
 redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
-           'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final')
+           'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final', 'verify', ARGV[9])
 if ARGV[8] ~= '' then redis.call('HSET', JOB, 'predicted_error', ARGV[8]) end
 if n == 0 then set_state('done') return 1 end
 set_state('final')
+publish(KEYS[9], 'final', 10, #ARGV)
+return 1
+"""
+
+# The verification task's commit: exactly once per job (state `final`, stage `verify`, `verified`
+# unset), record the verdict and queue the top-up tasks (specs already in TASKS) as more final
+# tasks, or finish the job if there are none. KEYS[8] = control stream (the entry's), KEYS[9] =
+# the job's priority stream. ARGV[5] group, [6] entry id, [7] predicted top-up rays, [8] the
+# verdict (JSON), [9..] top-up task ids.
+QUEUE_TOPUP = PRELUDE + r"""
+redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
+redis.call('XDEL', KEYS[8], ARGV[6])
+local state = redis.call('HGET', JOB, 'state')
+if state ~= 'final' or redis.call('HGET', JOB, 'stage') ~= 'verify'
+   or redis.call('HEXISTS', JOB, 'verified') == 1 then return 0 end
+local n = #ARGV - 8
+redis.call('HSET', JOB, 'verified', now, 'verdict', ARGV[8], 'stage', 'final')
+redis.call('HINCRBY', JOB, 'final_total', n)
+redis.call('HINCRBY', JOB, 'final_predicted_rays', ARGV[7])
+if n == 0 then set_state('done') return 1 end
 publish(KEYS[9], 'final', 9, #ARGV)
 return 1
 """

@@ -63,7 +63,7 @@ class _Utf8:
 # the Queue's own client (Script.__call__(client=...)).
 _SCRIPTS = {name: Script(_Utf8(), source) for name, source in {
     **{name: getattr(lua, name) for name in (
-        "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
+        "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "QUEUE_TOPUP", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
         "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")},
     "TAKE": TAKE}.items()}
 
@@ -238,17 +238,28 @@ class Queue:
     def commit(self, d: Delivery, stage: str, result: bytes, rays: int) -> str:
         """Store a render task's result once and count it. Returns 'committed', 'duplicate' (already
         committed by another delivery: ignored), 'ignored' (job finished), 'gone', 'scheduling'
-        (this was the last pilot task) or 'done' (the last final task)."""
+        (this was the last pilot task), 'verifying' (the last final task, the verification task is
+        queued) or 'done' (the last final task)."""
         out = self.job_script("COMMIT", d.job_id, [d.stream, keys.CONTROL_STREAM],
                               [d.task_id, stage, result, int(rays), keys.GROUP, d.entry_id])
         return _text(out)
 
     def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
-                    predicted_error: float | None = None) -> bool:
-        """Commit the scheduling task: queue the final tasks, exactly once per job."""
+                    predicted_error: float | None = None, verify: bool = False) -> bool:
+        """Commit the scheduling task: queue the final tasks, exactly once per job. verify: run
+        the verification task after the last of them (renderer.verify)."""
         pe = "" if predicted_error is None else repr(float(predicted_error))
         out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority)],
-                              [keys.GROUP, d.entry_id, int(predicted_rays), pe, *task_ids])
+                              [keys.GROUP, d.entry_id, int(predicted_rays), pe, "1" if verify else "0",
+                               *task_ids])
+        return bool(out)
+
+    def queue_topup(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
+                    verdict: str) -> bool:
+        """Commit the verification task: record its verdict (JSON) and queue the top-up tasks as
+        more final tasks (none: the job is done), exactly once per job."""
+        out = self.job_script("QUEUE_TOPUP", d.job_id, [d.stream, keys.stream(priority)],
+                              [keys.GROUP, d.entry_id, int(predicted_rays), verdict, *task_ids])
         return bool(out)
 
     def fail(self, d: Delivery, error: str, *, dead: bool = False) -> str:

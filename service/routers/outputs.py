@@ -151,5 +151,7 @@ def summary(job_id: str, store: StoreDep, owner: Owner):
                 plan_summary["final"] = {"camera_samples": int(sums.count.sum()), "rays": int(sums.rays.sum())}
             out["plan"] = plan_summary
             out["levels"] = plan_summary.get("levels")
+        if f.get("verdict"):  # the verification round's (renderer.verify), once it has run
+            out["verify"] = json.loads(f["verdict"])
         out["rays"]["total"] = f.get("pilot_rays", 0) + f.get("final_rays", 0)
     return out

@@ -191,3 +191,53 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
             c.get(resp.json()["urls"]["self"]).json()), 120, interval=0.1, what="the refused job")
         assert st["state"] == "failed" and st["stage"] == "scheduling"
         assert f"predicts {int(np.ceil(predicted))} rays" in st["error"] and "max_rays = 100000" in st["error"]
+
+
+@pytest.mark.timeout(300)
+def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit(farm, r):
+    """gap_room under-predicts its error (the pilot misses rare paths through the gap): after the
+    final stage the farm's verification task measures it, queues top-up tasks as more final tasks,
+    and the image equals renderer.local.render_to_tolerance's, top-up included, bit for bit."""
+    from conftest import example_doc
+
+    from renderer.budget import Tolerance
+    from renderer.geometry import compile_scene
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+    from service.assembly import merge_results
+    from service.jobs import JobStore
+
+    url, _ = farm
+    doc, seed = example_doc("gap_room", 24), 1
+    scene = load_scene(doc)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.02), tile=16, task_rays=50_000)
+    local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
+    assert local.verdict.samples > 0  # the scene this test needs: one the round tops up
+    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": 0.02}, "seed": seed,
+            "tile_size": 16, "task_rays": 50_000}
+    with httpx.Client(base_url=url, timeout=30) as c:
+        resp = c.post("/v1/jobs", json=body)
+        assert resp.status_code == 201, resp.text
+        urls = resp.json()["urls"]
+        st = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed", "cancelled") else None)(
+            c.get(urls["self"]).json()), 240, interval=0.1, what="the verified job")
+        assert st["state"] == "done", st["error"]
+        merged = merge_results(JobStore(r).results(st["id"]), 24 * 24, include_pilot=False)
+        assert np.array_equal(merged.sums.count.reshape(24, 24), local.out.samples)
+        assert np.array_equal(merged.sums.image().reshape(24, 24, 3), local.out.image)
+        final = st["progress"]["final"]
+        assert final["tasks_done"] == final["tasks_total"]
+        assert final["rays_done"] == local.summary["final"]["rays"]
+        summary = c.get(urls["summary"]).json()
+        assert summary["verify"] == {**local.verdict.summary(), "skipped_for": None}
+
+        # switched off in the spec: no round, the plan's samples only
+        resp = c.post("/v1/jobs", json={**body, "tolerance": {**body["tolerance"], "verify": False}})
+        off = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed") else None)(
+            c.get(resp.json()["urls"]["self"]).json()), 240, interval=0.1, what="the unverified job")
+        assert off["state"] == "done"
+        merged = merge_results(JobStore(r).results(off["id"]), 24 * 24, include_pilot=False)
+        assert np.array_equal(merged.sums.count, local.schedule.plan.N)
+        assert "verify" not in c.get(resp.json()["urls"]["summary"]).json()

@@ -292,6 +292,52 @@ def test_final_commits_finish_the_job(r, store, clock):
     assert store.list("done", 0, 10)[0][0].id == job
 
 
+def test_a_verified_job_runs_its_verification_once_then_its_top_up(r, store, clock):
+    """The last final commit of a job planned with verify queues the verification task (state
+    stays final); its commit runs once (a reclaimed second delivery is a no-op), adds the top-up
+    tasks to the final stage, and their last commit finishes the job. A failed verification
+    task is retried as one, the job back in final."""
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    q.commit(d, "pilot", result(0), 1)
+    q.queue_final(q.take(block_ms=0), 5, ["f0"], 10, verify=True)
+    f0, _, _ = take_started(q)
+    assert q.commit(f0, "final", result(0), 2) == "verifying"
+    j = store.get(job)
+    assert (j.state, j.get("stage")) == ("final", keys.VERIFYING)
+    v1, state, _ = take_started(q)
+    assert (v1.task_id, v1.kind, v1.stream, state) == (keys.VERIFY_TASK_ID, keys.KIND_VERIFY,
+                                                         keys.CONTROL_STREAM, "final")
+    q.age_entry(v1, 5000)
+    v2 = queue(r, "w2", clock).reclaim()
+    assert q.queue_topup(v1, 5, ["f1", "f2"], 7, '{"factor": 1.5}')
+    assert not q.queue_topup(v2, 5, ["f1", "f2"], 7, '{"factor": 1.5}')
+    j = store.get(job)
+    assert (j.state, j.get("stage"), j.get("final_total"), j.get("final_predicted_rays")) == ("final", "final", 3, 17)
+    assert j.get("verdict") == '{"factor": 1.5}'
+    f1, _, _ = take_started(q)
+    f2, _, _ = take_started(q)
+    assert q.commit(f1, "final", result(0), 2) == "committed"
+    assert q.commit(f2, "final", result(0), 2) == "done"  # verified already: no second round
+    assert store.get(job).state == "done"
+
+    # a verification task that fails for good is retried as a verification task
+    job = make_job(store, 1)
+    d, _, _ = take_started(q)
+    q.commit(d, "pilot", result(0), 1)
+    q.queue_final(q.take(block_ms=0), 5, ["f0"], 10, verify=True)
+    f0, _, _ = take_started(q)
+    q.commit(f0, "final", result(0), 2)
+    v, _, _ = take_started(q)
+    assert q.fail(v, "boom", dead=True) == "dead"
+    assert store.retry(job) == (True, "failed")
+    assert store.get(job).state == "final"
+    again, state, _ = take_started(q)
+    assert (again.task_id, state) == (keys.VERIFY_TASK_ID, "final")
+    assert q.queue_topup(again, 5, [], 0, "{}") and store.get(job).state == "done"
+
+
 def test_failure_by_a_worker_whose_task_was_reclaimed_is_only_recorded(r, store, clock):
     """The first owner of a reclaimed task fails it late: its error is recorded, but the task is
     not re-queued (the new owner is rendering it) and no delivery is spent on a second copy."""
