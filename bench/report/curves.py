@@ -131,6 +131,7 @@ def tolfarm_curve(scene, ref: Reference, tolerances: list[float], repeats: int) 
             rms.append(rmse(res.out.image, ref))
             s = res.summary
             extra.append({"pilot_s": s["times_s"]["pilot"], "final_s": s["times_s"]["final"],
+                          "verify_s": s["times_s"]["verify"], "verify": s.get("verify"),
                           "sched_s": s["times_s"]["scheduling"], "predicted": s["tolerance"]["predicted_error"],
                           "pilot_samples": s["pilot"]["camera_samples"], "pilot_rays": s["pilot"]["rays"],
                           "final_samples": s["final"]["camera_samples"], "final_rays": s["final"]["rays"],

@@ -160,10 +160,12 @@ def _cost(data: dict, figs: dict) -> list[str]:
         rp = c["rays_per_sample"]
         med = ", ".join(f"{k} {h['median']:.2f} ({h['split']:.0%} split, {h['roulette']:.0%} RR)"
                         for k, h in c["rates"].items()) or "none (L = 0)"
-        rows.append([sc["name"], f"{c['tolerance']:g}", f"{c['pilot_share']:.0%}", f"{rp['uniform']:.2f}",
+        t = c["times_s"]
+        topup = t.get("verify", 0.0) / max(sum(t.get(k, 0.0) for k in ("pilot", "scheduling", "final", "verify")), 1e-12)
+        rows.append([sc["name"], f"{c['tolerance']:g}", f"{c['pilot_share']:.0%}", f"{topup:.0%}", f"{rp['uniform']:.2f}",
                      f"{rp['pilot']:.2f}", f"{rp['final']:.2f}", str(c["levels"]), med,
                      f"{c['samples']['mean']:.1f} / {c['samples']['max']}"])
-    L += _table(["scene", "tolerance", "pilot share of time", "rays/sample uniform", "pilot", "final", "levels L",
+    L += _table(["scene", "tolerance", "pilot share of time", "verification + top-up share", "rays/sample uniform", "pilot", "final", "levels L",
                  "rates: median (split / roulette share of pixels)", "camera samples per pixel mean / max"], rows)
     for k in ("cost", "rates"):
         if k in figs:

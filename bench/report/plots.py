@@ -120,9 +120,10 @@ def cost(results: list[dict], path: Path, footer: str) -> str:
     names = [sc["name"] for sc in have]
     x = np.arange(len(have))
     bottom = np.zeros(len(have))
-    for stage, color in (("pilot", "C1"), ("scheduling", "C4"), ("final", "C3")):
-        v = np.array([sc["cost"]["times_s"][stage] for sc in have])
-        axes[0].bar(x, v, bottom=bottom, color=color, label=stage)
+    for stage, color, label in (("pilot", "C1", "pilot"), ("scheduling", "C4", "scheduling"),
+                                ("final", "C3", "final"), ("verify", "C2", "verification + top-up")):
+        v = np.array([sc["cost"]["times_s"].get(stage, 0.0) for sc in have])
+        axes[0].bar(x, v, bottom=bottom, color=color, label=label)
         bottom += v
     axes[0].set_xticks(x, names, rotation=20, fontsize=8)
     axes[0].set_ylabel("seconds (one run, tolerance nearest 1e-3)")

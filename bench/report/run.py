@@ -96,7 +96,7 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     if keep:
         res = keep["result"]
         out["variance"] = curves.variance_calibration(res, ref)
-        total = sum(res.summary["times_s"][s] for s in ("pilot", "scheduling", "final"))
+        total = sum(res.summary["times_s"][s] for s in ("pilot", "scheduling", "final", "verify"))
         out["cost"] = curves.cost_of_method(res, keep["tolerance"], total,
                                             out["curves"]["uniform"][-1]["rays_per_sample"])
     if adapter.available and mref is not None:
