@@ -23,6 +23,13 @@ own data is den / (den + k), which grows with the pilot size. Then V's are floor
 H at 0, and pixels whose pilot camera samples are all zero get the rule-of-three floor
 V_0 >= (3 / P) E_prior[F^2] (P samples that all missed bound the hit probability by about 3/P at
 95%). Defaults are chosen in tests/renderer/test_pilot.py by measured effect (see PilotSettings).
+
+Rare events (hard case 2: a tiny bright light under pure path tracing) carry the moments in a
+handful of nonzero samples, so the moments S_0, S_i, E_i rest on hits, not samples: their priors
+borrow from ever wider windows until they hold `prior_hits` hits, and a pixel with fewer than
+`pixel_hits` of its own borrows the rest from its prior (renderer.pooling). V_0 is taken from the
+pixel's own S_0 and S_1 (one hit enters both and cancels), only its floor from the pooled S_0.
+Where every pixel and window has its hits nothing is borrowed and the numbers are unchanged.
 """
 from __future__ import annotations
 
@@ -31,6 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
+from renderer.pooling import Shrinker, kish_hits
 
 
 @dataclass(frozen=True)
@@ -63,6 +71,9 @@ class LevelStats:
     dof: np.ndarray | None = None
     # (n,) the value relative targets use: min(I, its 3 x 3 pooled mean, own_upper_bound)
     I_low: np.ndarray | None = None
+    # (n,) nonzero pilot camera samples (Kish count, renderer.pooling.kish_hits): what the
+    # moments rest on; a pilot whose whole image saw only a few is too small for any pooling
+    hits: np.ndarray | None = None
 
     @property
     def levels(self) -> int:
@@ -100,6 +111,15 @@ class PilotSettings:
       data. camera_prior_samples: the same for S_0 (weaker: V_0 changes abruptly across edges,
       the deeper levels smoothly). image_samples: strength of the window prior's shrinkage toward
       the image-wide ratio (camera samples). relative_floor: V_i* >= relative_floor * S_i.
+      prior_hits: nonzero camera samples (Kish count) a window prior of the moments must rest
+      on before it stops borrowing from wider windows; pixel_hits: the same for the pixel's own
+      data against its prior (0 and 0: sample-based pooling only). Measured on hard case 2
+      (tests/renderer/test_hard_scenes.py's settings, 128-sample pilot, 8 seeds): the median
+      predicted / measured Var[F] per seed 1.1-2.2 (sample-based: 0.13-0.29), its q75/q25 over
+      pixels 4.4-6.1 (26-86), the achieved (error / target)^2 1.05-1.8 (2.95-3.7); prior_hits
+      16 or pixel_hits 4 (4 seeds) changed neither by more than the seeds do. On the Cornell box
+      and gap_room (calibration bench scenes at 32^2, same pilots and reference) the achieved
+      errors move by < 1.5% and < 6%; level_stats at 128^2 takes ~34 ms instead of ~22.
 
     Defaults, measured on a 24 x 24 synthetic image of five ray trees in 8 x 8 blocks
     (m = (4, 4, 3), pixel_absolute 0.05, 4 seeds; "loss" = true Var*C at the chosen rates over the
@@ -123,83 +143,15 @@ class PilotSettings:
     camera_prior_samples: float = 2.0
     image_samples: float = 16.0
     relative_floor: float = 0.1
+    prior_hits: float = 8.0
+    pixel_hits: float = 2.0
 
     def __post_init__(self):
         if min(self.window, self.camera_window) < 1 or (self.window * self.camera_window) % 2 == 0:
             raise ValueError(f"window must be a positive odd number of pixels, got {self.window}")
         if min(self.prior_samples, self.camera_prior_samples, self.image_samples,
-               self.relative_floor) < 0:
+               self.relative_floor, self.prior_hits, self.pixel_hits) < 0:
             raise ValueError("prior strengths and relative_floor must be >= 0")
-
-
-class _BoxSums:
-    """Sums of per-pixel values over the k x k image window around each of n pixels (clipped at
-    the edges), from a summed-area table. The corners' flat indices are computed once per k, and
-    a whole image in order skips the scatter: the scheduling stage runs ~26 of these per job on
-    one core while the farm's other workers wait (Cornell 192^2: 82 of its 130 ms before)."""
-
-    def __init__(self, pixels: np.ndarray, width: int, height: int):
-        self.pixels, self.width, self.height = pixels, width, height
-        n = width * height
-        self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
-        self.y, self.x = np.divmod(pixels, width)
-        self._corners: dict[int, tuple[np.ndarray, ...]] = {}
-
-    def _corner_index(self, k: int) -> tuple[np.ndarray, ...]:
-        if k not in self._corners:
-            h, W, H = k // 2, self.width, self.height
-            y0, y1 = np.clip(self.y - h, 0, H), np.clip(self.y + h + 1, 0, H)
-            x0, x1 = np.clip(self.x - h, 0, W), np.clip(self.x + h + 1, 0, W)
-            row = W + 1
-            self._corners[k] = (y1 * row + x1, y0 * row + x1, y1 * row + x0, y0 * row + x0)
-        return self._corners[k]
-
-    def __call__(self, values: np.ndarray, k: int) -> np.ndarray:
-        W, H = self.width, self.height
-        if self.in_order:
-            img = values.reshape(H, W)
-        else:
-            img = np.bincount(self.pixels, weights=values, minlength=W * H).reshape(H, W)
-        integral = np.zeros((H + 1, W + 1))
-        integral[1:, 1:] = img.cumsum(axis=0).cumsum(axis=1)
-        flat = integral.ravel()
-        a, b, c, d = self._corner_index(k)
-        return flat[a] - flat[b] - flat[c] + flat[d]
-
-
-def _ratio(num, den):
-    """num / den, 0 where den == 0."""
-    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
-
-
-class _Shrinker:
-    """Shrinks per-pixel ratios num/den toward the window prior, itself shrunk toward the image."""
-
-    def __init__(self, pixels, width, height, cam, settings: PilotSettings):
-        self.box = _BoxSums(pixels, width, height)
-        self.settings = settings
-        self.cam_img = float(cam.sum())
-
-    def _window(self, x, k):
-        return self.box(np.asarray(x, np.float64), k)
-
-    def __call__(self, num, den, strength=None, window=None, image_samples=None):
-        """(shrunk ratio, prior), both (n,): num/den pooled over a window x window neighbourhood
-        (default settings.window), shrunk toward the image-wide ratio with image_samples
-        camera samples' worth (default settings.image_samples), and the pixel's own ratio shrunk
-        toward that with `strength` (default settings.prior_samples)."""
-        num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
-        s = self.settings
-        strength = s.prior_samples if strength is None else strength
-        window = s.window if window is None else window
-        image_samples = s.image_samples if image_samples is None else image_samples
-        img = _ratio(num.sum(), den.sum())
-        num_w, den_w = self._window(num, window), self._window(den, window)
-        # pseudo-counts: a number of camera samples' worth of this quantity's denominator
-        per_sample = _ratio(den.sum(), self.cam_img)
-        k_img, k_pix = image_samples * per_sample, strength * per_sample
-        prior = _ratio(num_w + k_img * img, den_w + k_img)
-        return _ratio(num + k_pix * prior, den + k_pix), prior
 
 
 def _effective_dof(own: np.ndarray, k: float) -> np.ndarray:
@@ -252,13 +204,16 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         raise ValueError("pilot rates m_i must be >= 2 (a level with m_i = 1 has no "
                          "per-intersection variance: lump it into the level above)")
     count = samples.count.astype(np.float64)
-    shrink = _Shrinker(pixels, width, height, count, settings)
+    hits = kish_hits(samples)
+    shrink = Shrinker(pixels, width, height, count, hits, settings)
 
     # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
     # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and not
     # the image, whose mean the few brightest edges dominate (it would lift every pixel's V_0)
     S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
                    window=settings.camera_window, image_samples=0.0)
+    S0_rare, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
+                        window=settings.camera_window, image_samples=0.0, rare=True)
     I, _ = shrink(samples.mean * count, count)
     # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
     # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
@@ -269,8 +224,8 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     S, E, p = (np.empty((n, L)) for _ in range(3))
     for i in range(1, L + 1):
         n_int = pilot.n_int[:, i].astype(np.float64)
-        S[:, i - 1], _ = shrink(pilot.s2_sum[:, i], n_int)
-        E[:, i - 1], _ = shrink(pilot.h_sum[:, i], n_int)
+        S[:, i - 1], _ = shrink(pilot.s2_sum[:, i], n_int, rare=True)
+        E[:, i - 1], _ = shrink(pilot.h_sum[:, i], n_int, rare=True)
         p[:, i - 1], _ = shrink(n_int, pilot.n_par[:, i])
         t[:, i], _ = shrink(pilot.rays[:, i], n_int * m[:, i - 1])
     p = np.clip(p, 0.0, 1.0)
@@ -281,7 +236,12 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     Vs = S.copy()
     Vs[:, :-1] -= p[:, 1:] * S[:, 1:] / m[:, 1:]
     Vs = np.maximum(Vs, settings.relative_floor * S)
-    V0 = np.maximum(S0 - p[:, 0] * S[:, 0] / m[:, 0], settings.relative_floor * S0)
+    # V_0 from the pixel's own (locally pooled) S_0 and S_1: one rare hit enters both and cancels
+    # in the difference, whereas borrowed hits would enter only S_1 (or, from a neighbour that
+    # sees the light itself, only S_0); the floor from the hit-pooled S_0, which one hit does
+    # not dominate
+    S1_own, _ = shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))
+    V0 = np.maximum(S0 - p[:, 0] * S1_own / m[:, 0], settings.relative_floor * np.minimum(S0, S0_rare))
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
     # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
     # shrunk prior let a dark border strip borrow the lit walls' second moment, and its 1/(I^2 +
@@ -294,7 +254,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
                        dof=_effective_dof(count - 1.0, settings.camera_prior_samples),
-                       I_low=I_low,
+                       I_low=I_low, hits=hits,
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I"):
         if not np.all(np.isfinite(getattr(stats, name))):

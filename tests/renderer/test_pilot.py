@@ -139,3 +139,61 @@ def test_relative_value_is_bounded_by_the_pixels_own_samples():
     ss.mean[dark_edge] = ss.m2[dark_edge] = 0.0
     st = level_stats(ss, ps, (2,), W, H, np.arange(W * H))
     assert np.all(st.I_low[dark_edge] > 0.0)
+
+
+def one_level_pilot(W, P, child, rng):
+    """Pilot sums of a W x W image of one-level trees: each camera sample's first intersection
+    (p_1 = 1) spawns m = 2 children with values child(pixel_index (n, P, 2), rng), F = their mean."""
+    n = W * W
+    Z = child(np.broadcast_to(np.arange(n)[:, None, None], (n, P, 2)), rng)
+    F = Z.mean(axis=2)
+    ss, ps = SampleSums.zeros(n), PilotSums.zeros(n, 1)
+    ss.count[:], ss.mean[:] = P, F.mean(axis=1)
+    ss.m2[:] = ((F - ss.mean[:, None]) ** 2).sum(axis=1)
+    ss.sum_rgb[:] = F.sum(axis=1)[:, None]
+    s2 = Z.var(axis=2, ddof=1)
+    ps.s2_sum[:, 1], ps.h_sum[:, 1] = s2.sum(axis=1), (Z.mean(axis=2) ** 2 - s2 / 2).sum(axis=1)
+    ps.n_int[:, 1] = ps.n_par[:, 1] = P
+    ps.rays[:, 0], ps.rays[:, 1] = P, 2 * P
+    return ss, ps
+
+
+def test_rare_hits_borrow_from_wider_windows():
+    """Hard case 2 in miniature: children are 0 except a rare hit of 100 (rate 0.08-0.16% per
+    child, smooth across the image), so a 128-sample pilot holds 0.2-0.4 hits per pixel and ~4-8
+    per 5 x 5 window. Pooled by samples the typical pixel predicts 0; topped up to prior_hits
+    hits from wider windows it predicts its true Var[F] = q a^2 (1 - q)."""
+    W, P, a = 16, 128, 100.0
+    rate = 8e-4 * (1 + np.arange(W * W) % W / W)  # per child, rising left to right
+
+    def hit(px, rng):
+        return a * (rng.random(px.shape) < rate[px])
+
+    true = rate * a ** 2 * (1 - rate)
+    ones = np.ones((W * W, 1))
+    ratios = {}
+    for label, s in (("hits", PilotSettings()), ("samples", PilotSettings(prior_hits=0, pixel_hits=0))):
+        r = []
+        for seed in (1, 2, 3):
+            ss, ps = one_level_pilot(W, P, hit, np.random.default_rng(seed))
+            st = level_stats(ss, ps, (2,), W, W, np.arange(W * W), s)
+            r.append(variance(st.V0, st.Vs, st.Hs, st.p, ones) / true)
+        ratios[label] = np.median(r, axis=1)
+    assert np.all(ratios["samples"] < 0.2), ratios  # most pixels saw no hit: predicted ~0
+    assert np.all((0.5 < ratios["hits"]) & (ratios["hits"] < 2.0)), ratios
+
+
+def test_hit_pooling_changes_nothing_where_the_pilot_sees_plenty():
+    """Every child nonzero (exponential): every pixel and window has its hits, nothing is lent,
+    and the statistics are bit-identical to sample-based pooling."""
+    W = 12
+
+    def every_child(px, rng):
+        return rng.exponential(1 + px % 5, px.shape)
+
+    ss, ps = one_level_pilot(W, 8, every_child, np.random.default_rng(7))
+    on = level_stats(ss, ps, (2,), W, W, np.arange(W * W))
+    off = level_stats(ss, ps, (2,), W, W, np.arange(W * W), PilotSettings(prior_hits=0, pixel_hits=0))
+    assert on.hits.min() >= PilotSettings().pixel_hits
+    for name in ("V0", "Vs", "Hs", "p", "t", "I", "I_low", "dof"):
+        np.testing.assert_array_equal(getattr(on, name), getattr(off, name), err_msg=name)

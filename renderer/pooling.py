@@ -1,0 +1,169 @@
+"""Pooling of per-pixel pilot ratios num/den over image windows, sized by the pilot's hits.
+
+A pixel's ratio (a second moment S_i, a squared mean H*, a value I) is shrunk toward a prior that
+pools the same sums over a window around it (renderer.pilot, method.md (g)):
+
+    X_pixel = (num + k * X_prior) / (den + k)
+
+Rare events (hard case 2: a tiny bright light under pure path tracing) break a prior measured in
+samples: the variance is carried by a handful of nonzero contributions ("hits"), so a 5 x 5 window
+of 8-sample pilots usually holds none and predicts zero, or holds one and predicts orders of
+magnitude too much. What such an estimate rests on is its number of hits, not its number of
+samples. Per pixel that number is the Kish effective sample size of the pilot's camera samples,
+
+    hits = (sum f)^2 / sum f^2      (f >= 0: exactly the number of nonzero samples if they are equal)
+
+and every prior is topped up to `min_hits` hits: a window holding only h < min_hits borrows
+(min_hits - h) hits' worth of data from the window twice as wide, which does the same in turn, up
+to the whole image. A window or pixel with enough hits of its own borrows nothing, so where the
+pilot sees plenty (direct light sampled at every vertex) this is the plain window prior.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class BoxSums:
+    """Sums of per-pixel values over the k x k image window around each of n pixels (clipped at
+    the edges), from a summed-area table. The corners' flat indices are computed once per k, and
+    a whole image in order skips the scatter: the scheduling stage runs ~26 of these per job on
+    one core while the farm's other workers wait (Cornell 192^2: 82 of its 130 ms before)."""
+
+    def __init__(self, pixels: np.ndarray, width: int, height: int):
+        self.pixels, self.width, self.height = pixels, width, height
+        n = width * height
+        self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
+        self.y, self.x = np.divmod(pixels, width)
+        self._corners: dict[int, tuple[np.ndarray, ...]] = {}
+
+    def _corner_index(self, k: int) -> tuple[np.ndarray, ...]:
+        if k not in self._corners:
+            h, W, H = k // 2, self.width, self.height
+            y0, y1 = np.clip(self.y - h, 0, H), np.clip(self.y + h + 1, 0, H)
+            x0, x1 = np.clip(self.x - h, 0, W), np.clip(self.x + h + 1, 0, W)
+            row = W + 1
+            self._corners[k] = (y1 * row + x1, y0 * row + x1, y1 * row + x0, y0 * row + x0)
+        return self._corners[k]
+
+    def __call__(self, values: np.ndarray, k: int) -> np.ndarray:
+        W, H = self.width, self.height
+        if self.in_order:
+            img = values.reshape(H, W)
+        else:
+            img = np.bincount(self.pixels, weights=values, minlength=W * H).reshape(H, W)
+        integral = np.zeros((H + 1, W + 1))
+        integral[1:, 1:] = img.cumsum(axis=0).cumsum(axis=1)
+        flat = integral.ravel()
+        a, b, c, d = self._corner_index(k)
+        return flat[a] - flat[b] - flat[c] + flat[d]
+
+
+def ratio(num, den):
+    """num / den, 0 where den == 0."""
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+
+
+def kish_hits(samples) -> np.ndarray:
+    """(n,) effective number of nonzero camera samples of each pixel, (sum f)^2 / sum f^2
+    (0 where every sample is 0); f is the scalar estimate, >= 0 (radiance)."""
+    count = samples.count.astype(np.float64)
+    s1 = samples.mean * count
+    s2 = samples.m2 + count * samples.mean ** 2
+    return ratio(s1 * s1, s2)
+
+
+class HitPrior:
+    """The chain of ever wider windows a prior borrows hits from (module docstring).
+
+    hits (n,) per-pixel hits (kish_hits); min_hits: hits a window prior must rest on (0: off)."""
+
+    def __init__(self, box: BoxSums, hits: np.ndarray, min_hits: float):
+        self.box, self.min_hits = box, float(min_hits)
+        self.hits = np.asarray(hits, np.float64)
+        self.total_hits = float(self.hits.sum())
+        self._window_hits: dict[int, np.ndarray] = {}
+
+    def window_hits(self, k: int) -> np.ndarray:
+        if k not in self._window_hits:
+            self._window_hits[k] = self.hits if k == 1 else self.box(self.hits, k)
+        return self._window_hits[k]
+
+    def missing(self, hits: np.ndarray) -> np.ndarray:
+        """Hits a prior resting on `hits` still lacks, (min_hits - hits)+."""
+        return np.maximum(self.min_hits - hits, 0.0)
+
+    def _wider(self, k: int) -> list[int]:
+        """Windows above k, narrowest first, up to one that spans the image from every pixel."""
+        span = 2 * max(self.box.width, self.box.height) - 1
+        out = []
+        while k < span:
+            k = 2 * k + 1
+            out.append(k)
+        return out
+
+    def parent(self, num: np.ndarray, den: np.ndarray, k: int):
+        """(prior, den_per_hit), both (n,): what the k x k window borrows from: the image-wide
+        ratio refined down through the windows wider than k, each topped up to min_hits hits from
+        the next wider one; den_per_hit: units of den per hit of that prior."""
+        prior = np.full(num.shape, ratio(num.sum(), den.sum()))
+        per_hit = np.full(num.shape, den.sum() / max(self.total_hits, 1.0))
+        wider = self._wider(k)
+        # below the narrowest scale whose every window has its hits, nothing wider is lent
+        enough = [w for w in wider if np.all(self.window_hits(w) >= self.min_hits)]
+        if enough:
+            wider = wider[:wider.index(enough[0]) + 1]
+        for w in reversed(wider):
+            h = self.window_hits(w)
+            num_w, den_w = self.box(num, w), self.box(den, w)
+            lent = self.missing(h) * per_hit
+            prior = ratio(num_w + lent * prior, den_w + lent)
+            per_hit = (den_w + lent) / np.maximum(np.maximum(h, self.min_hits), 1.0)
+        return prior, per_hit
+
+
+class Shrinker:
+    """Shrinks per-pixel ratios num/den toward the window prior, itself shrunk toward the image;
+    for moments (rare=True) the window prior is topped up to settings.prior_hits hits from wider
+    windows and the pixel's own data to settings.pixel_hits hits from its window prior.
+
+    pixels (n,) flat indices; cam (n,) camera samples; hits (n,) kish_hits; settings: a
+    renderer.pilot.PilotSettings."""
+
+    def __init__(self, pixels, width, height, cam, hits, settings):
+        self.box = BoxSums(pixels, width, height)
+        self.settings = settings
+        self.cam_img = float(np.sum(cam))
+        self.own_hits = np.asarray(hits, np.float64)
+        self.chain = HitPrior(self.box, self.own_hits, settings.prior_hits)
+
+    def __call__(self, num, den, strength=None, window=None, image_samples=None, rare=False):
+        """(shrunk ratio, prior), both (n,): num/den pooled over a window x window neighbourhood
+        (default settings.window), shrunk toward the image-wide ratio with image_samples
+        camera samples' worth (default settings.image_samples), and the pixel's own ratio shrunk
+        toward that with `strength` (default settings.prior_samples) camera samples' worth; with
+        rare=True both also borrow the hits they lack (class docstring)."""
+        num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+        s = self.settings
+        strength = s.prior_samples if strength is None else strength
+        window = s.window if window is None else window
+        image_samples = s.image_samples if image_samples is None else image_samples
+        img = ratio(num.sum(), den.sum())
+        num_w, den_w = self.box(num, window), self.box(den, window)
+        # pseudo-counts: a number of camera samples' worth of this quantity's denominator
+        per_sample = ratio(den.sum(), self.cam_img)
+        k_img, k_pix = image_samples * per_sample, strength * per_sample
+        lent_w = lent_p = up = 0.0
+        if rare and s.prior_hits > 0:
+            h_w = self.chain.window_hits(window)
+            missing = self.chain.missing(h_w)
+            if missing.any():
+                up, per_hit = self.chain.parent(num, den, window)
+                lent_w = missing * per_hit
+        prior = ratio(num_w + k_img * img + lent_w * up, den_w + k_img + lent_w)
+        if rare and s.pixel_hits > 0:
+            missing = np.maximum(s.pixel_hits - self.own_hits, 0.0)
+            if missing.any():
+                h_w = self.chain.window_hits(window)
+                lent_p = missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
+        k = k_pix + lent_p
+        return ratio(num + k * prior, den + k), prior
