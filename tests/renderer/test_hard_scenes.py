@@ -7,19 +7,18 @@ metric uses; case 17: specular vertices are not in the scene model at all.
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-
 from conftest import example_doc
+
 from renderer.budget import BudgetSettings, Tolerance
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings
+from renderer.job import JobSettings, final_tasks
 from renderer.local import render_to_tolerance
 from renderer.rates import RateSettings
 from renderer.scene import SceneError, load_scene
+from renderer.tasks import merge_results, run_tasks
 from renderer.tracer import TraceSettings, render_task
-
 
 
 def tiny_light_box(size: int, shrink: float = 0.15):
@@ -44,9 +43,14 @@ def case02():
     seeds: (scene, trace, job, [LocalResult per seed])."""
     scene = tiny_light_box(12)
     trace = TraceSettings(max_depth=6, nee=False)
-    # a rare-event scene needs a bigger pilot than the default 6 x (2, 2)
-    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.1), rates=RateSettings(),
-                      budget=BudgetSettings(n_max=4096), pilot_spp=8, pilot_rates=(3, 2, 2))
+    # A rare event needs a pilot that sees it: 8 x (3, 2, 2) finds 1-5 light hits in the whole
+    # 12^2 image (its image-wide second moment is 0.0004-0.4x the truth over 8 seeds, which no
+    # pooling can repair); 128 x (3, 2, 2) finds ~45, still only 0.2-0.4 per pixel, which the
+    # hit pooling (renderer.pooling) spreads. It costs ~0.5 M rays against 5-8 M of the final
+    # stage. Tolerance 0.3: at 0.1, even the exact moments (a 2048-sample pilot, unpooled) need
+    # more than n_max = 4096 samples in 64 of the 144 pixels, and the error cannot reach its target.
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.3), rates=RateSettings(),
+                      budget=BudgetSettings(n_max=4096), pilot_spp=128, pilot_rates=(3, 2, 2))
     return scene, trace, job, [render_to_tolerance(scene, job, seed=s, trace=trace) for s in range(CASE02_SEEDS)]
 
 
@@ -85,35 +89,37 @@ def test_case02_tiny_bright_light_with_light_sampling_is_predicted():
         assert 0.6 < med < 1.6, (seed, med)
 
 
-@pytest.mark.xfail(reason="known limit (hard case 2): under pure path tracing an 8 x (3,2,2) pilot misses "
-                          "the tiny light in most pixels and the variance is predicted 10-1000x low (median "
-                          "over pixels per pilot seed, 8 seeds: 0.0-0.19; mean (error / target)^2 24-1300 "
-                          "for seeds 0-2); it needs pilot statistics that see the emitter (light sampling in "
-                          "the pilot's estimates) or a pilot sized by what it found",
-                   strict=False)
 def test_case02_tiny_bright_light_prediction_across_seeds(case02):
     """For every pilot seed (not one lucky seed): predicted vs measured variance of one camera
-    sample over an independent long render, the typical pixel within a factor 3 and the spread
-    bounded; and the achieved error against that render, mean (error / target)^2 within [1/3, 3]."""
+    sample, the typical pixel within a factor 3 and the spread bounded; and the achieved error,
+    mean (error / target)^2 within [1/3, 3].
+
+    Both are measured with a second final render of the same plan (independent samples): a long
+    render as the reference does not work here, since its own noise is ~Var[F] / its samples,
+    tens of times the target at any affordable length, and a pixel whose reference saw no hit has
+    a zero 'reference' and a zero estimate of its noise. Var[F] is measured from both renders'
+    samples at the plan's rates (thousands per pixel); the achieved variance of the pixel mean is
+    E[(a - b)^2] / 2 for two unbiased renders a, b of the same plan, against the target
+    t max(I, floor) with I their mean. Without the hit pooling (prior_hits = pixel_hits = 0) the
+    same pilots give medians 0.13-0.29, spreads 35-53 and (error / target)^2 3.2-3.4 (4 seeds)."""
     scene, trace, job, results = case02
-    n = scene.camera.width * scene.camera.height
-    px = np.arange(n, dtype=np.int64)
+    W, H = scene.camera.width, scene.camera.height
     medians, spreads, q = [], [], []
     for k, res in enumerate(results):
         plan = res.schedule.plan
-        long = render_task(scene, px, np.zeros(n, np.int64), np.full(n, 2048, np.int64), plan.rates, 777 + k,
-                           settings=trace)
-        meas = long.sums.variance()
+        assert res.schedule.stats.hits.sum() > 4 * job.pooling.prior_hits  # the pilot saw the light
+        tasks = final_tasks(plan, W, H, job)
+        other, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 1000 + k, trace))
+        meas = (res.final.variance() + other.variance()) / 2
         live = meas > 0
         q25, med, q75 = np.percentile(plan.var_sample[live] / meas[live], [25, 50, 75])
         medians.append(med)
         spreads.append(q75 / max(q25, 1e-300))
-        ref = long.sums.mean  # scalar mean(RGB) per pixel, unbiased whatever the rates
-        target = job.tolerance.value * np.maximum(ref, job.budget.relative_floor)
-        err2 = (res.out.image.reshape(n, 3).mean(axis=1) - ref) ** 2 - long.sums.variance() / 2048
-        q.append(float(np.mean(err2 / target ** 2)))
+        a, b = res.final.image().mean(axis=1), other.image().mean(axis=1)
+        target = job.tolerance.value * np.maximum((a + b) / 2, job.budget.relative_floor)
+        q.append(float(np.mean((a - b) ** 2 / 2 / target ** 2)))
     print(f"tiny light, pure PT: predicted / measured Var[F] median per seed {np.round(medians, 3)}, "
-          f"mean (error / target)^2 per seed {np.round(q, 2)}")
+          f"spread q75/q25 {np.round(spreads, 1)}, mean (error / target)^2 per seed {np.round(q, 2)}")
     assert all(1 / 3 < m < 3 for m in medians), medians
     assert max(spreads) < 30, spreads
     assert all(1 / 3 < x < 3 for x in q), q
