@@ -41,6 +41,10 @@ class JobSettings:
     pilot_rates: tuple[int, ...] = (2, 2)
     tile: int = 32  # pixels per side of a pilot tile
     task_rays: float = 4e6  # predicted rays per final task (~1 s on one core)
+    # ... but at least this many final tasks: a small job's final stage was one task on one core
+    # (low mountain 128^2 at relMSE 1e-3: 0.33 M rays) and the Cornell box's 7 tasks left a core
+    # idle for an eighth of the stage
+    min_tasks: int = 32
     rates: RateSettings = field(default_factory=RateSettings)
     budget: BudgetSettings = field(default_factory=BudgetSettings)
     pooling: PilotSettings = field(default_factory=PilotSettings)
@@ -52,8 +56,8 @@ class JobSettings:
             raise ValueError("pilot_spp must be >= 2 (a sample variance needs two samples)")
         if not self.pilot_rates or any(int(m) != m or m < 2 for m in self.pilot_rates):
             raise ValueError("pilot_rates must be integers >= 2, one per modelled level")
-        if self.tile < 1 or self.task_rays < 1:
-            raise ValueError("tile and task_rays must be positive")
+        if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1:
+            raise ValueError("tile, task_rays and min_tasks must be positive")
 
 
 def pilot_tasks(width: int, height: int, job: JobSettings) -> list[Task]:
@@ -87,7 +91,8 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
 
 
 def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[Task]:
-    """Cut the final work into tasks of about job.task_rays predicted rays (sum N_p C_p).
+    """Cut the final work into tasks of about job.task_rays predicted rays (sum N_p C_p), or
+    into job.min_tasks tasks where that makes them smaller.
 
     Pixels go in tile order (neighbours share a task: coherent rays, cheap transfers); a task
     closes when its predicted cost reaches task_rays, so a tile with bright edges is cut into
@@ -109,14 +114,15 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     order = np.concatenate(tile_pixels(width, height, job.tile))
     N = N[order]
     cost = np.maximum(plan.cost_sample[order], 1.0)
-    per_piece = np.maximum(1, np.floor(job.task_rays / cost)).astype(np.int64)
+    size = min(job.task_rays, max(float(np.sum(N * cost)) / job.min_tasks, 1.0))  # rays per task
+    per_piece = np.maximum(1, np.floor(size / cost)).astype(np.int64)
     pieces = -(-N // per_piece)
     piece_px = np.repeat(np.arange(order.shape[0]), pieces)
     head = np.repeat(np.cumsum(pieces) - pieces, pieces)
     start = (np.arange(piece_px.shape[0]) - head) * per_piece[piece_px]
     count = np.minimum(per_piece[piece_px], N[piece_px] - start)
     piece_cost = count * cost[piece_px]
-    task_of = ((np.cumsum(piece_cost) - piece_cost) // job.task_rays).astype(np.int64)
+    task_of = ((np.cumsum(piece_cost) - piece_cost) // size).astype(np.int64)
     tasks = []
     for sel in np.split(np.arange(piece_px.shape[0]), np.flatnonzero(np.diff(task_of)) + 1):
         if sel.size == 0:

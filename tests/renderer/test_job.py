@@ -1,6 +1,7 @@
 """Rendering to a tolerance, end to end in-process: calibration and unbiasedness on a small scene."""
 from __future__ import annotations
 
+import dataclasses
 
 import numpy as np
 import pytest
@@ -78,14 +79,19 @@ def test_pixel_relative_standard_errors(scene, reference):
 
 def test_final_tasks_balance_predicted_cost(scene):
     W, H = scene.camera.width, scene.camera.height
-    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3), task_rays=2e5)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3), task_rays=2e5, min_tasks=1)
     res = render_to_tolerance(scene, job, seed=1)
     plan = res.schedule.plan
-    tasks = final_tasks(plan, W, H, job)
-    costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
-    assert costs[:-1].min() > 0.5 * job.task_rays and costs.max() < 1.5 * job.task_rays + plan.cost_sample.max()
-    # every pixel's N is covered exactly once by the sample ranges
-    got = np.zeros(W * H, np.int64)
-    for t in tasks:
-        np.add.at(got, t.pixels, t.sample_count)
-    assert np.array_equal(got, plan.N)
+    for settings, size in ((job, job.task_rays),  # tasks of task_rays predicted rays
+                           # a small job: cut into min_tasks tasks instead
+                           (dataclasses.replace(job, min_tasks=64), plan.total_rays / 64)):
+        assert size <= job.task_rays
+        tasks = final_tasks(plan, W, H, settings)
+        costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
+        assert costs[:-1].min() > 0.5 * size and costs.max() < 1.5 * size + plan.cost_sample.max()
+        # every pixel's N is covered exactly once by the sample ranges
+        got = np.zeros(W * H, np.int64)
+        for t in tasks:
+            np.add.at(got, t.pixels, t.sample_count)
+        assert np.array_equal(got, plan.N)
+    assert 56 <= len(tasks) <= 72
