@@ -34,10 +34,15 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
 
 from renderer.pilot import LevelStats
-from renderer.rates import RateSettings, cheapest_rates, clamp_counts, optimal_rates
+from renderer.rates import (RateSettings, cheapest_rates, clamp_counts, optimal_rates,
+                            tightened_rates)
 from renderer.variance import cost, variance
 
 Mode = Literal["pixel_absolute", "pixel_relative", "image_relmse"]
+# fraction of its target a pixel must leave unused before its rates are re-optimised at fixed N:
+# the search takes ~30 us per pixel (image_relmse, Cornell 128^2: plan 0.015 -> 0.54 s CPU for
+# every pixel) and saves at most this fraction of the pixel's rays
+REOPTIMISE_SLACK = 0.01
 
 
 class Tolerance(BaseModel):
@@ -213,10 +218,14 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     low = var < budget.n_min * tau
     above_max = np.ceil(var / tau) > budget.n_max
     N = samples_for(var, tau, budget)
-    slack = var < N * tau * (1.0 - 1e-9)
+    # below 1% of slack (N >= 100 always) the search costs more scheduling time than it saves
+    slack = var < N * tau * (1.0 - REOPTIMISE_SLACK)
     if slack.any():
-        target = np.where(slack, N * tau, 0.0)
-        rates = cheapest_rates(stats, target / jf, rates, rate_settings)
+        # at n_min the slack can be orders of magnitude (the full search); above it ceil() left
+        # less than half the target (tightening alone)
+        rates = cheapest_rates(stats, np.where(low, N * tau, 0.0) / jf, rates, rate_settings)
+        rates = tightened_rates(stats, np.where(slack & ~low, N * tau, 0.0) / jf, rates,
+                                rate_settings)
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
         c = cost(stats.t, stats.p, rates)
     var_pixel = var / N

@@ -6,7 +6,9 @@ the stochastic-rounding term kappa of the 1/r-weighted scheme the tracer uses:
 
   `optimal_rates`   minimise Var[F] * C (efficiency; N then follows from the tolerance);
   `cheapest_rates`  minimise C subject to Var[F] <= target (hard case 4: when the tolerance needs
-                    fewer than N_min camera samples, N is fixed and the rates are lowered instead).
+                    fewer than N_min camera samples, N is fixed and the rates are lowered instead);
+  `tightened_rates` its cheap form for a small slack (N rounded up by ceil): lower one rate at a
+                    time to the target.
 
 Rates are clamped to [r_min, r_max] and the expected rays per camera sample C to `max_rays`
 (breadth cap); the clamps are exact constraints of the optimisation, not an afterthought.
@@ -74,6 +76,18 @@ def cheapest_rates(stats, var_target: np.ndarray, start: np.ndarray,
     target = np.ascontiguousarray(var_target, dtype=np.float64)
     rates_kernel.optimise_min_cost(V0, Vs, Hs, P, t, target, settings.r_min, settings.r_max,
                                    settings.max_rays, settings.max_sweeps, settings.rtol, out)
+    return out
+
+
+def tightened_rates(stats, var_target: np.ndarray, start: np.ndarray,
+                    settings: RateSettings = RateSettings()) -> np.ndarray:
+    """`start` with one rate at a time lowered, the most cost-saving first, until Var[F] meets
+    var_target (n,): the cheap form of `cheapest_rates` for a small slack (N rounded up).
+    Pixels with var_target <= 0, or that `start` does not meet, keep `start`. New (n, L) array."""
+    V0, Vs, Hs, P, t = _arrays(stats)
+    out = np.array(start, dtype=np.float64, order="C", copy=True)
+    target = np.ascontiguousarray(var_target, dtype=np.float64)
+    rates_kernel.tighten_all(V0, Vs, Hs, P, t, target, settings.r_min, out)
     return out
 
 

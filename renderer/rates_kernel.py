@@ -276,7 +276,8 @@ def _lowest_feasible(V0, Vs, Hs, P, t, r, k, bound, r_min):
             hi = r[k]
         else:
             lo = r[k]
-        if hi - lo <= 1e-12 * hi:
+        # 1e-7 of the rate: far below the pilot's noise, and ~24 steps instead of 40
+        if hi - lo <= 1e-7 * hi:
             break
     r[k] = keep
     return hi
@@ -303,6 +304,8 @@ def _tighten(V0, Vs, Hs, P, t, r, bound, r_min):
         if best_k < 0:
             return
         r[best_k] = best_r
+        if best_r > r_min:
+            return  # Var meets the bound: no slack left for another rate to spend
 
 
 @njit(cache=True)
@@ -363,4 +366,15 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
         _lagrange_search(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], VAR_BOUND, target[j],
                          r_min, r_max, cap, max_sweeps, rtol)
         if pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
+            _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)
+
+
+@njit(cache=True)
+def tighten_all(V0, Vs, Hs, P, t, target, r_min, rates):
+    """For every pixel with target[j] > 0 that its rates meet: lower them to Var = target[j]
+    by `_tighten` alone, in place (the cheap step for a small slack: at N >= 2 rounded up the
+    slack is below 1/2, and the Lagrange search costs ~30 us per pixel; on the synthetic trees
+    tightening alone came within 0.5% of its cost, 5% on the smooth one)."""
+    for j in range(V0.size):
+        if target[j] > 0.0 and pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
             _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)

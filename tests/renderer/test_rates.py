@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from renderer import rates_kernel
-from renderer.rates import RateSettings, cheapest_rates, optimal_rates
+from renderer.rates import RateSettings, cheapest_rates, optimal_rates, tightened_rates
 from renderer.variance import cost, variance
 from synthetic_tree import Scene
 
@@ -109,6 +109,24 @@ def test_best_rate_is_the_one_dimensional_global_minimum():
             r = rates_kernel.best_rate(A, B, D, a, b, lam, 0.05, 20.0)
             q = np.array([rates_kernel._objective(A, B, D, a, b, lam, x) for x in xs])
             assert rates_kernel._objective(A, B, D, a, b, lam, r) <= q.min() * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("seed", [7, 3, 11])
+def test_tightened_rates_spend_the_slack_and_nothing_more(seed):
+    """A small slack (N rounded up): one rate lowered until Var meets the target exactly, for
+    less cost; a pixel with no target, or one its rates miss, keeps them."""
+    st = Scene(seed=seed).stats(n=3)
+    r0 = optimal_rates(st)
+    v0 = variance(st.V0, st.Vs, st.Hs, st.p, r0)
+    target = np.array([1.6 * v0[0], 0.0, 0.5 * v0[2]])
+    r = tightened_rates(st, target, r0)
+    v = variance(st.V0, st.Vs, st.Hs, st.p, r)
+    assert v[0] <= target[0] and v[0] == pytest.approx(target[0], rel=1e-5)
+    assert cost(st.t, st.p, r)[0] < cost(st.t, st.p, r0)[0]
+    np.testing.assert_array_equal(r[1:], r0[1:])
+    # within 1% of the full search's cost on these trees
+    full = cheapest_rates(st, np.array([target[0], 0.0, 0.0]), r0)
+    assert cost(st.t, st.p, r)[0] <= cost(st.t, st.p, full)[0] * 1.01
 
 
 def test_cheapest_rates_meet_target_at_least_cost():
