@@ -13,7 +13,7 @@ from pathlib import Path
 RENDERER = Path(__file__).resolve().parents[1] / "renderer"
 # The error metric's modules: a reference is a uniform render (no pilot, no plan), so they cannot
 # change it, and leaving them out keeps references cached while the metric is being worked on.
-METRIC = {"budget.py", "job.py", "local.py", "pilot.py", "rates.py", "rates_kernel.py", "variance.py",
+METRIC = {"budget.py", "job.py", "local.py", "pilot.py", "pooling.py", "rates.py", "rates_kernel.py", "variance.py",
           "verify.py", "warmup.py"}
 
 
