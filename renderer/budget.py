@@ -21,8 +21,10 @@ this is Var/tau < 1), N is fixed at n_min and the rates are re-optimised to the 
 Var[F] <= n_min tau (renderer.rates.cheapest_rates) instead of sampling below the tolerance.
 The same holds for every N that ceil() rounds up: at N = ceil(Var/tau) the pixel would deliver
 Var / (N tau) of its target, as little as 1/2 at N = 2, so its rates are re-optimised to the
-least cost with Var[F] <= N tau as well (the N = n_min rule is its case N = n_min). Measured on
-the mountains and the Cornell box: the pixels at N = 2..5 over-delivered 1.3-1.6x before.
+least cost with Var[F] <= N tau as well (the N = n_min rule is its case N = n_min). Measured
+(32^2, pixel_absolute 0.05, 256 samples per pixel at the plan's rates): the surface pixels at
+N > 1 delivered Var / (N tau) = 0.54 (low mountain) / 0.68 (Cornell) before, 0.70 / 0.83 after;
+what is left below 1 is the Jensen factor's 1 / 1.26 (bench/prediction_terms.py).
 """
 from __future__ import annotations
 
