@@ -11,6 +11,16 @@ samples in one more round; `assemble` merges them into the image.
 The pilot's samples are not merged into the image: N depends on the pilot's values, so any
 weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
 They are used for the statistics only, and their cost is reported as the pilot's share.
+
+The pilot sizes itself (`more_pilot`): a rare event (hard case 2: a tiny bright light under pure
+path tracing) leaves a pilot of pilot_spp samples with only a handful of nonzero camera samples in
+the whole image, too few for any pooling to estimate a variance from. After each pilot round, if
+the image-wide hit count (`pilot_hits`) is below job.pilot_hits and the pilot has fewer than
+job.max_pilot_spp samples per pixel, one more round doubles it (samples P..2P-1 of every pixel on
+the pilot stream, same rates, same tiles, merged after the earlier rounds in task order) and the
+decision is made again. Unbiased by construction: the decision looks only at pilot samples, and
+no pilot sample ever enters the image; the final samples are independent of it given the plan.
+Where the first round sees enough hits (every example scene) nothing changes.
 """
 from __future__ import annotations
 
@@ -21,6 +31,7 @@ import numpy as np
 from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
+from .pooling import kish_hits
 from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
@@ -39,6 +50,18 @@ class JobSettings:
     # Jensen factor (renderer.budget) pays for the smaller pilot's noise in N.
     pilot_spp: int = 6
     pilot_rates: tuple[int, ...] = (2, 2)
+    # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
+    # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
+    # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
+    # enough to spread over the image's windows. Hard case 2 (tiny light, pure path tracing, 12^2):
+    # 8 x (3,2,2) sees 1-5 hits, the default 6 x (2,2) fewer; grown to 128 they see ~45 and ~20-28,
+    # which the hit pooling predicts from (median predicted / measured Var[F] per seed 1.15-2.14
+    # over 3 seeds, and 0.93-2.09 over 7; tests/renderer/test_hard_scenes.py). The cap 128 bounds
+    # a pilot that keeps missing (a black image) at ~21x the default's samples, ~0.18 M rays on
+    # that scene against the final stage's 5-8 M. The example scenes see hundreds to thousands of
+    # hits in the first round even at 12^2 pixels (tests/renderer/test_job.py).
+    pilot_hits: float = 64.0
+    max_pilot_spp: int = 128
     tile: int = 32  # pixels per side of a pilot tile
     task_rays: float = 4e6  # predicted rays per final task (~1 s on one core)
     # ... but at least this many final tasks: a small job's final stage was one task on one core
@@ -56,19 +79,54 @@ class JobSettings:
             raise ValueError("pilot_spp must be >= 2 (a sample variance needs two samples)")
         if not self.pilot_rates or any(int(m) != m or m < 2 for m in self.pilot_rates):
             raise ValueError("pilot_rates must be integers >= 2, one per modelled level")
+        if self.max_pilot_spp < 2 or not self.pilot_hits >= 0:  # a pilot_spp above it: one round
+            raise ValueError("max_pilot_spp must be >= 2 and pilot_hits >= 0")
         if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1:
             raise ValueError("tile, task_rays and min_tasks must be positive")
 
 
-def pilot_tasks(width: int, height: int, job: JobSettings) -> list[Task]:
-    """Tiles of pilot_spp samples with the pilot rates, collecting the per-level statistics."""
+def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
+                count: int | None = None) -> list[Task]:
+    """Tiles of samples first .. first + count - 1 (default: the first round, 0 .. pilot_spp - 1)
+    of every pixel with the pilot rates, collecting the per-level statistics."""
     m = np.asarray(job.pilot_rates, np.float64)
+    count = job.pilot_spp if count is None else count
     out = []
     for px in tile_pixels(width, height, job.tile):
         n = px.shape[0]
-        out.append(Task(px, np.zeros(n, np.int64), np.full(n, job.pilot_spp, np.int64),
+        out.append(Task(px, np.full(n, first, np.int64), np.full(n, count, np.int64),
                         np.tile(m, (n, 1)), stream=STREAM_PILOT, pilot=True))
     return out
+
+
+def pilot_hits(samples: SampleSums) -> float:
+    """Image-wide hits of the merged pilot: the sum over pixels of the Kish count of nonzero
+    camera samples (renderer.pooling.kish_hits), what the pooled moments rest on."""
+    return float(kish_hits(samples).sum())
+
+
+def pilot_spp_of(samples: SampleSums) -> int:
+    """Pilot camera samples per pixel of the merged pilot (every pixel has the same)."""
+    return int(samples.count.max(initial=0))
+
+
+def pilot_rounds(spp: int, job: JobSettings) -> int:
+    """How many rounds a pilot of `spp` samples per pixel took: pilot_spp, then doublings up to
+    max_pilot_spp."""
+    rounds, p = 1, job.pilot_spp
+    while p < spp:
+        p, rounds = min(2 * p, job.max_pilot_spp), rounds + 1
+    return rounds
+
+
+def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
+    """The next pilot round's tasks, or [] if the merged pilot so far (samples, image order) is
+    big enough: it has job.pilot_hits hits (pilot_hits) or job.max_pilot_spp samples per pixel.
+    The round renders samples P .. min(2P, max_pilot_spp) - 1 of every pixel, P the pilot's size."""
+    spp = pilot_spp_of(samples)
+    if spp >= job.max_pilot_spp or pilot_hits(samples) >= job.pilot_hits:
+        return []
+    return pilot_tasks(width, height, job, spp, min(2 * spp, job.max_pilot_spp) - spp)
 
 
 @dataclass
@@ -78,6 +136,7 @@ class Schedule:
     stats: LevelStats
     plan: Plan
     levels: int  # L, rate levels the final stage uses
+    pilot_rounds: int = 1  # rounds the adaptive pilot took (more_pilot)
 
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
@@ -87,7 +146,8 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
                         job.pooling)
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
-    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget), levels=L)
+    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget), levels=L,
+                    pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
 
 
 def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[Task]:
@@ -169,7 +229,9 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
     out = {
         "tolerance": {"mode": p.mode, "predicted_error": float(p.predicted_error)},
         "levels": int(sched.levels),
-        "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum())},
+        "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum()),
+                  "spp": pilot_spp_of(pilot), "rounds": int(sched.pilot_rounds),
+                  "hits": pilot_hits(pilot)},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
         "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,
                    **{k: int(v) for k, v in p.rate_clamps.items()}},

@@ -10,13 +10,14 @@ from typing import Callable
 
 from .accum import SampleSums
 from .compiled import CompiledScene
-from .job import (Assembled, JobSettings, Schedule, assemble, check, final_tasks, pilot_tasks, schedule,
-                  summary, topup_tasks)
+from .job import (Assembled, JobSettings, Schedule, assemble, check, final_tasks, more_pilot, pilot_tasks,
+                  schedule, summary, topup_tasks)
 from .tasks import Task, longest_first, merge_results, run_tasks
 from .tracer import TaskResult, TraceSettings
 from .verify import Verdict
 
-# progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot", "final" or
+# progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot" (every
+# round of the adaptive pilot, renderer.job.more_pilot; tasks_in_stage: that round's), "final" or
 # "topup" (the verification round's tasks, renderer.verify)
 Progress = Callable[[str, Task, TaskResult, list[Task]], None]
 
@@ -35,13 +36,18 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                         trace: TraceSettings = TraceSettings(), threads: int | None = None,
                         progress: Progress | None = None,
                         on_schedule: Callable[[Schedule, list[Task]], None] | None = None) -> LocalResult:
-    """Pilot, schedule, final; returns the assembled outputs and a JSON-ready summary."""
+    """Pilot (its rounds until it is big enough, renderer.job.more_pilot), schedule, final, the
+    verification round; returns the assembled outputs and a JSON-ready summary."""
     W, H = scene.camera.width, scene.camera.height
     t0 = time.perf_counter()
-    ptasks = pilot_tasks(W, H, job)
-    pres = run_tasks(scene, ptasks, seed, trace, threads,
-                     (lambda t, r: progress("pilot", t, r, ptasks)) if progress else None)
-    psums, pstats = merge_results(W * H, ptasks, pres, levels=len(job.pilot_rates))
+    ptasks, pres, round_tasks = [], [], pilot_tasks(W, H, job)
+    while round_tasks:
+        pres += run_tasks(scene, round_tasks, seed, trace, threads,
+                          (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None)
+        ptasks += round_tasks
+        # every round's tasks merged again from the start in task order, as the farm merges p0, p1, ...
+        psums, pstats = merge_results(W * H, ptasks, pres, levels=len(job.pilot_rates))
+        round_tasks = more_pilot(psums, W, H, job)
     t1 = time.perf_counter()
     sched = schedule(psums, pstats, W, H, job)
     ftasks = final_tasks(sched.plan, W, H, job)

@@ -95,3 +95,42 @@ def test_final_tasks_balance_predicted_cost(scene):
             np.add.at(got, t.pixels, t.sample_count)
         assert np.array_equal(got, plan.N)
     assert 56 <= len(tasks) <= 72
+
+
+@pytest.mark.parametrize("name", ["cornell", "mountain_low", "mountain_high", "radiosity_box", "gap_room"])
+def test_adaptive_pilot_takes_one_round_where_the_pilot_sees_plenty(name):
+    """The example scenes (direct light sampled at every vertex) see hundreds of hits in the
+    first pilot round even at 16^2 pixels, far above JobSettings.pilot_hits: the adaptive pilot
+    adds no round, and every output is bit-identical to a job whose pilot cannot grow."""
+    scene = example_scene(name, 16)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.05))
+    fixed = dataclasses.replace(job, max_pilot_spp=job.pilot_spp)
+    a, b = render_to_tolerance(scene, job, seed=3), render_to_tolerance(scene, fixed, seed=3)
+    assert a.schedule.pilot_rounds == 1 and a.summary["pilot"]["rounds"] == 1
+    assert a.summary["pilot"]["spp"] == job.pilot_spp and a.summary["pilot"]["hits"] > 4 * job.pilot_hits
+    for name_ in ("image", "samples", "rates", "stderr_predicted"):
+        assert np.array_equal(getattr(a.out, name_), getattr(b.out, name_)), name_
+    assert a.summary["final_predicted"] == b.summary["final_predicted"]
+
+
+def test_adaptive_pilot_doubles_until_it_has_its_hits_or_its_cap():
+    """A pilot with too few hits (a 4 x 4 image at 2 samples per pixel: at most 32 hits) doubles,
+    samples P .. 2P - 1 of every pixel on the pilot stream, until the image-wide Kish count of
+    nonzero samples reaches pilot_hits, or the cap; and the rounds merge to exactly the pilot one
+    round of the final size gives, up to the merge's rounding."""
+    from renderer.job import more_pilot, pilot_hits, pilot_rounds, pilot_tasks
+
+    scene = example_scene("cornell", 4)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.05), pilot_spp=2, tile=2)
+    res = render_to_tolerance(scene, job, seed=0)
+    spp = res.summary["pilot"]["spp"]
+    assert spp > 2 and res.schedule.pilot_rounds == pilot_rounds(spp, job) == int(np.log2(spp / 2)) + 1
+    assert pilot_hits(res.pilot) >= job.pilot_hits and (res.pilot.count == spp).all()
+    assert more_pilot(res.pilot, 4, 4, job) == []
+    one = pilot_tasks(4, 4, job, 0, spp)  # the same samples in one round
+    sums, _ = merge_results(16, one, run_tasks(scene, one, 0), levels=len(job.pilot_rates))
+    np.testing.assert_allclose(sums.mean, res.pilot.mean, rtol=1e-12, atol=0)
+    nxt = more_pilot(sums, 4, 4, dataclasses.replace(job, pilot_hits=1e9))  # wants more: the next round
+    assert all((t.sample_start == spp).all() and (t.sample_count == spp).all() and t.pilot for t in nxt)
+    capped = dataclasses.replace(job, pilot_hits=1e9, max_pilot_spp=5)
+    assert render_to_tolerance(scene, capped, seed=0).summary["pilot"]["spp"] == 5  # 2, 4, then 5
