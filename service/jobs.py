@@ -18,7 +18,7 @@ from service.scheduling import TaskSpec
 from worker.queue import Clock, Queue
 
 # Job hash fields that are numbers (everything else is text).
-INT_FIELDS = ("width", "height", "priority", "pilot_total", "pilot_done", "pilot_rays", "final_total",
+INT_FIELDS = ("width", "height", "priority", "pilot_total", "pilot_done", "pilot_rays", "pilot_rounds", "final_total",
               "final_done", "final_rays", "final_predicted_rays")
 FLOAT_FIELDS = ("created", "started", "pilot_finished", "scheduled", "finished", "predicted_error")
 
@@ -178,7 +178,8 @@ class JobStore:
         stage = job.get("stage", keys.PILOT)
         done = {k.decode() for k in self.r.hkeys(keys.job_results(job_id))}
         if stage == keys.SCHEDULING:
-            ids, kind, stream = [keys.SCHEDULE_TASK_ID], keys.KIND_SCHEDULE, keys.CONTROL_STREAM
+            ids = [keys.schedule_task_id(job.get("pilot_rounds", 1))]  # the round's own id
+            kind, stream = keys.KIND_SCHEDULE, keys.CONTROL_STREAM
         elif stage == keys.VERIFYING:  # the job's state goes back to final, its stage stays
             ids, kind, stream = [keys.VERIFY_TASK_ID], keys.KIND_VERIFY, keys.CONTROL_STREAM
             stage = keys.FINAL

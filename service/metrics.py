@@ -59,8 +59,15 @@ class MeteredQueue(Queue):
         return out
 
     def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
-                    predicted_error: float | None = None, verify: bool = False) -> bool:
-        ok = super().queue_final(d, priority, task_ids, predicted_rays, predicted_error, verify)
+                    predicted_error: float | None = None, verify: bool = False,
+                    pilot_results: int | None = None) -> bool:
+        ok = super().queue_final(d, priority, task_ids, predicted_rays, predicted_error, verify, pilot_results)
+        if ok:
+            self._committed(d, 0)
+        return ok
+
+    def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int) -> bool:
+        ok = super().queue_pilot(d, priority, task_ids, pilot_results)
         if ok:
             self._committed(d, 0)
         return ok

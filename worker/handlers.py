@@ -131,25 +131,43 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
     return out
 
 
+def store_tasks(r: redis.Redis, job_id: str, ids: list[str], tasks: list) -> None:
+    """Write task specs (TaskSpec or renderer Task) under their ids, 256 per command. Rewriting
+    them on a retry is harmless: the same decision gives the same bytes."""
+    pipe = r.pipeline(transaction=False)
+    for i in range(0, len(tasks), 256):
+        pipe.hset(keys.job_tasks(job_id), mapping={
+            ids[j]: TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates).pack()
+            for j, t in enumerate(tasks[i:i + 256], start=i)})
+    pipe.execute()
+
+
 def schedule(ctx: Context, d: Delivery) -> str:
-    """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once."""
+    """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once; or, for a
+    tolerance job whose pilot is too small (renderer.job.more_pilot, as the local renderer
+    decides), one more pilot round, queued exactly once per round (ids continuing p<n>)."""
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)  # the job's state: START has just read it
     t0 = time.perf_counter()
     results = ctx.r.hgetall(keys.job_results(d.job_id))
     pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
     merged = merge_results(pilot_results, info.n_pixels, image=False)  # the plan needs only the pilot's
+    if info.spec.tolerance is not None:
+        more = rjob.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
+        if more:
+            ids = [f"p{len(pilot_results) + i}" for i in range(len(more))]
+            store_tasks(ctx.r, d.job_id, ids, more)
+            ctx.checkpoint(d)
+            ok = ctx.queue.queue_pilot(d, info.spec.priority, ids, len(pilot_results))
+            return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
     times = {"scheduling": time.perf_counter() - t0}
     ids = [f"f{i}" for i in range(len(tasks))]
-    # Task specs first (rewriting them on a retry is harmless: same plan, same bytes), then the
-    # guarded script that publishes them.
+    # Task specs first, then the guarded script that publishes them.
+    store_tasks(ctx.r, d.job_id, ids, tasks)
     pipe = ctx.r.pipeline(transaction=False)
-    for i in range(0, len(tasks), 256):
-        pipe.hset(keys.job_tasks(d.job_id), mapping={ids[j]: tasks[j].pack()
-                                                     for j in range(i, min(i + 256, len(tasks)))})
     pipe.delete(keys.job_plan(d.job_id))
     pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan, merged.pilot, times))
     pipe.execute()
@@ -159,7 +177,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
     queued = [ids[i] for i in longest_first(tasks, plan.cost)]
     verify = plan.job is not None and plan.job.verify.enabled
     ok = ctx.queue.queue_final(d, info.spec.priority, queued, plan.predicted_rays, plan.predicted_error,
-                               verify)
+                               verify, len(pilot_results))
     return "scheduled" if ok else "duplicate"
 
 
@@ -190,12 +208,7 @@ def verify(ctx: Context, d: Delivery) -> str:
     tasks = rjob.topup_tasks(plan.schedule.plan, verdict, info.width, info.height, plan.job)
     base = int(ctx.r.hget(keys.job(d.job_id), "final_total") or 0)
     ids = [f"f{base + i}" for i in range(len(tasks))]
-    pipe = ctx.r.pipeline(transaction=False)
-    for i in range(0, len(tasks), 256):
-        pipe.hset(keys.job_tasks(d.job_id), mapping={
-            ids[j]: TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates).pack()
-            for j, t in enumerate(tasks[i:i + 256], start=i)})
-    pipe.execute()
+    store_tasks(ctx.r, d.job_id, ids, tasks)
     ctx.checkpoint(d)
     queued = [ids[i] for i in longest_first(tasks, plan.cost)]
     summary = {**verdict.summary(), "skipped_for": limited}

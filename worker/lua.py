@@ -127,7 +127,11 @@ if done ~= total then return 'committed' end
 if stage == 'pilot' and state == 'pilot' then
   set_state('scheduling')
   redis.call('HSET', JOB, 'stage', 'scheduling', 'pilot_finished', now)
-  redis.call('XADD', KEYS[9], '*', 'job', job_id, 'task', 's', 'kind', 'schedule')
+  -- one scheduling task id per pilot round (service.keys.schedule_task_id): 's', 's1', 's2', ...
+  local rounds = tonumber(redis.call('HGET', JOB, 'pilot_rounds') or '1')
+  local sid = 's'
+  if rounds > 1 then sid = 's' .. (rounds - 1) end
+  redis.call('XADD', KEYS[9], '*', 'job', job_id, 'task', sid, 'kind', 'schedule')
   return 'scheduling'
 end
 if stage == 'final' and state == 'final' then
@@ -142,23 +146,61 @@ end
 return 'committed'
 """
 
-# The scheduling task's commit: exactly once per job (state must be `scheduling` and final_total
-# unset), record the plan's totals and queue the final tasks (specs already in TASKS).
+# Whether the scheduling decision was made from the whole pilot: ARGV[i] is the number of pilot
+# results it merged ('' skips the check); with the adaptive pilot a stale delivery of an earlier
+# round's scheduling task could otherwise plan from part of a later round.
+WHOLE_PILOT = r"""
+local function whole_pilot(seen)
+  if seen == '' then return true end
+  return redis.call('HGET', JOB, 'pilot_total') == seen and redis.call('HGET', JOB, 'pilot_done') == seen
+end
+"""
+
+# The scheduling task's commit: exactly once per job (state must be `scheduling`, final_total
+# unset, the plan made from the whole pilot), record the plan's totals and queue the final tasks
+# (specs already in TASKS).
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
 # ARGV[5] group, [6] entry id, [7] predicted final rays, [8] predicted error ('' if none),
-# [9] '1' if the final stage is to be verified (renderer.verify), [10..] final task ids.
-QUEUE_FINAL = PRELUDE + r"""
+# [9] '1' if the final stage is to be verified (renderer.verify), [10] pilot results the plan
+# merged ('' : unchecked), [11..] final task ids.
+QUEUE_FINAL = PRELUDE + WHOLE_PILOT + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
-if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1 then return 0 end
-local n = #ARGV - 9
+if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
+   or not whole_pilot(ARGV[10]) then return 0 end
+local n = #ARGV - 10
 redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
            'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final', 'verify', ARGV[9])
 if ARGV[8] ~= '' then redis.call('HSET', JOB, 'predicted_error', ARGV[8]) end
 if n == 0 then set_state('done') return 1 end
 set_state('final')
-publish(KEYS[9], 'final', 10, #ARGV)
+publish(KEYS[9], 'final', 11, #ARGV)
+return 1
+"""
+
+# The scheduling task's other commit: the pilot is too small (renderer.job.more_pilot), so one
+# more pilot round is queued (specs already in TASKS, ids continuing p<n>), exactly once per
+# round: state `scheduling`, final_total unset and pilot_total = pilot_done = the results the
+# decision merged (a second delivery of the same round's task, or a stale one of an earlier
+# round, finds pilot_total grown or the state `pilot` and does nothing). The job goes back to
+# `pilot`, pilot_total grows by the round's tasks, pilot_rounds counts the round (its last commit
+# queues the scheduling task s<rounds - 1>: a fresh id, so TRIES does not add up deliveries of
+# several rounds toward MAX_DELIVERIES).
+# KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
+# ARGV[5] group, [6] entry id, [7] pilot results the decision merged, [8..] the round's task ids.
+QUEUE_PILOT = PRELUDE + WHOLE_PILOT + r"""
+redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
+redis.call('XDEL', KEYS[8], ARGV[6])
+local state = redis.call('HGET', JOB, 'state')
+local n = #ARGV - 7
+if n == 0 or state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
+   or not whole_pilot(ARGV[7]) then return 0 end
+local rounds = tonumber(redis.call('HGET', JOB, 'pilot_rounds') or '1') + 1
+redis.call('HINCRBY', JOB, 'pilot_total', n)
+redis.call('HSET', JOB, 'pilot_rounds', rounds, 'stage', 'pilot')
+set_state('pilot')
+publish(KEYS[9], 'pilot', 8, #ARGV)
 return 1
 """
 

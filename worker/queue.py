@@ -63,7 +63,7 @@ class _Utf8:
 # the Queue's own client (Script.__call__(client=...)).
 _SCRIPTS = {name: Script(_Utf8(), source) for name, source in {
     **{name: getattr(lua, name) for name in (
-        "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "QUEUE_TOPUP", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
+        "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "QUEUE_PILOT", "QUEUE_TOPUP", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
         "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")},
     "TAKE": TAKE}.items()}
 
@@ -238,20 +238,31 @@ class Queue:
     def commit(self, d: Delivery, stage: str, result: bytes, rays: int) -> str:
         """Store a render task's result once and count it. Returns 'committed', 'duplicate' (already
         committed by another delivery: ignored), 'ignored' (job finished), 'gone', 'scheduling'
-        (this was the last pilot task), 'verifying' (the last final task, the verification task is
+        (this was the last pilot task of its round: the scheduling task is queued), 'verifying' (the last final task, the verification task is
         queued) or 'done' (the last final task)."""
         out = self.job_script("COMMIT", d.job_id, [d.stream, keys.CONTROL_STREAM],
                               [d.task_id, stage, result, int(rays), keys.GROUP, d.entry_id])
         return _text(out)
 
     def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
-                    predicted_error: float | None = None, verify: bool = False) -> bool:
+                    predicted_error: float | None = None, verify: bool = False,
+                    pilot_results: int | None = None) -> bool:
         """Commit the scheduling task: queue the final tasks, exactly once per job. verify: run
-        the verification task after the last of them (renderer.verify)."""
+        the verification task after the last of them (renderer.verify). pilot_results: how many
+        pilot results the plan merged; refused unless that is the whole pilot (None: unchecked)."""
         pe = "" if predicted_error is None else repr(float(predicted_error))
+        seen = "" if pilot_results is None else int(pilot_results)
         out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority)],
                               [keys.GROUP, d.entry_id, int(predicted_rays), pe, "1" if verify else "0",
-                               *task_ids])
+                               seen, *task_ids])
+        return bool(out)
+
+    def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int) -> bool:
+        """Commit the scheduling task the other way: the pilot is too small (renderer.job.more_pilot),
+        queue one more pilot round (the job goes back to `pilot`), exactly once per round.
+        pilot_results: how many pilot results the decision merged (must be the whole pilot)."""
+        out = self.job_script("QUEUE_PILOT", d.job_id, [d.stream, keys.stream(priority)],
+                              [keys.GROUP, d.entry_id, int(pilot_results), *task_ids])
         return bool(out)
 
     def queue_topup(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,

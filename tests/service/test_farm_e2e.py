@@ -51,6 +51,17 @@ def read_exr_bytes(data: bytes, tmp_path) -> np.ndarray:
     return images.read_exr(path)
 
 
+def run_job(c: httpx.Client, body: dict, what: str) -> tuple[dict, dict]:
+    """Submit a job and poll it to an end; returns (its final status, its urls); asserts done."""
+    resp = c.post("/v1/jobs", json=body)
+    assert resp.status_code == 201, resp.text
+    urls = resp.json()["urls"]
+    st = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed", "cancelled") else None)(
+        c.get(urls["self"]).json()), 240, interval=0.1, what=what)
+    assert st["state"] == "done", st["error"]
+    return st, urls
+
+
 @pytest.mark.timeout(300)
 def test_job_over_http_matches_local_render_bit_for_bit(farm, scene_doc, r, tmp_path):
     url, workers = farm
@@ -218,12 +229,7 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
     body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": 0.02}, "seed": seed,
             "tile_size": 16, "task_rays": 50_000}
     with httpx.Client(base_url=url, timeout=30) as c:
-        resp = c.post("/v1/jobs", json=body)
-        assert resp.status_code == 201, resp.text
-        urls = resp.json()["urls"]
-        st = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed", "cancelled") else None)(
-            c.get(urls["self"]).json()), 240, interval=0.1, what="the verified job")
-        assert st["state"] == "done", st["error"]
+        st, urls = run_job(c, body, "the verified job")
         merged = merge_results(JobStore(r).results(st["id"]), 24 * 24, include_pilot=False)
         assert np.array_equal(merged.sums.count.reshape(24, 24), local.out.samples)
         assert np.array_equal(merged.sums.image().reshape(24, 24, 3), local.out.image)
@@ -241,3 +247,48 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
         merged = merge_results(JobStore(r).results(off["id"]), 24 * 24, include_pilot=False)
         assert np.array_equal(merged.sums.count, local.schedule.plan.N)
         assert "verify" not in c.get(resp.json()["urls"]["summary"]).json()
+
+
+@pytest.mark.timeout(300)
+def test_an_adaptive_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm, r):
+    """A pilot that sees too few hits grows in rounds (renderer.job.more_pilot): the farm's
+    scheduling task queues each further round as more pilot tasks (p<n>), the last commit of a
+    round queues the scheduling task again (s, s1, s2), and the image, the plan and its summary
+    equal renderer.local.render_to_tolerance's bit for bit. The farm has no switch for pure path
+    tracing (hard case 2's rare event), so the small pilot here comes from a tiny image: a 5 x 5
+    Cornell box at 2 samples per pixel sees fewer than the 64 hits wanted, and needs three rounds."""
+    from conftest import small_scene
+
+    from renderer.budget import Tolerance
+    from renderer.geometry import compile_scene
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+    from service import keys
+    from service.assembly import merge_results
+    from service.jobs import JobStore
+
+    url, _ = farm
+    doc, seed = small_scene(5, 5), 1
+    scene = load_scene(doc)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.02), pilot_spp=2, tile=4,
+                      task_rays=50_000)
+    local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
+    assert local.schedule.pilot_rounds == 3 and local.summary["pilot"]["spp"] == 8  # the case tested
+    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": 0.02}, "seed": seed,
+            "pilot": {"spp": 2}, "tile_size": 4, "task_rays": 50_000}
+    with httpx.Client(base_url=url, timeout=30) as c:
+        st, urls = run_job(c, body, "the adaptive-pilot job")
+        assert st["progress"]["pilot"]["tasks_done"] == st["progress"]["pilot"]["tasks_total"] == 3 * 4
+        assert st["progress"]["pilot"]["rays_done"] == local.summary["pilot"]["rays"]
+        results = JobStore(r).results(st["id"])
+        assert sorted(k for k, _ in results if k.startswith("p")) == sorted(f"p{i}" for i in range(12))
+        merged = merge_results(results, 25, include_pilot=False)
+        assert np.array_equal(merged.sums.count.reshape(5, 5), local.out.samples)
+        assert np.array_equal(merged.sums.image().reshape(5, 5, 3), local.out.image)
+        tries = r.hgetall(keys.job_tries(st["id"]))
+        assert {k for k in tries if k.startswith(b"s")} == {b"s", b"s1", b"s2"}
+        plan = c.get(urls["summary"]).json()["plan"]
+        for k in ("tolerance", "levels", "pilot", "final_predicted", "clamps", "rates"):
+            assert plan[k] == local.summary[k], k

@@ -346,3 +346,44 @@ def test_failure_by_a_worker_whose_task_was_reclaimed_is_only_recorded(r, store,
     assert r.xlen(d.stream) == 1 and [p["consumer"] for p in new.pending(d.stream)] == [b"fast"]
     assert b"boom on old" in r.hget(keys.job_failures(job), "p0")
     assert new.commit(d2, "pilot", result(0), 1) == "scheduling"
+
+
+def test_a_pilot_round_is_queued_once_and_schedules_again_under_a_fresh_id(r, store, clock):
+    """The adaptive pilot (renderer.job.more_pilot): a scheduling task that finds the pilot too
+    small queues one more pilot round (QUEUE_PILOT) exactly once (a reclaimed second delivery is
+    a no-op), the job goes back to pilot with the round's tasks counted in pilot_total, and the
+    round's last commit queues the scheduling task again as s1, whose deliveries count from 0.
+    A plan made from part of the pilot (the stale first delivery) is refused; a failed
+    scheduling stage of the second round is retried under its own id."""
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    assert q.commit(d, "pilot", result(0), 1) == "scheduling"
+    s1, state, tries = take_started(q)
+    assert (s1.task_id, state, tries) == (keys.SCHEDULE_TASK_ID, "scheduling", 1)
+    q.age_entry(s1, 5000)
+    s2 = queue(r, "w2", clock).reclaim()  # a second delivery of the same scheduling task
+    queue(r, "w2", clock).start(s2)
+    assert q.queue_pilot(s1, 5, ["p1"], 1)
+    assert not q.queue_pilot(s2, 5, ["p1"], 1)
+    j = store.get(job)
+    assert (j.state, j.get("stage"), j.get("pilot_total"), j.get("pilot_rounds")) == ("pilot", "pilot", 2, 2)
+    p1, state, _ = take_started(q)
+    assert (p1.task_id, p1.kind, state) == ("p1", keys.KIND_PILOT, "pilot")
+    assert q.take(block_ms=0) is None  # one round queued, once
+    assert q.commit(p1, "pilot", result(0), 1) == "scheduling"
+    s3, state, tries = take_started(q)
+    assert (s3.task_id, state, tries) == ("s1", "scheduling", 1) == (keys.schedule_task_id(2), state, tries)
+    assert int(r.hget(keys.job_tries(job), "s")) == 2  # the first round's deliveries stay its own
+    assert not q.queue_final(s2, 5, ["f0"], 10, pilot_results=1)  # planned from part of the pilot
+    assert not q.queue_pilot(s2, 5, ["p2"], 1)
+    assert store.get(job).state == "scheduling"
+
+    # the second round's scheduling stage fails for good: retried as s1, and then plans once
+    assert q.fail(s3, "boom", dead=True) == "dead"
+    assert store.retry(job) == (True, "failed")
+    again, state, _ = take_started(q)
+    assert (again.task_id, state) == ("s1", "scheduling")
+    assert q.queue_final(again, 5, ["f0"], 10, pilot_results=2)
+    j = store.get(job)
+    assert (j.state, j.get("final_total"), j.get("pilot_total")) == ("final", 1, 2)
