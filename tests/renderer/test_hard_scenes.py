@@ -45,12 +45,13 @@ def case02():
     trace = TraceSettings(max_depth=6, nee=False)
     # A rare event needs a pilot that sees it: 8 x (3, 2, 2) finds 1-5 light hits in the whole
     # 12^2 image (its image-wide second moment is 0.0004-0.4x the truth over 8 seeds, which no
-    # pooling can repair); 128 x (3, 2, 2) finds ~45, still only 0.2-0.4 per pixel, which the
-    # hit pooling (renderer.pooling) spreads. It costs ~0.5 M rays against 5-8 M of the final
-    # stage. Tolerance 0.3: at 0.1, even the exact moments (a 2048-sample pilot, unpooled) need
+    # pooling can repair). The default pilot, 6 x (2, 2), sees even fewer, and grows itself
+    # (renderer.job.more_pilot) in 6 rounds to its cap of 128 samples, ~20-28 hits (0.15-0.2 per
+    # pixel), which the hit pooling (renderer.pooling) spreads; ~0.18 M rays against 5-8 M of the
+    # final stage. Tolerance 0.3: at 0.1, even the exact moments (a 2048-sample pilot, unpooled) need
     # more than n_max = 4096 samples in 64 of the 144 pixels, and the error cannot reach its target.
     job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.3), rates=RateSettings(),
-                      budget=BudgetSettings(n_max=4096), pilot_spp=128, pilot_rates=(3, 2, 2))
+                      budget=BudgetSettings(n_max=4096))
     return scene, trace, job, [render_to_tolerance(scene, job, seed=s, trace=trace) for s in range(CASE02_SEEDS)]
 
 
@@ -100,14 +101,19 @@ def test_case02_tiny_bright_light_prediction_across_seeds(case02):
     a zero 'reference' and a zero estimate of its noise. Var[F] is measured from both renders'
     samples at the plan's rates (thousands per pixel); the achieved variance of the pixel mean is
     E[(a - b)^2] / 2 for two unbiased renders a, b of the same plan, against the target
-    t max(I, floor) with I their mean. Without the hit pooling (prior_hits = pixel_hits = 0) the
-    same pilots give medians 0.13-0.29, spreads 35-53 and (error / target)^2 3.2-3.4 (4 seeds)."""
+    t max(I, floor) with I their mean. Measured with the default pilot grown to 128 x (2, 2) over
+    7 seeds: medians 0.93-2.09, spreads 3.7-7.4, (error / target)^2 0.89-1.96 (a one-round
+    128 x (3, 2, 2) pilot: 1.15-2.14 and 1.08-1.41 over 3 seeds). Without the hit pooling
+    (prior_hits = pixel_hits = 0) 128 x (3, 2, 2) pilots give medians 0.13-0.29, spreads 35-53 and
+    (error / target)^2 3.2-3.4 (4 seeds)."""
     scene, trace, job, results = case02
     W, H = scene.camera.width, scene.camera.height
     medians, spreads, q = [], [], []
     for k, res in enumerate(results):
         plan = res.schedule.plan
-        assert res.schedule.stats.hits.sum() > 4 * job.pooling.prior_hits  # the pilot saw the light
+        # the default pilot saw too little and grew to its cap, where it saw the light
+        assert res.schedule.pilot_rounds == 6 and res.summary["pilot"]["spp"] == job.max_pilot_spp
+        assert res.schedule.stats.hits.sum() > 2 * job.pooling.prior_hits
         tasks = final_tasks(plan, W, H, job)
         other, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 1000 + k, trace))
         meas = (res.final.variance() + other.variance()) / 2
