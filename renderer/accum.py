@@ -21,6 +21,9 @@ class SampleSums:
     """Per-pixel accumulators, shapes (n,) or (n, 3), all float64 / int64.
 
     sum_rgb (n, 3): sum of the RGB estimates F of the camera samples
+    sum2_rgb (n, 3): sum of their squares, per channel (the project's relMSE is per channel, and
+                  the verification round measures it; float64 sums: a pixel's variance would have
+                  to be ~1e-12 of its mean squared before the subtraction loses it)
     count   (n,)  : camera samples
     mean    (n,)  : mean of the scalar estimate f = mean(F_rgb) (Welford)
     m2      (n,)  : sum of squared deviations of the scalar from its mean (Welford)
@@ -28,6 +31,7 @@ class SampleSums:
     """
 
     sum_rgb: np.ndarray
+    sum2_rgb: np.ndarray
     count: np.ndarray
     mean: np.ndarray
     m2: np.ndarray
@@ -37,6 +41,7 @@ class SampleSums:
     def zeros(cls, n: int) -> "SampleSums":
         return cls(
             sum_rgb=np.zeros((n, 3)),
+            sum2_rgb=np.zeros((n, 3)),
             count=np.zeros(n, np.int64),
             mean=np.zeros(n),
             m2=np.zeros(n),
@@ -53,6 +58,7 @@ class SampleSums:
         self.mean[idx] = np.where(n > 0, self.mean[idx] + delta * nb / safe, 0.0)
         self.m2[idx] = self.m2[idx] + other.m2 + delta * delta * na * nb / safe
         self.sum_rgb[idx] += other.sum_rgb
+        self.sum2_rgb[idx] += other.sum2_rgb
         self.count[idx] += other.count
         self.rays[idx] += other.rays
 
@@ -65,6 +71,12 @@ class SampleSums:
         """(n,) unbiased sample variance of one camera sample's scalar; 0 where count < 2."""
         c = self.count
         return np.where(c > 1, self.m2 / np.maximum(c - 1, 1), 0.0)
+
+    def variance_rgb(self) -> np.ndarray:
+        """(n, 3) unbiased sample variance of one camera sample, per channel; 0 where count < 2."""
+        c = self.count.astype(np.float64)[:, None]
+        m2 = np.maximum(self.sum2_rgb - self.sum_rgb ** 2 / np.maximum(c, 1.0), 0.0)
+        return np.where(c > 1, m2 / np.maximum(c - 1.0, 1.0), 0.0)
 
 
 @dataclass

@@ -195,8 +195,9 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
 def check(final: SampleSums, sched: Schedule, job: JobSettings) -> Verdict:
     """The verification round's verdict on the merged final sums (renderer.verify)."""
     p = sched.plan
+    eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     return verify(final, p, error_weights(sched.stats, p, job.tolerance, job.budget),
-                  target_figure(job.tolerance), job.budget, job.verify)
+                  target_figure(job.tolerance), job.budget, job.verify, relmse_eps=eps)
 
 
 @dataclass

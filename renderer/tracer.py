@@ -244,7 +244,8 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
         n = M
     if psums is not None:
         _pilot_backward(levels, slot_of_root, L, psums)
-    accumulate_samples(f_est, slot_of_root, rays_of_root, sums.sum_rgb, sums.count, sums.mean, sums.m2, sums.rays)
+    accumulate_samples(f_est, slot_of_root, rays_of_root, sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean,
+                       sums.m2, sums.rays)
 
 
 def _pilot_backward(levels, slot_of_root, L: int, psums: PilotSums) -> None:

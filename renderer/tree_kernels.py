@@ -70,7 +70,7 @@ def count_per_slot(root, slot_of_root, out, column, weight):
 
 
 @njit(cache=True, nogil=True)
-def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, count, mean, m2, rays):
+def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, sum2_rgb, count, mean, m2, rays):
     """Welford update of the per-slot accumulators with the camera samples' estimates, in order.
 
     z0 (S,3) the estimates F, slot_of_root (S,), rays_of_root (S,) int64 rays each sample cast.
@@ -81,6 +81,9 @@ def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, count, mean, m2,
         sum_rgb[slot, 0] += z0[s, 0]
         sum_rgb[slot, 1] += z0[s, 1]
         sum_rgb[slot, 2] += z0[s, 2]
+        sum2_rgb[slot, 0] += z0[s, 0] * z0[s, 0]
+        sum2_rgb[slot, 1] += z0[s, 1] * z0[s, 1]
+        sum2_rgb[slot, 2] += z0[s, 2] * z0[s, 2]
         count[slot] += 1
         delta = f - mean[slot]
         mean[slot] += delta / count[slot]

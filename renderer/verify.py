@@ -9,8 +9,12 @@ with N >= 2 samples has an unbiased variance estimate s^2 of its own. One image-
 
 says how far the measured error is from the predicted one, with e_q the pixel's weight in the
 tolerance's error (1 / (I^2 + eps) for image_relmse, 1 / tau_q for the pixel modes, whose figure is
-the mean over pixels of (error / target)^2). The image's error is then predicted as k times the
-plan's, and if that exceeds the target by more than `slack`, every pixel gets its N scaled by
+the mean over pixels of (error / target)^2). For image_relmse the measured side is per channel,
+mean_c s_qc^2 / N_q / (I_qc^2 + eps), the project's relMSE, while the plan predicts the scalar
+mean(RGB)'s: coloured noise (the Cornell box's red and green walls) has a per-channel relMSE above
+the scalar's, and the round measures what the user's metric sees. The image's error is then
+predicted as k times the plan's, and if that exceeds the target by more than `slack`, every
+pixel gets its N scaled by
 
     f = k * predicted / target,    extra_p = ceil(N_p (f - 1)),
 
@@ -93,24 +97,36 @@ def target_figure(tol: Tolerance) -> float:
     return tol.value if tol.mode == "image_relmse" else 1.0
 
 
+def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | None) -> np.ndarray:
+    """(n,) each pixel's measured share of the error figure, variance of its mean times its weight:
+    e_p s_p^2 / N_p (scalar), or with relmse_eps the per-channel relMSE mean_c s_pc^2 / N_p /
+    (I_pc^2 + relmse_eps), I_pc the pixel's own final mean (its own term is left out of its own
+    factor, so its own values may appear in it)."""
+    n = np.maximum(final.count, 1).astype(np.float64)
+    if relmse_eps is None:
+        return weight * final.variance() / n
+    return np.mean(final.variance_rgb() / (final.image() ** 2 + relmse_eps), axis=1) / n
+
+
 def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
-           budget: BudgetSettings, settings: VerifySettings = VerifySettings()) -> Verdict:
+           budget: BudgetSettings, settings: VerifySettings = VerifySettings(),
+           relmse_eps: float | None = None) -> Verdict:
     """The top-up of each pixel from the final stage's merged sums (n pixels, image order).
 
-    weight: error_weights(...) (n,); target: target_figure(...). Pure, deterministic: the farm's
-    verification task and the local renderer get the same extra counts from the same sums."""
+    weight: error_weights(...) (n,); target: target_figure(...); relmse_eps: measure the relMSE
+    per channel with this epsilon (image_relmse), None for the scalar (pixel modes). Pure,
+    deterministic: the farm's verification task and the local renderer get the same extra
+    counts from the same sums."""
     n = plan.N.shape[0]
     none = Verdict(np.zeros(n, np.int64), float("nan"), float("nan"), 0)
     if not settings.enabled or n == 0:
         return none
-    N = final.count.astype(np.float64)
     e = np.where(np.isfinite(weight), weight, 0.0)
     measurable = (final.count >= 2) & (plan.var_pixel > 0) & (e > 0)
     m = int(measurable.sum())
     if m < settings.min_pixels:
         return Verdict(none.extra, float("nan"), float("nan"), m)
-    s2 = final.variance()
-    meas = np.where(measurable, e * s2 / np.maximum(N, 1.0), 0.0)
+    meas = np.where(measurable, measured_terms(final, e, relmse_eps), 0.0)
     pred = np.where(measurable, e * plan.var_pixel, 0.0)
     M, P = float(meas.sum()), float(pred.sum())
     predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone

@@ -24,7 +24,8 @@ def sums_of(x: np.ndarray) -> SampleSums:
     """SampleSums of samples x (n, k), grey (all channels equal)."""
     n, k = x.shape
     mean = x.mean(axis=1)
-    return SampleSums(sum_rgb=np.repeat(x.sum(axis=1)[:, None], 3, 1), count=np.full(n, k, np.int64),
+    return SampleSums(sum_rgb=np.repeat(x.sum(axis=1)[:, None], 3, 1),
+                      sum2_rgb=np.repeat((x ** 2).sum(axis=1)[:, None], 3, 1), count=np.full(n, k, np.int64),
                       mean=mean, m2=((x - mean[:, None]) ** 2).sum(axis=1), rays=np.full(n, 3 * k, np.int64))
 
 
@@ -160,3 +161,26 @@ def _final_only(res) -> SampleSums:
     scene = example_scene("cornell", 24)
     tasks = final_tasks(res.schedule.plan, W, H, JobSettings(tolerance=Tolerance(mode="image_relmse", value=4e-3)))
     return merge_results(W * H, tasks, run_tasks(scene, tasks, seed=3))[0]
+
+
+def test_image_relmse_is_measured_per_channel():
+    """Independent noise in the three channels: the scalar mean(RGB)'s variance is a third of each
+    channel's, and the project's relMSE is per channel, so the round measures 3x the scalar."""
+    rng = np.random.default_rng(5)
+    n, k = 400, 6
+    mu = np.linspace(0.5, 1.5, n)
+    x = mu[:, None, None] * (1 + 0.5 * rng.standard_normal((n, k, 3)))  # (pixel, sample, channel)
+    f = x.mean(axis=2)
+    sums = SampleSums(sum_rgb=x.sum(axis=1), sum2_rgb=(x ** 2).sum(axis=1), count=np.full(n, k, np.int64),
+                      mean=f.mean(axis=1), m2=((f - f.mean(axis=1, keepdims=True)) ** 2).sum(axis=1),
+                      rays=np.full(n, k, np.int64))
+    assert np.allclose(sums.variance_rgb(), x.var(axis=1, ddof=1))
+    eps = 1e-2
+    true_scalar = (0.5 * mu) ** 2 / 3 / k  # variance of the scalar pixel mean
+    plan = make_plan(np.full(n, k), true_scalar)
+    weight = 1.0 / (mu ** 2 + eps)
+    target = float(np.mean(weight * plan.var_pixel))
+    scalar = verify(sums, plan, weight, target, BudgetSettings())
+    channels = verify(sums, plan, weight, target, BudgetSettings(), relmse_eps=eps)
+    assert 0.8 < scalar.ratio < 1.25
+    assert 2.4 < channels.ratio < 3.6 and channels.samples > 0
