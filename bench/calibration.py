@@ -9,7 +9,13 @@ uniform render of --ref-spp samples (cached in bench/out/, its own noise subtrac
   image_relmse: achieved relMSE (mean over pixels and channels) / requested.
 For the pixel modes q is also given over the pixels whose N the plan sized ("sized": N > n_min):
 a pixel held at n_min already has less variance than its target (hard cases 3 and 4; a sky pixel
-has none at all), so it pulls the all-pixel mean below 1 without anything being mis-predicted.
+has none at all), so it pulls the all-pixel mean below 1 without anything being mis-predicted;
+and over the pixels with a variance to spend ("with_variance": the reference's per-sample
+variance at least 1% of the target's): 36-39% of the mountains' pixels are sky, error ~0 at any
+plan, so even a perfect plan scores q ~ 0.62 over all their pixels.
+"from_spread": the same figures from the seeds' spread alone (per pixel, the variance of the
+seeds' values over the target), blind to the reference's own noise, which is near the target
+where the reference is dark or noisy (gap_room at 1e-3, the radiosity box's light).
 References are cached in bench/out/ under a hash of renderer/'s sources, so a renderer change
 (such as session 3's NEE fix, which brightened gap_room 3.9%) never meets a stale reference.
 Target band (issue 3): q in [0.7, 1.3]; relMSE ratio in [0.7, 1.3] (within 30%).
@@ -26,10 +32,10 @@ from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings
 from renderer.local import render_to_tolerance
-from renderer.verify import VerifySettings
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
+from renderer.verify import VerifySettings
 from source_hash import renderer_hash  # bench/, this script's folder
 
 ROOT = Path(__file__).parents[1]
@@ -58,13 +64,34 @@ def score(mode: str, t: float, img, ref, ref_var, job: JobSettings, sized=None) 
         err = (img - ref) ** 2 - ref_var[:, None]
         return float(np.mean(err / (ref ** 2 + job.budget.relmse_eps))) / t
     s, r = img.mean(axis=1), ref.mean(axis=1)
-    target = t if mode == "pixel_absolute" else t * np.maximum(r, job.budget.relative_floor)
+    target = pixel_target(mode, t, ref, job)
     q = ((s - r) ** 2 - ref_var) / target ** 2
     if sized is not None:
         if not sized.any():
             return float("nan")
         q = q[sized]
     return float(np.mean(q))
+
+
+def pixel_target(mode: str, t: float, ref, job: JobSettings) -> np.ndarray:
+    """(n,) the standard error each pixel's scalar may have."""
+    r = ref.mean(axis=1)
+    return np.broadcast_to(t if mode == "pixel_absolute" else t * np.maximum(r, job.budget.relative_floor),
+                           r.shape)
+
+
+def with_variance(mode: str, t: float, ref, per_sample_var, job: JobSettings) -> np.ndarray:
+    """(n,) bool: pixels whose one camera sample's variance (the reference's, uniform) is at
+    least 1% of their target's: the ones a plan can bring to their target."""
+    return per_sample_var >= 1e-2 * pixel_target(mode, t, ref, job) ** 2
+
+
+def from_spread(mode: str, t: float, images: list, ref, job: JobSettings) -> float:
+    """Achieved over requested from the seeds' spread (variance across seeds, ddof 1)."""
+    x = np.asarray(images)
+    if mode == "image_relmse":
+        return float(np.mean(np.var(x, axis=0, ddof=1) / (ref ** 2 + job.budget.relmse_eps))) / t
+    return float(np.mean(np.var(x.mean(axis=2), axis=0, ddof=1) / pixel_target(mode, t, ref, job) ** 2))
 
 
 def main() -> None:
@@ -100,13 +127,15 @@ def main() -> None:
                 row = {"scene": path.stem, "mode": mode, "tolerance": t, "achieved_over_requested":
                        round(float(np.mean(got)), 3), "per_seed": [round(g, 3) for g in got],
                        "verify_factor": [None if not np.isfinite(f) else round(f, 3) for f in factors]}
-                if mode == "image_relmse" and len(images) > 1:
-                    # from the seeds' spread alone, blind to the reference's own noise
-                    spread = np.var(np.asarray(images), axis=0, ddof=1)
-                    row["from_spread"] = round(float(np.mean(spread / (ref ** 2 + job.budget.relmse_eps))) / t, 3)
+                if len(images) > 1:
+                    row["from_spread"] = round(from_spread(mode, t, images, ref, job), 3)
                 if mode != "image_relmse":
+                    live = with_variance(mode, t, ref, ref_var * a.ref_spp, job)
                     row["sized_pixels"] = round(float(np.mean(sized)), 3)
                     row["sized_share"] = round(float(np.mean(mask)), 3)
+                    row["with_variance"] = round(float(np.mean([score(mode, t, im, ref, ref_var, job, live)
+                                                               for im in images])), 3)
+                    row["with_variance_share"] = round(float(live.mean()), 3)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     inside = [0.7 <= r["achieved_over_requested"] <= 1.3 for r in rows]
