@@ -35,7 +35,7 @@ from .pooling import kish_hits
 from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
-from .verify import Verdict, VerifySettings, error_weights, target_figure, verify
+from .verify import Verdict, VerifySettings, error_weights, pixel_values, target_figure, verify
 
 
 @dataclass(frozen=True)
@@ -192,12 +192,14 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     return tasks
 
 
-def check(final: SampleSums, sched: Schedule, job: JobSettings) -> Verdict:
-    """The verification round's verdict on the merged final sums (renderer.verify)."""
+def check(final: SampleSums, pilot: SampleSums, sched: Schedule, job: JobSettings) -> Verdict:
+    """The verification round's verdict on the merged final sums, the pilot's sums giving the
+    pixel values its weights use (renderer.verify)."""
     p = sched.plan
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
-    return verify(final, p, error_weights(sched.stats, p, job.tolerance, job.budget),
-                  target_figure(job.tolerance), job.budget, job.verify, relmse_eps=eps)
+    value = pixel_values(pilot, final)
+    return verify(final, p, error_weights(sched.stats, p, job.tolerance, job.budget, value.mean(axis=1)),
+                  target_figure(job.tolerance), job.budget, job.verify, relmse_eps=eps, value_rgb=value)
 
 
 @dataclass

@@ -58,7 +58,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                      (lambda t, r: progress("final", t, r, ftasks)) if progress else None,
                      order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
     t3 = time.perf_counter()
-    verdict = check(merge_results(W * H, ftasks, fres)[0], sched, job)
+    verdict = check(merge_results(W * H, ftasks, fres)[0], psums, sched, job)
     ttasks = topup_tasks(sched.plan, verdict, W, H, job)
     tres = run_tasks(scene, ttasks, seed, trace, threads,
                      (lambda t, r: progress("topup", t, r, ttasks)) if progress else None,

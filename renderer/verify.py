@@ -16,10 +16,12 @@ the scalar's, and the round measures what the user's metric sees. The image's er
 predicted as k times the plan's, and if that exceeds the target by more than `slack`, every
 pixel gets its N scaled by
 
-    f = k * predicted / target,    extra_p = ceil(N_p (f - 1)),
+    f = k * predicted / target,    extra_p = N_p (f - 1) rounded stochastically,
 
 which keeps the plan's allocation (the Lagrange shape of image_relmse) and divides each pixel's
-variance by f.
+variance by f. Stochastic rounding (up with probability the fraction, by a fixed sequence of
+uniforms that knows nothing of the samples): most pixels of a sky-lit scene sit at N = 1 or 2,
+where ceil() turned a 10% top-up into 50-100% (the high mountain at relMSE 4e-3 landed at 0.82).
 
 Unbiased by construction: pixel p's extra samples use k computed WITHOUT pixel p's own final
 samples (leave one out: p's terms are taken out of both sums). Its extra count is then independent
@@ -39,6 +41,11 @@ import numpy as np
 from .accum import SampleSums
 from .budget import BudgetSettings, Plan, Tolerance
 from .pilot import LevelStats
+
+
+# The top-up's stochastic rounding draws from this fixed sequence (one uniform per pixel): the
+# same in every process, and independent of every sample, so the round stays unbiased.
+ROUNDING_SEED = 0x7E51F1ED
 
 
 @dataclass(frozen=True)
@@ -83,13 +90,27 @@ class Verdict:
                 "pixels_measured": self.pixels, "extra_camera_samples": self.samples}
 
 
-def error_weights(stats: LevelStats, plan: Plan, tol: Tolerance, budget: BudgetSettings) -> np.ndarray:
+def error_weights(stats: LevelStats, plan: Plan, tol: Tolerance, budget: BudgetSettings,
+                  value: np.ndarray | None = None) -> np.ndarray:
     """e_p (n,): the weight of pixel p's variance (squared radiance) in the tolerance's figure, so
     that mean_p e_p var_pixel_p is that figure: relMSE for image_relmse, (error / target)^2 for
-    the pixel modes."""
+    the pixel modes. value (n,): the pixel values pixel_relative's targets scale with, if better
+    ones than the plan's are known (the plan sized its targets on a deliberately low bound of I,
+    LevelStats.I_low, so measured against them a plan that meets the true targets looks short)."""
     if tol.mode == "image_relmse":
         return 1.0 / (stats.I ** 2 + budget.relmse_eps)
+    if tol.mode == "pixel_relative" and value is not None:
+        return 1.0 / (tol.value * np.maximum(value, budget.relative_floor)) ** 2
     return 1.0 / plan.tau
+
+
+def pixel_values(pilot: SampleSums, final: SampleSums) -> np.ndarray:
+    """(n, 3) each pixel's mean over its pilot and final samples, per channel: the values the
+    round's weights use. Not the image (the pilot is not in it), only weights of a pixel's own
+    error term, which its own factor leaves out; with the pilot's samples a pixel at N = 1 or 2
+    has a value not dominated by one sample's noise (1 / (I^2 + eps) of a noisy I is biased high)."""
+    n = np.maximum(pilot.count + final.count, 1).astype(np.float64)[:, None]
+    return (pilot.sum_rgb + final.sum_rgb) / n
 
 
 def target_figure(tol: Tolerance) -> float:
@@ -97,24 +118,26 @@ def target_figure(tol: Tolerance) -> float:
     return tol.value if tol.mode == "image_relmse" else 1.0
 
 
-def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | None) -> np.ndarray:
+def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | None,
+                   value_rgb: np.ndarray | None = None) -> np.ndarray:
     """(n,) each pixel's measured share of the error figure, variance of its mean times its weight:
     e_p s_p^2 / N_p (scalar), or with relmse_eps the per-channel relMSE mean_c s_pc^2 / N_p /
-    (I_pc^2 + relmse_eps), I_pc the pixel's own final mean (its own term is left out of its own
-    factor, so its own values may appear in it)."""
+    (I_pc^2 + relmse_eps), I_pc = value_rgb (n, 3) (pixel_values; default the final mean)."""
     n = np.maximum(final.count, 1).astype(np.float64)
     if relmse_eps is None:
         return weight * final.variance() / n
-    return np.mean(final.variance_rgb() / (final.image() ** 2 + relmse_eps), axis=1) / n
+    I = final.image() if value_rgb is None else value_rgb
+    return np.mean(final.variance_rgb() / (I ** 2 + relmse_eps), axis=1) / n
 
 
 def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
            budget: BudgetSettings, settings: VerifySettings = VerifySettings(),
-           relmse_eps: float | None = None) -> Verdict:
+           relmse_eps: float | None = None, value_rgb: np.ndarray | None = None) -> Verdict:
     """The top-up of each pixel from the final stage's merged sums (n pixels, image order).
 
     weight: error_weights(...) (n,); target: target_figure(...); relmse_eps: measure the relMSE
-    per channel with this epsilon (image_relmse), None for the scalar (pixel modes). Pure,
+    per channel with this epsilon (image_relmse), None for the scalar (pixel modes); value_rgb:
+    (n, 3) the per-channel values its weights use (pixel_values). Pure,
     deterministic: the farm's verification task and the local renderer get the same extra
     counts from the same sums."""
     n = plan.N.shape[0]
@@ -126,7 +149,7 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     m = int(measurable.sum())
     if m < settings.min_pixels:
         return Verdict(none.extra, float("nan"), float("nan"), m)
-    meas = np.where(measurable, measured_terms(final, e, relmse_eps), 0.0)
+    meas = np.where(measurable, measured_terms(final, e, relmse_eps, value_rgb), 0.0)
     pred = np.where(measurable, e * plan.var_pixel, 0.0)
     M, P = float(meas.sum()), float(pred.sum())
     predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone
@@ -140,6 +163,7 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted / target
     f_p = np.minimum(f_p, settings.max_factor)
     grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
-    extra = np.where(grow, np.ceil(plan.N * (f_p - 1.0)), 0.0)
+    u = np.random.default_rng(ROUNDING_SEED).random(n)
+    extra = np.where(grow, np.floor(plan.N * (f_p - 1.0) + u), 0.0)
     extra = np.minimum(extra, np.maximum(budget.n_max - plan.N, 0)).astype(np.int64)
     return Verdict(extra, float(k), float(f), m)

@@ -197,7 +197,7 @@ def verify(ctx: Context, d: Delivery) -> str:
     plan = plan_final(info.spec, info.width, info.height, pilot.pilot, tree)
     final = merge_results([kv for kv in results if kv[0].startswith("f")], info.n_pixels,
                           include_pilot=False, pilot=False)
-    verdict = rjob.check(final.sums, plan.schedule, plan.job)
+    verdict = rjob.check(final.sums, pilot.pilot, plan.schedule, plan.job)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:
         extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - plan.samples, 0))

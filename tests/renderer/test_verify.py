@@ -149,7 +149,7 @@ def test_a_real_render_checks_its_plan_and_merges_the_top_up():
     assert np.array_equal(off.out.samples.ravel(), off.schedule.plan.N) and off.verdict.samples == 0
     # the verdict is a pure function of the final samples: recomputed from the final stage alone
     if v.samples:
-        again = check(_final_only(res), res.schedule, job)
+        again = check(_final_only(res), res.pilot, res.schedule, job)
         assert np.array_equal(again.extra, v.extra)
 
 
