@@ -1,0 +1,26 @@
+"""`tolfarm render SCENE --tolerance ...`: the embedded default, in-process, end to end."""
+from __future__ import annotations
+
+import json
+
+from conftest import example_doc
+
+from service.cli import main
+
+
+def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_round(tmp_path, capsys):
+    scene = tmp_path / "gap_room.json"
+    scene.write_text(json.dumps(example_doc("gap_room", 24)))  # the pilot under-predicts it: a top-up
+    out = tmp_path / "out"
+    code = main(["render", str(scene), "--tolerance", "0.02", "--mode", "image_relmse", "--seed", "1",
+                 "-o", str(out), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    for name in ("image.exr", "image.png", "error.exr", "summary.json", "maps/samples.png", "maps/r1.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    v = summary["verify"]
+    assert v["extra_camera_samples"] > 0 and v["factor"] > 1.05
+    assert summary["final"]["camera_samples"] > summary["final_predicted"]["camera_samples"]
+    assert "top-up" in printed and f"{v['extra_camera_samples']} samples added" in printed
+    assert summary["pilot"]["rounds"] == 1
