@@ -350,13 +350,15 @@ def main() -> None:
                     "small enough that 2 workers share the last tasks evenly (the local render cuts "
                     "the same tasks)")
     ap.add_argument("--tiny-size", type=int, default=128, help="image edge of the tiny-task job")
+    ap.add_argument("--no-verify", action="store_true",
+                    help="the job without its verification round (renderer.verify), farm and local")
     args = ap.parse_args()
 
     doc = json.loads((ROOT / args.scene).read_text())
     doc["camera"]["width"] = doc["camera"]["height"] = args.size
     err = f"image_relmse tolerance {args.tolerance:g}"
-    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": args.tolerance}, "seed": 3,
-            "task_rays": args.task_rays}
+    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": args.tolerance,
+                                        "verify": not args.no_verify}, "seed": 3, "task_rays": args.task_rays}
     print(f"job: {args.scene} at {args.size}x{args.size}, {err}, seed 3, {args.task_rays:g} predicted "
           f"rays per final task; {load()}", flush=True)
 
