@@ -40,14 +40,14 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     verification round; returns the assembled outputs and a JSON-ready summary."""
     W, H = scene.camera.width, scene.camera.height
     t0 = time.perf_counter()
-    ptasks, pres, round_tasks = [], [], pilot_tasks(W, H, job)
+    merged, round_tasks = None, pilot_tasks(W, H, job)
     while round_tasks:
-        pres += run_tasks(scene, round_tasks, seed, trace, threads,
-                          (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None)
-        ptasks += round_tasks
-        # every round's tasks merged again from the start in task order, as the farm merges p0, p1, ...
-        psums, pstats = merge_results(W * H, ptasks, pres, levels=len(job.pilot_rates))
-        round_tasks = more_pilot(psums, W, H, job)
+        res = run_tasks(scene, round_tasks, seed, trace, threads,
+                        (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None)
+        # each round merged after the earlier ones, in task order, as the farm merges p0, p1, ...
+        merged = merge_results(W * H, round_tasks, res, levels=len(job.pilot_rates), into=merged)
+        round_tasks = more_pilot(merged[0], W, H, job)
+    psums, pstats = merged
     t1 = time.perf_counter()
     sched = schedule(psums, pstats, W, H, job)
     ftasks = final_tasks(sched.plan, W, H, job)
@@ -58,13 +58,14 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                      (lambda t, r: progress("final", t, r, ftasks)) if progress else None,
                      order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
     t3 = time.perf_counter()
-    verdict = check(merge_results(W * H, ftasks, fres)[0], psums, sched, job)
+    fsums, _ = merge_results(W * H, ftasks, fres)
+    verdict = check(fsums, psums, sched, job)
     ttasks = topup_tasks(sched.plan, verdict, W, H, job)
     tres = run_tasks(scene, ttasks, seed, trace, threads,
                      (lambda t, r: progress("topup", t, r, ttasks)) if progress else None,
                      order=longest_first(ttasks, sched.plan.cost_sample))
-    # one merge in task order, final tasks then top-up tasks, as the farm merges f0, f1, ...
-    fsums, _ = merge_results(W * H, ftasks + ttasks, fres + tres)
+    # the top-up merged after the final tasks, as the farm merges f0, f1, ... (its ids continue them)
+    merge_results(W * H, ttasks, tres, into=(fsums, None))
     t4 = time.perf_counter()
     out = assemble(fsums, sched, W, H)
     times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "verify": t4 - t3,

@@ -104,10 +104,18 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
 
 
 def merge_results(n_pixels: int, tasks: Iterable[Task], results: Iterable[TaskResult],
-                  levels: int | None = None) -> tuple[SampleSums, PilotSums | None]:
-    """Merge task results into image-wide accumulators (n_pixels,), in the order given."""
-    sums = SampleSums.zeros(n_pixels)
-    psums = PilotSums.zeros(n_pixels, levels) if levels is not None else None
+                  levels: int | None = None, into: tuple[SampleSums, PilotSums | None] | None = None
+                  ) -> tuple[SampleSums, PilotSums | None]:
+    """Merge task results into image-wide accumulators (n_pixels,), in the order given.
+
+    into: accumulators of earlier tasks to go on merging into (updated in place and returned),
+    the same bytes as merging all the tasks from zeros in one call; otherwise new ones, with a
+    PilotSums of `levels` levels if levels is given."""
+    if into is not None:
+        sums, psums = into
+    else:
+        sums = SampleSums.zeros(n_pixels)
+        psums = PilotSums.zeros(n_pixels, levels) if levels is not None else None
     for t, r in zip(tasks, results):
         sums.merge_into(t.pixels, r.sums)
         if psums is not None and r.pilot is not None:
