@@ -192,12 +192,10 @@ def verify(ctx: Context, d: Delivery) -> str:
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)
     results = [(k.decode(), v) for k, v in ctx.r.hgetall(keys.job_results(d.job_id)).items()]
-    pilot = merge_results([kv for kv in results if kv[0].startswith("p")], info.n_pixels, image=False)
-    tree = pilot.tree if pilot.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-    plan = plan_final(info.spec, info.width, info.height, pilot.pilot, tree)
-    final = merge_results([kv for kv in results if kv[0].startswith("f")], info.n_pixels,
-                          include_pilot=False, pilot=False)
-    verdict = rjob.check(final.sums, pilot.pilot, plan.schedule, plan.job)
+    merged = merge_results(results, info.n_pixels, include_pilot=False)  # sums: the final tasks'
+    tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
+    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
+    verdict = rjob.check(merged.sums, merged.pilot, plan.schedule, plan.job)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:
         extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - plan.samples, 0))
