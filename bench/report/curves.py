@@ -91,21 +91,15 @@ def _next(pts: list[dict], error_falls_with_x: bool = True) -> float | None:
     return best["x"] * EXTEND_TO / best["e"]
 
 
-def uniform_curve(scene, ref: Reference, spps: list[int], repeats: int) -> list[dict]:
-    pts, todo, extra = [], list(spps), 0
-    while todo:
-        spp = todo.pop(0)
-        times, errs, rms, rays = [], [], [], 0
-        for rep in range(repeats):
-            img, dt, rays = uniform_render(scene, spp, 1000 * spp + rep)
-            times.append(dt)
-            errs.append(relmse(img, ref))
-            rms.append(rmse(img, ref))
-        W, H = scene.size
-        pts.append(_point(spp, times, errs, rms, rays_per_sample=rays / (W * H * spp)))
-        if not todo and extra < MAX_EXTRA and (nxt := _next(pts)):
-            todo, extra = [int(round(nxt))], extra + 1
-    return pts
+def _uniform_run(scene, ref: Reference, spp: int, rep: int) -> dict:
+    img, dt, rays = uniform_render(scene, spp, 1000 * spp + rep)
+    return {"t": dt, "e": relmse(img, ref), "r": rmse(img, ref), "rays": rays}
+
+
+def _uniform_point(scene, spp: int, runs: list[dict]) -> dict:
+    W, H = scene.size
+    return _point(spp, [r["t"] for r in runs], [r["e"] for r in runs], [r["r"] for r in runs],
+                  rays_per_sample=runs[-1]["rays"] / (W * H * spp))
 
 
 def tolerance_run(scene, mode: str, value: float, seed: int):
@@ -115,35 +109,62 @@ def tolerance_run(scene, mode: str, value: float, seed: int):
     return res, time.perf_counter() - t
 
 
-def tolfarm_curve(scene, ref: Reference, tolerances: list[float], repeats: int) -> tuple[list[dict], dict]:
-    """Points of the image_relmse sweep, and the last run at the tolerance nearest TARGET
-    (its LocalResult, for the variance calibration and the cost figures)."""
-    pts, keep, todo, n_extra = [], {}, list(tolerances), 0
-    near = min(tolerances, key=lambda v: abs(np.log(v / TARGET)))
-    while todo:
-        tol = todo.pop(0)
-        times, errs, rms, extra, images = [], [], [], [], []
-        for rep in range(repeats):
-            res, dt = tolerance_run(scene, "image_relmse", tol, 5000 + 97 * rep + int(1 / tol))
-            times.append(dt)
-            images.append(res.out.image)
-            errs.append(relmse(res.out.image, ref))
-            rms.append(rmse(res.out.image, ref))
-            s = res.summary
-            extra.append({"pilot_s": s["times_s"]["pilot"], "final_s": s["times_s"]["final"],
-                          "verify_s": s["times_s"]["verify"], "verify": s.get("verify"),
-                          "sched_s": s["times_s"]["scheduling"], "predicted": s["tolerance"]["predicted_error"],
-                          "pilot_samples": s["pilot"]["camera_samples"], "pilot_rays": s["pilot"]["rays"],
-                          "final_samples": s["final"]["camera_samples"], "final_rays": s["final"]["rays"],
-                          "levels": s["levels"]})
-            if tol == near:
-                keep = {"result": res, "tolerance": tol}
-        pts.append(_point(tol, times, errs, rms, runs=extra, relmse_spread=relmse_from_spread(images, ref),
-                          pilot_share=statistics.median(e["pilot_s"] / t for e, t in zip(extra, times)),
-                          final_t=statistics.median(e["final_s"] for e in extra)))
-        if not todo and n_extra < MAX_EXTRA and (nxt := _next(pts, error_falls_with_x=False)):
-            todo, n_extra = [float(f"{nxt:.2g}")], n_extra + 1
-    return pts, keep
+def _tolfarm_run(scene, ref: Reference, tol: float, rep: int) -> dict:
+    res, dt = tolerance_run(scene, "image_relmse", tol, 5000 + 97 * rep + int(1 / tol))
+    s = res.summary
+    return {"t": dt, "e": relmse(res.out.image, ref), "r": rmse(res.out.image, ref), "result": res,
+            "extra": {"pilot_s": s["times_s"]["pilot"], "final_s": s["times_s"]["final"],
+                      "verify_s": s["times_s"]["verify"], "verify": s.get("verify"),
+                      "sched_s": s["times_s"]["scheduling"], "predicted": s["tolerance"]["predicted_error"],
+                      "pilot_samples": s["pilot"]["camera_samples"], "pilot_rays": s["pilot"]["rays"],
+                      "final_samples": s["final"]["camera_samples"], "final_rays": s["final"]["rays"],
+                      "levels": s["levels"]}}
+
+
+def _tolfarm_point(tol: float, runs: list[dict], ref: Reference) -> dict:
+    times, extra = [r["t"] for r in runs], [r["extra"] for r in runs]
+    return _point(tol, times, [r["e"] for r in runs], [r["r"] for r in runs], runs=extra,
+                  relmse_spread=relmse_from_spread([r["result"].out.image for r in runs], ref),
+                  pilot_share=statistics.median(e["pilot_s"] / t for e, t in zip(extra, times)),
+                  final_t=statistics.median(e["final_s"] for e in extra))
+
+
+def paired_curves(scene, ref: Reference, spps: list[int], tolerances: list[float], repeats: int
+                  ) -> tuple[list[dict], list[dict], dict]:
+    """The uniform sweep and the image_relmse sweep, measured interleaved: repeat k of every
+    uniform point and of every tolerance runs before repeat k + 1 of any, so a change of the
+    machine's load over the minutes of the sweep falls on both curves alike and their ratio (the
+    headline's tolfarm / uniform) is measured in the same minutes. Then, for a curve that did not
+    reach 1e-3, up to MAX_EXTRA more points, each point's repeats back to back.
+
+    Returns (uniform points, tolfarm points, keep): keep is the last run at the tolerance nearest
+    TARGET ({"result": LocalResult, "tolerance": t}, for the variance calibration and the cost
+    figures), {} without tolerances."""
+    u_runs = {spp: [] for spp in spps}
+    t_runs = {tol: [] for tol in tolerances}
+    for rep in range(repeats):
+        for spp in spps:
+            u_runs[spp].append(_uniform_run(scene, ref, spp, rep))
+        for tol in tolerances:
+            t_runs[tol].append(_tolfarm_run(scene, ref, tol, rep))
+    upts = [_uniform_point(scene, spp, runs) for spp, runs in u_runs.items()]
+    tpts = [_tolfarm_point(tol, runs, ref) for tol, runs in t_runs.items()]
+    for _ in range(MAX_EXTRA if upts else 0):
+        if not (nxt := _next(upts)):
+            break
+        spp = int(round(nxt))
+        upts.append(_uniform_point(scene, spp, [_uniform_run(scene, ref, spp, r) for r in range(repeats)]))
+    for _ in range(MAX_EXTRA if tpts else 0):
+        if not (nxt := _next(tpts, error_falls_with_x=False)):
+            break
+        tol = float(f"{nxt:.2g}")
+        t_runs[tol] = [_tolfarm_run(scene, ref, tol, r) for r in range(repeats)]
+        tpts.append(_tolfarm_point(tol, t_runs[tol], ref))
+    keep = {}
+    if tolerances:
+        near = min(tolerances, key=lambda v: abs(np.log(v / TARGET)))
+        keep = {"result": t_runs[near][-1]["result"], "tolerance": near}
+    return upts, tpts, keep
 
 
 def relmse_from_spread(images: list[np.ndarray], ref: Reference) -> float | None:

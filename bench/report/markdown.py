@@ -42,10 +42,11 @@ def _header(data: dict) -> list[str]:
           f"{load.get('cores_busy_others', float('nan')):.2f} of its {m.get('cores')} cores busy on average "
           f"(this report: {load.get('cores_busy_report', float('nan')):.2f}); load average "
           f"{_f(load.get('loadavg_start', [None])[0])} at the start, {_f(load.get('loadavg_end', [None])[0])} at "
-          "the end. All timings are therefore slower than on an idle machine and noisier. Within a scene the "
-          "curves run one after another (uniform, tolfarm, Mitsuba llvm, Mitsuba scalar), each point's runs "
-          "back to back, so a change of load between curves shifts their ratios: the times of every run are "
-          "listed with each point.", "",
+          "the end. All timings are therefore slower than on an idle machine and noisier. Within a scene "
+          "tolfarm uniform and tolfarm to a tolerance run interleaved (repeat k of every point of both "
+          "curves before repeat k + 1 of any), so their ratio is measured in the same minutes; the Mitsuba "
+          "curves run after them, each point's runs back to back, so a change of load shifts the ratios "
+          "against Mitsuba: the times of every run are listed with each point.", "",
           f"Timings are medians of {cfg.get('repeats')} run(s) with different seeds, all renderers in the same "
           "run on all cores; an error is the median over the same runs.", ""]
     if not data.get("mitsuba", {}).get("available"):

@@ -86,11 +86,10 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     out["uniform_k_probe"] = k
     if ref.spp and ref.renderer.startswith("tolfarm uniform"):  # thousands of samples: robust to fireflies
         k = max(k, ref.noise_relmse * ref.spp)
-    out["curves"]["uniform"] = curves.uniform_curve(sc, ref, curves.spp_for(k, cfg.uniform_targets), cfg.repeats)
-    log(f"  uniform {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in out['curves']['uniform']]}")
-    partial(out)
-    pts, keep = curves.tolfarm_curve(sc, ref, cfg.tol_targets, cfg.repeats)
-    out["curves"]["tolfarm"] = pts
+    upts, pts, keep = curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets), cfg.tol_targets,
+                                           cfg.repeats)
+    out["curves"]["uniform"], out["curves"]["tolfarm"] = upts, pts
+    log(f"  uniform {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in upts]}")
     log(f"  tolfarm {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in pts]}")
     partial(out)
     if keep:

@@ -89,3 +89,21 @@ def test_relmse_from_the_runs_spread_ignores_the_reference_noise():
     assert rows[0] == ("s", "image_relmse", 1e-3, pytest.approx(2.0), pytest.approx(1.1))
     assert rows[1][4] is None
     assert "from the spread" in summary.goals(data)[-1]
+
+
+def test_uniform_and_tolfarm_points_are_measured_interleaved(monkeypatch):
+    """Repeat k of every uniform and tolfarm point runs before repeat k + 1 of any (real renders
+    of an 8 x 8 Cornell box; the run functions are only wrapped to log their order)."""
+    from bench.report import curves
+    sc = scenes.load("cornell", size=(8, 8))
+    ref = scenes.Reference(image=np.full((8, 8, 3), 0.2), var=np.zeros((8, 8, 3)), renderer="test", seconds=0.0)
+    order = []
+    real_u, real_t = curves._uniform_run, curves._tolfarm_run
+    monkeypatch.setattr(curves, "_uniform_run", lambda s, r, spp, rep: order.append(("u", spp, rep)) or real_u(s, r, spp, rep))
+    monkeypatch.setattr(curves, "_tolfarm_run", lambda s, r, tol, rep: order.append(("t", tol, rep)) or real_t(s, r, tol, rep))
+    monkeypatch.setattr(curves, "MAX_EXTRA", 0)
+    upts, tpts, keep = curves.paired_curves(sc, ref, [1, 2], [0.5], repeats=2)
+    assert order == [("u", 1, 0), ("u", 2, 0), ("t", 0.5, 0), ("u", 1, 1), ("u", 2, 1), ("t", 0.5, 1)]
+    assert [p["x"] for p in upts] == [1, 2] and [p["x"] for p in tpts] == [0.5]
+    assert all(len(p["times"]) == 2 and np.isfinite(p["e"]) for p in upts + tpts)
+    assert keep["tolerance"] == 0.5 and keep["result"].out.image.shape == (8, 8, 3)
