@@ -1,0 +1,156 @@
+"""Study: would a two-round final stage, its second round allocated from the first's measured
+variance, beat the pilot's allocation? (Not in the product; a measured answer for issue 3.)
+
+    python bench/two_round_study.py [--scene cornell] [--size 64] [--target 1e-3] [--seeds 3]
+
+Why ask: bench/efficiency_model.py splits the loss against the method's ceiling (Cornell 64^2,
+1e-3, in rays): the pilot's rates with the exact N would give 1.31x uniform, the pilot's rates
+with the pilot's N give 1.08x, so most of the loss is N, sized from a 6-sample pilot.
+
+Variants, against the product (`render_to_tolerance`, the verification round included):
+  window  round 1 renders alpha N_p (at least min(N_p, 2)); each pixel's per-sample relMSE
+          u_q = mean_c s_qc^2 / (I_qc^2 + eps) is measured; pixel p's estimate is the mean of u
+          over its 3x3 neighbours WITHOUT p (so p's extra count is independent of p's samples);
+          round 2 tops every pixel up to max(N1_p, lambda sqrt(u_p / C_p)).
+  ratio   the same, but p's estimate is the pilot's prediction times the neighbours' measured /
+          predicted ratio (keeps the pilot's per-pixel shape, corrects its level locally).
+lambda for the pixels of one checkerboard colour is solved from the other colour's measured
+terms alone, mean_q u_q / max(N1_q, lambda g_q) = target (each q's own u: an unbiased predictor
+of its error, since N_q does not depend on it), so no pixel's count depends on its own samples.
+
+Measured (session 6, 3 seeds, relMSE against a 2048-spp uniform render of the same size;
+efficiency = 1 / (relMSE x rays), pilot included; achieved / target in brackets):
+  scene (size, target)         product         window          ratio
+  cornell (64^2, 1e-3)         135.3 (1.01)    148.9 (1.01)    144.6 (1.02)
+  radiosity_box (64^2, 1e-3)    93.8 (0.97)    103.8 (1.00)     93.5 (1.02)
+  mountain_low (64^2, 2e-4)    10193 (0.97)     9651 (0.97)    10201 (0.98)
+  gap_room (32^2, 2e-3)         13.5 (1.29)     12.8 (1.39)     14.2 (1.35)
+So +10% on the Cornell and radiosity boxes, -5% on the mountain and gap_room (window), or
++7% / 0% / 0% / +5% (ratio): no variant wins everywhere, and none comes near the 1.5x target.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from renderer.budget import Tolerance
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings, cut_tasks, more_pilot, pilot_tasks, schedule
+from renderer.local import render_to_tolerance
+from renderer.scene import load_scene
+from renderer.tasks import longest_first, merge_results, run_tasks, uniform_tasks
+from renderer.tracer import TraceSettings
+
+ROOT = Path(__file__).parents[1]
+EPS = 1e-2  # relMSE epsilon, as BudgetSettings.relmse_eps
+
+
+def neighbour_mean(u: np.ndarray, ok: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) mean of u over the 3x3 neighbours of each pixel where ok, the pixel itself left out;
+    (n,) how many neighbours counted."""
+    U = np.pad(np.where(ok, u, 0.0).reshape(H, W), 1)
+    C = np.pad(ok.astype(np.float64).reshape(H, W), 1)
+    su, sc = np.zeros((H, W)), np.zeros((H, W))
+    for dy in range(3):
+        for dx in range(3):
+            if (dy, dx) != (1, 1):
+                su += U[dy:dy + H, dx:dx + W]
+                sc += C[dy:dy + H, dx:dx + W]
+    return (su / np.maximum(sc, 1)).ravel(), sc.ravel()
+
+
+def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
+    """lambda with mean(u / max(N1, lambda g)) = target (bisection; the error falls with lambda)."""
+    def err(lam):
+        return float(np.mean(u / np.maximum(np.maximum(N1, lam * g), 1e-300)))
+    lo, hi = 0.0, 1.0
+    while err(hi) > target and hi < 1e30:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if err(mid) > target else (lo, mid)
+    return hi
+
+
+def two_round(scene, W, H, job, trace, seed, variant, alpha=0.5):
+    """(image (n, 3), rays incl. the pilot's) of one two-round render."""
+    n = W * H
+    merged, rt = None, pilot_tasks(W, H, job)
+    while rt:
+        merged = merge_results(n, rt, run_tasks(scene, rt, seed, trace), levels=len(job.pilot_rates), into=merged)
+        rt = more_pilot(merged[0], W, H, job)
+    psums, pstats = merged
+    sched = schedule(psums, pstats, W, H, job)
+    p = sched.plan
+    u01 = np.random.default_rng(1234).random(n)  # fixed: knows nothing of the samples
+    N1 = np.where(p.N > 0, np.maximum(np.minimum(p.N, 2), np.floor(alpha * p.N + u01)), 0).astype(np.int64)
+    t1 = cut_tasks(N1, np.zeros_like(N1), p, W, H, job)
+    fs, _ = merge_results(n, t1, run_tasks(scene, t1, seed, trace, order=longest_first(t1, p.cost_sample)))
+    I = (psums.sum_rgb + fs.sum_rgb) / np.maximum(psums.count + fs.count, 1)[:, None]
+    ok = fs.count >= 2
+    upred = p.var_sample / (sched.stats.I ** 2 + EPS)
+    u = np.where(ok, np.mean(fs.variance_rgb() / (I ** 2 + EPS), axis=1), upred)
+    a, cnt = neighbour_mean(u, ok, W, H)
+    if variant == "ratio":
+        b, _ = neighbour_mean(upred, ok, W, H)
+        est = np.where((cnt > 0) & (b > 0), upred * a / np.maximum(b, 1e-300), upred)
+    else:
+        est = np.where(cnt > 0, a, upred)
+    g = np.sqrt(est / np.maximum(p.cost_sample, 1.0))
+    colour = (np.arange(n) % W + np.arange(n) // W) % 2
+    lam = np.array([solve_lambda(u[colour != c], N1[colour != c], g[colour != c], job.tolerance.value)
+                    for c in (0, 1)])
+    total = np.maximum(N1, np.floor(lam[colour] * g + u01[::-1])).astype(np.int64)
+    extra = np.minimum(total - N1, np.maximum(4 * p.N - N1, 0))
+    t2 = cut_tasks(extra, N1, p, W, H, job)
+    merge_results(n, t2, run_tasks(scene, t2, seed, trace, order=longest_first(t2, p.cost_sample)), into=(fs, None))
+    return fs.image(), int(fs.rays.sum() + psums.rays.sum())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", default="cornell")
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--target", type=float, default=1e-3)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--ref-spp", type=int, default=2048)
+    a = ap.parse_args()
+    raw = json.loads((ROOT / "examples" / f"{a.scene}.json").read_text())
+    raw["camera"]["width"] = raw["camera"]["height"] = a.size
+    doc = load_scene(raw)
+    scene, trace, W = compile_scene(doc), TraceSettings(max_depth=doc.max_depth), a.size
+    n = W * W
+    cache = ROOT / "bench" / "out" / f"two_round_ref_{a.scene}_{a.size}_{a.ref_spp}.npz"
+    if not cache.exists():
+        t = uniform_tasks(W, W, a.ref_spp)
+        s, _ = merge_results(n, t, run_tasks(scene, t, 999, trace))
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, ref=s.image(), var=s.variance_rgb() / np.maximum(s.count, 1)[:, None])
+    d = np.load(cache)
+    ref, ref_var = d["ref"], d["var"]
+
+    def relmse(img):
+        return float(np.mean(((img.reshape(-1, 3) - ref) ** 2 - ref_var) / (ref ** 2 + EPS)))
+
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=a.target))
+    rows = {"product": [], "window": [], "ratio": []}
+    for seed in range(a.seeds):
+        t = time.perf_counter()
+        res = render_to_tolerance(scene, job, seed=seed, trace=trace)
+        e = relmse(res.out.image)
+        rows["product"].append((e, int(res.final.rays.sum() + res.pilot.rays.sum())))
+        for v in ("window", "ratio"):
+            img, rays = two_round(scene, W, W, job, trace, seed, v)
+            rows[v].append((relmse(img), rays))
+    print(json.dumps({"scene": a.scene, "size": a.size, "target": a.target, "seeds": a.seeds, "variants": {
+        k: {"efficiency_per_Mray": round(float(np.median([1e6 / (e * r) for e, r in v])), 2),
+            "achieved_over_target": round(float(np.median([e for e, _ in v])) / a.target, 3)}
+        for k, v in rows.items()}}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
