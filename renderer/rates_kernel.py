@@ -32,14 +32,14 @@ from numba import njit
 _BISECT_STEPS = 80
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rounding_term(r):
     """fr (1 - fr) / r^2: the stochastic-rounding term of Var per unit of D (kappa / r)."""
     fr = r if r < 1.0 else r - math.floor(r)
     return fr * (1.0 - fr) / (r * r)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _objective(A, B, D, a, b, lam, r):
     var = A + B / r + D * _rounding_term(r)
     c = a + b * r
@@ -69,6 +69,10 @@ def _cubic_larger_root(c3, c1, c0, x0, x1):
     lo, hi = left, x1
     for _ in range(_BISECT_STEPS):
         mid = 0.5 * (lo + hi)
+        if mid == lo or mid == hi:
+            # adjacent doubles: g(lo) < 0 <= g(hi) keeps (lo, hi) fixed in every step left, so
+            # stopping here returns the same bits as the full count (~53 steps, not 80)
+            break
         if c3 * mid ** 3 + c1 * mid + c0 < 0.0:
             lo = mid
         else:
@@ -119,7 +123,7 @@ def best_rate(A, B, D, a, b, lam, lo, hi):
     return best_r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pixel_variance(V0, Vs, Hs, P, r):
     """Exact Var[F] of one pixel (same formula as renderer.variance.variance)."""
     v = V0
@@ -130,7 +134,7 @@ def pixel_variance(V0, Vs, Hs, P, r):
     return v
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pixel_cost(t, P, r):
     """Expected rays of one camera sample of one pixel (same as renderer.variance.cost)."""
     c = t[0]
@@ -145,9 +149,16 @@ def pixel_cost(t, P, r):
 def _descend(V0, Vs, Hs, P, t, r, lam, r_min, r_max, cap, max_sweeps, rtol):
     """Coordinate descent on one pixel, in place on r (L,). Returns the sweeps used."""
     L = r.size
+    # r_k's step reads only the other rates: if none of them changed since it last ran (the last
+    # L - 1 steps left their rate as it was), it would return r_k again (change 0), so it is
+    # skipped; bit for bit the same descent (with L = 1 the confirming sweep costs nothing)
+    quiet = 0
     for sweep in range(max_sweeps):
         change = 0.0
         for k in range(L):
+            if sweep > 0 and quiet >= L - 1 and r[k] == r[k]:
+                quiet += 1
+                continue
             # terms above level k
             A = V0
             a = t[0]
@@ -175,6 +186,7 @@ def _descend(V0, Vs, Hs, P, t, r, lam, r_min, r_max, cap, max_sweeps, rtol):
             hi = max(hi, r_min)
             new = best_rate(A, B, D, a, b, lam, r_min, hi)
             change = max(change, abs(new - r[k]) / r[k])
+            quiet = quiet + 1 if new == r[k] else 0
             r[k] = new
         if change <= rtol:
             return sweep + 1
@@ -186,7 +198,7 @@ VAR_BOUND = 0  # min C subject to Var <= bound (N fixed, hard case 4); feasible 
 COST_BOUND = 1  # min Var*C subject to C <= bound (breadth cap); feasible for small lam
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _feasible_score(V0, Vs, Hs, P, t, r, kind, bound):
     """(feasible, score to minimise) of rates r for a constraint kind."""
     v = pixel_variance(V0, Vs, Hs, P, r)
@@ -214,6 +226,7 @@ def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sw
     lam_f = pixel_cost(t, P, r) / v
     toward_feasible = 8.0 if kind == VAR_BOUND else 0.125
     found = False
+    lam_missed = np.nan  # the last lam of this walk whose rates were infeasible
     for _ in range(60):
         trial[:] = start
         _descend(V0, Vs, Hs, P, t, trial, lam_f, r_min, r_max, cap, max_sweeps, rtol)
@@ -221,6 +234,7 @@ def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sw
         if ok:
             found = True
             break
+        lam_missed = lam_f
         lam_f *= toward_feasible
     if not found:
         return
@@ -231,6 +245,11 @@ def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sw
     bracketed = False
     for _ in range(60):
         lam_i /= toward_feasible
+        if lam_i == lam_missed:
+            # the walk above already descended from `start` at this lam and missed: the same
+            # descent would miss again
+            bracketed = True
+            break
         trial[:] = start
         _descend(V0, Vs, Hs, P, t, trial, lam_i, r_min, r_max, cap, max_sweeps, rtol)
         ok, sc = _feasible_score(V0, Vs, Hs, P, t, trial, kind, bound)
@@ -260,7 +279,7 @@ def _lagrange_search(V0, Vs, Hs, P, t, r, kind, bound, r_min, r_max, cap, max_sw
             break
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lowest_feasible(V0, Vs, Hs, P, t, r, k, bound, r_min):
     """Smallest r_k in [r_min, r[k]] with Var <= bound, the other rates fixed (bisection; r[k]
     itself must be feasible). r is restored; returns the rate."""
