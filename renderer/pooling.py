@@ -22,40 +22,33 @@ from __future__ import annotations
 
 import numpy as np
 
+from renderer.pooling_kernels import box_sums, box_sums_image, integral_image
+
 
 class BoxSums:
     """Sums of per-pixel values over the k x k image window around each of n pixels (clipped at
-    the edges), from a summed-area table. The corners' flat indices are computed once per k, and
-    a whole image in order skips the scatter: the scheduling stage runs ~26 of these per job on
-    one core while the farm's other workers wait (Cornell 192^2: 82 of its 130 ms before)."""
+    the edges), from a summed-area table (renderer.pooling_kernels). A whole image in order
+    skips the scatter: the scheduling stage runs ~26-54 of these per job on one core while the
+    farm's other workers wait (Cornell 128^2: ~27 of level_stats' ~40 ms as numpy passes)."""
 
     def __init__(self, pixels: np.ndarray, width: int, height: int):
         self.pixels, self.width, self.height = pixels, width, height
         n = width * height
         self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
-        self.y, self.x = np.divmod(pixels, width)
-        self._corners: dict[int, tuple[np.ndarray, ...]] = {}
-
-    def _corner_index(self, k: int) -> tuple[np.ndarray, ...]:
-        if k not in self._corners:
-            h, W, H = k // 2, self.width, self.height
-            y0, y1 = np.clip(self.y - h, 0, H), np.clip(self.y + h + 1, 0, H)
-            x0, x1 = np.clip(self.x - h, 0, W), np.clip(self.x + h + 1, 0, W)
-            row = W + 1
-            self._corners[k] = (y1 * row + x1, y0 * row + x1, y1 * row + x0, y0 * row + x0)
-        return self._corners[k]
+        y, x = np.divmod(pixels, width)
+        self.y, self.x = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
+        self._integral = np.empty((height + 1, width + 1))
 
     def __call__(self, values: np.ndarray, k: int) -> np.ndarray:
         W, H = self.width, self.height
+        out = np.empty(self.y.shape[0])
         if self.in_order:
-            img = values.reshape(H, W)
+            integral_image(np.asarray(values, np.float64), W, H, self._integral)
+            box_sums_image(self._integral, int(k), out)
         else:
-            img = np.bincount(self.pixels, weights=values, minlength=W * H).reshape(H, W)
-        integral = np.zeros((H + 1, W + 1))
-        integral[1:, 1:] = img.cumsum(axis=0).cumsum(axis=1)
-        flat = integral.ravel()
-        a, b, c, d = self._corner_index(k)
-        return flat[a] - flat[b] - flat[c] + flat[d]
+            integral_image(np.bincount(self.pixels, weights=values, minlength=W * H), W, H, self._integral)
+            box_sums(self._integral, self.y, self.x, int(k), out)
+        return out
 
 
 def ratio(num, den):
