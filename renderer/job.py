@@ -68,6 +68,11 @@ class JobSettings:
     # (low mountain 128^2 at relMSE 1e-3: 0.33 M rays) and the Cornell box's 7 tasks left a core
     # idle for an eighth of the stage
     min_tasks: int = 32
+    # ... unless that makes them smaller than this many predicted rays (~10 ms on one core): each
+    # task costs ~1 ms of its own (one wavefront's Python and Embree calls per level), which a
+    # tiny task does not repay (low mountain 128^2 at relMSE 1e-3, 0.34 M rays: final stage
+    # 0.092 s in 32 tasks, 0.070 s in 8; median of 3, same run)
+    min_task_rays: float = 4e4
     rates: RateSettings = field(default_factory=RateSettings)
     budget: BudgetSettings = field(default_factory=BudgetSettings)
     pooling: PilotSettings = field(default_factory=PilotSettings)
@@ -81,8 +86,8 @@ class JobSettings:
             raise ValueError("pilot_rates must be integers >= 2, one per modelled level")
         if self.max_pilot_spp < 2 or not self.pilot_hits >= 0:  # a pilot_spp above it: one round
             raise ValueError("max_pilot_spp must be >= 2 and pilot_hits >= 0")
-        if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1:
-            raise ValueError("tile, task_rays and min_tasks must be positive")
+        if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1 or not self.min_task_rays >= 0:
+            raise ValueError("tile, task_rays and min_tasks must be positive, min_task_rays >= 0")
 
 
 def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
@@ -174,7 +179,7 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     order = np.concatenate(tile_pixels(width, height, job.tile))
     N = N[order]
     cost = np.maximum(plan.cost_sample[order], 1.0)
-    size = min(job.task_rays, max(float(np.sum(N * cost)) / job.min_tasks, 1.0))  # rays per task
+    size = min(job.task_rays, max(float(np.sum(N * cost)) / job.min_tasks, job.min_task_rays, 1.0))  # rays per task
     per_piece = np.maximum(1, np.floor(size / cost)).astype(np.int64)
     pieces = -(-N // per_piece)
     piece_px = np.repeat(np.arange(order.shape[0]), pieces)

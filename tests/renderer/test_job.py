@@ -84,7 +84,7 @@ def test_final_tasks_balance_predicted_cost(scene):
     plan = res.schedule.plan
     for settings, size in ((job, job.task_rays),  # tasks of task_rays predicted rays
                            # a small job: cut into min_tasks tasks instead
-                           (dataclasses.replace(job, min_tasks=64), plan.total_rays / 64)):
+                           (dataclasses.replace(job, min_tasks=64, min_task_rays=0.0), plan.total_rays / 64)):
         assert size <= job.task_rays
         tasks = final_tasks(plan, W, H, settings)
         costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
@@ -95,6 +95,9 @@ def test_final_tasks_balance_predicted_cost(scene):
             np.add.at(got, t.pixels, t.sample_count)
         assert np.array_equal(got, plan.N)
     assert 56 <= len(tasks) <= 72
+    # ... but not into tasks below min_task_rays, whose own overhead they would not repay
+    floor = dataclasses.replace(job, min_tasks=64, min_task_rays=plan.total_rays / 8)
+    assert 7 <= len(final_tasks(plan, W, H, floor)) <= 9
 
 
 @pytest.mark.parametrize("name", ["cornell", "mountain_low", "mountain_high", "radiosity_box", "gap_room"])

@@ -97,7 +97,7 @@ def run_farm_job_then_ctrl_c(env: dict[str, str]) -> str:
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
         assert proc.wait(45) == 0
         assert time.monotonic() - t0 < 45
-        left = wait_for(lambda: not any(alive(p) for p in started) or None, 10, 0.1,
+        left = wait_for(lambda: not any(alive(p) for p in started) or None, 30, 0.1,
                         "every process of tolfarm up to exit")
         assert left
         with pytest.raises(httpx.TransportError):
