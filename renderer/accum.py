@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .accum_kernels import add_rows, merge_samples
+
 
 @dataclass
 class SampleSums:
@@ -50,6 +52,11 @@ class SampleSums:
 
     def merge_into(self, idx: np.ndarray, other: "SampleSums") -> None:
         """Add `other` (pixels idx of self, no repeats in idx) into self, Chan's parallel formula."""
+        if _kernel_ready(idx, self, other, _SAMPLE_DTYPES):
+            merge_samples(idx, self.count, self.mean, self.m2, self.sum_rgb, self.sum2_rgb, self.rays,
+                          other.count, other.mean, other.m2, other.sum_rgb, other.sum2_rgb, other.rays)
+            return
+        # the same arithmetic in numpy, for accumulators of other dtypes or shapes
         na = self.count[idx].astype(np.float64)
         nb = other.count.astype(np.float64)
         n = na + nb
@@ -116,5 +123,32 @@ class PilotSums:
         return self.s2_sum.shape[1] - 1
 
     def merge_into(self, idx: np.ndarray, other: "PilotSums") -> None:
+        """Add `other` (pixels idx of self, no repeats in idx) into self."""
+        fast = _kernel_ready(idx, self, other, _PILOT_DTYPES)
         for name in ("s2_sum", "h_sum", "n_int", "n_par", "rays"):
-            getattr(self, name)[idx] += getattr(other, name)
+            if fast:
+                add_rows(idx, getattr(self, name), getattr(other, name))
+            else:
+                getattr(self, name)[idx] += getattr(other, name)
+
+
+_SAMPLE_DTYPES = {"sum_rgb": np.float64, "sum2_rgb": np.float64, "count": np.int64, "mean": np.float64,
+                  "m2": np.float64, "rays": np.int64}
+_PILOT_DTYPES = {"s2_sum": np.float64, "h_sum": np.float64, "n_int": np.int64, "n_par": np.int64,
+                 "rays": np.int64}
+
+
+def _kernel_ready(idx, into, other, dtypes: dict) -> bool:
+    """Whether the merge kernels apply: pixel ids (n,) of an integer dtype inside [0, rows of
+    into), and every field of both in the dtype zeros() makes, with matching row widths;
+    otherwise numpy does the same arithmetic (with its casts, negative ids and IndexErrors)."""
+    if not (isinstance(idx, np.ndarray) and idx.ndim == 1 and idx.dtype.kind in "iu"):
+        return False
+    rows = getattr(into, next(iter(dtypes))).shape[0]
+    if idx.size and (idx.min() < 0 or idx.max() >= rows):
+        return False
+    for name, dt in dtypes.items():
+        a, b = getattr(into, name), getattr(other, name)
+        if a.dtype != dt or b.dtype != dt or a.shape[1:] != b.shape[1:] or b.shape[0] != idx.shape[0]:
+            return False
+    return True

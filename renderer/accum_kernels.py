@@ -1,0 +1,39 @@
+"""Numba kernels of the exact merges of renderer.accum: Chan's formula and plain sums, per pixel.
+
+Element for element the operations of the numpy expressions they replace, in the same order
+(mean + delta nb / n; (m2_a + m2_b) + delta^2 na nb / n), so merged sums are bit for bit the
+same; one pass over the task's pixels instead of ~20 gathers, scatters and temporaries.
+"""
+from __future__ import annotations
+
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays,
+                  o_count, o_mean, o_m2, o_sum_rgb, o_sum2_rgb, o_rays):
+    """Add the o_* accumulators (n rows) into rows idx (n,) of the others (no repeats in idx)."""
+    for i in range(idx.shape[0]):
+        p = idx[i]
+        na = float(count[p])
+        nb = float(o_count[i])
+        n = na + nb
+        safe = n if n > 0 else 1.0
+        delta = o_mean[i] - mean[p]
+        new_mean = mean[p] + delta * nb / safe if n > 0 else 0.0
+        m2[p] = m2[p] + o_m2[i] + delta * delta * na * nb / safe
+        mean[p] = new_mean
+        for c in range(o_sum_rgb.shape[1]):
+            sum_rgb[p, c] += o_sum_rgb[i, c]
+            sum2_rgb[p, c] += o_sum2_rgb[i, c]
+        count[p] += o_count[i]
+        rays[p] += o_rays[i]
+
+
+@njit(cache=True, nogil=True)
+def add_rows(idx, into, other):
+    """into[idx[i], :] += other[i, :] (no repeats in idx)."""
+    for i in range(idx.shape[0]):
+        p = idx[i]
+        for c in range(other.shape[1]):
+            into[p, c] += other[i, c]
