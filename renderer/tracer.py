@@ -15,6 +15,8 @@ Pilot tasks also return the per-intersection statistics of method.md (g) (`Pilot
 """
 from __future__ import annotations
 
+import threading
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +47,46 @@ class TraceSettings:
 class TaskResult:
     sums: SampleSums  # per pixel of the task, in the task's pixel order
     pilot: PilotSums | None  # per pixel and level, pilot tasks only
+
+
+def _scene_tables(scene: CompiledScene):
+    """_geo_env of the scene, built once per scene object (every task of a job asks again)."""
+    with _tables_lock:
+        hit = _tables.get(id(scene))
+        if hit is not None and hit[0]() is scene:
+            return hit[1]
+    tables = _geo_env(scene)
+    with _tables_lock:
+        _tables[id(scene)] = (weakref.ref(scene), tables)
+        while len(_tables) > TABLES_KEPT:
+            _tables.pop(next(iter(_tables)))
+    return tables
+
+
+TABLES_KEPT = 4  # scenes whose kernel tables a process keeps (as renderer.accel keeps BVHs)
+_tables: dict[int, tuple] = {}
+_tables_lock = threading.Lock()
+
+
+def _take_buffers():
+    """A (parents, children, scratch) set of ray buffers: one a finished task gave back, or new.
+    Reused across the tasks of a process as across the levels and chunks of one task (every row
+    a kernel reads it wrote first), which saves each task regrowing them from nothing."""
+    with _spare_lock:
+        if _spare:
+            return _spare.pop()
+    return _RaySet(), _RaySet(), _LevelScratch()
+
+
+def _give_back(bufs) -> None:
+    with _spare_lock:
+        if len(_spare) < SPARE_KEPT:
+            _spare.append(bufs)
+
+
+SPARE_KEPT = 4  # buffer sets kept for later tasks: one per rendering thread
+_spare: list = []
+_spare_lock = threading.Lock()
 
 
 def _geo_env(scene: CompiledScene):
@@ -122,12 +164,15 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     L = rates.shape[1]
     sums = SampleSums.zeros(n)
     psums = PilotSums.zeros(n, L) if pilot else None
-    geo, env = _geo_env(scene)
+    geo, env = _scene_tables(scene)
     eps = 1e-5 * max(scene.extent, 1e-6)
-    bufs = (_RaySet(), _RaySet(), _LevelScratch())
-    for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
-        _trace_chunk(scene, accel, geo, env, eps, (pixels[slots], sample_start[slots] + first, count),
-                     np.repeat(slots, count), rates, seed, stream, settings, sums, psums, bufs)
+    bufs = _take_buffers()
+    try:
+        for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
+            _trace_chunk(scene, accel, geo, env, eps, (pixels[slots], sample_start[slots] + first, count),
+                         np.repeat(slots, count), rates, seed, stream, settings, sums, psums, bufs)
+    finally:
+        _give_back(bufs)
     return TaskResult(sums=sums, pilot=psums)
 
 
