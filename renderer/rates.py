@@ -16,11 +16,13 @@ Inputs are the arrays of a `renderer.pilot.LevelStats` (V0 (n,), Vs/Hs/p (n, L),
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from renderer import rates_kernel
+from renderer.tasks import default_threads
 from renderer.variance import survival
 
 
@@ -39,12 +41,41 @@ class RateSettings:
     max_rays: float = 64.0  # expected rays per camera sample
     max_sweeps: int = 200
     rtol: float = 1e-12
+    # threads the per-pixel searches run on (None: the process's cores). Pixels are independent,
+    # so the rates do not depend on it; the scheduling stage runs alone between the pilot and
+    # the final stage, with the other cores idle
+    threads: int | None = None
 
     def __post_init__(self):
         if not (0.0 < self.r_min <= 1.0 <= self.r_max) or not np.isfinite(self.r_max):
             raise ValueError(f"need 0 < r_min <= 1 <= r_max < inf, got [{self.r_min}, {self.r_max}]")
         if not self.max_rays > 0.0:
             raise ValueError(f"max_rays must be positive, got {self.max_rays}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1 or None, got {self.threads}")
+
+
+# pixels per block of the threaded searches: blocks are handed out as threads come free, since the
+# costly pixels cluster (a Lagrange search on the mountain, none in the sky)
+BLOCK_PIXELS = 512
+
+
+def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: int | None) -> None:
+    """kernel(*rows, *scalars, *out_rows) over blocks of pixels on `threads` threads (the rows:
+    (n, ...) arrays, out_rows written in place); the kernels release the GIL, and each pixel's
+    result is the same whichever block or thread computes it."""
+    n = rows[0].shape[0]
+    k = threads or default_threads()
+    if k <= 1 or n <= BLOCK_PIXELS:
+        kernel(*rows, *scalars, *out_rows)
+        return
+
+    def block(a: int) -> None:
+        b = min(a + BLOCK_PIXELS, n)
+        kernel(*(x[a:b] for x in rows), *scalars, *(x[a:b] for x in out_rows))
+
+    with ThreadPoolExecutor(max_workers=k) as pool:
+        list(pool.map(block, range(0, n, BLOCK_PIXELS)))
 
 
 def _arrays(stats):
@@ -60,8 +91,9 @@ def optimal_rates(stats, settings: RateSettings = RateSettings()) -> np.ndarray:
     roulette); every returned rate is finite and in [r_min, r_max]."""
     V0, Vs, Hs, P, t = _arrays(stats)
     out = np.ones_like(Vs)
-    rates_kernel.optimise_efficiency(V0, Vs, Hs, P, t, settings.r_min, settings.r_max,
-                                     settings.max_rays, settings.max_sweeps, settings.rtol, out)
+    _per_pixel(rates_kernel.optimise_efficiency, (V0, Vs, Hs, P, t),
+               (settings.r_min, settings.r_max, settings.max_rays, settings.max_sweeps, settings.rtol),
+               (out,), settings.threads)
     return out
 
 
@@ -74,8 +106,9 @@ def cheapest_rates(stats, var_target: np.ndarray, start: np.ndarray,
     V0, Vs, Hs, P, t = _arrays(stats)
     out = np.array(start, dtype=np.float64, order="C", copy=True)
     target = np.ascontiguousarray(var_target, dtype=np.float64)
-    rates_kernel.optimise_min_cost(V0, Vs, Hs, P, t, target, settings.r_min, settings.r_max,
-                                   settings.max_rays, settings.max_sweeps, settings.rtol, out)
+    _per_pixel(rates_kernel.optimise_min_cost, (V0, Vs, Hs, P, t, target),
+               (settings.r_min, settings.r_max, settings.max_rays, settings.max_sweeps, settings.rtol),
+               (out,), settings.threads)
     return out
 
 
@@ -87,7 +120,8 @@ def tightened_rates(stats, var_target: np.ndarray, start: np.ndarray,
     V0, Vs, Hs, P, t = _arrays(stats)
     out = np.array(start, dtype=np.float64, order="C", copy=True)
     target = np.ascontiguousarray(var_target, dtype=np.float64)
-    rates_kernel.tighten_all(V0, Vs, Hs, P, t, target, settings.r_min, out)
+    _per_pixel(rates_kernel.tighten_all, (V0, Vs, Hs, P, t, target), (settings.r_min,), (out,),
+               settings.threads)
     return out
 
 

@@ -355,7 +355,7 @@ def _efficient_one(V0, Vs, Hs, P, t, r, r_min, r_max, cap, max_sweeps, rtol):
         r[:] = trial
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, out):
     """Rates minimising Var * C with C <= cap for every pixel; out (n, L) is overwritten."""
     for j in range(V0.size):
@@ -363,7 +363,7 @@ def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, o
                        max_sweeps, rtol)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, rtol, rates):
     """For every pixel: cheapest rates with Var <= target[j] (and C <= cap), in place on rates.
 
@@ -388,7 +388,7 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
             _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tighten_all(V0, Vs, Hs, P, t, target, r_min, rates):
     """For every pixel with target[j] > 0 that its rates meet: lower them to Var = target[j]
     by `_tighten` alone, in place (the cheap step for a small slack: at N >= 2 rounded up the

@@ -145,3 +145,19 @@ def test_cheapest_rates_meet_target_at_least_cost():
     vg = variance(rep(st.V0), rep(st.Vs), rep(st.Hs), rep(st.p), mesh)
     cg = cost(rep(st.t), rep(st.p), mesh)
     assert cost(st.t, st.p, r)[0] <= cg[vg <= target[0]].min() * 1.01
+
+
+def test_threads_do_not_change_the_rates():
+    """The per-pixel searches on blocks of pixels across threads give the same bytes as one
+    thread over all pixels (every pixel's search is its own)."""
+    rng = np.random.default_rng(4)
+    n = 3 * 512 + 77  # several blocks, the last one short
+    st = SimpleNamespace(V0=rng.random(n) * 0.1, Vs=rng.random((n, 2)) * 0.05, Hs=rng.random((n, 2)),
+                         p=rng.uniform(0.2, 1.0, (n, 2)), t=rng.uniform(1.0, 3.0, (n, 3)))
+    one, two = RateSettings(threads=1), RateSettings(threads=2)
+    r1, r2 = optimal_rates(st, one), optimal_rates(st, two)
+    assert r1.tobytes() == r2.tobytes()
+    v = variance(st.V0, st.Vs, st.Hs, st.p, r1)
+    target = v * rng.choice([0.0, 1.3, 5.0], n)
+    assert cheapest_rates(st, target, r1, one).tobytes() == cheapest_rates(st, target, r1, two).tobytes()
+    assert tightened_rates(st, target, r1, one).tobytes() == tightened_rates(st, target, r1, two).tobytes()
