@@ -18,9 +18,12 @@ the whole image, too few for any pooling to estimate a variance from. After each
 the image-wide hit count (`pilot_hits`) is below job.pilot_hits and the pilot has fewer than
 job.max_pilot_spp samples per pixel, one more round doubles it (samples P..2P-1 of every pixel on
 the pilot stream, same rates, same tiles, merged after the earlier rounds in task order) and the
-decision is made again. Unbiased by construction: the decision looks only at pilot samples, and
-no pilot sample ever enters the image; the final samples are independent of it given the plan.
-Where the first round sees enough hits (every example scene) nothing changes.
+decision is made again. It also grows, up to job.cost_pilot_spp, while the final stage is
+predicted to cost more than job.pilot_cost_ratio times the pilot (`final_rays_estimate`): a
+bigger pilot's better plan pays only where the final stage dwarfs it (the Cornell and radiosity
+boxes at relMSE 1e-3 take 8 samples, the mountains, whose final stage costs about what the pilot
+does, stay at 4). Unbiased by construction: the decision looks only at pilot samples, and no
+pilot sample ever enters the image; the final samples are independent of it given the plan.
 """
 from __future__ import annotations
 
@@ -48,8 +51,18 @@ class JobSettings:
     # 8:(3,2,2) took 17% / 34% of the time, 6:(2,2) 6% / ~8%, 4:(2,2) 2% / 11%, and 6:(2,2) was
     # fastest on the Cornell box (1.53x uniform vs 0.72x, one run on a loaded machine); the
     # Jensen factor (renderer.budget) pays for the smaller pilot's noise in N.
-    pilot_spp: int = 6
+    pilot_spp: int = 4
     pilot_rates: tuple[int, ...] = (2, 2)
+    # The pilot is sized to the job as well (module docstring): a bigger pilot gives a better plan
+    # (less noise in N), which pays only where the final stage dwarfs the pilot. The first round
+    # has pilot_spp samples; rounds double it up to cost_pilot_spp while the final stage is
+    # predicted (final_rays_estimate) to cost more than pilot_cost_ratio times the pilot so far.
+    # Measured (bench/efficiency.py --size 128, relMSE 1e-3, time to target over uniform's, same
+    # run, median of 3-5): low mountain (final ~ the pilot) pilot 3 / 4 / 6 / 8: 0.37 / 0.36 /
+    # 0.33 / 0.28x; Cornell box (final ~20x the pilot at 4) 4 / 6 / 8 / 12: 1.00 / 1.02 / 1.01 /
+    # 1.02x; radiosity box (~28x) 4 / 6 / 8 / 12: 1.03 / 1.08 / 1.07 / 1.05x.
+    cost_pilot_spp: int = 8
+    pilot_cost_ratio: float = 10.0
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
     # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
     # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
@@ -86,6 +99,8 @@ class JobSettings:
             raise ValueError("pilot_rates must be integers >= 2, one per modelled level")
         if self.max_pilot_spp < 2 or not self.pilot_hits >= 0:  # a pilot_spp above it: one round
             raise ValueError("max_pilot_spp must be >= 2 and pilot_hits >= 0")
+        if not (self.cost_pilot_spp >= 1 and self.pilot_cost_ratio > 0):
+            raise ValueError("cost_pilot_spp must be >= 1 and pilot_cost_ratio > 0")
         if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1 or not self.min_task_rays >= 0:
             raise ValueError("tile, task_rays and min_tasks must be positive, min_task_rays >= 0")
 
@@ -124,12 +139,39 @@ def pilot_rounds(spp: int, job: JobSettings) -> int:
     return rounds
 
 
+def final_rays_estimate(samples: SampleSums, job: JobSettings) -> float:
+    """Rays the final stage will take, roughly, from the merged pilot's own camera samples (image
+    order) without a plan: each pixel's sample variance, value and rays per sample at the pilot's
+    rates, N sized for the tolerance (image_relmse by its Lagrange closed form), at least n_min.
+    Only decides whether a bigger pilot pays (more_pilot), so a factor of ~2 does not matter; it
+    costs a few numpy passes, not a scheduling step."""
+    count = samples.count.astype(np.float64)
+    ok = count >= 2
+    var = np.where(ok, samples.m2 / np.maximum(count - 1.0, 1.0), 0.0)
+    c = np.where(count > 0, samples.rays / np.maximum(count, 1.0), 0.0)
+    tol, budget = job.tolerance, job.budget
+    if tol.mode == "image_relmse":
+        w = var / (samples.mean ** 2 + budget.relmse_eps)
+        N = np.sqrt(w / np.maximum(c, 1.0)) * np.sum(np.sqrt(w * c)) / (max(ok.size, 1) * tol.value)
+    else:
+        scale = np.maximum(samples.mean, budget.relative_floor) if tol.mode == "pixel_relative" else 1.0
+        N = var / (tol.value * scale) ** 2
+    return float(np.sum(np.clip(N, budget.n_min, budget.n_max) * c))
+
+
 def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
     """The next pilot round's tasks, or [] if the merged pilot so far (samples, image order) is
-    big enough: it has job.pilot_hits hits (pilot_hits) or job.max_pilot_spp samples per pixel.
-    The round renders samples P .. min(2P, max_pilot_spp) - 1 of every pixel, P the pilot's size."""
+    big enough. It grows while it has fewer than job.pilot_hits hits (pilot_hits), up to
+    job.max_pilot_spp samples per pixel; and while the final stage is predicted to cost more than
+    job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp. The round
+    renders samples P .. min(2P, max_pilot_spp) - 1 of every pixel, P the pilot's size."""
     spp = pilot_spp_of(samples)
-    if spp >= job.max_pilot_spp or pilot_hits(samples) >= job.pilot_hits:
+    if spp >= job.max_pilot_spp:
+        return []
+    few_hits = pilot_hits(samples) < job.pilot_hits
+    pays = (spp < job.cost_pilot_spp
+            and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
+    if not (few_hits or pays):
         return []
     return pilot_tasks(width, height, job, spp, min(2 * spp, job.max_pilot_spp) - spp)
 

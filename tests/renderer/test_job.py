@@ -137,3 +137,31 @@ def test_adaptive_pilot_doubles_until_it_has_its_hits_or_its_cap():
     assert all((t.sample_start == spp).all() and (t.sample_count == spp).all() and t.pilot for t in nxt)
     capped = dataclasses.replace(job, pilot_hits=1e9, max_pilot_spp=5)
     assert render_to_tolerance(scene, capped, seed=0).summary["pilot"]["spp"] == 5  # 2, 4, then 5
+
+
+def test_the_pilot_grows_where_the_final_stage_dwarfs_it():
+    """The pilot doubles (pilot_spp -> cost_pilot_spp) only while the final stage is predicted to
+    cost more than pilot_cost_ratio times it: a tight tolerance on the Cornell box takes the
+    second round, a loose one does not, nor does a final stage the size of the pilot; the rule's
+    rough estimate is within a few times the plan's own prediction; and the grown pilot is
+    bit-identical to one of cost_pilot_spp samples rendered in one round."""
+    from renderer.job import final_rays_estimate
+
+    scene = example_scene("cornell", 24)
+    tight = JobSettings(tolerance=Tolerance(mode="image_relmse", value=5e-4))
+    loose = dataclasses.replace(tight, tolerance=Tolerance(mode="image_relmse", value=0.05))
+    a, b = render_to_tolerance(scene, tight, seed=2), render_to_tolerance(scene, loose, seed=2)
+    assert a.summary["pilot"]["spp"] == tight.cost_pilot_spp == 8 and a.summary["pilot"]["rounds"] == 2
+    assert b.summary["pilot"]["spp"] == loose.pilot_spp == 4 and b.summary["pilot"]["rounds"] == 1
+    est = final_rays_estimate(a.pilot, tight)
+    assert est > tight.pilot_cost_ratio * a.pilot.rays.sum()
+    assert 0.2 < est / a.schedule.plan.total_rays < 5
+    one = dataclasses.replace(tight, pilot_spp=8, cost_pilot_spp=8)  # the same samples, one round
+    c = render_to_tolerance(scene, one, seed=2)
+    assert c.summary["pilot"]["rounds"] == 1
+    np.testing.assert_allclose(c.pilot.mean, a.pilot.mean, rtol=1e-12, atol=0)
+    assert np.array_equal(c.pilot.count, a.pilot.count)
+    # pixel modes: the same rule, their N = var / tau
+    for mode, value, grows in (("pixel_absolute", 0.002, True), ("pixel_relative", 0.5, False)):
+        job = dataclasses.replace(tight, tolerance=Tolerance(mode=mode, value=value))
+        assert (render_to_tolerance(scene, job, seed=2).summary["pilot"]["spp"] == 8) is grows, mode
