@@ -60,8 +60,9 @@ def main() -> None:
     ap.add_argument("--uniform-spp", type=int, default=64)
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--pilot", action="append", default=None, metavar="SPP:M1,M2,..",
-                    help="pilot configuration(s) to compare in the same run, e.g. 8:3,2,2 (default: JobSettings')")
+    ap.add_argument("--pilot", action="append", default=None, metavar="SPP[-CAP]:M1,M2,..",
+                    help="pilot configuration(s) to compare in the same run, e.g. 8:3,2,2 (a fixed pilot of 8 "
+                         "samples) or 4-8:2,2 (4, grown up to 8 where the final stage dwarfs it); default: JobSettings'")
     ap.add_argument("--no-nee", action="store_true", help="pure path tracing (both renderers)")
     ap.add_argument("--size", type=int, default=None, help="render at size^2 instead of the scene's own")
     a = ap.parse_args()
@@ -79,15 +80,17 @@ def main() -> None:
             job = JobSettings(tolerance=tol)
         else:
             spp, rates = c.split(":")
-            job = JobSettings(tolerance=tol, pilot_spp=int(spp),
+            lo, _, hi = spp.partition("-")
+            job = JobSettings(tolerance=tol, pilot_spp=int(lo), cost_pilot_spp=int(hi or lo),
                               pilot_rates=tuple(int(x) for x in rates.split(",")))
-        configs[f"{job.pilot_spp}:{','.join(map(str, job.pilot_rates))}"] = job
+        configs[f"{job.pilot_spp}-{job.cost_pilot_spp}:{','.join(map(str, job.pilot_rates))}"] = job
     W, H = scene.camera.width, scene.camera.height
     ref, ref_var = reference(scene, name, trace, a.ref_spp)
     run_tasks(scene, uniform_tasks(W, H, 1)[:4], 0, trace)  # warm: compile / load kernels
     uni = []
     tol_t = {k: [] for k in configs}
     pilot_share = {k: [] for k in configs}
+    pilot_spp = {k: [] for k in configs}
     achieved = {k: [] for k in configs}
     for rep in range(a.repeats):
         tasks = uniform_tasks(W, H, a.uniform_spp)
@@ -103,6 +106,7 @@ def main() -> None:
             achieved[k].append(got)
             tol_t[k].append(dt * got / a.target)
             pilot_share[k].append(res.summary["times_s"]["pilot"] / dt)
+            pilot_spp[k].append(res.summary["pilot"]["spp"])
     u = statistics.median(uni)
     print(json.dumps({
         "scene": name, "target_relmse": a.target, "repeats": a.repeats, "nee": not a.no_nee,
@@ -116,6 +120,7 @@ def main() -> None:
             "achieved_relmse": [round(x, 7) for x in achieved[k]],
             "achieved_over_requested": round(statistics.median(achieved[k]) / a.target, 3),
             "pilot_share_of_time": round(statistics.median(pilot_share[k]), 3),
+            "pilot_spp": pilot_spp[k],
         } for k in configs},
     }, indent=1))
 

@@ -164,7 +164,8 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     big enough. It grows while it has fewer than job.pilot_hits hits (pilot_hits), up to
     job.max_pilot_spp samples per pixel; and while the final stage is predicted to cost more than
     job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp. The round
-    renders samples P .. min(2P, max_pilot_spp) - 1 of every pixel, P the pilot's size."""
+    renders samples P .. min(2P, cap) - 1 of every pixel, P the pilot's size and cap the limit of
+    the rule that asked for it (max_pilot_spp for hits, else cost_pilot_spp)."""
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
         return []
@@ -173,7 +174,8 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
         return []
-    return pilot_tasks(width, height, job, spp, min(2 * spp, job.max_pilot_spp) - spp)
+    to = min(2 * spp, job.max_pilot_spp if few_hits else job.cost_pilot_spp)
+    return pilot_tasks(width, height, job, spp, to - spp)
 
 
 @dataclass
