@@ -24,6 +24,7 @@ import numpy as np
 from .accel import Accel, get_accel
 from .accum import PilotSums, SampleSums
 from .allocator import keep_large_buffers
+from .chunk_kernels import chunk_pieces, expected_breadth
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
@@ -112,29 +113,24 @@ def _chunks(sample_count: np.ndarray, breadth: np.ndarray, chunk_rays: int):
 
     Yields per chunk its runs of samples: (slots (P,) int32, first sample offset within the
     pixel's range (P,) int64, samples in the run (P,) int64); a pixel whose samples alone exceed
-    a chunk is cut into runs. Runs, not samples: the camera kernel expands them.
+    a chunk is cut into runs. Runs, not samples: the camera kernel expands them. A pixel's
+    samples go in pieces of floor(chunk_rays / max(breadth, 1)) (at least 1), and a chunk closes
+    where the pieces' running cost (samples x max(breadth, 1)) crosses a multiple of chunk_rays
+    (renderer.chunk_kernels.chunk_pieces).
     """
-    cost = np.maximum(breadth, 1.0)
-    per_piece = np.maximum(1, (chunk_rays // cost).astype(np.int64))  # samples per piece, per slot
-    pieces = np.where(sample_count > 0, -(-sample_count // per_piece), 0)
-    piece_slot = np.repeat(np.arange(sample_count.shape[0], dtype=np.int32), pieces)
-    first_piece = np.cumsum(pieces) - pieces
-    piece_idx = np.arange(piece_slot.shape[0]) - np.repeat(first_piece, pieces)
-    piece_first = piece_idx * per_piece[piece_slot]
-    piece_n = np.minimum(per_piece[piece_slot], sample_count[piece_slot] - piece_first)
-    piece_cost = piece_n * cost[piece_slot]
-    chunk_of_piece = ((np.cumsum(piece_cost) - piece_cost) // chunk_rays).astype(np.int64)
-    bounds = np.flatnonzero(np.diff(chunk_of_piece)) + 1
-    for sel in np.split(np.arange(piece_slot.shape[0]), bounds):
-        if sel.size:
-            yield piece_slot[sel], piece_first[sel], piece_n[sel]
+    slot, first, count, start = chunk_pieces(np.ascontiguousarray(sample_count, np.int64),
+                                             np.ascontiguousarray(breadth, np.float64), int(chunk_rays))
+    for a, b in zip(start[:-1], start[1:]):
+        yield slot[a:b], first[a:b], count[a:b]
 
 
 def _expected_breadth(rates: np.ndarray) -> np.ndarray:
-    """Upper estimate of rays per camera sample per level, (n,), to size chunks."""
-    if rates.shape[1] == 0:
-        return np.ones(rates.shape[0])
-    return np.max(np.cumprod(np.maximum(rates, 1.0), axis=1), axis=1)
+    """Upper estimate of rays per camera sample per level, (n,), to size chunks: the largest
+    product of the first levels' rates, each at least 1."""
+    out = np.ones(rates.shape[0])
+    if rates.shape[1]:
+        expected_breadth(rates, out)
+    return out
 
 
 def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarray,

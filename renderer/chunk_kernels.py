@@ -1,0 +1,86 @@
+"""Numba kernels of the tracer's task set-up: expected breadth per pixel and the cut into chunks.
+
+The same operations as the numpy passes they replace (renderer.tracer's original _chunks), in one
+pass each instead of ~25 numpy calls per task (~0.25 ms of Python per task, more than a small
+task's tracing); float floor division as numpy computes it (`floor_divide`), so every chunk holds
+exactly the samples it held before.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def floor_divide(a, b):
+    """a // b for floats as numpy's floor_divide computes it (fmod, then the quotient snapped to
+    the nearest integer), b != 0."""
+    mod = np.fmod(a, b)
+    div = (a - mod) / b
+    if mod:
+        if (b < 0.0) != (mod < 0.0):
+            div -= 1.0
+    if div:
+        floordiv = math.floor(div)
+        if div - floordiv > 0.5:
+            floordiv += 1.0
+        return floordiv
+    return math.copysign(0.0, a / b)
+
+
+@njit(cache=True, nogil=True)
+def expected_breadth(rates, out):
+    """out[j] = max over levels of prod_{i <= level} max(rates[j, i], 1) (rates (n, L), L >= 1)."""
+    for j in range(rates.shape[0]):
+        prod = max(rates[j, 0], 1.0)
+        best = prod
+        for i in range(1, rates.shape[1]):
+            prod = prod * max(rates[j, i], 1.0)
+            if prod > best:
+                best = prod
+        out[j] = best
+
+
+@njit(cache=True, nogil=True)
+def chunk_pieces(sample_count, breadth, chunk_rays):
+    """The runs ("pieces") of each chunk (see renderer.tracer._chunks): (slot (P,) int32, first
+    sample offset (P,) int64, samples (P,) int64, chunk_start (C + 1,) int64: chunk c holds pieces
+    chunk_start[c] .. chunk_start[c + 1] - 1). chunk_rays > 0."""
+    n = sample_count.shape[0]
+    per_piece = np.empty(n, np.int64)
+    cost = np.empty(n)
+    total = 0
+    for i in range(n):
+        cost[i] = breadth[i] if breadth[i] > 1.0 else 1.0
+        pp = np.int64(floor_divide(float(chunk_rays), cost[i]))
+        per_piece[i] = pp if pp > 1 else 1
+        if sample_count[i] > 0:
+            total += -(-sample_count[i] // per_piece[i])
+    slot = np.empty(total, np.int32)
+    first = np.empty(total, np.int64)
+    count = np.empty(total, np.int64)
+    chunk_start = np.empty(total + 1, np.int64)
+    n_chunks = 0
+    q = 0
+    running = 0.0
+    prev_chunk = np.int64(0)
+    for i in range(n):
+        if sample_count[i] <= 0:
+            continue
+        pieces = -(-sample_count[i] // per_piece[i])
+        for k in range(pieces):
+            f = k * per_piece[i]
+            c = min(per_piece[i], sample_count[i] - f)
+            piece_cost = c * cost[i]
+            running += piece_cost
+            chunk = np.int64(floor_divide(running - piece_cost, float(chunk_rays)))
+            if q == 0 or chunk != prev_chunk:
+                chunk_start[n_chunks] = q
+                n_chunks += 1
+            prev_chunk = chunk
+            slot[q], first[q], count[q] = i, f, c
+            q += 1
+    chunk_start[n_chunks] = q
+    return slot, first, count, chunk_start[:n_chunks + 1]
