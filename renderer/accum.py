@@ -52,9 +52,9 @@ class SampleSums:
 
     def merge_into(self, idx: np.ndarray, other: "SampleSums") -> None:
         """Add `other` (pixels idx of self, no repeats in idx) into self, Chan's parallel formula."""
-        if _kernel_ready(idx, self, other, _SAMPLE_DTYPES):
-            merge_samples(idx, self.count, self.mean, self.m2, self.sum_rgb, self.sum2_rgb, self.rays,
-                          other.count, other.mean, other.m2, other.sum_rgb, other.sum2_rgb, other.rays)
+        if _kernel_ready(idx, self, other, _SAMPLE_DTYPES) and merge_samples(
+                idx, self.count, self.mean, self.m2, self.sum_rgb, self.sum2_rgb, self.rays,
+                other.count, other.mean, other.m2, other.sum_rgb, other.sum2_rgb, other.rays):
             return
         # the same arithmetic in numpy, for accumulators of other dtypes or shapes
         na = self.count[idx].astype(np.float64)
@@ -126,9 +126,8 @@ class PilotSums:
         """Add `other` (pixels idx of self, no repeats in idx) into self."""
         fast = _kernel_ready(idx, self, other, _PILOT_DTYPES)
         for name in ("s2_sum", "h_sum", "n_int", "n_par", "rays"):
-            if fast:
-                add_rows(idx, getattr(self, name), getattr(other, name))
-            else:
+            # the kernel refuses every field alike (the same ids), before changing any
+            if not (fast and add_rows(idx, getattr(self, name), getattr(other, name))):
                 getattr(self, name)[idx] += getattr(other, name)
 
 
@@ -139,13 +138,11 @@ _PILOT_DTYPES = {"s2_sum": np.float64, "h_sum": np.float64, "n_int": np.int64, "
 
 
 def _kernel_ready(idx, into, other, dtypes: dict) -> bool:
-    """Whether the merge kernels apply: pixel ids (n,) of an integer dtype inside [0, rows of
-    into), and every field of both in the dtype zeros() makes, with matching row widths;
-    otherwise numpy does the same arithmetic (with its casts, negative ids and IndexErrors)."""
+    """Whether the merge kernels apply: pixel ids (n,) of an integer dtype, and every field of
+    both in the dtype zeros() makes, with matching row widths; otherwise (and where the kernels
+    find an id outside [0, rows)) numpy does the same arithmetic (with its casts, negative ids
+    and IndexErrors)."""
     if not (isinstance(idx, np.ndarray) and idx.ndim == 1 and idx.dtype.kind in "iu"):
-        return False
-    rows = getattr(into, next(iter(dtypes))).shape[0]
-    if idx.size and (idx.min() < 0 or idx.max() >= rows):
         return False
     for name, dt in dtypes.items():
         a, b = getattr(into, name), getattr(other, name)

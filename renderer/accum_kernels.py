@@ -12,7 +12,10 @@ from numba import njit
 @njit(cache=True, nogil=True)
 def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays,
                   o_count, o_mean, o_m2, o_sum_rgb, o_sum2_rgb, o_rays):
-    """Add the o_* accumulators (n rows) into rows idx (n,) of the others (no repeats in idx)."""
+    """Add the o_* accumulators (n rows) into rows idx (n,) of the others (no repeats in idx).
+    False, with nothing changed, if an id is outside [0, rows)."""
+    if not _in_range(idx, count.shape[0]):
+        return False
     for i in range(idx.shape[0]):
         p = idx[i]
         na = float(count[p])
@@ -28,12 +31,25 @@ def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays,
             sum2_rgb[p, c] += o_sum2_rgb[i, c]
         count[p] += o_count[i]
         rays[p] += o_rays[i]
+    return True
 
 
 @njit(cache=True, nogil=True)
 def add_rows(idx, into, other):
-    """into[idx[i], :] += other[i, :] (no repeats in idx)."""
+    """into[idx[i], :] += other[i, :] (no repeats in idx); False, with nothing changed, if an id
+    is outside [0, rows)."""
+    if not _in_range(idx, into.shape[0]):
+        return False
     for i in range(idx.shape[0]):
         p = idx[i]
         for c in range(other.shape[1]):
             into[p, c] += other[i, c]
+    return True
+
+
+@njit(cache=True, inline="always")
+def _in_range(idx, rows):
+    for i in range(idx.shape[0]):
+        if idx[i] < 0 or idx[i] >= rows:
+            return False
+    return True
