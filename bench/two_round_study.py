@@ -1,38 +1,35 @@
-"""Study: would a two-round final stage, its second round allocated from the first's measured
-variance, beat the pilot's allocation? (Not in the product; a measured answer for issue 3.)
+"""Study: does a two-round final stage, its second round allocated from the first's measured
+variance, beat the pilot's allocation? (The "mix" variant is what the product now does, in
+renderer/reallocate.py; this script keeps the comparison.)
 
     python bench/two_round_study.py [--scene cornell] [--size 64] [--target 1e-3] [--seeds 3]
 
 Why ask: bench/efficiency_model.py splits the loss against the method's ceiling (Cornell 64^2,
 1e-3, in rays): the pilot's rates with the exact N would give 1.31x uniform, the pilot's rates
-with the pilot's N give 1.08x, so most of the loss is N, sized from a 6-sample pilot.
+with the pilot's N give 1.08x, so most of the loss is N, sized from a small pilot.
 
-Variants, against the product (`render_to_tolerance`, the verification round included):
+Variants, against the one-round product (`render_to_tolerance` with VerifySettings(share=1)):
   window  round 1 renders alpha N_p (at least min(N_p, 2)); each pixel's per-sample relMSE
           u_q = mean_c s_qc^2 / (I_qc^2 + eps) is measured; pixel p's estimate is the mean of u
           over its 3x3 neighbours WITHOUT p (so p's extra count is independent of p's samples);
           round 2 tops every pixel up to max(N1_p, lambda sqrt(u_p / C_p)).
   ratio   the same, but p's estimate is the pilot's prediction times the neighbours' measured /
           predicted ratio (keeps the pilot's per-pixel shape, corrects its level locally).
+  mix     the geometric mean of the two (renderer.reallocate; "product" runs it in the renderer).
 lambda for the pixels of one checkerboard colour is solved from the other colour's measured
 terms alone, mean_q u_q / max(N1_q, lambda g_q) = target (each q's own u: an unbiased predictor
 of its error, since N_q does not depend on it), so no pixel's count depends on its own samples.
 
-Measured (session 6, 3 seeds, relMSE against a 2048-spp uniform render of the same size;
-efficiency = 1 / (relMSE x rays), pilot included; achieved / target in brackets):
-  scene (size, target)         product         window          ratio
-  cornell (64^2, 1e-3)         135.3 (1.01)    148.9 (1.01)    144.6 (1.02)
-  radiosity_box (64^2, 1e-3)    93.8 (0.97)    103.8 (1.00)     93.5 (1.02)
-  mountain_low (64^2, 2e-4)    10193 (0.97)     9651 (0.97)    10201 (0.98)
-  gap_room (32^2, 2e-3)         13.5 (1.29)     12.8 (1.39)     14.2 (1.35)
-So +10% on the Cornell and radiosity boxes, -5% on the mountain and gap_room (window), or
-+7% / 0% / 0% / +5% (ratio): no variant wins everywhere, and none comes near the 1.5x target.
+Measured (session 6, pilot 4-8, efficiency = 1 / (relMSE x rays) per Mray, pilot included,
+against a uniform render of the same size; 3-4 seeds), over the one-round product:
+  cornell 64^2 1e-3: window +7%, ratio +6%, mix +11%;  cornell 96^2 1e-3: +6 / +5 / +8%
+  radiosity_box 64^2 1e-3: +8 / -3 / +12%;  mountain_low 64^2 2e-4: -5 / +4 / +3%
+  mountain_high 64^2 2e-4: -7 / -1 / -2%;  gap_room 32^2 2e-3 (32768-spp reference): -6 / +2 / 0%
 """
 from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +41,7 @@ from renderer.local import render_to_tolerance
 from renderer.scene import load_scene
 from renderer.tasks import longest_first, merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
+from renderer.verify import VerifySettings
 
 ROOT = Path(__file__).parents[1]
 EPS = 1e-2  # relMSE epsilon, as BudgetSettings.relmse_eps
@@ -95,11 +93,10 @@ def two_round(scene, W, H, job, trace, seed, variant, alpha=0.5):
     upred = p.var_sample / (sched.stats.I ** 2 + EPS)
     u = np.where(ok, np.mean(fs.variance_rgb() / (I ** 2 + EPS), axis=1), upred)
     a, cnt = neighbour_mean(u, ok, W, H)
-    if variant == "ratio":
-        b, _ = neighbour_mean(upred, ok, W, H)
-        est = np.where((cnt > 0) & (b > 0), upred * a / np.maximum(b, 1e-300), upred)
-    else:
-        est = np.where(cnt > 0, a, upred)
+    window = np.where(cnt > 0, a, upred)
+    b, _ = neighbour_mean(upred, ok, W, H)
+    ratio = np.where((cnt > 0) & (b > 0), upred * a / np.maximum(b, 1e-300), upred)
+    est = {"window": window, "ratio": ratio, "mix": np.sqrt(window * ratio)}[variant]
     g = np.sqrt(est / np.maximum(p.cost_sample, 1.0))
     colour = (np.arange(n) % W + np.arange(n) // W) % 2
     lam = np.array([solve_lambda(u[colour != c], N1[colour != c], g[colour != c], job.tolerance.value)
@@ -137,13 +134,13 @@ def main() -> None:
         return float(np.mean(((img.reshape(-1, 3) - ref) ** 2 - ref_var) / (ref ** 2 + EPS)))
 
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=a.target))
-    rows = {"product": [], "window": [], "ratio": []}
+    one = JobSettings(tolerance=job.tolerance, verify=VerifySettings(share=1.0))
+    rows = {"one_round": [], "product": [], "window": [], "ratio": [], "mix": []}
     for seed in range(a.seeds):
-        t = time.perf_counter()
-        res = render_to_tolerance(scene, job, seed=seed, trace=trace)
-        e = relmse(res.out.image)
-        rows["product"].append((e, int(res.final.rays.sum() + res.pilot.rays.sum())))
-        for v in ("window", "ratio"):
+        for k, j in (("one_round", one), ("product", job)):
+            res = render_to_tolerance(scene, j, seed=seed, trace=trace)
+            rows[k].append((relmse(res.out.image), int(res.final.rays.sum() + res.pilot.rays.sum())))
+        for v in ("window", "ratio", "mix"):
             img, rays = two_round(scene, W, W, job, trace, seed, v)
             rows[v].append((relmse(img), rays))
     print(json.dumps({"scene": a.scene, "size": a.size, "target": a.target, "seeds": a.seeds, "variants": {

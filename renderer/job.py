@@ -6,7 +6,10 @@ scheduling step (`schedule`) turns the merged pilot sums into a Plan (rates and 
 per pixel, renderer.budget) and `final_tasks` cuts the final work into tasks of about equal
 predicted cost; stage 2 renders them; `check` (renderer.verify) measures the final samples'
 spread against the plan and, where the image falls short of the tolerance, `topup_tasks` adds
-samples in one more round; `assemble` merges them into the image.
+samples in one more round; `assemble` merges them into the image. An image_relmse job's stage 2
+renders about half the plan, and `check` allocates the rest from what it measured
+(renderer.reallocate): the plan's N comes from a 4-8 sample pilot, the second round's from tens
+to hundreds of final samples per pixel.
 
 The pilot's samples are not merged into the image: N depends on the pilot's values, so any
 weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
@@ -38,7 +41,8 @@ from .pooling import kish_hits
 from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
-from .verify import Verdict, VerifySettings, error_weights, pixel_values, target_figure, verify
+from .reallocate import first_round, reallocate
+from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
 
 
 @dataclass(frozen=True)
@@ -199,21 +203,32 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
                     pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
 
 
+def two_rounds(job: JobSettings) -> bool:
+    """Whether the final stage renders only the first round of the plan (renderer.reallocate)."""
+    return job.verify.enabled and job.verify.share < 1.0 and job.tolerance.mode == "image_relmse"
+
+
+def final_samples(plan: Plan, job: JobSettings) -> np.ndarray:
+    """(n,) int64 camera samples per pixel of the final stage: the plan's N, or its first round."""
+    return first_round(plan.N, job.verify.share) if two_rounds(job) else plan.N
+
+
 def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[Task]:
-    """Cut the final work into tasks of about job.task_rays predicted rays (sum N_p C_p), or
-    into job.min_tasks tasks where that makes them smaller.
+    """Cut the final work (final_samples) into tasks of about job.task_rays predicted rays
+    (sum N_p C_p), or into job.min_tasks tasks where that makes them smaller.
 
     Pixels go in tile order (neighbours share a task: coherent rays, cheap transfers); a task
     closes when its predicted cost reaches task_rays, so a tile with bright edges is cut into
     fewer pixels per task; a pixel whose own budget exceeds a task is cut into sample ranges.
     """
-    return cut_tasks(plan.N, np.zeros_like(plan.N), plan, width, height, job)
+    N = final_samples(plan, job)
+    return cut_tasks(N, np.zeros_like(N), plan, width, height, job)
 
 
 def topup_tasks(plan: Plan, verdict: Verdict, width: int, height: int, job: JobSettings) -> list[Task]:
-    """The verification round's tasks: each pixel's samples N_p .. N_p + extra_p - 1 of the final
-    stream, with the plan's rates, cut as the final stage is."""
-    return cut_tasks(verdict.extra, plan.N, plan, width, height, job)
+    """The verification round's tasks: each pixel's samples first_p .. first_p + extra_p - 1 of
+    the final stream, with the plan's rates, cut as the final stage is."""
+    return cut_tasks(verdict.extra, verdict.first, plan, width, height, job)
 
 
 def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: int,
@@ -241,14 +256,30 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     return tasks
 
 
-def check(final: SampleSums, pilot: SampleSums, sched: Schedule, job: JobSettings) -> Verdict:
-    """The verification round's verdict on the merged final sums, the pilot's sums giving the
-    pixel values its weights use (renderer.verify)."""
+def check(final: SampleSums, pilot: SampleSums, sched: Schedule, job: JobSettings, width: int,
+          height: int) -> Verdict:
+    """The verification round's verdict on the merged final sums (image order), the pilot's sums
+    giving the pixel values its weights use: the second round's allocation (renderer.reallocate)
+    where the final stage was its first round, else the one-round check (renderer.verify)."""
     p = sched.plan
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     value = pixel_values(pilot, final)
-    return verify(final, p, error_weights(sched.stats, p, job.tolerance, job.budget, value.mean(axis=1)),
-                  target_figure(job.tolerance), job.budget, job.verify, relmse_eps=eps, value_rgb=value)
+    weight = error_weights(sched.stats, p, job.tolerance, job.budget, value.mean(axis=1))
+    if not two_rounds(job):
+        return verify(final, p, weight, target_figure(job.tolerance), job.budget, job.verify,
+                      relmse_eps=eps, value_rgb=value)
+    first = final_samples(p, job)
+    extra, _ = reallocate(final, first, p, sched.stats, value, width, height, job.tolerance.value,
+                          job.budget, job.verify.max_factor)
+    # reported as the one-round check does: measured over predicted error of the first round
+    # (pixels with >= 2 samples), and that round's measured relMSE over the target
+    ok = (final.count >= 2) & (p.var_sample > 0)
+    n1 = np.maximum(first, 1)
+    meas = measured_terms(final, weight, eps, value)
+    pred = weight * p.var_pixel * p.N / n1  # the plan's variance (Jensen factor in) at N1 samples
+    P = float(pred[ok].sum())
+    ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")
+    return Verdict(first, extra, ratio, float(np.mean(meas)) / job.tolerance.value, int(ok.sum()))
 
 
 @dataclass

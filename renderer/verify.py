@@ -31,6 +31,11 @@ on their values, is unbiased. A stopping rule that looked at the pixel's own sam
 
 One round only: the top-up's samples are not checked again, so the cost is bounded
 (at most max_factor times the final stage) and the job ends.
+
+image_relmse jobs run the final stage as the first of two rounds instead (VerifySettings.share of
+the plan, renderer.reallocate): the round then allocates the rest pixel by pixel from what the
+first round measured, not by one image-wide factor. This module's rule serves the pixel modes
+(whose per-pixel targets a neighbourhood's measured spread would blur at edges) and share = 1.
 """
 from __future__ import annotations
 
@@ -60,20 +65,28 @@ class VerifySettings:
     slack: float = 0.05
     max_factor: float = 4.0
     min_pixels: int = 64
+    # image_relmse only: the final stage renders this share of the plan, and the round allocates
+    # the rest from what it measured (renderer.reallocate); 1.0 keeps the one-round rule above.
+    # Measured (bench/two_round_study.py, efficiency in rays at equal relMSE over the one-round
+    # product, 3-4 seeds): Cornell +11%, radiosity box +12%, low mountain +3%, gap_room +6%
+    share: float = 0.5
 
     def __post_init__(self):
-        if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2):
-            raise ValueError("need slack >= 0, max_factor >= 1, min_pixels >= 2")
+        if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2 and 0 < self.share <= 1):
+            raise ValueError("need slack >= 0, max_factor >= 1, min_pixels >= 2, 0 < share <= 1")
 
 
 @dataclass(frozen=True)
 class Verdict:
-    """The round's outcome for the n pixels. extra (n,) int64: camera samples to add to each pixel
-    (sample indices N_p .. N_p + extra_p - 1 of the final stream); ratio: k, measured over
+    """The round's outcome for the n pixels. first (n,) int64: the camera samples each pixel has
+    from the final stage (the plan's N, or the first round's, renderer.reallocate); extra (n,)
+    int64: camera samples to add to each pixel (sample indices first_p .. first_p + extra_p - 1
+    of the final stream); ratio: k, measured over
     predicted error of the measurable pixels (nan when skipped); factor: f, the image's error
     corrected by k over the target (nan when skipped; above 1 the final stage fell short);
     pixels: how many pixels k was measured on."""
 
+    first: np.ndarray
     extra: np.ndarray
     ratio: float
     factor: float
@@ -87,7 +100,8 @@ class Verdict:
         def num(x: float):
             return None if not np.isfinite(x) else round(float(x), 4)
         return {"measured_over_predicted": num(self.ratio), "factor": num(self.factor),
-                "pixels_measured": self.pixels, "extra_camera_samples": self.samples}
+                "pixels_measured": self.pixels, "first_round_camera_samples": int(self.first.sum()),
+                "extra_camera_samples": self.samples}
 
 
 def error_weights(stats: LevelStats, plan: Plan, tol: Tolerance, budget: BudgetSettings,
@@ -141,20 +155,20 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     deterministic: the farm's verification task and the local renderer get the same extra
     counts from the same sums."""
     n = plan.N.shape[0]
-    none = Verdict(np.zeros(n, np.int64), float("nan"), float("nan"), 0)
+    none = Verdict(plan.N, np.zeros(n, np.int64), float("nan"), float("nan"), 0)
     if not settings.enabled or n == 0:
         return none
     e = np.where(np.isfinite(weight), weight, 0.0)
     measurable = (final.count >= 2) & (plan.var_pixel > 0) & (e > 0)
     m = int(measurable.sum())
     if m < settings.min_pixels:
-        return Verdict(none.extra, float("nan"), float("nan"), m)
+        return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     meas = np.where(measurable, measured_terms(final, e, relmse_eps, value_rgb), 0.0)
     pred = np.where(measurable, e * plan.var_pixel, 0.0)
     M, P = float(meas.sum()), float(pred.sum())
     predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone
     if not (P > 0 and predicted > 0 and target > 0):
-        return Verdict(none.extra, float("nan"), float("nan"), m)
+        return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     k = M / P
     f = k * predicted / target
     # leave one out: pixel p's factor without its own final samples (exact, vectorised)
@@ -166,4 +180,4 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     u = np.random.default_rng(ROUNDING_SEED).random(n)
     extra = np.where(grow, np.floor(plan.N * (f_p - 1.0) + u), 0.0)
     extra = np.minimum(extra, np.maximum(budget.n_max - plan.N, 0)).astype(np.int64)
-    return Verdict(extra, float(k), float(f), m)
+    return Verdict(plan.N, extra, float(k), float(f), m)

@@ -195,12 +195,15 @@ def verify(ctx: Context, d: Delivery) -> str:
     merged = merge_results(results, info.n_pixels, include_pilot=False)  # sums: the final tasks'
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
-    verdict = rjob.check(merged.sums, merged.pilot, plan.schedule, plan.job)
+    verdict = rjob.check(merged.sums, merged.pilot, plan.schedule, plan.job, info.width, info.height)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:
-        extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - plan.samples, 0))
+        extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - verdict.first, 0))
     rays = int(np.ceil(np.sum(extra * plan.cost)))
-    if info.spec.limits.max_rays is not None and plan.predicted_rays + rays > info.spec.limits.max_rays:
+    # the final stage's predicted rays: the plan's, or its first round's (renderer.reallocate)
+    one_round = np.array_equal(verdict.first, plan.samples)
+    so_far = plan.predicted_rays if one_round else int(np.ceil(np.sum(verdict.first * plan.cost)))
+    if info.spec.limits.max_rays is not None and so_far + rays > info.spec.limits.max_rays:
         extra, rays, limited = np.zeros_like(extra), 0, "limits.max_rays"
     verdict = dataclasses.replace(verdict, extra=extra)
     tasks = rjob.topup_tasks(plan.schedule.plan, verdict, info.width, info.height, plan.job)
@@ -210,7 +213,9 @@ def verify(ctx: Context, d: Delivery) -> str:
     ctx.checkpoint(d)
     queued = [ids[i] for i in longest_first(tasks, plan.cost)]
     summary = {**verdict.summary(), "skipped_for": limited}
-    ok = ctx.queue.queue_topup(d, info.spec.priority, queued, rays, json.dumps(summary))
+    # the job's predicted final rays were the whole plan's; now they are what the rounds render
+    ok = ctx.queue.queue_topup(d, info.spec.priority, queued, so_far + rays - plan.predicted_rays,
+                               json.dumps(summary))
     return "verified" if ok else "duplicate"
 
 

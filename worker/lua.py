@@ -207,7 +207,8 @@ return 1
 # The verification task's commit: exactly once per job (state `final`, stage `verify`, `verified`
 # unset), record the verdict and queue the top-up tasks (specs already in TASKS) as more final
 # tasks, or finish the job if there are none. KEYS[8] = control stream (the entry's), KEYS[9] =
-# the job's priority stream. ARGV[5] group, [6] entry id, [7] predicted top-up rays, [8] the
+# the job's priority stream. ARGV[5] group, [6] entry id, [7] the change of the job's predicted
+# final rays (the top-up's, less the part of a two-round plan its first round left out), [8] the
 # verdict (JSON), [9..] top-up task ids.
 QUEUE_TOPUP = PRELUDE + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])

@@ -268,7 +268,8 @@ class Queue:
     def queue_topup(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
                     verdict: str) -> bool:
         """Commit the verification task: record its verdict (JSON) and queue the top-up tasks as
-        more final tasks (none: the job is done), exactly once per job."""
+        more final tasks (none: the job is done), exactly once per job. predicted_rays: the change
+        of the job's predicted final rays (may be negative: renderer.reallocate's two rounds)."""
         out = self.job_script("QUEUE_TOPUP", d.job_id, [d.stream, keys.stream(priority)],
                               [keys.GROUP, d.entry_id, int(predicted_rays), verdict, *task_ids])
         return bool(out)

@@ -8,7 +8,7 @@ import pytest
 
 from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, final_tasks
+from renderer.job import JobSettings, final_samples, final_tasks
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 
@@ -82,9 +82,12 @@ def test_final_tasks_balance_predicted_cost(scene):
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3), task_rays=2e5, min_tasks=1)
     res = render_to_tolerance(scene, job, seed=1)
     plan = res.schedule.plan
+    N = final_samples(plan, job)  # the first of two rounds (renderer.reallocate)
+    assert (N <= plan.N).all() and 0.4 * plan.N.sum() < N.sum() < 0.6 * plan.N.sum()
+    stage_rays = float(np.sum(N * plan.cost_sample))
     for settings, size in ((job, job.task_rays),  # tasks of task_rays predicted rays
                            # a small job: cut into min_tasks tasks instead
-                           (dataclasses.replace(job, min_tasks=64, min_task_rays=0.0), plan.total_rays / 64)):
+                           (dataclasses.replace(job, min_tasks=64, min_task_rays=0.0), stage_rays / 64)):
         assert size <= job.task_rays
         tasks = final_tasks(plan, W, H, settings)
         costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
@@ -93,10 +96,10 @@ def test_final_tasks_balance_predicted_cost(scene):
         got = np.zeros(W * H, np.int64)
         for t in tasks:
             np.add.at(got, t.pixels, t.sample_count)
-        assert np.array_equal(got, plan.N)
+        assert np.array_equal(got, N)
     assert 56 <= len(tasks) <= 72
     # ... but not into tasks below min_task_rays, whose own overhead they would not repay
-    floor = dataclasses.replace(job, min_tasks=64, min_task_rays=plan.total_rays / 8)
+    floor = dataclasses.replace(job, min_tasks=64, min_task_rays=stage_rays / 8)
     assert 7 <= len(final_tasks(plan, W, H, floor)) <= 9
 
 

@@ -141,7 +141,8 @@ def test_a_real_render_checks_its_plan_and_merges_the_top_up():
     res = render_to_tolerance(scene, job, seed=3)
     v = res.verdict
     assert v.pixels > 0 and np.isfinite(v.ratio) and 0.3 < v.ratio < 3.0
-    assert np.array_equal(res.out.samples.ravel(), res.schedule.plan.N + v.extra)
+    assert np.array_equal(res.out.samples.ravel(), v.first + v.extra)
+    assert (v.first <= res.schedule.plan.N).all() and v.first.sum() < 0.6 * res.schedule.plan.N.sum()  # two rounds
     assert res.summary["verify"]["extra_camera_samples"] == v.samples
     assert np.all(np.isfinite(res.out.image))
     off = render_to_tolerance(scene, JobSettings(tolerance=job.tolerance, verify=VerifySettings(enabled=False)),
@@ -149,7 +150,7 @@ def test_a_real_render_checks_its_plan_and_merges_the_top_up():
     assert np.array_equal(off.out.samples.ravel(), off.schedule.plan.N) and off.verdict.samples == 0
     # the verdict is a pure function of the final samples: recomputed from the final stage alone
     if v.samples:
-        again = check(_final_only(res), res.pilot, res.schedule, job)
+        again = check(_final_only(res), res.pilot, res.schedule, job, 24, 24)
         assert np.array_equal(again.extra, v.extra)
 
 

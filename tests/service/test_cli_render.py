@@ -21,6 +21,9 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
     summary = json.loads((out / "summary.json").read_text())
     v = summary["verify"]
     assert v["extra_camera_samples"] > 0 and v["factor"] > 1.05
-    assert summary["final"]["camera_samples"] > summary["final_predicted"]["camera_samples"]
+    # two rounds (renderer.reallocate): about half the plan, then the top-up where it is needed
+    first = v["first_round_camera_samples"]
+    assert first < 0.6 * summary["final_predicted"]["camera_samples"]
+    assert summary["final"]["camera_samples"] == first + v["extra_camera_samples"]
     assert "top-up" in printed and f"{v['extra_camera_samples']} samples added" in printed
     assert summary["pilot"]["rounds"] == 1

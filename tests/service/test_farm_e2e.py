@@ -165,12 +165,16 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
         assert st["progress"]["pilot"]["tasks_done"] == 9
         final = st["progress"]["final"]
         assert final["tasks_total"] == final["tasks_done"] > 1
-        predicted = local.summary["final_predicted"]["rays"]
-        assert final["rays_predicted"] == int(np.ceil(predicted))
+        planned = int(np.ceil(local.summary["final_predicted"]["rays"]))
+        # two rounds (renderer.reallocate): the plan's rays until the verification task, then the
+        # first round's and the top-up's
+        cost, v = local.schedule.plan.cost_sample, local.verdict
+        rendered = int(np.ceil(np.sum(v.first * cost))) + int(np.ceil(np.sum(v.extra * cost)))
+        assert final["rays_predicted"] == rendered
         assert st["predicted_error"] == pytest.approx(local.summary["tolerance"]["predicted_error"], rel=0, abs=0)
         for s in seen:  # once scheduled, the status shows the prediction and an ETA
             if s["state"] == "final":
-                assert s["progress"]["final"]["rays_predicted"] == final["rays_predicted"]
+                assert s["progress"]["final"]["rays_predicted"] in (planned, rendered)
                 assert s["eta"] is not None and s["eta"] >= 0
 
         # the farm's merge (final tasks only, in task order) equals the local one bit for bit
@@ -201,7 +205,7 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
         st = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed") else None)(
             c.get(resp.json()["urls"]["self"]).json()), 120, interval=0.1, what="the refused job")
         assert st["state"] == "failed" and st["stage"] == "scheduling"
-        assert f"predicts {int(np.ceil(predicted))} rays" in st["error"] and "max_rays = 100000" in st["error"]
+        assert f"predicts {planned} rays" in st["error"] and "max_rays = 100000" in st["error"]
 
 
 @pytest.mark.timeout(300)

@@ -1,0 +1,120 @@
+"""image_relmse in two rounds: the final stage renders half the plan, the rest goes where the first
+half measured the error to be.
+
+The plan sizes each pixel's N from a 4-8 sample pilot, and that is where the method loses most
+(bench/efficiency_model.py, Cornell 64^2 at 1e-3: the pilot's rates with the exact N would give
+1.31x uniform in rays, the pilot's N gives 1.08x). After a first round of about half the plan's
+samples every pixel has tens to hundreds of final samples, and the second round is allocated from
+them:
+
+    u_q    = mean_c s_qc^2 / (I_qc^2 + eps)    pixel q's measured relMSE per camera sample
+    pred_q = var_sample_q / (I_q^2 + eps)      the same, as the plan predicted it from the pilot
+    window_p = mean of u_q over p's 3 x 3 neighbours q != p (those with >= 2 samples)
+    ratio_p  = pred_p * window_p / (mean of pred_q over the same q)
+    est_p    = sqrt(window_p * ratio_p)
+
+window_p is the neighbours' measured error (smooth where the pilot was noisy), ratio_p keeps the
+pilot's per-pixel shape at the neighbours' measured level (sharp where the image is), and their
+geometric mean beat either alone on every scene tried (bench/two_round_study.py). Each pixel is
+then topped up to N_p = max(N1_p, lambda sqrt(est_p / C_p)) (Lagrange, C_p the plan's rays per
+camera sample), lambda solved so that the image's error, mean_q u_q / N_q, meets the target.
+
+Unbiased by construction: pixel p's extra count must not depend on its own samples. est_p uses
+only its neighbours; lambda is solved on the pixels of the other checkerboard colour
+((x + y) mod 2), with their own u_q (an unbiased predictor of their error, since their own counts
+do not depend on their samples either), so p's samples enter nothing that sizes p. Rounding is
+stochastic from a fixed sequence of uniforms; the pilot is not in the image.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .accum import SampleSums
+from .budget import BudgetSettings, Plan
+from .pilot import LevelStats
+
+# Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
+# the same in every process, independent of every sample.
+FIRST_SEED = 0x2F1257
+TOPUP_SEED = 0x70BB0E
+
+
+def first_round(N: np.ndarray, share: float) -> np.ndarray:
+    """N1 (n,) int64: the first round's camera samples, about share x N (stochastic rounding),
+    at least min(N, 2) so that every pixel with a plan has a variance of its own to show."""
+    u = np.random.default_rng(FIRST_SEED).random(N.shape[0])
+    n1 = np.floor(share * N + u)
+    return np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 2)), N), 0).astype(np.int64)
+
+
+def neighbour_mean(u: np.ndarray, ok: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) the mean of u over each pixel's 3 x 3 neighbours where ok, the pixel itself left out,
+    and (n,) how many neighbours counted (image order, clipped at the edges)."""
+    U = np.pad(np.where(ok, u, 0.0).reshape(height, width), 1)
+    C = np.pad(ok.astype(np.float64).reshape(height, width), 1)
+    su, sc = np.zeros((height, width)), np.zeros((height, width))
+    for dy in range(3):
+        for dx in range(3):
+            if (dy, dx) != (1, 1):
+                su += U[dy:dy + height, dx:dx + width]
+                sc += C[dy:dy + height, dx:dx + width]
+    return (su / np.maximum(sc, 1.0)).ravel(), sc.ravel()
+
+
+def estimates(u: np.ndarray, pred: np.ndarray, ok: np.ndarray, width: int, height: int) -> np.ndarray:
+    """est_p (n,) >= 0 from the neighbours' measured u and the plan's pred (module docstring);
+    the plan's own prediction where no neighbour was measured."""
+    w, cnt = neighbour_mean(u, ok, width, height)
+    b, _ = neighbour_mean(pred, ok, width, height)
+    window = np.where(cnt > 0, w, pred)
+    ratio = np.where((cnt > 0) & (b > 0), pred * w / np.where(b > 0, b, 1.0), pred)
+    return np.sqrt(window * ratio)
+
+
+def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
+    """lambda >= 0 with mean(u / max(N1, lambda g)) = target, or 0 if N1 already meets it
+    (bisection on a decreasing function, to 1e-12 relative; u, N1, g (m,))."""
+    def err(lam: float) -> float:
+        return float(np.mean(u / np.maximum(np.maximum(N1, lam * g), 1e-300)))
+    if u.size == 0 or err(0.0) <= target:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while err(hi) > target and hi < 1e300:
+        hi *= 2.0
+    while hi - lo > 1e-12 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if err(mid) > target else (lo, mid)
+    return hi
+
+
+def reallocate(final: SampleSums, N1: np.ndarray, plan: Plan, stats: LevelStats, value_rgb: np.ndarray,
+               width: int, height: int, target: float, budget: BudgetSettings,
+               max_factor: float) -> tuple[np.ndarray, float]:
+    """(extra (n,) int64, predicted): the second round's camera samples per pixel (indices N1_p ..
+    N1_p + extra_p - 1 of the final stream) and the image relMSE the two rounds are predicted to
+    reach (the mean of both colours' own figure).
+
+    final: the first round's merged sums (image order); N1: its counts (first_round); value_rgb
+    (n, 3): the per-channel values the weights use (renderer.verify.pixel_values); a pixel never
+    gets more than max_factor x its planned N in all, nor budget.n_max."""
+    eps = budget.relmse_eps
+    count = final.count
+    ok = count >= 2
+    pred = plan.var_sample / (stats.I ** 2 + eps)
+    meas = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
+    u = np.where(ok, meas, pred)
+    est = estimates(u, pred, ok, width, height)
+    g = np.sqrt(est / np.maximum(plan.cost_sample, 1.0))
+    idx = np.arange(N1.shape[0])
+    colour = (idx % width + idx // width) % 2
+    lam = np.zeros(2)
+    reached = []
+    for c in (0, 1):
+        other = colour != c  # pixels of colour c are sized from the other colour's data only
+        lam[c] = solve_lambda(u[other], N1[other], g[other], target)
+        reached.append(float(np.mean(u[other] / np.maximum(np.maximum(N1[other], lam[c] * g[other]), 1e-300))))
+    jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
+    total = np.maximum(N1, np.floor(lam[colour] * g + jitter))
+    cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
+    extra = np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
+    return extra, float(np.mean(reached)) if reached else 0.0

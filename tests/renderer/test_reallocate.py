@@ -1,0 +1,126 @@
+"""The second round of an image_relmse job (renderer.reallocate): its allocation meets the target
+from what the first round measured, a pixel's count never depends on its own samples, and the
+image stays unbiased (a z-test over many seeds on synthetic heavy-tailed samples)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from renderer.budget import BudgetSettings
+from renderer.pilot import LevelStats
+from renderer.reallocate import first_round, reallocate, solve_lambda
+
+from test_verify import SIGMA2, heavy, make_plan, sums_of, z_of
+
+W = H = 16
+EPS = BudgetSettings().relmse_eps
+
+
+def stats_of(mu: np.ndarray) -> LevelStats:
+    n = mu.shape[0]
+    z = np.zeros(n)
+    return LevelStats(V0=z, Vs=np.zeros((n, 1)), Hs=np.zeros((n, 1)), p=np.ones((n, 1)), t=np.ones((n, 2)),
+                      I=mu, n_pilot=np.full(n, 4, np.int64), all_zero=np.zeros(n, bool),
+                      intersections=np.zeros((n, 1), np.int64))
+
+
+def scene(under: np.ndarray | float = 1.0, N: int = 8):
+    """A 16 x 16 image whose true per-sample variance is mu^2 SIGMA2 (mu a gradient plus a bright
+    square) and whose plan predicts `under` times less; target = what the plan promised."""
+    y, x = np.divmod(np.arange(W * H), W)
+    mu = 0.3 + 0.05 * x + np.where((abs(x - 8) < 3) & (abs(y - 8) < 3), 2.0, 0.0)
+    Ns = np.full(W * H, N)
+    plan = make_plan(Ns, mu ** 2 * SIGMA2 / N / under)
+    target = float(np.mean(plan.var_pixel / (mu ** 2 + EPS)))
+    return mu.astype(np.float64), plan, target
+
+
+def second_round(x: np.ndarray, mu: np.ndarray, plan, target: float, max_factor: float = 4.0):
+    sums = sums_of(x)
+    value = np.repeat(mu[:, None], 3, axis=1)
+    return reallocate(sums, np.full(mu.shape[0], x.shape[1], np.int64), plan, stats_of(mu), value, W, H,
+                      target, BudgetSettings(), max_factor)
+
+
+def test_first_round_is_about_a_share_and_at_least_two_samples():
+    N = np.array([0, 1, 2, 3, 10, 101, 1000])
+    n1 = first_round(N, 0.5)
+    assert n1.dtype == np.int64 and n1[0] == 0 and n1[1] == 1 and n1[2] == 2 and (n1 <= N).all()
+    assert abs(int(n1[-1]) - 500) <= 1 and abs(int(n1[-2]) - 50) <= 1
+    assert np.array_equal(first_round(N, 0.5), n1)  # a fixed sequence: the same in every process
+    assert np.array_equal(first_round(N, 1.0), N)
+
+
+def test_lambda_meets_the_target_and_is_zero_when_the_first_round_already_does():
+    u, N1, g = np.array([1.0, 4.0, 9.0]), np.array([2, 2, 2]), np.array([1.0, 2.0, 3.0])
+    lam = solve_lambda(u, N1, g, 0.5)
+    assert np.mean(u / np.maximum(N1, lam * g)) == pytest.approx(0.5, rel=1e-9)
+    assert solve_lambda(u, N1, g, 10.0) == 0.0 and solve_lambda(u[:0], N1[:0], g[:0], 1.0) == 0.0
+
+
+def test_an_under_predicted_image_gets_what_it_measured():
+    """The plan predicted half the variance: the first round (half of N) measures it, and the
+    second tops the image up to the target: about 4x the first round in all, more where mu is
+    bright only through the weights, none of it NaN."""
+    rng = np.random.default_rng(1)
+    mu, plan, target = scene(under=2.0)
+    x = heavy(rng, mu, 4)
+    extra, reached = second_round(x, mu, plan, target)
+    assert extra.dtype == np.int64 and (extra >= 0).all()
+    assert reached == pytest.approx(target, rel=1e-6)
+    total = 4 + extra
+    achieved = np.mean(mu ** 2 * SIGMA2 / total / (mu ** 2 + EPS))  # the true error of the two rounds
+    assert 0.7 < achieved / target < 1.3
+    assert 3.0 < total.mean() / 4 < 5.5
+    over = second_round(x, mu, plan, target * 10)[0]  # a loose target the first round meets: nothing
+    assert over.sum() == 0
+
+
+def test_the_top_up_is_capped_by_max_factor():
+    rng = np.random.default_rng(3)
+    mu, plan, target = scene(under=50.0)
+    extra, _ = second_round(heavy(rng, mu, 4), mu, plan, target, max_factor=2.0)
+    assert (4 + extra).max() <= 2 * 8
+
+
+def test_a_pixels_extra_samples_do_not_depend_on_its_own_samples():
+    """What makes the round unbiased: change one pixel's first-round samples as much as you like,
+    its own extra count stays; its neighbours' (and the other colour's lambda) move."""
+    rng = np.random.default_rng(4)
+    mu, plan, target = scene(under=1.5)
+    x = heavy(rng, mu, 4)
+    base, _ = second_round(x, mu, plan, target)
+    for p in (0, 17, 136, 255):
+        y = x.copy()
+        y[p] *= 40.0  # a firefly in pixel p
+        moved, _ = second_round(y, mu, plan, target)
+        assert moved[p] == base[p]
+        assert moved.sum() != base.sum()
+
+
+def _two_round_means(rule, seeds: int) -> tuple[np.ndarray, np.ndarray]:
+    """(seeds, n) pixel means after both rounds; rule(x (n, 4), mu, plan, target) -> extra (n,)."""
+    mu, plan, target = scene(under=2.0)
+    out = []
+    for s in range(seeds):
+        rng = np.random.default_rng(2000 + s)
+        x = heavy(rng, mu, 4)
+        extra = rule(x, mu, plan, target)
+        more = heavy(rng, mu, int(extra.max(initial=0)))
+        mask = np.arange(more.shape[1])[None, :] < extra[:, None]
+        out.append((x.sum(axis=1) + (more * mask).sum(axis=1)) / (4 + extra))
+    return np.asarray(out), mu
+
+
+def test_the_two_round_image_is_unbiased_and_the_z_test_catches_a_rule_that_is_not():
+    def ours(x, mu, plan, target):
+        return second_round(x, mu, plan, target)[0]
+
+    def own_samples(x, mu, plan, target):  # sized from the pixel's own spread: biased
+        s2 = x.var(axis=1, ddof=1)
+        return np.minimum(np.floor(s2 / mu ** 2 * 8), 28).astype(np.int64)
+
+    means, mu = _two_round_means(ours, 1500)
+    assert abs(z_of(means, mu)) < 4.0
+    biased, mu = _two_round_means(own_samples, 1500)
+    assert abs(z_of(biased, mu)) > 6.0  # the same test has the power to see the bias it guards against
