@@ -38,12 +38,10 @@ class Task:
 
 def tile_pixels(width: int, height: int, tile: int) -> list[np.ndarray]:
     """Flat pixel ids of each tile x tile block, row-major over tiles; (n,) int64 each."""
-    out = []
-    for y0 in range(0, height, tile):
-        for x0 in range(0, width, tile):
-            ys, xs = np.mgrid[y0:min(y0 + tile, height), x0:min(x0 + tile, width)]
-            out.append((ys * width + xs).ravel().astype(np.int64))
-    return out
+    ids = np.arange(width * height, dtype=np.int64).reshape(height, width)
+    # a copy per tile (ravel of a strided block; a 1-row or full-width block is copied too)
+    return [ids[y0:y0 + tile, x0:x0 + tile].flatten()
+            for y0 in range(0, height, tile) for x0 in range(0, width, tile)]
 
 
 def uniform_tasks(width: int, height: int, spp: int, tile: int = 32, sample_start: int = 0) -> list[Task]:
