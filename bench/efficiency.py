@@ -12,6 +12,7 @@ wall time at tolerance = target (pilot included) scaled the same way by what it 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -63,6 +64,9 @@ def main() -> None:
     ap.add_argument("--pilot", action="append", default=None, metavar="SPP[-CAP]:M1,M2,..",
                     help="pilot configuration(s) to compare in the same run, e.g. 8:3,2,2 (a fixed pilot of 8 "
                          "samples) or 4-8:2,2 (4, grown up to 8 where the final stage dwarfs it); default: JobSettings'")
+    ap.add_argument("--share", type=float, action="append", default=None,
+                    help="VerifySettings.share to compare in the same run (1.0: one final round; default: "
+                         "JobSettings'); with --pilot, every pair")
     ap.add_argument("--no-nee", action="store_true", help="pure path tracing (both renderers)")
     ap.add_argument("--size", type=int, default=None, help="render at size^2 instead of the scene's own")
     a = ap.parse_args()
@@ -83,7 +87,9 @@ def main() -> None:
             lo, _, hi = spp.partition("-")
             job = JobSettings(tolerance=tol, pilot_spp=int(lo), cost_pilot_spp=int(hi or lo),
                               pilot_rates=tuple(int(x) for x in rates.split(",")))
-        configs[f"{job.pilot_spp}-{job.cost_pilot_spp}:{','.join(map(str, job.pilot_rates))}"] = job
+        for share in a.share or [job.verify.share]:
+            j = dataclasses.replace(job, verify=dataclasses.replace(job.verify, share=share))
+            configs[f"{j.pilot_spp}-{j.cost_pilot_spp}:{','.join(map(str, j.pilot_rates))} share {share}"] = j
     W, H = scene.camera.width, scene.camera.height
     ref, ref_var = reference(scene, name, trace, a.ref_spp)
     run_tasks(scene, uniform_tasks(W, H, 1)[:4], 0, trace)  # warm: compile / load kernels
