@@ -203,14 +203,18 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
                     pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
 
 
-def two_rounds(job: JobSettings) -> bool:
-    """Whether the final stage renders only the first round of the plan (renderer.reallocate)."""
-    return job.verify.enabled and job.verify.share < 1.0 and job.tolerance.mode == "image_relmse"
+def two_rounds(plan: Plan, job: JobSettings) -> bool:
+    """Whether the final stage renders only the first round of the plan (renderer.reallocate):
+    image_relmse, the round on, and a plan of at least verify.min_mean_samples per pixel (a
+    function of the pilot alone, so the choice knows nothing of the final samples)."""
+    v = job.verify
+    return (v.enabled and v.share < 1.0 and job.tolerance.mode == "image_relmse"
+            and plan.N.size > 0 and float(plan.N.mean()) >= v.min_mean_samples)
 
 
 def final_samples(plan: Plan, job: JobSettings) -> np.ndarray:
     """(n,) int64 camera samples per pixel of the final stage: the plan's N, or its first round."""
-    return first_round(plan.N, job.verify.share) if two_rounds(job) else plan.N
+    return first_round(plan.N, job.verify.share) if two_rounds(plan, job) else plan.N
 
 
 def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[Task]:
@@ -265,7 +269,7 @@ def check(final: SampleSums, pilot: SampleSums, sched: Schedule, job: JobSetting
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     value = pixel_values(pilot, final)
     weight = error_weights(sched.stats, p, job.tolerance, job.budget, value.mean(axis=1))
-    if not two_rounds(job):
+    if not two_rounds(p, job):
         return verify(final, p, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value)
     first = final_samples(p, job)

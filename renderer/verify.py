@@ -70,6 +70,11 @@ class VerifySettings:
     # Measured (bench/two_round_study.py, efficiency in rays at equal relMSE over the one-round
     # product, 3-4 seeds): Cornell +11%, radiosity box +12%, low mountain +3%, gap_room +6%
     share: float = 0.5
+    # ... where the plan has at least this many camera samples per pixel on average: a small
+    # final stage loses more to a second round of tasks than better allocation gives it back (low
+    # mountain 128^2 at 1e-3, ~4 per pixel: 0.26x uniform's speed in two rounds, 0.28x in one;
+    # Cornell at ~170 per pixel: 1.07x against 0.98x; bench/efficiency.py --share, same run)
+    min_mean_samples: float = 16.0
 
     def __post_init__(self):
         if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2 and 0 < self.share <= 1):

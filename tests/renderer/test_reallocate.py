@@ -124,3 +124,18 @@ def test_the_two_round_image_is_unbiased_and_the_z_test_catches_a_rule_that_is_n
     assert abs(z_of(means, mu)) < 4.0
     biased, mu = _two_round_means(own_samples, 1500)
     assert abs(z_of(biased, mu)) > 6.0  # the same test has the power to see the bias it guards against
+
+
+def test_two_rounds_only_for_image_relmse_plans_big_enough_to_repay_them():
+    from renderer.budget import Tolerance
+    from renderer.job import JobSettings, final_samples, two_rounds
+    from renderer.verify import VerifySettings
+
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3))
+    big, small = make_plan(np.full(64, 40), np.ones(64)), make_plan(np.full(64, 4), np.ones(64))
+    assert two_rounds(big, job) and final_samples(big, job).sum() < 0.6 * big.N.sum()
+    assert not two_rounds(small, job) and np.array_equal(final_samples(small, job), small.N)
+    for other in (JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.1)),
+                  JobSettings(tolerance=job.tolerance, verify=VerifySettings(share=1.0)),
+                  JobSettings(tolerance=job.tolerance, verify=VerifySettings(enabled=False))):
+        assert not two_rounds(big, other) and np.array_equal(final_samples(big, other), big.N)
