@@ -126,7 +126,7 @@ def _tolfarm_point(tol: float, runs: list[dict], ref: Reference) -> dict:
     return _point(tol, times, [r["e"] for r in runs], [r["r"] for r in runs], runs=extra,
                   relmse_spread=relmse_from_spread([r["result"].out.image for r in runs], ref),
                   pilot_share=statistics.median(e["pilot_s"] / t for e, t in zip(extra, times)),
-                  final_t=statistics.median(e["final_s"] for e in extra))
+                  final_t=statistics.median(e["final_s"] + e["verify_s"] for e in extra))
 
 
 def paired_curves(scene, ref: Reference, spps: list[int], tolerances: list[float], repeats: int

@@ -78,7 +78,7 @@ def _goals(data: dict) -> list[str]:
          "Throughput: camera samples per second at the point nearest 1e-3 (all cores); relMSE x spp is the "
          "error per sample of uniform sampling (same algorithm on both sides: equal values mean equal "
          "variance per sample). Final-stage gain: (uniform relMSE x time) / (tolfarm relMSE x final-stage "
-         "time), i.e. how much the rates and the sample allocation beat uniform before the pilot is paid; "
+         "time, both rounds: the second runs in the verification round), i.e. how much the rates and the sample allocation beat uniform before the pilot is paid; "
          "total gain includes the pilot and scheduling.", ""]
     rows = []
     for sc in data.get("scenes", []):
