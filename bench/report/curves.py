@@ -198,16 +198,21 @@ def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float) -> di
 
 def variance_calibration(res, ref: Reference) -> dict:
     """Predicted against measured per-pixel variance of the scalar pixel mean (pixels with N >= 2),
-    and the actual squared error against the prediction (z^2, reference noise subtracted)."""
+    the prediction taken at the samples the pixel got, and the actual squared error against the
+    prediction (z^2, reference noise subtracted)."""
     out = res.out
     ok = out.samples >= 2
-    pred = out.stderr_predicted[ok] ** 2
+    # the plan predicts the variance at its own N; a top-up or a second round (renderer.reallocate)
+    # gave the pixel out.samples instead, and the prediction per camera sample is what is checked
+    planned = res.schedule.plan.N.reshape(out.samples.shape)
+    pred_all = out.stderr_predicted ** 2 * planned / np.maximum(out.samples, 1)
+    pred = pred_all[ok]
     meas = out.stderr_measured[ok] ** 2
     good = pred > 0
     ratio = meas[good] / pred[good]
     R, Rv = _scalar_ref(ref)
     err2 = (out.image.mean(axis=2) - R) ** 2 - Rv
-    p_all = out.stderr_predicted ** 2
+    p_all = pred_all
     z2 = float(np.sum(err2[p_all > 0]) / np.sum(p_all[p_all > 0]))
     lr = np.log10(np.clip(ratio, 1e-4, 1e4))
     counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
