@@ -291,10 +291,18 @@ class Assembled:
     """The job's outputs as arrays (row 0 = top)."""
 
     image: np.ndarray  # (H, W, 3) float64 linear RGB
-    stderr_predicted: np.ndarray  # (H, W) predicted standard error of the scalar pixel value
+    stderr_predicted: np.ndarray  # (H, W) predicted standard error of the scalar pixel value (predicted_stderr)
     stderr_measured: np.ndarray  # (H, W) from the final samples' own spread
     samples: np.ndarray  # (H, W) int64 camera samples
     rates: np.ndarray  # (H, W, L) the rates used
+
+
+def predicted_stderr(var_pixel: np.ndarray, N: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(n,) the plan's predicted standard error of each pixel's mean at the `count` camera samples
+    it got (a top-up, or the two rounds of renderer.reallocate, move it off the plan's N): its
+    predicted variance per sample, var_pixel * N, over count; the plan's own where count is 0."""
+    got = np.asarray(count) > 0
+    return np.sqrt(np.where(got, var_pixel * N / np.where(got, count, 1), var_pixel))
 
 
 def assemble(final: SampleSums, sched: Schedule, width: int, height: int) -> Assembled:
@@ -302,7 +310,7 @@ def assemble(final: SampleSums, sched: Schedule, width: int, height: int) -> Ass
     meas = np.sqrt(final.variance() / np.maximum(final.count, 1))
     return Assembled(
         image=final.image().reshape(height, width, 3),
-        stderr_predicted=np.sqrt(sched.plan.var_pixel).reshape(height, width),
+        stderr_predicted=predicted_stderr(sched.plan.var_pixel, sched.plan.N, final.count).reshape(height, width),
         stderr_measured=meas.reshape(height, width),
         samples=final.count.reshape(height, width),
         rates=sched.plan.rates.reshape(height, width, -1),

@@ -202,10 +202,7 @@ def variance_calibration(res, ref: Reference) -> dict:
     prediction (z^2, reference noise subtracted)."""
     out = res.out
     ok = out.samples >= 2
-    # the plan predicts the variance at its own N; a top-up or a second round (renderer.reallocate)
-    # gave the pixel out.samples instead, and the prediction per camera sample is what is checked
-    planned = res.schedule.plan.N.reshape(out.samples.shape)
-    pred_all = out.stderr_predicted ** 2 * planned / np.maximum(out.samples, 1)
+    pred_all = out.stderr_predicted ** 2  # at the samples each pixel got (renderer.job.predicted_stderr)
     pred = pred_all[ok]
     meas = out.stderr_measured[ok] ** 2
     good = pred > 0

@@ -9,6 +9,7 @@ import numpy as np
 from fastapi import APIRouter, Response
 
 from renderer.accum import SampleSums
+from renderer.job import predicted_stderr
 from service import images, keys
 from service.assembly import image, merge_results, stderr_map
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
@@ -75,7 +76,9 @@ def image_exr(job_id: str, store: StoreDep, owner: Owner):
 @router.get("/{job_id}/error.exr", responses=NOT_YET, response_class=Response)
 def error_exr(job_id: str, store: StoreDep, owner: Owner):
     """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
-    plan's predicted one, sqrt(var_pixel), once scheduled; for uniform jobs the measured one."""
+    plan's predicted one once scheduled, at the samples each pixel got once the job is done
+    (renderer.job.predicted_stderr, as the local renderer writes it); for uniform jobs the
+    measured one."""
     job = get_job(store, job_id, owner)
     w, h = job.get("width"), job.get("height")
     plan = store.plan(job_id) if job.spec.tolerance is not None else {}
@@ -83,7 +86,12 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner):
         raise ApiError(409, f"job {job_id} has no predicted error map yet (state {job.state})",
                        state=job.state)
     if "var_pixel" in plan:
-        err = np.sqrt(np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)).reshape(h, w)
+        var = np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)
+        if job.state == keys.DONE:
+            N = unpack_arrays(plan["samples"])["samples"]
+            err = predicted_stderr(var, N, merged_sums(store, job).count).reshape(h, w)
+        else:
+            err = np.sqrt(var).reshape(h, w)
     else:
         err = stderr_map(merged_sums(store, job), w, h)
     return Response(images.exr_bytes(np.repeat(err[:, :, None], 3, axis=2)), media_type="image/x-exr",

@@ -139,3 +139,10 @@ def test_two_rounds_only_for_image_relmse_plans_big_enough_to_repay_them():
                   JobSettings(tolerance=job.tolerance, verify=VerifySettings(share=1.0)),
                   JobSettings(tolerance=job.tolerance, verify=VerifySettings(enabled=False))):
         assert not two_rounds(big, other) and np.array_equal(final_samples(big, other), big.N)
+
+
+def test_the_predicted_error_map_is_at_the_samples_each_pixel_got():
+    from renderer.job import predicted_stderr
+
+    var, N, count = np.array([4.0, 1.0, 2.0]), np.array([4, 10, 3]), np.array([16, 10, 0])
+    np.testing.assert_allclose(predicted_stderr(var, N, count), [1.0, 1.0, np.sqrt(2.0)])
