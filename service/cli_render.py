@@ -154,9 +154,17 @@ def _tolerance(args, compiled, trace) -> int:
         (out / "maps" / f"r{i + 1}.png").write_bytes(rate_map_png(res.out.rates[:, :, i]))
     (out / "summary.json").write_text(json.dumps(res.summary, indent=2))
     s = res.summary
+    v, t = s["verify"], s["times_s"]
+    two = v["first_round_camera_samples"] < s["final_predicted"]["camera_samples"]  # renderer.reallocate
+    if two:
+        tail = (f" (first round, {v['first_round_camera_samples']} samples) + second round {t['verify']:.2f} s "
+                f"({v['extra_camera_samples']} samples where the first round measured them needed)")
+    elif v["extra_camera_samples"]:
+        tail = (f" + top-up {t['verify']:.2f} s (measured error {v['factor']:.2f}x the target, "
+                f"{v['extra_camera_samples']} samples added)")
+    else:
+        tail = ""
     print(f"{out}: predicted {args.mode} {s['tolerance']['predicted_error']:.4g}, "
           f"{s['final']['camera_samples'] / (W * H):.1f} camera samples per pixel, "
-          f"pilot {s['times_s']['pilot']:.2f} s + final {s['times_s']['final']:.2f} s"
-          + (f" + top-up {s['times_s']['verify']:.2f} s (measured error {s['verify']['factor']:.2f}x the target, "
-             f"{s['verify']['extra_camera_samples']} samples added)" if s["verify"]["extra_camera_samples"] else ""))
+          f"pilot {t['pilot']:.2f} s + final {t['final']:.2f} s" + tail)
     return 0

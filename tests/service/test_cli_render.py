@@ -25,5 +25,5 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
     first = v["first_round_camera_samples"]
     assert first < 0.6 * summary["final_predicted"]["camera_samples"]
     assert summary["final"]["camera_samples"] == first + v["extra_camera_samples"]
-    assert "top-up" in printed and f"{v['extra_camera_samples']} samples added" in printed
+    assert "second round" in printed and f"{v['extra_camera_samples']} samples where" in printed
     assert summary["pilot"]["rounds"] == 1
