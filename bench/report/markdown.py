@@ -166,7 +166,7 @@ def _cost(data: dict, figs: dict) -> list[str]:
         rows.append([sc["name"], f"{c['tolerance']:g}", f"{c['pilot_share']:.0%}", f"{topup:.0%}", f"{rp['uniform']:.2f}",
                      f"{rp['pilot']:.2f}", f"{rp['final']:.2f}", str(c["levels"]), med,
                      f"{c['samples']['mean']:.1f} / {c['samples']['max']}"])
-    L += _table(["scene", "tolerance", "pilot share of time", "verification + top-up share", "rays/sample uniform", "pilot", "final", "levels L",
+    L += _table(["scene", "tolerance", "pilot share of time", "verification round share (the second of two final rounds, or a top-up)", "rays/sample uniform", "pilot", "final", "levels L",
                  "rates: median (split / roulette share of pixels)", "camera samples per pixel mean / max"], rows)
     for k in ("cost", "rates"):
         if k in figs:

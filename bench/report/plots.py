@@ -121,7 +121,7 @@ def cost(results: list[dict], path: Path, footer: str) -> str:
     x = np.arange(len(have))
     bottom = np.zeros(len(have))
     for stage, color, label in (("pilot", "C1", "pilot"), ("scheduling", "C4", "scheduling"),
-                                ("final", "C3", "final"), ("verify", "C2", "verification + top-up")):
+                                ("final", "C3", "final"), ("verify", "C2", "verification round (2nd final round / top-up)")):
         v = np.array([sc["cost"]["times_s"].get(stage, 0.0) for sc in have])
         axes[0].bar(x, v, bottom=bottom, color=color, label=label)
         bottom += v
