@@ -200,9 +200,9 @@ def verify(ctx: Context, d: Delivery) -> str:
     if info.spec.limits.max_spp is not None:
         extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - verdict.first, 0))
     rays = int(np.ceil(np.sum(extra * plan.cost)))
-    # the final stage's predicted rays: the plan's, or its first round's (renderer.reallocate)
-    one_round = np.array_equal(verdict.first, plan.samples)
-    so_far = plan.predicted_rays if one_round else int(np.ceil(np.sum(verdict.first * plan.cost)))
+    # the final stage's predicted rays: its first round's (renderer.reallocate), or the whole plan's
+    # (the same sum as the plan's total_rays when first is the plan's N)
+    so_far = int(np.ceil(np.sum(verdict.first * plan.cost)))
     if info.spec.limits.max_rays is not None and so_far + rays > info.spec.limits.max_rays:
         extra, rays, limited = np.zeros_like(extra), 0, "limits.max_rays"
     verdict = dataclasses.replace(verdict, extra=extra)

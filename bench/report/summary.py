@@ -1,8 +1,6 @@
 """Numbers derived from the measurements: the headline table, the goals and why a goal is missed."""
 from __future__ import annotations
 
-import statistics
-
 from .curves import TARGET, time_to
 
 KEYS = ("tolfarm", "uniform", "mitsuba_llvm", "mitsuba_scalar")
@@ -47,13 +45,10 @@ def diagnosis(sc: dict) -> dict:
         out["pilot_share"] = t["pilot_share"]
         runs = t.get("runs") or []
         out["sched_share"] = (sorted(r["sched_s"] for r in runs)[len(runs) // 2] / t["t"]) if runs else 0.0
-        # the final stage's render time: both rounds of an image_relmse job (the second one runs
-        # in the verification round, renderer.reallocate), so the verification time is in it
-        final_t = (statistics.median(r["final_s"] + r.get("verify_s", 0.0) for r in runs) if runs
-                   else t["final_t"])
-        out["tolfarm_point"] = {"tolerance": t["x"], "time": t["t"], "relmse": t["e"], "final_t": final_t}
+        # final_t: both rounds of the final stage (curves._tolfarm_point)
+        out["tolfarm_point"] = {"tolerance": t["x"], "time": t["t"], "relmse": t["e"], "final_t": t["final_t"]}
         if u:
-            out["final_gain"] = (u["e"] * u["t"]) / (t["e"] * final_t)
+            out["final_gain"] = (u["e"] * u["t"]) / (t["e"] * t["final_t"])
             out["total_gain"] = (u["e"] * u["t"]) / (t["e"] * t["t"])
     return out
 
