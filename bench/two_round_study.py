@@ -38,6 +38,7 @@ from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings, cut_tasks, more_pilot, pilot_tasks, schedule
 from renderer.local import render_to_tolerance
+from renderer.reallocate import neighbour_mean, solve_lambda
 from renderer.scene import load_scene
 from renderer.tasks import longest_first, merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
@@ -45,33 +46,6 @@ from renderer.verify import VerifySettings
 
 ROOT = Path(__file__).parents[1]
 EPS = 1e-2  # relMSE epsilon, as BudgetSettings.relmse_eps
-
-
-def neighbour_mean(u: np.ndarray, ok: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n,) mean of u over the 3x3 neighbours of each pixel where ok, the pixel itself left out;
-    (n,) how many neighbours counted."""
-    U = np.pad(np.where(ok, u, 0.0).reshape(H, W), 1)
-    C = np.pad(ok.astype(np.float64).reshape(H, W), 1)
-    su, sc = np.zeros((H, W)), np.zeros((H, W))
-    for dy in range(3):
-        for dx in range(3):
-            if (dy, dx) != (1, 1):
-                su += U[dy:dy + H, dx:dx + W]
-                sc += C[dy:dy + H, dx:dx + W]
-    return (su / np.maximum(sc, 1)).ravel(), sc.ravel()
-
-
-def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
-    """lambda with mean(u / max(N1, lambda g)) = target (bisection; the error falls with lambda)."""
-    def err(lam):
-        return float(np.mean(u / np.maximum(np.maximum(N1, lam * g), 1e-300)))
-    lo, hi = 0.0, 1.0
-    while err(hi) > target and hi < 1e30:
-        hi *= 2.0
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if err(mid) > target else (lo, mid)
-    return hi
 
 
 def two_round(scene, W, H, job, trace, seed, variant, alpha=0.5):
