@@ -3,7 +3,9 @@
 A level-i ray that hits a surface makes the (i+1)-th intersection, which spawns K level-(i+1) rays,
 K = floor(r) + Bernoulli(frac(r)) for the rate r in force there (r < 1 is Russian roulette); the
 parent weights the sum of its children by 1/r (method.md (d3), the "weighted" scheme). Each child
-carries its own next-event light sample: NEE is split and roulette-d with the continuation.
+carries its own next-event light sample: NEE is split and roulette-d with the continuation at the
+rate levels. Where the classic roulette acts (beyond them), the vertex's NEE comes first and
+belongs to the vertex's own ray, as in Mitsuba's `path`: the roulette ends only the continuation.
 
 A ray's value e is in pixel units with the path throughput T included but *not* the 1/r weights:
 so Z = e + (1/r) sum(children's Z) is exactly the Z of method.md. Expanding that recursion, the
@@ -91,8 +93,9 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     Out: children, parent-major (parent k's children are the K rows after those of parents < k):
          c_* rows (origin f32, direction f32, key, throughput, w_rr, wt, bsdf pdf, root; keep_e:
          parent row and e = 0); shadow rays packed into sh_o, sh_d (f32), sh_t (f32 max
-         distance), sh_child (i32 child row), sh_val (f64 RGB, the unoccluded NEE estimate
-         without wt). sh_* need as many rows as c_*.
+         distance), sh_child (i32 owner: child row, or -(k + 1) for parent k where the classic
+         roulette acts), sh_val (f64 RGB, the unoccluded NEE estimate without wt). sh_* need as
+         many rows as c_* plus n (one vertex NEE per parent at most).
     Returns True when all n are done; False when the next parent's children do not fit in the
     c_* rows: state says where it stopped; grow the buffers (keeping their rows) and call again.
 
@@ -120,7 +123,8 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     pick = has_area and p_sun > 0.0
     intersection = level + 1
     may_continue = intersection < max_depth
-    cap = uint64(min(c_key.shape[0], sh_child.shape[0]))
+    cap = uint64(c_key.shape[0])
+    sh_cap = uint64(sh_child.shape[0])
     first = uint64(state[1])
     n_sh = uint64(state[2])
     for k0 in range(state[0], n):
@@ -191,7 +195,15 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                                     kk += uint64(1)
                         else:
                             r = 1.0
-        if first + kk > cap:
+        # Where the classic roulette acts, the vertex's NEE is taken before it (as Mitsuba does):
+        # the roulette then only ends the continuation, not the direct light found here. Measured,
+        # uniform Cornell / radiosity box 256^2: NEE roulette-d with the continuation had 1.18x /
+        # 1.32x the variance per sample of no roulette at all for ~the same time.
+        vertex_nee = light and q != 1.0
+        n_loop = kk
+        if vertex_nee and kk == 0:
+            n_loop = uint64(1)
+        if first + kk > cap or n_sh + n_loop > sh_cap:
             state[0], state[1], state[2] = k0, first, n_sh
             return False
         s = root[k]
@@ -206,7 +218,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             e[k, 2] += eb
             K[k] = kk
             r_out[k] = r
-        if kk == 0:
+        if n_loop == 0:
             continue
         sx, sy, sz = ox + tt * dx + eps * nx, oy + tt * dy + eps * ny, oz + tt * dz + eps * nz
         tr, tg, tb = thr[k, 0] * a_r, thr[k, 1] * a_g, thr[k, 2] * a_b
@@ -218,22 +230,25 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                 wrr *= inv_r
         key = keys[k]
         sh_first = n_sh
-        for j in range(kk):
+        for j in range(n_loop):
             c = first + j
             kc = child_key(key, j)
-            c_key[c] = kc
-            c_root[c] = s
-            c_wrr[c] = wrr
-            c_wt[c] = c_weight
-            c_thr[c, 0], c_thr[c, 1], c_thr[c, 2] = tr, tg, tb
-            du, dv = key_pair(kc)  # the child's direction is its own pair, DIM_SELF
-            cx, cy, cz, cos_t = cosine_hemisphere(du, dv, nx, ny, nz)
-            c_org[c, 0], c_org[c, 1], c_org[c, 2] = sx, sy, sz
-            c_dir[c, 0], c_dir[c, 1], c_dir[c, 2] = cx, cy, cz
-            c_pdf[c] = cos_t * INV_PI if nee else 0.0
-            if keep_e:
-                c_parent[c] = k0
-                c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
+            # j == kk only for the NEE of a vertex whose continuation the roulette ended: no
+            # child, the light samples child 0 would have used
+            if j < kk:
+                c_key[c] = kc
+                c_root[c] = s
+                c_wrr[c] = wrr
+                c_wt[c] = c_weight
+                c_thr[c, 0], c_thr[c, 1], c_thr[c, 2] = tr, tg, tb
+                du, dv = key_pair(kc)  # the child's direction is its own pair, DIM_SELF
+                cx, cy, cz, cos_t = cosine_hemisphere(du, dv, nx, ny, nz)
+                c_org[c, 0], c_org[c, 1], c_org[c, 2] = sx, sy, sz
+                c_dir[c, 0], c_dir[c, 1], c_dir[c, 2] = cx, cy, cz
+                c_pdf[c] = cos_t * INV_PI if nee else 0.0
+                if keep_e:
+                    c_parent[c] = k0
+                    c_e[c, 0], c_e[c, 1], c_e[c, 2] = 0.0, 0.0, 0.0
             if not light:
                 continue
             # NEE written out here, not in a helper: numba compiled the helper's early tuple
@@ -282,7 +297,9 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             sh_o[n_sh, 0], sh_o[n_sh, 1], sh_o[n_sh, 2] = sx, sy, sz
             sh_d[n_sh, 0], sh_d[n_sh, 1], sh_d[n_sh, 2] = lx, ly, lz
             sh_t[n_sh] = tmax
-            sh_child[n_sh] = c
+            # the NEE's owner: the child (weighted as the child) or, at a roulette vertex, the
+            # vertex's own ray k, encoded -(k + 1) (weighted as the vertex, not by 1/q)
+            sh_child[n_sh] = -int64(k0) - 1 if vertex_nee else int64(c)
             n_sh += uint64(ok)  # written always, kept if valid: a branch here was mispredicted
         rays_of_root[s] += int64(kk + (n_sh - sh_first))
         first += kk
@@ -291,18 +308,27 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
 
 
 @njit(cache=True, nogil=True)
-def apply_shadows(n_sh, occluded, sh_child, sh_val, c_wt, c_root, f_est, keep_e, c_e):
-    """Add the NEE estimate of every child whose shadow ray (of n_sh) was not blocked: weighted
-    by the child's wt into f_est at its root, and (keep_e) unweighted into its e."""
+def apply_shadows(n_sh, occluded, sh_child, sh_val, c_wt, c_root, p_wt, p_root, f_est, keep_e, c_e, p_e):
+    """Add the NEE estimate of every shadow ray (of n_sh) that was not blocked, to its owner:
+    child row c = sh_child >= 0 (c_*), or the level's own ray k = -sh_child - 1 (p_*: a vertex
+    where the classic roulette acts). Weighted by the owner's wt into f_est at its root, and
+    (keep_e) unweighted into its e."""
     for i in range(n_sh):
         if not occluded[i]:
             c = sh_child[i]
-            w = c_wt[c]
-            s = c_root[c]
+            if c >= 0:
+                w, s = c_wt[c], c_root[c]
+                if keep_e:
+                    c_e[c, 0] += sh_val[i, 0]
+                    c_e[c, 1] += sh_val[i, 1]
+                    c_e[c, 2] += sh_val[i, 2]
+            else:
+                k = -c - 1
+                w, s = p_wt[k], p_root[k]
+                if keep_e:
+                    p_e[k, 0] += sh_val[i, 0]
+                    p_e[k, 1] += sh_val[i, 1]
+                    p_e[k, 2] += sh_val[i, 2]
             f_est[s, 0] += w * sh_val[i, 0]
             f_est[s, 1] += w * sh_val[i, 1]
             f_est[s, 2] += w * sh_val[i, 2]
-            if keep_e:
-                c_e[c, 0] += sh_val[i, 0]
-                c_e[c, 1] += sh_val[i, 1]
-                c_e[c, 2] += sh_val[i, 2]

@@ -206,7 +206,7 @@ class _RaySet:
 
 class _LevelScratch:
     """Per-parent decisions of one level (K, r: pilot tasks) and the packed shadow rays (as many
-    rows as the children's set: at most one shadow ray per child)."""
+    rows as the children's set plus the parents: one per child, one per roulette vertex)."""
 
     _SHADOW = (("sh_o", 3, np.float32), ("sh_d", 3, np.float32), ("sh_t", 0, np.float32),
                ("sh_child", 0, np.int32), ("sh_val", 3, np.float64))
@@ -255,7 +255,7 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
     while True:
         prim = accel.intersect(cur.org[:n], cur.dir[:n])
         nxt.ensure(n)  # enough unless rates split: then the loop below grows it (rarely: sets are reused)
-        sc.ensure(n, nxt.cap)
+        sc.ensure(n, nxt.cap + n)  # shadow rays: one per child and one per roulette vertex at most
         state[:] = 0
         while not level_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root,
                                cur.key, keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth,
@@ -264,23 +264,25 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
                                nxt.parent, nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, sc.sh_val,
                                rays_of_root, state):
             nxt.ensure(int(1.5 * nxt.cap) + MAX_CHILDREN, keep=int(state[1]))
-            sc.ensure(n, nxt.cap, keep=int(state[2]))
+            sc.ensure(n, nxt.cap + n, keep=int(state[2]))
         M, n_sh = int(state[1]), int(state[2])
+        if n_sh:  # before the parents' e is kept: a roulette vertex's own NEE lands in it
+            occl = accel.occluded(sc.sh_o[:n_sh], sc.sh_d[:n_sh], sc.sh_t[:n_sh])
+            apply_shadows(n_sh, occl, sc.sh_child, sc.sh_val, nxt.wt, nxt.root, cur.wt, cur.root, f_est,
+                          keep_e, nxt.e, cur.e)
         if psums is not None:
             levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
                            cur.root[:n].copy()))
             if level + 1 <= L:
                 count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
+            count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level + 1, L), 1)
+            if n_sh:
+                owner = sc.sh_child[:n_sh]
+                roots = np.where(owner >= 0, nxt.root[np.maximum(owner, 0)], cur.root[np.maximum(-owner - 1, 0)])
+                count_per_slot(roots, slot_of_root, psums.rays, min(level + 1, L), 1)
         if M == 0:
             break
-        if n_sh:
-            occl = accel.occluded(sc.sh_o[:n_sh], sc.sh_d[:n_sh], sc.sh_t[:n_sh])
-            apply_shadows(n_sh, occl, sc.sh_child, sc.sh_val, nxt.wt, nxt.root, f_est, keep_e, nxt.e)
         level += 1
-        if psums is not None:
-            count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level, L), 1)
-            if n_sh:
-                count_per_slot(nxt.root[sc.sh_child[:n_sh]], slot_of_root, psums.rays, min(level, L), 1)
         cur, nxt = nxt, cur
         n = M
     if psums is not None:

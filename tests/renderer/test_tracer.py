@@ -203,16 +203,45 @@ def test_pick_emitter_is_searchsorted():
 
 
 def test_apply_shadows_adds_unblocked_nee_at_roots():
+    """Owners >= 0 are child rows; -(k + 1) is the level's own ray k (a classic-roulette vertex)."""
     from renderer.shade_kernels import apply_shadows
-    sh_child = np.array([2, 0, 1], np.int32)
-    sh_val = np.array([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0], [100.0, 200.0, 300.0]])
+    sh_child = np.array([2, 0, 1, -2], np.int32)
+    sh_val = np.array([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0], [100.0, 200.0, 300.0], [1e3, 2e3, 3e3]])
     wt = np.array([0.5, 1.0, 0.25])
     root = np.array([1, 0, 1], np.int32)
+    p_wt = np.array([9.0, 2.0])
+    p_root = np.array([1, 0], np.int32)
     f_est = np.zeros((2, 3))
     e = np.zeros((3, 3))
-    apply_shadows(3, np.array([False, True, False]), sh_child, sh_val, wt, root, f_est, True, e)
-    np.testing.assert_array_equal(f_est, [[100.0, 200.0, 300.0], [0.25, 0.5, 0.75]])
+    p_e = np.zeros((2, 3))
+    apply_shadows(4, np.array([False, True, False, False]), sh_child, sh_val, wt, root, p_wt, p_root, f_est,
+                  True, e, p_e)
+    np.testing.assert_array_equal(f_est, [[100.0 + 2e3, 200.0 + 4e3, 300.0 + 6e3], [0.25, 0.5, 0.75]])
     np.testing.assert_array_equal(e, [[0, 0, 0], [100.0, 200.0, 300.0], [1.0, 2.0, 3.0]])
+    np.testing.assert_array_equal(p_e, [[0, 0, 0], [1e3, 2e3, 3e3]])
+
+
+def test_roulette_from_the_first_bounce_keeps_the_expectation(cornell):
+    """The classic roulette from the first intersection on (every vertex's NEE taken before it, the
+    path ended after it) gives the image of no roulette, within a z-score bound; so does a pilot
+    task's bookkeeping of those vertices' NEE, which must leave the estimates the same bytes."""
+    rng = np.random.default_rng(9)
+    px = rng.choice(cornell.camera.width * cornell.camera.height, 400, replace=False).astype(np.int64)
+    n = px.shape[0]
+    args = (cornell, px, np.zeros(n, np.int64), np.full(n, 512, np.int64), None)
+    base = render_task(*args, seed=31, settings=TraceSettings(rr_depth=100)).sums
+    rr = render_task(*args, seed=32, settings=TraceSettings(rr_depth=1)).sums
+    assert rr.rays.sum() < 0.8 * base.rays.sum()  # the roulette did act
+    z = group_z(base, rr)
+    assert np.all(np.abs(z) < 4.0), z
+    assert np.mean(z * z) < 2.5, z
+    m = np.tile([2.0], (n, 1))
+    pargs = (cornell, px[:100], np.zeros(100, np.int64), np.full(100, 4, np.int64), m[:100])
+    settings = TraceSettings(rr_depth=2)
+    a = render_task(*pargs, seed=3, stream=STREAM_PILOT, pilot=True, settings=settings)
+    b = render_task(*pargs, seed=3, stream=STREAM_PILOT, pilot=False, settings=settings)
+    assert np.array_equal(a.sums.sum_rgb, b.sums.sum_rgb)
+    assert np.array_equal(a.sums.rays, a.pilot.rays.sum(axis=1))
 
 
 def test_pilot_bookkeeping_leaves_the_samples_alone(cornell):
