@@ -6,6 +6,8 @@
    times every Embree call, so "full tracer rays/s / Embree-only rays/s" compares the same rays in
    the same run (the limit: a tracer with free shading). Reported on wall-clock time and on the
    thread's CPU time (the latter is robust to other processes taking the core away).
+   1b. The same render with each Embree backend of renderer.accel (embreex's one-ray loop, and
+   the default: 8-ray packets from numba), interleaved: the speed-up and whether the images agree.
 2. All cores: the same render cut into tiles on every core (renderer.tasks.run_tasks), camera
    samples/s, and its relMSE against Mitsuba's 8192-spp reference (tests/data/cornell_reference.npy).
 3. With --mitsuba (Cornell box only): Mitsuba 3 `llvm_ad_rgb`, `path` integrator, same resolution,
@@ -36,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 t_import = time.perf_counter()
-from renderer.accel import Accel  # noqa: E402
+from renderer.accel import DEFAULT_BACKEND, Accel  # noqa: E402
 from renderer.geometry import compile_scene  # noqa: E402
 from renderer.scene import load_scene  # noqa: E402
 from renderer.tasks import default_threads, merge_results, run_tasks, uniform_tasks  # noqa: E402
@@ -49,10 +51,10 @@ LLVM_GLOBS = ("/usr/lib/*-linux-gnu/libLLVM.so.19*", "/usr/lib/*-linux-gnu/libLL
 
 
 class TimedAccel(Accel):
-    """Accel that adds up the wall and thread-CPU seconds spent inside embreex."""
+    """Accel that adds up the wall and thread-CPU seconds spent inside Embree."""
 
-    def __init__(self, v):
-        super().__init__(v)
+    def __init__(self, v, backend=DEFAULT_BACKEND):
+        super().__init__(v, backend)
         self.seconds = self.cpu_seconds = 0.0
         self.rays = 0
 
@@ -125,6 +127,26 @@ def one_thread(scene, settings, spp: int, seed: int) -> dict:
             "rays_per_sample": rays / (W * H * spp)}
 
 
+def backends(scene, settings, spp: int, repeats: int) -> dict:
+    """Step 1b: one render_task per backend, interleaved, the same rays: seconds (median of
+    repeats after one untimed warm-up each) and whether the images are the same bytes."""
+    W, H = scene.camera.width, scene.camera.height
+    args = (scene, np.arange(W * H, dtype=np.int64), np.zeros(W * H, np.int64), np.full(W * H, spp, np.int64), None, 7)
+    accs = {b: Accel(scene.vertices_f32, b) for b in ("embreex", "packets")}
+    times = {b: [] for b in accs}
+    images = {}
+    for rep in range(repeats + 1):
+        for b, acc in accs.items():
+            t = time.perf_counter()
+            images[b] = render_task(*args, settings=settings, accel=acc).sums.sum_rgb
+            if rep:
+                times[b].append(time.perf_counter() - t)
+    med = {b: statistics.median(v) for b, v in times.items()}
+    return {"one_thread_s_embreex": round(med["embreex"], 4), "one_thread_s_packets": round(med["packets"], 4),
+            "packets_speedup": round(med["embreex"] / med["packets"], 3),
+            "packets_same_image": bool(np.array_equal(images["embreex"], images["packets"]))}
+
+
 def all_cores(scene, settings, spp: int, seed: int, ref: np.ndarray | None) -> tuple[float, float | None]:
     """Step 2: (camera samples/s, relMSE or None) of a tiled render on all cores."""
     W, H = scene.camera.width, scene.camera.height
@@ -169,6 +191,7 @@ def main() -> None:
         "tracer_over_embree_only": round(statistics.median(s["ratio"] for s in singles), 3),
         "tracer_over_embree_only_cpu_time": round(statistics.median(s["ratio_cpu"] for s in singles), 3),
         "threads": threads,
+        **backends(scene, settings, a.spp, a.repeats),
     }
     if a.mitsuba:
         peer = MitsubaPeer(W, H, settings.max_depth, settings.rr_depth, threads)

@@ -1,7 +1,13 @@
-"""Embree acceleration (embreex): one BVH per scene per process, cached by the scene's content hash.
+"""Embree acceleration: one BVH per scene per process, cached by the scene's content hash.
 
-embreex traces one ray at a time in a compiled loop and releases the GIL, so threads of one process
-share a BVH and trace concurrently. Rays start at distance 0 (no tnear): callers offset origins.
+Two backends behind one interface, the same primitive ids from both:
+- "packets" (default): `renderer.embree_packets`, Embree's 8-ray packet calls made from numba
+  kernels, on the libembree4 that embreex bundles (1.2-1.9x embreex's rays/s, shared/notes and
+  bench/tracer_speed.py);
+- "embreex": embreex's `EmbreeScene.run`, one ray at a time in a compiled loop; the fallback when
+  the bundled library cannot be loaded, and the baseline the packet backend is measured against.
+Both release the GIL, so threads of one process share a BVH and trace concurrently. Rays start at
+distance 0 (no tnear): callers offset origins.
 """
 from __future__ import annotations
 
@@ -12,15 +18,23 @@ import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
+from . import embree_packets
 from .compiled import CompiledScene
 
 CACHE_SIZE = 4  # scenes kept per process; a worker usually serves one or two jobs at a time
+DEFAULT_BACKEND = "packets" if embree_packets.UNAVAILABLE is None else "embreex"
 
 
 class Accel:
-    """Closest-hit and occlusion queries against one scene's triangles."""
+    """Closest-hit and occlusion queries against one scene's triangles (T,3,3) f32."""
 
-    def __init__(self, vertices_f32: np.ndarray):
+    def __init__(self, vertices_f32: np.ndarray, backend: str = DEFAULT_BACKEND):
+        if backend not in ("packets", "embreex"):
+            raise ValueError(f"unknown Embree backend {backend!r} (packets or embreex)")
+        self.backend = backend
+        if backend == "packets":
+            self._packets = embree_packets.PacketScene(vertices_f32)
+            return
         # robust=False: 1.26-1.48x faster (shared/notes); origins are offset, so the fast mode's
         # rare misses at edges of coplanar geometry do not matter for these scenes.
         self._scene = rtcore_scene.EmbreeScene(robust=False)
@@ -31,18 +45,27 @@ class Accel:
     def intersect(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """origins, dirs (n,3) f32 -> primitive ids (n,) i32 (-1 = miss).
 
-        Only ids: asking embreex for distances too (output=1) costs ~10% of the ray rate, while
-        the kernels recompute the distance to the hit triangle's plane in float64 for free.
+        Only ids: the kernels recompute the distance to the hit triangle's plane in float64.
         """
-        if origins.shape[0] == 0:
+        n = origins.shape[0]
+        if n == 0:
             return np.zeros(0, np.int32)
+        if self.backend == "packets":
+            out = np.empty(n, np.int32)
+            embree_packets.intersect_packets(self._packets.handle, origins, dirs, out)
+            return out
         return np.asarray(self._scene.run(origins, dirs), np.int32)
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         """(n,) bool: something lies between origin and origin + tmax * dir. tmax (n,) f32 is
-        handed to embreex as is (no copy) and may be overwritten."""
-        if origins.shape[0] == 0:
+        handed to Embree as is (no copy) and may be overwritten."""
+        n = origins.shape[0]
+        if n == 0:
             return np.zeros(0, np.bool_)
+        if self.backend == "packets":
+            out = np.empty(n, np.bool_)
+            embree_packets.occluded_packets(self._packets.handle, origins, dirs, tmax, out)
+            return out
         res = self._scene.run(origins, dirs, dists=np.asarray(tmax, np.float32), query="OCCLUDED")
         return np.asarray(res) != -1
 
