@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from typing import Callable
 
 import numpy as np
 
@@ -129,24 +130,30 @@ def _tolfarm_point(tol: float, runs: list[dict], ref: Reference) -> dict:
                   final_t=statistics.median(e["final_s"] + e["verify_s"] for e in extra))
 
 
-def paired_curves(scene, ref: Reference, spps: list[int], tolerances: list[float], repeats: int
-                  ) -> tuple[list[dict], list[dict], dict]:
+def paired_curves(scene, ref: Reference, spps: list[int], tolerances: list[float], repeats: int,
+                  peer: Callable[[int], dict] | None = None) -> tuple[list[dict], list[dict], dict, list[dict]]:
     """The uniform sweep and the image_relmse sweep, measured interleaved: repeat k of every
     uniform point and of every tolerance runs before repeat k + 1 of any, so a change of the
     machine's load over the minutes of the sweep falls on both curves alike and their ratio (the
-    headline's tolfarm / uniform) is measured in the same minutes. Then, for a curve that did not
-    reach 1e-3, up to MAX_EXTRA more points, each point's repeats back to back.
+    headline's tolfarm / uniform) is measured in the same minutes. peer(k), if given, runs repeat
+    k of the peer's sweep (Mitsuba llvm) right after, so tolfarm / llvm is measured in the same
+    minutes too. Then, for a curve that did not reach 1e-3, up to MAX_EXTRA more points, each
+    point's repeats back to back.
 
-    Returns (uniform points, tolfarm points, keep): keep is the last run at the tolerance nearest
-    TARGET ({"result": LocalResult, "tolerance": t}, for the variance calibration and the cost
-    figures), {} without tolerances."""
+    Returns (uniform points, tolfarm points, keep, peer sweeps): keep is the last run at the
+    tolerance nearest TARGET ({"result": LocalResult, "tolerance": t}, for the variance
+    calibration and the cost figures), {} without tolerances; peer sweeps are peer's answers in
+    repeat order ([] without a peer)."""
     u_runs = {spp: [] for spp in spps}
     t_runs = {tol: [] for tol in tolerances}
+    peer_sweeps: list[dict] = []
     for rep in range(repeats):
         for spp in spps:
             u_runs[spp].append(_uniform_run(scene, ref, spp, rep))
         for tol in tolerances:
             t_runs[tol].append(_tolfarm_run(scene, ref, tol, rep))
+        if peer is not None:
+            peer_sweeps.append(peer(rep))
     upts = [_uniform_point(scene, spp, runs) for spp, runs in u_runs.items()]
     tpts = [_tolfarm_point(tol, runs, ref) for tol, runs in t_runs.items()]
     for _ in range(MAX_EXTRA if upts else 0):
@@ -164,7 +171,7 @@ def paired_curves(scene, ref: Reference, spps: list[int], tolerances: list[float
     if tolerances:
         near = min(tolerances, key=lambda v: abs(np.log(v / TARGET)))
         keep = {"result": t_runs[near][-1]["result"], "tolerance": near}
-    return upts, tpts, keep
+    return upts, tpts, keep, peer_sweeps
 
 
 def relmse_from_spread(images: list[np.ndarray], ref: Reference) -> float | None:
@@ -240,14 +247,31 @@ def cost_of_method(res, tol: float, total_s: float, uniform_rays_per_sample: flo
                         "counts": c.tolist(), "edges": e.tolist()}}
 
 
-def mitsuba_curve(adapter, scene, ref: Reference, variant: str, targets: list[float], repeats: int,
-                  probe_spp: int) -> dict:
-    """Probe relMSE x spp with one render, then the sweep at the spp expected to hit `targets`."""
+def mitsuba_spps(adapter, scene, ref: Reference, variant: str, targets: list[float], probe_spp: int
+                 ) -> tuple[float, list[int]]:
+    """(relMSE x spp of one probe render, the spp expected to hit `targets`)."""
     probe = adapter.sweep(scene, variant, [probe_spp], 1, ref, seed=77)
     k = max(probe["points"][0]["relmse"][0], 1e-9) * probe_spp
-    spps = spp_for(k, targets)
-    got = adapter.sweep(scene, variant, spps, repeats, ref, seed=1)
-    pts = [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in got["points"]]
+    return k, spp_for(k, targets)
+
+
+def mitsuba_curve(adapter, scene, ref: Reference, variant: str, targets: list[float], repeats: int,
+                  probe_spp: int, sweeps: list[dict] | None = None, k: float | None = None) -> dict:
+    """The peer's curve: the sweep at the spp expected to hit `targets` (probed first), or the
+    given `sweeps` (one repeat each, measured interleaved with tolfarm's curves, and their
+    probe's k); then points added back to back while the curve misses 1e-3."""
+    if sweeps:
+        got = sweeps[0]
+        by_spp: dict[int, list[dict]] = {}
+        for sw in sweeps:
+            for p in sw["points"]:
+                by_spp.setdefault(p["spp"], []).append(p)
+        pts = [_point(spp, [t for p in ps for t in p["times"]], [e for p in ps for e in p["relmse"]],
+                      [r for p in ps for r in p["rmse"]]) for spp, ps in by_spp.items()]
+    else:
+        k, spps = mitsuba_spps(adapter, scene, ref, variant, targets, probe_spp)
+        got = adapter.sweep(scene, variant, spps, repeats, ref, seed=1)
+        pts = [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in got["points"]]
     for _ in range(MAX_EXTRA):
         nxt = _next(pts)
         if not nxt:
@@ -255,7 +279,7 @@ def mitsuba_curve(adapter, scene, ref: Reference, variant: str, targets: list[fl
         more = adapter.sweep(scene, variant, [int(round(nxt))], repeats, ref, seed=2)
         pts += [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in more["points"]]
     meta = {k2: got[k2] for k2 in ("threads", "load_s", "cold_s", "rfilter", "mitsuba", "drjit", "libllvm")}
-    return {"points": pts, "meta": meta, "k_probe": k}
+    return {"points": pts, "meta": meta, "k_probe": k, "interleaved": bool(sweeps)}
 
 
 def time_to(points: list[dict], target: float = TARGET) -> tuple[float | None, str]:

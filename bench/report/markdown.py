@@ -43,10 +43,10 @@ def _header(data: dict) -> list[str]:
           f"(this report: {load.get('cores_busy_report', float('nan')):.2f}); load average "
           f"{_f(load.get('loadavg_start', [None])[0])} at the start, {_f(load.get('loadavg_end', [None])[0])} at "
           "the end. All timings are therefore slower than on an idle machine and noisier. Within a scene "
-          "tolfarm uniform and tolfarm to a tolerance run interleaved (repeat k of every point of both "
-          "curves before repeat k + 1 of any), so their ratio is measured in the same minutes; the Mitsuba "
-          "curves run after them, each point's runs back to back, so a change of load shifts the ratios "
-          "against Mitsuba: the times of every run are listed with each point.", "",
+          "tolfarm uniform, tolfarm to a tolerance and Mitsuba llvm run interleaved (repeat k of every "
+          "point of the three curves before repeat k + 1 of any), so their ratios are measured in the same "
+          "minutes; points added to a curve that missed 1e-3, and Mitsuba scalar, run after them, each "
+          "point's runs back to back: the times of every run are listed with each point.", "",
           f"Timings are medians of {cfg.get('repeats')} run(s) with different seeds, all renderers in the same "
           "run on all cores; an error is the median over the same runs.", ""]
     if not data.get("mitsuba", {}).get("available"):

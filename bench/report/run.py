@@ -86,8 +86,24 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     out["uniform_k_probe"] = k
     if ref.spp and ref.renderer.startswith("tolfarm uniform"):  # thousands of samples: robust to fireflies
         k = max(k, ref.noise_relmse * ref.spp)
-    upts, pts, keep = curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets), cfg.tol_targets,
-                                           cfg.repeats)
+    peer, llvm_k = None, None
+    if adapter.available and mref is not None:
+        try:  # llvm's repeats run interleaved with ours (goal 1 is judged on tolfarm / llvm)
+            llvm_k, llvm_spps = curves.mitsuba_spps(adapter, sc, mref, "llvm_ad_rgb", cfg.llvm_targets, cfg.probe_spp)
+            peer = (lambda rep: adapter.sweep(sc, "llvm_ad_rgb", llvm_spps, 1, mref, seed=1 + 7919 * rep))
+        except Exception as exc:  # a crash of the peer is reported, not fatal
+            out["notes"].append(f"llvm_ad_rgb probe failed: {exc}")
+            log(f"  llvm_ad_rgb probe failed: {exc}")
+    try:
+        upts, pts, keep, llvm_sweeps = curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets),
+                                                            cfg.tol_targets, cfg.repeats, peer)
+    except RuntimeError as exc:  # the peer crashed mid-sweep: measure ours again without it
+        if peer is None:
+            raise
+        out["notes"].append(f"llvm_ad_rgb failed while interleaved: {exc}")
+        log(f"  llvm_ad_rgb failed while interleaved: {exc}")
+        upts, pts, keep, llvm_sweeps = curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets),
+                                                            cfg.tol_targets, cfg.repeats)
     out["curves"]["uniform"], out["curves"]["tolfarm"] = upts, pts
     log(f"  uniform {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in upts]}")
     log(f"  tolfarm {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in pts]}")
@@ -102,7 +118,9 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),
                                       ("mitsuba_scalar", "scalar_rgb", cfg.scalar_targets)):
             try:
-                m = curves.mitsuba_curve(adapter, sc, mref, variant, targets, cfg.repeats, cfg.probe_spp)
+                sweeps = llvm_sweeps if variant == "llvm_ad_rgb" else None
+                m = curves.mitsuba_curve(adapter, sc, mref, variant, targets, cfg.repeats, cfg.probe_spp,
+                                         sweeps, llvm_k)
                 out["curves"][key] = m["points"]
                 out[f"{key}_meta"] = m["meta"]
                 log(f"  {key} {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in m['points']]}")

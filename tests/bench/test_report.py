@@ -91,9 +91,10 @@ def test_relmse_from_the_runs_spread_ignores_the_reference_noise():
     assert "from the spread" in summary.goals(data)[-1]
 
 
-def test_uniform_and_tolfarm_points_are_measured_interleaved(monkeypatch):
-    """Repeat k of every uniform and tolfarm point runs before repeat k + 1 of any (real renders
-    of an 8 x 8 Cornell box; the run functions are only wrapped to log their order)."""
+def test_uniform_tolfarm_and_peer_points_are_measured_interleaved(monkeypatch):
+    """Repeat k of every uniform and tolfarm point, then the peer's repeat k, runs before repeat
+    k + 1 of any (real renders of an 8 x 8 Cornell box; the run functions are only wrapped to log
+    their order; the peer's sweep is a fixed answer, Mitsuba being a bench-only dependency)."""
     from bench.report import curves
     sc = scenes.load("cornell", size=(8, 8))
     ref = scenes.Reference(image=np.full((8, 8, 3), 0.2), var=np.zeros((8, 8, 3)), renderer="test", seconds=0.0)
@@ -102,8 +103,15 @@ def test_uniform_and_tolfarm_points_are_measured_interleaved(monkeypatch):
     monkeypatch.setattr(curves, "_uniform_run", lambda s, r, spp, rep: order.append(("u", spp, rep)) or real_u(s, r, spp, rep))
     monkeypatch.setattr(curves, "_tolfarm_run", lambda s, r, tol, rep: order.append(("t", tol, rep)) or real_t(s, r, tol, rep))
     monkeypatch.setattr(curves, "MAX_EXTRA", 0)
-    upts, tpts, keep = curves.paired_curves(sc, ref, [1, 2], [0.5], repeats=2)
-    assert order == [("u", 1, 0), ("u", 2, 0), ("t", 0.5, 0), ("u", 1, 1), ("u", 2, 1), ("t", 0.5, 1)]
+    sweep = {"points": [{"spp": 4, "times": [0.1], "relmse": [0.01], "rmse": [0.1]}], "threads": 2, "load_s": 0,
+             "cold_s": 0, "rfilter": "BoxFilter", "mitsuba": "3", "drjit": "1", "libllvm": "x"}
+    upts, tpts, keep, peer = curves.paired_curves(sc, ref, [1, 2], [0.5], repeats=2,
+                                                  peer=lambda rep: order.append(("m", rep)) or sweep)
+    assert order == [("u", 1, 0), ("u", 2, 0), ("t", 0.5, 0), ("m", 0), ("u", 1, 1), ("u", 2, 1), ("t", 0.5, 1),
+                     ("m", 1)]
+    assert peer == [sweep, sweep]
+    m = curves.mitsuba_curve(None, sc, ref, "llvm_ad_rgb", [1e-3], 2, 4, sweeps=peer, k=0.04)
+    assert m["interleaved"] and [p["x"] for p in m["points"]][0] == 4 and m["points"][0]["times"] == [0.1, 0.1]
     assert [p["x"] for p in upts] == [1, 2] and [p["x"] for p in tpts] == [0.5]
     assert all(len(p["times"]) == 2 and np.isfinite(p["e"]) for p in upts + tpts)
     assert keep["tolerance"] == 0.5 and keep["result"].out.image.shape == (8, 8, 3)
