@@ -1,6 +1,8 @@
 """Numbers derived from the measurements: the headline table, the goals and why a goal is missed."""
 from __future__ import annotations
 
+import numpy as np
+
 from .curves import TARGET, time_to
 
 KEYS = ("tolfarm", "uniform", "mitsuba_llvm", "mitsuba_scalar")
@@ -40,6 +42,11 @@ def diagnosis(sc: dict) -> dict:
     if m:
         out["llvm_msamples_s"] = W * H * m["x"] / m["t"] / 1e6
         out["llvm_relmse_x_spp"] = m["e"] * m["x"]
+    for key, curve in (("uniform", "uniform"), ("llvm", "mitsuba_llvm")):
+        runs = [e * p["x"] for p in sc["curves"].get(curve) or [] for e in p["relmse"]]
+        if runs:  # every run of every point: a heavy-tailed scene's one point is noisy
+            out[f"{key}_relmse_x_spp_all"] = float(np.median(runs))
+            out[f"{key}_runs"] = len(runs)
     t = _nearest(sc["curves"].get("tolfarm") or [])
     if t:
         out["pilot_share"] = t["pilot_share"]
@@ -65,13 +72,21 @@ def why(sc: dict) -> str | None:
     speed = d["llvm_msamples_s"] / d["uniform_msamples_s"]
     per = t["uniform"] / t["mitsuba_llvm"] / speed
     method = t["tolfarm"] / t["uniform"]
+    measured = ""
+    if d.get("uniform_relmse_x_spp_all") and d.get("llvm_relmse_x_spp_all"):
+        per_all = d["uniform_relmse_x_spp_all"] / d["llvm_relmse_x_spp_all"]
+        measured = (f" (measured directly, median relMSE x spp over all {d['uniform_runs']} uniform and "
+                    f"{d['llvm_runs']} llvm runs: {per_all:.2f}; the rest is the noise of the curves)")
+        per_cause = per_all
+    else:
+        per_cause = per
     causes = []
     if speed > 1.2:
         causes.append(f"raw throughput (Mitsuba traces {speed:.1f}x the camera samples per second)")
-    if per > 1.2:
-        causes.append(f"tolfarm's uniform sampler has {per:.1f}x Mitsuba's error per sample")
-    elif per < 0.8:
-        causes.append(f"tolfarm's sampler has {1 / per:.1f}x less error per sample than Mitsuba's (on a sky: "
+    if per_cause > 1.2:
+        causes.append(f"tolfarm's uniform sampler has {per_cause:.1f}x Mitsuba's error per sample")
+    elif per_cause < 0.8:
+        causes.append(f"tolfarm's sampler has {1 / per_cause:.1f}x less error per sample than Mitsuba's (on a sky: "
                       "tolfarm samples the sun disc directly, Mitsuba's envmap sampling spends most samples on the sky)")
     if method > 1.2:
         fin = f"; final stage alone {1 / d['final_gain']:.2f}x uniform's" if d.get("final_gain") else ""
@@ -80,7 +95,7 @@ def why(sc: dict) -> str | None:
                       f"tolfarm's time{fin})")
     elif method < 0.83:
         causes.append(f"the method saves {1 / method:.1f}x against uniform")
-    return (f"throughput {speed:.2f} x per-sample error {per:.2f} x method {method:.2f} = "
+    return (f"throughput {speed:.2f} x per-sample error {per:.2f}{measured} x method {method:.2f} = "
             f"{speed * per * method:.2f}; {'; '.join(causes) or 'no single factor dominates'}.")
 
 
