@@ -39,9 +39,9 @@ def assert_matches_mitsuba_reference(scene) -> None:
     se = means.std(axis=0, ddof=1) / np.sqrt(passes)
     t = (means.mean(axis=0) - ref.reshape(-1, 3).mean(axis=0)) / np.hypot(se, 2e-6)
     assert np.all(np.abs(t) < 4.0), t
-    # the error of the 64-spp average is noise only: relMSE x spp as Mitsuba's own (0.275), within
-    # what the different NEE-roulette bookkeeping beyond depth 5 explains (measured 0.31)
+    # the error of the 64-spp average is noise only: relMSE x spp as Mitsuba's own (0.275), now that a
+    # vertex's NEE comes before the classic roulette as in Mitsuba (0.31 when it was roulette-d too)
     img = np.mean(images, axis=0)
     ref_noise = np.mean(ref_se ** 2 / (ref ** 2 + 1e-2))
     rel = np.mean((img - ref) ** 2 / (ref ** 2 + 1e-2)) - ref_noise
-    assert 0.22 < rel * passes * spp < 0.40, rel * passes * spp
+    assert 0.22 < rel * passes * spp < 0.30, rel * passes * spp
