@@ -1,8 +1,8 @@
 """Render tasks and their parallel execution in one process.
 
 A `Task` is what a worker (or a thread of the local renderer) renders: pixels, per-pixel sample
-ranges and rates. Threads of one process share the Embree BVH; embreex and the numba kernels
-release the GIL, so two threads keep two cores busy. Results merge in task order, so the image
+ranges and rates. Threads of one process share the Embree BVH; the Embree queries and the numba
+kernels release the GIL, so two threads keep two cores busy. Results merge in task order, so the image
 does not depend on which thread finished first.
 """
 from __future__ import annotations
