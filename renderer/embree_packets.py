@@ -85,21 +85,27 @@ class PacketScene:
         T = tri.shape[0] // 3
         dev = _get_device()
         self._scene = _lib.rtcNewScene(dev)
+        if T:  # an empty scene has no geometry at all (every ray misses), not an empty buffer
+            self._attach(dev, tri, T)
+        _lib.rtcCommitScene(self._scene)  # builds the BVH now, once
+        err = _lib.rtcGetDeviceError(dev)
+        if err:
+            raise RuntimeError(f"Embree error {err} while building a scene of {T} triangles")
+        self.handle = int(self._scene)
+
+    def _attach(self, dev, tri: np.ndarray, T: int) -> None:
+        """One triangle mesh: vertices (3T,3) f32 as given, triangle t = vertices 3t, 3t+1, 3t+2."""
         geom = _lib.rtcNewGeometry(dev, _GEOMETRY_TRIANGLE)
-        vb = _lib.rtcSetNewGeometryBuffer(geom, _BUFFER_VERTEX, 0, _FORMAT_FLOAT3, 12, max(3 * T, 1))
-        ib = _lib.rtcSetNewGeometryBuffer(geom, _BUFFER_INDEX, 0, _FORMAT_UINT3, 12, max(T, 1))
+        vb = _lib.rtcSetNewGeometryBuffer(geom, _BUFFER_VERTEX, 0, _FORMAT_FLOAT3, 12, 3 * T)
+        ib = _lib.rtcSetNewGeometryBuffer(geom, _BUFFER_INDEX, 0, _FORMAT_UINT3, 12, T)
         if not vb or not ib:
+            _lib.rtcReleaseGeometry(geom)
             raise RuntimeError(f"Embree could not allocate buffers for {T} triangles")
         ctypes.memmove(vb, tri.ctypes.data, tri.nbytes)
         ctypes.memmove(ib, np.arange(3 * T, dtype=np.uint32).ctypes.data, 12 * T)
         _lib.rtcCommitGeometry(geom)
         _lib.rtcAttachGeometry(self._scene, geom)
         _lib.rtcReleaseGeometry(geom)
-        _lib.rtcCommitScene(self._scene)  # builds the BVH now, once
-        err = _lib.rtcGetDeviceError(dev)
-        if err:
-            raise RuntimeError(f"Embree error {err} while building a scene of {T} triangles")
-        self.handle = int(self._scene)
 
     def __del__(self):
         if getattr(self, "_scene", None) and _lib is not None:

@@ -45,3 +45,12 @@ def test_packets_match_embreex(cornell_tris, n):
     traced = tmax >= 0
     np.testing.assert_array_equal(occ[traced], ref.occluded(org, d, tmax.copy())[traced])
     assert not occ[::5].any()
+
+
+@pytest.mark.parametrize("backend", ["packets", "embreex"])
+def test_a_scene_without_triangles_misses_everything(backend):
+    acc = Accel(np.zeros((0, 3, 3), np.float32), backend)
+    org = np.zeros((9, 3), np.float32)
+    d = np.tile(np.float32([0, 0, 1]), (9, 1))
+    np.testing.assert_array_equal(acc.intersect(org, d), -1)
+    assert not acc.occluded(org, d, np.ones(9, np.float32)).any()
