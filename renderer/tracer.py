@@ -28,7 +28,8 @@ from .chunk_kernels import chunk_pieces, expected_breadth
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
-from .tree_kernels import accumulate_samples, combine_level, count_per_slot, pilot_level, reduce_children
+from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
+                           reduce_children)
 
 STREAM_FINAL = 0  # random stream of final samples
 STREAM_PILOT = 1  # pilot samples are independent of final ones with the same indices
@@ -277,9 +278,7 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
                 count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
             count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level + 1, L), 1)
             if n_sh:
-                owner = sc.sh_child[:n_sh]
-                roots = np.where(owner >= 0, nxt.root[np.maximum(owner, 0)], cur.root[np.maximum(-owner - 1, 0)])
-                count_per_slot(roots, slot_of_root, psums.rays, min(level + 1, L), 1)
+                count_shadow_rays(n_sh, sc.sh_child, nxt.root, cur.root, slot_of_root, psums.rays, min(level + 1, L))
         if M == 0:
             break
         level += 1

@@ -70,6 +70,16 @@ def count_per_slot(root, slot_of_root, out, column, weight):
 
 
 @njit(cache=True, nogil=True)
+def count_shadow_rays(n_sh, owner, c_root, p_root, slot_of_root, out, column):
+    """out[slot, column] += 1 for each of n_sh shadow rays, by its owner (shade_kernels' encoding:
+    child row c >= 0 with root c_root[c], or -(k + 1) for the parent k with root p_root[k])."""
+    for i in range(n_sh):
+        c = owner[i]
+        r = c_root[c] if c >= 0 else p_root[-c - 1]
+        out[slot_of_root[r], column] += 1
+
+
+@njit(cache=True, nogil=True)
 def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, sum2_rgb, count, mean, m2, rays):
     """Welford update of the per-slot accumulators with the camera samples' estimates, in order.
 
