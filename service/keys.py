@@ -226,3 +226,8 @@ def rays_bucket(bucket: int) -> str:
 # worker is dead-lettered; the pool keeps its size meanwhile; the pause stops a crash loop from
 # spinning the CPU.
 WORKER_RESTART_S = 1.0
+# How long the pool waits, after a stop signal, for a child to hand back its task and exit before
+# it kills it (worker/main.py): a child reaches a checkpoint within a fraction of a second, so one
+# still running is stuck (its task comes back after its lease); below `tolfarm up`'s 15 s wait for
+# the pool, so up never has to kill the pool's parent and orphan its children.
+WORKER_STOP_S = 10.0

@@ -1,8 +1,9 @@
 """`tolfarm worker`: N worker processes (one per core by default) against one Redis.
 
 Each process is an independent consumer (its own name, its own leases). The parent forwards SIGTERM
-and SIGINT to its children and waits for them; a child that receives either finishes or hands back
-its task at its next checkpoint and exits 0. A child that dies otherwise (a task that crashes its
+and SIGINT to its children and waits for them (killing one still running keys.WORKER_STOP_S
+later); a child that receives either finishes or hands back its task at its next checkpoint and
+exits 0, or at once if it is still loading its kernels. A child that dies otherwise (a task that crashes its
 process) is restarted, so a poison task costs its deliveries, not the pool's workers; the tasks
 it held are marked as having crashed it and are reclaimable at once (CrashReport).
 """
@@ -15,6 +16,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 
 import redis
 
@@ -48,10 +50,14 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
         install_crash_fault(settings.fault_crash_seed)
         log.warning("FAULT INJECTION: tasks of jobs with seed %d crash this worker",
                     settings.fault_crash_seed)
-    # kernels loaded before the first lease is taken, not inside it (renderer/warmup.py)
-    from renderer.warmup import warm_up
-
-    log.info("kernels loaded in %.2f s", warm_up()["seconds"])
+    seconds = _warm_up_unless_stopped(stop)
+    if seconds is None:
+        log.info("signal during the kernels' loading: exiting (no lease taken yet)")
+        logging.shutdown()
+        # not sys.exit: interpreter shutdown would wait on, or tear down under, the warm-up
+        # thread's numba compilation; this process holds nothing to hand back
+        os._exit(0)
+    log.info("kernels loaded in %.2f s", seconds)
     # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
     # expire after the same retention as those the API finishes (cancelled).
     worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=settings.retention)
@@ -62,6 +68,31 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
     return 0
 
 
+def _warm_up_unless_stopped(stop: threading.Event) -> float | None:
+    """Load every kernel before the first lease is taken, not inside it (renderer/warmup.py), on
+    a thread the main one watches: on a cold numba cache that is tens of seconds of compilation,
+    which a stop signal must not have to wait for. Returns the seconds, or None if stop was set
+    first; an error of the warm-up is raised here."""
+    from renderer.warmup import warm_up
+
+    done: dict = {}
+
+    def run() -> None:
+        try:
+            done["seconds"] = warm_up()["seconds"]
+        except BaseException as exc:  # handed to the main thread, which raises it
+            done["error"] = exc
+
+    th = threading.Thread(target=run, name="warm-up", daemon=True)
+    th.start()
+    while th.is_alive():
+        if stop.wait(0.1):
+            return None
+    if "error" in done:
+        raise done["error"]
+    return done["seconds"]
+
+
 def _redacted(url: str) -> str:
     from service.settings import Settings
 
@@ -70,7 +101,13 @@ def _redacted(url: str) -> str:
 
 def _child(redis_url: str, lease_ms: int) -> None:
     configure()  # JSON lines on stderr (service/logging_setup.py)
-    sys.exit(serve(redis_url, lease_ms))
+    code = serve(redis_url, lease_ms)
+    # stopped cleanly (task handed back, heartbeat says so): leave without the interpreter's
+    # teardown of numba, LLVM and Embree's thread pool, which the pool would otherwise wait for
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = keys.LEASE_MS) -> int:
@@ -101,9 +138,21 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     for p in procs:
         p.start()
     _supervise(procs, child, stopping, CrashReport(redis_url, lease_ms))
-    for p in procs:
-        p.join()
+    _join_or_kill(procs, keys.WORKER_STOP_S)
     return 0 if all(p.exitcode == 0 for p in procs) or stopping.is_set() else 1
+
+
+def _join_or_kill(procs: list, grace_s: float) -> None:
+    """Wait for every child; one still running grace_s after the stop is killed, so the pool
+    never leaves a process behind (its task comes back after its lease)."""
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+    for i, p in enumerate(procs):
+        if p.exitcode is None:
+            log.warning("worker-%d (pid %s) still running %.0f s after the stop: killing it", i, p.pid, grace_s)
+            p.kill()
+            p.join()
 
 
 def _supervise(procs: list, child, stopping: threading.Event, report=None) -> None:

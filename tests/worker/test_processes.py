@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import signal
 import subprocess
+import threading
+import time
 
 import httpx
 import pytest
@@ -86,3 +89,25 @@ def test_up_starts_a_whole_farm_and_ctrl_c_stops_it():
             httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1)
     finally:
         stop(proc)
+
+
+def test_the_pool_kills_a_child_still_running_after_the_grace():
+    from worker.main import _join_or_kill
+    quick = mp.get_context("fork").Process(target=time.sleep, args=(0.1,))
+    stuck = mp.get_context("fork").Process(target=time.sleep, args=(60,))
+    quick.start()
+    stuck.start()
+    t0 = time.monotonic()
+    _join_or_kill([quick, stuck], 1.0)
+    assert time.monotonic() - t0 < 10
+    assert quick.exitcode == 0 and stuck.exitcode == -signal.SIGKILL
+
+
+def test_a_stop_during_the_kernels_loading_returns_at_once():
+    from worker.main import _warm_up_unless_stopped
+    assert _warm_up_unless_stopped(threading.Event()) > 0  # loads (and here, warms) the kernels
+    stop = threading.Event()
+    stop.set()
+    t0 = time.monotonic()
+    assert _warm_up_unless_stopped(stop) is None
+    assert time.monotonic() - t0 < 1.0
