@@ -15,8 +15,9 @@ from numba import njit, types
 _isect8 = types.ExternalFunction("rtcIntersect8", types.void(types.intp, types.intp, types.intp, types.intp))
 _occl8 = types.ExternalFunction("rtcOccluded8", types.void(types.intp, types.intp, types.intp, types.intp))
 
-_VALID = 192
-_INVALID_ID = np.uint32(0xFFFFFFFF)
+_VALID = 192  # word offset of the valid mask: RTCRayHit8 is 12 + 12 fields of 8 lanes
+_INVALID_ID = np.uint32(0xFFFFFFFF)  # RTC_INVALID_GEOMETRY_ID
+_FAR = 1e37  # tfar of a closest-hit query (embreex's value, so a miss reads as it did)
 
 
 @njit(cache=True, inline="always")
@@ -55,7 +56,7 @@ def intersect_packets(scene, org, d, out):
         m = min(8, n - s)
         _fill_rays(f, u, iv, org, d, s, m)
         for j in range(8):
-            f[64 + j] = 1e37
+            f[64 + j] = _FAR
             u[144 + j] = _INVALID_ID  # hit.geomID, Embree 4 wants it preset
             u[152 + j] = _INVALID_ID  # hit.instID[0]
         _isect8(base + 4 * _VALID, scene, base, 0)

@@ -19,11 +19,6 @@ import threading
 
 import numpy as np
 
-W = 8  # rays per packet
-_WORDS = 192  # RTCRayHit8 in 4-byte words: ray 12 x 8, hit 12 x 8 (Ng, u, v, primID, geomID, instID, instPrimID)
-_VALID = 192  # word offset of the int[8] valid mask after the packet (32-byte aligned)
-_INVALID_ID = 0xFFFFFFFF  # RTC_INVALID_GEOMETRY_ID
-_FAR = 1e37  # tfar of a closest-hit query (embreex's value)
 # enum values of embree4/rtcore_*.h
 _GEOMETRY_TRIANGLE, _BUFFER_INDEX, _BUFFER_VERTEX, _FORMAT_UINT3, _FORMAT_FLOAT3 = 0, 0, 1, 0x5003, 0x9003
 
@@ -49,8 +44,8 @@ def _load():
     except OSError as e:
         return None, f"libembree4 did not load: {e}"
     vp, sz = ctypes.c_void_p, ctypes.c_size_t
-    for name, res, args in (("rtcNewDevice", vp, [ctypes.c_char_p]), ("rtcReleaseDevice", None, [vp]),
-                            ("rtcGetDeviceError", ctypes.c_int, [vp]), ("rtcNewScene", vp, [vp]),
+    for name, res, args in (("rtcNewDevice", vp, [ctypes.c_char_p]), ("rtcGetDeviceError", ctypes.c_int, [vp]),
+                            ("rtcNewScene", vp, [vp]),
                             ("rtcReleaseScene", None, [vp]), ("rtcCommitScene", None, [vp]),
                             ("rtcNewGeometry", vp, [vp, ctypes.c_int]), ("rtcCommitGeometry", None, [vp]),
                             ("rtcAttachGeometry", ctypes.c_uint, [vp, vp]), ("rtcReleaseGeometry", None, [vp]),
