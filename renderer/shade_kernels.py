@@ -75,7 +75,7 @@ def _pick_emitter(cdf, u):
 def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, keep_e, e, f_est,
                  slot_of_root, rates, n_rate_levels, max_depth, rr_depth, nee, eps, geo, env, K, r_out,
                  c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
-                 sh_o, sh_d, sh_t, sh_child, sh_val, rays_of_root, state):
+                 sh_o, sh_d, sh_t, sh_owner, sh_val, rays_of_root, state):
     """Shade the hits of the n level-`level` rays and spawn their children, in one pass.
 
     In:  origins/dirs (n,3) f32, prim (n,) i32 (-1 = miss), thr (n,3) f64 path throughput,
@@ -93,7 +93,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     Out: children, parent-major (parent k's children are the K rows after those of parents < k):
          c_* rows (origin f32, direction f32, key, throughput, w_rr, wt, bsdf pdf, root; keep_e:
          parent row and e = 0); shadow rays packed into sh_o, sh_d (f32), sh_t (f32 max
-         distance), sh_child (i32 owner: child row, or -(k + 1) for parent k where the classic
+         distance), sh_owner (i32 owner: child row, or -(k + 1) for parent k where the classic
          roulette acts), sh_val (f64 RGB, the unoccluded NEE estimate without wt). sh_* need as
          many rows as c_* plus n (one vertex NEE per parent at most).
     Returns True when all n are done; False when the next parent's children do not fit in the
@@ -124,7 +124,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     intersection = level + 1
     may_continue = intersection < max_depth
     cap = uint64(c_key.shape[0])
-    sh_cap = uint64(sh_child.shape[0])
+    sh_cap = uint64(sh_owner.shape[0])
     first = uint64(state[1])
     n_sh = uint64(state[2])
     for k0 in range(state[0], n):
@@ -299,7 +299,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             sh_t[n_sh] = tmax
             # the NEE's owner: the child (weighted as the child) or, at a roulette vertex, the
             # vertex's own ray k, encoded -(k + 1) (weighted as the vertex, not by 1/q)
-            sh_child[n_sh] = -int64(k0) - 1 if vertex_nee else int64(c)
+            sh_owner[n_sh] = -int64(k0) - 1 if vertex_nee else int64(c)
             n_sh += uint64(ok)  # written always, kept if valid: a branch here was mispredicted
         rays_of_root[s] += int64(kk + (n_sh - sh_first))
         first += kk
@@ -308,14 +308,14 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
 
 
 @njit(cache=True, nogil=True)
-def apply_shadows(n_sh, occluded, sh_child, sh_val, c_wt, c_root, p_wt, p_root, f_est, keep_e, c_e, p_e):
+def apply_shadows(n_sh, occluded, sh_owner, sh_val, c_wt, c_root, p_wt, p_root, f_est, keep_e, c_e, p_e):
     """Add the NEE estimate of every shadow ray (of n_sh) that was not blocked, to its owner:
-    child row c = sh_child >= 0 (c_*), or the level's own ray k = -sh_child - 1 (p_*: a vertex
+    child row c = sh_owner >= 0 (c_*), or the level's own ray k = -sh_owner - 1 (p_*: a vertex
     where the classic roulette acts). Weighted by the owner's wt into f_est at its root, and
     (keep_e) unweighted into its e."""
     for i in range(n_sh):
         if not occluded[i]:
-            c = sh_child[i]
+            c = sh_owner[i]
             if c >= 0:
                 w, s = c_wt[c], c_root[c]
                 if keep_e:

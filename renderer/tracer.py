@@ -210,7 +210,7 @@ class _LevelScratch:
     rows as the children's set plus the parents: one per child, one per roulette vertex)."""
 
     _SHADOW = (("sh_o", 3, np.float32), ("sh_d", 3, np.float32), ("sh_t", 0, np.float32),
-               ("sh_child", 0, np.int32), ("sh_val", 3, np.float64))
+               ("sh_owner", 0, np.int32), ("sh_val", 3, np.float64))
 
     def __init__(self) -> None:
         self.cap = self.sh_cap = -1
@@ -262,14 +262,14 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
                                cur.key, keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth,
                                settings.rr_depth, settings.nee, eps, geo, env, sc.K, sc.r,
                                nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root,
-                               nxt.parent, nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_child, sc.sh_val,
+                               nxt.parent, nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_owner, sc.sh_val,
                                rays_of_root, state):
             nxt.ensure(int(1.5 * nxt.cap) + MAX_CHILDREN, keep=int(state[1]))
             sc.ensure(n, nxt.cap + n, keep=int(state[2]))
         M, n_sh = int(state[1]), int(state[2])
         if n_sh:  # before the parents' e is kept: a roulette vertex's own NEE lands in it
             occl = accel.occluded(sc.sh_o[:n_sh], sc.sh_d[:n_sh], sc.sh_t[:n_sh])
-            apply_shadows(n_sh, occl, sc.sh_child, sc.sh_val, nxt.wt, nxt.root, cur.wt, cur.root, f_est,
+            apply_shadows(n_sh, occl, sc.sh_owner, sc.sh_val, nxt.wt, nxt.root, cur.wt, cur.root, f_est,
                           keep_e, nxt.e, cur.e)
         if psums is not None:
             levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
@@ -278,7 +278,7 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
                 count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
             count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level + 1, L), 1)
             if n_sh:
-                count_shadow_rays(n_sh, sc.sh_child, nxt.root, cur.root, slot_of_root, psums.rays, min(level + 1, L))
+                count_shadow_rays(n_sh, sc.sh_owner, nxt.root, cur.root, slot_of_root, psums.rays, min(level + 1, L))
         if M == 0:
             break
         level += 1

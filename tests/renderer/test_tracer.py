@@ -205,7 +205,7 @@ def test_pick_emitter_is_searchsorted():
 def test_apply_shadows_adds_unblocked_nee_at_roots():
     """Owners >= 0 are child rows; -(k + 1) is the level's own ray k (a classic-roulette vertex)."""
     from renderer.shade_kernels import apply_shadows
-    sh_child = np.array([2, 0, 1, -2], np.int32)
+    sh_owner = np.array([2, 0, 1, -2], np.int32)
     sh_val = np.array([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0], [100.0, 200.0, 300.0], [1e3, 2e3, 3e3]])
     wt = np.array([0.5, 1.0, 0.25])
     root = np.array([1, 0, 1], np.int32)
@@ -214,7 +214,7 @@ def test_apply_shadows_adds_unblocked_nee_at_roots():
     f_est = np.zeros((2, 3))
     e = np.zeros((3, 3))
     p_e = np.zeros((2, 3))
-    apply_shadows(4, np.array([False, True, False, False]), sh_child, sh_val, wt, root, p_wt, p_root, f_est,
+    apply_shadows(4, np.array([False, True, False, False]), sh_owner, sh_val, wt, root, p_wt, p_root, f_est,
                   True, e, p_e)
     np.testing.assert_array_equal(f_est, [[100.0 + 2e3, 200.0 + 4e3, 300.0 + 6e3], [0.25, 0.5, 0.75]])
     np.testing.assert_array_equal(e, [[0, 0, 0], [100.0, 200.0, 300.0], [1.0, 2.0, 3.0]])
