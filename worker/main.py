@@ -53,10 +53,9 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
     seconds = _warm_up_unless_stopped(stop)
     if seconds is None:
         log.info("signal during the kernels' loading: exiting (no lease taken yet)")
-        logging.shutdown()
         # not sys.exit: interpreter shutdown would wait on, or tear down under, the warm-up
         # thread's numba compilation; this process holds nothing to hand back
-        os._exit(0)
+        _leave(0)
     log.info("kernels loaded in %.2f s", seconds)
     # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
     # expire after the same retention as those the API finishes (cancelled).
@@ -104,6 +103,11 @@ def _child(redis_url: str, lease_ms: int) -> None:
     code = serve(redis_url, lease_ms)
     # stopped cleanly (task handed back, heartbeat says so): leave without the interpreter's
     # teardown of numba, LLVM and Embree's thread pool, which the pool would otherwise wait for
+    _leave(code)
+
+
+def _leave(code: int) -> None:
+    """Flush the logs and standard streams, then end the process at once (os._exit)."""
     logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
