@@ -260,26 +260,29 @@ def mitsuba_curve(adapter, scene, ref: Reference, variant: str, targets: list[fl
     """The peer's curve: the sweep at the spp expected to hit `targets` (probed first), or the
     given `sweeps` (one repeat each, measured interleaved with tolfarm's curves, and their
     probe's k); then points added back to back while the curve misses 1e-3."""
-    if sweeps:
-        got = sweeps[0]
-        by_spp: dict[int, list[dict]] = {}
-        for sw in sweeps:
-            for p in sw["points"]:
-                by_spp.setdefault(p["spp"], []).append(p)
-        pts = [_point(spp, [t for p in ps for t in p["times"]], [e for p in ps for e in p["relmse"]],
-                      [r for p in ps for r in p["rmse"]]) for spp, ps in by_spp.items()]
-    else:
+    interleaved = bool(sweeps)
+    if not interleaved:
         k, spps = mitsuba_spps(adapter, scene, ref, variant, targets, probe_spp)
-        got = adapter.sweep(scene, variant, spps, repeats, ref, seed=1)
-        pts = [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in got["points"]]
+        sweeps = [adapter.sweep(scene, variant, spps, repeats, ref, seed=1)]
+    pts = _sweep_points(sweeps)
     for _ in range(MAX_EXTRA):
         nxt = _next(pts)
         if not nxt:
             break
-        more = adapter.sweep(scene, variant, [int(round(nxt))], repeats, ref, seed=2)
-        pts += [_point(p["spp"], p["times"], p["relmse"], p["rmse"]) for p in more["points"]]
-    meta = {k2: got[k2] for k2 in ("threads", "load_s", "cold_s", "rfilter", "mitsuba", "drjit", "libllvm")}
-    return {"points": pts, "meta": meta, "k_probe": k, "interleaved": bool(sweeps)}
+        pts += _sweep_points([adapter.sweep(scene, variant, [int(round(nxt))], repeats, ref, seed=2)])
+    meta = {k2: sweeps[0][k2] for k2 in ("threads", "load_s", "cold_s", "rfilter", "mitsuba", "drjit", "libllvm")}
+    return {"points": pts, "meta": meta, "k_probe": k, "interleaved": interleaved}
+
+
+def _sweep_points(sweeps: list[dict]) -> list[dict]:
+    """One curve point per spp from the peer's sweeps: the runs of every sweep at that spp
+    together, in the order the spp first appear."""
+    by_spp: dict[int, list[dict]] = {}
+    for sw in sweeps:
+        for p in sw["points"]:
+            by_spp.setdefault(p["spp"], []).append(p)
+    return [_point(spp, [t for p in ps for t in p["times"]], [e for p in ps for e in p["relmse"]],
+                   [r for p in ps for r in p["rmse"]]) for spp, ps in by_spp.items()]
 
 
 def time_to(points: list[dict], target: float = TARGET) -> tuple[float | None, str]:

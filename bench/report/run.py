@@ -94,16 +94,18 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         except Exception as exc:  # a crash of the peer is reported, not fatal
             out["notes"].append(f"llvm_ad_rgb probe failed: {exc}")
             log(f"  llvm_ad_rgb probe failed: {exc}")
+    def paired(with_peer):
+        return curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets), cfg.tol_targets,
+                                    cfg.repeats, with_peer)
+
     try:
-        upts, pts, keep, llvm_sweeps = curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets),
-                                                            cfg.tol_targets, cfg.repeats, peer)
+        upts, pts, keep, llvm_sweeps = paired(peer)
     except RuntimeError as exc:  # the peer crashed mid-sweep: measure ours again without it
         if peer is None:
             raise
         out["notes"].append(f"llvm_ad_rgb failed while interleaved: {exc}")
         log(f"  llvm_ad_rgb failed while interleaved: {exc}")
-        upts, pts, keep, llvm_sweeps = curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets),
-                                                            cfg.tol_targets, cfg.repeats)
+        upts, pts, keep, llvm_sweeps = paired(None)
     out["curves"]["uniform"], out["curves"]["tolfarm"] = upts, pts
     log(f"  uniform {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in upts]}")
     log(f"  tolfarm {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in pts]}")
