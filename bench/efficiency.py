@@ -67,8 +67,6 @@ def main() -> None:
     ap.add_argument("--share", type=float, action="append", default=None,
                     help="VerifySettings.share to compare in the same run (1.0: one final round; default: "
                          "JobSettings'); with --pilot, every pair")
-    ap.add_argument("--compare-reuse", action="store_true",
-                    help="also run every configuration with the pilot kept out of the image (renderer.reuse)")
     ap.add_argument("--no-nee", action="store_true", help="pure path tracing (both renderers)")
     ap.add_argument("--size", type=int, default=None, help="render at size^2 instead of the scene's own")
     a = ap.parse_args()
@@ -91,10 +89,7 @@ def main() -> None:
                               pilot_rates=tuple(int(x) for x in rates.split(",")))
         for share in a.share or [job.verify.share]:
             j = dataclasses.replace(job, verify=dataclasses.replace(job.verify, share=share))
-            name = f"{j.pilot_spp}-{j.cost_pilot_spp}:{','.join(map(str, j.pilot_rates))} share {share}"
-            configs[name] = j
-            if a.compare_reuse:
-                configs[name + " no reuse"] = dataclasses.replace(j, reuse_pilot=False)
+            configs[f"{j.pilot_spp}-{j.cost_pilot_spp}:{','.join(map(str, j.pilot_rates))} share {share}"] = j
     W, H = scene.camera.width, scene.camera.height
     ref, ref_var = reference(scene, name, trace, a.ref_spp)
     run_tasks(scene, uniform_tasks(W, H, 1)[:4], 0, trace)  # warm: compile / load kernels

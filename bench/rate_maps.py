@@ -34,8 +34,7 @@ def maps(path: Path, size: int, pilot_spp: int, pilot_rates: tuple[int, ...], ne
     scene = load_scene(doc)
     compiled = compile_scene(scene)
     job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05), pilot_spp=pilot_spp,
-                      pilot_rates=pilot_rates, model_levels=not all_levels,
-                      reuse_pilot=False)  # the paper's optimum, not a top-up's (tests/renderer/test_rate_maps.py)
+                      pilot_rates=pilot_rates, model_levels=not all_levels)
     trace = TraceSettings(max_depth=scene.max_depth, nee=nee)
     tasks = pilot_tasks(size, size, job)
     sums, stats = merge_results(size * size, tasks, run_tasks(compiled, tasks, 1, trace),

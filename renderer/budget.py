@@ -36,7 +36,6 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
 
 from renderer.pilot import LevelStats
-from renderer.reuse import PilotShare
 from renderer.rates import (RateSettings, cheapest_rates, clamp_counts, optimal_rates,
                             tightened_rates)
 from renderer.variance import cost, variance
@@ -116,28 +115,6 @@ class Plan:
     rate_clamps: dict = field(default_factory=dict)
     mode: str = ""
     predicted_error: float = 0.0
-    # the pilot's part of each pixel's value (renderer.reuse), None if it is not in the image;
-    # var_pixel and tau are the final mean's, which enters the value with weight 1 - w_p
-    pilot: PilotShare | None = None
-
-    def value_variance(self, count: np.ndarray | None = None) -> np.ndarray:
-        """(n,) predicted variance of each pixel's value (squared radiance) with `count` final
-        camera samples (default the plan's N): value_variance."""
-        w, pv = (None, None) if self.pilot is None else (self.pilot.weight, self.pilot.var)
-        return value_variance(self.var_pixel, self.N, self.N if count is None else count, w, pv)
-
-
-def value_variance(var_pixel: np.ndarray, N: np.ndarray, count: np.ndarray,
-                   weight: np.ndarray | None = None, pilot_var: np.ndarray | None = None) -> np.ndarray:
-    """(n,) predicted variance of each pixel's value: the final mean's at `count` camera samples
-    (var_pixel * N / count: a top-up or the two rounds of renderer.reallocate move it off the
-    plan's N; the plan's own where count is 0), weighted (1 - w)^2, plus the pilot's part where
-    the pilot is in the image (renderer.reuse: its total weight w and its variance)."""
-    got = np.asarray(count) > 0
-    var = np.where(got, var_pixel * N / np.where(got, count, 1), var_pixel)
-    if weight is None:
-        return var
-    return (1.0 - weight) ** 2 * var + pilot_var
 
 
 def relmse_weights(stats: LevelStats, var: np.ndarray, eps: float) -> np.ndarray:
@@ -179,32 +156,16 @@ def relative_scale(stats: LevelStats, budget: BudgetSettings) -> np.ndarray:
     return np.maximum(I, budget.relative_floor)
 
 
-# image_relmse: the final samples' share of the error budget never drops below this fraction of the
-# target, however much of it the pilot's part is predicted to take (renderer.reuse)
-MIN_FINAL_SHARE = 0.05
-
-
 def variance_targets(stats: LevelStats, tol: Tolerance, var: np.ndarray, c: np.ndarray,
-                     budget: BudgetSettings, pilot: PilotShare | None = None) -> np.ndarray:
-    """tau_p (n,): the variance each pixel's final mean may have, from the tolerance's mode.
-
-    With the pilot in the image (renderer.reuse: value = w X + (1 - w) Y) the pixel's variance is
-    pi + (1 - w)^2 Var(Y), so the final mean's target is (tau - pi) / (1 - w)^2; where the pilot's
-    part alone would leave less than the target without it (its own pilot was noisier than its
-    neighbours', which set w), the final mean is sized as if the pilot were not there. For
-    image_relmse the Lagrange allocation minimises cost for the error the pilot leaves: weights
-    (1 - w)^2 Var / (I^2 + eps), target t - mean(pi / (I^2 + eps))."""
+                     budget: BudgetSettings) -> np.ndarray:
+    """tau_p (n,): the variance each pixel mean may have, from the tolerance's mode."""
     n = stats.V0.size
-    w = np.zeros(n) if pilot is None else pilot.weight
-    pv = np.zeros(n) if pilot is None else pilot.var
-    keep = (1.0 - w) ** 2
-    if tol.mode in ("pixel_absolute", "pixel_relative"):
-        tau = (np.full(n, tol.value ** 2) if tol.mode == "pixel_absolute"
-               else (tol.value * relative_scale(stats, budget)) ** 2)
-        return np.maximum((tau - pv) / keep, tau)
-    a = 1.0 / (stats.I ** 2 + budget.relmse_eps)
-    target = max(tol.value - float(np.mean(a * pv)) if n else tol.value, MIN_FINAL_SHARE * tol.value)
-    N = allocate_relmse(relmse_weights(stats, var, budget.relmse_eps) * keep, c, target, budget.n_max)
+    if tol.mode == "pixel_absolute":
+        return np.full(n, tol.value ** 2)
+    if tol.mode == "pixel_relative":
+        return (tol.value * relative_scale(stats, budget)) ** 2
+    w = relmse_weights(stats, var, budget.relmse_eps)
+    N = allocate_relmse(w, c, tol.value, budget.n_max)
     # a pixel with nothing to measure gets the average share of the error budget
     share = tol.value * (stats.I ** 2 + budget.relmse_eps)
     return np.where(N > 0, var / np.where(N > 0, N, 1.0), share)
@@ -212,8 +173,7 @@ def variance_targets(stats: LevelStats, tol: Tolerance, var: np.ndarray, c: np.n
 
 def predicted_error(stats: LevelStats, tol: Tolerance, var_pixel: np.ndarray,
                     budget: BudgetSettings) -> float:
-    """The image's predicted error in the tolerance's own units (see Plan.predicted_error) from
-    the predicted variance of each pixel's value."""
+    """The image's predicted error in the tolerance's own units (see Plan.predicted_error)."""
     if var_pixel.size == 0:
         return 0.0
     if tol.mode == "pixel_absolute":
@@ -246,16 +206,15 @@ def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.
 
 
 def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = RateSettings(),
-         budget: BudgetSettings = BudgetSettings(), pilot: PilotShare | None = None) -> Plan:
-    """Rates and N for every pixel so that the image meets `tolerance` at least predicted cost;
-    pilot: the pilot's part of each pixel's value (renderer.reuse), None if it is not in the image."""
+         budget: BudgetSettings = BudgetSettings()) -> Plan:
+    """Rates and N for every pixel so that the image meets `tolerance` at least predicted cost."""
     rates = optimal_rates(stats, rate_settings)
     # the variance N is sized for: the prediction times the pilot-noise correction
     jf = jensen_factor(stats) if budget.jensen else np.ones_like(stats.V0)
     var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
     c = cost(stats.t, stats.p, rates)
     # a tolerance so small that its square underflows still asks for n_max, not 0/0
-    tau = np.maximum(variance_targets(stats, tolerance, var, c, budget, pilot), np.finfo(float).tiny)
+    tau = np.maximum(variance_targets(stats, tolerance, var, c, budget), np.finfo(float).tiny)
     # hard case 4: fewer than n_min samples would do; fix N = n_min and buy cheaper rates. The
     # same for the slack ceil() leaves at any N: N fixed, rates lowered to Var = N tau
     low = var < budget.n_min * tau
@@ -272,15 +231,13 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
         c = cost(stats.t, stats.p, rates)
     var_pixel = var / N
-    value_var = var_pixel if pilot is None else (1.0 - pilot.weight) ** 2 * var_pixel + pilot.var
     result = Plan(
         rates=rates, N=N, tau=tau, var_sample=var / jf, var_pixel=var_pixel, cost_sample=c,
         total_rays=float(np.sum(N * c)),
         n_at_min=int(np.sum(low)), n_at_max=int(np.sum(above_max)),
         n_reoptimised=int(np.sum(slack & (var > 0))),
         rate_clamps=clamp_counts(rates, rate_settings, c), mode=tolerance.mode,
-        predicted_error=predicted_error(stats, tolerance, value_var, budget),
-        pilot=pilot)
+        predicted_error=predicted_error(stats, tolerance, var_pixel, budget))
     for name in ("rates", "tau", "var_sample", "var_pixel", "cost_sample"):
         if not np.all(np.isfinite(getattr(result, name))):
             raise FloatingPointError(f"non-finite {name} in the plan")

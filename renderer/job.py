@@ -11,11 +11,9 @@ renders about half the plan, and `check` allocates the rest from what it measure
 (renderer.reallocate): the plan's N comes from a 4-8 sample pilot, the second round's from tens
 to hundreds of final samples per pixel.
 
-The pilot's samples are merged into the image with weights that do not depend on the pixel's own
-pilot samples (renderer.reuse): value = w_p (pilot mean) + (1 - w_p) (final mean), w_p from the
-3 x 3 neighbours' pilot; the plan takes the pilot's part out of each target, so the final stage
-renders about (1 - w_p) of what it would alone. A weight from the pixel's own pilot, or from its
-N, which depends on it, would bias the image (method.md (h), hard case 14).
+The pilot's samples are not merged into the image: N depends on the pilot's values, so any
+weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
+They are used for the statistics only, and their cost is reported as the pilot's share.
 
 The pilot sizes itself (`more_pilot`): a rare event (hard case 2: a tiny bright light under pure
 path tracing) leaves a pilot of pilot_spp samples with only a handful of nonzero camera samples in
@@ -44,9 +42,7 @@ from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
 from .reallocate import first_round, reallocate
-from .reuse import PilotShare, combine, combined_stderr, pilot_share
-from .verify import (Verdict, VerifySettings, error_weights, final_part, measured_terms, pixel_values,
-                     target_figure, verify)
+from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
 
 
 @dataclass(frozen=True)
@@ -99,7 +95,6 @@ class JobSettings:
     pooling: PilotSettings = field(default_factory=PilotSettings)
     model_levels: bool = True  # choose L from the pilot (False: model every pilot level)
     verify: VerifySettings = field(default_factory=VerifySettings)  # the top-up round (renderer.verify)
-    reuse_pilot: bool = True  # the pilot's samples in the image (renderer.reuse); False: statistics only
 
     def __post_init__(self):
         if self.pilot_spp < 2:
@@ -197,28 +192,15 @@ class Schedule:
     pilot_rounds: int = 1  # rounds the adaptive pilot took (more_pilot)
 
 
-def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
-             first: SampleSums | None = None) -> Schedule:
-    """From the merged pilot sums of every pixel (image order) to the per-pixel plan; first: the
-    first pilot round's sums where the pilot took more than one (renderer.reuse weighs them)."""
+def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
+    """From the merged pilot sums of every pixel (image order) to the per-pixel plan."""
     pixels = np.arange(width * height, dtype=np.int64)
     stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
                         job.pooling)
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
-    share = pilot_part(samples if first is None else first, samples, width, height, job)
-    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget, share), levels=L,
+    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget), levels=L,
                     pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
-
-
-def pilot_part(first: SampleSums, samples: SampleSums, width: int, height: int,
-               job: JobSettings) -> PilotShare | None:
-    """The pilot's weights and variance in each pixel's value (renderer.reuse) from its first
-    round's and all its rounds' sums; None if the job keeps the pilot out of the image."""
-    if not job.reuse_pilot:
-        return None
-    t, b = job.tolerance, job.budget
-    return pilot_share(first, samples, width, height, t.mode, t.value, b.relative_floor, b.relmse_eps)
 
 
 def two_rounds(plan: Plan, job: JobSettings) -> bool:
@@ -293,18 +275,15 @@ def check(final: SampleSums, pilot: SampleSums, sched: Schedule, job: JobSetting
     first = final_samples(p, job)
     extra, _ = reallocate(final, first, p, sched.stats, value, width, height, job.tolerance.value,
                           job.budget, job.verify.max_factor)
-    # reported as the one-round check does: measured over predicted error of the first round's
-    # final part (pixels with >= 2 samples), and the first round's measured relMSE (its final
-    # part, the pilot's part as planned) over the target
-    keep, pilot_var = final_part(p)
+    # reported as the one-round check does: measured over predicted error of the first round
+    # (pixels with >= 2 samples), and that round's measured relMSE over the target
     ok = (final.count >= 2) & (p.var_sample > 0)
     n1 = np.maximum(first, 1)
-    meas = keep * measured_terms(final, weight, eps, value)
-    pred = keep * weight * p.var_pixel * p.N / n1  # the plan's variance (Jensen factor in) at N1 samples
+    meas = measured_terms(final, weight, eps, value)
+    pred = weight * p.var_pixel * p.N / n1  # the plan's variance (Jensen factor in) at N1 samples
     P = float(pred[ok].sum())
     ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")
-    reached = float(np.mean(meas + weight * pilot_var)) / job.tolerance.value
-    return Verdict(first, extra, ratio, reached, int(ok.sum()))
+    return Verdict(first, extra, ratio, float(np.mean(meas)) / job.tolerance.value, int(ok.sum()))
 
 
 @dataclass
@@ -318,28 +297,20 @@ class Assembled:
     rates: np.ndarray  # (H, W, L) the rates used
 
 
-def predicted_stderr(plan: Plan, count: np.ndarray) -> np.ndarray:
-    """(n,) the plan's predicted standard error of each pixel's value with the `count` final
-    camera samples it got (a top-up, or the two rounds of renderer.reallocate, move it off the
-    plan's N): Plan.value_variance."""
-    return np.sqrt(plan.value_variance(count))
+def predicted_stderr(var_pixel: np.ndarray, N: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(n,) the plan's predicted standard error of each pixel's mean at the `count` camera samples
+    it got (a top-up, or the two rounds of renderer.reallocate, move it off the plan's N): its
+    predicted variance per sample, var_pixel * N, over count; the plan's own where count is 0."""
+    got = np.asarray(count) > 0
+    return np.sqrt(np.where(got, var_pixel * N / np.where(got, count, 1), var_pixel))
 
 
-def assemble(final: SampleSums, sched: Schedule, width: int, height: int,
-             first: SampleSums | None = None, rest: SampleSums | None = None) -> Assembled:
-    """Image and error maps from the merged final sums (image order) and, where the plan puts the
-    pilot in the image (renderer.reuse), its first round's sums and its later rounds' (None: one
-    round)."""
-    share = sched.plan.pilot
-    if share is not None and first is None:
-        raise ValueError("the plan puts the pilot's samples in the image: assemble needs their sums")
-    if share is None:
-        image, meas = final.image(), np.sqrt(final.variance() / np.maximum(final.count, 1))
-    else:
-        image, meas = combine(first, rest, final, share), combined_stderr(first, rest, final, share)
+def assemble(final: SampleSums, sched: Schedule, width: int, height: int) -> Assembled:
+    """Image and error maps from the merged final sums (image order)."""
+    meas = np.sqrt(final.variance() / np.maximum(final.count, 1))
     return Assembled(
-        image=image.reshape(height, width, 3),
-        stderr_predicted=predicted_stderr(sched.plan, final.count).reshape(height, width),
+        image=final.image().reshape(height, width, 3),
+        stderr_predicted=predicted_stderr(sched.plan.var_pixel, sched.plan.N, final.count).reshape(height, width),
         stderr_measured=meas.reshape(height, width),
         samples=final.count.reshape(height, width),
         rates=sched.plan.rates.reshape(height, width, -1),
@@ -355,9 +326,7 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
         "levels": int(sched.levels),
         "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum()),
                   "spp": pilot_spp_of(pilot), "rounds": int(sched.pilot_rounds),
-                  "hits": pilot_hits(pilot),
-                  # its mean weight in the pixels' values (renderer.reuse), 0 if kept out
-                  "weight_in_image": float(p.pilot.weight.mean()) if p.pilot is not None else 0.0},
+                  "hits": pilot_hits(pilot)},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
         "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,
                    **{k: int(v) for k, v in p.rate_clamps.items()}},

@@ -41,20 +41,15 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     W, H = scene.camera.width, scene.camera.height
     t0 = time.perf_counter()
     merged, round_tasks = None, pilot_tasks(W, H, job)
-    first = rest = None  # the first round's sums, the later rounds' (renderer.reuse weighs them apart)
     while round_tasks:
         res = run_tasks(scene, round_tasks, seed, trace, threads,
                         (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None)
         # each round merged after the earlier ones, in task order, as the farm merges p0, p1, ...
         merged = merge_results(W * H, round_tasks, res, levels=len(job.pilot_rates), into=merged)
-        if first is None:
-            first = merge_results(W * H, round_tasks, res)[0]
-        else:
-            rest = merge_results(W * H, round_tasks, res, into=None if rest is None else (rest, None))[0]
         round_tasks = more_pilot(merged[0], W, H, job)
     psums, pstats = merged
     t1 = time.perf_counter()
-    sched = schedule(psums, pstats, W, H, job, first=first)
+    sched = schedule(psums, pstats, W, H, job)
     ftasks = final_tasks(sched.plan, W, H, job)
     t2 = time.perf_counter()
     if on_schedule:
@@ -72,7 +67,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     # the top-up merged after the final tasks, as the farm merges f0, f1, ... (its ids continue them)
     merge_results(W * H, ttasks, tres, into=(fsums, None))
     t4 = time.perf_counter()
-    out = assemble(fsums, sched, W, H, first, rest)
+    out = assemble(fsums, sched, W, H)
     times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "verify": t4 - t3,
              "total": time.perf_counter() - t0}
     return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums, verdict=verdict,

@@ -23,8 +23,7 @@ Unbiased by construction: pixel p's extra count must not depend on its own sampl
 only its neighbours; lambda is solved on the pixels of the other checkerboard colour
 ((x + y) mod 2), with their own u_q (an unbiased predictor of their error, since their own counts
 do not depend on their samples either), so p's samples enter nothing that sizes p. Rounding is
-stochastic from a fixed sequence of uniforms. The pilot's part of the value (renderer.reuse) has
-weights independent of its own samples, and the rounds size the final part for what it leaves.
+stochastic from a fixed sequence of uniforms; the pilot is not in the image.
 """
 from __future__ import annotations
 
@@ -33,7 +32,6 @@ import numpy as np
 from .accum import SampleSums
 from .budget import BudgetSettings, Plan
 from .pilot import LevelStats
-from .verify import final_part, final_target
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -102,26 +100,19 @@ def reallocate(final: SampleSums, N1: np.ndarray, plan: Plan, stats: LevelStats,
     eps = budget.relmse_eps
     count = final.count
     ok = count >= 2
-    a = 1.0 / (stats.I ** 2 + eps)
-    pred = plan.var_sample * a
+    pred = plan.var_sample / (stats.I ** 2 + eps)
     meas = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
     u = np.where(ok, meas, pred)
     est = estimates(u, pred, ok, width, height)
-    # the pilot's part of each value (renderer.reuse) is fixed: the rounds size the final part,
-    # which enters the value with weight 1 - w, for the error the pilot's part leaves
-    keep, pilot_var = final_part(plan)
-    pilot_err = a * pilot_var
-    g = np.sqrt(keep * est / np.maximum(plan.cost_sample, 1.0))
+    g = np.sqrt(est / np.maximum(plan.cost_sample, 1.0))
     idx = np.arange(N1.shape[0])
     colour = (idx % width + idx // width) % 2
     lam = np.zeros(2)
     reached = []
     for c in (0, 1):
         other = colour != c  # pixels of colour c are sized from the other colour's data only
-        pilot_figure = float(np.mean(pilot_err[other])) if other.any() else 0.0
-        uk = keep[other] * u[other]
-        lam[c] = solve_lambda(uk, N1[other], g[other], final_target(target, pilot_figure))
-        reached.append(pilot_figure + float(np.mean(uk / np.maximum(np.maximum(N1[other], lam[c] * g[other]), 1e-300))))
+        lam[c] = solve_lambda(u[other], N1[other], g[other], target)
+        reached.append(float(np.mean(u[other] / np.maximum(np.maximum(N1[other], lam[c] * g[other]), 1e-300))))
     jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
     total = np.maximum(N1, np.floor(lam[colour] * g + jitter))
     cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .accum import SampleSums
-from .budget import MIN_FINAL_SHARE, BudgetSettings, Plan, Tolerance
+from .budget import BudgetSettings, Plan, Tolerance
 from .pilot import LevelStats
 
 
@@ -132,21 +132,6 @@ def pixel_values(pilot: SampleSums, final: SampleSums) -> np.ndarray:
     return (pilot.sum_rgb + final.sum_rgb) / n
 
 
-def final_part(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
-    """((1 - w)^2, pilot variance), each (n,): the weight of the final mean's variance in each
-    pixel's value and the variance the pilot's part adds (renderer.reuse); (1, 0) without it."""
-    n = plan.N.shape[0]
-    if plan.pilot is None:
-        return np.ones(n), np.zeros(n)
-    return (1.0 - plan.pilot.weight) ** 2, plan.pilot.var
-
-
-def final_target(target: float, pilot_figure: float) -> float:
-    """What the final parts may add to the image's figure once the pilot's parts took theirs, never
-    below renderer.budget.MIN_FINAL_SHARE of the target (as the plan allocates)."""
-    return max(target - pilot_figure, MIN_FINAL_SHARE * target)
-
-
 def target_figure(tol: Tolerance) -> float:
     """What mean_p e_p var_pixel_p must not exceed: t for image_relmse, 1 for the pixel modes."""
     return tol.value if tol.mode == "image_relmse" else 1.0
@@ -183,23 +168,18 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     m = int(measurable.sum())
     if m < settings.min_pixels:
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
-    # the final part of each pixel's value (weight 1 - w, renderer.reuse) is what the samples
-    # measure and what a top-up can shrink; the pilot's part stays as planned
-    keep, pilot_var = final_part(plan)
-    meas = np.where(measurable, keep * measured_terms(final, e, relmse_eps, value_rgb), 0.0)
-    pred = np.where(measurable, keep * e * plan.var_pixel, 0.0)
+    meas = np.where(measurable, measured_terms(final, e, relmse_eps, value_rgb), 0.0)
+    pred = np.where(measurable, e * plan.var_pixel, 0.0)
     M, P = float(meas.sum()), float(pred.sum())
-    F = float(np.mean(keep * e * plan.var_pixel))  # the plan's own figure, from the pilot alone
-    pilot_figure = float(np.mean(e * pilot_var))
-    if not (P > 0 and F > 0 and target > 0):
+    predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone
+    if not (P > 0 and predicted > 0 and target > 0):
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     k = M / P
-    f = (k * F + pilot_figure) / target
-    # leave one out: pixel p's factor without its own final samples (exact, vectorised); the
-    # final parts are scaled by what the target leaves them after the pilot's
+    f = k * predicted / target
+    # leave one out: pixel p's factor without its own final samples (exact, vectorised)
     with np.errstate(divide="ignore", invalid="ignore"):
         k_p = (M - meas) / (P - pred)
-    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * F / final_target(target, pilot_figure)
+    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted / target
     f_p = np.minimum(f_p, settings.max_factor)
     grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
     u = np.random.default_rng(ROUNDING_SEED).random(n)

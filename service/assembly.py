@@ -92,17 +92,6 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     return m
 
 
-def pilot_parts(results: Iterable[tuple[str, bytes]], n_pixels: int,
-                first_tasks: int) -> tuple[SampleSums, SampleSums | None]:
-    """The pilot's first round's sums (tasks p0 .. p<first_tasks - 1>) and its later rounds' (None
-    if it took one), as renderer.reuse weighs them apart in a tolerance job's image."""
-    results = [(tid, v) for tid, v in results if tid.startswith("p")]
-    first = [(tid, v) for tid, v in results if task_key(tid)[1] < first_tasks]
-    rest = [(tid, v) for tid, v in results if task_key(tid)[1] >= first_tasks]
-    f = merge_results(first, n_pixels, pilot=False).sums
-    return f, (merge_results(rest, n_pixels, pilot=False).sums if rest else None)
-
-
 def image(sums: SampleSums, width: int, height: int) -> np.ndarray:
     """(height, width, 3) float64 pixel means, row 0 = top; 0 where nothing was rendered yet."""
     return sums.image().reshape(height, width, 3)

@@ -121,8 +121,7 @@ def planner_available() -> bool:
     return True
 
 
-def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums,
-               first: SampleSums | None = None) -> FinalPlan:
+def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums) -> FinalPlan:
     """THE call into the error metric, run once per job by the worker that takes its scheduling
     task. pilot: the merged pilot camera-sample sums, tree: the merged pilot ray-tree sums, both
     for the whole image in pixel id order (P = width * height rows).
@@ -130,10 +129,9 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
     Uniform jobs (spp) plan the remaining spp - pilot.spp samples everywhere, costed with the
     pilot's measured rays per camera sample. Tolerance jobs will call the renderer's planner here
     (pilot sums, tree, pilot rates, width, height, tolerance -> rates, N, cost per pixel, predicted
-    error) and wrap its result in a FinalPlan. first: the pilot's first round's sums where it
-    took more than one (renderer.reuse weighs the rounds apart)."""
+    error) and wrap its result in a FinalPlan."""
     if spec.tolerance is not None:
-        return plan_tolerance(spec, width, height, pilot, tree, first)
+        return plan_tolerance(spec, width, height, pilot, tree)
     cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
     samples = np.full(width * height, spec.spp - spec.pilot_spp, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples, rates=None, cost=cost)
@@ -142,14 +140,14 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
 
 
 def plan_tolerance(spec: JobSpec, width: int, height: int, pilot: SampleSums,
-                   tree: PilotSums, first: SampleSums | None = None) -> FinalPlan:
+                   tree: PilotSums) -> FinalPlan:
     """renderer.job.schedule on the merged pilot of the whole image (pixel order), as the local
     renderer runs it; the final samples use the final RNG stream from sample 0."""
     job = spec.job_settings()
     levels = len(job.pilot_rates)
     if tree.levels != levels:
         raise PlanRefused(f"the pilot results carry {tree.levels} rate levels, the job has {levels}")
-    sched = rjob.schedule(pilot, tree, width, height, job, first=first)
+    sched = rjob.schedule(pilot, tree, width, height, job)
     p = sched.plan
     samples = np.asarray(p.N, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples,
@@ -157,11 +155,6 @@ def plan_tolerance(spec: JobSpec, width: int, height: int, pilot: SampleSums,
                      predicted_error=float(p.predicted_error), schedule=sched, job=job)
     check_limits(spec, plan)
     return plan
-
-
-def first_pilot_tasks(spec: JobSpec, width: int, height: int) -> int:
-    """How many tasks the pilot's first round has (ids p0 ..): one per tile."""
-    return len(pilot_tasks(spec, width, height))
 
 
 def check_limits(spec: JobSpec, plan: FinalPlan) -> None:

@@ -16,10 +16,10 @@ from renderer.accum import PilotSums, SampleSums
 from renderer.tasks import longest_first
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
 from service import keys
-from service.assembly import merge_results, pack_result, pilot_parts
+from service.assembly import merge_results, pack_result
 from service.codec import pack_arrays
 from service.jobspec import JobSpec
-from service.scheduling import FinalPlan, TaskSpec, cut_final, first_pilot_tasks, plan_final
+from service.scheduling import FinalPlan, TaskSpec, cut_final, plan_final
 from worker.queue import Delivery, Queue
 from worker.scenes import SceneCache
 
@@ -124,10 +124,6 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
     out["predicted_error"] = repr(plan.predicted_error)
     if plan.schedule is not None:
         out["var_pixel"] = pack_arrays({"var_pixel": np.asarray(plan.schedule.plan.var_pixel, np.float64)})
-        share = plan.schedule.plan.pilot
-        if share is not None:  # the pilot's part of each pixel's value (renderer.reuse)
-            out["pilot_share"] = pack_arrays({"weight_first": share.weight_first,
-                                              "weight_rest": share.weight_rest, "var": share.var})
         out["levels"] = str(int(plan.schedule.levels))
         pilot = pilot if pilot is not None else SampleSums.zeros(plan.samples.shape[0])
         out["summary"] = json.dumps(rjob.summary(plan.schedule, pilot, None, times or {}),
@@ -144,17 +140,6 @@ def store_tasks(r: redis.Redis, job_id: str, ids: list[str], tasks: list) -> Non
             ids[j]: TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates).pack()
             for j, t in enumerate(tasks[i:i + 256], start=i)})
     pipe.execute()
-
-
-def first_round(info, results: list[tuple[str, bytes]]) -> SampleSums | None:
-    """A tolerance job's pilot's first round's sums if it took more rounds (renderer.reuse weighs
-    them apart), else None (the merged pilot is its first round)."""
-    if info.spec.tolerance is None:
-        return None
-    t = first_pilot_tasks(info.spec, info.width, info.height)
-    if sum(1 for tid, _ in results if tid.startswith("p")) <= t:
-        return None
-    return pilot_parts(results, info.n_pixels, t)[0]
 
 
 def schedule(ctx: Context, d: Delivery) -> str:
@@ -176,8 +161,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
             ok = ctx.queue.queue_pilot(d, info.spec.priority, ids, len(pilot_results))
             return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-    first = first_round(info, pilot_results)
-    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree, first)  # the error metric's hook (service/scheduling.py)
+    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
     times = {"scheduling": time.perf_counter() - t0}
     ids = [f"f{i}" for i in range(len(tasks))]
@@ -210,7 +194,7 @@ def verify(ctx: Context, d: Delivery) -> str:
     results = [(k.decode(), v) for k, v in ctx.r.hgetall(keys.job_results(d.job_id)).items()]
     merged = merge_results(results, info.n_pixels, include_pilot=False)  # sums: the final tasks'
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree, first_round(info, results))
+    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
     verdict = rjob.check(merged.sums, merged.pilot, plan.schedule, plan.job, info.width, info.height)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:

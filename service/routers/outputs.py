@@ -9,11 +9,9 @@ import numpy as np
 from fastapi import APIRouter, Response
 
 from renderer.accum import SampleSums
-from renderer.budget import value_variance
-from renderer.reuse import PilotShare, combine
+from renderer.job import predicted_stderr
 from service import images, keys
-from service.assembly import image, merge_results, pilot_parts, stderr_map
-from service.scheduling import first_pilot_tasks
+from service.assembly import image, merge_results, stderr_map
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
 from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
@@ -28,73 +26,33 @@ MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2,
 
 
 def merged_sums(store: JobStore, job: Job) -> SampleSums:
-    """The final samples' accumulators, (P,) rows (a tolerance job still in its pilot: the
-    pilot's); 409 if no task has been committed yet."""
-    return merged_parts(store, job)[0]
-
-
-def merged_parts(store: JobStore, job: Job) -> tuple[SampleSums, SampleSums | None, SampleSums | None]:
-    """(final sums, the pilot's first round's, its later rounds'), (P,) rows each: the parts of a
-    tolerance job's image (renderer.reuse; the pilot parts None for uniform jobs, whose image
-    merges the pilot with the final samples, and the later rounds None for a one-round pilot).
-    Cached in Redis once the job is done; 409 if no task has been committed yet."""
+    """The image's accumulators, (P,) rows; 409 if no task has been committed yet."""
     n = job.get("width") * job.get("height")
     cache_key = keys.job_image(job.id)
     if job.state == keys.DONE:
         cached = store.r.get(cache_key)
         if cached is not None:
             try:
-                arrays = unpack_arrays(cached)
-                return tuple(dataclass_from_arrays(SampleSums, arrays, name) if f"{name}.count" in arrays
-                             else None for name in ("sums", "first", "rest"))
+                return dataclass_from_arrays(SampleSums, unpack_arrays(cached), "sums")
             except CodecError:
                 pass  # rebuilt below
     results = store.results(job.id)
     if not results:
         raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
-    tolerance = job.spec.tolerance is not None
     try:
-        sums = merge_results(results, n, include_pilot=not tolerance, pilot=False).sums
+        sums = merge_results(results, n, include_pilot=job.spec.tolerance is None, pilot=False).sums
         if not sums.count.any():  # a tolerance job still in its pilot: preview the pilot
             sums = merge_results(results, n, pilot=False).sums
-        first, rest = (pilot_parts(results, n, first_pilot_tasks(job.spec, job.get("width"), job.get("height")))
-                       if tolerance else (None, None))
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
-    parts = (sums, first, rest)
     if job.state == keys.DONE:
-        arrays = {}
-        for name, part in zip(("sums", "first", "rest"), parts):
-            if part is not None:
-                arrays.update(dataclass_arrays(part, name))
-        store.r.set(cache_key, pack_arrays(arrays), ex=store.queue.retention)
-    return parts
-
-
-def pilot_share(store: JobStore, job: Job) -> PilotShare | None:
-    """The plan's weights of the pilot in each pixel's value (renderer.reuse), None if the job
-    has no plan yet or keeps its pilot out of the image."""
-    if job.spec.tolerance is None:
-        return None
-    raw = store.plan(job.id).get("pilot_share")
-    return None if raw is None else PilotShare(**unpack_arrays(raw))
-
-
-def value_image(store: JobStore, job: Job) -> np.ndarray:
-    """(height, width, 3) the job's image: for a tolerance job whose plan puts the pilot in it,
-    renderer.reuse.combine of its parts (as the local renderer assembles it), else the merged
-    sums' means."""
-    sums, first, rest = merged_parts(store, job)
-    w, h = job.get("width"), job.get("height")
-    share = pilot_share(store, job) if first is not None and sums is not first else None
-    if share is None or not sums.count.any():
-        return image(sums, w, h)
-    return combine(first, rest, sums, share).reshape(h, w, 3)
+        store.r.set(cache_key, pack_arrays(dataclass_arrays(sums, "sums")), ex=store.queue.retention)
+    return sums
 
 
 def _image(store: JobStore, job_id: str, owner: str) -> tuple[Job, np.ndarray]:
     job = get_job(store, job_id, owner)
-    return job, value_image(store, job)
+    return job, image(merged_sums(store, job), job.get("width"), job.get("height"))
 
 
 def _headers(job: Job) -> dict[str, str]:
@@ -122,20 +80,20 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner):
     (renderer.job.predicted_stderr, as the local renderer writes it); for uniform jobs the
     measured one."""
     job = get_job(store, job_id, owner)
-    w_, h = job.get("width"), job.get("height")
+    w, h = job.get("width"), job.get("height")
     plan = store.plan(job_id) if job.spec.tolerance is not None else {}
     if job.spec.tolerance is not None and "var_pixel" not in plan:
         raise ApiError(409, f"job {job_id} has no predicted error map yet (state {job.state})",
                        state=job.state)
     if "var_pixel" in plan:
         var = np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)
-        N = unpack_arrays(plan["samples"])["samples"]
-        count = merged_sums(store, job).count if job.state == keys.DONE else N
-        share = pilot_share(store, job)
-        w, pv = (None, None) if share is None else (share.weight, share.var)
-        err = np.sqrt(value_variance(var, N, count, w, pv)).reshape(h, w_)
+        if job.state == keys.DONE:
+            N = unpack_arrays(plan["samples"])["samples"]
+            err = predicted_stderr(var, N, merged_sums(store, job).count).reshape(h, w)
+        else:
+            err = np.sqrt(var).reshape(h, w)
     else:
-        err = stderr_map(merged_sums(store, job), w_, h)
+        err = stderr_map(merged_sums(store, job), w, h)
     return Response(images.exr_bytes(np.repeat(err[:, :, None], 3, axis=2)), media_type="image/x-exr",
                     headers=_headers(job))
 

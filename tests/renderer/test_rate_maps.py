@@ -19,11 +19,7 @@ from renderer.tasks import merge_results, run_tasks
 
 def plan_of(name: str, size: int, pilot_spp: int = 8):
     scene = example_scene(name, size)
-    # the pilot kept out of the image: with it in (renderer.reuse) a pilot that alone nearly meets
-    # the target leaves the final stage at N = 1 with its rates lowered to what is left (hard
-    # case 4), so the maps would show a top-up's rates rather than the paper's optimum
-    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05), pilot_spp=pilot_spp,
-                      reuse_pilot=False)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05), pilot_spp=pilot_spp)
     tasks = pilot_tasks(size, size, job)
     sums, stats = merge_results(size * size, tasks, run_tasks(scene, tasks, 4),
                                 levels=len(job.pilot_rates))

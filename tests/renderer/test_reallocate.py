@@ -142,10 +142,7 @@ def test_two_rounds_only_for_image_relmse_plans_big_enough_to_repay_them():
 
 
 def test_the_predicted_error_map_is_at_the_samples_each_pixel_got():
-    from renderer.budget import value_variance
+    from renderer.job import predicted_stderr
 
     var, N, count = np.array([4.0, 1.0, 2.0]), np.array([4, 10, 3]), np.array([16, 10, 0])
-    np.testing.assert_allclose(np.sqrt(value_variance(var, N, count)), [1.0, 1.0, np.sqrt(2.0)])
-    # with the pilot in the value (renderer.reuse): (1 - w)^2 of the final mean's, plus its part
-    w, pv = np.array([0.5, 0.0, 0.9]), np.array([0.25, 0.0, 1.0])
-    np.testing.assert_allclose(value_variance(var, N, count, w, pv), [0.25 + 0.25, 1.0, 0.01 * 2.0 + 1.0])
+    np.testing.assert_allclose(predicted_stderr(var, N, count), [1.0, 1.0, np.sqrt(2.0)])

@@ -125,7 +125,7 @@ def test_final_tasks_are_queued_longest_predicted_first(r, store, scene_doc):
     from service.codec import unpack_arrays
     from service.scheduling import TaskSpec
 
-    job = submit(store, scene_doc, spp=None, tolerance={"mode": "image_relmse", "value": 0.005},
+    job = submit(store, scene_doc, spp=None, tolerance={"mode": "image_relmse", "value": 0.02},
                  pilot={"spp": 4, "rates": [2, 2]}, task_rays=8_000, seed=2)
     assert Worker(r, block_ms=50).run(max_tasks=4 + 1) == 5  # the pilot tiles and the scheduling task
     queued = [f[b"task"].decode() for _, f in r.xrange(keys.stream(keys.PRIORITY_DEFAULT))]
