@@ -14,6 +14,16 @@ to hundreds of final samples per pixel.
 The pilot's samples are not merged into the image: N depends on the pilot's values, so any
 weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
 They are used for the statistics only, and their cost is reported as the pilot's share.
+Tried (commit 70ec9dd, reverted): weights that are independent of the pixel's own pilot by
+construction (from its 3 x 3 neighbours' first-round samples, the pixel left out; a z-test over
+1500 seeds of heavy-tailed pixels gave z = -1.6, the own-pilot inverse-variance weight z = -76).
+It planned 7-8% fewer final rays on the boxes and 79% fewer on the low mountain at relMSE 1e-3,
+but measured no faster to the target (bench/efficiency.py --size 128, same run: Cornell 0.91x
+against 0.92x uniform's speed, radiosity 1.06x against 1.06x, low mountain 0.101 s against
+0.086 s over 7 interleaved pairs): a fixed weight cannot be lowered once a firefly lands in the
+pilot (one dark Cornell pixel at weight 0.89 took 0.9x the whole relMSE budget, and the second
+round then quadrupled the final stage), and the pilot's per-channel error was up to 6x its scalar
+prediction on the coloured walls, which the rounds made up for with final samples.
 
 The pilot sizes itself (`more_pilot`): a rare event (hard case 2: a tiny bright light under pure
 path tracing) leaves a pilot of pilot_spp samples with only a handful of nonzero camera samples in
