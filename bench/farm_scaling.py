@@ -349,6 +349,7 @@ def main() -> None:
     ap.add_argument("--task-rays", type=float, default=1e6, help="predicted rays per final task: "
                     "small enough that 2 workers share the last tasks evenly (the local render cuts "
                     "the same tasks)")
+    ap.add_argument("--tile", type=int, default=None, help="pilot tile edge, pixels (the job's tile_size; default the API's)")
     ap.add_argument("--tiny-size", type=int, default=128, help="image edge of the tiny-task job")
     ap.add_argument("--no-verify", action="store_true",
                     help="the job without its verification round (renderer.verify), farm and local")
@@ -359,6 +360,8 @@ def main() -> None:
     err = f"image_relmse tolerance {args.tolerance:g}"
     body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": args.tolerance,
                                         "verify": not args.no_verify}, "seed": 3, "task_rays": args.task_rays}
+    if args.tile:
+        body["tile_size"] = args.tile
     print(f"job: {args.scene} at {args.size}x{args.size}, {err}, seed 3, {args.task_rays:g} predicted "
           f"rays per final task; {load()}", flush=True)
 

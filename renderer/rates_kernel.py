@@ -363,6 +363,59 @@ def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, o
                        max_sweeps, rtol)
 
 
+@njit(cache=True)
+def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
+    """One modelled level (L = 1): the cheapest rate with Var <= bound is its lowest feasible
+    rate (C = a + b r grows with r), found exactly instead of by the Lagrange search, into r (1,)
+    if it is in [r_min, the cap's bound]; r is left as it is otherwise.
+
+    Var = A + B / r + D fr (1 - fr) / r^2 (module docstring, k = 1: A = V0, B = P V*, D = P H*).
+    On the roulette branch Var = (A - D) + (B + D) / r falls with r: closed form. On the split
+    branch Var at an integer n is A + B / n, and between integers it lies above A + B / r with
+    one bump, so below the lowest feasible integer n the feasible part of (n - 1, n) is one
+    interval [x, n], x found by bisection. ~0.1 us per pixel against ~2.4 for the search
+    (low mountain 128^2 at relMSE 1e-3: 6000 pixels at N = 1)."""
+    A, B, D = V0, P[0] * Vs[0], P[0] * Hs[0]
+    a, b = t[0], t[1] * P[0]
+    hi = r_max
+    if b > 0.0:
+        hi = min(hi, (cap - a) / b) if cap > a else r_min
+    hi = max(hi, r_min)
+    if not (bound > A):
+        return  # no rate brings Var down to A or below
+    x = np.empty(1)
+    if bound > A - D and (B + D) <= (bound - A + D):  # feasible at r = 1: roulette branch
+        low = max((B + D) / (bound - A + D), r_min)
+    else:
+        n = max(2.0, math.ceil(B / (bound - A)))
+        x[0] = n
+        while pixel_variance(V0, Vs, Hs, P, x) > bound:  # rounding in the ceil
+            n += 1.0
+            x[0] = n
+        while n > 2.0:
+            x[0] = n - 1.0
+            if pixel_variance(V0, Vs, Hs, P, x) > bound:
+                break
+            n -= 1.0
+        lo_r, hi_r = n - 1.0, n
+        for _ in range(_BISECT_STEPS):
+            x[0] = 0.5 * (lo_r + hi_r)
+            if pixel_variance(V0, Vs, Hs, P, x) <= bound:
+                hi_r = x[0]
+            else:
+                lo_r = x[0]
+            if hi_r - lo_r <= 1e-7 * hi_r:
+                break
+        low = max(hi_r, r_min)
+    x[0] = low
+    for _ in range(4):  # the closed form lands on Var = bound up to rounding: a few ulps above
+        if pixel_variance(V0, Vs, Hs, P, x) <= bound:
+            break
+        x[0] *= 1.0 + 1e-12
+    if x[0] <= hi and pixel_variance(V0, Vs, Hs, P, x) <= bound and pixel_cost(t, P, x) <= pixel_cost(t, P, r):
+        r[0] = x[0]
+
+
 @njit(cache=True, nogil=True)
 def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, rtol, rates):
     """For every pixel: cheapest rates with Var <= target[j] (and C <= cap), in place on rates.
@@ -382,6 +435,10 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
             if pixel_cost(t[j], P[j], floor) <= pixel_cost(t[j], P[j], rates[j]):
                 rates[j, :] = floor
             continue
+        if Vs.shape[1] == 1:
+            _lowest_feasible_one_level(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j],
+                                       r_min, r_max, cap)
+            continue
         _lagrange_search(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], VAR_BOUND, target[j],
                          r_min, r_max, cap, max_sweeps, rtol)
         if pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
@@ -396,4 +453,8 @@ def tighten_all(V0, Vs, Hs, P, t, target, r_min, rates):
     tightening alone came within 0.5% of its cost, 5% on the smooth one)."""
     for j in range(V0.size):
         if target[j] > 0.0 and pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
-            _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)
+            if Vs.shape[1] == 1:  # exact, and no slower: the lowest feasible rate below r
+                _lowest_feasible_one_level(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j],
+                                           r_min, rates[j, 0], np.inf)
+            else:
+                _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)

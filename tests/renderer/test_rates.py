@@ -147,6 +147,33 @@ def test_cheapest_rates_meet_target_at_least_cost():
     assert cost(st.t, st.p, r)[0] <= cg[vg <= target[0]].min() * 1.01
 
 
+def test_one_level_cheapest_rates_are_the_lowest_feasible_rate():
+    """One modelled level (the mountains): cheapest_rates and tightened_rates take the exact
+    lowest feasible rate (renderer.rates_kernel._lowest_feasible_one_level); on a dense grid of
+    rates nothing feasible is cheaper, across the roulette branch, the split branch's bumps
+    between integers (D > 0) and the breadth cap."""
+    rng = np.random.default_rng(11)
+    n = 400
+    st = SimpleNamespace(V0=rng.random(n) * 0.2, Vs=rng.random((n, 1)) * rng.choice([0.01, 1.0, 10.0], (n, 1)),
+                         Hs=rng.random((n, 1)) * rng.choice([0.0, 1.0, 5.0], (n, 1)),
+                         p=rng.uniform(0.2, 1.0, (n, 1)), t=rng.uniform(1.0, 3.0, (n, 2)))
+    settings = RateSettings(max_rays=30.0)
+    r0 = optimal_rates(st, settings)
+    v0 = variance(st.V0, st.Vs, st.Hs, st.p, r0)
+    target = v0 * rng.choice([1.02, 1.5, 3.0, 20.0], n)
+    grid = np.linspace(settings.r_min, settings.r_max, 200_001)[:, None]
+    for r in (cheapest_rates(st, target, r0, settings), tightened_rates(st, target, r0, settings)):
+        v, c = variance(st.V0, st.Vs, st.Hs, st.p, r), cost(st.t, st.p, r)
+        assert np.all(v <= target * (1 + 1e-9)) and np.all(c <= cost(st.t, st.p, r0) * (1 + 1e-12))
+        assert np.all((settings.r_min <= r) & (r <= settings.r_max))
+        for j in range(0, n, 8):
+            rep = lambda a: np.repeat(np.asarray(a)[j:j + 1], grid.shape[0], axis=0)  # noqa: E731
+            vg = variance(rep(st.V0), rep(st.Vs), rep(st.Hs), rep(st.p), grid)
+            cg = cost(rep(st.t), rep(st.p), grid)
+            ok = (vg <= target[j]) & (cg <= settings.max_rays)
+            assert c[j] <= cg[ok].min() * (1 + 1e-5), j
+
+
 def test_threads_do_not_change_the_rates():
     """The per-pixel searches on blocks of pixels across threads give the same bytes as one
     thread over all pixels (every pixel's search is its own)."""
