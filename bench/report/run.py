@@ -35,7 +35,10 @@ class Config:
     probe_spp: int = 8
     ref_spp_batch: int = 64  # tolfarm reference batch (camera samples per pixel)
     ref_spp_batch_mitsuba: int = 128
-    ref_max_batches: int = 96
+    # enough for gap_room, whose variance per sample is ~30x the boxes': 96 batches left its
+    # reference's own noise at 1.3e-3, above the 1e-3 the headline reads (session 8); the noise
+    # goal or ref_max_seconds ends the other scenes' long before
+    ref_max_batches: int = 1024
     ref_noise_goal: float = 1.5e-4  # relMSE of the reference itself (subtracted, but kept small)
     ref_max_seconds: float = 300.0  # per tolfarm reference (Mitsuba's: half)
     pixel_relative: float = 0.07
