@@ -270,20 +270,22 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     return tasks
 
 
-def check(final: SampleSums, pilot: SampleSums, sched: Schedule, job: JobSettings, width: int,
-          height: int) -> Verdict:
+def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: JobSettings,
+          width: int, height: int) -> Verdict:
     """The verification round's verdict on the merged final sums (image order), the pilot's sums
     giving the pixel values its weights use: the second round's allocation (renderer.reallocate)
-    where the final stage was its first round, else the one-round check (renderer.verify)."""
-    p = sched.plan
+    where the final stage was its first round, else the one-round check (renderer.verify).
+    plan, I: the schedule's plan and pixel values (Schedule.plan, Schedule.stats.I), all of the
+    schedule the round reads (the farm stores them with the plan rather than planning again)."""
+    p = plan
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     value = pixel_values(pilot, final)
-    weight = error_weights(sched.stats, p, job.tolerance, job.budget, value.mean(axis=1))
+    weight = error_weights(I, p, job.tolerance, job.budget, value.mean(axis=1))
     if not two_rounds(p, job):
         return verify(final, p, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value)
     first = final_samples(p, job)
-    extra, _ = reallocate(final, first, p, sched.stats, value, width, height, job.tolerance.value,
+    extra, _ = reallocate(final, first, p, I, value, width, height, job.tolerance.value,
                           job.budget, job.verify.max_factor)
     # reported as the one-round check does: measured over predicted error of the first round
     # (pixels with >= 2 samples), and that round's measured relMSE over the target

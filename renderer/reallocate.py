@@ -31,7 +31,6 @@ import numpy as np
 
 from .accum import SampleSums
 from .budget import BudgetSettings, Plan
-from .pilot import LevelStats
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -87,20 +86,21 @@ def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) ->
     return hi
 
 
-def reallocate(final: SampleSums, N1: np.ndarray, plan: Plan, stats: LevelStats, value_rgb: np.ndarray,
+def reallocate(final: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray, value_rgb: np.ndarray,
                width: int, height: int, target: float, budget: BudgetSettings,
                max_factor: float) -> tuple[np.ndarray, float]:
     """(extra (n,) int64, predicted): the second round's camera samples per pixel (indices N1_p ..
     N1_p + extra_p - 1 of the final stream) and the image relMSE the two rounds are predicted to
     reach (the mean of both colours' own figure).
 
-    final: the first round's merged sums (image order); N1: its counts (first_round); value_rgb
+    final: the first round's merged sums (image order); N1: its counts (first_round); I (n,): the
+    plan's pixel values (LevelStats.I); value_rgb
     (n, 3): the per-channel values the weights use (renderer.verify.pixel_values); a pixel never
     gets more than max_factor x its planned N in all, nor budget.n_max."""
     eps = budget.relmse_eps
     count = final.count
     ok = count >= 2
-    pred = plan.var_sample / (stats.I ** 2 + eps)
+    pred = plan.var_sample / (I ** 2 + eps)
     meas = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
     u = np.where(ok, meas, pred)
     est = estimates(u, pred, ok, width, height)

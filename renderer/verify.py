@@ -45,7 +45,6 @@ import numpy as np
 
 from .accum import SampleSums
 from .budget import BudgetSettings, Plan, Tolerance
-from .pilot import LevelStats
 
 
 # The top-up's stochastic rounding draws from this fixed sequence (one uniform per pixel): the
@@ -109,15 +108,16 @@ class Verdict:
                 "extra_camera_samples": self.samples}
 
 
-def error_weights(stats: LevelStats, plan: Plan, tol: Tolerance, budget: BudgetSettings,
+def error_weights(I: np.ndarray, plan: Plan, tol: Tolerance, budget: BudgetSettings,
                   value: np.ndarray | None = None) -> np.ndarray:
     """e_p (n,): the weight of pixel p's variance (squared radiance) in the tolerance's figure, so
     that mean_p e_p var_pixel_p is that figure: relMSE for image_relmse, (error / target)^2 for
-    the pixel modes. value (n,): the pixel values pixel_relative's targets scale with, if better
+    the pixel modes. I (n,): the plan's pixel values (LevelStats.I, the pooled pilot mean).
+    value (n,): the pixel values pixel_relative's targets scale with, if better
     ones than the plan's are known (the plan sized its targets on a deliberately low bound of I,
     LevelStats.I_low, so measured against them a plan that meets the true targets looks short)."""
     if tol.mode == "image_relmse":
-        return 1.0 / (stats.I ** 2 + budget.relmse_eps)
+        return 1.0 / (I ** 2 + budget.relmse_eps)
     if tol.mode == "pixel_relative" and value is not None:
         return 1.0 / (tol.value * np.maximum(value, budget.relative_floor)) ** 2
     return 1.0 / plan.tau

@@ -10,12 +10,14 @@ in which results arrive (service/assembly.py merges by task number).
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from renderer import job as rjob
 from renderer.accum import PilotSums, SampleSums
+from renderer.budget import Plan
 from service.codec import pack_arrays, unpack_arrays
 from service.jobspec import JobSpec
 
@@ -155,6 +157,40 @@ def plan_tolerance(spec: JobSpec, width: int, height: int, pilot: SampleSums,
                      predicted_error=float(p.predicted_error), schedule=sched, job=job)
     check_limits(spec, plan)
     return plan
+
+
+# What the verification task reads of the schedule besides the plan hash's samples, cost, rates
+# and var_pixel (renderer.job.check): stored by the scheduling task, so that the verification
+# does not plan again (~90 ms at 192^2 on one core, with the other workers idle: nothing else of
+# the job is queued while it runs)
+CHECK_ARRAYS = ("tau", "var_sample")
+
+
+def check_fields(sched: "rjob.Schedule") -> dict[str, bytes]:
+    """The plan hash's fields for the verification round: CHECK_ARRAYS, the pixel values I
+    (LevelStats.I) and the plan's scalars (JSON; floats round-trip exactly)."""
+    p = sched.plan
+    out = {name: pack_arrays({name: np.asarray(getattr(p, name), np.float64)}) for name in CHECK_ARRAYS}
+    out["I"] = pack_arrays({"I": np.asarray(sched.stats.I, np.float64)})
+    out["plan_meta"] = json.dumps({
+        "total_rays": p.total_rays, "n_at_min": p.n_at_min, "n_at_max": p.n_at_max,
+        "n_reoptimised": p.n_reoptimised, "rate_clamps": p.rate_clamps, "mode": p.mode,
+        "predicted_error": p.predicted_error})
+    return out
+
+
+def stored_check(fields: dict[str, bytes]) -> tuple[Plan, np.ndarray] | None:
+    """(plan, I) as the scheduling task stored them (check_fields and plan_arrays), the same
+    arrays renderer.job.schedule computed; None if the hash lacks them (a plan stored by an older
+    worker: the verification then plans again)."""
+    need = ("samples", "cost", "rates", "var_pixel", "I", "plan_meta", *CHECK_ARRAYS)
+    if any(k not in fields for k in need):
+        return None
+    a = {k: unpack_arrays(fields[k])[k] for k in need if k != "plan_meta"}
+    meta = json.loads(fields["plan_meta"])
+    plan = Plan(rates=a["rates"], N=a["samples"], tau=a["tau"], var_sample=a["var_sample"],
+                var_pixel=a["var_pixel"], cost_sample=a["cost"], **meta)
+    return plan, a["I"]
 
 
 def check_limits(spec: JobSpec, plan: FinalPlan) -> None:

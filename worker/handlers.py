@@ -19,7 +19,7 @@ from service import keys
 from service.assembly import merge_results, pack_result
 from service.codec import pack_arrays
 from service.jobspec import JobSpec
-from service.scheduling import FinalPlan, TaskSpec, cut_final, plan_final
+from service.scheduling import FinalPlan, TaskSpec, check_fields, cut_final, plan_final, stored_check
 from worker.queue import Delivery, Queue
 from worker.scenes import SceneCache
 
@@ -125,6 +125,7 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
     if plan.schedule is not None:
         out["var_pixel"] = pack_arrays({"var_pixel": np.asarray(plan.schedule.plan.var_pixel, np.float64)})
         out["levels"] = str(int(plan.schedule.levels))
+        out.update(check_fields(plan.schedule))
         pilot = pilot if pilot is not None else SampleSums.zeros(plan.samples.shape[0])
         out["summary"] = json.dumps(rjob.summary(plan.schedule, pilot, None, times or {}),
                                     default=lambda v: v.item() if isinstance(v, np.generic) else str(v))
@@ -185,36 +186,45 @@ def verify(ctx: Context, d: Delivery) -> str:
     """The verification round (renderer.verify): the merged final stage against the plan, then the
     top-up tasks queued as more final tasks (ids continuing the final numbering), exactly once.
 
-    The plan is computed again from the pilot results (deterministic: the same bytes the
-    scheduling task computed), which is what gives the verdict the Schedule the local renderer
-    has. A top-up that would take the job over limits.max_rays is not run (the verdict says so);
+    The plan is the one the scheduling task stored (service.scheduling.stored_check: the same
+    arrays renderer.job.schedule computed, which is what gives the verdict the Schedule the local
+    renderer has); a plan hash without them is planned again from the pilot results (the same
+    bytes). A top-up that would take the job over limits.max_rays is not run (the verdict says so);
     limits.max_spp caps each pixel's top-up (a cap that depends on N alone keeps it unbiased)."""
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)
     results = [(k.decode(), v) for k, v in ctx.r.hgetall(keys.job_results(d.job_id)).items()]
-    merged = merge_results(results, info.n_pixels, include_pilot=False)  # sums: the final tasks'
-    tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
-    verdict = rjob.check(merged.sums, merged.pilot, plan.schedule, plan.job, info.width, info.height)
+    job = info.spec.job_settings()
+    stored = stored_check({k.decode(): v for k, v in ctx.r.hgetall(keys.job_plan(d.job_id)).items()})
+    # sums: the final tasks'; pilot: the pilot's camera samples, whose values the round's weights use
+    merged = merge_results(results, info.n_pixels, include_pilot=False)
+    if stored is not None:
+        plan, I = stored
+    else:
+        tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
+        final_plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
+        plan, I = final_plan.schedule.plan, final_plan.schedule.stats.I
+    verdict = rjob.check(merged.sums, merged.pilot, plan, I, job, info.width, info.height)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:
         extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - verdict.first, 0))
-    rays = int(np.ceil(np.sum(extra * plan.cost)))
+    rays = int(np.ceil(np.sum(extra * plan.cost_sample)))
     # the final stage's predicted rays: its first round's (renderer.reallocate), or the whole plan's
     # (the same sum as the plan's total_rays when first is the plan's N)
-    so_far = int(np.ceil(np.sum(verdict.first * plan.cost)))
+    so_far = int(np.ceil(np.sum(verdict.first * plan.cost_sample)))
     if info.spec.limits.max_rays is not None and so_far + rays > info.spec.limits.max_rays:
         extra, rays, limited = np.zeros_like(extra), 0, "limits.max_rays"
     verdict = dataclasses.replace(verdict, extra=extra)
-    tasks = rjob.topup_tasks(plan.schedule.plan, verdict, info.width, info.height, plan.job)
+    tasks = rjob.topup_tasks(plan, verdict, info.width, info.height, job)
     base = int(ctx.r.hget(keys.job(d.job_id), "final_total") or 0)
     ids = [f"f{base + i}" for i in range(len(tasks))]
     store_tasks(ctx.r, d.job_id, ids, tasks)
     ctx.checkpoint(d)
-    queued = [ids[i] for i in longest_first(tasks, plan.cost)]
+    queued = [ids[i] for i in longest_first(tasks, plan.cost_sample)]
     summary = {**verdict.summary(), "skipped_for": limited}
     # the job's predicted final rays were the whole plan's; now they are what the rounds render
-    ok = ctx.queue.queue_topup(d, info.spec.priority, queued, so_far + rays - plan.predicted_rays,
+    predicted = int(np.ceil(plan.total_rays))  # FinalPlan.predicted_rays of the scheduling task
+    ok = ctx.queue.queue_topup(d, info.spec.priority, queued, so_far + rays - predicted,
                                json.dumps(summary))
     return "verified" if ok else "duplicate"
 

@@ -38,7 +38,7 @@ def scene(under: np.ndarray | float = 1.0, N: int = 8):
 def second_round(x: np.ndarray, mu: np.ndarray, plan, target: float, max_factor: float = 4.0):
     sums = sums_of(x)
     value = np.repeat(mu[:, None], 3, axis=1)
-    return reallocate(sums, np.full(mu.shape[0], x.shape[1], np.int64), plan, stats_of(mu), value, W, H,
+    return reallocate(sums, np.full(mu.shape[0], x.shape[1], np.int64), plan, stats_of(mu).I, value, W, H,
                       target, BudgetSettings(), max_factor)
 
 

@@ -150,7 +150,7 @@ def test_a_real_render_checks_its_plan_and_merges_the_top_up():
     assert np.array_equal(off.out.samples.ravel(), off.schedule.plan.N) and off.verdict.samples == 0
     # the verdict is a pure function of the final samples: recomputed from the final stage alone
     if v.samples:
-        again = check(_final_only(res), res.pilot, res.schedule, job, 24, 24)
+        again = check(_final_only(res), res.pilot, res.schedule.plan, res.schedule.stats.I, job, 24, 24)
         assert np.array_equal(again.extra, v.extra)
 
 

@@ -187,3 +187,17 @@ def test_tolerance_plan_and_cut_are_the_renderers():
     with pytest.raises(PlanRefused, match=f"predicts {plan.predicted_rays} rays"):
         plan_final(spec.model_copy(update={"limits": spec.limits.model_copy(update={"max_rays": 1})}),
                    w, h, sums, tree)
+    # what the verification task reads back from the plan hash is the schedule's plan, to the bit
+    import dataclasses
+
+    from service.scheduling import stored_check
+    from worker.handlers import plan_arrays
+    fields = {k: (v.encode() if isinstance(v, str) else v) for k, v in plan_arrays(plan).items()}
+    stored, I = stored_check(fields)
+    assert np.array_equal(I, ref.stats.I)
+    for f in dataclasses.fields(ref.plan):
+        a, b = getattr(stored, f.name), getattr(ref.plan, f.name)
+        assert (np.array_equal(a, b) if isinstance(b, np.ndarray) else a == b), f.name
+    # a hash without them (a plan stored by an older worker): the verification plans again
+    del fields["plan_meta"]
+    assert stored_check(fields) is None

@@ -137,3 +137,30 @@ def test_final_tasks_are_queued_longest_predicted_first(r, store, scene_doc):
     assert queued == [f"f{i}" for i in longest_first(tasks, cost)]
     assert [rays[int(t[1:])] for t in queued] == sorted(rays, reverse=True)
     assert rays[int(queued[0][1:])] > rays[int(queued[-1][1:])]
+
+
+@pytest.mark.timeout(180)
+def test_the_verification_reads_the_stored_plan_or_plans_again_the_same(r, store, scene_doc):
+    """The verification task takes the schedule the scheduling task stored with the plan
+    (service.scheduling.stored_check) rather than planning again; a plan hash without those
+    fields (a plan from an older worker) is planned again from the pilot results. Both give the
+    same top-up tasks and the same image, bit for bit."""
+    from service.assembly import merge_results
+
+    images, topups = [], []
+    for strip in (False, True):
+        job = submit(store, scene_doc, spp=None, tolerance={"mode": "image_relmse", "value": 0.004},
+                     pilot={"spp": 4, "rates": [2, 2]}, task_rays=8_000, seed=5)
+        while store.get(job).state not in ("final", "done"):  # pilot and scheduling
+            assert Worker(r, block_ms=50).run(max_tasks=1) == 1
+        first_round = int(store.get(job).get("final_total"))
+        if strip:
+            assert r.hdel(keys.job_plan(job), "plan_meta") == 1
+        Worker(r, block_ms=50).run(idle_exit=0.5)
+        assert int(store.get(job).get("final_total")) > first_round  # the round added tasks
+        assert store.get(job).state == "done", store.get(job).get("error")
+        tasks = r.hgetall(keys.job_tasks(job))
+        topups.append(sorted((k, v) for k, v in tasks.items() if k.startswith(b"f")))
+        images.append(merge_results(store.results(job), 32 * 32, include_pilot=False).sums.image())
+    assert len(topups[0]) == len(topups[1]) and topups[0] == topups[1]
+    assert np.array_equal(images[0], images[1])
