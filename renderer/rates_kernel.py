@@ -363,18 +363,18 @@ def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, o
                        max_sweeps, rtol)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
     """One modelled level (L = 1): the cheapest rate with Var <= bound is its lowest feasible
     rate (C = a + b r grows with r), found exactly instead of by the Lagrange search, into r (1,)
-    if it is in [r_min, the cap's bound]; r is left as it is otherwise.
+    if it is in [r_min, the cap's bound] and no costlier than r; r is left as it is otherwise.
 
     Var = A + B / r + D fr (1 - fr) / r^2 (module docstring, k = 1: A = V0, B = P V*, D = P H*).
     On the roulette branch Var = (A - D) + (B + D) / r falls with r: closed form. On the split
     branch Var at an integer n is A + B / n, and between integers it lies above A + B / r with
     one bump, so below the lowest feasible integer n the feasible part of (n - 1, n) is one
-    interval [x, n], x found by bisection. ~0.1 us per pixel against ~2.4 for the search
-    (low mountain 128^2 at relMSE 1e-3: 6000 pixels at N = 1)."""
+    interval [x, n], x the root of a quadratic. No allocation, no iteration: ~0.1 us per pixel
+    against ~2.4 for the search (low mountain 128^2 at relMSE 1e-3: 6000 pixels at N = 1)."""
     A, B, D = V0, P[0] * Vs[0], P[0] * Hs[0]
     a, b = t[0], t[1] * P[0]
     hi = r_max
@@ -383,37 +383,37 @@ def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
     hi = max(hi, r_min)
     if not (bound > A):
         return  # no rate brings Var down to A or below
-    x = np.empty(1)
     if bound > A - D and (B + D) <= (bound - A + D):  # feasible at r = 1: roulette branch
         low = max((B + D) / (bound - A + D), r_min)
     else:
         n = max(2.0, math.ceil(B / (bound - A)))
-        x[0] = n
-        while pixel_variance(V0, Vs, Hs, P, x) > bound:  # rounding in the ceil
+        if A + B / n > bound:  # the ceil's rounding
             n += 1.0
-            x[0] = n
-        while n > 2.0:
-            x[0] = n - 1.0
-            if pixel_variance(V0, Vs, Hs, P, x) > bound:
-                break
+        elif n > 2.0 and A + B / (n - 1.0) <= bound:
             n -= 1.0
-        lo_r, hi_r = n - 1.0, n
-        for _ in range(_BISECT_STEPS):
-            x[0] = 0.5 * (lo_r + hi_r)
-            if pixel_variance(V0, Vs, Hs, P, x) <= bound:
-                hi_r = x[0]
-            else:
-                lo_r = x[0]
-            if hi_r - lo_r <= 1e-7 * hi_r:
-                break
-        low = max(hi_r, r_min)
-    x[0] = low
-    for _ in range(4):  # the closed form lands on Var = bound up to rounding: a few ulps above
-        if pixel_variance(V0, Vs, Hs, P, x) <= bound:
+        # on (m, m + 1), m = n - 1, fr = r - m: r^2 (Var - bound) is the quadratic
+        # (A - bound - D) r^2 + (B + D (2m + 1)) r - D m (m + 1), > 0 at m and <= 0 at n: its one
+        # root there is the crossing (D = 0: the root B / (bound - A) of the smooth Var)
+        m = n - 1.0
+        qa, qb, qc = A - bound - D, B + D * (2.0 * m + 1.0), -D * m * (m + 1.0)
+        low = n
+        disc = math.sqrt(max(qb * qb - 4.0 * qa * qc, 0.0))
+        q = -0.5 * (qb + math.copysign(disc, qb))  # the roots without cancellation
+        for root in (qc / q if q != 0.0 else n, q / qa if qa != 0.0 else n):
+            if m < root < low:
+                low = root
+        low = max(low, r_min)
+    if low > hi:
+        return
+    keep = r[0]
+    c_keep = pixel_cost(t, P, r)
+    r[0] = low
+    for _ in range(4):  # the closed forms land on Var = bound up to rounding: a few ulps above
+        if pixel_variance(V0, Vs, Hs, P, r) <= bound:
             break
-        x[0] *= 1.0 + 1e-12
-    if x[0] <= hi and pixel_variance(V0, Vs, Hs, P, x) <= bound and pixel_cost(t, P, x) <= pixel_cost(t, P, r):
-        r[0] = x[0]
+        r[0] *= 1.0 + 1e-12
+    if not (r[0] <= hi and pixel_variance(V0, Vs, Hs, P, r) <= bound and pixel_cost(t, P, r) <= c_keep):
+        r[0] = keep
 
 
 @njit(cache=True, nogil=True)
