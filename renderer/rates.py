@@ -55,9 +55,12 @@ class RateSettings:
             raise ValueError(f"threads must be >= 1 or None, got {self.threads}")
 
 
-# pixels per block of the threaded searches: blocks are handed out as threads come free, since the
-# costly pixels cluster (a Lagrange search on the mountain, none in the sky)
+# pixels per block of the threaded searches, at least: blocks are handed out as threads come free,
+# since the costly pixels cluster (a Lagrange search on the Cornell box's edges, none on a flat
+# wall). Each block costs a pool submission (~35 us), as much as 512 pixels of the one-level closed
+# forms take, so a big image gets bigger blocks: BLOCKS_PER_THREAD of them per thread
 BLOCK_PIXELS = 512
+BLOCKS_PER_THREAD = 4
 
 
 def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: int | None) -> None:
@@ -70,12 +73,14 @@ def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: in
         kernel(*rows, *scalars, *out_rows)
         return
 
+    size = max(BLOCK_PIXELS, -(-n // (BLOCKS_PER_THREAD * k)))
+
     def block(a: int) -> None:
-        b = min(a + BLOCK_PIXELS, n)
+        b = min(a + size, n)
         kernel(*(x[a:b] for x in rows), *scalars, *(x[a:b] for x in out_rows))
 
     with ThreadPoolExecutor(max_workers=k) as pool:
-        list(pool.map(block, range(0, n, BLOCK_PIXELS)))
+        list(pool.map(block, range(0, n, size)))
 
 
 def _arrays(stats):
