@@ -62,7 +62,8 @@ class Merged:
 
 
 def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
-                  include_pilot: bool = True, *, image: bool = True, pilot: bool = True) -> Merged:
+                  include_pilot: bool = True, *, image: bool = True, pilot: bool = True,
+                  tree: bool = True) -> Merged:
     """Merge (task id, result value) pairs in canonical task order.
 
     include_pilot: whether the pilot's samples count in the image. True for uniform jobs (their N
@@ -71,7 +72,9 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     image / pilot: which parts to merge (the other stays zeros / None): the scheduling stage needs
     only the pilot's sums and tree, an image only its sums. A result no wanted part uses is not
     even decoded: a tolerance job's image skips its pilot results (3/4 of the bytes, 2/3 of the
-    merge's CPU on bench/farm_scaling.py's job)."""
+    merge's CPU on bench/farm_scaling.py's job). tree: whether the pilot part includes its ray-tree
+    sums (only planning reads them; the verification round with a stored plan needs the pilot's
+    camera-sample sums alone)."""
     m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels), None, 0)
     for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
         is_pilot = tid.startswith("p")
@@ -79,15 +82,15 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
         into_pilot = pilot and is_pilot
         if not (into_image or into_pilot):
             continue
-        pixels, sums, tree = unpack_result(data, n_pixels)
+        pixels, sums, ptree = unpack_result(data, n_pixels)
         if into_image:
             m.sums.merge_into(pixels, sums)
         if into_pilot:
             m.pilot.merge_into(pixels, sums)
-            if tree is not None:
+            if tree and ptree is not None:
                 if m.tree is None:
-                    m.tree = PilotSums.zeros(n_pixels, tree.levels)
-                m.tree.merge_into(pixels, tree)
+                    m.tree = PilotSums.zeros(n_pixels, ptree.levels)
+                m.tree.merge_into(pixels, ptree)
         m.tasks += 1
     return m
 

@@ -196,8 +196,9 @@ def verify(ctx: Context, d: Delivery) -> str:
     results = [(k.decode(), v) for k, v in ctx.r.hgetall(keys.job_results(d.job_id)).items()]
     job = info.spec.job_settings()
     stored = stored_check({k.decode(): v for k, v in ctx.r.hgetall(keys.job_plan(d.job_id)).items()})
-    # sums: the final tasks'; pilot: the pilot's camera samples, whose values the round's weights use
-    merged = merge_results(results, info.n_pixels, include_pilot=False)
+    # sums: the final tasks'; pilot: the pilot's camera samples, whose values the round's weights
+    # use; its ray-tree sums only if the plan must be made again
+    merged = merge_results(results, info.n_pixels, include_pilot=False, tree=stored is None)
     if stored is not None:
         plan, I = stored
     else:
