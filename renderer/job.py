@@ -277,22 +277,21 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     where the final stage was its first round, else the one-round check (renderer.verify).
     plan, I: the schedule's plan and pixel values (Schedule.plan, Schedule.stats.I), all of the
     schedule the round reads (the farm stores them with the plan rather than planning again)."""
-    p = plan
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     value = pixel_values(pilot, final)
-    weight = error_weights(I, p, job.tolerance, job.budget, value.mean(axis=1))
-    if not two_rounds(p, job):
-        return verify(final, p, weight, target_figure(job.tolerance), job.budget, job.verify,
+    weight = error_weights(I, plan, job.tolerance, job.budget, value.mean(axis=1))
+    if not two_rounds(plan, job):
+        return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value)
-    first = final_samples(p, job)
-    extra, _ = reallocate(final, first, p, I, value, width, height, job.tolerance.value,
+    first = final_samples(plan, job)
+    extra, _ = reallocate(final, first, plan, I, value, width, height, job.tolerance.value,
                           job.budget, job.verify.max_factor)
     # reported as the one-round check does: measured over predicted error of the first round
     # (pixels with >= 2 samples), and that round's measured relMSE over the target
-    ok = (final.count >= 2) & (p.var_sample > 0)
+    ok = (final.count >= 2) & (plan.var_sample > 0)
     n1 = np.maximum(first, 1)
     meas = measured_terms(final, weight, eps, value)
-    pred = weight * p.var_pixel * p.N / n1  # the plan's variance (Jensen factor in) at N1 samples
+    pred = weight * plan.var_pixel * plan.N / n1  # the plan's variance (Jensen factor in) at N1 samples
     P = float(pred[ok].sum())
     ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")
     return Verdict(first, extra, ratio, float(np.mean(meas)) / job.tolerance.value, int(ok.sum()))
