@@ -33,9 +33,12 @@ job.max_pilot_spp samples per pixel, one more round doubles it (samples P..2P-1 
 the pilot stream, same rates, same tiles, merged after the earlier rounds in task order) and the
 decision is made again. It also grows, up to job.cost_pilot_spp, while the final stage is
 predicted to cost more than job.pilot_cost_ratio times the pilot (`final_rays_estimate`): a
-bigger pilot's better plan pays only where the final stage dwarfs it (the Cornell and radiosity
-boxes at relMSE 1e-3 take 8 samples, the mountains, whose final stage costs about what the pilot
-does, stay at 4). Unbiased by construction: the decision looks only at pilot samples, and no
+bigger pilot's better plan pays only where the final stage dwarfs it, and only where the plan's
+N is the final word. An image_relmse job in two rounds (renderer.reallocate) allocates its second
+half from the final samples, and there the bigger pilot did not pay (Cornell / radiosity box
+128^2 at relMSE 1e-3, 8 seeds, relMSE x rays pilot included: 4 samples 0.0220 / 0.0300, 6
+samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so it grows for the pixel modes and one-round
+jobs only (`_plan_is_final`). Unbiased by construction: the decision looks only at pilot samples, and no
 pilot sample ever enters the image; the final samples are independent of it given the plan.
 """
 from __future__ import annotations
@@ -74,7 +77,9 @@ class JobSettings:
     # Measured (bench/efficiency.py --size 128, relMSE 1e-3, time to target over uniform's, same
     # run, median of 3-5): low mountain (final ~ the pilot) pilot 3 / 4 / 6 / 8: 0.37 / 0.36 /
     # 0.33 / 0.28x; Cornell box (final ~20x the pilot at 4) 4 / 6 / 8 / 12: 1.00 / 1.02 / 1.01 /
-    # 1.02x; radiosity box (~28x) 4 / 6 / 8 / 12: 1.03 / 1.08 / 1.07 / 1.05x.
+    # 1.02x; radiosity box (~28x) 4 / 6 / 8 / 12: 1.03 / 1.08 / 1.07 / 1.05x. Those were one-round
+    # final stages; with two (renderer.reallocate) the growth no longer paid (module docstring)
+    # and image_relmse jobs in two rounds keep the first round's pilot_spp.
     cost_pilot_spp: int = 8
     pilot_cost_ratio: float = 10.0
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
@@ -173,18 +178,26 @@ def final_rays_estimate(samples: SampleSums, job: JobSettings) -> float:
     return float(np.sum(np.clip(N, budget.n_min, budget.n_max) * c))
 
 
+def _plan_is_final(job: JobSettings) -> bool:
+    """Whether the plan's N is what the final stage renders (the pixel modes, or the second round
+    off), rather than a first round that the final samples re-allocate (renderer.reallocate; a
+    plan below verify.min_mean_samples is one round too, which the pilot cannot know yet)."""
+    v = job.verify
+    return job.tolerance.mode != "image_relmse" or not v.enabled or v.share >= 1.0
+
+
 def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
     """The next pilot round's tasks, or [] if the merged pilot so far (samples, image order) is
     big enough. It grows while it has fewer than job.pilot_hits hits (pilot_hits), up to
     job.max_pilot_spp samples per pixel; and while the final stage is predicted to cost more than
-    job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp. The round
-    renders samples P .. min(2P, cap) - 1 of every pixel, P the pilot's size and cap the limit of
+    job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp, where the
+    plan's N is the final word (_plan_is_final). The round renders samples P .. min(2P, cap) - 1 of every pixel, P the pilot's size and cap the limit of
     the rule that asked for it (max_pilot_spp for hits, else cost_pilot_spp)."""
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    pays = (spp < job.cost_pilot_spp
+    pays = (spp < job.cost_pilot_spp and _plan_is_final(job)
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
         return []

@@ -144,14 +144,18 @@ def test_adaptive_pilot_doubles_until_it_has_its_hits_or_its_cap():
 
 def test_the_pilot_grows_where_the_final_stage_dwarfs_it():
     """The pilot doubles (pilot_spp -> cost_pilot_spp) only while the final stage is predicted to
-    cost more than pilot_cost_ratio times it: a tight tolerance on the Cornell box takes the
-    second round, a loose one does not, nor does a final stage the size of the pilot; the rule's
-    rough estimate is within a few times the plan's own prediction; and the grown pilot is
-    bit-identical to one of cost_pilot_spp samples rendered in one round."""
+    cost more than pilot_cost_ratio times it, and only where the plan's N is the final word: a
+    tight tolerance on the Cornell box takes the second round in one final round, not where the
+    final samples re-allocate the plan's second half; a loose one does not, nor does a final
+    stage the size of the pilot; the rule's rough estimate is within a few times the plan's own
+    prediction; and the grown pilot is bit-identical to one of cost_pilot_spp samples rendered in
+    one round."""
     from renderer.job import final_rays_estimate
 
     scene = example_scene("cornell", 24)
-    tight = JobSettings(tolerance=Tolerance(mode="image_relmse", value=5e-4))
+    two = JobSettings(tolerance=Tolerance(mode="image_relmse", value=5e-4))
+    assert render_to_tolerance(scene, two, seed=2).summary["pilot"]["spp"] == two.pilot_spp == 4
+    tight = dataclasses.replace(two, verify=dataclasses.replace(two.verify, share=1.0))
     loose = dataclasses.replace(tight, tolerance=Tolerance(mode="image_relmse", value=0.05))
     a, b = render_to_tolerance(scene, tight, seed=2), render_to_tolerance(scene, loose, seed=2)
     assert a.summary["pilot"]["spp"] == tight.cost_pilot_spp == 8 and a.summary["pilot"]["rounds"] == 2
