@@ -91,6 +91,10 @@ def main() -> None:
             j = dataclasses.replace(job, verify=dataclasses.replace(job.verify, share=share))
             configs[f"{j.pilot_spp}-{j.cost_pilot_spp}:{','.join(map(str, j.pilot_rates))} share {share}"] = j
     W, H = scene.camera.width, scene.camera.height
+    # tiles small enough that a small image still gives every core tasks, for both renderers (a
+    # 32^2 image was one uniform task on one core, which made uniform look ~2x slower there)
+    tile = int(min(32, max(8, min(W, H) // 4)))
+    configs = {k: dataclasses.replace(j, tile=tile) for k, j in configs.items()}
     ref, ref_var = reference(scene, name, trace, a.ref_spp)
     run_tasks(scene, uniform_tasks(W, H, 1)[:4], 0, trace)  # warm: compile / load kernels
     uni = []
@@ -99,7 +103,7 @@ def main() -> None:
     pilot_spp = {k: [] for k in configs}
     achieved = {k: [] for k in configs}
     for rep in range(a.repeats):
-        tasks = uniform_tasks(W, H, a.uniform_spp)
+        tasks = uniform_tasks(W, H, a.uniform_spp, tile=tile)
         t = time.perf_counter()
         sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 100 + rep, trace))
         dt = time.perf_counter() - t

@@ -30,12 +30,12 @@ def _point(x, times, errs, rms, **extra) -> dict:
 
 
 def job_settings(scene, mode: str, value: float) -> JobSettings:
-    """Default job settings; on images below 256^2 the final tasks shrink with the pixel count
-    (renderer default: 4e6 predicted rays per task, sized for 256^2 and up), so a tiny image
-    is not rendered by one task on one core."""
-    W, H = scene.size
-    task_rays = 4e6 * min(1.0, W * H / 65536)
-    return JobSettings(tolerance=Tolerance(mode=mode, value=value), tile=tile_for(scene), task_rays=task_rays)
+    """The renderer's default job settings, pilot tiles as the uniform renders cut theirs. The
+    final tasks are the renderer's own size too: it cuts at least JobSettings.min_tasks of them,
+    so a small image is not one task on one core. (The report used to shrink them with the pixel
+    count as well, which cut gap_room's 32^2 final stage into ~350 tasks where 32 do: 11.6
+    against 12.4 M rays/s, 4 seeds each, same run.)"""
+    return JobSettings(tolerance=Tolerance(mode=mode, value=value), tile=tile_for(scene))
 
 
 def uniform_render(scene, spp: int, seed: int) -> tuple[np.ndarray, float, int]:
