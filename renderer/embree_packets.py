@@ -6,6 +6,12 @@ here fill 8-wide SoA packets from the tracer's (n,3) arrays and call them by sym
 by the JIT against the library loaded below, so `cache=True` holds across processes). Measured on
 the Cornell box, one thread, same rays, same primitive ids: camera rays 11.7 -> 22 Mrays/s,
 incoherent rays 8.8 -> 10.9, shadow rays 11.2 -> 16.6 (16-wide packets were no faster than 8).
+Also tried on the tracer's own rays, one thread, no gain (session 9): 4-wide packets and
+rtcIntersect1 (slower), the COHERENT query flag, flush-to-zero / denormals-are-zero in MXCSR
+(which Embree's verbose start-up asks for), the Cornell box's 36 triangles as 18 Embree quads
+(0.75-1.15x by level), and rays bucketed by direction octant and origin cell before the packets
+are filled (the bucketing cost more than it saved). Filling and reading the packets is ~7 ns of
+the 50-100 ns a ray costs; Embree itself is the rest.
 
 The scene is built through ctypes with the same settings embreex uses here (robust off, one
 triangle mesh, vertex i of triangle t at 3t + i), so primitive ids are triangle indices.

@@ -14,8 +14,15 @@ ray's ancestors, which `level_kernel` adds up level by level (no backward pass f
 
 `level_kernel` shades a level's hits and spawns their children in one pass: as two kernels, the
 spawn pass re-read every parent and recomputed its hit (measured: the fused pass takes ~15% less
-of the tracer's non-Embree time). The kernels write into caller-owned buffers (`tracer` reuses them across levels and chunks): the
-first `n` rows of each array are the level's rays, the rest is spare capacity.
+of the tracer's non-Embree time). Tried (session 9, not kept): the children's directions
+and NEE moved out of this loop into branch-free passes that LLVM vectorises (flat views of the
+(n,3) arrays, the emitting triangle from an alias table): those passes ran at 5-7 ns a ray where
+the loop spends ~28 + ~29 ns on a child's direction and NEE, but the scalar emitter pick (the
+table reads are gathers, which LLVM would not vectorise) and the pass packing the valid shadow
+rays cost 16-17 ns each, and the extra passes over memory ate the rest: the whole render was
+0.96x as fast (Cornell 256^2, 6 interleaved pairs of processes). The kernels write into
+caller-owned buffers (`tracer` reuses them across levels and chunks): the first `n` rows of each
+array are the level's rays, the rest is spare capacity.
 
 `geo` = (normal (T,3), material (T,), albedo (M,3), emission (M,3), two_sided (M,) bool,
          v0 (T,3), emit_cdf (E,), emitters (E,16))
