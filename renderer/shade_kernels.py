@@ -20,7 +20,14 @@ and NEE moved out of this loop into branch-free passes that LLVM vectorises (fla
 the loop spends ~28 + ~29 ns on a child's direction and NEE, but the scalar emitter pick (the
 table reads are gathers, which LLVM would not vectorise) and the pass packing the valid shadow
 rays cost 16-17 ns each, and the extra passes over memory ate the rest: the whole render was
-0.96x as fast (Cornell 256^2, 6 interleaved pairs of processes). The kernels write into
+0.96x as fast (Cornell 256^2, 6 interleaved pairs of processes). A second try without the
+packing pass (invalid shadow rows skipped while Embree's packets are filled, their NEE added from
+the child's own row) and with the emitter picked by comparisons against the cdf and selects was
+0.96x too: the NEE loop did not vectorise (28 ns a row), because LLVM does not hoist the emitter
+table's loads out of a loop that stores to other arrays (it cannot rule out aliasing). With the
+two emitters' fields copied into locals before the loop it ran at 8.7 ns a row, vectorised, in
+isolation: the next thing to try, worth ~60 ms of a 0.7 s one-thread render by the breakdown
+(level kernel 93 ms against 210, directions 19, NEE 92, apply 38). The kernels write into
 caller-owned buffers (`tracer` reuses them across levels and chunks): the first `n` rows of each
 array are the level's rays, the rest is spare capacity.
 
