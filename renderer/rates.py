@@ -16,6 +16,7 @@ Inputs are the arrays of a `renderer.pilot.LevelStats` (V0 (n,), Vs/Hs/p (n, L),
 """
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -79,8 +80,22 @@ def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: in
         b = min(a + size, n)
         kernel(*(x[a:b] for x in rows), *scalars, *(x[a:b] for x in out_rows))
 
-    with ThreadPoolExecutor(max_workers=k) as pool:
-        list(pool.map(block, range(0, n, size)))
+    list(_pool(k).map(block, range(0, n, size)))
+
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def _pool(k: int) -> ThreadPoolExecutor:
+    """The process's pool of k threads for the rate searches, made on first use: a new pool per
+    search started its threads anew three times per scheduling step (~5 ms of the low mountain's
+    ~25 ms at 128^2, measured with cProfile)."""
+    with _pools_lock:
+        pool = _pools.get(k)
+        if pool is None:
+            pool = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-rates")
+        return pool
 
 
 def _arrays(stats):
