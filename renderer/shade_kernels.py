@@ -26,8 +26,11 @@ the child's own row) and with the emitter picked by comparisons against the cdf 
 0.96x too: the NEE loop did not vectorise (28 ns a row), because LLVM does not hoist the emitter
 table's loads out of a loop that stores to other arrays (it cannot rule out aliasing). With the
 two emitters' fields copied into locals before the loop it ran at 8.7 ns a row, vectorised, in
-isolation: the next thing to try, worth ~60 ms of a 0.7 s one-thread render by the breakdown
-(level kernel 93 ms against 210, directions 19, NEE 92, apply 38). The kernels write into
+isolation, and in the render (two emitters hoisted by hand, a prototype) 39 ms against 92; but
+the level kernel still took 150 ms against 320 for the fused one, Embree's occlusion call
+18 ms more (it skips the invalid rows while filling its packets) and the NEE's addition 47 ms
+against 27: 1.015x over 6 interleaved pairs, ~5% by the breakdown, within the host's noise.
+Not worth its second code path. The kernels write into
 caller-owned buffers (`tracer` reuses them across levels and chunks): the first `n` rows of each
 array are the level's rays, the rest is spare capacity.
 
