@@ -37,9 +37,10 @@ bigger pilot's better plan pays only where the final stage dwarfs it, and only w
 N is the final word. An image_relmse job in two rounds (renderer.reallocate) allocates its second
 half from the final samples, and there the bigger pilot did not pay (Cornell / radiosity box
 128^2 at relMSE 1e-3, 8 seeds, relMSE x rays pilot included: 4 samples 0.0220 / 0.0300, 6
-samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so it grows for the pixel modes and one-round
-jobs only (`_plan_is_final`). Unbiased by construction: the decision looks only at pilot samples, and no
-pilot sample ever enters the image; the final samples are independent of it given the plan.
+samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so it grows for the pixel modes and
+one-round jobs only (not `may_take_two_rounds`). Unbiased by construction: the decision looks only
+at pilot samples, and no pilot sample ever enters the image; the final samples are independent of
+it given the plan.
 """
 from __future__ import annotations
 
@@ -178,26 +179,20 @@ def final_rays_estimate(samples: SampleSums, job: JobSettings) -> float:
     return float(np.sum(np.clip(N, budget.n_min, budget.n_max) * c))
 
 
-def _plan_is_final(job: JobSettings) -> bool:
-    """Whether the plan's N is what the final stage renders (the pixel modes, or the second round
-    off), rather than a first round that the final samples re-allocate (renderer.reallocate; a
-    plan below verify.min_mean_samples is one round too, which the pilot cannot know yet)."""
-    v = job.verify
-    return job.tolerance.mode != "image_relmse" or not v.enabled or v.share >= 1.0
-
-
 def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
     """The next pilot round's tasks, or [] if the merged pilot so far (samples, image order) is
     big enough. It grows while it has fewer than job.pilot_hits hits (pilot_hits), up to
     job.max_pilot_spp samples per pixel; and while the final stage is predicted to cost more than
     job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp, where the
-    plan's N is the final word (_plan_is_final). The round renders samples P .. min(2P, cap) - 1 of every pixel, P the pilot's size and cap the limit of
-    the rule that asked for it (max_pilot_spp for hits, else cost_pilot_spp)."""
+    plan's N is the final word (not may_take_two_rounds: a plan that ends up below
+    verify.min_mean_samples is one round too, which the pilot cannot know yet). The round renders
+    samples P .. min(2P, cap) - 1 of every pixel, P the pilot's size and cap the limit of the rule
+    that asked for it (max_pilot_spp for hits, else cost_pilot_spp)."""
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    pays = (spp < job.cost_pilot_spp and _plan_is_final(job)
+    pays = (spp < job.cost_pilot_spp and not may_take_two_rounds(job)
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
         return []
@@ -226,13 +221,20 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
                     pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
 
 
+def may_take_two_rounds(job: JobSettings) -> bool:
+    """Whether the job's final stage may be two rounds (two_rounds, given a plan): image_relmse
+    with the round on and a first-round share below 1. Where not, the plan's N is what the final
+    stage renders."""
+    v = job.verify
+    return v.enabled and v.share < 1.0 and job.tolerance.mode == "image_relmse"
+
+
 def two_rounds(plan: Plan, job: JobSettings) -> bool:
     """Whether the final stage renders only the first round of the plan (renderer.reallocate):
-    image_relmse, the round on, and a plan of at least verify.min_mean_samples per pixel (a
+    a job that may take two rounds, and a plan of at least verify.min_mean_samples per pixel (a
     function of the pilot alone, so the choice knows nothing of the final samples)."""
-    v = job.verify
-    return (v.enabled and v.share < 1.0 and job.tolerance.mode == "image_relmse"
-            and plan.N.size > 0 and float(plan.N.mean()) >= v.min_mean_samples)
+    return (may_take_two_rounds(job) and plan.N.size > 0
+            and float(plan.N.mean()) >= job.verify.min_mean_samples)
 
 
 def final_samples(plan: Plan, job: JobSettings) -> np.ndarray:

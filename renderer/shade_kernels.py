@@ -30,9 +30,10 @@ isolation, and in the render (two emitters hoisted by hand, a prototype) 39 ms a
 the level kernel still took 150 ms against 320 for the fused one, Embree's occlusion call
 18 ms more (it skips the invalid rows while filling its packets) and the NEE's addition 47 ms
 against 27: 1.015x over 6 interleaved pairs, ~5% by the breakdown, within the host's noise.
-Not worth its second code path. The kernels write into
-caller-owned buffers (`tracer` reuses them across levels and chunks): the first `n` rows of each
-array are the level's rays, the rest is spare capacity.
+Not worth its second code path.
+
+The kernels write into caller-owned buffers (`tracer` reuses them across levels and chunks): the
+first `n` rows of each array are the level's rays, the rest is spare capacity.
 
 `geo` = (normal (T,3), material (T,), albedo (M,3), emission (M,3), two_sided (M,) bool,
          v0 (T,3), emit_cdf (E,), emitters (E,16))
