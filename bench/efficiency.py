@@ -92,7 +92,9 @@ def main() -> None:
             configs[f"{j.pilot_spp}-{j.cost_pilot_spp}:{','.join(map(str, j.pilot_rates))} share {share}"] = j
     W, H = scene.camera.width, scene.camera.height
     # tiles small enough that a small image still gives every core tasks, for both renderers (a
-    # 32^2 image was one uniform task on one core, which made uniform look ~2x slower there)
+    # 32^2 image was one uniform task on one core, which made uniform look ~2x slower there); the
+    # rule of bench/report/scenes.tile_for, restated: this file also runs as a script, without
+    # the bench package on its path
     tile = int(min(32, max(8, min(W, H) // 4)))
     configs = {k: dataclasses.replace(j, tile=tile) for k, j in configs.items()}
     ref, ref_var = reference(scene, name, trace, a.ref_spp)
