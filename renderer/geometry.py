@@ -122,13 +122,9 @@ def _environment(env) -> dict:
     return out
 
 
-def compile_scene(scene: Scene, limits: SceneLimits = SceneLimits()) -> CompiledScene:
-    """Triangulate and flatten a scene. Raises SceneError if names or limits are violated, or if
-    every triangle is degenerate."""
-    check_scene(scene, limits)
-    names = list(scene.materials)
-    mat_index = {name: k for k, name in enumerate(names)}
-
+def _triangles(scene: Scene, mat_index: dict[str, int]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Every shape's triangles but the degenerate ones: (T,3,3) float64 vertices, (T,) int32
+    material ids, and a warning per shape that lost some. SceneError if none is left."""
     warnings: list[str] = []
     tri_parts, mat_parts = [], []
     for i, shape in enumerate(scene.shapes):
@@ -142,11 +138,34 @@ def compile_scene(scene: Scene, limits: SceneLimits = SceneLimits()) -> Compiled
                             "degenerate (zero-area) triangles")
         tri_parts.append(tris[keep])
         mat_parts.append(np.full(int(keep.sum()), mat_index[shape.material], dtype=np.int32))
-
     tris = np.concatenate(tri_parts)
     if len(tris) == 0:
         raise SceneError([("shapes", "every triangle is degenerate (zero area): nothing to render")])
-    material = np.concatenate(mat_parts)
+    return tris, np.concatenate(mat_parts), warnings
+
+
+def _dark_warning(emits: bool, env_kind: int) -> list[str]:
+    if not emits and env_kind == ENV_BLACK:
+        return ["nothing emits light (no emissive material, black environment): the image is black"]
+    return []
+
+
+def check_renderable(scene: Scene, limits: SceneLimits = SceneLimits()) -> list[str]:
+    """What compile_scene would refuse (SceneError) or warn about, without building its tables:
+    the API's check at submission, so that a scene no worker can render is a 422 there."""
+    check_scene(scene, limits)
+    names = list(scene.materials)
+    _, material, warnings = _triangles(scene, {name: k for k, name in enumerate(names)})
+    emissive = np.array([max(scene.materials[n].emission) > 0.0 for n in names], dtype=bool)
+    return warnings + _dark_warning(bool(emissive[material].any()), _environment(scene.environment)["env_kind"])
+
+
+def compile_scene(scene: Scene, limits: SceneLimits = SceneLimits()) -> CompiledScene:
+    """Triangulate and flatten a scene. Raises SceneError if names or limits are violated, or if
+    every triangle is degenerate."""
+    check_scene(scene, limits)
+    names = list(scene.materials)
+    tris, material, warnings = _triangles(scene, {name: k for k, name in enumerate(names)})
     v0 = np.ascontiguousarray(tris[:, 0])
     e1 = tris[:, 1] - v0
     e2 = tris[:, 2] - v0
@@ -167,8 +186,7 @@ def compile_scene(scene: Scene, limits: SceneLimits = SceneLimits()) -> Compiled
     else:
         emit_cdf = np.zeros(0)
     env = _environment(scene.environment)
-    if len(emit_tri) == 0 and env["env_kind"] == ENV_BLACK:
-        warnings.append("nothing emits light (no emissive material, black environment): the image is black")
+    warnings += _dark_warning(len(emit_tri) > 0, env["env_kind"])
 
     lo, hi = tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)
     return CompiledScene(

@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import base64
 import binascii
+from dataclasses import replace
 from typing import Any
 
 from fastapi import APIRouter, Body, Response
 from pydantic import BaseModel, ValidationError
 
+from renderer.geometry import check_renderable
 from renderer.mitsuba_import import Imported, import_scene
 from renderer.scene import Scene, SceneError, SceneLimits, canonical_json, scene_hash
 from service import keys
@@ -60,6 +62,9 @@ def import_upload(obj: Any, settings: Settings, loc: list, fmt: str = "tolfarm",
     files = decode_meshes(meshes or {}, loc[:-1] + ["meshes"])
     try:
         imported = import_scene(obj, fmt, files, params, limits)
+        # what the worker's compile_scene would refuse, refused here (an all-degenerate scene was
+        # accepted, then failed in every worker), and its warnings (no light) told to the client
+        found = check_renderable(imported.scene, limits)
     except SceneError as exc:
         raise ApiError(422, "", errors=[
             {"loc": loc + ([] if path == "(document)" else path.split(".")), "msg": msg,
@@ -69,7 +74,7 @@ def import_upload(obj: Any, settings: Settings, loc: list, fmt: str = "tolfarm",
         raise ApiError(422, "", errors=[{"loc": loc + ["camera"], "type": "scene", "msg": (
             f"{cam.width} x {cam.height} = {cam.width * cam.height} pixels exceed the limit of "
             f"{settings.max_pixels}")}])
-    return imported
+    return replace(imported, warnings=tuple(imported.warnings) + tuple(found))
 
 
 def deeper_than(obj: Any, depth: int) -> list | None:
@@ -94,7 +99,7 @@ def store_scene(store: JobStore, scene: Scene, owner: str) -> str:
     return sid
 
 
-@router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 413, 422))
+@router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 413, 415, 422))
 def create_scene(store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
                  scene: dict[str, Any] = Body(description=(
                      "a scene document (docs/scene.schema.json), or a SceneUpload: {format, scene, "

@@ -77,6 +77,7 @@ def raw(text: bytes):
 
 
 NAN, INF = float("nan"), float("inf")
+FLAT = {"type": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [2, 0, 0]], "faces": [[0, 1, 2]], "material": "white"}
 J, S = "/v1/jobs", "/v1/scenes"
 
 # (id, path, body builder, status, where): `where` is a loc the error must name (a prefix of one
@@ -199,6 +200,9 @@ CASES = [
     ("pilot-spp-0", J, job(pilot={"spp": 0}), 422, ["body", "pilot", "spp"]),
     ("pilot-rates-uniform", J, job(pilot={"spp": 2, "rates": [3, 2]}), 422, ["body"]),
     ("max-rays-zero", J, job(limits={"max_rays": 0}), 422, ["body", "limits", "max_rays"]),
+    # --- scenes a worker could not render: refused here, not dead-lettered by every worker ---
+    ("all-degenerate-scene", S, scene(shapes=[FLAT]), 422, ["body", "shapes"]),
+    ("all-degenerate-job", J, job(scene__shapes=[FLAT]), 422, ["body", "scene", "shapes"]),
 ]
 
 
@@ -240,6 +244,30 @@ def test_bodies_over_the_limit_are_413_with_or_without_a_length(c, scene_doc):
     resp = c.post(S, content=chunks(), headers={"content-type": "application/json"})
     assert resp.status_code == 413 and "limit" in resp.json()["detail"]
     assert c.post(S, json=scene_doc).status_code == 201  # and the API still serves
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", None, "application/x-www-form-urlencoded"])
+def test_a_body_not_sent_as_json_is_415_naming_the_header(c, scene_doc, content_type):
+    headers = {"content-type": content_type} if content_type else {}
+    for path, body in ((J, job()(scene_doc)), (S, scene_doc)):
+        resp = c.post(path, content=json.dumps(body).encode(), headers=headers)
+        assert resp.status_code == 415, resp.text
+        (err,) = resp.json()["detail"]
+        assert err["loc"] == ["header", "content-type"] and "application/json" in err["msg"], err
+    assert c.post(J, json=job()(scene_doc)).status_code == 201  # the same body as JSON is fine
+
+
+def test_scene_warnings_reach_the_client(c, scene_doc):
+    """What the local renderer warns about (renderer.geometry.check_renderable) is in the 201."""
+    dark = apply(scene_doc, {"materials__light__emission": [0, 0, 0]})
+    partly = apply(scene_doc, {"shapes": scene_doc["shapes"] + [FLAT]})
+    for path, body in ((S, dark), (J, job()(dark))):
+        resp = c.post(path, json=body)
+        assert resp.status_code == 201 and any("nothing emits light" in w for w in resp.json()["warnings"]), resp.text
+    resp = c.post(S, json=partly)
+    n = len(scene_doc["shapes"])
+    assert resp.status_code == 201 and f"shapes.{n} (mesh): dropped 1 of 1 degenerate" in " ".join(
+        resp.json()["warnings"]), resp.text
 
 
 QUERY_CASES = [
@@ -316,5 +344,6 @@ def test_finished_jobs_refuse_cancel_and_a_tolerance_over_the_ray_limit_is_refus
     assert st["state"] == "failed" and st["stage"] == "scheduling", st
     predicted = int(re.search(r"predicts (\d+) rays", st["error"]).group(1))
     assert predicted > 1000 and "limits.max_rays = 1000" in st["error"]
+    assert st["error"].startswith("the scheduling stage refused the plan: "), st["error"]  # not "dead-lettered"
     assert st["progress"]["final"]["tasks_total"] in (None, 0)
 
