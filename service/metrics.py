@@ -79,8 +79,8 @@ class MeteredQueue(Queue):
             self._committed(d, 0)
         return ok
 
-    def fail(self, d: Delivery, error: str, *, dead: bool = False) -> str:
-        out = super().fail(d, error, dead=dead)
+    def fail(self, d: Delivery, error: str, *, dead: bool = False, refused: bool = False) -> str:
+        out = super().fail(d, error, dead=dead, refused=refused)
         if out != "ignored":
             self._count([(f"failed:{d.kind}", 1)])
         return out

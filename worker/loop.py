@@ -155,7 +155,7 @@ class Worker:
             except Abandon:
                 return "abandoned"
             except PlanRefused as exc:
-                return self.queue.fail(d, str(exc), dead=True)
+                return self.queue.fail(d, f"the scheduling stage refused the plan: {exc}", refused=True)
             except REDIS_UNAVAILABLE:
                 raise
             except Exception as exc:  # a task error: counted against the task, never the loop

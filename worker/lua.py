@@ -229,8 +229,9 @@ return 1
 # it or dead-letter it and fail the job with the error text.
 # KEYS[8] = the entry's stream, KEYS[9] = dead-letter stream.
 # ARGV[5] task id, [6] group, [7] entry id, [8] worker ('' if none), [9] error, [10] kind,
-# [11] max deliveries, [12] max failing workers, [13] '1' to dead-letter unconditionally,
-# [14] the failing consumer. A failure by a consumer that no longer holds the entry (its lease
+# [11] max deliveries, [12] max failing workers, [13] '1' to dead-letter unconditionally, '2'
+# the same for a refusal (a plan over the job's limits: the error is the job's, told as it is, not
+# as a poison task's), [14] the failing consumer. A failure by a consumer that no longer holds the entry (its lease
 # lapsed and another worker took the task over, or committed it) is recorded and returns 'lost':
 # the holder decides, and re-queueing a task another worker is rendering would run it twice and
 # spend two of its deliveries at once.
@@ -253,9 +254,12 @@ if not held then return 'lost' end
 local nworkers = 0
 for _ in pairs(failures) do nworkers = nworkers + 1 end
 local tries = tonumber(redis.call('HGET', TRIES, tid)) or 0
-if ARGV[13] == '1' or nworkers >= tonumber(ARGV[12]) or tries >= tonumber(ARGV[11]) then
-  local msg = 'task ' .. tid .. ' dead-lettered after ' .. tries .. ' deliveries and failures on '
-              .. nworkers .. ' worker(s): ' .. ARGV[9]
+if ARGV[13] ~= '0' or nworkers >= tonumber(ARGV[12]) or tries >= tonumber(ARGV[11]) then
+  local msg = ARGV[9]
+  if ARGV[13] ~= '2' then
+    msg = 'task ' .. tid .. ' dead-lettered after ' .. tries .. ' deliveries and failures on '
+          .. nworkers .. ' worker(s): ' .. msg
+  end
   redis.call('XADD', KEYS[9], 'MAXLEN', '~', '10000', '*', 'job', job_id, 'task', tid,
              'kind', ARGV[10], 'deliveries', tries, 'workers', nworkers, 'error', msg)
   redis.call('HSET', JOB, 'error', msg)

@@ -274,13 +274,17 @@ class Queue:
                               [keys.GROUP, d.entry_id, int(predicted_rays), verdict, *task_ids])
         return bool(out)
 
-    def fail(self, d: Delivery, error: str, *, dead: bool = False) -> str:
+    def fail(self, d: Delivery, error: str, *, dead: bool = False, refused: bool = False) -> str:
         """Record that this worker failed the task; re-queue it ('retry') or dead-letter it and fail
-        its job ('dead'). `dead=True` dead-letters unconditionally (too many deliveries). 'lost':
-        another worker holds the task now (this one's lease lapsed), only the failure is recorded."""
+        its job ('dead'). `dead=True` dead-letters unconditionally (too many deliveries);
+        `refused=True` too, with `error` as the job's error word for word (a plan over its limits).
+        'lost': another worker holds the task now (this one's lease lapsed), only the failure is
+        recorded."""
+        dead = dead or refused
         out = self.job_script("FAIL_TASK", d.job_id, [d.stream, keys.DEAD_LETTER], [
             d.task_id, keys.GROUP, d.entry_id, "" if dead else self.consumer, error[:4000], d.kind,
-            keys.MAX_DELIVERIES, keys.MAX_FAILING_WORKERS, "1" if dead else "0", self.consumer])
+            keys.MAX_DELIVERIES, keys.MAX_FAILING_WORKERS, "2" if refused else "1" if dead else "0",
+            self.consumer])
         return _text(out)
 
     def hand_back(self, d: Delivery) -> bool:
