@@ -45,6 +45,7 @@ _MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), namin
             404: "no such resource (or not the caller's)",
             409: "the job is not in a state that allows this; `state` says which it is in",
             413: "request body over the configured size limit",
+            415: "the body was not sent as Content-Type: application/json",
             422: "invalid request, naming every field at fault",
             429: "too many unfinished jobs for this token",
             503: "Redis is unreachable or full; try again later",
@@ -72,6 +73,18 @@ def _jsonable_errors(errors) -> list[dict]:
     return out
 
 
+def _not_json(req: Request, errors) -> str | None:
+    """The request's content type (or 'no content type') where a body failed validation and was
+    not sent as JSON: FastAPI then reads it as form data and says only that the body is not an
+    object, which sends the client looking for a field at fault instead of at its header."""
+    kind = req.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind == "application/json" or kind.endswith("+json"):
+        return None
+    if not any(tuple(e.get("loc", ()))[:1] == ("body",) for e in errors):
+        return None
+    return repr(kind) if kind else "no content type"
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_req: Request, exc: ApiError):
@@ -81,7 +94,12 @@ def install(app: FastAPI) -> None:
                             headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
-    async def validation_error(_req: Request, exc: RequestValidationError):
+    async def validation_error(req: Request, exc: RequestValidationError):
+        wrong = _not_json(req, exc.errors())
+        if wrong is not None:
+            return JSONResponse({"detail": [{"loc": ["header", "content-type"], "type": "content_type", "msg": (
+                f"the body must be JSON sent as Content-Type: application/json, not {wrong}")}]},
+                status_code=415)
         return JSONResponse({"detail": _jsonable_errors(exc.errors())}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)

@@ -114,7 +114,7 @@ def get_job(store, job_id: str, owner: str) -> Job:
     return owned_job(store, job_id, owner)
 
 
-@router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 422, 429, 507))
+@router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 415, 422, 429, 507))
 def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner):
     check_in_flight(store, owner, settings.max_jobs_in_flight)
     warnings: list[str] = []
