@@ -171,10 +171,14 @@ def redis_server() -> str:
 
 
 def cmd_up(args) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise CliError("--workers must be at least 1")
     exe = redis_server()
     workers = args.workers or os.cpu_count() or 1
-    if workers < 1:
-        raise CliError("--workers must be at least 1")
+    # SIGTERM (kill, a service manager, `timeout`) stops the farm as Ctrl-C does: without this
+    # the API, the workers and redis-server outlived `tolfarm up`, and so did its temp dir
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGHUP, _interrupt)
     tmp = tempfile.mkdtemp(prefix="tolfarm-up-")
     port = _free_port()
     url = f"redis://127.0.0.1:{port}/0"
@@ -202,8 +206,14 @@ def cmd_up(args) -> int:
         print("tolfarm up: stopping", file=sys.stderr, flush=True)
         return 0
     finally:
+        for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):  # a second signal must not cut the
+            signal.signal(sig, signal.SIG_IGN)                      # clean-up short (it is bounded)
         _stop_all(procs)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _stop_all(procs: list[subprocess.Popen]) -> None:
