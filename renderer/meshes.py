@@ -132,7 +132,7 @@ def inline_mesh_files(doc: dict, meshes: Mapping[str, bytes],
             continue
         try:
             if shape.file not in meshes:
-                raise MeshError(f"mesh file {shape.file!r} was not uploaded with the scene")
+                raise MeshError(f"mesh file {shape.file!r} is missing: it was not given with the scene")
             v, f = parse_mesh(meshes[shape.file], shape.file, budget)
         except MeshError as exc:
             problems.append((f"shapes.{i}", str(exc)))

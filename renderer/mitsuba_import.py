@@ -319,7 +319,7 @@ class _Converter:
             if fname is None or fname.kind != "string":
                 raise _Refused(node.where, f"the {node.type} shape needs a 'filename' string")
             if fname.value not in self.meshes:
-                raise _Refused(fname.where, f"mesh file {fname.value!r} was not uploaded with the scene")
+                raise _Refused(fname.where, f"mesh file {fname.value!r} is missing: it was not given with the scene")
             try:
                 v, f = parse_mesh(self.meshes[fname.value], fname.value,
                                   self.limits.max_triangles - self.triangles)

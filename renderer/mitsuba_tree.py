@@ -250,6 +250,7 @@ def parse_xml(text: str | bytes, params: dict[str, str]) -> Node:
     """The plugin tree of Mitsuba XML; `params` give or override `<default>` values."""
     root = _elements(text)
     values: dict[str, str] = {}
+    referenced: set[str] = set()
     pending = [root]
     while pending:
         e = pending.pop()
@@ -257,7 +258,14 @@ def parse_xml(text: str | bytes, params: dict[str, str]) -> Node:
             if "name" not in e.attrs or "value" not in e.attrs:
                 raise _refuse(f"line {e.line}", "<default> needs name and value")
             values.setdefault(e.attrs["name"], e.attrs["value"])
+        referenced.update(m for v in e.attrs.values() for m in re.findall(r"\$(\w+)", v))
         pending += e.children
+    # a value for a name the scene never uses is a typo (-D rexs=32 rendered at the file's size)
+    unused = sorted(str(k) for k in params if str(k) not in values and str(k) not in referenced)
+    if unused:
+        known = ", ".join(sorted(values | dict.fromkeys(referenced))) or "none"
+        raise _refuse("(document)", f"parameter {', '.join(map(repr, unused))} is not used by the scene "
+                                    f"(its parameters: {known})")
     values.update({str(k): str(v) for k, v in params.items()})
     if root.tag != "scene":
         raise _refuse(f"line {root.line}", f"the root element is <{root.tag}>, not <scene>")

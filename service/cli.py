@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
 
 COMMANDS = (
     "service.cli_render",  # tolfarm render: local, in-process pilot + final (no Redis)
@@ -19,6 +21,17 @@ COMMANDS = (
 
 class CliError(Exception):
     """A problem with the user's input or environment, reported in one line."""
+
+
+def make_folder(folder: Path, flag: str = "-o") -> None:
+    """Make `folder` and its parents, writable, or a CliError saying why not (before any work
+    whose outputs go there is done)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"{flag}: cannot create folder {exc.filename or folder}: {exc.strerror or exc}") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CliError(f"{flag}: folder {folder} is not writable")
 
 
 def build_parser() -> argparse.ArgumentParser:

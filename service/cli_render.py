@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import ValidationError
 from tqdm import tqdm
 
-from service.cli import CliError
+from service.cli import CliError, make_folder
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -82,16 +82,54 @@ def run(args) -> int:
         raise CliError(f"--spp must be >= 1, got {args.spp}")
     if args.threads is not None and args.threads < 1:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
-    scene, compiled = _load(args.scene, args.format, args.defines)
-    for w in compiled.warnings:
-        print(f"warning: {w}")
-    depth = args.max_depth if args.max_depth is not None else scene.max_depth
-    if depth < 1:
-        raise CliError(f"--max-depth must be >= 1, got {depth}")
-    trace = TraceSettings(max_depth=depth, nee=not args.no_nee)
-    if args.spp is not None:
+    if not 0 <= args.seed < 2**63:
+        raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
+    if args.pilot_spp is not None and args.spp is not None:
+        raise CliError("--pilot-spp is for --tolerance renders")
+    job = _job_settings(args) if args.tolerance is not None else None
+    if args.max_depth is not None and args.max_depth < 1:
+        raise CliError(f"--max-depth must be >= 1, got {args.max_depth}")
+    prepare_out(args.out, folder=job is not None)  # before the render: a bad -o must not cost one
+    scene, compiled = _load(args.scene, args.format, args.defines)  # its warnings said (read_scene_file)
+    trace = TraceSettings(max_depth=args.max_depth or scene.max_depth, nee=not args.no_nee)
+    if job is None:
         return _uniform(args, compiled, trace)
-    return _tolerance(args, compiled, trace)
+    return _tolerance(args, compiled, trace, job)
+
+
+def _job_settings(args):
+    """The tolerance job of --tolerance/--mode/--pilot-spp; CliError naming the bad flag."""
+    from renderer.budget import Tolerance
+    from renderer.job import JobSettings
+
+    try:
+        tol = Tolerance(mode=args.mode, value=args.tolerance)
+        return JobSettings(tolerance=tol, **({"pilot_spp": args.pilot_spp} if args.pilot_spp is not None else {}))
+    except ValidationError as exc:
+        raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: {e['msg']}"
+                                 for e in exc.errors())) from None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def prepare_out(out: Path, folder: bool) -> None:
+    """Check -o, and make the folders it needs, before anything is rendered: a CliError naming
+    what is wrong. folder: --tolerance renders write a folder (out and out/maps), --spp one file."""
+    if folder and out.suffix.lower() in (".exr", ".png"):
+        raise CliError(f"-o is a folder for --tolerance renders (image, error map, rate maps), got {out}")
+    if not folder and out.suffix.lower() not in (".exr", ".png"):
+        raise CliError(f"-o must end in .exr or .png for --spp renders, got {out}")
+    if not folder and out.is_dir():
+        raise CliError(f"-o {out} is a folder; give the image's file name")
+    make_folder(out / "maps" if folder else out.parent)
+
+
+def _written(out: Path, write) -> None:
+    """Run write(); an OSError (disk full, folder removed meanwhile) as a CliError naming out."""
+    try:
+        write()
+    except OSError as exc:
+        raise CliError(f"cannot write {exc.filename or out}: {exc.strerror or exc}") from None
 
 
 def _uniform(args, compiled, trace) -> int:
@@ -99,8 +137,6 @@ def _uniform(args, compiled, trace) -> int:
     from service.images import write_exr, write_png
 
     suffix = args.out.suffix.lower()
-    if suffix not in (".exr", ".png"):
-        raise CliError(f"-o must end in .exr or .png for --spp renders, got {args.out}")
     W, H = compiled.camera.width, compiled.camera.height
     tasks = uniform_tasks(W, H, args.spp)
     bar, update = _progress_bar(args.no_progress)
@@ -110,30 +146,17 @@ def _uniform(args, compiled, trace) -> int:
     bar.close()
     sums, _ = merge_results(W * H, tasks, results)
     img = sums.image().reshape(H, W, 3)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    (write_exr if suffix == ".exr" else write_png)(args.out, img)
+    _written(args.out, lambda: (write_exr if suffix == ".exr" else write_png)(args.out, img))
     dt = time.perf_counter() - t0
     print(f"{args.out}: {W}x{H}, {args.spp} spp, {sums.rays.sum() / dt / 1e6:.2f} Mrays/s, {dt:.2f} s")
     return 0
 
 
-def _tolerance(args, compiled, trace) -> int:
-    from renderer.budget import Tolerance
-    from renderer.job import JobSettings
+def _tolerance(args, compiled, trace, job) -> int:
     from renderer.local import render_to_tolerance
-    from service.images import count_map_png, rate_map_png, write_exr, write_png
 
-    try:
-        tol = Tolerance(mode=args.mode, value=args.tolerance)
-        job = JobSettings(tolerance=tol, **({"pilot_spp": args.pilot_spp} if args.pilot_spp else {}))
-    except ValidationError as exc:
-        raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: {e['msg']}"
-                                 for e in exc.errors())) from None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    if args.out.suffix.lower() in (".exr", ".png"):
-        raise CliError(f"-o is a folder for --tolerance renders (image, error map, rate maps), got {args.out}")
     bar, update = _progress_bar(args.no_progress)
+    bar.total = None  # unknown until the pilot is done and the plan predicts it
     W, H = compiled.camera.width, compiled.camera.height
 
     def scheduled(sched, tasks) -> None:  # the pilot is done: now the total work is known
@@ -141,18 +164,11 @@ def _tolerance(args, compiled, trace) -> int:
         bar.set_postfix_str(f"predicted {args.mode} {sched.plan.predicted_error:.3g}")
         bar.refresh()
 
-    bar.total = int(W * H * job.pilot_spp * 20)
     res = render_to_tolerance(compiled, job, args.seed, trace, args.threads, update, scheduled)
+    bar.total = bar.n  # the verification round ends the job where it does, not at the prediction
     bar.close()
     out: Path = args.out
-    (out / "maps").mkdir(parents=True, exist_ok=True)
-    write_exr(out / "image.exr", res.out.image)
-    write_png(out / "image.png", res.out.image)
-    write_exr(out / "error.exr", np.repeat(res.out.stderr_predicted[:, :, None], 3, axis=2))
-    (out / "maps" / "samples.png").write_bytes(count_map_png(res.out.samples.astype(np.float64)))
-    for i in range(res.out.rates.shape[2]):
-        (out / "maps" / f"r{i + 1}.png").write_bytes(rate_map_png(res.out.rates[:, :, i]))
-    (out / "summary.json").write_text(json.dumps(res.summary, indent=2))
+    _written(out, lambda: _write_outputs(out, res, W, H))
     s = res.summary
     v, t = s["verify"], s["times_s"]
     two = v["first_round_camera_samples"] < s["final_predicted"]["camera_samples"]  # renderer.reallocate
@@ -166,5 +182,20 @@ def _tolerance(args, compiled, trace) -> int:
         tail = ""
     print(f"{out}: predicted {args.mode} {s['tolerance']['predicted_error']:.4g}, "
           f"{s['final']['camera_samples'] / (W * H):.1f} camera samples per pixel, "
-          f"pilot {t['pilot']:.2f} s + final {t['final']:.2f} s" + tail)
+          f"pilot {t['pilot']:.2f} s + scheduling {t['scheduling']:.2f} s + final {t['final']:.2f} s" + tail
+          + f"; {t['total']:.2f} s in all")
     return 0
+
+
+def _write_outputs(out: Path, res, W: int, H: int) -> None:
+    """The job's files, as `tolfarm fetch` writes a farm job's (README, "Outputs")."""
+    from service.images import count_map_png, rate_map_png, write_exr, write_png
+
+    write_exr(out / "image.exr", res.out.image)
+    write_png(out / "image.png", res.out.image)
+    write_exr(out / "error.exr", np.repeat(res.out.stderr_predicted[:, :, None], 3, axis=2))
+    (out / "maps" / "samples.png").write_bytes(count_map_png(res.out.samples.astype(np.float64)))
+    (out / "maps" / "rays.png").write_bytes(count_map_png(res.final.rays.reshape(H, W).astype(np.float64)))
+    for i in range(res.out.rates.shape[2]):
+        (out / "maps" / f"r{i + 1}.png").write_bytes(rate_map_png(res.out.rates[:, :, i]))
+    (out / "summary.json").write_text(json.dumps(res.summary, indent=2))

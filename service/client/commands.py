@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
 from pydantic import ValidationError
 
-from service.cli import CliError
+from service.cli import CliError, make_folder
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -92,10 +93,16 @@ def job_path(job_id: str) -> str:
 def cmd_submit(args) -> int:
     if args.spp is not None and args.spp < 1:
         raise CliError(f"--spp must be >= 1, got {args.spp}")
-    if args.tolerance is not None and not args.tolerance > 0:
-        raise CliError(f"--tolerance must be > 0, got {args.tolerance}")
+    if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance > 0):
+        raise CliError(f"--tolerance must be a finite number > 0, got {args.tolerance}")
+    if args.seed is not None and not 0 <= args.seed < 2**63:
+        raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
+    if not (math.isfinite(args.interval) and args.interval > 0):
+        raise CliError(f"--interval must be a number of seconds > 0, got {args.interval}")
     if args.out is not None and not args.wait:
         raise CliError("-o is for --wait (or use tolfarm fetch ID -o DIR later)")
+    if args.wait:
+        make_folder(args.out or Path("."))  # a folder the outputs cannot go to is refused before the job runs
     scene = read_scene_file(args.scene, args.format, args.defines)  # refused here, before any upload
     for w in scene.imported.warnings:
         print(f"warning: {w}")
@@ -177,7 +184,7 @@ def download(c, st: dict, out: Path) -> list[Path]:
     """Write a finished job's outputs into `out`: image.exr/.png, summary.json, error.exr and the
     maps (samples, rays, and for tolerance jobs the rate maps r1, r2, ...)."""
     base = job_path(st["id"])
-    (out / "maps").mkdir(parents=True, exist_ok=True)
+    make_folder(out / "maps")
     names = ["image.exr", "image.png", "summary.json", "error.exr", "maps/samples.png", "maps/rays.png"]
     names += [f"maps/r{i}.png" for i in range(1, MAX_RATE_MAPS + 1)] if st["spec"].get("tolerance") else []
     written = []
@@ -188,9 +195,13 @@ def download(c, st: dict, out: Path) -> list[Path]:
                 break  # past the plan's last level
             continue  # e.g. no error map for this job
         path = out / name
-        path.write_bytes(resp.content)
+        try:
+            path.write_bytes(resp.content)
+        except OSError as exc:
+            raise CliError(f"cannot write {path}: {exc.strerror or exc}") from None
         written.append(path)
     return written
+
 
 
 def cmd_fetch(args) -> int:

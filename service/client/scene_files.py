@@ -9,7 +9,7 @@ from __future__ import annotations
 import base64
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from service.cli import CliError
@@ -59,7 +59,7 @@ class SceneFile:
     document: dict | str  # the scene as the API takes it (XML as text)
     meshes: dict[str, bytes]  # the mesh files the scene used, by the name it uses
     params: dict[str, str]  # Mitsuba XML <default> values (-D)
-    imported: object  # renderer.mitsuba_import.Imported
+    imported: object  # renderer.mitsuba_import.Imported, with the warnings compile_scene will give
 
     def upload(self) -> dict:
         """The scene fields of a POST /v1/jobs or /v1/scenes body."""
@@ -83,12 +83,18 @@ def parse_defines(defines: list[str]) -> dict[str, str]:
 
 def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None) -> SceneFile:
     """Read, detect, import and validate a scene file; CliError in one line naming what is wrong."""
+    from renderer.geometry import check_renderable
     from renderer.mitsuba_import import import_scene
     from renderer.scene import SceneError
 
-    if not path.is_file():
+    if path.is_dir():
+        raise CliError(f"scene file {path} is a directory, not a file")
+    if not path.exists():
         raise CliError(f"scene file {path} does not exist")
-    raw = path.read_bytes()
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise CliError(f"cannot read scene file {path}: {exc.strerror or exc}") from None
     params = parse_defines(defines or [])
     if fmt is None and path.suffix.lower() == ".xml":
         fmt = "mitsuba_xml"
@@ -107,7 +113,9 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
     files = FilesNextTo(path.parent)
     try:
         imported = import_scene(document, fmt, files, params)
+        found = check_renderable(imported.scene)  # what compile_scene refuses, before any render or upload
     except SceneError as exc:
         looked = f" (looked for {', '.join(files.missing)})" if files.missing else ""
         raise CliError(f"{path}: " + "; ".join(f"{w}: {m}" for w, m in exc.problems) + looked) from None
+    imported = replace(imported, warnings=tuple(imported.warnings) + tuple(found))
     return SceneFile(fmt, document, dict(files.read), params, imported)

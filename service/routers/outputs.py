@@ -113,8 +113,9 @@ def map_png(job_id: str, name: str, store: StoreDep, owner: Owner):
     if level < 1:
         raise ApiError(404, f"no map {name!r}: maps are {', '.join(MAPS)}, r1, r2, ...")
     if "rates" not in plan:
-        raise ApiError(409, f"job {job_id} has no rate maps (state {job.state}; uniform jobs have "
-                            "none)", state=job.state)
+        why = ("the rates are chosen when the pilot is done" if job.spec.tolerance is not None
+               else "uniform jobs have none")
+        raise ApiError(409, f"job {job_id} has no rate maps (state {job.state}; {why})", state=job.state)
     rates = unpack_arrays(plan["rates"])["rates"]
     if level > rates.shape[1]:
         raise ApiError(404, f"no map {name!r}: the plan has {rates.shape[1]} rate levels")

@@ -172,7 +172,7 @@ def test_native_scene_with_mesh_file():
     assert imported.mesh_files == ("quad.obj",)
     added = triangles(imported.scene.shapes[-1])
     assert added.shape == (2, 3, 3) and np.allclose(added[..., 2], 0.5) and added.max() == pytest.approx(0.5)
-    with pytest.raises(SceneError, match=r"shapes\.8: mesh file 'quad.obj' was not uploaded"):
+    with pytest.raises(SceneError, match=r"shapes\.8: mesh file 'quad.obj' is missing"):
         inline_mesh_files(doc, {})
     with pytest.raises(SceneError, match=r"shapes\.8: mesh file 'quad.obj': not a readable OBJ|no triangles"):
         inline_mesh_files(doc, {"quad.obj": b"hello"})

@@ -142,10 +142,38 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
     missing.write_text((DATA / "mitsuba_cornell.xml").read_text().replace(
         "</scene>", '<shape type="ply"><string name="filename" value="gone.ply"/></shape></scene>'))
     cases.append((["render", missing, "--spp", "1", "-o", tmp_path / "x.png"],
-                  f"mesh file 'gone.ply' was not uploaded with the scene (looked for {tmp_path / 'gone.ply'})"))
+                  f"mesh file 'gone.ply' is missing: it was not given with the scene (looked for {tmp_path / 'gone.ply'})"))
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder")
+    (tmp_path / "a_folder.png").mkdir()
+    flat = json.loads(scene.read_text())
+    for shape in flat["shapes"]:  # every triangle collapsed onto a line: nothing left to render
+        shape["vertices"] = [[float(i), 0.0, 0.0] for i in range(len(shape["vertices"]))]
+    (tmp_path / "flat.json").write_text(json.dumps(flat))
+    cases += [
+        (["render", tmp_path, "--spp", "1", "-o", tmp_path / "x.png"], "is a directory, not a file"),
+        (["render", scene, "--spp", "1", "-o", a_file / "x.png"], f"cannot create folder {a_file}"),
+        (["render", scene, "--tolerance", "0.1", "-o", a_file / "out"], f"cannot create folder {a_file}"),
+        (["render", scene, "--spp", "1", "-o", tmp_path / "a_folder.png"], "give the image's file name"),
+        (["render", scene, "--spp", "1", "--seed", "-1", "-o", tmp_path / "x.png"], "--seed must be in [0, 2^63)"),
+        (["render", scene, "--spp", "1", "--seed", str(2**64), "-o", tmp_path / "x.png"], "--seed must be in"),
+        (["render", scene, "--spp", "1", "--pilot-spp", "0", "-o", tmp_path / "x.png"], "--pilot-spp is for --tolerance"),
+        (["render", scene, "--tolerance", "0.1", "--pilot-spp", "0", "-o", tmp_path / "o"], "pilot_spp must be >= 2"),
+        (["render", tmp_path / "flat.json", "--spp", "1", "-o", tmp_path / "x.png"], "every triangle is degenerate"),
+        (["render", DATA / "mitsuba_cornell.xml", "-D", "rexs=32", "--spp", "1", "-o", tmp_path / "x.png"],
+         "parameter 'rexs' is not used by the scene (its parameters: "),
+        (["submit", tmp_path / "flat.json", "--spp", "4", "--server", farm_api], "every triangle is degenerate"),
+        (["submit", scene, "--tolerance", "nan", "--server", farm_api], "--tolerance must be a finite number > 0"),
+        (["submit", scene, "--spp", "4", "--wait", "--interval", "-1", "--server", farm_api, "--token", TOKEN],
+         "--interval must be a number of seconds > 0"),
+        (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
+         f"cannot create folder {a_file}"),
+        (["up", "--workers", "0"], "--workers must be at least 1"),
+    ]
     for argv, what in cases:
         code, _, stderr = tolfarm(capsys, *argv)
         assert code == 2 and what in stderr and len(stderr.strip().splitlines()) == 1, (argv, stderr)
+    assert r.keys("tf:job:*") == []  # the refused submissions made no job
 
 
 def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
@@ -171,7 +199,7 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
     bad = [
         ({"format": "mitsuba_xml", "scene": xml.replace('type="diffuse" id="red"', 'type="plastic" id="red"')},
          ["body", "scene", "line 41"], "the bsdf plugin 'plastic' is not supported"),
-        ({"format": "mitsuba_xml", "scene": with_obj}, ["body", "scene", "line 108"], "'q.obj' was not uploaded"),
+        ({"format": "mitsuba_xml", "scene": with_obj}, ["body", "scene", "line 108"], "'q.obj' is missing"),
         ({"format": "mitsuba_xml", "scene": with_obj, "meshes": {"q.obj": "%%%"}}, ["body", "meshes", "q.obj"],
          "not valid base64"),
         ({"format": "mitsuba_dict", "scene": {**d, "red": {"type": "plastic"}}}, ["body", "scene", "red"],

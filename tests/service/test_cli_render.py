@@ -16,7 +16,8 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
                  "-o", str(out), "--no-progress"])
     printed = capsys.readouterr().out
     assert code == 0
-    for name in ("image.exr", "image.png", "error.exr", "summary.json", "maps/samples.png", "maps/r1.png"):
+    for name in ("image.exr", "image.png", "error.exr", "summary.json", "maps/samples.png", "maps/rays.png",
+                 "maps/r1.png"):  # the files `tolfarm fetch` writes for a farm job
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     v = summary["verify"]
@@ -27,3 +28,5 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
     assert summary["final"]["camera_samples"] == first + v["extra_camera_samples"]
     assert "second round" in printed and f"{v['extra_camera_samples']} samples where" in printed
     assert summary["pilot"]["rounds"] == 1
+    t = summary["times_s"]
+    assert f"scheduling {t['scheduling']:.2f} s" in printed and f"{t['total']:.2f} s in all" in printed
