@@ -1,13 +1,17 @@
 # A tolfarm render farm: Redis (durable: AOF fsynced every second; never evicts a job's keys),
 # the REST API, and workers that scale with `docker compose up --scale worker=N`.
 #
-#   docker compose up --build --scale worker=4
-#   curl -s localhost:8000/readyz
+#   TOLFARM_API_TOKENS=alice:<a token of 16+ characters> docker compose up --scale worker=4
+#   curl -s -H "Authorization: Bearer <the token>" localhost:8000/readyz
 #
-# Set REDIS_PASSWORD in the environment (or an .env file) to require a password; every service
-# reads it through REDIS_URL. For TLS use a rediss:// URL (see service/settings.py).
-# The API and the workers run this repository (mounted read-only) in the stock Python image; the
-# package is installed into a shared volume once, by the `install` service.
+# The API listens on all interfaces here, so it needs API tokens (README, "Security"): compose
+# refuses to start without TOLFARM_API_TOKENS. Set REDIS_PASSWORD in the environment (or an .env
+# file) to require a Redis password; every service reads it through REDIS_URL. For TLS use a
+# rediss:// URL (see service/settings.py).
+# The API and the workers run in the stock Python image a copy of this repository that the
+# `install` service pip-installs into the shared `venv` volume on the first start; after
+# updating the repository, `docker compose down -v` (which also drops Redis's data) or
+# `docker volume rm <project>_venv` makes the next start install it again.
 x-tolfarm: &tolfarm
   image: python:3.11-slim
   working_dir: /app
@@ -16,6 +20,7 @@ x-tolfarm: &tolfarm
     - venv:/venv
   environment:
     REDIS_URL: "redis://:${REDIS_PASSWORD:-change-me}@redis:6379/0"
+    TOLFARM_API_TOKENS: "${TOLFARM_API_TOKENS:?set TOLFARM_API_TOKENS (README, Security): the API listens on all interfaces}"
     PATH: /venv/bin:/usr/local/bin:/usr/bin:/bin
     NUMBA_CACHE_DIR: /tmp/numba
   depends_on:
@@ -42,7 +47,7 @@ services:
       - --appendfsync
       - everysec
       # Tasks, results and job state must never be evicted: refuse writes instead (the API
-      # answers 503/507 near the limit rather than losing a job half-way).
+      # answers 507 near the limit rather than losing a job half-way).
       - --maxmemory
       - ${REDIS_MAXMEMORY:-2gb}
       - --maxmemory-policy
@@ -66,7 +71,8 @@ services:
     ports:
       - "8000:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      # /healthz: the one endpoint without a token (/readyz, which also pings Redis, needs one)
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
       interval: 5s
       timeout: 3s
       retries: 10

@@ -2,7 +2,7 @@
 
     python bench/prediction_terms.py [--size 32] [--mode pixel_absolute] [--tol 0.05] [SCENE ...]
 
-For each scene: the plan of a normal job (6-sample pilot), then
+For each scene: the plan of a normal job (the default 4-sample pilot), then
   - the measured variance of one camera sample at the plan's rates (--spp independent samples);
   - a "truth" for the model's inputs: a --truth-spp pilot with no pooling, shrinkage or floors;
 and per class of pixel (by the truth's p_1: sky < 0.05 <= partial < 0.95 <= surface; surface

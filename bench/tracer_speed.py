@@ -22,7 +22,8 @@
 
 Every figure is the median of --repeats. Also reports the first call (numba compilation or cache
 load, Embree build) and the peak RSS of the tracer alone (measured before Mitsuba is loaded).
-relMSE = mean over pixels and channels of (I - ref)^2 / (ref^2 + 1e-2), as ../shared/peer does.
+relMSE = mean over pixels and channels of (I - ref)^2 / (ref^2 + 1e-2), as the Mitsuba peer script
+(../shared/peer, beside the repository) computes it.
 """
 from __future__ import annotations
 

@@ -87,7 +87,7 @@ class JobSettings:
     # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
     # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
     # enough to spread over the image's windows. Hard case 2 (tiny light, pure path tracing, 12^2):
-    # 8 x (3,2,2) sees 1-5 hits, the default 6 x (2,2) fewer; grown to 128 they see ~45 and ~20-28,
+    # 8 x (3,2,2) sees 1-5 hits, 6 x (2,2) (the default then) fewer; grown to 128 they see ~45 and ~20-28,
     # which the hit pooling predicts from (median predicted / measured Var[F] per seed 1.15-2.14
     # over 3 seeds, and 0.93-2.09 over 7; tests/renderer/test_hard_scenes.py). The cap 128 bounds
     # a pilot that keeps missing (a black image) at ~21x the default's samples, ~0.18 M rays on

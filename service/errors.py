@@ -48,7 +48,7 @@ _MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), namin
             415: "the body was not sent as Content-Type: application/json",
             422: "invalid request, naming every field at fault",
             429: "too many unfinished jobs for this token",
-            503: "Redis is unreachable or full; try again later",
+            503: "Redis is unreachable; try again later",
             507: "Redis is nearly full: new jobs are refused until there is room"}
 
 
