@@ -205,6 +205,8 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
         ({"format": "mitsuba_dict", "scene": {**d, "red": {"type": "plastic"}}}, ["body", "scene", "red"],
          "the bsdf plugin 'plastic'"),
         ({"format": "pbrt", "scene": {}}, ["body", "format"], "Input should be"),
+        ({"format": "mitsuba_xml", "scene": xml, "params": {"resxx": "16"}}, ["body", "scene"],
+         "parameter 'resxx' is not used by the scene"),  # a typo is not silently ignored
     ]
     for upload, loc, msg in bad:
         resp = http.post("/v1/scenes", json=upload)
