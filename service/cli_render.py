@@ -188,7 +188,7 @@ def _tolerance(args, compiled, trace, job) -> int:
 
 
 def _write_outputs(out: Path, res, W: int, H: int) -> None:
-    """The job's files, as `tolfarm fetch` writes a farm job's (README, "Outputs")."""
+    """The job's files, as `tolfarm fetch` writes a farm job's (README, "Rendering to a tolerance")."""
     from service.images import count_map_png, rate_map_png, write_exr, write_png
 
     write_exr(out / "image.exr", res.out.image)
