@@ -23,7 +23,10 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SIZE = 48  # pixels a side: 36 pilot tiles of 8 x 8, so that a fast machine still shows progress
-TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.01}, "seed": 3,
+# relMSE 1e-3: ~3 M final rays in ~160 tasks of 20 000, about a second on one worker, so the page
+# (refreshing every 200 ms) sees a stage part done; at 1e-2 the final stage was 16 tasks and ~60 ms,
+# and on a fast host the whole job could pass between two refreshes
+TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.001}, "seed": 3,
                  "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 8, "task_rays": 20_000}
 
 needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=(
