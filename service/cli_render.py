@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -92,9 +93,24 @@ def run(args) -> int:
     prepare_out(args.out, folder=job is not None)  # before the render: a bad -o must not cost one
     scene, compiled = _load(args.scene, args.format, args.defines)  # its warnings said (read_scene_file)
     trace = TraceSettings(max_depth=args.max_depth or scene.max_depth, nee=not args.no_nee)
+    _load_kernels(not args.no_progress)
     if job is None:
         return _uniform(args, compiled, trace)
     return _tolerance(args, compiled, trace, job)
+
+
+def _load_kernels(say: bool) -> None:
+    """Load (the first time: compile) every kernel before the progress bar starts: a first run
+    spent 10-40 s compiling inside its first task with the bar at 0 and nothing said. Once
+    cached this is the same ~0.5 s the render would spend loading them (renderer.warmup)."""
+    from renderer.warmup import warm_up
+
+    if say:
+        print("loading the renderer's kernels (compiled on the first run only, 10-40 s) ...",
+              end=" ", file=sys.stderr, flush=True)
+    seconds = warm_up()["seconds"]
+    if say:
+        print(f"{seconds:.1f} s", file=sys.stderr, flush=True)
 
 
 def _job_settings(args):

@@ -30,3 +30,16 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
     assert summary["pilot"]["rounds"] == 1
     t = summary["times_s"]
     assert f"scheduling {t['scheduling']:.2f} s" in printed and f"{t['total']:.2f} s in all" in printed
+
+
+def test_render_says_it_loads_the_kernels_before_its_progress_bar(tmp_path, capsys):
+    """A first run compiles for 10-40 s: the user is told before the bar starts (and never with
+    --no-progress, which scripts use)."""
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 8)))
+    assert main(["render", str(scene), "--spp", "1", "-o", str(tmp_path / "a.png")]) == 0
+    err = capsys.readouterr().err
+    said = err.index("loading the renderer's kernels (compiled on the first run only")
+    assert said < err.index("render:"), err  # before the progress bar
+    assert main(["render", str(scene), "--spp", "1", "-o", str(tmp_path / "b.png"), "--no-progress"]) == 0
+    assert "loading" not in capsys.readouterr().err
