@@ -1,13 +1,16 @@
-"""Speed of the path tracer against raw embreex on the same rays, and against Mitsuba 3 in the same run.
+"""Speed of the path tracer against its bare ray queries on the same rays, and against Mitsuba 3 in the same run.
 
     python bench/tracer_speed.py [--scene examples/cornell.json] [--spp 16] [--repeats 3] [--mitsuba]
 
 1. One thread: the scene rendered uniformly by one render_task with an instrumented Accel that
-   times every Embree call, so "full tracer rays/s / Embree-only rays/s" compares the same rays in
-   the same run (the limit: a tracer with free shading). Reported on wall-clock time and on the
-   thread's CPU time (the latter is robust to other processes taking the core away).
-   1b. The same render with each Embree backend of renderer.accel (embreex's one-ray loop, and
-   the default: 8-ray packets from numba), interleaved: the speed-up and whether the images agree.
+   times every ray query (of the backend get_accel picks: Embree, or the brute force of a small
+   scene), so "tracer_over_embree_only" = full tracer rays/s / queries-only rays/s compares the
+   same rays in the same run (the limit: a tracer with free shading; the key keeps its old name).
+   Reported on wall-clock time and on the thread's CPU time (the latter is robust to other
+   processes taking the core away).
+   1b. The same render with each backend of renderer.accel (embreex's one-ray loop, Embree's
+   8-ray packets from numba, the brute force), interleaved: the speed-ups and whether embreex's
+   and the packets' images agree.
 2. All cores: the same render cut into tiles on every core (renderer.tasks.run_tasks), camera
    samples/s, and its relMSE against Mitsuba's 8192-spp reference (tests/data/cornell_reference.npy).
 3. With --mitsuba (Cornell box only): Mitsuba 3 `llvm_ad_rgb`, `path` integrator, same resolution,
@@ -39,11 +42,11 @@ from pathlib import Path
 import numpy as np
 
 t_import = time.perf_counter()
-from renderer.accel import DEFAULT_BACKEND, Accel  # noqa: E402
-from renderer.geometry import compile_scene  # noqa: E402
-from renderer.scene import load_scene  # noqa: E402
-from renderer.tasks import default_threads, merge_results, run_tasks, uniform_tasks  # noqa: E402
-from renderer.tracer import TraceSettings, render_task  # noqa: E402
+from renderer.accel import Accel, backend_for
+from renderer.geometry import compile_scene
+from renderer.scene import load_scene
+from renderer.tasks import default_threads, merge_results, run_tasks, uniform_tasks
+from renderer.tracer import TraceSettings, render_task
 
 ROOT = Path(__file__).parents[1]
 REFERENCE = ROOT / "tests" / "data" / "cornell_reference.npy"
@@ -52,10 +55,11 @@ LLVM_GLOBS = ("/usr/lib/*-linux-gnu/libLLVM.so.19*", "/usr/lib/*-linux-gnu/libLL
 
 
 class TimedAccel(Accel):
-    """Accel that adds up the wall and thread-CPU seconds spent inside Embree."""
+    """Accel that adds up the wall and thread-CPU seconds spent inside its ray queries (Embree,
+    or the brute force a small scene gets: the backend renderer.accel.get_accel would pick)."""
 
-    def __init__(self, v, backend=DEFAULT_BACKEND):
-        super().__init__(v, backend)
+    def __init__(self, v):
+        super().__init__(v, backend_for(v.shape[0]))
         self.seconds = self.cpu_seconds = 0.0
         self.rays = 0
 
@@ -114,7 +118,7 @@ class MitsubaPeer:
 
 
 def one_thread(scene, settings, spp: int, seed: int) -> dict:
-    """Step 1: tracer vs Embree-only on the same rays, one render_task on this thread."""
+    """Step 1: tracer vs ray-queries-only on the same rays, one render_task on this thread."""
     W, H = scene.camera.width, scene.camera.height
     acc = TimedAccel(scene.vertices_f32)
     t, c = time.perf_counter(), time.thread_time()
@@ -130,10 +134,11 @@ def one_thread(scene, settings, spp: int, seed: int) -> dict:
 
 def backends(scene, settings, spp: int, repeats: int) -> dict:
     """Step 1b: one render_task per backend, interleaved, the same rays: seconds (median of
-    repeats after one untimed warm-up each) and whether the images are the same bytes."""
+    repeats after one untimed warm-up each) and whether the images are the same bytes (the
+    brute force's differs where a ray through an edge went to the other triangle)."""
     W, H = scene.camera.width, scene.camera.height
     args = (scene, np.arange(W * H, dtype=np.int64), np.zeros(W * H, np.int64), np.full(W * H, spp, np.int64), None, 7)
-    accs = {b: Accel(scene.vertices_f32, b) for b in ("embreex", "packets")}
+    accs = {b: Accel(scene.vertices_f32, b) for b in ("embreex", "packets", "brute")}
     times = {b: [] for b in accs}
     images = {}
     for rep in range(repeats + 1):
@@ -144,7 +149,9 @@ def backends(scene, settings, spp: int, repeats: int) -> dict:
                 times[b].append(time.perf_counter() - t)
     med = {b: statistics.median(v) for b, v in times.items()}
     return {"one_thread_s_embreex": round(med["embreex"], 4), "one_thread_s_packets": round(med["packets"], 4),
+            "one_thread_s_brute": round(med["brute"], 4), "backend": backend_for(scene.vertices_f32.shape[0]),
             "packets_speedup": round(med["embreex"] / med["packets"], 3),
+            "brute_speedup_over_packets": round(med["packets"] / med["brute"], 3),
             "packets_same_image": bool(np.array_equal(images["embreex"], images["packets"]))}
 
 

@@ -1,13 +1,18 @@
-"""Embree acceleration: one BVH per scene per process, cached by the scene's content hash.
+"""Ray queries against a scene's triangles: one accelerator per scene per process, cached by the
+scene's content hash.
 
-Two backends behind one interface, the same primitive ids from both:
-- "packets" (default): `renderer.embree_packets`, Embree's 8-ray packet calls made from numba
-  kernels, on the libembree4 that embreex bundles (1.2-1.9x embreex's rays/s, shared/notes and
-  bench/tracer_speed.py);
+Three backends behind one interface, the same primitive ids from all (up to rays through an edge
+or a corner, which float32 arithmetic may give to either triangle):
+- "packets" (Embree's default): `renderer.embree_packets`, Embree's 8-ray packet calls made from
+  numba kernels, on the libembree4 that embreex bundles (1.2-1.9x embreex's rays/s, shared/notes
+  and bench/tracer_speed.py);
 - "embreex": embreex's `EmbreeScene.run`, one ray at a time in a compiled loop; the fallback when
-  the bundled library cannot be loaded, and the baseline the packet backend is measured against.
-Both release the GIL, so threads of one process share a BVH and trace concurrently. Rays start at
-distance 0 (no tnear): callers offset origins.
+  the bundled library cannot be loaded, and the baseline the packet backend is measured against;
+- "brute": every triangle tested against every ray, vectorised over rays
+  (`renderer.brute_kernels`): for scenes of at most BRUTE_MAX_TRIANGLES, where it is 1.2-2.5x
+  faster than Embree (the Cornell and radiosity boxes, gap_room; `backend_for`).
+All release the GIL, so threads of one process share an accelerator and trace concurrently. Rays
+start at distance 0 (no tnear): callers offset origins.
 """
 from __future__ import annotations
 
@@ -19,19 +24,35 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 from . import embree_packets
+from .brute_kernels import intersect_all, occluded_all, triangle_rows
 from .compiled import CompiledScene
 
 CACHE_SIZE = 4  # scenes kept per process; a worker usually serves one or two jobs at a time
-DEFAULT_BACKEND = "packets" if embree_packets.UNAVAILABLE is None else "embreex"
+DEFAULT_BACKEND = "packets" if embree_packets.UNAVAILABLE is None else "embreex"  # Embree's
+BACKENDS = ("packets", "embreex", "brute")
+# Scenes up to this many triangles are traced by testing them all (renderer.brute_kernels: ~1 ns
+# a triangle a ray, vectorised): measured per ray against Embree's packets, 36 triangles 36-45 ns
+# against 80-115, 56 triangles 65-68 against 92; Embree's cost grows with log T, the brute
+# force's with T, so past ~80 triangles Embree wins. 64 keeps a margin.
+BRUTE_MAX_TRIANGLES = 64
+
+
+def backend_for(triangles: int) -> str:
+    """The faster backend for a scene of this many triangles."""
+    return "brute" if triangles <= BRUTE_MAX_TRIANGLES else DEFAULT_BACKEND
 
 
 class Accel:
-    """Closest-hit and occlusion queries against one scene's triangles (T,3,3) f32."""
+    """Closest-hit and occlusion queries against one scene's triangles (T,3,3) f32, by one of
+    BACKENDS (get_accel picks it with backend_for)."""
 
     def __init__(self, vertices_f32: np.ndarray, backend: str = DEFAULT_BACKEND):
-        if backend not in ("packets", "embreex"):
-            raise ValueError(f"unknown Embree backend {backend!r} (packets or embreex)")
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown accel backend {backend!r} ({', '.join(BACKENDS)})")
         self.backend = backend
+        if backend == "brute":
+            self._rows = triangle_rows(vertices_f32)
+            return
         if backend == "packets":
             self._packets = embree_packets.PacketScene(vertices_f32)
             return
@@ -50,6 +71,10 @@ class Accel:
         n = origins.shape[0]
         if n == 0:
             return np.zeros(0, np.int32)
+        if self.backend == "brute":
+            out = np.empty(n, np.int32)
+            intersect_all(self._rows, origins, dirs, out)
+            return out
         if self.backend == "packets":
             out = np.empty(n, np.int32)
             embree_packets.intersect_packets(self._packets.handle, origins, dirs, out)
@@ -62,6 +87,10 @@ class Accel:
         n = origins.shape[0]
         if n == 0:
             return np.zeros(0, np.bool_)
+        if self.backend == "brute":
+            out = np.empty(n, np.bool_)
+            occluded_all(self._rows, origins, dirs, tmax, out)
+            return out
         if self.backend == "packets":
             out = np.empty(n, np.bool_)
             embree_packets.occluded_packets(self._packets.handle, origins, dirs, tmax, out)
@@ -70,7 +99,7 @@ class Accel:
         return np.asarray(res) != -1
 
 
-_cache: "OrderedDict[str, Accel]" = OrderedDict()
+_cache: OrderedDict[str, Accel] = OrderedDict()
 _lock = threading.Lock()
 
 
@@ -81,7 +110,7 @@ def get_accel(scene: CompiledScene) -> Accel:
         if acc is not None:
             _cache.move_to_end(scene.content_hash)
             return acc
-        acc = Accel(scene.vertices_f32)
+        acc = Accel(scene.vertices_f32, backend_for(scene.vertices_f32.shape[0]))
         _cache[scene.content_hash] = acc
         while len(_cache) > CACHE_SIZE:
             _cache.popitem(last=False)
