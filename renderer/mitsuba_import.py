@@ -28,11 +28,12 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from renderer.geometry import check_renderable
 from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh, transformed
 from renderer.scene import Scene, SceneError, SceneLimits, load_scene
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
@@ -413,10 +414,23 @@ def from_mitsuba_dict(d: Mapping, meshes: Mapping[str, bytes] | None = None,
 
 
 def import_scene(scene: Any, fmt: str = "tolfarm", meshes: Mapping[str, bytes] | None = None,
-                 params: Mapping[str, str] | None = None, limits: SceneLimits = SceneLimits()) -> Imported:
+                 params: Mapping[str, str] | None = None, limits: SceneLimits = SceneLimits(),
+                 renderable: bool = True) -> Imported:
     """Any accepted scene form: a native document (dict or JSON text, `mesh_file` shapes resolved
-    from `meshes`), Mitsuba XML text, or a Mitsuba dict. Raises SceneError naming where."""
-    meshes = meshes if meshes is not None else {}
+    from `meshes`), Mitsuba XML text, or a Mitsuba dict. Raises SceneError naming where.
+
+    renderable: also what compile_scene would refuse (every triangle degenerate) and its warnings
+    (no light, triangles dropped), added to the import's (renderer.geometry.check_renderable), so
+    that a scene is refused where it is submitted, not in the workers. False for a caller that
+    compiles the scene next, which says the same."""
+    imported = _import(scene, fmt, meshes if meshes is not None else {}, params, limits)
+    if not renderable:
+        return imported
+    return replace(imported, warnings=imported.warnings + tuple(check_renderable(imported.scene, limits)))
+
+
+def _import(scene: Any, fmt: str, meshes: Mapping[str, bytes], params: Mapping[str, str] | None,
+            limits: SceneLimits) -> Imported:
     if fmt == "mitsuba_xml":
         if not isinstance(scene, (str, bytes)):
             raise SceneError([("(document)", "a mitsuba_xml scene is XML text")])

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from service.cli import CliError, make_folder
-from service.client.scene_files import add_scene_arguments, read_scene_file
+from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 
@@ -45,14 +45,17 @@ def _load(path: Path, fmt: str | None = None, defines: list[str] | None = None):
     from renderer.geometry import compile_scene
     from renderer.scene import SceneError
 
-    imported = read_scene_file(path, fmt, defines).imported  # CliError naming what is wrong
+    # not renderable: compile_scene refuses and warns the same, without triangulating twice
+    imported = read_scene_file(path, fmt, defines, renderable=False).imported  # CliError naming what is wrong
     for w in imported.warnings:
         print(f"warning: {w}")
     try:
-        scene = imported.scene
-        return scene, compile_scene(scene)
+        compiled = compile_scene(imported.scene)
     except SceneError as exc:
-        raise CliError(f"{path}: {exc}") from None
+        raise scene_error(path, exc) from None
+    for w in compiled.warnings:
+        print(f"warning: {w}")
+    return imported.scene, compiled
 
 
 def _progress_bar(disabled: bool):
@@ -91,7 +94,7 @@ def run(args) -> int:
     if args.max_depth is not None and args.max_depth < 1:
         raise CliError(f"--max-depth must be >= 1, got {args.max_depth}")
     prepare_out(args.out, folder=job is not None)  # before the render: a bad -o must not cost one
-    scene, compiled = _load(args.scene, args.format, args.defines)  # its warnings said (read_scene_file)
+    scene, compiled = _load(args.scene, args.format, args.defines)
     trace = TraceSettings(max_depth=args.max_depth or scene.max_depth, nee=not args.no_nee)
     _load_kernels(not args.no_progress)
     if job is None:

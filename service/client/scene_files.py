@@ -9,7 +9,7 @@ from __future__ import annotations
 import base64
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from service.cli import CliError
@@ -59,7 +59,7 @@ class SceneFile:
     document: dict | str  # the scene as the API takes it (XML as text)
     meshes: dict[str, bytes]  # the mesh files the scene used, by the name it uses
     params: dict[str, str]  # Mitsuba XML <default> values (-D)
-    imported: object  # renderer.mitsuba_import.Imported, with the warnings compile_scene will give
+    imported: object  # renderer.mitsuba_import.Imported
 
     def upload(self) -> dict:
         """The scene fields of a POST /v1/jobs or /v1/scenes body."""
@@ -81,9 +81,16 @@ def parse_defines(defines: list[str]) -> dict[str, str]:
     return out
 
 
-def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None) -> SceneFile:
-    """Read, detect, import and validate a scene file; CliError in one line naming what is wrong."""
-    from renderer.geometry import check_renderable
+def scene_error(path: Path, exc, tail: str = "") -> CliError:
+    """A renderer.scene.SceneError about the scene file at path, as one CLI line: every problem
+    with where it is, then tail."""
+    return CliError(f"{path}: " + "; ".join(f"{w}: {m}" for w, m in exc.problems) + tail)
+
+
+def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None,
+                    renderable: bool = True) -> SceneFile:
+    """Read, detect, import and validate a scene file; CliError in one line naming what is wrong.
+    renderable: as renderer.mitsuba_import.import_scene (False where the scene is compiled next)."""
     from renderer.mitsuba_import import import_scene
     from renderer.scene import SceneError
 
@@ -112,10 +119,8 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
             fmt = "mitsuba_dict" if isinstance(document, dict) and document.get("type") == "scene" else "tolfarm"
     files = FilesNextTo(path.parent)
     try:
-        imported = import_scene(document, fmt, files, params)
-        found = check_renderable(imported.scene)  # what compile_scene refuses, before any render or upload
+        imported = import_scene(document, fmt, files, params, renderable=renderable)
     except SceneError as exc:
         looked = f" (looked for {', '.join(files.missing)})" if files.missing else ""
-        raise CliError(f"{path}: " + "; ".join(f"{w}: {m}" for w, m in exc.problems) + looked) from None
-    imported = replace(imported, warnings=tuple(imported.warnings) + tuple(found))
+        raise scene_error(path, exc, looked) from None
     return SceneFile(fmt, document, dict(files.read), params, imported)

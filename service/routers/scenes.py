@@ -3,13 +3,11 @@ from __future__ import annotations
 
 import base64
 import binascii
-from dataclasses import replace
 from typing import Any
 
 from fastapi import APIRouter, Body, Response
 from pydantic import BaseModel, ValidationError
 
-from renderer.geometry import check_renderable
 from renderer.mitsuba_import import Imported, import_scene
 from renderer.scene import Scene, SceneError, SceneLimits, canonical_json, scene_hash
 from service import keys
@@ -61,10 +59,9 @@ def import_upload(obj: Any, settings: Settings, loc: list, fmt: str = "tolfarm",
             f"nested deeper than {settings.max_json_depth} levels")}])
     files = decode_meshes(meshes or {}, loc[:-1] + ["meshes"])
     try:
+        # renderable (the default): what the worker's compile_scene would refuse is refused here (an
+        # all-degenerate scene was accepted, then failed in every worker), its warnings told
         imported = import_scene(obj, fmt, files, params, limits)
-        # what the worker's compile_scene would refuse, refused here (an all-degenerate scene was
-        # accepted, then failed in every worker), and its warnings (no light) told to the client
-        found = check_renderable(imported.scene, limits)
     except SceneError as exc:
         raise ApiError(422, "", errors=[
             {"loc": loc + ([] if path == "(document)" else path.split(".")), "msg": msg,
@@ -74,7 +71,7 @@ def import_upload(obj: Any, settings: Settings, loc: list, fmt: str = "tolfarm",
         raise ApiError(422, "", errors=[{"loc": loc + ["camera"], "type": "scene", "msg": (
             f"{cam.width} x {cam.height} = {cam.width * cam.height} pixels exceed the limit of "
             f"{settings.max_pixels}")}])
-    return replace(imported, warnings=tuple(imported.warnings) + tuple(found))
+    return imported
 
 
 def deeper_than(obj: Any, depth: int) -> list | None:
