@@ -40,12 +40,12 @@ from renderer.tracer import TraceSettings
 from renderer.variance import cost, variance
 
 
-def run_pilot(scene, size: int, job: JobSettings, seed: int, trace: TraceSettings):
-    """(pilot SampleSums, PilotSums, Schedule) of one pilot of job.pilot_spp samples per pixel."""
-    tasks = pilot_tasks(size, size, job)
-    sums, tree = merge_results(size * size, tasks, run_tasks(scene, tasks, seed, trace),
+def run_pilot(scene, W: int, H: int, job: JobSettings, seed: int, trace: TraceSettings):
+    """(pilot SampleSums, Schedule) of one pilot of job.pilot_spp samples per pixel, W x H."""
+    tasks = pilot_tasks(W, H, job)
+    sums, tree = merge_results(W * H, tasks, run_tasks(scene, tasks, seed, trace),
                                levels=len(job.pilot_rates))
-    return sums, schedule(sums, tree, size, size, job)
+    return sums, schedule(sums, tree, W, H, job)
 
 
 def widen(rates: np.ndarray, L: int) -> np.ndarray:
@@ -85,6 +85,28 @@ class Scorer:
         return self.efficiency(ones, np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300)
 
 
+def truth(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp: int):
+    """(Scorer under the "true" statistics T of a truth_spp-sample pilot, the plan made from T)."""
+    big = JobSettings(tolerance=tol, pilot_spp=truth_spp)
+    _, sched = run_pilot(scene, W, H, big, 10_000, trace)
+    T = replace(sched.stats, V0=np.where(sched.stats.all_zero, 0.0, sched.stats.V0))
+    return Scorer(T, big.budget.relmse_eps), plan(T, tol, big.rates, big.budget)
+
+
+def ceiling(scene, W: int, H: int, trace: TraceSettings, target: float, truth_spp: int) -> dict:
+    """The method's ceiling and what spreading N alone gives, as gains in rays over uniform at
+    equal image relMSE (module docstring). Optimistic: the plan is scored on the statistics it
+    was made from, so T's own noise counts in its favour."""
+    score, best = truth(scene, W, H, trace, Tolerance(mode="image_relmse", value=target), truth_spp)
+    return {"truth_spp": truth_spp, "target": target, **_gains(score, best)}
+
+
+def _gains(score: Scorer, best) -> dict:
+    u = score.uniform()
+    return {"levels": score.L, "ceiling_gain": round(score.efficiency(best.rates, best.N) / u, 3),
+            "allocation_only_gain": round(score.allocation_only() / u, 3)}
+
+
 def study(doc: dict, size: int, truth_spp: int, pilots: list[int], target: float, seeds: int,
           nee: bool) -> dict:
     doc = json.loads(json.dumps(doc))
@@ -93,20 +115,15 @@ def study(doc: dict, size: int, truth_spp: int, pilots: list[int], target: float
     scene = compile_scene(sd)
     trace = TraceSettings(max_depth=sd.max_depth, nee=nee)
     tol = Tolerance(mode="image_relmse", value=target)
-    big = JobSettings(tolerance=tol, pilot_spp=truth_spp)
-    _, sched = run_pilot(scene, size, big, 10_000, trace)
-    T = replace(sched.stats, V0=np.where(sched.stats.all_zero, 0.0, sched.stats.V0))
-    score = Scorer(T, big.budget.relmse_eps)
+    score, best = truth(scene, size, size, trace, tol, truth_spp)
     u = score.uniform()
-    best = plan(T, tol, big.rates, big.budget)
-    out = {"size": size, "truth_spp": truth_spp, "levels": T.levels, "nee": nee, "target": target,
-           "ceiling_gain": round(score.efficiency(best.rates, best.N) / u, 3),
-           "allocation_only_gain": round(score.allocation_only() / u, 3), "pilots": {}}
+    out = {"size": size, "truth_spp": truth_spp, "nee": nee, "target": target, **_gains(score, best),
+           "pilots": {}}
     for spp in pilots:
         job = JobSettings(tolerance=tol, pilot_spp=spp)
         gains, nets, cal, share = [], [], [], []
         for seed in range(seeds):
-            sums, s = run_pilot(scene, size, job, seed, trace)
+            sums, s = run_pilot(scene, size, size, job, seed, trace)
             rel, rays = score(s.plan.rates, s.plan.N)
             pilot_rays = float(sums.rays.sum())
             uniform_rays = 1.0 / (u * rel)  # uniform's rays to the same relMSE

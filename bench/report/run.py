@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import curves, machine, markdown, plots, scaling, scenes
+from bench.efficiency_model import ceiling
+
+from . import curves, machine, markdown, plots, scaling, scenes, summary
 from .mitsuba_adapter import MitsubaAdapter
 
 ROOT = scenes.ROOT
@@ -52,6 +54,10 @@ class Config:
     tri_spp: int = 8
     farm_scene: str = "cornell"
     farm_tol: float = 1e-2
+    # samples per pixel of the pilot whose statistics are taken as exact for the method's ceiling
+    # (goal 2's scenes). Its own noise inflates the ceiling a little: Cornell 128^2 1.39x / 1.37x /
+    # 1.37x from 64 / 256 / 512 samples
+    ceiling_truth_spp: int = 256
 
 
 def config(quick: bool) -> Config:
@@ -60,7 +66,8 @@ def config(quick: bool) -> Config:
         # the Cornell box alone took ~19 min of the 30 the issue allows (session 2's run)
         return Config(mode="full", scale=0.5, repeats=3)
     return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
-                  ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2)
+                  ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2,
+                  ceiling_truth_spp=32)
 
 
 def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: bool, log,
@@ -133,6 +140,11 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
             except Exception as exc:  # a crash of the peer is reported, not fatal
                 out["notes"].append(f"{variant} failed: {exc}")
                 log(f"  {variant} failed: {exc}")
+    if name in summary.SPEEDUP_GOALS:
+        t = time.perf_counter()
+        out["ceiling"] = ceiling(sc.compiled, W, H, sc.trace, 1e-3, cfg.ceiling_truth_spp)
+        out["ceiling"]["seconds"] = time.perf_counter() - t
+        log(f"  ceiling {out['ceiling']}")
     mean_ref = float(ref.image.mean())
     out["pixel_modes"] = [curves.pixel_mode_calibration(sc, ref, "pixel_relative", cfg.pixel_relative),
                           curves.pixel_mode_calibration(sc, ref, "pixel_absolute", cfg.pixel_absolute_frac * mean_ref)]

@@ -113,6 +113,24 @@ def calibration_ratios(data: dict) -> list[tuple[str, str, float, float, float |
     return rows
 
 
+# issue 6's goal 2: speed-up over tolfarm uniform at relMSE 1e-3 each scene must reach
+SPEEDUP_GOALS = {"cornell": 1.5, "mountain_low": 3.0}
+
+
+def ceiling_note(c: dict | None, need: float) -> str:
+    """What the method could give at best on this scene (run.measure_scene's "ceiling"), so a
+    missed goal 2 says whether tuning could ever meet it."""
+    if not c:
+        return ""
+    verdict = (" That is below the goal: no pilot, rates or allocation of this method reach it on this scene."
+               if c["ceiling_gain"] < need else "")
+    return (f" The method's ceiling here is {c['ceiling_gain']:.2f}x uniform ({c['allocation_only_gain']:.2f}x "
+            f"from spreading N over pixels alone, rates 1): the plan made from a {c['truth_spp']}-sample pilot's "
+            "statistics taken as exact and scored on them, the pilot free, counted in rays at equal relMSE "
+            "(bench/efficiency_model.py; optimistic, as the plan is scored on the statistics it was made from)."
+            + verdict)
+
+
 def goals(data: dict) -> list[str]:
     """One line per goal of issue 6, with the numbers."""
     lines = []
@@ -134,15 +152,17 @@ def goals(data: dict) -> list[str]:
             w = why(sc)
             if w:
                 lines.append(f"   - {sc['name']}: {w}")
-    for name, need in (("cornell", 1.5), ("mountain_low", 3.0)):
+    by_name = {sc["name"]: sc for sc in data.get("scenes", [])}
+    for name, need in SPEEDUP_GOALS.items():
         h = heads.get(name)
         if h and h["tol_over_uniform"]:
             s = 1 / h["tol_over_uniform"]
-            lines.append(f"2. {name}: speed-up over tolfarm uniform = uniform time / tolfarm time = {s:.2f}x "
-                         f"(goal >= {need}x): **{'met' if s >= need else 'not met'}**.")
+            line = (f"2. {name}: speed-up over tolfarm uniform = uniform time / tolfarm time = {s:.2f}x "
+                    f"(goal >= {need}x): **{'met' if s >= need else 'not met'}**.")
         else:
             reason = h["how"]["tolfarm"] if h else "scene not in this run"
-            lines.append(f"2. {name}: no time to 1e-3 for both curves ({reason}).")
+            line = f"2. {name}: no time to 1e-3 for both curves ({reason})."
+        lines.append(line + ceiling_note(by_name.get(name, {}).get("ceiling"), need))
     cal = calibration_ratios(data)
     rel = [r for r in cal if r[1] == "image_relmse"]
     if rel:

@@ -49,3 +49,15 @@ def test_the_plan_from_exact_statistics_beats_allocation_alone():
     assert score.efficiency(best.rates, best.N) >= 0.98 * score.allocation_only()
     rel, rays = score(best.rates, best.N)
     assert np.isfinite(rel) and np.isfinite(rays) and rays > 0
+
+
+def test_ceiling_of_a_rendered_pilot_is_finite_and_spreading_n_never_loses():
+    # Cauchy-Schwarz: N_p proportional to sqrt(w_p / c_p) is never worse than the same N everywhere
+    from bench.efficiency_model import ceiling
+    from bench.report import scenes
+
+    sc = scenes.load("cornell", size=(16, 16))
+    c = ceiling(sc.compiled, 16, 16, sc.trace, 1e-3, truth_spp=8)
+    assert c["truth_spp"] == 8 and c["levels"] >= 1
+    assert np.isfinite(c["ceiling_gain"]) and c["ceiling_gain"] > 0
+    assert c["allocation_only_gain"] >= 1.0 - 1e-3

@@ -115,3 +115,12 @@ def test_uniform_tolfarm_and_peer_points_are_measured_interleaved(monkeypatch):
     assert [p["x"] for p in upts] == [1, 2] and [p["x"] for p in tpts] == [0.5]
     assert all(len(p["times"]) == 2 and np.isfinite(p["e"]) for p in upts + tpts)
     assert keep["tolerance"] == 0.5 and keep["result"].out.image.shape == (8, 8, 3)
+
+
+def test_goal_two_says_when_even_the_method_ceiling_is_below_it():
+    c = {"ceiling_gain": 1.37, "allocation_only_gain": 1.30, "truth_spp": 256}
+    below = summary.ceiling_note(c, 1.5)
+    assert "1.37x uniform" in below and "1.30x" in below and "256-sample" in below
+    assert "below the goal" in below
+    assert "below the goal" not in summary.ceiling_note({**c, "ceiling_gain": 1.6}, 1.5)
+    assert summary.ceiling_note(None, 1.5) == ""
