@@ -77,7 +77,7 @@ class CompiledScene:
     sun_radiance: np.ndarray
     sun_cos_half: float
     camera: CompiledCamera
-    extent: float  # length of the scene's bounding-box diagonal, world units (ray offsets scale with it)
+    extent: float  # length of the scene's bounding-box diagonal, world units
     content_hash: str  # sha256 of the canonical scene JSON: the cache key of the Embree build
     warnings: tuple[str, ...] = field(default=())  # e.g. degenerate triangles dropped
 

@@ -36,9 +36,10 @@ The kernels write into caller-owned buffers (`tracer` reuses them across levels 
 first `n` rows of each array are the level's rays, the rest is spare capacity.
 
 `geo` = (normal (T,3), material (T,), albedo (M,3), emission (M,3), two_sided (M,) bool,
-         v0 (T,3), emit_cdf (E,), emitters (E,16))
-         emitters: per emitting triangle v0, e1, e2, normal, emission, two_sided (1.0 or 0.0), so
-         that NEE reads one row (no triangle -> material -> property chain of loads)
+         v0 (T,3), emit_cdf (E,), emitters (E,17), offset (T,))
+         emitters: per emitting triangle v0, e1, e2, normal, emission, two_sided (1.0 or 0.0),
+         offset, so that NEE reads one row (no triangle -> material -> property chain of loads)
+         offset: how far a ray leaves triangle t along its normal, world units (renderer.tracer)
 `env` = (kind, color (3,), zenith (3,), horizon (3,), ground (3,), sun_dir (3,), sun_radiance (3,),
          sun_cos_half, emit_area, p_area, p_sun)   p_area/p_sun: probability NEE picks that light
 """
@@ -91,7 +92,7 @@ def _pick_emitter(cdf, u):
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, keep_e, e, f_est,
-                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, nee, eps, geo, env, K, r_out,
+                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, nee, geo, env, K, r_out,
                  c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
                  sh_o, sh_d, sh_t, sh_owner, sh_val, rays_of_root, state):
     """Shade the hits of the n level-`level` rays and spawn their children, in one pass.
@@ -123,7 +124,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     # inside the loop cost a reference-count update each, and short-circuit and/or on them
     # compiled to code several times slower (measured).
     normal, material, albedo, emission, two_sided = geo[0], geo[1], geo[2], geo[3], geo[4]
-    v0, emit_cdf, emitters = geo[5], geo[6], geo[7]
+    v0, emit_cdf, emitters, offset = geo[5], geo[6], geo[7], geo[8]
     sky = env[0] == ENV_SKY
     const = env[0] == ENV_CONSTANT
     c_r, c_g, c_b = env[1][0], env[1][1], env[1][2]
@@ -238,6 +239,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
             r_out[k] = r
         if n_loop == 0:
             continue
+        eps = offset[tu]  # this triangle's own (renderer.tracer.OFFSET_REL)
         sx, sy, sz = ox + tt * dx + eps * nx, oy + tt * dy + eps * ny, oz + tt * dz + eps * nz
         tr, tg, tb = thr[k, 0] * a_r, thr[k, 1] * a_g, thr[k, 2] * a_b
         c_weight, wrr = wk, w_rr[k]
@@ -293,7 +295,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                     cl = abs(cl)
                 ok = (cx > 0.0) & (cl > 0.0)
                 inv_d = 1.0 / math.sqrt(max(d2, 1e-300))  # finite even where not ok
-                tmax = d2 * inv_d - 2.0 * eps
+                tmax = d2 * inv_d - eps - emitters[lt, 16]  # both ends' offsets
                 lx, ly, lz = lx * inv_d, ly * inv_d, lz * inv_d
                 # power heuristic times the BSDF pdf over the light pdf, w = pl pb / (pl^2 + pb^2),
                 # pb = cos_x / pi, pl = area_pdf d^2 / cos_l; times pi^2 d^2 cl^2 above and below

@@ -98,15 +98,33 @@ def _geo_env(scene: CompiledScene):
     p_sun = (1.0 - p_area) if has_sun else 0.0
     et = scene.emit_tri
     em = scene.material[et]
+    offset = ray_offsets(scene.v0, scene.e1, scene.e2)
     emitters = np.ascontiguousarray(np.concatenate(
         [scene.v0[et], scene.e1[et], scene.e2[et], scene.normal[et], scene.emission[em],
-         scene.two_sided[em, None]], axis=1), np.float64)
+         scene.two_sided[em, None], offset[et, None]], axis=1), np.float64)
     geo = (scene.normal, scene.material, scene.albedo, scene.emission, scene.two_sided, scene.v0,
-           scene.emit_cdf, emitters)
+           scene.emit_cdf, emitters, offset)
     env = (int(scene.env_kind), scene.env_color, scene.sky_zenith, scene.sky_horizon, scene.sky_ground,
            scene.sun_dir, scene.sun_radiance if scene.env_kind == ENV_SKY else np.zeros(3),
            float(scene.sun_cos_half), float(max(scene.emit_area, 1e-300)), p_area, p_sun)
     return geo, env
+
+
+# Rays leave a surface this far along its normal, relative to the triangle's own size and distance
+# from the origin (its float32 coordinates are that precise, to ~6e-8): so a point's offset does
+# not depend on geometry elsewhere. It was 1e-5 of the whole scene's diagonal, and an unseen
+# 1e5-unit quad behind the camera then darkened the Cornell box by half (its bounces left the
+# walls 1.7 units out).
+OFFSET_REL = 1e-5
+
+
+def ray_offsets(v0: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """(T,3) float64 corner and edges -> (T,) offset, world units: OFFSET_REL times the larger of
+    the triangle's longest edge and its farthest coordinate from the origin."""
+    corners = np.stack([v0, v0 + e1, v0 + e2])
+    edges = np.stack([e1, e2, e2 - e1])
+    size = np.maximum(np.abs(corners).max(axis=(0, 2)), np.linalg.norm(edges, axis=2).max(axis=0))
+    return OFFSET_REL * size
 
 
 def _chunks(sample_count: np.ndarray, breadth: np.ndarray, chunk_rays: int):
@@ -162,11 +180,10 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     sums = SampleSums.zeros(n)
     psums = PilotSums.zeros(n, L) if pilot else None
     geo, env = _scene_tables(scene)
-    eps = 1e-5 * max(scene.extent, 1e-6)
     bufs = _take_buffers()
     try:
         for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
-            _trace_chunk(scene, accel, geo, env, eps, (pixels[slots], sample_start[slots] + first, count),
+            _trace_chunk(scene, accel, geo, env, (pixels[slots], sample_start[slots] + first, count),
                          np.repeat(slots, count), rates, seed, stream, settings, sums, psums, bufs)
     finally:
         _give_back(bufs)
@@ -227,7 +244,7 @@ class _LevelScratch:
             _regrow(self, self._SHADOW, n_children, keep)
 
 
-def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, stream,
+def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream,
                  settings, sums: SampleSums, psums: PilotSums | None, bufs) -> None:
     """Trace one chunk: runs = (pixel, first sample index, samples) (P,) int64 each, slot_of_root
     (S,) int32 the slot of each of its S camera samples."""
@@ -260,7 +277,7 @@ def _trace_chunk(scene, accel, geo, env, eps, runs, slot_of_root, rates, seed, s
         state[:] = 0
         while not level_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root,
                                cur.key, keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth,
-                               settings.rr_depth, settings.nee, eps, geo, env, sc.K, sc.r,
+                               settings.rr_depth, settings.nee, geo, env, sc.K, sc.r,
                                nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root,
                                nxt.parent, nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_owner, sc.sh_val,
                                rays_of_root, state):

@@ -1,6 +1,9 @@
 """The path tracer: furnace, determinism, rates that leave the expectation alone, pilot counts."""
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -8,6 +11,8 @@ from renderer.geometry import compile_scene
 from renderer.scene import load_scene
 from renderer.tasks import Task, merge_results, run_tasks, uniform_tasks
 from renderer.tracer import STREAM_PILOT, TraceSettings, render_task
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
 
 
 def furnace_scene(albedo: float, emission: float, two_sided: bool = True, size: int = 8) -> dict:
@@ -264,3 +269,24 @@ def test_camera_keys_are_sample_keys(cornell):
     smp = np.array([0, 1, 7, 0, 3, 2, 2], np.int64)
     _, _, keys = camera_rays(cornell.camera, 11, 1, px, smp)
     np.testing.assert_array_equal(keys, sample_keys(np.uint64(11), np.uint64(1), px, smp))
+
+
+def test_unseen_far_geometry_leaves_the_image_alone():
+    # Regression: ray offsets were 1e-5 of the whole scene's diagonal, so a 2e5-unit quad behind
+    # the camera, facing away and black from behind, made the box's bounces leave its walls 2.8
+    # units out and the image lost half its light. Offsets now follow each triangle's own size.
+    doc = json.loads((EXAMPLES / "cornell.json").read_text())
+    doc["camera"]["width"] = doc["camera"]["height"] = 12
+    far = json.loads(json.dumps(doc))
+    far["materials"]["far_back"] = {"albedo": [0.5, 0.5, 0.5], "two_sided": False}
+    S = 1e5
+    far["shapes"].append({"type": "quad", "corner": [-S, -S, 1000.0], "edge_u": [2 * S, 0, 0],
+                          "edge_v": [0, 2 * S, 0], "material": "far_back"})
+    images = []
+    for d in (doc, far):
+        scene = compile_scene(load_scene(d))
+        tasks = uniform_tasks(12, 12, 16)
+        sums, _ = merge_results(144, tasks, run_tasks(scene, tasks, 7, TraceSettings(max_depth=8)))
+        images.append(sums.image())
+    assert images[0].mean() > 0.05
+    np.testing.assert_allclose(images[1], images[0], rtol=1e-9, atol=1e-12)
