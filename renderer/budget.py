@@ -47,6 +47,11 @@ Mode = Literal["pixel_absolute", "pixel_relative", "image_relmse"]
 REOPTIMISE_SLACK = 0.01
 
 
+# Above this a tolerance means nothing (radiance is at most renderer.scene.MAX_RADIANCE, so every
+# pixel already gets n_min), and its square would overflow the budget's float arithmetic.
+MAX_TOLERANCE = 1e30
+
+
 class Tolerance(BaseModel):
     """The requested error: `mode` (see module docstring) and its positive, finite `value`
     (pixel_absolute: a standard error in linear radiance; pixel_relative: a fraction;
@@ -65,6 +70,9 @@ class Tolerance(BaseModel):
         if v <= 0:
             raise ValueError(f"tolerance value must be > 0 (a zero or negative error cannot be "
                              f"reached by Monte Carlo sampling), got {v}")
+        if v > MAX_TOLERANCE:
+            raise ValueError(f"tolerance value must be at most {MAX_TOLERANCE:.0e} (any larger error is met by "
+                             f"the minimum sample count), got {v:.3g}")
         return v
 
 
@@ -201,7 +209,8 @@ def jensen_factor(stats: LevelStats) -> np.ndarray:
 
 def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.ndarray:
     """N = clamp(ceil(Var / tau), n_min, n_max) as int64, safe for Var/tau beyond int64."""
-    need = np.ceil(var / tau)
+    with np.errstate(over="ignore"):  # beyond float64: clipped to n_max below
+        need = np.ceil(var / tau)
     return np.clip(need, budget.n_min, budget.n_max).astype(np.int64)
 
 
@@ -218,8 +227,11 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     # hard case 4: fewer than n_min samples would do; fix N = n_min and buy cheaper rates. The
     # same for the slack ceil() leaves at any N: N fixed, rates lowered to Var = N tau
     low = var < budget.n_min * tau
-    above_max = np.ceil(var / tau) > budget.n_max
+    with np.errstate(over="ignore"):
+        above_max = np.ceil(var / tau) > budget.n_max
     N = samples_for(var, tau, budget)
+    if tolerance.mode == "image_relmse":  # allocate_relmse capped these: var / tau is n_max exactly
+        above_max |= N >= budget.n_max
     # below 1% of slack (N >= 100 always) the search costs more scheduling time than it saves
     slack = var < N * tau * (1.0 - REOPTIMISE_SLACK)
     if slack.any():

@@ -14,6 +14,7 @@ import numpy as np
 from renderer.compiled import ENV_BLACK, ENV_CONSTANT, ENV_SKY, CompiledCamera, CompiledScene
 from renderer.heightfield import heightfield_mesh
 from renderer.scene import (
+    MAX_COORD,
     BoxShape, Camera, ConstantEnvironment, HeightfieldShape, MeshShape, QuadShape, Scene, SceneError,
     SceneLimits, SkyEnvironment, check_scene, scene_hash,
 )
@@ -22,6 +23,10 @@ from renderer.scene import (
 # largest-possible angle test, so the threshold does not depend on the scene's scale. 1e-10 is far
 # above float64 rounding of the cross product (~1e-16) and far below any usable sliver.
 DEGENERATE_SIN = 1e-10
+# The smallest scene the float32 tracer renders right: the Moller-Trumbore products go as the cube
+# of the scene's size and leave float32's normal range below ~1e-13 (a Cornell box scaled to 1e-15
+# rendered at a third of its brightness); 1e-10 keeps a margin. The largest is renderer.scene.MAX_COORD.
+MIN_SPAN = 1e-10
 
 # Unit-cube faces as (corner, edge_u, edge_v) with cross(edge_u, edge_v) pointing outward.
 _BOX_FACES = (
@@ -67,7 +72,7 @@ def box_triangles(shape: BoxShape) -> np.ndarray:
     if shape.transform is not None:
         m = np.asarray(shape.transform, dtype=np.float64)
         pts = pts @ m[:3, :3].T + m[:3, 3]
-        if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror turns the box inside out: swap v1, v2 back
+        if np.linalg.det(m[:3, :3] / np.abs(m[:3, :3]).max()) < 0.0:  # a mirror turns the box inside out: swap v1, v2 back
             pts = pts[:, [0, 2, 1]]
     return pts
 
@@ -116,7 +121,7 @@ def _environment(env) -> dict:
         sun = np.asarray(env.sun_direction, dtype=np.float64)
         out.update(env_kind=ENV_SKY, sky_zenith=np.asarray(env.zenith, dtype=np.float64),
                    sky_horizon=np.asarray(env.horizon, dtype=np.float64),
-                   sky_ground=np.asarray(env.ground, dtype=np.float64), sun_dir=sun / np.linalg.norm(sun),
+                   sky_ground=np.asarray(env.ground, dtype=np.float64), sun_dir=sun / np.linalg.norm(sun / np.abs(sun).max()) / np.abs(sun).max(),
                    sun_radiance=np.asarray(env.sun_radiance, dtype=np.float64),
                    sun_cos_half=math.cos(math.radians(env.sun_angular_radius_deg)))
     return out
@@ -129,6 +134,10 @@ def _triangles(scene: Scene, mat_index: dict[str, int]) -> tuple[np.ndarray, np.
     tri_parts, mat_parts = [], []
     for i, shape in enumerate(scene.shapes):
         tris = shape_triangles(shape)
+        reach = float(np.abs(tris).max()) if tris.size else 0.0
+        if not reach <= MAX_COORD:  # NaN too (a transform of huge coordinates overflows to inf)
+            raise SceneError([(f"shapes.{i}", f"{shape.type} reaches {reach:.3g} world units from the origin; "
+                               f"at most {MAX_COORD:.0e} is supported (float32 ray tracing): scale the scene down")])
         e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
         cross_len = np.linalg.norm(np.cross(e1, e2), axis=1)
         scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
@@ -141,6 +150,10 @@ def _triangles(scene: Scene, mat_index: dict[str, int]) -> tuple[np.ndarray, np.
     tris = np.concatenate(tri_parts)
     if len(tris) == 0:
         raise SceneError([("shapes", "every triangle is degenerate (zero area): nothing to render")])
+    span = float(np.linalg.norm(tris.reshape(-1, 3).max(axis=0) - tris.reshape(-1, 3).min(axis=0)))
+    if span < MIN_SPAN:
+        raise SceneError([("shapes", f"the geometry spans only {span:.3g} world units; at least {MIN_SPAN:.0e} "
+                                     "is supported (float32 ray tracing underflows below): scale the scene up")])
     return tris, np.concatenate(mat_parts), warnings
 
 

@@ -175,7 +175,9 @@ def final_rays_estimate(samples: SampleSums, job: JobSettings) -> float:
         N = np.sqrt(w / np.maximum(c, 1.0)) * np.sum(np.sqrt(w * c)) / (max(ok.size, 1) * tol.value)
     else:
         scale = np.maximum(samples.mean, budget.relative_floor) if tol.mode == "pixel_relative" else 1.0
-        N = var / (tol.value * scale) ** 2
+        # floored like plan's tau: a tolerance whose square underflows asks for n_max, not 1/0
+        with np.errstate(over="ignore"):  # clipped to n_max below
+            N = var / np.maximum((tol.value * np.asarray(scale, np.float64)) ** 2, np.finfo(float).tiny)
     return float(np.sum(np.clip(N, budget.n_min, budget.n_max) * c))
 
 

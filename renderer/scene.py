@@ -40,7 +40,19 @@ Albedo = tuple[
     Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)],
 ]
 NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Radiance = tuple[NonNeg, NonNeg, NonNeg]
+# Radiance above this is refused: the error metric sums squares of sample values (float64 holds
+# 1e308) and images are float32 (3.4e38); 1e15 leaves room for both, and is 1e8 times the sun's
+# radiance in W/(sr m^2), enough for a 1 W light a ten-millionth of a unit across.
+MAX_RADIANCE = 1e15
+RadianceValue = Annotated[float, Field(ge=0.0, le=MAX_RADIANCE, allow_inf_nan=False)]
+Radiance = tuple[RadianceValue, RadianceValue, RadianceValue]
+# |coordinate| of a point above this is refused (world units): the tracer's geometry is float32,
+# whose spacing there is already ~1000 units, and its ray-triangle products overflow near 1e12
+# (renderer.geometry checks every triangle against the same bound).
+MAX_COORD = 1e10
+MAX_DEPTH = 1024  # segments per path: a bound on work per camera sample, far past any converged image
+Coord = Annotated[float, Field(ge=-MAX_COORD, le=MAX_COORD, allow_inf_nan=False)]
+Point = tuple[Coord, Coord, Coord]
 Index = Annotated[int, Field(strict=True)]
 
 
@@ -66,7 +78,18 @@ class SceneLimits(_Model):
 
 
 def _norm(v) -> float:
-    return math.sqrt(sum(c * c for c in v))
+    """Euclidean length, scaled first so that huge or tiny components neither overflow nor
+    underflow (a direction of length 1e200 is a direction)."""
+    m = max(abs(c) for c in v)
+    if m == 0.0:
+        return 0.0
+    return m * math.sqrt(sum((c / m) ** 2 for c in v))
+
+
+def _unit(v) -> tuple[float, float, float]:
+    n = _norm(v)
+    m = max(abs(c) for c in v)
+    return tuple((c / m) / (n / m) for c in v)
 
 
 def _sub(a, b) -> tuple[float, float, float]:
@@ -85,8 +108,8 @@ class Camera(_Model):
     """Pinhole look-at camera. Image row 0 = top, world `right = normalize(cross(forward, up))`
     appears on the image's right."""
 
-    position: Vec3
-    look_at: Vec3 = Field(description="any point on the view axis")
+    position: Point
+    look_at: Point = Field(description="any point on the view axis")
     up: Vec3 = Field((0.0, 1.0, 0.0), description="need not be orthogonal to the view direction")
     vfov_deg: float = Field(gt=0.0, lt=180.0, allow_inf_nan=False, description="vertical FULL field of view, degrees")
     width: int = Field(gt=0, strict=True, description="pixels")
@@ -109,7 +132,7 @@ class Camera(_Model):
         if pos is not None and at is not None:
             fwd = _sub(at, pos)
             # relative test: sin(angle between up and forward) below 1e-9 leaves `right` undefined
-            if _norm(_cross(fwd, v)) <= 1e-9 * _norm(fwd) * _norm(v):
+            if _norm(fwd) > 0.0 and _norm(_cross(_unit(fwd), _unit(v))) <= 1e-9:
                 raise ValueError("up is parallel to the view direction (look_at - position)")
         return v
 
@@ -210,12 +233,15 @@ class BoxShape(_Model):
             return m
         if len(m) == 4 and tuple(m[3]) != (0.0, 0.0, 0.0, 1.0):
             raise ValueError("the 4th row of an affine transform must be [0, 0, 0, 1]")
-        a = [row[:3] for row in m[:3]]
+        if any(_norm(row[:3]) == 0.0 for row in m[:3]):
+            raise ValueError("the transform is singular (it flattens the box)")
+        # the determinant of the unit rows: scale-free, so a uniform scale of 1e200 is not
+        # "singular" (the triangles' coordinates are bounded by renderer.geometry instead)
+        a = [_unit(row[:3]) for row in m[:3]]
         det = (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
                - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
                + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
-        scale = max(_norm(r) for r in a) ** 3
-        if scale == 0.0 or abs(det) <= 1e-12 * scale:
+        if abs(det) <= 1e-12:
             raise ValueError("the transform is singular (it flattens the box)")
         return m
 
@@ -274,7 +300,10 @@ class SkyEnvironment(_Model):
     ground: Radiance = (0.0, 0.0, 0.0)
     sun_direction: Vec3 = Field((0.0, 1.0, 0.0), description="towards the sun; normalised on compile")
     sun_radiance: Radiance = Field((0.0, 0.0, 0.0), description="radiance of the disc; 0 = no sun")
-    sun_angular_radius_deg: float = Field(0.265, gt=0.0, le=90.0, allow_inf_nan=False)
+    # at least 1e-4 degrees: below that 1 - cos(radius), the disc's solid angle over 2 pi, has
+    # lost most of its float64 digits (1e-7 gave exactly 0, and a NaN image)
+    sun_angular_radius_deg: float = Field(0.265, ge=1e-4, le=90.0, allow_inf_nan=False,
+                                          description="angular radius of the sun disc, degrees")
 
     @field_validator("sun_direction")
     @classmethod
@@ -301,7 +330,7 @@ class Scene(_Model):
     materials: dict[Annotated[str, Field(min_length=1)], Material]
     shapes: list[Shape]
     environment: Environment = BlackEnvironment(type="black")
-    max_depth: int = Field(8, ge=1, le=1024, strict=True, description=(
+    max_depth: int = Field(8, ge=1, le=MAX_DEPTH, strict=True, description=(
         "longest path in segments counting the camera ray (Mitsuba): 1 = emitters only, 2 = direct"))
 
     @field_validator("shapes")

@@ -14,7 +14,12 @@ import numpy as np
 from pydantic import ValidationError
 from tqdm import tqdm
 
+from renderer.scene import MAX_DEPTH
 from service.cli import CliError, make_folder
+
+# --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
+# service.settings.max_rays, is 1e13 over many hosts)
+MAX_RAYS = 1e12
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -35,6 +40,8 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=None, help="default: every core this process may use")
     p.add_argument("--pilot-spp", type=int, default=None, help="pilot camera samples per pixel")
     p.add_argument("--max-depth", type=int, default=None, help="override the scene's max_depth")
+    p.add_argument("--max-rays", type=float, default=MAX_RAYS,
+                   help=f"refuse a --tolerance plan predicting more rays (default {MAX_RAYS:.0e}, about a day on 2 cores)")
     p.add_argument("--no-nee", action="store_true",
                    help="pure path tracing: no next-event estimation (the paper's setting)")
     p.add_argument("--no-progress", action="store_true")
@@ -88,11 +95,13 @@ def run(args) -> int:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
     if not 0 <= args.seed < 2**63:
         raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
+    if not args.max_rays >= 1:  # NaN too
+        raise CliError(f"--max-rays must be >= 1, got {args.max_rays}")
     if args.pilot_spp is not None and args.spp is not None:
         raise CliError("--pilot-spp is for --tolerance renders")
     job = _job_settings(args) if args.tolerance is not None else None
-    if args.max_depth is not None and args.max_depth < 1:
-        raise CliError(f"--max-depth must be >= 1, got {args.max_depth}")
+    if args.max_depth is not None and not 1 <= args.max_depth <= MAX_DEPTH:
+        raise CliError(f"--max-depth must be in [1, {MAX_DEPTH}] (as a scene's max_depth), got {args.max_depth}")
     prepare_out(args.out, folder=job is not None)  # before the render: a bad -o must not cost one
     scene, compiled = _load(args.scene, args.format, args.defines)
     trace = TraceSettings(max_depth=args.max_depth or scene.max_depth, nee=not args.no_nee)
@@ -125,10 +134,10 @@ def _job_settings(args):
         tol = Tolerance(mode=args.mode, value=args.tolerance)
         return JobSettings(tolerance=tol, **({"pilot_spp": args.pilot_spp} if args.pilot_spp is not None else {}))
     except ValidationError as exc:
-        raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: {e['msg']}"
-                                 for e in exc.errors())) from None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: "
+                                 f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())) from None
+    except ValueError as exc:  # JobSettings' own checks: only --pilot-spp reaches them from here
+        raise CliError(f"--pilot-spp: {exc}") from None
 
 
 def prepare_out(out: Path, folder: bool) -> None:
@@ -179,7 +188,15 @@ def _tolerance(args, compiled, trace, job) -> int:
     W, H = compiled.camera.width, compiled.camera.height
 
     def scheduled(sched, tasks) -> None:  # the pilot is done: now the total work is known
-        bar.total = int(bar.n + sched.plan.total_rays)
+        plan = sched.plan
+        if plan.total_rays > args.max_rays:  # before the final stage: nothing is running
+            raise CliError(f"the plan predicts {plan.total_rays:.3g} rays, over --max-rays {args.max_rays:.3g}: "
+                           "raise the tolerance or --max-rays")
+        if plan.n_at_max and plan.predicted_error > args.tolerance:
+            print(f"note: {plan.n_at_max} pixels need more than the cap of {job.budget.n_max} camera samples: "
+                  f"the predicted {args.mode} is {plan.predicted_error:.3g}, not the {args.tolerance:.3g} asked for",
+                  file=sys.stderr)
+        bar.total = int(bar.n + plan.total_rays)
         bar.set_postfix_str(f"predicted {args.mode} {sched.plan.predicted_error:.3g}")
         bar.refresh()
 

@@ -31,7 +31,8 @@ def assert_finite(pl):
 
 
 @pytest.mark.parametrize("value, message", [
-    (0.0, "must be > 0"), (-1.0, "must be > 0"), (float("nan"), "finite"), (float("inf"), "finite")])
+    (0.0, "must be > 0"), (-1.0, "must be > 0"), (float("nan"), "finite"), (float("inf"), "finite"),
+    (1e160, "at most 1e\\+30")])  # audit: 1e160 overflowed (t scale)^2 in the pilot's sizing
 def test_tolerance_refuses_bad_values(value, message):
     with pytest.raises(ValidationError, match=message):
         Tolerance(mode="pixel_absolute", value=value)
@@ -80,6 +81,23 @@ def test_relmse_allocation_water_fills_at_n_max():
     assert np.mean(w / N) == pytest.approx(1.0)
     # an impossible target leaves every pixel at n_max
     assert np.all(allocate_relmse(w, c, target=1e-9, n_max=15) == 15)
+
+
+def test_image_relmse_reports_the_pixels_capped_at_n_max():
+    # audit: allocate_relmse caps N, so var / tau was n_max exactly and no clamp was ever reported
+    pl = plan(STATS, Tolerance(mode="image_relmse", value=1e-12), budget=BudgetSettings(n_max=1000))
+    assert_finite(pl)
+    assert np.all(pl.N == 1000) and pl.n_at_max == STATS.V0.size
+    assert pl.predicted_error > 1e-12
+
+
+def test_a_tolerance_whose_square_underflows_plans_n_max_without_warnings():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # audit: "overflow encountered in divide" reached the worker logs
+        pl = plan(STATS, Tolerance(mode="pixel_absolute", value=1e-300), budget=BudgetSettings(n_max=1000))
+    assert np.all(pl.N == 1000) and pl.n_at_max == STATS.V0.size
 
 
 def test_n_clamps_are_reported():

@@ -195,3 +195,45 @@ def test_example_scenes_compile(name, triangles):
     assert c.n_triangles == triangles and c.warnings == ()
     assert c.has_sun == name.startswith("mountain")
     assert (c.emission[c.material[c.emit_tri]].max(axis=1) > 0).all()
+
+
+def _scaled_cornell(k: float, size: int = 12) -> dict:
+    doc = json.loads((ROOT / "examples" / "cornell.json").read_text())
+    doc["camera"]["width"] = doc["camera"]["height"] = size
+    for key in ("position", "look_at"):
+        doc["camera"][key] = [x * k for x in doc["camera"][key]]
+    for sh in doc["shapes"]:
+        sh["vertices"] = [[x * k for x in v] for v in sh["vertices"]]
+    return doc
+
+
+def test_a_scene_renders_the_same_at_any_supported_scale():
+    # audit: scaled by 1e-15 or 1e15 the Cornell box rendered black (float32 ray-triangle products
+    # under- or overflowed), and ray offsets floored at 1e-11 brightened it at 1e-10
+    from renderer.tasks import merge_results, run_tasks, uniform_tasks
+    from renderer.tracer import TraceSettings
+
+    means = {}
+    for k in (1e-9, 1.0, 1e9):
+        scene = compile_scene(load_scene(_scaled_cornell(k)))
+        tasks = uniform_tasks(12, 12, 8)
+        sums, _ = merge_results(144, tasks, run_tasks(scene, tasks, 3, TraceSettings(max_depth=8)))
+        means[k] = sums.image().mean()
+    assert means[1.0] > 0.05
+    assert means[1e-9] == pytest.approx(means[1.0], rel=1e-3) and means[1e9] == pytest.approx(means[1.0], rel=1e-3)
+
+
+def test_refuses_geometry_beyond_the_supported_scale_naming_the_shape():
+    doc = _scaled_cornell(1.0)
+    doc["shapes"][0]["vertices"] = [[x * 3e10 for x in v] for v in doc["shapes"][0]["vertices"]]
+    with pytest.raises(SceneError, match=r"shapes\.0: mesh reaches 2.97e\+10 world units from the origin; "
+                                         r"at most 1e\+10 is supported"):
+        compile_scene(load_scene(doc))
+    with pytest.raises(SceneError, match=r"shapes: the geometry spans only .* at least 1e-10"):
+        compile_scene(load_scene(_scaled_cornell(1e-12)))
+    doc = _scaled_cornell(1.0)
+    box = {"type": "box", "min": [0, 0, 0], "max": [1, 1, 1], "material": next(iter(doc["materials"])),
+           "transform": [[1e200, 0, 0, 0], [0, 1e200, 0, 0], [0, 0, 1e200, 0]]}
+    doc["shapes"].append(box)
+    with pytest.raises(SceneError, match=r"shapes\.8: box reaches 1e\+200 world units"):
+        compile_scene(load_scene(doc))

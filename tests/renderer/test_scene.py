@@ -207,3 +207,37 @@ def test_examples_load(name):
     scene = load_scene(ROOT / "examples" / f"{name}.json")
     assert scene.camera.width == scene.camera.height == 256
     assert math.isfinite(scene.camera.vfov_deg)
+
+
+def test_refuses_values_beyond_what_float_arithmetic_can_carry():
+    # audit: emission 1e39 wrote inf into image.exr, 1e160 overflowed the pilot's squared sums, a
+    # sun radius of 1e-7 degrees gave cos = 1 exactly and a NaN image
+    assert "materials.lamp.emission.0: Input should be less than or equal to 1000000000000000" in str(
+        refused(with_change("materials.lamp.emission", [1e39, 0, 0])))
+    sky = {"type": "sky", "zenith": [1, 1, 1], "horizon": [1, 1, 1], "sun_radiance": [10, 10, 10],
+           "sun_angular_radius_deg": 1e-7}
+    assert "environment.sun_angular_radius_deg: Input should be greater than or equal to 0.0001" in str(
+        refused(with_change("environment", sky)))
+    assert "camera.position.2: Input should be less than or equal to 10000000000" in str(
+        refused(with_change("camera.position", [0, 0, 3e10])))
+    load_scene(with_change("materials.lamp.emission", [1e15, 1e15, 1e15]))
+    load_scene(with_change("environment", dict(sky, sun_angular_radius_deg=1e-4)))
+
+
+def test_directions_of_any_magnitude_are_directions():
+    # audit: norms overflowed or underflowed, so a valid up or view direction was refused as
+    # parallel or zero, and a 1e200-long sun direction compiled to the zero vector (no sun)
+    from renderer.geometry import compile_scene
+
+    for up in ([0, 1e200, 0], [0, 1e-200, 0]):
+        load_scene(with_change("camera.up", up))
+    load_scene(with_change("camera.look_at", [0, 0, -1e10]))
+    sky = {"type": "sky", "zenith": [1, 1, 1], "horizon": [1, 1, 1], "sun_radiance": [10, 10, 10],
+           "sun_direction": [-1e200, 1e200, 1e200]}
+    sun = compile_scene(load_scene(with_change("environment", sky))).sun_dir
+    assert sun == pytest.approx([-3 ** -0.5, 3 ** -0.5, 3 ** -0.5], rel=1e-12)
+    tiny = compile_scene(load_scene(with_change("environment", dict(sky, sun_direction=[0, 1e-200, 0])))).sun_dir
+    assert tiny == pytest.approx([0, 1, 0])
+    box = {"type": "box", "min": [0, 0, 0], "max": [1, 1, 1], "material": "white",
+           "transform": [[1e-5, 0, 0, 0], [0, 1e-5, 0, 0], [0, 0, 1e-5, 0]]}
+    load_scene(with_change("shapes.0", box))  # a uniform scale is not singular, however small

@@ -43,3 +43,33 @@ def test_render_says_it_loads_the_kernels_before_its_progress_bar(tmp_path, caps
     assert said < err.index("render:"), err  # before the progress bar
     assert main(["render", str(scene), "--spp", "1", "-o", str(tmp_path / "b.png"), "--no-progress"]) == 0
     assert "loading" not in capsys.readouterr().err
+
+
+def test_render_refuses_a_plan_over_max_rays_and_says_when_the_tolerance_is_out_of_reach(tmp_path, capsys):
+    # audit: a tolerance of 1e-300 planned 5e9 rays on a 16^2 image and ran on without a word;
+    # an image_relmse plan capped at n_max said nothing either
+    import re
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 3)))
+    assert main(["render", str(scene), "--tolerance", "1e-300", "--mode", "pixel_absolute", "--max-rays", "1e6",
+                 "-o", str(tmp_path / "a"), "--no-progress"]) == 2
+    assert re.search(r"the plan predicts .* rays, over --max-rays 1e\+06: raise the tolerance", capsys.readouterr().err)
+    assert not (tmp_path / "a" / "image.exr").exists()
+    assert main(["render", str(scene), "--tolerance", "1e-9", "--mode", "image_relmse", "--max-rays", "1e9",
+                 "-o", str(tmp_path / "b"), "--no-progress", "--pilot-spp", "4"]) == 0
+    err = capsys.readouterr().err
+    assert "note: 9 pixels need more than the cap of" in err and "not the 1e-09 asked for" in err
+
+
+def test_render_flag_errors_name_the_flag(tmp_path, capsys):
+    import re
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 3)))
+    for args, message in ((["--tolerance", "0.1", "--pilot-spp", "1"], r"^--pilot-spp: pilot_spp must be >= 2"),
+                          (["--tolerance", "1e40"], r"^--tolerance: tolerance value must be at most"),
+                          (["--spp", "1", "--max-depth", "5000"], r"^--max-depth must be in \[1, 1024\]")):
+        out = tmp_path / "x.png" if "--spp" in args else tmp_path / "x"
+        assert main(["render", str(scene), *args, "-o", str(out)]) == 2
+        assert re.match("tolfarm render: error: " + message.lstrip("^"), capsys.readouterr().err), args
