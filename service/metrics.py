@@ -60,21 +60,23 @@ class MeteredQueue(Queue):
 
     def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
                     predicted_error: float | None = None, verify: bool = False,
-                    pilot_results: int | None = None) -> bool:
-        ok = super().queue_final(d, priority, task_ids, predicted_rays, predicted_error, verify, pilot_results)
+                    pilot_results: int | None = None, **writes) -> bool:
+        ok = super().queue_final(d, priority, task_ids, predicted_rays, predicted_error, verify,
+                                 pilot_results, **writes)
         if ok:
             self._committed(d, 0)
         return ok
 
-    def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int) -> bool:
-        ok = super().queue_pilot(d, priority, task_ids, pilot_results)
+    def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int,
+                    **writes) -> bool:
+        ok = super().queue_pilot(d, priority, task_ids, pilot_results, **writes)
         if ok:
             self._committed(d, 0)
         return ok
 
     def queue_topup(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
-                    verdict: str) -> bool:
-        ok = super().queue_topup(d, priority, task_ids, predicted_rays, verdict)
+                    verdict: str, **writes) -> bool:
+        ok = super().queue_topup(d, priority, task_ids, predicted_rays, verdict, **writes)
         if ok:
             self._committed(d, 0)
         return ok

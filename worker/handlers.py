@@ -132,21 +132,19 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
     return out
 
 
-def store_tasks(r: redis.Redis, job_id: str, ids: list[str], tasks: list) -> None:
-    """Write task specs (TaskSpec or renderer Task) under their ids, 256 per command. Rewriting
-    them on a retry is harmless: the same decision gives the same bytes."""
-    pipe = r.pipeline(transaction=False)
-    for i in range(0, len(tasks), 256):
-        pipe.hset(keys.job_tasks(job_id), mapping={
-            ids[j]: TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates).pack()
-            for j, t in enumerate(tasks[i:i + 256], start=i)})
-    pipe.execute()
+def pack_tasks(ids: list[str], tasks: list) -> dict[str, bytes]:
+    """Task specs (TaskSpec or renderer Task) by id, packed, for the queueing scripts to write
+    (worker/lua.py QUEUE_*: only once their guard has passed, so a stale delivery writes none)."""
+    return {i: TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates).pack()
+            for i, t in zip(ids, tasks)}
 
 
 def schedule(ctx: Context, d: Delivery) -> str:
     """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once; or, for a
     tolerance job whose pilot is too small (renderer.job.more_pilot, as the local renderer
-    decides), one more pilot round, queued exactly once per round (ids continuing p<n>)."""
+    decides), one more pilot round, queued exactly once per round (ids continuing p<n>). The
+    plan and the task specs are written by the queueing script itself, after its guard: a
+    stale or cancelled scheduler writes nothing."""
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)  # the job's state: START has just read it
     t0 = time.perf_counter()
@@ -156,29 +154,26 @@ def schedule(ctx: Context, d: Delivery) -> str:
     if info.spec.tolerance is not None:
         more = rjob.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
         if more:
+            # ids from the results read: a stale delivery that read part of a later round gets
+            # ids of queued tasks, which is why the specs go in the guarded script, not before it
             ids = [f"p{len(pilot_results) + i}" for i in range(len(more))]
-            store_tasks(ctx.r, d.job_id, ids, more)
             ctx.checkpoint(d)
-            ok = ctx.queue.queue_pilot(d, info.spec.priority, ids, len(pilot_results))
+            ok = ctx.queue.queue_pilot(d, info.spec.priority, ids, len(pilot_results),
+                                       specs=pack_tasks(ids, more))
             return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
     times = {"scheduling": time.perf_counter() - t0}
     ids = [f"f{i}" for i in range(len(tasks))]
-    # Task specs first, then the guarded script that publishes them.
-    store_tasks(ctx.r, d.job_id, ids, tasks)
-    pipe = ctx.r.pipeline(transaction=False)
-    pipe.delete(keys.job_plan(d.job_id))
-    pipe.hset(keys.job_plan(d.job_id), mapping=plan_arrays(plan, merged.pilot, times))
-    pipe.execute()
     ctx.checkpoint(d)
     # Queued longest predicted first (renderer.tasks.longest_first): the small remainders go last,
     # so the workers run out of final tasks together. Merging stays in task-number order.
     queued = [ids[i] for i in longest_first(tasks, plan.cost)]
     verify = plan.job is not None and plan.job.verify.enabled
     ok = ctx.queue.queue_final(d, info.spec.priority, queued, plan.predicted_rays, plan.predicted_error,
-                               verify, len(pilot_results))
+                               verify, len(pilot_results), specs=pack_tasks(ids, tasks),
+                               plan=plan_arrays(plan, merged.pilot, times))
     return "scheduled" if ok else "duplicate"
 
 
@@ -219,14 +214,13 @@ def verify(ctx: Context, d: Delivery) -> str:
     tasks = rjob.topup_tasks(plan, verdict, info.width, info.height, job)
     base = int(ctx.r.hget(keys.job(d.job_id), "final_total") or 0)
     ids = [f"f{base + i}" for i in range(len(tasks))]
-    store_tasks(ctx.r, d.job_id, ids, tasks)
     ctx.checkpoint(d)
     queued = [ids[i] for i in longest_first(tasks, plan.cost_sample)]
     summary = {**verdict.summary(), "skipped_for": limited}
     # the job's predicted final rays were the whole plan's; now they are what the rounds render
     predicted = int(np.ceil(plan.total_rays))  # FinalPlan.predicted_rays of the scheduling task
     ok = ctx.queue.queue_topup(d, info.spec.priority, queued, so_far + rays - predicted,
-                               json.dumps(summary))
+                               json.dumps(summary), specs=pack_tasks(ids, tasks))
     return "verified" if ok else "duplicate"
 
 

@@ -41,6 +41,17 @@ local function publish(stream, kind, first, last)
     redis.call('XADD', stream, '*', 'job', job_id, 'task', ARGV[i], 'kind', kind)
   end
 end
+
+-- HSET the n field/value pairs ARGV[first..first + 2n - 1] into key, 256 pairs per command (Lua's
+-- unpack has a stack limit); returns the index after them. The queueing scripts write task specs
+-- and the plan this way, after their guard: a stale or refused caller writes nothing.
+local function hset_pairs(key, first, n)
+  local last = first + 2 * n - 1
+  for i = first, last, 512 do
+    redis.call('HSET', key, unpack(ARGV, i, math.min(i + 511, last)))
+  end
+  return last + 1
+end
 """
 
 # How many unfinished jobs an in-flight set (service.keys.in_flight) holds, once it is at `limit`
@@ -157,30 +168,38 @@ end
 """
 
 # The scheduling task's commit: exactly once per job (state must be `scheduling`, final_total
-# unset, the plan made from the whole pilot), record the plan's totals and queue the final tasks
-# (specs already in TASKS).
+# unset, the plan made from the whole pilot), then, and only then, write the plan and the final
+# task specs, record the plan's totals and queue the final tasks. The writes are behind the guard
+# because a stale delivery (its lease lapsed, another worker scheduled the job since) or one whose
+# job was cancelled meanwhile must change nothing: specs written before the guard overwrote queued
+# tasks' specs, and a plan written after the job ended lost the retention's TTL.
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
 # ARGV[5] group, [6] entry id, [7] predicted final rays, [8] predicted error ('' if none),
 # [9] '1' if the final stage is to be verified (renderer.verify), [10] pilot results the plan
-# merged ('' : unchecked), [11..] final task ids.
+# merged ('' : unchecked), [11] np, then np plan field/value pairs, then ns, then ns (task id, spec)
+# pairs, then the final task ids in queueing order.
 QUEUE_FINAL = PRELUDE + WHOLE_PILOT + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
    or not whole_pilot(ARGV[10]) then return 0 end
-local n = #ARGV - 10
+redis.call('DEL', PLAN)
+local i = hset_pairs(PLAN, 12, tonumber(ARGV[11]))
+i = hset_pairs(TASKS, i + 1, tonumber(ARGV[i]))
+local n = #ARGV - i + 1
 redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
            'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final', 'verify', ARGV[9])
 if ARGV[8] ~= '' then redis.call('HSET', JOB, 'predicted_error', ARGV[8]) end
 if n == 0 then set_state('done') return 1 end
 set_state('final')
-publish(KEYS[9], 'final', 11, #ARGV)
+publish(KEYS[9], 'final', i, #ARGV)
 return 1
 """
 
 # The scheduling task's other commit: the pilot is too small (renderer.job.more_pilot), so one
-# more pilot round is queued (specs already in TASKS, ids continuing p<n>), exactly once per
+# more pilot round is queued (its specs written here, behind the guard, as QUEUE_FINAL's: ids
+# continuing p<n>), exactly once per
 # round: state `scheduling`, final_total unset and pilot_total = pilot_done = the results the
 # decision merged (a second delivery of the same round's task, or a stale one of an earlier
 # round, finds pilot_total grown or the state `pilot` and does nothing). The job goes back to
@@ -188,40 +207,46 @@ return 1
 # queues the scheduling task s<rounds - 1>: a fresh id, so TRIES does not add up deliveries of
 # several rounds toward MAX_DELIVERIES).
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
-# ARGV[5] group, [6] entry id, [7] pilot results the decision merged, [8..] the round's task ids.
+# ARGV[5] group, [6] entry id, [7] pilot results the decision merged, [8] ns, then ns (task id,
+# spec) pairs, then the round's task ids.
 QUEUE_PILOT = PRELUDE + WHOLE_PILOT + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
-local n = #ARGV - 7
+local first = 9 + 2 * tonumber(ARGV[8])
+local n = #ARGV - first + 1
 if n == 0 or state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
    or not whole_pilot(ARGV[7]) then return 0 end
+hset_pairs(TASKS, 9, tonumber(ARGV[8]))
 local rounds = tonumber(redis.call('HGET', JOB, 'pilot_rounds') or '1') + 1
 redis.call('HINCRBY', JOB, 'pilot_total', n)
 redis.call('HSET', JOB, 'pilot_rounds', rounds, 'stage', 'pilot')
 set_state('pilot')
-publish(KEYS[9], 'pilot', 8, #ARGV)
+publish(KEYS[9], 'pilot', first, #ARGV)
 return 1
 """
 
 # The verification task's commit: exactly once per job (state `final`, stage `verify`, `verified`
-# unset), record the verdict and queue the top-up tasks (specs already in TASKS) as more final
-# tasks, or finish the job if there are none. KEYS[8] = control stream (the entry's), KEYS[9] =
-# the job's priority stream. ARGV[5] group, [6] entry id, [7] the change of the job's predicted
-# final rays (the top-up's, less the part of a two-round plan its first round left out), [8] the
-# verdict (JSON), [9..] top-up task ids.
+# unset), then write the top-up tasks' specs (behind the guard, as QUEUE_FINAL's: a stale
+# delivery that merged some top-up results would otherwise overwrite queued top-up specs), record
+# the verdict and queue them as more final tasks, or finish the job if there are none. KEYS[8] =
+# control stream (the entry's), KEYS[9] = the job's priority stream. ARGV[5] group, [6] entry id,
+# [7] the change of the job's predicted final rays (the top-up's, less the part of a two-round
+# plan its first round left out), [8] the verdict (JSON), [9] ns, then ns (task id, spec) pairs,
+# then the top-up task ids.
 QUEUE_TOPUP = PRELUDE + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'final' or redis.call('HGET', JOB, 'stage') ~= 'verify'
    or redis.call('HEXISTS', JOB, 'verified') == 1 then return 0 end
-local n = #ARGV - 8
+local first = hset_pairs(TASKS, 10, tonumber(ARGV[9]))
+local n = #ARGV - first + 1
 redis.call('HSET', JOB, 'verified', now, 'verdict', ARGV[8], 'stage', 'final')
 redis.call('HINCRBY', JOB, 'final_total', n)
 redis.call('HINCRBY', JOB, 'final_predicted_rays', ARGV[7])
 if n == 0 then set_state('done') return 1 end
-publish(KEYS[9], 'final', 9, #ARGV)
+publish(KEYS[9], 'final', first, #ARGV)
 return 1
 """
 

@@ -96,6 +96,12 @@ def _text(v: bytes | str) -> str:
     return v.decode() if isinstance(v, bytes) else v
 
 
+def _pairs(mapping: dict | None) -> list:
+    """A hash's fields as the queueing scripts take them: their count, then field, value, ..."""
+    mapping = mapping or {}
+    return [len(mapping), *(x for kv in mapping.items() for x in kv)]
+
+
 def _delivery(stream: str, entry_id, fields: dict, reclaimed: bool = False) -> Delivery:
     f = {_text(k): _text(v) for k, v in fields.items()}
     return Delivery(stream, _text(entry_id), f["job"], f["task"], f["kind"], reclaimed)
@@ -246,32 +252,39 @@ class Queue:
 
     def queue_final(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
                     predicted_error: float | None = None, verify: bool = False,
-                    pilot_results: int | None = None) -> bool:
-        """Commit the scheduling task: queue the final tasks, exactly once per job. verify: run
+                    pilot_results: int | None = None, *, specs: dict[str, bytes] | None = None,
+                    plan: dict[str, bytes] | None = None) -> bool:
+        """Commit the scheduling task: write the plan hash and the final tasks' specs (task id ->
+        packed TaskSpec) and queue the final tasks in task_ids' order, exactly once per job; a
+        refused commit (stale delivery, job no longer scheduling) writes nothing. verify: run
         the verification task after the last of them (renderer.verify). pilot_results: how many
         pilot results the plan merged; refused unless that is the whole pilot (None: unchecked)."""
         pe = "" if predicted_error is None else repr(float(predicted_error))
         seen = "" if pilot_results is None else int(pilot_results)
         out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority)],
                               [keys.GROUP, d.entry_id, int(predicted_rays), pe, "1" if verify else "0",
-                               seen, *task_ids])
+                               seen, *_pairs(plan), *_pairs(specs), *task_ids])
         return bool(out)
 
-    def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int) -> bool:
+    def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int, *,
+                    specs: dict[str, bytes] | None = None) -> bool:
         """Commit the scheduling task the other way: the pilot is too small (renderer.job.more_pilot),
-        queue one more pilot round (the job goes back to `pilot`), exactly once per round.
-        pilot_results: how many pilot results the decision merged (must be the whole pilot)."""
+        write the round's specs and queue it (the job goes back to `pilot`), exactly once per
+        round; refused: nothing written. pilot_results: how many pilot results the decision
+        merged (must be the whole pilot)."""
         out = self.job_script("QUEUE_PILOT", d.job_id, [d.stream, keys.stream(priority)],
-                              [keys.GROUP, d.entry_id, int(pilot_results), *task_ids])
+                              [keys.GROUP, d.entry_id, int(pilot_results), *_pairs(specs), *task_ids])
         return bool(out)
 
     def queue_topup(self, d: Delivery, priority: int, task_ids: list[str], predicted_rays: int,
-                    verdict: str) -> bool:
-        """Commit the verification task: record its verdict (JSON) and queue the top-up tasks as
-        more final tasks (none: the job is done), exactly once per job. predicted_rays: the change
-        of the job's predicted final rays (may be negative: renderer.reallocate's two rounds)."""
+                    verdict: str, *, specs: dict[str, bytes] | None = None) -> bool:
+        """Commit the verification task: record its verdict (JSON), write the top-up tasks' specs
+        and queue them as more final tasks (none: the job is done), exactly once per job; refused:
+        nothing written. predicted_rays: the change of the job's predicted final rays (may be
+        negative: renderer.reallocate's two rounds)."""
         out = self.job_script("QUEUE_TOPUP", d.job_id, [d.stream, keys.stream(priority)],
-                              [keys.GROUP, d.entry_id, int(predicted_rays), verdict, *task_ids])
+                              [keys.GROUP, d.entry_id, int(predicted_rays), verdict, *_pairs(specs),
+                               *task_ids])
         return bool(out)
 
     def fail(self, d: Delivery, error: str, *, dead: bool = False, refused: bool = False) -> str:

@@ -1,0 +1,127 @@
+"""The scheduling handler against a real Redis when its delivery is stale or its job ended: it
+writes nothing (no task spec, no plan), so queued tasks keep their specs, the image does not
+change and no key of a finished job loses its TTL."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import small_scene
+
+from renderer.scene import load_scene
+from service import keys
+from service.assembly import merge_results
+from service.jobs import JobStore
+from service.jobspec import JobSpec
+from service.scheduling import pilot_tasks
+from worker import handlers
+from worker.handlers import Abandon
+from worker.loop import Worker
+from worker.queue import Queue
+
+# A 5 x 5 Cornell box at 2 pilot samples per pixel sees too few light hits: its pilot grows in
+# three rounds (renderer.job.more_pilot; tests/service/test_farm_e2e.py checks that case).
+TOLERANCE = {"mode": "image_relmse", "value": 0.02}
+JOB = dict(tolerance=TOLERANCE, pilot={"spp": 2}, tile_size=4, task_rays=50_000, seed=1)
+
+
+def submit(store: JobStore, doc: dict, **kw) -> str:
+    scene = load_scene(doc)
+    sid = store.put_scene(scene)
+    spec = JobSpec(scene_id=sid, **{**JOB, **kw})
+    return store.create(spec, sid, scene.camera.width, scene.camera.height,
+                        pilot_tasks(spec, scene.camera.width, scene.camera.height))
+
+
+@pytest.fixture
+def store(r):
+    s = JobStore(r, retention=600)
+    s.queue.ensure_groups()
+    return s
+
+
+def stale_schedule_delivery(r, store):
+    """A job whose first scheduling task 's' was taken by a worker that then stalled (its lease
+    lapsed, test-aged with XCLAIM IDLE); another worker took it over and queued the second pilot
+    round. Returns (job, the stalled worker's delivery)."""
+    job = submit(store, small_scene(5, 5))
+    assert Worker(r, block_ms=50).run(max_tasks=4) == 4  # round 1: four 4x4 tiles
+    stalled = Queue(r, "stalled")
+    d = stalled.take(block_ms=0)
+    assert (d.kind, d.task_id) == (keys.KIND_SCHEDULE, keys.SCHEDULE_TASK_ID)
+    stalled.start(d)
+    stalled.age_entry(d, keys.LEASE_MS + 1)
+    assert Worker(r, block_ms=50).run(max_tasks=1) == 1  # reclaims 's', queues round 2
+    j = store.get(job)
+    assert (j.state, j.get("pilot_total"), j.get("pilot_rounds")) == ("pilot", 8, 2)
+    return job, d
+
+
+def run_stale(r, d) -> str:
+    w = Worker(r, consumer="stalled")
+    return handlers.schedule(w._context(), d)
+
+
+@pytest.mark.timeout(180)
+def test_a_stale_scheduler_leaves_queued_specs_and_the_image_alone(r, store):
+    """The stalled worker resumes while round 2 is half committed (p4, p5 in; p6, p7 queued):
+    it reads 6 pilot results and decides a round p6.. of its own. The guarded commit refuses it
+    and it writes no spec: p6, p7 keep their bytes, and the job ends with the local renderer's
+    image bit for bit."""
+    from renderer.budget import Tolerance
+    from renderer.geometry import compile_scene
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from renderer.tracer import TraceSettings
+
+    job, d = stale_schedule_delivery(r, store)
+    assert Worker(r, block_ms=50).run(max_tasks=2) == 2  # p4, p5
+    before = r.hgetall(keys.job_tasks(job))
+    assert run_stale(r, d) == "duplicate"
+    assert r.hgetall(keys.job_tasks(job)) == before  # every spec byte-identical, none added
+    assert not r.exists(keys.job_plan(job))
+
+    Worker(r, block_ms=50).run(idle_exit=0.5)
+    j = store.get(job)
+    assert j.state == "done", j.get("error")
+    scene = load_scene(small_scene(5, 5))
+    local = render_to_tolerance(compile_scene(scene), JobSettings(
+        tolerance=Tolerance(mode="image_relmse", value=0.02), pilot_spp=2, tile=4, task_rays=50_000),
+        1, TraceSettings(max_depth=scene.max_depth))
+    assert local.schedule.pilot_rounds == 3
+    merged = merge_results(store.results(job), 25, include_pilot=False)
+    assert np.array_equal(merged.sums.image().reshape(5, 5, 3), local.out.image)
+
+
+def ttls(r, job: str) -> dict[str, int]:
+    """TTL of each existing key of the job (-1: none)."""
+    return {k: r.ttl(k) for k in keys.job_keys(job) if r.exists(k)}
+
+
+@pytest.mark.timeout(120)
+def test_a_cancelled_or_stale_scheduler_leaves_no_key_without_the_ttl(r, store):
+    """Cancelled while its scheduling task runs, or done before a stale scheduling task finishes:
+    the job's keys carry the retention's TTL, and the scheduler writes no plan (it used to DEL and
+    HSET the plan hash after the cancel had set the EXPIRE, leaving it for ever)."""
+    job = submit(store, small_scene(5, 5), pilot={"spp": 8})  # enough hits: one pilot round
+    assert Worker(r, block_ms=50).run(max_tasks=4) == 4
+    q = Queue(r, "scheduler")
+    d = q.take(block_ms=0)
+    q.start(d)
+    assert store.cancel(job) == (True, "scheduling")
+    with pytest.raises(Abandon):
+        handlers.schedule(Worker(r, consumer="scheduler")._context(), d)
+    assert not r.exists(keys.job_plan(job))
+    assert ttls(r, job) and all(t > 0 for t in ttls(r, job).values()), ttls(r, job)
+
+    job = submit(store, small_scene(5, 5), pilot={"spp": 8})
+    assert Worker(r, block_ms=50).run(max_tasks=4) == 4
+    d = q.take(block_ms=0)
+    q.start(d)
+    q.age_entry(d, keys.LEASE_MS + 1)
+    Worker(r, block_ms=50).run(idle_exit=0.5)  # reclaims 's' and runs the job to its end
+    assert store.get(job).state == "done"
+    plan = r.hgetall(keys.job_plan(job))
+    with pytest.raises(Abandon):
+        handlers.schedule(Worker(r, consumer="scheduler")._context(), d)
+    assert r.hgetall(keys.job_plan(job)) == plan
+    assert all(t > 0 for t in ttls(r, job).values()), ttls(r, job)
