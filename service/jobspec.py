@@ -46,6 +46,8 @@ class PilotSettings(_Strict):
 class Limits(_Strict):
     max_spp: int | None = Field(None, ge=1, description="cap on camera samples per pixel")
     max_rays: int | None = Field(None, ge=1, description="cap on the job's predicted total rays")
+    max_tasks: int | None = Field(None, ge=1, description=(
+        "cap on the tasks of each stage (the final stage's are made coarser to fit)"))
 
 
 # The forms of an inline scene (renderer.mitsuba_import.import_scene): tolfarm's own document (its

@@ -10,6 +10,7 @@ in which results arrive (service/assembly.py merges by task number).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 
@@ -203,8 +204,44 @@ def check_limits(spec: JobSpec, plan: FinalPlan) -> None:
                           f"{spec.limits.max_rays}")
 
 
-def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskSpec]:
-    """Final tasks of roughly equal predicted cost sum(N_p * C_p): as many tasks as pilot tiles.
+def task_limit(spec: JobSpec) -> int:
+    """The most tasks a stage of this job may have: limits.max_tasks (the API stores the farm's
+    MAX_TASKS there, service/routers/jobs.py farm_limits), else the farm's default."""
+    if spec.limits.max_tasks is not None:
+        return spec.limits.max_tasks
+    from service.settings import Settings
+    return Settings.model_fields["max_tasks"].default
+
+
+def first_round_limit(limit: int, verify: bool) -> int:
+    """Tasks the scheduling stage's cut may take of a stage limit: all of it, or, if the
+    verification round may add top-up tasks to the same (final) stage, the larger half, leaving
+    the rest for them (the limit only binds on jobs cut into more tasks than that)."""
+    return limit - limit // 2 if verify else limit
+
+
+def fit_tasks(cut, job: "rjob.JobSettings", N: np.ndarray, cost: np.ndarray, limit: int) -> list:
+    """cut(job) (renderer.job.final_tasks or topup_tasks with these settings), made coarser until
+    it gives at most `limit` tasks: a tiny task_rays would otherwise make thousands or millions of
+    final tasks. renderer.job.cut_tasks closes a task every `size` predicted rays, so it makes at
+    most ceil(total / size) tasks: the size is raised to total / limit before cutting (rounding
+    may leave one over: then doubled). The job's own settings are kept where they fit."""
+    total = float(np.sum(N * np.maximum(cost, 1.0)))
+    if total > 0 and total / job.task_rays > limit - 1 or job.min_tasks > limit:
+        job = dataclasses.replace(job, task_rays=max(job.task_rays, total / limit * (1 + 1e-9), 1.0),
+                                  min_tasks=min(job.min_tasks, limit))
+    for _ in range(64):
+        tasks = cut(job)
+        if len(tasks) <= limit:
+            return tasks
+        job = dataclasses.replace(job, task_rays=2 * job.task_rays, min_tasks=1)
+    raise PlanRefused(f"the final stage cannot be cut into {limit} tasks or fewer (limits.max_tasks)")
+
+
+def cut_final(plan: FinalPlan, width: int, height: int, tile: int,
+              max_tasks: int | None = None) -> list[TaskSpec]:
+    """Final tasks of roughly equal predicted cost sum(N_p * C_p): as many tasks as pilot tiles,
+    and never more than max_tasks (None: no limit).
 
     Pixels are walked tile by tile (locality for the Embree caches) and cut where the running cost
     crosses a multiple of the target, so a tile of expensive pixels becomes several tasks of few
@@ -212,10 +249,13 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskS
     task each, and each piece goes to the task its cost midpoint falls in: every task then costs
     at most 1.5 targets.
 
-    Tolerance plans are cut by renderer.job.final_tasks, exactly as the local renderer cuts them."""
+    Tolerance plans are cut by renderer.job.final_tasks, exactly as the local renderer cuts them
+    unless that makes more than max_tasks (then coarser, fit_tasks: same samples, fewer tasks)."""
     if plan.schedule is not None:
-        return [TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates)
-                for t in rjob.final_tasks(plan.schedule.plan, width, height, plan.job)]
+        p, cut = plan.schedule.plan, lambda job: rjob.final_tasks(plan.schedule.plan, width, height, job)
+        tasks = (cut(plan.job) if max_tasks is None else
+                 fit_tasks(cut, plan.job, rjob.final_samples(p, plan.job), p.cost_sample, max_tasks))
+        return [TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates) for t in tasks]
     order = np.concatenate(tile_pixels(width, height, tile))
     n_samples = plan.samples[order]
     keep = n_samples > 0
@@ -224,6 +264,8 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int) -> list[TaskS
         return []
     c = plan.cost[order]
     n_tasks = -(-width * height // (tile * tile))
+    if max_tasks is not None:  # the cut makes at most n_tasks tasks
+        n_tasks = min(n_tasks, max_tasks)
     target = max(float(np.sum(n_samples * c)) / n_tasks, 1.0)
     # Split expensive pixels into k pieces of consecutive sample ranges.
     k = np.maximum(np.ceil(n_samples * c / (0.5 * target)), 1).astype(np.int64)

@@ -19,7 +19,8 @@ from service import keys
 from service.assembly import merge_results, pack_result
 from service.codec import pack_arrays
 from service.jobspec import JobSpec
-from service.scheduling import FinalPlan, TaskSpec, check_fields, cut_final, plan_final, stored_check
+from service.scheduling import (FinalPlan, TaskSpec, check_fields, cut_final, first_round_limit, fit_tasks,
+                                plan_final, stored_check, task_limit)
 from worker.queue import Delivery, Queue
 from worker.scenes import SceneCache
 
@@ -163,14 +164,15 @@ def schedule(ctx: Context, d: Delivery) -> str:
             return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
-    tasks = cut_final(plan, info.width, info.height, info.spec.tile_size)
+    verify = plan.job is not None and plan.job.verify.enabled
+    tasks = cut_final(plan, info.width, info.height, info.spec.tile_size,
+                      first_round_limit(task_limit(info.spec), verify))
     times = {"scheduling": time.perf_counter() - t0}
     ids = [f"f{i}" for i in range(len(tasks))]
     ctx.checkpoint(d)
     # Queued longest predicted first (renderer.tasks.longest_first): the small remainders go last,
     # so the workers run out of final tasks together. Merging stays in task-number order.
     queued = [ids[i] for i in longest_first(tasks, plan.cost)]
-    verify = plan.job is not None and plan.job.verify.enabled
     ok = ctx.queue.queue_final(d, info.spec.priority, queued, plan.predicted_rays, plan.predicted_error,
                                verify, len(pilot_results), specs=pack_tasks(ids, tasks),
                                plan=plan_arrays(plan, merged.pilot, times))
@@ -210,9 +212,13 @@ def verify(ctx: Context, d: Delivery) -> str:
     so_far = int(np.ceil(np.sum(verdict.first * plan.cost_sample)))
     if info.spec.limits.max_rays is not None and so_far + rays > info.spec.limits.max_rays:
         extra, rays, limited = np.zeros_like(extra), 0, "limits.max_rays"
-    verdict = dataclasses.replace(verdict, extra=extra)
-    tasks = rjob.topup_tasks(plan, verdict, info.width, info.height, job)
     base = int(ctx.r.hget(keys.job(d.job_id), "final_total") or 0)
+    room = task_limit(info.spec) - base  # the top-up tasks join the final stage's
+    if room <= 0 and extra.any():
+        extra, rays, limited = np.zeros_like(extra), 0, "limits.max_tasks"
+    verdict = dataclasses.replace(verdict, extra=extra)
+    tasks = fit_tasks(lambda j: rjob.topup_tasks(plan, verdict, info.width, info.height, j), job,
+                      extra, plan.cost_sample, max(room, 1))
     ids = [f"f{base + i}" for i in range(len(tasks))]
     ctx.checkpoint(d)
     queued = [ids[i] for i in longest_first(tasks, plan.cost_sample)]

@@ -135,9 +135,10 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
     check_limits(spec, width, height, settings)
     spec = farm_limits(spec, settings)
     tiles = -(-width // spec.tile_size) * -(-height // spec.tile_size)  # counted before any is built
-    if tiles > settings.max_tasks:
+    max_tasks = min(settings.max_tasks, spec.limits.max_tasks or settings.max_tasks)
+    if tiles > max_tasks:
         raise field_error(422, ["body", "tile_size"], f"{tiles} pilot tiles exceed the limit of "
-                                                      f"{settings.max_tasks}: use larger tiles")
+                                                      f"{max_tasks}: use larger tiles")
     tasks = pilot_tasks(spec, width, height)
     try:  # the limit again, atomically with the admission (two submissions may both pass above)
         job_id = store.create(spec, scene_id, width, height, tasks, owner=owner,
@@ -150,13 +151,16 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
 
 def farm_limits(spec: JobSpec, settings) -> JobSpec:
     """A tolerance job's N is only known at scheduling: store the farm's caps in its limits (the
-    tighter of the job's and the farm's), so the scheduling stage refuses a plan over either."""
+    tighter of the job's and the farm's), so the scheduling stage refuses a plan over either, and
+    cuts its final stage into no more than max_tasks tasks (the worker does not read the API's
+    settings)."""
     if spec.tolerance is None:
         return spec
     lim = spec.limits
     return spec.model_copy(update={"limits": lim.model_copy(update={
         "max_rays": min(settings.max_rays, lim.max_rays or settings.max_rays),
-        "max_spp": min(settings.max_spp, lim.max_spp or settings.max_spp)})})
+        "max_spp": min(settings.max_spp, lim.max_spp or settings.max_spp),
+        "max_tasks": min(settings.max_tasks, lim.max_tasks or settings.max_tasks)})})
 
 
 def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:

@@ -3,6 +3,8 @@ writes nothing (no task spec, no plan), so queued tasks keep their specs, the im
 change and no key of a finished job loses its TTL."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from conftest import small_scene
@@ -125,3 +127,31 @@ def test_a_cancelled_or_stale_scheduler_leaves_no_key_without_the_ttl(r, store):
         handlers.schedule(Worker(r, consumer="scheduler")._context(), d)
     assert r.hgetall(keys.job_plan(job)) == plan
     assert all(t > 0 for t in ttls(r, job).values()), ttls(r, job)
+
+
+@pytest.mark.timeout(120)
+def test_the_final_stage_never_has_more_tasks_than_the_limit(r, store):
+    """limits.max_tasks (the farm's MAX_TASKS, stored by the API) caps the final stage, top-up
+    included: with the smallest task_rays the renderer's cut makes dozens of tasks of an 8 x 8
+    image; the scheduling stage makes them coarser (the same samples per pixel, fewer tasks)."""
+    from renderer import job as rjob
+    from service.scheduling import stored_check
+
+    job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=1000,
+                 limits={"max_tasks": 6})
+    assert store.get(job).spec.limits.max_tasks == 6
+    Worker(r, block_ms=50).run(idle_exit=0.5)
+    j = store.get(job)
+    assert j.state == "done", j.get("error")
+    assert j.get("pilot_rounds", 1) == 1 and 0 < j.get("final_total") <= 6
+    plan, _ = stored_check({k.decode(): v for k, v in r.hgetall(keys.job_plan(job)).items()})
+    settings = j.spec.job_settings()
+    assert len(rjob.final_tasks(plan, 8, 8, settings)) > 6  # the renderer's own cut: over the limit
+    from service.scheduling import TaskSpec
+    first = [TaskSpec.unpack(r.hget(keys.job_tasks(job), f"f{i}")) for i in range(j.get("final_total"))]
+    count = np.zeros(64, np.int64)
+    for t in first:
+        np.add.at(count, t.pixels, t.sample_count)
+    topup = json.loads(j.get("verdict"))
+    assert np.array_equal(count, merge_results(store.results(job), 64, include_pilot=False).sums.count)
+    assert np.all(count >= rjob.final_samples(plan, settings)), topup
