@@ -88,10 +88,13 @@ class JobStore:
         raises InFlightFull otherwise: the check and the admission cannot be interleaved."""
         job_id = uuid.uuid4().hex
         ids = [f"p{i}" for i in range(len(pilot))]
-        pipe = self.r.pipeline(transaction=False)
+        # MULTI: the specs and their provisional TTL (keys.SUBMIT_TTL) land together, so an API
+        # killed before CREATE_JOB leaks nothing; CREATE_JOB removes the TTL
+        pipe = self.r.pipeline(transaction=True)
         for i in range(0, len(pilot), 256):
             pipe.hset(keys.job_tasks(job_id), mapping={ids[j]: pilot[j].pack()
                                                        for j in range(i, min(i + 256, len(pilot)))})
+        pipe.expire(keys.job_tasks(job_id), keys.SUBMIT_TTL)
         pipe.execute()
         fields = {"spec": spec.stored(scene_id).model_dump_json(), "scene_id": scene_id,
                   "width": width, "height": height, "priority": spec.priority, "owner": owner,

@@ -72,6 +72,12 @@ WORKER_FORGET_AFTER = 3600.0
 # fetch the image the next morning, short enough that a busy farm's memory stays bounded.
 RETENTION = 7 * 24 * 3600
 
+# A submission writes its pilot task specs, then creates the job (CREATE_JOB) in a second round
+# trip; the specs carry this TTL until CREATE_JOB persists them with the job, so an API killed
+# between the two leaves nothing behind for good. Far above the milliseconds between them, even on
+# a stalled API; a job hash never exists without its specs being persisted first.
+SUBMIT_TTL = 3600
+
 # Uploaded scenes live this long after their last use (each job that uses one refreshes it).
 SCENE_RETENTION = 30 * 24 * 3600
 

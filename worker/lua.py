@@ -69,7 +69,8 @@ local function count_in_flight(set, prefix, limit)
 end
 """
 
-# Create a job whose task specs are already in TASKS, if its owner has fewer than `limit` jobs in
+# Create a job whose task specs are already in TASKS (with the provisional TTL SUBMIT_TTL, which
+# the job's admission removes: its keys then live as long as it does), if its owner has fewer than `limit` jobs in
 # flight: write the job hash, index it, queue its pilot tasks. The count and the admission are one
 # script, so concurrent submissions of one owner cannot both take the last place; a refused job's
 # task specs are deleted. KEYS[8] = pilot stream, KEYS[9] = index of all jobs, KEYS[10] = the
@@ -90,6 +91,7 @@ end
 local npairs = tonumber(ARGV[6])
 for i = 7, 6 + 2 * npairs, 2 do redis.call('HSET', JOB, ARGV[i], ARGV[i + 1]) end
 redis.call('HSET', JOB, 'created', now, 'stage', 'pilot')
+redis.call('PERSIST', TASKS)  -- the specs' provisional TTL (service.keys.SUBMIT_TTL): the job lives on
 set_state('queued')
 redis.call('ZADD', KEYS[9], now, job_id)
 publish(KEYS[8], 'pilot', 7 + 2 * npairs, #ARGV)

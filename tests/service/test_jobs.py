@@ -1,0 +1,38 @@
+"""JobStore (service/jobs.py) against a real Redis: what a submission leaves behind."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service import keys
+from service.jobs import JobStore
+from service.jobspec import JobSpec
+from service.scheduling import TaskSpec
+
+SCENE_ID = "0" * 64
+
+
+def tasks(n: int) -> list[TaskSpec]:
+    return [TaskSpec(np.array([i], np.int64), np.zeros(1, np.int64), np.ones(1, np.int64)) for i in range(n)]
+
+
+def test_a_submission_killed_before_its_job_is_created_leaks_no_specs_for_ever(r, monkeypatch):
+    """The pilot specs are written before CREATE_JOB: an API that dies between the two leaves a
+    spec hash that expires (keys.SUBMIT_TTL); a created job's specs live as long as the job."""
+    store = JobStore(r)
+    store.queue.ensure_groups()
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1})
+
+    def killed(*_a, **_k):
+        raise SystemExit("the API process dies here")
+
+    monkeypatch.setattr(store.queue, "job_script", killed)
+    with pytest.raises(SystemExit):
+        store.create(spec, SCENE_ID, 3, 1, tasks(3))
+    [leaked] = r.keys(keys.job_tasks("*"))
+    assert r.hlen(leaked) == 3 and 0 < r.ttl(leaked) <= keys.SUBMIT_TTL
+    monkeypatch.undo()
+
+    job = store.create(spec, SCENE_ID, 3, 1, tasks(3))
+    assert r.hlen(keys.job_tasks(job)) == 3 and r.ttl(keys.job_tasks(job)) == -1
+    assert r.ttl(keys.job(job)) == -1
