@@ -170,9 +170,10 @@ class JobStore:
                 start = b"(" + entries[-1][0]
         return n
 
-    def retry(self, job_id: str) -> tuple[bool, str | None]:
+    def retry(self, job_id: str, max_in_flight: int = 0) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
-        Returns (retried, state before)."""
+        Returns (retried, state before). Raises InFlightFull if its owner already has
+        max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it."""
         job = self.get(job_id)
         if job is None:
             return False, None
@@ -192,7 +193,9 @@ class JobStore:
             ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
             kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
             stream = keys.stream(job.get("priority", keys.PRIORITY_DEFAULT))
-        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, *ids])
+        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, int(max_in_flight), *ids])
+        if ok == 2:
+            raise InFlightFull(int(old), max_in_flight)
         return bool(ok), (old.decode() if old else None)
 
     def results(self, job_id: str) -> list[tuple[str, bytes]]:

@@ -308,16 +308,24 @@ return {1, state}
 """
 
 # Retry a failed job: clear its failure history, keep the committed results, re-queue the missing
-# tasks of the stage it failed in. KEYS[8] = stream for those tasks.
-# ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7..] task ids.
-RETRY = PRELUDE + r"""
+# tasks of the stage it failed in, if its owner has fewer than `limit` jobs in flight (the job
+# comes back in flight: the count and the re-admission are one step, as CREATE_JOB's).
+# KEYS[8] = stream for those tasks.
+# ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7] limit (0: none),
+# ARGV[8..] task ids. Returns {1, old state}, {0, state} (not failed) or {2, jobs in flight}.
+RETRY = PRELUDE + COUNT_IN_FLIGHT + r"""
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'failed' then return {0, state or false} end
+local limit = tonumber(ARGV[7])
+if limit > 0 then
+  local n = count_in_flight(prefix .. ':inflight:' .. (redis.call('HGET', JOB, 'owner') or ''), prefix, limit)
+  if n >= limit then return {2, n} end
+end
 redis.call('DEL', TRIES, FAILURES)
 redis.call('HDEL', JOB, 'error', 'finished')
 for i = 1, 7 do redis.call('PERSIST', KEYS[i]) end
 set_state(ARGV[5])
-publish(KEYS[8], ARGV[6], 7, #ARGV)
+publish(KEYS[8], ARGV[6], 8, #ARGV)
 return {1, state}
 """
 

@@ -197,9 +197,16 @@ def cancel_job(job_id: str, store: StoreDep, owner: Owner):
     return _transition(store, job_id, owner, store.cancel, "nothing to cancel")
 
 
-@router.post("/{job_id}/retry", response_model=JobStatus, responses=responses(404, 409))
-def retry_job(job_id: str, store: StoreDep, owner: Owner):
-    return _transition(store, job_id, owner, store.retry, "only a failed job can be retried")
+@router.post("/{job_id}/retry", response_model=JobStatus, responses=responses(404, 409, 429))
+def retry_job(job_id: str, store: StoreDep, settings: SettingsDep, owner: Owner):
+    """A retried job is in flight again: refused (429, as POST /v1/jobs) at the owner's limit."""
+    def retry(jid: str):
+        try:
+            return store.retry(jid, settings.max_jobs_in_flight)
+        except InFlightFull as full:
+            raise in_flight_refusal(full) from None
+
+    return _transition(store, job_id, owner, retry, "only a failed job can be retried")
 
 
 def _transition(store, job_id: str, owner: str, change, refusal: str) -> JobStatus:

@@ -106,6 +106,30 @@ def test_jobs_in_flight_per_token_are_limited_with_429(secured, scene_doc):
         assert alice.post("/v1/jobs", json=job_body(scene_doc)).status_code == 201
 
 
+def test_a_retry_is_refused_with_429_at_the_in_flight_limit(secured, scene_doc, r):
+    """A retried job is in flight again: at the limit the retry is the submission's 429 (same
+    body), and once a job has finished it goes through."""
+    from worker.queue import Queue
+
+    url, _ = secured
+    with client(url, ALICE) as alice:
+        failed = alice.post("/v1/jobs", json=job_body(scene_doc)).json()["id"]
+        q = Queue(r, "w")
+        d = q.take(block_ms=0)
+        assert d.job_id == failed and q.start(d)[1] == 1
+        assert q.fail(d, "boom", dead=True) == "dead"
+        others = [alice.post("/v1/jobs", json=job_body(scene_doc)).json()["id"] for _ in range(2)]
+        retry = alice.post(f"/v1/jobs/{failed}/retry")
+        assert retry.status_code == 429, retry.text
+        body = retry.json()
+        assert body["limit"] == 2 and body["jobs_in_flight"] == 2 and "limit is 2" in body["detail"]
+        assert retry.headers["retry-after"]
+        assert alice.get(f"/v1/jobs/{failed}").json()["state"] == "failed"
+        alice.delete(f"/v1/jobs/{others[0]}")
+        again = alice.post(f"/v1/jobs/{failed}/retry")
+        assert again.status_code == 200 and again.json()["state"] == "pilot"
+
+
 def test_jobs_in_flight_limit_holds_under_concurrent_submissions(secured, scene_doc, r):
     """The check and the admission are one Redis script: of many submissions fired at once by one
     token, exactly `limit` (2) are admitted, every other one is a 429 with its JSON body."""
