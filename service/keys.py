@@ -237,3 +237,7 @@ WORKER_RESTART_S = 1.0
 # still running is stuck (its task comes back after its lease); below `tolfarm up`'s 15 s wait for
 # the pool, so up never has to kill the pool's parent and orphan its children.
 WORKER_STOP_S = 10.0
+# A pool child checks this often whether its pool's parent is still alive (worker/main.py): a
+# parent killed with SIGKILL cannot forward the stop, and its orphans would keep taking tasks.
+# Once a second is free (one getppid call) and well inside WORKER_STOP_S.
+PARENT_POLL_S = 1.0

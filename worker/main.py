@@ -3,7 +3,8 @@
 Each process is an independent consumer (its own name, its own leases). The parent forwards SIGTERM
 and SIGINT to its children and waits for them (killing one still running keys.WORKER_STOP_S
 later); a child that receives either finishes or hands back its task at its next checkpoint and
-exits 0, or at once if it is still loading its kernels. A child that dies otherwise (a task that crashes its
+exits 0, or at once if it is still loading its kernels. A child whose parent died without a word
+(SIGKILL) notices within keys.PARENT_POLL_S and stops the same way, so no orphan keeps taking tasks. A child that dies otherwise (a task that crashes its
 process) is restarted, so a poison task costs its deliveries, not the pool's workers; the tasks
 it held are marked as having crashed it and are reclaimable at once (CrashReport).
 """
@@ -28,8 +29,9 @@ log = logging.getLogger("tolfarm.worker")
 
 
 def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None = None,
-          idle_exit: float | None = None) -> int:
-    """Run one worker in this process until SIGTERM/SIGINT. Returns the exit code."""
+          idle_exit: float | None = None, parent_pid: int | None = None) -> int:
+    """Run one worker in this process until SIGTERM/SIGINT, or until the process parent_pid (its
+    pool's parent, if given) is no longer its parent. Returns the exit code."""
     from worker.loop import Worker  # imports numba and Embree: only in the process that renders
 
     stop = threading.Event()
@@ -40,6 +42,9 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if parent_pid is not None:
+        threading.Thread(target=_stop_when_orphaned, args=(parent_pid, stop), name="parent-watch",
+                         daemon=True).start()
     from service.settings import Settings
 
     r = connect(redis_url)
@@ -65,6 +70,18 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
         worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
         log.info("worker %s stopped after %d tasks", worker.consumer, worker.tiles_done)
     return 0
+
+
+def _stop_when_orphaned(parent_pid: int, stop: threading.Event) -> None:
+    """Set stop once this process's parent is no longer parent_pid (it died, SIGKILL included, and
+    the process was re-parented): the worker then hands back its task at its next checkpoint and
+    exits as on SIGTERM. Polled (keys.PARENT_POLL_S): portable, where PR_SET_PDEATHSIG is Linux's
+    and fires on the death of the parent's thread that forked, not of the process."""
+    while not stop.wait(keys.PARENT_POLL_S):
+        if os.getppid() != parent_pid:
+            log.warning("the pool's parent (pid %d) is gone: stopping after handing back the "
+                        "current task", parent_pid)
+            stop.set()
 
 
 def _warm_up_unless_stopped(stop: threading.Event) -> float | None:
@@ -98,9 +115,9 @@ def _redacted(url: str) -> str:
     return Settings(redis_url=url).redacted_url()
 
 
-def _child(redis_url: str, lease_ms: int) -> None:
+def _child(redis_url: str, lease_ms: int, parent_pid: int | None = None) -> None:
     configure()  # JSON lines on stderr (service/logging_setup.py)
-    code = serve(redis_url, lease_ms)
+    code = serve(redis_url, lease_ms, parent_pid=parent_pid)
     # stopped cleanly (task handed back, heartbeat says so): leave without the interpreter's
     # teardown of numba, LLVM and Embree's thread pool, which the pool would otherwise wait for
     _leave(code)
@@ -124,7 +141,7 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     ctx = mp.get_context("spawn")  # never fork a process that may hold numba/Embree/Redis state
 
     def child(i: int):
-        return ctx.Process(target=_child, args=(redis_url, lease_ms), name=f"worker-{i}")
+        return ctx.Process(target=_child, args=(redis_url, lease_ms, os.getpid()), name=f"worker-{i}")
 
     procs = [child(i) for i in range(n)]
     stopping = threading.Event()

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import signal
 import subprocess
 import threading
@@ -56,6 +57,39 @@ def test_worker_pool_restarts_a_child_that_died(redis_url, r):
         assert proc.wait(30) == 0
     finally:
         stop(proc)
+
+
+def _alive(pid: int) -> bool:
+    """Whether pid runs (a zombie, not reaped by a container's init, counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.timeout(120)
+def test_the_pool_children_stop_when_its_parent_is_killed(redis_url, r):
+    """kill -9 of the pool's parent cannot be forwarded: each child notices it was orphaned
+    (keys.PARENT_POLL_S) and stops as on SIGTERM (heartbeat "stopped", process gone)."""
+    r.delete(keys.WORKERS)
+    proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url,
+                             "--concurrency", "2"], env=child_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: set[int] = set()
+    try:
+        beats = wait_for(lambda: len(heartbeats(r)) == 2 and heartbeats(r), 60, 0.2, "2 heartbeats")
+        children = {b["pid"] for b in beats}
+        proc.kill()
+        proc.wait(10)
+        wait_for(lambda: not any(_alive(p) for p in children), 10 * keys.PARENT_POLL_S + 10, 0.2,
+                 "the orphaned children to exit")
+        assert {b["state"] for b in heartbeats(r)} == {"stopped"}
+    finally:
+        stop(proc)
+        for pid in children:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
 
 
 @pytest.mark.timeout(120)
