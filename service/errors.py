@@ -62,9 +62,22 @@ def field_error(status: int, loc: list, msg: str, kind: str = "value_error") -> 
     return ApiError(status, "", errors=[{"loc": loc, "msg": msg, "type": kind}])
 
 
+# A 422 lists at most this many errors, then one entry counting the rest: a 2.3 MB body of 200k
+# unknown keys made an 18 MB answer that took the event loop 3.2 s (and /healthz with it); a client
+# fixes its request from the first few errors anyway.
+MAX_ERRORS = 50
+
+
 def _jsonable_errors(errors) -> list[dict]:
-    """pydantic error dicts carry the input and exception objects; keep what JSON can hold."""
+    """pydantic error dicts carry the input and exception objects; keep what JSON can hold. At
+    most MAX_ERRORS of them, then {"loc": ["body"], "type": "too_many_errors"} saying how many
+    more there were (the same shape: a list of loc / msg / type)."""
     out = []
+    if len(errors) > MAX_ERRORS:
+        more = len(errors) - MAX_ERRORS
+        return _jsonable_errors(errors[:MAX_ERRORS]) + [{
+            "loc": ["body"], "msg": f"{more} more error{'s' if more > 1 else ''} not listed "
+                                    f"(the first {MAX_ERRORS} are)", "type": "too_many_errors"}]
     for e in errors:
         msg = str(e.get("msg", ""))
         if isinstance(e.get("ctx"), dict) and e["ctx"].get("error") and e.get("type") == "json_invalid":

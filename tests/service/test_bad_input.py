@@ -347,3 +347,18 @@ def test_finished_jobs_refuse_cancel_and_a_tolerance_over_the_ray_limit_is_refus
     assert st["error"].startswith("the scheduling stage refused the plan: "), st["error"]  # not "dead-lettered"
     assert st["progress"]["final"]["tasks_total"] in (None, 0)
 
+
+
+def test_a_422_lists_at_most_max_errors_and_counts_the_rest(http):
+    """A body of 20k unknown top-level keys: the 422 lists the first MAX_ERRORS errors and one
+    entry counting the others (it used to list all of them: 18 MB for 200k keys), same shape."""
+    from service.errors import MAX_ERRORS
+
+    body = {f"k{i}": 0 for i in range(20_000)}
+    resp = http.post("/v1/jobs", json=body)
+    assert resp.status_code == 422 and len(resp.content) < 20_000
+    detail = resp.json()["detail"]
+    assert len(detail) == MAX_ERRORS + 1 and all(set(e) == {"loc", "msg", "type"} for e in detail)
+    assert detail[-1]["type"] == "too_many_errors" and detail[-1]["loc"] == ["body"]
+    more = int(detail[-1]["msg"].split()[0])
+    assert more == 20_000 - MAX_ERRORS  # every unknown key counted
