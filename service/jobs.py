@@ -135,8 +135,9 @@ class JobStore:
 
     def cancel(self, job_id: str) -> tuple[bool, str | None]:
         """Cancel a job that has not finished. Returns (cancelled, state before); state None if the
-        job does not exist. Its queued and pending tasks are released at once (`release`); its keys
-        expire after the retention."""
+        job does not exist. Its queued and pending tasks are released at once (`release`), its
+        task specs, results, plan and image deleted (TRANSITION: the room a 507 asks to free); its
+        record (the job hash) expires after the retention."""
         ok, old = self.queue.job_script("TRANSITION", job_id, [], [
             keys.CANCELLED, ",".join(s for s in keys.STATES if s not in keys.TERMINAL)])
         if ok:

@@ -298,12 +298,18 @@ return 'retry'
 """
 
 # Cancel (or any guarded transition): ARGV[5] new state, ARGV[6] comma-separated allowed states.
+# A cancelled job's heavy keys (task specs, results, plan, image cache: ~1 kB per pixel, see
+# service/capacity.py) are deleted at once: it can never run again (only a failed job can be
+# retried), and cancelling is how the 507 tells a user to free room. Its record (the job hash,
+# tries, failures) stays for the retention. Workers rendering one of its tasks find it terminal
+# at their next checkpoint or commit, and stop.
 # Returns {1, old} on success, {0, old} if refused, {0, false} if the job does not exist.
 TRANSITION = PRELUDE + r"""
 local state = redis.call('HGET', JOB, 'state')
 if not state then return {0, false} end
 if not string.find(',' .. ARGV[6] .. ',', ',' .. state .. ',', 1, true) then return {0, state} end
 set_state(ARGV[5])
+if ARGV[5] == 'cancelled' then redis.call('DEL', TASKS, RESULTS, PLAN, IMAGE) end
 return {1, state}
 """
 

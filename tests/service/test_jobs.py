@@ -36,3 +36,25 @@ def test_a_submission_killed_before_its_job_is_created_leaks_no_specs_for_ever(r
     job = store.create(spec, SCENE_ID, 3, 1, tasks(3))
     assert r.hlen(keys.job_tasks(job)) == 3 and r.ttl(keys.job_tasks(job)) == -1
     assert r.ttl(keys.job(job)) == -1
+
+
+def test_cancel_frees_the_heavy_keys_at_once_and_keeps_the_record(r):
+    """A cancelled job never runs again: its specs, results and plan go at once (what the 507
+    means by "jobs are cancelled"); its job hash stays, with the retention's TTL."""
+    from worker.queue import Queue
+    from service.assembly import pack_result
+    from renderer.accum import SampleSums
+
+    store = JobStore(r)
+    store.queue.ensure_groups()
+    job = store.create(JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1}), SCENE_ID, 3, 1, tasks(3))
+    q = Queue(r, "w")
+    d = q.take(block_ms=0)
+    q.start(d)
+    assert q.commit(d, "pilot", pack_result(np.array([0]), SampleSums.zeros(1), None), 1) == "committed"
+    r.hset(keys.job_plan(job), "samples", b"x")
+    assert store.cancel(job) == (True, "pilot")
+    for k in (keys.job_tasks(job), keys.job_results(job), keys.job_plan(job), keys.job_image(job)):
+        assert not r.exists(k), k
+    assert store.get(job).state == "cancelled" and 0 < r.ttl(keys.job(job)) <= keys.RETENTION
+    assert store.get(job).get("pilot_done") == 1
