@@ -241,3 +241,12 @@ WORKER_STOP_S = 10.0
 # parent killed with SIGKILL cannot forward the stop, and its orphans would keep taking tasks.
 # Once a second is free (one getppid call) and well inside WORKER_STOP_S.
 PARENT_POLL_S = 1.0
+
+# --- Command-line client ---------------------------------------------------------------------------
+# `tolfarm submit --wait` keeps polling through an API that is down or answers 503 (restarting, or
+# its Redis restarting from its AOF: BACKOFF_* x RETRIES above is ~5 s) for this long, backing off
+# from CLIENT_BACKOFF_BASE to CLIENT_BACKOFF_CAP seconds: the job carries on meanwhile, so a blip
+# must not end the wait; an API gone for minutes is worth saying so and stopping (rc 2).
+CLIENT_WAIT_RETRY_S = 120.0
+CLIENT_BACKOFF_BASE = 0.5
+CLIENT_BACKOFF_CAP = 10.0

@@ -1,10 +1,19 @@
 """The farm's REST API as the client uses it: one httpx client, every failure one line (CliError)."""
 from __future__ import annotations
 
+import sys
+import time
+
 import httpx
 
+from service import keys
 from service.cli import CliError
 from service.client.settings import ClientSettings
+
+
+class Unavailable(CliError):
+    """The server could not be reached or answered 503 (it, or its Redis, is restarting): worth
+    asking again for a read, never for a submission (which may have been made)."""
 
 
 def error_text(resp: httpx.Response) -> str:
@@ -38,12 +47,30 @@ class FarmClient:
             resp = self.http.request(method, path, **kw)
         except httpx.TransportError as exc:
             reason = str(exc) or type(exc).__name__
-            raise CliError(f"cannot reach the tolfarm server at {self.server} ({reason}); "
-                           "set --server or TOLFARM_SERVER") from None
+            raise Unavailable(f"cannot reach the tolfarm server at {self.server} ({reason}); "
+                              "set --server or TOLFARM_SERVER") from None
         if resp.status_code >= 400 and resp.status_code not in ok:
             hint = " (set --token or TOLFARM_TOKEN)" if resp.status_code == 401 else ""
-            raise CliError(f"{method} {path}: HTTP {resp.status_code}: {error_text(resp)}{hint}")
+            error = Unavailable if resp.status_code == 503 else CliError
+            raise error(f"{method} {path}: HTTP {resp.status_code}: {error_text(resp)}{hint}")
         return resp
+
+    def poll(self, path: str, *, retry_s: float = keys.CLIENT_WAIT_RETRY_S,
+             sleep=time.sleep, clock=time.monotonic):
+        """GET path as JSON, asking again while the server is unavailable (Unavailable: connection
+        refused, 503) with a backoff, saying so on stderr, for at most retry_s seconds; then the
+        last error, with how long it was tried. For reads while waiting on a job, which carries
+        on whatever the API does."""
+        deadline, delay = clock() + retry_s, keys.CLIENT_BACKOFF_BASE
+        while True:
+            try:
+                return self.json("GET", path)
+            except Unavailable as exc:
+                if clock() + delay > deadline:
+                    raise CliError(f"{exc} (still, after retrying for {retry_s:.0f} s)") from None
+                print(f"tolfarm: {exc}; retrying in {delay:.1f} s", file=sys.stderr, flush=True)
+                sleep(delay)
+                delay = min(2 * delay, keys.CLIENT_BACKOFF_CAP)
 
     def json(self, method: str, path: str, **kw):
         resp = self.request(method, path, **kw)

@@ -127,14 +127,15 @@ def cmd_submit(args) -> int:
 
 def follow(c, job_id: str, interval: float, show: bool) -> dict:
     """Poll the job until it finishes, with one progress bar per stage (pilot tasks, scheduling,
-    final tasks); the bar shows rays, the predicted error and the ETA. Returns the last status."""
+    final tasks); the bar shows rays, the predicted error and the ETA. Returns the last status.
+    A server unreachable or answering 503 meanwhile is retried (FarmClient.poll), for a while."""
     from tqdm import tqdm
 
     bar = tqdm(total=None, unit="task", disable=not show, dynamic_ncols=True)
     stage = None
     try:
         while True:
-            st = c.json("GET", job_path(job_id))
+            st = c.poll(job_path(job_id))  # an API or Redis restart is waited out, not fatal
             state = st["state"]
             now = "pilot" if state in ("queued", "pilot") else "final" if state in ("final", "done") else state
             prog = st["progress"].get(now) if now in ("pilot", "final") else None

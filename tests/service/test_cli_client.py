@@ -218,3 +218,59 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
                        ("/v1/jobs", {"scene": d, "format": "mitsuba_xml", "spp": 4})):
         resp = http.post(path, json=body)
         assert resp.status_code == 422 and "only mitsuba_xml is text" in resp.text, resp.text
+
+
+def test_waiting_rides_out_an_api_outage_and_a_503_then_gives_up_in_bounded_time(capsys):
+    """FarmClient.poll (what `submit --wait` and its progress loop read the job with): connection
+    refused, then a 503 (Redis restarting), then the answer; each retry said on stderr, the sleeps
+    backing off. An API that stays away ends the wait with one error after the retry window. The
+    clock and the sleeps are injected (no real waiting); the server is a real HTTP server."""
+    import http.server
+    import threading
+
+    from service import keys
+    from service.cli import CliError
+    from service.client.api import FarmClient
+    from service.client.settings import ClientSettings
+
+    port = free_port()
+    answers = [(503, {"detail": "Redis is unreachable, try again shortly"}), (200, {"state": "final"})]
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            code, body = answers.pop(0)
+            data = json.dumps(body).encode()
+            self.send_response(code)
+            self.send_header("content-type", "application/json")
+            self.send_header("content-length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+        def log_message(self, *a):
+            pass
+
+    servers, now, slept = [], [0.0], []
+
+    def sleep(s):  # the API comes up (binds its port) during the first back-off
+        if not slept:
+            servers.append(http.server.HTTPServer(("127.0.0.1", port), Handler))
+            threading.Thread(target=servers[0].serve_forever, daemon=True).start()
+        slept.append(s)
+        now[0] += s
+
+    try:
+        with FarmClient(ClientSettings(server=f"http://127.0.0.1:{port}")) as c:
+            assert c.poll("/v1/jobs/x", sleep=sleep, clock=lambda: now[0]) == {"state": "final"}
+    finally:
+        for server in servers:
+            server.shutdown()
+            server.server_close()
+    err = capsys.readouterr().err
+    assert slept == [keys.CLIENT_BACKOFF_BASE, 2 * keys.CLIENT_BACKOFF_BASE]
+    assert err.count("retrying in") == 2 and "cannot reach" in err and "HTTP 503" in err
+
+    now[0], slept[:] = 0.0, [1]  # nothing listens any more: bounded, then one error
+    with FarmClient(ClientSettings(server=f"http://127.0.0.1:{port}")) as c:
+        with pytest.raises(CliError, match="after retrying for 30 s"):
+            c.poll("/v1/jobs/x", retry_s=30, sleep=sleep, clock=lambda: now[0])
+    assert 20 <= now[0] <= 30
