@@ -60,6 +60,9 @@ def configure(level: int = logging.INFO, stream=None) -> None:
     handler._tolfarm = True
     root.addHandler(handler)
     root.setLevel(level)
+    # Python warnings (numpy's RuntimeWarnings from the renderer's divisions, deprecations) go
+    # through the logger "py.warnings" into the same JSON lines, instead of raw text on stderr
+    logging.captureWarnings(True)
 
 
 _JOB_PATH = r"^/v1/jobs/([0-9a-f]{1,64})(?:/|$)"  # the job a request is about, if any

@@ -126,3 +126,15 @@ def test_json_formatter_keeps_context_extras_and_tracebacks():
     assert first["msg"] == "hello world" and first["job"] == "j1" and first["task"] == "t2"
     assert first["rays"] == 12 and first["level"] == "info" and first["ts"].endswith("Z")
     assert "job" not in second and second["level"] == "error" and "ValueError: bad" in second["exc"]
+
+
+def test_python_warnings_are_json_lines_too():
+    """A numpy RuntimeWarning (the renderer divides by zero on empty pixels) in a process that
+    configured the logs is one JSON line of logger py.warnings, not raw text on stderr."""
+    code = ("from service.logging_setup import configure; configure(); import numpy as np; "
+            "np.array([1.0]) / np.array([0.0])")
+    out = subprocess.run([PYTHON, "-c", code], env=child_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    lines = json_lines(out.stderr)
+    assert [(e["logger"], e["level"]) for e in lines] == [("py.warnings", "warning")]
+    assert "RuntimeWarning: divide by zero" in lines[0]["msg"]
