@@ -80,8 +80,9 @@ def test_cancel_releases_queued_tasks_and_frees_keys_after_retention(farm):
         resp = c.delete(f"/v1/jobs/{job}")
         assert resp.status_code == 200 and resp.json()["state"] == "cancelled", resp.text
         assert streams_hold(farm.r, job) == []  # queued and pending entries released at once
-        done = farm.r.hlen(keys.job_results(job))
-        assert done < 16
+        # its specs and results are freed at once (TRANSITION), its record stays
+        assert not farm.r.exists(keys.job_results(job)) and not farm.r.exists(keys.job_tasks(job))
+        done = 0
         wait_for(lambda: all(b'"state": "idle"' in farm.r.hget(keys.WORKERS, farm.consumer(w))
                              for w in farm.live_workers()), 10, 0.05, "the workers to go idle")
         assert farm.r.hlen(keys.job_results(job)) == done  # nothing committed after the cancel
