@@ -88,10 +88,13 @@ class JobStore:
         raises InFlightFull otherwise: the check and the admission cannot be interleaved."""
         job_id = uuid.uuid4().hex
         ids = [f"p{i}" for i in range(len(pilot))]
-        pipe = self.r.pipeline(transaction=False)
+        # MULTI: the specs and their provisional TTL (keys.SUBMIT_TTL) land together, so an API
+        # killed before CREATE_JOB leaks nothing; CREATE_JOB removes the TTL
+        pipe = self.r.pipeline(transaction=True)
         for i in range(0, len(pilot), 256):
             pipe.hset(keys.job_tasks(job_id), mapping={ids[j]: pilot[j].pack()
                                                        for j in range(i, min(i + 256, len(pilot)))})
+        pipe.expire(keys.job_tasks(job_id), keys.SUBMIT_TTL)
         pipe.execute()
         fields = {"spec": spec.stored(scene_id).model_dump_json(), "scene_id": scene_id,
                   "width": width, "height": height, "priority": spec.priority, "owner": owner,
@@ -132,8 +135,9 @@ class JobStore:
 
     def cancel(self, job_id: str) -> tuple[bool, str | None]:
         """Cancel a job that has not finished. Returns (cancelled, state before); state None if the
-        job does not exist. Its queued and pending tasks are released at once (`release`); its keys
-        expire after the retention."""
+        job does not exist. Its queued and pending tasks are released at once (`release`), its
+        task specs, results, plan and image deleted (TRANSITION: the room a 507 asks to free); its
+        record (the job hash) expires after the retention."""
         ok, old = self.queue.job_script("TRANSITION", job_id, [], [
             keys.CANCELLED, ",".join(s for s in keys.STATES if s not in keys.TERMINAL)])
         if ok:
@@ -167,9 +171,10 @@ class JobStore:
                 start = b"(" + entries[-1][0]
         return n
 
-    def retry(self, job_id: str) -> tuple[bool, str | None]:
+    def retry(self, job_id: str, max_in_flight: int = 0) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
-        Returns (retried, state before)."""
+        Returns (retried, state before). Raises InFlightFull if its owner already has
+        max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it."""
         job = self.get(job_id)
         if job is None:
             return False, None
@@ -189,7 +194,9 @@ class JobStore:
             ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
             kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
             stream = keys.stream(job.get("priority", keys.PRIORITY_DEFAULT))
-        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, *ids])
+        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, int(max_in_flight), *ids])
+        if ok == 2:
+            raise InFlightFull(int(old), max_in_flight)
         return bool(ok), (old.decode() if old else None)
 
     def results(self, job_id: str) -> list[tuple[str, bytes]]:

@@ -72,6 +72,12 @@ WORKER_FORGET_AFTER = 3600.0
 # fetch the image the next morning, short enough that a busy farm's memory stays bounded.
 RETENTION = 7 * 24 * 3600
 
+# A submission writes its pilot task specs, then creates the job (CREATE_JOB) in a second round
+# trip; the specs carry this TTL until CREATE_JOB persists them with the job, so an API killed
+# between the two leaves nothing behind for good. Far above the milliseconds between them, even on
+# a stalled API; a job hash never exists without its specs being persisted first.
+SUBMIT_TTL = 3600
+
 # Uploaded scenes live this long after their last use (each job that uses one refreshes it).
 SCENE_RETENTION = 30 * 24 * 3600
 
@@ -231,3 +237,16 @@ WORKER_RESTART_S = 1.0
 # still running is stuck (its task comes back after its lease); below `tolfarm up`'s 15 s wait for
 # the pool, so up never has to kill the pool's parent and orphan its children.
 WORKER_STOP_S = 10.0
+# A pool child checks this often whether its pool's parent is still alive (worker/main.py): a
+# parent killed with SIGKILL cannot forward the stop, and its orphans would keep taking tasks.
+# Once a second is free (one getppid call) and well inside WORKER_STOP_S.
+PARENT_POLL_S = 1.0
+
+# --- Command-line client ---------------------------------------------------------------------------
+# `tolfarm submit --wait` keeps polling through an API that is down or answers 503 (restarting, or
+# its Redis restarting from its AOF: BACKOFF_* x RETRIES above is ~5 s) for this long, backing off
+# from CLIENT_BACKOFF_BASE to CLIENT_BACKOFF_CAP seconds: the job carries on meanwhile, so a blip
+# must not end the wait; an API gone for minutes is worth saying so and stopping (rc 2).
+CLIENT_WAIT_RETRY_S = 120.0
+CLIENT_BACKOFF_BASE = 0.5
+CLIENT_BACKOFF_CAP = 10.0

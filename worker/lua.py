@@ -41,6 +41,17 @@ local function publish(stream, kind, first, last)
     redis.call('XADD', stream, '*', 'job', job_id, 'task', ARGV[i], 'kind', kind)
   end
 end
+
+-- HSET the n field/value pairs ARGV[first..first + 2n - 1] into key, 256 pairs per command (Lua's
+-- unpack has a stack limit); returns the index after them. The queueing scripts write task specs
+-- and the plan this way, after their guard: a stale or refused caller writes nothing.
+local function hset_pairs(key, first, n)
+  local last = first + 2 * n - 1
+  for i = first, last, 512 do
+    redis.call('HSET', key, unpack(ARGV, i, math.min(i + 511, last)))
+  end
+  return last + 1
+end
 """
 
 # How many unfinished jobs an in-flight set (service.keys.in_flight) holds, once it is at `limit`
@@ -58,7 +69,8 @@ local function count_in_flight(set, prefix, limit)
 end
 """
 
-# Create a job whose task specs are already in TASKS, if its owner has fewer than `limit` jobs in
+# Create a job whose task specs are already in TASKS (with the provisional TTL SUBMIT_TTL, which
+# the job's admission removes: its keys then live as long as it does), if its owner has fewer than `limit` jobs in
 # flight: write the job hash, index it, queue its pilot tasks. The count and the admission are one
 # script, so concurrent submissions of one owner cannot both take the last place; a refused job's
 # task specs are deleted. KEYS[8] = pilot stream, KEYS[9] = index of all jobs, KEYS[10] = the
@@ -79,6 +91,7 @@ end
 local npairs = tonumber(ARGV[6])
 for i = 7, 6 + 2 * npairs, 2 do redis.call('HSET', JOB, ARGV[i], ARGV[i + 1]) end
 redis.call('HSET', JOB, 'created', now, 'stage', 'pilot')
+redis.call('PERSIST', TASKS)  -- the specs' provisional TTL (service.keys.SUBMIT_TTL): the job lives on
 set_state('queued')
 redis.call('ZADD', KEYS[9], now, job_id)
 publish(KEYS[8], 'pilot', 7 + 2 * npairs, #ARGV)
@@ -157,30 +170,38 @@ end
 """
 
 # The scheduling task's commit: exactly once per job (state must be `scheduling`, final_total
-# unset, the plan made from the whole pilot), record the plan's totals and queue the final tasks
-# (specs already in TASKS).
+# unset, the plan made from the whole pilot), then, and only then, write the plan and the final
+# task specs, record the plan's totals and queue the final tasks. The writes are behind the guard
+# because a stale delivery (its lease lapsed, another worker scheduled the job since) or one whose
+# job was cancelled meanwhile must change nothing: specs written before the guard overwrote queued
+# tasks' specs, and a plan written after the job ended lost the retention's TTL.
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
 # ARGV[5] group, [6] entry id, [7] predicted final rays, [8] predicted error ('' if none),
 # [9] '1' if the final stage is to be verified (renderer.verify), [10] pilot results the plan
-# merged ('' : unchecked), [11..] final task ids.
+# merged ('' : unchecked), [11] np, then np plan field/value pairs, then ns, then ns (task id, spec)
+# pairs, then the final task ids in queueing order.
 QUEUE_FINAL = PRELUDE + WHOLE_PILOT + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
    or not whole_pilot(ARGV[10]) then return 0 end
-local n = #ARGV - 10
+redis.call('DEL', PLAN)
+local i = hset_pairs(PLAN, 12, tonumber(ARGV[11]))
+i = hset_pairs(TASKS, i + 1, tonumber(ARGV[i]))
+local n = #ARGV - i + 1
 redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
            'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final', 'verify', ARGV[9])
 if ARGV[8] ~= '' then redis.call('HSET', JOB, 'predicted_error', ARGV[8]) end
 if n == 0 then set_state('done') return 1 end
 set_state('final')
-publish(KEYS[9], 'final', 11, #ARGV)
+publish(KEYS[9], 'final', i, #ARGV)
 return 1
 """
 
 # The scheduling task's other commit: the pilot is too small (renderer.job.more_pilot), so one
-# more pilot round is queued (specs already in TASKS, ids continuing p<n>), exactly once per
+# more pilot round is queued (its specs written here, behind the guard, as QUEUE_FINAL's: ids
+# continuing p<n>), exactly once per
 # round: state `scheduling`, final_total unset and pilot_total = pilot_done = the results the
 # decision merged (a second delivery of the same round's task, or a stale one of an earlier
 # round, finds pilot_total grown or the state `pilot` and does nothing). The job goes back to
@@ -188,40 +209,46 @@ return 1
 # queues the scheduling task s<rounds - 1>: a fresh id, so TRIES does not add up deliveries of
 # several rounds toward MAX_DELIVERIES).
 # KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
-# ARGV[5] group, [6] entry id, [7] pilot results the decision merged, [8..] the round's task ids.
+# ARGV[5] group, [6] entry id, [7] pilot results the decision merged, [8] ns, then ns (task id,
+# spec) pairs, then the round's task ids.
 QUEUE_PILOT = PRELUDE + WHOLE_PILOT + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
-local n = #ARGV - 7
+local first = 9 + 2 * tonumber(ARGV[8])
+local n = #ARGV - first + 1
 if n == 0 or state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
    or not whole_pilot(ARGV[7]) then return 0 end
+hset_pairs(TASKS, 9, tonumber(ARGV[8]))
 local rounds = tonumber(redis.call('HGET', JOB, 'pilot_rounds') or '1') + 1
 redis.call('HINCRBY', JOB, 'pilot_total', n)
 redis.call('HSET', JOB, 'pilot_rounds', rounds, 'stage', 'pilot')
 set_state('pilot')
-publish(KEYS[9], 'pilot', 8, #ARGV)
+publish(KEYS[9], 'pilot', first, #ARGV)
 return 1
 """
 
 # The verification task's commit: exactly once per job (state `final`, stage `verify`, `verified`
-# unset), record the verdict and queue the top-up tasks (specs already in TASKS) as more final
-# tasks, or finish the job if there are none. KEYS[8] = control stream (the entry's), KEYS[9] =
-# the job's priority stream. ARGV[5] group, [6] entry id, [7] the change of the job's predicted
-# final rays (the top-up's, less the part of a two-round plan its first round left out), [8] the
-# verdict (JSON), [9..] top-up task ids.
+# unset), then write the top-up tasks' specs (behind the guard, as QUEUE_FINAL's: a stale
+# delivery that merged some top-up results would otherwise overwrite queued top-up specs), record
+# the verdict and queue them as more final tasks, or finish the job if there are none. KEYS[8] =
+# control stream (the entry's), KEYS[9] = the job's priority stream. ARGV[5] group, [6] entry id,
+# [7] the change of the job's predicted final rays (the top-up's, less the part of a two-round
+# plan its first round left out), [8] the verdict (JSON), [9] ns, then ns (task id, spec) pairs,
+# then the top-up task ids.
 QUEUE_TOPUP = PRELUDE + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'final' or redis.call('HGET', JOB, 'stage') ~= 'verify'
    or redis.call('HEXISTS', JOB, 'verified') == 1 then return 0 end
-local n = #ARGV - 8
+local first = hset_pairs(TASKS, 10, tonumber(ARGV[9]))
+local n = #ARGV - first + 1
 redis.call('HSET', JOB, 'verified', now, 'verdict', ARGV[8], 'stage', 'final')
 redis.call('HINCRBY', JOB, 'final_total', n)
 redis.call('HINCRBY', JOB, 'final_predicted_rays', ARGV[7])
 if n == 0 then set_state('done') return 1 end
-publish(KEYS[9], 'final', 9, #ARGV)
+publish(KEYS[9], 'final', first, #ARGV)
 return 1
 """
 
@@ -271,26 +298,40 @@ return 'retry'
 """
 
 # Cancel (or any guarded transition): ARGV[5] new state, ARGV[6] comma-separated allowed states.
+# A cancelled job's heavy keys (task specs, results, plan, image cache: ~1 kB per pixel, see
+# service/capacity.py) are deleted at once: it can never run again (only a failed job can be
+# retried), and cancelling is how the 507 tells a user to free room. Its record (the job hash,
+# tries, failures) stays for the retention. Workers rendering one of its tasks find it terminal
+# at their next checkpoint or commit, and stop.
 # Returns {1, old} on success, {0, old} if refused, {0, false} if the job does not exist.
 TRANSITION = PRELUDE + r"""
 local state = redis.call('HGET', JOB, 'state')
 if not state then return {0, false} end
 if not string.find(',' .. ARGV[6] .. ',', ',' .. state .. ',', 1, true) then return {0, state} end
 set_state(ARGV[5])
+if ARGV[5] == 'cancelled' then redis.call('DEL', TASKS, RESULTS, PLAN, IMAGE) end
 return {1, state}
 """
 
 # Retry a failed job: clear its failure history, keep the committed results, re-queue the missing
-# tasks of the stage it failed in. KEYS[8] = stream for those tasks.
-# ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7..] task ids.
-RETRY = PRELUDE + r"""
+# tasks of the stage it failed in, if its owner has fewer than `limit` jobs in flight (the job
+# comes back in flight: the count and the re-admission are one step, as CREATE_JOB's).
+# KEYS[8] = stream for those tasks.
+# ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7] limit (0: none),
+# ARGV[8..] task ids. Returns {1, old state}, {0, state} (not failed) or {2, jobs in flight}.
+RETRY = PRELUDE + COUNT_IN_FLIGHT + r"""
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'failed' then return {0, state or false} end
+local limit = tonumber(ARGV[7])
+if limit > 0 then
+  local n = count_in_flight(prefix .. ':inflight:' .. (redis.call('HGET', JOB, 'owner') or ''), prefix, limit)
+  if n >= limit then return {2, n} end
+end
 redis.call('DEL', TRIES, FAILURES)
 redis.call('HDEL', JOB, 'error', 'finished')
 for i = 1, 7 do redis.call('PERSIST', KEYS[i]) end
 set_state(ARGV[5])
-publish(KEYS[8], ARGV[6], 7, #ARGV)
+publish(KEYS[8], ARGV[6], 8, #ARGV)
 return {1, state}
 """
 
