@@ -99,7 +99,9 @@ class MeshFileShape(BaseModel):
         if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
             raise ValueError("the 4th row of an affine transform must be [0, 0, 0, 1]")
         scale = np.abs(m[:3, :3]).max()
-        if scale == 0.0 or abs(np.linalg.det(m[:3, :3])) <= 1e-12 * scale ** 3:
+        # the determinant of the matrix over its largest entry: scale-free, as a uniform scale of
+        # 1e200 or 1e-200 is not singular (scale ** 3 over- or underflowed)
+        if scale == 0.0 or abs(np.linalg.det(m[:3, :3] / scale)) <= 1e-12:
             raise ValueError("the transform is singular (it flattens the mesh)")
         return m
 

@@ -377,8 +377,8 @@ class _Converter:
         env = attempt(lambda: self.environment(by_kind.get("emitter", [])))
         named = [(n, n.id or f"shape{k}") for k, n in enumerate(by_kind.get("shape", []))]
         shapes = [attempt(lambda n=n, name=name: self.shape(n, name)) for n, name in named]
-        if problems:
-            raise SceneError(problems)
+        if problems:  # once each: a bad BSDF referenced by six shapes is one problem, not six
+            raise SceneError(list(dict.fromkeys(problems)))
         return {"description": f"imported from Mitsuba 3 ({self.form}); shapes: "
                                + ", ".join(name for _, name in named),
                 "camera": camera, "materials": self.materials, "shapes": shapes,

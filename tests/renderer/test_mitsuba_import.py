@@ -247,3 +247,27 @@ def test_constant_emitter_focal_length_default_integrator_and_a_twosided_light()
                          '</bsdf><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>')
     with pytest.raises(SceneError, match="an area emitter on a twosided BSDF"):
         from_mitsuba_xml(SENSOR.format(axis="x", shapes=lit))
+
+
+def test_a_bad_bsdf_referenced_by_many_shapes_is_one_problem():
+    text = cornell_xml()
+    old = '<rgb name="reflectance" value="0.885809, 0.698859, 0.666422"/>'  # white: six shapes use it
+    assert text.count('<ref id="white"/>') == 6
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_xml(text.replace(old, '<rgb name="reflectance" value="1.5, 0.5, 0.5"/>', 1), params={"resx": "256"})
+    problems = info.value.problems
+    assert problems and len(problems) == len(set(problems)), problems
+
+
+def test_a_mesh_files_uniform_scale_is_not_singular_however_large_or_small():
+    # audit: scale ** 3 over- or underflowed, so 1e200 and 1e-120 were refused as "singular"
+    from renderer.meshes import MeshFileShape
+
+    for k in (1e200, 1e-120):
+        shape = MeshFileShape(type="mesh_file", file="m.obj", material="white",
+                              transform=[[k, 0, 0, 0], [0, k, 0, 0], [0, 0, k, 0]])
+        assert shape.checked_transform()[0, 0] == k
+    flat = MeshFileShape(type="mesh_file", file="m.obj", material="white",
+                         transform=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1e-13, 0]])
+    with pytest.raises(ValueError, match="singular"):
+        flat.checked_transform()

@@ -29,7 +29,7 @@ def json_lines(text: str) -> list[dict]:
 @pytest.mark.parametrize("argv, message", [
     (["serve", "--redis", "redis://127.0.0.1:notaport/0"], "bad Redis URL redis://127.0.0.1:notaport/0: "),
     (["worker", "--redis", "redis://127.0.0.1:99999/0"], "bad Redis URL redis://127.0.0.1:99999/0: Port"),
-    (["serve", "--redis", "http://127.0.0.1:6379"], "redis_url: Value error, must start with redis://"),
+    (["serve", "--redis", "http://127.0.0.1:6379"], "redis_url: must start with redis://"),
     (["worker", "--redis", "redis://:hunter2hunter2@127.0.0.1:{port}/0"],
      "cannot reach Redis at redis://:***@127.0.0.1:{port}/0: "),
     (["serve", "--host", "no-such-host.invalid"], "cannot listen on no-such-host.invalid:8000: "),
