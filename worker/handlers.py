@@ -154,6 +154,11 @@ def schedule(ctx: Context, d: Delivery) -> str:
     merged = merge_results(pilot_results, info.n_pixels, image=False)  # the plan needs only the pilot's
     if info.spec.tolerance is not None:
         more = rjob.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
+        if len(pilot_results) + len(more) > task_limit(info.spec):
+            # the pilot stage keeps to the stage limit too: it stops growing there and the plan is
+            # made from the pilot so far (the Jensen factor and the verification round answer for
+            # a smaller pilot's noise), as the final stage's cut is made coarser (fit_tasks)
+            more = []
         if more:
             # ids from the results read: a stale delivery that read part of a later round gets
             # ids of queued tasks, which is why the specs go in the guarded script, not before it

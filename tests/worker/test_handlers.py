@@ -155,3 +155,17 @@ def test_the_final_stage_never_has_more_tasks_than_the_limit(r, store):
     topup = json.loads(j.get("verdict"))
     assert np.array_equal(count, merge_results(store.results(job), 64, include_pilot=False).sums.count)
     assert np.all(count >= rjob.final_samples(plan, settings)), topup
+
+
+@pytest.mark.timeout(120)
+def test_the_pilot_stage_stops_growing_at_the_task_limit(r, store):
+    """The 5 x 5 box's pilot wants three rounds of four tiles (module docstring); with a stage
+    limit of 6 tasks it keeps its first round and the job is planned and finished from it."""
+    free = submit(store, small_scene(5, 5))
+    Worker(r, block_ms=50).run(idle_exit=0.5)
+    assert store.get(free).get("pilot_rounds") >= 3  # the premise: unlimited, it grows
+    job = submit(store, small_scene(5, 5), limits={"max_tasks": 6})
+    Worker(r, block_ms=50).run(idle_exit=0.5)
+    j = store.get(job)
+    assert j.state == "done", j.get("error")
+    assert j.get("pilot_rounds", 1) == 1 and j.get("pilot_total") == 4
