@@ -39,12 +39,24 @@ def mesh_format(filename: str) -> str:
     return ext
 
 
+def _check_obj_indices(data: bytes, filename: str) -> None:
+    """MeshError naming the line of a face with vertex index 0: OBJ counts from 1 (negative indices
+    count back from the end), and trimesh turned a 0 into a mesh of the wrong vertices."""
+    for number, line in enumerate(data.decode("latin-1").splitlines(), start=1):
+        parts = line.split()
+        if parts and parts[0] == "f" and any(p.split("/")[0] == "0" for p in parts[1:]):
+            raise MeshError(f"mesh file {filename!r}: line {number} has vertex index 0 in a face "
+                            "(OBJ indices start at 1)")
+
+
 def parse_mesh(data: bytes, filename: str, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) float64 vertices and (F, 3) int64 faces of an OBJ or PLY file's bytes, winding kept
     (no vertex merging, no reordering). MeshError if unreadable, empty, non-finite or too large."""
     import trimesh
 
     kind = mesh_format(filename)
+    if kind == "obj":
+        _check_obj_indices(data, filename)
     try:
         mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for malformed files; all mean "unreadable"

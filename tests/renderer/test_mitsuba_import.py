@@ -271,3 +271,14 @@ def test_a_mesh_files_uniform_scale_is_not_singular_however_large_or_small():
                          transform=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1e-13, 0]])
     with pytest.raises(ValueError, match="singular"):
         flat.checked_transform()
+
+
+def test_an_obj_face_with_index_0_is_refused_naming_the_line():
+    # audit: "f 0 1 2" (OBJ counts from 1) came back as a confusing "at least 3 items" error
+    from renderer.meshes import MeshError, parse_mesh
+
+    good = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    vertices, faces = parse_mesh(good, "t.obj", 10)
+    assert faces.tolist() == [[0, 1, 2]]
+    with pytest.raises(MeshError, match=r"mesh file 't.obj': line 4 has vertex index 0 in a face \(OBJ indices start at 1\)"):
+        parse_mesh(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0/1 1 2\n", "t.obj", 10)
