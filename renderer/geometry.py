@@ -16,7 +16,7 @@ from renderer.heightfield import heightfield_mesh
 from renderer.scene import (
     MAX_COORD,
     BoxShape, Camera, ConstantEnvironment, HeightfieldShape, MeshShape, QuadShape, Scene, SceneError,
-    SceneLimits, SkyEnvironment, check_scene, scene_hash,
+    SceneLimits, SkyEnvironment, check_scene, scene_hash, unit,
 )
 
 # A triangle is degenerate when |cross(e1, e2)| <= DEGENERATE_SIN |e1| |e2|: the sine of its
@@ -121,7 +121,7 @@ def _environment(env) -> dict:
         sun = np.asarray(env.sun_direction, dtype=np.float64)
         out.update(env_kind=ENV_SKY, sky_zenith=np.asarray(env.zenith, dtype=np.float64),
                    sky_horizon=np.asarray(env.horizon, dtype=np.float64),
-                   sky_ground=np.asarray(env.ground, dtype=np.float64), sun_dir=sun / np.linalg.norm(sun / np.abs(sun).max()) / np.abs(sun).max(),
+                   sky_ground=np.asarray(env.ground, dtype=np.float64), sun_dir=np.array(unit(env.sun_direction)),
                    sun_radiance=np.asarray(env.sun_radiance, dtype=np.float64),
                    sun_cos_half=math.cos(math.radians(env.sun_angular_radius_deg)))
     return out

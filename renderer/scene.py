@@ -50,9 +50,9 @@ Radiance = tuple[RadianceValue, RadianceValue, RadianceValue]
 # whose spacing there is already ~1000 units, and its ray-triangle products overflow near 1e12
 # (renderer.geometry checks every triangle against the same bound).
 MAX_COORD = 1e10
-MAX_DEPTH = 1024  # segments per path: a bound on work per camera sample, far past any converged image
 Coord = Annotated[float, Field(ge=-MAX_COORD, le=MAX_COORD, allow_inf_nan=False)]
 Point = tuple[Coord, Coord, Coord]
+MAX_DEPTH = 1024  # segments per path: a bound on work per camera sample, far past any converged image
 Index = Annotated[int, Field(strict=True)]
 
 
@@ -86,10 +86,12 @@ def _norm(v) -> float:
     return m * math.sqrt(sum((c / m) ** 2 for c in v))
 
 
-def _unit(v) -> tuple[float, float, float]:
-    n = _norm(v)
+def unit(v) -> tuple[float, float, float]:
+    """v / |v| for a nonzero v of any magnitude (scaled by its largest component first, as _norm)."""
     m = max(abs(c) for c in v)
-    return tuple((c / m) / (n / m) for c in v)
+    s = [c / m for c in v]
+    n = math.sqrt(sum(c * c for c in s))
+    return tuple(c / n for c in s)
 
 
 def _sub(a, b) -> tuple[float, float, float]:
@@ -132,7 +134,7 @@ class Camera(_Model):
         if pos is not None and at is not None:
             fwd = _sub(at, pos)
             # relative test: sin(angle between up and forward) below 1e-9 leaves `right` undefined
-            if _norm(fwd) > 0.0 and _norm(_cross(_unit(fwd), _unit(v))) <= 1e-9:
+            if _norm(fwd) > 0.0 and _norm(_cross(unit(fwd), unit(v))) <= 1e-9:
                 raise ValueError("up is parallel to the view direction (look_at - position)")
         return v
 
@@ -233,11 +235,13 @@ class BoxShape(_Model):
             return m
         if len(m) == 4 and tuple(m[3]) != (0.0, 0.0, 0.0, 1.0):
             raise ValueError("the 4th row of an affine transform must be [0, 0, 0, 1]")
-        if any(_norm(row[:3]) == 0.0 for row in m[:3]):
+        scale = max(_norm(row[:3]) for row in m[:3])
+        if scale == 0.0:
             raise ValueError("the transform is singular (it flattens the box)")
-        # the determinant of the unit rows: scale-free, so a uniform scale of 1e200 is not
-        # "singular" (the triangles' coordinates are bounded by renderer.geometry instead)
-        a = [_unit(row[:3]) for row in m[:3]]
+        # |det| <= 1e-12 scale^3, computed on the rows over scale so that a uniform scale of 1e200
+        # or 1e-200 neither overflows nor underflows into "singular" (the triangles' coordinates
+        # are bounded by renderer.geometry instead)
+        a = [[c / scale for c in row[:3]] for row in m[:3]]
         det = (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
                - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
                + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))

@@ -23,6 +23,11 @@ class CliError(Exception):
     """A problem with the user's input or environment, reported in one line."""
 
 
+def pydantic_message(error: dict) -> str:
+    """A pydantic error's message without the "Value error, " its validators' ValueErrors get."""
+    return error["msg"].removeprefix("Value error, ")
+
+
 def make_folder(folder: Path, flag: str = "-o") -> None:
     """Make `folder` and its parents, writable, or a CliError saying why not (before any work
     whose outputs go there is done)."""

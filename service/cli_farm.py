@@ -21,7 +21,7 @@ import time
 
 from pydantic import ValidationError
 
-from service.cli import CliError
+from service.cli import CliError, pydantic_message
 
 
 def _settings(**overrides):
@@ -31,7 +31,7 @@ def _settings(**overrides):
         settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise CliError(f"{'.'.join(map(str, first['loc']))}: {first['msg'].removeprefix('Value error, ')}") from None
+        raise CliError(f"{'.'.join(map(str, first['loc']))}: {pydantic_message(first)}") from None
     _check_redis_url(settings)
     return settings
 

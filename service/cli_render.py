@@ -15,12 +15,12 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from renderer.scene import MAX_DEPTH
-from service.cli import CliError, make_folder
+from service.cli import CliError, make_folder, pydantic_message
+from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 # --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
 # service.settings.max_rays, is 1e13 over many hosts)
 MAX_RAYS = 1e12
-from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 
@@ -135,7 +135,7 @@ def _job_settings(args):
         return JobSettings(tolerance=tol, **({"pilot_spp": args.pilot_spp} if args.pilot_spp is not None else {}))
     except ValidationError as exc:
         raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: "
-                                 f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())) from None
+                                 f"{pydantic_message(e)}" for e in exc.errors())) from None
     except ValueError as exc:  # JobSettings' own checks: only --pilot-spp reaches them from here
         raise CliError(f"--pilot-spp: {exc}") from None
 

@@ -4,8 +4,8 @@ Each process is an independent consumer (its own name, its own leases). The pare
 and SIGINT to its children and waits for them (killing one still running keys.WORKER_STOP_S
 later); a child that receives either finishes or hands back its task at its next checkpoint and
 exits 0, or at once if it is still loading its kernels. A child whose parent died without a word
-(SIGKILL) notices within keys.PARENT_POLL_S and stops the same way, so no orphan keeps taking tasks. A child that dies otherwise (a task that crashes its
-process) is restarted, so a poison task costs its deliveries, not the pool's workers; the tasks
+(SIGKILL) notices within keys.PARENT_POLL_S and stops the same way, so no orphan keeps taking
+tasks. A child that dies otherwise (a task that crashes its process) is restarted, so a poison task costs its deliveries, not the pool's workers; the tasks
 it held are marked as having crashed it and are reclaimable at once (CrashReport).
 """
 from __future__ import annotations

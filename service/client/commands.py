@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from service.cli import CliError, make_folder
+from service.cli import CliError, make_folder, pydantic_message
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -77,7 +77,7 @@ def client(args):
         settings = ClientSettings(**{k: v for k in ("server", "token") if (v := getattr(args, k)) is not None})
     except ValidationError as exc:
         e = exc.errors()[0]
-        raise CliError(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg'].removeprefix('Value error, ')}") from None
+        raise CliError(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {pydantic_message(e)}") from None
     return FarmClient(settings)
 
 

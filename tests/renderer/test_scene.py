@@ -241,3 +241,6 @@ def test_directions_of_any_magnitude_are_directions():
     box = {"type": "box", "min": [0, 0, 0], "max": [1, 1, 1], "material": "white",
            "transform": [[1e-5, 0, 0, 0], [0, 1e-5, 0, 0], [0, 0, 1e-5, 0]]}
     load_scene(with_change("shapes.0", box))  # a uniform scale is not singular, however small
+    load_scene(with_change("shapes.0", dict(box, transform=[[1e200, 0, 0, 0], [0, 1e200, 0, 0], [0, 0, 1e200, 0]])))
+    flat = dict(box, transform=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1e-13, 0]])  # flattened along z only
+    assert "shapes.0.transform: the transform is singular" in str(refused(with_change("shapes.0", flat)))
