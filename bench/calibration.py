@@ -37,6 +37,7 @@ from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
 from renderer.verify import VerifySettings
 from source_hash import renderer_hash  # bench/, this script's folder
+from tolerance_scores import pixel_q, pixel_q_from_spread, pixel_target
 
 ROOT = Path(__file__).parents[1]
 SWEEP = {"pixel_absolute": (0.1, 0.05), "pixel_relative": (0.1, 0.05), "image_relmse": (4e-3, 1e-3)}
@@ -63,27 +64,13 @@ def score(mode: str, t: float, img, ref, ref_var, job: JobSettings, sized=None) 
     if mode == "image_relmse":
         err = (img - ref) ** 2 - ref_var[:, None]
         return float(np.mean(err / (ref ** 2 + job.budget.relmse_eps))) / t
-    s, r = img.mean(axis=1), ref.mean(axis=1)
-    target = pixel_target(mode, t, ref, job)
-    q = ((s - r) ** 2 - ref_var) / target ** 2
-    if sized is not None:
-        if not sized.any():
-            return float("nan")
-        q = q[sized]
-    return float(np.mean(q))
-
-
-def pixel_target(mode: str, t: float, ref, job: JobSettings) -> np.ndarray:
-    """(n,) the standard error each pixel's scalar may have."""
-    r = ref.mean(axis=1)
-    return np.broadcast_to(t if mode == "pixel_absolute" else t * np.maximum(r, job.budget.relative_floor),
-                           r.shape)
+    return pixel_q(mode, t, img.mean(axis=1), ref.mean(axis=1), ref_var, job.budget.relative_floor, sized)
 
 
 def with_variance(mode: str, t: float, ref, per_sample_var, job: JobSettings) -> np.ndarray:
     """(n,) bool: pixels whose one camera sample's variance (the reference's, uniform) is at
     least 1% of their target's: the ones a plan can bring to their target."""
-    return per_sample_var >= 1e-2 * pixel_target(mode, t, ref, job) ** 2
+    return per_sample_var >= 1e-2 * pixel_target(mode, t, ref.mean(axis=1), job.budget.relative_floor) ** 2
 
 
 def from_spread(mode: str, t: float, images: list, ref, job: JobSettings) -> float:
@@ -91,7 +78,7 @@ def from_spread(mode: str, t: float, images: list, ref, job: JobSettings) -> flo
     x = np.asarray(images)
     if mode == "image_relmse":
         return float(np.mean(np.var(x, axis=0, ddof=1) / (ref ** 2 + job.budget.relmse_eps))) / t
-    return float(np.mean(np.var(x.mean(axis=2), axis=0, ddof=1) / pixel_target(mode, t, ref, job) ** 2))
+    return pixel_q_from_spread(mode, t, x.mean(axis=2), ref.mean(axis=1), job.budget.relative_floor)
 
 
 def main() -> None:

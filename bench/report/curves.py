@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from renderer.accel import get_accel
-from renderer.budget import BudgetSettings, Tolerance
+from renderer.budget import Tolerance
 from renderer.job import JobSettings
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
@@ -184,46 +184,6 @@ def relmse_from_spread(images: list[np.ndarray], ref: Reference) -> float | None
         return None
     var = np.var(np.asarray(images, np.float64), axis=0, ddof=1)
     return float(np.mean(var / (ref.image ** 2 + RELMSE_EPS)))
-
-
-def _scalar_ref(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
-    """Reference scalar mean(RGB) and its variance (channels taken as fully correlated: an upper bound)."""
-    return ref.image.mean(axis=2), (np.sqrt(ref.var).mean(axis=2)) ** 2
-
-
-def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float) -> dict:
-    """One run in a per-pixel mode: achieved = RMS over pixels of the actual scalar error, in the
-    tolerance's own units (pixel_absolute: radiance; pixel_relative: / max(ref, floor))."""
-    res, dt = tolerance_run(scene, mode, value, 31337)
-    R, Rv = _scalar_ref(ref)
-    I = res.out.image.mean(axis=2)
-    scale = np.ones_like(R) if mode == "pixel_absolute" else np.maximum(R, BudgetSettings().relative_floor)
-    ach = float(np.sqrt(max(np.mean(((I - R) ** 2 - Rv) / scale ** 2), 0.0)))
-    return {"mode": mode, "requested": value, "achieved": ach, "predicted": res.summary["tolerance"]["predicted_error"],
-            "time": dt, "relmse": relmse(res.out.image, ref)}
-
-
-def variance_calibration(res, ref: Reference) -> dict:
-    """Predicted against measured per-pixel variance of the scalar pixel mean (pixels with N >= 2),
-    the prediction taken at the samples the pixel got, and the actual squared error against the
-    prediction (z^2, reference noise subtracted)."""
-    out = res.out
-    ok = out.samples >= 2
-    pred_all = out.stderr_predicted ** 2  # at the samples each pixel got (renderer.job.predicted_stderr)
-    pred = pred_all[ok]
-    meas = out.stderr_measured[ok] ** 2
-    good = pred > 0
-    ratio = meas[good] / pred[good]
-    R, Rv = _scalar_ref(ref)
-    err2 = (out.image.mean(axis=2) - R) ** 2 - Rv
-    p_all = pred_all
-    z2 = float(np.sum(err2[p_all > 0]) / np.sum(p_all[p_all > 0]))
-    lr = np.log10(np.clip(ratio, 1e-4, 1e4))
-    counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
-    return {"ratio_median": float(np.median(ratio)), "ratio_mean": float(np.mean(ratio)),
-            "within_half_double": float(np.mean((ratio >= 0.5) & (ratio <= 2))),
-            "pixels": int(ratio.size), "error_over_predicted": z2,
-            "hist_counts": counts.tolist(), "hist_edges": edges.tolist()}
 
 
 def cost_of_method(res, tol: float, total_s: float, uniform_rays_per_sample: float) -> dict:

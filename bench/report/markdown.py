@@ -120,32 +120,49 @@ def _curves(data: dict, figs: dict) -> list[str]:
     return L
 
 
+def _ratio_cells(r: float | None) -> list[str]:
+    return ["", ""] if r is None else [f"{r:.2f}", "yes" if 0.8 <= r <= 1.25 else "no"]
+
+
 def _calibration(data: dict, figs: dict) -> list[str]:
-    L = ["## Calibration", "", "Requested tolerance against achieved error (diagonal = perfect). image_relmse: "
-         "achieved = measured relMSE against the reference (its own noise subtracted); 'from spread' = the "
-         "relMSE estimated from the variance across the point's independent runs alone, which the "
-         "reference's noise does not blur (it matters where that noise, in the references table, is near "
-         "the tolerance). pixel_relative t / pixel_absolute t: achieved = RMS over pixels of the "
-         "actual error of the scalar pixel value (mean of RGB), divided by max(ref, 0.1) for the relative "
-         "mode (each pixel's standard error is bounded by t, so its RMS should be at most t).", ""]
+    L = ["## Calibration", "", "Requested tolerance against achieved error, each in the tolerance's own units "
+         "(diagonal = perfect). image_relmse: achieved = measured relMSE against the reference (its own noise "
+         "subtracted); 'from spread' = the relMSE estimated from the variance across the point's independent "
+         "runs alone, which the reference's noise does not blur (it matters where that noise, in the references "
+         "table, is near the tolerance). pixel_relative t / pixel_absolute t (each pixel's standard error is "
+         "promised to be at most t, or t x max(I, 0.1)): achieved = the RMS over pixels of the actual error of "
+         "the scalar pixel value (mean of RGB) over that target, sqrt(mean (error / target)^2), on the pixels "
+         "whose N the plan sized (N > n_min in every run; the others, sky and lights seen directly, have less "
+         "variance than their target at any plan), from 3 independent runs. Their tolerances ask for ~16 and "
+         "~64 camera samples in the median pixel (read off a short uniform render), so that the tolerance and "
+         "not the n_min floor sets N. Goal 3 is judged from the spread.", ""]
     if "calibration" in figs:
         L += [f"![calibration]({figs['calibration']})", ""]
-    rows = [[n, m, f"{req:.3g}", f"{r * req:.3g}", f"{r:.2f}", "yes" if 0.8 <= r <= 1.25 else "no",
-             "" if sp is None else f"{sp:.2f}", "" if sp is None else ("yes" if 0.8 <= sp <= 1.25 else "no")]
-            for n, m, req, r, sp in summary.calibration_ratios(data)]
-    L += _table(["scene", "mode", "requested", "achieved", "achieved / requested", "in [0.8, 1.25]",
-                 "from spread / requested", "in [0.8, 1.25]"], rows)
-    L += ["", "Predicted against measured per-pixel variance of the scalar pixel mean (run nearest 1e-3; "
-          "measured = the final samples' own spread / N, pixels with N >= 2). err/pred = sum of actual squared "
-          "errors against the reference over the sum of predicted variances (1 = the predicted error is the "
-          "real one).", ""]
+    pix = {(sc["name"], c["mode"], c["requested"]): c for sc in data.get("scenes", []) for c in sc.get("pixel_modes", [])}
+    rows = []
+    for n, m, req, r, sp, share in summary.calibration_ratios(data):
+        c = pix.get((n, m, req), {})
+        q_all = summary._root(c.get("q_all"))
+        rows.append([n, m, f"{req:.3g}"] + _ratio_cells(r) + _ratio_cells(sp)
+                    + ["" if share is None else f"{share:.0%}", "" if q_all is None else f"{q_all:.2f}"])
+    L += _table(["scene", "mode", "requested", "achieved / requested", "in [0.8, 1.25]",
+                 "from spread / requested", "in [0.8, 1.25]", "pixels sized", "all pixels, vs reference"], rows)
+    L += ["", "Predicted against measured Var[F] of one camera sample per pixel (issue 3, item 2), at the rates "
+          "the plan of the run nearest 1e-3 chose: measured over fresh independent camera samples at those rates "
+          "in every pixel; median and mean of the ratio over the pixels whose N the plan sized (at n_min a prediction "
+          "only has to stay below the target, and is shrunk toward the neighbours' on purpose), median over all "
+          "pixels too. err/pred = that run's actual squared error against the reference over the predicted "
+          "variance of its pixel means, both weighted as relMSE weights them (1 / (ref^2 + 1e-2)), the "
+          "reference's noise subtracted (1 = the predicted error is the real one).", ""]
     rows = []
     for sc in data.get("scenes", []):
         v = sc.get("variance")
-        if v:
-            rows.append([sc["name"], f"{v['ratio_median']:.2f}", f"{v['ratio_mean']:.2f}",
-                         f"{v['within_half_double']:.0%}", f"{v['error_over_predicted']:.2f}", str(v["pixels"])])
-    L += _table(["scene", "median measured/predicted", "mean", "within [0.5, 2]", "err/pred", "pixels"], rows)
+        if v and v.get("spp") and v.get("ratio_median") is not None:
+            rows.append([sc["name"], str(v["spp"]), f"{v['ratio_median']:.2f}", f"{v['ratio_mean']:.2f}",
+                         f"{v['within_half_double']:.0%}", f"{v['ratio_median_all']:.2f}",
+                         f"{v['error_over_predicted']:.2f}", f"{v['pixels']} ({v['sized_share']:.0%})"])
+    L += _table(["scene", "samples per pixel measured", "median measured/predicted, sized pixels",
+                 "mean", "within [0.5, 2]", "median, all pixels", "err/pred", "pixels sized"], rows)
     if "variance" in figs:
         L += ["", f"![variance]({figs['variance']})"]
     return L + [""]

@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import NullFormatter  # noqa: E402
 
+from . import summary  # noqa: E402
 from .curves import TARGET  # noqa: E402
 
 CURVES = (("uniform", "tolfarm uniform", "C0", "o"), ("tolfarm", "tolfarm to a tolerance", "C3", "s"),
@@ -77,19 +78,17 @@ def calibration(results: list[dict], path: Path, footer: str) -> str:
     ax.grid(True, which="both", alpha=0.3)
     ax = axes[1]
     labels, ratios = [], []
-    for sc in results:
-        for p in sc["curves"].get("tolfarm") or []:
-            labels.append(f"{sc['name']}\nrelmse {p['x']:g}")
-            ratios.append(p["e"] / p["x"])
-        for c in sc.get("pixel_modes", []):
-            labels.append(f"{sc['name']}\n{c['mode'].split('_')[1]} {c['requested']:.3g}")
-            ratios.append(c["achieved"] / c["requested"])
+    for n, m, req, r, sp, _ in summary.calibration_ratios({"scenes": results}):
+        r = sp if sp is not None else r  # as goal 3 is judged: from the spread where there is one
+        if r is not None:
+            labels.append(f"{n}\n{m.split('_')[1]} {req:.3g}")
+            ratios.append(max(r, 1e-3))
     ax.scatter(range(len(ratios)), ratios, c=["C3" if 0.8 <= r <= 1.25 else "C1" for r in ratios], zorder=3)
     ax.axhspan(0.8, 1.25, color="0.5", alpha=0.2)
     ax.axhline(1, color="k", lw=0.8)
     ax.set_yscale("log")
     ax.set_xticks(range(len(ratios)), labels, rotation=90, fontsize=5.5)
-    ax.set_ylabel("achieved / requested")
+    ax.set_ylabel("achieved / requested (from the runs' spread)")
     ax.grid(True, axis="y", which="both", alpha=0.3)
     fig.suptitle("Calibration: requested tolerance against achieved error")
     return _save(fig, path, footer)
@@ -99,14 +98,14 @@ def variance_ratio(results: list[dict], path: Path, footer: str) -> str:
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for sc in results:
         v = sc.get("variance")
-        if not v:
+        if not v or v.get("ratio_median") is None:
             continue
         e = np.array(v["hist_edges"])
         c = np.array(v["hist_counts"], float)
         ax.step(e[:-1], c / max(c.sum(), 1), where="post",
                 label=f"{sc['name']} (median {v['ratio_median']:.2f}, err/pred {v['error_over_predicted']:.2f})")
     ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlabel("log10(measured / predicted variance of the pixel mean), pixels with N >= 2")
+    ax.set_xlabel("log10(measured / predicted Var[F] of one camera sample), pixels the plan sized")
     ax.set_ylabel("share of pixels")
     ax.legend(fontsize=7)
     ax.grid(True, alpha=0.3)

@@ -18,7 +18,7 @@ import numpy as np
 
 from bench.efficiency_model import ceiling
 
-from . import curves, machine, markdown, plots, scaling, scenes, summary
+from . import calibration, curves, machine, markdown, plots, scaling, scenes, summary
 from .mitsuba_adapter import MitsubaAdapter
 
 ROOT = scenes.ROOT
@@ -43,8 +43,14 @@ class Config:
     ref_max_batches: int = 1024
     ref_noise_goal: float = 1.5e-4  # relMSE of the reference itself (subtracted, but kept small)
     ref_max_seconds: float = 300.0  # per tolfarm reference (Mitsuba's: half)
-    pixel_relative: float = 0.07
-    pixel_absolute_frac: float = 0.07  # pixel_absolute t = this x the reference's mean value
+    # the pixel modes' tolerances ask for about this many camera samples in the median pixel with
+    # variance (calibration.pixel_mode_tolerances): enough that the tolerance, not n_min, sets N
+    pixel_samples: list = field(default_factory=lambda: [16, 64])
+    pixel_probe_spp: int = 16
+    pixel_seeds: int = 3  # independent runs per pixel-mode tolerance (2 at least: the spread)
+    # fresh camera samples per pixel at the plan's rates for the measured Var[F] (the median of a
+    # chi-square ratio with 255 degrees of freedom is within 0.3% of its mean)
+    variance_spp: int = 256
     res_scene: str = "cornell"
     res_sizes: list = field(default_factory=lambda: [256, 512, 1024])
     res_spp: int = 4
@@ -67,7 +73,7 @@ def config(quick: bool) -> Config:
         return Config(mode="full", scale=0.5, repeats=3)
     return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
                   ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2,
-                  ceiling_truth_spp=32)
+                  ceiling_truth_spp=32, pixel_seeds=2, variance_spp=64)
 
 
 def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: bool, log,
@@ -122,7 +128,7 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     partial(out)
     if keep:
         res = keep["result"]
-        out["variance"] = curves.variance_calibration(res, ref)
+        out["variance"] = calibration.variance_calibration(sc, res, ref, cfg.variance_spp)
         total = sum(res.summary["times_s"][s] for s in ("pilot", "scheduling", "final", "verify"))
         out["cost"] = curves.cost_of_method(res, keep["tolerance"], total,
                                             out["curves"]["uniform"][-1]["rays_per_sample"])
@@ -145,9 +151,9 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         out["ceiling"] = ceiling(sc.compiled, W, H, sc.trace, 1e-3, cfg.ceiling_truth_spp)
         out["ceiling"]["seconds"] = time.perf_counter() - t
         log(f"  ceiling {out['ceiling']}")
-    mean_ref = float(ref.image.mean())
-    out["pixel_modes"] = [curves.pixel_mode_calibration(sc, ref, "pixel_relative", cfg.pixel_relative),
-                          curves.pixel_mode_calibration(sc, ref, "pixel_absolute", cfg.pixel_absolute_frac * mean_ref)]
+    tols = calibration.pixel_mode_tolerances(sc, cfg.pixel_samples, cfg.pixel_probe_spp)
+    out["pixel_modes"] = [dict(calibration.pixel_mode_calibration(sc, ref, mode, t, cfg.pixel_seeds), samples=n)
+                          for mode, ts in tols.items() for n, t in zip(cfg.pixel_samples, ts)]
     return out, ref
 
 

@@ -1,6 +1,8 @@
 """Numbers derived from the measurements: the headline table, the goals and why a goal is missed."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .curves import TARGET, time_to
@@ -99,18 +101,39 @@ def why(sc: dict) -> str | None:
             f"{speed * per * method:.2f}; {'; '.join(causes) or 'no single factor dominates'}.")
 
 
-def calibration_ratios(data: dict) -> list[tuple[str, str, float, float, float | None]]:
-    """(scene, mode, requested, achieved / requested, spread-based achieved / requested or None)
-    for every tolerance run (curves.relmse_from_spread; image_relmse sweeps only)."""
+def calibration_ratios(data: dict) -> list[tuple[str, str, float, float | None, float | None, float | None]]:
+    """(scene, mode, requested, achieved / requested against the reference, the same from the
+    runs' spread or None, share of pixels scored or None) for every tolerance run. image_relmse:
+    relMSE over the tolerance (curves.relmse_from_spread). Pixel modes: the RMS error over the
+    target, sqrt(q), on the pixels whose N the plan sized (calibration.pixel_mode_calibration)."""
     rows = []
     for sc in data.get("scenes", []):
         for p in sc["curves"].get("tolfarm") or []:
             spread = p.get("relmse_spread")
             rows.append((sc["name"], "image_relmse", p["x"], p["e"] / p["x"],
-                         None if spread is None else spread / p["x"]))
+                         None if spread is None else spread / p["x"], None))
         for c in sc.get("pixel_modes", []):
-            rows.append((sc["name"], c["mode"], c["requested"], c["achieved"] / c["requested"], None))
+            rows.append((sc["name"], c["mode"], c["requested"], _root(c.get("q_sized")),
+                         _root(c.get("q_sized_spread")), c.get("sized_share")))
     return rows
+
+
+def _root(q: float | None) -> float | None:
+    """sqrt(q), 0 where the reference's noise made the estimate negative; None where not measured."""
+    if q is None or not math.isfinite(q):
+        return None
+    return math.sqrt(max(q, 0.0))
+
+
+def _band(rows, k: int | None) -> str:
+    """'[lo, hi], m of n inside [0.8, 1.25]' over the rows' k-th ratio (None: the judged one, from
+    the spread where the point has one, else against the reference)."""
+    v = [(r[4] if r[4] is not None else r[3]) if k is None else r[k] for r in rows]
+    v = [x for x in v if x is not None]
+    if not v:
+        return "not measured"
+    inside = sum(0.8 <= x <= 1.25 for x in v)
+    return f"[{min(v):.2f}, {max(v):.2f}], {inside} of {len(v)} inside [0.8, 1.25]"
 
 
 # issue 6's goal 2: speed-up over tolfarm uniform at relMSE 1e-3 each scene must reach
@@ -164,18 +187,19 @@ def goals(data: dict) -> list[str]:
             line = f"2. {name}: no time to 1e-3 for both curves ({reason})."
         lines.append(line + ceiling_note(by_name.get(name, {}).get("ceiling"), need))
     cal = calibration_ratios(data)
-    rel = [r for r in cal if r[1] == "image_relmse"]
-    if rel:
-        inside = [r for r in rel if 0.8 <= r[3] <= 1.25]
-        lo, hi = min(r[3] for r in rel), max(r[3] for r in rel)
-        line = (f"3. Calibration, image_relmse sweep: achieved / requested in [{lo:.2f}, {hi:.2f}], "
-                f"{len(inside)} of {len(rel)} runs inside [0.8, 1.25]: "
-                f"**{'met' if len(inside) == len(rel) else 'not met'}** (pixel modes: see the table)")
-        spread = [r for r in rel if r[4] is not None]
-        if spread:
-            ok = [r for r in spread if 0.8 <= r[4] <= 1.25]
-            line += (f"; from the spread of the independent runs instead of the reference (which the "
-                     f"reference's own noise does not blur): [{min(r[4] for r in spread):.2f}, "
-                     f"{max(r[4] for r in spread):.2f}], {len(ok)} of {len(spread)} inside")
+    if cal:
+        judged = [r[4] if r[4] is not None else r[3] for r in cal]
+        ok = all(x is not None and 0.8 <= x <= 1.25 for x in judged)
+        rel = [r for r in cal if r[1] == "image_relmse"]
+        pix = [r for r in cal if r[1] != "image_relmse"]
+        line = (f"3. Calibration, achieved / requested error over the tolerance sweep, judged from the spread "
+                f"of each point's independent runs (unbiased and blind to the reference's own noise; bias is "
+                f"tested apart, by the z-tests; against the reference where a point has one run): "
+                f"image_relmse {_band(rel, None)}")
+        if pix:
+            line += (f"; pixel modes (RMS error over the target on the pixels whose N the plan sized) "
+                     f"{_band(pix, None)}")
+        line += (f": **{'met' if ok else 'not met'}**. Against the reference: image_relmse "
+                 f"{_band(rel, 3)}" + (f"; pixel modes {_band(pix, 3)}" if pix else ""))
         lines.append(line + ".")
     return lines

@@ -84,11 +84,15 @@ def test_relmse_from_the_runs_spread_ignores_the_reference_noise():
     assert relmse_from_spread(runs, noisy_ref) == pytest.approx(expect, rel=0.08)
     assert relmse_from_spread(runs[:1], noisy_ref) is None
     data = {"mitsuba": {"available": False, "reason": "test"}, "scenes": [{"name": "s", "size": [32, 32], "curves": {"tolfarm": [{"x": 1e-3, "t": 1.0, "e": 2e-3, "relmse_spread": 1.1e-3}]},
-                        "pixel_modes": [{"mode": "pixel_relative", "requested": 0.1, "achieved": 0.09}]}]}
+                        "pixel_modes": [{"mode": "pixel_relative", "requested": 0.1, "q_sized": 0.81,
+                                         "q_sized_spread": -0.01, "sized_share": 0.6}]}]}
     rows = summary.calibration_ratios(data)
-    assert rows[0] == ("s", "image_relmse", 1e-3, pytest.approx(2.0), pytest.approx(1.1))
-    assert rows[1][4] is None
-    assert "from the spread" in summary.goals(data)[-1]
+    assert rows[0] == ("s", "image_relmse", 1e-3, pytest.approx(2.0), pytest.approx(1.1), None)
+    # a pixel mode's ratio is in the tolerance's units: the RMS error over the target, sqrt(q);
+    # a negative q (the reference's noise subtracted) reads as 0, not as a NaN
+    assert rows[1] == ("s", "pixel_relative", 0.1, pytest.approx(0.9), 0.0, 0.6)
+    goal = summary.goals(data)[-1]
+    assert "from the spread" in goal and "not met" in goal  # judged from the spread: 1.1 yes, 0.0 no
 
 
 def test_uniform_tolfarm_and_peer_points_are_measured_interleaved(monkeypatch):

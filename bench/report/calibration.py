@@ -1,0 +1,111 @@
+"""Calibration of the error metric: the pixel modes' promise, and predicted against measured variance.
+
+Pixel modes (issue 6 goal 3, issue 3 item 3): each scene is rendered in pixel_absolute and
+pixel_relative at tolerances that ask for about `samples` camera samples in a typical pixel (read
+off a short uniform probe), so that the tolerance, not the n_min floor, sets most pixels' N; each
+tolerance in `seeds` independent runs, scored by bench/tolerance_scores over every pixel and over
+the pixels whose N the plan sized, against the reference and from the runs' spread.
+
+Variance (issue 3 item 2): the plan's predicted Var[F] of one camera sample at its rates against
+the variance measured over `spp` fresh, independent camera samples rendered with those rates in
+every pixel (as tests/renderer/test_prediction.py does): a pixel's own final samples are too few
+(N = 1-10 on the mountains) for a per-pixel variance whose median means anything.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from bench.tolerance_scores import pixel_q, pixel_q_from_spread
+from renderer.budget import BudgetSettings
+from renderer.tasks import Task, merge_results, run_tasks, tile_pixels, uniform_tasks
+
+from .curves import tolerance_run
+from .scenes import RELMSE_EPS, Reference, tile_for
+
+PIXEL_MODES = ("pixel_relative", "pixel_absolute")
+
+
+def _scalar_ref(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) reference scalar mean(RGB) and its variance (channels taken as fully correlated: an
+    upper bound)."""
+    return ref.image.mean(axis=2).ravel(), ((np.sqrt(ref.var).mean(axis=2)) ** 2).ravel()
+
+
+def pixel_mode_tolerances(scene, samples: list[int], probe_spp: int, seed: int = 777) -> dict[str, list[float]]:
+    """Per pixel mode, the tolerances that ask for about n camera samples (each n of `samples`) in
+    the median pixel with any variance, from a probe_spp uniform render: t^2 = median(var / scale^2) / n."""
+    W, H = scene.size
+    tasks = uniform_tasks(W, H, probe_spp, tile=tile_for(scene))
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    var, img = sums.variance(), sums.image().mean(axis=1)
+    live = var > 0
+    if not live.any():
+        return {}
+    floor = BudgetSettings().relative_floor
+    per_sample = {"pixel_absolute": float(np.median(var[live])),
+                  "pixel_relative": float(np.median(var[live] / np.maximum(img[live], floor) ** 2))}
+    return {m: [float(np.sqrt(per_sample[m] / n)) for n in samples] for m in PIXEL_MODES}
+
+
+def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float, seeds: int) -> dict:
+    """`seeds` runs in a pixel mode at tolerance `value`. q = mean (error / target)^2 (the scalar
+    pixel value): over all pixels and over the plan's sized pixels (N > n_min in every run) against
+    the reference, and over the sized pixels from the runs' spread. achieved = sqrt(q sized), in
+    the tolerance's own units (RMS standard error over the target)."""
+    R, Rv = _scalar_ref(ref)
+    floor, n_min = BudgetSettings().relative_floor, BudgetSettings().n_min
+    images, sized, times, q_all, q_sized, predicted = [], None, [], [], [], []
+    for k in range(seeds):
+        res, dt = tolerance_run(scene, mode, value, 31337 + 101 * k)
+        img = res.out.image.mean(axis=2).ravel()
+        mask = res.schedule.plan.N > n_min
+        sized = mask if sized is None else sized & mask
+        images.append(img)
+        times.append(dt)
+        q_all.append(pixel_q(mode, value, img, R, Rv, floor))
+        predicted.append(res.summary["tolerance"]["predicted_error"])
+    q_sized = [pixel_q(mode, value, img, R, Rv, floor, sized) for img in images]
+    out = {"mode": mode, "requested": value, "seeds": seeds, "sized_share": float(sized.mean()),
+           "q_all": float(np.mean(q_all)), "q_sized": float(np.mean(q_sized)),
+           "q_sized_spread": (pixel_q_from_spread(mode, value, np.array(images), R, floor, sized)
+                              if seeds > 1 else None),
+           "predicted": float(np.median(predicted)), "time": float(np.median(times))}
+    out["achieved"] = float(np.sqrt(max(out["q_sized"], 0.0))) * value if np.isfinite(out["q_sized"]) else None
+    return out
+
+
+def measured_variance(scene, rates: np.ndarray, spp: int, seed: int) -> np.ndarray:
+    """(n,) variance of one camera sample (scalar mean RGB) over spp independent samples per pixel
+    at the given (n, L) rates, on every core."""
+    W, H = scene.size
+    tasks = [Task(px, np.zeros(px.size, np.int64), np.full(px.size, spp, np.int64), rates=rates[px])
+             for px in tile_pixels(W, H, tile_for(scene))]
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    return sums.variance()
+
+
+def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711) -> dict:
+    """Predicted against measured Var[F] of one camera sample at the plan's rates (module
+    docstring), over the pixels whose N the plan sized (at n_min the prediction only has to stay
+    below the target, and is shrunk toward the neighbours' on purpose: hard case 3) and over every
+    pixel with variance; and the image's actual relMSE-weighted squared error against the
+    predicted variance of its pixel means (err/pred: 1 = the predicted error is the real one)."""
+    plan = res.schedule.plan
+    meas = measured_variance(scene, plan.rates, spp, seed)
+    pred = plan.var_sample
+    has = (meas > 0) & (pred > 0)
+    sized = has & (plan.N > BudgetSettings().n_min)
+    ratio = meas[sized] / pred[sized]
+    R, Rv = _scalar_ref(ref)
+    w = 1.0 / (R ** 2 + RELMSE_EPS)  # relMSE's weights: no bright pixel (the light) dominates
+    err2 = (res.out.image.mean(axis=2).ravel() - R) ** 2 - Rv
+    pred_mean = (res.out.stderr_predicted ** 2).ravel()
+    lr = np.clip(np.log10(np.maximum(ratio, 1e-300)), -2.0, 1.999)  # beyond 100x off: in the end bins
+    counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
+    return {"spp": spp, "ratio_median": float(np.median(ratio)) if ratio.size else None,
+            "ratio_median_all": float(np.median(meas[has] / pred[has])) if has.any() else None,
+            "ratio_mean": float(np.mean(ratio)) if ratio.size else None,
+            "within_half_double": float(np.mean((ratio >= 0.5) & (ratio <= 2))) if ratio.size else None,
+            "pixels": int(ratio.size), "sized_share": float(sized.mean()),
+            "error_over_predicted": float(np.sum(w * err2) / np.sum(w * pred_mean)),
+            "hist_counts": counts.tolist(), "hist_edges": edges.tolist()}
