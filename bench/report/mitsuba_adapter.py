@@ -5,12 +5,25 @@ process (bench/report/mitsuba_child.py) with the `path` integrator, the scene's 
 Conversion (`export`), from the compiled scene so both renderers see the same triangles: one PLY
 per material (flat face normals; Mitsuba's front side is the winding side, as tolfarm's), `diffuse`
 BSDFs (`twosided` where tolfarm's material is), `area` emitters with the same RGB radiance, a
-`constant` emitter for a constant environment. tolfarm's gradient sky with a sun disc becomes an
-`envmap` (2048 x 1024 latitude-longitude texels in Mitsuba's convention: u = atan2(x, -z) / 2 pi,
-v = acos(y) / pi, texel j at u = j / W, row i at v = i / (H - 1), bilinear); texels near the
-horizon and the sun are tent-filtered averages so the interpolated map keeps the sun's power. That
-map is an approximation (the sun's edge is blurred over a texel), so sky scenes get a Mitsuba
-reference of their own and the report prints how far it is from tolfarm's.
+`constant` emitter for a constant environment. tolfarm's gradient sky becomes an `envmap` (2048 x
+1024 latitude-longitude texels in Mitsuba's convention: u = atan2(x, -z) / 2 pi, v = acos(y) / pi,
+texel j at u = j / W, row i at v = i / (H - 1), bilinear; texels near the horizon are tent-filtered
+averages). Its sun disc becomes what tolfarm samples it as, an emitter of its own: a `disk` with an
+`area` emitter, SUN_DISTANCE scene extents away in the sun's direction, facing the scene, its radius
+giving the sun's angular radius and its radiance the sun's plus the sky's behind it. (Until session
+12 the sun was baked into the envmap; Mitsuba then found it only through its envmap sampling and
+had 14-22x tolfarm's error per sample on the mountains, a handicap of the conversion, not of
+Mitsuba.) Seen from the scene the disk is the sun to within 1 / SUN_DISTANCE radians of parallax;
+sky scenes still get a Mitsuba reference of their own and the report prints how far it is from
+tolfarm's (session 12: 1.0000 +- 0.0001 on the low mountain, mismatch relMSE below the noise).
+
+Light sampling is made the same as tolfarm's: tolfarm's next-event estimation picks only area
+lights and the sun (half and half when a scene has both) and reaches the sky's gradient, or a
+constant environment, only by BSDF-sampled rays; so the envmap / constant emitter gets
+`sampling_weight` 0 when the scene has another emitter (Mitsuba then weights BSDF hits on it by 1).
+Mitsuba's default, every emitter picked alike, spent half of its light samples on the smooth sky:
+measured on the low mountain at 64^2, relMSE x spp 0.131 at weight 1, 0.026 at 0.1, 0.0137 at 0
+(tolfarm's 0.012), the mean unchanged.
 
 Bench-only dependency: `pip install mitsuba` and, for llvm_ad_rgb, `apt-get install libllvm19`
 (Debian 12's LLVM 15 aborts drjit; DRJIT_LIBLLVM_PATH is set as ../shared/peer/ does). When either
@@ -32,6 +45,13 @@ ROOT = Path(__file__).resolve().parents[2]
 LLVM_GLOBS = ["/usr/lib/*-linux-gnu/libLLVM.so.19*", "/usr/lib/*-linux-gnu/libLLVM-19.so*",
               "/usr/lib/llvm-19/lib/libLLVM.so*", "/usr/lib64/libLLVM.so.19*", "/usr/local/lib/libLLVM.so.19*"]
 ENV_W, ENV_H = 2048, 1024
+# what Mitsuba is given changes with this number, and its cached references are keyed by it
+# (bench/report/scenes.mitsuba_reference); 2: the sun as a disk emitter and the environment left
+# out of light sampling (session 12)
+CONVERSION = 2
+# the sun disk's distance in scene extents: its parallax across the scene, 1e-4 rad, is 0.4% of a
+# 1.5 degree sun's radius, while float32 still resolves the disk's hit point to ~1e-3 extents
+SUN_DISTANCE = 1e4
 
 
 def find_libllvm() -> str | None:
@@ -60,16 +80,18 @@ def _write_ply(path: Path, tris: np.ndarray) -> None:
         fh.write(faces.tobytes())
 
 
+def _gradient(cs, d: np.ndarray) -> np.ndarray:
+    """tolfarm's sky without the sun, (..., 3), in unit directions d (..., 3)."""
+    y = d[..., 1:2]
+    return np.where(y >= 0, cs.sky_horizon + (cs.sky_zenith - cs.sky_horizon) * y, cs.sky_ground)
+
+
 def _sky(cs, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """tolfarm's sky radiance (..., 3) in directions (theta from +y, phi as Mitsuba's u)."""
+    """The sky's gradient (..., 3) in directions (theta from +y, phi as Mitsuba's u); the sun is
+    the disk of sun_disk."""
     theta, phi = np.broadcast_arrays(theta, phi)
     st = np.sin(theta)
-    d = np.stack([st * np.sin(phi), np.cos(theta), -st * np.cos(phi)], axis=-1)
-    y = d[..., 1:2]
-    out = np.where(y >= 0, cs.sky_horizon + (cs.sky_zenith - cs.sky_horizon) * y, cs.sky_ground)
-    if float(np.max(cs.sun_radiance)) > 0:
-        out = out + (d @ cs.sun_dir >= cs.sun_cos_half)[..., None] * cs.sun_radiance
-    return out
+    return _gradient(cs, np.stack([st * np.sin(phi), np.cos(theta), -st * np.cos(phi)], axis=-1))
 
 
 def _tent_average(cs, rows: np.ndarray, cols: np.ndarray, sub: int = 8) -> np.ndarray:
@@ -85,24 +107,30 @@ def _tent_average(cs, rows: np.ndarray, cols: np.ndarray, sub: int = 8) -> np.nd
 
 
 def sky_envmap(cs) -> np.ndarray:
-    """(ENV_H, ENV_W, 3) float32 environment map of the compiled scene's sky."""
+    """(ENV_H, ENV_W, 3) float32 environment map of the compiled scene's sky gradient (no sun)."""
     rows, cols = np.arange(ENV_H), np.arange(ENV_W)
     env = _sky(cs, rows[:, None] * np.pi / (ENV_H - 1), cols[None, :] * 2 * np.pi / ENV_W)
     h = ENV_H // 2
-    band = np.arange(h - 3, h + 3)
+    band = np.arange(h - 3, h + 3)  # the gradient's kink at the horizon
     env[band] = _tent_average(cs, band, cols)
-    if float(np.max(cs.sun_radiance)) > 0:
-        th = np.arccos(np.clip(cs.sun_dir[1], -1, 1))
-        ph = np.arctan2(cs.sun_dir[0], -cs.sun_dir[2]) % (2 * np.pi)
-        rad = np.arccos(cs.sun_cos_half)
-        r0 = int(th / (np.pi / (ENV_H - 1)))
-        nr = int(rad / (np.pi / (ENV_H - 1))) + 4
-        c0 = int(ph / (2 * np.pi / ENV_W))
-        nc = int(rad / max(np.sin(th), 0.05) / (2 * np.pi / ENV_W)) + 4
-        r = np.arange(max(r0 - nr, 0), min(r0 + nr + 1, ENV_H))
-        c = np.arange(c0 - nc, c0 + nc + 1) % ENV_W
-        env[np.ix_(r, c)] = _tent_average(cs, r, c)
     return env.astype(np.float32)
+
+
+def sun_disk(cs, camera_position) -> dict | None:
+    """The sun as Mitsuba's disk emitter (module docstring): position, normal (towards the scene),
+    radius, RGB radiance; None without a sun. The disk hides the sky behind it, so it carries
+    that sky's radiance too (tolfarm adds the sun to the sky)."""
+    if float(np.max(cs.sun_radiance)) <= 0:
+        return None
+    pts = np.concatenate([cs.v0, cs.v0 + cs.e1, cs.v0 + cs.e2, np.asarray(camera_position, float)[None]])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    extent = max(float(np.linalg.norm(hi - lo)), 1e-9)
+    dist = SUN_DISTANCE * extent
+    d = np.asarray(cs.sun_dir, np.float64)
+    cos_a = float(cs.sun_cos_half)
+    radius = dist * np.sqrt(max(1.0 - cos_a * cos_a, 0.0)) / cos_a  # D tan(alpha): the same solid angle
+    return {"position": ((lo + hi) / 2 + dist * d).tolist(), "normal": (-d).tolist(), "radius": float(radius),
+            "radiance": (np.asarray(cs.sun_radiance) + _gradient(cs, d)).tolist()}
 
 
 def export(scene, folder: Path) -> Path:
@@ -125,6 +153,7 @@ def export(scene, folder: Path) -> Path:
         spec_env["radiance"] = [float(x) for x in cs.env_color]
     elif env["type"] == "sky":
         np.save(folder / "sky.npy", sky_envmap(cs))
+        spec_env["sun"] = sun_disk(cs, scene.doc["camera"]["position"])
     cam = scene.doc["camera"]
     spec = {"camera": {k: cam[k] for k in ("position", "look_at", "up", "vfov_deg", "width", "height")},
             "materials": mats, "environment": spec_env, "max_depth": scene.trace.max_depth}

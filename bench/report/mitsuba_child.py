@@ -56,6 +56,7 @@ def _scene_dict(mi, folder: str, spec: dict) -> dict:
             shape["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": m["emission"]}}
         d[f"shape_{i}"] = shape
     env = spec["environment"]
+    others = env.get("sun") is not None or any(max(m["emission"]) > 0 for m in spec["materials"])
     if env["type"] == "constant":
         d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": env["radiance"]}}
     elif env["type"] == "sky":
@@ -63,6 +64,17 @@ def _scene_dict(mi, folder: str, spec: dict) -> dict:
         if not os.path.exists(exr):
             mi.Bitmap(np.load(os.path.join(folder, "sky.npy")).astype(np.float32)).write(exr)
         d["env"] = {"type": "envmap", "filename": exr}
+    if "env" in d and others:  # as tolfarm's NEE: lights and the sun only (mitsuba_adapter docstring)
+        d["env"]["sampling_weight"] = 0.0
+    sun = env.get("sun")
+    if sun:  # bench/report/mitsuba_adapter.sun_disk: a far one-sided disk facing the scene
+        p, n, r = sun["position"], sun["normal"], sun["radius"]
+        up = [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0]
+        d["sun"] = {"type": "disk",
+                    "to_world": T().look_at(origin=p, target=[p[k] + n[k] for k in range(3)], up=up)
+                    .scale([r, r, 1.0]),
+                    "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
+                    "emitter": {"type": "area", "radiance": {"type": "rgb", "value": sun["radiance"]}}}
     return d
 
 

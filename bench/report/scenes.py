@@ -208,7 +208,7 @@ def tolfarm_reference(scene: Scene, spp_batch: int, max_batches: int, noise_goal
 def mitsuba_reference(scene: Scene, adapter, spp_batch: int, max_batches: int, noise_goal: float,
                       max_seconds: float, regenerate: bool = False) -> Reference | None:
     """The same, rendered by Mitsuba 3 llvm_ad_rgb (None if Mitsuba is unavailable)."""
-    path = REF_DIR / f"{scene.name}_{_key(scene)}_mitsuba.npz"
+    path = REF_DIR / f"{scene.name}_{_key(scene)}_mitsuba{_conversion(scene)}.npz"
     if not regenerate and (ref := _cached(path)) is not None:
         return ref
     got = adapter.reference(scene, spp_batch, max_batches, noise_goal, max_seconds)
@@ -217,6 +217,14 @@ def mitsuba_reference(scene: Scene, adapter, spp_batch: int, max_batches: int, n
     batches, seconds = got
     spp = spp_batch * len(batches)
     return _save(path, batches_to_reference(batches, f"Mitsuba 3 llvm_ad_rgb, {spp} spp", seconds, spp))
+
+
+def _conversion(scene: Scene) -> str:
+    """The Mitsuba conversion's version in a reference's file name, for the scenes whose
+    conversion changed with it (only the environment did: '' for black ones, so the boxes'
+    cached references stay valid)."""
+    from .mitsuba_adapter import CONVERSION
+    return f"_v{CONVERSION}" if scene.has_sky else ""
 
 
 def cached_image(name: str, size: tuple[int, int]) -> np.ndarray | None:

@@ -29,7 +29,7 @@ def test_time_to_extrapolates_only_a_little_and_never_along_a_rising_curve():
     assert time_to(_pts([(1.0, 2e-3), (2.0, 3e-3)]))[0] is None  # error grows with time
 
 
-def test_sky_envmap_keeps_the_power_of_sky_and_sun():
+def test_sky_envmap_keeps_the_sky_power_and_the_sun_disk_the_sun_power():
     sc = scenes.load("mountain_low", size=(16, 16))
     cs = sc.compiled
     env = mitsuba_adapter.sky_envmap(cs).astype(np.float64)
@@ -38,8 +38,18 @@ def test_sky_envmap_keeps_the_power_of_sky_and_sun():
     w = np.sin(theta) * (np.pi / (H - 1)) * (2 * np.pi / W)
     got = (env * w[:, None, None]).sum(axis=(0, 1))
     sky = 2 * np.pi * (cs.sky_horizon + 0.5 * (cs.sky_zenith - cs.sky_horizon)) + 2 * np.pi * cs.sky_ground
-    sun = cs.sun_radiance * 2 * np.pi * (1 - cs.sun_cos_half)
-    np.testing.assert_allclose(got, sky + sun, rtol=2e-3)
+    np.testing.assert_allclose(got, sky, rtol=2e-3)  # the gradient alone: the sun is the disk
+    disk = mitsuba_adapter.sun_disk(cs, sc.doc["camera"]["position"])
+    p, n = np.array(disk["position"]), np.array(disk["normal"])
+    np.testing.assert_allclose(n, -cs.sun_dir, atol=1e-12)
+    # seen from the scene the disk subtends the sun's solid angle and carries the sun plus the sky it hides
+    dist = np.linalg.norm(p - (cs.v0.min(axis=0) + cs.v0.max(axis=0)) / 2)
+    solid = 2 * np.pi * (1 - dist / np.hypot(dist, disk["radius"]))
+    assert solid == pytest.approx(2 * np.pi * (1 - cs.sun_cos_half), rel=1e-3)
+    y = cs.sun_dir[1]
+    np.testing.assert_allclose(disk["radiance"], cs.sun_radiance + cs.sky_horizon + (cs.sky_zenith - cs.sky_horizon) * y)
+    # far enough that its parallax is a small part of the sun's radius
+    assert disk["radius"] / dist > 100 * np.linalg.norm(cs.v0.max(axis=0) - cs.v0.min(axis=0)) / dist
 
 
 def test_ply_export_holds_every_triangle(tmp_path):
