@@ -20,7 +20,7 @@ from renderer.budget import BudgetSettings
 from renderer.tasks import Task, merge_results, run_tasks, tile_pixels, uniform_tasks
 
 from .curves import tolerance_run
-from .scenes import RELMSE_EPS, Reference, tile_for
+from .scenes import Reference, tile_for
 
 PIXEL_MODES = ("pixel_relative", "pixel_absolute")
 
@@ -88,8 +88,8 @@ def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711)
     """Predicted against measured Var[F] of one camera sample at the plan's rates (module
     docstring), over the pixels whose N the plan sized (at n_min the prediction only has to stay
     below the target, and is shrunk toward the neighbours' on purpose: hard case 3) and over every
-    pixel with variance; and the image's actual relMSE-weighted squared error against the
-    predicted variance of its pixel means (err/pred: 1 = the predicted error is the real one)."""
+    pixel with variance (and the mean ratio over the sized ones); and the mean z^2 of the image's
+    actual errors against the error map it was delivered with (1 = a calibrated map)."""
     plan = res.schedule.plan
     meas = measured_variance(scene, plan.rates, spp, seed)
     pred = plan.var_sample
@@ -97,9 +97,13 @@ def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711)
     sized = has & (plan.N > BudgetSettings().n_min)
     ratio = meas[sized] / pred[sized]
     R, Rv = _scalar_ref(ref)
-    w = 1.0 / (R ** 2 + RELMSE_EPS)  # relMSE's weights: no bright pixel (the light) dominates
-    err2 = (res.out.image.mean(axis=2).ravel() - R) ** 2 - Rv
+    err2 = (res.out.image.mean(axis=2).ravel() - R) ** 2
+    # z^2 of each pixel against the error map the job delivers, the reference's noise added to the
+    # prediction rather than subtracted from the error (a subtraction went negative where that
+    # noise is near the pixel's own: the radiosity box's light); mean 1 = a calibrated map
     pred_mean = (res.out.stderr_predicted ** 2).ravel()
+    z2 = err2 / np.maximum(pred_mean + Rv, 1e-300)
+    z_ok = pred_mean + Rv > 0
     lr = np.clip(np.log10(np.maximum(ratio, 1e-300)), -2.0, 1.999)  # beyond 100x off: in the end bins
     counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
     return {"spp": spp, "ratio_median": float(np.median(ratio)) if ratio.size else None,
@@ -107,5 +111,5 @@ def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711)
             "ratio_mean": float(np.mean(ratio)) if ratio.size else None,
             "within_half_double": float(np.mean((ratio >= 0.5) & (ratio <= 2))) if ratio.size else None,
             "pixels": int(ratio.size), "sized_share": float(sized.mean()),
-            "error_over_predicted": float(np.sum(w * err2) / np.sum(w * pred_mean)),
+            "z2_mean": float(np.mean(z2[z_ok])), "z2_se": float(np.std(z2[z_ok]) / np.sqrt(max(z_ok.sum(), 1))),
             "hist_counts": counts.tolist(), "hist_edges": edges.tolist()}

@@ -151,18 +151,19 @@ def _calibration(data: dict, figs: dict) -> list[str]:
           "the plan of the run nearest 1e-3 chose: measured over fresh independent camera samples at those rates "
           "in every pixel; median and mean of the ratio over the pixels whose N the plan sized (at n_min a prediction "
           "only has to stay below the target, and is shrunk toward the neighbours' on purpose), median over all "
-          "pixels too. err/pred = that run's actual squared error against the reference over the predicted "
-          "variance of its pixel means, both weighted as relMSE weights them (1 / (ref^2 + 1e-2)), the "
-          "reference's noise subtracted (1 = the predicted error is the real one).", ""]
+          "pixels too. Error map: the mean over pixels of z^2 = (I - ref)^2 / (map^2 + Var[ref]), the run's "
+          "actual error against the predicted standard-error map (error.exr) it was delivered with, plus "
+          "the reference's own noise (1 = a calibrated map; the map carries the pilot-noise factor "
+          "E[Var / Var_hat] that sizes N, renderer.budget.jensen_factor).", ""]
     rows = []
     for sc in data.get("scenes", []):
         v = sc.get("variance")
         if v and v.get("spp") and v.get("ratio_median") is not None:
             rows.append([sc["name"], str(v["spp"]), f"{v['ratio_median']:.2f}", f"{v['ratio_mean']:.2f}",
                          f"{v['within_half_double']:.0%}", f"{v['ratio_median_all']:.2f}",
-                         f"{v['error_over_predicted']:.2f}", f"{v['pixels']} ({v['sized_share']:.0%})"])
+                         f"{v['z2_mean']:.2f} +- {v['z2_se']:.2f}", f"{v['pixels']} ({v['sized_share']:.0%})"])
     L += _table(["scene", "samples per pixel measured", "median measured/predicted, sized pixels",
-                 "mean", "within [0.5, 2]", "median, all pixels", "err/pred", "pixels sized"], rows)
+                 "mean", "within [0.5, 2]", "median, all pixels", "error map: mean z^2", "pixels sized"], rows)
     if "variance" in figs:
         L += ["", f"![variance]({figs['variance']})"]
     return L + [""]

@@ -103,7 +103,7 @@ def variance_ratio(results: list[dict], path: Path, footer: str) -> str:
         e = np.array(v["hist_edges"])
         c = np.array(v["hist_counts"], float)
         ax.step(e[:-1], c / max(c.sum(), 1), where="post",
-                label=f"{sc['name']} (median {v['ratio_median']:.2f}, err/pred {v['error_over_predicted']:.2f})")
+                label=f"{sc['name']} (median {v['ratio_median']:.2f})")
     ax.axvline(0, color="k", lw=0.8)
     ax.set_xlabel("log10(measured / predicted Var[F] of one camera sample), pixels the plan sized")
     ax.set_ylabel("share of pixels")

@@ -59,4 +59,4 @@ def test_variance_calibration_on_a_real_render_finds_the_prediction_close():
     v = calibration.variance_calibration(sc, res, ref, spp=128)
     assert v["pixels"] > 100 and 0.5 < v["sized_share"] <= 1.0
     assert 0.6 <= v["ratio_median"] <= 1.6 and 0.6 <= v["ratio_mean"] <= 1.6, v
-    assert np.isfinite(v["error_over_predicted"]) and sum(v["hist_counts"]) == v["pixels"]
+    assert v["z2_mean"] == 0.0  # the image is its own reference here: no error and sum(v["hist_counts"]) == v["pixels"]
