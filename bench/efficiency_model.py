@@ -13,8 +13,14 @@ A model study, not a timing: every figure is in rays and comes from the variance
 Efficiency is 1 / (relMSE * rays), which does not depend on the overall sample count, so plans
 are compared at equal error. "gain" is a plan's efficiency over uniform path tracing (rates 1,
 the same N everywhere) under the same T:
-  ceiling      the plan made from T itself: the best this method can do with a free, exact pilot;
-  allocation   rates 1, only N spread optimally over pixels (what per-pixel N alone buys);
+  planner      the default planner (renderer.budget.plan) fed T as exact pilot statistics: its
+               rates, its integer N with n_min and clamps; one big pilot, the pilot free;
+  continuous   the planner's rates, N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps))) real-valued
+               and unclamped: the best N for those rates (Cauchy-Schwarz), so never below planner;
+  allocation   the same at rates 1 (what per-pixel N alone buys);
+  bound        the largest of the three. Not a ceiling of the method: rates other than the plan's
+               and 1 are not searched, and every figure is optimistic by T's own noise (a plan is
+               scored on the statistics it was made from);
   pilot S      the plan made from an S-sample pilot (the default JobSettings pooling), median of
                --seeds pilots; "net" also charges the pilot's rays: uniform's rays at the plan's
                relMSE over (final + pilot) rays.
@@ -77,12 +83,17 @@ class Scorer:
         n = self.T.V0.size
         return self.efficiency(np.ones((n, self.L)), np.ones(n))
 
+    def continuous(self, rates: np.ndarray) -> float:
+        """Efficiency at these rates with the best real-valued N: N_p proportional to
+        sqrt(w_p / c_p), w the relMSE-weighted variance, c the cost in rays (any scale: the
+        efficiency does not depend on it); a pixel with w = 0 gets ~no samples."""
+        T, r = self.T, widen(rates, self.L)
+        w = variance(T.V0, T.Vs, T.Hs, T.p, r) / (T.I ** 2 + self.eps)
+        c = cost(T.t, T.p, r)
+        return self.efficiency(rates, np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300)
+
     def allocation_only(self) -> float:
-        T, n = self.T, self.T.V0.size
-        ones = np.ones((n, self.L))
-        w = variance(T.V0, T.Vs, T.Hs, T.p, ones) / (T.I ** 2 + self.eps)
-        c = cost(T.t, T.p, ones)
-        return self.efficiency(ones, np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300)
+        return self.continuous(np.ones((self.T.V0.size, self.L)))
 
 
 def truth(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp: int):
@@ -93,18 +104,20 @@ def truth(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp
     return Scorer(T, big.budget.relmse_eps), plan(T, tol, big.rates, big.budget)
 
 
-def ceiling(scene, W: int, H: int, trace: TraceSettings, target: float, truth_spp: int) -> dict:
-    """The method's ceiling and what spreading N alone gives, as gains in rays over uniform at
-    equal image relMSE (module docstring). Optimistic: the plan is scored on the statistics it
-    was made from, so T's own noise counts in its favour."""
+def model_gains(scene, W: int, H: int, trace: TraceSettings, target: float, truth_spp: int) -> dict:
+    """The planner, continuous, allocation and bound gains in rays over uniform at equal image
+    relMSE (module docstring)."""
     score, best = truth(scene, W, H, trace, Tolerance(mode="image_relmse", value=target), truth_spp)
     return {"truth_spp": truth_spp, "target": target, **_gains(score, best)}
 
 
 def _gains(score: Scorer, best) -> dict:
     u = score.uniform()
-    return {"levels": score.L, "ceiling_gain": round(score.efficiency(best.rates, best.N) / u, 3),
-            "allocation_only_gain": round(score.allocation_only() / u, 3)}
+    g = {"planner_gain": score.efficiency(best.rates, best.N) / u,
+         "continuous_gain": score.continuous(best.rates) / u,
+         "allocation_only_gain": score.allocation_only() / u}
+    g["bound_gain"] = max(g.values())
+    return {"levels": score.L, **{k: round(v, 3) for k, v in g.items()}}
 
 
 def study(doc: dict, size: int, truth_spp: int, pilots: list[int], target: float, seeds: int,

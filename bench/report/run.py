@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.efficiency_model import ceiling
+from bench.efficiency_model import model_gains
 
 from . import calibration, curves, machine, markdown, plots, scaling, scenes, summary
 from .mitsuba_adapter import MitsubaAdapter
@@ -60,10 +60,10 @@ class Config:
     tri_spp: int = 8
     farm_scene: str = "cornell"
     farm_tol: float = 1e-2
-    # samples per pixel of the pilot whose statistics are taken as exact for the method's ceiling
-    # (goal 2's scenes). Its own noise inflates the ceiling a little: Cornell 128^2 1.39x / 1.37x /
-    # 1.37x from 64 / 256 / 512 samples
-    ceiling_truth_spp: int = 256
+    # samples per pixel of the pilot whose statistics are taken as exact by the variance model's
+    # gains (goal 2's scenes). Its own noise inflates the planner's figure a little: Cornell 128^2
+    # 1.39x / 1.37x / 1.37x from 64 / 256 / 512 samples
+    model_truth_spp: int = 256
 
 
 def config(quick: bool) -> Config:
@@ -73,7 +73,7 @@ def config(quick: bool) -> Config:
         return Config(mode="full", scale=0.5, repeats=3)
     return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
                   ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2,
-                  ceiling_truth_spp=32, pixel_seeds=2, variance_spp=64)
+                  model_truth_spp=32, pixel_seeds=2, variance_spp=64)
 
 
 def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: bool, log,
@@ -148,9 +148,9 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
                 log(f"  {variant} failed: {exc}")
     if name in summary.SPEEDUP_GOALS:
         t = time.perf_counter()
-        out["ceiling"] = ceiling(sc.compiled, W, H, sc.trace, 1e-3, cfg.ceiling_truth_spp)
-        out["ceiling"]["seconds"] = time.perf_counter() - t
-        log(f"  ceiling {out['ceiling']}")
+        out["model_gains"] = model_gains(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
+        out["model_gains"]["seconds"] = time.perf_counter() - t
+        log(f"  model gains {out['model_gains']}")
     tols = calibration.pixel_mode_tolerances(sc, cfg.pixel_samples, cfg.pixel_probe_spp)
     out["pixel_modes"] = [dict(calibration.pixel_mode_calibration(sc, ref, mode, t, cfg.pixel_seeds), samples=n)
                           for mode, ts in tols.items() for n, t in zip(cfg.pixel_samples, ts)]

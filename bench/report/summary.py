@@ -140,18 +140,27 @@ def _band(rows, k: int | None) -> str:
 SPEEDUP_GOALS = {"cornell": 1.5, "mountain_low": 3.0}
 
 
-def ceiling_note(c: dict | None, need: float) -> str:
-    """What the method could give at best on this scene (run.measure_scene's "ceiling"), so a
-    missed goal 2 says whether tuning could ever meet it."""
+def model_note(c: dict | None, need: float) -> str:
+    """What the variance model says this method could give on this scene (run.measure_scene's
+    "model_gains", "ceiling" in older results; bench/efficiency_model.model_gains), so a missed
+    goal 2 says whether tuning could meet it. Not a ceiling: the default planner's output
+    (integer N, n_min, clamps) fed one pilot's statistics as exact, beside unclamped real-valued
+    allocations of N; the largest is reported as the model's bound, itself optimistic (scored on
+    the statistics it was made from) and limited to the plan's rates and rates 1."""
     if not c:
         return ""
-    verdict = (" That is below the goal: no pilot, rates or allocation of this method reach it on this scene."
-               if c["ceiling_gain"] < need else "")
-    return (f" The method's ceiling here is {c['ceiling_gain']:.2f}x uniform ({c['allocation_only_gain']:.2f}x "
-            f"from spreading N over pixels alone, rates 1): the plan made from a {c['truth_spp']}-sample pilot's "
-            "statistics taken as exact and scored on them, the pilot free, counted in rays at equal relMSE "
-            "(bench/efficiency_model.py; optimistic, as the plan is scored on the statistics it was made from)."
-            + verdict)
+    planner = c.get("planner_gain", c.get("ceiling_gain"))
+    cont = c.get("continuous_gain")
+    alloc = c["allocation_only_gain"]
+    bound = max(x for x in (planner, cont, alloc) if x is not None)
+    figs = ("unclamped real-valued N (N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps)))) gives "
+            + (f"{cont:.2f}x at the plan's rates and " if cont is not None else "") + f"{alloc:.2f}x at rates 1")
+    verdict = (f" {'All three are' if cont is not None else 'Both are'} below the goal of {need:g}x: under this model no allocation of N, at the plan's rates "
+               "or at rates 1, reaches it on this scene (other rates are not searched)." if bound < need else "")
+    return (f" The default planner fed exact pilot statistics gives {planner:.2f}x uniform (a {c['truth_spp']}-sample "
+            f"pilot's statistics taken as exact, integer N, n_min and clamps, the pilot free, counted in rays at "
+            f"equal relMSE; bench/efficiency_model.py); {figs}. The model's bound is the largest, {bound:.2f}x "
+            "(optimistic: each plan is scored on the statistics it was made from)." + verdict)
 
 
 def goals(data: dict) -> list[str]:
@@ -185,7 +194,8 @@ def goals(data: dict) -> list[str]:
         else:
             reason = h["how"]["tolfarm"] if h else "scene not in this run"
             line = f"2. {name}: no time to 1e-3 for both curves ({reason})."
-        lines.append(line + ceiling_note(by_name.get(name, {}).get("ceiling"), need))
+        sc = by_name.get(name, {})
+        lines.append(line + model_note(sc.get("model_gains") or sc.get("ceiling"), need))
     cal = calibration_ratios(data)
     if cal:
         judged = [r[4] if r[4] is not None else r[3] for r in cal]

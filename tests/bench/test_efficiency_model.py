@@ -51,13 +51,28 @@ def test_the_plan_from_exact_statistics_beats_allocation_alone():
     assert np.isfinite(rel) and np.isfinite(rays) and rays > 0
 
 
-def test_ceiling_of_a_rendered_pilot_is_finite_and_spreading_n_never_loses():
+def test_continuous_n_at_the_plans_rates_is_never_below_the_planner():
+    """The planner's N is integer, floored at n_min and clamped; N_p proportional to
+    sqrt(w_p / c_p) at the same rates is the best N for them (Cauchy-Schwarz), so at a loose
+    tolerance, where rounding and n_min bite, the continuous figure is at least the planner's."""
+    T = exact_stats([0, 1, 2, 3] * 4)
+    score = Scorer(T, eps=1e-2)
+    for tol in (1e-5, 5e-2):
+        best = plan(T, Tolerance(mode="image_relmse", value=tol))
+        assert score.continuous(best.rates) >= score.efficiency(best.rates, best.N) * (1 - 1e-9)
+    ones = np.ones((16, 2))
+    assert score.continuous(ones) == score.allocation_only()
+
+
+def test_model_gains_of_a_rendered_pilot_are_finite_and_the_bound_is_the_largest():
     # Cauchy-Schwarz: N_p proportional to sqrt(w_p / c_p) is never worse than the same N everywhere
-    from bench.efficiency_model import ceiling
+    from bench.efficiency_model import model_gains
     from bench.report import scenes
 
     sc = scenes.load("cornell", size=(16, 16))
-    c = ceiling(sc.compiled, 16, 16, sc.trace, 1e-3, truth_spp=8)
+    c = model_gains(sc.compiled, 16, 16, sc.trace, 1e-3, truth_spp=8)
     assert c["truth_spp"] == 8 and c["levels"] >= 1
-    assert np.isfinite(c["ceiling_gain"]) and c["ceiling_gain"] > 0
+    assert np.isfinite(c["planner_gain"]) and c["planner_gain"] > 0
     assert c["allocation_only_gain"] >= 1.0 - 1e-3
+    assert c["continuous_gain"] >= c["planner_gain"] - 1e-3
+    assert c["bound_gain"] == max(c["planner_gain"], c["continuous_gain"], c["allocation_only_gain"])

@@ -121,10 +121,16 @@ def test_uniform_tolfarm_and_peer_points_are_measured_interleaved(monkeypatch):
     assert keep["tolerance"] == 0.5 and keep["result"].out.image.shape == (8, 8, 3)
 
 
-def test_goal_two_says_when_even_the_method_ceiling_is_below_it():
-    c = {"ceiling_gain": 1.37, "allocation_only_gain": 1.30, "truth_spp": 256}
-    below = summary.ceiling_note(c, 1.5)
-    assert "1.37x uniform" in below and "1.30x" in below and "256-sample" in below
-    assert "below the goal" in below
-    assert "below the goal" not in summary.ceiling_note({**c, "ceiling_gain": 1.6}, 1.5)
-    assert summary.ceiling_note(None, 1.5) == ""
+def test_goal_two_names_the_planner_figure_for_what_it_is_and_reports_the_largest_as_the_bound():
+    c = {"planner_gain": 1.418, "continuous_gain": 1.44, "allocation_only_gain": 1.433, "bound_gain": 1.44,
+         "truth_spp": 256}
+    below = summary.model_note(c, 1.5)
+    assert "default planner fed exact pilot statistics gives 1.42x" in below and "256-sample" in below
+    assert "1.44x at the plan's rates" in below and "1.43x at rates 1" in below
+    assert "bound is the largest, 1.44x" in below and "All three are below the goal of 1.5x" in below
+    assert "ceiling" not in below
+    assert "below the goal" not in summary.model_note({**c, "continuous_gain": 1.6}, 1.5)
+    # results of older runs: the planner's figure was stored as "ceiling_gain", without the continuous one
+    old = summary.model_note({"ceiling_gain": 1.37, "allocation_only_gain": 1.30, "truth_spp": 256}, 1.5)
+    assert "gives 1.37x uniform" in old and "bound is the largest, 1.37x" in old and "Both are below" in old
+    assert summary.model_note(None, 1.5) == ""
