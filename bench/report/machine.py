@@ -84,13 +84,54 @@ def describe(load: LoadMeter | None, mitsuba_versions: dict | None) -> dict:
     return out
 
 
-def footer(data: dict) -> str:
+def footer(data: dict, runs: int | str) -> str:
+    """The figure's stamp: machine, versions, load, and how its timings were measured, which
+    differs by figure: `runs` is how many runs each timing is the median of, or a phrase for a
+    figure whose parts differ or that has no timing."""
     m = data.get("machine") or {}
     v = m.get("versions", {})
-    reps = data.get("config", {}).get("repeats", "?")
+    if isinstance(runs, int):
+        runs = "Timings: one run" if runs == 1 else f"Timings: median of {runs} runs"
     others = m.get("load", {}).get("cores_busy_others")
     load = f"; other processes kept {others:.1f} cores busy on average" if others is not None else ""
     mode = data.get("config", {}).get("mode", "?")
     ver = ", ".join(f"{k} {val}" for k, val in v.items())
     return (f"{mode.upper()} run {data.get('started', '')}: {m.get('cores', '?')} cores, {m.get('cpu', '?')}, "
-            f"Python {m.get('python', '?')}, {ver}. Timings: median of {reps} run(s){load}.")
+            f"Python {m.get('python', '?')}, {ver}. {runs}{load}.")
+
+
+def _span(ns) -> str:
+    ns = sorted(set(ns))
+    return "?" if not ns else str(ns[0]) if len(ns) == 1 else f"{ns[0]}-{ns[-1]}"
+
+
+def figure_runs(data: dict) -> dict[str, int | str]:
+    """footer's `runs` for every figure, from the runs the results hold (run.write)."""
+    scs = data.get("scenes", [])
+    out: dict[str, int | str] = {}
+    for sc in scs:
+        ns = {len(p["times"]) for c in sc["curves"].values() for p in c or []}
+        out[f"error_{sc['name']}"] = ns.pop() if len(ns) == 1 else f"Timings: median of {_span(ns)} runs per point"
+    tol = [len(p["times"]) for sc in scs for p in sc["curves"].get("tolfarm") or []]
+    seeds = [c["seeds"] for sc in scs for c in sc.get("pixel_modes", []) if c.get("seeds")]
+    out["calibration"] = (f"No timings; errors of {_span(tol)} runs per image_relmse tolerance"
+                          + (f", {_span(seeds)} per pixel-mode tolerance" if seeds else ""))
+    vspp = data.get("config", {}).get("variance_spp")
+    out["variance"] = ("No timings; per scene one run's plan (the tolerance nearest 1e-3), its Var[F] measured over "
+                       + (f"{vspp} " if vspp else "") + "fresh camera samples per pixel")
+    out["cost"] = "Timings: one run per scene (the tolerance nearest 1e-3)"
+    out["rates"] = "No timings; one run per scene (the tolerance nearest 1e-3)"
+    out["references"] = "No timings"
+    s = data.get("scaling") or {}
+    parts = []
+    if "workers" in s.get("farm", {}):
+        f = s["farm"]
+        parts.append(f"farm median of {_span(len(w['times']) for w in [*f['workers'].values(), f['local']])} jobs")
+    if s.get("resolution"):
+        parts.append("resolution, runs per median (uniform / tolfarm): " + ", ".join(
+            f"{len(r['uniform_times'])} / {len(r['tolfarm_times'])} at {r['size']}^2" for r in s["resolution"]))
+    if s.get("triangles"):
+        parts.append(f"triangle count: renders median of {_span(len(r['uniform_times']) for r in s['triangles'])} "
+                     "runs, Embree builds one run")
+    out["scaling"] = "Timings: " + "; ".join(parts) if parts else "Timings: none"
+    return out

@@ -48,7 +48,9 @@ def _header(data: dict) -> list[str]:
           "minutes; points added to a curve that missed 1e-3, and Mitsuba scalar, run after them, each "
           "point's runs back to back: the times of every run are listed with each point.", "",
           f"Timings are medians of {cfg.get('repeats')} run(s) with different seeds, all renderers in the same "
-          "run on all cores; an error is the median over the same runs.", ""]
+          "run on all cores; an error is the median over the same runs. Exceptions are named where they occur "
+          "(the cost of the method: one run; scaling: the runs of each row; every figure's footer gives its "
+          "own).", ""]
     if not data.get("mitsuba", {}).get("available"):
         L += [f"> **Mitsuba 3 is unavailable here:** {data.get('mitsuba', {}).get('reason')}. Its curves and "
               "the tolfarm/Mitsuba ratios are missing.", ""]
@@ -206,15 +208,24 @@ def _scaling(data: dict, figs: dict) -> list[str]:
         L += _table(["configuration", "seconds per job"], rows) + [""]
     else:
         L += [f"Farm: {farm.get('error', 'not measured')}", ""]
-    rows = [[f"{r['size']}^2", f"{r['uniform_s']:.3g}", f"{r['tolfarm_s']:.3g}",
-             f"{len(r['uniform_times'])} / {len(r['tolfarm_times'])}"] for r in s.get("resolution", [])]
-    L += [f"Resolution ({s['resolution_scene']}; uniform {s['resolution_spp']} spp, tolfarm image_relmse "
-          f"{s['resolution_tol']:g}):", ""]
-    L += _table(["size", "uniform s", "tolfarm s", "runs (uniform / tolfarm)"], rows) + [""]
+    res = s.get("resolution", [])
+    rows = [[f"{r['size']}^2", str(r.get("uniform_spp", s.get("resolution_spp"))), f"{r['uniform_s']:.3g}",
+             _f(r.get("uniform_relmse"), none="not measured"), f"{r['tolfarm_s']:.3g}",
+             _f(r.get("tolfarm_relmse"), none="not measured"),
+             f"{len(r['uniform_times'])} / {len(r['tolfarm_times'])}"] for r in res]
+    measured = any(r.get("uniform_relmse") is not None for r in res)
+    L += [f"Resolution ({s['resolution_scene']}; tolfarm image_relmse {s['resolution_tol']:g}; uniform at "
+          + (f"the spp that a probe at the smallest size expected to reach {s['resolution_tol']:g}, the same at every "
+             "size. Each row's relMSE is measured from the spread of its runs (no reference exists above 256^2), so "
+             "the two columns are compared at the errors shown):" if measured else
+             f"a fixed {s['resolution_spp']} spp, whose relMSE this run did not measure: the uniform and tolfarm "
+             "columns are not at equal error and their ratio means nothing):"), ""]
+    L += _table(["size", "uniform spp", "uniform s", "uniform relMSE", "tolfarm s", "tolfarm relMSE",
+                 "runs (uniform / tolfarm)"], rows) + [""]
     rows = [[str(r["grid"]), str(r["triangles"]), f"{r['build_s']:.3g}", f"{r['uniform_s']:.3g}",
              f"{r['mrays_per_s']:.3g}"] for r in s.get("triangles", [])]
     L += [f"Triangle count ({s['triangles_scene']} heightfield grids; uniform {s['triangles_spp']} spp):", ""]
-    L += _table(["grid", "triangles", "Embree build s", "render s", "Mrays/s"], rows)
+    L += _table(["grid", "triangles", "Embree build s (one run)", "render s", "Mrays/s"], rows)
     if "scaling" in figs:
         L += ["", f"![scaling]({figs['scaling']})"]
     return L + [""]

@@ -1,5 +1,6 @@
 """The report's figures (matplotlib, Agg): one PNG per figure under docs/report/, each with a footer
-naming the machine, the versions and how many runs each timing is the median of."""
+naming the machine, the versions and how many runs its timings are the median of
+(machine.figure_runs)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -169,7 +170,8 @@ def scaling(sc: dict, path: Path, footer: str) -> str:
     res = sc.get("resolution") or []
     if res:
         px = [r["pixels"] for r in res]
-        axes[1].loglog(px, [r["uniform_s"] for r in res], "o-", label=f"uniform {sc['resolution_spp']} spp")
+        axes[1].loglog(px, [r["uniform_s"] for r in res], "o-",
+                       label=f"uniform {res[0].get('uniform_spp', sc.get('resolution_spp'))} spp")
         axes[1].loglog(px, [r["tolfarm_s"] for r in res], "s-", color="C3",
                        label=f"tolfarm relMSE {sc['resolution_tol']:g}")
         axes[1].loglog(px, [res[0]["uniform_s"] * p / px[0] for p in px], "k:", lw=0.8, label="proportional")

@@ -53,7 +53,7 @@ class Config:
     variance_spp: int = 256
     res_scene: str = "cornell"
     res_sizes: list = field(default_factory=lambda: [256, 512, 1024])
-    res_spp: int = 4
+    res_spp: int = 4  # the probe's: uniform's own spp is sized from it to reach res_tol (scaling.py)
     res_tol: float = 1e-2
     tri_scene: str = "mountain_low"
     tri_grid: list = field(default_factory=lambda: [32, 128, 512])
@@ -236,13 +236,14 @@ def measure(a, cfg: Config, data: dict, store: Path, log) -> dict:
 
 
 def run_scaling(cfg: Config, log) -> dict:
-    out = {"resolution_scene": cfg.res_scene, "resolution_spp": cfg.res_spp, "resolution_tol": cfg.res_tol,
+    out = {"resolution_scene": cfg.res_scene, "resolution_probe_spp": cfg.res_spp, "resolution_tol": cfg.res_tol,
            "triangles_scene": cfg.tri_scene, "triangles_spp": cfg.tri_spp}
     t = time.perf_counter()
     out["triangles"] = scaling.triangle_scaling(cfg.tri_scene, cfg.tri_grid, cfg.scale, cfg.tri_spp, cfg.repeats)
     log(f"triangles {[(r['triangles'], round(r['uniform_s'], 2)) for r in out['triangles']]}")
     out["resolution"] = scaling.resolution_scaling(cfg.res_scene, cfg.res_sizes, cfg.res_spp, cfg.res_tol,
                                                    cfg.repeats)
+    out["resolution_spp"] = out["resolution"][0]["uniform_spp"] if out["resolution"] else None
     log(f"resolution {[(r['size'], round(r['uniform_s'], 2), round(r['tolfarm_s'], 2)) for r in out['resolution']]}")
     try:
         out["farm"] = scaling.farm_scaling(cfg.farm_scene, cfg.scale, cfg.farm_tol, cfg.repeats)
@@ -263,31 +264,37 @@ def _full_part(full: dict, fig_dir: Path) -> tuple[dict, dict]:
         done.append({**part, "notes": part.get("notes", []) + ["this scene's run was stopped before its last curves"]})
     full = {**full, "scenes": done}
     full.setdefault("machine", machine.describe(None, None))
-    footer = machine.footer(full)
+    runs = machine.figure_runs(full)
     figs = {f"error_{sc['name']}": "report/" + plots.error_time(sc, fig_dir / f"full_error_time_{sc['name']}.png",
-                                                                 footer) for sc in done}
+                                                                 machine.footer(full, runs[f"error_{sc['name']}"]))
+            for sc in done}
     return full, figs
 
 
 def write(md: Path, data: dict, log, full: dict | None = None) -> None:
     fig_dir = md.parent / "report"
-    footer = machine.footer(data)
+    runs = machine.figure_runs(data)
+
+    def footer(fig: str) -> str:
+        return machine.footer(data, runs[fig])
+
     full_figs = {}
     if full is not None:
         full, full_figs = _full_part(full, fig_dir)
     figs = {}
     for sc in data.get("scenes", []):
-        figs[f"error_{sc['name']}"] = plots.error_time(sc, fig_dir / f"error_time_{sc['name']}.png", footer)
+        figs[f"error_{sc['name']}"] = plots.error_time(sc, fig_dir / f"error_time_{sc['name']}.png",
+                                                       footer(f"error_{sc['name']}"))
     res = data.get("scenes", [])
-    figs["calibration"] = plots.calibration(res, fig_dir / "calibration.png", footer)
-    figs["variance"] = plots.variance_ratio(res, fig_dir / "variance_ratio.png", footer)
-    figs["cost"] = plots.cost(res, fig_dir / "cost.png", footer)
-    figs["rates"] = plots.rates(res, fig_dir / "rates.png", footer)
+    figs["calibration"] = plots.calibration(res, fig_dir / "calibration.png", footer("calibration"))
+    figs["variance"] = plots.variance_ratio(res, fig_dir / "variance_ratio.png", footer("variance"))
+    figs["cost"] = plots.cost(res, fig_dir / "cost.png", footer("cost"))
+    figs["rates"] = plots.rates(res, fig_dir / "rates.png", footer("rates"))
     if data.get("scaling"):
-        figs["scaling"] = plots.scaling(data["scaling"], fig_dir / "scaling.png", footer)
+        figs["scaling"] = plots.scaling(data["scaling"], fig_dir / "scaling.png", footer("scaling"))
     thumbs = [(sc["name"], img) for sc in res
               if (img := scenes.cached_image(sc["name"], tuple(sc["size"]))) is not None]
     if thumbs:
-        figs["references"] = plots.references(thumbs, fig_dir / "references.png", footer)
+        figs["references"] = plots.references(thumbs, fig_dir / "references.png", footer("references"))
     md.write_text(markdown.render(data, {k: f"report/{v}" for k, v in figs.items()}, full, full_figs))
     log(f"wrote {md} and {len(figs)} figures in {fig_dir}")

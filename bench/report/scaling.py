@@ -9,6 +9,7 @@ build) that is not timed.
 """
 from __future__ import annotations
 
+import math
 import shutil
 import socket
 import statistics
@@ -18,6 +19,7 @@ import tempfile
 import time
 
 import httpx
+import numpy as np
 
 from renderer.accel import Accel
 from service.cli_farm import _stop_all  # workers and API first, Redis last
@@ -122,20 +124,43 @@ def farm_scaling(scene_name: str, scale: float, tolerance: float, repeats: int,
     return out
 
 
-def resolution_scaling(scene_name: str, sizes: list[int], spp: int, tolerance: float, repeats: int,
-                       one_run_from: int = 1024) -> list[dict]:
-    """Uniform (spp) and tolerance (image_relmse) renders of one scene at several square sizes;
-    tolfarm runs once from `one_run_from` pixels per side up (each such run costs minutes here)."""
+def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolerance: float, repeats: int,
+                       two_runs_from: int = 1024) -> list[dict]:
+    """Uniform and tolerance (image_relmse) renders of one scene at several square sizes, both
+    aimed at relMSE `tolerance`: uniform at the spp that two probe_spp renders at the smallest
+    size expect to reach it (their relMSE x spp, from the spread), the same spp at every size so
+    that time against pixels is at fixed work per pixel. Each row's relMSE is measured from the
+    spread of its runs (curves.relmse_from_spread; at 512^2 and up there is no reference), so
+    every row runs at least twice; tolfarm runs only twice from `two_runs_from` pixels a side up
+    (~19 s a run at 1024^2 here)."""
+    runs = max(2, repeats)
+    spp = None
     rows = []
     for n in sizes:
         sc = scenes.load(scene_name, size=(n, n))
         curves.warm(sc)
-        uni = [curves.uniform_render(sc, spp, 10 + i)[1] for i in range(repeats)]
-        tol = [curves.tolerance_run(sc, "image_relmse", tolerance, 20 + i)[1]
-               for i in range(repeats if n < one_run_from else 1)]
-        rows.append({"size": n, "pixels": n * n, "uniform_s": statistics.median(uni), "uniform_times": uni,
-                     "tolfarm_s": statistics.median(tol), "tolfarm_times": tol})
+        if spp is None:
+            probe = [curves.uniform_render(sc, probe_spp, 5 + i)[0] for i in range(2)]
+            k = _spread_relmse(probe, probe) * probe_spp
+            spp = max(1, math.ceil(k / tolerance))
+        uni = [curves.uniform_render(sc, spp, 10 + i)[:2] for i in range(runs)]
+        tol = [curves.tolerance_run(sc, "image_relmse", tolerance, 20 + i)
+               for i in range(runs if n < two_runs_from else 2)]
+        u_img, t_img = [u[0] for u in uni], [r.out.image for r, _ in tol]
+        rows.append({"size": n, "pixels": n * n, "uniform_spp": spp, "probe_relmse_x_spp": k,
+                     "uniform_s": statistics.median(u[1] for u in uni), "uniform_times": [u[1] for u in uni],
+                     "uniform_relmse": _spread_relmse(u_img, u_img + t_img),
+                     "tolfarm_s": statistics.median(t for _, t in tol), "tolfarm_times": [t for _, t in tol],
+                     "tolfarm_relmse": _spread_relmse(t_img, u_img + t_img)})
     return rows
+
+
+def _spread_relmse(images: list, weights_from: list) -> float:
+    """relMSE of one of `images` from their spread, weighted by 1 / (m^2 + 1e-2) with m the mean
+    of `weights_from` (runs of the same scene and size: near the converged image)."""
+    m = np.mean(np.asarray(weights_from, np.float64), axis=0)
+    ref = scenes.Reference(image=m, var=np.zeros_like(m), renderer="mean of the runs", seconds=0.0)
+    return curves.relmse_from_spread(images, ref)
 
 
 def triangle_scaling(scene_name: str, grid: list[int], scale: float, spp: int, repeats: int) -> list[dict]:
