@@ -186,8 +186,9 @@ def relmse_from_spread(images: list[np.ndarray], ref: Reference) -> float | None
     return float(np.mean(var / (ref.image ** 2 + RELMSE_EPS)))
 
 
-def cost_of_method(res, tol: float, total_s: float, uniform_rays_per_sample: float) -> dict:
-    """Pilot share, rays per camera sample per stage, distributions of rates and samples."""
+def cost_of_method(res, tol: float, uniform_rays_per_sample: float) -> dict:
+    """Pilot share (of the run's wall time, as everywhere in the report), rays per camera sample
+    per stage, distributions of rates and samples."""
     s = res.summary
     rates = res.out.rates.reshape(-1, res.out.rates.shape[2])
     hist = {}
@@ -198,7 +199,7 @@ def cost_of_method(res, tol: float, total_s: float, uniform_rays_per_sample: flo
                              "split": float(np.mean(rates[:, i] > 1)), "roulette": float(np.mean(rates[:, i] < 1))}
     n = res.out.samples.ravel()
     c, e = np.histogram(np.log2(np.maximum(n, 1)), bins=40)
-    return {"tolerance": tol, "pilot_share": s["times_s"]["pilot"] / total_s, "times_s": s["times_s"],
+    return {"tolerance": tol, "pilot_share": s["times_s"]["pilot"] / s["times_s"]["total"], "times_s": s["times_s"],
             "rays_per_sample": {"uniform": uniform_rays_per_sample,
                                 "pilot": s["pilot"]["rays"] / max(s["pilot"]["camera_samples"], 1),
                                 "final": s["final"]["rays"] / max(s["final"]["camera_samples"], 1)},
@@ -243,6 +244,27 @@ def _sweep_points(sweeps: list[dict]) -> list[dict]:
             by_spp.setdefault(p["spp"], []).append(p)
     return [_point(spp, [t for p in ps for t in p["times"]], [e for p in ps for e in p["relmse"]],
                    [r for p in ps for r in p["rmse"]]) for spp, ps in by_spp.items()]
+
+
+def linear_fit(points: list[dict]) -> tuple[float, float] | None:
+    """(a, b) of the least-squares line t = a + b x through the points' median times: b is the
+    seconds per camera sample per pixel, a the fixed seconds per render. Throughput read off one
+    point counts its share of a as sampling: a 50 ms uniform render of a mountain is ~10 ms fixed
+    cost, a 1.2 s Mitsuba one is not. None without two distinct x or with b <= 0."""
+    x = np.array([p["x"] for p in points], float)
+    t = np.array([p["t"] for p in points], float)
+    if len(set(x.tolist())) < 2:
+        return None
+    b, a = np.polyfit(x, t, 1)
+    return (float(a), float(b)) if b > 0 else None
+
+
+def repeat_curves(points: list[dict]) -> list[list[dict]]:
+    """The curve as each repeat saw it: curve r holds the r-th run of every point. Runs pair
+    across curves by this index (paired_curves runs repeat r of every curve, the peer's
+    included, before repeat r + 1 of any)."""
+    n = min((len(p.get("times") or ()) for p in points), default=0)
+    return [[{"x": p["x"], "t": p["times"][r], "e": p["relmse"][r]} for p in points] for r in range(n)]
 
 
 def time_to(points: list[dict], target: float = TARGET) -> tuple[float | None, str]:

@@ -1,6 +1,8 @@
 """docs/report.md from the measurements (results.json) and the figure paths."""
 from __future__ import annotations
 
+import math
+
 from . import summary
 
 
@@ -64,12 +66,17 @@ def _headline(data: dict) -> list[str]:
         t, how, e = h["t"], h["how"], h["eff"]
         rows.append([sc["name"], f"{sc['size'][0]}x{sc['size'][1]}"]
                     + [_t(t[k], how[k]) for k in summary.KEYS]
-                    + [_f(h["tol_over_uniform"], "{:.2f}"), _f(h["tol_over_llvm"], "{:.2f}")]
+                    + [summary.with_range(h[k], h[k + "_range"]) if h[k] else "n/a"
+                       for k in ("tol_over_uniform", "tol_over_llvm")]
                     + [_f(e[k], "{:.3g}") for k in summary.KEYS])
     L = ["## Headline: time to relMSE 1e-3", "",
          "Read off each curve by log-log interpolation between the two points that bracket 1e-3 (`~`: "
          "extrapolated along the nearest two points). Ratio = tolfarm time / other time (< 1: tolfarm "
-         "faster). Efficiency = 1 / (relMSE x seconds) at 1e-3.", ""]
+         "faster), from the curves of the medians; in brackets the min-max of the same ratio over the repeats, "
+         "repeat r of each curve read off the r-th run of its points and paired with repeat r of the other "
+         "(they ran interleaved; the ratio of the medians need not fall inside). Efficiency = 1 / (relMSE x "
+         "seconds) at the 1e-3 point, i.e. 1000 / the time column: it adds nothing to the times here; the "
+         "per-scene tables below give it at every measured point.", ""]
     L += _table(["scene", "size", "tolfarm", "uniform", "Mitsuba llvm", "Mitsuba scalar", "tolfarm/uniform",
                  "tolfarm/llvm", "eff. tolfarm", "eff. uniform", "eff. llvm", "eff. scalar"], rows)
     return L + [""]
@@ -77,34 +84,57 @@ def _headline(data: dict) -> list[str]:
 
 def _goals(data: dict) -> list[str]:
     L = ["## Goals of issue 6", ""] + summary.goals(data) + ["", "### Diagnosis: where the time goes", "",
-         "Throughput: camera samples per second at the point nearest 1e-3 (all cores); relMSE x spp is the "
-         "error per sample of uniform sampling (same algorithm on both sides: equal values mean equal "
-         "variance per sample). Final-stage gain: (uniform relMSE x time) / (tolfarm relMSE x final-stage "
-         "time, both rounds: the second runs in the verification round), i.e. how much the rates and the sample allocation beat uniform before the pilot is paid; "
-         "total gain includes the pilot and scheduling.", ""]
-    rows = []
+         "Throughput: camera samples per second (all cores) from the slope b of a least-squares line "
+         "t = a + b x spp through each curve's median times (throughput = pixels / b); a, the fixed seconds per "
+         "render, is apart (reading samples / s off one point counts a as sampling, which skews the small "
+         "renders of the mountains). relMSE x spp: median over every run of every point, the error per sample "
+         "of uniform sampling (same algorithm on both sides: equal values mean equal variance per sample). "
+         "Gains are uniform's time to relMSE 1e-3 over tolfarm's, both read off the curves as in the headline: "
+         "total gain = uniform time / tolfarm time (1 / the headline's tolfarm/uniform); final-stage gain the "
+         "same with each tolfarm point's final-stage time (both rounds: the second runs in the verification "
+         "round), i.e. how much the rates and the sample allocation beat uniform before the pilot is paid. "
+         "Shares are of the run's wall time, median over the runs at the tolerance nearest 1e-3.", ""]
+    rows, notes = [], []
     for sc in data.get("scenes", []):
         d = summary.diagnosis(sc)
-        rows.append([sc["name"], _f(d.get("uniform_msamples_s")), _f(d.get("uniform_mrays_s")),
-                     _f(d.get("llvm_msamples_s")),
-                     _f(d["llvm_msamples_s"] / d["uniform_msamples_s"] if d.get("llvm_msamples_s") and
-                        d.get("uniform_msamples_s") else None, "{:.2f}"),
-                     _f(d.get("uniform_relmse_x_spp")), _f(d.get("llvm_relmse_x_spp")),
-                     _f(d.get("pilot_share"), "{:.0%}"), _f(d.get("sched_share"), "{:.0%}"),
-                     _f(d.get("final_gain"), "{:.2f}"),
-                     _f(d.get("total_gain"), "{:.2f}")])
+        u, m = d.get("uniform") or {}, d.get("llvm") or {}
+        rays = u["msamples_s"] * u["rays_per_sample"] if u.get("rays_per_sample") else None
+        fixed = (f"{d['fixed_s']:.3g} s ({summary.pct(d['fixed_share'])})" if "fixed_s" in d else "n/a")
+        rows.append([sc["name"], _f(u.get("msamples_s")), _f(rays), _f(m.get("msamples_s")),
+                     _f(m["msamples_s"] / u["msamples_s"] if u and m else None, "{:.2f}"),
+                     f"{_f(u.get('fixed_s'))} / {_f(m.get('fixed_s'))}",
+                     _f(u.get("relmse_x_spp")), _f(m.get("relmse_x_spp")),
+                     _share(d.get("pilot_share")), _share(d.get("sched_share")),
+                     fixed, _f(d.get("final_gain"), "{:.2f}"), _f(d.get("total_gain"), "{:.2f}")])
+        h = summary.headline(sc)
+        if (n := summary.latency_note(d, h["t"]["uniform"])):
+            notes.append(f"- {sc['name']}: {n}.")
     L += _table(["scene", "uniform Msamples/s", "uniform Mrays/s", "llvm Msamples/s", "llvm / uniform speed",
-                 "uniform relMSE x spp", "llvm relMSE x spp", "pilot share", "scheduling share", "final-stage gain",
-                 "total gain"], rows)
+                 "fixed s per render, uniform / llvm (fit's a)", "uniform relMSE x spp", "llvm relMSE x spp",
+                 "pilot share", "scheduling share", "pilot + scheduling", "final-stage gain", "total gain"], rows)
+    if notes:
+        L += ["", "Fixed latency, where pilot + scheduling take over half of tolfarm's time or as long as over half "
+              "of uniform's whole time to 1e-3:", ""] + notes
     return L + [""]
+
+
+def _share(x: float | None) -> str:
+    return "n/a" if x is None else summary.pct(x)
+
+
+def _rmse(r: float) -> str:
+    # scenes.rmse is 0 where the reference's own variance exceeds the measured squared error
+    return f"{r:.3g}" if r > 0 else "< ref noise"
 
 
 def _curves(data: dict, figs: dict) -> list[str]:
     L = ["## Error against time", "",
          "relMSE = mean over pixels and channels of ((I - ref)^2 - Var[ref]) / (ref^2 + 1e-2); RMSE = "
-         "sqrt(mean((I - ref)^2 - Var[ref])). Uniform and Mitsuba sweep camera samples per pixel (sized "
-         "from a one-render probe of relMSE x spp so the points bracket 1e-3); tolfarm sweeps the "
-         "image_relmse tolerance, pilot and scheduling included in its time.", ""]
+         "sqrt(mean((I - ref)^2 - Var[ref])), '< ref noise' where the reference's own variance is larger than "
+         "the measured squared error (such points are not plotted). Uniform and Mitsuba sweep camera samples per "
+         "pixel (sized from a one-render probe of relMSE x spp so the points bracket 1e-3); tolfarm sweeps the "
+         "image_relmse tolerance, pilot and scheduling included in its time. Efficiency = 1 / (relMSE x time) "
+         "at each point.", ""]
     for sc in data.get("scenes", []):
         L.append(f"### {sc['name']}")
         L.append("")
@@ -113,9 +143,10 @@ def _curves(data: dict, figs: dict) -> list[str]:
         rows = []
         for key in summary.KEYS:
             for p in sc["curves"].get(key) or []:
-                rows.append([key, f"{p['x']:g}", f"{p['t']:.3g}", f"{p['e']:.3g}", f"{p['r']:.3g}",
+                eff = 1 / (p["e"] * p["t"]) if p["e"] > 0 and p["t"] > 0 else None
+                rows.append([key, f"{p['x']:g}", f"{p['t']:.3g}", f"{p['e']:.3g}", _rmse(p["r"]), _f(eff),
                              ", ".join(f"{x:.3g}" for x in p["times"])])
-        L += _table(["curve", "spp / tolerance", "time s", "relMSE", "RMSE", "times of the runs"], rows)
+        L += _table(["curve", "spp / tolerance", "time s", "relMSE", "RMSE", "efficiency", "times of the runs"], rows)
         for n in sc.get("notes", []):
             L.append(f"\nNote: {n}")
         L.append("")
@@ -171,7 +202,8 @@ def _calibration(data: dict, figs: dict) -> list[str]:
 
 
 def _cost(data: dict, figs: dict) -> list[str]:
-    L = ["## Cost of the method", "", "One run at the tolerance nearest 1e-3 per scene.", ""]
+    L = ["## Cost of the method", "", "One run at the tolerance nearest 1e-3 per scene; shares are of that run's "
+         "wall time, as in the diagnosis.", ""]
     rows = []
     for sc in data.get("scenes", []):
         c = sc.get("cost")
@@ -181,8 +213,9 @@ def _cost(data: dict, figs: dict) -> list[str]:
         med = ", ".join(f"{k} {h['median']:.2f} ({h['split']:.0%} split, {h['roulette']:.0%} RR)"
                         for k, h in c["rates"].items()) or "none (L = 0)"
         t = c["times_s"]
-        topup = t.get("verify", 0.0) / max(sum(t.get(k, 0.0) for k in ("pilot", "scheduling", "final", "verify")), 1e-12)
-        rows.append([sc["name"], f"{c['tolerance']:g}", f"{c['pilot_share']:.0%}", f"{topup:.0%}", f"{rp['uniform']:.2f}",
+        wall = t.get("total") or sum(t.get(k, 0.0) for k in ("pilot", "scheduling", "final", "verify"))
+        rows.append([sc["name"], f"{c['tolerance']:g}", _share(t["pilot"] / wall), _share(t.get("verify", 0.0) / wall),
+                     f"{rp['uniform']:.2f}",
                      f"{rp['pilot']:.2f}", f"{rp['final']:.2f}", str(c["levels"]), med,
                      f"{c['samples']['mean']:.1f} / {c['samples']['max']}"])
     L += _table(["scene", "tolerance", "pilot share of time", "verification round share (the second of two final rounds, or a top-up)", "rays/sample uniform", "pilot", "final", "levels L",
@@ -231,20 +264,26 @@ def _scaling(data: dict, figs: dict) -> list[str]:
     return L + [""]
 
 
+def _pm(x: float, se: float) -> str:
+    """'0.999819 +- 0.000050': two significant digits of the standard error, as many decimals."""
+    d = max(0, 1 - math.floor(math.log10(se))) if se > 0 else 4
+    return f"{x:.{d}f} +- {se:.{d}f}"
+
+
 def _references(data: dict, figs: dict) -> list[str]:
     L = ["## References", "", "Cached under bench/out/report_refs/ (`--regenerate-refs` re-renders them); each is "
          "rendered in independent batches so its per-pixel variance is known and subtracted. The Cornell box "
          "uses Mitsuba's 8192-spp 256^2 render (its f x f pixel means at 256/f pixels a side) for both renderers; every other scene has one reference per "
          "renderer (each curve measures convergence to its own renderer's image). The last two columns compare "
          "the two: relMSE(Mitsuba reference, tolfarm reference) minus both noises, and the ratio of mean "
-         "values (1 = same image; the sky's environment map approximates the sun disc's edge).", ""]
+         "values (1 = same image).", ""]
     rows = []
     for sc in data.get("scenes", []):
         r, m = sc["reference"], sc.get("mitsuba_reference") or {}
         rows.append([sc["name"], r["renderer"], f"{r['noise_relmse']:.2g}", f"{r['seconds']:.0f}",
                      m.get("renderer", "same") if m and m.get("renderer") != r["renderer"] else "same",
                      _f(m.get("mismatch_relmse"), "{:.2g}", "-"),
-                     f"{m['mean_ratio']:.4f} +- {m['mean_ratio_se']:.4f}" if "mean_ratio" in m else "-"])
+                     _pm(m["mean_ratio"], m["mean_ratio_se"]) if "mean_ratio" in m else "-"])
     L += _table(["scene", "reference (tolfarm curves)", "its relMSE noise", "render s",
                  "Mitsuba curves' reference", "mismatch relMSE", "mean Mitsuba / tolfarm (+- 1 s.e.)"], rows)
     if "references" in figs:
@@ -260,7 +299,7 @@ def _method(data: dict) -> list[str]:
             "and uniform tiles through `renderer.tasks.run_tasks` (rates=None), both on every core in this "
             "process; the BVH and numba kernels are warmed before any timing.",
             "- Mitsuba 3: the compiled tolfarm scene converted by `bench/report/mitsuba_adapter.py` (PLY meshes, "
-            "diffuse/area, envmap for the sky), `path` with the same max_depth and rr_depth 5, box filter, the "
+            "diffuse/area, the sky and sun as the adapter converts them), `path` with the same max_depth and rr_depth 5, box filter, the "
             "same resolution and thread count, rendered in a child process; timing = `mi.render` to the "
             "finished image after one warm-up render (as ../shared/peer/mitsuba_render.py).",
             "- Code: this report ran from a clean export of the commit named at the top (`git archive <commit> | "

@@ -29,21 +29,32 @@ def _save(fig, path: Path, footer: str) -> str:
 
 
 def error_time(scene: dict, path: Path, footer: str) -> str:
+    """relMSE and RMSE against time. A point whose median error is not above the reference's noise
+    (relMSE <= 0, or RMSE 0: scenes.rmse) has no place on a log axis and is left out, and so is a
+    band wherever a run's error is; the panel says how many."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    dropped = {"e": 0, "r": 0}
     for key, label, color, marker in CURVES:
         pts = scene["curves"].get(key) or []
         if not pts:
             continue
-        t = [p["t"] for p in pts]
-        for ax, k in zip(axes, ("e", "r")):
-            y = [max(p[k], 1e-12) for p in pts]
-            ax.loglog(t, y, marker=marker, color=color, label=label)
-            lo = [min(v for v in p["relmse" if k == "e" else "rmse"]) for p in pts]
-            hi = [max(v for v in p["relmse" if k == "e" else "rmse"]) for p in pts]
-            ax.fill_between(t, np.maximum(lo, 1e-12), hi, color=color, alpha=0.12, lw=0)
+        for ax, k, runs in zip(axes, ("e", "r"), ("relmse", "rmse")):
+            keep = [p for p in pts if p[k] > 0]
+            dropped[k] += len(pts) - len(keep)
+            if not keep:
+                continue
+            t = [p["t"] for p in keep]
+            ax.loglog(t, [p[k] for p in keep], marker=marker, color=color, label=label)
+            lo = np.array([min(p[runs]) for p in keep])
+            hi = np.array([max(p[runs]) for p in keep])
+            ax.fill_between(t, np.where(lo > 0, lo, np.nan), hi, where=lo > 0, color=color, alpha=0.12, lw=0)
+    for ax, k in zip(axes, ("e", "r")):
+        if dropped[k]:
+            ax.text(0.02, 0.02, f"{dropped[k]} point(s) below the reference's noise: not plotted",
+                    transform=ax.transAxes, fontsize=7, color="C3", va="bottom")
     axes[0].axhline(TARGET, color="0.5", ls="--", lw=0.8)
     axes[0].set_ylabel("relMSE (reference noise subtracted)")
-    axes[1].set_ylabel("RMSE (linear radiance)")
+    axes[1].set_ylabel("RMSE (linear radiance, ref. noise subtracted)")
     for ax in axes:
         ax.set_xlabel("wall time, s (median of runs; band: min-max)")
         ax.grid(True, which="both", alpha=0.3)

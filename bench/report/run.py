@@ -129,8 +129,7 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     if keep:
         res = keep["result"]
         out["variance"] = calibration.variance_calibration(sc, res, ref, cfg.variance_spp)
-        total = sum(res.summary["times_s"][s] for s in ("pilot", "scheduling", "final", "verify"))
-        out["cost"] = curves.cost_of_method(res, keep["tolerance"], total,
+        out["cost"] = curves.cost_of_method(res, keep["tolerance"],
                                             out["curves"]["uniform"][-1]["rays_per_sample"])
     if adapter.available and mref is not None:
         for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),

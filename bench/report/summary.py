@@ -2,103 +2,177 @@
 from __future__ import annotations
 
 import math
+import statistics
 
-import numpy as np
-
-from .curves import TARGET, time_to
+from .curves import TARGET, linear_fit, repeat_curves, time_to
 
 KEYS = ("tolfarm", "uniform", "mitsuba_llvm", "mitsuba_scalar")
 
 
+def pct(x: float) -> str:
+    """A share as a percentage, never rounded to 0% when it is not: one decimal below 1% (a 0.5%
+    pilot), two significant digits below 0.1%."""
+    if x == 0 or abs(x) >= 0.01:
+        return f"{x:.0%}"
+    return f"{x:.1%}" if abs(x) >= 0.001 else f"{100 * x:.2g}%"
+
+
+def ratio_range(num: list[dict], den: list[dict]) -> tuple[float, float, int] | None:
+    """(min, max, n) over repeats of time_to(num) / time_to(den), each curve read off the r-th
+    run of its points (curves.repeat_curves); None below two pairs."""
+    rs = []
+    for a, b in zip(repeat_curves(num), repeat_curves(den)):
+        ta, tb = time_to(a)[0], time_to(b)[0]
+        if ta and tb:
+            rs.append(ta / tb)
+    return (min(rs), max(rs), len(rs)) if len(rs) >= 2 else None
+
+
 def headline(sc: dict) -> dict:
-    """Per curve: time to relMSE 1e-3 and how it was read off; ratios; efficiency 1/(relMSE t)."""
+    """Per curve: time to relMSE 1e-3 and how it was read off; ratios and their min-max over the
+    repeats; efficiency 1/(relMSE t) at 1e-3 (so 1000 / t)."""
     row = {"name": sc["name"], "size": sc["size"], "t": {}, "how": {}, "eff": {}}
+    cv = {k: sc["curves"].get(k) or [] for k in KEYS}
     for k in KEYS:
-        t, how = time_to(sc["curves"].get(k) or [])
+        t, how = time_to(cv[k])
         row["t"][k], row["how"][k] = t, how
         row["eff"][k] = 1.0 / (TARGET * t) if t else None
     t = row["t"]
     row["tol_over_uniform"] = t["tolfarm"] / t["uniform"] if t["tolfarm"] and t["uniform"] else None
     row["tol_over_llvm"] = t["tolfarm"] / t["mitsuba_llvm"] if t["tolfarm"] and t["mitsuba_llvm"] else None
+    row["tol_over_uniform_range"] = ratio_range(cv["tolfarm"], cv["uniform"])
+    row["tol_over_llvm_range"] = ratio_range(cv["tolfarm"], cv["mitsuba_llvm"])
     return row
+
+
+def with_range(x: float, rg: tuple[float, float, int] | None) -> str:
+    """'0.813 (0.753-0.833)': a ratio of the medians' times and the min-max of the per-repeat ratios
+    (ratio_range; the first need not lie inside the second), 3 significant digits."""
+    return f"{x:#.3g}" + (f" ({rg[0]:#.3g}-{rg[1]:#.3g})" if rg else "")
 
 
 def _nearest(points: list[dict]) -> dict | None:
     return min(points, key=lambda p: abs(p["e"] / TARGET - 1)) if points else None
 
 
+def _throughput(points: list[dict], pixels: int) -> dict | None:
+    """Camera samples per second from the slope of time against spp (curves.linear_fit), the
+    fit's fixed seconds per render, and the median relMSE x spp over every run of every point
+    (a heavy-tailed scene's one point is noisy)."""
+    fit = linear_fit(points)
+    if fit is None:
+        return None
+    a, b = fit
+    k = statistics.median(e * p["x"] for p in points for e in p["relmse"])
+    if k <= 0:
+        return None
+    rays = [p["rays_per_sample"] for p in points if p.get("rays_per_sample")]
+    return {"msamples_s": pixels / b / 1e6, "fixed_s": a, "s_per_spp": b, "relmse_x_spp": k,
+            "runs": sum(len(p["relmse"]) for p in points),
+            "rays_per_sample": statistics.median(rays) if rays else None,
+            # the fit's time at 1e-3: spp = k / 1e-3
+            "fit_t": a + b * k / TARGET}
+
+
 def diagnosis(sc: dict) -> dict:
     """Why tolfarm is as fast as it is: raw throughput against Mitsuba, the pilot's share, and the
     efficiency of the final stage (the rates and the allocation) against uniform sampling.
 
-    final_gain = (uniform relMSE x time) / (tolfarm relMSE x final-stage time), at the points
-    nearest 1e-3: > 1 means the plan beats uniform sampling before the pilot is paid for."""
+    Gains are uniform's time to relMSE 1e-3 over tolfarm's (total_gain: the headline's, pilot and
+    scheduling included; final_gain: tolfarm's final stage alone, its time to 1e-3 read off the
+    same way from each point's final-stage time), > 1: tolfarm faster."""
     W, H = sc["size"]
     out = {}
-    u = _nearest(sc["curves"].get("uniform") or [])
-    if u:
-        out["uniform_msamples_s"] = W * H * u["x"] / u["t"] / 1e6
-        out["uniform_mrays_s"] = out["uniform_msamples_s"] * u.get("rays_per_sample", 0)
-        out["uniform_relmse_x_spp"] = u["e"] * u["x"]
-    m = _nearest(sc["curves"].get("mitsuba_llvm") or [])
-    if m:
-        out["llvm_msamples_s"] = W * H * m["x"] / m["t"] / 1e6
-        out["llvm_relmse_x_spp"] = m["e"] * m["x"]
     for key, curve in (("uniform", "uniform"), ("llvm", "mitsuba_llvm")):
-        runs = [e * p["x"] for p in sc["curves"].get(curve) or [] for e in p["relmse"]]
-        if runs:  # every run of every point: a heavy-tailed scene's one point is noisy
-            out[f"{key}_relmse_x_spp_all"] = float(np.median(runs))
-            out[f"{key}_runs"] = len(runs)
+        th = _throughput(sc["curves"].get(curve) or [], W * H)
+        if th:
+            out[key] = th
     t = _nearest(sc["curves"].get("tolfarm") or [])
     if t:
-        out["pilot_share"] = t["pilot_share"]
         runs = t.get("runs") or []
-        out["sched_share"] = (sorted(r["sched_s"] for r in runs)[len(runs) // 2] / t["t"]) if runs else 0.0
-        # final_t: both rounds of the final stage (curves._tolfarm_point)
+        # one definition of a stage's share everywhere: its seconds over the run's wall time
+        share = (lambda key: statistics.median(r[key] / w for r, w in zip(runs, t["times"]))) if runs else None
+        out["pilot_share"] = share("pilot_s") if share else t["pilot_share"]
+        out["sched_share"] = share("sched_s") if share else 0.0
+        if runs:
+            out["fixed_s"] = statistics.median(r["pilot_s"] + r["sched_s"] for r in runs)
+            out["fixed_share"] = statistics.median((r["pilot_s"] + r["sched_s"]) / w for r, w in zip(runs, t["times"]))
+        pilots = {r.get("pilot_samples") for p in sc["curves"]["tolfarm"] for r in p.get("runs") or []}
+        if len(pilots) == 1 and None not in pilots:  # measured, not assumed: the pilot the tolerance did not size
+            out["pilot_spp"] = pilots.pop() / (W * H)
         out["tolfarm_point"] = {"tolerance": t["x"], "time": t["t"], "relmse": t["e"], "final_t": t["final_t"]}
-        if u:
-            out["final_gain"] = (u["e"] * u["t"]) / (t["e"] * t["final_t"])
-            out["total_gain"] = (u["e"] * u["t"]) / (t["e"] * t["t"])
+    tu, _ = time_to(sc["curves"].get("uniform") or [])
+    tt, _ = time_to(sc["curves"].get("tolfarm") or [])
+    # final_t: both rounds of the final stage (curves._tolfarm_point)
+    tf, _ = time_to([{"t": p["final_t"], "e": p["e"]} for p in sc["curves"].get("tolfarm") or [] if p.get("final_t")])
+    if tu and tt:
+        out["total_gain"] = tu / tt
+    if tu and tf:
+        out["final_gain"] = tu / tf
     return out
 
 
+def latency_note(d: dict, t_uniform: float | None) -> str:
+    """Where the data shows it, that tolfarm's time is mostly fixed latency: pilot + scheduling
+    over half of its wall time, or as long as half of uniform's whole time to 1e-3 (diagnosis)."""
+    if "fixed_s" not in d:
+        return ""
+    share, fixed = d["fixed_share"], d["fixed_s"]
+    of_u = fixed / t_uniform if t_uniform else 0.0
+    if share <= 0.5 and of_u <= 0.5:
+        return ""
+    same = (f", the pilot the same {d['pilot_spp']:.3g} camera samples per pixel at every tolerance of the sweep"
+            if d.get("pilot_spp") else "")
+    return (f"fixed latency: pilot + scheduling take {fixed:.3g} s of tolfarm's {d['tolfarm_point']['time']:.3g} s "
+            f"({pct(share)}{', most of it' if share > 0.5 else ''}; {of_u:.2f}x uniform's whole time to 1e-3){same}")
+
+
 def why(sc: dict) -> str | None:
-    """tolfarm/llvm time = (tolfarm/uniform time) x (uniform/llvm time), both from the headline;
-    uniform/llvm = throughput factor (llvm samples/s over uniform's) x per-sample error factor
-    (what is left: ~ uniform relMSE x spp over llvm's)."""
+    """tolfarm/llvm time at 1e-3 = throughput x per-sample error x fixed cost x residual x method:
+    throughput = uniform's seconds per spp over llvm's (the slopes of time against spp), per-sample
+    error = uniform's median relMSE x spp over llvm's, fixed cost = how much the fits' intercepts
+    lengthen uniform's time to 1e-3 against llvm's, residual = the headline's uniform / llvm time
+    over the fits' (what the fitted lines miss: not measured on its own), method = tolfarm /
+    uniform time. Every cause named is one of these measured factors, none is assumed."""
     d, h = diagnosis(sc), headline(sc)
     t = h["t"]
-    if not (d.get("llvm_msamples_s") and d.get("uniform_msamples_s") and t["uniform"] and t["mitsuba_llvm"]
-            and t["tolfarm"]):
+    u, m = d.get("uniform"), d.get("llvm")
+    if not (u and m and t["uniform"] and t["mitsuba_llvm"] and t["tolfarm"]):
         return None
-    speed = d["llvm_msamples_s"] / d["uniform_msamples_s"]
-    per = t["uniform"] / t["mitsuba_llvm"] / speed
+    speed = u["s_per_spp"] / m["s_per_spp"]
+    per = u["relmse_x_spp"] / m["relmse_x_spp"]
+    fixed = (u["fit_t"] / (u["fit_t"] - u["fixed_s"])) / (m["fit_t"] / (m["fit_t"] - m["fixed_s"]))
+    resid = (t["uniform"] / t["mitsuba_llvm"]) / (speed * per * fixed)
     method = t["tolfarm"] / t["uniform"]
-    measured = ""
-    if d.get("uniform_relmse_x_spp_all") and d.get("llvm_relmse_x_spp_all"):
-        per_all = d["uniform_relmse_x_spp_all"] / d["llvm_relmse_x_spp_all"]
-        measured = (f" (measured directly, median relMSE x spp over all {d['uniform_runs']} uniform and "
-                    f"{d['llvm_runs']} llvm runs: {per_all:.2f}; the rest is the noise of the curves)")
-        per_cause = per_all
-    else:
-        per_cause = per
     causes = []
-    if speed > 1.2:
-        causes.append(f"raw throughput (Mitsuba traces {speed:.1f}x the camera samples per second)")
-    if per_cause > 1.2:
-        causes.append(f"tolfarm's uniform sampler has {per_cause:.1f}x Mitsuba's error per sample")
-    elif per_cause < 0.8:
-        causes.append(f"tolfarm's sampler has {1 / per_cause:.1f}x less error per sample than Mitsuba's (on a sky: "
-                      "tolfarm samples the sun disc directly, Mitsuba's envmap sampling spends most samples on the sky)")
+    if speed < 1 / 1.2:
+        causes.append(f"tolfarm uniform traces {1 / speed:.1f}x Mitsuba's camera samples per second")
+    elif speed > 1.2:
+        causes.append(f"Mitsuba traces {speed:.1f}x tolfarm uniform's camera samples per second")
+    if per > 1.2:
+        causes.append(f"tolfarm's uniform sampler has {per:.1f}x Mitsuba's relMSE x spp")
+    elif per < 0.8:
+        causes.append(f"tolfarm's uniform sampler has {1 / per:.1f}x less relMSE x spp than Mitsuba's "
+                      "(measured; what in the two renderers' sampling makes it is not)")
+    if not 0.8 <= fixed <= 1.25:
+        causes.append(f"fixed cost per render: uniform's fitted {u['fixed_s']:.3g} s of its {u['fit_t']:.3g} s "
+                      f"to 1e-3, Mitsuba's {m['fixed_s']:.3g} s of {m['fit_t']:.3g} s")
+    if not 0.8 <= resid <= 1.25:
+        causes.append(f"a residual of {resid:.2f} that the measured factors do not explain")
     if method > 1.2:
-        fin = f"; final stage alone {1 / d['final_gain']:.2f}x uniform's" if d.get("final_gain") else ""
-        causes.append(f"the method costs {method:.1f}x uniform's time at equal error (pilot "
-                      f"{d.get('pilot_share', 0):.0%} and scheduling {d.get('sched_share', 0):.0%} of "
-                      f"tolfarm's time{fin})")
+        fin = (f"; its final stage alone reaches 1e-3 in {1 / d['final_gain']:.2f}x uniform's time"
+               if d.get("final_gain") else "")
+        causes.append(f"the method takes {method:.1f}x uniform's time to 1e-3 (pilot {pct(d.get('pilot_share', 0))} "
+                      f"and scheduling {pct(d.get('sched_share', 0))} of tolfarm's wall time at the tolerance nearest "
+                      f"1e-3{fin}{'; ' + latency_note(d, t['uniform']) if latency_note(d, t['uniform']) else ''})")
     elif method < 0.83:
         causes.append(f"the method saves {1 / method:.1f}x against uniform")
-    return (f"throughput {speed:.2f} x per-sample error {per:.2f}{measured} x method {method:.2f} = "
-            f"{speed * per * method:.2f}; {'; '.join(causes) or 'no single factor dominates'}.")
+    return (f"throughput {speed:#.3g} (slopes of time against spp: uniform {u['msamples_s']:.3g}, llvm "
+            f"{m['msamples_s']:.3g} M camera samples/s) x per-sample error {per:#.3g} (median relMSE x spp over "
+            f"all {u['runs']} uniform and {m['runs']} llvm runs) x fixed cost {fixed:#.3g} (the fits' intercepts) "
+            f"x residual {resid:#.3g} (what the fitted lines miss) x method {method:#.3g} = "
+            f"{speed * per * fixed * resid * method:#.3g}; "
+            f"{'; '.join(causes) or 'every factor within 20% of 1'}.")
 
 
 def calibration_ratios(data: dict) -> list[tuple[str, str, float, float | None, float | None, float | None]]:
@@ -173,13 +247,13 @@ def goals(data: dict) -> list[str]:
         parts = []
         for n, h in heads.items():
             r = h["tol_over_llvm"]
-            parts.append(f"{n} {r:.2f}x the time" if r else f"{n} n/a")
+            parts.append(f"{n} {with_range(r, h['tol_over_llvm_range'])}x the time" if r else f"{n} n/a")
         met = [n for n, h in heads.items() if h["tol_over_llvm"] and h["tol_over_llvm"] < 1]
         verdict = "met on every scene" if heads and len(met) == len(heads) else (
             f"met on {len(met)} of {len(heads)} scenes ({', '.join(met) or 'none'})")
         lines.append(f"1. tolfarm faster than Mitsuba 3 llvm_ad_rgb to relMSE 1e-3: **{verdict}**; "
                      f"tolfarm / Mitsuba time: {'; '.join(parts)}. Why, per scene (tolfarm / llvm time = "
-                     "throughput factor x per-sample error factor x method factor):")
+                     "throughput x per-sample error x fixed cost x residual x method, summary.why):")
         for sc in data.get("scenes", []):
             w = why(sc)
             if w:
@@ -189,7 +263,9 @@ def goals(data: dict) -> list[str]:
         h = heads.get(name)
         if h and h["tol_over_uniform"]:
             s = 1 / h["tol_over_uniform"]
-            line = (f"2. {name}: speed-up over tolfarm uniform = uniform time / tolfarm time = {s:.2f}x "
+            rg = h["tol_over_uniform_range"]
+            rg = rg and (1 / rg[1], 1 / rg[0], rg[2])
+            line = (f"2. {name}: speed-up over tolfarm uniform = uniform time / tolfarm time = {with_range(s, rg)}x "
                     f"(goal >= {need}x): **{'met' if s >= need else 'not met'}**.")
         else:
             reason = h["how"]["tolfarm"] if h else "scene not in this run"
