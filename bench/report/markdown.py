@@ -140,6 +140,8 @@ def _curves(data: dict, figs: dict) -> list[str]:
         L.append("")
         if f"error_{sc['name']}" in figs:
             L += [f"![{sc['name']}]({figs['error_' + sc['name']]})", ""]
+        if (n := edge_note(sc)):
+            L += [n, ""]
         rows = []
         for key in summary.KEYS:
             for p in sc["curves"].get(key) or []:
@@ -151,6 +153,22 @@ def _curves(data: dict, figs: dict) -> list[str]:
             L.append(f"\nNote: {n}")
         L.append("")
     return L
+
+
+def edge_note(sc: dict) -> str:
+    """What the RMSE of this scene is made of, where run.measure_scene measured it ("rmse_pixels",
+    scenes.error_concentration)."""
+    e = sc.get("rmse_pixels")
+    if not e:
+        return ""
+    few = e["pixel_share"] < 0.01 and e["emitter_edge"] >= e["pixels"] / 2
+    sky = " (the sky counts as one)" if e.get("sky") else ""
+    return (("RMSE here is dominated by a few emitter-edge pixels: " if few else "RMSE: ")
+            + f"half of the summed squared difference to the reference (its noise included) comes from "
+            f"{e['pixels']} pixel{'' if e['pixels'] == 1 else 's'} ({summary.pct(e['pixel_share'])} of the image), {e['emitter_edge']} of them on "
+            f"the edge of a directly seen emitter{sky}; they carry {summary.pct(e['relmse_share'])} of relMSE's sum. "
+            f"Tolfarm run nearest 1e-3 (tolerance {e['tolerance']:g}); edges from a render of the directly seen "
+            "emission alone (scenes.emission_seen).")
 
 
 def _ratio_cells(r: float | None) -> list[str]:

@@ -131,6 +131,9 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         out["variance"] = calibration.variance_calibration(sc, res, ref, cfg.variance_spp)
         out["cost"] = curves.cost_of_method(res, keep["tolerance"],
                                             out["curves"]["uniform"][-1]["rays_per_sample"])
+        seen, edge = scenes.emission_seen(sc)
+        out["rmse_pixels"] = {**scenes.error_concentration(res.out.image, ref, seen, edge),
+                              "tolerance": keep["tolerance"], "sky": sc.has_sky}
     if adapter.available and mref is not None:
         for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),
                                       ("mitsuba_scalar", "scalar_rgb", cfg.scalar_targets)):

@@ -65,8 +65,37 @@ def relmse(img: np.ndarray, ref: Reference) -> float:
 
 
 def rmse(img: np.ndarray, ref: Reference) -> float:
-    """sqrt(mean((I - ref)^2 - Var[ref])), linear radiance."""
+    """sqrt(mean((I - ref)^2 - Var[ref])), linear radiance; 0 where the reference's own variance
+    is larger than the squared error (the report prints '< ref noise' and plots no point)."""
     return float(np.sqrt(max(np.mean((img - ref.image) ** 2 - ref.var), 0.0)))
+
+
+def emission_seen(scene: Scene, spp: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) bool each: the pixels that see an emitter directly (the sky included), and those
+    whose footprint straddles an emitter's edge. From a render of the emission the camera rays
+    hit and nothing else (max_depth 1, no next-event estimation): a pixel wholly on an emitter or
+    wholly off one has (nearly, on a sky's gradient) one value at every jittered sample, one on
+    an edge has values that differ."""
+    W, H = scene.size
+    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene))
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, 99,
+                                                     TraceSettings(max_depth=1, nee=False)))
+    var = sums.m2 / np.maximum(sums.count - 1, 1)
+    seen = sums.mean > 0
+    return seen.reshape(H, W), (seen & (var > 1e-3 * sums.mean ** 2)).reshape(H, W)
+
+
+def error_concentration(img: np.ndarray, ref: Reference, seen: np.ndarray, edge: np.ndarray) -> dict:
+    """How few pixels RMSE is made of: the fewest pixels that carry half of the summed squared
+    difference to the reference (its noise included: subtracted, the sum can be negative), how
+    many of them see an emitter and straddle its edge (emission_seen), and their share of
+    relMSE's sum, which weights each pixel by 1 / (ref^2 + 1e-2)."""
+    d2 = ((img - ref.image) ** 2).sum(axis=2).ravel()
+    rel = ((img - ref.image) ** 2 / (ref.image ** 2 + RELMSE_EPS)).sum(axis=2).ravel()
+    order = np.argsort(-d2)
+    top = order[:int(np.searchsorted(np.cumsum(d2[order]), 0.5 * d2.sum())) + 1]
+    return {"pixels": int(top.size), "pixel_share": top.size / d2.size, "see_emitter": int(seen.ravel()[top].sum()),
+            "emitter_edge": int(edge.ravel()[top].sum()), "relmse_share": float(rel[top].sum() / max(rel.sum(), 1e-300))}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ against the headline's, the figures' run counts, the formatting of shares and st
 import numpy as np
 import pytest
 
-from bench.report import machine, markdown, summary
+from bench.report import machine, markdown, scenes, summary
 from bench.report.curves import linear_fit, repeat_curves
 
 PIX = 100 * 100
@@ -117,3 +117,18 @@ def test_shares_and_standard_errors_keep_their_digits():
     assert markdown._pm(0.9998194, 5.03e-5) == "0.999819 +- 0.000050"
     assert markdown._pm(1.00161, 0.00141) == "1.0016 +- 0.0014"
     assert markdown._rmse(0.0) == "< ref noise" and markdown._rmse(0.0143) == "0.0143"
+
+
+def test_rmse_concentration_counts_the_few_pixels_it_is_made_of():
+    ref = scenes.Reference(image=np.full((20, 20, 3), 0.5), var=np.zeros((20, 20, 3)), renderer="t", seconds=0.0)
+    img = ref.image + 0.01
+    img[2, 3] += 1.0  # one pixel on an emitter's edge, far off
+    seen = np.zeros((20, 20), bool)
+    seen[2, 2:5] = True
+    edge = np.zeros((20, 20), bool)
+    edge[2, 3] = True
+    c = scenes.error_concentration(img, ref, seen, edge)
+    assert c["pixels"] == 1 and c["emitter_edge"] == 1 and c["see_emitter"] == 1
+    note = markdown.edge_note({"rmse_pixels": {**c, "tolerance": 7e-4, "sky": False}})
+    assert note.startswith("RMSE here is dominated by a few emitter-edge pixels") and "1 pixel (0.2%" in note
+    assert markdown.edge_note({}) == ""
