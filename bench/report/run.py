@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.efficiency_model import ceiling
+from bench.efficiency_model import model_gains
 
 from . import calibration, curves, machine, markdown, plots, scaling, scenes, summary
 from .mitsuba_adapter import MitsubaAdapter
@@ -53,17 +53,17 @@ class Config:
     variance_spp: int = 256
     res_scene: str = "cornell"
     res_sizes: list = field(default_factory=lambda: [256, 512, 1024])
-    res_spp: int = 4
+    res_spp: int = 4  # the probe's: uniform's own spp is sized from it to reach res_tol (scaling.py)
     res_tol: float = 1e-2
     tri_scene: str = "mountain_low"
     tri_grid: list = field(default_factory=lambda: [32, 128, 512])
     tri_spp: int = 8
     farm_scene: str = "cornell"
     farm_tol: float = 1e-2
-    # samples per pixel of the pilot whose statistics are taken as exact for the method's ceiling
-    # (goal 2's scenes). Its own noise inflates the ceiling a little: Cornell 128^2 1.39x / 1.37x /
-    # 1.37x from 64 / 256 / 512 samples
-    ceiling_truth_spp: int = 256
+    # samples per pixel of the pilot whose statistics are taken as exact by the variance model's
+    # gains (goal 2's scenes). Its own noise inflates the planner's figure a little: Cornell 128^2
+    # 1.39x / 1.37x / 1.37x from 64 / 256 / 512 samples
+    model_truth_spp: int = 256
 
 
 def config(quick: bool) -> Config:
@@ -73,7 +73,7 @@ def config(quick: bool) -> Config:
         return Config(mode="full", scale=0.5, repeats=3)
     return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
                   ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2,
-                  ceiling_truth_spp=32, pixel_seeds=2, variance_spp=64)
+                  model_truth_spp=32, pixel_seeds=2, variance_spp=64)
 
 
 def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: bool, log,
@@ -129,9 +129,11 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     if keep:
         res = keep["result"]
         out["variance"] = calibration.variance_calibration(sc, res, ref, cfg.variance_spp)
-        total = sum(res.summary["times_s"][s] for s in ("pilot", "scheduling", "final", "verify"))
-        out["cost"] = curves.cost_of_method(res, keep["tolerance"], total,
+        out["cost"] = curves.cost_of_method(res, keep["tolerance"],
                                             out["curves"]["uniform"][-1]["rays_per_sample"])
+        seen, edge = scenes.emission_seen(sc)
+        out["rmse_pixels"] = {**scenes.error_concentration(res.out.image, ref, seen, edge),
+                              "tolerance": keep["tolerance"], "sky": sc.has_sky}
     if adapter.available and mref is not None:
         for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),
                                       ("mitsuba_scalar", "scalar_rgb", cfg.scalar_targets)):
@@ -148,9 +150,9 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
                 log(f"  {variant} failed: {exc}")
     if name in summary.SPEEDUP_GOALS:
         t = time.perf_counter()
-        out["ceiling"] = ceiling(sc.compiled, W, H, sc.trace, 1e-3, cfg.ceiling_truth_spp)
-        out["ceiling"]["seconds"] = time.perf_counter() - t
-        log(f"  ceiling {out['ceiling']}")
+        out["model_gains"] = model_gains(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
+        out["model_gains"]["seconds"] = time.perf_counter() - t
+        log(f"  model gains {out['model_gains']}")
     tols = calibration.pixel_mode_tolerances(sc, cfg.pixel_samples, cfg.pixel_probe_spp)
     out["pixel_modes"] = [dict(calibration.pixel_mode_calibration(sc, ref, mode, t, cfg.pixel_seeds), samples=n)
                           for mode, ts in tols.items() for n, t in zip(cfg.pixel_samples, ts)]
@@ -236,13 +238,14 @@ def measure(a, cfg: Config, data: dict, store: Path, log) -> dict:
 
 
 def run_scaling(cfg: Config, log) -> dict:
-    out = {"resolution_scene": cfg.res_scene, "resolution_spp": cfg.res_spp, "resolution_tol": cfg.res_tol,
+    out = {"resolution_scene": cfg.res_scene, "resolution_probe_spp": cfg.res_spp, "resolution_tol": cfg.res_tol,
            "triangles_scene": cfg.tri_scene, "triangles_spp": cfg.tri_spp}
     t = time.perf_counter()
     out["triangles"] = scaling.triangle_scaling(cfg.tri_scene, cfg.tri_grid, cfg.scale, cfg.tri_spp, cfg.repeats)
     log(f"triangles {[(r['triangles'], round(r['uniform_s'], 2)) for r in out['triangles']]}")
     out["resolution"] = scaling.resolution_scaling(cfg.res_scene, cfg.res_sizes, cfg.res_spp, cfg.res_tol,
                                                    cfg.repeats)
+    out["resolution_spp"] = out["resolution"][0]["uniform_spp"] if out["resolution"] else None
     log(f"resolution {[(r['size'], round(r['uniform_s'], 2), round(r['tolfarm_s'], 2)) for r in out['resolution']]}")
     try:
         out["farm"] = scaling.farm_scaling(cfg.farm_scene, cfg.scale, cfg.farm_tol, cfg.repeats)
@@ -263,31 +266,37 @@ def _full_part(full: dict, fig_dir: Path) -> tuple[dict, dict]:
         done.append({**part, "notes": part.get("notes", []) + ["this scene's run was stopped before its last curves"]})
     full = {**full, "scenes": done}
     full.setdefault("machine", machine.describe(None, None))
-    footer = machine.footer(full)
+    runs = machine.figure_runs(full)
     figs = {f"error_{sc['name']}": "report/" + plots.error_time(sc, fig_dir / f"full_error_time_{sc['name']}.png",
-                                                                 footer) for sc in done}
+                                                                 machine.footer(full, runs[f"error_{sc['name']}"]))
+            for sc in done}
     return full, figs
 
 
 def write(md: Path, data: dict, log, full: dict | None = None) -> None:
     fig_dir = md.parent / "report"
-    footer = machine.footer(data)
+    runs = machine.figure_runs(data)
+
+    def footer(fig: str) -> str:
+        return machine.footer(data, runs[fig])
+
     full_figs = {}
     if full is not None:
         full, full_figs = _full_part(full, fig_dir)
     figs = {}
     for sc in data.get("scenes", []):
-        figs[f"error_{sc['name']}"] = plots.error_time(sc, fig_dir / f"error_time_{sc['name']}.png", footer)
+        figs[f"error_{sc['name']}"] = plots.error_time(sc, fig_dir / f"error_time_{sc['name']}.png",
+                                                       footer(f"error_{sc['name']}"))
     res = data.get("scenes", [])
-    figs["calibration"] = plots.calibration(res, fig_dir / "calibration.png", footer)
-    figs["variance"] = plots.variance_ratio(res, fig_dir / "variance_ratio.png", footer)
-    figs["cost"] = plots.cost(res, fig_dir / "cost.png", footer)
-    figs["rates"] = plots.rates(res, fig_dir / "rates.png", footer)
+    figs["calibration"] = plots.calibration(res, fig_dir / "calibration.png", footer("calibration"))
+    figs["variance"] = plots.variance_ratio(res, fig_dir / "variance_ratio.png", footer("variance"))
+    figs["cost"] = plots.cost(res, fig_dir / "cost.png", footer("cost"))
+    figs["rates"] = plots.rates(res, fig_dir / "rates.png", footer("rates"))
     if data.get("scaling"):
-        figs["scaling"] = plots.scaling(data["scaling"], fig_dir / "scaling.png", footer)
+        figs["scaling"] = plots.scaling(data["scaling"], fig_dir / "scaling.png", footer("scaling"))
     thumbs = [(sc["name"], img) for sc in res
               if (img := scenes.cached_image(sc["name"], tuple(sc["size"]))) is not None]
     if thumbs:
-        figs["references"] = plots.references(thumbs, fig_dir / "references.png", footer)
+        figs["references"] = plots.references(thumbs, fig_dir / "references.png", footer("references"))
     md.write_text(markdown.render(data, {k: f"report/{v}" for k, v in figs.items()}, full, full_figs))
     log(f"wrote {md} and {len(figs)} figures in {fig_dir}")
