@@ -76,6 +76,15 @@ def uniform_probe(scene, ref: Reference, spp: int) -> float:
     return max(relmse(img, ref), 1e-9) * spp
 
 
+def spread_probe(scene, spp: int, seed: int = 4243) -> float:
+    """relMSE x spp of tolfarm uniform without a reference: each pixel's own per-sample variance
+    over its value^2 + eps (before a reference exists, to choose how quiet it must be)."""
+    W, H = scene.size
+    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene))
+    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    return float(np.mean(sums.variance_rgb() / (sums.image() ** 2 + RELMSE_EPS)))
+
+
 EXTEND_TO = 8e-4  # a sweep that never reaches 1e-3 gets up to MAX_EXTRA points aimed here
 MAX_EXTRA = 2
 

@@ -79,6 +79,28 @@ def _headline(data: dict) -> list[str]:
          "per-scene tables below give it at every measured point.", ""]
     L += _table(["scene", "size", "tolfarm", "uniform", "Mitsuba llvm", "Mitsuba scalar", "tolfarm/uniform",
                  "tolfarm/llvm", "eff. tolfarm", "eff. uniform", "eff. llvm", "eff. scalar"], rows)
+    return L + [""] + _deep(data)
+
+
+def _deep(data: dict) -> list[str]:
+    """The same read off at the deeper target, for the scenes cheap enough to sweep that far."""
+    rows = []
+    for sc in data.get("scenes", []):
+        d = summary.deep(sc)
+        if d:
+            rows.append([d["name"], f"{d['size'][0]}x{d['size'][1]}", f"{d['target']:g}"]
+                        + [_f(d["t"][k], "{:.3g} s") for k in ("tolfarm", "uniform", "mitsuba_llvm")]
+                        + [summary.with_range(d[k], d[k + "_range"]) if d[k] else "n/a"
+                           for k in ("tol_over_uniform", "tol_over_llvm")])
+    if not rows:
+        return []
+    L = ["### Deeper, where it is cheap", "",
+         "The scenes whose uniform render to a 10x lower error takes at most a few million camera samples "
+         "(bench/report/run.Config.deep_target) are also swept that far, against references made quieter "
+         "for it; read off the same way. At 1e-3 these renders last ~0.05-0.1 s and tolfarm's pilot and "
+         "planning, a cost paid once per job, weigh most; here it is spread over ~10x the samples.", ""]
+    L += _table(["scene", "size", "relMSE", "tolfarm", "uniform", "Mitsuba llvm", "tolfarm/uniform", "tolfarm/llvm"],
+                rows)
     return L + [""]
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,13 @@ class Config:
     llvm_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 8e-4])
     scalar_targets: list = field(default_factory=lambda: [6e-3, 2.5e-3, 9e-4])
     probe_spp: int = 8
+    # a second, deeper target where it is cheap (the predicted uniform render to it at most
+    # deep_max_samples camera samples): the mountains' renders to 1e-3 take ~0.05-0.1 s, in which
+    # the pilot's fixed cost weighs most; at deep_target it is paid once over ~10x the samples.
+    # Their references are then made quieter (deep_ref_noise) to measure that far
+    deep_target: float = 1e-4
+    deep_max_samples: float = 4e6
+    deep_ref_noise: float = 1e-5
     ref_spp_batch: int = 64  # tolfarm reference batch (camera samples per pixel)
     ref_spp_batch_mitsuba: int = 128
     # enough for gap_room, whose variance per sample is ~30x the boxes': 96 batches left its
@@ -84,8 +91,15 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     out = {"name": name, "size": [W, H], "triangles": sc.compiled.n_triangles,
            "max_depth": sc.trace.max_depth, "curves": {}, "notes": []}
     out["warm_s"] = curves.warm(sc)
+    deep = bool(cfg.deep_target) and curves.spread_probe(sc, cfg.probe_spp) / cfg.deep_target * W * H <= cfg.deep_max_samples
+    if deep:  # this scene's sweeps also reach deep_target (Config)
+        out["deep_target"] = cfg.deep_target
+        aim = 0.8 * cfg.deep_target  # a little beyond, so that a point on each side brackets it
+        cfg = replace(cfg, uniform_targets=cfg.uniform_targets + [aim], tol_targets=cfg.tol_targets + [aim],
+                      llvm_targets=cfg.llvm_targets + [aim])
     t = time.perf_counter()
-    ref, mref = scenes.references(sc, adapter, cfg, regenerate)
+    ref, mref = scenes.references(sc, adapter, cfg, regenerate,
+                                  min(cfg.ref_noise_goal, cfg.deep_ref_noise) if deep else None)
     out["reference"] = {"renderer": ref.renderer, "noise_relmse": ref.noise_relmse, "seconds": ref.seconds,
                         "lookup_s": time.perf_counter() - t}
     if mref is not None:

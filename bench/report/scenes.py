@@ -198,6 +198,14 @@ def _cached(path: Path) -> Reference | None:
     return Reference(d["image"], d["var"], str(d["renderer"]), float(d["seconds"]), spp)
 
 
+def _usable(ref: Reference | None, noise_goal: float, spp_cap: int, max_seconds: float) -> bool:
+    """A cached reference serves if it is as quiet as asked (25% slack) or was stopped by its
+    caps (more batches would not be rendered now either): a deeper target (run.Config.deep_target)
+    asks a cheap scene for a quieter one than an earlier run cached."""
+    return ref is not None and (ref.noise_relmse <= 1.25 * noise_goal or ref.spp >= spp_cap
+                                or ref.seconds >= max_seconds)
+
+
 def _save(path: Path, ref: Reference) -> Reference:
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, image=ref.image, var=ref.var, renderer=ref.renderer, seconds=ref.seconds, spp=ref.spp)
@@ -217,7 +225,7 @@ def tolfarm_reference(scene: Scene, spp_batch: int, max_batches: int, noise_goal
     reference's own relMSE is below noise_goal, max_batches are done or max_seconds have passed
     (at least 4 batches)."""
     path = REF_DIR / f"{scene.name}_{_key(scene)}_tolfarm.npz"
-    if not regenerate and (ref := _cached(path)) is not None:
+    if not regenerate and _usable(ref := _cached(path), noise_goal, spp_batch * max_batches, max_seconds):
         return ref
     W, H = scene.size
     t0 = time.perf_counter()
@@ -238,7 +246,7 @@ def mitsuba_reference(scene: Scene, adapter, spp_batch: int, max_batches: int, n
                       max_seconds: float, regenerate: bool = False) -> Reference | None:
     """The same, rendered by Mitsuba 3 llvm_ad_rgb (None if Mitsuba is unavailable)."""
     path = REF_DIR / f"{scene.name}_{_key(scene)}_mitsuba{_conversion(scene)}.npz"
-    if not regenerate and (ref := _cached(path)) is not None:
+    if not regenerate and _usable(ref := _cached(path), noise_goal, spp_batch * max_batches, max_seconds):
         return ref
     got = adapter.reference(scene, spp_batch, max_batches, noise_goal, max_seconds)
     if got is None:
@@ -281,8 +289,10 @@ def downsample(ref: Reference, f: int) -> Reference:
     return Reference(img, var, f"{ref.renderer}, {f} x {f} pixel means", ref.seconds, ref.spp * f * f)
 
 
-def references(scene: Scene, adapter, cfg, regenerate: bool) -> tuple[Reference, Reference | None]:
-    """(reference for tolfarm's curves, reference for Mitsuba's curves or None).
+def references(scene: Scene, adapter, cfg, regenerate: bool,
+               noise_goal: float | None = None) -> tuple[Reference, Reference | None]:
+    """(reference for tolfarm's curves, reference for Mitsuba's curves or None); noise_goal: the
+    references' own relMSE asked for (default cfg.ref_noise_goal).
 
     The Cornell box has Mitsuba's 8192-spp 256^2 render, or its pixel means (validated against tolfarm by
     tests/renderer/test_peer.py) for both. Every other scene gets one reference per renderer, so
@@ -293,10 +303,10 @@ def references(scene: Scene, adapter, cfg, regenerate: bool) -> tuple[Reference,
         if scene.size != (256, 256):  # a box filter's pixel at 256/f px is the mean of f x f at 256
             ref = downsample(ref, 256 // scene.size[0])
         return ref, ref
-    tref = tolfarm_reference(scene, cfg.ref_spp_batch, cfg.ref_max_batches, cfg.ref_noise_goal,
-                             cfg.ref_max_seconds, regenerate)
+    goal = cfg.ref_noise_goal if noise_goal is None else noise_goal
+    tref = tolfarm_reference(scene, cfg.ref_spp_batch, cfg.ref_max_batches, goal, cfg.ref_max_seconds, regenerate)
     mref = None
     if adapter.available:
         mref = mitsuba_reference(scene, adapter, cfg.ref_spp_batch_mitsuba, cfg.ref_max_batches,
-                                 cfg.ref_noise_goal, cfg.ref_max_seconds / 2, regenerate)
+                                 goal, cfg.ref_max_seconds / 2, regenerate)
     return tref, mref

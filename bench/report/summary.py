@@ -17,12 +17,12 @@ def pct(x: float) -> str:
     return f"{x:.1%}" if abs(x) >= 0.001 else f"{100 * x:.2g}%"
 
 
-def ratio_range(num: list[dict], den: list[dict]) -> tuple[float, float, int] | None:
-    """(min, max, n) over repeats of time_to(num) / time_to(den), each curve read off the r-th
-    run of its points (curves.repeat_curves); None below two pairs."""
+def ratio_range(num: list[dict], den: list[dict], target: float = TARGET) -> tuple[float, float, int] | None:
+    """(min, max, n) over repeats of time_to(num) / time_to(den) at relMSE `target`, each curve read
+    off the r-th run of its points (curves.repeat_curves); None below two pairs."""
     rs = []
     for a, b in zip(repeat_curves(num), repeat_curves(den)):
-        ta, tb = time_to(a)[0], time_to(b)[0]
+        ta, tb = time_to(a, target)[0], time_to(b, target)[0]
         if ta and tb:
             rs.append(ta / tb)
     return (min(rs), max(rs), len(rs)) if len(rs) >= 2 else None
@@ -42,6 +42,21 @@ def headline(sc: dict) -> dict:
     row["tol_over_llvm"] = t["tolfarm"] / t["mitsuba_llvm"] if t["tolfarm"] and t["mitsuba_llvm"] else None
     row["tol_over_uniform_range"] = ratio_range(cv["tolfarm"], cv["uniform"])
     row["tol_over_llvm_range"] = ratio_range(cv["tolfarm"], cv["mitsuba_llvm"])
+    return row
+
+
+def deep(sc: dict) -> dict | None:
+    """The headline's times and ratios at the scene's deeper target (run.Config.deep_target), for
+    the scenes whose sweeps reach it; None elsewhere."""
+    target = sc.get("deep_target")
+    if not target:
+        return None
+    cv = {k: sc["curves"].get(k) or [] for k in ("tolfarm", "uniform", "mitsuba_llvm")}
+    t = {k: time_to(v, target)[0] for k, v in cv.items()}
+    row = {"name": sc["name"], "size": sc["size"], "target": target, "t": t}
+    for other, key in (("uniform", "tol_over_uniform"), ("mitsuba_llvm", "tol_over_llvm")):
+        row[key] = t["tolfarm"] / t[other] if t["tolfarm"] and t[other] else None
+        row[key + "_range"] = ratio_range(cv["tolfarm"], cv[other], target)
     return row
 
 

@@ -144,3 +144,20 @@ def test_goal_two_names_the_planner_figure_for_what_it_is_and_reports_the_larges
     old = summary.model_note({"ceiling_gain": 1.37, "allocation_only_gain": 1.30, "truth_spp": 256}, 1.5)
     assert "gives 1.37x uniform" in old and "bound is the largest, 1.37x" in old and "Both are below" in old
     assert summary.model_note(None, 1.5) == ""
+
+
+def test_the_deeper_target_is_read_off_where_the_sweeps_reach_it():
+    """summary.deep: times and ratios at the scene's deep_target from the same curves (log-log
+    interpolation), nothing for a scene swept only to 1e-3."""
+    def curve(pairs):
+        return [{"x": i, "t": t, "e": e, "times": [t, t], "relmse": [e, e]} for i, (t, e) in enumerate(pairs)]
+    sc = {"name": "m", "size": [8, 8], "deep_target": 1e-4,
+          "curves": {"tolfarm": curve([(1.0, 1e-3), (4.0, 8e-5)]), "uniform": curve([(0.5, 1e-3), (5.0, 8e-5)]),
+                     "mitsuba_llvm": curve([(0.5, 2e-3), (10.0, 5e-5)])}}
+    d = summary.deep(sc)
+    t_tol = 10 ** (np.log10(1.0) + (np.log10(4.0) - np.log10(1.0)) * (np.log10(1e-4) - np.log10(1e-3))
+                   / (np.log10(8e-5) - np.log10(1e-3)))
+    assert d["t"]["tolfarm"] == pytest.approx(t_tol, rel=1e-9)
+    assert d["tol_over_uniform"] == pytest.approx(d["t"]["tolfarm"] / d["t"]["uniform"])
+    assert d["tol_over_llvm"] < 1  # tolfarm's curve is the steeper one
+    assert summary.deep({**sc, "deep_target": None}) is None
