@@ -245,7 +245,9 @@ def model_note(c: dict | None, need: float) -> str:
     figs = ("unclamped real-valued N (N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps)))) gives "
             + (f"{cont:.2f}x at the plan's rates and " if cont is not None else "") + f"{alloc:.2f}x at rates 1")
     verdict = (f" {'All three are' if cont is not None else 'Both are'} below the goal of {need:g}x: under this model no allocation of N, at the plan's rates "
-               "or at rates 1, reaches it on this scene (other rates are not searched)." if bound < need else "")
+               "or at rates 1, reaches it on this scene; nor do other rates, as the plan's minimise Var[F] x C in "
+               "every pixel (within the rate clamps), which is what the allocation's total cost, "
+               "(sum_p sqrt(w_p V_p C_p))^2 / tau, rests on." if bound < need else "")
     return (f" The default planner fed exact pilot statistics gives {planner:.2f}x uniform (a {c['truth_spp']}-sample "
             f"pilot's statistics taken as exact, integer N, n_min and clamps, the pilot free, counted in rays at "
             f"equal relMSE; bench/efficiency_model.py); {figs}. The model's bound is the largest, {bound:.2f}x "
