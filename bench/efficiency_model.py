@@ -18,9 +18,14 @@ the same N everywhere) under the same T:
   continuous   the planner's rates, N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps))) real-valued
                and unclamped: the best N for those rates (Cauchy-Schwarz), so never below planner;
   allocation   the same at rates 1 (what per-pixel N alone buys);
-  bound        the largest of the three. Not a ceiling of the method: rates other than the plan's
-               and 1 are not searched, and every figure is optimistic by T's own noise (a plan is
-               scored on the statistics it was made from);
+  optimal      the same at the rates minimising Var_T x C_T in every pixel (renderer.rates.
+               optimal_rates on T, within the rate clamps): the allocation's total cost is
+               (sum_p sqrt(w_p V_p C_p))^2 / tau, so no rates do better under the model. The plan's
+               own rates differ where its integer N leaves slack (n_min, rounding up): there it
+               re-optimises them to the cheapest at that N (renderer.rates.cheapest_rates), which
+               on the low mountain is 96% of the pixels (128^2: planner 1.42, optimal 1.62);
+  bound        the largest of these: the model's bound for any rates and N, optimistic by T's
+               own noise (a plan is scored on the statistics it was made from);
   pilot S      the plan made from an S-sample pilot (the default JobSettings pooling), median of
                --seeds pilots; "net" also charges the pilot's rays: uniform's rays at the plan's
                relMSE over (final + pilot) rays.
@@ -40,6 +45,7 @@ from renderer.budget import Tolerance, plan
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings, pilot_tasks, schedule
 from renderer.pilot import LevelStats
+from renderer.rates import RateSettings, optimal_rates
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks
 from renderer.tracer import TraceSettings
@@ -111,13 +117,15 @@ def model_gains(scene, W: int, H: int, trace: TraceSettings, target: float, trut
     return {"truth_spp": truth_spp, "target": target, **_gains(score, best)}
 
 
-def _gains(score: Scorer, best) -> dict:
+def _gains(score: Scorer, best, rate_settings: RateSettings = RateSettings()) -> dict:
     u = score.uniform()
     g = {"planner_gain": score.efficiency(best.rates, best.N) / u,
          "continuous_gain": score.continuous(best.rates) / u,
-         "allocation_only_gain": score.allocation_only() / u}
+         "allocation_only_gain": score.allocation_only() / u,
+         "optimal_rates_gain": score.continuous(optimal_rates(score.T, rate_settings)) / u}
+    g = {k: round(v, 3) for k, v in g.items()}
     g["bound_gain"] = max(g.values())
-    return {"levels": score.L, **{k: round(v, 3) for k, v in g.items()}}
+    return {"levels": score.L, **g}
 
 
 def study(doc: dict, size: int, truth_spp: int, pilots: list[int], target: float, seeds: int,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.tolerance_scores import pixel_q, pixel_q_from_spread
+from bench.tolerance_scores import pixel_q, pixel_q_from_spread, pixel_target
 from renderer.budget import BudgetSettings
 from renderer.tasks import Task, merge_results, run_tasks, tile_pixels, uniform_tasks
 
@@ -50,11 +50,11 @@ def pixel_mode_tolerances(scene, samples: list[int], probe_spp: int, seed: int =
 def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float, seeds: int) -> dict:
     """`seeds` runs in a pixel mode at tolerance `value`. q = mean (error / target)^2 (the scalar
     pixel value): over all pixels and over the plan's sized pixels (N > n_min in every run) against
-    the reference, and over the sized pixels from the runs' spread. achieved = sqrt(q sized), in
-    the tolerance's own units (RMS standard error over the target)."""
+    the reference (those where the reference's variance is under a quarter of the target's), and
+    over the sized pixels from the runs' spread."""
     R, Rv = _scalar_ref(ref)
     floor, n_min = BudgetSettings().relative_floor, BudgetSettings().n_min
-    images, sized, times, q_all, q_sized, predicted = [], None, [], [], [], []
+    images, sized, times, q_all, predicted = [], None, [], [], []
     for k in range(seeds):
         res, dt = tolerance_run(scene, mode, value, 31337 + 101 * k)
         img = res.out.image.mean(axis=2).ravel()
@@ -64,13 +64,17 @@ def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float, seeds
         times.append(dt)
         q_all.append(pixel_q(mode, value, img, R, Rv, floor))
         predicted.append(res.summary["tolerance"]["predicted_error"])
-    q_sized = [pixel_q(mode, value, img, R, Rv, floor, sized) for img in images]
+    # against the reference, the pixels where its own noise is near the target's are left out: a
+    # handful of them (the radiosity box's light: 8 of 4070, Var[ref] > t^2) carried 99.96% of the
+    # subtracted noise and made q 70 or negative, whatever the render
+    quiet = sized & (Rv < 0.25 * pixel_target(mode, value, R, floor) ** 2)
+    q_sized = [pixel_q(mode, value, img, R, Rv, floor, quiet) for img in images]
     out = {"mode": mode, "requested": value, "seeds": seeds, "sized_share": float(sized.mean()),
+           "noisy_ref_pixels": int((sized & ~quiet).sum()),
            "q_all": float(np.mean(q_all)), "q_sized": float(np.mean(q_sized)),
            "q_sized_spread": (pixel_q_from_spread(mode, value, np.array(images), R, floor, sized)
                               if seeds > 1 else None),
-           "predicted": float(np.median(predicted)), "time": float(np.median(times))}
-    out["achieved"] = float(np.sqrt(max(out["q_sized"], 0.0))) * value if np.isfinite(out["q_sized"]) else None
+           "predicted_over_requested": float(np.median(predicted)) / value, "time": float(np.median(times))}
     return out
 
 
@@ -88,8 +92,10 @@ def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711)
     """Predicted against measured Var[F] of one camera sample at the plan's rates (module
     docstring), over the pixels whose N the plan sized (at n_min the prediction only has to stay
     below the target, and is shrunk toward the neighbours' on purpose: hard case 3) and over every
-    pixel with variance (and the mean ratio over the sized ones); and the mean z^2 of the image's
-    actual errors against the error map it was delivered with (1 = a calibrated map)."""
+    pixel with variance (and the mean ratio and the ratio of sums over the sized ones); and the
+    mean z^2 of the image's actual errors against the error map it was delivered with (map_z2),
+    over the sized pixels and over the rest (held at n_min, their map pooled from the neighbours on
+    purpose)."""
     plan = res.schedule.plan
     meas = measured_variance(scene, plan.rates, spp, seed)
     pred = plan.var_sample
@@ -98,18 +104,34 @@ def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711)
     ratio = meas[sized] / pred[sized]
     R, Rv = _scalar_ref(ref)
     err2 = (res.out.image.mean(axis=2).ravel() - R) ** 2
-    # z^2 of each pixel against the error map the job delivers, the reference's noise added to the
-    # prediction rather than subtracted from the error (a subtraction went negative where that
-    # noise is near the pixel's own: the radiosity box's light); mean 1 = a calibrated map
     pred_mean = (res.out.stderr_predicted ** 2).ravel()
-    z2 = err2 / np.maximum(pred_mean + Rv, 1e-300)
-    z_ok = pred_mean + Rv > 0
+    z2 = map_z2(err2, pred_mean, Rv)
+    z_sized = (plan.N > BudgetSettings().n_min) & (pred_mean + Rv > 0)
+    z_rest = ~(plan.N > BudgetSettings().n_min) & (pred_mean + Rv > 0)
     lr = np.clip(np.log10(np.maximum(ratio, 1e-300)), -2.0, 1.999)  # beyond 100x off: in the end bins
     counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
     return {"spp": spp, "ratio_median": float(np.median(ratio)) if ratio.size else None,
             "ratio_median_all": float(np.median(meas[has] / pred[has])) if has.any() else None,
             "ratio_mean": float(np.mean(ratio)) if ratio.size else None,
+            # a pixel's variance over 256 samples is skewed where a rare sample carries it (a
+            # Bernoulli pixel at p = 0.01: median s^2 / sigma^2 0.79, mean 1.00), so the median
+            # reads low there; the ratio of sums is unbiased (and led by the brightest pixels)
+            "ratio_of_sums": float(meas[sized].sum() / pred[sized].sum()) if ratio.size else None,
             "within_half_double": float(np.mean((ratio >= 0.5) & (ratio <= 2))) if ratio.size else None,
             "pixels": int(ratio.size), "sized_share": float(sized.mean()),
-            "z2_mean": float(np.mean(z2[z_ok])), "z2_se": float(np.std(z2[z_ok]) / np.sqrt(max(z_ok.sum(), 1))),
+            "z2_sized": _mean_se(z2[z_sized]), "z2_rest": _mean_se(z2[z_rest]), "z2_rest_share": float(z_rest.mean()),
             "hist_counts": counts.tolist(), "hist_edges": edges.tolist()}
+
+
+def map_z2(err2: np.ndarray, map2: np.ndarray, ref_var: np.ndarray) -> np.ndarray:
+    """(n,) z^2 of each pixel's actual squared error against the error map's variance, the
+    reference's own noise added to the prediction rather than subtracted from the error (a
+    subtraction went negative where that noise is near the pixel's own: the radiosity box's
+    light); mean 1 = a calibrated map. 0 where both variances are 0."""
+    den = map2 + ref_var
+    return np.where(den > 0, err2 / np.where(den > 0, den, 1.0), 0.0)
+
+
+def _mean_se(x: np.ndarray) -> list[float] | None:
+    """[mean, its standard error] of x, None if empty."""
+    return [float(np.mean(x)), float(np.std(x) / np.sqrt(x.size))] if x.size else None

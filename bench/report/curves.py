@@ -259,12 +259,19 @@ def linear_fit(points: list[dict]) -> tuple[float, float] | None:
     """(a, b) of the least-squares line t = a + b x through the points' median times: b is the
     seconds per camera sample per pixel, a the fixed seconds per render. Throughput read off one
     point counts its share of a as sampling: a 50 ms uniform render of a mountain is ~10 ms fixed
-    cost, a 1.2 s Mitsuba one is not. None without two distinct x or with b <= 0."""
+    cost, a 1.2 s Mitsuba one is not. Residuals are relative (weights 1 / t), so the longest
+    render does not set the line alone, and a >= 0: Mitsuba's seconds per sample grow a little with
+    spp (radiosity box 7.1 -> 8.0 ms per spp from 93 to 463), which an unweighted free line read
+    as a negative fixed cost (-0.17 s on gap_room); where the free intercept is negative the line
+    through 0 is taken (a = 0: no fixed cost measurable). None without two distinct x or with b <= 0."""
     x = np.array([p["x"] for p in points], float)
     t = np.array([p["t"] for p in points], float)
-    if len(set(x.tolist())) < 2:
+    if len(set(x.tolist())) < 2 or np.any(t <= 0):
         return None
-    b, a = np.polyfit(x, t, 1)
+    w = 1.0 / t
+    b, a = np.polyfit(x, t, 1, w=w)
+    if a < 0:
+        a, b = 0.0, float(np.sum(w * w * x * t) / np.sum(w * w * x * x))
     return (float(a), float(b)) if b > 0 else None
 
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import math
 
+from renderer.budget import BudgetSettings
+
 from . import summary
 
 
@@ -197,18 +199,30 @@ def _ratio_cells(r: float | None) -> list[str]:
     return ["", ""] if r is None else [f"{r:.2f}", "yes" if 0.8 <= r <= 1.25 else "no"]
 
 
+def _pixel_mode_setup(data: dict) -> str:
+    """The pixel-mode runs' seeds and sample targets as this run had them (run.Config)."""
+    rows = [c for sc in data.get("scenes", []) for c in sc.get("pixel_modes", [])]
+    seeds = sorted({c.get("seeds") for c in rows if c.get("seeds")})
+    samples = sorted({c.get("samples") for c in rows if c.get("samples")})
+    return (f"from {' or '.join(map(str, seeds)) or 'the'} independent run(s) each"
+            + (f"; their tolerances ask for ~{' and ~'.join(map(str, samples))} camera samples in the median "
+               "pixel (read off a short uniform render), so that the tolerance and not the n_min floor sets N"
+               if samples else ""))
+
+
 def _calibration(data: dict, figs: dict) -> list[str]:
+    floor = BudgetSettings().relative_floor
     L = ["## Calibration", "", "Requested tolerance against achieved error, each in the tolerance's own units "
          "(diagonal = perfect). image_relmse: achieved = measured relMSE against the reference (its own noise "
          "subtracted); 'from spread' = the relMSE estimated from the variance across the point's independent "
          "runs alone, which the reference's noise does not blur (it matters where that noise, in the references "
-         "table, is near the tolerance). pixel_relative t / pixel_absolute t (each pixel's standard error is "
-         "promised to be at most t, or t x max(I, 0.1)): achieved = the RMS over pixels of the actual error of "
-         "the scalar pixel value (mean of RGB) over that target, sqrt(mean (error / target)^2), on the pixels "
-         "whose N the plan sized (N > n_min in every run; the others, sky and lights seen directly, have less "
-         "variance than their target at any plan), from 3 independent runs. Their tolerances ask for ~16 and "
-         "~64 camera samples in the median pixel (read off a short uniform render), so that the tolerance and "
-         "not the n_min floor sets N. Goal 3 is judged from the spread.", ""]
+         "table, is near the tolerance). pixel_absolute t / pixel_relative t (each pixel's standard error is "
+         f"promised to be at most t, or t x max(I, {floor:g}) respectively): achieved = the RMS over pixels of the "
+         "actual error of the scalar pixel value (mean of RGB) over that target, sqrt(q) with q = mean (error / "
+         "target)^2 (issue 3 asks q in [0.7, 1.3]; the q column), on the pixels whose N the plan sized (N > n_min "
+         "in every run; the others, sky and lights seen directly, have less variance than their target at any "
+         "plan); against the reference only where its own variance is under a quarter of the target's (the "
+         f"pixels left out are counted), {_pixel_mode_setup(data)}. Goal 3 is judged from the spread.", ""]
     if "calibration" in figs:
         L += [f"![calibration]({figs['calibration']})", ""]
     pix = {(sc["name"], c["mode"], c["requested"]): c for sc in data.get("scenes", []) for c in sc.get("pixel_modes", [])}
@@ -216,30 +230,43 @@ def _calibration(data: dict, figs: dict) -> list[str]:
     for n, m, req, r, sp, share in summary.calibration_ratios(data):
         c = pix.get((n, m, req), {})
         q_all = summary._root(c.get("q_all"))
+        q = "" if m == "image_relmse" or sp is None else f"{sp * sp:.2f}"
+        noisy = c.get("noisy_ref_pixels")
+        sized = "" if share is None else f"{share:.0%}" + (f" ({noisy} left out)" if noisy else "")
         rows.append([n, m, f"{req:.3g}"] + _ratio_cells(r) + _ratio_cells(sp)
-                    + ["" if share is None else f"{share:.0%}", "" if q_all is None else f"{q_all:.2f}"])
+                    + [q, sized, "" if q_all is None else f"{q_all:.2f}"])
     L += _table(["scene", "mode", "requested", "achieved / requested", "in [0.8, 1.25]",
-                 "from spread / requested", "in [0.8, 1.25]", "pixels sized", "all pixels, vs reference"], rows)
+                 "from spread / requested", "in [0.8, 1.25]", "q from spread", "pixels sized",
+                 "all pixels, vs reference"], rows)
     L += ["", "Predicted against measured Var[F] of one camera sample per pixel (issue 3, item 2), at the rates "
           "the plan of the run nearest 1e-3 chose: measured over fresh independent camera samples at those rates "
-          "in every pixel; median and mean of the ratio over the pixels whose N the plan sized (at n_min a prediction "
-          "only has to stay below the target, and is shrunk toward the neighbours' on purpose), median over all "
-          "pixels too. Error map: the mean over pixels of z^2 = (I - ref)^2 / (map^2 + Var[ref]), the run's "
-          "actual error against the predicted standard-error map (error.exr) it was delivered with, plus "
-          "the reference's own noise (1 = a calibrated map; the map carries the pilot-noise factor "
-          "E[Var / Var_hat] that sizes N, renderer.budget.jensen_factor).", ""]
+          "in every pixel; over the pixels whose N the plan sized (at n_min a prediction only has to stay below "
+          "the target, and is shrunk toward the neighbours' on purpose) the median and mean of the ratio and the "
+          "ratio of sums (unbiased; the median reads low where a rare sample carries a pixel's variance, whose "
+          "estimate from a few hundred samples is then skewed), the median over all pixels too. Error map: the "
+          "mean z^2 = (I - ref)^2 / (map^2 + Var[ref]) of the run's actual errors against the predicted "
+          "standard-error map (error.exr) it was delivered with, plus the reference's own noise (1 = a calibrated "
+          "map; the map carries the pilot-noise factor E[Var / Var_hat] that sizes N, renderer.budget."
+          "jensen_factor), over the sized pixels and over the rest (at n_min, their map pooled from the "
+          "neighbours on purpose: the mountains' sky, error 0).", ""]
     rows = []
     for sc in data.get("scenes", []):
         v = sc.get("variance")
-        if v and v.get("spp") and v.get("ratio_median") is not None:
+        if v and v.get("spp") and v.get("ratio_median") is not None and "z2_sized" in v:
             rows.append([sc["name"], str(v["spp"]), f"{v['ratio_median']:.2f}", f"{v['ratio_mean']:.2f}",
-                         f"{v['within_half_double']:.0%}", f"{v['ratio_median_all']:.2f}",
-                         f"{v['z2_mean']:.2f} +- {v['z2_se']:.2f}", f"{v['pixels']} ({v['sized_share']:.0%})"])
-    L += _table(["scene", "samples per pixel measured", "median measured/predicted, sized pixels",
-                 "mean", "within [0.5, 2]", "median, all pixels", "error map: mean z^2", "pixels sized"], rows)
+                         f"{v['ratio_of_sums']:.2f}", f"{v['within_half_double']:.0%}", f"{v['ratio_median_all']:.2f}",
+                         _z2(v["z2_sized"]), _z2(v["z2_rest"]) + f" ({v['z2_rest_share']:.0%} of pixels)",
+                         f"{v['pixels']} ({v['sized_share']:.0%})"])
+    L += _table(["scene", "samples per pixel measured", "median measured/predicted, sized pixels", "mean",
+                 "ratio of sums", "within [0.5, 2]", "median, all pixels", "error map: mean z^2, sized",
+                 "the rest", "pixels sized"], rows)
     if "variance" in figs:
         L += ["", f"![variance]({figs['variance']})"]
     return L + [""]
+
+
+def _z2(m: list[float] | None) -> str:
+    return "n/a" if m is None else f"{m[0]:.2f} +- {m[1]:.2f}"
 
 
 def _cost(data: dict, figs: dict) -> list[str]:

@@ -232,22 +232,29 @@ SPEEDUP_GOALS = {"cornell": 1.5, "mountain_low": 3.0}
 def model_note(c: dict | None, need: float) -> str:
     """What the variance model says this method could give on this scene (run.measure_scene's
     "model_gains", "ceiling" in older results; bench/efficiency_model.model_gains), so a missed
-    goal 2 says whether tuning could meet it. Not a ceiling: the default planner's output
-    (integer N, n_min, clamps) fed one pilot's statistics as exact, beside unclamped real-valued
-    allocations of N; the largest is reported as the model's bound, itself optimistic (scored on
-    the statistics it was made from) and limited to the plan's rates and rates 1."""
+    goal 2 says whether tuning could meet it: the default planner's output (integer N, n_min,
+    clamps) fed one pilot's statistics as exact, beside real-valued allocations of N at the plan's
+    rates, at rates 1 and, where measured, at the rates minimising Var x C per pixel, which bound
+    every choice of rates and N under the model; the largest is the model's bound, itself
+    optimistic (scored on the statistics it was made from)."""
     if not c:
         return ""
     planner = c.get("planner_gain", c.get("ceiling_gain"))
-    cont = c.get("continuous_gain")
-    alloc = c["allocation_only_gain"]
-    bound = max(x for x in (planner, cont, alloc) if x is not None)
-    figs = ("unclamped real-valued N (N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps)))) gives "
-            + (f"{cont:.2f}x at the plan's rates and " if cont is not None else "") + f"{alloc:.2f}x at rates 1")
-    verdict = (f" {'All three are' if cont is not None else 'Both are'} below the goal of {need:g}x: under this model no allocation of N, at the plan's rates "
-               "or at rates 1, reaches it on this scene; nor do other rates, as the plan's minimise Var[F] x C in "
-               "every pixel (within the rate clamps), which is what the allocation's total cost, "
-               "(sum_p sqrt(w_p V_p C_p))^2 / tau, rests on." if bound < need else "")
+    cont, alloc, opt = c.get("continuous_gain"), c["allocation_only_gain"], c.get("optimal_rates_gain")
+    bound = max(x for x in (planner, cont, alloc, opt) if x is not None)
+    figs = ("real-valued, unclamped N (N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps)))) gives "
+            + (f"{cont:.2f}x at the plan's rates, " if cont is not None else "") + f"{alloc:.2f}x at rates 1"
+            + (f" and {opt:.2f}x at the rates minimising Var[F] x C in every pixel (within the rate clamps; "
+               "the allocation's total cost, (sum_p sqrt(w_p V_p C_p))^2 / tau, rests on that product, so no rates "
+               "do better)" if opt is not None else ""))
+    if bound >= need:
+        verdict = ""
+    elif opt is not None:
+        verdict = (f" All are below the goal of {need:g}x: under this model no choice of rates and N reaches it on "
+                   "this scene.")
+    else:
+        verdict = (f" All are below the goal of {need:g}x: under this model no allocation of N, at the plan's "
+                   "rates or at rates 1, reaches it on this scene (other rates not measured in this run).")
     return (f" The default planner fed exact pilot statistics gives {planner:.2f}x uniform (a {c['truth_spp']}-sample "
             f"pilot's statistics taken as exact, integer N, n_min and clamps, the pilot free, counted in rays at "
             f"equal relMSE; bench/efficiency_model.py); {figs}. The model's bound is the largest, {bound:.2f}x "

@@ -75,4 +75,7 @@ def test_model_gains_of_a_rendered_pilot_are_finite_and_the_bound_is_the_largest
     assert np.isfinite(c["planner_gain"]) and c["planner_gain"] > 0
     assert c["allocation_only_gain"] >= 1.0 - 1e-3
     assert c["continuous_gain"] >= c["planner_gain"] - 1e-3
-    assert c["bound_gain"] == max(c["planner_gain"], c["continuous_gain"], c["allocation_only_gain"])
+    # the rates minimising Var x C per pixel bound every choice of rates under real-valued N
+    assert c["optimal_rates_gain"] >= max(c["continuous_gain"], c["allocation_only_gain"]) - 1e-3
+    assert c["bound_gain"] == max(c["planner_gain"], c["continuous_gain"], c["allocation_only_gain"],
+                                  c["optimal_rates_gain"])

@@ -132,17 +132,22 @@ def test_uniform_tolfarm_and_peer_points_are_measured_interleaved(monkeypatch):
 
 
 def test_goal_two_names_the_planner_figure_for_what_it_is_and_reports_the_largest_as_the_bound():
-    c = {"planner_gain": 1.418, "continuous_gain": 1.44, "allocation_only_gain": 1.433, "bound_gain": 1.44,
-         "truth_spp": 256}
-    below = summary.model_note(c, 1.5)
+    c = {"planner_gain": 1.418, "continuous_gain": 1.44, "allocation_only_gain": 1.433,
+         "optimal_rates_gain": 1.623, "bound_gain": 1.623, "truth_spp": 256}
+    below = summary.model_note(c, 3.0)
     assert "default planner fed exact pilot statistics gives 1.42x" in below and "256-sample" in below
     assert "1.44x at the plan's rates" in below and "1.43x at rates 1" in below
-    assert "bound is the largest, 1.44x" in below and "All three are below the goal of 1.5x" in below
+    assert "1.62x at the rates minimising Var[F] x C" in below  # the figure that bounds every choice of rates
+    assert "bound is the largest, 1.62x" in below and "no choice of rates and N reaches it" in below
     assert "ceiling" not in below
-    assert "below the goal" not in summary.model_note({**c, "continuous_gain": 1.6}, 1.5)
+    # the largest figure decides: the plan's rates at 1.44 and rates 1 at 1.43 miss 1.5, the optimal rates not
+    assert "below the goal" not in summary.model_note(c, 1.5)
+    # without the optimal-rates figure (older results) the verdict says what was not measured
+    no_opt = {k: v for k, v in c.items() if k != "optimal_rates_gain"}
+    assert "other rates not measured" in summary.model_note(no_opt, 1.5)
     # results of older runs: the planner's figure was stored as "ceiling_gain", without the continuous one
     old = summary.model_note({"ceiling_gain": 1.37, "allocation_only_gain": 1.30, "truth_spp": 256}, 1.5)
-    assert "gives 1.37x uniform" in old and "bound is the largest, 1.37x" in old and "Both are below" in old
+    assert "gives 1.37x uniform" in old and "bound is the largest, 1.37x" in old and "below the goal of 1.5x" in old
     assert summary.model_note(None, 1.5) == ""
 
 
@@ -161,3 +166,15 @@ def test_the_deeper_target_is_read_off_where_the_sweeps_reach_it():
     assert d["tol_over_uniform"] == pytest.approx(d["t"]["tolfarm"] / d["t"]["uniform"])
     assert d["tol_over_llvm"] < 1  # tolfarm's curve is the steeper one
     assert summary.deep({**sc, "deep_target": None}) is None
+
+
+def test_a_cached_reference_serves_if_quiet_enough_or_stopped_by_its_caps():
+    img = np.full((4, 4, 3), 0.5)
+    quiet = scenes.Reference(img, np.full(img.shape, 1e-6), "r", seconds=10.0, spp=1024)
+    noisy = scenes.Reference(img, np.full(img.shape, 1e-4), "r", seconds=10.0, spp=1024)
+    goal = quiet.noise_relmse * 1.1
+    assert scenes._usable(quiet, goal, spp_cap=65536, max_seconds=300)
+    assert not scenes._usable(noisy, goal, spp_cap=65536, max_seconds=300)  # asked quieter: re-rendered
+    assert scenes._usable(noisy, goal, spp_cap=1024, max_seconds=300)  # it had all its batches
+    assert scenes._usable(noisy, goal, spp_cap=65536, max_seconds=10)  # it had all its time
+    assert not scenes._usable(None, goal, spp_cap=65536, max_seconds=300)

@@ -42,6 +42,16 @@ def test_throughput_is_the_slope_not_one_points_samples_per_second():
     assert linear_fit(pts[:1]) is None and linear_fit(_curve([1, 2], a=1.0, b=-0.1, k=1)) is None
 
 
+def test_a_fit_never_reports_a_negative_fixed_cost():
+    """Seconds per sample growing with spp (Mitsuba's, slightly): a free line's intercept goes
+    negative; the fit then goes through 0 and reports no fixed cost, its slope near the points'."""
+    pts = [{"x": x, "t": x * (0.007 + 2e-6 * x)} for x in (93, 185, 463)]
+    free_b, free_a = np.polyfit([p["x"] for p in pts], [p["t"] for p in pts], 1)
+    assert free_a < 0  # what the old unweighted fit printed
+    a, b = linear_fit(pts)
+    assert a == 0.0 and 0.007 < b < 0.007 + 2e-6 * 463
+
+
 def test_headline_ranges_pair_the_runs_by_repeat_index():
     # uniform's repeat 1 is 10% slower, tolfarm's is not: the per-repeat ratios are 1 and 1 / 1.1
     u = _curve([10, 20, 40], a=0.0, b=0.01, k=0.02, jitter=(1.0, 1.1, 1.0))

@@ -59,4 +59,35 @@ def test_variance_calibration_on_a_real_render_finds_the_prediction_close():
     v = calibration.variance_calibration(sc, res, ref, spp=128)
     assert v["pixels"] > 100 and 0.5 < v["sized_share"] <= 1.0
     assert 0.6 <= v["ratio_median"] <= 1.6 and 0.6 <= v["ratio_mean"] <= 1.6, v
-    assert v["z2_mean"] == 0.0  # the image is its own reference here: no error and sum(v["hist_counts"]) == v["pixels"]
+    assert v["z2_sized"][0] == 0.0  # the image is its own reference here: no error
+    assert sum(v["hist_counts"]) == v["pixels"]
+    assert v["ratio_of_sums"] > 0 and 0.0 <= v["z2_rest_share"] < 1.0
+
+
+def test_z2_adds_the_reference_noise_to_the_prediction():
+    from bench.report.calibration import map_z2
+    rng = np.random.default_rng(8)
+    n = 200_000
+    map2, ref_var = rng.uniform(0.5, 2.0, n), rng.uniform(0.0, 1.0, n)
+    err = rng.normal(0, 1, n) * np.sqrt(map2 + ref_var)  # render error at the map's level plus the reference's
+    assert np.mean(map_z2(err ** 2, map2, ref_var)) == pytest.approx(1.0, abs=0.01)
+    assert np.mean(map_z2(err ** 2, 4 * map2, ref_var)) < 0.5  # a 2x conservative map reads low
+    assert map_z2(np.array([0.0]), np.array([0.0]), np.array([0.0]))[0] == 0.0
+
+
+def test_pixel_mode_calibration_scores_real_runs_on_the_sized_pixels():
+    """Three seeds of a 16 x 16 Cornell box in pixel_absolute against a deliberately noisy reference:
+    the spread-based q lands near 1, the reference-based one leaves the noisy pixels out."""
+    from bench.report import calibration, scenes
+    sc = scenes.load("cornell", size=(16, 16))
+    tols = calibration.pixel_mode_tolerances(sc, [32], probe_spp=16)
+    t = tols["pixel_absolute"][0]
+    ref = scenes.cornell_file_reference()
+    ref = scenes.downsample(ref, 16)
+    c = calibration.pixel_mode_calibration(sc, ref, "pixel_absolute", t, seeds=3)
+    assert c["seeds"] == 3 and 0.5 < c["sized_share"] <= 1.0
+    assert 0.5 <= c["q_sized_spread"] <= 1.6, c
+    assert np.isfinite(c["q_sized"]) and c["predicted_over_requested"] <= 1.0 + 1e-9
+    noisy = scenes.Reference(ref.image, ref.var + (2 * t) ** 2, "noisy", 0.0)  # every pixel noisier than t
+    c2 = calibration.pixel_mode_calibration(sc, noisy, "pixel_absolute", t, seeds=2)
+    assert c2["noisy_ref_pixels"] > 0 and np.isnan(c2["q_sized"])  # nothing left to judge against it
