@@ -17,10 +17,10 @@ import numpy as np
 
 from bench.tolerance_scores import pixel_q, pixel_q_from_spread, pixel_target
 from renderer.budget import BudgetSettings
-from renderer.tasks import Task, merge_results, run_tasks, tile_pixels, uniform_tasks
+from renderer.tasks import Task, merge_results, run_tasks, tile_pixels
 
 from .curves import tolerance_run
-from .scenes import Reference, tile_for
+from .scenes import Reference, tile_for, uniform_sums
 
 PIXEL_MODES = ("pixel_relative", "pixel_absolute")
 
@@ -34,9 +34,7 @@ def _scalar_ref(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
 def pixel_mode_tolerances(scene, samples: list[int], probe_spp: int, seed: int = 777) -> dict[str, list[float]]:
     """Per pixel mode, the tolerances that ask for about n camera samples (each n of `samples`) in
     the median pixel with any variance, from a probe_spp uniform render: t^2 = median(var / scale^2) / n."""
-    W, H = scene.size
-    tasks = uniform_tasks(W, H, probe_spp, tile=tile_for(scene))
-    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    sums = uniform_sums(scene, probe_spp, seed)
     var, img = sums.variance(), sums.image().mean(axis=1)
     live = var > 0
     if not live.any():

@@ -17,9 +17,9 @@ from renderer.accel import get_accel
 from renderer.budget import Tolerance
 from renderer.job import JobSettings
 from renderer.local import render_to_tolerance
-from renderer.tasks import merge_results, run_tasks, uniform_tasks
+from renderer.tasks import run_tasks, uniform_tasks
 
-from .scenes import RELMSE_EPS, Reference, relmse, rmse, tile_for
+from .scenes import RELMSE_EPS, Reference, relmse, rmse, tile_for, uniform_sums
 
 TARGET = 1e-3  # the headline relMSE
 
@@ -41,9 +41,8 @@ def job_settings(scene, mode: str, value: float) -> JobSettings:
 def uniform_render(scene, spp: int, seed: int) -> tuple[np.ndarray, float, int]:
     """(H, W, 3) image, wall seconds, rays."""
     W, H = scene.size
-    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene))
     t = time.perf_counter()
-    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    sums = uniform_sums(scene, spp, seed)
     dt = time.perf_counter() - t
     return sums.image().reshape(H, W, 3), dt, int(sums.rays.sum())
 
@@ -79,9 +78,7 @@ def uniform_probe(scene, ref: Reference, spp: int) -> float:
 def spread_probe(scene, spp: int, seed: int = 4243) -> float:
     """relMSE x spp of tolfarm uniform without a reference: each pixel's own per-sample variance
     over its value^2 + eps (before a reference exists, to choose how quiet it must be)."""
-    W, H = scene.size
-    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene))
-    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, scene.trace))
+    sums = uniform_sums(scene, spp, seed)
     return float(np.mean(sums.variance_rgb() / (sums.image() ** 2 + RELMSE_EPS)))
 
 

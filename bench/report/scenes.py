@@ -70,6 +70,14 @@ def rmse(img: np.ndarray, ref: Reference) -> float:
     return float(np.sqrt(max(np.mean((img - ref.image) ** 2 - ref.var), 0.0)))
 
 
+def uniform_sums(scene: Scene, spp: int, seed: int, trace: TraceSettings | None = None, sample_start: int = 0):
+    """SampleSums (image order) of a tolfarm uniform render of every pixel on every core, tiles
+    of tile_for: the probes, references and curves all render this way."""
+    W, H = scene.size
+    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene), sample_start=sample_start)
+    return merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, trace or scene.trace))[0]
+
+
 def emission_seen(scene: Scene, spp: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) bool each: the pixels that see an emitter directly (the sky included), and those
     whose footprint straddles an emitter's edge. From a render of the emission the camera rays
@@ -77,10 +85,8 @@ def emission_seen(scene: Scene, spp: int = 256) -> tuple[np.ndarray, np.ndarray]
     wholly off one has (nearly, on a sky's gradient) one value at every jittered sample, one on
     an edge has values that differ."""
     W, H = scene.size
-    tasks = uniform_tasks(W, H, spp, tile=tile_for(scene))
-    sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, 99,
-                                                     TraceSettings(max_depth=1, nee=False)))
-    var = sums.m2 / np.maximum(sums.count - 1, 1)
+    sums = uniform_sums(scene, spp, 99, TraceSettings(max_depth=1, nee=False))
+    var = sums.variance()
     seen = sums.mean > 0
     return seen.reshape(H, W), (seen & (var > 1e-3 * sums.mean ** 2)).reshape(H, W)
 
@@ -231,8 +237,7 @@ def tolfarm_reference(scene: Scene, spp_batch: int, max_batches: int, noise_goal
     t0 = time.perf_counter()
     batches = []
     for b in range(max_batches):
-        tasks = uniform_tasks(W, H, spp_batch, tile=tile_for(scene), sample_start=b * spp_batch)
-        sums, _ = merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, 777, scene.trace))
+        sums = uniform_sums(scene, spp_batch, 777, sample_start=b * spp_batch)
         batches.append(sums.image().reshape(H, W, 3))
         if b >= 3 and (batches_to_reference(batches, "", 0).noise_relmse <= noise_goal
                        or time.perf_counter() - t0 > max_seconds):
