@@ -91,27 +91,61 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     out = {"name": name, "size": [W, H], "triangles": sc.compiled.n_triangles,
            "max_depth": sc.trace.max_depth, "curves": {}, "notes": []}
     out["warm_s"] = curves.warm(sc)
-    deep = bool(cfg.deep_target) and curves.spread_probe(sc, cfg.probe_spp) / cfg.deep_target * W * H <= cfg.deep_max_samples
-    if deep:  # this scene's sweeps also reach deep_target (Config)
+    cfg, deep = _deep_config(sc, cfg)
+    if deep:
         out["deep_target"] = cfg.deep_target
-        aim = 0.8 * cfg.deep_target  # a little beyond, so that a point on each side brackets it
-        cfg = replace(cfg, uniform_targets=cfg.uniform_targets + [aim], tol_targets=cfg.tol_targets + [aim],
-                      llvm_targets=cfg.llvm_targets + [aim])
     t = time.perf_counter()
     ref, mref = scenes.references(sc, adapter, cfg, regenerate,
                                   min(cfg.ref_noise_goal, cfg.deep_ref_noise) if deep else None)
-    out["reference"] = {"renderer": ref.renderer, "noise_relmse": ref.noise_relmse, "seconds": ref.seconds,
-                        "lookup_s": time.perf_counter() - t}
-    if mref is not None:
-        out["mitsuba_reference"] = {"renderer": mref.renderer, "noise_relmse": mref.noise_relmse,
-                                    "seconds": mref.seconds}
-        if mref is not ref:
-            out["mitsuba_reference"]["mismatch_relmse"] = scenes.relmse(mref.image, ref) - mref.noise_relmse
-            n = ref.image.size
-            out["mitsuba_reference"]["mean_ratio"] = float(mref.image.mean() / ref.image.mean())
-            out["mitsuba_reference"]["mean_ratio_se"] = float(
-                np.sqrt((mref.var.sum() + ref.var.sum()) / n ** 2) / ref.image.mean())
+    out.update(_reference_record(ref, mref, time.perf_counter() - t))
     log(f"{name} {W}x{H}: reference {ref.renderer} (noise {ref.noise_relmse:.2e})")
+    keep, llvm_sweeps, llvm_k = _paired_curves(sc, ref, mref, adapter, cfg, out, log)
+    partial(out)
+    if keep:
+        _method_measurements(sc, keep, ref, cfg, out)
+    if adapter.available and mref is not None:
+        _mitsuba_curves(sc, mref, adapter, cfg, llvm_sweeps, llvm_k, out, log, partial)
+    if name in summary.SPEEDUP_GOALS:
+        t = time.perf_counter()
+        out["model_gains"] = model_gains(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
+        out["model_gains"]["seconds"] = time.perf_counter() - t
+        log(f"  model gains {out['model_gains']}")
+    tols = calibration.pixel_mode_tolerances(sc, cfg.pixel_samples, cfg.pixel_probe_spp)
+    out["pixel_modes"] = [dict(calibration.pixel_mode_calibration(sc, ref, mode, t, cfg.pixel_seeds), samples=n)
+                          for mode, ts in tols.items() for n, t in zip(cfg.pixel_samples, ts)]
+    return out, ref
+
+
+def _deep_config(sc, cfg: Config) -> tuple[Config, bool]:
+    """cfg with this scene's sweeps also reaching deep_target where that is cheap (Config), and
+    whether it is."""
+    W, H = sc.size
+    deep = bool(cfg.deep_target) and curves.spread_probe(sc, cfg.probe_spp) / cfg.deep_target * W * H <= cfg.deep_max_samples
+    if not deep:
+        return cfg, False
+    aim = 0.8 * cfg.deep_target  # a little beyond, so that a point on each side brackets it
+    return replace(cfg, uniform_targets=cfg.uniform_targets + [aim], tol_targets=cfg.tol_targets + [aim],
+                   llvm_targets=cfg.llvm_targets + [aim]), True
+
+
+def _reference_record(ref, mref, lookup_s: float) -> dict:
+    """What the results keep of the references, and how far Mitsuba's is from tolfarm's."""
+    out = {"reference": {"renderer": ref.renderer, "noise_relmse": ref.noise_relmse, "seconds": ref.seconds,
+                         "lookup_s": lookup_s}}
+    if mref is not None:
+        m = {"renderer": mref.renderer, "noise_relmse": mref.noise_relmse, "seconds": mref.seconds}
+        if mref is not ref:
+            n = ref.image.size
+            m["mismatch_relmse"] = scenes.relmse(mref.image, ref) - mref.noise_relmse
+            m["mean_ratio"] = float(mref.image.mean() / ref.image.mean())
+            m["mean_ratio_se"] = float(np.sqrt((mref.var.sum() + ref.var.sum()) / n ** 2) / ref.image.mean())
+        out["mitsuba_reference"] = m
+    return out
+
+
+def _paired_curves(sc, ref, mref, adapter: MitsubaAdapter, cfg: Config, out: dict, log):
+    """The uniform and tolerance curves into out["curves"], with Mitsuba llvm's repeats
+    interleaved where it runs: (the run nearest 1e-3, llvm's sweeps or None, llvm's probe k)."""
     k = curves.uniform_probe(sc, ref, cfg.probe_spp)
     out["uniform_k_probe"] = k
     if ref.spp and ref.renderer.startswith("tolfarm uniform"):  # thousands of samples: robust to fireflies
@@ -124,6 +158,7 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         except Exception as exc:  # a crash of the peer is reported, not fatal
             out["notes"].append(f"llvm_ad_rgb probe failed: {exc}")
             log(f"  llvm_ad_rgb probe failed: {exc}")
+
     def paired(with_peer):
         return curves.paired_curves(sc, ref, curves.spp_for(k, cfg.uniform_targets), cfg.tol_targets,
                                     cfg.repeats, with_peer)
@@ -139,38 +174,36 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     out["curves"]["uniform"], out["curves"]["tolfarm"] = upts, pts
     log(f"  uniform {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in upts]}")
     log(f"  tolfarm {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in pts]}")
-    partial(out)
-    if keep:
-        res = keep["result"]
-        out["variance"] = calibration.variance_calibration(sc, res, ref, cfg.variance_spp)
-        out["cost"] = curves.cost_of_method(res, keep["tolerance"],
-                                            out["curves"]["uniform"][-1]["rays_per_sample"])
-        seen, edge = scenes.emission_seen(sc)
-        out["rmse_pixels"] = {**scenes.error_concentration(res.out.image, ref, seen, edge),
-                              "tolerance": keep["tolerance"], "sky": sc.has_sky}
-    if adapter.available and mref is not None:
-        for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),
-                                      ("mitsuba_scalar", "scalar_rgb", cfg.scalar_targets)):
-            try:
-                sweeps = llvm_sweeps if variant == "llvm_ad_rgb" else None
-                m = curves.mitsuba_curve(adapter, sc, mref, variant, targets, cfg.repeats, cfg.probe_spp,
-                                         sweeps, llvm_k)
-                out["curves"][key] = m["points"]
-                out[f"{key}_meta"] = m["meta"]
-                log(f"  {key} {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in m['points']]}")
-                partial(out)
-            except Exception as exc:  # a crash of the peer is reported, not fatal
-                out["notes"].append(f"{variant} failed: {exc}")
-                log(f"  {variant} failed: {exc}")
-    if name in summary.SPEEDUP_GOALS:
-        t = time.perf_counter()
-        out["model_gains"] = model_gains(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
-        out["model_gains"]["seconds"] = time.perf_counter() - t
-        log(f"  model gains {out['model_gains']}")
-    tols = calibration.pixel_mode_tolerances(sc, cfg.pixel_samples, cfg.pixel_probe_spp)
-    out["pixel_modes"] = [dict(calibration.pixel_mode_calibration(sc, ref, mode, t, cfg.pixel_seeds), samples=n)
-                          for mode, ts in tols.items() for n, t in zip(cfg.pixel_samples, ts)]
-    return out, ref
+    return keep, llvm_sweeps, llvm_k
+
+
+def _method_measurements(sc, keep: dict, ref, cfg: Config, out: dict) -> None:
+    """From the tolerance run nearest 1e-3: the variance calibration, the cost of the method and
+    what the RMSE is made of."""
+    res = keep["result"]
+    out["variance"] = calibration.variance_calibration(sc, res, ref, cfg.variance_spp)
+    out["cost"] = curves.cost_of_method(res, keep["tolerance"], out["curves"]["uniform"][-1]["rays_per_sample"])
+    seen, edge = scenes.emission_seen(sc)
+    out["rmse_pixels"] = {**scenes.error_concentration(res.out.image, ref, seen, edge),
+                          "tolerance": keep["tolerance"], "sky": sc.has_sky}
+
+
+def _mitsuba_curves(sc, mref, adapter: MitsubaAdapter, cfg: Config, llvm_sweeps, llvm_k, out: dict, log,
+                    partial) -> None:
+    """Mitsuba's llvm curve (from the interleaved sweeps where they ran) and scalar curve; a crash
+    of the peer is reported, not fatal."""
+    for key, variant, targets in (("mitsuba_llvm", "llvm_ad_rgb", cfg.llvm_targets),
+                                  ("mitsuba_scalar", "scalar_rgb", cfg.scalar_targets)):
+        try:
+            sweeps = llvm_sweeps if variant == "llvm_ad_rgb" else None
+            m = curves.mitsuba_curve(adapter, sc, mref, variant, targets, cfg.repeats, cfg.probe_spp, sweeps, llvm_k)
+            out["curves"][key] = m["points"]
+            out[f"{key}_meta"] = m["meta"]
+            log(f"  {key} {[(p['x'], round(p['t'], 2), f'{p[chr(101)]:.2e}') for p in m['points']]}")
+            partial(out)
+        except Exception as exc:
+            out["notes"].append(f"{variant} failed: {exc}")
+            log(f"  {variant} failed: {exc}")
 
 
 def main(argv=None) -> int:
