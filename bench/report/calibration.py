@@ -17,6 +17,7 @@ import numpy as np
 
 from bench.tolerance_scores import pixel_q, pixel_q_from_spread, pixel_target
 from renderer.budget import BudgetSettings
+from renderer import pooling
 from renderer.tasks import Task, merge_results, run_tasks, tile_pixels
 
 from .curves import tolerance_run
@@ -98,14 +99,15 @@ def variance_calibration(scene, res, ref: Reference, spp: int, seed: int = 4711)
     meas = measured_variance(scene, plan.rates, spp, seed)
     pred = plan.var_sample
     has = (meas > 0) & (pred > 0)
-    sized = has & (plan.N > BudgetSettings().n_min)
+    planned = plan.N > BudgetSettings().n_min
+    sized = has & planned
     ratio = meas[sized] / pred[sized]
     R, Rv = _scalar_ref(ref)
     err2 = (res.out.image.mean(axis=2).ravel() - R) ** 2
     pred_mean = (res.out.stderr_predicted ** 2).ravel()
     z2 = map_z2(err2, pred_mean, Rv)
-    z_sized = (plan.N > BudgetSettings().n_min) & (pred_mean + Rv > 0)
-    z_rest = ~(plan.N > BudgetSettings().n_min) & (pred_mean + Rv > 0)
+    z_ok = pred_mean + Rv > 0
+    z_sized, z_rest = planned & z_ok, ~planned & z_ok
     lr = np.clip(np.log10(np.maximum(ratio, 1e-300)), -2.0, 1.999)  # beyond 100x off: in the end bins
     counts, edges = np.histogram(lr, bins=60, range=(-2, 2))
     return {"spp": spp, "ratio_median": float(np.median(ratio)) if ratio.size else None,
@@ -126,8 +128,7 @@ def map_z2(err2: np.ndarray, map2: np.ndarray, ref_var: np.ndarray) -> np.ndarra
     reference's own noise added to the prediction rather than subtracted from the error (a
     subtraction went negative where that noise is near the pixel's own: the radiosity box's
     light); mean 1 = a calibrated map. 0 where both variances are 0."""
-    den = map2 + ref_var
-    return np.where(den > 0, err2 / np.where(den > 0, den, 1.0), 0.0)
+    return pooling.ratio(err2, map2 + ref_var)
 
 
 def _mean_se(x: np.ndarray) -> list[float] | None:

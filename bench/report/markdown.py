@@ -196,7 +196,7 @@ def edge_note(sc: dict) -> str:
 
 
 def _ratio_cells(r: float | None) -> list[str]:
-    return ["", ""] if r is None else [f"{r:.2f}", "yes" if 0.8 <= r <= 1.25 else "no"]
+    return ["", ""] if r is None else [f"{r:.2f}", "yes" if summary.in_band(r) else "no"]
 
 
 def _pixel_mode_setup(data: dict) -> str:

@@ -83,20 +83,21 @@ def calibration(results: list[dict], path: Path, footer: str) -> str:
         lo, hi = min(allv) / 2, max(allv) * 2
         g = np.array([lo, hi])
         ax.loglog(g, g, color="k", lw=0.8, label="achieved = requested")
-        ax.fill_between(g, 0.8 * g, 1.25 * g, color="0.5", alpha=0.2, label="[0.8, 1.25] x requested")
+        b0, b1 = summary.BAND
+        ax.fill_between(g, b0 * g, b1 * g, color="0.5", alpha=0.2, label=f"[{b0}, {b1}] x requested")
     ax.set_xlabel("requested image_relmse")
     ax.set_ylabel("achieved relMSE (hollow: from the runs' spread)")
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     ax = axes[1]
     labels, ratios = [], []
-    for n, m, req, r, sp, _ in summary.calibration_ratios({"scenes": results}):
-        r = sp if sp is not None else r  # as goal 3 is judged: from the spread where there is one
+    for row in summary.calibration_ratios({"scenes": results}):
+        r = summary.judged(row)  # as goal 3 is judged
         if r is not None:
-            labels.append(f"{n}\n{m.split('_')[1]} {req:.3g}")
+            labels.append(f"{row[0]}\n{row[1].split('_')[1]} {row[2]:.3g}")
             ratios.append(max(r, 1e-3))
-    ax.scatter(range(len(ratios)), ratios, c=["C3" if 0.8 <= r <= 1.25 else "C1" for r in ratios], zorder=3)
-    ax.axhspan(0.8, 1.25, color="0.5", alpha=0.2)
+    ax.scatter(range(len(ratios)), ratios, c=["C3" if summary.in_band(r) else "C1" for r in ratios], zorder=3)
+    ax.axhspan(*summary.BAND, color="0.5", alpha=0.2)
     ax.axhline(1, color="k", lw=0.8)
     ax.set_yscale("log")
     ax.set_xticks(range(len(ratios)), labels, rotation=90, fontsize=5.5)

@@ -25,6 +25,8 @@ from renderer.tracer import TraceSettings
 
 from bench.source_hash import renderer_hash
 
+from .mitsuba_adapter import CONVERSION
+
 ROOT = Path(__file__).resolve().parents[2]
 REF_DIR = ROOT / "bench" / "out" / "report_refs"
 RELMSE_EPS = 1e-2  # the project's relMSE: mean of (I - ref)^2 / (ref^2 + 1e-2)
@@ -265,7 +267,6 @@ def _conversion(scene: Scene) -> str:
     """The Mitsuba conversion's version in a reference's file name, for the scenes whose
     conversion changed with it (only the environment did: '' for black ones, so the boxes'
     cached references stay valid)."""
-    from .mitsuba_adapter import CONVERSION
     return f"_v{CONVERSION}" if scene.has_sky else ""
 
 

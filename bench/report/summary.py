@@ -28,36 +28,26 @@ def ratio_range(num: list[dict], den: list[dict], target: float = TARGET) -> tup
     return (min(rs), max(rs), len(rs)) if len(rs) >= 2 else None
 
 
-def headline(sc: dict) -> dict:
-    """Per curve: time to relMSE 1e-3 and how it was read off; ratios and their min-max over the
-    repeats; efficiency 1/(relMSE t) at 1e-3 (so 1000 / t)."""
-    row = {"name": sc["name"], "size": sc["size"], "t": {}, "how": {}, "eff": {}}
+def headline(sc: dict, target: float = TARGET) -> dict:
+    """Per curve: time to relMSE `target` (the headline's 1e-3 by default) and how it was read off;
+    ratios and their min-max over the repeats; efficiency 1/(relMSE t) there (so 1 / (target t))."""
+    row = {"name": sc["name"], "size": sc["size"], "target": target, "t": {}, "how": {}, "eff": {}}
     cv = {k: sc["curves"].get(k) or [] for k in KEYS}
     for k in KEYS:
-        t, how = time_to(cv[k])
+        t, how = time_to(cv[k], target)
         row["t"][k], row["how"][k] = t, how
-        row["eff"][k] = 1.0 / (TARGET * t) if t else None
+        row["eff"][k] = 1.0 / (target * t) if t else None
     t = row["t"]
-    row["tol_over_uniform"] = t["tolfarm"] / t["uniform"] if t["tolfarm"] and t["uniform"] else None
-    row["tol_over_llvm"] = t["tolfarm"] / t["mitsuba_llvm"] if t["tolfarm"] and t["mitsuba_llvm"] else None
-    row["tol_over_uniform_range"] = ratio_range(cv["tolfarm"], cv["uniform"])
-    row["tol_over_llvm_range"] = ratio_range(cv["tolfarm"], cv["mitsuba_llvm"])
-    return row
-
-
-def deep(sc: dict) -> dict | None:
-    """The headline's times and ratios at the scene's deeper target (run.Config.deep_target), for
-    the scenes whose sweeps reach it; None elsewhere."""
-    target = sc.get("deep_target")
-    if not target:
-        return None
-    cv = {k: sc["curves"].get(k) or [] for k in ("tolfarm", "uniform", "mitsuba_llvm")}
-    t = {k: time_to(v, target)[0] for k, v in cv.items()}
-    row = {"name": sc["name"], "size": sc["size"], "target": target, "t": t}
     for other, key in (("uniform", "tol_over_uniform"), ("mitsuba_llvm", "tol_over_llvm")):
         row[key] = t["tolfarm"] / t[other] if t["tolfarm"] and t[other] else None
         row[key + "_range"] = ratio_range(cv["tolfarm"], cv[other], target)
     return row
+
+
+def deep(sc: dict) -> dict | None:
+    """The headline at the scene's deeper target (run.Config.deep_target), for the scenes whose
+    sweeps reach it; None elsewhere."""
+    return headline(sc, sc["deep_target"]) if sc.get("deep_target") else None
 
 
 def with_range(x: float, rg: tuple[float, float, int] | None) -> str:
@@ -177,9 +167,10 @@ def why(sc: dict) -> str | None:
     if method > 1.2:
         fin = (f"; its final stage alone reaches 1e-3 in {1 / d['final_gain']:.2f}x uniform's time"
                if d.get("final_gain") else "")
+        latency = latency_note(d, t["uniform"])
         causes.append(f"the method takes {method:.1f}x uniform's time to 1e-3 (pilot {pct(d.get('pilot_share', 0))} "
                       f"and scheduling {pct(d.get('sched_share', 0))} of tolfarm's wall time at the tolerance nearest "
-                      f"1e-3{fin}{'; ' + latency_note(d, t['uniform']) if latency_note(d, t['uniform']) else ''})")
+                      f"1e-3{fin}{'; ' + latency if latency else ''})")
     elif method < 0.83:
         causes.append(f"the method saves {1 / method:.1f}x against uniform")
     return (f"throughput {speed:#.3g} (slopes of time against spp: uniform {u['msamples_s']:.3g}, llvm "
@@ -214,15 +205,27 @@ def _root(q: float | None) -> float | None:
     return math.sqrt(max(q, 0.0))
 
 
+# issue 6's goal 3: achieved / requested error inside this band
+BAND = (0.8, 1.25)
+
+
+def in_band(x: float) -> bool:
+    return BAND[0] <= x <= BAND[1]
+
+
+def judged(row) -> float | None:
+    """The ratio goal 3 judges a calibration_ratios row by: from the runs' spread where the point
+    has one, else against the reference."""
+    return row[4] if row[4] is not None else row[3]
+
+
 def _band(rows, k: int | None) -> str:
-    """'[lo, hi], m of n inside [0.8, 1.25]' over the rows' k-th ratio (None: the judged one, from
-    the spread where the point has one, else against the reference)."""
-    v = [(r[4] if r[4] is not None else r[3]) if k is None else r[k] for r in rows]
+    """'[lo, hi], m of n inside [0.8, 1.25]' over the rows' k-th ratio (None: the judged one)."""
+    v = [judged(r) if k is None else r[k] for r in rows]
     v = [x for x in v if x is not None]
     if not v:
         return "not measured"
-    inside = sum(0.8 <= x <= 1.25 for x in v)
-    return f"[{min(v):.2f}, {max(v):.2f}], {inside} of {len(v)} inside [0.8, 1.25]"
+    return f"[{min(v):.2f}, {max(v):.2f}], {sum(map(in_band, v))} of {len(v)} inside [{BAND[0]}, {BAND[1]}]"
 
 
 # issue 6's goal 2: speed-up over tolfarm uniform at relMSE 1e-3 each scene must reach
@@ -298,8 +301,7 @@ def goals(data: dict) -> list[str]:
         lines.append(line + model_note(sc.get("model_gains") or sc.get("ceiling"), need))
     cal = calibration_ratios(data)
     if cal:
-        judged = [r[4] if r[4] is not None else r[3] for r in cal]
-        ok = all(x is not None and 0.8 <= x <= 1.25 for x in judged)
+        ok = all((x := judged(r)) is not None and in_band(x) for r in cal)
         rel = [r for r in cal if r[1] == "image_relmse"]
         pix = [r for r in cal if r[1] != "image_relmse"]
         line = (f"3. Calibration, achieved / requested error over the tolerance sweep, judged from the spread "
