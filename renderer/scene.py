@@ -87,11 +87,9 @@ def _norm(v) -> float:
 
 
 def unit(v) -> tuple[float, float, float]:
-    """v / |v| for a nonzero v of any magnitude (scaled by its largest component first, as _norm)."""
-    m = max(abs(c) for c in v)
-    s = [c / m for c in v]
-    n = math.sqrt(sum(c * c for c in s))
-    return tuple(c / n for c in s)
+    """v / |v| for a nonzero v of any magnitude (_norm neither overflows nor underflows)."""
+    n = _norm(v)
+    return tuple(c / n for c in v)
 
 
 def _sub(a, b) -> tuple[float, float, float]:
