@@ -127,8 +127,9 @@ def farm_scaling(scene_name: str, scale: float, tolerance: float, repeats: int,
 def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolerance: float, repeats: int,
                        two_runs_from: int = 1024) -> list[dict]:
     """Uniform and tolerance (image_relmse) renders of one scene at several square sizes, both
-    aimed at relMSE `tolerance`: uniform at the spp that two probe_spp renders at the smallest
-    size expect to reach it (their relMSE x spp, from the spread), the same spp at every size so
+    aimed at relMSE `tolerance`: uniform at the spp that a probe_spp render at the smallest size
+    expects to reach it (its relMSE x spp from its pixels' own variance, curves.spread_probe, as
+    the reference cache sizes itself), the same spp at every size so
     that time against pixels is at fixed work per pixel. Each row's relMSE is measured from the
     spread of its runs (curves.relmse_from_spread; at 512^2 and up there is no reference), so
     every row runs at least twice; tolfarm runs only twice from `two_runs_from` pixels a side up
@@ -140,8 +141,7 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
         sc = scenes.load(scene_name, size=(n, n))
         curves.warm(sc)
         if spp is None:
-            probe = [curves.uniform_render(sc, probe_spp, 5 + i)[0] for i in range(2)]
-            k = _spread_relmse(probe, probe) * probe_spp
+            k = curves.spread_probe(sc, probe_spp, seed=5)
             spp = max(1, math.ceil(k / tolerance))
         uni = [curves.uniform_render(sc, spp, 10 + i)[:2] for i in range(runs)]
         tol = [curves.tolerance_run(sc, "image_relmse", tolerance, 20 + i)
