@@ -55,7 +55,7 @@ from .pooling import kish_hits
 from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
-from .reallocate import first_round, reallocate
+from .reallocate import first_round, measured_var_sample, reallocate
 from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
 
 
@@ -333,12 +333,25 @@ def predicted_stderr(var_pixel: np.ndarray, N: np.ndarray, count: np.ndarray) ->
     return np.sqrt(np.where(got, var_pixel * N / np.where(got, count, 1), var_pixel))
 
 
-def assemble(final: SampleSums, sched: Schedule, width: int, height: int) -> Assembled:
+def predicted_error_map(final: SampleSums, plan: Plan, I: np.ndarray, job: JobSettings, width: int,
+                        height: int) -> np.ndarray:
+    """(n,) the predicted standard error of each pixel's scalar mean at the samples it got (final
+    and top-up merged, image order): the plan's (predicted_stderr), or for a job in two rounds
+    (two_rounds) the variance per sample measured in and around it
+    (renderer.reallocate.measured_var_sample) over its count. I: the plan's pixel values."""
+    if not two_rounds(plan, job):
+        return predicted_stderr(plan.var_pixel, plan.N, final.count)
+    var = measured_var_sample(final, plan, I, width, height, job.budget.relmse_eps)
+    got = final.count > 0
+    return np.sqrt(np.where(got, var / np.where(got, final.count, 1), plan.var_pixel))
+
+
+def assemble(final: SampleSums, sched: Schedule, job: JobSettings, width: int, height: int) -> Assembled:
     """Image and error maps from the merged final sums (image order)."""
     meas = np.sqrt(final.variance() / np.maximum(final.count, 1))
     return Assembled(
         image=final.image().reshape(height, width, 3),
-        stderr_predicted=predicted_stderr(sched.plan.var_pixel, sched.plan.N, final.count).reshape(height, width),
+        stderr_predicted=predicted_error_map(final, sched.plan, sched.stats.I, job, width, height).reshape(height, width),
         stderr_measured=meas.reshape(height, width),
         samples=final.count.reshape(height, width),
         rates=sched.plan.rates.reshape(height, width, -1),

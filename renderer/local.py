@@ -67,7 +67,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     # the top-up merged after the final tasks, as the farm merges f0, f1, ... (its ids continue them)
     merge_results(W * H, ttasks, tres, into=(fsums, None))
     t4 = time.perf_counter()
-    out = assemble(fsums, sched, W, H)
+    out = assemble(fsums, sched, job, W, H)
     times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "verify": t4 - t3,
              "total": time.perf_counter() - t0}
     return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums, verdict=verdict,

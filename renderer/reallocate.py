@@ -70,6 +70,36 @@ def estimates(u: np.ndarray, pred: np.ndarray, ok: np.ndarray, width: int, heigh
     return np.sqrt(window * ratio)
 
 
+# Degrees of freedom of the neighbours' estimate in the error map's variance (measured_var_sample):
+# the pixel's own sample variance, c - 1 of them, is shrunk toward it. Measured (image_relmse 1e-3,
+# the map's relMSE, mean_p (var_p / c_p) / (I_p^2 + eps), over the relMSE from the spread of 6-8
+# seeds; mean z^2 of the seeds' errors over the map): Cornell 64^2 1.01-1.11 / 1.12, low mountain
+# 64^2 1.01-1.12 / 1.05, radiosity box 48^2 0.84-1.83 / 1.06 (its spread is itself that noisy:
+# the own variance alone gave 0.79-1.69), against 1.02-1.36 / 1.06, 1.03-1.13 / 0.96 and
+# 0.96-2.2 / 1.05 at 8; the own variance alone gave mean z^2 37 on the mountain (2-4 samples a
+# pixel, some all alike), the neighbours' estimate alone up to 3.5x and 20x the relMSE (a firefly,
+# the light's rim), and the plan's variance 1.3-1.9x and 10-20x.
+MAP_PRIOR_DOF = 2.0
+
+
+def measured_var_sample(final: SampleSums, plan: Plan, I: np.ndarray, width: int, height: int,
+                        eps: float) -> np.ndarray:
+    """(n,) each pixel's variance of one camera sample's scalar (radiance^2) after the two rounds:
+    its own final samples' variance (c - 1 degrees of freedom) shrunk toward `estimates` on the
+    scalar relMSE per sample around it (neighbours with >= 2 samples, the plan's shape) times
+    I_p^2 + eps, worth MAP_PRIOR_DOF; that estimate alone where c < 2. The error map of a job in
+    two rounds: its N was sized from its first round's measurements, and the plan's var_pixel over
+    the samples a pixel got overstated the image's relMSE 1.3-20x (the pixels the pilot
+    over-estimated got fewer samples; the radiosity box's light rim)."""
+    w = I ** 2 + eps
+    ok = final.count >= 2
+    pred = plan.var_sample / w
+    u = np.where(ok, final.variance() / w, pred)
+    prior = estimates(u, pred, ok, width, height) * w
+    dof = np.maximum(final.count - 1, 0).astype(np.float64)
+    return (dof * final.variance() + MAP_PRIOR_DOF * prior) / (dof + MAP_PRIOR_DOF)
+
+
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
     """lambda >= 0 with mean(u / max(N1, lambda g)) = target, or 0 if N1 already meets it
     (bisection on a decreasing function, to 1e-12 relative; u, N1, g (m,))."""

@@ -9,7 +9,7 @@ import numpy as np
 from fastapi import APIRouter, Response
 
 from renderer.accum import SampleSums
-from renderer.job import predicted_stderr
+from renderer.job import predicted_error_map, predicted_stderr
 from service import images, keys
 from service.assembly import image, merge_results, stderr_map
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
@@ -17,6 +17,7 @@ from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
 from service.errors import ApiError, responses
 from service.jobs import Job, JobStore
+from service.scheduling import stored_check
 from service.routers.jobs import get_job
 
 router = APIRouter(prefix="/v1/jobs", tags=["outputs"], **PROTECTED)
@@ -77,7 +78,7 @@ def image_exr(job_id: str, store: StoreDep, owner: Owner):
 def error_exr(job_id: str, store: StoreDep, owner: Owner):
     """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
     plan's predicted one once scheduled, at the samples each pixel got once the job is done
-    (renderer.job.predicted_stderr, as the local renderer writes it); for uniform jobs the
+    (renderer.job.predicted_error_map, as the local renderer writes it); for uniform jobs the
     measured one."""
     job = get_job(store, job_id, owner)
     w, h = job.get("width"), job.get("height")
@@ -87,7 +88,10 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner):
                        state=job.state)
     if "var_pixel" in plan:
         var = np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)
-        if job.state == keys.DONE:
+        stored = stored_check(plan) if job.state == keys.DONE else None
+        if stored is not None:
+            err = predicted_error_map(merged_sums(store, job), *stored, job.spec.job_settings(), w, h).reshape(h, w)
+        elif job.state == keys.DONE:  # a plan hash stored by an older worker
             N = unpack_arrays(plan["samples"])["samples"]
             err = predicted_stderr(var, N, merged_sums(store, job).count).reshape(h, w)
         else:

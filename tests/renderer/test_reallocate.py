@@ -146,3 +146,36 @@ def test_the_predicted_error_map_is_at_the_samples_each_pixel_got():
 
     var, N, count = np.array([4.0, 1.0, 2.0]), np.array([4, 10, 3]), np.array([16, 10, 0])
     np.testing.assert_allclose(predicted_stderr(var, N, count), [1.0, 1.0, np.sqrt(2.0)])
+
+
+@pytest.mark.parametrize("under", [0.25, 4.0])
+def test_the_two_round_error_map_tracks_what_the_rounds_measured(under):
+    """A plan that over- (under = 0.25) or under-predicted (4) the variance: after both rounds the
+    error map's relMSE (renderer.job.predicted_error_map, two_rounds) over the true one is within
+    15% of 1 on average over 8 seeds (each within [0.6, 1.6]: a heavy-tailed pixel's sample
+    variance is that noisy), finite and positive, where the plan's variance over the samples got
+    is off by the factor the plan was; a pixel with < 2 samples gets the neighbours' estimate."""
+    from renderer.reallocate import measured_var_sample
+
+    mu, plan, target = scene(under=under)
+    ratios = []
+    for seed in range(8):
+        rng = np.random.default_rng(100 + seed)
+        x1 = heavy(rng, mu, 4)
+        extra, _ = second_round(x1, mu, plan, target, max_factor=64.0)
+        k = 4 + extra
+        x = [np.concatenate([x1[p], heavy(rng, mu[p:p + 1], int(extra[p]))[0]]) for p in range(mu.shape[0])]
+        sums = sums_of(np.zeros((mu.shape[0], 1)))
+        sums.count[:] = k
+        sums.mean[:] = [xi.mean() for xi in x]
+        sums.m2[:] = [((xi - xi.mean()) ** 2).sum() for xi in x]
+        var = measured_var_sample(sums, plan, mu, W, H, EPS)
+        assert np.all(np.isfinite(var)) and np.all(var > 0)
+        truth = np.mean(mu ** 2 * SIGMA2 / k / (mu ** 2 + EPS))
+        ratios.append(np.mean(var / k / (mu ** 2 + EPS)) / truth)
+        assert 0.6 < ratios[-1] < 1.6
+        planned = np.mean(plan.var_sample / k / (mu ** 2 + EPS)) / truth
+        assert planned == pytest.approx(1.0 / under, rel=0.2)
+    assert np.mean(ratios) == pytest.approx(1.0, abs=0.15)
+    sums.count[0], sums.m2[0] = 1, 0.0  # no variance of its own: the neighbours' estimate alone
+    assert measured_var_sample(sums, plan, mu, W, H, EPS)[0] > 0
