@@ -10,6 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from renderer.budget import MAX_TOLERANCE
 from service import keys
 
 # The tolerance modes of the error metric (issue 3): standard error of a pixel <= t, the same
@@ -25,20 +26,21 @@ class _Strict(BaseModel):
 class Tolerance(_Strict):
     mode: Literal["pixel_absolute", "pixel_relative", "image_relmse"] = Field(
         description="what `value` bounds (see the error metric)")
-    value: float = Field(gt=0.0, le=1e6, description="the bound; > 0")
+    value: float = Field(gt=0.0, le=MAX_TOLERANCE, description="the bound; > 0 (at most 1e30, as for the CLI)")
     verify: bool = Field(True, description=(
         "after the final stage, measure its error from the samples' own spread and, if the image "
         "falls short of the tolerance, add samples in one more round (renderer.verify)"))
 
 
-# Pilot defaults: a uniform job's pilot is a first pass of its own samples (4 per pixel); a
-# tolerance job's pilot measures the statistics the planner needs (renderer.job.JobSettings).
+# Pilot defaults: a uniform job's pilot is a first pass of its own samples (4 per pixel, or all of
+# them for spp < 4); a tolerance job's pilot measures the statistics the planner needs
+# (renderer.job.JobSettings).
 UNIFORM_PILOT_SPP = 4
 
 
 class PilotSettings(_Strict):
     spp: int | None = Field(None, ge=1, le=4096, description="pilot camera samples per pixel "
-                            "(default 4 for spp jobs, renderer.job.JobSettings.pilot_spp for tolerance jobs)")
+                            "(default min(4, spp) for spp jobs, renderer.job.JobSettings.pilot_spp for tolerance jobs)")
     rates: list[int] | None = Field(None, min_length=1, max_length=16, description=(
         "tolerance jobs: pilot spawning rates m_1..m_L (integers >= 2), one per modelled level"))
 
@@ -120,7 +122,7 @@ class JobSpec(_Strict):
         if self.pilot.spp is not None:
             return self.pilot.spp
         if self.tolerance is None:
-            return UNIFORM_PILOT_SPP
+            return min(UNIFORM_PILOT_SPP, self.spp)
         from renderer.job import JobSettings
         return JobSettings.__dataclass_fields__["pilot_spp"].default
 

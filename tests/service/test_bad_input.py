@@ -362,3 +362,17 @@ def test_a_422_lists_at_most_max_errors_and_counts_the_rest(http):
     assert detail[-1]["type"] == "too_many_errors" and detail[-1]["loc"] == ["body"]
     more = int(detail[-1]["msg"].split()[0])
     assert more == 20_000 - MAX_ERRORS  # every unknown key counted
+
+
+def test_the_api_takes_what_the_cli_takes_at_the_edges():
+    """A tolerance up to renderer.budget.MAX_TOLERANCE (the CLI's bound, README) and an spp below
+    the default uniform pilot's 4 (the pilot pass is then all of it) are valid job specs."""
+    from renderer.budget import MAX_TOLERANCE
+    from service.jobspec import JobSpec
+
+    for value in (1e7, MAX_TOLERANCE):
+        spec = JobSpec.model_validate({"scene_id": "f" * 64, "tolerance": {"mode": "image_relmse", "value": value}})
+        assert spec.tolerance.value == value
+    with pytest.raises(ValueError, match="less than or equal"):
+        JobSpec.model_validate({"scene_id": "f" * 64, "tolerance": {"mode": "image_relmse", "value": 2 * MAX_TOLERANCE}})
+    assert [JobSpec.model_validate({"scene_id": "f" * 64, "spp": s}).pilot_spp for s in (1, 3, 4, 9)] == [1, 3, 4, 4]

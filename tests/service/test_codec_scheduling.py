@@ -187,6 +187,11 @@ def test_tolerance_plan_and_cut_are_the_renderers():
     with pytest.raises(PlanRefused, match=f"predicts {plan.predicted_rays} rays"):
         plan_final(spec.model_copy(update={"limits": spec.limits.model_copy(update={"max_rays": 1})}),
                    w, h, sums, tree)
+    # a tolerance the renderer's cap of camera samples cannot reach: refused, not done at the cap
+    absurd = spec.model_copy(update={"tolerance": spec.tolerance.model_copy(update={"value": 1e-12})})
+    with pytest.raises(PlanRefused, match=r"more than the cap of 1048576 camera samples in \d+ pixels: at the cap "
+                                          r"the predicted pixel_absolute is .*, not the 1e-12 asked for"):
+        plan_final(absurd, w, h, sums, tree)
     # what the verification task reads back from the plan hash is the schedule's plan, to the bit
     import dataclasses
 

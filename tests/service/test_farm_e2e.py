@@ -10,7 +10,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from conftest import PYTHON, child_env, free_port, reference_image, stop, wait_for
+from conftest import PYTHON, child_env, free_port, reference_image, small_scene, stop, wait_for
 
 from service import images
 
@@ -123,6 +123,21 @@ def test_job_over_http_matches_local_render_bit_for_bit(farm, scene_doc, r, tmp_
     assert time.monotonic() - t0 < 20
     with httpx.Client(base_url=url) as c:
         assert {w["state"] for w in c.get("/v1/workers").json()["workers"]} == {"stopped"}
+
+
+@pytest.mark.timeout(300)
+def test_a_uniform_job_of_fewer_samples_than_the_default_pilot_renders_them_all_in_its_pilot(farm, r):
+    """spp 1..3 without pilot.spp: the uniform pilot pass is min(4, spp), so the job is not refused
+    for a pilot the user never set, and the final stage has nothing left to render."""
+    url, _ = farm
+    from service.assembly import merge_results
+    from service.jobs import JobStore
+
+    with httpx.Client(base_url=url, timeout=30) as c:
+        for spp in (1, 3):
+            st, _ = run_job(c, {"scene": small_scene(8, 8), "spp": spp, "tile_size": 8}, f"an spp {spp} job")
+            merged = merge_results(JobStore(r).results(st["id"]), 64)
+            assert (merged.sums.count == spp).all() and np.isfinite(merged.sums.sum_rgb).all()
 
 
 @pytest.mark.timeout(300)
