@@ -39,6 +39,17 @@ def make_folder(folder: Path, flag: str = "-o") -> None:
         raise CliError(f"{flag}: folder {folder} is not writable")
 
 
+def clear_rate_maps(maps: Path) -> None:
+    """Remove the rate maps r1.png, r2.png, ... a render into the same folder left in `maps`: a job
+    of fewer levels writes fewer, and an old r2.png beside a new r1.png reads as this job's."""
+    for path in maps.glob("r*.png"):
+        if path.stem[1:].isdigit():
+            try:
+                path.unlink()
+            except OSError as exc:
+                raise CliError(f"cannot remove the old rate map {path}: {exc.strerror or exc}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tolfarm", description="Render a scene to a requested error.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -67,4 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run as `python -m service.cli`, this file is `__main__`, a second copy of the module whose
+    # CliError is not the one the sub-command modules raise: hand over to the imported one
+    from service.cli import main as _main
+    sys.exit(_main())

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from renderer.scene import MAX_DEPTH
-from service.cli import CliError, make_folder, pydantic_message
+from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 # --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
@@ -232,6 +232,7 @@ def _write_outputs(out: Path, res, W: int, H: int) -> None:
     write_exr(out / "error.exr", np.repeat(res.out.stderr_predicted[:, :, None], 3, axis=2))
     (out / "maps" / "samples.png").write_bytes(count_map_png(res.out.samples.astype(np.float64)))
     (out / "maps" / "rays.png").write_bytes(count_map_png(res.final.rays.reshape(H, W).astype(np.float64)))
+    clear_rate_maps(out / "maps")
     for i in range(res.out.rates.shape[2]):
         (out / "maps" / f"r{i + 1}.png").write_bytes(rate_map_png(res.out.rates[:, :, i]))
     (out / "summary.json").write_text(json.dumps(res.summary, indent=2))

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from service.cli import CliError, make_folder, pydantic_message
+from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -186,6 +186,7 @@ def download(c, st: dict, out: Path) -> list[Path]:
     maps (samples, rays, and for tolerance jobs the rate maps r1, r2, ...)."""
     base = job_path(st["id"])
     make_folder(out / "maps")
+    clear_rate_maps(out / "maps")
     names = ["image.exr", "image.png", "summary.json", "error.exr", "maps/samples.png", "maps/rays.png"]
     names += [f"maps/r{i}.png" for i in range(1, MAX_RATE_MAPS + 1)] if st["spec"].get("tolerance") else []
     written = []

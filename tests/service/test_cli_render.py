@@ -12,6 +12,9 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
     scene = tmp_path / "gap_room.json"
     scene.write_text(json.dumps(example_doc("gap_room", 24)))  # the pilot under-predicts it: a top-up
     out = tmp_path / "out"
+    (out / "maps").mkdir(parents=True)
+    for old in ("r7.png", "rim.png"):  # a deeper job's rate map rendered here before, and a user's file
+        (out / "maps" / old).write_bytes(b"old")
     code = main(["render", str(scene), "--tolerance", "0.02", "--mode", "image_relmse", "--seed", "1",
                  "-o", str(out), "--no-progress"])
     printed = capsys.readouterr().out
@@ -20,6 +23,8 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
                  "maps/r1.png"):  # the files `tolfarm fetch` writes for a farm job
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
+    assert sorted(p.name for p in (out / "maps").glob("r[0-9]*.png")) == [f"r{i}.png" for i in range(1, summary["levels"] + 1)]
+    assert (out / "maps" / "rim.png").read_bytes() == b"old"
     v = summary["verify"]
     assert v["extra_camera_samples"] > 0 and v["factor"] > 1.05
     # two rounds (renderer.reallocate): about half the plan, then the top-up where it is needed
