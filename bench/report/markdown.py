@@ -246,8 +246,9 @@ def _calibration(data: dict, figs: dict) -> list[str]:
           "estimate from a few hundred samples is then skewed), the median over all pixels too. Error map: the "
           "mean z^2 = (I - ref)^2 / (map^2 + Var[ref]) of the run's actual errors against the predicted "
           "standard-error map (error.exr) it was delivered with, plus the reference's own noise (1 = a calibrated "
-          "map; the map carries the pilot-noise factor E[Var / Var_hat] that sizes N, renderer.budget."
-          "jensen_factor), over the sized pixels and over the rest (at n_min, their map pooled from the "
+          "map; a one-round job's map is the plan's and carries the pilot-noise factor E[Var / Var_hat] that "
+          "sizes N, renderer.budget.jensen_factor; a two-round job's is each pixel's own final-sample variance "
+          "shrunk toward its neighbours', renderer.reallocate.measured_var_sample), over the sized pixels and over the rest (at n_min, their map pooled from the "
           "neighbours on purpose: the mountains' sky, error 0).", ""]
     rows = []
     for sc in data.get("scenes", []):
