@@ -32,6 +32,7 @@ is missing, `available` / `variants` say so and the report prints why instead of
 from __future__ import annotations
 
 import glob
+import hashlib
 import json
 import os
 import subprocess
@@ -202,7 +203,10 @@ class MitsubaAdapter:
         return self._exported[key]
 
     def _ref_file(self, ref) -> str:
-        path = self.tmp / f"ref_{id(ref)}.npz"
+        """The reference as a file for the child, named by its content: a name from id(ref) was
+        reused once that object was freed, and mountain_high's sweep got gap_room's 32^2 file."""
+        h = hashlib.sha256(np.ascontiguousarray(ref.image).tobytes() + np.ascontiguousarray(ref.var).tobytes())
+        path = self.tmp / f"ref_{h.hexdigest()[:24]}.npz"
         if not path.exists():
             np.savez(path, image=ref.image, var=ref.var)
         return str(path)
