@@ -60,7 +60,10 @@ class Config:
     variance_spp: int = 256
     res_scene: str = "cornell"
     res_sizes: list = field(default_factory=lambda: [256, 512, 1024])
-    res_spp: int = 4  # the probe's: uniform's own spp is sized from it to reach res_tol (scaling.py)
+    # the probe's: uniform's own spp is sized from it to reach res_tol (scaling.py). A pixel's own
+    # variance from few samples reads low where rare paths carry it: Cornell 256^2 relMSE x spp
+    # 0.154 / 0.225 / 0.261 from 4 / 16 / 64 samples, against 0.267 measured from the rows' spread
+    res_spp: int = 64
     res_tol: float = 1e-2
     tri_scene: str = "mountain_low"
     tri_grid: list = field(default_factory=lambda: [32, 128, 512])
