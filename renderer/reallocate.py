@@ -75,7 +75,7 @@ def estimates(u: np.ndarray, pred: np.ndarray, ok: np.ndarray, width: int, heigh
 # the map's relMSE, mean_p (var_p / c_p) / (I_p^2 + eps), over the relMSE from the spread of 6-8
 # seeds; mean z^2 of the seeds' errors over the map): Cornell 64^2 1.01-1.11 / 1.12, low mountain
 # 64^2 1.01-1.12 / 1.05, radiosity box 48^2 0.84-1.83 / 1.06 (its spread is itself that noisy:
-# the own variance alone gave 0.79-1.69), against 1.02-1.36 / 1.06, 1.03-1.13 / 0.96 and
+# the own variance alone gave 0.79-1.69), against 1.01-1.36 / 1.06, 1.03-1.13 / 0.96 and
 # 0.96-2.2 / 1.05 at 8; the own variance alone gave mean z^2 37 on the mountain (2-4 samples a
 # pixel, some all alike), the neighbours' estimate alone up to 3.5x and 20x the relMSE (a firefly,
 # the light's rim), and the plan's variance 1.3-1.9x and 10-20x.
