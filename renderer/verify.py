@@ -72,8 +72,14 @@ class VerifySettings:
     # ... where the plan has at least this many camera samples per pixel on average: a small
     # final stage loses more to a second round of tasks than better allocation gives it back (low
     # mountain 128^2 at 1e-3, ~4 per pixel: 0.26x uniform's speed in two rounds, 0.28x in one;
-    # Cornell at ~170 per pixel: 1.07x against 0.98x; bench/efficiency.py --share, same run)
-    min_mean_samples: float = 16.0
+    # Cornell at ~170 per pixel: 1.07x against 0.98x; bench/efficiency.py --share, same run).
+    # Was 16; between 8 and 16 per pixel a single round over-delivered on the Cornell box, its
+    # plan's variance a pilot's over-estimate (measured relMSE over the target, wall time to it,
+    # two rounds / one, medians of 3-5 interleaved): Cornell 128^2 at 0.02 0.93 / 0.72 in 0.164 /
+    # 0.173 s, 256^2 at 0.01 0.99 / 0.77 in 0.73 / 0.79 s, 512^2 at 0.01 0.98 / 0.74 in 2.78 /
+    # 3.08 s; high mountain 128^2 at 4e-4 0.99 / 0.99 in 0.142 / 0.147 s; low mountain 4e-4 0.99
+    # / 0.97 in 0.132 / 0.111 s (the one scene the second round cost time)
+    min_mean_samples: float = 8.0
 
     def __post_init__(self):
         if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2 and 0 < self.share <= 1):
