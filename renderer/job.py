@@ -219,8 +219,9 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
                         job.pooling)
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
-    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget), levels=L,
-                    pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
+    resized_from = job.verify.min_mean_samples if may_take_two_rounds(job) else None  # two_rounds' rule
+    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget, resized_from),
+                    levels=L, pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
 
 
 def may_take_two_rounds(job: JobSettings) -> bool:
