@@ -201,14 +201,14 @@ def check_limits(spec: JobSpec, plan: FinalPlan) -> None:
     if spec.limits.max_spp is not None and int(plan.samples.max(initial=0)) > spec.limits.max_spp:
         raise PlanRefused(f"the plan needs {int(plan.samples.max())} camera samples in a pixel, "
                           f"over limits.max_spp = {spec.limits.max_spp}")
+    if spec.limits.max_rays is not None and plan.predicted_rays > spec.limits.max_rays:
+        raise PlanRefused(f"the plan predicts {plan.predicted_rays} rays, over limits.max_rays = "
+                          f"{spec.limits.max_rays}")
     p = plan.schedule.plan if plan.schedule is not None else None
     if p is not None and p.n_at_max and p.predicted_error > spec.tolerance.value:
         raise PlanRefused(f"the plan needs more than the cap of {plan.job.budget.n_max} camera samples in "
                           f"{p.n_at_max} pixels: at the cap the predicted {p.mode} is {p.predicted_error:.3g}, "
                           f"not the {spec.tolerance.value:.3g} asked for; raise the tolerance")
-    if spec.limits.max_rays is not None and plan.predicted_rays > spec.limits.max_rays:
-        raise PlanRefused(f"the plan predicts {plan.predicted_rays} rays, over limits.max_rays = "
-                          f"{spec.limits.max_rays}")
 
 
 def task_limit(spec: JobSpec) -> int:
