@@ -37,8 +37,10 @@ bigger pilot's better plan pays only where the final stage dwarfs it, and only w
 N is the final word. An image_relmse job in two rounds (renderer.reallocate) allocates its second
 half from the final samples, and there the bigger pilot did not pay (Cornell / radiosity box
 128^2 at relMSE 1e-3, 8 seeds, relMSE x rays pilot included: 4 samples 0.0220 / 0.0300, 6
-samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so it grows for the pixel modes and
-one-round jobs only (not `may_take_two_rounds`). Unbiased by construction: the decision looks only
+samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so for those it grows beyond
+pilot_spp for the pixel modes and one-round jobs only (not `may_take_two_rounds`); a job that may
+take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by the same rule
+(`first_pilot_spp`), where a small final stage made the 4-sample pilot a large share of the job. Unbiased by construction: the decision looks only
 at pilot samples, and no pilot sample ever enters the image; the final samples are independent of
 it given the plan.
 """
@@ -83,6 +85,14 @@ class JobSettings:
     # and image_relmse jobs in two rounds keep the first round's pilot_spp.
     cost_pilot_spp: int = 8
     pilot_cost_ratio: float = 10.0
+    # A job that may take two rounds (may_take_two_rounds) starts its pilot at min(this,
+    # pilot_spp) samples and grows it to pilot_spp by the same cost rule: where the final stage is
+    # small a 4-sample pilot is a large share of the job. Measured (time x achieved relMSE over
+    # the target, a 2-sample against a 4-sample pilot, medians of 3-5 interleaved): Cornell
+    # 512^2 at 0.01 2.64 / 3.13, 256^2 at 0.01 0.78 / 0.85, low mountain 128^2 at 1e-3 0.073 /
+    # 0.076 (these stay at 2); but Cornell 128^2 at 1e-3 1.225 / 1.221, radiosity box 1.18 /
+    # 1.13, gap_room 2.13 / 1.99, low mountain at 1e-4 0.226 / 0.220 (these grow to 4)
+    two_round_start_spp: int = 2
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
     # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
     # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
@@ -121,16 +131,18 @@ class JobSettings:
             raise ValueError("max_pilot_spp must be >= 2 and pilot_hits >= 0")
         if not (self.cost_pilot_spp >= 1 and self.pilot_cost_ratio > 0):
             raise ValueError("cost_pilot_spp must be >= 1 and pilot_cost_ratio > 0")
+        if self.two_round_start_spp < 2:
+            raise ValueError("two_round_start_spp must be >= 2 (a sample variance needs two samples)")
         if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1 or not self.min_task_rays >= 0:
             raise ValueError("tile, task_rays and min_tasks must be positive, min_task_rays >= 0")
 
 
 def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
                 count: int | None = None) -> list[Task]:
-    """Tiles of samples first .. first + count - 1 (default: the first round, 0 .. pilot_spp - 1)
-    of every pixel with the pilot rates, collecting the per-level statistics."""
+    """Tiles of samples first .. first + count - 1 (default: the first round, 0 ..
+    first_pilot_spp - 1) of every pixel with the pilot rates, collecting the per-level statistics."""
     m = np.asarray(job.pilot_rates, np.float64)
-    count = job.pilot_spp if count is None else count
+    count = first_pilot_spp(job) if count is None else count
     out = []
     for px in tile_pixels(width, height, job.tile):
         n = px.shape[0]
@@ -150,10 +162,16 @@ def pilot_spp_of(samples: SampleSums) -> int:
     return int(samples.count.max(initial=0))
 
 
+def first_pilot_spp(job: JobSettings) -> int:
+    """Camera samples per pixel of the pilot's first round: pilot_spp, or for a job that may take
+    two rounds min(two_round_start_spp, pilot_spp), which the cost rule grows to pilot_spp."""
+    return min(job.two_round_start_spp, job.pilot_spp) if may_take_two_rounds(job) else job.pilot_spp
+
+
 def pilot_rounds(spp: int, job: JobSettings) -> int:
-    """How many rounds a pilot of `spp` samples per pixel took: pilot_spp, then doublings up to
-    max_pilot_spp."""
-    rounds, p = 1, job.pilot_spp
+    """How many rounds a pilot of `spp` samples per pixel took: first_pilot_spp, then doublings
+    up to max_pilot_spp."""
+    rounds, p = 1, first_pilot_spp(job)
     while p < spp:
         p, rounds = min(2 * p, job.max_pilot_spp), rounds + 1
     return rounds
@@ -185,20 +203,22 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     """The next pilot round's tasks, or [] if the merged pilot so far (samples, image order) is
     big enough. It grows while it has fewer than job.pilot_hits hits (pilot_hits), up to
     job.max_pilot_spp samples per pixel; and while the final stage is predicted to cost more than
-    job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp, where the
-    plan's N is the final word (not may_take_two_rounds: a plan that ends up below
-    verify.min_mean_samples is one round too, which the pilot cannot know yet). The round renders
-    samples P .. min(2P, cap) - 1 of every pixel, P the pilot's size and cap the limit of the rule
-    that asked for it (max_pilot_spp for hits, else cost_pilot_spp)."""
+    job.pilot_cost_ratio times it (final_rays_estimate), up to job.cost_pilot_spp where the
+    plan's N is the final word, or up to job.pilot_spp for a job that may take two rounds (it
+    started at first_pilot_spp; a plan that ends up below verify.min_mean_samples is one round
+    too, which the pilot cannot know yet). The round renders samples P .. min(2P, cap) - 1 of
+    every pixel, P the pilot's size and cap the limit of the rule that asked for it
+    (max_pilot_spp for hits, else the cost rule's)."""
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    pays = (spp < job.cost_pilot_spp and not may_take_two_rounds(job)
+    cost_cap = job.pilot_spp if may_take_two_rounds(job) else job.cost_pilot_spp
+    pays = (spp < cost_cap
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
         return []
-    to = min(2 * spp, job.max_pilot_spp if few_hits else job.cost_pilot_spp)
+    to = min(2 * spp, job.max_pilot_spp if few_hits else cost_cap)
     return pilot_tasks(width, height, job, spp, to - spp)
 
 

@@ -132,7 +132,8 @@ def _job_settings(args):
 
     try:
         tol = Tolerance(mode=args.mode, value=args.tolerance)
-        return JobSettings(tolerance=tol, **({"pilot_spp": args.pilot_spp} if args.pilot_spp is not None else {}))
+        pilot = {} if args.pilot_spp is None else {"pilot_spp": args.pilot_spp, "two_round_start_spp": args.pilot_spp}
+        return JobSettings(tolerance=tol, **pilot)  # an explicit --pilot-spp is the first round
     except ValidationError as exc:
         raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: "
                                  f"{pydantic_message(e)}" for e in exc.errors())) from None

@@ -40,7 +40,8 @@ UNIFORM_PILOT_SPP = 4
 
 class PilotSettings(_Strict):
     spp: int | None = Field(None, ge=1, le=4096, description="pilot camera samples per pixel "
-                            "(default min(4, spp) for spp jobs, renderer.job.JobSettings.pilot_spp for tolerance jobs)")
+                            "(default min(4, spp) for spp jobs; tolerance jobs: the first pilot round, default renderer.job.JobSettings' 4, "
+                            "an image_relmse job's starting at 2 and grown to 4 where its final stage dwarfs it)")
     rates: list[int] | None = Field(None, min_length=1, max_length=16, description=(
         "tolerance jobs: pilot spawning rates m_1..m_L (integers >= 2), one per modelled level"))
 
@@ -135,8 +136,8 @@ class JobSpec(_Strict):
             raise ValueError("job_settings() is for tolerance jobs")
         kw = {"tolerance": RTolerance(mode=self.tolerance.mode, value=self.tolerance.value),
               "tile": self.tile_size}
-        if self.pilot.spp is not None:
-            kw["pilot_spp"] = self.pilot.spp
+        if self.pilot.spp is not None:  # exactly this first round (no smaller two-round start)
+            kw["pilot_spp"] = kw["two_round_start_spp"] = self.pilot.spp
         if self.pilot.rates is not None:
             kw["pilot_rates"] = tuple(int(m) for m in self.pilot.rates)
         if self.task_rays is not None:

@@ -8,7 +8,7 @@ import pytest
 
 from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, final_samples, final_tasks
+from renderer.job import JobSettings, final_samples, final_tasks, first_pilot_spp
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 
@@ -113,7 +113,7 @@ def test_adaptive_pilot_takes_one_round_where_the_pilot_sees_plenty(name):
     fixed = dataclasses.replace(job, max_pilot_spp=job.pilot_spp)
     a, b = render_to_tolerance(scene, job, seed=3), render_to_tolerance(scene, fixed, seed=3)
     assert a.schedule.pilot_rounds == 1 and a.summary["pilot"]["rounds"] == 1
-    assert a.summary["pilot"]["spp"] == job.pilot_spp and a.summary["pilot"]["hits"] > 4 * job.pilot_hits
+    assert a.summary["pilot"]["spp"] == first_pilot_spp(job) and a.summary["pilot"]["hits"] > 4 * job.pilot_hits
     for name_ in ("image", "samples", "rates", "stderr_predicted"):
         assert np.array_equal(getattr(a.out, name_), getattr(b.out, name_)), name_
     assert a.summary["final_predicted"] == b.summary["final_predicted"]
@@ -172,3 +172,29 @@ def test_the_pilot_grows_where_the_final_stage_dwarfs_it():
     for mode, value, grows in (("pixel_absolute", 0.002, True), ("pixel_relative", 0.5, False)):
         job = dataclasses.replace(tight, tolerance=Tolerance(mode=mode, value=value))
         assert (render_to_tolerance(scene, job, seed=2).summary["pilot"]["spp"] == 8) is grows, mode
+
+
+def test_a_two_round_job_starts_its_pilot_small_and_grows_it_where_the_final_stage_dwarfs_it():
+    """image_relmse (may take two rounds): the pilot's first round is two_round_start_spp
+    samples, doubled to pilot_spp by the cost rule where the final stage is predicted to cost more
+    than pilot_cost_ratio times the pilot, never beyond it; a pixel mode keeps pilot_spp."""
+    from renderer.job import final_rays_estimate, more_pilot, pilot_tasks
+    from renderer.tasks import merge_results, run_tasks
+
+    scene = example_scene("cornell", 16)
+    for value, grows in ((0.05, False), (2e-4, True)):
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=value))
+        assert first_pilot_spp(job) == 2 < job.pilot_spp
+        tasks = pilot_tasks(16, 16, job)
+        sums, _ = merge_results(256, tasks, run_tasks(scene, tasks, 5), levels=len(job.pilot_rates))
+        assert (sums.count == 2).all()
+        dwarfs = final_rays_estimate(sums, job) > job.pilot_cost_ratio * float(sums.rays.sum())
+        assert dwarfs == grows
+        more = more_pilot(sums, 16, 16, job)
+        assert bool(more) == grows
+        if grows:
+            assert all((t.sample_start == 2).all() and (t.sample_count == 2).all() for t in more)
+            res = render_to_tolerance(scene, job, seed=5)
+            assert res.summary["pilot"]["spp"] == job.pilot_spp and res.summary["pilot"]["rounds"] == 2
+    pixel = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05))
+    assert first_pilot_spp(pixel) == pixel.pilot_spp

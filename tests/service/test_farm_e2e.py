@@ -3,6 +3,7 @@ process started with the `tolfarm` command line; a job submitted over HTTP is po
 image compared bit for bit with a direct in-process render of the same samples."""
 from __future__ import annotations
 
+import dataclasses
 import signal
 import subprocess
 import time
@@ -159,8 +160,8 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
     doc, seed = small_scene(48, 48), 1
     body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": 0.02}, "seed": seed,
             "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 16, "task_rays": 50_000}
-    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.02), pilot_spp=8,
-                      pilot_rates=(3, 2, 2), tile=16, task_rays=50_000)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.02), pilot_spp=8, two_round_start_spp=8,
+                      pilot_rates=(3, 2, 2), tile=16, task_rays=50_000)  # an explicit pilot.spp: the first round
     scene = load_scene(doc)
     local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth),
                                 threads=2)
@@ -264,7 +265,10 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
             c.get(resp.json()["urls"]["self"]).json()), 240, interval=0.1, what="the unverified job")
         assert off["state"] == "done"
         merged = merge_results(JobStore(r).results(off["id"]), 24 * 24, include_pilot=False)
-        assert np.array_equal(merged.sums.count, local.schedule.plan.N)
+        # (its own plan: one round, so its pilot starts at pilot_spp, renderer.job.first_pilot_spp)
+        job_off = dataclasses.replace(job, verify=dataclasses.replace(job.verify, enabled=False))
+        local_off = render_to_tolerance(compile_scene(scene), job_off, seed, TraceSettings(max_depth=scene.max_depth))
+        assert np.array_equal(merged.sums.count, local_off.schedule.plan.N)
         assert "verify" not in c.get(resp.json()["urls"]["summary"]).json()
 
 
