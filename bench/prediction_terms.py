@@ -77,7 +77,7 @@ def main() -> None:
         job = JobSettings(tolerance=Tolerance(mode=a.mode, value=a.tol))
         sched = pilot_stats(scene, W, W, job, trace, 0)
         pl, est, L = sched.plan, sched.stats, sched.levels
-        tru = pilot_stats(scene, W, W, JobSettings(tolerance=job.tolerance, pilot_spp=a.truth_spp),
+        tru = pilot_stats(scene, W, W, JobSettings(tolerance=job.tolerance, pilot_spp=a.truth_spp, two_round_start_spp=a.truth_spp),
                           trace, 77, RAW).lumped(L)
         vm = measured(scene, pl.rates, a.spp, 99, trace)
         vp, vt, jf = predict(est, pl.rates), predict(tru, pl.rates), jensen_factor(est)
