@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
@@ -215,14 +215,15 @@ def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.
 
 
 def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = RateSettings(),
-         budget: BudgetSettings = BudgetSettings(), resized_from: float | None = None) -> Plan:
+         budget: BudgetSettings = BudgetSettings(),
+         resized: Callable[[np.ndarray], bool] | None = None) -> Plan:
     """Rates and N for every pixel so that the image meets `tolerance` at least predicted cost.
 
-    resized_from: the mean N at and above which a second round sizes N again from the final
-    samples (renderer.reallocate; renderer.job.two_rounds, which must agree): such a plan's N is
-    not the final word, so the slack ceil() leaves is not spent on lowering the rates (the
-    search's time bought nothing: Cornell 512^2 at relMSE 0.01, scheduling 0.67 -> 0.47 s, final
-    rays 3.00e7 -> 2.95e7 at the same achieved error, median of 3). None: N is final."""
+    resized(N): whether a second round sizes these N again from the final samples
+    (renderer.reallocate; renderer.job.second_round_for): such a plan's N is not the final word,
+    so the slack ceil() leaves is not spent on lowering the rates (the search's time bought
+    nothing: Cornell 512^2 at relMSE 0.01, scheduling 0.67 -> 0.47 s, final rays 3.00e7 ->
+    2.95e7 at the same achieved error, median of 3). None: N is final."""
     rates = optimal_rates(stats, rate_settings)
     # the variance N is sized for: the prediction times the pilot-noise correction
     jf = jensen_factor(stats) if budget.jensen else np.ones_like(stats.V0)
@@ -240,7 +241,7 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         above_max |= N >= budget.n_max
     # below 1% of slack (N >= 100 always) the search costs more scheduling time than it saves
     slack = var < N * tau * (1.0 - REOPTIMISE_SLACK)
-    if resized_from is not None and float(N.mean()) >= resized_from:
+    if resized is not None and resized(N):
         slack &= low  # only hard case 4's N = n_min: the rest of the slack is the second round's
     if slack.any():
         # at n_min the slack can be orders of magnitude (the full search); above it ceil() left

@@ -239,8 +239,8 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
                         job.pooling)
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
-    resized_from = job.verify.min_mean_samples if may_take_two_rounds(job) else None  # two_rounds' rule
-    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget, resized_from),
+    resized = lambda N: second_round_for(N, job)  # noqa: E731
+    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget, resized),
                     levels=L, pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
 
 
@@ -252,12 +252,16 @@ def may_take_two_rounds(job: JobSettings) -> bool:
     return v.enabled and v.share < 1.0 and job.tolerance.mode == "image_relmse"
 
 
+def second_round_for(N: np.ndarray, job: JobSettings) -> bool:
+    """Whether a plan of N (n,) camera samples per pixel is rendered in two rounds
+    (renderer.reallocate): a job that may take two rounds, and at least verify.min_mean_samples
+    per pixel (a function of the pilot alone, so the choice knows nothing of the final samples)."""
+    return may_take_two_rounds(job) and N.size > 0 and float(N.mean()) >= job.verify.min_mean_samples
+
+
 def two_rounds(plan: Plan, job: JobSettings) -> bool:
-    """Whether the final stage renders only the first round of the plan (renderer.reallocate):
-    a job that may take two rounds, and a plan of at least verify.min_mean_samples per pixel (a
-    function of the pilot alone, so the choice knows nothing of the final samples)."""
-    return (may_take_two_rounds(job) and plan.N.size > 0
-            and float(plan.N.mean()) >= job.verify.min_mean_samples)
+    """Whether the final stage renders only the first round of the plan (second_round_for)."""
+    return second_round_for(plan.N, job)
 
 
 def final_samples(plan: Plan, job: JobSettings) -> np.ndarray:

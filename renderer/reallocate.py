@@ -93,11 +93,12 @@ def measured_var_sample(final: SampleSums, plan: Plan, I: np.ndarray, width: int
     over-estimated got fewer samples; the radiosity box's light rim)."""
     w = I ** 2 + eps
     ok = final.count >= 2
+    own = final.variance()
     pred = plan.var_sample / w
-    u = np.where(ok, final.variance() / w, pred)
+    u = np.where(ok, own / w, pred)
     prior = estimates(u, pred, ok, width, height) * w
     dof = np.maximum(final.count - 1, 0).astype(np.float64)
-    return (dof * final.variance() + MAP_PRIOR_DOF * prior) / (dof + MAP_PRIOR_DOF)
+    return (dof * own + MAP_PRIOR_DOF * prior) / (dof + MAP_PRIOR_DOF)
 
 
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:

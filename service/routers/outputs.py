@@ -86,12 +86,12 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner):
     if job.spec.tolerance is not None and "var_pixel" not in plan:
         raise ApiError(409, f"job {job_id} has no predicted error map yet (state {job.state})",
                        state=job.state)
-    if "var_pixel" in plan:
+    stored = stored_check(plan) if job.state == keys.DONE and "var_pixel" in plan else None
+    if stored is not None:
+        err = predicted_error_map(merged_sums(store, job), *stored, job.spec.job_settings(), w, h).reshape(h, w)
+    elif "var_pixel" in plan:
         var = np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)
-        stored = stored_check(plan) if job.state == keys.DONE else None
-        if stored is not None:
-            err = predicted_error_map(merged_sums(store, job), *stored, job.spec.job_settings(), w, h).reshape(h, w)
-        elif job.state == keys.DONE:  # a plan hash stored by an older worker
+        if job.state == keys.DONE:  # a plan hash stored by an older worker
             N = unpack_arrays(plan["samples"])["samples"]
             err = predicted_stderr(var, N, merged_sums(store, job).count).reshape(h, w)
         else:

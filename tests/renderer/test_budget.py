@@ -136,19 +136,20 @@ def test_rounded_up_n_lowers_the_rates_to_the_target(need):
 
 
 def test_a_plan_a_second_round_resizes_keeps_its_efficient_rates():
-    """resized_from (renderer.job: image_relmse in two rounds): at a mean N at or above it the
-    ceil() slack is left to the second round, so the rates stay the Var x C optimum and only
-    hard case 4's N = n_min pixels are re-optimised; below it the rates are tightened as ever."""
+    """resized (renderer.job.second_round_for: image_relmse in two rounds): where it says a
+    second round sizes N again the ceil() slack is left to that round, so the rates stay the
+    Var x C optimum and only hard case 4's N = n_min pixels are re-optimised; where it does not
+    the rates are tightened as ever."""
     sc = Scene()
     st = level_stats_of([sc], [0])
     r_eff = optimal_rates(st)
     tau = variance(st.V0, st.Vs, st.Hs, st.p, r_eff)[0] / 2.7  # N = 3, slack 0.9 of the target
     tol = Tolerance(mode="pixel_absolute", value=np.sqrt(tau))
-    kept = plan(st, tol, resized_from=3.0)
+    kept = plan(st, tol, resized=lambda N: N.mean() >= 3.0)
     assert_finite(kept)
     assert kept.N[0] == 3 and kept.n_reoptimised == 0
     np.testing.assert_array_equal(kept.rates, r_eff)
-    tightened = plan(st, tol, resized_from=4.0)  # mean N 3 is below it: N is final
+    tightened = plan(st, tol, resized=lambda N: N.mean() >= 4.0)  # mean N 3 is below it: N is final
     assert tightened.n_reoptimised == 1 and tightened.cost_sample[0] < kept.cost_sample[0]
-    low = plan(st, Tolerance(mode="pixel_absolute", value=1e3), resized_from=1.0)  # N = n_min = 1
+    low = plan(st, Tolerance(mode="pixel_absolute", value=1e3), resized=lambda N: N.mean() >= 1.0)  # N = n_min = 1
     assert low.N[0] == 1 and low.n_reoptimised == 1 and low.cost_sample[0] < kept.cost_sample[0]
