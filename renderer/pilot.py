@@ -39,6 +39,8 @@ import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
 from renderer.pooling import Shrinker, kish_hits
+from renderer.variance import running_product
+from renderer.workpool import run_all
 
 
 @dataclass(frozen=True)
@@ -89,7 +91,7 @@ class LevelStats:
         if L == self.levels:
             return self
         # P_i / P_L for i > L: products of p_{L+1}..p_i
-        ratio = np.cumprod(self.p[:, L:], axis=1)
+        ratio = running_product(self.p[:, L:])
         Vs, t = self.Vs[:, :L].copy(), self.t[:, :L + 1].copy()
         Vs[:, L - 1] += (ratio * self.Vs[:, L:]).sum(axis=1)
         t[:, L] += (ratio * self.t[:, L + 1:]).sum(axis=1)
@@ -145,8 +147,11 @@ class PilotSettings:
     relative_floor: float = 0.1
     prior_hits: float = 8.0
     pixel_hits: float = 2.0
+    threads: int | None = None  # threads the pooled ratios run on (None: the process's cores)
 
     def __post_init__(self):
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1 or None, got {self.threads}")
         if min(self.window, self.camera_window) < 1 or (self.window * self.camera_window) % 2 == 0:
             raise ValueError(f"window must be a positive odd number of pixels, got {self.window}")
         if min(self.prior_samples, self.camera_prior_samples, self.image_samples,
@@ -207,27 +212,48 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     hits = kish_hits(samples)
     shrink = Shrinker(pixels, width, height, count, hits, settings)
 
-    # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
-    # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and not
-    # the image, whose mean the few brightest edges dominate (it would lift every pixel's V_0)
-    S0, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
-                   window=settings.camera_window, image_samples=0.0)
-    S0_rare, _ = shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
-                        window=settings.camera_window, image_samples=0.0, rare=True)
-    I, _ = shrink(samples.mean * count, count)
-    # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
-    # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
-    _, I_near = shrink(samples.mean * count, count, window=settings.camera_window, image_samples=0.0)
-    I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
-    t = np.empty((n, L + 1))
-    t[:, 0], _ = shrink(pilot.rays[:, 0], count)
-    S, E, p = (np.empty((n, L)) for _ in range(3))
+    # the pooled ratios are independent: they run on every core (renderer.workpool), each
+    # the same bytes on whichever thread; named pieces, gathered below
+    cw = settings.camera_window
+    pieces = {
+        # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
+        # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and
+        # not the image, whose mean the few brightest edges dominate (it would lift every V_0)
+        "S0": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
+                             window=cw, image_samples=0.0)[0],
+        "S0_rare": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
+                                  window=cw, image_samples=0.0, rare=True)[0],
+        "I": lambda: shrink(samples.mean * count, count)[0],
+        # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
+        # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
+        "I_near": lambda: shrink(samples.mean * count, count, window=cw, image_samples=0.0)[1],
+        "t0": lambda: shrink(pilot.rays[:, 0], count)[0],
+        # V_0's own S_1 (below): locally pooled, without borrowed hits
+        "S1_own": lambda: shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))[0],
+        # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
+        # shrunk prior let a dark border strip borrow the lit walls' second moment, and its
+        # 1/(I^2 + eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2,
+        # 6-sample pilot: 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in
+        # the session-3 note)
+        "local_second": lambda: shrink(samples.m2 + count * samples.mean ** 2, count, window=cw,
+                                       image_samples=0.0)[1],
+    }
     for i in range(1, L + 1):
         n_int = pilot.n_int[:, i].astype(np.float64)
-        S[:, i - 1], _ = shrink(pilot.s2_sum[:, i], n_int, rare=True)
-        E[:, i - 1], _ = shrink(pilot.h_sum[:, i], n_int, rare=True)
-        p[:, i - 1], _ = shrink(n_int, pilot.n_par[:, i])
-        t[:, i], _ = shrink(pilot.rays[:, i], n_int * m[:, i - 1])
+        pieces[("S", i)] = lambda i=i, n_int=n_int: shrink(pilot.s2_sum[:, i], n_int, rare=True)[0]
+        pieces[("E", i)] = lambda i=i, n_int=n_int: shrink(pilot.h_sum[:, i], n_int, rare=True)[0]
+        pieces[("p", i)] = lambda i=i, n_int=n_int: shrink(n_int, pilot.n_par[:, i])[0]
+        pieces[("t", i)] = lambda i=i, n_int=n_int: shrink(pilot.rays[:, i], n_int * m[:, i - 1])[0]
+    # the hit-pooled (rare) ones take longest: first, so the threads finish together
+    order = sorted(pieces, key=lambda k: k not in ("S0_rare",) and not (isinstance(k, tuple) and k[0] in "SE"))
+    got = dict(zip(order, run_all([pieces[k] for k in order], settings.threads)))
+    S0, S0_rare, I, I_near = got["S0"], got["S0_rare"], got["I"], got["I_near"]
+    I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
+    t = np.empty((n, L + 1))
+    t[:, 0] = got["t0"]
+    S, E, p = (np.empty((n, L)) for _ in range(3))
+    for i in range(1, L + 1):
+        S[:, i - 1], E[:, i - 1], p[:, i - 1], t[:, i] = (got[(x, i)] for x in "SEpt")
     p = np.clip(p, 0.0, 1.0)
     # a level no ray reached still costs at least its own ray if the optimiser ever sends one
     t = np.where(t > 0, t, 1.0)
@@ -240,16 +266,10 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # in the difference, whereas borrowed hits would enter only S_1 (or, from a neighbour that
     # sees the light itself, only S_0); the floor from the hit-pooled S_0, which one hit does
     # not dominate
-    S1_own, _ = shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))
+    S1_own = got["S1_own"]
     V0 = np.maximum(S0 - p[:, 0] * S1_own / m[:, 0], settings.relative_floor * np.minimum(S0, S0_rare))
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
-    # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
-    # shrunk prior let a dark border strip borrow the lit walls' second moment, and its 1/(I^2 +
-    # eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2, 6-sample pilot:
-    # 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in the session-3 note)
-    _, local_second = shrink(samples.m2 + count * samples.mean ** 2, count,
-                             window=settings.camera_window, image_samples=0.0)
-    rule_of_three = 3.0 / np.maximum(count, 1.0) * local_second
+    rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
@@ -269,7 +289,7 @@ def choose_levels(stats: LevelStats, share: float = 0.01, min_intersections: flo
     level such that the levels below it together carry at most `share` of the image's total
     variance (at path-tracing rates), or the next level had fewer than `min_intersections`
     pilot intersections in the whole image (too little data to model it apart)."""
-    P = np.cumprod(stats.p, axis=1)
+    P = running_product(stats.p)
     V = (P * stats.Vs).sum(axis=0)
     total = float(stats.V0.sum() + V.sum())
     reached = stats.intersections.sum(axis=0)

@@ -20,9 +20,11 @@ pilot sees plenty (direct light sampled at every vertex) this is the plain windo
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
-from renderer.pooling_kernels import box_sums, box_sums_image, integral_image
+from renderer.pooling_kernels import box_sums, box_sums_image, integral_image, ratio_into
 
 
 class BoxSums:
@@ -37,23 +39,35 @@ class BoxSums:
         self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
         y, x = np.divmod(pixels, width)
         self.y, self.x = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
-        self._integral = np.empty((height + 1, width + 1))
+        self._local = threading.local()  # a summed-area table per thread (renderer.workpool)
+
+    def _table(self) -> np.ndarray:
+        t = getattr(self._local, "integral", None)
+        if t is None:
+            t = self._local.integral = np.empty((self.height + 1, self.width + 1))
+        return t
 
     def __call__(self, values: np.ndarray, k: int) -> np.ndarray:
         W, H = self.width, self.height
         out = np.empty(self.y.shape[0])
+        table = self._table()
         if self.in_order:
-            integral_image(np.asarray(values, np.float64), W, H, self._integral)
-            box_sums_image(self._integral, int(k), out)
+            integral_image(np.ascontiguousarray(values, np.float64), W, H, table)
+            box_sums_image(table, int(k), out)
         else:
-            integral_image(np.bincount(self.pixels, weights=values, minlength=W * H), W, H, self._integral)
-            box_sums(self._integral, self.y, self.x, int(k), out)
+            integral_image(np.bincount(self.pixels, weights=values, minlength=W * H), W, H, table)
+            box_sums(table, self.y, self.x, int(k), out)
         return out
 
 
 def ratio(num, den):
-    """num / den, 0 where den == 0."""
-    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    """num / den, 0 where den == 0 (not > 0); arrays of one shape (n,), or scalars."""
+    num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+    if num.ndim != 1 or num.shape != den.shape:
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    out = np.empty(num.shape[0])
+    ratio_into(np.ascontiguousarray(num), np.ascontiguousarray(den), out)
+    return out
 
 
 def kish_hits(samples) -> np.ndarray:
@@ -75,11 +89,13 @@ class HitPrior:
         self.hits = np.asarray(hits, np.float64)
         self.total_hits = float(self.hits.sum())
         self._window_hits: dict[int, np.ndarray] = {}
+        self._lock = threading.Lock()  # shrink calls run on several threads (renderer.pilot)
 
     def window_hits(self, k: int) -> np.ndarray:
-        if k not in self._window_hits:
-            self._window_hits[k] = self.hits if k == 1 else self.box(self.hits, k)
-        return self._window_hits[k]
+        with self._lock:
+            if k not in self._window_hits:
+                self._window_hits[k] = self.hits if k == 1 else self.box(self.hits, k)
+            return self._window_hits[k]
 
     def missing(self, hits: np.ndarray) -> np.ndarray:
         """Hits a prior resting on `hits` still lacks, (min_hits - hits)+."""

@@ -51,3 +51,12 @@ def box_sums_image(integral, k, out):
         for x in range(W):
             x0, x1 = min(max(x - h, 0), W), min(max(x + h + 1, 0), W)
             out[y * W + x] = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+
+
+@njit(cache=True, nogil=True)
+def ratio_into(num, den, out):
+    """out = num / den where den > 0, else 0 (all (n,) float64): renderer.pooling.ratio in one
+    pass, where numpy's np.where form made three (and two temporaries)."""
+    for q in range(num.shape[0]):
+        d = den[q]
+        out[q] = num[q] / d if d > 0.0 else 0.0

@@ -16,14 +16,13 @@ Inputs are the arrays of a `renderer.pilot.LevelStats` (V0 (n,), Vs/Hs/p (n, L),
 """
 from __future__ import annotations
 
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from renderer import rates_kernel
 from renderer.tasks import default_threads
+from renderer.workpool import pool
 from renderer.variance import survival
 
 
@@ -80,22 +79,7 @@ def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: in
         b = min(a + size, n)
         kernel(*(x[a:b] for x in rows), *scalars, *(x[a:b] for x in out_rows))
 
-    list(_pool(k).map(block, range(0, n, size)))
-
-
-_pools: dict[int, ThreadPoolExecutor] = {}
-_pools_lock = threading.Lock()
-
-
-def _pool(k: int) -> ThreadPoolExecutor:
-    """The process's pool of k threads for the rate searches, made on first use: a new pool per
-    search started its threads anew three times per scheduling step (~5 ms of the low mountain's
-    ~25 ms at 128^2, measured with cProfile)."""
-    with _pools_lock:
-        pool = _pools.get(k)
-        if pool is None:
-            pool = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-rates")
-        return pool
+    list(pool(k).map(block, range(0, n, size)))
 
 
 def _arrays(stats):

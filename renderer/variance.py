@@ -22,6 +22,18 @@ from __future__ import annotations
 import numpy as np
 
 
+def running_product(x: np.ndarray) -> np.ndarray:
+    """np.cumprod(x, axis=-1), the same products in the same order, one column at a time: numpy's
+    cumprod along a short last axis (L = 1-3 levels) loops per row, ~15 ms per call at 1024^2."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.empty_like(x)
+    if x.shape[-1]:
+        out[..., 0] = x[..., 0]
+        for i in range(1, x.shape[-1]):
+            np.multiply(out[..., i - 1], x[..., i], out=out[..., i])
+    return out
+
+
 def split_fraction(r: np.ndarray) -> np.ndarray:
     """Fractional part that stochastic rounding randomises: frac(r) for r >= 1, r itself for r < 1."""
     r = np.asarray(r, dtype=np.float64)
@@ -37,14 +49,14 @@ def kappa(r: np.ndarray) -> np.ndarray:
 
 def survival(p: np.ndarray) -> np.ndarray:
     """P_i = p_1 ... p_i, shape (n, L): probability that the i-th intersection exists."""
-    return np.cumprod(np.asarray(p, dtype=np.float64), axis=-1)
+    return running_product(p)
 
 
 def variance(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray,
              r: np.ndarray) -> np.ndarray:
     """Var[F] of one camera sample at rates r, shape (n,) (squared pixel units)."""
     r = np.asarray(r, dtype=np.float64)
-    R = np.cumprod(r, axis=-1)
+    R = running_product(r)
     terms = survival(p) * (np.asarray(Vs, np.float64) + kappa(r) * np.asarray(Hs, np.float64)) / R
     return np.asarray(V0, dtype=np.float64) + terms.sum(axis=-1)
 
@@ -52,5 +64,5 @@ def variance(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray,
 def cost(t: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Expected cost C of one camera sample at rates r, shape (n,) (units of t: rays)."""
     t = np.asarray(t, dtype=np.float64)
-    expected_rays = np.cumprod(np.asarray(r, np.float64) * np.asarray(p, np.float64), axis=-1)
+    expected_rays = running_product(np.asarray(r, np.float64) * np.asarray(p, np.float64))
     return t[..., 0] + (t[..., 1:] * expected_rays).sum(axis=-1)

@@ -197,3 +197,30 @@ def test_hit_pooling_changes_nothing_where_the_pilot_sees_plenty():
     assert on.hits.min() >= PilotSettings().pixel_hits
     for name in ("V0", "Vs", "Hs", "p", "t", "I", "I_low", "dof"):
         np.testing.assert_array_equal(getattr(on, name), getattr(off, name), err_msg=name)
+
+
+def test_statistics_do_not_depend_on_the_thread_count():
+    """The pooled ratios run on a thread pool (renderer.workpool): the same bytes on 1 thread as
+    on 3, with rare hits borrowed (the chain of wider windows, shared between the threads)."""
+    W, P = 16, 16
+    rate = 2e-3 * (1 + np.arange(W * W) % W / W)
+
+    def hit(px, rng):
+        return 50.0 * (rng.random(px.shape) < rate[px]) + rng.exponential(0.1, px.shape)
+
+    ss, ps = one_level_pilot(W, P, hit, np.random.default_rng(4))
+    one = level_stats(ss, ps, (2,), W, W, np.arange(W * W), PilotSettings(threads=1))
+    three = level_stats(ss, ps, (2,), W, W, np.arange(W * W), PilotSettings(threads=3))
+    for name in ("V0", "Vs", "Hs", "p", "t", "I", "I_low", "dof", "hits"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(three, name), err_msg=name)
+    with pytest.raises(ValueError, match="threads"):
+        PilotSettings(threads=0)
+
+
+def test_ratio_is_zero_where_the_denominator_is_not_positive():
+    from renderer.pooling import ratio
+
+    num = np.array([1.0, 2.0, -3.0, 4.0, 0.0])
+    den = np.array([2.0, 0.0, 4.0, -1.0, 0.0])
+    np.testing.assert_array_equal(ratio(num, den), [0.5, 0.0, -0.75, 0.0, 0.0])
+    assert float(ratio(3.0, 0.0)) == 0.0 and float(ratio(3.0, 1.5)) == 2.0

@@ -1,0 +1,38 @@
+"""The process's threads for the scheduling stage's array work (rate searches, pilot pooling).
+
+The numba kernels release the GIL and numpy's whole-array passes mostly do, so the scheduling
+stage's independent pieces run on every core: at 1024^2 it took 2-3 s on one core while the
+other waited (the farm's scheduling task holds the job's only queued work; the local renderer's
+other threads are idle then too). Every piece computes the same bytes on whichever thread runs
+it, so the plan does not depend on the thread count.
+"""
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Sequence
+
+from renderer.tasks import default_threads
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def pool(k: int) -> ThreadPoolExecutor:
+    """The process's pool of k threads, made on first use: a new pool per call started its
+    threads anew three times per scheduling step (~5 ms of the low mountain's ~25 ms at 128^2,
+    measured with cProfile). Pieces run on it must not wait on it themselves (no nesting)."""
+    with _pools_lock:
+        p = _pools.get(k)
+        if p is None:
+            p = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-sched")
+        return p
+
+
+def run_all(pieces: Sequence[Callable[[], object]], threads: int | None = None) -> list:
+    """Each piece's result, in order; on `threads` threads (None: the process's cores), inline
+    when that is one."""
+    k = threads or default_threads()
+    if k <= 1 or len(pieces) <= 1:
+        return [f() for f in pieces]
+    return list(pool(k).map(lambda f: f(), pieces))
