@@ -31,6 +31,7 @@ import numpy as np
 
 from .accum import SampleSums
 from .budget import BudgetSettings, Plan
+from .reallocate_kernels import error_terms
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -104,8 +105,13 @@ def measured_var_sample(final: SampleSums, plan: Plan, I: np.ndarray, width: int
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
     """lambda >= 0 with mean(u / max(N1, lambda g)) = target, or 0 if N1 already meets it
     (bisection on a decreasing function, to 1e-12 relative; u, N1, g (m,))."""
+    u, g = np.ascontiguousarray(u, np.float64), np.ascontiguousarray(g, np.float64)
+    N1 = np.ascontiguousarray(N1, np.float64)
+    terms = np.empty(u.shape[0])
+
     def err(lam: float) -> float:
-        return float(np.mean(u / np.maximum(np.maximum(N1, lam * g), 1e-300)))
+        error_terms(u, N1, g, float(lam), terms)
+        return float(np.mean(terms))
     if u.size == 0 or err(0.0) <= target:
         return 0.0
     lo, hi = 0.0, 1.0
