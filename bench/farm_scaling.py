@@ -341,10 +341,13 @@ def print_timeline(n: int, fields: dict, tasks: list[dict]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="examples/cornell.json")
-    # 192^2: ~22 CPU s per job; at 128^2 (~10 s) the fixed serial part (submission, scheduling,
-    # assembly and download: ~0.35 s) is 7% of the 2-worker wall time.
+    # A job of ~14 CPU s (192^2 at relMSE 2.5e-4): the job this bench was written for (~22 CPU s
+    # at relMSE 1e-3 in session 4) shrank to ~4.8 CPU s as the method got faster, and its fixed
+    # serial part (two pilot rounds' scheduling tasks, the verification task, submission and
+    # download: ~0.4-0.5 s, measured session 14) then weighed 25-30% of the 2-worker wall time;
+    # `--tolerance 1e-3` still measures that job.
     ap.add_argument("--size", type=int, default=192, help="image width = height, pixels")
-    ap.add_argument("--tolerance", type=float, default=1e-3, help="image_relmse tolerance")
+    ap.add_argument("--tolerance", type=float, default=2.5e-4, help="image_relmse tolerance")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--task-rays", type=float, default=1e6, help="predicted rays per final task: "
                     "small enough that 2 workers share the last tasks evenly (the local render cuts "

@@ -308,6 +308,14 @@ def _scaling(data: dict, figs: dict) -> list[str]:
         rows = [[f"{n} worker process(es)", f"{w['median_s']:.3g}"] for n, w in farm["workers"].items()]
         rows.append(["local (one process, 2 threads)", f"{farm['local']['median_s']:.3g}"])
         L += _table(["configuration", "seconds per job"], rows) + [""]
+        w = farm["workers"]
+        if "1" in w and "2" in w:
+            one, two, local = w["1"]["median_s"], w["2"]["median_s"], farm["local"]["median_s"]
+            L += [f"Speed-up 1 -> 2 workers {one / two:.2f}x (issue 4's target >= 1.8x); the farm's overhead against "
+                  f"the local render of the same job, (2 workers - local) / 2 workers, {100 * (two - local) / two:.0f}% "
+                  f"({two - local:.2f} s; target <= 10%): the scheduling and verification tasks, which one worker "
+                  "runs while the other waits, the queue's hand-offs and the image's download. "
+                  "`python bench/farm_scaling.py` splits a job's time by stage.", ""]
     else:
         L += [f"Farm: {farm.get('error', 'not measured')}", ""]
     res = s.get("resolution", [])

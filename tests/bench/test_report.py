@@ -178,3 +178,15 @@ def test_a_cached_reference_serves_if_quiet_enough_or_stopped_by_its_caps():
     assert scenes._usable(noisy, goal, spp_cap=1024, max_seconds=300)  # it had all its batches
     assert scenes._usable(noisy, goal, spp_cap=65536, max_seconds=10)  # it had all its time
     assert not scenes._usable(None, goal, spp_cap=65536, max_seconds=300)
+
+
+def test_scaling_section_states_the_farm_speed_up_and_overhead():
+    from bench.report.markdown import _scaling
+
+    farm = {"scene": "cornell", "size": [128, 128], "tolerance": 2.5e-4, "repeats": 3,
+            "workers": {"1": {"median_s": 6.0}, "2": {"median_s": 3.2}}, "local": {"median_s": 3.0}}
+    text = "\n".join(_scaling({"scaling": {"farm": farm, "resolution": [], "resolution_scene": "cornell",
+                                           "resolution_tol": 0.01, "resolution_spp": 14,
+                                           "triangles": [], "triangles_scene": "mountain_low", "triangles_spp": 8}}, {}))
+    assert "Speed-up 1 -> 2 workers 1.88x" in text
+    assert "6% (0.20 s; target <= 10%)" in text
