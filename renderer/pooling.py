@@ -31,7 +31,10 @@ class BoxSums:
     """Sums of per-pixel values over the k x k image window around each of n pixels (clipped at
     the edges), from a summed-area table (renderer.pooling_kernels). A whole image in order
     skips the scatter: the scheduling stage runs ~26-54 of these per job on one core while the
-    farm's other workers wait (Cornell 128^2: ~27 of level_stats' ~40 ms as numpy passes)."""
+    farm's other workers wait (Cornell 128^2: ~27 of level_stats' ~40 ms as numpy passes).
+
+    `table` and `at` split the two steps: one table serves every window width, and `at` sums
+    only the rows asked for (the hit chain needs its wide windows at a few pixels)."""
 
     def __init__(self, pixels: np.ndarray, width: int, height: int):
         self.pixels, self.width, self.height = pixels, width, height
@@ -39,25 +42,32 @@ class BoxSums:
         self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
         y, x = np.divmod(pixels, width)
         self.y, self.x = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
-        self._local = threading.local()  # a summed-area table per thread (renderer.workpool)
 
-    def _table(self) -> np.ndarray:
-        t = getattr(self._local, "integral", None)
-        if t is None:
-            t = self._local.integral = np.empty((self.height + 1, self.width + 1))
-        return t
+    def table(self, values: np.ndarray) -> np.ndarray:
+        """The summed-area table ((H + 1, W + 1) float64) of the n rows' values."""
+        W, H = self.width, self.height
+        out = np.empty((H + 1, W + 1))
+        if self.in_order:
+            integral_image(np.ascontiguousarray(values, np.float64), W, H, out)
+        else:
+            integral_image(np.bincount(self.pixels, weights=values, minlength=W * H), W, H, out)
+        return out
+
+    def at(self, table: np.ndarray, k: int, rows: np.ndarray | None = None) -> np.ndarray:
+        """Window sums from `table` around every row (rows None) or the given rows (int64)."""
+        if rows is None:
+            out = np.empty(self.y.shape[0])
+            if self.in_order:
+                box_sums_image(table, int(k), out)
+            else:
+                box_sums(table, self.y, self.x, int(k), out)
+            return out
+        out = np.empty(rows.shape[0])
+        box_sums(table, self.y[rows], self.x[rows], int(k), out)
+        return out
 
     def __call__(self, values: np.ndarray, k: int) -> np.ndarray:
-        W, H = self.width, self.height
-        out = np.empty(self.y.shape[0])
-        table = self._table()
-        if self.in_order:
-            integral_image(np.ascontiguousarray(values, np.float64), W, H, table)
-            box_sums_image(table, int(k), out)
-        else:
-            integral_image(np.bincount(self.pixels, weights=values, minlength=W * H), W, H, table)
-            box_sums(table, self.y, self.x, int(k), out)
-        return out
+        return self.at(self.table(values), k)
 
 
 def ratio(num, den):
@@ -110,22 +120,34 @@ class HitPrior:
             out.append(k)
         return out
 
-    def parent(self, num: np.ndarray, den: np.ndarray, k: int):
-        """(prior, den_per_hit), both (n,): what the k x k window borrows from: the image-wide
-        ratio refined down through the windows wider than k, each topped up to min_hits hits from
-        the next wider one; den_per_hit: units of den per hit of that prior."""
-        prior = np.full(num.shape, ratio(num.sum(), den.sum()))
-        per_hit = np.full(num.shape, den.sum() / max(self.total_hits, 1.0))
-        wider = self._wider(k)
-        # below the narrowest scale whose every window has its hits, nothing wider is lent
-        enough = [w for w in wider if np.all(self.window_hits(w) >= self.min_hits)]
-        if enough:
-            wider = wider[:wider.index(enough[0]) + 1]
-        for w in reversed(wider):
-            h = self.window_hits(w)
-            num_w, den_w = self.box(num, w), self.box(den, w)
-            lent = self.missing(h) * per_hit
-            prior = ratio(num_w + lent * prior, den_w + lent)
+    def parent(self, tables: tuple, totals: tuple, k: int, rows: np.ndarray):
+        """(prior, den_per_hit) at `rows` (int64), each (len(rows),): what their k x k windows
+        borrow from, the image-wide ratio refined down through the windows wider than k, each
+        topped up to min_hits hits from the next wider one; den_per_hit: units of den per hit of
+        that prior. tables: the summed-area tables of num and den (BoxSums.table); totals: their
+        image-wide sums.
+
+        A window with its hits lends nothing and needs nothing wider, so each row climbs only
+        until its window holds min_hits: the wide windows are summed at the few rows still short
+        (the same values as summing every window of the image: each row's chain is its own)."""
+        num_total, den_total = totals
+        climb = []  # (width, rows, which of them are short of hits there)
+        for w in self._wider(k):
+            if rows.size == 0:
+                break
+            short = self.missing(self.window_hits(w)[rows]) > 0
+            climb.append((w, rows, short))
+            rows = rows[short]
+        # rows short at every width borrow from the whole image
+        prior = np.full(rows.shape, ratio(num_total, den_total))
+        per_hit = np.full(rows.shape, den_total / max(self.total_hits, 1.0))
+        for w, at, short in reversed(climb):
+            h = self.window_hits(w)[at]
+            num_w, den_w = self.box.at(tables[0], w, at), self.box.at(tables[1], w, at)
+            lent, up = np.zeros(at.shape), np.zeros(at.shape)
+            lent[short] = self.missing(h[short]) * per_hit
+            up[short] = prior
+            prior = ratio(num_w + lent * up, den_w + lent)
             per_hit = (den_w + lent) / np.maximum(np.maximum(h, self.min_hits), 1.0)
         return prior, per_hit
 
@@ -156,8 +178,10 @@ class Shrinker:
         strength = s.prior_samples if strength is None else strength
         window = s.window if window is None else window
         image_samples = s.image_samples if image_samples is None else image_samples
-        img = ratio(num.sum(), den.sum())
-        num_w, den_w = self.box(num, window), self.box(den, window)
+        totals = (num.sum(), den.sum())
+        img = ratio(*totals)
+        tables = (self.box.table(num), self.box.table(den))
+        num_w, den_w = self.box.at(tables[0], window), self.box.at(tables[1], window)
         # pseudo-counts: a number of camera samples' worth of this quantity's denominator
         per_sample = ratio(den.sum(), self.cam_img)
         k_img, k_pix = image_samples * per_sample, strength * per_sample
@@ -165,9 +189,11 @@ class Shrinker:
         if rare and s.prior_hits > 0:
             h_w = self.chain.window_hits(window)
             missing = self.chain.missing(h_w)
-            if missing.any():
-                up, per_hit = self.chain.parent(num, den, window)
-                lent_w = missing * per_hit
+            rows = np.flatnonzero(missing > 0)
+            if rows.size:
+                up, lent_w = np.zeros(num.shape), np.zeros(num.shape)
+                up[rows], per_hit = self.chain.parent(tables, totals, window, rows)
+                lent_w[rows] = missing[rows] * per_hit
         prior = ratio(num_w + k_img * img + lent_w * up, den_w + k_img + lent_w)
         if rare and s.pixel_hits > 0:
             missing = np.maximum(s.pixel_hits - self.own_hits, 0.0)

@@ -224,3 +224,25 @@ def test_ratio_is_zero_where_the_denominator_is_not_positive():
     den = np.array([2.0, 0.0, 4.0, -1.0, 0.0])
     np.testing.assert_array_equal(ratio(num, den), [0.5, 0.0, -0.75, 0.0, 0.0])
     assert float(ratio(3.0, 0.0)) == 0.0 and float(ratio(3.0, 1.5)) == 2.0
+
+
+def test_hit_chain_on_a_tile_subset_matches_the_whole_image_rows():
+    """The hit chain climbs wider windows only at the rows still short of hits (BoxSums.at): on a
+    subset of the image's pixels in scrambled order it gives what the same pixels get when
+    their values sit in an image of their own, in order (the two take different box-sum paths:
+    scatter and per-row sums against the in-order image pass)."""
+    W, P = 24, 8
+    rate = 4e-3 * (1 + np.arange(W * W) % W / W)
+
+    def hit(px, rng):
+        return 80.0 * (rng.random(px.shape) < rate[px])
+
+    ss, ps = one_level_pilot(W, P, hit, np.random.default_rng(9))
+    whole = level_stats(ss, ps, (2,), W, W, np.arange(W * W))
+    order = np.random.default_rng(1).permutation(W * W)
+    pick = lambda acc: type(acc)(**{k: v[order] for k, v in vars(acc).items()})  # noqa: E731
+    scrambled = level_stats(pick(ss), pick(ps), (2,), W, W, order)
+    assert np.any(whole.hits < PilotSettings().pixel_hits)  # the chain is exercised
+    for name in ("V0", "Vs", "Hs", "I"):
+        np.testing.assert_allclose(getattr(scrambled, name), getattr(whole, name)[order], rtol=1e-12,
+                                   err_msg=name)
