@@ -347,16 +347,20 @@ return 1
 """
 
 # Hand a task back at once (SIGTERM): if still ours, acknowledge the entry and queue the task again
-# as a new entry (wakes blocked readers, fresh delivery count), and do not count the delivery.
+# as a new entry (wakes blocked readers, fresh delivery count), and do not count the delivery: a
+# started one (ARGV[7] '1') gives back the try START counted; one never started (an extra entry a
+# multi-stream read returned) counted none, and uncounting would take a try from an earlier one.
 # KEYS[1] stream, KEYS[2] tries hash; ARGV[1] group, [2] consumer, [3] entry id, [4] job, [5] task,
-# [6] kind.
+# [6] kind, [7] '1' if START counted this delivery.
 HANDBACK = r"""
 local p = redis.call('XPENDING', KEYS[1], ARGV[1], ARGV[3], ARGV[3], 1)
 if #p == 0 or p[1][2] ~= ARGV[2] then return 0 end
 redis.call('XACK', KEYS[1], ARGV[1], ARGV[3])
 redis.call('XDEL', KEYS[1], ARGV[3])
 redis.call('XADD', KEYS[1], '*', 'job', ARGV[4], 'task', ARGV[5], 'kind', ARGV[6])
-if redis.call('HEXISTS', KEYS[2], ARGV[5]) == 1 then redis.call('HINCRBY', KEYS[2], ARGV[5], -1) end
+if ARGV[7] == '1' and redis.call('HEXISTS', KEYS[2], ARGV[5]) == 1 then
+  redis.call('HINCRBY', KEYS[2], ARGV[5], -1)
+end
 return 1
 """
 

@@ -193,13 +193,17 @@ class Queue:
                                 count=1, block=block_ms)
         if not got:
             return None
-        # Several streams may have answered at once: keep the highest, hand the others back.
+        return self._highest(got)
+
+    def _highest(self, got) -> Delivery:
+        """The highest stream's entry of an XREADGROUP reply; entries of the other streams (several
+        answer at once when tasks land in two between TAKE and the read) are handed back unstarted."""
         by_stream = {_text(s): entries for s, entries in got}
         ordered = [s for s in keys.STREAMS if by_stream.get(s)]
         first = _delivery(ordered[0], *by_stream[ordered[0]][0])
         for s in ordered[1:]:
             for entry_id, fields in by_stream[s]:
-                self.hand_back(_delivery(s, entry_id, fields))
+                self.hand_back(_delivery(s, entry_id, fields), started=False)
         return first
 
     def reclaim(self, max_scans: int = 100) -> Delivery | None:
@@ -300,10 +304,12 @@ class Queue:
             self.consumer])
         return _text(out)
 
-    def hand_back(self, d: Delivery) -> bool:
-        """Give a task back without waiting for the lease (SIGTERM). False if no longer ours."""
+    def hand_back(self, d: Delivery, started: bool = True) -> bool:
+        """Give a task back without waiting for the lease (SIGTERM). False if no longer ours.
+        started: whether `start` counted this delivery (then its try is given back)."""
         return bool(self.script("HANDBACK", [d.stream, keys.job_tries(d.job_id)],
-                                [keys.GROUP, self.consumer, d.entry_id, d.job_id, d.task_id, d.kind]))
+                                [keys.GROUP, self.consumer, d.entry_id, d.job_id, d.task_id, d.kind,
+                                 "1" if started else "0"]))
 
     def drop(self, d: Delivery) -> None:
         """Acknowledge and delete an entry whose job is finished or gone (nothing to render)."""

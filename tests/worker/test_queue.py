@@ -387,3 +387,20 @@ def test_a_pilot_round_is_queued_once_and_schedules_again_under_a_fresh_id(r, st
     assert q.queue_final(again, 5, ["f0"], 10, pilot_results=2)
     j = store.get(job)
     assert (j.state, j.get("final_total"), j.get("pilot_total")) == ("final", 1, 2)
+
+
+def test_entries_a_multi_stream_read_hands_back_keep_their_tries(r, store, clock):
+    """Tasks landing in two streams between TAKE and the blocking read make XREADGROUP answer with
+    both: the lower one is handed back unstarted, so it must not give back a try it never took
+    (that would take one from an earlier delivery and let a poison task run once too often)."""
+    low = make_job(store, 1, priority=1)
+    high = make_job(store, 1, priority=8)
+    q = queue(r, "w1", clock)
+    r.hset(keys.job_tries(low), "p0", 3)  # three earlier deliveries of the low job's task
+    got = r.xreadgroup(keys.GROUP, "w1", {s: ">" for s in keys.STREAMS}, count=1)
+    assert len(got) == 2  # both streams answered
+    d = q._highest(got)
+    assert d.job_id == high
+    assert int(r.hget(keys.job_tries(low), "p0")) == 3
+    back = q.take(block_ms=0)  # the low job's task is queued again
+    assert back.job_id == low and q.start(back) == ("pilot", 4)
