@@ -4,8 +4,8 @@ triangle count.
 The farm is the real one: a redis-server on a free loopback port in a temporary folder, `python -m
 service serve` and `python -m service worker --concurrency N` as child processes (the ones this
 module starts, stopped by their handles); jobs go through the REST API and are timed from POST to
-state `done`. Each worker configuration first renders one warm-up job (numba cache load, Embree
-build) that is not timed.
+state `done`. Each worker configuration first renders warm-up jobs (numba cache load, Embree
+build, every kind of task) that are not timed.
 """
 from __future__ import annotations
 
@@ -105,21 +105,32 @@ class Farm:
 
 def farm_scaling(scene_name: str, scale: float, tolerance: float, repeats: int,
                  worker_counts=(1, 2)) -> dict:
-    """Median seconds per image_relmse job with 1 and 2 worker processes, and the same job local."""
+    """Median seconds per image_relmse job with 1 and 2 worker processes, and the same job local,
+    each local run right after a run of the last worker count (its workers idle meanwhile), so
+    the overhead compares jobs of the same minutes."""
     sc = scenes.load(scene_name, scale)
     body = {"scene": sc.doc, "tolerance": {"mode": "image_relmse", "value": tolerance}}
-    warm = {"scene": sc.doc, "spp": 4}
+    cam = sc.doc["camera"]
+    # every kind of task (pilot, scheduling, final, verification) once in each new worker process
+    # before timing: a cold scheduling task loads the pooling and rate kernels (~0.15-1 s)
+    warm = [{"scene": sc.doc, "spp": 4},
+            *[{**body, "scene": {**sc.doc, "camera": {**cam, "width": 32, "height": 32}}, "seed": 1}] * 2]
     out = {"scene": scene_name, "size": list(sc.size), "tolerance": tolerance, "repeats": repeats, "workers": {}}
+    curves.warm(sc)
+    local = []
     with Farm() as farm:
         for n in worker_counts:
             p = farm.workers(n)
-            farm.job(warm)
-            times = [farm.job({**body, "seed": 11 + i}) for i in range(repeats)]
+            for w in warm:
+                farm.job(w)
+            times = []
+            for i in range(repeats):
+                times.append(farm.job({**body, "seed": 11 + i}))
+                if n == worker_counts[-1]:
+                    local.append(curves.tolerance_run(sc, "image_relmse", tolerance, 11 + i)[1])
             out["workers"][str(n)] = {"median_s": statistics.median(times), "times": times}
             _stop_all([p])
             farm.procs.remove(p)
-    curves.warm(sc)
-    local = [curves.tolerance_run(sc, "image_relmse", tolerance, 11 + i)[1] for i in range(repeats)]
     out["local"] = {"median_s": statistics.median(local), "times": local}
     return out
 
