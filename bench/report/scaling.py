@@ -27,6 +27,7 @@ from service.cli_farm import _stop_all  # workers and API first, Redis last
 from . import curves, scenes
 
 ROOT = scenes.ROOT
+POLL_S = 0.25  # seconds between a farm job's status requests (Farm.job)
 
 
 def _free_port() -> int:
@@ -78,22 +79,26 @@ class Farm:
             return False
 
     def job(self, body: dict, timeout: float = 1800) -> float:
-        """Submit, wait for done; seconds from POST to done."""
-        t = time.perf_counter()
+        """Submit, wait for done; seconds from just before the POST to the job's own `finished`
+        time (written by the worker that committed its last task, on this machine's clock), so
+        the polling's interval does not enter the figure. The API is polled every POLL_S: at
+        20 Hz its status requests took CPU from the workers (2 workers / local read 1.29x)."""
+        t = time.time()
         r = self.http.post("/v1/jobs", json=body)
         if r.status_code >= 300:
             raise RuntimeError(f"POST /v1/jobs: {r.status_code} {r.text[:200]}")
         job_id = r.json()["id"]
         deadline = time.monotonic() + timeout
         while True:
-            state = self.http.get(f"/v1/jobs/{job_id}").json()["state"]
+            got = self.http.get(f"/v1/jobs/{job_id}").json()
+            state = got["state"]
             if state == "done":
-                return time.perf_counter() - t
+                return float(got["finished"]) - t
             if state in ("failed", "cancelled"):
                 raise RuntimeError(f"farm job {job_id} ended {state}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"farm job {job_id} still {state} after {timeout:.0f} s")
-            time.sleep(0.05)
+            time.sleep(POLL_S)
 
     def workers(self, n: int) -> subprocess.Popen:
         p = subprocess.Popen([sys.executable, "-m", "service", "worker", "--redis", self.url,
