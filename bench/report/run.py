@@ -69,10 +69,11 @@ class Config:
     tri_grid: list = field(default_factory=lambda: [32, 128, 512])
     tri_spp: int = 8
     farm_scene: str = "cornell"
-    # ~6 CPU s at 128^2: long enough that the workers' speed-up and the farm's overhead are the
+    # ~12 CPU s at 128^2: long enough that the workers' speed-up and the farm's overhead are the
     # job's, not its fixed ~0.3-0.5 s of scheduling and verification tasks (at 1e-2, a 0.16 s job,
-    # 2 workers took 2.2x local's time); bench/farm_scaling.py measures both in detail
-    farm_tol: float = 2.5e-4
+    # 2 workers took 2.2x local's time; at 2.5e-4, ~6 CPU s, 1.61-1.76x and 22-25%);
+    # bench/farm_scaling.py measures both in detail
+    farm_tol: float = 1.25e-4
     # samples per pixel of the pilot whose statistics are taken as exact by the variance model's
     # gains (goal 2's scenes). Its own noise inflates the planner's figure a little: Cornell 128^2
     # 1.39x / 1.37x / 1.37x from 64 / 256 / 512 samples
