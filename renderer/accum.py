@@ -30,6 +30,9 @@ class SampleSums:
     mean    (n,)  : mean of the scalar estimate f = mean(F_rgb) (Welford)
     m2      (n,)  : sum of squared deviations of the scalar from its mean (Welford)
     rays    (n,)  : rays cast (camera, continuation and shadow rays)
+    odd_sum_rgb, odd_sum2_rgb (n, 3), odd_count (n,): sum_rgb, sum2_rgb and count of the samples
+                  with an odd sample index alone (the even ones are the rest): two independent
+                  halves of a pixel's samples, whatever tasks rendered them (`halves`)
     """
 
     sum_rgb: np.ndarray
@@ -38,6 +41,9 @@ class SampleSums:
     mean: np.ndarray
     m2: np.ndarray
     rays: np.ndarray
+    odd_sum_rgb: np.ndarray
+    odd_sum2_rgb: np.ndarray
+    odd_count: np.ndarray
 
     @classmethod
     def zeros(cls, n: int) -> "SampleSums":
@@ -48,13 +54,26 @@ class SampleSums:
             mean=np.zeros(n),
             m2=np.zeros(n),
             rays=np.zeros(n, np.int64),
+            odd_sum_rgb=np.zeros((n, 3)),
+            odd_sum2_rgb=np.zeros((n, 3)),
+            odd_count=np.zeros(n, np.int64),
         )
+
+    def halves(self) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """((sum_rgb, sum2_rgb, count) of the even-index samples, the same of the odd ones):
+        independent halves, for a pixel's variance measured on one and its value on the other
+        (renderer.reallocate)."""
+        odd = (self.odd_sum_rgb, self.odd_sum2_rgb, self.odd_count)
+        return (self.sum_rgb - odd[0], self.sum2_rgb - odd[1], self.count - odd[2]), odd
 
     def merge_into(self, idx: np.ndarray, other: "SampleSums") -> None:
         """Add `other` (pixels idx of self, no repeats in idx) into self, Chan's parallel formula."""
         if _kernel_ready(idx, self, other, _SAMPLE_DTYPES) and merge_samples(
                 idx, self.count, self.mean, self.m2, self.sum_rgb, self.sum2_rgb, self.rays,
                 other.count, other.mean, other.m2, other.sum_rgb, other.sum2_rgb, other.rays):
+            add_rows(idx, self.odd_sum_rgb, other.odd_sum_rgb)
+            add_rows(idx, self.odd_sum2_rgb, other.odd_sum2_rgb)
+            add_rows(idx, self.odd_count[:, None], other.odd_count[:, None])
             return
         # the same arithmetic in numpy, for accumulators of other dtypes or shapes
         na = self.count[idx].astype(np.float64)
@@ -68,6 +87,9 @@ class SampleSums:
         self.sum2_rgb[idx] += other.sum2_rgb
         self.count[idx] += other.count
         self.rays[idx] += other.rays
+        self.odd_sum_rgb[idx] += other.odd_sum_rgb
+        self.odd_sum2_rgb[idx] += other.odd_sum2_rgb
+        self.odd_count[idx] += other.odd_count
 
     def image(self) -> np.ndarray:
         """(n, 3) pixel means; 0 where no sample was taken."""
@@ -132,7 +154,8 @@ class PilotSums:
 
 
 _SAMPLE_DTYPES = {"sum_rgb": np.float64, "sum2_rgb": np.float64, "count": np.int64, "mean": np.float64,
-                  "m2": np.float64, "rays": np.int64}
+                  "m2": np.float64, "rays": np.int64, "odd_sum_rgb": np.float64, "odd_sum2_rgb": np.float64,
+                  "odd_count": np.int64}
 _PILOT_DTYPES = {"s2_sum": np.float64, "h_sum": np.float64, "n_int": np.int64, "n_par": np.int64,
                  "rays": np.int64}
 

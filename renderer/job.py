@@ -326,7 +326,7 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value)
     first = final_samples(plan, job)
-    extra, _ = reallocate(final, first, plan, I, value, width, height, job.tolerance.value,
+    extra, _ = reallocate(final, pilot, first, plan, I, value, width, height, job.tolerance.value,
                           job.budget, job.verify.max_factor)
     # reported as the one-round check does: measured over predicted error of the first round
     # (pixels with >= 2 samples), and that round's measured relMSE over the target

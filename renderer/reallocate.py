@@ -8,6 +8,7 @@ samples every pixel has tens to hundreds of final samples, and the second round 
 them:
 
     u_q    = mean_c s_qc^2 / (I_qc^2 + eps)    pixel q's measured relMSE per camera sample
+                                               (measured_relmse: across its two halves)
     pred_q = var_sample_q / (I_q^2 + eps)      the same, as the plan predicted it from the pilot
     window_p = mean of u_q over p's 3 x 3 neighbours q != p (those with >= 2 samples)
     ratio_p  = pred_p * window_p / (mean of pred_q over the same q)
@@ -102,6 +103,43 @@ def measured_var_sample(final: SampleSums, plan: Plan, I: np.ndarray, width: int
     return (dof * own + MAP_PRIOR_DOF * prior) / (dof + MAP_PRIOR_DOF)
 
 
+# Samples each half needs before a pixel's relMSE is measured across its halves: a value from
+# two heavy-tailed samples reads low often enough that 1 / (value^2 + eps) over-states the error
+# (lognormal samples, 2 a half and no pilot: 0.52x the target reached, tests/renderer/
+# test_reallocate.py); from 3 on, with the pilot's samples in the value, it did not.
+MIN_HALF = 3
+CROSS_CAP = 2.0
+
+
+def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray, eps: float) -> np.ndarray:
+    """(n,) u_q, each pixel's relMSE per camera sample, mean_c s_qc^2 / (I_qc^2 + eps), from its
+    first-round samples (0 where it has fewer than 2).
+
+    A pixel's variance and its value measured on the same samples are correlated (one bright
+    sample raises both), and at ~8 samples a pixel the ratio read low: Cornell 256^2 at relMSE
+    0.01 achieved 1.24x the target (10 seeds, against Mitsuba's reference), 1.075x with the
+    reference's value in the ratio. So where both halves of its samples (even and odd sample
+    index, SampleSums.halves) have MIN_HALF or more, each half's variance is divided by the value of
+    the other half and the pilot's samples (independent of it), and the two averaged; elsewhere
+    the pixel's own value over pilot and final samples (value_rgb, renderer.verify.pixel_values)."""
+    own = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
+    (s_e, q_e, n_e), (s_o, q_o, n_o) = final.halves()
+    split = (n_e >= MIN_HALF) & (n_o >= MIN_HALF)
+    if not split.any():
+        return own
+
+    def var(s, q, n):
+        c = np.maximum(n, 2).astype(np.float64)[:, None]
+        return np.maximum(q - s ** 2 / c, 0.0) / (c - 1.0)
+
+    def value(s, n):  # the half's samples and the pilot's, per channel
+        return (s + pilot.sum_rgb) / np.maximum(n + pilot.count, 1).astype(np.float64)[:, None]
+
+    cross = 0.5 * (var(s_e, q_e, n_e) / (value(s_o, n_o) ** 2 + eps)
+                   + var(s_o, q_o, n_o) / (value(s_e, n_e) ** 2 + eps))
+    return np.where(split, np.minimum(np.mean(cross, axis=1), CROSS_CAP * own), own)
+
+
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
     """lambda >= 0 with mean(u / max(N1, lambda g)) = target, or 0 if N1 already meets it
     (bisection on a decreasing function, to 1e-12 relative; u, N1, g (m,))."""
@@ -123,14 +161,15 @@ def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) ->
     return hi
 
 
-def reallocate(final: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray, value_rgb: np.ndarray,
-               width: int, height: int, target: float, budget: BudgetSettings,
+def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray,
+               value_rgb: np.ndarray, width: int, height: int, target: float, budget: BudgetSettings,
                max_factor: float) -> tuple[np.ndarray, float]:
     """(extra (n,) int64, predicted): the second round's camera samples per pixel (indices N1_p ..
     N1_p + extra_p - 1 of the final stream) and the image relMSE the two rounds are predicted to
     reach (the mean of both colours' own figure).
 
-    final: the first round's merged sums (image order); N1: its counts (first_round); I (n,): the
+    final: the first round's merged sums (image order); pilot: the pilot's (measured_relmse);
+    N1: its counts (first_round); I (n,): the
     plan's pixel values (LevelStats.I); value_rgb
     (n, 3): the per-channel values the weights use (renderer.verify.pixel_values); a pixel never
     gets more than max_factor x its planned N in all, nor budget.n_max."""
@@ -138,8 +177,7 @@ def reallocate(final: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray, val
     count = final.count
     ok = count >= 2
     pred = plan.var_sample / (I ** 2 + eps)
-    meas = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
-    u = np.where(ok, meas, pred)
+    u = np.where(ok, measured_relmse(final, pilot, value_rgb, eps), pred)
     est = estimates(u, pred, ok, width, height)
     g = np.sqrt(est / np.maximum(plan.cost_sample, 1.0))
     idx = np.arange(N1.shape[0])

@@ -303,8 +303,12 @@ def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream
         n = M
     if psums is not None:
         _pilot_backward(levels, slot_of_root, L, psums)
-    accumulate_samples(f_est, slot_of_root, rays_of_root, sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean,
-                       sums.m2, sums.rays)
+    # each camera sample's index in its pixel: run r holds samples first_r .. first_r + count_r - 1
+    head = np.repeat(np.cumsum(runs[2]) - runs[2], runs[2])
+    index = np.repeat(runs[1], runs[2]) + (np.arange(S) - head)
+    accumulate_samples(f_est, slot_of_root, rays_of_root, (index & 1).astype(np.bool_), sums.sum_rgb,
+                       sums.sum2_rgb, sums.count, sums.mean, sums.m2, sums.rays, sums.odd_sum_rgb,
+                       sums.odd_sum2_rgb, sums.odd_count)
 
 
 def _pilot_backward(levels, slot_of_root, L: int, psums: PilotSums) -> None:

@@ -80,10 +80,12 @@ def count_shadow_rays(n_sh, owner, c_root, p_root, slot_of_root, out, column):
 
 
 @njit(cache=True, nogil=True)
-def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, sum2_rgb, count, mean, m2, rays):
+def accumulate_samples(z0, slot_of_root, rays_of_root, odd_of_root, sum_rgb, sum2_rgb, count, mean, m2, rays,
+                       odd_sum_rgb, odd_sum2_rgb, odd_count):
     """Welford update of the per-slot accumulators with the camera samples' estimates, in order.
 
-    z0 (S,3) the estimates F, slot_of_root (S,), rays_of_root (S,) int64 rays each sample cast.
+    z0 (S,3) the estimates F, slot_of_root (S,), rays_of_root (S,) int64 rays each sample cast,
+    odd_of_root (S,) bool: the sample's index is odd (its RGB sums go to the odd_* too).
     """
     for s in range(z0.shape[0]):
         slot = slot_of_root[s]
@@ -95,6 +97,11 @@ def accumulate_samples(z0, slot_of_root, rays_of_root, sum_rgb, sum2_rgb, count,
         sum2_rgb[slot, 1] += z0[s, 1] * z0[s, 1]
         sum2_rgb[slot, 2] += z0[s, 2] * z0[s, 2]
         count[slot] += 1
+        if odd_of_root[s]:
+            for c in range(3):
+                odd_sum_rgb[slot, c] += z0[s, c]
+                odd_sum2_rgb[slot, c] += z0[s, c] * z0[s, c]
+            odd_count[slot] += 1
         delta = f - mean[slot]
         mean[slot] += delta / count[slot]
         m2[slot] += delta * (f - mean[slot])

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from renderer.accum import SampleSums
 from renderer.budget import BudgetSettings
 from renderer.pilot import LevelStats
 from renderer.reallocate import first_round, reallocate, solve_lambda
@@ -38,7 +39,8 @@ def scene(under: np.ndarray | float = 1.0, N: int = 8):
 def second_round(x: np.ndarray, mu: np.ndarray, plan, target: float, max_factor: float = 4.0):
     sums = sums_of(x)
     value = np.repeat(mu[:, None], 3, axis=1)
-    return reallocate(sums, np.full(mu.shape[0], x.shape[1], np.int64), plan, stats_of(mu).I, value, W, H,
+    return reallocate(sums, SampleSums.zeros(mu.shape[0]), np.full(mu.shape[0], x.shape[1], np.int64), plan,
+                      stats_of(mu).I, value, W, H,
                       target, BudgetSettings(), max_factor)
 
 
@@ -179,3 +181,31 @@ def test_the_two_round_error_map_tracks_what_the_rounds_measured(under):
     assert np.mean(ratios) == pytest.approx(1.0, abs=0.15)
     sums.count[0], sums.m2[0] = 1, 0.0  # no variance of its own: the neighbours' estimate alone
     assert measured_var_sample(sums, plan, mu, W, H, EPS)[0] > 0
+
+
+def test_a_pixels_relmse_is_measured_across_its_halves():
+    """At ~8 samples a pixel, its variance over its own mean reads low where one sample carries
+    it (the two are correlated); measured across the halves (variance of one, value of the other
+    and the pilot) it reads near the truth, capped at CROSS_CAP x the own figure where the other
+    half missed the spike (its value ~0)."""
+    from renderer.reallocate import CROSS_CAP, measured_relmse
+    from renderer.verify import pixel_values
+
+    eps = 1e-2
+    mu = np.linspace(0.2, 2.0, 20000)
+    spikes = {"lognormal": (lambda rng, k: heavy(rng, mu, k), SIGMA2),
+              "spike 1 in 10": (lambda rng, k: mu[:, None] * (rng.random((mu.size, k)) < 0.1) / 0.1, 9.0)}
+    for name, (draw, rel_var) in spikes.items():
+        rng = np.random.default_rng(7)
+        final, pilot = sums_of(draw(rng, 8)), sums_of(draw(rng, 2))
+        value = pixel_values(pilot, final)
+        own = np.mean(final.variance_rgb() / (value ** 2 + eps), axis=1)
+        u = measured_relmse(final, pilot, value, eps)
+        truth = float(np.mean(mu ** 2 * rel_var / (mu ** 2 + eps)))
+        assert np.all(np.isfinite(u)) and np.all(u <= CROSS_CAP * own + 1e-12), name
+        assert own.mean() / truth < 0.7, name  # the bias the halves remove
+        assert 0.8 < u.mean() / truth < 1.3, (name, u.mean() / truth)
+    few = sums_of(heavy(np.random.default_rng(8), mu, 4))  # halves of 2: the own figure
+    v = pixel_values(SampleSums.zeros(mu.size), few)
+    np.testing.assert_array_equal(measured_relmse(few, SampleSums.zeros(mu.size), v, eps),
+                                  np.mean(few.variance_rgb() / (v ** 2 + eps), axis=1))

@@ -121,6 +121,13 @@ def test_sample_ranges_merge_exactly(cornell):
     np.testing.assert_allclose(merged.sum_rgb[px], whole.sum_rgb, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(merged.m2[px], whole.m2, rtol=1e-9, atol=1e-12)
     assert np.array_equal(merged.count[px], whole.count) and np.array_equal(merged.rays[px], whole.rays)
+    # the odd-index half (samples 1, 3, 5, 7) is the same samples however the range is cut
+    assert np.array_equal(merged.odd_count[px], np.full(n, 4)) and np.array_equal(whole.odd_count, np.full(n, 4))
+    np.testing.assert_allclose(merged.odd_sum_rgb[px], whole.odd_sum_rgb, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(merged.odd_sum2_rgb[px], whole.odd_sum2_rgb, rtol=1e-12, atol=1e-12)
+    odd = [render_task(cornell, px, np.full(n, k, np.int64), np.ones(n, np.int64), None, seed=2).sums
+           for k in (1, 3, 5, 7)]
+    np.testing.assert_allclose(sum(o.sum_rgb for o in odd), whole.odd_sum_rgb, rtol=1e-12, atol=1e-12)
 
 
 def test_seeds_and_streams_are_independent(cornell):

@@ -24,9 +24,13 @@ def sums_of(x: np.ndarray) -> SampleSums:
     """SampleSums of samples x (n, k), grey (all channels equal)."""
     n, k = x.shape
     mean = x.mean(axis=1)
+    odd = x[:, 1::2]  # samples 1, 3, 5, ... (SampleSums.halves)
     return SampleSums(sum_rgb=np.repeat(x.sum(axis=1)[:, None], 3, 1),
                       sum2_rgb=np.repeat((x ** 2).sum(axis=1)[:, None], 3, 1), count=np.full(n, k, np.int64),
-                      mean=mean, m2=((x - mean[:, None]) ** 2).sum(axis=1), rays=np.full(n, 3 * k, np.int64))
+                      mean=mean, m2=((x - mean[:, None]) ** 2).sum(axis=1), rays=np.full(n, 3 * k, np.int64),
+                      odd_sum_rgb=np.repeat(odd.sum(axis=1)[:, None], 3, 1),
+                      odd_sum2_rgb=np.repeat((odd ** 2).sum(axis=1)[:, None], 3, 1),
+                      odd_count=np.full(n, odd.shape[1], np.int64))
 
 
 def heavy(rng, mu: np.ndarray, k: int) -> np.ndarray:
@@ -174,7 +178,8 @@ def test_image_relmse_is_measured_per_channel():
     f = x.mean(axis=2)
     sums = SampleSums(sum_rgb=x.sum(axis=1), sum2_rgb=(x ** 2).sum(axis=1), count=np.full(n, k, np.int64),
                       mean=f.mean(axis=1), m2=((f - f.mean(axis=1, keepdims=True)) ** 2).sum(axis=1),
-                      rays=np.full(n, k, np.int64))
+                      rays=np.full(n, k, np.int64), odd_sum_rgb=x[:, 1::2].sum(axis=1),
+                      odd_sum2_rgb=(x[:, 1::2] ** 2).sum(axis=1), odd_count=np.full(n, k // 2, np.int64))
     assert np.allclose(sums.variance_rgb(), x.var(axis=1, ddof=1))
     eps = 1e-2
     true_scalar = (0.5 * mu) ** 2 / 3 / k  # variance of the scalar pixel mean
