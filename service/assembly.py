@@ -32,9 +32,20 @@ def pack_result(pixels: np.ndarray, sums: SampleSums, pilot: PilotSums | None) -
     return pack_arrays(arrays)
 
 
+# SampleSums fields a result committed by an older worker may lack, with what stands in for them:
+# no odd-index samples, so its samples count in the even half (still independent of the odd one;
+# renderer.reallocate.measured_relmse), and a job whose workers are upgraded mid-way completes
+_LATER_SAMPLE_FIELDS = {"odd_sum_rgb": 3, "odd_sum2_rgb": 3, "odd_count": 0}
+
+
 def unpack_result(data: bytes, n_pixels: int) -> tuple[np.ndarray, SampleSums, PilotSums | None]:
     """Inverse of pack_result, checking every array against the task's pixel count."""
     a = unpack_arrays(data)
+    if "sums.count" in a:
+        n = a["sums.count"].shape[0]
+        for name, width in _LATER_SAMPLE_FIELDS.items():
+            if f"sums.{name}" not in a:
+                a[f"sums.{name}"] = np.zeros((n, width) if width else n, np.float64 if width else np.int64)
     pixels = a.get("pixels")
     sums = dataclass_from_arrays(SampleSums, a, "sums")
     pilot = dataclass_from_arrays(PilotSums, a, "pilot")

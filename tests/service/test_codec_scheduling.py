@@ -206,3 +206,23 @@ def test_tolerance_plan_and_cut_are_the_renderers():
     # a hash without them (a plan stored by an older worker): the verification plans again
     del fields["plan_meta"]
     assert stored_check(fields) is None
+
+
+def test_a_result_from_a_worker_before_the_sample_halves_still_merges():
+    """A result committed by an older worker has no odd-index sums (SampleSums.odd_*): its samples
+    count in the even half, so a farm whose workers are upgraded mid-job finishes it."""
+    from service.codec import dataclass_arrays, pack_arrays
+
+    s = SampleSums.zeros(2)
+    s.count[:] = 4
+    s.sum_rgb[:] = 2.0
+    s.odd_count[:] = 2
+    s.odd_sum_rgb[:] = 1.0
+    new = pack_result(np.array([0, 1]), s, None)
+    old_arrays = {k: v for k, v in {"pixels": np.array([0, 1]), **dataclass_arrays(s, "sums")}.items()
+                  if not k.startswith("sums.odd_")}
+    old = pack_arrays(old_arrays)
+    m = merge_results([("f0", new), ("f1", old)], 2)
+    assert list(m.sums.count) == [8, 8] and list(m.sums.odd_count) == [2, 2]
+    (_, _, n_even), (_, _, n_odd) = m.sums.halves()
+    assert list(n_even) == [6, 6] and list(n_odd) == [2, 2]
