@@ -108,6 +108,9 @@ def measured_var_sample(final: SampleSums, plan: Plan, I: np.ndarray, width: int
 # (lognormal samples, 2 a half and no pilot: 0.52x the target reached, tests/renderer/
 # test_reallocate.py); from 3 on, with the pilot's samples in the value, it did not.
 MIN_HALF = 3
+# ... and at most this many times the pixel's own figure: across the halves it reads high where
+# the other half missed a rare sample (its value ~0; 8 samples of a spike 1 in 10: 82x the truth
+# uncapped, 1.08x capped; lognormal(0, 1) 1.85x / 1.02x; exponential 1.74x / 1.40x)
 CROSS_CAP = 2.0
 
 
@@ -117,11 +120,12 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
 
     A pixel's variance and its value measured on the same samples are correlated (one bright
     sample raises both), and at ~8 samples a pixel the ratio read low: Cornell 256^2 at relMSE
-    0.01 achieved 1.24x the target (10 seeds, against Mitsuba's reference), 1.075x with the
+    0.01 achieved 1.21-1.24x the target (against Mitsuba's reference), 1.075x with the
     reference's value in the ratio. So where both halves of its samples (even and odd sample
-    index, SampleSums.halves) have MIN_HALF or more, each half's variance is divided by the value of
-    the other half and the pilot's samples (independent of it), and the two averaged; elsewhere
-    the pixel's own value over pilot and final samples (value_rgb, renderer.verify.pixel_values)."""
+    index, SampleSums.halves) have MIN_HALF or more, each half's variance is divided by the value
+    of the other half and the pilot's samples (independent of it), the two averaged and capped at
+    CROSS_CAP x the own figure (1.10x the target then); elsewhere the own figure, the pixel's
+    variance over its value over pilot and final samples (value_rgb, renderer.verify.pixel_values)."""
     own = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
     (s_e, q_e, n_e), (s_o, q_o, n_o) = final.halves()
     split = (n_e >= MIN_HALF) & (n_o >= MIN_HALF)
@@ -169,8 +173,7 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
     reach (the mean of both colours' own figure).
 
     final: the first round's merged sums (image order); pilot: the pilot's (measured_relmse);
-    N1: its counts (first_round); I (n,): the
-    plan's pixel values (LevelStats.I); value_rgb
+    N1: its counts (first_round); I (n,): the plan's pixel values (LevelStats.I); value_rgb
     (n, 3): the per-channel values the weights use (renderer.verify.pixel_values); a pixel never
     gets more than max_factor x its planned N in all, nor budget.n_max."""
     eps = budget.relmse_eps
