@@ -103,9 +103,15 @@ class SampleSums:
 
     def variance_rgb(self) -> np.ndarray:
         """(n, 3) unbiased sample variance of one camera sample, per channel; 0 where count < 2."""
-        c = self.count.astype(np.float64)[:, None]
-        m2 = np.maximum(self.sum2_rgb - self.sum_rgb ** 2 / np.maximum(c, 1.0), 0.0)
-        return np.where(c > 1, m2 / np.maximum(c - 1.0, 1.0), 0.0)
+        return rgb_variance(self.sum_rgb, self.sum2_rgb, self.count)
+
+
+def rgb_variance(sum_rgb: np.ndarray, sum2_rgb: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(n, 3) unbiased per-channel sample variance of one camera sample from its sums ((n, 3),
+    (n, 3), (n,)), 0 where count < 2: of all a pixel's samples, or of one of SampleSums.halves."""
+    c = count.astype(np.float64)[:, None]
+    m2 = np.maximum(sum2_rgb - sum_rgb ** 2 / np.maximum(c, 1.0), 0.0)
+    return np.where(c > 1, m2 / np.maximum(c - 1.0, 1.0), 0.0)
 
 
 @dataclass

@@ -245,7 +245,8 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         pieces[("p", i)] = lambda i=i, n_int=n_int: shrink(n_int, pilot.n_par[:, i])[0]
         pieces[("t", i)] = lambda i=i, n_int=n_int: shrink(pilot.rays[:, i], n_int * m[:, i - 1])[0]
     # the hit-pooled (rare) ones take longest: first, so the threads finish together
-    order = sorted(pieces, key=lambda k: k not in ("S0_rare",) and not (isinstance(k, tuple) and k[0] in "SE"))
+    rare = {"S0_rare", *((x, i) for x in "SE" for i in range(1, L + 1))}
+    order = sorted(pieces, key=lambda k: k not in rare)
     got = dict(zip(order, run_all([pieces[k] for k in order], settings.threads)))
     S0, S0_rare, I, I_near = got["S0"], got["S0_rare"], got["I"], got["I_near"]
     I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])

@@ -183,7 +183,7 @@ class Shrinker:
         tables = (self.box.table(num), self.box.table(den))
         num_w, den_w = self.box.at(tables[0], window), self.box.at(tables[1], window)
         # pseudo-counts: a number of camera samples' worth of this quantity's denominator
-        per_sample = ratio(den.sum(), self.cam_img)
+        per_sample = ratio(totals[1], self.cam_img)
         k_img, k_pix = image_samples * per_sample, strength * per_sample
         lent_w = lent_p = up = 0.0
         if rare and s.prior_hits > 0:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .accum import SampleSums
+from .accum import SampleSums, rgb_variance
 from .budget import BudgetSettings, Plan
 from .reallocate_kernels import error_terms
 
@@ -132,15 +132,11 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
     if not split.any():
         return own
 
-    def var(s, q, n):
-        c = np.maximum(n, 2).astype(np.float64)[:, None]
-        return np.maximum(q - s ** 2 / c, 0.0) / (c - 1.0)
-
     def value(s, n):  # the half's samples and the pilot's, per channel
         return (s + pilot.sum_rgb) / np.maximum(n + pilot.count, 1).astype(np.float64)[:, None]
 
-    cross = 0.5 * (var(s_e, q_e, n_e) / (value(s_o, n_o) ** 2 + eps)
-                   + var(s_o, q_o, n_o) / (value(s_e, n_e) ** 2 + eps))
+    cross = 0.5 * (rgb_variance(s_e, q_e, n_e) / (value(s_o, n_o) ** 2 + eps)
+                   + rgb_variance(s_o, q_o, n_o) / (value(s_e, n_e) ** 2 + eps))
     return np.where(split, np.minimum(np.mean(cross, axis=1), CROSS_CAP * own), own)
 
 
