@@ -27,6 +27,11 @@ from . import embree_packets
 from .brute_kernels import intersect_all, occluded_all, triangle_rows
 from .compiled import CompiledScene
 
+if embree_packets.UNAVAILABLE is None:  # its kernels call Embree's packets by symbol
+    from . import wavefront_kernels
+else:  # pragma: no cover - only without embreex's library
+    wavefront_kernels = None
+
 CACHE_SIZE = 4  # scenes kept per process; a worker usually serves one or two jobs at a time
 DEFAULT_BACKEND = "packets" if embree_packets.UNAVAILABLE is None else "embreex"  # Embree's
 BACKENDS = ("packets", "embreex", "brute")
@@ -35,6 +40,7 @@ BACKENDS = ("packets", "embreex", "brute")
 # against 80-115, 56 triangles 65-68 against 92; Embree's cost grows with log T, the brute
 # force's with T, so past ~80 triangles Embree wins. 64 keeps a margin.
 BRUTE_MAX_TRIANGLES = 64
+_NO_ROWS = np.zeros((9, 0), np.float32)  # the brute-force rows argument where Embree is called
 
 
 def backend_for(triangles: int) -> str:
@@ -62,6 +68,18 @@ class Accel:
         TriangleMesh(self._scene, np.ascontiguousarray(vertices_f32, np.float32))
         # The BVH is built on the first run(); build it now so the cost is paid once, up front.
         self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+
+    def kernel_handle(self) -> tuple[int, int, np.ndarray] | None:
+        """(backend code, Embree scene handle, brute-force rows) for the numba kernels that call
+        this accelerator themselves (renderer.wavefront_kernels), or None for embreex, which
+        numba cannot call."""
+        if wavefront_kernels is None:
+            return None
+        if self.backend == "packets":
+            return wavefront_kernels.BACKEND_PACKETS, self._packets.handle, _NO_ROWS
+        if self.backend == "brute":
+            return wavefront_kernels.BACKEND_BRUTE, 0, self._rows
+        return None
 
     def intersect(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """origins, dirs (n,3) f32 -> primitive ids (n,) i32 (-1 = miss).

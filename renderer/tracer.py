@@ -28,6 +28,7 @@ from .chunk_kernels import chunk_pieces, expected_breadth
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
+from .wavefront_kernels import render_chunk
 from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
                            reduce_children)
 
@@ -181,13 +182,45 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     psums = PilotSums.zeros(n, L) if pilot else None
     geo, env = _scene_tables(scene)
     bufs = _take_buffers()
+    fused = accel.kernel_handle()
     try:
         for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
-            _trace_chunk(scene, accel, geo, env, (pixels[slots], sample_start[slots] + first, count),
-                         np.repeat(slots, count), rates, seed, stream, settings, sums, psums, bufs)
+            runs = (pixels[slots], sample_start[slots] + first, count)
+            if fused is not None:
+                _render_chunk_fused(scene, fused, geo, env, runs, np.repeat(slots, count), rates, seed, stream,
+                                    settings, sums, psums, bufs)
+            else:
+                _trace_chunk(scene, accel, geo, env, runs, np.repeat(slots, count), rates, seed, stream, settings,
+                             sums, psums, bufs)
     finally:
         _give_back(bufs)
     return TaskResult(sums=sums, pilot=psums)
+
+
+# the pilot statistics' arrays where a task collects none (the kernel's argument types are fixed)
+_NO_PILOT = (np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((0, 1), np.int64), np.zeros((0, 1), np.int64),
+             np.zeros((0, 1), np.int64))
+
+
+def _render_chunk_fused(scene, fused, geo, env, runs, slot_of_root, rates, seed, stream, settings,
+                        sums: SampleSums, psums: PilotSums | None, bufs) -> None:
+    """_trace_chunk in one numba call (renderer.wavefront_kernels: why); the ray sets it
+    regrows are handed back to bufs."""
+    cur, nxt, sc = bufs
+    cam = scene.camera
+    cam_args = (np.asarray(cam.position, np.float64), np.asarray(cam.forward, np.float64),
+                np.asarray(cam.right, np.float64), np.asarray(cam.up, np.float64), float(cam.tan_half_h),
+                float(cam.tan_half_v), int(cam.width), int(cam.height))
+    a, b, s = render_chunk(fused[0], fused[1], fused[2], cam_args, np.uint64(seed), np.uint64(stream),
+                           runs[0], runs[1], runs[2], slot_of_root, cur.arrays(), nxt.arrays(), sc.arrays(), rates,
+                           settings.max_depth, settings.rr_depth, settings.nee, geo, env,
+                           (sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean, sums.m2, sums.rays,
+                            sums.odd_sum_rgb, sums.odd_sum2_rgb, sums.odd_count),
+                           psums is not None, _NO_PILOT if psums is None else
+                           (psums.s2_sum, psums.h_sum, psums.n_int, psums.n_par, psums.rays))
+    cur.adopt(a)
+    nxt.adopt(b)
+    sc.adopt(s)
 
 
 def _regrow(obj, fields, cap: int, keep: int) -> None:
@@ -221,6 +254,16 @@ class _RaySet:
         self.cap = max(n, int(1.5 * self.cap))
         _regrow(self, self._FIELDS, self.cap, keep)
 
+    def arrays(self) -> tuple:
+        """The fields in _FIELDS order (renderer.wavefront_kernels' ray set)."""
+        return tuple(getattr(self, name) for name, _, _ in self._FIELDS)
+
+    def adopt(self, arrays: tuple) -> None:
+        """Take back the fields a kernel may have regrown (all of one capacity)."""
+        for (name, _, _), arr in zip(self._FIELDS, arrays):
+            setattr(self, name, arr)
+        self.cap = arrays[2].shape[0]
+
 
 class _LevelScratch:
     """Per-parent decisions of one level (K, r: pilot tasks) and the packed shadow rays (as many
@@ -242,6 +285,16 @@ class _LevelScratch:
         if n_children > self.sh_cap:
             self.sh_cap = n_children
             _regrow(self, self._SHADOW, n_children, keep)
+
+    def arrays(self) -> tuple:
+        """(K, r, then _SHADOW's fields): renderer.wavefront_kernels' scratch."""
+        return (self.K, self.r) + tuple(getattr(self, name) for name, _, _ in self._SHADOW)
+
+    def adopt(self, arrays: tuple) -> None:
+        self.K, self.r = arrays[0], arrays[1]
+        for (name, _, _), arr in zip(self._SHADOW, arrays[2:]):
+            setattr(self, name, arr)
+        self.cap, self.sh_cap = self.K.shape[0], self.sh_owner.shape[0]
 
 
 def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream,
