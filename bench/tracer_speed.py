@@ -11,8 +11,14 @@
    1b. The same render with each backend of renderer.accel (embreex's one-ray loop, Embree's
    8-ray packets from numba, the brute force), interleaved: the speed-ups and whether embreex's
    and the packets' images agree.
+   The instrumented Accel makes the tracer run its level loop in Python (renderer.tracer.
+   _trace_chunk), the only place the ray queries can be timed from outside.
 2. All cores: the same render cut into tiles on every core (renderer.tasks.run_tasks), camera
    samples/s, and its relMSE against Mitsuba's 8192-spp reference (tests/data/cornell_reference.npy).
+   2b. Small renders on all cores, the chunk loop in one numba call (renderer.wavefront_kernels,
+   the default) against the same loop in Python, interleaved, on the same tasks (uniform tiles of
+   16 and 32 px at 1, 4 and 16 spp, and the pilot's first round): seconds, the ratio, and that
+   the bytes are the same (so the error is too).
 3. With --mitsuba (Cornell box only): Mitsuba 3 `llvm_ad_rgb`, `path` integrator, same resolution,
    spp, max depth and rr depth, box filter, same thread count, rendered in this process interleaved
    with step 2 (so both see the same machine load); camera samples/s, relMSE against the same
@@ -43,7 +49,9 @@ import numpy as np
 
 t_import = time.perf_counter()
 from renderer.accel import Accel, backend_for
+from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
+from renderer.job import JobSettings, pilot_tasks
 from renderer.scene import load_scene
 from renderer.tasks import default_threads, merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings, render_task
@@ -70,6 +78,9 @@ class TimedAccel(Accel):
         self.cpu_seconds += time.thread_time() - c
         self.rays += args[0].shape[0]
         return r
+
+    def kernel_handle(self):
+        return None  # numba kernels would call the backend past the timers
 
     def intersect(self, o, d):
         return self._timed(super().intersect, o, d)
@@ -166,6 +177,37 @@ def all_cores(scene, settings, spp: int, seed: int, ref: np.ndarray | None) -> t
     return W * H * spp / dt, (relmse(img, ref) if ref is not None else None)
 
 
+def fused_vs_python(scene, settings, repeats: int) -> dict:
+    """Step 2b: median seconds of small renders with the chunk loop in numba and in Python."""
+    W, H = scene.camera.width, scene.camera.height
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3))
+    cases = {f"tile{t}_spp{spp}": uniform_tasks(W, H, spp, tile=t) for t in (16, 32) for spp in (1, 4, 16)}
+    cases["pilot_round1"] = pilot_tasks(W, H, job)
+    out = {}
+    for name, tasks in cases.items():
+        times = {"numba": [], "python": []}
+        same = True
+        for rep in range(repeats + 1):
+            got = {}
+            for mode in ("numba", "python"):
+                saved = Accel.kernel_handle
+                if mode == "python":
+                    Accel.kernel_handle = lambda self: None
+                try:
+                    t = time.perf_counter()
+                    got[mode] = run_tasks(scene, tasks, rep, settings)
+                    dt = time.perf_counter() - t
+                finally:
+                    Accel.kernel_handle = saved
+                if rep:
+                    times[mode].append(dt)
+            same = same and all(np.array_equal(a.sums.sum_rgb, b.sums.sum_rgb) for a, b in zip(got["numba"], got["python"]))
+        med = {m: statistics.median(v) for m, v in times.items()}
+        out[name] = {"numba_s": round(med["numba"], 4), "python_s": round(med["python"], 4),
+                     "speedup": round(med["python"] / med["numba"], 3), "same_bytes": same, "tasks": len(tasks)}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="examples/cornell.json")
@@ -200,6 +242,7 @@ def main() -> None:
         "tracer_over_embree_only_cpu_time": round(statistics.median(s["ratio_cpu"] for s in singles), 3),
         "threads": threads,
         **backends(scene, settings, a.spp, a.repeats),
+        "small_renders_numba_vs_python_loop": fused_vs_python(scene, settings, max(a.repeats, 5)),
     }
     if a.mitsuba:
         peer = MitsubaPeer(W, H, settings.max_depth, settings.rr_depth, threads)
