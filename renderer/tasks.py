@@ -8,6 +8,7 @@ does not depend on which thread finished first.
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Iterable
@@ -76,7 +77,8 @@ def longest_first(tasks: list, cost_sample: np.ndarray) -> list[int]:
 def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: TraceSettings = TraceSettings(),
               threads: int | None = None, progress: Callable[[Task, TaskResult], None] | None = None,
               order: list[int] | None = None) -> list[TaskResult]:
-    """Render tasks on `threads` threads; results in task order. progress(task, result) per task.
+    """Render tasks on `threads` threads; results in task order. progress(task, result) per task,
+    as each finishes (on one thread: in task order), never two calls at once.
     order: the indices in the order the threads take them (default: task order)."""
     accel = get_accel(scene)  # build once, before the threads share it
     threads = threads or default_threads()
@@ -85,20 +87,55 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
         return render_task(scene, t.pixels, t.sample_start, t.sample_count, t.rates, seed, t.stream,
                            settings, t.pilot, accel)
 
-    results: list[TaskResult] = []
-    if threads == 1:
-        for t in tasks:
-            results.append(one(t))
-            if progress:
-                progress(t, results[-1])
-        return results
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        futures = {i: pool.submit(one, tasks[i]) for i in (order or range(len(tasks)))}
+    results: list[TaskResult | None] = [None] * len(tasks)
+    if threads == 1 or len(tasks) <= 1:
         for i, t in enumerate(tasks):
-            results.append(futures[i].result())
+            results[i] = one(t)
             if progress:
-                progress(t, results[-1])
+                progress(t, results[i])
+        return results
+    # Each thread takes the next task itself, and nothing waits per task: a caller woken for
+    # every result took the GIL from the rendering threads once a task (tile 16^2 at 1 spp on
+    # the low mountain, 128^2: 17 against 24 ms, and 11 against 18).
+    queue = iter(order or range(len(tasks)))
+    lock = threading.Lock()
+    failed: list[BaseException] = []
+
+    def worker() -> None:
+        while True:
+            with lock:
+                i = None if failed else next(queue, None)
+            if i is None:
+                return
+            try:
+                results[i] = one(tasks[i])
+                if progress:
+                    with lock:
+                        progress(tasks[i], results[i])
+            except BaseException as exc:  # the others stop taking tasks; the caller gets it
+                with lock:
+                    failed.append(exc)
+                return
+
+    for f in [_render_pool(threads).submit(worker) for _ in range(min(threads, len(tasks)))]:
+        f.result()
+    if failed:
+        raise failed[0]
     return results
+
+
+def _render_pool(k: int) -> ThreadPoolExecutor:
+    """The process's k rendering threads, started once (a pool per call started them anew for
+    every stage of every job). Callers that overlap share them: their tasks take turns."""
+    with _pools_lock:
+        p = _pools.get(k)
+        if p is None:
+            p = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-render")
+        return p
+
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
 
 
 def merge_results(n_pixels: int, tasks: Iterable[Task], results: Iterable[TaskResult],
