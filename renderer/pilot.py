@@ -40,7 +40,7 @@ import numpy as np
 from renderer.accum import PilotSums, SampleSums
 from renderer.pooling import Shrinker, kish_hits
 from renderer.variance import running_product
-from renderer.workpool import run_all
+from renderer.workpool import run_all, threads_for
 
 
 @dataclass(frozen=True)
@@ -247,7 +247,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # the hit-pooled (rare) ones take longest: first, so the threads finish together
     rare = {"S0_rare", *((x, i) for x in "SE" for i in range(1, L + 1))}
     order = sorted(pieces, key=lambda k: k not in rare)
-    got = dict(zip(order, run_all([pieces[k] for k in order], settings.threads)))
+    got = dict(zip(order, run_all([pieces[k] for k in order], threads_for(n, settings.threads))))
     S0, S0_rare, I, I_near = got["S0"], got["S0_rare"], got["I"], got["I_near"]
     I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
     t = np.empty((n, L + 1))

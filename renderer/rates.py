@@ -21,8 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from renderer import rates_kernel
-from renderer.tasks import default_threads
-from renderer.workpool import pool
+from renderer.workpool import pool, threads_for
 from renderer.variance import survival
 
 
@@ -68,7 +67,7 @@ def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: in
     (n, ...) arrays, out_rows written in place); the kernels release the GIL, and each pixel's
     result is the same whichever block or thread computes it."""
     n = rows[0].shape[0]
-    k = threads or default_threads()
+    k = threads_for(n, threads)
     if k <= 1 or n <= BLOCK_PIXELS:
         kernel(*rows, *scalars, *out_rows)
         return

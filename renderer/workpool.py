@@ -14,6 +14,13 @@ from typing import Callable, Sequence
 
 from renderer.tasks import default_threads
 
+# below this many pixels the scheduling stage runs on the calling thread: its pieces are then a
+# few ms of work each, and on two threads every return from nogil code may wait for the other
+# thread's GIL (renderer.wavefront_kernels). Measured, schedule + final_tasks, 1 / 2 threads:
+# low mountain 128^2 19 / 21 ms, 256^2 60 / 54 ms, 512^2 346 / 218 ms; Cornell 128^2 16 / 23 ms,
+# 256^2 71 / 58 ms
+MIN_PARALLEL_PIXELS = 1 << 16
+
 _pools: dict[int, ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
 
@@ -27,6 +34,12 @@ def pool(k: int) -> ThreadPoolExecutor:
         if p is None:
             p = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-sched")
         return p
+
+
+def threads_for(pixels: int, threads: int | None) -> int:
+    """The threads to spread work over `pixels` pixels on: `threads` (None: the process's
+    cores), or 1 below MIN_PARALLEL_PIXELS."""
+    return 1 if pixels < MIN_PARALLEL_PIXELS else (threads or default_threads())
 
 
 def run_all(pieces: Sequence[Callable[[], object]], threads: int | None = None) -> list:

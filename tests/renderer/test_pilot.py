@@ -199,9 +199,10 @@ def test_hit_pooling_changes_nothing_where_the_pilot_sees_plenty():
         np.testing.assert_array_equal(getattr(on, name), getattr(off, name), err_msg=name)
 
 
-def test_statistics_do_not_depend_on_the_thread_count():
+def test_statistics_do_not_depend_on_the_thread_count(monkeypatch):
     """The pooled ratios run on a thread pool (renderer.workpool): the same bytes on 1 thread as
     on 3, with rare hits borrowed (the chain of wider windows, shared between the threads)."""
+    monkeypatch.setattr("renderer.workpool.MIN_PARALLEL_PIXELS", 0)  # threads at this small size too
     W, P = 16, 16
     rate = 2e-3 * (1 + np.arange(W * W) % W / W)
 
@@ -246,3 +247,10 @@ def test_hit_chain_on_a_tile_subset_matches_the_whole_image_rows():
     for name in ("V0", "Vs", "Hs", "I"):
         np.testing.assert_allclose(getattr(scrambled, name), getattr(whole, name)[order], rtol=1e-12,
                                    err_msg=name)
+
+
+def test_small_images_are_scheduled_on_the_calling_thread():
+    """Below MIN_PARALLEL_PIXELS the pieces' own cost is smaller than the threads' (workpool)."""
+    from renderer.workpool import MIN_PARALLEL_PIXELS, threads_for
+    assert threads_for(MIN_PARALLEL_PIXELS - 1, 4) == 1
+    assert threads_for(MIN_PARALLEL_PIXELS, 4) == 4 and threads_for(MIN_PARALLEL_PIXELS, None) >= 1

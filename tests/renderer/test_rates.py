@@ -174,9 +174,10 @@ def test_one_level_cheapest_rates_are_the_lowest_feasible_rate():
             assert c[j] <= cg[ok].min() * (1 + 1e-5), j
 
 
-def test_threads_do_not_change_the_rates():
+def test_threads_do_not_change_the_rates(monkeypatch):
     """The per-pixel searches on blocks of pixels across threads give the same bytes as one
     thread over all pixels (every pixel's search is its own)."""
+    monkeypatch.setattr("renderer.workpool.MIN_PARALLEL_PIXELS", 0)  # threads at this small size too
     rng = np.random.default_rng(4)
     n = 3 * 512 + 77  # several blocks, the last one short
     st = SimpleNamespace(V0=rng.random(n) * 0.1, Vs=rng.random((n, 2)) * 0.05, Hs=rng.random((n, 2)),
