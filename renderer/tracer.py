@@ -6,7 +6,10 @@ in one call and are shaded by numba kernels (`shade_kernels`), children are spaw
 rounding of the rate (splitting for r >= 1, Russian roulette for r < 1). Each camera sample's
 estimate F is summed on the way down (every ray's value times the 1/r weights of its ancestors);
 only pilot tasks keep the levels and fold the tree back up (`tree_kernels`) for their statistics.
-Ray buffers are allocated per task and reused by every level of every chunk. Beyond the rate
+Ray buffers are allocated per task and reused by every level of every chunk. A chunk's whole level
+loop runs in one numba call (`wavefront_kernels`: why) on the backends numba can call (Embree's
+packets, the brute force); `_trace_chunk` below is the same loop in Python, for embreex and for
+timing the ray queries from outside (bench/tracer_speed.py), kept byte-identical by a test. Beyond the rate
 levels the tracer uses rate 1 and, from intersection `rr_depth` on, Mitsuba's throughput roulette
 (q = min(max_rgb(T) / prod(q so far), 0.95)); with no rate levels at all this is the uniform path
 tracer every speed claim is compared against.
