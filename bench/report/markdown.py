@@ -332,6 +332,23 @@ def _scaling(data: dict, figs: dict) -> list[str]:
              "columns are not at equal error and their ratio means nothing):"), ""]
     L += _table(["size", "uniform spp", "uniform s", "uniform relMSE", "tolfarm s", "tolfarm relMSE",
                  "runs (uniform / tolfarm)"], rows) + [""]
+    staged = [r for r in res if "tolfarm_stages_s" in r]
+    if staged:
+        L += ["Where tolfarm's time goes at this tolerance (medians of its runs; rays: the pilot's, then the "
+              "final stage's, both rounds, against uniform's):", ""]
+        L += _table(["size", "pilot s", "scheduling s", "final s", "verification round s (check + top-up)",
+                     "pilot + scheduling, share of uniform's time", "rays M: uniform / pilot / final"],
+                    [[f"{r['size']}^2", *(f"{r['tolfarm_stages_s'][k]:.3g}" for k in ("pilot", "scheduling", "final", "verify")),
+                      f"{(r['tolfarm_stages_s']['pilot'] + r['tolfarm_stages_s']['scheduling']) / r['uniform_s']:.0%}",
+                      f"{r['uniform_rays'] / 1e6:.3g} / {r['tolfarm_pilot_rays'] / 1e6:.3g} / "
+                      f"{r['tolfarm_final_rays'] / 1e6:.3g}"] for r in staged]) + [""]
+        slower = [r for r in staged if r["tolfarm_s"] > r["uniform_s"]]
+        if slower:
+            L += [f"tolfarm is slower than uniform here at {', '.join(str(r['size']) + '^2' for r in slower)}: at "
+                  f"{s['resolution_tol']:g} a pixel needs only ~{staged[0].get('uniform_spp', '?')} uniform samples, "
+                  "so the pilot (its camera samples at the pilot rates are left out of the image, which keeps the "
+                  "image unbiased whatever plan they make) and the scheduling stage are a fixed cost that the "
+                  "final stage's savings in rays do not repay.", ""]
     rows = [[str(r["grid"]), str(r["triangles"]), f"{r['build_s']:.3g}", f"{r['uniform_s']:.3g}",
              f"{r['mrays_per_s']:.3g}"] for r in s.get("triangles", [])]
     L += [f"Triangle count ({s['triangles_scene']} heightfield grids; uniform {s['triangles_spp']} spp):", ""]

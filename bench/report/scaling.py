@@ -159,16 +159,26 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
         if spp is None:
             k = curves.spread_probe(sc, probe_spp, seed=5)
             spp = max(1, math.ceil(k / tolerance))
-        uni = [curves.uniform_render(sc, spp, 10 + i)[:2] for i in range(runs)]
+        uni = [curves.uniform_render(sc, spp, 10 + i) for i in range(runs)]
         tol = [curves.tolerance_run(sc, "image_relmse", tolerance, 20 + i)
                for i in range(runs if n < two_runs_from else 2)]
         u_img, t_img = [u[0] for u in uni], [r.out.image for r, _ in tol]
         rows.append({"size": n, "pixels": n * n, "uniform_spp": spp, "probe_relmse_x_spp": k,
                      "uniform_s": statistics.median(u[1] for u in uni), "uniform_times": [u[1] for u in uni],
                      "uniform_relmse": _spread_relmse(u_img, u_img + t_img),
+                     "uniform_rays": statistics.median(u[2] for u in uni),
                      "tolfarm_s": statistics.median(t for _, t in tol), "tolfarm_times": [t for _, t in tol],
-                     "tolfarm_relmse": _spread_relmse(t_img, u_img + t_img)})
+                     "tolfarm_relmse": _spread_relmse(t_img, u_img + t_img), **_stages(tol)})
     return rows
+
+
+def _stages(tol: list) -> dict:
+    """Median seconds of each stage of the tolerance runs (renderer.local's times) and their rays:
+    where the time goes when tolfarm is slower than uniform."""
+    times = [r.summary["times_s"] for r, _ in tol]
+    return {"tolfarm_stages_s": {k: statistics.median(t[k] for t in times) for k in ("pilot", "scheduling", "final", "verify")},
+            "tolfarm_pilot_rays": statistics.median(r.summary["pilot"]["rays"] for r, _ in tol),
+            "tolfarm_final_rays": statistics.median(r.summary["final"]["rays"] for r, _ in tol)}
 
 
 def _spread_relmse(images: list, weights_from: list) -> float:

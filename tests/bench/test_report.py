@@ -190,3 +190,21 @@ def test_scaling_section_states_the_farm_speed_up_and_overhead():
                                            "triangles": [], "triangles_scene": "mountain_low", "triangles_spp": 8}}, {}))
     assert "Speed-up 1 -> 2 workers 1.88x" in text
     assert "6% (0.20 s; target <= 10%)" in text
+
+
+def test_resolution_rows_say_where_a_slower_tolfarm_spends_its_time():
+    from bench.report.markdown import _scaling
+
+    def row(size, uni, tol):
+        return {"size": size, "uniform_spp": 27, "uniform_s": uni, "uniform_relmse": 0.0101, "uniform_times": [uni] * 3,
+                "uniform_rays": 1.06e7 * (size / 256) ** 2, "tolfarm_s": tol, "tolfarm_relmse": 0.0108,
+                "tolfarm_times": [tol] * 3, "tolfarm_pilot_rays": 2.3e6, "tolfarm_final_rays": 8.4e6,
+                "tolfarm_stages_s": {"pilot": 0.12, "scheduling": 0.07, "final": 0.2, "verify": 0.16}}
+
+    sc = {"farm": {}, "resolution_scene": "cornell", "resolution_tol": 0.01, "resolution_spp": 27,
+          "triangles": [], "triangles_scene": "mountain_low", "triangles_spp": 8}
+    text = "\n".join(_scaling({"scaling": {**sc, "resolution": [row(256, 0.35, 0.55)]}}, {}))
+    assert "| 256^2 | 0.12 | 0.07 | 0.2 | 0.16 | 54% | 10.6 / 2.3 / 8.4 |" in text
+    assert "slower than uniform here at 256^2" in text and "~27 uniform samples" in text
+    faster = "\n".join(_scaling({"scaling": {**sc, "resolution": [row(256, 0.55, 0.35)]}}, {}))
+    assert "Where tolfarm's time goes" in faster and "slower than uniform" not in faster
