@@ -271,7 +271,10 @@ def load() -> str:
     return f"load average {one:.2f} (1 min) {five:.2f} (5 min) on {os.cpu_count()} cores"
 
 
-STAGES = ("pilot", "schedule", "final")
+STAGES = ("pilot", "schedule", "final")  # every job's kinds of task (the warm-up waits for each)
+# the critical path's stages in order: a verification task (a job with its round) splits the
+# final tasks into the first round and the top-up queued after it
+PATH_STAGES = ("pilot", "schedule", "final", "verify", "topup")
 
 
 def makespan(cpu: dict[str, list[float]], n: int) -> float:
@@ -279,7 +282,7 @@ def makespan(cpu: dict[str, list[float]], n: int) -> float:
     each stage's tasks taken in that order by whichever worker is free first, the stages one after
     another (the barriers). Per-task queue overhead and other load are left out."""
     total = 0.0
-    for kind in STAGES:
+    for kind in PATH_STAGES:
         free = [0.0] * n
         for c in cpu.get(kind, []):
             i = free.index(min(free))
@@ -294,9 +297,11 @@ def task_cpu(tasks: list[dict], by_number: bool = False) -> dict[str, list[float
     final tasks were queued in before they were queued longest predicted first)."""
     out: dict[str, list[float]] = {}
     key = (lambda t: (t["task"][0], int(t["task"][1:] or 0))) if by_number else (lambda t: t["start"])
+    verified = max((t["end"] for t in tasks if t["kind"] == "verify"), default=float("inf"))
     for t in sorted(tasks, key=key):
-        if t["outcome"] in ("committed", "scheduling", "scheduled", "done"):
-            out.setdefault(t["kind"], []).append(t["cpu_seconds"])
+        if t["outcome"] in ("committed", "scheduling", "scheduled", "pilot-round", "done", "verified"):
+            kind = "topup" if t["kind"] == "final" and t["start"] >= verified else t["kind"]
+            out.setdefault(kind, []).append(t["cpu_seconds"])
     return out
 
 
@@ -321,6 +326,7 @@ def timeline(fields: dict, tasks: list[dict]) -> list[tuple[str, float, str]]:
         ("final stage", span["final"][1] - span["final"][0],
          f"{len(by['final'])} tasks; tail (first worker out of work -> last commit) "
          f"{span['final'][1] - min(last_final):.2f} s"),
+        *_verification_rows(tasks, span["final"]),
         ("last commit -> finished + image download (assembly)", fin - span["final"][1] + fetch, ""),
         ("wall", wall, ""),
     ]
@@ -330,6 +336,18 @@ def timeline(fields: dict, tasks: list[dict]) -> list[tuple[str, float, str]]:
         rows.append((f"worker {w.split(':')[1]} idle", wall - busy,
                      f"busy {busy:.2f} s, {cpu:.2f} CPU s in {sum(t['worker'] == w for t in tasks)} tasks"))
     return rows
+
+
+def _verification_rows(tasks: list[dict], final: tuple[float, float]) -> list[tuple[str, float, str]]:
+    """The final stage split at its verification task(s): first round, verification, top-up."""
+    ver = [t for t in tasks if t["kind"] == "verify"]
+    if not ver:
+        return []
+    v0, v1 = min(t["start"] for t in ver), max(t["end"] for t in ver)
+    topup = sum(t["kind"] == "final" and t["start"] >= v1 for t in tasks)
+    return [("  of it: first round, to the verification task", v0 - final[0], ""),
+            ("  of it: verification task", v1 - v0, f"{sum(t['cpu_seconds'] for t in ver):.2f} CPU s"),
+            ("  of it: top-up, after it", final[1] - v1, f"{topup} tasks")]
 
 
 def print_timeline(n: int, fields: dict, tasks: list[dict]) -> None:
