@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accum_kernels import add_rows, merge_samples
+from .accum_kernels import add_rows, merge_samples, rgb_variance_into
 
 
 @dataclass
@@ -109,9 +109,10 @@ class SampleSums:
 def rgb_variance(sum_rgb: np.ndarray, sum2_rgb: np.ndarray, count: np.ndarray) -> np.ndarray:
     """(n, 3) unbiased per-channel sample variance of one camera sample from its sums ((n, 3),
     (n, 3), (n,)), 0 where count < 2: of all a pixel's samples, or of one of SampleSums.halves."""
-    c = count.astype(np.float64)[:, None]
-    m2 = np.maximum(sum2_rgb - sum_rgb ** 2 / np.maximum(c, 1.0), 0.0)
-    return np.where(c > 1, m2 / np.maximum(c - 1.0, 1.0), 0.0)
+    out = np.empty((count.shape[0], 3))
+    rgb_variance_into(np.ascontiguousarray(sum_rgb, np.float64), np.ascontiguousarray(sum2_rgb, np.float64),
+                      np.ascontiguousarray(count), out)
+    return out
 
 
 @dataclass

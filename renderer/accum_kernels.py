@@ -53,3 +53,24 @@ def _in_range(idx, rows):
         if idx[i] < 0 or idx[i] >= rows:
             return False
     return True
+
+
+@njit(cache=True, inline="always")
+def _np_maximum(a, b):
+    """np.maximum's choice: a where a > b or a is NaN, else b (signed zeros and NaN as numpy)."""
+    return a if (a > b or a != a) else b
+
+
+@njit(cache=True, nogil=True)
+def rgb_variance_into(sum_rgb, sum2_rgb, count, out):
+    """out (n, 3) = renderer.accum.rgb_variance's numpy expression, element for element (a
+    pixel's check at 1024^2 called it four times, 60 ms each as five whole-array passes)."""
+    for i in range(count.shape[0]):
+        c = float(count[i])
+        for k in range(3):
+            if c > 1.0:
+                s = sum_rgb[i, k]
+                m2 = _np_maximum(sum2_rgb[i, k] - s * s / _np_maximum(c, 1.0), 0.0)
+                out[i, k] = m2 / _np_maximum(c - 1.0, 1.0)
+            else:
+                out[i, k] = 0.0
