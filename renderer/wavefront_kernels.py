@@ -9,10 +9,14 @@ again (~25 us on this VM). Measured on the low mountain at 128^2, 1 camera sampl
 10 ms of kernel time in ~780 context switches), so the second core made small renders 3x
 slower. Here a chunk enters nogil code once and leaves once.
 
-Only tasks without the pilot's statistics come here (uniform and final renders): the pilot keeps
-every level for its backward pass and stays in `renderer.tracer`. Only the "packets" and "brute"
-backends can be called from numba; "embreex" stays in Python too. The kernels called are the same
-ones, in the same order, on the same rows, so the bytes are the same as the Python loop's.
+Every task comes here, pilot tasks too (they keep each level's rows in a typed list for the
+backward pass, as renderer.tracer._pilot_backward does), on the backends numba can call: Embree's
+packets and the brute force; "embreex" keeps the Python loop. The kernels called are the same
+ones, in the same order, on the same rows, so the bytes are the same as the Python loop's
+(tests/renderer/test_wavefront_kernels.py). bench/tracer_speed.py (step 2b), all cores, numba
+over Python loop: Cornell 256^2 in 16^2 tiles at 1 / 4 / 16 spp 3.2x / 2.2x / 1.35x, in 32^2
+tiles 2.0x / 1.3x / 1.08x, the pilot's first round 1.3x; low mountain 1.5x / 1.5x / 1.4x,
+1.5x / 1.2x / 1.16x, 1.5x.
 """
 from __future__ import annotations
 
