@@ -133,13 +133,14 @@ class JobStore:
             total -= len(gone)
         return jobs, total
 
-    def cancel(self, job_id: str) -> tuple[bool, str | None]:
+    def cancel(self, job_id: str, token: str | None = None) -> tuple[bool, str | None]:
         """Cancel a job that has not finished. Returns (cancelled, state before); state None if the
         job does not exist. Its queued and pending tasks are released at once (`release`), its
         task specs, results, plan and image deleted (TRANSITION: the room a 507 asks to free); its
-        record (the job hash) expires after the retention."""
+        record (the job hash) expires after the retention. token: this request's (default: a new
+        one), so that the script run again after a lost reply answers as it did (worker/lua.py)."""
         ok, old = self.queue.job_script("TRANSITION", job_id, [], [
-            keys.CANCELLED, ",".join(s for s in keys.STATES if s not in keys.TERMINAL)])
+            keys.CANCELLED, ",".join(s for s in keys.STATES if s not in keys.TERMINAL), token or uuid.uuid4().hex])
         if ok:
             self.release(job_id)
         return bool(ok), (old.decode() if old else None)
@@ -171,15 +172,16 @@ class JobStore:
                 start = b"(" + entries[-1][0]
         return n
 
-    def retry(self, job_id: str, max_in_flight: int = 0) -> tuple[bool, str | None]:
+    def retry(self, job_id: str, max_in_flight: int = 0, token: str | None = None) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
         Returns (retried, state before). Raises InFlightFull if its owner already has
-        max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it."""
+        max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it.
+        token: as cancel's."""
         job = self.get(job_id)
         if job is None:
             return False, None
-        if job.state != keys.FAILED:
-            return False, job.state
+        # a job that is not failed is refused by the script (which first answers a request it
+        # has run already, by its token)
         stage = job.get("stage", keys.PILOT)
         done = {k.decode() for k in self.r.hkeys(keys.job_results(job_id))}
         if stage == keys.SCHEDULING:
@@ -194,7 +196,8 @@ class JobStore:
             ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
             kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
             stream = keys.stream(job.get("priority", keys.PRIORITY_DEFAULT))
-        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, int(max_in_flight), *ids])
+        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, int(max_in_flight),
+                                                                   token or uuid.uuid4().hex, *ids])
         if ok == 2:
             raise InFlightFull(int(old), max_in_flight)
         return bool(ok), (old.decode() if old else None)

@@ -3,7 +3,9 @@
 redis-py retries a command that failed on a connection error with exponential backoff (jittered,
 BACKOFF_BASE .. BACKOFF_CAP seconds); after `retries` attempts the error reaches the caller (the API
 turns it into a 503, the worker loop waits and tries again). A Lua script that ran but whose reply
-was lost is simply run again: every script of the farm is idempotent or guarded.
+was lost is simply run again: every script of the farm is idempotent or guarded, and the guarded
+state changes a user asks for (cancel, retry) carry the request's token, so that their second run
+answers as the first did instead of refusing (worker/lua.py TRANSITION, RETRY).
 """
 from __future__ import annotations
 

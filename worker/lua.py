@@ -303,12 +303,21 @@ return 'retry'
 # retried), and cancelling is how the 507 tells a user to free room. Its record (the job hash,
 # tries, failures) stays for the retention. Workers rendering one of its tasks find it terminal
 # at their next checkpoint or commit, and stop.
+# ARGV[7]: the request's token ('' for none). The script may run twice for one request: redis-py
+# sends a command again when the reply was lost to a connection error (service/redis_conn.py), and
+# the second run found the job already cancelled and refused it, so the API answered 409 to a
+# cancel that had worked. The token is stored with the transition; a run that finds its own
+# token there answers as the first run did, and changes nothing.
 # Returns {1, old} on success, {0, old} if refused, {0, false} if the job does not exist.
 TRANSITION = PRELUDE + r"""
 local state = redis.call('HGET', JOB, 'state')
 if not state then return {0, false} end
+if ARGV[7] ~= '' and redis.call('HGET', JOB, 'transition_token') == ARGV[7] then
+  return {1, redis.call('HGET', JOB, 'transition_from')}
+end
 if not string.find(',' .. ARGV[6] .. ',', ',' .. state .. ',', 1, true) then return {0, state} end
 set_state(ARGV[5])
+if ARGV[7] ~= '' then redis.call('HSET', JOB, 'transition_token', ARGV[7], 'transition_from', state) end
 if ARGV[5] == 'cancelled' then redis.call('DEL', TASKS, RESULTS, PLAN, IMAGE) end
 return {1, state}
 """
@@ -318,9 +327,12 @@ return {1, state}
 # comes back in flight: the count and the re-admission are one step, as CREATE_JOB's).
 # KEYS[8] = stream for those tasks.
 # ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7] limit (0: none),
-# ARGV[8..] task ids. Returns {1, old state}, {0, state} (not failed) or {2, jobs in flight}.
+# ARGV[8] the request's token ('' for none: as TRANSITION's, a second run of one request answers
+# as its first), ARGV[9..] task ids. Returns {1, old state}, {0, state} (not failed) or {2, jobs
+# in flight}.
 RETRY = PRELUDE + COUNT_IN_FLIGHT + r"""
 local state = redis.call('HGET', JOB, 'state')
+if state and ARGV[8] ~= '' and redis.call('HGET', JOB, 'retry_token') == ARGV[8] then return {1, 'failed'} end
 if state ~= 'failed' then return {0, state or false} end
 local limit = tonumber(ARGV[7])
 if limit > 0 then
@@ -331,7 +343,8 @@ redis.call('DEL', TRIES, FAILURES)
 redis.call('HDEL', JOB, 'error', 'finished')
 for i = 1, 7 do redis.call('PERSIST', KEYS[i]) end
 set_state(ARGV[5])
-publish(KEYS[8], ARGV[6], 8, #ARGV)
+if ARGV[8] ~= '' then redis.call('HSET', JOB, 'retry_token', ARGV[8]) end
+publish(KEYS[8], ARGV[6], 9, #ARGV)
 return {1, state}
 """
 

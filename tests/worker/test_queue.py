@@ -404,3 +404,71 @@ def test_entries_a_multi_stream_read_hands_back_keep_their_tries(r, store, clock
     assert int(r.hget(keys.job_tries(low), "p0")) == 3
     back = q.take(block_ms=0)  # the low job's task is queued again
     assert back.job_id == low and q.start(back) == ("pilot", 4)
+
+
+def test_a_cancel_or_retry_run_again_for_the_same_request_answers_as_the_first(r, store, clock):
+    """redis-py sends a script again when its reply was lost (service/redis_conn.py): by the
+    request's token that second run reports the first one's success instead of refusing (the API
+    answered 409 to a cancel that had worked); another request is still refused."""
+    job = make_job(store, 2)
+    assert store.cancel(job, token="req-1") == (True, "queued")
+    assert store.cancel(job, token="req-1") == (True, "queued")  # the same request, run again
+    assert store.cancel(job, token="req-2") == (False, "cancelled")
+    assert store.cancel(job) == (False, "cancelled")
+
+    failed = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    assert q.fail(d, "fatal", dead=True) == "dead"
+    assert store.retry(failed, token="req-3") == (True, "failed")
+    queued = q.take(block_ms=0)
+    assert store.retry(failed, token="req-3") == (True, "failed")  # answered, nothing re-queued again
+    assert q.take(block_ms=0) is None and queued.task_id == "p0"
+    assert store.retry(failed, token="req-4") == (False, "pilot")
+
+
+def test_a_cancel_whose_reply_is_lost_is_not_refused_when_redis_py_sends_it_again(r, store, monkeypatch):
+    """The real path: the script runs on the server, the connection drops before its reply is read,
+    redis-py reconnects and sends it again (the client of service.redis_conn.connect)."""
+    import redis.connection
+
+    job = make_job(store, 2)
+    real = redis.connection.AbstractConnection.read_response
+    lost = []
+
+    def read_response(self, *args, **kwargs):
+        reply = real(self, *args, **kwargs)
+        if not lost and isinstance(reply, list) and reply[:1] == [1]:  # TRANSITION's {1, old}
+            lost.append(reply)
+            self.disconnect()
+            raise redis.ConnectionError("connection lost before the reply was read")
+        return reply
+
+    monkeypatch.setattr(redis.connection.AbstractConnection, "read_response", read_response)
+    assert store.cancel(job) == (True, "queued")
+    assert lost and store.get(job).state == "cancelled"
+
+
+def test_a_retry_whose_reply_is_lost_is_not_refused_when_redis_py_sends_it_again(r, store, clock, monkeypatch):
+    import redis.connection
+
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    assert q.fail(d, "fatal", dead=True) == "dead"
+    real = redis.connection.AbstractConnection.read_response
+    lost = []
+
+    def read_response(self, *args, **kwargs):
+        reply = real(self, *args, **kwargs)
+        if not lost and reply == [1, b"failed"]:  # RETRY's {1, old state}
+            lost.append(reply)
+            self.disconnect()
+            raise redis.ConnectionError("connection lost before the reply was read")
+        return reply
+
+    monkeypatch.setattr(redis.connection.AbstractConnection, "read_response", read_response)
+    assert store.retry(job) == (True, "failed")
+    monkeypatch.undo()
+    assert lost and store.get(job).state == "pilot"
+    assert q.take(block_ms=0).task_id == "p0" and q.take(block_ms=0) is None  # queued once
