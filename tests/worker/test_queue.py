@@ -427,47 +427,42 @@ def test_a_cancel_or_retry_run_again_for_the_same_request_answers_as_the_first(r
     assert store.retry(failed, token="req-4") == (False, "pilot")
 
 
-def test_a_cancel_whose_reply_is_lost_is_not_refused_when_redis_py_sends_it_again(r, store, monkeypatch):
-    """The real path: the script runs on the server, the connection drops before its reply is read,
-    redis-py reconnects and sends it again (the client of service.redis_conn.connect)."""
+def drop_reply_once(monkeypatch, is_it) -> list:
+    """Make the first reply for which is_it(reply) holds get lost: read from the socket (the
+    server has run the command), then the connection drops, as in a Redis blip. Returns the list
+    the lost reply is put in."""
     import redis.connection
 
-    job = make_job(store, 2)
     real = redis.connection.AbstractConnection.read_response
     lost = []
 
     def read_response(self, *args, **kwargs):
         reply = real(self, *args, **kwargs)
-        if not lost and isinstance(reply, list) and reply[:1] == [1]:  # TRANSITION's {1, old}
+        if not lost and is_it(reply):
             lost.append(reply)
             self.disconnect()
             raise redis.ConnectionError("connection lost before the reply was read")
         return reply
 
     monkeypatch.setattr(redis.connection.AbstractConnection, "read_response", read_response)
+    return lost
+
+
+def test_a_cancel_whose_reply_is_lost_is_not_refused_when_redis_py_sends_it_again(r, store, monkeypatch):
+    """The real path: the script runs on the server, the connection drops before its reply is read,
+    redis-py reconnects and sends it again (the client of service.redis_conn.connect)."""
+    job = make_job(store, 2)
+    lost = drop_reply_once(monkeypatch, lambda reply: isinstance(reply, list) and reply[:1] == [1])  # {1, old}
     assert store.cancel(job) == (True, "queued")
     assert lost and store.get(job).state == "cancelled"
 
 
 def test_a_retry_whose_reply_is_lost_is_not_refused_when_redis_py_sends_it_again(r, store, clock, monkeypatch):
-    import redis.connection
-
     job = make_job(store, 1)
     q = queue(r, "w1", clock)
     d, _, _ = take_started(q)
     assert q.fail(d, "fatal", dead=True) == "dead"
-    real = redis.connection.AbstractConnection.read_response
-    lost = []
-
-    def read_response(self, *args, **kwargs):
-        reply = real(self, *args, **kwargs)
-        if not lost and reply == [1, b"failed"]:  # RETRY's {1, old state}
-            lost.append(reply)
-            self.disconnect()
-            raise redis.ConnectionError("connection lost before the reply was read")
-        return reply
-
-    monkeypatch.setattr(redis.connection.AbstractConnection, "read_response", read_response)
+    lost = drop_reply_once(monkeypatch, lambda reply: reply == [1, b"failed"])  # RETRY's {1, old state}
     assert store.retry(job) == (True, "failed")
     monkeypatch.undo()
     assert lost and store.get(job).state == "pilot"
