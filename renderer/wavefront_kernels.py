@@ -4,7 +4,7 @@ spawning and shadow rays for every level, without returning to Python between th
 Why: `renderer.tracer` used to run this loop in Python, five calls and a few array fills per
 level. On this 2-core machine each of those returns to Python with the GIL held by the other
 rendering thread about half the time, and a thread that waits for the GIL sleeps and is woken
-again (~25 us on this VM). Measured on the low mountain at 128^2, 1 camera sample a pixel in
+again (~25 us a switch on this VM, from ~780 switches for ~20 ms of extra wall time). Measured on the low mountain at 128^2, 1 camera sample a pixel in
 16^2 tiles: 10.6 ms of CPU on one thread, 30 ms on two (the same work: 2.4x the user time and
 10 ms of kernel time in ~780 context switches), so the second core made small renders 3x
 slower. Here a chunk enters nogil code once and leaves once.
