@@ -53,8 +53,9 @@ from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings, pilot_tasks
 from renderer.scene import load_scene
-from renderer.tasks import default_threads, merge_results, run_tasks, uniform_tasks
+from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings, render_task
+from renderer.workpool import default_threads
 
 ROOT = Path(__file__).parents[1]
 REFERENCE = ROOT / "tests" / "data" / "cornell_reference.npy"

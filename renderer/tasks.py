@@ -7,9 +7,7 @@ does not depend on which thread finished first.
 """
 from __future__ import annotations
 
-import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -19,6 +17,7 @@ from .accel import get_accel
 from .accum import PilotSums, SampleSums
 from .compiled import CompiledScene
 from .tracer import STREAM_FINAL, TaskResult, TraceSettings, render_task
+from .workpool import default_threads, pool
 
 
 @dataclass
@@ -52,13 +51,6 @@ def uniform_tasks(width: int, height: int, spp: int, tile: int = 32, sample_star
         n = px.shape[0]
         tasks.append(Task(px, np.full(n, sample_start, np.int64), np.full(n, spp, np.int64)))
     return tasks
-
-
-def default_threads() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def longest_first(tasks: list, cost_sample: np.ndarray) -> list[int]:
@@ -117,25 +109,11 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
                     failed.append(exc)
                 return
 
-    for f in [_render_pool(threads).submit(worker) for _ in range(min(threads, len(tasks)))]:
+    for f in [pool(threads, "render").submit(worker) for _ in range(min(threads, len(tasks)))]:
         f.result()
     if failed:
         raise failed[0]
     return results
-
-
-def _render_pool(k: int) -> ThreadPoolExecutor:
-    """The process's k rendering threads, started once (a pool per call started them anew for
-    every stage of every job). Callers that overlap share them: their tasks take turns."""
-    with _pools_lock:
-        p = _pools.get(k)
-        if p is None:
-            p = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-render")
-        return p
-
-
-_pools: dict[int, ThreadPoolExecutor] = {}
-_pools_lock = threading.Lock()
 
 
 def merge_results(n_pixels: int, tasks: Iterable[Task], results: Iterable[TaskResult],

@@ -1,4 +1,5 @@
-"""The process's threads for the scheduling stage's array work (rate searches, pilot pooling).
+"""The process's threads: the rendering threads (renderer.tasks.run_tasks) and those for the
+scheduling stage's array work (rate searches, pilot pooling), each a pool started once.
 
 The numba kernels release the GIL and numpy's whole-array passes mostly do, so the scheduling
 stage's independent pieces run on every core: at 1024^2 it took 2-3 s on one core while the
@@ -8,11 +9,10 @@ it, so the plan does not depend on the thread count.
 """
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
-
-from renderer.tasks import default_threads
 
 # below this many pixels the scheduling stage runs on the calling thread: its pieces are then a
 # few ms of work each, and on two threads every return from nogil code may wait for the other
@@ -21,18 +21,28 @@ from renderer.tasks import default_threads
 # 256^2 71 / 58 ms
 MIN_PARALLEL_PIXELS = 1 << 16
 
-_pools: dict[int, ThreadPoolExecutor] = {}
+_pools: dict[tuple[str, int], ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
 
 
-def pool(k: int) -> ThreadPoolExecutor:
-    """The process's pool of k threads, made on first use: a new pool per call started its
-    threads anew three times per scheduling step (~5 ms of the low mountain's ~25 ms at 128^2,
-    measured with cProfile). Pieces run on it must not wait on it themselves (no nesting)."""
+def default_threads() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def pool(k: int, name: str = "sched") -> ThreadPoolExecutor:
+    """The process's pool `name` of k threads, made on first use: a new pool per call started
+    its threads anew three times per scheduling step (~5 ms of the low mountain's ~25 ms at
+    128^2, measured with cProfile), and for every stage of every job in run_tasks. Callers that
+    overlap share a pool: their work takes turns. Pieces run on a pool must not wait on that
+    pool themselves (no nesting): the rendering threads have a pool of their own ("render")."""
     with _pools_lock:
-        p = _pools.get(k)
+        p = _pools.get((name, k))
         if p is None:
-            p = _pools[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="tolfarm-sched")
+            p = _pools[(name, k)] = ThreadPoolExecutor(max_workers=k, thread_name_prefix=f"tolfarm-{name}")
         return p
 
 
