@@ -4,10 +4,10 @@ spawning and shadow rays for every level, without returning to Python between th
 Why: `renderer.tracer` used to run this loop in Python, five calls and a few array fills per
 level. On this 2-core machine each of those returns to Python with the GIL held by the other
 rendering thread about half the time, and a thread that waits for the GIL sleeps and is woken
-again (~25 us a switch on this VM, from ~780 switches for ~20 ms of extra wall time). Measured on the low mountain at 128^2, 1 camera sample a pixel in
-16^2 tiles: 10.6 ms of CPU on one thread, 30 ms on two (the same work: 2.4x the user time and
-10 ms of kernel time in ~780 context switches), so the second core made small renders 3x
-slower. Here a chunk enters nogil code once and leaves once.
+again (~25 us a switch on this VM, from ~780 switches for ~20 ms of extra wall time).
+Measured on the low mountain at 128^2, 1 camera sample a pixel in 16^2 tiles: 10.6 ms of CPU on
+one thread, 30 ms on two (the same work: 2.4x the user time and 10 ms of kernel time in ~780
+context switches), so the second core made small renders 3x slower. Here a chunk enters nogil code once and leaves once.
 
 Every task comes here, pilot tasks too (they keep each level's rows in a typed list for the
 backward pass, as renderer.tracer._pilot_backward does), on the backends numba can call: Embree's
@@ -44,6 +44,14 @@ def _grown(a, cap, keep):
 
 
 @njit(cache=True, nogil=True)
+def _grown_set(rs, cap, keep):
+    """A ray set (trace_levels' 10 arrays) with cap rows each, the first `keep` kept."""
+    return (_grown(rs[0], cap, keep), _grown(rs[1], cap, keep), _grown(rs[2], cap, keep), _grown(rs[3], cap, keep),
+            _grown(rs[4], cap, keep), _grown(rs[5], cap, keep), _grown(rs[6], cap, keep), _grown(rs[7], cap, keep),
+            _grown(rs[8], cap, keep), _grown(rs[9], cap, keep))
+
+
+@njit(cache=True, nogil=True)
 def _intersect(backend, handle, rows, org, d, out):
     if backend == BACKEND_PACKETS:
         intersect_packets(handle, org, d, out)
@@ -74,41 +82,33 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
     _LevelScratch.ensure). Returns (a, b, scratch), the possibly regrown arrays, in the order
     they came in, for the caller to keep for its next chunk.
     """
-    c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_par, c_e = a
-    n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e = b
-    K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val = scratch
+    cur, nxt = a, b
     L = rates.shape[1]
     state = np.zeros(3, np.int64)
     swapped = False
     level = 0
     levels = List()  # pilot only, per level: (parent, e, K, r, root) for the backward pass
     if pilot:
-        count_per_slot(c_root[:n], slot_of_root, psums[4], 0, 1)
+        count_per_slot(cur[7][:n], slot_of_root, psums[4], 0, 1)
     while True:
+        c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_par, c_e = cur
         prim = np.empty(n, np.int32)
         _intersect(backend, handle, rows, c_org[:n], c_dir[:n], prim)
-        cap = n_key.shape[0]
-        if n > cap:  # nxt.ensure(n)
-            cap = max(n, int(1.5 * cap))
-            n_org, n_dir, n_key, n_thr = _grown(n_org, cap, 0), _grown(n_dir, cap, 0), _grown(n_key, cap, 0), \
-                _grown(n_thr, cap, 0)
-            n_wrr, n_wt, n_pdf = _grown(n_wrr, cap, 0), _grown(n_wt, cap, 0), _grown(n_pdf, cap, 0)
-            n_root, n_par, n_e = _grown(n_root, cap, 0), _grown(n_par, cap, 0), _grown(n_e, cap, 0)
-        K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val = _ensure_scratch(n, cap + n, 0, K, r_out, sh_o, sh_d, sh_t,
-                                                                       sh_owner, sh_val)
+        if n > nxt[2].shape[0]:  # nxt.ensure(n)
+            nxt = _grown_set(nxt, max(n, int(1.5 * nxt[2].shape[0])), 0)
+        scratch = _ensure_scratch(n, nxt[2].shape[0] + n, 0, scratch)
         state[:] = 0
-        while not level_kernel(level, n, c_org, c_dir, prim, c_thr, c_wrr, c_wt, c_pdf, c_root, c_key, pilot, c_e,
-                               f_est, slot_of_root, rates, L, max_depth, rr_depth, nee, geo, env, K, r_out,
-                               n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e,
-                               sh_o, sh_d, sh_t, sh_owner, sh_val, rays_of_root, state):
-            keep = state[1]
-            cap = int(1.5 * n_key.shape[0]) + MAX_CHILDREN
-            n_org, n_dir, n_key, n_thr = _grown(n_org, cap, keep), _grown(n_dir, cap, keep), \
-                _grown(n_key, cap, keep), _grown(n_thr, cap, keep)
-            n_wrr, n_wt, n_pdf = _grown(n_wrr, cap, keep), _grown(n_wt, cap, keep), _grown(n_pdf, cap, keep)
-            n_root, n_par, n_e = _grown(n_root, cap, keep), _grown(n_par, cap, keep), _grown(n_e, cap, keep)
-            K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val = _ensure_scratch(n, cap + n, state[2], K, r_out, sh_o,
-                                                                           sh_d, sh_t, sh_owner, sh_val)
+        while True:
+            n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e = nxt
+            K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val = scratch
+            if level_kernel(level, n, c_org, c_dir, prim, c_thr, c_wrr, c_wt, c_pdf, c_root, c_key, pilot, c_e,
+                            f_est, slot_of_root, rates, L, max_depth, rr_depth, nee, geo, env, K, r_out,
+                            n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e,
+                            sh_o, sh_d, sh_t, sh_owner, sh_val, rays_of_root, state):
+                break
+            # out of child rows mid-level: grow, keep what was written, resume where it stopped
+            nxt = _grown_set(nxt, int(1.5 * n_key.shape[0]) + MAX_CHILDREN, state[1])
+            scratch = _ensure_scratch(n, nxt[2].shape[0] + n, state[2], scratch)
         M, n_sh = state[1], state[2]
         if n_sh:
             occl = np.empty(n_sh, np.bool_)
@@ -124,23 +124,11 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
         if M == 0:
             break
         level += 1
-        c_org, n_org = n_org, c_org
-        c_dir, n_dir = n_dir, c_dir
-        c_key, n_key = n_key, c_key
-        c_thr, n_thr = n_thr, c_thr
-        c_wrr, n_wrr = n_wrr, c_wrr
-        c_wt, n_wt = n_wt, c_wt
-        c_pdf, n_pdf = n_pdf, c_pdf
-        c_root, n_root = n_root, c_root
-        c_par, n_par = n_par, c_par
-        c_e, n_e = n_e, c_e
+        cur, nxt = nxt, cur
         swapped = not swapped
         n = M
     if pilot:
         _backward(levels, slot_of_root, L, psums)
-    cur = (c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_par, c_e)
-    nxt = (n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e)
-    scratch = (K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val)
     if swapped:
         return nxt, cur, scratch
     return cur, nxt, scratch
@@ -159,12 +147,12 @@ def _backward(levels, slot_of_root, L, psums):
 
 
 @njit(cache=True, nogil=True)
-def _ensure_scratch(n, n_children, keep, K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val):
-    """_LevelScratch.ensure: capacity for n parents and n_children shadow rays, keeping the first
-    `keep` shadow rows."""
-    cap = K.shape[0]
-    if n > cap:
-        cap = max(n, int(1.5 * cap))
+def _ensure_scratch(n, n_children, keep, scratch):
+    """_LevelScratch.ensure on scratch (trace_levels' 7 arrays): capacity for n parents and
+    n_children shadow rays, keeping the first `keep` shadow rows."""
+    K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val = scratch
+    if n > K.shape[0]:
+        cap = max(n, int(1.5 * K.shape[0]))
         K = np.empty(cap, np.int32)
         r_out = np.empty(cap)
     if n_children > sh_owner.shape[0]:
@@ -178,17 +166,13 @@ def _ensure_scratch(n, n_children, keep, K, r_out, sh_o, sh_d, sh_t, sh_owner, s
 def render_chunk(backend, handle, rows, cam, seed, stream, pixels, first, count, slot_of_root, a, b, scratch, rates,
                  max_depth, rr_depth, nee, geo, env, sums, pilot, psums):
     """One chunk of renderer.tracer.render_task, camera rays to the accumulators (and, pilot,
-    the statistics in psums, as trace_levels takes them): runs (pixels, first sample, samples) (P,) int64, slot_of_root (S,) i32 the
-    task slot of each of the S = sum(count) camera samples; cam = (pos, fwd, right, up (3,) f64,
-    tan_h, tan_v, width, height); sums = SampleSums' arrays in accumulate_samples' order.
-    Returns the ray sets as trace_levels does."""
+    the statistics in psums, as trace_levels takes them): runs (pixels, first sample, samples)
+    (P,) int64, slot_of_root (S,) i32 the task slot of each of the S = sum(count) camera samples;
+    cam = (pos, fwd, right, up (3,) f64, tan_h, tan_v, width, height); sums = SampleSums' arrays
+    in accumulate_samples' order. Returns the ray sets as trace_levels does."""
     S = slot_of_root.shape[0]
-    cap = a[2].shape[0]
-    if S > cap:  # cur.ensure(S)
-        cap = max(S, int(1.5 * cap))
-        a = (_grown(a[0], cap, 0), _grown(a[1], cap, 0), _grown(a[2], cap, 0), _grown(a[3], cap, 0),
-             _grown(a[4], cap, 0), _grown(a[5], cap, 0), _grown(a[6], cap, 0), _grown(a[7], cap, 0),
-             _grown(a[8], cap, 0), _grown(a[9], cap, 0))
+    if S > a[2].shape[0]:  # cur.ensure(S)
+        a = _grown_set(a, max(S, int(1.5 * a[2].shape[0])), 0)
     org, dr, key, thr, w_rr, wt, pdf, root, parent, e = a
     camera_rays_kernel(cam[0], cam[1], cam[2], cam[3], cam[4], cam[5], cam[6], cam[7], seed, stream, pixels,
                        first, count, org, dr, key)
