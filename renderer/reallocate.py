@@ -23,7 +23,9 @@ camera sample), lambda solved so that the image's error, mean_q u_q / N_q, meets
 Unbiased by construction: pixel p's extra count must not depend on its own samples. est_p uses
 only its neighbours; lambda is solved on the pixels of the other checkerboard colour
 ((x + y) mod 2), with their own u_q (an unbiased predictor of their error, since their own counts
-do not depend on their samples either), so p's samples enter nothing that sizes p. Rounding is
+do not depend on their samples either) and their est_q taken over pixels of their own colour
+alone (SAME_COLOUR: p is an edge neighbour of four of them), so p's samples enter nothing that
+sizes p. Rounding is
 stochastic from a fixed sequence of uniforms; the pilot is not in the image.
 """
 from __future__ import annotations
@@ -48,25 +50,36 @@ def first_round(N: np.ndarray, share: float) -> np.ndarray:
     return np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 2)), N), 0).astype(np.int64)
 
 
-def neighbour_mean(u: np.ndarray, ok: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n,) the mean of u over each pixel's 3 x 3 neighbours where ok, the pixel itself left out,
-    and (n,) how many neighbours counted (image order, clipped at the edges)."""
-    U = np.pad(np.where(ok, u, 0.0).reshape(height, width), 1)
-    C = np.pad(ok.astype(np.float64).reshape(height, width), 1)
+# The window of a pixel's estimate: its 3 x 3 neighbours, itself left out. SAME_COLOUR: the window
+# of the other colour's estimates in the lambda solve (reallocate), eight pixels of their own
+# checkerboard colour at distance <= 2, as many as NEIGHBOURS so that the two are as noisy: the
+# four diagonals alone made lambda ask for more samples than the target needs (relMSE over the
+# target, 12-16 seeds, the same first rounds: Cornell 64^2 at 1e-3 0.93 / radiosity box 0.98 /
+# low mountain 64^2 at 2e-4 0.94 / gap_room 32^2 at 2e-3 0.92; these eight 1.00 / 1.01 / 0.98
+# / 0.96, as the eight neighbours did, at the same efficiency within 0.3%)
+NEIGHBOURS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0))
+SAME_COLOUR = ((-1, -1), (-1, 1), (1, -1), (1, 1), (-2, 0), (2, 0), (0, -2), (0, 2))
+
+
+def neighbour_mean(u: np.ndarray, ok: np.ndarray, width: int, height: int,
+                   offsets: tuple = NEIGHBOURS) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) the mean of u over each pixel's neighbours at `offsets` ((dy, dx), |d| <= 2) where
+    ok, and (n,) how many neighbours counted (image order, clipped at the edges)."""
+    U = np.pad(np.where(ok, u, 0.0).reshape(height, width), 2)
+    C = np.pad(ok.astype(np.float64).reshape(height, width), 2)
     su, sc = np.zeros((height, width)), np.zeros((height, width))
-    for dy in range(3):
-        for dx in range(3):
-            if (dy, dx) != (1, 1):
-                su += U[dy:dy + height, dx:dx + width]
-                sc += C[dy:dy + height, dx:dx + width]
+    for dy, dx in offsets:
+        su += U[2 + dy:2 + dy + height, 2 + dx:2 + dx + width]
+        sc += C[2 + dy:2 + dy + height, 2 + dx:2 + dx + width]
     return (su / np.maximum(sc, 1.0)).ravel(), sc.ravel()
 
 
-def estimates(u: np.ndarray, pred: np.ndarray, ok: np.ndarray, width: int, height: int) -> np.ndarray:
-    """est_p (n,) >= 0 from the neighbours' measured u and the plan's pred (module docstring);
-    the plan's own prediction where no neighbour was measured."""
-    w, cnt = neighbour_mean(u, ok, width, height)
-    b, _ = neighbour_mean(pred, ok, width, height)
+def estimates(u: np.ndarray, pred: np.ndarray, ok: np.ndarray, width: int, height: int,
+              offsets: tuple = NEIGHBOURS) -> np.ndarray:
+    """est_p (n,) >= 0 from the neighbours' (at offsets) measured u and the plan's pred (module
+    docstring); the plan's own prediction where no neighbour was measured."""
+    w, cnt = neighbour_mean(u, ok, width, height, offsets)
+    b, _ = neighbour_mean(pred, ok, width, height, offsets)
     window = np.where(cnt > 0, w, pred)
     ratio = np.where((cnt > 0) & (b > 0), pred * w / np.where(b > 0, b, 1.0), pred)
     return np.sqrt(window * ratio)
@@ -177,16 +190,20 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
     ok = count >= 2
     pred = plan.var_sample / (I ** 2 + eps)
     u = np.where(ok, measured_relmse(final, pilot, value_rgb, eps), pred)
-    est = estimates(u, pred, ok, width, height)
-    g = np.sqrt(est / np.maximum(plan.cost_sample, 1.0))
+    cost = np.maximum(plan.cost_sample, 1.0)
+    g = np.sqrt(estimates(u, pred, ok, width, height) / cost)
     idx = np.arange(N1.shape[0])
     colour = (idx % width + idx // width) % 2
     lam = np.zeros(2)
     reached = []
     for c in (0, 1):
-        other = colour != c  # pixels of colour c are sized from the other colour's data only
-        lam[c] = solve_lambda(u[other], N1[other], g[other], target)
-        reached.append(float(np.mean(u[other] / np.maximum(np.maximum(N1[other], lam[c] * g[other]), 1e-300))))
+        # pixels of colour c are sized from the other colour's data only: its u, and g from
+        # estimates over its own colour's pixels (SAME_COLOUR), since an edge neighbour of theirs
+        # is of colour c (with all eight, a firefly there moved lambda, and that pixel's count)
+        other = colour != c
+        g_o = np.sqrt(estimates(u, pred, ok & other, width, height, SAME_COLOUR)[other] / cost[other])
+        lam[c] = solve_lambda(u[other], N1[other], g_o, target)
+        reached.append(float(np.mean(u[other] / np.maximum(np.maximum(N1[other], lam[c] * g_o), 1e-300))))
     jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
     total = np.maximum(N1, np.floor(lam[colour] * g + jitter))
     cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)

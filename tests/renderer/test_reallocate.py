@@ -92,12 +92,16 @@ def test_a_pixels_extra_samples_do_not_depend_on_its_own_samples():
     mu, plan, target = scene(under=1.5)
     x = heavy(rng, mu, 4)
     base, _ = second_round(x, mu, plan, target)
-    for p in (0, 17, 136, 255):
-        y = x.copy()
-        y[p] *= 40.0  # a firefly in pixel p
-        moved, _ = second_round(y, mu, plan, target)
-        assert moved[p] == base[p]
-        assert moved.sum() != base.sum()
+    # every pixel, darkened to 0 and made a firefly: when the other colour's lambda took its
+    # estimates over all eight neighbours, 86 of these 512 moved the pixel's own count
+    for p in range(W * H):
+        for f in (0.0, 40.0, 1e3):
+            y = x.copy()
+            y[p] *= f
+            moved, _ = second_round(y, mu, plan, target)
+            assert moved[p] == base[p], (p, f)
+            if f == 40.0:
+                assert moved.sum() != base.sum()
 
 
 def _two_round_means(rule, seeds: int) -> tuple[np.ndarray, np.ndarray]:
