@@ -274,8 +274,9 @@ def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[T
     (sum N_p C_p), or into job.min_tasks tasks where that makes them smaller.
 
     Pixels go in tile order (neighbours share a task: coherent rays, cheap transfers); a task
-    closes when its predicted cost reaches task_rays, so a tile with bright edges is cut into
-    fewer pixels per task; a pixel whose own budget exceeds a task is cut into sample ranges.
+    closes when its predicted cost reaches the stage's cost over that many tasks, so a tile with
+    bright edges is cut into fewer pixels per task; a pixel whose own budget exceeds a task is
+    cut into sample ranges.
     """
     N = final_samples(plan, job)
     return cut_tasks(N, np.zeros_like(N), plan, width, height, job)
@@ -294,7 +295,12 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     order = np.concatenate(tile_pixels(width, height, job.tile))
     N = N[order]
     cost = np.maximum(plan.cost_sample[order], 1.0)
-    size = min(job.task_rays, max(float(np.sum(N * cost)) / job.min_tasks, job.min_task_rays, 1.0))  # rays per task
+    total = float(np.sum(N * cost))
+    size = min(job.task_rays, max(total / job.min_tasks, job.min_task_rays, 1.0))  # rays per task, at most
+    # ... evened out over the ceil(total / size) tasks that makes: the last task was a remainder,
+    # and a small stage's two tasks one of 40k and one of 10k rays, which left a core idle (the
+    # low mountain's top-up at 128^2, relMSE 1e-3: 5.9 ms on two threads, as on one)
+    size = max(total / max(np.ceil(total / size), 1.0), 1.0)
     per_piece = np.maximum(1, np.floor(size / cost)).astype(np.int64)
     pieces = -(-N // per_piece)
     piece_px = np.repeat(np.arange(order.shape[0]), pieces)

@@ -101,6 +101,12 @@ def test_final_tasks_balance_predicted_cost(scene):
     # ... but not into tasks below min_task_rays, whose own overhead they would not repay
     floor = dataclasses.replace(job, min_tasks=64, min_task_rays=stage_rays / 8)
     assert 7 <= len(final_tasks(plan, W, H, floor)) <= 9
+    # the tasks share the stage evenly: 1.25 tasks' worth is two halves, not a task and a quarter
+    # (which left one core idle for most of a small top-up)
+    two = final_tasks(plan, W, H, dataclasses.replace(job, task_rays=stage_rays / 1.25, min_tasks=1,
+                                                       min_task_rays=0.0))
+    costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in two])
+    assert len(two) == 2 and costs.min() > 0.4 * stage_rays, costs / stage_rays
 
 
 @pytest.mark.parametrize("name", ["cornell", "mountain_low", "mountain_high", "radiosity_box", "gap_room"])
