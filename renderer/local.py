@@ -21,6 +21,11 @@ from .verify import Verdict
 # "topup" (the verification round's tasks, renderer.verify)
 Progress = Callable[[str, Task, TaskResult, list[Task]], None]
 
+# the stages a job's summary times (summary["times_s"], seconds, besides "total"), in order: the
+# pilot's rounds, scheduling (the plan and the final cut), the final stage, and the verification
+# round (check and top-up, or the second of two final rounds)
+STAGES = ("pilot", "scheduling", "final", "verify")
+
 
 @dataclass
 class LocalResult:
@@ -68,7 +73,6 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     merge_results(W * H, ttasks, tres, into=(fsums, None))
     t4 = time.perf_counter()
     out = assemble(fsums, sched, job, W, H)
-    times = {"pilot": t1 - t0, "scheduling": t2 - t1, "final": t3 - t2, "verify": t4 - t3,
-             "total": time.perf_counter() - t0}
+    times = {**dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3))), "total": time.perf_counter() - t0}
     return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums, verdict=verdict,
                        summary=summary(sched, psums, fsums, times, verdict))

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 from renderer.budget import BudgetSettings
+from renderer.local import STAGES
 
 from . import summary
 
@@ -282,7 +283,7 @@ def _cost(data: dict, figs: dict) -> list[str]:
         med = ", ".join(f"{k} {h['median']:.2f} ({h['split']:.0%} split, {h['roulette']:.0%} RR)"
                         for k, h in c["rates"].items()) or "none (L = 0)"
         t = c["times_s"]
-        wall = t.get("total") or sum(t.get(k, 0.0) for k in ("pilot", "scheduling", "final", "verify"))
+        wall = t.get("total") or sum(t.get(k, 0.0) for k in STAGES)
         rows.append([sc["name"], f"{c['tolerance']:g}", _share(t["pilot"] / wall), _share(t.get("verify", 0.0) / wall),
                      f"{rp['uniform']:.2f}",
                      f"{rp['pilot']:.2f}", f"{rp['final']:.2f}", str(c["levels"]), med,
@@ -338,7 +339,7 @@ def _scaling(data: dict, figs: dict) -> list[str]:
               "final stage's, both rounds, against uniform's):", ""]
         L += _table(["size", "pilot s", "scheduling s", "final s", "verification round s (check + top-up)",
                      "pilot + scheduling, share of uniform's time", "rays M: uniform / pilot / final"],
-                    [[f"{r['size']}^2", *(f"{r['tolfarm_stages_s'][k]:.3g}" for k in ("pilot", "scheduling", "final", "verify")),
+                    [[f"{r['size']}^2", *(f"{r['tolfarm_stages_s'][k]:.3g}" for k in STAGES),
                       f"{(r['tolfarm_stages_s']['pilot'] + r['tolfarm_stages_s']['scheduling']) / r['uniform_s']:.0%}",
                       f"{r['uniform_rays'] / 1e6:.3g} / {r['tolfarm_pilot_rays'] / 1e6:.3g} / "
                       f"{r['tolfarm_final_rays'] / 1e6:.3g}"] for r in staged]) + [""]

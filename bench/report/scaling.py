@@ -22,6 +22,7 @@ import httpx
 import numpy as np
 
 from renderer.accel import Accel
+from renderer.local import STAGES
 from service.cli_farm import _stop_all  # workers and API first, Redis last
 
 from . import curves, scenes
@@ -176,7 +177,7 @@ def _stages(tol: list) -> dict:
     """Median seconds of each stage of the tolerance runs (renderer.local's times) and their rays:
     where the time goes when tolfarm is slower than uniform."""
     times = [r.summary["times_s"] for r, _ in tol]
-    return {"tolfarm_stages_s": {k: statistics.median(t[k] for t in times) for k in ("pilot", "scheduling", "final", "verify")},
+    return {"tolfarm_stages_s": {k: statistics.median(t[k] for t in times) for k in STAGES},
             "tolfarm_pilot_rays": statistics.median(r.summary["pilot"]["rays"] for r, _ in tol),
             "tolfarm_final_rays": statistics.median(r.summary["final"]["rays"] for r, _ in tol)}
 
