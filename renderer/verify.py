@@ -24,7 +24,8 @@ uniforms that knows nothing of the samples): most pixels of a sky-lit scene sit 
 where ceil() turned a 10% top-up into 50-100% (the high mountain at relMSE 4e-3 landed at 0.82).
 
 Unbiased by construction: pixel p's extra samples use k computed WITHOUT pixel p's own final
-samples (leave one out: p's terms are taken out of both sums). Its extra count is then independent
+samples (leave one out: p's terms are taken out of both sums, and its weight out of the plan's
+figure, since pixel_relative's weights scale with the pixels' measured values). Its extra count is then independent
 of its own samples, and the mean of N_p + extra_p independent samples, whose number does not depend
 on their values, is unbiased. A stopping rule that looked at the pixel's own samples would not be
 (a pixel that came out dark would get more samples, pulling its mean up).
@@ -182,10 +183,14 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     k = M / P
     f = k * predicted / target
-    # leave one out: pixel p's factor without its own final samples (exact, vectorised)
+    # leave one out: pixel p's factor without its own final samples (exact, vectorised). Its own
+    # weight leaves the plan's figure too: pixel_relative's weights scale with the measured
+    # values (error_weights), and with e_p in it a firefly in p moved p's own count
     with np.errstate(divide="ignore", invalid="ignore"):
         k_p = (M - meas) / (P - pred)
-    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted / target
+    own = e * plan.var_pixel
+    predicted_p = (float(np.sum(own)) - own) / max(n - 1, 1)
+    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted_p / target
     f_p = np.minimum(f_p, settings.max_factor)
     grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
     u = np.random.default_rng(ROUNDING_SEED).random(n)

@@ -102,6 +102,31 @@ def test_a_pixels_extra_samples_do_not_depend_on_its_own_samples():
         assert moved.ratio > base.ratio and moved.samples > base.samples
 
 
+def test_own_samples_stay_out_where_the_weights_come_from_the_values():
+    """pixel_relative's weights scale with the measured pixel values (error_weights), its own
+    among them: its weight must leave the plan's figure with its terms (with it in, 104 of these
+    300 darkened or brightened pixels moved their own count)."""
+    rng = np.random.default_rng(4)
+    mu, plan, _, _ = setup(n=100, under=1.3)
+    x = heavy(rng, mu, 4)
+
+    def weights(s):
+        return 1.0 / (0.05 * np.maximum(s.image().mean(axis=1), 0.1)) ** 2
+
+    def run(x):
+        s = sums_of(x)
+        # a target the round tops up to ~1.6x: neither nothing nor the max_factor cap
+        return verify(s, plan, weights(s), 0.17 * float(np.mean(weights(s0) * plan.var_pixel)), BudgetSettings())
+    s0 = sums_of(x)
+    base = run(x)
+    assert 1.3 < base.factor < 2.0 and base.samples > 0
+    for p in range(100):
+        for f in (0.0, 40.0, 1e3):
+            y = x.copy()
+            y[p] *= f
+            assert run(y).extra[p] == base.extra[p], (p, f)
+
+
 def _topped_up_means(rule, seeds: int) -> np.ndarray:
     """(seeds, n) pixel means after the round, `rule(sums, plan, weight, target) -> extra (n,)`."""
     mu, plan, weight, target = setup(n=64, N=4, under=2.0)
