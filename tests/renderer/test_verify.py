@@ -215,3 +215,39 @@ def test_image_relmse_is_measured_per_channel():
     channels = verify(sums, plan, weight, target, BudgetSettings(), relmse_eps=eps)
     assert 0.8 < scalar.ratio < 1.25
     assert 2.4 < channels.ratio < 3.6 and channels.samples > 0
+
+
+def _scaled(sums: SampleSums, p: int, f: float) -> SampleSums:
+    """A copy of sums with every sample of pixel p multiplied by f."""
+    out = SampleSums(**{k: v.copy() for k, v in vars(sums).items()})
+    for name, power in (("sum_rgb", 1), ("sum2_rgb", 2), ("mean", 1), ("m2", 2), ("odd_sum_rgb", 1),
+                        ("odd_sum2_rgb", 2)):
+        getattr(out, name)[p] *= f ** power
+    return out
+
+
+@pytest.mark.parametrize("mode,value", [("image_relmse", 4e-3), ("pixel_relative", 0.05), ("pixel_absolute", 0.01)])
+def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
+    """The property both rounds rest on, through renderer.job.check as the local renderer and the
+    farm call it, on a real render (Cornell 24^2): darken a pixel's final samples to 0 or make
+    them a firefly, and its own extra count stays (a leak through the weights or the multipliers
+    would move it; two were found this way)."""
+    from renderer.job import final_tasks, pilot_tasks, schedule
+    from renderer.tasks import merge_results, run_tasks
+    W = H = 24
+    scene = example_scene("cornell", W)
+    job = JobSettings(tolerance=Tolerance(mode=mode, value=value), verify=VerifySettings(slack=0.0))
+    pt = pilot_tasks(W, H, job)
+    psums, tree = merge_results(W * H, pt, run_tasks(scene, pt, seed=5), levels=len(job.pilot_rates))
+    sched = schedule(psums, tree, W, H, job)
+    ft = final_tasks(sched.plan, W, H, job)
+    fsums, _ = merge_results(W * H, ft, run_tasks(scene, ft, seed=5))
+    base = check(fsums, psums, sched.plan, sched.stats.I, job, W, H)
+    assert base.samples > 0, "the round must top something up for the test to mean anything"
+    moved = 0
+    for p in np.random.default_rng(0).choice(W * H, 48, replace=False).tolist() + [0, W - 1, W * H - 1]:
+        for f in (0.0, 30.0):
+            v = check(_scaled(fsums, p, f), psums, sched.plan, sched.stats.I, job, W, H)
+            assert v.extra[p] == base.extra[p], (p, f)
+            moved += int(not np.array_equal(v.extra, base.extra))
+    assert moved > 0  # the perturbations do reach the other pixels' counts
