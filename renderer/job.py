@@ -6,10 +6,10 @@ scheduling step (`schedule`) turns the merged pilot sums into a Plan (rates and 
 per pixel, renderer.budget) and `final_tasks` cuts the final work into tasks of about equal
 predicted cost; stage 2 renders them; `check` (renderer.verify) measures the final samples'
 spread against the plan and, where the image falls short of the tolerance, `topup_tasks` adds
-samples in one more round; `assemble` merges them into the image. An image_relmse job's stage 2
-renders about half the plan, and `check` allocates the rest from what it measured
-(renderer.reallocate): the plan's N comes from a 4-8 sample pilot, the second round's from tens
-to hundreds of final samples per pixel.
+samples in one more round; `assemble` merges them into the image. An image_relmse or
+pixel_relative job's stage 2 renders about half the plan, and `check` allocates the rest from what
+it measured (renderer.reallocate): the plan's N comes from a 2-8 sample pilot, the second round's
+from tens to hundreds of final samples per pixel.
 
 The pilot's samples are not merged into the image: N depends on the pilot's values, so any
 weight between pilot and final samples would depend on them too (method.md (h), hard case 14).
@@ -38,9 +38,9 @@ N is the final word. An image_relmse job in two rounds (renderer.reallocate) all
 half from the final samples, and there the bigger pilot did not pay (Cornell / radiosity box
 128^2 at relMSE 1e-3, 8 seeds, relMSE x rays pilot included: 4 samples 0.0220 / 0.0300, 6
 samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so for those it grows beyond
-pilot_spp for the pixel modes and one-round jobs only (not `may_take_two_rounds`); a job that may
-take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by the same rule
-(`first_pilot_spp`), where a small final stage made the 4-sample pilot a large share of the job. Unbiased by construction: the decision looks only
+pilot_spp for the pixel modes and one-round jobs only (not `small_first_pilot`); an image_relmse
+job that may take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by
+the same rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large share of the job. Unbiased by construction: the decision looks only
 at pilot samples, and no pilot sample ever enters the image; the final samples are independent of
 it given the plan.
 """
@@ -57,7 +57,7 @@ from .pooling import kish_hits
 from .rates import RateSettings
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
-from .reallocate import first_round, measured_var_sample, reallocate
+from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
 from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
 
 
@@ -165,7 +165,7 @@ def pilot_spp_of(samples: SampleSums) -> int:
 def first_pilot_spp(job: JobSettings) -> int:
     """Camera samples per pixel of the pilot's first round: pilot_spp, or for a job that may take
     two rounds min(two_round_start_spp, pilot_spp), which the cost rule grows to pilot_spp."""
-    return min(job.two_round_start_spp, job.pilot_spp) if may_take_two_rounds(job) else job.pilot_spp
+    return min(job.two_round_start_spp, job.pilot_spp) if small_first_pilot(job) else job.pilot_spp
 
 
 def pilot_rounds(spp: int, job: JobSettings) -> int:
@@ -213,7 +213,7 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    cost_cap = job.pilot_spp if may_take_two_rounds(job) else job.cost_pilot_spp
+    cost_cap = job.pilot_spp if small_first_pilot(job) else job.cost_pilot_spp
     pays = (spp < cost_cap
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
@@ -245,11 +245,22 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
 
 
 def may_take_two_rounds(job: JobSettings) -> bool:
-    """Whether the job's final stage may be two rounds (two_rounds, given a plan): image_relmse
-    with the round on and a first-round share below 1. Where not, the plan's N is what the final
-    stage renders."""
+    """Whether the job's final stage may be two rounds (two_rounds, given a plan): image_relmse,
+    or pixel_relative where verify.relative_rounds, with the round on and a first-round share
+    below 1. Where not, the plan's N is what the final stage renders."""
     v = job.verify
-    return v.enabled and v.share < 1.0 and job.tolerance.mode == "image_relmse"
+    mode = job.tolerance.mode
+    return v.enabled and v.share < 1.0 and (mode == "image_relmse" or (mode == "pixel_relative" and v.relative_rounds))
+
+
+def small_first_pilot(job: JobSettings) -> bool:
+    """Whether the pilot starts at two_round_start_spp and grows by the cost rule only up to
+    pilot_spp: an image_relmse job that may take two rounds (module docstring). A pixel_relative
+    job keeps the one-round pilot even in two rounds: its second round sizes each pixel from its
+    neighbours, and a 2-sample pilot that misses a pixel's variance leaves the first round too
+    small to show it (tried: the radiosity box under pixel_absolute, one seed of four 100x the
+    target in (error / target)^2)."""
+    return may_take_two_rounds(job) and job.tolerance.mode == "image_relmse"
 
 
 def second_round_for(N: np.ndarray, job: JobSettings) -> bool:
@@ -332,6 +343,9 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value)
     first = final_samples(plan, job)
+    if job.tolerance.mode == "pixel_relative":
+        extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)
+        return Verdict(first, extra, float("nan"), float("nan"), int(np.sum(final.count >= 2)))
     extra, _ = reallocate(final, pilot, first, plan, I, value, width, height, job.tolerance.value,
                           job.budget, job.verify.max_factor)
     # reported as the one-round check does: measured over predicted error of the first round

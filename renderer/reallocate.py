@@ -209,3 +209,29 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
     cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
     extra = np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
     return extra, float(np.mean(reached)) if reached else 0.0
+
+
+def resize_pixels(final: SampleSums, N1: np.ndarray, plan: Plan, width: int, height: int,
+                  budget: BudgetSettings, max_factor: float) -> np.ndarray:
+    """extra (n,) int64: the second round of a pixel_relative job, each pixel topped up to the
+    camera samples its target tau_p (Plan.tau) asks for, est_p / tau_p samples with est_p from
+    its neighbours' measured variance per sample and the plan's shape (`estimates`, on the
+    variance over tau: samples needed, which the relative targets make as smooth across the image
+    as image_relmse's relMSE), at least N1_p, at most max_factor x its planned N and n_max.
+
+    Unbiased as reallocate is: est_p rests on the neighbours' samples and the plan (the pilot),
+    tau on the pilot; no multiplier couples the pixels. final: the first round's merged sums.
+    Each pixel meets its target on average over the neighbours' noise only where that noise is
+    moderate: first rounds of 16 heavy-tailed samples (lognormal(0, 1)) left the mean (error /
+    target)^2 at 1.2-1.5 (lognormal(0, 0.5): 1.02-1.10; tests/renderer/test_reallocate.py). On
+    the example scenes it was 0.87-1.03 (VerifySettings.relative_rounds)"""
+    ok = final.count >= 2
+    tau = np.maximum(plan.tau, np.finfo(float).tiny)
+    pred = plan.var_sample / tau
+    u = np.where(ok, final.variance() / tau, pred)
+    need = estimates(u, pred, ok, width, height)
+    jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
+    with np.errstate(over="ignore"):  # clipped to the cap below
+        total = np.maximum(N1, np.floor(need + jitter))
+    cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
+    return np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)

@@ -35,8 +35,10 @@ One round only: the top-up's samples are not checked again, so the cost is bound
 
 image_relmse jobs run the final stage as the first of two rounds instead (VerifySettings.share of
 the plan, renderer.reallocate): the round then allocates the rest pixel by pixel from what the
-first round measured, not by one image-wide factor. This module's rule serves the pixel modes
-(whose per-pixel targets a neighbourhood's measured spread would blur at edges) and share = 1.
+first round measured, not by one image-wide factor; so do pixel_relative jobs
+(VerifySettings.relative_rounds, renderer.reallocate.resize_pixels), whose targets scale with
+the pixel. This module's rule serves pixel_absolute (whose targets do not, so the samples a pixel
+needs jump across edges, which a neighbourhood's measured spread would blur) and share = 1.
 """
 from __future__ import annotations
 
@@ -70,6 +72,19 @@ class VerifySettings:
     # Measured (bench/two_round_study.py, efficiency in rays at equal relMSE over the one-round
     # product, 3-4 seeds): Cornell +11%, radiosity box +12%, low mountain +3%, gap_room +6%
     share: float = 0.5
+    # ... and pixel_relative too, its second round sized pixel by pixel from the neighbours'
+    # measured spread (renderer.reallocate.resize_pixels). The one-round rule only adds samples,
+    # and pixel_relative's plan over-delivers by design (targets on a low bound of I, the Jensen
+    # factor). Measured (64^2, gap_room 32^2; tolerances asking ~16 / ~64 samples in the median
+    # pixel; mean over sized pixels of (error / target)^2 against a 2048-spp reference, 4-6 seeds;
+    # median wall time), one round -> two: Cornell 0.73 / 0.85 -> 0.94 / 1.03 in 97 / 315 -> 87 /
+    # 213 ms, radiosity box 0.71 / 0.75 -> 0.96 / 0.95 in 692 / 953 -> 646 / 804 ms, gap_room
+    # 0.84 / 0.83 -> 0.96 / 0.87 in 82 / 143 -> 42 / 123 ms, low mountain 0.86 / 0.79 -> 0.95 /
+    # 0.95 in 45 / 128 -> 40 / 106 ms, high mountain 0.84 / 0.85 -> 0.97 / 0.95 in 84 / 233 -> 83
+    # / 203 ms. Not pixel_absolute: its targets do not scale with the pixel, so the samples a
+    # pixel needs jump across edges and the neighbours' figure misleads (Cornell: 25% faster, but
+    # one radiosity-box seed in four 100x its target with a 2-sample pilot, 20% slower with 4)
+    relative_rounds: bool = True
     # ... where the plan has at least this many camera samples per pixel on average: a small
     # final stage loses more to a second round of tasks than better allocation gives it back (low
     # mountain 128^2 at 1e-3, ~4 per pixel: 0.26x uniform's speed in two rounds, 0.28x in one;

@@ -9,7 +9,7 @@ import pytest
 from renderer.accum import SampleSums
 from renderer.budget import BudgetSettings
 from renderer.pilot import LevelStats
-from renderer.reallocate import first_round, reallocate, solve_lambda
+from renderer.reallocate import first_round, reallocate, resize_pixels, solve_lambda
 
 from test_verify import SIGMA2, heavy, make_plan, sums_of, z_of
 
@@ -132,7 +132,54 @@ def test_the_two_round_image_is_unbiased_and_the_z_test_catches_a_rule_that_is_n
     assert abs(z_of(biased, mu)) > 6.0  # the same test has the power to see the bias it guards against
 
 
-def test_two_rounds_only_for_image_relmse_plans_big_enough_to_repay_them():
+def resized(x: np.ndarray, plan, max_factor: float = 4.0) -> np.ndarray:
+    """pixel_relative's second round (resize_pixels) after first-round samples x (n, k)."""
+    return resize_pixels(sums_of(x), np.full(x.shape[0], x.shape[1], np.int64), plan, W, H, BudgetSettings(),
+                         max_factor)
+
+
+def test_a_pixel_relative_round_gives_each_pixel_what_its_target_asks():
+    """The plan predicted half the variance (tau = its variance of the mean at N = 32): the true
+    need is 64 samples a pixel, which the round reaches from the neighbours' spread after a
+    first round of 16 (samples mu x lognormal(0, 0.5): a moderate tail; with lognormal(0, 1)'s the
+    16 samples' variances are so skewed that (error / target)^2 came out 1.2-1.5, the noise of the
+    neighbours' figure); a plan that over-predicted keeps the first round (the round never
+    takes samples away)."""
+    rng = np.random.default_rng(6)
+    s2 = np.exp(0.25) - 1.0  # variance of lognormal(0, 0.5) / e^(1/8)
+    mu, _, _ = scene()
+    plan = make_plan(np.full(mu.size, 32), mu ** 2 * s2 / 32 / 2.0)
+
+    def samples(k):
+        return mu[:, None] * rng.lognormal(0.0, 0.5, (mu.size, k)) / np.exp(0.125)
+    for _ in range(3):
+        total = 16 + resized(samples(16), plan)
+        assert total.dtype == np.int64 and 0.85 < total.mean() / 64 < 1.15
+        assert 0.85 < np.mean(mu ** 2 * s2 / total / plan.tau) < 1.2  # mean (error / target)^2
+    over = make_plan(np.full(mu.size, 32), mu ** 2 * s2 / 32 * 4.0)  # needs 8, has 16
+    assert resized(samples(16), over).mean() < 1.0
+    assert (16 + resized(samples(16), plan, max_factor=1.5)).max() <= 48
+
+
+def test_a_pixel_relative_round_never_sizes_a_pixel_by_its_own_samples():
+    rng = np.random.default_rng(7)
+    mu, plan, _ = scene(under=1.5)
+    x = heavy(rng, mu, 4)
+    base = resized(x, plan)
+    for p in range(W * H):
+        for f in (0.0, 40.0):
+            y = x.copy()
+            y[p] *= f
+            moved = resized(y, plan)
+            assert moved[p] == base[p], (p, f)
+
+
+def test_the_pixel_relative_two_round_image_is_unbiased():
+    means, mu = _two_round_means(lambda x, mu, plan, target: resized(x, plan), 1500)
+    assert abs(z_of(means, mu)) < 4.0
+
+
+def test_two_rounds_only_for_image_relmse_and_pixel_relative_plans_big_enough_to_repay_them():
     from renderer.budget import Tolerance
     from renderer.job import JobSettings, final_samples, two_rounds
     from renderer.verify import VerifySettings
@@ -141,6 +188,9 @@ def test_two_rounds_only_for_image_relmse_plans_big_enough_to_repay_them():
     big, small = make_plan(np.full(64, 40), np.ones(64)), make_plan(np.full(64, 4), np.ones(64))
     assert two_rounds(big, job) and final_samples(big, job).sum() < 0.6 * big.N.sum()
     assert not two_rounds(small, job) and np.array_equal(final_samples(small, job), small.N)
+    relative = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05))
+    assert two_rounds(big, relative) and not two_rounds(small, relative)
+    assert not two_rounds(big, JobSettings(tolerance=relative.tolerance, verify=VerifySettings(relative_rounds=False)))
     for other in (JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.1)),
                   JobSettings(tolerance=job.tolerance, verify=VerifySettings(share=1.0)),
                   JobSettings(tolerance=job.tolerance, verify=VerifySettings(enabled=False))):

@@ -232,7 +232,7 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
     farm call it, on a real render (Cornell 24^2): darken a pixel's final samples to 0 or make
     them a firefly, and its own extra count stays (a leak through the weights or the multipliers
     would move it; two were found this way)."""
-    from renderer.job import final_tasks, pilot_tasks, schedule
+    from renderer.job import final_tasks, pilot_tasks, schedule, two_rounds
     from renderer.tasks import merge_results, run_tasks
     W = H = 24
     scene = example_scene("cornell", W)
@@ -244,6 +244,7 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
     fsums, _ = merge_results(W * H, ft, run_tasks(scene, ft, seed=5))
     base = check(fsums, psums, sched.plan, sched.stats.I, job, W, H)
     assert base.samples > 0, "the round must top something up for the test to mean anything"
+    assert two_rounds(sched.plan, job) == (mode != "pixel_absolute")  # each rule of the round
     moved = 0
     for p in np.random.default_rng(0).choice(W * H, 48, replace=False).tolist() + [0, W - 1, W * H - 1]:
         for f in (0.0, 30.0):
