@@ -345,18 +345,19 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     first = final_samples(plan, job)
     if job.tolerance.mode == "pixel_relative":
         extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)
-        return Verdict(first, extra, float("nan"), float("nan"), int(np.sum(final.count >= 2)))
-    extra, _ = reallocate(final, pilot, first, plan, I, value, width, height, job.tolerance.value,
-                          job.budget, job.verify.max_factor)
+    else:
+        extra, _ = reallocate(final, pilot, first, plan, I, value, width, height, job.tolerance.value,
+                              job.budget, job.verify.max_factor)
     # reported as the one-round check does: measured over predicted error of the first round
-    # (pixels with >= 2 samples), and that round's measured relMSE over the target
+    # (pixels with >= 2 samples), and that round's measured figure (relMSE, or mean (error /
+    # target)^2) over the target
     ok = (final.count >= 2) & (plan.var_sample > 0)
     n1 = np.maximum(first, 1)
     meas = measured_terms(final, weight, eps, value)
     pred = weight * plan.var_pixel * plan.N / n1  # the plan's variance (Jensen factor in) at N1 samples
     P = float(pred[ok].sum())
     ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")
-    return Verdict(first, extra, ratio, float(np.mean(meas)) / job.tolerance.value, int(ok.sum()))
+    return Verdict(first, extra, ratio, float(np.mean(meas)) / target_figure(job.tolerance), int(ok.sum()))
 
 
 @dataclass
