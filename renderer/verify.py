@@ -82,8 +82,9 @@ class VerifySettings:
     # 0.84 / 0.83 -> 0.96 / 0.87 in 82 / 143 -> 42 / 123 ms, low mountain 0.86 / 0.79 -> 0.95 /
     # 0.95 in 45 / 128 -> 40 / 106 ms, high mountain 0.84 / 0.85 -> 0.97 / 0.95 in 84 / 233 -> 83
     # / 203 ms. Not pixel_absolute: its targets do not scale with the pixel, so the samples a
-    # pixel needs jump across edges and the neighbours' figure misleads (Cornell: 25% faster, but
-    # one radiosity-box seed in four 100x its target with a 2-sample pilot, 20% slower with 4)
+    # pixel needs jump across edges and the neighbours' figure misleads (the same rule, the same
+    # runs: Cornell 24-40% less time and the mountains 5-17%, but gap_room's mean (error /
+    # target)^2 1.43-1.59 against 1.00-1.04, and the radiosity box 12% more time at ~16 samples)
     relative_rounds: bool = True
     # ... where the plan has at least this many camera samples per pixel on average: a small
     # final stage loses more to a second round of tasks than better allocation gives it back (low
