@@ -34,7 +34,7 @@ import numpy as np
 
 from .accum import SampleSums, rgb_variance
 from .budget import BudgetSettings, Plan
-from .reallocate_kernels import error_terms
+from .reallocate_kernels import error_terms, estimates_into
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -77,12 +77,15 @@ def neighbour_mean(u: np.ndarray, ok: np.ndarray, width: int, height: int,
 def estimates(u: np.ndarray, pred: np.ndarray, ok: np.ndarray, width: int, height: int,
               offsets: tuple = NEIGHBOURS) -> np.ndarray:
     """est_p (n,) >= 0 from the neighbours' (at offsets) measured u and the plan's pred (module
-    docstring); the plan's own prediction where no neighbour was measured."""
-    w, cnt = neighbour_mean(u, ok, width, height, offsets)
-    b, _ = neighbour_mean(pred, ok, width, height, offsets)
-    window = np.where(cnt > 0, w, pred)
-    ratio = np.where((cnt > 0) & (b > 0), pred * w / np.where(b > 0, b, 1.0), pred)
-    return np.sqrt(window * ratio)
+    docstring); the plan's own prediction where no neighbour was measured. In numbers: w and b
+    the means of u and pred over the neighbours where ok (neighbour_mean), window = w and ratio =
+    pred w / b where any counted (ratio = pred where b = 0), est = sqrt(window ratio); computed
+    in one pass (reallocate_kernels.estimates_into, the same bytes)."""
+    out = np.empty(u.shape[0])
+    estimates_into(np.ascontiguousarray(u, np.float64), np.ascontiguousarray(pred, np.float64),
+                   np.ascontiguousarray(ok, np.bool_), int(width), int(height),
+                   np.asarray(offsets, np.int64).reshape(-1, 2), out)
+    return out
 
 
 # Degrees of freedom of the neighbours' estimate in the error map's variance (measured_var_sample):

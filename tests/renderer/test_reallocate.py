@@ -263,3 +263,27 @@ def test_a_pixels_relmse_is_measured_across_its_halves():
     v = pixel_values(SampleSums.zeros(mu.size), few)
     np.testing.assert_array_equal(measured_relmse(few, SampleSums.zeros(mu.size), v, eps),
                                   np.mean(few.variance_rgb() / (v ** 2 + eps), axis=1))
+
+
+def _estimates_numpy(u, pred, ok, width, height, offsets):
+    """reallocate.estimates as numpy passes (the expression its kernel replaces)."""
+    from renderer.reallocate import neighbour_mean
+    w, cnt = neighbour_mean(u, ok, width, height, offsets)
+    b, _ = neighbour_mean(pred, ok, width, height, offsets)
+    window = np.where(cnt > 0, w, pred)
+    ratio = np.where((cnt > 0) & (b > 0), pred * w / np.where(b > 0, b, 1.0), pred)
+    return np.sqrt(window * ratio)
+
+
+@pytest.mark.parametrize("shape", [(16, 16), (7, 3), (1, 9), (5, 1), (1, 1)])
+def test_the_estimates_kernel_gives_the_numpy_expressions_bytes(shape):
+    from renderer.reallocate import NEIGHBOURS, SAME_COLOUR, estimates
+    H_, W_ = shape
+    rng = np.random.default_rng(8)
+    n = W_ * H_
+    u = rng.lognormal(0.0, 2.0, n) * (rng.random(n) < 0.9)
+    pred = rng.lognormal(0.0, 1.0, n) * (rng.random(n) < 0.8)
+    for ok in (rng.random(n) < 0.7, np.ones(n, bool), np.zeros(n, bool)):
+        for offsets in (NEIGHBOURS, SAME_COLOUR):
+            got = estimates(u, pred, ok, W_, H_, offsets)
+            assert np.array_equal(got, _estimates_numpy(u, pred, ok, W_, H_, offsets)), (ok.mean(), offsets)
