@@ -225,15 +225,18 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
 
 
 @pytest.mark.timeout(300)
-def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit(farm, r):
+@pytest.mark.parametrize("mode,value", [("image_relmse", 0.02), ("pixel_relative", 0.2)])
+def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit(farm, r, mode, value):
     """gap_room under-predicts its error (the pilot misses rare paths through the gap): after the
     final stage the farm's verification task measures it, queues top-up tasks as more final tasks,
-    and the image equals renderer.local.render_to_tolerance's, top-up included, bit for bit."""
+    and the image equals renderer.local.render_to_tolerance's, top-up included, bit for bit. Both
+    modes render half their plan first and size the second round from it (image_relmse by
+    renderer.reallocate.reallocate, pixel_relative by resize_pixels)."""
     from conftest import example_doc
 
     from renderer.budget import Tolerance
     from renderer.geometry import compile_scene
-    from renderer.job import JobSettings
+    from renderer.job import JobSettings, two_rounds
     from renderer.local import render_to_tolerance
     from renderer.scene import load_scene
     from renderer.tracer import TraceSettings
@@ -243,10 +246,11 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
     url, _ = farm
     doc, seed = example_doc("gap_room", 24), 1
     scene = load_scene(doc)
-    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.02), tile=16, task_rays=50_000)
+    job = JobSettings(tolerance=Tolerance(mode=mode, value=value), tile=16, task_rays=50_000)
     local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
     assert local.verdict.samples > 0  # the scene this test needs: one the round tops up
-    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": 0.02}, "seed": seed,
+    assert two_rounds(local.schedule.plan, job)
+    body = {"scene": doc, "tolerance": {"mode": mode, "value": value}, "seed": seed,
             "tile_size": 16, "task_rays": 50_000}
     with httpx.Client(base_url=url, timeout=30) as c:
         st, urls = run_job(c, body, "the verified job")
@@ -270,37 +274,6 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
         local_off = render_to_tolerance(compile_scene(scene), job_off, seed, TraceSettings(max_depth=scene.max_depth))
         assert np.array_equal(merged.sums.count, local_off.schedule.plan.N)
         assert "verify" not in c.get(resp.json()["urls"]["summary"]).json()
-
-
-def test_a_pixel_relative_job_in_two_rounds_through_the_farm_matches_the_local_one(farm, r):
-    """pixel_relative renders half its plan, then the verification task sizes each pixel's second
-    round from its neighbours (renderer.reallocate.resize_pixels): the farm's counts and image
-    equal renderer.local.render_to_tolerance's bit for bit."""
-    from conftest import example_doc
-
-    from renderer.budget import Tolerance
-    from renderer.geometry import compile_scene
-    from renderer.job import JobSettings, two_rounds
-    from renderer.local import render_to_tolerance
-    from renderer.scene import load_scene
-    from renderer.tracer import TraceSettings
-    from service.assembly import merge_results
-    from service.jobs import JobStore
-
-    url, _ = farm
-    doc, seed = example_doc("gap_room", 24), 1
-    scene = load_scene(doc)
-    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.2), tile=16, task_rays=50_000)
-    local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
-    assert two_rounds(local.schedule.plan, job) and local.verdict.samples > 0
-    body = {"scene": doc, "tolerance": {"mode": "pixel_relative", "value": 0.2}, "seed": seed,
-            "tile_size": 16, "task_rays": 50_000}
-    with httpx.Client(base_url=url, timeout=30) as c:
-        st, urls = run_job(c, body, "the pixel_relative job")
-        merged = merge_results(JobStore(r).results(st["id"]), 24 * 24, include_pilot=False)
-        assert np.array_equal(merged.sums.count.reshape(24, 24), local.out.samples)
-        assert np.array_equal(merged.sums.image().reshape(24, 24, 3), local.out.image)
-        assert c.get(urls["summary"]).json()["verify"] == {**local.verdict.summary(), "skipped_for": None}
 
 
 @pytest.mark.timeout(300)
