@@ -230,9 +230,13 @@ def resize_pixels(final: SampleSums, N1: np.ndarray, plan: Plan, width: int, hei
     the example scenes it was 0.87-1.03 (VerifySettings.relative_rounds)"""
     ok = final.count >= 2
     tau = np.maximum(plan.tau, np.finfo(float).tiny)
-    pred = plan.var_sample / tau
-    u = np.where(ok, final.variance() / tau, pred)
-    need = estimates(u, pred, ok, width, height)
+    with np.errstate(over="ignore"):
+        pred = plan.var_sample / tau
+        u = np.where(ok, final.variance() / tau, pred)
+    with np.errstate(over="ignore", invalid="ignore"):  # a tolerance whose square underflows
+        need = estimates(u, pred, ok, width, height)
+    # ... makes u and pred overflow, and inf / inf a NaN: such a pixel needs everything (the cap)
+    need = np.where(np.isnan(need), np.inf, need)
     jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
     with np.errstate(over="ignore"):  # clipped to the cap below
         total = np.maximum(N1, np.floor(need + jitter))

@@ -174,6 +174,17 @@ def test_a_pixel_relative_round_never_sizes_a_pixel_by_its_own_samples():
             assert moved[p] == base[p], (p, f)
 
 
+def test_a_pixel_relative_round_survives_a_tolerance_whose_square_underflows():
+    """tau at the plan's floor (the smallest float): the variances over it overflow, and their
+    ratio inf / inf was a NaN that became -2^63 extra samples; such a pixel needs the cap."""
+    import dataclasses
+    mu, _, _ = scene()
+    plan = dataclasses.replace(make_plan(np.full(mu.size, 1 << 20), np.full(mu.size, 1e4)),
+                               tau=np.full(mu.size, np.finfo(float).tiny))
+    extra = resized(heavy(np.random.default_rng(1), mu * 1e3, 16), plan)
+    assert extra.dtype == np.int64 and np.all(extra == BudgetSettings().n_max - 16)
+
+
 def test_the_pixel_relative_two_round_image_is_unbiased():
     means, mu = _two_round_means(lambda x, mu, plan, target: resized(x, plan), 1500)
     assert abs(z_of(means, mu)) < 4.0
