@@ -40,9 +40,9 @@ half from the final samples, and there the bigger pilot did not pay (Cornell / r
 samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so for those it grows beyond
 pilot_spp for the pixel modes and one-round jobs only (not `small_first_pilot`); an image_relmse
 job that may take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by
-the same rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large share of the job. Unbiased by construction: the decision looks only
-at pilot samples, and no pilot sample ever enters the image; the final samples are independent of
-it given the plan.
+the same rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large
+share of the job. Unbiased by construction: the decision looks only at pilot samples, and no
+pilot sample ever enters the image; the final samples are independent of it given the plan.
 """
 from __future__ import annotations
 
@@ -250,7 +250,8 @@ def may_take_two_rounds(job: JobSettings) -> bool:
     below 1. Where not, the plan's N is what the final stage renders."""
     v = job.verify
     mode = job.tolerance.mode
-    return v.enabled and v.share < 1.0 and (mode == "image_relmse" or (mode == "pixel_relative" and v.relative_rounds))
+    return v.enabled and v.share < 1.0 and (mode == "image_relmse"
+                                             or (mode == "pixel_relative" and v.relative_rounds))
 
 
 def small_first_pilot(job: JobSettings) -> bool:

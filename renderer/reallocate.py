@@ -25,8 +25,8 @@ only its neighbours; lambda is solved on the pixels of the other checkerboard co
 ((x + y) mod 2), with their own u_q (an unbiased predictor of their error, since their own counts
 do not depend on their samples either) and their est_q taken over pixels of their own colour
 alone (SAME_COLOUR: p is an edge neighbour of four of them), so p's samples enter nothing that
-sizes p. Rounding is
-stochastic from a fixed sequence of uniforms; the pilot is not in the image.
+sizes p. Rounding is stochastic from a fixed sequence of uniforms; the pilot is not in the image.
+pixel_relative jobs take the same two rounds, each pixel sized to its own target (resize_pixels).
 """
 from __future__ import annotations
 

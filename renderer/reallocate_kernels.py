@@ -1,4 +1,5 @@
-"""Numba kernels of the second round (renderer.reallocate): the Lagrange search's terms and the neighbours' estimates."""
+"""Numba kernels of the second round (renderer.reallocate): the Lagrange search's terms and the
+neighbours' estimates."""
 from __future__ import annotations
 
 import math
