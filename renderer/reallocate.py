@@ -207,11 +207,20 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
         g_o = np.sqrt(estimates(u, pred, ok & other, width, height, SAME_COLOUR)[other] / cost[other])
         lam[c] = solve_lambda(u[other], N1[other], g_o, target)
         reached.append(float(np.mean(u[other] / np.maximum(np.maximum(N1[other], lam[c] * g_o), 1e-300))))
-    jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
-    total = np.maximum(N1, np.floor(lam[colour] * g + jitter))
-    cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
-    extra = np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
+    extra = topped_up(lam[colour] * g, N1, plan, budget, max_factor)
     return extra, float(np.mean(reached)) if reached else 0.0
+
+
+def topped_up(wanted: np.ndarray, N1: np.ndarray, plan: Plan, budget: BudgetSettings,
+              max_factor: float) -> np.ndarray:
+    """extra (n,) int64: the second round's camera samples for `wanted` (n,) samples in all per
+    pixel (real-valued, inf allowed), rounded stochastically from the fixed TOPUP_SEED sequence,
+    at least the N1 a pixel has, at most max_factor x its planned N and budget.n_max."""
+    jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
+    with np.errstate(over="ignore"):  # clipped to the cap below
+        total = np.maximum(N1, np.floor(wanted + jitter))
+    cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
+    return np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
 
 
 def resize_pixels(final: SampleSums, N1: np.ndarray, plan: Plan, width: int, height: int,
@@ -236,9 +245,4 @@ def resize_pixels(final: SampleSums, N1: np.ndarray, plan: Plan, width: int, hei
     with np.errstate(over="ignore", invalid="ignore"):  # a tolerance whose square underflows
         need = estimates(u, pred, ok, width, height)
     # ... makes u and pred overflow, and inf / inf a NaN: such a pixel needs everything (the cap)
-    need = np.where(np.isnan(need), np.inf, need)
-    jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
-    with np.errstate(over="ignore"):  # clipped to the cap below
-        total = np.maximum(N1, np.floor(need + jitter))
-    cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
-    return np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
+    return topped_up(np.where(np.isnan(need), np.inf, need), N1, plan, budget, max_factor)

@@ -9,10 +9,10 @@ only pilot tasks keep the levels and fold the tree back up (`tree_kernels`) for 
 Ray buffers are allocated per task and reused by every level of every chunk. A chunk's whole level
 loop runs in one numba call (`wavefront_kernels`: why) on the backends numba can call (Embree's
 packets, the brute force); `_trace_chunk` below is the same loop in Python, for embreex and for
-timing the ray queries from outside (bench/tracer_speed.py), kept byte-identical by a test. Beyond the rate
-levels the tracer uses rate 1 and, from intersection `rr_depth` on, Mitsuba's throughput roulette
-(q = min(max_rgb(T) / prod(q so far), 0.95)); with no rate levels at all this is the uniform path
-tracer every speed claim is compared against.
+timing the ray queries from outside (bench/tracer_speed.py), kept byte-identical by a test.
+Beyond the rate levels the tracer uses rate 1 and, from intersection `rr_depth` on, Mitsuba's
+throughput roulette (q = min(max_rgb(T) / prod(q so far), 0.95)); with no rate levels at all this
+is the uniform path tracer every speed claim is compared against.
 
 Pilot tasks also return the per-intersection statistics of method.md (g) (`PilotSums`).
 """
