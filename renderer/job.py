@@ -55,6 +55,8 @@ from .budget import BudgetSettings, Plan, Tolerance, plan
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .pooling import kish_hits
 from .rates import RateSettings
+from . import sparse_pilot as sparse
+from .sparse_pilot import is_sparse, sparse_pixels
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
 from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
@@ -93,6 +95,14 @@ class JobSettings:
     # 0.076 (these stay at 2); but Cornell 128^2 at 1e-3 1.225 / 1.221, radiosity box 1.18 /
     # 1.13, gap_room 2.13 / 1.99, low mountain at 1e-4 0.226 / 0.220 (these grow to 4)
     two_round_start_spp: int = 2
+    # ... and on an image of at least renderer.sparse_pilot.MIN_SIDE pixels a side it starts one
+    # step lower still: the sparse round, one sample in every other pixel, planned on 2 x 2 blocks
+    # (renderer.sparse_pilot). It is completed to the two_round_start_spp pilot where the final
+    # stage is predicted (final_rays_estimate, on the blocks) to cost more than sparse_cost_ratio
+    # times the sparse round: a block plan cost ~4-6% more final rays where the final stage
+    # dwarfs the pilot (measured below).
+    sparse_pilot: bool = True
+    sparse_cost_ratio: float = 60.0
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
     # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
     # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
@@ -133,22 +143,44 @@ class JobSettings:
             raise ValueError("cost_pilot_spp must be >= 1 and pilot_cost_ratio > 0")
         if self.two_round_start_spp < 2:
             raise ValueError("two_round_start_spp must be >= 2 (a sample variance needs two samples)")
+        if not self.sparse_cost_ratio > 0:
+            raise ValueError("sparse_cost_ratio must be > 0")
         if self.tile < 1 or self.task_rays < 1 or self.min_tasks < 1 or not self.min_task_rays >= 0:
             raise ValueError("tile, task_rays and min_tasks must be positive, min_task_rays >= 0")
 
 
 def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
                 count: int | None = None) -> list[Task]:
-    """Tiles of samples first .. first + count - 1 (default: the first round, 0 ..
-    first_pilot_spp - 1) of every pixel with the pilot rates, collecting the per-level statistics."""
-    m = np.asarray(job.pilot_rates, np.float64)
+    """Tiles of samples first .. first + count - 1 of every pixel with the pilot rates,
+    collecting the per-level statistics; by default the first round: 0 .. first_pilot_spp - 1,
+    or the sparse round (sparse_first: sample 0 of every pixel with x + y even)."""
+    n = width * height
+    if count is None and first == 0 and sparse_first(job, width, height):
+        every = np.zeros(n, np.int64)
+        every[sparse_pixels(np.arange(n, dtype=np.int64), width)] = 1
+        return pilot_runs(np.zeros(n, np.int64), every, width, height, job)
     count = first_pilot_spp(job) if count is None else count
+    return pilot_runs(np.full(n, first, np.int64), np.full(n, count, np.int64), width, height, job)
+
+
+def pilot_runs(start: np.ndarray, count: np.ndarray, width: int, height: int,
+               job: JobSettings) -> list[Task]:
+    """Pilot tiles of samples start_p .. start_p + count_p - 1 of each pixel (start, count
+    (width * height,) int64), pixels with count 0 left out (a tile with none: no task)."""
+    m = np.asarray(job.pilot_rates, np.float64)
     out = []
     for px in tile_pixels(width, height, job.tile):
-        n = px.shape[0]
-        out.append(Task(px, np.full(n, first, np.int64), np.full(n, count, np.int64),
-                        np.tile(m, (n, 1)), stream=STREAM_PILOT, pilot=True))
+        px = px[count[px] > 0]
+        if px.size:
+            out.append(Task(px, start[px], count[px], np.tile(m, (px.size, 1)),
+                            stream=STREAM_PILOT, pilot=True))
     return out
+
+
+def sparse_first(job: JobSettings, width: int, height: int) -> bool:
+    """Whether the job's pilot starts with the sparse round (renderer.sparse_pilot): an
+    image_relmse job that may take two rounds (small_first_pilot), on a large enough image."""
+    return job.sparse_pilot and small_first_pilot(job) and sparse.applies(width, height)
 
 
 def pilot_hits(samples: SampleSums) -> float:
@@ -158,7 +190,8 @@ def pilot_hits(samples: SampleSums) -> float:
 
 
 def pilot_spp_of(samples: SampleSums) -> int:
-    """Pilot camera samples per pixel of the merged pilot (every pixel has the same)."""
+    """Pilot camera samples per pixel of the merged pilot (every pixel has the same, but for
+    the sparse round's: 1)."""
     return int(samples.count.max(initial=0))
 
 
@@ -208,7 +241,10 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     started at first_pilot_spp; a plan that ends up below verify.min_mean_samples is one round
     too, which the pilot cannot know yet). The round renders samples P .. min(2P, cap) - 1 of
     every pixel, P the pilot's size and cap the limit of the rule that asked for it
-    (max_pilot_spp for hits, else the cost rule's)."""
+    (max_pilot_spp for hits, else the cost rule's). After the sparse round (sparse_first) the next
+    round completes it to first_pilot_spp samples in every pixel, if it is needed (after_sparse)."""
+    if is_sparse(samples):
+        return after_sparse(samples, width, height, job)
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
         return []
@@ -222,6 +258,20 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     return pilot_tasks(width, height, job, spp, to - spp)
 
 
+def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
+    """After the sparse round (samples: its merged sums, image order): [] if its block plan will
+    do, else the tasks completing it to first_pilot_spp samples in every pixel (samples count_p
+    .. of each pixel). Completed where it has fewer than job.pilot_hits hits, as any pilot grows,
+    or where the final stage is predicted to cost more than job.sparse_cost_ratio times it
+    (final_rays_estimate on the blocks, times pixels per block)."""
+    blocks, _ = sparse.to_blocks(samples, None, width, height)
+    final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
+    if pilot_hits(samples) >= job.pilot_hits and final <= job.sparse_cost_ratio * float(samples.rays.sum()):
+        return []
+    count = samples.count.astype(np.int64)
+    return pilot_runs(count, np.maximum(first_pilot_spp(job) - count, 0), width, height, job)
+
+
 @dataclass
 class Schedule:
     """The scheduling stage's result for the whole image (n = width * height pixels)."""
@@ -233,15 +283,29 @@ class Schedule:
 
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
-    """From the merged pilot sums of every pixel (image order) to the per-pixel plan."""
+    """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
+    sparse round alone, the plan of its 2 x 2 blocks on their pixels (renderer.sparse_pilot)."""
+    if is_sparse(samples):
+        blocks, tree = sparse.to_blocks(samples, pilot, width, height)
+        cols, rows = sparse.grid(width, height)
+        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job)
+        return Schedule(stats=sparse.stats_to_pixels(stats, width, height),
+                        plan=sparse.plan_to_pixels(plan_, width, height), levels=L, pilot_rounds=1)
+    stats, plan_, L = _plan_grid(samples, pilot, width, height, job)
+    rounds = pilot_rounds(pilot_spp_of(samples), job) + int(sparse_first(job, width, height))
+    return Schedule(stats=stats, plan=plan_, levels=L, pilot_rounds=rounds)
+
+
+def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int,
+               job: JobSettings) -> tuple[LevelStats, Plan, int]:
+    """Level statistics, plan and modelled levels L of a width x height grid's merged pilot."""
     pixels = np.arange(width * height, dtype=np.int64)
     stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
                         job.pooling)
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
     resized = lambda N: second_round_for(N, job)  # noqa: E731
-    return Schedule(stats=stats, plan=plan(stats, job.tolerance, job.rates, job.budget, resized),
-                    levels=L, pilot_rounds=pilot_rounds(pilot_spp_of(samples), job))
+    return stats, plan(stats, job.tolerance, job.rates, job.budget, resized), L
 
 
 def may_take_two_rounds(job: JobSettings) -> bool:
@@ -414,6 +478,8 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
         "levels": int(sched.levels),
         "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum()),
                   "spp": pilot_spp_of(pilot), "rounds": int(sched.pilot_rounds),
+                  # planned on 2 x 2 blocks (renderer.sparse_pilot); the clamps count blocks
+                  "sparse": is_sparse(pilot),
                   "hits": pilot_hits(pilot)},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
         "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,

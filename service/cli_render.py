@@ -132,7 +132,8 @@ def _job_settings(args):
 
     try:
         tol = Tolerance(mode=args.mode, value=args.tolerance)
-        pilot = {} if args.pilot_spp is None else {"pilot_spp": args.pilot_spp, "two_round_start_spp": args.pilot_spp}
+        pilot = {} if args.pilot_spp is None else {"pilot_spp": args.pilot_spp, "two_round_start_spp": args.pilot_spp,
+                                                "sparse_pilot": False}
         return JobSettings(tolerance=tol, **pilot)  # an explicit --pilot-spp is the first round
     except ValidationError as exc:
         raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: "

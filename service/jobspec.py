@@ -138,6 +138,7 @@ class JobSpec(_Strict):
               "tile": self.tile_size}
         if self.pilot.spp is not None:  # exactly this first round (no smaller two-round start)
             kw["pilot_spp"] = kw["two_round_start_spp"] = self.pilot.spp
+            kw["sparse_pilot"] = False  # nor the sparse round before it
         if self.pilot.rates is not None:
             kw["pilot_rates"] = tuple(int(m) for m in self.pilot.rates)
         if self.task_rays is not None:

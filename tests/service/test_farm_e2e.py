@@ -319,3 +319,40 @@ def test_an_adaptive_pilot_through_the_farm_matches_the_local_one_bit_for_bit(fa
         plan = c.get(urls["summary"]).json()["plan"]
         for k in ("tolerance", "levels", "pilot", "final_predicted", "clamps", "rates"):
             assert plan[k] == local.summary[k], k
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("value,kept", [(2e-3, True), (5e-5, False)])
+def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm, r, value, kept):
+    """An image_relmse job on a 64^2 image starts with the sparse round (renderer.sparse_pilot):
+    kept where the final stage is small (the plan is made on 2 x 2 blocks by the farm's scheduling
+    task as by the local renderer), completed to the plain pilot in a second pilot round where
+    it dwarfs it; either way the image, the plan and its summary equal the local render's."""
+    from conftest import example_doc
+
+    from renderer.budget import Tolerance
+    from renderer.geometry import compile_scene
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+    from service.assembly import merge_results
+    from service.jobs import JobStore
+
+    url, _ = farm
+    doc, seed = example_doc("mountain_low", 64), 3
+    scene = load_scene(doc)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=value), tile=16, task_rays=50_000)
+    local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
+    assert local.summary["pilot"]["sparse"] == kept  # the case tested
+    body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": value}, "seed": seed,
+            "tile_size": 16, "task_rays": 50_000}
+    with httpx.Client(base_url=url, timeout=30) as c:
+        st, urls = run_job(c, body, "the sparse-pilot job")
+        assert st["progress"]["pilot"]["rays_done"] == local.summary["pilot"]["rays"]
+        merged = merge_results(JobStore(r).results(st["id"]), 64 * 64, include_pilot=False)
+        assert np.array_equal(merged.sums.count.reshape(64, 64), local.out.samples)
+        assert np.array_equal(merged.sums.image().reshape(64, 64, 3), local.out.image)
+        plan = c.get(urls["summary"]).json()["plan"]
+        for k in ("tolerance", "levels", "pilot", "final_predicted", "clamps", "rates"):
+            assert plan[k] == local.summary[k], k

@@ -1,0 +1,116 @@
+"""The sparse first pilot round: one camera sample in every pixel of one checkerboard colour,
+planned on a grid of 2 x 2 pixel blocks and the plan copied to the blocks' pixels.
+
+Where the final stage is small, the pilot is a large share of the job: at relMSE 1e-3 the low
+mountain's 2-sample pilot took 20% of tolfarm's time and its scheduling another 21% (docs/report.md,
+session 16), Cornell 512^2 at 0.01 spent 0.4 s of 2.2 s on the pilot and 0.3 s on scheduling. The
+sparse round traces a quarter of the 2-sample pilot's camera samples: sample 0 of each pixel with
+x + y even, i.e. the top-left and bottom-right pixel of every 2 x 2 block (`sparse_pixels`). A
+block's two samples are its pilot: its sums are the merge of its pixels' (`to_blocks`), the level
+statistics and the plan are made on the (ceil(W / 2), ceil(H / 2)) grid of blocks, as for an image
+of that size, and every pixel takes its block's rates and N (`plan_to_pixels`); the second final
+round (renderer.reallocate) then sizes each pixel from the final samples around it. Scheduling
+works on a quarter of the pixels too.
+
+A block plan is coarser: its V_0 spans two pixels, and its rates and first-round N are the
+block's. Where the final stage dwarfs the pilot that costs more than the pilot it saves (Cornell
+128^2 at 1e-3: 6% more final rays), so after the sparse round renderer.job.more_pilot completes
+it to the plain pilot (samples count_p .. of every pixel: the same samples as a pilot that was
+plain from the start, since each sample is a pure function of its pixel and index) unless the final stage is predicted to cost at most JobSettings.sparse_cost_ratio times
+the sparse round. Used for image_relmse jobs in two rounds (renderer.job.small_first_pilot) on
+images of at least MIN_SIDE pixels a side.
+
+Unbiased by construction as every pilot is: no pilot sample enters the image.
+"""
+from __future__ import annotations
+
+from dataclasses import fields, replace
+
+import numpy as np
+
+from .accum import PilotSums, SampleSums
+from .accum_kernels import add_rows
+from .budget import Plan
+from .pilot import LevelStats
+
+BLOCK = 2  # pixels per side of a block of the sparse round's grid
+# Smallest image side (pixels) the sparse round is used on: the pooling windows of
+# renderer.pilot (5 x 5 blocks) would span a sixth of a grid smaller than 32 x 32 blocks, and a
+# small image's pilot costs little anyway.
+MIN_SIDE = 64
+
+
+def applies(width: int, height: int) -> bool:
+    """Whether an image of this size is large enough for the sparse round (MIN_SIDE)."""
+    return min(width, height) >= MIN_SIDE
+
+
+def grid(width: int, height: int) -> tuple[int, int]:
+    """(columns, rows) of the block grid."""
+    return -(-width // BLOCK), -(-height // BLOCK)
+
+
+def block_of(width: int, height: int) -> np.ndarray:
+    """(width * height,) int64: the block of every pixel, y // 2 * columns + x // 2."""
+    rows = (np.arange(height, dtype=np.int64) // BLOCK) * grid(width, height)[0]
+    return (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // BLOCK).ravel()
+
+
+def sparse_pixels(pixels: np.ndarray, width: int) -> np.ndarray:
+    """The pixels among `pixels` (flat ids, int64) that the sparse round samples: x + y even."""
+    y, x = np.divmod(pixels, width)
+    return pixels[(x + y) % 2 == 0]
+
+
+def is_sparse(samples: SampleSums) -> bool:
+    """Whether a merged pilot (image order) is the sparse round alone: some pixel has no sample
+    (every round of the plain pilot covers every pixel)."""
+    return samples.count.size > 0 and int(samples.count.min()) == 0
+
+
+def _add(owner: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, ...) sums of the rows of values ((m, ...), same dtype) over owner (m,) int64 in [0, n)."""
+    out = np.zeros((n,) + values.shape[1:], values.dtype)
+    add_rows(owner, out.reshape(n, -1), np.ascontiguousarray(values).reshape(values.shape[0], -1))
+    return out
+
+
+def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int,
+              height: int) -> tuple[SampleSums, PilotSums | None]:
+    """The blocks' sums (grid order): each block's pixels pooled, the scalar's mean and M2 by the
+    parallel formula M2 = sum_p (M2_p + n_p (mean_p - mean)^2), the rest added (counts exactly,
+    as int64). samples, pilot: the merged pilot in image order (pilot may be None)."""
+    owner = block_of(width, height)
+    n = int(np.prod(grid(width, height)))
+    count = _add(owner, samples.count, n)
+    c = samples.count.astype(np.float64)
+    mean = _add(owner, c * samples.mean, n) / np.maximum(count, 1)
+    m2 = _add(owner, samples.m2 + c * (samples.mean - mean[owner]) ** 2, n)
+    blocks = SampleSums(sum_rgb=_add(owner, samples.sum_rgb, n), sum2_rgb=_add(owner, samples.sum2_rgb, n),
+                        count=count, mean=mean, m2=m2, rays=_add(owner, samples.rays, n),
+                        odd_sum_rgb=_add(owner, samples.odd_sum_rgb, n),
+                        odd_sum2_rgb=_add(owner, samples.odd_sum2_rgb, n),
+                        odd_count=_add(owner, samples.odd_count, n))
+    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, getattr(pilot, f.name), n)
+                                                  for f in fields(pilot)})
+    return blocks, tree
+
+
+def _spread(obj, owner: np.ndarray):
+    """A copy of a dataclass of per-block arrays (every array field is (n_blocks, ...)) with each
+    array taken per pixel, owner (n,) the block of each pixel; other fields as they are."""
+    return replace(obj, **{f.name: getattr(obj, f.name)[owner] for f in fields(obj)
+                           if isinstance(getattr(obj, f.name), np.ndarray)})
+
+
+def plan_to_pixels(plan: Plan, width: int, height: int) -> Plan:
+    """The block plan on every pixel: each pixel its block's rates, N, targets and predictions;
+    total_rays is the pixels' sum (four times the blocks' where the image is even). The clamp
+    counts (n_at_min, n_at_max, n_reoptimised, rate_clamps) stay counts of blocks."""
+    p = _spread(plan, block_of(width, height))
+    return replace(p, total_rays=float(np.sum(p.N * p.cost_sample)))
+
+
+def stats_to_pixels(stats: LevelStats, width: int, height: int) -> LevelStats:
+    """The block statistics on every pixel (each pixel its block's)."""
+    return _spread(stats, block_of(width, height))

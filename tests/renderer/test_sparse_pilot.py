@@ -1,0 +1,188 @@
+"""The sparse first pilot round (renderer.sparse_pilot): which samples it takes, how its blocks
+pool them, when it is completed to the plain pilot, and that a job planned on it is calibrated
+and unbiased."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import example_scene
+from renderer import sparse_pilot as sp
+from renderer.accum import PilotSums, SampleSums
+from renderer.budget import Tolerance
+from renderer.job import JobSettings, after_sparse, more_pilot, pilot_tasks, schedule
+from renderer.local import render_to_tolerance
+from renderer.tasks import merge_results, run_tasks, uniform_tasks
+
+
+def relmse_job(value: float, **kw) -> JobSettings:
+    return JobSettings(tolerance=Tolerance(mode="image_relmse", value=value), **kw)
+
+
+def counts_of(tasks, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(start, count) per pixel over the tasks (each pixel in at most one task)."""
+    start, count = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    for t in tasks:
+        assert (count[t.pixels] == 0).all()
+        start[t.pixels], count[t.pixels] = t.sample_start, t.sample_count
+    return start, count
+
+
+@pytest.mark.parametrize("W,H", [(64, 64), (65, 67)])
+def test_the_sparse_round_takes_sample_0_of_one_checkerboard_colour(W, H):
+    job = relmse_job(1e-3)
+    tasks = pilot_tasks(W, H, job)
+    start, count = counts_of(tasks, W * H)
+    y, x = np.divmod(np.arange(W * H), W)
+    assert np.array_equal(count, ((x + y) % 2 == 0).astype(np.int64))
+    assert (start == 0).all() and all(t.pilot and t.rates.shape == (t.pixels.size, 2) for t in tasks)
+    # every tile of the plain pilot has its task, with the tile's even pixels
+    assert len(tasks) == -(-W // job.tile) * -(-H // job.tile)
+
+
+def test_the_plain_pilot_where_the_sparse_round_does_not_apply():
+    for job, size in ((relmse_job(1e-3), sp.MIN_SIDE - 1),
+                      (relmse_job(1e-3, sparse_pilot=False), 64),
+                      (JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05)), 64),
+                      (relmse_job(1e-3, pilot_spp=6, two_round_start_spp=6, sparse_pilot=False), 64)):
+        _, count = counts_of(pilot_tasks(size, size, job), size * size)
+        assert (count == min(job.two_round_start_spp, job.pilot_spp)).all() or (count == job.pilot_spp).all()
+
+
+def sums_of(samples: list[np.ndarray], rays: list[np.ndarray]) -> SampleSums:
+    """SampleSums of per-pixel camera samples ((k_p, 3) RGB, sample index = row) and rays (k_p,)."""
+    n = len(samples)
+    s = SampleSums.zeros(n)
+    for p, (f, r) in enumerate(zip(samples, rays)):
+        if not len(f):
+            continue
+        g = f.mean(axis=1)
+        odd = np.arange(len(f)) % 2 == 1
+        s.count[p], s.sum_rgb[p], s.sum2_rgb[p] = len(f), f.sum(0), (f ** 2).sum(0)
+        s.mean[p], s.m2[p], s.rays[p] = g.mean(), ((g - g.mean()) ** 2).sum(), r.sum()
+        s.odd_count[p], s.odd_sum_rgb[p], s.odd_sum2_rgb[p] = odd.sum(), f[odd].sum(0), (f[odd] ** 2).sum(0)
+    return s
+
+
+@pytest.mark.parametrize("W,H", [(6, 4), (5, 7)])
+def test_a_block_pools_its_pixels_samples(W, H):
+    """to_blocks equals the sums of each block's samples taken together (odd sizes: edge blocks of
+    one or two pixels), the tree's sums added."""
+    rng = np.random.default_rng(3)
+    k = rng.integers(0, 4, W * H)
+    f = [rng.lognormal(size=(int(c), 3)) for c in k]
+    r = [rng.integers(1, 9, int(c)) for c in k]
+    tree = PilotSums.zeros(W * H, 2)
+    tree.s2_sum[:] = rng.random(tree.s2_sum.shape)
+    tree.n_int[:] = rng.integers(0, 5, tree.n_int.shape)
+    blocks, btree = sp.to_blocks(sums_of(f, r), tree, W, H)
+    owner = sp.block_of(W, H)
+    nb = int(np.prod(sp.grid(W, H)))
+    # a block's samples in pixel order: the odd / even halves follow each pixel's own sample index
+    want = SampleSums.zeros(nb)
+    for b in range(nb):
+        px = np.flatnonzero(owner == b)
+        one = sums_of([np.concatenate([f[p] for p in px]).reshape(-1, 3)], [np.concatenate([r[p] for p in px])])
+        for name in ("count", "sum_rgb", "sum2_rgb", "mean", "m2", "rays"):
+            getattr(want, name)[b] = getattr(one, name)[0]
+        want.odd_count[b] = sum(int((np.arange(len(f[p])) % 2 == 1).sum()) for p in px)
+        want.odd_sum_rgb[b] = sum(f[p][1::2].sum(0) for p in px)
+    for name in ("count", "rays", "odd_count"):
+        assert np.array_equal(getattr(blocks, name), getattr(want, name)), name
+        assert getattr(blocks, name).dtype == np.int64
+    for name in ("sum_rgb", "sum2_rgb", "mean", "m2", "odd_sum_rgb"):
+        np.testing.assert_allclose(getattr(blocks, name), getattr(want, name), rtol=1e-12, atol=1e-12, err_msg=name)
+    assert np.array_equal(btree.n_int, np.stack([tree.n_int[owner == b].sum(0) for b in range(nb)]))
+    np.testing.assert_allclose(btree.s2_sum, np.stack([tree.s2_sum[owner == b].sum(0) for b in range(nb)]))
+
+
+def test_the_completed_sparse_round_is_the_plain_pilot():
+    """Where the final stage dwarfs the sparse round, more_pilot completes it: samples count_p ..
+    of every pixel, up to the plain pilot's first round; merged, the same numbers as that pilot
+    (each sample a pure function of its pixel and index; only the merge order differs)."""
+    W = H = 64
+    scene = example_scene("cornell", W)
+    job = relmse_job(2e-4)
+    levels = len(job.pilot_rates)
+    tasks = pilot_tasks(W, H, job)
+    sums, tree = merge_results(W * H, tasks, run_tasks(scene, tasks, 5), levels=levels)
+    assert sp.is_sparse(sums)
+    more = more_pilot(sums, W, H, job)
+    start, count = counts_of(more, W * H)
+    assert np.array_equal(start, sums.count) and ((start + count) == job.two_round_start_spp).all()
+    sums, tree = merge_results(W * H, more, run_tasks(scene, more, 5), levels=levels, into=(sums, tree))
+    plain_job = relmse_job(2e-4, sparse_pilot=False)
+    plain = pilot_tasks(W, H, plain_job)
+    psums, ptree = merge_results(W * H, plain, run_tasks(scene, plain, 5), levels=levels)
+    assert not sp.is_sparse(sums)
+    for name in ("count", "rays", "odd_count"):
+        assert np.array_equal(getattr(sums, name), getattr(psums, name)), name
+    for name in ("sum_rgb", "sum2_rgb", "mean", "m2"):
+        np.testing.assert_allclose(getattr(sums, name), getattr(psums, name), rtol=1e-9, atol=1e-12, err_msg=name)
+    for name in ("n_int", "n_par", "rays"):
+        assert np.array_equal(getattr(tree, name), getattr(ptree, name)), name
+    np.testing.assert_allclose(tree.s2_sum, ptree.s2_sum, rtol=1e-9, atol=1e-12)
+    # ... and the job goes on as a plain pilot's (the cost rule may double it to pilot_spp)
+    res = render_to_tolerance(scene, job, seed=5)
+    assert not res.summary["pilot"]["sparse"] and res.summary["pilot"]["spp"] >= job.two_round_start_spp
+    assert res.summary["pilot"]["rounds"] >= 2
+
+
+def test_the_sparse_round_is_kept_where_the_final_stage_is_small_and_completed_where_it_lacks_hits():
+    W = H = 64
+    scene = example_scene("mountain_low", W)
+    job = relmse_job(2e-3)
+    tasks = pilot_tasks(W, H, job)
+    sums, tree = merge_results(W * H, tasks, run_tasks(scene, tasks, 5), levels=len(job.pilot_rates))
+    assert after_sparse(sums, W, H, job) == []
+    assert after_sparse(sums, W, H, dataclasses.replace(job, sparse_cost_ratio=1e-3))
+    assert after_sparse(sums, W, H, dataclasses.replace(job, pilot_hits=1e9))
+    # the schedule of the sparse round: the blocks' plan on their pixels, finite, constant per block
+    sched = schedule(sums, tree, W, H, job)
+    owner = sp.block_of(W, H)
+    p = sched.plan
+    assert p.N.shape == (W * H,) and p.rates.shape[0] == W * H and sched.stats.I.shape == (W * H,)
+    for a in (p.N, p.rates, p.var_pixel, p.cost_sample, sched.stats.I):
+        assert np.all(np.isfinite(a))
+        first = np.zeros((owner.max() + 1,) + a.shape[1:], a.dtype)
+        first[owner] = a
+        assert np.array_equal(a, first[owner])
+    assert p.total_rays == pytest.approx(float(np.sum(p.N * p.cost_sample)))
+
+
+@pytest.fixture(scope="module")
+def mountain_reference():
+    """The low mountain at 64^2, 2048 uniform samples per pixel (independent seed)."""
+    scene = example_scene("mountain_low", 64)
+    tasks = uniform_tasks(64, 64, 2048)
+    sums, _ = merge_results(64 * 64, tasks, run_tasks(scene, tasks, seed=999))
+    return scene, sums
+
+
+def test_a_job_planned_on_the_sparse_round_is_calibrated_and_unbiased(mountain_reference):
+    """image_relmse on the low mountain at 64^2, where the sparse round's block plan is kept:
+    achieved relMSE within 30% of the target on average over seeds (issue 3), and the seeds'
+    mean image agrees with the reference (z-test over the image sum)."""
+    scene, reference = mountain_reference
+    ref = reference.image()
+    var_ref = np.repeat((reference.variance() / reference.count)[:, None], 3, 1)
+    ref_noise = float(np.mean(var_ref / (ref ** 2 + 1e-2)))
+    target = 2e-3
+    job = relmse_job(target)
+    achieved, images = [], []
+    for seed in range(12):
+        res = render_to_tolerance(scene, job, seed=seed)
+        assert res.summary["pilot"]["sparse"] and res.summary["pilot"]["rounds"] == 1
+        img = res.out.image.reshape(-1, 3)
+        assert np.all(np.isfinite(img)) and np.all(np.isfinite(res.out.stderr_predicted))
+        achieved.append(float(np.mean((img - ref) ** 2 / (ref ** 2 + 1e-2))) - ref_noise)
+        images.append(img.mean(axis=1))
+    ratio = np.mean(achieved) / target
+    print(f"sparse-round image_relmse achieved / requested {ratio:.3f}")
+    assert 0.7 < ratio < 1.3, achieved
+    mean = np.mean(images, axis=0)
+    var_mean = np.var(images, axis=0, ddof=1) / len(images)
+    z = (mean - ref.mean(axis=1)).sum() / np.sqrt((var_mean + reference.variance() / reference.count).sum())
+    assert abs(z) < 4.0, z
