@@ -74,11 +74,13 @@ def main() -> None:
         doc["camera"]["width"] = doc["camera"]["height"] = a.size
         model = load_scene(doc)
         scene, trace, W = compile_scene(model), TraceSettings(max_depth=model.max_depth), a.size
-        job = JobSettings(tolerance=Tolerance(mode=a.mode, value=a.tol))
+        # per-pixel statistics: the plain pilot (no sparse round's blocks)
+        job = JobSettings(tolerance=Tolerance(mode=a.mode, value=a.tol), sparse_pilot=False)
         sched = pilot_stats(scene, W, W, job, trace, 0)
         pl, est, L = sched.plan, sched.stats, sched.levels
-        tru = pilot_stats(scene, W, W, JobSettings(tolerance=job.tolerance, pilot_spp=a.truth_spp, two_round_start_spp=a.truth_spp),
-                          trace, 77, RAW).lumped(L)
+        big = JobSettings(tolerance=job.tolerance, pilot_spp=a.truth_spp, two_round_start_spp=a.truth_spp,
+                          sparse_pilot=False)
+        tru = pilot_stats(scene, W, W, big, trace, 77, RAW).lumped(L)
         vm = measured(scene, pl.rates, a.spp, 99, trace)
         vp, vt, jf = predict(est, pl.rates), predict(tru, pl.rates), jensen_factor(est)
         p1 = tru.p[:, 0]

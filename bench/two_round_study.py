@@ -64,7 +64,7 @@ def two_round(scene, W, H, job, trace, seed, variant, alpha=0.5):
     fs, _ = merge_results(n, t1, run_tasks(scene, t1, seed, trace, order=longest_first(t1, p.cost_sample)))
     I = (psums.sum_rgb + fs.sum_rgb) / np.maximum(psums.count + fs.count, 1)[:, None]
     ok = fs.count >= 2
-    upred = p.var_sample / (sched.stats.I ** 2 + EPS)
+    upred = p.var_sample / (sched.I ** 2 + EPS)
     u = np.where(ok, np.mean(fs.variance_rgb() / (I ** 2 + EPS), axis=1), upred)
     a, cnt = neighbour_mean(u, ok, W, H)
     window = np.where(cnt > 0, a, upred)

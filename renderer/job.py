@@ -158,18 +158,22 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
     if count is None and first == 0 and sparse_first(job, width, height):
         every = np.zeros(n, np.int64)
         every[sparse_pixels(np.arange(n, dtype=np.int64), width)] = 1
-        return pilot_runs(np.zeros(n, np.int64), every, width, height, job)
+        # tiles of 2 x 2 tiles, so that a task holds as many camera samples as a 2-sample
+        # pilot's tile: each task costs ~1 ms of its own, and the sparse round's tasks in
+        # job.tile tiles (512 samples) spent half their time on it
+        return pilot_runs(np.zeros(n, np.int64), every, width, height, job, sparse.BLOCK * job.tile)
     count = first_pilot_spp(job) if count is None else count
     return pilot_runs(np.full(n, first, np.int64), np.full(n, count, np.int64), width, height, job)
 
 
-def pilot_runs(start: np.ndarray, count: np.ndarray, width: int, height: int,
-               job: JobSettings) -> list[Task]:
-    """Pilot tiles of samples start_p .. start_p + count_p - 1 of each pixel (start, count
-    (width * height,) int64), pixels with count 0 left out (a tile with none: no task)."""
+def pilot_runs(start: np.ndarray, count: np.ndarray, width: int, height: int, job: JobSettings,
+               tile: int | None = None) -> list[Task]:
+    """Pilot tiles (tile x tile pixels, default job.tile) of samples start_p .. start_p +
+    count_p - 1 of each pixel (start, count (width * height,) int64), pixels with count 0 left
+    out (a tile with none: no task)."""
     m = np.asarray(job.pilot_rates, np.float64)
     out = []
-    for px in tile_pixels(width, height, job.tile):
+    for px in tile_pixels(width, height, tile or job.tile):
         px = px[count[px] > 0]
         if px.size:
             out.append(Task(px, start[px], count[px], np.tile(m, (px.size, 1)),
@@ -264,7 +268,7 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
     .. of each pixel). Completed where it has fewer than job.pilot_hits hits, as any pilot grows,
     or where the final stage is predicted to cost more than job.sparse_cost_ratio times it
     (final_rays_estimate on the blocks, times pixels per block)."""
-    blocks, _ = sparse.to_blocks(samples, None, width, height)
+    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False)
     final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
     if pilot_hits(samples) >= job.pilot_hits and final <= job.sparse_cost_ratio * float(samples.rays.sum()):
         return []
@@ -276,9 +280,13 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
 class Schedule:
     """The scheduling stage's result for the whole image (n = width * height pixels)."""
 
+    # the level statistics the plan was made from, on its grid: the n pixels, or the sparse
+    # round's blocks (renderer.sparse_pilot; spread to pixels only where asked: at 1024^2 that
+    # took 73 ms for the one array the later stages read, I)
     stats: LevelStats
-    plan: Plan
+    plan: Plan  # per pixel (n,)
     levels: int  # L, rate levels the final stage uses
+    I: np.ndarray  # (n,) the plan's pixel values (stats.I per pixel; a block's for its pixels)
     pilot_rounds: int = 1  # rounds the adaptive pilot took (more_pilot)
 
 
@@ -289,11 +297,11 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
         blocks, tree = sparse.to_blocks(samples, pilot, width, height)
         cols, rows = sparse.grid(width, height)
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job)
-        return Schedule(stats=sparse.stats_to_pixels(stats, width, height),
-                        plan=sparse.plan_to_pixels(plan_, width, height), levels=L, pilot_rounds=1)
+        return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
+                        I=stats.I[sparse.block_of(width, height)], pilot_rounds=1)
     stats, plan_, L = _plan_grid(samples, pilot, width, height, job)
     rounds = pilot_rounds(pilot_spp_of(samples), job) + int(sparse_first(job, width, height))
-    return Schedule(stats=stats, plan=plan_, levels=L, pilot_rounds=rounds)
+    return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds)
 
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int,
@@ -399,7 +407,7 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     """The verification round's verdict on the merged final sums (image order), the pilot's sums
     giving the pixel values its weights use: the second round's allocation (renderer.reallocate)
     where the final stage was its first round, else the one-round check (renderer.verify).
-    plan, I: the schedule's plan and pixel values (Schedule.plan, Schedule.stats.I), all of the
+    plan, I: the schedule's plan and pixel values (Schedule.plan, Schedule.I), all of the
     schedule the round reads (the farm stores them with the plan rather than planning again)."""
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     value = pixel_values(pilot, final)
@@ -462,7 +470,7 @@ def assemble(final: SampleSums, sched: Schedule, job: JobSettings, width: int, h
     meas = np.sqrt(final.variance() / np.maximum(final.count, 1))
     return Assembled(
         image=final.image().reshape(height, width, 3),
-        stderr_predicted=predicted_error_map(final, sched.plan, sched.stats.I, job, width, height).reshape(height, width),
+        stderr_predicted=predicted_error_map(final, sched.plan, sched.I, job, width, height).reshape(height, width),
         stderr_measured=meas.reshape(height, width),
         samples=final.count.reshape(height, width),
         rates=sched.plan.rates.reshape(height, width, -1),

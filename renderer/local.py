@@ -64,7 +64,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                      order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
     t3 = time.perf_counter()
     fsums, _ = merge_results(W * H, ftasks, fres)
-    verdict = check(fsums, psums, sched.plan, sched.stats.I, job, W, H)
+    verdict = check(fsums, psums, sched.plan, sched.I, job, W, H)
     ttasks = topup_tasks(sched.plan, verdict, W, H, job)
     tres = run_tasks(scene, ttasks, seed, trace, threads,
                      (lambda t, r: progress("topup", t, r, ttasks)) if progress else None,

@@ -31,7 +31,6 @@ import numpy as np
 from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows
 from .budget import Plan
-from .pilot import LevelStats
 
 BLOCK = 2  # pixels per side of a block of the sparse round's grid
 # Smallest image side (pixels) the sparse round is used on: the pooling windows of
@@ -75,42 +74,34 @@ def _add(owner: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int,
-              height: int) -> tuple[SampleSums, PilotSums | None]:
+def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: int,
+              rgb: bool = True) -> tuple[SampleSums, PilotSums | None]:
     """The blocks' sums (grid order): each block's pixels pooled, the scalar's mean and M2 by the
     parallel formula M2 = sum_p (M2_p + n_p (mean_p - mean)^2), the rest added (counts exactly,
-    as int64). samples, pilot: the merged pilot in image order (pilot may be None)."""
+    as int64). samples, pilot: the merged pilot in image order (pilot may be None). rgb=False
+    leaves the per-channel sums at 0 (the scalar's are all renderer.job.final_rays_estimate
+    reads; each (n, 3) sum takes ~6 ms at 1024^2)."""
     owner = block_of(width, height)
     n = int(np.prod(grid(width, height)))
     count = _add(owner, samples.count, n)
     c = samples.count.astype(np.float64)
     mean = _add(owner, c * samples.mean, n) / np.maximum(count, 1)
     m2 = _add(owner, samples.m2 + c * (samples.mean - mean[owner]) ** 2, n)
-    blocks = SampleSums(sum_rgb=_add(owner, samples.sum_rgb, n), sum2_rgb=_add(owner, samples.sum2_rgb, n),
-                        count=count, mean=mean, m2=m2, rays=_add(owner, samples.rays, n),
-                        odd_sum_rgb=_add(owner, samples.odd_sum_rgb, n),
-                        odd_sum2_rgb=_add(owner, samples.odd_sum2_rgb, n),
-                        odd_count=_add(owner, samples.odd_count, n))
+    blocks = SampleSums.zeros(n)
+    blocks.count, blocks.mean, blocks.m2, blocks.rays = count, mean, m2, _add(owner, samples.rays, n)
+    if rgb:
+        for name in ("sum_rgb", "sum2_rgb", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
+            setattr(blocks, name, _add(owner, getattr(samples, name), n))
     tree = None if pilot is None else PilotSums(**{f.name: _add(owner, getattr(pilot, f.name), n)
                                                   for f in fields(pilot)})
     return blocks, tree
-
-
-def _spread(obj, owner: np.ndarray):
-    """A copy of a dataclass of per-block arrays (every array field is (n_blocks, ...)) with each
-    array taken per pixel, owner (n,) the block of each pixel; other fields as they are."""
-    return replace(obj, **{f.name: getattr(obj, f.name)[owner] for f in fields(obj)
-                           if isinstance(getattr(obj, f.name), np.ndarray)})
 
 
 def plan_to_pixels(plan: Plan, width: int, height: int) -> Plan:
     """The block plan on every pixel: each pixel its block's rates, N, targets and predictions;
     total_rays is the pixels' sum (four times the blocks' where the image is even). The clamp
     counts (n_at_min, n_at_max, n_reoptimised, rate_clamps) stay counts of blocks."""
-    p = _spread(plan, block_of(width, height))
+    owner = block_of(width, height)
+    p = replace(plan, **{f.name: getattr(plan, f.name)[owner] for f in fields(plan)
+                         if isinstance(getattr(plan, f.name), np.ndarray)})
     return replace(p, total_rays=float(np.sum(p.N * p.cost_sample)))
-
-
-def stats_to_pixels(stats: LevelStats, width: int, height: int) -> LevelStats:
-    """The block statistics on every pixel (each pixel its block's)."""
-    return _spread(stats, block_of(width, height))

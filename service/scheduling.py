@@ -172,7 +172,7 @@ def check_fields(sched: "rjob.Schedule") -> dict[str, bytes]:
     (LevelStats.I) and the plan's scalars (JSON; floats round-trip exactly)."""
     p = sched.plan
     out = {name: pack_arrays({name: np.asarray(getattr(p, name), np.float64)}) for name in CHECK_ARRAYS}
-    out["I"] = pack_arrays({"I": np.asarray(sched.stats.I, np.float64)})
+    out["I"] = pack_arrays({"I": np.asarray(sched.I, np.float64)})
     out["plan_meta"] = json.dumps({
         "total_rays": p.total_rays, "n_at_min": p.n_at_min, "n_at_max": p.n_at_max,
         "n_reoptimised": p.n_reoptimised, "rate_clamps": p.rate_clamps, "mode": p.mode,

@@ -206,7 +206,7 @@ def verify(ctx: Context, d: Delivery) -> str:
     else:
         tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
         final_plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
-        plan, I = final_plan.schedule.plan, final_plan.schedule.stats.I
+        plan, I = final_plan.schedule.plan, final_plan.schedule.I
     verdict = rjob.check(merged.sums, merged.pilot, plan, I, job, info.width, info.height)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:

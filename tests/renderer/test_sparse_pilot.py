@@ -38,8 +38,9 @@ def test_the_sparse_round_takes_sample_0_of_one_checkerboard_colour(W, H):
     y, x = np.divmod(np.arange(W * H), W)
     assert np.array_equal(count, ((x + y) % 2 == 0).astype(np.int64))
     assert (start == 0).all() and all(t.pilot and t.rates.shape == (t.pixels.size, 2) for t in tasks)
-    # every tile of the plain pilot has its task, with the tile's even pixels
-    assert len(tasks) == -(-W // job.tile) * -(-H // job.tile)
+    # one task per 2 x 2 tiles of the plain pilot: as many samples per task as its 2-sample tiles
+    big = sp.BLOCK * job.tile
+    assert len(tasks) == -(-W // big) * -(-H // big)
 
 
 def test_the_plain_pilot_where_the_sparse_round_does_not_apply():
@@ -143,8 +144,8 @@ def test_the_sparse_round_is_kept_where_the_final_stage_is_small_and_completed_w
     sched = schedule(sums, tree, W, H, job)
     owner = sp.block_of(W, H)
     p = sched.plan
-    assert p.N.shape == (W * H,) and p.rates.shape[0] == W * H and sched.stats.I.shape == (W * H,)
-    for a in (p.N, p.rates, p.var_pixel, p.cost_sample, sched.stats.I):
+    assert p.N.shape == (W * H,) and p.rates.shape[0] == W * H and sched.I.shape == (W * H,)
+    for a in (p.N, p.rates, p.var_pixel, p.cost_sample, sched.I):
         assert np.all(np.isfinite(a))
         first = np.zeros((owner.max() + 1,) + a.shape[1:], a.dtype)
         first[owner] = a

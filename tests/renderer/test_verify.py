@@ -179,7 +179,7 @@ def test_a_real_render_checks_its_plan_and_merges_the_top_up():
     assert np.array_equal(off.out.samples.ravel(), off.schedule.plan.N) and off.verdict.samples == 0
     # the verdict is a pure function of the final samples: recomputed from the final stage alone
     if v.samples:
-        again = check(_final_only(res), res.pilot, res.schedule.plan, res.schedule.stats.I, job, 24, 24)
+        again = check(_final_only(res), res.pilot, res.schedule.plan, res.schedule.I, job, 24, 24)
         assert np.array_equal(again.extra, v.extra)
 
 
@@ -242,13 +242,13 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
     sched = schedule(psums, tree, W, H, job)
     ft = final_tasks(sched.plan, W, H, job)
     fsums, _ = merge_results(W * H, ft, run_tasks(scene, ft, seed=5))
-    base = check(fsums, psums, sched.plan, sched.stats.I, job, W, H)
+    base = check(fsums, psums, sched.plan, sched.I, job, W, H)
     assert base.samples > 0, "the round must top something up for the test to mean anything"
     assert two_rounds(sched.plan, job) == (mode != "pixel_absolute")  # each rule of the round
     moved = 0
     for p in np.random.default_rng(0).choice(W * H, 48, replace=False).tolist() + [0, W - 1, W * H - 1]:
         for f in (0.0, 30.0):
-            v = check(_scaled(fsums, p, f), psums, sched.plan, sched.stats.I, job, W, H)
+            v = check(_scaled(fsums, p, f), psums, sched.plan, sched.I, job, W, H)
             assert v.extra[p] == base.extra[p], (p, f)
             moved += int(not np.array_equal(v.extra, base.extra))
     assert moved > 0  # the perturbations do reach the other pixels' counts

@@ -199,7 +199,7 @@ def test_tolerance_plan_and_cut_are_the_renderers():
     from worker.handlers import plan_arrays
     fields = {k: (v.encode() if isinstance(v, str) else v) for k, v in plan_arrays(plan).items()}
     stored, I = stored_check(fields)
-    assert np.array_equal(I, ref.stats.I)
+    assert np.array_equal(I, ref.I)
     for f in dataclasses.fields(ref.plan):
         a, b = getattr(stored, f.name), getattr(ref.plan, f.name)
         assert (np.array_equal(a, b) if isinstance(b, np.ndarray) else a == b), f.name
