@@ -41,7 +41,10 @@ samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so for those it grows beyon
 pilot_spp for the pixel modes and one-round jobs only (not `small_first_pilot`); an image_relmse
 job that may take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by
 the same rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large
-share of the job. Unbiased by construction: the decision looks only at pilot samples, and no
+share of the job. On an image of at least 64 px a side such a job starts lower still, with the
+sparse round (renderer.sparse_pilot: one sample in every pixel of one checkerboard colour, planned
+on 2 x 2 blocks), which `after_sparse` completes to that 2-sample pilot only where the final stage
+dwarfs it. Unbiased by construction: the decision looks only at pilot samples, and no
 pilot sample ever enters the image; the final samples are independent of it given the plan.
 """
 from __future__ import annotations
@@ -99,8 +102,17 @@ class JobSettings:
     # step lower still: the sparse round, one sample in every other pixel, planned on 2 x 2 blocks
     # (renderer.sparse_pilot). It is completed to the two_round_start_spp pilot where the final
     # stage is predicted (final_rays_estimate, on the blocks) to cost more than sparse_cost_ratio
-    # times the sparse round: a block plan cost ~4-6% more final rays where the final stage
-    # dwarfs the pilot (measured below).
+    # times the sparse round: there a block plan cost 4-6% more final rays than the plain
+    # pilot's, more than the pilot it saves. Measured (/tmp A/B, interleaved, medians of 4-7;
+    # the boxes' runs at 128^2 and 7e-4, plain / always sparse, the rest plain / this rule):
+    # total time, the estimate's ratio (final over sparse round) in brackets; achieved relMSE
+    # within 0.03 of the target's plain figure in every case:
+    #   low mountain 128^2 7e-4 (9):   65.4 -> 54.9 ms     high mountain (16):  87.0 -> 77.2 ms
+    #   low mountain 1e-4 (58):        260 -> 218 ms       Cornell 3e-3 (25):   310 -> 319 ms
+    #   radiosity box 3e-3 (40):       350 -> 348 ms       Cornell 7e-4 (105):  1.18 -> 1.21 s
+    #   radiosity box 7e-4 (172):      1.37 -> 1.44 s      (the last two: completed, +1-2%)
+    #   Cornell 512^2 at 0.01 (7):     1.90 -> 1.64 s      1024^2:              8.15 -> 6.70 s
+    #   radiosity box 256^2 0.01 (12): 529 -> 449 ms
     sparse_pilot: bool = True
     sparse_cost_ratio: float = 60.0
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
