@@ -102,17 +102,17 @@ class JobSettings:
     # step lower still: the sparse round, one sample in every other pixel, planned on 2 x 2 blocks
     # (renderer.sparse_pilot). It is completed to the two_round_start_spp pilot where the final
     # stage is predicted (final_rays_estimate, on the blocks) to cost more than sparse_cost_ratio
-    # times the sparse round: there a block plan cost 4-6% more final rays than the plain
-    # pilot's, more than the pilot it saves. Measured (/tmp A/B, interleaved, medians of 4-7;
-    # the boxes' runs at 128^2 and 7e-4, plain / always sparse, the rest plain / this rule):
-    # total time, the estimate's ratio (final over sparse round) in brackets; achieved relMSE
-    # within 0.03 of the target's plain figure in every case:
+    # times the sparse round: there a block plan cost ~6% more final rays than the plain
+    # pilot's, more than the pilot it saves. Measured (/tmp A/B, interleaved, medians of 2-7),
+    # total time plain -> always sparse, the estimate's ratio (final over sparse round) in
+    # brackets; achieved relMSE within 0.04 of the plain job's in every case:
     #   low mountain 128^2 7e-4 (9):   65.4 -> 54.9 ms     high mountain (16):  87.0 -> 77.2 ms
     #   low mountain 1e-4 (58):        260 -> 218 ms       Cornell 3e-3 (25):   310 -> 319 ms
-    #   radiosity box 3e-3 (40):       350 -> 348 ms       Cornell 7e-4 (105):  1.18 -> 1.21 s
-    #   radiosity box 7e-4 (172):      1.37 -> 1.44 s      (the last two: completed, +1-2%)
-    #   Cornell 512^2 at 0.01 (7):     1.90 -> 1.64 s      1024^2:              8.15 -> 6.70 s
-    #   radiosity box 256^2 0.01 (12): 529 -> 449 ms
+    #   radiosity box 3e-3 (40):       350 -> 348 ms       Cornell 7e-4 (105):  1.03 -> 1.08 s
+    #   radiosity box 7e-4 (172):      1.41 -> 1.44 s      Cornell 512^2 at 0.01 (7): 1.90 -> 1.64 s
+    #   Cornell 1024^2 at 0.01 (7):    8.15 -> 6.70 s      radiosity box 256^2 0.01 (12): 529 -> 449 ms
+    # so the rule keeps it up to 60, and completes both boxes at 7e-4 (1.18 -> 1.14 s and 1.37
+    # -> 1.37 s with the rule: the sparse round's own cost is within the noise).
     sparse_pilot: bool = True
     sparse_cost_ratio: float = 60.0
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
