@@ -187,3 +187,31 @@ def test_a_job_planned_on_the_sparse_round_is_calibrated_and_unbiased(mountain_r
     var_mean = np.var(images, axis=0, ddof=1) / len(images)
     z = (mean - ref.mean(axis=1)).sum() / np.sqrt((var_mean + reference.variance() / reference.count).sum())
     assert abs(z) < 4.0, z
+
+
+def test_hard_cases_on_the_sparse_round_complete_it_and_stay_finite():
+    """Hard cases 1 and 2 at 64^2 under image_relmse, where the sparse round is tried first: a
+    black image (every pilot sample 0, no hits at all) and the tiny bright light under pure path
+    tracing (a rare event) both have too few hits, so the round is completed and the pilot grows
+    as a plain one does; nothing non-finite reaches the rates, N or the image."""
+    from test_hard_scenes import tiny_light_box
+
+    from conftest import example_doc
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    doc = example_doc("cornell", 64)
+    doc["materials"]["light"]["emission"] = [0.0, 0.0, 0.0]
+    black = compile_scene(load_scene(doc))
+    for scene, trace in ((black, TraceSettings()), (tiny_light_box(64), TraceSettings(max_depth=6, nee=False))):
+        job = relmse_job(0.05)
+        tasks = pilot_tasks(64, 64, job)
+        sums, _ = merge_results(64 * 64, tasks, run_tasks(scene, tasks, 2, trace), levels=len(job.pilot_rates))
+        assert sp.is_sparse(sums) and after_sparse(sums, 64, 64, job)  # too few hits: completed
+        res = render_to_tolerance(scene, job, seed=2, trace=trace)
+        assert not res.summary["pilot"]["sparse"] and res.summary["pilot"]["spp"] > job.two_round_start_spp
+        p = res.schedule.plan
+        for a in (p.rates, p.var_pixel, p.cost_sample, res.out.image, res.out.stderr_predicted):
+            assert np.all(np.isfinite(a))
+        assert p.N.min() >= job.budget.n_min and p.N.max() <= job.budget.n_max
