@@ -55,6 +55,7 @@ import numpy as np
 
 from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
+from .cut_kernels import cut_pieces
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .pooling import kish_hits
 from .rates import RateSettings
@@ -397,20 +398,13 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     # and a small stage's two tasks one of 40k and one of 10k rays, which left a core idle (the
     # low mountain's top-up at 128^2, relMSE 1e-3: 5.9 ms on two threads, as on one)
     size = max(total / max(np.ceil(total / size), 1.0), 1.0)
-    per_piece = np.maximum(1, np.floor(size / cost)).astype(np.int64)
-    pieces = -(-N // per_piece)
-    piece_px = np.repeat(np.arange(order.shape[0]), pieces)
-    head = np.repeat(np.cumsum(pieces) - pieces, pieces)
-    start = (np.arange(piece_px.shape[0]) - head) * per_piece[piece_px]
-    count = np.minimum(per_piece[piece_px], N[piece_px] - start)
-    piece_cost = count * cost[piece_px]
-    task_of = ((np.cumsum(piece_cost) - piece_cost) // size).astype(np.int64)
+    piece_px, start, count, task_of = cut_pieces(np.ascontiguousarray(N, np.int64), cost, float(size))
     tasks = []
-    for sel in np.split(np.arange(piece_px.shape[0]), np.flatnonzero(np.diff(task_of)) + 1):
-        if sel.size == 0:
-            continue
-        px = order[piece_px[sel]]
-        tasks.append(Task(px, first[px] + start[sel], count[sel], plan.rates[px], stream=STREAM_FINAL))
+    bounds = [0, *(np.flatnonzero(np.diff(task_of)) + 1).tolist(), piece_px.shape[0]]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b > a:
+            px = order[piece_px[a:b]]
+            tasks.append(Task(px, first[px] + start[a:b], count[a:b], plan.rates[px], stream=STREAM_FINAL))
     return tasks
 
 

@@ -34,7 +34,7 @@ import numpy as np
 
 from .accum import SampleSums, rgb_variance
 from .budget import BudgetSettings, Plan
-from .reallocate_kernels import error_terms, estimates_into
+from .reallocate_kernels import estimates_into, solve_lambda_kernel
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -159,22 +159,8 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
     """lambda >= 0 with mean(u / max(N1, lambda g)) = target, or 0 if N1 already meets it
     (bisection on a decreasing function, to 1e-12 relative; u, N1, g (m,))."""
-    u, g = np.ascontiguousarray(u, np.float64), np.ascontiguousarray(g, np.float64)
-    N1 = np.ascontiguousarray(N1, np.float64)
-    terms = np.empty(u.shape[0])
-
-    def err(lam: float) -> float:
-        error_terms(u, N1, g, float(lam), terms)
-        return float(np.mean(terms))
-    if u.size == 0 or err(0.0) <= target:
-        return 0.0
-    lo, hi = 0.0, 1.0
-    while err(hi) > target and hi < 1e300:
-        hi *= 2.0
-    while hi - lo > 1e-12 * hi:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if err(mid) > target else (lo, mid)
-    return hi
+    return float(solve_lambda_kernel(np.ascontiguousarray(u, np.float64), np.ascontiguousarray(N1, np.float64),
+                                     np.ascontiguousarray(g, np.float64), float(target)))
 
 
 def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray,

@@ -8,13 +8,32 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def error_terms(u, N1, g, lam, out):
-    """out = u / max(N1, lam g, 1e-300), all (m,) float64: each pixel's relMSE term at lambda,
-    in one pass (numpy took three, with two temporaries, per bisection step: ~100 steps a job,
-    0.2 s at 1024^2). The same IEEE operations as np.maximum and the division: the same bytes."""
+def mean_error(u, N1, g, lam):
+    """mean over q of u_q / max(N1_q, lam g_q, 1e-300), all (m,) float64 (m >= 1): the image's
+    relMSE at lambda, in one pass, summed in order."""
+    s = 0.0
     for q in range(u.shape[0]):
-        d = max(max(N1[q], lam * g[q]), 1e-300)
-        out[q] = u[q] / d
+        s += u[q] / max(max(N1[q], lam * g[q]), 1e-300)
+    return s / u.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def solve_lambda_kernel(u, N1, g, target):
+    """renderer.reallocate.solve_lambda's bisection in one call: from Python, each of its ~100
+    steps cost a kernel call and a numpy mean (~30 us at 128^2: 3 of the check's 5.6 ms on the
+    high mountain; 0.2 s at 1024^2)."""
+    if u.shape[0] == 0 or mean_error(u, N1, g, 0.0) <= target:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while mean_error(u, N1, g, hi) > target and hi < 1e300:
+        hi *= 2.0
+    while hi - lo > 1e-12 * hi:
+        mid = 0.5 * (lo + hi)
+        if mean_error(u, N1, g, mid) > target:
+            lo = mid
+        else:
+            hi = mid
+    return hi
 
 
 @njit(cache=True, nogil=True)
