@@ -103,19 +103,20 @@ class JobSettings:
     # step lower still: the sparse round, one sample in every other pixel, planned on 2 x 2 blocks
     # (renderer.sparse_pilot). It is completed to the two_round_start_spp pilot where the final
     # stage is predicted (final_rays_estimate, on the blocks) to cost more than sparse_cost_ratio
-    # times the sparse round: there a block plan cost ~6% more final rays than the plain
-    # pilot's, more than the pilot it saves. Measured (/tmp A/B, interleaved, medians of 2-7),
-    # total time plain -> always sparse, the estimate's ratio (final over sparse round) in
-    # brackets; achieved relMSE within 0.04 of the plain job's in every case:
+    # times that pilot: there a block plan cost ~6% more final rays than the plain pilot's, more
+    # than the pilot it saves. Measured with 2 x 2 blocks (/tmp A/B, interleaved, medians of
+    # 2-7), total time plain -> always sparse, the estimate's ratio (final over the sparse round,
+    # a quarter of the plain pilot) in brackets; achieved relMSE within 0.04 of the plain job's:
     #   low mountain 128^2 7e-4 (9):   65.4 -> 54.9 ms     high mountain (16):  87.0 -> 77.2 ms
     #   low mountain 1e-4 (58):        260 -> 218 ms       Cornell 3e-3 (25):   310 -> 319 ms
     #   radiosity box 3e-3 (40):       350 -> 348 ms       Cornell 7e-4 (105):  1.03 -> 1.08 s
     #   radiosity box 7e-4 (172):      1.41 -> 1.44 s      Cornell 512^2 at 0.01 (7): 1.90 -> 1.64 s
     #   Cornell 1024^2 at 0.01 (7):    8.15 -> 6.70 s      radiosity box 256^2 0.01 (12): 529 -> 449 ms
-    # so the rule keeps it up to 60, and completes both boxes at 7e-4 (1.18 -> 1.14 s and 1.37
-    # -> 1.37 s with the rule: the sparse round's own cost is within the noise).
+    # so the rule keeps it up to 60 / 4 = 15 plain pilots, and completes both boxes at 7e-4
+    # (1.18 -> 1.14 s and 1.37 -> 1.37 s with the rule: the sparse round's own cost is within the
+    # noise). Larger images take larger blocks (sparse_pilot.block_size) and save more.
     sparse_pilot: bool = True
-    sparse_cost_ratio: float = 60.0
+    sparse_cost_ratio: float = 15.0
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
     # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
     # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
@@ -170,11 +171,12 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
     n = width * height
     if count is None and first == 0 and sparse_first(job, width, height):
         every = np.zeros(n, np.int64)
-        every[sparse_pixels(np.arange(n, dtype=np.int64), width)] = 1
+        every[sparse_pixels(np.arange(n, dtype=np.int64), width, height)] = 1
         # tiles of 2 x 2 tiles, so that a task holds as many camera samples as a 2-sample
         # pilot's tile: each task costs ~1 ms of its own, and the sparse round's tasks in
         # job.tile tiles (512 samples) spent half their time on it
-        return pilot_runs(np.zeros(n, np.int64), every, width, height, job, sparse.BLOCK * job.tile)
+        return pilot_runs(np.zeros(n, np.int64), every, width, height, job,
+                          sparse.block_size(width, height) * job.tile)
     count = first_pilot_spp(job) if count is None else count
     return pilot_runs(np.full(n, first, np.int64), np.full(n, count, np.int64), width, height, job)
 
@@ -279,11 +281,14 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
     """After the sparse round (samples: its merged sums, image order): [] if its block plan will
     do, else the tasks completing it to first_pilot_spp samples in every pixel (samples count_p
     .. of each pixel). Completed where it has fewer than job.pilot_hits hits, as any pilot grows,
-    or where the final stage is predicted to cost more than job.sparse_cost_ratio times it
-    (final_rays_estimate on the blocks, times pixels per block)."""
+    or where the final stage is predicted to cost more than job.sparse_cost_ratio times the plain
+    pilot would (final_rays_estimate on the blocks, times pixels per block; the plain pilot's
+    rays from the sparse round's rays per sample)."""
     blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False)
     final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
-    if pilot_hits(samples) >= job.pilot_hits and final <= job.sparse_cost_ratio * float(samples.rays.sum()):
+    # the plain pilot's rays, from the sparse round's rays per camera sample
+    plain = float(samples.rays.sum()) * first_pilot_spp(job) * samples.count.size / max(int(samples.count.sum()), 1)
+    if pilot_hits(samples) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
         return []
     count = samples.count.astype(np.int64)
     return pilot_runs(count, np.maximum(first_pilot_spp(job) - count, 0), width, height, job)

@@ -5,7 +5,8 @@ Where the final stage is small, the pilot is a large share of the job: at relMSE
 mountain's 2-sample pilot took 20% of tolfarm's time and its scheduling another 21% (docs/report.md,
 session 16), Cornell 512^2 at 0.01 spent 0.4 s of 2.2 s on the pilot and 0.3 s on scheduling. The
 sparse round traces a quarter of the 2-sample pilot's camera samples: sample 0 of each pixel with
-x + y even, i.e. the top-left and bottom-right pixel of every 2 x 2 block (`sparse_pixels`). A
+x + y even, i.e. the top-left and bottom-right pixel of every 2 x 2 block (`sparse_pixels`; on
+an image of 512 px a side or more the blocks are larger, `block_size`, and the round sparser). A
 block's two samples are its pilot: its sums are the merge of its pixels' (`to_blocks`), the level
 statistics and the plan are made on the (ceil(W / 2), ceil(H / 2)) grid of blocks, as for an image
 of that size, and every pixel takes its block's rates and N (`plan_to_pixels`); the second final
@@ -32,7 +33,15 @@ from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows
 from .budget import Plan
 
-BLOCK = 2  # pixels per side of a block of the sparse round's grid
+BLOCK = 2  # pixels per side of a block of the sparse round's grid, at least
+# ... and larger on a large image, so that a block spans the same share of the view: a power of
+# two keeping at least this many blocks per side. Measured (image_relmse, /tmp A/B, medians of
+# 2-6; total time and final rays, blocks of 2 -> 4 -> 8 pixels): Cornell 256^2 at 0.01
+# 454 / 374 ms, 8.42 / 8.64 M rays; 512^2 1.50 / 1.34 s, 32.3 / 32.7 M (8: 33.5 M); 1024^2 (2 /
+# 8) 7.01 / 5.80 s, 126.7 / 128.8 M; but the low mountain at 128^2 (blocks of 4: a 32-block
+# grid) 0.54 -> 0.72 M final rays, and at 256^2 1.90 / 2.13 / 2.63 M: a grid of 64 blocks a
+# side already lost up to 12% of the final rays, so this keeps 128.
+GRID_SIDE = 128
 # Smallest image side (pixels) the sparse round is used on: the pooling windows of
 # renderer.pilot (5 x 5 blocks) would span a sixth of a grid smaller than 32 x 32 blocks, and a
 # small image's pilot costs little anyway.
@@ -44,21 +53,36 @@ def applies(width: int, height: int) -> bool:
     return min(width, height) >= MIN_SIDE
 
 
+def block_size(width: int, height: int) -> int:
+    """Pixels per side of the blocks of a width x height image's sparse round: BLOCK, or the
+    largest power of two that leaves GRID_SIDE blocks a side (2 up to 511 px, 4 from 512, 8
+    from 1024)."""
+    b = BLOCK
+    while 2 * b * GRID_SIDE <= min(width, height):
+        b *= 2
+    return b
+
+
 def grid(width: int, height: int) -> tuple[int, int]:
     """(columns, rows) of the block grid."""
-    return -(-width // BLOCK), -(-height // BLOCK)
+    b = block_size(width, height)
+    return -(-width // b), -(-height // b)
 
 
 def block_of(width: int, height: int) -> np.ndarray:
-    """(width * height,) int64: the block of every pixel, y // 2 * columns + x // 2."""
-    rows = (np.arange(height, dtype=np.int64) // BLOCK) * grid(width, height)[0]
-    return (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // BLOCK).ravel()
+    """(width * height,) int64: the block of every pixel, y // b * columns + x // b."""
+    b = block_size(width, height)
+    rows = (np.arange(height, dtype=np.int64) // b) * grid(width, height)[0]
+    return (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // b).ravel()
 
 
-def sparse_pixels(pixels: np.ndarray, width: int) -> np.ndarray:
-    """The pixels among `pixels` (flat ids, int64) that the sparse round samples: x + y even."""
+def sparse_pixels(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The pixels among `pixels` (flat ids, int64) that the sparse round samples: in each block
+    the top-left pixel and the one half a block down and right of it (2 x 2 blocks: x + y even)."""
+    b = block_size(width, height)
     y, x = np.divmod(pixels, width)
-    return pixels[(x + y) % 2 == 0]
+    i, j = x % b, y % b
+    return pixels[(i == j) & (i % max(b // 2, 1) == 0)]
 
 
 def is_sparse(samples: SampleSums) -> bool:

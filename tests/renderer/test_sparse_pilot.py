@@ -43,6 +43,22 @@ def test_the_sparse_round_takes_sample_0_of_one_checkerboard_colour(W, H):
     assert len(tasks) == -(-W // big) * -(-H // big)
 
 
+@pytest.mark.parametrize("W,H,b", [(64, 64, 2), (511, 600, 2), (512, 512, 4), (1100, 1024, 8), (4096, 2048, 16)])
+def test_a_large_image_takes_larger_blocks_with_two_samples_each(W, H, b):
+    """Blocks keep GRID_SIDE (128) of them a side; each block's top-left pixel and the one half a
+    block down and right take sample 0, and a task holds b x b pilot tiles (2 samples per block)."""
+    assert sp.block_size(W, H) == b and sp.grid(W, H) == (-(-W // b), -(-H // b))
+    if W * H > 2_000_000:
+        return
+    job = relmse_job(1e-3)
+    start, count = counts_of(pilot_tasks(W, H, job), W * H)
+    y, x = np.divmod(np.arange(W * H), W)
+    i, j = x % b, y % b
+    assert np.array_equal(count, ((i == j) & (i % (b // 2) == 0)).astype(np.int64))
+    full = (x < W - W % b) & (y < H - H % b)  # whole blocks: exactly two samples each
+    per_block = np.bincount(sp.block_of(W, H)[full], weights=count[full])
+    assert set(per_block[per_block > 0].tolist()) == {2.0}
+
 def test_the_plain_pilot_where_the_sparse_round_does_not_apply():
     for job, size in ((relmse_job(1e-3), sp.MIN_SIDE - 1),
                       (relmse_job(1e-3, sparse_pilot=False), 64),
@@ -67,10 +83,11 @@ def sums_of(samples: list[np.ndarray], rays: list[np.ndarray]) -> SampleSums:
     return s
 
 
-@pytest.mark.parametrize("W,H", [(6, 4), (5, 7)])
-def test_a_block_pools_its_pixels_samples(W, H):
+@pytest.mark.parametrize("W,H,b", [(6, 4, 2), (5, 7, 2), (9, 10, 4)])
+def test_a_block_pools_its_pixels_samples(W, H, b, monkeypatch):
     """to_blocks equals the sums of each block's samples taken together (odd sizes: edge blocks of
     one or two pixels), the tree's sums added."""
+    monkeypatch.setattr(sp, "block_size", lambda w, h: b)
     rng = np.random.default_rng(3)
     k = rng.integers(0, 4, W * H)
     f = [rng.lognormal(size=(int(c), 3)) for c in k]
