@@ -42,9 +42,9 @@ pilot_spp for the pixel modes and one-round jobs only (not `small_first_pilot`);
 job that may take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by
 the same rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large
 share of the job. On an image of at least 64 px a side such a job starts lower still, with the
-sparse round (renderer.sparse_pilot: one sample in every pixel of one checkerboard colour, planned
-on 2 x 2 blocks), which `after_sparse` completes to that 2-sample pilot only where the final stage
-dwarfs it. Unbiased by construction: the decision looks only at pilot samples, and no
+sparse round (renderer.sparse_pilot: two samples per block of 2 x 2 pixels, or larger blocks on a
+large image, planned on the blocks), which `after_sparse` completes to that 2-sample pilot only
+where the final stage dwarfs it. Unbiased by construction: the decision looks only at pilot samples, and no
 pilot sample ever enters the image; the final samples are independent of it given the plan.
 """
 from __future__ import annotations
@@ -100,10 +100,10 @@ class JobSettings:
     # 1.13, gap_room 2.13 / 1.99, low mountain at 1e-4 0.226 / 0.220 (these grow to 4)
     two_round_start_spp: int = 2
     # ... and on an image of at least renderer.sparse_pilot.MIN_SIDE pixels a side it starts one
-    # step lower still: the sparse round, one sample in every other pixel, planned on 2 x 2 blocks
-    # (renderer.sparse_pilot). It is completed to the two_round_start_spp pilot where the final
-    # stage is predicted (final_rays_estimate, on the blocks) to cost more than sparse_cost_ratio
-    # times that pilot: there a block plan cost ~6% more final rays than the plain pilot's, more
+    # step lower still: the sparse round, two samples per block of 2 x 2 pixels (larger blocks on
+    # a large image), planned on the blocks (renderer.sparse_pilot). It is completed to the
+    # two_round_start_spp pilot where the final stage is predicted (final_rays_estimate, on the
+    # blocks) to cost more than sparse_cost_ratio times that pilot: there a block plan cost ~6% more final rays than the plain pilot's, more
     # than the pilot it saves. Measured with 2 x 2 blocks (/tmp A/B, interleaved, medians of
     # 2-7), total time plain -> always sparse, the estimate's ratio (final over the sparse round,
     # a quarter of the plain pilot) in brackets; achieved relMSE within 0.04 of the plain job's:
@@ -167,14 +167,14 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
                 count: int | None = None) -> list[Task]:
     """Tiles of samples first .. first + count - 1 of every pixel with the pilot rates,
     collecting the per-level statistics; by default the first round: 0 .. first_pilot_spp - 1,
-    or the sparse round (sparse_first: sample 0 of every pixel with x + y even)."""
+    or the sparse round (sparse_first: sample 0 of two pixels per block, sparse_pilot.sparse_pixels)."""
     n = width * height
     if count is None and first == 0 and sparse_first(job, width, height):
         every = np.zeros(n, np.int64)
         every[sparse_pixels(np.arange(n, dtype=np.int64), width, height)] = 1
-        # tiles of 2 x 2 tiles, so that a task holds as many camera samples as a 2-sample
-        # pilot's tile: each task costs ~1 ms of its own, and the sparse round's tasks in
-        # job.tile tiles (512 samples) spent half their time on it
+        # tiles of b x b tiles (b pixels a block), so that a task holds as many camera samples as
+        # a 2-sample pilot's tile: in job.tile tiles the low mountain's sparse round at 128^2 was
+        # 16 tasks of 512 samples and took 9.0 ms, in 4 tasks 6.5 ms
         return pilot_runs(np.zeros(n, np.int64), every, width, height, job,
                           sparse.block_size(width, height) * job.tile)
     count = first_pilot_spp(job) if count is None else count
@@ -287,7 +287,8 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
     blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False)
     final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
     # the plain pilot's rays, from the sparse round's rays per camera sample
-    plain = float(samples.rays.sum()) * first_pilot_spp(job) * samples.count.size / max(int(samples.count.sum()), 1)
+    per_sample = float(samples.rays.sum()) / max(int(samples.count.sum()), 1)
+    plain = per_sample * first_pilot_spp(job) * samples.count.size
     if pilot_hits(samples) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
         return []
     count = samples.count.astype(np.int64)
@@ -310,7 +311,7 @@ class Schedule:
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
     """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
-    sparse round alone, the plan of its 2 x 2 blocks on their pixels (renderer.sparse_pilot)."""
+    sparse round alone, the plan of its blocks on their pixels (renderer.sparse_pilot)."""
     if is_sparse(samples):
         blocks, tree = sparse.to_blocks(samples, pilot, width, height)
         cols, rows = sparse.grid(width, height)
@@ -497,7 +498,7 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
         "levels": int(sched.levels),
         "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum()),
                   "spp": pilot_spp_of(pilot), "rounds": int(sched.pilot_rounds),
-                  # planned on 2 x 2 blocks (renderer.sparse_pilot); the clamps count blocks
+                  # planned on blocks (renderer.sparse_pilot); the clamps count blocks
                   "sparse": is_sparse(pilot),
                   "hits": pilot_hits(pilot)},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},

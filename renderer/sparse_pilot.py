@@ -1,25 +1,26 @@
-"""The sparse first pilot round: one camera sample in every pixel of one checkerboard colour,
-planned on a grid of 2 x 2 pixel blocks and the plan copied to the blocks' pixels.
+"""The sparse first pilot round: two camera samples per block of b x b pixels, the plan made on
+the grid of blocks and copied to the blocks' pixels.
 
 Where the final stage is small, the pilot is a large share of the job: at relMSE 1e-3 the low
 mountain's 2-sample pilot took 20% of tolfarm's time and its scheduling another 21% (docs/report.md,
 session 16), Cornell 512^2 at 0.01 spent 0.4 s of 2.2 s on the pilot and 0.3 s on scheduling. The
-sparse round traces a quarter of the 2-sample pilot's camera samples: sample 0 of each pixel with
-x + y even, i.e. the top-left and bottom-right pixel of every 2 x 2 block (`sparse_pixels`; on
-an image of 512 px a side or more the blocks are larger, `block_size`, and the round sparser). A
-block's two samples are its pilot: its sums are the merge of its pixels' (`to_blocks`), the level
-statistics and the plan are made on the (ceil(W / 2), ceil(H / 2)) grid of blocks, as for an image
-of that size, and every pixel takes its block's rates and N (`plan_to_pixels`); the second final
-round (renderer.reallocate) then sizes each pixel from the final samples around it. Scheduling
-works on a quarter of the pixels too.
+sparse round takes sample 0 of two pixels in every block (`sparse_pixels`: the top-left one and
+the one half a block down and right of it; with 2 x 2 blocks, the pixels with x + y even), so it
+traces 1 / b^2 of the 2-sample pilot's camera samples; b is 2, or larger on an image of 512 px a
+side or more (`block_size`). A block's two samples are its pilot: its sums pool its pixels'
+(`to_blocks`), the level statistics and the plan are made on the (ceil(W / b), ceil(H / b)) grid
+of blocks, as for an image of that size (the pooling windows count blocks), and every pixel takes
+its block's rates and N (`plan_to_pixels`); the second final round (renderer.reallocate) then
+sizes each pixel from the final samples around it. Scheduling works on one entry per block too.
 
-A block plan is coarser: its V_0 spans two pixels, and its rates and first-round N are the
+A block plan is coarser: its V_0 spans the block, and its rates and first-round N are the
 block's. Where the final stage dwarfs the pilot that costs more than the pilot it saves (Cornell
-128^2 at 1e-3: 6% more final rays), so after the sparse round renderer.job.more_pilot completes
+128^2 at 1e-3: 6% more final rays), so after the sparse round renderer.job.after_sparse completes
 it to the plain pilot (samples count_p .. of every pixel: the same samples as a pilot that was
-plain from the start, since each sample is a pure function of its pixel and index) unless the final stage is predicted to cost at most JobSettings.sparse_cost_ratio times
-the sparse round. Used for image_relmse jobs in two rounds (renderer.job.small_first_pilot) on
-images of at least MIN_SIDE pixels a side.
+plain from the start, since each sample is a pure function of its pixel and index) unless the
+final stage is predicted to cost at most JobSettings.sparse_cost_ratio times that pilot. Used
+for image_relmse jobs in two rounds (renderer.job.small_first_pilot) on images of at least
+MIN_SIDE pixels a side.
 
 Unbiased by construction as every pilot is: no pilot sample enters the image.
 """
