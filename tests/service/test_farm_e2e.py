@@ -330,7 +330,7 @@ def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm,
     it dwarfs it; either way the image, the plan and its summary equal the local render's.
 
     The Cornell box, as every bit-for-bit farm test here: its 36 triangles take the brute-force
-    backend. On the low mountain (Embree's packets) one clean-clone CI run of three found the
+    backend. On the low mountain (Embree's packets) one run of this test in six found the
     farm's pilot 7752 rays against the local render's 7720 in the test process, which no later
     run in a fresh process reproduced (open: README, session 17)."""
     from conftest import example_doc
