@@ -22,7 +22,7 @@ import numpy as np
 
 from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings
+from renderer.job import JobSettings, exact_pilot
 from renderer.local import render_to_tolerance
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
@@ -85,7 +85,7 @@ def main() -> None:
         else:
             spp, rates = c.split(":")
             lo, _, hi = spp.partition("-")
-            job = JobSettings(tolerance=tol, pilot_spp=int(lo), two_round_start_spp=int(lo), sparse_pilot=False, cost_pilot_spp=int(hi or lo),
+            job = JobSettings(tolerance=tol, **exact_pilot(int(lo)), cost_pilot_spp=int(hi or lo),
                               pilot_rates=tuple(int(x) for x in rates.split(",")))
         for share in a.share or [job.verify.share]:
             j = dataclasses.replace(job, verify=dataclasses.replace(job.verify, share=share))

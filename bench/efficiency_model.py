@@ -43,7 +43,7 @@ import numpy as np
 
 from renderer.budget import Tolerance, plan
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, pilot_tasks, schedule
+from renderer.job import JobSettings, exact_pilot, pilot_tasks, schedule
 from renderer.pilot import LevelStats
 from renderer.rates import RateSettings, optimal_rates
 from renderer.scene import load_scene
@@ -104,8 +104,7 @@ class Scorer:
 
 def truth(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp: int):
     """(Scorer under the "true" statistics T of a truth_spp-sample pilot, the plan made from T)."""
-    big = JobSettings(tolerance=tol, pilot_spp=truth_spp, two_round_start_spp=truth_spp,
-                      sparse_pilot=False)  # exactly this pilot
+    big = JobSettings(tolerance=tol, **exact_pilot(truth_spp))
     _, sched = run_pilot(scene, W, H, big, 10_000, trace)
     T = replace(sched.stats, V0=np.where(sched.stats.all_zero, 0.0, sched.stats.V0))
     return Scorer(T, big.budget.relmse_eps), plan(T, tol, big.rates, big.budget)
@@ -142,7 +141,7 @@ def study(doc: dict, size: int, truth_spp: int, pilots: list[int], target: float
     out = {"size": size, "truth_spp": truth_spp, "nee": nee, "target": target, **_gains(score, best),
            "pilots": {}}
     for spp in pilots:
-        job = JobSettings(tolerance=tol, pilot_spp=spp, two_round_start_spp=spp, sparse_pilot=False)
+        job = JobSettings(tolerance=tol, **exact_pilot(spp))
         gains, nets, cal, share = [], [], [], []
         for seed in range(seeds):
             sums, s = run_pilot(scene, size, size, job, seed, trace)

@@ -27,7 +27,7 @@ import numpy as np
 
 from renderer.budget import Tolerance, jensen_factor
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, pilot_tasks, schedule
+from renderer.job import JobSettings, exact_pilot, pilot_tasks, schedule
 from renderer.pilot import PilotSettings, level_stats
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks
@@ -78,8 +78,7 @@ def main() -> None:
         job = JobSettings(tolerance=Tolerance(mode=a.mode, value=a.tol), sparse_pilot=False)
         sched = pilot_stats(scene, W, W, job, trace, 0)
         pl, est, L = sched.plan, sched.stats, sched.levels
-        big = JobSettings(tolerance=job.tolerance, pilot_spp=a.truth_spp, two_round_start_spp=a.truth_spp,
-                          sparse_pilot=False)
+        big = JobSettings(tolerance=job.tolerance, **exact_pilot(a.truth_spp))
         tru = pilot_stats(scene, W, W, big, trace, 77, RAW).lumped(L)
         vm = measured(scene, pl.rates, a.spp, 99, trace)
         vp, vt, jf = predict(est, pl.rates), predict(tru, pl.rates), jensen_factor(est)

@@ -163,6 +163,14 @@ class JobSettings:
             raise ValueError("tile, task_rays and min_tasks must be positive, min_task_rays >= 0")
 
 
+def exact_pilot(spp: int) -> dict:
+    """JobSettings fields for a pilot whose first round is exactly `spp` samples per pixel: no
+    smaller two-round start (two_round_start_spp) and no sparse round before it. What an
+    explicit pilot size means (the API's pilot.spp, the CLI's --pilot-spp, a bench's "k-sample
+    pilot"); the cost and hit rules may still grow it."""
+    return {"pilot_spp": spp, "two_round_start_spp": spp, "sparse_pilot": False}
+
+
 def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
                 count: int | None = None) -> list[Task]:
     """Tiles of samples first .. first + count - 1 of every pixel with the pilot rates,

@@ -128,12 +128,11 @@ def _load_kernels(say: bool) -> None:
 def _job_settings(args):
     """The tolerance job of --tolerance/--mode/--pilot-spp; CliError naming the bad flag."""
     from renderer.budget import Tolerance
-    from renderer.job import JobSettings
+    from renderer.job import JobSettings, exact_pilot
 
     try:
         tol = Tolerance(mode=args.mode, value=args.tolerance)
-        pilot = {} if args.pilot_spp is None else {"pilot_spp": args.pilot_spp, "two_round_start_spp": args.pilot_spp,
-                                                "sparse_pilot": False}
+        pilot = {} if args.pilot_spp is None else exact_pilot(args.pilot_spp)
         return JobSettings(tolerance=tol, **pilot)  # an explicit --pilot-spp is the first round
     except ValidationError as exc:
         raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: "

@@ -131,14 +131,13 @@ class JobSpec(_Strict):
         """The renderer's settings of a tolerance job (renderer.job.JobSettings); the farm and the
         local renderer run the same two stages with them."""
         from renderer.budget import Tolerance as RTolerance
-        from renderer.job import JobSettings
+        from renderer.job import JobSettings, exact_pilot
         if self.tolerance is None:
             raise ValueError("job_settings() is for tolerance jobs")
         kw = {"tolerance": RTolerance(mode=self.tolerance.mode, value=self.tolerance.value),
               "tile": self.tile_size}
-        if self.pilot.spp is not None:  # exactly this first round (no smaller two-round start)
-            kw["pilot_spp"] = kw["two_round_start_spp"] = self.pilot.spp
-            kw["sparse_pilot"] = False  # nor the sparse round before it
+        if self.pilot.spp is not None:  # exactly this first round
+            kw.update(exact_pilot(self.pilot.spp))
         if self.pilot.rates is not None:
             kw["pilot_rates"] = tuple(int(m) for m in self.pilot.rates)
         if self.task_rays is not None:

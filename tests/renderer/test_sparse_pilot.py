@@ -12,7 +12,7 @@ from conftest import example_scene
 from renderer import sparse_pilot as sp
 from renderer.accum import PilotSums, SampleSums
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, after_sparse, more_pilot, pilot_tasks, schedule
+from renderer.job import JobSettings, after_sparse, exact_pilot, more_pilot, pilot_tasks, schedule
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 
@@ -63,7 +63,7 @@ def test_the_plain_pilot_where_the_sparse_round_does_not_apply():
     for job, size in ((relmse_job(1e-3), sp.MIN_SIDE - 1),
                       (relmse_job(1e-3, sparse_pilot=False), 64),
                       (JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05)), 64),
-                      (relmse_job(1e-3, pilot_spp=6, two_round_start_spp=6, sparse_pilot=False), 64)):
+                      (relmse_job(1e-3, **exact_pilot(6)), 64)):
         _, count = counts_of(pilot_tasks(size, size, job), size * size)
         assert (count == min(job.two_round_start_spp, job.pilot_spp)).all() or (count == job.pilot_spp).all()
 
