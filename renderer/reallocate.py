@@ -34,7 +34,7 @@ import numpy as np
 
 from .accum import SampleSums, rgb_variance
 from .budget import BudgetSettings, Plan
-from .reallocate_kernels import estimates_into, solve_lambda_kernel
+from .reallocate_kernels import estimates_into, mean_error, solve_lambda_kernel
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -191,8 +191,10 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
         # is of colour c (with all eight, a firefly there moved lambda, and that pixel's count)
         other = colour != c
         g_o = np.sqrt(estimates(u, pred, ok & other, width, height, SAME_COLOUR)[other] / cost[other])
-        lam[c] = solve_lambda(u[other], N1[other], g_o, target)
-        reached.append(float(np.mean(u[other] / np.maximum(np.maximum(N1[other], lam[c] * g_o), 1e-300))))
+        u_o, n_o = u[other], N1[other].astype(np.float64)
+        lam[c] = solve_lambda(u_o, n_o, g_o, target)
+        if u_o.size:  # the figure lambda was solved for, by the solver's own sum
+            reached.append(float(mean_error(u_o, n_o, g_o, lam[c])))
     extra = topped_up(lam[colour] * g, N1, plan, budget, max_factor)
     return extra, float(np.mean(reached)) if reached else 0.0
 

@@ -27,8 +27,8 @@ Unbiased by construction: pixel p's extra samples use k computed WITHOUT pixel p
 samples (leave one out: p's terms are taken out of both sums, and its weight out of the plan's
 figure, since pixel_relative's weights scale with the pixels' measured values). Its extra count
 is then independent of its own samples, and the mean of N_p + extra_p independent samples, whose
-number does not depend on their values, is unbiased. A stopping rule that looked at the pixel's own samples would not be
-(a pixel that came out dark would get more samples, pulling its mean up).
+number does not depend on their values, is unbiased. A stopping rule that looked at the pixel's
+own samples would not be (a pixel that came out dark would get more samples, pulling its mean up).
 
 One round only: the top-up's samples are not checked again, so the cost is bounded
 (at most max_factor times the final stage) and the job ends.
