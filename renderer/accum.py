@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accum_kernels import add_rows, merge_samples, rgb_variance_into
+from .accum_kernels import add_rows, merge_samples, relmse_per_sample_into, rgb_variance_into
 
 
 @dataclass
@@ -112,6 +112,17 @@ def rgb_variance(sum_rgb: np.ndarray, sum2_rgb: np.ndarray, count: np.ndarray) -
     out = np.empty((count.shape[0], 3))
     rgb_variance_into(np.ascontiguousarray(sum_rgb, np.float64), np.ascontiguousarray(sum2_rgb, np.float64),
                       np.ascontiguousarray(count), out)
+    return out
+
+
+def relmse_per_sample(sums: "SampleSums", value_rgb: np.ndarray, eps: float) -> np.ndarray:
+    """(n,) each pixel's relative MSE per camera sample, mean_c s_c^2 / (value_c^2 + eps), s_c^2
+    its per-channel sample variance (rgb_variance) and value_rgb (n, 3) the values it is relative
+    to; one pass (accum_kernels.relmse_per_sample_into, the numpy expression's bytes)."""
+    out = np.empty(sums.count.shape[0])
+    relmse_per_sample_into(np.ascontiguousarray(sums.sum_rgb, np.float64),
+                           np.ascontiguousarray(sums.sum2_rgb, np.float64), np.ascontiguousarray(sums.count),
+                           np.ascontiguousarray(value_rgb, np.float64), float(eps), out)
     return out
 
 

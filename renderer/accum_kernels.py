@@ -74,3 +74,60 @@ def rgb_variance_into(sum_rgb, sum2_rgb, count, out):
                 out[i, k] = m2 / _np_maximum(c - 1.0, 1.0)
             else:
                 out[i, k] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _channel_variance(s, s2, c):
+    """One channel of rgb_variance_into: sums s, s2 of c samples (float) -> unbiased variance."""
+    if c > 1.0:
+        return _np_maximum(s2 - s * s / _np_maximum(c, 1.0), 0.0) / _np_maximum(c - 1.0, 1.0)
+    return 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # x / 0 as numpy: inf or NaN, no exception
+def relmse_per_sample_into(sum_rgb, sum2_rgb, count, value_rgb, eps, out):
+    """out (n,) = mean_c var_c / (value_c^2 + eps): each pixel's relMSE per camera sample from its
+    sums ((n, 3), (n, 3), (n,)) and values (n, 3), as numpy's np.mean(rgb_variance(...) /
+    (value_rgb ** 2 + eps), axis=1) computes it (channels summed in order, then / 3), in one pass
+    with no (n, 3) temporaries (at 1024^2 each is 25 MB, and the check made six)."""
+    for i in range(count.shape[0]):
+        c = float(count[i])
+        acc = 0.0
+        for k in range(3):
+            v = value_rgb[i, k]
+            term = _channel_variance(sum_rgb[i, k], sum2_rgb[i, k], c) / (v * v + eps)
+            acc = term if k == 0 else acc + term
+        out[i] = acc / 3.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # x / 0 as numpy: inf or NaN, no exception
+def cross_relmse_into(sum_rgb, sum2_rgb, count, odd_sum_rgb, odd_sum2_rgb, odd_count, pilot_sum_rgb,
+                      pilot_count, eps, min_half, cap, own, out):
+    """renderer.reallocate.measured_relmse across a pixel's halves, in one pass: where both its
+    halves (even and odd sample index) have min_half or more samples, out = min(mean_c of the two
+    halves' variance over the other half's value (with the pilot's samples) squared + eps,
+    averaged, cap x own), else own (n,). Returns how many pixels were measured across halves."""
+    split = 0
+    for i in range(count.shape[0]):
+        n_o = odd_count[i]
+        n_e = count[i] - n_o
+        if n_e < min_half or n_o < min_half:
+            out[i] = own[i]
+            continue
+        split += 1
+        pc = pilot_count[i]
+        d_e = float(max(n_e + pc, 1))
+        d_o = float(max(n_o + pc, 1))
+        acc = 0.0
+        for k in range(3):
+            s_o, q_o = odd_sum_rgb[i, k], odd_sum2_rgb[i, k]
+            s_e, q_e = sum_rgb[i, k] - s_o, sum2_rgb[i, k] - q_o
+            v_e = (s_e + pilot_sum_rgb[i, k]) / d_e
+            v_o = (s_o + pilot_sum_rgb[i, k]) / d_o
+            term = 0.5 * (_channel_variance(s_e, q_e, float(n_e)) / (v_o * v_o + eps)
+                          + _channel_variance(s_o, q_o, float(n_o)) / (v_e * v_e + eps))
+            acc = term if k == 0 else acc + term
+        m = acc / 3.0
+        b = cap * own[i]
+        out[i] = m if (m < b or m != m) else b
+    return split

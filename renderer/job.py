@@ -431,7 +431,8 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     schedule the round reads (the farm stores them with the plan rather than planning again)."""
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
     value = pixel_values(pilot, final)
-    weight = error_weights(I, plan, job.tolerance, job.budget, value.mean(axis=1))
+    weight = error_weights(I, plan, job.tolerance, job.budget,
+                           value.mean(axis=1) if job.tolerance.mode == "pixel_relative" else None)
     if not two_rounds(plan, job):
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value)

@@ -47,14 +47,16 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     t0 = time.perf_counter()
     merged, round_tasks = None, pilot_tasks(W, H, job)
     while round_tasks:
-        res = run_tasks(scene, round_tasks, seed, trace, threads,
-                        (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None)
         # each round merged after the earlier ones, in task order, as the farm merges p0, p1, ...
-        merged = merge_results(W * H, round_tasks, res, levels=len(job.pilot_rates), into=merged)
+        merged = merge_results(W * H, round_tasks, run_tasks(
+            scene, round_tasks, seed, trace, threads,
+            (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None),
+            levels=len(job.pilot_rates), into=merged)
         round_tasks = more_pilot(merged[0], W, H, job)
     psums, pstats = merged
     t1 = time.perf_counter()
     sched = schedule(psums, pstats, W, H, job)
+    del merged, pstats  # the per-level sums (120 bytes a pixel at L = 2) end with the plan
     ftasks = final_tasks(sched.plan, W, H, job)
     t2 = time.perf_counter()
     if on_schedule:
@@ -64,6 +66,9 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                      order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
     t3 = time.perf_counter()
     fsums, _ = merge_results(W * H, ftasks, fres)
+    # the task results, as large as the merged sums, are not held through the check and top-up
+    # (at 1024^2 ~200 MB of a ~0.9 GB peak; on a VM, new memory costs ~13 us a page first time)
+    del fres
     verdict = check(fsums, psums, sched.plan, sched.I, job, W, H)
     ttasks = topup_tasks(sched.plan, verdict, W, H, job)
     tres = run_tasks(scene, ttasks, seed, trace, threads,
@@ -71,6 +76,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                      order=longest_first(ttasks, sched.plan.cost_sample))
     # the top-up merged after the final tasks, as the farm merges f0, f1, ... (its ids continue them)
     merge_results(W * H, ttasks, tres, into=(fsums, None))
+    del tres
     t4 = time.perf_counter()
     out = assemble(fsums, sched, job, W, H)
     times = {**dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3))), "total": time.perf_counter() - t0}

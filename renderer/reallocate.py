@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .accum import SampleSums, rgb_variance
+from .accum import SampleSums, relmse_per_sample
+from .accum_kernels import cross_relmse_into
 from .budget import BudgetSettings, Plan
 from .reallocate_kernels import estimates_into, mean_error, solve_lambda_kernel
 
@@ -142,18 +143,12 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
     of the other half and the pilot's samples (independent of it), the two averaged and capped at
     CROSS_CAP x the own figure (1.10x the target then); elsewhere the own figure, the pixel's
     variance over its value over pilot and final samples (value_rgb, renderer.verify.pixel_values)."""
-    own = np.mean(final.variance_rgb() / (value_rgb ** 2 + eps), axis=1)
-    (s_e, q_e, n_e), (s_o, q_o, n_o) = final.halves()
-    split = (n_e >= MIN_HALF) & (n_o >= MIN_HALF)
-    if not split.any():
-        return own
-
-    def value(s, n):  # the half's samples and the pilot's, per channel
-        return (s + pilot.sum_rgb) / np.maximum(n + pilot.count, 1).astype(np.float64)[:, None]
-
-    cross = 0.5 * (rgb_variance(s_e, q_e, n_e) / (value(s_o, n_o) ** 2 + eps)
-                   + rgb_variance(s_o, q_o, n_o) / (value(s_e, n_e) ** 2 + eps))
-    return np.where(split, np.minimum(np.mean(cross, axis=1), CROSS_CAP * own), own)
+    own = relmse_per_sample(final, value_rgb, eps)
+    out = np.empty_like(own)
+    cross_relmse_into(*(np.ascontiguousarray(a) for a in (
+        final.sum_rgb, final.sum2_rgb, final.count, final.odd_sum_rgb, final.odd_sum2_rgb, final.odd_count,
+        pilot.sum_rgb, pilot.count)), float(eps), MIN_HALF, CROSS_CAP, own, out)
+    return out
 
 
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:

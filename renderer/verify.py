@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accum import SampleSums
+from .accum import SampleSums, relmse_per_sample
 from .budget import BudgetSettings, Plan, Tolerance
 
 
@@ -168,8 +168,7 @@ def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | No
     n = np.maximum(final.count, 1).astype(np.float64)
     if relmse_eps is None:
         return weight * final.variance() / n
-    I = final.image() if value_rgb is None else value_rgb
-    return np.mean(final.variance_rgb() / (I ** 2 + relmse_eps), axis=1) / n
+    return relmse_per_sample(final, final.image() if value_rgb is None else value_rgb, relmse_eps) / n
 
 
 def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,

@@ -36,3 +36,51 @@ def test_variance_rgb_of_samples():
     sums = SampleSums.zeros(1)
     sums.sum_rgb[0], sums.sum2_rgb[0], sums.count[0] = x.sum(axis=0), (x * x).sum(axis=0), 3
     np.testing.assert_allclose(sums.variance_rgb()[0], x.var(axis=0, ddof=1))
+
+
+def _random_sums(rng, n):
+    """SampleSums of n pixels with 0-40 samples each, some odd-index ones."""
+    sums = SampleSums.zeros(n)
+    sums.count[:] = rng.integers(0, 40, n)
+    sums.sum_rgb[:] = rng.lognormal(0.0, 2.0, (n, 3)) * sums.count[:, None]
+    sums.sum2_rgb[:] = sums.sum_rgb ** 2 / np.maximum(sums.count, 1)[:, None] * rng.uniform(0.5, 3.0, (n, 3))
+    sums.odd_count[:] = sums.count // 2
+    sums.odd_sum_rgb[:] = sums.sum_rgb * rng.uniform(0.0, 1.0, (n, 3))
+    sums.odd_sum2_rgb[:] = sums.sum2_rgb * rng.uniform(0.0, 1.0, (n, 3))
+    return sums
+
+
+def test_the_relmse_per_sample_kernel_is_the_numpy_expression_byte_for_byte():
+    from renderer.accum import relmse_per_sample
+
+    rng = np.random.default_rng(1)
+    sums = _random_sums(rng, 20000)
+    value = rng.lognormal(0.0, 2.0, (20000, 3))
+    value[:5] = [[0.0, 0.0, 0.0], [1e-200, 1.0, 1e200], [-0.0, 2.0, 3.0], [1.0, 1.0, 1.0], [1e-3, 1e-3, 1e-3]]
+    for eps in (1e-3, 0.0):
+        with np.errstate(all="ignore"):
+            want = np.mean(sums.variance_rgb() / (value ** 2 + eps), axis=1)
+        assert relmse_per_sample(sums, value, eps).tobytes() == want.tobytes()
+
+
+def test_the_cross_halves_kernel_is_the_numpy_expression_byte_for_byte():
+    """reallocate.measured_relmse's kernel against the numpy passes it replaced."""
+    from renderer.reallocate import CROSS_CAP, MIN_HALF, measured_relmse
+
+    rng = np.random.default_rng(2)
+    final, pilot = _random_sums(rng, 20000), _random_sums(rng, 20000)
+    pilot.count[:100] = 0
+    value = rng.lognormal(0.0, 2.0, (20000, 3))
+    eps = 1e-3
+    own = np.mean(final.variance_rgb() / (value ** 2 + eps), axis=1)
+    (s_e, q_e, n_e), (s_o, q_o, n_o) = final.halves()
+    split = (n_e >= MIN_HALF) & (n_o >= MIN_HALF)
+    assert 0 < split.sum() < split.size
+
+    def half_value(s, n):
+        return (s + pilot.sum_rgb) / np.maximum(n + pilot.count, 1).astype(np.float64)[:, None]
+
+    cross = 0.5 * (rgb_variance(s_e, q_e, n_e) / (half_value(s_o, n_o) ** 2 + eps)
+                   + rgb_variance(s_o, q_o, n_o) / (half_value(s_e, n_e) ** 2 + eps))
+    want = np.where(split, np.minimum(np.mean(cross, axis=1), CROSS_CAP * own), own)
+    assert measured_relmse(final, pilot, value, eps).tobytes() == want.tobytes()
