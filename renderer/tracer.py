@@ -37,8 +37,12 @@ from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, co
 
 STREAM_FINAL = 0  # random stream of final samples
 STREAM_PILOT = 1  # pilot samples are independent of final ones with the same indices
-CHUNK_RAYS = 1 << 19  # expected rays per level per chunk: big enough to hide per-call costs,
-#                        small enough (~60 MB of ray state) to stay in memory on every worker
+# Expected rays per level per chunk: big enough to hide the per-call costs (~50 us a chunk against
+# ~4 ms of tracing), small enough that a level's ray state (~8 MB) stays near the caches. The
+# Cornell box's final tasks at 1024^2 (brute force; interleaved, medians of 3-5): 2.8-3.06 s at
+# 2^15-2^16 against 3.0-3.23 s at 2^17-2^19; the low mountain's at 512^2 (Embree) alike within
+# the noise. Chunks do not change a sample's value nor the order it is summed in (tested).
+CHUNK_RAYS = 1 << 16
 
 
 @dataclass(frozen=True)
