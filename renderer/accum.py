@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accum_kernels import add_rows, merge_samples, relmse_per_sample_into, rgb_variance_into
+from .accum_kernels import merge_pilot, merge_samples, relmse_per_sample_into, rgb_variance_into
 
 
 @dataclass
@@ -69,11 +69,7 @@ class SampleSums:
     def merge_into(self, idx: np.ndarray, other: "SampleSums") -> None:
         """Add `other` (pixels idx of self, no repeats in idx) into self, Chan's parallel formula."""
         if _kernel_ready(idx, self, other, _SAMPLE_DTYPES) and merge_samples(
-                idx, self.count, self.mean, self.m2, self.sum_rgb, self.sum2_rgb, self.rays,
-                other.count, other.mean, other.m2, other.sum_rgb, other.sum2_rgb, other.rays):
-            add_rows(idx, self.odd_sum_rgb, other.odd_sum_rgb)
-            add_rows(idx, self.odd_sum2_rgb, other.odd_sum2_rgb)
-            add_rows(idx, self.odd_count[:, None], other.odd_count[:, None])
+                idx, *(getattr(self, f) for f in _SAMPLE_FIELDS), *(getattr(other, f) for f in _SAMPLE_FIELDS)):
             return
         # the same arithmetic in numpy, for accumulators of other dtypes or shapes
         na = self.count[idx].astype(np.float64)
@@ -164,18 +160,20 @@ class PilotSums:
 
     def merge_into(self, idx: np.ndarray, other: "PilotSums") -> None:
         """Add `other` (pixels idx of self, no repeats in idx) into self."""
-        fast = _kernel_ready(idx, self, other, _PILOT_DTYPES)
-        for name in ("s2_sum", "h_sum", "n_int", "n_par", "rays"):
-            # the kernel refuses every field alike (the same ids), before changing any
-            if not (fast and add_rows(idx, getattr(self, name), getattr(other, name))):
-                getattr(self, name)[idx] += getattr(other, name)
+        if _kernel_ready(idx, self, other, _PILOT_DTYPES) and merge_pilot(
+                idx, *(getattr(self, f) for f in _PILOT_DTYPES), *(getattr(other, f) for f in _PILOT_DTYPES)):
+            return
+        for name in _PILOT_DTYPES:  # the kernel refused (an id out of range) before changing any
+            getattr(self, name)[idx] += getattr(other, name)
 
 
 _SAMPLE_DTYPES = {"sum_rgb": np.float64, "sum2_rgb": np.float64, "count": np.int64, "mean": np.float64,
                   "m2": np.float64, "rays": np.int64, "odd_sum_rgb": np.float64, "odd_sum2_rgb": np.float64,
                   "odd_count": np.int64}
+# merge_samples' argument order
+_SAMPLE_FIELDS = ("count", "mean", "m2", "sum_rgb", "sum2_rgb", "rays", "odd_sum_rgb", "odd_sum2_rgb", "odd_count")
 _PILOT_DTYPES = {"s2_sum": np.float64, "h_sum": np.float64, "n_int": np.int64, "n_par": np.int64,
-                 "rays": np.int64}
+                 "rays": np.int64}  # in merge_pilot's argument order
 
 
 def _kernel_ready(idx, into, other, dtypes: dict) -> bool:

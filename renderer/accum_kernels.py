@@ -10,10 +10,12 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays,
-                  o_count, o_mean, o_m2, o_sum_rgb, o_sum2_rgb, o_rays):
-    """Add the o_* accumulators (n rows) into rows idx (n,) of the others (no repeats in idx).
-    False, with nothing changed, if an id is outside [0, rows)."""
+def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays, odd_sum_rgb, odd_sum2_rgb, odd_count,
+                  o_count, o_mean, o_m2, o_sum_rgb, o_sum2_rgb, o_rays, o_odd_sum_rgb, o_odd_sum2_rgb,
+                  o_odd_count):
+    """Add the o_* accumulators (n rows) into rows idx (n,) of the others (no repeats in idx): every
+    field of a renderer.accum.SampleSums in one pass (a task's merge was four kernel calls, ~20 us
+    each at 128^2). False, with nothing changed, if an id is outside [0, rows)."""
     if not _in_range(idx, count.shape[0]):
         return False
     for i in range(idx.shape[0]):
@@ -29,8 +31,29 @@ def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays,
         for c in range(o_sum_rgb.shape[1]):
             sum_rgb[p, c] += o_sum_rgb[i, c]
             sum2_rgb[p, c] += o_sum2_rgb[i, c]
+            odd_sum_rgb[p, c] += o_odd_sum_rgb[i, c]
+            odd_sum2_rgb[p, c] += o_odd_sum2_rgb[i, c]
         count[p] += o_count[i]
         rays[p] += o_rays[i]
+        odd_count[p] += o_odd_count[i]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def merge_pilot(idx, s2_sum, h_sum, n_int, n_par, rays, o_s2_sum, o_h_sum, o_n_int, o_n_par, o_rays):
+    """Add a renderer.accum.PilotSums' fields (n rows, L + 1 columns) into rows idx (n,) of the
+    others (no repeats in idx), in one pass; False, with nothing changed, if an id is outside
+    [0, rows)."""
+    if not _in_range(idx, s2_sum.shape[0]):
+        return False
+    for i in range(idx.shape[0]):
+        p = idx[i]
+        for c in range(o_s2_sum.shape[1]):
+            s2_sum[p, c] += o_s2_sum[i, c]
+            h_sum[p, c] += o_h_sum[i, c]
+            n_int[p, c] += o_n_int[i, c]
+            n_par[p, c] += o_n_par[i, c]
+            rays[p, c] += o_rays[i, c]
     return True
 
 

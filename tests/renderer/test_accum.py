@@ -84,3 +84,37 @@ def test_the_cross_halves_kernel_is_the_numpy_expression_byte_for_byte():
                    + rgb_variance(s_o, q_o, n_o) / (half_value(s_e, n_e) ** 2 + eps))
     want = np.where(split, np.minimum(np.mean(cross, axis=1), CROSS_CAP * own), own)
     assert measured_relmse(final, pilot, value, eps).tobytes() == want.tobytes()
+
+
+def test_the_merge_kernels_give_the_numpy_merges_bytes():
+    """SampleSums and PilotSums merged by their kernels (ids an int array) and by the numpy
+    arithmetic they replace (ids a list, which the kernels do not take): the same bytes."""
+    from renderer.accum import PilotSums
+
+    rng = np.random.default_rng(3)
+    n, m = 500, 200
+    idx = rng.permutation(n)[:m]
+    parts = [_random_sums(rng, m) for _ in range(2)]
+    for p in parts:
+        p.mean[:] = rng.normal(1.0, 2.0, m)
+        p.m2[:] = rng.exponential(1.0, m)
+        p.rays[:] = rng.integers(0, 50, m)
+    trees = [PilotSums.zeros(m, 2) for _ in range(2)]
+    for t in trees:
+        for f in ("s2_sum", "h_sum"):
+            getattr(t, f)[:] = rng.exponential(1.0, (m, 3))
+        for f in ("n_int", "n_par", "rays"):
+            getattr(t, f)[:] = rng.integers(0, 9, (m, 3))
+    merged = []
+    for ids in (idx, list(idx)):
+        s, t = SampleSums.zeros(n), PilotSums.zeros(n, 2)
+        for part, tree in zip(parts, trees):
+            s.merge_into(ids, part)
+            t.merge_into(ids, tree)
+        merged.append((s, t))
+    (a, ta), (b, tb) = merged
+    for f in ("count", "mean", "m2", "sum_rgb", "sum2_rgb", "rays", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
+        assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), f
+    for f in ("s2_sum", "h_sum", "n_int", "n_par", "rays"):
+        assert getattr(ta, f).tobytes() == getattr(tb, f).tobytes(), f
+    assert a.count.sum() == parts[0].count.sum() + parts[1].count.sum()
