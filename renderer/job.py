@@ -60,7 +60,7 @@ from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .pooling import kish_hits
 from .rates import RateSettings
 from . import sparse_pilot as sparse
-from .sparse_pilot import is_sparse, sparse_pixels
+from .sparse_pilot import is_sparse
 from .tasks import Task, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
 from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
@@ -179,7 +179,7 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
     n = width * height
     if count is None and first == 0 and sparse_first(job, width, height):
         every = np.zeros(n, np.int64)
-        every[sparse_pixels(np.arange(n, dtype=np.int64), width, height)] = 1
+        every[sparse.sampled_pixels(width, height)] = 1
         # tiles of b x b tiles (b pixels a block), so that a task holds as many camera samples as
         # a 2-sample pilot's tile: in job.tile tiles the low mountain's sparse round at 128^2 was
         # 16 tasks of 512 samples and took 9.0 ms, in 4 tasks 6.5 ms
@@ -292,7 +292,8 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
     or where the final stage is predicted to cost more than job.sparse_cost_ratio times the plain
     pilot would (final_rays_estimate on the blocks, times pixels per block; the plain pilot's
     rays from the sparse round's rays per sample)."""
-    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False)
+    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False,
+                                 pixels=sparse.sampled_pixels(width, height))
     final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
     # the plain pilot's rays, from the sparse round's rays per camera sample
     per_sample = float(samples.rays.sum()) / max(int(samples.count.sum()), 1)
@@ -321,7 +322,7 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
     """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
     sparse round alone, the plan of its blocks on their pixels (renderer.sparse_pilot)."""
     if is_sparse(samples):
-        blocks, tree = sparse.to_blocks(samples, pilot, width, height)
+        blocks, tree = sparse.to_blocks(samples, pilot, width, height, pixels=sparse.sampled_pixels(width, height))
         cols, rows = sparse.grid(width, height)
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,

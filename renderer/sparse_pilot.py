@@ -77,6 +77,16 @@ def block_of(width: int, height: int) -> np.ndarray:
     return (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // b).ravel()
 
 
+def sampled_pixels(width: int, height: int) -> np.ndarray:
+    """(m,) int64, ascending: every pixel of the image the sparse round samples (sparse_pixels of
+    all of them), made from the blocks alone (two per block), not by a pass over every pixel."""
+    b = block_size(width, height)
+    h = max(b // 2, 1)
+    ids = [(np.arange(y0, height, b, dtype=np.int64)[:, None] * width
+            + np.arange(x0, width, b, dtype=np.int64)[None, :]).ravel() for y0, x0 in ((0, 0), (h, h))]
+    return np.sort(np.concatenate(ids))
+
+
 def sparse_pixels(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
     """The pixels among `pixels` (flat ids, int64) that the sparse round samples: in each block
     the top-left pixel and the one half a block down and right of it (2 x 2 blocks: x + y even)."""
@@ -100,24 +110,32 @@ def _add(owner: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
 
 
 def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: int,
-              rgb: bool = True) -> tuple[SampleSums, PilotSums | None]:
+              rgb: bool = True, pixels: np.ndarray | None = None) -> tuple[SampleSums, PilotSums | None]:
     """The blocks' sums (grid order): each block's pixels pooled, the scalar's mean and M2 by the
     parallel formula M2 = sum_p (M2_p + n_p (mean_p - mean)^2), the rest added (counts exactly,
     as int64). samples, pilot: the merged pilot in image order (pilot may be None). rgb=False
     leaves the per-channel sums at 0 (the scalar's are all renderer.job.final_rays_estimate
-    reads; each (n, 3) sum takes ~6 ms at 1024^2)."""
-    owner = block_of(width, height)
+    reads; each (n, 3) sum takes ~6 ms at 1024^2). pixels (ascending flat ids): the only pixels
+    that hold samples, if known (sampled_pixels after the sparse round alone): the others add
+    nothing, and gathering these few skips passes over the whole image (at 2048^2 these took
+    ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each block adds its pixels in order."""
+    if pixels is None:
+        pixels = np.arange(width * height, dtype=np.int64)
+    b = block_size(width, height)
+    y, x = np.divmod(pixels, width)
+    owner = (y // b) * grid(width, height)[0] + x // b
     n = int(np.prod(grid(width, height)))
-    count = _add(owner, samples.count, n)
-    c = samples.count.astype(np.float64)
-    mean = _add(owner, c * samples.mean, n) / np.maximum(count, 1)
-    m2 = _add(owner, samples.m2 + c * (samples.mean - mean[owner]) ** 2, n)
+    count = _add(owner, samples.count[pixels], n)
+    c = samples.count[pixels].astype(np.float64)
+    mean_p = samples.mean[pixels]
+    mean = _add(owner, c * mean_p, n) / np.maximum(count, 1)
+    m2 = _add(owner, samples.m2[pixels] + c * (mean_p - mean[owner]) ** 2, n)
     blocks = SampleSums.zeros(n)
-    blocks.count, blocks.mean, blocks.m2, blocks.rays = count, mean, m2, _add(owner, samples.rays, n)
+    blocks.count, blocks.mean, blocks.m2, blocks.rays = count, mean, m2, _add(owner, samples.rays[pixels], n)
     if rgb:
         for name in ("sum_rgb", "sum2_rgb", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
-            setattr(blocks, name, _add(owner, getattr(samples, name), n))
-    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, getattr(pilot, f.name), n)
+            setattr(blocks, name, _add(owner, getattr(samples, name)[pixels], n))
+    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, getattr(pilot, f.name)[pixels], n)
                                                   for f in fields(pilot)})
     return blocks, tree
 

@@ -116,6 +116,28 @@ def test_a_block_pools_its_pixels_samples(W, H, b, monkeypatch):
     np.testing.assert_allclose(btree.s2_sum, np.stack([tree.s2_sum[owner == b].sum(0) for b in range(nb)]))
 
 
+@pytest.mark.parametrize("W,H", [(64, 64), (65, 97), (511, 600), (512, 512), (1100, 1030)])
+def test_the_sampled_pixels_and_their_blocks_without_a_pass_over_the_image(W, H):
+    """sampled_pixels lists, in order, the pixels sparse_pixels picks from the whole image; and
+    to_blocks from those pixels alone gives the bytes of to_blocks over every pixel, on a
+    sparse round's merged sums."""
+    n = W * H
+    picked = sp.sparse_pixels(np.arange(n, dtype=np.int64), W, H)
+    assert np.array_equal(sp.sampled_pixels(W, H), picked)
+    rng = np.random.default_rng(5)
+    s, tree = SampleSums.zeros(n), PilotSums.zeros(n, 2)
+    m = picked.size
+    s.count[picked] = 1
+    s.mean[picked], s.rays[picked] = rng.lognormal(size=m), rng.integers(1, 9, m)
+    s.sum_rgb[picked] = s.sum2_rgb[picked] = rng.lognormal(size=(m, 3))
+    tree.s2_sum[picked], tree.n_int[picked] = rng.random((m, 3)), rng.integers(0, 5, (m, 3))
+    whole = sp.to_blocks(s, tree, W, H)
+    few = sp.to_blocks(s, tree, W, H, pixels=sp.sampled_pixels(W, H))
+    for a, b in zip(whole, few):
+        for f in dataclasses.fields(a):
+            assert getattr(a, f.name).tobytes() == getattr(b, f.name).tobytes(), f.name
+
+
 def test_the_completed_sparse_round_is_the_plain_pilot():
     """Where the final stage dwarfs the sparse round, more_pilot completes it: samples count_p ..
     of every pixel, up to the plain pilot's first round; merged, the same numbers as that pilot
