@@ -210,10 +210,11 @@ def sparse_first(job: JobSettings, width: int, height: int) -> bool:
     return job.sparse_pilot and small_first_pilot(job) and sparse.applies(width, height)
 
 
-def pilot_hits(samples: SampleSums) -> float:
+def pilot_hits(samples: SampleSums, pixels: np.ndarray | None = None) -> float:
     """Image-wide hits of the merged pilot: the sum over pixels of the Kish count of nonzero
-    camera samples (renderer.pooling.kish_hits), what the pooled moments rest on."""
-    return float(kish_hits(samples).sum())
+    camera samples (renderer.pooling.kish_hits), what the pooled moments rest on. pixels: the
+    only ones holding samples, if known (the sparse round's, renderer.sparse_pilot.sampled_pixels)."""
+    return float(kish_hits(samples, pixels).sum())
 
 
 def pilot_spp_of(samples: SampleSums) -> int:
@@ -292,13 +293,13 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
     or where the final stage is predicted to cost more than job.sparse_cost_ratio times the plain
     pilot would (final_rays_estimate on the blocks, times pixels per block; the plain pilot's
     rays from the sparse round's rays per sample)."""
-    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False,
-                                 pixels=sparse.sampled_pixels(width, height))
+    sampled = sparse.sampled_pixels(width, height)
+    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False, pixels=sampled)
     final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
     # the plain pilot's rays, from the sparse round's rays per camera sample
     per_sample = float(samples.rays.sum()) / max(int(samples.count.sum()), 1)
     plain = per_sample * first_pilot_spp(job) * samples.count.size
-    if pilot_hits(samples) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
+    if pilot_hits(samples, sampled) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
         return []
     count = samples.count.astype(np.int64)
     return pilot_runs(count, np.maximum(first_pilot_spp(job) - count, 0), width, height, job)

@@ -80,12 +80,15 @@ def ratio(num, den):
     return out
 
 
-def kish_hits(samples) -> np.ndarray:
+def kish_hits(samples, rows: np.ndarray | None = None) -> np.ndarray:
     """(n,) effective number of nonzero camera samples of each pixel, (sum f)^2 / sum f^2
-    (0 where every sample is 0); f is the scalar estimate, >= 0 (radiance)."""
-    count = samples.count.astype(np.float64)
-    s1 = samples.mean * count
-    s2 = samples.m2 + count * samples.mean ** 2
+    (0 where every sample is 0); f is the scalar estimate, >= 0 (radiance). rows: only these
+    pixels' (int64 ids), in their order."""
+    count, mean, m2 = ((samples.count, samples.mean, samples.m2) if rows is None
+                       else (samples.count[rows], samples.mean[rows], samples.m2[rows]))
+    count = count.astype(np.float64)
+    s1 = mean * count
+    s2 = m2 + count * mean ** 2
     return ratio(s1 * s1, s2)
 
 
