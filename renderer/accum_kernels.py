@@ -6,6 +6,7 @@ same; one pass over the task's pixels instead of ~20 gathers, scatters and tempo
 """
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
 
@@ -154,3 +155,36 @@ def cross_relmse_into(sum_rgb, sum2_rgb, count, odd_sum_rgb, odd_sum2_rgb, odd_c
         b = cap * own[i]
         out[i] = m if (m < b or m != m) else b
     return split
+
+
+@njit(cache=True, nogil=True)
+def add_rows_at(owner, rows, into, other):
+    """into[owner[i], :] += other[rows[i], :] for i in order (owner, rows (m,) int64, in range):
+    rows gathered and added in one pass, no (m, k) copy of them."""
+    for i in range(owner.shape[0]):
+        p = owner[i]
+        q = rows[i]
+        for c in range(other.shape[1]):
+            into[p, c] += other[q, c]
+
+
+@njit(cache=True, nogil=True)
+def pool_blocks(owner, rows, count, mean, m2, rays, b_count, b_mean, b_m2, b_rays):
+    """Pool pixels rows[i] into blocks owner[i] (both (m,) int64, in range, each block's pixels in
+    order): b_count, b_rays summed, b_mean = sum n_p mean_p / max(sum n_p, 1), b_m2 = sum (M2_p +
+    n_p (mean_p - b_mean)^2), the parallel formula; the b_* arrays zeroed by the caller. The
+    operations of renderer.sparse_pilot.to_blocks' numpy passes, in their order."""
+    s = np.zeros(b_mean.shape[0])
+    for i in range(owner.shape[0]):
+        o = owner[i]
+        q = rows[i]
+        b_count[o] += count[q]
+        s[o] += float(count[q]) * mean[q]
+        b_rays[o] += rays[q]
+    for o in range(b_mean.shape[0]):
+        b_mean[o] = s[o] / float(max(b_count[o], 1))
+    for i in range(owner.shape[0]):
+        o = owner[i]
+        q = rows[i]
+        d = mean[q] - b_mean[o]
+        b_m2[o] += m2[q] + float(count[q]) * (d * d)

@@ -31,7 +31,7 @@ from dataclasses import fields, replace
 import numpy as np
 
 from .accum import PilotSums, SampleSums
-from .accum_kernels import add_rows
+from .accum_kernels import add_rows_at, pool_blocks
 from .budget import Plan
 
 BLOCK = 2  # pixels per side of a block of the sparse round's grid, at least
@@ -102,10 +102,10 @@ def is_sparse(samples: SampleSums) -> bool:
     return samples.count.size > 0 and int(samples.count.min()) == 0
 
 
-def _add(owner: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """(n, ...) sums of the rows of values ((m, ...), same dtype) over owner (m,) int64 in [0, n)."""
+def _add(owner: np.ndarray, rows: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, ...) sums of values[rows] ((len, ...) rows of it, int64) over owner (m,) int64 in [0, n)."""
     out = np.zeros((n,) + values.shape[1:], values.dtype)
-    add_rows(owner, out.reshape(n, -1), np.ascontiguousarray(values).reshape(values.shape[0], -1))
+    add_rows_at(owner, rows, out.reshape(n, -1), np.ascontiguousarray(values).reshape(values.shape[0], -1))
     return out
 
 
@@ -121,21 +121,19 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each block adds its pixels in order."""
     if pixels is None:
         pixels = np.arange(width * height, dtype=np.int64)
+    pixels = np.ascontiguousarray(pixels, np.int64)
     b = block_size(width, height)
     y, x = np.divmod(pixels, width)
     owner = (y // b) * grid(width, height)[0] + x // b
     n = int(np.prod(grid(width, height)))
-    count = _add(owner, samples.count[pixels], n)
-    c = samples.count[pixels].astype(np.float64)
-    mean_p = samples.mean[pixels]
-    mean = _add(owner, c * mean_p, n) / np.maximum(count, 1)
-    m2 = _add(owner, samples.m2[pixels] + c * (mean_p - mean[owner]) ** 2, n)
     blocks = SampleSums.zeros(n)
-    blocks.count, blocks.mean, blocks.m2, blocks.rays = count, mean, m2, _add(owner, samples.rays[pixels], n)
+    pool_blocks(owner, pixels, *(np.ascontiguousarray(getattr(samples, f), t) for f, t in
+                                 (("count", np.int64), ("mean", np.float64), ("m2", np.float64), ("rays", np.int64))),
+                blocks.count, blocks.mean, blocks.m2, blocks.rays)
     if rgb:
         for name in ("sum_rgb", "sum2_rgb", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
-            setattr(blocks, name, _add(owner, getattr(samples, name)[pixels], n))
-    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, getattr(pilot, f.name)[pixels], n)
+            setattr(blocks, name, _add(owner, pixels, getattr(samples, name), n))
+    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, pixels, getattr(pilot, f.name), n)
                                                   for f in fields(pilot)})
     return blocks, tree
 

@@ -138,6 +138,35 @@ def test_the_sampled_pixels_and_their_blocks_without_a_pass_over_the_image(W, H)
             assert getattr(a, f.name).tobytes() == getattr(b, f.name).tobytes(), f.name
 
 
+def test_the_block_pooling_kernel_gives_the_numpy_passes_bytes():
+    """to_blocks' kernels against the numpy passes they replaced (bincount-free: zeros, then each
+    pixel's row added in order), on random sums of every pixel."""
+    W, H = 70, 66
+    n = W * H
+    rng = np.random.default_rng(9)
+    s = SampleSums.zeros(n)
+    s.count[:] = rng.integers(0, 5, n)
+    s.mean[:], s.m2[:], s.rays[:] = rng.lognormal(size=n), rng.exponential(size=n), rng.integers(0, 20, n)
+    s.sum_rgb[:] = rng.lognormal(size=(n, 3))
+    owner = sp.block_of(W, H)
+    nb = int(np.prod(sp.grid(W, H)))
+
+    def add(values):
+        out = np.zeros((nb,) + values.shape[1:], values.dtype)
+        for i in range(n):
+            out[owner[i]] += values[i]
+        return out
+
+    count = add(s.count)
+    c = s.count.astype(np.float64)
+    mean = add(c * s.mean) / np.maximum(count, 1)
+    m2 = add(s.m2 + c * (s.mean - mean[owner]) ** 2)
+    blocks, _ = sp.to_blocks(s, None, W, H)
+    for name, want in (("count", count), ("mean", mean), ("m2", m2), ("rays", add(s.rays)),
+                       ("sum_rgb", add(s.sum_rgb))):
+        assert getattr(blocks, name).tobytes() == want.tobytes(), name
+
+
 def test_the_completed_sparse_round_is_the_plain_pilot():
     """Where the final stage dwarfs the sparse round, more_pilot completes it: samples count_p ..
     of every pixel, up to the plain pilot's first round; merged, the same numbers as that pilot
