@@ -323,16 +323,21 @@ def _scaling(data: dict, figs: dict) -> list[str]:
     rows = [[f"{r['size']}^2", str(r.get("uniform_spp", s.get("resolution_spp"))), f"{r['uniform_s']:.3g}",
              _f(r.get("uniform_relmse"), none="not measured"), f"{r['tolfarm_s']:.3g}",
              _f(r.get("tolfarm_relmse"), none="not measured"),
-             f"{len(r['uniform_times'])} / {len(r['tolfarm_times'])}"] for r in res]
+             f"{len(r['uniform_times'])} / {len(r['tolfarm_times'])}",
+             (f"{r['uniform_cold_s']:.3g} / {r['tolfarm_cold_s']:.3g}" if "tolfarm_cold_s" in r else "-")]
+            for r in res]
     measured = any(r.get("uniform_relmse") is not None for r in res)
     L += [f"Resolution ({s['resolution_scene']}; tolfarm image_relmse {s['resolution_tol']:g}; uniform at "
           + (f"the spp that a probe at the smallest size expected to reach {s['resolution_tol']:g}, the same at every "
              "size. Each row's relMSE is measured from the spread of its runs (no reference exists above 256^2), so "
-             "the two columns are compared at the errors shown):" if measured else
+             "the two columns are compared at the errors shown; before them, one untimed run of each at the size, "
+             "as Mitsuba's warm-up render: a first render at a new size grows the process's heap, and on this VM "
+             "memory never touched before costs ~13-33 us a page, 3-8 s a GiB, which a long-lived worker pays once; "
+             "its times are the last column):" if measured else
              f"a fixed {s['resolution_spp']} spp, whose relMSE this run did not measure: the uniform and tolfarm "
              "columns are not at equal error and their ratio means nothing):"), ""]
     L += _table(["size", "uniform spp", "uniform s", "uniform relMSE", "tolfarm s", "tolfarm relMSE",
-                 "runs (uniform / tolfarm)"], rows) + [""]
+                 "runs (uniform / tolfarm)", "first run at the size s, untimed (uniform / tolfarm)"], rows) + [""]
     staged = [r for r in res if "tolfarm_stages_s" in r]
     if staged:
         L += ["Where tolfarm's time goes at this tolerance (medians of its runs; rays: the pilot's, then the "

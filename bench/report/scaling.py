@@ -150,7 +150,11 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
     that time against pixels is at fixed work per pixel. Each row's relMSE is measured from the
     spread of its runs (curves.relmse_from_spread; at 512^2 and up there is no reference), so
     every row runs at least twice; tolfarm runs only twice from `two_runs_from` pixels a side up
-    (~19 s a run at 1024^2 here)."""
+    (~19 s a run at 1024^2 here). Before the timed runs, one untimed run of each at the size,
+    as Mitsuba's curves take one warm-up render: a process's first render at a new size grows its
+    heap, and on this VM memory never touched before costs ~13-33 us a page (3-8 s a GiB against
+    ~0.2 s a GiB reused; measured with numpy), which a long-lived worker pays once. Their times
+    are kept (uniform_cold_s, tolfarm_cold_s) and shown beside the timed ones."""
     runs = max(2, repeats)
     spp = None
     rows = []
@@ -160,6 +164,8 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
         if spp is None:
             k = curves.spread_probe(sc, probe_spp, seed=5)
             spp = max(1, math.ceil(k / tolerance))
+        uniform_cold = curves.uniform_render(sc, spp, 9)[1]
+        tolfarm_cold = curves.tolerance_run(sc, "image_relmse", tolerance, 19)[1]
         uni = [curves.uniform_render(sc, spp, 10 + i) for i in range(runs)]
         tol = [curves.tolerance_run(sc, "image_relmse", tolerance, 20 + i)
                for i in range(runs if n < two_runs_from else 2)]
@@ -169,7 +175,8 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
                      "uniform_relmse": _spread_relmse(u_img, u_img + t_img),
                      "uniform_rays": statistics.median(u[2] for u in uni),
                      "tolfarm_s": statistics.median(t for _, t in tol), "tolfarm_times": [t for _, t in tol],
-                     "tolfarm_relmse": _spread_relmse(t_img, u_img + t_img), **_stages(tol)})
+                     "tolfarm_relmse": _spread_relmse(t_img, u_img + t_img),
+                     "uniform_cold_s": uniform_cold, "tolfarm_cold_s": tolfarm_cold, **_stages(tol)})
     return rows
 
 
