@@ -36,6 +36,7 @@ from .accum import SampleSums, relmse_per_sample
 from .accum_kernels import cross_relmse_into
 from .budget import BudgetSettings, Plan
 from .reallocate_kernels import estimates_into, mean_error, solve_lambda_kernel
+from .workpool import run_all, threads_for
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
 # the same in every process, independent of every sample.
@@ -175,21 +176,26 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
     pred = plan.var_sample / (I ** 2 + eps)
     u = np.where(ok, measured_relmse(final, pilot, value_rgb, eps), pred)
     cost = np.maximum(plan.cost_sample, 1.0)
-    g = np.sqrt(estimates(u, pred, ok, width, height) / cost)
     idx = np.arange(N1.shape[0])
     colour = (idx % width + idx // width) % 2
-    lam = np.zeros(2)
-    reached = []
-    for c in (0, 1):
+
+    def solve(c: int) -> tuple[float, float | None]:
         # pixels of colour c are sized from the other colour's data only: its u, and g from
         # estimates over its own colour's pixels (SAME_COLOUR), since an edge neighbour of theirs
         # is of colour c (with all eight, a firefly there moved lambda, and that pixel's count)
         other = colour != c
         g_o = np.sqrt(estimates(u, pred, ok & other, width, height, SAME_COLOUR)[other] / cost[other])
         u_o, n_o = u[other], N1[other].astype(np.float64)
-        lam[c] = solve_lambda(u_o, n_o, g_o, target)
-        if u_o.size:  # the figure lambda was solved for, by the solver's own sum
-            reached.append(float(mean_error(u_o, n_o, g_o, lam[c])))
+        lam_c = solve_lambda(u_o, n_o, g_o, target)
+        # the figure lambda was solved for, by the solver's own sum
+        return lam_c, (float(mean_error(u_o, n_o, g_o, lam_c)) if u_o.size else None)
+
+    # the colours are independent: on two threads from MIN_PARALLEL_PIXELS (1024^2: check 320 ->
+    # 228 ms; with every pixel's estimate as a third piece 235-272), the same bytes on either
+    solved = run_all([lambda: solve(0), lambda: solve(1)], threads_for(N1.shape[0], None))
+    g = np.sqrt(estimates(u, pred, ok, width, height) / cost)
+    lam = np.array([solved[0][0], solved[1][0]])
+    reached = [r for _, r in solved if r is not None]
     extra = topped_up(lam[colour] * g, N1, plan, budget, max_factor)
     return extra, float(np.mean(reached)) if reached else 0.0
 

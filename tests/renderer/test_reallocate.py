@@ -298,3 +298,23 @@ def test_the_estimates_kernel_gives_the_numpy_expressions_bytes(shape):
         for offsets in (NEIGHBOURS, SAME_COLOUR):
             got = estimates(u, pred, ok, W_, H_, offsets)
             assert np.array_equal(got, _estimates_numpy(u, pred, ok, W_, H_, offsets)), (ok.mean(), offsets)
+
+
+def test_the_second_round_is_the_same_on_one_thread_or_two(monkeypatch):
+    """From MIN_PARALLEL_PIXELS the two colours' lambdas are solved on two threads: the counts
+    and the figure are the bytes of solving them one after the other."""
+    import renderer.reallocate as ra
+    from renderer.workpool import MIN_PARALLEL_PIXELS
+
+    side = int(np.ceil(np.sqrt(MIN_PARALLEL_PIXELS)))
+    n = side * side
+    rng = np.random.default_rng(4)
+    mu = rng.uniform(0.2, 2.0, n)
+    plan = make_plan(np.full(n, 8), mu ** 2 * SIGMA2 / 8)
+    sums = sums_of(heavy(rng, mu, 4))
+    args = (sums, SampleSums.zeros(n), np.full(n, 4, np.int64), plan, mu, np.repeat(mu[:, None], 3, axis=1),
+            side, side, float(np.mean(plan.var_pixel / (mu ** 2 + EPS))) / 2, BudgetSettings(), 4.0)
+    two = reallocate(*args)
+    monkeypatch.setattr(ra, "threads_for", lambda pixels, threads: 1)
+    one = reallocate(*args)
+    assert np.array_equal(one[0], two[0]) and one[1] == two[1] and one[0].sum() > 0
