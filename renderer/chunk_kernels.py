@@ -52,12 +52,18 @@ def chunk_pieces(sample_count, breadth, chunk_rays):
     per_piece = np.empty(n, np.int64)
     cost = np.empty(n)
     total = 0
+    last_cost = -1.0
+    last_pp = np.int64(1)
     for i in range(n):
         cost[i] = breadth[i] if breadth[i] > 1.0 else 1.0
-        pp = np.int64(floor_divide(float(chunk_rays), cost[i]))
-        per_piece[i] = pp if pp > 1 else 1
+        # neighbours mostly share a breadth (a block's pixels, a tile at rate 1): fmod is the
+        # cost of this loop (~27 ns a pixel with it each time)
+        if cost[i] != last_cost:
+            pp = np.int64(floor_divide(float(chunk_rays), cost[i]))
+            last_cost, last_pp = cost[i], (pp if pp > 1 else np.int64(1))
+        per_piece[i] = last_pp
         if sample_count[i] > 0:
-            total += -(-sample_count[i] // per_piece[i])
+            total += 1 if sample_count[i] <= last_pp else -(-sample_count[i] // last_pp)
     slot = np.empty(total, np.int32)
     first = np.empty(total, np.int64)
     count = np.empty(total, np.int64)
@@ -69,13 +75,19 @@ def chunk_pieces(sample_count, breadth, chunk_rays):
     for i in range(n):
         if sample_count[i] <= 0:
             continue
-        pieces = -(-sample_count[i] // per_piece[i])
+        pieces = 1 if sample_count[i] <= per_piece[i] else -(-sample_count[i] // per_piece[i])
         for k in range(pieces):
             f = k * per_piece[i]
             c = min(per_piece[i], sample_count[i] - f)
             piece_cost = c * cost[i]
             running += piece_cost
-            chunk = np.int64(floor_divide(running - piece_cost, float(chunk_rays)))
+            # the chunk index only grows with the running cost: below (prev + 1) x chunk_rays,
+            # less a margin far wider than the division's rounding, it is the previous one
+            x = running - piece_cost
+            if q > 0 and x < (prev_chunk + 1) * float(chunk_rays) * (1.0 - 1e-9):
+                chunk = prev_chunk
+            else:
+                chunk = np.int64(floor_divide(x, float(chunk_rays)))
             if q == 0 or chunk != prev_chunk:
                 chunk_start[n_chunks] = q
                 n_chunks += 1
