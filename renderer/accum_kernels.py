@@ -58,19 +58,6 @@ def merge_pilot(idx, s2_sum, h_sum, n_int, n_par, rays, o_s2_sum, o_h_sum, o_n_i
     return True
 
 
-@njit(cache=True, nogil=True)
-def add_rows(idx, into, other):
-    """into[idx[i], :] += other[i, :] (no repeats in idx); False, with nothing changed, if an id
-    is outside [0, rows)."""
-    if not _in_range(idx, into.shape[0]):
-        return False
-    for i in range(idx.shape[0]):
-        p = idx[i]
-        for c in range(other.shape[1]):
-            into[p, c] += other[i, c]
-    return True
-
-
 @njit(cache=True, inline="always")
 def _in_range(idx, rows):
     for i in range(idx.shape[0]):
