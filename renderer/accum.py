@@ -69,7 +69,7 @@ class SampleSums:
     def merge_into(self, idx: np.ndarray, other: "SampleSums") -> None:
         """Add `other` (pixels idx of self, no repeats in idx) into self, Chan's parallel formula."""
         if _kernel_ready(idx, self, other, _SAMPLE_DTYPES) and merge_samples(
-                idx, *(getattr(self, f) for f in _SAMPLE_FIELDS), *(getattr(other, f) for f in _SAMPLE_FIELDS)):
+                idx, *(getattr(self, f) for f in _SAMPLE_DTYPES), *(getattr(other, f) for f in _SAMPLE_DTYPES)):
             return
         # the same arithmetic in numpy, for accumulators of other dtypes or shapes
         na = self.count[idx].astype(np.float64)
@@ -167,11 +167,9 @@ class PilotSums:
             getattr(self, name)[idx] += getattr(other, name)
 
 
-_SAMPLE_DTYPES = {"sum_rgb": np.float64, "sum2_rgb": np.float64, "count": np.int64, "mean": np.float64,
-                  "m2": np.float64, "rays": np.int64, "odd_sum_rgb": np.float64, "odd_sum2_rgb": np.float64,
-                  "odd_count": np.int64}
-# merge_samples' argument order
-_SAMPLE_FIELDS = ("count", "mean", "m2", "sum_rgb", "sum2_rgb", "rays", "odd_sum_rgb", "odd_sum2_rgb", "odd_count")
+_SAMPLE_DTYPES = {"count": np.int64, "mean": np.float64, "m2": np.float64, "sum_rgb": np.float64,
+                  "sum2_rgb": np.float64, "rays": np.int64, "odd_sum_rgb": np.float64, "odd_sum2_rgb": np.float64,
+                  "odd_count": np.int64}  # in merge_samples' argument order
 _PILOT_DTYPES = {"s2_sum": np.float64, "h_sum": np.float64, "n_int": np.int64, "n_par": np.int64,
                  "rays": np.int64}  # in merge_pilot's argument order
 

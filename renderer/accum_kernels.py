@@ -72,6 +72,15 @@ def _np_maximum(a, b):
     return a if (a > b or a != a) else b
 
 
+@njit(cache=True, inline="always")
+def _channel_variance(s, s2, c):
+    """One channel of rgb_variance_into and of the relMSE kernels below: sums s, s2 of c samples
+    (float) -> their unbiased variance, 0 where c < 2."""
+    if c > 1.0:
+        return _np_maximum(s2 - s * s / _np_maximum(c, 1.0), 0.0) / _np_maximum(c - 1.0, 1.0)
+    return 0.0
+
+
 @njit(cache=True, nogil=True)
 def rgb_variance_into(sum_rgb, sum2_rgb, count, out):
     """out (n, 3) = renderer.accum.rgb_variance's numpy expression, element for element (a
@@ -79,20 +88,7 @@ def rgb_variance_into(sum_rgb, sum2_rgb, count, out):
     for i in range(count.shape[0]):
         c = float(count[i])
         for k in range(3):
-            if c > 1.0:
-                s = sum_rgb[i, k]
-                m2 = _np_maximum(sum2_rgb[i, k] - s * s / _np_maximum(c, 1.0), 0.0)
-                out[i, k] = m2 / _np_maximum(c - 1.0, 1.0)
-            else:
-                out[i, k] = 0.0
-
-
-@njit(cache=True, inline="always")
-def _channel_variance(s, s2, c):
-    """One channel of rgb_variance_into: sums s, s2 of c samples (float) -> unbiased variance."""
-    if c > 1.0:
-        return _np_maximum(s2 - s * s / _np_maximum(c, 1.0), 0.0) / _np_maximum(c - 1.0, 1.0)
-    return 0.0
+            out[i, k] = _channel_variance(sum_rgb[i, k], sum2_rgb[i, k], c)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # x / 0 as numpy: inf or NaN, no exception
