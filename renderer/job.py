@@ -175,7 +175,7 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
                 count: int | None = None) -> list[Task]:
     """Tiles of samples first .. first + count - 1 of every pixel with the pilot rates,
     collecting the per-level statistics; by default the first round: 0 .. first_pilot_spp - 1,
-    or the sparse round (sparse_first: sample 0 of two pixels per block, sparse_pilot.sparse_pixels)."""
+    or the sparse round (sparse_first: sample 0 of two pixels per block, sparse_pilot.sampled_pixels)."""
     n = width * height
     if count is None and first == 0 and sparse_first(job, width, height):
         every = np.zeros(n, np.int64)

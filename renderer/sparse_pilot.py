@@ -4,7 +4,7 @@ the grid of blocks and copied to the blocks' pixels.
 Where the final stage is small, the pilot is a large share of the job: at relMSE 1e-3 the low
 mountain's 2-sample pilot took 20% of tolfarm's time and its scheduling another 21% (docs/report.md,
 session 16), Cornell 512^2 at 0.01 spent 0.4 s of 2.2 s on the pilot and 0.3 s on scheduling. The
-sparse round takes sample 0 of two pixels in every block (`sparse_pixels`: the top-left one and
+sparse round takes sample 0 of two pixels in every block (`sampled_pixels`: the top-left one and
 the one half a block down and right of it; with 2 x 2 blocks, the pixels with x + y even), so it
 traces 1 / b^2 of the 2-sample pilot's camera samples; b is 2, or larger on an image of 512 px a
 side or more (`block_size`). A block's two samples are its pilot: its sums pool its pixels'
@@ -70,30 +70,27 @@ def grid(width: int, height: int) -> tuple[int, int]:
     return -(-width // b), -(-height // b)
 
 
-def block_of(width: int, height: int) -> np.ndarray:
-    """(width * height,) int64: the block of every pixel, y // b * columns + x // b."""
+def block_of(width: int, height: int, pixels: np.ndarray | None = None) -> np.ndarray:
+    """int64 block of each of `pixels` (flat ids), y // b * columns + x // b; of every pixel,
+    (width * height,), where pixels is None."""
     b = block_size(width, height)
-    rows = (np.arange(height, dtype=np.int64) // b) * grid(width, height)[0]
+    columns = grid(width, height)[0]
+    if pixels is not None:
+        y, x = np.divmod(np.asarray(pixels, np.int64), width)
+        return (y // b) * columns + x // b
+    rows = (np.arange(height, dtype=np.int64) // b) * columns
     return (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // b).ravel()
 
 
 def sampled_pixels(width: int, height: int) -> np.ndarray:
-    """(m,) int64, ascending: every pixel of the image the sparse round samples (sparse_pixels of
-    all of them), made from the blocks alone (two per block), not by a pass over every pixel."""
+    """(m,) int64, ascending: the pixels the sparse round samples, in each block the top-left
+    pixel and the one half a block down and right of it (2 x 2 blocks: x + y even), made from
+    the blocks alone (two per block), not by a pass over every pixel."""
     b = block_size(width, height)
     h = max(b // 2, 1)
     ids = [(np.arange(y0, height, b, dtype=np.int64)[:, None] * width
             + np.arange(x0, width, b, dtype=np.int64)[None, :]).ravel() for y0, x0 in ((0, 0), (h, h))]
     return np.sort(np.concatenate(ids))
-
-
-def sparse_pixels(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
-    """The pixels among `pixels` (flat ids, int64) that the sparse round samples: in each block
-    the top-left pixel and the one half a block down and right of it (2 x 2 blocks: x + y even)."""
-    b = block_size(width, height)
-    y, x = np.divmod(pixels, width)
-    i, j = x % b, y % b
-    return pixels[(i == j) & (i % max(b // 2, 1) == 0)]
 
 
 def is_sparse(samples: SampleSums) -> bool:
@@ -119,12 +116,9 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     that hold samples, if known (sampled_pixels after the sparse round alone): the others add
     nothing, and gathering these few skips passes over the whole image (at 2048^2 these took
     ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each block adds its pixels in order."""
-    if pixels is None:
-        pixels = np.arange(width * height, dtype=np.int64)
-    pixels = np.ascontiguousarray(pixels, np.int64)
-    b = block_size(width, height)
-    y, x = np.divmod(pixels, width)
-    owner = (y // b) * grid(width, height)[0] + x // b
+    pixels = (np.arange(width * height, dtype=np.int64) if pixels is None
+              else np.ascontiguousarray(pixels, np.int64))
+    owner = block_of(width, height, pixels)
     n = int(np.prod(grid(width, height)))
     blocks = SampleSums.zeros(n)
     pool_blocks(owner, pixels, *(np.ascontiguousarray(getattr(samples, f), t) for f, t in

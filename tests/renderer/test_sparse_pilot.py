@@ -118,11 +118,16 @@ def test_a_block_pools_its_pixels_samples(W, H, b, monkeypatch):
 
 @pytest.mark.parametrize("W,H", [(64, 64), (65, 97), (511, 600), (512, 512), (1100, 1030)])
 def test_the_sampled_pixels_and_their_blocks_without_a_pass_over_the_image(W, H):
-    """sampled_pixels lists, in order, the pixels sparse_pixels picks from the whole image; and
-    to_blocks from those pixels alone gives the bytes of to_blocks over every pixel, on a
-    sparse round's merged sums."""
+    """sampled_pixels lists, in order, the pixels of the rule (in each b x b block the top-left
+    one and the one half a block down and right) picked from the whole image; and to_blocks
+    from those pixels alone gives the bytes of to_blocks over every pixel, on a sparse round's
+    merged sums; block_of of given pixels is block_of of every pixel at them."""
     n = W * H
-    picked = sp.sparse_pixels(np.arange(n, dtype=np.int64), W, H)
+    b = sp.block_size(W, H)
+    y, x = np.divmod(np.arange(n, dtype=np.int64), W)
+    i, j = x % b, y % b
+    picked = np.flatnonzero((i == j) & (i % max(b // 2, 1) == 0))
+    assert np.array_equal(sp.block_of(W, H, picked), sp.block_of(W, H)[picked])
     assert np.array_equal(sp.sampled_pixels(W, H), picked)
     rng = np.random.default_rng(5)
     s, tree = SampleSums.zeros(n), PilotSums.zeros(n, 2)
