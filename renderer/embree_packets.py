@@ -103,7 +103,12 @@ class PacketScene:
             _lib.rtcReleaseGeometry(geom)
             raise RuntimeError(f"Embree could not allocate buffers for {T} triangles")
         ctypes.memmove(vb, tri.ctypes.data, tri.nbytes)
-        ctypes.memmove(ib, np.arange(3 * T, dtype=np.uint32).ctypes.data, 12 * T)
+        # the index array must outlive the copy: `np.arange(...).ctypes.data` alone freed it
+        # before memmove read it, and the allocator's free-list pointers overwrote the first
+        # indices, so triangles 0-2 were dropped from the BVH in some processes and not others
+        # (a farm render then differed from a local one on the low mountain's corner)
+        indices = np.arange(3 * T, dtype=np.uint32)
+        ctypes.memmove(ib, indices.ctypes.data, indices.nbytes)
         _lib.rtcCommitGeometry(geom)
         _lib.rtcAttachGeometry(self._scene, geom)
         _lib.rtcReleaseGeometry(geom)

@@ -109,3 +109,23 @@ def test_a_scene_without_triangles_misses_everything(backend):
     d = np.tile(np.float32([0, 0, 1]), (9, 1))
     np.testing.assert_array_equal(acc.intersect(org, d), -1)
     assert not acc.occluded(org, d, np.ones(9, np.float32)).any()
+
+
+def test_packets_keep_every_triangle_of_a_large_mesh():
+    """A vertical ray through each triangle's centroid of a height grid hits that triangle.
+
+    The index buffer used to be copied from a numpy temporary already freed: on meshes past
+    numpy's small-block cache (here ~100 KB of indices) the allocator's free-list pointers
+    overwrote the first indices, and triangles 0-2 were missing from the BVH in most builds
+    (not all: which depended on the process's allocation history)."""
+    from renderer.heightfield import grid_mesh
+
+    heights = np.random.default_rng(5).random((65, 65))
+    vertices, faces = grid_mesh(heights, (0.0, 0.0, 0.0), (10.0, 10.0))
+    tris = vertices[faces].astype(np.float32)
+    above = tris.mean(axis=1).astype(np.float32)
+    above[:, 1] = 5.0
+    down = np.tile(np.float32([0, -1, 0]), (tris.shape[0], 1))
+    for _ in range(3):  # each build copies the buffers anew
+        hit = Accel(tris, "packets").intersect(above, down)
+        np.testing.assert_array_equal(hit, np.arange(tris.shape[0], dtype=np.int32))

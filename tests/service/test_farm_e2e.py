@@ -322,17 +322,18 @@ def test_an_adaptive_pilot_through_the_farm_matches_the_local_one_bit_for_bit(fa
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("value,kept", [(1e-2, True), (1e-3, False)])
-def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm, r, value, kept):
+@pytest.mark.parametrize("name,value,kept", [("cornell", 1e-2, True), ("cornell", 1e-3, False),
+                                             ("mountain_low", 2e-3, True)])
+def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm, r, name, value, kept):
     """An image_relmse job on a 64^2 image starts with the sparse round (renderer.sparse_pilot):
     kept where the final stage is small (the plan is made on 2 x 2 blocks by the farm's scheduling
     task as by the local renderer), completed to the plain pilot in a second pilot round where
     it dwarfs it; either way the image, the plan and its summary equal the local render's.
 
-    The Cornell box, as every bit-for-bit farm test here: its 36 triangles take the brute-force
-    backend. On the low mountain (Embree's packets) one run of this test in six found the
-    farm's pilot 7752 rays against the local render's 7720 in the test process, which no later
-    run in a fresh process reproduced (open: README, session 17)."""
+    The Cornell box takes the brute-force backend, the low mountain Embree's packets: there the
+    farm's pilot once took 7752 rays against the local render's 7720 in the test process: whether
+    a BVH held triangles 0-2 depended on the process's allocation history (an index buffer copied
+    from freed memory, tests/renderer/test_accel.py)."""
     from conftest import example_doc
 
     from renderer.budget import Tolerance
@@ -345,7 +346,7 @@ def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm,
     from service.jobs import JobStore
 
     url, _ = farm
-    doc, seed = example_doc("cornell", 64), 3
+    doc, seed = example_doc(name, 64), 3
     scene = load_scene(doc)
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=value), tile=16, task_rays=50_000)
     local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
