@@ -19,7 +19,7 @@ from worker.queue import Clock, Queue
 
 # Job hash fields that are numbers (everything else is text).
 INT_FIELDS = ("width", "height", "priority", "pilot_total", "pilot_done", "pilot_rays", "pilot_rounds", "final_total",
-              "final_done", "final_rays", "final_predicted_rays")
+              "final_done", "final_rays", "final_predicted_rays", "in_queue")
 FLOAT_FIELDS = ("created", "started", "pilot_finished", "scheduled", "finished", "predicted_error")
 
 

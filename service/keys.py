@@ -19,6 +19,16 @@ PRIORITY_DEFAULT = 5
 # The consumer group every worker joins; one group per stream, so each task goes to one worker.
 GROUP = "workers"
 
+# Fair share within a priority: a job has at most this many of its tasks in its priority's stream
+# at once, QUEUE_WINDOW_PER_WORKER per live worker (keys.WORKERS) and never fewer than
+# QUEUE_WINDOW_MIN; the rest wait in the job's backlog (job_backlog), and each task that leaves the
+# stream for good (its commit) lets the next one in, at the stream's tail. So jobs of one priority
+# take turns, and a small job submitted behind a big one waits for at most one window of the big
+# one's tasks, not all of them (README: a one-task job sat 17 s behind a 3431-task job). Two per
+# worker: every worker finds a next task of the job queued while it renders one.
+QUEUE_WINDOW_PER_WORKER = 2
+QUEUE_WINDOW_MIN = 8
+
 # Lease: a task taken and neither acknowledged nor renewed for this long is presumed lost (its worker
 # died or hung) and may be reclaimed by another worker with XAUTOCLAIM. Long enough to survive a GC
 # pause or a slow Embree build between renewals, short enough that a SIGKILLed worker delays a job
@@ -195,6 +205,18 @@ def job_plan(job_id: str) -> str:
 def job_image(job_id: str) -> str:
     """String: cache of the finished job's assembled image (packed arrays), written once at done."""
     return f"{PREFIX}:job:{job_id}:image"
+
+
+def job_backlog(job_id: str) -> str:
+    """List: the job's queued tasks beyond its window (QUEUE_WINDOW_*), oldest first, each
+    "<kind> <task id>"; moved into the priority stream as its entries there are committed, deleted
+    when the job ends. The job hash's `in_queue` counts its entries in the stream."""
+    return f"{PREFIX}:job:{job_id}:backlog"
+
+
+# Hash: stream name -> tasks held in the backlogs of that stream's jobs (GET /metrics adds them to
+# the stream's queued tasks).
+BACKLOG_COUNTS = f"{PREFIX}:q:backlog"
 
 
 def job_keys(job_id: str) -> tuple[str, ...]:

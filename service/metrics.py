@@ -129,12 +129,14 @@ class FarmCollector:
             pipe.xlen(s)
             pipe.xpending(s, keys.GROUP)
         pipe.xlen(keys.DEAD_LETTER)
+        pipe.hgetall(keys.BACKLOG_COUNTS)
         pipe.hgetall(keys.METRICS)
         pipe.mget([keys.rays_bucket(b) for b in window])
         replies = pipe.execute(raise_on_error=False)  # XPENDING on a stream without the group fails
         n = len(keys.STATES)
         by_state, queues = replies[:n], replies[n:n + 2 * len(keys.STREAMS)]
-        dead, counters, buckets = replies[n + 2 * len(keys.STREAMS):]
+        dead, backlogs, counters, buckets = replies[n + 2 * len(keys.STREAMS):]
+        backlogs = backlogs if isinstance(backlogs, dict) else {}
 
         jobs = GaugeMetricFamily("tolfarm_jobs", "Jobs by state (finished ones until they expire)",
                                  labels=["state"])
@@ -142,8 +144,8 @@ class FarmCollector:
             jobs.add_metric([state], _number(count))
         yield jobs
 
-        queued = GaugeMetricFamily("tolfarm_tasks_queued", "Tasks waiting in a stream, not yet taken",
-                                   labels=["stream"])
+        queued = GaugeMetricFamily("tolfarm_tasks_queued", "Tasks waiting to be taken: in a stream, or in "
+                                   "their job's backlog behind its window (fair share)", labels=["stream"])
         flight = GaugeMetricFamily("tolfarm_tasks_in_flight",
                                    "Tasks taken by a worker and not yet committed (XPENDING)",
                                    labels=["stream"])
@@ -151,7 +153,8 @@ class FarmCollector:
             length, pending = _number(queues[2 * i]), queues[2 * i + 1]
             taken = pending.get("pending", 0) if isinstance(pending, dict) else 0  # NOGROUP: none
             name = s.rsplit(":", 1)[-1]
-            queued.add_metric([name], max(length - taken, 0))
+            held = _number(backlogs.get(s.encode(), 0))
+            queued.add_metric([name], max(length - taken, 0) + max(held, 0))
             flight.add_metric([name], taken)
         yield queued
         yield flight

@@ -11,13 +11,28 @@ starts the scheduling stage exactly once" and "a task committed twice counts onc
 """
 from __future__ import annotations
 
+from service import keys
+
 # Shared by all job scripts: names, the state transition (with its indexes and end-of-life expiry)
-# and task publication.
+# and task publication (with the window of service.keys.QUEUE_WINDOW_*, substituted below).
 PRELUDE = r"""
 local JOB, TASKS, RESULTS, TRIES, FAILURES, PLAN, IMAGE =
   KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5], KEYS[6], KEYS[7]
 local job_id, now, prefix, retention = ARGV[1], ARGV[2], ARGV[3], tonumber(ARGV[4])
 local TERMINAL = {done = true, failed = true, cancelled = true}
+
+-- the job's tasks beyond its window (service.keys.job_backlog) and where they go
+local BACKLOG = prefix .. ':job:' .. job_id .. ':backlog'
+local BACKLOG_COUNTS = prefix .. ':q:backlog'
+
+local function drop_backlog()
+  local n = redis.call('LLEN', BACKLOG)
+  if n > 0 then
+    redis.call('HINCRBY', BACKLOG_COUNTS, redis.call('HGET', JOB, 'queue_stream') or '', -n)
+    redis.call('DEL', BACKLOG)
+  end
+  redis.call('HSET', JOB, 'in_queue', 0)
+end
 
 local function set_state(new)
   local old = redis.call('HGET', JOB, 'state')
@@ -28,6 +43,7 @@ local function set_state(new)
   -- the owner's unfinished jobs (service.keys.in_flight), kept with every state change
   local in_flight = prefix .. ':inflight:' .. (redis.call('HGET', JOB, 'owner') or '')
   if TERMINAL[new] then
+    drop_backlog()  -- before the job hash's expiry: its queued tasks will never run
     redis.call('SREM', in_flight, job_id)
     redis.call('HSET', JOB, 'finished', now)
     for i = 1, 7 do redis.call('EXPIRE', KEYS[i], retention) end
@@ -36,10 +52,58 @@ local function set_state(new)
   end
 end
 
+-- How many of the job's tasks its priority stream may hold at once (service.keys.QUEUE_WINDOW_*).
+local function window()
+  return math.max(WINDOW_MIN, WINDOW_PER_WORKER * redis.call('HLEN', prefix .. ':workers'))
+end
+
+local function in_queue()
+  return math.max(tonumber(redis.call('HGET', JOB, 'in_queue') or '0'), 0)
+end
+
+local function add_entry(stream, kind, task)
+  redis.call('XADD', stream, '*', 'job', job_id, 'task', task, 'kind', kind)
+  redis.call('HINCRBY', JOB, 'in_queue', 1)
+end
+
+-- Queue the tasks ARGV[first..last] of one kind: into the stream while the job's window has room,
+-- the rest at the end of its backlog (fair share within a priority). A scheduling or verification
+-- task (a retried one) goes straight to the control stream: one a job, and committed by its own
+-- script, not COMMIT.
 local function publish(stream, kind, first, last)
-  for i = first, last do
-    redis.call('XADD', stream, '*', 'job', job_id, 'task', ARGV[i], 'kind', kind)
+  if kind ~= 'pilot' and kind ~= 'final' then
+    for i = first, last do redis.call('XADD', stream, '*', 'job', job_id, 'task', ARGV[i], 'kind', kind) end
+    return
   end
+  redis.call('HSET', JOB, 'queue_stream', stream)
+  local room = window() - in_queue()
+  local held = 0
+  for i = first, last do
+    if room > 0 then
+      add_entry(stream, kind, ARGV[i])
+      room = room - 1
+    else
+      redis.call('RPUSH', BACKLOG, kind .. ' ' .. ARGV[i])
+      held = held + 1
+    end
+  end
+  if held > 0 then redis.call('HINCRBY', BACKLOG_COUNTS, stream, held) end
+end
+
+-- One of the job's entries left the stream for good (committed): the next backlog tasks take its
+-- place, at the stream's tail, behind the other jobs' entries.
+local function refill(stream)
+  redis.call('HSET', JOB, 'in_queue', math.max(in_queue() - 1, 0))
+  local room = window() - in_queue()
+  local moved = 0
+  while room > 0 do
+    local e = redis.call('LPOP', BACKLOG)
+    if not e then break end
+    local sp = string.find(e, ' ', 1, true)
+    add_entry(stream, string.sub(e, 1, sp - 1), string.sub(e, sp + 1))
+    room, moved = room - 1, moved + 1
+  end
+  if moved > 0 then redis.call('HINCRBY', BACKLOG_COUNTS, stream, -moved) end
 end
 
 -- HSET the n field/value pairs ARGV[first..first + 2n - 1] into key, 256 pairs per command (Lua's
@@ -52,7 +116,7 @@ local function hset_pairs(key, first, n)
   end
   return last + 1
 end
-"""
+""".replace("WINDOW_MIN", str(keys.QUEUE_WINDOW_MIN)).replace("WINDOW_PER_WORKER", str(keys.QUEUE_WINDOW_PER_WORKER))
 
 # How many unfinished jobs an in-flight set (service.keys.in_flight) holds, once it is at `limit`
 # recounted without ids whose job is gone or finished (keys deleted by hand would otherwise hold a
@@ -127,11 +191,14 @@ return {state, tries}
 # ARGV[5] task id, [6] stage ('pilot'|'final'), [7] result bytes, [8] rays, [9] group, [10] entry id.
 COMMIT = PRELUDE + r"""
 local tid, stage = ARGV[5], ARGV[6]
-redis.call('XACK', KEYS[8], ARGV[9], ARGV[10])
+local acked = redis.call('XACK', KEYS[8], ARGV[9], ARGV[10])
 redis.call('XDEL', KEYS[8], ARGV[10])
 local state = redis.call('HGET', JOB, 'state')
 if not state then return 'gone' end
 if TERMINAL[state] then return 'ignored' end
+-- the entry's first removal (a reclaimed task's second commit finds it acknowledged) frees its
+-- place in the job's window
+if acked == 1 then refill(KEYS[8]) end
 if redis.call('HSETNX', RESULTS, tid, ARGV[7]) == 0 then return 'duplicate' end
 local done = redis.call('HINCRBY', JOB, stage .. '_done', 1)
 redis.call('HINCRBY', JOB, stage .. '_rays', ARGV[8])

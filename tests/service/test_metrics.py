@@ -34,6 +34,15 @@ def submit(http, scene_doc, **kw) -> dict:
 
 
 @pytest.mark.timeout(120)
+def test_queued_tasks_count_those_behind_a_jobs_window(http, api, scene_doc, r):
+    """A job of more tasks than its window (fair share: service.keys.QUEUE_WINDOW_MIN with no
+    workers) has the rest in its backlog, and they are queued tasks all the same."""
+    submit(http, scene_doc, tile_size=8)  # 32 x 32 in 8-pixel tiles: 16 pilot tasks
+    assert r.xlen(keys.stream(keys.PRIORITY_DEFAULT)) == keys.QUEUE_WINDOW_MIN < 16
+    assert value(scrape(api), "tolfarm_tasks_queued", stream=str(keys.PRIORITY_DEFAULT)) == 16
+
+
+@pytest.mark.timeout(120)
 def test_queued_and_in_flight_follow_the_streams(http, api, scene_doc, r):
     submit(http, scene_doc, priority=7)  # 32 x 32 in 16-pixel tiles: 4 pilot tasks
     m = scrape(api)

@@ -74,6 +74,55 @@ def test_higher_priority_is_taken_first(r, store, clock):
     assert q.take(block_ms=0) is None
 
 
+def test_jobs_of_one_priority_take_turns_a_window_at_a_time(r, store, clock):
+    """Fair share within a priority: a big job has at most QUEUE_WINDOW_MIN (no workers yet)
+    tasks in its stream, the rest in its backlog; each commit lets one more in, behind the other
+    jobs' entries. A small job queued after the big one waits for one window of it, not all of it."""
+    w = keys.QUEUE_WINDOW_MIN
+    big = make_job(store, 5 * w)
+    small = make_job(store, 3)
+    assert r.xlen(keys.stream(5)) == w + 3 and r.llen(keys.job_backlog(big)) == 4 * w
+    assert r.hget(keys.BACKLOG_COUNTS, keys.stream(5)) == str(4 * w).encode()
+    q = queue(r, "w1", clock)
+    order = []
+    while (d := q.take(block_ms=0)) is not None:
+        if d.kind == keys.KIND_SCHEDULE:  # a job whose pilot is done: its scheduling task, left alone
+            continue
+        q.start(d)
+        order.append((d.job_id, d.task_id))
+        assert q.commit(d, "pilot", result(0), 1) in ("committed", "scheduling")
+    assert [j for j, _ in order[:w + 3]] == [big] * w + [small] * 3  # the small job's after one window
+    big_tasks = [t for j, t in order if j == big]
+    assert big_tasks == [f"p{i}" for i in range(5 * w)]  # a job's own tasks keep their order
+    assert store.get(big).state == store.get(small).state == "scheduling"
+    assert r.llen(keys.job_backlog(big)) == 0 and r.hget(keys.BACKLOG_COUNTS, keys.stream(5)) == b"0"
+
+
+def test_the_window_grows_with_the_workers_and_a_finished_job_drops_its_backlog(r, store, clock):
+    """QUEUE_WINDOW_PER_WORKER entries per worker in keys.WORKERS (so every worker has a next
+    task of a lone job queued); a job that ends (here: cancelled) leaves no backlog behind."""
+    for i in range(6):
+        r.hset(keys.WORKERS, f"w{i}", "{}")
+    n = keys.QUEUE_WINDOW_PER_WORKER * 6
+    job = make_job(store, n + 5)
+    assert r.xlen(keys.stream(5)) == n and r.llen(keys.job_backlog(job)) == 5
+    assert store.cancel(job) == (True, "queued")
+    assert not r.exists(keys.job_backlog(job)) and r.hget(keys.BACKLOG_COUNTS, keys.stream(5)) == b"0"
+    assert queue(r, "w1", clock).take(block_ms=0) is None
+
+
+def test_a_second_commit_of_a_reclaimed_task_lets_no_extra_task_in(r, store, clock):
+    """Only an entry's first removal frees its place: a task committed twice (its lease lapsed,
+    another worker took it over) leaves the window as it was."""
+    w = keys.QUEUE_WINDOW_MIN
+    job, (slow, d), (fast, d2) = lapsed_and_reclaimed(r, store, clock, w + 4)
+    assert d2.task_id == d.task_id
+    assert fast.commit(d2, "pilot", result(0), 1) == "committed"
+    assert slow.commit(d, "pilot", result(0), 1) == "duplicate"
+    assert r.xlen(keys.stream(5)) == w and r.llen(keys.job_backlog(job)) == 3
+    assert store.get(job).get("in_queue") == w
+
+
 def test_blocking_take_wakes_on_enqueue_and_keeps_highest(r, store, clock):
     q = queue(r, "w1", clock)
     assert q.take(block_ms=50) is None  # bounded wait on an empty farm
