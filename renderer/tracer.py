@@ -6,10 +6,11 @@ in one call and are shaded by numba kernels (`shade_kernels`), children are spaw
 rounding of the rate (splitting for r >= 1, Russian roulette for r < 1). Each camera sample's
 estimate F is summed on the way down (every ray's value times the 1/r weights of its ancestors);
 only pilot tasks keep the levels and fold the tree back up (`tree_kernels`) for their statistics.
-Ray buffers are allocated per task and reused by every level of every chunk. A chunk's whole level
-loop runs in one numba call (`wavefront_kernels`: why) on the backends numba can call (Embree's
-packets, the brute force); `_trace_chunk` below is the same loop in Python, for embreex and for
-timing the ray queries from outside (bench/tracer_speed.py), kept byte-identical by a test.
+Ray buffers are allocated per task and reused by every level of every chunk. A task's chunks, each
+chunk's whole level loop, run in one numba call (`wavefront_kernels`: why) on the backends numba can
+call (Embree's packets, the brute force); `_trace_chunk` below is the same loop in Python, for
+embreex and for timing the ray queries from outside (bench/tracer_speed.py), kept byte-identical by
+a test.
 Beyond the rate levels the tracer uses rate 1 and, from intersection `rr_depth` on, Mitsuba's
 throughput roulette (q = min(max_rgb(T) / prod(q so far), 0.95)); with no rate levels at all this
 is the uniform path tracer every speed claim is compared against.
@@ -31,7 +32,7 @@ from .chunk_kernels import chunk_pieces, expected_breadth
 from .camera import camera_rays
 from .compiled import ENV_SKY, CompiledScene
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
-from .wavefront_kernels import render_chunk
+from .wavefront_kernels import render_chunks
 from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
                            reduce_children)
 
@@ -191,12 +192,12 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
     bufs = _take_buffers()
     fused = accel.kernel_handle()
     try:
-        for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
-            runs = (pixels[slots], sample_start[slots] + first, count)
-            if fused is not None:
-                _render_chunk_fused(scene, fused, geo, env, runs, np.repeat(slots, count), rates, seed, stream,
-                                    settings, sums, psums, bufs)
-            else:
+        if fused is not None:
+            _render_task_fused(scene, fused, geo, env, pixels, sample_start, sample_count, rates, seed, stream,
+                               settings, sums, psums, bufs)
+        else:
+            for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
+                runs = (pixels[slots], sample_start[slots] + first, count)
                 _trace_chunk(scene, accel, geo, env, runs, np.repeat(slots, count), rates, seed, stream, settings,
                              sums, psums, bufs)
     finally:
@@ -209,22 +210,23 @@ _NO_PILOT = (np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((0, 1), np.int64), np.
              np.zeros((0, 1), np.int64))
 
 
-def _render_chunk_fused(scene, fused, geo, env, runs, slot_of_root, rates, seed, stream, settings,
-                        sums: SampleSums, psums: PilotSums | None, bufs) -> None:
-    """_trace_chunk in one numba call (renderer.wavefront_kernels: why); the ray sets it
-    regrows are handed back to bufs."""
+def _render_task_fused(scene, fused, geo, env, pixels, sample_start, sample_count, rates, seed, stream, settings,
+                       sums: SampleSums, psums: PilotSums | None, bufs) -> None:
+    """The task's chunks, each as _trace_chunk, in one numba call (wavefront_kernels.render_chunks:
+    why); the ray sets it regrows are handed back to bufs."""
     cur, nxt, sc = bufs
     cam = scene.camera
     cam_args = (np.asarray(cam.position, np.float64), np.asarray(cam.forward, np.float64),
                 np.asarray(cam.right, np.float64), np.asarray(cam.up, np.float64), float(cam.tan_half_h),
                 float(cam.tan_half_v), int(cam.width), int(cam.height))
-    a, b, s = render_chunk(fused[0], fused[1], fused[2], cam_args, np.uint64(seed), np.uint64(stream),
-                           runs[0], runs[1], runs[2], slot_of_root, cur.arrays(), nxt.arrays(), sc.arrays(), rates,
-                           settings.max_depth, settings.rr_depth, settings.nee, geo, env,
-                           (sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean, sums.m2, sums.rays,
-                            sums.odd_sum_rgb, sums.odd_sum2_rgb, sums.odd_count),
-                           psums is not None, _NO_PILOT if psums is None else
-                           (psums.s2_sum, psums.h_sum, psums.n_int, psums.n_par, psums.rays))
+    a, b, s = render_chunks(fused[0], fused[1], fused[2], cam_args, np.uint64(seed), np.uint64(stream),
+                            pixels, sample_start, sample_count, _expected_breadth(rates), int(settings.chunk_rays),
+                            cur.arrays(), nxt.arrays(), sc.arrays(), rates, settings.max_depth, settings.rr_depth,
+                            settings.nee, geo, env,
+                            (sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean, sums.m2, sums.rays,
+                             sums.odd_sum_rgb, sums.odd_sum2_rgb, sums.odd_count),
+                            psums is not None, _NO_PILOT if psums is None else
+                            (psums.s2_sum, psums.h_sum, psums.n_int, psums.n_par, psums.rays))
     cur.adopt(a)
     nxt.adopt(b)
     sc.adopt(s)

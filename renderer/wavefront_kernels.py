@@ -27,6 +27,7 @@ from numba.typed import List
 
 from .brute_kernels import intersect_all, occluded_all
 from .camera import camera_rays_kernel
+from .chunk_kernels import chunk_pieces
 from .embree_packets import intersect_packets, occluded_packets
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
 from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
@@ -196,4 +197,38 @@ def render_chunk(backend, handle, rows, cam, seed, stream, pixels, first, count,
                                  rr_depth, nee, geo, env, rays_of_root, pilot, psums)
     accumulate_samples(f_est, slot_of_root, rays_of_root, odd, sums[0], sums[1], sums[2], sums[3], sums[4], sums[5],
                        sums[6], sums[7], sums[8])
+    return a, b, scratch
+
+
+@njit(cache=True, nogil=True)
+def render_chunks(backend, handle, rows, cam, seed, stream, pixels, sample_start, sample_count, breadth, chunk_rays,
+                  a, b, scratch, rates, max_depth, rr_depth, nee, geo, env, sums, pilot, psums):
+    """A whole task in one call: its camera samples cut into chunks (chunk_kernels.chunk_pieces,
+    as renderer.tracer._chunks), each chunk's runs gathered (pixel, first sample index, samples)
+    and traced by render_chunk, in order. pixels, sample_start, sample_count (n,) int64 the task's;
+    breadth (n,) f64 its expected rays per camera sample. Returns the ray sets as render_chunk.
+
+    Why one call: the Python between a task's chunk calls (the gathers, np.repeat, the cut) let
+    go of the GIL half a dozen times a task, and on two threads each return could wait for the
+    other thread (the module docstring): the low mountain at 128^2, 16 tiles at 1 spp, 2 threads,
+    5.9-6.3 -> 3.8-4.7 ms; the pilot's first round 3.5-4.4 -> 3.2-3.9 ms; at 4 spp alike."""
+    slot, first, count, start = chunk_pieces(sample_count, breadth, chunk_rays)
+    for k in range(start.shape[0] - 1):
+        lo, hi = start[k], start[k + 1]
+        runs_pixel = np.empty(hi - lo, np.int64)
+        runs_first = np.empty(hi - lo, np.int64)
+        n_samples = 0
+        for i in range(hi - lo):
+            runs_pixel[i] = pixels[slot[lo + i]]
+            runs_first[i] = sample_start[slot[lo + i]] + first[lo + i]
+            n_samples += count[lo + i]
+        slot_of_root = np.empty(n_samples, np.int32)  # np.repeat(slots, count)
+        q = 0
+        for i in range(hi - lo):
+            for _ in range(count[lo + i]):
+                slot_of_root[q] = slot[lo + i]
+                q += 1
+        a, b, scratch = render_chunk(backend, handle, rows, cam, seed, stream, runs_pixel, runs_first,
+                                     count[lo:hi], slot_of_root, a, b, scratch, rates, max_depth, rr_depth, nee,
+                                     geo, env, sums, pilot, psums)
     return a, b, scratch
