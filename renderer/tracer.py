@@ -220,7 +220,7 @@ def _render_task_fused(scene, fused, geo, env, pixels, sample_start, sample_coun
                 np.asarray(cam.right, np.float64), np.asarray(cam.up, np.float64), float(cam.tan_half_h),
                 float(cam.tan_half_v), int(cam.width), int(cam.height))
     a, b, s = render_chunks(fused[0], fused[1], fused[2], cam_args, np.uint64(seed), np.uint64(stream),
-                            pixels, sample_start, sample_count, _expected_breadth(rates), int(settings.chunk_rays),
+                            pixels, sample_start, sample_count, int(settings.chunk_rays),
                             cur.arrays(), nxt.arrays(), sc.arrays(), rates, settings.max_depth, settings.rr_depth,
                             settings.nee, geo, env,
                             (sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean, sums.m2, sums.rays,

@@ -27,7 +27,7 @@ from numba.typed import List
 
 from .brute_kernels import intersect_all, occluded_all
 from .camera import camera_rays_kernel
-from .chunk_kernels import chunk_pieces
+from .chunk_kernels import chunk_pieces, expected_breadth
 from .embree_packets import intersect_packets, occluded_packets
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
 from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
@@ -201,17 +201,20 @@ def render_chunk(backend, handle, rows, cam, seed, stream, pixels, first, count,
 
 
 @njit(cache=True, nogil=True)
-def render_chunks(backend, handle, rows, cam, seed, stream, pixels, sample_start, sample_count, breadth, chunk_rays,
+def render_chunks(backend, handle, rows, cam, seed, stream, pixels, sample_start, sample_count, chunk_rays,
                   a, b, scratch, rates, max_depth, rr_depth, nee, geo, env, sums, pilot, psums):
-    """A whole task in one call: its camera samples cut into chunks (chunk_kernels.chunk_pieces,
-    as renderer.tracer._chunks), each chunk's runs gathered (pixel, first sample index, samples)
-    and traced by render_chunk, in order. pixels, sample_start, sample_count (n,) int64 the task's;
-    breadth (n,) f64 its expected rays per camera sample. Returns the ray sets as render_chunk.
+    """A whole task in one call: its camera samples cut into chunks (chunk_kernels.chunk_pieces
+    on the rates' expected breadth, as renderer.tracer._chunks), each chunk's runs gathered
+    (pixel, first sample index, samples) and traced by render_chunk, in order. pixels,
+    sample_start, sample_count (n,) int64 the task's. Returns the ray sets as render_chunk.
 
     Why one call: the Python between a task's chunk calls (the gathers, np.repeat, the cut) let
     go of the GIL half a dozen times a task, and on two threads each return could wait for the
     other thread (the module docstring): the low mountain at 128^2, 16 tiles at 1 spp, 2 threads,
     5.9-6.3 -> 3.8-4.7 ms; the pilot's first round 3.5-4.4 -> 3.2-3.9 ms; at 4 spp alike."""
+    breadth = np.ones(pixels.shape[0])  # renderer.tracer._expected_breadth
+    if rates.shape[1]:
+        expected_breadth(rates, breadth)
     slot, first, count, start = chunk_pieces(sample_count, breadth, chunk_rays)
     for k in range(start.shape[0] - 1):
         lo, hi = start[k], start[k + 1]
