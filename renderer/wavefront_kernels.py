@@ -8,7 +8,8 @@ again (~25 us a switch on this VM, from ~780 switches for ~20 ms of extra wall t
 Measured on the low mountain at 128^2, 1 camera sample a pixel in 16^2 tiles: 10.6 ms of CPU on
 one thread, 30 ms on two (the same work: 2.4x the user time and 10 ms of kernel time in ~780
 context switches), so the second core made small renders 3x slower. Here a chunk enters nogil
-code once and leaves once.
+code once and leaves once, and a whole task too (render_chunks: the glue between a task's
+chunks let go of the GIL half a dozen times a task).
 
 Every task comes here, pilot tasks too (they keep each level's rows in a typed list for the
 backward pass, as renderer.tracer._pilot_backward does), on the backends numba can call: Embree's
