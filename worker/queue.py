@@ -6,7 +6,9 @@ A task is a stream entry {job, task, kind}; its arrays live in the job's tasks h
   (result stored once, XACK + XDEL).
 A worker that dies stops renewing; once the entry has been idle for the lease, another worker takes
 it over with XAUTOCLAIM. Redis 7.0 has no XNACK: a task is handed back by acknowledging its entry
-and adding a new one (HANDBACK script).
+and adding a new one (HANDBACK script). Jobs of one priority take turns: a job has at most a window
+of entries in its stream (service.keys.QUEUE_WINDOW_*), the rest wait in its backlog, and each commit
+lets the next one in at the stream's tail (worker/lua.py publish, refill).
 
 A worker process that crashes (segfault, OOM kill) cannot report anything: its delivery was counted
 when it started the task (START), and its pool calls `record_crash`, which notes the crash on the
