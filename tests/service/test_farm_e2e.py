@@ -142,6 +142,31 @@ def test_a_uniform_job_of_fewer_samples_than_the_default_pilot_renders_them_all_
 
 
 @pytest.mark.timeout(300)
+def test_a_small_job_behind_a_big_one_of_the_same_priority_is_done_first(farm, r):
+    """Fair share (service.keys.QUEUE_WINDOW_*): a one-task job submitted once a 256-task job of
+    the same priority is running waits for one window of its tasks, not all of them. Judged by
+    the workers' own commit times (the small job's `finished` against the big one's
+    `pilot_finished`), not by polling: first come, first served would finish it after. (Not more
+    tasks: the fixture's workers log a line a task into a pipe nobody reads, and ~180 lines fill
+    it and stop them.)"""
+    url, _ = farm
+    big = {"scene": small_scene(64, 64), "spp": 4, "tile_size": 4}  # 256 pilot tasks, no final stage
+    small = {"scene": small_scene(8, 8), "spp": 1, "tile_size": 8}  # one pilot task
+    with httpx.Client(base_url=url, timeout=30) as c:
+        resp = c.post("/v1/jobs", json=big)
+        assert resp.status_code == 201, resp.text
+        big_id = resp.json()["id"]
+        wait_for(lambda: int(r.hget(f"tf:job:{big_id}", "pilot_done") or 0) > 0, 60, interval=0.01,
+                 what="the big job's first task")
+        st, _ = run_job(c, small, "the small job")
+        end = wait_for(lambda: (lambda j: j if j["state"] in ("done", "failed", "cancelled") else None)(
+            c.get(f"/v1/jobs/{big_id}").json()), 240, interval=0.1, what="the big job")
+        assert end["state"] == "done", end
+    big_pilot_done = float(r.hget(f"tf:job:{big_id}", "pilot_finished"))
+    assert float(r.hget(f"tf:job:{st['id']}", "finished")) < big_pilot_done
+
+
+@pytest.mark.timeout(300)
 def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r, tmp_path):
     """A render-to-tolerance job through the farm (pilot tiles, one scheduling task, cost-cut final
     tasks on two workers) gives exactly renderer.local.render_to_tolerance's image."""
