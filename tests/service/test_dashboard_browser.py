@@ -23,11 +23,12 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SIZE = 48  # pixels a side: 36 pilot tiles of 8 x 8, so that a fast machine still shows progress
-# relMSE 1e-3: ~3 M final rays in ~160 tasks of 20 000, about a second on one worker, so the page
+# relMSE 2e-4: ~15 M final rays in tasks of 50 000, a few seconds on one worker, so the page
 # (refreshing every 200 ms) sees a stage part done; at 1e-2 the final stage was 16 tasks and ~60 ms,
-# and on a fast host the whole job could pass between two refreshes
-TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 0.001}, "seed": 3,
-                 "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 8, "task_rays": 20_000}
+# and at 1e-3 (~3 M rays, ~0.3 s once a task became one numba call) one CI run of three saw the
+# whole job pass between two of the page's updates on a loaded machine
+TOLERANCE_JOB = {"tolerance": {"mode": "image_relmse", "value": 2e-4}, "seed": 3,
+                 "pilot": {"spp": 8, "rates": [3, 2, 2]}, "tile_size": 8, "task_rays": 50_000}
 
 needs_chromium = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=(
     f"{CHROMIUM} is missing (.ci/run installs Debian's chromium package; apt-get install -y chromium)"))
