@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import signal
 import subprocess
+import tempfile
 import time
 
 import httpx
@@ -17,8 +18,17 @@ from service import images
 
 
 def tolfarm(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([PYTHON, "-m", "service", *args], env=child_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    """A farm process whose output goes to a temporary file (read with `output`): a pipe nobody
+    reads fills after ~180 of a worker's task log lines and stalls it."""
+    log = tempfile.TemporaryFile()
+    p = subprocess.Popen([PYTHON, "-m", "service", *args], env=child_env(), stdout=log, stderr=subprocess.STDOUT)
+    p.log = log
+    return p
+
+
+def output(p: subprocess.Popen) -> str:
+    p.log.seek(0)
+    return p.log.read().decode(errors="replace")
 
 
 @pytest.fixture
@@ -32,7 +42,7 @@ def farm(redis_url, r):
     def api_up():
         for p in procs:
             if p.poll() is not None:
-                pytest.fail(f"{p.args} exited: {p.stdout.read().decode()[-2000:]}", pytrace=False)
+                pytest.fail(f"{p.args} exited: {output(p)[-2000:]}", pytrace=False)
         try:
             return httpx.get(url + "/readyz", timeout=1).status_code == 200
         except httpx.TransportError:
@@ -44,6 +54,7 @@ def farm(redis_url, r):
     finally:
         for p in procs:
             stop(p)
+            p.log.close()
 
 
 def read_exr_bytes(data: bytes, tmp_path) -> np.ndarray:
@@ -146,9 +157,7 @@ def test_a_small_job_behind_a_big_one_of_the_same_priority_is_done_first(farm, r
     """Fair share (service.keys.QUEUE_WINDOW_*): a one-task job submitted once a 256-task job of
     the same priority is running waits for one window of its tasks, not all of them. Judged by
     the workers' own commit times (the small job's `finished` against the big one's
-    `pilot_finished`), not by polling: first come, first served would finish it after. (Not more
-    tasks: the fixture's workers log a line a task into a pipe nobody reads, and ~180 lines fill
-    it and stop them.)"""
+    `pilot_finished`), not by polling: first come, first served would finish it after."""
     url, _ = farm
     big = {"scene": small_scene(64, 64), "spp": 4, "tile_size": 4}  # 256 pilot tasks, no final stage
     small = {"scene": small_scene(8, 8), "spp": 1, "tile_size": 8}  # one pilot task
