@@ -31,16 +31,19 @@ def floor_divide(a, b):
 
 
 @njit(cache=True, nogil=True)
-def expected_breadth(rates, out):
-    """out[j] = max over levels of prod_{i <= level} max(rates[j, i], 1) (rates (n, L), L >= 1)."""
+def expected_breadth(rates):
+    """Upper estimate of rays per camera sample per level, (n,), to size chunks: for each row of
+    rates (n, L) the largest product of its first levels' rates, each at least 1 (1 where L = 0)."""
+    out = np.empty(rates.shape[0])
     for j in range(rates.shape[0]):
-        prod = max(rates[j, 0], 1.0)
-        best = prod
-        for i in range(1, rates.shape[1]):
+        prod = 1.0
+        best = 1.0
+        for i in range(rates.shape[1]):
             prod = prod * max(rates[j, i], 1.0)
             if prod > best:
                 best = prod
         out[j] = best
+    return out
 
 
 @njit(cache=True, nogil=True)

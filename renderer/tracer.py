@@ -152,15 +152,6 @@ def _chunks(sample_count: np.ndarray, breadth: np.ndarray, chunk_rays: int):
         yield slot[a:b], first[a:b], count[a:b]
 
 
-def _expected_breadth(rates: np.ndarray) -> np.ndarray:
-    """Upper estimate of rays per camera sample per level, (n,), to size chunks: the largest
-    product of the first levels' rates, each at least 1."""
-    out = np.ones(rates.shape[0])
-    if rates.shape[1]:
-        expected_breadth(rates, out)
-    return out
-
-
 def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarray,
                 sample_count: np.ndarray, rates: np.ndarray | None, seed: int,
                 stream: int = STREAM_FINAL, settings: TraceSettings = TraceSettings(),
@@ -196,7 +187,7 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
             _render_task_fused(scene, fused, geo, env, pixels, sample_start, sample_count, rates, seed, stream,
                                settings, sums, psums, bufs)
         else:
-            for slots, first, count in _chunks(sample_count, _expected_breadth(rates), settings.chunk_rays):
+            for slots, first, count in _chunks(sample_count, expected_breadth(rates), settings.chunk_rays):
                 runs = (pixels[slots], sample_start[slots] + first, count)
                 _trace_chunk(scene, accel, geo, env, runs, np.repeat(slots, count), rates, seed, stream, settings,
                              sums, psums, bufs)

@@ -213,10 +213,7 @@ def render_chunks(backend, handle, rows, cam, seed, stream, pixels, sample_start
     go of the GIL half a dozen times a task, and on two threads each return could wait for the
     other thread (the module docstring): the low mountain at 128^2, 16 tiles at 1 spp, 2 threads,
     5.9-6.3 -> 3.8-4.7 ms; the pilot's first round 3.5-4.4 -> 3.2-3.9 ms; at 4 spp alike."""
-    breadth = np.ones(pixels.shape[0])  # renderer.tracer._expected_breadth
-    if rates.shape[1]:
-        expected_breadth(rates, breadth)
-    slot, first, count, start = chunk_pieces(sample_count, breadth, chunk_rays)
+    slot, first, count, start = chunk_pieces(sample_count, expected_breadth(rates), chunk_rays)
     for k in range(start.shape[0] - 1):
         lo, hi = start[k], start[k + 1]
         runs_pixel = np.empty(hi - lo, np.int64)
