@@ -61,8 +61,13 @@ local function in_queue()
   return math.max(tonumber(redis.call('HGET', JOB, 'in_queue') or '0'), 0)
 end
 
-local function add_entry(stream, kind, task)
+local function xadd(stream, kind, task)
   redis.call('XADD', stream, '*', 'job', job_id, 'task', task, 'kind', kind)
+end
+
+-- an entry of the job's window: counted in `in_queue`
+local function add_entry(stream, kind, task)
+  xadd(stream, kind, task)
   redis.call('HINCRBY', JOB, 'in_queue', 1)
 end
 
@@ -72,7 +77,7 @@ end
 -- script, not COMMIT.
 local function publish(stream, kind, first, last)
   if kind ~= 'pilot' and kind ~= 'final' then
-    for i = first, last do redis.call('XADD', stream, '*', 'job', job_id, 'task', ARGV[i], 'kind', kind) end
+    for i = first, last do xadd(stream, kind, ARGV[i]) end
     return
   end
   redis.call('HSET', JOB, 'queue_stream', stream)
