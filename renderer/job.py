@@ -61,7 +61,7 @@ from .pooling import kish_hits
 from .rates import RateSettings
 from . import sparse_pilot as sparse
 from .sparse_pilot import is_sparse
-from .tasks import Task, tile_pixels
+from .tasks import Task, longest_first, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
 from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
 from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
@@ -421,7 +421,9 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
         if b > a:
             px = order[piece_px[a:b]]
             tasks.append(Task(px, first[px] + start[a:b], count[a:b], plan.rates[px], stream=STREAM_FINAL))
-    return tasks
+    # numbered in the order they are handed out (longest first): results merge in task order,
+    # and the local renderer merges each as soon as those before it are (tasks.merge_rendered)
+    return [tasks[i] for i in longest_first(tasks, plan.cost_sample)]
 
 
 def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: JobSettings,

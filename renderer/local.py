@@ -12,7 +12,7 @@ from .accum import SampleSums
 from .compiled import CompiledScene
 from .job import (Assembled, JobSettings, Schedule, assemble, check, final_tasks, more_pilot, pilot_tasks,
                   schedule, summary, topup_tasks)
-from .tasks import Task, longest_first, merge_results, run_tasks
+from .tasks import Task, merge_rendered
 from .tracer import TaskResult, TraceSettings
 from .verify import Verdict
 
@@ -48,9 +48,9 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     merged, round_tasks = None, pilot_tasks(W, H, job)
     while round_tasks:
         # each round merged after the earlier ones, in task order, as the farm merges p0, p1, ...
-        merged = merge_results(W * H, round_tasks, run_tasks(
-            scene, round_tasks, seed, trace, threads,
-            (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None),
+        merged = merge_rendered(
+            scene, round_tasks, seed, W * H, trace, threads,
+            (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None,
             levels=len(job.pilot_rates), into=merged)
         round_tasks = more_pilot(merged[0], W, H, job)
     psums, pstats = merged
@@ -61,22 +61,17 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     t2 = time.perf_counter()
     if on_schedule:
         on_schedule(sched, ftasks)
-    fres = run_tasks(scene, ftasks, seed, trace, threads,
-                     (lambda t, r: progress("final", t, r, ftasks)) if progress else None,
-                     order=longest_first(ftasks, sched.plan.cost_sample))  # as the farm hands them out
+    # taken in task order, which is the farm's hand-out order (renderer.job.cut_tasks: longest
+    # first), and merged as they are rendered: no task's results are held through the check and
+    # top-up (at 1024^2 they were ~200 MB of a ~0.9 GB peak; on a VM new memory costs ~13 us a page)
+    fsums, _ = merge_rendered(scene, ftasks, seed, W * H, trace, threads,
+                              (lambda t, r: progress("final", t, r, ftasks)) if progress else None)
     t3 = time.perf_counter()
-    fsums, _ = merge_results(W * H, ftasks, fres)
-    # the task results, as large as the merged sums, are not held through the check and top-up
-    # (at 1024^2 ~200 MB of a ~0.9 GB peak; on a VM, new memory costs ~13 us a page first time)
-    del fres
     verdict = check(fsums, psums, sched.plan, sched.I, job, W, H)
     ttasks = topup_tasks(sched.plan, verdict, W, H, job)
-    tres = run_tasks(scene, ttasks, seed, trace, threads,
-                     (lambda t, r: progress("topup", t, r, ttasks)) if progress else None,
-                     order=longest_first(ttasks, sched.plan.cost_sample))
     # the top-up merged after the final tasks, as the farm merges f0, f1, ... (its ids continue them)
-    merge_results(W * H, ttasks, tres, into=(fsums, None))
-    del tres
+    merge_rendered(scene, ttasks, seed, W * H, trace, threads,
+                   (lambda t, r: progress("topup", t, r, ttasks)) if progress else None, into=(fsums, None))
     t4 = time.perf_counter()
     out = assemble(fsums, sched, job, W, H)
     times = {**dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3))), "total": time.perf_counter() - t0}

@@ -68,10 +68,15 @@ def longest_first(tasks: list, cost_sample: np.ndarray) -> list[int]:
 
 def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: TraceSettings = TraceSettings(),
               threads: int | None = None, progress: Callable[[Task, TaskResult], None] | None = None,
-              order: list[int] | None = None) -> list[TaskResult]:
+              order: list[int] | None = None,
+              sink: Callable[[int, TaskResult], None] | None = None) -> list[TaskResult | None]:
     """Render tasks on `threads` threads; results in task order. progress(task, result) per task,
     as each finishes (on one thread: in task order), never two calls at once.
-    order: the indices in the order the threads take them (default: task order)."""
+    order: the indices in the order the threads take them (default: task order).
+    sink(i, result): each result in task order, as soon as every result before it has been sunk,
+    on the rendering thread that has it then (never two calls at once); a sunk result is not kept
+    (its entry of the returned list is None). merge_results's work thus runs while the other
+    threads render, not after the last task (merge_rendered)."""
     accel = get_accel(scene)  # build once, before the threads share it
     threads = threads or default_threads()
 
@@ -85,13 +90,32 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
             results[i] = one(t)
             if progress:
                 progress(t, results[i])
+            if sink:
+                sink(i, results[i])
+                results[i] = None
         return results
     # Each thread takes the next task itself, and nothing waits per task: a caller woken for
     # every result took the GIL from the rendering threads once a task (tile 16^2 at 1 spp on
     # the low mountain, 128^2: 17 against 24 ms, and 11 against 18).
     queue = iter(order or range(len(tasks)))
     lock = threading.Lock()
+    sinking = threading.Lock()  # one sink call at a time, in task order
+    done = [False] * len(tasks)
+    sunk = [0]  # results 0 .. sunk[0] - 1 have been sunk
     failed: list[BaseException] = []
+
+    def drain() -> None:
+        # whoever stored a result takes its turn here after storing it, so none is left behind
+        with sinking:
+            while True:
+                with lock:
+                    i = sunk[0]
+                    if i == len(tasks) or not done[i] or failed:
+                        return
+                    r, results[i] = results[i], None
+                sink(i, r)
+                with lock:
+                    sunk[0] = i + 1
 
     def worker() -> None:
         while True:
@@ -100,10 +124,13 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
             if i is None:
                 return
             try:
-                results[i] = one(tasks[i])
-                if progress:
-                    with lock:
-                        progress(tasks[i], results[i])
+                r = one(tasks[i])
+                with lock:
+                    results[i], done[i] = r, True
+                    if progress:
+                        progress(tasks[i], r)
+                if sink:
+                    drain()
             except BaseException as exc:  # the others stop taking tasks; the caller gets it
                 with lock:
                     failed.append(exc)
@@ -124,13 +151,37 @@ def merge_results(n_pixels: int, tasks: Iterable[Task], results: Iterable[TaskRe
     into: accumulators of earlier tasks to go on merging into (updated in place and returned),
     the same bytes as merging all the tasks from zeros in one call; otherwise new ones, with a
     PilotSums of `levels` levels if levels is given."""
-    if into is not None:
-        sums, psums = into
-    else:
-        sums = SampleSums.zeros(n_pixels)
-        psums = PilotSums.zeros(n_pixels, levels) if levels is not None else None
+    acc = _accumulators(n_pixels, levels, into)
     for t, r in zip(tasks, results):
-        sums.merge_into(t.pixels, r.sums)
-        if psums is not None and r.pilot is not None:
-            psums.merge_into(t.pixels, r.pilot)
-    return sums, psums
+        _merge_one(acc, t, r)
+    return acc
+
+
+def merge_rendered(scene: CompiledScene, tasks: list[Task], seed: int, n_pixels: int,
+                   settings: TraceSettings = TraceSettings(), threads: int | None = None,
+                   progress: Callable[[Task, TaskResult], None] | None = None, order: list[int] | None = None,
+                   levels: int | None = None, into: tuple[SampleSums, PilotSums | None] | None = None
+                   ) -> tuple[SampleSums, PilotSums | None]:
+    """merge_results(n_pixels, tasks, run_tasks(...), levels, into), the same bytes, with each
+    result merged on a rendering thread as soon as those before it in task order are (run_tasks'
+    sink) and then dropped: the merge overlaps the other threads' rendering instead of following
+    the last task with every core but one idle, and the results are never all held at once. With
+    `order` (the hand-out order) other than task order, a merge waits for the tasks before it."""
+    acc = _accumulators(n_pixels, levels, into)
+    run_tasks(scene, tasks, seed, settings, threads, progress, order,
+              sink=lambda i, r: _merge_one(acc, tasks[i], r))
+    return acc
+
+
+def _accumulators(n_pixels: int, levels: int | None, into: tuple[SampleSums, PilotSums | None] | None
+                  ) -> tuple[SampleSums, PilotSums | None]:
+    if into is not None:
+        return into
+    return SampleSums.zeros(n_pixels), PilotSums.zeros(n_pixels, levels) if levels is not None else None
+
+
+def _merge_one(acc: tuple[SampleSums, PilotSums | None], t: Task, r: TaskResult) -> None:
+    sums, psums = acc
+    sums.merge_into(t.pixels, r.sums)
+    if psums is not None and r.pilot is not None:
+        psums.merge_into(t.pixels, r.pilot)

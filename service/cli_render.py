@@ -162,7 +162,7 @@ def _written(out: Path, write) -> None:
 
 
 def _uniform(args, compiled, trace) -> int:
-    from renderer.tasks import merge_results, run_tasks, uniform_tasks
+    from renderer.tasks import merge_rendered, uniform_tasks
     from service.images import write_exr, write_png
 
     suffix = args.out.suffix.lower()
@@ -171,9 +171,9 @@ def _uniform(args, compiled, trace) -> int:
     bar, update = _progress_bar(args.no_progress)
     bar.total = int(W * H * args.spp * 6)  # rough: ~6 rays per camera sample in a closed room
     t0 = time.perf_counter()
-    results = run_tasks(compiled, tasks, args.seed, trace, args.threads, lambda t, r: update("render", t, r, tasks))
+    sums, _ = merge_rendered(compiled, tasks, args.seed, W * H, trace, args.threads,
+                             lambda t, r: update("render", t, r, tasks))
     bar.close()
-    sums, _ = merge_results(W * H, tasks, results)
     img = sums.image().reshape(H, W, 3)
     _written(args.out, lambda: (write_exr if suffix == ".exr" else write_png)(args.out, img))
     dt = time.perf_counter() - t0

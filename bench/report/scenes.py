@@ -20,7 +20,7 @@ import numpy as np
 
 from renderer.geometry import compile_scene
 from renderer.scene import load_scene, scene_hash
-from renderer.tasks import merge_results, run_tasks, uniform_tasks
+from renderer.tasks import merge_rendered, uniform_tasks
 from renderer.tracer import TraceSettings
 
 from bench.source_hash import renderer_hash
@@ -77,7 +77,7 @@ def uniform_sums(scene: Scene, spp: int, seed: int, trace: TraceSettings | None 
     of tile_for: the probes, references and curves all render this way."""
     W, H = scene.size
     tasks = uniform_tasks(W, H, spp, tile=tile_for(scene), sample_start=sample_start)
-    return merge_results(W * H, tasks, run_tasks(scene.compiled, tasks, seed, trace or scene.trace))[0]
+    return merge_rendered(scene.compiled, tasks, seed, W * H, trace or scene.trace)[0]
 
 
 def emission_seen(scene: Scene, spp: int = 256) -> tuple[np.ndarray, np.ndarray]:

@@ -92,6 +92,8 @@ def test_final_tasks_balance_predicted_cost(scene):
         tasks = final_tasks(plan, W, H, settings)
         costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
         assert costs[:-1].min() > 0.5 * size and costs.max() < 1.5 * size + plan.cost_sample.max()
+        # numbered in the order they are handed out, longest first, so that they merge as they come
+        assert np.all(np.diff(costs) <= 0)
         # every pixel's N is covered exactly once by the sample ranges
         got = np.zeros(W * H, np.int64)
         for t in tasks:
