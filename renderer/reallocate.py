@@ -36,6 +36,7 @@ from .accum import SampleSums, relmse_per_sample
 from .accum_kernels import cross_relmse_into
 from .budget import BudgetSettings, Plan
 from .reallocate_kernels import estimates_into, mean_error, solve_lambda_kernel
+from .rng import fixed_uniforms
 from .workpool import run_all, threads_for
 
 # Fixed uniform sequences (one per pixel) for the first round's size and the top-up's rounding:
@@ -47,7 +48,7 @@ TOPUP_SEED = 0x70BB0E
 def first_round(N: np.ndarray, share: float) -> np.ndarray:
     """N1 (n,) int64: the first round's camera samples, about share x N (stochastic rounding),
     at least min(N, 2) so that every pixel with a plan has a variance of its own to show."""
-    u = np.random.default_rng(FIRST_SEED).random(N.shape[0])
+    u = fixed_uniforms(FIRST_SEED, N.shape[0])
     n1 = np.floor(share * N + u)
     return np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 2)), N), 0).astype(np.int64)
 
@@ -205,7 +206,7 @@ def topped_up(wanted: np.ndarray, N1: np.ndarray, plan: Plan, budget: BudgetSett
     """extra (n,) int64: the second round's camera samples for `wanted` (n,) samples in all per
     pixel (real-valued, inf allowed), rounded stochastically from the fixed TOPUP_SEED sequence,
     at least the N1 a pixel has, at most max_factor x its planned N and budget.n_max."""
-    jitter = np.random.default_rng(TOPUP_SEED).random(N1.shape[0])
+    jitter = fixed_uniforms(TOPUP_SEED, N1.shape[0])
     with np.errstate(over="ignore"):  # clipped to the cap below
         total = np.maximum(N1, np.floor(wanted + jitter))
     cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)

@@ -101,3 +101,26 @@ def uniform_pair(key, dim):
 def key_pair(key):
     """The ray's own pair (DIM_SELF): the halves of its key, which is a hash output."""
     return halves(uint64(key))
+
+
+# Fixed uniform sequences (the verification round's stochastic rounding, renderer.verify and
+# renderer.reallocate) are constants of (seed, length), made anew 2-3 times a job: ~0.1 ms each
+# at 128^2, ~70 ms at 2048^2. Kept for images up to this many pixels (8 MiB a sequence), where
+# they are a measurable share of a small job; a large one's are a small share of its work.
+_FIXED_CACHE_PIXELS = 1 << 20
+_fixed: dict[tuple[int, int], np.ndarray] = {}
+
+
+def fixed_uniforms(seed: int, n: int) -> np.ndarray:
+    """np.random.default_rng(seed).random(n), (n,) float64 in [0, 1), the same numbers in every
+    process; read-only (shared between calls for n <= _FIXED_CACHE_PIXELS)."""
+    key = (int(seed), int(n))
+    got = _fixed.get(key)
+    if got is None:
+        got = np.random.default_rng(seed).random(n)
+        got.flags.writeable = False
+        if n <= _FIXED_CACHE_PIXELS:
+            if len(_fixed) >= 8:  # a few image sizes' worth; a process rarely sees more
+                _fixed.clear()
+            _fixed[key] = got
+    return got

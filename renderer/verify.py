@@ -48,6 +48,7 @@ import numpy as np
 
 from .accum import SampleSums, relmse_per_sample
 from .budget import BudgetSettings, Plan, Tolerance
+from .rng import fixed_uniforms
 
 
 # The top-up's stochastic rounding draws from this fixed sequence (one uniform per pixel): the
@@ -208,7 +209,7 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted_p / target
     f_p = np.minimum(f_p, settings.max_factor)
     grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
-    u = np.random.default_rng(ROUNDING_SEED).random(n)
+    u = fixed_uniforms(ROUNDING_SEED, n)
     extra = np.where(grow, np.floor(plan.N * (f_p - 1.0) + u), 0.0)
     extra = np.minimum(extra, np.maximum(budget.n_max - plan.N, 0)).astype(np.int64)
     return Verdict(plan.N, extra, float(k), float(f), m)

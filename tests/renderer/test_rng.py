@@ -3,6 +3,7 @@ and of the key's other dimensions (chi-square bounds over many keys)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from numba import njit, uint64
 
 from renderer.rng import DIM_LIGHT_PICK, DIM_LIGHT_UV, DIM_SPLIT, child_key, key_pair, sample_key, uniform, uniform_pair
@@ -46,3 +47,17 @@ def test_pair_halves_have_32_bit_steps():
     """2^-32 resolution: the halves of a value are its high and low words."""
     hi, lo = njit(lambda k: key_pair(uint64(k)))(0x00000003_00000005)
     assert hi == 3 / 2 ** 32 and lo == 5 / 2 ** 32
+
+
+def test_fixed_uniforms_are_numpys_sequence_shared_read_only_for_small_images():
+    from renderer.rng import _FIXED_CACHE_PIXELS, fixed_uniforms
+
+    small = fixed_uniforms(0x2F1257, 4096)
+    assert np.array_equal(small, np.random.default_rng(0x2F1257).random(4096))
+    assert fixed_uniforms(0x2F1257, 4096) is small and not small.flags.writeable
+    with pytest.raises(ValueError):
+        small[0] = 0.5  # a caller cannot change what the next job rounds with
+    assert not np.array_equal(fixed_uniforms(0x70BB0E, 4096), small)
+    big = fixed_uniforms(7, _FIXED_CACHE_PIXELS + 1)
+    assert fixed_uniforms(7, _FIXED_CACHE_PIXELS + 1) is not big
+    assert np.array_equal(big[:10], np.random.default_rng(7).random(10))
