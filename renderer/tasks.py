@@ -113,7 +113,12 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
                     if i == len(tasks) or not done[i] or failed:
                         return
                     r, results[i] = results[i], None
-                sink(i, r)
+                try:
+                    sink(i, r)
+                except BaseException as exc:  # recorded before another thread may take a turn
+                    with lock:
+                        failed.append(exc)
+                    return
                 with lock:
                     sunk[0] = i + 1
 

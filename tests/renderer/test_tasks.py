@@ -108,3 +108,18 @@ def test_merging_while_rendering_gives_the_bytes_of_merging_after(scene):
     assert merge_rendered(scene, second, 9, 256, threads=2, into=into) is into
     both = merge_results(256, first + second, run_tasks(scene, first + second, 9, threads=1))[0]
     assert np.array_equal(into[0].m2, both.m2) and np.array_equal(into[0].count, both.count)
+
+
+def test_a_failing_sink_stops_the_render_and_reaches_the_caller(scene):
+    tasks = uniform_tasks(16, 16, 1, tile=2)  # 64 tasks
+    sunk = []
+
+    def sink(i, result):
+        assert result is not None  # a failed turn is not taken again by the other thread
+        if i == 2:
+            raise RuntimeError("merge 2 broke")
+        sunk.append(i)
+
+    with pytest.raises(RuntimeError, match="merge 2 broke"):
+        run_tasks(scene, tasks, 0, threads=2, sink=sink)
+    assert sunk == [0, 1]  # nothing after the failure, and never out of order
