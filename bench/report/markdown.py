@@ -52,7 +52,7 @@ def _header(data: dict) -> list[str]:
           "point of the three curves before repeat k + 1 of any), so their ratios are measured in the same "
           "minutes; points added to a curve that missed 1e-3, and Mitsuba scalar, run after them, each "
           "point's runs back to back: the times of every run are listed with each point.", "",
-          f"Timings are medians of {cfg.get('repeats')} run(s) with different seeds, all renderers in the same "
+          f"Timings are medians of {_repeats_text(data)} with different seeds, all renderers in the same "
           "run on all cores; an error is the median over the same runs. Exceptions are named where they occur "
           "(the cost of the method: one run; scaling: the runs of each row; every figure's footer gives its "
           "own).", ""]
@@ -60,6 +60,23 @@ def _header(data: dict) -> list[str]:
         L += [f"> **Mitsuba 3 is unavailable here:** {data.get('mitsuba', {}).get('reason')}. Its curves and "
               "the tolfarm/Mitsuba ratios are missing.", ""]
     return L
+
+
+def _repeats_text(data: dict) -> str:
+    """"3 run(s)", or with the scenes that ran more repeats (run.Config.cheap_repeats) named."""
+    cfg = data.get("config", {})
+    base = cfg.get("repeats")
+    more: dict[int, list[str]] = {}
+    for sc in data.get("scenes", []):
+        n = sc.get("repeats", base)
+        if n != base:
+            more.setdefault(n, []).append(sc["name"])
+    text = f"{base} run(s)"
+    if more:
+        text += " (" + "; ".join(f"{n} on {', '.join(names)}" for n, names in sorted(more.items())) + \
+            ": the scenes cheap enough for the deeper target, whose renders to 1e-3 last tens of ms, where the " \
+            "machine's noise is a large share of a run)"
+    return text
 
 
 def _headline(data: dict) -> list[str]:

@@ -78,6 +78,10 @@ class Config:
     # gains (goal 2's scenes). Its own noise inflates the planner's figure a little: Cornell 128^2
     # 1.39x / 1.37x / 1.37x from 64 / 256 / 512 samples
     model_truth_spp: int = 256
+    # repeats of every point on the scenes cheap enough for deep_target (_deep_config): their
+    # renders to 1e-3 last ~0.03-0.06 s, where the shared machine's noise moved tolfarm / llvm by
+    # 0.9-1.35x between runs of 3 (session 19-20's reports); 9 cost ~20 s more per scene
+    cheap_repeats: int = 9
 
 
 def config(quick: bool) -> Config:
@@ -85,7 +89,7 @@ def config(quick: bool) -> Config:
         # half of each scene's own resolution (256^2 -> 128^2; gap_room keeps its 32^2): at full size
         # the Cornell box alone took ~19 min of the 30 the issue allows (session 2's run)
         return Config(mode="full", scale=0.5, repeats=3)
-    return Config(mode="quick", scale=0.25, repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
+    return Config(mode="quick", scale=0.25, repeats=1, cheap_repeats=1, ref_max_batches=48, ref_noise_goal=3e-4,
                   ref_max_seconds=40.0, res_sizes=[32, 64, 128], tri_grid=[16, 32, 64], farm_tol=2e-2,
                   model_truth_spp=32, pixel_seeds=2, variance_spp=64)
 
@@ -101,6 +105,7 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
     cfg, deep = _deep_config(sc, cfg)
     if deep:
         out["deep_target"] = cfg.deep_target
+    out["repeats"] = cfg.repeats
     t = time.perf_counter()
     ref, mref = scenes.references(sc, adapter, cfg, regenerate,
                                   min(cfg.ref_noise_goal, cfg.deep_ref_noise) if deep else None)
@@ -125,14 +130,14 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
 
 def _deep_config(sc, cfg: Config) -> tuple[Config, bool]:
     """cfg with this scene's sweeps also reaching deep_target where that is cheap (Config), and
-    whether it is."""
+    more repeats there (cheap_repeats), and whether it is."""
     W, H = sc.size
     deep = bool(cfg.deep_target) and curves.spread_probe(sc, cfg.probe_spp) / cfg.deep_target * W * H <= cfg.deep_max_samples
     if not deep:
         return cfg, False
     aim = 0.8 * cfg.deep_target  # a little beyond, so that a point on each side brackets it
     return replace(cfg, uniform_targets=cfg.uniform_targets + [aim], tol_targets=cfg.tol_targets + [aim],
-                   llvm_targets=cfg.llvm_targets + [aim]), True
+                   llvm_targets=cfg.llvm_targets + [aim], repeats=max(cfg.repeats, cfg.cheap_repeats)), True
 
 
 def _reference_record(ref, mref, lookup_s: float) -> dict:

@@ -208,3 +208,23 @@ def test_resolution_rows_say_where_a_slower_tolfarm_spends_its_time():
     assert "slower than uniform here at 256^2" in text and "~27 uniform samples" in text
     faster = "\n".join(_scaling({"scaling": {**sc, "resolution": [row(256, 0.55, 0.35)]}}, {}))
     assert "Where tolfarm's time goes" in faster and "slower than uniform" not in faster
+
+
+def test_cheap_scenes_take_more_repeats_and_the_header_names_them(monkeypatch):
+    """run._deep_config gives the scenes cheap enough for the deeper target cheap_repeats runs a
+    point (their ~0.03 s renders are the noisiest), and the header says which ran how many."""
+    from bench.report import curves, markdown, run
+
+    cfg = run.config(quick=False)
+    monkeypatch.setattr(curves, "spread_probe", lambda sc, spp: 1e-2)  # relMSE x spp: cheap
+    sc = scenes.load("mountain_low", 0.25)
+    cheap, deep = run._deep_config(sc, cfg)
+    assert deep and cheap.repeats == cfg.cheap_repeats > cfg.repeats
+    monkeypatch.setattr(curves, "spread_probe", lambda sc, spp: 1e3)  # far too costly to go deeper
+    assert run._deep_config(sc, cfg) == (cfg, False)
+    data = {"config": {"repeats": 3}, "scenes": [{"name": "cornell", "repeats": 3},
+                                                 {"name": "mountain_low", "repeats": 9},
+                                                 {"name": "mountain_high", "repeats": 9}]}
+    text = markdown._repeats_text(data)
+    assert text.startswith("3 run(s) (9 on mountain_low, mountain_high")
+    assert markdown._repeats_text({"config": {"repeats": 3}, "scenes": [{"name": "cornell", "repeats": 3}]}) == "3 run(s)"
