@@ -100,17 +100,17 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
     queue = iter(order or range(len(tasks)))
     lock = threading.Lock()
     sinking = threading.Lock()  # one sink call at a time, in task order
-    done = [False] * len(tasks)
-    sunk = [0]  # results 0 .. sunk[0] - 1 have been sunk
+    sunk = [0]  # results 0 .. sunk[0] - 1 have been sunk (read and written under `sinking`)
     failed: list[BaseException] = []
 
     def drain() -> None:
-        # whoever stored a result takes its turn here after storing it, so none is left behind
+        # whoever stored a result takes its turn here after storing it, so none is left behind;
+        # the next one to sink is None until it is rendered (it is set to None again once sunk)
         with sinking:
-            while True:
+            while sunk[0] < len(tasks):
                 with lock:
                     i = sunk[0]
-                    if i == len(tasks) or not done[i] or failed:
+                    if failed or results[i] is None:
                         return
                     r, results[i] = results[i], None
                 try:
@@ -119,8 +119,7 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
                     with lock:
                         failed.append(exc)
                     return
-                with lock:
-                    sunk[0] = i + 1
+                sunk[0] = i + 1
 
     def worker() -> None:
         while True:
@@ -131,7 +130,7 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
             try:
                 r = one(tasks[i])
                 with lock:
-                    results[i], done[i] = r, True
+                    results[i] = r
                     if progress:
                         progress(tasks[i], r)
                 if sink:
