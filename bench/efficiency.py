@@ -25,7 +25,7 @@ from renderer.geometry import compile_scene
 from renderer.job import JobSettings, exact_pilot
 from renderer.local import render_to_tolerance
 from renderer.scene import load_scene
-from renderer.tasks import merge_results, run_tasks, uniform_tasks
+from renderer.tasks import merge_rendered, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings
 
 ROOT = Path(__file__).parents[1]
@@ -46,7 +46,7 @@ def reference(scene, name, trace, spp):
         d = np.load(cache)
         return d["ref"], d["var"]
     tasks = uniform_tasks(W, H, spp)
-    sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 12345, trace))
+    sums, _ = merge_rendered(scene, tasks, 12345, W * H, trace)
     ref = sums.image().reshape(H, W, 3)
     var = np.repeat((sums.variance() / np.maximum(sums.count, 1)).reshape(H, W, 1), 3, axis=2)
     cache.parent.mkdir(parents=True, exist_ok=True)
@@ -107,7 +107,7 @@ def main() -> None:
     for rep in range(a.repeats):
         tasks = uniform_tasks(W, H, a.uniform_spp, tile=tile)
         t = time.perf_counter()
-        sums, _ = merge_results(W * H, tasks, run_tasks(scene, tasks, 100 + rep, trace))
+        sums, _ = merge_rendered(scene, tasks, 100 + rep, W * H, trace)  # as render_to_tolerance merges
         dt = time.perf_counter() - t
         uni.append(dt * relmse(sums.image().reshape(H, W, 3), ref, ref_var) / a.target)
         for k, job in configs.items():
