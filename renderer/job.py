@@ -210,6 +210,16 @@ def sparse_first(job: JobSettings, width: int, height: int) -> bool:
     return job.sparse_pilot and small_first_pilot(job) and sparse.applies(width, height)
 
 
+def sparse_round_tasks(width: int, height: int, job: JobSettings) -> int:
+    """How many tasks the sparse round has (pilot_tasks: one per tile of block_size x job.tile
+    pixels a side, each holding sampled pixels), 0 where the job's pilot does not start with it:
+    pilot results p0 .. p<that - 1> alone are that round (the farm merges them compactly)."""
+    if not sparse_first(job, width, height):
+        return 0
+    side = sparse.block_size(width, height) * job.tile
+    return -(-width // side) * -(-height // side)
+
+
 def pilot_hits(samples: SampleSums, pixels: np.ndarray | None = None) -> float:
     """Image-wide hits of the merged pilot: the sum over pixels of the Kish count of nonzero
     camera samples (renderer.pooling.kish_hits), what the pooled moments rest on. pixels: the
@@ -271,7 +281,7 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     every pixel, P the pilot's size and cap the limit of the rule that asked for it
     (max_pilot_spp for hits, else the cost rule's). After the sparse round (sparse_first) the next
     round completes it to first_pilot_spp samples in every pixel, if it is needed (after_sparse)."""
-    if is_sparse(samples):
+    if is_sparse(samples, width * height):
         return after_sparse(samples, width, height, job)
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
@@ -287,21 +297,24 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
 
 
 def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
-    """After the sparse round (samples: its merged sums, image order): [] if its block plan will
-    do, else the tasks completing it to first_pilot_spp samples in every pixel (samples count_p
-    .. of each pixel). Completed where it has fewer than job.pilot_hits hits, as any pilot grows,
-    or where the final stage is predicted to cost more than job.sparse_cost_ratio times the plain
-    pilot would (final_rays_estimate on the blocks, times pixels per block; the plain pilot's
-    rays from the sparse round's rays per sample)."""
-    sampled = sparse.sampled_pixels(width, height)
-    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False, pixels=sampled)
-    final = final_rays_estimate(blocks, job) * samples.count.size / max(blocks.count.size, 1)
+    """After the sparse round (samples: its merged sums, compact or image order,
+    sparse_pilot.rows_of): [] if its block plan will do, else the tasks completing it to
+    first_pilot_spp samples in every pixel (samples count_p .. of each pixel). Completed where
+    it has fewer than job.pilot_hits hits, as any pilot grows, or where the final stage is
+    predicted to cost more than job.sparse_cost_ratio times the plain pilot would
+    (final_rays_estimate on the blocks, times pixels per block; the plain pilot's rays from the
+    sparse round's rays per sample)."""
+    n = width * height
+    sampled, rows = sparse.rows_of(samples, width, height)
+    blocks, _ = sparse.to_blocks(samples, None, width, height, rgb=False, pixels=sampled, rows=rows)
+    final = final_rays_estimate(blocks, job) * n / max(blocks.count.size, 1)
     # the plain pilot's rays, from the sparse round's rays per camera sample
     per_sample = float(samples.rays.sum()) / max(int(samples.count.sum()), 1)
-    plain = per_sample * first_pilot_spp(job) * samples.count.size
-    if pilot_hits(samples, sampled) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
+    plain = per_sample * first_pilot_spp(job) * n
+    if pilot_hits(samples, rows) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
         return []
-    count = samples.count.astype(np.int64)
+    count = np.zeros(n, np.int64)
+    count[sampled] = samples.count[rows]
     return pilot_runs(count, np.maximum(first_pilot_spp(job) - count, 0), width, height, job)
 
 
@@ -321,9 +334,11 @@ class Schedule:
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
     """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
-    sparse round alone, the plan of its blocks on their pixels (renderer.sparse_pilot)."""
-    if is_sparse(samples):
-        blocks, tree = sparse.to_blocks(samples, pilot, width, height, pixels=sparse.sampled_pixels(width, height))
+    sparse round alone (its compact sums, or image order), the plan of its blocks on their
+    pixels (renderer.sparse_pilot)."""
+    if is_sparse(samples, width * height):
+        sampled, held = sparse.rows_of(samples, width, height)
+        blocks, tree = sparse.to_blocks(samples, pilot, width, height, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
@@ -429,11 +444,14 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
 def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: JobSettings,
           width: int, height: int) -> Verdict:
     """The verification round's verdict on the merged final sums (image order), the pilot's sums
-    giving the pixel values its weights use: the second round's allocation (renderer.reallocate)
-    where the final stage was its first round, else the one-round check (renderer.verify).
+    (image order, or the sparse round's compact ones) giving the pixel values its weights use:
+    the second round's allocation (renderer.reallocate) where the final stage was its first
+    round, else the one-round check (renderer.verify).
     plan, I: the schedule's plan and pixel values (Schedule.plan, Schedule.I), all of the
     schedule the round reads (the farm stores them with the plan rather than planning again)."""
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
+    if sparse.is_compact(pilot, width * height):
+        pilot = sparse.values_in_image_order(pilot, width, height)
     value = pixel_values(pilot, final)
     weight = error_weights(I, plan, job.tolerance, job.budget,
                            value.mean(axis=1) if job.tolerance.mode == "pixel_relative" else None)
@@ -506,14 +524,18 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
             verdict: Verdict | None = None) -> dict:
     """JSON-ready numbers of a job: predictions, rays per stage, clamps, time per stage (s)."""
     p = sched.plan
+    sparse_round = is_sparse(pilot, p.N.size)
+    # hits over the rows holding samples, so that the sparse round's compact sums (the local
+    # render's) and its image-order ones (the farm's) add the same numbers in the same order
+    held = np.flatnonzero(pilot.count) if sparse_round and not sparse.is_compact(pilot, p.N.size) else None
     out = {
         "tolerance": {"mode": p.mode, "predicted_error": float(p.predicted_error)},
         "levels": int(sched.levels),
         "pilot": {"camera_samples": int(pilot.count.sum()), "rays": int(pilot.rays.sum()),
                   "spp": pilot_spp_of(pilot), "rounds": int(sched.pilot_rounds),
                   # planned on blocks (renderer.sparse_pilot); the clamps count blocks
-                  "sparse": is_sparse(pilot),
-                  "hits": pilot_hits(pilot)},
+                  "sparse": sparse_round,
+                  "hits": pilot_hits(pilot, held)},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
         "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,
                    **{k: int(v) for k, v in p.rate_clamps.items()}},

@@ -10,8 +10,9 @@ from typing import Callable
 
 from .accum import SampleSums
 from .compiled import CompiledScene
+from . import sparse_pilot as sparse
 from .job import (Assembled, JobSettings, Schedule, assemble, check, final_tasks, more_pilot, pilot_tasks,
-                  schedule, summary, topup_tasks)
+                  schedule, sparse_first, summary, topup_tasks)
 from .tasks import Task, merge_rendered
 from .tracer import TaskResult, TraceSettings
 from .verify import Verdict
@@ -31,7 +32,7 @@ STAGES = ("pilot", "scheduling", "final", "verify")
 class LocalResult:
     out: Assembled
     schedule: Schedule
-    pilot: SampleSums
+    pilot: SampleSums  # image order, or the sparse round's compact sums (renderer.sparse_pilot.is_compact)
     final: SampleSums  # final and top-up samples merged
     verdict: Verdict  # the verification round's (renderer.verify)
     summary: dict
@@ -46,12 +47,17 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     W, H = scene.camera.width, scene.camera.height
     t0 = time.perf_counter()
     merged, round_tasks = None, pilot_tasks(W, H, job)
+    # the sparse round merges into sums of its own pixels (renderer.sparse_pilot.is_compact), a
+    # round completing it into image-order ones
+    rows = sparse.sampled_pixels(W, H) if sparse_first(job, W, H) else None
     while round_tasks:
+        if merged is not None and rows is not None:
+            merged, rows = sparse.expand(*merged, rows, W * H), None
         # each round merged after the earlier ones, in task order, as the farm merges p0, p1, ...
         merged = merge_rendered(
-            scene, round_tasks, seed, W * H, trace, threads,
+            scene, round_tasks, seed, W * H if rows is None else rows.size, trace, threads,
             (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None,
-            levels=len(job.pilot_rates), into=merged)
+            levels=len(job.pilot_rates), into=merged, rows=rows)
         round_tasks = more_pilot(merged[0], W, H, job)
     psums, pstats = merged
     t1 = time.perf_counter()

@@ -93,10 +93,56 @@ def sampled_pixels(width: int, height: int) -> np.ndarray:
     return np.sort(np.concatenate(ids))
 
 
-def is_sparse(samples: SampleSums) -> bool:
-    """Whether a merged pilot (image order) is the sparse round alone: some pixel has no sample
-    (every round of the plain pilot covers every pixel)."""
-    return samples.count.size > 0 and int(samples.count.min()) == 0
+def is_compact(samples: SampleSums, n_pixels: int) -> bool:
+    """Whether merged pilot sums are the sparse round's compact ones: one row per sampled pixel
+    (sampled_pixels' order), fewer rows than the image's n_pixels. The local render merges the
+    round into these (`compact_rows`): image-order sums of a 2048^2 image are ~1 GB that the
+    round barely fills, yet each page it touches is zeroed (numpy asks for huge pages), and on
+    this VM fresh memory made the round take 2.2-3.5 s of a fresh process' first jobs for 0.58 M
+    rays (0.2 s once memory was warm)."""
+    return samples.count.size < n_pixels
+
+
+def is_sparse(samples: SampleSums, n_pixels: int) -> bool:
+    """Whether a merged pilot of an n_pixels image is the sparse round alone: its compact sums
+    (is_compact), or image-order sums in which some pixel has no sample (every round of the
+    plain pilot covers every pixel)."""
+    n = samples.count.size
+    return is_compact(samples, n_pixels) or (n > 0 and int(samples.count.min()) == 0)
+
+
+def rows_of(samples: SampleSums, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels, rows), (m,) int64 each: the sparse round's sampled pixels (ascending flat ids)
+    and the rows of its merged sums that hold them: 0 .. m - 1 of compact sums, the pixels
+    themselves of image-order ones (the farm merges the round in image order)."""
+    pixels = sampled_pixels(width, height)
+    compact = is_compact(samples, width * height)
+    return pixels, (np.arange(pixels.size, dtype=np.int64) if compact else pixels)
+
+
+def compact_rows(pixels: np.ndarray, task_pixels: np.ndarray) -> np.ndarray:
+    """(k,) int64 rows of compact sums (rows hold `pixels`, ascending) of a task's pixels,
+    which must be among them."""
+    rows = np.searchsorted(pixels, task_pixels)
+    if not np.array_equal(pixels[np.minimum(rows, max(pixels.size - 1, 0))], task_pixels):
+        raise ValueError("a task's pixels are not all rows of the compact sums it merges into")
+    return rows
+
+
+def expand(samples: SampleSums, tree: PilotSums | None, pixels: np.ndarray,
+           n_pixels: int) -> tuple[SampleSums, PilotSums | None]:
+    """Compact sums (rows holding `pixels`) as image-order sums of n_pixels rows, zeros elsewhere:
+    the bytes merging the same results into image-order sums gives, as a merge into a zero row
+    yields the merged values exactly. For a round completing the sparse one (after_sparse)."""
+    out = SampleSums.zeros(n_pixels)
+    for f in fields(SampleSums):
+        getattr(out, f.name)[pixels] = getattr(samples, f.name)
+    if tree is None:
+        return out, None
+    whole = PilotSums.zeros(n_pixels, tree.levels)
+    for f in fields(PilotSums):
+        getattr(whole, f.name)[pixels] = getattr(tree, f.name)
+    return out, whole
 
 
 def _add(owner: np.ndarray, rows: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
@@ -106,28 +152,44 @@ def _add(owner: np.ndarray, rows: np.ndarray, values: np.ndarray, n: int) -> np.
     return out
 
 
+def values_in_image_order(samples: SampleSums, width: int, height: int) -> SampleSums:
+    """Image-order sums holding the compact sums' count and sum_rgb, every other field zeros:
+    what the verification round reads of the pilot (the pixel values its weights use,
+    renderer.verify.pixel_values and reallocate.measured_relmse). 32 of the 136 bytes a pixel
+    are written; the zeros of the others are never touched, so cost no memory."""
+    pixels = sampled_pixels(width, height)
+    out = SampleSums.zeros(width * height)
+    out.count[pixels] = samples.count
+    out.sum_rgb[pixels] = samples.sum_rgb
+    return out
+
+
 def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: int,
-              rgb: bool = True, pixels: np.ndarray | None = None) -> tuple[SampleSums, PilotSums | None]:
+              rgb: bool = True, pixels: np.ndarray | None = None,
+              rows: np.ndarray | None = None) -> tuple[SampleSums, PilotSums | None]:
     """The blocks' sums (grid order): each block's pixels pooled, the scalar's mean and M2 by the
     parallel formula M2 = sum_p (M2_p + n_p (mean_p - mean)^2), the rest added (counts exactly,
-    as int64). samples, pilot: the merged pilot in image order (pilot may be None). rgb=False
-    leaves the per-channel sums at 0 (the scalar's are all renderer.job.final_rays_estimate
-    reads; each (n, 3) sum takes ~6 ms at 1024^2). pixels (ascending flat ids): the only pixels
-    that hold samples, if known (sampled_pixels after the sparse round alone): the others add
-    nothing, and gathering these few skips passes over the whole image (at 2048^2 these took
-    ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each block adds its pixels in order."""
+    as int64). samples, pilot: the merged pilot (pilot may be None), in image order unless `rows`
+    says where. rgb=False leaves the per-channel sums at 0 (the scalar's are all
+    renderer.job.final_rays_estimate reads; each (n, 3) sum takes ~6 ms at 1024^2). pixels
+    (ascending flat ids): the only pixels that hold samples, if known (sampled_pixels after the
+    sparse round alone): the others add nothing, and gathering these few skips passes over the
+    whole image (at 2048^2 these took ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each
+    block adds its pixels in order. rows: the rows of samples and pilot holding those pixels
+    (rows_of; default the pixels themselves, image order)."""
     pixels = (np.arange(width * height, dtype=np.int64) if pixels is None
               else np.ascontiguousarray(pixels, np.int64))
+    rows = pixels if rows is None else np.ascontiguousarray(rows, np.int64)
     owner = block_of(width, height, pixels)
     n = int(np.prod(grid(width, height)))
     blocks = SampleSums.zeros(n)
-    pool_blocks(owner, pixels, *(np.ascontiguousarray(getattr(samples, f), t) for f, t in
-                                 (("count", np.int64), ("mean", np.float64), ("m2", np.float64), ("rays", np.int64))),
+    pool_blocks(owner, rows, *(np.ascontiguousarray(getattr(samples, f), t) for f, t in
+                               (("count", np.int64), ("mean", np.float64), ("m2", np.float64), ("rays", np.int64))),
                 blocks.count, blocks.mean, blocks.m2, blocks.rays)
     if rgb:
         for name in ("sum_rgb", "sum2_rgb", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
-            setattr(blocks, name, _add(owner, pixels, getattr(samples, name), n))
-    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, pixels, getattr(pilot, f.name), n)
+            setattr(blocks, name, _add(owner, rows, getattr(samples, name), n))
+    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, rows, getattr(pilot, f.name), n)
                                                   for f in fields(pilot)})
     return blocks, tree
 

@@ -16,6 +16,7 @@ import numpy as np
 from .accel import get_accel
 from .accum import PilotSums, SampleSums
 from .compiled import CompiledScene
+from .sparse_pilot import compact_rows
 from .tracer import STREAM_FINAL, TaskResult, TraceSettings, render_task
 from .workpool import default_threads, pool
 
@@ -164,16 +165,22 @@ def merge_results(n_pixels: int, tasks: Iterable[Task], results: Iterable[TaskRe
 def merge_rendered(scene: CompiledScene, tasks: list[Task], seed: int, n_pixels: int,
                    settings: TraceSettings = TraceSettings(), threads: int | None = None,
                    progress: Callable[[Task, TaskResult], None] | None = None, order: list[int] | None = None,
-                   levels: int | None = None, into: tuple[SampleSums, PilotSums | None] | None = None
-                   ) -> tuple[SampleSums, PilotSums | None]:
+                   levels: int | None = None, into: tuple[SampleSums, PilotSums | None] | None = None,
+                   rows: np.ndarray | None = None) -> tuple[SampleSums, PilotSums | None]:
     """merge_results(n_pixels, tasks, run_tasks(...), levels, into), the same bytes, with each
     result merged on a rendering thread as soon as those before it in task order are (run_tasks'
     sink) and then dropped: the merge overlaps the other threads' rendering instead of following
     the last task with every core but one idle, and the results are never all held at once. With
-    `order` (the hand-out order) other than task order, a merge waits for the tasks before it."""
+    `order` (the hand-out order) other than task order, a merge waits for the tasks before it.
+    rows: the pixels (ascending flat ids) the accumulators' rows hold, if not every pixel in
+    image order (n_pixels is then rows.size): compact sums of the few pixels some round samples
+    (renderer.sparse_pilot.compact_rows; every task's pixels among them)."""
     acc = _accumulators(n_pixels, levels, into)
-    run_tasks(scene, tasks, seed, settings, threads, progress, order,
-              sink=lambda i, r: _merge_one(acc, tasks[i], r))
+
+    def sink(i: int, r: TaskResult) -> None:
+        _merge_one(acc, tasks[i], r, None if rows is None else compact_rows(rows, tasks[i].pixels))
+
+    run_tasks(scene, tasks, seed, settings, threads, progress, order, sink=sink)
     return acc
 
 
@@ -184,8 +191,11 @@ def _accumulators(n_pixels: int, levels: int | None, into: tuple[SampleSums, Pil
     return SampleSums.zeros(n_pixels), PilotSums.zeros(n_pixels, levels) if levels is not None else None
 
 
-def _merge_one(acc: tuple[SampleSums, PilotSums | None], t: Task, r: TaskResult) -> None:
+def _merge_one(acc: tuple[SampleSums, PilotSums | None], t: Task, r: TaskResult,
+               at: np.ndarray | None = None) -> None:
+    """Task t's result into the accumulators' rows `at` (default its pixels: image order)."""
     sums, psums = acc
-    sums.merge_into(t.pixels, r.sums)
+    at = t.pixels if at is None else at
+    sums.merge_into(at, r.sums)
     if psums is not None and r.pilot is not None:
-        psums.merge_into(t.pixels, r.pilot)
+        psums.merge_into(at, r.pilot)

@@ -14,6 +14,7 @@ from typing import Iterable
 import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
+from renderer.sparse_pilot import compact_rows
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
 
 _STAGE_RANK = {"p": 0, "f": 1}
@@ -74,7 +75,7 @@ class Merged:
 
 def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
                   include_pilot: bool = True, *, image: bool = True, pilot: bool = True,
-                  tree: bool = True) -> Merged:
+                  tree: bool = True, pilot_rows: np.ndarray | None = None) -> Merged:
     """Merge (task id, result value) pairs in canonical task order.
 
     include_pilot: whether the pilot's samples count in the image. True for uniform jobs (their N
@@ -85,8 +86,11 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     even decoded: a tolerance job's image skips its pilot results (3/4 of the bytes, 2/3 of the
     merge's CPU on bench/farm_scaling.py's job). tree: whether the pilot part includes its ray-tree
     sums (only planning reads them; the verification round with a stored plan needs the pilot's
-    camera-sample sums alone)."""
-    m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels), None, 0)
+    camera-sample sums alone). pilot_rows: the pixels (ascending) the pilot part's rows hold, if
+    not every pixel: the sparse round's compact sums (renderer.sparse_pilot.is_compact), each
+    pilot result's pixels among them."""
+    m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels if pilot_rows is None else pilot_rows.size),
+               None, 0)
     for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
         is_pilot = tid.startswith("p")
         into_image = image and (include_pilot or not is_pilot)
@@ -97,11 +101,12 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
         if into_image:
             m.sums.merge_into(pixels, sums)
         if into_pilot:
-            m.pilot.merge_into(pixels, sums)
+            at = pixels if pilot_rows is None else compact_rows(pilot_rows, pixels)
+            m.pilot.merge_into(at, sums)
             if tree and ptree is not None:
                 if m.tree is None:
-                    m.tree = PilotSums.zeros(n_pixels, ptree.levels)
-                m.tree.merge_into(pixels, ptree)
+                    m.tree = PilotSums.zeros(m.pilot.count.size, ptree.levels)
+                m.tree.merge_into(at, ptree)
         m.tasks += 1
     return m
 

@@ -12,6 +12,7 @@ import numpy as np
 import redis
 
 from renderer import job as rjob
+from renderer import sparse_pilot as sparse
 from renderer.accum import PilotSums, SampleSums
 from renderer.tasks import longest_first
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
@@ -133,6 +134,17 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
     return out
 
 
+def sparse_round_rows(info: JobInfo, ids: list[str]) -> np.ndarray | None:
+    """The sparse round's sampled pixels (renderer.sparse_pilot) where the pilot results among
+    these task ids are that round's alone, else None: the merge then gathers them into compact
+    sums, as the local render does, not into image-order zeros (~1 GB at 2048^2)."""
+    if info.spec.tolerance is None:
+        return None
+    k = rjob.sparse_round_tasks(info.width, info.height, info.spec.job_settings())
+    pilot = sum(1 for i in ids if i.startswith("p"))
+    return sparse.sampled_pixels(info.width, info.height) if k and pilot == k else None
+
+
 def pack_tasks(ids: list[str], tasks: list) -> dict[str, bytes]:
     """Task specs (TaskSpec or renderer Task) by id, packed, for the queueing scripts to write
     (worker/lua.py QUEUE_*: only once their guard has passed, so a stale delivery writes none)."""
@@ -151,7 +163,8 @@ def schedule(ctx: Context, d: Delivery) -> str:
     t0 = time.perf_counter()
     results = ctx.r.hgetall(keys.job_results(d.job_id))
     pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
-    merged = merge_results(pilot_results, info.n_pixels, image=False)  # the plan needs only the pilot's
+    merged = merge_results(pilot_results, info.n_pixels, image=False,  # the plan needs only the pilot's
+                           pilot_rows=sparse_round_rows(info, [k for k, _ in pilot_results]))
     if info.spec.tolerance is not None:
         more = rjob.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
         if len(pilot_results) + len(more) > task_limit(info.spec):
@@ -200,7 +213,8 @@ def verify(ctx: Context, d: Delivery) -> str:
     stored = stored_check({k.decode(): v for k, v in ctx.r.hgetall(keys.job_plan(d.job_id)).items()})
     # sums: the final tasks'; pilot: the pilot's camera samples, whose values the round's weights
     # use; its ray-tree sums only if the plan must be made again
-    merged = merge_results(results, info.n_pixels, include_pilot=False, tree=stored is None)
+    merged = merge_results(results, info.n_pixels, include_pilot=False, tree=stored is None,
+                           pilot_rows=sparse_round_rows(info, [k for k, _ in results]))
     if stored is not None:
         plan, I = stored
     else:

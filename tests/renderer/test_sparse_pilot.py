@@ -12,9 +12,9 @@ from conftest import example_scene
 from renderer import sparse_pilot as sp
 from renderer.accum import PilotSums, SampleSums
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, after_sparse, exact_pilot, more_pilot, pilot_tasks, schedule
+from renderer.job import JobSettings, after_sparse, check, exact_pilot, final_tasks, more_pilot, pilot_tasks, schedule, summary
 from renderer.local import render_to_tolerance
-from renderer.tasks import merge_results, run_tasks, uniform_tasks
+from renderer.tasks import merge_rendered, merge_results, run_tasks, uniform_tasks
 
 
 def relmse_job(value: float, **kw) -> JobSettings:
@@ -182,7 +182,7 @@ def test_the_completed_sparse_round_is_the_plain_pilot():
     levels = len(job.pilot_rates)
     tasks = pilot_tasks(W, H, job)
     sums, tree = merge_results(W * H, tasks, run_tasks(scene, tasks, 5), levels=levels)
-    assert sp.is_sparse(sums)
+    assert sp.is_sparse(sums, W * H)
     more = more_pilot(sums, W, H, job)
     start, count = counts_of(more, W * H)
     assert np.array_equal(start, sums.count) and ((start + count) == job.two_round_start_spp).all()
@@ -190,7 +190,7 @@ def test_the_completed_sparse_round_is_the_plain_pilot():
     plain_job = relmse_job(2e-4, sparse_pilot=False)
     plain = pilot_tasks(W, H, plain_job)
     psums, ptree = merge_results(W * H, plain, run_tasks(scene, plain, 5), levels=levels)
-    assert not sp.is_sparse(sums)
+    assert not sp.is_sparse(sums, W * H)
     for name in ("count", "rays", "odd_count"):
         assert np.array_equal(getattr(sums, name), getattr(psums, name)), name
     for name in ("sum_rgb", "sum2_rgb", "mean", "m2"):
@@ -224,6 +224,63 @@ def test_the_sparse_round_is_kept_where_the_final_stage_is_small_and_completed_w
         first[owner] = a
         assert np.array_equal(a, first[owner])
     assert p.total_rays == pytest.approx(float(np.sum(p.N * p.cost_sample)))
+
+
+@pytest.mark.parametrize("W,H", [(64, 64), (65, 67), (300, 129), (512, 700), (1100, 2049), (63, 200)])
+def test_the_sparse_rounds_task_count_without_cutting_it(W, H):
+    """sparse_round_tasks (how the farm knows its pilot results are the sparse round alone) is
+    the number of tasks pilot_tasks cuts the round into; 0 where the pilot does not start with it."""
+    from renderer.job import sparse_round_tasks
+
+    job = relmse_job(0.01)
+    expected = len(pilot_tasks(W, H, job)) if sp.applies(W, H) else 0
+    assert sparse_round_tasks(W, H, job) == expected
+    assert sparse_round_tasks(W, H, relmse_job(0.01, sparse_pilot=False)) == 0
+
+
+@pytest.mark.parametrize("name,W,H,target", [("mountain_low", 64, 64, 2e-3), ("cornell", 67, 65, 2e-4)])
+def test_compact_sums_of_the_sparse_round_give_the_image_order_bytes(name, W, H, target):
+    """The local render merges the sparse round into sums of its sampled pixels alone
+    (is_compact); the farm merges it in image order. Both give the same bytes: the completion
+    tasks (after_sparse, or [] where the block plan is kept), the plan, the check's verdict on
+    the same final samples and the summary; expanded to image order, the compact sums are the
+    image-order ones."""
+    from conftest import example_doc
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+
+    doc = example_doc(name)
+    doc["camera"]["width"], doc["camera"]["height"] = W, H  # odd sizes: edge blocks of fewer pixels
+    scene = compile_scene(load_scene(doc))
+    job = relmse_job(target)
+    n = W * H
+    tasks = pilot_tasks(W, H, job)
+    levels = len(job.pilot_rates)
+    whole = merge_results(n, tasks, run_tasks(scene, tasks, 3), levels=levels)
+    pixels = sp.sampled_pixels(W, H)
+    few = merge_rendered(scene, tasks, 3, pixels.size, levels=levels, rows=pixels)
+    assert sp.is_compact(few[0], n) and not sp.is_compact(whole[0], n)
+    assert sp.is_sparse(few[0], n) and sp.is_sparse(whole[0], n)
+    for a, b in zip(sp.expand(*few, pixels, n), whole):
+        for f in dataclasses.fields(a):
+            assert getattr(a, f.name).tobytes() == getattr(b, f.name).tobytes(), f.name
+    more_a, more_b = after_sparse(few[0], W, H, job), after_sparse(whole[0], W, H, job)
+    assert len(more_a) == len(more_b) and (name == "cornell") == bool(more_a)
+    for a, b in zip(more_a, more_b):
+        assert all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("pixels", "sample_start", "sample_count"))
+    sa, sb = schedule(*few, W, H, job), schedule(*whole, W, H, job)
+    for f in dataclasses.fields(sa.plan):
+        x, y = getattr(sa.plan, f.name), getattr(sb.plan, f.name)
+        assert (x.tobytes() == y.tobytes()) if isinstance(x, np.ndarray) else x == y, f.name
+    assert sa.I.tobytes() == sb.I.tobytes()
+    ftasks = final_tasks(sa.plan, W, H, job)
+    fsums, _ = merge_rendered(scene, ftasks, 3, n)
+    va = check(fsums, few[0], sa.plan, sa.I, job, W, H)
+    vb = check(fsums, whole[0], sb.plan, sb.I, job, W, H)
+    assert va.extra.tobytes() == vb.extra.tobytes() and va.summary() == vb.summary()
+    assert summary(sa, few[0], fsums, {}, va) == summary(sb, whole[0], fsums, {}, vb)
+    with pytest.raises(ValueError, match="not all rows"):
+        sp.compact_rows(pixels, np.array([pixels[0] + 1]))
 
 
 @pytest.fixture(scope="module")
@@ -281,7 +338,7 @@ def test_hard_cases_on_the_sparse_round_complete_it_and_stay_finite():
         job = relmse_job(0.05)
         tasks = pilot_tasks(64, 64, job)
         sums, _ = merge_results(64 * 64, tasks, run_tasks(scene, tasks, 2, trace), levels=len(job.pilot_rates))
-        assert sp.is_sparse(sums) and after_sparse(sums, 64, 64, job)  # too few hits: completed
+        assert sp.is_sparse(sums, 64 * 64) and after_sparse(sums, 64, 64, job)  # too few hits: completed
         res = render_to_tolerance(scene, job, seed=2, trace=trace)
         assert not res.summary["pilot"]["sparse"] and res.summary["pilot"]["spp"] > job.two_round_start_spp
         p = res.schedule.plan
