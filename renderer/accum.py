@@ -111,6 +111,16 @@ def rgb_variance(sum_rgb: np.ndarray, sum2_rgb: np.ndarray, count: np.ndarray) -
     return out
 
 
+def pilot_arguments(pilot: "SampleSums", pixels: np.ndarray | None) -> tuple:
+    """(sum_rgb, count, rows, dense): the pilot's values as accum_kernels' pixel_values_into and
+    cross_relmse_into take them. pixels: the ascending pixel ids its rows hold (the sparse
+    round's compact sums, renderer.sparse_pilot.is_compact), or None for image order."""
+    dense = pixels is None
+    rows = np.zeros(0, np.int64) if dense else np.ascontiguousarray(pixels, np.int64)
+    return (np.ascontiguousarray(pilot.sum_rgb, np.float64), np.ascontiguousarray(pilot.count, np.int64),
+            rows, dense)
+
+
 def relmse_per_sample(sums: "SampleSums", value_rgb: np.ndarray, eps: float) -> np.ndarray:
     """(n,) each pixel's relative MSE per camera sample, mean_c s_c^2 / (value_c^2 + eps), s_c^2
     its per-channel sample variance (rgb_variance) and value_rgb (n, 3) the values it is relative

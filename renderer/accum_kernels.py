@@ -107,30 +107,60 @@ def relmse_per_sample_into(sum_rgb, sum2_rgb, count, value_rgb, eps, out):
         out[i] = acc / 3.0
 
 
+@njit(cache=True, inline="always")
+def _pilot_row(i, j, rows, dense):
+    """(row of pixel i in the pilot's sums or -1, the next j), for pixels i visited in ascending
+    order: i itself where the pilot's sums are in image order (dense), else j where the j-th of
+    their ascending pixel ids `rows` is i (the sparse round's compact sums)."""
+    if dense:
+        return i, j
+    if j < rows.shape[0] and rows[j] == i:
+        return j, j + 1
+    return -1, j
+
+
+@njit(cache=True, nogil=True)
+def pixel_values_into(sum_rgb, count, pilot_sum_rgb, pilot_count, pilot_rows, dense, out):
+    """out (n, 3) = renderer.verify.pixel_values' numpy expression, (pilot sums + final sums) /
+    max(pilot count + final count, 1), element for element in one pass; the pilot's sums in image
+    order (dense) or on the ascending pixels pilot_rows (others: a pilot of zeros)."""
+    j = 0
+    for i in range(count.shape[0]):
+        q, j = _pilot_row(i, j, pilot_rows, dense)
+        d = float(max((pilot_count[q] if q >= 0 else 0) + count[i], 1))
+        for k in range(3):
+            out[i, k] = ((pilot_sum_rgb[q, k] if q >= 0 else 0.0) + sum_rgb[i, k]) / d
+
+
 @njit(cache=True, nogil=True, error_model="numpy")  # x / 0 as numpy: inf or NaN, no exception
 def cross_relmse_into(sum_rgb, sum2_rgb, count, odd_sum_rgb, odd_sum2_rgb, odd_count, pilot_sum_rgb,
-                      pilot_count, eps, min_half, cap, own, out):
+                      pilot_count, pilot_rows, dense, eps, min_half, cap, own, out):
     """renderer.reallocate.measured_relmse across a pixel's halves, in one pass: where both its
     halves (even and odd sample index) have min_half or more samples, out = min(mean_c of the two
     halves' variance over the other half's value (with the pilot's samples) squared + eps,
-    averaged, cap x own), else own (n,). Returns how many pixels were measured across halves."""
+    averaged, cap x own), else own (n,). The pilot's sums in image order (dense) or on the
+    ascending pixels pilot_rows, as pixel_values_into. Returns how many pixels were measured
+    across halves."""
     split = 0
+    j = 0
     for i in range(count.shape[0]):
+        q, j = _pilot_row(i, j, pilot_rows, dense)
         n_o = odd_count[i]
         n_e = count[i] - n_o
         if n_e < min_half or n_o < min_half:
             out[i] = own[i]
             continue
         split += 1
-        pc = pilot_count[i]
+        pc = pilot_count[q] if q >= 0 else 0
         d_e = float(max(n_e + pc, 1))
         d_o = float(max(n_o + pc, 1))
         acc = 0.0
         for k in range(3):
             s_o, q_o = odd_sum_rgb[i, k], odd_sum2_rgb[i, k]
             s_e, q_e = sum_rgb[i, k] - s_o, sum2_rgb[i, k] - q_o
-            v_e = (s_e + pilot_sum_rgb[i, k]) / d_e
-            v_o = (s_o + pilot_sum_rgb[i, k]) / d_o
+            ps = pilot_sum_rgb[q, k] if q >= 0 else 0.0
+            v_e = (s_e + ps) / d_e
+            v_o = (s_o + ps) / d_o
             term = 0.5 * (_channel_variance(s_e, q_e, float(n_e)) / (v_o * v_o + eps)
                           + _channel_variance(s_o, q_o, float(n_o)) / (v_e * v_e + eps))
             acc = term if k == 0 else acc + term

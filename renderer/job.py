@@ -61,7 +61,7 @@ from .pooling import kish_hits
 from .rates import RateSettings
 from . import sparse_pilot as sparse
 from .sparse_pilot import is_sparse
-from .tasks import Task, longest_first, tile_pixels
+from .tasks import Task, longest_first, tile_order, tile_pixels
 from .tracer import STREAM_FINAL, STREAM_PILOT
 from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
 from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
@@ -420,7 +420,7 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
               job: JobSettings) -> list[Task]:
     """Tasks rendering samples first_p .. first_p + N_p - 1 of every pixel (N, first (n,) int64)
     at the plan's rates, cut by predicted cost as final_tasks describes."""
-    order = np.concatenate(tile_pixels(width, height, job.tile))
+    order = tile_order(width, height, job.tile)
     N = N[order]
     cost = np.maximum(plan.cost_sample[order], 1.0)
     total = float(np.sum(N * cost))
@@ -450,9 +450,8 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     plan, I: the schedule's plan and pixel values (Schedule.plan, Schedule.I), all of the
     schedule the round reads (the farm stores them with the plan rather than planning again)."""
     eps = job.budget.relmse_eps if job.tolerance.mode == "image_relmse" else None
-    if sparse.is_compact(pilot, width * height):
-        pilot = sparse.values_in_image_order(pilot, width, height)
-    value = pixel_values(pilot, final)
+    held = sparse.sampled_pixels(width, height) if sparse.is_compact(pilot, width * height) else None
+    value = pixel_values(pilot, final, held)
     weight = error_weights(I, plan, job.tolerance, job.budget,
                            value.mean(axis=1) if job.tolerance.mode == "pixel_relative" else None)
     if not two_rounds(plan, job):
@@ -463,7 +462,7 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
         extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)
     else:
         extra, _ = reallocate(final, pilot, first, plan, I, value, width, height, job.tolerance.value,
-                              job.budget, job.verify.max_factor)
+                              job.budget, job.verify.max_factor, held)
     # reported as the one-round check does: measured over predicted error of the first round
     # (pixels with >= 2 samples), and that round's measured figure (relMSE, or mean (error /
     # target)^2) over the target

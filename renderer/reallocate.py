@@ -30,12 +30,14 @@ pixel_relative jobs take the same two rounds, each pixel sized to its own target
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from .accum import SampleSums, relmse_per_sample
+from .accum import SampleSums, pilot_arguments, relmse_per_sample
 from .accum_kernels import cross_relmse_into
 from .budget import BudgetSettings, Plan
-from .reallocate_kernels import estimates_into, mean_error, solve_lambda_kernel
+from .reallocate_kernels import estimates_into, first_round_into, mean_error, solve_lambda_kernel, topped_up_into
 from .rng import fixed_uniforms
 from .workpool import run_all, threads_for
 
@@ -48,9 +50,9 @@ TOPUP_SEED = 0x70BB0E
 def first_round(N: np.ndarray, share: float) -> np.ndarray:
     """N1 (n,) int64: the first round's camera samples, about share x N (stochastic rounding),
     at least min(N, 2) so that every pixel with a plan has a variance of its own to show."""
-    u = fixed_uniforms(FIRST_SEED, N.shape[0])
-    n1 = np.floor(share * N + u)
-    return np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 2)), N), 0).astype(np.int64)
+    out = np.empty(N.shape[0], np.int64)
+    first_round_into(np.ascontiguousarray(N, np.int64), float(share), fixed_uniforms(FIRST_SEED, N.shape[0]), out)
+    return out
 
 
 # The window of a pixel's estimate: its 3 x 3 neighbours, itself left out. SAME_COLOUR: the window
@@ -133,7 +135,8 @@ MIN_HALF = 3
 CROSS_CAP = 2.0
 
 
-def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray, eps: float) -> np.ndarray:
+def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray, eps: float,
+                    pilot_pixels: np.ndarray | None = None) -> np.ndarray:
     """(n,) u_q, each pixel's relMSE per camera sample, mean_c s_qc^2 / (I_qc^2 + eps), from its
     first-round samples (0 where it has fewer than 2).
 
@@ -144,12 +147,14 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
     index, SampleSums.halves) have MIN_HALF or more, each half's variance is divided by the value
     of the other half and the pilot's samples (independent of it), the two averaged and capped at
     CROSS_CAP x the own figure (1.10x the target then); elsewhere the own figure, the pixel's
-    variance over its value over pilot and final samples (value_rgb, renderer.verify.pixel_values)."""
+    variance over its value over pilot and final samples (value_rgb, renderer.verify.pixel_values).
+    pilot_pixels: the ascending pixels the pilot's rows hold, if not every pixel in image order
+    (the sparse round's compact sums)."""
     own = relmse_per_sample(final, value_rgb, eps)
     out = np.empty_like(own)
     cross_relmse_into(*(np.ascontiguousarray(a) for a in (
-        final.sum_rgb, final.sum2_rgb, final.count, final.odd_sum_rgb, final.odd_sum2_rgb, final.odd_count,
-        pilot.sum_rgb, pilot.count)), float(eps), MIN_HALF, CROSS_CAP, own, out)
+        final.sum_rgb, final.sum2_rgb, final.count, final.odd_sum_rgb, final.odd_sum2_rgb, final.odd_count)),
+        *pilot_arguments(pilot, pilot_pixels), float(eps), MIN_HALF, CROSS_CAP, own, out)
     return out
 
 
@@ -160,14 +165,25 @@ def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) ->
                                      np.ascontiguousarray(g, np.float64), float(target)))
 
 
+@functools.lru_cache(maxsize=4)
+def checkerboard(width: int, height: int) -> np.ndarray:
+    """(width * height,) int8, read-only: each pixel's checkerboard colour, (x + y) % 2. Made once
+    per image size: its integer passes over the image took 10-80 ms at 1024^2 on fresh memory."""
+    y, x = np.divmod(np.arange(width * height, dtype=np.int64), width)
+    out = ((x + y) % 2).astype(np.int8)
+    out.flags.writeable = False
+    return out
+
+
 def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray,
                value_rgb: np.ndarray, width: int, height: int, target: float, budget: BudgetSettings,
-               max_factor: float) -> tuple[np.ndarray, float]:
+               max_factor: float, pilot_pixels: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(extra (n,) int64, predicted): the second round's camera samples per pixel (indices N1_p ..
     N1_p + extra_p - 1 of the final stream) and the image relMSE the two rounds are predicted to
     reach (the mean of both colours' own figure).
 
-    final: the first round's merged sums (image order); pilot: the pilot's (measured_relmse);
+    final: the first round's merged sums (image order); pilot: the pilot's (measured_relmse; in
+    image order, or on the ascending pixels pilot_pixels);
     N1: its counts (first_round); I (n,): the plan's pixel values (LevelStats.I); value_rgb
     (n, 3): the per-channel values the weights use (renderer.verify.pixel_values); a pixel never
     gets more than max_factor x its planned N in all, nor budget.n_max."""
@@ -175,10 +191,9 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
     count = final.count
     ok = count >= 2
     pred = plan.var_sample / (I ** 2 + eps)
-    u = np.where(ok, measured_relmse(final, pilot, value_rgb, eps), pred)
+    u = np.where(ok, measured_relmse(final, pilot, value_rgb, eps, pilot_pixels), pred)
     cost = np.maximum(plan.cost_sample, 1.0)
-    idx = np.arange(N1.shape[0])
-    colour = (idx % width + idx // width) % 2
+    colour = checkerboard(width, height)
 
     def solve(c: int) -> tuple[float, float | None]:
         # pixels of colour c are sized from the other colour's data only: its u, and g from
@@ -206,11 +221,11 @@ def topped_up(wanted: np.ndarray, N1: np.ndarray, plan: Plan, budget: BudgetSett
     """extra (n,) int64: the second round's camera samples for `wanted` (n,) samples in all per
     pixel (real-valued, inf allowed), rounded stochastically from the fixed TOPUP_SEED sequence,
     at least the N1 a pixel has, at most max_factor x its planned N and budget.n_max."""
-    jitter = fixed_uniforms(TOPUP_SEED, N1.shape[0])
-    with np.errstate(over="ignore"):  # clipped to the cap below
-        total = np.maximum(N1, np.floor(wanted + jitter))
-    cap = np.minimum(np.maximum(max_factor * plan.N, N1), budget.n_max)
-    return np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
+    out = np.empty(N1.shape[0], np.int64)
+    topped_up_into(np.ascontiguousarray(wanted, np.float64), np.ascontiguousarray(N1, np.int64),
+                   np.ascontiguousarray(plan.N, np.int64), fixed_uniforms(TOPUP_SEED, N1.shape[0]),
+                   float(max_factor), float(budget.n_max), out)
+    return out
 
 
 def resize_pixels(final: SampleSums, N1: np.ndarray, plan: Plan, width: int, height: int,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 
@@ -66,3 +67,31 @@ def estimates_into(u, pred, ok, width, height, offsets, out):
             window = w if sc > 0.0 else pred[p]
             ratio = pred[p] * w / b if (sc > 0.0 and b > 0.0) else pred[p]
             out[p] = math.sqrt(window * ratio)
+
+
+@njit(cache=True, nogil=True)
+def first_round_into(N, share, u, out):
+    """out (n,) int64 = renderer.reallocate.first_round's numpy expression, element for element:
+    floor(share N + u) within [min(N, 2), N] where N > 0, else 0 (one pass; the numpy
+    expression's six whole-image temporaries took ~13 ms at 1024^2)."""
+    for i in range(N.shape[0]):
+        n = N[i]
+        if n > 0:
+            v = np.floor(share * float(n) + u[i])
+            v = max(v, float(min(n, 2)))
+            out[i] = np.int64(min(v, float(n)))
+        else:
+            out[i] = 0
+
+
+@njit(cache=True, nogil=True)
+def topped_up_into(wanted, N1, N, jitter, max_factor, n_max, out):
+    """out (n,) int64 = renderer.reallocate.topped_up's numpy expression, element for element:
+    max(N1, floor(wanted + jitter)) capped at min(max(max_factor N, N1), n_max), less N1, at
+    least 0 (wanted may be inf; a NaN gets no samples rather than numpy's undefined cast)."""
+    for i in range(N1.shape[0]):
+        n1 = float(N1[i])
+        total = max(n1, np.floor(wanted[i] + jitter[i]))
+        cap = min(max(max_factor * float(N[i]), n1), n_max)
+        v = min(total, cap) - n1
+        out[i] = np.int64(v) if v > 0 else 0

@@ -152,18 +152,6 @@ def _add(owner: np.ndarray, rows: np.ndarray, values: np.ndarray, n: int) -> np.
     return out
 
 
-def values_in_image_order(samples: SampleSums, width: int, height: int) -> SampleSums:
-    """Image-order sums holding the compact sums' count and sum_rgb, every other field zeros:
-    what the verification round reads of the pilot (the pixel values its weights use,
-    renderer.verify.pixel_values and reallocate.measured_relmse). 32 of the 136 bytes a pixel
-    are written; the zeros of the others are never touched, so cost no memory."""
-    pixels = sampled_pixels(width, height)
-    out = SampleSums.zeros(width * height)
-    out.count[pixels] = samples.count
-    out.sum_rgb[pixels] = samples.sum_rgb
-    return out
-
-
 def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: int,
               rgb: bool = True, pixels: np.ndarray | None = None,
               rows: np.ndarray | None = None) -> tuple[SampleSums, PilotSums | None]:

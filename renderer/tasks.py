@@ -7,6 +7,7 @@ does not depend on which thread finished first.
 """
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass
 from typing import Callable, Iterable
@@ -43,6 +44,16 @@ def tile_pixels(width: int, height: int, tile: int) -> list[np.ndarray]:
     # a copy per tile (ravel of a strided block; a 1-row or full-width block is copied too)
     return [ids[y0:y0 + tile, x0:x0 + tile].flatten()
             for y0 in range(0, height, tile) for x0 in range(0, width, tile)]
+
+
+@functools.lru_cache(maxsize=4)
+def tile_order(width: int, height: int, tile: int) -> np.ndarray:
+    """(width * height,) int64, read-only: every pixel id in tile order, tile_pixels' tiles one
+    after the other. Made once per image and tile size (the cuts of a job's final stage and its
+    top-up each made it anew: ~8 ms at 1024^2)."""
+    out = np.concatenate(tile_pixels(width, height, tile))
+    out.flags.writeable = False
+    return out
 
 
 def uniform_tasks(width: int, height: int, spp: int, tile: int = 32, sample_start: int = 0) -> list[Task]:

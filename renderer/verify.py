@@ -46,7 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accum import SampleSums, relmse_per_sample
+from .accum import SampleSums, pilot_arguments, relmse_per_sample
+from .accum_kernels import pixel_values_into
 from .budget import BudgetSettings, Plan, Tolerance
 from .rng import fixed_uniforms
 
@@ -147,13 +148,19 @@ def error_weights(I: np.ndarray, plan: Plan, tol: Tolerance, budget: BudgetSetti
     return 1.0 / plan.tau
 
 
-def pixel_values(pilot: SampleSums, final: SampleSums) -> np.ndarray:
+def pixel_values(pilot: SampleSums, final: SampleSums, pilot_pixels: np.ndarray | None = None) -> np.ndarray:
     """(n, 3) each pixel's mean over its pilot and final samples, per channel: the values the
     round's weights use. Not the image (the pilot is not in it), only weights of a pixel's own
     error term, which its own factor leaves out; with the pilot's samples a pixel at N = 1 or 2
-    has a value not dominated by one sample's noise (1 / (I^2 + eps) of a noisy I is biased high)."""
-    n = np.maximum(pilot.count + final.count, 1).astype(np.float64)[:, None]
-    return (pilot.sum_rgb + final.sum_rgb) / n
+    has a value not dominated by one sample's noise (1 / (I^2 + eps) of a noisy I is biased high).
+    pilot_pixels: the ascending pixels pilot's rows hold, if not every pixel in image order (the
+    sparse round's compact sums); the others' values are as with a pilot of zeros. One pass
+    (accum_kernels.pixel_values_into; numpy's (pilot + final) / max(count, 1) made five
+    whole-image temporaries, ~100 ms at 1024^2 on fresh memory)."""
+    out = np.empty((final.count.shape[0], 3))
+    pixel_values_into(np.ascontiguousarray(final.sum_rgb, np.float64), np.ascontiguousarray(final.count, np.int64),
+                      *pilot_arguments(pilot, pilot_pixels), out)
+    return out
 
 
 def target_figure(tol: Tolerance) -> float:

@@ -19,6 +19,7 @@ import numpy as np
 from renderer import job as rjob
 from renderer.accum import PilotSums, SampleSums
 from renderer.budget import Plan
+from renderer.tasks import tile_order, tile_pixels
 from service.codec import pack_arrays, unpack_arrays
 from service.jobspec import JobSpec
 
@@ -83,17 +84,6 @@ class PlanRefused(ValueError):
 
 
 # --- pilot -----------------------------------------------------------------------------------------
-def tile_pixels(width: int, height: int, tile: int) -> list[np.ndarray]:
-    """Pixel ids of each tile (raster order inside a tile, tiles in raster order)."""
-    out = []
-    for r0 in range(0, height, tile):
-        rows = np.arange(r0, min(r0 + tile, height), dtype=np.int64)
-        for c0 in range(0, width, tile):
-            cols = np.arange(c0, min(c0 + tile, width), dtype=np.int64)
-            out.append((rows[:, None] * width + cols[None, :]).ravel())
-    return out
-
-
 def pilot_rates(spec: JobSpec, n: int) -> np.ndarray | None:
     """Pilot spawning rates m_1..m_L for n pixels, (n, L), or None for a uniform pilot.
 
@@ -263,7 +253,7 @@ def cut_final(plan: FinalPlan, width: int, height: int, tile: int,
         tasks = (cut(plan.job) if max_tasks is None else
                  fit_tasks(cut, plan.job, rjob.final_samples(p, plan.job), p.cost_sample, max_tasks))
         return [TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates) for t in tasks]
-    order = np.concatenate(tile_pixels(width, height, tile))
+    order = tile_order(width, height, tile)
     n_samples = plan.samples[order]
     keep = n_samples > 0
     order, n_samples = order[keep], n_samples[keep]

@@ -86,6 +86,41 @@ def test_the_cross_halves_kernel_is_the_numpy_expression_byte_for_byte():
     assert measured_relmse(final, pilot, value, eps).tobytes() == want.tobytes()
 
 
+def _compact(pilot, pixels):
+    """pilot's rows at pixels (ascending) alone, as the sparse round's compact sums hold them."""
+    out = SampleSums.zeros(pixels.size)
+    for name in ("count", "mean", "m2", "sum_rgb", "sum2_rgb", "rays", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
+        getattr(out, name)[:] = getattr(pilot, name)[pixels]
+    return out
+
+
+def test_pixel_values_are_the_numpy_expression_with_the_pilot_in_image_order_or_compact():
+    """renderer.verify.pixel_values' kernel against the numpy expression it replaced, and a
+    compact pilot (rows of some pixels only) against the image-order pilot that is zero
+    elsewhere: the same bytes; so measured_relmse with a compact pilot."""
+    from renderer.reallocate import measured_relmse
+    from renderer.verify import pixel_values
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    final, pilot = _random_sums(rng, n), _random_sums(rng, n)
+    final.count[:50] = 0
+    final.sum_rgb[:50] = 0.0
+    want = (pilot.sum_rgb + final.sum_rgb) / np.maximum(pilot.count + final.count, 1).astype(np.float64)[:, None]
+    assert pixel_values(pilot, final).tobytes() == want.tobytes()
+    pixels = np.sort(rng.choice(n, n // 7, replace=False))
+    pixels[0] = 0  # the first and the last pixel among them
+    pixels[-1] = n - 1
+    pixels = np.unique(pixels)
+    sparse = SampleSums.zeros(n)
+    sparse.count[pixels], sparse.sum_rgb[pixels] = pilot.count[pixels], pilot.sum_rgb[pixels]
+    compact = _compact(pilot, pixels)
+    assert pixel_values(compact, final, pixels).tobytes() == pixel_values(sparse, final).tobytes()
+    value = pixel_values(sparse, final)
+    assert (measured_relmse(final, compact, value, 1e-3, pixels).tobytes()
+            == measured_relmse(final, sparse, value, 1e-3).tobytes())
+
+
 def test_the_merge_kernels_give_the_numpy_merges_bytes():
     """SampleSums and PilotSums merged by their kernels (ids an int array) and by the numpy
     arithmetic they replace (ids a list, which the kernels do not take): the same bytes."""

@@ -53,6 +53,36 @@ def test_first_round_is_about_a_share_and_at_least_two_samples():
     assert np.array_equal(first_round(N, 1.0), N)
 
 
+def test_the_rounding_kernels_give_the_numpy_expressions_bytes():
+    """first_round and topped_up (one numba pass each) against the numpy expressions they
+    replaced, with N of 0, 1, 2, wanted samples below N1, above the cap and infinite."""
+    from types import SimpleNamespace
+
+    from renderer.reallocate import FIRST_SEED, TOPUP_SEED, topped_up
+    from renderer.rng import fixed_uniforms
+
+    rng = np.random.default_rng(4)
+    n = 50000
+    N = rng.integers(0, 400, n)
+    N[:6] = [0, 1, 2, 3, 0, 1]
+    for share in (0.5, 0.3, 1.0):
+        u = fixed_uniforms(FIRST_SEED, n)
+        n1 = np.floor(share * N + u)
+        want = np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 2)), N), 0).astype(np.int64)
+        assert first_round(N, share).tobytes() == want.tobytes()
+    N1 = first_round(N, 0.5)
+    wanted = rng.lognormal(4.0, 1.5, n)
+    wanted[:8] = [np.inf, 0.0, 1e300, 0.4, 3.0, np.inf, 2.5, 1e6]
+    budget = BudgetSettings()
+    for max_factor in (4.0, 1.0, 1e9):
+        jitter = fixed_uniforms(TOPUP_SEED, n)
+        with np.errstate(over="ignore"):
+            total = np.maximum(N1, np.floor(wanted + jitter))
+        cap = np.minimum(np.maximum(max_factor * N, N1), budget.n_max)
+        want = np.clip(np.minimum(total, cap) - N1, 0, None).astype(np.int64)
+        assert topped_up(wanted, N1, SimpleNamespace(N=N), budget, max_factor).tobytes() == want.tobytes()
+
+
 def test_lambda_meets_the_target_and_is_zero_when_the_first_round_already_does():
     u, N1, g = np.array([1.0, 4.0, 9.0]), np.array([2, 2, 2]), np.array([1.0, 2.0, 3.0])
     lam = solve_lambda(u, N1, g, 0.5)
