@@ -65,25 +65,42 @@ def _load(path: Path, fmt: str | None = None, defines: list[str] | None = None):
     return imported.scene, compiled
 
 
-def _progress_bar(disabled: bool):
-    bar = tqdm(total=0, unit="ray", unit_scale=True, disable=disabled, dynamic_ncols=True)
-    current = [""]
-    final = [0, 0]  # rays, camera samples of the final stage: a top-up's rays per sample
+class _Progress:
+    """The render's progress bar, in rays. A tolerance job's total is unknown until the plan
+    predicts it (planned); the verification round's top-up then adds its own prediction: the
+    plan's rays per camera sample of the pixels it renders, scaled by what the final stage
+    measured against the plan's prediction for its own tasks (the final stage's mean rays per
+    sample under-predicted a top-up that goes to the expensive pixels, 1.52 G against 1.65 G
+    on the Cornell box at pixel_relative 0.01, and the bar ran past its total)."""
 
-    def update(stage: str, task, result, tasks) -> None:
-        if current[0] != stage:
-            current[0] = stage
-            bar.set_description(stage)
-            if stage == "topup":  # the verification round asked for more: the total grows
-                per_sample = final[0] / max(final[1], 1)
-                bar.total = int(bar.n + per_sample * sum(int(t.sample_count.sum()) for t in tasks))
+    def __init__(self, disabled: bool, file=None):
+        self.bar = tqdm(total=0, unit="ray", unit_scale=True, disable=disabled, dynamic_ncols=True, file=file)
+        self.stage = ""
+        self.cost: np.ndarray | None = None  # the plan's rays per camera sample (n,), once planned
+        self.final = [0.0, 0.0]  # the final stage's rays so far: measured, and the plan's prediction
+
+    def planned(self, plan) -> None:
+        self.cost = np.maximum(plan.cost_sample, 1.0)
+        self.bar.total = int(self.bar.n + plan.total_rays)
+
+    def _predicted(self, task) -> float:
+        return float(np.dot(task.sample_count, self.cost[task.pixels]))
+
+    def update(self, stage: str, task, result, tasks) -> None:
+        if self.stage != stage:
+            self.stage = stage
+            self.bar.set_description(stage)
+            if stage == "topup" and self.cost is not None:  # the verification round asked for more
+                scale = self.final[0] / self.final[1] if self.final[1] > 0 else 1.0
+                self.bar.total = int(self.bar.n + scale * sum(self._predicted(t) for t in tasks))
         rays = int(result.sums.rays.sum())
-        if stage == "final":
-            final[0] += rays
-            final[1] += int(result.sums.count.sum())
-        bar.update(rays)
-
-    return bar, update
+        if stage == "final" and self.cost is not None:
+            self.final[0] += rays
+            self.final[1] += self._predicted(task)
+        self.bar.update(rays)
+        if self.bar.total is not None and self.bar.n > self.bar.total:  # a prediction is only that
+            self.bar.total = self.bar.n
+            self.bar.refresh()
 
 
 def run(args) -> int:
@@ -168,12 +185,12 @@ def _uniform(args, compiled, trace) -> int:
     suffix = args.out.suffix.lower()
     W, H = compiled.camera.width, compiled.camera.height
     tasks = uniform_tasks(W, H, args.spp)
-    bar, update = _progress_bar(args.no_progress)
-    bar.total = int(W * H * args.spp * 6)  # rough: ~6 rays per camera sample in a closed room
+    progress = _Progress(args.no_progress)
+    progress.bar.total = int(W * H * args.spp * 6)  # rough: ~6 rays per camera sample in a closed room
     t0 = time.perf_counter()
     sums, _ = merge_rendered(compiled, tasks, args.seed, W * H, trace, args.threads,
-                             lambda t, r: update("render", t, r, tasks))
-    bar.close()
+                             lambda t, r: progress.update("render", t, r, tasks))
+    progress.bar.close()
     img = sums.image().reshape(H, W, 3)
     _written(args.out, lambda: (write_exr if suffix == ".exr" else write_png)(args.out, img))
     dt = time.perf_counter() - t0
@@ -184,7 +201,8 @@ def _uniform(args, compiled, trace) -> int:
 def _tolerance(args, compiled, trace, job) -> int:
     from renderer.local import render_to_tolerance
 
-    bar, update = _progress_bar(args.no_progress)
+    progress = _Progress(args.no_progress)
+    bar = progress.bar
     bar.total = None  # unknown until the pilot is done and the plan predicts it
     W, H = compiled.camera.width, compiled.camera.height
 
@@ -197,11 +215,11 @@ def _tolerance(args, compiled, trace, job) -> int:
             print(f"note: {plan.n_at_max} pixels need more than the cap of {job.budget.n_max} camera samples: "
                   f"the predicted {args.mode} is {plan.predicted_error:.3g}, not the {args.tolerance:.3g} asked for",
                   file=sys.stderr)
-        bar.total = int(bar.n + plan.total_rays)
+        progress.planned(plan)
         bar.set_postfix_str(f"predicted {args.mode} {sched.plan.predicted_error:.3g}")
         bar.refresh()
 
-    res = render_to_tolerance(compiled, job, args.seed, trace, args.threads, update, scheduled)
+    res = render_to_tolerance(compiled, job, args.seed, trace, args.threads, progress.update, scheduled)
     bar.total = bar.n  # the verification round ends the job where it does, not at the prediction
     bar.close()
     out: Path = args.out

@@ -78,3 +78,36 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
         out = tmp_path / "x.png" if "--spp" in args else tmp_path / "x"
         assert main(["render", str(scene), *args, "-o", str(out)]) == 2
         assert re.match("tolfarm render: error: " + message.lstrip("^"), capsys.readouterr().err), args
+
+
+def test_the_progress_bars_total_predicts_the_top_up_and_is_never_passed():
+    """The bar's total after the plan is the plan's rays; when the verification round's top-up
+    starts, the total grows by its prediction (the plan's cost of its pixels, scaled by the
+    final stage's measured over predicted rays), within 25% of the rays it then takes; the
+    count never runs past the total."""
+    import io
+
+    from conftest import example_scene
+    from renderer.budget import Tolerance
+    from renderer.job import JobSettings
+    from renderer.local import render_to_tolerance
+    from service.cli_render import _Progress
+
+    scene = example_scene("cornell", 48)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05))
+    progress = _Progress(False, file=io.StringIO())
+    seen = {}
+
+    def update(stage, task, result, tasks):
+        if stage == "topup" and "start" not in seen:
+            seen["start"] = progress.bar.n
+            progress.update(stage, task, result, tasks)
+            seen["predicted"] = progress.bar.total - seen["start"]
+        else:
+            progress.update(stage, task, result, tasks)
+        assert progress.bar.total is None or progress.bar.n <= progress.bar.total
+
+    res = render_to_tolerance(scene, job, 3, progress=update, on_schedule=lambda s, t: progress.planned(s.plan))
+    assert res.summary["verify"]["extra_camera_samples"] > 0 and "start" in seen
+    topup = progress.bar.n - seen["start"]
+    assert 0.75 < seen["predicted"] / topup < 1.25, (seen, topup)
