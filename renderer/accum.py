@@ -111,12 +111,16 @@ def rgb_variance(sum_rgb: np.ndarray, sum2_rgb: np.ndarray, count: np.ndarray) -
     return out
 
 
-def pilot_arguments(pilot: "SampleSums", pixels: np.ndarray | None) -> tuple:
+def pilot_arguments(pilot: "SampleSums", pixels: np.ndarray | None, n_pixels: int) -> tuple:
     """(sum_rgb, count, rows, dense): the pilot's values as accum_kernels' pixel_values_into and
-    cross_relmse_into take them. pixels: the ascending pixel ids its rows hold (the sparse
-    round's compact sums, renderer.sparse_pilot.is_compact), or None for image order."""
+    cross_relmse_into take them, for an image of n_pixels. pixels: the ascending pixel ids its
+    rows hold (the sparse round's compact sums, renderer.sparse_pilot.is_compact), or None for
+    image order. Checked here: the kernels read the rows unchecked."""
     dense = pixels is None
     rows = np.zeros(0, np.int64) if dense else np.ascontiguousarray(pixels, np.int64)
+    if (pilot.count.shape[0] != (n_pixels if dense else rows.shape[0])
+            or (rows.size and (rows[0] < 0 or rows[-1] >= n_pixels))):
+        raise ValueError("the pilot's sums do not match the image's pixels")
     return (np.ascontiguousarray(pilot.sum_rgb, np.float64), np.ascontiguousarray(pilot.count, np.int64),
             rows, dense)
 

@@ -154,7 +154,7 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
     out = np.empty_like(own)
     cross_relmse_into(*(np.ascontiguousarray(a) for a in (
         final.sum_rgb, final.sum2_rgb, final.count, final.odd_sum_rgb, final.odd_sum2_rgb, final.odd_count)),
-        *pilot_arguments(pilot, pilot_pixels), float(eps), MIN_HALF, CROSS_CAP, own, out)
+        *pilot_arguments(pilot, pilot_pixels, final.count.shape[0]), float(eps), MIN_HALF, CROSS_CAP, own, out)
     return out
 
 

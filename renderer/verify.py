@@ -159,7 +159,7 @@ def pixel_values(pilot: SampleSums, final: SampleSums, pilot_pixels: np.ndarray 
     whole-image temporaries, ~100 ms at 1024^2 on fresh memory)."""
     out = np.empty((final.count.shape[0], 3))
     pixel_values_into(np.ascontiguousarray(final.sum_rgb, np.float64), np.ascontiguousarray(final.count, np.int64),
-                      *pilot_arguments(pilot, pilot_pixels), out)
+                      *pilot_arguments(pilot, pilot_pixels, final.count.shape[0]), out)
     return out
 
 

@@ -3,6 +3,7 @@ replaced, signed zeros, infinities and NaN included."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from renderer.accum import SampleSums, rgb_variance
 
@@ -119,6 +120,10 @@ def test_pixel_values_are_the_numpy_expression_with_the_pilot_in_image_order_or_
     value = pixel_values(sparse, final)
     assert (measured_relmse(final, compact, value, 1e-3, pixels).tobytes()
             == measured_relmse(final, sparse, value, 1e-3).tobytes())
+    with pytest.raises(ValueError, match="do not match"):  # a compact pilot read as image order
+        pixel_values(compact, final)
+    with pytest.raises(ValueError, match="do not match"):
+        pixel_values(compact, final, pixels[:-1])
 
 
 def test_the_merge_kernels_give_the_numpy_merges_bytes():
