@@ -37,11 +37,16 @@ bigger pilot's better plan pays only where the final stage dwarfs it, and only w
 N is the final word. An image_relmse job in two rounds (renderer.reallocate) allocates its second
 half from the final samples, and there the bigger pilot did not pay (Cornell / radiosity box
 128^2 at relMSE 1e-3, 8 seeds, relMSE x rays pilot included: 4 samples 0.0220 / 0.0300, 6
-samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), so for those it grows beyond
-pilot_spp for the pixel modes and one-round jobs only (not `small_first_pilot`); an image_relmse
-job that may take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by
-the same rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large
-share of the job. On an image of at least 64 px a side such a job starts lower still, with the
+samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), nor in a pixel_relative job in two rounds
+(renderer.reallocate.resize_pixels sizes each pixel from its neighbours' final samples; time x
+mean (error / target)^2 on the sized pixels from the spread of 4-8 interleaved seeds, tolerances
+asking ~64 samples in the median pixel, 8 against 4 samples: Cornell 128^2 0.732 / 0.685,
+256^2 2.94 / 2.49, radiosity box 128^2 0.891 / 0.858). So it grows beyond pilot_spp only where
+N is final: pixel_absolute and one-round jobs (not `may_take_two_rounds`; there 4 samples cost
+Cornell 128^2 under pixel_absolute 6% more time and 19% more rays at the same score). An
+image_relmse job that may take two rounds instead starts at two_round_start_spp (2) and grows
+to pilot_spp by the same rule (`first_pilot_spp`), where a small final stage made the 4-sample
+pilot a large share of the job. On an image of at least 64 px a side such a job starts lower still, with the
 sparse round (renderer.sparse_pilot: two samples per block of 2 x 2 pixels, or larger blocks on a
 large image, planned on the blocks), which `after_sparse` completes to that 2-sample pilot only
 where the final stage dwarfs it. Unbiased by construction: the decision looks only at pilot samples, and no
@@ -88,7 +93,7 @@ class JobSettings:
     # 0.33 / 0.28x; Cornell box (final ~20x the pilot at 4) 4 / 6 / 8 / 12: 1.00 / 1.02 / 1.01 /
     # 1.02x; radiosity box (~28x) 4 / 6 / 8 / 12: 1.03 / 1.08 / 1.07 / 1.05x. Those were one-round
     # final stages; with two (renderer.reallocate) the growth no longer paid (module docstring)
-    # and image_relmse jobs in two rounds keep the first round's pilot_spp.
+    # and jobs that may take two rounds (image_relmse, pixel_relative) keep pilot_spp.
     cost_pilot_spp: int = 8
     pilot_cost_ratio: float = 10.0
     # A job that may take two rounds (may_take_two_rounds) starts its pilot at min(this,
@@ -287,7 +292,7 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    cost_cap = job.pilot_spp if small_first_pilot(job) else job.cost_pilot_spp
+    cost_cap = job.pilot_spp if may_take_two_rounds(job) else job.cost_pilot_spp
     pays = (spp < cost_cap
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):

@@ -180,6 +180,12 @@ def test_the_pilot_grows_where_the_final_stage_dwarfs_it():
     for mode, value, grows in (("pixel_absolute", 0.002, True), ("pixel_relative", 0.5, False)):
         job = dataclasses.replace(tight, tolerance=Tolerance(mode=mode, value=value))
         assert (render_to_tolerance(scene, job, seed=2).summary["pilot"]["spp"] == 8) is grows, mode
+    # ... and a pixel_relative job that may take two rounds (its second round sizes each pixel
+    # from the final samples) keeps pilot_spp where one in one round grows
+    rel = dataclasses.replace(two, tolerance=Tolerance(mode="pixel_relative", value=0.03))
+    assert render_to_tolerance(scene, rel, seed=2).summary["pilot"]["spp"] == rel.pilot_spp == 4
+    one_round = dataclasses.replace(rel, verify=dataclasses.replace(rel.verify, share=1.0))
+    assert render_to_tolerance(scene, one_round, seed=2).summary["pilot"]["spp"] == one_round.cost_pilot_spp
 
 
 def test_a_two_round_job_starts_its_pilot_small_and_grows_it_where_the_final_stage_dwarfs_it():
