@@ -343,7 +343,7 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
     pixels (renderer.sparse_pilot)."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)
-        blocks, tree = sparse.to_blocks(samples, pilot, width, height, pixels=sampled, rows=held)
+        blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,

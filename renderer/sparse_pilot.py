@@ -158,8 +158,8 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     """The blocks' sums (grid order): each block's pixels pooled, the scalar's mean and M2 by the
     parallel formula M2 = sum_p (M2_p + n_p (mean_p - mean)^2), the rest added (counts exactly,
     as int64). samples, pilot: the merged pilot (pilot may be None), in image order unless `rows`
-    says where. rgb=False leaves the per-channel sums at 0 (the scalar's are all
-    renderer.job.final_rays_estimate reads; each (n, 3) sum takes ~6 ms at 1024^2). pixels
+    says where. rgb=False leaves the per-channel sums at 0 (the scalar's are all the plan and
+    renderer.job.final_rays_estimate read; each (n, 3) sum takes ~6 ms at 1024^2). pixels
     (ascending flat ids): the only pixels that hold samples, if known (sampled_pixels after the
     sparse round alone): the others add nothing, and gathering these few skips passes over the
     whole image (at 2048^2 these took ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each
