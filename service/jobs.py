@@ -202,9 +202,17 @@ class JobStore:
             raise InFlightFull(int(old), max_in_flight)
         return bool(ok), (old.decode() if old else None)
 
-    def results(self, job_id: str) -> list[tuple[str, bytes]]:
-        """Every committed (task id, result value) of the job."""
-        return [(k.decode(), v) for k, v in self.r.hgetall(keys.job_results(job_id)).items()]
+    def results(self, job_id: str, stage: str | None = None) -> list[tuple[str, bytes]]:
+        """Every committed (task id, result value) of the job; with `stage` ("p" or "f"), only
+        the results of the tasks whose ids start with it: the ids are read first, then those
+        values alone (a tolerance job's image does not read its pilot's results, ~260 MB at
+        1024^2 for a plain pilot with its ray-tree sums)."""
+        key = keys.job_results(job_id)
+        if stage is None:
+            return [(k.decode(), v) for k, v in self.r.hgetall(key).items()]
+        ids = [k for k in self.r.hkeys(key) if k.startswith(stage.encode())]
+        values = self.r.hmget(key, ids) if ids else []
+        return [(k.decode(), v) for k, v in zip(ids, values) if v is not None]  # None: deleted meanwhile
 
     def plan(self, job_id: str) -> dict[str, bytes]:
         return {k.decode(): v for k, v in self.r.hgetall(keys.job_plan(job_id)).items()}

@@ -12,7 +12,7 @@ from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
 from service import images, keys
 from service.assembly import image, merge_results, stderr_map
-from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
+from service.codec import CodecError, pack_arrays, unpack_arrays
 from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
 from service.errors import ApiError, responses
@@ -26,28 +26,56 @@ NOT_YET = responses(404, 409)  # 409: the job has no result yet (its state is in
 MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
 
 
+# What the outputs read of the merged sums: the image sum_rgb and count, the maps count and rays,
+# the error maps and the summary m2 and count. A finished job's cache holds these alone, 48 of the
+# 136 bytes a pixel: at 1024^2, packing and storing all of them (143 MB) took 0.2-1.2 s of the
+# first download.
+CACHED = ("sum_rgb", "count", "rays", "m2")
+
+
+def _from_cache(blob: bytes, n: int) -> SampleSums | None:
+    """The cached fields as SampleSums of n pixels (the others zeros, never touched), or None if
+    the entry does not hold them."""
+    try:
+        arrays = unpack_arrays(blob)
+    except CodecError:
+        return None
+    sums = SampleSums.zeros(n)
+    for name in CACHED:
+        got = arrays.get(f"sums.{name}")
+        want = getattr(sums, name)
+        if got is None or got.shape != want.shape or got.dtype != want.dtype:
+            return None
+        setattr(sums, name, got)
+    return sums
+
+
 def merged_sums(store: JobStore, job: Job) -> SampleSums:
-    """The image's accumulators, (P,) rows; 409 if no task has been committed yet."""
+    """The image's accumulators, (P,) rows (a finished job's: the CACHED fields); 409 if no task
+    has been committed yet."""
     n = job.get("width") * job.get("height")
     cache_key = keys.job_image(job.id)
     if job.state == keys.DONE:
         cached = store.r.get(cache_key)
-        if cached is not None:
-            try:
-                return dataclass_from_arrays(SampleSums, unpack_arrays(cached), "sums")
-            except CodecError:
-                pass  # rebuilt below
-    results = store.results(job.id)
+        sums = _from_cache(cached, n) if cached is not None else None
+        if sums is not None:
+            return sums
+    tolerance = job.spec.tolerance is not None
+    # a tolerance job's image is its final tasks' alone (the pilot would bias it): their results
+    # only, unless it is still in its pilot, whose samples are then the preview
+    results = store.results(job.id, "f") if tolerance else store.results(job.id)
+    preview = tolerance and not results
+    if preview:
+        results = store.results(job.id)
     if not results:
         raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
     try:
-        sums = merge_results(results, n, include_pilot=job.spec.tolerance is None, pilot=False).sums
-        if not sums.count.any():  # a tolerance job still in its pilot: preview the pilot
-            sums = merge_results(results, n, pilot=False).sums
+        sums = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False).sums
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
     if job.state == keys.DONE:
-        store.r.set(cache_key, pack_arrays(dataclass_arrays(sums, "sums")), ex=store.queue.retention)
+        store.r.set(cache_key, pack_arrays({f"sums.{k}": getattr(sums, k) for k in CACHED}),
+                    ex=store.queue.retention)
     return sums
 
 

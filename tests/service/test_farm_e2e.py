@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import PYTHON, child_env, free_port, reference_image, small_scene, stop, wait_for
 
-from service import images
+from service import images, keys
 
 
 def tolfarm(*args: str) -> subprocess.Popen:
@@ -234,6 +234,12 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
         exr = c.get(urls["image_exr"])
         assert exr.status_code == 200
         assert np.array_equal(read_exr_bytes(exr.content, tmp_path), local.out.image.astype(np.float32))
+        # the finished job's cache holds what the outputs read, and serves the same image again
+        from service.codec import unpack_arrays
+        from service.routers.outputs import CACHED
+
+        assert sorted(unpack_arrays(r.get(keys.job_image(st["id"])))) == sorted(f"sums.{k}" for k in CACHED)
+        assert c.get(urls["image_exr"]).content == exr.content
         err = c.get(f"/v1/jobs/{st['id']}/error.exr")
         assert err.status_code == 200
         assert np.array_equal(read_exr_bytes(err.content, tmp_path)[:, :, 0],
@@ -326,7 +332,6 @@ def test_an_adaptive_pilot_through_the_farm_matches_the_local_one_bit_for_bit(fa
     from renderer.local import render_to_tolerance
     from renderer.scene import load_scene
     from renderer.tracer import TraceSettings
-    from service import keys
     from service.assembly import merge_results
     from service.jobs import JobStore
 

@@ -58,3 +58,15 @@ def test_cancel_frees_the_heavy_keys_at_once_and_keeps_the_record(r):
         assert not r.exists(k), k
     assert store.get(job).state == "cancelled" and 0 < r.ttl(keys.job(job)) <= keys.RETENTION
     assert store.get(job).get("pilot_done") == 1
+
+
+def test_results_of_one_stage_are_read_alone(r):
+    """JobStore.results(job, "f") returns the final and top-up results and nothing of the
+    pilot's (a tolerance job's image reads only those); without a stage, every result."""
+    store = JobStore(r)
+    key = keys.job_results("j1")
+    r.hset(key, mapping={"p0": b"a", "p1": b"b", "f0": b"c", "f12": b"d"})
+    assert sorted(store.results("j1", "f")) == [("f0", b"c"), ("f12", b"d")]
+    assert sorted(store.results("j1", "p")) == [("p0", b"a"), ("p1", b"b")]
+    assert sorted(store.results("j1")) == [("f0", b"c"), ("f12", b"d"), ("p0", b"a"), ("p1", b"b")]
+    assert store.results("nothing", "f") == []
