@@ -41,12 +41,13 @@ samples 0.0224 / 0.0301, 8 samples 0.0229 / 0.0304), nor in a pixel_relative job
 (renderer.reallocate.resize_pixels sizes each pixel from its neighbours' final samples; time x
 mean (error / target)^2 on the sized pixels from the spread of 4-8 interleaved seeds, tolerances
 asking ~64 samples in the median pixel, 8 against 4 samples: Cornell 128^2 0.732 / 0.685,
-256^2 2.94 / 2.49, radiosity box 128^2 0.891 / 0.858). So it grows beyond pilot_spp only where
-N is final: pixel_absolute and one-round jobs (not `may_take_two_rounds`; there 4 samples cost
-Cornell 128^2 under pixel_absolute 6% more time and 19% more rays at the same score). An
-image_relmse job that may take two rounds instead starts at two_round_start_spp (2) and grows
-to pilot_spp by the same rule (`first_pilot_spp`), where a small final stage made the 4-sample
-pilot a large share of the job. On an image of at least 64 px a side such a job starts lower still, with the
+256^2 2.94 / 2.49, 512^2 12.2 / 10.6, radiosity box 128^2 0.891 / 0.858; the one worse, Cornell
+64^2 at 0.05, 0.292 / 0.300). So it grows beyond pilot_spp only where N is final: pixel_absolute
+and one-round jobs (not `may_take_two_rounds`; there 4 samples cost Cornell 128^2 under
+pixel_absolute 6% more time and 19% more rays at the same score). An image_relmse job that may
+take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by the same
+rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large share of the
+job. On an image of at least 64 px a side such a job starts lower still, with the
 sparse round (renderer.sparse_pilot: two samples per block of 2 x 2 pixels, or larger blocks on a
 large image, planned on the blocks), which `after_sparse` completes to that 2-sample pilot only
 where the final stage dwarfs it. Unbiased by construction: the decision looks only at pilot samples, and no
