@@ -175,3 +175,44 @@ def test_tolerance_job_is_accepted_and_queues_the_renderer_pilot(http, scene_doc
     assert (task.sample_count == d["pilot_spp"].default).all()
     assert task.rates.shape[1] == len(d["pilot_rates"].default)
     assert http.get(f"/v1/jobs/{resp.json()['id']}/error.exr").status_code == 409
+
+
+def test_a_tolerance_jobs_image_is_its_pilot_until_a_final_task_commits_then_the_final_alone(http, scene_doc, r,
+                                                                                           tmp_path):
+    """While only pilot results exist the image is their preview; once a final result is
+    committed the image is the final results' alone (the pilot's samples would bias it, and
+    their results are not even read: JobStore.results(job, "f"))."""
+    import numpy as np
+
+    from renderer.accum import PilotSums, SampleSums
+    from service import images, keys
+    from service.assembly import pack_result
+
+    body = {"scene": scene_doc, "tolerance": {"mode": "image_relmse", "value": 0.01}, "seed": 1,
+            "pilot": {"spp": 2, "rates": [2, 2]}, "tile_size": 16}
+    resp = http.post("/v1/jobs", json=body)
+    assert resp.status_code == 201, resp.text
+    job = resp.json()
+    W, H = scene_doc["camera"]["width"], scene_doc["camera"]["height"]
+    assert http.get(job["urls"]["image_exr"]).status_code == 409  # nothing committed yet
+
+    def exr():
+        got = http.get(job["urls"]["image_exr"])
+        assert got.status_code == 200, got.text
+        (tmp_path / "i.exr").write_bytes(got.content)
+        return images.read_exr(tmp_path / "i.exr").reshape(-1, 3)
+
+    def sums(pixels, value):
+        s = SampleSums.zeros(pixels.size)
+        s.count[:], s.sum_rgb[:], s.mean[:] = 2, 2 * value, value
+        return s
+
+    # results as the commit script stores them (one hash field per task id)
+    p0 = np.arange(16, dtype=np.int64)  # a few of its pixels: enough for the preview
+    r.hset(keys.job_results(job["id"]), "p0", pack_result(p0, sums(p0, 0.25), PilotSums.zeros(p0.size, 2)))
+    img = exr()
+    assert np.allclose(img[p0], 0.25) and not img[16:].any()  # the pilot's preview
+    f0 = np.arange(8, 24, dtype=np.int64)
+    r.hset(keys.job_results(job["id"]), "f0", pack_result(f0, sums(f0, 0.75), None))
+    img = exr()
+    assert np.allclose(img[f0], 0.75) and not img[:8].any() and not img[24:].any()  # the final alone
