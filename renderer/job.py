@@ -189,8 +189,7 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
         # tiles of b x b tiles (b pixels a block), so that a task holds as many camera samples as
         # a 2-sample pilot's tile: in job.tile tiles the low mountain's sparse round at 128^2 was
         # 16 tasks of 512 samples and took 9.0 ms, in 4 tasks 6.5 ms
-        return pilot_runs(np.zeros(n, np.int64), every, width, height, job,
-                          sparse.block_size(width, height) * job.tile)
+        return pilot_runs(np.zeros(n, np.int64), every, width, height, job, _sparse_tile(width, height, job))
     count = first_pilot_spp(job) if count is None else count
     return pilot_runs(np.full(n, first, np.int64), np.full(n, count, np.int64), width, height, job)
 
@@ -222,8 +221,14 @@ def sparse_round_tasks(width: int, height: int, job: JobSettings) -> int:
     pilot results p0 .. p<that - 1> alone are that round (the farm merges them compactly)."""
     if not sparse_first(job, width, height):
         return 0
-    side = sparse.block_size(width, height) * job.tile
+    side = _sparse_tile(width, height, job)
     return -(-width // side) * -(-height // side)
+
+
+def _sparse_tile(width: int, height: int, job: JobSettings) -> int:
+    """Pixels a side of the sparse round's tiles: job.tile blocks, so that a task holds as many
+    camera samples as a 2-sample pilot's tile."""
+    return sparse.block_size(width, height) * job.tile
 
 
 def pilot_hits(samples: SampleSums, pixels: np.ndarray | None = None) -> float:

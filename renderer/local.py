@@ -55,7 +55,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
             merged, rows = sparse.expand(*merged, rows, W * H), None
         # each round merged after the earlier ones, in task order, as the farm merges p0, p1, ...
         merged = merge_rendered(
-            scene, round_tasks, seed, W * H if rows is None else rows.size, trace, threads,
+            scene, round_tasks, seed, W * H, trace, threads,
             (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None,
             levels=len(job.pilot_rates), into=merged, rows=rows)
         round_tasks = more_pilot(merged[0], W, H, job)

@@ -183,10 +183,10 @@ def merge_rendered(scene: CompiledScene, tasks: list[Task], seed: int, n_pixels:
     sink) and then dropped: the merge overlaps the other threads' rendering instead of following
     the last task with every core but one idle, and the results are never all held at once. With
     `order` (the hand-out order) other than task order, a merge waits for the tasks before it.
-    rows: the pixels (ascending flat ids) the accumulators' rows hold, if not every pixel in
-    image order (n_pixels is then rows.size): compact sums of the few pixels some round samples
+    rows: the pixels (ascending flat ids) the accumulators' rows hold, if not all n_pixels of the
+    image in order: compact sums of the few pixels some round samples
     (renderer.sparse_pilot.compact_rows; every task's pixels among them)."""
-    acc = _accumulators(n_pixels, levels, into)
+    acc = _accumulators(n_pixels if rows is None else rows.size, levels, into)
 
     def sink(i: int, r: TaskResult) -> None:
         _merge_one(acc, tasks[i], r, None if rows is None else compact_rows(rows, tasks[i].pixels))

@@ -77,7 +77,8 @@ class _Progress:
         self.bar = tqdm(total=0, unit="ray", unit_scale=True, disable=disabled, dynamic_ncols=True, file=file)
         self.stage = ""
         self.cost: np.ndarray | None = None  # the plan's rays per camera sample (n,), once planned
-        self.final = [0.0, 0.0]  # the final stage's rays so far: measured, and the plan's prediction
+        self.final_rays = 0.0  # the final stage's rays so far, measured
+        self.final_predicted = 0.0  # ... and as the plan predicted them
 
     def planned(self, plan) -> None:
         self.cost = np.maximum(plan.cost_sample, 1.0)
@@ -91,12 +92,12 @@ class _Progress:
             self.stage = stage
             self.bar.set_description(stage)
             if stage == "topup" and self.cost is not None:  # the verification round asked for more
-                scale = self.final[0] / self.final[1] if self.final[1] > 0 else 1.0
+                scale = self.final_rays / self.final_predicted if self.final_predicted > 0 else 1.0
                 self.bar.total = int(self.bar.n + scale * sum(self._predicted(t) for t in tasks))
         rays = int(result.sums.rays.sum())
         if stage == "final" and self.cost is not None:
-            self.final[0] += rays
-            self.final[1] += self._predicted(task)
+            self.final_rays += rays
+            self.final_predicted += self._predicted(task)
         self.bar.update(rays)
         if self.bar.total is not None and self.bar.n > self.bar.total:  # a prediction is only that
             self.bar.total = self.bar.n

@@ -258,7 +258,7 @@ def test_compact_sums_of_the_sparse_round_give_the_image_order_bytes(name, W, H,
     levels = len(job.pilot_rates)
     whole = merge_results(n, tasks, run_tasks(scene, tasks, 3), levels=levels)
     pixels = sp.sampled_pixels(W, H)
-    few = merge_rendered(scene, tasks, 3, pixels.size, levels=levels, rows=pixels)
+    few = merge_rendered(scene, tasks, 3, n, levels=levels, rows=pixels)
     assert sp.is_compact(few[0], n) and not sp.is_compact(whole[0], n)
     assert sp.is_sparse(few[0], n) and sp.is_sparse(whole[0], n)
     for a, b in zip(sp.expand(*few, pixels, n), whole):
