@@ -75,7 +75,8 @@ class Merged:
 
 def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
                   include_pilot: bool = True, *, image: bool = True, pilot: bool = True,
-                  tree: bool = True, pilot_rows: np.ndarray | None = None) -> Merged:
+                  tree: bool = True, pilot_rows: np.ndarray | None = None,
+                  into: SampleSums | None = None) -> Merged:
     """Merge (task id, result value) pairs in canonical task order.
 
     include_pilot: whether the pilot's samples count in the image. True for uniform jobs (their N
@@ -88,9 +89,10 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     sums (only planning reads them; the verification round with a stored plan needs the pilot's
     camera-sample sums alone). pilot_rows: the pixels (ascending) the pilot part's rows hold, if
     not every pixel: the sparse round's compact sums (renderer.sparse_pilot.is_compact), each
-    pilot result's pixels among them."""
-    m = Merged(SampleSums.zeros(n_pixels), SampleSums.zeros(n_pixels if pilot_rows is None else pilot_rows.size),
-               None, 0)
+    pilot result's pixels among them. into: image sums of the results before these to go on
+    merging into (updated in place; the same bytes as merging them all from zeros)."""
+    m = Merged(into if into is not None else SampleSums.zeros(n_pixels),
+               SampleSums.zeros(n_pixels if pilot_rows is None else pilot_rows.size), None, 0)
     for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
         is_pilot = tid.startswith("p")
         into_image = image and (include_pilot or not is_pilot)
@@ -120,3 +122,40 @@ def stderr_map(sums: SampleSums, width: int, height: int) -> np.ndarray:
     """(height, width) measured standard error of each pixel's scalar mean (0 with < 2 samples)."""
     c = np.maximum(sums.count, 1)
     return np.sqrt(sums.variance() / c).reshape(height, width)
+
+
+# The merged image sums kept under service.keys.job_image, which the outputs start from: a finished
+# job's whole merge (the API's, on its first download), or a tolerance job's first final round
+# (the verification task's, which merged it anyway), so the outputs merge only the top-up's
+# results after it. The fields are what the outputs read (the image sum_rgb and count, the maps
+# count and rays, the error maps and the summary m2 and count) and mean, which merging more
+# results needs (Chan's merge): 56 of the 136 bytes a pixel. At 1024^2 packing and storing all
+# 136 took 0.2-1.2 s of the first download, and the first round's results are ~60% of the ~240 MB
+# a finished Cornell job at relMSE 0.01 has.
+MERGED_FIELDS = ("sum_rgb", "count", "rays", "m2", "mean")
+
+
+def pack_merged(sums: SampleSums, through: int) -> bytes:
+    """sums (the MERGED_FIELDS) of a job's results merged in task order; through: for a tolerance
+    job, how many final results f0 .. f<through - 1> they hold (its image has no pilot results)."""
+    return pack_arrays({"through": np.array([through], np.int64),
+                        **{f"sums.{k}": getattr(sums, k) for k in MERGED_FIELDS}})
+
+
+def unpack_merged(blob: bytes, n_pixels: int) -> tuple[SampleSums, int] | None:
+    """(sums of n_pixels, through) from pack_merged's bytes, the fields it lacks zeros (never read);
+    None if the bytes do not hold them all."""
+    try:
+        arrays = unpack_arrays(blob)
+    except CodecError:
+        return None
+    sums = SampleSums.zeros(n_pixels)
+    through = arrays.get("through")
+    if through is None or through.shape != (1,) or through.dtype != np.int64 or through[0] < 0:
+        return None
+    for name in MERGED_FIELDS:
+        got, want = arrays.get(f"sums.{name}"), getattr(sums, name)
+        if got is None or got.shape != want.shape or got.dtype != want.dtype:
+            return None
+        setattr(sums, name, got)
+    return sums, int(through[0])

@@ -202,15 +202,16 @@ class JobStore:
             raise InFlightFull(int(old), max_in_flight)
         return bool(ok), (old.decode() if old else None)
 
-    def results(self, job_id: str, stage: str | None = None) -> list[tuple[str, bytes]]:
+    def results(self, job_id: str, stage: str | None = None, since: int = 0) -> list[tuple[str, bytes]]:
         """Every committed (task id, result value) of the job; with `stage` ("p" or "f"), only
-        the results of the tasks whose ids start with it: the ids are read first, then those
-        values alone (a tolerance job's image does not read its pilot's results, ~260 MB at
-        1024^2 for a plain pilot with its ray-tree sums)."""
+        the results of the tasks whose ids start with it, numbered `since` or more: the ids are
+        read first, then those values alone (a tolerance job's image does not read its pilot's
+        results, ~260 MB at 1024^2 for a plain pilot with its ray-tree sums, nor the final ones
+        service.assembly.pack_merged already holds)."""
         key = keys.job_results(job_id)
         if stage is None:
             return [(k.decode(), v) for k, v in self.r.hgetall(key).items()]
-        ids = [k for k in self.r.hkeys(key) if k.startswith(stage.encode())]
+        ids = [k for k in self.r.hkeys(key) if k.startswith(stage.encode()) and int(k[1:]) >= since]
         values = self.r.hmget(key, ids) if ids else []
         return [(k.decode(), v) for k, v in zip(ids, values) if v is not None]  # None: deleted meanwhile
 

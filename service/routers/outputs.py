@@ -1,6 +1,7 @@
 """A job's outputs: the image (PNG, EXR; a preview while it runs), the error map, sampling maps and
-the summary. Assembled from the committed task results in canonical order (service/assembly.py);
-a finished job's merged sums are cached in Redis so repeated downloads do not re-merge."""
+the summary. Assembled from the committed task results in canonical order (service/assembly.py),
+starting from the merged sums kept in Redis (service.assembly.pack_merged): a finished job's are
+not merged again, and a tolerance job's first round is merged once, by its verification task."""
 from __future__ import annotations
 
 import json
@@ -11,8 +12,8 @@ from fastapi import APIRouter, Response
 from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
 from service import images, keys
-from service.assembly import image, merge_results, stderr_map
-from service.codec import CodecError, pack_arrays, unpack_arrays
+from service.assembly import image, merge_results, pack_merged, stderr_map, unpack_merged
+from service.codec import CodecError, unpack_arrays
 from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
 from service.errors import ApiError, responses
@@ -26,56 +27,38 @@ NOT_YET = responses(404, 409)  # 409: the job has no result yet (its state is in
 MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
 
 
-# What the outputs read of the merged sums: the image sum_rgb and count, the maps count and rays,
-# the error maps and the summary m2 and count. A finished job's cache holds these alone, 48 of the
-# 136 bytes a pixel: at 1024^2, packing and storing all of them (143 MB) took 0.2-1.2 s of the
-# first download.
-CACHED = ("sum_rgb", "count", "rays", "m2")
-
-
-def _from_cache(blob: bytes, n: int) -> SampleSums | None:
-    """The cached fields as SampleSums of n pixels (the others zeros, never touched), or None if
-    the entry does not hold them."""
-    try:
-        arrays = unpack_arrays(blob)
-    except CodecError:
-        return None
-    sums = SampleSums.zeros(n)
-    for name in CACHED:
-        got = arrays.get(f"sums.{name}")
-        want = getattr(sums, name)
-        if got is None or got.shape != want.shape or got.dtype != want.dtype:
-            return None
-        setattr(sums, name, got)
-    return sums
-
-
 def merged_sums(store: JobStore, job: Job) -> SampleSums:
-    """The image's accumulators, (P,) rows (a finished job's: the CACHED fields); 409 if no task
-    has been committed yet."""
+    """The image's accumulators, (P,) rows (service.assembly.MERGED_FIELDS, once stored); 409 if
+    no task has been committed yet. They start from the merge stored under keys.job_image: a
+    finished job's whole one, or a tolerance job's first final round, the verification task's
+    (then only the top-up's results are read and merged after it)."""
     n = job.get("width") * job.get("height")
     cache_key = keys.job_image(job.id)
-    if job.state == keys.DONE:
-        cached = store.r.get(cache_key)
-        sums = _from_cache(cached, n) if cached is not None else None
-        if sums is not None:
-            return sums
     tolerance = job.spec.tolerance is not None
+    stored = None
+    if job.state == keys.DONE or (tolerance and job.state != keys.CANCELLED):
+        blob = store.r.get(cache_key)
+        stored = unpack_merged(blob, n) if blob is not None else None
+    if stored is not None and not tolerance:
+        return stored[0]  # a uniform job's is written once it is done, with every result
+    through = stored[1] if stored is not None else 0
     # a tolerance job's image is its final tasks' alone (the pilot would bias it): their results
     # only, unless it is still in its pilot, whose samples are then the preview
-    results = store.results(job.id, "f") if tolerance else store.results(job.id)
-    preview = tolerance and not results
+    results = store.results(job.id, "f", since=through) if tolerance else store.results(job.id)
+    if stored is not None and not results:
+        return stored[0]
+    preview = tolerance and not results and stored is None
     if preview:
         results = store.results(job.id)
     if not results:
         raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
     try:
-        sums = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False).sums
+        sums = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False,
+                             into=None if stored is None else stored[0]).sums
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
     if job.state == keys.DONE:
-        store.r.set(cache_key, pack_arrays({f"sums.{k}": getattr(sums, k) for k in CACHED}),
-                    ex=store.queue.retention)
+        store.r.set(cache_key, pack_merged(sums, through + len(results)), ex=store.queue.retention)
     return sums
 
 

@@ -235,10 +235,12 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
         assert exr.status_code == 200
         assert np.array_equal(read_exr_bytes(exr.content, tmp_path), local.out.image.astype(np.float32))
         # the finished job's cache holds what the outputs read, and serves the same image again
+        from service.assembly import MERGED_FIELDS
         from service.codec import unpack_arrays
-        from service.routers.outputs import CACHED
 
-        assert sorted(unpack_arrays(r.get(keys.job_image(st["id"])))) == sorted(f"sums.{k}" for k in CACHED)
+        cached = unpack_arrays(r.get(keys.job_image(st["id"])))
+        assert sorted(cached) == sorted(["through", *(f"sums.{k}" for k in MERGED_FIELDS)])
+        assert cached["through"][0] == int(r.hget(keys.job(st["id"]), "final_total"))
         assert c.get(urls["image_exr"]).content == exr.content
         err = c.get(f"/v1/jobs/{st['id']}/error.exr")
         assert err.status_code == 200

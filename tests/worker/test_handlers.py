@@ -169,3 +169,41 @@ def test_the_pilot_stage_stops_growing_at_the_task_limit(r, store):
     j = store.get(job)
     assert j.state == "done", j.get("error")
     assert j.get("pilot_rounds", 1) == 1 and j.get("pilot_total") == 4
+
+
+def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, store):
+    """The verification task stores its merge of the first final round; the image read while the
+    top-up renders, and once the job is done, is that merge with the top-up's results merged
+    after it: the same bytes as merging every final result from zeros."""
+    from service.assembly import unpack_merged
+    from service.routers.outputs import merged_sums
+
+    job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=5_000)
+    n = 64
+    first_round = None
+    checked_preview = False
+    for _ in range(400):
+        if store.get(job).state == keys.DONE:
+            break
+        assert Worker(r, block_ms=50).run(max_tasks=1) == 1
+        j = store.get(job)
+        if j.get("verdict") is None:
+            continue
+        blob = r.get(keys.job_image(job))
+        assert blob is not None
+        sums, through = unpack_merged(blob, n)
+        if first_round is None:
+            first_round = through
+            assert 0 < through < j.get("final_total")  # the top-up's tasks came after it
+            head = [kv for kv in store.results(job, "f") if int(kv[0][1:]) < through]
+            assert np.array_equal(sums.m2, merge_results(head, n, include_pilot=False).sums.m2)
+        every = merge_results(store.results(job, "f"), n, include_pilot=False).sums
+        got = merged_sums(store, j)
+        for name in ("sum_rgb", "count", "rays", "m2", "mean"):
+            assert np.array_equal(getattr(got, name), getattr(every, name)), name
+        checked_preview |= j.state != keys.DONE and len(store.results(job, "f")) > through
+    j = store.get(job)
+    assert j.state == keys.DONE and first_round is not None and checked_preview
+    every = merge_results(store.results(job, "f"), n, include_pilot=False).sums
+    assert np.array_equal(merged_sums(store, j).sum_rgb, every.sum_rgb)
+    assert unpack_merged(r.get(keys.job_image(job)), n)[1] == j.get("final_total")  # the whole merge now
