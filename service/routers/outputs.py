@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, BackgroundTasks, Response
 
 from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
@@ -27,11 +27,13 @@ NOT_YET = responses(404, 409)  # 409: the job has no result yet (its state is in
 MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
 
 
-def merged_sums(store: JobStore, job: Job) -> SampleSums:
+def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums:
     """The image's accumulators, (P,) rows (service.assembly.MERGED_FIELDS, once stored); 409 if
     no task has been committed yet. They start from the merge stored under keys.job_image: a
     finished job's whole one, or a tolerance job's first final round, the verification task's
-    (then only the top-up's results are read and merged after it)."""
+    (then only the top-up's results are read and merged after it). A finished job's whole merge
+    is stored once the response has gone (`later`): packing and storing its 56 bytes a pixel took
+    ~0.2-0.7 s of the first image.exr of a 1024^2 job, which does not need it."""
     n = job.get("width") * job.get("height")
     cache_key = keys.job_image(job.id)
     tolerance = job.spec.tolerance is not None
@@ -58,13 +60,14 @@ def merged_sums(store: JobStore, job: Job) -> SampleSums:
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
     if job.state == keys.DONE:
-        store.r.set(cache_key, pack_merged(sums, through + len(results)), ex=store.queue.retention)
+        later.add_task(lambda: store.r.set(cache_key, pack_merged(sums, through + len(results)),
+                                           ex=store.queue.retention))
     return sums
 
 
-def _image(store: JobStore, job_id: str, owner: str) -> tuple[Job, np.ndarray]:
+def _image(store: JobStore, job_id: str, owner: str, later: BackgroundTasks) -> tuple[Job, np.ndarray]:
     job = get_job(store, job_id, owner)
-    return job, image(merged_sums(store, job), job.get("width"), job.get("height"))
+    return job, image(merged_sums(store, job, later), job.get("width"), job.get("height"))
 
 
 def _headers(job: Job) -> dict[str, str]:
@@ -74,19 +77,19 @@ def _headers(job: Job) -> dict[str, str]:
 
 
 @router.get("/{job_id}/image.png", responses=NOT_YET, response_class=Response)
-def image_png(job_id: str, store: StoreDep, owner: Owner):
-    job, img = _image(store, job_id, owner)
+def image_png(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
+    job, img = _image(store, job_id, owner, later)
     return Response(images.png_bytes(img), media_type="image/png", headers=_headers(job))
 
 
 @router.get("/{job_id}/image.exr", responses=NOT_YET, response_class=Response)
-def image_exr(job_id: str, store: StoreDep, owner: Owner):
-    job, img = _image(store, job_id, owner)
+def image_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
+    job, img = _image(store, job_id, owner, later)
     return Response(images.exr_bytes(img), media_type="image/x-exr", headers=_headers(job))
 
 
 @router.get("/{job_id}/error.exr", responses=NOT_YET, response_class=Response)
-def error_exr(job_id: str, store: StoreDep, owner: Owner):
+def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
     plan's predicted one once scheduled, at the samples each pixel got once the job is done
     (renderer.job.predicted_error_map, as the local renderer writes it); for uniform jobs the
@@ -99,28 +102,29 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner):
                        state=job.state)
     stored = stored_check(plan) if job.state == keys.DONE and "var_pixel" in plan else None
     if stored is not None:
-        err = predicted_error_map(merged_sums(store, job), *stored, job.spec.job_settings(), w, h).reshape(h, w)
+        err = predicted_error_map(merged_sums(store, job, later), *stored, job.spec.job_settings(), w,
+                                  h).reshape(h, w)
     elif "var_pixel" in plan:
         var = np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)
         if job.state == keys.DONE:  # a plan hash stored by an older worker
             N = unpack_arrays(plan["samples"])["samples"]
-            err = predicted_stderr(var, N, merged_sums(store, job).count).reshape(h, w)
+            err = predicted_stderr(var, N, merged_sums(store, job, later).count).reshape(h, w)
         else:
             err = np.sqrt(var).reshape(h, w)
     else:
-        err = stderr_map(merged_sums(store, job), w, h)
+        err = stderr_map(merged_sums(store, job, later), w, h)
     return Response(images.exr_bytes(np.repeat(err[:, :, None], 3, axis=2)), media_type="image/x-exr",
                     headers=_headers(job))
 
 
 @router.get("/{job_id}/maps/{name}.png", responses=NOT_YET, response_class=Response)
-def map_png(job_id: str, name: str, store: StoreDep, owner: Owner):
+def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """samples: camera samples per pixel; rays: rays per pixel; r1, r2, ...: the plan's rates
     (red splitting, blue roulette)."""
     job = get_job(store, job_id, owner)
     w, h = job.get("width"), job.get("height")
     if name in MAPS:
-        sums = merged_sums(store, job)
+        sums = merged_sums(store, job, later)
         values = (sums.count if name == "samples" else sums.rays).reshape(h, w).astype(np.float64)
         return Response(images.count_map_png(values), media_type="image/png", headers=_headers(job))
     plan = store.plan(job_id)
@@ -139,12 +143,12 @@ def map_png(job_id: str, name: str, store: StoreDep, owner: Owner):
 
 
 @router.get("/{job_id}/summary.json", responses=NOT_YET)
-def summary(job_id: str, store: StoreDep, owner: Owner):
+def summary(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """Figures of the render: samples and rays per stage, time per stage, predicted and measured
     error. Available once any task is committed."""
     job = get_job(store, job_id, owner)
     f = job.fields
-    sums = merged_sums(store, job)
+    sums = merged_sums(store, job, later)
     err = stderr_map(sums, f["width"], f["height"])
 
     def span(a, b):

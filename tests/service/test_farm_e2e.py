@@ -234,13 +234,19 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
         exr = c.get(urls["image_exr"])
         assert exr.status_code == 200
         assert np.array_equal(read_exr_bytes(exr.content, tmp_path), local.out.image.astype(np.float32))
-        # the finished job's cache holds what the outputs read, and serves the same image again
+        # the finished job's cache (stored after that response) holds what the outputs read, and
+        # serves the same image again
         from service.assembly import MERGED_FIELDS
         from service.codec import unpack_arrays
 
-        cached = unpack_arrays(r.get(keys.job_image(st["id"])))
+        total = int(r.hget(keys.job(st["id"]), "final_total"))
+
+        def whole_merge():
+            a = unpack_arrays(r.get(keys.job_image(st["id"])))
+            return a if a["through"][0] == total else None
+
+        cached = wait_for(whole_merge, 10, what="the whole merge stored")
         assert sorted(cached) == sorted(["through", *(f"sums.{k}" for k in MERGED_FIELDS)])
-        assert cached["through"][0] == int(r.hget(keys.job(st["id"]), "final_total"))
         assert c.get(urls["image_exr"]).content == exr.content
         err = c.get(f"/v1/jobs/{st['id']}/error.exr")
         assert err.status_code == 200

@@ -3,6 +3,7 @@ writes nothing (no task spec, no plan), so queued tasks keep their specs, the im
 change and no key of a finished job loses its TTL."""
 from __future__ import annotations
 
+import asyncio
 import json
 
 import numpy as np
@@ -175,6 +176,8 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
     """The verification task stores its merge of the first final round; the image read while the
     top-up renders, and once the job is done, is that merge with the top-up's results merged
     after it: the same bytes as merging every final result from zeros."""
+    from fastapi import BackgroundTasks
+
     from service.assembly import unpack_merged
     from service.routers.outputs import merged_sums
 
@@ -198,12 +201,14 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
             head = [kv for kv in store.results(job, "f") if int(kv[0][1:]) < through]
             assert np.array_equal(sums.m2, merge_results(head, n, include_pilot=False).sums.m2)
         every = merge_results(store.results(job, "f"), n, include_pilot=False).sums
-        got = merged_sums(store, j)
+        got = merged_sums(store, j, BackgroundTasks())
         for name in ("sum_rgb", "count", "rays", "m2", "mean"):
             assert np.array_equal(getattr(got, name), getattr(every, name)), name
         checked_preview |= j.state != keys.DONE and len(store.results(job, "f")) > through
     j = store.get(job)
     assert j.state == keys.DONE and first_round is not None and checked_preview
     every = merge_results(store.results(job, "f"), n, include_pilot=False).sums
-    assert np.array_equal(merged_sums(store, j).sum_rgb, every.sum_rgb)
+    later = BackgroundTasks()  # the whole merge is stored after the response
+    assert np.array_equal(merged_sums(store, j, later).sum_rgb, every.sum_rgb)
+    asyncio.run(later())
     assert unpack_merged(r.get(keys.job_image(job)), n)[1] == j.get("final_total")  # the whole merge now
