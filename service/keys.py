@@ -207,6 +207,17 @@ def job_image(job_id: str) -> str:
     return f"{PREFIX}:job:{job_id}:image"
 
 
+def job_staged(job_id: str, token: str, name: str) -> str:
+    """Hash: what one scheduling delivery (a token of its own: two deliveries of one entry may run
+    at once, a stalled one and its reclaimer) wrote for its commit script to
+    move into place behind its guard ("plan": the plan hash, "specs": the final tasks' specs), or
+    to delete if the guard refuses it. Written with plain HSETs, not passed as the script's
+    arguments: at 1024^2 they are ~120 MB, which Redis took 0.6-1.1 s to take through a script
+    (against ~0.3 s as plain commands) while every worker waited for the final stage. It carries
+    SUBMIT_TTL until then, so a delivery that dies between the two leaves nothing for good."""
+    return f"{PREFIX}:job:{job_id}:staged:{token}:{name}"
+
+
 def job_backlog(job_id: str) -> str:
     """List: the job's queued tasks beyond its window (QUEUE_WINDOW_*), oldest first, each
     "<kind> <task id>"; moved into the priority stream as its entries there are committed, deleted

@@ -113,13 +113,28 @@ end
 
 -- HSET the n field/value pairs ARGV[first..first + 2n - 1] into key, 256 pairs per command (Lua's
 -- unpack has a stack limit); returns the index after them. The queueing scripts write task specs
--- and the plan this way, after their guard: a stale or refused caller writes nothing.
+-- this way (QUEUE_FINAL's and the plan come staged: take_staged), after their guard: a stale or
+-- refused caller writes nothing.
 local function hset_pairs(key, first, n)
   local last = first + 2 * n - 1
   for i = first, last, 512 do
     redis.call('HSET', key, unpack(ARGV, i, math.min(i + 511, last)))
   end
   return last + 1
+end
+
+-- Put a staged hash (service.keys.job_staged) in place of key (RENAME: no copy), or add its
+-- fields to key's (merge); nothing if the caller staged none.
+local function take_staged(staged, key, merge)
+  if redis.call('EXISTS', staged) == 0 then return end
+  if not merge then
+    redis.call('RENAME', staged, key)
+    redis.call('PERSIST', key)
+    return
+  end
+  local a = redis.call('HGETALL', staged)
+  for i = 1, #a, 512 do redis.call('HSET', key, unpack(a, i, math.min(i + 511, #a))) end
+  redis.call('DEL', staged)
 end
 """.replace("WINDOW_MIN", str(keys.QUEUE_WINDOW_MIN)).replace("WINDOW_PER_WORKER", str(keys.QUEUE_WINDOW_PER_WORKER))
 
@@ -247,20 +262,26 @@ end
 # because a stale delivery (its lease lapsed, another worker scheduled the job since) or one whose
 # job was cancelled meanwhile must change nothing: specs written before the guard overwrote queued
 # tasks' specs, and a plan written after the job ended lost the retention's TTL.
-# KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream.
+# The plan and the specs come staged (service.keys.job_staged): the script puts them in place
+# after the guard, or deletes them.
+# KEYS[8] = control stream (the entry's), KEYS[9] = the job's priority stream, KEYS[10] = the
+# staged plan, KEYS[11] = the staged specs (task id -> spec).
 # ARGV[5] group, [6] entry id, [7] predicted final rays, [8] predicted error ('' if none),
 # [9] '1' if the final stage is to be verified (renderer.verify), [10] pilot results the plan
-# merged ('' : unchecked), [11] np, then np plan field/value pairs, then ns, then ns (task id, spec)
-# pairs, then the final task ids in queueing order.
+# merged ('' : unchecked), then the final task ids in queueing order.
 QUEUE_FINAL = PRELUDE + WHOLE_PILOT + r"""
 redis.call('XACK', KEYS[8], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[8], ARGV[6])
 local state = redis.call('HGET', JOB, 'state')
 if state ~= 'scheduling' or redis.call('HEXISTS', JOB, 'final_total') == 1
-   or not whole_pilot(ARGV[10]) then return 0 end
+   or not whole_pilot(ARGV[10]) then
+  redis.call('DEL', KEYS[10], KEYS[11])
+  return 0
+end
 redis.call('DEL', PLAN)
-local i = hset_pairs(PLAN, 12, tonumber(ARGV[11]))
-i = hset_pairs(TASKS, i + 1, tonumber(ARGV[i]))
+take_staged(KEYS[10], PLAN, false)
+take_staged(KEYS[11], TASKS, true)
+local i = 11
 local n = #ARGV - i + 1
 redis.call('HSET', JOB, 'final_total', n, 'final_done', 0, 'final_rays', 0,
            'final_predicted_rays', ARGV[7], 'scheduled', now, 'stage', 'final', 'verify', ARGV[9])

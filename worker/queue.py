@@ -20,6 +20,7 @@ XINFO CONSUMERS.
 """
 from __future__ import annotations
 
+import secrets
 import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
@@ -267,10 +268,26 @@ class Queue:
         pilot results the plan merged; refused unless that is the whole pilot (None: unchecked)."""
         pe = "" if predicted_error is None else repr(float(predicted_error))
         seen = "" if pilot_results is None else int(pilot_results)
-        out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority)],
+        token = secrets.token_hex(8)
+        staged = [self._stage(d, token, "plan", plan), self._stage(d, token, "specs", specs)]
+        out = self.job_script("QUEUE_FINAL", d.job_id, [d.stream, keys.stream(priority), *staged],
                               [keys.GROUP, d.entry_id, int(predicted_rays), pe, "1" if verify else "0",
-                               seen, *_pairs(plan), *_pairs(specs), *task_ids])
+                               seen, *task_ids])
         return bool(out)
+
+    def _stage(self, d: Delivery, token: str, name: str, mapping: dict[str, bytes] | None) -> str:
+        """Write mapping into the staging hash `name` of this commit (service.keys.job_staged) with
+        plain HSETs, for its commit script to put in place or delete; returns the key."""
+        key = keys.job_staged(d.job_id, token, name)
+        items = list((mapping or {}).items())
+        pipe = self.r.pipeline(transaction=False)
+        pipe.delete(key)
+        for i in range(0, len(items), 256):
+            pipe.hset(key, mapping=dict(items[i:i + 256]))
+        if items:
+            pipe.expire(key, keys.SUBMIT_TTL)
+        pipe.execute()
+        return key
 
     def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int, *,
                     specs: dict[str, bytes] | None = None) -> bool:

@@ -115,6 +115,7 @@ def test_a_cancelled_or_stale_scheduler_leaves_no_key_without_the_ttl(r, store):
         handlers.schedule(Worker(r, consumer="scheduler")._context(), d)
     assert not r.exists(keys.job_plan(job))
     assert ttls(r, job) and all(t > 0 for t in ttls(r, job).values()), ttls(r, job)
+    assert not r.keys(keys.job_staged(job, "*", "*"))
 
     job = submit(store, small_scene(5, 5), pilot={"spp": 8})
     assert Worker(r, block_ms=50).run(max_tasks=4) == 4
@@ -128,6 +129,7 @@ def test_a_cancelled_or_stale_scheduler_leaves_no_key_without_the_ttl(r, store):
         handlers.schedule(Worker(r, consumer="scheduler")._context(), d)
     assert r.hgetall(keys.job_plan(job)) == plan
     assert all(t > 0 for t in ttls(r, job).values()), ttls(r, job)
+    assert not r.keys(keys.job_staged(job, "*", "*"))  # none staged, or the refused commit's deleted
 
 
 @pytest.mark.timeout(120)

@@ -327,6 +327,30 @@ def test_queue_final_runs_once(r, store, clock):
     assert q.take(block_ms=0) is None
 
 
+def test_queue_final_puts_its_staged_plan_and_specs_in_place_and_a_refused_one_none(r, store, clock):
+    """The plan and the final specs are written staged (service.keys.job_staged), then put in
+    place by the guarded script; a refused second delivery's staged hashes are deleted, and the
+    first's plan, the pilot's specs and the final specs keep their bytes."""
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d, _, _ = take_started(q)
+    q.commit(d, "pilot", result(0), 1)
+    s1 = q.take(block_ms=0)
+    q.age_entry(s1, 5000)
+    s2 = queue(r, "w2", clock).reclaim()
+    pilot_specs = r.hgetall(keys.job_tasks(job))
+    plan = {"samples": b"\x01" * 1000, "predicted_error": b"0.01"}
+    specs = {"f0": b"spec0", "f1": b"spec1"}
+    assert q.queue_final(s1, 5, ["f0", "f1"], 99, plan=plan, specs=specs)
+    assert r.hgetall(keys.job_plan(job)) == {k.encode(): v for k, v in plan.items()}
+    assert r.ttl(keys.job_plan(job)) == -1  # the job's keys expire when it ends, not before
+    assert r.hgetall(keys.job_tasks(job)) == {**pilot_specs, b"f0": b"spec0", b"f1": b"spec1"}
+    assert not q.queue_final(s2, 5, ["f0", "f1"], 99, plan={"samples": b"other"}, specs={"f0": b"other"})
+    assert r.hgetall(keys.job_plan(job)) == {k.encode(): v for k, v in plan.items()}
+    assert r.hgetall(keys.job_tasks(job)) == {**pilot_specs, b"f0": b"spec0", b"f1": b"spec1"}
+    assert not r.keys(keys.job_staged(job, "*", "*"))
+
+
 def test_final_commits_finish_the_job(r, store, clock):
     job = make_job(store, 1)
     q = queue(r, "w1", clock)
