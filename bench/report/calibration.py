@@ -53,7 +53,7 @@ def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float, seeds
     over the sized pixels from the runs' spread."""
     R, Rv = _scalar_ref(ref)
     floor, n_min = BudgetSettings().relative_floor, BudgetSettings().n_min
-    images, sized, times, q_all, predicted = [], None, [], [], []
+    images, sized, times, predicted = [], None, [], []
     for k in range(seeds):
         res, dt = tolerance_run(scene, mode, value, 31337 + 101 * k)
         img = res.out.image.mean(axis=2).ravel()
@@ -61,15 +61,17 @@ def pixel_mode_calibration(scene, ref: Reference, mode: str, value: float, seeds
         sized = mask if sized is None else sized & mask
         images.append(img)
         times.append(dt)
-        q_all.append(pixel_q(mode, value, img, R, Rv, floor))
         predicted.append(res.summary["tolerance"]["predicted_error"])
     # against the reference, the pixels where its own noise is near the target's are left out: a
     # handful of them (the radiosity box's light: 8 of 4070, Var[ref] > t^2) carried 99.96% of the
-    # subtracted noise and made q 70 or negative, whatever the render
-    quiet = sized & (Rv < 0.25 * pixel_target(mode, value, R, floor) ** 2)
+    # subtracted noise and made q 70 or negative, whatever the render (over all pixels too: with
+    # them the radiosity box's pixel_absolute q came out negative, shown as 0.00)
+    quiet_ref = Rv < 0.25 * pixel_target(mode, value, R, floor) ** 2
+    quiet = sized & quiet_ref
     q_sized = [pixel_q(mode, value, img, R, Rv, floor, quiet) for img in images]
+    q_all = [pixel_q(mode, value, img, R, Rv, floor, quiet_ref) for img in images]
     out = {"mode": mode, "requested": value, "seeds": seeds, "sized_share": float(sized.mean()),
-           "noisy_ref_pixels": int((sized & ~quiet).sum()),
+           "noisy_ref_pixels": int((sized & ~quiet).sum()), "noisy_ref_pixels_all": int((~quiet_ref).sum()),
            "q_all": float(np.mean(q_all)), "q_sized": float(np.mean(q_sized)),
            "q_sized_spread": (pixel_q_from_spread(mode, value, np.array(images), R, floor, sized)
                               if seeds > 1 else None),

@@ -251,11 +251,13 @@ def _calibration(data: dict, figs: dict) -> list[str]:
         q = "" if m == "image_relmse" or sp is None else f"{sp * sp:.2f}"
         noisy = c.get("noisy_ref_pixels")
         sized = "" if share is None else f"{share:.0%}" + (f" ({noisy} left out)" if noisy else "")
+        noisy_all = c.get("noisy_ref_pixels_all")
         rows.append([n, m, f"{req:.3g}"] + _ratio_cells(r) + _ratio_cells(sp)
-                    + [q, sized, "" if q_all is None else f"{q_all:.2f}"])
+                    + [q, sized, "" if q_all is None else f"{q_all:.2f}"
+                       + (f" ({noisy_all} left out)" if noisy_all else "")])
     L += _table(["scene", "mode", "requested", "achieved / requested", "in [0.8, 1.25]",
                  "from spread / requested", "in [0.8, 1.25]", "q from spread", "pixels sized",
-                 "all pixels, vs reference"], rows)
+                 "all pixels, vs reference (where it is quiet)"], rows)
     L += ["", "Predicted against measured Var[F] of one camera sample per pixel (issue 3, item 2), at the rates "
           "the plan of the run nearest 1e-3 chose: measured over fresh independent camera samples at those rates "
           "in every pixel; over the pixels whose N the plan sized (at n_min a prediction only has to stay below "
