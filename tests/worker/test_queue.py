@@ -311,14 +311,20 @@ def test_retry_requeues_only_missing_tasks(r, store, clock):
     assert q.take(block_ms=0) is None
 
 
-def test_queue_final_runs_once(r, store, clock):
+def two_scheduling_deliveries(r, store, clock):
+    """A one-task pilot committed, and its scheduling task delivered twice (the first's lease
+    lapsed and another worker reclaimed it): (job, its queue, delivery 1, delivery 2)."""
     job = make_job(store, 1)
     q = queue(r, "w1", clock)
     d, _, _ = take_started(q)
     q.commit(d, "pilot", result(0), 1)
     s1 = q.take(block_ms=0)
     q.age_entry(s1, 5000)
-    s2 = queue(r, "w2", clock).reclaim()  # a second delivery of the same scheduling task
+    return job, q, s1, queue(r, "w2", clock).reclaim()
+
+
+def test_queue_final_runs_once(r, store, clock):
+    job, q, s1, s2 = two_scheduling_deliveries(r, store, clock)
     assert q.queue_final(s1, 5, ["f0", "f1"], 99)
     assert not q.queue_final(s2, 5, ["f0", "f1"], 99)
     j = store.get(job)
@@ -331,13 +337,7 @@ def test_queue_final_puts_its_staged_plan_and_specs_in_place_and_a_refused_one_n
     """The plan and the final specs are written staged (service.keys.job_staged), then put in
     place by the guarded script; a refused second delivery's staged hashes are deleted, and the
     first's plan, the pilot's specs and the final specs keep their bytes."""
-    job = make_job(store, 1)
-    q = queue(r, "w1", clock)
-    d, _, _ = take_started(q)
-    q.commit(d, "pilot", result(0), 1)
-    s1 = q.take(block_ms=0)
-    q.age_entry(s1, 5000)
-    s2 = queue(r, "w2", clock).reclaim()
+    job, q, s1, s2 = two_scheduling_deliveries(r, store, clock)
     pilot_specs = r.hgetall(keys.job_tasks(job))
     plan = {"samples": b"\x01" * 1000, "predicted_error": b"0.01"}
     specs = {"f0": b"spec0", "f1": b"spec1"}
