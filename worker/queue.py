@@ -262,8 +262,9 @@ class Queue:
                     pilot_results: int | None = None, *, specs: dict[str, bytes] | None = None,
                     plan: dict[str, bytes] | None = None) -> bool:
         """Commit the scheduling task: write the plan hash and the final tasks' specs (task id ->
-        packed TaskSpec) and queue the final tasks in task_ids' order, exactly once per job; a
-        refused commit (stale delivery, job no longer scheduling) writes nothing. verify: run
+        packed TaskSpec; both staged first, service.keys.job_staged) and queue the final tasks in
+        task_ids' order, exactly once per job; a refused commit (stale delivery, job no longer
+        scheduling) writes nothing (its staged hashes are deleted). verify: run
         the verification task after the last of them (renderer.verify). pilot_results: how many
         pilot results the plan merged; refused unless that is the whole pilot (None: unchecked)."""
         pe = "" if predicted_error is None else repr(float(predicted_error))
@@ -280,13 +281,12 @@ class Queue:
         plain HSETs, for its commit script to put in place or delete; returns the key."""
         key = keys.job_staged(d.job_id, token, name)
         items = list((mapping or {}).items())
-        pipe = self.r.pipeline(transaction=False)
-        pipe.delete(key)
-        for i in range(0, len(items), 256):
-            pipe.hset(key, mapping=dict(items[i:i + 256]))
         if items:
+            pipe = self.r.pipeline(transaction=False)
+            for i in range(0, len(items), 256):
+                pipe.hset(key, mapping=dict(items[i:i + 256]))
             pipe.expire(key, keys.SUBMIT_TTL)
-        pipe.execute()
+            pipe.execute()
         return key
 
     def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int, *,

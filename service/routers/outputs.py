@@ -102,8 +102,8 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks
                        state=job.state)
     stored = stored_check(plan) if job.state == keys.DONE and "var_pixel" in plan else None
     if stored is not None:
-        err = predicted_error_map(merged_sums(store, job, later), *stored, job.spec.job_settings(), w,
-                                  h).reshape(h, w)
+        sums = merged_sums(store, job, later)
+        err = predicted_error_map(sums, *stored, job.spec.job_settings(), w, h).reshape(h, w)
     elif "var_pixel" in plan:
         var = np.maximum(unpack_arrays(plan["var_pixel"])["var_pixel"], 0.0)
         if job.state == keys.DONE:  # a plan hash stored by an older worker
