@@ -13,8 +13,11 @@ from typing import Iterable
 
 import numpy as np
 
+import redis
+
 from renderer.accum import PilotSums, SampleSums
 from renderer.sparse_pilot import compact_rows
+from service import keys
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
 
 _STAGE_RANK = {"p": 0, "f": 1}
@@ -61,6 +64,21 @@ def unpack_result(data: bytes, n_pixels: int) -> tuple[np.ndarray, SampleSums, P
     if any(x.shape[:1] != (n,) for x in parts):
         raise CodecError("result arrays do not match its pixels")
     return pixels, sums, pilot
+
+
+def read_results(r: redis.Redis, job_id: str, stage: str | None = None,
+                 since: int = 0) -> list[tuple[str, bytes]]:
+    """Every committed (task id, result value) of the job; with `stage` ("p" or "f"), only the
+    results of the tasks whose ids start with it, numbered `since` or more: the ids are read
+    first, then those values alone (a tolerance job's image does not read its pilot's results,
+    ~260 MB at 1024^2 for a plain pilot with its ray-tree sums, nor the final ones pack_merged
+    already holds; nor does its verification task, whose plan holds the pilot's values)."""
+    key = keys.job_results(job_id)
+    if stage is None:
+        return [(k.decode(), v) for k, v in r.hgetall(key).items()]
+    ids = [k for k in r.hkeys(key) if k.startswith(stage.encode()) and int(k[1:]) >= since]
+    values = r.hmget(key, ids) if ids else []
+    return [(k.decode(), v) for k, v in zip(ids, values) if v is not None]  # None: deleted meanwhile
 
 
 @dataclass

@@ -13,6 +13,7 @@ import redis
 
 from renderer.scene import Scene, canonical_json, scene_hash
 from service import keys
+from service.assembly import read_results
 from service.jobspec import JobSpec
 from service.scheduling import TaskSpec
 from worker.queue import Clock, Queue
@@ -203,17 +204,8 @@ class JobStore:
         return bool(ok), (old.decode() if old else None)
 
     def results(self, job_id: str, stage: str | None = None, since: int = 0) -> list[tuple[str, bytes]]:
-        """Every committed (task id, result value) of the job; with `stage` ("p" or "f"), only
-        the results of the tasks whose ids start with it, numbered `since` or more: the ids are
-        read first, then those values alone (a tolerance job's image does not read its pilot's
-        results, ~260 MB at 1024^2 for a plain pilot with its ray-tree sums, nor the final ones
-        service.assembly.pack_merged already holds)."""
-        key = keys.job_results(job_id)
-        if stage is None:
-            return [(k.decode(), v) for k, v in self.r.hgetall(key).items()]
-        ids = [k for k in self.r.hkeys(key) if k.startswith(stage.encode()) and int(k[1:]) >= since]
-        values = self.r.hmget(key, ids) if ids else []
-        return [(k.decode(), v) for k, v in zip(ids, values) if v is not None]  # None: deleted meanwhile
+        """The job's committed (task id, result value) pairs (service.assembly.read_results)."""
+        return read_results(self.r, job_id, stage, since)
 
     def plan(self, job_id: str) -> dict[str, bytes]:
         return {k.decode(): v for k, v in self.r.hgetall(keys.job_plan(job_id)).items()}

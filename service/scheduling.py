@@ -170,6 +170,29 @@ def check_fields(sched: "rjob.Schedule") -> dict[str, bytes]:
     return out
 
 
+def pilot_value_fields(pilot: SampleSums) -> dict[str, bytes]:
+    """The plan hash's field for the verification round's pixel values: the merged pilot's sum_rgb
+    and count, all renderer.job.check reads of the pilot, compact or in image order as merged.
+    The round then reads the final results alone: at 1024^2 a plain pilot's results, with their
+    ray-tree sums, are ~260 MB, these 32 bytes a row."""
+    return {"pilot_values": pack_arrays({"sum_rgb": pilot.sum_rgb, "count": pilot.count})}
+
+
+def stored_pilot_values(fields: dict[str, bytes]) -> SampleSums | None:
+    """The pilot's sums as pilot_value_fields stored them (the other fields zeros, never read by
+    the check); None if the hash lacks them (a plan stored by an older worker)."""
+    if "pilot_values" not in fields:
+        return None
+    a = unpack_arrays(fields["pilot_values"])
+    rgb, count = a.get("sum_rgb"), a.get("count")
+    if (rgb is None or count is None or count.ndim != 1 or rgb.shape != (count.shape[0], 3)
+            or rgb.dtype != np.float64 or count.dtype != np.int64):
+        return None
+    sums = SampleSums.zeros(count.shape[0])
+    sums.sum_rgb, sums.count = rgb, count
+    return sums
+
+
 def stored_check(fields: dict[str, bytes]) -> tuple[Plan, np.ndarray] | None:
     """(plan, I) as the scheduling task stored them (check_fields and plan_arrays), the same
     arrays renderer.job.schedule computed; None if the hash lacks them (a plan stored by an older

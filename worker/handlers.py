@@ -17,11 +17,11 @@ from renderer.accum import PilotSums, SampleSums
 from renderer.tasks import longest_first
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
 from service import keys
-from service.assembly import merge_results, pack_merged, pack_result
+from service.assembly import merge_results, pack_merged, pack_result, read_results
 from service.codec import pack_arrays
 from service.jobspec import JobSpec
 from service.scheduling import (FinalPlan, TaskSpec, check_fields, cut_final, first_round_limit, fit_tasks,
-                                plan_final, stored_check, task_limit)
+                                pilot_value_fields, plan_final, stored_check, stored_pilot_values, task_limit)
 from worker.queue import Delivery, Queue
 from worker.scenes import SceneCache
 
@@ -129,6 +129,7 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
         out["levels"] = str(int(plan.schedule.levels))
         out.update(check_fields(plan.schedule))
         pilot = pilot if pilot is not None else SampleSums.zeros(plan.samples.shape[0])
+        out.update(pilot_value_fields(pilot))
         out["summary"] = json.dumps(rjob.summary(plan.schedule, pilot, None, times or {}),
                                     default=lambda v: v.item() if isinstance(v, np.generic) else str(v))
     return out
@@ -203,25 +204,33 @@ def verify(ctx: Context, d: Delivery) -> str:
 
     The plan is the one the scheduling task stored (service.scheduling.stored_check: the same
     arrays renderer.job.schedule computed, which is what gives the verdict the Schedule the local
-    renderer has); a plan hash without them is planned again from the pilot results (the same
-    bytes). A top-up that would take the job over limits.max_rays is not run (the verdict says so);
+    renderer has), with the pilot's values (stored_pilot_values), so only the final results are
+    read; a plan hash without them is planned again from the pilot results (the same bytes). A top-up that would take the job over limits.max_rays is not run (the verdict says so);
     limits.max_spp caps each pixel's top-up (a cap that depends on N alone keeps it unbiased)."""
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)
-    results = [(k.decode(), v) for k, v in ctx.r.hgetall(keys.job_results(d.job_id)).items()]
     job = info.spec.job_settings()
-    stored = stored_check({k.decode(): v for k, v in ctx.r.hgetall(keys.job_plan(d.job_id)).items()})
-    # sums: the final tasks'; pilot: the pilot's camera samples, whose values the round's weights
-    # use; its ray-tree sums only if the plan must be made again
-    merged = merge_results(results, info.n_pixels, include_pilot=False, tree=stored is None,
-                           pilot_rows=sparse_round_rows(info, [k for k, _ in results]))
+    fields = {k.decode(): v for k, v in ctx.r.hgetall(keys.job_plan(d.job_id)).items()}
+    stored = stored_check(fields)
+    # the pilot's camera samples, whose values the round's weights use: the plan's copy of them,
+    # so only the final results are read; or merged from the pilot's results (a plan hash without
+    # them), with its ray-tree sums only if the plan must be made again
+    pilot = stored_pilot_values(fields) if stored is not None else None
+    if pilot is not None:
+        results = read_results(ctx.r, d.job_id, "f")
+        merged = merge_results(results, info.n_pixels, include_pilot=False, pilot=False)
+    else:
+        results = read_results(ctx.r, d.job_id)
+        merged = merge_results(results, info.n_pixels, include_pilot=False, tree=stored is None,
+                               pilot_rows=sparse_round_rows(info, [k for k, _ in results]))
+        pilot = merged.pilot
     if stored is not None:
         plan, I = stored
     else:
         tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-        final_plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)
+        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree)
         plan, I = final_plan.schedule.plan, final_plan.schedule.I
-    verdict = rjob.check(merged.sums, merged.pilot, plan, I, job, info.width, info.height)
+    verdict = rjob.check(merged.sums, pilot, plan, I, job, info.width, info.height)
     extra, limited = verdict.extra, None
     if info.spec.limits.max_spp is not None:
         extra = np.minimum(extra, np.maximum(info.spec.limits.max_spp - verdict.first, 0))

@@ -214,3 +214,28 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
     assert np.array_equal(merged_sums(store, j, later).sum_rgb, every.sum_rgb)
     asyncio.run(later())
     assert unpack_merged(r.get(keys.job_image(job)), n)[1] == j.get("final_total")  # the whole merge now
+
+
+def test_the_verification_task_reads_the_pilots_values_from_the_plan_not_its_results(r, store):
+    """With the pilot's results deleted once the job is scheduled, the verification task (which
+    takes the pilot's values from the plan hash) verdicts and tops up as before: the same top-up,
+    the same image bit for bit as the same job with its pilot results kept."""
+    def run(drop_pilot: bool) -> tuple[str, np.ndarray]:
+        job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=5_000)
+        for _ in range(400):
+            j = store.get(job)
+            if j.state == keys.DONE:
+                break
+            if drop_pilot and j.get("final_total") and j.get("verdict") is None:
+                pilot_ids = [k for k in r.hkeys(keys.job_results(job)) if k.startswith(b"p")]
+                if pilot_ids:
+                    r.hdel(keys.job_results(job), *pilot_ids)
+            assert Worker(r, block_ms=50).run(max_tasks=1) == 1
+        j = store.get(job)
+        assert j.state == keys.DONE, j.get("error")
+        merged = merge_results(store.results(job, "f"), 64, include_pilot=False).sums
+        return j.get("verdict"), merged.image()
+
+    kept, dropped = run(False), run(True)
+    assert json.loads(dropped[0])["extra_camera_samples"] > 0 and dropped[0] == kept[0]
+    assert np.array_equal(dropped[1], kept[1])
