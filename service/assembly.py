@@ -100,7 +100,8 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     include_pilot: whether the pilot's samples count in the image. True for uniform jobs (their N
     does not depend on the pilot); False for tolerance jobs, whose N does, so pilot samples would
     bias the image (renderer/job.py: the pilot is for statistics only).
-    image / pilot: which parts to merge (the other stays zeros / None): the scheduling stage needs
+    image / pilot: which parts to merge (the other is empty, zero rows: at 1024^2 allocating and
+    zeroing the unused part's 143 MB took the scheduling task ~0.4 s): the scheduling stage needs
     only the pilot's sums and tree, an image only its sums. A result no wanted part uses is not
     even decoded: a tolerance job's image skips its pilot results (3/4 of the bytes, 2/3 of the
     merge's CPU on bench/farm_scaling.py's job). tree: whether the pilot part includes its ray-tree
@@ -109,8 +110,8 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     not every pixel: the sparse round's compact sums (renderer.sparse_pilot.is_compact), each
     pilot result's pixels among them. into: image sums of the results before these to go on
     merging into (updated in place; the same bytes as merging them all from zeros)."""
-    m = Merged(into if into is not None else SampleSums.zeros(n_pixels),
-               SampleSums.zeros(n_pixels if pilot_rows is None else pilot_rows.size), None, 0)
+    m = Merged(into if into is not None else SampleSums.zeros(n_pixels if image else 0),
+               SampleSums.zeros((n_pixels if pilot_rows is None else pilot_rows.size) if pilot else 0), None, 0)
     for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
         is_pilot = tid.startswith("p")
         into_image = image and (include_pilot or not is_pilot)
