@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
-
 import redis
 
 from renderer.accum import PilotSums, SampleSums

@@ -128,8 +128,9 @@ def plan_arrays(plan: FinalPlan, pilot: SampleSums | None = None,
         out["var_pixel"] = pack_arrays({"var_pixel": np.asarray(plan.schedule.plan.var_pixel, np.float64)})
         out["levels"] = str(int(plan.schedule.levels))
         out.update(check_fields(plan.schedule))
+        if pilot is not None:  # without them the verification task merges the pilot's results
+            out.update(pilot_value_fields(pilot))
         pilot = pilot if pilot is not None else SampleSums.zeros(plan.samples.shape[0])
-        out.update(pilot_value_fields(pilot))
         out["summary"] = json.dumps(rjob.summary(plan.schedule, pilot, None, times or {}),
                                     default=lambda v: v.item() if isinstance(v, np.generic) else str(v))
     return out
@@ -162,8 +163,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)  # the job's state: START has just read it
     t0 = time.perf_counter()
-    results = ctx.r.hgetall(keys.job_results(d.job_id))
-    pilot_results = [(k.decode(), v) for k, v in results.items() if k.startswith(b"p")]
+    pilot_results = read_results(ctx.r, d.job_id, "p")
     merged = merge_results(pilot_results, info.n_pixels, image=False,  # the plan needs only the pilot's
                            pilot_rows=sparse_round_rows(info, [k for k, _ in pilot_results]))
     if info.spec.tolerance is not None:
@@ -205,7 +205,8 @@ def verify(ctx: Context, d: Delivery) -> str:
     The plan is the one the scheduling task stored (service.scheduling.stored_check: the same
     arrays renderer.job.schedule computed, which is what gives the verdict the Schedule the local
     renderer has), with the pilot's values (stored_pilot_values), so only the final results are
-    read; a plan hash without them is planned again from the pilot results (the same bytes). A top-up that would take the job over limits.max_rays is not run (the verdict says so);
+    read; a plan hash without them is planned again from the pilot results (the same bytes). A
+    top-up that would take the job over limits.max_rays is not run (the verdict says so);
     limits.max_spp caps each pixel's top-up (a cap that depends on N alone keeps it unbiased)."""
     info = ctx.job(d.job_id)
     ctx.checkpoint(d, False)

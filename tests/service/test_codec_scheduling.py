@@ -206,6 +206,12 @@ def test_tolerance_plan_and_cut_are_the_renderers():
     # a hash without them (a plan stored by an older worker): the verification plans again
     del fields["plan_meta"]
     assert stored_check(fields) is None
+    # the pilot's values the verification task reads instead of the pilot's results, to the bit;
+    # none stored when the caller gave no pilot (the task then merges the pilot's results)
+    from service.scheduling import stored_pilot_values
+    assert "pilot_values" not in fields
+    back = stored_pilot_values(plan_arrays(plan, sums))
+    assert np.array_equal(back.sum_rgb, sums.sum_rgb) and np.array_equal(back.count, sums.count)
 
 
 def test_a_result_from_a_worker_before_the_sample_halves_still_merges():
