@@ -19,8 +19,11 @@ the same N everywhere) under the same T:
                and unclamped: the best N for those rates (Cauchy-Schwarz), so never below planner;
   allocation   the same at rates 1 (what per-pixel N alone buys);
   optimal      the same at the rates minimising Var_T x C_T in every pixel (renderer.rates.
-               optimal_rates on T, within the rate clamps): the allocation's total cost is
-               (sum_p sqrt(w_p V_p C_p))^2 / tau, so no rates do better under the model. The plan's
+               optimal_rates on T, within the rate clamps, for independent children; then r_1
+               searched again on a grid with the first split's children stratified, as the
+               tracer draws them: Scorer.strata_rates): the allocation's total cost is
+               (sum_p sqrt(w_p V_p C_p))^2 / tau, so no rates do better under the model (up to
+               that search: the other levels' rates are the independent children's optimum). The plan's
                own rates differ where its integer N leaves slack (n_min, rounding up): there it
                re-optimises them to the cheapest at that N (renderer.rates.cheapest_rates), which
                on the low mountain is 96% of the pixels (128^2: planner 1.42, optimal 1.62);
@@ -68,6 +71,11 @@ def widen(rates: np.ndarray, L: int) -> np.ndarray:
     return out
 
 
+# r_1 values the strata's rate search tries (renderer.rates' clamps [0.05, 20]): every 0.05
+# below 1 (roulette), every 0.25 above
+STRATA_GRID = np.concatenate([np.arange(0.05, 1.0, 0.05), np.arange(1.0, 20.0 + 1e-9, 0.25)])
+
+
 class Scorer:
     """relMSE and rays of a plan under the true statistics T (n pixels, L levels)."""
 
@@ -77,7 +85,7 @@ class Scorer:
 
     def __call__(self, rates: np.ndarray, N: np.ndarray) -> tuple[float, float]:
         T, r = self.T, widen(rates, self.L)
-        v = variance(T.V0, T.Vs, T.Hs, T.p, r)
+        v = variance(T.V0, T.Vs, T.Hs, T.p, r, T.B)
         return (float(np.mean(v / N / (T.I ** 2 + self.eps))),
                 float(np.sum(N * cost(T.t, T.p, r))))
 
@@ -94,12 +102,26 @@ class Scorer:
         sqrt(w_p / c_p), w the relMSE-weighted variance, c the cost in rays (any scale: the
         efficiency does not depend on it); a pixel with w = 0 gets ~no samples."""
         T, r = self.T, widen(rates, self.L)
-        w = variance(T.V0, T.Vs, T.Hs, T.p, r) / (T.I ** 2 + self.eps)
+        w = variance(T.V0, T.Vs, T.Hs, T.p, r, T.B) / (T.I ** 2 + self.eps)
         c = cost(T.t, T.p, r)
         return self.efficiency(rates, np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300)
 
     def allocation_only(self) -> float:
         return self.continuous(np.ones((self.T.V0.size, self.L)))
+
+    def strata_rates(self, rates: np.ndarray, grid: np.ndarray = STRATA_GRID) -> np.ndarray:
+        """rates with r_1 re-searched per pixel on `grid` for the least Var[F] x C with the
+        first split's children stratified (renderer.rates optimises for independent ones, of
+        which the strata then lower the variance; the other levels' rates are kept)."""
+        T, r = self.T, widen(rates, self.L).copy()
+        best, best_r = np.full(r.shape[0], np.inf), r[:, 0].copy()
+        for g in grid:
+            r[:, 0] = g
+            score = variance(T.V0, T.Vs, T.Hs, T.p, r, T.B) * cost(T.t, T.p, r)
+            better = score < best
+            best[better], best_r[better] = score[better], g
+        r[:, 0] = best_r
+        return r
 
 
 def truth(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp: int):
@@ -122,7 +144,7 @@ def _gains(score: Scorer, best, rate_settings: RateSettings = RateSettings()) ->
     g = {"planner_gain": score.efficiency(best.rates, best.N) / u,
          "continuous_gain": score.continuous(best.rates) / u,
          "allocation_only_gain": score.allocation_only() / u,
-         "optimal_rates_gain": score.continuous(optimal_rates(score.T, rate_settings)) / u}
+         "optimal_rates_gain": score.continuous(score.strata_rates(optimal_rates(score.T, rate_settings))) / u}
     g = {k: round(v, 3) for k, v in g.items()}
     g["bound_gain"] = max(g.values())
     return {"levels": score.L, **g}

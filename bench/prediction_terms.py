@@ -56,7 +56,7 @@ def measured(scene, rates, spp, seed, trace):
 
 
 def predict(s, r):
-    return variance(s.V0, s.Vs, s.Hs, s.p, r)
+    return variance(s.V0, s.Vs, s.Hs, s.p, r, s.B)
 
 
 def main() -> None:
@@ -94,9 +94,10 @@ def main() -> None:
                 continue
             swaps = []
             for key in ("V0", "Vs", "Hs", "p"):
-                mix = {f: getattr(est, f) for f in ("V0", "Vs", "Hs", "p")}
+                mix = {f: getattr(est, f) for f in ("V0", "Vs", "Hs", "p", "B")}
                 mix[key] = getattr(tru, key)
-                swaps.append(variance(mix["V0"], mix["Vs"], mix["Hs"], mix["p"], pl.rates)[k].sum() / vm[k].sum())
+                swaps.append(variance(mix["V0"], mix["Vs"], mix["Hs"], mix["p"], pl.rates, mix["B"])[k].sum()
+                             / vm[k].sum())
             live = k & (vp > 0)
             print(f"{name:13s} {k.mean():6.3f}  {np.mean(vm[k] / pl.N[k] / pl.tau[k]):11.3f}  "
                   f"{vp[k].sum() / vm[k].sum():9.3f}  {vt[k].sum() / vm[k].sum():10.3f}  "

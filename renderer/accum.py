@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .accum_kernels import merge_pilot, merge_samples, relmse_per_sample_into, rgb_variance_into
+from .strata import K_MODEL
 
 
 @dataclass
@@ -147,6 +148,9 @@ class PilotSums:
       n_int[:, i]   number of i-th intersections that spawned children
       n_par[:, i]   number of level-(i-1) rays (the parents: p_i = n_int / n_par)
       rays[:, i]    rays cast at level i (continuation + shadow rays), for the cost model
+    pair_sum (n, K_MODEL - 1): over the first intersections u, column k - 2 sums u's mean over its
+      sibling pairs of Z_a Z_b (g_k - 1), whose mean estimates the covariance D(k) of two of k
+      stratified children (renderer.strata; renderer.tree_kernels.strata_pairs)
     Column 0: rays[:, 0] = camera rays; the other level-0 entries are unused (S_0 comes from the
     camera samples' own Welford accumulators in SampleSums).
     """
@@ -156,6 +160,7 @@ class PilotSums:
     n_int: np.ndarray
     n_par: np.ndarray
     rays: np.ndarray
+    pair_sum: np.ndarray
 
     @classmethod
     def zeros(cls, n: int, levels: int) -> "PilotSums":
@@ -166,6 +171,7 @@ class PilotSums:
             n_int=np.zeros(shape, np.int64),
             n_par=np.zeros(shape, np.int64),
             rays=np.zeros(shape, np.int64),
+            pair_sum=np.zeros((n, K_MODEL - 1)),
         )
 
     @property
@@ -185,7 +191,7 @@ _SAMPLE_DTYPES = {"count": np.int64, "mean": np.float64, "m2": np.float64, "sum_
                   "sum2_rgb": np.float64, "rays": np.int64, "odd_sum_rgb": np.float64, "odd_sum2_rgb": np.float64,
                   "odd_count": np.int64}  # in merge_samples' argument order
 _PILOT_DTYPES = {"s2_sum": np.float64, "h_sum": np.float64, "n_int": np.int64, "n_par": np.int64,
-                 "rays": np.int64}  # in merge_pilot's argument order
+                 "rays": np.int64, "pair_sum": np.float64}  # in merge_pilot's argument order
 
 
 def _kernel_ready(idx, into, other, dtypes: dict) -> bool:

@@ -41,10 +41,11 @@ def merge_samples(idx, count, mean, m2, sum_rgb, sum2_rgb, rays, odd_sum_rgb, od
 
 
 @njit(cache=True, nogil=True)
-def merge_pilot(idx, s2_sum, h_sum, n_int, n_par, rays, o_s2_sum, o_h_sum, o_n_int, o_n_par, o_rays):
-    """Add a renderer.accum.PilotSums' fields (n rows, L + 1 columns) into rows idx (n,) of the
-    others (no repeats in idx), in one pass; False, with nothing changed, if an id is outside
-    [0, rows)."""
+def merge_pilot(idx, s2_sum, h_sum, n_int, n_par, rays, pair_sum, o_s2_sum, o_h_sum, o_n_int, o_n_par, o_rays,
+                o_pair_sum):
+    """Add a renderer.accum.PilotSums' fields (n rows; L + 1 columns, pair_sum K_MODEL - 1) into
+    rows idx (n,) of the others (no repeats in idx), in one pass; False, with nothing changed, if
+    an id is outside [0, rows)."""
     if not _in_range(idx, s2_sum.shape[0]):
         return False
     for i in range(idx.shape[0]):
@@ -55,6 +56,8 @@ def merge_pilot(idx, s2_sum, h_sum, n_int, n_par, rays, o_s2_sum, o_h_sum, o_n_i
             n_int[p, c] += o_n_int[i, c]
             n_par[p, c] += o_n_par[i, c]
             rays[p, c] += o_rays[i, c]
+        for c in range(o_pair_sum.shape[1]):
+            pair_sum[p, c] += o_pair_sum[i, c]
     return True
 
 

@@ -227,7 +227,7 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     rates = optimal_rates(stats, rate_settings)
     # the variance N is sized for: the prediction times the pilot-noise correction
     jf = jensen_factor(stats) if budget.jensen else np.ones_like(stats.V0)
-    var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
+    var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
     c = cost(stats.t, stats.p, rates)
     # a tolerance so small that its square underflows still asks for n_max, not 0/0
     tau = np.maximum(variance_targets(stats, tolerance, var, c, budget), np.finfo(float).tiny)
@@ -249,8 +249,13 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         rates = cheapest_rates(stats, np.where(low, N * tau, 0.0) / jf, rates, rate_settings)
         rates = tightened_rates(stats, np.where(slack & ~low, N * tau, 0.0) / jf, rates,
                                 rate_settings)
-        var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates) * jf
+        var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
         c = cost(stats.t, stats.p, rates)
+        if stats.B is not None:
+            # the searches lowered the rates to meet the targets for independent children; where
+            # the pilot's estimate of what the strata remove came out negative (its noise, as
+            # unbiased estimates must), the stratified variance can be above them: N follows it
+            N = np.maximum(N, samples_for(var, tau, budget))
     var_pixel = var / N
     result = Plan(
         rates=rates, N=N, tau=tau, var_sample=var / jf, var_pixel=var_pixel, cost_sample=c,

@@ -39,6 +39,7 @@ import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
 from renderer.pooling import Shrinker, kish_hits
+from renderer.strata import K_MODEL
 from renderer.variance import running_product
 from renderer.workpool import run_all, threads_for
 
@@ -76,6 +77,11 @@ class LevelStats:
     # (n,) nonzero pilot camera samples (Kish count, renderer.pooling.kish_hits): what the
     # moments rest on; a pilot whose whole image saw only a few is too small for any pooling
     hits: np.ndarray | None = None
+    # (n, K_MODEL - 1) B_1(k), k = 2..K_MODEL (column k - 2): the between-cell variance of a
+    # level-1 ray's expected value over k strata (renderer.strata), per first intersection like
+    # Vs[:, 0]; what a split into k stratified children removes (renderer.variance.
+    # strata_reduction). None: the children are independent
+    B: np.ndarray | None = None
 
     @property
     def levels(self) -> int:
@@ -244,6 +250,12 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         pieces[("E", i)] = lambda i=i, n_int=n_int: shrink(pilot.h_sum[:, i], n_int, rare=True)[0]
         pieces[("p", i)] = lambda i=i, n_int=n_int: shrink(n_int, pilot.n_par[:, i])[0]
         pieces[("t", i)] = lambda i=i, n_int=n_int: shrink(pilot.rays[:, i], n_int * m[:, i - 1])[0]
+    n_first = pilot.n_int[:, 1].astype(np.float64) if L else None
+    for k in range(2, K_MODEL + 1) if L else ():
+        # D(k): the covariance of two of k stratified children, from the pilot's independent
+        # sibling pairs (renderer.tree_kernels.strata_pairs), pooled as S_1 is but without
+        # borrowed hits (measured: the same predictions on both test scenes, for less time)
+        pieces[("D", k)] = lambda k=k: shrink(pilot.pair_sum[:, k - 2], n_first)[0]
     # the hit-pooled (rare) ones take longest: first, so the threads finish together
     rare = {"S0_rare", *((x, i) for x in "SE" for i in range(1, L + 1))}
     order = sorted(pieces, key=lambda k: k not in rare)
@@ -272,12 +284,22 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
     rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
+    # B(k) = -(k - 1) D(k) (a stratified pair's covariance is minus the between-cell variance
+    # over k - 1). Not clipped at 0, although B >= 0: where the strata remove nothing the
+    # estimates must average to 0, and clipped they would credit a reduction there (Cornell
+    # 24^2, clipped: a 10% reduction predicted per pixel, median, where the strata removed 1%);
+    # renderer.variance clips where it uses them
+    B = None
+    if L:
+        B = np.empty((n, K_MODEL - 1))
+        for k in range(2, K_MODEL + 1):
+            B[:, k - 2] = -(k - 1.0) * got[("D", k)]
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
                        dof=_effective_dof(count - 1.0, settings.camera_prior_samples),
-                       I_low=I_low, hits=hits,
+                       I_low=I_low, hits=hits, B=B,
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
-    for name in ("V0", "Vs", "Hs", "p", "t", "I"):
+    for name in ("V0", "Vs", "Hs", "p", "t", "I") + (("B",) if L else ()):
         if not np.all(np.isfinite(getattr(stats, name))):
             raise FloatingPointError(f"non-finite {name} from the pilot sums")
     return stats

@@ -7,6 +7,10 @@ carries its own next-event light sample: NEE is split and roulette-d with the co
 rate levels. Where the classic roulette acts (beyond them), the vertex's NEE comes first and
 belongs to the vertex's own ray, as in Mitsuba's `path`: the roulette ends only the continuation.
 
+Where the first intersection splits into K >= 2 children outside the pilot (`strata`), child j's
+direction pair goes into cell j of K equal-area cells (renderer.strata): the sum of the K keeps
+its expectation and loses the between-cell variance (renderer.variance.strata_reduction).
+
 A ray's value e is in pixel units with the path throughput T included but *not* the 1/r weights:
 so Z = e + (1/r) sum(children's Z) is exactly the Z of method.md. Expanding that recursion, the
 camera sample's estimate is F = sum over its rays of w * e with w the product of 1/r over the
@@ -52,6 +56,7 @@ from numba import int64, njit, uint64
 from .compiled import ENV_CONSTANT, ENV_SKY
 from .rng import DIM_LIGHT_PICK, DIM_LIGHT_UV, DIM_SPLIT
 from .rng import child_key, key_pair, uniform, uniform_pair
+from .strata import shape, to_cell_of
 from .sampling import INV_PI, PI, cone_direction, cosine_hemisphere, power_heuristic, triangle_point
 
 MAX_CHILDREN = 64  # hard cap on rays spawned at one intersection (breadth guard; the rate solver stays below)
@@ -92,7 +97,7 @@ def _pick_emitter(cdf, u):
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, keys, keep_e, e, f_est,
-                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, nee, geo, env, K, r_out,
+                 slot_of_root, rates, n_rate_levels, max_depth, rr_depth, nee, strata, geo, env, K, r_out,
                  c_org, c_dir, c_key, c_thr, c_wrr, c_wt, c_pdf, c_root, c_parent, c_e,
                  sh_o, sh_d, sh_t, sh_owner, sh_val, rays_of_root, state):
     """Shade the hits of the n level-`level` rays and spawn their children, in one pass.
@@ -101,7 +106,8 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
          w_rr (n,) product of 1/q of the classic roulette so far, wt (n,) product of 1/r over the
          ray's ancestors, bsdf_pdf (n,) solid-angle pdf the ray's direction was sampled with
          (0: no MIS, e.g. camera rays), root (n,) i32 camera sample of the ray, keys (n,) u64,
-         slot_of_root (S,) i32 pixel slot, rates (slots, L) f64.
+         slot_of_root (S,) i32 pixel slot, rates (slots, L) f64; strata: the first
+         intersection's split children in strata (final tasks; a pilot's stay independent).
     In/out: f_est (S,3) camera-sample estimates: wt * (emission or sky found here) is added at
          the ray's root. keep_e (pilot tasks): e (n,3), the ray's own radiance (NEE already in),
          gets it too (unweighted), and K (n,) i32 children, r_out (n,) rate used (the 1/r weight)
@@ -146,6 +152,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
     sh_cap = uint64(sh_owner.shape[0])
     first = uint64(state[1])
     n_sh = uint64(state[2])
+    strat_first = strata and level == 0
     for k0 in range(state[0], n):
         k = uint64(k0)
         kk = uint64(0)
@@ -250,6 +257,11 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                 wrr *= inv_r
         key = keys[k]
         sh_first = n_sh
+        # the first intersection's split puts its children's directions in strata (renderer.strata)
+        strat = strat_first and kk >= uint64(2)
+        s_q, s_rem = int64(0), int64(0)
+        if strat:
+            s_rows, s_q, s_rem = shape(int64(kk))
         for j in range(n_loop):
             c = first + j
             kc = child_key(key, j)
@@ -262,6 +274,8 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
                 c_wt[c] = c_weight
                 c_thr[c, 0], c_thr[c, 1], c_thr[c, 2] = tr, tg, tb
                 du, dv = key_pair(kc)  # the child's direction is its own pair, DIM_SELF
+                if strat:
+                    du, dv = to_cell_of(int64(kk), s_q, s_rem, int64(j), du, dv)
                 cx, cy, cz, cos_t = cosine_hemisphere(du, dv, nx, ny, nz)
                 c_org[c, 0], c_org[c, 1], c_org[c, 2] = sx, sy, sz
                 c_dir[c, 0], c_dir[c, 1], c_dir[c, 2] = cx, cy, cz

@@ -34,7 +34,7 @@ from .compiled import ENV_SKY, CompiledScene
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
 from .wavefront_kernels import render_chunks
 from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
-                           reduce_children)
+                           reduce_children, strata_pairs)
 
 STREAM_FINAL = 0  # random stream of final samples
 STREAM_PILOT = 1  # pilot samples are independent of final ones with the same indices
@@ -51,6 +51,10 @@ class TraceSettings:
     max_depth: int = 8  # Mitsuba semantics: path segments counting the camera ray (8 = up to 7 bounces)
     rr_depth: int = 5  # first intersection where the classic roulette may act (beyond the rate levels)
     nee: bool = True  # next-event estimation with MIS (power heuristic); False = pure path tracing
+    # the first intersection's split children's directions in strata, one per cell
+    # (renderer.strata). Pilot tasks keep independent children, whose sibling pairs measure
+    # what the strata remove (renderer.variance.strata_reduction)
+    split_strata: bool = True
     chunk_rays: int = CHUNK_RAYS
 
 
@@ -198,7 +202,7 @@ def render_task(scene: CompiledScene, pixels: np.ndarray, sample_start: np.ndarr
 
 # the pilot statistics' arrays where a task collects none (the kernel's argument types are fixed)
 _NO_PILOT = (np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((0, 1), np.int64), np.zeros((0, 1), np.int64),
-             np.zeros((0, 1), np.int64))
+             np.zeros((0, 1), np.int64), np.zeros((0, 1)))
 
 
 def _render_task_fused(scene, fused, geo, env, pixels, sample_start, sample_count, rates, seed, stream, settings,
@@ -213,11 +217,11 @@ def _render_task_fused(scene, fused, geo, env, pixels, sample_start, sample_coun
     a, b, s = render_chunks(fused[0], fused[1], fused[2], cam_args, np.uint64(seed), np.uint64(stream),
                             pixels, sample_start, sample_count, int(settings.chunk_rays),
                             cur.arrays(), nxt.arrays(), sc.arrays(), rates, settings.max_depth, settings.rr_depth,
-                            settings.nee, geo, env,
+                            settings.nee, settings.split_strata, geo, env,
                             (sums.sum_rgb, sums.sum2_rgb, sums.count, sums.mean, sums.m2, sums.rays,
                              sums.odd_sum_rgb, sums.odd_sum2_rgb, sums.odd_count),
                             psums is not None, _NO_PILOT if psums is None else
-                            (psums.s2_sum, psums.h_sum, psums.n_int, psums.n_par, psums.rays))
+                            (psums.s2_sum, psums.h_sum, psums.n_int, psums.n_par, psums.rays, psums.pair_sum))
     cur.adopt(a)
     nxt.adopt(b)
     sc.adopt(s)
@@ -319,7 +323,7 @@ def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream
     rays_of_root = np.ones(S, np.int64)
     if psums is not None:
         count_per_slot(cur.root[:S], slot_of_root, psums.rays, 0, 1)
-    levels = []  # pilot only, per level: (parent, e, K, r, root) for the backward pass
+    levels = []  # pilot only, per level: (parent, e, K, r, root, key) for the backward pass
     n = S
     level = 0
     state = np.zeros(3, np.int64)  # level_kernel's progress: (parent, children, shadow rays)
@@ -330,7 +334,8 @@ def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream
         state[:] = 0
         while not level_kernel(level, n, cur.org, cur.dir, prim, cur.thr, cur.w_rr, cur.wt, cur.pdf, cur.root,
                                cur.key, keep_e, cur.e, f_est, slot_of_root, rates, L, settings.max_depth,
-                               settings.rr_depth, settings.nee, geo, env, sc.K, sc.r,
+                               settings.rr_depth, settings.nee,
+                               settings.split_strata and not keep_e, geo, env, sc.K, sc.r,
                                nxt.org, nxt.dir, nxt.key, nxt.thr, nxt.w_rr, nxt.wt, nxt.pdf, nxt.root,
                                nxt.parent, nxt.e, sc.sh_o, sc.sh_d, sc.sh_t, sc.sh_owner, sc.sh_val,
                                rays_of_root, state):
@@ -343,7 +348,7 @@ def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream
                           keep_e, nxt.e, cur.e)
         if psums is not None:
             levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
-                           cur.root[:n].copy()))
+                           cur.root[:n].copy(), cur.key[:n].copy()))
             if level + 1 <= L:
                 count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
             count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level + 1, L), 1)
@@ -366,11 +371,14 @@ def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream
 
 def _pilot_backward(levels, slot_of_root, L: int, psums: PilotSums) -> None:
     """Fold the ray tree up from the deepest level (Z = e + csum / r) to get the per-intersection
-    statistics of method.md (g); the estimates F themselves were summed on the way down."""
+    statistics of method.md (g), and the first intersections' sibling pairs' (renderer.strata);
+    the estimates F themselves were summed on the way down."""
     z = levels[-1][1]
     for lev in range(len(levels) - 1, 0, -1):
-        par_parent, par_e, par_K, par_r, par_root = levels[lev - 1]
+        par_parent, par_e, par_K, par_r, par_root, _ = levels[lev - 1]
         csum, s1, s2 = reduce_children(levels[lev][0], z, par_e.shape[0])
         if lev <= L:
             pilot_level(lev, par_K, s1, s2, par_root, slot_of_root, psums.s2_sum, psums.h_sum, psums.n_int)
+        if lev == 1 and L >= 1:
+            strata_pairs(levels[1][0], levels[1][5], z, par_K, par_root, slot_of_root, psums.pair_sum)
         z = combine_level(par_e, par_K, par_r, csum)

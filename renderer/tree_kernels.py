@@ -10,6 +10,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .rng import key_pair
+from .strata import K_MODEL, cell_of_shaped, shape
+
+MAX_CHILDREN_PAIRS = 64  # children of one intersection the pair statistics take (the pilot spawns 2-3)
+
 
 @njit(cache=True, nogil=True)
 def reduce_children(parent, z, n_parents):
@@ -106,3 +111,59 @@ def accumulate_samples(z0, slot_of_root, rays_of_root, odd_of_root, sum_rgb, sum
         mean[slot] += delta / count[slot]
         m2[slot] += delta * (f - mean[slot])
         rays[slot] += rays_of_root[s]
+
+
+@njit(cache=True, nogil=True)
+def strata_pairs(parent, keys, z, K, root, slot_of_root, pair_sum):
+    """Add, per first intersection with K >= 2 independent children, the mean over its sibling
+    pairs (a, b) of -(Z_a - Z_b)^2 (g_k(a, b) - 1) / 2 for every k = 2..K_MODEL into
+    pair_sum[slot, k - 2]: an unbiased estimate of D(k) = Cov(Z_a, Z_b) of two of k stratified
+    children (renderer.strata, renderer.variance.strata_reduction).
+
+    g_k = k / (k - 1) where a and b lie in different cells of k (their directions' uniform pairs,
+    DIM_SELF), else 0: the density of a stratified pair relative to an independent one.
+    parent (c,) i32 each child's parent row (children parent-major), keys (c,) u64 the
+    children's keys, z (c, 3) their values Z (RGB; the scalar is the mean), K (n,) i32 each
+    parent's children, root (n,) i32 the parents' camera samples; pair_sum (slots, K_MODEL - 1).
+    """
+    c = 0
+    nc = parent.shape[0]
+    du = np.empty(MAX_CHILDREN_PAIRS)
+    dv = np.empty(MAX_CHILDREN_PAIRS)
+    zs = np.empty(MAX_CHILDREN_PAIRS)
+    acc = np.empty(K_MODEL + 1)
+    rows = np.empty(K_MODEL + 1, np.int64)
+    qs = np.empty(K_MODEL + 1, np.int64)
+    rems = np.empty(K_MODEL + 1, np.int64)
+    for k in range(2, K_MODEL + 1):
+        rows[k], qs[k], rems[k] = shape(k)
+    while c < nc:
+        p = parent[c]
+        m = K[p]
+        if m < 2 or m > MAX_CHILDREN_PAIRS:
+            c += max(m, 1)
+            continue
+        for j in range(m):
+            du[j], dv[j] = key_pair(keys[c + j])
+            zs[j] = (z[c + j, 0] + z[c + j, 1] + z[c + j, 2]) / 3.0
+        acc[:] = 0.0
+        for a in range(m):
+            for b in range(a + 1, m):
+                # -(Z_a - Z_b)^2 / 2 in place of Z_a Z_b: the same expectation against g - 1 (the
+                # squares' terms vanish, E[g | a] = 1), but its noise scales with the children's
+                # spread, not with their squared mean (which swamped the signal on a sky)
+                dz = zs[a] - zs[b]
+                zz = -0.5 * dz * dz
+                if zz == 0.0:
+                    continue
+                for k in range(2, K_MODEL + 1):
+                    R, q, rem = rows[k], qs[k], rems[k]
+                    if cell_of_shaped(k, R, q, rem, du[a], dv[a]) != cell_of_shaped(k, R, q, rem, du[b], dv[b]):
+                        acc[k] += zz / (k - 1.0)  # g - 1 = 1 / (k - 1)
+                    else:
+                        acc[k] -= zz  # g - 1 = -1
+        slot = slot_of_root[root[p]]
+        pairs = m * (m - 1) / 2.0
+        for k in range(2, K_MODEL + 1):
+            pair_sum[slot, k - 2] += acc[k] / pairs
+        c += m

@@ -7,6 +7,9 @@ weights their sum by 1/r_i (r_i < 1 is Russian roulette, floor = 0):
     Var[F](r) = V_0 + sum_{i=1}^{L} P_i (V_i* + kappa_i H*_{i-1}) / R_i
     kappa_i   = fr_i (1 - fr_i) / r_i,   fr_i = frac(r_i) (= r_i for r_i < 1, so kappa = 1 - q for RR)
     C(r)      = t_0 + sum_{i=1}^{L} t_i R_i P_i
+
+With the first intersection's split children stratified (renderer.strata), V_1* - beta(r_1) takes
+V_1*'s place, beta the between-cell variance the strata remove (strata_reduction).
     R_i = r_1 ... r_i,  P_i = p_1 ... p_i
 
 Shapes: n pixels, L levels. V0 (n,); Vs, Hs, p, r (n, L) with column i-1 for level i; t (n, L+1) with
@@ -52,12 +55,44 @@ def survival(p: np.ndarray) -> np.ndarray:
     return running_product(p)
 
 
+def strata_reduction(B: np.ndarray, r1: np.ndarray, V1: np.ndarray) -> np.ndarray:
+    """beta(r_1) = E_K[K B(K)] / r_1, (n,): what stratifying the first intersection's K children
+    removes from V_1* (renderer.strata). B (n, K_MODEL - 1): the pilot's estimates of the
+    between-cell variance B(k) of k = 2..K_MODEL cells (column k - 2), each clipped to
+    [-V1 / (k - 1), V1]: B >= 0 in truth, but its unbiased estimate goes negative where the strata
+    remove little (renderer.pilot), and the clip bounds that noise (beta >= -V1); B(0) = B(1) =
+    0, and a split of more than K_MODEL children is credited with B(K_MODEL) (finer cells remove
+    at least that much, so the prediction errs high). K = floor(r_1) + Bernoulli(frac(r_1))."""
+    r1 = np.asarray(r1, np.float64)
+    V1 = np.asarray(V1, np.float64)
+    kmax = B.shape[1] + 1
+    k_minus_1 = np.arange(1.0, kmax)
+    B = np.clip(np.asarray(B, np.float64), -V1[:, None] / k_minus_1, V1[:, None])
+    lo = np.floor(r1)
+    fr = r1 - lo
+
+    def kb(k):  # K B(K) for integer-valued k (n,)
+        col = np.clip(k, 2, kmax).astype(np.int64) - 2
+        b = np.take_along_axis(B, col[:, None], axis=1)[:, 0]
+        return np.where(k >= 2, k * b, 0.0)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        beta = ((1.0 - fr) * kb(lo) + fr * kb(lo + 1.0)) / r1
+    return np.where(r1 >= 1.0, beta, 0.0)
+
+
 def variance(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray,
-             r: np.ndarray) -> np.ndarray:
-    """Var[F] of one camera sample at rates r, shape (n,) (squared pixel units)."""
+             r: np.ndarray, B: np.ndarray | None = None) -> np.ndarray:
+    """Var[F] of one camera sample at rates r, shape (n,) (squared pixel units); B (n, K_MODEL
+    - 1): the first intersection's between-cell variances (strata_reduction) where its split
+    children are stratified, None where they are independent."""
     r = np.asarray(r, dtype=np.float64)
     R = running_product(r)
-    terms = survival(p) * (np.asarray(Vs, np.float64) + kappa(r) * np.asarray(Hs, np.float64)) / R
+    Vs = np.asarray(Vs, np.float64)
+    if B is not None and Vs.shape[-1]:
+        Vs = Vs.copy()
+        Vs[:, 0] -= strata_reduction(B, r[:, 0], Vs[:, 0])
+    terms = survival(p) * (Vs + kappa(r) * np.asarray(Hs, np.float64)) / R
     return np.asarray(V0, dtype=np.float64) + terms.sum(axis=-1)
 
 

@@ -32,7 +32,7 @@ from .chunk_kernels import chunk_pieces, expected_breadth
 from .embree_packets import intersect_packets, occluded_packets
 from .shade_kernels import MAX_CHILDREN, apply_shadows, level_kernel
 from .tree_kernels import (accumulate_samples, combine_level, count_per_slot, count_shadow_rays, pilot_level,
-                           reduce_children)
+                           reduce_children, strata_pairs)
 
 BACKEND_PACKETS = 0  # Embree's 8-ray packets; `handle` is the committed scene
 BACKEND_BRUTE = 1  # every triangle against every ray; `rows` is brute_kernels.triangle_rows
@@ -72,7 +72,7 @@ def _occluded(backend, handle, rows, org, d, tmax, out):
 
 @njit(cache=True, nogil=True)
 def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, rates, max_depth, rr_depth, nee,
-                 geo, env, rays_of_root, pilot, psums):
+                 strata, geo, env, rays_of_root, pilot, psums):
     """Trace the n camera rays in set a (first n rows; thr, w_rr, wt, pdf, root filled, and for
     a pilot parent -1 and e 0) to the end of their paths, adding to f_est (S,3) and
     rays_of_root (S,) as renderer.tracer does; pilot: also its statistics into psums = PilotSums'
@@ -87,10 +87,11 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
     """
     cur, nxt = a, b
     L = rates.shape[1]
+    split = strata and not pilot  # the pilot's children stay independent (renderer.strata)
     state = np.zeros(3, np.int64)
     swapped = False
     level = 0
-    levels = List()  # pilot only, per level: (parent, e, K, r, root) for the backward pass
+    levels = List()  # pilot only, per level: (parent, e, K, r, root, key) for the backward pass
     if pilot:
         count_per_slot(cur[7][:n], slot_of_root, psums[4], 0, 1)
     while True:
@@ -105,7 +106,7 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
             n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e = nxt
             K, r_out, sh_o, sh_d, sh_t, sh_owner, sh_val = scratch
             if level_kernel(level, n, c_org, c_dir, prim, c_thr, c_wrr, c_wt, c_pdf, c_root, c_key, pilot, c_e,
-                            f_est, slot_of_root, rates, L, max_depth, rr_depth, nee, geo, env, K, r_out,
+                            f_est, slot_of_root, rates, L, max_depth, rr_depth, nee, split, geo, env, K, r_out,
                             n_org, n_dir, n_key, n_thr, n_wrr, n_wt, n_pdf, n_root, n_par, n_e,
                             sh_o, sh_d, sh_t, sh_owner, sh_val, rays_of_root, state):
                 break
@@ -118,7 +119,8 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
             _occluded(backend, handle, rows, sh_o[:n_sh], sh_d[:n_sh], sh_t[:n_sh], occl)
             apply_shadows(n_sh, occl, sh_owner, sh_val, n_wt, n_root, c_wt, c_root, f_est, pilot, n_e, c_e)
         if pilot:
-            levels.append((c_par[:n].copy(), c_e[:n].copy(), K[:n].copy(), r_out[:n].copy(), c_root[:n].copy()))
+            levels.append((c_par[:n].copy(), c_e[:n].copy(), K[:n].copy(), r_out[:n].copy(), c_root[:n].copy(),
+                           c_key[:n].copy()))
             if level + 1 <= L:
                 count_per_slot(c_root[:n], slot_of_root, psums[3], level + 1, 1)
             count_per_slot(n_root[:M], slot_of_root, psums[4], min(level + 1, L), 1)
@@ -142,10 +144,12 @@ def _backward(levels, slot_of_root, L, psums):
     """renderer.tracer._pilot_backward over the levels trace_levels kept."""
     z = levels[len(levels) - 1][1]
     for lev in range(len(levels) - 1, 0, -1):
-        par_parent, par_e, par_K, par_r, par_root = levels[lev - 1]
+        par_parent, par_e, par_K, par_r, par_root, par_key = levels[lev - 1]
         csum, s1, s2 = reduce_children(levels[lev][0], z, par_e.shape[0])
         if lev <= L:
             pilot_level(lev, par_K, s1, s2, par_root, slot_of_root, psums[0], psums[1], psums[2])
+        if lev == 1 and L >= 1:
+            strata_pairs(levels[1][0], levels[1][5], z, par_K, par_root, slot_of_root, psums[5])
         z = combine_level(par_e, par_K, par_r, csum)
 
 
@@ -167,7 +171,7 @@ def _ensure_scratch(n, n_children, keep, scratch):
 
 @njit(cache=True, nogil=True)
 def render_chunk(backend, handle, rows, cam, seed, stream, pixels, first, count, slot_of_root, a, b, scratch, rates,
-                 max_depth, rr_depth, nee, geo, env, sums, pilot, psums):
+                 max_depth, rr_depth, nee, strata, geo, env, sums, pilot, psums):
     """One chunk of renderer.tracer.render_task, camera rays to the accumulators (and, pilot,
     the statistics in psums, as trace_levels takes them): runs (pixels, first sample, samples)
     (P,) int64, slot_of_root (S,) i32 the task slot of each of the S = sum(count) camera samples;
@@ -195,7 +199,7 @@ def render_chunk(backend, handle, rows, cam, seed, stream, pixels, first, count,
     f_est = np.zeros((S, 3))
     rays_of_root = np.ones(S, np.int64)
     a, b, scratch = trace_levels(backend, handle, rows, S, a, b, scratch, f_est, slot_of_root, rates, max_depth,
-                                 rr_depth, nee, geo, env, rays_of_root, pilot, psums)
+                                 rr_depth, nee, strata, geo, env, rays_of_root, pilot, psums)
     accumulate_samples(f_est, slot_of_root, rays_of_root, odd, sums[0], sums[1], sums[2], sums[3], sums[4], sums[5],
                        sums[6], sums[7], sums[8])
     return a, b, scratch
@@ -203,7 +207,7 @@ def render_chunk(backend, handle, rows, cam, seed, stream, pixels, first, count,
 
 @njit(cache=True, nogil=True)
 def render_chunks(backend, handle, rows, cam, seed, stream, pixels, sample_start, sample_count, chunk_rays,
-                  a, b, scratch, rates, max_depth, rr_depth, nee, geo, env, sums, pilot, psums):
+                  a, b, scratch, rates, max_depth, rr_depth, nee, strata, geo, env, sums, pilot, psums):
     """A whole task in one call: its camera samples cut into chunks (chunk_kernels.chunk_pieces
     on the rates' expected breadth, as renderer.tracer._chunks), each chunk's runs gathered
     (pixel, first sample index, samples) and traced by render_chunk, in order. pixels,
@@ -230,6 +234,6 @@ def render_chunks(backend, handle, rows, cam, seed, stream, pixels, sample_start
                 slot_of_root[q] = slot[lo + i]
                 q += 1
         a, b, scratch = render_chunk(backend, handle, rows, cam, seed, stream, runs_pixel, runs_first,
-                                     count[lo:hi], slot_of_root, a, b, scratch, rates, max_depth, rr_depth, nee,
+                                     count[lo:hi], slot_of_root, a, b, scratch, rates, max_depth, rr_depth, nee, strata,
                                      geo, env, sums, pilot, psums)
     return a, b, scratch

@@ -247,9 +247,10 @@ def model_note(c: dict | None, need: float) -> str:
     bound = max(x for x in (planner, cont, alloc, opt) if x is not None)
     figs = ("real-valued, unclamped N (N_p proportional to sqrt(V_p / (C_p (I_p^2 + eps)))) gives "
             + (f"{cont:.2f}x at the plan's rates, " if cont is not None else "") + f"{alloc:.2f}x at rates 1"
-            + (f" and {opt:.2f}x at the rates minimising Var[F] x C in every pixel (within the rate clamps; "
-               "the allocation's total cost, (sum_p sqrt(w_p V_p C_p))^2 / tau, rests on that product, so no rates "
-               "do better)" if opt is not None else ""))
+            + (f" and {opt:.2f}x at the rates minimising Var[F] x C in every pixel (within the rate clamps, "
+               "the first level's searched on a grid for its stratified children; the allocation's total cost, "
+               "(sum_p sqrt(w_p V_p C_p))^2 / tau, rests on that product, so no rates do better up to that "
+               "search)" if opt is not None else ""))
     if bound >= need:
         verdict = ""
     elif opt is not None:

@@ -249,7 +249,7 @@ def test_roulette_from_the_first_bounce_keeps_the_expectation(cornell):
     assert np.mean(z * z) < 2.5, z
     m = np.tile([2.0], (n, 1))
     pargs = (cornell, px[:100], np.zeros(100, np.int64), np.full(100, 4, np.int64), m[:100])
-    settings = TraceSettings(rr_depth=2)
+    settings = TraceSettings(rr_depth=2, split_strata=False)  # a pilot's children are independent
     a = render_task(*pargs, seed=3, stream=STREAM_PILOT, pilot=True, settings=settings)
     b = render_task(*pargs, seed=3, stream=STREAM_PILOT, pilot=False, settings=settings)
     assert np.array_equal(a.sums.sum_rgb, b.sums.sum_rgb)
@@ -263,7 +263,9 @@ def test_pilot_bookkeeping_leaves_the_samples_alone(cornell):
     m = np.tile([3.0, 2.0], (n, 1))
     args = (cornell, px, np.zeros(n, np.int64), np.full(n, 4, np.int64), m)
     a = render_task(*args, seed=3, stream=STREAM_PILOT, pilot=True).sums
-    b = render_task(*args, seed=3, stream=STREAM_PILOT, pilot=False).sums
+    # a pilot's split children are independent (renderer.strata): so are these
+    b = render_task(*args, seed=3, stream=STREAM_PILOT, pilot=False,
+                    settings=TraceSettings(split_strata=False)).sums
     for name in ("sum_rgb", "count", "mean", "m2", "rays"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
@@ -297,3 +299,21 @@ def test_unseen_far_geometry_leaves_the_image_alone():
         images.append(sums.image())
     assert images[0].mean() > 0.05
     np.testing.assert_allclose(images[1], images[0], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("r1", [3.0, 2.5])
+def test_stratified_split_children_keep_the_expectation_and_lower_the_variance(cornell, r1):
+    """A split's children in strata (renderer.strata, the default) against independent ones at
+    the same rates: the same image within a z-score bound over many samples, with less variance
+    per camera sample over the pixels (the Cornell box's walls, lit through the first bounce)."""
+    rng = np.random.default_rng(21)
+    px = rng.choice(cornell.camera.width * cornell.camera.height, 400, replace=False).astype(np.int64)
+    n = px.shape[0]
+    rates = np.tile([r1, 1.0], (n, 1))
+    args = (cornell, px, np.zeros(n, np.int64), np.full(n, 256, np.int64), rates)
+    strat = render_task(*args, seed=41).sums
+    plain = render_task(*args, seed=42, settings=TraceSettings(split_strata=False)).sums
+    z = group_z(strat, plain)
+    assert np.all(np.abs(z) < 4.0), z
+    assert np.mean(z * z) < 2.5, z
+    assert strat.variance().sum() < 0.9 * plain.variance().sum()  # measured 0.73-0.84 (3 seed pairs)
