@@ -347,8 +347,9 @@ def _trace_chunk(scene, accel, geo, env, runs, slot_of_root, rates, seed, stream
             apply_shadows(n_sh, occl, sc.sh_owner, sc.sh_val, nxt.wt, nxt.root, cur.wt, cur.root, f_est,
                           keep_e, nxt.e, cur.e)
         if psums is not None:
+            # keys only for the level-1 rays, whose sibling pairs strata_pairs reads
             levels.append((cur.parent[:n].copy(), cur.e[:n].copy(), sc.K[:n].copy(), sc.r[:n].copy(),
-                           cur.root[:n].copy(), cur.key[:n].copy()))
+                           cur.root[:n].copy(), cur.key[:n if level == 1 else 0].copy()))
             if level + 1 <= L:
                 count_per_slot(cur.root[:n], slot_of_root, psums.n_par, level + 1, 1)
             count_per_slot(nxt.root[:M], slot_of_root, psums.rays, min(level + 1, L), 1)

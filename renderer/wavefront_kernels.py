@@ -119,8 +119,9 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
             _occluded(backend, handle, rows, sh_o[:n_sh], sh_d[:n_sh], sh_t[:n_sh], occl)
             apply_shadows(n_sh, occl, sh_owner, sh_val, n_wt, n_root, c_wt, c_root, f_est, pilot, n_e, c_e)
         if pilot:
+            # keys only for the level-1 rays, whose sibling pairs strata_pairs reads
             levels.append((c_par[:n].copy(), c_e[:n].copy(), K[:n].copy(), r_out[:n].copy(), c_root[:n].copy(),
-                           c_key[:n].copy()))
+                           c_key[:n if level == 1 else 0].copy()))
             if level + 1 <= L:
                 count_per_slot(c_root[:n], slot_of_root, psums[3], level + 1, 1)
             count_per_slot(n_root[:M], slot_of_root, psums[4], min(level + 1, L), 1)
