@@ -110,11 +110,12 @@ class Scorer:
         return self.continuous(np.ones((self.T.V0.size, self.L)))
 
     def strata_rates(self, rates: np.ndarray, grid: np.ndarray = STRATA_GRID) -> np.ndarray:
-        """rates with r_1 re-searched per pixel on `grid` for the least Var[F] x C with the
-        first split's children stratified (renderer.rates optimises for independent ones, of
-        which the strata then lower the variance; the other levels' rates are kept)."""
+        """rates with r_1 re-searched per pixel on `grid` (and its own value kept where it is
+        better) for the least Var[F] x C with the first split's children stratified
+        (renderer.rates optimises for independent ones, of which the strata then lower the
+        variance; the other levels' rates are kept)."""
         T, r = self.T, widen(rates, self.L).copy()
-        best, best_r = np.full(r.shape[0], np.inf), r[:, 0].copy()
+        best, best_r = variance(T.V0, T.Vs, T.Hs, T.p, r, T.B) * cost(T.t, T.p, r), r[:, 0].copy()
         for g in grid:
             r[:, 0] = g
             score = variance(T.V0, T.Vs, T.Hs, T.p, r, T.B) * cost(T.t, T.p, r)
