@@ -149,8 +149,8 @@ class PilotSums:
       n_par[:, i]   number of level-(i-1) rays (the parents: p_i = n_int / n_par)
       rays[:, i]    rays cast at level i (continuation + shadow rays), for the cost model
     pair_sum (n, K_MODEL - 1): over the first intersections u, column k - 2 sums u's mean over its
-      sibling pairs of Z_a Z_b (g_k - 1), whose mean estimates the covariance D(k) of two of k
-      stratified children (renderer.strata; renderer.tree_kernels.strata_pairs)
+      sibling pairs of -(Z_a - Z_b)^2 (g_k - 1) / 2, whose mean estimates the covariance D(k) of
+      two of k stratified children (renderer.strata; renderer.tree_kernels.strata_pairs)
     Column 0: rays[:, 0] = camera rays; the other level-0 entries are unused (S_0 comes from the
     camera samples' own Welford accumulators in SampleSums).
     """

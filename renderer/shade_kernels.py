@@ -261,7 +261,7 @@ def level_kernel(level, n, origins, dirs, prim, thr, w_rr, wt, bsdf_pdf, root, k
         strat = strat_first and kk >= uint64(2)
         s_q, s_rem = int64(0), int64(0)
         if strat:
-            s_rows, s_q, s_rem = shape(int64(kk))
+            _, s_q, s_rem = shape(int64(kk))
         for j in range(n_loop):
             c = first + j
             kc = child_key(key, j)

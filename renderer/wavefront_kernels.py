@@ -76,7 +76,9 @@ def trace_levels(backend, handle, rows, n, a, b, scratch, f_est, slot_of_root, r
     """Trace the n camera rays in set a (first n rows; thr, w_rr, wt, pdf, root filled, and for
     a pilot parent -1 and e 0) to the end of their paths, adding to f_est (S,3) and
     rays_of_root (S,) as renderer.tracer does; pilot: also its statistics into psums = PilotSums'
-    (s2_sum, h_sum, n_int, n_par, rays) (slots, L + 1) (renderer.tracer._pilot_backward).
+    (s2_sum, h_sum, n_int, n_par, rays) (slots, L + 1) and pair_sum (slots, K_MODEL - 1)
+    (renderer.tracer._pilot_backward); strata: the first split's children in strata (final
+    tasks; renderer.strata).
 
     a, b: the two ray sets, each (org (c,3) f32, dir (c,3) f32, key (c,) u64, thr (c,3) f64,
     w_rr, wt, pdf (c,) f64, root, parent (c,) i32, e (c,3) f64), all of one capacity c per set;
