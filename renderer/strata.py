@@ -1,10 +1,12 @@
 """Strata of a split: K equal-area cells of the unit square, one per child.
 
-Where an intersection spawns K >= 2 children, their directions' uniform pairs (and, by a random
-permutation, their light samples' pairs) go one into each of K cells instead of independently
-(renderer.shade_kernels). Each child is still uniform over its cell and the cells have area 1/K,
-so the sum of the K children keeps its expectation (K times a child's) and loses the
-between-cell variance (method.md (d3) with stratified children; renderer.variance).
+Where the first intersection spawns K >= 2 children (final tasks), their directions' uniform
+pairs go one into each of K cells instead of independently (renderer.shade_kernels). Each child
+is still uniform over its cell and the cells have area 1/K, so the sum of the K children keeps
+its expectation (K times a child's) and loses the between-cell variance (method.md (d3) with
+stratified children; renderer.variance.strata_reduction). Their light samples stay independent:
+their cells matched to the directions' by a random permutation cost 7% of the Cornell box's
+final stage for no measured gain (README).
 
 The cells: rows = isqrt(K) strips in v; row i holds cols_i = K // rows cells (the first K % rows
 rows one more), its height cols_i / K, so that every cell is 1/K of the square and nearly square.

@@ -53,7 +53,9 @@ class TraceSettings:
     nee: bool = True  # next-event estimation with MIS (power heuristic); False = pure path tracing
     # the first intersection's split children's directions in strata, one per cell
     # (renderer.strata). Pilot tasks keep independent children, whose sibling pairs measure
-    # what the strata remove (renderer.variance.strata_reduction)
+    # what the strata remove (renderer.variance.strata_reduction). False is for tests and
+    # studies: a plan's prediction credits the strata, so its rates rendered without them
+    # have more variance than it predicts
     split_strata: bool = True
     chunk_rays: int = CHUNK_RAYS
 
