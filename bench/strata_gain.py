@@ -24,11 +24,12 @@ import numpy as np
 
 from bench.report import scenes
 from bench.report.curves import job_settings, warm
+from renderer.budget import BudgetSettings
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_rendered
 
 SCENES = ("cornell", "mountain_low", "mountain_high", "radiosity_box")
-EPS = 1e-2  # image_relmse's eps (renderer.budget.BudgetSettings.relmse_eps)
+EPS = BudgetSettings().relmse_eps  # image_relmse's weights 1 / (I^2 + eps)
 
 
 def first_round_tasks(sc, tolerance: float) -> list:
