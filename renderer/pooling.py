@@ -24,7 +24,10 @@ import threading
 
 import numpy as np
 
-from renderer.pooling_kernels import box_sums, box_sums_image, integral_image, ratio_into
+from renderer.pooling_kernels import box_sums, box_sums_image, integral_image, ratio_into, shrink_into
+
+# lent_w, up, lent_p of a Shrinker call that borrows nothing: one 0.0 for every pixel (shrink_into)
+_NOTHING = np.zeros(1)
 
 
 class BoxSums:
@@ -184,11 +187,10 @@ class Shrinker:
         totals = (num.sum(), den.sum())
         img = ratio(*totals)
         tables = (self.box.table(num), self.box.table(den))
-        num_w, den_w = self.box.at(tables[0], window), self.box.at(tables[1], window)
         # pseudo-counts: a number of camera samples' worth of this quantity's denominator
         per_sample = ratio(totals[1], self.cam_img)
         k_img, k_pix = image_samples * per_sample, strength * per_sample
-        lent_w = lent_p = up = 0.0
+        lent_w = up = lent_p = _NOTHING
         if rare and s.prior_hits > 0:
             h_w = self.chain.window_hits(window)
             missing = self.chain.missing(h_w)
@@ -197,11 +199,14 @@ class Shrinker:
                 up, lent_w = np.zeros(num.shape), np.zeros(num.shape)
                 up[rows], per_hit = self.chain.parent(tables, totals, window, rows)
                 lent_w[rows] = missing[rows] * per_hit
-        prior = ratio(num_w + k_img * img + lent_w * up, den_w + k_img + lent_w)
         if rare and s.pixel_hits > 0:
             missing = np.maximum(s.pixel_hits - self.own_hits, 0.0)
             if missing.any():
                 h_w = self.chain.window_hits(window)
+                den_w = self.box.at(tables[1], window)
                 lent_p = missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
-        k = k_pix + lent_p
-        return ratio(num + k * prior, den + k), prior
+        out, prior = np.empty(num.shape[0]), np.empty(num.shape[0])
+        shrink_into(np.ascontiguousarray(num), np.ascontiguousarray(den), tables[0], tables[1], self.box.y,
+                    self.box.x, self.box.in_order, int(window), float(img), float(k_img), lent_w, up,
+                    float(k_pix), lent_p, out, prior)
+        return out, prior

@@ -60,3 +60,37 @@ def ratio_into(num, den, out):
     for q in range(num.shape[0]):
         d = den[q]
         out[q] = num[q] / d if d > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def shrink_into(num, den, table_num, table_den, ys, xs, in_order, k, img, k_img, lent_w, up, k_pix, lent_p,
+                out, prior):
+    """renderer.pooling.Shrinker's last steps in one pass, the same operations in the same order:
+
+        prior = ratio(num_w + k_img img + lent_w up, den_w + k_img + lent_w)
+        out   = ratio(num + (k_pix + lent_p) prior, den + (k_pix + lent_p))
+
+    num_w, den_w the k x k window sums from the tables (box_sums at (ys, xs), or box_sums_image
+    where in_order); num, den, out, prior (n,) float64; lent_w, up, lent_p (n,) or (1,) (one value
+    for every pixel: 0.0 where nothing is borrowed); img, k_img, k_pix scalars."""
+    H, W = table_num.shape[0] - 1, table_num.shape[1] - 1
+    h = k // 2
+    n = num.shape[0]
+    per_w, per_p = lent_w.shape[0] > 1, lent_p.shape[0] > 1
+    for q in range(n):
+        if in_order:
+            y, x = q // W, q % W
+        else:
+            y, x = ys[q], xs[q]
+        y0, y1 = min(max(y - h, 0), H), min(max(y + h + 1, 0), H)
+        x0, x1 = min(max(x - h, 0), W), min(max(x + h + 1, 0), W)
+        num_w = table_num[y1, x1] - table_num[y0, x1] - table_num[y1, x0] + table_num[y0, x0]
+        den_w = table_den[y1, x1] - table_den[y0, x1] - table_den[y1, x0] + table_den[y0, x0]
+        lw = lent_w[q] if per_w else lent_w[0]
+        u = up[q] if per_w else up[0]
+        d = den_w + k_img + lw
+        pr = (num_w + k_img * img + lw * u) / d if d > 0.0 else 0.0
+        prior[q] = pr
+        kk = k_pix + (lent_p[q] if per_p else lent_p[0])
+        d = den[q] + kk
+        out[q] = (num[q] + kk * pr) / d if d > 0.0 else 0.0

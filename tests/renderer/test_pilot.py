@@ -254,3 +254,36 @@ def test_small_images_are_scheduled_on_the_calling_thread():
     from renderer.workpool import MIN_PARALLEL_PIXELS, threads_for
     assert threads_for(MIN_PARALLEL_PIXELS - 1, 4) == 1
     assert threads_for(MIN_PARALLEL_PIXELS, 4) == 4 and threads_for(MIN_PARALLEL_PIXELS, None) >= 1
+
+
+def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
+    """Shrinker's last steps run in one kernel (pooling_kernels.shrink_into); they are the
+    module's formula, prior = (num_w + k_img img + lent_w up) / (den_w + k_img + lent_w) and
+    (num + k prior) / (den + k), k = k_pix + lent_p, 0 where a denominator is not positive, the
+    same bytes as those numpy passes: on the whole image in order and on a scrambled subset,
+    with something borrowed (per-pixel lent_w, up, lent_p) and with nothing."""
+    from renderer.pooling import BoxSums, ratio
+    from renderer.pooling_kernels import shrink_into
+
+    W, H = 13, 9
+    rng = np.random.default_rng(4)
+    for pixels in (np.arange(W * H), rng.permutation(W * H)[:50]):
+        n = pixels.size
+        box = BoxSums(pixels, W, H)
+        num = rng.random(n) * (rng.random(n) < 0.7)
+        den = rng.random(n) * 3.0 * (rng.random(n) < 0.8)
+        tables = (box.table(num), box.table(den))
+        for k in (1, 3, 5):
+            num_w, den_w = box.at(tables[0], k), box.at(tables[1], k)
+            for borrowed in (False, True):
+                lent_w, up, lent_p = ((rng.random(n), rng.random(n), rng.random(n)) if borrowed
+                                      else (np.zeros(1), np.zeros(1), np.zeros(1)))
+                img, k_img, k_pix = 0.37, 1.9, 0.6
+                want_prior = ratio(num_w + k_img * img + lent_w * up, den_w + k_img + lent_w)
+                kk = k_pix + lent_p
+                want = ratio(num + kk * want_prior, den + kk)
+                out, prior = np.empty(n), np.empty(n)
+                shrink_into(num, den, tables[0], tables[1], box.y, box.x, box.in_order, k, img, k_img,
+                            lent_w, up, k_pix, lent_p, out, prior)
+                np.testing.assert_array_equal(prior, np.broadcast_to(want_prior, (n,)))
+                np.testing.assert_array_equal(out, np.broadcast_to(want, (n,)))
