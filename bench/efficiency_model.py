@@ -19,9 +19,10 @@ the same N everywhere) under the same T:
                and unclamped: the best N for those rates (Cauchy-Schwarz), so never below planner;
   allocation   the same at rates 1 (what per-pixel N alone buys);
   optimal      the same at the rates minimising Var_T x C_T in every pixel (renderer.rates.
-               optimal_rates on T, within the rate clamps, for independent children; then r_1
-               searched again on a grid with the first split's children stratified, as the
-               tracer draws them: Scorer.strata_rates): the allocation's total cost is
+               optimal_rates on T, within the rate clamps, its strata step on T's image-wide
+               share included; then r_1 searched again on a grid with the first split's
+               children stratified on each pixel's own B, as the tracer draws them:
+               Scorer.strata_rates): the allocation's total cost is
                (sum_p sqrt(w_p V_p C_p))^2 / tau, so no rates do better under the model (up to
                that search: the other levels' rates are the independent children's optimum). The plan's
                own rates differ where its integer N leaves slack (n_min, rounding up): there it

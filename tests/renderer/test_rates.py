@@ -189,3 +189,62 @@ def test_threads_do_not_change_the_rates(monkeypatch):
     target = v * rng.choice([0.0, 1.3, 5.0], n)
     assert cheapest_rates(st, target, r1, one).tobytes() == cheapest_rates(st, target, r1, two).tobytes()
     assert tightened_rates(st, target, r1, one).tobytes() == tightened_rates(st, target, r1, two).tobytes()
+
+
+def _strata_pixels(seed: int, n: int = 300):
+    """Random pixels of two levels with stratified-children statistics B (n, K_MODEL - 1): B(k)
+    rising in k toward a share of V_1 (what a grid's finer cells do), some negative (a noisy
+    pilot's estimates)."""
+    from renderer.strata import K_MODEL
+    rng = np.random.default_rng(seed)
+    V1 = rng.uniform(0.05, 2.0, n)
+    share = rng.uniform(-0.1, 0.9, n)[:, None] * (1.0 - 1.0 / np.arange(2, K_MODEL + 1))[None, :]
+    return SimpleNamespace(V0=rng.uniform(0.01, 1.0, n), Vs=np.c_[V1, rng.uniform(0.0, 0.5, n)],
+                           Hs=rng.uniform(0.0, 1.0, (n, 2)), p=rng.uniform(0.3, 1.0, (n, 2)),
+                           t=np.c_[np.ones(n), rng.uniform(1.0, 3.0, (n, 2))], B=share * V1[:, None])
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_strata_step_raises_r1_toward_the_stratified_optimum(seed):
+    """With B given, optimal_rates raises r_1 for stratified children (renderer.
+    strata_rates_kernel) on the image-wide share of V_1 (strata_choice): never below the
+    independent children's r_1, never above max(it, K_MODEL), never worse than it under the
+    strata's variance with that B, within 1% of a fine grid over [r_1, K_MODEL] (the other rates
+    fixed) in 99% of the pixels and 3% in all, inside the clamps and the breadth cap; the other
+    rates unchanged."""
+    from renderer.rates import strata_choice
+    from renderer.strata import K_MODEL
+    st = _strata_pixels(seed)
+    s = RateSettings(max_rays=12.0)
+    plain = optimal_rates(SimpleNamespace(**{k: v for k, v in vars(st).items() if k != "B"}), s)
+    got = optimal_rates(st, s)
+    np.testing.assert_array_equal(got[:, 1], plain[:, 1])
+    assert np.all(got[:, 0] >= plain[:, 0])
+    assert np.all(got[:, 0] <= np.maximum(plain[:, 0], K_MODEL))
+    chosen = SimpleNamespace(**{**vars(st), "B": strata_choice(st.B, st.Vs[:, 0])})
+
+    def q(r):
+        return variance(chosen.V0, chosen.Vs, chosen.Hs, chosen.p, r, chosen.B) * cost(chosen.t, chosen.p, r)
+
+    q_got, q_plain = q(got), q(plain)
+    assert np.all(q_got <= q_plain * (1 + 1e-12))
+    assert np.mean(q_got < q_plain * (1 - 1e-3)) > 0.1  # the strata do move r_1
+    assert np.all((got >= s.r_min) & (got <= s.r_max))
+    assert np.all(cost(st.t, st.p, got) <= s.max_rays * (1 + 1e-9))
+    best = q_plain.copy()
+    r = got.copy()
+    for g in np.linspace(1.0, K_MODEL, 1201):
+        r[:, 0] = g
+        ok = (g >= plain[:, 0]) & (cost(st.t, st.p, r) <= s.max_rays)
+        best = np.where(ok, np.minimum(best, q(r)), best)
+    excess = q_got / best
+    # integers and a 1/4 grid beside the best one: an interior optimum off that grid is missed
+    assert np.quantile(excess, 0.99) <= 1.01 and excess.max() <= 1.03, (np.quantile(excess, 0.99), excess.max())
+
+
+def test_strata_choice_is_the_image_share_of_v1_clipped():
+    from renderer.rates import strata_choice
+    V1 = np.array([1.0, 3.0, 0.0])
+    B = np.array([[0.5, -0.4, 2.0], [1.5, 0.0, 2.0], [0.0, 0.0, 0.0]])  # shares 0.5, -0.1 -> 0, 1 -> 1
+    np.testing.assert_allclose(strata_choice(B, V1), np.c_[V1 * 0.5, V1 * 0.0, V1 * 1.0])
+    assert np.all(strata_choice(np.zeros((2, 3)), np.zeros(2)) == 0.0)
