@@ -45,6 +45,8 @@ Mode = Literal["pixel_absolute", "pixel_relative", "image_relmse"]
 # the search takes ~30 us per pixel (image_relmse, Cornell 128^2: plan 0.015 -> 0.54 s CPU for
 # every pixel) and saves at most this fraction of the pixel's rays
 REOPTIMISE_SLACK = 0.01
+# rounds of strata_give_back: each takes back what the strata left of the last one's slack
+STRATA_ROUNDS = 2
 
 
 # Above this a tolerance means nothing (radiance is at most renderer.scene.MAX_RADIANCE, so every
@@ -214,6 +216,33 @@ def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.
     return np.clip(need, budget.n_min, budget.n_max).astype(np.int64)
 
 
+def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, target: np.ndarray,
+                     jf: np.ndarray, low: np.ndarray, slack: np.ndarray, rate_settings: RateSettings,
+                     rounds: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(rates (n, L), var (n,)) with the slack the strata leave spent too: the searches at fixed N
+    (cheapest_rates where low, tightened_rates elsewhere in slack) meet var_target for
+    independent children, and the stratified children then deliver less variance than the
+    target by the strata's credit, Var_indep - Var_strata at those rates. Each round searches
+    again with that credit added to the target, and keeps the new rates only where their
+    stratified variance (var: Jensen factor in, as target) still meets the target, so no pixel
+    needs more samples for it. Measured: the low mountain at 128^2, image_relmse 4e-3 (N = n_min
+    in most pixels), achieved relMSE over the target 0.78 without it (the report, ed15bb7)."""
+    for _ in range(STRATA_ROUNDS if rounds is None else rounds):
+        indep = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates)
+        credit = indep - var / jf
+        room = slack & (var < target * (1.0 - REOPTIMISE_SLACK)) & (credit > 0)
+        if not room.any():
+            break
+        goal = target / jf + credit
+        new = cheapest_rates(stats, np.where(room & low, goal, 0.0), rates, rate_settings)
+        new = tightened_rates(stats, np.where(room & ~low, goal, 0.0), new, rate_settings)
+        v_new = variance(stats.V0, stats.Vs, stats.Hs, stats.p, new, stats.B) * jf
+        ok = room & (v_new <= target)
+        rates = np.where(ok[:, None], new, rates)
+        var = np.where(ok, v_new, var)
+    return rates, var
+
+
 def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = RateSettings(),
          budget: BudgetSettings = BudgetSettings(),
          resized: Callable[[np.ndarray], bool] | None = None) -> Plan:
@@ -250,6 +279,8 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         rates = tightened_rates(stats, np.where(slack & ~low, N * tau, 0.0) / jf, rates,
                                 rate_settings)
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
+        if stats.B is not None:
+            rates, var = strata_give_back(stats, rates, var, N * tau, jf, low, slack, rate_settings)
         c = cost(stats.t, stats.p, rates)
         if stats.B is not None:
             # the searches lowered the rates to meet the targets for independent children; where

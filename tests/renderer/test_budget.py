@@ -153,3 +153,29 @@ def test_a_plan_a_second_round_resizes_keeps_its_efficient_rates():
     assert tightened.n_reoptimised == 1 and tightened.cost_sample[0] < kept.cost_sample[0]
     low = plan(st, Tolerance(mode="pixel_absolute", value=1e3), resized=lambda N: N.mean() >= 1.0)  # N = n_min = 1
     assert low.N[0] == 1 and low.n_reoptimised == 1 and low.cost_sample[0] < kept.cost_sample[0]
+
+
+def test_the_strata_slack_is_spent_on_cheaper_rates(monkeypatch):
+    """Hard case 4 with stratified split children: the search at N = n_min meets the target for
+    independent children, and the strata's credit leaves the pixel under it; strata_give_back
+    searches again with that credit and lands closer to the target, never above it, for less
+    cost (budget.STRATA_ROUNDS = 0: without it)."""
+    import dataclasses
+    from renderer import budget
+    from renderer.strata import K_MODEL
+
+    st = level_stats_of([Scene()], [0])
+    V1 = st.Vs[:, 0]
+    st = dataclasses.replace(st, B=V1[:, None] * 0.5 * (1.0 - 1.0 / np.arange(2, K_MODEL + 1))[None, :])
+    r_eff = optimal_rates(st)
+    tau = 1.2 * variance(st.V0, st.Vs, st.Hs, st.p, r_eff, st.B)[0]  # Var/tau < 1: N = n_min
+    tol = Tolerance(mode="pixel_absolute", value=np.sqrt(tau))
+    spent = plan(st, tol)
+    monkeypatch.setattr(budget, "STRATA_ROUNDS", 0)
+    kept = plan(st, tol)
+    for pl in (spent, kept):
+        assert_finite(pl)
+        assert pl.N[0] == 1 and pl.var_pixel[0] <= tau * (1 + 1e-12)
+    assert kept.var_pixel[0] < spent.var_pixel[0] <= tau
+    assert kept.var_pixel[0] < 0.85 * tau < 0.99 * tau < spent.var_pixel[0]  # measured 0.80 / 0.997
+    assert spent.cost_sample[0] < kept.cost_sample[0]
