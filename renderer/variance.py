@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from renderer.variance_kernels import variance_into
+
 
 def running_product(x: np.ndarray) -> np.ndarray:
     """np.cumprod(x, axis=-1), the same products in the same order, one column at a time: numpy's
@@ -86,6 +88,22 @@ def variance(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray,
     """Var[F] of one camera sample at rates r, shape (n,) (squared pixel units); B (n, K_MODEL
     - 1): the first intersection's between-cell variances (strata_reduction) where its split
     children are stratified, None where they are independent."""
+    arrays = [np.asarray(x, np.float64) for x in (V0, Vs, Hs, p, r)]
+    n = arrays[0].shape[0] if arrays[0].ndim == 1 else -1
+    if n >= 0 and all(a.shape == arrays[1].shape and a.ndim == 2 and a.shape[0] == n for a in arrays[1:]) and (
+            B is None or (np.ndim(B) == 2 and np.shape(B)[0] == n and np.shape(B)[1] >= 1)):
+        out = np.empty(n)
+        variance_into(*(np.ascontiguousarray(a) for a in arrays),
+                      np.ascontiguousarray(B if B is not None else np.zeros((0, 1)), np.float64),
+                      B is not None and arrays[1].shape[1] > 0, out)
+        return out
+    return variance_numpy(V0, Vs, Hs, p, r, B)
+
+
+def variance_numpy(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray,
+                   r: np.ndarray, B: np.ndarray | None = None) -> np.ndarray:
+    """variance in numpy passes, for any shapes that broadcast (renderer.variance_kernels runs
+    the usual (n,) / (n, L) case in one pass, with the same bytes)."""
     r = np.asarray(r, dtype=np.float64)
     R = running_product(r)
     Vs = np.asarray(Vs, np.float64)

@@ -52,3 +52,20 @@ def test_kernel_formula_equals_numpy_formula():
     c = np.array([rates_kernel.pixel_cost(t[j], P[j], r[j]) for j in range(n)])
     np.testing.assert_allclose(v, variance(V0, Vs, Hs, p, r), rtol=1e-13)
     np.testing.assert_allclose(c, cost(t, p, r), rtol=1e-13)
+
+
+@pytest.mark.parametrize("L", [0, 1, 2, 3, 4])
+def test_the_variance_kernel_is_the_numpy_form_bit_for_bit(L):
+    """variance runs renderer.variance_kernels for (n,) / (n, L) arrays: the same bytes as its
+    numpy form (variance_numpy), with and without the strata's B, at integer, fractional,
+    roulette and clamp-edge rates and moments over eleven orders of magnitude."""
+    from renderer.variance import variance_numpy
+    rng = np.random.default_rng(L)
+    n = 2000
+    V0 = rng.random(n)
+    Vs = rng.random((n, L)) * rng.choice([1.0, 1e-8, 1e3], (n, L))
+    Hs, p = rng.random((n, L)), rng.random((n, L))
+    r = rng.choice([0.05, 0.3, 1.0, 1.5, 2.0, 3.7, 4.0, 5.5, 20.0], (n, L)) * rng.choice([1.0, 1.0 + 1e-9], (n, L))
+    B = (rng.random((n, 3)) - 0.3) * 2.0
+    for b in (None, B):
+        np.testing.assert_array_equal(variance(V0, Vs, Hs, p, r, b), variance_numpy(V0, Vs, Hs, p, r, b))

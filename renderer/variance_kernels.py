@@ -1,0 +1,50 @@
+"""Numba kernel of renderer.variance.variance: Var[F] of every pixel in one pass.
+
+The same operations in the same order as the numpy form there (which stays the reference for
+other shapes), so the plans keep their bytes: running products of r and p column by column, the
+strata's clipped B(k) credit on V_1*, each level's term P_i (V_i* + kappa_i H*_{i-1}) / R_i, and the
+terms summed in level order, as numpy reduces a short row).
+"""
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _kb(Bq, V1, k):
+    """k B(k) of one pixel, B clipped to [-V1 / (k - 1), V1]; 0 below k = 2; k > K_MODEL takes
+    B(K_MODEL) (renderer.variance.strata_reduction)."""
+    if not k >= 2.0:
+        return 0.0
+    kmax = Bq.shape[0] + 1
+    col = int(min(max(k, 2.0), float(kmax))) - 2
+    b = min(max(Bq[col], -V1 / (col + 1.0)), V1)
+    return k * b
+
+
+@njit(cache=True, nogil=True)
+def variance_into(V0, Vs, Hs, p, r, B, strata, out):
+    """out (n,) = Var[F] at rates r; V0 (n,), Vs, Hs, p, r (n, L) float64; B (n, K_MODEL - 1),
+    read only where strata (the first split's children stratified)."""
+    n, L = Vs.shape
+    for q in range(n):
+        P = 1.0
+        R = 1.0
+        total = 0.0
+        for i in range(L):
+            ri = r[q, i]
+            P = p[q, i] if i == 0 else P * p[q, i]
+            R = ri if i == 0 else R * ri
+            fr = ri if ri < 1.0 else ri - math.floor(ri)
+            kap = fr * (1.0 - fr) / ri
+            v = Vs[q, i]
+            if i == 0 and strata:
+                lo = math.floor(ri)
+                f1 = ri - lo
+                beta = ((1.0 - f1) * _kb(B[q], v, lo) + f1 * _kb(B[q], v, lo + 1.0)) / ri
+                v = v - (beta if ri >= 1.0 else 0.0)
+            term = P * (v + kap * Hs[q, i]) / R
+            total = term if i == 0 else total + term
+        out[q] = V0[q] + total
