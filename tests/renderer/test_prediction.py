@@ -49,9 +49,10 @@ def test_predicted_variance_matches_measured(name, size, spp):
     ratio = np.concatenate(ratios)
     med = float(np.median(ratio))
     # the spread too: most pixels within a factor 2.5 (pooling mixes neighbours at edges). The
-    # strata's per-pixel B estimates (renderer.pilot) widened it on the low mountain from 0.84 to
-    # 0.70 (8 seeds); the strata step of the rates (renderer.strata_rates_kernel) to 0.69, and its
-    # give-back (renderer.budget.strata_give_back) brought it to 0.715 on these four (0.712 before)
+    # strata's per-pixel B estimates (renderer.pilot) widened it on the low mountain from 0.84 (seed
+    # 3 alone) to 0.70 (the mean of 8 seeds); the strata step of the rates (renderer.
+    # strata_rates_kernel) to 0.69, and its give-back (renderer.budget.strata_give_back) brought
+    # it to 0.715 on these four seeds pooled (0.712 before the step)
     within = float(np.mean((ratio > 0.4) & (ratio < 2.5)))
     print(f"{name}: median predicted/measured {med:.3f} ({np.median(np.concatenate(all_px)):.3f} over all "
           f"pixels), {np.mean(live_share):.2f} of the pixels above n_min, within [0.4, 2.5]: {within:.3f}")
