@@ -217,13 +217,13 @@ def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.
 
 
 def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, target: np.ndarray,
-                     jf: np.ndarray, low: np.ndarray, slack: np.ndarray, rate_settings: RateSettings,
+                     jf: np.ndarray, slack: np.ndarray, rate_settings: RateSettings,
                      rounds: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(rates (n, L), var (n,)) with the slack the strata leave spent too: the searches at fixed N
-    (cheapest_rates where low, tightened_rates elsewhere in slack) meet var_target for
+    (cheapest_rates where low, tightened_rates elsewhere in slack) meet their targets for
     independent children, and the stratified children then deliver less variance than the
-    target by the strata's credit, Var_indep - Var_strata at those rates. Each round searches
-    again with that credit added to the target, and keeps the new rates only where their
+    target by the strata's credit, Var_indep - Var_strata at those rates. Each round tightens
+    the rates again with that credit added to the target, and keeps the new rates only where their
     stratified variance (var: Jensen factor in, as target) still meets the target, so no pixel
     needs more samples for it. Measured: the low mountain at 128^2, image_relmse 4e-3 (N = n_min
     in most pixels), achieved relMSE over the target 0.78 without it (the report, ed15bb7)."""
@@ -233,9 +233,9 @@ def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, targ
         room = slack & (var < target * (1.0 - REOPTIMISE_SLACK)) & (credit > 0)
         if not room.any():
             break
-        goal = target / jf + credit
-        new = cheapest_rates(stats, np.where(room & low, goal, 0.0), rates, rate_settings)
-        new = tightened_rates(stats, np.where(room & ~low, goal, 0.0), new, rate_settings)
+        # the credit is a small slack (~10-20% of the target): tightening, not the full search
+        # (Cornell 1024^2, pixel_relative 0.05: 58k pixels at n_min, 0.54 s with cheapest_rates)
+        new = tightened_rates(stats, np.where(room, target / jf + credit, 0.0), rates, rate_settings)
         v_new = variance(stats.V0, stats.Vs, stats.Hs, stats.p, new, stats.B) * jf
         ok = room & (v_new <= target)
         rates = np.where(ok[:, None], new, rates)
@@ -280,7 +280,7 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
                                 rate_settings)
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
         if stats.B is not None:
-            rates, var = strata_give_back(stats, rates, var, N * tau, jf, low, slack, rate_settings)
+            rates, var = strata_give_back(stats, rates, var, N * tau, jf, slack, rate_settings)
         c = cost(stats.t, stats.p, rates)
         if stats.B is not None:
             # the searches lowered the rates to meet the targets for independent children; where
