@@ -281,12 +281,11 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
         if stats.B is not None:
             rates, var = strata_give_back(stats, rates, var, N * tau, jf, slack, rate_settings)
-        c = cost(stats.t, stats.p, rates)
-        if stats.B is not None:
             # the searches lowered the rates to meet the targets for independent children; where
             # the pilot's estimate of what the strata remove came out negative (its noise, as
             # unbiased estimates must), the stratified variance can be above them: N follows it
             N = np.maximum(N, samples_for(var, tau, budget))
+        c = cost(stats.t, stats.p, rates)
     var_pixel = var / N
     result = Plan(
         rates=rates, N=N, tau=tau, var_sample=var / jf, var_pixel=var_pixel, cost_sample=c,

@@ -7,11 +7,12 @@ children there are: so the efficient r_1 moves up. With every rate but r_1 fixed
 
     Var(r) = A + B / r + D fr (1 - fr) / r^2 - P_1 E_K[K B(K)] / r^2,    C(r) = a + b r
 
-(A, B, D, a, b as in rates_kernel's coordinate step for level 1; K = floor(r) + Bernoulli(fr),
-B(K) clipped as strata_reduction clips it). E_K[K B(K)] is linear in r between integers, so Var
-is smooth between them and its kinks sit at the integers. The step evaluates Q = Var C at every
-integer from the independent optimum r_0 up to K_MODEL, then on a grid of STEPS points per unit
-across the two integer intervals beside the best, and keeps r_0 where nothing is better.
+(A, B, D, a, b as in rates_kernel's coordinate step for level 1; K = floor(r) + Bernoulli(fr);
+B(K) clipped as the variance kernel clips it: renderer.variance_kernels.clipped_b). E_K[K B(K)]
+is linear in r between integers, so Var is smooth between them and its kinks sit at the
+integers. The step evaluates Q = Var C at every integer from the independent optimum r_0 up to
+K_MODEL, then on a grid of STEPS points per unit across the two integer intervals beside the
+best, and keeps r_0 where nothing is better.
 
 Two limits, both for the estimates' sake (renderer.rates.strata_choice says what B it is given):
   - only up from r_0: B >= 0 in truth, so a negative estimate is noise, and a step down on it
@@ -27,18 +28,9 @@ import math
 from numba import njit
 
 from .rates_kernel import _rounding_term
+from .variance_kernels import clipped_b
 
 STEPS = 4  # grid points per unit of r_1 in the intervals beside the best integer
-
-
-@njit(cache=True, inline="always")
-def _b_of(Bk, V1, k):
-    """B(k) of one pixel, clipped as renderer.variance.strata_reduction clips it."""
-    if k < 2:
-        return 0.0
-    km = Bk.size + 1
-    kk = min(k, km)
-    return min(max(Bk[kk - 2], -V1 / (kk - 1.0)), V1)
 
 
 @njit(cache=True, inline="always")
@@ -46,7 +38,7 @@ def _objective(A, B, D, a, b, P1, Bk, V1, x):
     """Var * C at r_1 = x (module docstring; below 1 the roulette branch, fr = x, kb = 0)."""
     n = math.floor(x)
     fr = x - n
-    kb = (1.0 - fr) * n * _b_of(Bk, V1, int(n)) + fr * (n + 1.0) * _b_of(Bk, V1, int(n) + 1)
+    kb = (1.0 - fr) * n * clipped_b(Bk, V1, float(n)) + fr * (n + 1.0) * clipped_b(Bk, V1, n + 1.0)
     var = A + B / x + D * _rounding_term(x) - P1 * kb / (x * x)
     return var * (a + b * x)
 

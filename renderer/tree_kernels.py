@@ -11,9 +11,8 @@ import numpy as np
 from numba import njit
 
 from .rng import key_pair
+from .shade_kernels import MAX_CHILDREN
 from .strata import K_MODEL, cell_of_shaped, shape
-
-MAX_CHILDREN_PAIRS = 64  # children of one intersection the pair statistics take (the pilot spawns 2-3)
 
 
 @njit(cache=True, nogil=True)
@@ -128,9 +127,9 @@ def strata_pairs(parent, keys, z, K, root, slot_of_root, pair_sum):
     """
     c = 0
     nc = parent.shape[0]
-    du = np.empty(MAX_CHILDREN_PAIRS)
-    dv = np.empty(MAX_CHILDREN_PAIRS)
-    zs = np.empty(MAX_CHILDREN_PAIRS)
+    du = np.empty(MAX_CHILDREN)
+    dv = np.empty(MAX_CHILDREN)
+    zs = np.empty(MAX_CHILDREN)
     acc = np.empty(K_MODEL + 1)
     rows = np.empty(K_MODEL + 1, np.int64)
     qs = np.empty(K_MODEL + 1, np.int64)
@@ -140,7 +139,7 @@ def strata_pairs(parent, keys, z, K, root, slot_of_root, pair_sum):
     while c < nc:
         p = parent[c]
         m = K[p]
-        if m < 2 or m > MAX_CHILDREN_PAIRS:
+        if m < 2 or m > MAX_CHILDREN:
             c += max(m, 1)
             continue
         for j in range(m):

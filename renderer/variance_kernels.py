@@ -13,15 +13,22 @@ from numba import njit
 
 
 @njit(cache=True, inline="always")
-def _kb(Bq, V1, k):
-    """k B(k) of one pixel, B clipped to [-V1 / (k - 1), V1]; 0 below k = 2; k > K_MODEL takes
-    B(K_MODEL) (renderer.variance.strata_reduction)."""
+def clipped_b(Bq, V1, k):
+    """B(k) of one pixel (Bq (K_MODEL - 1,), column k - 2), clipped to [-V1 / (k - 1), V1]; 0
+    below k = 2; k > K_MODEL takes B(K_MODEL) (renderer.variance.strata_reduction)."""
     if not k >= 2.0:
         return 0.0
     kmax = Bq.shape[0] + 1
     col = int(min(max(k, 2.0), float(kmax))) - 2
-    b = min(max(Bq[col], -V1 / (col + 1.0)), V1)
-    return k * b
+    return min(max(Bq[col], -V1 / (col + 1.0)), V1)
+
+
+@njit(cache=True, inline="always")
+def _kb(Bq, V1, k):
+    """k B(k) of one pixel (clipped_b)."""
+    if not k >= 2.0:
+        return 0.0
+    return k * clipped_b(Bq, V1, k)
 
 
 @njit(cache=True, nogil=True)

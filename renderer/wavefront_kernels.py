@@ -147,7 +147,7 @@ def _backward(levels, slot_of_root, L, psums):
     """renderer.tracer._pilot_backward over the levels trace_levels kept."""
     z = levels[len(levels) - 1][1]
     for lev in range(len(levels) - 1, 0, -1):
-        par_parent, par_e, par_K, par_r, par_root, par_key = levels[lev - 1]
+        par_parent, par_e, par_K, par_r, par_root, _ = levels[lev - 1]
         csum, s1, s2 = reduce_children(levels[lev][0], z, par_e.shape[0])
         if lev <= L:
             pilot_level(lev, par_K, s1, s2, par_root, slot_of_root, psums[0], psums[1], psums[2])
