@@ -160,7 +160,7 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
 
 def solve_lambda(u: np.ndarray, N1: np.ndarray, g: np.ndarray, target: float) -> float:
     """lambda >= 0 with mean(u / max(N1, lambda g)) = target, or 0 if N1 already meets it
-    (bisection on a decreasing function, to 1e-12 relative; u, N1, g (m,))."""
+    (Newton's steps on a decreasing function, from above, to ~1e-13 relative; u, N1, g (m,))."""
     return float(solve_lambda_kernel(np.ascontiguousarray(u, np.float64), np.ascontiguousarray(N1, np.float64),
                                      np.ascontiguousarray(g, np.float64), float(target)))
 

@@ -19,12 +19,9 @@ def mean_error(u, N1, g, lam):
 
 
 @njit(cache=True, nogil=True)
-def solve_lambda_kernel(u, N1, g, target):
-    """renderer.reallocate.solve_lambda's bisection in one call: from Python, each of its ~100
-    steps cost a kernel call and a numpy mean (~30 us at 128^2: 3 of the check's 5.6 ms on the
-    high mountain; 0.2 s at 1024^2)."""
-    if u.shape[0] == 0 or mean_error(u, N1, g, 0.0) <= target:
-        return 0.0
+def _bisect_lambda(u, N1, g, target):
+    """The bisection of solve_lambda_kernel, to 1e-12 relative: its fallback where Newton's
+    steps give no lambda (the target out of reach: it returns ~1e300)."""
     lo, hi = 0.0, 1.0
     while mean_error(u, N1, g, hi) > target and hi < 1e300:
         hi *= 2.0
@@ -35,6 +32,54 @@ def solve_lambda_kernel(u, N1, g, target):
         else:
             hi = mid
     return hi
+
+
+@njit(cache=True, nogil=True)
+def _sum_and_slope(u, N1, g, y):
+    """(sum over q of u_q / max(N1_q, g_q / y), its slope in y) at y = 1 / lambda >= 0: the
+    terms where g_q / y is the max are u_q y / g_q, the others u_q / N1_q (flat)."""
+    F = 0.0
+    s = 0.0
+    for q in range(u.shape[0]):
+        if g[q] > 0.0 and N1[q] * y < g[q]:
+            F += u[q] * y / g[q]
+            s += u[q] / g[q]
+        else:
+            F += u[q] / max(N1[q], 1e-300)
+    return F, s
+
+
+@njit(cache=True, nogil=True)
+def solve_lambda_kernel(u, N1, g, target):
+    """renderer.reallocate.solve_lambda: the smallest lambda with mean_error <= target, from
+    above, to ~1e-13 relative (0.0 if lambda = 0 meets it), in one call.
+
+    In y = 1 / lambda each term min(u_q / N1_q, u_q y / g_q) is concave and piecewise linear,
+    so their sum is too, and Newton's steps from y = 0 (lambda = inf) rise to the root without
+    passing it: each lands where the tangent meets the target, at or below the sum there. The
+    bisection it replaces took ~45 passes over the pixels (0.43 ms a call at 8192 pixels, two
+    calls a check), Newton ~8 (0.08 ms); both agree to 1e-12 (tests/renderer/test_reallocate.py)."""
+    m = u.shape[0]
+    if m == 0 or mean_error(u, N1, g, 0.0) <= target:
+        return 0.0
+    goal = target * m
+    y = 0.0
+    for _ in range(200):
+        F, s = _sum_and_slope(u, N1, g, y)
+        gap = goal - F
+        if s <= 0.0 or gap <= 1e-14 * goal:
+            break
+        step = y + gap / s
+        if not step > y:
+            break
+        y = step
+    if y > 0.0:
+        lam = 1.0 / y
+        for _ in range(8):  # the sum was in another order than mean_error's: its rounding
+            if mean_error(u, N1, g, lam) <= target:
+                return lam
+            lam *= 1.0 + 1e-13
+    return _bisect_lambda(u, N1, g, target)
 
 
 @njit(cache=True, nogil=True)

@@ -10,6 +10,7 @@ from renderer.accum import SampleSums
 from renderer.budget import BudgetSettings
 from renderer.pilot import LevelStats
 from renderer.reallocate import first_round, reallocate, resize_pixels, solve_lambda
+from renderer.reallocate_kernels import _bisect_lambda, mean_error
 
 from test_verify import SIGMA2, heavy, make_plan, sums_of, z_of
 
@@ -88,6 +89,30 @@ def test_lambda_meets_the_target_and_is_zero_when_the_first_round_already_does()
     lam = solve_lambda(u, N1, g, 0.5)
     assert np.mean(u / np.maximum(N1, lam * g)) == pytest.approx(0.5, rel=1e-9)
     assert solve_lambda(u, N1, g, 10.0) == 0.0 and solve_lambda(u[:0], N1[:0], g[:0], 1.0) == 0.0
+
+
+def test_lambdas_newton_steps_find_the_bisections_root_from_above():
+    """Newton's steps (reallocate_kernels.solve_lambda_kernel) against the bisection they
+    replaced, on 2000 random problems with zero u, zero N1 and zero g among them: the same
+    zeros, the target met, the same lambda to 1e-11; out of reach, both give the bisection's."""
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(2000):
+        m = int(rng.integers(1, 60))
+        u = rng.lognormal(0, 2, m) * (rng.random(m) < 0.8)
+        N1 = rng.integers(0, 5, m).astype(np.float64)
+        g = rng.lognormal(0, 1, m) * (rng.random(m) < 0.9)
+        target = float(rng.lognormal(-2, 2))
+        lam, ref = solve_lambda(u, N1, g, target), _bisect_lambda(u, N1, g, target)
+        if mean_error(u, N1, g, 0.0) <= target:
+            assert lam == 0.0
+        elif ref >= 1e299:
+            assert lam == ref
+        else:
+            assert mean_error(u, N1, g, lam) <= target
+            assert lam == pytest.approx(ref, rel=1e-11)
+            checked += 1
+    assert checked > 500
 
 
 def test_an_under_predicted_image_gets_what_it_measured():
