@@ -30,6 +30,11 @@ the same N everywhere) under the same T:
                on the low mountain is 96% of the pixels (128^2: planner 1.42, optimal 1.62);
   bound        the largest of these: the model's bound for any rates and N, optimistic by T's
                own noise (a plan is scored on the statistics it was made from);
+  held out     the planner's plan and the optimal rates (with their real-valued N) made from T,
+               scored under T', an independent pilot of the same size: no longer optimistic;
+  swaps        (statistic_swaps) the planner fed a small pilot's statistics (the default pooling)
+               scored under T', and the same with one statistic (V_0, V_i*, H_i*, p_i, t_i, I,
+               B) replaced by T's: which estimate costs the small pilot's plan its efficiency;
   pilot S      the plan made from an S-sample pilot (the default JobSettings pooling), median of
                --seeds pilots; "net" also charges the pilot's rays: uniform's rays at the plan's
                relMSE over (final + pilot) rays.
@@ -98,14 +103,18 @@ class Scorer:
         n = self.T.V0.size
         return self.efficiency(np.ones((n, self.L)), np.ones(n))
 
-    def continuous(self, rates: np.ndarray) -> float:
-        """Efficiency at these rates with the best real-valued N: N_p proportional to
-        sqrt(w_p / c_p), w the relMSE-weighted variance, c the cost in rays (any scale: the
-        efficiency does not depend on it); a pixel with w = 0 gets ~no samples."""
+    def continuous_n(self, rates: np.ndarray) -> np.ndarray:
+        """The best real-valued N (n,) at these rates: N_p proportional to sqrt(w_p / c_p), w the
+        relMSE-weighted variance, c the cost in rays (any scale: the efficiency does not depend
+        on it); a pixel with w = 0 gets ~no samples."""
         T, r = self.T, widen(rates, self.L)
         w = variance(T.V0, T.Vs, T.Hs, T.p, r, T.B) / (T.I ** 2 + self.eps)
         c = cost(T.t, T.p, r)
-        return self.efficiency(rates, np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300)
+        return np.sqrt(w / np.maximum(c, 1e-300)) + 1e-300
+
+    def continuous(self, rates: np.ndarray) -> float:
+        """Efficiency at these rates with continuous_n."""
+        return self.efficiency(rates, self.continuous_n(rates))
 
     def allocation_only(self) -> float:
         return self.continuous(np.ones((self.T.V0.size, self.L)))
@@ -126,19 +135,74 @@ class Scorer:
         return r
 
 
+TRUTH_SEED, HELD_OUT_SEED = 10_000, 20_000  # the big pilots' seeds: T and the independent T'
+
+
+def big_pilot(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp: int,
+              seed: int = TRUTH_SEED) -> Scorer:
+    """A Scorer under the statistics of one truth_spp-sample pilot (pixels whose pilot saw only
+    zeros taken as exactly zero)."""
+    big = JobSettings(tolerance=tol, **exact_pilot(truth_spp))
+    _, sched = run_pilot(scene, W, H, big, seed, trace)
+    T = replace(sched.stats, V0=np.where(sched.stats.all_zero, 0.0, sched.stats.V0))
+    return Scorer(T, big.budget.relmse_eps)
+
+
 def truth(scene, W: int, H: int, trace: TraceSettings, tol: Tolerance, truth_spp: int):
     """(Scorer under the "true" statistics T of a truth_spp-sample pilot, the plan made from T)."""
+    score = big_pilot(scene, W, H, trace, tol, truth_spp)
     big = JobSettings(tolerance=tol, **exact_pilot(truth_spp))
-    _, sched = run_pilot(scene, W, H, big, 10_000, trace)
-    T = replace(sched.stats, V0=np.where(sched.stats.all_zero, 0.0, sched.stats.V0))
-    return Scorer(T, big.budget.relmse_eps), plan(T, tol, big.rates, big.budget)
+    return score, plan(score.T, tol, big.rates, big.budget)
+
+
+def model_study(scene, W: int, H: int, trace: TraceSettings, target: float, truth_spp: int):
+    """(gains, the plan made from T, T's Scorer, T''s Scorer): model_gains' figures and what
+    the report renders and swaps with."""
+    tol = Tolerance(mode="image_relmse", value=target)
+    score, best = truth(scene, W, H, trace, tol, truth_spp)
+    held = big_pilot(scene, W, H, trace, tol, truth_spp, HELD_OUT_SEED)
+    gains = {"truth_spp": truth_spp, "target": target, **_gains(score, best), **_held_out(score, held, best)}
+    return gains, best, score, held
 
 
 def model_gains(scene, W: int, H: int, trace: TraceSettings, target: float, truth_spp: int) -> dict:
     """The planner, continuous, allocation and bound gains in rays over uniform at equal image
-    relMSE (module docstring)."""
-    score, best = truth(scene, W, H, trace, Tolerance(mode="image_relmse", value=target), truth_spp)
-    return {"truth_spp": truth_spp, "target": target, **_gains(score, best)}
+    relMSE, and the held-out ones (module docstring)."""
+    return model_study(scene, W, H, trace, target, truth_spp)[0]
+
+
+def _held_out(score: Scorer, held: Scorer, best, rate_settings: RateSettings = RateSettings()) -> dict:
+    """T's plan, and T's optimal rates with their real-valued N, scored under T'."""
+    rates = score.strata_rates(optimal_rates(score.T, rate_settings))
+    u = held.uniform()
+    return {"held_out_planner_gain": round(held.efficiency(best.rates, best.N) / u, 3),
+            "held_out_optimal_gain": round(held.efficiency(rates, score.continuous_n(rates)) / u, 3)}
+
+
+SWAPPED = ("V0", "Vs", "Hs", "p", "t", "I", "B")
+
+
+def statistic_swaps(scene, W: int, H: int, trace: TraceSettings, target: float, score: Scorer, held: Scorer,
+                    pilot_spp: int = 2, seeds: int = 3) -> dict:
+    """The planner fed a plain pilot_spp-sample pilot's statistics (default pooling; seeds
+    pilots, medians), its efficiency gain over uniform under T' (held), alone ("pilot") and
+    with each of SWAPPED taken from T instead (module docstring). Seeds whose pilot models a
+    different number of levels than T are skipped."""
+    tol = Tolerance(mode="image_relmse", value=target)
+    job = JobSettings(tolerance=tol, **exact_pilot(pilot_spp))
+    u = held.uniform()
+    got: dict[str, list[float]] = {}
+    for seed in range(seeds):
+        _, sched = run_pilot(scene, W, H, job, 30_000 + seed, trace)
+        S = sched.stats
+        if S.levels != score.T.levels:
+            continue
+        for name in ("pilot",) + SWAPPED:
+            stats = S if name == "pilot" else replace(S, **{name: getattr(score.T, name)})
+            p = plan(stats, tol, job.rates, job.budget)
+            got.setdefault(name, []).append(held.efficiency(p.rates, p.N) / u)
+    return {"pilot_spp": pilot_spp, "seeds": len(got.get("pilot", [])),
+            **{k: round(statistics.median(v), 3) for k, v in got.items()}}
 
 
 def _gains(score: Scorer, best, rate_settings: RateSettings = RateSettings()) -> dict:

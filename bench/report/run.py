@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.efficiency_model import model_gains
+from bench.efficiency_model import model_study, statistic_swaps
 
-from . import calibration, curves, machine, markdown, plots, scaling, scenes, summary
+from . import calibration, curves, machine, markdown, oracle, plots, scaling, scenes, summary
 from .mitsuba_adapter import MitsubaAdapter
 
 ROOT = scenes.ROOT
@@ -119,9 +119,12 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         _mitsuba_curves(sc, mref, adapter, cfg, llvm_sweeps, llvm_k, out, log, partial)
     if name in summary.SPEEDUP_GOALS:
         t = time.perf_counter()
-        out["model_gains"] = model_gains(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
-        out["model_gains"]["seconds"] = time.perf_counter() - t
+        gains, best, score, held = model_study(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
+        gains["swaps"] = statistic_swaps(sc.compiled, W, H, sc.trace, 1e-3, score, held)
+        out["model_gains"] = {**gains, "seconds": time.perf_counter() - t}
         log(f"  model gains {out['model_gains']}")
+        out["oracle"] = oracle.runs(sc, ref, best, cfg.repeats)
+        log(f"  oracle {out['oracle']['t']:.3g} s, relMSE {out['oracle']['e']:.3g}")
     tols = calibration.pixel_mode_tolerances(sc, cfg.pixel_samples, cfg.pixel_probe_spp)
     out["pixel_modes"] = [dict(calibration.pixel_mode_calibration(sc, ref, mode, t, cfg.pixel_seeds), samples=n)
                           for mode, ts in tols.items() for n, t in zip(cfg.pixel_samples, ts)]

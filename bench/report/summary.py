@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import statistics
 
+from . import oracle as oracle_run
 from .curves import TARGET, linear_fit, repeat_curves, time_to
 
 KEYS = ("tolfarm", "uniform", "mitsuba_llvm", "mitsuba_scalar")
@@ -262,7 +263,47 @@ def model_note(c: dict | None, need: float) -> str:
     return (f" The default planner fed exact pilot statistics gives {planner:.2f}x uniform (a {c['truth_spp']}-sample "
             f"pilot's statistics taken as exact, integer N, n_min and clamps, the pilot free, counted in rays at "
             f"equal relMSE; bench/efficiency_model.py); {figs}. The model's bound is the largest, {bound:.2f}x "
-            "(optimistic: each plan is scored on the statistics it was made from)." + verdict)
+            "(optimistic: each plan is scored on the statistics it was made from)." + verdict + held_out_note(c))
+
+
+def held_out_note(c: dict) -> str:
+    """The model's figures scored on an independent big pilot (model_gains' held_out_*), and which
+    of a small pilot's statistics its plan loses most by (its "swaps"); "" for older results."""
+    if "held_out_planner_gain" not in c:
+        return ""
+    out = (f" Scored instead on an independent {c['truth_spp']}-sample pilot's statistics (no longer optimistic): "
+           f"the planner's plan {c['held_out_planner_gain']:.2f}x, the per-pixel optimal rates "
+           f"{c['held_out_optimal_gain']:.2f}x.")
+    sw = c.get("swaps") or {}
+    if sw.get("seeds"):
+        swapped = {k: v for k, v in sw.items() if k not in ("pilot_spp", "seeds", "pilot")}
+        top = max(swapped, key=swapped.get)
+        rest = max((v for k, v in swapped.items() if k != top), default=None)
+        out += (f" A {sw['pilot_spp']}-sample pilot's plan (median of {sw['seeds']}) scores {sw['pilot']:.2f}x there; "
+                f"with the big pilot's {STAT_NAMES.get(top, top)} swapped in alone {swapped[top]:.2f}x"
+                + (f", with any other single statistic at most {rest:.2f}x" if rest is not None else "")
+                + f": the small pilot's {STAT_NAMES.get(top, top)} is what its plan loses most by.")
+    return out
+
+
+# LevelStats fields as the report names them
+STAT_NAMES = {"V0": "V_0 (the camera level's variance)", "Vs": "V_i*", "Hs": "H_i*", "p": "p_i",
+              "t": "ray costs t_i", "I": "pixel values I", "B": "strata terms B(k)"}
+
+
+def oracle_note(sc: dict, need: float) -> str:
+    """The big pilot's plan rendered (run.measure_scene's "oracle", bench/report/oracle.py):
+    its speed-up in wall time over uniform at its relMSE, against the goal; "" if not measured."""
+    o = sc.get("oracle")
+    g = oracle_run.gain(o, sc.get("curves", {}).get("uniform") or [])
+    if not g:
+        return ""
+    tu, x = g
+    verdict = "at or above" if x >= need else "below"
+    return (f" Rendered for real (that plan's N in one round at its rates, {len(o['times'])} runs, median; the pilot "
+            f"and the scheduling not counted): relMSE {o['e']:.3g} in {o['t']:.3g} s, where uniform's curve takes "
+            f"{tu:.3g} s: {x:.2f}x, the method's speed-up in wall time with near-exact, free pilot statistics, "
+            f"{verdict} the goal of {need:g}x.")
 
 
 def goals(data: dict) -> list[str]:
@@ -299,7 +340,7 @@ def goals(data: dict) -> list[str]:
             reason = h["how"]["tolfarm"] if h else "scene not in this run"
             line = f"2. {name}: no time to 1e-3 for both curves ({reason})."
         sc = by_name.get(name, {})
-        lines.append(line + model_note(sc.get("model_gains") or sc.get("ceiling"), need))
+        lines.append(line + model_note(sc.get("model_gains") or sc.get("ceiling"), need) + oracle_note(sc, need))
     cal = calibration_ratios(data)
     if cal:
         ok = all((x := judged(r)) is not None and in_band(x) for r in cal)

@@ -79,3 +79,23 @@ def test_model_gains_of_a_rendered_pilot_are_finite_and_the_bound_is_the_largest
     assert c["optimal_rates_gain"] >= max(c["continuous_gain"], c["allocation_only_gain"]) - 1e-3
     assert c["bound_gain"] == max(c["planner_gain"], c["continuous_gain"], c["allocation_only_gain"],
                                   c["optimal_rates_gain"])
+
+
+def test_held_out_figures_and_swaps_of_rendered_pilots_are_finite_and_a_swap_of_nothing_changes_nothing():
+    """model_study's held-out figures (T's plan and optimal rates scored under an independent
+    big pilot: another seed, so other statistics) and statistic_swaps (a small pilot's plan
+    scored under it, alone and with one statistic from T) are finite and positive."""
+    from bench.efficiency_model import SWAPPED, model_study, statistic_swaps
+    from bench.report import scenes
+
+    sc = scenes.load("cornell", size=(16, 16))
+    gains, best, score, held = model_study(sc.compiled, 16, 16, sc.trace, 1e-3, truth_spp=8)
+    assert not np.array_equal(held.T.V0, score.T.V0)
+    for k in ("held_out_planner_gain", "held_out_optimal_gain"):
+        assert np.isfinite(gains[k]) and gains[k] > 0
+    # the plan scored under T itself is model_gains' planner figure
+    assert round(score.efficiency(best.rates, best.N) / score.uniform(), 3) == gains["planner_gain"]
+    sw = statistic_swaps(sc.compiled, 16, 16, sc.trace, 1e-3, score, held, pilot_spp=2, seeds=2)
+    assert sw["pilot_spp"] == 2 and 0 <= sw["seeds"] <= 2
+    if sw["seeds"]:
+        assert all(np.isfinite(sw[k]) and sw[k] > 0 for k in ("pilot",) + SWAPPED)

@@ -151,6 +151,27 @@ def test_goal_two_names_the_planner_figure_for_what_it_is_and_reports_the_larges
     assert summary.model_note(None, 1.5) == ""
 
 
+def test_goal_two_states_the_held_out_figures_the_largest_swap_and_the_rendered_oracle():
+    c = {"planner_gain": 1.874, "continuous_gain": 1.936, "allocation_only_gain": 1.433,
+         "optimal_rates_gain": 2.274, "bound_gain": 2.274, "truth_spp": 256,
+         "held_out_planner_gain": 1.773, "held_out_optimal_gain": 2.056,
+         "swaps": {"pilot_spp": 2, "seeds": 3, "pilot": 1.236, "V0": 1.657, "Vs": 1.229, "Hs": 1.234,
+                   "p": 1.236, "t": 1.234, "I": 1.24, "B": 1.277}}
+    note = summary.model_note(c, 3.0)
+    assert "independent 256-sample pilot" in note and "planner's plan 1.77x" in note and "optimal rates 2.06x" in note
+    assert "scores 1.24x there" in note and "V_0 (the camera level's variance) swapped in alone 1.66x" in note
+    assert "any other single statistic at most 1.28x" in note
+    assert "independent" not in summary.model_note({k: v for k, v in c.items() if not k.startswith(("held", "swaps"))}, 3.0)
+    # the rendered plan against uniform's curve at its own relMSE: 1e-3 in 0.02 s against 2e-3 in 0.01 s and
+    # 5e-4 in 0.04 s (relMSE x time constant), so 0.02 s at 1e-3; the oracle took 0.01 s: 2x
+    uni = [{"x": 1, "t": 0.01, "e": 2e-3}, {"x": 4, "t": 0.04, "e": 5e-4}]
+    sc = {"curves": {"uniform": uni}, "oracle": {"times": [0.01, 0.011, 0.009], "t": 0.01, "e": 1e-3}}
+    o = summary.oracle_note(sc, 3.0)
+    assert "relMSE 0.001 in 0.01 s" in o and "takes 0.02 s: 2.00x" in o and "below the goal of 3x" in o
+    assert "at or above the goal of 1.5x" in summary.oracle_note(sc, 1.5)
+    assert summary.oracle_note({"curves": {"uniform": uni}}, 3.0) == ""
+
+
 def test_the_deeper_target_is_read_off_where_the_sweeps_reach_it():
     """summary.deep: times and ratios at the scene's deep_target from the same curves (log-log
     interpolation), nothing for a scene swept only to 1e-3."""
