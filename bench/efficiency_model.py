@@ -183,11 +183,13 @@ SWAPPED = ("V0", "Vs", "Hs", "p", "t", "I", "B")
 
 
 def statistic_swaps(scene, W: int, H: int, trace: TraceSettings, target: float, score: Scorer, held: Scorer,
-                    pilot_spp: int = 2, seeds: int = 3) -> dict:
-    """The planner fed a plain pilot_spp-sample pilot's statistics (default pooling; seeds
-    pilots, medians), its efficiency gain over uniform under T' (held), alone ("pilot") and
-    with each of SWAPPED taken from T instead (module docstring). Seeds whose pilot models a
-    different number of levels than T are skipped."""
+                    pilot_spp: int = 4, seeds: int = 3) -> dict:
+    """The planner fed a plain pilot_spp-sample pilot's statistics (default pooling, one round;
+    4: JobSettings.pilot_spp; seeds pilots, medians), its efficiency gain over uniform under T'
+    (held), alone ("pilot") and with each of SWAPPED taken from T instead (module docstring);
+    "<name>_rates": the same plan's rates with the best real-valued N (Scorer.continuous), what
+    a second round that sizes N from the final samples could make of them. Seeds whose pilot
+    models a different number of levels than T are skipped."""
     tol = Tolerance(mode="image_relmse", value=target)
     job = JobSettings(tolerance=tol, **exact_pilot(pilot_spp))
     u = held.uniform()
@@ -201,6 +203,7 @@ def statistic_swaps(scene, W: int, H: int, trace: TraceSettings, target: float, 
             stats = S if name == "pilot" else replace(S, **{name: getattr(score.T, name)})
             p = plan(stats, tol, job.rates, job.budget)
             got.setdefault(name, []).append(held.efficiency(p.rates, p.N) / u)
+            got.setdefault(name + "_rates", []).append(held.continuous(p.rates) / u)
     return {"pilot_spp": pilot_spp, "seeds": len(got.get("pilot", [])),
             **{k: round(statistics.median(v), 3) for k, v in got.items()}}
 

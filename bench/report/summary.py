@@ -276,13 +276,15 @@ def held_out_note(c: dict) -> str:
            f"{c['held_out_optimal_gain']:.2f}x.")
     sw = c.get("swaps") or {}
     if sw.get("seeds"):
-        swapped = {k: v for k, v in sw.items() if k not in ("pilot_spp", "seeds", "pilot")}
+        swapped = {k: v for k, v in sw.items() if k in STAT_NAMES}
         top = max(swapped, key=swapped.get)
         rest = max((v for k, v in swapped.items() if k != top), default=None)
-        out += (f" A {sw['pilot_spp']}-sample pilot's plan (median of {sw['seeds']}) scores {sw['pilot']:.2f}x there; "
-                f"with the big pilot's {STAT_NAMES.get(top, top)} swapped in alone {swapped[top]:.2f}x"
+        rates = lambda k: f" ({sw[k + '_rates']:.2f}x at its rates with the best N)" if k + "_rates" in sw else ""  # noqa: E731
+        out += (f" A {sw['pilot_spp']}-sample pilot's plan, in one round (median of {sw['seeds']}), scores "
+                f"{sw['pilot']:.2f}x there{rates('pilot')}; with the big pilot's {STAT_NAMES[top]} swapped in alone "
+                f"{swapped[top]:.2f}x{rates(top)}"
                 + (f", with any other single statistic at most {rest:.2f}x" if rest is not None else "")
-                + f": the small pilot's {STAT_NAMES.get(top, top)} is what its plan loses most by.")
+                + f": of the small pilot's estimates, its {STAT_NAMES[top]} costs the plan most.")
     return out
 
 

@@ -155,12 +155,13 @@ def test_goal_two_states_the_held_out_figures_the_largest_swap_and_the_rendered_
     c = {"planner_gain": 1.874, "continuous_gain": 1.936, "allocation_only_gain": 1.433,
          "optimal_rates_gain": 2.274, "bound_gain": 2.274, "truth_spp": 256,
          "held_out_planner_gain": 1.773, "held_out_optimal_gain": 2.056,
-         "swaps": {"pilot_spp": 2, "seeds": 3, "pilot": 1.236, "V0": 1.657, "Vs": 1.229, "Hs": 1.234,
-                   "p": 1.236, "t": 1.234, "I": 1.24, "B": 1.277}}
+         "swaps": {"pilot_spp": 4, "seeds": 3, "pilot": 1.236, "pilot_rates": 1.698, "V0": 1.657, "V0_rates": 1.844,
+                   "Vs": 1.229, "Vs_rates": 1.7, "Hs": 1.234, "p": 1.236, "t": 1.234, "I": 1.24, "B": 1.277}}
     note = summary.model_note(c, 3.0)
     assert "independent 256-sample pilot" in note and "planner's plan 1.77x" in note and "optimal rates 2.06x" in note
-    assert "scores 1.24x there" in note and "V_0 (the camera level's variance) swapped in alone 1.66x" in note
-    assert "any other single statistic at most 1.28x" in note
+    assert "4-sample pilot's plan, in one round (median of 3), scores 1.24x there (1.70x at its rates" in note
+    assert "V_0 (the camera level's variance) swapped in alone 1.66x (1.84x at its rates with the best N)" in note
+    assert "any other single statistic at most 1.28x" in note and "its V_0 (the camera level's variance) costs" in note
     assert "independent" not in summary.model_note({k: v for k, v in c.items() if not k.startswith(("held", "swaps"))}, 3.0)
     # the rendered plan against uniform's curve at its own relMSE: 1e-3 in 0.02 s against 2e-3 in 0.01 s and
     # 5e-4 in 0.04 s (relMSE x time constant), so 0.02 s at 1e-3; the oracle took 0.01 s: 2x
