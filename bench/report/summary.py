@@ -284,7 +284,7 @@ def held_out_note(c: dict) -> str:
                 f"{sw['pilot']:.2f}x there{rates('pilot')}; with the big pilot's {STAT_NAMES[top]} swapped in alone "
                 f"{swapped[top]:.2f}x{rates(top)}"
                 + (f", with any other single statistic at most {rest:.2f}x" if rest is not None else "")
-                + f": of the small pilot's estimates, its {STAT_NAMES[top]} costs the plan most.")
+                + f": of the small pilot's estimates, its {top.replace('V0', 'V_0')} costs the plan most.")
     return out
 
 

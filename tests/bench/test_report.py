@@ -161,7 +161,7 @@ def test_goal_two_states_the_held_out_figures_the_largest_swap_and_the_rendered_
     assert "independent 256-sample pilot" in note and "planner's plan 1.77x" in note and "optimal rates 2.06x" in note
     assert "4-sample pilot's plan, in one round (median of 3), scores 1.24x there (1.70x at its rates" in note
     assert "V_0 (the camera level's variance) swapped in alone 1.66x (1.84x at its rates with the best N)" in note
-    assert "any other single statistic at most 1.28x" in note and "its V_0 (the camera level's variance) costs" in note
+    assert "any other single statistic at most 1.28x" in note and "its V_0 costs the plan most" in note
     assert "independent" not in summary.model_note({k: v for k, v in c.items() if not k.startswith(("held", "swaps"))}, 3.0)
     # the rendered plan against uniform's curve at its own relMSE: 1e-3 in 0.02 s against 2e-3 in 0.01 s and
     # 5e-4 in 0.04 s (relMSE x time constant), so 0.02 s at 1e-3; the oracle took 0.01 s: 2x
