@@ -58,7 +58,7 @@ def solve_lambda_kernel(u, N1, g, target):
     so their sum is too, and Newton's steps from y = 0 (lambda = inf) rise to the root without
     passing it: each lands where the tangent meets the target, at or below the sum there. The
     bisection it replaces took ~45 passes over the pixels (0.43 ms a call at 8192 pixels, two
-    calls a check), Newton ~8 (0.08 ms); both agree to 1e-12 (tests/renderer/test_reallocate.py)."""
+    calls a check), Newton ~8 (0.08 ms); both agree to 1e-11 (tests/renderer/test_reallocate.py)."""
     m = u.shape[0]
     if m == 0 or mean_error(u, N1, g, 0.0) <= target:
         return 0.0

@@ -91,7 +91,7 @@ def test_lambda_meets_the_target_and_is_zero_when_the_first_round_already_does()
     assert solve_lambda(u, N1, g, 10.0) == 0.0 and solve_lambda(u[:0], N1[:0], g[:0], 1.0) == 0.0
 
 
-def test_lambdas_newton_steps_find_the_bisections_root_from_above():
+def test_lambdas_newton_steps_meet_the_target_at_the_bisections_root():
     """Newton's steps (reallocate_kernels.solve_lambda_kernel) against the bisection they
     replaced, on 2000 random problems with zero u, zero N1 and zero g among them: the same
     zeros, the target met, the same lambda to 1e-11; out of reach, both give the bisection's."""
