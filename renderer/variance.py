@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from renderer.variance_kernels import variance_into
+from renderer.variance_kernels import cost_into, variance_into
 
 
 def running_product(x: np.ndarray) -> np.ndarray:
@@ -116,6 +116,17 @@ def variance_numpy(V0: np.ndarray, Vs: np.ndarray, Hs: np.ndarray, p: np.ndarray
 
 def cost(t: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Expected cost C of one camera sample at rates r, shape (n,) (units of t: rays)."""
+    t, p, r = (np.asarray(x, np.float64) for x in (t, p, r))
+    if r.ndim == 2 and p.shape == r.shape and t.shape == (r.shape[0], r.shape[1] + 1):
+        out = np.empty(r.shape[0])
+        cost_into(*(np.ascontiguousarray(x) for x in (t, p, r)), out)
+        return out
+    return cost_numpy(t, p, r)
+
+
+def cost_numpy(t: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """cost in numpy passes, for any shapes that broadcast (renderer.variance_kernels.cost_into
+    runs the usual (n, L + 1) / (n, L) case in one pass, with the same bytes)."""
     t = np.asarray(t, dtype=np.float64)
     expected_rays = running_product(np.asarray(r, np.float64) * np.asarray(p, np.float64))
     return t[..., 0] + (t[..., 1:] * expected_rays).sum(axis=-1)

@@ -55,3 +55,21 @@ def variance_into(V0, Vs, Hs, p, r, B, strata, out):
             term = P * (v + kap * Hs[q, i]) / R
             total = term if i == 0 else total + term
         out[q] = V0[q] + total
+
+
+@njit(cache=True, nogil=True)
+def cost_into(t, p, r, out):
+    """out (n,) = renderer.variance.cost's numpy expression, pixel by pixel: the running product
+    of r_i p_i column by column, t_0 plus the levels' t_i times it summed in level order (as numpy
+    reduces a short row: from the first term). t (n, L + 1), p, r (n, L); the same bytes in one
+    pass where numpy made ~6 whole-image temporaries (0.5 ms a call at 128^2, 28 ms at 1024^2)."""
+    n, L = r.shape
+    for q in range(n):
+        s = 0.0
+        e = 1.0
+        for i in range(L):
+            x = r[q, i] * p[q, i]
+            e = x if i == 0 else e * x
+            term = t[q, i + 1] * e
+            s = term if i == 0 else s + term
+        out[q] = t[q, 0] + s

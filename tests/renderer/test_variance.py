@@ -69,3 +69,20 @@ def test_the_variance_kernel_is_the_numpy_form_bit_for_bit(L):
     B = (rng.random((n, 3)) - 0.3) * 2.0
     for b in (None, B):
         np.testing.assert_array_equal(variance(V0, Vs, Hs, p, r, b), variance_numpy(V0, Vs, Hs, p, r, b))
+
+
+@pytest.mark.parametrize("L", [0, 1, 2, 3, 4])
+def test_the_cost_kernel_is_the_numpy_form_bit_for_bit(L):
+    """cost runs renderer.variance_kernels.cost_into for (n, L + 1) / (n, L) arrays: the same
+    bytes as its numpy form (cost_numpy), at roulette, split and clamp-edge rates, survival 0-1
+    and ray costs over six orders of magnitude; other shapes still broadcast through numpy."""
+    from renderer.variance import cost_numpy
+    rng = np.random.default_rng(100 + L)
+    n = 2000
+    t = rng.random((n, L + 1)) * rng.choice([1.0, 1e-3, 1e3], (n, L + 1))
+    p = rng.choice([0.0, 0.37, 1.0], (n, L)) * rng.random((n, L)) ** 0.1
+    r = rng.choice([0.05, 0.3, 1.0, 1.5, 2.0, 3.7, 20.0], (n, L)) * rng.choice([1.0, 1.0 + 1e-9], (n, L))
+    got = cost(t, p, r)
+    assert got.tobytes() == cost_numpy(t, p, r).tobytes()
+    one = cost(t[0], p[0], r[0])  # one pixel's rows: the numpy form
+    assert np.shape(one) == () and float(one) == got[0]
