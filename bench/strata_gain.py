@@ -1,7 +1,7 @@
 """What stratified split children buy at one plan: variance at equal rays, and their time.
 
-    python bench/strata_gain.py [--scene cornell --scene mountain_low ...] [--tolerance 3e-3]
-                                [--seeds 12] [--scale 0.5]
+    python -m bench.strata_gain [--scene cornell --scene mountain_low ...] [--tolerance 3e-3]
+                                   [--seeds 12] [--scale 0.5]
 
 For each scene (bench/report's, at --scale of its size) one image_relmse job at --tolerance is
 planned (seed 0) and its first-round final tasks are kept. They are rendered --seeds times with
