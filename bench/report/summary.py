@@ -279,7 +279,9 @@ def held_out_note(c: dict) -> str:
         swapped = {k: v for k, v in sw.items() if k in STAT_NAMES}
         top = max(swapped, key=swapped.get)
         rest = max((v for k, v in swapped.items() if k != top), default=None)
-        rates = lambda k: f" ({sw[k + '_rates']:.2f}x at its rates with the best N)" if k + "_rates" in sw else ""  # noqa: E731
+
+        def rates(k: str) -> str:  # the same plan's rates with the best real-valued N, where measured
+            return f" ({sw[k + '_rates']:.2f}x at its rates with the best N)" if k + "_rates" in sw else ""
         out += (f" A {sw['pilot_spp']}-sample pilot's plan, in one round (median of {sw['seeds']}), scores "
                 f"{sw['pilot']:.2f}x there{rates('pilot')}; with the big pilot's {STAT_NAMES[top]} swapped in alone "
                 f"{swapped[top]:.2f}x{rates(top)}"
