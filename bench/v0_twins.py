@@ -37,22 +37,21 @@ import argparse
 import contextlib
 import json
 import statistics
-import time
 from dataclasses import replace
 
 import numpy as np
 
 from bench.efficiency_model import run_pilot, truth
+from bench.report import oracle as oracle_run
 from bench.report import scenes
-from bench.report.curves import job_settings, warm
+from bench.report.curves import warm
 from bench.report.mitsuba_adapter import MitsubaAdapter
 from bench.report.run import Config
 from renderer import tracer
 from renderer.accel import Accel
 from renderer.budget import Tolerance, plan
-from renderer.job import JobSettings, cut_tasks, exact_pilot
+from renderer.job import JobSettings, exact_pilot
 from renderer.pooling import BoxSums
-from renderer.tasks import merge_rendered
 from renderer.tracer import STREAM_PILOT, render_task
 
 TWIN_OFFSET = 1 << 40  # a twin's position is that of sample index j + TWIN_OFFSET of its pixel
@@ -130,15 +129,12 @@ def study(name: str, scale: float, pairs: int, window: int, target: float, repea
              "pilot, V_0 = big pilot's": plan(replace(S, V0=score.T.V0), tol, job.rates, job.budget),
              "oracle": oracle}
     ref, _ = scenes.references(sc, MitsubaAdapter(), Config(mode="full", scale=scale, repeats=3), False, None)
-    cut = job_settings(sc, "image_relmse", target)
+    tasks = {k: oracle_run.plan_tasks(sc, p) for k, p in plans.items()}
     runs: dict[str, list] = {k: [] for k in plans}
     for rep in range(repeats):
-        for k, p in plans.items():
-            tasks = cut_tasks(p.N, np.zeros_like(p.N), p, W, H, cut)
-            t = time.perf_counter()
-            sums, _ = merge_rendered(sc.compiled, tasks, RENDER_SEED + rep, W * H, sc.trace)
-            dt = time.perf_counter() - t
-            runs[k].append((dt, scenes.relmse(sums.image().reshape(H, W, 3), ref), float(sums.rays.sum())))
+        for k in plans:
+            dt, e, sums = oracle_run.render_once(sc, ref, tasks[k], RENDER_SEED + rep)
+            runs[k].append((dt, e, float(sums.rays.sum())))
     out = {"scene": name, "size": [W, H], "pairs": pairs, "window": window, "target": target, "repeats": repeats,
            "pair_rays": pair_rays, "pilot_rays": float(pilot_sums.rays.sum()),
            "D_over_V0_quantiles_10_25_50_75_90": [round(float(q), 3) for q in np.quantile(

@@ -1,9 +1,10 @@
-"""Numba kernel of renderer.variance.variance: Var[F] of every pixel in one pass.
+"""Numba kernels of renderer.variance.variance and renderer.variance.cost: Var[F] and C of every
+pixel in one pass each.
 
-The same operations in the same order as the numpy form there (which stays the reference for
+The same operations in the same order as the numpy forms there (which stay the reference for
 other shapes), so the plans keep their bytes: running products of r and p column by column, the
-strata's clipped B(k) credit on V_1*, each level's term P_i (V_i* + kappa_i H*_{i-1}) / R_i, and the
-terms summed in level order, as numpy reduces a short row).
+strata's clipped B(k) credit on V_1*, each level's term P_i (V_i* + kappa_i H*_{i-1}) / R_i (or
+t_i R_i P_i), and the terms summed in level order, as numpy reduces a short row.
 """
 from __future__ import annotations
 

@@ -26,19 +26,31 @@ from .scenes import Reference, relmse
 SEED = 7000  # the renders' seeds: SEED + repeat
 
 
+def plan_tasks(sc, p: Plan) -> list:
+    """The renderer's final tasks for all of p's N in one round, at its rates."""
+    W, H = sc.size
+    return cut_tasks(p.N, np.zeros_like(p.N), p, W, H, job_settings(sc, p.mode, 1e-3))
+
+
+def render_once(sc, ref: Reference, tasks: list, seed: int):
+    """(wall seconds, relMSE against ref, the merged SampleSums) of one render of tasks."""
+    W, H = sc.size
+    t = time.perf_counter()
+    sums, _ = merge_rendered(sc.compiled, tasks, seed, W * H, sc.trace)
+    dt = time.perf_counter() - t
+    return dt, relmse(sums.image().reshape(H, W, 3), ref), sums
+
+
 def runs(sc, ref: Reference, best: Plan, repeats: int) -> dict:
     """`repeats` renders of best's N (one round) at its rates: their wall times (s), relMSEs
     against ref, their medians (t, e), the plan's predicted rays and the camera samples the
     last render holds."""
-    W, H = sc.size
-    job = job_settings(sc, best.mode, 1e-3)
-    tasks = cut_tasks(best.N, np.zeros_like(best.N), best, W, H, job)
+    tasks = plan_tasks(sc, best)
     times, errs = [], []
     for rep in range(repeats):
-        t = time.perf_counter()
-        sums, _ = merge_rendered(sc.compiled, tasks, SEED + rep, W * H, sc.trace)
-        times.append(time.perf_counter() - t)
-        errs.append(relmse(sums.image().reshape(H, W, 3), ref))
+        dt, e, sums = render_once(sc, ref, tasks, SEED + rep)
+        times.append(dt)
+        errs.append(e)
     return {"times": times, "relmse": errs, "t": statistics.median(times), "e": statistics.median(errs),
             "rays": float(best.total_rays), "camera_samples": int(sums.count.sum())}
 
