@@ -148,8 +148,9 @@ def allocate_relmse(w: np.ndarray, c: np.ndarray, target: float, n_max: int) -> 
             N[free] = n_max
             capped |= free
             break
-        scale = np.sum(np.sqrt(w[free] * c[free])) / budget
-        N[free] = np.sqrt(w[free] / c[free]) * scale
+        with np.errstate(over="ignore"):  # a target near the underflow: N inf, capped at n_max next
+            scale = np.sum(np.sqrt(w[free] * c[free])) / budget
+            N[free] = np.sqrt(w[free] / c[free]) * scale
         over = free & (N > n_max)
         if not over.any():
             break

@@ -72,6 +72,10 @@ from .tracer import STREAM_FINAL, STREAM_PILOT
 from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
 from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
 
+# the most camera samples per pixel a pilot round may be asked for (a farm job's pilot.spp, the
+# CLI's --pilot-spp): 32x the default's largest pilot, and a pilot past that is a final stage
+MAX_PILOT_SPP = 4096
+
 
 @dataclass(frozen=True)
 class JobSettings:
@@ -272,7 +276,8 @@ def final_rays_estimate(samples: SampleSums, job: JobSettings) -> float:
     tol, budget = job.tolerance, job.budget
     if tol.mode == "image_relmse":
         w = var / (samples.mean ** 2 + budget.relmse_eps)
-        N = np.sqrt(w / np.maximum(c, 1.0)) * np.sum(np.sqrt(w * c)) / (max(ok.size, 1) * tol.value)
+        with np.errstate(over="ignore"):  # a tolerance near the underflow: N inf, a pilot that grows
+            N = np.sqrt(w / np.maximum(c, 1.0)) * np.sum(np.sqrt(w * c)) / (max(ok.size, 1) * tol.value)
     else:
         scale = np.maximum(samples.mean, budget.relative_floor) if tol.mode == "pixel_relative" else 1.0
         # floored like plan's tau: a tolerance whose square underflows asks for n_max, not 1/0

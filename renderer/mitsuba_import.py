@@ -209,6 +209,8 @@ class _Converter:
             if not (match and math.isfinite(mm) and mm > 0):
                 raise _Refused(v.where, f"focal_length {text!r} must be a length in mm like '50mm'")
             fov, axis_name = math.degrees(2.0 * math.atan(FILM_35MM_DIAGONAL / (2.0 * mm))), "diagonal"
+            if not fov > 0.0:  # so long that the angle underflows
+                raise _Refused(v.where, f"focal_length {text!r} is too long: its field of view is 0 degrees")
         aspect = width / height
         axis_name = {"smaller": "y" if aspect > 1 else "x", "larger": "x" if aspect > 1 else "y"}.get(
             axis_name, axis_name)

@@ -144,7 +144,8 @@ def error_weights(I: np.ndarray, plan: Plan, tol: Tolerance, budget: BudgetSetti
     if tol.mode == "image_relmse":
         return 1.0 / (I ** 2 + budget.relmse_eps)
     if tol.mode == "pixel_relative" and value is not None:
-        return 1.0 / (tol.value * np.maximum(value, budget.relative_floor)) ** 2
+        with np.errstate(divide="ignore"):  # a target whose square underflows: weight inf, as 1/tau
+            return 1.0 / (tol.value * np.maximum(value, budget.relative_floor)) ** 2
     return 1.0 / plan.tau
 
 

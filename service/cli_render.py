@@ -14,6 +14,8 @@ import numpy as np
 from pydantic import ValidationError
 from tqdm import tqdm
 
+from renderer.budget import BudgetSettings
+from renderer.job import MAX_PILOT_SPP
 from renderer.scene import MAX_DEPTH
 from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
@@ -21,6 +23,9 @@ from service.client.scene_files import add_scene_arguments, read_scene_file, sce
 # --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
 # service.settings.max_rays, is 1e13 over many hosts)
 MAX_RAYS = 1e12
+
+# --spp's cap: the renderer's own cap of camera samples per pixel (the farm's MAX_SPP default)
+MAX_SPP = BudgetSettings().n_max
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 
@@ -107,8 +112,9 @@ class _Progress:
 def run(args) -> int:
     from renderer.tracer import TraceSettings
 
-    if args.spp is not None and args.spp < 1:
-        raise CliError(f"--spp must be >= 1, got {args.spp}")
+    if args.spp is not None and not 1 <= args.spp <= MAX_SPP:
+        raise CliError(f"--spp must be in [1, {MAX_SPP}] (the renderer's cap of camera samples per pixel), "
+                       f"got {args.spp}")
     if args.threads is not None and args.threads < 1:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
     if not 0 <= args.seed < 2**63:
@@ -117,6 +123,8 @@ def run(args) -> int:
         raise CliError(f"--max-rays must be >= 1, got {args.max_rays}")
     if args.pilot_spp is not None and args.spp is not None:
         raise CliError("--pilot-spp is for --tolerance renders")
+    if args.pilot_spp is not None and args.pilot_spp > MAX_PILOT_SPP:  # below 2: JobSettings says
+        raise CliError(f"--pilot-spp must be at most {MAX_PILOT_SPP} (as a farm job's pilot.spp), got {args.pilot_spp}")
     job = _job_settings(args) if args.tolerance is not None else None
     if args.max_depth is not None and not 1 <= args.max_depth <= MAX_DEPTH:
         raise CliError(f"--max-depth must be in [1, {MAX_DEPTH}] (as a scene's max_depth), got {args.max_depth}")
@@ -166,17 +174,24 @@ def prepare_out(out: Path, folder: bool) -> None:
         raise CliError(f"-o is a folder for --tolerance renders (image, error map, rate maps), got {out}")
     if not folder and out.suffix.lower() not in (".exr", ".png"):
         raise CliError(f"-o must end in .exr or .png for --spp renders, got {out}")
-    if not folder and out.is_dir():
+    try:
+        is_dir = out.is_dir()
+    except OSError as exc:  # a name longer than the file system's limit, a path through a file
+        raise CliError(f"-o {out}: {exc.strerror or exc}") from None
+    if not folder and is_dir:
         raise CliError(f"-o {out} is a folder; give the image's file name")
     make_folder(out / "maps" if folder else out.parent)
 
 
 def _written(out: Path, write) -> None:
-    """Run write(); an OSError (disk full, folder removed meanwhile) as a CliError naming out."""
+    """Run write(); an OSError (disk full, folder removed meanwhile) as a CliError naming out, and
+    so the OpenEXR writer's RuntimeError (it raises one for a file it cannot open)."""
     try:
         write()
     except OSError as exc:
         raise CliError(f"cannot write {exc.filename or out}: {exc.strerror or exc}") from None
+    except RuntimeError as exc:
+        raise CliError(f"cannot write {out}: {exc}") from None
 
 
 def _uniform(args, compiled, trace) -> int:

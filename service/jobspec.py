@@ -11,6 +11,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from renderer.budget import MAX_TOLERANCE
+from renderer.job import MAX_PILOT_SPP
 from service import keys
 
 # The tolerance modes of the error metric (issue 3): standard error of a pixel <= t, the same
@@ -39,7 +40,7 @@ UNIFORM_PILOT_SPP = 4
 
 
 class PilotSettings(_Strict):
-    spp: int | None = Field(None, ge=1, le=4096, description="pilot camera samples per pixel "
+    spp: int | None = Field(None, ge=1, le=MAX_PILOT_SPP, description="pilot camera samples per pixel "
                             "(default min(4, spp) for spp jobs; tolerance jobs: the first pilot round, default renderer.job.JobSettings' 4, "
                             "an image_relmse job's starting at 2 and grown to 4 where its final stage dwarfs it)")
     rates: list[int] | None = Field(None, min_length=1, max_length=16, description=(

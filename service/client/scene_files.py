@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import json
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +16,28 @@ from pathlib import Path
 from service.cli import CliError
 
 FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
+
+# the largest scene or mesh file read: 2.5x an OBJ of the farm's MAX_TRIANGLES (2M, ~400 MB as
+# text), so a device or a runaway file fails here, in one line, not in a MemoryError
+MAX_FILE_BYTES = 1 << 30
+JSON_TYPES = {list: "an array", str: "a string", int: "a number", float: "a number", bool: "true or false",
+              type(None): "null"}
+
+
+def read_local_file(path: Path, what: str) -> bytes:
+    """The bytes of a regular file of at most MAX_FILE_BYTES; CliError naming `what` and why not."""
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise CliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise CliError(f"{what} {path} is not a regular file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise CliError(f"{what} {path} is {st.st_size} bytes, over the limit of {MAX_FILE_BYTES}")
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise CliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
 
 
 def add_scene_arguments(p) -> None:
@@ -32,11 +55,15 @@ class FilesNextTo(Mapping):
 
     def __getitem__(self, name: str) -> bytes:
         if name not in self.read:
+            path = self.folder / name
             try:
-                self.read[name] = (self.folder / name).read_bytes()
-            except OSError:
-                self.missing.append(str(self.folder / name))
+                exists = path.exists()
+            except OSError:  # a name too long for the file system
+                exists = False
+            if not exists:
+                self.missing.append(str(path))
                 raise KeyError(name) from None
+            self.read[name] = read_local_file(path, "mesh file")
         return self.read[name]
 
     def __contains__(self, name) -> bool:
@@ -94,14 +121,15 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
     from renderer.mitsuba_import import import_scene
     from renderer.scene import SceneError
 
-    if path.is_dir():
-        raise CliError(f"scene file {path} is a directory, not a file")
-    if not path.exists():
-        raise CliError(f"scene file {path} does not exist")
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise CliError(f"cannot read scene file {path}: {exc.strerror or exc}") from None
+        is_dir, exists = path.is_dir(), path.exists()
+    except OSError as exc:  # a name longer than the file system's limit
+        raise CliError(f"scene file {path}: {exc.strerror or exc}") from None
+    if is_dir:
+        raise CliError(f"scene file {path} is a directory, not a file")
+    if not exists:
+        raise CliError(f"scene file {path} does not exist")
+    raw = read_local_file(path, "scene file")
     params = parse_defines(defines or [])
     if fmt is None and path.suffix.lower() == ".xml":
         fmt = "mitsuba_xml"
@@ -115,6 +143,8 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
             document = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CliError(f"{path}: not valid JSON: {exc}") from None
+        if not isinstance(document, dict):
+            raise CliError(f"{path}: a scene is a JSON object, not {JSON_TYPES.get(type(document), 'that')}")
         if fmt is None:
             fmt = "mitsuba_dict" if isinstance(document, dict) and document.get("type") == "scene" else "tolfarm"
     files = FilesNextTo(path.parent)

@@ -212,3 +212,21 @@ def test_a_two_round_job_starts_its_pilot_small_and_grows_it_where_the_final_sta
             assert res.summary["pilot"]["spp"] == job.pilot_spp and res.summary["pilot"]["rounds"] == 2
     pixel = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05))
     assert first_pilot_spp(pixel) == pixel.pilot_spp
+
+
+@pytest.mark.parametrize("mode", ["pixel_absolute", "pixel_relative", "image_relmse"])
+def test_a_job_at_a_tolerance_near_the_underflow_runs_to_the_cap_without_warnings(mode):
+    """1e-320 (a subnormal, its square 0): every stage, the verification round included, runs to
+    n_max with no numpy warning (a bad-input sweep, session 26, saw "divide by zero" from the
+    verification weights and "overflow" from the pilot-size estimate and the relMSE allocation
+    on stderr) and a finite image."""
+    import warnings
+
+    from renderer.budget import BudgetSettings
+
+    scene = small_cornell(4)
+    job = JobSettings(tolerance=Tolerance(mode=mode, value=1e-320), budget=BudgetSettings(n_max=64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = render_to_tolerance(scene, job, seed=3)
+    assert np.all(res.out.samples >= 64) and np.all(np.isfinite(res.out.image))

@@ -243,6 +243,10 @@ def test_constant_emitter_focal_length_default_integrator_and_a_twosided_light()
     # 35 mm: Mitsuba's x_fov 57.8712 deg at 2:1 (mitsuba 3.9.1), i.e. diagonal fov on 36 x 24 mm film
     tan_h = compile_camera(scene.camera).tan_half_h
     assert math.degrees(2 * math.atan(tan_h)) == pytest.approx(57.871193, abs=1e-4)
+    # a focal length so long that its angle underflows is refused where it is written, not as the
+    # converted camera's vfov_deg
+    with pytest.raises(SceneError, match=r"focal_length '1e308mm' is too long: its field of view is 0 degrees"):
+        from_mitsuba_xml(text.replace('value="35mm"', 'value="1e308mm"'))
     lit = shapes.replace('<shape type="cube"/>', '<shape type="cube"><bsdf type="twosided"><bsdf type="diffuse"/>'
                          '</bsdf><emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>')
     with pytest.raises(SceneError, match="an area emitter on a twosided BSDF"):

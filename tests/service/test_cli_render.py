@@ -80,6 +80,37 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
         assert re.match("tolfarm render: error: " + message.lstrip("^"), capsys.readouterr().err), args
 
 
+def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys):
+    """Each a CliError (exit 2, one line naming what is wrong), never a traceback: counts past the
+    renderer's caps (they overflowed numpy's int64), scene files that are not a JSON object or
+    not a regular file, a name longer than the file system takes, and an EXR the writer cannot
+    open (OpenEXR raises RuntimeError, not OSError: found by a bad-input sweep, session 26)."""
+    import re
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 3)))
+    text = tmp_path / "text.json"
+    text.write_text('"a scene"')
+    blocked = tmp_path / "blocked"
+    (blocked / "image.exr").mkdir(parents=True)  # the tolerance render's image.exr cannot be opened
+    long_name = tmp_path / ("a" * 300 + ".png")
+    for argv, message in (
+            ([str(scene), "--spp", "99999999999999999999", "-o", str(tmp_path / "x.png")],
+             r"--spp must be in \[1, 1048576\]"),
+            ([str(scene), "--tolerance", "0.1", "--pilot-spp", "99999999999999999999", "-o", str(tmp_path / "p")],
+             r"--pilot-spp must be at most 4096"),
+            ([str(text), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*text.json: a scene is a JSON object, not a string$"),
+            (["/dev/zero", "--spp", "1", "-o", str(tmp_path / "x.png")], r"scene file /dev/zero is not a regular file$"),
+            ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
+            ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
+             r"cannot write .*blocked: Cannot open image file .*image.exr"),
+    ):
+        assert main(["render", *argv]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err and re.match("tolfarm render: error: " + message, err[-1]), (argv, err)
+        assert not any("Traceback" in line for line in err)
+
+
 def test_the_progress_bars_total_predicts_the_top_up_and_is_never_passed():
     """The bar's total after the plan is the plan's rays; when the verification round's top-up
     starts, the total grows by its prediction (the plan's cost of its pixels, scaled by the
