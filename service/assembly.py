@@ -8,6 +8,8 @@ a farm render bit-identical to the same tasks merged locally.
 """
 from __future__ import annotations
 
+import logging
+import uuid
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -18,6 +20,8 @@ from renderer.accum import PilotSums, SampleSums
 from renderer.sparse_pilot import compact_rows
 from service import keys
 from service.codec import CodecError, dataclass_arrays, dataclass_from_arrays, pack_arrays, unpack_arrays
+
+log = logging.getLogger(__name__)
 
 _STAGE_RANK = {"p": 0, "f": 1}
 
@@ -158,6 +162,51 @@ def pack_merged(sums: SampleSums, through: int) -> bytes:
     job, how many final results f0 .. f<through - 1> they hold (its image has no pilot results)."""
     return pack_arrays({"through": np.array([through], np.int64),
                         **{f"sums.{k}": getattr(sums, k) for k in MERGED_FIELDS}})
+
+
+def write_merged(r: redis.Redis, key: str, sums: SampleSums, through: int, ex: int) -> bool:
+    """Store pack_merged(sums, through) under the hash `key` in pieces (keys.job_image), replacing
+    what was there, expiring after ex seconds. Written to a fresh key and renamed over `key`, so a
+    reader sees the old merge or the new one whole, never pieces of both. False (and a warning in
+    the log, nothing half-written left but an expiring stray) if Redis refuses it, e.g. at its
+    maxmemory: the merge is a cache; without it the outputs merge the results again."""
+    blob = pack_merged(sums, through)
+    step = keys.MERGED_PIECE_BYTES
+    pieces = [blob[i:i + step] for i in range(0, len(blob), step)]
+    tmp = f"{key}:writing:{uuid.uuid4().hex}"
+    pipe = r.pipeline(transaction=False)
+    pipe.hset(tmp, "pieces", len(pieces))
+    pipe.expire(tmp, ex)  # first: a stray left by a failure below expires
+    for i, piece in enumerate(pieces):
+        pipe.hset(tmp, str(i), piece)
+    try:
+        # every piece must have been taken before the rename: at maxmemory one HSET fails and the
+        # next, smaller one may not
+        failed = [x for x in pipe.execute(raise_on_error=False) if isinstance(x, Exception)]
+        if failed:
+            raise failed[0]
+        r.rename(tmp, key)
+    except redis.RedisError as exc:
+        log.warning("the merged image sums (%d bytes) were not stored under %s: %s", len(blob), key, exc)
+        try:
+            r.delete(tmp)
+        except redis.RedisError:
+            pass  # it expires
+        return False
+    return True
+
+
+def read_merged(r: redis.Redis, key: str, n_pixels: int) -> tuple[SampleSums, int] | None:
+    """(sums of n_pixels, through) that write_merged stored under `key`; None if there are none, or
+    they are incomplete or not what write_merged writes (unpack_merged)."""
+    try:
+        count = r.hget(key, "pieces")
+        parts = r.hmget(key, [str(i) for i in range(int(count))]) if count is not None else []
+    except (redis.ResponseError, ValueError):  # WRONGTYPE: a value some other code wrote there
+        return None
+    if count is None or not parts or any(p is None for p in parts):
+        return None
+    return unpack_merged(b"".join(parts), n_pixels)
 
 
 def unpack_merged(blob: bytes, n_pixels: int) -> tuple[SampleSums, int] | None:

@@ -203,8 +203,17 @@ def job_plan(job_id: str) -> str:
 
 
 def job_image(job_id: str) -> str:
-    """String: cache of the finished job's assembled image (packed arrays), written once at done."""
+    """Hash: the job's merged image sums (service.assembly.write_merged), field "pieces" their
+    count and "0", "1", ... the packed arrays' bytes in MERGED_PIECE_BYTES pieces."""
     return f"{PREFIX}:job:{job_id}:image"
+
+
+# The merged image sums are stored in pieces of at most this many bytes: Redis refuses one value
+# over its proto-max-bulk-len (512 MB by default: 56 bytes a pixel, so ~9.6 M pixels, within the
+# farm's MAX_PIXELS) by resetting the connection, and the cache was then never stored (each
+# download of a 4096^2 job merged its 16 384 results again: 12-16 s, ~10 GB in the API; found by a
+# bad-input sweep, session 26). 64 MB keeps each command far below the limit and the query buffer.
+MERGED_PIECE_BYTES = 64 << 20
 
 
 def job_staged(job_id: str, token: str, name: str) -> str:

@@ -17,7 +17,7 @@ from renderer.accum import PilotSums, SampleSums
 from renderer.tasks import longest_first
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
 from service import keys
-from service.assembly import merge_results, pack_merged, pack_result, read_results
+from service.assembly import merge_results, pack_result, read_results, write_merged
 from service.codec import pack_arrays
 from service.jobspec import JobSpec
 from service.scheduling import (FinalPlan, TaskSpec, check_fields, cut_final, first_round_limit, fit_tasks,
@@ -257,12 +257,12 @@ def verify(ctx: Context, d: Delivery) -> str:
     ok = ctx.queue.queue_topup(d, info.spec.priority, queued, so_far + rays - predicted,
                                json.dumps(summary), specs=pack_tasks(ids, tasks))
     if ok:
-        # the first round's merge, for the outputs to start from (service.assembly.pack_merged),
+        # the first round's merge, for the outputs to start from (service.assembly.write_merged),
         # written after the top-up is queued, while the other workers render it. This delivery's
         # commit was the job's one, so the final results it read were the whole first round
         done = sorted(int(k[1:]) for k, _ in results if k.startswith("f"))
         if done == list(range(len(done))):
-            ctx.r.set(keys.job_image(d.job_id), pack_merged(merged.sums, len(done)), ex=ctx.queue.retention)
+            write_merged(ctx.r, keys.job_image(d.job_id), merged.sums, len(done), ctx.queue.retention)
     return "verified" if ok else "duplicate"
 
 

@@ -1,6 +1,6 @@
 """A job's outputs: the image (PNG, EXR; a preview while it runs), the error map, sampling maps and
 the summary. Assembled from the committed task results in canonical order (service/assembly.py),
-starting from the merged sums kept in Redis (service.assembly.pack_merged): a finished job's are
+starting from the merged sums kept in Redis (service.assembly.write_merged): a finished job's are
 not merged again, and a tolerance job's first round is merged once, by its verification task."""
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from fastapi import APIRouter, BackgroundTasks, Response
 from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
 from service import images, keys
-from service.assembly import image, merge_results, pack_merged, stderr_map, unpack_merged
+from service.assembly import image, merge_results, read_merged, stderr_map, write_merged
 from service.codec import CodecError, unpack_arrays
 from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
@@ -39,8 +39,7 @@ def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums
     tolerance = job.spec.tolerance is not None
     stored = None
     if job.state == keys.DONE or (tolerance and job.state != keys.CANCELLED):
-        blob = store.r.get(cache_key)
-        stored = unpack_merged(blob, n) if blob is not None else None
+        stored = read_merged(store.r, cache_key, n)
     if stored is not None and not tolerance:
         return stored[0]  # a uniform job's is written once it is done, with every result
     through = stored[1] if stored is not None else 0
@@ -60,8 +59,8 @@ def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
     if job.state == keys.DONE:
-        later.add_task(lambda: store.r.set(cache_key, pack_merged(sums, through + len(results)),
-                                           ex=store.queue.retention))
+        later.add_task(lambda: write_merged(store.r, cache_key, sums, through + len(results),
+                                            store.queue.retention))
     return sums
 
 

@@ -242,7 +242,10 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
         total = int(r.hget(keys.job(st["id"]), "final_total"))
 
         def whole_merge():
-            a = unpack_arrays(r.get(keys.job_image(st["id"])))
+            pieces = r.hget(keys.job_image(st["id"]), "pieces")
+            if pieces is None:
+                return None
+            a = unpack_arrays(b"".join(r.hmget(keys.job_image(st["id"]), [str(i) for i in range(int(pieces))])))
             return a if a["through"][0] == total else None
 
         cached = wait_for(whole_merge, 10, what="the whole merge stored")

@@ -180,7 +180,7 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
     after it: the same bytes as merging every final result from zeros."""
     from fastapi import BackgroundTasks
 
-    from service.assembly import unpack_merged
+    from service.assembly import read_merged
     from service.routers.outputs import merged_sums
 
     job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=5_000)
@@ -194,9 +194,9 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
         j = store.get(job)
         if j.get("verdict") is None:
             continue
-        blob = r.get(keys.job_image(job))
-        assert blob is not None
-        sums, through = unpack_merged(blob, n)
+        stored = read_merged(r, keys.job_image(job), n)
+        assert stored is not None
+        sums, through = stored
         if first_round is None:
             first_round = through
             assert 0 < through < j.get("final_total")  # the top-up's tasks came after it
@@ -213,7 +213,7 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
     later = BackgroundTasks()  # the whole merge is stored after the response
     assert np.array_equal(merged_sums(store, j, later).sum_rgb, every.sum_rgb)
     asyncio.run(later())
-    assert unpack_merged(r.get(keys.job_image(job)), n)[1] == j.get("final_total")  # the whole merge now
+    assert read_merged(r, keys.job_image(job), n)[1] == j.get("final_total")  # the whole merge now
 
 
 def test_the_verification_task_reads_the_pilots_values_from_the_plan_not_its_results(r, store):
