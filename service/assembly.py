@@ -69,19 +69,48 @@ def unpack_result(data: bytes, n_pixels: int) -> tuple[np.ndarray, SampleSums, P
     return pixels, sums, pilot
 
 
-def read_results(r: redis.Redis, job_id: str, stage: str | None = None,
-                 since: int = 0) -> list[tuple[str, bytes]]:
+# A job's results are fetched this many at a time as a merge goes through them: a 4096^2 job's
+# 16 384 results, all read at once, were ~2-4 GB of bytes beside the merged arrays in the worker
+# and the API (a bad-input sweep, session 26). 32 tiles of 1024 pixels are ~5 MB
+RESULTS_BATCH = 32
+
+
+class Results:
+    """A job's committed results as (task id, value) pairs in canonical order (task_key), their
+    values fetched RESULTS_BATCH at a time while it is iterated, so that a merge holds a batch of
+    values, not all of them. `ids`: the ids, read when it was made; a value deleted since (the
+    job's retention, a pilot's results dropped once scheduled) is skipped."""
+
+    canonical = True  # merge_results takes it as it is, not sorted again
+
+    def __init__(self, r: redis.Redis, key: str, ids: list[str]):
+        self.r, self.key = r, key
+        self.ids = sorted(ids, key=task_key)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __iter__(self):
+        for i in range(0, len(self.ids), RESULTS_BATCH):
+            batch = self.ids[i:i + RESULTS_BATCH]
+            for tid, value in zip(batch, self.r.hmget(self.key, batch)):
+                if value is not None:
+                    yield tid, value
+
+    def __eq__(self, other) -> bool:  # a list of the same pairs (tests, callers that compare)
+        return list(self) == list(other)
+
+
+def read_results(r: redis.Redis, job_id: str, stage: str | None = None, since: int = 0) -> Results:
     """Every committed (task id, result value) of the job; with `stage` ("p" or "f"), only the
-    results of the tasks whose ids start with it, numbered `since` or more: the ids are read
-    first, then those values alone (a tolerance job's image does not read its pilot's results,
-    ~260 MB at 1024^2 for a plain pilot with its ray-tree sums, nor the final ones pack_merged
-    already holds; nor does its verification task, whose plan holds the pilot's values)."""
-    key = keys.job_results(job_id)
-    if stage is None:
-        return [(k.decode(), v) for k, v in r.hgetall(key).items()]
-    ids = [k for k in r.hkeys(key) if k.startswith(stage.encode()) and int(k[1:]) >= since]
-    values = r.hmget(key, ids) if ids else []
-    return [(k.decode(), v) for k, v in zip(ids, values) if v is not None]  # None: deleted meanwhile
+    results of the tasks whose ids start with it, numbered `since` or more (a tolerance job's image
+    does not read its pilot's results, ~260 MB at 1024^2 for a plain pilot with its ray-tree sums,
+    nor the final ones the stored merge already holds; nor does its verification task, whose plan
+    holds the pilot's values). The values are fetched as they are iterated (Results)."""
+    ids = [k.decode() for k in r.hkeys(keys.job_results(job_id))]
+    if stage is not None:
+        ids = [k for k in ids if k.startswith(stage) and int(k[1:]) >= since]
+    return Results(r, keys.job_results(job_id), ids)
 
 
 @dataclass
@@ -115,7 +144,8 @@ def merge_results(results: Iterable[tuple[str, bytes]], n_pixels: int,
     merging into (updated in place; the same bytes as merging them all from zeros)."""
     m = Merged(into if into is not None else SampleSums.zeros(n_pixels if image else 0),
                SampleSums.zeros((n_pixels if pilot_rows is None else pilot_rows.size) if pilot else 0), None, 0)
-    for tid, data in sorted(results, key=lambda kv: task_key(kv[0])):
+    ordered = results if getattr(results, "canonical", False) else sorted(results, key=lambda kv: task_key(kv[0]))
+    for tid, data in ordered:
         is_pilot = tid.startswith("p")
         into_image = image and (include_pilot or not is_pilot)
         into_pilot = pilot and is_pilot

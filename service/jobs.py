@@ -13,7 +13,7 @@ import redis
 
 from renderer.scene import Scene, canonical_json, scene_hash
 from service import keys
-from service.assembly import read_results
+from service.assembly import Results, read_results
 from service.jobspec import JobSpec
 from service.scheduling import TaskSpec
 from worker.queue import Clock, Queue
@@ -203,8 +203,9 @@ class JobStore:
             raise InFlightFull(int(old), max_in_flight)
         return bool(ok), (old.decode() if old else None)
 
-    def results(self, job_id: str, stage: str | None = None, since: int = 0) -> list[tuple[str, bytes]]:
-        """The job's committed (task id, result value) pairs (service.assembly.read_results)."""
+    def results(self, job_id: str, stage: str | None = None, since: int = 0) -> Results:
+        """The job's committed (task id, result value) pairs, in merge order, their values fetched
+        as they are iterated (service.assembly.read_results)."""
         return read_results(self.r, job_id, stage, since)
 
     def plan(self, job_id: str) -> dict[str, bytes]:

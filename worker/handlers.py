@@ -165,7 +165,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
     t0 = time.perf_counter()
     pilot_results = read_results(ctx.r, d.job_id, "p")
     merged = merge_results(pilot_results, info.n_pixels, image=False,  # the plan needs only the pilot's
-                           pilot_rows=sparse_round_rows(info, [k for k, _ in pilot_results]))
+                           pilot_rows=sparse_round_rows(info, pilot_results.ids))
     if info.spec.tolerance is not None:
         more = rjob.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
         if len(pilot_results) + len(more) > task_limit(info.spec):
@@ -223,7 +223,7 @@ def verify(ctx: Context, d: Delivery) -> str:
     else:
         results = read_results(ctx.r, d.job_id)
         merged = merge_results(results, info.n_pixels, include_pilot=False, tree=stored is None,
-                               pilot_rows=sparse_round_rows(info, [k for k, _ in results]))
+                               pilot_rows=sparse_round_rows(info, results.ids))
         pilot = merged.pilot
     if stored is not None:
         plan, I = stored
@@ -260,7 +260,7 @@ def verify(ctx: Context, d: Delivery) -> str:
         # the first round's merge, for the outputs to start from (service.assembly.write_merged),
         # written after the top-up is queued, while the other workers render it. This delivery's
         # commit was the job's one, so the final results it read were the whole first round
-        done = sorted(int(k[1:]) for k, _ in results if k.startswith("f"))
+        done = sorted(int(k[1:]) for k in results.ids if k.startswith("f"))
         if done == list(range(len(done))):
             write_merged(ctx.r, keys.job_image(d.job_id), merged.sums, len(done), ctx.queue.retention)
     return "verified" if ok else "duplicate"

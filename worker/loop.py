@@ -19,6 +19,7 @@ import traceback
 import redis
 
 from service import keys
+from service.heap import release_free_memory
 from service.logging_setup import log_context
 from service.metrics import MeteredQueue
 from service.redis_conn import REDIS_DOWN
@@ -29,6 +30,10 @@ from worker.queue import Clock, Delivery, SystemClock
 from worker.scenes import SceneCache
 
 log = logging.getLogger("tolfarm.worker")
+
+# the task kinds that hold whole-image arrays (the merged pilot or final stage), after which the
+# worker gives its free heap back to the OS (service.heap: an idle worker held 9 GB after a 4096^2 job)
+WHOLE_IMAGE_KINDS = (keys.KIND_SCHEDULE, keys.KIND_VERIFY)
 
 # Redis unreachable, or refusing writes because it reached maxmemory (noeviction): either way the
 # task in hand stays pending (it comes back after its lease; commits are idempotent), and the loop
@@ -166,6 +171,8 @@ class Worker:
             log.warning("redis lost during task %s/%s (%s)", d.job_id, d.task_id, exc)
             return "redis-down"
         finally:
+            if d.kind in WHOLE_IMAGE_KINDS:
+                release_free_memory()
             with self._lock:
                 self.current = None
                 if self.state == "busy":

@@ -12,6 +12,7 @@ from fastapi import APIRouter, BackgroundTasks, Response
 from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
 from service import images, keys
+from service.heap import TRIM_PIXELS, release_free_memory
 from service.assembly import image, merge_results, read_merged, stderr_map, write_merged
 from service.codec import CodecError, unpack_arrays
 from service.deps import StoreDep
@@ -54,13 +55,16 @@ def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums
     if not results:
         raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
     try:
-        sums = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False,
-                             into=None if stored is None else stored[0]).sums
+        merged = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False,
+                               into=None if stored is None else stored[0])
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
+    sums = merged.sums
     if job.state == keys.DONE:
-        later.add_task(lambda: write_merged(store.r, cache_key, sums, through + len(results),
+        later.add_task(lambda: write_merged(store.r, cache_key, sums, through + merged.tasks,
                                             store.queue.retention))
+    if n >= TRIM_PIXELS:  # after the response, once the merge's arrays are freed
+        later.add_task(release_free_memory)
     return sums
 
 

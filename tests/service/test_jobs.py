@@ -70,3 +70,38 @@ def test_results_of_one_stage_are_read_alone(r):
     assert sorted(store.results("j1", "p")) == [("p0", b"a"), ("p1", b"b")]
     assert sorted(store.results("j1")) == [("f0", b"c"), ("f12", b"d"), ("p0", b"a"), ("p1", b"b")]
     assert store.results("nothing", "f") == []
+
+
+def test_results_come_in_merge_order_a_batch_at_a_time(r, monkeypatch):
+    """The values are fetched RESULTS_BATCH at a time while they are iterated (a 4096^2 job's were
+    all held at once: session 26), in task order whatever the hash's order, and merge into the
+    same bytes as the pairs read at once and sorted; a value deleted after the ids were read is
+    skipped."""
+    from renderer.accum import SampleSums
+    from service import assembly
+    from service.assembly import merge_results, pack_result
+
+    rng = np.random.default_rng(3)
+    values = {}
+    for tid in ("f10", "p1", "f2", "p0", "f0", "f1", "p10", "f3"):
+        s = SampleSums.zeros(4)
+        s.count[:] = rng.integers(1, 5, 4)
+        s.mean[:] = rng.random(4)
+        s.m2[:] = rng.random(4)
+        s.sum_rgb[:] = rng.random((4, 3))
+        values[tid] = pack_result(np.arange(4), s, None)
+    r.hset(keys.job_results("j"), mapping=values)
+    monkeypatch.setattr(assembly, "RESULTS_BATCH", 3)
+    fetched = []
+    real_hmget = r.hmget
+    monkeypatch.setattr(r, "hmget", lambda key, ids: fetched.append(list(ids)) or real_hmget(key, ids))
+    got = JobStore(r).results("j")
+    assert got.ids == ["p0", "p1", "p10", "f0", "f1", "f2", "f3", "f10"] and fetched == []
+    plain = sorted(values.items(), key=lambda kv: assembly.task_key(kv[0]))
+    a, b = merge_results(got, 4).sums, merge_results(plain, 4).sums
+    assert [len(x) for x in fetched] == [3, 3, 2]
+    for name in ("count", "mean", "m2", "sum_rgb"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    later = JobStore(r).results("j", "f", since=1)
+    r.hdel(keys.job_results("j"), "f2")
+    assert [tid for tid, _ in later] == ["f1", "f3", "f10"]
