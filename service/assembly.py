@@ -231,7 +231,9 @@ def read_merged(r: redis.Redis, key: str, n_pixels: int) -> tuple[SampleSums, in
     they are incomplete or not what write_merged writes (unpack_merged)."""
     try:
         count = r.hget(key, "pieces")
-        parts = r.hmget(key, [str(i) for i in range(int(count))]) if count is not None else []
+        # one piece a reply: a connection's reply buffer grows to the largest reply it has read and
+        # keeps it (all the pieces in one HMGET held ~1 GB per connection of an idle API, 4096^2)
+        parts = [r.hget(key, str(i)) for i in range(int(count))] if count is not None else []
     except (redis.ResponseError, ValueError):  # WRONGTYPE: a value some other code wrote there
         return None
     if count is None or not parts or any(p is None for p in parts):

@@ -36,6 +36,13 @@ def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums
     is stored once the response has gone (`later`): packing and storing its 56 bytes a pixel took
     ~0.2-0.7 s of the first image.exr of a 1024^2 job, which does not need it."""
     n = job.get("width") * job.get("height")
+    sums = _merged_sums(store, job, later, n)
+    if n >= TRIM_PIXELS:  # after the response (and the merge's storing), its arrays freed: service.heap
+        later.add_task(release_free_memory)
+    return sums
+
+
+def _merged_sums(store: JobStore, job: Job, later: BackgroundTasks, n: int) -> SampleSums:
     cache_key = keys.job_image(job.id)
     tolerance = job.spec.tolerance is not None
     stored = None
@@ -63,8 +70,6 @@ def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums
     if job.state == keys.DONE:
         later.add_task(lambda: write_merged(store.r, cache_key, sums, through + merged.tasks,
                                             store.queue.retention))
-    if n >= TRIM_PIXELS:  # after the response, once the merge's arrays are freed
-        later.add_task(release_free_memory)
     return sums
 
 
