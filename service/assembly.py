@@ -203,9 +203,10 @@ def write_merged(r: redis.Redis, key: str, sums: SampleSums, through: int, ex: i
     blob = pack_merged(sums, through)
     step = keys.MERGED_PIECE_BYTES
     pieces = [blob[i:i + step] for i in range(0, len(blob), step)]
-    tmp = f"{key}:writing:{uuid.uuid4().hex}"
+    version = uuid.uuid4().hex
+    tmp = f"{key}:writing:{version}"
     pipe = r.pipeline(transaction=False)
-    pipe.hset(tmp, "pieces", len(pieces))
+    pipe.hset(tmp, mapping={"pieces": len(pieces), "version": version})
     pipe.expire(tmp, ex)  # first: a stray left by a failure below expires
     for i, piece in enumerate(pieces):
         pipe.hset(tmp, str(i), piece)
@@ -228,15 +229,16 @@ def write_merged(r: redis.Redis, key: str, sums: SampleSums, through: int, ex: i
 
 def read_merged(r: redis.Redis, key: str, n_pixels: int) -> tuple[SampleSums, int] | None:
     """(sums of n_pixels, through) that write_merged stored under `key`; None if there are none, or
-    they are incomplete or not what write_merged writes (unpack_merged)."""
+    they are incomplete or not what write_merged writes (unpack_merged), or were replaced while
+    being read (the version, which every write draws anew, read before and after the pieces)."""
     try:
-        count = r.hget(key, "pieces")
-        # one piece a reply: a connection's reply buffer grows to the largest reply it has read and
-        # keeps it (all the pieces in one HMGET held ~1 GB per connection of an idle API, 4096^2)
+        count, version = r.hmget(key, ["pieces", "version"])
+        # one piece a reply: a connection keeps a reply buffer the size of its largest reply
         parts = [r.hget(key, str(i)) for i in range(int(count))] if count is not None else []
+        still = r.hget(key, "version") if parts else None
     except (redis.ResponseError, ValueError):  # WRONGTYPE: a value some other code wrote there
         return None
-    if count is None or not parts or any(p is None for p in parts):
+    if count is None or not parts or any(p is None for p in parts) or still != version:
         return None
     return unpack_merged(b"".join(parts), n_pixels)
 

@@ -56,7 +56,7 @@ def test_a_merge_over_the_servers_value_limit_is_stored_in_pieces_and_read_back_
         assert np.array_equal(getattr(got, name), getattr(sums, name)), name
     # a smaller merge replaces it whole: no pieces of the bigger one are left to be read with it
     assert write_merged(small_redis, key, sums_of(100), 6, ex=60) is True
-    assert small_redis.hlen(key) == 2 and read_merged(small_redis, key, 100)[1] == 6
+    assert small_redis.hlen(key) == 3 and read_merged(small_redis, key, 100)[1] == 6
 
 
 def test_a_missing_partial_or_foreign_value_reads_as_no_merge(r):
@@ -69,6 +69,26 @@ def test_a_missing_partial_or_foreign_value_reads_as_no_merge(r):
     assert read_merged(r, key, 10) is None
     r.hset(key, mapping={"0": b"not packed arrays", "pieces": 1})
     assert read_merged(r, key, 10) is None
+
+
+def test_a_merge_replaced_while_it_is_read_reads_as_no_merge(r, monkeypatch):
+    """A reader takes the pieces one reply each, so a write renamed over them meanwhile (the
+    verification task's first round, then the finished job's whole merge) could mix pieces of
+    two merges: the version read before and after them tells."""
+    monkeypatch.setattr(keys, "MERGED_PIECE_BYTES", 1000)
+    key = keys.job_image("j")
+    assert write_merged(r, key, sums_of(100), 1, ex=60)
+    real_hget, calls = r.hget, []
+
+    def hget(k, field):
+        calls.append(field)
+        if field == "1" and len(calls) == 2:  # between the first and the second piece
+            assert write_merged(r, key, sums_of(100), 2, ex=60)
+        return real_hget(k, field)
+
+    monkeypatch.setattr(r, "hget", hget)
+    assert read_merged(r, key, 100) is None
+    assert read_merged(r, key, 100)[1] == 2  # read again, undisturbed: the new one
 
 
 def test_a_server_at_its_maxmemory_refuses_the_merge_with_a_warning(tmp_path, caplog):
