@@ -22,7 +22,8 @@ import numpy as np
 
 from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, exact_pilot
+from renderer.job import JobSettings
+from renderer.pilot_rounds import exact_pilot
 from renderer.local import render_to_tolerance
 from renderer.scene import load_scene
 from renderer.tasks import merge_rendered, run_tasks, uniform_tasks

@@ -52,7 +52,8 @@ import numpy as np
 
 from renderer.budget import Tolerance, plan
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, exact_pilot, pilot_tasks, schedule
+from renderer.job import JobSettings, schedule
+from renderer.pilot_rounds import exact_pilot, pilot_tasks
 from renderer.pilot import LevelStats
 from renderer.rates import RateSettings, optimal_rates
 from renderer.scene import load_scene

@@ -27,7 +27,8 @@ import numpy as np
 
 from renderer.budget import Tolerance, jensen_factor
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, exact_pilot, pilot_tasks, schedule
+from renderer.job import JobSettings, schedule
+from renderer.pilot_rounds import exact_pilot, pilot_tasks
 from renderer.pilot import PilotSettings, level_stats
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks

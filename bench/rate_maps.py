@@ -18,7 +18,8 @@ import numpy as np
 
 from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, pilot_tasks, schedule
+from renderer.job import JobSettings, schedule
+from renderer.pilot_rounds import pilot_tasks
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks
 from renderer.tracer import TraceSettings

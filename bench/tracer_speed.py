@@ -51,7 +51,8 @@ t_import = time.perf_counter()
 from renderer.accel import Accel, backend_for
 from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, pilot_tasks
+from renderer.job import JobSettings
+from renderer.pilot_rounds import pilot_tasks
 from renderer.scene import load_scene
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 from renderer.tracer import TraceSettings, render_task

@@ -36,7 +36,8 @@ import numpy as np
 
 from renderer.budget import Tolerance
 from renderer.geometry import compile_scene
-from renderer.job import JobSettings, cut_tasks, more_pilot, pilot_tasks, schedule
+from renderer.job import JobSettings, cut_tasks, schedule
+from renderer.pilot_rounds import more_pilot, pilot_tasks
 from renderer.local import render_to_tolerance
 from renderer.reallocate import neighbour_mean, solve_lambda
 from renderer.scene import load_scene

@@ -50,7 +50,8 @@ from bench.report.run import Config
 from renderer import tracer
 from renderer.accel import Accel
 from renderer.budget import Tolerance, plan
-from renderer.job import JobSettings, exact_pilot
+from renderer.job import JobSettings
+from renderer.pilot_rounds import exact_pilot
 from renderer.pooling import BoxSums
 from renderer.tracer import STREAM_PILOT, render_task
 

@@ -11,14 +11,14 @@ from typing import Callable
 from .accum import SampleSums
 from .compiled import CompiledScene
 from . import sparse_pilot as sparse
-from .job import (Assembled, JobSettings, Schedule, assemble, check, final_tasks, more_pilot, pilot_tasks,
-                  schedule, sparse_first, summary, topup_tasks)
+from .job import Assembled, JobSettings, Schedule, assemble, check, final_tasks, schedule, summary, topup_tasks
+from .pilot_rounds import more_pilot, pilot_tasks, sparse_first
 from .tasks import Task, merge_rendered
 from .tracer import TaskResult, TraceSettings
 from .verify import Verdict
 
 # progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot" (every
-# round of the adaptive pilot, renderer.job.more_pilot; tasks_in_stage: that round's), "final" or
+# round of the adaptive pilot, renderer.pilot_rounds.more_pilot; tasks_in_stage: that round's), "final" or
 # "topup" (the verification round's tasks, renderer.verify)
 Progress = Callable[[str, Task, TaskResult, list[Task]], None]
 
@@ -42,7 +42,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
                         trace: TraceSettings = TraceSettings(), threads: int | None = None,
                         progress: Progress | None = None,
                         on_schedule: Callable[[Schedule, list[Task]], None] | None = None) -> LocalResult:
-    """Pilot (its rounds until it is big enough, renderer.job.more_pilot), schedule, final, the
+    """Pilot (its rounds until it is big enough, renderer.pilot_rounds.more_pilot), schedule, final, the
     verification round; returns the assembled outputs and a JSON-ready summary."""
     W, H = scene.camera.width, scene.camera.height
     t0 = time.perf_counter()

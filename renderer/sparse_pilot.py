@@ -15,11 +15,11 @@ sizes each pixel from the final samples around it. Scheduling works on one entry
 
 A block plan is coarser: its V_0 spans the block, and its rates and first-round N are the
 block's. Where the final stage dwarfs the pilot that costs more than the pilot it saves (Cornell
-128^2 at 1e-3: 6% more final rays), so after the sparse round renderer.job.after_sparse completes
+128^2 at 1e-3: 6% more final rays), so after the sparse round renderer.pilot_rounds.after_sparse completes
 it to the plain pilot (samples count_p .. of every pixel: the same samples as a pilot that was
 plain from the start, since each sample is a pure function of its pixel and index) unless the
 final stage is predicted to cost at most JobSettings.sparse_cost_ratio times that pilot. Used
-for image_relmse jobs in two rounds (renderer.job.small_first_pilot) on images of at least
+for image_relmse jobs in two rounds (renderer.pilot_rounds.small_first_pilot) on images of at least
 MIN_SIDE pixels a side.
 
 Unbiased by construction as every pilot is: no pilot sample enters the image.
@@ -159,7 +159,7 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     parallel formula M2 = sum_p (M2_p + n_p (mean_p - mean)^2), the rest added (counts exactly,
     as int64). samples, pilot: the merged pilot (pilot may be None), in image order unless `rows`
     says where. rgb=False leaves the per-channel sums at 0 (the scalar's are all the plan and
-    renderer.job.final_rays_estimate read; each (n, 3) sum takes ~6 ms at 1024^2). pixels
+    renderer.pilot_rounds.final_rays_estimate read; each (n, 3) sum takes ~6 ms at 1024^2). pixels
     (ascending flat ids): the only pixels that hold samples, if known (sampled_pixels after the
     sparse round alone): the others add nothing, and gathering these few skips passes over the
     whole image (at 2048^2 these took ~1 s of the pilot's 2.7-4.3 s); the same bytes, as each

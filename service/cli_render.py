@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from renderer.budget import BudgetSettings
-from renderer.job import MAX_PILOT_SPP
+from renderer.pilot_rounds import MAX_PILOT_SPP
 from renderer.scene import MAX_DEPTH
 from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
@@ -154,7 +154,8 @@ def _load_kernels(say: bool) -> None:
 def _job_settings(args):
     """The tolerance job of --tolerance/--mode/--pilot-spp; CliError naming the bad flag."""
     from renderer.budget import Tolerance
-    from renderer.job import JobSettings, exact_pilot
+    from renderer.job import JobSettings
+    from renderer.pilot_rounds import exact_pilot
 
     try:
         tol = Tolerance(mode=args.mode, value=args.tolerance)

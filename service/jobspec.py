@@ -11,7 +11,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from renderer.budget import MAX_TOLERANCE
-from renderer.job import MAX_PILOT_SPP
+from renderer.pilot_rounds import MAX_PILOT_SPP
 from service import keys
 
 # The tolerance modes of the error metric (issue 3): standard error of a pixel <= t, the same
@@ -132,7 +132,8 @@ class JobSpec(_Strict):
         """The renderer's settings of a tolerance job (renderer.job.JobSettings); the farm and the
         local renderer run the same two stages with them."""
         from renderer.budget import Tolerance as RTolerance
-        from renderer.job import JobSettings, exact_pilot
+        from renderer.job import JobSettings
+        from renderer.pilot_rounds import exact_pilot
         if self.tolerance is None:
             raise ValueError("job_settings() is for tolerance jobs")
         kw = {"tolerance": RTolerance(mode=self.tolerance.mode, value=self.tolerance.value),

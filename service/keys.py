@@ -99,7 +99,7 @@ BACKOFF_CAP = 2.0
 RETRIES = 6
 
 # Job states. `pilot` -> `scheduling` -> `final` -> `done`; `failed` and `cancelled` are terminal.
-# The adaptive pilot (renderer.job.more_pilot) may go `scheduling` -> `pilot` again, once per round.
+# The adaptive pilot (renderer.pilot_rounds.more_pilot) may go `scheduling` -> `pilot` again, once per round.
 QUEUED, PILOT, SCHEDULING, FINAL, DONE, FAILED, CANCELLED = (
     "queued", "pilot", "scheduling", "final", "done", "failed", "cancelled")
 STATES = (QUEUED, PILOT, SCHEDULING, FINAL, DONE, FAILED, CANCELLED)
@@ -117,7 +117,7 @@ VERIFY_TASK_ID = "v"
 
 
 def schedule_task_id(pilot_rounds: int = 1) -> str:
-    """The scheduling task's id after the job's pilot_rounds-th pilot round (renderer.job.more_pilot):
+    """The scheduling task's id after the job's pilot_rounds-th pilot round (renderer.pilot_rounds.more_pilot):
     "s", then "s1", "s2", ... A round's scheduling task that asks for one more round ends; the next
     one gets a fresh id, so the deliveries of several rounds do not add up toward MAX_DELIVERIES in
     the tries hash, and a retry of a failed scheduling stage re-queues the id its round has

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from renderer import job as rjob
+from renderer import pilot_rounds
 from renderer.accum import PilotSums, SampleSums
 from renderer.budget import Plan
 from renderer.tasks import tile_order, tile_pixels
@@ -96,10 +97,10 @@ def pilot_rates(spec: JobSpec, n: int) -> np.ndarray | None:
 
 def pilot_tasks(spec: JobSpec, width: int, height: int) -> list[TaskSpec]:
     """One task per tile: camera samples [0, pilot_spp) of each pixel (pilot RNG stream).
-    Tolerance jobs take exactly renderer.job.pilot_tasks (same tiles, counts and rates)."""
+    Tolerance jobs take exactly renderer.pilot_rounds.pilot_tasks (same tiles, counts and rates)."""
     if spec.tolerance is not None:
         return [TaskSpec(t.pixels, t.sample_start, t.sample_count, t.rates)
-                for t in rjob.pilot_tasks(width, height, spec.job_settings())]
+                for t in pilot_rounds.pilot_tasks(width, height, spec.job_settings())]
     tasks = []
     for pix in tile_pixels(width, height, spec.tile_size):
         n = pix.shape[0]

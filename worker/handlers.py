@@ -12,6 +12,7 @@ import numpy as np
 import redis
 
 from renderer import job as rjob
+from renderer import pilot_rounds
 from renderer import sparse_pilot as sparse
 from renderer.accum import PilotSums, SampleSums
 from renderer.tasks import longest_first
@@ -142,7 +143,7 @@ def sparse_round_rows(info: JobInfo, ids: list[str]) -> np.ndarray | None:
     sums, as the local render does, not into image-order zeros (~1 GB at 2048^2)."""
     if info.spec.tolerance is None:
         return None
-    k = rjob.sparse_round_tasks(info.width, info.height, info.spec.job_settings())
+    k = pilot_rounds.sparse_round_tasks(info.width, info.height, info.spec.job_settings())
     pilot = sum(1 for i in ids if i.startswith("p"))
     return sparse.sampled_pixels(info.width, info.height) if k and pilot == k else None
 
@@ -156,7 +157,7 @@ def pack_tasks(ids: list[str], tasks: list) -> dict[str, bytes]:
 
 def schedule(ctx: Context, d: Delivery) -> str:
     """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once; or, for a
-    tolerance job whose pilot is too small (renderer.job.more_pilot, as the local renderer
+    tolerance job whose pilot is too small (renderer.pilot_rounds.more_pilot, as the local renderer
     decides), one more pilot round, queued exactly once per round (ids continuing p<n>). The
     plan and the task specs are written by the queueing script itself, after its guard: a
     stale or cancelled scheduler writes nothing."""
@@ -167,7 +168,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
     merged = merge_results(pilot_results, info.n_pixels, image=False,  # the plan needs only the pilot's
                            pilot_rows=sparse_round_rows(info, pilot_results.ids))
     if info.spec.tolerance is not None:
-        more = rjob.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
+        more = pilot_rounds.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
         if len(pilot_results) + len(more) > task_limit(info.spec):
             # the pilot stage keeps to the stage limit too: it stops growing there and the plan is
             # made from the pilot so far (the Jensen factor and the verification round answer for

@@ -292,7 +292,7 @@ publish(KEYS[9], 'final', i, #ARGV)
 return 1
 """
 
-# The scheduling task's other commit: the pilot is too small (renderer.job.more_pilot), so one
+# The scheduling task's other commit: the pilot is too small (renderer.pilot_rounds.more_pilot), so one
 # more pilot round is queued (its specs written here, behind the guard, as QUEUE_FINAL's: ids
 # continuing p<n>), exactly once per
 # round: state `scheduling`, final_total unset and pilot_total = pilot_done = the results the

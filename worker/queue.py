@@ -291,7 +291,7 @@ class Queue:
 
     def queue_pilot(self, d: Delivery, priority: int, task_ids: list[str], pilot_results: int, *,
                     specs: dict[str, bytes] | None = None) -> bool:
-        """Commit the scheduling task the other way: the pilot is too small (renderer.job.more_pilot),
+        """Commit the scheduling task the other way: the pilot is too small (renderer.pilot_rounds.more_pilot),
         write the round's specs and queue it (the job goes back to `pilot`), exactly once per
         round; refused: nothing written. pilot_results: how many pilot results the decision
         merged (must be the whole pilot)."""

@@ -46,7 +46,7 @@ def case02():
     # A rare event needs a pilot that sees it: 8 x (3, 2, 2) finds 1-5 light hits in the whole
     # 12^2 image (its image-wide second moment is 0.0004-0.4x the truth over 8 seeds, which no
     # pooling can repair). The default pilot, 6 x (2, 2), sees even fewer, and grows itself
-    # (renderer.job.more_pilot) in 6 rounds to its cap of 128 samples, ~20-28 hits (0.15-0.2 per
+    # (renderer.pilot_rounds.more_pilot) in 6 rounds to its cap of 128 samples, ~20-28 hits (0.15-0.2 per
     # pixel), which the hit pooling (renderer.pooling) spreads; ~0.18 M rays against 5-8 M of the
     # final stage. Tolerance 0.3: at 0.1, even the exact moments (a 2048-sample pilot, unpooled) need
     # more than n_max = 4096 samples in 64 of the 144 pixels, and the error cannot reach its target.

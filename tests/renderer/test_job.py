@@ -8,7 +8,8 @@ import pytest
 
 from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, final_samples, final_tasks, first_pilot_spp
+from renderer.job import JobSettings, final_samples, final_tasks
+from renderer.pilot_rounds import first_pilot_spp
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_results, run_tasks, uniform_tasks
 
@@ -132,7 +133,7 @@ def test_adaptive_pilot_doubles_until_it_has_its_hits_or_its_cap():
     samples P .. 2P - 1 of every pixel on the pilot stream, until the image-wide Kish count of
     nonzero samples reaches pilot_hits, or the cap; and the rounds merge to exactly the pilot one
     round of the final size gives, up to the merge's rounding."""
-    from renderer.job import more_pilot, pilot_hits, pilot_rounds, pilot_tasks
+    from renderer.pilot_rounds import more_pilot, pilot_hits, pilot_rounds, pilot_tasks
 
     scene = example_scene("cornell", 4)
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.05), pilot_spp=2, tile=2)
@@ -158,7 +159,7 @@ def test_the_pilot_grows_where_the_final_stage_dwarfs_it():
     stage the size of the pilot; the rule's rough estimate is within a few times the plan's own
     prediction; and the grown pilot is bit-identical to one of cost_pilot_spp samples rendered in
     one round."""
-    from renderer.job import final_rays_estimate
+    from renderer.pilot_rounds import final_rays_estimate
 
     scene = example_scene("cornell", 24)
     two = JobSettings(tolerance=Tolerance(mode="image_relmse", value=5e-4))
@@ -192,7 +193,7 @@ def test_a_two_round_job_starts_its_pilot_small_and_grows_it_where_the_final_sta
     """image_relmse (may take two rounds): the pilot's first round is two_round_start_spp
     samples, doubled to pilot_spp by the cost rule where the final stage is predicted to cost more
     than pilot_cost_ratio times the pilot, never beyond it; a pixel mode keeps pilot_spp."""
-    from renderer.job import final_rays_estimate, more_pilot, pilot_tasks
+    from renderer.pilot_rounds import final_rays_estimate, more_pilot, pilot_tasks
     from renderer.tasks import merge_results, run_tasks
 
     scene = example_scene("cornell", 16)

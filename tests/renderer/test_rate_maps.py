@@ -12,7 +12,8 @@ import numpy as np
 
 from conftest import example_scene
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, pilot_tasks, schedule
+from renderer.job import JobSettings, schedule
+from renderer.pilot_rounds import pilot_tasks
 from renderer.tasks import merge_results, run_tasks
 
 

@@ -12,7 +12,8 @@ from conftest import example_scene
 from renderer import sparse_pilot as sp
 from renderer.accum import PilotSums, SampleSums
 from renderer.budget import Tolerance
-from renderer.job import JobSettings, after_sparse, check, exact_pilot, final_tasks, more_pilot, pilot_tasks, schedule, summary
+from renderer.job import JobSettings, check, final_tasks, schedule, summary
+from renderer.pilot_rounds import after_sparse, exact_pilot, more_pilot, pilot_tasks
 from renderer.local import render_to_tolerance
 from renderer.tasks import merge_rendered, merge_results, run_tasks, uniform_tasks
 
@@ -230,7 +231,7 @@ def test_the_sparse_round_is_kept_where_the_final_stage_is_small_and_completed_w
 def test_the_sparse_rounds_task_count_without_cutting_it(W, H):
     """sparse_round_tasks (how the farm knows its pilot results are the sparse round alone) is
     the number of tasks pilot_tasks cuts the round into; 0 where the pilot does not start with it."""
-    from renderer.job import sparse_round_tasks
+    from renderer.pilot_rounds import sparse_round_tasks
 
     job = relmse_job(0.01)
     expected = len(pilot_tasks(W, H, job)) if sp.applies(W, H) else 0

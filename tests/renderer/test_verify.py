@@ -232,7 +232,8 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
     farm call it, on a real render (Cornell 24^2): darken a pixel's final samples to 0 or make
     them a firefly, and its own extra count stays (a leak through the weights or the multipliers
     would move it; two were found this way)."""
-    from renderer.job import final_tasks, pilot_tasks, schedule, two_rounds
+    from renderer.job import final_tasks, schedule, two_rounds
+    from renderer.pilot_rounds import pilot_tasks
     from renderer.tasks import merge_results, run_tasks
     W = H = 24
     scene = example_scene("cornell", W)

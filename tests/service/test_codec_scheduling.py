@@ -154,7 +154,8 @@ def test_tolerance_plan_and_cut_are_the_renderers():
     from conftest import small_scene
 
     from renderer.geometry import compile_scene
-    from renderer.job import final_tasks, pilot_tasks as r_pilot_tasks, schedule
+    from renderer.job import final_tasks, schedule
+    from renderer.pilot_rounds import pilot_tasks as r_pilot_tasks
     from renderer.scene import load_scene
     from renderer.tasks import merge_results, run_tasks
     from renderer.tracer import TraceSettings

@@ -320,7 +320,7 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
             c.get(resp.json()["urls"]["self"]).json()), 240, interval=0.1, what="the unverified job")
         assert off["state"] == "done"
         merged = merge_results(JobStore(r).results(off["id"]), 24 * 24, include_pilot=False)
-        # (its own plan: one round, so its pilot starts at pilot_spp, renderer.job.first_pilot_spp)
+        # (its own plan: one round, so its pilot starts at pilot_spp, renderer.pilot_rounds.first_pilot_spp)
         job_off = dataclasses.replace(job, verify=dataclasses.replace(job.verify, enabled=False))
         local_off = render_to_tolerance(compile_scene(scene), job_off, seed, TraceSettings(max_depth=scene.max_depth))
         assert np.array_equal(merged.sums.count, local_off.schedule.plan.N)
@@ -329,7 +329,7 @@ def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit
 
 @pytest.mark.timeout(300)
 def test_an_adaptive_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm, r):
-    """A pilot that sees too few hits grows in rounds (renderer.job.more_pilot): the farm's
+    """A pilot that sees too few hits grows in rounds (renderer.pilot_rounds.more_pilot): the farm's
     scheduling task queues each further round as more pilot tasks (p<n>), the last commit of a
     round queues the scheduling task again (s, s1, s2), and the image, the plan and its summary
     equal renderer.local.render_to_tolerance's bit for bit. The farm has no switch for pure path

@@ -22,7 +22,7 @@ from worker.loop import Worker
 from worker.queue import Queue
 
 # A 5 x 5 Cornell box at 2 pilot samples per pixel sees too few light hits: its pilot grows in
-# three rounds (renderer.job.more_pilot; tests/service/test_farm_e2e.py checks that case).
+# three rounds (renderer.pilot_rounds.more_pilot; tests/service/test_farm_e2e.py checks that case).
 TOLERANCE = {"mode": "image_relmse", "value": 0.02}
 JOB = dict(tolerance=TOLERANCE, pilot={"spp": 2}, tile_size=4, task_rays=50_000, seed=1)
 

@@ -422,7 +422,7 @@ def test_failure_by_a_worker_whose_task_was_reclaimed_is_only_recorded(r, store,
 
 
 def test_a_pilot_round_is_queued_once_and_schedules_again_under_a_fresh_id(r, store, clock):
-    """The adaptive pilot (renderer.job.more_pilot): a scheduling task that finds the pilot too
+    """The adaptive pilot (renderer.pilot_rounds.more_pilot): a scheduling task that finds the pilot too
     small queues one more pilot round (QUEUE_PILOT) exactly once (a reclaimed second delivery is
     a no-op), the job goes back to pilot with the round's tasks counted in pilot_total, and the
     round's last commit queues the scheduling task again as s1, whose deliveries count from 0.
