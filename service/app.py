@@ -11,6 +11,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
+import redis
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import errors
@@ -73,6 +74,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             Queue(app.state.redis, "api").ensure_groups()
         except REDIS_DOWN as exc:  # serve anyway: /readyz and every endpoint say 503 until it is back
             log.warning("Redis unreachable at start (%s): answering 503 until it is", exc)
+        except redis.OutOfMemoryError as exc:  # a full Redis without the groups yet: writes say 507
+            log.warning("Redis is at its maxmemory at start (%s): the consumer groups are not made", exc)
         yield
         app.state.redis.close()
 

@@ -14,6 +14,7 @@ import redis
 from renderer.scene import Scene, canonical_json, scene_hash
 from service import keys
 from service.assembly import Results, read_results
+from service.capacity import job_bytes
 from service.jobspec import JobSpec
 from service.scheduling import TaskSpec
 from worker.queue import Clock, Queue
@@ -99,7 +100,9 @@ class JobStore:
         pipe.execute()
         fields = {"spec": spec.stored(scene_id).model_dump_json(), "scene_id": scene_id,
                   "width": width, "height": height, "priority": spec.priority, "owner": owner,
-                  "pilot_total": len(pilot), "pilot_done": 0, "pilot_rays": 0}
+                  "pilot_total": len(pilot), "pilot_done": 0, "pilot_rays": 0,
+                  # its share of keys.MEM_RESERVED while it is unfinished (service.capacity)
+                  "reserve": job_bytes(width, height)}
         pairs = [x for kv in fields.items() for x in kv]
         outcome, n = self.queue.job_script(
             "CREATE_JOB", job_id, [keys.stream(spec.priority), keys.JOBS, keys.in_flight(owner)],

@@ -158,6 +158,15 @@ def jobs_in_state(state: str) -> str:
     return f"{PREFIX}:jobs:{state}"
 
 
+# Integer: bytes of Redis memory reserved for the unfinished jobs, each its estimate
+# (service.capacity.job_bytes, the job hash's "reserve"), held from its admission to its end by the
+# job scripts (worker/lua.py set_state). A new job is admitted only while the memory in use plus
+# this plus its own estimate stays below the limit: without it, 15 jobs admitted one after another
+# against the memory in use at their admission filled Redis between them, and none could finish
+# (a fault sweep, session 26).
+MEM_RESERVED = f"{PREFIX}:mem:reserved"
+
+
 def in_flight(owner: str) -> str:
     """Set: ids of the owner's unfinished jobs ("" is everyone's without API tokens). Kept by the
     job scripts at every state change (worker/lua.py set_state); CREATE_JOB counts it and admits

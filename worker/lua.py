@@ -34,7 +34,25 @@ local function drop_backlog()
   redis.call('HSET', JOB, 'in_queue', 0)
 end
 
+-- the job's share of service.keys.MEM_RESERVED: taken while it is unfinished, given back at its end
+local function hold_memory(terminal)
+  local held = tonumber(redis.call('HGET', JOB, 'reserved') or '0')
+  if terminal then
+    if held > 0 then
+      redis.call('DECRBY', prefix .. ':mem:reserved', held)
+      redis.call('HSET', JOB, 'reserved', 0)
+    end
+  elseif held == 0 then
+    local want = tonumber(redis.call('HGET', JOB, 'reserve') or '0')
+    if want > 0 then
+      redis.call('INCRBY', prefix .. ':mem:reserved', want)
+      redis.call('HSET', JOB, 'reserved', want)
+    end
+  end
+end
+
 local function set_state(new)
+  hold_memory(TERMINAL[new] or false)
   local old = redis.call('HGET', JOB, 'state')
   if old then redis.call('ZREM', prefix .. ':jobs:' .. old, job_id) end
   redis.call('HSET', JOB, 'state', new)

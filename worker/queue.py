@@ -141,9 +141,20 @@ class Queue:
         for s in keys.STREAMS:
             try:
                 self.r.xgroup_create(s, keys.GROUP, id="0", mkstream=True)
+            except redis.OutOfMemoryError:
+                # Redis at maxmemory refuses the command even where the group exists (an API
+                # restarted on a full farm died here: a fault sweep, session 26)
+                if not self._has_group(s):
+                    raise
             except redis.ResponseError as exc:
                 if "BUSYGROUP" not in str(exc):
                     raise
+
+    def _has_group(self, stream: str) -> bool:
+        try:
+            return any(g["name"] in (keys.GROUP, keys.GROUP.encode()) for g in self.r.xinfo_groups(stream))
+        except redis.ResponseError:  # no such stream
+            return False
 
     def script(self, name: str, key_names: list[str], args: list,
                also: Callable[[Pipeline], object] | None = None) -> object:

@@ -105,3 +105,38 @@ def test_results_come_in_merge_order_a_batch_at_a_time(r, monkeypatch):
     later = JobStore(r).results("j", "f", since=1)
     r.hdel(keys.job_results("j"), "f2")
     assert [tid for tid, _ in later] == ["f1", "f3", "f10"]
+
+
+def test_admission_reserves_each_unfinished_jobs_memory_so_admitted_jobs_can_finish(r):
+    """Each unfinished job holds its estimate (service.capacity.job_bytes) in keys.MEM_RESERVED
+    from its creation to its end, and a new job is admitted only while the memory in use plus the
+    reservations plus its own estimate fit: jobs admitted one after another against the memory in
+    use alone filled Redis between them and none finished (a fault sweep, session 26)."""
+    from service.capacity import check_room, job_bytes
+    from service.errors import ApiError
+
+    store = JobStore(r)
+    store.queue.ensure_groups()
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1})
+    used = int(r.info("memory")["used_memory"])
+    limit = used + 64 * 2**20
+    r.config_set("maxmemory-policy", "noeviction")
+    r.config_set("maxmemory", limit)
+    try:
+        admitted = []
+        for _ in range(40):
+            try:
+                check_room(r, 0.2, 32, 32)
+            except ApiError as exc:
+                assert exc.status == 507 and exc.extra["reserved"] == len(admitted) * job_bytes(32, 32)
+                break
+            admitted.append(store.create(spec, SCENE_ID, 32, 32, tasks(1)))
+        # what the memory in use left room for, not more, though the jobs wrote almost nothing yet
+        room = 0.8 * limit - int(r.info("memory")["used_memory"])
+        assert 0 < len(admitted) <= room // job_bytes(32, 32) + 1 < 40
+        assert int(r.get(keys.MEM_RESERVED)) == len(admitted) * job_bytes(32, 32)
+        assert store.cancel(admitted[0])[0] and store.cancel(admitted[0])[0] is False  # the second: no change
+        assert int(r.get(keys.MEM_RESERVED)) == (len(admitted) - 1) * job_bytes(32, 32)
+        check_room(r, 0.2, 32, 32)  # its room is back
+    finally:
+        r.config_set("maxmemory", 0)

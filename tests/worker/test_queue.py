@@ -540,3 +540,22 @@ def test_a_retry_whose_reply_is_lost_is_not_refused_when_redis_py_sends_it_again
     monkeypatch.undo()
     assert lost and store.get(job).state == "pilot"
     assert q.take(block_ms=0).task_id == "p0" and q.take(block_ms=0) is None  # queued once
+
+
+def test_the_groups_are_ensured_on_a_redis_at_its_maxmemory(r):
+    """At maxmemory Redis refuses XGROUP CREATE ... MKSTREAM even where the group exists: an API
+    restarted on a full farm died at its start (a fault sweep, session 26). Existing groups are
+    enough; a missing one is still an error, which the API's start logs and serves past."""
+    import redis
+
+    q = Queue(r, "w")
+    q.ensure_groups()
+    r.config_set("maxmemory-policy", "noeviction")
+    r.config_set("maxmemory", 1)  # below used_memory: every write is refused
+    try:
+        q.ensure_groups()
+        r.delete(keys.STREAMS[0])  # deleting is allowed at maxmemory
+        with pytest.raises(redis.OutOfMemoryError):
+            q.ensure_groups()
+    finally:
+        r.config_set("maxmemory", 0)

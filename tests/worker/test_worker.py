@@ -40,6 +40,7 @@ def test_worker_runs_a_job_to_done_bit_identical(r, store, scene_doc):
     assert handled == 4 + 1 + 4
     j = store.get(job)
     assert j.state == "done" and j.get("pilot_done") == 4 and j.get("final_done") == 4
+    assert int(r.get(keys.MEM_RESERVED)) == 0  # the job's reservation given back at its end
     merged = merge_results(store.results(job), 32 * 32)
     assert np.array_equal(image(merged.sums, 32, 32), reference_image(scene_doc, 4, 2, 5))
     beat = r.hget(keys.WORKERS, next(iter(r.hkeys(keys.WORKERS))))
