@@ -559,3 +559,28 @@ def test_the_groups_are_ensured_on_a_redis_at_its_maxmemory(r):
             q.ensure_groups()
     finally:
         r.config_set("maxmemory", 0)
+
+
+def test_a_lease_renewal_without_its_group_is_a_warning_not_a_traceback(r, store, clock, caplog):
+    """A Redis restarted without its AOF has lost the consumer groups and the task's entry: the
+    heartbeat thread's renewal gets NOGROUP, says so in one warning and goes on beating (a fault
+    sweep saw a traceback at error level, session 26)."""
+    import logging
+    import threading
+    import time
+
+    make_job(store, 1)
+    w = Worker(r, consumer="w", clock=clock, lease_ms=300)
+    d = w.queue.take(block_ms=0)
+    w.queue.start(d)
+    w.current = d
+    for s in keys.STREAMS:
+        r.delete(s)  # the groups go with their streams
+    beat = threading.Thread(target=w._beat_loop)
+    with caplog.at_level(logging.WARNING, logger="tolfarm.worker"):
+        beat.start()
+        time.sleep(0.5)
+        w.stop.set()
+        beat.join(5)
+    assert "no longer has the consumer group" in caplog.text
+    assert "heartbeat failed" not in caplog.text and "Traceback" not in caplog.text
