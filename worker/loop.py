@@ -225,16 +225,14 @@ class Worker:
                     next_beat = time.monotonic() + keys.HEARTBEAT_INTERVAL
             except REDIS_UNAVAILABLE:
                 continue
-            except redis.ResponseError as exc:
-                if "NOGROUP" not in str(exc):
+            except Exception as exc:  # never let the lease thread die silently
+                if isinstance(exc, redis.ResponseError) and "NOGROUP" in str(exc):
+                    # a Redis restarted without its AOF lost the groups, and the task's entry with
+                    # them: the main loop makes the groups again (a fault sweep saw this as a
+                    # traceback at error level, session 26)
+                    log.warning("lease renewal: Redis no longer has the consumer group (%s)", exc)
+                else:
                     log.exception("heartbeat failed")
-                    continue
-                # a Redis restarted without its AOF lost the groups, and the task's entry with
-                # them: the main loop makes the groups again (a fault sweep saw this as a
-                # traceback at error level, session 26)
-                log.warning("lease renewal: Redis no longer has the consumer group (%s)", exc)
-            except Exception:  # never let the lease thread die silently
-                log.exception("heartbeat failed")
 
     def _status(self) -> str:
         """This worker's heartbeat: the JSON value of its keys.WORKERS field."""

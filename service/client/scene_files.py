@@ -24,12 +24,17 @@ JSON_TYPES = {list: "an array", str: "a string", int: "a number", float: "a numb
               type(None): "null"}
 
 
-def read_local_file(path: Path, what: str) -> bytes:
-    """The bytes of a regular file of at most MAX_FILE_BYTES; CliError naming `what` and why not."""
+def read_local_file(path: Path, what: str) -> bytes | None:
+    """The bytes of a regular file of at most MAX_FILE_BYTES, None if there is no such file;
+    otherwise a CliError naming `what` and why not."""
     try:
         st = path.stat()
-    except OSError as exc:
+    except FileNotFoundError:
+        return None
+    except OSError as exc:  # a name longer than the file system's limit, a path through a file
         raise CliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise CliError(f"{what} {path} is a directory, not a file")
     if not stat.S_ISREG(st.st_mode):
         raise CliError(f"{what} {path} is not a regular file")
     if st.st_size > MAX_FILE_BYTES:
@@ -55,15 +60,11 @@ class FilesNextTo(Mapping):
 
     def __getitem__(self, name: str) -> bytes:
         if name not in self.read:
-            path = self.folder / name
-            try:
-                exists = path.exists()
-            except OSError:  # a name too long for the file system
-                exists = False
-            if not exists:
-                self.missing.append(str(path))
-                raise KeyError(name) from None
-            self.read[name] = read_local_file(path, "mesh file")
+            data = read_local_file(self.folder / name, "mesh file")
+            if data is None:
+                self.missing.append(str(self.folder / name))
+                raise KeyError(name)
+            self.read[name] = data
         return self.read[name]
 
     def __contains__(self, name) -> bool:
@@ -121,15 +122,9 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
     from renderer.mitsuba_import import import_scene
     from renderer.scene import SceneError
 
-    try:
-        is_dir, exists = path.is_dir(), path.exists()
-    except OSError as exc:  # a name longer than the file system's limit
-        raise CliError(f"scene file {path}: {exc.strerror or exc}") from None
-    if is_dir:
-        raise CliError(f"scene file {path} is a directory, not a file")
-    if not exists:
-        raise CliError(f"scene file {path} does not exist")
     raw = read_local_file(path, "scene file")
+    if raw is None:
+        raise CliError(f"scene file {path} does not exist")
     params = parse_defines(defines or [])
     if fmt is None and path.suffix.lower() == ".xml":
         fmt = "mitsuba_xml"
@@ -146,7 +141,7 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
         if not isinstance(document, dict):
             raise CliError(f"{path}: a scene is a JSON object, not {JSON_TYPES.get(type(document), 'that')}")
         if fmt is None:
-            fmt = "mitsuba_dict" if isinstance(document, dict) and document.get("type") == "scene" else "tolfarm"
+            fmt = "mitsuba_dict" if document.get("type") == "scene" else "tolfarm"
     files = FilesNextTo(path.parent)
     try:
         imported = import_scene(document, fmt, files, params, renderable=renderable)
