@@ -40,6 +40,14 @@ WHOLE_IMAGE_KINDS = (keys.KIND_SCHEDULE, keys.KIND_VERIFY)
 # backs off and tries again instead of failing the task or dying.
 REDIS_UNAVAILABLE = (*REDIS_DOWN, redis.OutOfMemoryError)
 
+# A worker's state while Redis cannot take its work: unreachable, or at its maxmemory (writes
+# refused; the heartbeat still gets through, queue.HEARTBEAT), told apart for the operator.
+UNAVAILABLE_STATES = ("redis-down", "redis-full")
+
+
+def _unavailable(exc: BaseException) -> str:
+    return "redis-full" if isinstance(exc, redis.OutOfMemoryError) else "redis-down"
+
 
 def consumer_name() -> str:
     """host:pid:random: unique even when a restarted process gets an old pid (the pending list
@@ -82,7 +90,7 @@ class Worker:
         try:
             while not self.stop.is_set() and (max_tasks is None or handled < max_tasks):
                 try:
-                    if self.state in ("starting", "redis-down"):
+                    if self.state == "starting" or self.state in UNAVAILABLE_STATES:
                         self.queue.ensure_groups()  # a Redis restarted without its AOF has none
                     if self.state != "idle":
                         # a new state shows with this take, not a heartbeat interval later: a worker
@@ -93,7 +101,7 @@ class Worker:
                     status, self._beat_due = (self._status() if self._beat_due else None), False
                     d = self.queue.take(self.block_ms, heartbeat=status)
                 except REDIS_UNAVAILABLE as exc:
-                    self.state = "redis-down"
+                    self.state = _unavailable(exc)
                     log.warning("redis unreachable or full (%s); retrying in %.2fs", exc, delay)
                     self.stop.wait(delay)
                     delay = min(delay * 2, keys.BACKOFF_CAP)
@@ -111,8 +119,9 @@ class Worker:
                     if idle_exit is not None and time.monotonic() - idle_since > idle_exit:
                         break
                     continue
-                if self.process(d) == "redis-down":  # lost or full mid-task: wait before the next
-                    self.state = "redis-down"
+                outcome = self.process(d)
+                if outcome in UNAVAILABLE_STATES:  # lost or full mid-task: wait before the next
+                    self.state = outcome
                     self.stop.wait(delay)
                     delay = min(delay * 2, keys.BACKOFF_CAP)
                 else:
@@ -168,8 +177,8 @@ class Worker:
                 return self.queue.fail(d, _error_text(exc))
         except REDIS_UNAVAILABLE as exc:
             # The entry stays pending and comes back after the lease; the commit is idempotent.
-            log.warning("redis lost during task %s/%s (%s)", d.job_id, d.task_id, exc)
-            return "redis-down"
+            log.warning("redis lost or full during task %s/%s (%s)", d.job_id, d.task_id, exc)
+            return _unavailable(exc)
         finally:
             if d.kind in WHOLE_IMAGE_KINDS:
                 release_free_memory()
@@ -244,7 +253,7 @@ class Worker:
 
     def _heartbeat(self) -> None:
         try:
-            self.r.hset(keys.WORKERS, self.consumer, self._status())
+            self.queue.heartbeat(self._status())
         except REDIS_UNAVAILABLE:
             pass
 

@@ -53,6 +53,17 @@ end
 return false
 """
 
+# A worker's heartbeat, written even while Redis is at its maxmemory: a full Redis refuses every
+# HSET, so live workers read "lost" in GET /v1/workers just when an operator looks at it (a fault
+# sweep, session 26). The allow-oom flag (Redis 7) lets this one script write: it overwrites one
+# field of ~250 bytes per worker, so the memory it can add is bounded by the number of workers.
+# KEYS[1] = workers hash; ARGV[1] consumer, ARGV[2] heartbeat JSON.
+HEARTBEAT = r"""#!lua flags=allow-oom
+redis.call('HSET', KEYS[1], ARGV[1], ARGV[2])
+return 1
+"""
+
+
 class _Utf8:
     """Stands in for a client when a Script is built: its source only needs encoding to be hashed."""
 
@@ -68,7 +79,7 @@ _SCRIPTS = {name: Script(_Utf8(), source) for name, source in {
     **{name: getattr(lua, name) for name in (
         "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "QUEUE_PILOT", "QUEUE_TOPUP", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
         "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")},
-    "TAKE": TAKE}.items()}
+    "TAKE": TAKE, "HEARTBEAT": HEARTBEAT}.items()}
 
 
 class Clock(Protocol):
@@ -184,6 +195,10 @@ class Queue:
         a = [job_id, repr(self.clock.now()), keys.PREFIX, self.retention] + list(args)
         return self.script(name, k, a, also)
 
+    def heartbeat(self, status: str) -> None:
+        """Write this consumer's status (JSON) to keys.WORKERS, also while Redis is full."""
+        self.script("HEARTBEAT", [keys.WORKERS], [self.consumer, status])
+
     # --- taking tasks ------------------------------------------------------------------------------
     def take(self, block_ms: int = keys.BLOCK_MS, heartbeat: str | None = None) -> Delivery | None:
         """The next task for this consumer: a lapsed lease first (when a reclaim scan is due), else
@@ -195,7 +210,7 @@ class Queue:
             d = self.reclaim()
             if d is not None:
                 if heartbeat:
-                    self.r.hset(keys.WORKERS, self.consumer, heartbeat)
+                    self.heartbeat(heartbeat)
                 return d
         got = self.script("TAKE", [keys.WORKERS, *keys.STREAMS], [keys.GROUP, self.consumer, heartbeat or ""])
         if got:

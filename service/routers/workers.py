@@ -14,7 +14,7 @@ class WorkerStatus(BaseModel):
     name: str  # consumer name host:pid:suffix
     host: str
     pid: int
-    state: str  # starting, idle, busy, redis-down, stopped, lost (no heartbeat for a while)
+    state: str  # starting, idle, busy, redis-down, redis-full (at its maxmemory), stopped, lost (no heartbeat for a while)
     job: str | None
     task: str | None
     last_heartbeat: float  # unix seconds

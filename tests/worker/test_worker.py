@@ -2,11 +2,13 @@
 cancellation between chunks."""
 from __future__ import annotations
 
+import json
 import threading
 import time
 
 import numpy as np
 import pytest
+import redis
 from conftest import reference_image, wait_for
 
 from renderer.scene import load_scene
@@ -165,3 +167,40 @@ def test_the_verification_reads_the_stored_plan_or_plans_again_the_same(r, store
         images.append(merge_results(store.results(job), 32 * 32, include_pilot=False).sums.image())
     assert len(topups[0]) == len(topups[1]) and topups[0] == topups[1]
     assert np.array_equal(images[0], images[1])
+
+
+@pytest.mark.timeout(120)
+def test_a_worker_at_a_full_redis_says_so_and_recovers(r, store, scene_doc):
+    """At its maxmemory Redis refuses every HSET. An idle worker's heartbeat still gets through
+    (queue.HEARTBEAT runs with allow-oom): it reads "idle", not "lost". A task taken then cannot
+    start: the worker reads "redis-full"; with room again it takes the task over and the job ends."""
+    r.config_set("maxmemory-policy", "noeviction")
+    w = Worker(r, block_ms=50, lease_ms=1000)
+    t = threading.Thread(target=w.run)
+    try:
+        t.start()
+        wait_for(lambda: b'"state": "idle"' in (r.hget(keys.WORKERS, w.consumer) or b""), 5, 0.01,
+                 "the idle heartbeat")
+        r.config_set("maxmemory", 1)  # below used_memory: every plain write is refused
+        with pytest.raises(redis.OutOfMemoryError):
+            r.hset(keys.WORKERS, "someone", "x")
+        beat = lambda: json.loads(r.hget(keys.WORKERS, w.consumer))  # noqa: E731
+        first = beat()["last_heartbeat"]
+        wait_for(lambda: beat()["last_heartbeat"] > first, keys.HEARTBEAT_INTERVAL + 5, 0.05,
+                 "a heartbeat while full")
+        (status,) = store.workers()
+        assert status["state"] == "idle" and status["heartbeat_age"] < keys.WORKER_LOST_AFTER
+
+        r.config_set("maxmemory", 0)
+        job = submit(store, scene_doc, seed=5)  # written with room; its tasks taken while full
+        r.config_set("maxmemory", 1)
+        wait_for(lambda: beat()["state"] == "redis-full", keys.HEARTBEAT_INTERVAL + 5, 0.02,
+                 "the redis-full heartbeat")
+        assert store.get(job).state != "done"
+        r.config_set("maxmemory", 0)
+        wait_for(lambda: store.get(job).state == "done", 60, 0.1, "the job done after the fault")
+        assert beat()["state"] in ("idle", "busy")
+    finally:
+        r.config_set("maxmemory", 0)
+        w.stop.set()
+        t.join(10)
