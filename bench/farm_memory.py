@@ -5,7 +5,7 @@
 Starts a real redis-server, the API and one `tolfarm worker --concurrency 1` (bench/farm_scaling.py's
 Farm), runs a warm-up job at 32^2, then the job, downloads image.exr twice (the second from the
 stored merge), and prints for the worker, the API and redis-server their peak resident memory
-(VmHWM) and what they still hold a second later, with the host's lowest MemAvailable meanwhile. A
+(VmHWM) and what they still hold a second after the merge is stored, with the host's lowest MemAvailable meanwhile. A
 watchdog stops the farm if the host falls below 1.5 GiB available, so the bench cannot take the
 machine down with it.
 """
@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from bench.farm_scaling import Farm
+from service import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 LOW_GIB = 1.5  # the watchdog's floor of MemAvailable
@@ -77,6 +78,11 @@ def main() -> None:
         again = farm.http.get(f"/v1/jobs/{fields['id']}/image.exr")
         again.raise_for_status()
         second = time.perf_counter() - t0
+        # "held after": once the first download's merge is stored (its last step, the rename, makes
+        # the key), then a second for the trim; read while the store ran, it counted the merge
+        stored_by = time.monotonic() + 120
+        while not farm.r.exists(keys.job_image(fields["id"])) and time.monotonic() < stored_by:
+            time.sleep(0.1)
         time.sleep(1.0)
         job = f"{args.size}^2, " + (f"image_relmse {args.tolerance}" if args.tolerance else f"{body['spp']} spp")
         print(f"{job}: job {wall:.1f} s (first image.exr included), second image.exr {second:.2f} s, "

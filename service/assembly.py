@@ -194,6 +194,15 @@ def pack_merged(sums: SampleSums, through: int) -> bytes:
                         **{f"sums.{k}": getattr(sums, k) for k in MERGED_FIELDS}})
 
 
+def merged_part(sums: SampleSums) -> SampleSums:
+    """sums' MERGED_FIELDS (the same arrays), the other fields zeros that are never written (no
+    memory): what write_merged stores of it and read_merged gives back."""
+    part = SampleSums.zeros(sums.count.size)
+    for name in MERGED_FIELDS:
+        setattr(part, name, getattr(sums, name))
+    return part
+
+
 def write_merged(r: redis.Redis, key: str, sums: SampleSums, through: int, ex: int) -> bool:
     """Store pack_merged(sums, through) under the hash `key` in pieces (keys.job_image), replacing
     what was there, expiring after ex seconds. Written to a fresh key and renamed over `key`, so a
@@ -202,7 +211,8 @@ def write_merged(r: redis.Redis, key: str, sums: SampleSums, through: int, ex: i
     maxmemory: the merge is a cache; without it the outputs merge the results again."""
     blob = pack_merged(sums, through)
     step = keys.MERGED_PIECE_BYTES
-    pieces = [blob[i:i + step] for i in range(0, len(blob), step)]
+    view = memoryview(blob)  # pieces that are views, not copies of the blob: 896 MB at 4096^2
+    pieces = [view[i:i + step] for i in range(0, len(blob), step)]
     version = uuid.uuid4().hex
     tmp = f"{key}:writing:{version}"
     pipe = r.pipeline(transaction=False)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from typing import Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, BackgroundTasks, Query, Response
 from pydantic import BaseModel
 
 from service import keys
@@ -13,6 +13,7 @@ from service.auth import (PROTECTED, Owner, check_in_flight, in_flight_refusal, 
 from service.capacity import check_room
 from service.deps import SettingsDep, StoreDep
 from service.errors import ApiError, field_error, responses
+from service.heap import TRIM_PIXELS, release_free_memory
 from service.jobs import InFlightFull, Job
 from service.jobspec import JobSpec
 from service.routers.scenes import import_upload, store_scene, validate_scene
@@ -115,7 +116,8 @@ def get_job(store, job_id: str, owner: str) -> Job:
 
 
 @router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 415, 422, 429, 507))
-def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner):
+def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
+               later: BackgroundTasks):
     check_in_flight(store, owner, settings.max_jobs_in_flight)
     warnings: list[str] = []
     if spec.scene is not None:
@@ -140,6 +142,8 @@ def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: 
         raise field_error(422, ["body", "tile_size"], f"{tiles} pilot tiles exceed the limit of "
                                                       f"{max_tasks}: use larger tiles")
     tasks = pilot_tasks(spec, width, height)
+    if width * height >= TRIM_PIXELS:  # building and storing a 4096^2 job's 16 384 tasks left
+        later.add_task(release_free_memory)  # 1.1 GB of freed heap resident until a later trim
     try:  # the limit again, atomically with the admission (two submissions may both pass above)
         job_id = store.create(spec, scene_id, width, height, tasks, owner=owner,
                               max_in_flight=settings.max_jobs_in_flight)

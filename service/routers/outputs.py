@@ -5,6 +5,7 @@ not merged again, and a tolerance job's first round is merged once, by its verif
 from __future__ import annotations
 
 import json
+import weakref
 
 import numpy as np
 from fastapi import APIRouter, BackgroundTasks, Response
@@ -13,7 +14,7 @@ from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
 from service import images, keys
 from service.heap import TRIM_PIXELS, release_free_memory
-from service.assembly import image, merge_results, read_merged, stderr_map, write_merged
+from service.assembly import image, merge_results, merged_part, read_merged, stderr_map, write_merged
 from service.codec import CodecError, unpack_arrays
 from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
@@ -26,6 +27,13 @@ router = APIRouter(prefix="/v1/jobs", tags=["outputs"], **PROTECTED)
 
 NOT_YET = responses(404, 409)  # 409: the job has no result yet (its state is in the body)
 MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
+
+# A finished job's merge while it is being stored after its response (keys.job_image -> its
+# merged_part, alive as long as the task storing it): a download meanwhile starts from it. Storing
+# a 4096^2 job's takes ~5 s, and bench/farm_memory.py's second image.exr, asked for at once,
+# merged every result again beside it (11 s; the API's peak 6.9 GiB) and stored it a second time,
+# ~4-5 GiB held for seconds after its response.
+_storing: weakref.WeakValueDictionary[str, SampleSums] = weakref.WeakValueDictionary()
 
 
 def merged_sums(store: JobStore, job: Job, later: BackgroundTasks) -> SampleSums:
@@ -46,6 +54,8 @@ def _merged_sums(store: JobStore, job: Job, later: BackgroundTasks, n: int) -> S
     cache_key = keys.job_image(job.id)
     tolerance = job.spec.tolerance is not None
     stored = None
+    if job.state == keys.DONE and (pending := _storing.get(cache_key)) is not None:
+        return pending
     if job.state == keys.DONE or (tolerance and job.state != keys.CANCELLED):
         stored = read_merged(store.r, cache_key, n)
     if stored is not None and not tolerance:
@@ -66,11 +76,10 @@ def _merged_sums(store: JobStore, job: Job, later: BackgroundTasks, n: int) -> S
                                into=None if stored is None else stored[0])
     except CodecError as exc:
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
-    sums = merged.sums
-    if job.state == keys.DONE:
-        later.add_task(lambda: write_merged(store.r, cache_key, sums, through + merged.tasks,
-                                            store.queue.retention))
-    return sums
+    if job.state == keys.DONE:  # the task holds only what it stores: 56 of the 136 bytes a pixel
+        part = _storing[cache_key] = merged_part(merged.sums)
+        later.add_task(write_merged, store.r, cache_key, part, through + merged.tasks, store.queue.retention)
+    return merged.sums
 
 
 def _image(store: JobStore, job_id: str, owner: str, later: BackgroundTasks) -> tuple[Job, np.ndarray]:
