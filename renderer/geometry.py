@@ -118,7 +118,6 @@ def _environment(env) -> dict:
     if isinstance(env, ConstantEnvironment):
         out.update(env_kind=ENV_CONSTANT, env_color=np.asarray(env.radiance, dtype=np.float64))
     elif isinstance(env, SkyEnvironment):
-        sun = np.asarray(env.sun_direction, dtype=np.float64)
         out.update(env_kind=ENV_SKY, sky_zenith=np.asarray(env.zenith, dtype=np.float64),
                    sky_horizon=np.asarray(env.horizon, dtype=np.float64),
                    sky_ground=np.asarray(env.ground, dtype=np.float64), sun_dir=np.array(unit(env.sun_direction)),

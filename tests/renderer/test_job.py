@@ -37,7 +37,6 @@ def relmse(img, ref):
 
 
 def test_image_relmse_is_honoured_and_unbiased(scene, reference):
-    W, H = scene.camera.width, scene.camera.height
     ref = reference.image()
     ref_noise = float(np.mean(np.repeat((reference.variance() / reference.count)[:, None], 3, 1)
                               / (ref ** 2 + 1e-2)))

@@ -193,7 +193,6 @@ def test_a_tolerance_jobs_image_is_its_pilot_until_a_final_task_commits_then_the
     resp = http.post("/v1/jobs", json=body)
     assert resp.status_code == 201, resp.text
     job = resp.json()
-    W, H = scene_doc["camera"]["width"], scene_doc["camera"]["height"]
     assert http.get(job["urls"]["image_exr"]).status_code == 409  # nothing committed yet
 
     def exr():

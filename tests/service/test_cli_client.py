@@ -10,7 +10,6 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, reference_image, stop
