@@ -45,9 +45,9 @@ class MeteredQueue(Queue):
         super().__init__(r, consumer, clock=clock, **kw)
         self._started: tuple[str, float] | None = None  # (entry id, monotonic time) of the task in hand
 
-    def start(self, d: Delivery) -> tuple[str, int]:
+    def start(self, d: Delivery, heartbeat: str | None = None) -> tuple[str, int]:
         self._started = (d.entry_id, time.monotonic())  # a worker holds one task at a time
-        out = super().start(d)
+        out = super().start(d, heartbeat)
         if d.reclaimed:
             self._count([("reclaimed", 1)])
         return out

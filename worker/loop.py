@@ -151,7 +151,10 @@ class Worker:
 
     def _process(self, d: Delivery) -> str:
         try:
-            state, tries = self.queue.start(d)
+            # "busy" goes with the start: the heartbeat sent with the take said "idle", and the
+            # heartbeat thread's next one is up to 2 s away, longer than most tasks (a sweep saw
+            # 134 of 151 samples of a busy worker read "idle", session 27)
+            state, tries = self.queue.start(d, heartbeat=self._status(busy=d))
             if tries == 0:  # its job is finished or gone: nothing to render
                 self.queue.drop(d)
                 return "dropped"
@@ -243,10 +246,11 @@ class Worker:
                 else:
                     log.exception("heartbeat failed")
 
-    def _status(self) -> str:
-        """This worker's heartbeat: the JSON value of its keys.WORKERS field."""
-        d = self.current
-        return json.dumps({"host": self.host, "pid": self.pid, "state": self.state,
+    def _status(self, busy: Delivery | None = None) -> str:
+        """This worker's heartbeat: the JSON value of its keys.WORKERS field (busy: the delivery it
+        is starting, before it is `current`)."""
+        d = busy or self.current
+        return json.dumps({"host": self.host, "pid": self.pid, "state": "busy" if busy else self.state,
                            "job": d.job_id if d else None, "task": d.task_id if d else None,
                            "last_heartbeat": self.clock.now(), "started": self.started,
                            "tiles_done": self.tiles_done})

@@ -263,11 +263,16 @@ class Queue:
                     break
         return None
 
-    def start(self, d: Delivery) -> tuple[str, int]:
+    def start(self, d: Delivery, heartbeat: str | None = None) -> tuple[str, int]:
         """Record the delivery; returns (job state, deliveries of this task so far). A job that is
-        terminal or gone returns tries 0 and its task should be dropped with `drop`."""
-        (state, tries), spec = self.job_script("START", d.job_id, [], [d.task_id],
-                                               also=lambda pipe: pipe.hget(keys.job_tasks(d.job_id), d.task_id))
+        terminal or gone returns tries 0 and its task should be dropped with `drop`.
+        heartbeat: this consumer's status (JSON) for keys.WORKERS, written in the same round trip."""
+        def also(pipe: Pipeline) -> None:
+            pipe.hget(keys.job_tasks(d.job_id), d.task_id)
+            if heartbeat:
+                pipe.hset(keys.WORKERS, self.consumer, heartbeat)
+
+        (state, tries), spec, *_ = self.job_script("START", d.job_id, [], [d.task_id], also=also)
         self._spec = (d.entry_id, spec)
         return _text(state), int(tries)
 

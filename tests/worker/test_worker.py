@@ -204,3 +204,36 @@ def test_a_worker_at_a_full_redis_says_so_and_recovers(r, store, scene_doc):
         r.config_set("maxmemory", 0)
         w.stop.set()
         t.join(10)
+
+
+@pytest.mark.timeout(60)
+def test_a_busy_worker_says_so_from_its_tasks_start(r, store, scene_doc, monkeypatch):
+    """The heartbeat goes with the task's START: a worker reads "busy" with its job and task while
+    the task runs, not "idle" (the take's) until the heartbeat thread's next beat, 2 s on."""
+    from worker import handlers
+
+    running, release = threading.Event(), threading.Event()
+    real = handlers.HANDLERS[keys.KIND_PILOT]
+
+    def held(ctx, d):
+        running.set()
+        release.wait(30)
+        return real(ctx, d)
+
+    monkeypatch.setitem(handlers.HANDLERS, keys.KIND_PILOT, held)
+    monkeypatch.setattr(keys, "HEARTBEAT_INTERVAL", 30.0)  # only the start's heartbeat can tell
+    job = submit(store, scene_doc, seed=5)
+    w = Worker(r, block_ms=50)
+    t = threading.Thread(target=w.run, kwargs={"idle_exit": 0.5})
+    t.start()
+    try:
+        assert running.wait(30)
+        beat = json.loads(r.hget(keys.WORKERS, w.consumer))
+        assert beat["state"] == "busy" and beat["job"] == job and beat["task"] == w.current.task_id
+        (status,) = store.workers()
+        assert status["state"] == "busy" and status["job"] == job
+    finally:
+        release.set()
+        monkeypatch.setitem(handlers.HANDLERS, keys.KIND_PILOT, real)
+        t.join(60)
+    assert store.get(job).state == "done"
