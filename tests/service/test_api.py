@@ -215,3 +215,31 @@ def test_a_tolerance_jobs_image_is_its_pilot_until_a_final_task_commits_then_the
     r.hset(keys.job_results(job["id"]), "f0", pack_result(f0, sums(f0, 0.75), None))
     img = exr()
     assert np.allclose(img[f0], 0.75) and not img[:8].any() and not img[24:].any()  # the final alone
+
+
+def test_a_retry_is_refused_with_507_where_a_new_job_would_be(http, r, scene_doc):
+    """A retried job reserves its memory again (service.capacity): past the headroom it is the
+    submission's 507, nothing changes, and with room again the retry goes through."""
+    from service import keys
+    from worker.queue import Queue
+
+    q = Queue(r, "w")
+    q.ensure_groups()
+    failed = http.post("/v1/jobs", json=job_body(scene_doc)).json()["id"]
+    d = q.take(block_ms=0)
+    assert d.job_id == failed and q.start(d)[1] == 1
+    assert q.fail(d, "boom", dead=True) == "dead"
+    assert int(r.get(keys.MEM_RESERVED)) == 0
+    r.config_set("maxmemory-policy", "noeviction")
+    r.config_set("maxmemory", int(r.info("memory")["used_memory"]) + 2**20)  # under the job's 4 MiB
+    try:
+        retry = http.post(f"/v1/jobs/{failed}/retry")
+        assert retry.status_code == 507, retry.text
+        assert "Redis is nearly full" in retry.json()["detail"]
+        assert http.get(f"/v1/jobs/{failed}").json()["state"] == "failed"
+        assert int(r.get(keys.MEM_RESERVED)) == 0
+    finally:
+        r.config_set("maxmemory", 0)
+    again = http.post(f"/v1/jobs/{failed}/retry")
+    assert again.status_code == 200 and again.json()["state"] == "pilot"
+    assert int(r.get(keys.MEM_RESERVED)) > 0
