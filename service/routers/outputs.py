@@ -70,7 +70,8 @@ def _merged_sums(store: JobStore, job: Job, later: BackgroundTasks, n: int) -> S
     if preview:
         results = store.results(job.id)
     if not results:
-        raise ApiError(409, f"job {job.id} has no image yet (state {job.state})", state=job.state)
+        yet = "" if job.state in keys.TERMINAL else " yet"  # a cancelled job's never will
+        raise ApiError(409, f"job {job.id} has no image{yet} (state {job.state})", state=job.state)
     try:
         merged = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False,
                                into=None if stored is None else stored[0])
@@ -78,8 +79,15 @@ def _merged_sums(store: JobStore, job: Job, later: BackgroundTasks, n: int) -> S
         raise ApiError(500, f"a stored result of job {job.id} is corrupt: {exc}") from None
     if job.state == keys.DONE:  # the task holds only what it stores: 56 of the 136 bytes a pixel
         part = _storing[cache_key] = merged_part(merged.sums)
-        later.add_task(write_merged, store.r, cache_key, part, through + merged.tasks, store.queue.retention)
+        later.add_task(write_merged, store.r, cache_key, part, through + merged.tasks, _job_ttl(store, job.id))
     return merged.sums
+
+
+def _job_ttl(store: JobStore, job_id: str) -> int:
+    """Seconds the finished job's keys have left (its merge, stored after a download, expires with
+    it: with the full retention it outlived the job by up to another retention, a QA sweep)."""
+    ttl = store.r.ttl(keys.job(job_id))
+    return ttl if ttl > 0 else store.queue.retention
 
 
 def _image(store: JobStore, job_id: str, owner: str, later: BackgroundTasks) -> tuple[Job, np.ndarray]:

@@ -73,3 +73,23 @@ def test_submitting_a_large_job_trims_the_heap_after_its_response(r, redis_url, 
     later = BackgroundTasks()
     jobs_router.create_job(spec, JobStore(r), api_settings(redis_url), Response(), "", later)
     assert [t.func for t in later.tasks] == [jobs_router.release_free_memory]
+
+
+def test_the_merge_stored_after_a_download_expires_with_its_job(http, r, scene_doc):
+    """A finished job's keys expire at the end of its retention: its merge, stored after a download
+    late in it, goes with them rather than a whole retention later."""
+    store, job_id, n = done_job(http, r, scene_doc)
+    r.expire(keys.job(job_id), 50)  # the job's record has 50 s left of its retention
+    later = BackgroundTasks()
+    outputs.merged_sums(store, store.get(job_id), later)
+    asyncio.run(later())
+    assert read_merged(r, keys.job_image(job_id), n) is not None
+    assert 0 < r.ttl(keys.job_image(job_id)) <= 50 < store.queue.retention
+
+
+def test_a_cancelled_jobs_image_is_refused_without_a_yet(http, r, scene_doc):
+    job_id = http.post("/v1/jobs", json={"scene": scene_doc, "spp": 1, "tile_size": 16}).json()["id"]
+    assert http.delete(f"/v1/jobs/{job_id}").status_code == 200
+    resp = http.get(f"/v1/jobs/{job_id}/image.exr")
+    assert resp.status_code == 409
+    assert resp.json()["detail"] == f"job {job_id} has no image (state cancelled)"
