@@ -264,6 +264,11 @@ def verify(ctx: Context, d: Delivery) -> str:
         done = sorted(int(k[1:]) for k in results.ids if k.startswith("f"))
         if done == list(range(len(done))):
             write_merged(ctx.r, keys.job_image(d.job_id), merged.sums, len(done), ctx.queue.retention)
+            if ctx.r.hget(keys.job(d.job_id), "state") in (keys.CANCELLED.encode(), None):
+                # a cancel since the top-up was queued deleted the job's keys before this wrote
+                # the merge (a QA sweep: 2 of 4 cancels in verification left it behind); a cancel
+                # after this read deletes it itself
+                ctx.r.delete(keys.job_image(d.job_id))
     return "verified" if ok else "duplicate"
 
 

@@ -239,3 +239,21 @@ def test_the_verification_task_reads_the_pilots_values_from_the_plan_not_its_res
     kept, dropped = run(False), run(True)
     assert json.loads(dropped[0])["extra_camera_samples"] > 0 and dropped[0] == kept[0]
     assert np.array_equal(dropped[1], kept[1])
+
+
+def test_a_cancel_while_the_verification_task_stores_its_merge_leaves_no_image(r, store, monkeypatch):
+    """The verification task queues the top-up, then stores the first round's merge: a cancel
+    between the two deleted the job's keys first, and the merge must not come back after it."""
+    job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=5_000)
+    real = handlers.write_merged
+
+    def cancelled_first(*a, **kw):
+        assert store.cancel(job)[0]
+        return real(*a, **kw)
+
+    monkeypatch.setattr(handlers, "write_merged", cancelled_first)
+    for _ in range(400):
+        if store.get(job).state == keys.CANCELLED or not Worker(r, block_ms=50).run(max_tasks=1):
+            break
+    assert store.get(job).state == keys.CANCELLED and store.get(job).get("verdict") is not None
+    assert not r.exists(keys.job_image(job))
