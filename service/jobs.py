@@ -149,32 +149,9 @@ class JobStore:
             self.release(job_id)
         return bool(ok), (old.decode() if old else None)
 
-    def release(self, job_id: str, batch: int = 1000) -> int:
-        """Acknowledge and delete every stream entry of a finished job; returns how many.
-
-        Without this a cancelled job's tasks would sit in the streams until a worker took each one
-        only to drop it (and forever on a farm with no workers). A worker rendering one of them
-        sees its lease gone (renew -1) and the job cancelled at its next checkpoint, and stops.
-        Scans the job's priority stream and the control stream in batches (bounded by the farm's
-        queue length, not one long blocking script); an entry added meanwhile is for another job."""
-        prio = self.r.hget(keys.job(job_id), "priority")
-        streams = [keys.CONTROL_STREAM, keys.stream(int(prio) if prio else keys.PRIORITY_DEFAULT)]
-        mine, n = job_id.encode(), 0
-        for stream in streams:
-            start = "-"
-            while True:
-                entries = self.r.xrange(stream, min=start, max="+", count=batch)
-                ids = [eid for eid, f in entries if f.get(b"job") == mine]
-                if ids:
-                    pipe = self.r.pipeline(transaction=True)
-                    pipe.xack(stream, keys.GROUP, *ids)
-                    pipe.xdel(stream, *ids)
-                    pipe.execute()
-                    n += len(ids)
-                if len(entries) < batch:
-                    break
-                start = b"(" + entries[-1][0]
-        return n
+    def release(self, job_id: str, state: str = keys.CANCELLED) -> int:
+        """Acknowledge and delete the stream entries of a job finished in `state` (Queue.release_job)."""
+        return self.queue.release_job(job_id, state)
 
     def retry(self, job_id: str, max_in_flight: int = 0, token: str | None = None) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
@@ -200,6 +177,8 @@ class JobStore:
             ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
             kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
             stream = keys.stream(job.get("priority", keys.PRIORITY_DEFAULT))
+        if job.state == keys.FAILED:  # what the failing worker's release left (it died first)
+            self.release(job_id, keys.FAILED)
         ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, int(max_in_flight),
                                                                    token or uuid.uuid4().hex, *ids])
         if ok == 2:

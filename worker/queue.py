@@ -64,6 +64,18 @@ return 1
 """
 
 
+# Acknowledge and delete one batch of a finished job's stream entries, only while the job is still
+# in the state it finished in: a failed job's retry (RETRY, atomic with its publishing) may queue
+# the same tasks anew between two batches, and those entries must stay.
+# KEYS[1] = job hash, KEYS[2] = stream; ARGV[1] the state, ARGV[2] group, ARGV[3..] entry ids.
+# Returns the entries deleted, or -1 if the job has left the state (stop).
+RELEASE = r"""
+if redis.call('HGET', KEYS[1], 'state') ~= ARGV[1] then return -1 end
+redis.call('XACK', KEYS[2], ARGV[2], unpack(ARGV, 3))
+return redis.call('XDEL', KEYS[2], unpack(ARGV, 3))
+"""
+
+
 class _Utf8:
     """Stands in for a client when a Script is built: its source only needs encoding to be hashed."""
 
@@ -79,7 +91,7 @@ _SCRIPTS = {name: Script(_Utf8(), source) for name, source in {
     **{name: getattr(lua, name) for name in (
         "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "QUEUE_PILOT", "QUEUE_TOPUP", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
         "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")},
-    "TAKE": TAKE, "HEARTBEAT": HEARTBEAT}.items()}
+    "TAKE": TAKE, "HEARTBEAT": HEARTBEAT, "RELEASE": RELEASE}.items()}
 
 
 class Clock(Protocol):
@@ -362,7 +374,38 @@ class Queue:
             d.task_id, keys.GROUP, d.entry_id, "" if dead else self.consumer, error[:4000], d.kind,
             keys.MAX_DELIVERIES, keys.MAX_FAILING_WORKERS, "2" if refused else "1" if dead else "0",
             self.consumer])
+        if _text(out) == "dead":  # the job failed with this task: none of its others is to run
+            self.release_job(d.job_id, keys.FAILED)
         return _text(out)
+
+    def release_job(self, job_id: str, state: str, batch: int = 1000) -> int:
+        """Acknowledge and delete the stream entries of a job finished in `state` (cancelled,
+        failed); returns how many.
+
+        Without this its tasks would sit in the streams until a worker took each one only to drop
+        it (forever on a farm with no workers), and a failed job's retry queued them a second time
+        beside the old entries (a QA sweep, session 27). A worker rendering one of them sees its
+        lease gone (renew -1) and the job finished at its next checkpoint, and stops. Scans the
+        job's priority stream and the control stream in batches (bounded by the farm's queue
+        length, not one long blocking script), each deleted only while the job is still in
+        `state` (RELEASE): a retry meanwhile queues entries that stay."""
+        prio = self.r.hget(keys.job(job_id), "priority")
+        streams = [keys.CONTROL_STREAM, keys.stream(int(prio) if prio else keys.PRIORITY_DEFAULT)]
+        mine, n = job_id.encode(), 0
+        for stream in streams:
+            start = "-"
+            while True:
+                entries = self.r.xrange(stream, min=start, max="+", count=batch)
+                ids = [eid for eid, f in entries if f.get(b"job") == mine]
+                if ids:
+                    got = int(self.script("RELEASE", [keys.job(job_id), stream], [state, keys.GROUP, *ids]))
+                    if got < 0:
+                        return n
+                    n += got
+                if len(entries) < batch:
+                    break
+                start = b"(" + entries[-1][0]
+        return n
 
     def hand_back(self, d: Delivery, started: bool = True) -> bool:
         """Give a task back without waiting for the lease (SIGTERM). False if no longer ours.

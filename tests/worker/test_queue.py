@@ -306,8 +306,8 @@ def test_retry_requeues_only_missing_tasks(r, store, clock):
     assert store.retry(job) == (False, "pilot")
     j = store.get(job)
     assert j.state == "pilot" and j.get("error") is None and r.ttl(keys.job(job)) == -1
-    ids = sorted(q.take(block_ms=0).task_id for _ in range(3))
-    assert ids == ["p1", "p2", "p2"]  # p1 re-queued; p2's original entry and its re-queued copy
+    ids = sorted(q.take(block_ms=0).task_id for _ in range(2))
+    assert ids == ["p1", "p2"]  # each once: p2's original entry went with the failure
     assert q.take(block_ms=0) is None
 
 
@@ -584,3 +584,40 @@ def test_a_lease_renewal_without_its_group_is_a_warning_not_a_traceback(r, store
         beat.join(5)
     assert "no longer has the consumer group" in caplog.text
     assert "heartbeat failed" not in caplog.text and "Traceback" not in caplog.text
+
+
+def job_entries(r, job_id: str) -> list[str]:
+    """The task ids of a job's entries in any stream (queued or pending)."""
+    return sorted(f[b"task"].decode() for s in keys.STREAMS for _, f in r.xrange(s)
+                  if f.get(b"job") == job_id.encode())
+
+
+def test_a_failed_jobs_entries_are_released_and_its_retry_queues_each_task_once(r, store, clock):
+    """A job that fails takes its queued and pending entries out of the streams, as a cancel does:
+    they stayed, and the retry queued the tasks still there again (rendered twice, a QA sweep)."""
+    job = make_job(store, n_tasks=4)
+    a, b = queue(r, "a", clock), queue(r, "b", clock)
+    d0, d1 = a.take(block_ms=0), b.take(block_ms=0)
+    a.start(d0)
+    b.start(d1)  # b still renders p1 when p0 fails the job
+    assert job_entries(r, job) == ["p0", "p1", "p2", "p3"]
+    assert a.fail(d0, "boom", dead=True) == "dead"
+    assert job_entries(r, job) == []
+    assert b.renew(d1) == -1  # b's lease is gone: it stops at its next checkpoint
+    assert store.retry(job)[0]
+    assert job_entries(r, job) == ["p0", "p1", "p2", "p3"]  # each once
+    assert store.get(job).get("in_queue") == 4
+
+
+def test_a_release_stops_where_the_job_left_its_state(r, store, clock):
+    """A retry may queue the job's tasks anew while a release of its failure scans the streams:
+    RELEASE deletes a batch only while the job is still failed, so the retry's entries stay."""
+    job = make_job(store, n_tasks=3)
+    q = queue(r, "a", clock)
+    d = q.take(block_ms=0)
+    q.start(d)
+    r.hset(keys.job(job), "state", keys.FAILED)  # as if failed, its entries not yet released
+    assert store.release(job, keys.CANCELLED) == 0  # not in that state: nothing deleted
+    assert job_entries(r, job) == ["p0", "p1", "p2"]
+    assert store.release(job, keys.FAILED) == 3
+    assert job_entries(r, job) == []
