@@ -71,6 +71,7 @@ def owned_page(store: JobStore, owner: str, state: str | None, offset: int,
     the jobs' owner field: O(jobs retained) per call, which a farm's retention keeps bounded."""
     if not owner:
         return store.list(state, offset, limit)
+    store.prune_indexes()
     index = keys.jobs_in_state(state) if state else keys.JOBS
     mine = [i for i, o in _owners(store, store.r.zrevrange(index, 0, -1)) if o == owner]
     page = [store.get(i) for i in mine[offset:offset + limit]]

@@ -88,6 +88,7 @@ class JobStore:
         """Write the pilot task specs, then the job and its queue entries in one script, which
         first checks that `owner` has fewer than `max_in_flight` (0: no limit) unfinished jobs and
         raises InFlightFull otherwise: the check and the admission cannot be interleaved."""
+        self.prune_indexes()  # the indexes stay bounded on a farm nobody lists or scrapes
         job_id = uuid.uuid4().hex
         ids = [f"p{i}" for i in range(len(pilot))]
         # MULTI: the specs and their provisional TTL (keys.SUBMIT_TTL) land together, so an API
@@ -119,9 +120,19 @@ class JobStore:
         raw = self.r.hgetall(keys.job(job_id))
         return decode_job(job_id, raw) if raw else None
 
+    def prune_indexes(self) -> int:
+        """Take expired jobs' ids out of the job indexes (keys.JOBS_EXPIRY); returns how many.
+        Housekeeping: skipped while Redis is at its maxmemory (its re-scoring writes)."""
+        try:
+            return int(self.queue.script("PRUNE_INDEXES", [], [keys.PREFIX, repr(self.queue.clock.now()),
+                                                               keys.PRUNE_BATCH]))
+        except redis.OutOfMemoryError:
+            return 0
+
     def list(self, state: str | None, offset: int, limit: int) -> tuple[list[Job], int]:
         """A page of jobs, newest first, optionally in one state; and how many there are in all.
         Ids whose job hash expired are removed from the indexes on the way."""
+        self.prune_indexes()
         index = keys.jobs_in_state(state) if state else keys.JOBS
         total = self.r.zcard(index)
         ids = [i.decode() for i in self.r.zrevrange(index, offset, offset + limit - 1)]

@@ -158,6 +158,16 @@ def jobs_in_state(state: str) -> str:
     return f"{PREFIX}:jobs:{state}"
 
 
+# Sorted set of the finished jobs scored by when their keys expire (finished + retention): an
+# index entry cannot expire with its job, so the ids whose time has come are taken out of JOBS and
+# the per-state sets (worker/lua.py PRUNE_INDEXES, on each submission, listing and scrape). They
+# stayed there for good, and tolfarm_jobs{state} counted every job ever finished (a QA sweep).
+JOBS_EXPIRY = f"{PREFIX}:jobs:expiry"
+
+# Expired ids pruned per call: a bounded script however long nobody submitted, listed or scraped.
+PRUNE_BATCH = 500
+
+
 # Integer: bytes of Redis memory reserved for the unfinished jobs, each its estimate
 # (service.capacity.job_bytes, the job hash's "reserve"), held from its admission to its end by the
 # job scripts (worker/lua.py set_state). A new job is admitted only while the memory in use plus

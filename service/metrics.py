@@ -122,6 +122,7 @@ class FarmCollector:
         now = self.clock.now()
         current = int(now // keys.RATE_BUCKET)
         window = range(current - keys.RATE_WINDOW // keys.RATE_BUCKET, current)  # complete buckets
+        JobStore(self.r, clock=self.clock).prune_indexes()  # tolfarm_jobs counts the jobs not expired
         pipe = self.r.pipeline(transaction=False)
         for state in keys.STATES:
             pipe.zcard(keys.jobs_in_state(state))

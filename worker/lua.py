@@ -65,8 +65,10 @@ local function set_state(new)
     redis.call('SREM', in_flight, job_id)
     redis.call('HSET', JOB, 'finished', now)
     for i = 1, 7 do redis.call('EXPIRE', KEYS[i], retention) end
+    redis.call('ZADD', prefix .. ':jobs:expiry', now + retention, job_id)  -- PRUNE_INDEXES
   else
     redis.call('SADD', in_flight, job_id)
+    redis.call('ZREM', prefix .. ':jobs:expiry', job_id)  -- a retried job lives again
   end
 end
 
@@ -457,6 +459,32 @@ set_state(ARGV[5])
 if ARGV[8] ~= '' then redis.call('HSET', JOB, 'retry_token', ARGV[8]) end
 publish(KEYS[8], ARGV[6], 9, #ARGV)
 return {1, state}
+"""
+
+# Take the ids of jobs whose keys have expired out of the job indexes (service.keys.JOBS_EXPIRY).
+# A job whose hash is still there (its expiry set anew, or the caller's clock ahead of Redis's) is
+# scored again by its remaining TTL. ARGV[1] prefix, [2] now (unix seconds), [3] at most this many.
+# Returns how many ids were taken out of the indexes.
+PRUNE_INDEXES = r"""
+local prefix, now = ARGV[1], tonumber(ARGV[2])
+local expiry = prefix .. ':jobs:expiry'
+local pruned = 0
+for _, id in ipairs(redis.call('ZRANGEBYSCORE', expiry, '-inf', now, 'LIMIT', 0, tonumber(ARGV[3]))) do
+  local ttl = redis.call('TTL', prefix .. ':job:' .. id)
+  if ttl == -2 then
+    redis.call('ZREM', prefix .. ':jobs', id)
+    for _, state in ipairs({'done', 'failed', 'cancelled'}) do
+      redis.call('ZREM', prefix .. ':jobs:' .. state, id)
+    end
+    redis.call('ZREM', expiry, id)
+    pruned = pruned + 1
+  elseif ttl > 0 then
+    redis.call('ZADD', expiry, now + ttl, id)
+  else
+    redis.call('ZREM', expiry, id)  -- no expiry: not finished
+  end
+end
+return pruned
 """
 
 # Lease renewal: reset the entry's idle time (XCLAIM ... JUSTID does not count a delivery) only if

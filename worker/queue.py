@@ -90,7 +90,7 @@ class _Utf8:
 _SCRIPTS = {name: Script(_Utf8(), source) for name, source in {
     **{name: getattr(lua, name) for name in (
         "CREATE_JOB", "START", "COMMIT", "QUEUE_FINAL", "QUEUE_PILOT", "QUEUE_TOPUP", "FAIL_TASK", "TRANSITION", "RETRY", "RENEW",
-        "HANDBACK", "RECORD_CRASH", "IN_FLIGHT")},
+        "HANDBACK", "RECORD_CRASH", "IN_FLIGHT", "PRUNE_INDEXES")},
     "TAKE": TAKE, "HEARTBEAT": HEARTBEAT, "RELEASE": RELEASE}.items()}
 
 

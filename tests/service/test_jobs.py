@@ -1,6 +1,8 @@
 """JobStore (service/jobs.py) against a real Redis: what a submission leaves behind."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -140,3 +142,37 @@ def test_admission_reserves_each_unfinished_jobs_memory_so_admitted_jobs_can_fin
         check_room(r, 0.2, 32, 32)  # its room is back
     finally:
         r.config_set("maxmemory", 0)
+
+
+def test_expired_jobs_leave_the_indexes_and_the_metric(r):
+    """A finished job's keys expire after the retention, and its ids in the job indexes go with
+    them (keys.JOBS_EXPIRY, on the next submission, listing or scrape): they stayed for good, and
+    tolfarm_jobs{state} counted every job ever finished. A job whose record is kept longer stays
+    indexed; a retried one leaves the expiry set."""
+    from conftest import wait_for
+    from service.metrics import FarmCollector
+
+    store = JobStore(r, retention=1)
+    store.queue.ensure_groups()
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1})
+    gone, kept, retried = (store.create(spec, SCENE_ID, 3, 1, tasks(3)) for _ in range(3))
+    for job in (gone, kept):
+        assert store.cancel(job)[0]
+    q = store.queue
+    d = q.take(block_ms=0)
+    while d.job_id != retried:
+        d = q.take(block_ms=0)
+    q.start(d)
+    assert q.fail(d, "boom", dead=True) == "dead"
+    assert r.zcard(keys.JOBS_EXPIRY) == 3
+    assert store.retry(retried)[0]
+    assert r.zscore(keys.JOBS_EXPIRY, retried) is None  # unfinished again
+    r.expire(keys.job(kept), 600)  # its record kept longer (by hand)
+    wait_for(lambda: not r.exists(keys.job(gone)), 10, 0.05, "the cancelled job's record to expire")
+    samples = {s.labels.get("state"): s.value for m in FarmCollector(r).collect()
+               if m.name == "tolfarm_jobs" for s in m.samples}
+    assert samples["cancelled"] == 1 and samples["pilot"] == 1  # the expired one no longer counted
+    assert r.zscore(keys.JOBS, gone) is None and r.zscore(keys.jobs_in_state(keys.CANCELLED), gone) is None
+    assert r.zscore(keys.JOBS, kept) is not None and r.zscore(keys.JOBS_EXPIRY, kept) > time.time() + 500
+    jobs, total = store.list(None, 0, 10)
+    assert total == 2 and {j.id for j in jobs} == {kept, retried}
