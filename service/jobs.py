@@ -225,4 +225,8 @@ class JobStore:
             out.append(status)
         if forget:
             self.r.hdel(keys.WORKERS, *forget)
+            self.r.zrem(keys.WORKERS_LIVE, *forget)
+        # a worker killed without its "stopped" heartbeat leaves its live entry: out of the
+        # window's count once it is WORKER_LOST_AFTER old, dropped here once forgotten
+        self.r.zremrangebyscore(keys.WORKERS_LIVE, "-inf", now - keys.WORKER_FORGET_AFTER)
         return sorted(out, key=lambda s: s["name"])

@@ -20,7 +20,7 @@ PRIORITY_DEFAULT = 5
 GROUP = "workers"
 
 # Fair share within a priority: a job has at most this many of its tasks in its priority's stream
-# at once, QUEUE_WINDOW_PER_WORKER per live worker (keys.WORKERS) and never fewer than
+# at once, QUEUE_WINDOW_PER_WORKER per live worker (keys.WORKERS_LIVE) and never fewer than
 # QUEUE_WINDOW_MIN; the rest wait in the job's backlog (job_backlog), and each task that leaves the
 # stream for good (its commit) lets the next one in, at the stream's tail. So jobs of one priority
 # take turns, and a small job submitted behind a big one waits for at most one window of the big
@@ -148,6 +148,12 @@ DEAD_LETTER_MAXLEN = 10_000
 
 # Workers hash: consumer name -> JSON heartbeat (host, pid, state, task, last heartbeat, tiles done).
 WORKERS = f"{PREFIX}:workers"
+
+# Sorted set: consumer name -> time of its last heartbeat (unix seconds), for the workers that have
+# not stopped; a worker counts as live for the queue window while its heartbeat is younger than
+# WORKER_LOST_AFTER. The window counted every heartbeat in WORKERS, stopped and lost ones kept an
+# hour for GET /v1/workers among them: 6 restarts of one worker made its window 12 (a QA sweep).
+WORKERS_LIVE = f"{PREFIX}:workers:live"
 
 # Sorted set of all job ids scored by creation time (GET /v1/jobs pages through it, newest first),
 # and one per state so listing by state does not scan every job.

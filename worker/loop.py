@@ -257,7 +257,7 @@ class Worker:
 
     def _heartbeat(self) -> None:
         try:
-            self.queue.heartbeat(self._status())
+            self.queue.heartbeat(self._status(), live=self.state != "stopped")
         except REDIS_UNAVAILABLE:
             pass
 

@@ -74,7 +74,8 @@ end
 
 -- How many of the job's tasks its priority stream may hold at once (service.keys.QUEUE_WINDOW_*).
 local function window()
-  return math.max(WINDOW_MIN, WINDOW_PER_WORKER * redis.call('HLEN', prefix .. ':workers'))
+  local live = redis.call('ZCOUNT', prefix .. ':workers:live', now - WORKER_LOST_AFTER, '+inf')
+  return math.max(WINDOW_MIN, WINDOW_PER_WORKER * live)
 end
 
 local function in_queue()
@@ -156,7 +157,8 @@ local function take_staged(staged, key, merge)
   for i = 1, #a, 512 do redis.call('HSET', key, unpack(a, i, math.min(i + 511, #a))) end
   redis.call('DEL', staged)
 end
-""".replace("WINDOW_MIN", str(keys.QUEUE_WINDOW_MIN)).replace("WINDOW_PER_WORKER", str(keys.QUEUE_WINDOW_PER_WORKER))
+""".replace("WINDOW_MIN", str(keys.QUEUE_WINDOW_MIN)).replace("WINDOW_PER_WORKER", str(keys.QUEUE_WINDOW_PER_WORKER)).replace(
+    "WORKER_LOST_AFTER", repr(float(keys.WORKER_LOST_AFTER)))
 
 # How many unfinished jobs an in-flight set (service.keys.in_flight) holds, once it is at `limit`
 # recounted without ids whose job is gone or finished (keys deleted by hand would otherwise hold a

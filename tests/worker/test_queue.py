@@ -99,10 +99,16 @@ def test_jobs_of_one_priority_take_turns_a_window_at_a_time(r, store, clock):
 
 
 def test_the_window_grows_with_the_workers_and_a_finished_job_drops_its_backlog(r, store, clock):
-    """QUEUE_WINDOW_PER_WORKER entries per worker in keys.WORKERS (so every worker has a next
-    task of a lone job queued); a job that ends (here: cancelled) leaves no backlog behind."""
+    """QUEUE_WINDOW_PER_WORKER entries per live worker (so every worker has a next task of a lone
+    job queued): not per stopped worker, nor per one silent for WORKER_LOST_AFTER, whose
+    heartbeats keys.WORKERS keeps for GET /v1/workers (a QA sweep: 6 restarts made the window 12).
+    A job that ends (here: cancelled) leaves no backlog behind."""
     for i in range(6):
-        r.hset(keys.WORKERS, f"w{i}", "{}")
+        queue(r, f"w{i}", clock).heartbeat('{"state": "idle"}')
+    for i in range(3):
+        queue(r, f"stopped{i}", clock).heartbeat('{"state": "stopped"}', live=False)
+    queue(r, "lost", ManualClock(clock.now() - keys.WORKER_LOST_AFTER - 1)).heartbeat('{"state": "busy"}')
+    assert r.hlen(keys.WORKERS) == 10
     n = keys.QUEUE_WINDOW_PER_WORKER * 6
     job = make_job(store, n + 5)
     assert r.xlen(keys.stream(5)) == n and r.llen(keys.job_backlog(job)) == 5
