@@ -1,9 +1,10 @@
-"""`tolfarm submit | jobs | status | cancel | fetch`: use a farm through its REST API.
+"""`tolfarm submit | jobs | status | cancel | fetch | workers`: use a farm through its REST API.
 
     tolfarm submit SCENE --tolerance 0.02 [--mode M] [--wait [-o DIR]]    submit; follow; download
     tolfarm submit SCENE --spp 64 --wait                                  uniform sampling
     tolfarm jobs [--state S]          tolfarm status ID [--json]
     tolfarm cancel ID                 tolfarm fetch ID [-o DIR]
+    tolfarm workers [--json]          the workers' last heartbeats
 
 SCENE: a tolfarm scene (JSON), a Mitsuba 3 XML file or a Mitsuba 3 dict as JSON; the mesh files it
 names are read from beside it and uploaded with it. --server / --token, or TOLFARM_SERVER /
@@ -65,6 +66,11 @@ def register(sub) -> None:
     p.add_argument("id")
     p.add_argument("-o", "--out", type=Path, help="folder (default ./<job id>)")
     p.set_defaults(func=cmd_fetch)
+
+
+    p = sub.add_parser("workers", parents=[conn], help="list a farm's workers and their state")
+    p.add_argument("--json", action="store_true", help="print the API's JSON")
+    p.set_defaults(func=cmd_workers)
 
 
 def client(args):
@@ -240,11 +246,32 @@ def cmd_jobs(args) -> int:
         err = st.get("predicted_error")
         rows.append((st["id"], st["state"], progress_text(st), f"{err:.3g}" if err is not None else "-",
                      f"{st['elapsed']:.1f} s"))
+    print_table(rows)
+    print(f"{len(page['jobs'])} of {page['total']} jobs")
+    return 0
+
+
+def cmd_workers(args) -> int:
+    with client(args) as c:
+        workers = c.json("GET", "/v1/workers")["workers"]
+    if args.json:
+        print(json.dumps(workers, indent=2))
+        return 0
+    rows = [("NAME", "STATE", "JOB", "TASK", "TASKS DONE", "HEARTBEAT")]
+    for w in workers:
+        rows.append((w["name"], w["state"], w["job"] or "-", w["task"] or "-", str(w["tiles_done"]),
+                     f"{w['heartbeat_age']:.1f} s ago"))
+    print_table(rows)
+    live = sum(w["state"] not in ("stopped", "lost") for w in workers)
+    print(f"{len(workers)} workers, {live} live")
+    return 0
+
+
+def print_table(rows: list[tuple[str, ...]]) -> None:
+    """Rows of text in left-aligned columns, the first row the header."""
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
         print("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip())
-    print(f"{len(page['jobs'])} of {page['total']} jobs")
-    return 0
 
 
 def cmd_status(args) -> int:

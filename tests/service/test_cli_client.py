@@ -104,6 +104,12 @@ def test_submit_wait_follows_the_stages_and_downloads_every_output(farm_api, wor
     code, stdout, _ = tolfarm(capsys, "fetch", job_id, "-o", tmp_path / "again", "--server", farm_api, "--token", TOKEN)
     assert code == 0
     assert (tmp_path / "again" / "image.exr").read_bytes() == (out / "image.exr").read_bytes()
+    code, stdout, _ = tolfarm(capsys, "workers", "--server", farm_api, "--token", TOKEN)
+    (row,) = [line for line in stdout.splitlines() if f":{worker.pid}:" in line.split()[0]]  # host:pid:suffix
+    assert code == 0 and row.split()[1] == "idle" and "1 workers, 1 live" in stdout
+    code, stdout, _ = tolfarm(capsys, "workers", "--json", "--server", farm_api, "--token", TOKEN)
+    (w,) = json.loads(stdout)
+    assert code == 0 and w["pid"] == worker.pid and w["tiles_done"] > 0
 
 
 def test_cancel_and_fetch_of_an_unfinished_job(farm_api, tmp_path, capsys, r):
