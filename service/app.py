@@ -15,6 +15,7 @@ import redis
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import errors
+from service.jobs import JobStore
 from service.logging_setup import RequestLog
 from service.redis_conn import REDIS_DOWN, connect
 from service.routers import dashboard, health, jobs, metrics, outputs, scenes, workers
@@ -72,6 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.redis = connect(settings.redis_url, retries=2, timeout=2.0)
         try:
             Queue(app.state.redis, "api").ensure_groups()
+            JobStore(app.state.redis).index_finished()  # jobs finished before keys.JOBS_EXPIRY was
         except REDIS_DOWN as exc:  # serve anyway: /readyz and every endpoint say 503 until it is back
             log.warning("Redis unreachable at start (%s): answering 503 until it is", exc)
         except redis.OutOfMemoryError as exc:  # a full Redis without the groups yet: writes say 507

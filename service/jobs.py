@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import uuid
+from typing import Callable
 from dataclasses import dataclass
 
 import redis
@@ -61,6 +62,11 @@ def decode_job(job_id: str, raw: dict[bytes, bytes]) -> Job:
         if k in f:
             f[k] = float(f[k])
     return Job(job_id, f)
+
+
+# Reads of a job a retry makes before it gives up on a job that fails again between each read and
+# the script (it cannot, without another retry in between; a bound all the same).
+RETRY_READS = 3
 
 
 class JobStore:
@@ -143,10 +149,46 @@ class JobStore:
         for i, raw in zip(ids, pipe.execute()):
             (jobs.append(decode_job(i, raw)) if raw else gone.append(i))
         if gone:
-            self.r.zrem(index, *gone)
-            self.r.zrem(keys.JOBS, *gone)
+            self._unindex(gone)
             total -= len(gone)
         return jobs, total
+
+    def _unindex(self, ids: list) -> None:
+        """Take ids whose job hash is gone out of every job index."""
+        pipe = self.r.pipeline(transaction=False)
+        for index in (keys.JOBS, keys.JOBS_EXPIRY, *map(keys.jobs_in_state, keys.STATES)):
+            pipe.zrem(index, *ids)
+        pipe.execute()
+
+    def index_finished(self, batch: int = 1000) -> int:
+        """Give each finished job its place in keys.JOBS_EXPIRY where it has none (jobs finished
+        before it existed: their ids would stay in the indexes for good), and take the ids whose
+        keys are gone out of the indexes; returns how many were gone. Run at the API's start, in
+        batches (ZSCAN), so it blocks Redis for no longer than one batch."""
+        gone = 0
+        for state in keys.TERMINAL:
+            cursor = 0
+            while True:
+                cursor, members = self.r.zscan(keys.jobs_in_state(state), cursor, count=batch)
+                ids = [m for m, _ in members]
+                pipe = self.r.pipeline(transaction=False)
+                for i in ids:
+                    pipe.ttl(keys.job(i.decode()))
+                ttls = pipe.execute() if ids else []
+                dead = [i for i, t in zip(ids, ttls) if t == -2]
+                now = self.queue.clock.now()
+                expiring = {i: now + t for i, t in zip(ids, ttls) if t > 0}
+                if dead:
+                    self._unindex(dead)
+                    gone += len(dead)
+                if expiring:
+                    try:
+                        self.r.zadd(keys.JOBS_EXPIRY, expiring, nx=True)
+                    except redis.OutOfMemoryError:  # housekeeping: the next start does it
+                        pass
+                if cursor == 0:
+                    break
+        return gone
 
     def cancel(self, job_id: str, token: str | None = None) -> tuple[bool, str | None]:
         """Cancel a job that has not finished. Returns (cancelled, state before); state None if the
@@ -164,37 +206,48 @@ class JobStore:
         """Acknowledge and delete the stream entries of a job finished in `state` (Queue.release_job)."""
         return self.queue.release_job(job_id, state)
 
-    def retry(self, job_id: str, max_in_flight: int = 0, token: str | None = None) -> tuple[bool, str | None]:
+    def retry(self, job_id: str, max_in_flight: int = 0, token: str | None = None,
+              admit: Callable[[Job], None] | None = None) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
         Returns (retried, state before). Raises InFlightFull if its owner already has
         max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it.
-        token: as cancel's."""
-        job = self.get(job_id)
-        if job is None:
-            return False, None
-        # a job that is not failed is refused by the script (which first answers a request it
-        # has run already, by its token)
+        admit(job): called with the failed job before anything changes; raises to refuse it (the
+        API's memory admission). token: as cancel's."""
+        token = token or uuid.uuid4().hex
+        for _ in range(RETRY_READS):
+            job = self.get(job_id)
+            if job is None:
+                return False, None
+            stage, kind, stream, ids = self._missing(job)
+            failure = ""
+            if job.state == keys.FAILED:
+                if admit is not None:
+                    admit(job)
+                # its entries, where the failing worker's release did not take them (it died first)
+                self.release(job_id, keys.FAILED)
+                failure = repr(float(job.get("finished") or 0.0))  # of the read the ids come from
+            # a job that is not failed is refused by the script (which first answers a request it
+            # has run already, by its token); one that failed after this read is read again
+            ok, old = self.queue.job_script("RETRY", job_id, [stream], [
+                stage, kind, int(max_in_flight), token, failure, *ids])
+            if ok == 2:
+                raise InFlightFull(int(old), max_in_flight)
+            if ok != 3:
+                return bool(ok), (old.decode() if old else None)
+        return False, keys.FAILED  # failing anew at every read: refused, nothing changed
+
+    def _missing(self, job: Job) -> tuple[str, str, str, list[str]]:
+        """(the stage to retry, task kind, stream, task ids) of a failed job's missing tasks."""
         stage = job.get("stage", keys.PILOT)
-        done = {k.decode() for k in self.r.hkeys(keys.job_results(job_id))}
         if stage == keys.SCHEDULING:
-            ids = [keys.schedule_task_id(job.get("pilot_rounds", 1))]  # the round's own id
-            kind, stream = keys.KIND_SCHEDULE, keys.CONTROL_STREAM
-        elif stage == keys.VERIFYING:  # the job's state goes back to final, its stage stays
-            ids, kind, stream = [keys.VERIFY_TASK_ID], keys.KIND_VERIFY, keys.CONTROL_STREAM
-            stage = keys.FINAL
-        else:
-            prefix, total = ("p", job.get("pilot_total", 0)) if stage == keys.PILOT else (
-                "f", job.get("final_total", 0))
-            ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
-            kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
-            stream = keys.stream(job.get("priority", keys.PRIORITY_DEFAULT))
-        if job.state == keys.FAILED:  # what the failing worker's release left (it died first)
-            self.release(job_id, keys.FAILED)
-        ok, old = self.queue.job_script("RETRY", job_id, [stream], [stage, kind, int(max_in_flight),
-                                                                   token or uuid.uuid4().hex, *ids])
-        if ok == 2:
-            raise InFlightFull(int(old), max_in_flight)
-        return bool(ok), (old.decode() if old else None)
+            return stage, keys.KIND_SCHEDULE, keys.CONTROL_STREAM, [keys.schedule_task_id(job.get("pilot_rounds", 1))]
+        if stage == keys.VERIFYING:  # the job's state goes back to final, its stage stays
+            return keys.FINAL, keys.KIND_VERIFY, keys.CONTROL_STREAM, [keys.VERIFY_TASK_ID]
+        done = {k.decode() for k in self.r.hkeys(keys.job_results(job.id))}
+        prefix, total = ("p", job.get("pilot_total", 0)) if stage == keys.PILOT else ("f", job.get("final_total", 0))
+        ids = [f"{prefix}{i}" for i in range(total) if f"{prefix}{i}" not in done]
+        kind = keys.KIND_PILOT if stage == keys.PILOT else keys.KIND_FINAL
+        return stage, kind, keys.stream(job.get("priority", keys.PRIORITY_DEFAULT)), ids
 
     def results(self, job_id: str, stage: str | None = None, since: int = 0) -> Results:
         """The job's committed (task id, result value) pairs, in merge order, their values fetched

@@ -443,12 +443,19 @@ return {1, state}
 # KEYS[8] = stream for those tasks.
 # ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7] limit (0: none),
 # ARGV[8] the request's token ('' for none: as TRANSITION's, a second run of one request answers
-# as its first), ARGV[9..] task ids. Returns {1, old state}, {0, state} (not failed) or {2, jobs
-# in flight}.
+# as its first), ARGV[9] the job's `finished` time as the caller read it with the job failed ('' if
+# it was not), ARGV[10..] task ids. The caller works out the stage and the task ids from that
+# read: a job that failed since (or failed again) has other ones, and re-queueing those read
+# before left it with nothing queued, stuck in its stage (a QA sweep, session 27), so the script
+# answers {3, state} and the caller reads the job again. Returns {1, old state}, {0, state} (not
+# failed), {2, jobs in flight} or {3, 'failed'} (read again).
 RETRY = PRELUDE + COUNT_IN_FLIGHT + r"""
 local state = redis.call('HGET', JOB, 'state')
 if state and ARGV[8] ~= '' and redis.call('HGET', JOB, 'retry_token') == ARGV[8] then return {1, 'failed'} end
 if state ~= 'failed' then return {0, state or false} end
+if ARGV[9] == '' or tonumber(redis.call('HGET', JOB, 'finished') or '') ~= tonumber(ARGV[9]) then
+  return {3, state}
+end
 local limit = tonumber(ARGV[7])
 if limit > 0 then
   local n = count_in_flight(prefix .. ':inflight:' .. (redis.call('HGET', JOB, 'owner') or ''), prefix, limit)
@@ -459,7 +466,7 @@ redis.call('HDEL', JOB, 'error', 'finished')
 for i = 1, 7 do redis.call('PERSIST', KEYS[i]) end
 set_state(ARGV[5])
 if ARGV[8] ~= '' then redis.call('HSET', JOB, 'retry_token', ARGV[8]) end
-publish(KEYS[8], ARGV[6], 9, #ARGV)
+publish(KEYS[8], ARGV[6], 10, #ARGV)
 return {1, state}
 """
 

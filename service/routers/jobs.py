@@ -206,13 +206,12 @@ def retry_job(job_id: str, store: StoreDep, settings: SettingsDep, owner: Owner)
     """A retried job is in flight again: refused (429, as POST /v1/jobs) at the owner's limit, and
     (507) where its memory reservation would take Redis into its headroom, as a new job's would
     (admitted past it, the jobs admitted could no longer all finish: a QA sweep, session 27)."""
-    job = get_job(store, job_id, owner)
-    if job.state == keys.FAILED:  # any other state is refused below (409) without a reservation
+    def room(job: Job) -> None:  # the failed job as the retry read it
         check_room(store.r, settings.redis_headroom, job.get("width"), job.get("height"))
 
     def retry(jid: str):
         try:
-            return store.retry(jid, settings.max_jobs_in_flight)
+            return store.retry(jid, settings.max_jobs_in_flight, admit=room)
         except InFlightFull as full:
             raise in_flight_refusal(full) from None
 

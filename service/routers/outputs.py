@@ -70,7 +70,7 @@ def _merged_sums(store: JobStore, job: Job, later: BackgroundTasks, n: int) -> S
     if preview:
         results = store.results(job.id)
     if not results:
-        yet = "" if job.state in keys.TERMINAL else " yet"  # a cancelled job's never will
+        yet = "" if job.state == keys.CANCELLED else " yet"  # a failed job's may, once retried
         raise ApiError(409, f"job {job.id} has no image{yet} (state {job.state})", state=job.state)
     try:
         merged = merge_results(results, n, include_pilot=not tolerance or preview, pilot=False,

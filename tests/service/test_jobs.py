@@ -176,3 +176,21 @@ def test_expired_jobs_leave_the_indexes_and_the_metric(r):
     assert r.zscore(keys.JOBS, kept) is not None and r.zscore(keys.JOBS_EXPIRY, kept) > time.time() + 500
     jobs, total = store.list(None, 0, 10)
     assert total == 2 and {j.id for j in jobs} == {kept, retried}
+
+
+def test_jobs_finished_before_the_expiry_index_are_indexed_at_the_start(r):
+    """Jobs finished by a farm before keys.JOBS_EXPIRY existed have no place in it: the API's
+    start gives the living ones theirs and takes the expired ones out of every index (pruning
+    walks the expiry index alone, so they stayed for good: a QA sweep)."""
+    store = JobStore(r, retention=600)
+    store.queue.ensure_groups()
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1})
+    old_gone, old_kept = (store.create(spec, SCENE_ID, 3, 1, tasks(3)) for _ in range(2))
+    for job in (old_gone, old_kept):
+        assert store.cancel(job)[0]
+    r.delete(keys.JOBS_EXPIRY)  # as a farm before it left them
+    r.delete(keys.job(old_gone))  # its keys expired
+    assert store.index_finished(batch=1) == 1
+    assert r.zscore(keys.JOBS, old_gone) is None and r.zscore(keys.jobs_in_state(keys.CANCELLED), old_gone) is None
+    assert 0 < r.zscore(keys.JOBS_EXPIRY, old_kept) - time.time() <= 600
+    assert store.index_finished() == 0  # once is enough

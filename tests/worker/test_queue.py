@@ -627,3 +627,35 @@ def test_a_release_stops_where_the_job_left_its_state(r, store, clock):
     assert job_entries(r, job) == ["p0", "p1", "p2"]
     assert store.release(job, keys.FAILED) == 3
     assert job_entries(r, job) == []
+
+
+def test_a_retry_read_before_the_job_failed_reads_it_again(r, store, clock, monkeypatch):
+    """A retry works out the stage and the task ids from its read of the job; where the job fails
+    between that read and the RETRY script (here its last pilot task commits and the scheduling
+    task is dead-lettered meanwhile), the script answers "read again" instead of re-queueing the
+    pilot's missing tasks, none, which left the job in its pilot with nothing queued for good."""
+    job = make_job(store, 2)
+    q = queue(r, "w1", clock)
+    d0, d1 = q.take(block_ms=0), q.take(block_ms=0)
+    q.start(d0)
+    q.start(d1)
+    q.commit(d0, "pilot", result(0), 1)
+    real = store.r.hkeys
+    fired = []
+
+    def meanwhile(name):
+        if not fired:
+            fired.append(name)
+            assert q.commit(d1, "pilot", result(1), 1) == "scheduling"
+            s = q.take(block_ms=0)
+            q.start(s)
+            assert (s.kind, q.fail(s, "boom", dead=True)) == (keys.KIND_SCHEDULE, "dead")
+        return real(name)
+
+    monkeypatch.setattr(store.r, "hkeys", meanwhile)
+    assert store.get(job).state == keys.PILOT
+    assert store.retry(job) == (True, "failed") and fired
+    j = store.get(job)
+    assert (j.state, j.get("stage")) == (keys.SCHEDULING, keys.SCHEDULING)
+    (again,) = [f for _, f in r.xrange(keys.CONTROL_STREAM)]
+    assert again[b"task"] == keys.schedule_task_id(1).encode() and again[b"job"] == job.encode()
