@@ -53,6 +53,11 @@ class InFlightFull(Exception):
         self.in_flight, self.limit = in_flight, limit
 
 
+class RetryRaced(Exception):
+    """The job failed anew between each of a retry's reads and its script (RETRY_READS times):
+    nothing changed, and a retry now acts on its latest failure."""
+
+
 def decode_job(job_id: str, raw: dict[bytes, bytes]) -> Job:
     f: dict = {k.decode(): v.decode() for k, v in raw.items()}
     for k in INT_FIELDS:
@@ -210,9 +215,10 @@ class JobStore:
               admit: Callable[[Job], None] | None = None) -> tuple[bool, str | None]:
         """Re-queue a failed job's missing tasks in the stage it failed in; committed results stay.
         Returns (retried, state before). Raises InFlightFull if its owner already has
-        max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it.
-        admit(job): called with the failed job before anything changes; raises to refuse it (the
-        API's memory admission). token: as cancel's."""
+        max_in_flight (0: no limit) unfinished jobs, checked in the script that re-admits it, and
+        RetryRaced if the job failed anew after each of RETRY_READS reads. admit(job): called
+        with the failed job before anything changes; raises to refuse it (the API's memory
+        admission). token: as cancel's."""
         token = token or uuid.uuid4().hex
         for _ in range(RETRY_READS):
             job = self.get(job_id)
@@ -225,7 +231,7 @@ class JobStore:
                     admit(job)
                 # its entries, where the failing worker's release did not take them (it died first)
                 self.release(job_id, keys.FAILED)
-                failure = repr(float(job.get("finished") or 0.0))  # of the read the ids come from
+                failure = str(job.get("failed_times", 0))  # of the read the ids come from
             # a job that is not failed is refused by the script (which first answers a request it
             # has run already, by its token); one that failed after this read is read again
             ok, old = self.queue.job_script("RETRY", job_id, [stream], [
@@ -234,7 +240,7 @@ class JobStore:
                 raise InFlightFull(int(old), max_in_flight)
             if ok != 3:
                 return bool(ok), (old.decode() if old else None)
-        return False, keys.FAILED  # failing anew at every read: refused, nothing changed
+        raise RetryRaced(job_id)
 
     def _missing(self, job: Job) -> tuple[str, str, str, list[str]]:
         """(the stage to retry, task kind, stream, task ids) of a failed job's missing tasks."""

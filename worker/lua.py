@@ -64,6 +64,7 @@ local function set_state(new)
     drop_backlog()  -- before the job hash's expiry: its queued tasks will never run
     redis.call('SREM', in_flight, job_id)
     redis.call('HSET', JOB, 'finished', now)
+    if new == 'failed' then redis.call('HINCRBY', JOB, 'failed_times', 1) end  -- RETRY's check
     for i = 1, 7 do redis.call('EXPIRE', KEYS[i], retention) end
     redis.call('ZADD', prefix .. ':jobs:expiry', now + retention, job_id)  -- PRUNE_INDEXES
   else
@@ -443,8 +444,8 @@ return {1, state}
 # KEYS[8] = stream for those tasks.
 # ARGV[5] stage ('pilot'|'scheduling'|'final'), ARGV[6] task kind, ARGV[7] limit (0: none),
 # ARGV[8] the request's token ('' for none: as TRANSITION's, a second run of one request answers
-# as its first), ARGV[9] the job's `finished` time as the caller read it with the job failed ('' if
-# it was not), ARGV[10..] task ids. The caller works out the stage and the task ids from that
+# as its first), ARGV[9] the job's `failed_times` (how often it has failed) as the caller read it
+# with the job failed ('' if it was not), ARGV[10..] task ids. The caller works out the stage and the task ids from that
 # read: a job that failed since (or failed again) has other ones, and re-queueing those read
 # before left it with nothing queued, stuck in its stage (a QA sweep, session 27), so the script
 # answers {3, state} and the caller reads the job again. Returns {1, old state}, {0, state} (not
@@ -453,7 +454,7 @@ RETRY = PRELUDE + COUNT_IN_FLIGHT + r"""
 local state = redis.call('HGET', JOB, 'state')
 if state and ARGV[8] ~= '' and redis.call('HGET', JOB, 'retry_token') == ARGV[8] then return {1, 'failed'} end
 if state ~= 'failed' then return {0, state or false} end
-if ARGV[9] == '' or tonumber(redis.call('HGET', JOB, 'finished') or '') ~= tonumber(ARGV[9]) then
+if ARGV[9] == '' or (redis.call('HGET', JOB, 'failed_times') or '0') ~= ARGV[9] then
   return {3, state}
 end
 local limit = tonumber(ARGV[7])

@@ -14,7 +14,7 @@ from service.capacity import check_room
 from service.deps import SettingsDep, StoreDep
 from service.errors import ApiError, field_error, responses
 from service.heap import TRIM_PIXELS, release_free_memory
-from service.jobs import InFlightFull, Job
+from service.jobs import InFlightFull, Job, RetryRaced
 from service.jobspec import JobSpec
 from service.routers.scenes import import_upload, store_scene, validate_scene
 from service.scheduling import pilot_tasks, planner_available
@@ -214,6 +214,9 @@ def retry_job(job_id: str, store: StoreDep, settings: SettingsDep, owner: Owner)
             return store.retry(jid, settings.max_jobs_in_flight, admit=room)
         except InFlightFull as full:
             raise in_flight_refusal(full) from None
+        except RetryRaced:
+            raise ApiError(409, f"job {jid} failed again while it was being retried: nothing changed, "
+                                "retry it again", state=keys.FAILED) from None
 
     return _transition(store, job_id, owner, retry, "only a failed job can be retried")
 

@@ -659,3 +659,44 @@ def test_a_retry_read_before_the_job_failed_reads_it_again(r, store, clock, monk
     assert (j.state, j.get("stage")) == (keys.SCHEDULING, keys.SCHEDULING)
     (again,) = [f for _, f in r.xrange(keys.CONTROL_STREAM)]
     assert again[b"task"] == keys.schedule_task_id(1).encode() and again[b"job"] == job.encode()
+
+
+def test_a_retry_that_finds_the_job_failing_anew_at_every_read_says_so(r, store, clock, monkeypatch):
+    """Each of the retry's reads finds the job failed again after it (another retry, a new
+    failure): it raises RetryRaced having changed nothing, rather than calling the job not failed."""
+    from service.jobs import RETRY_READS, RetryRaced
+
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d = q.take(block_ms=0)
+    q.start(d)
+    assert q.fail(d, "boom", dead=True) == "dead"
+    real, reads = store.get, []
+    other = JobStore(r, clock=clock, retention=60)  # another API process
+
+    def failing_anew(job_id):
+        got = real(job_id)
+        reads.append(got)
+        assert other.retry(job_id)[0]  # another retry, then a new failure, after this read
+        again = q.take(block_ms=0)
+        q.start(again)
+        assert q.fail(again, "boom again", dead=True) == "dead"
+        return got
+
+    monkeypatch.setattr(store, "get", failing_anew)
+    with pytest.raises(RetryRaced):
+        store.retry(job)
+    assert len(reads) == RETRY_READS
+    monkeypatch.setattr(store, "get", real)
+    assert store.get(job).state == keys.FAILED and store.retry(job) == (True, "failed")
+
+
+def test_a_job_failed_before_the_failure_count_existed_is_retried(r, store, clock):
+    """A job failed by an earlier release has no `failed_times`: RETRY reads it as 0."""
+    job = make_job(store, 1)
+    q = queue(r, "w1", clock)
+    d = q.take(block_ms=0)
+    q.start(d)
+    assert q.fail(d, "boom", dead=True) == "dead"
+    r.hdel(keys.job(job), "failed_times")
+    assert store.retry(job) == (True, "failed")
