@@ -96,13 +96,23 @@ def shape_triangles(shape) -> np.ndarray:
     raise TypeError(f"unknown shape {type(shape).__name__}")
 
 
+def _normalized(v: np.ndarray) -> np.ndarray:
+    """v / |v| for a nonzero (3,) v of any magnitude. The scene accepts an `up` of length 1e-200
+    as a direction; its squares underflowed in np.linalg.norm and made the camera frame NaN (a
+    numerics sweep). Scaled first only then, so every other camera's frame keeps its bits."""
+    with np.errstate(over="ignore", under="ignore"):  # out of range: rescaled below
+        n = np.linalg.norm(v)
+    if not 1e-150 < n < 1e150:
+        v = v / np.max(np.abs(v))
+        n = np.linalg.norm(v)
+    return v / n
+
+
 def compile_camera(cam: Camera) -> CompiledCamera:
     """Look-at frame and fov tangents (see CompiledCamera for the ray formula)."""
     pos = np.asarray(cam.position, dtype=np.float64)
-    forward = np.asarray(cam.look_at, dtype=np.float64) - pos
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.asarray(cam.up, dtype=np.float64))
-    right /= np.linalg.norm(right)
+    forward = _normalized(np.asarray(cam.look_at, dtype=np.float64) - pos)
+    right = _normalized(np.cross(forward, np.asarray(cam.up, dtype=np.float64)))
     up = np.cross(right, forward)
     tan_half_v = math.tan(math.radians(cam.vfov_deg) / 2.0)
     return CompiledCamera(position=pos, forward=forward, right=right, up=up,

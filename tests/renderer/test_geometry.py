@@ -237,3 +237,19 @@ def test_refuses_geometry_beyond_the_supported_scale_naming_the_shape():
     doc["shapes"].append(box)
     with pytest.raises(SceneError, match=r"shapes\.8: box reaches 1e\+200 world units"):
         compile_scene(load_scene(doc))
+
+
+@pytest.mark.parametrize("scale", [1e-200, 1e-160, 1e160, 1e200])
+def test_a_camera_frame_of_any_vector_scale_is_finite_and_the_unit_ones(scale):
+    """The scene takes `up` (and look_at - position) of any nonzero length as a direction: an up
+    of 1e-200 made the frame NaN (its squares underflowed) and every render a ZeroDivisionError."""
+    from renderer.geometry import compile_camera
+    from renderer.scene import Camera
+
+    base = dict(position=(0.0, 0.0, 0.0), vfov_deg=40.0, width=4, height=4)
+    ref = compile_camera(Camera(look_at=(0.0, 0.3, -3.9), up=(0.0, 1.0, 0.1), **base))
+    at = min(scale, 1.0)  # points are bounded (1e10); directions are not
+    cam = compile_camera(Camera(look_at=(0.0, 0.3 * at, -3.9 * at), up=(0.0, scale, 0.1 * scale), **base))
+    for name in ("forward", "right", "up"):
+        got = getattr(cam, name)
+        assert np.all(np.isfinite(got)) and np.allclose(got, getattr(ref, name), atol=1e-12), name
