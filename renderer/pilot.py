@@ -274,13 +274,17 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # remove the pilot's own splitting (method.md (g)); floor where the correction overshoots
     Vs = S.copy()
     Vs[:, :-1] -= p[:, 1:] * S[:, 1:] / m[:, 1:]
-    Vs = np.maximum(Vs, settings.relative_floor * S)
+    # (and at 0: a window's pooled sum is a difference of prefix sums, which rounds below 0 beside
+    # large values: -4e10 against 2.5e29 under a sky of radiance 1e15, a numerics sweep, session 27,
+    # and a negative variance made the plan's predicted error and error map NaN)
+    Vs = np.maximum(Vs, np.maximum(settings.relative_floor * S, 0.0))
     # V_0 from the pixel's own (locally pooled) S_0 and S_1: one rare hit enters both and cancels
     # in the difference, whereas borrowed hits would enter only S_1 (or, from a neighbour that
     # sees the light itself, only S_0); the floor from the hit-pooled S_0, which one hit does
     # not dominate
     S1_own = got["S1_own"]
-    V0 = np.maximum(S0 - p[:, 0] * S1_own / m[:, 0], settings.relative_floor * np.minimum(S0, S0_rare))
+    V0 = np.maximum(S0 - p[:, 0] * S1_own / m[:, 0],
+                    np.maximum(settings.relative_floor * np.minimum(S0, S0_rare), 0.0))
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
     rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)

@@ -153,3 +153,24 @@ def test_case17_specular_materials_are_refused(material):
     doc["materials"]["white"] = material
     with pytest.raises(SceneError, match="white"):
         load_scene(doc)
+
+
+@pytest.mark.parametrize("mode, value", [("pixel_relative", 0.05), ("pixel_absolute", 1e13), ("image_relmse", 0.05)])
+def test_a_sky_of_radiance_1e15_plans_finite_non_negative_variances(mode, value):
+    """A box under a constant sky of radiance 1e15: the pooled window sums (differences of prefix
+    sums) round below 0 beside such values (-4e10 against 2.5e29), and a negative V_0 made the
+    plan's predicted error and the error map NaN (a numerics sweep, session 27)."""
+    import warnings
+
+    doc = {"camera": {"position": [0, 0, 3.9], "look_at": [0, 0, 0], "vfov_deg": 39.3, "width": 16, "height": 16},
+           "materials": {"m": {"albedo": [0.5, 0.5, 0.5]}},
+           "shapes": [{"type": "box", "min": [-0.5, -0.5, -0.5], "max": [0.5, 0.5, 0.5], "material": "m"}],
+           "environment": {"type": "constant", "radiance": [1e15, 1e15, 1e15]}}
+    scene = compile_scene(load_scene(doc))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = render_to_tolerance(scene, JobSettings(tolerance=Tolerance(mode=mode, value=value)), seed=1)
+    plan = res.schedule.plan
+    assert np.all(plan.var_sample >= 0) and np.isfinite(plan.predicted_error)
+    for name in ("image", "stderr_predicted", "stderr_measured"):
+        assert np.all(np.isfinite(getattr(res.out, name))), name
