@@ -147,8 +147,10 @@ class _Converter:
             raise _Refused(v.where, f"'{name}' must be a 4x4 transform")
         if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
             raise _Refused(v.where, f"'{name}' is projective (last row {m[3].tolist()}): only affine transforms")
-        scale = max(np.linalg.norm(m[:3, :3], axis=0).max(), 1e-300)
-        if abs(np.linalg.det(m[:3, :3])) <= 1e-12 * scale ** 3:
+        # scaled first: a <scale value="1e300"/> overflowed det() and scale ** 3 (two numpy
+        # warnings, then "singular"); it is the shape's size the scene's limits then refuse
+        lin = m[:3, :3] / max(np.abs(m[:3, :3]).max(), 1e-300)
+        if abs(np.linalg.det(lin)) <= 1e-12 * np.linalg.norm(lin, axis=0).max() ** 3:
             raise _Refused(v.where, f"'{name}' is singular (it flattens the shape)")
         return m
 
@@ -315,7 +317,8 @@ class _Converter:
             self.only(node, common)
             v, f = (RECTANGLE_V, RECTANGLE_F) if node.type == "rectangle" else (CUBE_V, CUBE_F)
             m = self.matrix(node)
-            flip = (np.linalg.det(m[:3, :3]) < 0) != self.flag(node, "flip_normals")
+            mirrored = np.linalg.det(m[:3, :3] / max(np.abs(m[:3, :3]).max(), 1e-300)) < 0  # scaled: no overflow
+            flip = mirrored != self.flag(node, "flip_normals")
         elif node.type in ("obj", "ply"):
             self.only(node, common | {"filename", "face_normals", "flip_tex_coords"})
             fname = node.props.get("filename")

@@ -286,3 +286,19 @@ def test_an_obj_face_with_index_0_is_refused_naming_the_line():
     assert faces.tolist() == [[0, 1, 2]]
     with pytest.raises(MeshError, match=r"mesh file 't.obj': line 4 has vertex index 0 in a face \(OBJ indices start at 1\)"):
         parse_mesh(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0/1 1 2\n", "t.obj", 10)
+
+
+def test_a_transform_of_scale_1e300_is_too_large_not_singular_and_warns_nothing():
+    """A <scale value="1e300"/> overflowed det() and scale ** 3: two numpy warnings, then the shape
+    was called singular; it is a shape beyond the scene's size limit (a numerics sweep)."""
+    import warnings
+
+    from renderer.scene import SceneError
+
+    text = cornell_xml().replace('<rotate x="1" angle="-90"/>', '<scale value="1e300"/>', 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(SceneError) as info:
+            import_scene(text, "mitsuba_xml", params={"resx": "16", "resy": "16"})
+    text = str(info.value)
+    assert "1e+10 is supported" in text and "singular" not in text, text
