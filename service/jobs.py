@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import json
 import uuid
-from typing import Callable
 from dataclasses import dataclass
+from typing import Callable
 
 import redis
 
