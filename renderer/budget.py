@@ -244,6 +244,31 @@ def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, targ
     return rates, var
 
 
+def _priced_zero_variance(stats: LevelStats, tolerance: Tolerance, rates: np.ndarray, var: np.ndarray,
+                          c: np.ndarray, jf: np.ndarray, budget: BudgetSettings,
+                          rate_settings: RateSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rates, var, c) with the image_relmse pixels that have no variance at their Var*C rates
+    moved first to the cheapest rates within the average share of the error, t (I^2 + eps).
+
+    Why: such a pixel has relMSE weight 0, so the allocation gives it no part of the budget; its
+    target is then that share, and the fixed-N search spent it on roulette after the budget was
+    spread over the other pixels: counted twice. The room at max_depth 2, 16^2, relMSE 0.5
+    (45 pixels whose stratified first-bounce split removed all their variance) planned a
+    predicted 0.571 (a numerics sweep, session 27). Moved first, their variance has a weight
+    like any other pixel's and the allocation counts it. Pixels with no variance at any rate
+    (the sky) keep their rates, weight and share, which they never spend."""
+    zero = var == 0
+    if not zero.any():
+        return rates, var, c
+    share = tolerance.value * (stats.I ** 2 + budget.relmse_eps)
+    moved = cheapest_rates(stats, np.where(zero, share, 0.0) / jf, rates, rate_settings)
+    v_moved = variance(stats.V0, stats.Vs, stats.Hs, stats.p, moved, stats.B) * jf
+    take = zero & np.any(moved != rates, axis=1)  # L = 0: none (nothing to move)
+    rates = np.where(take[:, None], moved, rates)
+    var = np.where(take, v_moved, var)
+    return rates, var, cost(stats.t, stats.p, rates)
+
+
 def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = RateSettings(),
          budget: BudgetSettings = BudgetSettings(),
          resized: Callable[[np.ndarray], bool] | None = None) -> Plan:
@@ -259,6 +284,8 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     jf = jensen_factor(stats) if budget.jensen else np.ones_like(stats.V0)
     var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
     c = cost(stats.t, stats.p, rates)
+    if tolerance.mode == "image_relmse":
+        rates, var, c = _priced_zero_variance(stats, tolerance, rates, var, c, jf, budget, rate_settings)
     # a tolerance so small that its square underflows still asks for n_max, not 0/0
     tau = np.maximum(variance_targets(stats, tolerance, var, c, budget), np.finfo(float).tiny)
     # hard case 4: fewer than n_min samples would do; fix N = n_min and buy cheaper rates. The

@@ -179,3 +179,27 @@ def test_the_strata_slack_is_spent_on_cheaper_rates(monkeypatch):
     assert kept.var_pixel[0] < spent.var_pixel[0] <= tau
     assert kept.var_pixel[0] < 0.85 * tau < 0.99 * tau < spent.var_pixel[0]  # measured 0.80 / 0.997
     assert spent.cost_sample[0] < kept.cost_sample[0]
+
+
+def test_image_relmse_counts_what_pixels_without_variance_spend():
+    """Pixels whose variance is 0 at their Var*C rates (a stratified split removes all of it: the
+    room at max_depth 2 of a numerics sweep, whose statistics these are) but not at cheaper ones
+    have relMSE weight 0. Their cheaper rates are priced before the allocation, so the plan's
+    predicted relMSE stays within the tolerance (it was 0.571 at 0.5 when they spent their share
+    after it) and they still take the cheaper rates rather than the full split."""
+    from renderer.strata import K_MODEL
+
+    n_zero, n_lit = 45, 211
+    rows = [(0.0, 0.0019, 0.0175, 0.834, 0.0022, 0.07)] * n_zero + [(1.17, 0.12, 0.339, 0.978, 0.0, 0.034)] * n_lit
+    V0, V1, H1, p1, B1, I = (np.array(c) for c in zip(*rows))
+    n = V0.size
+    st = LevelStats(V0=V0, Vs=V1[:, None], Hs=H1[:, None], p=p1[:, None], t=np.tile([1.0, 1.017], (n, 1)),
+                    I=I, n_pilot=np.full(n, 10**6), all_zero=np.zeros(n, bool),
+                    intersections=np.full((n, 1), 10**6), B=np.repeat(B1[:, None], K_MODEL - 1, axis=1))
+    r_eff = optimal_rates(st)
+    assert np.all(variance(st.V0, st.Vs, st.Hs, st.p, r_eff, st.B)[:n_zero] == 0)
+    for t in (0.5, 0.05):
+        pl = plan(st, Tolerance(mode="image_relmse", value=t))
+        assert_finite(pl)
+        assert pl.predicted_error <= t * (1 + 1e-9), (t, pl.predicted_error)
+        assert np.all(pl.cost_sample[:n_zero] < cost(st.t, st.p, r_eff)[:n_zero])
