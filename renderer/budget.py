@@ -49,6 +49,11 @@ REOPTIMISE_SLACK = 0.01
 STRATA_ROUNDS = 2
 
 
+# The range of a job's floor (BudgetSettings.with_floor): its square must neither underflow to 0
+# nor overflow with the variances it is added to (radiance is at most renderer.scene.MAX_RADIANCE)
+MIN_FLOOR = 1e-100
+MAX_FLOOR = 1e15
+
 # Above this a tolerance means nothing (radiance is at most renderer.scene.MAX_RADIANCE, so every
 # pixel already gets n_min), and its square would overflow the budget's float arithmetic.
 MAX_TOLERANCE = 1e30
@@ -90,6 +95,21 @@ class BudgetSettings:
     relative_floor: float = 0.1
     relmse_eps: float = 1e-2
     jensen: bool = True  # correct N for the pilot's noise: E[Var / Var_hat] > 1 (jensen_factor)
+
+    @classmethod
+    def with_floor(cls, floor: float, **kw) -> "BudgetSettings":
+        """Settings whose relative modes stop being relative below `floor` (linear radiance):
+        relative_floor = floor and relmse_eps = floor^2, as the defaults 0.1 and 1e-2 are.
+
+        Why a job sets it: the defaults assume display-referred pixel values of order 1. A scene
+        in physical units (a light of 1e4) is brighter by its scale everywhere, and then pixels
+        the defaults would floor (at ~1e-3 of the image's light) ask for their full relative
+        error: the room of a numerics sweep planned 65x the camera samples with its light 10x
+        brighter, 5000x with it 1e3x (pixel_relative 0.5, 16^2). Scaled with the scene, the floor
+        plans the same samples at any scale."""
+        if not (MIN_FLOOR <= floor <= MAX_FLOOR):
+            raise ValueError(f"floor must be in [{MIN_FLOOR:g}, {MAX_FLOOR:g}] (linear radiance), got {floor:.3g}")
+        return cls(relative_floor=float(floor), relmse_eps=float(floor) ** 2, **kw)
 
     def __post_init__(self):
         if not (1 <= self.n_min <= self.n_max <= np.iinfo(np.int64).max // 2):

@@ -39,6 +39,9 @@ def register(sub) -> None:
     what.add_argument("--spp", type=int, help="uniform path tracing with this many camera samples per pixel")
     what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
     p.add_argument("--mode", choices=MODES, default="pixel_relative", help="tolerance mode (default pixel_relative)")
+    p.add_argument("--floor", type=float, default=None,
+                   help="relative modes: the pixel value below which they stop being relative (default 0.1, "
+                        "for values of order 1; a scene in physical units sets its own dark level)")
     p.add_argument("-o", "--out", type=Path, required=True,
                    help="--spp: an .exr or .png file; --tolerance: a folder for all outputs")
     p.add_argument("--seed", type=int, default=0)
@@ -123,6 +126,8 @@ def run(args) -> int:
         raise CliError(f"--max-rays must be >= 1, got {args.max_rays}")
     if args.pilot_spp is not None and args.spp is not None:
         raise CliError("--pilot-spp is for --tolerance renders")
+    if args.floor is not None and args.spp is not None:
+        raise CliError("--floor is for --tolerance renders")
     if args.pilot_spp is not None and args.pilot_spp > MAX_PILOT_SPP:  # below 2: JobSettings says
         raise CliError(f"--pilot-spp must be at most {MAX_PILOT_SPP} (as a farm job's pilot.spp), got {args.pilot_spp}")
     job = _job_settings(args) if args.tolerance is not None else None
@@ -159,11 +164,20 @@ def _job_settings(args):
 
     try:
         tol = Tolerance(mode=args.mode, value=args.tolerance)
-        pilot = {} if args.pilot_spp is None else exact_pilot(args.pilot_spp)
-        return JobSettings(tolerance=tol, **pilot)  # an explicit --pilot-spp is the first round
     except ValidationError as exc:
         raise CliError("; ".join(f"--{'mode' if e['loc'] == ('mode',) else 'tolerance'}: "
                                  f"{pydantic_message(e)}" for e in exc.errors())) from None
+    kw = {} if args.pilot_spp is None else exact_pilot(args.pilot_spp)  # an explicit --pilot-spp is the first round
+    if args.floor is not None:
+        if args.mode == "pixel_absolute":
+            raise CliError("--floor is for the relative modes (pixel_relative, image_relmse); "
+                           "pixel_absolute's bound is in radiance already")
+        try:
+            kw["budget"] = BudgetSettings.with_floor(args.floor)
+        except ValueError as exc:
+            raise CliError(f"--floor: {exc}") from None
+    try:
+        return JobSettings(tolerance=tol, **kw)
     except ValueError as exc:  # JobSettings' own checks: only --pilot-spp reaches them from here
         raise CliError(f"--pilot-spp: {exc}") from None
 

@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from renderer.budget import MAX_TOLERANCE
+from renderer.budget import MAX_FLOOR, MAX_TOLERANCE, MIN_FLOOR
 from renderer.pilot_rounds import MAX_PILOT_SPP
 from service import keys
 
@@ -28,9 +28,21 @@ class Tolerance(_Strict):
     mode: Literal["pixel_absolute", "pixel_relative", "image_relmse"] = Field(
         description="what `value` bounds (see the error metric)")
     value: float = Field(gt=0.0, le=MAX_TOLERANCE, description="the bound; > 0 (at most 1e30, as for the CLI)")
+    floor: float | None = Field(None, ge=MIN_FLOOR, le=MAX_FLOOR, description=(
+        "relative modes: the pixel value (linear radiance) below which they stop being relative: "
+        "pixel_relative bounds the standard error by value * max(I, floor), image_relmse divides by "
+        "I^2 + floor^2. Default 0.1, for display-referred values of order 1; a scene in physical "
+        "units sets it to its own dark level (renderer.budget.BudgetSettings.with_floor)"))
     verify: bool = Field(True, description=(
         "after the final stage, measure its error from the samples' own spread and, if the image "
         "falls short of the tolerance, add samples in one more round (renderer.verify)"))
+
+    @model_validator(mode="after")
+    def _floor_of_a_relative_mode(self) -> "Tolerance":
+        if self.floor is not None and self.mode == "pixel_absolute":
+            raise ValueError("floor is for the relative modes (pixel_relative, image_relmse); "
+                             "pixel_absolute's bound is in radiance already")
+        return self
 
 
 # Pilot defaults: a uniform job's pilot is a first pass of its own samples (4 per pixel, or all of
@@ -144,6 +156,9 @@ class JobSpec(_Strict):
             kw["pilot_rates"] = tuple(int(m) for m in self.pilot.rates)
         if self.task_rays is not None:
             kw["task_rays"] = float(self.task_rays)
+        if self.tolerance.floor is not None:
+            from renderer.budget import BudgetSettings
+            kw["budget"] = BudgetSettings.with_floor(self.tolerance.floor)
         if not self.tolerance.verify:
             from renderer.verify import VerifySettings
             kw["verify"] = VerifySettings(enabled=False)

@@ -174,3 +174,40 @@ def test_a_sky_of_radiance_1e15_plans_finite_non_negative_variances(mode, value)
     assert np.all(plan.var_sample >= 0) and np.isfinite(plan.predicted_error)
     for name in ("image", "stderr_predicted", "stderr_measured"):
         assert np.all(np.isfinite(getattr(res.out, name))), name
+
+
+@pytest.mark.parametrize("mode, value", [("pixel_relative", 0.2), ("image_relmse", 0.01)])
+def test_a_floor_scaled_with_the_scene_renders_the_same_job_at_any_scale(mode, value):
+    """The relative modes stop being relative below an absolute floor (0.1, relMSE's eps 1e-2),
+    which suits values of order 1. A scene 1024x brighter (its light in other units) with the floor
+    1024x higher (BudgetSettings.with_floor) is the same job: the same plan, the same samples, its
+    image exactly 1024x (a power of 2 scales every float exactly). With the default floor it plans
+    more samples, its dark pixels no longer under the floor: 1.3-1.4x on this box, whose pixels are
+    mostly bright (a darker room of a numerics sweep, session 27: 65x at 10x its light)."""
+    k = 1024.0
+
+    def scene(scale):
+        doc = example_doc("cornell", 16)
+        mat = doc["materials"]["light"]
+        mat["emission"] = [e * scale for e in mat["emission"]]
+        return compile_scene(load_scene(doc))
+
+    tol = Tolerance(mode=mode, value=value)
+    base = render_to_tolerance(scene(1.0), JobSettings(tolerance=tol), seed=3)
+    bright = scene(k)
+    scaled = render_to_tolerance(bright, JobSettings(tolerance=tol, budget=BudgetSettings.with_floor(0.1 * k)),
+                                 seed=3)
+    np.testing.assert_array_equal(scaled.schedule.plan.N, base.schedule.plan.N)
+    np.testing.assert_array_equal(scaled.schedule.plan.rates, base.schedule.plan.rates)
+    np.testing.assert_array_equal(scaled.final.count, base.final.count)
+    np.testing.assert_array_equal(scaled.out.image, base.out.image * k)
+    assert scaled.summary["tolerance"] == base.summary["tolerance"]
+    unfloored = render_to_tolerance(bright, JobSettings(tolerance=tol), seed=3)
+    assert unfloored.schedule.plan.N.sum() > 1.2 * base.schedule.plan.N.sum()
+
+
+def test_a_floor_out_of_range_is_refused_with_its_range():
+    for bad in (0.0, 1e-101, 1e16, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="floor must be in"):
+            BudgetSettings.with_floor(bad)
+    assert BudgetSettings.with_floor(2.0).relmse_eps == 4.0

@@ -181,6 +181,10 @@ CASES = [
     ("tolerance-unknown-mode", J, tol(tolerance__mode="psnr"), 422, ["body", "tolerance", "mode"]),
     ("tolerance-mode-case", J, tol(tolerance__mode="IMAGE_RELMSE"), 422, ["body", "tolerance", "mode"]),
     ("tolerance-pilot-spp-1", J, tol(pilot={"spp": 1}), 422, ["body"]),
+    ("tolerance-floor-zero", J, tol(tolerance__floor=0), 422, ["body", "tolerance", "floor"]),
+    ("tolerance-floor-huge", J, tol(tolerance__floor=1e16), 422, ["body", "tolerance", "floor"]),
+    ("tolerance-floor-absolute", J, tol(tolerance__mode="pixel_absolute", tolerance__floor=1.0), 422,
+     "floor is for the relative modes"),
     ("tolerance-rate-1", J, tol(pilot={"rates": [1]}), 422, ["body"]),
     ("tolerance-task-rays-tiny", J, tol(task_rays=10), 422, ["body", "task_rays"]),
     # --- job numbers and per-job limits ---

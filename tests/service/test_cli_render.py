@@ -74,7 +74,12 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
     scene.write_text(json.dumps(example_doc("cornell", 3)))
     for args, message in ((["--tolerance", "0.1", "--pilot-spp", "1"], r"^--pilot-spp: pilot_spp must be >= 2"),
                           (["--tolerance", "1e40"], r"^--tolerance: tolerance value must be at most"),
-                          (["--spp", "1", "--max-depth", "5000"], r"^--max-depth must be in \[1, 1024\]")):
+                          (["--spp", "1", "--max-depth", "5000"], r"^--max-depth must be in \[1, 1024\]"),
+                          (["--tolerance", "0.1", "--floor", "0"], r"^--floor: floor must be in \[1e-100, 1e\+15\]"),
+                          (["--tolerance", "0.1", "--floor", "nan"], r"^--floor: floor must be in"),
+                          (["--tolerance", "0.1", "--mode", "pixel_absolute", "--floor", "1"],
+                           r"^--floor is for the relative modes"),
+                          (["--spp", "1", "--floor", "1"], r"^--floor is for --tolerance renders")):
         out = tmp_path / "x.png" if "--spp" in args else tmp_path / "x"
         assert main(["render", str(scene), *args, "-o", str(out)]) == 2
         assert re.match("tolfarm render: error: " + message.lstrip("^"), capsys.readouterr().err), args

@@ -233,3 +233,17 @@ def test_a_result_from_a_worker_before_the_sample_halves_still_merges():
     assert list(m.sums.count) == [8, 8] and list(m.sums.odd_count) == [2, 2]
     (_, _, n_even), (_, _, n_odd) = m.sums.halves()
     assert list(n_even) == [6, 6] and list(n_odd) == [2, 2]
+
+
+def test_a_jobs_floor_reaches_the_renderers_budget_and_survives_the_store():
+    """tolerance.floor (a scene in physical units sets its dark level) is the renderer's
+    BudgetSettings.with_floor, in the spec the workers read back; without it, the defaults."""
+    from renderer.budget import BudgetSettings
+    from service.jobspec import JobSpec
+
+    spec = JobSpec(scene_id="a" * 64, tolerance={"mode": "pixel_relative", "value": 0.05, "floor": 25.0})
+    back = JobSpec.model_validate_json(spec.model_dump_json())
+    assert back.job_settings().budget == BudgetSettings.with_floor(25.0)
+    assert back.job_settings().budget.relmse_eps == 625.0
+    plain = JobSpec(scene_id="a" * 64, tolerance={"mode": "image_relmse", "value": 0.05})
+    assert plain.job_settings().budget == BudgetSettings()
