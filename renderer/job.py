@@ -29,13 +29,14 @@ The pilot stage's rounds (its tasks, the sparse round, when it grows) are render
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
 from .cut_kernels import cut_pieces
+from .emitter_edges import EdgeMoments, floors_on
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .rates import RateSettings
 from . import sparse_pilot as sparse
@@ -156,28 +157,36 @@ class Schedule:
     pilot_rounds: int = 1  # rounds the adaptive pilot took (more_pilot)
 
 
-def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings) -> Schedule:
+def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
+             edges: EdgeMoments | None = None) -> Schedule:
     """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
     sparse round alone (its compact sums, or image order), the plan of its blocks on their
-    pixels (renderer.sparse_pilot)."""
+    pixels (renderer.sparse_pilot). edges: the emitter outlines' moments
+    (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)
         blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
-        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job)
+        floors = floors_on(edges, cols * rows, sparse.block_of(width, height))
+        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
                         I=stats.I[sparse.block_of(width, height)], pilot_rounds=1)
-    stats, plan_, L = _plan_grid(samples, pilot, width, height, job)
+    stats, plan_, L = _plan_grid(samples, pilot, width, height, job, floors_on(edges, width * height))
     rounds = pilot_rounds(pilot_spp_of(samples), job) + int(sparse_first(job, width, height))
     return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds)
 
 
-def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int,
-               job: JobSettings) -> tuple[LevelStats, Plan, int]:
-    """Level statistics, plan and modelled levels L of a width x height grid's merged pilot."""
+def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
+               floors: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[LevelStats, Plan, int]:
+    """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
+    floors: (V_0, I) floors (n,) from the emitter outlines (renderer.emitter_edges.floors_on)."""
     pixels = np.arange(width * height, dtype=np.int64)
     stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
                         job.pooling)
+    if floors is not None:
+        v, m = floors
+        stats = replace(stats, V0=np.maximum(stats.V0, v), I=np.maximum(stats.I, m),
+                        I_low=None if stats.I_low is None else np.maximum(stats.I_low, m))
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
     resized = lambda N: second_round_for(N, job)  # noqa: E731
@@ -324,7 +333,7 @@ def assemble(final: SampleSums, sched: Schedule, job: JobSettings, width: int, h
 
 
 def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times: dict[str, float],
-            verdict: Verdict | None = None) -> dict:
+            verdict: Verdict | None = None, edges: EdgeMoments | None = None) -> dict:
     """JSON-ready numbers of a job: predictions, rays per stage, clamps, time per stage (s)."""
     p = sched.plan
     sparse_round = is_sparse(pilot, p.N.size)
@@ -339,6 +348,9 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
                   # planned on blocks (renderer.sparse_pilot); the clamps count blocks
                   "sparse": sparse_round,
                   "hits": pilot_hits(pilot, held)},
+        # the emitter outlines' own camera rays (renderer.emitter_edges), one ray each
+        "edges": {"pixels": 0 if edges is None else int(edges.pixels.size),
+                  "camera_samples": 0 if edges is None else int(edges.pixels.size) * edges.samples},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
         "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,
                    **{k: int(v) for k, v in p.rate_clamps.items()}},

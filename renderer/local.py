@@ -11,6 +11,7 @@ from typing import Callable
 from .accum import SampleSums
 from .compiled import CompiledScene
 from . import sparse_pilot as sparse
+from .emitter_edges import edge_moments
 from .job import Assembled, JobSettings, Schedule, assemble, check, final_tasks, schedule, summary, topup_tasks
 from .pilot_rounds import more_pilot, pilot_tasks, sparse_first
 from .tasks import Task, merge_rendered
@@ -61,7 +62,8 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
         round_tasks = more_pilot(merged[0], W, H, job)
     psums, pstats = merged
     t1 = time.perf_counter()
-    sched = schedule(psums, pstats, W, H, job)
+    edges = edge_moments(scene, seed, threads)
+    sched = schedule(psums, pstats, W, H, job, edges)
     del merged, pstats  # the per-level sums (120 bytes a pixel at L = 2) end with the plan
     ftasks = final_tasks(sched.plan, W, H, job)
     t2 = time.perf_counter()
@@ -82,4 +84,4 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     out = assemble(fsums, sched, job, W, H)
     times = {**dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3))), "total": time.perf_counter() - t0}
     return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums, verdict=verdict,
-                       summary=summary(sched, psums, fsums, times, verdict))
+                       summary=summary(sched, psums, fsums, times, verdict, edges))

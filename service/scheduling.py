@@ -20,6 +20,7 @@ from renderer import job as rjob
 from renderer import pilot_rounds
 from renderer.accum import PilotSums, SampleSums
 from renderer.budget import Plan
+from renderer.emitter_edges import EdgeMoments
 from renderer.tasks import tile_order, tile_pixels
 from service.codec import pack_arrays, unpack_arrays
 from service.jobspec import JobSpec
@@ -115,7 +116,8 @@ def planner_available() -> bool:
     return True
 
 
-def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums) -> FinalPlan:
+def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums,
+               edges: EdgeMoments | None = None) -> FinalPlan:
     """THE call into the error metric, run once per job by the worker that takes its scheduling
     task. pilot: the merged pilot camera-sample sums, tree: the merged pilot ray-tree sums, both
     for the whole image in pixel id order (P = width * height rows).
@@ -123,9 +125,11 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
     Uniform jobs (spp) plan the remaining spp - pilot.spp samples everywhere, costed with the
     pilot's measured rays per camera sample. Tolerance jobs will call the renderer's planner here
     (pilot sums, tree, pilot rates, width, height, tolerance -> rates, N, cost per pixel, predicted
-    error) and wrap its result in a FinalPlan."""
+    error) and wrap its result in a FinalPlan. edges: a tolerance job's emitter outlines
+    (renderer.emitter_edges.edge_moments of the job's scene and seed, as the local renderer
+    measures them)."""
     if spec.tolerance is not None:
-        return plan_tolerance(spec, width, height, pilot, tree)
+        return plan_tolerance(spec, width, height, pilot, tree, edges)
     cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
     samples = np.full(width * height, spec.spp - spec.pilot_spp, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples, rates=None, cost=cost)
@@ -134,14 +138,14 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
 
 
 def plan_tolerance(spec: JobSpec, width: int, height: int, pilot: SampleSums,
-                   tree: PilotSums) -> FinalPlan:
+                   tree: PilotSums, edges: EdgeMoments | None = None) -> FinalPlan:
     """renderer.job.schedule on the merged pilot of the whole image (pixel order), as the local
     renderer runs it; the final samples use the final RNG stream from sample 0."""
     job = spec.job_settings()
     levels = len(job.pilot_rates)
     if tree.levels != levels:
         raise PlanRefused(f"the pilot results carry {tree.levels} rate levels, the job has {levels}")
-    sched = rjob.schedule(pilot, tree, width, height, job)
+    sched = rjob.schedule(pilot, tree, width, height, job, edges)
     p = sched.plan
     samples = np.asarray(p.N, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples,

@@ -15,6 +15,7 @@ from renderer import job as rjob
 from renderer import pilot_rounds
 from renderer import sparse_pilot as sparse
 from renderer.accum import PilotSums, SampleSums
+from renderer.emitter_edges import edge_moments
 from renderer.tasks import longest_first
 from renderer.tracer import STREAM_FINAL, STREAM_PILOT, TraceSettings, render_task
 from service import keys
@@ -155,6 +156,15 @@ def pack_tasks(ids: list[str], tasks: list) -> dict[str, bytes]:
             for i, t in zip(ids, tasks)}
 
 
+def job_edges(ctx: Context, info: JobInfo):
+    """A tolerance job's emitter outlines (renderer.emitter_edges), measured on the job's scene
+    with its seed, the same bytes as the local renderer's; None for an spp job."""
+    if info.spec.tolerance is None:
+        return None
+    _, compiled = ctx.scenes.get(info.spec.scene_id)
+    return edge_moments(compiled, info.spec.seed)
+
+
 def schedule(ctx: Context, d: Delivery) -> str:
     """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once; or, for a
     tolerance job whose pilot is too small (renderer.pilot_rounds.more_pilot, as the local renderer
@@ -183,7 +193,8 @@ def schedule(ctx: Context, d: Delivery) -> str:
                                        specs=pack_tasks(ids, more))
             return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree)  # the error metric's hook (service/scheduling.py)
+    plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree,  # the error metric's hook (service/scheduling.py)
+                      job_edges(ctx, info))
     verify = plan.job is not None and plan.job.verify.enabled
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size,
                       first_round_limit(task_limit(info.spec), verify))
@@ -230,7 +241,7 @@ def verify(ctx: Context, d: Delivery) -> str:
         plan, I = stored
     else:
         tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree)
+        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree, job_edges(ctx, info))
         plan, I = final_plan.schedule.plan, final_plan.schedule.I
     verdict = rjob.check(merged.sums, pilot, plan, I, job, info.width, info.height)
     extra, limited = verdict.extra, None

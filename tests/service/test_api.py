@@ -163,7 +163,7 @@ def test_tolerance_job_is_accepted_and_queues_the_renderer_pilot(http, scene_doc
     assert resp.status_code == 201, resp.text
     st = http.get(resp.json()["urls"]["self"]).json()
     assert st["progress"]["pilot"]["tasks_total"] == 4 and st["eta"] is None
-    assert st["spec"]["tolerance"] == {"mode": "image_relmse", "value": 0.01, "verify": True}
+    assert st["spec"]["tolerance"] == {"mode": "image_relmse", "value": 0.01, "floor": None, "verify": True}
     assert st["spec"]["limits"] == {"max_rays": 10**13, "max_spp": 1 << 20, "max_tasks": 200_000}  # the farm's caps, for scheduling
     task = TaskSpec.unpack(r.hget(keys.job_tasks(st["id"]), "p0"))
     assert (task.sample_count == 6).all() and task.rates.shape == (256, 2) and (task.rates[:, 0] == 3).all()

@@ -1,0 +1,98 @@
+"""What the camera sees of the area emitters' edges, measured apart from the pilot, as floors on the
+camera-level statistics the plan uses (V_0 and the pixel value I).
+
+Why: a pixel an emitter's outline crosses has a camera-level variance c (1 - c) E^2 (c: the share
+of its area that sees the emitter, E its radiance) carried by the few of its camera samples that
+land on the emitter, and a 2-4 sample pilot whose samples in that pixel and its neighbours all
+miss the emitter predicts ~0 there. Its N is then 1-30 where thousands are needed, and no later
+round recovers it: the verification rounds size a pixel from its neighbours, never from its own
+samples (that would bias the image), and cap the second round at 4x the plan. A QA sweep of 10
+scenes the defaults were not tuned on (session 28, 48^2, 6 seeds) found 12 of 60 points over
+their tolerance, up to 268x (a light smaller than a pixel, pixel_absolute) and 2.7-7.7x
+(image_relmse on a lamp's rim), each carried by 1-6 such pixels.
+
+So before the plan, the pixels where an emitting triangle's projected outline passes (and their
+8 neighbours; renderer.emitter_edges_kernel, from the geometry alone, no rays) are rendered with
+EDGE_SAMPLES camera rays each that see only what they hit first (max_depth 1, no next-event
+estimation: the emission, or the sky, straight from the camera), on a random stream of their own.
+Their mean m and per-sample variance s^2 floor the pilot's I (and I_low) and V_0: the emission a
+pixel shows the camera is part of its value, and its spread over the pixel part of V_0. The
+rays see occlusion as the camera does (a light behind a wall adds its outline's pixels to the
+pass and nothing to the floors). The floors change N only: the final samples are independent of
+them, so the image stays unbiased.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .compiled import CompiledScene
+from .emitter_edges_kernel import mark_outlines
+from .tasks import Task, merge_rendered
+from .tracer import TraceSettings
+
+# camera rays per outline pixel: a light covering 1% of a pixel (a QA scene's, 48^2) is missed by
+# all of them with probability 0.99^512 = 0.6% (at 128 it was 28%, and the plan missed it in 3 of 6
+# seeds); the outline is a small share of the image (the Cornell box at 128^2: 173 pixels, 4.6 ms)
+EDGE_SAMPLES = 512
+STREAM_EDGES = 2  # independent of the final (0) and pilot (1) samples of the same indices
+TASK_PIXELS = 256  # outline pixels per task (~33k rays: several tasks per core)
+
+
+@dataclass(frozen=True)
+class EdgeMoments:
+    """The outline pixels and what their camera rays saw: pixels (k,) int64 flat ids, ascending;
+    mean (k,) the scalar (mean RGB) radiance seen first, averaged over the pixel; var (k,) its
+    per-sample variance over the pixel; samples: camera rays per pixel."""
+
+    pixels: np.ndarray
+    mean: np.ndarray
+    var: np.ndarray
+    samples: int
+
+
+def outline_pixels(scene: CompiledScene) -> np.ndarray:
+    """(k,) int64 ascending flat ids of the pixels an emitting triangle's outline crosses, and
+    their neighbours (mark_outlines)."""
+    cam = scene.camera
+    W, H = int(cam.width), int(cam.height)
+    mask = np.zeros(W * H, np.bool_)
+    tris = np.ascontiguousarray(scene.emit_tri, np.int32)
+    if tris.size:
+        two_sided = np.ascontiguousarray(scene.two_sided[scene.material], np.bool_)
+        z_near = max(1e-9 * float(scene.extent), 1e-300)
+        f = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+        mark_outlines(f(scene.v0), f(scene.e1), f(scene.e2), f(scene.normal), two_sided, tris,
+                      f(cam.position), f(cam.forward), f(cam.right), f(cam.up), float(cam.tan_half_h),
+                      float(cam.tan_half_v), W, H, z_near, mask)
+    return np.flatnonzero(mask).astype(np.int64)
+
+
+def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
+                 samples: int = EDGE_SAMPLES) -> EdgeMoments | None:
+    """The outline pixels' moments (module docstring), or None where the scene has no emitter
+    outline in view. The same bytes on any thread count (tasks merge in order)."""
+    px = outline_pixels(scene)
+    if px.size == 0:
+        return None
+    tasks = [Task(px[a:a + TASK_PIXELS], np.zeros(min(TASK_PIXELS, px.size - a), np.int64),
+                  np.full(min(TASK_PIXELS, px.size - a), samples, np.int64), None, stream=STREAM_EDGES)
+             for a in range(0, px.size, TASK_PIXELS)]
+    sums, _ = merge_rendered(scene, tasks, seed, px.size, TraceSettings(max_depth=1, nee=False), threads,
+                             rows=px)
+    return EdgeMoments(pixels=px, mean=np.maximum(sums.mean, 0.0), var=np.maximum(sums.variance(), 0.0),
+                       samples=samples)
+
+
+def floors_on(edges: EdgeMoments | None, n: int, cell: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(V_0 floor, I floor), each (n,), on the plan's grid of n cells: pixels (cell None), or the
+    sparse round's blocks, cell (width * height,) int64 the block of every pixel, a block taking
+    the largest of its pixels' (its plan is every one of its pixels' plan). None without edges."""
+    if edges is None:
+        return None
+    at = edges.pixels if cell is None else np.asarray(cell, np.int64)[edges.pixels]
+    v, m = np.zeros(n), np.zeros(n)
+    np.maximum.at(v, at, edges.var)
+    np.maximum.at(m, at, edges.mean)
+    return v, m

@@ -1,0 +1,90 @@
+"""The numba kernel of renderer.emitter_edges: the pixels an area emitter's outline crosses."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# screen-space step along a projected edge, pixels: every pixel a segment passes through is met
+# (a step below 1 / sqrt(2) cannot jump a pixel's corner), and the 3 x 3 marking covers the rest
+STEP_PX = 0.25
+
+
+@njit(cache=True, inline="always")
+def _project(px, py, pz, pos, fwd, right, up, tan_h, tan_v, width, height):
+    """Image coordinates (pixels, x right, y down) of a world point in front of the camera."""
+    dx, dy, dz = px - pos[0], py - pos[1], pz - pos[2]
+    z = dx * fwd[0] + dy * fwd[1] + dz * fwd[2]
+    u = (dx * right[0] + dy * right[1] + dz * right[2]) / (z * tan_h)
+    v = (dx * up[0] + dy * up[1] + dz * up[2]) / (z * tan_v)
+    return 0.5 * (u + 1.0) * width, 0.5 * (1.0 - v) * height
+
+
+@njit(cache=True, inline="always")
+def _mark(mask, x, y, width, height):
+    ix, iy = int(math.floor(x)), int(math.floor(y))
+    for yy in range(iy - 1, iy + 2):
+        for xx in range(ix - 1, ix + 2):
+            if 0 <= xx < width and 0 <= yy < height:
+                mask[yy * width + xx] = True
+
+
+@njit(cache=True, nogil=True)
+def mark_outlines(v0, e1, e2, normal, two_sided_tri, tris, pos, fwd, right, up, tan_h, tan_v,
+                  width, height, z_near, mask):
+    """Set mask (width * height,) bool where the outline of an emitting triangle that faces the
+    camera (or emits on both sides) crosses a pixel or one of its 8 neighbours.
+
+    v0, e1, e2, normal (T, 3) float64 (renderer.compiled); two_sided_tri (T,) bool; tris (E,)
+    int32 the emitting triangles; pos .. up (3,) the camera frame; z_near > 0 world units: each
+    edge is clipped to depth >= z_near before it is projected, then to the screen (a margin of a
+    pixel) so that its walk is at most (width + height) / STEP_PX steps long."""
+    for k in range(tris.shape[0]):
+        t = tris[k]
+        fx = pos[0] - v0[t, 0]
+        fy = pos[1] - v0[t, 1]
+        fz = pos[2] - v0[t, 2]
+        if not two_sided_tri[t] and fx * normal[t, 0] + fy * normal[t, 1] + fz * normal[t, 2] <= 0.0:
+            continue  # its back faces the camera: it emits nothing the camera sees
+        cx = np.empty(3)
+        cy = np.empty(3)
+        cz = np.empty(3)
+        for c in range(3):
+            cx[c] = v0[t, 0] + (e1[t, 0] if c == 1 else 0.0) + (e2[t, 0] if c == 2 else 0.0)
+            cy[c] = v0[t, 1] + (e1[t, 1] if c == 1 else 0.0) + (e2[t, 1] if c == 2 else 0.0)
+            cz[c] = v0[t, 2] + (e1[t, 2] if c == 1 else 0.0) + (e2[t, 2] if c == 2 else 0.0)
+        for a in range(3):
+            b = (a + 1) % 3
+            za = (cx[a] - pos[0]) * fwd[0] + (cy[a] - pos[1]) * fwd[1] + (cz[a] - pos[2]) * fwd[2]
+            zb = (cx[b] - pos[0]) * fwd[0] + (cy[b] - pos[1]) * fwd[1] + (cz[b] - pos[2]) * fwd[2]
+            if za < z_near and zb < z_near:
+                continue
+            s0, s1 = 0.0, 1.0  # the part of the segment a -> b at depth >= z_near
+            if za < z_near:
+                s0 = (z_near - za) / (zb - za)
+            elif zb < z_near:
+                s1 = (z_near - za) / (zb - za)
+            xa, ya = _project(cx[a] + s0 * (cx[b] - cx[a]), cy[a] + s0 * (cy[b] - cy[a]),
+                              cz[a] + s0 * (cz[b] - cz[a]), pos, fwd, right, up, tan_h, tan_v, width, height)
+            xb, yb = _project(cx[a] + s1 * (cx[b] - cx[a]), cy[a] + s1 * (cy[b] - cy[a]),
+                              cz[a] + s1 * (cz[b] - cz[a]), pos, fwd, right, up, tan_h, tan_v, width, height)
+            # Liang-Barsky: the part inside [-1, width + 1] x [-1, height + 1]
+            lo, hi = 0.0, 1.0
+            dx, dy = xb - xa, yb - ya
+            inside = True
+            for p, q in ((-dx, xa + 1.0), (dx, width + 1.0 - xa), (-dy, ya + 1.0), (dy, height + 1.0 - ya)):
+                if p == 0.0:
+                    if q < 0.0:
+                        inside = False
+                elif p < 0.0:
+                    lo = max(lo, q / p)
+                else:
+                    hi = min(hi, q / p)
+            if not inside or lo > hi or not (math.isfinite(lo) and math.isfinite(hi)):
+                continue
+            length = math.sqrt(dx * dx + dy * dy) * (hi - lo)
+            steps = int(math.ceil(length / STEP_PX)) + 1
+            for i in range(steps + 1):
+                s = lo + (hi - lo) * i / steps
+                _mark(mask, xa + s * dx, ya + s * dy, width, height)

@@ -1,0 +1,119 @@
+"""The emitter outlines' own camera rays and the floors they put on the plan (renderer.emitter_edges)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import example_doc
+
+from renderer.budget import Tolerance
+from renderer.emitter_edges import edge_moments, floors_on, outline_pixels
+from renderer.geometry import compile_scene
+from renderer.job import JobSettings, schedule
+from renderer.local import render_to_tolerance
+from renderer.scene import load_scene
+from renderer.tracer import TraceSettings
+
+DATA = Path(__file__).parent.parent / "data"
+
+
+def _quad_light_scene(facing: bool = True, z: float = 0.0, size: int = 32):
+    """A 0.5 x 0.5 light square in front of a camera at z = 3 looking down -z, nothing else."""
+    nz = 1.0 if facing else -1.0
+    doc = {"camera": {"position": [0, 0, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "vfov_deg": 40,
+                      "width": size, "height": size},
+           "materials": {"light": {"albedo": [0, 0, 0], "emission": [10, 10, 10]}},
+           "shapes": [{"type": "quad", "corner": [-0.25, -0.25, z], "edge_u": [0.5, 0, 0] if nz > 0 else [0, 0.5, 0],
+                       "edge_v": [0, 0.5, 0] if nz > 0 else [0.5, 0, 0], "material": "light"}],
+           "max_depth": 4}
+    return compile_scene(load_scene(doc))
+
+
+def test_the_outline_of_a_light_square_is_its_edge_pixels_and_their_neighbours():
+    scene = _quad_light_scene()
+    px = outline_pixels(scene)
+    mask = np.zeros(32 * 32, bool)
+    mask[px] = True
+    mask = mask.reshape(32, 32)
+    # the square spans 0.25 / (3 tan 20 deg) of the half-image each way: pixels 12.3 .. 19.7; its
+    # two triangles' shared diagonal (x + y = 32) is walked too (a cheap false positive: the rays
+    # then see no spread there)
+    assert mask[14, 12] and mask[14, 19] and mask[12, 14] and mask[19, 14] and mask[16, 16]
+    assert not mask[14, 14] and not mask[0, 0] and not mask[16, 2]  # inside, and far outside
+    e = edge_moments(scene, seed=3)
+    assert np.array_equal(e.pixels, px) and np.all(np.isfinite(e.mean)) and np.all(e.var >= 0)
+    # a pixel the edge halves sees 10 on half its area: variance ~25; one outside sees nothing
+    row = 16 * 32 + np.arange(32)
+    edge = [p for p in row if p in set(px.tolist()) and 3.0 < e.mean[np.searchsorted(px, p)] < 7.0]
+    assert edge and all(10.0 < e.var[np.searchsorted(px, p)] < 26.0 for p in edge)
+    again = edge_moments(scene, seed=3, threads=1)  # the same bytes on any thread count
+    assert np.array_equal(again.mean, e.mean) and np.array_equal(again.var, e.var)
+
+
+@pytest.mark.parametrize("facing, z", [(False, 0.0), (True, 5.0)])
+def test_a_light_facing_away_or_behind_the_camera_has_no_outline(facing, z):
+    assert outline_pixels(_quad_light_scene(facing=facing, z=z)).size == 0
+    assert edge_moments(_quad_light_scene(facing=facing, z=z), seed=0) is None
+
+
+def test_a_light_through_the_camera_plane_is_clipped_and_marks_what_is_in_front():
+    """A long light strip from behind the camera to far in front: its projection is unbounded
+    near the camera plane; clipped, it marks finitely many pixels, all on the image."""
+    doc = {"camera": {"position": [0, 0, 0], "look_at": [0, 0, -1], "up": [0, 1, 0], "vfov_deg": 60,
+                      "width": 24, "height": 24},
+           "materials": {"light": {"albedo": [0, 0, 0], "emission": [1, 1, 1]}},
+           "shapes": [{"type": "quad", "corner": [-0.5, -1, 5], "edge_u": [1, 0, 0], "edge_v": [0, 0, -50],
+                       "material": "light"}]}
+    px = outline_pixels(compile_scene(load_scene(doc)))
+    assert 0 < px.size < 24 * 24 and px.max() < 24 * 24
+
+
+def test_floors_on_blocks_take_the_largest_of_their_pixels():
+    from renderer.emitter_edges import EdgeMoments
+    e = EdgeMoments(pixels=np.array([0, 1, 5]), mean=np.array([1.0, 3.0, 2.0]), var=np.array([4.0, 1.0, 9.0]),
+                    samples=8)
+    v, m = floors_on(e, 6)
+    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [1, 3, 0, 0, 0, 2]
+    v, m = floors_on(e, 2, cell=np.array([0, 0, 0, 1, 1, 1]))
+    assert v.tolist() == [4, 9] and m.tolist() == [3, 2]
+    assert floors_on(None, 4) is None
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_light_on_a_hundredth_of_a_pixel_gets_the_samples_it_needs_in_every_seed():
+    """The QA room's light covers ~1% of one pixel: its camera-level variance, ~3e5 (a
+    32768-sample reference), needs ~4.5M samples at pixel_absolute 0.255, n_max (2^20) and a
+    predicted error over the tolerance. Its 2-4 sample pilot misses it in most seeds, and the plan
+    gave that pixel 7-256 samples in 4 of 6 (achieved error 268x the tolerance); with the outline's
+    own rays it is at n_max in every seed."""
+    scene = compile_scene(load_scene(json.loads((DATA / "tiny_light_room.json").read_text())))
+    trace = TraceSettings(max_depth=8)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.255))
+    e = edge_moments(scene, seed=0)
+    light = int(e.pixels[np.argmax(e.var)])
+    n_max, with_edges, without = job.budget.n_max, [], []
+
+    for seed in range(6):
+        got = {}
+
+        def stop(sched, tasks):
+            got["sched"] = sched
+            raise _Stop
+
+        with pytest.raises(_Stop):
+            render_to_tolerance(scene, job, seed=seed, trace=trace, on_schedule=stop)
+        with_edges.append(int(got["sched"].plan.N[light]))
+        assert got["sched"].plan.predicted_error > 0.255
+        W = H = 48
+        from renderer.pilot_rounds import pilot_tasks
+        from renderer.tasks import merge_rendered
+        sums, tree = merge_rendered(scene, pilot_tasks(W, H, job), seed, W * H, trace,
+                                    levels=len(job.pilot_rates))
+        without.append(int(schedule(sums, tree, W, H, job).plan.N[light]))
+    assert with_edges == [n_max] * 6, with_edges
+    assert min(without) < n_max // 100, without  # the pilot alone: the point of the outline pass
