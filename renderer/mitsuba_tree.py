@@ -6,7 +6,8 @@ and converts one structure and names the place of anything it refuses.
 
 XML: `<default name value>` (anywhere; `params` override them) and `$name` in attribute values are
 substituted as Mitsuba does; `<transform>` children (translate, rotate, scale, matrix, lookat) are
-composed in document order, each applied after the ones before it. `<include>`, `<alias>`, `<path>`
+composed in document order, each applied after the ones before it; a `<lookat>` without `up` takes
+Mitsuba's (`default_up`, not world +y). `<include>`, `<alias>`, `<path>`
 and DOCTYPE declarations are refused: the importer never opens a file.
 """
 from __future__ import annotations
@@ -153,6 +154,21 @@ def look_at(origin, target, up) -> np.ndarray:
     return m
 
 
+def default_up(origin, target) -> np.ndarray:
+    """The up of a `<lookat>` that gives none: Mitsuba 3 takes the first tangent of
+    coordinate_system(normalize(target - origin)) (Duff et al., "Building an orthonormal basis,
+    revisited"), not world +y; so a look-at without up is the camera Mitsuba renders (its
+    world_transform, to 1e-7)."""
+    d = np.asarray(target, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
+    if np.linalg.norm(d) == 0:
+        raise ValueError("lookat: target equals origin, or up is parallel to the view direction")
+    n = d / np.linalg.norm(d)
+    sign = math.copysign(1.0, n[2])
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    return np.array([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
+
+
 def _transform(elem: _Elem, values: dict) -> np.ndarray:
     m = np.eye(4)
     for op in elem.children:
@@ -178,7 +194,9 @@ def _transform(elem: _Elem, values: dict) -> np.ndarray:
             if len(vec) != 2:
                 raise _refuse(where, "lookat needs origin and target")
             try:
-                step = look_at(vec["origin"], vec["target"], _numbers(a.get("up", "0 1 0"), where, "up", (3,)))
+                up = _numbers(a["up"], where, "lookat up", (3,)) if "up" in a else \
+                    default_up(vec["origin"], vec["target"])
+                step = look_at(vec["origin"], vec["target"], up)
             except ValueError as exc:
                 raise _refuse(where, str(exc)) from None
         else:

@@ -302,3 +302,24 @@ def test_a_transform_of_scale_1e300_is_too_large_not_singular_and_warns_nothing(
             import_scene(text, "mitsuba_xml", params={"resx": "16", "resy": "16"})
     text = str(info.value)
     assert "1e+10 is supported" in text and "singular" not in text, text
+
+
+def test_a_lookat_without_up_takes_mitsubas_default_up():
+    """QA sweep: a <lookat> without `up` used world +y; Mitsuba 3 takes the first tangent of
+    coordinate_system(direction). Expected numbers: mitsuba 3.9.1 (scalar_rgb) loading this XML, the
+    sensor's world_transform().matrix and the rectangle's vertex_positions_buffer()."""
+    text = SENSOR.format(axis="x", shapes='<shape type="rectangle"><transform name="to_world">'
+                         '<lookat origin="0.3, 0.2, 3.5" target="0, -0.1, 0"/></transform></shape>')
+    text = text.replace(' up="0.1, 1, 0"', "")
+    scene = from_mitsuba_xml(text).scene
+    mitsuba_sensor = np.array([[-0.02923827, 0.98886162, -0.14593779, 1.0],
+                               [0.92324954, -0.02923827, -0.38308668, 2.0],
+                               [-0.38308668, -0.14593779, -0.91211116, 5.0]])
+    cam = compile_camera(scene.camera)
+    np.testing.assert_allclose(cam.position, mitsuba_sensor[:, 3], atol=1e-6)
+    np.testing.assert_allclose(cam.forward, mitsuba_sensor[:, 2], atol=1e-6)
+    np.testing.assert_allclose(cam.up, mitsuba_sensor[:, 1], atol=1e-6)
+    np.testing.assert_allclose(cam.right, -mitsuba_sensor[:, 0], atol=1e-6)  # Mitsuba's right is -x
+    mitsuba_rect = np.array([[-0.69273305, -0.792733, 3.6701827], [-0.6999999, 1.2, 3.5],
+                             [1.3, -0.8, 3.5], [1.2927331, 1.192733, 3.3298173]])
+    np.testing.assert_allclose(triangles(scene.shapes[0]), mitsuba_rect[[[1, 2, 0], [1, 3, 2]]], atol=1e-6)
