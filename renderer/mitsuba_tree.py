@@ -4,7 +4,7 @@ Both forms become the same tree, every node and value tagged with where it came 
 the XML, the key path like `sensor.film.rfilter` in the dict), so `renderer.mitsuba_import` checks
 and converts one structure and names the place of anything it refuses.
 
-XML: `<default name value>` (anywhere; `params` override them) and `$name` in attribute values are
+XML: `<default name value>` (anywhere; the first of a name wins, as in Mitsuba; `params` override them) and `$name` in attribute values are
 substituted as Mitsuba does; `<transform>` children (translate, rotate, scale, matrix, lookat) are
 composed in document order, each applied after the ones before it; a `<lookat>` without `up` takes
 Mitsuba's (`default_up`, not world +y). `<include>`, `<alias>`, `<path>`
@@ -270,14 +270,14 @@ def parse_xml(text: str | bytes, params: dict[str, str]) -> Node:
     values: dict[str, str] = {}
     referenced: set[str] = set()
     pending = [root]
-    while pending:
+    while pending:  # in document order: of two <default>s of one name Mitsuba takes the first
         e = pending.pop()
         if e.tag == "default":
             if "name" not in e.attrs or "value" not in e.attrs:
                 raise _refuse(f"line {e.line}", "<default> needs name and value")
             values.setdefault(e.attrs["name"], e.attrs["value"])
         referenced.update(m for v in e.attrs.values() for m in re.findall(r"\$(\w+)", v))
-        pending += e.children
+        pending += reversed(e.children)  # the stack pops the first child next
     # a value for a name the scene never uses is a typo (-D rexs=32 rendered at the file's size)
     unused = sorted(str(k) for k in params if str(k) not in values and str(k) not in referenced)
     if unused:

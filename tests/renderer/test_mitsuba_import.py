@@ -323,3 +323,16 @@ def test_a_lookat_without_up_takes_mitsubas_default_up():
     mitsuba_rect = np.array([[-0.69273305, -0.792733, 3.6701827], [-0.6999999, 1.2, 3.5],
                              [1.3, -0.8, 3.5], [1.2927331, 1.192733, 3.3298173]])
     np.testing.assert_allclose(triangles(scene.shapes[0]), mitsuba_rect[[[1, 2, 0], [1, 3, 2]]], atol=1e-6)
+
+
+def test_of_two_defaults_of_one_name_the_first_wins():
+    """QA sweep: the last <default> of a name won; Mitsuba 3.9.1's mi.load_string of this document
+    gives a 40 x 40 film (the first, also when a later one is nested deeper), 70 x 70 with w=70."""
+    text = ('<scene version="3.0.0"><default name="w" value="40"/>\n'
+            '<sensor type="perspective"><default name="w" value="50"/><film type="hdrfilm">'
+            '<integer name="width" value="$w"/><integer name="height" value="$w"/></film></sensor>\n'
+            '<default name="w" value="60"/><shape type="cube"/></scene>')
+    cam = from_mitsuba_xml(text).scene.camera
+    assert (cam.width, cam.height) == (40, 40)
+    cam = from_mitsuba_xml(text, params={"w": "70"}).scene.camera
+    assert (cam.width, cam.height) == (70, 70)
