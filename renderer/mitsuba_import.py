@@ -6,7 +6,8 @@ The subset, with Mitsuba's meaning kept (`mi.load_file` / `mi.load_dict` render 
 noise and the pixel filter):
   sensor    `perspective`: `to_world` (look-at or any rigid/uniformly scaled matrix), `fov` +
             `fov_axis` (x, y, diagonal, smaller, larger) or `focal_length` (35 mm film, diagonal);
-            `near_clip`, `far_clip`, `focus_distance` accepted and ignored (rays start at the camera)
+            `near_clip`, `far_clip`, `focus_distance` accepted and ignored (rays start at the camera;
+            a warning for clip planes other than Mitsuba's defaults)
   film      `hdrfilm` `width`/`height`; its `rfilter` becomes a box filter (a warning unless `box`)
   sampler   any: tolfarm draws its own samples
   integrator `path` `max_depth` (-1 = unbounded -> 1024; roulette ends paths), `rr_depth` ignored
@@ -188,10 +189,21 @@ class _Converter:
         # Mitsuba's image right is camera -x; tolfarm's is cross(forward, up): a mirror cannot be drawn
         if np.dot(-a[:, 0], np.cross(forward, up)) <= 0.0:
             raise _Refused(sensor.props["to_world"].where, "the sensor's to_world mirrors the image")
+        self.clip_warnings(sensor)
         tan_v = self.tan_half_vertical(sensor, width, height)
         position = m[:3, 3]
         return {"position": position.tolist(), "look_at": (position + forward).tolist(), "up": up.tolist(),
                 "vfov_deg": math.degrees(2.0 * math.atan(tan_v)), "width": width, "height": height}
+
+    def clip_warnings(self, sensor: Node) -> None:
+        """near_clip / far_clip other than Mitsuba's defaults change Mitsuba's image (what is nearer
+        or farther is not seen) but not tolfarm's, which has no clipping planes: say so."""
+        for name, default, side in (("near_clip", 1e-2, "nearer"), ("far_clip", 1e4, "farther")):
+            if name in sensor.props and float(self.number(sensor, name)) != default:
+                v = sensor.props[name]
+                self.warnings.append(f"{v.where}: {name} {float(v.value):g} is ignored: tolfarm's camera rays "
+                                     f"start at the camera and are not clipped, so what is {side} than "
+                                     f"{float(v.value):g} is drawn here and not by Mitsuba (default {default:g})")
 
     def tan_half_vertical(self, sensor: Node, width: int, height: int) -> float:
         """tan(vertical fov / 2) from Mitsuba's fov + fov_axis (or focal_length, diagonal)."""

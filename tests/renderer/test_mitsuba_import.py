@@ -56,7 +56,9 @@ def test_mitsuba_cornell_dict_is_the_example_cornell_box():
     imported = from_mitsuba_dict(cornell_dict())
     assert_same_scene(imported.scene, load_scene(ROOT / "examples" / "cornell.json"))
     # the built-in's gaussian pixel filter becomes tolfarm's box filter, and the user is told
-    assert len(imported.warnings) == 1 and "rfilter 'gaussian' (sensor.film.rfilter)" in imported.warnings[0]
+    assert "rfilter 'gaussian' (sensor.film.rfilter)" in imported.warnings[0]
+    # ... and its clip planes (near 0.001, far 100), which tolfarm does not have
+    assert [w.split(":")[0] for w in imported.warnings[1:]] == ["sensor.near_clip", "sensor.far_clip"]
 
 
 def test_mitsuba_cornell_xml_equals_the_dict_and_renders_to_the_reference():
@@ -336,3 +338,19 @@ def test_of_two_defaults_of_one_name_the_first_wins():
     assert (cam.width, cam.height) == (40, 40)
     cam = from_mitsuba_xml(text, params={"w": "70"}).scene.camera
     assert (cam.width, cam.height) == (70, 70)
+
+
+def test_clip_planes_other_than_mitsubas_defaults_are_warnings_naming_where():
+    """QA sweep: near_clip / far_clip were ignored silently (m3: near_clip 4 hides Mitsuba's light,
+    tolfarm drew it). Mitsuba 3.9.1's defaults: near_clip() 0.01, far_clip() 10000."""
+    text = SENSOR.format(axis="x", shapes='<shape type="cube"/>').replace(
+        '<float name="fov" value="50"/>', '<float name="fov" value="50"/><float name="near_clip" value="4"/>'
+        '<float name="far_clip" value="10000"/>')
+    warnings = from_mitsuba_xml(text).warnings
+    assert len(warnings) == 1  # far_clip 10000 is Mitsuba's default: nothing to say
+    assert warnings[0].startswith("line 3: near_clip 4 is ignored: tolfarm's camera rays start at the "
+                                  "camera and are not clipped"), warnings
+    d = cornell_dict()
+    d["sensor"]["near_clip"], d["sensor"]["far_clip"] = 0.01, 50.0
+    found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
+    assert "far_clip 50 is ignored" in found["sensor.far_clip"] and "sensor.near_clip" not in found
