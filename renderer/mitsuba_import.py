@@ -7,10 +7,12 @@ noise and the pixel filter):
   sensor    `perspective`: `to_world` (look-at or any rigid/uniformly scaled matrix), `fov` +
             `fov_axis` (x, y, diagonal, smaller, larger) or `focal_length` (35 mm film, diagonal);
             `near_clip`, `far_clip`, `focus_distance` accepted and ignored (rays start at the camera;
-            a warning for clip planes other than Mitsuba's defaults)
+            a warning for clip planes other than Mitsuba's defaults); a uniformly scaled to_world
+            is used for its rotation and position, with a warning (Mitsuba refuses it)
   film      `hdrfilm` `width`/`height`; its `rfilter` becomes a box filter (a warning unless `box`)
   sampler   any: tolfarm draws its own samples
-  integrator `path` `max_depth` (-1 = unbounded -> 1024; roulette ends paths), `rr_depth` ignored
+  integrator `path` `max_depth` (-1 = unbounded -> 1024; roulette ends paths), `rr_depth` ignored;
+            none: path at max_depth -1, with a warning (Mitsuba's mi.render refuses the scene)
   shapes    `rectangle`, `cube`, `obj`, `ply` with `to_world` and `flip_normals`
   bsdf      `diffuse` with RGB / uniform `reflectance` (default 0.5), `twosided` around one diffuse
   emitters  `area` on a shape (front side only), `constant` (the environment)
@@ -185,6 +187,11 @@ class _Converter:
                 or np.ptp(norms) > 1e-5 * norms.max():
             raise _Refused(sensor.props["to_world"].where, "the sensor's to_world shears or scales "
                            "non-uniformly: give a look-at or a rotation + translation")
+        if np.any(np.abs(norms ** 2 - 1.0) > 1e-3):  # Mitsuba 3.9.1's limit, measured: 1.0001 passes, 1.0005 not
+            self.warnings.append(f"{sensor.props['to_world'].where}: the sensor's to_world scales by "
+                                 f"{float(norms.mean()):.6g}: Mitsuba refuses this (\"Scale factors in the "
+                                 "camera-to-world transformation are not allowed!\"); tolfarm uses its "
+                                 "rotation and position only")
         forward, up = a[:, 2] / norms[2], a[:, 1] / norms[1]
         # Mitsuba's image right is camera -x; tolfarm's is cross(forward, up): a mirror cannot be drawn
         if np.dot(-a[:, 0], np.cross(forward, up)) <= 0.0:
@@ -263,9 +270,13 @@ class _Converter:
                                  "mean of its samples, a slightly sharper image than Mitsuba's")
         return size[0], size[1]
 
-    def max_depth(self, integrators: list[Node]) -> int:
+    def max_depth(self, root: Node, integrators: list[Node]) -> int:
         if not integrators:
-            return UNBOUNDED_DEPTH  # Mitsuba's default integrator: path, max_depth -1
+            # mi.render refuses such a scene; path with max_depth -1 is what the file most likely means
+            self.warnings.append(f"{root.where}: the scene has no integrator: Mitsuba's mi.render refuses "
+                                 "it (\"No integrator specified!\"); tolfarm assumes 'path' with max_depth -1 "
+                                 "(unbounded)")
+            return UNBOUNDED_DEPTH
         if len(integrators) > 1:
             raise _Refused(integrators[1].where, "more than one integrator")
         node = integrators[0]
@@ -390,7 +401,7 @@ class _Converter:
                 problems.append((exc.where, exc.msg))
 
         camera = attempt(lambda: self.camera(self.one_sensor(root, by_kind.get("sensor", []))))
-        max_depth = attempt(lambda: self.max_depth(by_kind.get("integrator", [])))
+        max_depth = attempt(lambda: self.max_depth(root, by_kind.get("integrator", [])))
         env = attempt(lambda: self.environment(by_kind.get("emitter", [])))
         named = [(n, n.id or f"shape{k}") for k, n in enumerate(by_kind.get("shape", []))]
         shapes = [attempt(lambda n=n, name=name: self.shape(n, name)) for n, name in named]

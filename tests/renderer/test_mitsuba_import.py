@@ -89,6 +89,7 @@ SENSOR = """<scene version="3.0.0">
       <rfilter type="box"/></film>
   </sensor>
   {shapes}
+  <integrator type="path"/>
 </scene>"""
 
 
@@ -238,10 +239,16 @@ def test_constant_emitter_focal_length_default_integrator_and_a_twosided_light()
     text = SENSOR.format(axis="x", shapes=shapes).replace(
         '<float name="fov" value="50"/><string name="fov_axis" value="{axis}"/>'.format(axis="x"),
         '<string name="focal_length" value="35mm"/>').replace('value="300"', 'value="200"').replace(
-        'value="120"', 'value="100"')
-    scene = from_mitsuba_xml(text).scene
+        'value="120"', 'value="100"').replace('<integrator type="path"/>', '')
+    imported = from_mitsuba_xml(text)
+    scene = imported.scene
     assert scene.environment.type == "constant" and scene.environment.radiance == (0.5, 1.0, 2.0)
-    assert scene.max_depth == 1024  # no integrator: Mitsuba's path with max_depth -1 (unbounded)
+    # no integrator: Mitsuba's mi.render refuses the scene ("No integrator specified!", 3.9.1);
+    # tolfarm assumes path with max_depth -1 (unbounded) and says so where the scene starts
+    assert scene.max_depth == 1024
+    assert imported.warnings == ("line 1: the scene has no integrator: Mitsuba's mi.render refuses it "
+                                 "(\"No integrator specified!\"); tolfarm assumes 'path' with max_depth -1 "
+                                 "(unbounded)",)
     # 35 mm: Mitsuba's x_fov 57.8712 deg at 2:1 (mitsuba 3.9.1), i.e. diagonal fov on 36 x 24 mm film
     tan_h = compile_camera(scene.camera).tan_half_h
     assert math.degrees(2 * math.atan(tan_h)) == pytest.approx(57.871193, abs=1e-4)
@@ -354,3 +361,22 @@ def test_clip_planes_other_than_mitsubas_defaults_are_warnings_naming_where():
     d["sensor"]["near_clip"], d["sensor"]["far_clip"] = 0.01, 50.0
     found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
     assert "far_clip 50 is ignored" in found["sensor.far_clip"] and "sensor.near_clip" not in found
+
+
+def test_a_scaled_sensor_and_no_integrator_are_warnings_naming_where():
+    """QA sweep: a scaled sensor to_world was accepted silently although Mitsuba 3.9.1 refuses it
+    ("Scale factors in the camera-to-world transformation are not allowed!": a scale of 1.0005 is
+    refused, 1.0001 is not), and a scene with no integrator rendered though mi.render refuses it."""
+    scaled = SENSOR.format(axis="x", shapes='<shape type="cube"/>').replace(
+        '</transform>', '<scale value="1.0005"/></transform>', 1)
+    warnings = from_mitsuba_xml(scaled).warnings
+    assert len(warnings) == 1 and warnings[0].startswith("line 4: the sensor's to_world scales by 1.0005: "
+                                                         "Mitsuba refuses this"), warnings
+    assert "tolfarm uses its rotation and position" in warnings[0]
+    assert not from_mitsuba_xml(scaled.replace("1.0005", "1.0001")).warnings  # Mitsuba takes this one
+    d = cornell_dict()
+    del d["integrator"]
+    d["sensor"]["to_world"] = (np.asarray(d["sensor"]["to_world"]) @ np.diag([2.0, 2, 2, 1])).tolist()
+    found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
+    assert "the sensor's to_world scales by 2" in found["sensor.to_world"]
+    assert "the scene has no integrator" in found["(document)"]
