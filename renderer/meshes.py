@@ -10,8 +10,9 @@ A native scene may hold, besides the shapes of `renderer.scene`,
 
 `inline_mesh_files` replaces each by an inline `mesh` shape (world-space vertices, faces as in the
 file): the stored scene, its hash and the workers never see file names. The front side is the file's
-winding (after `transform`; `flip_normals` reverses it). Vertex normals in the file are ignored:
-tolfarm shades with flat face normals. Polygons are triangulated by trimesh (fans).
+winding (after `transform`; `flip_normals` reverses it). Vertex normals in the file are ignored here
+(tolfarm shades with flat face normals); the Mitsuba importer uses them for the front side
+(`parse_mesh_normals`, `facing_normals`), as Mitsuba does. Polygons are triangulated by trimesh (fans).
 """
 from __future__ import annotations
 
@@ -52,17 +53,37 @@ def _check_obj_indices(data: bytes, filename: str) -> None:
 def parse_mesh(data: bytes, filename: str, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) float64 vertices and (F, 3) int64 faces of an OBJ or PLY file's bytes, winding kept
     (no vertex merging, no reordering). MeshError if unreadable, empty, non-finite or too large."""
+    vertices, faces, _ = parse_mesh_normals(data, filename, max_triangles)
+    return vertices, faces
+
+
+def parse_mesh_normals(data: bytes, filename: str,
+                       max_triangles: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """parse_mesh's vertices and faces, and the file's (V, 3) vertex normals (None if it has none):
+    Mitsuba's front side of a mesh with normals is where they point, not its winding."""
     import trimesh
 
     kind = mesh_format(filename)
     if kind == "obj":
         _check_obj_indices(data, filename)
     try:
-        mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh", process=False)
+        scene = trimesh.load_scene(io.BytesIO(data), file_type=kind, process=False)
     except Exception as exc:  # trimesh raises many types for malformed files; all mean "unreadable"
         raise MeshError(f"mesh file {filename!r}: not a readable {kind.upper()} file ({exc})") from None
-    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
-    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+    # the triangle meshes in the order Scene.to_mesh (trimesh.load(force="mesh")) concatenates them;
+    # to_mesh itself copies and transforms each part (an OBJ's or PLY's parts sit at the identity),
+    # which drops the normals read from the file
+    parts = [scene.geometry[scene.graph[node][1]] for node in scene.graph.nodes_geometry]
+    parts = [p for p in parts if isinstance(p, trimesh.Trimesh)]
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
+    faces = np.concatenate([np.zeros((0, 3), dtype=np.int64)] + [
+        np.asarray(p.faces, dtype=np.int64).reshape(-1, 3) + o for p, o in zip(parts, offsets, strict=False)])
+    vertices = np.concatenate([np.zeros((0, 3))] + [np.asarray(p.vertices, dtype=np.float64).reshape(-1, 3)
+                                                    for p in parts])
+    # trimesh keeps a file's normals in its cache and computes them on first access otherwise:
+    # being in the cache before any access is the one sign that the file had them
+    normals = np.concatenate([np.asarray(p.vertex_normals, dtype=np.float64) for p in parts]) \
+        if parts and all("vertex_normals" in p._cache for p in parts) else None
     if len(faces) == 0:
         raise MeshError(f"mesh file {filename!r}: no triangles in it")
     if len(faces) > max_triangles:
@@ -71,19 +92,40 @@ def parse_mesh(data: bytes, filename: str, max_triangles: int) -> tuple[np.ndarr
         raise MeshError(f"mesh file {filename!r}: a vertex is NaN or infinite")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(f"mesh file {filename!r}: a face indexes a vertex that does not exist")
-    return vertices, faces
+    if normals is not None and (normals.shape != vertices.shape or not np.isfinite(normals).all()):
+        raise MeshError(f"mesh file {filename!r}: its vertex normals are not one finite vector per vertex")
+    return vertices, faces, normals
 
 
 def transformed(vertices: np.ndarray, faces: np.ndarray, matrix: np.ndarray | None,
-                flip: bool) -> tuple[np.ndarray, np.ndarray]:
+                flip: bool, normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Vertices mapped by an affine row-major `matrix` (world = M @ [x, y, z, 1]); faces reversed
-    (v0, v2, v1) when `flip`. The winding is transformed with the vertices, as it is."""
+    (v0, v2, v1) when `flip`. The winding is transformed with the vertices, as it is; with vertex
+    `normals`, each face is first wound to face them (`facing_normals`)."""
+    m = np.eye(4) if matrix is None else np.asarray(matrix, dtype=np.float64)
     if matrix is not None:
-        m = np.asarray(matrix, dtype=np.float64)
         vertices = vertices @ m[:3, :3].T + m[:3, 3]
+    if normals is not None:
+        faces = facing_normals(vertices, faces, normals, m)
     if flip:
         faces = faces[:, [0, 2, 1]]
     return vertices, faces
+
+
+def facing_normals(world: np.ndarray, faces: np.ndarray, normals: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """`faces` of the world-space vertices `world`, each reversed where its winding normal points
+    away from the mean of its vertex normals (`normals` in the file's space, mapped as normals are:
+    by the inverse transpose of `matrix`). Mitsuba's front side is the shading normal's, so a file
+    whose normals oppose its winding, or a mirroring transform (which turns the winding but not the
+    normals), keeps Mitsuba's front. A face whose normals are perpendicular to it, or cancel, or
+    that has no area, keeps its winding."""
+    lin = matrix[:3, :3] / max(np.abs(matrix[:3, :3]).max(), 1e-300)  # direction only: no overflow
+    mapped = normals @ np.linalg.inv(lin)  # row vectors: n @ inv(A) == inv(A).T @ n
+    mean = mapped[faces].sum(axis=1)
+    tri = world[faces]
+    winding = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    away = np.einsum("ij,ij->i", winding, mean) < 0.0
+    return np.where(away[:, None], faces[:, [0, 2, 1]], faces)
 
 
 def mesh_shape(vertices: np.ndarray, faces: np.ndarray, material: str) -> dict:

@@ -23,8 +23,10 @@ Anything else is refused with the plugin's name and where it is: `line N` (XML) 
 
 Sides: Mitsuba's front side is where the shading normal points. For `rectangle` and `cube` that is
 to_world's normal transform of the local normal, so a mirroring to_world reverses the winding here;
-for `obj`/`ply` it is the transformed winding (vertex normals in the file are not used: tolfarm
-shades flat).
+for `obj`/`ply` with vertex normals (and `face_normals` false) it is where the normals point, mapped
+by to_world's inverse transpose: each face is wound to face the mean of its vertex normals (then
+`flip_normals` reverses it), while tolfarm still shades flat; without normals it is the transformed
+winding.
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from renderer.geometry import check_renderable
-from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh, transformed
+from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh_normals, transformed
 from renderer.scene import Scene, SceneError, SceneLimits, load_scene
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
@@ -341,7 +343,7 @@ class _Converter:
             v, f = (RECTANGLE_V, RECTANGLE_F) if node.type == "rectangle" else (CUBE_V, CUBE_F)
             m = self.matrix(node)
             mirrored = np.linalg.det(m[:3, :3] / max(np.abs(m[:3, :3]).max(), 1e-300)) < 0  # scaled: no overflow
-            flip = mirrored != self.flag(node, "flip_normals")
+            flip, normals = mirrored != self.flag(node, "flip_normals"), None
         elif node.type in ("obj", "ply"):
             self.only(node, common | {"filename", "face_normals", "flip_tex_coords"})
             fname = node.props.get("filename")
@@ -350,19 +352,21 @@ class _Converter:
             if fname.value not in self.meshes:
                 raise _Refused(fname.where, f"mesh file {fname.value!r} is missing: it was not given with the scene")
             try:
-                v, f = parse_mesh(self.meshes[fname.value], fname.value,
-                                  self.limits.max_triangles - self.triangles)
+                v, f, normals = parse_mesh_normals(self.meshes[fname.value], fname.value,
+                                                   self.limits.max_triangles - self.triangles)
             except MeshError as exc:
                 raise _Refused(fname.where, str(exc)) from None
             if fname.value not in self.used:
                 self.used.append(fname.value)
             m, flip = self.matrix(node), self.flag(node, "flip_normals")
+            if self.flag(node, "face_normals"):
+                normals = None  # Mitsuba then drops the file's normals: the winding is the front
         else:
             raise _plugin_refused(node, "tessellate it into an OBJ or PLY mesh" if node.type in (
                 "sphere", "disk", "cylinder") else "")
         self.triangles += len(f)
         material = self.material(node, name)
-        return mesh_shape(*transformed(v, f, m, flip), material)
+        return mesh_shape(*transformed(v, f, m, flip, normals), material)
 
     def environment(self, emitters: list[Node]) -> dict:
         """The scene-level emitters: none (black) or one `constant`."""

@@ -380,3 +380,39 @@ def test_a_scaled_sensor_and_no_integrator_are_warnings_naming_where():
     found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
     assert "the sensor's to_world scales by 2" in found["sensor.to_world"]
     assert "the scene has no integrator" in found["(document)"]
+
+
+PANEL_VN_INVERTED = b"""# qa6/panel_vninv.obj: wound to face +z, its normals say -z
+v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nvn 0 0 -1\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"""
+
+
+def panel_ply_with_normals() -> bytes:  # qa6/panel_vn.ply: wound to face +z, normals +z
+    import trimesh
+
+    mesh = trimesh.Trimesh([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], [[0, 1, 2], [0, 2, 3]],
+                           vertex_normals=np.tile([0.0, 0.0, 1.0], (4, 1)), process=False)
+    return trimesh.exchange.ply.export_ply(mesh, vertex_normal=True)
+
+
+@pytest.mark.parametrize("file, mirror, flip, face_normals, front_z", [
+    # Mitsuba 3.9.1 (scalar_rgb): si.sh_frame.n of a ray down -z at the panel, for each of these
+    ("panel.obj", False, False, False, +1), ("panel.obj", True, False, False, -1),  # no normals: winding
+    ("panel_vninv.obj", False, False, False, -1), ("panel_vninv.obj", True, False, False, -1),
+    ("panel_vninv.obj", False, True, False, +1), ("panel_vninv.obj", True, True, False, +1),
+    ("panel_vninv.obj", False, False, True, +1),  # face_normals: Mitsuba drops the file's normals
+    ("panel_vn.ply", True, False, False, +1), ("panel_vn.ply", True, True, False, -1),
+    ("panel_vn.ply", True, False, True, -1)])
+def test_obj_and_ply_vertex_normals_decide_the_front_side(file, mirror, flip, face_normals, front_z):
+    """QA sweep: the front of a mesh with vertex normals was its (transformed) winding; Mitsuba's is
+    where the normals point (mapped by to_world's inverse transpose; a mirror turns the winding, not
+    them), so an emitting panel lit the wrong side (s12b, s12d, s13b: 95% of pixels |z|>4)."""
+    meshes = {"panel.obj": QUAD_OBJ.replace(b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0",
+                                            b"v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0"),
+              "panel_vninv.obj": PANEL_VN_INVERTED, "panel_vn.ply": panel_ply_with_normals()}
+    shape = (f'<shape type="{file[-3:]}"><string name="filename" value="{file}"/>'
+             f'<boolean name="flip_normals" value="{str(flip).lower()}"/>'
+             f'<boolean name="face_normals" value="{str(face_normals).lower()}"/>'
+             + ('<transform name="to_world"><scale x="-1"/></transform>' if mirror else "") + "</shape>")
+    tris = triangles(from_mitsuba_xml(SENSOR.format(axis="x", shapes=shape), meshes=meshes).scene.shapes[0])
+    winding = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    assert np.all(np.sign(winding[:, 2]) == front_z), winding
