@@ -13,7 +13,9 @@ noise and the pixel filter):
   sampler   any: tolfarm draws its own samples
   integrator `path` `max_depth` (-1 = unbounded -> 1024; roulette ends paths), `rr_depth` ignored;
             none: path at max_depth -1, with a warning (Mitsuba's mi.render refuses the scene)
-  shapes    `rectangle`, `cube`, `obj`, `ply` with `to_world` and `flip_normals`
+  shapes    `rectangle`, `cube`, `obj`, `ply` with `to_world` and `flip_normals`; meshes are shaded
+            flat, with a warning for one that is not flat and lacks `face_normals` true (Mitsuba
+            shades it smoothly)
   bsdf      `diffuse` with RGB / uniform `reflectance` (default 0.5), `twosided` around one diffuse
   emitters  `area` on a shape (front side only), `constant` (the environment)
   XML       `<default name= value=>` and `$name` in attribute values, `<ref id=>`, transforms made of
@@ -361,6 +363,15 @@ class _Converter:
             m, flip = self.matrix(node), self.flag(node, "flip_normals")
             if self.flag(node, "face_normals"):
                 normals = None  # Mitsuba then drops the file's normals: the winding is the front
+            elif not coplanar(v, f):
+                # Mitsuba interpolates vertex normals across faces (the file's, or its own); tolfarm
+                # shades each face flat, which only agrees where the mesh is one plane
+                said = "the file's" if normals is not None else "its own"
+                setting = ('<boolean name="face_normals" value="true"/>' if self.form == "XML"
+                           else "'face_normals' to true")
+                self.warnings.append(f"{node.where}: the {node.type} shape {name!r} ({fname.value!r}) is not "
+                                     f"flat: Mitsuba shades it smoothly with {said} vertex normals, tolfarm "
+                                     f"with flat faces; set {setting} for the same image in both")
         else:
             raise _plugin_refused(node, "tessellate it into an OBJ or PLY mesh" if node.type in (
                 "sphere", "disk", "cylinder") else "")
@@ -421,6 +432,21 @@ class _Converter:
         if len(sensors) != 1:
             raise _Refused(root.where, f"the scene needs exactly one sensor, it has {len(sensors)}")
         return sensors[0]
+
+
+def coplanar(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether every vertex of `faces` lies in one plane (to 1e-6 of the mesh's size), where
+    smooth and flat shading are the same. An affine to_world keeps planes: the file's own
+    coordinates decide."""
+    used = vertices[np.unique(faces)]
+    tri = vertices[faces]
+    winding = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(winding, axis=1)
+    k = int(np.argmax(area))  # the largest face gives the plane most precisely
+    if not area[k] > 0.0:
+        return True  # no area at all: nothing is shaded
+    size = float(np.ptp(used, axis=0).max())
+    return bool(np.abs((used - tri[k, 0]) @ (winding[k] / area[k])).max() <= 1e-6 * size)
 
 
 def _convert(root: Node, meshes: Mapping[str, bytes], limits: SceneLimits, form: str) -> Imported:

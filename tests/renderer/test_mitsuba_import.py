@@ -416,3 +416,26 @@ def test_obj_and_ply_vertex_normals_decide_the_front_side(file, mirror, flip, fa
     tris = triangles(from_mitsuba_xml(SENSOR.format(axis="x", shapes=shape), meshes=meshes).scene.shapes[0])
     winding = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     assert np.all(np.sign(winding[:, 2]) == front_z), winding
+
+
+TETRA_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+
+
+def test_a_mesh_mitsuba_shades_smoothly_is_a_warning_unless_face_normals():
+    """QA sweep: Mitsuba 3.9.1 interpolates vertex normals over an OBJ/PLY (its own when the file has
+    none) unless face_normals is true; tolfarm shades flat, so a curved mesh differed silently (s12,
+    s13: 2-3% of pixels |z|>4; s12e, s13c with face_normals=true: 0.05%). A flat mesh looks the same."""
+    shapes = ('<shape type="obj" id="tetra"><string name="filename" value="t.obj"/></shape>\n'
+              '<shape type="obj"><string name="filename" value="t.obj"/>'
+              '<boolean name="face_normals" value="true"/></shape>\n'
+              '<shape type="obj"><string name="filename" value="quad.obj"/>'
+              '<transform name="to_world"><rotate x="1" angle="30"/></transform></shape>')
+    warnings = from_mitsuba_xml(SENSOR.format(axis="x", shapes=shapes),
+                                meshes={"t.obj": TETRA_OBJ, "quad.obj": QUAD_OBJ}).warnings
+    assert warnings == ("line 8: the obj shape 'tetra' ('t.obj') is not flat: Mitsuba shades it smoothly "
+                        "with its own vertex normals, tolfarm with flat faces; set <boolean "
+                        'name="face_normals" value="true"/> for the same image in both',)
+    d = cornell_dict()
+    d["tetra"] = {"type": "obj", "filename": "t.obj"}
+    found = {w.split(":")[0]: w for w in from_mitsuba_dict(d, meshes={"t.obj": TETRA_OBJ}).warnings}
+    assert "set 'face_normals' to true" in found["tetra"]
