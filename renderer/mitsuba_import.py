@@ -6,11 +6,16 @@ The subset, with Mitsuba's meaning kept (`mi.load_file` / `mi.load_dict` render 
 noise and the pixel filter):
   sensor    `perspective`: `to_world` (look-at or any rigid/uniformly scaled matrix), `fov` +
             `fov_axis` (x, y, diagonal, smaller, larger) or `focal_length` (35 mm film, diagonal);
-            `near_clip`, `far_clip`, `focus_distance` accepted and ignored (rays start at the camera)
+            `near_clip`, `far_clip`, `focus_distance` accepted and ignored (rays start at the camera;
+            a warning for clip planes other than Mitsuba's defaults); a uniformly scaled to_world
+            is used for its rotation and position, with a warning (Mitsuba refuses it)
   film      `hdrfilm` `width`/`height`; its `rfilter` becomes a box filter (a warning unless `box`)
   sampler   any: tolfarm draws its own samples
-  integrator `path` `max_depth` (-1 = unbounded -> 1024; roulette ends paths), `rr_depth` ignored
-  shapes    `rectangle`, `cube`, `obj`, `ply` with `to_world` and `flip_normals`
+  integrator `path` `max_depth` (-1 = unbounded -> 1024; roulette ends paths), `rr_depth` ignored;
+            none: path at max_depth -1, with a warning (Mitsuba's mi.render refuses the scene)
+  shapes    `rectangle`, `cube`, `obj`, `ply` with `to_world` and `flip_normals`; meshes are shaded
+            flat, with a warning for one that is not flat and lacks `face_normals` true (Mitsuba
+            shades it smoothly)
   bsdf      `diffuse` with RGB / uniform `reflectance` (default 0.5), `twosided` around one diffuse
   emitters  `area` on a shape (front side only), `constant` (the environment)
   XML       `<default name= value=>` and `$name` in attribute values, `<ref id=>`, transforms made of
@@ -20,8 +25,10 @@ Anything else is refused with the plugin's name and where it is: `line N` (XML) 
 
 Sides: Mitsuba's front side is where the shading normal points. For `rectangle` and `cube` that is
 to_world's normal transform of the local normal, so a mirroring to_world reverses the winding here;
-for `obj`/`ply` it is the transformed winding (vertex normals in the file are not used: tolfarm
-shades flat).
+for `obj`/`ply` with vertex normals (and `face_normals` false) it is where the normals point, mapped
+by to_world's inverse transpose: each face is wound to face the mean of its vertex normals (then
+`flip_normals` reverses it), while tolfarm still shades flat; without normals it is the transformed
+winding.
 """
 from __future__ import annotations
 
@@ -34,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from renderer.geometry import check_renderable
-from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh, transformed
+from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh_normals, transformed
 from renderer.scene import Scene, SceneError, SceneLimits, load_scene
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
@@ -184,14 +191,30 @@ class _Converter:
                 or np.ptp(norms) > 1e-5 * norms.max():
             raise _Refused(sensor.props["to_world"].where, "the sensor's to_world shears or scales "
                            "non-uniformly: give a look-at or a rotation + translation")
+        if np.any(np.abs(norms ** 2 - 1.0) > 1e-3):  # Mitsuba 3.9.1's limit, measured: 1.0001 passes, 1.0005 not
+            self.warnings.append(f"{sensor.props['to_world'].where}: the sensor's to_world scales by "
+                                 f"{float(norms.mean()):.6g}: Mitsuba refuses this (\"Scale factors in the "
+                                 "camera-to-world transformation are not allowed!\"); tolfarm uses its "
+                                 "rotation and position only")
         forward, up = a[:, 2] / norms[2], a[:, 1] / norms[1]
         # Mitsuba's image right is camera -x; tolfarm's is cross(forward, up): a mirror cannot be drawn
         if np.dot(-a[:, 0], np.cross(forward, up)) <= 0.0:
             raise _Refused(sensor.props["to_world"].where, "the sensor's to_world mirrors the image")
+        self.clip_warnings(sensor)
         tan_v = self.tan_half_vertical(sensor, width, height)
         position = m[:3, 3]
         return {"position": position.tolist(), "look_at": (position + forward).tolist(), "up": up.tolist(),
                 "vfov_deg": math.degrees(2.0 * math.atan(tan_v)), "width": width, "height": height}
+
+    def clip_warnings(self, sensor: Node) -> None:
+        """near_clip / far_clip other than Mitsuba's defaults change Mitsuba's image (what is nearer
+        or farther is not seen) but not tolfarm's, which has no clipping planes: say so."""
+        for name, default, side in (("near_clip", 1e-2, "nearer"), ("far_clip", 1e4, "farther")):
+            if name in sensor.props and float(self.number(sensor, name)) != default:
+                v = sensor.props[name]
+                self.warnings.append(f"{v.where}: {name} {float(v.value):g} is ignored: tolfarm's camera rays "
+                                     f"start at the camera and are not clipped, so what is {side} than "
+                                     f"{float(v.value):g} is drawn here and not by Mitsuba (default {default:g})")
 
     def tan_half_vertical(self, sensor: Node, width: int, height: int) -> float:
         """tan(vertical fov / 2) from Mitsuba's fov + fov_axis (or focal_length, diagonal)."""
@@ -251,9 +274,13 @@ class _Converter:
                                  "mean of its samples, a slightly sharper image than Mitsuba's")
         return size[0], size[1]
 
-    def max_depth(self, integrators: list[Node]) -> int:
+    def max_depth(self, root: Node, integrators: list[Node]) -> int:
         if not integrators:
-            return UNBOUNDED_DEPTH  # Mitsuba's default integrator: path, max_depth -1
+            # mi.render refuses such a scene; path with max_depth -1 is what the file most likely means
+            self.warnings.append(f"{root.where}: the scene has no integrator: Mitsuba's mi.render refuses "
+                                 "it (\"No integrator specified!\"); tolfarm assumes 'path' with max_depth -1 "
+                                 "(unbounded)")
+            return UNBOUNDED_DEPTH
         if len(integrators) > 1:
             raise _Refused(integrators[1].where, "more than one integrator")
         node = integrators[0]
@@ -318,7 +345,7 @@ class _Converter:
             v, f = (RECTANGLE_V, RECTANGLE_F) if node.type == "rectangle" else (CUBE_V, CUBE_F)
             m = self.matrix(node)
             mirrored = np.linalg.det(m[:3, :3] / max(np.abs(m[:3, :3]).max(), 1e-300)) < 0  # scaled: no overflow
-            flip = mirrored != self.flag(node, "flip_normals")
+            flip, normals = mirrored != self.flag(node, "flip_normals"), None
         elif node.type in ("obj", "ply"):
             self.only(node, common | {"filename", "face_normals", "flip_tex_coords"})
             fname = node.props.get("filename")
@@ -327,19 +354,30 @@ class _Converter:
             if fname.value not in self.meshes:
                 raise _Refused(fname.where, f"mesh file {fname.value!r} is missing: it was not given with the scene")
             try:
-                v, f = parse_mesh(self.meshes[fname.value], fname.value,
-                                  self.limits.max_triangles - self.triangles)
+                v, f, normals = parse_mesh_normals(self.meshes[fname.value], fname.value,
+                                                   self.limits.max_triangles - self.triangles)
             except MeshError as exc:
                 raise _Refused(fname.where, str(exc)) from None
             if fname.value not in self.used:
                 self.used.append(fname.value)
             m, flip = self.matrix(node), self.flag(node, "flip_normals")
+            if self.flag(node, "face_normals"):
+                normals = None  # Mitsuba then drops the file's normals: the winding is the front
+            elif not coplanar(v, f):
+                # Mitsuba interpolates vertex normals across faces (the file's, or its own); tolfarm
+                # shades each face flat, which only agrees where the mesh is one plane
+                said = "the file's" if normals is not None else "its own"
+                setting = ('<boolean name="face_normals" value="true"/>' if self.form == "XML"
+                           else "'face_normals' to true")
+                self.warnings.append(f"{node.where}: the {node.type} shape {name!r} ({fname.value!r}) is not "
+                                     f"flat: Mitsuba shades it smoothly with {said} vertex normals, tolfarm "
+                                     f"with flat faces; set {setting} for the same image in both")
         else:
             raise _plugin_refused(node, "tessellate it into an OBJ or PLY mesh" if node.type in (
                 "sphere", "disk", "cylinder") else "")
         self.triangles += len(f)
         material = self.material(node, name)
-        return mesh_shape(*transformed(v, f, m, flip), material)
+        return mesh_shape(*transformed(v, f, m, flip, normals), material)
 
     def environment(self, emitters: list[Node]) -> dict:
         """The scene-level emitters: none (black) or one `constant`."""
@@ -378,7 +416,7 @@ class _Converter:
                 problems.append((exc.where, exc.msg))
 
         camera = attempt(lambda: self.camera(self.one_sensor(root, by_kind.get("sensor", []))))
-        max_depth = attempt(lambda: self.max_depth(by_kind.get("integrator", [])))
+        max_depth = attempt(lambda: self.max_depth(root, by_kind.get("integrator", [])))
         env = attempt(lambda: self.environment(by_kind.get("emitter", [])))
         named = [(n, n.id or f"shape{k}") for k, n in enumerate(by_kind.get("shape", []))]
         shapes = [attempt(lambda n=n, name=name: self.shape(n, name)) for n, name in named]
@@ -394,6 +432,21 @@ class _Converter:
         if len(sensors) != 1:
             raise _Refused(root.where, f"the scene needs exactly one sensor, it has {len(sensors)}")
         return sensors[0]
+
+
+def coplanar(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether every vertex of `faces` lies in one plane (to 1e-6 of the mesh's size), where
+    smooth and flat shading are the same. An affine to_world keeps planes: the file's own
+    coordinates decide."""
+    used = vertices[np.unique(faces)]
+    tri = vertices[faces]
+    winding = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(winding, axis=1)
+    k = int(np.argmax(area))  # the largest face gives the plane most precisely
+    if not area[k] > 0.0:
+        return True  # no area at all: nothing is shaded
+    size = float(np.ptp(used, axis=0).max())
+    return bool(np.abs((used - tri[k, 0]) @ (winding[k] / area[k])).max() <= 1e-6 * size)
 
 
 def _convert(root: Node, meshes: Mapping[str, bytes], limits: SceneLimits, form: str) -> Imported:

@@ -4,9 +4,10 @@ Both forms become the same tree, every node and value tagged with where it came 
 the XML, the key path like `sensor.film.rfilter` in the dict), so `renderer.mitsuba_import` checks
 and converts one structure and names the place of anything it refuses.
 
-XML: `<default name value>` (anywhere; `params` override them) and `$name` in attribute values are
+XML: `<default name value>` (anywhere; the first of a name wins, as in Mitsuba; `params` override them) and `$name` in attribute values are
 substituted as Mitsuba does; `<transform>` children (translate, rotate, scale, matrix, lookat) are
-composed in document order, each applied after the ones before it. `<include>`, `<alias>`, `<path>`
+composed in document order, each applied after the ones before it; a `<lookat>` without `up` takes
+Mitsuba's (`default_up`, not world +y). `<include>`, `<alias>`, `<path>`
 and DOCTYPE declarations are refused: the importer never opens a file.
 """
 from __future__ import annotations
@@ -153,6 +154,21 @@ def look_at(origin, target, up) -> np.ndarray:
     return m
 
 
+def default_up(origin, target) -> np.ndarray:
+    """The up of a `<lookat>` that gives none: Mitsuba 3 takes the first tangent of
+    coordinate_system(normalize(target - origin)) (Duff et al., "Building an orthonormal basis,
+    revisited"), not world +y; so a look-at without up is the camera Mitsuba renders (its
+    world_transform, to 1e-7)."""
+    d = np.asarray(target, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
+    if np.linalg.norm(d) == 0:
+        raise ValueError("lookat: target equals origin, or up is parallel to the view direction")
+    n = d / np.linalg.norm(d)
+    sign = math.copysign(1.0, n[2])
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    return np.array([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
+
+
 def _transform(elem: _Elem, values: dict) -> np.ndarray:
     m = np.eye(4)
     for op in elem.children:
@@ -178,7 +194,9 @@ def _transform(elem: _Elem, values: dict) -> np.ndarray:
             if len(vec) != 2:
                 raise _refuse(where, "lookat needs origin and target")
             try:
-                step = look_at(vec["origin"], vec["target"], _numbers(a.get("up", "0 1 0"), where, "up", (3,)))
+                up = _numbers(a["up"], where, "lookat up", (3,)) if "up" in a else \
+                    default_up(vec["origin"], vec["target"])
+                step = look_at(vec["origin"], vec["target"], up)
             except ValueError as exc:
                 raise _refuse(where, str(exc)) from None
         else:
@@ -252,14 +270,14 @@ def parse_xml(text: str | bytes, params: dict[str, str]) -> Node:
     values: dict[str, str] = {}
     referenced: set[str] = set()
     pending = [root]
-    while pending:
+    while pending:  # in document order: of two <default>s of one name Mitsuba takes the first
         e = pending.pop()
         if e.tag == "default":
             if "name" not in e.attrs or "value" not in e.attrs:
                 raise _refuse(f"line {e.line}", "<default> needs name and value")
             values.setdefault(e.attrs["name"], e.attrs["value"])
         referenced.update(m for v in e.attrs.values() for m in re.findall(r"\$(\w+)", v))
-        pending += e.children
+        pending += reversed(e.children)  # the stack pops the first child next
     # a value for a name the scene never uses is a typo (-D rexs=32 rendered at the file's size)
     unused = sorted(str(k) for k in params if str(k) not in values and str(k) not in referenced)
     if unused:

@@ -56,7 +56,9 @@ def test_mitsuba_cornell_dict_is_the_example_cornell_box():
     imported = from_mitsuba_dict(cornell_dict())
     assert_same_scene(imported.scene, load_scene(ROOT / "examples" / "cornell.json"))
     # the built-in's gaussian pixel filter becomes tolfarm's box filter, and the user is told
-    assert len(imported.warnings) == 1 and "rfilter 'gaussian' (sensor.film.rfilter)" in imported.warnings[0]
+    assert "rfilter 'gaussian' (sensor.film.rfilter)" in imported.warnings[0]
+    # ... and its clip planes (near 0.001, far 100), which tolfarm does not have
+    assert [w.split(":")[0] for w in imported.warnings[1:]] == ["sensor.near_clip", "sensor.far_clip"]
 
 
 def test_mitsuba_cornell_xml_equals_the_dict_and_renders_to_the_reference():
@@ -87,6 +89,7 @@ SENSOR = """<scene version="3.0.0">
       <rfilter type="box"/></film>
   </sensor>
   {shapes}
+  <integrator type="path"/>
 </scene>"""
 
 
@@ -236,10 +239,16 @@ def test_constant_emitter_focal_length_default_integrator_and_a_twosided_light()
     text = SENSOR.format(axis="x", shapes=shapes).replace(
         '<float name="fov" value="50"/><string name="fov_axis" value="{axis}"/>'.format(axis="x"),
         '<string name="focal_length" value="35mm"/>').replace('value="300"', 'value="200"').replace(
-        'value="120"', 'value="100"')
-    scene = from_mitsuba_xml(text).scene
+        'value="120"', 'value="100"').replace('<integrator type="path"/>', '')
+    imported = from_mitsuba_xml(text)
+    scene = imported.scene
     assert scene.environment.type == "constant" and scene.environment.radiance == (0.5, 1.0, 2.0)
-    assert scene.max_depth == 1024  # no integrator: Mitsuba's path with max_depth -1 (unbounded)
+    # no integrator: Mitsuba's mi.render refuses the scene ("No integrator specified!", 3.9.1);
+    # tolfarm assumes path with max_depth -1 (unbounded) and says so where the scene starts
+    assert scene.max_depth == 1024
+    assert imported.warnings == ("line 1: the scene has no integrator: Mitsuba's mi.render refuses it "
+                                 "(\"No integrator specified!\"); tolfarm assumes 'path' with max_depth -1 "
+                                 "(unbounded)",)
     # 35 mm: Mitsuba's x_fov 57.8712 deg at 2:1 (mitsuba 3.9.1), i.e. diagonal fov on 36 x 24 mm film
     tan_h = compile_camera(scene.camera).tan_half_h
     assert math.degrees(2 * math.atan(tan_h)) == pytest.approx(57.871193, abs=1e-4)
@@ -302,3 +311,131 @@ def test_a_transform_of_scale_1e300_is_too_large_not_singular_and_warns_nothing(
             import_scene(text, "mitsuba_xml", params={"resx": "16", "resy": "16"})
     text = str(info.value)
     assert "1e+10 is supported" in text and "singular" not in text, text
+
+
+def test_a_lookat_without_up_takes_mitsubas_default_up():
+    """QA sweep: a <lookat> without `up` used world +y; Mitsuba 3 takes the first tangent of
+    coordinate_system(direction). Expected numbers: mitsuba 3.9.1 (scalar_rgb) loading this XML, the
+    sensor's world_transform().matrix and the rectangle's vertex_positions_buffer()."""
+    text = SENSOR.format(axis="x", shapes='<shape type="rectangle"><transform name="to_world">'
+                         '<lookat origin="0.3, 0.2, 3.5" target="0, -0.1, 0"/></transform></shape>')
+    text = text.replace(' up="0.1, 1, 0"', "")
+    scene = from_mitsuba_xml(text).scene
+    mitsuba_sensor = np.array([[-0.02923827, 0.98886162, -0.14593779, 1.0],
+                               [0.92324954, -0.02923827, -0.38308668, 2.0],
+                               [-0.38308668, -0.14593779, -0.91211116, 5.0]])
+    cam = compile_camera(scene.camera)
+    np.testing.assert_allclose(cam.position, mitsuba_sensor[:, 3], atol=1e-6)
+    np.testing.assert_allclose(cam.forward, mitsuba_sensor[:, 2], atol=1e-6)
+    np.testing.assert_allclose(cam.up, mitsuba_sensor[:, 1], atol=1e-6)
+    np.testing.assert_allclose(cam.right, -mitsuba_sensor[:, 0], atol=1e-6)  # Mitsuba's right is -x
+    mitsuba_rect = np.array([[-0.69273305, -0.792733, 3.6701827], [-0.6999999, 1.2, 3.5],
+                             [1.3, -0.8, 3.5], [1.2927331, 1.192733, 3.3298173]])
+    np.testing.assert_allclose(triangles(scene.shapes[0]), mitsuba_rect[[[1, 2, 0], [1, 3, 2]]], atol=1e-6)
+
+
+def test_of_two_defaults_of_one_name_the_first_wins():
+    """QA sweep: the last <default> of a name won; Mitsuba 3.9.1's mi.load_string of this document
+    gives a 40 x 40 film (the first, also when a later one is nested deeper), 70 x 70 with w=70."""
+    text = ('<scene version="3.0.0"><default name="w" value="40"/>\n'
+            '<sensor type="perspective"><default name="w" value="50"/><film type="hdrfilm">'
+            '<integer name="width" value="$w"/><integer name="height" value="$w"/></film></sensor>\n'
+            '<default name="w" value="60"/><shape type="cube"/></scene>')
+    cam = from_mitsuba_xml(text).scene.camera
+    assert (cam.width, cam.height) == (40, 40)
+    cam = from_mitsuba_xml(text, params={"w": "70"}).scene.camera
+    assert (cam.width, cam.height) == (70, 70)
+
+
+def test_clip_planes_other_than_mitsubas_defaults_are_warnings_naming_where():
+    """QA sweep: near_clip / far_clip were ignored silently (m3: near_clip 4 hides Mitsuba's light,
+    tolfarm drew it). Mitsuba 3.9.1's defaults: near_clip() 0.01, far_clip() 10000."""
+    text = SENSOR.format(axis="x", shapes='<shape type="cube"/>').replace(
+        '<float name="fov" value="50"/>', '<float name="fov" value="50"/><float name="near_clip" value="4"/>'
+        '<float name="far_clip" value="10000"/>')
+    warnings = from_mitsuba_xml(text).warnings
+    assert len(warnings) == 1  # far_clip 10000 is Mitsuba's default: nothing to say
+    assert warnings[0].startswith("line 3: near_clip 4 is ignored: tolfarm's camera rays start at the "
+                                  "camera and are not clipped"), warnings
+    d = cornell_dict()
+    d["sensor"]["near_clip"], d["sensor"]["far_clip"] = 0.01, 50.0
+    found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
+    assert "far_clip 50 is ignored" in found["sensor.far_clip"] and "sensor.near_clip" not in found
+
+
+def test_a_scaled_sensor_and_no_integrator_are_warnings_naming_where():
+    """QA sweep: a scaled sensor to_world was accepted silently although Mitsuba 3.9.1 refuses it
+    ("Scale factors in the camera-to-world transformation are not allowed!": a scale of 1.0005 is
+    refused, 1.0001 is not), and a scene with no integrator rendered though mi.render refuses it."""
+    scaled = SENSOR.format(axis="x", shapes='<shape type="cube"/>').replace(
+        '</transform>', '<scale value="1.0005"/></transform>', 1)
+    warnings = from_mitsuba_xml(scaled).warnings
+    assert len(warnings) == 1 and warnings[0].startswith("line 4: the sensor's to_world scales by 1.0005: "
+                                                         "Mitsuba refuses this"), warnings
+    assert "tolfarm uses its rotation and position" in warnings[0]
+    assert not from_mitsuba_xml(scaled.replace("1.0005", "1.0001")).warnings  # Mitsuba takes this one
+    d = cornell_dict()
+    del d["integrator"]
+    d["sensor"]["to_world"] = (np.asarray(d["sensor"]["to_world"]) @ np.diag([2.0, 2, 2, 1])).tolist()
+    found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
+    assert "the sensor's to_world scales by 2" in found["sensor.to_world"]
+    assert "the scene has no integrator" in found["(document)"]
+
+
+PANEL_VN_INVERTED = b"""# qa6/panel_vninv.obj: wound to face +z, its normals say -z
+v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nvn 0 0 -1\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"""
+
+
+def panel_ply_with_normals() -> bytes:  # qa6/panel_vn.ply: wound to face +z, normals +z
+    import trimesh
+
+    mesh = trimesh.Trimesh([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], [[0, 1, 2], [0, 2, 3]],
+                           vertex_normals=np.tile([0.0, 0.0, 1.0], (4, 1)), process=False)
+    return trimesh.exchange.ply.export_ply(mesh, vertex_normal=True)
+
+
+@pytest.mark.parametrize("file, mirror, flip, face_normals, front_z", [
+    # Mitsuba 3.9.1 (scalar_rgb): si.sh_frame.n of a ray down -z at the panel, for each of these
+    ("panel.obj", False, False, False, +1), ("panel.obj", True, False, False, -1),  # no normals: winding
+    ("panel_vninv.obj", False, False, False, -1), ("panel_vninv.obj", True, False, False, -1),
+    ("panel_vninv.obj", False, True, False, +1), ("panel_vninv.obj", True, True, False, +1),
+    ("panel_vninv.obj", False, False, True, +1),  # face_normals: Mitsuba drops the file's normals
+    ("panel_vn.ply", True, False, False, +1), ("panel_vn.ply", True, True, False, -1),
+    ("panel_vn.ply", True, False, True, -1)])
+def test_obj_and_ply_vertex_normals_decide_the_front_side(file, mirror, flip, face_normals, front_z):
+    """QA sweep: the front of a mesh with vertex normals was its (transformed) winding; Mitsuba's is
+    where the normals point (mapped by to_world's inverse transpose; a mirror turns the winding, not
+    them), so an emitting panel lit the wrong side (s12b, s12d, s13b: 95% of pixels |z|>4)."""
+    meshes = {"panel.obj": QUAD_OBJ.replace(b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0",
+                                            b"v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0"),
+              "panel_vninv.obj": PANEL_VN_INVERTED, "panel_vn.ply": panel_ply_with_normals()}
+    shape = (f'<shape type="{file[-3:]}"><string name="filename" value="{file}"/>'
+             f'<boolean name="flip_normals" value="{str(flip).lower()}"/>'
+             f'<boolean name="face_normals" value="{str(face_normals).lower()}"/>'
+             + ('<transform name="to_world"><scale x="-1"/></transform>' if mirror else "") + "</shape>")
+    tris = triangles(from_mitsuba_xml(SENSOR.format(axis="x", shapes=shape), meshes=meshes).scene.shapes[0])
+    winding = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    assert np.all(np.sign(winding[:, 2]) == front_z), winding
+
+
+TETRA_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+
+
+def test_a_mesh_mitsuba_shades_smoothly_is_a_warning_unless_face_normals():
+    """QA sweep: Mitsuba 3.9.1 interpolates vertex normals over an OBJ/PLY (its own when the file has
+    none) unless face_normals is true; tolfarm shades flat, so a curved mesh differed silently (s12,
+    s13: 2-3% of pixels |z|>4; s12e, s13c with face_normals=true: 0.05%). A flat mesh looks the same."""
+    shapes = ('<shape type="obj" id="tetra"><string name="filename" value="t.obj"/></shape>\n'
+              '<shape type="obj"><string name="filename" value="t.obj"/>'
+              '<boolean name="face_normals" value="true"/></shape>\n'
+              '<shape type="obj"><string name="filename" value="quad.obj"/>'
+              '<transform name="to_world"><rotate x="1" angle="30"/></transform></shape>')
+    warnings = from_mitsuba_xml(SENSOR.format(axis="x", shapes=shapes),
+                                meshes={"t.obj": TETRA_OBJ, "quad.obj": QUAD_OBJ}).warnings
+    assert warnings == ("line 8: the obj shape 'tetra' ('t.obj') is not flat: Mitsuba shades it smoothly "
+                        "with its own vertex normals, tolfarm with flat faces; set <boolean "
+                        'name="face_normals" value="true"/> for the same image in both',)
+    d = cornell_dict()
+    d["tetra"] = {"type": "obj", "filename": "t.obj"}
+    found = {w.split(":")[0]: w for w in from_mitsuba_dict(d, meshes={"t.obj": TETRA_OBJ}).warnings}
+    assert "set 'face_normals' to true" in found["tetra"]
