@@ -7,7 +7,7 @@ noise and the pixel filter):
   sensor    `perspective`: `to_world` (look-at or any rigid/uniformly scaled matrix), `fov` +
             `fov_axis` (x, y, diagonal, smaller, larger) or `focal_length` (35 mm film, diagonal);
             `near_clip`, `far_clip`, `focus_distance` accepted and ignored (rays start at the camera;
-            a warning for clip planes other than Mitsuba's defaults); a uniformly scaled to_world
+            a warning for a clip plane that cuts the geometry); a uniformly scaled to_world
             is used for its rotation and position, with a warning (Mitsuba refuses it)
   film      `hdrfilm` `width`/`height`; its `rfilter` becomes a box filter (a warning unless `box`)
   sampler   any: tolfarm draws its own samples
@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from renderer.geometry import check_renderable
+from renderer.geometry import check_renderable, shape_triangles
 from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh_normals, transformed
 from renderer.scene import Scene, SceneError, SceneLimits, load_scene
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
@@ -96,6 +96,7 @@ class _Converter:
     warnings: list[str] = field(default_factory=list)
     used: list[str] = field(default_factory=list)
     triangles: int = 0
+    clips: list[tuple[str, float, float, str]] = field(default_factory=list)  # (name, value, default, where)
 
     # -- properties ----------------------------------------------------------------------------
     def only(self, node: Node, allowed: set[str]) -> None:
@@ -200,21 +201,19 @@ class _Converter:
         # Mitsuba's image right is camera -x; tolfarm's is cross(forward, up): a mirror cannot be drawn
         if np.dot(-a[:, 0], np.cross(forward, up)) <= 0.0:
             raise _Refused(sensor.props["to_world"].where, "the sensor's to_world mirrors the image")
-        self.clip_warnings(sensor)
+        self.clip_planes(sensor)
         tan_v = self.tan_half_vertical(sensor, width, height)
         position = m[:3, 3]
         return {"position": position.tolist(), "look_at": (position + forward).tolist(), "up": up.tolist(),
                 "vfov_deg": math.degrees(2.0 * math.atan(tan_v)), "width": width, "height": height}
 
-    def clip_warnings(self, sensor: Node) -> None:
-        """near_clip / far_clip other than Mitsuba's defaults change Mitsuba's image (what is nearer
-        or farther is not seen) but not tolfarm's, which has no clipping planes: say so."""
-        for name, default, side in (("near_clip", 1e-2, "nearer"), ("far_clip", 1e4, "farther")):
+    def clip_planes(self, sensor: Node) -> None:
+        """Keep near_clip / far_clip other than Mitsuba's defaults (clip_warnings, once the
+        geometry is known)."""
+        for name, default in (("near_clip", 1e-2), ("far_clip", 1e4)):
             if name in sensor.props and float(self.number(sensor, name)) != default:
                 v = sensor.props[name]
-                self.warnings.append(f"{v.where}: {name} {float(v.value):g} is ignored: tolfarm's camera rays "
-                                     f"start at the camera and are not clipped, so what is {side} than "
-                                     f"{float(v.value):g} is drawn here and not by Mitsuba (default {default:g})")
+                self.clips.append((name, float(v.value), default, v.where))
 
     def tan_half_vertical(self, sensor: Node, width: int, height: int) -> float:
         """tan(vertical fov / 2) from Mitsuba's fov + fov_axis (or focal_length, diagonal)."""
@@ -455,7 +454,35 @@ def _convert(root: Node, meshes: Mapping[str, bytes], limits: SceneLimits, form:
         doc = conv.scene(root)
     except _Refused as exc:
         raise SceneError([(exc.where, exc.msg)]) from None
-    return Imported(load_scene(doc, limits), tuple(conv.warnings), tuple(conv.used))
+    scene = load_scene(doc, limits)
+    return Imported(scene, tuple(conv.warnings) + tuple(clip_warnings(scene, conv.clips)), tuple(conv.used))
+
+
+def clip_warnings(scene: Scene, clips: list[tuple[str, float, float, str]]) -> list[str]:
+    """A warning for each clip plane that cuts the scene's geometry: Mitsuba's rays start at depth
+    near_clip and end at far_clip (depth along the view axis), so it does not see what is nearer
+    or farther; tolfarm, which has no clipping planes, draws it. A triangle's depths lie between
+    its corners'. A plane that cuts nothing changes nothing (Mitsuba's Cornell box sets near 0.001
+    and far 100 around a box 2.9-4.9 deep)."""
+    if not clips or not scene.shapes:
+        return []
+    cam = scene.camera
+    pos = np.asarray(cam.position, np.float64)
+    with np.errstate(all="ignore"):  # a shape beyond the size limit (refused next) overflows here
+        forward = np.asarray(cam.look_at, np.float64) - pos
+        forward = forward / np.linalg.norm(forward)
+        depth = (np.concatenate([shape_triangles(s).reshape(-1, 3) for s in scene.shapes]) - pos) @ forward
+        nearest, farthest = float(depth.min()), float(depth.max())
+    if not (np.isfinite(nearest) and np.isfinite(farthest)):
+        return []
+    out = []
+    for name, value, default, where in clips:
+        if value > nearest if name == "near_clip" else value < farthest:
+            side = "nearer" if name == "near_clip" else "farther"
+            out.append(f"{where}: {name} {value:g} is ignored: tolfarm's camera rays start at the camera and are "
+                       f"not clipped, so the geometry {side} than {value:g} (it lies {nearest:.3g} to "
+                       f"{farthest:.3g} deep) is drawn here and not by Mitsuba (default {default:g})")
+    return out
 
 
 def from_mitsuba_xml(text: str | bytes, meshes: Mapping[str, bytes] | None = None,

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import example_doc
 
 from renderer.budget import Tolerance
 from renderer.emitter_edges import edge_moments, floors_on, outline_pixels

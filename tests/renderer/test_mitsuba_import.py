@@ -57,8 +57,8 @@ def test_mitsuba_cornell_dict_is_the_example_cornell_box():
     assert_same_scene(imported.scene, load_scene(ROOT / "examples" / "cornell.json"))
     # the built-in's gaussian pixel filter becomes tolfarm's box filter, and the user is told
     assert "rfilter 'gaussian' (sensor.film.rfilter)" in imported.warnings[0]
-    # ... and its clip planes (near 0.001, far 100), which tolfarm does not have
-    assert [w.split(":")[0] for w in imported.warnings[1:]] == ["sensor.near_clip", "sensor.far_clip"]
+    # ... and nothing of its clip planes (near 0.001, far 100), which cut nothing of the box
+    assert len(imported.warnings) == 1, imported.warnings
 
 
 def test_mitsuba_cornell_xml_equals_the_dict_and_renders_to_the_reference():
@@ -351,16 +351,20 @@ def test_clip_planes_other_than_mitsubas_defaults_are_warnings_naming_where():
     """QA sweep: near_clip / far_clip were ignored silently (m3: near_clip 4 hides Mitsuba's light,
     tolfarm drew it). Mitsuba 3.9.1's defaults: near_clip() 0.01, far_clip() 10000."""
     text = SENSOR.format(axis="x", shapes='<shape type="cube"/>').replace(
-        '<float name="fov" value="50"/>', '<float name="fov" value="50"/><float name="near_clip" value="4"/>'
+        '<float name="fov" value="50"/>', '<float name="fov" value="50"/><float name="near_clip" value="4.5"/>'
         '<float name="far_clip" value="10000"/>')
     warnings = from_mitsuba_xml(text).warnings
     assert len(warnings) == 1  # far_clip 10000 is Mitsuba's default: nothing to say
-    assert warnings[0].startswith("line 3: near_clip 4 is ignored: tolfarm's camera rays start at the "
+    # the cube's corners lie 4.03 to 6.91 deep from the camera: 4.5 cuts its front
+    assert warnings[0].startswith("line 3: near_clip 4.5 is ignored: tolfarm's camera rays start at the "
                                   "camera and are not clipped"), warnings
-    d = cornell_dict()
-    d["sensor"]["near_clip"], d["sensor"]["far_clip"] = 0.01, 50.0
+    assert not from_mitsuba_xml(text.replace('value="4.5"', 'value="4"')).warnings  # cuts nothing
+    d = cornell_dict()  # the box is 2.9 to 4.9 deep from its camera
+    d["sensor"]["near_clip"], d["sensor"]["far_clip"] = 0.01, 4.0
     found = {w.split(":")[0]: w for w in from_mitsuba_dict(d).warnings}
-    assert "far_clip 50 is ignored" in found["sensor.far_clip"] and "sensor.near_clip" not in found
+    assert "far_clip 4 is ignored" in found["sensor.far_clip"] and "sensor.near_clip" not in found
+    d["sensor"]["near_clip"], d["sensor"]["far_clip"] = 2.0, 5.5  # planes that cut nothing: nothing to say
+    assert not [w for w in from_mitsuba_dict(d).warnings if "_clip" in w]
 
 
 def test_a_scaled_sensor_and_no_integrator_are_warnings_naming_where():
