@@ -36,7 +36,7 @@ import numpy as np
 from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
 from .cut_kernels import cut_pieces
-from .emitter_edges import EdgeMoments, floors_on
+from .emitter_edges import EDGE_SAMPLES, EdgeMoments, floors_on
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .rates import RateSettings
 from . import sparse_pilot as sparse
@@ -185,7 +185,12 @@ def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, j
                         job.pooling)
     if floors is not None:
         v, m = floors
-        stats = replace(stats, V0=np.maximum(stats.V0, v), I=np.maximum(stats.I, m),
+        # where the outline's rays set V_0 it rests on their EDGE_SAMPLES samples, not on the
+        # pilot's few: the Jensen factor for the pilot's dof (up to 2) doubled N there (the QA
+        # sweep's pixel_absolute edges: mean (error / target)^2 0.3-0.6 on the sized pixels)
+        dof = None if stats.dof is None else np.where(v > stats.V0, np.maximum(stats.dof, EDGE_SAMPLES - 1.0),
+                                                      stats.dof)
+        stats = replace(stats, V0=np.maximum(stats.V0, v), I=np.maximum(stats.I, m), dof=dof,
                         I_low=None if stats.I_low is None else np.maximum(stats.I_low, m))
     L = choose_levels(stats) if job.model_levels else stats.levels
     stats = stats.lumped(L)
