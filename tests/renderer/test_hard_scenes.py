@@ -193,7 +193,8 @@ def test_a_floor_scaled_with_the_scene_renders_the_same_job_at_any_scale(mode, v
         return compile_scene(load_scene(doc))
 
     tol = Tolerance(mode=mode, value=value)
-    base = render_to_tolerance(scene(1.0), JobSettings(tolerance=tol), seed=3)
+    # with_floor(0.1): relmse_eps 0.1^2, a rounding off the default's 1e-2, as 102.4^2 is off 1e-2 * 2^20
+    base = render_to_tolerance(scene(1.0), JobSettings(tolerance=tol, budget=BudgetSettings.with_floor(0.1)), seed=3)
     bright = scene(k)
     scaled = render_to_tolerance(bright, JobSettings(tolerance=tol, budget=BudgetSettings.with_floor(0.1 * k)),
                                  seed=3)
