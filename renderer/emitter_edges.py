@@ -36,6 +36,11 @@ from .tracer import TraceSettings
 # all of them with probability 0.99^512 = 0.6% (at 128 it was 28%, and the plan missed it in 3 of 6
 # seeds); the outline is a small share of the image (the Cornell box at 128^2: 173 pixels, 4.6 ms)
 EDGE_SAMPLES = 512
+# ... but at most this many rays per pixel of the image in all: an emitting mesh across the view
+# (an emissive heightfield, a wall of small lights) has an outline everywhere, and 512 rays a pixel
+# would cost ~40 pilot samples' worth; there each outline pixel gets fewer (at least MIN_SAMPLES)
+IMAGE_RAYS_PER_PIXEL = 16
+MIN_SAMPLES = 16
 STREAM_EDGES = 2  # independent of the final (0) and pilot (1) samples of the same indices
 TASK_PIXELS = 256  # outline pixels per task (~33k rays: several tasks per core)
 
@@ -76,6 +81,8 @@ def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
     px = outline_pixels(scene)
     if px.size == 0:
         return None
+    n = int(scene.camera.width) * int(scene.camera.height)
+    samples = int(min(samples, max(MIN_SAMPLES, IMAGE_RAYS_PER_PIXEL * n // px.size)))
     tasks = [Task(px[a:a + TASK_PIXELS], np.zeros(min(TASK_PIXELS, px.size - a), np.int64),
                   np.full(min(TASK_PIXELS, px.size - a), samples, np.int64), None, stream=STREAM_EDGES)
              for a in range(0, px.size, TASK_PIXELS)]
@@ -85,14 +92,16 @@ def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
                        samples=samples)
 
 
-def floors_on(edges: EdgeMoments | None, n: int, cell: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(V_0 floor, I floor), each (n,), on the plan's grid of n cells: pixels (cell None), or the
-    sparse round's blocks, cell (width * height,) int64 the block of every pixel, a block taking
-    the largest of its pixels' (its plan is every one of its pixels' plan). None without edges."""
+def floors_on(edges: EdgeMoments | None, n: int,
+              cell: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(V_0 floor, I floor, the floors' degrees of freedom), the floors (n,) on the plan's grid of
+    n cells: pixels (cell None), or the sparse round's blocks, cell (width * height,) int64 the
+    block of every pixel, a block taking the largest of its pixels' (its plan is every one of its
+    pixels' plan). None without edges."""
     if edges is None:
         return None
     at = edges.pixels if cell is None else np.asarray(cell, np.int64)[edges.pixels]
     v, m = np.zeros(n), np.zeros(n)
     np.maximum.at(v, at, edges.var)
     np.maximum.at(m, at, edges.mean)
-    return v, m
+    return v, m, float(edges.samples - 1)

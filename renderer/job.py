@@ -36,7 +36,7 @@ import numpy as np
 from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
 from .cut_kernels import cut_pieces
-from .emitter_edges import EDGE_SAMPLES, EdgeMoments, floors_on
+from .emitter_edges import EdgeMoments, floors_on
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .rates import RateSettings
 from . import sparse_pilot as sparse
@@ -179,17 +179,16 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
                floors: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[LevelStats, Plan, int]:
     """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
-    floors: (V_0, I) floors (n,) from the emitter outlines (renderer.emitter_edges.floors_on)."""
+    floors: (V_0 floor, I floor, their dof) from the emitter outlines (renderer.emitter_edges.floors_on)."""
     pixels = np.arange(width * height, dtype=np.int64)
     stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
                         job.pooling)
     if floors is not None:
-        v, m = floors
-        # where the outline's rays set V_0 it rests on their EDGE_SAMPLES samples, not on the
-        # pilot's few: the Jensen factor for the pilot's dof (up to 2) doubled N there (the QA
-        # sweep's pixel_absolute edges: mean (error / target)^2 0.3-0.6 on the sized pixels)
-        dof = None if stats.dof is None else np.where(v > stats.V0, np.maximum(stats.dof, EDGE_SAMPLES - 1.0),
-                                                      stats.dof)
+        v, m, nu = floors
+        # where the outline's rays set V_0 it rests on their samples (512), not on the pilot's
+        # few: the Jensen factor for the pilot's dof (up to 2) doubled N there (the QA sweep's
+        # pixel_absolute edges: mean (error / target)^2 0.3-0.6 on the sized pixels)
+        dof = None if stats.dof is None else np.where(v > stats.V0, np.maximum(stats.dof, nu), stats.dof)
         stats = replace(stats, V0=np.maximum(stats.V0, v), I=np.maximum(stats.I, m), dof=dof,
                         I_low=None if stats.I_low is None else np.maximum(stats.I_low, m))
     L = choose_levels(stats) if job.model_levels else stats.levels

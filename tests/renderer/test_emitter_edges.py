@@ -73,9 +73,9 @@ def test_floors_on_blocks_take_the_largest_of_their_pixels():
     from renderer.emitter_edges import EdgeMoments
     e = EdgeMoments(pixels=np.array([0, 1, 5]), mean=np.array([1.0, 3.0, 2.0]), var=np.array([4.0, 1.0, 9.0]),
                     samples=8)
-    v, m = floors_on(e, 6)
-    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [1, 3, 0, 0, 0, 2]
-    v, m = floors_on(e, 2, cell=np.array([0, 0, 0, 1, 1, 1]))
+    v, m, nu = floors_on(e, 6)
+    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [1, 3, 0, 0, 0, 2] and nu == 7
+    v, m, _ = floors_on(e, 2, cell=np.array([0, 0, 0, 1, 1, 1]))
     assert v.tolist() == [4, 9] and m.tolist() == [3, 2]
     assert floors_on(None, 4) is None
 
@@ -116,3 +116,19 @@ def test_a_light_on_a_hundredth_of_a_pixel_gets_the_samples_it_needs_in_every_se
         without.append(int(schedule(sums, tree, W, H, job).plan.N[light]))
     assert with_edges == [n_max] * 6, with_edges
     assert min(without) < n_max // 100, without  # the pilot alone: the point of the outline pass
+
+
+def test_an_outline_across_the_whole_view_gets_fewer_rays_each():
+    """A wall of small lights: every pixel is on an outline. 512 rays each would be ~40 pilot
+    samples' worth; the pass keeps to IMAGE_RAYS_PER_PIXEL rays per image pixel in all."""
+    from renderer.emitter_edges import IMAGE_RAYS_PER_PIXEL, MIN_SAMPLES
+    shapes = [{"type": "quad", "corner": [-2 + 0.25 * i, -2 + 0.25 * j, 0], "edge_u": [0.2, 0, 0],
+               "edge_v": [0, 0.2, 0], "material": "light"} for i in range(16) for j in range(16)]
+    doc = {"camera": {"position": [0, 0, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "vfov_deg": 60,
+                      "width": 32, "height": 32},
+           "materials": {"light": {"albedo": [0, 0, 0], "emission": [1, 1, 1]}}, "shapes": shapes}
+    scene = compile_scene(load_scene(doc))
+    e = edge_moments(scene, seed=1)
+    assert e.pixels.size > 0.9 * 32 * 32
+    assert MIN_SAMPLES <= e.samples <= IMAGE_RAYS_PER_PIXEL * 32 * 32 // e.pixels.size
+    assert np.all(np.isfinite(e.var)) and e.var.max() > 0
