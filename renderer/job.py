@@ -155,6 +155,7 @@ class Schedule:
     levels: int  # L, rate levels the final stage uses
     I: np.ndarray  # (n,) the plan's pixel values (stats.I per pixel; a block's for its pixels)
     pilot_rounds: int = 1  # rounds the adaptive pilot took (more_pilot)
+    edges: EdgeMoments | None = None  # the emitter outlines' rays whose floors the plan took
 
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
@@ -170,10 +171,10 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
         floors = floors_on(edges, cols * rows, sparse.block_of(width, height))
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
-                        I=stats.I[sparse.block_of(width, height)], pilot_rounds=1)
+                        I=stats.I[sparse.block_of(width, height)], pilot_rounds=1, edges=edges)
     stats, plan_, L = _plan_grid(samples, pilot, width, height, job, floors_on(edges, width * height))
     rounds = pilot_rounds(pilot_spp_of(samples), job) + int(sparse_first(job, width, height))
-    return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds)
+    return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds, edges=edges)
 
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
@@ -337,9 +338,9 @@ def assemble(final: SampleSums, sched: Schedule, job: JobSettings, width: int, h
 
 
 def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times: dict[str, float],
-            verdict: Verdict | None = None, edges: EdgeMoments | None = None) -> dict:
+            verdict: Verdict | None = None) -> dict:
     """JSON-ready numbers of a job: predictions, rays per stage, clamps, time per stage (s)."""
-    p = sched.plan
+    p, edges = sched.plan, sched.edges
     sparse_round = is_sparse(pilot, p.N.size)
     # hits over the rows holding samples, so that the sparse round's compact sums (the local
     # render's) and its image-order ones (the farm's) add the same numbers in the same order

@@ -84,4 +84,4 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     out = assemble(fsums, sched, job, W, H)
     times = {**dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3))), "total": time.perf_counter() - t0}
     return LocalResult(out=out, schedule=sched, pilot=psums, final=fsums, verdict=verdict,
-                       summary=summary(sched, psums, fsums, times, verdict, edges))
+                       summary=summary(sched, psums, fsums, times, verdict))

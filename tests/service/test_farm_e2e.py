@@ -258,7 +258,7 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
 
         summary = c.get(urls["summary"]).json()
         plan = summary["plan"]
-        for k in ("tolerance", "levels", "pilot", "final_predicted", "final", "clamps", "rates"):
+        for k in ("tolerance", "levels", "pilot", "edges", "final_predicted", "final", "clamps", "rates"):
             assert plan[k] == local.summary[k], k
         assert summary["rays"]["total"] == st["progress"]["pilot"]["rays_done"] + final["rays_done"]
         assert final["rays_done"] == local.summary["final"]["rays"]
