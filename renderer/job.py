@@ -44,7 +44,7 @@ from .sparse_pilot import is_sparse
 from .pilot_rounds import may_take_two_rounds, pilot_hits, pilot_rounds, pilot_spp_of, sparse_first
 from .tasks import Task, longest_first, tile_order
 from .tracer import STREAM_FINAL
-from .reallocate import first_round, measured_var_sample, reallocate, resize_pixels
+from .reallocate import first_round, measured_relmse, measured_var_sample, reallocate, resize_pixels
 from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
 
 @dataclass(frozen=True)
@@ -273,8 +273,15 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     weight = error_weights(I, plan, job.tolerance, job.budget,
                            value.mean(axis=1) if job.tolerance.mode == "pixel_relative" else None)
     if not two_rounds(plan, job):
+        # an image_relmse pixel's relMSE measured across its halves (reallocate.measured_relmse),
+        # as the second round measures it: its variance and its value from the same few samples
+        # are correlated (one bright sample raises both), and the one-round figure read low: at
+        # ~6-9 samples a pixel the QA sweep's corridor measured 0.95-1.18 of its prediction where
+        # the reference's values gave 1.18-1.54, and the job reached 1.39x its tolerance
+        measured = None if eps is None else \
+            measured_relmse(final, pilot, value, eps, held) / np.maximum(final.count, 1)
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
-                      relmse_eps=eps, value_rgb=value)
+                      relmse_eps=eps, value_rgb=value, measured=measured)
     first = final_samples(plan, job)
     if job.tolerance.mode == "pixel_relative":
         extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)

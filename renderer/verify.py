@@ -182,12 +182,14 @@ def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | No
 
 def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
            budget: BudgetSettings, settings: VerifySettings = VerifySettings(),
-           relmse_eps: float | None = None, value_rgb: np.ndarray | None = None) -> Verdict:
+           relmse_eps: float | None = None, value_rgb: np.ndarray | None = None,
+           measured: np.ndarray | None = None) -> Verdict:
     """The top-up of each pixel from the final stage's merged sums (n pixels, image order).
 
     weight: error_weights(...) (n,); target: target_figure(...); relmse_eps: measure the relMSE
     per channel with this epsilon (image_relmse), None for the scalar (pixel modes); value_rgb:
-    (n, 3) the per-channel values its weights use (pixel_values). Pure,
+    (n, 3) the per-channel values its weights use (pixel_values); measured: (n,) each pixel's
+    measured share from its own samples alone if given (else measured_terms). Pure,
     deterministic: the farm's verification task and the local renderer get the same extra
     counts from the same sums."""
     n = plan.N.shape[0]
@@ -199,7 +201,7 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     m = int(measurable.sum())
     if m < settings.min_pixels:
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
-    meas = np.where(measurable, measured_terms(final, e, relmse_eps, value_rgb), 0.0)
+    meas = np.where(measurable, measured_terms(final, e, relmse_eps, value_rgb) if measured is None else measured, 0.0)
     pred = np.where(measurable, e * plan.var_pixel, 0.0)
     M, P = float(meas.sum()), float(pred.sum())
     predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone

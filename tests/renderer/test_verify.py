@@ -253,3 +253,27 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
             assert v.extra[p] == base.extra[p], (p, f)
             moved += int(not np.array_equal(v.extra, base.extra))
     assert moved > 0  # the perturbations do reach the other pixels' counts
+
+
+def test_the_one_round_image_relmse_figure_measured_across_halves_reads_true_on_heavy_tails():
+    """A pixel's variance and its value from the same few heavy-tailed samples are correlated (one
+    bright sample raises both), so the relMSE from its own samples reads low; measured across its
+    halves (reallocate.measured_relmse, which renderer.job.check hands the one-round round since
+    session 28) it reads much nearer the plan's true ratio, 1 (the cap on its over-reading,
+    CROSS_CAP, keeps it a little under on lognormal tails). 6 samples a pixel (3 a half), a plan
+    that predicts the true variance; seeds 0-7: own 0.50-0.52, halves 0.87-0.92."""
+    from renderer.reallocate import measured_relmse
+
+    rng = np.random.default_rng(11)
+    n, k, eps = 4000, 6, 1e-2
+    mu = np.linspace(0.05, 1.0, n)
+    sums = sums_of(heavy(rng, mu, k))
+    plan = make_plan(np.full(n, k), mu ** 2 * SIGMA2 / k)
+    weight = 1.0 / (mu ** 2 + eps)
+    target = float(np.mean(weight * plan.var_pixel))
+    value = sums.image()
+    own = verify(sums, plan, weight, target, BudgetSettings(), relmse_eps=eps, value_rgb=value)
+    cross = measured_relmse(sums, SampleSums.zeros(n), value, eps) / k
+    halves = verify(sums, plan, weight, target, BudgetSettings(), relmse_eps=eps, value_rgb=value, measured=cross)
+    assert own.ratio < 0.6, own.ratio
+    assert 0.8 < halves.ratio < 1.2, halves.ratio
