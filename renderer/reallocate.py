@@ -49,9 +49,10 @@ TOPUP_SEED = 0x70BB0E
 
 def first_round(N: np.ndarray, share: float) -> np.ndarray:
     """N1 (n,) int64: the first round's camera samples, about share x N (stochastic rounding),
-    at least min(N, 2) so that every pixel with a plan has a variance of its own to show."""
+    at least min(N, FIRST_LEAST), so that a pixel's relMSE can be measured across its halves."""
     out = np.empty(N.shape[0], np.int64)
-    first_round_into(np.ascontiguousarray(N, np.int64), float(share), fixed_uniforms(FIRST_SEED, N.shape[0]), out)
+    first_round_into(np.ascontiguousarray(N, np.int64), float(share), FIRST_LEAST,
+                     fixed_uniforms(FIRST_SEED, N.shape[0]), out)
     return out
 
 
@@ -133,6 +134,14 @@ MIN_HALF = 3
 # the other half missed a rare sample (its value ~0; 8 samples of a spike 1 in 10: 82x the truth
 # uncapped, 1.08x capped; lognormal(0, 1) 1.85x / 1.02x; exponential 1.74x / 1.40x)
 CROSS_CAP = 2.0
+# A first round gives a pixel at least min(N, this) samples: enough for MIN_HALF in each half.
+# With 2 (the rule before session 28) a plan of ~9 samples a pixel left most pixels 4-5 in the
+# first round, measured on their own samples, which read low (the QA sweep's untuned scenes,
+# image_relmse at ~7-11 samples a pixel, 6 seeds: tiny light 1.39x the tolerance -> 1.06x, 25
+# small lights 1.26 -> 1.04, window 1.18 -> 1.09, coloured room without NEE 1.26 -> 1.12, time x
+# achieved error 3-11% lower); on the report's scenes (Cornell 4e-3 / 2e-3, radiosity box 4e-3,
+# gap_room 2e-3, mountains 2e-4 / 4e-4 at 128^2) time x achieved error within -0.5% .. +2%
+FIRST_LEAST = 2 * MIN_HALF
 
 
 def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray, eps: float,

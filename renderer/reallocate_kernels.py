@@ -115,15 +115,15 @@ def estimates_into(u, pred, ok, width, height, offsets, out):
 
 
 @njit(cache=True, nogil=True)
-def first_round_into(N, share, u, out):
+def first_round_into(N, share, least, u, out):
     """out (n,) int64 = renderer.reallocate.first_round's numpy expression, element for element:
-    floor(share N + u) within [min(N, 2), N] where N > 0, else 0 (one pass; the numpy
+    floor(share N + u) within [min(N, least), N] where N > 0, else 0 (one pass; the numpy
     expression's six whole-image temporaries took ~13 ms at 1024^2)."""
     for i in range(N.shape[0]):
         n = N[i]
         if n > 0:
             v = np.floor(share * float(n) + u[i])
-            v = max(v, float(min(n, 2)))
+            v = max(v, float(min(n, least)))
             out[i] = np.int64(min(v, float(n)))
         else:
             out[i] = 0

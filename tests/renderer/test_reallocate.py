@@ -45,10 +45,14 @@ def second_round(x: np.ndarray, mu: np.ndarray, plan, target: float, max_factor:
                       target, BudgetSettings(), max_factor)
 
 
-def test_first_round_is_about_a_share_and_at_least_two_samples():
-    N = np.array([0, 1, 2, 3, 10, 101, 1000])
+def test_first_round_is_about_a_share_and_enough_for_both_halves():
+    from renderer.reallocate import FIRST_LEAST, MIN_HALF
+
+    assert FIRST_LEAST == 2 * MIN_HALF
+    N = np.array([0, 1, 2, 3, 7, 10, 101, 1000])
     n1 = first_round(N, 0.5)
-    assert n1.dtype == np.int64 and n1[0] == 0 and n1[1] == 1 and n1[2] == 2 and (n1 <= N).all()
+    assert n1.dtype == np.int64 and n1[0] == 0 and n1[1] == 1 and n1[2] == 2 and n1[3] == 3 and (n1 <= N).all()
+    assert n1[4] == 6 and n1[5] >= 6  # at least FIRST_LEAST where the plan has that many
     assert abs(int(n1[-1]) - 500) <= 1 and abs(int(n1[-2]) - 50) <= 1
     assert np.array_equal(first_round(N, 0.5), n1)  # a fixed sequence: the same in every process
     assert np.array_equal(first_round(N, 1.0), N)
@@ -69,7 +73,7 @@ def test_the_rounding_kernels_give_the_numpy_expressions_bytes():
     for share in (0.5, 0.3, 1.0):
         u = fixed_uniforms(FIRST_SEED, n)
         n1 = np.floor(share * N + u)
-        want = np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 2)), N), 0).astype(np.int64)
+        want = np.where(N > 0, np.minimum(np.maximum(n1, np.minimum(N, 6)), N), 0).astype(np.int64)
         assert first_round(N, share).tobytes() == want.tobytes()
     N1 = first_round(N, 0.5)
     wanted = rng.lognormal(4.0, 1.5, n)

@@ -133,12 +133,13 @@ def test_final_tasks_are_queued_longest_predicted_first(r, store, scene_doc):
     assert Worker(r, block_ms=50).run(max_tasks=4 + 1) == 5  # the pilot tiles and the scheduling task
     queued = [f[b"task"].decode() for _, f in r.xrange(keys.stream(keys.PRIORITY_DEFAULT))]
     n = int(store.get(job).get("final_total"))
-    assert n > 3 and sorted(queued, key=lambda t: int(t[1:])) == [f"f{i}" for i in range(n)]
+    # all of them, or the queue window's first (the rest wait in the job's backlog, in order)
+    assert n > 3 and len(queued) == min(n, int(store.get(job).get("in_queue")))
     tasks = [TaskSpec.unpack(r.hget(keys.job_tasks(job), f"f{i}")) for i in range(n)]
     cost = unpack_arrays(r.hget(keys.job_plan(job), "cost"))["cost"]
     rays = [float(np.sum(t.sample_count * np.maximum(cost[t.pixels], 1))) for t in tasks]
-    assert queued == [f"f{i}" for i in longest_first(tasks, cost)]
-    assert [rays[int(t[1:])] for t in queued] == sorted(rays, reverse=True)
+    assert queued == [f"f{i}" for i in longest_first(tasks, cost)][:len(queued)]
+    assert [rays[int(t[1:])] for t in queued] == sorted(rays, reverse=True)[:len(queued)]
     assert rays[int(queued[0][1:])] > rays[int(queued[-1][1:])]
 
 
