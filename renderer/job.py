@@ -178,7 +178,7 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
 
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
-               floors: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[LevelStats, Plan, int]:
+               floors: tuple[np.ndarray, np.ndarray, float] | None = None) -> tuple[LevelStats, Plan, int]:
     """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
     floors: (V_0 floor, I floor, their dof) from the emitter outlines (renderer.emitter_edges.floors_on)."""
     pixels = np.arange(width * height, dtype=np.int64)
