@@ -92,9 +92,14 @@ def parse_mesh_normals(data: bytes, filename: str,
         raise MeshError(f"mesh file {filename!r}: a vertex is NaN or infinite")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(f"mesh file {filename!r}: a face indexes a vertex that does not exist")
-    if normals is not None and (normals.shape != vertices.shape or not np.isfinite(normals).all()):
-        raise MeshError(f"mesh file {filename!r}: its vertex normals are not one finite vector per vertex")
     return vertices, faces, normals
+
+
+def check_normals(normals: np.ndarray, vertices: np.ndarray, filename: str) -> None:
+    """MeshError unless `normals` are one finite vector per vertex: checked where they are used
+    (the Mitsuba importer's front sides), not where they are ignored (native scenes, face_normals)."""
+    if normals.shape != vertices.shape or not np.isfinite(normals).all():
+        raise MeshError(f"mesh file {filename!r}: its vertex normals are not one finite vector per vertex")
 
 
 def transformed(vertices: np.ndarray, faces: np.ndarray, matrix: np.ndarray | None,
@@ -120,6 +125,9 @@ def facing_normals(world: np.ndarray, faces: np.ndarray, normals: np.ndarray, ma
     normals), keeps Mitsuba's front. A face whose normals are perpendicular to it, or cancel, or
     that has no area, keeps its winding."""
     lin = matrix[:3, :3] / max(np.abs(matrix[:3, :3]).max(), 1e-300)  # direction only: no overflow
+    # unit normals first (zero ones stay zero): three of ~1e308 overflowed a face's sum to inf
+    size = np.abs(normals).max(axis=1, keepdims=True)
+    normals = np.where(size > 0, normals / np.where(size > 0, size, 1.0), 0.0)
     mapped = normals @ np.linalg.inv(lin)  # row vectors: n @ inv(A) == inv(A).T @ n
     mean = mapped[faces].sum(axis=1)
     tri = world[faces]

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from renderer.geometry import check_renderable, shape_triangles
-from renderer.meshes import MeshError, inline_mesh_files, mesh_shape, parse_mesh_normals, transformed
+from renderer.meshes import MeshError, check_normals, inline_mesh_files, mesh_shape, parse_mesh_normals, transformed
 from renderer.scene import Scene, SceneError, SceneLimits, load_scene
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
@@ -371,6 +371,11 @@ class _Converter:
                 self.warnings.append(f"{node.where}: the {node.type} shape {name!r} ({fname.value!r}) is not "
                                      f"flat: Mitsuba shades it smoothly with {said} vertex normals, tolfarm "
                                      f"with flat faces; set {setting} for the same image in both")
+            if normals is not None:  # used for the front sides: checked (not where they are dropped)
+                try:
+                    check_normals(normals, v, fname.value)
+                except MeshError as exc:
+                    raise _Refused(fname.where, str(exc)) from None
         else:
             raise _plugin_refused(node, "tessellate it into an OBJ or PLY mesh" if node.type in (
                 "sphere", "disk", "cylinder") else "")

@@ -443,3 +443,27 @@ def test_a_mesh_mitsuba_shades_smoothly_is_a_warning_unless_face_normals():
     d["tetra"] = {"type": "obj", "filename": "t.obj"}
     found = {w.split(":")[0]: w for w in from_mitsuba_dict(d, meshes={"t.obj": TETRA_OBJ}).warnings}
     assert "set 'face_normals' to true" in found["tetra"]
+
+
+def test_file_normals_are_checked_only_where_they_decide_the_front_side():
+    """A NaN vertex normal refuses an OBJ only where its normals are used (the Mitsuba importer,
+    face_normals false), not a native mesh_file (normals ignored) nor face_normals=true (dropped);
+    normals of ~1e308 still decide the side (their face sum overflowed to inf, a review)."""
+    from renderer.meshes import facing_normals, inline_mesh_files
+
+    obj = b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvn nan nan nan\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"
+    doc = {"camera": {"position": [0.5, 0.5, 3], "look_at": [0.5, 0.5, 0], "up": [0, 1, 0], "vfov_deg": 40,
+                      "width": 8, "height": 8},
+           "materials": {"m": {"albedo": [0.5, 0.5, 0.5], "emission": [1, 1, 1]}},
+           "shapes": [{"type": "mesh_file", "file": "q.obj", "material": "m"}]}
+    inline_mesh_files(doc, {"q.obj": obj})  # accepted
+    shape = ('<shape type="obj"><string name="filename" value="q.obj"/>{flag}'
+             '<emitter type="area"><rgb name="radiance" value="1 1 1"/></emitter></shape>')
+    text = SENSOR.format(axis="x", shapes=shape.format(flag='<boolean name="face_normals" value="true"/>'))
+    from_mitsuba_xml(text, meshes={"q.obj": obj})  # accepted
+    with pytest.raises(SceneError, match="its vertex normals are not one finite vector per vertex"):
+        from_mitsuba_xml(SENSOR.format(axis="x", shapes=shape.format(flag="")), meshes={"q.obj": obj})
+    world = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    faces = np.array([[0, 1, 2]])
+    down = np.full((3, 3), [1e308, 0.0, -1e308])  # the winding faces +z, the normals away (and x: inf * 0)
+    assert facing_normals(world, faces, down, np.eye(4)).tolist() == [[0, 2, 1]]
