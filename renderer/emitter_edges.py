@@ -41,6 +41,7 @@ EDGE_SAMPLES = 512
 # would cost ~40 pilot samples' worth; there each outline pixel gets fewer (at least MIN_SAMPLES)
 IMAGE_RAYS_PER_PIXEL = 16
 MIN_SAMPLES = 16
+LOW_Z = 3.0  # standard errors below the outline rays' mean that the I floor sits (floors_on)
 STREAM_EDGES = 2  # independent of the final (0) and pilot (1) samples of the same indices
 TASK_PIXELS = 256  # outline pixels per task (~33k rays: several tasks per core)
 
@@ -97,11 +98,17 @@ def floors_on(edges: EdgeMoments | None, n: int,
     """(V_0 floor, I floor, the floors' degrees of freedom), the floors (n,) on the plan's grid of
     n cells: pixels (cell None), or the sparse round's blocks, cell (width * height,) int64 the
     block of every pixel, a block taking the largest of its pixels' (its plan is every one of its
-    pixels' plan). None without edges."""
+    pixels' plan). None without edges.
+
+    The I floor is the mean less LOW_Z standard errors of it (at least 0): I_low is a low bound
+    on which a relative target rests, and a mean read high loosens that target by its square
+    (a review: a wall of 3600 lights, its outline pass capped at 16 rays a pixel, pixel_relative
+    0.2: mean (error / target)^2 1.06-1.68 on the 90-120 pixels whose floor came out high)."""
     if edges is None:
         return None
     at = edges.pixels if cell is None else np.asarray(cell, np.int64)[edges.pixels]
+    low = np.maximum(edges.mean - LOW_Z * np.sqrt(edges.var / max(edges.samples, 1)), 0.0)
     v, m = np.zeros(n), np.zeros(n)
     np.maximum.at(v, at, edges.var)
-    np.maximum.at(m, at, edges.mean)
+    np.maximum.at(m, at, low)
     return v, m, float(edges.samples - 1)

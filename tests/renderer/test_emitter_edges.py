@@ -71,12 +71,13 @@ def test_a_light_through_the_camera_plane_is_clipped_and_marks_what_is_in_front(
 
 def test_floors_on_blocks_take_the_largest_of_their_pixels():
     from renderer.emitter_edges import EdgeMoments
+    # the I floor is the mean less LOW_Z = 3 standard errors, sqrt(var / samples), at least 0
     e = EdgeMoments(pixels=np.array([0, 1, 5]), mean=np.array([1.0, 3.0, 2.0]), var=np.array([4.0, 1.0, 9.0]),
-                    samples=8)
+                    samples=9)
     v, m, nu = floors_on(e, 6)
-    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [1, 3, 0, 0, 0, 2] and nu == 7
+    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [0, 2, 0, 0, 0, 0] and nu == 8
     v, m, _ = floors_on(e, 2, cell=np.array([0, 0, 0, 1, 1, 1]))
-    assert v.tolist() == [4, 9] and m.tolist() == [3, 2]
+    assert v.tolist() == [4, 9] and m.tolist() == [2, 0]
     assert floors_on(None, 4) is None
 
 
