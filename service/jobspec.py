@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from renderer.budget import MAX_FLOOR, MAX_TOLERANCE, MIN_FLOOR
 from renderer.pilot_rounds import MAX_PILOT_SPP
@@ -28,7 +28,7 @@ class Tolerance(_Strict):
     mode: Literal["pixel_absolute", "pixel_relative", "image_relmse"] = Field(
         description="what `value` bounds (see the error metric)")
     value: float = Field(gt=0.0, le=MAX_TOLERANCE, description="the bound; > 0 (at most 1e30, as for the CLI)")
-    floor: float | None = Field(None, ge=MIN_FLOOR, le=MAX_FLOOR, description=(
+    floor: float | None = Field(None, description=(
         "relative modes: the pixel value (linear radiance) below which they stop being relative: "
         "pixel_relative bounds the standard error by value * max(I, floor), image_relmse divides by "
         "I^2 + floor^2. Default 0.1, for display-referred values of order 1; a scene in physical "
@@ -36,6 +36,14 @@ class Tolerance(_Strict):
     verify: bool = Field(True, description=(
         "after the final stage, measure its error from the samples' own spread and, if the image "
         "falls short of the tolerance, add samples in one more round (renderer.verify)"))
+
+    @field_validator("floor")
+    @classmethod
+    def _floor_in_range(cls, v: float | None) -> float | None:
+        # said as the CLI says it (pydantic's ge/le wrote 1e-100 out as a 100-digit decimal)
+        if v is not None and not (MIN_FLOOR <= v <= MAX_FLOOR):
+            raise ValueError(f"floor must be in [{MIN_FLOOR:g}, {MAX_FLOOR:g}] (linear radiance), got {v:.3g}")
+        return v
 
     @model_validator(mode="after")
     def _floor_of_a_relative_mode(self) -> "Tolerance":

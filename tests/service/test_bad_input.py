@@ -182,6 +182,7 @@ CASES = [
     ("tolerance-mode-case", J, tol(tolerance__mode="IMAGE_RELMSE"), 422, ["body", "tolerance", "mode"]),
     ("tolerance-pilot-spp-1", J, tol(pilot={"spp": 1}), 422, ["body"]),
     ("tolerance-floor-zero", J, tol(tolerance__floor=0), 422, ["body", "tolerance", "floor"]),
+    ("tolerance-floor-tiny-said-short", J, tol(tolerance__floor=1e-200), 422, "floor must be in [1e-100, 1e+15]"),
     ("tolerance-floor-huge", J, tol(tolerance__floor=1e16), 422, ["body", "tolerance", "floor"]),
     ("tolerance-floor-absolute", J, tol(tolerance__mode="pixel_absolute", tolerance__floor=1.0), 422,
      "floor is for the relative modes"),
