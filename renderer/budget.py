@@ -54,6 +54,13 @@ STRATA_ROUNDS = 2
 MIN_FLOOR = 1e-100
 MAX_FLOOR = 1e15
 
+def check_floor(floor: float) -> None:
+    """ValueError, saying the range, unless MIN_FLOOR <= floor <= MAX_FLOOR (NaN included): the
+    one check of a job's floor, for the CLI (BudgetSettings.with_floor) and the API alike."""
+    if not (MIN_FLOOR <= floor <= MAX_FLOOR):
+        raise ValueError(f"floor must be in [{MIN_FLOOR:g}, {MAX_FLOOR:g}] (linear radiance), got {floor:.3g}")
+
+
 # Above this a tolerance means nothing (radiance is at most renderer.scene.MAX_RADIANCE, so every
 # pixel already gets n_min), and its square would overflow the budget's float arithmetic.
 MAX_TOLERANCE = 1e30
@@ -107,8 +114,7 @@ class BudgetSettings:
         error: the room of a numerics sweep planned 65x the camera samples with its light 10x
         brighter, 5000x with it 1e3x (pixel_relative 0.5, 16^2). Scaled with the scene, the floor
         plans the same samples at any scale."""
-        if not (MIN_FLOOR <= floor <= MAX_FLOOR):
-            raise ValueError(f"floor must be in [{MIN_FLOOR:g}, {MAX_FLOOR:g}] (linear radiance), got {floor:.3g}")
+        check_floor(floor)
         return cls(relative_floor=float(floor), relmse_eps=float(floor) ** 2, **kw)
 
     def __post_init__(self):

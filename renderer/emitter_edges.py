@@ -84,9 +84,9 @@ def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
         return None
     n = int(scene.camera.width) * int(scene.camera.height)
     samples = int(min(samples, max(MIN_SAMPLES, IMAGE_RAYS_PER_PIXEL * n // px.size)))
-    tasks = [Task(px[a:a + TASK_PIXELS], np.zeros(min(TASK_PIXELS, px.size - a), np.int64),
-                  np.full(min(TASK_PIXELS, px.size - a), samples, np.int64), None, stream=STREAM_EDGES)
-             for a in range(0, px.size, TASK_PIXELS)]
+    chunks = [px[a:a + TASK_PIXELS] for a in range(0, px.size, TASK_PIXELS)]
+    tasks = [Task(c, np.zeros(c.size, np.int64), np.full(c.size, samples, np.int64), None, stream=STREAM_EDGES)
+             for c in chunks]
     sums, _ = merge_rendered(scene, tasks, seed, px.size, TraceSettings(max_depth=1, nee=False), threads,
                              rows=px)
     return EdgeMoments(pixels=px, mean=np.maximum(sums.mean, 0.0), var=np.maximum(sums.variance(), 0.0),

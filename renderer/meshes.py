@@ -117,6 +117,14 @@ def transformed(vertices: np.ndarray, faces: np.ndarray, matrix: np.ndarray | No
     return vertices, faces
 
 
+def linear_part(matrix: np.ndarray) -> np.ndarray:
+    """The 3 x 3 linear part of an affine 4 x 4 `matrix`, scaled to a largest entry of 1: its
+    directions, mirroring (determinant's sign) and flatness without overflow (a scale of 1e300
+    overflowed det() and normal transforms)."""
+    lin = np.asarray(matrix, dtype=np.float64)[:3, :3]
+    return lin / max(np.abs(lin).max(), 1e-300)
+
+
 def facing_normals(world: np.ndarray, faces: np.ndarray, normals: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """`faces` of the world-space vertices `world`, each reversed where its winding normal points
     away from the mean of its vertex normals (`normals` in the file's space, mapped as normals are:
@@ -124,7 +132,7 @@ def facing_normals(world: np.ndarray, faces: np.ndarray, normals: np.ndarray, ma
     whose normals oppose its winding, or a mirroring transform (which turns the winding but not the
     normals), keeps Mitsuba's front. A face whose normals are perpendicular to it, or cancel, or
     that has no area, keeps its winding."""
-    lin = matrix[:3, :3] / max(np.abs(matrix[:3, :3]).max(), 1e-300)  # direction only: no overflow
+    lin = linear_part(matrix)
     # unit normals first (zero ones stay zero): three of ~1e308 overflowed a face's sum to inf
     size = np.abs(normals).max(axis=1, keepdims=True)
     normals = np.where(size > 0, normals / np.where(size > 0, size, 1.0), 0.0)

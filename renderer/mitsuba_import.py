@@ -41,7 +41,8 @@ from typing import Any
 import numpy as np
 
 from renderer.geometry import check_renderable, shape_triangles
-from renderer.meshes import MeshError, check_normals, inline_mesh_files, mesh_shape, parse_mesh_normals, transformed
+from renderer.meshes import (MeshError, check_normals, inline_mesh_files, linear_part, mesh_shape,
+                             parse_mesh_normals, transformed)
 from renderer.scene import Scene, SceneError, SceneLimits, load_scene
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
@@ -157,7 +158,7 @@ class _Converter:
             raise _Refused(v.where, f"'{name}' is projective (last row {m[3].tolist()}): only affine transforms")
         # scaled first: a <scale value="1e300"/> overflowed det() and scale ** 3 (two numpy
         # warnings, then "singular"); it is the shape's size the scene's limits then refuse
-        lin = m[:3, :3] / max(np.abs(m[:3, :3]).max(), 1e-300)
+        lin = linear_part(m)
         if abs(np.linalg.det(lin)) <= 1e-12 * np.linalg.norm(lin, axis=0).max() ** 3:
             raise _Refused(v.where, f"'{name}' is singular (it flattens the shape)")
         return m
@@ -343,7 +344,7 @@ class _Converter:
             self.only(node, common)
             v, f = (RECTANGLE_V, RECTANGLE_F) if node.type == "rectangle" else (CUBE_V, CUBE_F)
             m = self.matrix(node)
-            mirrored = np.linalg.det(m[:3, :3] / max(np.abs(m[:3, :3]).max(), 1e-300)) < 0  # scaled: no overflow
+            mirrored = np.linalg.det(linear_part(m)) < 0
             flip, normals = mirrored != self.flag(node, "flip_normals"), None
         elif node.type in ("obj", "ply"):
             self.only(node, common | {"filename", "face_normals", "flip_tex_coords"})

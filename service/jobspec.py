@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from renderer.budget import MAX_FLOOR, MAX_TOLERANCE, MIN_FLOOR
+from renderer.budget import MAX_TOLERANCE, check_floor
 from renderer.pilot_rounds import MAX_PILOT_SPP
 from service import keys
 
@@ -41,8 +41,8 @@ class Tolerance(_Strict):
     @classmethod
     def _floor_in_range(cls, v: float | None) -> float | None:
         # said as the CLI says it (pydantic's ge/le wrote 1e-100 out as a 100-digit decimal)
-        if v is not None and not (MIN_FLOOR <= v <= MAX_FLOOR):
-            raise ValueError(f"floor must be in [{MIN_FLOOR:g}, {MAX_FLOOR:g}] (linear radiance), got {v:.3g}")
+        if v is not None:
+            check_floor(v)
         return v
 
     @model_validator(mode="after")
