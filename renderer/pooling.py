@@ -75,6 +75,10 @@ class BoxSums:
 
 def ratio(num, den):
     """num / den, 0 where den == 0 (not > 0); arrays of one shape (n,), or scalars."""
+    if isinstance(num, (float, np.floating)) and isinstance(den, (float, np.floating)):
+        # the scalar case (image-wide totals) without numpy's array round trip: the same IEEE
+        # division, ~10x faster, and level_stats takes two per pooled ratio
+        return float(num) / float(den) if den > 0 else 0.0
     num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
     if num.ndim != 1 or num.shape != den.shape:
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)

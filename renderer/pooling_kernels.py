@@ -77,9 +77,13 @@ def shrink_into(num, den, table_num, table_den, ys, xs, in_order, k, img, k_img,
     h = k // 2
     n = num.shape[0]
     per_w, per_p = lent_w.shape[0] > 1, lent_p.shape[0] > 1
+    cy, cx = 0, 0  # (y, x) of row q in image order, stepped: a division per row cost ~half the pass
     for q in range(n):
         if in_order:
-            y, x = q // W, q % W
+            y, x = cy, cx
+            cx += 1
+            if cx == W:
+                cx, cy = 0, cy + 1
         else:
             y, x = ys[q], xs[q]
         y0, y1 = min(max(y - h, 0), H), min(max(y + h + 1, 0), H)

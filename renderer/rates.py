@@ -22,7 +22,7 @@ import numpy as np
 
 from renderer import rates_kernel
 from renderer.strata_rates_kernel import strata_first_rates
-from renderer.workpool import pool, threads_for
+from renderer.workpool import default_threads, pool, threads_for
 from renderer.variance import survival
 
 
@@ -61,6 +61,12 @@ class RateSettings:
 # forms take, so a big image gets bigger blocks: BLOCKS_PER_THREAD of them per thread
 BLOCK_PIXELS = 512
 BLOCKS_PER_THREAD = 4
+# Below renderer.workpool.MIN_PARALLEL_PIXELS the scheduling stage runs on one thread, but a
+# search over at least this many pixels is still cut into one contiguous piece per thread, the
+# caller taking the last: one nogil call per thread, so no thread waits on another's GIL as the
+# many small pieces did. Measured on the low mountain's 4096-block sparse plan (128^2 at relMSE
+# 1e-3), optimise_efficiency 0.75 -> 0.39 ms on 2 threads, median of 200
+SPLIT_PIXELS = 2048
 
 
 def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: int | None) -> None:
@@ -69,6 +75,9 @@ def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: in
     result is the same whichever block or thread computes it."""
     n = rows[0].shape[0]
     k = threads_for(n, threads)
+    if k <= 1 and n >= SPLIT_PIXELS:
+        _in_pieces(kernel, rows, scalars, out_rows, min(threads or default_threads(), n // BLOCK_PIXELS))
+        return
     if k <= 1 or n <= BLOCK_PIXELS:
         kernel(*rows, *scalars, *out_rows)
         return
@@ -80,6 +89,21 @@ def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: in
         kernel(*(x[a:b] for x in rows), *scalars, *(x[a:b] for x in out_rows))
 
     list(pool(k).map(block, range(0, n, size)))
+
+
+def _in_pieces(kernel, rows: tuple, scalars: tuple, out_rows: tuple, k: int) -> None:
+    """The kernel over k contiguous pieces of the n rows, k - 1 on the pool and the last on the
+    calling thread (SPLIT_PIXELS: why)."""
+    n = rows[0].shape[0]
+    if k <= 1:
+        kernel(*rows, *scalars, *out_rows)
+        return
+    cuts = [n * i // k for i in range(k + 1)]
+    piece = lambda a, b: kernel(*(x[a:b] for x in rows), *scalars, *(x[a:b] for x in out_rows))  # noqa: E731
+    futures = [pool(k).submit(piece, a, b) for a, b in zip(cuts[:-2], cuts[1:-1])]
+    piece(cuts[-2], cuts[-1])
+    for f in futures:
+        f.result()
 
 
 def _arrays(stats):
