@@ -174,10 +174,15 @@ def test_one_level_cheapest_rates_are_the_lowest_feasible_rate():
             assert c[j] <= cg[ok].min() * (1 + 1e-5), j
 
 
-def test_threads_do_not_change_the_rates(monkeypatch):
+@pytest.mark.parametrize("blocks", [True, False])
+def test_threads_do_not_change_the_rates(monkeypatch, blocks):
     """The per-pixel searches on blocks of pixels across threads give the same bytes as one
-    thread over all pixels (every pixel's search is its own)."""
-    monkeypatch.setattr("renderer.workpool.MIN_PARALLEL_PIXELS", 0)  # threads at this small size too
+    thread over all pixels (every pixel's search is its own); also below MIN_PARALLEL_PIXELS,
+    where a search over SPLIT_PIXELS or more is cut into one piece per thread."""
+    if blocks:
+        monkeypatch.setattr("renderer.workpool.MIN_PARALLEL_PIXELS", 0)  # threads at this small size too
+    else:
+        monkeypatch.setattr("renderer.rates.SPLIT_PIXELS", 1024)
     rng = np.random.default_rng(4)
     n = 3 * 512 + 77  # several blocks, the last one short
     st = SimpleNamespace(V0=rng.random(n) * 0.1, Vs=rng.random((n, 2)) * 0.05, Hs=rng.random((n, 2)),
