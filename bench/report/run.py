@@ -30,9 +30,14 @@ class Config:
     mode: str
     scale: float  # resolution factor on each scene's own size
     repeats: int
-    uniform_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 8e-4])
-    tol_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 7e-4])
-    llvm_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 8e-4])
+    # relMSE each sweep aims at: two points close on either side of the headline's 1e-3, so that
+    # the log-log chord it is read from lies near the curve. A curve with a fixed cost per render
+    # (tolfarm's pilot and planning) is convex in log-log, and its chord from 2e-3 to 7e-4 read
+    # ~6% above the time measured at 1e-3 itself (low mountain 128^2: 28.1 against 26.5 ms);
+    # a nearly proportional one (Mitsuba's) ~1%
+    uniform_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 1.25e-3, 8e-4])
+    tol_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 1.25e-3, 8e-4])
+    llvm_targets: list = field(default_factory=lambda: [4e-3, 2e-3, 1.25e-3, 8e-4])
     scalar_targets: list = field(default_factory=lambda: [6e-3, 2.5e-3, 9e-4])
     probe_spp: int = 8
     # a second, deeper target where it is cheap (the predicted uniform render to it at most
@@ -138,9 +143,10 @@ def _deep_config(sc, cfg: Config) -> tuple[Config, bool]:
     deep = bool(cfg.deep_target) and curves.spread_probe(sc, cfg.probe_spp) / cfg.deep_target * W * H <= cfg.deep_max_samples
     if not deep:
         return cfg, False
-    aim = 0.8 * cfg.deep_target  # a little beyond, so that a point on each side brackets it
-    return replace(cfg, uniform_targets=cfg.uniform_targets + [aim], tol_targets=cfg.tol_targets + [aim],
-                   llvm_targets=cfg.llvm_targets + [aim], repeats=max(cfg.repeats, cfg.cheap_repeats)), True
+    # a point close on either side of it, as the sweeps have around 1e-3 (Config)
+    aim = [1.25 * cfg.deep_target, 0.8 * cfg.deep_target]
+    return replace(cfg, uniform_targets=cfg.uniform_targets + aim, tol_targets=cfg.tol_targets + aim,
+                   llvm_targets=cfg.llvm_targets + aim, repeats=max(cfg.repeats, cfg.cheap_repeats)), True
 
 
 def _reference_record(ref, mref, lookup_s: float) -> dict:
