@@ -97,6 +97,9 @@ class JobSettings:
     # noise). Larger images take larger blocks (sparse_pilot.block_size) and save more.
     sparse_pilot: bool = True
     sparse_cost_ratio: float = 15.0
+    # a plan on the sparse round's blocks pools V_0 within the blocks' geometric classes
+    # (renderer.sparse_pilot.corner_classes, renderer.pilot.PilotSettings.class_window)
+    class_pooling: bool = True
     # The adaptive pilot (module docstring): rounds doubling the pilot go on while the image-wide
     # hits (pilot_hits) are below `pilot_hits` and the pilot has fewer than `max_pilot_spp` samples
     # per pixel. 64 = 8 x PilotSettings.prior_hits: one image-wide prior's worth of hits is not
@@ -159,17 +162,19 @@ class Schedule:
 
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
-             edges: EdgeMoments | None = None) -> Schedule:
+             edges: EdgeMoments | None = None, classes: np.ndarray | None = None) -> Schedule:
     """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
     sparse round alone (its compact sums, or image order), the plan of its blocks on their
     pixels (renderer.sparse_pilot). edges: the emitter outlines' moments
-    (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there."""
+    (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there. classes: the
+    sparse grid's block classes (block_classes), within which a block plan pools V_0; None: the
+    plain pooling (a plain pilot ignores them)."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)
         blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
         floors = floors_on(edges, cols * rows, sparse.block_of(width, height))
-        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors)
+        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
                         I=stats.I[sparse.block_of(width, height)], pilot_rounds=1, edges=edges)
     stats, plan_, L = _plan_grid(samples, pilot, width, height, job, floors_on(edges, width * height))
@@ -178,12 +183,14 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
 
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
-               floors: tuple[np.ndarray, np.ndarray, float] | None = None) -> tuple[LevelStats, Plan, int]:
+               floors: tuple[np.ndarray, np.ndarray, float] | None = None,
+               classes: np.ndarray | None = None) -> tuple[LevelStats, Plan, int]:
     """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
-    floors: (V_0 floor, I floor, their dof) from the emitter outlines (renderer.emitter_edges.floors_on)."""
+    floors: (V_0 floor, I floor, their dof) from the emitter outlines (renderer.emitter_edges.floors_on);
+    classes: the grid's cell classes V_0 is pooled within (renderer.pilot.class_pooled_v0)."""
     pixels = np.arange(width * height, dtype=np.int64)
     stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
-                        job.pooling)
+                        job.pooling, classes)
     if floors is not None:
         v, m, nu = floors
         # where the outline's rays set V_0 it rests on their samples (512), not on the pilot's
@@ -196,6 +203,16 @@ def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, j
     stats = stats.lumped(L)
     resized = lambda N: second_round_for(N, job)  # noqa: E731
     return stats, plan(stats, job.tolerance, job.rates, job.budget, resized), L
+
+
+def block_classes(scene, samples: SampleSums, width: int, height: int, job: JobSettings) -> np.ndarray | None:
+    """The sparse grid's block classes (renderer.sparse_pilot.corner_classes) where the merged
+    pilot `samples` is the sparse round alone and the job pools V_0 by class
+    (JobSettings.class_pooling), else None: what schedule's `classes` takes, from the scene's
+    geometry and camera alone (the farm's scheduling task computes the same bytes)."""
+    if not (job.class_pooling and is_sparse(samples, width * height)):
+        return None
+    return sparse.corner_classes(scene, width, height)
 
 
 def second_round_for(N: np.ndarray, job: JobSettings) -> bool:

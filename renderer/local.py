@@ -12,7 +12,8 @@ from .accum import SampleSums
 from .compiled import CompiledScene
 from . import sparse_pilot as sparse
 from .emitter_edges import edge_moments
-from .job import Assembled, JobSettings, Schedule, assemble, check, final_tasks, schedule, summary, topup_tasks
+from .job import (Assembled, JobSettings, Schedule, assemble, block_classes, check, final_tasks, schedule,
+                  summary, topup_tasks)
 from .pilot_rounds import more_pilot, pilot_tasks, sparse_first
 from .tasks import Task, merge_rendered
 from .tracer import TaskResult, TraceSettings
@@ -63,7 +64,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     psums, pstats = merged
     t1 = time.perf_counter()
     edges = edge_moments(scene, seed, threads)
-    sched = schedule(psums, pstats, W, H, job, edges)
+    sched = schedule(psums, pstats, W, H, job, edges, block_classes(scene, psums, W, H, job))
     del merged, pstats  # the per-level sums (120 bytes a pixel at L = 2) end with the plan
     ftasks = final_tasks(sched.plan, W, H, job)
     t2 = time.perf_counter()

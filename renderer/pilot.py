@@ -153,6 +153,31 @@ class PilotSettings:
     relative_floor: float = 0.1
     prior_hits: float = 8.0
     pixel_hits: float = 2.0
+    # Where level_stats is given the cells' classes (the sparse round's blocks,
+    # renderer.sparse_pilot.corner_classes), V_0 is made of S_0 and S_1 pooled over the cells of
+    # the cell's own class in a class_window x class_window window (class_edge_window for the
+    # classes of edge cells), nothing else: two samples a block cannot tell V_0 from its noise,
+    # and a class holds no edge to blur. Measured (image_relmse, 128^2, final rays x achieved
+    # relMSE over the target, achieved from the spread of 16-48 seeds against a 512-spp
+    # reference; the plan-quality study): low mountain 1e-3 298k -> 240k (a 64-sample pilot's
+    # V_0 swapped in: 224k), high mountain 1e-3 494k -> 425k (396k), Cornell 4e-3 5.34 -> 5.24 M
+    # (within its noise; at 1e-3 its pilot is completed to a plain one and nothing changes);
+    # windows of 9 / 9 blocks 247k / 427k, 33 / 17 233k / 409k; the edge cells of all
+    # kinds pooled as one class cost the Cornell box at 4e-3 4-14% (the light's outline lent the
+    # walls' corners its V_0).
+    # class_dof: the Jensen factor's dof (LevelStats.dof) of a cell of a surface class, at least
+    # (edge classes keep the camera level's: their cells' V_0 differ among themselves): its V_0
+    # is nearly exact, the rest of Var[F] is S_1's, shrunk toward its window with ~10 dof on the
+    # mountains' blocks, and the sum has more. With the plain 9 the low mountain at 4e-3
+    # delivered 0.83 of its target, with 12 0.87 (without the classes 0.86), with S_1's
+    # ~10 0.85; the sum's dof by Satterthwaite (V_0 exact) gave 0.90-0.91, but where V_0
+    # dominates (the high mountain's creases) it under-sized the plan, the one-round check
+    # topped it up (an extra round), and the high mountain took 3-4% more rays x error; 12 on
+    # the edge cells too: the high mountain at 4e-3 measured 1.12x its prediction, was topped up
+    # in most seeds, and its time x error was 6% above that with the edges at 9 (32 seeds)
+    class_window: int = 17
+    class_edge_window: int = 17
+    class_dof: float = 12.0
     threads: int | None = None  # threads the pooled ratios run on (None: the process's cores)
 
     def __post_init__(self):
@@ -160,6 +185,10 @@ class PilotSettings:
             raise ValueError(f"threads must be >= 1 or None, got {self.threads}")
         if min(self.window, self.camera_window) < 1 or (self.window * self.camera_window) % 2 == 0:
             raise ValueError(f"window must be a positive odd number of pixels, got {self.window}")
+        if min(self.class_window, self.class_edge_window) < 1 or (self.class_window * self.class_edge_window) % 2 == 0:
+            raise ValueError("class windows must be positive odd numbers of cells")
+        if not self.class_dof > 0:
+            raise ValueError(f"class_dof must be > 0, got {self.class_dof}")
         if min(self.prior_samples, self.camera_prior_samples, self.image_samples,
                self.relative_floor, self.prior_hits, self.pixel_hits) < 0:
             raise ValueError("prior strengths and relative_floor must be >= 0")
@@ -194,14 +223,40 @@ def own_upper_bound(samples: SampleSums) -> np.ndarray:
     return np.where((n >= 2) & (samples.mean > 0), samples.mean + CONSISTENT_Z * se, np.inf)
 
 
+def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: np.ndarray,
+                    classes: np.ndarray, width: int, height: int, settings: PilotSettings) -> np.ndarray:
+    """(n,) V_0 of a grid's cells (all width x height of them, in order) from S_0 and S_1 pooled
+    over the cells of their own class (PilotSettings.class_window; class_edge_window for the
+    negative, edge classes): max(S_0 - p_1 S_1 / m_1, relative_floor S_0); NaN where the window
+    holds no camera sample variance (the caller keeps its own V_0 there)."""
+    from renderer.pooling_kernels import class_window_sums  # noqa: PLC0415
+
+    classes = np.asarray(classes, np.int64)
+    half = np.where(classes < 0, settings.class_edge_window // 2, settings.class_window // 2).astype(np.int64)
+    ids, dense = np.unique(classes, return_inverse=True)
+    count = samples.count.astype(np.float64)
+    values = np.stack([samples.m2, np.maximum(count - 1.0, 0.0), pilot.s2_sum[:, 1],
+                       pilot.n_int[:, 1].astype(np.float64)], axis=1)
+    out = np.empty_like(values)
+    class_window_sums(np.ascontiguousarray(values), np.ascontiguousarray(dense.reshape(-1), np.int64), int(ids.size),
+                      half, int(width), int(height), out)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        S0 = np.where(out[:, 1] > 0, out[:, 0] / out[:, 1], np.nan)
+        S1 = np.where(out[:, 3] > 0, out[:, 2] / out[:, 3], 0.0)
+    return np.maximum(S0 - p1 * S1 / m1, np.maximum(settings.relative_floor * S0, 0.0))
+
+
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
-                pixels: np.ndarray, settings: PilotSettings = PilotSettings()) -> LevelStats:
+                pixels: np.ndarray, settings: PilotSettings = PilotSettings(),
+                classes: np.ndarray | None = None) -> LevelStats:
     """Corrected, pooled, shrunk, floored per-level estimates of the n pilot pixels.
 
     samples: the pilot's camera-sample accumulators (n pixels); pilot: its PilotSums (n, L+1);
     m: pilot rates m_1..m_L (integers >= 2, shape (L,) or (n, L)); width, height: image size;
     pixels (n,): flat index y * width + x of each row. Pixels with no pilot samples get the
-    prior's values; nothing returned is NaN or Inf."""
+    prior's values; nothing returned is NaN or Inf. classes (n,) int64: where given (every
+    pixel of the grid, in order: the sparse round's blocks, renderer.sparse_pilot.corner_classes),
+    V_0 is pooled within each pixel's class (class_pooled_v0)."""
     L = pilot.levels
     pixels = np.asarray(pixels, dtype=np.int64)
     n = pixels.size
@@ -221,7 +276,10 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # the pooled ratios are independent: they run on every core (renderer.workpool), each
     # the same bytes on whichever thread; named pieces, gathered below
     cw = settings.camera_window
-    pieces = {
+    by_class = classes is not None and L > 0
+    if by_class and (n != width * height or not np.array_equal(pixels, np.arange(n))):
+        raise ValueError("classes need every pixel of the grid, in order")
+    v0_pieces = {
         # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
         # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and
         # not the image, whose mean the few brightest edges dominate (it would lift every V_0)
@@ -229,13 +287,17 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
                              window=cw, image_samples=0.0)[0],
         "S0_rare": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
                                   window=cw, image_samples=0.0, rare=True)[0],
+        # V_0's own S_1 (below): locally pooled, without borrowed hits
+        "S1_own": lambda: shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))[0],
+    }
+    pieces = {
+        # (pooled by class, V_0 needs these only where a class window holds no variance: below)
+        **({} if by_class else v0_pieces),
         "I": lambda: shrink(samples.mean * count, count)[0],
         # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
         # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
         "I_near": lambda: shrink(samples.mean * count, count, window=cw, image_samples=0.0)[1],
         "t0": lambda: shrink(pilot.rays[:, 0], count)[0],
-        # V_0's own S_1 (below): locally pooled, without borrowed hits
-        "S1_own": lambda: shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))[0],
         # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
         # shrunk prior let a dark border strip borrow the lit walls' second moment, and its
         # 1/(I^2 + eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2,
@@ -260,7 +322,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     rare = {"S0_rare", *((x, i) for x in "SE" for i in range(1, L + 1))}
     order = sorted(pieces, key=lambda k: k not in rare)
     got = dict(zip(order, run_all([pieces[k] for k in order], threads_for(n, settings.threads))))
-    S0, S0_rare, I, I_near = got["S0"], got["S0_rare"], got["I"], got["I_near"]
+    I, I_near = got["I"], got["I_near"]
     I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
     t = np.empty((n, L + 1))
     t[:, 0] = got["t0"]
@@ -282,9 +344,19 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # in the difference, whereas borrowed hits would enter only S_1 (or, from a neighbour that
     # sees the light itself, only S_0); the floor from the hit-pooled S_0, which one hit does
     # not dominate
-    S1_own = got["S1_own"]
-    V0 = np.maximum(S0 - p[:, 0] * S1_own / m[:, 0],
-                    np.maximum(settings.relative_floor * np.minimum(S0, S0_rare), 0.0))
+    def plain_v0(got: dict) -> np.ndarray:
+        S0 = got["S0"]
+        return np.maximum(S0 - p[:, 0] * got["S1_own"] / m[:, 0],
+                          np.maximum(settings.relative_floor * np.minimum(S0, got["S0_rare"]), 0.0))
+
+    class_cells = None
+    if by_class:
+        V0 = class_pooled_v0(samples, pilot, p[:, 0], m[:, 0], classes, width, height, settings)
+        class_cells = ~np.isnan(V0)
+        if not class_cells.all():
+            V0 = np.where(class_cells, V0, plain_v0({k: f() for k, f in v0_pieces.items()}))
+    else:
+        V0 = plain_v0(got)
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
     rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
@@ -298,9 +370,16 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         B = np.empty((n, K_MODEL - 1))
         for k in range(2, K_MODEL + 1):
             B[:, k - 2] = -(k - 1.0) * got[("D", k)]
+    dof = _effective_dof(count - 1.0, settings.camera_prior_samples)
+    if class_cells is not None:
+        # V_0 pooled over a surface's class window rests on its samples: what is left of the
+        # estimate's noise is the levels below it (PilotSettings.class_dof); an edge class's
+        # cells differ among themselves (how much a crease or outline varies), so theirs stays
+        surface = class_cells & (np.asarray(classes) >= 0)
+        dof = np.where(surface, np.maximum(dof, settings.class_dof), dof)
     stats = LevelStats(V0=V0, Vs=Vs, Hs=np.maximum(E, 0.0), p=p, t=t, I=I,
                        n_pilot=samples.count.astype(np.int64), all_zero=all_zero,
-                       dof=_effective_dof(count - 1.0, settings.camera_prior_samples),
+                       dof=dof,
                        I_low=I_low, hits=hits, B=B,
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I") + (("B",) if L else ()):

@@ -6,6 +6,9 @@ of numpy, in one pass each instead of ~8 over the image per window.
 """
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from numba import njit
 
 
@@ -94,3 +97,132 @@ def shrink_into(num, den, table_num, table_den, ys, xs, in_order, k, img, k_img,
         kk = k_pix + (lent_p[q] if per_p else lent_p[0])
         d = den[q] + kk
         out[q] = (num[q] + kk * pr) / d if d > 0.0 else 0.0
+
+
+
+@njit(cache=True, nogil=True)
+def class_window_sums(values, classes, n_classes, half, width, height, out):
+    """out[q, :] = sum of values[r, :] over the cells r of the (2 half[q] + 1)^2 window around
+    cell q (clipped at the grid's edges) whose class is q's, classes[r] == classes[q]: a window
+    pool that does not cross from one class into another (renderer.pilot's class-pooled V_0).
+    values, out (n, k) float64; classes (n,) int64 in [0, n_classes); half (n,) int64; cells in
+    row-major order of a width x height grid. One summed-area table per class over the class's
+    bounding box, so the cost is the classes' boxes' area, not n x window^2."""
+    k = values.shape[1]
+    n = width * height
+    by0 = np.full(n_classes, height, np.int64)
+    by1 = np.full(n_classes, -1, np.int64)
+    bx0 = np.full(n_classes, width, np.int64)
+    bx1 = np.full(n_classes, -1, np.int64)
+    for q in range(n):
+        c = classes[q]
+        y, x = q // width, q % width
+        by0[c], by1[c] = min(by0[c], y), max(by1[c], y)
+        bx0[c], bx1[c] = min(bx0[c], x), max(bx1[c], x)
+    for c in range(n_classes):
+        if by1[c] < 0:
+            continue
+        y0, x0 = by0[c], bx0[c]
+        bh, bw = by1[c] - y0 + 1, bx1[c] - x0 + 1
+        sat = np.zeros((bh + 1, bw + 1, k))
+        for yy in range(bh):
+            for xx in range(bw):
+                q = (y0 + yy) * width + x0 + xx
+                own = classes[q] == c
+                for j in range(k):
+                    v = values[q, j] if own else 0.0
+                    sat[yy + 1, xx + 1, j] = ((v + sat[yy, xx + 1, j]) + sat[yy + 1, xx, j]) - sat[yy, xx, j]
+        for yy in range(bh):
+            for xx in range(bw):
+                q = (y0 + yy) * width + x0 + xx
+                if classes[q] != c:
+                    continue
+                h = half[q]
+                a0, a1 = max(yy - h, 0), min(yy + h + 1, bh)
+                b0, b1 = max(xx - h, 0), min(xx + h + 1, bw)
+                for j in range(k):
+                    out[q, j] = ((sat[a1, b1, j] - sat[a0, b1, j]) - sat[a1, b0, j]) + sat[a0, b0, j]
+
+
+@njit(cache=True, nogil=True)
+def corner_rays(pos, fwd, right, up, tan_h, tan_v, width, height, b, cols, rows, origins, dirs):
+    """The camera rays through the corners of a (cols x rows) grid of b x b pixel blocks, row by
+    row ((rows + 1) (cols + 1) of them, corners past the image's edge clipped to it): origins,
+    dirs ((rows + 1) (cols + 1), 3) float32, the directions unit (computed in float64), by the
+    camera's mapping of a pixel position (x, y) (renderer.camera)."""
+    q = 0
+    for j in range(rows + 1):
+        yy = min(j * b, height)
+        c = (1.0 - 2.0 * yy / height) * tan_v
+        for i in range(cols + 1):
+            xx = min(i * b, width)
+            a = (2.0 * xx / width - 1.0) * tan_h
+            dx = fwd[0] + a * right[0] + c * up[0]
+            dy = fwd[1] + a * right[1] + c * up[1]
+            dz = fwd[2] + a * right[2] + c * up[2]
+            inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+            origins[q, 0], origins[q, 1], origins[q, 2] = pos[0], pos[1], pos[2]
+            dirs[q, 0], dirs[q, 1], dirs[q, 2] = dx * inv, dy * inv, dz * inv
+            q += 1
+
+
+@njit(cache=True, nogil=True)
+def corner_edges(prim, dirs, pos, v0, normal, material, crease_cos, depth_ratio, edge, key, first):
+    """The blocks of a (rows + 1) x (cols + 1) grid of corner rays (prim (.,) int32 the triangle
+    each hit, -1 a miss; dirs (., 3) float32) an edge crosses (renderer.sparse_pilot.
+    corner_classes): edge (rows, cols) bool; key (rows, cols) int64, the set of materials (+ 1,
+    0 the sky) at the block's corners as sum_i m_i base^i over its distinct values, ascending
+    (base: one more than the largest); first (rows, cols) int64 the material (+ 1) at its top-left
+    corner. A corner's distance is to its triangle's plane along its ray (float64)."""
+    rows, cols = edge.shape
+    n = prim.shape[0]
+    mat = np.empty(n, np.int64)
+    t = np.empty(n)
+    for q in range(n):
+        tri = prim[q]
+        if tri < 0:
+            mat[q], t[q] = 0, np.inf
+            continue
+        mat[q] = material[tri] + 1
+        num = ((v0[tri, 0] - pos[0]) * normal[tri, 0] + (v0[tri, 1] - pos[1]) * normal[tri, 1]
+               + (v0[tri, 2] - pos[2]) * normal[tri, 2])
+        den = dirs[q, 0] * normal[tri, 0] + dirs[q, 1] * normal[tri, 1] + dirs[q, 2] * normal[tri, 2]
+        d = abs(num / den) if den != 0.0 else np.inf
+        t[q] = d if d == d else np.inf
+    base = 1
+    for q in range(n):
+        base = max(base, mat[q] + 1)
+    m = np.empty(4, np.int64)
+    w = cols + 1
+    for y in range(rows):
+        for x in range(cols):
+            c0 = y * w + x
+            e = False
+            for i in range(4):
+                c = (y + i // 2) * w + x + i % 2
+                m[i] = mat[c]
+                if i == 0:
+                    continue
+                if mat[c] != mat[c0]:
+                    e = True
+                elif prim[c] >= 0 and prim[c0] >= 0:
+                    a, b = prim[c], prim[c0]
+                    cs = abs(normal[a, 0] * normal[b, 0] + normal[a, 1] * normal[b, 1] + normal[a, 2] * normal[b, 2])
+                    lo, hi = min(t[c], t[c0]), max(t[c], t[c0])
+                    if cs < crease_cos or hi > depth_ratio * lo:
+                        e = True
+            edge[y, x] = e
+            first[y, x] = mat[c0]
+            for i in range(1, 4):  # insertion sort of the four (np.sort here took ~0.2 us a block)
+                v, j = m[i], i - 1
+                while j >= 0 and m[j] > v:
+                    m[j + 1] = m[j]
+                    j -= 1
+                m[j + 1] = v
+            kk, p, last = 0, 1, -1
+            for i in range(4):
+                if m[i] != last:
+                    kk += m[i] * p
+                    p *= base
+                    last = m[i]
+            key[y, x] = kk

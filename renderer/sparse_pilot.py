@@ -22,6 +22,18 @@ final stage is predicted to cost at most JobSettings.sparse_cost_ratio times tha
 for image_relmse jobs in two rounds (renderer.pilot_rounds.small_first_pilot) on images of at least
 MIN_SIDE pixels a side.
 
+The camera level's variance V_0 is the one statistic two samples a block cannot give: it is the
+small difference of two noisy second moments (V_0 = S_0 - p_1 S_1 / m_1, on the low mountain ~10%
+of S_0 away from edges), and a block's estimate scattered over a factor ~5 (log sd 1.6 against a
+64-sample pilot's). Pooled over the 3 x 3 blocks around it, as a plain pilot's is, it still
+cost the low mountain's final stage (relMSE 1e-3) ~33% more rays x error than the same pipeline
+with a 64-sample pilot's V_0 swapped in; wider windows cross the edges where V_0 jumps. So a plan
+on the blocks pools V_0 within the block's class (`corner_classes`, from the geometry alone: one
+camera ray through each block corner): blocks whose corners see the same material on one smooth
+surface pool with their class over wide windows, blocks an edge crosses (a silhouette, a material
+boundary, a crease, a depth jump) with the edge blocks of the same materials (renderer.pilot,
+PilotSettings.class_window). It changes N and the rates only, from the pilot and the geometry.
+
 Unbiased by construction as every pilot is: no pilot sample enters the image.
 """
 from __future__ import annotations
@@ -32,6 +44,7 @@ import numpy as np
 
 from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows_at, pool_blocks
+from .pooling_kernels import corner_edges, corner_rays
 from .budget import Plan
 
 BLOCK = 2  # pixels per side of a block of the sparse round's grid, at least
@@ -190,3 +203,41 @@ def plan_to_pixels(plan: Plan, width: int, height: int) -> Plan:
     p = replace(plan, **{f.name: getattr(plan, f.name)[owner] for f in fields(plan)
                          if isinstance(getattr(plan, f.name), np.ndarray)})
     return replace(p, total_rays=float(np.sum(p.N * p.cost_sample)))
+
+
+# A block's corners are on one smooth surface (corner_classes) while their normals differ by less
+# than this angle (cosine) and their distances from the camera by less than this ratio
+CREASE_COS = 0.9
+DEPTH_RATIO = 1.3
+
+
+def corner_classes(scene, width: int, height: int) -> np.ndarray:
+    """(columns * rows,) int64, grid order: the class of each block of the sparse round's grid, from
+    one camera ray through each block corner (no jitter, no random numbers: a function of the
+    scene's geometry and camera alone). A block whose four corners see the same material (or all
+    the sky) with normals within CREASE_COS and distances within DEPTH_RATIO of each other is of
+    class material + 1 (0: the sky); any other block an edge crosses, of class -1 - the id of the
+    set of materials its corners see (the sky one of them), so that a light's outline pools with
+    the light's outline, not with a box's edges. A straight edge through a block separates at
+    least one of its corners from another."""
+    from .accel import get_accel  # noqa: PLC0415  (Embree: only where a sparse plan is made)
+
+    cam = scene.camera
+    cols, rows = grid(width, height)
+    if int(np.max(scene.material, initial=0)) + 2 > 1 << 15:  # the material sets' keys: 4 digits
+        raise ValueError("too many materials for the block classes")
+    k = (rows + 1) * (cols + 1)
+    origins, dirs = np.empty((k, 3), np.float32), np.empty((k, 3), np.float32)
+    pos = np.asarray(cam.position, np.float64)
+    corner_rays(pos, *(np.asarray(v, np.float64) for v in (cam.forward, cam.right, cam.up)),
+                float(cam.tan_half_h), float(cam.tan_half_v), int(width), int(height),
+                block_size(width, height), cols, rows, origins, dirs)
+    prim = np.ascontiguousarray(get_accel(scene).intersect(origins, dirs), np.int32)
+    edge, key, first = (np.empty((rows, cols), t) for t in (np.bool_, np.int64, np.int64))
+    corner_edges(prim, dirs, pos, scene.v0, scene.normal, np.ascontiguousarray(scene.material, np.int32),
+                 CREASE_COS, DEPTH_RATIO, edge, key, first)
+    edge, key, out = edge.ravel(), key.ravel(), first.ravel()
+    # an edge block's class: the set of materials at its corners
+    _, kind = np.unique(key[edge], return_inverse=True)
+    out[edge] = -1 - kind.astype(np.int64)
+    return out

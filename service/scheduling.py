@@ -117,7 +117,7 @@ def planner_available() -> bool:
 
 
 def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: PilotSums,
-               edges: EdgeMoments | None = None) -> FinalPlan:
+               edges: EdgeMoments | None = None, classes: np.ndarray | None = None) -> FinalPlan:
     """THE call into the error metric, run once per job by the worker that takes its scheduling
     task. pilot: the merged pilot camera-sample sums, tree: the merged pilot ray-tree sums, both
     for the whole image in pixel id order (P = width * height rows).
@@ -127,9 +127,10 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
     (pilot sums, tree, pilot rates, width, height, tolerance -> rates, N, cost per pixel, predicted
     error) and wrap its result in a FinalPlan. edges: a tolerance job's emitter outlines
     (renderer.emitter_edges.edge_moments of the job's scene and seed, as the local renderer
-    measures them)."""
+    measures them); classes: its sparse grid's block classes (renderer.job.block_classes of the
+    job's scene, likewise), None where the pilot is not the sparse round alone."""
     if spec.tolerance is not None:
-        return plan_tolerance(spec, width, height, pilot, tree, edges)
+        return plan_tolerance(spec, width, height, pilot, tree, edges, classes)
     cost = np.maximum(pilot.rays / np.maximum(pilot.count, 1), 1.0)
     samples = np.full(width * height, spec.spp - spec.pilot_spp, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples, rates=None, cost=cost)
@@ -138,14 +139,15 @@ def plan_final(spec: JobSpec, width: int, height: int, pilot: SampleSums, tree: 
 
 
 def plan_tolerance(spec: JobSpec, width: int, height: int, pilot: SampleSums,
-                   tree: PilotSums, edges: EdgeMoments | None = None) -> FinalPlan:
+                   tree: PilotSums, edges: EdgeMoments | None = None,
+                   classes: np.ndarray | None = None) -> FinalPlan:
     """renderer.job.schedule on the merged pilot of the whole image (pixel order), as the local
     renderer runs it; the final samples use the final RNG stream from sample 0."""
     job = spec.job_settings()
     levels = len(job.pilot_rates)
     if tree.levels != levels:
         raise PlanRefused(f"the pilot results carry {tree.levels} rate levels, the job has {levels}")
-    sched = rjob.schedule(pilot, tree, width, height, job, edges)
+    sched = rjob.schedule(pilot, tree, width, height, job, edges, classes)
     p = sched.plan
     samples = np.asarray(p.N, np.int64)
     plan = FinalPlan(sample_start=np.zeros_like(samples), samples=samples,

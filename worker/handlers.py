@@ -165,6 +165,16 @@ def job_edges(ctx: Context, info: JobInfo):
     return edge_moments(compiled, info.spec.seed)
 
 
+def job_classes(ctx: Context, info: JobInfo, pilot):
+    """A tolerance job's sparse grid block classes (renderer.job.block_classes: from the scene's
+    geometry, where the merged `pilot` is the sparse round alone), the same bytes as the local
+    renderer's; None otherwise."""
+    if info.spec.tolerance is None:
+        return None
+    _, compiled = ctx.scenes.get(info.spec.scene_id)
+    return rjob.block_classes(compiled, pilot, info.width, info.height, info.spec.job_settings())
+
+
 def schedule(ctx: Context, d: Delivery) -> str:
     """The scheduling stage: merged pilot -> plan -> final tasks, queued exactly once; or, for a
     tolerance job whose pilot is too small (renderer.pilot_rounds.more_pilot, as the local renderer
@@ -194,7 +204,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
             return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree,  # the error metric's hook (service/scheduling.py)
-                      job_edges(ctx, info))
+                      job_edges(ctx, info), job_classes(ctx, info, merged.pilot))
     verify = plan.job is not None and plan.job.verify.enabled
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size,
                       first_round_limit(task_limit(info.spec), verify))
@@ -241,7 +251,8 @@ def verify(ctx: Context, d: Delivery) -> str:
         plan, I = stored
     else:
         tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree, job_edges(ctx, info))
+        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree, job_edges(ctx, info),
+                                job_classes(ctx, info, pilot))
         plan, I = final_plan.schedule.plan, final_plan.schedule.I
     verdict = rjob.check(merged.sums, pilot, plan, I, job, info.width, info.height)
     extra, limited = verdict.extra, None

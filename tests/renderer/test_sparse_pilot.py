@@ -346,3 +346,81 @@ def test_hard_cases_on_the_sparse_round_complete_it_and_stay_finite():
         for a in (p.rates, p.var_pixel, p.cost_sample, res.out.image, res.out.stderr_predicted):
             assert np.all(np.isfinite(a))
         assert p.N.min() >= job.budget.n_min and p.N.max() <= job.budget.n_max
+
+
+def test_the_class_window_kernel_sums_each_cells_own_class_only():
+    """class_window_sums against the direct sums: every cell's (2 half + 1)^2 window, clipped at
+    the grid's edges, over the cells of its own class (per-class summed-area tables on the
+    classes' bounding boxes)."""
+    from renderer.pooling_kernels import class_window_sums
+
+    rng = np.random.default_rng(3)
+    W, H, k = 13, 9, 3
+    classes = rng.integers(0, 4, W * H)
+    classes[:20] = 4  # a class in one corner only
+    half = rng.integers(0, 5, W * H)
+    values = rng.random((W * H, k))
+    out = np.empty_like(values)
+    class_window_sums(values, classes.astype(np.int64), 5, half.astype(np.int64), W, H, out)
+    y, x = np.divmod(np.arange(W * H), W)
+    for q in range(W * H):
+        near = (np.abs(y - y[q]) <= half[q]) & (np.abs(x - x[q]) <= half[q]) & (classes == classes[q])
+        assert np.allclose(out[q], values[near].sum(axis=0), rtol=1e-12, atol=1e-12)
+
+
+def test_block_classes_follow_the_low_mountains_geometry():
+    """One camera ray through each block corner: the sky's blocks are class 0, the mountain's and
+    the ground's interiors their material's class, the silhouette and the mountain's foot edge
+    classes (negative), told apart by the materials they join; the same bytes every call."""
+    W = H = 64
+    scene = example_scene("mountain_low", W)
+    cls = sp.corner_classes(scene, W, H)
+    cols, rows = sp.grid(W, H)
+    assert cls.shape == (cols * rows,) and cls.dtype == np.int64
+    assert np.array_equal(cls, sp.corner_classes(scene, W, H))
+    grid = cls.reshape(rows, cols)
+    assert grid[0, 0] == 0 and grid[-1, cols // 2] > 0  # sky at the top left, ground at the bottom
+    surfaces = set(np.unique(cls[cls > 0]).tolist())
+    edges = set(np.unique(cls[cls < 0]).tolist())
+    assert len(surfaces) == 2 and len(edges) >= 2  # mountain and ground; sky-mountain and mountain-ground
+    # every column crossing from the sky to the ground passes an edge block
+    for c in range(cols):
+        column = grid[:, c]
+        first_hit = np.flatnonzero(column != 0)[0]
+        assert column[first_hit] < 0
+
+
+def test_v0_pooled_by_class_does_not_cross_into_another_class():
+    """level_stats with classes: a cell's V_0 rests on its class's cells only (a bright, noisy
+    class beside a flat one leaves the flat one's V_0 as pooled over itself); a class whose
+    windows hold no camera-sample variance (one sample a cell) keeps the plain estimate, finite."""
+    from renderer.pilot import level_stats
+
+    W = H = 9  # a 17 x 17 window (PilotSettings.class_window) covers the grid from every cell
+    n = W * H
+    rng = np.random.default_rng(5)
+    y, x = np.divmod(np.arange(n), W)
+    loud = x >= 5
+    samples = SampleSums.zeros(n)
+    samples.count[:] = 2
+    samples.mean[:] = np.where(loud, 1.0, 0.5)
+    samples.m2[:] = np.where(loud, 1.0, 1e-3) * rng.chisquare(1, n)
+    tree = PilotSums.zeros(n, 2)
+    tree.n_par[:, 0] = 2
+    tree.n_int[:, 1] = 2
+    tree.n_par[:, 1] = 2
+    tree.s2_sum[:, 1] = 1e-4 * 2
+    tree.rays[:, 0] = 2
+    tree.rays[:, 1] = 4
+    classes = np.where(loud, 2, 1).astype(np.int64)
+    st = level_stats(samples, tree, np.array([2.0, 2.0]), W, H, np.arange(n), classes=classes)
+    quiet = ~loud
+    m2, den = samples.m2[quiet].sum(), float(quiet.sum())
+    # the quiet class's pooled S_0 less p_1 S_1 / m_1, over its own cells alone
+    p1 = st.p[quiet, 0]
+    expect = np.maximum(m2 / den - p1 * 1e-4 / 2.0, 0.1 * m2 / den)
+    assert np.allclose(st.V0[quiet], expect, rtol=1e-9)
+    assert st.V0[loud].min() > 10 * st.V0[quiet].max()
+    one = dataclasses.replace(samples, count=np.ones(n, np.int64), m2=np.zeros(n))
+    st1 = level_stats(one, tree, np.array([2.0, 2.0]), W, H, np.arange(n), classes=classes)
+    assert np.all(np.isfinite(st1.V0)) and np.all(st1.V0 >= 0)
