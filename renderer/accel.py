@@ -2,7 +2,11 @@
 scene's content hash.
 
 Three backends behind one interface, the same primitive ids from all (up to rays through an edge
-or a corner, which float32 arithmetic may give to either triangle):
+or a corner, which float32 arithmetic may give to either triangle). None lets a ray through an
+edge that two triangles share from a shared first vertex (a quad's diagonal as renderer.geometry
+builds quads; the brute force also orders a mesh's face pairs so); elsewhere, both round each
+triangle's edge tests on their own, and a ray aimed exactly at an edge can pass between
+(bench/watertight.py: 4-6% of those at the low mountain's cells' sides on Embree):
 - "packets" (Embree's default): `renderer.embree_packets`, Embree's 8-ray packet calls made from
   numba kernels, on the libembree4 that embreex bundles (1.2-1.9x embreex's rays/s, shared/notes
   and bench/tracer_speed.py);
@@ -40,7 +44,7 @@ BACKENDS = ("packets", "embreex", "brute")
 # against 80-115, 56 triangles 65-68 against 92; Embree's cost grows with log T, the brute
 # force's with T, so past ~80 triangles Embree wins. 64 keeps a margin.
 BRUTE_MAX_TRIANGLES = 64
-_NO_ROWS = np.zeros((9, 0), np.float32)  # the brute-force rows argument where Embree is called
+_NO_ROWS = triangle_rows(np.zeros((0, 3, 3), np.float32))  # the brute-force rows argument where Embree is called
 
 
 def backend_for(triangles: int) -> str:
@@ -62,8 +66,10 @@ class Accel:
         if backend == "packets":
             self._packets = embree_packets.PacketScene(vertices_f32)
             return
-        # robust=False: 1.26-1.48x faster (shared/notes); origins are offset, so the fast mode's
-        # rare misses at edges of coplanar geometry do not matter for these scenes.
+        # robust=False: 1.26-1.48x faster (shared/notes). Its cracks (module docstring) let
+        # 0.11 per million closest-hit queries and 0.02/M shadow rays of uniform low-mountain
+        # renders through (10 x 256^2 x 256 spp against robust on, same rays): the image's mean
+        # moved 1e-7, 100x under one such render's noise; not worth the robust mode's time.
         self._scene = rtcore_scene.EmbreeScene(robust=False)
         TriangleMesh(self._scene, np.ascontiguousarray(vertices_f32, np.float32))
         # The BVH is built on the first run(); build it now so the cost is paid once, up front.

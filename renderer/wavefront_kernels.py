@@ -26,6 +26,8 @@ import numpy as np
 from numba import njit
 from numba.typed import List
 
+# numba's cache keys a function on its own file's stamp only: render_chunks' cached code keeps the
+# brute force (and the packets' calls) it was compiled with until this file changes too
 from .brute_kernels import intersect_all, occluded_all
 from .camera import camera_rays_kernel
 from .chunk_kernels import chunk_pieces, expected_breadth
