@@ -174,9 +174,10 @@ def corner_rays(pos, fwd, right, up, tan_h, tan_v, width, height, b, cols, rows,
 def corner_edges(prim, dirs, pos, v0, normal, material, crease_cos, depth_ratio, edge, key, first):
     """The blocks of a (rows + 1) x (cols + 1) grid of corner rays (prim (.,) int32 the triangle
     each hit, -1 a miss; dirs (., 3) float32) an edge crosses (renderer.sparse_pilot.
-    corner_classes): edge (rows, cols) bool; key (rows, cols) int64, the set of materials (+ 1,
-    0 the sky) at the block's corners as sum_i m_i base^i over its distinct values, ascending
-    (base: one more than the largest); first (rows, cols) int64 the material (+ 1) at its top-left
+    corner_classes): edge (rows, cols) bool; key (rows, cols, 4) int64, the set of materials (+ 1,
+    0 the sky) at the block's corners: its distinct values ascending, then -1s (a tuple, not one
+    integer in the base of the material count, which overflows int64 from 2^15.5 materials on: a
+    scene may have any number); first (rows, cols) int64 the material (+ 1) at its top-left
     corner. A corner's distance is to its triangle's plane along its ray (float64)."""
     rows, cols = edge.shape
     n = prim.shape[0]
@@ -193,9 +194,6 @@ def corner_edges(prim, dirs, pos, v0, normal, material, crease_cos, depth_ratio,
         den = dirs[q, 0] * normal[tri, 0] + dirs[q, 1] * normal[tri, 1] + dirs[q, 2] * normal[tri, 2]
         d = abs(num / den) if den != 0.0 else np.inf
         t[q] = d if d == d else np.inf
-    base = 1
-    for q in range(n):
-        base = max(base, mat[q] + 1)
     m = np.empty(4, np.int64)
     w = cols + 1
     for y in range(rows):
@@ -223,10 +221,10 @@ def corner_edges(prim, dirs, pos, v0, normal, material, crease_cos, depth_ratio,
                     m[j + 1] = m[j]
                     j -= 1
                 m[j + 1] = v
-            kk, p, last = 0, 1, -1
+            p, last = 0, -1
             for i in range(4):
+                key[y, x, i] = -1
                 if m[i] != last:
-                    kk += m[i] * p
-                    p *= base
+                    key[y, x, p] = m[i]
+                    p += 1
                     last = m[i]
-            key[y, x] = kk

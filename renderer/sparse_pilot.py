@@ -224,8 +224,6 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
 
     cam = scene.camera
     cols, rows = grid(width, height)
-    if int(np.max(scene.material, initial=0)) + 2 > 1 << 15:  # the material sets' keys: 4 digits
-        raise ValueError("too many materials for the block classes")
     k = (rows + 1) * (cols + 1)
     origins, dirs = np.empty((k, 3), np.float32), np.empty((k, 3), np.float32)
     pos = np.asarray(cam.position, np.float64)
@@ -233,11 +231,14 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
                 float(cam.tan_half_h), float(cam.tan_half_v), int(width), int(height),
                 block_size(width, height), cols, rows, origins, dirs)
     prim = np.ascontiguousarray(get_accel(scene).intersect(origins, dirs), np.int32)
-    edge, key, first = (np.empty((rows, cols), t) for t in (np.bool_, np.int64, np.int64))
+    edge, first = np.empty((rows, cols), np.bool_), np.empty((rows, cols), np.int64)
+    key = np.empty((rows, cols, 4), np.int64)
     corner_edges(prim, dirs, pos, scene.v0, scene.normal, np.ascontiguousarray(scene.material, np.int32),
                  CREASE_COS, DEPTH_RATIO, edge, key, first)
-    edge, key, out = edge.ravel(), key.ravel(), first.ravel()
-    # an edge block's class: the set of materials at its corners
-    _, kind = np.unique(key[edge], return_inverse=True)
+    edge, key, out = edge.ravel(), key.reshape(-1, 4), first.ravel()
+    # an edge block's class: the set of materials at its corners (which id a set gets is
+    # immaterial: renderer.pilot.class_pooled_v0 reads only which blocks share one, and its sign)
+    _, kind = np.unique(key[edge], axis=0, return_inverse=True)
+    kind = kind.reshape(-1)
     out[edge] = -1 - kind.astype(np.int64)
     return out

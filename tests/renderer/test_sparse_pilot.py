@@ -424,3 +424,30 @@ def test_v0_pooled_by_class_does_not_cross_into_another_class():
     one = dataclasses.replace(samples, count=np.ones(n, np.int64), m2=np.zeros(n))
     st1 = level_stats(one, tree, np.array([2.0, 2.0]), W, H, np.arange(n), classes=classes)
     assert np.all(np.isfinite(st1.V0)) and np.all(st1.V0 >= 0)
+
+
+def test_block_classes_of_a_scene_with_any_number_of_materials():
+    """A scene may have any number of materials: the sets of materials at an edge block's corners
+    were keyed by one int64 in the base of the material count, which overflowed from ~2^15.5 on
+    (corner_classes refused such scenes, and their jobs failed). The Cornell box with 50000 unused
+    materials listed first (its own get the ids 50000-50003): the same classes, its surfaces'
+    shifted by 50000, and the same plan and image bit for bit."""
+    from conftest import example_doc
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    W = 64
+    doc = example_doc("cornell", W)
+    many = dict(doc, materials={**{f"unused{i}": {"albedo": [0.5, 0.5, 0.5]} for i in range(50_000)},
+                                **doc["materials"]})
+    plain, wide = (compile_scene(load_scene(d)) for d in (doc, many))
+    assert int(wide.material.max()) >= 50_000
+    a, b = sp.corner_classes(plain, W, W), sp.corner_classes(wide, W, W)
+    assert (a < 0).any() and (a > 0).any()
+    assert np.array_equal(np.where(a > 0, a + 50_000, a), b)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-2))
+    runs = [render_to_tolerance(s, job, 3, TraceSettings(max_depth=8)) for s in (plain, wide)]
+    assert runs[0].summary["pilot"]["sparse"]  # the plan is made on the blocks, by class
+    assert np.array_equal(runs[0].schedule.plan.N, runs[1].schedule.plan.N)
+    assert np.array_equal(runs[0].out.image, runs[1].out.image)
