@@ -378,7 +378,10 @@ def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm,
     """An image_relmse job on a 64^2 image starts with the sparse round (renderer.sparse_pilot):
     kept where the final stage is small (the plan is made on 2 x 2 blocks by the farm's scheduling
     task as by the local renderer), completed to the plain pilot in a second pilot round where
-    it dwarfs it; either way the image, the plan and its summary equal the local render's.
+    it dwarfs it; either way the image, the plan and its summary equal the local render's. Where
+    it is kept the plan pools V_0 by the blocks' geometric classes (renderer.sparse_pilot.
+    corner_classes), which the farm's scheduling task computes from the scene as the local
+    renderer does (worker.handlers.job_classes): the same plan without them differs.
 
     The Cornell box takes the brute-force backend, the low mountain Embree's packets: there the
     farm's pilot once took 7752 rays against the local render's 7720 in the test process: whether
@@ -401,6 +404,10 @@ def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm,
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=value), tile=16, task_rays=50_000)
     local = render_to_tolerance(compile_scene(scene), job, seed, TraceSettings(max_depth=scene.max_depth))
     assert local.summary["pilot"]["sparse"] == kept  # the case tested
+    if kept:  # the plan rests on the blocks' classes (renderer.job.block_classes): one without them differs
+        plain = JobSettings(tolerance=job.tolerance, tile=16, task_rays=50_000, class_pooling=False)
+        off = render_to_tolerance(compile_scene(scene), plain, seed, TraceSettings(max_depth=scene.max_depth))
+        assert off.summary["final_predicted"] != local.summary["final_predicted"]
     body = {"scene": doc, "tolerance": {"mode": "image_relmse", "value": value}, "seed": seed,
             "tile_size": 16, "task_rays": 50_000}
     with httpx.Client(base_url=url, timeout=30) as c:
