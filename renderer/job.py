@@ -167,13 +167,16 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
     sparse round alone (its compact sums, or image order), the plan of its blocks on their
     pixels (renderer.sparse_pilot). edges: the emitter outlines' moments
     (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there. classes: the
-    sparse grid's block classes (block_classes), within which a block plan pools V_0; None: the
-    plain pooling (a plain pilot ignores them)."""
+    sparse grid's block classes (block_classes), within which a block plan pools V_0, each
+    block an emitter's outline crosses of a class of its own (sparse_pilot.outline_classes);
+    None: the plain pooling (a plain pilot ignores them)."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)
         blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
         floors = floors_on(edges, cols * rows, sparse.block_of(width, height))
+        if classes is not None and edges is not None:
+            classes = sparse.outline_classes(classes, edges.pixels, width, height)
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
                         I=stats.I[sparse.block_of(width, height)], pilot_rounds=1, edges=edges)

@@ -242,3 +242,19 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
     kind = kind.reshape(-1)
     out[edge] = -1 - kind.astype(np.int64)
     return out
+
+
+def outline_classes(classes: np.ndarray, pixels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """corner_classes' (columns * rows,) classes with each block holding one of `pixels` (flat
+    pixel ids: the emitter outlines', renderer.emitter_edges.outline_pixels) an edge class of its
+    own, pooled with no other block. A light smaller than a block, or a strip of one seen edge on,
+    can miss all four of a block's corners, and the block is classed as the surface around it; a
+    sample on the light then gave that block a V_0 ~1e3-1e9 x the surface's, and the class window
+    (17 x 17 blocks) lent it to all its neighbours: at 96^2, image_relmse at ~8 spp, the mean N
+    of many_lights (bench/untuned_scenes.py) 12.6 -> 123 without this, 6.4 with it (8 seeds),
+    tiny_light's 16 -> 4270 (one seed in 8 at 34000) against 21. Its V_0 rests on its own
+    samples and the outline's floors (renderer.emitter_edges.floors_on)."""
+    blocks = np.unique(block_of(width, height)[np.asarray(pixels, np.int64)])
+    out = np.array(classes, np.int64)
+    out[blocks] = np.min(out, initial=0) - 1 - np.arange(blocks.size)
+    return out

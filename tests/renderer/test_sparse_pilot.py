@@ -451,3 +451,39 @@ def test_block_classes_of_a_scene_with_any_number_of_materials():
     assert runs[0].summary["pilot"]["sparse"]  # the plan is made on the blocks, by class
     assert np.array_equal(runs[0].schedule.plan.N, runs[1].schedule.plan.N)
     assert np.array_equal(runs[0].out.image, runs[1].out.image)
+
+
+def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_it():
+    """many_lights' 25 lights of 0.06 x 0.06 (~1.5 px at 96^2) miss most blocks' corners: those
+    blocks were classed as the ceiling, and one sample on a light lent its V_0 (~1e3 x the
+    ceiling's) to the 17 x 17 blocks around it, 10x the plain plan's samples. A block an
+    emitter's outline crosses is its own class (outline_classes): the plan stays near the plain one."""
+    import copy
+    import sys
+    from pathlib import Path
+
+    from renderer.emitter_edges import outline_pixels
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from untuned_scenes import SCENES
+
+    W = 96
+    doc = copy.deepcopy(SCENES["many_lights"])
+    doc["camera"]["width"] = doc["camera"]["height"] = W
+    scene = compile_scene(load_scene(doc))
+    cls = sp.corner_classes(scene, W, W)
+    out = sp.outline_classes(cls, outline_pixels(scene), W, W)
+    own = out != cls
+    assert own.sum() > 25 and np.all(out[own] < cls.min())
+    assert np.unique(out[own]).size == own.sum()  # each its own class
+    assert np.array_equal(out[~own], cls[~own])
+    N = {}
+    for cp in (False, True):
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.101), class_pooling=cp)
+        res = render_to_tolerance(scene, job, 0, TraceSettings(max_depth=8))
+        assert res.summary["pilot"]["sparse"]
+        N[cp] = res.schedule.plan.N.mean()
+    assert N[True] < 1.5 * N[False]
