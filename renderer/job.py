@@ -209,13 +209,14 @@ def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, j
 
 
 def block_classes(scene, samples: SampleSums, width: int, height: int, job: JobSettings) -> np.ndarray | None:
-    """The sparse grid's block classes (renderer.sparse_pilot.corner_classes) where the merged
-    pilot `samples` is the sparse round alone and the job pools V_0 by class
-    (JobSettings.class_pooling), else None: what schedule's `classes` takes, from the scene's
-    geometry and camera alone (the farm's scheduling task computes the same bytes)."""
+    """The sparse grid's block classes (renderer.sparse_pilot.corner_classes, the sun disc's
+    blocks each of its own, sun_classes) where the merged pilot `samples` is the sparse round
+    alone and the job pools V_0 by class (JobSettings.class_pooling), else None: what
+    schedule's `classes` takes, from the scene's geometry, environment and camera alone (the
+    farm's scheduling task computes the same bytes)."""
     if not (job.class_pooling and is_sparse(samples, width * height)):
         return None
-    return sparse.corner_classes(scene, width, height)
+    return sparse.sun_classes(scene, sparse.corner_classes(scene, width, height), width, height)
 
 
 def second_round_for(N: np.ndarray, job: JobSettings) -> bool:

@@ -223,12 +223,19 @@ def own_upper_bound(samples: SampleSums) -> np.ndarray:
     return np.where((n >= 2) & (samples.mean > 0), samples.mean + CONSISTENT_Z * se, np.inf)
 
 
+# The class of the cells whose V_0 stays the plain one (pooled over their 3 x 3 neighbours, whatever
+# their classes) where level_stats is given classes: the blocks the sun's disc may fall in
+# (renderer.sparse_pilot.sun_classes), where the 2 samples of a block mostly miss the disc
+PLAIN_CLASS = int(np.iinfo(np.int64).min)
+
+
 def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: np.ndarray,
                     classes: np.ndarray, width: int, height: int, settings: PilotSettings) -> np.ndarray:
     """(n,) V_0 of a grid's cells (all width x height of them, in order) from S_0 and S_1 pooled
     over the cells of their own class (PilotSettings.class_window; class_edge_window for the
     negative, edge classes): max(S_0 - p_1 S_1 / m_1, relative_floor S_0); NaN where the window
-    holds no camera sample variance (the caller keeps its own V_0 there)."""
+    holds no camera sample variance, and on the cells of PLAIN_CLASS (the caller keeps its own
+    V_0 there)."""
     from renderer.pooling_kernels import class_window_sums  # noqa: PLC0415
 
     classes = np.asarray(classes, np.int64)
@@ -243,7 +250,8 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
     with np.errstate(divide="ignore", invalid="ignore"):
         S0 = np.where(out[:, 1] > 0, out[:, 0] / out[:, 1], np.nan)
         S1 = np.where(out[:, 3] > 0, out[:, 2] / out[:, 3], 0.0)
-    return np.maximum(S0 - p1 * S1 / m1, np.maximum(settings.relative_floor * S0, 0.0))
+    V0 = np.maximum(S0 - p1 * S1 / m1, np.maximum(settings.relative_floor * S0, 0.0))
+    return np.where(classes == PLAIN_CLASS, np.nan, V0)
 
 
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,

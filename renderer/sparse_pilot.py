@@ -46,6 +46,7 @@ from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows_at, pool_blocks
 from .pooling_kernels import corner_edges, corner_rays
 from .budget import Plan
+from .pilot import PLAIN_CLASS
 
 BLOCK = 2  # pixels per side of a block of the sparse round's grid, at least
 # ... and larger on a large image, so that a block spans the same share of the view: a power of
@@ -257,4 +258,40 @@ def outline_classes(classes: np.ndarray, pixels: np.ndarray, width: int, height:
     blocks = np.unique(block_of(width, height)[np.asarray(pixels, np.int64)])
     out = np.array(classes, np.int64)
     out[blocks] = np.min(out, initial=0) - 1 - np.arange(blocks.size)
+    return out
+
+
+def sun_classes(scene, classes: np.ndarray, width: int, height: int) -> np.ndarray:
+    """corner_classes' (columns * rows,) classes with each block the sky's sun disc may fall in,
+    and its neighbours (the direction of the block's centre within the sun's angular radius plus
+    3.5 half diagonals of the block), of renderer.pilot.PLAIN_CLASS: the sun is no geometry, its
+    blocks' corners see the sky, and one pilot sample on the disc lent its V_0 to 17 x 17 blocks
+    of the sky class (a sky and a ground plane at 96^2, the sun of 0.5 deg radius in view,
+    image_relmse 2e-2: mean N 1.4 without the classes, 1900-4100 with, 4 seeds). Not a class of
+    its own, as outline_classes gives the emitters' outlines (whose V_0 rests on their floors):
+    the 2 samples of a block mostly miss the disc, and with no floor the plan under-sized it;
+    achieved / requested (8 seeds) 2.07 so, 1.66 with the plain V_0 on the disc's blocks alone
+    (1.5 half diagonals), 1.41 with their neighbours, as without the classes (1.43)."""
+    if not scene.has_sun:
+        return classes
+    cam = scene.camera
+    cols, rows = grid(width, height)
+    b = block_size(width, height)
+
+    def direction(px, py):  # the camera's mapping of an image position (renderer.camera)
+        a = (2.0 * px / width - 1.0) * cam.tan_half_h
+        c = (1.0 - 2.0 * py / height) * cam.tan_half_v
+        d = (np.asarray(cam.forward, np.float64) + a[:, None] * np.asarray(cam.right, np.float64)
+             + c[:, None] * np.asarray(cam.up, np.float64))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    y, x = np.divmod(np.arange(cols * rows), cols)
+    x0, y0 = x * b, y * b
+    x1, y1 = np.minimum(x0 + b, width), np.minimum(y0 + b, height)
+    centre = direction((x0 + x1) / 2.0, (y0 + y1) / 2.0)
+    half = np.arccos(np.clip(np.sum(centre * direction(x0.astype(np.float64), y0.astype(np.float64)), axis=1), -1, 1))
+    sun = np.arccos(np.clip(centre @ np.asarray(scene.sun_dir, np.float64), -1.0, 1.0))
+    blocks = np.flatnonzero(sun <= np.arccos(np.clip(scene.sun_cos_half, -1.0, 1.0)) + 3.5 * half)
+    out = np.array(classes, np.int64)
+    out[blocks] = PLAIN_CLASS
     return out

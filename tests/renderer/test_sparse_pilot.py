@@ -487,3 +487,41 @@ def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_i
         assert res.summary["pilot"]["sparse"]
         N[cp] = res.schedule.plan.N.mean()
     assert N[True] < 1.5 * N[False]
+
+
+def test_the_sun_disc_in_view_does_not_lend_its_v0_to_the_sky_class():
+    """The sun is no geometry: the blocks its disc falls in see the sky at their corners, and one
+    pilot sample on the disc lent its V_0 to 17 x 17 blocks of the sky class (mean N 1.4 without
+    the classes, ~2000 with). sun_classes gives those blocks and their neighbours (the sky's,
+    class 0, around the sun's projection) the plain pilot's V_0 (renderer.pilot.PLAIN_CLASS), and nothing where the
+    sun is out of view (the low mountain's is behind its camera)."""
+    from renderer.pilot import PLAIN_CLASS
+
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    W = 96
+    sun = np.array([-0.6, 0.25, 0.45]) / np.linalg.norm([-0.6, 0.25, 0.45])
+    doc = {"camera": {"position": [0, 1, 0], "look_at": (sun * 10 + [0, -2, 0]).tolist(), "up": [0, 1, 0],
+                      "vfov_deg": 40, "width": W, "height": W},
+           "materials": {"g": {"albedo": [0.3, 0.3, 0.3]}},
+           "shapes": [{"type": "quad", "corner": [-50, 0, -50], "edge_u": [0, 0, 100], "edge_v": [100, 0, 0],
+                       "material": "g"}],
+           "environment": {"type": "sky", "zenith": [0.25, 0.42, 0.9], "horizon": [0.75, 0.82, 0.95],
+                           "ground": [0.2, 0.18, 0.15], "sun_direction": sun.tolist(),
+                           "sun_radiance": [1300.0, 1200.0, 1050.0], "sun_angular_radius_deg": 0.5},
+           "max_depth": 4}
+    scene = compile_scene(load_scene(doc))
+    cls = sp.corner_classes(scene, W, W)
+    out = sp.sun_classes(scene, cls, W, W)
+    own = out != cls
+    assert 9 <= own.sum() <= 40 and np.all(cls[own] == 0) and np.all(out[own] == PLAIN_CLASS)
+    N = {}
+    for cp in (False, True):
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=2e-2), class_pooling=cp)
+        N[cp] = render_to_tolerance(scene, job, 0, TraceSettings(max_depth=4)).schedule.plan.N.mean()
+    assert N[True] < 2 * N[False]
+    low = example_scene("mountain_low", 64)
+    cls = sp.corner_classes(low, 64, 64)
+    assert low.has_sun and np.array_equal(sp.sun_classes(low, cls, 64, 64), cls)
