@@ -167,13 +167,16 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
     sparse round alone (its compact sums, or image order), the plan of its blocks on their
     pixels (renderer.sparse_pilot). edges: the emitter outlines' moments
     (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there. classes: the
-    sparse grid's block classes (block_classes), within which a block plan pools V_0; None: the
-    plain pooling (a plain pilot ignores them)."""
+    sparse grid's block classes (block_classes), within which a block plan pools V_0, each
+    block an emitter's outline crosses of a class of its own (sparse_pilot.outline_classes);
+    None: the plain pooling (a plain pilot ignores them)."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)
         blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
         floors = floors_on(edges, cols * rows, sparse.block_of(width, height))
+        if classes is not None and edges is not None:
+            classes = sparse.outline_classes(classes, edges.pixels, width, height)
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
                         I=stats.I[sparse.block_of(width, height)], pilot_rounds=1, edges=edges)
@@ -206,13 +209,14 @@ def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, j
 
 
 def block_classes(scene, samples: SampleSums, width: int, height: int, job: JobSettings) -> np.ndarray | None:
-    """The sparse grid's block classes (renderer.sparse_pilot.corner_classes) where the merged
-    pilot `samples` is the sparse round alone and the job pools V_0 by class
-    (JobSettings.class_pooling), else None: what schedule's `classes` takes, from the scene's
-    geometry and camera alone (the farm's scheduling task computes the same bytes)."""
+    """The sparse grid's block classes (renderer.sparse_pilot.corner_classes, the sun disc's
+    blocks each of its own, sun_classes) where the merged pilot `samples` is the sparse round
+    alone and the job pools V_0 by class (JobSettings.class_pooling), else None: what
+    schedule's `classes` takes, from the scene's geometry, environment and camera alone (the
+    farm's scheduling task computes the same bytes)."""
     if not (job.class_pooling and is_sparse(samples, width * height)):
         return None
-    return sparse.corner_classes(scene, width, height)
+    return sparse.sun_classes(scene, sparse.corner_classes(scene, width, height), width, height)
 
 
 def second_round_for(N: np.ndarray, job: JobSettings) -> bool:

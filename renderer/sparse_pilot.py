@@ -46,6 +46,7 @@ from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows_at, pool_blocks
 from .pooling_kernels import corner_edges, corner_rays
 from .budget import Plan
+from .pilot import PLAIN_CLASS
 
 BLOCK = 2  # pixels per side of a block of the sparse round's grid, at least
 # ... and larger on a large image, so that a block spans the same share of the view: a power of
@@ -224,8 +225,6 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
 
     cam = scene.camera
     cols, rows = grid(width, height)
-    if int(np.max(scene.material, initial=0)) + 2 > 1 << 15:  # the material sets' keys: 4 digits
-        raise ValueError("too many materials for the block classes")
     k = (rows + 1) * (cols + 1)
     origins, dirs = np.empty((k, 3), np.float32), np.empty((k, 3), np.float32)
     pos = np.asarray(cam.position, np.float64)
@@ -233,11 +232,66 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
                 float(cam.tan_half_h), float(cam.tan_half_v), int(width), int(height),
                 block_size(width, height), cols, rows, origins, dirs)
     prim = np.ascontiguousarray(get_accel(scene).intersect(origins, dirs), np.int32)
-    edge, key, first = (np.empty((rows, cols), t) for t in (np.bool_, np.int64, np.int64))
+    edge, first = np.empty((rows, cols), np.bool_), np.empty((rows, cols), np.int64)
+    key = np.empty((rows, cols, 4), np.int64)
     corner_edges(prim, dirs, pos, scene.v0, scene.normal, np.ascontiguousarray(scene.material, np.int32),
                  CREASE_COS, DEPTH_RATIO, edge, key, first)
-    edge, key, out = edge.ravel(), key.ravel(), first.ravel()
-    # an edge block's class: the set of materials at its corners
-    _, kind = np.unique(key[edge], return_inverse=True)
+    edge, key, out = edge.ravel(), key.reshape(-1, 4), first.ravel()
+    # an edge block's class: the set of materials at its corners (which id a set gets is
+    # immaterial: renderer.pilot.class_pooled_v0 reads only which blocks share one, and its sign)
+    _, kind = np.unique(key[edge], axis=0, return_inverse=True)
+    kind = kind.reshape(-1)
     out[edge] = -1 - kind.astype(np.int64)
+    return out
+
+
+def outline_classes(classes: np.ndarray, pixels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """corner_classes' (columns * rows,) classes with each block holding one of `pixels` (flat
+    pixel ids: the emitter outlines', renderer.emitter_edges.outline_pixels) an edge class of its
+    own, pooled with no other block. A light smaller than a block, or a strip of one seen edge on,
+    can miss all four of a block's corners, and the block is classed as the surface around it; a
+    sample on the light then gave that block a V_0 ~1e3-1e9 x the surface's, and the class window
+    (17 x 17 blocks) lent it to all its neighbours: at 96^2, image_relmse at ~8 spp, the mean N
+    of many_lights (bench/untuned_scenes.py) 12.6 -> 123 without this, 6.4 with it (8 seeds),
+    tiny_light's 16 -> 4270 (one seed in 8 at 34000) against 21. Its V_0 rests on its own
+    samples and the outline's floors (renderer.emitter_edges.floors_on)."""
+    blocks = np.unique(block_of(width, height)[np.asarray(pixels, np.int64)])
+    out = np.array(classes, np.int64)
+    out[blocks] = np.min(out, initial=0) - 1 - np.arange(blocks.size)
+    return out
+
+
+def sun_classes(scene, classes: np.ndarray, width: int, height: int) -> np.ndarray:
+    """corner_classes' (columns * rows,) classes with each block the sky's sun disc may fall in,
+    and its neighbours (the direction of the block's centre within the sun's angular radius plus
+    3.5 half diagonals of the block), of renderer.pilot.PLAIN_CLASS: the sun is no geometry, its
+    blocks' corners see the sky, and one pilot sample on the disc lent its V_0 to 17 x 17 blocks
+    of the sky class (a sky and a ground plane at 96^2, the sun of 0.5 deg radius in view,
+    image_relmse 2e-2: mean N 1.4 without the classes, 1900-4100 with, 4 seeds). Not a class of
+    its own, as outline_classes gives the emitters' outlines (whose V_0 rests on their floors):
+    the 2 samples of a block mostly miss the disc, and with no floor the plan under-sized it;
+    achieved / requested (8 seeds) 2.07 so, 1.66 with the plain V_0 on the disc's blocks alone
+    (1.5 half diagonals), 1.41 with their neighbours, as without the classes (1.43)."""
+    if not scene.has_sun:
+        return classes
+    cam = scene.camera
+    cols, rows = grid(width, height)
+    b = block_size(width, height)
+
+    def direction(px, py):  # the camera's mapping of an image position (renderer.camera)
+        a = (2.0 * px / width - 1.0) * cam.tan_half_h
+        c = (1.0 - 2.0 * py / height) * cam.tan_half_v
+        d = (np.asarray(cam.forward, np.float64) + a[:, None] * np.asarray(cam.right, np.float64)
+             + c[:, None] * np.asarray(cam.up, np.float64))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    y, x = np.divmod(np.arange(cols * rows), cols)
+    x0, y0 = x * b, y * b
+    x1, y1 = np.minimum(x0 + b, width), np.minimum(y0 + b, height)
+    centre = direction((x0 + x1) / 2.0, (y0 + y1) / 2.0)
+    half = np.arccos(np.clip(np.sum(centre * direction(x0.astype(np.float64), y0.astype(np.float64)), axis=1), -1, 1))
+    sun = np.arccos(np.clip(centre @ np.asarray(scene.sun_dir, np.float64), -1.0, 1.0))
+    blocks = np.flatnonzero(sun <= np.arccos(np.clip(scene.sun_cos_half, -1.0, 1.0)) + 3.5 * half)
+    out = np.array(classes, np.int64)
+    out[blocks] = PLAIN_CLASS
     return out

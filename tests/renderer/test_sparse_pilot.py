@@ -424,3 +424,104 @@ def test_v0_pooled_by_class_does_not_cross_into_another_class():
     one = dataclasses.replace(samples, count=np.ones(n, np.int64), m2=np.zeros(n))
     st1 = level_stats(one, tree, np.array([2.0, 2.0]), W, H, np.arange(n), classes=classes)
     assert np.all(np.isfinite(st1.V0)) and np.all(st1.V0 >= 0)
+
+
+def test_block_classes_of_a_scene_with_any_number_of_materials():
+    """A scene may have any number of materials: the sets of materials at an edge block's corners
+    were keyed by one int64 in the base of the material count, which overflowed from ~2^15.5 on
+    (corner_classes refused such scenes, and their jobs failed). The Cornell box with 50000 unused
+    materials listed first (its own get the ids 50000-50003): the same classes, its surfaces'
+    shifted by 50000, and the same plan and image bit for bit."""
+    from conftest import example_doc
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    W = 64
+    doc = example_doc("cornell", W)
+    many = dict(doc, materials={**{f"unused{i}": {"albedo": [0.5, 0.5, 0.5]} for i in range(50_000)},
+                                **doc["materials"]})
+    plain, wide = (compile_scene(load_scene(d)) for d in (doc, many))
+    assert int(wide.material.max()) >= 50_000
+    a, b = sp.corner_classes(plain, W, W), sp.corner_classes(wide, W, W)
+    assert (a < 0).any() and (a > 0).any()
+    assert np.array_equal(np.where(a > 0, a + 50_000, a), b)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-2))
+    runs = [render_to_tolerance(s, job, 3, TraceSettings(max_depth=8)) for s in (plain, wide)]
+    assert runs[0].summary["pilot"]["sparse"]  # the plan is made on the blocks, by class
+    assert np.array_equal(runs[0].schedule.plan.N, runs[1].schedule.plan.N)
+    assert np.array_equal(runs[0].out.image, runs[1].out.image)
+
+
+def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_it():
+    """many_lights' 25 lights of 0.06 x 0.06 (~1.5 px at 96^2) miss most blocks' corners: those
+    blocks were classed as the ceiling, and one sample on a light lent its V_0 (~1e3 x the
+    ceiling's) to the 17 x 17 blocks around it, 10x the plain plan's samples. A block an
+    emitter's outline crosses is its own class (outline_classes): the plan stays near the plain one."""
+    import copy
+    import sys
+    from pathlib import Path
+
+    from renderer.emitter_edges import outline_pixels
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from untuned_scenes import SCENES
+
+    W = 96
+    doc = copy.deepcopy(SCENES["many_lights"])
+    doc["camera"]["width"] = doc["camera"]["height"] = W
+    scene = compile_scene(load_scene(doc))
+    cls = sp.corner_classes(scene, W, W)
+    out = sp.outline_classes(cls, outline_pixels(scene), W, W)
+    own = out != cls
+    assert own.sum() > 25 and np.all(out[own] < cls.min())
+    assert np.unique(out[own]).size == own.sum()  # each its own class
+    assert np.array_equal(out[~own], cls[~own])
+    N = {}
+    for cp in (False, True):
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=0.101), class_pooling=cp)
+        res = render_to_tolerance(scene, job, 0, TraceSettings(max_depth=8))
+        assert res.summary["pilot"]["sparse"]
+        N[cp] = res.schedule.plan.N.mean()
+    assert N[True] < 1.5 * N[False]
+
+
+def test_the_sun_disc_in_view_does_not_lend_its_v0_to_the_sky_class():
+    """The sun is no geometry: the blocks its disc falls in see the sky at their corners, and one
+    pilot sample on the disc lent its V_0 to 17 x 17 blocks of the sky class (mean N 1.4 without
+    the classes, ~2000 with). sun_classes gives those blocks and their neighbours (the sky's,
+    class 0, around the sun's projection) the plain pilot's V_0 (renderer.pilot.PLAIN_CLASS), and nothing where the
+    sun is out of view (the low mountain's is behind its camera)."""
+    from renderer.pilot import PLAIN_CLASS
+
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from renderer.tracer import TraceSettings
+
+    W = 96
+    sun = np.array([-0.6, 0.25, 0.45]) / np.linalg.norm([-0.6, 0.25, 0.45])
+    doc = {"camera": {"position": [0, 1, 0], "look_at": (sun * 10 + [0, -2, 0]).tolist(), "up": [0, 1, 0],
+                      "vfov_deg": 40, "width": W, "height": W},
+           "materials": {"g": {"albedo": [0.3, 0.3, 0.3]}},
+           "shapes": [{"type": "quad", "corner": [-50, 0, -50], "edge_u": [0, 0, 100], "edge_v": [100, 0, 0],
+                       "material": "g"}],
+           "environment": {"type": "sky", "zenith": [0.25, 0.42, 0.9], "horizon": [0.75, 0.82, 0.95],
+                           "ground": [0.2, 0.18, 0.15], "sun_direction": sun.tolist(),
+                           "sun_radiance": [1300.0, 1200.0, 1050.0], "sun_angular_radius_deg": 0.5},
+           "max_depth": 4}
+    scene = compile_scene(load_scene(doc))
+    cls = sp.corner_classes(scene, W, W)
+    out = sp.sun_classes(scene, cls, W, W)
+    own = out != cls
+    assert 9 <= own.sum() <= 40 and np.all(cls[own] == 0) and np.all(out[own] == PLAIN_CLASS)
+    N = {}
+    for cp in (False, True):
+        job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=2e-2), class_pooling=cp)
+        N[cp] = render_to_tolerance(scene, job, 0, TraceSettings(max_depth=4)).schedule.plan.N.mean()
+    assert N[True] < 2 * N[False]
+    low = example_scene("mountain_low", 64)
+    cls = sp.corner_classes(low, 64, 64)
+    assert low.has_sun and np.array_equal(sp.sun_classes(low, cls, 64, 64), cls)
