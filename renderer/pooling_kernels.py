@@ -111,20 +111,42 @@ def class_window_sums(values, classes, n_classes, half, width, height, out):
     pool that does not cross from one class into another (renderer.pilot's class-pooled V_0).
     values, out (n, k) float64; classes (n,) int64 in [0, n_classes); half (n,) int64; cells in
     row-major order of a width x height grid. One summed-area table per class over the class's
-    bounding box, so the cost is the classes' boxes' area, not n x window^2."""
+    bounding box, or, where that box is larger than the class's cells' windows together, a direct
+    sum over each cell's window: so the cost is at most n x window^2, however many classes there
+    are (a review: 5000 classes scattered over a 256^2 grid took 2.4 s in boxes alone, where the
+    direct 17^2 windows take ~0.1 s)."""
     k = values.shape[1]
     n = width * height
     by0 = np.full(n_classes, height, np.int64)
     by1 = np.full(n_classes, -1, np.int64)
     bx0 = np.full(n_classes, width, np.int64)
     bx1 = np.full(n_classes, -1, np.int64)
+    windows = np.zeros(n_classes, np.int64)  # the class's cells' window areas, summed
     for q in range(n):
         c = classes[q]
         y, x = q // width, q % width
         by0[c], by1[c] = min(by0[c], y), max(by1[c], y)
         bx0[c], bx1[c] = min(bx0[c], x), max(bx1[c], x)
+        windows[c] += (2 * half[q] + 1) ** 2
+    direct = np.zeros(n_classes, np.bool_)
     for c in range(n_classes):
-        if by1[c] < 0:
+        if by1[c] >= 0:
+            direct[c] = (by1[c] - by0[c] + 1) * (bx1[c] - bx0[c] + 1) > windows[c]
+    for q in range(n):
+        c = classes[q]
+        if not direct[c]:
+            continue
+        y, x, h = q // width, q % width, half[q]
+        for j in range(k):
+            out[q, j] = 0.0
+        for yy in range(max(y - h, 0), min(y + h + 1, height)):
+            for xx in range(max(x - h, 0), min(x + h + 1, width)):
+                r = yy * width + xx
+                if classes[r] == c:
+                    for j in range(k):
+                        out[q, j] += values[r, j]
+    for c in range(n_classes):
+        if by1[c] < 0 or direct[c]:
             continue
         y0, x0 = by0[c], bx0[c]
         bh, bw = by1[c] - y0 + 1, bx1[c] - x0 + 1

@@ -348,20 +348,21 @@ def test_hard_cases_on_the_sparse_round_complete_it_and_stay_finite():
         assert p.N.min() >= job.budget.n_min and p.N.max() <= job.budget.n_max
 
 
-def test_the_class_window_kernel_sums_each_cells_own_class_only():
+@pytest.mark.parametrize("n_classes, max_half", [(4, 5), (60, 1)])
+def test_the_class_window_kernel_sums_each_cells_own_class_only(n_classes, max_half):
     """class_window_sums against the direct sums: every cell's (2 half + 1)^2 window, clipped at
     the grid's edges, over the cells of its own class (per-class summed-area tables on the
-    classes' bounding boxes)."""
+    classes' bounding boxes; with many scattered classes and small windows, direct window sums)."""
     from renderer.pooling_kernels import class_window_sums
 
     rng = np.random.default_rng(3)
     W, H, k = 13, 9, 3
-    classes = rng.integers(0, 4, W * H)
-    classes[:20] = 4  # a class in one corner only
-    half = rng.integers(0, 5, W * H)
+    classes = rng.integers(0, n_classes, W * H)
+    classes[:20] = n_classes  # a class in one corner only
+    half = rng.integers(0, max_half, W * H)
     values = rng.random((W * H, k))
     out = np.empty_like(values)
-    class_window_sums(values, classes.astype(np.int64), 5, half.astype(np.int64), W, H, out)
+    class_window_sums(values, classes.astype(np.int64), n_classes + 1, half.astype(np.int64), W, H, out)
     y, x = np.divmod(np.arange(W * H), W)
     for q in range(W * H):
         near = (np.abs(y - y[q]) <= half[q]) & (np.abs(x - x[q]) <= half[q]) & (classes == classes[q])
