@@ -277,6 +277,8 @@ def sun_classes(scene, classes: np.ndarray, width: int, height: int) -> np.ndarr
     cam = scene.camera
     cols, rows = grid(width, height)
     b = block_size(width, height)
+    if _sun_far_from_view(scene, width, height, b):
+        return classes
 
     def direction(px, py):  # the camera's mapping of an image position (renderer.camera)
         a = (2.0 * px / width - 1.0) * cam.tan_half_h
@@ -295,3 +297,21 @@ def sun_classes(scene, classes: np.ndarray, width: int, height: int) -> np.ndarr
     out = np.array(classes, np.int64)
     out[blocks] = PLAIN_CLASS
     return out
+
+
+def _sun_far_from_view(scene, width: int, height: int, b: int) -> bool:
+    """Whether no block's centre can come within sun_classes' reach of the sun (its angular
+    radius plus 3.5 block half diagonals): the sun's angle from the view axis exceeds the view's
+    half diagonal plus twice that reach, the half diagonal of a block bounded by its diagonal on
+    the image plane at unit distance (an angle is at most the chord it subtends there). A sun
+    behind the camera or far off to a side (the mountains') skips the per-block pass (~0.6 ms
+    at 128^2)."""
+    cam = scene.camera
+    th, tv = float(cam.tan_half_h), float(cam.tan_half_v)
+    fwd = np.asarray(cam.forward, np.float64)
+    sun = np.asarray(scene.sun_dir, np.float64)
+    off_axis = float(np.arccos(np.clip(fwd @ sun / max(np.linalg.norm(fwd) * np.linalg.norm(sun), 1e-300), -1.0, 1.0)))
+    view = float(np.arctan(np.hypot(th, tv)))
+    block = b * np.hypot(2.0 * th / width, 2.0 * tv / height)  # a block's diagonal on the image plane
+    reach = float(np.arccos(np.clip(scene.sun_cos_half, -1.0, 1.0))) + 3.5 * 0.5 * block
+    return off_axis > view + 2.0 * reach

@@ -526,3 +526,35 @@ def test_the_sun_disc_in_view_does_not_lend_its_v0_to_the_sky_class():
     low = example_scene("mountain_low", 64)
     cls = sp.corner_classes(low, 64, 64)
     assert low.has_sun and np.array_equal(sp.sun_classes(low, cls, 64, 64), cls)
+
+
+def test_the_sun_out_of_view_shortcut_changes_no_class(monkeypatch):
+    """sun_classes skips its per-block pass where the sun is too far off the view axis for any
+    block to be within reach (_sun_far_from_view): over suns all around the camera, and a narrow
+    and a wide view, the classes are those of the full pass."""
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+
+    rng = np.random.default_rng(5)
+    W, H = 96, 64
+    for vfov in (20.0, 90.0):
+        for _ in range(40):
+            sun = rng.normal(size=3)
+            sun /= np.linalg.norm(sun)
+            doc = {"camera": {"position": [0, 1, 0], "look_at": [0.3, 0.8, -5], "up": [0, 1, 0],
+                              "vfov_deg": vfov, "width": W, "height": H},
+                   "materials": {"g": {"albedo": [0.3, 0.3, 0.3]}},
+                   "shapes": [{"type": "quad", "corner": [-50, 0, -50], "edge_u": [0, 0, 100],
+                               "edge_v": [100, 0, 0], "material": "g"}],
+                   "environment": {"type": "sky", "zenith": [0.25, 0.42, 0.9], "horizon": [0.75, 0.82, 0.95],
+                                   "ground": [0.2, 0.18, 0.15], "sun_direction": sun.tolist(),
+                                   "sun_radiance": [10.0, 10.0, 10.0],
+                                   "sun_angular_radius_deg": float(rng.uniform(0.3, 8.0))},
+                   "max_depth": 2}
+            scene = compile_scene(load_scene(doc))
+            cls = np.zeros(int(np.prod(sp.grid(W, H))), np.int64)
+            fast = sp.sun_classes(scene, cls, W, H)
+            with monkeypatch.context() as m:
+                m.setattr(sp, "_sun_far_from_view", lambda *a: False)
+                full = sp.sun_classes(scene, cls, W, H)
+            assert np.array_equal(fast, full)
