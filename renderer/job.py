@@ -168,7 +168,7 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
     pixels (renderer.sparse_pilot). edges: the emitter outlines' moments
     (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there. classes: the
     sparse grid's block classes (block_classes), within which a block plan pools V_0, each
-    block an emitter's outline crosses of a class of its own (sparse_pilot.outline_classes);
+    block an emitter's outline crosses keeping the plain V_0 (sparse_pilot.outline_classes);
     None: the plain pooling (a plain pilot ignores them)."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)

@@ -247,17 +247,20 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
 
 def outline_classes(classes: np.ndarray, pixels: np.ndarray, width: int, height: int) -> np.ndarray:
     """corner_classes' (columns * rows,) classes with each block holding one of `pixels` (flat
-    pixel ids: the emitter outlines', renderer.emitter_edges.outline_pixels) an edge class of its
-    own, pooled with no other block. A light smaller than a block, or a strip of one seen edge on,
-    can miss all four of a block's corners, and the block is classed as the surface around it; a
-    sample on the light then gave that block a V_0 ~1e3-1e9 x the surface's, and the class window
-    (17 x 17 blocks) lent it to all its neighbours: at 96^2, image_relmse at ~8 spp, the mean N
-    of many_lights (bench/untuned_scenes.py) 12.6 -> 123 without this, 6.4 with it (8 seeds),
-    tiny_light's 16 -> 4270 (one seed in 8 at 34000) against 21. Its V_0 rests on its own
-    samples and the outline's floors (renderer.emitter_edges.floors_on)."""
+    pixel ids: the emitter outlines', renderer.emitter_edges.outline_pixels) of
+    renderer.pilot.PLAIN_CLASS: the plain pilot's V_0, pooled with no class. A light smaller than
+    a block, or a strip of one seen edge on, can miss all four of a block's corners, and the block
+    is classed as the surface around it; a sample on the light then gave that block a V_0
+    ~1e3-1e9 x the surface's, and the class window (17 x 17 blocks) lent it to all its neighbours:
+    at 96^2, image_relmse at ~8 spp, the mean N of many_lights (bench/untuned_scenes.py) 12.6 ->
+    123 without this, tiny_light's 16 -> 4270 (one seed in 8 at 34000) against 21. The plain V_0
+    (its 3 x 3 neighbours, and the outline's floors, renderer.emitter_edges.floors_on), not a
+    class of each block's own (its own 2 samples and the floors): achieved / requested at 96^2,
+    12 seeds, own class -> plain, corridor 1.37 -> 1.27, big_emitter 1.40 -> 1.31, many_lights
+    1.23 -> 1.16 (without class pooling 1.21, 1.28, 1.11)."""
     blocks = np.unique(block_of(width, height)[np.asarray(pixels, np.int64)])
     out = np.array(classes, np.int64)
-    out[blocks] = np.min(out, initial=0) - 1 - np.arange(blocks.size)
+    out[blocks] = PLAIN_CLASS
     return out
 
 
@@ -268,8 +271,7 @@ def sun_classes(scene, classes: np.ndarray, width: int, height: int) -> np.ndarr
     blocks' corners see the sky, and one pilot sample on the disc lent its V_0 to 17 x 17 blocks
     of the sky class (a sky and a ground plane at 96^2, the sun of 0.5 deg radius in view,
     image_relmse 2e-2: mean N 1.4 without the classes, 1900-4100 with, 4 seeds). Not a class of
-    its own, as outline_classes gives the emitters' outlines (whose V_0 rests on their floors):
-    the 2 samples of a block mostly miss the disc, and with no floor the plan under-sized it;
+    its own (each block's own 2 samples): they mostly miss the disc, and the plan under-sized it;
     achieved / requested (8 seeds) 2.07 so, 1.66 with the plain V_0 on the disc's blocks alone
     (1.5 half diagonals), 1.41 with their neighbours, as without the classes (1.43)."""
     if not scene.has_sun:

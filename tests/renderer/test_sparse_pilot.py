@@ -458,7 +458,10 @@ def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_i
     """many_lights' 25 lights of 0.06 x 0.06 (~1.5 px at 96^2) miss most blocks' corners: those
     blocks were classed as the ceiling, and one sample on a light lent its V_0 (~1e3 x the
     ceiling's) to the 17 x 17 blocks around it, 10x the plain plan's samples. A block an
-    emitter's outline crosses is its own class (outline_classes): the plan stays near the plain one."""
+    emitter's outline crosses keeps the plain V_0 (outline_classes: PLAIN_CLASS, in no class's
+    window): the plan stays near the plain one."""
+    from renderer.pilot import PLAIN_CLASS
+
     import copy
     import sys
     from pathlib import Path
@@ -478,8 +481,7 @@ def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_i
     cls = sp.corner_classes(scene, W, W)
     out = sp.outline_classes(cls, outline_pixels(scene), W, W)
     own = out != cls
-    assert own.sum() > 25 and np.all(out[own] < cls.min())
-    assert np.unique(out[own]).size == own.sum()  # each its own class
+    assert own.sum() > 25 and np.all(out[own] == PLAIN_CLASS)
     assert np.array_equal(out[~own], cls[~own])
     N = {}
     for cp in (False, True):
