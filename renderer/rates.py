@@ -64,8 +64,9 @@ BLOCKS_PER_THREAD = 4
 # Below renderer.workpool.MIN_PARALLEL_PIXELS the scheduling stage runs on one thread, but a
 # search over at least this many pixels is still cut into one contiguous piece per thread, the
 # caller taking the last: one nogil call per thread, so no thread waits on another's GIL as the
-# many small pieces did. Measured on the low mountain's 4096-block sparse plan (128^2 at relMSE
-# 1e-3), optimise_efficiency 0.75 -> 0.39 ms on 2 threads, median of 200
+# many small pieces did. Measured, optimal_rates inside whole low mountain jobs at relMSE 1e-3:
+# 256^2 (16384 blocks) 6.2 -> 3.7 ms; 128^2 (4096) 1.57 -> 1.64 ms, where waking the idle
+# second thread costs what its half saves (back to back, 1.47 -> 0.88 ms)
 SPLIT_PIXELS = 2048
 
 
