@@ -39,6 +39,7 @@ import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
 from renderer.pooling import Shrinker, kish_hits
+from renderer.pooling_kernels import class_window_sums
 from renderer.strata import K_MODEL
 from renderer.variance import running_product
 from renderer.workpool import run_all, threads_for
@@ -225,7 +226,8 @@ def own_upper_bound(samples: SampleSums) -> np.ndarray:
 
 # The class of the cells whose V_0 stays the plain one (pooled over their 3 x 3 neighbours, whatever
 # their classes) where level_stats is given classes: the blocks the sun's disc may fall in
-# (renderer.sparse_pilot.sun_classes), where the 2 samples of a block mostly miss the disc
+# (renderer.sparse_pilot.sun_classes) and those an emitter's outline crosses (outline_classes),
+# where a light or the sun smaller than a block may miss its corners and its 2 samples
 PLAIN_CLASS = int(np.iinfo(np.int64).min)
 
 
@@ -236,8 +238,6 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
     negative, edge classes): max(S_0 - p_1 S_1 / m_1, relative_floor S_0); NaN where the window
     holds no camera sample variance, and on the cells of PLAIN_CLASS (the caller keeps its own
     V_0 there)."""
-    from renderer.pooling_kernels import class_window_sums  # noqa: PLC0415
-
     classes = np.asarray(classes, np.int64)
     half = np.where(classes < 0, settings.class_edge_window // 2, settings.class_window // 2).astype(np.int64)
     ids, dense = np.unique(classes, return_inverse=True)
