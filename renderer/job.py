@@ -174,12 +174,13 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
         sampled, held = sparse.rows_of(samples, width, height)
         blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
-        floors = floors_on(edges, cols * rows, sparse.block_of(width, height))
+        owner = sparse.block_of(width, height)
+        floors = floors_on(edges, cols * rows, owner)
         if classes is not None and edges is not None:
-            classes = sparse.outline_classes(classes, edges.pixels, width, height)
+            classes = sparse.outline_classes(classes, owner[edges.pixels])
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
-                        I=stats.I[sparse.block_of(width, height)], pilot_rounds=1, edges=edges)
+                        I=stats.I[owner], pilot_rounds=1, edges=edges)
     stats, plan_, L = _plan_grid(samples, pilot, width, height, job, floors_on(edges, width * height))
     rounds = pilot_rounds(pilot_spp_of(samples), job) + int(sparse_first(job, width, height))
     return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds, edges=edges)
@@ -210,7 +211,7 @@ def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, j
 
 def block_classes(scene, samples: SampleSums, width: int, height: int, job: JobSettings) -> np.ndarray | None:
     """The sparse grid's block classes (renderer.sparse_pilot.corner_classes, the sun disc's
-    blocks each of its own, sun_classes) where the merged pilot `samples` is the sparse round
+    blocks keeping the plain V_0, sun_classes) where the merged pilot `samples` is the sparse round
     alone and the job pools V_0 by class (JobSettings.class_pooling), else None: what
     schedule's `classes` takes, from the scene's geometry, environment and camera alone (the
     farm's scheduling task computes the same bytes)."""

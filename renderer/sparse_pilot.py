@@ -44,7 +44,7 @@ import numpy as np
 
 from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows_at, pool_blocks
-from .pooling_kernels import corner_edges, corner_rays
+from .block_classes_kernel import corner_edges, corner_rays
 from .budget import Plan
 from .pilot import PLAIN_CLASS
 
@@ -245,9 +245,9 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
     return out
 
 
-def outline_classes(classes: np.ndarray, pixels: np.ndarray, width: int, height: int) -> np.ndarray:
-    """corner_classes' (columns * rows,) classes with each block holding one of `pixels` (flat
-    pixel ids: the emitter outlines', renderer.emitter_edges.outline_pixels) of
+def outline_classes(classes: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """corner_classes' (columns * rows,) classes with the `blocks` (int64 grid ids, repeats
+    allowed: those of the emitter outlines' pixels, renderer.emitter_edges.outline_pixels) of
     renderer.pilot.PLAIN_CLASS: the plain pilot's V_0, pooled with no class. A light smaller than
     a block, or a strip of one seen edge on, can miss all four of a block's corners, and the block
     is classed as the surface around it; a sample on the light then gave that block a V_0
@@ -258,9 +258,8 @@ def outline_classes(classes: np.ndarray, pixels: np.ndarray, width: int, height:
     class of each block's own (its own 2 samples and the floors): achieved / requested at 96^2,
     12 seeds, own class -> plain, corridor 1.37 -> 1.27, big_emitter 1.40 -> 1.31, many_lights
     1.23 -> 1.16 (without class pooling 1.21, 1.28, 1.11)."""
-    blocks = np.unique(block_of(width, height)[np.asarray(pixels, np.int64)])
     out = np.array(classes, np.int64)
-    out[blocks] = PLAIN_CLASS
+    out[np.asarray(blocks, np.int64)] = PLAIN_CLASS
     return out
 
 

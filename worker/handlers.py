@@ -156,23 +156,17 @@ def pack_tasks(ids: list[str], tasks: list) -> dict[str, bytes]:
             for i, t in zip(ids, tasks)}
 
 
-def job_edges(ctx: Context, info: JobInfo):
-    """A tolerance job's emitter outlines (renderer.emitter_edges), measured on the job's scene
-    with its seed, the same bytes as the local renderer's; None for an spp job."""
+def plan_geometry(ctx: Context, info: JobInfo, pilot) -> tuple:
+    """(edges, classes): a tolerance job's emitter outlines (renderer.emitter_edges.edge_moments,
+    measured on the job's scene with its seed) and its sparse grid's block classes
+    (renderer.job.block_classes, where the merged `pilot` is the sparse round alone), the same
+    bytes as the local renderer's; (None, None) for an spp job. What plan_final takes besides the
+    pilot, wherever the farm plans (the scheduling task, and the verification task re-planning)."""
     if info.spec.tolerance is None:
-        return None
+        return None, None
     _, compiled = ctx.scenes.get(info.spec.scene_id)
-    return edge_moments(compiled, info.spec.seed)
-
-
-def job_classes(ctx: Context, info: JobInfo, pilot):
-    """A tolerance job's sparse grid block classes (renderer.job.block_classes: from the scene's
-    geometry, where the merged `pilot` is the sparse round alone), the same bytes as the local
-    renderer's; None otherwise."""
-    if info.spec.tolerance is None:
-        return None
-    _, compiled = ctx.scenes.get(info.spec.scene_id)
-    return rjob.block_classes(compiled, pilot, info.width, info.height, info.spec.job_settings())
+    return (edge_moments(compiled, info.spec.seed),
+            rjob.block_classes(compiled, pilot, info.width, info.height, info.spec.job_settings()))
 
 
 def schedule(ctx: Context, d: Delivery) -> str:
@@ -204,7 +198,7 @@ def schedule(ctx: Context, d: Delivery) -> str:
             return "pilot-round" if ok else "duplicate"
     tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
     plan = plan_final(info.spec, info.width, info.height, merged.pilot, tree,  # the error metric's hook (service/scheduling.py)
-                      job_edges(ctx, info), job_classes(ctx, info, merged.pilot))
+                      *plan_geometry(ctx, info, merged.pilot))
     verify = plan.job is not None and plan.job.verify.enabled
     tasks = cut_final(plan, info.width, info.height, info.spec.tile_size,
                       first_round_limit(task_limit(info.spec), verify))
@@ -251,8 +245,7 @@ def verify(ctx: Context, d: Delivery) -> str:
         plan, I = stored
     else:
         tree = merged.tree if merged.tree is not None else PilotSums.zeros(info.n_pixels, 0)
-        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree, job_edges(ctx, info),
-                                job_classes(ctx, info, pilot))
+        final_plan = plan_final(info.spec, info.width, info.height, pilot, tree, *plan_geometry(ctx, info, pilot))
         plan, I = final_plan.schedule.plan, final_plan.schedule.I
     verdict = rjob.check(merged.sums, pilot, plan, I, job, info.width, info.height)
     extra, limited = verdict.extra, None

@@ -479,7 +479,7 @@ def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_i
     doc["camera"]["width"] = doc["camera"]["height"] = W
     scene = compile_scene(load_scene(doc))
     cls = sp.corner_classes(scene, W, W)
-    out = sp.outline_classes(cls, outline_pixels(scene), W, W)
+    out = sp.outline_classes(cls, sp.block_of(W, W, outline_pixels(scene)))
     own = out != cls
     assert own.sum() > 25 and np.all(out[own] == PLAIN_CLASS)
     assert np.array_equal(out[~own], cls[~own])

@@ -381,7 +381,7 @@ def test_a_sparse_pilot_through_the_farm_matches_the_local_one_bit_for_bit(farm,
     it dwarfs it; either way the image, the plan and its summary equal the local render's. Where
     it is kept the plan pools V_0 by the blocks' geometric classes (renderer.sparse_pilot.
     corner_classes), which the farm's scheduling task computes from the scene as the local
-    renderer does (worker.handlers.job_classes): the same plan without them differs.
+    renderer does (worker.handlers.plan_geometry): the same plan without them differs.
 
     The Cornell box takes the brute-force backend, the low mountain Embree's packets: there the
     farm's pilot once took 7752 rays against the local render's 7720 in the test process: whether
