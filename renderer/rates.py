@@ -65,9 +65,10 @@ BLOCKS_PER_THREAD = 4
 # search over at least this many pixels is still cut into one contiguous piece per thread, the
 # caller taking the last: one nogil call per thread, so no thread waits on another's GIL as the
 # many small pieces did. Measured, optimal_rates inside whole low mountain jobs at relMSE 1e-3:
-# 256^2 (16384 blocks) 6.2 -> 3.7 ms; 128^2 (4096) 1.57 -> 1.64 ms, where waking the idle
-# second thread costs what its half saves (back to back, 1.47 -> 0.88 ms)
-SPLIT_PIXELS = 2048
+# 256^2 (16384 blocks) 6.2 -> 3.7 ms. At 128^2 (4096 blocks), once the one-level searches took
+# ~0.15 ms (rates_kernel.optimise_efficiency), waking the idle second thread cost more than its
+# half saved: the scheduling stage 4.50 -> 4.31 ms unsplit (medians of 41 jobs, twice)
+SPLIT_PIXELS = 8192
 
 
 def _per_pixel(kernel, rows: tuple, scalars: tuple, out_rows: tuple, threads: int | None) -> None:

@@ -359,6 +359,16 @@ def _efficient_one(V0, Vs, Hs, P, t, r, r_min, r_max, cap, max_sweeps, rtol):
 def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, out):
     """Rates minimising Var * C with C <= cap for every pixel; out (n, L) is overwritten."""
     for j in range(V0.size):
+        if Vs.shape[1] == 1:
+            # one level within the cap: _efficient_one's first descent is this one step (from
+            # r = 1, uncapped: hi = r_max; the products and quotients by R = 1 it skips are
+            # exact), the same bits without the per-pixel call, whose arrays' reference counts
+            # took ~3/4 of the mountains' rate search (4096 one-level blocks: 0.72 -> 0.2 ms)
+            x = best_rate(V0[j], P[j, 0] * Vs[j, 0], P[j, 0] * Hs[j, 0], t[j, 0], t[j, 1] * P[j, 0],
+                          -1.0, r_min, r_max)
+            if t[j, 0] + t[j, 1] * x * P[j, 0] <= cap:
+                out[j, 0] = x
+                continue
         _efficient_one(V0[j], Vs[j], Hs[j], P[j], t[j], out[j], r_min, r_max, cap,
                        max_sweeps, rtol)
 

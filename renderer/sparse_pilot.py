@@ -38,6 +38,7 @@ Unbiased by construction as every pilot is: no pilot sample enters the image.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import fields, replace
 
 import numpy as np
@@ -86,25 +87,39 @@ def grid(width: int, height: int) -> tuple[int, int]:
 
 def block_of(width: int, height: int, pixels: np.ndarray | None = None) -> np.ndarray:
     """int64 block of each of `pixels` (flat ids), y // b * columns + x // b; of every pixel,
-    (width * height,), where pixels is None."""
+    (width * height,), read-only, where pixels is None."""
+    if pixels is None:
+        return _every_block(width, height)
     b = block_size(width, height)
-    columns = grid(width, height)[0]
-    if pixels is not None:
-        y, x = np.divmod(np.asarray(pixels, np.int64), width)
-        return (y // b) * columns + x // b
-    rows = (np.arange(height, dtype=np.int64) // b) * columns
-    return (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // b).ravel()
+    y, x = np.divmod(np.asarray(pixels, np.int64), width)
+    return (y // b) * grid(width, height)[0] + x // b
 
 
+# A job asks for these pure functions of the image size 4-5 times (the pilot's cut, its merge,
+# the check, the schedule's blocks): made once per size, they took ~0.5 ms of the low mountain's
+# ~24 ms job at 128^2 (cProfile, 40 jobs)
+@functools.lru_cache(maxsize=4)
+def _every_block(width: int, height: int) -> np.ndarray:
+    b = block_size(width, height)
+    rows = (np.arange(height, dtype=np.int64) // b) * grid(width, height)[0]
+    out = (rows[:, None] + np.arange(width, dtype=np.int64)[None, :] // b).ravel()
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=4)
 def sampled_pixels(width: int, height: int) -> np.ndarray:
-    """(m,) int64, ascending: the pixels the sparse round samples, in each block the top-left
-    pixel and the one half a block down and right of it (2 x 2 blocks: x + y even), made from
-    the blocks alone (two per block), not by a pass over every pixel."""
+    """(m,) int64, ascending, read-only: the pixels the sparse round samples, in each block the
+    top-left pixel and the one half a block down and right of it (2 x 2 blocks: x + y even),
+    made from the blocks alone (two per block), not by a pass over every pixel; once per size
+    (_every_block: why)."""
     b = block_size(width, height)
     h = max(b // 2, 1)
     ids = [(np.arange(y0, height, b, dtype=np.int64)[:, None] * width
             + np.arange(x0, width, b, dtype=np.int64)[None, :]).ravel() for y0, x0 in ((0, 0), (h, h))]
-    return np.sort(np.concatenate(ids))
+    out = np.sort(np.concatenate(ids))
+    out.flags.writeable = False
+    return out
 
 
 def is_compact(samples: SampleSums, n_pixels: int) -> bool:
@@ -239,10 +254,25 @@ def corner_classes(scene, width: int, height: int) -> np.ndarray:
     edge, key, out = edge.ravel(), key.reshape(-1, 4), first.ravel()
     # an edge block's class: the set of materials at its corners (which id a set gets is
     # immaterial: renderer.pilot.class_pooled_v0 reads only which blocks share one, and its sign)
-    _, kind = np.unique(key[edge], axis=0, return_inverse=True)
-    kind = kind.reshape(-1)
-    out[edge] = -1 - kind.astype(np.int64)
+    out[edge] = -1 - _set_ids(key[edge])
     return out
+
+
+def _set_ids(key: np.ndarray) -> np.ndarray:
+    """(m,) int64 ids of the rows of key (m, 4) (sorted sets of material ids, -1 the sky): equal
+    rows the same id, ids in the rows' lexicographic order (np.unique's, axis=0). Packed into one
+    int64 a row where the ids fit, since np.unique over rows sorts them as opaque bytes: 0.32 ms
+    of corner_classes' 0.54 on the Cornell box at 128^2; rows of 2^15 materials or more (which
+    overflowed one int64, as packed before) go to np.unique's rows."""
+    if key.size == 0:
+        return np.zeros(0, np.int64)
+    digits = int(key.max()) + 2  # the values -1 .. max, shifted to 0 .. digits - 1
+    if int(key.min()) < -1 or digits ** key.shape[1] >= 1 << 62:
+        return np.unique(key, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    packed = np.zeros(key.shape[0], np.int64)
+    for c in range(key.shape[1]):
+        packed = packed * digits + (key[:, c] + 1)
+    return np.unique(packed, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
 def outline_classes(classes: np.ndarray, blocks: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ def _objective(A, B, D, a, b, P1, Bk, V1, x):
     return var * (a + b * x)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _first_rate(V0, Vs, Hs, P, t, Bk, r, r_max, cap):
     """The strata's r_1 for one pixel (r (L,) its rates, r_1 the independent optimum; P survival)."""
     L = r.size

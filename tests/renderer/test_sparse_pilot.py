@@ -454,6 +454,20 @@ def test_block_classes_of_a_scene_with_any_number_of_materials():
     assert np.array_equal(runs[0].out.image, runs[1].out.image)
 
 
+@pytest.mark.parametrize("top", [3, 40, 40_000])
+def test_edge_set_ids_are_np_uniques_over_rows(top):
+    """The ids of the edge blocks' material sets, packed into one int64 a row where the ids fit
+    (top 3, 40) and by np.unique's rows where they do not (40000: 40001^4 > 2^62): np.unique's
+    inverse over rows either way, repeated rows and the sky (-1) among them."""
+    rng = np.random.default_rng(top)
+    key = np.sort(rng.integers(-1, top + 1, size=(500, 4)), axis=1)
+    key[250:] = key[rng.integers(0, 250, 250)]
+    want = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+    got = sp._set_ids(key)
+    assert got.dtype == np.int64 and np.array_equal(got, want)
+    assert sp._set_ids(np.zeros((0, 4), np.int64)).shape == (0,)
+
+
 def test_a_light_smaller_than_a_block_does_not_lend_its_v0_to_the_class_around_it():
     """many_lights' 25 lights of 0.06 x 0.06 (~1.5 px at 96^2) miss most blocks' corners: those
     blocks were classed as the ceiling, and one sample on a light lent its V_0 (~1e3 x the
