@@ -123,6 +123,15 @@ class JobSettings:
     # tiny task does not repay (low mountain 128^2 at relMSE 1e-3, 0.34 M rays: final stage
     # 0.092 s in 32 tasks, 0.070 s in 8; median of 3, same run)
     min_task_rays: float = 4e4
+    # the last task's worth of predicted rays in three tasks, of 1/2, 1/4 and 1/4 its size (where
+    # the smallest is MIN_TAIL_RAYS or more): tasks of the same predicted rays differ in time by
+    # their content (the low mountain's six final tasks at 128^2, relMSE 1e-3: 2.4-4.0 ms), and
+    # the thread that finished first idled ~2 ms of a 12.5 ms stage. Measured (relMSE 1e-3,
+    # medians of 41 / 31 jobs, interleaved): low mountain final stage 12.5 -> 11.8 ms, job 23.5
+    # -> 23.0; high mountain 37.5 -> 36.5; the last two tasks' worth split so 23.1 / 36.9; the
+    # Cornell box at 4e-3 the same (164 ms). Smaller tasks throughout lost: each costs ~0.1 ms
+    # of its own (one wavefront's per-level passes; 32 tasks: the job 23.2 -> 24.2 ms)
+    split_tail: bool = True
     rates: RateSettings = field(default_factory=RateSettings)
     budget: BudgetSettings = field(default_factory=BudgetSettings)
     pooling: PilotSettings = field(default_factory=PilotSettings)
@@ -256,6 +265,32 @@ def topup_tasks(plan: Plan, verdict: Verdict, width: int, height: int, job: JobS
     return cut_tasks(verdict.extra, verdict.first, plan, width, height, job)
 
 
+# A piece of the tail split (JobSettings.split_tail) is at least this many predicted rays (~0.1 ms
+# on one core, what a task costs of its own): a smaller stage is not split
+MIN_TAIL_RAYS = 2000.0
+
+
+def _split_tail(task_of: np.ndarray, rays: np.ndarray, size: float, k: int = 1) -> np.ndarray:
+    """task_of (m,) int64, the task of each piece in cut order (cut_pieces), with the pieces of
+    the last k tasks (of `size` predicted rays each; rays (m,) the pieces') renumbered into 3k
+    smaller ones, k each of size / 2, size / 4, size / 4 (JobSettings.split_tail: why); all of
+    it where the stage has at most k tasks' worth."""
+    n = int(task_of[-1]) + 1 if task_of.size else 0
+    head = max(n - k, 0)
+    at = task_of >= head
+    if not at.any():
+        return task_of
+    before = np.cumsum(rays) - rays
+    x = (before[at] - before[at][0]) / size  # tail position, in tasks of `size`: [0, n - head)
+    span = float(n - head)
+    sub = np.where(x < span / 2, np.floor(x * 2),
+                   np.where(x < 3 * span / 4, span + np.floor((x - span / 2) * 4),
+                            2 * span + np.floor((x - 3 * span / 4) * 4)))
+    out = task_of.copy()
+    out[at] = head + np.minimum(sub, 3 * span - 1).astype(np.int64)
+    return out
+
+
 def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: int,
               job: JobSettings) -> list[Task]:
     """Tasks rendering samples first_p .. first_p + N_p - 1 of every pixel (N, first (n,) int64)
@@ -270,6 +305,8 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     # low mountain's top-up at 128^2, relMSE 1e-3: 5.9 ms on two threads, as on one)
     size = max(total / max(np.ceil(total / size), 1.0), 1.0)
     piece_px, start, count, task_of = cut_pieces(np.ascontiguousarray(N, np.int64), cost, float(size))
+    if job.split_tail and size / 4 >= MIN_TAIL_RAYS:
+        task_of = _split_tail(task_of, count * cost[piece_px], size)
     tasks = []
     bounds = [0, *(np.flatnonzero(np.diff(task_of)) + 1).tolist(), piece_px.shape[0]]
     for a, b in zip(bounds[:-1], bounds[1:]):

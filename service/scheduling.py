@@ -251,17 +251,18 @@ def fit_tasks(cut, job: "rjob.JobSettings", N: np.ndarray, cost: np.ndarray, lim
     """cut(job) (renderer.job.final_tasks or topup_tasks with these settings), made coarser until
     it gives at most `limit` tasks: a tiny task_rays would otherwise make thousands or millions of
     final tasks. renderer.job.cut_tasks closes a task every `size` predicted rays, so it makes at
-    most ceil(total / size) tasks: the size is raised to total / limit before cutting (rounding
-    may leave one over: then doubled). The job's own settings are kept where they fit."""
+    most ceil(total / size) tasks, two more with its tail split (JobSettings.split_tail): the
+    size is raised to total / limit before cutting, without the split (rounding may leave one
+    over: then doubled). The job's own settings are kept where they fit."""
     total = float(np.sum(N * np.maximum(cost, 1.0)))
-    if total > 0 and total / job.task_rays > limit - 1 or job.min_tasks > limit:
+    if total > 0 and total / job.task_rays > limit - 3 or job.min_tasks > limit:
         job = dataclasses.replace(job, task_rays=max(job.task_rays, total / limit * (1 + 1e-9), 1.0),
-                                  min_tasks=min(job.min_tasks, limit))
+                                  min_tasks=min(job.min_tasks, limit), split_tail=False)
     for _ in range(64):
         tasks = cut(job)
         if len(tasks) <= limit:
             return tasks
-        job = dataclasses.replace(job, task_rays=2 * job.task_rays, min_tasks=1)
+        job = dataclasses.replace(job, task_rays=2 * job.task_rays, min_tasks=1, split_tail=False)
     raise PlanRefused(f"the final stage cannot be cut into {limit} tasks or fewer (limits.max_tasks)")
 
 

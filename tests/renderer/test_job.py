@@ -88,9 +88,23 @@ def test_final_tasks_balance_predicted_cost(scene):
                            # a small job: cut into min_tasks tasks instead
                            (dataclasses.replace(job, min_tasks=64, min_task_rays=0.0), stage_rays / 64)):
         assert size <= job.task_rays
-        tasks = final_tasks(plan, W, H, settings)
+        # without the tail split: every task but the last near `size`
+        tasks = final_tasks(plan, W, H, dataclasses.replace(settings, split_tail=False))
         costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in tasks])
         assert costs[:-1].min() > 0.5 * size and costs.max() < 1.5 * size + plan.cost_sample.max()
+        # with it (the default): the last task's worth in three, of ~1/2, 1/4, 1/4 its size,
+        # handed out last; the others as they were
+        split = final_tasks(plan, W, H, settings)
+        c = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in split])
+        assert len(split) == len(tasks) + 2 and np.all(np.diff(c) <= 0)
+        assert np.allclose(np.sort(c[:-3]), np.sort(costs)[1:], rtol=0.05)
+        tail = c[-3:].sum()
+        piece = max(float((t.sample_count * plan.cost_sample[t.pixels]).max()) for t in split)
+        assert 0.5 * size < tail < 1.5 * size + plan.cost_sample.max()
+        # (a pixel's samples go in pieces of up to `size` rays, each in the task its start is in)
+        assert np.allclose(c[-3:] / tail, [0.5, 0.25, 0.25], atol=0.02 + piece / tail)
+        tasks = split
+        costs = c
         # numbered in the order they are handed out, longest first, so that they merge as they come
         assert np.all(np.diff(costs) <= 0)
         # every pixel's N is covered exactly once by the sample ranges
@@ -101,13 +115,27 @@ def test_final_tasks_balance_predicted_cost(scene):
     assert 56 <= len(tasks) <= 72
     # ... but not into tasks below min_task_rays, whose own overhead they would not repay
     floor = dataclasses.replace(job, min_tasks=64, min_task_rays=stage_rays / 8)
-    assert 7 <= len(final_tasks(plan, W, H, floor)) <= 9
+    assert 7 <= len(final_tasks(plan, W, H, dataclasses.replace(floor, split_tail=False))) <= 9
+    assert 9 <= len(final_tasks(plan, W, H, floor)) <= 11  # the last in three (split_tail)
     # the tasks share the stage evenly: 1.25 tasks' worth is two halves, not a task and a quarter
     # (which left one core idle for most of a small top-up)
     two = final_tasks(plan, W, H, dataclasses.replace(job, task_rays=stage_rays / 1.25, min_tasks=1,
-                                                       min_task_rays=0.0))
+                                                       min_task_rays=0.0, split_tail=False))
     costs = np.array([(t.sample_count * plan.cost_sample[t.pixels]).sum() for t in two])
     assert len(two) == 2 and costs.min() > 0.4 * stage_rays, costs / stage_rays
+
+
+def test_the_tail_split_renumbers_only_the_last_tasks_pieces():
+    """_split_tail: the last task's pieces go to three tasks of 1/2, 1/4, 1/4 of it, in cut order;
+    the tasks before keep their numbers; a one-task stage is split the same; none, no pieces."""
+    from renderer.job import _split_tail
+
+    task_of = np.repeat(np.arange(4), 8)
+    got = _split_tail(task_of, np.ones(32), 8.0)
+    assert np.array_equal(got[:24], task_of[:24])
+    assert np.array_equal(np.bincount(got[24:]), [0, 0, 0, 4, 2, 2])
+    assert np.array_equal(_split_tail(np.zeros(8, np.int64), np.ones(8), 8.0), [0, 0, 0, 0, 1, 1, 2, 2])
+    assert _split_tail(np.zeros(0, np.int64), np.zeros(0), 8.0).size == 0
 
 
 @pytest.mark.parametrize("mode", ["pixel_absolute", "pixel_relative", "image_relmse"])
