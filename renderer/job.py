@@ -30,6 +30,7 @@ The pilot stage's rounds (its tasks, the sparse round, when it grows) are render
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Callable
 
 import numpy as np
 
@@ -171,22 +172,24 @@ class Schedule:
 
 
 def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
-             edges: EdgeMoments | None = None, classes: np.ndarray | None = None) -> Schedule:
+             edges: EdgeMoments | None = None,
+             classes: np.ndarray | Callable[[], np.ndarray | None] | None = None) -> Schedule:
     """From the merged pilot sums of every pixel (image order) to the per-pixel plan; from the
     sparse round alone (its compact sums, or image order), the plan of its blocks on their
     pixels (renderer.sparse_pilot). edges: the emitter outlines' moments
     (renderer.emitter_edges.edge_moments), floors on the pilot's V_0 and I there. classes: the
     sparse grid's block classes (block_classes), within which a block plan pools V_0, each
     block an emitter's outline crosses keeping the plain V_0 (sparse_pilot.outline_classes);
-    None: the plain pooling (a plain pilot ignores them)."""
+    or a function returning them (or None), called where level_stats needs them (another thread
+    may be computing them meanwhile); None: the plain pooling (a plain pilot ignores them)."""
     if is_sparse(samples, width * height):
         sampled, held = sparse.rows_of(samples, width, height)
         blocks, tree = sparse.to_blocks(samples, pilot, width, height, rgb=False, pixels=sampled, rows=held)
         cols, rows = sparse.grid(width, height)
         owner = sparse.block_of(width, height)
         floors = floors_on(edges, cols * rows, owner)
-        if classes is not None and edges is not None:
-            classes = sparse.outline_classes(classes, owner[edges.pixels])
+        if classes is not None:
+            classes = _with_outlines(classes, None if edges is None else owner[edges.pixels])
         stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes)
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
                         I=stats.I[owner], pilot_rounds=1, edges=edges)
@@ -195,9 +198,23 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
     return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds, edges=edges)
 
 
+def _with_outlines(classes, outline_blocks: np.ndarray | None):
+    """schedule's classes with the emitter outlines' blocks of the plain V_0 (outline_blocks:
+    their grid ids, None: no outlines), as they came: an array, or a function of none (deferred
+    as it was; None from it: no classes)."""
+    if not callable(classes):
+        return classes if outline_blocks is None else sparse.outline_classes(classes, outline_blocks)
+
+    def get() -> np.ndarray | None:
+        got = classes()
+        return got if got is None or outline_blocks is None else sparse.outline_classes(got, outline_blocks)
+    return get
+
+
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
                floors: tuple[np.ndarray, np.ndarray, float] | None = None,
-               classes: np.ndarray | None = None) -> tuple[LevelStats, Plan, int]:
+               classes: np.ndarray | Callable[[], np.ndarray | None] | None = None
+               ) -> tuple[LevelStats, Plan, int]:
     """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
     floors: (V_0 floor, I floor, their dof) from the emitter outlines (renderer.emitter_edges.floors_on);
     classes: the grid's cell classes V_0 is pooled within (renderer.pilot.class_pooled_v0)."""
@@ -218,13 +235,19 @@ def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, j
     return stats, plan(stats, job.tolerance, job.rates, job.budget, resized), L
 
 
+def wants_classes(samples: SampleSums, width: int, height: int, job: JobSettings) -> bool:
+    """Whether a schedule of the merged pilot `samples` pools V_0 by block class: the sparse round
+    alone, and JobSettings.class_pooling (block_classes gives None otherwise)."""
+    return job.class_pooling and is_sparse(samples, width * height)
+
+
 def block_classes(scene, samples: SampleSums, width: int, height: int, job: JobSettings) -> np.ndarray | None:
     """The sparse grid's block classes (renderer.sparse_pilot.corner_classes, the sun disc's
     blocks keeping the plain V_0, sun_classes) where the merged pilot `samples` is the sparse round
     alone and the job pools V_0 by class (JobSettings.class_pooling), else None: what
     schedule's `classes` takes, from the scene's geometry, environment and camera alone (the
     farm's scheduling task computes the same bytes)."""
-    if not (job.class_pooling and is_sparse(samples, width * height)):
+    if not wants_classes(samples, width, height, job):
         return None
     return sparse.sun_classes(scene, sparse.corner_classes(scene, width, height), width, height)
 

@@ -13,11 +13,12 @@ from .compiled import CompiledScene
 from . import sparse_pilot as sparse
 from .emitter_edges import edge_moments
 from .job import (Assembled, JobSettings, Schedule, assemble, block_classes, check, final_tasks, schedule,
-                  summary, topup_tasks)
+                  summary, topup_tasks, wants_classes)
 from .pilot_rounds import more_pilot, pilot_tasks, sparse_first
 from .tasks import Task, merge_rendered
 from .tracer import TaskResult, TraceSettings
 from .verify import Verdict
+from .workpool import in_background
 
 # progress(stage, task, result, tasks_in_stage): called after each task; stage "pilot" (every
 # round of the adaptive pilot, renderer.pilot_rounds.more_pilot; tasks_in_stage: that round's), "final" or
@@ -63,8 +64,13 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
         round_tasks = more_pilot(merged[0], W, H, job)
     psums, pstats = merged
     t1 = time.perf_counter()
+    # the block classes (geometry alone) on the otherwise idle second core while the schedule
+    # pools the pilot's ratios: they are needed only after those (renderer.pilot.level_stats).
+    # The low mountain at 128^2, relMSE 1e-3: the job ~0.3 ms shorter (bench/report's stages)
+    classes = (in_background(block_classes, scene, psums, W, H, job).result
+               if wants_classes(psums, W, H, job) else None)
     edges = edge_moments(scene, seed, threads)
-    sched = schedule(psums, pstats, W, H, job, edges, block_classes(scene, psums, W, H, job))
+    sched = schedule(psums, pstats, W, H, job, edges, classes)
     del merged, pstats  # the per-level sums (120 bytes a pixel at L = 2) end with the plan
     ftasks = final_tasks(sched.plan, W, H, job)
     t2 = time.perf_counter()

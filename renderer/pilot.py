@@ -34,6 +34,7 @@ Where every pixel and window has its hits nothing is borrowed and the numbers ar
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Callable
 
 import numpy as np
 
@@ -256,7 +257,7 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
 
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
                 pixels: np.ndarray, settings: PilotSettings = PilotSettings(),
-                classes: np.ndarray | None = None) -> LevelStats:
+                classes: np.ndarray | Callable[[], np.ndarray] | None = None) -> LevelStats:
     """Corrected, pooled, shrunk, floored per-level estimates of the n pilot pixels.
 
     samples: the pilot's camera-sample accumulators (n pixels); pilot: its PilotSums (n, L+1);
@@ -264,7 +265,9 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     pixels (n,): flat index y * width + x of each row. Pixels with no pilot samples get the
     prior's values; nothing returned is NaN or Inf. classes (n,) int64: where given (every
     pixel of the grid, in order: the sparse round's blocks, renderer.sparse_pilot.corner_classes),
-    V_0 is pooled within each pixel's class (class_pooled_v0)."""
+    V_0 is pooled within each pixel's class (class_pooled_v0); or a function returning them,
+    called once the pooled ratios are done (the caller's thread may be computing them
+    meanwhile: renderer.workpool.in_background)."""
     L = pilot.levels
     pixels = np.asarray(pixels, dtype=np.int64)
     n = pixels.size
@@ -359,12 +362,14 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
 
     class_cells = None
     if by_class:
+        classes = classes() if callable(classes) else classes
+    if by_class and classes is not None:
         V0 = class_pooled_v0(samples, pilot, p[:, 0], m[:, 0], classes, width, height, settings)
         class_cells = ~np.isnan(V0)
         if not class_cells.all():
             V0 = np.where(class_cells, V0, plain_v0({k: f() for k, f in v0_pieces.items()}))
-    else:
-        V0 = plain_v0(got)
+    else:  # (a deferred that gave no classes: the plain V_0's pieces now)
+        V0 = plain_v0(got if not by_class else {k: f() for k, f in v0_pieces.items()})
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
     rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Sequence
 
 # below this many pixels the scheduling stage runs on the calling thread: its pieces are then a
@@ -59,3 +59,10 @@ def run_all(pieces: Sequence[Callable[[], object]], threads: int | None = None) 
     if k <= 1 or len(pieces) <= 1:
         return [f() for f in pieces]
     return list(pool(k).map(lambda f: f(), pieces))
+
+
+def in_background(fn: Callable[..., object], *args) -> Future:
+    """fn(*args) on the process's one "background" thread, now; its Future. For work the calling
+    thread needs only later, while it does other work the second core would idle through (the
+    scheduling stage's block classes, renderer.local). Nothing on that thread may wait on it."""
+    return pool(1, "background").submit(fn, *args)

@@ -427,6 +427,30 @@ def test_v0_pooled_by_class_does_not_cross_into_another_class():
     assert np.all(np.isfinite(st1.V0)) and np.all(st1.V0 >= 0)
 
 
+def test_classes_computed_meanwhile_give_the_same_plan():
+    """schedule's classes as a function called once level_stats needs them (the local renderer
+    computes them on its background thread meanwhile, renderer.workpool.in_background): the
+    same plan bit for bit as the array; a function giving None, the plan without classes."""
+    from renderer.emitter_edges import edge_moments
+    from renderer.job import block_classes
+    from renderer.workpool import in_background
+
+    scene = example_scene("mountain_low", 64)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-2))
+    W = H = 64
+    tasks = pilot_tasks(W, H, job)
+    samples, tree = merge_rendered(scene, tasks, 3, W * H, levels=len(job.pilot_rates),
+                                   rows=sp.sampled_pixels(W, H))
+    edges = edge_moments(scene, 3)
+    classes = block_classes(scene, samples, W, H, job)
+    assert classes is not None
+    plans = [schedule(samples, tree, W, H, job, edges, c).plan for c in
+             (classes, in_background(block_classes, scene, samples, W, H, job).result, None, lambda: None)]
+    assert np.array_equal(plans[0].N, plans[1].N) and np.array_equal(plans[0].rates, plans[1].rates)
+    assert np.array_equal(plans[2].N, plans[3].N) and np.array_equal(plans[2].rates, plans[3].rates)
+    assert not np.array_equal(plans[0].N, plans[2].N)  # the classes matter here
+
+
 def test_block_classes_of_a_scene_with_any_number_of_materials():
     """A scene may have any number of materials: the sets of materials at an edge block's corners
     were keyed by one int64 in the base of the material count, which overflowed from ~2^15.5 on
