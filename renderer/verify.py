@@ -50,6 +50,7 @@ from .accum import SampleSums, pilot_arguments, relmse_per_sample
 from .accum_kernels import pixel_values_into
 from .budget import BudgetSettings, Plan, Tolerance
 from .rng import fixed_uniforms
+from .verify_kernels import extra_into, terms_into
 
 
 # The top-up's stochastic rounding draws from this fixed sequence (one uniform per pixel): the
@@ -196,30 +197,29 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     none = Verdict(plan.N, np.zeros(n, np.int64), float("nan"), float("nan"), 0)
     if not settings.enabled or n == 0:
         return none
-    e = np.where(np.isfinite(weight), weight, 0.0)
-    measurable = (final.count >= 2) & (plan.var_pixel > 0) & (e > 0)
-    m = int(measurable.sum())
+    var_pixel = np.ascontiguousarray(plan.var_pixel, np.float64)
+    weight = np.ascontiguousarray(weight, np.float64)
+    count = np.ascontiguousarray(final.count, np.int64)
+    own, meas, pred = np.empty(n), np.empty(n), np.empty(n)
+    if measured is None:  # (the numpy form of the terms reads only the measurable pixels' values)
+        e = np.where(np.isfinite(weight), weight, 0.0)
+        measured = measured_terms(final, e, relmse_eps, value_rgb)
+    m = terms_into(weight, count, var_pixel, np.ascontiguousarray(measured, np.float64), own, meas, pred)
     if m < settings.min_pixels:
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
-    meas = np.where(measurable, measured_terms(final, e, relmse_eps, value_rgb) if measured is None else measured, 0.0)
-    pred = np.where(measurable, e * plan.var_pixel, 0.0)
     M, P = float(meas.sum()), float(pred.sum())
-    predicted = float(np.mean(e * plan.var_pixel))  # the plan's own figure, from the pilot alone
+    own_sum = float(np.sum(own))
+    predicted = own_sum / n  # the plan's own figure, from the pilot alone (np.mean's bytes)
     if not (P > 0 and predicted > 0 and target > 0):
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     k = M / P
     f = k * predicted / target
-    # leave one out: pixel p's factor without its own final samples (exact, vectorised). Its own
-    # weight leaves the plan's figure too: pixel_relative's weights scale with the measured
-    # values (error_weights), and with e_p in it a firefly in p moved p's own count
-    with np.errstate(divide="ignore", invalid="ignore"):
-        k_p = (M - meas) / (P - pred)
-    own = e * plan.var_pixel
-    predicted_p = (float(np.sum(own)) - own) / max(n - 1, 1)
-    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted_p / target
-    f_p = np.minimum(f_p, settings.max_factor)
-    grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
-    u = fixed_uniforms(ROUNDING_SEED, n)
-    extra = np.where(grow, np.floor(plan.N * (f_p - 1.0) + u), 0.0)
-    extra = np.minimum(extra, np.maximum(budget.n_max - plan.N, 0)).astype(np.int64)
+    # leave one out: pixel p's factor without its own final samples (exact, per pixel:
+    # verify_kernels.extra_into). Its own weight leaves the plan's figure too: pixel_relative's
+    # weights scale with the measured values (error_weights), and with e_p in it a firefly in p
+    # moved p's own count. Rounded stochastically by fixed uniforms (module docstring)
+    extra = np.empty(n, np.int64)
+    extra_into(M, P, own_sum, n, meas, pred, own, var_pixel, np.ascontiguousarray(plan.N, np.int64),
+               fixed_uniforms(ROUNDING_SEED, n), float(target), float(settings.max_factor),
+               float(settings.slack), int(budget.n_max), extra)
     return Verdict(plan.N, extra, float(k), float(f), m)

@@ -52,6 +52,59 @@ def setup(n=256, N=4, under=2.0):
     return mu, plan, weight, target
 
 
+def _verify_numpy(final, plan, weight, target, budget, settings, measured):
+    """verify's extra counts in its numpy form (before renderer.verify_kernels): the oracle."""
+    from renderer.rng import fixed_uniforms
+    from renderer.verify import ROUNDING_SEED
+
+    n = plan.N.shape[0]
+    e = np.where(np.isfinite(weight), weight, 0.0)
+    measurable = (final.count >= 2) & (plan.var_pixel > 0) & (e > 0)
+    meas = np.where(measurable, measured, 0.0)
+    pred = np.where(measurable, e * plan.var_pixel, 0.0)
+    M, P = float(meas.sum()), float(pred.sum())
+    predicted = float(np.mean(e * plan.var_pixel))
+    k = M / P
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k_p = (M - meas) / (P - pred)
+    own = e * plan.var_pixel
+    predicted_p = (float(np.sum(own)) - own) / max(n - 1, 1)
+    f_p = np.where(np.isfinite(k_p) & (P - pred > 0), k_p, 0.0) * predicted_p / target
+    f_p = np.minimum(f_p, settings.max_factor)
+    grow = (f_p > 1.0 + settings.slack) & (plan.var_pixel > 0)
+    u = fixed_uniforms(ROUNDING_SEED, n)
+    extra = np.where(grow, np.floor(plan.N * (f_p - 1.0) + u), 0.0)
+    extra = np.minimum(extra, np.maximum(budget.n_max - plan.N, 0)).astype(np.int64)
+    return extra, k, k * predicted / target
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_per_pixel_kernels_give_the_numpy_forms_bytes(seed):
+    """verify's per-pixel passes (renderer.verify_kernels) against its numpy form: the same extra
+    counts and figures to the bit, on pixels with NaN and infinite weights, no variance, fewer
+    than 2 samples, a pixel alone carrying the measured sum, and counts near n_max."""
+    rng = np.random.default_rng(seed)
+    n = 500
+    N = rng.integers(1, 9, n)
+    var_pixel = rng.lognormal(0.0, 2.0, n) * (rng.random(n) > 0.1)
+    plan = make_plan(N, var_pixel)
+    weight = rng.lognormal(0.0, 1.0, n)
+    weight[rng.integers(0, n, 10)] = np.nan
+    weight[rng.integers(0, n, 10)] = np.inf
+    final = sums_of(rng.lognormal(0.0, 1.0, (n, 8)))
+    final.count[:] = np.where(rng.random(n) < 0.1, 1, N)
+    measured = rng.lognormal(0.0, 1.5, n) * var_pixel * 1.7
+    measured[7] = 1e6 * measured.max()  # one pixel alone above the rest (leave one out: k_p small there)
+    budget = BudgetSettings(n_max=int(N.max()) + 2)
+    settings = VerifySettings(min_pixels=4)
+    target = float(np.mean(np.where(np.isfinite(weight), weight, 0.0) * var_pixel)) / rng.uniform(0.5, 3.0)
+    got = verify(final, plan, weight, target, budget, settings, measured=measured)
+    extra, k, f = _verify_numpy(final, plan, weight, target, budget, settings, measured)
+    assert np.array_equal(got.extra, extra) and got.extra.dtype == np.int64
+    assert got.ratio == k and got.factor == f
+    assert extra.any()
+
+
 def test_an_under_predicted_plan_is_topped_up_by_the_measured_ratio():
     rng = np.random.default_rng(1)
     mu, plan, weight, target = setup(under=2.0)
