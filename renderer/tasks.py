@@ -152,7 +152,13 @@ def run_tasks(scene: CompiledScene, tasks: list[Task], seed: int, settings: Trac
                     failed.append(exc)
                 return
 
-    for f in [pool(threads, "render").submit(worker) for _ in range(min(threads, len(tasks)))]:
+    # the calling thread is one of the workers: it is awake, where a pool thread that slept
+    # through the scheduling stage took ~0.2 ms to start its first task (on this VM), and it
+    # needs no waking when the last task is done. Jobs at 128^2, relMSE 1e-3 (medians of 31 / 21,
+    # alternating processes): low mountain 22.6 -> 22.1 ms, high mountain 35.5 -> 35.0 ms
+    others = [pool(threads, "render").submit(worker) for _ in range(min(threads, len(tasks)) - 1)]
+    worker()
+    for f in others:
         f.result()
     if failed:
         raise failed[0]
