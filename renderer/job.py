@@ -293,24 +293,25 @@ def topup_tasks(plan: Plan, verdict: Verdict, width: int, height: int, job: JobS
 MIN_TAIL_RAYS = 2000.0
 
 
-def _split_tail(task_of: np.ndarray, rays: np.ndarray, size: float, k: int = 1) -> np.ndarray:
-    """task_of (m,) int64, the task of each piece in cut order (cut_pieces), with the pieces of
-    the last k tasks (of `size` predicted rays each; rays (m,) the pieces') renumbered into 3k
-    smaller ones, k each of size / 2, size / 4, size / 4 (JobSettings.split_tail: why); all of
-    it where the stage has at most k tasks' worth."""
+def _split_tail(task_of: np.ndarray, rays, size: float, k: int = 1) -> np.ndarray:
+    """task_of (m,) int64, the task of each piece in cut order (cut_pieces, ascending), with the
+    pieces of the last k tasks (of `size` predicted rays each) renumbered into 3k smaller ones, k
+    each of size / 2, size / 4, size / 4 (JobSettings.split_tail: why); all of it where the stage
+    has at most k tasks' worth. rays(lo): the predicted rays of pieces lo.. (only the tail's are
+    needed: the stage's are ~20 times as many)."""
     n = int(task_of[-1]) + 1 if task_of.size else 0
     head = max(n - k, 0)
-    at = task_of >= head
-    if not at.any():
+    lo = int(np.searchsorted(task_of, head))
+    if lo >= task_of.size:
         return task_of
-    before = np.cumsum(rays) - rays
-    x = (before[at] - before[at][0]) / size  # tail position, in tasks of `size`: [0, n - head)
+    r = rays(lo)
+    x = (np.cumsum(r) - r) / size  # tail position, in tasks of `size`: [0, n - head)
     span = float(n - head)
     sub = np.where(x < span / 2, np.floor(x * 2),
                    np.where(x < 3 * span / 4, span + np.floor((x - span / 2) * 4),
                             2 * span + np.floor((x - 3 * span / 4) * 4)))
     out = task_of.copy()
-    out[at] = head + np.minimum(sub, 3 * span - 1).astype(np.int64)
+    out[lo:] = head + np.minimum(sub, 3 * span - 1).astype(np.int64)
     return out
 
 
@@ -329,7 +330,7 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     size = max(total / max(np.ceil(total / size), 1.0), 1.0)
     piece_px, start, count, task_of = cut_pieces(np.ascontiguousarray(N, np.int64), cost, float(size))
     if job.split_tail and size / 4 >= MIN_TAIL_RAYS:
-        task_of = _split_tail(task_of, count * cost[piece_px], size)
+        task_of = _split_tail(task_of, lambda lo: count[lo:] * cost[piece_px[lo:]], size)
     tasks = []
     bounds = [0, *(np.flatnonzero(np.diff(task_of)) + 1).tolist(), piece_px.shape[0]]
     for a, b in zip(bounds[:-1], bounds[1:]):

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from .rates_kernel import _rounding_term
@@ -34,18 +35,21 @@ STEPS = 4  # grid points per unit of r_1 in the intervals beside the best intege
 
 
 @njit(cache=True, inline="always")
-def _objective(A, B, D, a, b, P1, Bk, V1, x):
-    """Var * C at r_1 = x (module docstring; below 1 the roulette branch, fr = x, kb = 0)."""
+def _objective(A, B, D, a, b, P1, cb, x):
+    """Var * C at r_1 = x <= K_MODEL (module docstring; below 1 the roulette branch, fr = x, kb
+    = 0); cb[k] = clipped_b(B(k), V1, k) for k = 0 .. K_MODEL + 1, made once per pixel (each a
+    division: they were half of the step's ~100 ns a pixel)."""
     n = math.floor(x)
     fr = x - n
-    kb = (1.0 - fr) * n * clipped_b(Bk, V1, float(n)) + fr * (n + 1.0) * clipped_b(Bk, V1, n + 1.0)
+    kb = (1.0 - fr) * n * cb[n] + fr * (n + 1.0) * cb[n + 1]
     var = A + B / x + D * _rounding_term(x) - P1 * kb / (x * x)
     return var * (a + b * x)
 
 
 @njit(cache=True, inline="always")
-def _first_rate(V0, Vs, Hs, P, t, Bk, r, r_max, cap):
-    """The strata's r_1 for one pixel (r (L,) its rates, r_1 the independent optimum; P survival)."""
+def _first_rate(V0, Vs, Hs, P, t, Bk, r, r_max, cap, cb):
+    """The strata's r_1 for one pixel (r (L,) its rates, r_1 the independent optimum; P survival;
+    cb (K_MODEL + 2,) scratch)."""
     L = r.size
     r0 = r[0]
     km = Bk.size + 1
@@ -65,10 +69,12 @@ def _first_rate(V0, Vs, Hs, P, t, Bk, r, r_max, cap):
     if hi <= max(r0, 1.0):
         return r0
     P1, V1 = P[0], Vs[0]
+    for k in range(cb.size):
+        cb[k] = clipped_b(Bk, V1, float(k))
     best_r = r0
-    best_q = _objective(A, B, D, a, b, P1, Bk, V1, r0)  # (a roulette r_0: kb = 0 there)
+    best_q = _objective(A, B, D, a, b, P1, cb, r0)  # (a roulette r_0: kb = 0 there)
     for n in range(max(1, int(math.ceil(r0))), int(math.floor(hi)) + 1):
-        q = _objective(A, B, D, a, b, P1, Bk, V1, float(n))
+        q = _objective(A, B, D, a, b, P1, cb, float(n))
         if q < best_q:
             best_q, best_r = q, float(n)
     if best_r >= 1.0:  # fractional rates beside the best integer, above r_0
@@ -77,7 +83,7 @@ def _first_rate(V0, Vs, Hs, P, t, Bk, r, r_max, cap):
             x = n0 - 1.0 + s / STEPS
             if x < max(1.0, r0) or x > hi:
                 continue
-            q = _objective(A, B, D, a, b, P1, Bk, V1, x)
+            q = _objective(A, B, D, a, b, P1, cb, x)
             if q < best_q:
                 best_q, best_r = q, x
     return best_r
@@ -87,5 +93,6 @@ def _first_rate(V0, Vs, Hs, P, t, Bk, r, r_max, cap):
 def strata_first_rates(V0, Vs, Hs, P, t, Bk, r_max, cap, rates):
     """r_1 of every pixel raised for stratified children (module docstring), in place on rates
     (n, L); Bk (n, K_MODEL - 1) the pixels' B(k) (float64). The breadth cap C <= cap holds."""
+    cb = np.empty(Bk.shape[1] + 3)
     for j in range(V0.size):
-        rates[j, 0] = _first_rate(V0[j], Vs[j], Hs[j], P[j], t[j], Bk[j], rates[j], r_max, cap)
+        rates[j, 0] = _first_rate(V0[j], Vs[j], Hs[j], P[j], t[j], Bk[j], rates[j], r_max, cap, cb)

@@ -201,8 +201,11 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     weight = np.ascontiguousarray(weight, np.float64)
     count = np.ascontiguousarray(final.count, np.int64)
     own, meas, pred = np.empty(n), np.empty(n), np.empty(n)
-    if measured is None:  # (the numpy form of the terms reads only the measurable pixels' values)
+    if measured is None:  # the pixel modes': measured only where they can be checked at all
         e = np.where(np.isfinite(weight), weight, 0.0)
+        m = int(((count >= 2) & (var_pixel > 0) & (e > 0)).sum())
+        if m < settings.min_pixels:
+            return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
         measured = measured_terms(final, e, relmse_eps, value_rgb)
     m = terms_into(weight, count, var_pixel, np.ascontiguousarray(measured, np.float64), own, meas, pred)
     if m < settings.min_pixels:

@@ -131,11 +131,12 @@ def test_the_tail_split_renumbers_only_the_last_tasks_pieces():
     from renderer.job import _split_tail
 
     task_of = np.repeat(np.arange(4), 8)
-    got = _split_tail(task_of, np.ones(32), 8.0)
+    got = _split_tail(task_of, lambda lo: np.ones(32)[lo:], 8.0)
     assert np.array_equal(got[:24], task_of[:24])
     assert np.array_equal(np.bincount(got[24:]), [0, 0, 0, 4, 2, 2])
-    assert np.array_equal(_split_tail(np.zeros(8, np.int64), np.ones(8), 8.0), [0, 0, 0, 0, 1, 1, 2, 2])
-    assert _split_tail(np.zeros(0, np.int64), np.zeros(0), 8.0).size == 0
+    assert np.array_equal(_split_tail(np.zeros(8, np.int64), lambda lo: np.ones(8)[lo:], 8.0),
+                          [0, 0, 0, 0, 1, 1, 2, 2])
+    assert _split_tail(np.zeros(0, np.int64), lambda lo: np.zeros(0), 8.0).size == 0
 
 
 @pytest.mark.parametrize("mode", ["pixel_absolute", "pixel_relative", "image_relmse"])
