@@ -204,3 +204,20 @@ def pool_blocks(owner, rows, count, mean, m2, rays, b_count, b_mean, b_m2, b_ray
         q = rows[i]
         d = mean[q] - b_mean[o]
         b_m2[o] += m2[q] + float(count[q]) * (d * d)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # x / 0 as numpy: inf or NaN, no exception
+def outputs_into(sum_rgb, count, m2, var_pixel, N, image, measured, predicted):
+    """A job's image and error maps from its merged sums, pixel by pixel, as renderer.job.assemble's
+    numpy expressions compute them (each ~5 whole-image passes, 0.36 ms of a 22 ms job at 128^2):
+    image (n, 3) = sum / count (0 where count is 0); measured (n,) = sqrt(variance / max(count,
+    1)), variance = M2 / (count - 1) (0 below 2 samples); predicted (n,) = sqrt(var_pixel N /
+    count), var_pixel where count is 0 (renderer.job.predicted_stderr). count, N int64."""
+    for i in range(count.shape[0]):
+        c = count[i]
+        d = float(max(c, 1))
+        for k in range(3):
+            image[i, k] = sum_rgb[i, k] / d if c > 0 else 0.0
+        v = m2[i] / float(max(c - 1, 1)) if c > 1 else 0.0
+        measured[i] = np.sqrt(v / d)
+        predicted[i] = np.sqrt(var_pixel[i] * N[i] / float(c) if c > 0 else var_pixel[i])

@@ -36,6 +36,7 @@ import numpy as np
 
 from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
+from .accum_kernels import outputs_into
 from .cut_kernels import cut_pieces
 from .emitter_edges import EdgeMoments, floors_on
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
@@ -417,13 +418,21 @@ def predicted_error_map(final: SampleSums, plan: Plan, I: np.ndarray, job: JobSe
 
 def assemble(final: SampleSums, sched: Schedule, job: JobSettings, width: int, height: int) -> Assembled:
     """Image and error maps from the merged final sums (image order)."""
-    meas = np.sqrt(final.variance() / np.maximum(final.count, 1))
+    n, plan_ = final.count.shape[0], sched.plan
+    image, meas, predicted = np.empty((n, 3)), np.empty(n), np.empty(n)
+    f = lambda x, t=np.float64: np.ascontiguousarray(x, t)  # noqa: E731
+    # in one pass (accum_kernels.outputs_into: the numpy expressions' bytes; predicted_stderr's
+    # where the plan's N was final), the two rounds' measured map apart
+    outputs_into(f(final.sum_rgb), f(final.count, np.int64), f(final.m2), f(plan_.var_pixel),
+                 f(plan_.N, np.int64), image, meas, predicted)
+    if two_rounds(plan_, job):
+        predicted = predicted_error_map(final, plan_, sched.I, job, width, height)
     return Assembled(
-        image=final.image().reshape(height, width, 3),
-        stderr_predicted=predicted_error_map(final, sched.plan, sched.I, job, width, height).reshape(height, width),
+        image=image.reshape(height, width, 3),
+        stderr_predicted=predicted.reshape(height, width),
         stderr_measured=meas.reshape(height, width),
         samples=final.count.reshape(height, width),
-        rates=sched.plan.rates.reshape(height, width, -1),
+        rates=plan_.rates.reshape(height, width, -1),
     )
 
 

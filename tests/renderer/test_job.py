@@ -125,6 +125,30 @@ def test_final_tasks_balance_predicted_cost(scene):
     assert len(two) == 2 and costs.min() > 0.4 * stage_rays, costs / stage_rays
 
 
+def test_the_outputs_kernel_gives_the_numpy_expressions_bytes():
+    """accum_kernels.outputs_into (assemble's one pass) against the numpy expressions it
+    replaces: SampleSums.image, the measured standard error from SampleSums.variance, and
+    predicted_stderr, to the bit, over pixels with 0, 1 and many samples."""
+    from renderer.accum import SampleSums
+    from renderer.accum_kernels import outputs_into
+    from renderer.job import predicted_stderr
+
+    rng = np.random.default_rng(2)
+    n = 1000
+    s = SampleSums.zeros(n)
+    s.count[:] = rng.integers(0, 40, n) * (rng.random(n) > 0.2)
+    s.count[:10] = 1
+    s.sum_rgb[:] = rng.lognormal(0.0, 1.0, (n, 3)) * s.count[:, None]
+    s.m2[:] = rng.lognormal(0.0, 2.0, n) * (s.count > 1)
+    var_pixel, N = rng.lognormal(-3.0, 1.0, n), rng.integers(1, 50, n)
+    image, meas, pred = np.empty((n, 3)), np.empty(n), np.empty(n)
+    outputs_into(s.sum_rgb, s.count, s.m2, var_pixel, N, image, meas, pred)
+    assert np.array_equal(image, s.image())
+    assert np.array_equal(meas, np.sqrt(s.variance() / np.maximum(s.count, 1)))
+    assert np.array_equal(pred, predicted_stderr(var_pixel, N, s.count))
+    assert (s.count == 0).any() and (s.count == 1).any()
+
+
 def test_the_tail_split_renumbers_only_the_last_tasks_pieces():
     """_split_tail: the last task's pieces go to three tasks of 1/2, 1/4, 1/4 of it, in cut order;
     the tasks before keep their numbers; a one-task stage is split the same; none, no pieces."""
