@@ -137,21 +137,29 @@ def pixel_values_into(sum_rgb, count, pilot_sum_rgb, pilot_count, pilot_rows, de
 
 @njit(cache=True, nogil=True, error_model="numpy")  # x / 0 as numpy: inf or NaN, no exception
 def cross_relmse_into(sum_rgb, sum2_rgb, count, odd_sum_rgb, odd_sum2_rgb, odd_count, pilot_sum_rgb,
-                      pilot_count, pilot_rows, dense, eps, min_half, cap, own, out):
+                      pilot_count, pilot_rows, dense, eps, min_half, cap, value_rgb, out):
     """renderer.reallocate.measured_relmse across a pixel's halves, in one pass: where both its
     halves (even and odd sample index) have min_half or more samples, out = min(mean_c of the two
     halves' variance over the other half's value (with the pilot's samples) squared + eps,
-    averaged, cap x own), else own (n,). The pilot's sums in image order (dense) or on the
-    ascending pixels pilot_rows, as pixel_values_into. Returns how many pixels were measured
-    across halves."""
+    averaged, cap x own), else own (n,), own the pixel's relMSE per sample over its values
+    value_rgb (n, 3) (relmse_per_sample_into's, computed here: one pass, not two). The pilot's
+    sums in image order (dense) or on the ascending pixels pilot_rows, as pixel_values_into.
+    Returns how many pixels were measured across halves."""
     split = 0
     j = 0
     for i in range(count.shape[0]):
         q, j = _pilot_row(i, j, pilot_rows, dense)
+        c = float(count[i])
+        own = 0.0
+        for k in range(3):
+            v = value_rgb[i, k]
+            term = _channel_variance(sum_rgb[i, k], sum2_rgb[i, k], c) / (v * v + eps)
+            own = term if k == 0 else own + term
+        own = own / 3.0
         n_o = odd_count[i]
         n_e = count[i] - n_o
         if n_e < min_half or n_o < min_half:
-            out[i] = own[i]
+            out[i] = own
             continue
         split += 1
         pc = pilot_count[q] if q >= 0 else 0
@@ -168,7 +176,7 @@ def cross_relmse_into(sum_rgb, sum2_rgb, count, odd_sum_rgb, odd_sum2_rgb, odd_c
                           + _channel_variance(s_o, q_o, float(n_o)) / (v_e * v_e + eps))
             acc = term if k == 0 else acc + term
         m = acc / 3.0
-        b = cap * own[i]
+        b = cap * own
         out[i] = m if (m < b or m != m) else b
     return split
 

@@ -34,7 +34,7 @@ import functools
 
 import numpy as np
 
-from .accum import SampleSums, pilot_arguments, relmse_per_sample
+from .accum import SampleSums, pilot_arguments
 from .accum_kernels import cross_relmse_into
 from .budget import BudgetSettings, Plan
 from .reallocate_kernels import estimates_into, first_round_into, mean_error, solve_lambda_kernel, topped_up_into
@@ -159,11 +159,11 @@ def measured_relmse(final: SampleSums, pilot: SampleSums, value_rgb: np.ndarray,
     variance over its value over pilot and final samples (value_rgb, renderer.verify.pixel_values).
     pilot_pixels: the ascending pixels the pilot's rows hold, if not every pixel in image order
     (the sparse round's compact sums)."""
-    own = relmse_per_sample(final, value_rgb, eps)
-    out = np.empty_like(own)
+    out = np.empty(final.count.shape[0])
     cross_relmse_into(*(np.ascontiguousarray(a) for a in (
         final.sum_rgb, final.sum2_rgb, final.count, final.odd_sum_rgb, final.odd_sum2_rgb, final.odd_count)),
-        *pilot_arguments(pilot, pilot_pixels, final.count.shape[0]), float(eps), MIN_HALF, CROSS_CAP, own, out)
+        *pilot_arguments(pilot, pilot_pixels, final.count.shape[0]), float(eps), MIN_HALF, CROSS_CAP,
+        np.ascontiguousarray(value_rgb, np.float64), out)
     return out
 
 
