@@ -356,28 +356,28 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     value = pixel_values(pilot, final, held)
     weight = error_weights(I, plan, job.tolerance, job.budget,
                            value.mean(axis=1) if job.tolerance.mode == "pixel_relative" else None)
+    # an image_relmse pixel's relMSE per sample measured across its halves
+    # (reallocate.measured_relmse), as both rounds measure it: its variance and its value from
+    # the same few samples are correlated (one bright sample raises both), and the own-sample
+    # figure read low: at ~6-9 samples a pixel the QA sweep's corridor measured 0.95-1.18 of its
+    # prediction where the reference's values gave 1.18-1.54, and the job reached 1.39x its tolerance
+    u = None if eps is None else measured_relmse(final, pilot, value, eps, held)
     if not two_rounds(plan, job):
-        # an image_relmse pixel's relMSE measured across its halves (reallocate.measured_relmse),
-        # as the second round measures it: its variance and its value from the same few samples
-        # are correlated (one bright sample raises both), and the one-round figure read low: at
-        # ~6-9 samples a pixel the QA sweep's corridor measured 0.95-1.18 of its prediction where
-        # the reference's values gave 1.18-1.54, and the job reached 1.39x its tolerance
-        measured = None if eps is None else \
-            measured_relmse(final, pilot, value, eps, held) / np.maximum(final.count, 1)
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
-                      relmse_eps=eps, value_rgb=value, measured=measured)
+                      relmse_eps=eps, value_rgb=value,
+                      measured=None if u is None else u / np.maximum(final.count, 1))
     first = final_samples(plan, job)
     if job.tolerance.mode == "pixel_relative":
         extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)
     else:
         extra, _ = reallocate(final, pilot, first, plan, I, value, width, height, job.tolerance.value,
-                              job.budget, job.verify.max_factor, held)
+                              job.budget, job.verify.max_factor, held, u)
     # reported as the one-round check does: measured over predicted error of the first round
-    # (pixels with >= 2 samples), and that round's measured figure (relMSE, or mean (error /
-    # target)^2) over the target
+    # (pixels with >= 2 samples; image_relmse's measured across halves, as the round sized it),
+    # and that round's measured figure (relMSE, or mean (error / target)^2) over the target
     ok = (final.count >= 2) & (plan.var_sample > 0)
     n1 = np.maximum(first, 1)
-    meas = measured_terms(final, weight, eps, value)
+    meas = measured_terms(final, weight, eps, value) if u is None else u / np.maximum(final.count, 1)
     pred = weight * plan.var_pixel * plan.N / n1  # the plan's variance (Jensen factor in) at N1 samples
     P = float(pred[ok].sum())
     ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")

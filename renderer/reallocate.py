@@ -186,7 +186,8 @@ def checkerboard(width: int, height: int) -> np.ndarray:
 
 def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan, I: np.ndarray,
                value_rgb: np.ndarray, width: int, height: int, target: float, budget: BudgetSettings,
-               max_factor: float, pilot_pixels: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+               max_factor: float, pilot_pixels: np.ndarray | None = None,
+               measured: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(extra (n,) int64, predicted): the second round's camera samples per pixel (indices N1_p ..
     N1_p + extra_p - 1 of the final stream) and the image relMSE the two rounds are predicted to
     reach (the mean of both colours' own figure).
@@ -195,12 +196,15 @@ def reallocate(final: SampleSums, pilot: SampleSums, N1: np.ndarray, plan: Plan,
     image order, or on the ascending pixels pilot_pixels);
     N1: its counts (first_round); I (n,): the plan's pixel values (LevelStats.I); value_rgb
     (n, 3): the per-channel values the weights use (renderer.verify.pixel_values); a pixel never
-    gets more than max_factor x its planned N in all, nor budget.n_max."""
+    gets more than max_factor x its planned N in all, nor budget.n_max. measured: the pixels'
+    measured_relmse if the caller has it (renderer.job.check), else made here."""
     eps = budget.relmse_eps
     count = final.count
     ok = count >= 2
     pred = plan.var_sample / (I ** 2 + eps)
-    u = np.where(ok, measured_relmse(final, pilot, value_rgb, eps, pilot_pixels), pred)
+    if measured is None:
+        measured = measured_relmse(final, pilot, value_rgb, eps, pilot_pixels)
+    u = np.where(ok, measured, pred)
     cost = np.maximum(plan.cost_sample, 1.0)
     colour = checkerboard(width, height)
 

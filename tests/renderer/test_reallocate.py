@@ -377,3 +377,36 @@ def test_the_second_round_is_the_same_on_one_thread_or_two(monkeypatch):
     monkeypatch.setattr(ra, "threads_for", lambda pixels, threads: 1)
     one = reallocate(*args)
     assert np.array_equal(one[0], two[0]) and one[1] == two[1] and one[0].sum() > 0
+
+
+def test_a_two_round_verdict_reports_the_relmse_the_round_measured():
+    """A two-round image_relmse job's Verdict.ratio (summary.json's verify figure) is measured
+    over predicted error as the second round measured it, across each pixel's halves
+    (measured_relmse), not from its own samples' variance over their value, which reads low
+    at a few samples a pixel (the one-round check reports it so too)."""
+    from conftest import example_scene
+    from renderer.budget import Tolerance
+    from renderer.job import JobSettings, final_samples, final_tasks, two_rounds
+    from renderer.local import render_to_tolerance
+    from renderer.reallocate import measured_relmse
+    from renderer.sparse_pilot import is_compact, sampled_pixels
+    from renderer.tasks import merge_rendered
+    from renderer.verify import measured_terms, pixel_values
+
+    scene = example_scene("cornell", 32)
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3))
+    res = render_to_tolerance(scene, job, seed=2)
+    plan = res.schedule.plan
+    assert two_rounds(plan, job) and res.verdict.extra.sum() > 0
+    first = final_samples(plan, job)
+    # the first round's sums: the final stage's samples 0 .. first - 1 of every pixel
+    first_sums, _ = merge_rendered(scene, final_tasks(plan, 32, 32, job), 2, 32 * 32)
+    held = sampled_pixels(32, 32) if is_compact(res.pilot, 32 * 32) else None
+    value = pixel_values(res.pilot, first_sums, held)
+    weight = 1.0 / (res.schedule.I ** 2 + job.budget.relmse_eps)
+    ok = (first_sums.count >= 2) & (plan.var_sample > 0)
+    pred = (weight * plan.var_pixel * plan.N / np.maximum(first, 1))[ok].sum()
+    cross = measured_relmse(first_sums, res.pilot, value, job.budget.relmse_eps, held) / np.maximum(first_sums.count, 1)
+    own = measured_terms(first_sums, weight, job.budget.relmse_eps, value)
+    assert res.verdict.ratio == pytest.approx(cross[ok].sum() / pred, rel=1e-12)
+    assert abs(own[ok].sum() / pred - res.verdict.ratio) > 1e-3 * res.verdict.ratio  # a different figure
