@@ -101,13 +101,19 @@ def relmse_per_sample_into(sum_rgb, sum2_rgb, count, value_rgb, eps, out):
     (value_rgb ** 2 + eps), axis=1) computes it (channels summed in order, then / 3), in one pass
     with no (n, 3) temporaries (at 1024^2 each is 25 MB, and the check made six)."""
     for i in range(count.shape[0]):
-        c = float(count[i])
-        acc = 0.0
-        for k in range(3):
-            v = value_rgb[i, k]
-            term = _channel_variance(sum_rgb[i, k], sum2_rgb[i, k], c) / (v * v + eps)
-            acc = term if k == 0 else acc + term
-        out[i] = acc / 3.0
+        out[i] = _relmse_of(sum_rgb, sum2_rgb, count, value_rgb, eps, i)
+
+
+@njit(cache=True, inline="always")
+def _relmse_of(sum_rgb, sum2_rgb, count, value_rgb, eps, i):
+    """Pixel i's relMSE per camera sample, relmse_per_sample_into's figure."""
+    c = float(count[i])
+    acc = 0.0
+    for k in range(3):
+        v = value_rgb[i, k]
+        term = _channel_variance(sum_rgb[i, k], sum2_rgb[i, k], c) / (v * v + eps)
+        acc = term if k == 0 else acc + term
+    return acc / 3.0
 
 
 @njit(cache=True, inline="always")
@@ -149,13 +155,7 @@ def cross_relmse_into(sum_rgb, sum2_rgb, count, odd_sum_rgb, odd_sum2_rgb, odd_c
     j = 0
     for i in range(count.shape[0]):
         q, j = _pilot_row(i, j, pilot_rows, dense)
-        c = float(count[i])
-        own = 0.0
-        for k in range(3):
-            v = value_rgb[i, k]
-            term = _channel_variance(sum_rgb[i, k], sum2_rgb[i, k], c) / (v * v + eps)
-            own = term if k == 0 else own + term
-        own = own / 3.0
+        own = _relmse_of(sum_rgb, sum2_rgb, count, value_rgb, eps, i)
         n_o = odd_count[i]
         n_e = count[i] - n_o
         if n_e < min_half or n_o < min_half:
