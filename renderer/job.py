@@ -128,11 +128,12 @@ class JobSettings:
     # the last task's worth of predicted rays in three tasks, of 1/2, 1/4 and 1/4 its size (where
     # the smallest is MIN_TAIL_RAYS or more): tasks of the same predicted rays differ in time by
     # their content (the low mountain's six final tasks at 128^2, relMSE 1e-3: 2.4-4.0 ms), and
-    # the thread that finished first idled ~2 ms of a 12.5 ms stage. Measured (relMSE 1e-3,
-    # medians of 41 / 31 jobs, interleaved): low mountain final stage 12.5 -> 11.8 ms, job 23.5
-    # -> 23.0; high mountain 37.5 -> 36.5; the last two tasks' worth split so 23.1 / 36.9; the
-    # Cornell box at 4e-3 the same (164 ms). Smaller tasks throughout lost: each costs ~0.1 ms
-    # of its own (one wavefront's per-level passes; 32 tasks: the job 23.2 -> 24.2 ms)
+    # the thread that finished first idled ~2 ms of a 12.5 ms stage. Measured (bench/task_tail.py,
+    # 128^2, relMSE 1e-3, medians of 31 jobs, interleaved): low mountain final stage 12.3 -> 11.8
+    # ms, job 23.72 -> 22.82; high mountain 23.1 -> 21.8 and 36.55 -> 35.98 ms; the last two
+    # tasks' worth split so (a /tmp A/B): 23.1 / 36.9 ms against 23.0 / 36.5; the Cornell box at
+    # 4e-3 the same (164 ms). Smaller tasks throughout lost: each costs ~0.1 ms of its own (one
+    # wavefront's per-level passes; 32 tasks: the job 23.2 -> 24.2 ms)
     split_tail: bool = True
     rates: RateSettings = field(default_factory=RateSettings)
     budget: BudgetSettings = field(default_factory=BudgetSettings)

@@ -66,7 +66,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
     t1 = time.perf_counter()
     # the block classes (geometry alone) on the otherwise idle second core while the schedule
     # pools the pilot's ratios: they are needed only after those (renderer.pilot.level_stats).
-    # The low mountain at 128^2, relMSE 1e-3: the job ~0.3 ms shorter (bench/report's stages)
+    # The low mountain at 128^2, relMSE 1e-3: the job 22.8 -> 22.4 ms (medians of 41, interleaved)
     classes = (in_background(block_classes, scene, psums, W, H, job).result
                if wants_classes(psums, W, H, job) else None)
     edges = edge_moments(scene, seed, threads)

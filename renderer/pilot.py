@@ -265,9 +265,9 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     pixels (n,): flat index y * width + x of each row. Pixels with no pilot samples get the
     prior's values; nothing returned is NaN or Inf. classes (n,) int64: where given (every
     pixel of the grid, in order: the sparse round's blocks, renderer.sparse_pilot.corner_classes),
-    V_0 is pooled within each pixel's class (class_pooled_v0); or a function returning them,
-    called once the pooled ratios are done (the caller's thread may be computing them
-    meanwhile: renderer.workpool.in_background)."""
+    V_0 is pooled within each pixel's class (class_pooled_v0); or a function returning them (or
+    None: no classes), called once the pooled ratios are done, so that another thread may
+    compute them meanwhile (renderer.local: renderer.workpool.in_background)."""
     L = pilot.levels
     pixels = np.asarray(pixels, dtype=np.int64)
     n = pixels.size

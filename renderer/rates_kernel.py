@@ -363,7 +363,7 @@ def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, o
             # one level within the cap: _efficient_one's first descent is this one step (from
             # r = 1, uncapped: hi = r_max; the products and quotients by R = 1 it skips are
             # exact), the same bits without the per-pixel call, whose arrays' reference counts
-            # took ~3/4 of the mountains' rate search (4096 one-level blocks: 0.72 -> 0.2 ms)
+            # took ~3/4 of the mountains' rate search (4096 one-level blocks: 0.72 -> 0.15 ms)
             x = best_rate(V0[j], P[j, 0] * Vs[j, 0], P[j, 0] * Hs[j, 0], t[j, 0], t[j, 1] * P[j, 0],
                           -1.0, r_min, r_max)
             if t[j, 0] + t[j, 1] * x * P[j, 0] <= cap:

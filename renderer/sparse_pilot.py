@@ -96,8 +96,8 @@ def block_of(width: int, height: int, pixels: np.ndarray | None = None) -> np.nd
 
 
 # A job asks for these pure functions of the image size 4-5 times (the pilot's cut, its merge,
-# the check, the schedule's blocks): made once per size, they took ~0.5 ms of the low mountain's
-# ~24 ms job at 128^2 (cProfile, 40 jobs)
+# the check, the schedule's blocks): made once per size (cProfile put them at ~0.5 ms of the low
+# mountain's ~24 ms job at 128^2, but it inflates small calls: whole jobs moved within the noise)
 @functools.lru_cache(maxsize=4)
 def _every_block(width: int, height: int) -> np.ndarray:
     b = block_size(width, height)
@@ -262,8 +262,9 @@ def _set_ids(key: np.ndarray) -> np.ndarray:
     """(m,) int64 ids of the rows of key (m, 4) (sorted sets of material ids, -1 the sky): equal
     rows the same id, ids in the rows' lexicographic order (np.unique's, axis=0). Packed into one
     int64 a row where the ids fit, since np.unique over rows sorts them as opaque bytes: 0.32 ms
-    of corner_classes' 0.54 on the Cornell box at 128^2; rows of 2^15 materials or more (which
-    overflowed one int64, as packed before) go to np.unique's rows."""
+    of corner_classes' 0.54 on the Cornell box at 128^2; rows whose ids do not fit (digits^4 >=
+    2^62: from ~46000 materials, which overflowed as packed before session 29) go to np.unique's
+    rows."""
     if key.size == 0:
         return np.zeros(0, np.int64)
     digits = int(key.max()) + 2  # the values -1 .. max, shifted to 0 .. digits - 1
