@@ -31,6 +31,7 @@ pilot sample ever enters the image; the final samples are independent of it give
 """
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -65,14 +66,30 @@ def pilot_tasks(width: int, height: int, job: JobSettings, first: int = 0,
     or the sparse round (sparse_first: sample 0 of two pixels per block, sparse_pilot.sampled_pixels)."""
     n = width * height
     if count is None and first == 0 and sparse_first(job, width, height):
-        every = np.zeros(n, np.int64)
-        every[sparse.sampled_pixels(width, height)] = 1
-        # tiles of b x b tiles (b pixels a block), so that a task holds as many camera samples as
-        # a 2-sample pilot's tile: in job.tile tiles the low mountain's sparse round at 128^2 was
-        # 16 tasks of 512 samples and took 9.0 ms, in 4 tasks 6.5 ms
-        return pilot_runs(np.zeros(n, np.int64), every, width, height, job, _sparse_tile(width, height, job))
+        return [Task(*arrays, stream=STREAM_PILOT, pilot=True) for arrays in
+                _sparse_round(width, height, tuple(float(m) for m in job.pilot_rates),
+                              _sparse_tile(width, height, job))]
     count = first_pilot_spp(job) if count is None else count
     return pilot_runs(np.full(n, first, np.int64), np.full(n, count, np.int64), width, height, job)
+
+
+@functools.lru_cache(maxsize=8)
+def _sparse_round(width: int, height: int, rates: tuple[float, ...], tile: int) -> tuple[tuple, ...]:
+    """The sparse round's tasks as (pixels, start, count, rates) arrays, read-only: sample 0 of
+    the sampled pixels (sparse_pilot.sampled_pixels) in tiles of tile pixels a side, tiles of b x b
+    job tiles (b pixels a block) so that a task holds as many camera samples as a 2-sample
+    pilot's tile (in job.tile tiles the low mountain's sparse round at 128^2 was 16 tasks of 512
+    samples and took 9.0 ms, in 4 tasks 6.5 ms). A function of the image and the pilot settings
+    alone: made once (0.16 ms of a 22 ms job at 128^2), each job its own Task objects."""
+    n = width * height
+    every = np.zeros(n, np.int64)
+    every[sparse.sampled_pixels(width, height)] = 1
+    out = []
+    for t in _runs(np.zeros(n, np.int64), every, width, height, np.asarray(rates, np.float64), tile):
+        for a in t:
+            a.flags.writeable = False
+        out.append(t)
+    return tuple(out)
 
 
 def pilot_runs(start: np.ndarray, count: np.ndarray, width: int, height: int, job: JobSettings,
@@ -80,13 +97,18 @@ def pilot_runs(start: np.ndarray, count: np.ndarray, width: int, height: int, jo
     """Pilot tiles (tile x tile pixels, default job.tile) of samples start_p .. start_p +
     count_p - 1 of each pixel (start, count (width * height,) int64), pixels with count 0 left
     out (a tile with none: no task)."""
-    m = np.asarray(job.pilot_rates, np.float64)
+    return [Task(*arrays, stream=STREAM_PILOT, pilot=True) for arrays in
+            _runs(start, count, width, height, np.asarray(job.pilot_rates, np.float64), tile or job.tile)]
+
+
+def _runs(start: np.ndarray, count: np.ndarray, width: int, height: int, m: np.ndarray,
+          tile: int) -> list[tuple]:
+    """pilot_runs' tasks as (pixels, start, count, rates (n, L) = m) arrays."""
     out = []
-    for px in tile_pixels(width, height, tile or job.tile):
+    for px in tile_pixels(width, height, tile):
         px = px[count[px] > 0]
         if px.size:
-            out.append(Task(px, start[px], count[px], np.tile(m, (px.size, 1)),
-                            stream=STREAM_PILOT, pilot=True))
+            out.append((px, start[px], count[px], np.tile(m, (px.size, 1))))
     return out
 
 
