@@ -204,13 +204,10 @@ def _with_outlines(classes, outline_blocks: np.ndarray | None):
     """schedule's classes with the emitter outlines' blocks of the plain V_0 (outline_blocks:
     their grid ids, None: no outlines), as they came: an array, or a function of none (deferred
     as it was; None from it: no classes)."""
-    if not callable(classes):
-        return classes if outline_blocks is None else sparse.outline_classes(classes, outline_blocks)
-
-    def get() -> np.ndarray | None:
-        got = classes()
-        return got if got is None or outline_blocks is None else sparse.outline_classes(got, outline_blocks)
-    return get
+    if outline_blocks is None:
+        return classes
+    add = lambda c: None if c is None else sparse.outline_classes(c, outline_blocks)  # noqa: E731
+    return (lambda: add(classes())) if callable(classes) else add(classes)
 
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,

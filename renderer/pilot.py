@@ -363,13 +363,17 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     class_cells = None
     if by_class:
         classes = classes() if callable(classes) else classes
+        # the plain V_0's pieces were left out of the pooled ratios: made where they are needed
+        plain = lambda: plain_v0({k: f() for k, f in v0_pieces.items()})  # noqa: E731
+    else:
+        plain = lambda: plain_v0(got)  # noqa: E731
     if by_class and classes is not None:
         V0 = class_pooled_v0(samples, pilot, p[:, 0], m[:, 0], classes, width, height, settings)
         class_cells = ~np.isnan(V0)
         if not class_cells.all():
-            V0 = np.where(class_cells, V0, plain_v0({k: f() for k, f in v0_pieces.items()}))
-    else:  # (a deferred that gave no classes: the plain V_0's pieces now)
-        V0 = plain_v0(got if not by_class else {k: f() for k, f in v0_pieces.items()})
+            V0 = np.where(class_cells, V0, plain())
+    else:  # (no classes, or a deferred that gave none)
+        V0 = plain()
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
     rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
