@@ -318,6 +318,8 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
               job: JobSettings) -> list[Task]:
     """Tasks rendering samples first_p .. first_p + N_p - 1 of every pixel (N, first (n,) int64)
     at the plan's rates, cut by predicted cost as final_tasks describes."""
+    if not N.any():
+        return []  # (the top-up of most jobs: its cut took ~0.15 ms of a 21 ms job for nothing)
     order = tile_order(width, height, job.tile)
     N = N[order]
     cost = np.maximum(plan.cost_sample[order], 1.0)

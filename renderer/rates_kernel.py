@@ -375,9 +375,23 @@ def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, o
 
 @njit(cache=True, inline="always")
 def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
+    """_lowest_one on one pixel's arrays, into r (1,)."""
+    r[0] = _lowest_one(V0, Vs[0], Hs[0], P[0], t[0], t[1], r[0], bound, r_min, r_max, cap)
+
+
+@njit(cache=True, inline="always")
+def _variance_one(V0, Vs0, Hs0, P0, r):
+    """pixel_variance at one level (L = 1), of scalars: the same arithmetic (R = 1 * r is r)."""
+    return V0 + P0 * (Vs0 + _rounding_term(r) * r * Hs0) / r
+
+
+@njit(cache=True, inline="always")
+def _lowest_one(V0, Vs0, Hs0, P0, t0, t1, r0, bound, r_min, r_max, cap):
     """One modelled level (L = 1): the cheapest rate with Var <= bound is its lowest feasible
-    rate (C = a + b r grows with r), found exactly instead of by the Lagrange search, into r (1,)
-    if it is in [r_min, the cap's bound] and no costlier than r; r is left as it is otherwise.
+    rate (C = a + b r grows with r), found exactly instead of by the Lagrange search: returned if
+    it is in [r_min, the cap's bound] and no costlier than the current rate r0, else r0.
+    Scalars in and out: the per-pixel loops call it without array views, whose reference counts
+    cost more than the closed form (tighten_all on the low mountain's 4096 blocks: ~2x).
 
     Var = A + B / r + D fr (1 - fr) / r^2 (module docstring, k = 1: A = V0, B = P V*, D = P H*).
     On the roulette branch Var = (A - D) + (B + D) / r falls with r: closed form. On the split
@@ -385,14 +399,14 @@ def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
     one bump, so below the lowest feasible integer n the feasible part of (n - 1, n) is one
     interval [x, n], x the root of a quadratic. No allocation, no iteration: ~0.1 us per pixel
     against ~2.4 for the search (low mountain 128^2 at relMSE 1e-3: 6000 pixels at N = 1)."""
-    A, B, D = V0, P[0] * Vs[0], P[0] * Hs[0]
-    a, b = t[0], t[1] * P[0]
+    A, B, D = V0, P0 * Vs0, P0 * Hs0
+    a, b = t0, t1 * P0
     hi = r_max
     if b > 0.0:
         hi = min(hi, (cap - a) / b) if cap > a else r_min
     hi = max(hi, r_min)
     if not (bound > A):
-        return  # no rate brings Var down to A or below
+        return r0  # no rate brings Var down to A or below
     if bound > A - D and (B + D) <= (bound - A + D):  # feasible at r = 1: roulette branch
         low = max((B + D) / (bound - A + D), r_min)
     else:
@@ -414,16 +428,16 @@ def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
                 low = root
         low = max(low, r_min)
     if low > hi:
-        return
-    keep = r[0]
-    c_keep = pixel_cost(t, P, r)
-    r[0] = low
+        return r0
+    c_keep = t0 + t1 * r0 * P0  # pixel_cost at one level, the same arithmetic
+    x = low
     for _ in range(4):  # the closed forms land on Var = bound up to rounding: a few ulps above
-        if pixel_variance(V0, Vs, Hs, P, r) <= bound:
+        if _variance_one(V0, Vs0, Hs0, P0, x) <= bound:
             break
-        r[0] *= 1.0 + 1e-12
-    if not (r[0] <= hi and pixel_variance(V0, Vs, Hs, P, r) <= bound and pixel_cost(t, P, r) <= c_keep):
-        r[0] = keep
+        x *= 1.0 + 1e-12
+    if not (x <= hi and _variance_one(V0, Vs0, Hs0, P0, x) <= bound and t0 + t1 * x * P0 <= c_keep):
+        return r0
+    return x
 
 
 @njit(cache=True, nogil=True)
@@ -446,8 +460,8 @@ def optimise_min_cost(V0, Vs, Hs, P, t, target, r_min, r_max, cap, max_sweeps, r
                 rates[j, :] = floor
             continue
         if Vs.shape[1] == 1:
-            _lowest_feasible_one_level(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j],
-                                       r_min, r_max, cap)
+            rates[j, 0] = _lowest_one(V0[j], Vs[j, 0], Hs[j, 0], P[j, 0], t[j, 0], t[j, 1],
+                                      rates[j, 0], target[j], r_min, r_max, cap)
             continue
         _lagrange_search(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], VAR_BOUND, target[j],
                          r_min, r_max, cap, max_sweeps, rtol)
@@ -462,9 +476,12 @@ def tighten_all(V0, Vs, Hs, P, t, target, r_min, rates):
     slack is below 1/2, and the Lagrange search costs ~30 us per pixel; on the synthetic trees
     tightening alone came within 0.5% of its cost, 5% on the smooth one)."""
     for j in range(V0.size):
-        if target[j] > 0.0 and pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
-            if Vs.shape[1] == 1:  # exact, and no slower: the lowest feasible rate below r
-                _lowest_feasible_one_level(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j],
-                                           r_min, rates[j, 0], np.inf)
-            else:
-                _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)
+        if not (target[j] > 0.0):
+            continue
+        if Vs.shape[1] == 1:  # exact, and no slower: the lowest feasible rate below r (scalars)
+            r0 = rates[j, 0]
+            if _variance_one(V0[j], Vs[j, 0], Hs[j, 0], P[j, 0], r0) <= target[j]:
+                rates[j, 0] = _lowest_one(V0[j], Vs[j, 0], Hs[j, 0], P[j, 0], t[j, 0], t[j, 1], r0,
+                                          target[j], r_min, r0, np.inf)
+        elif pixel_variance(V0[j], Vs[j], Hs[j], P[j], rates[j]) <= target[j]:
+            _tighten(V0[j], Vs[j], Hs[j], P[j], t[j], rates[j], target[j], r_min)
