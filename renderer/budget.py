@@ -244,29 +244,38 @@ def samples_for(var: np.ndarray, tau: np.ndarray, budget: BudgetSettings) -> np.
 
 
 def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, target: np.ndarray,
-                     jf: np.ndarray, slack: np.ndarray, rate_settings: RateSettings,
+                     jf: np.ndarray, where: np.ndarray, rate_settings: RateSettings,
                      rounds: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(rates (n, L), var (n,)) with the slack the strata leave spent too: the searches at fixed N
-    (cheapest_rates where low, tightened_rates elsewhere in slack) meet their targets for
-    independent children, and the stratified children then deliver less variance than the
-    target by the strata's credit, Var_indep - Var_strata at those rates. Each round tightens
-    the rates again with that credit added to the target, and keeps the new rates only where their
-    stratified variance (var: Jensen factor in, as target) still meets the target, so no pixel
-    needs more samples for it. Measured: the low mountain at 128^2, image_relmse 4e-3 (N = n_min
-    in most pixels), achieved relMSE over the target 0.78 without it (the report, ed15bb7)."""
+    """(rates (n, L), var (n,)) with the slack the strata leave spent too, in the pixels `where`
+    (n,) bool: the searches at fixed N (cheapest_rates where low, tightened_rates elsewhere in
+    slack) meet their targets for independent children, and the stratified children then
+    deliver less variance than the target by the strata's credit, Var_indep - Var_strata at
+    those rates. Each round tightens the rates again with that credit added to the target, and
+    keeps the new rates only where their stratified variance (var: Jensen factor in, as target)
+    still meets the target, so no pixel needs more samples for it. Measured: the low mountain at
+    128^2, image_relmse 4e-3 (N = n_min in most pixels), achieved relMSE over the target 0.78
+    without it (the report, ed15bb7). Only the pixels `where` are computed (their rows of stats):
+    plan asks it for hard case 4's alone (why there)."""
+    idx = np.flatnonzero(where)
+    if idx.size == 0:
+        return rates, var
+    sub, r, v = stats.rows(idx), rates[idx], var[idx]
+    t, j = target[idx], jf[idx]
     for _ in range(STRATA_ROUNDS if rounds is None else rounds):
-        indep = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates)
-        credit = indep - var / jf
-        room = slack & (var < target * (1.0 - REOPTIMISE_SLACK)) & (credit > 0)
+        indep = variance(sub.V0, sub.Vs, sub.Hs, sub.p, r)
+        credit = indep - v / j
+        room = (v < t * (1.0 - REOPTIMISE_SLACK)) & (credit > 0)
         if not room.any():
             break
         # the credit is a small slack (~10-20% of the target): tightening, not the full search
         # (Cornell 1024^2, pixel_relative 0.05: 58k pixels at n_min, 0.54 s with cheapest_rates)
-        new = tightened_rates(stats, np.where(room, target / jf + credit, 0.0), rates, rate_settings)
-        v_new = variance(stats.V0, stats.Vs, stats.Hs, stats.p, new, stats.B) * jf
-        ok = room & (v_new <= target)
-        rates = np.where(ok[:, None], new, rates)
-        var = np.where(ok, v_new, var)
+        new = tightened_rates(sub, np.where(room, t / j + credit, 0.0), r, rate_settings)
+        v_new = variance(sub.V0, sub.Vs, sub.Hs, sub.p, new, sub.B) * j
+        ok = room & (v_new <= t)
+        r = np.where(ok[:, None], new, r)
+        v = np.where(ok, v_new, v)
+    rates, var = rates.copy(), var.copy()
+    rates[idx], var[idx] = r, v
     return rates, var
 
 
@@ -334,7 +343,15 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
                                 rate_settings)
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
         if stats.B is not None:
-            rates, var = strata_give_back(stats, rates, var, N * tau, jf, slack, rate_settings)
+            # image_relmse: at hard case 4's N = n_min alone. Above it (N rounded up) the slack
+            # is small and the pixels' own estimates of what the strata remove are noisy, so
+            # lowering their rates cost more error than rays: the low mountain at 128^2, relMSE
+            # 1e-3 (40 seeds), achieved / requested 0.935 -> 0.887 at 20.9 against 21.1 ms (time x
+            # error -6%; 8e-4 -7%, the high mountain at 1e-3 -2.4%); at 4e-3 (most pixels at
+            # n_min) 0.868 either way. The pixel modes, whose promise is each pixel's, keep it
+            # wherever there is slack
+            where = slack & low if tolerance.mode == "image_relmse" else slack
+            rates, var = strata_give_back(stats, rates, var, N * tau, jf, where, rate_settings)
             # the searches lowered the rates to meet the targets for independent children; where
             # the pilot's estimate of what the strata remove came out negative (its noise, as
             # unbiased estimates must), the stratified variance can be above them: N follows it

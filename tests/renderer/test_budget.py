@@ -181,6 +181,35 @@ def test_the_strata_slack_is_spent_on_cheaper_rates(monkeypatch):
     assert spent.cost_sample[0] < kept.cost_sample[0]
 
 
+def test_image_relmse_gives_the_strata_slack_back_only_at_n_min(monkeypatch):
+    """image_relmse spends the strata's credit (strata_give_back) at hard case 4's N = n_min
+    alone: a pixel above it keeps the rates its ceil() slack was tightened to, as with the
+    give-back off; the same pixel under pixel_absolute (at the same N and target) still gets it.
+    One pixel, so image_relmse's tau is its own Var / N."""
+    import dataclasses
+    from renderer import budget
+    from renderer.strata import K_MODEL
+
+    st = level_stats_of([Scene()], [0])
+    V1 = st.Vs[:, 0]
+    st = dataclasses.replace(st, B=V1[:, None] * 0.5 * (1.0 - 1.0 / np.arange(2, K_MODEL + 1))[None, :])
+    w = 1.0 / (st.I[0] ** 2 + BudgetSettings().relmse_eps)
+    v = variance(st.V0, st.Vs, st.Hs, st.p, optimal_rates(st), st.B)[0]
+    relmse = Tolerance(mode="image_relmse", value=w * v / 2.7)  # N = 3, a ceil() slack
+    spent = plan(st, relmse)
+    tau = float(spent.tau[0])
+    absolute = Tolerance(mode="pixel_absolute", value=float(np.sqrt(tau)))
+    spent_abs = plan(st, absolute)
+    monkeypatch.setattr(budget, "STRATA_ROUNDS", 0)
+    kept, kept_abs = plan(st, relmse), plan(st, absolute)
+    for pl in (spent, kept, spent_abs, kept_abs):
+        assert_finite(pl)
+        assert pl.N[0] == 3 and pl.var_pixel[0] <= tau * (1 + 1e-12)
+    np.testing.assert_array_equal(spent.rates, kept.rates)
+    assert spent.var_pixel[0] == kept.var_pixel[0]
+    assert spent_abs.cost_sample[0] < kept_abs.cost_sample[0]  # the pixel modes spend it
+
+
 def test_image_relmse_counts_what_pixels_without_variance_spend():
     """Pixels whose variance is 0 at their Var*C rates (a stratified split removes all of it: the
     room at max_depth 2 of a numerics sweep, whose statistics these are) but not at cheaper ones
