@@ -344,12 +344,11 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
         if stats.B is not None:
             # image_relmse: at hard case 4's N = n_min alone. Above it (N rounded up) the slack
-            # is small and the pixels' own estimates of what the strata remove are noisy, so
-            # lowering their rates cost more error than rays: the low mountain at 128^2, relMSE
-            # 1e-3 (40 seeds), achieved / requested 0.935 -> 0.887 at 20.9 against 21.1 ms (time x
-            # error -6%; 8e-4 -7%, the high mountain at 1e-3 -2.4%); at 4e-3 (most pixels at
-            # n_min) 0.868 either way. The pixel modes, whose promise is each pixel's, keep it
-            # wherever there is slack
+            # is small, and the rates the give-back lowered there cost more error than they
+            # saved rays: the low mountain at 128^2, relMSE 1e-3 (40 seeds), achieved / requested
+            # 0.935 -> 0.887 at 20.9 against 21.1 ms (time x error -6%; 8e-4 -7%, the high
+            # mountain at 1e-3 -2.4%); at 4e-3 (most pixels at n_min) 0.868 either way. The
+            # pixel modes, whose promise is each pixel's, keep it wherever there is slack
             where = slack & low if tolerance.mode == "image_relmse" else slack
             rates, var = strata_give_back(stats, rates, var, N * tau, jf, where, rate_settings)
             # the searches lowered the rates to meet the targets for independent children; where

@@ -374,12 +374,6 @@ def optimise_efficiency(V0, Vs, Hs, P, t, r_min, r_max, cap, max_sweeps, rtol, o
 
 
 @njit(cache=True, inline="always")
-def _lowest_feasible_one_level(V0, Vs, Hs, P, t, r, bound, r_min, r_max, cap):
-    """_lowest_one on one pixel's arrays, into r (1,)."""
-    r[0] = _lowest_one(V0, Vs[0], Hs[0], P[0], t[0], t[1], r[0], bound, r_min, r_max, cap)
-
-
-@njit(cache=True, inline="always")
 def _variance_one(V0, Vs0, Hs0, P0, r):
     """pixel_variance at one level (L = 1), of scalars: the same arithmetic (R = 1 * r is r)."""
     return V0 + P0 * (Vs0 + _rounding_term(r) * r * Hs0) / r

@@ -52,10 +52,12 @@ def test_predicted_variance_matches_measured(name, size, spp):
     # strata's per-pixel B estimates (renderer.pilot) widened it on the low mountain from 0.84 (seed
     # 3 alone) to 0.70 (the mean of 8 seeds); the strata step of the rates (renderer.
     # strata_rates_kernel) to 0.69, and its give-back (renderer.budget.strata_give_back) brought
-    # it to 0.715 on these four seeds pooled (0.712 before the step). Since the give-back lowers
-    # the rates of hard case 4's pixels alone (N = n_min, which this leaves out), it is 0.696 here
-    # (median 1.183 -> 1.216): those rates had spent the prediction's conservative slack, at more
-    # error than the rays they saved (budget.plan: the measured trade)
+    # it to 0.715 on these four seeds pooled (0.712 before the step). Since image_relmse gives the
+    # credit back at N = n_min alone (budget.plan: the measured trade), the pixels this looks at
+    # keep higher rates, where the median reads higher though the sums agree (a 64-sample pilot's
+    # statistics at r_1 = 1, 2, 3, 4, 6 for every pixel: ratio of sums 1.02-1.04, median 1.08,
+    # 1.18, 1.27, 1.40, 1.76: the pooled prediction against skewed per-pixel variances): 0.696
+    # here, the median 1.183 -> 1.216
     within = float(np.mean((ratio > 0.4) & (ratio < 2.5)))
     print(f"{name}: median predicted/measured {med:.3f} ({np.median(np.concatenate(all_px)):.3f} over all "
           f"pixels), {np.mean(live_share):.2f} of the pixels above n_min, within [0.4, 2.5]: {within:.3f}")

@@ -149,7 +149,7 @@ def test_cheapest_rates_meet_target_at_least_cost():
 
 def test_one_level_cheapest_rates_are_the_lowest_feasible_rate():
     """One modelled level (the mountains): cheapest_rates and tightened_rates take the exact
-    lowest feasible rate (renderer.rates_kernel._lowest_feasible_one_level); on a dense grid of
+    lowest feasible rate (renderer.rates_kernel._lowest_one); on a dense grid of
     rates nothing feasible is cheaper, across the roulette branch, the split branch's bumps
     between integers (D > 0) and the breadth cap."""
     rng = np.random.default_rng(11)
