@@ -338,11 +338,23 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     if slack.any():
         # at n_min the slack can be orders of magnitude (the full search); above it ceil() left
         # less than half the target (tightening alone)
+        start, start_var = rates, var
         rates = cheapest_rates(stats, np.where(low, N * tau, 0.0) / jf, rates, rate_settings)
         rates = tightened_rates(stats, np.where(slack & ~low, N * tau, 0.0) / jf, rates,
                                 rate_settings)
         var = variance(stats.V0, stats.Vs, stats.Hs, stats.p, rates, stats.B) * jf
         if stats.B is not None:
+            # the searches meet the targets for independent children; where the pilot's estimate
+            # of what the strata remove came out negative (its noise, as unbiased estimates must)
+            # the stratified variance at their rates is above N tau, while at the start rates N
+            # was sized for it: those pixels keep the start rates rather than take a sample more
+            # for rates that saved less. 128^2, 40 seeds, time x error: the low mountain at 1e-3
+            # -3.6% (final rays 256.1k -> 248.5k, achieved / requested 0.887 -> 0.874), at 4e-3
+            # -2.5% (90.6k -> 84.7k; 0.868 -> 0.862); the high mountain at 1e-3 -2.4% (top-ups in
+            # 43% -> 20% of the jobs)
+            over = var > N * tau
+            rates = np.where(over[:, None], start, rates)
+            var = np.where(over, start_var, var)
             # image_relmse: at hard case 4's N = n_min alone. Above it (N rounded up) the slack
             # is small, and the rates the give-back lowered there cost more error than they
             # saved rays: the low mountain at 128^2, relMSE 1e-3 (40 seeds), achieved / requested
@@ -351,9 +363,8 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
             # pixel modes, whose promise is each pixel's, keep it wherever there is slack
             where = slack & low if tolerance.mode == "image_relmse" else slack
             rates, var = strata_give_back(stats, rates, var, N * tau, jf, where, rate_settings)
-            # the searches lowered the rates to meet the targets for independent children; where
-            # the pilot's estimate of what the strata remove came out negative (its noise, as
-            # unbiased estimates must), the stratified variance can be above them: N follows it
+            # a guard: every pixel now meets N tau but where N is clamped at n_max (samples_for
+            # keeps it there)
             N = np.maximum(N, samples_for(var, tau, budget))
         c = cost(stats.t, stats.p, rates)
     var_pixel = var / N

@@ -181,6 +181,33 @@ def test_the_strata_slack_is_spent_on_cheaper_rates(monkeypatch):
     assert spent.cost_sample[0] < kept.cost_sample[0]
 
 
+def test_a_search_that_breaks_the_stratified_target_keeps_the_start_rates():
+    """The searches at fixed N (tightened_rates for the ceil() slack) meet N tau for independent
+    children. Where the pilot's B came out negative (the strata predicted to add variance, as an
+    unbiased estimate may), the stratified variance at the rates they found is above N tau: the
+    pixel keeps its start rates, for which N was sized, instead of taking more samples (it took
+    N = 5 and 7 where ceil() gave 3 and 4, at lower rates); with a positive B the tightened
+    rates stand."""
+    import dataclasses
+    from renderer.strata import K_MODEL
+
+    st = level_stats_of([Scene()], [0])
+    V1 = st.Vs[:, 0]
+    for sign in (-0.9, 0.5):
+        s2 = dataclasses.replace(st, B=V1[:, None] * sign / np.arange(1, K_MODEL)[None, :])
+        start = optimal_rates(s2)
+        v = variance(s2.V0, s2.Vs, s2.Hs, s2.p, start, s2.B)[0]
+        for d in (2.3, 2.7, 3.5):
+            tau = v / d
+            pl = plan(s2, Tolerance(mode="pixel_absolute", value=float(np.sqrt(tau))))
+            assert_finite(pl)
+            assert pl.N[0] == int(np.ceil(d)) and pl.var_pixel[0] <= tau * (1 + 1e-12)
+            if sign < 0:
+                np.testing.assert_array_equal(pl.rates, start)
+            else:
+                assert pl.cost_sample[0] < cost(s2.t, s2.p, start)[0]
+
+
 def test_image_relmse_gives_the_strata_slack_back_only_at_n_min(monkeypatch):
     """image_relmse spends the strata's credit (strata_give_back) at hard case 4's N = n_min
     alone: a pixel above it keeps the rates its ceil() slack was tightened to, as with the
