@@ -57,7 +57,8 @@ def test_predicted_variance_matches_measured(name, size, spp):
     # keep higher rates, where the median reads higher though the sums agree (a 64-sample pilot's
     # statistics at r_1 = 1, 2, 3, 4, 6 for every pixel: ratio of sums 1.02-1.04, median 1.08,
     # 1.18, 1.27, 1.40, 1.76: the pooled prediction against skewed per-pixel variances): 0.696
-    # here, the median 1.183 -> 1.216
+    # here, the median 1.183 -> 1.216; 0.693 and 1.203 since the searches' rates that broke the
+    # stratified target are dropped (budget.plan)
     within = float(np.mean((ratio > 0.4) & (ratio < 2.5)))
     print(f"{name}: median predicted/measured {med:.3f} ({np.median(np.concatenate(all_px)):.3f} over all "
           f"pixels), {np.mean(live_share):.2f} of the pixels above n_min, within [0.4, 2.5]: {within:.3f}")
