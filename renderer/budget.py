@@ -133,7 +133,8 @@ class Plan:
     variance of the pixel mean, c Var[F] / N with c = jensen_factor (squared radiance); cost_sample (n,) expected rays per camera
     sample; total_rays: sum N * cost_sample; n_at_min / n_at_max: pixels whose N was clamped;
     rate_clamps: (pixel, level) rates on r_min / r_max and pixels on the breadth cap;
-    n_reoptimised: pixels whose rates were lowered at fixed N (hard case 4); predicted_error:
+    n_reoptimised: pixels whose rates were lowered at fixed N (hard case 4, and the slack ceil()
+    leaves) and kept; predicted_error:
     the image's error in the tolerance's mode (pixel_absolute: max standard error;
     pixel_relative: max standard error / max(I, floor); image_relmse: mean relMSE).
     """
@@ -335,6 +336,7 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
     slack = var < N * tau * (1.0 - REOPTIMISE_SLACK)
     if resized is not None and resized(N):
         slack &= low  # only hard case 4's N = n_min: the rest of the slack is the second round's
+    lowered = np.zeros(N.shape, bool)  # the pixels whose rates the searches at fixed N changed
     if slack.any():
         # at n_min the slack can be orders of magnitude (the full search); above it ceil() left
         # less than half the target (tightening alone)
@@ -366,13 +368,14 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
             # a guard: every pixel now meets N tau but where N is clamped at n_max (samples_for
             # keeps it there)
             N = np.maximum(N, samples_for(var, tau, budget))
+        lowered = slack & np.any(rates != start, axis=1)
         c = cost(stats.t, stats.p, rates)
     var_pixel = var / N
     result = Plan(
         rates=rates, N=N, tau=tau, var_sample=var / jf, var_pixel=var_pixel, cost_sample=c,
         total_rays=float(np.sum(N * c)),
         n_at_min=int(np.sum(low)), n_at_max=int(np.sum(above_max)),
-        n_reoptimised=int(np.sum(slack & (var > 0))),
+        n_reoptimised=int(np.sum(lowered & (var > 0))),
         rate_clamps=clamp_counts(rates, rate_settings, c), mode=tolerance.mode,
         predicted_error=predicted_error(stats, tolerance, var_pixel, budget))
     for name in ("rates", "tau", "var_sample", "var_pixel", "cost_sample"):

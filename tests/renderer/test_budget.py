@@ -204,8 +204,9 @@ def test_a_search_that_breaks_the_stratified_target_keeps_the_start_rates():
             assert pl.N[0] == int(np.ceil(d)) and pl.var_pixel[0] <= tau * (1 + 1e-12)
             if sign < 0:
                 np.testing.assert_array_equal(pl.rates, start)
+                assert pl.n_reoptimised == 0  # its rates were not lowered in the end
             else:
-                assert pl.cost_sample[0] < cost(s2.t, s2.p, start)[0]
+                assert pl.cost_sample[0] < cost(s2.t, s2.p, start)[0] and pl.n_reoptimised == 1
 
 
 def test_image_relmse_gives_the_strata_slack_back_only_at_n_min(monkeypatch):
