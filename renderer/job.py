@@ -292,25 +292,19 @@ def topup_tasks(plan: Plan, verdict: Verdict, width: int, height: int, job: JobS
 MIN_TAIL_RAYS = 2000.0
 
 
-def _split_tail(task_of: np.ndarray, rays, size: float, k: int = 1) -> np.ndarray:
+def _split_tail(task_of: np.ndarray, rays, size: float) -> np.ndarray:
     """task_of (m,) int64, the task of each piece in cut order (cut_pieces, ascending), with the
-    pieces of the last k tasks (of `size` predicted rays each) renumbered into 3k smaller ones, k
-    each of size / 2, size / 4, size / 4 (JobSettings.split_tail: why); all of it where the stage
-    has at most k tasks' worth. rays(lo): the predicted rays of pieces lo.. (only the tail's are
-    needed: the stage's are ~20 times as many)."""
-    n = int(task_of[-1]) + 1 if task_of.size else 0
-    head = max(n - k, 0)
-    lo = int(np.searchsorted(task_of, head))
-    if lo >= task_of.size:
+    pieces of the last task (of `size` predicted rays) renumbered into three smaller ones, of
+    size / 2, size / 4, size / 4 (JobSettings.split_tail: why). rays(lo): the predicted rays of
+    pieces lo.. (only the tail's are needed: the stage's are ~20 times as many)."""
+    if task_of.size == 0:
         return task_of
+    last = int(task_of[-1])
+    lo = int(np.searchsorted(task_of, last))
     r = rays(lo)
-    x = (np.cumsum(r) - r) / size  # tail position, in tasks of `size`: [0, n - head)
-    span = float(n - head)
-    sub = np.where(x < span / 2, np.floor(x * 2),
-                   np.where(x < 3 * span / 4, span + np.floor((x - span / 2) * 4),
-                            2 * span + np.floor((x - 3 * span / 4) * 4)))
+    x = (np.cumsum(r) - r) / size  # a piece's start within the last task, in tasks of `size`
     out = task_of.copy()
-    out[lo:] = head + np.minimum(sub, 3 * span - 1).astype(np.int64)
+    out[lo:] = last + (x >= 0.5) + (x >= 0.75)
     return out
 
 
@@ -362,10 +356,10 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     # figure read low: at ~6-9 samples a pixel the QA sweep's corridor measured 0.95-1.18 of its
     # prediction where the reference's values gave 1.18-1.54, and the job reached 1.39x its tolerance
     u = None if eps is None else measured_relmse(final, pilot, value, eps, held)
+    per_sample = None if u is None else u / np.maximum(final.count, 1)  # what the pixel mean has
     if not two_rounds(plan, job):
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
-                      relmse_eps=eps, value_rgb=value,
-                      measured=None if u is None else u / np.maximum(final.count, 1))
+                      relmse_eps=eps, value_rgb=value, measured=per_sample)
     first = final_samples(plan, job)
     if job.tolerance.mode == "pixel_relative":
         extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)
@@ -377,7 +371,7 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     # and that round's measured figure (relMSE, or mean (error / target)^2) over the target
     ok = (final.count >= 2) & (plan.var_sample > 0)
     n1 = np.maximum(first, 1)
-    meas = measured_terms(final, weight, eps, value) if u is None else u / np.maximum(final.count, 1)
+    meas = measured_terms(final, weight, eps, value) if per_sample is None else per_sample
     pred = weight * plan.var_pixel * plan.N / n1  # the plan's variance (Jensen factor in) at N1 samples
     P = float(pred[ok].sum())
     ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")
