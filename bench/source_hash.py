@@ -12,9 +12,10 @@ from pathlib import Path
 
 RENDERER = Path(__file__).resolve().parents[1] / "renderer"
 # The error metric's modules: a reference is a uniform render (no pilot, no plan), so they cannot
-# change it, and leaving them out keeps references cached while the metric is being worked on.
-METRIC = {"budget.py", "job.py", "local.py", "pilot.py", "pooling.py", "rates.py", "rates_kernel.py", "variance.py",
-          "verify.py", "warmup.py"}
+# change it, and leaving them out keeps references cached while the metric is being worked on
+# (the emitter outlines' rays floor the plan's statistics only).
+METRIC = {"budget.py", "emitter_edges.py", "emitter_edges_kernel.py", "job.py", "local.py", "pilot.py", "pooling.py",
+          "rates.py", "rates_kernel.py", "variance.py", "verify.py", "warmup.py"}
 
 
 def renderer_hash() -> str:

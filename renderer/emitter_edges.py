@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .compiled import CompiledScene
-from .emitter_edges_kernel import mark_outlines
+from .emitter_edges_kernel import CROSSED, mark_outlines
 from .tasks import Task, merge_rendered
 from .tracer import TraceSettings
 
@@ -50,20 +50,29 @@ TASK_PIXELS = 256  # outline pixels per task (~33k rays: several tasks per core)
 class EdgeMoments:
     """The outline pixels and what their camera rays saw: pixels (k,) int64 flat ids, ascending;
     mean (k,) the scalar (mean RGB) radiance seen first, averaged over the pixel; var (k,) its
-    per-sample variance over the pixel; samples: camera rays per pixel."""
+    per-sample variance over the pixel; samples: camera rays per pixel; crossed (k,) bool: an
+    outline may cross the pixel (the rest are neighbours of such pixels, which no emitter covers
+    in part: renderer.emitter_edges_kernel.STEP_PX; None: every pixel may be crossed)."""
 
     pixels: np.ndarray
     mean: np.ndarray
     var: np.ndarray
     samples: int
+    crossed: np.ndarray | None = None
 
 
 def outline_pixels(scene: CompiledScene) -> np.ndarray:
     """(k,) int64 ascending flat ids of the pixels an emitting triangle's outline crosses, and
     their neighbours (mark_outlines)."""
+    return np.flatnonzero(outline_mask(scene)).astype(np.int64)
+
+
+def outline_mask(scene: CompiledScene) -> np.ndarray:
+    """(width * height,) int8: CROSSED where an emitting triangle's outline may cross the pixel,
+    NEAR where it crosses a neighbour only, 0 elsewhere (mark_outlines)."""
     cam = scene.camera
     W, H = int(cam.width), int(cam.height)
-    mask = np.zeros(W * H, np.bool_)
+    mask = np.zeros(W * H, np.int8)
     tris = np.ascontiguousarray(scene.emit_tri, np.int32)
     if tris.size:
         two_sided = np.ascontiguousarray(scene.two_sided[scene.material], np.bool_)
@@ -72,14 +81,15 @@ def outline_pixels(scene: CompiledScene) -> np.ndarray:
         mark_outlines(f(scene.v0), f(scene.e1), f(scene.e2), f(scene.normal), two_sided, tris,
                       f(cam.position), f(cam.forward), f(cam.right), f(cam.up), float(cam.tan_half_h),
                       float(cam.tan_half_v), W, H, z_near, mask)
-    return np.flatnonzero(mask).astype(np.int64)
+    return mask
 
 
 def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
                  samples: int = EDGE_SAMPLES) -> EdgeMoments | None:
     """The outline pixels' moments (module docstring), or None where the scene has no emitter
     outline in view. The same bytes on any thread count (tasks merge in order)."""
-    px = outline_pixels(scene)
+    mask = outline_mask(scene)
+    px = np.flatnonzero(mask).astype(np.int64)
     if px.size == 0:
         return None
     n = int(scene.camera.width) * int(scene.camera.height)
@@ -90,7 +100,7 @@ def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
     sums, _ = merge_rendered(scene, tasks, seed, px.size, TraceSettings(max_depth=1, nee=False), threads,
                              rows=px)
     return EdgeMoments(pixels=px, mean=np.maximum(sums.mean, 0.0), var=np.maximum(sums.variance(), 0.0),
-                       samples=samples)
+                       samples=samples, crossed=mask[px] == CROSSED)
 
 
 def floors_on(edges: EdgeMoments | None, n: int,
@@ -112,3 +122,26 @@ def floors_on(edges: EdgeMoments | None, n: int,
     np.maximum.at(v, at, edges.var)
     np.maximum.at(m, at, low)
     return v, m, float(edges.samples - 1)
+
+
+def outline_cells(edges: EdgeMoments | None, n: int,
+                  cell: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(quiet, seen), (n,) bool each on the plan's grid of n cells (cell as in floors_on): seen,
+    the cells some of whose outline rays saw emission (or the sky); quiet, the cells all of whose
+    outline pixels are ones no outline crosses (EdgeMoments.crossed) and whose rays saw nothing
+    there: no emitter covers part of them, so their pooled camera-level statistics leave the seen
+    cells out (renderer.pilot.level_stats). A crossed pixel whose rays saw nothing is not quiet:
+    512 rays miss a light covering 0.5% of it 8% of the time, and then the pooling's borrowing is
+    what sizes it (a QA scene's 25 small lights, pixel_relative: mean (error / target)^2 5.9 on
+    the lit pixels where such pixels counted as quiet, 0.17 without). None without edges."""
+    if edges is None:
+        return None
+    at = edges.pixels if cell is None else np.asarray(cell, np.int64)[edges.pixels]
+    saw = (edges.mean > 0) | (edges.var > 0)
+    crossed = np.ones(at.shape, np.bool_) if edges.crossed is None else edges.crossed
+    seen, loud = np.zeros(n, np.bool_), np.zeros(n, np.bool_)
+    seen[at[saw]] = True
+    loud[at[saw | crossed]] = True
+    quiet = np.zeros(n, np.bool_)
+    quiet[at] = True
+    return quiet & ~loud, seen

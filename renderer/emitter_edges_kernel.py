@@ -6,9 +6,13 @@ import math
 import numpy as np
 from numba import njit
 
-# screen-space step along a projected edge, pixels: every pixel a segment passes through is met
-# (a step below 1 / sqrt(2) cannot jump a pixel's corner), and the 3 x 3 marking covers the rest
+# screen-space step along a projected edge, pixels. A pixel the segment passes through holds a
+# chord of it, whose midpoint is within STEP_PX / 2 of a step point (the segment's ends are
+# steps): so every pixel within STEP_PX of a step point is marked CROSSED, a superset of the
+# pixels the outline crosses, however short their chord; a pixel marked NEAR alone is one of
+# their 8 neighbours that no outline crosses, so this emitter covers none of it or all of it
 STEP_PX = 0.25
+NEAR, CROSSED = 1, 2  # mask values (0: neither)
 
 
 @njit(cache=True, inline="always")
@@ -23,18 +27,24 @@ def _project(px, py, pz, pos, fwd, right, up, tan_h, tan_v, width, height):
 
 @njit(cache=True, inline="always")
 def _mark(mask, x, y, width, height):
+    """The 3 x 3 pixels around the point (x, y): CROSSED those within STEP_PX of it, NEAR the rest."""
     ix, iy = int(math.floor(x)), int(math.floor(y))
     for yy in range(iy - 1, iy + 2):
         for xx in range(ix - 1, ix + 2):
             if 0 <= xx < width and 0 <= yy < height:
-                mask[yy * width + xx] = True
+                gx = max(xx - x, 0.0, x - (xx + 1.0))
+                gy = max(yy - y, 0.0, y - (yy + 1.0))
+                kind = CROSSED if gx * gx + gy * gy <= STEP_PX * STEP_PX else NEAR
+                if mask[yy * width + xx] < kind:
+                    mask[yy * width + xx] = kind
 
 
 @njit(cache=True, nogil=True)
 def mark_outlines(v0, e1, e2, normal, two_sided_tri, tris, pos, fwd, right, up, tan_h, tan_v,
                   width, height, z_near, mask):
-    """Set mask (width * height,) bool where the outline of an emitting triangle that faces the
-    camera (or emits on both sides) crosses a pixel or one of its 8 neighbours.
+    """Mark mask (width * height,) int8 where the outline of an emitting triangle that faces the
+    camera (or emits on both sides) crosses a pixel (CROSSED: those pixels and maybe a few beside
+    them, see STEP_PX) or one of its 8 neighbours (NEAR); 0 is left where neither.
 
     v0, e1, e2, normal (T, 3) float64 (renderer.compiled); two_sided_tri (T,) bool; tris (E,)
     int32 the emitting triangles; pos .. up (3,) the camera frame; z_near > 0 world units: each

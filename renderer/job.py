@@ -38,7 +38,7 @@ from .accum import PilotSums, SampleSums
 from .budget import BudgetSettings, Plan, Tolerance, plan
 from .accum_kernels import outputs_into
 from .cut_kernels import cut_pieces
-from .emitter_edges import EdgeMoments, floors_on
+from .emitter_edges import EdgeMoments, floors_on, outline_cells
 from .pilot import LevelStats, PilotSettings, choose_levels, level_stats
 from .rates import RateSettings
 from . import sparse_pilot as sparse
@@ -192,10 +192,12 @@ def schedule(samples: SampleSums, pilot: PilotSums, width: int, height: int, job
         floors = floors_on(edges, cols * rows, owner)
         if classes is not None:
             classes = _with_outlines(classes, None if edges is None else owner[edges.pixels])
-        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes)
+        stats, plan_, L = _plan_grid(blocks, tree, cols, rows, job, floors, classes,
+                                     outline_cells(edges, cols * rows, owner))
         return Schedule(stats=stats, plan=sparse.plan_to_pixels(plan_, width, height), levels=L,
                         I=stats.I[owner], pilot_rounds=1, edges=edges)
-    stats, plan_, L = _plan_grid(samples, pilot, width, height, job, floors_on(edges, width * height))
+    stats, plan_, L = _plan_grid(samples, pilot, width, height, job, floors_on(edges, width * height),
+                                 outline=outline_cells(edges, width * height))
     rounds = pilot_rounds(pilot_spp_of(samples), job) + int(sparse_first(job, width, height))
     return Schedule(stats=stats, plan=plan_, levels=L, I=stats.I, pilot_rounds=rounds, edges=edges)
 
@@ -212,14 +214,15 @@ def _with_outlines(classes, outline_blocks: np.ndarray | None):
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
                floors: tuple[np.ndarray, np.ndarray, float] | None = None,
-               classes: np.ndarray | Callable[[], np.ndarray | None] | None = None
-               ) -> tuple[LevelStats, Plan, int]:
+               classes: np.ndarray | Callable[[], np.ndarray | None] | None = None,
+               outline: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[LevelStats, Plan, int]:
     """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
     floors: (V_0 floor, I floor, their dof) from the emitter outlines (renderer.emitter_edges.floors_on);
+    outline: their (quiet, seen) cells (renderer.emitter_edges.outline_cells);
     classes: the grid's cell classes V_0 is pooled within (renderer.pilot.class_pooled_v0)."""
     pixels = np.arange(width * height, dtype=np.int64)
     stats = level_stats(samples, pilot, np.asarray(job.pilot_rates, np.float64), width, height, pixels,
-                        job.pooling, classes)
+                        job.pooling, classes, outline)
     if floors is not None:
         v, m, nu = floors
         # where the outline's rays set V_0 it rests on their samples (512), not on the pilot's

@@ -262,7 +262,8 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
 
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,
                 pixels: np.ndarray, settings: PilotSettings = PilotSettings(),
-                classes: np.ndarray | Callable[[], np.ndarray] | None = None) -> LevelStats:
+                classes: np.ndarray | Callable[[], np.ndarray] | None = None,
+                outline: tuple[np.ndarray, np.ndarray] | None = None) -> LevelStats:
     """Corrected, pooled, shrunk, floored per-level estimates of the n pilot pixels.
 
     samples: the pilot's camera-sample accumulators (n pixels); pilot: its PilotSums (n, L+1);
@@ -272,7 +273,10 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     pixel of the grid, in order: the sparse round's blocks, renderer.sparse_pilot.corner_classes),
     V_0 is pooled within each pixel's class (class_pooled_v0); or a function returning them (or
     None: no classes), called once the pooled ratios are done, so that another thread may
-    compute them meanwhile (renderer.local: renderer.workpool.in_background)."""
+    compute them meanwhile (renderer.local: renderer.workpool.in_background). outline: (quiet,
+    seen), (n,) bool each, from the emitter outlines' own camera rays (renderer.emitter_edges.
+    outline_cells): a quiet cell's camera-level quantities (V_0's S_0, I, the all-zero rule's
+    second moment) are pooled over its windows without the seen cells (why: at `quiet` below)."""
     L = pilot.levels
     pixels = np.asarray(pixels, dtype=np.int64)
     n = pixels.size
@@ -322,6 +326,27 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         "local_second": lambda: shrink(samples.m2 + count * samples.mean ** 2, count, window=cw,
                                        image_samples=0.0)[1],
     }
+    # A pixel beside an emitter's outline borrows the outline pixels' V_0 (the light's c (1 - c)
+    # E^2) through its 3 x 3 prior, and their brightness through I's: the pooling's guard against
+    # a pilot that missed a light the pixel straddles. Where the outline's own camera rays
+    # (renderer.emitter_edges, 512 a pixel) saw no emission in the pixel ("quiet"), that guard has
+    # nothing to guard, and the borrowed variance over-sized it: measured / predicted variance
+    # 1/5 (Cornell) to 1/1000 (radiosity box) there, and in the pixel modes those pixels took
+    # 10-70% of the samples (bench/untuned_calibration.py). So a quiet pixel pools its
+    # camera-level quantities without the pixels whose outline rays saw emission ("seen").
+    quiet = None if outline is None or not np.any(outline[0]) else np.asarray(outline[0], np.bool_)
+    if quiet is not None:
+        keep = ~np.asarray(outline[1], np.bool_)
+        m2_q, dof_q, count_q = (np.where(keep, a, 0.0) for a in (samples.m2, np.maximum(count - 1.0, 0.0), count))
+        v0_pieces["S0_quiet"] = lambda: shrink(m2_q, dof_q, settings.camera_prior_samples, window=cw,
+                                               image_samples=0.0)[0]
+        sum_q = np.where(keep, samples.mean * count, 0.0)
+        pieces["I_quiet"] = lambda: shrink(sum_q, count_q)[0]
+        pieces["I_near_quiet"] = lambda: shrink(sum_q, count_q, window=cw, image_samples=0.0)[1]
+        pieces["local_second_quiet"] = lambda: shrink(np.where(keep, samples.m2 + count * samples.mean ** 2, 0.0),
+                                                      count_q, window=cw, image_samples=0.0)[1]
+        if not by_class:
+            pieces["S0_quiet"] = v0_pieces["S0_quiet"]
     for i in range(1, L + 1):
         n_int = pilot.n_int[:, i].astype(np.float64)
         pieces[("S", i)] = lambda i=i, n_int=n_int: shrink(pilot.s2_sum[:, i], n_int, rare=True)[0]
@@ -338,7 +363,8 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     rare = {"S0_rare", *((x, i) for x in "SE" for i in range(1, L + 1))}
     order = sorted(pieces, key=lambda k: k not in rare)
     got = dict(zip(order, run_all([pieces[k] for k in order], threads_for(n, settings.threads))))
-    I, I_near = got["I"], got["I_near"]
+    quietly = lambda key: got[key] if quiet is None else np.where(quiet, got[key + "_quiet"], got[key])  # noqa: E731
+    I, I_near = quietly("I"), quietly("I_near")
     I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
     t = np.empty((n, L + 1))
     t[:, 0] = got["t0"]
@@ -361,7 +387,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # sees the light itself, only S_0); the floor from the hit-pooled S_0, which one hit does
     # not dominate
     def plain_v0(got: dict) -> np.ndarray:
-        S0 = got["S0"]
+        S0 = got["S0"] if quiet is None else np.where(quiet, got["S0_quiet"], got["S0"])
         return np.maximum(S0 - p[:, 0] * got["S1_own"] / m[:, 0],
                           np.maximum(settings.relative_floor * np.minimum(S0, got["S0_rare"]), 0.0))
 
@@ -380,7 +406,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     else:  # (no classes, or a deferred that gave none)
         V0 = plain()
     all_zero = (samples.count > 0) & (samples.m2 == 0) & (samples.mean == 0)
-    rule_of_three = 3.0 / np.maximum(count, 1.0) * got["local_second"]
+    rule_of_three = 3.0 / np.maximum(count, 1.0) * quietly("local_second")
     V0 = np.where(all_zero, np.maximum(V0, rule_of_three), V0)
     # B(k) = -(k - 1) D(k) (a stratified pair's covariance is minus the between-cell variance
     # over k - 1). Not clipped at 0, although B >= 0: where the strata remove nothing the

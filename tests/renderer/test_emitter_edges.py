@@ -133,3 +133,61 @@ def test_an_outline_across_the_whole_view_gets_fewer_rays_each():
     assert e.pixels.size > 0.9 * 32 * 32
     assert MIN_SAMPLES <= e.samples <= IMAGE_RAYS_PER_PIXEL * 32 * 32 // e.pixels.size
     assert np.all(np.isfinite(e.var)) and e.var.max() > 0
+
+
+def _coverage(scene, corners: np.ndarray, sub: int = 24) -> np.ndarray:
+    """(W * H,) share of each pixel's area (a sub x sub grid of points) that sees the convex
+    polygon `corners` (k, 2) on the plane z = 0, for the light scenes above (camera at z = 3
+    looking down -z, up +y)."""
+    cam = scene.camera
+    W, H = int(cam.width), int(cam.height)
+    s = (np.arange(sub) + 0.5) / sub
+    px = (np.arange(W)[:, None] + s[None, :]).ravel()
+    py = (np.arange(H)[:, None] + s[None, :]).ravel()
+    X = 3.0 * (2.0 * px / W - 1.0) * float(cam.tan_half_h)
+    Y = 3.0 * (1.0 - 2.0 * py / H) * float(cam.tan_half_v)
+    Xg, Yg = np.meshgrid(X, Y)  # (H sub, W sub)
+    inside = np.ones(Xg.shape, bool)
+    for a, b in zip(corners, np.roll(corners, -1, axis=0)):  # counter-clockwise: left of every edge
+        inside &= (b[0] - a[0]) * (Yg - a[1]) - (b[1] - a[1]) * (Xg - a[0]) >= 0
+    return inside.reshape(H, sub, W, sub).mean(axis=(1, 3)).ravel()
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.4])
+def test_crossed_pixels_hold_every_partial_cover_and_near_ones_none(turn):
+    """mark_outlines' CROSSED pixels include every pixel the light covers in part, however
+    little (a square turned by `turn` radians, so its edges cut pixel corners at every angle);
+    a NEAR pixel is covered wholly or not at all, which is what lets renderer.pilot pool it
+    without the seen pixels (renderer.emitter_edges.outline_cells)."""
+    from renderer.emitter_edges import outline_mask
+    from renderer.emitter_edges_kernel import CROSSED, NEAR
+    c, s = np.cos(turn), np.sin(turn)
+    corners = np.array([[-0.25, -0.25], [0.25, -0.25], [0.25, 0.25], [-0.25, 0.25]]) @ np.array([[c, s], [-s, c]])
+    a, u, v = corners[0], corners[1] - corners[0], corners[3] - corners[0]
+    doc = {"camera": {"position": [0, 0, 3], "look_at": [0, 0, 0], "up": [0, 1, 0], "vfov_deg": 40,
+                      "width": 32, "height": 32},
+           "materials": {"light": {"albedo": [0, 0, 0], "emission": [10, 10, 10]}},
+           "shapes": [{"type": "quad", "corner": [a[0], a[1], 0], "edge_u": [u[0], u[1], 0],
+                       "edge_v": [v[0], v[1], 0], "material": "light"}]}
+    scene = compile_scene(load_scene(doc))
+    mask, cover = outline_mask(scene), _coverage(scene, corners)
+    partial = (cover > 0) & (cover < 1)
+    assert partial.sum() > 20 and np.all(mask[partial] == CROSSED)
+    near = mask == NEAR
+    assert near.sum() > 20 and np.all((cover[near] == 0) | (cover[near] == 1))
+    assert np.array_equal(np.flatnonzero(mask), outline_pixels(scene))
+
+
+def test_outline_cells_are_quiet_only_where_no_outline_crosses_and_the_rays_saw_nothing():
+    from renderer.emitter_edges import EdgeMoments, outline_cells
+    e = EdgeMoments(pixels=np.array([0, 1, 2, 3, 5]), mean=np.array([0.0, 2.0, 0.0, 0.0, 0.0]),
+                    var=np.array([0.0, 1.0, 0.0, 0.0, 0.0]), samples=9,
+                    crossed=np.array([False, True, True, False, False]))
+    quiet, seen = outline_cells(e, 6)
+    # 2: crossed, its rays may have missed a sliver of the light; 4: no outline near it
+    assert quiet.tolist() == [True, False, False, True, False, True]
+    assert seen.tolist() == [False, True, False, False, False, False]
+    # a block is quiet when every outline pixel in it is, seen when any is
+    quiet, seen = outline_cells(e, 3, cell=np.array([0, 0, 1, 1, 2, 2]))
+    assert quiet.tolist() == [False, False, True] and seen.tolist() == [True, False, False]
+    assert outline_cells(None, 4) is None

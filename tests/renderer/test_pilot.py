@@ -141,6 +141,39 @@ def test_relative_value_is_bounded_by_the_pixels_own_samples():
     assert np.all(st.I_low[dark_edge] > 0.0)
 
 
+def test_a_quiet_pixel_beside_a_seen_one_pools_without_it():
+    """Columns 0 and 1 see a light (half their samples see 20), column 2 is their neighbour,
+    which the outline rays found quiet (renderer.emitter_edges.outline_cells): there V_0 and I
+    leave the seen columns out of their windows, as if they were not in the image; every other
+    pixel, and the whole image without quiet pixels, pool as before."""
+    W, H, n_s = 6, 6, 6
+    ss, ps = SampleSums.zeros(W * H), PilotSums.zeros(W * H, 1)
+    rng = np.random.default_rng(5)
+    col = np.arange(W * H) % W
+    for j in range(W * H):
+        f = (20.0 * (rng.random(n_s) < 0.5) if col[j] < 2 else np.zeros(n_s)) + rng.normal(0.06, 0.02, n_s)
+        ss.count[j], ss.mean[j], ss.m2[j] = n_s, f.mean(), ((f - f.mean()) ** 2).sum()
+    ps.rays[:, 0] = n_s
+    seen, quiet = col < 2, col == 2
+    plain = level_stats(ss, ps, (2,), W, H, np.arange(W * H))
+    masked = level_stats(ss, ps, (2,), W, H, np.arange(W * H), outline=(quiet, seen))
+    assert np.all(plain.V0[quiet] > 5.0) and np.all(plain.I[quiet] > 1.0)  # borrowed the light
+    assert np.all(masked.V0[quiet] < 0.01) and np.all(masked.I[quiet] < 0.2)
+    for name in ("V0", "I", "I_low", "Vs", "dof"):
+        np.testing.assert_array_equal(getattr(masked, name)[~quiet], getattr(plain, name)[~quiet], err_msg=name)
+    # the quiet pixels' V_0 is what the image without the light's columns pools there
+    keep = col >= 2
+    sub = SampleSums.zeros(int(keep.sum()))
+    sub.count[:], sub.mean[:], sub.m2[:] = ss.count[keep], ss.mean[keep], ss.m2[keep]
+    sp = PilotSums.zeros(int(keep.sum()), 1)
+    sp.rays[:, 0] = n_s
+    alone = level_stats(sub, sp, (2,), W - 2, H, np.arange(int(keep.sum())))
+    np.testing.assert_allclose(masked.V0[quiet], alone.V0[col[keep] == 2], rtol=0.15)
+    np.testing.assert_allclose(masked.I[quiet], alone.I[col[keep] == 2], rtol=0.15)
+    none = level_stats(ss, ps, (2,), W, H, np.arange(W * H), outline=(np.zeros(W * H, bool), seen))
+    np.testing.assert_array_equal(none.V0, plain.V0)
+
+
 def one_level_pilot(W, P, child, rng):
     """Pilot sums of a W x W image of one-level trees: each camera sample's first intersection
     (p_1 = 1) spawns m = 2 children with values child(pixel_index (n, P, 2), rng), F = their mean."""

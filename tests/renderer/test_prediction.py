@@ -88,3 +88,25 @@ def test_emitter_edges_get_the_most_camera_rays():
     if inner.any():
         assert np.median(N[edge]) > np.median(N[inner])
     assert np.all(np.isfinite(res.out.stderr_predicted))
+
+
+def test_pixels_beside_the_light_that_see_none_of_it_are_predicted_as_they_render():
+    """The pixels around the Cornell box's light that its outline rays found quiet (no emitter
+    covers any of them: renderer.emitter_edges.outline_cells) pool without the light's pixels.
+    Borrowing the light's V_0 made their predicted variance per sample 3.6x the measured one
+    here (median over both seeds' 16 + 16; 1.31 without it), and at 128^2 they took 55% of a
+    pixel_relative 0.05 job's camera samples (18% without)."""
+    from renderer.emitter_edges import outline_cells
+    scene = example_scene("cornell", 48)
+    job = JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.02))
+    ratios = []
+    for seed in (1, 2):
+        res = render_to_tolerance(scene, job, seed=seed)
+        plan = res.schedule.plan
+        quiet, _ = outline_cells(res.schedule.edges, plan.N.size)
+        meas = measured_variance(scene, plan.rates, 2048, seed=99 + seed)
+        live = quiet & (meas > 0)
+        assert live.sum() >= 12
+        ratios.append(plan.var_sample[live] / meas[live])
+    med = float(np.median(np.concatenate(ratios)))
+    assert 0.6 <= med <= 1.6, med

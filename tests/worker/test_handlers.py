@@ -141,7 +141,7 @@ def test_the_final_stage_never_has_more_tasks_than_the_limit(r, store):
     from service.scheduling import stored_check
 
     job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=1000,
-                 limits={"max_tasks": 6})
+                 tolerance={"mode": "image_relmse", "value": 0.01}, limits={"max_tasks": 6})
     assert store.get(job).spec.limits.max_tasks == 6
     Worker(r, block_ms=50).run(idle_exit=0.5)
     j = store.get(job)
@@ -183,7 +183,7 @@ def test_the_outputs_start_from_the_first_round_the_verification_task_merged(r, 
     from service.assembly import read_merged
     from service.routers.outputs import merged_sums
 
-    job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=5_000)
+    job = submit(store, small_scene(8, 8), pilot={"spp": 8}, task_rays=2_000)
     n = 64
     first_round = None
     checked_preview = False
