@@ -268,7 +268,7 @@ def two_rounds(plan: Plan, job: JobSettings) -> bool:
 
 def final_samples(plan: Plan, job: JobSettings) -> np.ndarray:
     """(n,) int64 camera samples per pixel of the final stage: the plan's N, or its first round."""
-    return first_round(plan.N, job.verify.share) if two_rounds(plan, job) else plan.N
+    return first_round(plan.N, job.verify.share_for(job.tolerance.mode)) if two_rounds(plan, job) else plan.N
 
 
 def final_tasks(plan: Plan, width: int, height: int, job: JobSettings) -> list[Task]:
@@ -364,6 +364,13 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
         return verify(final, plan, weight, target_figure(job.tolerance), job.budget, job.verify,
                       relmse_eps=eps, value_rgb=value, measured=per_sample)
     first = final_samples(plan, job)
+    if job.tolerance.mode == "pixel_absolute":
+        v = verify(final, job.verify.first_round_plan(plan, first), weight, 1.0, job.budget, job.verify,
+                   over=plan.N > job.budget.n_min)
+        # a round that measured nothing (too few pixels, targets whose square underflows) leaves
+        # the plan as it was: the rest of it
+        extra = v.extra if np.isfinite(v.factor) else plan.N - first
+        return Verdict(first, extra, v.ratio, v.factor, v.pixels)
     if job.tolerance.mode == "pixel_relative":
         extra = resize_pixels(final, first, plan, width, height, job.budget, job.verify.max_factor)
     else:

@@ -20,7 +20,9 @@ asking ~64 samples in the median pixel, 8 against 4 samples: Cornell 128^2 0.732
 256^2 2.94 / 2.49, 512^2 12.2 / 10.6, radiosity box 128^2 0.891 / 0.858; the one worse, Cornell
 64^2 at 0.05, 0.292 / 0.300). So it grows beyond pilot_spp only where N is final: pixel_absolute
 and one-round jobs (not `may_take_two_rounds`; there 4 samples cost Cornell 128^2 under
-pixel_absolute 6% more time and 19% more rays at the same score). An image_relmse job that may
+pixel_absolute 6% more time and 19% more rays at the same score). pixel_absolute in two rounds
+grows as in one: its second round scales the whole plan by one factor, so the plan's shape is
+still the pilot's. An image_relmse job that may
 take two rounds instead starts at two_round_start_spp (2) and grows to pilot_spp by the same
 rule (`first_pilot_spp`), where a small final stage made the 4-sample pilot a large share of the
 job. On an image of at least 64 px a side such a job starts lower still, with the
@@ -202,7 +204,7 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    cost_cap = job.pilot_spp if may_take_two_rounds(job) else job.cost_pilot_spp
+    cost_cap = job.pilot_spp if may_take_two_rounds(job) and job.tolerance.mode != "pixel_absolute" else job.cost_pilot_spp
     pays = (spp < cost_cap
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
@@ -235,12 +237,14 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
 
 def may_take_two_rounds(job: JobSettings) -> bool:
     """Whether the job's final stage may be two rounds (two_rounds, given a plan): image_relmse,
-    or pixel_relative where verify.relative_rounds, with the round on and a first-round share
-    below 1. Where not, the plan's N is what the final stage renders."""
+    pixel_relative where verify.relative_rounds, pixel_absolute where verify.absolute_rounds,
+    with the round on and a first-round share below 1. Where not, the plan's N is what the final
+    stage renders."""
     v = job.verify
     mode = job.tolerance.mode
-    return v.enabled and v.share < 1.0 and (mode == "image_relmse"
-                                             or (mode == "pixel_relative" and v.relative_rounds))
+    return v.enabled and v.share_for(mode) < 1.0 and (mode == "image_relmse"
+                                             or (mode == "pixel_relative" and v.relative_rounds)
+                                             or (mode == "pixel_absolute" and v.absolute_rounds))
 
 
 def small_first_pilot(job: JobSettings) -> bool:

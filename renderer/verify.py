@@ -38,11 +38,14 @@ the plan, renderer.reallocate): the round then allocates the rest pixel by pixel
 first round measured, not by one image-wide factor; so do pixel_relative jobs
 (VerifySettings.relative_rounds, renderer.reallocate.resize_pixels), whose targets scale with
 the pixel. This module's rule serves pixel_absolute (whose targets do not, so the samples a pixel
-needs jump across edges, which a neighbourhood's measured spread would blur) and share = 1.
+needs jump across edges, which a neighbourhood's measured spread would blur) and share = 1; a
+pixel_absolute job in two rounds runs it on its first round (VerifySettings.absolute_rounds),
+where the factor may also be below 1: the plan's N scaled down to what the first round measured,
+never below that round itself.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -100,10 +103,39 @@ class VerifySettings:
     # 3.08 s; high mountain 128^2 at 4e-4 0.99 / 0.99 in 0.142 / 0.147 s; low mountain 4e-4 0.99
     # / 0.97 in 0.132 / 0.111 s (the one scene the second round cost time)
     min_mean_samples: float = 8.0
+    # ... and pixel_absolute too, in its own form: the first round renders absolute_share of the
+    # plan, and this module's one-round rule, run on that round (first_round_plan) over the sized
+    # pixels alone (N > n_min: those at n_min have no target to meet, and their slack would let
+    # the rest fall short), scales the plan's N by the measured factor, down to the first round
+    # or up to max_factor; one factor for the image keeps the plan's per-pixel shape (the rule
+    # by the neighbours' spread, which pixel_relative uses, misled at edges: see relative_rounds).
+    # Where the round measures nothing the rest of the plan is rendered. Measured (session 32,
+    # mean (error / target)^2 over the sized pixels from 6 seeds' spread): the QA sweep's 20
+    # points 14 -> 15 of 20 in [0.7, 1.3], samples 10-35% fewer at every point a second round
+    # ran (white_deep 0.69 -> 0.98 on 93 -> 65 samples a pixel, corridor 0.76 -> 0.78 on 156 ->
+    # 110, the tiny light 1.00 -> 1.26 on 943 -> 824); the report's scenes at 128^2, time x
+    # (error / target)^2: Cornell -16% / -7%, radiosity box -16% / -1%, low mountain -19% / -7%,
+    # high mountain -4% / +3%, gap_room (32^2) -3% / 0% at its two tolerances. A first round of
+    # half the plan took the QA sweep's coloured room to 1.42 (5 samples a pixel: a factor
+    # measured on 2-3 samples a pixel reads low on heavy tails); 0.7 caps what it may take back.
+    absolute_rounds: bool = True
+    absolute_share: float = 0.7
+
+    def share_for(self, mode: str) -> float:
+        """The first round's share of the plan in a job of this tolerance mode."""
+        return self.absolute_share if mode == "pixel_absolute" else self.share
+
+    def first_round_plan(self, plan: Plan, first: np.ndarray) -> Plan:
+        """The plan as its first round of `first` (n,) camera samples a pixel: var_pixel at
+        those counts (what verify's one-round rule checks against)."""
+        n1 = np.maximum(first, 1)
+        return replace(plan, N=np.asarray(first, np.int64), var_pixel=plan.var_pixel * plan.N / n1)
 
     def __post_init__(self):
-        if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2 and 0 < self.share <= 1):
-            raise ValueError("need slack >= 0, max_factor >= 1, min_pixels >= 2, 0 < share <= 1")
+        if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2 and 0 < self.share <= 1
+                and 0 < self.absolute_share <= 1):
+            raise ValueError("need slack >= 0, max_factor >= 1, min_pixels >= 2, 0 < share <= 1, "
+                             "0 < absolute_share <= 1")
 
 
 @dataclass(frozen=True)
@@ -184,13 +216,14 @@ def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | No
 def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
            budget: BudgetSettings, settings: VerifySettings = VerifySettings(),
            relmse_eps: float | None = None, value_rgb: np.ndarray | None = None,
-           measured: np.ndarray | None = None) -> Verdict:
+           measured: np.ndarray | None = None, over: np.ndarray | None = None) -> Verdict:
     """The top-up of each pixel from the final stage's merged sums (n pixels, image order).
 
     weight: error_weights(...) (n,); target: target_figure(...); relmse_eps: measure the relMSE
     per channel with this epsilon (image_relmse), None for the scalar (pixel modes); value_rgb:
     (n, 3) the per-channel values its weights use (pixel_values); measured: (n,) each pixel's
-    measured share from its own samples alone if given (else measured_terms). Pure,
+    measured share from its own samples alone if given (else measured_terms); over: (n,) bool,
+    the pixels the figure, k and the top-up are taken over (None: all; the rest keep N). Pure,
     deterministic: the farm's verification task and the local renderer get the same extra
     counts from the same sums."""
     n = plan.N.shape[0]
@@ -198,7 +231,8 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     if not settings.enabled or n == 0:
         return none
     var_pixel = np.ascontiguousarray(plan.var_pixel, np.float64)
-    weight = np.ascontiguousarray(weight, np.float64)
+    weight = np.ascontiguousarray(weight if over is None else np.where(over, weight, 0.0), np.float64)
+    n_fig = n if over is None else int(np.count_nonzero(over))
     count = np.ascontiguousarray(final.count, np.int64)
     own, meas, pred = np.empty(n), np.empty(n), np.empty(n)
     if measured is None:  # the pixel modes': measured only where they can be checked at all
@@ -212,7 +246,7 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     M, P = float(meas.sum()), float(pred.sum())
     own_sum = float(np.sum(own))
-    predicted = own_sum / n  # the plan's own figure, from the pilot alone (np.mean's bytes)
+    predicted = own_sum / n_fig  # the plan's own figure, from the pilot alone (np.mean's bytes)
     if not (P > 0 and predicted > 0 and target > 0):
         return Verdict(plan.N, none.extra, float("nan"), float("nan"), m)
     k = M / P
@@ -222,7 +256,9 @@ def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,
     # weights scale with the measured values (error_weights), and with e_p in it a firefly in p
     # moved p's own count. Rounded stochastically by fixed uniforms (module docstring)
     extra = np.empty(n, np.int64)
-    extra_into(M, P, own_sum, n, meas, pred, own, var_pixel, np.ascontiguousarray(plan.N, np.int64),
+    extra_into(M, P, own_sum, n_fig, meas, pred, own, var_pixel, np.ascontiguousarray(plan.N, np.int64),
                fixed_uniforms(ROUNDING_SEED, n), float(target), float(settings.max_factor),
                float(settings.slack), int(budget.n_max), extra)
+    if over is not None:
+        extra[~over] = 0
     return Verdict(plan.N, extra, float(k), float(f), m)

@@ -90,6 +90,11 @@ def test_the_pilot_grows_where_the_final_stage_dwarfs_it():
     assert render_to_tolerance(scene, rel, seed=2).summary["pilot"]["spp"] == rel.pilot_spp == 4
     one_round = dataclasses.replace(rel, verify=dataclasses.replace(rel.verify, share=1.0))
     assert render_to_tolerance(scene, one_round, seed=2).summary["pilot"]["spp"] == one_round.cost_pilot_spp
+    # pixel_absolute in two rounds grows as in one: its second round scales the plan's N by one
+    # image-wide factor (renderer.job.check), so the plan's shape is still the pilot's (with
+    # pilot_spp alone the QA sweep's window room and sun-lit heightfield took 11-29% more samples)
+    ab = dataclasses.replace(two, tolerance=Tolerance(mode="pixel_absolute", value=0.002))
+    assert render_to_tolerance(scene, ab, seed=2).summary["pilot"]["spp"] == ab.cost_pilot_spp
 
 
 def test_a_two_round_job_starts_its_pilot_small_and_grows_it_where_the_final_stage_dwarfs_it():

@@ -249,7 +249,7 @@ def test_the_pixel_relative_two_round_image_is_unbiased():
     assert abs(z_of(means, mu)) < 4.0
 
 
-def test_two_rounds_only_for_image_relmse_and_pixel_relative_plans_big_enough_to_repay_them():
+def test_two_rounds_only_for_plans_big_enough_to_repay_them():
     from renderer.budget import Tolerance
     from renderer.job import JobSettings, final_samples, two_rounds
     from renderer.verify import VerifySettings
@@ -261,7 +261,10 @@ def test_two_rounds_only_for_image_relmse_and_pixel_relative_plans_big_enough_to
     relative = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05))
     assert two_rounds(big, relative) and not two_rounds(small, relative)
     assert not two_rounds(big, JobSettings(tolerance=relative.tolerance, verify=VerifySettings(relative_rounds=False)))
-    for other in (JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.1)),
+    absolute = JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=0.1))
+    assert two_rounds(big, absolute) and not two_rounds(small, absolute)
+    assert abs(final_samples(big, absolute).sum() / big.N.sum() - VerifySettings().absolute_share) < 0.05
+    for other in (JobSettings(tolerance=absolute.tolerance, verify=VerifySettings(absolute_rounds=False)),
                   JobSettings(tolerance=job.tolerance, verify=VerifySettings(share=1.0)),
                   JobSettings(tolerance=job.tolerance, verify=VerifySettings(enabled=False))):
         assert not two_rounds(big, other) and np.array_equal(final_samples(big, other), big.N)

@@ -131,6 +131,40 @@ def test_no_top_up_when_the_plan_holds_or_cannot_be_checked():
                   BudgetSettings()).samples == 0
 
 
+@pytest.mark.parametrize("under", [0.5, 2.0])
+def test_pixel_absolutes_second_round_scales_the_rest_of_the_plan_over_its_sized_pixels(under):
+    """pixel_absolute in two rounds (VerifySettings.absolute_rounds): the first round is
+    absolute_share of the plan, and the plan's N is then scaled by what that round measured over
+    the sized pixels alone. A plan that predicts twice the true variance renders its first round
+    only (0.7 N: a 2x over-prediction cannot be taken back further); one that predicts half of
+    it is topped up to ~2 N. The pixels at n_min (here with no variance at all, half the image)
+    neither lend their slack to the figure nor get samples."""
+    from renderer.reallocate import first_round
+    rng = np.random.default_rng(8)
+    n, N = 512, 40
+    sized = np.arange(n) < n // 2
+    Ns = np.where(sized, N, 1)
+    true_var = np.where(sized, 0.04, 0.0)  # variance of one sample
+    plan = make_plan(Ns, np.where(sized, true_var / under / N, 1e-3))
+    settings = VerifySettings()
+    first = first_round(plan.N, settings.absolute_share)
+    assert abs(first[sized].mean() / N - 0.7) < 0.05 and np.array_equal(first[~sized], Ns[~sized])
+    x = np.zeros((n, int(first.max())))
+    x[sized] = 1.0 + 0.2 * rng.standard_normal((int(sized.sum()), x.shape[1]))
+    sums = SampleSums.zeros(n)
+    for c in np.unique(first):  # each pixel's first round, stochastically rounded from 0.7 x 40
+        rows = np.flatnonzero(first == c)
+        sums.merge_into(rows, sums_of(x[rows, :c]))
+    v = verify(sums, settings.first_round_plan(plan, first), 1.0 / plan.tau, 1.0, BudgetSettings(), settings,
+               over=sized)
+    total = first + v.extra
+    assert np.all(v.extra[~sized] == 0)
+    if under < 1:
+        assert v.samples == 0 and 0.4 < v.ratio < 0.6
+    else:
+        assert 1.7 < v.ratio < 2.3 and 1.8 * N < total[sized].mean() < 2.2 * N
+
+
 def test_the_top_up_is_capped_by_max_factor_and_n_max():
     rng = np.random.default_rng(3)
     mu, plan, weight, target = setup(under=50.0)
@@ -279,8 +313,9 @@ def _scaled(sums: SampleSums, p: int, f: float) -> SampleSums:
     return out
 
 
-@pytest.mark.parametrize("mode,value", [("image_relmse", 4e-3), ("pixel_relative", 0.05), ("pixel_absolute", 0.01)])
-def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
+@pytest.mark.parametrize("mode,value,absolute_rounds", [("image_relmse", 4e-3, True), ("pixel_relative", 0.05, True),
+                                                        ("pixel_absolute", 0.01, True), ("pixel_absolute", 0.01, False)])
+def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value, absolute_rounds):
     """The property both rounds rest on, through renderer.job.check as the local renderer and the
     farm call it, on a real render (Cornell 24^2): darken a pixel's final samples to 0 or make
     them a firefly, and its own extra count stays (a leak through the weights or the multipliers
@@ -290,7 +325,8 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
     from renderer.tasks import merge_results, run_tasks
     W = H = 24
     scene = example_scene("cornell", W)
-    job = JobSettings(tolerance=Tolerance(mode=mode, value=value), verify=VerifySettings(slack=0.0))
+    job = JobSettings(tolerance=Tolerance(mode=mode, value=value),
+                      verify=VerifySettings(slack=0.0, absolute_rounds=absolute_rounds))
     pt = pilot_tasks(W, H, job)
     psums, tree = merge_results(W * H, pt, run_tasks(scene, pt, seed=5), levels=len(job.pilot_rates))
     sched = schedule(psums, tree, W, H, job)
@@ -298,7 +334,7 @@ def test_a_real_jobs_round_never_sizes_a_pixel_by_its_own_samples(mode, value):
     fsums, _ = merge_results(W * H, ft, run_tasks(scene, ft, seed=5))
     base = check(fsums, psums, sched.plan, sched.I, job, W, H)
     assert base.samples > 0, "the round must top something up for the test to mean anything"
-    assert two_rounds(sched.plan, job) == (mode != "pixel_absolute")  # each rule of the round
+    assert two_rounds(sched.plan, job) == absolute_rounds  # each rule of the round
     moved = 0
     for p in np.random.default_rng(0).choice(W * H, 48, replace=False).tolist() + [0, W - 1, W * H - 1]:
         for f in (0.0, 30.0):
