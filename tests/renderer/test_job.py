@@ -76,6 +76,31 @@ def test_pixel_relative_standard_errors(scene, reference):
     assert 0.7 < q < 1.3, q
 
 
+def test_pixel_absolute_in_two_rounds_is_honoured_and_unbiased(scene, reference):
+    """pixel_absolute's second round scales the plan by what its first round measured
+    (renderer.job.check): mean (error / target)^2 over the sized pixels within issue 3's band on
+    every seed, and the seeds' average image agrees with the reference (z-test)."""
+    from renderer.job import two_rounds
+    ref = reference.image().mean(axis=1)
+    var_ref = reference.variance() / reference.count
+    t = 0.02
+    job = JobSettings(tolerance=Tolerance(mode="pixel_absolute", value=t))
+    images = []
+    for seed in range(4):
+        res = render_to_tolerance(scene, job, seed=seed)
+        assert two_rounds(res.schedule.plan, job)
+        img = res.out.image.reshape(-1, 3).mean(axis=1)
+        sized = res.schedule.plan.N > job.budget.n_min
+        q = float(np.mean(((img - ref) ** 2 - var_ref)[sized]) / t ** 2)
+        assert 0.7 < q < 1.3, (seed, q)
+        assert np.all(res.out.samples.ravel() >= res.verdict.first)
+        images.append(img)
+    mean = np.mean(images, axis=0)
+    var_mean = np.var(images, axis=0, ddof=1) / len(images)
+    z = (mean - ref).sum() / np.sqrt((var_mean + var_ref).sum())
+    assert abs(z) < 4.0, z
+
+
 def test_final_tasks_balance_predicted_cost(scene):
     W, H = scene.camera.width, scene.camera.height
     job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=1e-3), task_rays=2e5, min_tasks=1)
