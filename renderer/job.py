@@ -47,7 +47,8 @@ from .pilot_rounds import may_take_two_rounds, pilot_hits, pilot_rounds, pilot_s
 from .tasks import Task, longest_first, tile_order
 from .tracer import STREAM_FINAL
 from .reallocate import first_round, measured_relmse, measured_var_sample, reallocate, resize_pixels
-from .verify import Verdict, VerifySettings, error_weights, measured_terms, pixel_values, target_figure, verify
+from .verify import (Verdict, VerifySettings, error_weights, first_round_plan, measured_terms, pixel_values,
+                     target_figure, verify)
 
 @dataclass(frozen=True)
 class JobSettings:
@@ -365,7 +366,7 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
                       relmse_eps=eps, value_rgb=value, measured=per_sample)
     first = final_samples(plan, job)
     if job.tolerance.mode == "pixel_absolute":
-        v = verify(final, job.verify.first_round_plan(plan, first), weight, 1.0, job.budget, job.verify,
+        v = verify(final, first_round_plan(plan, first), weight, 1.0, job.budget, job.verify,
                    over=plan.N > job.budget.n_min)
         # a round that measured nothing (too few pixels, targets whose square underflows) leaves
         # the plan as it was: the rest of it

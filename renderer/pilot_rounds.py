@@ -204,7 +204,9 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     if spp >= job.max_pilot_spp:
         return []
     few_hits = pilot_hits(samples) < job.pilot_hits
-    cost_cap = job.pilot_spp if may_take_two_rounds(job) and job.tolerance.mode != "pixel_absolute" else job.cost_pilot_spp
+    # (pixel_absolute's second round scales the plan it has: its pilot grows as in one round)
+    small = may_take_two_rounds(job) and job.tolerance.mode != "pixel_absolute"
+    cost_cap = job.pilot_spp if small else job.cost_pilot_spp
     pays = (spp < cost_cap
             and final_rays_estimate(samples, job) > job.pilot_cost_ratio * float(samples.rays.sum()))
     if not (few_hits or pays):
@@ -242,9 +244,8 @@ def may_take_two_rounds(job: JobSettings) -> bool:
     stage renders."""
     v = job.verify
     mode = job.tolerance.mode
-    return v.enabled and v.share_for(mode) < 1.0 and (mode == "image_relmse"
-                                             or (mode == "pixel_relative" and v.relative_rounds)
-                                             or (mode == "pixel_absolute" and v.absolute_rounds))
+    rule = {"image_relmse": True, "pixel_relative": v.relative_rounds, "pixel_absolute": v.absolute_rounds}
+    return v.enabled and v.share_for(mode) < 1.0 and rule[mode]
 
 
 def small_first_pilot(job: JobSettings) -> bool:

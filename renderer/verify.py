@@ -114,7 +114,7 @@ class VerifySettings:
     # points 14 -> 15 of 20 in [0.7, 1.3], samples 10-35% fewer at every point a second round
     # ran (white_deep 0.69 -> 0.98 on 93 -> 65 samples a pixel, corridor 0.76 -> 0.78 on 156 ->
     # 110, the tiny light 1.00 -> 1.26 on 943 -> 824); the report's scenes at 128^2, time x
-    # (error / target)^2: Cornell -16% / -7%, radiosity box -16% / -1%, low mountain -19% / -7%,
+    # (error / target)^2: Cornell -16% / -7%, radiosity box -16% / -1%, low mountain -3% / -7%,
     # high mountain -4% / +3%, gap_room (32^2) -3% / 0% at its two tolerances. A first round of
     # half the plan took the QA sweep's coloured room to 1.42 (5 samples a pixel: a factor
     # measured on 2-3 samples a pixel reads low on heavy tails); 0.7 caps what it may take back.
@@ -124,12 +124,6 @@ class VerifySettings:
     def share_for(self, mode: str) -> float:
         """The first round's share of the plan in a job of this tolerance mode."""
         return self.absolute_share if mode == "pixel_absolute" else self.share
-
-    def first_round_plan(self, plan: Plan, first: np.ndarray) -> Plan:
-        """The plan as its first round of `first` (n,) camera samples a pixel: var_pixel at
-        those counts (what verify's one-round rule checks against)."""
-        n1 = np.maximum(first, 1)
-        return replace(plan, N=np.asarray(first, np.int64), var_pixel=plan.var_pixel * plan.N / n1)
 
     def __post_init__(self):
         if not (self.slack >= 0 and self.max_factor >= 1 and self.min_pixels >= 2 and 0 < self.share <= 1
@@ -211,6 +205,13 @@ def measured_terms(final: SampleSums, weight: np.ndarray, relmse_eps: float | No
     if relmse_eps is None:
         return weight * final.variance() / n
     return relmse_per_sample(final, final.image() if value_rgb is None else value_rgb, relmse_eps) / n
+
+
+def first_round_plan(plan: Plan, first: np.ndarray) -> Plan:
+    """The plan as its first round of `first` (n,) camera samples a pixel: var_pixel at those
+    counts, which verify checks a two-round pixel_absolute job's first round against."""
+    n1 = np.maximum(first, 1)
+    return replace(plan, N=np.asarray(first, np.int64), var_pixel=plan.var_pixel * plan.N / n1)
 
 
 def verify(final: SampleSums, plan: Plan, weight: np.ndarray, target: float,

@@ -140,6 +140,7 @@ def test_pixel_absolutes_second_round_scales_the_rest_of_the_plan_over_its_sized
     it is topped up to ~2 N. The pixels at n_min (here with no variance at all, half the image)
     neither lend their slack to the figure nor get samples."""
     from renderer.reallocate import first_round
+    from renderer.verify import first_round_plan
     rng = np.random.default_rng(8)
     n, N = 512, 40
     sized = np.arange(n) < n // 2
@@ -155,7 +156,7 @@ def test_pixel_absolutes_second_round_scales_the_rest_of_the_plan_over_its_sized
     for c in np.unique(first):  # each pixel's first round, stochastically rounded from 0.7 x 40
         rows = np.flatnonzero(first == c)
         sums.merge_into(rows, sums_of(x[rows, :c]))
-    v = verify(sums, settings.first_round_plan(plan, first), 1.0 / plan.tau, 1.0, BudgetSettings(), settings,
+    v = verify(sums, first_round_plan(plan, first), 1.0 / plan.tau, 1.0, BudgetSettings(), settings,
                over=sized)
     total = first + v.extra
     assert np.all(v.extra[~sized] == 0)
