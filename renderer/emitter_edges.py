@@ -129,8 +129,10 @@ def outline_cells(edges: EdgeMoments | None, n: int,
     """(quiet, seen), (n,) bool each on the plan's grid of n cells (cell as in floors_on): seen,
     the cells some of whose outline rays saw emission (or the sky); quiet, the cells all of whose
     outline pixels are ones no outline crosses (EdgeMoments.crossed) and whose rays saw nothing
-    there: no emitter covers part of them, so their pooled camera-level statistics leave the seen
-    cells out (renderer.pilot.level_stats). A crossed pixel whose rays saw nothing is not quiet:
+    there: no emitter's projection covers part of them (an occluder's edge in front of a light
+    can still leave a sliver of it in view, which those rays miss as they would a crossed
+    pixel's, below), so their pooled camera-level statistics leave the seen cells out
+    (renderer.pilot.level_stats). A crossed pixel whose rays saw nothing is not quiet:
     512 rays miss a light covering 0.5% of it 8% of the time, and then the pooling's borrowing is
     what sizes it (a QA scene's 25 small lights, pixel_relative: mean (error / target)^2 5.9 on
     the lit pixels where such pixels counted as quiet, 0.17 without). None without edges."""
