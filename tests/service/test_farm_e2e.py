@@ -276,13 +276,14 @@ def test_tolerance_job_over_http_matches_render_to_tolerance_bit_for_bit(farm, r
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("mode,value", [("image_relmse", 0.02), ("pixel_relative", 0.2)])
+@pytest.mark.parametrize("mode,value", [("image_relmse", 0.02), ("pixel_relative", 0.2), ("pixel_absolute", 0.1)])
 def test_a_verification_round_through_the_farm_matches_the_local_one_bit_for_bit(farm, r, mode, value):
     """gap_room under-predicts its error (the pilot misses rare paths through the gap): after the
     final stage the farm's verification task measures it, queues top-up tasks as more final tasks,
-    and the image equals renderer.local.render_to_tolerance's, top-up included, bit for bit. Both
-    modes render half their plan first and size the second round from it (image_relmse by
-    renderer.reallocate.reallocate, pixel_relative by resize_pixels)."""
+    and the image equals renderer.local.render_to_tolerance's, top-up included, bit for bit. Each
+    mode renders part of its plan first and sizes the second round from it (image_relmse by
+    renderer.reallocate.reallocate, pixel_relative by resize_pixels, pixel_absolute by one factor
+    measured on its first 0.7 of the plan, renderer.job.check)."""
     from conftest import example_doc
 
     from renderer.budget import Tolerance
