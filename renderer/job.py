@@ -381,9 +381,8 @@ def check(final: SampleSums, pilot: SampleSums, plan: Plan, I: np.ndarray, job: 
     # (pixels with >= 2 samples; image_relmse's measured across halves, as the round sized it),
     # and that round's measured figure (relMSE, or mean (error / target)^2) over the target
     ok = (final.count >= 2) & (plan.var_sample > 0)
-    n1 = np.maximum(first, 1)
     meas = measured_terms(final, weight, eps, value) if per_sample is None else per_sample
-    pred = weight * plan.var_pixel * plan.N / n1  # the plan's variance (Jensen factor in) at N1 samples
+    pred = weight * first_round_plan(plan, first).var_pixel  # the plan's variance (Jensen factor in) at N1
     P = float(pred[ok].sum())
     ratio = float(meas[ok].sum()) / P if P > 0 else float("nan")
     return Verdict(first, extra, ratio, float(np.mean(meas)) / target_figure(job.tolerance), int(ok.sum()))

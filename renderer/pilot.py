@@ -299,12 +299,33 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     by_class = classes is not None and L > 0
     if by_class and (n != width * height or not np.array_equal(pixels, np.arange(n))):
         raise ValueError("classes need every pixel of the grid, in order")
-    v0_pieces = {
+
+    def camera_level(keep: np.ndarray | None):
+        """The camera level's pooled pieces, every window holding the cells `keep` (n,) bool alone
+        (None: all of them): V_0's S_0, and I, I_near and local_second."""
+        w = (lambda a: a) if keep is None else (lambda a: np.where(keep, a, 0.0))  # noqa: E731
         # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
         # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and
         # not the image, whose mean the few brightest edges dominate (it would lift every V_0)
-        "S0": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
-                             window=cw, image_samples=0.0)[0],
+        s0 = lambda: shrink(w(samples.m2), w(np.maximum(count - 1.0, 0.0)), settings.camera_prior_samples,  # noqa: E731
+                            window=cw, image_samples=0.0)[0]
+        return s0, {
+            "I": lambda: shrink(w(samples.mean * count), w(count))[0],
+            # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
+            # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
+            "I_near": lambda: shrink(w(samples.mean * count), w(count), window=cw, image_samples=0.0)[1],
+            # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
+            # shrunk prior let a dark border strip borrow the lit walls' second moment, and its
+            # 1/(I^2 + eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2,
+            # 6-sample pilot: 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in
+            # the session-3 note)
+            "local_second": lambda: shrink(w(samples.m2 + count * samples.mean ** 2), w(count), window=cw,
+                                           image_samples=0.0)[1],
+        }
+
+    s0, camera = camera_level(None)
+    v0_pieces = {
+        "S0": s0,
         "S0_rare": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
                                   window=cw, image_samples=0.0, rare=True)[0],
         # V_0's own S_1 (below): locally pooled, without borrowed hits
@@ -313,18 +334,8 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     pieces = {
         # (pooled by class, V_0 needs these only where a class window holds no variance: below)
         **({} if by_class else v0_pieces),
-        "I": lambda: shrink(samples.mean * count, count)[0],
-        # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
-        # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
-        "I_near": lambda: shrink(samples.mean * count, count, window=cw, image_samples=0.0)[1],
+        **camera,
         "t0": lambda: shrink(pilot.rays[:, 0], count)[0],
-        # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
-        # shrunk prior let a dark border strip borrow the lit walls' second moment, and its
-        # 1/(I^2 + eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2,
-        # 6-sample pilot: 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in
-        # the session-3 note)
-        "local_second": lambda: shrink(samples.m2 + count * samples.mean ** 2, count, window=cw,
-                                       image_samples=0.0)[1],
     }
     # A pixel beside an emitter's outline borrows the outline pixels' V_0 (the light's c (1 - c)
     # E^2) through its 3 x 3 prior, and their brightness through I's: the pooling's guard against
@@ -336,17 +347,11 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # camera-level quantities without the pixels whose outline rays saw emission ("seen").
     quiet = None if outline is None or not np.any(outline[0]) else np.asarray(outline[0], np.bool_)
     if quiet is not None:
-        keep = ~np.asarray(outline[1], np.bool_)
-        m2_q, dof_q, count_q = (np.where(keep, a, 0.0) for a in (samples.m2, np.maximum(count - 1.0, 0.0), count))
-        v0_pieces["S0_quiet"] = lambda: shrink(m2_q, dof_q, settings.camera_prior_samples, window=cw,
-                                               image_samples=0.0)[0]
-        sum_q = np.where(keep, samples.mean * count, 0.0)
-        pieces["I_quiet"] = lambda: shrink(sum_q, count_q)[0]
-        pieces["I_near_quiet"] = lambda: shrink(sum_q, count_q, window=cw, image_samples=0.0)[1]
-        pieces["local_second_quiet"] = lambda: shrink(np.where(keep, samples.m2 + count * samples.mean ** 2, 0.0),
-                                                      count_q, window=cw, image_samples=0.0)[1]
+        s0_quiet, camera_quiet = camera_level(~np.asarray(outline[1], np.bool_))
+        v0_pieces["S0_quiet"] = s0_quiet
+        pieces.update({k + "_quiet": f for k, f in camera_quiet.items()})
         if not by_class:
-            pieces["S0_quiet"] = v0_pieces["S0_quiet"]
+            pieces["S0_quiet"] = s0_quiet
     for i in range(1, L + 1):
         n_int = pilot.n_int[:, i].astype(np.float64)
         pieces[("S", i)] = lambda i=i, n_int=n_int: shrink(pilot.s2_sum[:, i], n_int, rare=True)[0]
