@@ -315,6 +315,36 @@ def _cost(data: dict, figs: dict) -> list[str]:
     return L + [""]
 
 
+def _efficiency(relmse, seconds) -> float | None:
+    return None if not relmse or not seconds else 1.0 / (relmse * seconds)
+
+
+def _llvm_by_size(res: list[dict]) -> list[str]:
+    """The resolution rows against Mitsuba llvm_ad_rgb (bench.report.scaling._llvm_runs): the
+    renders are at the errors their spp and tolerance reached, not at one error, so they are
+    compared by efficiency, 1 / (relMSE x seconds), which a sampler whose error falls as 1 / spp
+    keeps at any spp (each render's fixed cost aside)."""
+    failed = [r["llvm_error"] for r in res if "llvm_error" in r]
+    rows = []
+    for r in res:
+        if "llvm_s" not in r:
+            continue
+        e_t, e_u, e_l = (_efficiency(r.get(k + "_relmse"), r[k + "_s"]) for k in ("tolfarm", "uniform", "llvm"))
+        ratio = lambda a, b: None if a is None or b is None else a / b  # noqa: E731
+        rows.append([f"{r['size']}^2", str(r["llvm_spp"]), f"{r['llvm_s']:.3g}", _f(r.get("llvm_relmse")),
+                     _f(ratio(e_t, e_l)), _f(ratio(e_u, e_l)), str(len(r["llvm_times"])), f"{r['llvm_cold_s']:.3g}"])
+    if not rows:
+        return [f"Mitsuba 3 at these sizes: {failed[0]}", ""] if failed else []
+    L = ["Against Mitsuba 3 llvm_ad_rgb at these sizes (the same scene, size and spp as uniform, in its child "
+         "process: one untimed warm-up render, then its runs back to back, after tolfarm's; relMSE from the spread "
+         "of its runs with the same weights as the columns above). The three renderers reach different errors "
+         "here, so they are compared by efficiency, 1 / (relMSE x seconds) (> 1: more error removed per second "
+         "than Mitsuba):", ""]
+    L += _table(["size", "llvm spp", "llvm s", "llvm relMSE", "efficiency tolfarm / llvm",
+                 "efficiency uniform / llvm", "llvm runs", "llvm first run s, untimed"], rows)
+    return L + ([f"Mitsuba 3 failed at some sizes: {'; '.join(failed)}"] if failed else []) + [""]
+
+
 def _scaling(data: dict, figs: dict) -> list[str]:
     s = data.get("scaling")
     if not s:
@@ -374,6 +404,7 @@ def _scaling(data: dict, figs: dict) -> list[str]:
                   "so the pilot (its camera samples at the pilot rates are left out of the image, which keeps the "
                   "image unbiased whatever plan they make) and the scheduling stage are a fixed cost that the "
                   "final stage's savings in rays do not repay.", ""]
+    L += _llvm_by_size(res)
     rows = [[str(r["grid"]), str(r["triangles"]), f"{r['build_s']:.3g}", f"{r['uniform_s']:.3g}",
              f"{r['mrays_per_s']:.3g}"] for r in s.get("triangles", [])]
     L += [f"Triangle count ({s['triangles_scene']} heightfield grids; uniform {s['triangles_spp']} spp):", ""]

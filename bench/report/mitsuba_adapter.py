@@ -216,6 +216,13 @@ class MitsubaAdapter:
         return self._run(self.folder(scene), {"sweep": {"variant": variant, "spp": spp, "repeats": repeats,
                                                         "seed": seed, "ref": self._ref_file(ref)}})
 
+    def runs(self, scene, variant: str, spp: int, repeats: int, seed: int = 0) -> tuple[list[np.ndarray], dict]:
+        """(repeats independent (H, W, 3) images at spp, their meta: times, cold_s, spp done)."""
+        out = self.tmp / f"runs_{scene.name}_{scene.size[0]}x{scene.size[1]}_{variant}.npy"
+        meta = self._run(self.folder(scene), {"runs": {"variant": variant, "spp": int(spp), "repeats": int(repeats),
+                                                       "seed": int(seed), "out": str(out)}})
+        return list(np.load(out)), meta
+
     def means(self, scene, variant: str, spp: int, passes: int, seed: int = 0) -> np.ndarray:
         """(passes, 3) mean RGB of `passes` independent spp-sample Mitsuba images of `scene`."""
         job = {"means": {"variant": variant, "spp": spp, "passes": passes, "seed": seed}}

@@ -161,6 +161,22 @@ def reference(folder: str, job: dict) -> dict:
     return {"batches": len(batches), "spp_batch": done, "seconds": time.perf_counter() - t0}
 
 
+def runs(folder: str, job: dict) -> dict:
+    """`repeats` independent images at `spp` after one untimed warm-up render (JIT and the
+    heap at this size, as a sweep's), stacked into job["out"] (.npy): the resolution rows'
+    Mitsuba column, whose error is measured from the images' spread (no reference at 512^2 up)."""
+    r = _Renderer(folder, job["variant"])
+    _, cold, _ = r.render(job["spp"], 999_999)
+    images, times = [], []
+    for rep in range(job["repeats"]):
+        img, dt, done = r.render(job["spp"], job["seed"] + 7919 * rep)
+        images.append(img)
+        times.append(dt)
+    np.save(job["out"], np.stack(images))
+    return {"variant": job["variant"], "spp": done, "times": times, "cold_s": cold, "load_s": r.load_s,
+            "threads": r.threads, **_versions()}
+
+
 def means(folder: str, job: dict) -> dict:
     r = _Renderer(folder, job["variant"])
     out = [r.render(job["spp"], job["seed"] + k)[0].reshape(-1, 3).mean(axis=0).tolist()
@@ -176,6 +192,8 @@ def main() -> None:
         out = sweep(folder, job["sweep"])
     elif "means" in job:
         out = means(folder, job["means"])
+    elif "runs" in job:
+        out = runs(folder, job["runs"])
     else:
         out = reference(folder, job["reference"])
     print(json.dumps(out), flush=True)

@@ -186,6 +186,10 @@ def scaling(sc: dict, path: Path, footer: str) -> str:
                        label=f"uniform {res[0].get('uniform_spp', sc.get('resolution_spp'))} spp")
         axes[1].loglog(px, [r["tolfarm_s"] for r in res], "s-", color="C3",
                        label=f"tolfarm relMSE {sc['resolution_tol']:g}")
+        llvm = [r for r in res if "llvm_s" in r]
+        if llvm:
+            axes[1].loglog([r["pixels"] for r in llvm], [r["llvm_s"] for r in llvm], "^-", color="C2",
+                           label=f"Mitsuba llvm {llvm[0]['llvm_spp']} spp")
         axes[1].loglog(px, [res[0]["uniform_s"] * p / px[0] for p in px], "k:", lw=0.8, label="proportional")
         axes[1].set_xlabel("pixels")
         axes[1].set_ylabel("seconds")

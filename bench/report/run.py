@@ -295,7 +295,7 @@ def measure(a, cfg: Config, data: dict, store: Path, log) -> dict:
         data["scenes"].append(sc)
         _dump(store, data)
     if not a.no_scaling and "scaling" not in data:
-        data["scaling"] = run_scaling(cfg, log)
+        data["scaling"] = run_scaling(cfg, log, adapter)
         _dump(store, data)
     data["machine"] = machine.describe(load, adapter.versions if adapter.available else None)
     data["source_commit"] = a.source_commit or machine.source_commit(ROOT)
@@ -305,14 +305,14 @@ def measure(a, cfg: Config, data: dict, store: Path, log) -> dict:
     return data
 
 
-def run_scaling(cfg: Config, log) -> dict:
+def run_scaling(cfg: Config, log, adapter: MitsubaAdapter | None = None) -> dict:
     out = {"resolution_scene": cfg.res_scene, "resolution_probe_spp": cfg.res_spp, "resolution_tol": cfg.res_tol,
            "triangles_scene": cfg.tri_scene, "triangles_spp": cfg.tri_spp}
     t = time.perf_counter()
     out["triangles"] = scaling.triangle_scaling(cfg.tri_scene, cfg.tri_grid, cfg.scale, cfg.tri_spp, cfg.repeats)
     log(f"triangles {[(r['triangles'], round(r['uniform_s'], 2)) for r in out['triangles']]}")
     out["resolution"] = scaling.resolution_scaling(cfg.res_scene, cfg.res_sizes, cfg.res_spp, cfg.res_tol,
-                                                   cfg.repeats)
+                                                   cfg.repeats, adapter=adapter)
     out["resolution_spp"] = out["resolution"][0]["uniform_spp"] if out["resolution"] else None
     log(f"resolution {[(r['size'], round(r['uniform_s'], 2), round(r['tolfarm_s'], 2)) for r in out['resolution']]}")
     try:

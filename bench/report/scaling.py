@@ -142,7 +142,7 @@ def farm_scaling(scene_name: str, scale: float, tolerance: float, repeats: int,
 
 
 def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolerance: float, repeats: int,
-                       two_runs_from: int = 1024) -> list[dict]:
+                       two_runs_from: int = 1024, adapter=None) -> list[dict]:
     """Uniform and tolerance (image_relmse) renders of one scene at several square sizes, both
     aimed at relMSE `tolerance`: uniform at the spp that a probe_spp render at the smallest size
     expects to reach it (its relMSE x spp from its pixels' own variance, curves.spread_probe, as
@@ -154,7 +154,13 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
     as Mitsuba's curves take one warm-up render: a process's first render at a new size grows its
     heap, and on this VM memory never touched before costs ~13-33 us a page (3-8 s a GiB against
     ~0.2 s a GiB reused; measured with numpy), which a long-lived worker pays once. Their times
-    are kept (uniform_cold_s, tolfarm_cold_s) and shown beside the timed ones."""
+    are kept (uniform_cold_s, tolfarm_cold_s) and shown beside the timed ones.
+
+    adapter: a probed bench.report.mitsuba_adapter.MitsubaAdapter; where available, Mitsuba
+    llvm_ad_rgb renders the same scene at the same size and spp as uniform (its child process:
+    one warm-up render, then the runs back to back, after tolfarm's), its error from the spread
+    of its runs with the same weights: whether tolfarm's lead over it holds at the sizes users
+    render, not only at the headline's."""
     runs = max(2, repeats)
     spp = None
     rows = []
@@ -176,8 +182,22 @@ def resolution_scaling(scene_name: str, sizes: list[int], probe_spp: int, tolera
                      "uniform_rays": statistics.median(u[2] for u in uni),
                      "tolfarm_s": statistics.median(t for _, t in tol), "tolfarm_times": [t for _, t in tol],
                      "tolfarm_relmse": _spread_relmse(t_img, u_img + t_img),
-                     "uniform_cold_s": uniform_cold, "tolfarm_cold_s": tolfarm_cold, **_stages(tol)})
+                     "uniform_cold_s": uniform_cold, "tolfarm_cold_s": tolfarm_cold, **_stages(tol),
+                     **_llvm_runs(adapter, sc, spp, runs, u_img + t_img)})
     return rows
+
+
+def _llvm_runs(adapter, sc, spp: int, runs: int, weights_from: list) -> dict:
+    """The resolution row's Mitsuba llvm_ad_rgb columns ({} without Mitsuba; its failure is
+    reported in the row, as the farm's is)."""
+    if adapter is None or not adapter.available:
+        return {}
+    try:
+        images, meta = adapter.runs(sc, "llvm_ad_rgb", spp, runs, seed=31)
+    except Exception as exc:  # noqa: BLE001 (a child's failure is the report's to say, not to end it)
+        return {"llvm_error": f"Mitsuba run failed: {exc}"}
+    return {"llvm_spp": meta["spp"], "llvm_s": statistics.median(meta["times"]), "llvm_times": meta["times"],
+            "llvm_cold_s": meta["cold_s"], "llvm_relmse": _spread_relmse(images, weights_from)}
 
 
 def _stages(tol: list) -> dict:

@@ -232,6 +232,24 @@ def test_resolution_rows_say_where_a_slower_tolfarm_spends_its_time():
     assert "Where tolfarm's time goes" in faster and "slower than uniform" not in faster
 
 
+
+def test_resolution_rows_compare_mitsuba_by_efficiency_and_say_where_it_failed():
+    from bench.report.markdown import _scaling
+
+    sc = {"farm": {}, "resolution_scene": "cornell", "resolution_tol": 0.01, "resolution_spp": 27,
+          "triangles": [], "triangles_scene": "mountain_low", "triangles_spp": 8}
+    base = {"uniform_spp": 27, "uniform_s": 0.3, "uniform_relmse": 0.01, "uniform_times": [0.3] * 3,
+            "tolfarm_s": 0.25, "tolfarm_relmse": 0.01, "tolfarm_times": [0.25] * 3}
+    llvm = {"llvm_spp": 27, "llvm_s": 0.4, "llvm_relmse": 0.0125, "llvm_times": [0.4] * 3, "llvm_cold_s": 0.5}
+    text = "\n".join(_scaling({"scaling": {**sc, "resolution": [{"size": 256, **base, **llvm},
+                                                                   {"size": 512, **base,
+                                                                    "llvm_error": "Mitsuba run failed: boom"}]}}, {}))
+    # efficiency = 1 / (relMSE x s): tolfarm 400, uniform 333, llvm 200
+    assert "| 256^2 | 27 | 0.4 | 0.0125 | 2 | 1.67 | 3 | 0.5 |" in text
+    assert "512^2 | 27 | 0.4" not in text and "Mitsuba 3 failed at some sizes: Mitsuba run failed: boom" in text
+    without = "\n".join(_scaling({"scaling": {**sc, "resolution": [{"size": 256, **base}]}}, {}))
+    assert "llvm_ad_rgb at these sizes" not in without
+
 def test_cheap_scenes_take_more_repeats_and_the_header_names_them(monkeypatch):
     """run._deep_config gives the scenes cheap enough for the deeper target cheap_repeats runs a
     point (their ~0.03 s renders are the noisiest), and the header says which ran how many."""
