@@ -38,7 +38,8 @@ from .tracer import TraceSettings
 EDGE_SAMPLES = 512
 # ... but at most this many rays per pixel of the image in all: an emitting mesh across the view
 # (an emissive heightfield, a wall of small lights) has an outline everywhere, and 512 rays a pixel
-# would cost ~40 pilot samples' worth; there each outline pixel gets fewer (at least MIN_SAMPLES)
+# would cost ~40 pilot samples' worth; there each outline pixel gets fewer (at least MIN_SAMPLES),
+# the crossed ones first (outline_samples)
 IMAGE_RAYS_PER_PIXEL = 16
 MIN_SAMPLES = 16
 LOW_Z = 3.0  # standard errors below the outline rays' mean that the I floor sits (floors_on)
@@ -50,15 +51,20 @@ TASK_PIXELS = 256  # outline pixels per task (~33k rays: several tasks per core)
 class EdgeMoments:
     """The outline pixels and what their camera rays saw: pixels (k,) int64 flat ids, ascending;
     mean (k,) the scalar (mean RGB) radiance seen first, averaged over the pixel; var (k,) its
-    per-sample variance over the pixel; samples: camera rays per pixel; crossed (k,) bool: an
+    per-sample variance over the pixel; samples (k,) int64 camera rays per pixel (a scalar: the
+    same for every pixel; outline_samples); crossed (k,) bool: an
     outline may cross the pixel (the rest are neighbours of such pixels, which no emitter covers
     in part: renderer.emitter_edges_kernel.STEP_PX; None: every pixel may be crossed)."""
 
     pixels: np.ndarray
     mean: np.ndarray
     var: np.ndarray
-    samples: int
+    samples: np.ndarray | int
     crossed: np.ndarray | None = None
+
+    def counts(self) -> np.ndarray:
+        """(k,) float64 camera rays of each outline pixel."""
+        return np.broadcast_to(np.asarray(self.samples, np.float64), self.pixels.shape)
 
 
 def outline_pixels(scene: CompiledScene) -> np.ndarray:
@@ -93,19 +99,41 @@ def edge_moments(scene: CompiledScene, seed: int, threads: int | None = None,
     if px.size == 0:
         return None
     n = int(scene.camera.width) * int(scene.camera.height)
-    samples = int(min(samples, max(MIN_SAMPLES, IMAGE_RAYS_PER_PIXEL * n // px.size)))
-    chunks = [px[a:a + TASK_PIXELS] for a in range(0, px.size, TASK_PIXELS)]
-    tasks = [Task(c, np.zeros(c.size, np.int64), np.full(c.size, samples, np.int64), None, stream=STREAM_EDGES)
-             for c in chunks]
+    crossed = mask[px] == CROSSED
+    counts = outline_samples(crossed, n, samples)
+    tasks = [Task(px[a:a + TASK_PIXELS], np.zeros(min(TASK_PIXELS, px.size - a), np.int64),
+                  counts[a:a + TASK_PIXELS], None, stream=STREAM_EDGES)
+             for a in range(0, px.size, TASK_PIXELS)]
     sums, _ = merge_rendered(scene, tasks, seed, px.size, TraceSettings(max_depth=1, nee=False), threads,
                              rows=px)
     return EdgeMoments(pixels=px, mean=np.maximum(sums.mean, 0.0), var=np.maximum(sums.variance(), 0.0),
-                       samples=samples, crossed=mask[px] == CROSSED)
+                       samples=counts, crossed=crossed)
+
+
+def outline_samples(crossed: np.ndarray, n: int, samples: int = EDGE_SAMPLES) -> np.ndarray:
+    """(k,) int64 camera rays of each of the k outline pixels (crossed (k,) bool: an outline may
+    cross it, EdgeMoments.crossed) in an image of n pixels: `samples` each where
+    IMAGE_RAYS_PER_PIXEL * n rays hold them all; else the crossed ones first, equal shares of
+    what MIN_SAMPLES for each of the others leaves (at most `samples`), and the others the rest,
+    at least MIN_SAMPLES. Why: a pixel no outline crosses is wholly on a light or off it (but for
+    an occluder's edge in front of one), which a few rays tell, while a crossed one may hold a
+    sliver of a light that only many find: at an equal share (152 rays a pixel) a QA scene's 25
+    lights at 48^2 (bench/untuned_scenes.py, image_relmse 0.101, 24 seeds) came out at 1.47x its
+    target, carried by a pixel whose light the rays missed in some seeds."""
+    crossed = np.asarray(crossed, np.bool_)
+    k, k_crossed = crossed.size, int(np.count_nonzero(crossed))
+    budget = IMAGE_RAYS_PER_PIXEL * n
+    floor = min(samples, MIN_SAMPLES)
+    if k == 0 or k * samples <= budget:
+        return np.full(k, samples, np.int64)
+    first = min(samples, max(floor, (budget - (k - k_crossed) * floor) // max(k_crossed, 1)))
+    rest = min(samples, max(floor, (budget - k_crossed * first) // max(k - k_crossed, 1)))
+    return np.where(crossed, first, rest).astype(np.int64)
 
 
 def floors_on(edges: EdgeMoments | None, n: int,
-              cell: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """(V_0 floor, I floor, the floors' degrees of freedom), the floors (n,) on the plan's grid of
+              cell: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(V_0 floor, I floor, the floors' degrees of freedom), each (n,) on the plan's grid of
     n cells: pixels (cell None), or the sparse round's blocks, cell (width * height,) int64 the
     block of every pixel, a block taking the largest of its pixels' (its plan is every one of its
     pixels' plan). None without edges.
@@ -117,11 +145,15 @@ def floors_on(edges: EdgeMoments | None, n: int,
     if edges is None:
         return None
     at = edges.pixels if cell is None else np.asarray(cell, np.int64)[edges.pixels]
-    low = np.maximum(edges.mean - LOW_Z * np.sqrt(edges.var / max(edges.samples, 1)), 0.0)
+    k = edges.counts()
+    low = np.maximum(edges.mean - LOW_Z * np.sqrt(edges.var / np.maximum(k, 1.0)), 0.0)
     v, m = np.zeros(n), np.zeros(n)
     np.maximum.at(v, at, edges.var)
     np.maximum.at(m, at, low)
-    return v, m, float(edges.samples - 1)
+    # a cell's floor rests on the fewest rays among its outline pixels
+    nu = np.full(n, np.inf)
+    np.minimum.at(nu, at, k - 1.0)
+    return v, m, np.where(np.isinf(nu), 0.0, nu)
 
 
 def outline_cells(edges: EdgeMoments | None, n: int,

@@ -214,7 +214,7 @@ def _with_outlines(classes, outline_blocks: np.ndarray | None):
 
 
 def _plan_grid(samples: SampleSums, pilot: PilotSums, width: int, height: int, job: JobSettings,
-               floors: tuple[np.ndarray, np.ndarray, float] | None = None,
+               floors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                classes: np.ndarray | Callable[[], np.ndarray | None] | None = None,
                outline: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[LevelStats, Plan, int]:
     """Level statistics, plan and modelled levels L of a width x height grid's merged pilot;
@@ -458,7 +458,7 @@ def summary(sched: Schedule, pilot: SampleSums, final: SampleSums | None, times:
                   "hits": pilot_hits(pilot, held)},
         # the emitter outlines' own camera rays (renderer.emitter_edges), one ray each
         "edges": {"pixels": 0 if edges is None else int(edges.pixels.size),
-                  "camera_samples": 0 if edges is None else int(edges.pixels.size) * edges.samples},
+                  "camera_samples": 0 if edges is None else int(edges.counts().sum())},
         "final_predicted": {"camera_samples": int(p.N.sum()), "rays": float(p.total_rays)},
         "clamps": {"n_at_min": p.n_at_min, "n_at_max": p.n_at_max, "n_reoptimised": p.n_reoptimised,
                    **{k: int(v) for k, v in p.rate_clamps.items()}},

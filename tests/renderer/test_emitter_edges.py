@@ -75,10 +75,35 @@ def test_floors_on_blocks_take_the_largest_of_their_pixels():
     e = EdgeMoments(pixels=np.array([0, 1, 5]), mean=np.array([1.0, 3.0, 2.0]), var=np.array([4.0, 1.0, 9.0]),
                     samples=9)
     v, m, nu = floors_on(e, 6)
-    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [0, 2, 0, 0, 0, 0] and nu == 8
+    assert v.tolist() == [4, 1, 0, 0, 0, 9] and m.tolist() == [0, 2, 0, 0, 0, 0] and nu.tolist() == [8, 8, 0, 0, 0, 8]
     v, m, _ = floors_on(e, 2, cell=np.array([0, 0, 0, 1, 1, 1]))
     assert v.tolist() == [4, 9] and m.tolist() == [2, 0]
     assert floors_on(None, 4) is None
+    # rays per pixel of their own: each pixel's standard error, and a cell's dof from its fewest
+    e = EdgeMoments(pixels=np.array([0, 1, 5]), mean=np.array([1.0, 3.0, 2.0]), var=np.array([4.0, 1.0, 9.0]),
+                    samples=np.array([9, 1, 64]))
+    v, m, nu = floors_on(e, 2, cell=np.array([0, 0, 0, 1, 1, 1]))
+    assert m.tolist() == [0, 0.875] and nu.tolist() == [0, 63]
+
+
+def test_outline_rays_go_to_the_crossed_pixels_first_when_they_do_not_all_fit():
+    from renderer.emitter_edges import IMAGE_RAYS_PER_PIXEL as per_px, MIN_SAMPLES, outline_samples
+    crossed = np.array([True, False, True, False, False])
+    # all fit: every outline pixel its 512
+    assert outline_samples(crossed, n=5 * 512 // per_px, samples=512).tolist() == [512] * 5
+    # 100 rays: the 3 others MIN_SAMPLES each, the crossed ones the rest in equal shares
+    n = 100 // per_px + 1
+    budget = per_px * n
+    got = outline_samples(crossed, n=n, samples=512)
+    first = (budget - 3 * MIN_SAMPLES) // 2
+    assert got.tolist() == [first, MIN_SAMPLES, first, MIN_SAMPLES, MIN_SAMPLES]
+    # a crossed pixel is never below MIN_SAMPLES, however many there are
+    many = outline_samples(np.ones(1000, bool), n=10, samples=512)
+    assert (many == MIN_SAMPLES).all()
+    # room left over after the crossed ones' 512 goes to the others
+    got = outline_samples(crossed, n=(2 * 512 + 3 * 100) // per_px, samples=512)
+    assert got[crossed].tolist() == [512, 512] and (got[~crossed] >= 100 - per_px).all() and (got[~crossed] < 512).all()
+    assert outline_samples(np.zeros(0, bool), n=10).size == 0
 
 
 class _Stop(Exception):
@@ -131,7 +156,8 @@ def test_an_outline_across_the_whole_view_gets_fewer_rays_each():
     scene = compile_scene(load_scene(doc))
     e = edge_moments(scene, seed=1)
     assert e.pixels.size > 0.9 * 32 * 32
-    assert MIN_SAMPLES <= e.samples <= IMAGE_RAYS_PER_PIXEL * 32 * 32 // e.pixels.size
+    assert MIN_SAMPLES <= e.samples.min() and e.samples.sum() <= IMAGE_RAYS_PER_PIXEL * 32 * 32 + MIN_SAMPLES * e.pixels.size
+    assert e.samples[e.crossed].min() >= e.samples[~e.crossed].max(initial=0)  # the crossed ones first
     assert np.all(np.isfinite(e.var)) and e.var.max() > 0
 
 
