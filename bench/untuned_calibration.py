@@ -1,6 +1,6 @@
 """Is the tolerance honoured on scenes the defaults were not tuned on? (a QA sweep of session 28)
 
-    python bench/untuned_calibration.py [--seeds 6] [--ref-spp 32768] [SCENE ...]
+    python bench/untuned_calibration.py [--seeds 24] [--ref-spp 32768] [SCENE ...]
 
 The scenes of bench/untuned_scenes.py at 48^2 (and `coloured@pt`: that scene under pure path
 tracing), each mode at the two tolerances the sweep chose (~8 and ~128 camera samples per pixel
@@ -10,6 +10,10 @@ reference's noise): image_relmse achieved relMSE over the requested; the pixel m
 variance than its target by design); z: the image-wide z of the seeds' mean image against a
 uniform reference (NEE on, cached in bench/out/ under a hash of renderer/'s sources), ~N(0, 1) if
 unbiased. Band of issue 3: [0.7, 1.3] (pixel modes), within 30% (image_relmse).
+
+24 seeds by default (~5 min with the references cached): a point's score rests on a few pixels'
+heavy-tailed errors, and at 6 seeds (the default until session 33) grazing_sun's image_relmse
+read 1.49 and coloured@pt's pixel_absolute 1.52 where 24 seeds give 1.25 and 1.07.
 """
 from __future__ import annotations
 
@@ -101,7 +105,7 @@ def score(name: str, mode: str, t: float, seeds: int, ref: np.ndarray, svar: np.
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("scenes", nargs="*", default=list(POINTS))
-    ap.add_argument("--seeds", type=int, default=6)
+    ap.add_argument("--seeds", type=int, default=24)
     ap.add_argument("--ref-spp", type=int, default=32768)
     a = ap.parse_args()
     rows = []
