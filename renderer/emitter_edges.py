@@ -51,8 +51,8 @@ TASK_PIXELS = 256  # outline pixels per task (~33k rays: several tasks per core)
 class EdgeMoments:
     """The outline pixels and what their camera rays saw: pixels (k,) int64 flat ids, ascending;
     mean (k,) the scalar (mean RGB) radiance seen first, averaged over the pixel; var (k,) its
-    per-sample variance over the pixel; samples (k,) int64 camera rays per pixel (a scalar: the
-    same for every pixel; outline_samples); crossed (k,) bool: an
+    per-sample variance over the pixel; samples: camera rays per pixel, (k,) int64
+    (outline_samples), or one int for every pixel; crossed (k,) bool: an
     outline may cross the pixel (the rest are neighbours of such pixels, which no emitter covers
     in part: renderer.emitter_edges_kernel.STEP_PX; None: every pixel may be crossed)."""
 
