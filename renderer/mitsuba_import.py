@@ -43,7 +43,7 @@ import numpy as np
 from renderer.geometry import check_renderable, shape_triangles
 from renderer.meshes import (MeshError, check_normals, inline_mesh_files, linear_part, mesh_shape,
                              parse_mesh_normals, transformed)
-from renderer.scene import Scene, SceneError, SceneLimits, load_scene
+from renderer.scene import Scene, SceneError, SceneLimits, load_scene, parse_json
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
 FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
@@ -535,17 +535,9 @@ def _import(scene: Any, fmt: str, meshes: Mapping[str, bytes], params: Mapping[s
     if fmt != "tolfarm":
         raise SceneError([("(document)", f"unknown scene format {fmt!r}: one of {', '.join(FORMATS)}")])
     if isinstance(scene, (str, bytes)):
-        scene = load_scene_text(scene)
+        scene = parse_json(scene)
     used = [s.get("file") for s in scene.get("shapes", []) if isinstance(s, dict) and s.get("type") == "mesh_file"] \
         if isinstance(scene, dict) and isinstance(scene.get("shapes"), list) else []
     return Imported(load_scene(inline_mesh_files(scene, meshes, limits), limits),
                     mesh_files=tuple(dict.fromkeys(u for u in used if isinstance(u, str))))
 
-
-def load_scene_text(text: str | bytes) -> Any:
-    import json
-
-    try:
-        return json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError([("(document)", f"not valid JSON: {exc}")]) from None

@@ -25,6 +25,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -382,6 +383,22 @@ def _loc_path(loc: tuple) -> str:
     return ".".join(parts) or "(document)"
 
 
+def parse_json(text: str | bytes) -> Any:
+    """json.loads, or a SceneError saying why the text is not JSON. Beyond JSONDecodeError and
+    UnicodeDecodeError, json.loads raises a bare ValueError for an integer of over 4300 digits
+    and a RecursionError for nesting past the interpreter's depth: both came through the CLI as
+    tracebacks (a bad-input sweep, session 33)."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise SceneError([("(document)", "not valid JSON: nested too deeply")]) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SceneError([("(document)", f"not valid JSON: {exc}")]) from None
+    except ValueError:  # its own message ends in advice to the programmer (sys.set_int_max_str_digits)
+        raise SceneError([("(document)", "not valid JSON: a number has more than "
+                                         f"{sys.get_int_max_str_digits()} digits")]) from None
+
+
 def load_scene(obj: dict | str | bytes | os.PathLike, limits: SceneLimits = SceneLimits()) -> Scene:
     """Validate a scene given as a dict, JSON text (str or bytes), or a path to a JSON file.
 
@@ -390,10 +407,7 @@ def load_scene(obj: dict | str | bytes | os.PathLike, limits: SceneLimits = Scen
         with open(obj, "rb") as fh:
             obj = fh.read()
     if isinstance(obj, (str, bytes)):
-        try:
-            obj = json.loads(obj)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise SceneError([("(document)", f"not valid JSON: {exc}")]) from None
+        obj = parse_json(obj)
     if not isinstance(obj, dict):
         raise SceneError([("(document)", f"a scene is a JSON object, not {type(obj).__name__}")])
     try:

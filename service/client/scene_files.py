@@ -7,7 +7,6 @@ other JSON is a tolfarm scene (its `mesh_file` shapes name OBJ/PLY files). `--fo
 from __future__ import annotations
 
 import base64
-import json
 import stat
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -120,7 +119,7 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
     """Read, detect, import and validate a scene file; CliError in one line naming what is wrong.
     renderable: as renderer.mitsuba_import.import_scene (False where the scene is compiled next)."""
     from renderer.mitsuba_import import import_scene
-    from renderer.scene import SceneError
+    from renderer.scene import SceneError, parse_json
 
     raw = read_local_file(path, "scene file")
     if raw is None:
@@ -135,9 +134,9 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
             raise CliError(f"{path}: not UTF-8 text") from None
     else:
         try:
-            document = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CliError(f"{path}: not valid JSON: {exc}") from None
+            document = parse_json(raw)  # also a number of 5000 digits, nesting 100 000 deep
+        except SceneError as exc:
+            raise CliError(f"{path}: {exc.problems[0][1]}") from None
         if not isinstance(document, dict):
             raise CliError(f"{path}: a scene is a JSON object, not {JSON_TYPES.get(type(document), 'that')}")
         if fmt is None:

@@ -185,6 +185,21 @@ def test_invalid_json_and_non_object():
     assert "(document): a scene is a JSON object, not list" in str(refused("[]"))
 
 
+def test_json_the_parser_gives_up_on_is_a_scene_error():
+    """A 5000-digit number (json.loads: a bare ValueError advising sys.set_int_max_str_digits)
+    and nesting 100 000 deep (a RecursionError) are SceneErrors saying so, not tracebacks, for
+    the native and the import path alike."""
+    from renderer.mitsuba_import import import_scene
+
+    digits = '{"max_depth": ' + "9" * 5000 + "}"
+    deep = '{"a":' * 100_000 + "0" + "}" * 100_000
+    for load in (load_scene, lambda text: import_scene(text, "tolfarm", {}, {})):
+        with pytest.raises(SceneError, match=r"\(document\): not valid JSON: a number has more than 4300 digits$"):
+            load(digits)
+        with pytest.raises(SceneError, match=r"\(document\): not valid JSON: nested too deeply$"):
+            load(deep)
+
+
 def test_scene_hash_is_canonical():
     a = load_scene(minimal())
     reordered = dict(reversed(list(minimal().items())))

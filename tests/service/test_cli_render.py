@@ -88,7 +88,7 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
 def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys):
     """Each a CliError (exit 2, one line naming what is wrong), never a traceback: counts past the
     renderer's caps (they overflowed numpy's int64), scene files that are not a JSON object or
-    not a regular file, a name longer than the file system takes, and an EXR the writer cannot
+    not a regular file or not parseable, a name longer than the file system takes, and an EXR the writer cannot
     open (OpenEXR raises RuntimeError, not OSError: found by a bad-input sweep, session 26)."""
     import re
 
@@ -99,6 +99,10 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     blocked = tmp_path / "blocked"
     (blocked / "image.exr").mkdir(parents=True)  # the tolerance render's image.exr cannot be opened
     long_name = tmp_path / ("a" * 300 + ".png")
+    digits = tmp_path / "digits.json"
+    digits.write_text('{"max_depth": ' + "9" * 5000 + "}")
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"a":' * 100_000 + "0" + "}" * 100_000)
     for argv, message in (
             ([str(scene), "--spp", "99999999999999999999", "-o", str(tmp_path / "x.png")],
              r"--spp must be in \[1, 1048576\]"),
@@ -106,6 +110,10 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
              r"--pilot-spp must be at most 4096"),
             ([str(text), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*text.json: a scene is a JSON object, not a string$"),
             (["/dev/zero", "--spp", "1", "-o", str(tmp_path / "x.png")], r"scene file /dev/zero is not a regular file$"),
+            # json.loads' ValueError and RecursionError (tracebacks until session 33)
+            ([str(digits), "--spp", "1", "-o", str(tmp_path / "x.png")],
+             r".*digits.json: not valid JSON: a number has more than 4300 digits$"),
+            ([str(deep), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*deep.json: not valid JSON: nested too deeply$"),
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
              r"cannot write .*blocked: Cannot open image file .*image.exr"),
