@@ -225,7 +225,7 @@ class _Converter:
             if not 0.0 < fov < 180.0:
                 raise _Refused(sensor.props["fov"].where, f"fov {fov} must be in (0, 180) degrees")
             axis = sensor.props.get("fov_axis")
-            axis_name = axis.value if axis is not None else "x"
+            axis_name = str(axis.value) if axis is not None else "x"  # a dict's list: unhashable below
         else:
             v = sensor.props.get("focal_length")
             text = str(v.value) if v is not None else "50mm"

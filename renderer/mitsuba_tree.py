@@ -23,9 +23,10 @@ import numpy as np
 
 from renderer.scene import SceneError
 
-MAX_XML_DEPTH = 64  # elements; real scenes nest < 10 deep
+MAX_XML_DEPTH = 64  # elements (and a dict's objects); real scenes nest < 10 deep
 PLUGIN_TAGS = ("scene", "integrator", "sensor", "film", "rfilter", "sampler", "bsdf", "shape",
                "emitter", "texture", "medium", "phase", "volume")
+INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
 PROPERTY_TAGS = ("float", "integer", "boolean", "string", "rgb", "spectrum", "point", "vector", "transform")
 
 # Plugin type -> kind, for the dict form (where no tag says it) and for messages.
@@ -70,6 +71,20 @@ class Node:
 
 def _refuse(where: str, msg: str) -> SceneError:
     return SceneError([(where, msg)])
+
+
+def _integer(n: int, where: str) -> Value:
+    """An integer property, within Mitsuba's int64: a larger one (a 400-digit width) overflowed
+    the importer's float() with a traceback, a 500 over the API (a bad-input sweep, session 33)."""
+    if not INT64_MIN <= n <= INT64_MAX:
+        raise _out_of_range(str(n), where)
+    return Value("integer", n, where)
+
+
+def _out_of_range(text: str, where: str) -> SceneError:
+    sign, digits = ("-" if text.startswith("-") else ""), text.strip().lstrip("+-")
+    return _refuse(where, f"integer {sign}{digits[:12]}... ({len(digits)} digits) is outside a Mitsuba "
+                          "integer's 64-bit range")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -234,9 +249,12 @@ def _property(elem: _Elem, a: dict, values: dict) -> Value:
         return Value("boolean", text.lower() == "true", where)
     if tag == "integer":
         try:
-            return Value("integer", int(text), where)
+            n = int(text)
         except ValueError:
+            if re.fullmatch(r"\s*[+-]?\d+\s*", text):  # over Python's 4300 digits: too long, not a non-integer
+                raise _out_of_range(text.strip(), where) from None
             raise _refuse(where, f"integer {text!r} is not an integer") from None
+        return _integer(n, where)
     if tag == "float":
         return Value("float", _numbers(text, where, "float", (1,))[0], where)
     return Value("string", text, where)
@@ -300,7 +318,7 @@ def _dict_value(v: Any, where: str) -> Value:
     if isinstance(v, bool):
         return Value("boolean", v, where)
     if isinstance(v, int):
-        return Value("integer", v, where)
+        return _integer(v, where)
     if isinstance(v, float):
         return Value("float", v, where)
     if isinstance(v, str):
@@ -310,6 +328,8 @@ def _dict_value(v: Any, where: str) -> Value:
             arr = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError):
             raise _refuse(where, "a list here must hold numbers") from None
+        except OverflowError:  # an int beyond float64, e.g. 10**400 in a to_world
+            raise _refuse(where, "a number in this list is beyond the float64 range") from None
         if arr.shape in ((4, 4), (16,), (3, 4)):
             m = np.eye(4)
             m[:arr.size // 4] = arr.reshape(-1, 4)
@@ -319,11 +339,13 @@ def _dict_value(v: Any, where: str) -> Value:
     raise _refuse(where, f"unsupported value {v!r}")
 
 
-def parse_dict(d: Any, where: str = "", top: bool = True) -> Node:
+def parse_dict(d: Any, where: str = "", top: bool = True, depth: int = 0) -> Node:
     """The plugin tree of a Mitsuba dict. At the top level a key is its object's id."""
     here = where or "(document)"
     if not isinstance(d, Mapping) or not isinstance(d.get("type"), str):
         raise _refuse(here, "a Mitsuba object is a dict with a 'type' string")
+    if depth >= MAX_XML_DEPTH:  # as the XML's: the tree is walked recursively (a RecursionError at ~1000)
+        raise _refuse(here, f"nested deeper than {MAX_XML_DEPTH} objects")
     node = Node(KINDS.get(d["type"]), d["type"], d.get("id") if isinstance(d.get("id"), str) else None, here)
     for key, v in d.items():
         if key in ("type", "id"):
@@ -338,9 +360,11 @@ def parse_dict(d: Any, where: str = "", top: bool = True) -> Node:
                 raise _refuse(path, f"{kind} value {v.get('value')!r} must be a number or an RGB triple")
             node.props[key] = Value("rgb" if value.kind == "array" else "spectrum", value.value, path)
         elif kind == "ref":
-            node.children.append((key, Node("ref", "ref", v.get("id"), path)))
+            if not isinstance(v.get("id"), str):  # a list as the id was looked up in a dict: TypeError
+                raise _refuse(path, f"a ref's 'id' must be a string, got {v.get('id')!r}")
+            node.children.append((key, Node("ref", "ref", v["id"], path)))
         elif isinstance(v, Mapping):
-            child = parse_dict(v, path, top=False)
+            child = parse_dict(v, path, top=False, depth=depth + 1)
             if top and child.id is None:
                 child.id = str(key)
             node.children.append((key, child))

@@ -203,6 +203,10 @@ def test_native_scene_with_mesh_file():
     ('<default name="resx" value="256"/>', '<include filename="/etc/passwd"/>', "line 6",
      "<include> is not supported (the importer opens no file)"),
     ('<rotate x="1" angle="-90"/>', '<scale z="0"/>', "line 58", "singular"),
+    # found by a bad-input sweep (session 33): an OverflowError traceback, a misleading message
+    ('value="$resx"', 'value="' + "9" * 400 + '"', "line 27",
+     "integer 999999999999... (400 digits) is outside a Mitsuba integer's 64-bit range"),
+    ('value="$resx"', 'value="' + "9" * 5000 + '"', "line 27", "(5000 digits) is outside"),
 ])
 def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
     text = cornell_xml()
@@ -223,6 +227,32 @@ def test_dict_outside_the_subset_is_refused_naming_the_key_path():
     assert "the bsdf plugin 'plastic' is not supported" in found["red"]
     assert "the plugin 'mystery' is not supported (as 'rfilter'" in found["sensor.film.rfilter"]
     assert "'radiance' [1.0, 2.0, -3.0] must be finite and >= 0" in found["large-box.emitter.radiance"]
+
+
+def test_dict_values_python_cannot_convert_or_hash_are_refused_naming_the_key_path():
+    """Each was a traceback (a 500 over the API) until session 33: integers beyond int64 (float()
+    overflowed), a list holding one, a list where a string or ref id goes (unhashable), and
+    nesting deep enough to exhaust the recursion of the tree's walk."""
+    nest = {"type": "diffuse"}
+    for _ in range(3000):
+        nest = {"type": "twosided", "bsdf": nest}
+    for change, where, what in (
+            (lambda d: d["sensor"].update(fov=10**400), "sensor.fov",
+             "integer 100000000000... (401 digits) is outside a Mitsuba integer's 64-bit range"),
+            (lambda d: d["sensor"]["film"].update(height=-(10**30)), "sensor.film.height",
+             "integer -100000000000... (31 digits) is outside a Mitsuba integer's 64-bit range"),
+            (lambda d: d["light"]["to_world"][0].__setitem__(0, 10**400), "light.to_world",
+             "a number in this list is beyond the float64 range"),
+            (lambda d: d["floor"].update(bsdf={"type": "ref", "id": ["white"]}), "floor.bsdf",
+             "a ref's 'id' must be a string, got ['white']"),
+            (lambda d: d["sensor"].update(fov_axis=[1, 2]), "sensor.fov_axis",
+             "fov_axis '[1.0, 2.0]' must be x, y, diagonal, smaller or larger"),
+            (lambda d: d.update(deep=nest), "deep" + ".bsdf" * 63, "nested deeper than 64 objects")):
+        d = cornell_dict()
+        change(d)
+        with pytest.raises(SceneError) as info:
+            from_mitsuba_dict(d)
+        assert info.value.problems == [(where, what)]
 
 
 def test_bad_xml_and_doctype_are_refused():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import pathlib
 import re
 
 import httpx
@@ -74,6 +75,15 @@ def apply(doc, changes):
 
 def raw(text: bytes):
     return lambda _scene: text
+
+
+MI_DICT = json.loads((pathlib.Path(__file__).parents[1] / "data" / "mitsuba_cornell.json").read_text())
+MI_DICT["sensor"]["film"].update(width=32, height=32)
+
+
+def mi(**changes):
+    """The Mitsuba Cornell box as a dict upload (POST /v1/scenes), then `changes` to the dict."""
+    return lambda _scene: {"format": "mitsuba_dict", "scene": apply(MI_DICT, changes)}
 
 
 NAN, INF = float("nan"), float("inf")
@@ -205,6 +215,15 @@ CASES = [
     ("pilot-spp-0", J, job(pilot={"spp": 0}), 422, ["body", "pilot", "spp"]),
     ("pilot-rates-uniform", J, job(pilot={"spp": 2, "rates": [3, 2]}), 422, ["body"]),
     ("max-rays-zero", J, job(limits={"max_rays": 0}), 422, ["body", "limits", "max_rays"]),
+    # --- Mitsuba dicts with values the importer's float()/hash() could not take (500s until session 33)
+    ("mitsuba-fov-int-10-400", S, mi(sensor__fov=10**400), 422, ["body", "scene", "sensor", "fov"]),
+    ("mitsuba-width-int-10-400", S, mi(sensor__film__width=10**400), 422, ["body", "scene", "sensor", "film", "width"]),
+    ("mitsuba-to-world-int-10-400", S, mi(sensor__to_world=[[10**400, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+     422, ["body", "scene", "sensor", "to_world"]),
+    ("mitsuba-radiance-int-10-400", S, mi(light__emitter__radiance__value=10**400), 422,
+     ["body", "scene", "light", "emitter", "radiance"]),
+    ("mitsuba-ref-id-list", S, mi(light__bsdf__id=["white"]), 422, ["body", "scene", "light", "bsdf"]),
+    ("mitsuba-fov-axis-list", S, mi(sensor__fov_axis=[1, 2]), 422, ["body", "scene", "sensor", "fov_axis"]),
     # --- scenes a worker could not render: refused here, not dead-lettered by every worker ---
     ("all-degenerate-scene", S, scene(shapes=[FLAT]), 422, ["body", "shapes"]),
     ("all-degenerate-job", J, job(scene__shapes=[FLAT]), 422, ["body", "scene", "shapes"]),
