@@ -404,6 +404,10 @@ class _Converter:
         problems: list[tuple[str, str]] = []
         for _, child in root.children:
             if child.id and child.type != "ref":
+                if child.id in self.ids:  # the later one silently replaced the first; Mitsuba refuses it too
+                    problems.append((child.where, f"duplicate id {child.id!r} (the first is at "
+                                                  f"{self.ids[child.id].where})"))
+                    continue
                 self.ids[child.id] = child
         by_kind: dict[str, list[Node]] = {}
         for _, child in root.children:

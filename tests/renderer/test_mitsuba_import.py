@@ -203,10 +203,13 @@ def test_native_scene_with_mesh_file():
     ('<default name="resx" value="256"/>', '<include filename="/etc/passwd"/>', "line 6",
      "<include> is not supported (the importer opens no file)"),
     ('<rotate x="1" angle="-90"/>', '<scale z="0"/>', "line 58", "singular"),
-    # found by a bad-input sweep (session 33): an OverflowError traceback, a misleading message
+    # found by a bad-input sweep (session 33): an OverflowError traceback, a misleading message,
+    # and a second definition of an id silently replacing the first (Mitsuba refuses it)
     ('value="$resx"', 'value="' + "9" * 400 + '"', "line 27",
      "integer 999999999999... (400 digits) is outside a Mitsuba integer's 64-bit range"),
     ('value="$resx"', 'value="' + "9" * 5000 + '"', "line 27", "(5000 digits) is outside"),
+    ('<bsdf type="diffuse" id="red">', '<bsdf type="diffuse" id="white">', "line 41",
+     "duplicate id 'white' (the first is at line 35)"),
 ])
 def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
     text = cornell_xml()
