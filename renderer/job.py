@@ -29,6 +29,7 @@ The pilot stage's rounds (its tasks, the sparse round, when it grows) are render
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -49,6 +50,10 @@ from .tracer import STREAM_FINAL
 from .reallocate import first_round, measured_relmse, measured_var_sample, reallocate, resize_pixels
 from .verify import (Verdict, VerifySettings, error_weights, first_round_plan, measured_terms, pixel_values,
                      target_figure, verify)
+
+# the largest product of the pilot's rates: 16 levels of 2, the deepest the API's pilot.rates takes
+MAX_PILOT_FANOUT = 2 ** 16
+
 
 @dataclass(frozen=True)
 class JobSettings:
@@ -147,6 +152,13 @@ class JobSettings:
             raise ValueError("pilot_spp must be >= 2 (a sample variance needs two samples)")
         if not self.pilot_rates or any(int(m) != m or m < 2 for m in self.pilot_rates):
             raise ValueError("pilot_rates must be integers >= 2, one per modelled level")
+        # A camera sample's pilot paths multiply by each level's rate: (1000, 1000, 1000) spent 0.6 M
+        # rays a camera sample (a pilot of hours at any real size, past the farm's ray limit, which
+        # counts one ray a sample), and a rate of 1e30 overflowed the tracer's integer split count
+        # into a pilot that split nothing, a silently wrong plan (a bad-input sweep, session 33)
+        if math.prod(self.pilot_rates) > MAX_PILOT_FANOUT:  # exact: rates of 10**400 are Python ints
+            raise ValueError(f"pilot_rates multiply to more than {MAX_PILOT_FANOUT} paths a camera sample at "
+                             "the deepest level (16 levels of rate 2)")
         if self.max_pilot_spp < 2 or not self.pilot_hits >= 0:  # a pilot_spp above it: one round
             raise ValueError("max_pilot_spp must be >= 2 and pilot_hits >= 0")
         if not (self.cost_pilot_spp >= 1 and self.pilot_cost_ratio > 0):

@@ -197,6 +197,11 @@ CASES = [
     ("tolerance-floor-absolute", J, tol(tolerance__mode="pixel_absolute", tolerance__floor=1.0), 422,
      "floor is for the relative modes"),
     ("tolerance-rate-1", J, tol(pilot={"rates": [1]}), 422, ["body"]),
+    # the pilot's paths multiply by its rates: a pilot of hours, or (1e30) a split count overflowed
+    ("tolerance-rates-1000-cubed", J, tol(pilot={"rates": [1000, 1000, 1000]}), 422,
+     "pilot_rates multiply to more than 65536 paths a camera sample"),
+    ("tolerance-rate-10-30", J, tol(pilot={"rates": [10**30]}), 422, "pilot_rates multiply to more than"),
+    ("tolerance-rate-10-400", J, tol(pilot={"rates": [10**400] * 16}), 422, "pilot_rates multiply to more than"),
     ("tolerance-task-rays-tiny", J, tol(task_rays=10), 422, ["body", "task_rays"]),
     # --- job numbers and per-job limits ---
     ("spp-zero", J, job(spp=0), 422, ["body", "spp"]),
