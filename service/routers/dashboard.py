@@ -23,10 +23,17 @@ TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=u
 def _file(name: str) -> FileResponse:
     path = DIR / name
     # Only the files shipped in the folder: a name is never a path (no "/", no "..").
-    if "/" in name or name.startswith(".") or path.suffix not in TYPES or not path.is_file():
+    if "/" in name or name.startswith(".") or path.suffix not in TYPES or not _is_file(path):
         raise ApiError(404, f"no dashboard file {name}")
     # no-cache: revalidated on each load, so a farm upgrade shows the new dashboard at once.
     return FileResponse(path, media_type=TYPES[path.suffix], headers={"Cache-Control": "no-cache"})
+
+
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except OSError:  # a name over the file system's 255 bytes: ENAMETOOLONG, a 500 until session 33
+        return False
 
 
 @router.get("/")

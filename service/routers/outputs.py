@@ -5,6 +5,7 @@ not merged again, and a tolerance job's first round is merged once, by its verif
 from __future__ import annotations
 
 import json
+import re
 import weakref
 
 import numpy as np
@@ -153,7 +154,9 @@ def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: Backgr
         values = (sums.count if name == "samples" else sums.rays).reshape(h, w).astype(np.float64)
         return Response(images.count_map_png(values), media_type="image/png", headers=_headers(job))
     plan = store.plan(job_id)
-    level = int(name[1:]) if name[:1] == "r" and name[1:].isdigit() else 0
+    # ASCII digits, at most 9: str.isdigit() took "r²" (which int() refuses) and 5000 digits (over
+    # int()'s limit), both 500s (a bad-input sweep, session 33)
+    level = int(name[1:]) if re.fullmatch(r"r[0-9]{1,9}", name) else 0
     if level < 1:
         raise ApiError(404, f"no map {name!r}: maps are {', '.join(MAPS)}, r1, r2, ...")
     if "rates" not in plan:

@@ -335,7 +335,9 @@ def test_unknown_ids_are_404(c, job_id):
 QUEUED_CASES = [("GET", "image.png", 409), ("GET", "image.exr", 409), ("GET", "error.exr", 409),
                 ("GET", "summary.json", 409), ("GET", "maps/samples.png", 409),
                 ("GET", "maps/rays.png", 409), ("GET", "maps/r1.png", 409), ("GET", "maps/r0.png", 404),
-                ("GET", "maps/bogus.png", 404), ("POST", "retry", 409)]
+                ("GET", "maps/bogus.png", 404), ("POST", "retry", 409),
+                # not ASCII digits, or more than int() takes: 500s until session 33
+                ("GET", "maps/r\u00b2.png", 404), ("GET", "maps/r" + "9" * 5000 + ".png", 404)]
 
 
 def test_a_job_without_results_answers_409_with_its_state(c, scene_doc):

@@ -235,7 +235,7 @@ def test_dashboard_files_need_no_token_and_are_the_only_files_served(api):
         assert resp.status_code == 200 and resp.headers["content-type"].startswith(kind), path
     assert "/dashboard/dashboard.js" in httpx.get(api + "/").text
     for path in ("/dashboard/..%2Fapp.py", "/dashboard/nope.js", "/dashboard/.hidden.js",
-                 "/dashboard/index.py"):
+                 "/dashboard/index.py", "/dashboard/" + "a" * 300 + ".js"):  # the last: a 500 (ENAMETOOLONG) until session 33
         assert httpx.get(api + path).status_code == 404, path
     assert httpx.get(api + "/v1/jobs").status_code == 401
     assert httpx.get(api + "/metrics").status_code == 401
