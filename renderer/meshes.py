@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Mapping
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -149,6 +149,9 @@ def mesh_shape(vertices: np.ndarray, faces: np.ndarray, material: str) -> dict:
     return {"type": "mesh", "vertices": vertices.tolist(), "faces": faces.tolist(), "material": material}
 
 
+_Number = Annotated[float, Field(strict=True)]  # as renderer.scene's: JSON true or "1" is not a number
+
+
 class MeshFileShape(BaseModel):
     """A native scene's reference to an uploaded OBJ/PLY file (see the module docstring)."""
 
@@ -156,9 +159,9 @@ class MeshFileShape(BaseModel):
     type: Literal["mesh_file"]
     file: str = Field(min_length=1, max_length=255, description="key of the uploaded mesh bytes")
     material: str
-    transform: list[tuple[float, float, float, float]] | None = Field(
+    transform: list[tuple[_Number, _Number, _Number, _Number]] | None = Field(
         None, min_length=3, max_length=4, description="row-major affine matrix, 3 or 4 rows of 4")
-    flip_normals: bool = False
+    flip_normals: bool = Field(False, strict=True)
 
     def checked_transform(self) -> np.ndarray | None:
         """The transform as a 4x4 matrix; ValueError if it is projective or singular."""

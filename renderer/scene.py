@@ -32,26 +32,29 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 # ---------------------------------------------------------------------------------------------
 # Value types. `allow_inf_nan=False` everywhere: a NaN in the scene would poison whole images.
+# strict: a number is a JSON number (an int fills a float) and a flag a JSON boolean; lax, true
+# was a vfov_deg of 1 degree, "40" a number and "no" / 0 a two_sided false (a bad-input sweep,
+# session 33; JobSpec was strict already)
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 Vec3 = tuple[Finite, Finite, Finite]
 Albedo = tuple[
-    Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)],
-    Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)],
-    Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)],
+    Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, strict=True)],
+    Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, strict=True)],
+    Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, strict=True)],
 ]
-NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False, strict=True)]
 # Radiance above this is refused: the error metric sums squares of sample values (float64 holds
 # 1e308) and images are float32 (3.4e38); 1e15 leaves room for both, and is 1e8 times the sun's
 # radiance in W/(sr m^2), enough for a 1 W light a ten-millionth of a unit across.
 MAX_RADIANCE = 1e15
-RadianceValue = Annotated[float, Field(ge=0.0, le=MAX_RADIANCE, allow_inf_nan=False)]
+RadianceValue = Annotated[float, Field(ge=0.0, le=MAX_RADIANCE, allow_inf_nan=False, strict=True)]
 Radiance = tuple[RadianceValue, RadianceValue, RadianceValue]
 # |coordinate| of a point above this is refused (world units): the tracer's geometry is float32,
 # whose spacing there is already ~1000 units, and its ray-triangle products overflow near 1e12
 # (renderer.geometry checks every triangle against the same bound).
 MAX_COORD = 1e10
-Coord = Annotated[float, Field(ge=-MAX_COORD, le=MAX_COORD, allow_inf_nan=False)]
+Coord = Annotated[float, Field(ge=-MAX_COORD, le=MAX_COORD, allow_inf_nan=False, strict=True)]
 Point = tuple[Coord, Coord, Coord]
 MAX_DEPTH = 1024  # segments per path: a bound on work per camera sample, far past any converged image
 Index = Annotated[int, Field(strict=True)]
@@ -112,7 +115,7 @@ class Camera(_Model):
     position: Point
     look_at: Point = Field(description="any point on the view axis")
     up: Vec3 = Field((0.0, 1.0, 0.0), description="need not be orthogonal to the view direction")
-    vfov_deg: float = Field(gt=0.0, lt=180.0, allow_inf_nan=False, description="vertical FULL field of view, degrees")
+    vfov_deg: float = Field(gt=0.0, lt=180.0, allow_inf_nan=False, strict=True, description="vertical FULL field of view, degrees")
     width: int = Field(gt=0, strict=True, description="pixels")
     height: int = Field(gt=0, strict=True, description="pixels")
 
@@ -147,7 +150,7 @@ class Material(_Model):
 
     albedo: Albedo = Field(description="RGB reflectance, each in [0, 1]")
     emission: Radiance = Field((0.0, 0.0, 0.0), description="RGB radiance emitted from the front side, >= 0")
-    two_sided: bool = Field(False, description="reflect and emit on both sides (default: front side only)")
+    two_sided: bool = Field(False, strict=True, description="reflect and emit on both sides (default: front side only)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -259,14 +262,14 @@ class HeightfieldShape(_Model):
 
     type: Literal["heightfield"]
     center: Vec3 = Field((0.0, 0.0, 0.0), description="x, z of the grid's centre; y of its base")
-    size: tuple[Annotated[float, Field(gt=0, allow_inf_nan=False)], Annotated[float, Field(gt=0, allow_inf_nan=False)]] = Field(
+    size: tuple[Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)], Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]] = Field(
         description="extent in x and in z, world units")
     height: NonNeg = Field(description="height of the highest point above the base, world units")
     resolution: int = Field(gt=0, le=4096, strict=True, description="grid cells per side")
-    beta: float = Field(2.0, ge=0.0, le=4.0, allow_inf_nan=False, description=(
+    beta: float = Field(2.0, ge=0.0, le=4.0, allow_inf_nan=False, strict=True, description=(
         "spectral exponent: amplitude ~ 1/f^beta (power ~ 1/f^(2 beta)); larger = smoother, "
         "lower-frequency terrain. beta = H + 1 for a fractional Brownian surface of Hurst exponent H"))
-    mountain: bool = Field(True, description=(
+    mountain: bool = Field(True, strict=True, description=(
         "shape the terrain as one mountain: the fractal rides on a dome that falls to the base at "
         "the border (false: plain periodic fractal terrain)"))
     seed: int = Field(0, ge=0, strict=True, description="numpy default_rng seed")
@@ -305,7 +308,7 @@ class SkyEnvironment(_Model):
     sun_radiance: Radiance = Field((0.0, 0.0, 0.0), description="radiance of the disc; 0 = no sun")
     # at least 1e-4 degrees: below that 1 - cos(radius), the disc's solid angle over 2 pi, has
     # lost most of its float64 digits (1e-7 gave exactly 0, and a NaN image)
-    sun_angular_radius_deg: float = Field(0.265, ge=1e-4, le=90.0, allow_inf_nan=False,
+    sun_angular_radius_deg: float = Field(0.265, ge=1e-4, le=90.0, allow_inf_nan=False, strict=True,
                                           description="angular radius of the sun disc, degrees")
 
     @field_validator("sun_direction")

@@ -182,6 +182,12 @@ def test_native_scene_with_mesh_file():
     bad = {**doc, "shapes": doc["shapes"][:-1] + [{**doc["shapes"][-1], "transform": [[0] * 4] * 3}]}
     with pytest.raises(SceneError, match=r"shapes\.8\.transform: the transform is singular"):
         inline_mesh_files(bad, {"quad.obj": QUAD_OBJ})
+    lax = {**doc, "shapes": doc["shapes"][:-1] + [{**doc["shapes"][-1], "flip_normals": "no",
+                                                    "transform": [["0.1", 0, 0, 0], [0, 0.1, 0, 0], [0, 0, 0.1, True]]}]}
+    with pytest.raises(SceneError) as info:  # as the scene's own fields: strict since session 33
+        inline_mesh_files(lax, {"quad.obj": QUAD_OBJ})
+    assert [w for w, _ in info.value.problems] == ["shapes.8.transform.0.0", "shapes.8.transform.2.3",
+                                                  "shapes.8.flip_normals"], info.value.problems
 
 
 # -- refusals name the plugin and where it is ------------------------------------------------------

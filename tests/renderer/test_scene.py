@@ -69,6 +69,21 @@ def test_refuses_non_finite_numbers(path, value, field):
     assert f"{field}: Input should be a finite number" in str(err)
 
 
+@pytest.mark.parametrize("path, value, field, what", [
+    ("camera.vfov_deg", True, "camera.vfov_deg", "a valid number"),  # was a 1 degree field of view
+    ("camera.vfov_deg", "40", "camera.vfov_deg", "a valid number"),
+    ("camera.position", ["0", "0", "3"], "camera.position.0", "a valid number"),
+    ("materials.white.albedo", [True, 0.5, 0.5], "materials.white.albedo.0", "a valid number"),
+    ("materials.lamp.two_sided", "no", "materials.lamp.two_sided", "a valid boolean"),  # was false
+    ("materials.lamp.two_sided", 1, "materials.lamp.two_sided", "a valid boolean"),
+])
+def test_refuses_numbers_and_flags_of_another_json_type(path, value, field, what):
+    """Lax validation took JSON true for 1.0, "40" for 40 and "no" for false (a bad-input sweep,
+    session 33): refused as the job spec refuses them, an int still fills a float."""
+    assert f"{field}: Input should be {what}" in str(refused(with_change(path, value)))
+    assert load_scene(with_change("camera.vfov_deg", 40)).camera.vfov_deg == 40.0
+
+
 def test_refuses_nan_in_json_text():
     text = json.dumps(minimal()).replace('"vfov_deg": 40', '"vfov_deg": NaN')
     assert "camera.vfov_deg" in str(refused(text))

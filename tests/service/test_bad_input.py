@@ -119,6 +119,9 @@ CASES = [
     ("scene-id-not-hex", J, lambda s: {"scene_id": "../../etc/passwd", "spp": 4}, 422, ["body", "scene_id"]),
     ("width-float", S, scene(camera__width=32.0), 422, ["body", "camera", "width"]),
     ("width-string", S, scene(camera__width="32"), 422, ["body", "camera", "width"]),
+    ("vfov-true", S, scene(camera__vfov_deg=True), 422, ["body", "camera", "vfov_deg"]),  # was 1 degree
+    ("vfov-string", S, scene(camera__vfov_deg="40"), 422, ["body", "camera", "vfov_deg"]),
+    ("two-sided-string", S, scene(materials__white__two_sided="no"), 422, ["body", "materials", "white", "two_sided"]),
     # --- unknown and missing fields ---
     ("unknown-top", J, job(bogus=1), 422, ["body", "bogus"]),
     ("unknown-in-tolerance", J, tol(tolerance__units="px"), 422, ["body", "tolerance", "units"]),
