@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -88,7 +89,10 @@ def client(args):
 
 
 def job_path(job_id: str) -> str:
-    if not job_id or "/" in job_id or len(job_id) > 64:
+    # letters, digits, - and _ (the farm's ids are 32 hex digits): "?" or "#" made another URL (a
+    # 307 said "is ... a tolfarm API?"), "." the job list (a KeyError) and a newline an InvalidURL,
+    # tracebacks both (a bad-input sweep, session 33)
+    if not re.fullmatch(r"[0-9A-Za-z_-]{1,64}", job_id):
         raise CliError(f"{job_id!r} is not a job id")
     return f"/v1/jobs/{job_id}"
 

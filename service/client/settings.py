@@ -5,6 +5,7 @@ API's base URL, default http://127.0.0.1:8000) and TOLFARM_TOKEN (sent as `Autho
 """
 from __future__ import annotations
 
+import re
 from urllib.parse import urlsplit
 
 from pydantic import Field, field_validator
@@ -25,3 +26,12 @@ class ClientSettings(BaseSettings):
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"{v!r} is not an http:// or https:// URL")
         return v.rstrip("/")
+
+    @field_validator("token")
+    @classmethod
+    def _header_safe(cls, v: str | None) -> str | None:
+        # sent in a header: "été" raised UnicodeEncodeError (a traceback) and "a\nb" was said to be
+        # the server unreachable (a bad-input sweep, session 33)
+        if v is not None and not re.fullmatch(r"[!-~]*", v):
+            raise ValueError("a token is printable ASCII without spaces")
+        return v

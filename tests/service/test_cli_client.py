@@ -174,6 +174,13 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
          f"cannot create folder {a_file}"),
         (["up", "--workers", "0"], "--workers must be at least 1"),
+        # ids and tokens that are not URL path or header text: tracebacks or misleading until session 33
+        (["status", ".", "--server", farm_api, "--token", TOKEN], "'.' is not a job id"),
+        (["status", "?", "--server", farm_api, "--token", TOKEN], "'?' is not a job id"),
+        (["cancel", "a\nb", "--server", farm_api, "--token", TOKEN], "'a\\nb' is not a job id"),
+        (["status", "f" * 32, "--server", farm_api, "--token", "\u00e9t\u00e9"],
+         "token: a token is printable ASCII without spaces"),
+        (["jobs", "--server", farm_api, "--token", "a\nb"], "token: a token is printable ASCII without spaces"),
     ]
     for argv, what in cases:
         code, _, stderr = tolfarm(capsys, *argv)
