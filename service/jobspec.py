@@ -136,6 +136,11 @@ class JobSpec(_Strict):
                 raise ValueError(f"spp ({self.spp}) exceeds limits.max_spp ({self.limits.max_spp})")
         else:
             self.job_settings()  # ValueError (pilot.spp < 2, bad rates) -> 422 naming the message
+            # the pilot's own samples count against the cap too: a pilot.spp of 4096 under a
+            # max_spp of 5 rendered all of its pilot, then failed at scheduling (session 33)
+            spp, cap = self.pilot.spp, self.limits.max_spp
+            if spp is not None and cap is not None and spp > cap:
+                raise ValueError(f"pilot.spp ({spp}) exceeds limits.max_spp ({cap})")
         return self
 
     @property

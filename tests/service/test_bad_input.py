@@ -211,6 +211,8 @@ CASES = [
     ("spp-below-pilot", J, job(spp=1), 422, ["body"]),
     ("spp-over-farm-limit", J, job(spp=2**20 + 1), 422, ["body", "spp"]),
     ("spp-over-job-limit", J, job(limits={"max_spp": 2}), 422, ["body"]),
+    ("pilot-over-job-spp-limit", J, tol(pilot={"spp": 64}, limits={"max_spp": 5}), 422,
+     "pilot.spp (64) exceeds limits.max_spp (5)"),  # rendered its pilot, then failed, until session 33
     ("rays-over-job-limit", J, job(limits={"max_rays": 100}), 422, ["body", "limits", "max_rays"]),
     ("rays-over-farm-limit", J, job(spp=64, scene__camera__width=48, scene__camera__height=48,
                                     pilot={"spp": 64}), 422, "ray limit"),
