@@ -32,6 +32,8 @@ def read_local_file(path: Path, what: str) -> bytes | None:
         return None
     except OSError as exc:  # a name longer than the file system's limit, a path through a file
         raise CliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except ValueError:  # os.stat's "embedded null byte": a scene's mesh name "a\u0000.obj" (session 33)
+        raise CliError(f"cannot read {what} {str(path)!r}: a file name has no NUL character") from None
     if stat.S_ISDIR(st.st_mode):
         raise CliError(f"{what} {path} is a directory, not a file")
     if not stat.S_ISREG(st.st_mode):

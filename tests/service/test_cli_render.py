@@ -101,6 +101,9 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     long_name = tmp_path / ("a" * 300 + ".png")
     digits = tmp_path / "digits.json"
     digits.write_text('{"max_depth": ' + "9" * 5000 + "}")
+    nul = tmp_path / "nul.json"
+    nul.write_text(json.dumps({**example_doc("cornell", 3), "shapes": [
+        {"type": "mesh_file", "file": "a\u0000.obj", "material": "white"}]}))
     deep = tmp_path / "deep.json"
     deep.write_text('{"a":' * 100_000 + "0" + "}" * 100_000)
     for argv, message in (
@@ -114,6 +117,8 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
             ([str(digits), "--spp", "1", "-o", str(tmp_path / "x.png")],
              r".*digits.json: not valid JSON: a number has more than 4300 digits$"),
             ([str(deep), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*deep.json: not valid JSON: nested too deeply$"),
+            ([str(nul), "--spp", "1", "-o", str(tmp_path / "x.png")],
+             r"cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),  # a ValueError until session 33
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
              r"cannot write .*blocked: Cannot open image file .*image.exr"),
