@@ -173,6 +173,8 @@ def redis_server() -> str:
 def cmd_up(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise CliError("--workers must be at least 1")
+    if not 1 <= args.port <= 65535:  # before anything starts: `serve` refused it after Redis and the workers had
+        raise CliError(f"--port must be in [1, 65535], got {args.port}")
     exe = redis_server()
     workers = args.workers or os.cpu_count() or 1
     # SIGTERM (kill, a service manager, `timeout`) stops the farm as Ctrl-C does: without this

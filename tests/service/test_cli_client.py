@@ -174,6 +174,7 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
          f"cannot create folder {a_file}"),
         (["up", "--workers", "0"], "--workers must be at least 1"),
+        (["up", "--port", "70000"], "--port must be in [1, 65535], got 70000"),  # once Redis and a worker had started
         # ids and tokens that are not URL path or header text: tracebacks or misleading until session 33
         (["status", ".", "--server", farm_api, "--token", TOKEN], "'.' is not a job id"),
         (["status", "?", "--server", farm_api, "--token", TOKEN], "'?' is not a job id"),
