@@ -296,16 +296,19 @@ class _Converter:
             raise _Refused(node.props["max_depth"].where, f"max_depth {depth} must be -1 or in [1, {UNBOUNDED_DEPTH}]")
         return depth
 
-    def bsdf(self, node: Node | None) -> tuple[list[float], bool]:
-        """(albedo, two_sided) of a diffuse or twosided(diffuse) BSDF; None = Mitsuba's default."""
+    def bsdf(self, node: Node | None, outer: tuple[Node, ...] = ()) -> tuple[list[float], bool]:
+        """(albedo, two_sided) of a diffuse or twosided(diffuse) BSDF; None = Mitsuba's default.
+        outer: the twosided BSDFs `node` is inside."""
         if node is None:
             return [0.5, 0.5, 0.5], False
         if node.type == "twosided":
+            if any(n is node for n in outer):  # a ref to itself recursed to a RecursionError (a 500)
+                raise _Refused(node.where, f"the twosided BSDF {node.id!r} wraps itself (through <ref>)")
             self.only(node, {"bsdf"})
             inner = self.nested(node, "bsdf")
             if len(inner) != 1:
                 raise _Refused(node.where, "twosided must wrap exactly one BSDF (one for both sides)")
-            albedo, _ = self.bsdf(inner[0])
+            albedo, _ = self.bsdf(inner[0], outer + (node,))
             return albedo, True
         if node.type != "diffuse":
             raise _plugin_refused(node, "tolfarm renders diffuse BSDFs (optionally twosided)")

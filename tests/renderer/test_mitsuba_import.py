@@ -216,6 +216,8 @@ def test_native_scene_with_mesh_file():
     ('value="$resx"', 'value="' + "9" * 5000 + '"', "line 27", "(5000 digits) is outside"),
     ('<bsdf type="diffuse" id="red">', '<bsdf type="diffuse" id="white">', "line 41",
      "duplicate id 'white' (the first is at line 35)"),
+    ('<ref id="green"/>', '<ref id="loop"/></shape><bsdf type="twosided" id="loop"><ref id="loop"/></bsdf><shape type="cube">',
+     "line 82", "the twosided BSDF 'loop' wraps itself (through <ref>)"),  # a RecursionError until session 33
 ])
 def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
     text = cornell_xml()
