@@ -328,6 +328,18 @@ JOB_PATHS = [("GET", "{}"), ("DELETE", "{}"), ("POST", "{}/retry"), ("GET", "{}/
              ("GET", "{}/maps/samples.png"), ("GET", "{}/maps/r1.png")]
 
 
+def test_an_id_naming_another_key_of_a_job_is_404(c, scene_doc):
+    """A job's other keys are its id and a suffix (service.keys: `<id>:plan`, `<id>:tasks`, ...):
+    as an id such a name read that hash as the job's, 500s until session 33 (the retry and the
+    cancel ran their scripts on it)."""
+    jid = c.post(J, json=job()(scene_doc)).json()["id"]
+    for suffix in (":tasks", ":tries", ":results", ":plan", ":image"):
+        for method, template in JOB_PATHS:
+            resp = c.request(method, f"{J}/" + template.format(jid + suffix))
+            assert resp.status_code == 404 and f"no job {jid}{suffix}" in resp.json()["detail"], (suffix, template, resp.text)
+    assert c.get(f"{J}/{jid}").json()["state"] == "queued"
+
+
 @pytest.mark.parametrize("job_id", UNKNOWN_IDS)
 def test_unknown_ids_are_404(c, job_id):
     for method, template in JOB_PATHS:
