@@ -43,7 +43,7 @@ import numpy as np
 from renderer.geometry import check_renderable, shape_triangles
 from renderer.meshes import (MeshError, check_normals, inline_mesh_files, linear_part, mesh_shape,
                              parse_mesh_normals, transformed)
-from renderer.scene import Scene, SceneError, SceneLimits, load_scene, parse_json
+from renderer.scene import MAX_RADIANCE, Scene, SceneError, SceneLimits, load_scene, parse_json
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
 FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
@@ -142,7 +142,7 @@ class _Converter:
             raise _Refused(v.where, f"'{name}' must be an RGB value or one number, got {v.value!r}")
         rgb = [float(c) for c in rgb]
         if not all(math.isfinite(c) and c >= 0.0 and (upper is None or c <= upper) for c in rgb):
-            bound = f"[0, {upper}]" if upper is not None else ">= 0"
+            bound = f"in [0, {upper:g}]" if upper is not None else ">= 0"
             raise _Refused(v.where, f"'{name}' {rgb} must be finite and {bound}")
         return rgb
 
@@ -230,12 +230,17 @@ class _Converter:
             v = sensor.props.get("focal_length")
             text = str(v.value) if v is not None else "50mm"
             match = re.fullmatch(r"\s*([0-9.eE+-]+)\s*(mm)?\s*", text)
-            mm = float(match.group(1)) if match else -1.0
+            try:
+                mm = float(match.group(1)) if match else -1.0
+            except ValueError:  # '1.2.3' or 'e' fit the pattern: a ValueError, a 500 (session 33)
+                mm = -1.0
             if not (match and math.isfinite(mm) and mm > 0):
                 raise _Refused(v.where, f"focal_length {text!r} must be a length in mm like '50mm'")
             fov, axis_name = math.degrees(2.0 * math.atan(FILM_35MM_DIAGONAL / (2.0 * mm))), "diagonal"
             if not fov > 0.0:  # so long that the angle underflows
                 raise _Refused(v.where, f"focal_length {text!r} is too long: its field of view is 0 degrees")
+            if not fov < 180.0:  # so short that atan rounds to 90 degrees (refused as camera.vfov_deg)
+                raise _Refused(v.where, f"focal_length {text!r} is too short: its field of view is 180 degrees")
         aspect = width / height
         axis_name = {"smaller": "y" if aspect > 1 else "x", "larger": "x" if aspect > 1 else "y"}.get(
             axis_name, axis_name)
@@ -333,7 +338,7 @@ class _Converter:
             if two_sided:
                 raise _Refused(em.where, f"shape {name!r}: an area emitter on a twosided BSDF (tolfarm's "
                                          "two-sided surfaces emit on both sides, Mitsuba's area lights on one)")
-            mat["emission"] = self.color(em, "radiance")
+            mat["emission"] = self.color(em, "radiance", upper=MAX_RADIANCE)  # said at its line, not as materials.*
         if two_sided:
             mat["two_sided"] = True
         while key in self.materials and self.materials[key] != mat:
@@ -398,7 +403,7 @@ class _Converter:
         if len(emitters) > 1:
             raise _Refused(emitters[1].where, "more than one constant emitter")
         self.only(emitters[0], {"radiance"})
-        return {"type": "constant", "radiance": self.color(emitters[0], "radiance")}
+        return {"type": "constant", "radiance": self.color(emitters[0], "radiance", upper=MAX_RADIANCE)}
 
     # -- the scene -----------------------------------------------------------------------------
     def scene(self, root: Node) -> dict:

@@ -216,6 +216,12 @@ def test_native_scene_with_mesh_file():
     ('value="$resx"', 'value="' + "9" * 5000 + '"', "line 27", "(5000 digits) is outside"),
     ('<bsdf type="diffuse" id="red">', '<bsdf type="diffuse" id="white">', "line 41",
      "duplicate id 'white' (the first is at line 35)"),
+    ('<float name="fov" value="39.3077"/>', '<string name="focal_length" value="1.2.3mm"/>', "line 19",
+     "focal_length '1.2.3mm' must be a length in mm like '50mm'"),  # a ValueError until session 33
+    ('<float name="fov" value="39.3077"/>', '<string name="focal_length" value="1e-320mm"/>', "line 19",
+     "focal_length '1e-320mm' is too short: its field of view is 180 degrees"),  # was said as camera.vfov_deg
+    ('value="18.387, 13.9873, 6.75357"', 'value="1e300"', "line 53",
+     "'radiance' [1e+300, 1e+300, 1e+300] must be finite and in [0, 1e+15]"),  # was said as materials.*
     ('<ref id="green"/>', '<ref id="loop"/></shape><bsdf type="twosided" id="loop"><ref id="loop"/></bsdf><shape type="cube">',
      "line 82", "the twosided BSDF 'loop' wraps itself (through <ref>)"),  # a RecursionError until session 33
 ])
@@ -237,7 +243,7 @@ def test_dict_outside_the_subset_is_refused_naming_the_key_path():
     found = dict(info.value.problems)
     assert "the bsdf plugin 'plastic' is not supported" in found["red"]
     assert "the plugin 'mystery' is not supported (as 'rfilter'" in found["sensor.film.rfilter"]
-    assert "'radiance' [1.0, 2.0, -3.0] must be finite and >= 0" in found["large-box.emitter.radiance"]
+    assert "'radiance' [1.0, 2.0, -3.0] must be finite and in [0, 1e+15]" in found["large-box.emitter.radiance"]
 
 
 def test_dict_values_python_cannot_convert_or_hash_are_refused_naming_the_key_path():

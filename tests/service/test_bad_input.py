@@ -234,6 +234,8 @@ CASES = [
      ["body", "scene", "light", "emitter", "radiance"]),
     ("mitsuba-ref-id-list", S, mi(light__bsdf__id=["white"]), 422, ["body", "scene", "light", "bsdf"]),
     ("mitsuba-fov-axis-list", S, mi(sensor__fov_axis=[1, 2]), 422, ["body", "scene", "sensor", "fov_axis"]),
+    ("mitsuba-focal-length-1.2.3", S, mi(sensor__focal_length="1.2.3mm", sensor__fov=None), 422,
+     ["body", "scene", "sensor", "focal_length"]),  # float() raised ValueError
     ("mitsuba-bsdf-ref-cycle", S, mi(white={"type": "twosided", "bsdf": {"type": "ref", "id": "white"}}), 422,
      ["body", "scene", "white"]),  # a RecursionError
     # --- scenes a worker could not render: refused here, not dead-lettered by every worker ---
