@@ -38,7 +38,7 @@ def register(sub) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--spp", type=int, help="uniform path tracing with this many camera samples per pixel")
     what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
-    p.add_argument("--mode", choices=MODES, default="pixel_relative", help="tolerance mode (default pixel_relative)")
+    p.add_argument("--mode", choices=MODES, default=None, help="tolerance mode (default pixel_relative)")
     p.add_argument("--floor", type=float, default=None,
                    help="relative modes: the pixel value below which they stop being relative (default 0.1, "
                         "for values of order 1; a scene in physical units sets its own dark level)")
@@ -48,7 +48,7 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=None, help="default: every core this process may use")
     p.add_argument("--pilot-spp", type=int, default=None, help="pilot camera samples per pixel")
     p.add_argument("--max-depth", type=int, default=None, help="override the scene's max_depth")
-    p.add_argument("--max-rays", type=float, default=MAX_RAYS,
+    p.add_argument("--max-rays", type=float, default=None,
                    help=f"refuse a --tolerance plan predicting more rays (default {MAX_RAYS:.0e}, about a day on 2 cores)")
     p.add_argument("--no-nee", action="store_true",
                    help="pure path tracing: no next-event estimation (the paper's setting)")
@@ -122,12 +122,16 @@ def run(args) -> int:
         raise CliError(f"--threads must be >= 1, got {args.threads}")
     if not 0 <= args.seed < 2**63:
         raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
+    # --tolerance's flags given to a --spp render are refused, not ignored (--mode and --max-rays
+    # were, silently: a uniform render has no plan to cap; a bad-input sweep, session 33)
+    for flag, value in (("--pilot-spp", args.pilot_spp), ("--floor", args.floor), ("--mode", args.mode),
+                        ("--max-rays", args.max_rays)):
+        if value is not None and args.spp is not None:
+            raise CliError(f"{flag} is for --tolerance renders")
+    args.mode = args.mode or "pixel_relative"
+    args.max_rays = MAX_RAYS if args.max_rays is None else args.max_rays
     if not args.max_rays >= 1:  # NaN too
         raise CliError(f"--max-rays must be >= 1, got {args.max_rays}")
-    if args.pilot_spp is not None and args.spp is not None:
-        raise CliError("--pilot-spp is for --tolerance renders")
-    if args.floor is not None and args.spp is not None:
-        raise CliError("--floor is for --tolerance renders")
     if args.pilot_spp is not None and args.pilot_spp > MAX_PILOT_SPP:  # below 2: JobSettings says
         raise CliError(f"--pilot-spp must be at most {MAX_PILOT_SPP} (as a farm job's pilot.spp), got {args.pilot_spp}")
     job = _job_settings(args) if args.tolerance is not None else None

@@ -39,7 +39,7 @@ def register(sub) -> None:
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
     what.add_argument("--spp", type=int, help="uniform sampling, camera samples per pixel")
-    p.add_argument("--mode", choices=MODES, default="pixel_relative", help="tolerance mode (default pixel_relative)")
+    p.add_argument("--mode", choices=MODES, default=None, help="tolerance mode (default pixel_relative)")
     add_scene_arguments(p)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--priority", type=int, default=None, help="higher is taken first")
@@ -105,6 +105,8 @@ def cmd_submit(args) -> int:
         raise CliError(f"--spp must be >= 1, got {args.spp}")
     if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance > 0):
         raise CliError(f"--tolerance must be a finite number > 0, got {args.tolerance}")
+    if args.mode is not None and args.spp is not None:  # was ignored, silently (session 33)
+        raise CliError("--mode is for --tolerance jobs")
     if args.seed is not None and not 0 <= args.seed < 2**63:
         raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
     if not (math.isfinite(args.interval) and args.interval > 0):
@@ -118,7 +120,7 @@ def cmd_submit(args) -> int:
         print(f"warning: {w}")
     body = scene.upload()
     if args.tolerance is not None:
-        body["tolerance"] = {"mode": args.mode, "value": args.tolerance}
+        body["tolerance"] = {"mode": args.mode or "pixel_relative", "value": args.tolerance}
     else:
         body["spp"] = args.spp
     if args.seed is not None:

@@ -169,6 +169,7 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
          "parameter 'rexs' is not used by the scene (its parameters: "),
         (["submit", tmp_path / "flat.json", "--spp", "4", "--server", farm_api], "every triangle is degenerate"),
         (["submit", scene, "--tolerance", "nan", "--server", farm_api], "--tolerance must be a finite number > 0"),
+        (["submit", scene, "--spp", "4", "--mode", "image_relmse", "--server", farm_api], "--mode is for --tolerance jobs"),
         (["submit", scene, "--spp", "4", "--wait", "--interval", "-1", "--server", farm_api, "--token", TOKEN],
          "--interval must be a number of seconds > 0"),
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],

@@ -79,7 +79,10 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
                           (["--tolerance", "0.1", "--floor", "nan"], r"^--floor: floor must be in"),
                           (["--tolerance", "0.1", "--mode", "pixel_absolute", "--floor", "1"],
                            r"^--floor is for the relative modes"),
-                          (["--spp", "1", "--floor", "1"], r"^--floor is for --tolerance renders")):
+                          (["--spp", "1", "--floor", "1"], r"^--floor is for --tolerance renders"),
+                          # ignored silently until session 33
+                          (["--spp", "1", "--mode", "image_relmse"], r"^--mode is for --tolerance renders"),
+                          (["--spp", "1", "--max-rays", "1e6"], r"^--max-rays is for --tolerance renders")):
         out = tmp_path / "x.png" if "--spp" in args else tmp_path / "x"
         assert main(["render", str(scene), *args, "-o", str(out)]) == 2
         assert re.match("tolfarm render: error: " + message.lstrip("^"), capsys.readouterr().err), args
