@@ -74,16 +74,25 @@ def _jsonable_errors(errors) -> list[dict]:
     more there were (the same shape: a list of loc / msg / type)."""
     out = []
     if len(errors) > MAX_ERRORS:
-        more = len(errors) - MAX_ERRORS
-        return _jsonable_errors(errors[:MAX_ERRORS]) + [{
-            "loc": ["body"], "msg": f"{more} more error{'s' if more > 1 else ''} not listed "
-                                    f"(the first {MAX_ERRORS} are)", "type": "too_many_errors"}]
+        return _jsonable_errors(errors[:MAX_ERRORS]) + [_more(len(errors) - MAX_ERRORS)]
     for e in errors:
         msg = str(e.get("msg", ""))
         if isinstance(e.get("ctx"), dict) and e["ctx"].get("error") and e.get("type") == "json_invalid":
             msg = f"{msg}: {e['ctx']['error']}"  # say what is wrong with the JSON, not only where
         out.append({"loc": list(e.get("loc", ())), "msg": msg, "type": str(e.get("type", "value_error"))})
     return out
+
+
+def _more(more: int) -> dict:
+    return {"loc": ["body"], "msg": f"{more} more error{'s' if more > 1 else ''} not listed "
+                                    f"(the first {MAX_ERRORS} are)", "type": "too_many_errors"}
+
+
+def _capped(errors: list[dict]) -> list[dict]:
+    """An ApiError's own list (a scene's problems: renderer.scene.SceneError) capped as
+    _jsonable_errors caps pydantic's: 50 000 vertices of strings in an 0.9 MB scene were 150 000
+    errors, a 16 MB answer (a bad-input sweep, session 33)."""
+    return errors if len(errors) <= MAX_ERRORS else errors[:MAX_ERRORS] + [_more(len(errors) - MAX_ERRORS)]
 
 
 def _not_json(req: Request, errors) -> str | None:
@@ -102,7 +111,7 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_req: Request, exc: ApiError):
         if "errors" in exc.extra:
-            return JSONResponse({"detail": exc.extra["errors"]}, status_code=exc.status, headers=exc.headers)
+            return JSONResponse({"detail": _capped(exc.extra["errors"])}, status_code=exc.status, headers=exc.headers)
         return JSONResponse({"detail": exc.message, **exc.extra}, status_code=exc.status,
                             headers=exc.headers)
 

@@ -19,6 +19,7 @@ FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
 # the largest scene or mesh file read: 2.5x an OBJ of the farm's MAX_TRIANGLES (2M, ~400 MB as
 # text), so a device or a runaway file fails here, in one line, not in a MemoryError
 MAX_FILE_BYTES = 1 << 30
+MAX_PROBLEMS = 10  # of a scene's, said in its one line
 JSON_TYPES = {list: "an array", str: "a string", int: "a number", float: "a number", bool: "true or false",
               type(None): "null"}
 
@@ -111,9 +112,12 @@ def parse_defines(defines: list[str]) -> dict[str, str]:
 
 
 def scene_error(path: Path, exc, tail: str = "") -> CliError:
-    """A renderer.scene.SceneError about the scene file at path, as one CLI line: every problem
-    with where it is, then tail."""
-    return CliError(f"{path}: " + "; ".join(f"{w}: {m}" for w, m in exc.problems) + tail)
+    """A renderer.scene.SceneError about the scene file at path, as one CLI line: its first
+    MAX_PROBLEMS problems with where each is, how many more, then tail (60 000 bad vertices were
+    one line of 3.6 MB, session 33)."""
+    shown = "; ".join(f"{w}: {m}" for w, m in exc.problems[:MAX_PROBLEMS])
+    more = len(exc.problems) - MAX_PROBLEMS
+    return CliError(f"{path}: {shown}" + (f"; and {more} more" if more > 0 else "") + tail)
 
 
 def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None,

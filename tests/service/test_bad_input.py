@@ -416,6 +416,23 @@ def test_a_422_lists_at_most_max_errors_and_counts_the_rest(http):
     assert more == 20_000 - MAX_ERRORS  # every unknown key counted
 
 
+def test_a_scenes_422_lists_at_most_max_errors_too(http, scene_doc):
+    """A scene's own problems (renderer.scene.SceneError, not the body's pydantic errors) are
+    capped the same way: 20 000 vertices of strings were 60 000 errors, a 6 MB answer (the 64 MiB
+    body limit allows a GB one), until session 33."""
+    from service.errors import MAX_ERRORS
+
+    doc = apply(scene_doc, {"shapes": scene_doc["shapes"] + [
+        {"type": "mesh", "vertices": [["x", "y", "z"]] * 20_000, "faces": [[0, 1, 2]], "material": "white"}]})
+    for path, body in ((S, doc), (J, job()(doc))):
+        resp = http.post(path, json=body)
+        assert resp.status_code == 422 and len(resp.content) < 20_000, (path, len(resp.content))
+        detail = resp.json()["detail"]
+        assert len(detail) == MAX_ERRORS + 1 and detail[-1]["type"] == "too_many_errors"
+        assert detail[-1]["msg"].startswith(f"{60_000 - MAX_ERRORS} more errors not listed")
+        assert detail[0]["loc"][-5:] == ["shapes", "8", "vertices", "0", "0"], detail[0]
+
+
 def test_the_api_takes_what_the_cli_takes_at_the_edges():
     """A tolerance up to renderer.budget.MAX_TOLERANCE (the CLI's bound, README) and an spp below
     the default uniform pilot's 4 (the pilot pass is then all of it) are valid job specs."""

@@ -107,6 +107,9 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     nul = tmp_path / "nul.json"
     nul.write_text(json.dumps({**example_doc("cornell", 3), "shapes": [
         {"type": "mesh_file", "file": "a\u0000.obj", "material": "white"}]}))
+    many = tmp_path / "many.json"
+    many.write_text(json.dumps({**example_doc("cornell", 3), "shapes": [
+        {"type": "mesh", "vertices": [["x", "y", "z"]] * 20_000, "faces": [[0, 1, 2]], "material": "white"}]}))
     deep = tmp_path / "deep.json"
     deep.write_text('{"a":' * 100_000 + "0" + "}" * 100_000)
     for argv, message in (
@@ -120,6 +123,8 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
             ([str(digits), "--spp", "1", "-o", str(tmp_path / "x.png")],
              r".*digits.json: not valid JSON: a number has more than 4300 digits$"),
             ([str(deep), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*deep.json: not valid JSON: nested too deeply$"),
+            ([str(many), "--spp", "1", "-o", str(tmp_path / "x.png")],  # 60 000 problems: one line of 3.6 MB
+             r".*many.json: shapes.0.vertices.0.0: Input should be a valid number; .*; and 59990 more$"),
             ([str(nul), "--spp", "1", "-o", str(tmp_path / "x.png")],
              r"cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),  # a ValueError until session 33
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
