@@ -86,8 +86,9 @@ def parse_mesh_normals(data: bytes, filename: str,
         if parts and all("vertex_normals" in p._cache for p in parts) else None
     if len(faces) == 0:
         raise MeshError(f"mesh file {filename!r}: no triangles in it")
-    if len(faces) > max_triangles:
-        raise MeshError(f"mesh file {filename!r}: {len(faces)} triangles exceed the limit of {max_triangles}")
+    if len(faces) > max_triangles:  # max_triangles: what the scene's limit leaves (it said "the limit of -6")
+        raise MeshError(f"mesh file {filename!r}: {len(faces)} triangles exceed the {max(max_triangles, 0)} "
+                        "left of the scene's triangle limit")
     if not np.isfinite(vertices).all():
         raise MeshError(f"mesh file {filename!r}: a vertex is NaN or infinite")
     if faces.min() < 0 or faces.max() >= len(vertices):

@@ -272,6 +272,17 @@ def test_dict_values_python_cannot_convert_or_hash_are_refused_naming_the_key_pa
         assert info.value.problems == [(where, what)]
 
 
+def test_a_mesh_over_the_triangles_left_says_so():
+    """The mesh files' budget is what the shapes before them leave of the limit: the message said
+    "1 triangles exceed the limit of -6" (session 33)."""
+    from renderer.scene import SceneLimits
+
+    text = cornell_xml().replace("</scene>", '<shape type="obj"><string name="filename" value="q.obj"/></shape></scene>')
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_xml(text, {"q.obj": QUAD_OBJ}, limits=SceneLimits(max_triangles=30))
+    assert info.value.problems == [("line 108", "mesh file 'q.obj': 2 triangles exceed the 0 left of the scene's triangle limit")]
+
+
 def test_bad_xml_and_doctype_are_refused():
     with pytest.raises(SceneError, match="line 3: not well-formed XML"):
         from_mitsuba_xml('<scene version="3.0.0">\n<shape type="cube">\n</scene>')
