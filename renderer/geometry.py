@@ -142,11 +142,16 @@ def _triangles(scene: Scene, mat_index: dict[str, int]) -> tuple[np.ndarray, np.
     warnings: list[str] = []
     tri_parts, mat_parts = [], []
     for i, shape in enumerate(scene.shapes):
-        tris = shape_triangles(shape)
+        # a box from -1e308 to 1e308 overflows (inf - inf: NaN) and is refused just below: without
+        # errstate the CLI printed numpy's warnings, their source lines and "reaches nan" (session 33)
+        with np.errstate(over="ignore", invalid="ignore"):
+            tris = shape_triangles(shape)
         reach = float(np.abs(tris).max()) if tris.size else 0.0
         if not reach <= MAX_COORD:  # NaN too (a transform of huge coordinates overflows to inf)
-            raise SceneError([(f"shapes.{i}", f"{shape.type} reaches {reach:.3g} world units from the origin; "
-                               f"at most {MAX_COORD:.0e} is supported (float32 ray tracing): scale the scene down")])
+            far = f"reaches {reach:.3g} world units from the origin" if math.isfinite(reach) else \
+                "has coordinates beyond float64's range"
+            raise SceneError([(f"shapes.{i}", f"{shape.type} {far}; at most {MAX_COORD:.0e} is supported "
+                               "(float32 ray tracing): scale the scene down")])
         e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
         cross_len = np.linalg.norm(np.cross(e1, e2), axis=1)
         scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import warnings
 
 import numpy as np
 import pytest
@@ -237,6 +238,11 @@ def test_refuses_geometry_beyond_the_supported_scale_naming_the_shape():
     doc["shapes"].append(box)
     with pytest.raises(SceneError, match=r"shapes\.8: box reaches 1e\+200 world units"):
         compile_scene(load_scene(doc))
+    doc["shapes"][-1] = {**box, "transform": None, "min": [-1e308] * 3, "max": [1e308] * 3}
+    with warnings.catch_warnings():  # numpy's overflow warnings (and "reaches nan") until session 33
+        warnings.simplefilter("error")
+        with pytest.raises(SceneError, match=r"shapes\.8: box has coordinates beyond float64's range; at most 1e\+10"):
+            compile_scene(load_scene(doc))
 
 
 @pytest.mark.parametrize("scale", [1e-200, 1e-160, 1e160, 1e200])
