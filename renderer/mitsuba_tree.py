@@ -21,7 +21,7 @@ from xml.parsers import expat
 
 import numpy as np
 
-from renderer.scene import SceneError
+from renderer.scene import MAX_COORD, SceneError
 
 MAX_XML_DEPTH = 64  # elements (and a dict's objects); real scenes nest < 10 deep
 PLUGIN_TAGS = ("scene", "integrator", "sensor", "film", "rfilter", "sampler", "bsdf", "shape",
@@ -208,9 +208,16 @@ def _transform(elem: _Elem, values: dict) -> np.ndarray:
             vec = {k: _numbers(a[k], where, f"lookat {k}", (3,)) for k in ("origin", "target") if k in a}
             if len(vec) != 2:
                 raise _refuse(where, "lookat needs origin and target")
+            for k, v in vec.items():  # 1e308 overflowed the norms below: numpy's warnings, then "up is parallel"
+                if max(map(abs, v)) > MAX_COORD:
+                    raise _refuse(where, f"lookat {k} {a[k]!r} lies beyond {MAX_COORD:.0e} world units "
+                                         "(float32 ray tracing): scale the scene down")
             try:
                 up = _numbers(a["up"], where, "lookat up", (3,)) if "up" in a else \
                     default_up(vec["origin"], vec["target"])
+                size = max(map(abs, up))
+                if not 1e-150 < size < 1e150:  # a direction: of 1e308 its cross product overflowed (session 33)
+                    up = [c / size for c in up] if size > 0 else up
                 step = look_at(vec["origin"], vec["target"], up)
             except ValueError as exc:
                 raise _refuse(where, str(exc)) from None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -390,6 +391,23 @@ def test_a_lookat_without_up_takes_mitsubas_default_up():
     mitsuba_rect = np.array([[-0.69273305, -0.792733, 3.6701827], [-0.6999999, 1.2, 3.5],
                              [1.3, -0.8, 3.5], [1.2927331, 1.192733, 3.3298173]])
     np.testing.assert_allclose(triangles(scene.shapes[0]), mitsuba_rect[[[1, 2, 0], [1, 3, 2]]], atol=1e-6)
+
+
+def test_a_lookat_up_of_any_size_is_a_direction_and_a_far_origin_is_refused_at_its_line():
+    """Bad-input sweep, session 33: an up of 1e308 or 1e-320 overflowed or underflowed the cross
+    product (numpy warnings, then "up is parallel to the view direction"), and an origin at 1e308
+    was refused with that message too."""
+    text = cornell_xml()
+    base = compile_camera(from_mitsuba_xml(text).scene.camera)
+    for up in ("0, 1e308, 0", "0, 1e-320, 0"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            cam = compile_camera(from_mitsuba_xml(text.replace('up="0, 1, 0"', f'up="{up}"', 1)).scene.camera)
+        np.testing.assert_array_equal(cam.up, base.up)
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_xml(text.replace('origin="0, 0, 3.90"', 'origin="0, 0, 1e308"', 1))
+    assert info.value.problems == [("line 21", "lookat origin '0, 0, 1e308' lies beyond 1e+10 world units "
+                                                "(float32 ray tracing): scale the scene down")]
 
 
 def test_of_two_defaults_of_one_name_the_first_wins():
