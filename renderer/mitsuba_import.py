@@ -152,8 +152,10 @@ class _Converter:
         if v is None:
             return np.eye(4)
         m = np.asarray(v.value, dtype=np.float64) if v.kind == "transform" else None
-        if m is None or m.shape != (4, 4) or not np.isfinite(m).all():
+        if m is None or m.shape != (4, 4):
             raise _Refused(v.where, f"'{name}' must be a 4x4 transform")
+        if not np.isfinite(m).all():  # a <rotate x="1e300"> composes past float64 (said "must be a 4x4 transform")
+            raise _Refused(v.where, f"'{name}' overflows: its composed matrix has numbers beyond float64's range")
         if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
             raise _Refused(v.where, f"'{name}' is projective (last row {m[3].tolist()}): only affine transforms")
         # scaled first: a <scale value="1e300"/> overflowed det() and scale ** 3 (two numpy

@@ -185,6 +185,11 @@ def default_up(origin, target) -> np.ndarray:
 
 
 def _transform(elem: _Elem, values: dict) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused (matrix()), not warned
+        return _composed(elem, values)
+
+
+def _composed(elem: _Elem, values: dict) -> np.ndarray:
     m = np.eye(4)
     for op in elem.children:
         a, where = _subst(op, values), f"line {op.line}"

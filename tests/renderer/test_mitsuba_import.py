@@ -217,6 +217,8 @@ def test_native_scene_with_mesh_file():
     ('value="$resx"', 'value="' + "9" * 5000 + '"', "line 27", "(5000 digits) is outside"),
     ('<bsdf type="diffuse" id="red">', '<bsdf type="diffuse" id="white">', "line 41",
      "duplicate id 'white' (the first is at line 35)"),
+    ('<rotate x="1" angle="90"/>', '<rotate x="1e300" angle="90"/>', "line 46",
+     "'to_world' overflows: its composed matrix has numbers beyond float64's range"),  # was "must be a 4x4 transform"
     ('<float name="fov" value="39.3077"/>', '<string name="focal_length" value="1.2.3mm"/>', "line 19",
      "focal_length '1.2.3mm' must be a length in mm like '50mm'"),  # a ValueError until session 33
     ('<float name="fov" value="39.3077"/>', '<string name="focal_length" value="1e-320mm"/>', "line 19",
