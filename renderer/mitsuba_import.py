@@ -43,7 +43,7 @@ import numpy as np
 from renderer.geometry import check_renderable, shape_triangles
 from renderer.meshes import (MeshError, check_normals, inline_mesh_files, linear_part, mesh_shape,
                              parse_mesh_normals, transformed)
-from renderer.scene import Scene, SceneError, SceneLimits, load_scene
+from renderer.scene import MAX_RADIANCE, Scene, SceneError, SceneLimits, load_scene, parse_json
 from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 
 FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
@@ -142,7 +142,7 @@ class _Converter:
             raise _Refused(v.where, f"'{name}' must be an RGB value or one number, got {v.value!r}")
         rgb = [float(c) for c in rgb]
         if not all(math.isfinite(c) and c >= 0.0 and (upper is None or c <= upper) for c in rgb):
-            bound = f"[0, {upper}]" if upper is not None else ">= 0"
+            bound = f"in [0, {upper:g}]" if upper is not None else ">= 0"
             raise _Refused(v.where, f"'{name}' {rgb} must be finite and {bound}")
         return rgb
 
@@ -152,8 +152,10 @@ class _Converter:
         if v is None:
             return np.eye(4)
         m = np.asarray(v.value, dtype=np.float64) if v.kind == "transform" else None
-        if m is None or m.shape != (4, 4) or not np.isfinite(m).all():
+        if m is None or m.shape != (4, 4):
             raise _Refused(v.where, f"'{name}' must be a 4x4 transform")
+        if not np.isfinite(m).all():  # a <rotate x="1e300"> composes past float64 (said "must be a 4x4 transform")
+            raise _Refused(v.where, f"'{name}' overflows: its composed matrix has numbers beyond float64's range")
         if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
             raise _Refused(v.where, f"'{name}' is projective (last row {m[3].tolist()}): only affine transforms")
         # scaled first: a <scale value="1e300"/> overflowed det() and scale ** 3 (two numpy
@@ -225,17 +227,22 @@ class _Converter:
             if not 0.0 < fov < 180.0:
                 raise _Refused(sensor.props["fov"].where, f"fov {fov} must be in (0, 180) degrees")
             axis = sensor.props.get("fov_axis")
-            axis_name = axis.value if axis is not None else "x"
+            axis_name = str(axis.value) if axis is not None else "x"  # a dict's list: unhashable below
         else:
             v = sensor.props.get("focal_length")
             text = str(v.value) if v is not None else "50mm"
             match = re.fullmatch(r"\s*([0-9.eE+-]+)\s*(mm)?\s*", text)
-            mm = float(match.group(1)) if match else -1.0
+            try:
+                mm = float(match.group(1)) if match else -1.0
+            except ValueError:  # '1.2.3' or 'e' fit the pattern: a ValueError, a 500 (session 33)
+                mm = -1.0
             if not (match and math.isfinite(mm) and mm > 0):
                 raise _Refused(v.where, f"focal_length {text!r} must be a length in mm like '50mm'")
             fov, axis_name = math.degrees(2.0 * math.atan(FILM_35MM_DIAGONAL / (2.0 * mm))), "diagonal"
             if not fov > 0.0:  # so long that the angle underflows
                 raise _Refused(v.where, f"focal_length {text!r} is too long: its field of view is 0 degrees")
+            if not fov < 180.0:  # so short that atan rounds to 90 degrees (refused as camera.vfov_deg)
+                raise _Refused(v.where, f"focal_length {text!r} is too short: its field of view is 180 degrees")
         aspect = width / height
         axis_name = {"smaller": "y" if aspect > 1 else "x", "larger": "x" if aspect > 1 else "y"}.get(
             axis_name, axis_name)
@@ -296,16 +303,19 @@ class _Converter:
             raise _Refused(node.props["max_depth"].where, f"max_depth {depth} must be -1 or in [1, {UNBOUNDED_DEPTH}]")
         return depth
 
-    def bsdf(self, node: Node | None) -> tuple[list[float], bool]:
-        """(albedo, two_sided) of a diffuse or twosided(diffuse) BSDF; None = Mitsuba's default."""
+    def bsdf(self, node: Node | None, outer: tuple[Node, ...] = ()) -> tuple[list[float], bool]:
+        """(albedo, two_sided) of a diffuse or twosided(diffuse) BSDF; None = Mitsuba's default.
+        outer: the twosided BSDFs `node` is inside."""
         if node is None:
             return [0.5, 0.5, 0.5], False
         if node.type == "twosided":
+            if any(n is node for n in outer):  # a ref to itself recursed to a RecursionError (a 500)
+                raise _Refused(node.where, f"the twosided BSDF {node.id!r} wraps itself (through <ref>)")
             self.only(node, {"bsdf"})
             inner = self.nested(node, "bsdf")
             if len(inner) != 1:
                 raise _Refused(node.where, "twosided must wrap exactly one BSDF (one for both sides)")
-            albedo, _ = self.bsdf(inner[0])
+            albedo, _ = self.bsdf(inner[0], outer + (node,))
             return albedo, True
         if node.type != "diffuse":
             raise _plugin_refused(node, "tolfarm renders diffuse BSDFs (optionally twosided)")
@@ -330,7 +340,7 @@ class _Converter:
             if two_sided:
                 raise _Refused(em.where, f"shape {name!r}: an area emitter on a twosided BSDF (tolfarm's "
                                          "two-sided surfaces emit on both sides, Mitsuba's area lights on one)")
-            mat["emission"] = self.color(em, "radiance")
+            mat["emission"] = self.color(em, "radiance", upper=MAX_RADIANCE)  # said at its line, not as materials.*
         if two_sided:
             mat["two_sided"] = True
         while key in self.materials and self.materials[key] != mat:
@@ -395,7 +405,7 @@ class _Converter:
         if len(emitters) > 1:
             raise _Refused(emitters[1].where, "more than one constant emitter")
         self.only(emitters[0], {"radiance"})
-        return {"type": "constant", "radiance": self.color(emitters[0], "radiance")}
+        return {"type": "constant", "radiance": self.color(emitters[0], "radiance", upper=MAX_RADIANCE)}
 
     # -- the scene -----------------------------------------------------------------------------
     def scene(self, root: Node) -> dict:
@@ -404,6 +414,10 @@ class _Converter:
         problems: list[tuple[str, str]] = []
         for _, child in root.children:
             if child.id and child.type != "ref":
+                if child.id in self.ids:  # the later one silently replaced the first; Mitsuba refuses it too
+                    problems.append((child.where, f"duplicate id {child.id!r} (the first is at "
+                                                  f"{self.ids[child.id].where})"))
+                    continue
                 self.ids[child.id] = child
         by_kind: dict[str, list[Node]] = {}
         for _, child in root.children:
@@ -535,17 +549,9 @@ def _import(scene: Any, fmt: str, meshes: Mapping[str, bytes], params: Mapping[s
     if fmt != "tolfarm":
         raise SceneError([("(document)", f"unknown scene format {fmt!r}: one of {', '.join(FORMATS)}")])
     if isinstance(scene, (str, bytes)):
-        scene = load_scene_text(scene)
+        scene = parse_json(scene)
     used = [s.get("file") for s in scene.get("shapes", []) if isinstance(s, dict) and s.get("type") == "mesh_file"] \
         if isinstance(scene, dict) and isinstance(scene.get("shapes"), list) else []
     return Imported(load_scene(inline_mesh_files(scene, meshes, limits), limits),
                     mesh_files=tuple(dict.fromkeys(u for u in used if isinstance(u, str))))
 
-
-def load_scene_text(text: str | bytes) -> Any:
-    import json
-
-    try:
-        return json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError([("(document)", f"not valid JSON: {exc}")]) from None

@@ -21,11 +21,12 @@ from xml.parsers import expat
 
 import numpy as np
 
-from renderer.scene import SceneError
+from renderer.scene import MAX_COORD, SceneError
 
-MAX_XML_DEPTH = 64  # elements; real scenes nest < 10 deep
+MAX_XML_DEPTH = 64  # elements (and a dict's objects); real scenes nest < 10 deep
 PLUGIN_TAGS = ("scene", "integrator", "sensor", "film", "rfilter", "sampler", "bsdf", "shape",
                "emitter", "texture", "medium", "phase", "volume")
+INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
 PROPERTY_TAGS = ("float", "integer", "boolean", "string", "rgb", "spectrum", "point", "vector", "transform")
 
 # Plugin type -> kind, for the dict form (where no tag says it) and for messages.
@@ -70,6 +71,20 @@ class Node:
 
 def _refuse(where: str, msg: str) -> SceneError:
     return SceneError([(where, msg)])
+
+
+def _integer(n: int, where: str) -> Value:
+    """An integer property, within Mitsuba's int64: a larger one (a 400-digit width) overflowed
+    the importer's float() with a traceback, a 500 over the API (a bad-input sweep, session 33)."""
+    if not INT64_MIN <= n <= INT64_MAX:
+        raise _out_of_range(str(n), where)
+    return Value("integer", n, where)
+
+
+def _out_of_range(text: str, where: str) -> SceneError:
+    sign, digits = ("-" if text.startswith("-") else ""), text.strip().lstrip("+-")
+    return _refuse(where, f"integer {sign}{digits[:12]}... ({len(digits)} digits) is outside a Mitsuba "
+                          "integer's 64-bit range")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -170,6 +185,11 @@ def default_up(origin, target) -> np.ndarray:
 
 
 def _transform(elem: _Elem, values: dict) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused (matrix()), not warned
+        return _composed(elem, values)
+
+
+def _composed(elem: _Elem, values: dict) -> np.ndarray:
     m = np.eye(4)
     for op in elem.children:
         a, where = _subst(op, values), f"line {op.line}"
@@ -193,9 +213,16 @@ def _transform(elem: _Elem, values: dict) -> np.ndarray:
             vec = {k: _numbers(a[k], where, f"lookat {k}", (3,)) for k in ("origin", "target") if k in a}
             if len(vec) != 2:
                 raise _refuse(where, "lookat needs origin and target")
+            for k, v in vec.items():  # 1e308 overflowed the norms below: numpy's warnings, then "up is parallel"
+                if max(map(abs, v)) > MAX_COORD:
+                    raise _refuse(where, f"lookat {k} {a[k]!r} lies beyond {MAX_COORD:.0e} world units "
+                                         "(float32 ray tracing): scale the scene down")
             try:
                 up = _numbers(a["up"], where, "lookat up", (3,)) if "up" in a else \
                     default_up(vec["origin"], vec["target"])
+                size = max(map(abs, up))
+                if not 1e-150 < size < 1e150:  # a direction: of 1e308 its cross product overflowed (session 33)
+                    up = [c / size for c in up] if size > 0 else up
                 step = look_at(vec["origin"], vec["target"], up)
             except ValueError as exc:
                 raise _refuse(where, str(exc)) from None
@@ -234,9 +261,12 @@ def _property(elem: _Elem, a: dict, values: dict) -> Value:
         return Value("boolean", text.lower() == "true", where)
     if tag == "integer":
         try:
-            return Value("integer", int(text), where)
+            n = int(text)
         except ValueError:
+            if re.fullmatch(r"\s*[+-]?\d+\s*", text):  # over Python's 4300 digits: too long, not a non-integer
+                raise _out_of_range(text.strip(), where) from None
             raise _refuse(where, f"integer {text!r} is not an integer") from None
+        return _integer(n, where)
     if tag == "float":
         return Value("float", _numbers(text, where, "float", (1,))[0], where)
     return Value("string", text, where)
@@ -300,7 +330,7 @@ def _dict_value(v: Any, where: str) -> Value:
     if isinstance(v, bool):
         return Value("boolean", v, where)
     if isinstance(v, int):
-        return Value("integer", v, where)
+        return _integer(v, where)
     if isinstance(v, float):
         return Value("float", v, where)
     if isinstance(v, str):
@@ -310,6 +340,8 @@ def _dict_value(v: Any, where: str) -> Value:
             arr = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError):
             raise _refuse(where, "a list here must hold numbers") from None
+        except OverflowError:  # an int beyond float64, e.g. 10**400 in a to_world
+            raise _refuse(where, "a number in this list is beyond the float64 range") from None
         if arr.shape in ((4, 4), (16,), (3, 4)):
             m = np.eye(4)
             m[:arr.size // 4] = arr.reshape(-1, 4)
@@ -319,11 +351,13 @@ def _dict_value(v: Any, where: str) -> Value:
     raise _refuse(where, f"unsupported value {v!r}")
 
 
-def parse_dict(d: Any, where: str = "", top: bool = True) -> Node:
+def parse_dict(d: Any, where: str = "", top: bool = True, depth: int = 0) -> Node:
     """The plugin tree of a Mitsuba dict. At the top level a key is its object's id."""
     here = where or "(document)"
     if not isinstance(d, Mapping) or not isinstance(d.get("type"), str):
         raise _refuse(here, "a Mitsuba object is a dict with a 'type' string")
+    if depth >= MAX_XML_DEPTH:  # as the XML's: the tree is walked recursively (a RecursionError at ~1000)
+        raise _refuse(here, f"nested deeper than {MAX_XML_DEPTH} objects")
     node = Node(KINDS.get(d["type"]), d["type"], d.get("id") if isinstance(d.get("id"), str) else None, here)
     for key, v in d.items():
         if key in ("type", "id"):
@@ -338,9 +372,11 @@ def parse_dict(d: Any, where: str = "", top: bool = True) -> Node:
                 raise _refuse(path, f"{kind} value {v.get('value')!r} must be a number or an RGB triple")
             node.props[key] = Value("rgb" if value.kind == "array" else "spectrum", value.value, path)
         elif kind == "ref":
-            node.children.append((key, Node("ref", "ref", v.get("id"), path)))
+            if not isinstance(v.get("id"), str):  # a list as the id was looked up in a dict: TypeError
+                raise _refuse(path, f"a ref's 'id' must be a string, got {v.get('id')!r}")
+            node.children.append((key, Node("ref", "ref", v["id"], path)))
         elif isinstance(v, Mapping):
-            child = parse_dict(v, path, top=False)
+            child = parse_dict(v, path, top=False, depth=depth + 1)
             if top and child.id is None:
                 child.id = str(key)
             node.children.append((key, child))

@@ -7,7 +7,6 @@ other JSON is a tolfarm scene (its `mesh_file` shapes name OBJ/PLY files). `--fo
 from __future__ import annotations
 
 import base64
-import json
 import stat
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
 # the largest scene or mesh file read: 2.5x an OBJ of the farm's MAX_TRIANGLES (2M, ~400 MB as
 # text), so a device or a runaway file fails here, in one line, not in a MemoryError
 MAX_FILE_BYTES = 1 << 30
+MAX_PROBLEMS = 10  # of a scene's, said in its one line
 JSON_TYPES = {list: "an array", str: "a string", int: "a number", float: "a number", bool: "true or false",
               type(None): "null"}
 
@@ -33,6 +33,8 @@ def read_local_file(path: Path, what: str) -> bytes | None:
         return None
     except OSError as exc:  # a name longer than the file system's limit, a path through a file
         raise CliError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except ValueError:  # os.stat's "embedded null byte": a scene's mesh name "a\u0000.obj" (session 33)
+        raise CliError(f"cannot read {what} {str(path)!r}: a file name has no NUL character") from None
     if stat.S_ISDIR(st.st_mode):
         raise CliError(f"{what} {path} is a directory, not a file")
     if not stat.S_ISREG(st.st_mode):
@@ -110,9 +112,12 @@ def parse_defines(defines: list[str]) -> dict[str, str]:
 
 
 def scene_error(path: Path, exc, tail: str = "") -> CliError:
-    """A renderer.scene.SceneError about the scene file at path, as one CLI line: every problem
-    with where it is, then tail."""
-    return CliError(f"{path}: " + "; ".join(f"{w}: {m}" for w, m in exc.problems) + tail)
+    """A renderer.scene.SceneError about the scene file at path, as one CLI line: its first
+    MAX_PROBLEMS problems with where each is, how many more, then tail (60 000 bad vertices were
+    one line of 3.6 MB, session 33)."""
+    shown = "; ".join(f"{w}: {m}" for w, m in exc.problems[:MAX_PROBLEMS])
+    more = len(exc.problems) - MAX_PROBLEMS
+    return CliError(f"{path}: {shown}" + (f"; and {more} more" if more > 0 else "") + tail)
 
 
 def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None,
@@ -120,7 +125,7 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
     """Read, detect, import and validate a scene file; CliError in one line naming what is wrong.
     renderable: as renderer.mitsuba_import.import_scene (False where the scene is compiled next)."""
     from renderer.mitsuba_import import import_scene
-    from renderer.scene import SceneError
+    from renderer.scene import SceneError, parse_json
 
     raw = read_local_file(path, "scene file")
     if raw is None:
@@ -135,9 +140,9 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
             raise CliError(f"{path}: not UTF-8 text") from None
     else:
         try:
-            document = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CliError(f"{path}: not valid JSON: {exc}") from None
+            document = parse_json(raw)  # also a number of 5000 digits, nesting 100 000 deep
+        except SceneError as exc:
+            raise CliError(f"{path}: {exc.problems[0][1]}") from None
         if not isinstance(document, dict):
             raise CliError(f"{path}: a scene is a JSON object, not {JSON_TYPES.get(type(document), 'that')}")
         if fmt is None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -182,6 +183,12 @@ def test_native_scene_with_mesh_file():
     bad = {**doc, "shapes": doc["shapes"][:-1] + [{**doc["shapes"][-1], "transform": [[0] * 4] * 3}]}
     with pytest.raises(SceneError, match=r"shapes\.8\.transform: the transform is singular"):
         inline_mesh_files(bad, {"quad.obj": QUAD_OBJ})
+    lax = {**doc, "shapes": doc["shapes"][:-1] + [{**doc["shapes"][-1], "flip_normals": "no",
+                                                    "transform": [["0.1", 0, 0, 0], [0, 0.1, 0, 0], [0, 0, 0.1, True]]}]}
+    with pytest.raises(SceneError) as info:  # as the scene's own fields: strict since session 33
+        inline_mesh_files(lax, {"quad.obj": QUAD_OBJ})
+    assert [w for w, _ in info.value.problems] == ["shapes.8.transform.0.0", "shapes.8.transform.2.3",
+                                                  "shapes.8.flip_normals"], info.value.problems
 
 
 # -- refusals name the plugin and where it is ------------------------------------------------------
@@ -203,6 +210,23 @@ def test_native_scene_with_mesh_file():
     ('<default name="resx" value="256"/>', '<include filename="/etc/passwd"/>', "line 6",
      "<include> is not supported (the importer opens no file)"),
     ('<rotate x="1" angle="-90"/>', '<scale z="0"/>', "line 58", "singular"),
+    # found by a bad-input sweep (session 33): an OverflowError traceback, a misleading message,
+    # and a second definition of an id silently replacing the first (Mitsuba refuses it)
+    ('value="$resx"', 'value="' + "9" * 400 + '"', "line 27",
+     "integer 999999999999... (400 digits) is outside a Mitsuba integer's 64-bit range"),
+    ('value="$resx"', 'value="' + "9" * 5000 + '"', "line 27", "(5000 digits) is outside"),
+    ('<bsdf type="diffuse" id="red">', '<bsdf type="diffuse" id="white">', "line 41",
+     "duplicate id 'white' (the first is at line 35)"),
+    ('<rotate x="1" angle="90"/>', '<rotate x="1e300" angle="90"/>', "line 46",
+     "'to_world' overflows: its composed matrix has numbers beyond float64's range"),  # was "must be a 4x4 transform"
+    ('<float name="fov" value="39.3077"/>', '<string name="focal_length" value="1.2.3mm"/>', "line 19",
+     "focal_length '1.2.3mm' must be a length in mm like '50mm'"),  # a ValueError until session 33
+    ('<float name="fov" value="39.3077"/>', '<string name="focal_length" value="1e-320mm"/>', "line 19",
+     "focal_length '1e-320mm' is too short: its field of view is 180 degrees"),  # was said as camera.vfov_deg
+    ('value="18.387, 13.9873, 6.75357"', 'value="1e300"', "line 53",
+     "'radiance' [1e+300, 1e+300, 1e+300] must be finite and in [0, 1e+15]"),  # was said as materials.*
+    ('<ref id="green"/>', '<ref id="loop"/></shape><bsdf type="twosided" id="loop"><ref id="loop"/></bsdf><shape type="cube">',
+     "line 82", "the twosided BSDF 'loop' wraps itself (through <ref>)"),  # a RecursionError until session 33
 ])
 def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
     text = cornell_xml()
@@ -222,7 +246,44 @@ def test_dict_outside_the_subset_is_refused_naming_the_key_path():
     found = dict(info.value.problems)
     assert "the bsdf plugin 'plastic' is not supported" in found["red"]
     assert "the plugin 'mystery' is not supported (as 'rfilter'" in found["sensor.film.rfilter"]
-    assert "'radiance' [1.0, 2.0, -3.0] must be finite and >= 0" in found["large-box.emitter.radiance"]
+    assert "'radiance' [1.0, 2.0, -3.0] must be finite and in [0, 1e+15]" in found["large-box.emitter.radiance"]
+
+
+def test_dict_values_python_cannot_convert_or_hash_are_refused_naming_the_key_path():
+    """Each was a traceback (a 500 over the API) until session 33: integers beyond int64 (float()
+    overflowed), a list holding one, a list where a string or ref id goes (unhashable), and
+    nesting deep enough to exhaust the recursion of the tree's walk."""
+    nest = {"type": "diffuse"}
+    for _ in range(3000):
+        nest = {"type": "twosided", "bsdf": nest}
+    for change, where, what in (
+            (lambda d: d["sensor"].update(fov=10**400), "sensor.fov",
+             "integer 100000000000... (401 digits) is outside a Mitsuba integer's 64-bit range"),
+            (lambda d: d["sensor"]["film"].update(height=-(10**30)), "sensor.film.height",
+             "integer -100000000000... (31 digits) is outside a Mitsuba integer's 64-bit range"),
+            (lambda d: d["light"]["to_world"][0].__setitem__(0, 10**400), "light.to_world",
+             "a number in this list is beyond the float64 range"),
+            (lambda d: d["floor"].update(bsdf={"type": "ref", "id": ["white"]}), "floor.bsdf",
+             "a ref's 'id' must be a string, got ['white']"),
+            (lambda d: d["sensor"].update(fov_axis=[1, 2]), "sensor.fov_axis",
+             "fov_axis '[1.0, 2.0]' must be x, y, diagonal, smaller or larger"),
+            (lambda d: d.update(deep=nest), "deep" + ".bsdf" * 63, "nested deeper than 64 objects")):
+        d = cornell_dict()
+        change(d)
+        with pytest.raises(SceneError) as info:
+            from_mitsuba_dict(d)
+        assert info.value.problems == [(where, what)]
+
+
+def test_a_mesh_over_the_triangles_left_says_so():
+    """The mesh files' budget is what the shapes before them leave of the limit: the message said
+    "1 triangles exceed the limit of -6" (session 33)."""
+    from renderer.scene import SceneLimits
+
+    text = cornell_xml().replace("</scene>", '<shape type="obj"><string name="filename" value="q.obj"/></shape></scene>')
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_xml(text, {"q.obj": QUAD_OBJ}, limits=SceneLimits(max_triangles=30))
+    assert info.value.problems == [("line 108", "mesh file 'q.obj': 2 triangles exceed the 0 left of the scene's triangle limit")]
 
 
 def test_bad_xml_and_doctype_are_refused():
@@ -332,6 +393,23 @@ def test_a_lookat_without_up_takes_mitsubas_default_up():
     mitsuba_rect = np.array([[-0.69273305, -0.792733, 3.6701827], [-0.6999999, 1.2, 3.5],
                              [1.3, -0.8, 3.5], [1.2927331, 1.192733, 3.3298173]])
     np.testing.assert_allclose(triangles(scene.shapes[0]), mitsuba_rect[[[1, 2, 0], [1, 3, 2]]], atol=1e-6)
+
+
+def test_a_lookat_up_of_any_size_is_a_direction_and_a_far_origin_is_refused_at_its_line():
+    """Bad-input sweep, session 33: an up of 1e308 or 1e-320 overflowed or underflowed the cross
+    product (numpy warnings, then "up is parallel to the view direction"), and an origin at 1e308
+    was refused with that message too."""
+    text = cornell_xml()
+    base = compile_camera(from_mitsuba_xml(text).scene.camera)
+    for up in ("0, 1e308, 0", "0, 1e-320, 0"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            cam = compile_camera(from_mitsuba_xml(text.replace('up="0, 1, 0"', f'up="{up}"', 1)).scene.camera)
+        np.testing.assert_array_equal(cam.up, base.up)
+    with pytest.raises(SceneError) as info:
+        from_mitsuba_xml(text.replace('origin="0, 0, 3.90"', 'origin="0, 0, 1e308"', 1))
+    assert info.value.problems == [("line 21", "lookat origin '0, 0, 1e308' lies beyond 1e+10 world units "
+                                                "(float32 ray tracing): scale the scene down")]
 
 
 def test_of_two_defaults_of_one_name_the_first_wins():

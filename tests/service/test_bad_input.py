@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import pathlib
 import re
 
 import httpx
@@ -76,6 +77,15 @@ def raw(text: bytes):
     return lambda _scene: text
 
 
+MI_DICT = json.loads((pathlib.Path(__file__).parents[1] / "data" / "mitsuba_cornell.json").read_text())
+MI_DICT["sensor"]["film"].update(width=32, height=32)
+
+
+def mi(**changes):
+    """The Mitsuba Cornell box as a dict upload (POST /v1/scenes), then `changes` to the dict."""
+    return lambda _scene: {"format": "mitsuba_dict", "scene": apply(MI_DICT, changes)}
+
+
 NAN, INF = float("nan"), float("inf")
 FLAT = {"type": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [2, 0, 0]], "faces": [[0, 1, 2]], "material": "white"}
 J, S = "/v1/jobs", "/v1/scenes"
@@ -109,6 +119,9 @@ CASES = [
     ("scene-id-not-hex", J, lambda s: {"scene_id": "../../etc/passwd", "spp": 4}, 422, ["body", "scene_id"]),
     ("width-float", S, scene(camera__width=32.0), 422, ["body", "camera", "width"]),
     ("width-string", S, scene(camera__width="32"), 422, ["body", "camera", "width"]),
+    ("vfov-true", S, scene(camera__vfov_deg=True), 422, ["body", "camera", "vfov_deg"]),  # was 1 degree
+    ("vfov-string", S, scene(camera__vfov_deg="40"), 422, ["body", "camera", "vfov_deg"]),
+    ("two-sided-string", S, scene(materials__white__two_sided="no"), 422, ["body", "materials", "white", "two_sided"]),
     # --- unknown and missing fields ---
     ("unknown-top", J, job(bogus=1), 422, ["body", "bogus"]),
     ("unknown-in-tolerance", J, tol(tolerance__units="px"), 422, ["body", "tolerance", "units"]),
@@ -187,12 +200,19 @@ CASES = [
     ("tolerance-floor-absolute", J, tol(tolerance__mode="pixel_absolute", tolerance__floor=1.0), 422,
      "floor is for the relative modes"),
     ("tolerance-rate-1", J, tol(pilot={"rates": [1]}), 422, ["body"]),
+    # the pilot's paths multiply by its rates: a pilot of hours, or (1e30) a split count overflowed
+    ("tolerance-rates-1000-cubed", J, tol(pilot={"rates": [1000, 1000, 1000]}), 422,
+     "pilot_rates multiply to more than 65536 paths a camera sample"),
+    ("tolerance-rate-10-30", J, tol(pilot={"rates": [10**30]}), 422, "pilot_rates multiply to more than"),
+    ("tolerance-rate-10-400", J, tol(pilot={"rates": [10**400] * 16}), 422, "pilot_rates multiply to more than"),
     ("tolerance-task-rays-tiny", J, tol(task_rays=10), 422, ["body", "task_rays"]),
     # --- job numbers and per-job limits ---
     ("spp-zero", J, job(spp=0), 422, ["body", "spp"]),
     ("spp-below-pilot", J, job(spp=1), 422, ["body"]),
     ("spp-over-farm-limit", J, job(spp=2**20 + 1), 422, ["body", "spp"]),
     ("spp-over-job-limit", J, job(limits={"max_spp": 2}), 422, ["body"]),
+    ("pilot-over-job-spp-limit", J, tol(pilot={"spp": 64}, limits={"max_spp": 5}), 422,
+     "pilot.spp (64) exceeds limits.max_spp (5)"),  # rendered its pilot, then failed, until session 33
     ("rays-over-job-limit", J, job(limits={"max_rays": 100}), 422, ["body", "limits", "max_rays"]),
     ("rays-over-farm-limit", J, job(spp=64, scene__camera__width=48, scene__camera__height=48,
                                     pilot={"spp": 64}), 422, "ray limit"),
@@ -205,6 +225,19 @@ CASES = [
     ("pilot-spp-0", J, job(pilot={"spp": 0}), 422, ["body", "pilot", "spp"]),
     ("pilot-rates-uniform", J, job(pilot={"spp": 2, "rates": [3, 2]}), 422, ["body"]),
     ("max-rays-zero", J, job(limits={"max_rays": 0}), 422, ["body", "limits", "max_rays"]),
+    # --- Mitsuba dicts with values the importer's float()/hash() could not take (500s until session 33)
+    ("mitsuba-fov-int-10-400", S, mi(sensor__fov=10**400), 422, ["body", "scene", "sensor", "fov"]),
+    ("mitsuba-width-int-10-400", S, mi(sensor__film__width=10**400), 422, ["body", "scene", "sensor", "film", "width"]),
+    ("mitsuba-to-world-int-10-400", S, mi(sensor__to_world=[[10**400, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+     422, ["body", "scene", "sensor", "to_world"]),
+    ("mitsuba-radiance-int-10-400", S, mi(light__emitter__radiance__value=10**400), 422,
+     ["body", "scene", "light", "emitter", "radiance"]),
+    ("mitsuba-ref-id-list", S, mi(light__bsdf__id=["white"]), 422, ["body", "scene", "light", "bsdf"]),
+    ("mitsuba-fov-axis-list", S, mi(sensor__fov_axis=[1, 2]), 422, ["body", "scene", "sensor", "fov_axis"]),
+    ("mitsuba-focal-length-1.2.3", S, mi(sensor__focal_length="1.2.3mm", sensor__fov=None), 422,
+     ["body", "scene", "sensor", "focal_length"]),  # float() raised ValueError
+    ("mitsuba-bsdf-ref-cycle", S, mi(white={"type": "twosided", "bsdf": {"type": "ref", "id": "white"}}), 422,
+     ["body", "scene", "white"]),  # a RecursionError
     # --- scenes a worker could not render: refused here, not dead-lettered by every worker ---
     ("all-degenerate-scene", S, scene(shapes=[FLAT]), 422, ["body", "shapes"]),
     ("all-degenerate-job", J, job(scene__shapes=[FLAT]), 422, ["body", "scene", "shapes"]),
@@ -297,6 +330,18 @@ JOB_PATHS = [("GET", "{}"), ("DELETE", "{}"), ("POST", "{}/retry"), ("GET", "{}/
              ("GET", "{}/maps/samples.png"), ("GET", "{}/maps/r1.png")]
 
 
+def test_an_id_naming_another_key_of_a_job_is_404(c, scene_doc):
+    """A job's other keys are its id and a suffix (service.keys: `<id>:plan`, `<id>:tasks`, ...):
+    as an id such a name read that hash as the job's, 500s until session 33 (the retry and the
+    cancel ran their scripts on it)."""
+    jid = c.post(J, json=job()(scene_doc)).json()["id"]
+    for suffix in (":tasks", ":tries", ":results", ":plan", ":image"):
+        for method, template in JOB_PATHS:
+            resp = c.request(method, f"{J}/" + template.format(jid + suffix))
+            assert resp.status_code == 404 and f"no job {jid}{suffix}" in resp.json()["detail"], (suffix, template, resp.text)
+    assert c.get(f"{J}/{jid}").json()["state"] == "queued"
+
+
 @pytest.mark.parametrize("job_id", UNKNOWN_IDS)
 def test_unknown_ids_are_404(c, job_id):
     for method, template in JOB_PATHS:
@@ -311,7 +356,9 @@ def test_unknown_ids_are_404(c, job_id):
 QUEUED_CASES = [("GET", "image.png", 409), ("GET", "image.exr", 409), ("GET", "error.exr", 409),
                 ("GET", "summary.json", 409), ("GET", "maps/samples.png", 409),
                 ("GET", "maps/rays.png", 409), ("GET", "maps/r1.png", 409), ("GET", "maps/r0.png", 404),
-                ("GET", "maps/bogus.png", 404), ("POST", "retry", 409)]
+                ("GET", "maps/bogus.png", 404), ("POST", "retry", 409),
+                # not ASCII digits, or more than int() takes: 500s until session 33
+                ("GET", "maps/r\u00b2.png", 404), ("GET", "maps/r" + "9" * 5000 + ".png", 404)]
 
 
 def test_a_job_without_results_answers_409_with_its_state(c, scene_doc):
@@ -367,6 +414,23 @@ def test_a_422_lists_at_most_max_errors_and_counts_the_rest(http):
     assert detail[-1]["type"] == "too_many_errors" and detail[-1]["loc"] == ["body"]
     more = int(detail[-1]["msg"].split()[0])
     assert more == 20_000 - MAX_ERRORS  # every unknown key counted
+
+
+def test_a_scenes_422_lists_at_most_max_errors_too(http, scene_doc):
+    """A scene's own problems (renderer.scene.SceneError, not the body's pydantic errors) are
+    capped the same way: 20 000 vertices of strings were 60 000 errors, a 6 MB answer (the 64 MiB
+    body limit allows a GB one), until session 33."""
+    from service.errors import MAX_ERRORS
+
+    doc = apply(scene_doc, {"shapes": scene_doc["shapes"] + [
+        {"type": "mesh", "vertices": [["x", "y", "z"]] * 20_000, "faces": [[0, 1, 2]], "material": "white"}]})
+    for path, body in ((S, doc), (J, job()(doc))):
+        resp = http.post(path, json=body)
+        assert resp.status_code == 422 and len(resp.content) < 20_000, (path, len(resp.content))
+        detail = resp.json()["detail"]
+        assert len(detail) == MAX_ERRORS + 1 and detail[-1]["type"] == "too_many_errors"
+        assert detail[-1]["msg"].startswith(f"{60_000 - MAX_ERRORS} more errors not listed")
+        assert detail[0]["loc"][-5:] == ["shapes", "8", "vertices", "0", "0"], detail[0]
 
 
 def test_the_api_takes_what_the_cli_takes_at_the_edges():

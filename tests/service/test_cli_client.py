@@ -169,11 +169,20 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
          "parameter 'rexs' is not used by the scene (its parameters: "),
         (["submit", tmp_path / "flat.json", "--spp", "4", "--server", farm_api], "every triangle is degenerate"),
         (["submit", scene, "--tolerance", "nan", "--server", farm_api], "--tolerance must be a finite number > 0"),
+        (["submit", scene, "--spp", "4", "--mode", "image_relmse", "--server", farm_api], "--mode is for --tolerance jobs"),
         (["submit", scene, "--spp", "4", "--wait", "--interval", "-1", "--server", farm_api, "--token", TOKEN],
          "--interval must be a number of seconds > 0"),
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
          f"cannot create folder {a_file}"),
         (["up", "--workers", "0"], "--workers must be at least 1"),
+        (["up", "--port", "70000"], "--port must be in [1, 65535], got 70000"),  # once Redis and a worker had started
+        # ids and tokens that are not URL path or header text: tracebacks or misleading until session 33
+        (["status", ".", "--server", farm_api, "--token", TOKEN], "'.' is not a job id"),
+        (["status", "?", "--server", farm_api, "--token", TOKEN], "'?' is not a job id"),
+        (["cancel", "a\nb", "--server", farm_api, "--token", TOKEN], "'a\\nb' is not a job id"),
+        (["status", "f" * 32, "--server", farm_api, "--token", "\u00e9t\u00e9"],
+         "token: a token is printable ASCII without spaces"),
+        (["jobs", "--server", farm_api, "--token", "a\nb"], "token: a token is printable ASCII without spaces"),
     ]
     for argv, what in cases:
         code, _, stderr = tolfarm(capsys, *argv)

@@ -79,7 +79,10 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
                           (["--tolerance", "0.1", "--floor", "nan"], r"^--floor: floor must be in"),
                           (["--tolerance", "0.1", "--mode", "pixel_absolute", "--floor", "1"],
                            r"^--floor is for the relative modes"),
-                          (["--spp", "1", "--floor", "1"], r"^--floor is for --tolerance renders")):
+                          (["--spp", "1", "--floor", "1"], r"^--floor is for --tolerance renders"),
+                          # ignored silently until session 33
+                          (["--spp", "1", "--mode", "image_relmse"], r"^--mode is for --tolerance renders"),
+                          (["--spp", "1", "--max-rays", "1e6"], r"^--max-rays is for --tolerance renders")):
         out = tmp_path / "x.png" if "--spp" in args else tmp_path / "x"
         assert main(["render", str(scene), *args, "-o", str(out)]) == 2
         assert re.match("tolfarm render: error: " + message.lstrip("^"), capsys.readouterr().err), args
@@ -88,7 +91,7 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
 def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys):
     """Each a CliError (exit 2, one line naming what is wrong), never a traceback: counts past the
     renderer's caps (they overflowed numpy's int64), scene files that are not a JSON object or
-    not a regular file, a name longer than the file system takes, and an EXR the writer cannot
+    not a regular file or not parseable, a name longer than the file system takes, and an EXR the writer cannot
     open (OpenEXR raises RuntimeError, not OSError: found by a bad-input sweep, session 26)."""
     import re
 
@@ -99,6 +102,16 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     blocked = tmp_path / "blocked"
     (blocked / "image.exr").mkdir(parents=True)  # the tolerance render's image.exr cannot be opened
     long_name = tmp_path / ("a" * 300 + ".png")
+    digits = tmp_path / "digits.json"
+    digits.write_text('{"max_depth": ' + "9" * 5000 + "}")
+    nul = tmp_path / "nul.json"
+    nul.write_text(json.dumps({**example_doc("cornell", 3), "shapes": [
+        {"type": "mesh_file", "file": "a\u0000.obj", "material": "white"}]}))
+    many = tmp_path / "many.json"
+    many.write_text(json.dumps({**example_doc("cornell", 3), "shapes": [
+        {"type": "mesh", "vertices": [["x", "y", "z"]] * 20_000, "faces": [[0, 1, 2]], "material": "white"}]}))
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"a":' * 100_000 + "0" + "}" * 100_000)
     for argv, message in (
             ([str(scene), "--spp", "99999999999999999999", "-o", str(tmp_path / "x.png")],
              r"--spp must be in \[1, 1048576\]"),
@@ -106,6 +119,14 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
              r"--pilot-spp must be at most 4096"),
             ([str(text), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*text.json: a scene is a JSON object, not a string$"),
             (["/dev/zero", "--spp", "1", "-o", str(tmp_path / "x.png")], r"scene file /dev/zero is not a regular file$"),
+            # json.loads' ValueError and RecursionError (tracebacks until session 33)
+            ([str(digits), "--spp", "1", "-o", str(tmp_path / "x.png")],
+             r".*digits.json: not valid JSON: a number has more than 4300 digits$"),
+            ([str(deep), "--spp", "1", "-o", str(tmp_path / "x.png")], r".*deep.json: not valid JSON: nested too deeply$"),
+            ([str(many), "--spp", "1", "-o", str(tmp_path / "x.png")],  # 60 000 problems: one line of 3.6 MB
+             r".*many.json: shapes.0.vertices.0.0: Input should be a valid number; .*; and 59990 more$"),
+            ([str(nul), "--spp", "1", "-o", str(tmp_path / "x.png")],
+             r"cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),  # a ValueError until session 33
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
              r"cannot write .*blocked: Cannot open image file .*image.exr"),
