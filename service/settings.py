@@ -76,7 +76,12 @@ class Settings(BaseSettings):
     @field_validator("api_tokens")
     @classmethod
     def _check_tokens(cls, v: str) -> str:
-        for entry in filter(None, (e.strip() for e in v.split(","))):
+        entries = [e for e in (e.strip() for e in v.split(",")) if e]
+        # set but naming no token ("," or spaces) meant no auth at all, quietly: a typo's
+        # cost should be a refusal to start, not an open API (a bad-input sweep, session 33)
+        if v and not entries:
+            raise ValueError("is set but names no token: leave it unset (or empty) for no auth")
+        for entry in entries:
             token = entry.rpartition(":")[2]
             if len(token) < 16:
                 raise ValueError("every API token needs at least 16 characters")

@@ -157,6 +157,18 @@ def test_jobs_in_flight_limit_holds_under_concurrent_submissions(secured, scene_
     assert sum(1 for _ in r.scan_iter(keys.job_tasks("*"))) == len(owners)  # nor task specs
 
 
+def test_a_token_list_that_names_no_token_is_refused_not_read_as_no_auth():
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    for value in (",", " , ", "  "):
+        with pytest.raises(ValidationError, match="names no token"):
+            Settings(api_tokens=value)
+    assert Settings(api_tokens="").tokens() == {}
+    assert list(Settings(api_tokens=", 0123456789abcdef ,").tokens()) == ["0123456789abcdef"]  # stray commas: fine
+
+
 def test_bind_rule_without_tokens():
     assert "loopback only" in check_bind("127.0.0.1", False, False)
     assert "loopback only" in check_bind("::1", False, False)
