@@ -247,9 +247,11 @@ def _tolerance(args, compiled, trace, job) -> int:
             raise CliError(f"the plan predicts {plan.total_rays:.3g} rays, over --max-rays {args.max_rays:.3g}: "
                            "raise the tolerance or --max-rays")
         if plan.n_at_max and plan.predicted_error > args.tolerance:
-            print(f"note: {plan.n_at_max} pixels need more than the cap of {job.budget.n_max} camera samples: "
-                  f"the predicted {args.mode} is {plan.predicted_error:.3g}, not the {args.tolerance:.3g} asked for",
-                  file=sys.stderr)
+            # through the bar, which owns the terminal's line: a plain print was glued to it
+            # ("pilot: : 0.00ray [00:00, ?ray/s]note: ...")
+            tqdm.write(f"note: {plan.n_at_max} pixels need more than the cap of {job.budget.n_max} camera samples: "
+                       f"the predicted {args.mode} is {plan.predicted_error:.3g}, not the {args.tolerance:.3g} asked for",
+                       file=sys.stderr)
         progress.planned(plan)
         bar.set_postfix_str(f"predicted {args.mode} {sched.plan.predicted_error:.3g}")
         bar.refresh()

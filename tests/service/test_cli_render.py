@@ -65,6 +65,11 @@ def test_render_refuses_a_plan_over_max_rays_and_says_when_the_tolerance_is_out_
                  "-o", str(tmp_path / "b"), "--no-progress", "--pilot-spp", "4"]) == 0
     err = capsys.readouterr().err
     assert "note: 9 pixels need more than the cap of" in err and "not the 1e-09 asked for" in err
+    # with the progress bar on, the note is a line of its own, not glued to the bar's
+    assert main(["render", str(scene), "--tolerance", "1e-9", "--mode", "image_relmse", "--max-rays", "1e9",
+                 "-o", str(tmp_path / "c"), "--pilot-spp", "4"]) == 0
+    lines = re.split(r"[\r\n]", capsys.readouterr().err)
+    assert any(line.startswith("note: 9 pixels need more than the cap of") for line in lines)
 
 
 def test_render_flag_errors_name_the_flag(tmp_path, capsys):
