@@ -120,6 +120,17 @@ def scene_error(path: Path, exc, tail: str = "") -> CliError:
     return CliError(f"{path}: {shown}" + (f"; and {more} more" if more > 0 else "") + tail)
 
 
+def _xml_text(raw: bytes, path: Path) -> str:
+    """An XML file's text: UTF-16 where it starts with a UTF-16 byte-order mark (as an XML parser
+    reads it, and as the API takes the text; it was refused as not UTF-8), else UTF-8 (its BOM
+    dropped)."""
+    utf16 = raw[:2] in (b"\xff\xfe", b"\xfe\xff")
+    try:
+        return raw.decode("utf-16" if utf16 else "utf-8-sig")
+    except UnicodeDecodeError:
+        raise CliError(f"{path}: not {'UTF-16' if utf16 else 'UTF-8'} text") from None
+
+
 def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | None = None,
                     renderable: bool = True) -> SceneFile:
     """Read, detect, import and validate a scene file; CliError in one line naming what is wrong.
@@ -134,10 +145,7 @@ def read_scene_file(path: Path, fmt: str | None = None, defines: list[str] | Non
     if fmt is None and path.suffix.lower() == ".xml":
         fmt = "mitsuba_xml"
     if fmt == "mitsuba_xml":
-        try:
-            document = raw.decode("utf-8")
-        except UnicodeDecodeError:
-            raise CliError(f"{path}: not UTF-8 text") from None
+        document = _xml_text(raw, path)
     else:
         try:
             document = parse_json(raw)  # also a number of 5000 digits, nesting 100 000 deep

@@ -16,7 +16,7 @@ from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, r
 
 from renderer.meshes import inline_mesh_files
 from service import images
-from service.cli import main
+from service.cli import CliError, main
 
 DATA = Path(__file__).parents[1] / "data"
 ROOT = Path(__file__).parents[2]
@@ -288,3 +288,20 @@ def test_waiting_rides_out_an_api_outage_and_a_503_then_gives_up_in_bounded_time
         with pytest.raises(CliError, match="after retrying for 30 s"):
             c.poll("/v1/jobs/x", retry_s=30, sleep=sleep, clock=lambda: now[0])
     assert 20 <= now[0] <= 30
+
+
+def test_a_utf16_xml_scene_file_reads_as_its_utf8_twin(tmp_path):
+    """An XML scene saved as UTF-16 (with its byte-order mark, as editors write it) was refused by
+    the CLI as 'not UTF-8 text', while an XML parser, and the API given its text, take it."""
+    from service.client.scene_files import read_scene_file
+
+    text = (DATA / "mitsuba_cornell.xml").read_text()
+    utf8 = read_scene_file(DATA / "mitsuba_cornell.xml")
+    for name, data in (("utf16.xml", text.replace('encoding="utf-8"', 'encoding="utf-16"').encode("utf-16")),
+                       ("bom.xml", b"\xef\xbb\xbf" + text.encode())):
+        (tmp_path / name).write_bytes(data)
+        got = read_scene_file(tmp_path / name)
+        assert got.imported.scene == utf8.imported.scene, name
+    (tmp_path / "broken.xml").write_bytes(b"\xff\xfe" + b"\x00\xd8")  # a lone surrogate
+    with pytest.raises(CliError, match="broken.xml: not UTF-16 text"):
+        read_scene_file(tmp_path / "broken.xml")
