@@ -127,11 +127,17 @@ def _elements(text: str | bytes) -> _Elem:
     return root[0]
 
 
+# A number as Mitsuba's XML parser reads one (ASCII digits, an optional exponent): Python's float()
+# and int() also take "1_000" and other scripts' digits ("\u0663"), which Mitsuba refuses
+NUMBER = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
+INTEGER = re.compile(r"[+-]?[0-9]+")
+
+
 def _numbers(text: str, where: str, what: str, counts: tuple[int, ...]) -> list[float]:
-    try:
-        out = [float(x) for x in re.split(r"[,\s]+", text.strip()) if x]
-    except ValueError:
-        raise _refuse(where, f"{what} {text!r} is not a list of numbers") from None
+    tokens = [x for x in re.split(r"[,\s]+", text.strip()) if x]
+    if not all(NUMBER.fullmatch(x) for x in tokens):
+        raise _refuse(where, f"{what} {text!r} is not a list of numbers")
+    out = [float(x) for x in tokens]
     if len(out) not in counts or not all(math.isfinite(x) for x in out):
         raise _refuse(where, f"{what} {text!r} must be {' or '.join(map(str, counts))} finite numbers")
     return out
@@ -260,12 +266,12 @@ def _property(elem: _Elem, a: dict, values: dict) -> Value:
             raise _refuse(where, f"boolean {text!r} must be true or false")
         return Value("boolean", text.lower() == "true", where)
     if tag == "integer":
+        if not INTEGER.fullmatch(text.strip()):
+            raise _refuse(where, f"integer {text!r} is not an integer")
         try:
             n = int(text)
-        except ValueError:
-            if re.fullmatch(r"\s*[+-]?\d+\s*", text):  # over Python's 4300 digits: too long, not a non-integer
-                raise _out_of_range(text.strip(), where) from None
-            raise _refuse(where, f"integer {text!r} is not an integer") from None
+        except ValueError:  # over Python's 4300 digits: too long, not a non-integer
+            raise _out_of_range(text.strip(), where) from None
         return _integer(n, where)
     if tag == "float":
         return Value("float", _numbers(text, where, "float", (1,))[0], where)

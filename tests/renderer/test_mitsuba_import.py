@@ -227,6 +227,10 @@ def test_native_scene_with_mesh_file():
      "'radiance' [1e+300, 1e+300, 1e+300] must be finite and in [0, 1e+15]"),  # was said as materials.*
     ('<ref id="green"/>', '<ref id="loop"/></shape><bsdf type="twosided" id="loop"><ref id="loop"/></bsdf><shape type="cube">',
      "line 82", "the twosided BSDF 'loop' wraps itself (through <ref>)"),  # a RecursionError until session 33
+    # numbers as Mitsuba reads them: Python's float() and int() took these, Mitsuba refuses them
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="3_9.3"/>', "line 19", "is not a list of numbers"),
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="\u0663\u0669"/>', "line 19", "is not a list of numbers"),
+    ('value="$resx"', 'value="2_56"', "line 27", "integer '2_56' is not an integer"),
 ])
 def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
     text = cornell_xml()
