@@ -65,6 +65,42 @@ def ratio_into(num, den, out):
 
 
 @njit(cache=True, nogil=True)
+def shrink_image_into(num, den, table_num, table_den, k, img, k_img, lent_w, up, k_pix, lent_p, out, prior):
+    """shrink_into for every pixel of the image in row-major order (its `in_order` case), the same
+    operations on each pixel in the same order, so the same bits
+    (tests/renderer/test_pilot.py::test_shrink_kernel_is_the_numpy_formula_bit_for_bit).
+
+    Row by row in two passes: the window sums and the prior's numerator and denominator into a
+    row's buffers, then the two divisions over the row. The one-pass loop's divisions waited on
+    its clipped table reads; split so, the scheduling stage's ~15 calls on the sparse round's
+    4096 cells take ~13 us each instead of ~25 (a micro-benchmark, /tmp, medians of 2000)."""
+    H, W = table_num.shape[0] - 1, table_num.shape[1] - 1
+    h = k // 2
+    per_w, per_p = lent_w.shape[0] > 1, lent_p.shape[0] > 1
+    lw, u, kk = lent_w[0], up[0], k_pix + lent_p[0]
+    top, bottom = np.empty(W), np.empty(W)  # a row's prior numerator and denominator
+    for y in range(H):
+        y0, y1 = min(max(y - h, 0), H), min(max(y + h + 1, 0), H)
+        n1, n0, d1, d0 = table_num[y1], table_num[y0], table_den[y1], table_den[y0]
+        row = y * W
+        for x in range(W):
+            x0, x1 = min(max(x - h, 0), W), min(max(x + h + 1, 0), W)
+            if per_w:
+                lw, u = lent_w[row + x], up[row + x]
+            top[x] = (n1[x1] - n0[x1] - n1[x0] + n0[x0]) + k_img * img + lw * u
+            bottom[x] = (d1[x1] - d0[x1] - d1[x0] + d0[x0]) + k_img + lw
+        for x in range(W):
+            q = row + x
+            d = bottom[x]
+            pr = top[x] / d if d > 0.0 else 0.0
+            prior[q] = pr
+            if per_p:
+                kk = k_pix + lent_p[q]
+            d = den[q] + kk
+            out[q] = (num[q] + kk * pr) / d if d > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
 def shrink_into(num, den, table_num, table_den, ys, xs, in_order, k, img, k_img, lent_w, up, k_pix, lent_p,
                 out, prior):
     """renderer.pooling.Shrinker's last steps in one pass, the same operations in the same order:
@@ -73,21 +109,17 @@ def shrink_into(num, den, table_num, table_den, ys, xs, in_order, k, img, k_img,
         out   = ratio(num + (k_pix + lent_p) prior, den + (k_pix + lent_p))
 
     num_w, den_w the k x k window sums from the tables (box_sums at (ys, xs), or box_sums_image
-    where in_order); num, den, out, prior (n,) float64; lent_w, up, lent_p (n,) or (1,) (one value
-    for every pixel: 0.0 where nothing is borrowed); img, k_img, k_pix scalars."""
+    where in_order: shrink_image_into); num, den, out, prior (n,) float64; lent_w, up, lent_p (n,)
+    or (1,) (one value for every pixel: 0.0 where nothing is borrowed); img, k_img, k_pix scalars."""
+    if in_order:
+        shrink_image_into(num, den, table_num, table_den, k, img, k_img, lent_w, up, k_pix, lent_p, out, prior)
+        return
     H, W = table_num.shape[0] - 1, table_num.shape[1] - 1
     h = k // 2
     n = num.shape[0]
     per_w, per_p = lent_w.shape[0] > 1, lent_p.shape[0] > 1
-    cy, cx = 0, 0  # (y, x) of row q in image order, stepped: a division per row cost ~half the pass
     for q in range(n):
-        if in_order:
-            y, x = cy, cx
-            cx += 1
-            if cx == W:
-                cx, cy = 0, cy + 1
-        else:
-            y, x = ys[q], xs[q]
+        y, x = ys[q], xs[q]
         y0, y1 = min(max(y - h, 0), H), min(max(y + h + 1, 0), H)
         x0, x1 = min(max(x - h, 0), W), min(max(x + h + 1, 0), W)
         num_w = table_num[y1, x1] - table_num[y0, x1] - table_num[y1, x0] + table_num[y0, x0]

@@ -293,8 +293,8 @@ def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
     """Shrinker's last steps run in one kernel (pooling_kernels.shrink_into); they are the
     module's formula, prior = (num_w + k_img img + lent_w up) / (den_w + k_img + lent_w) and
     (num + k prior) / (den + k), k = k_pix + lent_p, 0 where a denominator is not positive, the
-    same bytes as those numpy passes: on the whole image in order and on a scrambled subset,
-    with something borrowed (per-pixel lent_w, up, lent_p) and with nothing."""
+    same bytes as those numpy passes: on the whole image in order (shrink_image_into) and on a
+    scrambled subset, with something borrowed (per-pixel lent_w, up, lent_p) and with nothing."""
     from renderer.pooling import BoxSums, ratio
     from renderer.pooling_kernels import shrink_into
 
@@ -306,7 +306,7 @@ def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
         num = rng.random(n) * (rng.random(n) < 0.7)
         den = rng.random(n) * 3.0 * (rng.random(n) < 0.8)
         tables = (box.table(num), box.table(den))
-        for k in (1, 3, 5):
+        for k in (1, 3, 5, 19):  # (19: wider than the image)
             num_w, den_w = box.at(tables[0], k), box.at(tables[1], k)
             for borrowed in (False, True):
                 lent_w, up, lent_p = ((rng.random(n), rng.random(n), rng.random(n)) if borrowed
