@@ -292,6 +292,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     count = samples.count.astype(np.float64)
     hits = kish_hits(samples)
     shrink = Shrinker(pixels, width, height, count, hits, settings)
+    dof_cam = np.maximum(count - 1.0, 0.0)  # what S_0's M2 is over
 
     # the pooled ratios are independent: they run on every core (renderer.workpool), each
     # the same bytes on whichever thread; named pieces, gathered below
@@ -304,29 +305,32 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         """The camera level's pooled pieces, every window holding the cells `keep` (n,) bool alone
         (None: all of them): V_0's S_0, and I, I_near and local_second."""
         w = (lambda a: a) if keep is None else (lambda a: np.where(keep, a, 0.0))  # noqa: E731
+        # (one object each where several calls pass it: Shrinker.share)
+        cam, value, m2, spread = w(count), w(samples.mean * count), w(samples.m2), w(dof_cam)
+        shrink.share(cam, value, m2, spread)
         # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
         # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and
         # not the image, whose mean the few brightest edges dominate (it would lift every V_0)
-        s0 = lambda: shrink(w(samples.m2), w(np.maximum(count - 1.0, 0.0)), settings.camera_prior_samples,  # noqa: E731
+        s0 = lambda: shrink(m2, spread, settings.camera_prior_samples,  # noqa: E731
                             window=cw, image_samples=0.0)[0]
         return s0, {
-            "I": lambda: shrink(w(samples.mean * count), w(count))[0],
+            "I": lambda: shrink(value, cam)[0],
             # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
             # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
-            "I_near": lambda: shrink(w(samples.mean * count), w(count), window=cw, image_samples=0.0)[1],
+            "I_near": lambda: shrink(value, cam, window=cw, image_samples=0.0)[1],
             # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
             # shrunk prior let a dark border strip borrow the lit walls' second moment, and its
             # 1/(I^2 + eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2,
             # 6-sample pilot: 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in
             # the session-3 note)
-            "local_second": lambda: shrink(w(samples.m2 + count * samples.mean ** 2), w(count), window=cw,
+            "local_second": lambda: shrink(w(samples.m2 + count * samples.mean ** 2), cam, window=cw,
                                            image_samples=0.0)[1],
         }
 
     s0, camera = camera_level(None)
     v0_pieces = {
         "S0": s0,
-        "S0_rare": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
+        "S0_rare": lambda: shrink(samples.m2, dof_cam, settings.camera_prior_samples,
                                   window=cw, image_samples=0.0, rare=True)[0],
         # V_0's own S_1 (below): locally pooled, without borrowed hits
         "S1_own": lambda: shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))[0],
@@ -335,7 +339,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         # (pooled by class, V_0 needs these only where a class window holds no variance: below)
         **({} if by_class else v0_pieces),
         **camera,
-        "t0": lambda: shrink(pilot.rays[:, 0], count)[0],
+        "t0": lambda: shrink(pilot.rays[:, 0], count)[0],  # (count: camera_level(None)'s shared cam)
     }
     # A pixel beside an emitter's outline borrows the outline pixels' V_0 (the light's c (1 - c)
     # E^2) through its 3 x 3 prior, and their brightness through I's: the pooling's guard against
@@ -352,13 +356,15 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         pieces.update({k + "_quiet": f for k, f in camera_quiet.items()})
         if not by_class:
             pieces["S0_quiet"] = s0_quiet
+    n_ints = [pilot.n_int[:, i].astype(np.float64) for i in range(1, L + 1)]
+    shrink.share(*n_ints)
     for i in range(1, L + 1):
-        n_int = pilot.n_int[:, i].astype(np.float64)
+        n_int = n_ints[i - 1]
         pieces[("S", i)] = lambda i=i, n_int=n_int: shrink(pilot.s2_sum[:, i], n_int, rare=True)[0]
         pieces[("E", i)] = lambda i=i, n_int=n_int: shrink(pilot.h_sum[:, i], n_int, rare=True)[0]
         pieces[("p", i)] = lambda i=i, n_int=n_int: shrink(n_int, pilot.n_par[:, i])[0]
         pieces[("t", i)] = lambda i=i, n_int=n_int: shrink(pilot.rays[:, i], n_int * m[:, i - 1])[0]
-    n_first = pilot.n_int[:, 1].astype(np.float64) if L else None
+    n_first = n_ints[0] if L else None
     for k in range(2, K_MODEL + 1) if L else ():
         # D(k): the covariance of two of k stratified children, from the pilot's independent
         # sibling pairs (renderer.tree_kernels.strata_pairs), pooled as S_1 is but without

@@ -176,6 +176,33 @@ class Shrinker:
         self.cam_img = float(np.sum(cam))
         self.own_hits = np.asarray(hits, np.float64)
         self.chain = HitPrior(self.box, self.own_hits, settings.prior_hits)
+        # id -> (the array, its operand or None until made): the operands of several calls (share)
+        self._shared: dict[int, tuple[np.ndarray, tuple | None]] = {}
+        self._lock = threading.Lock()
+
+    def share(self, *arrays: np.ndarray) -> None:
+        """Mark arrays that several calls pass (as the same objects, unchanged meanwhile): their
+        float64 values, image-wide sum and summed-area table are made once and kept while this
+        Shrinker lives. level_stats passes the camera count to four calls and each level's
+        intersection count to three or more: on the sparse round's 4096 cells each operand made
+        again cost ~8 us of a ~40 us call."""
+        for a in arrays:
+            self._shared.setdefault(id(a), (a, None))
+
+    def _operand(self, x) -> tuple[np.ndarray, np.floating, np.ndarray]:
+        """(values as contiguous float64, their sum, their summed-area table) of a call's num or den."""
+        hit = self._shared.get(id(x))
+        if hit is None or hit[0] is not x:
+            return self._make(x)
+        with self._lock:  # (calls run on several threads: renderer.pilot)
+            hit = self._shared[id(x)]
+            if hit[1] is None:
+                hit = self._shared[id(x)] = (x, self._make(x))
+        return hit[1]
+
+    def _make(self, x) -> tuple[np.ndarray, np.floating, np.ndarray]:
+        a = np.asarray(x, np.float64)
+        return np.ascontiguousarray(a), a.sum(), self.box.table(a)
 
     def __call__(self, num, den, strength=None, window=None, image_samples=None, rare=False):
         """(shrunk ratio, prior), both (n,): num/den pooled over a window x window neighbourhood
@@ -183,14 +210,14 @@ class Shrinker:
         camera samples' worth (default settings.image_samples), and the pixel's own ratio shrunk
         toward that with `strength` (default settings.prior_samples) camera samples' worth; with
         rare=True both also borrow the hits they lack (class docstring)."""
-        num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+        (num, num_total, num_table), (den, den_total, den_table) = self._operand(num), self._operand(den)
         s = self.settings
         strength = s.prior_samples if strength is None else strength
         window = s.window if window is None else window
         image_samples = s.image_samples if image_samples is None else image_samples
-        totals = (num.sum(), den.sum())
+        totals = (num_total, den_total)
         img = ratio(*totals)
-        tables = (self.box.table(num), self.box.table(den))
+        tables = (num_table, den_table)
         # pseudo-counts: a number of camera samples' worth of this quantity's denominator
         per_sample = ratio(totals[1], self.cam_img)
         k_img, k_pix = image_samples * per_sample, strength * per_sample
@@ -210,7 +237,7 @@ class Shrinker:
                 den_w = self.box.at(tables[1], window)
                 lent_p = missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
         out, prior = np.empty(num.shape[0]), np.empty(num.shape[0])
-        shrink_into(np.ascontiguousarray(num), np.ascontiguousarray(den), tables[0], tables[1], self.box.y,
+        shrink_into(num, den, tables[0], tables[1], self.box.y,
                     self.box.x, self.box.in_order, int(window), float(img), float(k_img), lent_w, up,
                     float(k_pix), lent_p, out, prior)
         return out, prior
