@@ -40,7 +40,7 @@ import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
 from renderer.pooling import Shrinker, kish_hits
-from renderer.pooling_kernels import class_window_sums
+from renderer.pooling_kernels import class_window_sums, dense_ids
 from renderer.strata import K_MODEL
 from renderer.variance import running_product
 from renderer.workpool import run_all, threads_for
@@ -246,12 +246,16 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
     V_0 there)."""
     classes = np.asarray(classes, np.int64)
     half = np.where(classes < 0, settings.class_edge_window // 2, settings.class_window // 2).astype(np.int64)
-    ids, dense = np.unique(classes, return_inverse=True)
+    dense = np.empty(classes.shape[0], np.int64)
+    n_ids = dense_ids(classes, 4 * classes.shape[0], dense)  # (the classes' ids are small: corner_classes)
+    if n_ids < 0:
+        ids, dense = np.unique(classes, return_inverse=True)
+        n_ids = ids.size
     count = samples.count.astype(np.float64)
     values = np.stack([samples.m2, np.maximum(count - 1.0, 0.0), pilot.s2_sum[:, 1],
                        pilot.n_int[:, 1].astype(np.float64)], axis=1)
     out = np.empty_like(values)
-    class_window_sums(np.ascontiguousarray(values), np.ascontiguousarray(dense.reshape(-1), np.int64), int(ids.size),
+    class_window_sums(np.ascontiguousarray(values), np.ascontiguousarray(dense.reshape(-1), np.int64), int(n_ids),
                       half, int(width), int(height), out)
     with np.errstate(divide="ignore", invalid="ignore"):
         S0 = np.where(out[:, 1] > 0, out[:, 0] / out[:, 1], np.nan)

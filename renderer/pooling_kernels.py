@@ -1,5 +1,5 @@
 """Numba kernels of the window pooling (renderer.pooling): summed-area table and box sums, and
-the window sums within a class of cells (renderer.pilot.class_pooled_v0).
+the window sums within a class of cells and the classes' dense ids (renderer.pilot.class_pooled_v0).
 
 The same additions in the same order as the numpy passes they replace (cumsum down the columns,
 then along the rows; corners combined as ((A - B) - C) + D), so the sums are bit for bit those
@@ -132,6 +132,44 @@ def shrink_into(num, den, table_num, table_den, ys, xs, in_order, k, img, k_img,
         kk = k_pix + (lent_p[q] if per_p else lent_p[0])
         d = den[q] + kk
         out[q] = (num[q] + kk * pr) / d if d > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def dense_ids(values, max_span, out):
+    """np.unique(values, return_inverse=True)'s inverse into out ((n,) int64, each value's rank
+    among the distinct values) and the number of distinct values, from a table over the values'
+    range instead of a sort (np.unique: ~70 us of the sparse round's ~4 ms schedule at 4096
+    cells; this ~5); -1, out untouched, where that range (the smallest value apart: any number of
+    cells of it, renderer.pilot.PLAIN_CLASS being the int64 minimum) spans more than max_span."""
+    n = values.shape[0]
+    if n == 0:
+        return 0
+    least = values[0]
+    for q in range(n):
+        least = min(least, values[q])
+    lo, hi = 0, -1  # the range of the values above the least
+    for q in range(n):
+        v = values[q]
+        if v != least:
+            if hi < lo:
+                lo, hi = v, v
+            else:
+                lo, hi = min(lo, v), max(hi, v)
+    if hi >= lo and (lo < 0 and hi > lo + max_span or lo >= 0 and hi - lo > max_span):
+        return -1
+    span = hi - lo + 1 if hi >= lo else 0
+    rank = np.zeros(span, np.int64)
+    for q in range(n):
+        if values[q] != least:
+            rank[values[q] - lo] = 1
+    k = 1  # the least value's rank is 0
+    for v in range(span):
+        if rank[v]:
+            rank[v] = k
+            k += 1
+    for q in range(n):
+        out[q] = 0 if values[q] == least else rank[values[q] - lo]
+    return k
 
 
 @njit(cache=True, nogil=True)

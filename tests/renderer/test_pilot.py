@@ -320,3 +320,26 @@ def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
                             lent_w, up, k_pix, lent_p, out, prior)
                 np.testing.assert_array_equal(prior, np.broadcast_to(want_prior, (n,)))
                 np.testing.assert_array_equal(out, np.broadcast_to(want, (n,)))
+
+
+def test_dense_class_ids_are_np_unique_inverse():
+    """pooling_kernels.dense_ids (class_pooled_v0's relabelling) gives np.unique's inverse and
+    count, PLAIN_CLASS (the int64 minimum) among the values or not, and declines (-1) a range
+    wider than asked, where the caller falls back to np.unique."""
+    from renderer.pilot import PLAIN_CLASS
+    from renderer.pooling_kernels import dense_ids
+
+    rng = np.random.default_rng(7)
+    top = np.iinfo(np.int64).max
+    cases = [np.zeros(0, np.int64), np.array([5]), np.array([PLAIN_CLASS] * 3), np.array([PLAIN_CLASS + 1, PLAIN_CLASS])]
+    for _ in range(100):
+        v = rng.integers(-20, 20, rng.integers(1, 100))
+        v[rng.random(v.size) < 0.2 * rng.integers(0, 2)] = PLAIN_CLASS
+        cases.append(v)
+    for v in cases:
+        out = np.empty(v.size, np.int64)
+        k = dense_ids(np.asarray(v, np.int64), 64, out)
+        ids, inverse = np.unique(v, return_inverse=True)
+        assert k == ids.size and np.array_equal(out, inverse.reshape(-1))
+    for v in (np.array([top, PLAIN_CLASS, 0]), np.array([top, top - 100, top - 50])):
+        assert dense_ids(v, 4 * v.size, np.empty(v.size, np.int64)) == -1
