@@ -253,3 +253,28 @@ def test_strata_choice_is_the_image_share_of_v1_clipped():
     B = np.array([[0.5, -0.4, 2.0], [1.5, 0.0, 2.0], [0.0, 0.0, 0.0]])  # shares 0.5, -0.1 -> 0, 1 -> 1
     np.testing.assert_allclose(strata_choice(B, V1), np.c_[V1 * 0.5, V1 * 0.0, V1 * 1.0])
     assert np.all(strata_choice(np.zeros((2, 3)), np.zeros(2)) == 0.0)
+
+
+def test_strata_choice_kernels_are_numpys_bytes():
+    """strata_choice's kernels (strata_rates_kernel.column_sums, outer_into) give numpy's bytes:
+    B.sum(axis=0) of k >= 2 columns adds the rows in turn from 0.0 (signed zeros included), and
+    the share times V1 (a strided column, as the optimiser passes Vs[:, 0])."""
+    from renderer.rates import strata_choice
+    from renderer.strata_rates_kernel import column_sums
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 8, 127, 128, 129, 4096, 65537):
+        for k in (2, 3, 5):
+            B = rng.standard_normal((n, k)) * 10.0 ** rng.integers(-8, 8, (n, k))
+            B[rng.random((n, k)) < 0.1] = -0.0
+            got = np.empty(k)
+            column_sums(B, got)
+            assert got.tobytes() == B.sum(axis=0).tobytes()
+            Vs = np.abs(rng.standard_normal((n, 2)))
+            V1 = Vs[:, 0]
+            want = V1[:, None] * np.clip(B.sum(axis=0) / max(float(V1.sum()), np.finfo(float).tiny), 0.0, 1.0)[None, :]
+            assert strata_choice(B, V1).tobytes() == np.ascontiguousarray(want).tobytes()
+    z = -np.zeros((3, 2))
+    got = np.empty(2)
+    column_sums(z, got)
+    assert got.tobytes() == z.sum(axis=0).tobytes()
