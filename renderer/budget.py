@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Callable, Literal
 
 import numpy as np
@@ -260,7 +261,11 @@ def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, targ
     idx = np.flatnonzero(where)
     if idx.size == 0:
         return rates, var
-    sub, r, v = stats.rows(idx), rates[idx], var[idx]
+    # their rows of what the searches and variance read (LevelStats.rows took all 14 arrays:
+    # ~0.1 ms of the sparse round's ~3.5 ms schedule, half of it the other 8)
+    sub = SimpleNamespace(**{name: getattr(stats, name)[idx] for name in ("V0", "Vs", "Hs", "p", "t")},
+                          B=None if stats.B is None else stats.B[idx])
+    r, v = rates[idx], var[idx]
     t, j = target[idx], jf[idx]
     for _ in range(STRATA_ROUNDS if rounds is None else rounds):
         indep = variance(sub.V0, sub.Vs, sub.Hs, sub.p, r)
