@@ -261,11 +261,13 @@ def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, targ
     idx = np.flatnonzero(where)
     if idx.size == 0:
         return rates, var
-    # their rows of what the searches and variance read (LevelStats.rows took all 14 arrays:
-    # ~0.1 ms of the sparse round's ~3.5 ms schedule, half of it the other 8)
-    sub = SimpleNamespace(**{name: getattr(stats, name)[idx] for name in ("V0", "Vs", "Hs", "p", "t")},
-                          B=None if stats.B is None else stats.B[idx])
-    r, v = rates[idx], var[idx]
+    # their rows of what the searches and variance read (LevelStats.rows took all 14 arrays),
+    # by take: numpy's fancy index of an (n, L) array's rows went row by row (~20 us each of the
+    # low mountain's 2440 pixels at 128^2; take ~2, the same values)
+    take = lambda a: a.take(idx, axis=0)  # noqa: E731
+    sub = SimpleNamespace(**{name: take(getattr(stats, name)) for name in ("V0", "Vs", "Hs", "p", "t")},
+                          B=None if stats.B is None else take(stats.B))
+    r, v = take(rates), var[idx]
     t, j = target[idx], jf[idx]
     for _ in range(STRATA_ROUNDS if rounds is None else rounds):
         indep = variance(sub.V0, sub.Vs, sub.Hs, sub.p, r)

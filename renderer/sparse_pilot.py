@@ -216,9 +216,11 @@ def plan_to_pixels(plan: Plan, width: int, height: int) -> Plan:
     total_rays is the pixels' sum (four times the blocks' where the image is even). The clamp
     counts (n_at_min, n_at_max, n_reoptimised, rate_clamps) stay counts of blocks."""
     owner = block_of(width, height)
-    p = replace(plan, **{f.name: getattr(plan, f.name)[owner] for f in fields(plan)
-                         if isinstance(getattr(plan, f.name), np.ndarray)})
-    return replace(p, total_rays=float(np.sum(p.N * p.cost_sample)))
+    # take, not plan.rates[owner]: numpy's fancy index of an (n, L) array's rows went row by row,
+    # 0.14 ms of the low mountain's ~3.5 ms schedule at 128^2 (take: ~0.01 ms; the same values)
+    spread = {f.name: getattr(plan, f.name).take(owner, axis=0) for f in fields(plan)
+              if isinstance(getattr(plan, f.name), np.ndarray)}
+    return replace(plan, **spread, total_rays=float(np.sum(spread["N"] * spread["cost_sample"])))
 
 
 # A block's corners are on one smooth surface (corner_classes) while their normals differ by less
