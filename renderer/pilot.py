@@ -39,6 +39,7 @@ from typing import Callable
 import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
+from renderer.column_sums_kernel import column_sums
 from renderer.pooling import Shrinker, kish_hits
 from renderer.pooling_kernels import class_window_sums, dense_ids
 from renderer.strata import K_MODEL
@@ -459,9 +460,9 @@ def choose_levels(stats: LevelStats, share: float = 0.01, min_intersections: flo
     variance (at path-tracing rates), or the next level had fewer than `min_intersections`
     pilot intersections in the whole image (too little data to model it apart)."""
     P = running_product(stats.p)
-    V = (P * stats.Vs).sum(axis=0)
+    V = column_sums(P * stats.Vs)  # (numpy's (P * stats.Vs).sum(axis=0))
     total = float(stats.V0.sum() + V.sum())
-    reached = stats.intersections.sum(axis=0)
+    reached = column_sums(stats.intersections)
     for L in range(1, stats.levels):
         if V[L:].sum() <= share * total or reached[L] < min_intersections:
             return L

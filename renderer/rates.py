@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from renderer import rates_kernel
-from renderer.strata_rates_kernel import column_sums, outer_into, strata_first_rates
+from renderer.column_sums_kernel import column_sums
+from renderer.strata_rates_kernel import outer_into, strata_first_rates
 from renderer.workpool import default_threads, pool, threads_for
 from renderer.variance import survival
 
@@ -144,16 +145,13 @@ def strata_choice(B: np.ndarray, V1: np.ndarray) -> np.ndarray:
     same rays (Cornell 128^2 at 1e-3: 20.9 -> 20.0 M, radiosity box 27.1 -> 25.7 M, at the same
     achieved error). The plan's prediction keeps the pixel's own B (renderer.variance)."""
     V1 = np.asarray(V1, np.float64)
-    B = np.ascontiguousarray(B, np.float64)
-    if B.ndim != 2 or B.shape[1] < 2:
-        share = B.sum(axis=0) / max(float(V1.sum()), np.finfo(float).tiny)
+    B = np.asarray(B, np.float64)
+    share = column_sums(B) / max(float(V1.sum()), np.finfo(float).tiny)
+    if B.ndim != 2:
         return np.ascontiguousarray(V1[:, None] * np.clip(share, 0.0, 1.0)[None, :])
-    # (kernels: the same sums and products; numpy's took ~0.1 ms of the sparse round's schedule)
-    total = np.empty(B.shape[1])
-    column_sums(B, total)
-    share = np.clip(total / max(float(V1.sum()), np.finfo(float).tiny), 0.0, 1.0)
+    # (kernels: numpy's sums and products; its passes took ~0.1 ms of the sparse round's schedule)
     out = np.empty((V1.shape[0], share.shape[0]))
-    outer_into(np.ascontiguousarray(V1), share, out)
+    outer_into(np.ascontiguousarray(V1), np.clip(share, 0.0, 1.0), out)
     return out
 
 

@@ -100,19 +100,6 @@ def strata_first_rates(V0, Vs, Hs, P, t, Bk, r_max, cap, rates):
 
 
 @njit(cache=True, nogil=True)
-def column_sums(B, out):
-    """out[c] = sum of B[:, c] over the rows in order from 0.0 (B (n, k) float64 C-contiguous, k >=
-    2): numpy's B.sum(axis=0) there, whose inner loop runs along a row and adds the rows in turn
-    (not pairwise: that is a column of its own, k = 1), the same bits (tests/renderer/test_rates.py)
-    without its per-row loop calls (~60 us of the sparse round's 4096 cells; this ~5)."""
-    for c in range(B.shape[1]):
-        out[c] = 0.0
-    for i in range(B.shape[0]):
-        for c in range(B.shape[1]):
-            out[c] += B[i, c]
-
-
-@njit(cache=True, nogil=True)
 def outer_into(v, w, out):
     """out[i, c] = v[i] * w[c] (v (n,), w (k,), out (n, k) float64): numpy's v[:, None] * w[None, :]."""
     for i in range(v.shape[0]):

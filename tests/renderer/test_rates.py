@@ -256,25 +256,23 @@ def test_strata_choice_is_the_image_share_of_v1_clipped():
 
 
 def test_strata_choice_kernels_are_numpys_bytes():
-    """strata_choice's kernels (strata_rates_kernel.column_sums, outer_into) give numpy's bytes:
-    B.sum(axis=0) of k >= 2 columns adds the rows in turn from 0.0 (signed zeros included), and
-    the share times V1 (a strided column, as the optimiser passes Vs[:, 0])."""
+    """strata_choice's kernels (column_sums_kernel, strata_rates_kernel.outer_into) give numpy's
+    bytes: B.sum(axis=0) of k >= 2 columns adds the rows in turn from 0.0 (signed zeros
+    included), and the share times V1 (a strided column, as the optimiser passes Vs[:, 0])."""
+    from renderer.column_sums_kernel import column_sums
     from renderer.rates import strata_choice
-    from renderer.strata_rates_kernel import column_sums
 
     rng = np.random.default_rng(3)
     for n in (1, 2, 7, 8, 127, 128, 129, 4096, 65537):
         for k in (2, 3, 5):
             B = rng.standard_normal((n, k)) * 10.0 ** rng.integers(-8, 8, (n, k))
             B[rng.random((n, k)) < 0.1] = -0.0
-            got = np.empty(k)
-            column_sums(B, got)
-            assert got.tobytes() == B.sum(axis=0).tobytes()
+            assert column_sums(B).tobytes() == B.sum(axis=0).tobytes()
+            counts = rng.integers(0, 1 << 40, (n, k))
+            assert column_sums(counts).tobytes() == counts.sum(axis=0).tobytes()
             Vs = np.abs(rng.standard_normal((n, 2)))
             V1 = Vs[:, 0]
             want = V1[:, None] * np.clip(B.sum(axis=0) / max(float(V1.sum()), np.finfo(float).tiny), 0.0, 1.0)[None, :]
             assert strata_choice(B, V1).tobytes() == np.ascontiguousarray(want).tobytes()
-    z = -np.zeros((3, 2))
-    got = np.empty(2)
-    column_sums(z, got)
-    assert got.tobytes() == z.sum(axis=0).tobytes()
+    for a in (-np.zeros((3, 2)), -np.zeros((3, 1)), np.ones((5, 1)) / 3.0, np.zeros((0, 2))):
+        assert column_sums(a).tobytes() == a.sum(axis=0).tobytes()
