@@ -37,6 +37,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
 
 from renderer.pilot import LevelStats
+from renderer.reduce_kernels import all_finite
 from renderer.rates import (RateSettings, cheapest_rates, clamp_counts, optimal_rates,
                             tightened_rates)
 from renderer.variance import cost, variance
@@ -386,6 +387,6 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         rate_clamps=clamp_counts(rates, rate_settings, c), mode=tolerance.mode,
         predicted_error=predicted_error(stats, tolerance, var_pixel, budget))
     for name in ("rates", "tau", "var_sample", "var_pixel", "cost_sample"):
-        if not np.all(np.isfinite(getattr(result, name))):
+        if not all_finite(getattr(result, name)):
             raise FloatingPointError(f"non-finite {name} in the plan")
     return result

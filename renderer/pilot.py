@@ -39,7 +39,7 @@ from typing import Callable
 import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
-from renderer.column_sums_kernel import column_sums
+from renderer.reduce_kernels import all_finite, column_sums
 from renderer.pooling import Shrinker, kish_hits
 from renderer.pooling_kernels import class_window_sums, dense_ids
 from renderer.strata import K_MODEL
@@ -290,10 +290,12 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     if n and (pixels.min() < 0 or pixels.max() >= width * height
               or np.bincount(pixels, minlength=width * height).max() > 1):
         raise ValueError("pixels must be distinct flat indices in [0, width * height)")
-    m = np.broadcast_to(np.asarray(m, dtype=np.float64), (n, L))
-    if np.any(m < 2):
+    m = np.asarray(m, dtype=np.float64)
+    # (checked before the broadcast: its (n, L) comparison took ~30 us for the same answer)
+    if n and np.any(m < 2):
         raise ValueError("pilot rates m_i must be >= 2 (a level with m_i = 1 has no "
                          "per-intersection variance: lump it into the level above)")
+    m = np.broadcast_to(m, (n, L))
     count = samples.count.astype(np.float64)
     hits = kish_hits(samples)
     shrink = Shrinker(pixels, width, height, count, hits, settings)
@@ -447,7 +449,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
                        I_low=I_low, hits=hits, B=B,
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I") + (("B",) if L else ()):
-        if not np.all(np.isfinite(getattr(stats, name))):
+        if not all_finite(getattr(stats, name)):
             raise FloatingPointError(f"non-finite {name} from the pilot sums")
     return stats
 

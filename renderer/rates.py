@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from renderer import rates_kernel
-from renderer.column_sums_kernel import column_sums
+from renderer.reduce_kernels import column_sums
 from renderer.strata_rates_kernel import outer_into, strata_first_rates
 from renderer.workpool import default_threads, pool, threads_for
 from renderer.variance import survival

@@ -197,8 +197,9 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     pixels = (np.arange(width * height, dtype=np.int64) if pixels is None
               else np.ascontiguousarray(pixels, np.int64))
     rows = pixels if rows is None else np.ascontiguousarray(rows, np.int64)
-    owner = block_of(width, height, pixels)
-    n = int(np.prod(grid(width, height)))
+    owner = block_of(width, height).take(pixels)  # (the cached map: block_of's arithmetic took ~50 us)
+    cols, rows_ = grid(width, height)
+    n = cols * rows_
     blocks = SampleSums.zeros(n)
     pool_blocks(owner, rows, *(np.ascontiguousarray(getattr(samples, f), t) for f, t in
                                (("count", np.int64), ("mean", np.float64), ("m2", np.float64), ("rays", np.int64))),

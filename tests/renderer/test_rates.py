@@ -256,10 +256,11 @@ def test_strata_choice_is_the_image_share_of_v1_clipped():
 
 
 def test_strata_choice_kernels_are_numpys_bytes():
-    """strata_choice's kernels (column_sums_kernel, strata_rates_kernel.outer_into) give numpy's
-    bytes: B.sum(axis=0) of k >= 2 columns adds the rows in turn from 0.0 (signed zeros
-    included), and the share times V1 (a strided column, as the optimiser passes Vs[:, 0])."""
-    from renderer.column_sums_kernel import column_sums
+    """strata_choice's kernels (reduce_kernels.column_sums, strata_rates_kernel.outer_into) give
+    numpy's bytes: B.sum(axis=0) of k >= 2 columns adds the rows in turn from 0.0 (signed zeros
+    included), and the share times V1 (a strided column, as the optimiser passes Vs[:, 0]);
+    reduce_kernels.all_finite is np.all(np.isfinite(a))."""
+    from renderer.reduce_kernels import column_sums
     from renderer.rates import strata_choice
 
     rng = np.random.default_rng(3)
@@ -276,3 +277,7 @@ def test_strata_choice_kernels_are_numpys_bytes():
             assert strata_choice(B, V1).tobytes() == np.ascontiguousarray(want).tobytes()
     for a in (-np.zeros((3, 2)), -np.zeros((3, 1)), np.ones((5, 1)) / 3.0, np.zeros((0, 2))):
         assert column_sums(a).tobytes() == a.sum(axis=0).tobytes()
+    from renderer.reduce_kernels import all_finite
+    for a in (np.zeros(0), np.ones((3, 2)), np.array([1.0, np.inf]), np.array([[np.nan], [0.0]]),
+              np.ones((4, 3))[:, 1], np.array([-np.inf]), np.array([1, 2]), np.array([1e308, -1e308])):
+        assert all_finite(a) == bool(np.all(np.isfinite(a)))

@@ -1,6 +1,7 @@
-"""Numba kernel of numpy's column sums of a 2-D array, a.sum(axis=0), the same bits without
-its per-row loop calls (the scheduling stage sums (n, 2-3) arrays down their columns on the
-sparse round's 4096 cells: ~50-60 us each in numpy, ~5 here)."""
+"""Numba kernels of numpy reductions the scheduling stage makes on small arrays, the same results
+without numpy's per-call and per-row overhead: column sums of a 2-D array, a.sum(axis=0) (it
+sums (n, 2-3) arrays down their columns on the sparse round's 4096 cells: ~50-60 us each in
+numpy, ~5 here), and np.all(np.isfinite(a)) (~6 us a check, a dozen a schedule; ~1.5 here)."""
 from __future__ import annotations
 
 import numpy as np
@@ -29,3 +30,19 @@ def column_sums(a: np.ndarray) -> np.ndarray:
     out = np.empty(a.shape[1], a.dtype)
     column_sums_into(np.ascontiguousarray(a), out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _all_finite(a):
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """bool(np.all(np.isfinite(a))) of a float64 array (any shape; other dtypes: numpy's)."""
+    a = np.asarray(a)
+    if a.dtype != np.float64:
+        return bool(np.all(np.isfinite(a)))
+    return bool(_all_finite(np.ascontiguousarray(a).reshape(-1)))
