@@ -21,6 +21,7 @@ pilot sees plenty (direct light sampled at every vertex) this is the plain windo
 from __future__ import annotations
 
 import threading
+from typing import Callable
 
 import numpy as np
 
@@ -178,6 +179,9 @@ class Shrinker:
         self.chain = HitPrior(self.box, self.own_hits, settings.prior_hits)
         # id -> (the array, its operand or None until made): the operands of several calls (share)
         self._shared: dict[int, tuple[np.ndarray, tuple | None]] = {}
+        # what the hit-pooled (rare) calls compute from the hits and the window alone, or from a
+        # shared den too (the borrowed hits' weights depend on den, not num): made once (_once)
+        self._memo: dict[tuple, object] = {}
         self._lock = threading.Lock()
 
     def share(self, *arrays: np.ndarray) -> None:
@@ -189,20 +193,31 @@ class Shrinker:
         for a in arrays:
             self._shared.setdefault(id(a), (a, None))
 
-    def _operand(self, x) -> tuple[np.ndarray, np.floating, np.ndarray]:
-        """(values as contiguous float64, their sum, their summed-area table) of a call's num or den."""
+    def _operand(self, x) -> tuple[np.ndarray, np.floating, np.ndarray, bool]:
+        """(values as contiguous float64, their sum, their summed-area table, whether shared) of
+        a call's num or den."""
         hit = self._shared.get(id(x))
         if hit is None or hit[0] is not x:
-            return self._make(x)
+            return self._make(x) + (False,)
         with self._lock:  # (calls run on several threads: renderer.pilot)
             hit = self._shared[id(x)]
             if hit[1] is None:
                 hit = self._shared[id(x)] = (x, self._make(x))
-        return hit[1]
+        return hit[1] + (True,)
 
     def _make(self, x) -> tuple[np.ndarray, np.floating, np.ndarray]:
         a = np.asarray(x, np.float64)
         return np.ascontiguousarray(a), a.sum(), self.box.table(a)
+
+    def _once(self, key: tuple, make: Callable[[], object]) -> object:
+        """make() the first time `key` is asked for, its result after (the same bytes either way:
+        each S_i and E_i call redid these, ~30 us of a rare call on the sparse round's cells)."""
+        with self._lock:
+            if key in self._memo:
+                return self._memo[key]
+        got = make()  # (outside the lock: another thread may make the same bytes meanwhile)
+        with self._lock:
+            return self._memo.setdefault(key, got)
 
     def __call__(self, num, den, strength=None, window=None, image_samples=None, rare=False):
         """(shrunk ratio, prior), both (n,): num/den pooled over a window x window neighbourhood
@@ -210,7 +225,7 @@ class Shrinker:
         camera samples' worth (default settings.image_samples), and the pixel's own ratio shrunk
         toward that with `strength` (default settings.prior_samples) camera samples' worth; with
         rare=True both also borrow the hits they lack (class docstring)."""
-        (num, num_total, num_table), (den, den_total, den_table) = self._operand(num), self._operand(den)
+        (num, num_total, num_table, _), (den, den_total, den_table, den_shared) = self._operand(num), self._operand(den)
         s = self.settings
         strength = s.prior_samples if strength is None else strength
         window = s.window if window is None else window
@@ -223,19 +238,23 @@ class Shrinker:
         k_img, k_pix = image_samples * per_sample, strength * per_sample
         lent_w = up = lent_p = _NOTHING
         if rare and s.prior_hits > 0:
-            h_w = self.chain.window_hits(window)
-            missing = self.chain.missing(h_w)
-            rows = np.flatnonzero(missing > 0)
+            def short():  # the window's missing hits, and the rows short of any
+                missing = self.chain.missing(self.chain.window_hits(window))
+                return missing, np.flatnonzero(missing > 0)
+            missing, rows = self._once(("short", window), short)
             if rows.size:
                 up, lent_w = np.zeros(num.shape), np.zeros(num.shape)
                 up[rows], per_hit = self.chain.parent(tables, totals, window, rows)
                 lent_w[rows] = missing[rows] * per_hit
         if rare and s.pixel_hits > 0:
-            missing = np.maximum(s.pixel_hits - self.own_hits, 0.0)
-            if missing.any():
-                h_w = self.chain.window_hits(window)
-                den_w = self.box.at(tables[1], window)
-                lent_p = missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
+            missing = self._once(("own",), lambda: np.maximum(s.pixel_hits - self.own_hits, 0.0))
+            if self._once(("own any",), missing.any):
+                def lent():  # (lent_w, like it, depends on den and the window, not on num)
+                    h_w = self.chain.window_hits(window)
+                    den_w = self.box.at(tables[1], window)
+                    return missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
+                # (keyed by the shared den's table, which this Shrinker keeps: its id stays its own)
+                lent_p = self._once(("lent_p", id(den_table), window), lent) if den_shared else lent()
         out, prior = np.empty(num.shape[0]), np.empty(num.shape[0])
         shrink_into(num, den, tables[0], tables[1], self.box.y,
                     self.box.x, self.box.in_order, int(window), float(img), float(k_img), lent_w, up,
