@@ -193,6 +193,26 @@ def add_rows_at(owner, rows, into, other):
 
 
 @njit(cache=True, nogil=True)
+def add_tree_rows_at(owner, rows, s2, h, n_int, n_par, rays, pair, o_s2, o_h, o_int, o_par, o_rays, o_pair):
+    """add_rows_at of every PilotSums array at once (s2, h, n_int, n_par, rays (m, L + 1); pair
+    (m, K_MODEL - 1); into the o_* arrays of their dtypes): each o_x[owner[i]] += x[rows[i]] in
+    the order of i, as add_rows_at adds it, so the same bytes; one pass over owner and rows
+    instead of six calls (renderer.sparse_pilot.to_blocks: ~0.15 -> ~0.1 ms on the sparse round's
+    8192 pixels)."""
+    for i in range(owner.shape[0]):
+        p = owner[i]
+        q = rows[i]
+        for c in range(s2.shape[1]):
+            o_s2[p, c] += s2[q, c]
+            o_h[p, c] += h[q, c]
+            o_int[p, c] += n_int[q, c]
+            o_par[p, c] += n_par[q, c]
+            o_rays[p, c] += rays[q, c]
+        for c in range(pair.shape[1]):
+            o_pair[p, c] += pair[q, c]
+
+
+@njit(cache=True, nogil=True)
 def pool_blocks(owner, rows, count, mean, m2, rays, b_count, b_mean, b_m2, b_rays):
     """Pool pixels rows[i] into blocks owner[i] (both (m,) int64, in range, each block's pixels in
     order): b_count, b_rays summed, b_mean = sum n_p mean_p / max(sum n_p, 1), b_m2 = sum (M2_p +

@@ -44,7 +44,7 @@ from dataclasses import fields, replace
 import numpy as np
 
 from .accum import PilotSums, SampleSums
-from .accum_kernels import add_rows_at, pool_blocks
+from .accum_kernels import add_rows_at, add_tree_rows_at, pool_blocks
 from .block_classes_kernel import corner_edges, corner_rays
 from .budget import Plan
 from .pilot import PLAIN_CLASS
@@ -207,8 +207,16 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     if rgb:
         for name in ("sum_rgb", "sum2_rgb", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
             setattr(blocks, name, _add(owner, rows, getattr(samples, name), n))
-    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, rows, getattr(pilot, f.name), n)
-                                                  for f in fields(pilot)})
+    if pilot is None:
+        return blocks, None
+    tree = PilotSums.zeros(n, pilot.levels)
+    names = [f.name for f in fields(pilot)]
+    if any(getattr(pilot, k).dtype != getattr(tree, k).dtype or getattr(pilot, k).shape[1:] != getattr(tree, k).shape[1:]
+           for k in names):  # (not zeros()' own dtypes and widths: each array apart, in its dtype)
+        return blocks, PilotSums(**{k: _add(owner, rows, getattr(pilot, k), n) for k in names})
+    # (in one kernel pass; the same additions in the same order as _add's)
+    add_tree_rows_at(owner, rows, *(np.ascontiguousarray(getattr(pilot, k)) for k in names),
+                     *(getattr(tree, k) for k in names))
     return blocks, tree
 
 
