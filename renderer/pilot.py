@@ -106,11 +106,21 @@ class LevelStats:
             return self
         # P_i / P_L for i > L: products of p_{L+1}..p_i
         ratio = running_product(self.p[:, L:])
-        Vs, t = self.Vs[:, :L].copy(), self.t[:, :L + 1].copy()
+        Vs, t = _leading(self.Vs, L), _leading(self.t, L + 1)
         Vs[:, L - 1] += (ratio * self.Vs[:, L:]).sum(axis=1)
         t[:, L] += (ratio * self.t[:, L + 1:]).sum(axis=1)
-        return replace(self, Vs=Vs, Hs=self.Hs[:, :L].copy(), p=self.p[:, :L].copy(), t=t,
-                       intersections=self.intersections[:, :L].copy())
+        return replace(self, Vs=Vs, Hs=_leading(self.Hs, L), p=_leading(self.p, L), t=t,
+                       intersections=_leading(self.intersections, L))
+
+
+def _leading(a: np.ndarray, k: int) -> np.ndarray:
+    """a[:, :k] of an (n, m) array as a new C-contiguous one, column by column: the same values,
+    where numpy's copy of the strided slice ran its inner loop along each row of k >= 2 (~18 us
+    for 4096 x 2; column by column ~4)."""
+    out = np.empty((a.shape[0], k), a.dtype)
+    for j in range(k):
+        out[:, j] = a[:, j]
+    return out
 
 
 @dataclass(frozen=True)
@@ -253,10 +263,11 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
         ids, dense = np.unique(classes, return_inverse=True)
         n_ids = ids.size
     count = samples.count.astype(np.float64)
-    values = np.stack([samples.m2, np.maximum(count - 1.0, 0.0), pilot.s2_sum[:, 1],
-                       pilot.n_int[:, 1].astype(np.float64)], axis=1)
+    values = np.empty((classes.shape[0], 4))  # (filled column by column: np.stack took ~3x as long)
+    values[:, 0], values[:, 1] = samples.m2, np.maximum(count - 1.0, 0.0)
+    values[:, 2], values[:, 3] = pilot.s2_sum[:, 1], pilot.n_int[:, 1]
     out = np.empty_like(values)
-    class_window_sums(np.ascontiguousarray(values), np.ascontiguousarray(dense.reshape(-1), np.int64), int(n_ids),
+    class_window_sums(values, np.ascontiguousarray(dense.reshape(-1), np.int64), int(n_ids),
                       half, int(width), int(height), out)
     with np.errstate(divide="ignore", invalid="ignore"):
         S0 = np.where(out[:, 1] > 0, out[:, 0] / out[:, 1], np.nan)
@@ -383,7 +394,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     got = dict(zip(order, run_all([pieces[k] for k in order], threads_for(n, settings.threads))))
     quietly = lambda key: got[key] if quiet is None else np.where(quiet, got[key + "_quiet"], got[key])  # noqa: E731
     I, I_near = quietly("I"), quietly("I_near")
-    I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
+    I_low = np.minimum(np.minimum(I, I_near), own_upper_bound(samples))  # (np.minimum.reduce's order)
     t = np.empty((n, L + 1))
     t[:, 0] = got["t0"]
     S, E, p = (np.empty((n, L)) for _ in range(3))
