@@ -298,8 +298,10 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     n = pixels.size
     if samples.count.shape != (n,) or pilot.s2_sum.shape != (n, L + 1):
         raise ValueError("samples, pilot and pixels must describe the same n pixels")
-    if n and (pixels.min() < 0 or pixels.max() >= width * height
-              or np.bincount(pixels, minlength=width * height).max() > 1):
+    # the whole grid in order (every schedule's) is distinct and in range: its checks skipped
+    whole = n == width * height and np.array_equal(pixels, np.arange(n))
+    if n and not whole and (pixels.min() < 0 or pixels.max() >= width * height
+                            or np.bincount(pixels, minlength=width * height).max() > 1):
         raise ValueError("pixels must be distinct flat indices in [0, width * height)")
     m = np.asarray(m, dtype=np.float64)
     # (checked before the broadcast: its (n, L) comparison took ~30 us for the same answer)
@@ -316,7 +318,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # the same bytes on whichever thread; named pieces, gathered below
     cw = settings.camera_window
     by_class = classes is not None and L > 0
-    if by_class and (n != width * height or not np.array_equal(pixels, np.arange(n))):
+    if by_class and not whole:
         raise ValueError("classes need every pixel of the grid, in order")
 
     def camera_level(keep: np.ndarray | None):

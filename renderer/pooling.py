@@ -29,6 +29,7 @@ from renderer.pooling_kernels import box_sums, box_sums_image, integral_image, r
 
 # lent_w, up, lent_p of a Shrinker call that borrows nothing: one 0.0 for every pixel (shrink_into)
 _NOTHING = np.zeros(1)
+_NO_ROWS = np.zeros(0, np.int64)  # shrink_into's ys, xs where it runs the image in order
 
 
 class BoxSums:
@@ -44,8 +45,24 @@ class BoxSums:
         self.pixels, self.width, self.height = pixels, width, height
         n = width * height
         self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
-        y, x = np.divmod(pixels, width)
-        self.y, self.x = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
+        self._yx: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def y(self) -> np.ndarray:
+        """(n,) int64 row of each pixel (made on first use: a whole image in order needs it only
+        where the hit chain sums wide windows at a few rows)."""
+        return self._rows_cols()[0]
+
+    @property
+    def x(self) -> np.ndarray:
+        """(n,) int64 column of each pixel (y)."""
+        return self._rows_cols()[1]
+
+    def _rows_cols(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._yx is None:  # (two threads may both make it: the same values)
+            y, x = np.divmod(self.pixels, self.width)
+            self._yx = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
+        return self._yx
 
     def table(self, values: np.ndarray) -> np.ndarray:
         """The summed-area table ((H + 1, W + 1) float64) of the n rows' values."""
@@ -60,7 +77,7 @@ class BoxSums:
     def at(self, table: np.ndarray, k: int, rows: np.ndarray | None = None) -> np.ndarray:
         """Window sums from `table` around every row (rows None) or the given rows (int64)."""
         if rows is None:
-            out = np.empty(self.y.shape[0])
+            out = np.empty(self.pixels.shape[0])
             if self.in_order:
                 box_sums_image(table, int(k), out)
             else:
@@ -256,7 +273,7 @@ class Shrinker:
                 # (keyed by the shared den's table, which this Shrinker keeps: its id stays its own)
                 lent_p = self._once(("lent_p", id(den_table), window), lent) if den_shared else lent()
         out, prior = np.empty(num.shape[0]), np.empty(num.shape[0])
-        shrink_into(num, den, tables[0], tables[1], self.box.y,
-                    self.box.x, self.box.in_order, int(window), float(img), float(k_img), lent_w, up,
-                    float(k_pix), lent_p, out, prior)
+        ys, xs = (_NO_ROWS, _NO_ROWS) if self.box.in_order else (self.box.y, self.box.x)  # (unread in order)
+        shrink_into(num, den, tables[0], tables[1], ys, xs, self.box.in_order, int(window), float(img), float(k_img),
+                    lent_w, up, float(k_pix), lent_p, out, prior)
         return out, prior
