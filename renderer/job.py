@@ -347,7 +347,8 @@ def cut_tasks(N: np.ndarray, first: np.ndarray, plan: Plan, width: int, height: 
     for a, b in zip(bounds[:-1], bounds[1:]):
         if b > a:
             px = order[piece_px[a:b]]
-            tasks.append(Task(px, first[px] + start[a:b], count[a:b], plan.rates[px], stream=STREAM_FINAL))
+            # (rates by take: a fancy index of the (n, L) rows went row by row, ~10x slower)
+            tasks.append(Task(px, first[px] + start[a:b], count[a:b], plan.rates.take(px, axis=0), stream=STREAM_FINAL))
     # numbered in the order they are handed out (longest first): results merge in task order,
     # and the local renderer merges each as soon as those before it are (tasks.merge_rendered)
     return [tasks[i] for i in longest_first(tasks, plan.cost_sample)]
