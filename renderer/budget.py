@@ -177,9 +177,10 @@ def allocate_relmse(w: np.ndarray, c: np.ndarray, target: float, n_max: int) -> 
             N[free] = n_max
             capped |= free
             break
+        wf, cf = w[free], c[free]  # (gathered once: each boolean index ~5-10 us at 4096 pixels)
         with np.errstate(over="ignore"):  # a target near the underflow: N inf, capped at n_max next
-            scale = np.sum(np.sqrt(w[free] * c[free])) / budget
-            N[free] = np.sqrt(w[free] / c[free]) * scale
+            scale = np.sum(np.sqrt(wf * cf)) / budget
+            N[free] = np.sqrt(wf / cf) * scale
         over = free & (N > n_max)
         if not over.any():
             break
