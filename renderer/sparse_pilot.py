@@ -211,8 +211,9 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
         return blocks, None
     tree = PilotSums.zeros(n, pilot.levels)
     names = [f.name for f in fields(pilot)]
-    if any(getattr(pilot, k).dtype != getattr(tree, k).dtype or getattr(pilot, k).shape[1:] != getattr(tree, k).shape[1:]
-           for k in names):  # (not zeros()' own dtypes and widths: each array apart, in its dtype)
+    same = lambda a, b: a.dtype == b.dtype and a.shape[1:] == b.shape[1:]  # noqa: E731
+    if not all(same(getattr(pilot, k), getattr(tree, k)) for k in names):
+        # (not zeros()' own dtypes and widths: each array apart, in its dtype)
         return blocks, PilotSums(**{k: _add(owner, rows, getattr(pilot, k), n) for k in names})
     # (in one kernel pass; the same additions in the same order as _add's)
     add_tree_rows_at(owner, rows, *(np.ascontiguousarray(getattr(pilot, k)) for k in names),

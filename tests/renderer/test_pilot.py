@@ -331,7 +331,8 @@ def test_dense_class_ids_are_np_unique_inverse():
 
     rng = np.random.default_rng(7)
     top = np.iinfo(np.int64).max
-    cases = [np.zeros(0, np.int64), np.array([5]), np.array([PLAIN_CLASS] * 3), np.array([PLAIN_CLASS + 1, PLAIN_CLASS])]
+    cases = [np.zeros(0, np.int64), np.array([5]), np.array([PLAIN_CLASS] * 3),
+             np.array([PLAIN_CLASS + 1, PLAIN_CLASS])]
     for _ in range(100):
         v = rng.integers(-20, 20, rng.integers(1, 100))
         v[rng.random(v.size) < 0.2 * rng.integers(0, 2)] = PLAIN_CLASS
