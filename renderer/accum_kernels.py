@@ -249,3 +249,27 @@ def outputs_into(sum_rgb, count, m2, var_pixel, N, image, measured, predicted):
         v = m2[i] / float(max(c - 1, 1)) if c > 1 else 0.0
         measured[i] = np.sqrt(v / d)
         predicted[i] = np.sqrt(var_pixel[i] * N[i] / float(c) if c > 0 else var_pixel[i])
+
+
+@njit(cache=True, nogil=True)
+def kish_into(count, mean, m2, out):
+    """renderer.pooling.kish_hits' numpy expression pixel by pixel, the same operations in the
+    same order: s1 = mean c, s2 = m2 + c mean^2 (mean^2 as numpy's x ** 2: x x), out = s1^2 / s2
+    where s2 > 0, else 0 (c = count as float64; count int64, the rest float64 (n,))."""
+    for i in range(count.shape[0]):
+        c = float(count[i])
+        s1 = mean[i] * c
+        s2 = m2[i] + c * (mean[i] * mean[i])
+        out[i] = (s1 * s1) / s2 if s2 > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def upper_bound_into(count, mean, m2, z, out):
+    """renderer.pilot.own_upper_bound's numpy expression pixel by pixel, the same operations in
+    the same order: mean + z sqrt(var / max(count, 1)) where count >= 2 and mean > 0, else inf;
+    var = m2 / max(count - 1, 1) where count > 1, else 0 (SampleSums.variance)."""
+    for i in range(count.shape[0]):
+        c = count[i]
+        var = m2[i] / float(max(c - 1, 1)) if c > 1 else 0.0
+        se = np.sqrt(var / float(max(c, 1)))
+        out[i] = mean[i] + z * se if (c >= 2 and mean[i] > 0.0) else np.inf

@@ -39,6 +39,7 @@ from typing import Callable
 import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
+from renderer.accum_kernels import upper_bound_into
 from renderer.reduce_kernels import all_finite, column_sums
 from renderer.pooling import Shrinker, kish_hits
 from renderer.pooling_kernels import class_window_sums, dense_ids
@@ -237,6 +238,11 @@ def own_upper_bound(samples: SampleSums) -> np.ndarray:
     mean one sample dominates (mean - SE) changed nothing there and doubled gap_room's rays.
     """
     n = samples.count
+    if n.ndim == 1 and n.dtype == np.int64 and samples.mean.dtype == samples.m2.dtype == np.float64:
+        out = np.empty(n.shape[0])  # (one kernel pass, numpy's bytes: its ~8 passes took ~40 us at 4096 cells)
+        upper_bound_into(np.ascontiguousarray(n), np.ascontiguousarray(samples.mean),
+                         np.ascontiguousarray(samples.m2), CONSISTENT_Z, out)
+        return out
     se = np.sqrt(samples.variance() / np.maximum(n, 1))
     return np.where((n >= 2) & (samples.mean > 0), samples.mean + CONSISTENT_Z * se, np.inf)
 

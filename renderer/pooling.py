@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 
+from renderer.accum_kernels import kish_into
 from renderer.pooling_kernels import box_sums, box_sums_image, integral_image, ratio_into, shrink_into
 
 # lent_w, up, lent_p of a Shrinker call that borrows nothing: one 0.0 for every pixel (shrink_into)
@@ -111,6 +112,11 @@ def kish_hits(samples, rows: np.ndarray | None = None) -> np.ndarray:
     pixels' (int64 ids), in their order."""
     count, mean, m2 = ((samples.count, samples.mean, samples.m2) if rows is None
                        else (samples.count[rows], samples.mean[rows], samples.m2[rows]))
+    count, mean, m2 = np.asarray(count), np.asarray(mean), np.asarray(m2)
+    if count.ndim == 1 and count.dtype == np.int64 and mean.dtype == m2.dtype == np.float64:
+        out = np.empty(count.shape[0])  # (one kernel pass, numpy's bytes: ~5 passes took ~30 us at 4096 cells)
+        kish_into(np.ascontiguousarray(count), np.ascontiguousarray(mean), np.ascontiguousarray(m2), out)
+        return out
     count = count.astype(np.float64)
     s1 = mean * count
     s2 = m2 + count * mean ** 2

@@ -344,3 +344,32 @@ def test_dense_class_ids_are_np_unique_inverse():
         assert k == ids.size and np.array_equal(out, inverse.reshape(-1))
     for v in (np.array([top, PLAIN_CLASS, 0]), np.array([top, top - 100, top - 50])):
         assert dense_ids(v, 4 * v.size, np.empty(v.size, np.int64)) == -1
+
+
+def test_kish_and_upper_bound_kernels_are_numpys_bytes():
+    """kish_hits and own_upper_bound run one kernel pass each (accum_kernels.kish_into,
+    upper_bound_into): the numpy expressions' bytes, zeros, NaN, inf and huge values included."""
+    import warnings
+
+    from renderer.accum_kernels import kish_into, upper_bound_into
+
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        n = int(rng.integers(1, 500))
+        count = rng.integers(0, 6, n).astype(np.int64)
+        mean = rng.standard_normal(n) * 10.0 ** rng.integers(-300, 300, n) * (rng.random(n) < 0.8)
+        m2 = np.abs(rng.standard_normal(n)) * 10.0 ** rng.integers(-300, 300, n) * (rng.random(n) < 0.8)
+        if trial % 4 == 0:
+            m2[::3], mean[::5], m2[::11], mean[1::13] = -0.0, np.nan, np.inf, -np.inf
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c = count.astype(np.float64)
+            s1, s2 = mean * c, m2 + c * mean ** 2
+            kish = np.where(s2 > 0, (s1 * s1) / np.where(s2 > 0, s2, 1.0), 0.0)
+            var = np.where(count > 1, m2 / np.maximum(count - 1, 1), 0.0)
+            bound = np.where((count >= 2) & (mean > 0), mean + 3.0 * np.sqrt(var / np.maximum(count, 1)), np.inf)
+        got = np.empty(n)
+        kish_into(count, mean, m2, got)
+        assert got.tobytes() == kish.tobytes()
+        upper_bound_into(count, mean, m2, 3.0, got)
+        assert got.tobytes() == bound.tobytes()
