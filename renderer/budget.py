@@ -36,6 +36,7 @@ from typing import Callable, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
 
+from renderer.dof_kernels import jensen_into
 from renderer.pilot import LevelStats
 from renderer.reduce_kernels import all_finite
 from renderer.rates import (RateSettings, cheapest_rates, clamp_counts, optimal_rates,
@@ -235,6 +236,10 @@ def jensen_factor(stats: LevelStats) -> np.ndarray:
     if stats.dof is None:
         return np.ones_like(stats.V0)
     nu = np.asarray(stats.dof, np.float64)
+    if nu.ndim == 1:  # (one kernel pass, the same bytes)
+        out = np.empty(nu.shape[0])
+        jensen_into(np.ascontiguousarray(nu), out)
+        return out
     with np.errstate(divide="ignore", invalid="ignore"):
         c = np.where(nu > 4.0, nu / (nu - 2.0), 2.0)
     return np.where(np.isinf(nu), 1.0, c)

@@ -40,6 +40,7 @@ import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
 from renderer.accum_kernels import upper_bound_into
+from renderer.dof_kernels import effective_dof_into
 from renderer.reduce_kernels import all_finite, column_sums
 from renderer.pooling import Shrinker, kish_hits
 from renderer.pooling_kernels import class_window_sums, dense_ids
@@ -217,7 +218,12 @@ def _effective_dof(own: np.ndarray, k: float) -> np.ndarray:
     """Degrees of freedom of a sample variance with `own` (n,) dof shrunk toward a (nearly
     exact) prior with k dof: the weight w = own / (own + k) scales its variance by w^2, so
     nu = own / w^2 = (own + k)^2 / own (inf where the pixel has no samples of its own)."""
-    own = np.maximum(np.asarray(own, np.float64), 0.0)
+    own = np.asarray(own, np.float64)
+    if own.ndim == 1:  # (one kernel pass, the same bytes)
+        out = np.empty(own.shape[0])
+        effective_dof_into(np.ascontiguousarray(own), float(k), out)
+        return out
+    own = np.maximum(own, 0.0)
     with np.errstate(divide="ignore"):
         return np.where(own > 0, (own + k) ** 2 / np.where(own > 0, own, 1.0), np.inf)
 

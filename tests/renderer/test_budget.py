@@ -260,3 +260,22 @@ def test_image_relmse_counts_what_pixels_without_variance_spend():
         assert_finite(pl)
         assert pl.predicted_error <= t * (1 + 1e-9), (t, pl.predicted_error)
         assert np.all(pl.cost_sample[:n_zero] < cost(st.t, st.p, r_eff)[:n_zero])
+
+
+def test_dof_kernels_are_numpys_bytes():
+    """pilot._effective_dof and jensen_factor run one kernel pass each (renderer.dof_kernels):
+    the numpy expressions' bytes, zeros (of both signs), NaN and inf included."""
+    from types import SimpleNamespace
+
+    from renderer.budget import jensen_factor
+    from renderer.pilot import _effective_dof
+
+    rng = np.random.default_rng(8)
+    x = np.concatenate([rng.standard_normal(300) * 10.0 ** rng.integers(-5, 300, 300),
+                        [0.0, -0.0, np.nan, np.inf, -np.inf, 2.0, 4.0, 4.000000001, 1e308]])
+    with np.errstate(all="ignore"):
+        own = np.maximum(x, 0.0)
+        dof = np.where(own > 0, (own + 2.0) ** 2 / np.where(own > 0, own, 1.0), np.inf)
+        jf = np.where(np.isinf(x), 1.0, np.where(x > 4.0, x / (x - 2.0), 2.0))
+    assert _effective_dof(x, 2.0).tobytes() == dof.tobytes()
+    assert jensen_factor(SimpleNamespace(dof=x, V0=x)).tobytes() == jf.tobytes()
