@@ -193,6 +193,26 @@ def add_rows_at(owner, rows, into, other):
 
 
 @njit(cache=True, nogil=True)
+def add_tree_rows_at(owner, rows, s2, h, n_int, n_par, rays, pair, o_s2, o_h, o_int, o_par, o_rays, o_pair):
+    """add_rows_at of every PilotSums array at once (s2, h, n_int, n_par, rays (m, L + 1); pair
+    (m, K_MODEL - 1); into the o_* arrays of their dtypes): each o_x[owner[i]] += x[rows[i]] in
+    the order of i, as add_rows_at adds it, so the same bytes; one pass over owner and rows
+    instead of six calls (renderer.sparse_pilot.to_blocks: ~0.15 -> ~0.1 ms on the sparse round's
+    8192 pixels)."""
+    for i in range(owner.shape[0]):
+        p = owner[i]
+        q = rows[i]
+        for c in range(s2.shape[1]):
+            o_s2[p, c] += s2[q, c]
+            o_h[p, c] += h[q, c]
+            o_int[p, c] += n_int[q, c]
+            o_par[p, c] += n_par[q, c]
+            o_rays[p, c] += rays[q, c]
+        for c in range(pair.shape[1]):
+            o_pair[p, c] += pair[q, c]
+
+
+@njit(cache=True, nogil=True)
 def pool_blocks(owner, rows, count, mean, m2, rays, b_count, b_mean, b_m2, b_rays):
     """Pool pixels rows[i] into blocks owner[i] (both (m,) int64, in range, each block's pixels in
     order): b_count, b_rays summed, b_mean = sum n_p mean_p / max(sum n_p, 1), b_m2 = sum (M2_p +
@@ -229,3 +249,27 @@ def outputs_into(sum_rgb, count, m2, var_pixel, N, image, measured, predicted):
         v = m2[i] / float(max(c - 1, 1)) if c > 1 else 0.0
         measured[i] = np.sqrt(v / d)
         predicted[i] = np.sqrt(var_pixel[i] * N[i] / float(c) if c > 0 else var_pixel[i])
+
+
+@njit(cache=True, nogil=True)
+def kish_into(count, mean, m2, out):
+    """renderer.pooling.kish_hits' numpy expression pixel by pixel, the same operations in the
+    same order: s1 = mean c, s2 = m2 + c mean^2 (mean^2 as numpy's x ** 2: x x), out = s1^2 / s2
+    where s2 > 0, else 0 (c = count as float64; count int64, the rest float64 (n,))."""
+    for i in range(count.shape[0]):
+        c = float(count[i])
+        s1 = mean[i] * c
+        s2 = m2[i] + c * (mean[i] * mean[i])
+        out[i] = (s1 * s1) / s2 if s2 > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def upper_bound_into(count, mean, m2, z, out):
+    """renderer.pilot.own_upper_bound's numpy expression pixel by pixel, the same operations in
+    the same order: mean + z sqrt(var / max(count, 1)) where count >= 2 and mean > 0, else inf;
+    var = m2 / max(count - 1, 1) where count > 1, else 0 (SampleSums.variance)."""
+    for i in range(count.shape[0]):
+        c = count[i]
+        var = m2[i] / float(max(c - 1, 1)) if c > 1 else 0.0
+        se = np.sqrt(var / float(max(c, 1)))
+        out[i] = mean[i] + z * se if (c >= 2 and mean[i] > 0.0) else np.inf

@@ -30,12 +30,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Callable, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_validator
 
+from renderer.dof_kernels import jensen_into
 from renderer.pilot import LevelStats
+from renderer.reduce_kernels import all_finite
 from renderer.rates import (RateSettings, cheapest_rates, clamp_counts, optimal_rates,
                             tightened_rates)
 from renderer.variance import cost, variance
@@ -175,9 +178,10 @@ def allocate_relmse(w: np.ndarray, c: np.ndarray, target: float, n_max: int) -> 
             N[free] = n_max
             capped |= free
             break
+        wf, cf = w[free], c[free]  # (gathered once: each boolean index ~5-10 us at 4096 pixels)
         with np.errstate(over="ignore"):  # a target near the underflow: N inf, capped at n_max next
-            scale = np.sum(np.sqrt(w[free] * c[free])) / budget
-            N[free] = np.sqrt(w[free] / c[free]) * scale
+            scale = np.sum(np.sqrt(wf * cf)) / budget
+            N[free] = np.sqrt(wf / cf) * scale
         over = free & (N > n_max)
         if not over.any():
             break
@@ -232,6 +236,10 @@ def jensen_factor(stats: LevelStats) -> np.ndarray:
     if stats.dof is None:
         return np.ones_like(stats.V0)
     nu = np.asarray(stats.dof, np.float64)
+    if nu.ndim == 1:  # (one kernel pass, the same bytes)
+        out = np.empty(nu.shape[0])
+        jensen_into(np.ascontiguousarray(nu), out)
+        return out
     with np.errstate(divide="ignore", invalid="ignore"):
         c = np.where(nu > 4.0, nu / (nu - 2.0), 2.0)
     return np.where(np.isinf(nu), 1.0, c)
@@ -260,7 +268,13 @@ def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, targ
     idx = np.flatnonzero(where)
     if idx.size == 0:
         return rates, var
-    sub, r, v = stats.rows(idx), rates[idx], var[idx]
+    # their rows of what the searches and variance read (LevelStats.rows took all 14 arrays),
+    # by take: numpy's fancy index of an (n, L) array's rows went row by row (~20 us each of the
+    # low mountain's 2440 pixels at 128^2; take ~2, the same values)
+    take = lambda a: a.take(idx, axis=0)  # noqa: E731
+    sub = SimpleNamespace(**{name: take(getattr(stats, name)) for name in ("V0", "Vs", "Hs", "p", "t")},
+                          B=None if stats.B is None else take(stats.B))
+    r, v = take(rates), var[idx]
     t, j = target[idx], jf[idx]
     for _ in range(STRATA_ROUNDS if rounds is None else rounds):
         indep = variance(sub.V0, sub.Vs, sub.Hs, sub.p, r)
@@ -379,6 +393,6 @@ def plan(stats: LevelStats, tolerance: Tolerance, rate_settings: RateSettings = 
         rate_clamps=clamp_counts(rates, rate_settings, c), mode=tolerance.mode,
         predicted_error=predicted_error(stats, tolerance, var_pixel, budget))
     for name in ("rates", "tau", "var_sample", "var_pixel", "cost_sample"):
-        if not np.all(np.isfinite(getattr(result, name))):
+        if not all_finite(getattr(result, name)):
             raise FloatingPointError(f"non-finite {name} in the plan")
     return result

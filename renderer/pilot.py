@@ -39,8 +39,11 @@ from typing import Callable
 import numpy as np
 
 from renderer.accum import PilotSums, SampleSums
+from renderer.accum_kernels import upper_bound_into
+from renderer.dof_kernels import effective_dof_into
+from renderer.reduce_kernels import all_finite, column_sums
 from renderer.pooling import Shrinker, kish_hits
-from renderer.pooling_kernels import class_window_sums
+from renderer.pooling_kernels import class_window_sums, dense_ids
 from renderer.strata import K_MODEL
 from renderer.variance import running_product
 from renderer.workpool import run_all, threads_for
@@ -105,11 +108,21 @@ class LevelStats:
             return self
         # P_i / P_L for i > L: products of p_{L+1}..p_i
         ratio = running_product(self.p[:, L:])
-        Vs, t = self.Vs[:, :L].copy(), self.t[:, :L + 1].copy()
+        Vs, t = _leading(self.Vs, L), _leading(self.t, L + 1)
         Vs[:, L - 1] += (ratio * self.Vs[:, L:]).sum(axis=1)
         t[:, L] += (ratio * self.t[:, L + 1:]).sum(axis=1)
-        return replace(self, Vs=Vs, Hs=self.Hs[:, :L].copy(), p=self.p[:, :L].copy(), t=t,
-                       intersections=self.intersections[:, :L].copy())
+        return replace(self, Vs=Vs, Hs=_leading(self.Hs, L), p=_leading(self.p, L), t=t,
+                       intersections=_leading(self.intersections, L))
+
+
+def _leading(a: np.ndarray, k: int) -> np.ndarray:
+    """a[:, :k] of an (n, m) array as a new C-contiguous one, column by column: the same values,
+    where numpy's copy of the strided slice ran its inner loop along each row of k >= 2 (~18 us
+    for 4096 x 2; column by column ~4)."""
+    out = np.empty((a.shape[0], k), a.dtype)
+    for j in range(k):
+        out[:, j] = a[:, j]
+    return out
 
 
 @dataclass(frozen=True)
@@ -205,7 +218,12 @@ def _effective_dof(own: np.ndarray, k: float) -> np.ndarray:
     """Degrees of freedom of a sample variance with `own` (n,) dof shrunk toward a (nearly
     exact) prior with k dof: the weight w = own / (own + k) scales its variance by w^2, so
     nu = own / w^2 = (own + k)^2 / own (inf where the pixel has no samples of its own)."""
-    own = np.maximum(np.asarray(own, np.float64), 0.0)
+    own = np.asarray(own, np.float64)
+    if own.ndim == 1:  # (one kernel pass, the same bytes)
+        out = np.empty(own.shape[0])
+        effective_dof_into(np.ascontiguousarray(own), float(k), out)
+        return out
+    own = np.maximum(own, 0.0)
     with np.errstate(divide="ignore"):
         return np.where(own > 0, (own + k) ** 2 / np.where(own > 0, own, 1.0), np.inf)
 
@@ -226,6 +244,11 @@ def own_upper_bound(samples: SampleSums) -> np.ndarray:
     mean one sample dominates (mean - SE) changed nothing there and doubled gap_room's rays.
     """
     n = samples.count
+    if n.ndim == 1 and n.dtype == np.int64 and samples.mean.dtype == samples.m2.dtype == np.float64:
+        out = np.empty(n.shape[0])  # (one kernel pass, numpy's bytes: its ~8 passes took ~40 us at 4096 cells)
+        upper_bound_into(np.ascontiguousarray(n), np.ascontiguousarray(samples.mean),
+                         np.ascontiguousarray(samples.m2), CONSISTENT_Z, out)
+        return out
     se = np.sqrt(samples.variance() / np.maximum(n, 1))
     return np.where((n >= 2) & (samples.mean > 0), samples.mean + CONSISTENT_Z * se, np.inf)
 
@@ -246,12 +269,17 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
     V_0 there)."""
     classes = np.asarray(classes, np.int64)
     half = np.where(classes < 0, settings.class_edge_window // 2, settings.class_window // 2).astype(np.int64)
-    ids, dense = np.unique(classes, return_inverse=True)
+    dense = np.empty(classes.shape[0], np.int64)
+    n_ids = dense_ids(classes, 4 * classes.shape[0], dense)  # (the classes' ids are small: corner_classes)
+    if n_ids < 0:
+        ids, dense = np.unique(classes, return_inverse=True)
+        n_ids = ids.size
     count = samples.count.astype(np.float64)
-    values = np.stack([samples.m2, np.maximum(count - 1.0, 0.0), pilot.s2_sum[:, 1],
-                       pilot.n_int[:, 1].astype(np.float64)], axis=1)
+    values = np.empty((classes.shape[0], 4))  # (filled column by column: np.stack took ~3x as long)
+    values[:, 0], values[:, 1] = samples.m2, np.maximum(count - 1.0, 0.0)
+    values[:, 2], values[:, 3] = pilot.s2_sum[:, 1], pilot.n_int[:, 1]
     out = np.empty_like(values)
-    class_window_sums(np.ascontiguousarray(values), np.ascontiguousarray(dense.reshape(-1), np.int64), int(ids.size),
+    class_window_sums(values, np.ascontiguousarray(dense.reshape(-1), np.int64), int(n_ids),
                       half, int(width), int(height), out)
     with np.errstate(divide="ignore", invalid="ignore"):
         S0 = np.where(out[:, 1] > 0, out[:, 0] / out[:, 1], np.nan)
@@ -282,51 +310,59 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     n = pixels.size
     if samples.count.shape != (n,) or pilot.s2_sum.shape != (n, L + 1):
         raise ValueError("samples, pilot and pixels must describe the same n pixels")
-    if n and (pixels.min() < 0 or pixels.max() >= width * height
-              or np.bincount(pixels, minlength=width * height).max() > 1):
+    # the whole grid in order (every schedule's) is distinct and in range: its checks skipped
+    whole = n == width * height and np.array_equal(pixels, np.arange(n))
+    if n and not whole and (pixels.min() < 0 or pixels.max() >= width * height
+                            or np.bincount(pixels, minlength=width * height).max() > 1):
         raise ValueError("pixels must be distinct flat indices in [0, width * height)")
-    m = np.broadcast_to(np.asarray(m, dtype=np.float64), (n, L))
-    if np.any(m < 2):
+    m = np.asarray(m, dtype=np.float64)
+    # (checked before the broadcast: its (n, L) comparison took ~30 us for the same answer)
+    if n and np.any(m < 2):
         raise ValueError("pilot rates m_i must be >= 2 (a level with m_i = 1 has no "
                          "per-intersection variance: lump it into the level above)")
+    m = np.broadcast_to(m, (n, L))
     count = samples.count.astype(np.float64)
     hits = kish_hits(samples)
     shrink = Shrinker(pixels, width, height, count, hits, settings)
+    dof_cam = np.maximum(count - 1.0, 0.0)  # what S_0's M2 is over
 
     # the pooled ratios are independent: they run on every core (renderer.workpool), each
     # the same bytes on whichever thread; named pieces, gathered below
     cw = settings.camera_window
     by_class = classes is not None and L > 0
-    if by_class and (n != width * height or not np.array_equal(pixels, np.arange(n))):
+    if by_class and not whole:
         raise ValueError("classes need every pixel of the grid, in order")
 
     def camera_level(keep: np.ndarray | None):
         """The camera level's pooled pieces, every window holding the cells `keep` (n,) bool alone
         (None: all of them): V_0's S_0, and I, I_near and local_second."""
         w = (lambda a: a) if keep is None else (lambda a: np.where(keep, a, 0.0))  # noqa: E731
+        # (one object each where several calls pass it: Shrinker.share)
+        cam, value, m2, spread = w(count), w(samples.mean * count), w(samples.m2), w(dof_cam)
+        shrink.share(cam, value, m2, spread)
         # V_0 jumps by orders of magnitude across edges: its prior pools only the 3 x 3 neighbours
         # (a pixel beside a bright edge may straddle it, so it borrows the edge's variance) and
         # not the image, whose mean the few brightest edges dominate (it would lift every V_0)
-        s0 = lambda: shrink(w(samples.m2), w(np.maximum(count - 1.0, 0.0)), settings.camera_prior_samples,  # noqa: E731
+        s0 = lambda: shrink(m2, spread, settings.camera_prior_samples,  # noqa: E731
                             window=cw, image_samples=0.0)[0]
         return s0, {
-            "I": lambda: shrink(w(samples.mean * count), w(count))[0],
+            "I": lambda: shrink(value, cam)[0],
             # the pixel_relative target scales with I, and a pilot that caught one rare bright sample
             # (a light's rim) over-states it: take the lower of the pixel's and its neighbourhood's
-            "I_near": lambda: shrink(w(samples.mean * count), w(count), window=cw, image_samples=0.0)[1],
+            "I_near": lambda: shrink(value, cam, window=cw, image_samples=0.0)[1],
             # what a nonzero sample would weigh comes from the 3 x 3 neighbours only: the wider, image-
             # shrunk prior let a dark border strip borrow the lit walls' second moment, and its
             # 1/(I^2 + eps) relMSE weight then bought it ~40x the samples it needs (Cornell 64^2,
             # 6-sample pilot: 0.85-0.95x uniform's rays at equal relMSE -> 0.98-1.09x; /tmp study in
             # the session-3 note)
-            "local_second": lambda: shrink(w(samples.m2 + count * samples.mean ** 2), w(count), window=cw,
+            "local_second": lambda: shrink(w(samples.m2 + count * samples.mean ** 2), cam, window=cw,
                                            image_samples=0.0)[1],
         }
 
     s0, camera = camera_level(None)
     v0_pieces = {
         "S0": s0,
-        "S0_rare": lambda: shrink(samples.m2, np.maximum(count - 1.0, 0.0), settings.camera_prior_samples,
+        "S0_rare": lambda: shrink(samples.m2, dof_cam, settings.camera_prior_samples,
                                   window=cw, image_samples=0.0, rare=True)[0],
         # V_0's own S_1 (below): locally pooled, without borrowed hits
         "S1_own": lambda: shrink(pilot.s2_sum[:, 1], pilot.n_int[:, 1].astype(np.float64))[0],
@@ -335,7 +371,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         # (pooled by class, V_0 needs these only where a class window holds no variance: below)
         **({} if by_class else v0_pieces),
         **camera,
-        "t0": lambda: shrink(pilot.rays[:, 0], count)[0],
+        "t0": lambda: shrink(pilot.rays[:, 0], count)[0],  # (count: camera_level(None)'s shared cam)
     }
     # A pixel beside an emitter's outline borrows the outline pixels' V_0 (the light's c (1 - c)
     # E^2) through its 3 x 3 prior, and their brightness through I's: the pooling's guard against
@@ -352,13 +388,15 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
         pieces.update({k + "_quiet": f for k, f in camera_quiet.items()})
         if not by_class:
             pieces["S0_quiet"] = s0_quiet
+    n_ints = [pilot.n_int[:, i].astype(np.float64) for i in range(1, L + 1)]
+    shrink.share(*n_ints)
     for i in range(1, L + 1):
-        n_int = pilot.n_int[:, i].astype(np.float64)
+        n_int = n_ints[i - 1]
         pieces[("S", i)] = lambda i=i, n_int=n_int: shrink(pilot.s2_sum[:, i], n_int, rare=True)[0]
         pieces[("E", i)] = lambda i=i, n_int=n_int: shrink(pilot.h_sum[:, i], n_int, rare=True)[0]
         pieces[("p", i)] = lambda i=i, n_int=n_int: shrink(n_int, pilot.n_par[:, i])[0]
         pieces[("t", i)] = lambda i=i, n_int=n_int: shrink(pilot.rays[:, i], n_int * m[:, i - 1])[0]
-    n_first = pilot.n_int[:, 1].astype(np.float64) if L else None
+    n_first = n_ints[0] if L else None
     for k in range(2, K_MODEL + 1) if L else ():
         # D(k): the covariance of two of k stratified children, from the pilot's independent
         # sibling pairs (renderer.tree_kernels.strata_pairs), pooled as S_1 is but without
@@ -370,7 +408,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     got = dict(zip(order, run_all([pieces[k] for k in order], threads_for(n, settings.threads))))
     quietly = lambda key: got[key] if quiet is None else np.where(quiet, got[key + "_quiet"], got[key])  # noqa: E731
     I, I_near = quietly("I"), quietly("I_near")
-    I_low = np.minimum.reduce([I, I_near, own_upper_bound(samples)])
+    I_low = np.minimum(np.minimum(I, I_near), own_upper_bound(samples))  # (np.minimum.reduce's order)
     t = np.empty((n, L + 1))
     t[:, 0] = got["t0"]
     S, E, p = (np.empty((n, L)) for _ in range(3))
@@ -436,7 +474,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
                        I_low=I_low, hits=hits, B=B,
                        intersections=pilot.n_int[:, 1:].astype(np.int64))
     for name in ("V0", "Vs", "Hs", "p", "t", "I") + (("B",) if L else ()):
-        if not np.all(np.isfinite(getattr(stats, name))):
+        if not all_finite(getattr(stats, name)):
             raise FloatingPointError(f"non-finite {name} from the pilot sums")
     return stats
 
@@ -449,9 +487,9 @@ def choose_levels(stats: LevelStats, share: float = 0.01, min_intersections: flo
     variance (at path-tracing rates), or the next level had fewer than `min_intersections`
     pilot intersections in the whole image (too little data to model it apart)."""
     P = running_product(stats.p)
-    V = (P * stats.Vs).sum(axis=0)
+    V = column_sums(P * stats.Vs)  # (numpy's (P * stats.Vs).sum(axis=0))
     total = float(stats.V0.sum() + V.sum())
-    reached = stats.intersections.sum(axis=0)
+    reached = column_sums(stats.intersections)
     for L in range(1, stats.levels):
         if V[L:].sum() <= share * total or reached[L] < min_intersections:
             return L

@@ -21,13 +21,16 @@ pilot sees plenty (direct light sampled at every vertex) this is the plain windo
 from __future__ import annotations
 
 import threading
+from typing import Callable
 
 import numpy as np
 
+from renderer.accum_kernels import kish_into
 from renderer.pooling_kernels import box_sums, box_sums_image, integral_image, ratio_into, shrink_into
 
 # lent_w, up, lent_p of a Shrinker call that borrows nothing: one 0.0 for every pixel (shrink_into)
 _NOTHING = np.zeros(1)
+_NO_ROWS = np.zeros(0, np.int64)  # shrink_into's ys, xs where it runs the image in order
 
 
 class BoxSums:
@@ -43,8 +46,24 @@ class BoxSums:
         self.pixels, self.width, self.height = pixels, width, height
         n = width * height
         self.in_order = pixels.size == n and bool(np.all(pixels == np.arange(n)))
-        y, x = np.divmod(pixels, width)
-        self.y, self.x = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
+        self._yx: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def y(self) -> np.ndarray:
+        """(n,) int64 row of each pixel (made on first use: a whole image in order needs it only
+        where the hit chain sums wide windows at a few rows)."""
+        return self._rows_cols()[0]
+
+    @property
+    def x(self) -> np.ndarray:
+        """(n,) int64 column of each pixel (y)."""
+        return self._rows_cols()[1]
+
+    def _rows_cols(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._yx is None:  # (two threads may both make it: the same values)
+            y, x = np.divmod(self.pixels, self.width)
+            self._yx = np.ascontiguousarray(y, np.int64), np.ascontiguousarray(x, np.int64)
+        return self._yx
 
     def table(self, values: np.ndarray) -> np.ndarray:
         """The summed-area table ((H + 1, W + 1) float64) of the n rows' values."""
@@ -59,7 +78,7 @@ class BoxSums:
     def at(self, table: np.ndarray, k: int, rows: np.ndarray | None = None) -> np.ndarray:
         """Window sums from `table` around every row (rows None) or the given rows (int64)."""
         if rows is None:
-            out = np.empty(self.y.shape[0])
+            out = np.empty(self.pixels.shape[0])
             if self.in_order:
                 box_sums_image(table, int(k), out)
             else:
@@ -93,6 +112,11 @@ def kish_hits(samples, rows: np.ndarray | None = None) -> np.ndarray:
     pixels' (int64 ids), in their order."""
     count, mean, m2 = ((samples.count, samples.mean, samples.m2) if rows is None
                        else (samples.count[rows], samples.mean[rows], samples.m2[rows]))
+    count, mean, m2 = np.asarray(count), np.asarray(mean), np.asarray(m2)
+    if count.ndim == 1 and count.dtype == np.int64 and mean.dtype == m2.dtype == np.float64:
+        out = np.empty(count.shape[0])  # (one kernel pass, numpy's bytes: ~5 passes took ~30 us at 4096 cells)
+        kish_into(np.ascontiguousarray(count), np.ascontiguousarray(mean), np.ascontiguousarray(m2), out)
+        return out
     count = count.astype(np.float64)
     s1 = mean * count
     s2 = m2 + count * mean ** 2
@@ -176,6 +200,47 @@ class Shrinker:
         self.cam_img = float(np.sum(cam))
         self.own_hits = np.asarray(hits, np.float64)
         self.chain = HitPrior(self.box, self.own_hits, settings.prior_hits)
+        # id -> (the array, its operand or None until made): the operands of several calls (share)
+        self._shared: dict[int, tuple[np.ndarray, tuple | None]] = {}
+        # what the hit-pooled (rare) calls compute from the hits and the window alone, or from a
+        # shared den too (the borrowed hits' weights depend on den, not num): made once (_once)
+        self._memo: dict[tuple, object] = {}
+        self._lock = threading.Lock()
+
+    def share(self, *arrays: np.ndarray) -> None:
+        """Mark arrays that several calls pass (as the same objects, unchanged meanwhile): their
+        float64 values, image-wide sum and summed-area table are made once and kept while this
+        Shrinker lives. level_stats passes the camera count to four calls and each level's
+        intersection count to three or more: on the sparse round's 4096 cells each operand made
+        again cost ~8 us of a ~40 us call."""
+        for a in arrays:
+            self._shared.setdefault(id(a), (a, None))
+
+    def _operand(self, x) -> tuple[np.ndarray, np.floating, np.ndarray, bool]:
+        """(values as contiguous float64, their sum, their summed-area table, whether shared) of
+        a call's num or den."""
+        hit = self._shared.get(id(x))
+        if hit is None or hit[0] is not x:
+            return self._make(x) + (False,)
+        with self._lock:  # (calls run on several threads: renderer.pilot)
+            hit = self._shared[id(x)]
+            if hit[1] is None:
+                hit = self._shared[id(x)] = (x, self._make(x))
+        return hit[1] + (True,)
+
+    def _make(self, x) -> tuple[np.ndarray, np.floating, np.ndarray]:
+        a = np.asarray(x, np.float64)
+        return np.ascontiguousarray(a), a.sum(), self.box.table(a)
+
+    def _once(self, key: tuple, make: Callable[[], object]) -> object:
+        """make() the first time `key` is asked for, its result after (the same bytes either way:
+        each S_i and E_i call redid these, ~30 us of a rare call on the sparse round's cells)."""
+        with self._lock:
+            if key in self._memo:
+                return self._memo[key]
+        got = make()  # (outside the lock: another thread may make the same bytes meanwhile)
+        with self._lock:
+            return self._memo.setdefault(key, got)
 
     def __call__(self, num, den, strength=None, window=None, image_samples=None, rare=False):
         """(shrunk ratio, prior), both (n,): num/den pooled over a window x window neighbourhood
@@ -183,34 +248,38 @@ class Shrinker:
         camera samples' worth (default settings.image_samples), and the pixel's own ratio shrunk
         toward that with `strength` (default settings.prior_samples) camera samples' worth; with
         rare=True both also borrow the hits they lack (class docstring)."""
-        num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+        (num, num_total, num_table, _), (den, den_total, den_table, den_shared) = self._operand(num), self._operand(den)
         s = self.settings
         strength = s.prior_samples if strength is None else strength
         window = s.window if window is None else window
         image_samples = s.image_samples if image_samples is None else image_samples
-        totals = (num.sum(), den.sum())
+        totals = (num_total, den_total)
         img = ratio(*totals)
-        tables = (self.box.table(num), self.box.table(den))
+        tables = (num_table, den_table)
         # pseudo-counts: a number of camera samples' worth of this quantity's denominator
         per_sample = ratio(totals[1], self.cam_img)
         k_img, k_pix = image_samples * per_sample, strength * per_sample
         lent_w = up = lent_p = _NOTHING
         if rare and s.prior_hits > 0:
-            h_w = self.chain.window_hits(window)
-            missing = self.chain.missing(h_w)
-            rows = np.flatnonzero(missing > 0)
+            def short():  # the window's missing hits, and the rows short of any
+                missing = self.chain.missing(self.chain.window_hits(window))
+                return missing, np.flatnonzero(missing > 0)
+            missing, rows = self._once(("short", window), short)
             if rows.size:
                 up, lent_w = np.zeros(num.shape), np.zeros(num.shape)
                 up[rows], per_hit = self.chain.parent(tables, totals, window, rows)
                 lent_w[rows] = missing[rows] * per_hit
         if rare and s.pixel_hits > 0:
-            missing = np.maximum(s.pixel_hits - self.own_hits, 0.0)
-            if missing.any():
-                h_w = self.chain.window_hits(window)
-                den_w = self.box.at(tables[1], window)
-                lent_p = missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
+            missing = self._once(("own",), lambda: np.maximum(s.pixel_hits - self.own_hits, 0.0))
+            if self._once(("own any",), missing.any):
+                def lent():  # (lent_w, like it, depends on den and the window, not on num)
+                    h_w = self.chain.window_hits(window)
+                    den_w = self.box.at(tables[1], window)
+                    return missing * (den_w + lent_w) / np.maximum(np.maximum(h_w, s.prior_hits), 1.0)
+                # (keyed by the shared den's table, which this Shrinker keeps: its id stays its own)
+                lent_p = self._once(("lent_p", id(den_table), window), lent) if den_shared else lent()
         out, prior = np.empty(num.shape[0]), np.empty(num.shape[0])
-        shrink_into(np.ascontiguousarray(num), np.ascontiguousarray(den), tables[0], tables[1], self.box.y,
-                    self.box.x, self.box.in_order, int(window), float(img), float(k_img), lent_w, up,
-                    float(k_pix), lent_p, out, prior)
+        ys, xs = (_NO_ROWS, _NO_ROWS) if self.box.in_order else (self.box.y, self.box.x)  # (unread in order)
+        shrink_into(num, den, tables[0], tables[1], ys, xs, self.box.in_order, int(window), float(img), float(k_img),
+                    lent_w, up, float(k_pix), lent_p, out, prior)
         return out, prior

@@ -44,7 +44,7 @@ from dataclasses import fields, replace
 import numpy as np
 
 from .accum import PilotSums, SampleSums
-from .accum_kernels import add_rows_at, pool_blocks
+from .accum_kernels import add_rows_at, add_tree_rows_at, pool_blocks
 from .block_classes_kernel import corner_edges, corner_rays
 from .budget import Plan
 from .pilot import PLAIN_CLASS
@@ -197,8 +197,9 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     pixels = (np.arange(width * height, dtype=np.int64) if pixels is None
               else np.ascontiguousarray(pixels, np.int64))
     rows = pixels if rows is None else np.ascontiguousarray(rows, np.int64)
-    owner = block_of(width, height, pixels)
-    n = int(np.prod(grid(width, height)))
+    owner = block_of(width, height).take(pixels)  # (the cached map: block_of's arithmetic took ~50 us)
+    cols, rows_ = grid(width, height)
+    n = cols * rows_
     blocks = SampleSums.zeros(n)
     pool_blocks(owner, rows, *(np.ascontiguousarray(getattr(samples, f), t) for f, t in
                                (("count", np.int64), ("mean", np.float64), ("m2", np.float64), ("rays", np.int64))),
@@ -206,8 +207,17 @@ def to_blocks(samples: SampleSums, pilot: PilotSums | None, width: int, height: 
     if rgb:
         for name in ("sum_rgb", "sum2_rgb", "odd_sum_rgb", "odd_sum2_rgb", "odd_count"):
             setattr(blocks, name, _add(owner, rows, getattr(samples, name), n))
-    tree = None if pilot is None else PilotSums(**{f.name: _add(owner, rows, getattr(pilot, f.name), n)
-                                                  for f in fields(pilot)})
+    if pilot is None:
+        return blocks, None
+    tree = PilotSums.zeros(n, pilot.levels)
+    names = [f.name for f in fields(pilot)]
+    same = lambda a, b: a.dtype == b.dtype and a.shape[1:] == b.shape[1:]  # noqa: E731
+    if not all(same(getattr(pilot, k), getattr(tree, k)) for k in names):
+        # (not zeros()' own dtypes and widths: each array apart, in its dtype)
+        return blocks, PilotSums(**{k: _add(owner, rows, getattr(pilot, k), n) for k in names})
+    # (in one kernel pass; the same additions in the same order as _add's)
+    add_tree_rows_at(owner, rows, *(np.ascontiguousarray(getattr(pilot, k)) for k in names),
+                     *(getattr(tree, k) for k in names))
     return blocks, tree
 
 
@@ -216,9 +226,11 @@ def plan_to_pixels(plan: Plan, width: int, height: int) -> Plan:
     total_rays is the pixels' sum (four times the blocks' where the image is even). The clamp
     counts (n_at_min, n_at_max, n_reoptimised, rate_clamps) stay counts of blocks."""
     owner = block_of(width, height)
-    p = replace(plan, **{f.name: getattr(plan, f.name)[owner] for f in fields(plan)
-                         if isinstance(getattr(plan, f.name), np.ndarray)})
-    return replace(p, total_rays=float(np.sum(p.N * p.cost_sample)))
+    # take, not plan.rates[owner]: numpy's fancy index of an (n, L) array's rows went row by row,
+    # 0.14 ms of the low mountain's ~3.5 ms schedule at 128^2 (take: ~0.01 ms; the same values)
+    spread = {f.name: getattr(plan, f.name).take(owner, axis=0) for f in fields(plan)
+              if isinstance(getattr(plan, f.name), np.ndarray)}
+    return replace(plan, **spread, total_rays=float(np.sum(spread["N"] * spread["cost_sample"])))
 
 
 # A block's corners are on one smooth surface (corner_classes) while their normals differ by less

@@ -97,3 +97,11 @@ def strata_first_rates(V0, Vs, Hs, P, t, Bk, r_max, cap, rates):
     cb = np.empty(Bk.shape[1] + 3)
     for j in range(V0.size):
         rates[j, 0] = _first_rate(V0[j], Vs[j], Hs[j], P[j], t[j], Bk[j], rates[j], r_max, cap, cb)
+
+
+@njit(cache=True, nogil=True)
+def outer_into(v, w, out):
+    """out[i, c] = v[i] * w[c] (v (n,), w (k,), out (n, k) float64): numpy's v[:, None] * w[None, :]."""
+    for i in range(v.shape[0]):
+        for c in range(w.shape[0]):
+            out[i, c] = v[i] * w[c]

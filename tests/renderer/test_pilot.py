@@ -293,8 +293,8 @@ def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
     """Shrinker's last steps run in one kernel (pooling_kernels.shrink_into); they are the
     module's formula, prior = (num_w + k_img img + lent_w up) / (den_w + k_img + lent_w) and
     (num + k prior) / (den + k), k = k_pix + lent_p, 0 where a denominator is not positive, the
-    same bytes as those numpy passes: on the whole image in order and on a scrambled subset,
-    with something borrowed (per-pixel lent_w, up, lent_p) and with nothing."""
+    same bytes as those numpy passes: on the whole image in order (shrink_image_into) and on a
+    scrambled subset, with something borrowed (per-pixel lent_w, up, lent_p) and with nothing."""
     from renderer.pooling import BoxSums, ratio
     from renderer.pooling_kernels import shrink_into
 
@@ -306,7 +306,7 @@ def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
         num = rng.random(n) * (rng.random(n) < 0.7)
         den = rng.random(n) * 3.0 * (rng.random(n) < 0.8)
         tables = (box.table(num), box.table(den))
-        for k in (1, 3, 5):
+        for k in (1, 3, 5, 19):  # (19: wider than the image)
             num_w, den_w = box.at(tables[0], k), box.at(tables[1], k)
             for borrowed in (False, True):
                 lent_w, up, lent_p = ((rng.random(n), rng.random(n), rng.random(n)) if borrowed
@@ -320,3 +320,56 @@ def test_shrink_kernel_is_the_numpy_formula_bit_for_bit():
                             lent_w, up, k_pix, lent_p, out, prior)
                 np.testing.assert_array_equal(prior, np.broadcast_to(want_prior, (n,)))
                 np.testing.assert_array_equal(out, np.broadcast_to(want, (n,)))
+
+
+def test_dense_class_ids_are_np_unique_inverse():
+    """pooling_kernels.dense_ids (class_pooled_v0's relabelling) gives np.unique's inverse and
+    count, PLAIN_CLASS (the int64 minimum) among the values or not, and declines (-1) a range
+    wider than asked, where the caller falls back to np.unique."""
+    from renderer.pilot import PLAIN_CLASS
+    from renderer.pooling_kernels import dense_ids
+
+    rng = np.random.default_rng(7)
+    top = np.iinfo(np.int64).max
+    cases = [np.zeros(0, np.int64), np.array([5]), np.array([PLAIN_CLASS] * 3),
+             np.array([PLAIN_CLASS + 1, PLAIN_CLASS])]
+    for _ in range(100):
+        v = rng.integers(-20, 20, rng.integers(1, 100))
+        v[rng.random(v.size) < 0.2 * rng.integers(0, 2)] = PLAIN_CLASS
+        cases.append(v)
+    for v in cases:
+        out = np.empty(v.size, np.int64)
+        k = dense_ids(np.asarray(v, np.int64), 64, out)
+        ids, inverse = np.unique(v, return_inverse=True)
+        assert k == ids.size and np.array_equal(out, inverse.reshape(-1))
+    for v in (np.array([top, PLAIN_CLASS, 0]), np.array([top, top - 100, top - 50])):
+        assert dense_ids(v, 4 * v.size, np.empty(v.size, np.int64)) == -1
+
+
+def test_kish_and_upper_bound_kernels_are_numpys_bytes():
+    """kish_hits and own_upper_bound run one kernel pass each (accum_kernels.kish_into,
+    upper_bound_into): the numpy expressions' bytes, zeros, NaN, inf and huge values included."""
+    import warnings
+
+    from renderer.accum_kernels import kish_into, upper_bound_into
+
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        n = int(rng.integers(1, 500))
+        count = rng.integers(0, 6, n).astype(np.int64)
+        mean = rng.standard_normal(n) * 10.0 ** rng.integers(-300, 300, n) * (rng.random(n) < 0.8)
+        m2 = np.abs(rng.standard_normal(n)) * 10.0 ** rng.integers(-300, 300, n) * (rng.random(n) < 0.8)
+        if trial % 4 == 0:
+            m2[::3], mean[::5], m2[::11], mean[1::13] = -0.0, np.nan, np.inf, -np.inf
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c = count.astype(np.float64)
+            s1, s2 = mean * c, m2 + c * mean ** 2
+            kish = np.where(s2 > 0, (s1 * s1) / np.where(s2 > 0, s2, 1.0), 0.0)
+            var = np.where(count > 1, m2 / np.maximum(count - 1, 1), 0.0)
+            bound = np.where((count >= 2) & (mean > 0), mean + 3.0 * np.sqrt(var / np.maximum(count, 1)), np.inf)
+        got = np.empty(n)
+        kish_into(count, mean, m2, got)
+        assert got.tobytes() == kish.tobytes()
+        upper_bound_into(count, mean, m2, 3.0, got)
+        assert got.tobytes() == bound.tobytes()
