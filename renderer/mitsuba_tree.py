@@ -129,13 +129,13 @@ def _elements(text: str | bytes) -> _Elem:
 
 # A number as Mitsuba's XML parser reads one (ASCII digits, an optional exponent): Python's float()
 # and int() also take "1_000" and other scripts' digits ("\u0663"), which Mitsuba refuses
-NUMBER = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
-INTEGER = re.compile(r"[+-]?[0-9]+")
+NUMBER = r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?"
+INTEGER = r"[+-]?[0-9]+"
 
 
 def _numbers(text: str, where: str, what: str, counts: tuple[int, ...]) -> list[float]:
     tokens = [x for x in re.split(r"[,\s]+", text.strip()) if x]
-    if not all(NUMBER.fullmatch(x) for x in tokens):
+    if not all(re.fullmatch(NUMBER, x) for x in tokens):
         raise _refuse(where, f"{what} {text!r} is not a list of numbers")
     out = [float(x) for x in tokens]
     if len(out) not in counts or not all(math.isfinite(x) for x in out):
@@ -266,7 +266,7 @@ def _property(elem: _Elem, a: dict, values: dict) -> Value:
             raise _refuse(where, f"boolean {text!r} must be true or false")
         return Value("boolean", text.lower() == "true", where)
     if tag == "integer":
-        if not INTEGER.fullmatch(text.strip()):
+        if not re.fullmatch(INTEGER, text.strip()):
             raise _refuse(where, f"integer {text!r} is not an integer")
         try:
             n = int(text)
