@@ -268,7 +268,7 @@ def strata_give_back(stats: LevelStats, rates: np.ndarray, var: np.ndarray, targ
     idx = np.flatnonzero(where)
     if idx.size == 0:
         return rates, var
-    # their rows of what the searches and variance read (LevelStats.rows took all 14 arrays),
+    # their rows of what the searches and variance read (until session 33 all 14 of LevelStats'),
     # by take: numpy's fancy index of an (n, L) array's rows went row by row (~20 us each of the
     # low mountain's 2440 pixels at 128^2; take ~2, the same values)
     take = lambda a: a.take(idx, axis=0)  # noqa: E731

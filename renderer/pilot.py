@@ -33,7 +33,7 @@ Where every pixel and window has its hits nothing is borrowed and the numbers ar
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -91,11 +91,6 @@ class LevelStats:
     @property
     def levels(self) -> int:
         return self.Vs.shape[1]
-
-    def rows(self, idx: np.ndarray) -> "LevelStats":
-        """The pixels idx (int64 (m,) indices) alone, every per-pixel array taken at them."""
-        return replace(self, **{f.name: getattr(self, f.name)[idx] for f in fields(self)
-                                if isinstance(getattr(self, f.name), np.ndarray)})
 
     def lumped(self, L: int) -> "LevelStats":
         """The same pixels modelled with L levels: levels > L run at rate 1 and fold into L.
