@@ -26,7 +26,6 @@ from service.deps import SettingsDep
 from service.errors import ApiError, responses
 from service.jobs import InFlightFull, Job, JobStore
 
-JOB_ID = r"[0-9A-Za-z_-]{1,64}"  # what an id may look like (service.jobs: uuid4 hex)
 bearer = HTTPBearer(auto_error=False, description="one of TOLFARM_API_TOKENS (when it is set)")
 
 
@@ -60,9 +59,7 @@ PROTECTED = {"dependencies": [Depends(require_token)], "responses": responses(40
 
 def owned_job(store: JobStore, job_id: str, owner: str) -> Job:
     """The job if it exists and belongs to `owner`; 404 (the same answer) otherwise."""
-    # an id is a key's suffix: with a ':' it named the job's other keys (`<id>:plan`, `<id>:results`,
-    # read as the job's hash: 500s, a bad-input sweep, session 33); the farm's ids are hex
-    job = store.get(job_id) if re.fullmatch(JOB_ID, job_id) else None
+    job = store.get(job_id) if re.fullmatch(keys.JOB_ID, job_id) else None
     if job is None or job.get("owner", "") != owner:
         raise ApiError(404, f"no job {job_id}")
     return job

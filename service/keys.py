@@ -9,6 +9,11 @@ from __future__ import annotations
 # Namespace of every key; short because it is repeated in every key of every task.
 PREFIX = "tf"
 
+# What a job id may look like (service.jobs makes uuid4 hex): an id is a key's suffix, and one
+# with a ':' named the job's other keys (`<id>:plan`, `<id>:results`), read as the job's record
+# (the API's 500s of a bad-input sweep, session 33); the client checks ids the same way
+JOB_ID = r"[0-9A-Za-z_-]{1,64}"
+
 # --- Queue -----------------------------------------------------------------------------------------
 # Job priorities are integers in [PRIORITY_MIN, PRIORITY_MAX]; one stream per level so a worker can
 # take strictly the highest level that has work (a single stream cannot be read out of order).

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from service import keys
 from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
@@ -89,10 +90,10 @@ def client(args):
 
 
 def job_path(job_id: str) -> str:
-    # letters, digits, - and _ (the farm's ids are 32 hex digits): "?" or "#" made another URL (a
+    # service.keys.JOB_ID (the farm's ids are 32 hex digits): "?" or "#" made another URL (a
     # 307 said "is ... a tolfarm API?"), "." the job list (a KeyError) and a newline an InvalidURL,
     # tracebacks both (a bad-input sweep, session 33)
-    if not re.fullmatch(r"[0-9A-Za-z_-]{1,64}", job_id):
+    if not re.fullmatch(keys.JOB_ID, job_id):
         raise CliError(f"{job_id!r} is not a job id")
     return f"/v1/jobs/{job_id}"
 
