@@ -48,16 +48,9 @@ def merge_pilot(idx, s2_sum, h_sum, n_int, n_par, rays, pair_sum, o_s2_sum, o_h_
     an id is outside [0, rows)."""
     if not _in_range(idx, s2_sum.shape[0]):
         return False
-    for i in range(idx.shape[0]):
-        p = idx[i]
-        for c in range(o_s2_sum.shape[1]):
-            s2_sum[p, c] += o_s2_sum[i, c]
-            h_sum[p, c] += o_h_sum[i, c]
-            n_int[p, c] += o_n_int[i, c]
-            n_par[p, c] += o_n_par[i, c]
-            rays[p, c] += o_rays[i, c]
-        for c in range(o_pair_sum.shape[1]):
-            pair_sum[p, c] += o_pair_sum[i, c]
+    # row i of the others into row idx[i]: add_tree_rows_at's loop, the same additions in order
+    add_tree_rows_at(idx, np.arange(idx.shape[0]), o_s2_sum, o_h_sum, o_n_int, o_n_par, o_rays, o_pair_sum,
+                     s2_sum, h_sum, n_int, n_par, rays, pair_sum)
     return True
 
 

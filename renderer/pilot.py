@@ -401,7 +401,11 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     rare = {"S0_rare", *((x, i) for x in "SE" for i in range(1, L + 1))}
     order = sorted(pieces, key=lambda k: k not in rare)
     got = dict(zip(order, run_all([pieces[k] for k in order], threads_for(n, settings.threads))))
-    quietly = lambda key: got[key] if quiet is None else np.where(quiet, got[key + "_quiet"], got[key])  # noqa: E731
+
+    def quietly(key: str, source: dict = got) -> np.ndarray:
+        """A pooled piece, its quiet twin on the quiet cells (source: got, or the plain V_0's)."""
+        return source[key] if quiet is None else np.where(quiet, source[key + "_quiet"], source[key])
+
     I, I_near = quietly("I"), quietly("I_near")
     I_low = np.minimum(np.minimum(I, I_near), own_upper_bound(samples))  # (np.minimum.reduce's order)
     t = np.empty((n, L + 1))
@@ -425,7 +429,7 @@ def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: in
     # sees the light itself, only S_0); the floor from the hit-pooled S_0, which one hit does
     # not dominate
     def plain_v0(got: dict) -> np.ndarray:
-        S0 = got["S0"] if quiet is None else np.where(quiet, got["S0_quiet"], got["S0"])
+        S0 = quietly("S0", got)
         return np.maximum(S0 - p[:, 0] * got["S1_own"] / m[:, 0],
                           np.maximum(settings.relative_floor * np.minimum(S0, got["S0_rare"]), 0.0))
 
