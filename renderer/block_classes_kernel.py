@@ -3,10 +3,10 @@ camera rays through the block grid's corners, and which blocks an edge crosses a
 their corners see. Orchestration lives in renderer.sparse_pilot."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
+
+from .camera import image_direction
 
 
 @njit(cache=True, nogil=True)
@@ -14,20 +14,15 @@ def corner_rays(pos, fwd, right, up, tan_h, tan_v, width, height, b, cols, rows,
     """The camera rays through the corners of a (cols x rows) grid of b x b pixel blocks, row by
     row ((rows + 1) (cols + 1) of them, corners past the image's edge clipped to it): origins,
     dirs ((rows + 1) (cols + 1), 3) float32, the directions unit (computed in float64), by the
-    camera's mapping of a pixel position (x, y) (renderer.camera)."""
+    camera's mapping (renderer.camera.image_direction)."""
     q = 0
+    inv_w, inv_h = 1.0 / width, 1.0 / height
     for j in range(rows + 1):
         yy = min(j * b, height)
-        c = (1.0 - 2.0 * yy / height) * tan_v
         for i in range(cols + 1):
-            xx = min(i * b, width)
-            a = (2.0 * xx / width - 1.0) * tan_h
-            dx = fwd[0] + a * right[0] + c * up[0]
-            dy = fwd[1] + a * right[1] + c * up[1]
-            dz = fwd[2] + a * right[2] + c * up[2]
-            inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz = image_direction(min(i * b, width), yy, inv_w, inv_h, fwd, right, up, tan_h, tan_v)
             origins[q, 0], origins[q, 1], origins[q, 2] = pos[0], pos[1], pos[2]
-            dirs[q, 0], dirs[q, 1], dirs[q, 2] = dx * inv, dy * inv, dz * inv
+            dirs[q, 0], dirs[q, 1], dirs[q, 2] = dx, dy, dz
             q += 1
 
 

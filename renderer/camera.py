@@ -14,6 +14,32 @@ from .compiled import CompiledCamera
 from .rng import combine, key_pair
 
 
+@njit(cache=True, inline="always")
+def image_direction(x, y, inv_w, inv_h, fwd, right, up, tan_h, tan_v):
+    """The camera's mapping: the unit direction (3 floats) through image position (x, y) (pixels,
+    x right and y down from the image's top-left corner; inv_w, inv_h = 1 / width, 1 / height),
+    in Mitsuba's convention (renderer.compiled.CompiledCamera). Inlined, so that each caller
+    keeps its own float flags (the camera rays' fastmath among them) and its bits."""
+    a = (2.0 * x * inv_w - 1.0) * tan_h
+    b = (1.0 - 2.0 * y * inv_h) * tan_v
+    dx = fwd[0] + a * right[0] + b * up[0]
+    dy = fwd[1] + a * right[1] + b * up[1]
+    dz = fwd[2] + a * right[2] + b * up[2]
+    inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+    return dx * inv, dy * inv, dz * inv
+
+
+@njit(cache=True, inline="always")
+def image_position(px, py, pz, pos, fwd, right, up, tan_h, tan_v, width, height):
+    """image_direction's inverse: the image position (x, y) (pixels, as there) of a world point
+    (px, py, pz) in front of the camera."""
+    dx, dy, dz = px - pos[0], py - pos[1], pz - pos[2]
+    z = dx * fwd[0] + dy * fwd[1] + dz * fwd[2]
+    u = (dx * right[0] + dy * right[1] + dz * right[2]) / (z * tan_h)
+    v = (dx * up[0] + dy * up[1] + dz * up[2]) / (z * tan_v)
+    return 0.5 * (u + 1.0) * width, 0.5 * (1.0 - v) * height
+
+
 @njit(cache=True, nogil=True, fastmath=True)
 def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, stream, pixels, first, count,
                        origins, dirs, keys):
@@ -32,17 +58,28 @@ def camera_rays_kernel(pos, fwd, right, up, tan_h, tan_v, width, height, seed, s
             k = combine(k_pixel, uint64(smp))  # == sample_key(seed, stream, p, smp)
             keys[s] = k
             jx, jy = key_pair(k)  # the jitter is the camera ray's own pair, DIM_SELF
-            a = (2.0 * (col + jx) * inv_w - 1.0) * tan_h
-            b = (1.0 - 2.0 * (row + jy) * inv_h) * tan_v
-            dx = fwd[0] + a * right[0] + b * up[0]
-            dy = fwd[1] + a * right[1] + b * up[1]
-            dz = fwd[2] + a * right[2] + b * up[2]
-            inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz = image_direction(col + jx, row + jy, inv_w, inv_h, fwd, right, up, tan_h, tan_v)
             origins[s, 0], origins[s, 1], origins[s, 2] = pos[0], pos[1], pos[2]
-            dirs[s, 0] = dx * inv
-            dirs[s, 1] = dy * inv
-            dirs[s, 2] = dz * inv
+            dirs[s, 0] = dx
+            dirs[s, 1] = dy
+            dirs[s, 2] = dz
             s += uint64(1)
+
+
+@njit(cache=True, nogil=True)
+def _directions_kernel(x, y, fwd, right, up, tan_h, tan_v, width, height, out):
+    inv_w, inv_h = 1.0 / width, 1.0 / height
+    for i in range(x.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = image_direction(x[i], y[i], inv_w, inv_h, fwd, right, up, tan_h, tan_v)
+
+
+def image_directions(cam: CompiledCamera, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """image_direction of the image positions (x[i], y[i]) (pixels, (n,) each): (n, 3) float64."""
+    x, y = (np.ascontiguousarray(v, np.float64) for v in (x, y))
+    out = np.empty((x.shape[0], 3))
+    _directions_kernel(x, y, *(np.asarray(v, np.float64) for v in (cam.forward, cam.right, cam.up)),
+                       float(cam.tan_half_h), float(cam.tan_half_v), int(cam.width), int(cam.height), out)
+    return out
 
 
 def camera_rays(cam: CompiledCamera, seed: int, stream: int, pixels: np.ndarray, samples: np.ndarray,

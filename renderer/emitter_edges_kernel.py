@@ -6,6 +6,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .camera import image_position
+
 # screen-space step along a projected edge, pixels. A pixel the segment passes through holds a
 # chord of it, whose midpoint is within STEP_PX / 2 of a step point (the segment's ends are
 # steps): so every pixel within STEP_PX of a step point is marked CROSSED, a superset of the
@@ -13,16 +15,6 @@ from numba import njit
 # their 8 neighbours that no outline crosses, so this emitter covers none of it or all of it
 STEP_PX = 0.25
 NEAR, CROSSED = 1, 2  # mask values (0: neither)
-
-
-@njit(cache=True, inline="always")
-def _project(px, py, pz, pos, fwd, right, up, tan_h, tan_v, width, height):
-    """Image coordinates (pixels, x right, y down) of a world point in front of the camera."""
-    dx, dy, dz = px - pos[0], py - pos[1], pz - pos[2]
-    z = dx * fwd[0] + dy * fwd[1] + dz * fwd[2]
-    u = (dx * right[0] + dy * right[1] + dz * right[2]) / (z * tan_h)
-    v = (dx * up[0] + dy * up[1] + dz * up[2]) / (z * tan_v)
-    return 0.5 * (u + 1.0) * width, 0.5 * (1.0 - v) * height
 
 
 @njit(cache=True, inline="always")
@@ -75,10 +67,10 @@ def mark_outlines(v0, e1, e2, normal, two_sided_tri, tris, pos, fwd, right, up, 
                 s0 = (z_near - za) / (zb - za)
             elif zb < z_near:
                 s1 = (z_near - za) / (zb - za)
-            xa, ya = _project(cx[a] + s0 * (cx[b] - cx[a]), cy[a] + s0 * (cy[b] - cy[a]),
-                              cz[a] + s0 * (cz[b] - cz[a]), pos, fwd, right, up, tan_h, tan_v, width, height)
-            xb, yb = _project(cx[a] + s1 * (cx[b] - cx[a]), cy[a] + s1 * (cy[b] - cy[a]),
-                              cz[a] + s1 * (cz[b] - cz[a]), pos, fwd, right, up, tan_h, tan_v, width, height)
+            xa, ya = image_position(cx[a] + s0 * (cx[b] - cx[a]), cy[a] + s0 * (cy[b] - cy[a]),
+                                    cz[a] + s0 * (cz[b] - cz[a]), pos, fwd, right, up, tan_h, tan_v, width, height)
+            xb, yb = image_position(cx[a] + s1 * (cx[b] - cx[a]), cy[a] + s1 * (cy[b] - cy[a]),
+                                    cz[a] + s1 * (cz[b] - cz[a]), pos, fwd, right, up, tan_h, tan_v, width, height)
             # Liang-Barsky: the part inside [-1, width + 1] x [-1, height + 1]
             lo, hi = 0.0, 1.0
             dx, dy = xb - xa, yb - ya

@@ -46,6 +46,7 @@ import numpy as np
 from .accum import PilotSums, SampleSums
 from .accum_kernels import add_rows_at, add_tree_rows_at, pool_blocks
 from .block_classes_kernel import corner_edges, corner_rays
+from .camera import image_directions
 from .budget import Plan
 from .pilot import PLAIN_CLASS
 
@@ -324,18 +325,11 @@ def sun_classes(scene, classes: np.ndarray, width: int, height: int) -> np.ndarr
     if _sun_far_from_view(scene, width, height, b):
         return classes
 
-    def direction(px, py):  # the camera's mapping of an image position (renderer.camera)
-        a = (2.0 * px / width - 1.0) * cam.tan_half_h
-        c = (1.0 - 2.0 * py / height) * cam.tan_half_v
-        d = (np.asarray(cam.forward, np.float64) + a[:, None] * np.asarray(cam.right, np.float64)
-             + c[:, None] * np.asarray(cam.up, np.float64))
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-
     y, x = np.divmod(np.arange(cols * rows), cols)
     x0, y0 = x * b, y * b
     x1, y1 = np.minimum(x0 + b, width), np.minimum(y0 + b, height)
-    centre = direction((x0 + x1) / 2.0, (y0 + y1) / 2.0)
-    half = np.arccos(np.clip(np.sum(centre * direction(x0.astype(np.float64), y0.astype(np.float64)), axis=1), -1, 1))
+    centre = image_directions(cam, (x0 + x1) / 2.0, (y0 + y1) / 2.0)
+    half = np.arccos(np.clip(np.sum(centre * image_directions(cam, x0, y0), axis=1), -1, 1))
     sun = np.arccos(np.clip(centre @ np.asarray(scene.sun_dir, np.float64), -1.0, 1.0))
     blocks = np.flatnonzero(sun <= np.arccos(np.clip(scene.sun_cos_half, -1.0, 1.0)) + 3.5 * half)
     out = np.array(classes, np.int64)
