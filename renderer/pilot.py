@@ -193,6 +193,17 @@ class PilotSettings:
     class_window: int = 17
     class_edge_window: int = 17
     class_dof: float = 12.0
+    # class_outlier: a cell whose own S_0 is over this many times its class window's without it
+    # is pooled in no class (it keeps the plain V_0, and lends the class nothing). The low
+    # mountain's ground has a convex corner inside one block whose four corners see the sky: its
+    # S_0 0.22, 2e5 x the sky class's, lent ~2e-3 to the sky blocks around it, and the plan gave
+    # those zero-variance pixels 12-13 samples (best: 1). Two samples a cell put its own S_0
+    # above 1000 x its class's only in ~1e-12 of cells of a homogeneous class. At 128^2 and
+    # 1e-3 (24 seeds, final rays x achieved relMSE over the target, from the spread) it flags
+    # one block on each mountain: low 218k -> 217k (at 30 218k), high 416k -> 416k (at 30 its
+    # 3 flagged blocks took 424k: a sky block's plain V_0, with the Jensen dof of its own few
+    # samples)
+    class_outlier: float = 1000.0
     threads: int | None = None  # threads the pooled ratios run on (None: the process's cores)
 
     def __post_init__(self):
@@ -274,13 +285,30 @@ def class_pooled_v0(samples: SampleSums, pilot: PilotSums, p1: np.ndarray, m1: n
     values[:, 0], values[:, 1] = samples.m2, np.maximum(count - 1.0, 0.0)
     values[:, 2], values[:, 3] = pilot.s2_sum[:, 1], pilot.n_int[:, 1]
     out = np.empty_like(values)
-    class_window_sums(values, np.ascontiguousarray(dense.reshape(-1), np.int64), int(n_ids),
-                      half, int(width), int(height), out)
+    dense = np.ascontiguousarray(dense.reshape(-1), np.int64)
+    class_window_sums(values, dense, int(n_ids), half, int(width), int(height), out)
+    outlier = _class_outliers(values, out, settings.class_outlier)
+    if outlier.any():  # pooled again without them, who keep their plain V_0
+        values[outlier] = 0.0
+        class_window_sums(values, dense, int(n_ids), half, int(width), int(height), out)
     with np.errstate(divide="ignore", invalid="ignore"):
         S0 = np.where(out[:, 1] > 0, out[:, 0] / out[:, 1], np.nan)
         S1 = np.where(out[:, 3] > 0, out[:, 2] / out[:, 3], 0.0)
     V0 = np.maximum(S0 - p1 * S1 / m1, np.maximum(settings.relative_floor * S0, 0.0))
-    return np.where(classes == PLAIN_CLASS, np.nan, V0)
+    return np.where((classes == PLAIN_CLASS) | outlier, np.nan, V0)
+
+
+def _class_outliers(values: np.ndarray, sums: np.ndarray, ratio: float) -> np.ndarray:
+    """(n,) bool: the cells whose own camera-sample variance S_0 (values' columns 0, 1: M2 and
+    its dof) is over `ratio` times their class window's without them (sums: the window sums of
+    values, the cell's own included). Such a cell holds what its class's geometry does not: a
+    shape's convex corner poking into a block whose four corners all see the sky (the low
+    mountain's ground, S_0 0.22 in a sky class of ~1e-6, lent 2e-3 to the 17 x 17 blocks around
+    it), a shadow's edge across a surface class."""
+    m2, dof = values[:, 0], values[:, 1]
+    rest_m2, rest_dof = sums[:, 0] - m2, sums[:, 1] - dof
+    # own S_0 > ratio * the rest's, multiplied out (no division by a zero dof)
+    return (dof > 0) & (rest_dof > 0) & (m2 * rest_dof > ratio * rest_m2 * dof)
 
 
 def level_stats(samples: SampleSums, pilot: PilotSums, m, width: int, height: int,

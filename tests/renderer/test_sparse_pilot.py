@@ -598,3 +598,57 @@ def test_the_sun_out_of_view_shortcut_changes_no_class(monkeypatch):
                 m.setattr(sp, "_sun_far_from_view", lambda *a: False)
                 full = sp.sun_classes(scene, cls, W, H)
             assert np.array_equal(fast, full)
+
+
+def test_a_cell_far_louder_than_its_class_lends_it_nothing():
+    """class_outlier: one cell of a quiet class with ~1e5 x its S_0 (a shape's corner inside a
+    block whose corners all see the sky) keeps the plain V_0 and leaves the rest of its class as
+    pooled without it; with no such cell, the class pooling's bytes are unchanged."""
+    from renderer.pilot import PilotSettings, level_stats
+
+    W = H = 9
+    n = W * H
+    rng = np.random.default_rng(8)
+    samples = SampleSums.zeros(n)
+    samples.count[:] = 2
+    samples.mean[:] = 0.8
+    samples.m2[:] = 1e-6 * rng.chisquare(1, n)
+    tree = PilotSums.zeros(n, 1)
+    tree.n_par[:, 0] = 2
+    tree.rays[:, 0] = 2
+    classes = np.zeros(n, np.int64)
+    base = level_stats(samples, tree, np.array([2.0]), W, H, np.arange(n), classes=classes)
+    off = level_stats(samples, tree, np.array([2.0]), W, H, np.arange(n), classes=classes,
+                      settings=PilotSettings(class_outlier=np.inf))
+    assert np.array_equal(base.V0, off.V0)  # nothing flagged: the same bytes
+    loud = samples.m2.copy()
+    loud[40] = 0.2
+    with_loud = dataclasses.replace(samples, m2=loud)
+    st = level_stats(with_loud, tree, np.array([2.0]), W, H, np.arange(n), classes=classes)
+    rest = np.arange(n) != 40
+    want = np.maximum(samples.m2[rest].sum() / rest.sum(), 0.0)  # S_0 over the rest (p_1 = 0: no hits)
+    np.testing.assert_allclose(st.V0[rest], want, rtol=1e-9)
+    assert st.V0[40] > 1e3 * want and np.isfinite(st.V0[40])  # its own, plainly pooled
+    lent = level_stats(with_loud, tree, np.array([2.0]), W, H, np.arange(n), classes=classes,
+                       settings=PilotSettings(class_outlier=np.inf))
+    assert lent.V0[rest].min() > 100 * want  # what it lent the class without the rule
+
+
+def test_the_low_mountains_sky_blocks_keep_the_skys_v0():
+    """The low mountain at 128^2: its ground's far corner pokes into a block whose four corners
+    see the sky; that block alone had lent the sky blocks around it V_0 ~2e-3 (the sky's own
+    ~1e-6) and the plan gave those pixels up to 13 samples where 1 does."""
+    from renderer.job import block_classes
+    from renderer.pilot import PLAIN_CLASS
+    from renderer.tracer import TraceSettings
+
+    scene = example_scene("mountain_low", 128)
+    job = relmse_job(1e-3)
+    res = render_to_tolerance(scene, job, 1, TraceSettings(max_depth=8))
+    cls = block_classes(scene, res.pilot, 128, 128, job)
+    sky = cls == 0
+    assert sky.sum() > 1000 and not np.any(cls == PLAIN_CLASS)
+    v0 = res.schedule.stats.V0
+    assert np.quantile(v0[sky], 0.999) < 1e-4, np.sort(v0[sky])[-5:]
+    on_sky = sky[sp.block_of(128, 128)]
+    assert np.mean(res.schedule.plan.N[on_sky] == 1) > 0.99, np.bincount(res.schedule.plan.N[on_sky])
