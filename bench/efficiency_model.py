@@ -35,6 +35,8 @@ the same N everywhere) under the same T:
   swaps        (statistic_swaps) the planner fed a small pilot's statistics (the default pooling)
                scored under T', and the same with one statistic (V_0, V_i*, H_i*, p_i, t_i, I,
                B) replaced by T's: which estimate costs the small pilot's plan its efficiency;
+  realized     the real jobs (default settings, both rounds: realized_gains) scored under T':
+               the rates and N they gave their pixels, and their rates with the best N;
   pilot S      the plan made from an S-sample pilot (the default JobSettings pooling), median of
                --seeds pilots; "net" also charges the pilot's rays: uniform's rays at the plan's
                relMSE over (final + pilot) rays.
@@ -53,6 +55,7 @@ import numpy as np
 from renderer.budget import Tolerance, plan
 from renderer.geometry import compile_scene
 from renderer.job import JobSettings, schedule
+from renderer.local import render_to_tolerance
 from renderer.pilot_rounds import exact_pilot, pilot_tasks
 from renderer.pilot import LevelStats
 from renderer.rates import RateSettings, optimal_rates
@@ -207,6 +210,31 @@ def statistic_swaps(scene, W: int, H: int, trace: TraceSettings, target: float, 
             got.setdefault(name + "_rates", []).append(held.continuous(p.rates) / u)
     return {"pilot_spp": pilot_spp, "seeds": len(got.get("pilot", [])),
             **{k: round(statistics.median(v), 3) for k, v in got.items()}}
+
+
+REALIZED_SEED = 40_000  # the real jobs' seeds: REALIZED_SEED + k
+
+
+def realized_gains(scene, W: int, H: int, trace: TraceSettings, target: float, held: Scorer,
+                   seeds: int = 3) -> dict:
+    """The real jobs (the default JobSettings, image_relmse at target: pilot, plan and both rounds,
+    renderer.local.render_to_tolerance) scored under T' (held), medians of `seeds` jobs:
+    "realized", the rates and N their pixels got; "realized_rates", their rates with the best
+    real-valued N (Scorer.continuous); "realized_pilot_share", the pilot's share of their rays.
+    Between the swaps' one-round plan and the headline's wall time: how much of the model's gain
+    the jobs as run keep in rays, and whether their rates or their N lose the rest."""
+    job = JobSettings(tolerance=Tolerance(mode="image_relmse", value=target))
+    u = held.uniform()
+    got: dict[str, list[float]] = {"realized": [], "realized_rates": [], "realized_pilot_share": []}
+    for k in range(seeds):
+        res = render_to_tolerance(scene, job, REALIZED_SEED + k, trace)
+        N = res.out.samples.reshape(-1).astype(np.float64)
+        rates = res.out.rates.reshape(N.size, -1)
+        got["realized"].append(held.efficiency(rates, N) / u)
+        got["realized_rates"].append(held.continuous(rates) / u)
+        pilot_rays = float(res.pilot.rays.sum())
+        got["realized_pilot_share"].append(pilot_rays / (pilot_rays + float(res.final.rays.sum())))
+    return {"realized_seeds": seeds, **{k: round(statistics.median(v), 3) for k, v in got.items()}}
 
 
 def _gains(score: Scorer, best, rate_settings: RateSettings = RateSettings()) -> dict:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.efficiency_model import model_study, statistic_swaps
+from bench.efficiency_model import model_study, realized_gains, statistic_swaps
 
 from . import calibration, curves, machine, markdown, oracle, plots, scaling, scenes, summary
 from .mitsuba_adapter import MitsubaAdapter
@@ -126,6 +126,7 @@ def measure_scene(name: str, cfg: Config, adapter: MitsubaAdapter, regenerate: b
         t = time.perf_counter()
         gains, best, score, held = model_study(sc.compiled, W, H, sc.trace, 1e-3, cfg.model_truth_spp)
         gains["swaps"] = statistic_swaps(sc.compiled, W, H, sc.trace, 1e-3, score, held)
+        gains.update(realized_gains(sc.compiled, W, H, sc.trace, 1e-3, held))
         out["model_gains"] = {**gains, "seconds": time.perf_counter() - t}
         log(f"  model gains {out['model_gains']}")
         out["oracle"] = oracle.runs(sc, ref, best, cfg.repeats)

@@ -287,6 +287,12 @@ def held_out_note(c: dict) -> str:
                 f"{swapped[top]:.2f}x{rates(top)}"
                 + (f", with any other single statistic at most {rest:.2f}x" if rest is not None else "")
                 + f": of the small pilot's estimates, its {top.replace('V0', 'V_0')} costs the plan most.")
+    if c.get("realized_seeds"):
+        out += (f" The real jobs at 1e-3 (the default settings: their pilot, plan and both rounds; median of "
+                f"{c['realized_seeds']}), scored there: {c['realized']:.2f}x in rays, {c['realized_rates']:.2f}x at "
+                f"their rates with the best N (what their N allocation loses beside what their rates do), the pilot "
+                f"{c['realized_pilot_share']:.1%} of their rays; in wall time the pilot's and the scheduling's own "
+                "time, and what a ray costs, make the headline's figure of it.")
     return out
 
 

@@ -99,3 +99,18 @@ def test_held_out_figures_and_swaps_of_rendered_pilots_are_finite_and_a_swap_of_
     assert sw["pilot_spp"] == 2 and 0 <= sw["seeds"] <= 2
     if sw["seeds"]:
         assert all(np.isfinite(sw[k]) and sw[k] > 0 for k in ("pilot",) + SWAPPED)
+
+
+def test_the_real_jobs_scored_under_a_big_pilot_are_finite_and_their_best_n_is_no_worse():
+    """realized_gains: a real job's rates and N (both rounds) scored under a big pilot's
+    statistics; at its own rates the best real-valued N is never worse (Cauchy-Schwarz)."""
+    from bench.efficiency_model import model_study, realized_gains
+    from bench.report import scenes
+
+    sc = scenes.load("cornell", size=(16, 16))
+    _, _, _, held = model_study(sc.compiled, 16, 16, sc.trace, 1e-3, truth_spp=8)
+    r = realized_gains(sc.compiled, 16, 16, sc.trace, 1e-2, held, seeds=2)
+    assert r["realized_seeds"] == 2
+    assert np.isfinite(r["realized"]) and r["realized"] > 0
+    assert r["realized_rates"] >= r["realized"] - 1e-3
+    assert 0 < r["realized_pilot_share"] < 1

@@ -163,6 +163,11 @@ def test_goal_two_states_the_held_out_figures_the_largest_swap_and_the_rendered_
     assert "V_0 (the camera level's variance) swapped in alone 1.66x (1.84x at its rates with the best N)" in note
     assert "any other single statistic at most 1.28x" in note and "its V_0 costs the plan most" in note
     assert "independent" not in summary.model_note({k: v for k, v in c.items() if not k.startswith(("held", "swaps"))}, 3.0)
+    assert "real jobs" not in note  # results from before the realized figures
+    real = summary.model_note({**c, "realized_seeds": 3, "realized": 1.271, "realized_rates": 1.398,
+                               "realized_pilot_share": 0.0557}, 3.0)
+    assert ("real jobs at 1e-3 (the default settings: their pilot, plan and both rounds; median of 3), scored "
+            "there: 1.27x in rays, 1.40x at their rates with the best N") in real and "the pilot 5.6% of their rays" in real
     # the rendered plan against uniform's curve at its own relMSE: 1e-3 in 0.02 s against 2e-3 in 0.01 s and
     # 5e-4 in 0.04 s (relMSE x time constant), so 0.02 s at 1e-3; the oracle took 0.01 s: 2x
     uni = [{"x": 1, "t": 0.01, "e": 2e-3}, {"x": 4, "t": 0.04, "e": 5e-4}]
