@@ -197,12 +197,12 @@ class PilotSettings:
     # is pooled in no class (it keeps the plain V_0, and lends the class nothing). The low
     # mountain's ground has a convex corner inside one block whose four corners see the sky: its
     # S_0 0.22, 2e5 x the sky class's, lent ~2e-3 to the sky blocks around it, and the plan gave
-    # those zero-variance pixels 12-13 samples (best: 1). Two samples a cell put its own S_0
-    # above 1000 x its class's only in ~1e-12 of cells of a homogeneous class. At 128^2 and
-    # 1e-3 (24 seeds, final rays x achieved relMSE over the target, from the spread) it flags
-    # one block on each mountain: low 218k -> 217k (at 30 218k), high 416k -> 416k (at 30 its
-    # 3 flagged blocks took 424k: a sky block's plain V_0, with the Jensen dof of its own few
-    # samples)
+    # ~200 of those zero-variance pixels 5-12 samples (best: 1; the sky's mean N 1.21 -> 1.04 at
+    # 128^2, 1e-3). Two samples a cell put its own S_0 above 1000 x its class's only in ~1e-12
+    # of cells of a homogeneous class. At 128^2 and 1e-3 (24 seeds, final rays x achieved
+    # relMSE over the target, from the spread) it flags one block on each mountain: low 218k ->
+    # 217k (at 30 218k), high 416k -> 416k (at 30 its 3 flagged blocks took 424k: a sky block's
+    # plain V_0, with the Jensen dof of its own few samples)
     class_outlier: float = 1000.0
     threads: int | None = None  # threads the pooled ratios run on (None: the process's cores)
 

@@ -637,7 +637,7 @@ def test_a_cell_far_louder_than_its_class_lends_it_nothing():
 def test_the_low_mountains_sky_blocks_keep_the_skys_v0():
     """The low mountain at 128^2: its ground's far corner pokes into a block whose four corners
     see the sky; that block alone had lent the sky blocks around it V_0 ~2e-3 (the sky's own
-    ~1e-6) and the plan gave those pixels up to 13 samples where 1 does."""
+    ~1e-6) and the plan gave ~200 of those pixels 5-12 samples where 1 does."""
     from renderer.job import block_classes
     from renderer.pilot import PLAIN_CLASS
     from renderer.tracer import TraceSettings
