@@ -67,6 +67,14 @@ def check_floor(floor: float) -> None:
 # Above this a tolerance means nothing (radiance is at most renderer.scene.MAX_RADIANCE, so every
 # pixel already gets n_min), and its square would overflow the budget's float arithmetic.
 MAX_TOLERANCE = 1e30
+# Below this a tolerance is out of every example scene's reach by 20 orders (at n_max), and the
+# variance targets it makes (t^2, (t floor)^2: tau) and the verification's weights 1 / tau leave
+# float64's range: tau was floored at the smallest float, and 1 / tau times a pixel's variance
+# overflowed (`tolfarm render --tolerance 1e-300 --mode pixel_absolute` printed numpy's
+# "overflow encountered in multiply" and reported its measured error as null; a bad-input sweep,
+# session 34). At it the least tau, (t MIN_FLOOR)^2 = 1e-260, times the variance of radiance up to
+# renderer.scene.MAX_RADIANCE (1e30) is still a float.
+MIN_TOLERANCE = 1e-30
 
 
 class Tolerance(BaseModel):
@@ -87,6 +95,9 @@ class Tolerance(BaseModel):
         if v <= 0:
             raise ValueError(f"tolerance value must be > 0 (a zero or negative error cannot be "
                              f"reached by Monte Carlo sampling), got {v}")
+        if v < MIN_TOLERANCE:
+            raise ValueError(f"tolerance value must be at least {MIN_TOLERANCE:.0e} (no smaller error is within "
+                             f"reach of the cap of samples per pixel, nor of float arithmetic), got {v:.3g}")
         if v > MAX_TOLERANCE:
             raise ValueError(f"tolerance value must be at most {MAX_TOLERANCE:.0e} (any larger error is met by "
                              f"the minimum sample count), got {v:.3g}")

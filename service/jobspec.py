@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from renderer.budget import MAX_TOLERANCE, check_floor
+from renderer.budget import MAX_TOLERANCE, MIN_TOLERANCE, check_floor
 from renderer.pilot_rounds import MAX_PILOT_SPP
 from service import keys
 
@@ -27,7 +27,7 @@ class _Strict(BaseModel):
 class Tolerance(_Strict):
     mode: Literal["pixel_absolute", "pixel_relative", "image_relmse"] = Field(
         description="what `value` bounds (see the error metric)")
-    value: float = Field(gt=0.0, le=MAX_TOLERANCE, description="the bound; > 0 (at most 1e30, as for the CLI)")
+    value: float = Field(gt=0.0, le=MAX_TOLERANCE, description="the bound; in [1e-30, 1e30], as for the CLI")
     floor: float | None = Field(None, description=(
         "relative modes: the pixel value (linear radiance) below which they stop being relative: "
         "pixel_relative bounds the standard error by value * max(I, floor), image_relmse divides by "
@@ -36,6 +36,15 @@ class Tolerance(_Strict):
     verify: bool = Field(True, description=(
         "after the final stage, measure its error from the samples' own spread and, if the image "
         "falls short of the tolerance, add samples in one more round (renderer.verify)"))
+
+    @field_validator("value")
+    @classmethod
+    def _value_not_below_min(cls, v: float) -> float:
+        # the CLI's bound (renderer.budget.MIN_TOLERANCE): a smaller value's variance targets leave
+        # float64's range; said in its words, as the floor's range is
+        if v < MIN_TOLERANCE:
+            raise ValueError(f"tolerance value must be at least {MIN_TOLERANCE:.0e}, got {v:.3g}")
+        return v
 
     @field_validator("floor")
     @classmethod

@@ -91,13 +91,17 @@ def test_image_relmse_reports_the_pixels_capped_at_n_max():
     assert pl.predicted_error > 1e-12
 
 
-def test_a_tolerance_whose_square_underflows_plans_n_max_without_warnings():
+def test_the_least_tolerance_plans_n_max_without_warnings_and_one_whose_square_underflows_is_refused():
     import warnings
+
+    from renderer.budget import MIN_TOLERANCE
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # audit: "overflow encountered in divide" reached the worker logs
-        pl = plan(STATS, Tolerance(mode="pixel_absolute", value=1e-300), budget=BudgetSettings(n_max=1000))
+        pl = plan(STATS, Tolerance(mode="pixel_absolute", value=MIN_TOLERANCE), budget=BudgetSettings(n_max=1000))
     assert np.all(pl.N == 1000) and pl.n_at_max == STATS.V0.size
+    with pytest.raises(ValueError, match="at least 1e-30"):  # planned on a tau floored at the least float
+        Tolerance(mode="pixel_absolute", value=1e-300)
 
 
 def test_n_clamps_are_reported():

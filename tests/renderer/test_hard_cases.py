@@ -9,7 +9,7 @@ import pytest
 from pydantic import ValidationError
 
 from renderer.accum import PilotSums, SampleSums
-from renderer.budget import BudgetSettings, Tolerance, plan
+from renderer.budget import MIN_TOLERANCE, BudgetSettings, Tolerance, plan
 from renderer.pilot import PilotSettings, level_stats
 from renderer.rates import RateSettings, optimal_rates
 from renderer.variance import cost, variance
@@ -111,7 +111,7 @@ def test_case06_noisy_pilot_calibration(P, mean_hi, over_hi):
 
 def test_case07_extreme_tolerance():
     st = level_stats_of([Scene()], [0, 0])
-    tiny = plan(st, Tolerance(mode="pixel_absolute", value=1e-200))  # tau underflows to 0
+    tiny = plan(st, Tolerance(mode="pixel_absolute", value=MIN_TOLERANCE))  # below it refused: tau underflowed
     assert_finite(tiny)
     assert np.all(tiny.N == BudgetSettings().n_max) and tiny.n_at_max == 2
     huge = plan(st, Tolerance(mode="pixel_absolute", value=1e6))

@@ -189,17 +189,18 @@ def test_the_tail_split_renumbers_only_the_last_tasks_pieces():
 
 
 @pytest.mark.parametrize("mode", ["pixel_absolute", "pixel_relative", "image_relmse"])
-def test_a_job_at_a_tolerance_near_the_underflow_runs_to_the_cap_without_warnings(mode):
-    """1e-320 (a subnormal, its square 0): every stage, the verification round included, runs to
-    n_max with no numpy warning (a bad-input sweep, session 26, saw "divide by zero" from the
-    verification weights and "overflow" from the pilot-size estimate and the relMSE allocation
-    on stderr) and a finite image."""
+def test_a_job_at_the_least_tolerance_runs_to_the_cap_without_warnings(mode):
+    """renderer.budget.MIN_TOLERANCE (a bad-input sweep, session 26, ran 1e-320, a subnormal whose
+    square is 0, and saw "divide by zero" from the verification weights and "overflow" from the
+    pilot-size estimate and the relMSE allocation; below 1e-30 it is refused since session 34):
+    every stage, the verification round included, runs to n_max with no numpy warning and a
+    finite image."""
     import warnings
 
-    from renderer.budget import BudgetSettings
+    from renderer.budget import MIN_TOLERANCE, BudgetSettings
 
     scene = small_cornell(4)
-    job = JobSettings(tolerance=Tolerance(mode=mode, value=1e-320), budget=BudgetSettings(n_max=64))
+    job = JobSettings(tolerance=Tolerance(mode=mode, value=MIN_TOLERANCE), budget=BudgetSettings(n_max=64))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         res = render_to_tolerance(scene, job, seed=3)

@@ -367,3 +367,24 @@ def test_the_one_round_image_relmse_figure_measured_across_halves_reads_true_on_
     halves = verify(sums, plan, weight, target, BudgetSettings(), relmse_eps=eps, value_rgb=value, measured=cross)
     assert own.ratio < 0.6, own.ratio
     assert 0.8 < halves.ratio < 1.2, halves.ratio
+
+
+def test_a_tolerance_whose_targets_leave_float64_is_refused_and_the_least_one_is_measured(recwarn):
+    """A tolerance of 1e-300 was taken: its variance target t^2 underflowed, the plan floored it
+    at the smallest float, and the round's weight 1 / tau times a pixel's variance overflowed
+    (numpy's "overflow encountered in multiply" on the terminal, the measured ratio reported as
+    null; pixel_relative's "invalid value"). It is refused now, and at the least tolerance taken,
+    renderer.budget.MIN_TOLERANCE, every mode's round measures a finite ratio without a warning
+    (Cornell 16^2, n_max 64 so the capped plan stays small)."""
+    from renderer.budget import MIN_TOLERANCE
+
+    for value in (1e-300, MIN_TOLERANCE / 2):
+        with pytest.raises(ValueError, match=r"tolerance value must be at least 1e-30"):
+            Tolerance(mode="pixel_absolute", value=value)
+    scene = example_scene("cornell", 16)
+    for mode in ("pixel_absolute", "pixel_relative", "image_relmse"):
+        job = JobSettings(tolerance=Tolerance(mode=mode, value=MIN_TOLERANCE), budget=BudgetSettings(n_max=64))
+        res = render_to_tolerance(scene, job, seed=0)
+        assert np.isfinite(res.verdict.ratio) and res.summary["verify"]["measured_over_predicted"] is not None, mode
+        assert np.all(np.isfinite(res.out.image)) and np.all(res.out.samples == 64), mode
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in recwarn]

@@ -191,6 +191,8 @@ CASES = [
     ("tolerance-zero", J, tol(tolerance__value=0), 422, ["body", "tolerance", "value"]),
     ("tolerance-negative", J, tol(tolerance__value=-0.01), 422, ["body", "tolerance", "value"]),
     ("tolerance-huge", J, tol(tolerance__value=1e300), 422, ["body", "tolerance", "value"]),
+    # its variance targets underflowed and the verification's weights overflowed (session 34)
+    ("tolerance-1e-300", J, tol(tolerance__value=1e-300), 422, "tolerance value must be at least 1e-30"),
     ("tolerance-unknown-mode", J, tol(tolerance__mode="psnr"), 422, ["body", "tolerance", "mode"]),
     ("tolerance-mode-case", J, tol(tolerance__mode="IMAGE_RELMSE"), 422, ["body", "tolerance", "mode"]),
     ("tolerance-pilot-spp-1", J, tol(pilot={"spp": 1}), 422, ["body"]),

@@ -57,10 +57,14 @@ def test_render_refuses_a_plan_over_max_rays_and_says_when_the_tolerance_is_out_
 
     scene = tmp_path / "box.json"
     scene.write_text(json.dumps(example_doc("cornell", 3)))
-    assert main(["render", str(scene), "--tolerance", "1e-300", "--mode", "pixel_absolute", "--max-rays", "1e6",
+    assert main(["render", str(scene), "--tolerance", "1e-30", "--mode", "pixel_absolute", "--max-rays", "1e6",
                  "-o", str(tmp_path / "a"), "--no-progress"]) == 2
     assert re.search(r"the plan predicts .* rays, over --max-rays 1e\+06: raise the tolerance", capsys.readouterr().err)
     assert not (tmp_path / "a" / "image.exr").exists()
+    # below renderer.budget.MIN_TOLERANCE it was rendered, and numpy's overflow warning printed
+    assert main(["render", str(scene), "--tolerance", "1e-300", "--mode", "pixel_absolute",
+                 "-o", str(tmp_path / "a"), "--no-progress"]) == 2
+    assert "--tolerance: tolerance value must be at least 1e-30" in capsys.readouterr().err
     assert main(["render", str(scene), "--tolerance", "1e-9", "--mode", "image_relmse", "--max-rays", "1e9",
                  "-o", str(tmp_path / "b"), "--no-progress", "--pilot-spp", "4"]) == 0
     err = capsys.readouterr().err
