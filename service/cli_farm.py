@@ -24,14 +24,31 @@ from pydantic import ValidationError
 from service.cli import CliError, pydantic_message
 
 
-def _settings(**overrides):
-    from service.settings import Settings
+# the flag of each setting a command line may give (the rest come from the environment)
+FLAGS = {"redis_url": "--redis", "host": "--host", "port": "--port"}
+# settings whose values are not repeated in an error message (passwords, tokens)
+SECRET = ("redis_url", "TOLFARM_REDIS_URL", "api_tokens")
 
+
+def _settings(**overrides):
+    from service.settings import Settings, unknown_variables, variable
+
+    unknown = unknown_variables()
+    if unknown:  # before the values: a misspelt limit is as wrong as a malformed one
+        raise CliError(f"{', '.join(unknown)}: tolfarm reads no such variable; correct or unset it")
+    given = {k: v for k, v in overrides.items() if v is not None}
     try:
-        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+        settings = Settings(**given)
     except ValidationError as exc:
+        # named as the user wrote it, the flag or the variable, with the value unless it is a
+        # secret: "max_width: Input should be ..." named neither, and a headroom of nan read
+        # "Input should be less than 1"
         first = exc.errors()[0]
-        raise CliError(f"{'.'.join(map(str, first['loc']))}: {pydantic_message(first)}") from None
+        field = str(first["loc"][0])
+        where = FLAGS[field] if field in given else variable(field)
+        if field not in SECRET:
+            where += f" {first['input']}" if field in given else f"={first['input']}"
+        raise CliError(f"{where}: {pydantic_message(first)}") from None
     _check_redis_url(settings)
     return settings
 

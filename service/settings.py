@@ -10,7 +10,10 @@ parameters, e.g. rediss://:pw@host:6380/0?ssl_ca_certs=/etc/ssl/ca.pem).
 """
 from __future__ import annotations
 
+import difflib
 import hashlib
+import os
+from collections.abc import Mapping
 from functools import lru_cache
 from urllib.parse import urlsplit
 
@@ -108,3 +111,32 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """The process's settings from the environment (FastAPI dependency; tests override it)."""
     return Settings()
+
+
+PREFIX = "TOLFARM_"
+
+
+def variable(field: str, environ: Mapping[str, str] | None = None) -> str:
+    """The environment variable Settings reads `field` from: TOLFARM_<FIELD>, and for redis_url
+    the one of its pair that is set (TOLFARM_REDIS_URL first, as pydantic reads them)."""
+    environ = os.environ if environ is None else environ
+    if field in ("redis_url", "TOLFARM_REDIS_URL"):  # a validation error's loc is the alias
+        return "TOLFARM_REDIS_URL" if "TOLFARM_REDIS_URL" in environ or "REDIS_URL" not in environ else "REDIS_URL"
+    return PREFIX + field.upper()
+
+
+def unknown_variables(environ: Mapping[str, str] | None = None) -> list[str]:
+    """The TOLFARM_ variables set that neither the farm (Settings) nor the client
+    (service.client.settings) reads, each with the name it is nearest to if any: a misspelt
+    limit (TOLFARM_MAX_PIXEL=...) was ignored without a word, and the farm ran on the default."""
+    from service.client.settings import ClientSettings
+
+    environ = os.environ if environ is None else environ
+    known = {name.upper() for name in (*Settings.model_fields, *ClientSettings.model_fields)}
+    out = []
+    for name in sorted(n for n in environ if n.upper().startswith(PREFIX)):
+        rest = name.upper().removeprefix(PREFIX)
+        if rest not in known:  # near on the part after the prefix, which every name shares
+            near = difflib.get_close_matches(rest, known, n=1, cutoff=0.75)
+            out.append(f"{name} (did you mean {PREFIX + near[0]}?)" if near else name)
+    return out

@@ -29,7 +29,8 @@ def json_lines(text: str) -> list[dict]:
 @pytest.mark.parametrize("argv, message", [
     (["serve", "--redis", "redis://127.0.0.1:notaport/0"], "bad Redis URL redis://127.0.0.1:notaport/0: "),
     (["worker", "--redis", "redis://127.0.0.1:99999/0"], "bad Redis URL redis://127.0.0.1:99999/0: Port"),
-    (["serve", "--redis", "http://127.0.0.1:6379"], "redis_url: must start with redis://"),
+    (["serve", "--redis", "http://127.0.0.1:6379"], "--redis: must start with redis://"),
+    (["serve", "--port", "99999"], "--port 99999: Input should be less than or equal to 65535"),
     (["worker", "--redis", "redis://:hunter2hunter2@127.0.0.1:{port}/0"],
      "cannot reach Redis at redis://:***@127.0.0.1:{port}/0: "),
     (["serve", "--host", "no-such-host.invalid"], "cannot listen on no-such-host.invalid:8000: "),
@@ -43,6 +44,29 @@ def test_configuration_errors_are_one_line_and_exit_2(argv, message, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"tolfarm {argv[0]}: error: "), err
     assert message.format(port=port) in err and "hunter2" not in err
+
+
+@pytest.mark.parametrize("command", ["serve", "worker"])
+@pytest.mark.parametrize("env, message", [
+    # each said the field alone ("max_width: Input should be ..."), not the variable to fix
+    ({"TOLFARM_MAX_WIDTH": "-1"}, "TOLFARM_MAX_WIDTH=-1: Input should be greater than or equal to 1"),
+    ({"TOLFARM_LEASE_MS": ""}, "TOLFARM_LEASE_MS=: Input should be a valid integer"),
+    ({"TOLFARM_REDIS_HEADROOM": "nan"}, "TOLFARM_REDIS_HEADROOM=nan: Input should be less than 1"),
+    ({"REDIS_URL": "http://:hunter2hunter2@x"}, "REDIS_URL: must start with redis://"),  # the one set
+    ({"TOLFARM_API_TOKENS": "hunter2"}, "TOLFARM_API_TOKENS: every API token needs at least 16"),
+    # misspelt names were ignored without a word, and the farm ran on the default limit
+    ({"TOLFARM_MAX_PIXEL": "1000"}, "TOLFARM_MAX_PIXEL (did you mean TOLFARM_MAX_PIXELS?): tolfarm reads no "
+                                    "such variable"),
+    ({"tolfarm_leasems": "100", "TOLFARM_XYZZY": "1"}, "TOLFARM_XYZZY, tolfarm_leasems (did you mean TOLFARM_LEASE_MS?)"),
+])
+def test_a_bad_environment_is_one_line_naming_the_variable(command, env, message, monkeypatch, capsys):
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("TOLFARM_SERVER", "http://farm:8000")  # the client's variables are not unknown
+    assert main([command, "--redis", f"redis://127.0.0.1:{free_port()}/0"] if "REDIS_URL" not in env else [command]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"tolfarm {command}: error: {message}"), err
+    assert "hunter2" not in err
 
 
 @pytest.mark.timeout(60)
