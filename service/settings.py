@@ -13,6 +13,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import os
+import re
 from collections.abc import Mapping
 from functools import lru_cache
 from urllib.parse import urlsplit
@@ -79,24 +80,30 @@ class Settings(BaseSettings):
     @field_validator("api_tokens")
     @classmethod
     def _check_tokens(cls, v: str) -> str:
-        entries = [e for e in (e.strip() for e in v.split(",")) if e]
+        entries = _token_entries(v)
         # set but naming no token ("," or spaces) meant no auth at all, quietly: a typo's
         # cost should be a refusal to start, not an open API (a bad-input sweep, session 33)
         if v and not entries:
             raise ValueError("is set but names no token: leave it unset (or empty) for no auth")
-        for entry in entries:
-            token = entry.rpartition(":")[2]
+        seen: dict[str, str] = {}
+        for name, token in entries:
             if len(token) < 16:
                 raise ValueError("every API token needs at least 16 characters")
+            # what a Bearer header carries and the client sends (service.client.settings): a
+            # token with a space or a control character could never be presented, so its owner
+            # was locked out with 401s
+            if not re.fullmatch(r"[!-~]+", token):
+                raise ValueError(f"the token of {name or 'an unnamed entry'} is not printable ASCII "
+                                 "without spaces, which a Bearer header could not carry")
+            if seen.get(token, name) != name:  # one of its two owners lost its jobs to the other, quietly
+                raise ValueError(f"one token is listed twice ({seen[token] or 'unnamed'}, {name or 'unnamed'})")
+            seen[token] = name
         return v
 
     def tokens(self) -> dict[str, str]:
         """API token -> owner name (the `name:` given, else a digest of the token); {} = no auth."""
-        out = {}
-        for entry in filter(None, (e.strip() for e in self.api_tokens.split(","))):
-            name, _, token = entry.rpartition(":")
-            out[token] = name or "t" + hashlib.sha256(token.encode()).hexdigest()[:15]
-        return out
+        return {token: name or "t" + hashlib.sha256(token.encode()).hexdigest()[:15]
+                for name, token in _token_entries(self.api_tokens)}
 
     def redacted_url(self) -> str:
         """REDIS_URL with the password replaced, for logs and error messages."""
@@ -105,6 +112,17 @@ class Settings(BaseSettings):
             return self.redis_url
         netloc = parts.netloc.replace(f":{parts.password}@", ":***@")
         return parts._replace(netloc=netloc).geturl()
+
+
+def _token_entries(value: str) -> list[tuple[str, str]]:
+    """TOLFARM_API_TOKENS as (name, token) pairs, name "" where none is given. Spaces around the
+    commas and the colon are not part of either: "alice: <token>" gave alice a token with a leading
+    space that no request could present, and "alice :<token>" an owner "alice " besides "alice"."""
+    out = []
+    for entry in filter(None, (e.strip() for e in value.split(","))):
+        name, _, token = entry.rpartition(":")
+        out.append((name.strip(), token.strip()))
+    return out
 
 
 @lru_cache(maxsize=1)

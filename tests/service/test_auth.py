@@ -169,6 +169,28 @@ def test_a_token_list_that_names_no_token_is_refused_not_read_as_no_auth():
     assert list(Settings(api_tokens=", 0123456789abcdef ,").tokens()) == ["0123456789abcdef"]  # stray commas: fine
 
 
+def test_spaces_around_a_tokens_colon_are_not_part_of_it_and_tokens_no_header_carries_are_refused(redis_url, r):
+    """"alice: <token>" gave alice a token with a leading space, which no Bearer header carries
+    (its value is stripped): every request of hers was 401. A token with a space or a non-ASCII
+    character, which the client refuses to send, and one token given to two owners (the last
+    one silently owned it) are refused at start."""
+    from pydantic import ValidationError
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    spaced = f"alice : {ALICE} ,  {BOB}"
+    assert Settings(api_tokens=spaced).tokens() == Settings(api_tokens=TOKENS).tokens()
+    with ThreadServer(create_app(api_settings(redis_url, api_tokens=spaced))) as srv, client(srv.url, ALICE) as c:
+        assert c.get("/v1/jobs").status_code == 200
+    for value, message in ((f"alice:{ALICE[:8]} {ALICE[8:]}", "the token of alice is not printable ASCII"),
+                           (f"{ALICE}é", "the token of an unnamed entry is not printable ASCII"),
+                           (f"alice:{ALICE},bob:{ALICE}", r"one token is listed twice \(alice, bob\)")):
+        with pytest.raises(ValidationError, match=message):
+            Settings(api_tokens=value)
+    assert Settings(api_tokens=f"alice:{ALICE}, alice:{ALICE}").tokens() == {ALICE: "alice"}  # the same twice: fine
+
+
 def test_bind_rule_without_tokens():
     assert "loopback only" in check_bind("127.0.0.1", False, False)
     assert "loopback only" in check_bind("::1", False, False)
