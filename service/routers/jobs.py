@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 from typing import Literal
 
-from fastapi import APIRouter, BackgroundTasks, Query, Response
+from fastapi import APIRouter, BackgroundTasks, Depends, Query, Request, Response
 from pydantic import BaseModel
 
 from service import keys
@@ -184,7 +184,24 @@ def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:
                           f"{spp} samples), over the ray limit of {limit}")
 
 
-@router.get("", response_model=JobPage)
+LIST_PARAMETERS = ("state", "offset", "limit")  # list_jobs' own
+
+
+def listing_query(request: Request) -> None:
+    """422 for a query parameter the listing does not read, or one given twice. Unchecked, a
+    filter the listing does not apply answered as if it had: `?state=done&state=final` listed the
+    final jobs alone (the last value wins), `?State=done` or `?status=done` every job."""
+    seen = set()
+    for name, _ in request.query_params.multi_items():
+        if name not in LIST_PARAMETERS:
+            raise field_error(422, ["query", name], f"unknown query parameter {name!r}: the listing takes "
+                              f"{', '.join(LIST_PARAMETERS)}", "extra_forbidden")
+        if name in seen:
+            raise field_error(422, ["query", name], f"{name} is given more than once: the listing takes one value")
+        seen.add(name)
+
+
+@router.get("", response_model=JobPage, dependencies=[Depends(listing_query)])
 def list_jobs(store: StoreDep, owner: Owner, state: State | None = None,
               offset: int = Query(0, ge=0, le=10**9), limit: int = Query(50, ge=1, le=500)):
     jobs, total = owned_page(store, owner, state, offset, limit)

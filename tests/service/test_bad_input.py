@@ -317,6 +317,12 @@ QUERY_CASES = [
     ("offset-negative", {"offset": -1}, ["query", "offset"]),
     ("offset-huge", {"offset": 10**12}, ["query", "offset"]),
     ("state-unknown", {"state": "sleeping"}, ["query", "state"]),
+    # a filter the listing did not apply answered as if it had (session 34): the last of two
+    # values won, and an unknown name listed every job
+    ("state-twice", [("state", "done"), ("state", "final")], ["query", "state"]),
+    ("limit-twice", [("limit", "1"), ("limit", "2")], ["query", "limit"]),
+    ("state-misspelt", {"State": "done"}, ["query", "State"]),
+    ("status-unknown", {"status": "done"}, ["query", "status"]),
 ]
 
 
