@@ -21,7 +21,9 @@ def error_text(resp: httpx.Response) -> str:
     try:
         detail = resp.json().get("detail")
     except (ValueError, AttributeError):
-        return resp.text.strip()[:200] or resp.reason_phrase
+        if "html" in resp.headers.get("content-type", ""):  # another server's error page: its markup
+            return f"{resp.reason_phrase} (an HTML page, not the API's JSON)"  # spanned many lines
+        return " ".join(resp.text.split())[:200] or resp.reason_phrase
     if isinstance(detail, list):
         return "; ".join(f"{'.'.join(str(p) for p in e.get('loc', []))}: {e.get('msg', '')}"
                          if isinstance(e, dict) else str(e) for e in detail)
@@ -51,11 +53,13 @@ class FarmClient:
                               "set --server or TOLFARM_SERVER") from None
         if resp.status_code >= 400 and resp.status_code not in ok:
             hint = " (set --token or TOLFARM_TOKEN)" if resp.status_code == 401 else ""
+            if "json" not in resp.headers.get("content-type", ""):  # the API answers JSON only
+                hint += f": is {self.server} a tolfarm API?"
             error = Unavailable if resp.status_code == 503 else CliError
             raise error(f"{method} {path}: HTTP {resp.status_code}: {error_text(resp)}{hint}")
         return resp
 
-    def poll(self, path: str, *, retry_s: float = keys.CLIENT_WAIT_RETRY_S,
+    def poll(self, path: str, *, fields: tuple[str, ...] = (), retry_s: float = keys.CLIENT_WAIT_RETRY_S,
              sleep=time.sleep, clock=time.monotonic):
         """GET path as JSON, asking again while the server is unavailable (Unavailable: connection
         refused, 503) with a backoff, saying so on stderr, for at most retry_s seconds; then the
@@ -64,7 +68,7 @@ class FarmClient:
         deadline, delay = clock() + retry_s, keys.CLIENT_BACKOFF_BASE
         while True:
             try:
-                return self.json("GET", path)
+                return self.json("GET", path, fields=fields)
             except Unavailable as exc:
                 if clock() + delay > deadline:
                     raise CliError(f"{exc} (still, after retrying for {retry_s:.0f} s)") from None
@@ -72,10 +76,17 @@ class FarmClient:
                 sleep(delay)
                 delay = min(2 * delay, keys.CLIENT_BACKOFF_CAP)
 
-    def json(self, method: str, path: str, **kw):
+    def json(self, method: str, path: str, *, fields: tuple[str, ...] = (), **kw) -> dict:
+        """The answer's JSON object, which must hold `fields` (those the caller reads): another
+        server's JSON (an array, an object of its own) was a KeyError or TypeError traceback."""
         resp = self.request(method, path, **kw)
         try:
-            return resp.json()
+            body = resp.json()
         except ValueError:
             raise CliError(f"{method} {path}: the server answered {resp.status_code} without JSON: is "
                            f"{self.server} a tolfarm API?") from None
+        missing = [f for f in fields if f not in body] if isinstance(body, dict) else None
+        if missing is None or missing:
+            what = f"has no {', '.join(map(repr, missing))}" if missing else "is not a JSON object"
+            raise CliError(f"{method} {path}: the server's answer {what}: is {self.server} a tolfarm API?")
+        return body

@@ -28,6 +28,8 @@ from service.client.scene_files import add_scene_arguments, read_scene_file
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 FINISHED = ("done", "failed", "cancelled")
 MAX_RATE_MAPS = 16  # the API's pilot rates hold at most 16 levels
+# what the commands read of the API's answers (service.routers.jobs' JobStatus, JobCreated, JobPage)
+STATUS = ("id", "state", "stage", "progress", "spec", "width", "height", "elapsed")
 
 
 def register(sub) -> None:
@@ -129,7 +131,7 @@ def cmd_submit(args) -> int:
     if args.priority is not None:
         body["priority"] = args.priority
     with client(args) as c:
-        created = c.json("POST", "/v1/jobs", json=body)
+        created = c.json("POST", "/v1/jobs", fields=("id", "urls"), json=body)
         job_id = created["id"]
         print(f"job {job_id} submitted ({c.server}{created['urls']['self']})", flush=True)
         if not args.wait:
@@ -148,7 +150,7 @@ def follow(c, job_id: str, interval: float, show: bool) -> dict:
     stage = None
     try:
         while True:
-            st = c.poll(job_path(job_id))  # an API or Redis restart is waited out, not fatal
+            st = c.poll(job_path(job_id), fields=STATUS)  # an API or Redis restart is waited out, not fatal
             state = st["state"]
             now = "pilot" if state in ("queued", "pilot") else "final" if state in ("final", "done") else state
             prog = st["progress"].get(now) if now in ("pilot", "final") else None
@@ -221,7 +223,7 @@ def download(c, st: dict, out: Path) -> list[Path]:
 
 def cmd_fetch(args) -> int:
     with client(args) as c:
-        st = c.json("GET", job_path(args.id))
+        st = c.json("GET", job_path(args.id), fields=STATUS)
         if st["state"] != "done":
             if st["state"] in FINISHED:
                 return finish(c, st, args.out)
@@ -247,7 +249,7 @@ def cmd_jobs(args) -> int:
         raise CliError(f"--limit must be in [1, 500], got {args.limit}")
     params = {"limit": args.limit, **({"state": args.state} if args.state else {})}
     with client(args) as c:
-        page = c.json("GET", "/v1/jobs", params=params)
+        page = c.json("GET", "/v1/jobs", fields=("jobs", "total"), params=params)
     rows = [("ID", "STATE", "PROGRESS", "PREDICTED", "ELAPSED")]
     for st in page["jobs"]:
         err = st.get("predicted_error")
@@ -260,7 +262,7 @@ def cmd_jobs(args) -> int:
 
 def cmd_workers(args) -> int:
     with client(args) as c:
-        workers = c.json("GET", "/v1/workers")["workers"]
+        workers = c.json("GET", "/v1/workers", fields=("workers",))["workers"]
     if args.json:
         print(json.dumps(workers, indent=2))
         return 0
@@ -283,7 +285,7 @@ def print_table(rows: list[tuple[str, ...]]) -> None:
 
 def cmd_status(args) -> int:
     with client(args) as c:
-        st = c.json("GET", job_path(args.id))
+        st = c.json("GET", job_path(args.id), fields=STATUS)
     if args.json:
         print(json.dumps(st, indent=2))
         return 0
@@ -307,6 +309,6 @@ def cmd_status(args) -> int:
 
 def cmd_cancel(args) -> int:
     with client(args) as c:
-        st = c.json("DELETE", job_path(args.id))
+        st = c.json("DELETE", job_path(args.id), fields=STATUS)
     print(f"job {st['id']}: {st['state']}")
     return 0

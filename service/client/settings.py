@@ -17,7 +17,8 @@ class ClientSettings(BaseSettings):
 
     server: str = Field("http://127.0.0.1:8000", description="base URL of the tolfarm API")
     token: str | None = Field(None, description="API token (the farm's TOLFARM_API_TOKENS), if it needs one")
-    timeout: float = Field(30.0, gt=0, description="seconds per HTTP request")
+    # at most a day: TOLFARM_TIMEOUT=inf was an OverflowError traceback from the socket's settimeout
+    timeout: float = Field(30.0, gt=0, le=86_400, description="seconds per HTTP request")
 
     @field_validator("server")
     @classmethod

@@ -290,6 +290,50 @@ def test_waiting_rides_out_an_api_outage_and_a_503_then_gives_up_in_bounded_time
     assert 20 <= now[0] <= 30
 
 
+def test_a_server_that_is_not_a_tolfarm_api_is_one_line(tmp_path, capsys, monkeypatch):
+    """--server naming another web server (a real http.server): its JSON of another shape was a
+    KeyError or TypeError traceback, its HTML error pages were printed markup and all over several
+    lines; and TOLFARM_TIMEOUT=inf an OverflowError traceback from the socket."""
+    import http.server
+    import threading
+
+    answers = {"/v1/jobs": (200, "application/json", b'{"hello": "world"}'),
+               "/v1/workers": (200, "application/json", b"[1, 2]")}
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            if self.path.split("?")[0] not in answers:
+                return self.send_error(404)  # its HTML error page
+            code, kind, data = answers[self.path.split("?")[0]]
+            self.send_response(code)
+            self.send_header("content-type", kind)
+            self.send_header("content-length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+        def log_message(self, *a):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}"
+    other = f"is {url} a tolfarm API?"
+    try:
+        for argv, what in ((["jobs"], "GET /v1/jobs: the server's answer has no 'jobs', 'total': " + other),
+                           (["workers"], "GET /v1/workers: the server's answer is not a JSON object: " + other),
+                           (["status", "f" * 32], "HTTP 404: Not Found (an HTML page, not the API's JSON): " + other),
+                           (["fetch", "f" * 32], "HTTP 404: Not Found (an HTML page, not the API's JSON): " + other),
+                           (["submit", ROOT / "examples" / "cornell.json", "--spp", "4"], "POST /v1/jobs: HTTP 501: ")):
+            code, _, stderr = tolfarm(capsys, *argv, "--server", url)
+            assert code == 2 and what in stderr and len(stderr.strip().splitlines()) == 1, (argv, stderr)
+    finally:
+        server.shutdown()
+        server.server_close()
+    monkeypatch.setenv("TOLFARM_TIMEOUT", "inf")
+    code, _, stderr = tolfarm(capsys, "jobs", "--server", url)
+    assert code == 2 and "timeout: Input should be less than or equal to 86400" in stderr, stderr
+
+
 def test_a_utf16_xml_scene_file_reads_as_its_utf8_twin(tmp_path):
     """An XML scene saved as UTF-16 (with its byte-order mark, as editors write it) was refused by
     the CLI as 'not UTF-8 text', while an XML parser, and the API given its text, take it."""
