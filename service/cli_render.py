@@ -204,7 +204,7 @@ def prepare_out(out: Path, folder: bool) -> None:
 
 def _written(out: Path, write) -> None:
     """Run write(); an OSError (disk full, folder removed meanwhile) as a CliError naming out, and
-    so the OpenEXR writer's RuntimeError (it raises one for a file it cannot open)."""
+    so an encoder's RuntimeError (OpenEXR's, which service.images.write_exr no longer lets open files)."""
     try:
         write()
     except OSError as exc:

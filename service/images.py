@@ -25,8 +25,12 @@ def _exr_file(img: np.ndarray) -> OpenEXR.File:
 
 
 def write_exr(path: str | os.PathLike, img: np.ndarray) -> None:
-    """Write an (H, W, 3) linear image as float32 R, G, B channels."""
-    _exr_file(img).write(os.fspath(path))
+    """Write an (H, W, 3) linear image as float32 R, G, B channels. Through a Python file, whose
+    write and close raise OSError: given the path, the OpenEXR library wrote to a full disk (or
+    to /dev/full) without a word, and `tolfarm render -o x.exr` said it had written it."""
+    data = exr_bytes(img)
+    with open(path, "wb") as fh:
+        fh.write(data)
 
 
 def exr_bytes(img: np.ndarray) -> bytes:

@@ -100,8 +100,8 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
 def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys):
     """Each a CliError (exit 2, one line naming what is wrong), never a traceback: counts past the
     renderer's caps (they overflowed numpy's int64), scene files that are not a JSON object or
-    not a regular file or not parseable, a name longer than the file system takes, and an EXR the writer cannot
-    open (OpenEXR raises RuntimeError, not OSError: found by a bad-input sweep, session 26)."""
+    not a regular file or not parseable, a name longer than the file system takes, an EXR the writer cannot
+    open (found by a bad-input sweep, session 26), and outputs on a full disk."""
     import re
 
     scene = tmp_path / "box.json"
@@ -111,6 +111,10 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     blocked = tmp_path / "blocked"
     (blocked / "image.exr").mkdir(parents=True)  # the tolerance render's image.exr cannot be opened
     long_name = tmp_path / ("a" * 300 + ".png")
+    full = tmp_path / "full"  # each output a link to /dev/full, whose writes fail with ENOSPC
+    (full / "tol" / "maps").mkdir(parents=True)
+    for name in ("x.exr", "x.png", "tol/image.exr"):
+        (full / name).symlink_to("/dev/full")
     digits = tmp_path / "digits.json"
     digits.write_text('{"max_depth": ' + "9" * 5000 + "}")
     nul = tmp_path / "nul.json"
@@ -137,8 +141,13 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
             ([str(nul), "--spp", "1", "-o", str(tmp_path / "x.png")],
              r"cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),  # a ValueError until session 33
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
+            # a full disk: the EXR written through OpenEXR's own file was said written (session 34)
+            ([str(scene), "--spp", "1", "-o", str(full / "x.exr")], r"cannot write .*x.exr: No space left on device$"),
+            ([str(scene), "--spp", "1", "-o", str(full / "x.png")], r"cannot write .*x.png: No space left on device$"),
+            ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(full / "tol")],
+             r"cannot write .*tol: No space left on device$"),
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
-             r"cannot write .*blocked: Cannot open image file .*image.exr"),
+             r"cannot write .*blocked/image.exr: Is a directory$"),
     ):
         assert main(["render", *argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
