@@ -6,7 +6,9 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -142,8 +144,37 @@ def run(args) -> int:
     trace = TraceSettings(max_depth=args.max_depth or scene.max_depth, nee=not args.no_nee)
     _load_kernels(not args.no_progress)
     if job is None:
-        return _uniform(args, compiled, trace)
-    return _tolerance(args, compiled, trace, job)
+        return _interruptible(lambda: _uniform(args, compiled, trace), not args.no_progress)
+    return _interruptible(lambda: _tolerance(args, compiled, trace, job), not args.no_progress)
+
+
+def _interruptible(work, bar: bool):
+    """work() on a thread of its own while this, the main thread, waits for it: Python takes
+    Ctrl-C on the main thread alone, between bytecodes, and a render task is one numba call of up
+    to tens of seconds, so a render used to go on for them after Ctrl-C (19 s in a 256^2 job),
+    or the interrupt surfaced inside the kernel's call as a wall of SystemErrors (exit 1). On
+    Ctrl-C: tolfarm's one line and exit 130 at once, by os._exit: nothing is held that must be
+    handed back, and interpreter shutdown would wait for the rendering threads' tasks."""
+    done: dict = {}
+
+    def run() -> None:
+        try:
+            done["value"] = work()
+        except BaseException as exc:  # raised on the main thread below
+            done["error"] = exc
+
+    th = threading.Thread(target=run, name="render", daemon=True)
+    th.start()
+    try:
+        while th.is_alive():
+            th.join(0.1)
+    except KeyboardInterrupt:
+        print(("\n" if bar else "") + "tolfarm render: interrupted", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(130)
+    if "error" in done:
+        raise done["error"]
+    return done["value"]
 
 
 def _load_kernels(say: bool) -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from conftest import example_doc
 
 from service.cli import main
@@ -186,3 +187,43 @@ def test_the_progress_bars_total_predicts_the_top_up_and_is_never_passed():
     assert res.summary["verify"]["extra_camera_samples"] > 0 and "start" in seen
     topup = progress.bar.n - seen["start"]
     assert 0.75 < seen["predicted"] / topup < 1.25, (seen, topup)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("mode", ["--spp", "--tolerance"])
+def test_ctrl_c_stops_a_render_at_once_with_one_line_and_exit_130(tmp_path, mode):
+    """Ctrl-C (SIGINT) mid-render: a render task is one numba call, and Python takes the signal
+    on the main thread between bytecodes, so the render went on for its tasks' length (50 s on a
+    64^2 box at 50 000 spp; 19 s in a 256^2 image_relmse job) or the interrupt surfaced inside
+    the kernel's call as a wall of SystemErrors with exit 1. Now: one line, exit 130, at once."""
+    import signal
+    import subprocess
+    import time
+
+    from conftest import PYTHON, child_env
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 64)))
+    what = ["--spp", "50000", "-o", str(tmp_path / "x.png")] if mode == "--spp" else \
+        ["--tolerance", "1e-6", "--mode", "image_relmse", "-o", str(tmp_path / "out")]
+    proc = subprocess.Popen([PYTHON, "-m", "service", "render", str(scene), *what], env=child_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            # Ctrl-C's default action, whatever this process was started with (a
+                            # shell's background job ignores SIGINT, and its children inherit that)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        said = b""
+        while not said.rstrip().endswith(b" s"):  # "loading the renderer's kernels ... 0.5 s"
+            said += proc.stderr.read(1) or pytest.fail(f"render ended before its kernels loaded: {said!r}")
+        time.sleep(1.5)  # into the rendering (the pilot of the tolerance job ends after ~1 s)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        proc.kill()
+        proc.wait()
+    err = err.decode()
+    assert proc.returncode == 130 and err.endswith("tolfarm render: interrupted\n"), (proc.returncode, err[-2000:])
+    assert "Traceback" not in err and "Error" not in err
+    assert took < 2.0, took
