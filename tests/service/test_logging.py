@@ -70,6 +70,31 @@ def test_a_bad_environment_is_one_line_naming_the_variable(command, env, message
 
 
 @pytest.mark.timeout(60)
+def test_serve_on_port_0_says_the_port_it_listens_on(redis_url):
+    """--port 0 (which the settings take: a free port) said 'tolfarm API on http://127.0.0.1:0',
+    an address nothing answers on."""
+    import re
+
+    proc = tolfarm("serve", "--redis", redis_url, "--port", "0", stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:
+        line = ""
+        while "tolfarm API on" not in line:
+            line = proc.stdout.readline().decode() or pytest.fail("serve exited without saying where it listens")
+        port = int(re.search(r"http://127\.0\.0\.1:(\d+) ", line).group(1))
+        assert port > 0, line
+        assert wait_for(lambda: _healthy(f"http://127.0.0.1:{port}"), 20, what="the API on the port it said")
+    finally:
+        stop(proc)
+
+
+def _healthy(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
+
+
+@pytest.mark.timeout(60)
 def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
