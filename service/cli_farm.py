@@ -79,6 +79,28 @@ def _reach_redis(settings) -> None:
         client.close()
 
 
+def _check_redis_lets_in(settings) -> None:
+    """The API serves through a Redis outage (503 until it is back), but a Redis that answers and
+    refuses it, a wrong or missing password or a database it does not have, will not come back
+    by itself: one line and exit 2, as the worker says it. The API had started, then answered 503
+    'Redis is unreachable, try again shortly' to every request (a password), or its start-up
+    logged a traceback and exited 3 (DB index is out of range)."""
+    import redis.exceptions as rx
+
+    from service.redis_conn import REDIS_DOWN, connect
+
+    client = connect(settings.redis_url, retries=0, timeout=3.0)
+    try:
+        client.ping()
+    # before REDIS_DOWN: redis-py's AuthenticationError and AuthorizationError are ConnectionErrors
+    except (rx.AuthenticationError, rx.AuthorizationError, rx.ResponseError) as exc:
+        raise CliError(f"Redis at {settings.redacted_url()} refused the API: {exc}") from None
+    except REDIS_DOWN:
+        pass  # not reachable now: an outage the API serves through (its log says so)
+    finally:
+        client.close()
+
+
 def _listen(host: str, port: int) -> socket.socket:
     """The API's listening socket, bound before uvicorn starts so that an address in use (or one
     this host does not have) is one line and exit 2, not an error after the app started."""
@@ -127,6 +149,7 @@ def cmd_serve(args) -> int:
         print(check_bind(settings.host, bool(settings.tokens()), args.insecure_no_auth), flush=True)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    _check_redis_lets_in(settings)
     sock = _listen(settings.host, settings.port)
     port = sock.getsockname()[1]  # --port 0 is a free port the system picks: said as it is, not as 0
     print(f"tolfarm API on http://{settings.host}:{port} (Redis {settings.redacted_url()}); "

@@ -69,6 +69,29 @@ def test_a_bad_environment_is_one_line_naming_the_variable(command, env, message
     assert "hunter2" not in err
 
 
+def test_serve_refused_by_its_redis_says_so_in_one_line(redis_url, tmp_path, capsys):
+    """A Redis that answers and refuses the API (a database it does not have, a wrong or missing
+    password): the API started and then logged a traceback and exited 3 (the database), or
+    answered every request 503 'Redis is unreachable, try again shortly' (the password). A Redis
+    not reachable at all is still served through (answering 503 until it is back)."""
+    from conftest import start_redis
+
+    assert main(["serve", "--redis", redis_url.rsplit("/", 1)[0] + "/99", "--port", str(free_port())]) == 2
+    err = capsys.readouterr().err
+    assert err == f"tolfarm serve: error: Redis at {redis_url[:-2]}/99 refused the API: DB index is out of range\n"
+    port = free_port()
+    locked = start_redis(tmp_path, port, password="hunter2hunter2")
+    try:
+        for url, why in ((f"redis://:wrong-password@127.0.0.1:{port}/0", "invalid username-password pair"),
+                         (f"redis://127.0.0.1:{port}/0", "Authentication required")):
+            assert main(["serve", "--redis", url, "--port", str(free_port())]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and f"refused the API: {why}" in err, err
+            assert "wrong-password" not in err
+    finally:
+        stop(locked)
+
+
 @pytest.mark.timeout(60)
 def test_serve_on_port_0_says_the_port_it_listens_on(redis_url):
     """--port 0 (which the settings take: a free port) said 'tolfarm API on http://127.0.0.1:0',
