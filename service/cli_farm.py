@@ -216,6 +216,10 @@ def cmd_up(args) -> int:
         raise CliError("--workers must be at least 1")
     if not 1 <= args.port <= 65535:  # before anything starts: `serve` refused it after Redis and the workers had
         raise CliError(f"--port must be in [1, 65535], got {args.port}")
+    # the environment the API and the workers will read, checked before anything starts: each
+    # child refused it after Redis had started and the farm had been announced (the Redis URL is
+    # up's own, given to them with --redis, so REDIS_URL is not theirs)
+    _settings(redis_url="redis://127.0.0.1:6379/0", host=args.host, port=args.port)
     exe = redis_server()
     workers = args.workers or os.cpu_count() or 1
     # SIGTERM (kill, a service manager, `timeout`) stops the farm as Ctrl-C does: without this
