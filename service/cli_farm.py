@@ -24,14 +24,31 @@ from pydantic import ValidationError
 from service.cli import CliError, pydantic_message
 
 
-def _settings(**overrides):
-    from service.settings import Settings
+# the flag of each setting a command line may give (the rest come from the environment)
+FLAGS = {"redis_url": "--redis", "host": "--host", "port": "--port"}
+# settings whose values are not repeated in an error message (passwords, tokens)
+SECRET = ("redis_url", "TOLFARM_REDIS_URL", "api_tokens")
 
+
+def _settings(**overrides):
+    from service.settings import Settings, unknown_variables, variable
+
+    unknown = unknown_variables()
+    if unknown:  # before the values: a misspelt limit is as wrong as a malformed one
+        raise CliError(f"{', '.join(unknown)}: tolfarm reads no such variable; correct or unset it")
+    given = {k: v for k, v in overrides.items() if v is not None}
     try:
-        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+        settings = Settings(**given)
     except ValidationError as exc:
+        # named as the user wrote it, the flag or the variable, with the value unless it is a
+        # secret: "max_width: Input should be ..." named neither, and a headroom of nan read
+        # "Input should be less than 1"
         first = exc.errors()[0]
-        raise CliError(f"{'.'.join(map(str, first['loc']))}: {pydantic_message(first)}") from None
+        field = str(first["loc"][0])
+        where = FLAGS[field] if field in given else variable(field)
+        if field not in SECRET:
+            where += f" {first['input']}" if field in given else f"={first['input']}"
+        raise CliError(f"{where}: {pydantic_message(first)}") from None
     _check_redis_url(settings)
     return settings
 
@@ -58,6 +75,28 @@ def _reach_redis(settings) -> None:
         client.ping()
     except (redis.RedisError, OSError) as exc:
         raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
+    finally:
+        client.close()
+
+
+def _check_redis_lets_in(settings) -> None:
+    """The API serves through a Redis outage (503 until it is back), but a Redis that answers and
+    refuses it, a wrong or missing password or a database it does not have, will not come back
+    by itself: one line and exit 2, as the worker says it. The API had started, then answered 503
+    'Redis is unreachable, try again shortly' to every request (a password), or its start-up
+    logged a traceback and exited 3 (DB index is out of range)."""
+    import redis.exceptions as rx
+
+    from service.redis_conn import REDIS_DOWN, connect
+
+    client = connect(settings.redis_url, retries=0, timeout=3.0)
+    try:
+        client.ping()
+    # before REDIS_DOWN: redis-py's AuthenticationError and AuthorizationError are ConnectionErrors
+    except (rx.AuthenticationError, rx.AuthorizationError, rx.ResponseError) as exc:
+        raise CliError(f"Redis at {settings.redacted_url()} refused the API: {exc}") from None
+    except REDIS_DOWN:
+        pass  # not reachable now: an outage the API serves through (its log says so)
     finally:
         client.close()
 
@@ -110,8 +149,10 @@ def cmd_serve(args) -> int:
         print(check_bind(settings.host, bool(settings.tokens()), args.insecure_no_auth), flush=True)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    _check_redis_lets_in(settings)
     sock = _listen(settings.host, settings.port)
-    print(f"tolfarm API on http://{settings.host}:{settings.port} (Redis {settings.redacted_url()}); "
+    port = sock.getsockname()[1]  # --port 0 is a free port the system picks: said as it is, not as 0
+    print(f"tolfarm API on http://{settings.host}:{port} (Redis {settings.redacted_url()}); "
           f"docs at /docs, dashboard at /", flush=True)
     configure_logging()  # JSON lines on stderr, uvicorn's own included (log_config=None)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), log_config=None, log_level="warning"))
@@ -175,6 +216,10 @@ def cmd_up(args) -> int:
         raise CliError("--workers must be at least 1")
     if not 1 <= args.port <= 65535:  # before anything starts: `serve` refused it after Redis and the workers had
         raise CliError(f"--port must be in [1, 65535], got {args.port}")
+    # the environment the API and the workers will read, checked before anything starts: each
+    # child refused it after Redis had started and the farm had been announced (the Redis URL is
+    # up's own, given to them with --redis, so REDIS_URL is not theirs)
+    _settings(redis_url="redis://127.0.0.1:6379/0", host=args.host, port=args.port)
     exe = redis_server()
     workers = args.workers or os.cpu_count() or 1
     # SIGTERM (kill, a service manager, `timeout`) stops the farm as Ctrl-C does: without this

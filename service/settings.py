@@ -10,7 +10,11 @@ parameters, e.g. rediss://:pw@host:6380/0?ssl_ca_certs=/etc/ssl/ca.pem).
 """
 from __future__ import annotations
 
+import difflib
 import hashlib
+import os
+import re
+from collections.abc import Mapping
 from functools import lru_cache
 from urllib.parse import urlsplit
 
@@ -76,24 +80,30 @@ class Settings(BaseSettings):
     @field_validator("api_tokens")
     @classmethod
     def _check_tokens(cls, v: str) -> str:
-        entries = [e for e in (e.strip() for e in v.split(",")) if e]
+        entries = _token_entries(v)
         # set but naming no token ("," or spaces) meant no auth at all, quietly: a typo's
         # cost should be a refusal to start, not an open API (a bad-input sweep, session 33)
         if v and not entries:
             raise ValueError("is set but names no token: leave it unset (or empty) for no auth")
-        for entry in entries:
-            token = entry.rpartition(":")[2]
+        seen: dict[str, str] = {}
+        for name, token in entries:
             if len(token) < 16:
                 raise ValueError("every API token needs at least 16 characters")
+            # what a Bearer header carries and the client sends (service.client.settings): a
+            # token with a space or a control character could never be presented, so its owner
+            # was locked out with 401s
+            if not re.fullmatch(r"[!-~]+", token):
+                raise ValueError(f"the token of {name or 'an unnamed entry'} is not printable ASCII "
+                                 "without spaces, which a Bearer header could not carry")
+            if seen.get(token, name) != name:  # one of its two owners lost its jobs to the other, quietly
+                raise ValueError(f"one token is listed twice ({seen[token] or 'unnamed'}, {name or 'unnamed'})")
+            seen[token] = name
         return v
 
     def tokens(self) -> dict[str, str]:
         """API token -> owner name (the `name:` given, else a digest of the token); {} = no auth."""
-        out = {}
-        for entry in filter(None, (e.strip() for e in self.api_tokens.split(","))):
-            name, _, token = entry.rpartition(":")
-            out[token] = name or "t" + hashlib.sha256(token.encode()).hexdigest()[:15]
-        return out
+        return {token: name or "t" + hashlib.sha256(token.encode()).hexdigest()[:15]
+                for name, token in _token_entries(self.api_tokens)}
 
     def redacted_url(self) -> str:
         """REDIS_URL with the password replaced, for logs and error messages."""
@@ -104,7 +114,47 @@ class Settings(BaseSettings):
         return parts._replace(netloc=netloc).geturl()
 
 
+def _token_entries(value: str) -> list[tuple[str, str]]:
+    """TOLFARM_API_TOKENS as (name, token) pairs, name "" where none is given. Spaces around the
+    commas and the colon are not part of either: "alice: <token>" gave alice a token with a leading
+    space that no request could present, and "alice :<token>" an owner "alice " besides "alice"."""
+    out = []
+    for entry in filter(None, (e.strip() for e in value.split(","))):
+        name, _, token = entry.rpartition(":")
+        out.append((name.strip(), token.strip()))
+    return out
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
     """The process's settings from the environment (FastAPI dependency; tests override it)."""
     return Settings()
+
+
+PREFIX = "TOLFARM_"
+
+
+def variable(field: str, environ: Mapping[str, str] | None = None) -> str:
+    """The environment variable Settings reads `field` from: TOLFARM_<FIELD>, and for redis_url
+    the one of its pair that is set (TOLFARM_REDIS_URL first, as pydantic reads them)."""
+    environ = os.environ if environ is None else environ
+    if field in ("redis_url", "TOLFARM_REDIS_URL"):  # a validation error's loc is the alias
+        return "TOLFARM_REDIS_URL" if "TOLFARM_REDIS_URL" in environ or "REDIS_URL" not in environ else "REDIS_URL"
+    return PREFIX + field.upper()
+
+
+def unknown_variables(environ: Mapping[str, str] | None = None) -> list[str]:
+    """The TOLFARM_ variables set that neither the farm (Settings) nor the client
+    (service.client.settings) reads, each with the name it is nearest to if any: a misspelt
+    limit (TOLFARM_MAX_PIXEL=...) was ignored without a word, and the farm ran on the default."""
+    from service.client.settings import ClientSettings
+
+    environ = os.environ if environ is None else environ
+    known = {name.upper() for name in (*Settings.model_fields, *ClientSettings.model_fields)}
+    out = []
+    for name in sorted(n for n in environ if n.upper().startswith(PREFIX)):
+        rest = name.upper().removeprefix(PREFIX)
+        if rest not in known:  # near on the part after the prefix, which every name shares
+            near = difflib.get_close_matches(rest, known, n=1, cutoff=0.75)
+            out.append(f"{name} (did you mean {PREFIX + near[0]}?)" if near else name)
+    return out

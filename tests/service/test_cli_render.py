@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from conftest import example_doc
 
 from service.cli import main
@@ -57,10 +58,14 @@ def test_render_refuses_a_plan_over_max_rays_and_says_when_the_tolerance_is_out_
 
     scene = tmp_path / "box.json"
     scene.write_text(json.dumps(example_doc("cornell", 3)))
-    assert main(["render", str(scene), "--tolerance", "1e-300", "--mode", "pixel_absolute", "--max-rays", "1e6",
+    assert main(["render", str(scene), "--tolerance", "1e-30", "--mode", "pixel_absolute", "--max-rays", "1e6",
                  "-o", str(tmp_path / "a"), "--no-progress"]) == 2
     assert re.search(r"the plan predicts .* rays, over --max-rays 1e\+06: raise the tolerance", capsys.readouterr().err)
     assert not (tmp_path / "a" / "image.exr").exists()
+    # below renderer.budget.MIN_TOLERANCE it was rendered, and numpy's overflow warning printed
+    assert main(["render", str(scene), "--tolerance", "1e-300", "--mode", "pixel_absolute",
+                 "-o", str(tmp_path / "a"), "--no-progress"]) == 2
+    assert "--tolerance: tolerance value must be at least 1e-30" in capsys.readouterr().err
     assert main(["render", str(scene), "--tolerance", "1e-9", "--mode", "image_relmse", "--max-rays", "1e9",
                  "-o", str(tmp_path / "b"), "--no-progress", "--pilot-spp", "4"]) == 0
     err = capsys.readouterr().err
@@ -96,8 +101,8 @@ def test_render_flag_errors_name_the_flag(tmp_path, capsys):
 def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys):
     """Each a CliError (exit 2, one line naming what is wrong), never a traceback: counts past the
     renderer's caps (they overflowed numpy's int64), scene files that are not a JSON object or
-    not a regular file or not parseable, a name longer than the file system takes, and an EXR the writer cannot
-    open (OpenEXR raises RuntimeError, not OSError: found by a bad-input sweep, session 26)."""
+    not a regular file or not parseable, a name longer than the file system takes, an EXR the writer cannot
+    open (found by a bad-input sweep, session 26), and outputs on a full disk."""
     import re
 
     scene = tmp_path / "box.json"
@@ -107,6 +112,10 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     blocked = tmp_path / "blocked"
     (blocked / "image.exr").mkdir(parents=True)  # the tolerance render's image.exr cannot be opened
     long_name = tmp_path / ("a" * 300 + ".png")
+    full = tmp_path / "full"  # each output a link to /dev/full, whose writes fail with ENOSPC
+    (full / "tol" / "maps").mkdir(parents=True)
+    for name in ("x.exr", "x.png", "tol/image.exr"):
+        (full / name).symlink_to("/dev/full")
     digits = tmp_path / "digits.json"
     digits.write_text('{"max_depth": ' + "9" * 5000 + "}")
     nul = tmp_path / "nul.json"
@@ -133,8 +142,13 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
             ([str(nul), "--spp", "1", "-o", str(tmp_path / "x.png")],
              r"cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),  # a ValueError until session 33
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
+            # a full disk: the EXR written through OpenEXR's own file was said written (session 34)
+            ([str(scene), "--spp", "1", "-o", str(full / "x.exr")], r"cannot write .*x.exr: No space left on device$"),
+            ([str(scene), "--spp", "1", "-o", str(full / "x.png")], r"cannot write .*x.png: No space left on device$"),
+            ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(full / "tol")],
+             r"cannot write .*tol: No space left on device$"),
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
-             r"cannot write .*blocked: Cannot open image file .*image.exr"),
+             r"cannot write .*blocked/image.exr: Is a directory$"),
     ):
         assert main(["render", *argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
@@ -173,3 +187,43 @@ def test_the_progress_bars_total_predicts_the_top_up_and_is_never_passed():
     assert res.summary["verify"]["extra_camera_samples"] > 0 and "start" in seen
     topup = progress.bar.n - seen["start"]
     assert 0.75 < seen["predicted"] / topup < 1.25, (seen, topup)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("mode", ["--spp", "--tolerance"])
+def test_ctrl_c_stops_a_render_at_once_with_one_line_and_exit_130(tmp_path, mode):
+    """Ctrl-C (SIGINT) mid-render: a render task is one numba call, and Python takes the signal
+    on the main thread between bytecodes, so the render went on for its tasks' length (50 s on a
+    64^2 box at 50 000 spp; 19 s in a 256^2 image_relmse job) or the interrupt surfaced inside
+    the kernel's call as a wall of SystemErrors with exit 1. Now: one line, exit 130, at once."""
+    import signal
+    import subprocess
+    import time
+
+    from conftest import PYTHON, child_env
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 64)))
+    what = ["--spp", "50000", "-o", str(tmp_path / "x.png")] if mode == "--spp" else \
+        ["--tolerance", "1e-6", "--mode", "image_relmse", "-o", str(tmp_path / "out")]
+    proc = subprocess.Popen([PYTHON, "-m", "service", "render", str(scene), *what], env=child_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            # Ctrl-C's default action, whatever this process was started with (a
+                            # shell's background job ignores SIGINT, and its children inherit that)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        said = b""
+        while not said.rstrip().endswith(b" s"):  # "loading the renderer's kernels ... 0.5 s"
+            said += proc.stderr.read(1) or pytest.fail(f"render ended before its kernels loaded: {said!r}")
+        time.sleep(1.5)  # into the rendering (the pilot of the tolerance job ends after ~1 s)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        proc.kill()
+        proc.wait()
+    err = err.decode()
+    assert proc.returncode == 130 and err.endswith("tolfarm render: interrupted\n"), (proc.returncode, err[-2000:])
+    assert "Traceback" not in err and "Error" not in err
+    assert took < 2.0, took

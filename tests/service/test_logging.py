@@ -29,7 +29,8 @@ def json_lines(text: str) -> list[dict]:
 @pytest.mark.parametrize("argv, message", [
     (["serve", "--redis", "redis://127.0.0.1:notaport/0"], "bad Redis URL redis://127.0.0.1:notaport/0: "),
     (["worker", "--redis", "redis://127.0.0.1:99999/0"], "bad Redis URL redis://127.0.0.1:99999/0: Port"),
-    (["serve", "--redis", "http://127.0.0.1:6379"], "redis_url: must start with redis://"),
+    (["serve", "--redis", "http://127.0.0.1:6379"], "--redis: must start with redis://"),
+    (["serve", "--port", "99999"], "--port 99999: Input should be less than or equal to 65535"),
     (["worker", "--redis", "redis://:hunter2hunter2@127.0.0.1:{port}/0"],
      "cannot reach Redis at redis://:***@127.0.0.1:{port}/0: "),
     (["serve", "--host", "no-such-host.invalid"], "cannot listen on no-such-host.invalid:8000: "),
@@ -43,6 +44,77 @@ def test_configuration_errors_are_one_line_and_exit_2(argv, message, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"tolfarm {argv[0]}: error: "), err
     assert message.format(port=port) in err and "hunter2" not in err
+
+
+@pytest.mark.parametrize("command", ["serve", "worker"])
+@pytest.mark.parametrize("env, message", [
+    # each said the field alone ("max_width: Input should be ..."), not the variable to fix
+    ({"TOLFARM_MAX_WIDTH": "-1"}, "TOLFARM_MAX_WIDTH=-1: Input should be greater than or equal to 1"),
+    ({"TOLFARM_LEASE_MS": ""}, "TOLFARM_LEASE_MS=: Input should be a valid integer"),
+    ({"TOLFARM_REDIS_HEADROOM": "nan"}, "TOLFARM_REDIS_HEADROOM=nan: Input should be less than 1"),
+    ({"REDIS_URL": "http://:hunter2hunter2@x"}, "REDIS_URL: must start with redis://"),  # the one set
+    ({"TOLFARM_API_TOKENS": "hunter2"}, "TOLFARM_API_TOKENS: every API token needs at least 16"),
+    # misspelt names were ignored without a word, and the farm ran on the default limit
+    ({"TOLFARM_MAX_PIXEL": "1000"}, "TOLFARM_MAX_PIXEL (did you mean TOLFARM_MAX_PIXELS?): tolfarm reads no "
+                                    "such variable"),
+    ({"tolfarm_leasems": "100", "TOLFARM_XYZZY": "1"}, "TOLFARM_XYZZY, tolfarm_leasems (did you mean TOLFARM_LEASE_MS?)"),
+])
+def test_a_bad_environment_is_one_line_naming_the_variable(command, env, message, monkeypatch, capsys):
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("TOLFARM_SERVER", "http://farm:8000")  # the client's variables are not unknown
+    assert main([command, "--redis", f"redis://127.0.0.1:{free_port()}/0"] if "REDIS_URL" not in env else [command]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"tolfarm {command}: error: {message}"), err
+    assert "hunter2" not in err
+
+
+def test_serve_refused_by_its_redis_says_so_in_one_line(redis_url, tmp_path, capsys):
+    """A Redis that answers and refuses the API (a database it does not have, a wrong or missing
+    password): the API started and then logged a traceback and exited 3 (the database), or
+    answered every request 503 'Redis is unreachable, try again shortly' (the password). A Redis
+    not reachable at all is still served through (answering 503 until it is back)."""
+    from conftest import start_redis
+
+    assert main(["serve", "--redis", redis_url.rsplit("/", 1)[0] + "/99", "--port", str(free_port())]) == 2
+    err = capsys.readouterr().err
+    assert err == f"tolfarm serve: error: Redis at {redis_url[:-2]}/99 refused the API: DB index is out of range\n"
+    port = free_port()
+    locked = start_redis(tmp_path, port, password="hunter2hunter2")
+    try:
+        for url, why in ((f"redis://:wrong-password@127.0.0.1:{port}/0", "invalid username-password pair"),
+                         (f"redis://127.0.0.1:{port}/0", "Authentication required")):
+            assert main(["serve", "--redis", url, "--port", str(free_port())]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and f"refused the API: {why}" in err, err
+            assert "wrong-password" not in err
+    finally:
+        stop(locked)
+
+
+@pytest.mark.timeout(60)
+def test_serve_on_port_0_says_the_port_it_listens_on(redis_url):
+    """--port 0 (which the settings take: a free port) said 'tolfarm API on http://127.0.0.1:0',
+    an address nothing answers on."""
+    import re
+
+    proc = tolfarm("serve", "--redis", redis_url, "--port", "0", stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:
+        line = ""
+        while "tolfarm API on" not in line:
+            line = proc.stdout.readline().decode() or pytest.fail("serve exited without saying where it listens")
+        port = int(re.search(r"http://127\.0\.0\.1:(\d+) ", line).group(1))
+        assert port > 0, line
+        assert wait_for(lambda: _healthy(f"http://127.0.0.1:{port}"), 20, what="the API on the port it said")
+    finally:
+        stop(proc)
+
+
+def _healthy(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
 
 
 @pytest.mark.timeout(60)
