@@ -15,6 +15,7 @@ import hashlib
 import os
 import re
 from collections.abc import Mapping
+from decimal import Decimal
 from functools import lru_cache
 from urllib.parse import urlsplit
 
@@ -66,6 +67,19 @@ class Settings(BaseSettings):
     # this seed: a task that crashes its process on every delivery (worker/faults.py).
     fault_crash_seed: int | None = Field(None, description="TEST-ONLY fault injection: workers crash "
                                          "on tasks of jobs with this seed")
+
+    @field_validator("port", "max_width", "max_height", "max_pixels", "max_triangles", "max_spp", "max_rays",
+                     "max_tasks", "max_body_bytes", "max_json_depth", "max_jobs_in_flight", "lease_ms",
+                     "retention", mode="before")
+    @classmethod
+    def _whole_number(cls, v):
+        # a count written as a float literal is that count: README gives the rays cap as 1e13,
+        # and TOLFARM_MAX_RAYS=1e13 was refused as "not a valid integer" (a bad-input sweep)
+        if isinstance(v, str) and re.fullmatch(r"\s*\d+(\.\d*)?[eE]\+?\d{1,2}\s*", v):
+            d = Decimal(v.strip())
+            if d == d.to_integral_value():
+                return int(d)
+        return v
 
     @field_validator("redis_url")
     @classmethod

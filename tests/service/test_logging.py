@@ -69,6 +69,19 @@ def test_a_bad_environment_is_one_line_naming_the_variable(command, env, message
     assert "hunter2" not in err
 
 
+def test_a_count_in_float_notation_is_that_count(monkeypatch):
+    """README gives the rays cap as 1e13: TOLFARM_MAX_RAYS=1e13 was refused as "not a valid
+    integer". A whole number in float notation is read as that integer; a fraction is still refused."""
+    from service.settings import Settings
+
+    for value, want in (("1e13", 10**13), (" 2.5E3 ", 2500), ("4096", 4096)):
+        monkeypatch.setenv("TOLFARM_MAX_RAYS", value)
+        assert Settings().max_rays == want
+    monkeypatch.setenv("TOLFARM_MAX_RAYS", "1.5e0")
+    with pytest.raises(ValueError, match="valid integer"):
+        Settings()
+
+
 def test_serve_refused_by_its_redis_says_so_in_one_line(redis_url, tmp_path, capsys):
     """A Redis that answers and refuses the API (a database it does not have, a wrong or missing
     password): the API started and then logged a traceback and exited 3 (the database), or
