@@ -139,7 +139,8 @@ def _numbers(text: str, where: str, what: str, counts: tuple[int, ...]) -> list[
         raise _refuse(where, f"{what} {text!r} is not a list of numbers")
     out = [float(x) for x in tokens]
     if len(out) not in counts or not all(math.isfinite(x) for x in out):
-        raise _refuse(where, f"{what} {text!r} must be {' or '.join(map(str, counts))} finite numbers")
+        wanted = "a finite number" if counts == (1,) else f"{' or '.join(map(str, counts))} finite numbers"
+        raise _refuse(where, f"{what} {text!r} must be {wanted}")
     return out
 
 

@@ -231,6 +231,9 @@ def test_native_scene_with_mesh_file():
     ('<float name="fov" value="39.3077"/>', '<float name="fov" value="3_9.3"/>', "line 19", "is not a list of numbers"),
     ('<float name="fov" value="39.3077"/>', '<float name="fov" value="\u0663\u0669"/>', "line 19", "is not a list of numbers"),
     ('value="$resx"', 'value="2_56"', "line 27", "integer '2_56' is not an integer"),
+    # one number: said as one ("must be 1 finite numbers" until session 34)
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="1e400"/>', "line 19",
+     "float '1e400' must be a finite number"),
 ])
 def test_xml_outside_the_subset_is_refused_naming_the_line(old, new, where, what):
     text = cornell_xml()
