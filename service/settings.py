@@ -121,11 +121,17 @@ class Settings(BaseSettings):
 
     def redacted_url(self) -> str:
         """REDIS_URL with the password replaced, for logs and error messages."""
-        parts = urlsplit(self.redis_url)
-        if parts.password is None:
-            return self.redis_url
-        netloc = parts.netloc.replace(f":{parts.password}@", ":***@")
-        return parts._replace(netloc=netloc).geturl()
+        return redacted(self.redis_url)
+
+
+def redacted(url: str) -> str:
+    """url with its password, if it holds one, replaced by ***: what logs and messages show of
+    the Redis URL and of the client's server URL."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@")
+    return parts._replace(netloc=netloc).geturl()
 
 
 def _token_entries(value: str) -> list[tuple[str, str]]:

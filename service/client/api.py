@@ -9,6 +9,7 @@ import httpx
 from service import keys
 from service.cli import CliError
 from service.client.settings import ClientSettings
+from service.settings import redacted
 
 
 class Unavailable(CliError):
@@ -32,7 +33,8 @@ def error_text(resp: httpx.Response) -> str:
 
 class FarmClient:
     def __init__(self, settings: ClientSettings):
-        self.server = settings.server
+        # as messages name it: a password in the URL (https://user:pw@host) was repeated in each
+        self.server = redacted(settings.server)
         headers = {"Authorization": f"Bearer {settings.token}"} if settings.token else {}
         self.http = httpx.Client(base_url=settings.server, headers=headers, timeout=settings.timeout)
 

@@ -11,6 +11,8 @@ from urllib.parse import urlsplit
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.settings import redacted
+
 
 class ClientSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TOLFARM_", extra="ignore", frozen=True)
@@ -25,7 +27,7 @@ class ClientSettings(BaseSettings):
     def _http_url(cls, v: str) -> str:
         parts = urlsplit(v)
         if parts.scheme not in ("http", "https") or not parts.hostname:
-            raise ValueError(f"{v!r} is not an http:// or https:// URL")
+            raise ValueError(f"{redacted(v)!r} is not an http:// or https:// URL")
         return v.rstrip("/")
 
     @field_validator("token")

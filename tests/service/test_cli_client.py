@@ -349,3 +349,15 @@ def test_a_utf16_xml_scene_file_reads_as_its_utf8_twin(tmp_path):
     (tmp_path / "broken.xml").write_bytes(b"\xff\xfe" + b"\x00\xd8")  # a lone surrogate
     with pytest.raises(CliError, match="broken.xml: not UTF-16 text"):
         read_scene_file(tmp_path / "broken.xml")
+
+
+def test_a_password_in_the_server_url_is_not_repeated_in_messages(capsys):
+    """--server https://user:password@host: every message naming the server repeated the password
+    (an unreachable server, a server that is not tolfarm, a URL of another scheme)."""
+    port = free_port()
+    for argv in (["jobs", "--server", f"http://ops:s3cret-pass@127.0.0.1:{port}"],
+                 ["status", "f" * 32, "--server", f"http://ops:s3cret-pass@127.0.0.1:{port}"],
+                 ["jobs", "--server", f"ftp://ops:s3cret-pass@127.0.0.1:{port}"]):
+        code, out, stderr = tolfarm(capsys, *argv)
+        assert code == 2 and "s3cret-pass" not in stderr + out, stderr
+        assert "ops:***@" in stderr, stderr
