@@ -160,11 +160,28 @@ def cmd_serve(args) -> int:
     return 0
 
 
+# worker processes per core a host may start: a worker renders on every core it has, so more only
+# share the cores (each holding its own copy of its job's scene); `--concurrency 10000` started
+# 10000 processes (a bad-input sweep, session 34)
+MAX_PROCESSES_PER_CORE = 4
+
+
+def _check_processes(flag: str, n: int | None) -> None:
+    """A worker-process count from the command line: at least 1, at most MAX_PROCESSES_PER_CORE a core."""
+    if n is None:
+        return
+    cores = os.cpu_count() or 1
+    if n < 1:
+        raise CliError(f"{flag} must be at least 1")
+    if n > MAX_PROCESSES_PER_CORE * cores:
+        raise CliError(f"{flag} {n}: at most {MAX_PROCESSES_PER_CORE} worker processes a core "
+                       f"({MAX_PROCESSES_PER_CORE * cores} on this host's {cores}); more only share the cores")
+
+
 def cmd_worker(args) -> int:
     from worker.main import run_pool
 
-    if args.concurrency is not None and args.concurrency < 1:
-        raise CliError("--concurrency must be at least 1")
+    _check_processes("--concurrency", args.concurrency)
     settings = _settings(redis_url=args.redis)
     _reach_redis(settings)
     return run_pool(settings.redis_url, args.concurrency, lease_ms=settings.lease_ms)
@@ -212,8 +229,7 @@ def redis_server() -> str:
 
 
 def cmd_up(args) -> int:
-    if args.workers is not None and args.workers < 1:
-        raise CliError("--workers must be at least 1")
+    _check_processes("--workers", args.workers)
     if not 1 <= args.port <= 65535:  # before anything starts: `serve` refused it after Redis and the workers had
         raise CliError(f"--port must be in [1, 65535], got {args.port}")
     # the environment the API and the workers will read, checked before anything starts: each

@@ -155,10 +155,17 @@ def test_sigterm_to_up_alone_stops_every_process_and_removes_its_data():
                 os.kill(pid, signal.SIGKILL)
 
 
-def test_up_refuses_zero_workers():
-    out = subprocess.run([PYTHON, "-m", "service", "up", "--workers", "0", "--port", str(free_port())],
-                         env=child_env(), capture_output=True, text=True, timeout=60, check=False)
-    assert out.returncode == 2 and "--workers must be at least 1" in out.stderr, out
+@pytest.mark.parametrize("command, flag", [("up", "--workers"), ("worker", "--concurrency")])
+def test_worker_counts_outside_one_to_four_a_core_are_refused(command, flag):
+    """0 was refused; 10000 started 10000 worker processes (each renders on every core)."""
+    cores = os.cpu_count() or 1
+    for n, said in ((0, f"{flag} must be at least 1"),
+                    (4 * cores + 1, f"{flag} {4 * cores + 1}: at most 4 worker processes a core ({4 * cores} on")):
+        out = subprocess.run([PYTHON, "-m", "service", command, flag, str(n)]
+                             + (["--port", str(free_port())] if command == "up" else
+                                ["--redis", f"redis://127.0.0.1:{free_port()}/0"]),
+                             env=child_env(), capture_output=True, text=True, timeout=60, check=False)
+        assert out.returncode == 2 and said in out.stderr and len(out.stderr.splitlines()) == 1, out
 
 
 @pytest.mark.timeout(60)
