@@ -162,7 +162,7 @@ async function maps(job) {
       const caption = name === "samples" ? "camera samples per pixel" : `rate map, level ${name.slice(1)} (red split, blue roulette)`;
       return el("figure", {}, el("div", {className: "frame has-image"}, img), el("figcaption", {}, caption));
     } catch (e) {
-      if (e.status === 409) return null;
+      if (e.status === 409 || e.status === 404) return null;  // not yet, or never (no plan)
       throw e;
     }
   }));

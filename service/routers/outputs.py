@@ -160,9 +160,15 @@ def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: Backgr
     if level < 1:
         raise ApiError(404, f"no map {name!r}: maps are {', '.join(MAPS)}, r1, r2, ...")
     if "rates" not in plan:
-        why = ("the rates are chosen when the pilot is done" if job.spec.tolerance is not None
-               else "uniform jobs have none")
-        raise ApiError(409, f"job {job_id} has no rate maps (state {job.state}; {why})", state=job.state)
+        # 404 where the maps will never exist, 409 only while a plan may still come: a uniform
+        # job's answered 409, as if to ask again later, and a failed job's said its rates were
+        # chosen when its pilot was done, which it was (a bad-input sweep, session 34)
+        if job.spec.tolerance is None:
+            raise ApiError(404, f"job {job_id} has no rate maps: it is a uniform job (rate 1 at every level)")
+        if job.state in keys.TERMINAL:
+            raise ApiError(404, f"job {job_id} has no rate maps: it ended ({job.state}) before its plan was made")
+        raise ApiError(409, f"job {job_id} has no rate maps yet (state {job.state}; the rates are chosen when the "
+                            "pilot is done)", state=job.state)
     rates = unpack_arrays(plan["rates"])["rates"]
     if level > rates.shape[1]:
         raise ApiError(404, f"no map {name!r}: the plan has {rates.shape[1]} rate levels")

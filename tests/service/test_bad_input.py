@@ -363,7 +363,9 @@ def test_unknown_ids_are_404(c, job_id):
 # What a queued job (no task committed yet) answers: 409 with its state, or 404 for no such map.
 QUEUED_CASES = [("GET", "image.png", 409), ("GET", "image.exr", 409), ("GET", "error.exr", 409),
                 ("GET", "summary.json", 409), ("GET", "maps/samples.png", 409),
-                ("GET", "maps/rays.png", 409), ("GET", "maps/r1.png", 409), ("GET", "maps/r0.png", 404),
+                ("GET", "maps/rays.png", 409), ("GET", "maps/r0.png", 404),
+                # a uniform job's rate maps never come: 404 (409 until session 34, as if to ask again)
+                ("GET", "maps/r1.png", 404),
                 ("GET", "maps/bogus.png", 404), ("POST", "retry", 409),
                 # not ASCII digits, or more than int() takes: 500s until session 33
                 ("GET", "maps/r\u00b2.png", 404), ("GET", "maps/r" + "9" * 5000 + ".png", 404)]
@@ -376,6 +378,13 @@ def test_a_job_without_results_answers_409_with_its_state(c, scene_doc):
         assert resp.status_code == status, (tail, resp.text)
         if status == 409:
             assert resp.json()["state"] == "queued" and "queued" in resp.json()["detail"], resp.text
+    # a tolerance job's come with its plan: 409 until then; 404 once it has ended without one
+    tid = c.post(J, json=tol()(scene_doc)).json()["id"]
+    resp = c.get(f"{J}/{tid}/maps/r1.png")
+    assert resp.status_code == 409 and resp.json()["state"] == "queued" and "no rate maps yet" in resp.text, resp.text
+    assert c.delete(f"{J}/{tid}").status_code == 200
+    resp = c.get(f"{J}/{tid}/maps/r1.png")
+    assert resp.status_code == 404 and "it ended (cancelled) before its plan was made" in resp.text, resp.text
 
 
 @pytest.mark.timeout(240)
