@@ -37,8 +37,18 @@ WARM_SCENE = {
 }
 
 
+# Further jobs, each for kernels (or argument types) the 4 x 4 image_relmse jobs never reach:
+# (width, tolerance mode, value). The pixel modes' pooling, rate tightening and verification
+# kernels; the sparse pilot round (renderer.sparse_pilot: image_relmse from MIN_SIDE = 64 px, its
+# block classes, corner rays and block pooling) and its second final round. Without them a first
+# `tolfarm render --tolerance` said "loading the renderer's kernels ... 0.3 s" and then compiled
+# for ~20 s in its pilot and scheduling with the bar at 0 (Cornell image_relmse 1e-3).
+WARM_JOBS = ((16, "pixel_relative", 0.05), (16, "pixel_absolute", 0.02), (64, "image_relmse", 0.001))
+
+
 def warm_up() -> dict:
-    """Render WARM_SCENE to a tolerance, with and without NEE, on one thread.
+    """Render WARM_SCENE to a tolerance, with and without NEE, on one thread; then WARM_JOBS
+    (NEE on) and one query of each Embree call the tracer's kernels do not make themselves.
 
     Returns {"seconds": wall time, "images": [(4, 4, 3) float64 per setting]}."""
     t = time.perf_counter()
@@ -48,4 +58,24 @@ def warm_up() -> dict:
     for nee in (True, False):
         res = render_to_tolerance(scene, job, seed=0, trace=TraceSettings(max_depth=4, nee=nee), threads=1)
         images.append(np.asarray(res.out.image))
+    for width, mode, value in WARM_JOBS:
+        doc = {**WARM_SCENE, "camera": {**WARM_SCENE["camera"], "width": width, "height": width},
+               "environment": {"type": "constant", "radiance": [0, 0, 0]}}  # a black sky: pixels without hits
+        render_to_tolerance(compile_scene(load_scene(doc)), JobSettings(tolerance=Tolerance(mode=mode, value=value)),
+                            seed=0, trace=TraceSettings(max_depth=4, nee=True), threads=1)
+    _warm_accel(scene)
     return {"seconds": time.perf_counter() - t, "images": images}
+
+
+def _warm_accel(scene) -> None:
+    """Closest-hit and occlusion queries through renderer.accel.Accel on both of its numba
+    backends (the sparse round's corner rays and the emitter outlines call them directly; a scene
+    of over BRUTE_MAX_TRIANGLES triangles takes Embree's packets)."""
+    from .accel import Accel
+
+    origins = np.zeros((1, 3), np.float32)
+    dirs = np.array([[0, -1, 0]], np.float32)
+    for backend in ("brute", "packets"):
+        accel = Accel(scene.vertices_f32, backend)
+        accel.intersect(origins, dirs)
+        accel.occluded(origins, dirs, np.ones(1, np.float32))

@@ -147,13 +147,13 @@ def run(args) -> int:
 
 
 def _load_kernels(say: bool) -> None:
-    """Load (the first time: compile) every kernel before the progress bar starts: a first run
-    spent 10-40 s compiling inside its first task with the bar at 0 and nothing said. Once
+    """Load (the first time: compile, about a minute) every kernel before the progress bar starts:
+    a first run spent that compiling inside its first task with the bar at 0 and nothing said. Once
     cached this is the same ~0.5 s the render would spend loading them (renderer.warmup)."""
     from renderer.warmup import warm_up
 
     if say:
-        print("loading the renderer's kernels (compiled on the first run only, 10-40 s) ...",
+        print("loading the renderer's kernels (compiled on the first run only, about a minute) ...",
               end=" ", file=sys.stderr, flush=True)
     seconds = warm_up()["seconds"]
     if say:

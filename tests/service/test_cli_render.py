@@ -38,7 +38,7 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
 
 
 def test_render_says_it_loads_the_kernels_before_its_progress_bar(tmp_path, capsys):
-    """A first run compiles for 10-40 s: the user is told before the bar starts (and never with
+    """A first run compiles for about a minute: the user is told before the bar starts (and never with
     --no-progress, which scripts use)."""
     scene = tmp_path / "box.json"
     scene.write_text(json.dumps(example_doc("cornell", 8)))
