@@ -202,7 +202,8 @@ def cmd_up(args) -> int:
         while all(p.poll() is None for p in procs):
             time.sleep(0.5)
         dead = next(p for p in procs if p.poll() is not None)
-        raise CliError(f"{dead.args[0] if dead is procs[0] else ' '.join(dead.args[2:4])} exited "
+        # (the API and the workers are `python -m service serve|worker ...`: name them as the user would)
+        raise CliError(f"{dead.args[0] if dead is procs[0] else 'tolfarm ' + dead.args[3]} exited "
                        f"with code {dead.returncode}; stopping the farm")
     except KeyboardInterrupt:
         print("tolfarm up: stopping", file=sys.stderr, flush=True)
