@@ -53,9 +53,18 @@ def _reach_redis(settings) -> None:
 
     from service.redis_conn import connect
 
+    from urllib.parse import urlsplit
+
     client = connect(settings.redis_url, retries=2, timeout=3.0)
     try:
         client.ping()
+    except redis.AuthenticationError as exc:
+        if urlsplit(settings.redis_url).password is not None:  # a wrong one: Redis's own words say so
+            raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
+        # redis-py's words for a URL without the password name its protocol, not the fix: "HELLO
+        # must be called with the client already authenticated, otherwise the HELLO AUTH ..."
+        raise CliError(f"cannot reach Redis at {settings.redacted_url()}: it requires a password; give it in "
+                       "the URL, redis://:PASSWORD@host:port/db (or redis://USER:PASSWORD@... with ACLs)") from None
     except (redis.RedisError, OSError) as exc:
         raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
     finally:

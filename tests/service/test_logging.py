@@ -45,6 +45,28 @@ def test_configuration_errors_are_one_line_and_exit_2(argv, message, capsys):
     assert message.format(port=port) in err and "hunter2" not in err
 
 
+def test_a_worker_without_the_password_its_redis_requires_is_told_to_put_it_in_the_url(tmp_path, capsys):
+    """A redis-server with requirepass and a REDIS_URL without the password: one line saying what
+    to do (it was redis-py's "HELLO must be called with the client already authenticated, otherwise
+    the HELLO AUTH <user> <pass> option can be used ..."); a wrong password keeps Redis's words."""
+    from conftest import start_redis
+
+    port = free_port()
+    proc = start_redis(tmp_path, port, password="s3cret-pass-word")
+    try:
+        assert main(["worker", "--redis", f"redis://127.0.0.1:{port}/0"]) == 2
+        err = capsys.readouterr().err
+        assert err == (f"tolfarm worker: error: cannot reach Redis at redis://127.0.0.1:{port}/0: it requires a "
+                       "password; give it in the URL, redis://:PASSWORD@host:port/db (or redis://USER:PASSWORD@... "
+                       "with ACLs)\n"), err
+        assert main(["worker", "--redis", f"redis://:wrong-pass-word@127.0.0.1:{port}/0"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "invalid username-password pair" in err and "wrong-pass" not in err, err
+    finally:
+        proc.kill()
+        proc.wait(5)
+
+
 @pytest.mark.timeout(60)
 def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
     with socket.socket() as taken:
