@@ -18,6 +18,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import redis
 
@@ -36,12 +37,11 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
 
     stop = threading.Event()
 
-    def on_signal(signum, _frame):
+    def on_signal(signum):
         log.info("signal %d: stopping after handing back the current task", signum)
         stop.set()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    _on_stop_signals(on_signal)
     if parent_pid is not None:
         threading.Thread(target=_stop_when_orphaned, args=(parent_pid, stop), name="parent-watch",
                          daemon=True).start()
@@ -70,6 +70,36 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
         worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
         log.info("worker %s stopped after %d tasks", worker.consumer, worker.tiles_done)
     return 0
+
+
+def _on_stop_signals(act) -> Callable[[int, object], None]:
+    """Call act(signum) for every SIGTERM and SIGINT, on a thread of its own; returns the handler.
+
+    A Python signal handler runs in the main thread between two bytecodes of whatever that thread
+    is doing, another handler included, so one that set a threading.Event itself could land
+    inside an Event.set() or .wait() of that thread, which holds the Event's lock, and wait for
+    that lock for ever. On Ctrl-C a pool's child gets the terminal's SIGINT and the parent's
+    SIGTERM within a millisecond: 1 stop in 5 of an idle pool hung a child so (py-spy: on_signal
+    -> Event.set -> notify_all -> on_signal -> Event.set) until the parent killed it 10 s later.
+    The handler only writes the signal's number to a pipe (no lock); the thread reads it and acts."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def handler(signum, _frame):
+        try:
+            os.write(w, bytes([signum]))
+        except BlockingIOError:  # the pipe is full: stops enough are on their way
+            pass
+
+    def watch():
+        while True:
+            for signum in os.read(r, 64):
+                act(signum)
+
+    threading.Thread(target=watch, name="stop-signals", daemon=True).start()
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return handler
 
 
 def _stop_when_orphaned(parent_pid: int, stop: threading.Event) -> None:
@@ -146,7 +176,7 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
     procs = [child(i) for i in range(n)]
     stopping = threading.Event()
 
-    def forward(signum, _frame):
+    def forward(signum):
         stopping.set()
         for p in procs:
             if p.pid is not None:
@@ -154,8 +184,7 @@ def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = key
                 # reaches the children too, and one may be gone by now (os.kill would raise).
                 p.terminate()
 
-    signal.signal(signal.SIGTERM, forward)
-    signal.signal(signal.SIGINT, forward)
+    _on_stop_signals(forward)
     for p in procs:
         p.start()
     _supervise(procs, child, stopping, CrashReport(redis_url, lease_ms))

@@ -145,3 +145,61 @@ def test_a_stop_during_the_kernels_loading_returns_at_once():
     t0 = time.monotonic()
     assert _warm_up_unless_stopped(stop) is None
     assert time.monotonic() - t0 < 1.0
+
+
+@pytest.mark.timeout(120)
+def test_a_burst_of_stop_signals_stops_the_pool_at_once(redis_url, r, tmp_path):
+    """Ctrl-C on `tolfarm worker --concurrency 2` (or `tolfarm up`) gives each child the terminal's
+    SIGINT and the parent's SIGTERM within a millisecond. The handler that set the stop Event
+    itself could run inside another such handler's Event.set(), whose lock it then waited on for
+    ever: 1 stop in 5 of an idle pool left a child hung until the parent killed it 10 s later
+    ("still running 10 s after the stop: killing it"), exit code 1; mid-task its task waited for
+    its lease. Here a burst of signals per child, then the parent's."""
+    r.delete(keys.WORKERS)
+    log = tmp_path / "pool.log"  # a file, not a pipe: each signal writes a line
+    proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "2"],
+                            env=child_env(), stdout=subprocess.DEVNULL, stderr=log.open("w"))
+    try:
+        beats = wait_for(lambda: len(heartbeats(r)) == 2 and heartbeats(r), 60, 0.2, "2 heartbeats")
+        pids = {b["pid"] for b in beats}
+        for _ in range(200):  # spread out, so that some land inside another handler's work
+            for pid in pids:
+                os.kill(pid, signal.SIGINT)
+                os.kill(pid, signal.SIGTERM)
+            time.sleep(0.0005)
+        proc.send_signal(signal.SIGTERM)
+        t = time.monotonic()
+        assert proc.wait(keys.WORKER_STOP_S + 10) == 0
+        err = log.read_text()
+        assert "still running" not in err, err
+        assert time.monotonic() - t < keys.WORKER_STOP_S / 2, err
+        assert err.count("stopped after 0 tasks") == 2, err
+    finally:
+        stop(proc)
+
+
+def test_a_stop_signal_landing_inside_the_stop_events_own_lock_does_not_wait_on_it():
+    """A signal handler runs between two bytecodes of its thread, also inside an Event.set() or
+    .wait() that holds the Event's lock: the handler tolfarm worker installs takes no lock there
+    (it set the Event itself, and a second signal inside the first one's Event.set() hung a pool's
+    child: test_a_burst_of_stop_signals_stops_the_pool_at_once)."""
+    from worker.main import _on_stop_signals
+
+    stop = threading.Event()
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        handler = _on_stop_signals(lambda signum: stop.set())
+        assert signal.getsignal(signal.SIGTERM) is handler and signal.getsignal(signal.SIGINT) is handler
+        returned = threading.Event()
+
+        def interrupted():
+            with stop._cond:  # where the main thread is inside Event.set() or .wait()
+                handler(signal.SIGTERM, None)
+            returned.set()
+
+        threading.Thread(target=interrupted, daemon=True).start()
+        assert returned.wait(5), "the handler waited for the lock of the code it interrupted"
+        assert stop.wait(5)
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
