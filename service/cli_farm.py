@@ -120,7 +120,8 @@ def cmd_serve(args) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     sock = _listen(settings.host, settings.port)
-    print(f"tolfarm API on http://{settings.host}:{settings.port} (Redis {settings.redacted_url()}); "
+    port = sock.getsockname()[1]  # the one bound: --port 0 asks the system for a free one
+    print(f"tolfarm API on http://{settings.host}:{port} (Redis {settings.redacted_url()}); "
           f"docs at /docs, dashboard at /", flush=True)
     configure_logging()  # JSON lines on stderr, uvicorn's own included (log_config=None)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), log_config=None, log_level="warning"))

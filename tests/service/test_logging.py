@@ -80,6 +80,30 @@ def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
     assert err.decode() == f"tolfarm serve: error: cannot listen on 127.0.0.1:{port}: Address already in use\n"
 
 
+@pytest.mark.timeout(60)
+def test_serve_on_port_0_announces_the_port_it_listens_on(redis_url):
+    """--port 0 (any free port): the line announcing the API named port 0 ("tolfarm API on
+    http://127.0.0.1:0") while it listened on another; it names the bound one."""
+    import re
+
+    proc = tolfarm("serve", "--redis", redis_url, "--port", "0", stdout=subprocess.PIPE,
+                   stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = [proc.stdout.readline() for _ in range(2)]
+        found = re.search(r"tolfarm API on (http://127\.0\.0\.1:(\d+)) ", "".join(lines))
+        assert found and found[2] != "0", lines
+        assert wait_for(lambda: _get(found[1] + "/healthz"), 30, what="the API") == 200
+    finally:
+        stop(proc)
+
+
+def _get(url: str) -> int | None:
+    try:
+        return httpx.get(url, timeout=1).status_code
+    except httpx.TransportError:
+        return None
+
+
 @pytest.mark.timeout(180)
 def test_api_and_worker_log_json_lines_with_job_and_task_ids(redis_url, r, scene_doc, tmp_path):
     port = free_port()
