@@ -71,6 +71,11 @@ def _reach_redis(settings) -> None:
         client.close()
 
 
+def _url_host(host: str) -> str:
+    """host as a URL names it: an IPv6 address in brackets (http://[::1]:8000, not http://::1:8000)."""
+    return f"[{host}]" if ":" in host else host
+
+
 def _listen(host: str, port: int) -> socket.socket:
     """The API's listening socket, bound before uvicorn starts so that an address in use (or one
     this host does not have) is one line and exit 2, not an error after the app started."""
@@ -121,7 +126,7 @@ def cmd_serve(args) -> int:
         raise CliError(str(exc)) from None
     sock = _listen(settings.host, settings.port)
     port = sock.getsockname()[1]  # the one bound: --port 0 asks the system for a free one
-    print(f"tolfarm API on http://{settings.host}:{port} (Redis {settings.redacted_url()}); "
+    print(f"tolfarm API on http://{_url_host(settings.host)}:{port} (Redis {settings.redacted_url()}); "
           f"docs at /docs, dashboard at /", flush=True)
     configure_logging()  # JSON lines on stderr, uvicorn's own included (log_config=None)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), log_config=None, log_level="warning"))
@@ -207,7 +212,7 @@ def cmd_up(args) -> int:
         procs.append(subprocess.Popen(me + ["serve", "--redis", url, "--host", args.host,
                                             "--port", str(args.port)]))
         procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers)]))
-        print(f"tolfarm up: API http://{args.host}:{args.port}/docs, Redis {url} ({exe}, data in {tmp}), "
+        print(f"tolfarm up: API http://{_url_host(args.host)}:{args.port}/docs, Redis {url} ({exe}, data in {tmp}), "
               f"{workers} worker(s); Ctrl-C stops everything", flush=True)
         while all(p.poll() is None for p in procs):
             time.sleep(0.5)

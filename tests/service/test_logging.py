@@ -80,17 +80,31 @@ def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
     assert err.decode() == f"tolfarm serve: error: cannot listen on 127.0.0.1:{port}: Address already in use\n"
 
 
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
 @pytest.mark.timeout(60)
-def test_serve_on_port_0_announces_the_port_it_listens_on(redis_url):
-    """--port 0 (any free port): the line announcing the API named port 0 ("tolfarm API on
-    http://127.0.0.1:0") while it listened on another; it names the bound one."""
+@pytest.mark.parametrize("host, url_host", [
+    ("127.0.0.1", "127.0.0.1"),
+    pytest.param("::1", "[::1]", marks=pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback")),
+])
+def test_serve_announces_a_url_that_reaches_it(redis_url, host, url_host):
+    """The line announcing the API gives its URL: with --port 0 (any free port) it named port 0
+    ("tolfarm API on http://127.0.0.1:0") while it listened on another, and an IPv6 host came out
+    as http://::1:PORT; now the bound port, the address in brackets."""
     import re
 
-    proc = tolfarm("serve", "--redis", redis_url, "--port", "0", stdout=subprocess.PIPE,
+    proc = tolfarm("serve", "--redis", redis_url, "--host", host, "--port", "0", stdout=subprocess.PIPE,
                    stderr=subprocess.DEVNULL, text=True)
     try:
         lines = [proc.stdout.readline() for _ in range(2)]
-        found = re.search(r"tolfarm API on (http://127\.0\.0\.1:(\d+)) ", "".join(lines))
+        found = re.search(rf"tolfarm API on (http://{re.escape(url_host)}:(\d+)) ", "".join(lines))
         assert found and found[2] != "0", lines
         assert wait_for(lambda: _get(found[1] + "/healthz"), 30, what="the API") == 200
     finally:
