@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from urllib.parse import urlsplit
 
 from pydantic import ValidationError
 
@@ -73,6 +74,13 @@ def _reach_redis(settings) -> None:
     client = connect(settings.redis_url, retries=2, timeout=3.0)
     try:
         client.ping()
+    except redis.AuthenticationError as exc:
+        if urlsplit(settings.redis_url).password is not None:  # a wrong one: Redis's own words say so
+            raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
+        # redis-py's words for a URL without the password name its protocol, not the fix: "HELLO
+        # must be called with the client already authenticated, otherwise the HELLO AUTH ..."
+        raise CliError(f"cannot reach Redis at {settings.redacted_url()}: it requires a password; give it in "
+                       "the URL, redis://:PASSWORD@host:port/db (or redis://USER:PASSWORD@... with ACLs)") from None
     except (redis.RedisError, OSError) as exc:
         raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
     finally:
@@ -99,6 +107,11 @@ def _check_redis_lets_in(settings) -> None:
         pass  # not reachable now: an outage the API serves through (its log says so)
     finally:
         client.close()
+
+
+def _url_host(host: str) -> str:
+    """host as a URL names it: an IPv6 address in brackets (http://[::1]:8000, not http://::1:8000)."""
+    return f"[{host}]" if ":" in host else host
 
 
 def _listen(host: str, port: int) -> socket.socket:
@@ -152,7 +165,7 @@ def cmd_serve(args) -> int:
     _check_redis_lets_in(settings)
     sock = _listen(settings.host, settings.port)
     port = sock.getsockname()[1]  # --port 0 is a free port the system picks: said as it is, not as 0
-    print(f"tolfarm API on http://{settings.host}:{port} (Redis {settings.redacted_url()}); "
+    print(f"tolfarm API on http://{_url_host(settings.host)}:{port} (Redis {settings.redacted_url()}); "
           f"docs at /docs, dashboard at /", flush=True)
     configure_logging()  # JSON lines on stderr, uvicorn's own included (log_config=None)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), log_config=None, log_level="warning"))
@@ -258,12 +271,13 @@ def cmd_up(args) -> int:
         procs.append(subprocess.Popen(me + ["serve", "--redis", url, "--host", args.host,
                                             "--port", str(args.port)]))
         procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers)]))
-        print(f"tolfarm up: API http://{args.host}:{args.port}/docs, Redis {url} ({exe}, data in {tmp}), "
+        print(f"tolfarm up: API http://{_url_host(args.host)}:{args.port}/docs, Redis {url} ({exe}, data in {tmp}), "
               f"{workers} worker(s); Ctrl-C stops everything", flush=True)
         while all(p.poll() is None for p in procs):
             time.sleep(0.5)
         dead = next(p for p in procs if p.poll() is not None)
-        raise CliError(f"{dead.args[0] if dead is procs[0] else ' '.join(dead.args[2:4])} exited "
+        # (the API and the workers are `python -m service serve|worker ...`: name them as the user would)
+        raise CliError(f"{dead.args[0] if dead is procs[0] else 'tolfarm ' + dead.args[3]} exited "
                        f"with code {dead.returncode}; stopping the farm")
     except KeyboardInterrupt:
         print("tolfarm up: stopping", file=sys.stderr, flush=True)

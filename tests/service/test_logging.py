@@ -105,29 +105,26 @@ def test_serve_refused_by_its_redis_says_so_in_one_line(redis_url, tmp_path, cap
         stop(locked)
 
 
-@pytest.mark.timeout(60)
-def test_serve_on_port_0_says_the_port_it_listens_on(redis_url):
-    """--port 0 (which the settings take: a free port) said 'tolfarm API on http://127.0.0.1:0',
-    an address nothing answers on."""
-    import re
+def test_a_worker_without_the_password_its_redis_requires_is_told_to_put_it_in_the_url(tmp_path, capsys):
+    """A redis-server with requirepass and a REDIS_URL without the password: one line saying what
+    to do (it was redis-py's "HELLO must be called with the client already authenticated, otherwise
+    the HELLO AUTH <user> <pass> option can be used ..."); a wrong password keeps Redis's words."""
+    from conftest import start_redis
 
-    proc = tolfarm("serve", "--redis", redis_url, "--port", "0", stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    port = free_port()
+    proc = start_redis(tmp_path, port, password="s3cret-pass-word")
     try:
-        line = ""
-        while "tolfarm API on" not in line:
-            line = proc.stdout.readline().decode() or pytest.fail("serve exited without saying where it listens")
-        port = int(re.search(r"http://127\.0\.0\.1:(\d+) ", line).group(1))
-        assert port > 0, line
-        assert wait_for(lambda: _healthy(f"http://127.0.0.1:{port}"), 20, what="the API on the port it said")
+        assert main(["worker", "--redis", f"redis://127.0.0.1:{port}/0"]) == 2
+        err = capsys.readouterr().err
+        assert err == (f"tolfarm worker: error: cannot reach Redis at redis://127.0.0.1:{port}/0: it requires a "
+                       "password; give it in the URL, redis://:PASSWORD@host:port/db (or redis://USER:PASSWORD@... "
+                       "with ACLs)\n"), err
+        assert main(["worker", "--redis", f"redis://:wrong-pass-word@127.0.0.1:{port}/0"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "invalid username-password pair" in err and "wrong-pass" not in err, err
     finally:
-        stop(proc)
-
-
-def _healthy(url: str) -> bool:
-    try:
-        return httpx.get(url + "/healthz", timeout=2).status_code == 200
-    except httpx.TransportError:
-        return False
+        proc.kill()
+        proc.wait(5)
 
 
 @pytest.mark.timeout(60)
@@ -141,6 +138,44 @@ def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
         out, err = proc.communicate(timeout=50)
     assert proc.returncode == 2
     assert err.decode() == f"tolfarm serve: error: cannot listen on 127.0.0.1:{port}: Address already in use\n"
+
+
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("host, url_host", [
+    ("127.0.0.1", "127.0.0.1"),
+    pytest.param("::1", "[::1]", marks=pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback")),
+])
+def test_serve_announces_a_url_that_reaches_it(redis_url, host, url_host):
+    """The line announcing the API gives its URL: with --port 0 (any free port) it named port 0
+    ("tolfarm API on http://127.0.0.1:0") while it listened on another, and an IPv6 host came out
+    as http://::1:PORT; now the bound port, the address in brackets."""
+    import re
+
+    proc = tolfarm("serve", "--redis", redis_url, "--host", host, "--port", "0", stdout=subprocess.PIPE,
+                   stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = [proc.stdout.readline() for _ in range(2)]
+        found = re.search(rf"tolfarm API on (http://{re.escape(url_host)}:(\d+)) ", "".join(lines))
+        assert found and found[2] != "0", lines
+        assert wait_for(lambda: _get(found[1] + "/healthz"), 30, what="the API") == 200
+    finally:
+        stop(proc)
+
+
+def _get(url: str) -> int | None:
+    try:
+        return httpx.get(url, timeout=1).status_code
+    except httpx.TransportError:
+        return None
 
 
 @pytest.mark.timeout(180)
