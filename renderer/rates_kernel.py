@@ -153,6 +153,7 @@ def _descend(V0, Vs, Hs, P, t, r, lam, r_min, r_max, cap, max_sweeps, rtol):
     # L - 1 steps left their rate as it was), it would return r_k again (change 0), so it is
     # skipped; bit for bit the same descent (with L = 1 the confirming sweep costs nothing)
     quiet = 0
+    before = r.copy()  # the rates before the sweep (the pattern move's step)
     for sweep in range(max_sweeps):
         change = 0.0
         for k in range(L):
@@ -190,7 +191,55 @@ def _descend(V0, Vs, Hs, P, t, r, lam, r_min, r_max, cap, max_sweeps, rtol):
             r[k] = new
         if change <= rtol:
             return sweep + 1
+        if sweep + 1 >= PATTERN_AFTER:
+            quiet = 0 if _pattern_move(V0, Vs, Hs, P, t, r, before, lam, r_min, r_max, cap) else quiet
+        before[:] = r
     return max_sweeps
+
+
+# Sweeps of coordinate descent before each further sweep is followed by a pattern move (Hooke and
+# Jeeves): where one level's variance lies mostly below another's (V_0 ~ 0 under a deep variance:
+# a pilot that saw nothing of a light found only by paths, hard case 5) the optimum is a narrow
+# valley along r_k r_{k+1} ~ const, and coordinate steps crawl along it: the Cornell box without
+# NEE at 128^2 had 5% of its pixels take max_sweeps (200) in each of the Lagrange search's
+# descents, ~1 ms a pixel, 0.8 s of its 0.8 s scheduling stage. A descent that converges within
+# PATTERN_AFTER sweeps (every pixel of the report's scenes) takes no pattern move: its bits stay.
+PATTERN_AFTER = 8
+
+
+@njit(cache=True, inline="always")
+def _objective_at(V0, Vs, Hs, P, t, r, lam):
+    """The descent's objective at rates r: Var * C (lam < 0) or C + lam Var."""
+    v = pixel_variance(V0, Vs, Hs, P, r)
+    c = pixel_cost(t, P, r)
+    return v * c if lam < 0.0 else c + lam * v
+
+
+@njit(cache=True)
+def _pattern_move(V0, Vs, Hs, P, t, r, before, lam, r_min, r_max, cap):
+    """Extrapolate the last sweep's step (before -> r, in log rate) 2, 4, ... 2^10 times over,
+    each point clamped to [r_min, r_max] and kept only within the cap; r moves to the best point
+    that improves the objective. Returns whether it moved."""
+    best = _objective_at(V0, Vs, Hs, P, t, r, lam)
+    trial = r.copy()
+    best_r = r.copy()
+    moved = False
+    scale = 2.0
+    for _ in range(10):
+        for k in range(r.size):
+            trial[k] = min(max(r[k] * (r[k] / before[k]) ** scale, r_min), r_max)
+        if pixel_cost(t, P, trial) > cap:
+            break
+        q = _objective_at(V0, Vs, Hs, P, t, trial, lam)
+        if not (q < best):
+            break
+        best = q
+        best_r[:] = trial
+        moved = True
+        scale *= 2.0
+    if moved:
+        r[:] = best_r
+    return moved
 
 
 # constraint kinds of _lagrange_search
