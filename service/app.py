@@ -6,6 +6,7 @@ Redis, so any number of API processes can serve the same farm and each can be re
 """
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 
@@ -27,42 +28,51 @@ log = logging.getLogger("tolfarm.api")
 
 class BodyLimit:
     """ASGI middleware: refuse request bodies over `limit` bytes with 413, before they are read
-    into memory (by Content-Length, and by counting when the body is streamed)."""
+    into memory (by Content-Length, and by counting when the body is streamed), and bodies that
+    stop arriving for `stall_s` seconds with 408: a request whose Content-Length promised more
+    than it sent held its connection and its handler until the client gave up (uvicorn has no
+    body-read timeout; a bad-input sweep, session 34)."""
 
-    def __init__(self, app, limit: int):
-        self.app, self.limit = app, limit
+    def __init__(self, app, limit: int, stall_s: float):
+        self.app, self.limit, self.stall_s = app, limit, stall_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         length = dict(scope.get("headers") or {}).get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.limit:
-            return await self._refuse(scope, receive, send)
+            return await self._refuse(scope, receive, send, 413, self._over())
         seen = 0
 
         async def counted():
             nonlocal seen
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), self.stall_s)
+            except asyncio.TimeoutError:
+                raise _Refused(408, f"the request body stopped arriving: {seen} bytes, then nothing for "
+                                    f"{self.stall_s:g} s") from None
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.limit:
-                    raise _TooLarge(413, f"request body over the limit of {self.limit} bytes")
+                    raise _Refused(413, self._over())
             return msg
 
         try:
             await self.app(scope, counted, send)
-        except _TooLarge:
-            await self._refuse(scope, receive, send)
+        except _Refused as exc:
+            await self._refuse(scope, receive, send, exc.status_code, exc.detail)
 
-    async def _refuse(self, scope, receive, send):
-        resp = JSONResponse({"detail": f"request body over the limit of {self.limit} bytes"},
-                            status_code=413)
-        await resp(scope, receive, send)
+    def _over(self) -> str:
+        return f"request body over the limit of {self.limit} bytes"
+
+    @staticmethod
+    async def _refuse(scope, receive, send, status: int, detail: str):
+        await JSONResponse({"detail": detail}, status_code=status)(scope, receive, send)
 
 
-class _TooLarge(StarletteHTTPException):
-    """An HTTPException, so that FastAPI's body parsing passes it on as a 413 (it turns any other
-    error raised while reading the body into a 400)."""
+class _Refused(StarletteHTTPException):
+    """An HTTPException, so that FastAPI's body parsing passes it on as its own status (413, 408;
+    it turns any other error raised while reading the body into a 400)."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -88,6 +98,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (scenes, jobs, outputs, workers, health, metrics):
         app.include_router(module.router)
     app.include_router(dashboard.router)  # static pages only: their data comes from the API above
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes, stall_s=settings.body_stall_s)
     app.add_middleware(RequestLog)  # outermost: logs the 413s too, with the job id of the path
     return app

@@ -46,6 +46,7 @@ class Settings(BaseSettings):
     max_rays: int = Field(10**13, ge=1, description="predicted rays per job, cap of any job")
     max_tasks: int = Field(200_000, ge=1, description="tasks per stage of one job")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="request body limit (413)")
+    body_stall_s: float = Field(30.0, gt=0, le=3600, description="seconds a request body may stop arriving (408)")
     max_json_depth: int = Field(64, ge=4, description="nesting limit of request JSON (422)")
 
     # Access: with tokens set every endpoint but /healthz needs `Authorization: Bearer <token>` and

@@ -243,3 +243,31 @@ def test_a_retry_is_refused_with_507_where_a_new_job_would_be(http, r, scene_doc
     again = http.post(f"/v1/jobs/{failed}/retry")
     assert again.status_code == 200 and again.json()["state"] == "pilot"
     assert int(r.get(keys.MEM_RESERVED)) > 0
+
+
+def test_a_body_that_stops_arriving_is_408_not_a_held_connection(redis_url):
+    """Content-Length 1000 and 10 bytes sent: the API waited for the rest until the client gave
+    up, holding the connection and its handler (uvicorn has no body-read timeout). Now a body
+    that stops for Settings.body_stall_s is answered 408, and a whole body still gets through."""
+    import socket
+    import time as clock
+
+    from service.app import create_app
+
+    with ThreadServer(create_app(api_settings(redis_url, body_stall_s=0.5))) as srv:
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=10) as s:
+            s.sendall(b"POST /v1/scenes HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                      b"Content-Length: 1000\r\n\r\n[1, 2, 3,")
+            t0 = clock.monotonic()
+            reply = b""
+            while b"\r\n\r\n" not in reply or not reply.rstrip().endswith(b"}"):
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                reply += chunk
+            waited = clock.monotonic() - t0
+        assert reply.startswith(b"HTTP/1.1 408"), reply[:200]
+        assert b"the request body stopped arriving: 9 bytes, then nothing for 0.5 s" in reply, reply
+        assert 0.4 < waited < 5, waited
+        resp = httpx.post(srv.url + "/v1/scenes", content=b"[1, 2]", headers={"content-type": "application/json"})
+        assert resp.status_code == 422  # read whole, then judged as a scene
