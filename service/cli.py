@@ -28,6 +28,18 @@ def pydantic_message(error: dict) -> str:
     return error["msg"].removeprefix("Value error, ")
 
 
+def announce(text: str) -> None:
+    """A server's informational line on stdout. A reader that has gone (`tolfarm up | head -1`)
+    is no reason to stop serving: the API died of the BrokenPipeError, and `up` then stopped the
+    whole farm. Later lines go to /dev/null (a bad-input sweep, session 34)."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+
+
 def make_folder(folder: Path, flag: str = "-o") -> None:
     """Make `folder` and its parents, writable, or a CliError saying why not (before any work
     whose outputs go there is done)."""

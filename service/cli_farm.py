@@ -22,7 +22,7 @@ from urllib.parse import urlsplit
 
 from pydantic import ValidationError
 
-from service.cli import CliError, pydantic_message
+from service.cli import CliError, announce, pydantic_message
 
 
 # the flag of each setting a command line may give (the rest come from the environment)
@@ -159,14 +159,15 @@ def cmd_serve(args) -> int:
 
     settings = _settings(redis_url=args.redis, host=args.host, port=args.port)
     try:
-        print(check_bind(settings.host, bool(settings.tokens()), args.insecure_no_auth), flush=True)
+        warning = check_bind(settings.host, bool(settings.tokens()), args.insecure_no_auth)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    announce(warning)
     _check_redis_lets_in(settings)
     sock = _listen(settings.host, settings.port)
     port = sock.getsockname()[1]  # --port 0 is a free port the system picks: said as it is, not as 0
-    print(f"tolfarm API on http://{_url_host(settings.host)}:{port} (Redis {settings.redacted_url()}); "
-          f"docs at /docs, dashboard at /", flush=True)
+    announce(f"tolfarm API on http://{_url_host(settings.host)}:{port} (Redis {settings.redacted_url()}); "
+             "docs at /docs, dashboard at /")
     configure_logging()  # JSON lines on stderr, uvicorn's own included (log_config=None)
     server = uvicorn.Server(uvicorn.Config(create_app(settings), log_config=None, log_level="warning"))
     server.run(sockets=[sock])
@@ -271,8 +272,8 @@ def cmd_up(args) -> int:
         procs.append(subprocess.Popen(me + ["serve", "--redis", url, "--host", args.host,
                                             "--port", str(args.port)]))
         procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers)]))
-        print(f"tolfarm up: API http://{_url_host(args.host)}:{args.port}/docs, Redis {url} ({exe}, data in {tmp}), "
-              f"{workers} worker(s); Ctrl-C stops everything", flush=True)
+        announce(f"tolfarm up: API http://{_url_host(args.host)}:{args.port}/docs, Redis {url} ({exe}, data in {tmp}), "
+                 f"{workers} worker(s); Ctrl-C stops everything")
         while all(p.poll() is None for p in procs):
             time.sleep(0.5)
         dead = next(p for p in procs if p.poll() is not None)

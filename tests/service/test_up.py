@@ -216,3 +216,35 @@ def test_up_on_a_port_in_use_names_the_command_that_stopped():
     assert f"tolfarm serve: error: cannot listen on 127.0.0.1:{port}" in out.stderr, out.stderr
     assert "tolfarm up: error: tolfarm serve exited with code 2; stopping the farm" in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
+
+
+@pytest.mark.timeout(90)
+def test_up_read_by_a_reader_that_goes_keeps_serving():
+    """`tolfarm up | head -1`: the API's own start-up line met the closed pipe, the API died of
+    the BrokenPipeError, and up stopped the farm ('tolfarm serve exited with code 1'). The farm
+    now serves on: its API answers after the reader has gone."""
+    port = free_port()
+    proc = subprocess.Popen([PYTHON, "-m", "service", "up", "--workers", "1", "--port", str(port)],
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        assert b"tolfarm up: API" in proc.stdout.readline()
+        proc.stdout.close()  # the reader goes: every later line of up, the API and the workers meets a closed pipe
+
+        def ready():
+            try:
+                return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200
+            except httpx.TransportError:
+                return proc.poll() is not None  # up ended: asserted below
+        wait_for(ready, 60, what="the API")
+        time.sleep(1.0)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5).status_code == 200
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+        proc.stderr.close()
