@@ -218,17 +218,28 @@ def test_up_on_a_port_in_use_names_the_command_that_stopped():
     assert "Traceback" not in out.stderr
 
 
+def _stop_up(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+
+
 @pytest.mark.timeout(90)
 def test_up_read_by_a_reader_that_goes_keeps_serving():
-    """`tolfarm up | head -1`: the API's own start-up line met the closed pipe, the API died of
+    """`tolfarm up | head -1`: the API's second start-up line met the closed pipe, the API died of
     the BrokenPipeError, and up stopped the farm ('tolfarm serve exited with code 1'). The farm
     now serves on: its API answers after the reader has gone."""
     port = free_port()
     proc = subprocess.Popen([PYTHON, "-m", "service", "up", "--workers", "1", "--port", str(port)],
                             env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        assert b"tolfarm up: API" in proc.stdout.readline()
-        proc.stdout.close()  # the reader goes: every later line of up, the API and the workers meets a closed pipe
+        first = proc.stdout.readline()
+        assert first.startswith(b"no API tokens configured"), first
+        proc.stdout.close()  # as `head -1` does: every later line of the API and of up meets a closed pipe
 
         def ready():
             try:
@@ -240,11 +251,22 @@ def test_up_read_by_a_reader_that_goes_keeps_serving():
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
         assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5).status_code == 200
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(10)
+        _stop_up(proc)
         proc.stderr.close()
+
+
+@pytest.mark.timeout(90)
+def test_up_announces_the_farm_once_its_api_answers():
+    """up printed the farm's URL before the API had bound its port: a request made on reading it
+    was refused."""
+    port = free_port()
+    proc = subprocess.Popen([PYTHON, "-m", "service", "up", "--workers", "1", "--port", str(port)],
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        line = b""
+        while b"tolfarm up: API" not in line:
+            line = proc.stdout.readline() or pytest.fail("up ended before announcing the farm")
+        assert httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=5).status_code == 200
+    finally:
+        _stop_up(proc)
+        proc.stdout.close()
