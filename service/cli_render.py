@@ -312,14 +312,14 @@ def _tolerance(args, compiled, trace, job) -> int:
 
 def _write_outputs(out: Path, res, W: int, H: int) -> None:
     """The job's files, as `tolfarm fetch` writes a farm job's (README, "Rendering to a tolerance")."""
-    from service.images import count_map_png, rate_map_png, write_exr, write_png
+    from service.images import count_map_png, rate_map_png, write_exr, write_file, write_png
 
     write_exr(out / "image.exr", res.out.image)
     write_png(out / "image.png", res.out.image)
     write_exr(out / "error.exr", np.repeat(res.out.stderr_predicted[:, :, None], 3, axis=2))
-    (out / "maps" / "samples.png").write_bytes(count_map_png(res.out.samples.astype(np.float64)))
-    (out / "maps" / "rays.png").write_bytes(count_map_png(res.final.rays.reshape(H, W).astype(np.float64)))
+    write_file(out / "maps" / "samples.png", count_map_png(res.out.samples.astype(np.float64)))
+    write_file(out / "maps" / "rays.png", count_map_png(res.final.rays.reshape(H, W).astype(np.float64)))
     clear_rate_maps(out / "maps")
     for i in range(res.out.rates.shape[2]):
-        (out / "maps" / f"r{i + 1}.png").write_bytes(rate_map_png(res.out.rates[:, :, i]))
-    (out / "summary.json").write_text(json.dumps(res.summary, indent=2))
+        write_file(out / "maps" / f"r{i + 1}.png", rate_map_png(res.out.rates[:, :, i]))
+    write_file(out / "summary.json", json.dumps(res.summary, indent=2).encode())

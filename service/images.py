@@ -28,9 +28,19 @@ def write_exr(path: str | os.PathLike, img: np.ndarray) -> None:
     """Write an (H, W, 3) linear image as float32 R, G, B channels. Through a Python file, whose
     write and close raise OSError: given the path, the OpenEXR library wrote to a full disk (or
     to /dev/full) without a word, and `tolfarm render -o x.exr` said it had written it."""
-    data = exr_bytes(img)
-    with open(path, "wb") as fh:
-        fh.write(data)
+    write_file(path, exr_bytes(img))
+
+
+def write_file(path: str | os.PathLike, data: bytes) -> None:
+    """data into the file at path; an OSError names the file: a write's own (a full disk) named
+    none, and `tolfarm render -o folder/` said the folder had failed, not which of its files."""
+    try:
+        with open(path, "wb") as fh:
+            fh.write(data)
+    except OSError as exc:
+        if exc.filename is None:
+            exc.filename = os.fspath(path)
+        raise
 
 
 def exr_bytes(img: np.ndarray) -> bytes:
@@ -79,8 +89,7 @@ def png_bytes(img: np.ndarray) -> bytes:
 
 def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
     """Write `png_bytes(img)` to a file."""
-    with open(path, "wb") as fh:
-        fh.write(png_bytes(img))
+    write_file(path, png_bytes(img))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -146,7 +146,7 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
             ([str(scene), "--spp", "1", "-o", str(full / "x.exr")], r"cannot write .*x.exr: No space left on device$"),
             ([str(scene), "--spp", "1", "-o", str(full / "x.png")], r"cannot write .*x.png: No space left on device$"),
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(full / "tol")],
-             r"cannot write .*tol: No space left on device$"),
+             r"cannot write .*tol/image.exr: No space left on device$"),  # it named the folder alone
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
              r"cannot write .*blocked/image.exr: Is a directory$"),
     ):
