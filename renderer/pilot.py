@@ -304,7 +304,8 @@ def _class_outliers(values: np.ndarray, sums: np.ndarray, ratio: float) -> np.nd
     values, the cell's own included). Such a cell holds what its class's geometry does not: a
     shape's convex corner poking into a block whose four corners all see the sky (the low
     mountain's ground, S_0 0.22 in a sky class of ~1e-6, lent 2e-3 to the 17 x 17 blocks around
-    it), a shadow's edge across a surface class."""
+    it). On the mountains at 128^2 the surface blocks read under 30x their class and one edge
+    block 100-1000x, below PilotSettings.class_outlier."""
     m2, dof = values[:, 0], values[:, 1]
     rest_m2, rest_dof = sums[:, 0] - m2, sums[:, 1] - dof
     # own S_0 > ratio * the rest's, multiplied out (no division by a zero dof)

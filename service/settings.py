@@ -25,8 +25,13 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from service import keys
 
 
+# every variable's prefix, the farm's and the client's (service.client.settings): unknown_variables
+# reads the environment by it
+PREFIX = "TOLFARM_"
+
+
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="TOLFARM_", extra="ignore", frozen=True,
+    model_config = SettingsConfigDict(env_prefix=PREFIX, extra="ignore", frozen=True,
                                       populate_by_name=True)
 
     redis_url: str = Field(
@@ -151,8 +156,6 @@ def get_settings() -> Settings:
     """The process's settings from the environment (FastAPI dependency; tests override it)."""
     return Settings()
 
-
-PREFIX = "TOLFARM_"
 
 
 def variable(field: str, environ: Mapping[str, str] | None = None) -> str:

@@ -11,11 +11,11 @@ from urllib.parse import urlsplit
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.settings import redacted
+from service.settings import PREFIX, redacted
 
 
 class ClientSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="TOLFARM_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix=PREFIX, extra="ignore", frozen=True)
 
     server: str = Field("http://127.0.0.1:8000", description="base URL of the tolfarm API")
     token: str | None = Field(None, description="API token (the farm's TOLFARM_API_TOKENS), if it needs one")
