@@ -35,9 +35,15 @@ def announce(text: str) -> None:
     try:
         print(text, flush=True)
     except BrokenPipeError:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
+        _stdout_to_devnull()
+
+
+def _stdout_to_devnull() -> None:
+    """Send stdout to /dev/null: its reader has gone, and what is still buffered (and flushed at
+    exit) would meet the same BrokenPipeError."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 def make_folder(folder: Path, flag: str = "-o") -> None:
@@ -80,7 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a reader that has gone is met here, not in the interpreter's exit
+        return code
+    except BrokenPipeError:
+        # `tolfarm status ID --json | head -3`: the reader took what it wanted and went; a
+        # traceback was printed (a walk through README, session 35). 141 is what a shell reports
+        # for a program SIGPIPE stopped, as `git log | head` is
+        _stdout_to_devnull()
+        return 141
     except CliError as exc:
         print(f"tolfarm {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -227,3 +227,27 @@ def test_ctrl_c_stops_a_render_at_once_with_one_line_and_exit_130(tmp_path, mode
     assert proc.returncode == 130 and err.endswith("tolfarm render: interrupted\n"), (proc.returncode, err[-2000:])
     assert "Traceback" not in err and "Error" not in err
     assert took < 2.0, took
+
+
+@pytest.mark.timeout(120)
+def test_a_reader_that_has_gone_is_no_traceback(tmp_path):
+    """`tolfarm status ID --json | head -3`, `tolfarm render ... | true`: stdout's reader gone,
+    the command printed a BrokenPipeError's traceback. Now nothing on stderr, exit 141 (what a
+    shell reports for a program SIGPIPE stopped), and what was to be written is written."""
+    import os
+    import subprocess
+
+    from conftest import PYTHON, child_env
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 4)))
+    read, write = os.pipe()
+    os.close(read)  # every write to the pipe now fails with EPIPE
+    try:
+        proc = subprocess.run([PYTHON, "-m", "service", "render", str(scene), "--spp", "1", "--no-progress",
+                               "-o", str(tmp_path / "x.png")], env=child_env(), stdout=write,
+                              stderr=subprocess.PIPE, text=True, timeout=100)
+    finally:
+        os.close(write)
+    assert (proc.returncode, proc.stderr) == (141, "")
+    assert (tmp_path / "x.png").read_bytes().startswith(b"\x89PNG")
