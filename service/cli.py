@@ -28,6 +28,13 @@ def pydantic_message(error: dict) -> str:
     return error["msg"].removeprefix("Value error, ")
 
 
+def warn(text: str) -> None:
+    """A warning about the user's input, on stderr with the other messages: on stdout it went
+    down a pipe meant for the command's result, and a reader gone (`| head -0`) stopped the
+    render before it wrote its image."""
+    print(f"warning: {text}", file=sys.stderr, flush=True)
+
+
 def announce(text: str) -> None:
     """A server's informational line on stdout. A reader that has gone (`tolfarm up | head -1`)
     is no reason to stop serving: the API died of the BrokenPipeError, and `up` then stopped the

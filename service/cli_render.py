@@ -19,7 +19,7 @@ from tqdm import tqdm
 from renderer.budget import BudgetSettings
 from renderer.pilot_rounds import MAX_PILOT_SPP
 from renderer.scene import MAX_DEPTH
-from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
+from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message, warn
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 # --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
@@ -65,13 +65,13 @@ def _load(path: Path, fmt: str | None = None, defines: list[str] | None = None):
     # not renderable: compile_scene refuses and warns the same, without triangulating twice
     imported = read_scene_file(path, fmt, defines, renderable=False).imported  # CliError naming what is wrong
     for w in imported.warnings:
-        print(f"warning: {w}")
+        warn(w)
     try:
         compiled = compile_scene(imported.scene)
     except SceneError as exc:
         raise scene_error(path, exc) from None
     for w in compiled.warnings:
-        print(f"warning: {w}")
+        warn(w)
     return imported.scene, compiled
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from service import keys
-from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message
+from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message, warn
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -120,7 +120,7 @@ def cmd_submit(args) -> int:
         make_folder(args.out or Path("."))  # a folder the outputs cannot go to is refused before the job runs
     scene = read_scene_file(args.scene, args.format, args.defines)  # refused here, before any upload
     for w in scene.imported.warnings:
-        print(f"warning: {w}")
+        warn(w)
     body = scene.upload()
     if args.tolerance is not None:
         body["tolerance"] = {"mode": args.mode or "pixel_relative", "value": args.tolerance}

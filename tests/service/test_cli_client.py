@@ -69,7 +69,7 @@ def test_submit_wait_follows_the_stages_and_downloads_every_output(farm_api, wor
                                    "--mode", "image_relmse", "--wait", "-o", out, "--server", farm_api,
                                    "--token", TOKEN, "--interval", "0.1")
     assert code == 0, stderr
-    assert "rfilter 'gaussian'" in stdout and "submitted" in stdout and "done in" in stdout
+    assert "submitted" in stdout and "done in" in stdout and "rfilter 'gaussian'" in stderr  # a warning: stderr
     assert "pilot" in stderr and "final" in stderr  # the bar followed both stages
     job_id = stdout.split("job ", 1)[1].split()[0]
     for name in ("image.exr", "image.png", "summary.json", "error.exr", "maps/samples.png", "maps/rays.png",
@@ -361,3 +361,12 @@ def test_a_password_in_the_server_url_is_not_repeated_in_messages(capsys):
         code, out, stderr = tolfarm(capsys, *argv)
         assert code == 2 and "s3cret-pass" not in stderr + out, stderr
         assert "ops:***@" in stderr, stderr
+
+
+def test_submit_warns_on_stderr(farm_api, tmp_path, capsys):
+    """The import's warnings (a Gaussian rfilter replaced) on stderr; stdout the job's line alone,
+    as a script reading the id from it expects."""
+    code, out, err = tolfarm(capsys, "submit", DATA / "mitsuba_cornell.xml", "-D", "resx=4", "-D", "resy=4",
+                             "--spp", "1", "--server", farm_api, "--token", TOKEN)
+    assert code == 0 and err.startswith("warning: line 26: rfilter 'gaussian' (line 29) replaced by a box filter")
+    assert out.startswith("job ") and " submitted (" in out and len(out.splitlines()) == 1

@@ -251,3 +251,18 @@ def test_a_reader_that_has_gone_is_no_traceback(tmp_path):
         os.close(write)
     assert (proc.returncode, proc.stderr) == (141, "")
     assert (tmp_path / "x.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_warnings_go_to_stderr_and_stdout_holds_the_result_alone(tmp_path, capsys):
+    """A warning about the scene (here a zero-area quad) was printed on stdout, down a pipe meant
+    for the command's result; a reader gone then stopped the render before it wrote its image."""
+    doc = example_doc("cornell", 4)
+    doc["shapes"].append({"type": "quad", "corner": [0, 0, 0], "edge_u": [1, 0, 0], "edge_v": [2, 0, 0],
+                          "material": "white"})
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(doc))
+    assert main(["render", str(scene), "--spp", "1", "--no-progress", "-o", str(tmp_path / "x.png")]) == 0
+    out, err = capsys.readouterr()
+    n = len(doc["shapes"]) - 1
+    assert err == f"warning: shapes.{n} (quad): dropped 2 of 2 degenerate (zero-area) triangles\n"
+    assert out.startswith(f"{tmp_path / 'x.png'}: 4x4, 1 spp, ") and len(out.splitlines()) == 1
