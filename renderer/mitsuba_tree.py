@@ -136,7 +136,8 @@ INTEGER = r"[+-]?[0-9]+"
 def _numbers(text: str, where: str, what: str, counts: tuple[int, ...]) -> list[float]:
     tokens = [x for x in re.split(r"[,\s]+", text.strip()) if x]
     if not all(re.fullmatch(NUMBER, x) for x in tokens):
-        raise _refuse(where, f"{what} {text!r} is not a list of numbers")
+        # one number said as one: "float 'nan' is not a list of numbers" (a walk, session 35)
+        raise _refuse(where, f"{what} {text!r} is not {'a number' if counts == (1,) else 'a list of numbers'}")
     out = [float(x) for x in tokens]
     if len(out) not in counts or not all(math.isfinite(x) for x in out):
         wanted = "a finite number" if counts == (1,) else f"{' or '.join(map(str, counts))} finite numbers"

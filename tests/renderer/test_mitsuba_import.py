@@ -228,8 +228,11 @@ def test_native_scene_with_mesh_file():
     ('<ref id="green"/>', '<ref id="loop"/></shape><bsdf type="twosided" id="loop"><ref id="loop"/></bsdf><shape type="cube">',
      "line 82", "the twosided BSDF 'loop' wraps itself (through <ref>)"),  # a RecursionError until session 33
     # numbers as Mitsuba reads them: Python's float() and int() took these, Mitsuba refuses them
-    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="3_9.3"/>', "line 19", "is not a list of numbers"),
-    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="\u0663\u0669"/>', "line 19", "is not a list of numbers"),
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="3_9.3"/>', "line 19", "float '3_9.3' is not a number"),
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="\u0663\u0669"/>', "line 19", "is not a number"),
+    # one number is said as one ('is not a list of numbers' until session 35); a list as a list
+    ('<float name="fov" value="39.3077"/>', '<float name="fov" value="nan"/>', "line 19", "float 'nan' is not a number"),
+    ('value="0.885809, 0.698859, 0.666422"', 'value="0.5, x, 0.5"', "line 36", "rgb '0.5, x, 0.5' is not a list of numbers"),
     ('value="$resx"', 'value="2_56"', "line 27", "integer '2_56' is not an integer"),
     # one number: said as one ("must be 1 finite numbers" until session 34)
     ('<float name="fov" value="39.3077"/>', '<float name="fov" value="1e400"/>', "line 19",
