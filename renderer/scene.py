@@ -203,10 +203,46 @@ class QuadShape(_Model):
                 raise ValueError("give either corner/edge_u/edge_v or vertices, not both")
         elif any(p is None for p in parallelogram):
             raise ValueError("give corner, edge_u and edge_v (or 4 vertices)")
+        if self.vertices is not None:
+            _check_quad_vertices(self.vertices)
         return self
 
     def triangle_count(self) -> int:
         return 2
+
+
+# how far (over the quad's size) a 4th vertex may lie off the plane of the other three: float32
+# rounding of a planar quad is ~1e-7 of its size
+QUAD_PLANARITY = 1e-6
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _check_quad_vertices(vertices) -> None:
+    """ValueError unless the 4 vertices go round one plane: the quad is rendered as the triangles
+    (v0, v1, v2) and (v0, v2, v3), so vertices out of order gave two triangles facing opposite ways
+    over other ground (half of it invisible from the front), and a 4th vertex off the plane a fold,
+    both without a word (a walk through the docs, session 35). Coincident vertices are left to
+    compile_scene, which drops a zero-area triangle with a warning."""
+    v0 = vertices[0]
+    offsets = [_sub(v, v0) for v in vertices[1:]]
+    size = max(abs(c) for o in offsets for c in o)
+    if size == 0.0:
+        return
+    a, b, c = ([x / size for x in o] for o in offsets)  # scaled: no overflow, no underflow
+    n1, n2 = _cross(a, b), _cross(b, c)  # (v0, v1, v2)'s and (v0, v2, v3)'s normals
+    l1, l2 = _norm(n1), _norm(n2)
+    if l1 == 0.0 or l2 == 0.0:
+        return
+    if _dot(n1, n2) < 0.0:
+        raise ValueError("vertices are not in order around the quad: its triangles (v0, v1, v2) and "
+                         "(v0, v2, v3) face opposite ways")
+    off = abs(_dot(n1, c)) / l1
+    if off > QUAD_PLANARITY:
+        raise ValueError(f"the 4 vertices are not in one plane (v3 is {off * size:.3g} off the plane of v0, v1, "
+                         "v2): give a planar quad, or a mesh of two triangles")
 
 
 class BoxShape(_Model):

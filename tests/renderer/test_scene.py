@@ -274,3 +274,22 @@ def test_directions_of_any_magnitude_are_directions():
     load_scene(with_change("shapes.0", dict(box, transform=[[1e200, 0, 0, 0], [0, 1e200, 0, 0], [0, 0, 1e200, 0]])))
     flat = dict(box, transform=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1e-13, 0]])  # flattened along z only
     assert "shapes.0.transform: the transform is singular" in str(refused(with_change("shapes.0", flat)))
+
+
+def test_a_quads_vertices_go_round_one_plane():
+    """A quad of 4 vertices is rendered as (v0, v1, v2) + (v0, v2, v3): given out of order it was
+    two triangles facing opposite ways over other ground, off a plane a fold, both silently."""
+    def quad(vertices):
+        return with_change("shapes.0", {"type": "quad", "vertices": vertices, "material": "white"})
+
+    assert refused(quad([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])).problems == [
+        ("shapes.0", "vertices are not in order around the quad: its triangles (v0, v1, v2) and (v0, v2, v3) "
+                     "face opposite ways")]
+    assert refused(quad([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.01]])).problems == [
+        ("shapes.0", "the 4 vertices are not in one plane (v3 is 0.01 off the plane of v0, v1, v2): "
+                     "give a planar quad, or a mesh of two triangles")]
+    for fine in ([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 1e-8]],  # float32's rounding of a planar quad
+                 [[2e9, 0, 0], [2e9 + 1, 0, 0], [2e9 + 1, 1, 0], [2e9, 1, 0]],
+                 [[0, 0, 0], [2, 0, 0], [1, 0.5, 0], [0, 2, 0]],  # concave at v2: the fan from v0 covers it
+                 [[0, 0, 0]] * 4):  # zero area: compile_scene drops it with a warning
+        load_scene(quad(fine))
