@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from urllib.parse import urlsplit
+from urllib.parse import unquote, urlsplit
 
 from pydantic import ValidationError
 
@@ -62,6 +62,13 @@ def _check_redis_url(settings) -> None:
         parse_url(settings.redis_url)
     except ValueError as exc:
         raise CliError(f"bad Redis URL {settings.redacted_url()}: {exc}") from None
+    # redis-py skips a path that is not a database number, so redis://host/farm was database 0
+    # for the API and every worker, without a word (a walk through README, session 35)
+    parts = urlsplit(settings.redis_url)
+    db = unquote(parts.path).strip("/")
+    if parts.scheme != "unix" and db and not db.isdecimal():
+        raise CliError(f"bad Redis URL {settings.redacted_url()}: the path {parts.path!r} is not a database "
+                       "number (redis://host:port/0)")
 
 
 def _reach_redis(settings) -> None:

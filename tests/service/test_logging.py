@@ -34,6 +34,11 @@ def json_lines(text: str) -> list[dict]:
     (["worker", "--redis", "redis://:hunter2hunter2@127.0.0.1:{port}/0"],
      "cannot reach Redis at redis://:***@127.0.0.1:{port}/0: "),
     (["serve", "--host", "no-such-host.invalid"], "cannot listen on no-such-host.invalid:8000: "),
+    # redis-py skips a path that is not a number (database 0) and reads /1/2 as database 12
+    (["worker", "--redis", "redis://127.0.0.1:{port}/farm"],
+     "bad Redis URL redis://127.0.0.1:{port}/farm: the path '/farm' is not a database number (redis://host:port/0)"),
+    (["serve", "--redis", "redis://:hunter2hunter2@127.0.0.1:{port}/1/2"],
+     "bad Redis URL redis://:***@127.0.0.1:{port}/1/2: the path '/1/2' is not a database number"),
 ])
 def test_configuration_errors_are_one_line_and_exit_2(argv, message, capsys):
     port = free_port()  # nothing listens there
