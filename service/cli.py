@@ -58,6 +58,16 @@ def make_folder(folder: Path, flag: str = "-o") -> None:
     whose outputs go there is done)."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        # the file in the way named: 'cannot create folder out/maps: Not a directory' left the
+        # user to find that out was a file (a walk through README, session 35)
+        for p in reversed((folder, *folder.parents)):
+            if p.is_symlink() and not p.exists():
+                raise CliError(f"{flag}: cannot create folder {folder}: {p} is a link to {os.readlink(p)}, "
+                               "which does not exist") from None
+            if p.exists() and not p.is_dir():
+                raise CliError(f"{flag}: cannot create folder {folder}: {p} is a file") from None
+        raise CliError(f"{flag}: cannot create folder {folder}: {exc.strerror or exc}") from None
     except OSError as exc:
         raise CliError(f"{flag}: cannot create folder {exc.filename or folder}: {exc.strerror or exc}") from None
     if not os.access(folder, os.W_OK | os.X_OK):

@@ -124,6 +124,8 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
     many = tmp_path / "many.json"
     many.write_text(json.dumps({**example_doc("cornell", 3), "shapes": [
         {"type": "mesh", "vertices": [["x", "y", "z"]] * 20_000, "faces": [[0, 1, 2]], "material": "white"}]}))
+    dangling = tmp_path / "dangling"
+    dangling.symlink_to(tmp_path / "nowhere")
     deep = tmp_path / "deep.json"
     deep.write_text('{"a":' * 100_000 + "0" + "}" * 100_000)
     for argv, message in (
@@ -149,6 +151,15 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
              r"cannot write .*tol/image.exr: No space left on device$"),  # it named the folder alone
             ([str(scene), "--tolerance", "0.5", "--no-progress", "-o", str(blocked)],
              r"cannot write .*blocked/image.exr: Is a directory$"),
+            # the file in the way named ('cannot create folder .../box.json/maps: Not a directory'
+            # until session 35), and a link to nowhere
+            ([str(scene), "--tolerance", "0.5", "-o", str(scene)],
+             f"-o: cannot create folder {scene}/maps: {scene} is a file$"),
+            ([str(scene), "--spp", "1", "-o", str(scene / "a" / "x.png")],
+             f"-o: cannot create folder {scene}/a: {scene} is a file$"),
+            ([str(scene), "--tolerance", "0.5", "-o", str(dangling / "out")],
+             f"-o: cannot create folder {dangling}/out/maps: {dangling} is a link to {tmp_path}/nowhere, "
+             "which does not exist$"),
     ):
         assert main(["render", *argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
