@@ -45,7 +45,8 @@ def register(sub) -> None:
     p.add_argument("--mode", choices=MODES, default=None, help="tolerance mode (default pixel_relative)")
     add_scene_arguments(p)
     p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--priority", type=int, default=None, help="higher is taken first")
+    p.add_argument("--priority", type=int, default=None,
+                   help=f"{keys.PRIORITY_MIN}-{keys.PRIORITY_MAX}, higher is taken first (default {keys.PRIORITY_DEFAULT})")
     p.add_argument("--wait", action="store_true", help="follow the job with a progress bar, then download its outputs")
     p.add_argument("-o", "--out", type=Path, help="with --wait: folder for the outputs (default ./<job id>)")
     p.add_argument("--interval", type=float, default=0.5, help="seconds between status polls")
@@ -112,6 +113,9 @@ def cmd_submit(args) -> int:
         raise CliError("--mode is for --tolerance jobs")
     if args.seed is not None and not 0 <= args.seed < 2**63:
         raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
+    if args.priority is not None and not keys.PRIORITY_MIN <= args.priority <= keys.PRIORITY_MAX:
+        # before the scene is read and uploaded: the API's 422 named its field, 'body.priority'
+        raise CliError(f"--priority must be in [{keys.PRIORITY_MIN}, {keys.PRIORITY_MAX}], got {args.priority}")
     if not (math.isfinite(args.interval) and args.interval > 0):
         raise CliError(f"--interval must be a number of seconds > 0, got {args.interval}")
     if args.out is not None and not args.wait:

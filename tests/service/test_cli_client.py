@@ -170,6 +170,9 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
         (["submit", tmp_path / "flat.json", "--spp", "4", "--server", farm_api], "every triangle is degenerate"),
         (["submit", scene, "--tolerance", "nan", "--server", farm_api], "--tolerance must be a finite number > 0"),
         (["submit", scene, "--spp", "4", "--mode", "image_relmse", "--server", farm_api], "--mode is for --tolerance jobs"),
+        # the API's 422 named its field, 'body.priority', not the flag (until session 35)
+        (["submit", scene, "--spp", "4", "--priority", "10", "--server", farm_api, "--token", TOKEN],
+         "tolfarm submit: error: --priority must be in [0, 9], got 10"),
         (["submit", scene, "--spp", "4", "--wait", "--interval", "-1", "--server", farm_api, "--token", TOKEN],
          "--interval must be a number of seconds > 0"),
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
