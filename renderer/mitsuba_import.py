@@ -162,7 +162,8 @@ class _Converter:
         # warnings, then "singular"); it is the shape's size the scene's limits then refuse
         lin = linear_part(m)
         if abs(np.linalg.det(lin)) <= 1e-12 * np.linalg.norm(lin, axis=0).max() ** 3:
-            raise _Refused(v.where, f"'{name}' is singular (it flattens the shape)")
+            # a sensor's said as a sensor's: "it flattens the shape" named no shape there (session 35)
+            raise _Refused(v.where, f"'{name}' is singular (it flattens the {'view' if node.kind == 'sensor' else 'shape'})")
         return m
 
     def resolve(self, node: Node) -> Node:

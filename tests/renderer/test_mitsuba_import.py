@@ -277,7 +277,12 @@ def test_dict_values_python_cannot_convert_or_hash_are_refused_naming_the_key_pa
              "a ref's 'id' must be a string, got ['white']"),
             (lambda d: d["sensor"].update(fov_axis=[1, 2]), "sensor.fov_axis",
              "fov_axis '[1.0, 2.0]' must be x, y, diagonal, smaller or larger"),
-            (lambda d: d.update(deep=nest), "deep" + ".bsdf" * 63, "nested deeper than 64 objects")):
+            (lambda d: d.update(deep=nest), "deep" + ".bsdf" * 63, "nested deeper than 64 objects"),
+            # a sensor's flattens the view ('the shape' until session 35), a shape's the shape
+            (lambda d: d["sensor"].update(to_world=[[0, 0, 0, 0]] * 3 + [[0, 0, 0, 1]]), "sensor.to_world",
+             "'to_world' is singular (it flattens the view)"),
+            (lambda d: d["floor"].update(to_world=[[1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+             "floor.to_world", "'to_world' is singular (it flattens the shape)")):
         d = cornell_dict()
         change(d)
         with pytest.raises(SceneError) as info:
