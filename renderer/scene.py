@@ -418,8 +418,25 @@ def _loc_path(loc: tuple) -> str:
             continue
         if prev == "environment" and item in ENV_TYPES:
             continue
+        if item == "[key]":  # pydantic's mark of a problem with the key before it, a name
+            parts[-1] = f"{prev!r} (the name)"  # 'materials..[key]' for an empty name (session 35)
+            continue
         parts.append(str(item))
     return ".".join(parts) or "(document)"
+
+
+# the tags a shape's or the environment's "type" may take, for the message of one without it
+_TAGS = {"shapes": SHAPE_TYPES + ("mesh_file",), "environment": ENV_TYPES}
+
+
+def _message(err: dict) -> str:
+    """A pydantic error's message as a scene's author reads it: a shape without "type" said
+    "Unable to extract tag using discriminator 'type'" (a walk through the docs, session 35)."""
+    if err["type"] == "union_tag_not_found":
+        tags = _TAGS.get(str(err["loc"][0]))
+        if tags is not None:
+            return f"give its \"type\": one of {', '.join(tags)}"
+    return err["msg"].removeprefix("Value error, ")
 
 
 def parse_json(text: str | bytes) -> Any:
@@ -454,8 +471,7 @@ def load_scene(obj: dict | str | bytes | os.PathLike, limits: SceneLimits = Scen
     except ValidationError as exc:
         problems = []
         for err in exc.errors():
-            msg = err["msg"].removeprefix("Value error, ")
-            problems.append((_loc_path(err["loc"]), msg))
+            problems.append((_loc_path(err["loc"]), _message(err)))
         raise SceneError(problems) from None
     check_scene(scene, limits)
     return scene

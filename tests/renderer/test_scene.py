@@ -167,6 +167,18 @@ def test_refuses_unknown_fields_and_shape_types():
     assert "shapes.2: Input tag 'sphere'" in msg
 
 
+def test_a_shape_or_environment_without_a_type_and_an_empty_name_are_said_plainly():
+    """'Unable to extract tag using discriminator 'type'' and 'materials..[key]' until session 35."""
+    doc = minimal()
+    del doc["shapes"][0]["type"]
+    doc["environment"] = {"radiance": [1, 1, 1]}
+    doc["materials"][""] = {"albedo": [0.5, 0.5, 0.5]}
+    assert sorted(refused(doc).problems) == [
+        ("environment", 'give its "type": one of black, constant, sky'),
+        ("materials.'' (the name)", "String should have at least 1 character"),
+        ("shapes.0", 'give its "type": one of mesh, quad, box, heightfield, mesh_file')]
+
+
 def test_lists_every_problem_at_once():
     doc = with_change("materials.white.albedo", [2, 0, 0])
     doc["camera"]["vfov_deg"] = 0
