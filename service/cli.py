@@ -53,6 +53,15 @@ def _stdout_to_devnull() -> None:
     os.close(devnull)
 
 
+def path_argument(text: str) -> Path:
+    """A path flag's value: Path("") is ".", so an empty -o (an unset shell variable, -o "$OUT")
+    was refused as '-o must end in .exr or .png, got .' and an empty scene as 'scene file . is a
+    directory' (a walk through README, session 35)."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path")
+    return Path(text)
+
+
 def make_folder(folder: Path, flag: str = "-o") -> None:
     """Make `folder` and its parents, writable, or a CliError saying why not (before any work
     whose outputs go there is done)."""

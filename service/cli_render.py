@@ -19,7 +19,7 @@ from tqdm import tqdm
 from renderer.budget import BudgetSettings
 from renderer.pilot_rounds import MAX_PILOT_SPP
 from renderer.scene import MAX_DEPTH
-from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message, warn
+from service.cli import CliError, clear_rate_maps, make_folder, path_argument, pydantic_message, warn
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 # --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
@@ -34,7 +34,7 @@ MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 
 def register(sub) -> None:
     p = sub.add_parser("render", help="render a scene locally (no Redis, no server)")
-    p.add_argument("scene", type=Path, help="scene file: tolfarm JSON (docs/scene.schema.json), Mitsuba 3 "
+    p.add_argument("scene", type=path_argument, help="scene file: tolfarm JSON (docs/scene.schema.json), Mitsuba 3 "
                                             "XML or a Mitsuba 3 dict as JSON; meshes it names are read beside it")
     add_scene_arguments(p)
     what = p.add_mutually_exclusive_group(required=True)
@@ -44,7 +44,7 @@ def register(sub) -> None:
     p.add_argument("--floor", type=float, default=None,
                    help="relative modes: the pixel value below which they stop being relative (default 0.1, "
                         "for values of order 1; a scene in physical units sets its own dark level)")
-    p.add_argument("-o", "--out", type=Path, required=True,
+    p.add_argument("-o", "--out", type=path_argument, required=True,
                    help="--spp: an .exr or .png file; --tolerance: a folder for all outputs")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="default: every core this process may use")

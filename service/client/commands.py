@@ -22,7 +22,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from service import keys
-from service.cli import CliError, clear_rate_maps, make_folder, pydantic_message, warn
+from service.cli import CliError, clear_rate_maps, make_folder, path_argument, pydantic_message, warn
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -38,7 +38,7 @@ def register(sub) -> None:
     conn.add_argument("--token", help="API token (default $TOLFARM_TOKEN)")
 
     p = sub.add_parser("submit", parents=[conn], help="submit a scene to a farm")
-    p.add_argument("scene", type=Path, help="scene file: tolfarm JSON, Mitsuba XML or Mitsuba dict JSON")
+    p.add_argument("scene", type=path_argument, help="scene file: tolfarm JSON, Mitsuba XML or Mitsuba dict JSON")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--tolerance", type=float, help="render to this error (see --mode)")
     what.add_argument("--spp", type=int, help="uniform sampling, camera samples per pixel")
@@ -48,7 +48,7 @@ def register(sub) -> None:
     p.add_argument("--priority", type=int, default=None,
                    help=f"{keys.PRIORITY_MIN}-{keys.PRIORITY_MAX}, higher is taken first (default {keys.PRIORITY_DEFAULT})")
     p.add_argument("--wait", action="store_true", help="follow the job with a progress bar, then download its outputs")
-    p.add_argument("-o", "--out", type=Path, help="with --wait: folder for the outputs (default ./<job id>)")
+    p.add_argument("-o", "--out", type=path_argument, help="with --wait: folder for the outputs (default ./<job id>)")
     p.add_argument("--interval", type=float, default=0.5, help="seconds between status polls")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_submit)
@@ -69,7 +69,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("fetch", parents=[conn], help="download a finished job's outputs")
     p.add_argument("id")
-    p.add_argument("-o", "--out", type=Path, help="folder (default ./<job id>)")
+    p.add_argument("-o", "--out", type=path_argument, help="folder (default ./<job id>)")
     p.set_defaults(func=cmd_fetch)
 
 

@@ -277,3 +277,20 @@ def test_warnings_go_to_stderr_and_stdout_holds_the_result_alone(tmp_path, capsy
     n = len(doc["shapes"]) - 1
     assert err == f"warning: shapes.{n} (quad): dropped 2 of 2 degenerate (zero-area) triangles\n"
     assert out.startswith(f"{tmp_path / 'x.png'}: 4x4, 1 spp, ") and len(out.splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["render", "SCENE", "--spp", "1", "-o", ""], "tolfarm render: error: argument -o/--out: an empty path"),
+    (["render", "", "--spp", "1", "-o", "x.png"], "tolfarm render: error: argument scene: an empty path"),
+    (["submit", "", "--spp", "1"], "tolfarm submit: error: argument scene: an empty path"),
+    (["fetch", "f" * 32, "-o", ""], "tolfarm fetch: error: argument -o/--out: an empty path"),
+])
+def test_an_empty_path_is_refused_as_one(argv, said, tmp_path, capsys):
+    """-o "$OUT" with OUT unset: Path("") is ".", and it was refused as '-o must end in .exr or
+    .png for --spp renders, got .' (a tolerance render wrote into the current folder); an empty
+    scene as 'scene file . is a directory'."""
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 3)))
+    with pytest.raises(SystemExit) as info:
+        main([str(scene) if a == "SCENE" else a for a in argv])
+    assert info.value.code == 2 and capsys.readouterr().err.splitlines()[-1] == said
