@@ -84,11 +84,20 @@ def client(args):
     from service.client.api import FarmClient
     from service.client.settings import ClientSettings
 
+    from service.settings import PREFIX
+
+    given = {k: v for k in ("server", "token") if (v := getattr(args, k)) is not None}
     try:
-        settings = ClientSettings(**{k: v for k in ("server", "token") if (v := getattr(args, k)) is not None})
+        settings = ClientSettings(**given)
     except ValidationError as exc:
+        # named as the user gave it, the flag or the variable ('server: ...' said neither), with
+        # the value of a variable whose message lacks it (TOLFARM_TIMEOUT=0), never the token
         e = exc.errors()[0]
-        raise CliError(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {pydantic_message(e)}") from None
+        field = str(e["loc"][0]) if e["loc"] else "settings"
+        where = f"--{field}" if field in given else f"{PREFIX}{field.upper()}"
+        if field not in given and field not in ("server", "token"):
+            where += f"={e['input']}"
+        raise CliError(f"{where}: {pydantic_message(e)}") from None
     return FarmClient(settings)
 
 

@@ -132,7 +132,7 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
     scene = ROOT / "examples" / "cornell.json"
     cases = [
         (["jobs", "--server", f"http://127.0.0.1:{free_port()}"], "cannot reach the tolfarm server"),
-        (["jobs", "--server", "ftp://x"], "server: 'ftp://x' is not an http:// or https:// URL"),
+        (["jobs", "--server", "ftp://x"], "error: --server: 'ftp://x' is not an http:// or https:// URL"),
         (["jobs", "--server", farm_api], "HTTP 401"),
         (["status", "f" * 32, "--server", farm_api, "--token", TOKEN], "HTTP 404"),
         (["submit", scene, "--spp", "2000", "--server", farm_api, "--token", TOKEN],
@@ -184,8 +184,8 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
         (["status", "?", "--server", farm_api, "--token", TOKEN], "'?' is not a job id"),
         (["cancel", "a\nb", "--server", farm_api, "--token", TOKEN], "'a\\nb' is not a job id"),
         (["status", "f" * 32, "--server", farm_api, "--token", "\u00e9t\u00e9"],
-         "token: a token is printable ASCII without spaces"),
-        (["jobs", "--server", farm_api, "--token", "a\nb"], "token: a token is printable ASCII without spaces"),
+         "error: --token: a token is printable ASCII without spaces"),
+        (["jobs", "--server", farm_api, "--token", "a\nb"], "error: --token: a token is printable ASCII without spaces"),
     ]
     for argv, what in cases:
         code, _, stderr = tolfarm(capsys, *argv)
@@ -334,7 +334,7 @@ def test_a_server_that_is_not_a_tolfarm_api_is_one_line(tmp_path, capsys, monkey
         server.server_close()
     monkeypatch.setenv("TOLFARM_TIMEOUT", "inf")
     code, _, stderr = tolfarm(capsys, "jobs", "--server", url)
-    assert code == 2 and "timeout: Input should be less than or equal to 86400" in stderr, stderr
+    assert code == 2 and "TOLFARM_TIMEOUT=inf: Input should be less than or equal to 86400" in stderr, stderr
 
 
 def test_a_utf16_xml_scene_file_reads_as_its_utf8_twin(tmp_path):
@@ -373,3 +373,16 @@ def test_submit_warns_on_stderr(farm_api, tmp_path, capsys):
                              "--spp", "1", "--server", farm_api, "--token", TOKEN)
     assert code == 0 and err.startswith("warning: line 26: rfilter 'gaussian' (line 29) replaced by a box filter")
     assert out.startswith("job ") and " submitted (" in out and len(out.splitlines()) == 1
+
+
+@pytest.mark.parametrize("env, said", [
+    ({"TOLFARM_SERVER": "ftp://x"}, "TOLFARM_SERVER: 'ftp://x' is not an http:// or https:// URL"),
+    ({"TOLFARM_TOKEN": "s3cret token"}, "TOLFARM_TOKEN: a token is printable ASCII without spaces"),
+    ({"TOLFARM_TIMEOUT": "0"}, "TOLFARM_TIMEOUT=0: Input should be greater than 0"),
+])
+def test_a_bad_client_variable_is_named_as_the_variable(env, said, monkeypatch, capsys):
+    """'server: ...' named neither the flag nor the variable (the farm's own settings name theirs)."""
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    code, _, stderr = tolfarm(capsys, "jobs")
+    assert code == 2 and stderr == f"tolfarm jobs: error: {said}\n" and "s3cret" not in stderr
