@@ -18,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service import errors
 from service.jobs import JobStore
 from service.logging_setup import RequestLog
-from service.redis_conn import REDIS_DOWN, connect
+from service.redis_conn import REDIS_DOWN, REDIS_REFUSES, connect
 from service.routers import dashboard, health, jobs, metrics, outputs, scenes, workers
 from service.settings import Settings, get_settings
 from worker.queue import Queue
@@ -84,6 +84,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             Queue(app.state.redis, "api").ensure_groups()
             JobStore(app.state.redis).index_finished()  # jobs finished before keys.JOBS_EXPIRY was
+        except REDIS_REFUSES as exc:  # an ACL user without XGROUP stopped the start with a traceback
+            log.warning("Redis refuses the API at start (%s): answering 503 until that is corrected", exc)
         except REDIS_DOWN as exc:  # serve anyway: /readyz and every endpoint say 503 until it is back
             log.warning("Redis unreachable at start (%s): answering 503 until it is", exc)
         except redis.OutOfMemoryError as exc:  # a full Redis without the groups yet: writes say 507

@@ -3,12 +3,14 @@
 - 4xx from validation name the field: {"detail": [{"loc": ["body", "spp"], "msg": ..., "type": ...}]}
 - `ApiError(status, message, **extra)` for the rest (404 unknown job, 409 wrong state with `state`)
 - Redis unreachable: 503 {"detail": "Redis is unreachable ...", "redis": <url without password>}
+- Redis refusing the API (password, ACL user): 503 {"detail": "Redis at ... refuses the API ...", "redis": ...}
 - Redis full (a write refused at maxmemory, or a new job over service/capacity.py's headroom): 507
 - anything unexpected: 500 {"detail": "internal error (<type>)"} and the traceback in the log only
 """
 from __future__ import annotations
 
 import logging
+from urllib.parse import urlsplit
 
 import redis
 from fastapi import FastAPI, Request
@@ -17,7 +19,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.redis_conn import REDIS_DOWN
+from service.redis_conn import REDIS_DOWN, REDIS_REFUSES
 
 log = logging.getLogger("tolfarm.api")
 
@@ -48,7 +50,7 @@ _MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), namin
             415: "the body was not sent as Content-Type: application/json",
             422: "invalid request, naming every field at fault",
             429: "too many unfinished jobs for this token",
-            503: "Redis is unreachable; try again later",
+            503: "Redis is unreachable (try again later) or refuses the API (its password or user)",
             507: "Redis is nearly full: new jobs are refused until there is room"}
 
 
@@ -136,6 +138,8 @@ def install(app: FastAPI) -> None:
 
     for cls in REDIS_DOWN:
         app.add_exception_handler(cls, _redis_down)
+    for cls in REDIS_REFUSES:  # more specific than REDIS_DOWN's ConnectionError: these handlers win
+        app.add_exception_handler(cls, _redis_refuses)
     app.add_exception_handler(redis.OutOfMemoryError, _redis_full)
 
     @app.exception_handler(Exception)
@@ -148,6 +152,26 @@ async def _redis_full(_request: Request, exc: Exception):
     return JSONResponse({"detail": f"Redis is full (maxmemory reached, it refuses writes): {exc}; try "
                                    "again once finished jobs have expired or were cancelled"},
                         status_code=507, headers={"Retry-After": "30"})
+
+
+async def _redis_refuses(request: Request, exc: Exception):
+    """503, as for an outage (the farm cannot serve), in words that say what to fix: a password
+    Redis refused was "Redis is unreachable, try again shortly (AuthenticationError: HELLO must be
+    called with the client already authenticated, ...)", and an ACL user without a command the API
+    runs (NoPermissionError) a 500."""
+    return JSONResponse({"detail": refusal(request.app.state.settings, exc),
+                         "redis": request.app.state.settings.redacted_url()}, status_code=503)
+
+
+def refusal(settings, exc: Exception) -> str:
+    """What Redis refused the API (one of REDIS_REFUSES) and who mends it; redis-py's words for a
+    URL without the password name its protocol (HELLO), not what is missing."""
+    if isinstance(exc, redis.AuthenticationError) and urlsplit(settings.redis_url).password is None:
+        why = "it requires a password and the API's Redis URL gives none"
+    else:
+        why = str(exc)
+    return (f"Redis at {settings.redacted_url()} refuses the API: {why}; the farm's operator must correct "
+            "the password or user in its Redis URL (TOLFARM_REDIS_URL) or in Redis")
 
 
 async def _redis_down(request: Request, exc: Exception):

@@ -10,6 +10,7 @@ answers as the first did instead of refusing (worker/lua.py TRANSITION, RETRY).
 from __future__ import annotations
 
 import redis
+import redis.exceptions as rx
 from redis.backoff import ExponentialWithJitterBackoff
 from redis.retry import Retry
 
@@ -17,6 +18,10 @@ from service import keys
 
 # What counts as "Redis is unreachable" everywhere (API 503, worker backoff).
 REDIS_DOWN = (redis.ConnectionError, redis.TimeoutError, redis.BusyLoadingError)
+# Redis answering and refusing the client: a password it does not take (or none where it needs one),
+# an ACL user not allowed a command. Not an outage (the first two are ConnectionErrors all the same):
+# waiting does not mend it, the farm's operator does.
+REDIS_REFUSES = (redis.AuthenticationError, rx.AuthorizationError, rx.NoPermissionError)
 
 
 def connect(url: str, *, retries: int = keys.RETRIES, timeout: float = 5.0) -> redis.Redis:

@@ -6,8 +6,8 @@ from fastapi.responses import JSONResponse
 
 from service.auth import require_token
 from service.deps import RedisDep, SettingsDep
-from service.errors import responses
-from service.redis_conn import REDIS_DOWN
+from service.errors import refusal, responses
+from service.redis_conn import REDIS_DOWN, REDIS_REFUSES
 
 router = APIRouter(tags=["health"])
 
@@ -21,6 +21,9 @@ def healthz():
 def readyz(r: RedisDep, settings: SettingsDep):
     try:
         r.ping()
+    except REDIS_REFUSES as exc:  # before REDIS_DOWN, which holds the first two
+        return JSONResponse({"status": "unavailable", "detail": refusal(settings, exc),
+                             "redis": settings.redacted_url()}, status_code=503)
     except REDIS_DOWN as exc:
         return JSONResponse({"status": "unavailable", "detail": f"Redis is unreachable: {exc}",
                              "redis": settings.redacted_url()}, status_code=503)

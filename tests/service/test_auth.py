@@ -13,6 +13,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+import redis
 from conftest import PYTHON, ROOT, ThreadServer, api_settings, child_env, free_port, start_redis, stop
 
 from service import keys
@@ -243,6 +244,42 @@ def test_workers_and_api_authenticate_to_redis_with_the_url_password(tmp_path, s
                 resp = c.get("/v1/jobs")
                 assert resp.status_code == 503, resp.text
                 assert pw not in resp.text
+    finally:
+        proc.kill()
+        proc.wait(5)
+
+
+def test_a_redis_that_refuses_the_api_is_a_503_saying_so(tmp_path, scene_doc):
+    """Redis answering and refusing the API is a 503 that says so, not 'Redis is unreachable, try
+    again shortly (AuthenticationError: HELLO must be called ...)': its password changed under a
+    running API (no password in the URL, or a wrong one), or an ACL user not allowed the API's
+    commands, which stopped the API's start with a traceback and was a 500 on every request."""
+    from service.app import create_app
+
+    port = free_port()
+    proc = start_redis(tmp_path, port)
+    admin = redis.Redis(port=port)
+    try:
+        with ThreadServer(create_app(api_settings(f"redis://127.0.0.1:{port}/0"))) as srv, client(srv.url, None) as c:
+            assert c.get("/v1/jobs").status_code == 200
+            admin.config_set("requirepass", "new-pass-word-0123")
+            admin.client_kill_filter(_type="normal", skipme=True)  # the API's authenticated connections
+            for resp in (c.get("/v1/jobs"), c.post("/v1/jobs", json=job_body(scene_doc)), c.get("/readyz")):
+                assert resp.status_code == 503, resp.text
+                assert resp.json()["detail"] == (
+                    f"Redis at redis://127.0.0.1:{port}/0 refuses the API: it requires a password and the API's "
+                    "Redis URL gives none; the farm's operator must correct the password or user in its Redis URL "
+                    "(TOLFARM_REDIS_URL) or in Redis")
+        admin = redis.Redis(port=port, password="new-pass-word-0123")
+        admin.execute_command("ACL", "SETUSER", "reader", "on", ">reader-pass-0123", "~*", "+@read", "+ping")
+        for url, why in ((f"redis://:wrong-pass-0123@127.0.0.1:{port}/0", "invalid username-password pair"),
+                         (f"redis://reader:reader-pass-0123@127.0.0.1:{port}/0", "this user has no permissions to run the 'evalsha' command")):
+            with ThreadServer(create_app(api_settings(url))) as srv, client(srv.url, None) as c:
+                resp = c.post("/v1/jobs", json=job_body(scene_doc))
+                assert resp.status_code == 503, resp.text
+                body = resp.json()
+                assert f"refuses the API: {why}" in body["detail"] and "pass-0123" not in resp.text
+                assert body["redis"].endswith(f":***@127.0.0.1:{port}/0")
     finally:
         proc.kill()
         proc.wait(5)
