@@ -153,7 +153,7 @@ def follow(c, job_id: str, interval: float, show: bool) -> dict:
             st = c.poll(job_path(job_id), fields=STATUS)  # an API or Redis restart is waited out, not fatal
             state = st["state"]
             now = "pilot" if state in ("queued", "pilot") else "final" if state in ("final", "done") else state
-            prog = st["progress"].get(now) if now in ("pilot", "final") else None
+            prog = st["progress"].get(now if now in ("pilot", "final") else last_stage(st))
             if now != stage:
                 stage = now
                 bar.reset()
@@ -170,6 +170,13 @@ def follow(c, job_id: str, interval: float, show: bool) -> dict:
             time.sleep(interval)
     finally:
         bar.close()
+
+
+def last_stage(st: dict) -> str:
+    """The stage whose progress the bar shows for a job scheduling, failed or cancelled: the one it
+    is (or ended) in, or its pilot in the scheduling step. Such a bar had kept the poll before,
+    stale ('failed: 0task, queued, 0.00 Mrays' for a job whose pilot had done 18k rays)."""
+    return "final" if st["stage"] == "final" else "pilot"
 
 
 def postfix(st: dict, prog: dict) -> str:

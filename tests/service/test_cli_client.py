@@ -6,13 +6,15 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
-from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, reference_image, stop
+from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, reference_image, small_scene, stop
 
 from renderer.meshes import inline_mesh_files
 from service import images
@@ -110,6 +112,35 @@ def test_submit_wait_follows_the_stages_and_downloads_every_output(farm_api, wor
     code, stdout, _ = tolfarm(capsys, "workers", "--json", "--server", farm_api, "--token", TOKEN)
     (w,) = json.loads(stdout)
     assert code == 0 and w["pid"] == worker.pid and w["tiles_done"] > 0
+
+
+@pytest.mark.timeout(300)
+def test_submit_wait_of_a_job_that_fails_ends_on_its_own_figures(redis_url, r, tmp_path, capsys):
+    """A job that fails (here at scheduling: the plan is over the farm's ray cap) ends the bar on
+    its last status's figures: the bar had kept the poll before, 'failed: 0task [..., queued,
+    0.00 Mrays]', for a job whose pilot had done all its tasks and 18k rays."""
+    from service.app import create_app
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(small_scene(16, 16)))
+    with ThreadServer(create_app(api_settings(redis_url, max_rays=30000))) as srv:
+        proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "1"],
+                                env=child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        try:
+            code, stdout, stderr = tolfarm(capsys, "submit", scene, "--tolerance", "0.001", "--mode", "image_relmse",
+                                           "--wait", "-o", tmp_path / "out", "--server", srv.url, "--interval", "0.1")
+        finally:
+            stop(proc)
+        job_id = stdout.split("job ", 1)[1].split()[0]
+        st = httpx.get(f"{srv.url}/v1/jobs/{job_id}").json()
+    assert code == 2 and st["state"] == "failed" and st["stage"] == "scheduling", stderr
+    assert stderr.rstrip().endswith(f"job {job_id} failed in stage scheduling: {st['error']}")
+    pilot = st["progress"]["pilot"]
+    assert pilot["rays_done"] > 0
+    last_bar = [line for line in re.split(r"[\r\n]", stderr) if line.startswith("failed")][-1]
+    assert f"{pilot['tasks_done']}/{pilot['tasks_total']}" in last_bar, last_bar
+    assert f"{pilot['rays_done'] / 1e6:.2f}/{pilot['rays_predicted'] / 1e6:.2f} Mrays" in last_bar, last_bar
+    assert "queued" not in last_bar
 
 
 def test_cancel_and_fetch_of_an_unfinished_job(farm_api, tmp_path, capsys, r):
