@@ -66,6 +66,11 @@ def import_upload(obj: Any, settings: Settings, loc: list, fmt: str = "tolfarm",
         raise ApiError(422, "", errors=[
             {"loc": loc + ([] if path == "(document)" else path.split(".")), "msg": msg,
              "type": "scene"} for path, msg in exc.problems]) from None
+    unused = [name for name in files if name not in imported.mesh_files]
+    if unused:  # as an unknown field, or a Mitsuba parameter the scene does not declare, is refused
+        uses = ", ".join(map(repr, imported.mesh_files)) or "none"
+        raise ApiError(422, "", errors=[{"loc": loc[:-1] + ["meshes", name], "type": "unused_mesh", "msg": (
+            f"no shape of the scene uses mesh file {name!r} (the files it uses: {uses})")} for name in unused])
     cam = imported.scene.camera
     if cam.width * cam.height > settings.max_pixels:
         raise ApiError(422, "", errors=[{"loc": loc + ["camera"], "type": "scene", "msg": (

@@ -265,6 +265,28 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
         assert resp.status_code == 422 and "only mitsuba_xml is text" in resp.text, resp.text
 
 
+def test_a_mesh_file_no_shape_uses_is_refused_naming_it(http, scene_doc):
+    """An uploaded mesh that no shape of the scene uses is a 422 at meshes.<name>, as a Mitsuba
+    parameter the scene does not declare is: it was accepted without a word (the scene rendered
+    without it, e.g. a shape's file renamed on one side only, or the shape left out). The CLI
+    sends only the files its scene names, so it cannot send one."""
+    quad = base64.b64encode(QUAD_OBJ).decode()
+    native = {**scene_doc, "shapes": [*scene_doc["shapes"], {"type": "mesh_file", "file": "quad.obj", "material": "red"}]}
+    xml = (DATA / "mitsuba_cornell.xml").read_text().replace(
+        "</scene>", '<shape type="obj"><string name="filename" value="q.obj"/></shape></scene>')
+    cases = [("/v1/jobs", {"scene": scene_doc, "meshes": {"bunny.ply": quad}, "spp": 4}, "bunny.ply", "none"),
+             ("/v1/jobs", {"scene": native, "meshes": {"quad.obj": quad, "Quad.obj": quad}, "spp": 4}, "Quad.obj",
+              "'quad.obj'"),
+             ("/v1/scenes", {"format": "mitsuba_xml", "scene": xml, "meshes": {"q.obj": quad, "ü.obj": quad}}, "ü.obj",
+              "'q.obj'")]
+    for path, body, name, uses in cases:
+        resp = http.post(path, json=body)
+        assert resp.status_code == 422, resp.text
+        assert resp.json()["detail"] == [{"loc": ["body", "meshes", name], "type": "unused_mesh", "msg": (
+            f"no shape of the scene uses mesh file {name!r} (the files it uses: {uses})")}]
+    assert http.post("/v1/jobs", json={"scene": native, "meshes": {"quad.obj": quad}, "spp": 4}).status_code == 201
+
+
 def test_waiting_rides_out_an_api_outage_and_a_503_then_gives_up_in_bounded_time(capsys):
     """FarmClient.poll (what `submit --wait` and its progress loop read the job with): connection
     refused, then a 503 (Redis restarting), then the answer; each retry said on stderr, the sleeps
