@@ -122,6 +122,9 @@ def _elements(text: str | bytes) -> _Elem:
         parser.Parse(text, True)
     except expat.ExpatError as exc:
         raise _refuse(f"line {exc.lineno}", f"not well-formed XML: {expat.ErrorString(exc.code)}") from None
+    except UnicodeEncodeError as exc:  # expat reads UTF-8: a lone surrogate (JSON's "\ud800") was a 500
+        line = text[:exc.start].count("\n") + 1
+        raise _refuse(f"line {line}", f"not Unicode text: {text[exc.start]!r} is a lone surrogate") from None
     if not root:
         raise _refuse("line 1", "no XML element")
     return root[0]

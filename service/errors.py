@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import json
 import logging
 from urllib.parse import urlsplit
 
@@ -22,6 +23,19 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.redis_conn import REDIS_DOWN, REDIS_REFUSES
 
 log = logging.getLogger("tolfarm.api")
+
+
+class ErrorResponse(JSONResponse):
+    """An error's JSON, which may name what the client sent: a lone surrogate ("\\ud800", valid JSON,
+    no Unicode text) in a key it names cannot be UTF-8, and starlette's rendering of it raised a
+    UnicodeEncodeError, a 500 (a bad-input sweep, session 35); such a body is ASCII, the surrogate
+    written as the escape the client sent."""
+
+    def render(self, content) -> bytes:
+        try:
+            return super().render(content)
+        except UnicodeEncodeError:
+            return json.dumps(content, ensure_ascii=True, allow_nan=False, separators=(",", ":")).encode("ascii")
 
 
 class ApiError(Exception):
@@ -113,18 +127,18 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_req: Request, exc: ApiError):
         if "errors" in exc.extra:
-            return JSONResponse({"detail": _capped(exc.extra["errors"])}, status_code=exc.status, headers=exc.headers)
-        return JSONResponse({"detail": exc.message, **exc.extra}, status_code=exc.status,
+            return ErrorResponse({"detail": _capped(exc.extra["errors"])}, status_code=exc.status, headers=exc.headers)
+        return ErrorResponse({"detail": exc.message, **exc.extra}, status_code=exc.status,
                             headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(req: Request, exc: RequestValidationError):
         wrong = _not_json(req, exc.errors())
         if wrong is not None:
-            return JSONResponse({"detail": [{"loc": ["header", "content-type"], "type": "content_type", "msg": (
+            return ErrorResponse({"detail": [{"loc": ["header", "content-type"], "type": "content_type", "msg": (
                 f"the body must be JSON sent as Content-Type: application/json, not {wrong}")}]},
                 status_code=415)
-        return JSONResponse({"detail": _jsonable_errors(exc.errors())}, status_code=422)
+        return ErrorResponse({"detail": _jsonable_errors(exc.errors())}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_req: Request, exc: StarletteHTTPException):
@@ -132,9 +146,9 @@ def install(app: FastAPI) -> None:
             cause = exc.__cause__
             why = ("nested too deeply" if isinstance(cause, RecursionError)
                    else f"{type(cause).__name__}: {str(cause)[:200]}")
-            return JSONResponse({"detail": [{"loc": ["body"], "msg": f"the body is not parseable JSON "
+            return ErrorResponse({"detail": [{"loc": ["body"], "msg": f"the body is not parseable JSON "
                                              f"({why})", "type": "json_invalid"}]}, status_code=400)
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
+        return ErrorResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
 
     for cls in REDIS_DOWN:
         app.add_exception_handler(cls, _redis_down)
@@ -145,11 +159,11 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def unexpected(_req: Request, exc: Exception):
         log.exception("unexpected error")
-        return JSONResponse({"detail": f"internal error ({type(exc).__name__})"}, status_code=500)
+        return ErrorResponse({"detail": f"internal error ({type(exc).__name__})"}, status_code=500)
 
 
 async def _redis_full(_request: Request, exc: Exception):
-    return JSONResponse({"detail": f"Redis is full (maxmemory reached, it refuses writes): {exc}; try "
+    return ErrorResponse({"detail": f"Redis is full (maxmemory reached, it refuses writes): {exc}; try "
                                    "again once finished jobs have expired or were cancelled"},
                         status_code=507, headers={"Retry-After": "30"})
 
@@ -159,7 +173,7 @@ async def _redis_refuses(request: Request, exc: Exception):
     Redis refused was "Redis is unreachable, try again shortly (AuthenticationError: HELLO must be
     called with the client already authenticated, ...)", and an ACL user without a command the API
     runs (NoPermissionError) a 500."""
-    return JSONResponse({"detail": refusal(request.app.state.settings, exc),
+    return ErrorResponse({"detail": refusal(request.app.state.settings, exc),
                          "redis": request.app.state.settings.redacted_url()}, status_code=503)
 
 
@@ -176,7 +190,7 @@ def refusal(settings, exc: Exception) -> str:
 
 async def _redis_down(request: Request, exc: Exception):
     settings = request.app.state.settings
-    return JSONResponse(
+    return ErrorResponse(
         {"detail": f"Redis is unreachable, try again shortly ({type(exc).__name__}: {exc})",
          "redis": settings.redacted_url()},
         status_code=503, headers={"Retry-After": "2"})

@@ -240,6 +240,12 @@ CASES = [
      ["body", "scene", "sensor", "focal_length"]),  # float() raised ValueError
     ("mitsuba-bsdf-ref-cycle", S, mi(white={"type": "twosided", "bsdf": {"type": "ref", "id": "white"}}), 422,
      ["body", "scene", "white"]),  # a RecursionError
+    # --- a lone surrogate ("\ud800": valid JSON, no Unicode text), 500s until session 35: expat could not
+    # read it, and an error naming a key holding one could not be written out as UTF-8
+    ("xml-lone-surrogate", J, lambda s: {"scene": "<scene version='3.0.0'>\n\ud800</scene>", "format": "mitsuba_xml",
+                                         "spp": 4}, 422, ["body", "scene", "line 2"]),
+    ("mitsuba-key-lone-surrogate", S, mi(**{"\ud800": 1}), 422, ["body", "scene", "\ud800"]),
+    ("mesh-name-lone-surrogate", J, job(meshes={"\ud800": "AAAA"}), 422, ["body", "meshes", "\ud800"]),
     # --- scenes a worker could not render: refused here, not dead-lettered by every worker ---
     ("all-degenerate-scene", S, scene(shapes=[FLAT]), 422, ["body", "shapes"]),
     ("all-degenerate-job", J, job(scene__shapes=[FLAT]), 422, ["body", "scene", "shapes"]),
