@@ -28,6 +28,7 @@ from service.client.scene_files import add_scene_arguments, read_scene_file
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 FINISHED = ("done", "failed", "cancelled")
 MAX_RATE_MAPS = 16  # the API's pilot rates hold at most 16 levels
+MAX_INTERVAL_S = 3600  # submit --wait's seconds between polls
 # what the commands read of the API's answers (service.routers.jobs' JobStatus, JobCreated, JobPage)
 STATUS = ("id", "state", "stage", "progress", "spec", "width", "height", "elapsed")
 
@@ -112,8 +113,10 @@ def cmd_submit(args) -> int:
         raise CliError("--mode is for --tolerance jobs")
     if args.seed is not None and not 0 <= args.seed < 2**63:
         raise CliError(f"--seed must be in [0, 2^63), got {args.seed}")
-    if not (math.isfinite(args.interval) and args.interval > 0):
-        raise CliError(f"--interval must be a number of seconds > 0, got {args.interval}")
+    # at most MAX_INTERVAL_S: 1e308 passed, the job was submitted, and the first sleep between polls
+    # was an OverflowError traceback (a bad-input sweep, session 35)
+    if not (math.isfinite(args.interval) and 0 < args.interval <= MAX_INTERVAL_S):
+        raise CliError(f"--interval must be a number of seconds > 0 and at most {MAX_INTERVAL_S}, got {args.interval:g}")
     if args.out is not None and not args.wait:
         raise CliError("-o is for --wait (or use tolfarm fetch ID -o DIR later)")
     if args.wait:

@@ -203,6 +203,8 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
         (["submit", scene, "--spp", "4", "--mode", "image_relmse", "--server", farm_api], "--mode is for --tolerance jobs"),
         (["submit", scene, "--spp", "4", "--wait", "--interval", "-1", "--server", farm_api, "--token", TOKEN],
          "--interval must be a number of seconds > 0"),
+        (["submit", scene, "--spp", "4", "--wait", "--interval", "1e308", "--server", farm_api, "--token", TOKEN],
+         "--interval must be a number of seconds > 0 and at most 3600, got 1e+308"),  # a traceback, its job made
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
          f"cannot create folder {a_file}"),
         (["up", "--workers", "0"], "--workers must be at least 1"),
