@@ -151,7 +151,7 @@ async function maps(job) {
     $("#error-map").closest(".frame").classList.add("has-image");
     $("#error-range").textContent = `${number(lo, 3)} … ${number(hi, 3)}`;
   } catch (e) {
-    if (e.status !== 409) throw e;
+    if (e.status !== 409 && e.status !== 404) throw e;  // not yet, or never (it ended before its plan)
   }
   const names = ["samples"];
   for (let i = 1; i <= (view.levels || 0); i++) names.push(`r${i}`);

@@ -124,6 +124,9 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks
     w, h = job.get("width"), job.get("height")
     plan = store.plan(job_id) if job.spec.tolerance is not None else {}
     if job.spec.tolerance is not None and "var_pixel" not in plan:
+        if job.state in keys.TERMINAL:  # as the rate maps: 404 where it will not come (409 said "yet")
+            raise ApiError(404, f"job {job_id} has no predicted error map: it ended ({job.state}) before its "
+                                "plan was made")
         raise ApiError(409, f"job {job_id} has no predicted error map yet (state {job.state})",
                        state=job.state)
     stored = stored_check(plan) if job.state == keys.DONE and "var_pixel" in plan else None

@@ -384,13 +384,18 @@ def test_a_job_without_results_answers_409_with_its_state(c, scene_doc):
         assert resp.status_code == status, (tail, resp.text)
         if status == 409:
             assert resp.json()["state"] == "queued" and "queued" in resp.json()["detail"], resp.text
-    # a tolerance job's come with its plan: 409 until then; 404 once it has ended without one
+    # a tolerance job's rate and error maps come with its plan: 409 until then; 404 once it has ended
+    # without one (the error map's said 409 'no predicted error map yet (state cancelled)')
     tid = c.post(J, json=tol()(scene_doc)).json()["id"]
     resp = c.get(f"{J}/{tid}/maps/r1.png")
     assert resp.status_code == 409 and resp.json()["state"] == "queued" and "no rate maps yet" in resp.text, resp.text
+    resp = c.get(f"{J}/{tid}/error.exr")
+    assert resp.status_code == 409 and resp.json()["state"] == "queued" and "no predicted error map yet" in resp.text
     assert c.delete(f"{J}/{tid}").status_code == 200
-    resp = c.get(f"{J}/{tid}/maps/r1.png")
-    assert resp.status_code == 404 and "it ended (cancelled) before its plan was made" in resp.text, resp.text
+    for tail, what in (("maps/r1.png", "rate maps"), ("error.exr", "predicted error map")):
+        resp = c.get(f"{J}/{tid}/{tail}")
+        assert resp.status_code == 404, resp.text
+        assert resp.json()["detail"] == f"job {tid} has no {what}: it ended (cancelled) before its plan was made"
 
 
 @pytest.mark.timeout(240)
