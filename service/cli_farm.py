@@ -71,9 +71,17 @@ def _reach_redis(settings) -> None:
 
     from service.redis_conn import connect
 
+    from worker.queue import Queue
+
     client = connect(settings.redis_url, retries=2, timeout=3.0)
     try:
         client.ping()
+        Queue(client, "check").ensure_groups()  # what the worker does first: an ACL user may not
+    except redis.exceptions.NoPermissionError as exc:
+        raise CliError(f"Redis at {settings.redacted_url()} refuses this worker: {exc}; the farm's Redis user "
+                       "needs the stream, hash and scripting commands") from None
+    except redis.OutOfMemoryError:
+        pass  # a full Redis without the groups yet: the worker waits for room (worker/loop.py)
     except redis.AuthenticationError as exc:
         if urlsplit(settings.redis_url).password is not None:  # a wrong one: Redis's own words say so
             raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None

@@ -22,7 +22,7 @@ from service import keys
 from service.heap import release_free_memory
 from service.logging_setup import log_context
 from service.metrics import MeteredQueue
-from service.redis_conn import REDIS_DOWN
+from service.redis_conn import REDIS_DOWN, REDIS_REFUSES
 from service.scheduling import PlanRefused
 from worker import handlers
 from worker.handlers import Abandon, Context, HandBack, JobInfo, load_job
@@ -35,10 +35,12 @@ log = logging.getLogger("tolfarm.worker")
 # worker gives its free heap back to the OS (service.heap: an idle worker held 9 GB after a 4096^2 job)
 WHOLE_IMAGE_KINDS = (keys.KIND_SCHEDULE, keys.KIND_VERIFY)
 
-# Redis unreachable, or refusing writes because it reached maxmemory (noeviction): either way the
-# task in hand stays pending (it comes back after its lease; commits are idempotent), and the loop
-# backs off and tries again instead of failing the task or dying.
-REDIS_UNAVAILABLE = (*REDIS_DOWN, redis.OutOfMemoryError)
+# Redis unreachable, refusing writes because it reached maxmemory (noeviction), or refusing this
+# worker (REDIS_REFUSES: a password changed under it, an ACL user not allowed a command): either
+# way the task in hand stays pending (it comes back after its lease; commits are idempotent), and
+# the loop backs off and tries again instead of failing the task or dying (an ACL user without
+# EVALSHA killed the worker with a traceback, and a pool restarted its children into it for ever).
+REDIS_UNAVAILABLE = (*REDIS_DOWN, *REDIS_REFUSES, redis.OutOfMemoryError)
 
 # A worker's state while Redis cannot take its work: unreachable, or at its maxmemory (writes
 # refused; the heartbeat still gets through, queue.HEARTBEAT), told apart for the operator.
@@ -102,7 +104,7 @@ class Worker:
                     d = self.queue.take(self.block_ms, heartbeat=status)
                 except REDIS_UNAVAILABLE as exc:
                     self.state = _unavailable(exc)
-                    log.warning("redis unreachable or full (%s); retrying in %.2fs", exc, delay)
+                    log.warning("redis unreachable, full or refusing this worker (%s); retrying in %.2fs", exc, delay)
                     self.stop.wait(delay)
                     delay = min(delay * 2, keys.BACKOFF_CAP)
                     continue

@@ -127,6 +127,21 @@ def test_a_worker_without_the_password_its_redis_requires_is_told_to_put_it_in_t
         proc.wait(5)
 
 
+def test_a_worker_whose_redis_user_may_not_make_the_groups_is_told_at_start(redis_url, r, capsys):
+    """An ACL user allowed to read but not to write the queue's streams: one line and exit 2 at start,
+    as for a missing password (it served, then died of a NoPermissionError traceback)."""
+    r.execute_command("ACL", "SETUSER", "reader", "on", ">reader-pass-0123", "~*", "+@read", "+ping", "+hello")
+    url = redis_url.replace("redis://", "redis://reader:reader-pass-0123@")
+    try:
+        assert main(["worker", "--redis", url, "--concurrency", "1"]) == 2
+    finally:
+        r.execute_command("ACL", "DELUSER", "reader")
+    err = capsys.readouterr().err
+    assert err == (f"tolfarm worker: error: Redis at {redis_url.replace('redis://', 'redis://reader:***@')} refuses this "
+                   "worker: this user has no permissions to run the 'xgroup|create' command; the farm's Redis user "
+                   "needs the stream, hash and scripting commands\n"), err
+
+
 @pytest.mark.timeout(60)
 def test_serve_on_a_port_in_use_says_so_in_one_line(redis_url):
     with socket.socket() as taken:

@@ -207,6 +207,31 @@ def test_a_worker_at_a_full_redis_says_so_and_recovers(r, store, scene_doc):
         t.join(10)
 
 
+@pytest.mark.timeout(120)
+def test_a_worker_refused_a_command_by_redis_waits_for_it_and_recovers(r, redis_url, store, scene_doc):
+    """An ACL user not allowed a command the worker runs (here EVALSHA, every queue script): the
+    worker backs off and tries again, as through an outage, and takes the job once the user is
+    allowed. The NoPermissionError ended the process with a traceback (and a pool restarted its
+    children into it every 5 s)."""
+    from service.redis_conn import connect
+
+    r.execute_command("ACL", "SETUSER", "limited", "on", ">limited-pass-0123", "~*", "&*", "+@all", "-evalsha", "-eval")
+    job = submit(store, scene_doc, seed=5)
+    w = Worker(connect(redis_url.replace("redis://", "redis://limited:limited-pass-0123@")), block_ms=50)
+    t = threading.Thread(target=w.run)
+    try:
+        t.start()
+        wait_for(lambda: w.state == "redis-down", 10, 0.02, "the worker backing off")
+        time.sleep(0.5)
+        assert t.is_alive() and store.get(job).state == "queued"
+        r.execute_command("ACL", "SETUSER", "limited", "+evalsha", "+eval")
+        wait_for(lambda: store.get(job).state == "done", 60, 0.1, "the job done once the user may run scripts")
+    finally:
+        w.stop.set()
+        t.join(10)
+        r.execute_command("ACL", "DELUSER", "limited")
+
+
 @pytest.mark.timeout(60)
 def test_a_busy_worker_says_so_from_its_tasks_start(r, store, scene_doc, monkeypatch):
     """The heartbeat goes with the task's START: a worker reads "busy" with its job and task while
