@@ -105,9 +105,14 @@ def _check_redis_lets_in(settings) -> None:
 
     from service.redis_conn import REDIS_DOWN, connect
 
+    from worker.queue import Queue
+
     client = connect(settings.redis_url, retries=0, timeout=3.0)
     try:
         client.ping()
+        Queue(client, "api").ensure_groups()  # as the API's start does: an ACL user may not
+    except rx.OutOfMemoryError:
+        pass  # a full Redis without the groups yet: the API serves (507 to new jobs, service/app.py)
     # before REDIS_DOWN: redis-py's AuthenticationError and AuthorizationError are ConnectionErrors
     except (rx.AuthenticationError, rx.AuthorizationError, rx.ResponseError) as exc:
         raise CliError(f"Redis at {settings.redacted_url()} refused the API: {exc}") from None

@@ -11,6 +11,7 @@ import subprocess
 
 import httpx
 import pytest
+import redis
 from conftest import PYTHON, child_env, free_port, stop, wait_for
 
 from service.cli import main
@@ -103,6 +104,20 @@ def test_serve_refused_by_its_redis_says_so_in_one_line(redis_url, tmp_path, cap
             assert "wrong-password" not in err
     finally:
         stop(locked)
+    # an ACL user that may read but not make the queue's groups: it logged a NoPermissionError
+    # traceback and exited 3 (the API's start), as the database did
+    r = redis.Redis.from_url(redis_url)
+    r.execute_command("ACL", "SETUSER", "reader", "on", ">reader-pass-0123", "~*", "+@read", "+ping", "+hello")
+    proc = tolfarm("serve", "--redis", redis_url.replace("redis://", "redis://reader:reader-pass-0123@"),
+                   "--port", str(free_port()), stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=30)  # a serve that started, as this one did, does not return
+    finally:
+        stop(proc)
+        r.execute_command("ACL", "DELUSER", "reader")
+        r.close()
+    assert proc.returncode == 2 and err.count("\n") == 1, err
+    assert err.endswith("refused the API: this user has no permissions to run the 'xgroup|create' command\n"), err
 
 
 def test_a_worker_without_the_password_its_redis_requires_is_told_to_put_it_in_the_url(tmp_path, capsys):
