@@ -3,12 +3,15 @@
 - 4xx from validation name the field: {"detail": [{"loc": ["body", "spp"], "msg": ..., "type": ...}]}
 - `ApiError(status, message, **extra)` for the rest (404 unknown job, 409 wrong state with `state`)
 - Redis unreachable: 503 {"detail": "Redis is unreachable ...", "redis": <url without password>}
+- Redis refusing the API (password, ACL user): 503 {"detail": "Redis at ... refuses the API ...", "redis": ...}
 - Redis full (a write refused at maxmemory, or a new job over service/capacity.py's headroom): 507
 - anything unexpected: 500 {"detail": "internal error (<type>)"} and the traceback in the log only
 """
 from __future__ import annotations
 
+import json
 import logging
+from urllib.parse import urlsplit
 
 import redis
 from fastapi import FastAPI, Request
@@ -17,9 +20,22 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.redis_conn import REDIS_DOWN
+from service.redis_conn import REDIS_DOWN, REDIS_REFUSES
 
 log = logging.getLogger("tolfarm.api")
+
+
+class ErrorResponse(JSONResponse):
+    """An error's JSON, which may name what the client sent: a lone surrogate ("\\ud800", valid JSON,
+    no Unicode text) in a key it names cannot be UTF-8, and starlette's rendering of it raised a
+    UnicodeEncodeError, a 500 (a bad-input sweep, session 35); such a body is ASCII, the surrogate
+    written as the escape the client sent."""
+
+    def render(self, content) -> bytes:
+        try:
+            return super().render(content)
+        except UnicodeEncodeError:
+            return json.dumps(content, ensure_ascii=True, allow_nan=False, separators=(",", ":")).encode("ascii")
 
 
 class ApiError(Exception):
@@ -48,7 +64,7 @@ _MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), namin
             415: "the body was not sent as Content-Type: application/json",
             422: "invalid request, naming every field at fault",
             429: "too many unfinished jobs for this token",
-            503: "Redis is unreachable; try again later",
+            503: "Redis is unreachable (try again later) or refuses the API (its password or user)",
             507: "Redis is nearly full: new jobs are refused until there is room"}
 
 
@@ -111,18 +127,18 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_req: Request, exc: ApiError):
         if "errors" in exc.extra:
-            return JSONResponse({"detail": _capped(exc.extra["errors"])}, status_code=exc.status, headers=exc.headers)
-        return JSONResponse({"detail": exc.message, **exc.extra}, status_code=exc.status,
+            return ErrorResponse({"detail": _capped(exc.extra["errors"])}, status_code=exc.status, headers=exc.headers)
+        return ErrorResponse({"detail": exc.message, **exc.extra}, status_code=exc.status,
                             headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(req: Request, exc: RequestValidationError):
         wrong = _not_json(req, exc.errors())
         if wrong is not None:
-            return JSONResponse({"detail": [{"loc": ["header", "content-type"], "type": "content_type", "msg": (
+            return ErrorResponse({"detail": [{"loc": ["header", "content-type"], "type": "content_type", "msg": (
                 f"the body must be JSON sent as Content-Type: application/json, not {wrong}")}]},
                 status_code=415)
-        return JSONResponse({"detail": _jsonable_errors(exc.errors())}, status_code=422)
+        return ErrorResponse({"detail": _jsonable_errors(exc.errors())}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_req: Request, exc: StarletteHTTPException):
@@ -130,29 +146,51 @@ def install(app: FastAPI) -> None:
             cause = exc.__cause__
             why = ("nested too deeply" if isinstance(cause, RecursionError)
                    else f"{type(cause).__name__}: {str(cause)[:200]}")
-            return JSONResponse({"detail": [{"loc": ["body"], "msg": f"the body is not parseable JSON "
+            return ErrorResponse({"detail": [{"loc": ["body"], "msg": f"the body is not parseable JSON "
                                              f"({why})", "type": "json_invalid"}]}, status_code=400)
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
+        return ErrorResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
 
     for cls in REDIS_DOWN:
         app.add_exception_handler(cls, _redis_down)
+    for cls in REDIS_REFUSES:  # more specific than REDIS_DOWN's ConnectionError: these handlers win
+        app.add_exception_handler(cls, _redis_refuses)
     app.add_exception_handler(redis.OutOfMemoryError, _redis_full)
 
     @app.exception_handler(Exception)
     async def unexpected(_req: Request, exc: Exception):
         log.exception("unexpected error")
-        return JSONResponse({"detail": f"internal error ({type(exc).__name__})"}, status_code=500)
+        return ErrorResponse({"detail": f"internal error ({type(exc).__name__})"}, status_code=500)
 
 
 async def _redis_full(_request: Request, exc: Exception):
-    return JSONResponse({"detail": f"Redis is full (maxmemory reached, it refuses writes): {exc}; try "
+    return ErrorResponse({"detail": f"Redis is full (maxmemory reached, it refuses writes): {exc}; try "
                                    "again once finished jobs have expired or were cancelled"},
                         status_code=507, headers={"Retry-After": "30"})
 
 
+async def _redis_refuses(request: Request, exc: Exception):
+    """503, as for an outage (the farm cannot serve), in words that say what to fix: a password
+    Redis refused was "Redis is unreachable, try again shortly (AuthenticationError: HELLO must be
+    called with the client already authenticated, ...)", and an ACL user without a command the API
+    runs (NoPermissionError) a 500."""
+    return ErrorResponse({"detail": refusal(request.app.state.settings, exc),
+                         "redis": request.app.state.settings.redacted_url()}, status_code=503)
+
+
+def refusal(settings, exc: Exception) -> str:
+    """What Redis refused the API (one of REDIS_REFUSES) and who mends it; redis-py's words for a
+    URL without the password name its protocol (HELLO), not what is missing."""
+    if isinstance(exc, redis.AuthenticationError) and urlsplit(settings.redis_url).password is None:
+        why = "it requires a password and the API's Redis URL gives none"
+    else:
+        why = str(exc)
+    return (f"Redis at {settings.redacted_url()} refuses the API: {why}; the farm's operator must correct "
+            "the password or user in its Redis URL (TOLFARM_REDIS_URL) or in Redis")
+
+
 async def _redis_down(request: Request, exc: Exception):
     settings = request.app.state.settings
-    return JSONResponse(
+    return ErrorResponse(
         {"detail": f"Redis is unreachable, try again shortly ({type(exc).__name__}: {exc})",
          "redis": settings.redacted_url()},
         status_code=503, headers={"Retry-After": "2"})

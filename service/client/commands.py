@@ -28,6 +28,7 @@ from service.client.scene_files import add_scene_arguments, read_scene_file
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
 FINISHED = ("done", "failed", "cancelled")
 MAX_RATE_MAPS = 16  # the API's pilot rates hold at most 16 levels
+MAX_INTERVAL_S = 3600  # submit --wait's seconds between polls
 # what the commands read of the API's answers (service.routers.jobs' JobStatus, JobCreated, JobPage)
 STATUS = ("id", "state", "stage", "progress", "spec", "width", "height", "elapsed")
 
@@ -125,8 +126,10 @@ def cmd_submit(args) -> int:
     if args.priority is not None and not keys.PRIORITY_MIN <= args.priority <= keys.PRIORITY_MAX:
         # before the scene is read and uploaded: the API's 422 named its field, 'body.priority'
         raise CliError(f"--priority must be in [{keys.PRIORITY_MIN}, {keys.PRIORITY_MAX}], got {args.priority}")
-    if not (math.isfinite(args.interval) and args.interval > 0):
-        raise CliError(f"--interval must be a number of seconds > 0, got {args.interval}")
+    # at most MAX_INTERVAL_S: 1e308 passed, the job was submitted, and the first sleep between polls
+    # was an OverflowError traceback (a bad-input sweep, session 35)
+    if not (math.isfinite(args.interval) and 0 < args.interval <= MAX_INTERVAL_S):
+        raise CliError(f"--interval must be a number of seconds > 0 and at most {MAX_INTERVAL_S}, got {args.interval:g}")
     if args.out is not None and not args.wait:
         raise CliError("-o is for --wait (or use tolfarm fetch ID -o DIR later)")
     if args.wait:
@@ -166,7 +169,7 @@ def follow(c, job_id: str, interval: float, show: bool) -> dict:
             st = c.poll(job_path(job_id), fields=STATUS)  # an API or Redis restart is waited out, not fatal
             state = st["state"]
             now = "pilot" if state in ("queued", "pilot") else "final" if state in ("final", "done") else state
-            prog = st["progress"].get(now) if now in ("pilot", "final") else None
+            prog = st["progress"].get(now if now in ("pilot", "final") else last_stage(st))
             if now != stage:
                 stage = now
                 bar.reset()
@@ -183,6 +186,13 @@ def follow(c, job_id: str, interval: float, show: bool) -> dict:
             time.sleep(interval)
     finally:
         bar.close()
+
+
+def last_stage(st: dict) -> str:
+    """The stage whose progress the bar shows for a job scheduling, failed or cancelled: the one it
+    is (or ended) in, or its pilot in the scheduling step. Such a bar had kept the poll before,
+    stale ('failed: 0task, queued, 0.00 Mrays' for a job whose pilot had done 18k rays)."""
+    return "final" if st["stage"] == "final" else "pilot"
 
 
 def postfix(st: dict, prog: dict) -> str:

@@ -240,6 +240,12 @@ CASES = [
      ["body", "scene", "sensor", "focal_length"]),  # float() raised ValueError
     ("mitsuba-bsdf-ref-cycle", S, mi(white={"type": "twosided", "bsdf": {"type": "ref", "id": "white"}}), 422,
      ["body", "scene", "white"]),  # a RecursionError
+    # --- a lone surrogate ("\ud800": valid JSON, no Unicode text), 500s until session 35: expat could not
+    # read it, and an error naming a key holding one could not be written out as UTF-8
+    ("xml-lone-surrogate", J, lambda s: {"scene": "<scene version='3.0.0'>\n\ud800</scene>", "format": "mitsuba_xml",
+                                         "spp": 4}, 422, ["body", "scene", "line 2"]),
+    ("mitsuba-key-lone-surrogate", S, mi(**{"\ud800": 1}), 422, ["body", "scene", "\ud800"]),
+    ("mesh-name-lone-surrogate", J, job(meshes={"\ud800": "AAAA"}), 422, ["body", "meshes", "\ud800"]),
     # --- scenes a worker could not render: refused here, not dead-lettered by every worker ---
     ("all-degenerate-scene", S, scene(shapes=[FLAT]), 422, ["body", "shapes"]),
     ("all-degenerate-job", J, job(scene__shapes=[FLAT]), 422, ["body", "scene", "shapes"]),
@@ -378,13 +384,18 @@ def test_a_job_without_results_answers_409_with_its_state(c, scene_doc):
         assert resp.status_code == status, (tail, resp.text)
         if status == 409:
             assert resp.json()["state"] == "queued" and "queued" in resp.json()["detail"], resp.text
-    # a tolerance job's come with its plan: 409 until then; 404 once it has ended without one
+    # a tolerance job's rate and error maps come with its plan: 409 until then; 404 once it has ended
+    # without one (the error map's said 409 'no predicted error map yet (state cancelled)')
     tid = c.post(J, json=tol()(scene_doc)).json()["id"]
     resp = c.get(f"{J}/{tid}/maps/r1.png")
     assert resp.status_code == 409 and resp.json()["state"] == "queued" and "no rate maps yet" in resp.text, resp.text
+    resp = c.get(f"{J}/{tid}/error.exr")
+    assert resp.status_code == 409 and resp.json()["state"] == "queued" and "no predicted error map yet" in resp.text
     assert c.delete(f"{J}/{tid}").status_code == 200
-    resp = c.get(f"{J}/{tid}/maps/r1.png")
-    assert resp.status_code == 404 and "it ended (cancelled) before its plan was made" in resp.text, resp.text
+    for tail, what in (("maps/r1.png", "rate maps"), ("error.exr", "predicted error map")):
+        resp = c.get(f"{J}/{tid}/{tail}")
+        assert resp.status_code == 404, resp.text
+        assert resp.json()["detail"] == f"job {tid} has no {what}: it ended (cancelled) before its plan was made"
 
 
 @pytest.mark.timeout(240)

@@ -6,13 +6,15 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
-from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, reference_image, stop
+from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, reference_image, small_scene, stop
 
 from renderer.meshes import inline_mesh_files
 from service import images
@@ -112,6 +114,35 @@ def test_submit_wait_follows_the_stages_and_downloads_every_output(farm_api, wor
     assert code == 0 and w["pid"] == worker.pid and w["tiles_done"] > 0
 
 
+@pytest.mark.timeout(300)
+def test_submit_wait_of_a_job_that_fails_ends_on_its_own_figures(redis_url, r, tmp_path, capsys):
+    """A job that fails (here at scheduling: the plan is over the farm's ray cap) ends the bar on
+    its last status's figures: the bar had kept the poll before, 'failed: 0task [..., queued,
+    0.00 Mrays]', for a job whose pilot had done all its tasks and 18k rays."""
+    from service.app import create_app
+
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(small_scene(16, 16)))
+    with ThreadServer(create_app(api_settings(redis_url, max_rays=30000))) as srv:
+        proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "1"],
+                                env=child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        try:
+            code, stdout, stderr = tolfarm(capsys, "submit", scene, "--tolerance", "0.001", "--mode", "image_relmse",
+                                           "--wait", "-o", tmp_path / "out", "--server", srv.url, "--interval", "0.1")
+        finally:
+            stop(proc)
+        job_id = stdout.split("job ", 1)[1].split()[0]
+        st = httpx.get(f"{srv.url}/v1/jobs/{job_id}").json()
+    assert code == 2 and st["state"] == "failed" and st["stage"] == "scheduling", stderr
+    assert stderr.rstrip().endswith(f"job {job_id} failed in stage scheduling: {st['error']}")
+    pilot = st["progress"]["pilot"]
+    assert pilot["rays_done"] > 0
+    last_bar = [line for line in re.split(r"[\r\n]", stderr) if line.startswith("failed")][-1]
+    assert f"{pilot['tasks_done']}/{pilot['tasks_total']}" in last_bar, last_bar
+    assert f"{pilot['rays_done'] / 1e6:.2f}/{pilot['rays_predicted'] / 1e6:.2f} Mrays" in last_bar, last_bar
+    assert "queued" not in last_bar
+
+
 def test_cancel_and_fetch_of_an_unfinished_job(farm_api, tmp_path, capsys, r):
     """No worker: the job stays queued, so fetch refuses, and cancel ends it."""
     code, stdout, stderr = tolfarm(capsys, "submit", ROOT / "examples" / "cornell.json", "--spp", "64",
@@ -175,6 +206,8 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
          "tolfarm submit: error: --priority must be in [0, 9], got 10"),
         (["submit", scene, "--spp", "4", "--wait", "--interval", "-1", "--server", farm_api, "--token", TOKEN],
          "--interval must be a number of seconds > 0"),
+        (["submit", scene, "--spp", "4", "--wait", "--interval", "1e308", "--server", farm_api, "--token", TOKEN],
+         "--interval must be a number of seconds > 0 and at most 3600, got 1e+308"),  # a traceback, its job made
         (["submit", scene, "--spp", "4", "--wait", "-o", a_file / "sub", "--server", farm_api, "--token", TOKEN],
          f"cannot create folder {a_file}"),
         (["up", "--workers", "0"], "--workers must be at least 1"),
@@ -235,6 +268,28 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
                        ("/v1/jobs", {"scene": d, "format": "mitsuba_xml", "spp": 4})):
         resp = http.post(path, json=body)
         assert resp.status_code == 422 and "only mitsuba_xml is text" in resp.text, resp.text
+
+
+def test_a_mesh_file_no_shape_uses_is_refused_naming_it(http, scene_doc):
+    """An uploaded mesh that no shape of the scene uses is a 422 at meshes.<name>, as a Mitsuba
+    parameter the scene does not declare is: it was accepted without a word (the scene rendered
+    without it, e.g. a shape's file renamed on one side only, or the shape left out). The CLI
+    sends only the files its scene names, so it cannot send one."""
+    quad = base64.b64encode(QUAD_OBJ).decode()
+    native = {**scene_doc, "shapes": [*scene_doc["shapes"], {"type": "mesh_file", "file": "quad.obj", "material": "red"}]}
+    xml = (DATA / "mitsuba_cornell.xml").read_text().replace(
+        "</scene>", '<shape type="obj"><string name="filename" value="q.obj"/></shape></scene>')
+    cases = [("/v1/jobs", {"scene": scene_doc, "meshes": {"bunny.ply": quad}, "spp": 4}, "bunny.ply", "none"),
+             ("/v1/jobs", {"scene": native, "meshes": {"quad.obj": quad, "Quad.obj": quad}, "spp": 4}, "Quad.obj",
+              "'quad.obj'"),
+             ("/v1/scenes", {"format": "mitsuba_xml", "scene": xml, "meshes": {"q.obj": quad, "ü.obj": quad}}, "ü.obj",
+              "'q.obj'")]
+    for path, body, name, uses in cases:
+        resp = http.post(path, json=body)
+        assert resp.status_code == 422, resp.text
+        assert resp.json()["detail"] == [{"loc": ["body", "meshes", name], "type": "unused_mesh", "msg": (
+            f"no shape of the scene uses mesh file {name!r} (the files it uses: {uses})")}]
+    assert http.post("/v1/jobs", json={"scene": native, "meshes": {"quad.obj": quad}, "spp": 4}).status_code == 201
 
 
 def test_waiting_rides_out_an_api_outage_and_a_503_then_gives_up_in_bounded_time(capsys):
