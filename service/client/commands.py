@@ -250,8 +250,10 @@ def cmd_fetch(args) -> int:
         if st["state"] != "done":
             if st["state"] in FINISHED:
                 return finish(c, st, args.out)
-            raise CliError(f"job {args.id} is still {st['state']}: nothing final to fetch yet "
-                           f"(tolfarm submit --wait follows a job; tolfarm status {args.id})")
+            # the state of a job being rendered is its stage's name ('is still final' read as nonsense)
+            doing = "queued" if st["state"] == "queued" else f"rendering (stage: {st['stage']})"
+            raise CliError(f"job {args.id} is still {doing}; try again when it is done "
+                           f"(tolfarm status {args.id} shows its progress, tolfarm submit --wait follows a job)")
         return finish(c, st, args.out)
 
 

@@ -159,6 +159,25 @@ def test_cancel_and_fetch_of_an_unfinished_job(farm_api, tmp_path, capsys, r):
     assert code == 2 and f"job {job_id} cancelled" in stderr
 
 
+def test_fetch_of_a_job_being_rendered_names_its_stage(farm_api, capsys, r):
+    """A job past its pilot: fetch said 'job ... is still final', the state read as a stage. The
+    job is left where a scheduling commit leaves it (worker/lua.py: state and stage 'final'),
+    without a worker, so it stays there while fetch asks."""
+    from service import keys
+
+    code, stdout, stderr = tolfarm(capsys, "submit", ROOT / "examples" / "cornell.json", "--spp", "4",
+                                   "--server", farm_api, "--token", TOKEN)
+    assert code == 0, stderr
+    job_id = stdout.split("job ", 1)[1].split()[0]
+    r.hset(keys.job(job_id), mapping={"state": keys.FINAL, "stage": keys.FINAL})
+    code, stdout, stderr = tolfarm(capsys, "fetch", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 2 and stdout == "" and stderr.strip() == (
+        f"tolfarm fetch: error: job {job_id} is still rendering (stage: final); try again when it is done "
+        f"(tolfarm status {job_id} shows its progress, tolfarm submit --wait follows a job)")
+    code, stdout, _ = tolfarm(capsys, "status", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 0 and stdout.startswith(f"job {job_id}: final (final 0/")  # the same names
+
+
 def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r):
     scene = ROOT / "examples" / "cornell.json"
     cases = [
