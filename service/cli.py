@@ -28,6 +28,16 @@ def pydantic_message(error: dict) -> str:
     return error["msg"].removeprefix("Value error, ")
 
 
+def duration(seconds: float) -> str:
+    """A duration for a person to read, to about two significant digits: a job or a render stage
+    shorter than 0.05 s read '0.0 s' at one decimal ('done in 0.0 s'), so below a second it is
+    in milliseconds ('38 ms', '4.2 ms', '0.31 ms')."""
+    if seconds >= 0.9995:
+        return f"{seconds:.1f} s"
+    ms = seconds * 1e3
+    return f"{ms:.{0 if ms >= 9.95 else 1 if ms >= 0.995 else 2}f} ms"
+
+
 def warn(text: str) -> None:
     """A warning about the user's input, on stderr with the other messages: on stdout it went
     down a pipe meant for the command's result, and a reader gone (`| head -0`) stopped the

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from renderer.budget import BudgetSettings
 from renderer.pilot_rounds import MAX_PILOT_SPP
 from renderer.scene import MAX_DEPTH
-from service.cli import CliError, clear_rate_maps, make_folder, path_argument, pydantic_message, warn
+from service.cli import CliError, clear_rate_maps, duration, make_folder, path_argument, pydantic_message, warn
 from service.client.scene_files import add_scene_arguments, read_scene_file, scene_error
 
 # --max-rays' default: ~1e5 s at the ~10 M rays/s of this machine's 2 cores (the farm's own cap,
@@ -188,7 +188,7 @@ def _load_kernels(say: bool) -> None:
               end=" ", file=sys.stderr, flush=True)
     seconds = warm_up()["seconds"]
     if say:
-        print(f"{seconds:.1f} s", file=sys.stderr, flush=True)
+        print(duration(seconds), file=sys.stderr, flush=True)
 
 
 def _job_settings(args):
@@ -260,7 +260,7 @@ def _uniform(args, compiled, trace) -> int:
     img = sums.image().reshape(H, W, 3)
     _written(args.out, lambda: (write_exr if suffix == ".exr" else write_png)(args.out, img))
     dt = time.perf_counter() - t0
-    print(f"{args.out}: {W}x{H}, {args.spp} spp, {sums.rays.sum() / dt / 1e6:.2f} Mrays/s, {dt:.2f} s")
+    print(f"{args.out}: {W}x{H}, {args.spp} spp, {sums.rays.sum() / dt / 1e6:.2f} Mrays/s, {duration(dt)}")
     return 0
 
 
@@ -296,17 +296,17 @@ def _tolerance(args, compiled, trace, job) -> int:
     v, t = s["verify"], s["times_s"]
     two = v["first_round_camera_samples"] < s["final_predicted"]["camera_samples"]  # renderer.reallocate
     if two:
-        tail = (f" (first round, {v['first_round_camera_samples']} samples) + second round {t['verify']:.2f} s "
+        tail = (f" (first round, {v['first_round_camera_samples']} samples) + second round {duration(t['verify'])} "
                 f"({v['extra_camera_samples']} samples where the first round measured them needed)")
     elif v["extra_camera_samples"]:
-        tail = (f" + top-up {t['verify']:.2f} s (measured error {v['factor']:.2f}x the target, "
+        tail = (f" + top-up {duration(t['verify'])} (measured error {v['factor']:.2f}x the target, "
                 f"{v['extra_camera_samples']} samples added)")
     else:
         tail = ""
     print(f"{out}: predicted {args.mode} {s['tolerance']['predicted_error']:.4g}, "
           f"{s['final']['camera_samples'] / (W * H):.1f} camera samples per pixel, "
-          f"pilot {t['pilot']:.2f} s + scheduling {t['scheduling']:.2f} s + final {t['final']:.2f} s" + tail
-          + f"; {t['total']:.2f} s in all")
+          f"pilot {duration(t['pilot'])} + scheduling {duration(t['scheduling'])} + final {duration(t['final'])}" + tail
+          + f"; {duration(t['total'])} in all")
     return 0
 
 

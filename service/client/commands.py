@@ -22,7 +22,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from service import keys
-from service.cli import CliError, clear_rate_maps, make_folder, path_argument, pydantic_message, warn
+from service.cli import CliError, clear_rate_maps, duration, make_folder, path_argument, pydantic_message, warn
 from service.client.scene_files import add_scene_arguments, read_scene_file
 
 MODES = ("pixel_absolute", "pixel_relative", "image_relmse")
@@ -212,7 +212,7 @@ def finish(c, st: dict, out: Path | None) -> int:
                        + (f": {st['error']}" if st.get("error") else ""))
     out = out or Path(st["id"])
     written = download(c, st, out)
-    print(f"job {st['id']} done in {st['elapsed']:.1f} s: {len(written)} files in {out}")
+    print(f"job {st['id']} done in {duration(st['elapsed'])}: {len(written)} files in {out}")
     return 0
 
 
@@ -279,7 +279,7 @@ def cmd_jobs(args) -> int:
     for st in page["jobs"]:
         err = st.get("predicted_error")
         rows.append((st["id"], st["state"], progress_text(st), f"{err:.3g}" if err is not None else "-",
-                     f"{st['elapsed']:.1f} s"))
+                     duration(st['elapsed'])))
     print_table(rows)
     print(f"{len(page['jobs'])} of {page['total']} jobs")
     return 0
@@ -326,7 +326,7 @@ def cmd_status(args) -> int:
         print(f"  predicted error: {st['predicted_error']:.4g}")
     if st.get("eta") is not None:
         print(f"  ETA: {st['eta']:.0f} s")
-    print(f"  elapsed: {st['elapsed']:.1f} s")
+    print(f"  elapsed: {duration(st['elapsed'])}")
     if st.get("error"):
         print(f"  error: {st['error']}")
     return 0

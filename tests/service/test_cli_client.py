@@ -18,7 +18,7 @@ from conftest import PYTHON, ThreadServer, api_settings, child_env, free_port, r
 
 from renderer.meshes import inline_mesh_files
 from service import images
-from service.cli import CliError, main
+from service.cli import CliError, duration, main
 
 DATA = Path(__file__).parents[1] / "data"
 ROOT = Path(__file__).parents[2]
@@ -74,6 +74,8 @@ def test_submit_wait_follows_the_stages_and_downloads_every_output(farm_api, wor
     assert "submitted" in stdout and "done in" in stdout and "rfilter 'gaussian'" in stderr  # a warning: stderr
     assert "pilot" in stderr and "final" in stderr  # the bar followed both stages
     job_id = stdout.split("job ", 1)[1].split()[0]
+    elapsed = httpx.get(f"{farm_api}/v1/jobs/{job_id}", headers={"Authorization": f"Bearer {TOKEN}"}).json()["elapsed"]
+    assert f"job {job_id} done in {duration(elapsed)}: " in stdout
     for name in ("image.exr", "image.png", "summary.json", "error.exr", "maps/samples.png", "maps/rays.png",
                  "maps/r1.png"):
         assert (out / name).stat().st_size > 0, name
@@ -157,6 +159,28 @@ def test_cancel_and_fetch_of_an_unfinished_job(farm_api, tmp_path, capsys, r):
     assert code == 2 and "HTTP 409" in stderr and "cancelled" in stderr
     code, _, stderr = tolfarm(capsys, "fetch", job_id, "--server", farm_api, "--token", TOKEN)
     assert code == 2 and f"job {job_id} cancelled" in stderr
+
+
+def test_short_durations_are_not_rounded_to_zero(farm_api, capsys, r):
+    """A job of 12 ms read 'ELAPSED 0.0 s' in tolfarm jobs (and 'done in 0.0 s' at the end of
+    submit --wait): one decimal of a second hid anything under 0.05 s. The cancelled job's
+    'finished' (the field worker/lua.py sets) is put 12.3 ms after its 'created'."""
+    from service import keys
+
+    code, stdout, stderr = tolfarm(capsys, "submit", ROOT / "examples" / "cornell.json", "--spp", "4",
+                                   "--server", farm_api, "--token", TOKEN)
+    assert code == 0, stderr
+    job_id = stdout.split("job ", 1)[1].split()[0]
+    assert tolfarm(capsys, "cancel", job_id, "--server", farm_api, "--token", TOKEN)[0] == 0
+    created = float(r.hget(keys.job(job_id), "created"))
+    r.hset(keys.job(job_id), "finished", repr(created + 0.0123))
+    code, stdout, _ = tolfarm(capsys, "jobs", "--server", farm_api, "--token", TOKEN)
+    (row,) = [line for line in stdout.splitlines() if line.startswith(job_id)]
+    assert code == 0 and row.split()[1] == "cancelled" and row.endswith("  12 ms"), row
+    code, stdout, _ = tolfarm(capsys, "status", job_id, "--server", farm_api, "--token", TOKEN)
+    assert code == 0 and "  elapsed: 12 ms\n" in stdout
+    assert [duration(s) for s in (0.0, 0.00031, 0.0042, 0.0099, 0.38, 0.9996, 1.25, 75.0)] == [
+        "0.00 ms", "0.31 ms", "4.2 ms", "9.9 ms", "380 ms", "1.0 s", "1.2 s", "75.0 s"]
 
 
 def test_fetch_of_a_job_being_rendered_names_its_stage(farm_api, capsys, r):

@@ -6,7 +6,7 @@ import json
 import pytest
 from conftest import example_doc
 
-from service.cli import main
+from service.cli import duration, main
 
 
 def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_round(tmp_path, capsys):
@@ -35,7 +35,9 @@ def test_render_to_a_tolerance_writes_every_output_and_reports_the_verification_
     assert "second round" in printed and f"{v['extra_camera_samples']} samples where" in printed
     assert summary["pilot"]["rounds"] == 1
     t = summary["times_s"]
-    assert f"scheduling {t['scheduling']:.2f} s" in printed and f"{t['total']:.2f} s in all" in printed
+    # in ms below a second: '0.00 s' at two decimals for a scheduling stage of 3 ms
+    assert f"scheduling {duration(t['scheduling'])} +" in printed and f"; {duration(t['total'])} in all" in printed
+    assert " 0.00 s" not in printed
 
 
 def test_render_says_it_loads_the_kernels_before_its_progress_bar(tmp_path, capsys):
@@ -224,7 +226,7 @@ def test_ctrl_c_stops_a_render_at_once_with_one_line_and_exit_130(tmp_path, mode
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         said = b""
-        while not said.rstrip().endswith(b" s"):  # "loading the renderer's kernels ... 0.5 s"
+        while not said.endswith(b"\n"):  # "loading the renderer's kernels ... 480 ms"
             said += proc.stderr.read(1) or pytest.fail(f"render ended before its kernels loaded: {said!r}")
         time.sleep(1.5)  # into the rendering (the pilot of the tolerance job ends after ~1 s)
         proc.send_signal(signal.SIGINT)
