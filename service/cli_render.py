@@ -296,8 +296,10 @@ def _tolerance(args, compiled, trace, job) -> int:
     v, t = s["verify"], s["times_s"]
     two = v["first_round_camera_samples"] < s["final_predicted"]["camera_samples"]  # renderer.reallocate
     if two:
+        added = (f"{v['extra_camera_samples']} samples where the first round measured them needed"
+                 if v["extra_camera_samples"] else "no samples added: the first round met the target")
         tail = (f" (first round, {v['first_round_camera_samples']} samples) + second round {duration(t['verify'])} "
-                f"({v['extra_camera_samples']} samples where the first round measured them needed)")
+                f"({added})")
     elif v["extra_camera_samples"]:
         tail = (f" + top-up {duration(t['verify'])} (measured error {v['factor']:.2f}x the target, "
                 f"{v['extra_camera_samples']} samples added)")

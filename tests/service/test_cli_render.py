@@ -296,3 +296,19 @@ def test_an_empty_path_is_refused_as_one(argv, said, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main([str(scene) if a == "SCENE" else a for a in argv])
     assert info.value.code == 2 and capsys.readouterr().err.splitlines()[-1] == said
+
+
+def test_a_second_round_that_adds_nothing_says_so(tmp_path, capsys):
+    """A pixel_absolute job in two rounds whose first round measured the target met: the closing
+    line said '(0 samples where the first round measured them needed)'."""
+    scene = tmp_path / "box.json"
+    scene.write_text(json.dumps(example_doc("cornell", 32)))
+    out = tmp_path / "out"
+    code = main(["render", str(scene), "--tolerance", "0.1", "--mode", "pixel_absolute", "-o", str(out),
+                 "--no-progress"])
+    printed = capsys.readouterr().out
+    v = json.loads((out / "summary.json").read_text())["verify"]
+    assert code == 0 and v["extra_camera_samples"] == 0 and v["factor"] < 1, v
+    assert (f"(first round, {v['first_round_camera_samples']} samples) + second round " in printed
+            and " (no samples added: the first round met the target); " in printed), printed
+    assert "0 samples where" not in printed
