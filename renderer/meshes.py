@@ -50,6 +50,31 @@ def _check_obj_indices(data: bytes, filename: str) -> None:
                             "(OBJ indices start at 1)")
 
 
+def _obj_face_problem(data: bytes, filename: str) -> str | None:
+    """The first face of an OBJ file that refers to a vertex the file does not have, said as its
+    author reads it, or None: trimesh's own words were 'index 8 is out of bounds for axis 0 with
+    size 3'. Looked for only once trimesh has failed, so a good file pays nothing for it. Counted
+    over the whole file, as trimesh resolves indices (a face before its vertices is read)."""
+    lines = data.decode("latin-1").splitlines()
+    n = sum(1 for line in lines if line.split()[:1] == ["v"])
+    has = "no vertices" if n == 0 else "1 vertex" if n == 1 else f"{n} vertices"
+    face = 0
+    for number, line in enumerate(lines, start=1):
+        parts = line.split()
+        if parts[:1] != ["f"]:
+            continue
+        face += 1
+        for p in parts[1:]:
+            try:
+                i = int(p.split("/")[0])
+            except ValueError:
+                continue  # not an index: trimesh's message stands
+            if not -n <= i <= n:
+                return (f"mesh file {filename!r}: face {face} (line {number}) refers to vertex {i}, "
+                        f"but the file has {has}")
+    return None
+
+
 def parse_mesh(data: bytes, filename: str, max_triangles: int) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) float64 vertices and (F, 3) int64 faces of an OBJ or PLY file's bytes, winding kept
     (no vertex merging, no reordering). MeshError if unreadable, empty, non-finite or too large."""
@@ -69,7 +94,8 @@ def parse_mesh_normals(data: bytes, filename: str,
     try:
         scene = trimesh.load_scene(io.BytesIO(data), file_type=kind, process=False)
     except Exception as exc:  # trimesh raises many types for malformed files; all mean "unreadable"
-        raise MeshError(f"mesh file {filename!r}: not a readable {kind.upper()} file ({exc})") from None
+        problem = _obj_face_problem(data, filename) if kind == "obj" else None
+        raise MeshError(problem or f"mesh file {filename!r}: not a readable {kind.upper()} file ({exc})") from None
     # the triangle meshes in the order Scene.to_mesh (trimesh.load(force="mesh")) concatenates them;
     # to_mesh itself copies and transforms each part (an OBJ's or PLY's parts sit at the identity),
     # which drops the normals read from the file

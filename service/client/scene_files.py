@@ -55,14 +55,24 @@ def add_scene_arguments(p) -> None:
 
 
 class FilesNextTo(Mapping):
-    """Mesh bytes by the file name the scene uses, read relative to the scene's folder when asked."""
+    """Mesh bytes by the file name the scene uses, read relative to the scene's folder when asked.
+
+    A file that is there but cannot be read (a directory, too large, not readable) is in the
+    mapping, and reading it raises the renderer's MeshError: the importer then names the shape
+    that uses it, as for a file it cannot parse ('mesh file x is a directory, not a file' alone
+    left the user to find which of the scene's shapes it was)."""
 
     def __init__(self, folder: Path):
         self.folder, self.read, self.missing = folder, {}, []
 
     def __getitem__(self, name: str) -> bytes:
+        from renderer.meshes import MeshError
+
         if name not in self.read:
-            data = read_local_file(self.folder / name, "mesh file")
+            try:
+                data = read_local_file(self.folder / name, "mesh file")
+            except CliError as exc:
+                raise MeshError(str(exc)) from None
             if data is None:
                 self.missing.append(str(self.folder / name))
                 raise KeyError(name)
@@ -70,11 +80,15 @@ class FilesNextTo(Mapping):
         return self.read[name]
 
     def __contains__(self, name) -> bool:
+        from renderer.meshes import MeshError
+
         try:
             self[name]
             return True
         except KeyError:
             return False
+        except MeshError:
+            return True  # there, but unusable: reading it says why
 
     def __iter__(self):
         return iter(self.read)

@@ -373,6 +373,27 @@ def test_an_obj_face_with_index_0_is_refused_naming_the_line():
         parse_mesh(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0/1 1 2\n", "t.obj", 10)
 
 
+def test_an_obj_face_past_the_last_vertex_is_refused_naming_the_face():
+    """trimesh's own words were passed on: 'not a readable OBJ file (index 8 is out of bounds for
+    axis 0 with size 3)'. Counted over the whole file, as trimesh reads it; polygons and negative
+    indices (from the end) alike."""
+    from renderer.meshes import MeshError, parse_mesh
+
+    three = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+    cases = [
+        (three + b"f 1 2 3\nf 1 2 9\n", "face 2 (line 5) refers to vertex 9, but the file has 3 vertices"),
+        (three + b"f 1 2 3\nf -4 -2 -1\n", "face 2 (line 5) refers to vertex -4, but the file has 3 vertices"),
+        (three + b"v 1 1 0\nf 1 2 4 3\nf 1/1 2/1 3/1 5/1\n", "face 2 (line 6) refers to vertex 5, but the file has 4 vertices"),
+        (b"v 0 0 0\nf 1 2 3\n", "face 1 (line 2) refers to vertex 2, but the file has 1 vertex"),
+    ]
+    for data, said in cases:
+        with pytest.raises(MeshError) as info:
+            parse_mesh(data, "t.obj", 10)
+        assert str(info.value) == f"mesh file 't.obj': {said}"
+    # faces before their vertices are as trimesh reads them: not an error
+    assert parse_mesh(b"f 1 2 3\n" + three, "t.obj", 10)[1].tolist() == [[0, 1, 2]]
+
+
 def test_a_transform_of_scale_1e300_is_too_large_not_singular_and_warns_nothing():
     """A <scale value="1e300"/> overflowed det() and scale ** 3: two numpy warnings, then the shape
     was called singular; it is a shape beyond the scene's size limit (a numerics sweep)."""

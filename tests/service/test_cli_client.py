@@ -263,6 +263,28 @@ def test_errors_are_one_line_with_a_non_zero_exit(farm_api, tmp_path, capsys, r)
          "error: --token: a token is printable ASCII without spaces"),
         (["jobs", "--server", farm_api, "--token", "a\nb"], "error: --token: a token is printable ASCII without spaces"),
     ]
+    # a face past the last vertex said trimesh's 'index 8 is out of bounds for axis 0 with size 3',
+    # and a mesh path that is a folder did not say which shape named it (session 35)
+    (tmp_path / "bad.obj").write_bytes(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n")
+    (tmp_path / "folder.obj").mkdir()
+    n = len(flat["shapes"])
+    for name in ("bad", "folder"):
+        doc = json.loads(scene.read_text())
+        doc["shapes"].append({"type": "mesh_file", "file": f"{name}.obj", "material": "white"})
+        (tmp_path / f"{name}.json").write_text(json.dumps(doc))
+        (tmp_path / f"{name}.xml").write_text((DATA / "mitsuba_cornell.xml").read_text().replace(
+            "</scene>", f'<shape type="obj"><string name="filename" value="{name}.obj"/></shape></scene>'))
+    face = "mesh file 'bad.obj': face 2 (line 5) refers to vertex 9, but the file has 3 vertices"
+    folder = f"mesh file {tmp_path / 'folder.obj'} is a directory, not a file"
+    for verb in (["render"], ["submit", "--server", farm_api]):
+        extra = ["-o", tmp_path / "x.png"] if verb == ["render"] else []
+        cases += [
+            ([verb[0], tmp_path / "bad.json", "--spp", "1", *verb[1:], *extra], f"{tmp_path / 'bad.json'}: shapes.{n}: {face}"),
+            ([verb[0], tmp_path / "bad.xml", "--spp", "1", *verb[1:], *extra], f"{tmp_path / 'bad.xml'}: line 108: {face}"),
+            ([verb[0], tmp_path / "folder.json", "--spp", "1", *verb[1:], *extra],
+             f"{tmp_path / 'folder.json'}: shapes.{n}: {folder}"),
+            ([verb[0], tmp_path / "folder.xml", "--spp", "1", *verb[1:], *extra], f"{tmp_path / 'folder.xml'}: line 108: {folder}"),
+        ]
     for argv, what in cases:
         code, _, stderr = tolfarm(capsys, *argv)
         assert code == 2 and what in stderr and len(stderr.strip().splitlines()) == 1, (argv, stderr)
@@ -281,6 +303,8 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
     assert [s["type"] for s in stored["shapes"]] == ["mesh"] * 8
 
     quad = base64.b64encode(QUAD_OBJ).decode()
+    native = json.loads((ROOT / "examples" / "cornell.json").read_text())
+    past_the_end = base64.b64encode(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n").decode()
     with_obj = xml.replace("</scene>", '<shape type="obj"><string name="filename" value="q.obj"/></shape></scene>')
     resp = http.post("/v1/jobs", json={"scene": with_obj, "format": "mitsuba_xml", "meshes": {"q.obj": quad},
                                        "params": {"resx": "16", "resy": "16"}, "spp": 4})
@@ -295,6 +319,12 @@ def test_api_takes_mitsuba_scenes_and_meshes_naming_the_place_of_errors(http):
         ({"format": "mitsuba_xml", "scene": with_obj}, ["body", "scene", "line 108"], "'q.obj' is missing"),
         ({"format": "mitsuba_xml", "scene": with_obj, "meshes": {"q.obj": "%%%"}}, ["body", "meshes", "q.obj"],
          "not valid base64"),
+        # trimesh's 'index 8 is out of bounds for axis 0 with size 3' until session 35
+        ({"format": "mitsuba_xml", "scene": with_obj, "meshes": {"q.obj": past_the_end}}, ["body", "scene", "line 108"],
+         "mesh file 'q.obj': face 2 (line 5) refers to vertex 9, but the file has 3 vertices"),
+        ({"scene": {**native, "shapes": native["shapes"] + [{"type": "mesh_file", "file": "q.obj", "material": "white"}]},
+          "meshes": {"q.obj": past_the_end}}, ["body", "scene", "shapes", str(len(native["shapes"]))],
+         "mesh file 'q.obj': face 2 (line 5) refers to vertex 9, but the file has 3 vertices"),
         ({"format": "mitsuba_dict", "scene": {**d, "red": {"type": "plastic"}}}, ["body", "scene", "red"],
          "the bsdf plugin 'plastic'"),
         ({"format": "pbrt", "scene": {}}, ["body", "format"], "Input should be"),

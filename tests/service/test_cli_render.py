@@ -144,7 +144,8 @@ def test_render_refuses_bad_files_paths_and_counts_in_one_line(tmp_path, capsys)
             ([str(many), "--spp", "1", "-o", str(tmp_path / "x.png")],  # 60 000 problems: one line of 3.6 MB
              r".*many.json: shapes.0.vertices.0.0: Input should be a valid number; .*; and 59990 more$"),
             ([str(nul), "--spp", "1", "-o", str(tmp_path / "x.png")],
-             r"cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),  # a ValueError until session 33
+             # a ValueError until session 33; the scene and shape named since session 35
+             r".*nul.json: shapes.0: cannot read mesh file '.*a\\x00.obj': a file name has no NUL character$"),
             ([str(scene), "--spp", "1", "-o", str(long_name)], r"-o .*: File name too long$"),
             # a full disk: the EXR written through OpenEXR's own file was said written (session 34)
             ([str(scene), "--spp", "1", "-o", str(full / "x.exr")], r"cannot write .*x.exr: No space left on device$"),
