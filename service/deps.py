@@ -9,6 +9,7 @@ from typing import Annotated
 import redis
 from fastapi import Depends, Request
 
+from service.errors import field_error
 from service.jobs import JobStore
 from service.settings import Settings
 
@@ -30,3 +31,27 @@ async def get_store(r: RedisDep, settings: SettingsDep) -> JobStore:
 
 
 StoreDep = Annotated[JobStore, Depends(get_store)]
+
+
+def query_takes(*names: str):
+    """A dependency: 422 for a query parameter the route does not read, or one given twice.
+    Unchecked, a filter the listing does not apply answered as if it had (`?state=done&state=final`
+    listed the final jobs alone, the last value winning; `?State=done` or `?status=done` every
+    job), and a POST or DELETE took `?x=1` without a word where the listing refused it."""
+    takes = f"takes {', '.join(names)}" if names else "takes no query parameters"
+
+    async def check(request: Request) -> None:
+        seen = set()
+        for name, _ in request.query_params.multi_items():
+            if name not in names:
+                raise field_error(422, ["query", name], f"unknown query parameter {name!r}: "
+                                  f"{request.method} {request.url.path} {takes}", "extra_forbidden")
+            if name in seen:
+                raise field_error(422, ["query", name], f"{name} is given more than once: "
+                                  f"{request.method} {request.url.path} takes one value")
+            seen.add(name)
+
+    return Depends(check)
+
+
+NO_QUERY = query_takes()  # the routes that read no query parameter

@@ -4,14 +4,14 @@ from __future__ import annotations
 import time
 from typing import Literal
 
-from fastapi import APIRouter, BackgroundTasks, Depends, Query, Request, Response
+from fastapi import APIRouter, BackgroundTasks, Query, Response
 from pydantic import BaseModel
 
 from service import keys
 from service.auth import (PROTECTED, Owner, check_in_flight, in_flight_refusal, owned_job, owned_page,
                           owns_scene)
 from service.capacity import check_room
-from service.deps import SettingsDep, StoreDep
+from service.deps import NO_QUERY, SettingsDep, StoreDep, query_takes
 from service.errors import ApiError, field_error, responses
 from service.heap import TRIM_PIXELS, release_free_memory
 from service.jobs import InFlightFull, Job, RetryRaced
@@ -115,7 +115,8 @@ def get_job(store, job_id: str, owner: str) -> Job:
     return owned_job(store, job_id, owner)
 
 
-@router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 415, 422, 429, 507))
+@router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 415, 422, 429, 507),
+             dependencies=[NO_QUERY])
 def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
                later: BackgroundTasks):
     check_in_flight(store, owner, settings.max_jobs_in_flight)
@@ -184,24 +185,7 @@ def check_limits(spec: JobSpec, width: int, height: int, settings) -> None:
                           f"{spp} samples), over the ray limit of {limit}")
 
 
-LIST_PARAMETERS = ("state", "offset", "limit")  # list_jobs' own
-
-
-def listing_query(request: Request) -> None:
-    """422 for a query parameter the listing does not read, or one given twice. Unchecked, a
-    filter the listing does not apply answered as if it had: `?state=done&state=final` listed the
-    final jobs alone (the last value wins), `?State=done` or `?status=done` every job."""
-    seen = set()
-    for name, _ in request.query_params.multi_items():
-        if name not in LIST_PARAMETERS:
-            raise field_error(422, ["query", name], f"unknown query parameter {name!r}: the listing takes "
-                              f"{', '.join(LIST_PARAMETERS)}", "extra_forbidden")
-        if name in seen:
-            raise field_error(422, ["query", name], f"{name} is given more than once: the listing takes one value")
-        seen.add(name)
-
-
-@router.get("", response_model=JobPage, dependencies=[Depends(listing_query)])
+@router.get("", response_model=JobPage, dependencies=[query_takes("state", "offset", "limit")])
 def list_jobs(store: StoreDep, owner: Owner, state: State | None = None,
               offset: int = Query(0, ge=0, le=10**9), limit: int = Query(50, ge=1, le=500)):
     jobs, total = owned_page(store, owner, state, offset, limit)
@@ -213,12 +197,13 @@ def read_job(job_id: str, store: StoreDep, owner: Owner):
     return status(get_job(store, job_id, owner))
 
 
-@router.delete("/{job_id}", response_model=JobStatus, responses=responses(404, 409))
+@router.delete("/{job_id}", response_model=JobStatus, responses=responses(404, 409, 422), dependencies=[NO_QUERY])
 def cancel_job(job_id: str, store: StoreDep, owner: Owner):
     return _transition(store, job_id, owner, store.cancel, "nothing to cancel")
 
 
-@router.post("/{job_id}/retry", response_model=JobStatus, responses=responses(404, 409, 429, 507))
+@router.post("/{job_id}/retry", response_model=JobStatus, responses=responses(404, 409, 422, 429, 507),
+             dependencies=[NO_QUERY])
 def retry_job(job_id: str, store: StoreDep, settings: SettingsDep, owner: Owner):
     """A retried job is in flight again: refused (429, as POST /v1/jobs) at the owner's limit, and
     (507) where its memory reservation would take Redis into its headroom, as a new job's would

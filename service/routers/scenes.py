@@ -12,7 +12,7 @@ from renderer.mitsuba_import import Imported, import_scene
 from renderer.scene import Scene, SceneError, SceneLimits, canonical_json, scene_hash
 from service import keys
 from service.auth import PROTECTED, Owner, owns_scene, scene_id_for
-from service.deps import SettingsDep, StoreDep
+from service.deps import NO_QUERY, SettingsDep, StoreDep
 from service.errors import ApiError, field_error, responses
 from service.jobs import JobStore
 from service.jobspec import SceneUpload
@@ -101,7 +101,8 @@ def store_scene(store: JobStore, scene: Scene, owner: str) -> str:
     return sid
 
 
-@router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 413, 415, 422))
+@router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 413, 415, 422),
+             dependencies=[NO_QUERY])
 def create_scene(store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
                  scene: dict[str, Any] = Body(description=(
                      "a scene document (docs/scene.schema.json), or a SceneUpload: {format, scene, "

@@ -338,6 +338,25 @@ def test_bad_query_is_422_naming_the_parameter(c, params, where):
     assert resp.status_code == 422 and names_the_field(resp, where), resp.text
 
 
+def test_every_post_and_delete_refuses_unknown_query_parameters_as_the_listing_does(c, scene_doc):
+    """POST /v1/jobs?x=1 was taken without a word, its x ignored, where GET /v1/jobs?x=1 is a 422
+    naming it: each route that changes something reads no query parameter, so any is refused
+    (service.deps.query_takes, the listing's own check) before anything is stored."""
+    job_id = c.post(J, json=job()(scene_doc)).json()["id"]
+    routes = [("POST", J, job()(scene_doc)), ("POST", S, scene_doc), ("POST", f"{J}/{job_id}/retry", None),
+              ("DELETE", f"{J}/{job_id}", None)]
+    for method, path, body in routes:
+        resp = c.request(method, path, params={"x": "1"}, json=body)
+        assert resp.status_code == 422 and resp.json() == {"detail": [{
+            "loc": ["query", "x"], "type": "extra_forbidden",
+            "msg": f"unknown query parameter 'x': {method} {path} takes no query parameters"}]}, (method, path, resp.text)
+    assert c.get(J).json()["total"] == 1  # no job made by the refused POST
+    assert c.get(f"{J}/{job_id}").json()["state"] == "queued"  # nor cancelled by the refused DELETE
+    resp = c.get(J, params={"x": "1"})  # the listing says so in the same words
+    assert resp.status_code == 422 and resp.json()["detail"][0]["msg"] == (
+        "unknown query parameter 'x': GET /v1/jobs takes state, offset, limit")
+
+
 UNKNOWN_IDS = ["0" * 32, "f" * 64, "x" * 1000, "..", "%2e%2e%2fetc", "caf\u00e9", "a b", "*"]
 JOB_PATHS = [("GET", "{}"), ("DELETE", "{}"), ("POST", "{}/retry"), ("GET", "{}/image.png"),
              ("GET", "{}/image.exr"), ("GET", "{}/error.exr"), ("GET", "{}/summary.json"),
