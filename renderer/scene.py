@@ -25,10 +25,12 @@ import hashlib
 import json
 import math
 import os
-import sys
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+# the rest of tolfarm imports SceneError and parse_json from here
+from renderer.scene_errors import SceneError, parse_json, validation_problems
 
 # ---------------------------------------------------------------------------------------------
 # Value types. `allow_inf_nan=False` everywhere: a NaN in the scene would poison whole images.
@@ -62,15 +64,6 @@ Index = Annotated[int, Field(strict=True)]
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
-
-
-class SceneError(ValueError):
-    """An invalid scene. `problems` is a list of (field path, message); str() lists them all."""
-
-    def __init__(self, problems: list[tuple[str, str]]):
-        self.problems = list(problems)
-        lines = "\n".join(f"  {path}: {msg}" for path, msg in self.problems)
-        super().__init__(f"invalid scene ({len(self.problems)} problem(s)):\n{lines}")
 
 
 class SceneLimits(_Model):
@@ -409,52 +402,6 @@ def check_scene(scene: Scene, limits: SceneLimits = SceneLimits()) -> None:
         raise SceneError(problems)
 
 
-def _loc_path(loc: tuple) -> str:
-    """pydantic loc -> 'shapes.2.vertices.0.1', without the union tags pydantic inserts."""
-    parts: list[str] = []
-    for k, item in enumerate(loc):
-        prev = loc[k - 1] if k else None
-        if k >= 2 and loc[k - 2] == "shapes" and isinstance(prev, int) and item in SHAPE_TYPES:
-            continue
-        if prev == "environment" and item in ENV_TYPES:
-            continue
-        if item == "[key]":  # pydantic's mark of a problem with the key before it, a name
-            parts[-1] = f"{prev!r} (the name)"  # 'materials..[key]' for an empty name (session 35)
-            continue
-        parts.append(str(item))
-    return ".".join(parts) or "(document)"
-
-
-# the tags a shape's or the environment's "type" may take, for the message of one without it
-_TAGS = {"shapes": SHAPE_TYPES + ("mesh_file",), "environment": ENV_TYPES}
-
-
-def _message(err: dict) -> str:
-    """A pydantic error's message as a scene's author reads it: a shape without "type" said
-    "Unable to extract tag using discriminator 'type'" (a walk through the docs, session 35)."""
-    if err["type"] == "union_tag_not_found":
-        tags = _TAGS.get(str(err["loc"][0]))
-        if tags is not None:
-            return f"give its \"type\": one of {', '.join(tags)}"
-    return err["msg"].removeprefix("Value error, ")
-
-
-def parse_json(text: str | bytes) -> Any:
-    """json.loads, or a SceneError saying why the text is not JSON. Beyond JSONDecodeError and
-    UnicodeDecodeError, json.loads raises a bare ValueError for an integer of over 4300 digits
-    and a RecursionError for nesting past the interpreter's depth: both came through the CLI as
-    tracebacks (a bad-input sweep, session 33)."""
-    try:
-        return json.loads(text)
-    except RecursionError:
-        raise SceneError([("(document)", "not valid JSON: nested too deeply")]) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError([("(document)", f"not valid JSON: {exc}")]) from None
-    except ValueError:  # its own message ends in advice to the programmer (sys.set_int_max_str_digits)
-        raise SceneError([("(document)", "not valid JSON: a number has more than "
-                                         f"{sys.get_int_max_str_digits()} digits")]) from None
-
-
 def load_scene(obj: dict | str | bytes | os.PathLike, limits: SceneLimits = SceneLimits()) -> Scene:
     """Validate a scene given as a dict, JSON text (str or bytes), or a path to a JSON file.
 
@@ -469,10 +416,7 @@ def load_scene(obj: dict | str | bytes | os.PathLike, limits: SceneLimits = Scen
     try:
         scene = Scene.model_validate(obj)
     except ValidationError as exc:
-        problems = []
-        for err in exc.errors():
-            problems.append((_loc_path(err["loc"]), _message(err)))
-        raise SceneError(problems) from None
+        raise SceneError(validation_problems(exc, SHAPE_TYPES, ENV_TYPES)) from None
     check_scene(scene, limits)
     return scene
 

@@ -179,6 +179,23 @@ def test_a_shape_or_environment_without_a_type_and_an_empty_name_are_said_plainl
         ("shapes.0", 'give its "type": one of mesh, quad, box, heightfield, mesh_file')]
 
 
+def test_the_problems_are_said_by_renderer_scene_errors_as_they_were_by_renderer_scene():
+    """The error wording moved to its own module (renderer/scene_errors.py, session 35): the
+    names the rest of tolfarm imports from renderer.scene are the same objects, and the paths
+    still drop the union tags pydantic puts in them (shapes.<i>.<type>, environment.<type>)."""
+    import renderer.scene as scene
+    import renderer.scene_errors as scene_errors
+
+    assert scene.SceneError is scene_errors.SceneError and scene.parse_json is scene_errors.parse_json
+    doc = with_change("shapes.0.corner", [0, 0, float("nan")])
+    doc["environment"] = {"type": "sky", "zenith": [1, -1, 1], "horizon": [1, 1, 1]}
+    err = refused(doc)
+    assert sorted(err.problems) == [
+        ("environment.zenith.1", "Input should be greater than or equal to 0"),
+        ("shapes.0.corner.2", "Input should be a finite number")]
+    assert str(err).startswith("invalid scene (2 problem(s)):\n  ")
+
+
 def test_lists_every_problem_at_once():
     doc = with_change("materials.white.albedo", [2, 0, 0])
     doc["camera"]["vfov_deg"] = 0
