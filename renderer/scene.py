@@ -56,6 +56,12 @@ Radiance = tuple[RadianceValue, RadianceValue, RadianceValue]
 MAX_COORD = 1e10
 Coord = Annotated[float, Field(ge=-MAX_COORD, le=MAX_COORD, allow_inf_nan=False, strict=True)]
 Point = tuple[Coord, Coord, Coord]
+# The narrowest vertical field of view, degrees. Below ~3e-322 its tangent is 0 and the emitter
+# outlines' projection (renderer.camera.image_position) divided by it: a ZeroDivisionError
+# traceback (session 35). At 1e-20 the tangents, the horizontal one 4096 times smaller, times the
+# nearest depth projected (1e-9 of a 1e-10 scene) stay normal floats, and no geometry the other
+# bounds allow is finer than that from its farthest point.
+MIN_VFOV_DEG = 1e-20
 MAX_DEPTH = 1024  # segments per path: a bound on work per camera sample, far past any converged image
 Index = Annotated[int, Field(strict=True)]
 
@@ -115,7 +121,8 @@ class Camera(_Model):
     position: Point
     look_at: Point = Field(description="any point on the view axis")
     up: Vec3 = Field((0.0, 1.0, 0.0), description="need not be orthogonal to the view direction")
-    vfov_deg: float = Field(gt=0.0, lt=180.0, allow_inf_nan=False, strict=True, description="vertical FULL field of view, degrees")
+    vfov_deg: float = Field(gt=0.0, lt=180.0, allow_inf_nan=False, strict=True,
+                            description=f"vertical FULL field of view, degrees (at least {MIN_VFOV_DEG:g})")
     width: int = Field(gt=0, strict=True, description="pixels")
     height: int = Field(gt=0, strict=True, description="pixels")
 
@@ -125,6 +132,14 @@ class Camera(_Model):
         pos = info.data.get("position")
         if pos is not None and _norm(_sub(v, pos)) == 0.0:
             raise ValueError("look_at equals position: the view direction is undefined")
+        return v
+
+    @field_validator("vfov_deg")
+    @classmethod
+    def _not_too_narrow(cls, v):
+        if v < MIN_VFOV_DEG:  # a pydantic bound would say 0.00000000000000000001
+            raise ValueError(f"vfov_deg must be at least {MIN_VFOV_DEG:g} degrees (a narrower view's "
+                             f"tangent underflows float arithmetic), got {v:g}")
         return v
 
     @field_validator("up")

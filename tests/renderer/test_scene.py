@@ -264,6 +264,12 @@ def test_refuses_values_beyond_what_float_arithmetic_can_carry():
         refused(with_change("camera.position", [0, 0, 3e10])))
     load_scene(with_change("materials.lamp.emission", [1e15, 1e15, 1e15]))
     load_scene(with_change("environment", dict(sky, sun_angular_radius_deg=1e-4)))
+    # a field of view of 5e-324 degrees has a tangent of 0, which the outline pass divided by (a
+    # ZeroDivisionError traceback until session 35)
+    for vfov in (5e-324, 1e-300, 1e-21):
+        assert f"camera.vfov_deg: vfov_deg must be at least 1e-20 degrees (a narrower view's tangent " \
+               f"underflows float arithmetic), got {vfov:g}" in str(refused(with_change("camera.vfov_deg", vfov)))
+    load_scene(with_change("camera.vfov_deg", 1e-20))
 
 
 def test_directions_of_any_magnitude_are_directions():

@@ -294,3 +294,32 @@ def test_an_empty_path_is_refused_as_one(argv, said, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main([str(scene) if a == "SCENE" else a for a in argv])
     assert info.value.code == 2 and capsys.readouterr().err.splitlines()[-1] == said
+
+
+def test_the_narrowest_field_of_view_renders_and_a_narrower_one_is_refused(tmp_path, capsys):
+    """vfov_deg 5e-324 (the smallest float over 0) has a zero tangent: a tolerance render died in
+    the emitter outlines' projection with a ZeroDivisionError traceback (an extreme-input sweep,
+    session 35). Now the scene is refused naming the field, and the narrowest view allowed renders
+    to the end with finite outputs."""
+    import numpy as np
+
+    from service.images import read_exr
+
+    for vfov, code in ((5e-324, 2), (1e-20, 0)):
+        doc = example_doc("cornell", 4)
+        doc["camera"]["vfov_deg"] = vfov
+        scene = tmp_path / f"fov{vfov}.json"
+        scene.write_text(json.dumps(doc))
+        out = tmp_path / f"out{vfov}"
+        assert main(["render", str(scene), "--tolerance", "0.1", "--no-progress", "-o", str(out)]) == code
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        if code:
+            assert err.strip().splitlines()[-1] == (
+                f"tolfarm render: error: {scene}: camera.vfov_deg: vfov_deg must be at least 1e-20 degrees "
+                "(a narrower view's tangent underflows float arithmetic), got 4.94066e-324")
+        else:
+            for name in ("image.exr", "error.exr"):
+                assert np.isfinite(read_exr(out / name)).all()
+            summary = json.loads((out / "summary.json").read_text())
+            assert np.isfinite(summary["tolerance"]["predicted_error"])
