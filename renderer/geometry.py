@@ -27,6 +27,11 @@ DEGENERATE_SIN = 1e-10
 # of the scene's size and leave float32's normal range below ~1e-13 (a Cornell box scaled to 1e-15
 # rendered at a third of its brightness); 1e-10 keeps a margin. The largest is renderer.scene.MAX_COORD.
 MIN_SPAN = 1e-10
+# Geometry farther from the origin than this many times its own size is warned about: rays leave
+# a surface renderer.tracer.OFFSET_REL (1e-5) of its distance from the origin out (float32's
+# precision there), over 1% of such a scene. The Cornell box moved 1e4 out came out 6% brighter,
+# 1e5 out 38% darker and 1e9 out black (float32 rounds it to one point), without a word (session 35).
+FAR_SCENE = 1e3
 
 # Unit-cube faces as (corner, edge_u, edge_v) with cross(edge_u, edge_v) pointing outward.
 _BOX_FACES = (
@@ -168,6 +173,11 @@ def _triangles(scene: Scene, mat_index: dict[str, int]) -> tuple[np.ndarray, np.
     if span < MIN_SPAN:
         raise SceneError([("shapes", f"the geometry spans only {span:.3g} world units; at least {MIN_SPAN:.0e} "
                                      "is supported (float32 ray tracing underflows below): scale the scene up")])
+    reach = float(np.abs(tris).max())
+    if reach > FAR_SCENE * span:
+        warnings.append(f"the geometry lies {reach:.3g} world units from the origin, {reach / span:.3g} times its "
+                        f"size: rays leave its surfaces {1e-5 * reach:.3g} out (float32's precision there), so "
+                        "its light and shadows come out wrong; move the scene nearer the origin")
     return tris, np.concatenate(mat_parts), warnings
 
 

@@ -151,6 +151,35 @@ def test_all_degenerate_is_an_error():
         compile_scene(scene_with([mesh]))
 
 
+def test_geometry_far_from_the_origin_for_its_size_is_warned_about():
+    """Rays leave a surface renderer.tracer.OFFSET_REL of its distance from the origin out, so a
+    Cornell box moved 1e5 out rendered 38% darker and 1e9 out black (float32 rounds it to one
+    point), both without a word (an extreme-input sweep, session 35)."""
+    from renderer.geometry import check_renderable
+    from renderer.tracer import OFFSET_REL
+
+    doc = json.loads((ROOT / "examples" / "cornell.json").read_text())
+
+    def moved(by: float) -> dict:
+        d = json.loads(json.dumps(doc))
+        for shape in d["shapes"]:
+            shape["vertices"] = [[c + by for c in v] for v in shape["vertices"]]
+        d["camera"]["position"] = [c + by for c in d["camera"]["position"]]
+        d["camera"]["look_at"] = [c + by for c in d["camera"]["look_at"]]
+        return d
+
+    for by in (1e5, 1e9):
+        said = [w for w in compile_scene(load_scene(moved(by))).warnings if "from the origin" in w]
+        assert len(said) == 1 and said[0].startswith(
+            f"the geometry lies {by + 1:.3g} world units from the origin, ") and said[0].endswith(
+            f" times its size: rays leave its surfaces {OFFSET_REL * (by + 1):.3g} out (float32's precision "
+            "there), so its light and shadows come out wrong; move the scene nearer the origin"), said
+        ratio = float(said[0].split(", ")[1].split(" ")[0])  # the box is about [-1, 1]^3 around by
+        assert ratio == pytest.approx((by + 1) / (2 * math.sqrt(3)), rel=0.01)
+        assert said == check_renderable(load_scene(moved(by)))  # the API's check at submission says it too
+    assert compile_scene(load_scene(moved(100.0))).warnings == ()  # 29 times its size: nothing to say
+
+
 def test_compile_checks_limits_again():
     quad = {"type": "quad", "corner": [0, 0, 0], "edge_u": [1, 0, 0], "edge_v": [0, 1, 0], "material": "m"}
     with pytest.raises(SceneError, match="shapes: 2 triangles exceed the limit of 1"):
