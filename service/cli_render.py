@@ -301,6 +301,12 @@ def _tolerance(args, compiled, trace, job) -> int:
     elif v["extra_camera_samples"]:
         tail = (f" + top-up {t['verify']:.2f} s (measured error {v['factor']:.2f}x the target, "
                 f"{v['extra_camera_samples']} samples added)")
+        if v["factor"] > job.verify.max_factor:
+            # the round scales N by at most max_factor (renderer.verify), so the line alone read as
+            # a job brought to its target when 1x128 Cornell at relMSE 0.01 measured 4.78x (session 35)
+            print(f"note: the verification round measured the error {v['factor']:.3g}x the target and scales "
+                  f"the samples by at most {job.verify.max_factor:g}x: expect about "
+                  f"{v['factor'] / job.verify.max_factor:.2g}x the target", file=sys.stderr)
     else:
         tail = ""
     print(f"{out}: predicted {args.mode} {s['tolerance']['predicted_error']:.4g}, "

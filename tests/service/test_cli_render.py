@@ -323,3 +323,24 @@ def test_the_narrowest_field_of_view_renders_and_a_narrower_one_is_refused(tmp_p
                 assert np.isfinite(read_exr(out / name)).all()
             summary = json.loads((out / "summary.json").read_text())
             assert np.isfinite(summary["tolerance"]["predicted_error"])
+
+
+def test_a_top_up_short_of_the_target_says_so(tmp_path, capsys):
+    """The one-round check scales N by at most VerifySettings.max_factor (4): a 1x128 Cornell box
+    at relMSE 0.01 (seed 1) measured 4.78x the target, took the 4x, and said only 'predicted
+    image_relmse 0.009145 ... (measured error 4.78x the target, 2622 samples added)', as if the
+    target were met (an extreme-input sweep, session 35). Now a note on stderr gives the error to
+    expect, and the summary keeps the measured factor."""
+    doc = example_doc("cornell")
+    doc["camera"]["width"], doc["camera"]["height"] = 1, 128
+    scene = tmp_path / "thin.json"
+    scene.write_text(json.dumps(doc))
+    out = tmp_path / "out"
+    assert main(["render", str(scene), "--tolerance", "0.01", "--mode", "image_relmse", "--seed", "1",
+                 "--no-progress", "-o", str(out)]) == 0
+    captured = capsys.readouterr()
+    v = json.loads((out / "summary.json").read_text())["verify"]
+    assert v["factor"] > 4 and 0 < v["extra_camera_samples"] <= 3 * v["first_round_camera_samples"]
+    assert f"note: the verification round measured the error {v['factor']:.3g}x the target and scales the " \
+           f"samples by at most 4x: expect about {v['factor'] / 4:.2g}x the target" in captured.err.splitlines()
+    assert "note" not in captured.out
