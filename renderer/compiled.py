@@ -86,5 +86,16 @@ class CompiledScene:
         return int(self.material.shape[0])
 
     @property
+    def emits(self) -> bool:
+        """Whether anything lights the scene: an emitting triangle, or an environment of nonzero
+        radiance (a sky's parts or its sun)."""
+        if self.emit_tri.size:
+            return True
+        if self.env_kind == ENV_SKY:
+            parts = (self.sky_zenith, self.sky_horizon, self.sky_ground, self.sun_radiance)
+            return any(float(np.max(a)) > 0.0 for a in parts)
+        return self.env_kind != ENV_BLACK and float(np.max(self.env_color)) > 0.0
+
+    @property
     def has_sun(self) -> bool:
         return self.env_kind == ENV_SKY and float(np.max(self.sun_radiance)) > 0.0

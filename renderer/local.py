@@ -61,7 +61,7 @@ def render_to_tolerance(scene: CompiledScene, job: JobSettings, seed: int = 0,
             scene, round_tasks, seed, W * H, trace, threads,
             (lambda t, r, rt=round_tasks: progress("pilot", t, r, rt)) if progress else None,
             levels=len(job.pilot_rates), into=merged, rows=rows)
-        round_tasks = more_pilot(merged[0], W, H, job)
+        round_tasks = more_pilot(merged[0], W, H, job, scene.emits)
     psums, pstats = merged
     t1 = time.perf_counter()
     # the block classes (geometry alone) on the otherwise idle second core while the schedule

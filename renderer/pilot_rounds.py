@@ -187,7 +187,7 @@ def final_rays_estimate(samples: SampleSums, job: JobSettings) -> float:
     return float(np.sum(np.clip(N, budget.n_min, budget.n_max) * c))
 
 
-def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
+def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings, lit: bool = True) -> list[Task]:
     """The next pilot round's tasks, or [] if the merged pilot so far (samples, image order) is
     big enough. It grows while it has fewer than job.pilot_hits hits (pilot_hits), up to
     job.max_pilot_spp samples per pixel; and while the final stage is predicted to cost more than
@@ -197,13 +197,16 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     too, which the pilot cannot know yet). The round renders samples P .. min(2P, cap) - 1 of
     every pixel, P the pilot's size and cap the limit of the rule that asked for it
     (max_pilot_spp for hits, else the cost rule's). After the sparse round (sparse_first) the next
-    round completes it to first_pilot_spp samples in every pixel, if it is needed (after_sparse)."""
+    round completes it to first_pilot_spp samples in every pixel, if it is needed (after_sparse).
+    lit: whether anything in the scene emits (CompiledScene.emits); where nothing does no round
+    can find a hit, and a closed white room at max_depth 1024 spent 8 s of its 128^2 pilot growing
+    to 128 samples a pixel for a black image (session 35)."""
     if is_sparse(samples, width * height):
-        return after_sparse(samples, width, height, job)
+        return after_sparse(samples, width, height, job, lit)
     spp = pilot_spp_of(samples)
     if spp >= job.max_pilot_spp:
         return []
-    few_hits = pilot_hits(samples) < job.pilot_hits
+    few_hits = lit and pilot_hits(samples) < job.pilot_hits
     # (pixel_absolute's second round scales the plan it has: its pilot grows as in one round)
     small = may_take_two_rounds(job) and job.tolerance.mode != "pixel_absolute"
     cost_cap = job.pilot_spp if small else job.cost_pilot_spp
@@ -215,7 +218,7 @@ def more_pilot(samples: SampleSums, width: int, height: int, job: JobSettings) -
     return pilot_tasks(width, height, job, spp, to - spp)
 
 
-def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings) -> list[Task]:
+def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings, lit: bool = True) -> list[Task]:
     """After the sparse round (samples: its merged sums, compact or image order,
     sparse_pilot.rows_of): [] if its block plan will do, else the tasks completing it to
     first_pilot_spp samples in every pixel (samples count_p .. of each pixel). Completed where
@@ -230,7 +233,7 @@ def after_sparse(samples: SampleSums, width: int, height: int, job: JobSettings)
     # the plain pilot's rays, from the sparse round's rays per camera sample
     per_sample = float(samples.rays.sum()) / max(int(samples.count.sum()), 1)
     plain = per_sample * first_pilot_spp(job) * n
-    if pilot_hits(samples, rows) >= job.pilot_hits and final <= job.sparse_cost_ratio * plain:
+    if (not lit or pilot_hits(samples, rows) >= job.pilot_hits) and final <= job.sparse_cost_ratio * plain:
         return []
     count = np.zeros(n, np.int64)
     count[sampled] = samples.count[rows]

@@ -182,7 +182,8 @@ def schedule(ctx: Context, d: Delivery) -> str:
     merged = merge_results(pilot_results, info.n_pixels, image=False,  # the plan needs only the pilot's
                            pilot_rows=sparse_round_rows(info, pilot_results.ids))
     if info.spec.tolerance is not None:
-        more = pilot_rounds.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings())
+        more = pilot_rounds.more_pilot(merged.pilot, info.width, info.height, info.spec.job_settings(),
+                                       ctx.scenes.get(info.spec.scene_id)[1].emits)
         if len(pilot_results) + len(more) > task_limit(info.spec):
             # the pilot stage keeps to the stage limit too: it stops growing there and the plan is
             # made from the pilot so far (the Jensen factor and the verification round answer for

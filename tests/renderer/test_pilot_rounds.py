@@ -120,3 +120,30 @@ def test_a_two_round_job_starts_its_pilot_small_and_grows_it_where_the_final_sta
             assert res.summary["pilot"]["spp"] == job.pilot_spp and res.summary["pilot"]["rounds"] == 2
     pixel = JobSettings(tolerance=Tolerance(mode="pixel_relative", value=0.05))
     assert first_pilot_spp(pixel) == pixel.pilot_spp
+
+
+@pytest.mark.parametrize("mode, size", [("pixel_relative", 8), ("image_relmse", 64)])  # 64^2: the sparse round
+def test_a_scene_where_nothing_emits_takes_one_pilot_round(mode, size):
+    """No round can find a hit where nothing emits: the pilot of a lightless scene grew to
+    max_pilot_spp for a black image (a closed white room at max_depth 1024 and 128^2, 8 s of its
+    8.2 s; an extreme-input sweep, session 35). It now stops at its first round, the image is
+    black and every N is n_min; a sky or a constant environment of any radiance still counts as
+    light, and a light the pilot misses still grows it (test_hard_scenes)."""
+    from renderer.geometry import compile_scene
+    from renderer.scene import load_scene
+    from conftest import example_doc
+
+    doc = example_doc("cornell", size)
+    doc["materials"]["light"]["emission"] = [0.0, 0.0, 0.0]
+    scene = compile_scene(load_scene(doc))
+    assert not scene.emits
+    job = JobSettings(tolerance=Tolerance(mode=mode, value=0.05))
+    res = render_to_tolerance(scene, job, seed=1)
+    assert res.summary["pilot"]["rounds"] == 1 and res.summary["pilot"]["hits"] == 0.0
+    assert not res.out.image.any() and np.isfinite(res.out.stderr_predicted).all()
+    assert (res.schedule.plan.N == job.budget.n_min).all()
+    for env in ({"type": "constant", "radiance": [0, 0, 1e-30]},
+                {"type": "sky", "zenith": [0, 0, 0], "horizon": [0, 0, 0], "sun_radiance": [1, 0, 0]}):
+        assert compile_scene(load_scene({**doc, "environment": env})).emits, env
+    assert not compile_scene(load_scene({**doc, "environment": {"type": "sky", "zenith": [0, 0, 0],
+                                                                  "horizon": [0, 0, 0]}})).emits

@@ -324,7 +324,9 @@ def test_hard_cases_on_the_sparse_round_complete_it_and_stay_finite():
     """Hard cases 1 and 2 at 64^2 under image_relmse, where the sparse round is tried first: a
     black image (every pilot sample 0, no hits at all) and the tiny bright light under pure path
     tracing (a rare event) both have too few hits, so the round is completed and the pilot grows
-    as a plain one does; nothing non-finite reaches the rates, N or the image."""
+    as a plain one does, but for the black image's scene, where nothing emits, whose plan is made
+    on the sparse round's blocks (since session 35: no round can find a hit there); nothing
+    non-finite reaches the rates, N or the image."""
     from test_hard_scenes import tiny_light_box
 
     from conftest import example_doc
@@ -341,7 +343,11 @@ def test_hard_cases_on_the_sparse_round_complete_it_and_stay_finite():
         sums, _ = merge_results(64 * 64, tasks, run_tasks(scene, tasks, 2, trace), levels=len(job.pilot_rates))
         assert sp.is_sparse(sums, 64 * 64) and after_sparse(sums, 64, 64, job)  # too few hits: completed
         res = render_to_tolerance(scene, job, seed=2, trace=trace)
-        assert not res.summary["pilot"]["sparse"] and res.summary["pilot"]["spp"] > job.two_round_start_spp
+        if scene is black:
+            assert after_sparse(sums, 64, 64, job, lit=False) == [] and not res.out.image.any()
+            assert res.summary["pilot"]["sparse"] and res.summary["pilot"]["rounds"] == 1
+        else:
+            assert not res.summary["pilot"]["sparse"] and res.summary["pilot"]["spp"] > job.two_round_start_spp
         p = res.schedule.plan
         for a in (p.rates, p.var_pixel, p.cost_sample, res.out.image, res.out.stderr_predicted):
             assert np.all(np.isfinite(a))
