@@ -55,16 +55,21 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
         install_crash_fault(settings.fault_crash_seed)
         log.warning("FAULT INJECTION: tasks of jobs with seed %d crash this worker",
                     settings.fault_crash_seed)
-    seconds = _warm_up_unless_stopped(stop)
+    # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
+    # expire after the same retention as those the API finishes (cancelled).
+    worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=settings.retention)
+    # heartbeats ("starting") through the warm-up: on a cold numba cache it is a minute or more,
+    # and a worker silent until its first take read as no worker at all (tolfarm workers,
+    # tolfarm_workers) while it was up and about to serve
+    seconds = _warm_up_unless_stopped(stop, beat=worker._heartbeat)
     if seconds is None:
         log.info("signal during the kernels' loading: exiting (no lease taken yet)")
+        worker.state = "stopped"
+        worker._heartbeat()
         # not sys.exit: interpreter shutdown would wait on, or tear down under, the warm-up
         # thread's numba compilation; this process holds nothing to hand back
         _leave(0)
     log.info("kernels loaded in %.2f s", seconds)
-    # TOLFARM_RETENTION: the jobs this worker finishes (done, or failed by a dead-lettered task)
-    # expire after the same retention as those the API finishes (cancelled).
-    worker = Worker(r, stop=stop, lease_ms=lease_ms, retention=settings.retention)
     with log_context(worker=worker.consumer):  # on every line this process's main thread logs
         log.info("worker %s serving %s", worker.consumer, _redacted(redis_url))
         worker.run(max_tasks=max_tasks, idle_exit=idle_exit)
@@ -114,11 +119,12 @@ def _stop_when_orphaned(parent_pid: int, stop: threading.Event) -> None:
             stop.set()
 
 
-def _warm_up_unless_stopped(stop: threading.Event) -> float | None:
+def _warm_up_unless_stopped(stop: threading.Event, beat: Callable[[], None] | None = None) -> float | None:
     """Load every kernel before the first lease is taken, not inside it (renderer/warmup.py), on
     a thread the main one watches: on a cold numba cache that is tens of seconds of compilation,
-    which a stop signal must not have to wait for. Returns the seconds, or None if stop was set
-    first; an error of the warm-up is raised here."""
+    which a stop signal must not have to wait for. beat() is called at once and every
+    keys.HEARTBEAT_INTERVAL meanwhile. Returns the seconds, or None if stop was set first; an
+    error of the warm-up is raised here."""
     from renderer.warmup import warm_up
 
     done: dict = {}
@@ -131,7 +137,11 @@ def _warm_up_unless_stopped(stop: threading.Event) -> float | None:
 
     th = threading.Thread(target=run, name="warm-up", daemon=True)
     th.start()
+    next_beat = 0.0
     while th.is_alive():
+        if beat is not None and time.monotonic() >= next_beat:
+            beat()
+            next_beat = time.monotonic() + keys.HEARTBEAT_INTERVAL
         if stop.wait(0.1):
             return None
     if "error" in done:

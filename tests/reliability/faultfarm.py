@@ -108,12 +108,14 @@ class Farm:
         return [w for w in self.workers if w.poll() is None]
 
     def ensure_workers(self, n: int = 2) -> list[subprocess.Popen]:
-        """Start workers until n are alive, and wait until each has sent its first heartbeat."""
+        """Start workers until n are alive, and wait until each serves (a heartbeat past its
+        warm-up's 'starting')."""
         for i in range(n - len(self.live_workers())):
             self.workers.append(self._spawn(f"worker-{len(self.workers)}", "worker", "--redis",
                                             self.redis_url, "--concurrency", "1"))
         live = self.live_workers()
-        wait_for(lambda: all(self.consumer(w) for w in live), 120, 0.1, "worker heartbeats")
+        wait_for(lambda: all(self.consumer(w) and json.loads(self.r.hget(keys.WORKERS, self.consumer(w)))["state"]
+                             in ("idle", "busy") for w in live), 120, 0.1, "worker heartbeats")
         return live
 
     def consumer(self, w: subprocess.Popen) -> str | None:

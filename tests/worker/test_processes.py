@@ -147,6 +147,56 @@ def test_a_stop_during_the_kernels_loading_returns_at_once():
     assert time.monotonic() - t0 < 1.0
 
 
+def test_a_worker_loading_its_kernels_heartbeats_as_starting(r, monkeypatch):
+    """On a cold numba cache the warm-up is a minute or more; a worker beat for the first time
+    after it, so tolfarm workers said '0 workers' and tolfarm_workers nothing all that time
+    (tolfarm up on a fresh checkout). It beats "starting" meanwhile."""
+    import renderer.warmup
+    from service.jobs import JobStore
+    from worker.loop import Worker
+    from worker.main import _warm_up_unless_stopped
+
+    loaded = threading.Event()
+    monkeypatch.setattr(renderer.warmup, "warm_up", lambda: loaded.wait(30) and {"seconds": 0.5})
+    r.delete(keys.WORKERS, keys.WORKERS_LIVE)
+    w = Worker(r)
+    out: list = []
+    th = threading.Thread(target=lambda: out.append(_warm_up_unless_stopped(threading.Event(), beat=w._heartbeat)))
+    th.start()
+    try:
+        seen = wait_for(lambda: {s["name"]: s for s in JobStore(r).workers()}.get(w.consumer), 5, 0.05,
+                        "a heartbeat during the warm-up")
+        assert seen["state"] == "starting" and r.zscore(keys.WORKERS_LIVE, w.consumer) is not None
+        time.sleep(keys.HEARTBEAT_INTERVAL + 0.5)  # the warm-up goes on: so do the heartbeats
+        again = {s["name"]: s for s in JobStore(r).workers()}[w.consumer]
+        assert again["last_heartbeat"] > seen["last_heartbeat"] and again["state"] == "starting"
+    finally:
+        loaded.set()
+        th.join(10)
+    assert out == [0.5]
+
+
+@pytest.mark.timeout(120)
+def test_a_worker_is_on_the_farm_before_its_kernels_are_loaded(redis_url, r, tmp_path):
+    """The process's heartbeat starts before its warm-up (its `started` precedes the warm-up's
+    'kernels loaded' line)."""
+    from datetime import datetime
+    r.delete(keys.WORKERS)
+    log = tmp_path / "worker.log"
+    with open(log, "wb") as err:
+        proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "1"],
+                                env=child_env(), stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        loaded = wait_for(lambda: next((json.loads(line) for line in log.read_text().splitlines()
+                                        if "kernels loaded" in line), None), 90, 0.1, "the warm-up's end")
+        beat = wait_for(lambda: heartbeats(r), 10, 0.05, "a heartbeat")[0]
+        assert beat["started"] < datetime.fromisoformat(loaded["ts"].replace("Z", "+00:00")).timestamp()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+    finally:
+        stop(proc)
+
+
 @pytest.mark.timeout(120)
 def test_a_burst_of_stop_signals_stops_the_pool_at_once(redis_url, r, tmp_path):
     """Ctrl-C on `tolfarm worker --concurrency 2` (or `tolfarm up`) gives each child the terminal's
@@ -160,7 +210,9 @@ def test_a_burst_of_stop_signals_stops_the_pool_at_once(redis_url, r, tmp_path):
     proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "2"],
                             env=child_env(), stdout=subprocess.DEVNULL, stderr=log.open("w"))
     try:
-        beats = wait_for(lambda: len(heartbeats(r)) == 2 and heartbeats(r), 60, 0.2, "2 heartbeats")
+        # serving: a child still loading its kernels exits at once on the first signal
+        beats = wait_for(lambda: [b for b in heartbeats(r) if b["state"] == "idle"] if len(heartbeats(r)) == 2
+                         and {b["state"] for b in heartbeats(r)} == {"idle"} else None, 60, 0.2, "2 idle workers")
         pids = {b["pid"] for b in beats}
         for _ in range(200):  # spread out, so that some land inside another handler's work
             for pid in pids:
