@@ -61,8 +61,24 @@ def owned_job(store: JobStore, job_id: str, owner: str) -> Job:
     """The job if it exists and belongs to `owner`; 404 (the same answer) otherwise."""
     job = store.get(job_id) if re.fullmatch(keys.JOB_ID, job_id) else None
     if job is None or job.get("owner", "") != owner:
-        raise ApiError(404, f"no job {job_id}")
+        raise no_job(job_id, store.queue.retention)
     return job
+
+
+def no_job(job_id: str, retention: float) -> ApiError:
+    """The 404 of a job id: the same for a job never made, another owner's and one whose
+    retention has passed. It said 'no job X' alone, so a user back for a job finished a week
+    ago read it as a mistyped id; the retention tells them what became of it."""
+    return ApiError(404, f"no job {job_id} (a finished job is kept {span(retention)} after it ends)")
+
+
+def span(seconds: float) -> str:
+    """A retention for a person to read: '7 days', '1 hour', '90 s'."""
+    for unit, length in (("day", 86400), ("hour", 3600), ("minute", 60)):
+        if seconds >= length:
+            n = float(f"{seconds / length:.3g}")
+            return f"{n:g} {unit}{'' if n == 1 else 's'}"
+    return f"{seconds:g} s"
 
 
 def owned_page(store: JobStore, owner: str, state: str | None, offset: int,

@@ -8,7 +8,7 @@ from fastapi import APIRouter, BackgroundTasks, Query, Response
 from pydantic import BaseModel
 
 from service import keys
-from service.auth import (PROTECTED, Owner, check_in_flight, in_flight_refusal, owned_job, owned_page,
+from service.auth import (PROTECTED, Owner, check_in_flight, in_flight_refusal, no_job, owned_job, owned_page,
                           owns_scene)
 from service.capacity import check_room
 from service.deps import NO_QUERY, SettingsDep, StoreDep, query_takes
@@ -229,6 +229,6 @@ def _transition(store, job_id: str, owner: str, change, refusal: str) -> JobStat
     ok, old = change(job_id)
     if not ok:
         if old is None:
-            raise ApiError(404, f"no job {job_id}")
+            raise no_job(job_id, store.queue.retention)
         raise ApiError(409, f"job {job_id} is {old}: {refusal}", state=old)
     return status(get_job(store, job_id, owner))

@@ -8,6 +8,8 @@ import httpx
 import pytest
 from conftest import ThreadServer, api_settings, free_port
 
+from service import keys
+
 
 def job_body(scene_doc, **kw):
     body = {"scene": scene_doc, "spp": 4, "pilot": {"spp": 2}, "tile_size": 16}
@@ -117,6 +119,25 @@ def test_job_life_cycle_without_workers(http, scene_doc):
     assert again.status_code == 409 and again.json()["state"] == "cancelled"
     assert http.get("/v1/jobs/" + "0" * 32).status_code == 404
     assert http.delete("/v1/jobs/" + "0" * 32).status_code == 404
+
+
+def test_an_expired_job_is_a_404_that_says_how_long_finished_jobs_are_kept(http, scene_doc, r):
+    """A user back for a job whose retention has passed read 'no job X', as for a mistyped id.
+    Every 404 of a job id says the farm's retention (the same words for a job never made and
+    another token's, so ids still cannot be probed)."""
+    from service.auth import span
+    job = http.post("/v1/jobs", json=job_body(scene_doc, seed=3)).json()
+    assert http.delete(job["urls"]["self"]).json()["state"] == "cancelled"
+    r.delete(*keys.job_keys(job["id"]))  # what its retention's expiry does
+    kept = f"(a finished job is kept {span(keys.RETENTION)} after it ends)"
+    assert span(keys.RETENTION) == "7 days"
+    for method, path in [("GET", ""), ("GET", "/image.exr"), ("GET", "/summary.json"), ("DELETE", ""),
+                         ("POST", "/retry")]:
+        resp = http.request(method, job["urls"]["self"] + path)
+        assert resp.status_code == 404 and resp.json()["detail"] == f"no job {job['id']} {kept}", (path, resp.text)
+    assert http.get("/v1/jobs/" + "0" * 32).json()["detail"] == f"no job {'0' * 32} {kept}"
+    assert [span(s) for s in (3600, 5400, 60, 1, 86400 * 30)] == ["1 hour", "1.5 hours", "1 minute", "1 s",
+                                                                   "30 days"]
 
 
 def test_list_pages_and_filters(http, scene_doc):
