@@ -160,6 +160,9 @@ def register(sub) -> None:
     p = sub.add_parser("worker", help="run render workers")
     p.add_argument("--redis", help="Redis URL (default $REDIS_URL)")
     p.add_argument("--concurrency", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--supervise", action="store_true",
+                   help="with --concurrency 1: render in a child process that is restarted when a task "
+                        "kills it (segfault, OOM kill), as a pool's are (tolfarm up does)")
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("up", help="start a local farm: redis-server, the API and one worker per core")
@@ -220,7 +223,7 @@ def cmd_worker(args) -> int:
     _check_processes("--concurrency", args.concurrency)
     settings = _settings(redis_url=args.redis)
     _reach_redis(settings)
-    return run_pool(settings.redis_url, args.concurrency, lease_ms=settings.lease_ms)
+    return run_pool(settings.redis_url, args.concurrency, lease_ms=settings.lease_ms, supervise=args.supervise)
 
 
 def _free_port() -> int:
@@ -318,7 +321,10 @@ def cmd_up(args) -> int:
         me = [sys.executable, "-m", "service"]
         procs.append(subprocess.Popen(me + ["serve", "--redis", url, "--host", args.host, "--port", str(args.port)]
                                       + (["--insecure-no-auth"] if args.insecure_no_auth else [])))
-        procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers)]))
+        # supervised even alone: a task that killed a lone worker (an OOM kill) stopped the whole
+        # farm, its Redis data deleted with it, where a pool of two restarts the child
+        procs.append(subprocess.Popen(me + ["worker", "--redis", url, "--concurrency", str(workers),
+                                            "--supervise"]))
         if _wait_listening(args.host, args.port, procs[1]):  # else serve has said why it stopped
             announce(f"tolfarm up: API http://{_url_host(args.host)}:{args.port}/docs, Redis {url} ({exe}, "
                      f"data in {tmp}), {workers} worker(s); Ctrl-C stops everything")

@@ -171,10 +171,13 @@ def _leave(code: int) -> None:
     os._exit(code)
 
 
-def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = keys.LEASE_MS) -> int:
-    """Start `concurrency` worker processes (default: one per core) and wait for them all."""
+def run_pool(redis_url: str, concurrency: int | None = None, lease_ms: int = keys.LEASE_MS,
+             supervise: bool = False) -> int:
+    """Start `concurrency` worker processes (default: one per core) and wait for them all. One
+    process renders in this one unless `supervise` (then a parent restarts it, as a pool's child,
+    when a task kills it)."""
     n = concurrency or os.cpu_count() or 1
-    if n == 1:
+    if n == 1 and not supervise:
         configure()  # JSON lines on stderr (service/logging_setup.py)
         return serve(redis_url, lease_ms)
     configure()  # the pool's own lines (a child died, a crash reported) as JSON too

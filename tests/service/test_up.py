@@ -276,3 +276,54 @@ def test_up_announces_the_farm_once_its_api_answers():
     finally:
         _stop_up(proc)
         proc.stdout.close()
+
+
+@pytest.mark.timeout(300)
+def test_a_lone_worker_a_task_kills_is_restarted_and_the_farm_serves_on():
+    """`tolfarm up --workers 1` (the default on a one-core host) ran its worker unsupervised: a
+    task that killed it (segfault, OOM kill; here SIGKILL) ended the worker, and up then stopped
+    the farm and deleted its Redis data ('tolfarm worker exited with code -9; stopping the farm').
+    Its worker is now a supervised child, restarted as a pool's are."""
+    if shutil.which("redis-server") is None:
+        pytest.skip("redis-server is not on PATH")
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen([PYTHON, "-m", "service", "up", "--port", str(port), "--workers", "1"],
+                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    started: set[int] = set()
+
+    def worker_pids() -> set[int]:
+        if proc.poll() is not None:
+            pytest.fail(f"tolfarm up exited {proc.returncode}: {proc.stdout.read().decode()[-3000:]}",
+                        pytrace=False)
+        try:
+            return {w["pid"] for w in httpx.get(url + "/v1/workers", timeout=1).json()["workers"]
+                    if w["state"] not in ("stopped", "lost")}
+        except (httpx.TransportError, ValueError, KeyError):
+            return set()
+
+    try:
+        first = wait_for(lambda: worker_pids(), 90, 0.2, "tolfarm up's worker heartbeat")
+        started = descendants(proc.pid)
+        (pid,) = first
+        os.kill(pid, signal.SIGKILL)
+        again = wait_for(lambda: worker_pids() - first, 90, 0.2, "a restarted worker's heartbeat")
+        assert proc.poll() is None and not alive(pid) and len(again) == 1
+        started |= descendants(proc.pid)
+        with httpx.Client(base_url=url, timeout=30) as c:
+            resp = c.post("/v1/jobs", json={"scene": small_scene(16, 16), "spp": 4, "seed": 2, "tile_size": 8})
+            assert resp.status_code == 201, resp.text
+            st = wait_for(lambda: (lambda s: s if s["state"] in ("done", "failed") else None)(
+                c.get(resp.json()["urls"]["self"]).json()), 120, 0.1, "the job after the restart")
+            assert st["state"] == "done", st["error"]
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=45)
+        assert proc.returncode == 0 and "stopping the farm" not in out.decode(), out.decode()[-3000:]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for p in started:
+            if alive(p):
+                os.kill(p, signal.SIGKILL)
