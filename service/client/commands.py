@@ -30,7 +30,7 @@ FINISHED = ("done", "failed", "cancelled")
 MAX_RATE_MAPS = 16  # the API's pilot rates hold at most 16 levels
 MAX_INTERVAL_S = 3600  # submit --wait's seconds between polls
 # what the commands read of the API's answers (service.routers.jobs' JobStatus, JobCreated, JobPage)
-STATUS = ("id", "state", "stage", "progress", "spec", "width", "height", "elapsed")
+STATUS = ("id", "state", "stage", "progress", "spec", "width", "height", "elapsed", "priority")
 
 
 def register(sub) -> None:
@@ -275,11 +275,13 @@ def cmd_jobs(args) -> int:
     params = {"limit": args.limit, **({"state": args.state} if args.state else {})}
     with client(args) as c:
         page = c.json("GET", "/v1/jobs", fields=("jobs", "total"), params=params)
-    rows = [("ID", "STATE", "PROGRESS", "PREDICTED", "ELAPSED")]
+    # PRIORITY: the order workers take jobs in (highest first), which the table did not show: a
+    # job sitting queued behind another's could not be told from one of the same priority
+    rows = [("ID", "STATE", "PRIORITY", "PROGRESS", "PREDICTED", "ELAPSED")]
     for st in page["jobs"]:
         err = st.get("predicted_error")
-        rows.append((st["id"], st["state"], progress_text(st), f"{err:.3g}" if err is not None else "-",
-                     duration(st['elapsed'])))
+        rows.append((st["id"], st["state"], str(st["priority"]), progress_text(st),
+                     f"{err:.3g}" if err is not None else "-", duration(st['elapsed'])))
     print_table(rows)
     print(f"{len(page['jobs'])} of {page['total']} jobs")
     return 0
@@ -317,7 +319,8 @@ def cmd_status(args) -> int:
     spec = st["spec"]
     asked = (f"tolerance {spec['tolerance']['mode']} {spec['tolerance']['value']:g}" if spec.get("tolerance")
              else f"{spec.get('spp')} spp")
-    print(f"job {st['id']}: {st['state']} ({progress_text(st)}), {asked}, {st['width']}x{st['height']}")
+    print(f"job {st['id']}: {st['state']} ({progress_text(st)}), {asked}, {st['width']}x{st['height']}, "
+          f"priority {st['priority']}")
     for stage, p in st["progress"].items():
         total = p["tasks_total"] if p["tasks_total"] is not None else "?"
         predicted = f" of {p['rays_predicted']} predicted" if p.get("rays_predicted") else ""

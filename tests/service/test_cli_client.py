@@ -183,6 +183,24 @@ def test_short_durations_are_not_rounded_to_zero(farm_api, capsys, r):
         "0.00 ms", "0.31 ms", "4.2 ms", "9.9 ms", "380 ms", "1.0 s", "1.2 s", "75.0 s"]
 
 
+def test_jobs_and_status_show_each_jobs_priority(farm_api, capsys, r):
+    """Workers take the highest priority first, but tolfarm jobs and status did not say a job's:
+    a job left queued behind another token's could not be told from one of the same priority
+    without --json. No worker: both jobs stay queued."""
+    ids = {}
+    for priority in ("2", "8"):
+        code, stdout, stderr = tolfarm(capsys, "submit", ROOT / "examples" / "cornell.json", "--spp", "4",
+                                       "--priority", priority, "--server", farm_api, "--token", TOKEN)
+        assert code == 0, stderr
+        ids[priority] = stdout.split("job ", 1)[1].split()[0]
+    code, stdout, _ = tolfarm(capsys, "jobs", "--server", farm_api, "--token", TOKEN)
+    header, *rows = stdout.splitlines()
+    assert code == 0 and header.split()[:3] == ["ID", "STATE", "PRIORITY"]
+    assert {row.split()[0]: row.split()[2] for row in rows[:2]} == {ids["2"]: "2", ids["8"]: "8"}
+    code, stdout, _ = tolfarm(capsys, "status", ids["8"], "--server", farm_api, "--token", TOKEN)
+    assert code == 0 and stdout.splitlines()[0].endswith(", 256x256, priority 8"), stdout
+
+
 def test_fetch_of_a_job_being_rendered_names_its_stage(farm_api, capsys, r):
     """A job past its pilot: fetch said 'job ... is still final', the state read as a stage. The
     job is left where a scheduling commit leaves it (worker/lua.py: state and stage 'final'),
