@@ -279,7 +279,7 @@ class JobStore:
                 continue
             status["name"] = name.decode()
             status["heartbeat_age"] = age
-            if age > keys.WORKER_LOST_AFTER and status.get("state") != "stopped":
+            if age > keys.WORKER_LOST_AFTER and status.get("state") not in keys.WORKER_ENDED:
                 status["state"] = "lost"
             out.append(status)
         if forget:

@@ -82,6 +82,10 @@ WORKER_LOST_AFTER = 3 * HEARTBEAT_INTERVAL + 5.0
 # ...and forgotten after this long, so the hash does not grow with every worker that ever ran.
 WORKER_FORGET_AFTER = 3600.0
 
+# Heartbeat states of a worker that has ended: "stopped" (it said so) or "crashed" (its pool saw
+# its process die: worker/main.py CrashReport); never reported "lost".
+WORKER_ENDED = ("stopped", "crashed")
+
 # --- Jobs ------------------------------------------------------------------------------------------
 # A finished (done, failed, cancelled) job's keys expire this long after it finished: long enough to
 # fetch the image the next morning, short enough that a busy farm's memory stays bounded.

@@ -257,6 +257,7 @@ class CrashReport:
             r = connect(self.redis_url, retries=1, timeout=2.0)
             try:
                 q = Queue(r, "pool", lease_ms=self.lease_ms)
+                q.mark_crashed(f"{self.host}:{pid}:", how)
                 for stream, consumer, entry_id in q.held_by(f"{self.host}:{pid}:"):
                     if q.record_crash(stream, consumer, entry_id, how):
                         log.warning("task entry %s of %s: crashed its worker (%s)", entry_id, stream, how)

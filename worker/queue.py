@@ -20,6 +20,7 @@ XINFO CONSUMERS.
 """
 from __future__ import annotations
 
+import json
 import secrets
 import time
 from dataclasses import dataclass
@@ -453,6 +454,27 @@ class Queue:
                     out += [(s, name, _text(p["message_id"])) for p in self.r.xpending_range(
                         s, keys.GROUP, min="-", max="+", count=100, consumername=name)]
         return out
+
+    def mark_crashed(self, consumer_prefix: str, how: str) -> list[str]:
+        """The heartbeats of the consumers whose names start with consumer_prefix (a dead pool
+        child's) say "crashed" and how, and leave the live set; returns their names. They read
+        'busy' or 'starting' until they aged into 'lost', for the hour GET /v1/workers keeps them,
+        though the pool had seen the process die and replaced it."""
+        names = []
+        for name, raw in self.r.hgetall(keys.WORKERS).items():  # the workers of the last hour
+            if not _text(name).startswith(consumer_prefix):
+                continue
+            try:
+                status = json.loads(raw)
+            except ValueError:
+                continue
+            status.update(state="crashed", crash=how)
+            pipe = self.r.pipeline(transaction=True)
+            pipe.hset(keys.WORKERS, name, json.dumps(status))
+            pipe.zrem(keys.WORKERS_LIVE, name)
+            pipe.execute()
+            names.append(_text(name))
+        return names
 
     def record_crash(self, stream: str, consumer: str, entry_id: str, how: str) -> bool:
         """The consumer's process died holding this entry: note the crash on its task and make the

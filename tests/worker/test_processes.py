@@ -53,10 +53,46 @@ def test_worker_pool_restarts_a_child_that_died(redis_url, r):
         new = wait_for(lambda: {b["pid"] for b in heartbeats(r)
                                 if b["state"] != "stopped"} - first, 60, 0.2, "a restarted child")
         assert len(new) == 1 and proc.poll() is None
+        # the dead child's heartbeat says so (it read 'busy' or 'starting', then 'lost' for an hour)
+        (dead,) = [b for b in heartbeats(r) if b["pid"] == victim]
+        assert dead["state"] == "crashed" and dead["crash"].endswith("killed by SIGKILL"), dead
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
     finally:
         stop(proc)
+
+
+def test_the_pool_marks_a_dead_childs_heartbeat_crashed_not_lost(redis_url, r):
+    """CrashReport (what the pool runs when a child dies) on a real Redis: the dead consumer's
+    heartbeat says 'crashed' and how, leaves the live set (the queue window), and GET /v1/workers
+    keeps it 'crashed' past WORKER_LOST_AFTER, where it aged into 'lost'; its neighbours (pid
+    412 is not pid 41) are untouched."""
+    import socket
+
+    from service.jobs import JobStore
+    from worker.main import CrashReport
+    from worker.queue import Queue
+
+    class Clock:
+        def __init__(self, t):
+            self.t = t
+
+        def now(self):
+            return self.t
+
+    host = socket.gethostname()
+    Queue(r, "test").ensure_groups()
+    for pid in (41, 412):
+        Queue(r, f"{host}:{pid}:aa", clock=Clock(1000.0)).heartbeat(json.dumps(
+            {"host": host, "pid": pid, "state": "busy", "job": "j", "task": "f0", "last_heartbeat": 1000.0,
+             "started": 990.0, "tiles_done": 3}))
+    CrashReport(redis_url, keys.LEASE_MS)(41, -signal.SIGSEGV)
+    later = {w["name"]: w for w in JobStore(r, clock=Clock(1000.0 + keys.WORKER_LOST_AFTER + 1)).workers()}
+    dead, other = later[f"{host}:41:aa"], later[f"{host}:412:aa"]
+    assert dead["state"] == "crashed" and dead["crash"] == f"pid 41 on {host} killed by SIGSEGV"
+    assert dead["tiles_done"] == 3 and other["state"] == "lost"
+    assert r.zscore(keys.WORKERS_LIVE, f"{host}:41:aa") is None
+    assert r.zscore(keys.WORKERS_LIVE, f"{host}:412:aa") is not None
 
 
 def _alive(pid: int) -> bool:
