@@ -30,9 +30,18 @@ GROUP = "workers"
 # stream for good (its commit) lets the next one in, at the stream's tail. So jobs of one priority
 # take turns, and a small job submitted behind a big one waits for at most one window of the big
 # one's tasks, not all of them (README: a one-task job sat 17 s behind a 3431-task job). Two per
-# worker: every worker finds a next task of the job queued while it renders one.
+# worker: every worker finds a next task of the job queued while it renders one. The window is
+# an owner's (a token's), shared by its jobs with tasks queued in the stream (active_jobs), at
+# least one a job: with a window a job, a burst of 10 jobs of one token took 10 turns to another
+# token's one, whose lone job, submitted just after them, finished last of all (a QA sweep).
 QUEUE_WINDOW_PER_WORKER = 2
 QUEUE_WINDOW_MIN = 8
+
+
+def active_jobs(stream: str, owner: str) -> str:
+    """Set: ids of the owner's jobs with tasks in the stream or in their backlogs (its window's
+    sharers; worker/lua.py publish adds a job, its last entry's commit or its end removes it)."""
+    return f"{stream}:active:{owner}"
 
 # Lease: a task taken and neither acknowledged nor renewed for this long is presumed lost (its worker
 # died or hung) and may be reclaimed by another worker with XAUTOCLAIM. Long enough to survive a GC

@@ -25,12 +25,19 @@ local TERMINAL = {done = true, failed = true, cancelled = true}
 local BACKLOG = prefix .. ':job:' .. job_id .. ':backlog'
 local BACKLOG_COUNTS = prefix .. ':q:backlog'
 
+-- the ids of the owner's jobs with tasks in the stream or in their backlogs (service.keys.active_jobs)
+local function active(stream)
+  return stream .. ':active:' .. (redis.call('HGET', JOB, 'owner') or '')
+end
+
 local function drop_backlog()
   local n = redis.call('LLEN', BACKLOG)
+  local stream = redis.call('HGET', JOB, 'queue_stream')
   if n > 0 then
-    redis.call('HINCRBY', BACKLOG_COUNTS, redis.call('HGET', JOB, 'queue_stream') or '', -n)
+    redis.call('HINCRBY', BACKLOG_COUNTS, stream or '', -n)
     redis.call('DEL', BACKLOG)
   end
+  if stream then redis.call('SREM', active(stream), job_id) end
   redis.call('HSET', JOB, 'in_queue', 0)
 end
 
@@ -73,10 +80,13 @@ local function set_state(new)
   end
 end
 
--- How many of the job's tasks its priority stream may hold at once (service.keys.QUEUE_WINDOW_*).
-local function window()
+-- How many of the job's tasks its priority stream may hold at once (service.keys.QUEUE_WINDOW_*):
+-- the window, shared by the owner's jobs that have tasks queued there, so that owners, not jobs,
+-- take turns; at least one a job, so each of them moves.
+local function window(stream)
   local live = redis.call('ZCOUNT', prefix .. ':workers:live', now - WORKER_LOST_AFTER, '+inf')
-  return math.max(WINDOW_MIN, WINDOW_PER_WORKER * live)
+  local jobs = math.max(redis.call('SCARD', active(stream)), 1)
+  return math.max(math.ceil(math.max(WINDOW_MIN, WINDOW_PER_WORKER * live) / jobs), 1)
 end
 
 local function in_queue()
@@ -103,7 +113,8 @@ local function publish(stream, kind, first, last)
     return
   end
   redis.call('HSET', JOB, 'queue_stream', stream)
-  local room = window() - in_queue()
+  redis.call('SADD', active(stream), job_id)
+  local room = window(stream) - in_queue()
   local held = 0
   for i = first, last do
     if room > 0 then
@@ -121,7 +132,7 @@ end
 -- place, at the stream's tail, behind the other jobs' entries.
 local function refill(stream)
   redis.call('HSET', JOB, 'in_queue', math.max(in_queue() - 1, 0))
-  local room = window() - in_queue()
+  local room = window(stream) - in_queue()
   local moved = 0
   while room > 0 do
     local e = redis.call('LPOP', BACKLOG)
@@ -131,6 +142,7 @@ local function refill(stream)
     room, moved = room - 1, moved + 1
   end
   if moved > 0 then redis.call('HINCRBY', BACKLOG_COUNTS, stream, -moved) end
+  if in_queue() == 0 and redis.call('LLEN', BACKLOG) == 0 then redis.call('SREM', active(stream), job_id) end
 end
 
 -- HSET the n field/value pairs ARGV[first..first + 2n - 1] into key, 256 pairs per command (Lua's

@@ -98,6 +98,44 @@ def test_jobs_of_one_priority_take_turns_a_window_at_a_time(r, store, clock):
     assert r.llen(keys.job_backlog(big)) == 0 and r.hget(keys.BACKLOG_COUNTS, keys.stream(5)) == b"0"
 
 
+def test_owners_take_turns_a_burst_of_one_tokens_jobs_does_not_hold_back_anothers(r, store, clock):
+    """The window is an owner's, shared by its jobs with tasks queued (at least one each): with a
+    window a job, alice's burst of 10 jobs took 10 turns to bob's 1, and bob's job, submitted just
+    after hers, had its first task taken 81st and was done last, 352nd of 352. Now bob's 8 entries
+    stand against alice's 10 (one a job): his first is taken after her first windows (27th) and
+    his job is done by the 100th; each job's own tasks keep their order, and nothing is left in
+    the owners' sets once the tasks are done."""
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1})
+    alice = [store.create(spec, SCENE_ID, 32, 1, one_pixel_tasks(32), owner="alice") for _ in range(10)]
+    bob = store.create(spec, SCENE_ID, 32, 1, one_pixel_tasks(32), owner="bob")
+    q = queue(r, "w1", clock)
+    order = []
+    while (d := q.take(block_ms=0)) is not None:
+        if d.kind == keys.KIND_SCHEDULE:
+            continue
+        q.start(d)
+        order.append((d.job_id, d.task_id))
+        q.commit(d, "pilot", result(0), 1)
+    jobs = [j for j, _ in order]
+    assert len(order) == 11 * 32 and jobs.index(bob) < 30
+    assert len(jobs) - jobs[::-1].index(bob) <= 100  # bob's last task
+    for job in alice + [bob]:
+        assert [t for j, t in order if j == job] == [f"p{i}" for i in range(32)]
+    assert store.get(bob).state == "scheduling" and all(store.get(j).state == "scheduling" for j in alice)
+    assert r.keys(keys.active_jobs(keys.stream(5), "*")) == []
+
+
+def test_a_jobs_end_takes_it_out_of_its_owners_window(r, store, clock):
+    """A cancelled job no longer shares its owner's window: the owner's next job gets all of it."""
+    spec = JobSpec(scene_id=SCENE_ID, spp=2, pilot={"spp": 1})
+    first = store.create(spec, SCENE_ID, 20, 1, one_pixel_tasks(20), owner="alice")
+    assert r.smembers(keys.active_jobs(keys.stream(5), "alice")) == {first.encode()}
+    assert store.cancel(first)[0]
+    assert r.smembers(keys.active_jobs(keys.stream(5), "alice")) == set()
+    second = store.create(spec, SCENE_ID, 20, 1, one_pixel_tasks(20), owner="alice")
+    assert r.xlen(keys.stream(5)) == keys.QUEUE_WINDOW_MIN and r.llen(keys.job_backlog(second)) == 20 - keys.QUEUE_WINDOW_MIN
+
+
 def test_the_window_grows_with_the_workers_and_a_finished_job_drops_its_backlog(r, store, clock):
     """QUEUE_WINDOW_PER_WORKER entries per live worker (so every worker has a next task of a lone
     job queued): not per stopped worker, nor per one silent for WORKER_LOST_AFTER, whose
