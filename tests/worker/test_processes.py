@@ -53,10 +53,46 @@ def test_worker_pool_restarts_a_child_that_died(redis_url, r):
         new = wait_for(lambda: {b["pid"] for b in heartbeats(r)
                                 if b["state"] != "stopped"} - first, 60, 0.2, "a restarted child")
         assert len(new) == 1 and proc.poll() is None
+        # the dead child's heartbeat says so (it read 'busy' or 'starting', then 'lost' for an hour)
+        (dead,) = [b for b in heartbeats(r) if b["pid"] == victim]
+        assert dead["state"] == "crashed" and dead["crash"].endswith("killed by SIGKILL"), dead
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
     finally:
         stop(proc)
+
+
+def test_the_pool_marks_a_dead_childs_heartbeat_crashed_not_lost(redis_url, r):
+    """CrashReport (what the pool runs when a child dies) on a real Redis: the dead consumer's
+    heartbeat says 'crashed' and how, leaves the live set (the queue window), and GET /v1/workers
+    keeps it 'crashed' past WORKER_LOST_AFTER, where it aged into 'lost'; its neighbours (pid
+    412 is not pid 41) are untouched."""
+    import socket
+
+    from service.jobs import JobStore
+    from worker.main import CrashReport
+    from worker.queue import Queue
+
+    class Clock:
+        def __init__(self, t):
+            self.t = t
+
+        def now(self):
+            return self.t
+
+    host = socket.gethostname()
+    Queue(r, "test").ensure_groups()
+    for pid in (41, 412):
+        Queue(r, f"{host}:{pid}:aa", clock=Clock(1000.0)).heartbeat(json.dumps(
+            {"host": host, "pid": pid, "state": "busy", "job": "j", "task": "f0", "last_heartbeat": 1000.0,
+             "started": 990.0, "tiles_done": 3}))
+    CrashReport(redis_url, keys.LEASE_MS)(41, -signal.SIGSEGV)
+    later = {w["name"]: w for w in JobStore(r, clock=Clock(1000.0 + keys.WORKER_LOST_AFTER + 1)).workers()}
+    dead, other = later[f"{host}:41:aa"], later[f"{host}:412:aa"]
+    assert dead["state"] == "crashed" and dead["crash"] == f"pid 41 on {host} killed by SIGSEGV"
+    assert dead["tiles_done"] == 3 and other["state"] == "lost"
+    assert r.zscore(keys.WORKERS_LIVE, f"{host}:41:aa") is None
+    assert r.zscore(keys.WORKERS_LIVE, f"{host}:412:aa") is not None
 
 
 def _alive(pid: int) -> bool:
@@ -147,6 +183,56 @@ def test_a_stop_during_the_kernels_loading_returns_at_once():
     assert time.monotonic() - t0 < 1.0
 
 
+def test_a_worker_loading_its_kernels_heartbeats_as_starting(r, monkeypatch):
+    """On a cold numba cache the warm-up is a minute or more; a worker beat for the first time
+    after it, so tolfarm workers said '0 workers' and tolfarm_workers nothing all that time
+    (tolfarm up on a fresh checkout). It beats "starting" meanwhile."""
+    import renderer.warmup
+    from service.jobs import JobStore
+    from worker.loop import Worker
+    from worker.main import _warm_up_unless_stopped
+
+    loaded = threading.Event()
+    monkeypatch.setattr(renderer.warmup, "warm_up", lambda: loaded.wait(30) and {"seconds": 0.5})
+    r.delete(keys.WORKERS, keys.WORKERS_LIVE)
+    w = Worker(r)
+    out: list = []
+    th = threading.Thread(target=lambda: out.append(_warm_up_unless_stopped(threading.Event(), beat=w._heartbeat)))
+    th.start()
+    try:
+        seen = wait_for(lambda: {s["name"]: s for s in JobStore(r).workers()}.get(w.consumer), 5, 0.05,
+                        "a heartbeat during the warm-up")
+        assert seen["state"] == "starting" and r.zscore(keys.WORKERS_LIVE, w.consumer) is not None
+        time.sleep(keys.HEARTBEAT_INTERVAL + 0.5)  # the warm-up goes on: so do the heartbeats
+        again = {s["name"]: s for s in JobStore(r).workers()}[w.consumer]
+        assert again["last_heartbeat"] > seen["last_heartbeat"] and again["state"] == "starting"
+    finally:
+        loaded.set()
+        th.join(10)
+    assert out == [0.5]
+
+
+@pytest.mark.timeout(120)
+def test_a_worker_is_on_the_farm_before_its_kernels_are_loaded(redis_url, r, tmp_path):
+    """The process's heartbeat starts before its warm-up (its `started` precedes the warm-up's
+    'kernels loaded' line)."""
+    from datetime import datetime
+    r.delete(keys.WORKERS)
+    log = tmp_path / "worker.log"
+    with open(log, "wb") as err:
+        proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "1"],
+                                env=child_env(), stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        loaded = wait_for(lambda: next((json.loads(line) for line in log.read_text().splitlines()
+                                        if "kernels loaded" in line), None), 90, 0.1, "the warm-up's end")
+        beat = wait_for(lambda: heartbeats(r), 10, 0.05, "a heartbeat")[0]
+        assert beat["started"] < datetime.fromisoformat(loaded["ts"].replace("Z", "+00:00")).timestamp()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+    finally:
+        stop(proc)
+
+
 @pytest.mark.timeout(120)
 def test_a_burst_of_stop_signals_stops_the_pool_at_once(redis_url, r, tmp_path):
     """Ctrl-C on `tolfarm worker --concurrency 2` (or `tolfarm up`) gives each child the terminal's
@@ -160,7 +246,9 @@ def test_a_burst_of_stop_signals_stops_the_pool_at_once(redis_url, r, tmp_path):
     proc = subprocess.Popen([PYTHON, "-m", "service", "worker", "--redis", redis_url, "--concurrency", "2"],
                             env=child_env(), stdout=subprocess.DEVNULL, stderr=log.open("w"))
     try:
-        beats = wait_for(lambda: len(heartbeats(r)) == 2 and heartbeats(r), 60, 0.2, "2 heartbeats")
+        # serving: a child still loading its kernels exits at once on the first signal
+        beats = wait_for(lambda: [b for b in heartbeats(r) if b["state"] == "idle"] if len(heartbeats(r)) == 2
+                         and {b["state"] for b in heartbeats(r)} == {"idle"} else None, 60, 0.2, "2 idle workers")
         pids = {b["pid"] for b in beats}
         for _ in range(200):  # spread out, so that some land inside another handler's work
             for pid in pids:
