@@ -85,7 +85,7 @@ class Worker:
     def run(self, max_tasks: int | None = None, idle_exit: float | None = None) -> int:
         """Serve until `stop` is set (or max_tasks handled / idle for idle_exit seconds, for tests
         and benchmarks). Returns the number of tasks handled."""
-        self._heartbeat()
+        self.heartbeat()
         beat = threading.Thread(target=self._beat_loop, name="heartbeat", daemon=True)
         beat.start()
         handled, idle_since, delay = 0, time.monotonic(), keys.BACKOFF_BASE
@@ -134,7 +134,7 @@ class Worker:
             self.state = "stopped"
             self.stop.set()
             beat.join(timeout=5)
-            self._heartbeat()
+            self.heartbeat()
         return handled
 
     def process(self, d: Delivery) -> str:
@@ -235,7 +235,7 @@ class Worker:
                 if d is not None:
                     self.lease = self.queue.renew(d)
                 if time.monotonic() >= next_beat:
-                    self._heartbeat()
+                    self.heartbeat()
                     next_beat = time.monotonic() + keys.HEARTBEAT_INTERVAL
             except REDIS_UNAVAILABLE:
                 continue
@@ -257,7 +257,9 @@ class Worker:
                            "last_heartbeat": self.clock.now(), "started": self.started,
                            "tiles_done": self.tiles_done})
 
-    def _heartbeat(self) -> None:
+    def heartbeat(self) -> None:
+        """This worker's status to the farm (tolfarm workers, the metrics); also called through
+        the kernels' warm-up (worker.main), before the loop runs. An outage skips a beat."""
         try:
             self.queue.heartbeat(self._status(), live=self.state != "stopped")
         except REDIS_UNAVAILABLE:

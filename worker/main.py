@@ -61,11 +61,11 @@ def serve(redis_url: str, lease_ms: int = keys.LEASE_MS, max_tasks: int | None =
     # heartbeats ("starting") through the warm-up: on a cold numba cache it is a minute or more,
     # and a worker silent until its first take read as no worker at all (tolfarm workers,
     # tolfarm_workers) while it was up and about to serve
-    seconds = _warm_up_unless_stopped(stop, beat=worker._heartbeat)
+    seconds = _warm_up_unless_stopped(stop, beat=worker.heartbeat)
     if seconds is None:
         log.info("signal during the kernels' loading: exiting (no lease taken yet)")
         worker.state = "stopped"
-        worker._heartbeat()
+        worker.heartbeat()
         # not sys.exit: interpreter shutdown would wait on, or tear down under, the warm-up
         # thread's numba compilation; this process holds nothing to hand back
         _leave(0)

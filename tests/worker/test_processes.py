@@ -197,7 +197,7 @@ def test_a_worker_loading_its_kernels_heartbeats_as_starting(r, monkeypatch):
     r.delete(keys.WORKERS, keys.WORKERS_LIVE)
     w = Worker(r)
     out: list = []
-    th = threading.Thread(target=lambda: out.append(_warm_up_unless_stopped(threading.Event(), beat=w._heartbeat)))
+    th = threading.Thread(target=lambda: out.append(_warm_up_unless_stopped(threading.Event(), beat=w.heartbeat)))
     th.start()
     try:
         seen = wait_for(lambda: {s["name"]: s for s in JobStore(r).workers()}.get(w.consumer), 5, 0.05,
