@@ -49,6 +49,17 @@ def alive(pid: int) -> bool:
         return False
 
 
+def kill_all(proc: subprocess.Popen, started: set[int]) -> None:
+    """Kill up's process group and every process it started: never leave one behind, even when
+    an assertion failed."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    for pid in started:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
 def path_without_redis() -> str:
     """PATH minus every directory holding a redis-server (the farm's children need only PYTHON)."""
     dirs = os.environ.get("PATH", "").split(os.pathsep)
@@ -110,12 +121,7 @@ def run_farm_job_then_ctrl_c(env: dict[str, str]) -> str:
         assert "Traceback" not in out, out[-3000:]  # every process stopped cleanly
         return out
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-        for pid in started:  # never leave a process behind, even when an assertion failed
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        kill_all(proc, started)
 
 
 @pytest.mark.timeout(300)
@@ -147,12 +153,7 @@ def test_sigterm_to_up_alone_stops_every_process_and_removes_its_data():
         assert data.startswith("/") and not os.path.exists(data), data
         assert "Traceback" not in out.decode(), out.decode()[-3000:]
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-        for pid in started:
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        kill_all(proc, started)
 
 
 @pytest.mark.parametrize("command, flag", [("up", "--workers"), ("worker", "--concurrency")])
@@ -321,9 +322,4 @@ def test_a_lone_worker_a_task_kills_is_restarted_and_the_farm_serves_on():
         out, _ = proc.communicate(timeout=45)
         assert proc.returncode == 0 and "stopping the farm" not in out.decode(), out.decode()[-3000:]
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-        for p in started:
-            if alive(p):
-                os.kill(p, signal.SIGKILL)
+        kill_all(proc, started)
