@@ -17,6 +17,7 @@ noise and the pixel filter):
             flat, with a warning for one that is not flat and lacks `face_normals` true (Mitsuba
             shades it smoothly)
   bsdf      `diffuse` with RGB / uniform `reflectance` (default 0.5), `twosided` around one diffuse
+            (a shape without a BSDF: diffuse 0.5, or 0 if it emits, as Mitsuba's default)
   emitters  `area` on a shape (front side only), `constant` (the environment)
   XML       `<default name= value=>` and `$name` in attribute values, `<ref id=>`, transforms made of
             translate / rotate / scale / matrix / lookat (composed in document order)
@@ -331,6 +332,8 @@ class _Converter:
         bsdf_node = self.resolve(bsdfs[0]) if bsdfs else None
         albedo, two_sided = self.bsdf(bsdf_node)
         emitters = self.nested(shape, "emitter")
+        if bsdf_node is None and emitters:
+            albedo = [0.0, 0.0, 0.0]  # Mitsuba's default BSDF of an emitting shape reflects nothing (shape.cpp)
         mat: dict[str, Any] = {"albedo": albedo}
         key = bsdf_node.id if bsdf_node is not None and bsdf_node.id and not emitters else name
         if emitters:

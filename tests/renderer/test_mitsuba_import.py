@@ -581,3 +581,28 @@ def test_file_normals_are_checked_only_where_they_decide_the_front_side():
     faces = np.array([[0, 1, 2]])
     down = np.full((3, 3), [1e308, 0.0, -1e308])  # the winding faces +z, the normals away (and x: inf * 0)
     assert facing_normals(world, faces, down, np.eye(4)).tolist() == [[0, 2, 1]]
+
+
+def mitsuba_or_skip():
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    return mi
+
+
+def test_an_emitting_shape_without_a_bsdf_reflects_nothing_as_in_mitsuba():
+    """QA (session 35): a shape with an area emitter and no BSDF got tolfarm's default diffuse 0.5,
+    so the light also reflected its surroundings (a lit panel under a 0.2 sky rendered 8.11 where
+    Mitsuba 3.9.1 renders exactly its radiance, 8): Mitsuba gives such a shape a diffuse of
+    reflectance 0. A shape without an emitter keeps the 0.5, an emitter with its own BSDF that."""
+    shapes = ('<shape type="rectangle" id="lamp"><emitter type="area"><rgb name="radiance" value="10, 8, 6"/>'
+              '</emitter></shape><shape type="cube"/>'
+              '<shape type="rectangle" id="lit"><bsdf type="diffuse"><rgb name="reflectance" value="0.3"/></bsdf>'
+              '<emitter type="area"><rgb name="radiance" value="1"/></emitter></shape>')
+    text = SENSOR.format(axis="x", shapes=shapes)
+    scene = from_mitsuba_xml(text).scene
+    albedos = [scene.materials[s.material].albedo for s in scene.shapes]
+    assert albedos == [(0.0, 0.0, 0.0), (0.5, 0.5, 0.5), (0.3, 0.3, 0.3)]
+    mi = mitsuba_or_skip()
+    found = {s.id(): np.ravel(mi.traverse(s.bsdf())["reflectance.value"]).max() for s in mi.load_string(text).shapes()}
+    assert found.pop("lamp") == 0.0 and found.pop("lit") == pytest.approx(0.3)
+    assert list(found.values()) == [0.5]
