@@ -19,6 +19,7 @@ noise and the pixel filter):
   bsdf      `diffuse` with RGB / uniform `reflectance` (default 0.5), `twosided` around one diffuse
             (a shape without a BSDF: diffuse 0.5, or 0 if it emits, as Mitsuba's default)
   emitters  `area` on a shape (front side only), `constant` (the environment)
+            (their radiance a uniform <spectrum>: Mitsuba's D65 illuminant times it)
   XML       `<default name= value=>` and `$name` in attribute values, `<ref id=>`, transforms made of
             translate / rotate / scale / matrix / lookat (composed in document order)
 Anything else is refused with the plugin's name and where it is: `line N` (XML) or the key path
@@ -50,6 +51,9 @@ from renderer.mitsuba_tree import Node, parse_dict, parse_xml
 FORMATS = ("tolfarm", "mitsuba_xml", "mitsuba_dict")
 UNBOUNDED_DEPTH = 1024  # the scene model's largest max_depth: Mitsuba's -1 (no limit)
 FILM_35MM_DIAGONAL = math.hypot(36.0, 24.0)  # mm: Mitsuba's focal_length refers to 35 mm film
+# An emitter's uniform <spectrum> is Mitsuba's D65 illuminant scaled by its value, in RGB that
+# (mitsuba 3.9.1 scalar_rgb, the radiance it loads for spectrum 1); a BSDF's stays uniform
+D65_RGB = (1.2047939, 0.948291, 0.90891606)
 
 # Mitsuba's local geometry of its built-in shapes (vertex_positions_buffer / faces_buffer of an
 # identity to_world in Mitsuba 3.9.1), so that imported triangles are Mitsuba's own.
@@ -128,8 +132,10 @@ class _Converter:
             raise _Refused(v.where, f"'{name}' must be a boolean, got {v.value!r}")
         return bool(v.value) if v is not None else False
 
-    def color(self, node: Node, name: str, default=None, upper: float | None = None) -> list[float]:
-        """An RGB triple from rgb, a uniform spectrum, a float or a 3-list; textures refused."""
+    def color(self, node: Node, name: str, default=None, upper: float | None = None,
+              illuminant: bool = False) -> list[float]:
+        """An RGB triple from rgb, a uniform spectrum, a float or a 3-list; textures refused.
+        illuminant: an emitter's radiance, where a uniform spectrum means D65 (D65_RGB)."""
         for child_name, child in node.children:
             if child_name == name:
                 raise _plugin_refused(child, f"'{name}' must be an RGB value, not a texture")
@@ -141,7 +147,7 @@ class _Converter:
         rgb = v.value if v.kind in ("rgb", "array") else [v.value] * 3 if v.kind in ("float", "integer", "spectrum") else None
         if rgb is None or len(rgb) != 3:
             raise _Refused(v.where, f"'{name}' must be an RGB value or one number, got {v.value!r}")
-        rgb = [float(c) for c in rgb]
+        rgb = [float(c) * (w if illuminant and v.kind == "spectrum" else 1.0) for c, w in zip(rgb, D65_RGB)]
         if not all(math.isfinite(c) and c >= 0.0 and (upper is None or c <= upper) for c in rgb):
             bound = f"in [0, {upper:g}]" if upper is not None else ">= 0"
             raise _Refused(v.where, f"'{name}' {rgb} must be finite and {bound}")
@@ -344,7 +350,7 @@ class _Converter:
             if two_sided:
                 raise _Refused(em.where, f"shape {name!r}: an area emitter on a twosided BSDF (tolfarm's "
                                          "two-sided surfaces emit on both sides, Mitsuba's area lights on one)")
-            mat["emission"] = self.color(em, "radiance", upper=MAX_RADIANCE)  # said at its line, not as materials.*
+            mat["emission"] = self.color(em, "radiance", upper=MAX_RADIANCE, illuminant=True)  # said at its line, not as materials.*
         if two_sided:
             mat["two_sided"] = True
         while key in self.materials and self.materials[key] != mat:
@@ -409,7 +415,8 @@ class _Converter:
         if len(emitters) > 1:
             raise _Refused(emitters[1].where, "more than one constant emitter")
         self.only(emitters[0], {"radiance"})
-        return {"type": "constant", "radiance": self.color(emitters[0], "radiance", upper=MAX_RADIANCE)}
+        return {"type": "constant", "radiance": self.color(emitters[0], "radiance", upper=MAX_RADIANCE,
+                                                           illuminant=True)}
 
     # -- the scene -----------------------------------------------------------------------------
     def scene(self, root: Node) -> dict:

@@ -606,3 +606,30 @@ def test_an_emitting_shape_without_a_bsdf_reflects_nothing_as_in_mitsuba():
     found = {s.id(): np.ravel(mi.traverse(s.bsdf())["reflectance.value"]).max() for s in mi.load_string(text).shapes()}
     assert found.pop("lamp") == 0.0 and found.pop("lit") == pytest.approx(0.3)
     assert list(found.values()) == [0.5]
+
+
+def test_an_emitters_uniform_spectrum_is_mitsubas_d65_illuminant():
+    """QA (session 35): <spectrum name="radiance" value="5"/> was read as RGB (5, 5, 5); Mitsuba 3.9.1
+    loads an emitter's uniform spectrum as the D65 illuminant scaled by it, (6.02, 4.74, 4.54) in
+    its RGB variants, so the light was 17% dimmer in red and 10% brighter in blue. A BSDF's uniform
+    spectrum, and a float or rgb radiance, stay uniform."""
+    shapes = ('<shape type="cube" id="lamp"><bsdf type="diffuse"><spectrum name="reflectance" value="0.4"/></bsdf>'
+              '<emitter type="area"><spectrum name="radiance" value="5"/></emitter></shape>'
+              '<shape type="rectangle" id="panel"><emitter type="area"><float name="radiance" value="5"/></emitter></shape>'
+              '<emitter type="constant"><spectrum name="radiance" value="0.5"/></emitter>')
+    text = SENSOR.format(axis="x", shapes=shapes)
+    scene = from_mitsuba_xml(text).scene
+    lamp, panel = (scene.materials[s.material] for s in scene.shapes)
+    assert lamp.emission == pytest.approx((6.0239695, 4.741455, 4.5445803)) and lamp.albedo == (0.4, 0.4, 0.4)
+    assert panel.emission == (5.0, 5.0, 5.0)
+    assert scene.environment.radiance == pytest.approx((0.60239695, 0.4741455, 0.45445803))
+    d = cornell_dict()
+    d["light"]["emitter"]["radiance"] = {"type": "spectrum", "value": 10.0}
+    light = from_mitsuba_dict(d).scene
+    assert light.materials[light.shapes[0].material].emission == pytest.approx((12.047939, 9.48291, 9.0891606))
+    mi = mitsuba_or_skip()
+    ms = mi.load_string(text)
+    loaded = {s.id(): np.ravel(mi.traverse(s.emitter())["radiance.value"]).tolist() for s in ms.shapes() if s.emitter()}
+    loaded["env"] = np.ravel(mi.traverse(ms.environment())["radiance.value"]).tolist()
+    assert loaded["lamp"] == pytest.approx(lamp.emission, rel=1e-6)
+    assert loaded["panel"] == [5.0] * 3 and loaded["env"] == pytest.approx(scene.environment.radiance, rel=1e-6)
