@@ -298,6 +298,9 @@ def _xml_node(elem: _Elem, values: dict) -> Node:
         elif child.tag in PROPERTY_TAGS:
             if "name" not in ca:
                 raise _refuse(where, f"<{child.tag}> needs a name")
+            if ca["name"] in node.props:  # the last one won silently; Mitsuba refuses the scene
+                raise _refuse(where, f"property '{ca['name']}' is given twice (first at "
+                                     f"{node.props[ca['name']].where})")
             node.props[ca["name"]] = _property(child, ca, values)
         else:
             hint = " (the importer opens no file)" if child.tag in ("include", "path", "resource") else ""

@@ -633,3 +633,17 @@ def test_an_emitters_uniform_spectrum_is_mitsubas_d65_illuminant():
     loaded["env"] = np.ravel(mi.traverse(ms.environment())["radiance.value"]).tolist()
     assert loaded["lamp"] == pytest.approx(lamp.emission, rel=1e-6)
     assert loaded["panel"] == [5.0] * 3 and loaded["env"] == pytest.approx(scene.environment.radiance, rel=1e-6)
+
+
+def test_a_property_given_twice_is_refused_naming_both_lines():
+    """QA (session 35): of two properties of one name the last won without a word (a BSDF's second
+    reflectance, a shape's second to_world); Mitsuba 3.9.1 refuses the scene ('Property
+    "reflectance" was specified multiple times!')."""
+    shapes = ('<shape type="cube"><bsdf type="diffuse">\n<rgb name="reflectance" value="0.1"/>\n'
+              '<rgb name="reflectance" value="0.9"/></bsdf></shape>')
+    text = SENSOR.format(axis="x", shapes=shapes)
+    with pytest.raises(SceneError, match=r"line 10: property 'reflectance' is given twice \(first at line 9\)"):
+        from_mitsuba_xml(text)
+    mi = mitsuba_or_skip()
+    with pytest.raises(Exception, match="specified multiple times"):
+        mi.load_string(text)
