@@ -423,8 +423,15 @@ class _Converter:
         if root.type != "scene":
             raise _Refused(root.where, f"the document is a '{root.type}', not a scene")
         problems: list[tuple[str, str]] = []
-        for _, child in root.children:
-            if child.id and child.type != "ref":
+
+        def declared(node: Node):  # Mitsuba's ids are the document's: a nested object's can be referenced too
+            for _, child in node.children:
+                if child.type != "ref":
+                    yield child
+                    yield from declared(child)
+
+        for child in declared(root):
+            if child.id:
                 if child.id in self.ids:  # the later one silently replaced the first; Mitsuba refuses it too
                     problems.append((child.where, f"duplicate id {child.id!r} (the first is at "
                                                   f"{self.ids[child.id].where})"))

@@ -647,3 +647,21 @@ def test_a_property_given_twice_is_refused_naming_both_lines():
     mi = mitsuba_or_skip()
     with pytest.raises(Exception, match="specified multiple times"):
         mi.load_string(text)
+
+
+def test_a_reference_to_an_object_declared_inside_another_is_resolved():
+    """QA (session 35): only top-level ids could be referenced, so a BSDF declared inside one shape
+    and referenced by the next was refused as "reference to unknown id 'b1'", an id the file has;
+    Mitsuba 3.9.1 loads it (both shapes take it). A nested id is also one of the document's for
+    the duplicate check."""
+    shapes = ('<shape type="cube"><bsdf type="diffuse" id="b1"><rgb name="reflectance" value="0.1"/></bsdf>'
+              '</shape><shape type="rectangle"><ref id="b1"/></shape>')
+    text = SENSOR.format(axis="x", shapes=shapes)
+    scene = from_mitsuba_xml(text).scene
+    assert [s.material for s in scene.shapes] == ["b1", "b1"] and scene.materials["b1"].albedo == (0.1, 0.1, 0.1)
+    with pytest.raises(SceneError, match=r"line 8: duplicate id 'b1' \(the first is at line 8\)"):
+        from_mitsuba_xml(text.replace('<ref id="b1"/>', '<bsdf type="diffuse" id="b1"/>'))
+    mi = mitsuba_or_skip()
+    loaded = mi.load_string(text)  # Mitsuba merges the two into one mesh of their BSDF
+    assert [np.ravel(mi.traverse(s.bsdf())["reflectance.value"]).tolist() for s in loaded.shapes()] == [
+        pytest.approx([0.1] * 3)]
