@@ -27,6 +27,13 @@ from service.routers.jobs import get_job
 router = APIRouter(prefix="/v1/jobs", tags=["outputs"], **PROTECTED)
 
 NOT_YET = responses(404, 409)  # 409: the job has no result yet (its state is in the body)
+
+
+def binary(media_type: str, what: str) -> dict:
+    """NOT_YET with the 200's media type: a response_class=Response route declared its 200 with no
+    content at all, so a client generated from /openapi.json read the image routes as bodiless."""
+    return {200: {"content": {media_type: {"schema": {"type": "string", "format": "binary"}}},
+                  "description": what}, **NOT_YET}
 MAPS = ("samples", "rays")  # per-pixel maps always available; rate maps r1, r2, ... need a plan
 
 # A finished job's merge while it is being stored after its response (keys.job_image -> its
@@ -102,19 +109,19 @@ def _headers(job: Job) -> dict[str, str]:
     return {"Cache-Control": cache, "X-Job-State": job.state}
 
 
-@router.get("/{job_id}/image.png", responses=NOT_YET, response_class=Response)
+@router.get("/{job_id}/image.png", responses=binary("image/png", "the image (sRGB, 8 bits; a preview while the job runs)"), response_class=Response)
 def image_png(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     job, img = _image(store, job_id, owner, later)
     return Response(images.png_bytes(img), media_type="image/png", headers=_headers(job))
 
 
-@router.get("/{job_id}/image.exr", responses=NOT_YET, response_class=Response)
+@router.get("/{job_id}/image.exr", responses=binary("image/x-exr", "the image (linear RGB, float32; a preview while the job runs)"), response_class=Response)
 def image_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     job, img = _image(store, job_id, owner, later)
     return Response(images.exr_bytes(img), media_type="image/x-exr", headers=_headers(job))
 
 
-@router.get("/{job_id}/error.exr", responses=NOT_YET, response_class=Response)
+@router.get("/{job_id}/error.exr", responses=binary("image/x-exr", "standard error per pixel (in R, G and B)"), response_class=Response)
 def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
     plan's predicted one once scheduled, at the samples each pixel got once the job is done
@@ -146,7 +153,7 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks
                     headers=_headers(job))
 
 
-@router.get("/{job_id}/maps/{name}.png", responses=NOT_YET, response_class=Response)
+@router.get("/{job_id}/maps/{name}.png", responses=binary("image/png", "the map, false colour"), response_class=Response)
 def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """samples: camera samples per pixel; rays: rays per pixel; r1, r2, ...: the plan's rates
     (red splitting, blue roulette)."""
