@@ -5,7 +5,7 @@ import time
 from typing import Literal
 
 from fastapi import APIRouter, BackgroundTasks, Query, Response
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from service import keys
 from service.auth import (PROTECTED, Owner, check_in_flight, in_flight_refusal, no_job, owned_job, owned_page,
@@ -25,31 +25,40 @@ State = Literal["queued", "pilot", "scheduling", "final", "done", "failed", "can
 
 
 class StageProgress(BaseModel):
-    tasks_done: int
-    tasks_total: int | None  # None until the stage is planned
-    rays_done: int
-    # final: the cost model's prediction, once the pilot is done; pilot: its tiles share spp,
-    # rates and (but for the image's edge tiles) size, so the rays of the tiles done so far
-    # extrapolate to the rest (exact once every tile is in); None before the first tile
-    rays_predicted: int | None
+    # the units and meanings in Field descriptions, not comments: /openapi.json and /docs carry
+    # only the former, and a client read "created: number" without knowing it was unix seconds
+    tasks_done: int = Field(description="tasks of the stage committed")
+    tasks_total: int | None = Field(description="the stage's tasks; null until the stage is planned")
+    rays_done: int = Field(description="rays traced by the stage's committed tasks")
+    # pilot: its tiles share spp, rates and (but for the image's edge tiles) size, so the rays of
+    # the tiles done so far extrapolate to the rest
+    rays_predicted: int | None = Field(description=(
+        "final: the cost model's prediction, once the pilot is done; pilot: the rays of the tiles done "
+        "so far extrapolated to all of them (exact once every tile is in); null before then"))
 
 
 class JobStatus(BaseModel):
     id: str
     state: State
-    stage: str  # the stage the job is in (or failed in): pilot, scheduling, final
+    stage: str = Field(description=(
+        "the stage the job is in, or ended in: pilot, scheduling, final, or verify (the verification "
+        "round, its state staying final)"))
     scene_id: str
-    width: int
-    height: int
-    priority: int
-    created: float  # unix seconds
-    started: float | None
-    finished: float | None
-    elapsed: float  # seconds since creation (until finished)
-    eta: float | None  # seconds left, from the final stage's measured ray rate and predicted rays
-    predicted_error: float | None
-    progress: dict[str, StageProgress]
-    error: str | None
+    width: int = Field(description="pixels")
+    height: int = Field(description="pixels")
+    priority: int = Field(description="0-9, higher is taken first")
+    created: float = Field(description="unix seconds")
+    started: float | None = Field(description="unix seconds a worker first took one of its tasks")
+    finished: float | None = Field(description="unix seconds it ended (done, failed or cancelled)")
+    elapsed: float = Field(description="seconds since it was created, until it ended")
+    eta: float | None = Field(description=(
+        "seconds left, from the final stage's measured ray rate and predicted rays; null outside the "
+        "final stage"))
+    predicted_error: float | None = Field(description=(
+        "tolerance jobs: the plan's predicted error, in the units of its tolerance mode; null before "
+        "the plan and for spp jobs"))
+    progress: dict[str, StageProgress] = Field(description="by stage: pilot, final")
+    error: str | None = Field(description="why it failed")
     spec: JobSpec
     urls: dict[str, str]
 

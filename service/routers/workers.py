@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from service.auth import PROTECTED
 from service.deps import StoreDep
@@ -11,16 +11,19 @@ router = APIRouter(prefix="/v1/workers", tags=["workers"], **PROTECTED)
 
 
 class WorkerStatus(BaseModel):
-    name: str  # consumer name host:pid:suffix
+    # descriptions, not comments: the schema carries only the former (units, the states)
+    name: str = Field(description="consumer name, host:pid:suffix")
     host: str
-    pid: int
-    state: str  # starting, idle, busy, redis-down, redis-full (at its maxmemory), stopped, lost (no heartbeat for a while)
-    job: str | None
-    task: str | None
-    last_heartbeat: float  # unix seconds
-    heartbeat_age: float  # seconds
-    started: float
-    tiles_done: int
+    pid: int = Field(description="its process id on its host")
+    state: str = Field(description=(
+        "starting (loading its kernels), idle, busy, redis-down, redis-full (Redis at its maxmemory), "
+        "stopped, crashed (its pool saw it die), lost (no heartbeat for a while)"))
+    job: str | None = Field(description="the job of the task it is rendering")
+    task: str | None = Field(description="the task id it is rendering")
+    last_heartbeat: float = Field(description="unix seconds")
+    heartbeat_age: float = Field(description="seconds since its last heartbeat")
+    started: float = Field(description="unix seconds the worker started")
+    tiles_done: int = Field(description="tasks it has run since it started")
 
 
 class WorkerList(BaseModel):

@@ -30,3 +30,25 @@ def test_the_binary_outputs_document_the_media_type_they_answer_with(http, done_
         assert ok["content"][media]["schema"] == {"type": "string", "format": "binary"}
         real = http.get(f"/v1/jobs/{done_job}/" + path.replace("{name}", "samples"))
         assert real.status_code == 200 and real.headers["content-type"] == media, path
+
+
+@pytest.mark.timeout(120)
+def test_status_fields_say_their_units_and_values_in_the_schema(http, done_job):
+    """The units and the states were comments in the models, which the schema does not carry: a
+    client read `created: number`, `eta: number`, a worker's `state: string`."""
+    schemas = http.get("/openapi.json").json()["components"]["schemas"]
+    for model in ("JobStatus", "StageProgress", "WorkerStatus"):
+        for name, field in schemas[model]["properties"].items():
+            if field.get("type") in ("number", "integer") or {"type": "number"} in field.get("anyOf", []):
+                assert field.get("description"), f"{model}.{name}"
+    job = schemas["JobStatus"]["properties"]
+    assert "unix seconds" in job["created"]["description"] and "seconds" in job["eta"]["description"]
+    assert "verify" in job["stage"]["description"]  # service.keys.VERIFYING, the verification round's
+    worker = schemas["WorkerStatus"]["properties"]
+    assert "seconds" in worker["heartbeat_age"]["description"]
+    for state in ("starting", "idle", "busy", "redis-down", "redis-full", "stopped", "crashed", "lost"):
+        assert state in worker["state"]["description"], state
+    # the real answers' words are among the documented ones
+    assert http.get(f"/v1/jobs/{done_job}").json()["stage"] in job["stage"]["description"]
+    states = {w["state"] for w in http.get("/v1/workers").json()["workers"]}
+    assert states and all(s in worker["state"]["description"] for s in states)
