@@ -59,13 +59,15 @@ class ErrorBody(BaseModel):
 _MEANING = {400: "the body is not parseable JSON (e.g. nested too deeply), naming `body`",
             401: "missing or unknown bearer token (when TOLFARM_API_TOKENS is set)",
             404: "no such resource (or not the caller's)",
+            408: "the request body stopped arriving (TOLFARM_BODY_STALL_S) before its Content-Length",
             409: "the job is not in a state that allows this; `state` says which it is in",
             413: "request body over the configured size limit",
             415: "the body was not sent as Content-Type: application/json",
             422: "invalid request, naming every field at fault",
             429: "too many unfinished jobs for this token",
             503: "Redis is unreachable (try again later) or refuses the API (its password or user)",
-            507: "Redis is nearly full: new jobs are refused until there is room"}
+            507: "Redis is full, or nearly (a new job's headroom): what would store more is refused until "
+                 "there is room"}
 
 
 def responses(*codes: int) -> dict:

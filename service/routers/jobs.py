@@ -124,8 +124,8 @@ def get_job(store, job_id: str, owner: str) -> Job:
     return owned_job(store, job_id, owner)
 
 
-@router.post("", status_code=201, response_model=JobCreated, responses=responses(400, 413, 415, 422, 429, 507),
-             dependencies=[NO_QUERY])
+@router.post("", status_code=201, response_model=JobCreated,
+             responses=responses(400, 408, 413, 415, 422, 429, 507), dependencies=[NO_QUERY])
 def create_job(spec: JobSpec, store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
                later: BackgroundTasks):
     check_in_flight(store, owner, settings.max_jobs_in_flight)

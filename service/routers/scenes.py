@@ -101,7 +101,7 @@ def store_scene(store: JobStore, scene: Scene, owner: str) -> str:
     return sid
 
 
-@router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 413, 415, 422),
+@router.post("", status_code=201, response_model=SceneCreated, responses=responses(400, 408, 413, 415, 422, 507),
              dependencies=[NO_QUERY])
 def create_scene(store: StoreDep, settings: SettingsDep, response: Response, owner: Owner,
                  scene: dict[str, Any] = Body(description=(

@@ -52,3 +52,20 @@ def test_status_fields_say_their_units_and_values_in_the_schema(http, done_job):
     assert http.get(f"/v1/jobs/{done_job}").json()["stage"] in job["stage"]["description"]
     states = {w["state"] for w in http.get("/v1/workers").json()["workers"]}
     assert states and all(s in worker["state"]["description"] for s in states)
+
+
+def test_the_posts_document_a_stalled_body_and_a_full_redis(http, r, scene_doc):
+    """POST /v1/scenes answered 507 at Redis's maxmemory and both POSTs 408 for a stalled body
+    (service.app.BodyLimit) without either in their schema."""
+    for path in ("/v1/scenes", "/v1/jobs"):
+        declared = documented(http, path, "post")
+        assert {"408", "413", "507"} <= set(declared), path
+        assert declared["507"]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorBody"}
+    r.config_set("maxmemory-policy", "noeviction")
+    r.config_set("maxmemory", int(r.info("memory")["used_memory"]) + 1024)
+    try:
+        full = http.post("/v1/scenes", json=scene_doc)
+    finally:
+        r.config_set("maxmemory", 0)
+    assert full.status_code == 507 and full.json()["detail"].startswith("Redis is full"), full.text
+    assert "507" in documented(http, "/v1/scenes", "post")
