@@ -10,6 +10,7 @@ import weakref
 
 import numpy as np
 from fastapi import APIRouter, BackgroundTasks, Response
+from pydantic import BaseModel, ConfigDict, Field
 
 from renderer.accum import SampleSums
 from renderer.job import predicted_error_map, predicted_stderr
@@ -21,6 +22,7 @@ from service.deps import StoreDep
 from service.auth import PROTECTED, Owner
 from service.errors import ApiError, responses
 from service.jobs import Job, JobStore
+from service.jobspec import JobSpec
 from service.scheduling import stored_check
 from service.routers.jobs import get_job
 
@@ -109,19 +111,25 @@ def _headers(job: Job) -> dict[str, str]:
     return {"Cache-Control": cache, "X-Job-State": job.state}
 
 
-@router.get("/{job_id}/image.png", responses=binary("image/png", "the image (sRGB, 8 bits; a preview while the job runs)"), response_class=Response)
+@router.get("/{job_id}/image.png",
+            responses=binary("image/png", "the image (sRGB, 8 bits; a preview while the job runs)"),
+            response_class=Response)
 def image_png(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     job, img = _image(store, job_id, owner, later)
     return Response(images.png_bytes(img), media_type="image/png", headers=_headers(job))
 
 
-@router.get("/{job_id}/image.exr", responses=binary("image/x-exr", "the image (linear RGB, float32; a preview while the job runs)"), response_class=Response)
+@router.get("/{job_id}/image.exr",
+            responses=binary("image/x-exr", "the image (linear RGB, float32; a preview while the job runs)"),
+            response_class=Response)
 def image_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     job, img = _image(store, job_id, owner, later)
     return Response(images.exr_bytes(img), media_type="image/x-exr", headers=_headers(job))
 
 
-@router.get("/{job_id}/error.exr", responses=binary("image/x-exr", "standard error per pixel (in R, G and B)"), response_class=Response)
+@router.get("/{job_id}/error.exr",
+            responses=binary("image/x-exr", "standard error per pixel (in R, G and B)"),
+            response_class=Response)
 def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """Standard error of each pixel's mean (scalar, written to R, G and B): for tolerance jobs the
     plan's predicted one once scheduled, at the samples each pixel got once the job is done
@@ -153,7 +161,8 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks
                     headers=_headers(job))
 
 
-@router.get("/{job_id}/maps/{name}.png", responses=binary("image/png", "the map, false colour"), response_class=Response)
+@router.get("/{job_id}/maps/{name}.png", responses=binary("image/png", "the map, false colour"),
+            response_class=Response)
 def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """samples: camera samples per pixel; rays: rays per pixel; r1, r2, ...: the plan's rates
     (red splitting, blue roulette)."""
@@ -186,7 +195,67 @@ def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: Backgr
                     headers=_headers(job))
 
 
-@router.get("/{job_id}/summary.json", responses=NOT_YET)
+class _Figures(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class SamplesPerPixel(_Figures):
+    min: int
+    mean: float
+    max: int
+
+
+class SummaryRays(_Figures):
+    pilot: int
+    final: int
+    final_predicted: int | None = Field(description="the plan's prediction; 0 for spp jobs, null before the plan")
+    total: int
+
+
+class SummaryTasks(_Figures):
+    pilot: int | None
+    final: int | None = Field(description="null until the final stage is planned")
+
+
+class StageSeconds(_Figures):
+    queued: float | None
+    pilot: float | None
+    scheduling: float | None
+    final: float | None = Field(description="the final stage, its verification round included")
+    total: float | None
+
+
+class MeasuredStderr(_Figures):
+    mean: float
+    max: float
+
+
+class Summary(BaseModel):
+    """Documents the 200 only (no response_model): the body is built as a dict, and `plan` and
+    `verify` are renderer.job.summary's and renderer.verify's, which grow with the renderer."""
+    model_config = ConfigDict(extra="allow")
+    id: str
+    state: str
+    width: int = Field(description="pixels")
+    height: int = Field(description="pixels")
+    samples_per_pixel: SamplesPerPixel = Field(description="camera samples per pixel over the image")
+    rays: SummaryRays
+    tasks: SummaryTasks
+    seconds: StageSeconds = Field(description="wall seconds per stage; null for a stage not reached")
+    predicted_error: float | None = Field(description="tolerance jobs: the plan's, in its mode's units")
+    measured_stderr: MeasuredStderr = Field(description="the standard error of each pixel's mean, from its samples")
+    error: str | None = Field(description="why it failed")
+    spec: JobSpec
+    plan: dict | None = Field(None, description="tolerance jobs, once planned: the local render's summary.json figures")
+    levels: int | None = Field(None, description="tolerance jobs, once planned: rate levels (maps r1 .. r<levels>)")
+    verify: dict | None = Field(None, description="tolerance jobs: the verification round's verdict, once it has run")
+
+
+# the 200 documented (it was an empty schema), the answer still the dict the route builds
+SUMMARY = {200: {"model": Summary, "description": "figures of the render"}, **NOT_YET}
+
+
+@router.get("/{job_id}/summary.json", responses=SUMMARY)
 def summary(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks):
     """Figures of the render: samples and rays per stage, time per stage, predicted and measured
     error. Available once any task is committed."""

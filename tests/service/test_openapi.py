@@ -69,3 +69,18 @@ def test_the_posts_document_a_stalled_body_and_a_full_redis(http, r, scene_doc):
         r.config_set("maxmemory", 0)
     assert full.status_code == 507 and full.json()["detail"].startswith("Redis is full"), full.text
     assert "507" in documented(http, "/v1/scenes", "post")
+
+
+@pytest.mark.timeout(120)
+def test_summary_json_documents_the_body_it_answers(http, done_job):
+    """Its 200 was an empty schema: a client knew nothing of the figures it holds."""
+    from jsonschema import Draft202012Validator
+
+    spec = http.get("/openapi.json").json()
+    ok = documented(http, "/v1/jobs/{job_id}/summary.json")["200"]["content"]["application/json"]["schema"]
+    assert ok == {"$ref": "#/components/schemas/Summary"}
+    summary = spec["components"]["schemas"]["Summary"]
+    assert {"samples_per_pixel", "rays", "seconds", "measured_stderr", "spec"} <= set(summary["required"])
+    body = http.get(f"/v1/jobs/{done_job}/summary.json").json()
+    Draft202012Validator({**ok, "components": spec["components"]}).validate(body)
+    assert set(body) <= set(summary["properties"])  # nothing answered the schema does not name
