@@ -50,7 +50,12 @@ function el(tag, attrs = {}, ...children) {
 }
 
 function duration(s) {
+  // below a second in ms, as the CLI's service.cli.duration: a 3 ms stage read "0.0 s"
   if (s == null) return "–";
+  if (s < 0.9995) {
+    const ms = s * 1e3;
+    return `${ms.toFixed(ms >= 9.95 ? 0 : ms >= 0.995 ? 1 : 2)} ms`;
+  }
   if (s < 60) return `${s.toFixed(1)} s`;
   if (s < 3600) return `${Math.floor(s / 60)} min ${Math.round(s % 60)} s`;
   return `${Math.floor(s / 3600)} h ${Math.round((s % 3600) / 60)} min`;

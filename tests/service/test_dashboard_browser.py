@@ -240,3 +240,32 @@ def test_dashboard_files_need_no_token_and_are_the_only_files_served(api):
     assert httpx.get(api + "/v1/jobs").status_code == 401
     assert httpx.get(api + "/metrics").status_code == 401
     assert httpx.get(api + "/metrics", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+
+
+@needs_chromium
+@pytest.mark.timeout(120)
+def test_dashboard_stage_times_under_a_second_read_as_the_apis_not_zero(api, client, browser, redis_url):
+    """A stage of a few ms read 'time: pilot 0.0 s' (one decimal of seconds); below a second the
+    page says ms, as the CLI does (service.cli.duration), to the summary's figure."""
+    from service.cli import duration
+    from service.redis_conn import connect
+    from worker.loop import Worker
+
+    job = client.post("/v1/jobs", json={"scene": small_scene(16, 16), "spp": 4, "tile_size": 16}).json()["id"]
+    r = connect(redis_url)
+    try:
+        Worker(r, block_ms=50).run(idle_exit=0.5)
+    finally:
+        r.close()
+    seconds = client.get(f"/v1/jobs/{job}/summary.json").json()["seconds"]
+    assert 0 < seconds["pilot"] < 0.9995, seconds  # a 16 x 16 tile at 4 spp
+    page = browser
+    page.goto(api + "/")
+    page.evaluate("t => localStorage.setItem('tolfarm.token', t)", TOKEN)
+    page.goto(api + f"/?refresh=200#/jobs/{job}")
+    page.wait_for_selector('#summary dd[data-key="time: pilot"]')
+    for stage in ("pilot", "total"):
+        shown = page.text_content(f'#summary dd[data-key="time: {stage}"]')
+        assert shown == duration(seconds[stage]), (stage, shown, seconds[stage])
+    assert page.evaluate("() => [duration(0.0042), duration(0.038), duration(0.00031), duration(2.5)]") == [
+        "4.2 ms", "38 ms", "0.31 ms", "2.5 s"]
