@@ -50,6 +50,9 @@ sys.path.insert(0, str(ROOT))
 
 from service.redis_conn import connect  # noqa: E402
 
+# a worker's heartbeat states once it serves (before them it beats "starting": its warm-up)
+SERVING = ("idle", "busy")
+
 
 def free_port() -> int:
     import socket
@@ -174,8 +177,10 @@ class Farm:
         while len(self.workers) < n:
             self.workers.append(self._spawn("worker", "--redis", self.redis_url, "--concurrency", "1"))
         self.r.delete("tf:workers")  # forget stopped workers' heartbeats
-        wait(lambda: len(self.http.get("/v1/workers").json()["workers"]) == n, 60, f"{n} workers",
-             interval=0.2)
+        # serving, not only heartbeating: a worker beats "starting" through its kernels' warm-up,
+        # and a run begun then timed one worker's warm-up against the others' rendering
+        wait(lambda: sum(w["state"] in SERVING for w in self.http.get("/v1/workers").json()["workers"]) == n,
+             60, f"{n} workers", interval=0.2)
 
     def cpu(self) -> float:
         """CPU seconds used so far by the farm: workers, API and redis-server."""

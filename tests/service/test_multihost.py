@@ -129,7 +129,9 @@ def test_one_job_across_four_namespaces_matches_local_render_bit_for_bit(network
             try:
                 ready = httpx.get(api_url + "/readyz", headers=auth, timeout=1).status_code == 200
                 workers = httpx.get(api_url + "/v1/workers", headers=auth, timeout=1).json()["workers"]
-                return ready and len(workers) == 2
+                # both past their warm-up's "starting": one still warming let the other take every
+                # tile, and the job's both-workers assertion failed (once, under a sweep's load)
+                return ready and sum(w["state"] in ("idle", "busy") for w in workers) == 2
             except httpx.TransportError:
                 return False
 

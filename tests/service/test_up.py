@@ -79,7 +79,8 @@ def wait_ready(proc: subprocess.Popen, url: str) -> None:
                         pytrace=False)
         try:
             workers = httpx.get(url + "/v1/workers", timeout=1).json()["workers"]
-            return len(workers) == (os.cpu_count() or 1)  # one worker per core by default
+            # one worker per core by default, each past its warm-up's "starting"
+            return sum(w["state"] in ("idle", "busy") for w in workers) == (os.cpu_count() or 1)
         except (httpx.TransportError, ValueError, KeyError):
             return False
 
