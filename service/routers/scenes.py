@@ -124,7 +124,14 @@ def create_scene(store: StoreDep, settings: SettingsDep, response: Response, own
                         warnings=list(imported.warnings))
 
 
-@router.get("/{scene_id}", responses=responses(404))
+# the body is raw stored JSON, not a model: its 200 was an empty schema. An object, the format
+# pointed to rather than repeated (docs/scene.schema.json is the published one, kept with the renderer)
+STORED_SCENE = {200: {"description": "the stored scene: a scene document (docs/scene.schema.json), its "
+                                     "defaults filled in, keys sorted",
+                      "content": {"application/json": {"schema": {"type": "object"}}}}}
+
+
+@router.get("/{scene_id}", responses={**STORED_SCENE, **responses(404)})
 def get_scene(scene_id: str, store: StoreDep, owner: Owner):
     raw = store.scene_json(scene_id) if len(scene_id) == 64 else None
     if raw is None or not owns_scene(owner, scene_id, raw):

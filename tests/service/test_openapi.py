@@ -84,3 +84,46 @@ def test_summary_json_documents_the_body_it_answers(http, done_job):
     body = http.get(f"/v1/jobs/{done_job}/summary.json").json()
     Draft202012Validator({**ok, "components": spec["components"]}).validate(body)
     assert set(body) <= set(summary["properties"])  # nothing answered the schema does not name
+
+
+def conforms(spec: dict, schema: dict, body) -> None:
+    from jsonschema import Draft202012Validator
+
+    Draft202012Validator({**schema, "components": spec["components"]}).validate(body)
+
+
+def test_health_and_a_stored_scene_document_the_bodies_they_answer(http, scene_doc):
+    """Their 200s (and readyz's own 503) were empty schemas or ErrorBody's: a client knew no field."""
+    import json
+
+    import httpx
+
+    from service.app import create_app
+    from tests.conftest import ROOT, ThreadServer, api_settings, free_port
+
+    spec = http.get("/openapi.json").json()
+
+    def schema_of(path: str, code: str) -> dict:
+        return spec["paths"][path]["get"]["responses"][code]["content"]["application/json"]["schema"]
+
+    for path, code, body in (("/healthz", "200", http.get("/healthz").json()),
+                             ("/readyz", "200", http.get("/readyz").json())):
+        schema = schema_of(path, code)
+        assert schema != {}, path
+        conforms(spec, schema, body)
+        named = spec["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]["properties"]
+        assert set(body) == set(named), path  # nothing answered the schema does not name
+    with ThreadServer(create_app(api_settings(f"redis://127.0.0.1:{free_port()}/0"))) as srv:
+        down = httpx.get(srv.url + "/readyz")
+    assert down.status_code == 503
+    conforms(spec, schema_of("/readyz", "503"), down.json())
+    assert set(down.json()) == {"status", "detail", "redis"}
+    assert schema_of("/readyz", "503") != {"$ref": "#/components/schemas/ErrorBody"}
+
+    sid = http.post("/v1/scenes", json=scene_doc).json()["id"]
+    stored = http.get(f"/v1/scenes/{sid}")
+    ok = spec["paths"]["/v1/scenes/{scene_id}"]["get"]["responses"]["200"]
+    assert ok["content"]["application/json"]["schema"] == {"type": "object"}
+    assert "docs/scene.schema.json" in ok["description"]
+    conforms(spec, {"type": "object"}, stored.json())
+    conforms(spec, json.loads((ROOT / "docs" / "scene.schema.json").read_text()), stored.json())
