@@ -126,6 +126,8 @@ def _not_json(req: Request, errors) -> str | None:
 
 
 def install(app: FastAPI) -> None:
+    document_validation_errors(app)
+
     @app.exception_handler(ApiError)
     async def api_error(_req: Request, exc: ApiError):
         if "errors" in exc.extra:
@@ -162,6 +164,37 @@ def install(app: FastAPI) -> None:
     async def unexpected(_req: Request, exc: Exception):
         log.exception("unexpected error")
         return ErrorResponse({"detail": f"internal error ({type(exc).__name__})"}, status_code=500)
+
+
+def document_validation_errors(app: FastAPI) -> None:
+    """The 422 FastAPI documents by itself (HTTPValidationError, on every route with a parameter)
+    becomes ErrorBody, the shape validation_error answers: routes that declare no 422 of their own
+    (GET /v1/jobs/{id}, the listing) published a body the API never sends. FastAPI has no setting
+    for the default's schema, so the generated one is mended once, here, for every router."""
+    generate = app.openapi
+    ours = {"description": _MEANING[422],
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}}
+    theirs = {"$ref": "#/components/schemas/HTTPValidationError"}
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            spec = generate()
+            for operations in spec.get("paths", {}).values():
+                for op in operations.values():
+                    default = op.get("responses", {}).get("422", {})
+                    if default.get("content", {}).get("application/json", {}).get("schema") == theirs:
+                        op["responses"]["422"] = ours
+            schemas = spec.get("components", {}).get("schemas", {})
+            if "HTTPValidationError" in schemas:
+                schemas.setdefault("ErrorBody", ErrorBody.model_json_schema(
+                    ref_template="#/components/schemas/{model}"))
+                schemas.setdefault("FieldError", FieldError.model_json_schema())
+                schemas["ErrorBody"].pop("$defs", None)
+                for unused in ("HTTPValidationError", "ValidationError"):
+                    schemas.pop(unused, None)
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 async def _redis_full(_request: Request, exc: Exception):

@@ -127,3 +127,21 @@ def test_health_and_a_stored_scene_document_the_bodies_they_answer(http, scene_d
     assert "docs/scene.schema.json" in ok["description"]
     conforms(spec, {"type": "object"}, stored.json())
     conforms(spec, json.loads((ROOT / "docs" / "scene.schema.json").read_text()), stored.json())
+
+
+def test_every_documented_422_is_the_error_body_the_api_answers(http):
+    """Routes that declared no 422 of their own (GET /v1/jobs/{id}, the listing, the outputs)
+    published FastAPI's HTTPValidationError, a body the API never sends (service.errors)."""
+    spec = http.get("/openapi.json").json()
+    assert "ValidationError" not in str(spec)  # HTTPValidationError's and its items' alike
+    declared = {(method, path): ops["responses"]["422"]["content"]["application/json"]["schema"]
+                for path, methods in spec["paths"].items() for method, ops in methods.items()
+                if "422" in ops["responses"]}
+    assert ("get", "/v1/jobs/{job_id}") in declared and ("get", "/v1/jobs") in declared
+    # real 422s: the listing's bad query (pydantic's, through the handler) and a route's own check
+    real = [http.get("/v1/jobs", params={"limit": "many"}), http.delete("/v1/jobs/abc", params={"x": 1})]
+    for resp in real:
+        assert resp.status_code == 422, resp.text
+        for schema in declared.values():
+            conforms(spec, schema, resp.json())
+    assert all(s == {"$ref": "#/components/schemas/ErrorBody"} for s in declared.values())
