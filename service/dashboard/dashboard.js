@@ -75,8 +75,12 @@ function progress(stage, p) {
 
 // --- the farm view -------------------------------------------------------------------------------
 
+// The listing's newest jobs only: a page of 100 rows refreshed every second stays cheap on a farm
+// that keeps thousands; #jobs-cut says when there are more, which the table alone hid.
+const JOBS_SHOWN = 100;
+
 async function showFarm() {
-  const [page, workers] = await Promise.all([json("/v1/jobs?limit=100"), json("/v1/workers")]);
+  const [page, workers] = await Promise.all([json(`/v1/jobs?limit=${JOBS_SHOWN}`), json("/v1/workers")]);
   $("#jobs tbody").replaceChildren(...page.jobs.map((j) => el("tr", {"data-job": j.id},
     el("td", {}, el("a", {href: `#/jobs/${j.id}`}, el("code", {}, j.id.slice(0, 12)))),
     el("td", {className: `state ${j.state}`}, j.state),
@@ -87,6 +91,8 @@ async function showFarm() {
     el("td", {}, duration(j.elapsed)),
     el("td", {}, `${j.width} × ${j.height}`))));
   $("#jobs-empty").hidden = page.jobs.length > 0;
+  $("#jobs-cut").hidden = page.total <= page.jobs.length;
+  $("#jobs-cut").textContent = `showing the newest ${page.jobs.length} of ${page.total} jobs`;
   const now = Date.now() / 1000;
   $("#workers tbody").replaceChildren(...workers.workers.map((w) => el("tr", {"data-worker": w.name},
     el("td", {}, el("code", {}, w.name)),

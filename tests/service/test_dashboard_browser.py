@@ -269,3 +269,29 @@ def test_dashboard_stage_times_under_a_second_read_as_the_apis_not_zero(api, cli
         assert shown == duration(seconds[stage]), (stage, shown, seconds[stage])
     assert page.evaluate("() => [duration(0.0042), duration(0.038), duration(0.00031), duration(2.5)]") == [
         "4.2 ms", "38 ms", "0.31 ms", "2.5 s"]
+
+
+@needs_chromium
+@pytest.mark.timeout(120)
+def test_dashboard_says_when_the_farm_has_more_jobs_than_it_lists(api, client, browser):
+    """The farm view asks for the newest 100 jobs: with more, the table looked like all of them."""
+    sid = client.post("/v1/scenes", json=small_scene(8, 8)).json()["id"]
+    page = browser
+    page.goto(api + "/")
+    page.evaluate("t => localStorage.setItem('tolfarm.token', t)", TOKEN)
+    page.goto(api + "/?refresh=200")
+    page.wait_for_selector("#jobs-empty:not([hidden])")
+    assert page.is_hidden("#jobs-cut")
+    for n in range(101):  # finished at once: unfinished, they would meet the in-flight limit of 100
+        job = client.post("/v1/jobs", json={"scene_id": sid, "spp": 1, "pilot": {"spp": 1}})
+        assert job.status_code == 201, job.text
+        # 409: the module's worker, when an earlier test started it, rendered the job first
+        assert client.delete(f"/v1/jobs/{job.json()['id']}").status_code in (200, 409)
+        if n == 99:
+            page.wait_for_function("() => document.querySelectorAll('#jobs tbody tr').length === 100")
+            assert page.is_hidden("#jobs-cut")  # all of them shown: nothing to say
+    total = client.get("/v1/jobs", params={"limit": 1}).json()["total"]
+    assert total == 101
+    page.wait_for_selector("#jobs-cut:not([hidden])")
+    assert page.text_content("#jobs-cut") == "showing the newest 100 of 101 jobs"
+    assert page.eval_on_selector_all("#jobs tbody tr", "rows => rows.length") == 100
