@@ -48,10 +48,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from service import keys  # noqa: E402
 from service.redis_conn import connect  # noqa: E402
 
-# a worker's heartbeat states once it serves (before them it beats "starting": its warm-up)
-SERVING = ("idle", "busy")
 
 
 def free_port() -> int:
@@ -179,7 +178,7 @@ class Farm:
         self.r.delete("tf:workers")  # forget stopped workers' heartbeats
         # serving, not only heartbeating: a worker beats "starting" through its kernels' warm-up,
         # and a run begun then timed one worker's warm-up against the others' rendering
-        wait(lambda: sum(w["state"] in SERVING for w in self.http.get("/v1/workers").json()["workers"]) == n,
+        wait(lambda: sum(w["state"] in keys.WORKER_SERVING for w in self.http.get("/v1/workers").json()["workers"]) == n,
              60, f"{n} workers", interval=0.2)
 
     def cpu(self) -> float:

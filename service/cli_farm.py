@@ -76,19 +76,11 @@ def _reach_redis(settings) -> None:
     riding out an outage: say so in one line instead of retrying forever."""
     import redis
 
-    from service.redis_conn import connect
-
-    from worker.queue import Queue
-
-    client = connect(settings.redis_url, retries=2, timeout=3.0)
     try:
-        client.ping()
-        Queue(client, "check").ensure_groups()  # what the worker does first: an ACL user may not
+        _probe_redis(settings, "check", retries=2)
     except redis.exceptions.NoPermissionError as exc:
         raise CliError(f"Redis at {settings.redacted_url()} refuses this worker: {exc}; the farm's Redis user "
                        "needs the stream, hash and scripting commands") from None
-    except redis.OutOfMemoryError:
-        pass  # a full Redis without the groups yet: the worker waits for room (worker/loop.py)
     except redis.AuthenticationError as exc:
         if urlsplit(settings.redis_url).password is not None:  # a wrong one: Redis's own words say so
             raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
@@ -98,8 +90,6 @@ def _reach_redis(settings) -> None:
                        "the URL, redis://:PASSWORD@host:port/db (or redis://USER:PASSWORD@... with ACLs)") from None
     except (redis.RedisError, OSError) as exc:
         raise CliError(f"cannot reach Redis at {settings.redacted_url()}: {exc}") from None
-    finally:
-        client.close()
 
 
 def _check_redis_lets_in(settings) -> None:
@@ -110,21 +100,34 @@ def _check_redis_lets_in(settings) -> None:
     logged a traceback and exited 3 (DB index is out of range)."""
     import redis.exceptions as rx
 
-    from service.redis_conn import REDIS_DOWN, connect
+    from service.redis_conn import REDIS_DOWN
 
-    from worker.queue import Queue
-
-    client = connect(settings.redis_url, retries=0, timeout=3.0)
     try:
-        client.ping()
-        Queue(client, "api").ensure_groups()  # as the API's start does: an ACL user may not
-    except rx.OutOfMemoryError:
-        pass  # a full Redis without the groups yet: the API serves (507 to new jobs, service/app.py)
+        _probe_redis(settings, "api", retries=0)
     # before REDIS_DOWN: redis-py's AuthenticationError and AuthorizationError are ConnectionErrors
     except (rx.AuthenticationError, rx.AuthorizationError, rx.ResponseError) as exc:
         raise CliError(f"Redis at {settings.redacted_url()} refused the API: {exc}") from None
     except REDIS_DOWN:
         pass  # not reachable now: an outage the API serves through (its log says so)
+
+
+def _probe_redis(settings, consumer: str, retries: int) -> None:
+    """What a worker's and the API's start do first, tried before either starts: ping the farm's
+    Redis and make the queue's groups (an ACL user may refuse that, where a ping passes). Redis's
+    refusals are raised for the caller to word; a full Redis without the groups yet passes (a
+    worker waits for room, worker/loop.py; the API serves, 507 to new jobs, service/app.py)."""
+    import redis
+
+    from service.redis_conn import connect
+
+    from worker.queue import Queue
+
+    client = connect(settings.redis_url, retries=retries, timeout=3.0)
+    try:
+        client.ping()
+        Queue(client, consumer).ensure_groups()
+    except redis.OutOfMemoryError:
+        pass
     finally:
         client.close()
 

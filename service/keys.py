@@ -94,6 +94,11 @@ WORKER_FORGET_AFTER = 3600.0
 # Heartbeat states of a worker that has ended: "stopped" (it said so) or "crashed" (its pool saw
 # its process die: worker/main.py CrashReport); never reported "lost".
 WORKER_ENDED = ("stopped", "crashed")
+# ... and of one serving: past its kernels' warm-up ("starting"), taking or rendering tasks. What a
+# wait for a farm's workers waits for: a heartbeat alone may be a warm-up's (worker/main.py)
+WORKER_SERVING = ("idle", "busy")
+# every state a heartbeat may say, and "lost" (no heartbeat for WORKER_LOST_AFTER)
+WORKER_STATES = ("starting", *WORKER_SERVING, "redis-down", "redis-full", *WORKER_ENDED, "lost")
 
 # --- Jobs ------------------------------------------------------------------------------------------
 # A finished (done, failed, cancelled) job's keys expire this long after it finished: long enough to

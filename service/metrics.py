@@ -167,7 +167,7 @@ class FarmCollector:
         states: dict[str, int] = {}
         for w in JobStore(self.r).workers():
             states[w.get("state", "unknown")] = states.get(w.get("state", "unknown"), 0) + 1
-        for state in ("starting", "idle", "busy", "redis-down", "redis-full", "stopped", "crashed", "lost"):
+        for state in keys.WORKER_STATES:
             workers.add_metric([state], states.pop(state, 0))
         for state, count in states.items():
             workers.add_metric([state], count)

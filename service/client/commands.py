@@ -298,7 +298,7 @@ def cmd_workers(args) -> int:
         rows.append((w["name"], w["state"], w["job"] or "-", w["task"] or "-", str(w["tiles_done"]),
                      f"{w['heartbeat_age']:.1f} s ago"))
     print_table(rows)
-    live = sum(w["state"] not in ("stopped", "crashed", "lost") for w in workers)
+    live = sum(w["state"] not in (*keys.WORKER_ENDED, "lost") for w in workers)
     print(f"{len(workers)} workers, {live} live")
     return 0
 

@@ -127,6 +127,15 @@ def image_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks
     return Response(images.exr_bytes(img), media_type="image/x-exr", headers=_headers(job))
 
 
+def _before_plan(job_id: str, job, what: str, when: str = "") -> ApiError:
+    """The answer for what a tolerance job's plan makes (`what`) asked before there is one: 404
+    where it will never come (the job ended before its plan: a failed job's said its rates were
+    chosen when its pilot was done, which it was), 409 only while the plan may still come."""
+    if job.state in keys.TERMINAL:
+        return ApiError(404, f"job {job_id} has no {what}: it ended ({job.state}) before its plan was made")
+    return ApiError(409, f"job {job_id} has no {what} yet (state {job.state}{when})", state=job.state)
+
+
 @router.get("/{job_id}/error.exr",
             responses=binary("image/x-exr", "standard error per pixel (in R, G and B)"),
             response_class=Response)
@@ -139,11 +148,7 @@ def error_exr(job_id: str, store: StoreDep, owner: Owner, later: BackgroundTasks
     w, h = job.get("width"), job.get("height")
     plan = store.plan(job_id) if job.spec.tolerance is not None else {}
     if job.spec.tolerance is not None and "var_pixel" not in plan:
-        if job.state in keys.TERMINAL:  # as the rate maps: 404 where it will not come (409 said "yet")
-            raise ApiError(404, f"job {job_id} has no predicted error map: it ended ({job.state}) before its "
-                                "plan was made")
-        raise ApiError(409, f"job {job_id} has no predicted error map yet (state {job.state})",
-                       state=job.state)
+        raise _before_plan(job_id, job, "predicted error map")
     stored = stored_check(plan) if job.state == keys.DONE and "var_pixel" in plan else None
     if stored is not None:
         sums = merged_sums(store, job, later)
@@ -179,15 +184,9 @@ def map_png(job_id: str, name: str, store: StoreDep, owner: Owner, later: Backgr
     if level < 1:
         raise ApiError(404, f"no map {name!r}: maps are {', '.join(MAPS)}, r1, r2, ...")
     if "rates" not in plan:
-        # 404 where the maps will never exist, 409 only while a plan may still come: a uniform
-        # job's answered 409, as if to ask again later, and a failed job's said its rates were
-        # chosen when its pilot was done, which it was (a bad-input sweep, session 34)
-        if job.spec.tolerance is None:
+        if job.spec.tolerance is None:  # 404: a uniform job's answered 409, as if to ask again later
             raise ApiError(404, f"job {job_id} has no rate maps: it is a uniform job (rate 1 at every level)")
-        if job.state in keys.TERMINAL:
-            raise ApiError(404, f"job {job_id} has no rate maps: it ended ({job.state}) before its plan was made")
-        raise ApiError(409, f"job {job_id} has no rate maps yet (state {job.state}; the rates are chosen when the "
-                            "pilot is done)", state=job.state)
+        raise _before_plan(job_id, job, "rate maps", "; the rates are chosen when the pilot is done")
     rates = unpack_arrays(plan["rates"])["rates"]
     if level > rates.shape[1]:
         raise ApiError(404, f"no map {name!r}: the plan has {rates.shape[1]} rate levels")

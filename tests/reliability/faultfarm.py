@@ -115,7 +115,7 @@ class Farm:
                                             self.redis_url, "--concurrency", "1"))
         live = self.live_workers()
         wait_for(lambda: all(self.consumer(w) and json.loads(self.r.hget(keys.WORKERS, self.consumer(w)))["state"]
-                             in ("idle", "busy") for w in live), 120, 0.1, "worker heartbeats")
+                             in keys.WORKER_SERVING for w in live), 120, 0.1, "worker heartbeats")
         return live
 
     def consumer(self, w: subprocess.Popen) -> str | None:

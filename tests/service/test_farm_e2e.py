@@ -118,7 +118,7 @@ def test_job_over_http_matches_local_render_bit_for_bit(farm, scene_doc, r, tmp_
 
         def both_healthy():
             listed = c.get("/v1/workers").json()["workers"]
-            return listed if len(listed) == 2 and all(w["state"] in ("idle", "busy") for w in listed) else None
+            return listed if len(listed) == 2 and all(w["state"] in keys.WORKER_SERVING for w in listed) else None
 
         # a worker's heartbeat rides on its next take or its heartbeat thread, so the state the
         # last commit left may take a moment to show (CI once saw neither worker idle or busy

@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from conftest import PYTHON, child_env, reference_image, small_scene, stop, wait_for
 
+from service import keys
+
 from service.redis_conn import connect
 
 HOSTS = ("redis", "api", "w1", "w2")
@@ -131,7 +133,7 @@ def test_one_job_across_four_namespaces_matches_local_render_bit_for_bit(network
                 workers = httpx.get(api_url + "/v1/workers", headers=auth, timeout=1).json()["workers"]
                 # both past their warm-up's "starting": one still warming let the other take every
                 # tile, and the job's both-workers assertion failed (once, under a sweep's load)
-                return ready and sum(w["state"] in ("idle", "busy") for w in workers) == 2
+                return ready and sum(w["state"] in keys.WORKER_SERVING for w in workers) == 2
             except httpx.TransportError:
                 return False
 

@@ -16,6 +16,8 @@ import httpx
 import pytest
 from conftest import PYTHON, child_env, free_port, small_scene, wait_for
 
+from service import keys
+
 
 def children() -> dict[int, list[int]]:
     """Parent pid -> child pids of every process now running (from /proc)."""
@@ -80,7 +82,7 @@ def wait_ready(proc: subprocess.Popen, url: str) -> None:
         try:
             workers = httpx.get(url + "/v1/workers", timeout=1).json()["workers"]
             # one worker per core by default, each past its warm-up's "starting"
-            return sum(w["state"] in ("idle", "busy") for w in workers) == (os.cpu_count() or 1)
+            return sum(w["state"] in keys.WORKER_SERVING for w in workers) == (os.cpu_count() or 1)
         except (httpx.TransportError, ValueError, KeyError):
             return False
 
